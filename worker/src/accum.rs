@@ -1,0 +1,94 @@
+//! Exact accumulators: fixed-point integers, patch-major `[patch][frame][rgb]`.
+//!
+//! Floating-point addition is not associative, so relight never sums floats across paths. A
+//! deposit is a power in units of `Phi_ref / N` (it lies in `[0, 1]`: weights, throughputs and
+//! `Phi_k / Phi_ref` are all at most 1); it is rounded once to a multiple of `2^-FRACTION_BITS`
+//! and added as a `u64`. Integer sums are exact in any order, so every split of the paths among
+//! batches, threads and machines gives the same bits. Headroom: `2^(64-FRACTION_BITS)` units per
+//! accumulator, far above the expected `n * l` (a patch can receive at most the whole power of
+//! every path of every position); overflow is detected, never wrapped silently.
+
+use serde::{Deserialize, Serialize};
+
+/// Fractional bits of the fixed-point deposit.
+pub const FRACTION_BITS: u32 = 36;
+const SCALE: f64 = (1u64 << FRACTION_BITS) as f64;
+
+/// Counters of the work a set of paths did; sums of integers, so exact too.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TraceStats {
+    /// Paths traced.
+    pub paths: u64,
+    /// Nearest-hit rays (one per walk segment, including those that escaped).
+    pub rays_nearest: u64,
+    /// Occlusion (shadow) rays of the reuse weights.
+    pub rays_shadow: u64,
+    /// Hits (deposits into a patch), summed over paths.
+    pub hits: u64,
+    /// Rays that left the scene; in a closed room any escape is a leak.
+    pub escaped: u64,
+    /// Walks stopped by the bounce limit (see `trace::MAX_BOUNCES`).
+    pub truncated: u64,
+}
+
+impl TraceStats {
+    pub fn add(&mut self, other: &TraceStats) {
+        self.paths += other.paths;
+        self.rays_nearest += other.rays_nearest;
+        self.rays_shadow += other.rays_shadow;
+        self.hits += other.hits;
+        self.escaped += other.escaped;
+        self.truncated += other.truncated;
+    }
+}
+
+/// A partial result: the exact sums of some paths' deposits, and their counters.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Partial {
+    pub patches: usize,
+    pub frames: usize,
+    /// `values[(patch * frames + frame) * 3 + channel]`.
+    pub values: Vec<u64>,
+    pub stats: TraceStats,
+    /// Set if any addition overflowed; such a partial must not be used.
+    pub overflowed: bool,
+}
+
+impl Partial {
+    pub fn zeroed(patches: usize, frames: usize) -> Partial {
+        Partial { patches, frames, values: vec![0; patches * frames * 3], stats: TraceStats::default(), overflowed: false }
+    }
+
+    /// Converts a deposit (units of `Phi_ref / N`, in `[0, 1]`) to fixed point.
+    #[inline(always)]
+    pub fn quantise(deposit: f64) -> u64 {
+        debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
+        (deposit * SCALE).round() as u64
+    }
+
+    /// Adds the fixed-point `amount` at `(patch, frame, channel)`.
+    #[inline(always)]
+    pub fn add(&mut self, patch: usize, frame: usize, channel: usize, amount: u64) {
+        let slot = &mut self.values[(patch * self.frames + frame) * 3 + channel];
+        let (sum, carry) = slot.overflowing_add(amount);
+        *slot = sum;
+        self.overflowed |= carry;
+    }
+
+    /// Adds another partial of the same shape; commutative and associative, exactly.
+    pub fn merge(&mut self, other: &Partial) {
+        assert_eq!((self.patches, self.frames), (other.patches, other.frames), "merging partials of different shapes");
+        for (a, b) in self.values.iter_mut().zip(&other.values) {
+            let (sum, carry) = a.overflowing_add(*b);
+            *a = sum;
+            self.overflowed |= carry;
+        }
+        self.overflowed |= other.overflowed;
+        self.stats.add(&other.stats);
+    }
+
+    /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
+    pub fn units(&self, patch: usize, frame: usize, channel: usize) -> f64 {
+        self.values[(patch * self.frames + frame) * 3 + channel] as f64 / SCALE
+    }
+}

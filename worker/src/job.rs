@@ -1,0 +1,328 @@
+//! The job file (TOML): what to render, validated once; every error names the file and key.
+//!
+//! ```toml
+//! scene = "room.obj"        # Wavefront OBJ + its MTL, path relative to the job file
+//! method = "reuse"          # "reuse" (the paper) or "classical"
+//! paths = 100000            # N: paths shot from each light position
+//! seed = 1
+//! patch_size = 0.05         # optional: split larger faces into a grid of patches
+//! walk = "hit_point"        # or "discrete" (re-emit from a uniform point of the hit patch)
+//! [light]
+//! u = [0.2, 0.0, 0.0]       # edge vectors; the light emits on the side u x v
+//! v = [0.0, 0.0, 0.2]
+//! power = [10.0, 10.0, 10.0]
+//! positions = [[0.3, 0.95, 0.5]]           # or: path = { from = [..], to = [..], frames = 30 }
+//! [camera]                  # optional
+//! eye = [0.5, 0.5, -1.0]
+//! look_at = [0.5, 0.5, 0.0]
+//! ```
+
+use crate::error::{InputError, Location, Result};
+use crate::light::{Light, LightPose};
+use glam::Vec3;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Most paths per light position a job may ask for.
+pub const MAX_PATHS: u64 = 1 << 40;
+/// Most light positions (frames) a job may have.
+pub const MAX_FRAMES: usize = 100_000;
+/// Largest image side.
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+
+/// The estimator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// A fresh shooting random walk per frame (METHOD.md, "Classical").
+    Classical,
+    /// Every path is used for every frame through the mixture weights (4).
+    Reuse,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Classical => "classical",
+            Method::Reuse => "reuse",
+        }
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "classical" => Ok(Method::Classical),
+            "reuse" => Ok(Method::Reuse),
+            _ => Err(format!("unknown method `{s}`: use `reuse` or `classical`")),
+        }
+    }
+}
+
+/// Where a walk continues after a hit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WalkMode {
+    /// From the hit point itself (the paper): converges to patch means of the continuous solution.
+    HitPoint,
+    /// From a uniform point of the hit patch: converges to the piecewise-constant
+    /// form-factor solution (METHOD.md check 5).
+    Discrete,
+}
+
+/// How a frame is shaded in the preview images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Shading {
+    Flat,
+    Smooth,
+}
+
+/// A pinhole camera for the EXR/PNG frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    pub eye: Vec3,
+    pub look_at: Vec3,
+    pub up: Vec3,
+    pub fov_y_deg: f32,
+    pub width: u32,
+    pub height: u32,
+    pub shading: Shading,
+}
+
+/// A validated job.
+#[derive(Clone, Debug)]
+pub struct Job {
+    /// The job file (for messages) — may be a virtual name for embedded jobs.
+    pub path: PathBuf,
+    /// The OBJ file, resolved against the job file's folder.
+    pub scene_path: PathBuf,
+    pub method: Method,
+    pub paths: u64,
+    pub seed: u64,
+    pub patch_size: Option<f32>,
+    pub walk: WalkMode,
+    pub light: Light,
+    pub camera: Option<Camera>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JobFile {
+    scene: String,
+    #[serde(default = "default_method")]
+    method: Method,
+    paths: i64,
+    #[serde(default = "default_seed")]
+    seed: u64,
+    patch_size: Option<f64>,
+    #[serde(default = "default_walk")]
+    walk: WalkMode,
+    light: LightFile,
+    camera: Option<CameraFile>,
+}
+
+fn default_method() -> Method {
+    Method::Reuse
+}
+fn default_seed() -> u64 {
+    1
+}
+fn default_walk() -> WalkMode {
+    WalkMode::HitPoint
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LightFile {
+    u: [f64; 3],
+    v: [f64; 3],
+    power: [f64; 3],
+    positions: Option<Vec<[f64; 3]>>,
+    path: Option<PathFile>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PathFile {
+    from: [f64; 3],
+    to: [f64; 3],
+    frames: i64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CameraFile {
+    eye: [f64; 3],
+    look_at: [f64; 3],
+    #[serde(default = "default_up")]
+    up: [f64; 3],
+    #[serde(default = "default_fov")]
+    fov_y_deg: f64,
+    #[serde(default = "default_side")]
+    width: i64,
+    #[serde(default = "default_side")]
+    height: i64,
+    #[serde(default = "default_shading")]
+    shading: Shading,
+}
+
+fn default_up() -> [f64; 3] {
+    [0.0, 1.0, 0.0]
+}
+fn default_fov() -> f64 {
+    40.0
+}
+fn default_side() -> i64 {
+    256
+}
+fn default_shading() -> Shading {
+    Shading::Smooth
+}
+
+impl Job {
+    /// Reads and validates a job file.
+    pub fn load(path: &Path) -> Result<Job> {
+        let text = crate::obj::read_text(path)?;
+        Job::parse(path, &text)
+    }
+
+    /// Parses job text; `path` names it in errors and anchors the scene path.
+    pub fn parse(path: &Path, text: &str) -> Result<Job> {
+        let file: JobFile = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
+        let key = |k: &str, m: String| InputError::key(path, k, m);
+        if file.paths < 1 || file.paths as u64 > MAX_PATHS {
+            return Err(key("paths", format!("{} paths: use a whole number from 1 to {MAX_PATHS}", file.paths)));
+        }
+        let patch_size = match file.patch_size {
+            None => None,
+            Some(size) if size.is_finite() && size > 0.0 => Some(size as f32),
+            Some(size) => return Err(key("patch_size", format!("{size}: use a positive length in scene units"))),
+        };
+        let light = light_from_file(path, &file.light)?;
+        let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;
+        if file.scene.trim().is_empty() {
+            return Err(key("scene", "empty: name the OBJ file, relative to the job file".into()));
+        }
+        let dir = path.parent().unwrap_or(Path::new("."));
+        Ok(Job {
+            path: path.to_path_buf(),
+            scene_path: dir.join(&file.scene),
+            method: file.method,
+            paths: file.paths as u64,
+            seed: file.seed,
+            patch_size,
+            walk: file.walk,
+            light,
+            camera,
+        })
+    }
+
+    /// Number of frames (light positions), `n`.
+    pub fn frames(&self) -> usize {
+        self.light.poses.len()
+    }
+}
+
+/// Turns a TOML/serde error into one line with the line number of its span.
+fn toml_error(path: &Path, text: &str, error: &toml::de::Error) -> InputError {
+    let message = error.message().trim().to_string();
+    let fix = if message.contains("unknown field") {
+        " (remove it or fix its spelling)"
+    } else if message.contains("missing field") {
+        " (add it)"
+    } else {
+        ""
+    };
+    let location = match error.span() {
+        Some(span) => Location::Line(text[..span.start.min(text.len())].matches('\n').count() + 1),
+        None => Location::File,
+    };
+    InputError::new(path, location, format!("{message}{fix}"))
+}
+
+fn vec3(path: &Path, key: &str, value: [f64; 3]) -> Result<Vec3> {
+    if value.iter().all(|c| c.is_finite() && c.abs() < 1e30) {
+        Ok(Vec3::new(value[0] as f32, value[1] as f32, value[2] as f32))
+    } else {
+        Err(InputError::key(path, key, format!("{value:?} is not finite: use ordinary numbers")))
+    }
+}
+
+fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
+    let key = |k: &str, m: String| InputError::key(path, k, m);
+    let u = vec3(path, "light.u", file.u)?;
+    let v = vec3(path, "light.v", file.v)?;
+    let power = vec3(path, "light.power", file.power)?;
+    if power.min_element() < 0.0 {
+        return Err(key("light.power", format!("{:?} is negative: power is W per channel, >= 0", file.power)));
+    }
+    if !(u.cross(v).length() > 0.0) {
+        return Err(key("light.u", "u and v span no area (parallel or zero): give two non-parallel edge vectors".into()));
+    }
+    let centres = match (&file.positions, &file.path) {
+        (Some(_), Some(_)) => return Err(key("light.path", "give either `positions` or `path`, not both".into())),
+        (None, None) => return Err(key("light.positions", "missing: give `positions = [[x, y, z], ...]` or `path = { from, to, frames }`".into())),
+        (Some(list), None) => list
+            .iter()
+            .enumerate()
+            .map(|(i, p)| vec3(path, &format!("light.positions[{i}]"), *p))
+            .collect::<Result<Vec<_>>>()?,
+        (None, Some(p)) => {
+            if p.frames < 1 || p.frames as usize > MAX_FRAMES {
+                return Err(key("light.path.frames", format!("{}: use 1 to {MAX_FRAMES} frames", p.frames)));
+            }
+            let from = vec3(path, "light.path.from", p.from)?;
+            let to = vec3(path, "light.path.to", p.to)?;
+            let n = p.frames as usize;
+            (0..n)
+                .map(|k| if n == 1 { from } else { from.lerp(to, k as f32 / (n - 1) as f32) })
+                .collect()
+        }
+    };
+    if centres.is_empty() {
+        return Err(key("light.positions", "zero frames: give at least one position".into()));
+    }
+    if centres.len() > MAX_FRAMES {
+        return Err(key("light.positions", format!("{} frames: at most {MAX_FRAMES}", centres.len())));
+    }
+    let poses = centres
+        .into_iter()
+        .map(|centre| LightPose::new(centre, u, v, power))
+        .collect();
+    Ok(Light::new(poses))
+}
+
+fn camera_from_file(path: &Path, file: &CameraFile) -> Result<Camera> {
+    let key = |k: &str, m: String| InputError::key(path, k, m);
+    let eye = vec3(path, "camera.eye", file.eye)?;
+    let look_at = vec3(path, "camera.look_at", file.look_at)?;
+    let up = vec3(path, "camera.up", file.up)?;
+    let forward = look_at - eye;
+    if !(forward.length() > 0.0) {
+        return Err(key("camera.look_at", "equals camera.eye: look at a point away from the eye".into()));
+    }
+    if !(forward.normalize().cross(up).length() > 1e-4) {
+        return Err(key("camera.up", "is parallel to the view direction (or zero): give another up vector".into()));
+    }
+    if !(file.fov_y_deg > 0.0 && file.fov_y_deg < 179.0) {
+        return Err(key("camera.fov_y_deg", format!("{}: use an angle between 0 and 179 degrees", file.fov_y_deg)));
+    }
+    let side = |k: &str, s: i64| {
+        if s >= 1 && s <= MAX_IMAGE_SIDE as i64 {
+            Ok(s as u32)
+        } else {
+            Err(key(k, format!("{s}: use 1 to {MAX_IMAGE_SIDE} pixels")))
+        }
+    };
+    Ok(Camera {
+        eye,
+        look_at,
+        up,
+        fov_y_deg: file.fov_y_deg as f32,
+        width: side("camera.width", file.width)?,
+        height: side("camera.height", file.height)?,
+        shading: file.shading,
+    })
+}

@@ -1,0 +1,48 @@
+//! # relight_engine — light-source animation in radiosity
+//!
+//! The light-transport engine of relight: it reads a job (TOML) and its scene (OBJ + MTL),
+//! builds the patches and a BVH, and traces shooting random walks for an animated light with
+//! either the classical estimator or the paper's path reuse (see `../shared/METHOD.md`).
+//!
+//! Map (one concept per file):
+//! - [`error`]: one-line input errors naming file, line or key.
+//! - [`job`]: the job file, validated.
+//! - [`obj`]: the OBJ/MTL reader.
+//! - [`scene`]: patches, their validation and `patch_size` splitting.
+//! - [`light`]: the rectangular emitter's pose per frame.
+//! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
+//! - [`bvh`]: nearest-hit and occlusion queries on obvhs.
+//! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge.
+//! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`.
+//! - [`reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
+//!
+//! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);
+//! no clock, thread id or global RNG reaches it, and merging is exact integer addition.
+
+pub mod accum;
+pub mod bvh;
+pub mod error;
+pub mod job;
+pub mod light;
+pub mod obj;
+pub mod reference;
+pub mod rng;
+pub mod sampling;
+pub mod scene;
+pub mod trace;
+
+pub use accum::{Partial, TraceStats};
+pub use error::InputError;
+pub use job::{Job, Method, WalkMode};
+pub use trace::{Renderer, Settings};
+
+/// The engine's version, recorded in every `run.json` and checked between cluster peers.
+pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// Loads a job's scene and prepares the renderer.
+pub fn prepare(job: &Job) -> error::Result<Renderer> {
+    let mesh = obj::load_obj(&job.scene_path)?;
+    let scene = scene::Scene::from_obj(&mesh, job.patch_size)?;
+    let settings = Settings { method: job.method, paths: job.paths, seed: job.seed, walk: job.walk };
+    Ok(Renderer::new(scene, job.light.clone(), settings))
+}

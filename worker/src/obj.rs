@@ -1,0 +1,235 @@
+//! A strict Wavefront OBJ + MTL reader for radiosity scenes.
+//!
+//! relight needs only positions, polygonal faces and a diffuse reflectance per face, and it
+//! must name the exact line of any problem, so it reads the format itself rather than through a
+//! general mesh loader. Statements read: `v`, `f`, `usemtl`, `mtllib`; ignored: `vn`, `vt`, `vp`,
+//! `o`, `g`, `s`, `l`, `p`. MTL: `newmtl`, `Kd`; every other MTL statement is ignored.
+
+use crate::error::{InputError, Result};
+use glam::Vec3;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Upper bounds that keep a hostile file from exhausting memory.
+pub const MAX_VERTICES: usize = 50_000_000;
+pub const MAX_FACE_VERTICES: usize = 64;
+
+/// A diffuse material: its MTL name and its reflectance `Kd` (each channel in `[0, 1)`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Material {
+    pub name: String,
+    pub reflectance: [f32; 3],
+}
+
+/// One `f` statement: 0-based vertex indices, its material and where it was read.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObjFace {
+    pub vertices: Vec<usize>,
+    pub material: usize,
+    pub line: usize,
+}
+
+/// The parsed contents of an OBJ file and the MTL files it names.
+#[derive(Clone, Debug, Default)]
+pub struct ObjMesh {
+    pub path: PathBuf,
+    pub positions: Vec<Vec3>,
+    pub faces: Vec<ObjFace>,
+    pub materials: Vec<Material>,
+}
+
+/// Reads an OBJ file and the MTL libraries it references (paths relative to the OBJ).
+pub fn load_obj(path: &Path) -> Result<ObjMesh> {
+    let text = read_text(path)?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    parse_obj(path, &text, &mut |name, line| {
+        let mtl_path = dir.join(name);
+        let text = read_text(&mtl_path).map_err(|e| {
+            InputError::line(
+                path,
+                line,
+                format!("cannot read material library `{name}` ({}): check the `mtllib` name", e.message),
+            )
+        })?;
+        parse_mtl(&mtl_path, &text)
+    })
+}
+
+/// Reads a whole text file, mapping I/O failures to a one-line error.
+pub fn read_text(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path)
+        .map_err(|e| InputError::file(path, format!("cannot read file: {e}")))?;
+    String::from_utf8(bytes)
+        .map_err(|e| InputError::file(path, format!("not UTF-8 text (byte {}): save it as UTF-8", e.utf8_error().valid_up_to())))
+}
+
+/// Parses OBJ text. `load_mtl(name, line)` resolves each `mtllib`.
+pub fn parse_obj(
+    path: &Path,
+    text: &str,
+    load_mtl: &mut dyn FnMut(&str, usize) -> Result<Vec<Material>>,
+) -> Result<ObjMesh> {
+    let mut mesh = ObjMesh { path: path.to_path_buf(), ..Default::default() };
+    let mut by_name: HashMap<String, usize> = HashMap::new();
+    let mut current: Option<usize> = None;
+    for (index, raw) in text.lines().enumerate() {
+        let line = index + 1;
+        let err = |msg: String| InputError::line(path, line, msg);
+        let content = raw.split('#').next().unwrap_or("").trim();
+        let mut words = content.split_whitespace();
+        let Some(keyword) = words.next() else { continue };
+        match keyword {
+            "v" => {
+                if mesh.positions.len() >= MAX_VERTICES {
+                    return Err(err(format!("more than {MAX_VERTICES} vertices")));
+                }
+                mesh.positions.push(parse_vertex(words).map_err(err)?);
+            }
+            "f" => {
+                let Some(material) = current else {
+                    return Err(err("face before any `usemtl`: add `usemtl NAME` (a material of the MTL) above it".into()));
+                };
+                let vertices = parse_face(words, mesh.positions.len()).map_err(err)?;
+                mesh.faces.push(ObjFace { vertices, material, line });
+            }
+            "usemtl" => {
+                let name = rest_of_line(content, keyword);
+                current = Some(*by_name.get(name).ok_or_else(|| {
+                    err(format!("unknown material `{name}`: define it with `newmtl {name}` in the MTL named by `mtllib`"))
+                })?);
+            }
+            "mtllib" => {
+                let name = rest_of_line(content, keyword);
+                if name.is_empty() {
+                    return Err(err("`mtllib` without a file name".into()));
+                }
+                for material in load_mtl(name, line)? {
+                    by_name.insert(material.name.clone(), mesh.materials.len());
+                    mesh.materials.push(material);
+                }
+            }
+            "vn" | "vt" | "vp" | "o" | "g" | "s" | "l" | "p" => {}
+            other => {
+                return Err(err(format!(
+                    "unsupported OBJ statement `{other}`: relight reads v, f, usemtl and mtllib (and skips vn, vt, o, g, s)"
+                )))
+            }
+        }
+    }
+    if mesh.faces.is_empty() {
+        return Err(InputError::file(path, "the OBJ has no faces (`f` lines): a scene needs at least one patch"));
+    }
+    Ok(mesh)
+}
+
+fn rest_of_line<'a>(content: &'a str, keyword: &str) -> &'a str {
+    content[keyword.len()..].trim()
+}
+
+fn parse_vertex<'a>(mut words: impl Iterator<Item = &'a str>) -> std::result::Result<Vec3, String> {
+    let mut xyz = [0.0f32; 3];
+    for (axis, slot) in xyz.iter_mut().enumerate() {
+        let word = words.next().ok_or_else(|| format!("vertex needs 3 coordinates, found {axis}"))?;
+        *slot = parse_finite(word).map_err(|m| format!("vertex coordinate {}: {m}", axis + 1))?;
+    }
+    // An optional 4th component (w) is allowed by the format; colours after it are not ours.
+    Ok(Vec3::from_array(xyz))
+}
+
+/// Parses a finite decimal number; NaN and infinities are rejected.
+pub fn parse_finite(word: &str) -> std::result::Result<f32, String> {
+    let value: f32 = word.parse().map_err(|_| format!("`{word}` is not a number"))?;
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(format!("`{word}` is not finite: use an ordinary number"))
+    }
+}
+
+fn parse_face<'a>(
+    words: impl Iterator<Item = &'a str>,
+    vertex_count: usize,
+) -> std::result::Result<Vec<usize>, String> {
+    let mut indices = Vec::new();
+    for word in words {
+        if indices.len() == MAX_FACE_VERTICES {
+            return Err(format!("face has more than {MAX_FACE_VERTICES} vertices"));
+        }
+        let first = word.split('/').next().unwrap_or("");
+        let raw: i64 = first
+            .parse()
+            .map_err(|_| format!("face vertex `{word}` is not an index"))?;
+        let resolved = if raw > 0 {
+            raw - 1
+        } else if raw < 0 {
+            vertex_count as i64 + raw
+        } else {
+            return Err("face vertex index 0: OBJ indices start at 1".into());
+        };
+        if resolved < 0 || resolved >= vertex_count as i64 {
+            return Err(format!(
+                "face vertex {raw} does not exist ({vertex_count} vertices defined above this line)"
+            ));
+        }
+        indices.push(resolved as usize);
+    }
+    if indices.len() < 3 {
+        return Err(format!("face has {} vertices: a patch needs at least 3", indices.len()));
+    }
+    Ok(indices)
+}
+
+/// Parses MTL text: `newmtl NAME` then `Kd r g b` (or one grey value).
+pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {
+    let mut materials: Vec<Material> = Vec::new();
+    for (index, raw) in text.lines().enumerate() {
+        let line = index + 1;
+        let err = |msg: String| InputError::line(path, line, msg);
+        let content = raw.split('#').next().unwrap_or("").trim();
+        let mut words = content.split_whitespace();
+        match words.next() {
+            Some("newmtl") => {
+                let name = rest_of_line(content, "newmtl");
+                if name.is_empty() {
+                    return Err(err("`newmtl` without a name".into()));
+                }
+                materials.push(Material { name: name.to_string(), reflectance: [0.0; 3] });
+            }
+            Some("Kd") => {
+                let material = materials
+                    .last_mut()
+                    .ok_or_else(|| err("`Kd` before any `newmtl`".into()))?;
+                material.reflectance = parse_reflectance(words).map_err(err)?;
+            }
+            _ => {}
+        }
+    }
+    Ok(materials)
+}
+
+fn parse_reflectance<'a>(words: impl Iterator<Item = &'a str>) -> std::result::Result<[f32; 3], String> {
+    let values: Vec<f32> = words
+        .map(parse_finite)
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|m| format!("Kd: {m}"))?;
+    let rgb = match values.as_slice() {
+        [grey] => [*grey; 3],
+        [r, g, b] => [*r, *g, *b],
+        other => return Err(format!("Kd needs 3 values (r g b), found {}", other.len())),
+    };
+    check_reflectance(rgb)?;
+    Ok(rgb)
+}
+
+/// A reflectance must lie in `[0, 1)` per channel: `rho >= 1` has no finite solution in a closed
+/// room (METHOD.md, "Details that decide correctness").
+pub fn check_reflectance(rgb: [f32; 3]) -> std::result::Result<(), String> {
+    for value in rgb {
+        if !(0.0..1.0).contains(&value) {
+            return Err(format!(
+                "reflectance {value} is outside [0, 1): use a value below 1 (rho >= 1 has no finite radiosity) and not negative"
+            ));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,250 @@
+//! Patches: the diffuse planar polygons of the scene (METHOD.md, "The problem").
+//!
+//! Each OBJ face becomes one patch, or — with `patch_size` — a grid of patches:
+//! - a quadrilateral `v0 v1 v2 v3` becomes `ceil(|v1-v0|/s) x ceil(|v3-v0|/s)` bilinear cells,
+//!   ordered row by row (along `v0->v1` first, then along `v0->v3`);
+//! - a triangle becomes `m^2` similar triangles, `m = ceil(longest edge / s)`, ordered by rows
+//!   from edge `v0 v1` towards `v2`, each row's upward triangle before its downward one;
+//! - a larger polygon is split into a fan of triangles from `v0`, each split as above.
+//! Patch order is the face order of the OBJ, and within a face the order above.
+
+use crate::error::{InputError, Result};
+use crate::obj::ObjMesh;
+use crate::sampling::uniform_triangle;
+use glam::{DVec3, Vec3};
+
+/// Most patches a scene may have.
+pub const MAX_PATCHES: usize = 20_000_000;
+
+/// One diffuse planar convex patch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Patch {
+    /// Polygon corners, counter-clockwise about `normal`.
+    pub vertices: Vec<Vec3>,
+    /// Unit normal (right-hand rule on the vertex order).
+    pub normal: Vec3,
+    /// Plane offset: `normal . x = offset` on the patch.
+    pub offset: f32,
+    /// `A_i`, computed in f64 from the corners.
+    pub area: f64,
+    /// `rho_i`, each channel in `[0, 1)`.
+    pub reflectance: [f32; 3],
+    /// Index of the OBJ face the patch came from.
+    pub face: usize,
+}
+
+impl Patch {
+    /// The fan triangles `(v0, v_k, v_k+1)` of the polygon.
+    pub fn fan(&self) -> impl Iterator<Item = [Vec3; 3]> + '_ {
+        (1..self.vertices.len() - 1).map(|k| [self.vertices[0], self.vertices[k], self.vertices[k + 1]])
+    }
+
+    pub fn centroid(&self) -> Vec3 {
+        let mut weighted = DVec3::ZERO;
+        for [a, b, c] in self.fan() {
+            let area = triangle_area(a, b, c);
+            weighted += (a + b + c).as_dvec3() / 3.0 * area;
+        }
+        (weighted / self.area).as_vec3()
+    }
+
+    /// A uniform point of the patch from three uniform numbers (discrete walk mode).
+    pub fn uniform_point(&self, u0: f32, u1: f32, u2: f32) -> Vec3 {
+        let target = u0 as f64 * self.area;
+        let mut sum = 0.0;
+        let mut last = [self.vertices[0]; 3];
+        for tri in self.fan() {
+            sum += triangle_area(tri[0], tri[1], tri[2]);
+            last = tri;
+            if target < sum {
+                break;
+            }
+        }
+        uniform_triangle(last[0], last[1], last[2], u1, u2)
+    }
+
+    /// The patch's largest corner-to-corner distance.
+    pub fn diameter(&self) -> f32 {
+        let mut d = 0.0f32;
+        for a in &self.vertices {
+            for b in &self.vertices {
+                d = d.max(a.distance(*b));
+            }
+        }
+        d
+    }
+}
+
+/// The scene's patches.
+#[derive(Clone, Debug)]
+pub struct Scene {
+    pub patches: Vec<Patch>,
+    /// Axis-aligned bounds of all patches.
+    pub bounds_min: Vec3,
+    pub bounds_max: Vec3,
+}
+
+impl Scene {
+    /// Validates the OBJ's faces and turns them into patches.
+    pub fn from_obj(mesh: &ObjMesh, patch_size: Option<f32>) -> Result<Scene> {
+        let mut patches = Vec::new();
+        for (index, face) in mesh.faces.iter().enumerate() {
+            let corners: Vec<Vec3> = face.vertices.iter().map(|&v| mesh.positions[v]).collect();
+            let err = |m: String| InputError::line(&mesh.path, face.line, m);
+            check_polygon(&corners).map_err(err)?;
+            let reflectance = mesh.materials[face.material].reflectance;
+            for cell in split_face(&corners, patch_size) {
+                if patches.len() == MAX_PATCHES {
+                    return Err(err(format!("more than {MAX_PATCHES} patches: use a larger patch_size")));
+                }
+                // Cells of a valid face are valid; re-derive their plane from their own corners.
+                patches.push(make_patch(cell, reflectance, index).ok_or_else(|| {
+                    err("patch_size splits this face into cells too small to represent: use a larger patch_size".into())
+                })?);
+            }
+        }
+        Ok(Scene::from_patches(patches))
+    }
+
+    pub fn from_patches(patches: Vec<Patch>) -> Scene {
+        let mut lo = Vec3::splat(f32::INFINITY);
+        let mut hi = Vec3::splat(f32::NEG_INFINITY);
+        for v in patches.iter().flat_map(|p| p.vertices.iter()) {
+            lo = lo.min(*v);
+            hi = hi.max(*v);
+        }
+        Scene { patches, bounds_min: lo, bounds_max: hi }
+    }
+
+    /// The length of the bounds' diagonal: the scene's scale for tolerances.
+    pub fn scale(&self) -> f32 {
+        (self.bounds_max - self.bounds_min).length().max(f32::MIN_POSITIVE)
+    }
+
+    /// Area-weighted mean reflectance over patches and channels, `rho_mean`.
+    pub fn mean_reflectance(&self) -> f64 {
+        let area: f64 = self.patches.iter().map(|p| p.area).sum();
+        let weighted: f64 = self
+            .patches
+            .iter()
+            .map(|p| p.area * p.reflectance.iter().map(|&r| r as f64).sum::<f64>() / 3.0)
+            .sum();
+        weighted / area
+    }
+}
+
+pub fn triangle_area(a: Vec3, b: Vec3, c: Vec3) -> f64 {
+    0.5 * (b - a).as_dvec3().cross((c - a).as_dvec3()).length()
+}
+
+/// Newell's normal (not normalised): twice the vector area of the polygon.
+fn newell(corners: &[Vec3]) -> DVec3 {
+    let mut n = DVec3::ZERO;
+    for (i, a) in corners.iter().enumerate() {
+        let a = a.as_dvec3();
+        let b = corners[(i + 1) % corners.len()].as_dvec3();
+        n += DVec3::new((a.y - b.y) * (a.z + b.z), (a.z - b.z) * (a.x + b.x), (a.x - b.x) * (a.y + b.y));
+    }
+    n
+}
+
+/// Rejects zero-area, non-planar and non-convex polygons, each with its fix.
+pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<(), String> {
+    let n = newell(corners);
+    let diameter = corners
+        .iter()
+        .flat_map(|a| corners.iter().map(move |b| a.as_dvec3().distance(b.as_dvec3())))
+        .fold(0.0, f64::max);
+    let area = 0.5 * n.length();
+    if !(area > 1e-12 * diameter * diameter) || area == 0.0 {
+        return Err("zero-area face (its vertices are collinear or repeated): remove it".into());
+    }
+    let unit = n / n.length();
+    let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
+    for c in corners {
+        let off = (c.as_dvec3() - centre).dot(unit);
+        if off.abs() > 1e-4 * diameter {
+            return Err(format!(
+                "non-planar face (a vertex is {:.3e} off its plane): split it into triangles",
+                off.abs()
+            ));
+        }
+    }
+    for i in 0..corners.len() {
+        let a = corners[i].as_dvec3();
+        let b = corners[(i + 1) % corners.len()].as_dvec3();
+        let c = corners[(i + 2) % corners.len()].as_dvec3();
+        if (b - a).cross(c - b).dot(unit) < -1e-9 * diameter * diameter {
+            return Err("non-convex face: split it into convex polygons or triangles".into());
+        }
+    }
+    Ok(())
+}
+
+fn make_patch(vertices: Vec<Vec3>, reflectance: [f32; 3], face: usize) -> Option<Patch> {
+    let n = newell(&vertices);
+    let area = 0.5 * n.length();
+    if !(area > 0.0) {
+        return None;
+    }
+    let normal = (n / n.length()).as_vec3();
+    let offset = normal.dot(vertices[0]);
+    Some(Patch { vertices, normal, offset, area, reflectance, face })
+}
+
+fn cells(length: f32, size: f32) -> usize {
+    ((length / size).ceil() as usize).max(1)
+}
+
+/// Splits one face into grid cells as documented at the top of this file.
+fn split_face(corners: &[Vec3], patch_size: Option<f32>) -> Vec<Vec<Vec3>> {
+    let Some(size) = patch_size else { return vec![corners.to_vec()] };
+    match corners.len() {
+        3 => split_triangle(corners[0], corners[1], corners[2], size),
+        4 => split_quad(corners, size),
+        _ => {
+            let diameter = corners
+                .iter()
+                .flat_map(|a| corners.iter().map(move |b| a.distance(*b)))
+                .fold(0.0, f32::max);
+            if diameter <= size {
+                vec![corners.to_vec()]
+            } else {
+                (1..corners.len() - 1)
+                    .flat_map(|k| split_triangle(corners[0], corners[k], corners[k + 1], size))
+                    .collect()
+            }
+        }
+    }
+}
+
+fn split_quad(q: &[Vec3], size: f32) -> Vec<Vec<Vec3>> {
+    let (m, k) = (cells(q[0].distance(q[1]), size), cells(q[0].distance(q[3]), size));
+    let at = |i: usize, j: usize| {
+        let (a, b) = (i as f32 / m as f32, j as f32 / k as f32);
+        q[0].lerp(q[1], a).lerp(q[3].lerp(q[2], a), b)
+    };
+    let mut out = Vec::with_capacity(m * k);
+    for j in 0..k {
+        for i in 0..m {
+            out.push(vec![at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1)]);
+        }
+    }
+    out
+}
+
+fn split_triangle(a: Vec3, b: Vec3, c: Vec3, size: f32) -> Vec<Vec<Vec3>> {
+    let longest = a.distance(b).max(b.distance(c)).max(c.distance(a));
+    let m = cells(longest, size);
+    let at = |i: usize, j: usize| a + (b - a) * (i as f32 / m as f32) + (c - a) * (j as f32 / m as f32);
+    let mut out = Vec::with_capacity(m * m);
+    for j in 0..m {
+        for i in 0..m - j {
+            out.push(vec![at(i, j), at(i + 1, j), at(i, j + 1)]);
+            if i + j + 1 < m {
+                out.push(vec![at(i + 1, j), at(i + 1, j + 1), at(i, j + 1)]);
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,273 @@
+//! The estimators: classical shooting random walk and path reuse (METHOD.md; the paper's (1)–(5)).
+//!
+//! Path ids: the job's paths are numbered `g = j * N + p` for position `j` in `0..n` and index
+//! `p` in `0..N`. Path `(j, p)` starts at light point `(s_p, t_p)` — drawn from a stream of `p`
+//! alone, so every position uses the same N light points (the paper's coherence) — at pose `j`;
+//! the rest of its walk draws from the stream of `(j, p)`. A batch is any range of ids.
+//!
+//! - Classical: path `(j, p)` deposits into frame `j` only, with power `Phi_j / N`.
+//! - Reuse: path `(j, p)` deposits into every frame `k`, weighted by
+//!   `w_k(y) = F(x_k, y) / sum_m F(x_m, y)` (4), where `y` is the first hit and
+//!   `F(x, y) = max(0, cos theta_x) |cos theta_y| V(x, y) / (pi r^2)` (5) is exactly the density
+//!   with which the sampling step produces `y` from `x`. `V(x_j, y) = 1` by construction; the
+//!   other `n - 1` visibilities are any-hit shadow rays, skipped where `cos theta_x <= 0`.
+//!   `pi` cancels in (4) and is not computed. The weights are computed in f64 with `r^2` clamped
+//!   away from 0, and where every `F` vanishes numerically the path keeps weight 1 for its own
+//!   frame: weights remain a partition of unity that is 0 wherever a technique cannot produce
+//!   `y`, which is all the balance heuristic needs to stay unbiased.
+//!
+//! Everything after the first hit is shared by all frames: traced once, deposited `n` times.
+//! Russian roulette survives with `q = max_c rho_i[c]` and scales the throughput by `rho_i / q`.
+//! Patches are two-sided: a walk reflects about the normal facing the side it arrived from.
+
+use crate::accum::{Partial, TraceStats};
+use crate::bvh::{Accel, Plane};
+use crate::job::{Method, WalkMode};
+use crate::light::Light;
+use crate::rng::{Stream, StreamKind};
+use crate::sampling::cosine_hemisphere;
+use crate::scene::Scene;
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
+use std::ops::Range;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// A walk is stopped after this many hits (counted in `TraceStats::truncated`); with
+/// `rho <= 0.99` the chance of reaching it is below `1e-4000`.
+pub const MAX_BOUNCES: u32 = 1 << 20;
+/// Paths per unit of parallel work and per progress update.
+pub const CHUNK: u64 = 128;
+
+/// What the estimator needs besides the scene.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Settings {
+    pub method: Method,
+    /// `N`, paths per light position.
+    pub paths: u64,
+    pub seed: u64,
+    pub walk: WalkMode,
+}
+
+/// A scene, its BVH and light, ready to trace paths. Tracing is pure: the same ids give the
+/// same bits on any thread count, batch split or machine.
+pub struct Renderer {
+    pub scene: Scene,
+    pub accel: Accel,
+    pub light: Light,
+    pub settings: Settings,
+    patch_planes: Vec<Plane>,
+    light_planes: Vec<Plane>,
+    /// `Phi_k[c] / Phi_ref` per frame.
+    relative_power: Vec<[f64; 3]>,
+    phi_ref: f64,
+    /// Squared distances are clamped to at least this in the weights.
+    min_r2: f64,
+}
+
+/// Per-thread scratch: the frames a path deposits into and their base deposit per channel.
+#[derive(Default)]
+pub struct Scratch {
+    frames: Vec<(u32, [f64; 3])>,
+}
+
+impl Renderer {
+    pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
+        assert!(settings.paths > 0, "a job has at least one path per position");
+        let accel = Accel::build(&scene);
+        let patch_planes = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
+        let light_planes = light.poses.iter().map(|p| Plane::new(p.normal, p.centre)).collect();
+        let phi_ref = light.reference_power();
+        let relative_power = light
+            .poses
+            .iter()
+            .map(|p| [p.power.x as f64 / phi_ref, p.power.y as f64 / phi_ref, p.power.z as f64 / phi_ref])
+            .collect();
+        let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
+        Renderer { scene, accel, light, settings, patch_planes, light_planes, relative_power, phi_ref, min_r2 }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.light.poses.len()
+    }
+
+    pub fn patches(&self) -> usize {
+        self.scene.patches.len()
+    }
+
+    /// `n * N`: the number of path ids of the job.
+    pub fn total_paths(&self) -> u64 {
+        self.frames() as u64 * self.settings.paths
+    }
+
+    /// Traces the paths with ids in `range` on the current rayon pool; adds each finished chunk
+    /// to `progress`. The result does not depend on the pool's size.
+    pub fn trace_range(&self, range: Range<u64>, progress: Option<&AtomicU64>) -> Partial {
+        assert!(range.end <= self.total_paths(), "path ids {range:?} beyond the job's {}", self.total_paths());
+        let chunks = (range.end - range.start).div_ceil(CHUNK);
+        let (patches, frames) = (self.patches(), self.frames());
+        (0..chunks)
+            .into_par_iter()
+            .fold(
+                || (Partial::zeroed(patches, frames), Scratch::default()),
+                |(mut partial, mut scratch), chunk| {
+                    let start = range.start + chunk * CHUNK;
+                    let end = (start + CHUNK).min(range.end);
+                    for id in start..end {
+                        self.trace_path(id, &mut partial, &mut scratch);
+                    }
+                    if let Some(counter) = progress {
+                        counter.fetch_add(end - start, Ordering::Relaxed);
+                    }
+                    (partial, scratch)
+                },
+            )
+            .map(|(partial, _)| partial)
+            .reduce(
+                || Partial::zeroed(patches, frames),
+                |mut a, b| {
+                    a.merge(&b);
+                    a
+                },
+            )
+    }
+
+    /// Traces path `id` and adds its deposits to `partial`.
+    pub fn trace_path(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch) {
+        let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
+        self.walk(id, partial, scratch, &mut stats);
+        partial.stats.add(&stats);
+    }
+
+    fn walk(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch, stats: &mut TraceStats) {
+        let n_paths = self.settings.paths;
+        let (j, p) = ((id / n_paths) as usize, id % n_paths);
+        // Step 1: the light point (shared by every position) and a cosine direction at pose j.
+        let mut light_point = Stream::new(self.settings.seed, StreamKind::LightPoint, 0, p);
+        let (s, t) = (light_point.next_f32() - 0.5, light_point.next_f32() - 0.5);
+        let mut rng = Stream::new(self.settings.seed, StreamKind::Walk, j as u64, p);
+        let pose = &self.light.poses[j];
+        let x = pose.point(s, t);
+        let mut direction = cosine_hemisphere(pose.normal, &mut rng);
+        // Step 2: the first hit y.
+        stats.rays_nearest += 1;
+        let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else {
+            stats.escaped += 1;
+            return;
+        };
+        let mut patch = hit.patch as usize;
+        let mut point = x + direction * hit.distance;
+        // The frames this path deposits into, with w_k * Phi_k / Phi_ref.
+        scratch.frames.clear();
+        match self.settings.method {
+            Method::Classical => scratch.frames.push((j as u32, self.relative_power[j])),
+            Method::Reuse => self.reuse_weights(j, (s, t), point, patch, scratch, stats),
+        }
+        let mut throughput = [1.0f64; 3];
+        let mut bounces = 0u32;
+        loop {
+            // Step 3: deposit into every frame the path serves.
+            stats.hits += 1;
+            for &(frame, base) in &scratch.frames {
+                for c in 0..3 {
+                    partial.add(patch, frame as usize, c, Partial::quantise(base[c] * throughput[c]));
+                }
+            }
+            // Step 4: Russian roulette with q = max_c rho[c].
+            let rho = self.scene.patches[patch].reflectance;
+            let q = rho[0].max(rho[1]).max(rho[2]);
+            if !(rng.next_f32() < q) {
+                return;
+            }
+            bounces += 1;
+            if bounces == MAX_BOUNCES {
+                stats.truncated += 1;
+                return;
+            }
+            for c in 0..3 {
+                throughput[c] *= rho[c] as f64 / q as f64;
+            }
+            let surface = &self.scene.patches[patch];
+            if self.settings.walk == WalkMode::Discrete {
+                point = surface.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
+            }
+            let facing = if direction.dot(surface.normal) < 0.0 { surface.normal } else { -surface.normal };
+            direction = cosine_hemisphere(facing, &mut rng);
+            stats.rays_nearest += 1;
+            let Some(next) = self.accel.nearest(point, direction, &self.patch_planes[patch]) else {
+                stats.escaped += 1;
+                return;
+            };
+            patch = next.patch as usize;
+            point += direction * next.distance;
+        }
+    }
+
+    /// The mixture weights (4) of first hit `y` on `patch` for a path from pose `j`.
+    fn reuse_weights(&self, j: usize, (s, t): (f32, f32), y: Vec3, patch: usize, scratch: &mut Scratch, stats: &mut TraceStats) {
+        let normal = self.scene.patches[patch].normal.as_dvec3();
+        let y64 = y.as_dvec3();
+        let mut sum = 0.0f64;
+        scratch.frames.clear();
+        for (m, pose) in self.light.poses.iter().enumerate() {
+            let xm = pose.point(s, t);
+            let d: DVec3 = y64 - xm.as_dvec3();
+            let r2 = d.length_squared().max(self.min_r2);
+            let cos_x = d.dot(pose.normal.as_dvec3());
+            if !(cos_x > 0.0) {
+                continue;
+            }
+            if m != j {
+                stats.rays_shadow += 1;
+                if self.accel.occluded(y, &self.patch_planes[patch], xm, &self.light_planes[m]) {
+                    continue;
+                }
+            }
+            // F(x_m, y) * pi = cos_x cos_y / r^2, with both cosines' 1/r folded into r^4.
+            let f = cos_x * d.dot(normal).abs() / (r2 * r2);
+            if f > 0.0 {
+                sum += f;
+                scratch.frames.push((m as u32, [f, 0.0, 0.0]));
+            }
+        }
+        if !(sum > 0.0 && sum.is_finite()) {
+            scratch.frames.clear();
+            scratch.frames.push((j as u32, self.relative_power[j]));
+            return;
+        }
+        for (frame, base) in scratch.frames.iter_mut() {
+            let w = base[0] / sum;
+            let power = self.relative_power[*frame as usize];
+            *base = [w * power[0], w * power[1], w * power[2]];
+        }
+    }
+
+    /// Irradiance `H[k][i]` (W/m^2), frame-major `[(frame * patches + patch) * 3 + c]`, from the
+    /// summed deposits of all `n * N` paths (step 5 without the `rho`).
+    pub fn irradiance(&self, partial: &Partial) -> Vec<f64> {
+        let (patches, frames) = (self.patches(), self.frames());
+        assert_eq!((partial.patches, partial.frames), (patches, frames));
+        let unit = self.phi_ref / self.settings.paths as f64;
+        let mut out = vec![0.0; patches * frames * 3];
+        for (i, patch) in self.scene.patches.iter().enumerate() {
+            for k in 0..frames {
+                for c in 0..3 {
+                    out[(k * patches + i) * 3 + c] = partial.units(i, k, c) * unit / patch.area;
+                }
+            }
+        }
+        out
+    }
+
+    /// Radiosity `B[k][i] = rho_i H[k][i]` (W/m^2), frame-major, as f32 (step 5).
+    pub fn radiosity(&self, partial: &Partial) -> Vec<f32> {
+        let h = self.irradiance(partial);
+        let patches = self.patches();
+        h.iter()
+            .enumerate()
+            .map(|(index, &value)| {
+                let (patch, c) = ((index / 3) % patches, index % 3);
+                (self.scene.patches[patch].reflectance[c] as f64 * value) as f32
+            })
+            .collect()
+    }
+}
