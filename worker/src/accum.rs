@@ -32,6 +32,11 @@ pub struct TraceStats {
 }
 
 impl TraceStats {
+    /// All rays traced, nearest and shadow.
+    pub fn rays(&self) -> u64 {
+        self.rays_nearest + self.rays_shadow
+    }
+
     pub fn add(&mut self, other: &TraceStats) {
         self.paths += other.paths;
         self.rays_nearest += other.rays_nearest;
@@ -56,13 +61,22 @@ pub struct Partial {
 
 impl Partial {
     pub fn zeroed(patches: usize, frames: usize) -> Partial {
-        Partial { patches, frames, values: vec![0; patches * frames * 3], stats: TraceStats::default(), overflowed: false }
+        Partial {
+            patches,
+            frames,
+            values: vec![0; patches * frames * 3],
+            stats: TraceStats::default(),
+            overflowed: false,
+        }
     }
 
     /// Converts a deposit (units of `Phi_ref / N`, in `[0, 1]`) to fixed point.
     #[inline(always)]
     pub fn quantise(deposit: f64) -> u64 {
-        debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
+        debug_assert!(
+            (0.0..=1.0 + 1e-9).contains(&deposit),
+            "deposit {deposit} out of [0, 1]"
+        );
         (deposit * SCALE).round() as u64
     }
 
@@ -77,7 +91,11 @@ impl Partial {
 
     /// Adds another partial of the same shape; commutative and associative, exactly.
     pub fn merge(&mut self, other: &Partial) {
-        assert_eq!((self.patches, self.frames), (other.patches, other.frames), "merging partials of different shapes");
+        assert_eq!(
+            (self.patches, self.frames),
+            (other.patches, other.frames),
+            "merging partials of different shapes"
+        );
         for (a, b) in self.values.iter_mut().zip(&other.values) {
             let (sum, carry) = a.overflowing_add(*b);
             *a = sum;

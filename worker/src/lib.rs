@@ -6,7 +6,7 @@
 //!
 //! Map (one concept per file):
 //! - [`error`]: one-line input errors naming file, line or key.
-//! - [`job`]: the job file, validated.
+//! - [`job`]: the job file, validated; [`bundle`]: a job and its files as text (disk, embedded, wire).
 //! - [`obj`]: the OBJ/MTL reader.
 //! - [`scene`]: patches, their validation and `patch_size` splitting.
 //! - [`light`]: the rectangular emitter's pose per frame.
@@ -20,6 +20,7 @@
 //! no clock, thread id or global RNG reaches it, and merging is exact integer addition.
 
 pub mod accum;
+pub mod bundle;
 pub mod bvh;
 pub mod error;
 pub mod job;
@@ -32,17 +33,10 @@ pub mod scene;
 pub mod trace;
 
 pub use accum::{Partial, TraceStats};
+pub use bundle::{prepare, Bundle};
 pub use error::InputError;
-pub use job::{Job, Method, WalkMode};
-pub use trace::{Renderer, Settings};
+pub use job::{Job, Method, Overrides, WalkMode};
+pub use trace::{Progress, Renderer, Settings};
 
 /// The engine's version, recorded in every `run.json` and checked between cluster peers.
 pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
-
-/// Loads a job's scene and prepares the renderer.
-pub fn prepare(job: &Job) -> error::Result<Renderer> {
-    let mesh = obj::load_obj(&job.scene_path)?;
-    let scene = scene::Scene::from_obj(&mesh, job.patch_size)?;
-    let settings = Settings { method: job.method, paths: job.paths, seed: job.seed, walk: job.walk };
-    Ok(Renderer::new(scene, job.light.clone(), settings))
-}

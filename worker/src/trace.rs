@@ -64,6 +64,13 @@ pub struct Renderer {
     min_r2: f64,
 }
 
+/// Live counters for a progress display (relaxed atomics; they never feed the result).
+#[derive(Debug, Default)]
+pub struct Progress {
+    pub paths: AtomicU64,
+    pub rays: AtomicU64,
+}
+
 /// Per-thread scratch: the frames a path deposits into and their base deposit per channel.
 #[derive(Default)]
 pub struct Scratch {
@@ -72,18 +79,45 @@ pub struct Scratch {
 
 impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
-        assert!(settings.paths > 0, "a job has at least one path per position");
+        assert!(
+            settings.paths > 0,
+            "a job has at least one path per position"
+        );
         let accel = Accel::build(&scene);
-        let patch_planes = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
-        let light_planes = light.poses.iter().map(|p| Plane::new(p.normal, p.centre)).collect();
+        let patch_planes = scene
+            .patches
+            .iter()
+            .map(|p| Plane::new(p.normal, p.vertices[0]))
+            .collect();
+        let light_planes = light
+            .poses
+            .iter()
+            .map(|p| Plane::new(p.normal, p.centre))
+            .collect();
         let phi_ref = light.reference_power();
         let relative_power = light
             .poses
             .iter()
-            .map(|p| [p.power.x as f64 / phi_ref, p.power.y as f64 / phi_ref, p.power.z as f64 / phi_ref])
+            .map(|p| {
+                [
+                    p.power.x as f64 / phi_ref,
+                    p.power.y as f64 / phi_ref,
+                    p.power.z as f64 / phi_ref,
+                ]
+            })
             .collect();
         let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
-        Renderer { scene, accel, light, settings, patch_planes, light_planes, relative_power, phi_ref, min_r2 }
+        Renderer {
+            scene,
+            accel,
+            light,
+            settings,
+            patch_planes,
+            light_planes,
+            relative_power,
+            phi_ref,
+            min_r2,
+        }
     }
 
     pub fn frames(&self) -> usize {
@@ -101,8 +135,12 @@ impl Renderer {
 
     /// Traces the paths with ids in `range` on the current rayon pool; adds each finished chunk
     /// to `progress`. The result does not depend on the pool's size.
-    pub fn trace_range(&self, range: Range<u64>, progress: Option<&AtomicU64>) -> Partial {
-        assert!(range.end <= self.total_paths(), "path ids {range:?} beyond the job's {}", self.total_paths());
+    pub fn trace_range(&self, range: Range<u64>, progress: Option<&Progress>) -> Partial {
+        assert!(
+            range.end <= self.total_paths(),
+            "path ids {range:?} beyond the job's {}",
+            self.total_paths()
+        );
         let chunks = (range.end - range.start).div_ceil(CHUNK);
         let (patches, frames) = (self.patches(), self.frames());
         (0..chunks)
@@ -112,11 +150,15 @@ impl Renderer {
                 |(mut partial, mut scratch), chunk| {
                     let start = range.start + chunk * CHUNK;
                     let end = (start + CHUNK).min(range.end);
+                    let rays_before = partial.stats.rays();
                     for id in start..end {
                         self.trace_path(id, &mut partial, &mut scratch);
                     }
-                    if let Some(counter) = progress {
-                        counter.fetch_add(end - start, Ordering::Relaxed);
+                    if let Some(progress) = progress {
+                        progress.paths.fetch_add(end - start, Ordering::Relaxed);
+                        progress
+                            .rays
+                            .fetch_add(partial.stats.rays() - rays_before, Ordering::Relaxed);
                     }
                     (partial, scratch)
                 },
@@ -133,7 +175,10 @@ impl Renderer {
 
     /// Traces path `id` and adds its deposits to `partial`.
     pub fn trace_path(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch) {
-        let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
+        let mut stats = TraceStats {
+            paths: 1,
+            ..TraceStats::default()
+        };
         self.walk(id, partial, scratch, &mut stats);
         partial.stats.add(&stats);
     }
@@ -169,7 +214,12 @@ impl Renderer {
             stats.hits += 1;
             for &(frame, base) in &scratch.frames {
                 for c in 0..3 {
-                    partial.add(patch, frame as usize, c, Partial::quantise(base[c] * throughput[c]));
+                    partial.add(
+                        patch,
+                        frame as usize,
+                        c,
+                        Partial::quantise(base[c] * throughput[c]),
+                    );
                 }
             }
             // Step 4: Russian roulette with q = max_c rho[c].
@@ -190,10 +240,17 @@ impl Renderer {
             if self.settings.walk == WalkMode::Discrete {
                 point = surface.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
             }
-            let facing = if direction.dot(surface.normal) < 0.0 { surface.normal } else { -surface.normal };
+            let facing = if direction.dot(surface.normal) < 0.0 {
+                surface.normal
+            } else {
+                -surface.normal
+            };
             direction = cosine_hemisphere(facing, &mut rng);
             stats.rays_nearest += 1;
-            let Some(next) = self.accel.nearest(point, direction, &self.patch_planes[patch]) else {
+            let Some(next) = self
+                .accel
+                .nearest(point, direction, &self.patch_planes[patch])
+            else {
                 stats.escaped += 1;
                 return;
             };
@@ -203,7 +260,15 @@ impl Renderer {
     }
 
     /// The mixture weights (4) of first hit `y` on `patch` for a path from pose `j`.
-    fn reuse_weights(&self, j: usize, (s, t): (f32, f32), y: Vec3, patch: usize, scratch: &mut Scratch, stats: &mut TraceStats) {
+    fn reuse_weights(
+        &self,
+        j: usize,
+        (s, t): (f32, f32),
+        y: Vec3,
+        patch: usize,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+    ) {
         let normal = self.scene.patches[patch].normal.as_dvec3();
         let y64 = y.as_dvec3();
         let mut sum = 0.0f64;
@@ -218,7 +283,10 @@ impl Renderer {
             }
             if m != j {
                 stats.rays_shadow += 1;
-                if self.accel.occluded(y, &self.patch_planes[patch], xm, &self.light_planes[m]) {
+                if self
+                    .accel
+                    .occluded(y, &self.patch_planes[patch], xm, &self.light_planes[m])
+                {
                     continue;
                 }
             }

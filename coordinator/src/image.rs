@@ -1,0 +1,335 @@
+//! Frames as pictures: a pinhole camera over the patches, flat or smooth (vertex-interpolated)
+//! shading of the radiosity, written as linear-RGB OpenEXR and tone-mapped sRGB PNG.
+//!
+//! The emitter is drawn where the camera sees its emitting side, with its exitance `Phi / A_L`.
+
+use glam::Vec3;
+use rayon::prelude::*;
+use relight_engine::bvh::Plane;
+use relight_engine::job::{Camera, Shading};
+use relight_engine::light::LightPose;
+use relight_engine::Renderer;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Samples per pixel side (2 x 2 stratified, for clean edges).
+const SUPERSAMPLE: u32 = 2;
+
+/// A linear-RGB image, row-major from the top.
+pub struct Image {
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<[f32; 3]>,
+}
+
+/// What a supersample sees, found once and shaded per frame.
+#[derive(Clone, Copy)]
+enum Sample {
+    Miss,
+    /// A patch, the corner ids of the fan triangle hit and the barycentric weights.
+    Patch {
+        patch: u32,
+        corners: [u32; 3],
+        weights: [f32; 3],
+        distance: f32,
+    },
+}
+
+/// The camera's view of the scene: its samples and rays, and the corner table for smooth
+/// shading (a corner is shared by the coplanar patches meeting at one point).
+pub struct View {
+    camera: Camera,
+    samples: Vec<Sample>,
+    rays: Vec<(Vec3, Vec3)>,
+    /// Per patch, the corner id of each of its vertices.
+    patch_corners: Vec<Vec<u32>>,
+    corner_count: usize,
+}
+
+impl View {
+    pub fn new(renderer: &Renderer, camera: &Camera) -> View {
+        let (patch_corners, corner_count) = corner_table(renderer);
+        let forward = (camera.look_at - camera.eye).normalize();
+        let right = forward.cross(camera.up).normalize();
+        let up = right.cross(forward);
+        let tan_half = (camera.fov_y_deg.to_radians() * 0.5).tan();
+        let aspect = camera.width as f32 / camera.height as f32;
+        let (sw, sh) = (camera.width * SUPERSAMPLE, camera.height * SUPERSAMPLE);
+        let rays: Vec<(Vec3, Vec3)> = (0..sw * sh)
+            .map(|i| {
+                let (x, y) = (i % sw, i / sw);
+                let px = ((x as f32 + 0.5) / sw as f32 * 2.0 - 1.0) * tan_half * aspect;
+                let py = (1.0 - (y as f32 + 0.5) / sh as f32 * 2.0) * tan_half;
+                (camera.eye, (forward + px * right + py * up).normalize())
+            })
+            .collect();
+        let samples = rays
+            .par_iter()
+            .map(|&(origin, direction)| {
+                match renderer.accel.nearest(origin, direction, &Plane::NONE) {
+                    None => Sample::Miss,
+                    Some(hit) => {
+                        let point = origin + direction * hit.distance;
+                        let (corners, weights) =
+                            locate(renderer, &patch_corners, hit.patch as usize, point);
+                        Sample::Patch {
+                            patch: hit.patch,
+                            corners,
+                            weights,
+                            distance: hit.distance,
+                        }
+                    }
+                }
+            })
+            .collect();
+        View {
+            camera: camera.clone(),
+            samples,
+            rays,
+            patch_corners,
+            corner_count,
+        }
+    }
+
+    /// Shades frame `frame` of `radiosity` (frame-major, `[frame][patch][rgb]`). Also returns
+    /// whether each pixel shows the emitter (left out of the exposure).
+    pub fn shade(
+        &self,
+        renderer: &Renderer,
+        radiosity: &[f32],
+        frame: usize,
+    ) -> (Image, Vec<bool>) {
+        let patches = renderer.patches();
+        let values = &radiosity[frame * patches * 3..(frame + 1) * patches * 3];
+        let value = |patch: usize| {
+            [
+                values[patch * 3],
+                values[patch * 3 + 1],
+                values[patch * 3 + 2],
+            ]
+        };
+        let corners = match self.camera.shading {
+            Shading::Smooth => {
+                corner_values(renderer, &self.patch_corners, self.corner_count, values)
+            }
+            Shading::Flat => Vec::new(),
+        };
+        let pose = &renderer.light.poses[frame];
+        let exitance = (pose.power / pose.area).to_array();
+        let (w, h) = (self.camera.width, self.camera.height);
+        let mut pixels = vec![[0.0f32; 3]; (w * h) as usize];
+        let mut emitter = vec![false; (w * h) as usize];
+        let sw = w * SUPERSAMPLE;
+        let share = 1.0 / (SUPERSAMPLE * SUPERSAMPLE) as f32;
+        for (index, (sample, &(origin, direction))) in
+            self.samples.iter().zip(&self.rays).enumerate()
+        {
+            let pixel = ((index as u32 / sw / SUPERSAMPLE) * w + (index as u32 % sw) / SUPERSAMPLE)
+                as usize;
+            let scene_distance = match sample {
+                Sample::Miss => f32::INFINITY,
+                Sample::Patch { distance, .. } => *distance,
+            };
+            let colour = match (light_hit(pose, origin, direction), sample) {
+                (Some(t), _) if t < scene_distance => {
+                    emitter[pixel] = true;
+                    exitance
+                }
+                (_, Sample::Miss) => [0.0; 3],
+                (
+                    _,
+                    Sample::Patch {
+                        patch,
+                        corners: ids,
+                        weights,
+                        ..
+                    },
+                ) => match self.camera.shading {
+                    Shading::Flat => value(*patch as usize),
+                    Shading::Smooth => {
+                        let mut out = [0.0; 3];
+                        for (id, wt) in ids.iter().zip(weights) {
+                            for c in 0..3 {
+                                out[c] += wt * corners[*id as usize][c];
+                            }
+                        }
+                        out
+                    }
+                },
+            };
+            for c in 0..3 {
+                pixels[pixel][c] += colour[c] * share;
+            }
+        }
+        (
+            Image {
+                width: w,
+                height: h,
+                pixels,
+            },
+            emitter,
+        )
+    }
+}
+
+/// Distance along the ray to the emitter's front side, if it is seen.
+fn light_hit(pose: &LightPose, origin: Vec3, direction: Vec3) -> Option<f32> {
+    let denom = direction.dot(pose.normal);
+    if denom >= 0.0 {
+        return None; // the camera sees its back, or it is edge-on: it emits nothing this way
+    }
+    let t = (pose.centre - origin).dot(pose.normal) / denom;
+    if t <= 0.0 {
+        return None;
+    }
+    let local = origin + direction * t - pose.centre;
+    let s = local.dot(pose.u) / pose.u.length_squared();
+    let r = local.dot(pose.v) / pose.v.length_squared();
+    (s.abs() <= 0.5 && r.abs() <= 0.5).then_some(t)
+}
+
+/// Gives every patch vertex a corner id; coplanar patches meeting at a point share it.
+fn corner_table(renderer: &Renderer) -> (Vec<Vec<u32>>, usize) {
+    let q = renderer.scene.scale() * 1e-5;
+    let mut ids: HashMap<([i64; 3], [i64; 3]), u32> = HashMap::new();
+    let table = renderer
+        .scene
+        .patches
+        .iter()
+        .map(|patch| {
+            let n = (patch.normal * 1e3).round();
+            patch
+                .vertices
+                .iter()
+                .map(|v| {
+                    let p = (*v / q).round();
+                    let key = (
+                        [p.x as i64, p.y as i64, p.z as i64],
+                        [n.x as i64, n.y as i64, n.z as i64],
+                    );
+                    let next = ids.len() as u32;
+                    *ids.entry(key).or_insert(next)
+                })
+                .collect()
+        })
+        .collect();
+    (table, ids.len())
+}
+
+/// Radiosity at each corner: the area-weighted mean of the patches sharing it.
+fn corner_values(
+    renderer: &Renderer,
+    table: &[Vec<u32>],
+    count: usize,
+    values: &[f32],
+) -> Vec<[f32; 3]> {
+    let mut sums = vec![([0.0f64; 3], 0.0f64); count];
+    for (i, (patch, ids)) in renderer.scene.patches.iter().zip(table).enumerate() {
+        for &id in ids {
+            let entry = &mut sums[id as usize];
+            for c in 0..3 {
+                entry.0[c] += values[i * 3 + c] as f64 * patch.area;
+            }
+            entry.1 += patch.area;
+        }
+    }
+    sums.iter()
+        .map(|(s, a)| [(s[0] / a) as f32, (s[1] / a) as f32, (s[2] / a) as f32])
+        .collect()
+}
+
+/// The fan triangle of `patch` containing `point` (or nearest to containing it), as corner
+/// ids and clamped barycentric weights.
+fn locate(
+    renderer: &Renderer,
+    table: &[Vec<u32>],
+    patch: usize,
+    point: Vec3,
+) -> ([u32; 3], [f32; 3]) {
+    let p = &renderer.scene.patches[patch];
+    let ids = &table[patch];
+    let mut best = ([0u32; 3], [1.0f32, 0.0, 0.0], f32::NEG_INFINITY);
+    for (k, [a, b, c]) in p.fan().enumerate() {
+        let area = (b - a).cross(c - a).dot(p.normal);
+        let wa = (b - point).cross(c - point).dot(p.normal) / area;
+        let wb = (c - point).cross(a - point).dot(p.normal) / area;
+        let wc = 1.0 - wa - wb;
+        let inside = wa.min(wb).min(wc);
+        if inside > best.2 {
+            let w = [wa.max(0.0), wb.max(0.0), wc.max(0.0)];
+            let sum = (w[0] + w[1] + w[2]).max(f32::MIN_POSITIVE);
+            best = (
+                [ids[0], ids[k + 1], ids[k + 2]],
+                [w[0] / sum, w[1] / sum, w[2] / sum],
+                inside,
+            );
+        }
+    }
+    (best.0, best.1)
+}
+
+/// Writes a linear-RGB OpenEXR file.
+pub fn write_exr(path: &Path, image: &Image) -> Result<(), String> {
+    let w = image.width as usize;
+    exr::prelude::write_rgb_file(path, w, image.height as usize, |x, y| {
+        let p = image.pixels[y * w + x];
+        (p[0], p[1], p[2])
+    })
+    .map_err(|e| format!("{}: cannot write EXR: {e}", path.display()))
+}
+
+/// One exposure for the whole animation (no flicker): it maps the 99th percentile of the
+/// scene's pixel values over all frames, the emitter left out, to 1.
+pub fn exposure(frames: &[(Image, Vec<bool>)]) -> f32 {
+    let mut values: Vec<f32> = frames
+        .iter()
+        .flat_map(|(im, emitter)| {
+            im.pixels
+                .iter()
+                .zip(emitter)
+                .filter(|(_, e)| !**e)
+                .map(|(p, _)| p[0].max(p[1]).max(p[2]))
+        })
+        .filter(|v| *v > 0.0)
+        .collect();
+    if values.is_empty() {
+        return 1.0;
+    }
+    let index = ((values.len() - 1) as f64 * 0.99) as usize;
+    let (_, v, _) = values.select_nth_unstable_by(index, |a, b| a.total_cmp(b));
+    if *v > 0.0 {
+        1.0 / *v
+    } else {
+        1.0
+    }
+}
+
+fn srgb(linear: f32) -> u8 {
+    let x = linear.clamp(0.0, 1.0);
+    let encoded = if x <= 0.003_130_8 {
+        12.92 * x
+    } else {
+        1.055 * x.powf(1.0 / 2.4) - 0.055
+    };
+    (encoded * 255.0 + 0.5) as u8
+}
+
+/// Writes a tone-mapped (exposure, clamp, sRGB) 8-bit PNG preview.
+pub fn write_png(path: &Path, image: &Image, exposure: f32) -> Result<(), String> {
+    let bytes: Vec<u8> = image
+        .pixels
+        .iter()
+        .flat_map(|p| p.map(|c| srgb(c * exposure)))
+        .collect();
+    let file = std::fs::File::create(path)
+        .map_err(|e| format!("{}: cannot create: {e}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), image.width, image.height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder
+        .write_header()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    writer
+        .write_image_data(&bytes)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}

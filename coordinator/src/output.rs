@@ -1,0 +1,94 @@
+//! The files a render writes: `radiosity.npy`, `frames/frame.NNNN.{exr,png}`, `run.json`.
+
+use crate::image::{self, View};
+use crate::npy;
+use rayon::prelude::*;
+use relight_engine::Renderer;
+use serde::Serialize;
+use std::path::Path;
+
+/// Wall-clock seconds per phase.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Timings {
+    pub total: f64,
+    pub load: f64,
+    pub bvh_build: f64,
+    pub trace: f64,
+    pub output: f64,
+}
+
+/// The contents of `run.json` (and of `--json` on stdout).
+#[derive(Clone, Debug, Serialize)]
+pub struct RunSummary {
+    pub engine_version: &'static str,
+    pub job: String,
+    pub method: &'static str,
+    pub walk: &'static str,
+    pub seed: u64,
+    pub frames: usize,
+    pub patches: usize,
+    /// N, paths per light position.
+    pub paths: u64,
+    /// n * N path ids traced.
+    pub total_paths: u64,
+    pub batch_size: u64,
+    pub rays_nearest: u64,
+    pub rays_shadow: u64,
+    pub rays_escaped: u64,
+    pub truncated_paths: u64,
+    /// Hits (deposits) per path, `l` measured.
+    pub mean_path_length: f64,
+    /// Area-weighted mean reflectance and `l = 1 / (1 - rho_mean)`.
+    pub mean_reflectance: f64,
+    pub expected_path_length: f64,
+    /// Paper (8): `l n / (l + n - 1)` with the measured `l`.
+    pub expected_reuse_speedup: f64,
+    pub rays_per_second: f64,
+    pub threads: usize,
+    pub wall_seconds: Timings,
+}
+
+/// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2.
+pub fn write_radiosity(out: &Path, renderer: &Renderer, radiosity: &[f32]) -> Result<(), String> {
+    let bytes = npy::encode_f32(&[renderer.frames(), renderer.patches(), 3], radiosity);
+    write_atomic(&out.join("radiosity.npy"), &bytes)
+}
+
+/// Writes one EXR and one PNG per frame when the job has a camera.
+pub fn write_frames(
+    out: &Path,
+    renderer: &Renderer,
+    camera: &relight_engine::job::Camera,
+    radiosity: &[f32],
+) -> Result<(), String> {
+    let dir = out.join("frames");
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
+    let view = View::new(renderer, camera);
+    let frames: Vec<_> = (0..renderer.frames())
+        .into_par_iter()
+        .map(|k| view.shade(renderer, radiosity, k))
+        .collect();
+    let exposure = image::exposure(&frames);
+    frames.par_iter().enumerate().try_for_each(|(k, (im, _))| {
+        image::write_exr(&dir.join(format!("frame.{:04}.exr", k + 1)), im)?;
+        image::write_png(&dir.join(format!("frame.{:04}.png", k + 1)), im, exposure)
+    })
+}
+
+pub fn write_summary(out: &Path, summary: &RunSummary) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(summary).expect("the summary serialises");
+    write_atomic(&out.join("run.json"), format!("{text}\n").as_bytes())
+}
+
+/// Writes a file atomically: a temporary file, fsync, rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    use std::io::Write;
+    let tmp = path.with_extension("tmp");
+    let result = (|| {
+        let mut file = std::fs::File::create(&tmp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    result.map_err(|e| format!("{}: cannot write: {e}", path.display()))
+}

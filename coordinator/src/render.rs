@@ -1,0 +1,70 @@
+//! The in-process render: plan the job's path ids into batches, trace them on a rayon pool
+//! with a progress bar, merge the partials exactly.
+
+use crate::progress::ProgressBar;
+use relight_engine::{Partial, Progress, Renderer};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// A batch: a contiguous range of path ids.
+pub type Batch = std::ops::Range<u64>;
+
+/// Cuts `0..total` into batches of `size` ids (the last may be shorter).
+pub fn plan(total: u64, size: u64) -> Vec<Batch> {
+    assert!(size > 0, "batch size must be positive");
+    (0..total.div_ceil(size))
+        .map(|b| b * size..((b + 1) * size).min(total))
+        .collect()
+}
+
+/// The default batch size: about 64 batches, at least one chunk each.
+pub fn default_batch_size(total: u64) -> u64 {
+    total.div_ceil(64).max(relight_engine::trace::CHUNK)
+}
+
+/// Traces every batch on `threads` threads and returns the exact sum and the trace seconds.
+pub fn trace_all(
+    renderer: &Renderer,
+    threads: usize,
+    batch_size: u64,
+    show_progress: bool,
+) -> Result<(Partial, f64), String> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| format!("cannot start {threads} threads: {e}"))?;
+    let total = renderer.total_paths();
+    let progress = Arc::new(Progress::default());
+    let bar = show_progress.then(|| ProgressBar::start(total, progress.clone()));
+    let start = Instant::now();
+    let mut sum = Partial::zeroed(renderer.patches(), renderer.frames());
+    for batch in plan(total, batch_size) {
+        let partial = pool.install(|| renderer.trace_range(batch, Some(&progress)));
+        sum.merge(&partial);
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    if let Some(bar) = bar {
+        bar.finish();
+    }
+    if sum.overflowed {
+        return Err("an accumulator overflowed: the job's deposits exceed the fixed-point range (please report this job)".into());
+    }
+    Ok((sum, seconds))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plan_covers_every_id_once() {
+        for (total, size) in [(10, 3), (9, 3), (1, 5), (1000, 128)] {
+            let batches = plan(total, size);
+            let ids: Vec<u64> = batches.iter().flat_map(|b| b.clone()).collect();
+            assert_eq!(ids, (0..total).collect::<Vec<_>>());
+            assert!(batches
+                .iter()
+                .all(|b| b.end - b.start <= size && b.end > b.start));
+        }
+    }
+}
