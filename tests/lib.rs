@@ -1,1 +1,242 @@
+//! Shared helpers of relight's test suite: small generated scenes, in-process renders and the
+//! statistics the Monte Carlo checks use. The tests themselves are the `[[test]]` files here.
 
+use relight_engine::{Bundle, Partial, Renderer};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+/// The six walls of the unit cube `[0,1]^3`, each split into `k x k` quads, normals inward.
+/// Materials: `floor`, `ceiling`, `wall0` .. `wall3`.
+pub fn box_room_obj(k: usize) -> String {
+    let mut obj = String::from("mtllib room.mtl\n");
+    let mut vertices = 0usize;
+    // (material, origin, edge a, edge b): a x b points into the room.
+    let walls: [(&str, [f32; 3], [f32; 3], [f32; 3]); 6] = [
+        ("floor", [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]),
+        ("ceiling", [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]),
+        ("wall0", [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+        ("wall1", [0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]),
+        ("wall2", [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]),
+        ("wall3", [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]),
+    ];
+    for (material, o, a, b) in walls {
+        obj.push_str(&format!("usemtl {material}\n"));
+        for j in 0..k {
+            for i in 0..k {
+                let at = |di: usize, dj: usize| {
+                    let (s, t) = ((i + di) as f32 / k as f32, (j + dj) as f32 / k as f32);
+                    [
+                        o[0] + s * a[0] + t * b[0],
+                        o[1] + s * a[1] + t * b[1],
+                        o[2] + s * a[2] + t * b[2],
+                    ]
+                };
+                for p in [at(0, 0), at(1, 0), at(1, 1), at(0, 1)] {
+                    obj.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
+                }
+                obj.push_str(&format!(
+                    "f {} {} {} {}\n",
+                    vertices + 1,
+                    vertices + 2,
+                    vertices + 3,
+                    vertices + 4
+                ));
+                vertices += 4;
+            }
+        }
+    }
+    obj
+}
+
+/// An MTL for [`box_room_obj`] with the given reflectance per material.
+pub fn box_room_mtl(floor: [f32; 3], ceiling: [f32; 3], walls: [[f32; 3]; 4]) -> String {
+    let mut mtl = String::new();
+    let entries = [
+        ("floor", floor),
+        ("ceiling", ceiling),
+        ("wall0", walls[0]),
+        ("wall1", walls[1]),
+        ("wall2", walls[2]),
+        ("wall3", walls[3]),
+    ];
+    for (name, kd) in entries {
+        mtl.push_str(&format!(
+            "newmtl {name}\nKd {} {} {}\n",
+            kd[0], kd[1], kd[2]
+        ));
+    }
+    mtl
+}
+
+/// A grey room: every surface `rho`.
+pub fn grey_mtl(rho: f32) -> String {
+    box_room_mtl([rho; 3], [rho; 3], [[rho; 3]; 4])
+}
+
+/// A coloured room with distinct reflectances (mean about 0.5).
+pub fn coloured_mtl() -> String {
+    box_room_mtl(
+        [0.5, 0.5, 0.5],
+        [0.7, 0.7, 0.7],
+        [
+            [0.6, 0.4, 0.3],
+            [0.3, 0.6, 0.4],
+            [0.4, 0.3, 0.6],
+            [0.6, 0.6, 0.6],
+        ],
+    )
+}
+
+/// A job + scene held in memory, named as if it were `tests/<name>/job.toml`.
+pub fn bundle(name: &str, job: &str, obj: &str, mtl: &str) -> Bundle {
+    let mut files = BTreeMap::new();
+    files.insert("room.obj".to_string(), obj.to_string());
+    files.insert("room.mtl".to_string(), mtl.to_string());
+    Bundle {
+        job_path: PathBuf::from(format!("(test)/{name}/job.toml")),
+        job_text: job.to_string(),
+        files,
+    }
+}
+
+/// A job file for `room.obj` with the given method, paths, seed and light `[light]` body.
+pub fn job_text(method: &str, paths: u64, seed: u64, extra: &str, light: &str) -> String {
+    format!("scene = \"room.obj\"\nmethod = \"{method}\"\npaths = {paths}\nseed = {seed}\n{extra}\n[light]\n{light}\n")
+}
+
+/// Light positions under the ceiling of the unit room.
+pub fn ceiling_light(positions: &[[f32; 3]]) -> String {
+    let list: Vec<String> = positions
+        .iter()
+        .map(|p| format!("[{}, {}, {}]", p[0], p[1], p[2]))
+        .collect();
+    format!(
+        "u = [0.2, 0.0, 0.0]\nv = [0.0, 0.0, 0.2]\npower = [10.0, 10.0, 10.0]\npositions = [{}]\n",
+        list.join(", ")
+    )
+}
+
+/// Prepares a renderer for a bundle (panics with the input error: tests use valid input).
+pub fn renderer(bundle: &Bundle) -> Renderer {
+    let job = bundle.job().unwrap_or_else(|e| panic!("{e}"));
+    relight_engine::prepare(bundle, &job).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Traces every path of the job on a pool of `threads` threads, in batches of `batch` ids.
+pub fn trace(renderer: &Renderer, threads: usize, batch: u64) -> Partial {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a thread pool");
+    let total = renderer.total_paths();
+    let mut sum = Partial::zeroed(renderer.patches(), renderer.frames());
+    let mut start = 0;
+    while start < total {
+        let end = (start + batch).min(total);
+        sum.merge(&pool.install(|| renderer.trace_range(start..end, None)));
+        start = end;
+    }
+    assert!(!sum.overflowed);
+    sum
+}
+
+/// Irradiance per frame and patch, `[frame][patch][channel]` flattened, from a full trace.
+pub fn irradiance(bundle: &Bundle) -> (Renderer, Vec<f64>) {
+    let r = renderer(bundle);
+    let partial = trace(&r, 2, 1 << 40);
+    let h = r.irradiance(&partial);
+    (r, h)
+}
+
+/// Mean and standard error per element over independent estimates.
+pub fn mean_and_error(runs: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>) {
+    let k = runs.len() as f64;
+    let n = runs[0].len();
+    let mut mean = vec![0.0; n];
+    let mut error = vec![0.0; n];
+    for i in 0..n {
+        let m = runs.iter().map(|r| r[i]).sum::<f64>() / k;
+        let var = runs.iter().map(|r| (r[i] - m).powi(2)).sum::<f64>() / (k - 1.0);
+        mean[i] = m;
+        error[i] = (var / k).sqrt();
+    }
+    (mean, error)
+}
+
+/// z-scores of an estimate against a reference, given standard errors (elements with zero
+/// error and zero difference are skipped).
+pub fn z_scores(estimate: &[f64], error: &[f64], reference: &[f64]) -> Vec<f64> {
+    estimate
+        .iter()
+        .zip(error)
+        .zip(reference)
+        .filter(|((e, s), r)| **s > 0.0 || (**e - **r).abs() > 0.0)
+        .map(|((e, s), r)| (e - r) / s.max(1e-300))
+        .collect()
+}
+
+/// Root-mean-square relative error of `estimate` against `reference` over elements where the
+/// reference is positive.
+pub fn rms_relative_error(estimate: &[f64], reference: &[f64]) -> f64 {
+    let pairs: Vec<f64> = estimate
+        .iter()
+        .zip(reference)
+        .filter(|(_, r)| **r > 0.0)
+        .map(|(e, r)| ((e - r) / r).powi(2))
+        .collect();
+    (pairs.iter().sum::<f64>() / pairs.len() as f64).sqrt()
+}
+
+/// The path of a built binary of this workspace (built by `cargo test` for the test crates).
+pub fn binary(name: &str) -> PathBuf {
+    let mut dir = std::env::current_exe().expect("the test's own path");
+    dir.pop();
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    dir.join(name)
+}
+
+/// Independent estimates of the irradiance from `blocks` disjoint blocks of path indices `p`
+/// (each block spans every position `j`, as the reuse estimator needs), each scaled to a
+/// full-job estimate. Their spread gives honest standard errors.
+pub fn block_estimates(renderer: &Renderer, blocks: u64) -> Vec<Vec<f64>> {
+    let n_paths = renderer.settings.paths;
+    assert!(n_paths % blocks == 0, "paths must divide into blocks");
+    let size = n_paths / blocks;
+    (0..blocks)
+        .map(|b| {
+            let mut partial = Partial::zeroed(renderer.patches(), renderer.frames());
+            for j in 0..renderer.frames() as u64 {
+                let start = j * n_paths + b * size;
+                partial.merge(&renderer.trace_range(start..start + size, None));
+            }
+            renderer
+                .irradiance(&partial)
+                .into_iter()
+                .map(|h| h * blocks as f64)
+                .collect()
+        })
+        .collect()
+}
+
+/// Summary of z-scores: (mean of z^2, max |z|, count).
+pub fn z_summary(z: &[f64]) -> (f64, f64, usize) {
+    let mean_sq = z.iter().map(|v| v * v).sum::<f64>() / z.len() as f64;
+    let max = z.iter().map(|v| v.abs()).fold(0.0, f64::max);
+    (mean_sq, max, z.len())
+}
+
+/// Reference irradiance `[frame][patch][channel]` by the deterministic form-factor solve.
+pub fn solved_irradiance(renderer: &Renderer) -> Vec<f64> {
+    use relight_engine::reference;
+    let ff = reference::form_factors(&renderer.scene);
+    let mut out = Vec::new();
+    for pose in &renderer.light.poses {
+        let direct = reference::direct_irradiance(&renderer.scene, pose);
+        for h in reference::solve(&renderer.scene, &ff, &direct) {
+            out.extend_from_slice(&h);
+        }
+    }
+    out
+}

@@ -1,0 +1,252 @@
+//! Bad input: one clear line naming the file and the line or key, exit code 2, no panic — a
+//! test per case, through the real binary. Plus a mutation fuzz of the parsers in-process.
+
+use relight_tests::*;
+use std::path::PathBuf;
+use std::process::Command;
+
+const GOOD_JOB: &str = "scene = \"room.obj\"\nmethod = \"reuse\"\npaths = 10\nseed = 1\n[light]\nu = [0.2, 0.0, 0.0]\nv = [0.0, 0.0, 0.2]\npower = [10.0, 10.0, 10.0]\npositions = [[0.5, 0.9, 0.5]]\n";
+const GOOD_OBJ: &str = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 1 0 0\nv 1 0 1\nv 0 0 1\nf 1 4 3 2\n";
+const GOOD_MTL: &str = "newmtl white\nKd 0.5 0.5 0.5\n";
+
+struct Case {
+    dir: PathBuf,
+}
+
+impl Case {
+    fn new(name: &str, job: &str, obj: &str, mtl: &str) -> Case {
+        let dir = std::env::temp_dir().join(format!("relight-bad-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        for (file, text) in [("job.toml", job), ("room.obj", obj), ("room.mtl", mtl)] {
+            std::fs::write(dir.join(file), text).unwrap();
+        }
+        Case { dir }
+    }
+
+    /// Runs `relight render` and checks: exit 2, exactly one stderr line, no panic, and that
+    /// the line contains every `needle`.
+    fn expect_error(&self, needles: &[&str]) {
+        self.expect_error_with(&[], needles)
+    }
+
+    fn expect_error_with(&self, flags: &[&str], needles: &[&str]) {
+        let output = Command::new(binary("relight"))
+            .args(["render", self.dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
+            .arg(self.dir.join("out"))
+            .args(flags)
+            .output()
+            .expect("run relight (built by `cargo test --workspace`)");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "exit code for {needles:?}; stderr: {stderr}");
+        assert!(!stderr.contains("panicked"), "panic: {stderr}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
+        for needle in needles {
+            assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
+        }
+    }
+}
+
+impl Drop for Case {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn job_with(from: &str, to: &str) -> String {
+    assert!(GOOD_JOB.contains(from), "test setup: `{from}` not in the job");
+    GOOD_JOB.replace(from, to)
+}
+
+#[test]
+fn the_good_case_renders() {
+    let case = Case::new("good", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    let status = Command::new(binary("relight"))
+        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
+        .arg(case.dir.join("out"))
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+#[test]
+fn missing_job_file() {
+    let case = Case::new("nojob", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    std::fs::remove_file(case.dir.join("job.toml")).unwrap();
+    case.expect_error(&["job.toml", "cannot read"]);
+}
+
+#[test]
+fn missing_scene_file() {
+    let case = Case::new("noobj", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    std::fs::remove_file(case.dir.join("room.obj")).unwrap();
+    case.expect_error(&["room.obj", "cannot read"]);
+}
+
+#[test]
+fn missing_material_library() {
+    let case = Case::new("nomtl", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    std::fs::remove_file(case.dir.join("room.mtl")).unwrap();
+    case.expect_error(&["room.obj:1:", "room.mtl"]);
+}
+
+#[test]
+fn unknown_key() {
+    let case = Case::new("unknown", &job_with("seed = 1", "seed = 1\nsamples = 5"), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml:5:", "samples"]);
+}
+
+#[test]
+fn missing_key() {
+    let case = Case::new("missing", &job_with("paths = 10\n", ""), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml", "paths"]);
+}
+
+#[test]
+fn malformed_obj_line() {
+    let case = Case::new("objline", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 0"), GOOD_MTL);
+    case.expect_error(&["room.obj:5:", "3 coordinates"]);
+}
+
+#[test]
+fn face_index_out_of_range() {
+    let case = Case::new("objindex", GOOD_JOB, &GOOD_OBJ.replace("f 1 4 3 2", "f 1 4 9 2"), GOOD_MTL);
+    case.expect_error(&["room.obj:7:", "does not exist"]);
+}
+
+#[test]
+fn malformed_mtl_line() {
+    let case = Case::new("mtlline", GOOD_JOB, GOOD_OBJ, "newmtl white\nKd 0.5 half 0.5\n");
+    case.expect_error(&["room.mtl:2:", "half"]);
+}
+
+#[test]
+fn reflectance_of_one_or_more() {
+    let case = Case::new("rho1", GOOD_JOB, GOOD_OBJ, "newmtl white\nKd 0.5 1.0 0.5\n");
+    case.expect_error(&["room.mtl:2:", "[0, 1)"]);
+}
+
+#[test]
+fn negative_reflectance() {
+    let case = Case::new("rhoneg", GOOD_JOB, GOOD_OBJ, "newmtl white\nKd 0.5 -0.1 0.5\n");
+    case.expect_error(&["room.mtl:2:", "[0, 1)"]);
+}
+
+#[test]
+fn negative_power() {
+    let case = Case::new("power", &job_with("power = [10.0, 10.0, 10.0]", "power = [10.0, -1.0, 10.0]"), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml", "light.power", "negative"]);
+}
+
+#[test]
+fn zero_area_face() {
+    let case = Case::new("zeroarea", GOOD_JOB, &format!("{GOOD_OBJ}v 2 0 0\nf 1 2 5\n"), GOOD_MTL);
+    case.expect_error(&["room.obj:9:", "zero-area"]);
+}
+
+#[test]
+fn non_planar_face() {
+    let case = Case::new("nonplanar", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 0.3 1"), GOOD_MTL);
+    case.expect_error(&["room.obj:7:", "non-planar"]);
+}
+
+#[test]
+fn non_convex_face() {
+    let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 0\nv 1 0 0.3\nv 1 0 2\nf 1 4 3 2\n";
+    let case = Case::new("nonconvex", GOOD_JOB, obj, GOOD_MTL);
+    case.expect_error(&["room.obj:7:", "non-convex"]);
+}
+
+#[test]
+fn nan_in_obj() {
+    let case = Case::new("nanobj", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 nan 1"), GOOD_MTL);
+    case.expect_error(&["room.obj:5:", "not finite"]);
+}
+
+#[test]
+fn nan_in_job() {
+    let case = Case::new("nanjob", &job_with("[0.5, 0.9, 0.5]", "[0.5, nan, 0.5]"), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml", "light.positions[0]", "not finite"]);
+}
+
+#[test]
+fn zero_frames() {
+    let case = Case::new("frames", &job_with("positions = [[0.5, 0.9, 0.5]]", "positions = []"), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml", "light.positions", "zero frames"]);
+}
+
+#[test]
+fn zero_frames_in_a_path() {
+    let job = job_with("positions = [[0.5, 0.9, 0.5]]", "path = { from = [0.5, 0.9, 0.5], to = [0.6, 0.9, 0.5], frames = 0 }");
+    let case = Case::new("pathframes", &job, GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml", "light.path.frames"]);
+}
+
+#[test]
+fn zero_area_light() {
+    let case = Case::new("light", &job_with("v = [0.0, 0.0, 0.2]", "v = [0.4, 0.0, 0.0]"), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml", "light.u", "no area"]);
+}
+
+#[test]
+fn zero_paths() {
+    let case = Case::new("paths", &job_with("paths = 10", "paths = 0"), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["job.toml", "paths"]);
+}
+
+#[test]
+fn bad_flag_value() {
+    let case = Case::new("flag", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    case.expect_error_with(&["--paths", "0"], &["--paths"]);
+}
+
+#[test]
+fn unknown_material() {
+    let case = Case::new("usemtl", GOOD_JOB, &GOOD_OBJ.replace("usemtl white", "usemtl black"), GOOD_MTL);
+    case.expect_error(&["room.obj:2:", "black"]);
+}
+
+/// Parsers never panic: thousands of seeded mutations of valid job, OBJ and MTL texts each
+/// either load or fail with an error (the panic-free guarantee; the error text is tested above).
+#[test]
+fn mutated_inputs_never_panic() {
+    let corpus: Vec<u8> = b"0123456789 -.e/#[]{}=\"\nvfKd".to_vec();
+    let mut state = 0x1234_5678_9abc_def0u64;
+    let mut next = || {
+        state = relight_engine::rng::splitmix64(state);
+        state
+    };
+    let mut failures = 0;
+    for round in 0..3000 {
+        let mut texts = [GOOD_JOB.as_bytes().to_vec(), GOOD_OBJ.as_bytes().to_vec(), GOOD_MTL.as_bytes().to_vec()];
+        let target = (round % 3) as usize;
+        for _ in 0..1 + next() % 4 {
+            let text = &mut texts[target];
+            let at = (next() % (text.len() as u64 + 1)) as usize;
+            match next() % 3 {
+                0 if at < text.len() => {
+                    text.remove(at);
+                }
+                1 => text.insert(at, corpus[(next() % corpus.len() as u64) as usize]),
+                _ if at < text.len() => text[at] = corpus[(next() % corpus.len() as u64) as usize],
+                _ => {}
+            }
+        }
+        let [job, obj, mtl] = texts.map(|t| String::from_utf8_lossy(&t).into_owned());
+        let b = bundle("fuzz", &job, &obj, &mtl);
+        let outcome = std::panic::catch_unwind(|| match b.job() {
+            Ok(job) => b.scene(&job).map(|_| ()).map_err(|e| e.to_string()),
+            Err(e) => Err(e.to_string()),
+        });
+        match outcome {
+            Ok(Err(message)) => {
+                assert!(!message.contains('\n'), "multi-line error: {message}");
+                failures += 1;
+            }
+            Ok(Ok(())) => {}
+            Err(_) => panic!("parser panicked on mutation {round}:\n{job}\n{obj}\n{mtl}"),
+        }
+    }
+    assert!(failures > 500, "the mutations should break most inputs ({failures} errors)");
+}
+
