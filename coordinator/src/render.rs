@@ -17,9 +17,10 @@ pub fn plan(total: u64, size: u64) -> Vec<Batch> {
         .collect()
 }
 
-/// The default batch size: about 64 batches, at least one chunk each.
+/// The default in-process batch size: the whole job (batches matter to the cluster; here they
+/// would only add merges).
 pub fn default_batch_size(total: u64) -> u64 {
-    total.div_ceil(64).max(relight_engine::trace::CHUNK)
+    total.max(1)
 }
 
 /// Traces every batch on `threads` threads and returns the exact sum and the trace seconds.

@@ -31,6 +31,7 @@ use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
 
 /// A walk is stopped after this many hits (counted in `TraceStats::truncated`); with
 /// `rho <= 0.99` the chance of reaching it is below `1e-4000`.
@@ -143,34 +144,39 @@ impl Renderer {
         );
         let chunks = (range.end - range.start).div_ceil(CHUNK);
         let (patches, frames) = (self.patches(), self.frames());
-        (0..chunks)
-            .into_par_iter()
-            .fold(
-                || (Partial::zeroed(patches, frames), Scratch::default()),
-                |(mut partial, mut scratch), chunk| {
-                    let start = range.start + chunk * CHUNK;
-                    let end = (start + CHUNK).min(range.end);
-                    let rays_before = partial.stats.rays();
-                    for id in start..end {
-                        self.trace_path(id, &mut partial, &mut scratch);
-                    }
-                    if let Some(progress) = progress {
-                        progress.paths.fetch_add(end - start, Ordering::Relaxed);
-                        progress
-                            .rays
-                            .fetch_add(partial.stats.rays() - rays_before, Ordering::Relaxed);
-                    }
-                    (partial, scratch)
-                },
-            )
-            .map(|(partial, _)| partial)
-            .reduce(
-                || Partial::zeroed(patches, frames),
-                |mut a, b| {
-                    a.merge(&b);
-                    a
-                },
-            )
+        // One accumulator per pool thread (integer sums: which thread adds what cannot change
+        // the total), so memory is threads x patches x frames however fine the chunks are.
+        let slots: Vec<Mutex<Option<(Partial, Scratch)>>> = (0..rayon::current_num_threads())
+            .map(|_| Mutex::new(None))
+            .collect();
+        (0..chunks).into_par_iter().for_each(|chunk| {
+            let slot = rayon::current_thread_index().unwrap_or(0) % slots.len();
+            let mut guard = slots[slot].lock().expect("a tracing thread panicked");
+            let (partial, scratch) =
+                guard.get_or_insert_with(|| (Partial::zeroed(patches, frames), Scratch::default()));
+            let start = range.start + chunk * CHUNK;
+            let end = (start + CHUNK).min(range.end);
+            let rays_before = partial.stats.rays();
+            for id in start..end {
+                self.trace_path(id, partial, scratch);
+            }
+            if let Some(progress) = progress {
+                progress.paths.fetch_add(end - start, Ordering::Relaxed);
+                progress
+                    .rays
+                    .fetch_add(partial.stats.rays() - rays_before, Ordering::Relaxed);
+            }
+        });
+        let mut sum: Option<Partial> = None;
+        for slot in slots {
+            if let Some((partial, _)) = slot.into_inner().expect("a tracing thread panicked") {
+                match sum.as_mut() {
+                    None => sum = Some(partial),
+                    Some(total) => total.merge(&partial),
+                }
+            }
+        }
+        sum.unwrap_or_else(|| Partial::zeroed(patches, frames))
     }
 
     /// Traces path `id` and adds its deposits to `partial`.
