@@ -10,6 +10,7 @@
 //! - [`progress`]: the progress bar.
 
 pub mod cli;
+pub mod cluster;
 pub mod image;
 pub mod npy;
 pub mod output;

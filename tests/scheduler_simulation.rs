@@ -1,0 +1,219 @@
+//! A deterministic simulation of the batch scheduler: a fake clock and network, and a seeded
+//! fault schedule per run — lost replies, lost and duplicated results, delays, stalls longer
+//! than a lease, crashes, late joiners. Thousands of schedules; after each, the invariants:
+//! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
+//! scheduler says done.
+
+use relight_coordinator::cluster::scheduler::{Config, Digest, Scheduler, Verdict};
+use relight_engine::rng::splitmix64;
+use std::collections::{BTreeMap, BinaryHeap};
+use std::cmp::Reverse;
+
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = splitmix64(self.0);
+        self.0
+    }
+    fn below(&mut self, n: u64) -> u64 {
+        self.next() % n
+    }
+    fn chance(&mut self, percent: u64) -> bool {
+        self.below(100) < percent
+    }
+}
+
+fn digest_of(batch: u64) -> Digest {
+    let mut d = [0u8; 32];
+    d[..8].copy_from_slice(&splitmix64(batch).to_le_bytes());
+    d
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Event {
+    /// The worker asks for work / heartbeats.
+    Poll(usize),
+    /// The worker finished tracing a batch.
+    Finish(usize, u64),
+    /// A result arrives at the coordinator (possibly late, possibly twice).
+    Arrive(usize, u64),
+}
+
+struct SimWorker {
+    id: Option<u64>,
+    tracing: Vec<u64>,
+    crashed: bool,
+    stalls: bool,
+}
+
+/// Runs one schedule; returns (merges per batch, failure).
+fn run(seed: u64) -> Result<(), String> {
+    let mut rng = Rng(seed);
+    let batches = 1 + rng.below(40) as usize;
+    let workers = 1 + rng.below(6) as usize;
+    let lease = 1_000;
+    let config = Config { lease_millis: lease, max_attempts: 10_000, max_holders: 2, max_batches_per_worker: 1 + rng.below(3) as usize, max_workers: 64 };
+    let mut scheduler = Scheduler::new(batches, config);
+    let mut sim: Vec<SimWorker> = (0..workers).map(|w| SimWorker { id: None, tracing: vec![], crashed: false, stalls: w > 0 && rng.chance(30) }).collect();
+    let mut queue: BinaryHeap<Reverse<(u64, u64, Event)>> = BinaryHeap::new();
+    let mut seq = 0u64;
+    let mut push = |queue: &mut BinaryHeap<Reverse<(u64, u64, Event)>>, at: u64, e: Event| {
+        seq += 1;
+        queue.push(Reverse((at, seq, e)));
+    };
+    for w in 0..workers {
+        let join = if w == 0 { 0 } else { rng.below(5_000) };
+        push(&mut queue, join, Event::Poll(w));
+    }
+    let mut merged: BTreeMap<u64, u32> = BTreeMap::new();
+    let mut sum: u64 = 0;
+    let mut steps = 0;
+    while let Some(Reverse((now, _, event))) = queue.pop() {
+        steps += 1;
+        if steps > 200_000 || now > 10_000_000 {
+            return Err(format!("no progress: {:?}", scheduler.counts()));
+        }
+        match event {
+            Event::Poll(w) => {
+                if sim[w].crashed {
+                    continue;
+                }
+                if w > 0 && rng.chance(2) {
+                    sim[w].crashed = true; // a crash: its leases must expire
+                    continue;
+                }
+                let id = match sim[w].id {
+                    Some(id) => id,
+                    None => {
+                        let id = scheduler.register(now).map_err(|e| e.to_string())?;
+                        sim[w].id = Some(id);
+                        id
+                    }
+                };
+                let working = sim[w].tracing.clone();
+                let grant = scheduler.lease(id, 1 + rng.below(2) as usize, &working, now).map_err(|e| e.to_string())?;
+                if grant.done {
+                    continue; // the worker exits
+                }
+                sim[w].tracing.retain(|b| !grant.cancelled.contains(b));
+                if rng.chance(10) {
+                    // The reply is lost: the lease exists but the worker never hears of it.
+                } else {
+                    for b in grant.batches {
+                        sim[w].tracing.push(b);
+                        let stall = if sim[w].stalls && rng.chance(40) { 3 * lease } else { 0 };
+                        push(&mut queue, now + 50 + rng.below(800) + stall, Event::Finish(w, b));
+                    }
+                }
+                // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
+                let gap = if sim[w].stalls && rng.chance(20) { 2 * lease } else { 200 + rng.below(200) };
+                push(&mut queue, now + gap, Event::Poll(w));
+            }
+            Event::Finish(w, b) => {
+                if sim[w].crashed {
+                    continue;
+                }
+                sim[w].tracing.retain(|x| *x != b);
+                if rng.chance(10) {
+                    continue; // the result is lost on the way
+                }
+                push(&mut queue, now + rng.below(300), Event::Arrive(w, b));
+                if rng.chance(10) {
+                    push(&mut queue, now + rng.below(3_000), Event::Arrive(w, b)); // retried / duplicated
+                }
+            }
+            Event::Arrive(w, b) => {
+                let id = sim[w].id.expect("a worker that traced has registered");
+                match scheduler.submit(id, b, digest_of(b)) {
+                    Verdict::Merge => {
+                        *merged.entry(b).or_default() += 1;
+                        sum += b + 1;
+                    }
+                    Verdict::Duplicate => {}
+                    Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
+                    Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
+                }
+            }
+        }
+        if scheduler.is_done() {
+            break;
+        }
+        // Keep one worker alive so the job can finish: worker 0 never crashes; if every
+        // worker stopped polling, a late joiner arrives.
+        if queue.is_empty() {
+            sim.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false });
+            let w = sim.len() - 1;
+            push(&mut queue, now + 100, Event::Poll(w));
+        }
+    }
+    if !scheduler.is_done() {
+        return Err(format!("not done: {:?}", scheduler.counts()));
+    }
+    if let Some(why) = scheduler.failure() {
+        return Err(format!("failed: {why}"));
+    }
+    for b in 0..batches as u64 {
+        if merged.get(&b) != Some(&1) {
+            return Err(format!("batch {b} merged {:?} times", merged.get(&b)));
+        }
+    }
+    let expected: u64 = (1..=batches as u64).sum();
+    if sum != expected {
+        return Err(format!("sum {sum} != {expected}"));
+    }
+    let id = scheduler.register(0).unwrap();
+    let grant = scheduler.lease(id, 1, &[], u64::MAX / 2).unwrap();
+    if !grant.done || !grant.batches.is_empty() {
+        return Err("a finished job still leases work".into());
+    }
+    Ok(())
+}
+
+#[test]
+fn thousands_of_fault_schedules_keep_every_invariant() {
+    let mut failures = Vec::new();
+    for seed in 0..3_000 {
+        if let Err(why) = run(seed) {
+            failures.push(format!("seed {seed}: {why}"));
+        }
+    }
+    assert!(failures.is_empty(), "{} schedules broke an invariant:\n{}", failures.len(), failures[..failures.len().min(10)].join("\n"));
+}
+
+#[test]
+fn a_batch_that_is_lost_everywhere_fails_the_job_clearly() {
+    let config = Config { lease_millis: 100, max_attempts: 3, ..Config::default() };
+    let mut scheduler = Scheduler::new(2, config);
+    let mut now = 0;
+    for _ in 0..10 {
+        let w = scheduler.register(now).unwrap();
+        let _ = scheduler.lease(w, 1, &[], now).unwrap(); // leased, then the worker vanishes
+        now += 1_000;
+        scheduler.expire(now);
+    }
+    let why = scheduler.failure().expect("the job failed");
+    assert!(why.contains("batch") && why.contains("giving up"), "{why}");
+}
+
+#[test]
+fn results_are_refused_unless_leased_and_mismatches_blocklist() {
+    let mut s = Scheduler::new(3, Config::default());
+    let (a, b) = (s.register(0).unwrap(), s.register(0).unwrap());
+    assert!(matches!(s.submit(a, 0, digest_of(0)), Verdict::Refused(_)), "never leased");
+    assert!(matches!(s.submit(a, 99, digest_of(0)), Verdict::Refused(_)), "unknown batch");
+    let grant = s.lease(a, 1, &[], 0).unwrap();
+    assert_eq!(grant.batches, vec![0]);
+    assert!(matches!(s.submit(b, 0, digest_of(0)), Verdict::Refused(_)), "leased to another");
+    assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Merge);
+    assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Duplicate);
+    // b takes batch 1 and 2, a speculative copy of nothing (0 is done); then b lies about 0?
+    let grant = s.lease(b, 3, &[], 0).unwrap();
+    assert_eq!(grant.batches, vec![1, 2]);
+    assert_eq!(s.submit(b, 1, digest_of(1)), Verdict::Merge);
+    let grant = s.lease(a, 1, &[], 0).unwrap();
+    assert_eq!(grant.batches, vec![2], "a straggler is re-leased speculatively");
+    assert_eq!(s.submit(a, 2, digest_of(2)), Verdict::Merge);
+    assert_eq!(s.submit(b, 2, digest_of(7)), Verdict::Mismatch);
+    assert!(s.is_blocklisted(b));
+    assert!(s.is_done());
+}
