@@ -2,7 +2,7 @@
 //! and line or key), 1 any other failure (e.g. the output folder cannot be written).
 
 use crate::output::{self, RunSummary, Timings};
-use crate::render;
+use crate::{cluster, render};
 use clap::{Parser, Subcommand};
 use relight_engine::{Bundle, Method, Overrides, ENGINE_VERSION};
 use std::path::PathBuf;
@@ -23,6 +23,8 @@ struct Cli {
 enum Command {
     /// Render a job in this process (without JOB: the embedded Cornell box animation).
     Render(RenderArgs),
+    /// Coordinate a cluster: serve the job's batches to `relight-worker`s, then write the outputs.
+    Serve(ServeArgs),
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -56,9 +58,44 @@ struct RenderArgs {
     /// Threads (default: all cores). The output bits do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
+    /// Path ids per batch (default: the whole job in-process, about 64 batches with workers).
+    /// The output bits do not depend on it.
+    #[arg(long)]
+    batch_size: Option<u64>,
+    /// Trace in this many local `relight-worker` processes on loopback instead of in-process.
+    #[arg(long, default_value_t = 0)]
+    local_workers: usize,
+}
+
+#[derive(clap::Args, Debug)]
+struct ServeArgs {
+    #[command(flatten)]
+    job: JobArgs,
+    /// Address to listen on (port 0: any free port, printed on stderr).
+    #[arg(long, default_value = "127.0.0.1:7878")]
+    listen: std::net::SocketAddr,
+    /// File holding the shared token (at least 16 characters).
+    #[arg(long)]
+    token_file: PathBuf,
+    /// TLS certificate and key (PEM); with --tls-client-ca, workers need client certificates.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
     /// Path ids per batch (default: about 64 batches). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
+    /// A lease lasts this long without a heartbeat, seconds.
+    #[arg(long, default_value_t = 15.0)]
+    lease_seconds: f64,
+    /// Checkpoint interval, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    checkpoint_seconds: f64,
+    /// Continue from `OUT/checkpoint.bin` (after a crash or kill).
+    #[arg(long)]
+    resume: bool,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -81,6 +118,7 @@ pub fn main() -> i32 {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Render(args) => run_render(args),
+        Command::Serve(args) => run_serve(args),
     };
     match result {
         Ok(()) => 0,
@@ -111,9 +149,20 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
     Ok((bundle, job))
 }
 
-fn run_render(args: RenderArgs) -> Result<(), Failure> {
+/// The scene and renderer of a job, with load and BVH timings.
+fn build(
+    args: &JobArgs,
+) -> Result<
+    (
+        Bundle,
+        relight_engine::Job,
+        relight_engine::Renderer,
+        Timings,
+    ),
+    Failure,
+> {
     let start = Instant::now();
-    let (bundle, job) = load_job(&args.job)?;
+    let (bundle, job) = load_job(args)?;
     let scene = bundle.scene(&job)?;
     let load = start.elapsed().as_secs_f64();
     let bvh_start = Instant::now();
@@ -124,56 +173,166 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         walk: job.walk,
     };
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), settings);
-    let bvh_build = bvh_start.elapsed().as_secs_f64();
-    let threads = match args.threads {
-        Some(0) => return Err(Failure::Input("--threads 0: use at least 1 thread".into())),
-        Some(t) => t,
+    let timings = Timings {
+        load,
+        bvh_build: bvh_start.elapsed().as_secs_f64(),
+        ..Timings::default()
+    };
+    Ok((bundle, job, renderer, timings))
+}
+
+fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
+    match value {
+        Some(0) => Err(Failure::Input(format!("{flag} 0: use at least 1"))),
+        v => Ok(v),
+    }
+}
+
+/// The default batch size with workers: about 64 batches, at least one chunk each.
+fn cluster_batch_size(total: u64) -> u64 {
+    total.div_ceil(64).max(relight_engine::trace::CHUNK)
+}
+
+fn run_render(args: RenderArgs) -> Result<(), Failure> {
+    let start = Instant::now();
+    let (bundle, job, renderer, mut timings) = build(&args.job)?;
+    let threads = match positive("--threads", args.threads.map(|t| t as u64))? {
+        Some(t) => t as usize,
         None => std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1),
     };
-    let batch_size = match args.batch_size {
-        Some(0) => {
-            return Err(Failure::Input(
-                "--batch-size 0: use at least 1 path id per batch".into(),
-            ))
-        }
-        Some(b) => b,
-        None => render::default_batch_size(renderer.total_paths()),
-    };
     let out = &args.job.out;
+    create_out(out)?;
+    let total = renderer.total_paths();
+    let (partial, batch_size) = if args.local_workers > 0 {
+        let batch_size =
+            positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(total));
+        let options = cluster::serve::Options {
+            listen: "127.0.0.1:0".parse().expect("a valid address"),
+            token: cluster::auth::random_token(),
+            tls: None,
+            batch_size,
+            lease_millis: 15_000,
+            checkpoint: out.join("checkpoint.bin"),
+            checkpoint_every: std::time::Duration::from_secs(3600),
+            resume: false,
+            quiet: args.job.quiet,
+            local_workers: args.local_workers,
+            worker_threads: args.threads,
+        };
+        let (sum, report) = cluster::serve::run(
+            &bundle,
+            &job,
+            renderer.patches(),
+            renderer.frames(),
+            &options,
+        )
+        .map_err(Failure::Other)?;
+        timings.trace = report.trace_seconds;
+        (sum, batch_size)
+    } else {
+        let batch_size = positive("--batch-size", args.batch_size)?
+            .unwrap_or_else(|| render::default_batch_size(total));
+        let (partial, trace) = render::trace_all(&renderer, threads, batch_size, !args.job.quiet)
+            .map_err(Failure::Other)?;
+        timings.trace = trace;
+        (partial, batch_size)
+    };
+    finish(
+        &args.job, &bundle, &job, &renderer, &partial, threads, batch_size, timings, start,
+    )
+}
+
+fn run_serve(args: ServeArgs) -> Result<(), Failure> {
+    let start = Instant::now();
+    let (bundle, job, renderer, mut timings) = build(&args.job)?;
+    let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
+    let out = &args.job.out;
+    create_out(out)?;
+    let seconds = |flag: &str, s: f64| {
+        if s.is_finite() && s > 0.0 {
+            Ok(std::time::Duration::from_secs_f64(s))
+        } else {
+            Err(Failure::Input(format!(
+                "{flag} {s}: use a positive number of seconds"
+            )))
+        }
+    };
+    let batch_size = positive("--batch-size", args.batch_size)?
+        .unwrap_or_else(|| cluster_batch_size(renderer.total_paths()));
+    let options = cluster::serve::Options {
+        listen: args.listen,
+        token,
+        tls: args.tls_cert.map(|cert| cluster::serve::TlsFiles {
+            cert,
+            key: args.tls_key.expect("clap requires it"),
+            client_ca: args.tls_client_ca,
+        }),
+        batch_size,
+        lease_millis: seconds("--lease-seconds", args.lease_seconds)?.as_millis() as u64,
+        checkpoint: out.join("checkpoint.bin"),
+        checkpoint_every: seconds("--checkpoint-seconds", args.checkpoint_seconds)?,
+        resume: args.resume,
+        quiet: args.job.quiet,
+        local_workers: 0,
+        worker_threads: None,
+    };
+    let (sum, report) = cluster::serve::run(
+        &bundle,
+        &job,
+        renderer.patches(),
+        renderer.frames(),
+        &options,
+    )
+    .map_err(Failure::Other)?;
+    timings.trace = report.trace_seconds;
+    finish(
+        &args.job, &bundle, &job, &renderer, &sum, 0, batch_size, timings, start,
+    )?;
+    let _ = std::fs::remove_file(out.join("checkpoint.bin"));
+    Ok(())
+}
+
+fn create_out(out: &std::path::Path) -> Result<(), Failure> {
     std::fs::create_dir_all(out).map_err(|e| {
         Failure::Other(format!(
             "{}: cannot create the output folder: {e}",
             out.display()
         ))
-    })?;
-    let (partial, trace) = render::trace_all(&renderer, threads, batch_size, !args.job.quiet)
-        .map_err(Failure::Other)?;
+    })
+}
+
+/// Writes `radiosity.npy`, the frames and `run.json`, and prints the summary.
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    args: &JobArgs,
+    bundle: &Bundle,
+    job: &relight_engine::Job,
+    renderer: &relight_engine::Renderer,
+    partial: &relight_engine::Partial,
+    threads: usize,
+    batch_size: u64,
+    mut timings: Timings,
+    start: Instant,
+) -> Result<(), Failure> {
+    let out = &args.out;
     let output_start = Instant::now();
-    let radiosity = renderer.radiosity(&partial);
-    output::write_radiosity(out, &renderer, &radiosity).map_err(Failure::Other)?;
+    let radiosity = renderer.radiosity(partial);
+    output::write_radiosity(out, renderer, &radiosity).map_err(Failure::Other)?;
     if let Some(camera) = &job.camera {
-        output::write_frames(out, &renderer, camera, &radiosity).map_err(Failure::Other)?;
+        output::write_frames(out, renderer, camera, &radiosity).map_err(Failure::Other)?;
     }
-    let timings = Timings {
-        total: 0.0,
-        load,
-        bvh_build,
-        trace,
-        output: output_start.elapsed().as_secs_f64(),
-    };
-    let mut summary = summarise(
-        &bundle, &job, &renderer, &partial, threads, batch_size, timings,
-    );
+    timings.output = output_start.elapsed().as_secs_f64();
+    let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
     output::write_summary(out, &summary).map_err(Failure::Other)?;
-    if args.job.json {
+    if args.json {
         println!(
             "{}",
             serde_json::to_string(&summary).expect("the summary serialises")
         );
-    } else if !args.job.quiet {
+    } else if !args.quiet {
         eprintln!(
             "relight: {} frames x {} patches, {} paths ({}), {:.2} M rays/s; wrote {}",
             summary.frames,

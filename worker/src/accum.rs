@@ -32,6 +32,29 @@ pub struct TraceStats {
 }
 
 impl TraceStats {
+    /// The counters in a fixed order (for digests and checkpoints).
+    pub fn to_words(&self) -> [u64; 6] {
+        [
+            self.paths,
+            self.rays_nearest,
+            self.rays_shadow,
+            self.hits,
+            self.escaped,
+            self.truncated,
+        ]
+    }
+
+    pub fn from_words(w: [u64; 6]) -> TraceStats {
+        TraceStats {
+            paths: w[0],
+            rays_nearest: w[1],
+            rays_shadow: w[2],
+            hits: w[3],
+            escaped: w[4],
+            truncated: w[5],
+        }
+    }
+
     /// All rays traced, nearest and shadow.
     pub fn rays(&self) -> u64 {
         self.rays_nearest + self.rays_shadow
@@ -103,6 +126,33 @@ impl Partial {
         }
         self.overflowed |= other.overflowed;
         self.stats.add(&other.stats);
+    }
+
+    /// Whether adding `other` would overflow any accumulator (checked before merging results
+    /// from the network).
+    pub fn would_overflow(&self, other: &Partial) -> bool {
+        self.values
+            .iter()
+            .zip(&other.values)
+            .any(|(a, b)| a.checked_add(*b).is_none())
+    }
+
+    /// SHA-256 of the shape, counters and values: equal digests mean equal bits.
+    pub fn digest(&self) -> [u8; 32] {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        for word in [self.patches as u64, self.frames as u64]
+            .into_iter()
+            .chain(self.stats.to_words())
+        {
+            h.update(word.to_le_bytes());
+        }
+        let mut bytes = Vec::with_capacity(self.values.len() * 8);
+        for v in &self.values {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        h.update(&bytes);
+        h.finalize().into()
     }
 
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.

@@ -128,6 +128,23 @@ impl Bundle {
         Scene::from_obj(&mesh, job.patch_size)
     }
 
+    /// SHA-256 of the texts (job text, then each file's name and text, in name order, each
+    /// length-prefixed): the job's identity between coordinator, workers and checkpoints.
+    pub fn content_hash(&self) -> [u8; 32] {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        let mut field = |bytes: &[u8]| {
+            h.update((bytes.len() as u64).to_le_bytes());
+            h.update(bytes);
+        };
+        field(self.job_text.as_bytes());
+        for (name, text) in &self.files {
+            field(name.as_bytes());
+            field(text.as_bytes());
+        }
+        h.finalize().into()
+    }
+
     /// Total size of the texts, bytes.
     pub fn size(&self) -> usize {
         self.job_text.len() + self.files.values().map(String::len).sum::<usize>()

@@ -37,7 +37,13 @@ pub struct Config {
 
 impl Default for Config {
     fn default() -> Self {
-        Config { lease_millis: 30_000, max_attempts: 8, max_holders: 2, max_batches_per_worker: 4, max_workers: 4096 }
+        Config {
+            lease_millis: 30_000,
+            max_attempts: 8,
+            max_holders: 2,
+            max_batches_per_worker: 4,
+            max_workers: 4096,
+        }
     }
 }
 
@@ -159,12 +165,28 @@ impl Scheduler {
 
     pub fn register(&mut self, now: u64) -> Result<WorkerId, String> {
         if self.workers.len() >= self.config.max_workers {
-            return Err(format!("the coordinator takes at most {} workers", self.config.max_workers));
+            return Err(format!(
+                "the coordinator takes at most {} workers",
+                self.config.max_workers
+            ));
         }
         let id = self.next_worker;
         self.next_worker += 1;
-        self.workers.insert(id, Worker { last_seen: now, ..Worker::default() });
+        self.workers.insert(
+            id,
+            Worker {
+                last_seen: now,
+                ..Worker::default()
+            },
+        );
         Ok(id)
+    }
+
+    /// Whether `batch` was leased to `worker` in this run (and the worker is in good standing).
+    pub fn was_leased(&self, worker: WorkerId, batch: BatchId) -> bool {
+        self.workers
+            .get(&worker)
+            .is_some_and(|w| !w.blocklisted && w.leased_ever.contains(&batch))
     }
 
     pub fn is_blocklisted(&self, worker: WorkerId) -> bool {
@@ -174,7 +196,9 @@ impl Scheduler {
     fn check_worker(&self, worker: WorkerId) -> Result<(), String> {
         match self.workers.get(&worker) {
             None => Err(format!("unknown worker {worker}: register first")),
-            Some(w) if w.blocklisted => Err(format!("worker {worker} is blocklisted (it returned mismatching results)")),
+            Some(w) if w.blocklisted => Err(format!(
+                "worker {worker} is blocklisted (it returned mismatching results)"
+            )),
             Some(_) => Ok(()),
         }
     }
@@ -204,7 +228,13 @@ impl Scheduler {
     }
 
     /// Renews `worker`'s leases on `working_on`, then grants up to `max` more batches.
-    pub fn lease(&mut self, worker: WorkerId, max: usize, working_on: &[BatchId], now: u64) -> Result<Grant, String> {
+    pub fn lease(
+        &mut self,
+        worker: WorkerId,
+        max: usize,
+        working_on: &[BatchId],
+        now: u64,
+    ) -> Result<Grant, String> {
         self.check_worker(worker)?;
         let deadline = now + self.config.lease_millis;
         let mut grant = Grant::default();
@@ -242,7 +272,11 @@ impl Scheduler {
                 }
                 State::Done(_) => unreachable!("picked a done batch"),
             }
-            self.workers.get_mut(&worker).expect("checked above").leased_ever.insert(batch);
+            self.workers
+                .get_mut(&worker)
+                .expect("checked above")
+                .leased_ever
+                .insert(batch);
         }
         Ok(grant)
     }
@@ -271,7 +305,11 @@ impl Scheduler {
                 .iter()
                 .enumerate()
                 .filter_map(|(i, s)| match s {
-                    State::Leased(h) if h.len() < self.config.max_holders && !h.contains_key(&worker) => Some((h.len(), i as BatchId)),
+                    State::Leased(h)
+                        if h.len() < self.config.max_holders && !h.contains_key(&worker) =>
+                    {
+                        Some((h.len(), i as BatchId))
+                    }
                     _ => None,
                 })
                 .collect();
@@ -308,7 +346,11 @@ impl Scheduler {
     }
 
     pub fn counts(&self) -> Counts {
-        let mut counts = Counts { done: self.done, expired: self.expired, ..Counts::default() };
+        let mut counts = Counts {
+            done: self.done,
+            expired: self.expired,
+            ..Counts::default()
+        };
         for state in &self.states {
             match state {
                 State::Pending => counts.pending += 1,
@@ -323,6 +365,9 @@ impl Scheduler {
 
     /// Workers heard from within the last `window` milliseconds.
     pub fn workers_alive(&self, now: u64, window: u64) -> usize {
-        self.workers.values().filter(|w| !w.blocklisted && w.last_seen + window >= now).count()
+        self.workers
+            .values()
+            .filter(|w| !w.blocklisted && w.last_seen + window >= now)
+            .count()
     }
 }

@@ -1,0 +1,162 @@
+//! Checkpoints: the summed accumulators and which batches are in, written atomically (write,
+//! fsync, rename) so `relight serve --resume` after a kill -9 continues and ends with identical
+//! output. Nothing already summed is lost.
+//!
+//! Format (little-endian): magic `RLCKPT01`, job content hash (32), total paths, batch size,
+//! batches, patches, frames, done count, then per done batch its id and digest (32), the six
+//! counters, the values, and last a SHA-256 of everything before it.
+
+use super::scheduler::{BatchId, Digest};
+use relight_engine::{Partial, TraceStats};
+use sha2::{Digest as _, Sha256};
+use std::path::Path;
+
+const MAGIC: &[u8; 8] = b"RLCKPT01";
+
+/// What identifies the plan a checkpoint belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlanKey {
+    pub content_hash: [u8; 32],
+    pub total_paths: u64,
+    pub batch_size: u64,
+    pub batches: u64,
+    pub patches: u64,
+    pub frames: u64,
+}
+
+pub struct Checkpoint {
+    pub key: PlanKey,
+    pub done: Vec<(BatchId, Digest)>,
+    pub sum: Partial,
+}
+
+pub fn encode(key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Vec<u8> {
+    let mut out = Vec::with_capacity(128 + done.len() * 40 + sum.values.len() * 8);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&key.content_hash);
+    for word in [
+        key.total_paths,
+        key.batch_size,
+        key.batches,
+        key.patches,
+        key.frames,
+        done.len() as u64,
+    ] {
+        out.extend_from_slice(&word.to_le_bytes());
+    }
+    for (id, digest) in done {
+        out.extend_from_slice(&id.to_le_bytes());
+        out.extend_from_slice(digest);
+    }
+    for word in sum.stats.to_words() {
+        out.extend_from_slice(&word.to_le_bytes());
+    }
+    for v in &sum.values {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    let hash: [u8; 32] = Sha256::digest(&out).into();
+    out.extend_from_slice(&hash);
+    out
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn take(&mut self, n: usize) -> Result<&[u8], String> {
+        let slice = self.bytes.get(self.at..self.at + n).ok_or("truncated")?;
+        self.at += n;
+        Ok(slice)
+    }
+    fn word(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+    fn digest(&mut self) -> Result<[u8; 32], String> {
+        Ok(self.take(32)?.try_into().expect("32 bytes"))
+    }
+}
+
+pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
+    if bytes.len() < 8 + 32 + 48 + 32 || &bytes[..8] != MAGIC {
+        return Err("not a relight checkpoint".into());
+    }
+    let (body, hash) = bytes.split_at(bytes.len() - 32);
+    if Sha256::digest(body).as_slice() != hash {
+        return Err("checksum mismatch (the file is damaged)".into());
+    }
+    let mut r = Reader { bytes: body, at: 8 };
+    let content_hash = r.digest()?;
+    let [total_paths, batch_size, batches, patches, frames, done_count] = [
+        r.word()?,
+        r.word()?,
+        r.word()?,
+        r.word()?,
+        r.word()?,
+        r.word()?,
+    ];
+    let key = PlanKey {
+        content_hash,
+        total_paths,
+        batch_size,
+        batches,
+        patches,
+        frames,
+    };
+    if done_count > batches {
+        return Err("more done batches than batches".into());
+    }
+    let done = (0..done_count)
+        .map(|_| Ok((r.word()?, r.digest()?)))
+        .collect::<Result<Vec<_>, String>>()?;
+    if done.iter().any(|(id, _)| *id >= batches) {
+        return Err("a done batch id is out of range".into());
+    }
+    let stats = TraceStats::from_words([
+        r.word()?,
+        r.word()?,
+        r.word()?,
+        r.word()?,
+        r.word()?,
+        r.word()?,
+    ]);
+    let count = (patches as usize)
+        .checked_mul(frames as usize)
+        .and_then(|n| n.checked_mul(3))
+        .ok_or("shape overflows")?;
+    if body.len() - r.at != count * 8 {
+        return Err("accumulator size does not match its shape".into());
+    }
+    let values = body[r.at..]
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+        .collect();
+    let sum = Partial {
+        patches: patches as usize,
+        frames: frames as usize,
+        values,
+        stats,
+        overflowed: false,
+    };
+    Ok(Checkpoint { key, done, sum })
+}
+
+/// Writes atomically (temporary file, fsync, rename, fsync of the folder).
+pub fn write(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    crate::output::write_atomic(path, bytes)?;
+    if let Some(dir) = path.parent() {
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    Ok(())
+}
+
+pub fn read(path: &Path) -> Result<Checkpoint, String> {
+    let bytes = std::fs::read(path)
+        .map_err(|e| format!("{}: cannot read the checkpoint: {e}", path.display()))?;
+    decode(&bytes).map_err(|e| format!("{}: {e}: delete it to start over", path.display()))
+}

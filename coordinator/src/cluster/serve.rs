@@ -1,0 +1,399 @@
+//! `relight serve` (and `relight render --local-workers K`): run the coordinator — plan the
+//! batches, serve them over gRPC with health, leases, checkpoints and progress — until every
+//! batch is summed, then hand back the exact sum.
+
+use super::auth::TokenCheck;
+use super::checkpoint::{self, PlanKey};
+use super::scheduler::{Config, Scheduler};
+use super::service::{Service, State};
+use crate::render;
+use relight_engine::{Bundle, Job, Partial};
+use relight_proto::v1::coordinator_server::CoordinatorServer;
+use relight_proto::v1::JobReply;
+use relight_proto::MAX_MESSAGE_BYTES;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+
+/// TLS files: the server's certificate and key, and optionally a CA for client certificates
+/// (mutual TLS).
+#[derive(Clone, Debug)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    pub client_ca: Option<PathBuf>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub listen: SocketAddr,
+    pub token: String,
+    pub tls: Option<TlsFiles>,
+    pub batch_size: u64,
+    pub lease_millis: u64,
+    pub checkpoint: PathBuf,
+    pub checkpoint_every: Duration,
+    pub resume: bool,
+    pub quiet: bool,
+    /// Spawn this many `relight-worker` processes on loopback.
+    pub local_workers: usize,
+    pub worker_threads: Option<usize>,
+}
+
+/// What a finished serve reports besides the sum.
+#[derive(Clone, Debug, Default)]
+pub struct Report {
+    pub batches: usize,
+    pub resumed_batches: usize,
+    pub expired_leases: u64,
+    pub refused_results: u64,
+    pub duplicate_results: u64,
+    pub merge_seconds: f64,
+    pub received_bytes: u64,
+    pub trace_seconds: f64,
+}
+
+/// The job as the coordinator sends it.
+pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) -> JobReply {
+    JobReply {
+        content_hash: bundle.content_hash().to_vec(),
+        job_path: bundle.job_path.display().to_string(),
+        job_text: bundle.job_text.clone(),
+        files: bundle.files.clone().into_iter().collect(),
+        method: Some(job.method.name().to_string()),
+        paths: Some(job.paths),
+        seed: Some(job.seed),
+        batch_size,
+        total_paths,
+    }
+}
+
+fn read_pem(path: &Path) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))
+}
+
+fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
+    let identity = Identity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
+    let mut config = ServerTlsConfig::new().identity(identity);
+    if let Some(ca) = &files.client_ca {
+        config = config.client_ca_root(Certificate::from_pem(read_pem(ca)?));
+    }
+    Ok(config)
+}
+
+/// Runs the coordinator to completion and returns the exact sum of every batch.
+pub fn run(
+    bundle: &Bundle,
+    job: &Job,
+    patches: usize,
+    frames: usize,
+    options: &Options,
+) -> Result<(Partial, Report), String> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| format!("cannot start the network runtime: {e}"))?;
+    runtime.block_on(run_async(bundle, job, patches, frames, options))
+}
+
+async fn run_async(
+    bundle: &Bundle,
+    job: &Job,
+    patches: usize,
+    frames: usize,
+    options: &Options,
+) -> Result<(Partial, Report), String> {
+    let total = frames as u64 * job.paths;
+    let plan = render::plan(total, options.batch_size);
+    let key = PlanKey {
+        content_hash: bundle.content_hash(),
+        total_paths: total,
+        batch_size: options.batch_size,
+        batches: plan.len() as u64,
+        patches: patches as u64,
+        frames: frames as u64,
+    };
+    let config = Config {
+        lease_millis: options.lease_millis,
+        ..Config::default()
+    };
+    let mut scheduler = Scheduler::new(plan.len(), config);
+    let mut sum = Partial::zeroed(patches, frames);
+    let mut report = Report {
+        batches: plan.len(),
+        ..Report::default()
+    };
+    if options.resume && options.checkpoint.exists() {
+        let saved = checkpoint::read(&options.checkpoint)?;
+        if saved.key != key {
+            return Err(format!(
+                "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
+                options.checkpoint.display()
+            ));
+        }
+        scheduler.restore(&saved.done);
+        report.resumed_batches = saved.done.len();
+        eprintln!(
+            "relight: resuming: {} of {} batches already summed",
+            saved.done.len(),
+            plan.len()
+        );
+        sum = saved.sum;
+    }
+    let quiet = options.quiet;
+    let bar = (!quiet).then(|| {
+        let bar = indicatif::ProgressBar::new(total);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} paths  {msg}  ETA {eta}",
+            )
+            .expect("the template is valid"),
+        );
+        bar
+    });
+    let log_bar = bar.clone();
+    let log: Box<dyn Fn(String) + Send + Sync> = Box::new(move |line| match &log_bar {
+        Some(bar) => bar.println(format!("relight: {line}")),
+        None => eprintln!("relight: {line}"),
+    });
+    let state = Arc::new(State::new(
+        scheduler,
+        sum,
+        plan.clone(),
+        job_reply(bundle, job, options.batch_size, total),
+        log,
+    ));
+
+    let std_listener = std::net::TcpListener::bind(options.listen)
+        .map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    std_listener
+        .set_nonblocking(true)
+        .map_err(|e| e.to_string())?;
+    let address = std_listener.local_addr().map_err(|e| e.to_string())?;
+    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
+    eprintln!("relight: listening on {address}");
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<CoordinatorServer<Service>>().await;
+    let coordinator = CoordinatorServer::new(Service {
+        state: state.clone(),
+    })
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let authenticated = tonic::service::interceptor::InterceptedService::new(
+        coordinator,
+        TokenCheck::new(&options.token),
+    );
+    let mut builder = Server::builder()
+        .timeout(Duration::from_secs(120))
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .concurrency_limit_per_connection(64);
+    if let Some(files) = &options.tls {
+        builder = builder
+            .tls_config(tls_config(files)?)
+            .map_err(|e| format!("TLS: {e}"))?;
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(
+        builder
+            .add_service(health_service)
+            .add_service(authenticated)
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                async {
+                    let _ = stop_rx.await;
+                },
+            ),
+    );
+
+    let mut children = spawn_local_workers(options, address)?;
+    let start = Instant::now();
+    let mut last_checkpoint = Instant::now();
+    let resumed_paths: u64 = {
+        let scheduler = state.scheduler.lock().expect("lock");
+        scheduler
+            .done_batches()
+            .iter()
+            .map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start)
+            .sum()
+    };
+    let outcome = loop {
+        tokio::select! {
+            _ = state.done.notified() => {}
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+        }
+        let now = state.now();
+        let (counts, failure, done, done_paths) = {
+            let mut scheduler = state.scheduler.lock().expect("lock");
+            scheduler.expire(now);
+            let done_paths: u64 = scheduler
+                .done_batches()
+                .iter()
+                .map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start)
+                .sum();
+            (
+                scheduler.counts(),
+                scheduler.failure().map(str::to_string),
+                scheduler.is_done(),
+                done_paths,
+            )
+        };
+        if let Some(bar) = &bar {
+            let alive = state
+                .scheduler
+                .lock()
+                .expect("lock")
+                .workers_alive(now, 3 * options.lease_millis);
+            let rate =
+                (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
+            bar.set_position(done_paths);
+            bar.set_message(format!(
+                "batches {}/{} done, {} leased, {} expired; {} workers; {:.0} paths/s",
+                counts.done,
+                plan.len(),
+                counts.leased,
+                counts.expired,
+                alive,
+                rate
+            ));
+        }
+        if let Some(why) = failure {
+            break Err(why);
+        }
+        if done {
+            break Ok(());
+        }
+        if last_checkpoint.elapsed() >= options.checkpoint_every {
+            save_checkpoint(&state, &key, &options.checkpoint)?;
+            last_checkpoint = Instant::now();
+        }
+        if let Some(status) = children
+            .iter_mut()
+            .find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success()))
+        {
+            break Err(format!(
+                "a local worker failed ({status}); see its message above"
+            ));
+        }
+        if !children.is_empty()
+            && children
+                .iter_mut()
+                .all(|c| matches!(c.try_wait(), Ok(Some(_))))
+        {
+            break Err("every local worker exited before the job was done".into());
+        }
+    };
+    report.trace_seconds = start.elapsed().as_secs_f64();
+    if outcome.is_ok() {
+        // Give workers a moment to hear "done" and exit 0.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline
+            && !children
+                .iter_mut()
+                .all(|c| matches!(c.try_wait(), Ok(Some(_))))
+        {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        if children.is_empty() {
+            tokio::time::sleep(Duration::from_millis(1500)).await;
+        }
+    }
+    for child in &mut children {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    let _ = stop_tx.send(());
+    let _ = server.await;
+    if let Some(bar) = &bar {
+        bar.finish();
+    }
+    if let Err(why) = outcome {
+        save_checkpoint(&state, &key, &options.checkpoint)?;
+        return Err(format!(
+            "{why} (the {} summed batches are kept in {}; rerun with --resume)",
+            state.scheduler.lock().expect("lock").counts().done,
+            options.checkpoint.display()
+        ));
+    }
+    let meters = &state.meters;
+    report.expired_leases = state.scheduler.lock().expect("lock").counts().expired;
+    report.refused_results = meters.refused.load(Ordering::Relaxed);
+    report.duplicate_results = meters.duplicates.load(Ordering::Relaxed);
+    report.merge_seconds = meters.merge_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
+    report.received_bytes = meters.received_bytes.load(Ordering::Relaxed);
+    let sum = state.sum.lock().expect("lock").clone();
+    Ok((sum, report))
+}
+
+fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
+    let bytes = {
+        let scheduler = state.scheduler.lock().expect("lock");
+        let sum = state.sum.lock().expect("lock");
+        checkpoint::encode(key, &scheduler.done_batches(), &sum)
+    };
+    checkpoint::write(path, &bytes)
+}
+
+/// Starts `relight-worker` processes next to this executable, pointed at `address`.
+fn spawn_local_workers(
+    options: &Options,
+    address: SocketAddr,
+) -> Result<Vec<std::process::Child>, String> {
+    if options.local_workers == 0 {
+        return Ok(Vec::new());
+    }
+    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    let worker = exe.with_file_name("relight-worker");
+    if !worker.exists() {
+        return Err(format!(
+            "{} not found: build it with `cargo build -p relight-worker`",
+            worker.display()
+        ));
+    }
+    let token_file =
+        std::env::temp_dir().join(format!("relight-local-token-{}", std::process::id()));
+    write_private(&token_file, &options.token)?;
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let threads = options
+        .worker_threads
+        .unwrap_or((cores / options.local_workers).max(1));
+    (0..options.local_workers)
+        .map(|_| {
+            std::process::Command::new(&worker)
+                .args([
+                    "--coordinator",
+                    &format!("http://{address}"),
+                    "--threads",
+                    &threads.to_string(),
+                    "--quiet",
+                ])
+                .arg("--token-file")
+                .arg(&token_file)
+                .stdin(std::process::Stdio::null())
+                .spawn()
+                .map_err(|e| format!("cannot start {}: {e}", worker.display()))
+        })
+        .collect()
+}
+
+fn write_private(path: &Path, text: &str) -> Result<(), String> {
+    use std::io::Write;
+    #[cfg(unix)]
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    options.mode(0o600);
+    let mut file = options
+        .open(path)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    file.write_all(text.as_bytes())
+        .map_err(|e| format!("{}: {e}", path.display()))
+}

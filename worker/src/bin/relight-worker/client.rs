@@ -1,0 +1,405 @@
+//! The worker loop: connect, register, fetch and verify the job, then lease, trace, heartbeat
+//! and submit until the coordinator says the job is done.
+
+use crate::Args;
+use relight_engine::{Bundle, Job, Method, Overrides, Partial, Renderer};
+use relight_proto::v1::coordinator_client::CoordinatorClient;
+use relight_proto::v1::{
+    GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats,
+};
+use relight_proto::{MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tonic::codegen::InterceptedService;
+use tonic::metadata::MetadataValue;
+use tonic::service::Interceptor;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
+use tonic::{Code, Request, Status};
+
+/// Deadline of every unary RPC.
+const RPC_DEADLINE: Duration = Duration::from_secs(30);
+/// Deadline of one result upload.
+const SUBMIT_DEADLINE: Duration = Duration::from_secs(120);
+/// Attempts to deliver one result before dropping it (its lease then expires and it is redone).
+const SUBMIT_ATTEMPTS: u32 = 5;
+
+pub struct Failure {
+    pub code: i32,
+    pub message: String,
+}
+
+fn fail(code: i32, message: impl Into<String>) -> Failure {
+    Failure {
+        code,
+        message: message.into(),
+    }
+}
+
+#[derive(Clone)]
+struct Bearer(MetadataValue<tonic::metadata::Ascii>);
+
+impl Interceptor for Bearer {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        request
+            .metadata_mut()
+            .insert("authorization", self.0.clone());
+        Ok(request)
+    }
+}
+
+type Client = CoordinatorClient<InterceptedService<Channel, Bearer>>;
+
+/// Errors that end the worker, as opposed to those it rides out.
+fn fatal(status: &Status) -> Option<Failure> {
+    match status.code() {
+        Code::Unauthenticated => Some(fail(
+            3,
+            format!("the coordinator refused the token: {}", status.message()),
+        )),
+        Code::FailedPrecondition => Some(fail(4, status.message().to_string())),
+        Code::PermissionDenied => Some(fail(
+            5,
+            format!("the coordinator stopped this worker: {}", status.message()),
+        )),
+        _ => None,
+    }
+}
+
+fn read_file(path: &std::path::Path) -> Result<Vec<u8>, Failure> {
+    std::fs::read(path).map_err(|e| fail(2, format!("{}: cannot read: {e}", path.display())))
+}
+
+fn endpoint(args: &Args) -> Result<Endpoint, Failure> {
+    let mut endpoint = Endpoint::from_shared(args.coordinator.clone())
+        .map_err(|e| {
+            fail(
+                2,
+                format!(
+                    "--coordinator {}: {e}: give a URL like http://host:7878",
+                    args.coordinator
+                ),
+            )
+        })?
+        .connect_timeout(Duration::from_secs(5))
+        .timeout(SUBMIT_DEADLINE)
+        .tcp_keepalive(Some(Duration::from_secs(30)))
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(20))
+        .keep_alive_while_idle(true);
+    if args.coordinator.starts_with("https://") || args.tls_ca.is_some() {
+        let mut tls = ClientTlsConfig::new();
+        if let Some(ca) = &args.tls_ca {
+            tls = tls.ca_certificate(Certificate::from_pem(read_file(ca)?));
+        }
+        if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
+            tls = tls.identity(Identity::from_pem(read_file(cert)?, read_file(key)?));
+        }
+        endpoint = endpoint
+            .tls_config(tls)
+            .map_err(|e| fail(2, format!("TLS: {e}")))?;
+    }
+    Ok(endpoint)
+}
+
+/// Connects, retrying until `--connect-timeout` has passed.
+async fn connect(args: &Args, token: &Bearer) -> Result<Client, Failure> {
+    let endpoint = endpoint(args)?;
+    let deadline = Instant::now() + Duration::from_secs(args.connect_timeout);
+    let mut wait = Duration::from_millis(100);
+    loop {
+        match endpoint.connect().await {
+            Ok(channel) => {
+                return Ok(CoordinatorClient::with_interceptor(channel, token.clone())
+                    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                    .max_encoding_message_size(MAX_MESSAGE_BYTES))
+            }
+            Err(e) if Instant::now() >= deadline => {
+                return Err(fail(
+                    1,
+                    format!(
+                        "cannot reach the coordinator at {} for {} s: {e}",
+                        args.coordinator, args.connect_timeout
+                    ),
+                ))
+            }
+            Err(_) => {
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(Duration::from_secs(2));
+            }
+        }
+    }
+}
+
+fn with_deadline<T>(message: T) -> Request<T> {
+    let mut request = Request::new(message);
+    request.set_timeout(RPC_DEADLINE);
+    request
+}
+
+/// The job, verified against its content hash, and its renderer.
+struct Prepared {
+    hash: Vec<u8>,
+    renderer: Arc<Renderer>,
+}
+
+fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
+    let bundle = Bundle {
+        job_path: reply.job_path.clone().into(),
+        job_text: reply.job_text.clone(),
+        files: reply.files.clone().into_iter().collect(),
+    };
+    if bundle.content_hash().as_slice() != reply.content_hash.as_slice() {
+        return Err(fail(
+            1,
+            "the job received does not match its content hash: refusing to trace it",
+        ));
+    }
+    let mut job: Job = bundle
+        .job()
+        .map_err(|e| fail(1, format!("the coordinator's job is invalid here: {e}")))?;
+    let method = reply
+        .method
+        .as_deref()
+        .map(str::parse::<Method>)
+        .transpose()
+        .map_err(|e| fail(1, e))?;
+    job.apply(&Overrides {
+        method,
+        paths: reply.paths,
+        seed: reply.seed,
+    })
+    .map_err(|e| fail(1, e))?;
+    let renderer = relight_engine::prepare(&bundle, &job)
+        .map_err(|e| fail(1, format!("the coordinator's scene is invalid here: {e}")))?;
+    if renderer.total_paths() != reply.total_paths {
+        return Err(fail(
+            4,
+            format!(
+                "this worker plans {} paths, the coordinator {}: versions differ",
+                renderer.total_paths(),
+                reply.total_paths
+            ),
+        ));
+    }
+    Ok(Prepared {
+        hash: reply.content_hash.clone(),
+        renderer: Arc::new(renderer),
+    })
+}
+
+/// Splits a batch's partial into chunks of at most `MAX_CHUNK_VALUES` values.
+fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
+    let pieces: Vec<&[u64]> = partial.values.chunks(MAX_CHUNK_VALUES).collect();
+    let count = pieces.len().max(1) as u32;
+    let s = partial.stats;
+    let stats = Stats {
+        paths: s.paths,
+        rays_nearest: s.rays_nearest,
+        rays_shadow: s.rays_shadow,
+        hits: s.hits,
+        escaped: s.escaped,
+        truncated: s.truncated,
+    };
+    let mut out: Vec<ResultChunk> = pieces
+        .iter()
+        .enumerate()
+        .map(|(i, values)| ResultChunk {
+            worker_id: worker,
+            batch_id: batch,
+            chunk_index: i as u32,
+            chunk_count: count,
+            patches: partial.patches as u64,
+            frames: partial.frames as u64,
+            offset: (i * MAX_CHUNK_VALUES) as u64,
+            values: values.to_vec(),
+            stats: None,
+        })
+        .collect();
+    if out.is_empty() {
+        out.push(ResultChunk {
+            worker_id: worker,
+            batch_id: batch,
+            chunk_count: 1,
+            patches: partial.patches as u64,
+            frames: partial.frames as u64,
+            ..Default::default()
+        });
+    }
+    out.last_mut().expect("at least one chunk").stats = Some(stats);
+    out
+}
+
+enum SessionEnd {
+    Done,
+    /// The coordinator forgot us (it restarted): register again.
+    Reregister,
+}
+
+pub async fn run(args: Args) -> Result<(), Failure> {
+    let token = std::fs::read_to_string(&args.token_file).map_err(|e| {
+        fail(
+            2,
+            format!(
+                "{}: cannot read the token file: {e}",
+                args.token_file.display()
+            ),
+        )
+    })?;
+    let value = format!("Bearer {}", token.trim())
+        .parse::<MetadataValue<_>>()
+        .map_err(|_| {
+            fail(
+                2,
+                format!(
+                    "{}: the token has characters not allowed in a header",
+                    args.token_file.display()
+                ),
+            )
+        })?;
+    let bearer = Bearer(value);
+    let threads = args.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let pool = Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| fail(1, e.to_string()))?,
+    );
+    let mut cache: Option<Prepared> = None;
+    let started = Instant::now();
+    loop {
+        let mut client = connect(&args, &bearer).await?;
+        match session(&args, &mut client, &pool, threads, &mut cache).await {
+            Ok(SessionEnd::Done) => {
+                if !args.quiet {
+                    eprintln!(
+                        "relight-worker: the job is done ({:.1} s)",
+                        started.elapsed().as_secs_f64()
+                    );
+                }
+                return Ok(());
+            }
+            Ok(SessionEnd::Reregister) => continue,
+            Err(status) => {
+                if let Some(failure) = fatal(&status) {
+                    return Err(failure);
+                }
+                if !args.quiet {
+                    eprintln!(
+                        "relight-worker: lost the coordinator ({}), reconnecting",
+                        status.message()
+                    );
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        }
+    }
+}
+
+async fn session(
+    args: &Args,
+    client: &mut Client,
+    pool: &Arc<rayon::ThreadPool>,
+    threads: usize,
+    cache: &mut Option<Prepared>,
+) -> Result<SessionEnd, Status> {
+    let name = format!("pid {}", std::process::id());
+    let registered = client
+        .register(with_deadline(RegisterRequest {
+            protocol_version: PROTOCOL_VERSION,
+            engine_version: relight_engine::ENGINE_VERSION.to_string(),
+            name,
+            threads: threads as u32,
+            capabilities: vec!["reuse".into(), "classical".into(), "discrete".into()],
+        }))
+        .await?
+        .into_inner();
+    let worker = registered.worker_id;
+    if cache.as_ref().map(|p| &p.hash) != Some(&registered.content_hash) {
+        let reply = client
+            .get_job(with_deadline(GetJobRequest { worker_id: worker }))
+            .await?
+            .into_inner();
+        let prepared = tokio::task::spawn_blocking(move || prepare(&reply))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+        *cache = Some(prepared.map_err(|f| Status::failed_precondition(f.message))?);
+    }
+    let renderer = cache.as_ref().expect("prepared above").renderer.clone();
+    let heartbeat = Duration::from_millis(registered.heartbeat_millis.max(1) as u64);
+    loop {
+        let grant = match client
+            .lease(with_deadline(LeaseRequest {
+                worker_id: worker,
+                max_batches: args.max_batches.max(1),
+                working_on: vec![],
+            }))
+            .await
+        {
+            Ok(reply) => reply.into_inner(),
+            Err(s) if s.code() == Code::NotFound => return Ok(SessionEnd::Reregister),
+            Err(s) => return Err(s),
+        };
+        if grant.done {
+            return Ok(SessionEnd::Done);
+        }
+        if grant.batches.is_empty() {
+            tokio::time::sleep(Duration::from_millis(
+                grant.retry_after_millis.clamp(50, 5_000) as u64,
+            ))
+            .await;
+            continue;
+        }
+        for batch in grant.batches {
+            let (r, p) = (renderer.clone(), pool.clone());
+            let mut tracing = tokio::task::spawn_blocking(move || {
+                p.install(|| r.trace_range(batch.start..batch.end, None))
+            });
+            let partial = loop {
+                tokio::select! {
+                    result = &mut tracing => break result.map_err(|e| Status::internal(format!("tracing failed: {e}")))?,
+                    _ = tokio::time::sleep(heartbeat) => {
+                        let beat = LeaseRequest { worker_id: worker, max_batches: 0, working_on: vec![batch.id] };
+                        if let Err(s) = client.lease(with_deadline(beat)).await {
+                            if s.code() == Code::NotFound {
+                                return Ok(SessionEnd::Reregister);
+                            }
+                            if fatal(&s).is_some() {
+                                return Err(s);
+                            }
+                        }
+                    }
+                }
+            };
+            submit(args, client, worker, batch.id, &partial).await?;
+        }
+    }
+}
+
+async fn submit(
+    args: &Args,
+    client: &mut Client,
+    worker: u64,
+    batch: u64,
+    partial: &Partial,
+) -> Result<(), Status> {
+    for attempt in 1..=SUBMIT_ATTEMPTS {
+        let mut request = Request::new(tokio_stream::iter(chunks(worker, batch, partial)));
+        request.set_timeout(SUBMIT_DEADLINE);
+        match client.submit(request).await {
+            Ok(_) => return Ok(()),
+            Err(s) if s.code() == Code::InvalidArgument || s.code() == Code::NotFound => {
+                if !args.quiet {
+                    eprintln!("relight-worker: batch {batch} refused: {}", s.message());
+                }
+                return Ok(());
+            }
+            Err(s) if fatal(&s).is_some() || attempt == SUBMIT_ATTEMPTS => return Err(s),
+            Err(_) => tokio::time::sleep(Duration::from_millis(200 * attempt as u64)).await,
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,69 @@
+//! `relight-worker`: joins a coordinator, traces the path batches it leases against every light
+//! position, and returns exact partial accumulators. The gRPC edge of the engine: wire types
+//! live here and in `relight-proto`, never in the engine library.
+//!
+//! Exit codes: 0 the job is done; 2 bad arguments or token file; 3 the coordinator refused
+//! the token; 4 incompatible versions; 5 blocklisted by the coordinator; 1 anything else (e.g. the coordinator never answered).
+
+mod client;
+
+use clap::Parser;
+use std::path::PathBuf;
+
+#[derive(Parser, Debug, Clone)]
+#[command(
+    name = "relight-worker",
+    version,
+    about = "Trace relight path batches for a coordinator"
+)]
+pub struct Args {
+    /// The coordinator's address, e.g. http://host:7878 (https:// with TLS).
+    #[arg(long)]
+    pub coordinator: String,
+    /// File holding the shared token.
+    #[arg(long)]
+    pub token_file: PathBuf,
+    /// Threads to trace with (default: all cores). Results do not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// CA certificate (PEM) to verify the coordinator's TLS certificate.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// Client certificate and key (PEM) for mutual TLS.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// How long to keep trying to reach the coordinator before giving up, seconds.
+    #[arg(long, default_value_t = 60)]
+    pub connect_timeout: u64,
+    /// Batches to ask for at once.
+    #[arg(long, default_value_t = 1)]
+    pub max_batches: u32,
+    /// Only errors on stderr.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn main() {
+    let args = Args::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("relight-worker: cannot start the runtime: {e}");
+            std::process::exit(1);
+        }
+    };
+    let code = match runtime.block_on(client::run(args)) {
+        Ok(()) => 0,
+        Err(failure) => {
+            eprintln!("relight-worker: {}", failure.message);
+            failure.code
+        }
+    };
+    std::process::exit(code);
+}
