@@ -160,13 +160,15 @@ async fn run_async(
         Some(bar) => bar.println(format!("relight: {line}")),
         None => eprintln!("relight: {line}"),
     });
-    let state = Arc::new(State::new(
+    let mut state = State::new(
         scheduler,
         sum,
         plan.clone(),
         job_reply(bundle, job, options.batch_size, total),
         log,
-    ));
+    );
+    state.verbose = !quiet;
+    let state = Arc::new(state);
 
     let std_listener = std::net::TcpListener::bind(options.listen)
         .map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;

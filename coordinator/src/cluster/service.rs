@@ -44,7 +44,10 @@ pub struct State {
     pub start: Instant,
     pub done: Notify,
     pub meters: Meters,
+    /// Where warnings go (always shown).
     pub log: Box<dyn Fn(String) + Send + Sync>,
+    /// Whether routine events (joins) are logged too.
+    pub verbose: bool,
     submits: Semaphore,
 }
 
@@ -68,6 +71,7 @@ impl State {
             done: Notify::new(),
             meters: Meters::default(),
             log,
+            verbose: true,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
         }
     }
@@ -156,10 +160,12 @@ impl Coordinator for Service {
             .map_err(Status::resource_exhausted)?;
         let lease_millis = scheduler.config().lease_millis as u32;
         drop(scheduler);
-        (self.state.log)(format!(
-            "worker {worker} joined: {} ({} threads)",
-            r.name, r.threads
-        ));
+        if self.state.verbose {
+            (self.state.log)(format!(
+                "worker {worker} joined: {} ({} threads)",
+                r.name, r.threads
+            ));
+        }
         Ok(Response::new(RegisterReply {
             worker_id: worker,
             content_hash: self.state.job.content_hash.clone(),

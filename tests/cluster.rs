@@ -1,0 +1,511 @@
+//! The cluster through real processes on 127.0.0.1 with ephemeral ports: every split and every
+//! failure gives `radiosity.npy` byte-identical to the in-process render, or a clear refusal.
+
+use relight_proto::v1::coordinator_client::CoordinatorClient;
+use relight_proto::v1::{GetJobRequest, LeaseRequest, RegisterRequest, ResultChunk, Stats};
+use relight_tests::binary;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+const TOKEN: &str = "test-token-0123456789abcdef";
+const PATHS: &str = "12000";
+
+fn job() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room/job.toml")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relight-cluster-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("token"), TOKEN).unwrap();
+    dir
+}
+
+/// The in-process render of the same job: the bits every cluster run must reproduce.
+fn reference() -> Vec<u8> {
+    static REFERENCE: Mutex<Option<Vec<u8>>> = Mutex::new(None);
+    let mut cached = REFERENCE.lock().unwrap();
+    cached
+        .get_or_insert_with(|| {
+            let dir = scratch("reference");
+            let status = Command::new(binary("relight"))
+                .args([
+                    "render",
+                    job().to_str().unwrap(),
+                    "--quiet",
+                    "--paths",
+                    PATHS,
+                    "--out",
+                ])
+                .arg(dir.join("out"))
+                .status()
+                .unwrap();
+            assert!(status.success());
+            std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+        })
+        .clone()
+}
+
+/// A `relight serve` process and what it printed.
+struct Coordinator {
+    child: Child,
+    address: String,
+    lines: Arc<Mutex<Vec<String>>>,
+    dir: PathBuf,
+}
+
+impl Coordinator {
+    fn start(dir: &Path, listen: &str, extra: &[&str]) -> Coordinator {
+        let mut child = Command::new(binary("relight"))
+            .args([
+                "serve",
+                job().to_str().unwrap(),
+                "--quiet",
+                "--paths",
+                PATHS,
+                "--listen",
+                listen,
+                "--token-file",
+            ])
+            .arg(dir.join("token"))
+            .arg("--out")
+            .arg(dir.join("out"))
+            .args(extra)
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start relight serve");
+        let stderr = child.stderr.take().unwrap();
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let sink = lines.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if let Some(address) = line.strip_prefix("relight: listening on ") {
+                    let _ = tx.send(address.to_string());
+                }
+                sink.lock().unwrap().push(line);
+            }
+        });
+        let address = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("the coordinator listens");
+        Coordinator {
+            child,
+            address,
+            lines,
+            dir: dir.to_path_buf(),
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("http://{}", self.address)
+    }
+
+    fn worker(&self, extra: &[&str]) -> Child {
+        worker(&self.url(), &self.dir.join("token"), extra)
+    }
+
+    /// Waits for exit 0 and returns radiosity.npy.
+    fn finish(mut self) -> Vec<u8> {
+        let status = wait(&mut self.child, 120);
+        assert!(
+            status.success(),
+            "relight serve failed: {:?}",
+            self.lines.lock().unwrap()
+        );
+        std::fs::read(self.dir.join("out/radiosity.npy")).unwrap()
+    }
+
+    fn printed(&self, needle: &str) -> bool {
+        self.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains(needle))
+    }
+}
+
+impl Drop for Coordinator {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn worker(url: &str, token_file: &Path, extra: &[&str]) -> Child {
+    Command::new(binary("relight-worker"))
+        .args([
+            "--coordinator",
+            url,
+            "--threads",
+            "1",
+            "--quiet",
+            "--token-file",
+        ])
+        .arg(token_file)
+        .args(extra)
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start relight-worker")
+}
+
+fn wait(child: &mut Child, seconds: u64) -> std::process::ExitStatus {
+    let deadline = Instant::now() + Duration::from_secs(seconds);
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("process did not finish within {seconds} s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn signal(child: &Child, name: &str) {
+    let status = Command::new("kill")
+        .args([&format!("-{name}"), &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+fn stderr_of(mut child: Child) -> (i32, String) {
+    let status = wait(&mut child, 60);
+    let mut text = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut text).unwrap();
+    (status.code().unwrap_or(-1), text)
+}
+
+#[test]
+fn local_workers_reproduce_the_in_process_render() {
+    let expected = reference();
+    for (workers, batch) in [("1", None), ("3", None), ("3", Some("333"))] {
+        let dir = scratch(&format!("local-{workers}-{}", batch.unwrap_or("default")));
+        let mut cmd = Command::new(binary("relight"));
+        cmd.args([
+            "render",
+            job().to_str().unwrap(),
+            "--quiet",
+            "--paths",
+            PATHS,
+            "--local-workers",
+            workers,
+            "--out",
+        ])
+        .arg(dir.join("out"));
+        if let Some(b) = batch {
+            cmd.args(["--batch-size", b]);
+        }
+        assert!(cmd.status().unwrap().success());
+        let got = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
+        assert!(
+            got == expected,
+            "{workers} local workers, batch {batch:?}: radiosity.npy differs"
+        );
+    }
+}
+
+#[test]
+fn serve_with_separate_workers_and_a_late_joiner() {
+    let dir = scratch("serve");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "500"]);
+    let first = coordinator.worker(&[]);
+    std::thread::sleep(Duration::from_millis(300));
+    let late = coordinator.worker(&[]);
+    let out = coordinator.finish();
+    assert!(out == reference(), "radiosity.npy differs");
+    for child in [first, late] {
+        let (code, text) = stderr_of(child);
+        assert_eq!(code, 0, "a worker failed: {text}");
+    }
+}
+
+#[test]
+fn a_worker_killed_mid_run_loses_nothing() {
+    let dir = scratch("kill-worker");
+    let coordinator = Coordinator::start(
+        &dir,
+        "127.0.0.1:0",
+        &["--batch-size", "250", "--lease-seconds", "1"],
+    );
+    let mut victim = coordinator.worker(&[]);
+    let survivor = coordinator.worker(&[]);
+    std::thread::sleep(Duration::from_millis(400));
+    assert!(
+        victim.try_wait().unwrap().is_none(),
+        "the victim finished before it could be killed: make the job longer"
+    );
+    victim.kill().unwrap(); // SIGKILL, mid-run
+    let _ = victim.wait();
+    assert!(
+        coordinator.finish() == reference(),
+        "radiosity.npy differs after a worker was killed"
+    );
+    assert_eq!(stderr_of(survivor).0, 0);
+}
+
+#[test]
+fn a_stalled_worker_loses_its_leases_to_others() {
+    let dir = scratch("stall");
+    let coordinator = Coordinator::start(
+        &dir,
+        "127.0.0.1:0",
+        &["--batch-size", "250", "--lease-seconds", "1"],
+    );
+    let stalled = coordinator.worker(&[]);
+    std::thread::sleep(Duration::from_millis(300));
+    let mut stalled = stalled;
+    assert!(
+        stalled.try_wait().unwrap().is_none(),
+        "the worker finished before it could stall: make the job longer"
+    );
+    signal(&stalled, "STOP");
+    let healthy = coordinator.worker(&[]);
+    let out = coordinator.finish();
+    signal(&stalled, "CONT");
+    assert!(
+        out == reference(),
+        "radiosity.npy differs with a stalled worker"
+    );
+    assert_eq!(stderr_of(healthy).0, 0);
+    let _ = stalled.kill();
+    let _ = stalled.wait();
+}
+
+#[test]
+fn a_killed_coordinator_resumes_to_the_same_bits() {
+    let dir = scratch("resume");
+    let first = Coordinator::start(
+        &dir,
+        "127.0.0.1:0",
+        &["--batch-size", "200", "--checkpoint-seconds", "0.1"],
+    );
+    let address = first.address.clone();
+    let w = first.worker(&["--connect-timeout", "60"]);
+    let checkpoint = dir.join("out/checkpoint.bin");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !(checkpoint.exists() && std::fs::metadata(&checkpoint).unwrap().len() > 0) {
+        assert!(Instant::now() < deadline, "no checkpoint written");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(150));
+    drop(first); // SIGKILL, mid-run
+    let second = Coordinator::start(
+        &dir,
+        &address,
+        &[
+            "--batch-size",
+            "200",
+            "--checkpoint-seconds",
+            "0.1",
+            "--resume",
+        ],
+    );
+    let resumed = second.printed("resuming:");
+    let out = second.finish();
+    assert!(
+        resumed,
+        "the second coordinator did not resume from the checkpoint"
+    );
+    assert!(
+        out == reference(),
+        "radiosity.npy differs after a coordinator restart"
+    );
+    assert_eq!(stderr_of(w).0, 0, "the worker should ride out the restart");
+    assert!(
+        !checkpoint.exists(),
+        "the checkpoint is removed after success"
+    );
+}
+
+#[test]
+fn a_wrong_token_is_refused_clearly() {
+    let dir = scratch("token");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &[]);
+    std::fs::write(dir.join("wrong"), "not-the-token-at-all-0000").unwrap();
+    let (code, text) = stderr_of(worker(&coordinator.url(), &dir.join("wrong"), &[]));
+    assert_eq!(code, 3, "{text}");
+    assert!(
+        text.contains("token") && text.lines().count() == 1,
+        "{text}"
+    );
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+#[test]
+fn unauthenticated_clients_get_nothing_but_health() {
+    let dir = scratch("noauth");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &[]);
+    runtime().block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(coordinator.url())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+        let reply = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            reply.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        );
+        let mut client = CoordinatorClient::new(channel);
+        let job = client
+            .get_job(GetJobRequest { worker_id: 1 })
+            .await
+            .unwrap_err();
+        assert_eq!(job.code(), tonic::Code::Unauthenticated);
+        let chunk = ResultChunk {
+            worker_id: 1,
+            batch_id: 0,
+            chunk_count: 1,
+            ..Default::default()
+        };
+        let submit = client
+            .submit(tokio_stream::iter(vec![chunk]))
+            .await
+            .unwrap_err();
+        assert_eq!(submit.code(), tonic::Code::Unauthenticated);
+    });
+}
+
+#[test]
+fn forged_and_wrong_shaped_results_are_refused() {
+    let dir = scratch("forged");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "1000"]);
+    runtime().block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(coordinator.url())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let bearer: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().unwrap();
+        let mut client =
+            CoordinatorClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
+                r.metadata_mut().insert("authorization", bearer.clone());
+                Ok(r)
+            });
+        let me = client
+            .register(RegisterRequest {
+                protocol_version: relight_proto::PROTOCOL_VERSION,
+                engine_version: relight_engine::ENGINE_VERSION.into(),
+                name: "forger".into(),
+                threads: 1,
+                capabilities: vec![],
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .worker_id;
+        let old = client
+            .register(RegisterRequest {
+                protocol_version: 0,
+                engine_version: "0.0.0".into(),
+                name: "old".into(),
+                threads: 1,
+                capabilities: vec![],
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(old.code(), tonic::Code::FailedPrecondition);
+        let batch = client
+            .lease(LeaseRequest {
+                worker_id: me,
+                max_batches: 1,
+                working_on: vec![],
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .batches[0]
+            .clone();
+        let (patches, frames) = (600u64, 8u64);
+        let good_stats = Stats {
+            paths: batch.end - batch.start,
+            rays_nearest: 10,
+            hits: 10,
+            ..Default::default()
+        };
+        let result = |batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats| ResultChunk {
+            worker_id: me,
+            batch_id,
+            chunk_index: 0,
+            chunk_count: 1,
+            patches,
+            frames,
+            offset: 0,
+            values,
+            stats: Some(stats),
+        };
+        let full = (patches * frames * 3) as usize;
+        let cases = vec![
+            (
+                "wrong shape",
+                result(batch.id, patches + 1, vec![0; full], good_stats),
+            ),
+            (
+                "not leased",
+                result(batch.id + 1, patches, vec![0; full], good_stats),
+            ),
+            (
+                "too few values",
+                result(batch.id, patches, vec![0; 10], good_stats),
+            ),
+            (
+                "overflowing values",
+                result(
+                    batch.id,
+                    patches,
+                    {
+                        let mut v = vec![0; full];
+                        v[5] = u64::MAX;
+                        v
+                    },
+                    good_stats,
+                ),
+            ),
+            (
+                "wrong path count",
+                result(
+                    batch.id,
+                    patches,
+                    vec![0; full],
+                    Stats {
+                        paths: 1,
+                        ..good_stats
+                    },
+                ),
+            ),
+        ];
+        for (what, chunk) in cases {
+            let err = client
+                .submit(tokio_stream::iter(vec![chunk]))
+                .await
+                .expect_err(what);
+            assert_eq!(err.code(), tonic::Code::InvalidArgument, "{what}: {err:?}");
+        }
+    });
+    // The forger's batch is re-leased when its lease expires; a real worker finishes the job.
+    assert!(
+        coordinator.printed("refused a result"),
+        "refusals are logged"
+    );
+    drop(coordinator);
+}
