@@ -509,3 +509,43 @@ fn forged_and_wrong_shaped_results_are_refused() {
     );
     drop(coordinator);
 }
+
+/// Makes a CA, a server certificate for 127.0.0.1 and a client certificate (openssl CLI).
+fn certificates(dir: &Path) {
+    let script = r#"
+set -e
+ec="-newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes"
+openssl req -x509 $ec -keyout ca.key -out ca.pem -days 2 -subj /CN=relight-test-ca \
+  -addext basicConstraints=critical,CA:TRUE -addext keyUsage=critical,keyCertSign,cRLSign 2>/dev/null
+for who in server client; do
+  openssl req $ec -keyout $who.key -out $who.csr -subj /CN=$who 2>/dev/null
+done
+printf 'subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n' > server.ext
+printf 'basicConstraints=CA:FALSE\nextendedKeyUsage=clientAuth\n' > client.ext
+for who in server client; do
+  openssl x509 -req -in $who.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out $who.pem -days 2 -extfile $who.ext 2>/dev/null
+done
+"#;
+    let status = Command::new("bash").arg("-c").arg(script).current_dir(dir).status().expect("bash and openssl (Debian's openssl package)");
+    assert!(status.success(), "openssl could not make test certificates");
+}
+
+#[test]
+fn mutual_tls_reproduces_the_render_and_refuses_clients_without_a_certificate() {
+    let dir = scratch("tls");
+    certificates(&dir);
+    let p = |f: &str| dir.join(f).to_str().unwrap().to_string();
+    let coordinator = Coordinator::start(
+        &dir,
+        "127.0.0.1:0",
+        &["--tls-cert", &p("server.pem"), "--tls-key", &p("server.key"), "--tls-client-ca", &p("ca.pem")],
+    );
+    let url = format!("https://{}", coordinator.address);
+    let anonymous = worker(&url, &dir.join("token"), &["--tls-ca", &p("ca.pem"), "--connect-timeout", "2"]);
+    let (code, text) = stderr_of(anonymous);
+    assert_ne!(code, 0, "a client without a certificate must not get in: {text}");
+    let good = worker(&url, &dir.join("token"), &["--tls-ca", &p("ca.pem"), "--tls-cert", &p("client.pem"), "--tls-key", &p("client.key")]);
+    let out = coordinator.finish();
+    assert!(out == reference(), "radiosity.npy differs over mutual TLS");
+    assert_eq!(stderr_of(good).0, 0);
+}

@@ -270,9 +270,12 @@ pub async fn run(args: Args) -> Result<(), Failure> {
     );
     let mut cache: Option<Prepared> = None;
     let started = Instant::now();
+    // When the coordinator last answered a registration: a connection that keeps failing after
+    // it is up (e.g. TLS refused, the coordinator gone for good) ends the worker in time.
+    let mut last_answer = Instant::now();
     loop {
         let mut client = connect(&args, &bearer).await?;
-        match session(&args, &mut client, &pool, threads, &mut cache).await {
+        match session(&args, &mut client, &pool, threads, &mut cache, &mut last_answer).await {
             Ok(SessionEnd::Done) => {
                 if !args.quiet {
                     eprintln!(
@@ -286,6 +289,9 @@ pub async fn run(args: Args) -> Result<(), Failure> {
             Err(status) => {
                 if let Some(failure) = fatal(&status) {
                     return Err(failure);
+                }
+                if last_answer.elapsed() > Duration::from_secs(args.connect_timeout) {
+                    return Err(fail(1, format!("the coordinator at {} has not answered for {} s: {}", args.coordinator, args.connect_timeout, status.message())));
                 }
                 if !args.quiet {
                     eprintln!(
@@ -305,6 +311,7 @@ async fn session(
     pool: &Arc<rayon::ThreadPool>,
     threads: usize,
     cache: &mut Option<Prepared>,
+    last_answer: &mut Instant,
 ) -> Result<SessionEnd, Status> {
     let name = format!("pid {}", std::process::id());
     let registered = client
@@ -318,6 +325,7 @@ async fn session(
         .await?
         .into_inner();
     let worker = registered.worker_id;
+    *last_answer = Instant::now();
     if cache.as_ref().map(|p| &p.hash) != Some(&registered.content_hash) {
         let reply = client
             .get_job(with_deadline(GetJobRequest { worker_id: worker }))
