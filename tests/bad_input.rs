@@ -6,8 +6,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 const GOOD_JOB: &str = "scene = \"room.obj\"\nmethod = \"reuse\"\npaths = 10\nseed = 1\n[light]\nu = [0.2, 0.0, 0.0]\nv = [0.0, 0.0, 0.2]\npower = [10.0, 10.0, 10.0]\npositions = [[0.5, 0.9, 0.5]]\n";
-const GOOD_OBJ: &str =
-    "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 1 0 0\nv 1 0 1\nv 0 0 1\nf 1 4 3 2\n";
+const GOOD_OBJ: &str = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 1 0 0\nv 1 0 1\nv 0 0 1\nf 1 4 3 2\n";
 const GOOD_MTL: &str = "newmtl white\nKd 0.5 0.5 0.5\n";
 
 struct Case {
@@ -33,28 +32,15 @@ impl Case {
 
     fn expect_error_with(&self, flags: &[&str], needles: &[&str]) {
         let output = Command::new(binary("relight"))
-            .args([
-                "render",
-                self.dir.join("job.toml").to_str().unwrap(),
-                "--quiet",
-                "--out",
-            ])
+            .args(["render", self.dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
             .arg(self.dir.join("out"))
             .args(flags)
             .output()
             .expect("run relight (built by `cargo test --workspace`)");
         let stderr = String::from_utf8_lossy(&output.stderr);
-        assert_eq!(
-            output.status.code(),
-            Some(2),
-            "exit code for {needles:?}; stderr: {stderr}"
-        );
+        assert_eq!(output.status.code(), Some(2), "exit code for {needles:?}; stderr: {stderr}");
         assert!(!stderr.contains("panicked"), "panic: {stderr}");
-        assert_eq!(
-            stderr.trim_end().lines().count(),
-            1,
-            "not one line: {stderr}"
-        );
+        assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
         for needle in needles {
             assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
         }
@@ -68,10 +54,7 @@ impl Drop for Case {
 }
 
 fn job_with(from: &str, to: &str) -> String {
-    assert!(
-        GOOD_JOB.contains(from),
-        "test setup: `{from}` not in the job"
-    );
+    assert!(GOOD_JOB.contains(from), "test setup: `{from}` not in the job");
     GOOD_JOB.replace(from, to)
 }
 
@@ -79,12 +62,7 @@ fn job_with(from: &str, to: &str) -> String {
 fn the_good_case_renders() {
     let case = Case::new("good", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
     let status = Command::new(binary("relight"))
-        .args([
-            "render",
-            case.dir.join("job.toml").to_str().unwrap(),
-            "--quiet",
-            "--out",
-        ])
+        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
         .arg(case.dir.join("out"))
         .status()
         .unwrap();
@@ -114,12 +92,7 @@ fn missing_material_library() {
 
 #[test]
 fn unknown_key() {
-    let case = Case::new(
-        "unknown",
-        &job_with("seed = 1", "seed = 1\nsamples = 5"),
-        GOOD_OBJ,
-        GOOD_MTL,
-    );
+    let case = Case::new("unknown", &job_with("seed = 1", "seed = 1\nsamples = 5"), GOOD_OBJ, GOOD_MTL);
     case.expect_error(&["job.toml:5:", "samples"]);
 }
 
@@ -131,34 +104,19 @@ fn missing_key() {
 
 #[test]
 fn malformed_obj_line() {
-    let case = Case::new(
-        "objline",
-        GOOD_JOB,
-        &GOOD_OBJ.replace("v 1 0 1", "v 1 0"),
-        GOOD_MTL,
-    );
+    let case = Case::new("objline", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 0"), GOOD_MTL);
     case.expect_error(&["room.obj:5:", "3 coordinates"]);
 }
 
 #[test]
 fn face_index_out_of_range() {
-    let case = Case::new(
-        "objindex",
-        GOOD_JOB,
-        &GOOD_OBJ.replace("f 1 4 3 2", "f 1 4 9 2"),
-        GOOD_MTL,
-    );
+    let case = Case::new("objindex", GOOD_JOB, &GOOD_OBJ.replace("f 1 4 3 2", "f 1 4 9 2"), GOOD_MTL);
     case.expect_error(&["room.obj:7:", "does not exist"]);
 }
 
 #[test]
 fn malformed_mtl_line() {
-    let case = Case::new(
-        "mtlline",
-        GOOD_JOB,
-        GOOD_OBJ,
-        "newmtl white\nKd 0.5 half 0.5\n",
-    );
+    let case = Case::new("mtlline", GOOD_JOB, GOOD_OBJ, "newmtl white\nKd 0.5 half 0.5\n");
     case.expect_error(&["room.mtl:2:", "half"]);
 }
 
@@ -170,45 +128,26 @@ fn reflectance_of_one_or_more() {
 
 #[test]
 fn negative_reflectance() {
-    let case = Case::new(
-        "rhoneg",
-        GOOD_JOB,
-        GOOD_OBJ,
-        "newmtl white\nKd 0.5 -0.1 0.5\n",
-    );
+    let case = Case::new("rhoneg", GOOD_JOB, GOOD_OBJ, "newmtl white\nKd 0.5 -0.1 0.5\n");
     case.expect_error(&["room.mtl:2:", "[0, 1)"]);
 }
 
 #[test]
 fn negative_power() {
-    let case = Case::new(
-        "power",
-        &job_with("power = [10.0, 10.0, 10.0]", "power = [10.0, -1.0, 10.0]"),
-        GOOD_OBJ,
-        GOOD_MTL,
-    );
+    let case =
+        Case::new("power", &job_with("power = [10.0, 10.0, 10.0]", "power = [10.0, -1.0, 10.0]"), GOOD_OBJ, GOOD_MTL);
     case.expect_error(&["job.toml", "light.power", "negative"]);
 }
 
 #[test]
 fn zero_area_face() {
-    let case = Case::new(
-        "zeroarea",
-        GOOD_JOB,
-        &format!("{GOOD_OBJ}v 2 0 0\nf 1 2 5\n"),
-        GOOD_MTL,
-    );
+    let case = Case::new("zeroarea", GOOD_JOB, &format!("{GOOD_OBJ}v 2 0 0\nf 1 2 5\n"), GOOD_MTL);
     case.expect_error(&["room.obj:9:", "zero-area"]);
 }
 
 #[test]
 fn non_planar_face() {
-    let case = Case::new(
-        "nonplanar",
-        GOOD_JOB,
-        &GOOD_OBJ.replace("v 1 0 1", "v 1 0.3 1"),
-        GOOD_MTL,
-    );
+    let case = Case::new("nonplanar", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 0.3 1"), GOOD_MTL);
     case.expect_error(&["room.obj:7:", "non-planar"]);
 }
 
@@ -221,34 +160,19 @@ fn non_convex_face() {
 
 #[test]
 fn nan_in_obj() {
-    let case = Case::new(
-        "nanobj",
-        GOOD_JOB,
-        &GOOD_OBJ.replace("v 1 0 1", "v 1 nan 1"),
-        GOOD_MTL,
-    );
+    let case = Case::new("nanobj", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 nan 1"), GOOD_MTL);
     case.expect_error(&["room.obj:5:", "not finite"]);
 }
 
 #[test]
 fn nan_in_job() {
-    let case = Case::new(
-        "nanjob",
-        &job_with("[0.5, 0.9, 0.5]", "[0.5, nan, 0.5]"),
-        GOOD_OBJ,
-        GOOD_MTL,
-    );
+    let case = Case::new("nanjob", &job_with("[0.5, 0.9, 0.5]", "[0.5, nan, 0.5]"), GOOD_OBJ, GOOD_MTL);
     case.expect_error(&["job.toml", "light.positions[0]", "not finite"]);
 }
 
 #[test]
 fn zero_frames() {
-    let case = Case::new(
-        "frames",
-        &job_with("positions = [[0.5, 0.9, 0.5]]", "positions = []"),
-        GOOD_OBJ,
-        GOOD_MTL,
-    );
+    let case = Case::new("frames", &job_with("positions = [[0.5, 0.9, 0.5]]", "positions = []"), GOOD_OBJ, GOOD_MTL);
     case.expect_error(&["job.toml", "light.positions", "zero frames"]);
 }
 
@@ -264,23 +188,13 @@ fn zero_frames_in_a_path() {
 
 #[test]
 fn zero_area_light() {
-    let case = Case::new(
-        "light",
-        &job_with("v = [0.0, 0.0, 0.2]", "v = [0.4, 0.0, 0.0]"),
-        GOOD_OBJ,
-        GOOD_MTL,
-    );
+    let case = Case::new("light", &job_with("v = [0.0, 0.0, 0.2]", "v = [0.4, 0.0, 0.0]"), GOOD_OBJ, GOOD_MTL);
     case.expect_error(&["job.toml", "light.u", "no area"]);
 }
 
 #[test]
 fn zero_paths() {
-    let case = Case::new(
-        "paths",
-        &job_with("paths = 10", "paths = 0"),
-        GOOD_OBJ,
-        GOOD_MTL,
-    );
+    let case = Case::new("paths", &job_with("paths = 10", "paths = 0"), GOOD_OBJ, GOOD_MTL);
     case.expect_error(&["job.toml", "paths"]);
 }
 
@@ -292,12 +206,7 @@ fn bad_flag_value() {
 
 #[test]
 fn unknown_material() {
-    let case = Case::new(
-        "usemtl",
-        GOOD_JOB,
-        &GOOD_OBJ.replace("usemtl white", "usemtl black"),
-        GOOD_MTL,
-    );
+    let case = Case::new("usemtl", GOOD_JOB, &GOOD_OBJ.replace("usemtl white", "usemtl black"), GOOD_MTL);
     case.expect_error(&["room.obj:2:", "black"]);
 }
 
@@ -313,11 +222,7 @@ fn mutated_inputs_never_panic() {
     };
     let mut failures = 0;
     for round in 0..3000 {
-        let mut texts = [
-            GOOD_JOB.as_bytes().to_vec(),
-            GOOD_OBJ.as_bytes().to_vec(),
-            GOOD_MTL.as_bytes().to_vec(),
-        ];
+        let mut texts = [GOOD_JOB.as_bytes().to_vec(), GOOD_OBJ.as_bytes().to_vec(), GOOD_MTL.as_bytes().to_vec()];
         let target = (round % 3) as usize;
         for _ in 0..1 + next() % 4 {
             let text = &mut texts[target];
@@ -346,8 +251,5 @@ fn mutated_inputs_never_panic() {
             Err(_) => panic!("parser panicked on mutation {round}:\n{job}\n{obj}\n{mtl}"),
         }
     }
-    assert!(
-        failures > 500,
-        "the mutations should break most inputs ({failures} errors)"
-    );
+    assert!(failures > 500, "the mutations should break most inputs ({failures} errors)");
 }

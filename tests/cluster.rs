@@ -33,14 +33,7 @@ fn reference() -> Vec<u8> {
         .get_or_insert_with(|| {
             let dir = scratch("reference");
             let status = Command::new(binary("relight"))
-                .args([
-                    "render",
-                    job().to_str().unwrap(),
-                    "--quiet",
-                    "--paths",
-                    PATHS,
-                    "--out",
-                ])
+                .args(["render", job().to_str().unwrap(), "--quiet", "--paths", PATHS, "--out"])
                 .arg(dir.join("out"))
                 .status()
                 .unwrap();
@@ -61,16 +54,7 @@ struct Coordinator {
 impl Coordinator {
     fn start(dir: &Path, listen: &str, extra: &[&str]) -> Coordinator {
         let mut child = Command::new(binary("relight"))
-            .args([
-                "serve",
-                job().to_str().unwrap(),
-                "--quiet",
-                "--paths",
-                PATHS,
-                "--listen",
-                listen,
-                "--token-file",
-            ])
+            .args(["serve", job().to_str().unwrap(), "--quiet", "--paths", PATHS, "--listen", listen, "--token-file"])
             .arg(dir.join("token"))
             .arg("--out")
             .arg(dir.join("out"))
@@ -90,15 +74,8 @@ impl Coordinator {
                 sink.lock().unwrap().push(line);
             }
         });
-        let address = rx
-            .recv_timeout(Duration::from_secs(30))
-            .expect("the coordinator listens");
-        Coordinator {
-            child,
-            address,
-            lines,
-            dir: dir.to_path_buf(),
-        }
+        let address = rx.recv_timeout(Duration::from_secs(30)).expect("the coordinator listens");
+        Coordinator { child, address, lines, dir: dir.to_path_buf() }
     }
 
     fn url(&self) -> String {
@@ -112,20 +89,12 @@ impl Coordinator {
     /// Waits for exit 0 and returns radiosity.npy.
     fn finish(mut self) -> Vec<u8> {
         let status = wait(&mut self.child, 120);
-        assert!(
-            status.success(),
-            "relight serve failed: {:?}",
-            self.lines.lock().unwrap()
-        );
+        assert!(status.success(), "relight serve failed: {:?}", self.lines.lock().unwrap());
         std::fs::read(self.dir.join("out/radiosity.npy")).unwrap()
     }
 
     fn printed(&self, needle: &str) -> bool {
-        self.lines
-            .lock()
-            .unwrap()
-            .iter()
-            .any(|l| l.contains(needle))
+        self.lines.lock().unwrap().iter().any(|l| l.contains(needle))
     }
 }
 
@@ -138,14 +107,7 @@ impl Drop for Coordinator {
 
 fn worker(url: &str, token_file: &Path, extra: &[&str]) -> Child {
     Command::new(binary("relight-worker"))
-        .args([
-            "--coordinator",
-            url,
-            "--threads",
-            "1",
-            "--quiet",
-            "--token-file",
-        ])
+        .args(["--coordinator", url, "--threads", "1", "--quiet", "--token-file"])
         .arg(token_file)
         .args(extra)
         .stderr(Stdio::piped())
@@ -168,10 +130,7 @@ fn wait(child: &mut Child, seconds: u64) -> std::process::ExitStatus {
 }
 
 fn signal(child: &Child, name: &str) {
-    let status = Command::new("kill")
-        .args([&format!("-{name}"), &child.id().to_string()])
-        .status()
-        .unwrap();
+    let status = Command::new("kill").args([&format!("-{name}"), &child.id().to_string()]).status().unwrap();
     assert!(status.success());
 }
 
@@ -188,26 +147,14 @@ fn local_workers_reproduce_the_in_process_render() {
     for (workers, batch) in [("1", None), ("3", None), ("3", Some("333"))] {
         let dir = scratch(&format!("local-{workers}-{}", batch.unwrap_or("default")));
         let mut cmd = Command::new(binary("relight"));
-        cmd.args([
-            "render",
-            job().to_str().unwrap(),
-            "--quiet",
-            "--paths",
-            PATHS,
-            "--local-workers",
-            workers,
-            "--out",
-        ])
-        .arg(dir.join("out"));
+        cmd.args(["render", job().to_str().unwrap(), "--quiet", "--paths", PATHS, "--local-workers", workers, "--out"])
+            .arg(dir.join("out"));
         if let Some(b) = batch {
             cmd.args(["--batch-size", b]);
         }
         assert!(cmd.status().unwrap().success());
         let got = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
-        assert!(
-            got == expected,
-            "{workers} local workers, batch {batch:?}: radiosity.npy differs"
-        );
+        assert!(got == expected, "{workers} local workers, batch {batch:?}: radiosity.npy differs");
     }
 }
 
@@ -229,50 +176,30 @@ fn serve_with_separate_workers_and_a_late_joiner() {
 #[test]
 fn a_worker_killed_mid_run_loses_nothing() {
     let dir = scratch("kill-worker");
-    let coordinator = Coordinator::start(
-        &dir,
-        "127.0.0.1:0",
-        &["--batch-size", "250", "--lease-seconds", "1"],
-    );
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250", "--lease-seconds", "1"]);
     let mut victim = coordinator.worker(&[]);
     let survivor = coordinator.worker(&[]);
     std::thread::sleep(Duration::from_millis(400));
-    assert!(
-        victim.try_wait().unwrap().is_none(),
-        "the victim finished before it could be killed: make the job longer"
-    );
+    assert!(victim.try_wait().unwrap().is_none(), "the victim finished before it could be killed: make the job longer");
     victim.kill().unwrap(); // SIGKILL, mid-run
     let _ = victim.wait();
-    assert!(
-        coordinator.finish() == reference(),
-        "radiosity.npy differs after a worker was killed"
-    );
+    assert!(coordinator.finish() == reference(), "radiosity.npy differs after a worker was killed");
     assert_eq!(stderr_of(survivor).0, 0);
 }
 
 #[test]
 fn a_stalled_worker_loses_its_leases_to_others() {
     let dir = scratch("stall");
-    let coordinator = Coordinator::start(
-        &dir,
-        "127.0.0.1:0",
-        &["--batch-size", "250", "--lease-seconds", "1"],
-    );
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250", "--lease-seconds", "1"]);
     let stalled = coordinator.worker(&[]);
     std::thread::sleep(Duration::from_millis(300));
     let mut stalled = stalled;
-    assert!(
-        stalled.try_wait().unwrap().is_none(),
-        "the worker finished before it could stall: make the job longer"
-    );
+    assert!(stalled.try_wait().unwrap().is_none(), "the worker finished before it could stall: make the job longer");
     signal(&stalled, "STOP");
     let healthy = coordinator.worker(&[]);
     let out = coordinator.finish();
     signal(&stalled, "CONT");
-    assert!(
-        out == reference(),
-        "radiosity.npy differs with a stalled worker"
-    );
+    assert!(out == reference(), "radiosity.npy differs with a stalled worker");
     assert_eq!(stderr_of(healthy).0, 0);
     let _ = stalled.kill();
     let _ = stalled.wait();
@@ -281,11 +208,7 @@ fn a_stalled_worker_loses_its_leases_to_others() {
 #[test]
 fn a_killed_coordinator_resumes_to_the_same_bits() {
     let dir = scratch("resume");
-    let first = Coordinator::start(
-        &dir,
-        "127.0.0.1:0",
-        &["--batch-size", "200", "--checkpoint-seconds", "0.1"],
-    );
+    let first = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "200", "--checkpoint-seconds", "0.1"]);
     let address = first.address.clone();
     let w = first.worker(&["--connect-timeout", "60"]);
     let checkpoint = dir.join("out/checkpoint.bin");
@@ -296,32 +219,14 @@ fn a_killed_coordinator_resumes_to_the_same_bits() {
     }
     std::thread::sleep(Duration::from_millis(150));
     drop(first); // SIGKILL, mid-run
-    let second = Coordinator::start(
-        &dir,
-        &address,
-        &[
-            "--batch-size",
-            "200",
-            "--checkpoint-seconds",
-            "0.1",
-            "--resume",
-        ],
-    );
+    let second =
+        Coordinator::start(&dir, &address, &["--batch-size", "200", "--checkpoint-seconds", "0.1", "--resume"]);
     let resumed = second.printed("resuming:");
     let out = second.finish();
-    assert!(
-        resumed,
-        "the second coordinator did not resume from the checkpoint"
-    );
-    assert!(
-        out == reference(),
-        "radiosity.npy differs after a coordinator restart"
-    );
+    assert!(resumed, "the second coordinator did not resume from the checkpoint");
+    assert!(out == reference(), "radiosity.npy differs after a coordinator restart");
     assert_eq!(stderr_of(w).0, 0, "the worker should ride out the restart");
-    assert!(
-        !checkpoint.exists(),
-        "the checkpoint is removed after success"
-    );
+    assert!(!checkpoint.exists(), "the checkpoint is removed after success");
 }
 
 #[test]
@@ -331,17 +236,11 @@ fn a_wrong_token_is_refused_clearly() {
     std::fs::write(dir.join("wrong"), "not-the-token-at-all-0000").unwrap();
     let (code, text) = stderr_of(worker(&coordinator.url(), &dir.join("wrong"), &[]));
     assert_eq!(code, 3, "{text}");
-    assert!(
-        text.contains("token") && text.lines().count() == 1,
-        "{text}"
-    );
+    assert!(text.contains("token") && text.lines().count() == 1, "{text}");
 }
 
 fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }
 
 #[test]
@@ -349,39 +248,16 @@ fn unauthenticated_clients_get_nothing_but_health() {
     let dir = scratch("noauth");
     let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &[]);
     runtime().block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(coordinator.url())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        let channel = tonic::transport::Endpoint::from_shared(coordinator.url()).unwrap().connect().await.unwrap();
         let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
-        let reply = health
-            .check(tonic_health::pb::HealthCheckRequest {
-                service: String::new(),
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        assert_eq!(
-            reply.status,
-            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-        );
+        let reply =
+            health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.unwrap().into_inner();
+        assert_eq!(reply.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
         let mut client = CoordinatorClient::new(channel);
-        let job = client
-            .get_job(GetJobRequest { worker_id: 1 })
-            .await
-            .unwrap_err();
+        let job = client.get_job(GetJobRequest { worker_id: 1 }).await.unwrap_err();
         assert_eq!(job.code(), tonic::Code::Unauthenticated);
-        let chunk = ResultChunk {
-            worker_id: 1,
-            batch_id: 0,
-            chunk_count: 1,
-            ..Default::default()
-        };
-        let submit = client
-            .submit(tokio_stream::iter(vec![chunk]))
-            .await
-            .unwrap_err();
+        let chunk = ResultChunk { worker_id: 1, batch_id: 0, chunk_count: 1, ..Default::default() };
+        let submit = client.submit(tokio_stream::iter(vec![chunk])).await.unwrap_err();
         assert_eq!(submit.code(), tonic::Code::Unauthenticated);
     });
 }
@@ -391,17 +267,12 @@ fn forged_and_wrong_shaped_results_are_refused() {
     let dir = scratch("forged");
     let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "1000"]);
     runtime().block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(coordinator.url())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        let channel = tonic::transport::Endpoint::from_shared(coordinator.url()).unwrap().connect().await.unwrap();
         let bearer: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().unwrap();
-        let mut client =
-            CoordinatorClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
-                r.metadata_mut().insert("authorization", bearer.clone());
-                Ok(r)
-            });
+        let mut client = CoordinatorClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert("authorization", bearer.clone());
+            Ok(r)
+        });
         let me = client
             .register(RegisterRequest {
                 protocol_version: relight_proto::PROTOCOL_VERSION,
@@ -426,23 +297,14 @@ fn forged_and_wrong_shaped_results_are_refused() {
             .unwrap_err();
         assert_eq!(old.code(), tonic::Code::FailedPrecondition);
         let batch = client
-            .lease(LeaseRequest {
-                worker_id: me,
-                max_batches: 1,
-                working_on: vec![],
-            })
+            .lease(LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] })
             .await
             .unwrap()
             .into_inner()
             .batches[0]
             .clone();
         let (patches, frames) = (600u64, 8u64);
-        let good_stats = Stats {
-            paths: batch.end - batch.start,
-            rays_nearest: 10,
-            hits: 10,
-            ..Default::default()
-        };
+        let good_stats = Stats { paths: batch.end - batch.start, rays_nearest: 10, hits: 10, ..Default::default() };
         let result = |batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats| ResultChunk {
             worker_id: me,
             batch_id,
@@ -456,18 +318,9 @@ fn forged_and_wrong_shaped_results_are_refused() {
         };
         let full = (patches * frames * 3) as usize;
         let cases = vec![
-            (
-                "wrong shape",
-                result(batch.id, patches + 1, vec![0; full], good_stats),
-            ),
-            (
-                "not leased",
-                result(batch.id + 1, patches, vec![0; full], good_stats),
-            ),
-            (
-                "too few values",
-                result(batch.id, patches, vec![0; 10], good_stats),
-            ),
+            ("wrong shape", result(batch.id, patches + 1, vec![0; full], good_stats)),
+            ("not leased", result(batch.id + 1, patches, vec![0; full], good_stats)),
+            ("too few values", result(batch.id, patches, vec![0; 10], good_stats)),
             (
                 "overflowing values",
                 result(
@@ -481,32 +334,15 @@ fn forged_and_wrong_shaped_results_are_refused() {
                     good_stats,
                 ),
             ),
-            (
-                "wrong path count",
-                result(
-                    batch.id,
-                    patches,
-                    vec![0; full],
-                    Stats {
-                        paths: 1,
-                        ..good_stats
-                    },
-                ),
-            ),
+            ("wrong path count", result(batch.id, patches, vec![0; full], Stats { paths: 1, ..good_stats })),
         ];
         for (what, chunk) in cases {
-            let err = client
-                .submit(tokio_stream::iter(vec![chunk]))
-                .await
-                .expect_err(what);
+            let err = client.submit(tokio_stream::iter(vec![chunk])).await.expect_err(what);
             assert_eq!(err.code(), tonic::Code::InvalidArgument, "{what}: {err:?}");
         }
     });
     // The forger's batch is re-leased when its lease expires; a real worker finishes the job.
-    assert!(
-        coordinator.printed("refused a result"),
-        "refusals are logged"
-    );
+    assert!(coordinator.printed("refused a result"), "refusals are logged");
     drop(coordinator);
 }
 
@@ -526,7 +362,12 @@ for who in server client; do
   openssl x509 -req -in $who.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out $who.pem -days 2 -extfile $who.ext 2>/dev/null
 done
 "#;
-    let status = Command::new("bash").arg("-c").arg(script).current_dir(dir).status().expect("bash and openssl (Debian's openssl package)");
+    let status = Command::new("bash")
+        .arg("-c")
+        .arg(script)
+        .current_dir(dir)
+        .status()
+        .expect("bash and openssl (Debian's openssl package)");
     assert!(status.success(), "openssl could not make test certificates");
 }
 
@@ -544,7 +385,11 @@ fn mutual_tls_reproduces_the_render_and_refuses_clients_without_a_certificate() 
     let anonymous = worker(&url, &dir.join("token"), &["--tls-ca", &p("ca.pem"), "--connect-timeout", "2"]);
     let (code, text) = stderr_of(anonymous);
     assert_ne!(code, 0, "a client without a certificate must not get in: {text}");
-    let good = worker(&url, &dir.join("token"), &["--tls-ca", &p("ca.pem"), "--tls-cert", &p("client.pem"), "--tls-key", &p("client.key")]);
+    let good = worker(
+        &url,
+        &dir.join("token"),
+        &["--tls-ca", &p("ca.pem"), "--tls-cert", &p("client.pem"), "--tls-key", &p("client.key")],
+    );
     let out = coordinator.finish();
     assert!(out == reference(), "radiosity.npy differs over mutual TLS");
     assert_eq!(stderr_of(good).0, 0);

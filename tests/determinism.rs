@@ -7,12 +7,7 @@ use std::process::Command;
 
 fn room_bundle(method: &str, seed: u64) -> relight_engine::Bundle {
     let positions = [[0.3, 0.95, 0.5], [0.5, 0.95, 0.5], [0.7, 0.95, 0.55]];
-    bundle(
-        "det",
-        &job_text(method, 3_000, seed, "", &ceiling_light(&positions)),
-        &box_room_obj(5),
-        &coloured_mtl(),
-    )
+    bundle("det", &job_text(method, 3_000, seed, "", &ceiling_light(&positions)), &box_room_obj(5), &coloured_mtl())
 }
 
 #[test]
@@ -22,10 +17,7 @@ fn accumulators_are_identical_for_any_thread_count_and_batch_size() {
         let reference = trace(&r, 1, 1 << 40);
         for (threads, batch) in [(2, 1 << 40), (1, 1000), (2, 337), (2, 1)] {
             let other = trace(&r, threads, batch);
-            assert_eq!(
-                reference, other,
-                "{method}: {threads} threads, batches of {batch} differ"
-            );
+            assert_eq!(reference, other, "{method}: {threads} threads, batches of {batch} differ");
         }
     }
 }
@@ -39,13 +31,7 @@ fn another_seed_gives_other_bits() {
 
 fn render(job: &Path, out: &Path, extra: &[&str]) -> Vec<u8> {
     let status = Command::new(binary("relight"))
-        .args([
-            "render",
-            job.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ])
+        .args(["render", job.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet"])
         .args(extra)
         .status()
         .expect("run relight (built by `cargo test --workspace`)");
@@ -60,19 +46,10 @@ fn radiosity_npy_is_byte_identical_across_threads_and_batches() {
     let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room/job.toml");
     let tmp = std::env::temp_dir().join(format!("relight-det-{}", std::process::id()));
     let a = render(&job, &tmp.join("a"), &["--threads", "1", "--paths", "2000"]);
-    let b = render(
-        &job,
-        &tmp.join("b"),
-        &["--threads", "2", "--paths", "2000", "--batch-size", "777"],
-    );
-    let c = render(
-        &job,
-        &tmp.join("c"),
-        &["--threads", "2", "--paths", "2000", "--batch-size", "128"],
-    );
+    let b = render(&job, &tmp.join("b"), &["--threads", "2", "--paths", "2000", "--batch-size", "777"]);
+    let c = render(&job, &tmp.join("c"), &["--threads", "2", "--paths", "2000", "--batch-size", "128"]);
     assert!(a.len() > 128 && a == b && b == c, "radiosity.npy differs");
-    let summary: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(tmp.join("b/run.json")).unwrap()).unwrap();
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(tmp.join("b/run.json")).unwrap()).unwrap();
     assert_eq!(summary["paths"], 2000);
     assert_eq!(summary["frames"], 8);
     assert_eq!(summary["rays_escaped"], 0);

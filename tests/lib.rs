@@ -25,22 +25,12 @@ pub fn box_room_obj(k: usize) -> String {
             for i in 0..k {
                 let at = |di: usize, dj: usize| {
                     let (s, t) = ((i + di) as f32 / k as f32, (j + dj) as f32 / k as f32);
-                    [
-                        o[0] + s * a[0] + t * b[0],
-                        o[1] + s * a[1] + t * b[1],
-                        o[2] + s * a[2] + t * b[2],
-                    ]
+                    [o[0] + s * a[0] + t * b[0], o[1] + s * a[1] + t * b[1], o[2] + s * a[2] + t * b[2]]
                 };
                 for p in [at(0, 0), at(1, 0), at(1, 1), at(0, 1)] {
                     obj.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
                 }
-                obj.push_str(&format!(
-                    "f {} {} {} {}\n",
-                    vertices + 1,
-                    vertices + 2,
-                    vertices + 3,
-                    vertices + 4
-                ));
+                obj.push_str(&format!("f {} {} {} {}\n", vertices + 1, vertices + 2, vertices + 3, vertices + 4));
                 vertices += 4;
             }
         }
@@ -60,10 +50,7 @@ pub fn box_room_mtl(floor: [f32; 3], ceiling: [f32; 3], walls: [[f32; 3]; 4]) ->
         ("wall3", walls[3]),
     ];
     for (name, kd) in entries {
-        mtl.push_str(&format!(
-            "newmtl {name}\nKd {} {} {}\n",
-            kd[0], kd[1], kd[2]
-        ));
+        mtl.push_str(&format!("newmtl {name}\nKd {} {} {}\n", kd[0], kd[1], kd[2]));
     }
     mtl
 }
@@ -75,16 +62,7 @@ pub fn grey_mtl(rho: f32) -> String {
 
 /// A coloured room with distinct reflectances (mean about 0.5).
 pub fn coloured_mtl() -> String {
-    box_room_mtl(
-        [0.5, 0.5, 0.5],
-        [0.7, 0.7, 0.7],
-        [
-            [0.6, 0.4, 0.3],
-            [0.3, 0.6, 0.4],
-            [0.4, 0.3, 0.6],
-            [0.6, 0.6, 0.6],
-        ],
-    )
+    box_room_mtl([0.5, 0.5, 0.5], [0.7, 0.7, 0.7], [[0.6, 0.4, 0.3], [0.3, 0.6, 0.4], [0.4, 0.3, 0.6], [0.6, 0.6, 0.6]])
 }
 
 /// A job + scene held in memory, named as if it were `tests/<name>/job.toml`.
@@ -92,11 +70,7 @@ pub fn bundle(name: &str, job: &str, obj: &str, mtl: &str) -> Bundle {
     let mut files = BTreeMap::new();
     files.insert("room.obj".to_string(), obj.to_string());
     files.insert("room.mtl".to_string(), mtl.to_string());
-    Bundle {
-        job_path: PathBuf::from(format!("(test)/{name}/job.toml")),
-        job_text: job.to_string(),
-        files,
-    }
+    Bundle { job_path: PathBuf::from(format!("(test)/{name}/job.toml")), job_text: job.to_string(), files }
 }
 
 /// A job file for `room.obj` with the given method, paths, seed and light `[light]` body.
@@ -106,14 +80,8 @@ pub fn job_text(method: &str, paths: u64, seed: u64, extra: &str, light: &str) -
 
 /// Light positions under the ceiling of the unit room.
 pub fn ceiling_light(positions: &[[f32; 3]]) -> String {
-    let list: Vec<String> = positions
-        .iter()
-        .map(|p| format!("[{}, {}, {}]", p[0], p[1], p[2]))
-        .collect();
-    format!(
-        "u = [0.2, 0.0, 0.0]\nv = [0.0, 0.0, 0.2]\npower = [10.0, 10.0, 10.0]\npositions = [{}]\n",
-        list.join(", ")
-    )
+    let list: Vec<String> = positions.iter().map(|p| format!("[{}, {}, {}]", p[0], p[1], p[2])).collect();
+    format!("u = [0.2, 0.0, 0.0]\nv = [0.0, 0.0, 0.2]\npower = [10.0, 10.0, 10.0]\npositions = [{}]\n", list.join(", "))
 }
 
 /// Prepares a renderer for a bundle (panics with the input error: tests use valid input).
@@ -124,10 +92,7 @@ pub fn renderer(bundle: &Bundle) -> Renderer {
 
 /// Traces every path of the job on a pool of `threads` threads, in batches of `batch` ids.
 pub fn trace(renderer: &Renderer, threads: usize, batch: u64) -> Partial {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("a thread pool");
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool");
     let total = renderer.total_paths();
     let mut sum = Partial::zeroed(renderer.patches(), renderer.frames());
     let mut start = 0;
@@ -178,12 +143,8 @@ pub fn z_scores(estimate: &[f64], error: &[f64], reference: &[f64]) -> Vec<f64> 
 /// Root-mean-square relative error of `estimate` against `reference` over elements where the
 /// reference is positive.
 pub fn rms_relative_error(estimate: &[f64], reference: &[f64]) -> f64 {
-    let pairs: Vec<f64> = estimate
-        .iter()
-        .zip(reference)
-        .filter(|(_, r)| **r > 0.0)
-        .map(|(e, r)| ((e - r) / r).powi(2))
-        .collect();
+    let pairs: Vec<f64> =
+        estimate.iter().zip(reference).filter(|(_, r)| **r > 0.0).map(|(e, r)| ((e - r) / r).powi(2)).collect();
     (pairs.iter().sum::<f64>() / pairs.len() as f64).sqrt()
 }
 
@@ -211,11 +172,7 @@ pub fn block_estimates(renderer: &Renderer, blocks: u64) -> Vec<Vec<f64>> {
                 let start = j * n_paths + b * size;
                 partial.merge(&renderer.trace_range(start..start + size, None));
             }
-            renderer
-                .irradiance(&partial)
-                .into_iter()
-                .map(|h| h * blocks as f64)
-                .collect()
+            renderer.irradiance(&partial).into_iter().map(|h| h * blocks as f64).collect()
         })
         .collect()
 }

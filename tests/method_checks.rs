@@ -17,12 +17,7 @@ fn room(
     extra: &str,
     positions: &[[f32; 3]],
 ) -> relight_engine::Bundle {
-    bundle(
-        "room",
-        &job_text(method, paths, seed, extra, &ceiling_light(positions)),
-        &box_room_obj(k),
-        mtl,
-    )
+    bundle("room", &job_text(method, paths, seed, extra, &ceiling_light(positions)), &box_room_obj(k), mtl)
 }
 
 const THREE: [[f32; 3]; 3] = [[0.35, 0.95, 0.5], [0.5, 0.95, 0.5], [0.65, 0.95, 0.45]];
@@ -30,29 +25,10 @@ const THREE: [[f32; 3]; 3] = [[0.35, 0.95, 0.5], [0.5, 0.95, 0.5], [0.65, 0.95, 
 /// Check 1: with one position the reuse weight is exactly 1, so reuse equals classical bit for bit.
 #[test]
 fn one_position_reuse_equals_classical_bit_for_bit() {
-    let reuse = renderer(&room(
-        6,
-        &coloured_mtl(),
-        "reuse",
-        20_000,
-        7,
-        "",
-        &THREE[..1],
-    ));
-    let classical = renderer(&room(
-        6,
-        &coloured_mtl(),
-        "classical",
-        20_000,
-        7,
-        "",
-        &THREE[..1],
-    ));
+    let reuse = renderer(&room(6, &coloured_mtl(), "reuse", 20_000, 7, "", &THREE[..1]));
+    let classical = renderer(&room(6, &coloured_mtl(), "classical", 20_000, 7, "", &THREE[..1]));
     let (a, b) = (trace(&reuse, 2, 1 << 40), trace(&classical, 2, 1 << 40));
-    assert!(
-        a.values.iter().any(|&v| v > 0),
-        "the render deposited nothing"
-    );
+    assert!(a.values.iter().any(|&v| v > 0), "the render deposited nothing");
     assert_eq!(a.values, b.values, "accumulators differ");
     assert_eq!(a.stats.rays_shadow, 0);
     let (ra, rb) = (reuse.radiosity(&a), classical.radiosity(&b));
@@ -67,28 +43,14 @@ fn one_position_reuse_equals_classical_bit_for_bit() {
 fn coincident_positions_reuse_matches_classical_with_n_times_the_paths() {
     let same = [[0.4f32, 0.95, 0.55]; 4];
     let reuse = renderer(&room(6, &coloured_mtl(), "reuse", 8_000, 3, "", &same));
-    let classical = renderer(&room(
-        6,
-        &coloured_mtl(),
-        "classical",
-        32_000,
-        4,
-        "",
-        &same[..1],
-    ));
+    let classical = renderer(&room(6, &coloured_mtl(), "classical", 32_000, 4, "", &same[..1]));
     let frames = block_estimates(&reuse, BLOCKS);
     let patches = reuse.patches() * 3;
     for block in &frames {
         for k in 1..4 {
             assert_eq!(
-                block[..patches]
-                    .iter()
-                    .map(|v| v.to_bits())
-                    .collect::<Vec<_>>(),
-                block[k * patches..(k + 1) * patches]
-                    .iter()
-                    .map(|v| v.to_bits())
-                    .collect::<Vec<_>>(),
+                block[..patches].iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                block[k * patches..(k + 1) * patches].iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
                 "frame {k} differs from frame 0"
             );
         }
@@ -96,17 +58,10 @@ fn coincident_positions_reuse_matches_classical_with_n_times_the_paths() {
     let first: Vec<Vec<f64>> = frames.iter().map(|b| b[..patches].to_vec()).collect();
     let (ma, sa) = mean_and_error(&first);
     let (mb, sb) = mean_and_error(&block_estimates(&classical, BLOCKS));
-    let combined: Vec<f64> = sa
-        .iter()
-        .zip(&sb)
-        .map(|(a, b)| (a * a + b * b).sqrt())
-        .collect();
+    let combined: Vec<f64> = sa.iter().zip(&sb).map(|(a, b)| (a * a + b * b).sqrt()).collect();
     let (mean_sq, max, count) = z_summary(&z_scores(&ma, &combined, &mb));
     eprintln!("coincident: mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}");
-    assert!(
-        (0.6..1.6).contains(&mean_sq) && max < 6.0,
-        "mean z^2 {mean_sq}, max |z| {max}"
-    );
+    assert!((0.6..1.6).contains(&mean_sq) && max < 6.0, "mean z^2 {mean_sq}, max |z| {max}");
 }
 
 /// Check 3: in a closed room all emitted power is absorbed: sum_i A_i H_i (1 - rho_i) = Phi per
@@ -123,9 +78,8 @@ fn closed_room_absorbs_all_emitted_power() {
                 for k in 0..r.frames() {
                     for (i, patch) in r.scene.patches.iter().enumerate() {
                         for c in 0..3 {
-                            per[k * 3 + c] += patch.area
-                                * h[(k * r.patches() + i) * 3 + c]
-                                * (1.0 - patch.reflectance[c] as f64);
+                            per[k * 3 + c] +=
+                                patch.area * h[(k * r.patches() + i) * 3 + c] * (1.0 - patch.reflectance[c] as f64);
                         }
                     }
                 }
@@ -135,21 +89,11 @@ fn closed_room_absorbs_all_emitted_power() {
         let (mean, error) = mean_and_error(&absorbed);
         for (k, (m, e)) in mean.iter().zip(&error).enumerate() {
             let z = (m - 10.0) / e;
-            eprintln!(
-                "{method} frame {} channel {}: absorbed {m:.5} W of 10 W (z = {z:.2})",
-                k / 3,
-                k % 3
-            );
-            assert!(
-                z.abs() < 4.0,
-                "{method}: absorbed {m} W, emitted 10 W, z = {z}"
-            );
+            eprintln!("{method} frame {} channel {}: absorbed {m:.5} W of 10 W (z = {z:.2})", k / 3, k % 3);
+            assert!(z.abs() < 4.0, "{method}: absorbed {m} W, emitted 10 W, z = {z}");
         }
         let full = trace(&r, 2, 1 << 40);
-        assert_eq!(
-            full.stats.escaped, 0,
-            "{method}: rays escaped a closed room"
-        );
+        assert_eq!(full.stats.escaped, 0, "{method}: rays escaped a closed room");
     }
 }
 
@@ -162,10 +106,7 @@ fn a_tiny_closed_room_leaks_no_rays() {
         .lines()
         .map(|l| match l.strip_prefix("v ") {
             Some(rest) => {
-                let v: Vec<f32> = rest
-                    .split(' ')
-                    .map(|x| x.parse::<f32>().unwrap() * scale)
-                    .collect();
+                let v: Vec<f32> = rest.split(' ').map(|x| x.parse::<f32>().unwrap() * scale).collect();
                 format!("v {} {} {}\n", v[0], v[1], v[2])
             }
             None => format!("{l}\n"),
@@ -178,19 +119,11 @@ fn a_tiny_closed_room_leaks_no_rays() {
         b = 0.999 * scale,
         c = 0.5 * scale
     );
-    let b = bundle(
-        "tiny",
-        &job_text("reuse", 20_000, 5, "", &light),
-        &obj,
-        &grey_mtl(0.8),
-    );
+    let b = bundle("tiny", &job_text("reuse", 20_000, 5, "", &light), &obj, &grey_mtl(0.8));
     let r = renderer(&b);
     let partial = trace(&r, 2, 1 << 40);
     assert!(partial.stats.hits > 80_000);
-    assert_eq!(
-        partial.stats.escaped, 0,
-        "rays escaped a closed room of side {scale}"
-    );
+    assert_eq!(partial.stats.escaped, 0, "rays escaped a closed room of side {scale}");
 }
 
 /// Check 4: with black walls only the direct term remains; both estimators agree with the
@@ -209,10 +142,7 @@ fn direct_term_matches_lamberts_polygon_formula() {
         let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
         let (mean_sq, max, count) = z_summary(&z_scores(&mean, &error, &expected));
         eprintln!("{method} direct: mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}");
-        assert!(
-            (0.6..1.5).contains(&mean_sq) && max < 6.0,
-            "{method}: mean z^2 {mean_sq}, max |z| {max}"
-        );
+        assert!((0.6..1.5).contains(&mean_sq) && max < 6.0, "{method}: mean z^2 {mean_sq}, max |z| {max}");
     }
 }
 
@@ -221,29 +151,17 @@ fn direct_term_matches_lamberts_polygon_formula() {
 #[test]
 fn discrete_walk_matches_the_form_factor_solve() {
     for method in ["reuse", "classical"] {
-        let r = renderer(&room(
-            6,
-            &coloured_mtl(),
-            method,
-            16_000,
-            31,
-            "walk = \"discrete\"",
-            &THREE[..2],
-        ));
+        let r = renderer(&room(6, &coloured_mtl(), method, 16_000, 31, "walk = \"discrete\"", &THREE[..2]));
         let ff = reference::form_factors(&r.scene);
         let row_error = ff.row_sum_error();
-        assert!(
-            row_error < 2e-3,
-            "form-factor rows sum to 1 within {row_error}"
-        );
+        assert!(row_error < 2e-3, "form-factor rows sum to 1 within {row_error}");
         let expected = solved_irradiance(&r);
         let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
         let (mean_sq, max, count) = z_summary(&z_scores(&mean, &error, &expected));
-        eprintln!("{method} discrete: rows within {row_error:.1e}; mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}");
-        assert!(
-            (0.6..1.6).contains(&mean_sq) && max < 6.0,
-            "{method}: mean z^2 {mean_sq}, max |z| {max}"
+        eprintln!(
+            "{method} discrete: rows within {row_error:.1e}; mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}"
         );
+        assert!((0.6..1.6).contains(&mean_sq) && max < 6.0, "{method}: mean z^2 {mean_sq}, max |z| {max}");
     }
 }
 
@@ -254,31 +172,14 @@ fn discrete_walk_matches_the_form_factor_solve() {
 /// finer solve keeps a small discretisation error of its own).
 #[test]
 fn hit_point_walk_matches_a_finer_solve_averaged_back() {
-    let r = renderer(&room(
-        2,
-        &coloured_mtl(),
-        "reuse",
-        1_024_000,
-        41,
-        "",
-        &THREE[..1],
-    ));
-    let fine = renderer(&room(
-        2,
-        &coloured_mtl(),
-        "reuse",
-        1,
-        1,
-        "patch_size = 0.125",
-        &THREE[..1],
-    ));
+    let r = renderer(&room(2, &coloured_mtl(), "reuse", 1_024_000, 41, "", &THREE[..1]));
+    let fine = renderer(&room(2, &coloured_mtl(), "reuse", 1, 1, "patch_size = 0.125", &THREE[..1]));
     assert_eq!(fine.patches(), r.patches() * 16);
     let fine_h = solved_irradiance(&fine);
     let mut averaged = vec![0.0; r.patches() * 3];
     for (i, patch) in fine.scene.patches.iter().enumerate() {
         for c in 0..3 {
-            averaged[patch.face * 3 + c] +=
-                fine_h[i * 3 + c] * patch.area / r.scene.patches[patch.face].area;
+            averaged[patch.face * 3 + c] += fine_h[i * 3 + c] * patch.area / r.scene.patches[patch.face].area;
         }
     }
     let coarse = solved_irradiance(&r);
@@ -291,25 +192,14 @@ fn hit_point_walk_matches_a_finer_solve_averaged_back() {
         rms_relative_error(&coarse, &averaged)
     );
     assert!(to_fine < 2.0, "vs finer solve: mean z^2 {to_fine}");
-    assert!(
-        to_coarse > 3.0 * to_fine,
-        "the coarse solve should be measurably further away ({to_coarse} vs {to_fine})"
-    );
+    assert!(to_coarse > 3.0 * to_fine, "the coarse solve should be measurably further away ({to_coarse} vs {to_fine})");
 }
 
 /// Check 6: the error against the exact reference falls as 1/sqrt(N): quadrupling N halves
 /// the RMS error (ratio in [1.6, 2.5] for each step, three seeds averaged per N).
 #[test]
 fn error_shrinks_as_one_over_sqrt_n() {
-    let probe = renderer(&room(
-        4,
-        &coloured_mtl(),
-        "reuse",
-        1,
-        1,
-        "walk = \"discrete\"",
-        &THREE[..2],
-    ));
+    let probe = renderer(&room(4, &coloured_mtl(), "reuse", 1, 1, "walk = \"discrete\"", &THREE[..2]));
     let expected = solved_irradiance(&probe);
     let rms = |paths: u64| -> f64 {
         let errors: Vec<f64> = (0..3)
@@ -331,10 +221,6 @@ fn error_shrinks_as_one_over_sqrt_n() {
     let (e1, e4, e16) = (rms(2_000), rms(8_000), rms(32_000));
     eprintln!("RMS relative error: N=2000 {e1:.4}, 8000 {e4:.4}, 32000 {e16:.4}");
     for (a, b) in [(e1, e4), (e4, e16)] {
-        assert!(
-            (1.6..2.5).contains(&(a / b)),
-            "ratio {} (errors {e1}, {e4}, {e16})",
-            a / b
-        );
+        assert!((1.6..2.5).contains(&(a / b)), "ratio {} (errors {e1}, {e4}, {e16})", a / b);
     }
 }

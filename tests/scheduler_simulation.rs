@@ -58,15 +58,11 @@ fn run(seed: u64) -> Result<(), String> {
         max_holders: 2,
         max_batches_per_worker: 1 + rng.below(3) as usize,
         max_workers: 64,
+        speculate_after_millis: rng.below(2 * lease),
     };
     let mut scheduler = Scheduler::new(batches, config);
     let mut sim: Vec<SimWorker> = (0..workers)
-        .map(|w| SimWorker {
-            id: None,
-            tracing: vec![],
-            crashed: false,
-            stalls: w > 0 && rng.chance(30),
-        })
+        .map(|w| SimWorker { id: None, tracing: vec![], crashed: false, stalls: w > 0 && rng.chance(30) })
         .collect();
     let mut queue: BinaryHeap<Reverse<(u64, u64, Event)>> = BinaryHeap::new();
     let mut seq = 0u64;
@@ -104,9 +100,7 @@ fn run(seed: u64) -> Result<(), String> {
                     }
                 };
                 let working = sim[w].tracing.clone();
-                let grant = scheduler
-                    .lease(id, 1 + rng.below(2) as usize, &working, now)
-                    .map_err(|e| e.to_string())?;
+                let grant = scheduler.lease(id, 1 + rng.below(2) as usize, &working, now).map_err(|e| e.to_string())?;
                 if grant.done {
                     continue; // the worker exits
                 }
@@ -116,24 +110,12 @@ fn run(seed: u64) -> Result<(), String> {
                 } else {
                     for b in grant.batches {
                         sim[w].tracing.push(b);
-                        let stall = if sim[w].stalls && rng.chance(40) {
-                            3 * lease
-                        } else {
-                            0
-                        };
-                        push(
-                            &mut queue,
-                            now + 50 + rng.below(800) + stall,
-                            Event::Finish(w, b),
-                        );
+                        let stall = if sim[w].stalls && rng.chance(40) { 3 * lease } else { 0 };
+                        push(&mut queue, now + 50 + rng.below(800) + stall, Event::Finish(w, b));
                     }
                 }
                 // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
-                let gap = if sim[w].stalls && rng.chance(20) {
-                    2 * lease
-                } else {
-                    200 + rng.below(200)
-                };
+                let gap = if sim[w].stalls && rng.chance(20) { 2 * lease } else { 200 + rng.below(200) };
                 push(&mut queue, now + gap, Event::Poll(w));
             }
             Event::Finish(w, b) => {
@@ -158,9 +140,7 @@ fn run(seed: u64) -> Result<(), String> {
                         sum += b + 1;
                     }
                     Verdict::Duplicate => {}
-                    Verdict::Mismatch => {
-                        return Err(format!("honest worker {w} blocklisted on batch {b}"))
-                    }
+                    Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
                     Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
                 }
             }
@@ -171,12 +151,7 @@ fn run(seed: u64) -> Result<(), String> {
         // Keep one worker alive so the job can finish: worker 0 never crashes; if every
         // worker stopped polling, a late joiner arrives.
         if queue.is_empty() {
-            sim.push(SimWorker {
-                id: None,
-                tracing: vec![],
-                crashed: false,
-                stalls: false,
-            });
+            sim.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false });
             let w = sim.len() - 1;
             push(&mut queue, now + 100, Event::Poll(w));
         }
@@ -222,11 +197,7 @@ fn thousands_of_fault_schedules_keep_every_invariant() {
 
 #[test]
 fn a_batch_that_is_lost_everywhere_fails_the_job_clearly() {
-    let config = Config {
-        lease_millis: 100,
-        max_attempts: 3,
-        ..Config::default()
-    };
+    let config = Config { lease_millis: 100, max_attempts: 3, ..Config::default() };
     let mut scheduler = Scheduler::new(2, config);
     let mut now = 0;
     for _ in 0..10 {
@@ -243,32 +214,21 @@ fn a_batch_that_is_lost_everywhere_fails_the_job_clearly() {
 fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     let mut s = Scheduler::new(3, Config::default());
     let (a, b) = (s.register(0).unwrap(), s.register(0).unwrap());
-    assert!(
-        matches!(s.submit(a, 0, digest_of(0)), Verdict::Refused(_)),
-        "never leased"
-    );
-    assert!(
-        matches!(s.submit(a, 99, digest_of(0)), Verdict::Refused(_)),
-        "unknown batch"
-    );
+    assert!(matches!(s.submit(a, 0, digest_of(0)), Verdict::Refused(_)), "never leased");
+    assert!(matches!(s.submit(a, 99, digest_of(0)), Verdict::Refused(_)), "unknown batch");
     let grant = s.lease(a, 1, &[], 0).unwrap();
     assert_eq!(grant.batches, vec![0]);
-    assert!(
-        matches!(s.submit(b, 0, digest_of(0)), Verdict::Refused(_)),
-        "leased to another"
-    );
+    assert!(matches!(s.submit(b, 0, digest_of(0)), Verdict::Refused(_)), "leased to another");
     assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Merge);
     assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Duplicate);
     // b takes batch 1 and 2, a speculative copy of nothing (0 is done); then b lies about 0?
     let grant = s.lease(b, 3, &[], 0).unwrap();
     assert_eq!(grant.batches, vec![1, 2]);
     assert_eq!(s.submit(b, 1, digest_of(1)), Verdict::Merge);
-    let grant = s.lease(a, 1, &[], 0).unwrap();
-    assert_eq!(
-        grant.batches,
-        vec![2],
-        "a straggler is re-leased speculatively"
-    );
+    let grant = s.lease(a, 1, &[], 1_000).unwrap();
+    assert!(grant.batches.is_empty(), "no speculation before speculate_after_millis");
+    let grant = s.lease(a, 1, &[], 20_000).unwrap();
+    assert_eq!(grant.batches, vec![2], "a straggler is re-leased speculatively");
     assert_eq!(s.submit(a, 2, digest_of(2)), Verdict::Merge);
     assert_eq!(s.submit(b, 2, digest_of(7)), Verdict::Mismatch);
     assert!(s.is_blocklisted(b));

@@ -140,44 +140,20 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
         None => Bundle::embedded(),
     };
     let mut job = bundle.job()?;
-    job.apply(&Overrides {
-        method: args.method,
-        paths: args.paths,
-        seed: args.seed,
-    })
-    .map_err(Failure::Input)?;
+    job.apply(&Overrides { method: args.method, paths: args.paths, seed: args.seed }).map_err(Failure::Input)?;
     Ok((bundle, job))
 }
 
 /// The scene and renderer of a job, with load and BVH timings.
-fn build(
-    args: &JobArgs,
-) -> Result<
-    (
-        Bundle,
-        relight_engine::Job,
-        relight_engine::Renderer,
-        Timings,
-    ),
-    Failure,
-> {
+fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
     let start = Instant::now();
     let (bundle, job) = load_job(args)?;
     let scene = bundle.scene(&job)?;
     let load = start.elapsed().as_secs_f64();
     let bvh_start = Instant::now();
-    let settings = relight_engine::Settings {
-        method: job.method,
-        paths: job.paths,
-        seed: job.seed,
-        walk: job.walk,
-    };
+    let settings = relight_engine::Settings { method: job.method, paths: job.paths, seed: job.seed, walk: job.walk };
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), settings);
-    let timings = Timings {
-        load,
-        bvh_build: bvh_start.elapsed().as_secs_f64(),
-        ..Timings::default()
-    };
+    let timings = Timings { load, bvh_build: bvh_start.elapsed().as_secs_f64(), ..Timings::default() };
     Ok((bundle, job, renderer, timings))
 }
 
@@ -198,16 +174,13 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     let (bundle, job, renderer, mut timings) = build(&args.job)?;
     let threads = match positive("--threads", args.threads.map(|t| t as u64))? {
         Some(t) => t as usize,
-        None => std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1),
+        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
     };
     let out = &args.job.out;
     create_out(out)?;
     let total = renderer.total_paths();
-    let (partial, batch_size) = if args.local_workers > 0 {
-        let batch_size =
-            positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(total));
+    let (partial, batch_size, cluster_report) = if args.local_workers > 0 {
+        let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(total));
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
@@ -221,27 +194,20 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             local_workers: args.local_workers,
             worker_threads: args.threads,
         };
-        let (sum, report) = cluster::serve::run(
-            &bundle,
-            &job,
-            renderer.patches(),
-            renderer.frames(),
-            &options,
-        )
-        .map_err(Failure::Other)?;
-        timings.trace = report.trace_seconds;
-        (sum, batch_size)
-    } else {
-        let batch_size = positive("--batch-size", args.batch_size)?
-            .unwrap_or_else(|| render::default_batch_size(total));
-        let (partial, trace) = render::trace_all(&renderer, threads, batch_size, !args.job.quiet)
+        let (sum, report) = cluster::serve::run(&bundle, &job, renderer.patches(), renderer.frames(), &options)
             .map_err(Failure::Other)?;
+        timings.trace = report.trace_seconds;
+        (sum, batch_size, Some(report))
+    } else {
+        let batch_size =
+            positive("--batch-size", args.batch_size)?.unwrap_or_else(|| render::default_batch_size(total));
+        let (partial, trace) =
+            render::trace_all(&renderer, threads, batch_size, !args.job.quiet).map_err(Failure::Other)?;
         timings.trace = trace;
-        (partial, batch_size)
+        (partial, batch_size, None)
     };
-    finish(
-        &args.job, &bundle, &job, &renderer, &partial, threads, batch_size, timings, start,
-    )
+    let run = Run { partial, threads, batch_size, timings, cluster: cluster_report };
+    finish(&args.job, &bundle, &job, &renderer, run, start)
 }
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
@@ -254,13 +220,11 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         if s.is_finite() && s > 0.0 {
             Ok(std::time::Duration::from_secs_f64(s))
         } else {
-            Err(Failure::Input(format!(
-                "{flag} {s}: use a positive number of seconds"
-            )))
+            Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds")))
         }
     };
-    let batch_size = positive("--batch-size", args.batch_size)?
-        .unwrap_or_else(|| cluster_batch_size(renderer.total_paths()));
+    let batch_size =
+        positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(renderer.total_paths()));
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -278,44 +242,40 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         local_workers: 0,
         worker_threads: None,
     };
-    let (sum, report) = cluster::serve::run(
-        &bundle,
-        &job,
-        renderer.patches(),
-        renderer.frames(),
-        &options,
-    )
-    .map_err(Failure::Other)?;
+    let (sum, report) =
+        cluster::serve::run(&bundle, &job, renderer.patches(), renderer.frames(), &options).map_err(Failure::Other)?;
     timings.trace = report.trace_seconds;
-    finish(
-        &args.job, &bundle, &job, &renderer, &sum, 0, batch_size, timings, start,
-    )?;
+    let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
+    finish(&args.job, &bundle, &job, &renderer, run, start)?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
 }
 
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {
-    std::fs::create_dir_all(out).map_err(|e| {
-        Failure::Other(format!(
-            "{}: cannot create the output folder: {e}",
-            out.display()
-        ))
-    })
+    std::fs::create_dir_all(out)
+        .map_err(|e| Failure::Other(format!("{}: cannot create the output folder: {e}", out.display())))
+}
+
+/// A finished trace: the exact sum and how it was made.
+struct Run {
+    partial: relight_engine::Partial,
+    threads: usize,
+    batch_size: u64,
+    timings: Timings,
+    cluster: Option<cluster::serve::Report>,
 }
 
 /// Writes `radiosity.npy`, the frames and `run.json`, and prints the summary.
-#[allow(clippy::too_many_arguments)]
 fn finish(
     args: &JobArgs,
     bundle: &Bundle,
     job: &relight_engine::Job,
     renderer: &relight_engine::Renderer,
-    partial: &relight_engine::Partial,
-    threads: usize,
-    batch_size: u64,
-    mut timings: Timings,
+    run: Run,
     start: Instant,
 ) -> Result<(), Failure> {
+    let Run { partial, threads, batch_size, mut timings, cluster } = run;
+    let partial = &partial;
     let out = &args.out;
     let output_start = Instant::now();
     let radiosity = renderer.radiosity(partial);
@@ -326,12 +286,10 @@ fn finish(
     timings.output = output_start.elapsed().as_secs_f64();
     let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
+    summary.cluster = cluster;
     output::write_summary(out, &summary).map_err(Failure::Other)?;
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string(&summary).expect("the summary serialises")
-        );
+        println!("{}", serde_json::to_string(&summary).expect("the summary serialises"));
     } else if !args.quiet {
         eprintln!(
             "relight: {} frames x {} patches, {} paths ({}), {:.2} M rays/s; wrote {}",
@@ -384,5 +342,6 @@ pub fn summarise(
         rays_per_second: stats.rays() as f64 / wall_seconds.trace.max(1e-9),
         threads,
         wall_seconds,
+        cluster: None,
     }
 }

@@ -65,53 +65,26 @@ impl View {
             .collect();
         let samples = rays
             .par_iter()
-            .map(|&(origin, direction)| {
-                match renderer.accel.nearest(origin, direction, &Plane::NONE) {
-                    None => Sample::Miss,
-                    Some(hit) => {
-                        let point = origin + direction * hit.distance;
-                        let (corners, weights) =
-                            locate(renderer, &patch_corners, hit.patch as usize, point);
-                        Sample::Patch {
-                            patch: hit.patch,
-                            corners,
-                            weights,
-                            distance: hit.distance,
-                        }
-                    }
+            .map(|&(origin, direction)| match renderer.accel.nearest(origin, direction, &Plane::NONE) {
+                None => Sample::Miss,
+                Some(hit) => {
+                    let point = origin + direction * hit.distance;
+                    let (corners, weights) = locate(renderer, &patch_corners, hit.patch as usize, point);
+                    Sample::Patch { patch: hit.patch, corners, weights, distance: hit.distance }
                 }
             })
             .collect();
-        View {
-            camera: camera.clone(),
-            samples,
-            rays,
-            patch_corners,
-            corner_count,
-        }
+        View { camera: camera.clone(), samples, rays, patch_corners, corner_count }
     }
 
     /// Shades frame `frame` of `radiosity` (frame-major, `[frame][patch][rgb]`). Also returns
     /// whether each pixel shows the emitter (left out of the exposure).
-    pub fn shade(
-        &self,
-        renderer: &Renderer,
-        radiosity: &[f32],
-        frame: usize,
-    ) -> (Image, Vec<bool>) {
+    pub fn shade(&self, renderer: &Renderer, radiosity: &[f32], frame: usize) -> (Image, Vec<bool>) {
         let patches = renderer.patches();
         let values = &radiosity[frame * patches * 3..(frame + 1) * patches * 3];
-        let value = |patch: usize| {
-            [
-                values[patch * 3],
-                values[patch * 3 + 1],
-                values[patch * 3 + 2],
-            ]
-        };
+        let value = |patch: usize| [values[patch * 3], values[patch * 3 + 1], values[patch * 3 + 2]];
         let corners = match self.camera.shading {
-            Shading::Smooth => {
-                corner_values(renderer, &self.patch_corners, self.corner_count, values)
-            }
+            Shading::Smooth => corner_values(renderer, &self.patch_corners, self.corner_count, values),
             Shading::Flat => Vec::new(),
         };
         let pose = &renderer.light.poses[frame];
@@ -121,11 +94,8 @@ impl View {
         let mut emitter = vec![false; (w * h) as usize];
         let sw = w * SUPERSAMPLE;
         let share = 1.0 / (SUPERSAMPLE * SUPERSAMPLE) as f32;
-        for (index, (sample, &(origin, direction))) in
-            self.samples.iter().zip(&self.rays).enumerate()
-        {
-            let pixel = ((index as u32 / sw / SUPERSAMPLE) * w + (index as u32 % sw) / SUPERSAMPLE)
-                as usize;
+        for (index, (sample, &(origin, direction))) in self.samples.iter().zip(&self.rays).enumerate() {
+            let pixel = ((index as u32 / sw / SUPERSAMPLE) * w + (index as u32 % sw) / SUPERSAMPLE) as usize;
             let scene_distance = match sample {
                 Sample::Miss => f32::INFINITY,
                 Sample::Patch { distance, .. } => *distance,
@@ -136,15 +106,7 @@ impl View {
                     exitance
                 }
                 (_, Sample::Miss) => [0.0; 3],
-                (
-                    _,
-                    Sample::Patch {
-                        patch,
-                        corners: ids,
-                        weights,
-                        ..
-                    },
-                ) => match self.camera.shading {
+                (_, Sample::Patch { patch, corners: ids, weights, .. }) => match self.camera.shading {
                     Shading::Flat => value(*patch as usize),
                     Shading::Smooth => {
                         let mut out = [0.0; 3];
@@ -161,14 +123,7 @@ impl View {
                 pixels[pixel][c] += colour[c] * share;
             }
         }
-        (
-            Image {
-                width: w,
-                height: h,
-                pixels,
-            },
-            emitter,
-        )
+        (Image { width: w, height: h, pixels }, emitter)
     }
 }
 
@@ -203,10 +158,7 @@ fn corner_table(renderer: &Renderer) -> (Vec<Vec<u32>>, usize) {
                 .iter()
                 .map(|v| {
                     let p = (*v / q).round();
-                    let key = (
-                        [p.x as i64, p.y as i64, p.z as i64],
-                        [n.x as i64, n.y as i64, n.z as i64],
-                    );
+                    let key = ([p.x as i64, p.y as i64, p.z as i64], [n.x as i64, n.y as i64, n.z as i64]);
                     let next = ids.len() as u32;
                     *ids.entry(key).or_insert(next)
                 })
@@ -217,12 +169,7 @@ fn corner_table(renderer: &Renderer) -> (Vec<Vec<u32>>, usize) {
 }
 
 /// Radiosity at each corner: the area-weighted mean of the patches sharing it.
-fn corner_values(
-    renderer: &Renderer,
-    table: &[Vec<u32>],
-    count: usize,
-    values: &[f32],
-) -> Vec<[f32; 3]> {
+fn corner_values(renderer: &Renderer, table: &[Vec<u32>], count: usize, values: &[f32]) -> Vec<[f32; 3]> {
     let mut sums = vec![([0.0f64; 3], 0.0f64); count];
     for (i, (patch, ids)) in renderer.scene.patches.iter().zip(table).enumerate() {
         for &id in ids {
@@ -233,19 +180,12 @@ fn corner_values(
             entry.1 += patch.area;
         }
     }
-    sums.iter()
-        .map(|(s, a)| [(s[0] / a) as f32, (s[1] / a) as f32, (s[2] / a) as f32])
-        .collect()
+    sums.iter().map(|(s, a)| [(s[0] / a) as f32, (s[1] / a) as f32, (s[2] / a) as f32]).collect()
 }
 
 /// The fan triangle of `patch` containing `point` (or nearest to containing it), as corner
 /// ids and clamped barycentric weights.
-fn locate(
-    renderer: &Renderer,
-    table: &[Vec<u32>],
-    patch: usize,
-    point: Vec3,
-) -> ([u32; 3], [f32; 3]) {
+fn locate(renderer: &Renderer, table: &[Vec<u32>], patch: usize, point: Vec3) -> ([u32; 3], [f32; 3]) {
     let p = &renderer.scene.patches[patch];
     let ids = &table[patch];
     let mut best = ([0u32; 3], [1.0f32, 0.0, 0.0], f32::NEG_INFINITY);
@@ -258,11 +198,7 @@ fn locate(
         if inside > best.2 {
             let w = [wa.max(0.0), wb.max(0.0), wc.max(0.0)];
             let sum = (w[0] + w[1] + w[2]).max(f32::MIN_POSITIVE);
-            best = (
-                [ids[0], ids[k + 1], ids[k + 2]],
-                [w[0] / sum, w[1] / sum, w[2] / sum],
-                inside,
-            );
+            best = ([ids[0], ids[k + 1], ids[k + 2]], [w[0] / sum, w[1] / sum, w[2] / sum], inside);
         }
     }
     (best.0, best.1)
@@ -284,11 +220,7 @@ pub fn exposure(frames: &[(Image, Vec<bool>)]) -> f32 {
     let mut values: Vec<f32> = frames
         .iter()
         .flat_map(|(im, emitter)| {
-            im.pixels
-                .iter()
-                .zip(emitter)
-                .filter(|(_, e)| !**e)
-                .map(|(p, _)| p[0].max(p[1]).max(p[2]))
+            im.pixels.iter().zip(emitter).filter(|(_, e)| !**e).map(|(p, _)| p[0].max(p[1]).max(p[2]))
         })
         .filter(|v| *v > 0.0)
         .collect();
@@ -306,30 +238,17 @@ pub fn exposure(frames: &[(Image, Vec<bool>)]) -> f32 {
 
 fn srgb(linear: f32) -> u8 {
     let x = linear.clamp(0.0, 1.0);
-    let encoded = if x <= 0.003_130_8 {
-        12.92 * x
-    } else {
-        1.055 * x.powf(1.0 / 2.4) - 0.055
-    };
+    let encoded = if x <= 0.003_130_8 { 12.92 * x } else { 1.055 * x.powf(1.0 / 2.4) - 0.055 };
     (encoded * 255.0 + 0.5) as u8
 }
 
 /// Writes a tone-mapped (exposure, clamp, sRGB) 8-bit PNG preview.
 pub fn write_png(path: &Path, image: &Image, exposure: f32) -> Result<(), String> {
-    let bytes: Vec<u8> = image
-        .pixels
-        .iter()
-        .flat_map(|p| p.map(|c| srgb(c * exposure)))
-        .collect();
-    let file = std::fs::File::create(path)
-        .map_err(|e| format!("{}: cannot create: {e}", path.display()))?;
+    let bytes: Vec<u8> = image.pixels.iter().flat_map(|p| p.map(|c| srgb(c * exposure))).collect();
+    let file = std::fs::File::create(path).map_err(|e| format!("{}: cannot create: {e}", path.display()))?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), image.width, image.height);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder
-        .write_header()
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    writer
-        .write_image_data(&bytes)
-        .map_err(|e| format!("{}: {e}", path.display()))
+    let mut writer = encoder.write_header().map_err(|e| format!("{}: {e}", path.display()))?;
+    writer.write_image_data(&bytes).map_err(|e| format!("{}: {e}", path.display()))
 }

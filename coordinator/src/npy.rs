@@ -4,17 +4,9 @@ use std::io::Write;
 
 /// Encodes `data` (row-major, C order) with the given `shape` as `.npy` bytes.
 pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
-    assert_eq!(
-        shape.iter().product::<usize>(),
-        data.len(),
-        "npy shape does not match the data"
-    );
+    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match the data");
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_text = if dims.len() == 1 {
-        format!("({},)", dims[0])
-    } else {
-        format!("({})", dims.join(", "))
-    };
+    let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
     // Magic (6) + version (2) + header length (2) + header, padded with spaces to a multiple
     // of 64 and ended by a newline.
@@ -26,8 +18,7 @@ pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
     for value in data {
-        out.write_all(&value.to_le_bytes())
-            .expect("writing to a Vec cannot fail");
+        out.write_all(&value.to_le_bytes()).expect("writing to a Vec cannot fail");
     }
     out
 }
@@ -46,10 +37,8 @@ pub fn decode_f32(bytes: &[u8]) -> Option<(Vec<usize>, Vec<f32>)> {
         .filter(|s| !s.is_empty())
         .map(|s| s.parse().ok())
         .collect::<Option<_>>()?;
-    let data: Vec<f32> = bytes[10 + header_len..]
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+    let data: Vec<f32> =
+        bytes[10 + header_len..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     (shape.iter().product::<usize>() == data.len()).then_some((shape, data))
 }
 

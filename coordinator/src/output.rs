@@ -46,6 +46,9 @@ pub struct RunSummary {
     pub rays_per_second: f64,
     pub threads: usize,
     pub wall_seconds: Timings,
+    /// Present when the run went through the cluster (`serve`, `--local-workers`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cluster: Option<crate::cluster::serve::Report>,
 }
 
 /// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2.
@@ -64,10 +67,7 @@ pub fn write_frames(
     let dir = out.join("frames");
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
     let view = View::new(renderer, camera);
-    let frames: Vec<_> = (0..renderer.frames())
-        .into_par_iter()
-        .map(|k| view.shade(renderer, radiosity, k))
-        .collect();
+    let frames: Vec<_> = (0..renderer.frames()).into_par_iter().map(|k| view.shade(renderer, radiosity, k)).collect();
     let exposure = image::exposure(&frames);
     frames.par_iter().enumerate().try_for_each(|(k, (im, _))| {
         image::write_exr(&dir.join(format!("frame.{:04}.exr", k + 1)), im)?;

@@ -39,10 +39,7 @@ impl ProgressBar {
                 std::thread::sleep(Duration::from_millis(100));
             }
         });
-        ProgressBar {
-            stop,
-            thread: Some(thread),
-        }
+        ProgressBar { stop, thread: Some(thread) }
     }
 
     pub fn finish(mut self) {

@@ -12,9 +12,7 @@ pub type Batch = std::ops::Range<u64>;
 /// Cuts `0..total` into batches of `size` ids (the last may be shorter).
 pub fn plan(total: u64, size: u64) -> Vec<Batch> {
     assert!(size > 0, "batch size must be positive");
-    (0..total.div_ceil(size))
-        .map(|b| b * size..((b + 1) * size).min(total))
-        .collect()
+    (0..total.div_ceil(size)).map(|b| b * size..((b + 1) * size).min(total)).collect()
 }
 
 /// The default in-process batch size: the whole job (batches matter to the cluster; here they
@@ -48,7 +46,10 @@ pub fn trace_all(
         bar.finish();
     }
     if sum.overflowed {
-        return Err("an accumulator overflowed: the job's deposits exceed the fixed-point range (please report this job)".into());
+        return Err(
+            "an accumulator overflowed: the job's deposits exceed the fixed-point range (please report this job)"
+                .into(),
+        );
     }
     Ok((sum, seconds))
 }
@@ -63,9 +64,7 @@ mod tests {
             let batches = plan(total, size);
             let ids: Vec<u64> = batches.iter().flat_map(|b| b.clone()).collect();
             assert_eq!(ids, (0..total).collect::<Vec<_>>());
-            assert!(batches
-                .iter()
-                .all(|b| b.end - b.start <= size && b.end > b.start));
+            assert!(batches.iter().all(|b| b.end - b.start <= size && b.end > b.start));
         }
     }
 }

@@ -34,25 +34,11 @@ pub struct TraceStats {
 impl TraceStats {
     /// The counters in a fixed order (for digests and checkpoints).
     pub fn to_words(&self) -> [u64; 6] {
-        [
-            self.paths,
-            self.rays_nearest,
-            self.rays_shadow,
-            self.hits,
-            self.escaped,
-            self.truncated,
-        ]
+        [self.paths, self.rays_nearest, self.rays_shadow, self.hits, self.escaped, self.truncated]
     }
 
     pub fn from_words(w: [u64; 6]) -> TraceStats {
-        TraceStats {
-            paths: w[0],
-            rays_nearest: w[1],
-            rays_shadow: w[2],
-            hits: w[3],
-            escaped: w[4],
-            truncated: w[5],
-        }
+        TraceStats { paths: w[0], rays_nearest: w[1], rays_shadow: w[2], hits: w[3], escaped: w[4], truncated: w[5] }
     }
 
     /// All rays traced, nearest and shadow.
@@ -96,10 +82,7 @@ impl Partial {
     /// Converts a deposit (units of `Phi_ref / N`, in `[0, 1]`) to fixed point.
     #[inline(always)]
     pub fn quantise(deposit: f64) -> u64 {
-        debug_assert!(
-            (0.0..=1.0 + 1e-9).contains(&deposit),
-            "deposit {deposit} out of [0, 1]"
-        );
+        debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
         (deposit * SCALE).round() as u64
     }
 
@@ -114,11 +97,7 @@ impl Partial {
 
     /// Adds another partial of the same shape; commutative and associative, exactly.
     pub fn merge(&mut self, other: &Partial) {
-        assert_eq!(
-            (self.patches, self.frames),
-            (other.patches, other.frames),
-            "merging partials of different shapes"
-        );
+        assert_eq!((self.patches, self.frames), (other.patches, other.frames), "merging partials of different shapes");
         for (a, b) in self.values.iter_mut().zip(&other.values) {
             let (sum, carry) = a.overflowing_add(*b);
             *a = sum;
@@ -131,28 +110,28 @@ impl Partial {
     /// Whether adding `other` would overflow any accumulator (checked before merging results
     /// from the network).
     pub fn would_overflow(&self, other: &Partial) -> bool {
-        self.values
-            .iter()
-            .zip(&other.values)
-            .any(|(a, b)| a.checked_add(*b).is_none())
+        self.values.iter().zip(&other.values).any(|(a, b)| a.checked_add(*b).is_none())
     }
 
-    /// SHA-256 of the shape, counters and values: equal digests mean equal bits.
+    /// A 256-bit digest of the shape, counters and values: equal digests mean equal bits
+    /// (for honest peers; not a defence against a forger, who is kept out by the token). Four
+    /// independent multiply-xorshift lanes over the words, fast enough to run on every result.
     pub fn digest(&self) -> [u8; 32] {
-        use sha2::{Digest, Sha256};
-        let mut h = Sha256::new();
-        for word in [self.patches as u64, self.frames as u64]
-            .into_iter()
-            .chain(self.stats.to_words())
-        {
-            h.update(word.to_le_bytes());
+        const K: [u64; 4] =
+            [0x9E37_79B9_7F4A_7C15, 0xC2B2_AE3D_27D4_EB4F, 0x1656_67B1_9E37_79F9, 0x85EB_CA77_C2B2_AE63];
+        let mut lanes = [0x243F_6A88_85A3_08D3u64, 0x1319_8A2E_0370_7344, 0xA409_3822_299F_31D0, 0x082E_FA98_EC4E_6C89];
+        let header = [self.patches as u64, self.frames as u64, self.values.len() as u64];
+        let stats = self.stats.to_words();
+        let words = header.iter().chain(stats.iter()).chain(self.values.iter());
+        for (i, &w) in words.enumerate() {
+            let lane = &mut lanes[i % 4];
+            *lane = (*lane ^ w).wrapping_mul(K[i % 4]).rotate_left(29);
         }
-        let mut bytes = Vec::with_capacity(self.values.len() * 8);
-        for v in &self.values {
-            bytes.extend_from_slice(&v.to_le_bytes());
+        let mut out = [0u8; 32];
+        for (i, lane) in lanes.iter().enumerate() {
+            out[i * 8..i * 8 + 8].copy_from_slice(&crate::rng::splitmix64(*lane ^ K[(i + 1) % 4]).to_le_bytes());
         }
-        h.update(&bytes);
-        h.finalize().into()
+        out
     }
 
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.

@@ -14,14 +14,8 @@ pub mod embedded {
     pub const JOB_NAME: &str = "cornell/job.toml";
     pub const JOB: &str = include_str!("../../scenes/cornell/job.toml");
     pub const FILES: &[(&str, &str)] = &[
-        (
-            "cornell.obj",
-            include_str!("../../scenes/cornell/cornell.obj"),
-        ),
-        (
-            "cornell.mtl",
-            include_str!("../../scenes/cornell/cornell.mtl"),
-        ),
+        ("cornell.obj", include_str!("../../scenes/cornell/cornell.obj")),
+        ("cornell.mtl", include_str!("../../scenes/cornell/cornell.mtl")),
     ];
 }
 
@@ -43,10 +37,7 @@ impl Bundle {
         let mut files = BTreeMap::new();
         let obj_text = obj::read_text(&job.scene_path)?;
         let dir = job_path.parent().unwrap_or(Path::new("."));
-        let obj_dir = Path::new(&job.scene)
-            .parent()
-            .unwrap_or(Path::new(""))
-            .to_path_buf();
+        let obj_dir = Path::new(&job.scene).parent().unwrap_or(Path::new("")).to_path_buf();
         // Parse once with a loader that reads each MTL from disk, so the bundle holds exactly
         // the files the scene uses and every error is found here, with its line.
         obj::parse_obj(&job.scene_path, &obj_text, &mut |name, line| {
@@ -56,10 +47,7 @@ impl Bundle {
                 InputError::line(
                     &job.scene_path,
                     line,
-                    format!(
-                        "cannot read material library `{name}` ({}): check the `mtllib` name",
-                        e.message
-                    ),
+                    format!("cannot read material library `{name}` ({}): check the `mtllib` name", e.message),
                 )
             })?;
             let materials = obj::parse_mtl(&path, &text)?;
@@ -67,11 +55,7 @@ impl Bundle {
             Ok(materials)
         })?;
         files.insert(job.scene.clone(), obj_text);
-        Ok(Bundle {
-            job_path: job_path.to_path_buf(),
-            job_text,
-            files,
-        })
+        Ok(Bundle { job_path: job_path.to_path_buf(), job_text, files })
     }
 
     /// The embedded Cornell box example.
@@ -79,10 +63,7 @@ impl Bundle {
         Bundle {
             job_path: PathBuf::from(format!("(embedded)/{}", embedded::JOB_NAME)),
             job_text: embedded::JOB.to_string(),
-            files: embedded::FILES
-                .iter()
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .collect(),
+            files: embedded::FILES.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
         }
     }
 
@@ -105,15 +86,8 @@ impl Bundle {
     /// Builds the patches of `job`'s scene from the bundle's texts.
     pub fn scene(&self, job: &Job) -> Result<Scene> {
         let obj_text = self.text(&job.scene, &job.scene_path)?;
-        let obj_dir = Path::new(&job.scene)
-            .parent()
-            .unwrap_or(Path::new(""))
-            .to_path_buf();
-        let mesh = obj::parse_obj(&job.scene_path, obj_text, &mut |name,
-                                                                   line|
-         -> Result<
-            Vec<Material>,
-        > {
+        let obj_dir = Path::new(&job.scene).parent().unwrap_or(Path::new("")).to_path_buf();
+        let mesh = obj::parse_obj(&job.scene_path, obj_text, &mut |name, line| -> Result<Vec<Material>> {
             let relative = obj_dir.join(name).to_string_lossy().into_owned();
             let path = self.dir().join(&relative);
             let text = self.text(&relative, &path).map_err(|e| {
@@ -154,11 +128,6 @@ impl Bundle {
 /// Builds the renderer for `job` (already parsed from `bundle`, possibly with overrides).
 pub fn prepare(bundle: &Bundle, job: &Job) -> Result<Renderer> {
     let scene = bundle.scene(job)?;
-    let settings = Settings {
-        method: job.method,
-        paths: job.paths,
-        seed: job.seed,
-        walk: job.walk,
-    };
+    let settings = Settings { method: job.method, paths: job.paths, seed: job.seed, walk: job.walk };
     Ok(Renderer::new(scene, job.light.clone(), settings))
 }

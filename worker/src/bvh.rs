@@ -35,15 +35,9 @@ pub struct Plane {
 
 impl Plane {
     /// Excludes nothing.
-    pub const NONE: Plane = Plane {
-        normal: Vec3A::ZERO,
-        offset: 0.0,
-    };
+    pub const NONE: Plane = Plane { normal: Vec3A::ZERO, offset: 0.0 };
     pub fn new(normal: Vec3, point: Vec3) -> Plane {
-        Plane {
-            normal: normal.into(),
-            offset: normal.dot(point),
-        }
+        Plane { normal: normal.into(), offset: normal.dot(point) }
     }
 }
 
@@ -110,41 +104,21 @@ impl Accel {
         for (index, patch) in scene.patches.iter().enumerate() {
             for [a, b, c] in patch.fan() {
                 let (a, b, c) = (Vec3A::from(a), Vec3A::from(b), Vec3A::from(c));
-                shapes.push(Triangle {
-                    v0: a,
-                    v1: b,
-                    v2: c,
-                });
-                tris.push(Tri {
-                    v0: a,
-                    e1: b - a,
-                    e2: c - a,
-                    normal: patch.normal.into(),
-                    patch: index as u32,
-                });
+                shapes.push(Triangle { v0: a, v1: b, v2: c });
+                tris.push(Tri { v0: a, e1: b - a, e2: c - a, normal: patch.normal.into(), patch: index as u32 });
             }
         }
         let mut params = BvhBuildParams::medium_build();
         params.search_depth_threshold = 0;
         let bvh = build_cwbvh_from_tris(&shapes, params, &mut Duration::default());
-        let ordered = bvh
-            .primitive_indices
-            .iter()
-            .map(|&i| tris[i as usize])
-            .collect();
+        let ordered = bvh.primitive_indices.iter().map(|&i| tris[i as usize]).collect();
         let scale = scene.scale();
-        Accel {
-            bvh,
-            tris: ordered,
-            backoff: 2e-4 + scale * 1e-6,
-            plane_eps: scale * 1e-5,
-        }
+        Accel { bvh, tris: ordered, backoff: 2e-4 + scale * 1e-6, plane_eps: scale * 1e-5 }
     }
 
     #[inline(always)]
     fn excluded(&self, tri: &Tri, plane: &Plane) -> bool {
-        tri.normal.dot(plane.normal).abs() > 0.99999
-            && (plane.normal.dot(tri.v0) - plane.offset).abs() < self.plane_eps
+        tri.normal.dot(plane.normal).abs() > 0.99999 && (plane.normal.dot(tri.v0) - plane.offset).abs() < self.plane_eps
     }
 
     #[inline(always)]
@@ -167,10 +141,7 @@ impl Accel {
                 t
             }
         });
-        found.then(|| Hit {
-            patch: self.tris[hit.primitive_id as usize].patch,
-            distance: hit.t - self.backoff,
-        })
+        found.then(|| Hit { patch: self.tris[hit.primitive_id as usize].patch, distance: hit.t - self.backoff })
     }
 
     /// Whether anything blocks the open segment `from -> to`, ignoring triangles in either
@@ -186,8 +157,7 @@ impl Accel {
         !self.bvh.ray_traverse_miss(ray, |r, id| {
             let tri = &self.tris[id];
             let t = tri.intersect(r);
-            if t < f32::INFINITY && (self.excluded(tri, from_plane) || self.excluded(tri, to_plane))
-            {
+            if t < f32::INFINITY && (self.excluded(tri, from_plane) || self.excluded(tri, to_plane)) {
                 f32::INFINITY
             } else {
                 t

@@ -30,11 +30,7 @@ pub struct InputError {
 
 impl InputError {
     pub fn new(file: impl AsRef<Path>, location: Location, message: impl Into<String>) -> Self {
-        InputError {
-            file: file.as_ref().to_path_buf(),
-            location,
-            message: message.into(),
-        }
+        InputError { file: file.as_ref().to_path_buf(), location, message: message.into() }
     }
     pub fn file(file: impl AsRef<Path>, message: impl Into<String>) -> Self {
         Self::new(file, Location::File, message)

@@ -203,35 +203,17 @@ impl Job {
         let file: JobFile = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
         let key = |k: &str, m: String| InputError::key(path, k, m);
         if file.paths < 1 || file.paths as u64 > MAX_PATHS {
-            return Err(key(
-                "paths",
-                format!(
-                    "{} paths: use a whole number from 1 to {MAX_PATHS}",
-                    file.paths
-                ),
-            ));
+            return Err(key("paths", format!("{} paths: use a whole number from 1 to {MAX_PATHS}", file.paths)));
         }
         let patch_size = match file.patch_size {
             None => None,
             Some(size) if size.is_finite() && size > 0.0 => Some(size as f32),
-            Some(size) => {
-                return Err(key(
-                    "patch_size",
-                    format!("{size}: use a positive length in scene units"),
-                ))
-            }
+            Some(size) => return Err(key("patch_size", format!("{size}: use a positive length in scene units"))),
         };
         let light = light_from_file(path, &file.light)?;
-        let camera = file
-            .camera
-            .as_ref()
-            .map(|c| camera_from_file(path, c))
-            .transpose()?;
+        let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;
         if file.scene.trim().is_empty() {
-            return Err(key(
-                "scene",
-                "empty: name the OBJ file, relative to the job file".into(),
-            ));
+            return Err(key("scene", "empty: name the OBJ file, relative to the job file".into()));
         }
         let dir = path.parent().unwrap_or(Path::new("."));
         Ok(Job {
@@ -255,9 +237,7 @@ impl Job {
         }
         if let Some(paths) = overrides.paths {
             if paths < 1 || paths > MAX_PATHS {
-                return Err(format!(
-                    "--paths {paths}: use a whole number from 1 to {MAX_PATHS}"
-                ));
+                return Err(format!("--paths {paths}: use a whole number from 1 to {MAX_PATHS}"));
             }
             self.paths = paths;
         }
@@ -294,11 +274,7 @@ fn vec3(path: &Path, key: &str, value: [f64; 3]) -> Result<Vec3> {
     if value.iter().all(|c| c.is_finite() && c.abs() < 1e30) {
         Ok(Vec3::new(value[0] as f32, value[1] as f32, value[2] as f32))
     } else {
-        Err(InputError::key(
-            path,
-            key,
-            format!("{value:?} is not finite: use ordinary numbers"),
-        ))
+        Err(InputError::key(path, key, format!("{value:?} is not finite: use ordinary numbers")))
     }
 }
 
@@ -308,10 +284,7 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
     let v = vec3(path, "light.v", file.v)?;
     let power = vec3(path, "light.power", file.power)?;
     if power.min_element() < 0.0 {
-        return Err(key(
-            "light.power",
-            format!("{:?} is negative: power is W per channel, >= 0", file.power),
-        ));
+        return Err(key("light.power", format!("{:?} is negative: power is W per channel, >= 0", file.power)));
     }
     if !(u.cross(v).length() > 0.0) {
         return Err(key(
@@ -320,17 +293,11 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
         ));
     }
     let centres = match (&file.positions, &file.path) {
-        (Some(_), Some(_)) => {
-            return Err(key(
-                "light.path",
-                "give either `positions` or `path`, not both".into(),
-            ))
-        }
+        (Some(_), Some(_)) => return Err(key("light.path", "give either `positions` or `path`, not both".into())),
         (None, None) => {
             return Err(key(
                 "light.positions",
-                "missing: give `positions = [[x, y, z], ...]` or `path = { from, to, frames }`"
-                    .into(),
+                "missing: give `positions = [[x, y, z], ...]` or `path = { from, to, frames }`".into(),
             ))
         }
         (Some(list), None) => list
@@ -340,41 +307,21 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
             .collect::<Result<Vec<_>>>()?,
         (None, Some(p)) => {
             if p.frames < 1 || p.frames as usize > MAX_FRAMES {
-                return Err(key(
-                    "light.path.frames",
-                    format!("{}: use 1 to {MAX_FRAMES} frames", p.frames),
-                ));
+                return Err(key("light.path.frames", format!("{}: use 1 to {MAX_FRAMES} frames", p.frames)));
             }
             let from = vec3(path, "light.path.from", p.from)?;
             let to = vec3(path, "light.path.to", p.to)?;
             let n = p.frames as usize;
-            (0..n)
-                .map(|k| {
-                    if n == 1 {
-                        from
-                    } else {
-                        from.lerp(to, k as f32 / (n - 1) as f32)
-                    }
-                })
-                .collect()
+            (0..n).map(|k| if n == 1 { from } else { from.lerp(to, k as f32 / (n - 1) as f32) }).collect()
         }
     };
     if centres.is_empty() {
-        return Err(key(
-            "light.positions",
-            "zero frames: give at least one position".into(),
-        ));
+        return Err(key("light.positions", "zero frames: give at least one position".into()));
     }
     if centres.len() > MAX_FRAMES {
-        return Err(key(
-            "light.positions",
-            format!("{} frames: at most {MAX_FRAMES}", centres.len()),
-        ));
+        return Err(key("light.positions", format!("{} frames: at most {MAX_FRAMES}", centres.len())));
     }
-    let poses = centres
-        .into_iter()
-        .map(|centre| LightPose::new(centre, u, v, power))
-        .collect();
+    let poses = centres.into_iter().map(|centre| LightPose::new(centre, u, v, power)).collect();
     Ok(Light::new(poses))
 }
 
@@ -385,22 +332,13 @@ fn camera_from_file(path: &Path, file: &CameraFile) -> Result<Camera> {
     let up = vec3(path, "camera.up", file.up)?;
     let forward = look_at - eye;
     if !(forward.length() > 0.0) {
-        return Err(key(
-            "camera.look_at",
-            "equals camera.eye: look at a point away from the eye".into(),
-        ));
+        return Err(key("camera.look_at", "equals camera.eye: look at a point away from the eye".into()));
     }
     if !(forward.normalize().cross(up).length() > 1e-4) {
-        return Err(key(
-            "camera.up",
-            "is parallel to the view direction (or zero): give another up vector".into(),
-        ));
+        return Err(key("camera.up", "is parallel to the view direction (or zero): give another up vector".into()));
     }
     if !(file.fov_y_deg > 0.0 && file.fov_y_deg < 179.0) {
-        return Err(key(
-            "camera.fov_y_deg",
-            format!("{}: use an angle between 0 and 179 degrees", file.fov_y_deg),
-        ));
+        return Err(key("camera.fov_y_deg", format!("{}: use an angle between 0 and 179 degrees", file.fov_y_deg)));
     }
     let side = |k: &str, s: i64| {
         if s >= 1 && s <= MAX_IMAGE_SIDE as i64 {

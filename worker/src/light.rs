@@ -24,18 +24,8 @@ impl LightPose {
     pub fn new(centre: Vec3, u: Vec3, v: Vec3, power: Vec3) -> Self {
         let cross = u.cross(v);
         let area = cross.length();
-        assert!(
-            area > 0.0,
-            "a light needs a positive area (validated by the job reader)"
-        );
-        LightPose {
-            centre,
-            u,
-            v,
-            normal: cross / area,
-            area,
-            power,
-        }
+        assert!(area > 0.0, "a light needs a positive area (validated by the job reader)");
+        LightPose { centre, u, v, normal: cross / area, area, power }
     }
 
     /// `x_k(s, t) = c_k + s u + t v`, with `(s, t)` in `[-1/2, 1/2]^2`.
@@ -46,12 +36,7 @@ impl LightPose {
 
     /// The emitter's corners, counter-clockwise about `normal`.
     pub fn corners(&self) -> [Vec3; 4] {
-        [
-            self.point(-0.5, -0.5),
-            self.point(0.5, -0.5),
-            self.point(0.5, 0.5),
-            self.point(-0.5, 0.5),
-        ]
+        [self.point(-0.5, -0.5), self.point(0.5, -0.5), self.point(0.5, 0.5), self.point(-0.5, 0.5)]
     }
 }
 
@@ -63,20 +48,13 @@ pub struct Light {
 
 impl Light {
     pub fn new(poses: Vec<LightPose>) -> Self {
-        assert!(
-            !poses.is_empty(),
-            "a light needs at least one frame (validated by the job reader)"
-        );
+        assert!(!poses.is_empty(), "a light needs at least one frame (validated by the job reader)");
         Light { poses }
     }
 
     /// The largest power of any channel in any frame; deposits are stored relative to it.
     pub fn reference_power(&self) -> f64 {
-        let max = self
-            .poses
-            .iter()
-            .map(|p| p.power.max_element())
-            .fold(0.0f32, f32::max);
+        let max = self.poses.iter().map(|p| p.power.max_element()).fold(0.0f32, f32::max);
         if max > 0.0 {
             max as f64
         } else {

@@ -48,10 +48,7 @@ pub fn load_obj(path: &Path) -> Result<ObjMesh> {
             InputError::line(
                 path,
                 line,
-                format!(
-                    "cannot read material library `{name}` ({}): check the `mtllib` name",
-                    e.message
-                ),
+                format!("cannot read material library `{name}` ({}): check the `mtllib` name", e.message),
             )
         })?;
         parse_mtl(&mtl_path, &text)
@@ -60,16 +57,9 @@ pub fn load_obj(path: &Path) -> Result<ObjMesh> {
 
 /// Reads a whole text file, mapping I/O failures to a one-line error.
 pub fn read_text(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| InputError::file(path, format!("cannot read file: {e}")))?;
+    let bytes = std::fs::read(path).map_err(|e| InputError::file(path, format!("cannot read file: {e}")))?;
     String::from_utf8(bytes).map_err(|e| {
-        InputError::file(
-            path,
-            format!(
-                "not UTF-8 text (byte {}): save it as UTF-8",
-                e.utf8_error().valid_up_to()
-            ),
-        )
+        InputError::file(path, format!("not UTF-8 text (byte {}): save it as UTF-8", e.utf8_error().valid_up_to()))
     })
 }
 
@@ -79,10 +69,7 @@ pub fn parse_obj(
     text: &str,
     load_mtl: &mut dyn FnMut(&str, usize) -> Result<Vec<Material>>,
 ) -> Result<ObjMesh> {
-    let mut mesh = ObjMesh {
-        path: path.to_path_buf(),
-        ..Default::default()
-    };
+    let mut mesh = ObjMesh { path: path.to_path_buf(), ..Default::default() };
     let mut by_name: HashMap<String, usize> = HashMap::new();
     let mut current: Option<usize> = None;
     for (index, raw) in text.lines().enumerate() {
@@ -132,10 +119,7 @@ pub fn parse_obj(
         }
     }
     if mesh.faces.is_empty() {
-        return Err(InputError::file(
-            path,
-            "the OBJ has no faces (`f` lines): a scene needs at least one patch",
-        ));
+        return Err(InputError::file(path, "the OBJ has no faces (`f` lines): a scene needs at least one patch"));
     }
     Ok(mesh)
 }
@@ -147,9 +131,7 @@ fn rest_of_line<'a>(content: &'a str, keyword: &str) -> &'a str {
 fn parse_vertex<'a>(mut words: impl Iterator<Item = &'a str>) -> std::result::Result<Vec3, String> {
     let mut xyz = [0.0f32; 3];
     for (axis, slot) in xyz.iter_mut().enumerate() {
-        let word = words
-            .next()
-            .ok_or_else(|| format!("vertex needs 3 coordinates, found {axis}"))?;
+        let word = words.next().ok_or_else(|| format!("vertex needs 3 coordinates, found {axis}"))?;
         *slot = parse_finite(word).map_err(|m| format!("vertex coordinate {}: {m}", axis + 1))?;
     }
     // An optional 4th component (w) is allowed by the format; colours after it are not ours.
@@ -158,9 +140,7 @@ fn parse_vertex<'a>(mut words: impl Iterator<Item = &'a str>) -> std::result::Re
 
 /// Parses a finite decimal number; NaN and infinities are rejected.
 pub fn parse_finite(word: &str) -> std::result::Result<f32, String> {
-    let value: f32 = word
-        .parse()
-        .map_err(|_| format!("`{word}` is not a number"))?;
+    let value: f32 = word.parse().map_err(|_| format!("`{word}` is not a number"))?;
     if value.is_finite() {
         Ok(value)
     } else {
@@ -178,9 +158,7 @@ fn parse_face<'a>(
             return Err(format!("face has more than {MAX_FACE_VERTICES} vertices"));
         }
         let first = word.split('/').next().unwrap_or("");
-        let raw: i64 = first
-            .parse()
-            .map_err(|_| format!("face vertex `{word}` is not an index"))?;
+        let raw: i64 = first.parse().map_err(|_| format!("face vertex `{word}` is not an index"))?;
         let resolved = if raw > 0 {
             raw - 1
         } else if raw < 0 {
@@ -189,17 +167,12 @@ fn parse_face<'a>(
             return Err("face vertex index 0: OBJ indices start at 1".into());
         };
         if resolved < 0 || resolved >= vertex_count as i64 {
-            return Err(format!(
-                "face vertex {raw} does not exist ({vertex_count} vertices defined above this line)"
-            ));
+            return Err(format!("face vertex {raw} does not exist ({vertex_count} vertices defined above this line)"));
         }
         indices.push(resolved as usize);
     }
     if indices.len() < 3 {
-        return Err(format!(
-            "face has {} vertices: a patch needs at least 3",
-            indices.len()
-        ));
+        return Err(format!("face has {} vertices: a patch needs at least 3", indices.len()));
     }
     Ok(indices)
 }
@@ -218,15 +191,10 @@ pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {
                 if name.is_empty() {
                     return Err(err("`newmtl` without a name".into()));
                 }
-                materials.push(Material {
-                    name: name.to_string(),
-                    reflectance: [0.0; 3],
-                });
+                materials.push(Material { name: name.to_string(), reflectance: [0.0; 3] });
             }
             Some("Kd") => {
-                let material = materials
-                    .last_mut()
-                    .ok_or_else(|| err("`Kd` before any `newmtl`".into()))?;
+                let material = materials.last_mut().ok_or_else(|| err("`Kd` before any `newmtl`".into()))?;
                 material.reflectance = parse_reflectance(words).map_err(err)?;
             }
             _ => {}
@@ -235,13 +203,9 @@ pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {
     Ok(materials)
 }
 
-fn parse_reflectance<'a>(
-    words: impl Iterator<Item = &'a str>,
-) -> std::result::Result<[f32; 3], String> {
-    let values: Vec<f32> = words
-        .map(parse_finite)
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|m| format!("Kd: {m}"))?;
+fn parse_reflectance<'a>(words: impl Iterator<Item = &'a str>) -> std::result::Result<[f32; 3], String> {
+    let values: Vec<f32> =
+        words.map(parse_finite).collect::<std::result::Result<_, _>>().map_err(|m| format!("Kd: {m}"))?;
     let rgb = match values.as_slice() {
         [grey] => [*grey; 3],
         [r, g, b] => [*r, *g, *b],

@@ -66,17 +66,12 @@ pub fn quadrature(patch: &Patch, m: usize) -> Vec<(DVec3, f64)> {
     for [a, b, c] in patch.fan() {
         let (a, b, c) = (a.as_dvec3(), b.as_dvec3(), c.as_dvec3());
         let weight = triangle_area(a.as_vec3(), b.as_vec3(), c.as_vec3()) / (m * m) as f64;
-        let at = |i: usize, j: usize| {
-            a + (b - a) * (i as f64 / m as f64) + (c - a) * (j as f64 / m as f64)
-        };
+        let at = |i: usize, j: usize| a + (b - a) * (i as f64 / m as f64) + (c - a) * (j as f64 / m as f64);
         for j in 0..m {
             for i in 0..m - j {
                 points.push(((at(i, j) + at(i + 1, j) + at(i, j + 1)) / 3.0, weight));
                 if i + j + 1 < m {
-                    points.push((
-                        (at(i + 1, j) + at(i + 1, j + 1) + at(i, j + 1)) / 3.0,
-                        weight,
-                    ));
+                    points.push(((at(i + 1, j) + at(i + 1, j + 1) + at(i, j + 1)) / 3.0, weight));
                 }
             }
         }
@@ -103,8 +98,8 @@ pub fn direct_irradiance(scene: &Scene, pose: &LightPose) -> Vec<[f64; 3]> {
         .patches
         .par_iter()
         .map(|patch| {
-            let distance = (patch.centroid().as_dvec3() - centre).length()
-                - pose.u.length().max(pose.v.length()) as f64;
+            let distance =
+                (patch.centroid().as_dvec3() - centre).length() - pose.u.length().max(pose.v.length()) as f64;
             let mut sum = 0.0;
             for (y, w) in quadrature(patch, order(patch, distance, 64)) {
                 if (y - centre).dot(normal) > 0.0 {
@@ -131,13 +126,7 @@ impl FormFactors {
     /// `max_i |sum_j F_ij - 1|`: the quadrature error for a closed convex room.
     pub fn row_sum_error(&self) -> f64 {
         (0..self.patches)
-            .map(|i| {
-                (self.values[i * self.patches..(i + 1) * self.patches]
-                    .iter()
-                    .sum::<f64>()
-                    - 1.0)
-                    .abs()
-            })
+            .map(|i| (self.values[i * self.patches..(i + 1) * self.patches].iter().sum::<f64>() - 1.0).abs())
             .fold(0.0, f64::max)
     }
 }
@@ -145,16 +134,8 @@ impl FormFactors {
 /// Form factors between all patch pairs of a convex scene (no occlusion).
 pub fn form_factors(scene: &Scene) -> FormFactors {
     let p = scene.patches.len();
-    let polygons: Vec<Vec<DVec3>> = scene
-        .patches
-        .iter()
-        .map(|q| polygon64(&q.vertices))
-        .collect();
-    let centroids: Vec<DVec3> = scene
-        .patches
-        .iter()
-        .map(|q| q.centroid().as_dvec3())
-        .collect();
+    let polygons: Vec<Vec<DVec3>> = scene.patches.iter().map(|q| polygon64(&q.vertices)).collect();
+    let centroids: Vec<DVec3> = scene.patches.iter().map(|q| q.centroid().as_dvec3()).collect();
     let values = scene
         .patches
         .par_iter()
@@ -169,16 +150,8 @@ pub fn form_factors(scene: &Scene) -> FormFactors {
                     return 0.0;
                 }
                 let m = order(patch, (centroids[i] - centroids[j]).length(), 32);
-                let points = if m == 2 {
-                    coarse.clone()
-                } else {
-                    quadrature(patch, m)
-                };
-                points
-                    .iter()
-                    .map(|&(y, w)| w * point_form_factor(y, n, &polygons[j]))
-                    .sum::<f64>()
-                    / patch.area
+                let points = if m == 2 { coarse.clone() } else { quadrature(patch, m) };
+                points.iter().map(|&(y, w)| w * point_form_factor(y, n, &polygons[j])).sum::<f64>() / patch.area
             })
         })
         .collect();
@@ -196,8 +169,7 @@ pub fn solve(scene: &Scene, form_factors: &FormFactors, direct: &[[f64; 3]]) -> 
             for c in 0..3 {
                 let mut gathered = 0.0;
                 for j in 0..p {
-                    gathered +=
-                        form_factors.get(i, j) * scene.patches[j].reflectance[c] as f64 * h[j][c];
+                    gathered += form_factors.get(i, j) * scene.patches[j].reflectance[c] as f64 * h[j][c];
                 }
                 let next = direct[i][c] + gathered;
                 change = change.max((next - h[i][c]).abs());

@@ -36,8 +36,7 @@ pub struct Patch {
 impl Patch {
     /// The fan triangles `(v0, v_k, v_k+1)` of the polygon.
     pub fn fan(&self) -> impl Iterator<Item = [Vec3; 3]> + '_ {
-        (1..self.vertices.len() - 1)
-            .map(|k| [self.vertices[0], self.vertices[k], self.vertices[k + 1]])
+        (1..self.vertices.len() - 1).map(|k| [self.vertices[0], self.vertices[k], self.vertices[k + 1]])
     }
 
     pub fn centroid(&self) -> Vec3 {
@@ -96,9 +95,7 @@ impl Scene {
             let reflectance = mesh.materials[face.material].reflectance;
             for cell in split_face(&corners, patch_size) {
                 if patches.len() == MAX_PATCHES {
-                    return Err(err(format!(
-                        "more than {MAX_PATCHES} patches: use a larger patch_size"
-                    )));
+                    return Err(err(format!("more than {MAX_PATCHES} patches: use a larger patch_size")));
                 }
                 // Cells of a valid face are valid; re-derive their plane from their own corners.
                 patches.push(make_patch(cell, reflectance, index).ok_or_else(|| {
@@ -116,28 +113,19 @@ impl Scene {
             lo = lo.min(*v);
             hi = hi.max(*v);
         }
-        Scene {
-            patches,
-            bounds_min: lo,
-            bounds_max: hi,
-        }
+        Scene { patches, bounds_min: lo, bounds_max: hi }
     }
 
     /// The length of the bounds' diagonal: the scene's scale for tolerances.
     pub fn scale(&self) -> f32 {
-        (self.bounds_max - self.bounds_min)
-            .length()
-            .max(f32::MIN_POSITIVE)
+        (self.bounds_max - self.bounds_min).length().max(f32::MIN_POSITIVE)
     }
 
     /// Area-weighted mean reflectance over patches and channels, `rho_mean`.
     pub fn mean_reflectance(&self) -> f64 {
         let area: f64 = self.patches.iter().map(|p| p.area).sum();
-        let weighted: f64 = self
-            .patches
-            .iter()
-            .map(|p| p.area * p.reflectance.iter().map(|&r| r as f64).sum::<f64>() / 3.0)
-            .sum();
+        let weighted: f64 =
+            self.patches.iter().map(|p| p.area * p.reflectance.iter().map(|&r| r as f64).sum::<f64>() / 3.0).sum();
         weighted / area
     }
 }
@@ -152,11 +140,7 @@ fn newell(corners: &[Vec3]) -> DVec3 {
     for (i, a) in corners.iter().enumerate() {
         let a = a.as_dvec3();
         let b = corners[(i + 1) % corners.len()].as_dvec3();
-        n += DVec3::new(
-            (a.y - b.y) * (a.z + b.z),
-            (a.z - b.z) * (a.x + b.x),
-            (a.x - b.x) * (a.y + b.y),
-        );
+        n += DVec3::new((a.y - b.y) * (a.z + b.z), (a.z - b.z) * (a.x + b.x), (a.x - b.x) * (a.y + b.y));
     }
     n
 }
@@ -166,11 +150,7 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<(), String> {
     let n = newell(corners);
     let diameter = corners
         .iter()
-        .flat_map(|a| {
-            corners
-                .iter()
-                .map(move |b| a.as_dvec3().distance(b.as_dvec3()))
-        })
+        .flat_map(|a| corners.iter().map(move |b| a.as_dvec3().distance(b.as_dvec3())))
         .fold(0.0, f64::max);
     let area = 0.5 * n.length();
     if !(area > 1e-12 * diameter * diameter) || area == 0.0 {
@@ -206,14 +186,7 @@ fn make_patch(vertices: Vec<Vec3>, reflectance: [f32; 3], face: usize) -> Option
     }
     let normal = (n / n.length()).as_vec3();
     let offset = normal.dot(vertices[0]);
-    Some(Patch {
-        vertices,
-        normal,
-        offset,
-        area,
-        reflectance,
-        face,
-    })
+    Some(Patch { vertices, normal, offset, area, reflectance, face })
 }
 
 fn cells(length: f32, size: f32) -> usize {
@@ -229,10 +202,7 @@ fn split_face(corners: &[Vec3], patch_size: Option<f32>) -> Vec<Vec<Vec3>> {
         3 => split_triangle(corners[0], corners[1], corners[2], size),
         4 => split_quad(corners, size),
         _ => {
-            let diameter = corners
-                .iter()
-                .flat_map(|a| corners.iter().map(move |b| a.distance(*b)))
-                .fold(0.0, f32::max);
+            let diameter = corners.iter().flat_map(|a| corners.iter().map(move |b| a.distance(*b))).fold(0.0, f32::max);
             if diameter <= size {
                 vec![corners.to_vec()]
             } else {
@@ -245,10 +215,7 @@ fn split_face(corners: &[Vec3], patch_size: Option<f32>) -> Vec<Vec<Vec3>> {
 }
 
 fn split_quad(q: &[Vec3], size: f32) -> Vec<Vec<Vec3>> {
-    let (m, k) = (
-        cells(q[0].distance(q[1]), size),
-        cells(q[0].distance(q[3]), size),
-    );
+    let (m, k) = (cells(q[0].distance(q[1]), size), cells(q[0].distance(q[3]), size));
     let at = |i: usize, j: usize| {
         let (a, b) = (i as f32 / m as f32, j as f32 / k as f32);
         q[0].lerp(q[1], a).lerp(q[3].lerp(q[2], a), b)
@@ -265,8 +232,7 @@ fn split_quad(q: &[Vec3], size: f32) -> Vec<Vec<Vec3>> {
 fn split_triangle(a: Vec3, b: Vec3, c: Vec3, size: f32) -> Vec<Vec<Vec3>> {
     let longest = a.distance(b).max(b.distance(c)).max(c.distance(a));
     let m = cells(longest, size);
-    let at =
-        |i: usize, j: usize| a + (b - a) * (i as f32 / m as f32) + (c - a) * (j as f32 / m as f32);
+    let at = |i: usize, j: usize| a + (b - a) * (i as f32 / m as f32) + (c - a) * (j as f32 / m as f32);
     let mut out = Vec::with_capacity(m * m);
     for j in 0..m {
         for i in 0..m - j {

@@ -80,45 +80,18 @@ pub struct Scratch {
 
 impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
-        assert!(
-            settings.paths > 0,
-            "a job has at least one path per position"
-        );
+        assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
-        let patch_planes = scene
-            .patches
-            .iter()
-            .map(|p| Plane::new(p.normal, p.vertices[0]))
-            .collect();
-        let light_planes = light
-            .poses
-            .iter()
-            .map(|p| Plane::new(p.normal, p.centre))
-            .collect();
+        let patch_planes = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
+        let light_planes = light.poses.iter().map(|p| Plane::new(p.normal, p.centre)).collect();
         let phi_ref = light.reference_power();
         let relative_power = light
             .poses
             .iter()
-            .map(|p| {
-                [
-                    p.power.x as f64 / phi_ref,
-                    p.power.y as f64 / phi_ref,
-                    p.power.z as f64 / phi_ref,
-                ]
-            })
+            .map(|p| [p.power.x as f64 / phi_ref, p.power.y as f64 / phi_ref, p.power.z as f64 / phi_ref])
             .collect();
         let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
-        Renderer {
-            scene,
-            accel,
-            light,
-            settings,
-            patch_planes,
-            light_planes,
-            relative_power,
-            phi_ref,
-            min_r2,
-        }
+        Renderer { scene, accel, light, settings, patch_planes, light_planes, relative_power, phi_ref, min_r2 }
     }
 
     pub fn frames(&self) -> usize {
@@ -137,18 +110,13 @@ impl Renderer {
     /// Traces the paths with ids in `range` on the current rayon pool; adds each finished chunk
     /// to `progress`. The result does not depend on the pool's size.
     pub fn trace_range(&self, range: Range<u64>, progress: Option<&Progress>) -> Partial {
-        assert!(
-            range.end <= self.total_paths(),
-            "path ids {range:?} beyond the job's {}",
-            self.total_paths()
-        );
+        assert!(range.end <= self.total_paths(), "path ids {range:?} beyond the job's {}", self.total_paths());
         let chunks = (range.end - range.start).div_ceil(CHUNK);
         let (patches, frames) = (self.patches(), self.frames());
         // One accumulator per pool thread (integer sums: which thread adds what cannot change
         // the total), so memory is threads x patches x frames however fine the chunks are.
-        let slots: Vec<Mutex<Option<(Partial, Scratch)>>> = (0..rayon::current_num_threads())
-            .map(|_| Mutex::new(None))
-            .collect();
+        let slots: Vec<Mutex<Option<(Partial, Scratch)>>> =
+            (0..rayon::current_num_threads()).map(|_| Mutex::new(None)).collect();
         (0..chunks).into_par_iter().for_each(|chunk| {
             let slot = rayon::current_thread_index().unwrap_or(0) % slots.len();
             let mut guard = slots[slot].lock().expect("a tracing thread panicked");
@@ -162,9 +130,7 @@ impl Renderer {
             }
             if let Some(progress) = progress {
                 progress.paths.fetch_add(end - start, Ordering::Relaxed);
-                progress
-                    .rays
-                    .fetch_add(partial.stats.rays() - rays_before, Ordering::Relaxed);
+                progress.rays.fetch_add(partial.stats.rays() - rays_before, Ordering::Relaxed);
             }
         });
         let mut sum: Option<Partial> = None;
@@ -181,10 +147,7 @@ impl Renderer {
 
     /// Traces path `id` and adds its deposits to `partial`.
     pub fn trace_path(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch) {
-        let mut stats = TraceStats {
-            paths: 1,
-            ..TraceStats::default()
-        };
+        let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
         self.walk(id, partial, scratch, &mut stats);
         partial.stats.add(&stats);
     }
@@ -220,12 +183,7 @@ impl Renderer {
             stats.hits += 1;
             for &(frame, base) in &scratch.frames {
                 for c in 0..3 {
-                    partial.add(
-                        patch,
-                        frame as usize,
-                        c,
-                        Partial::quantise(base[c] * throughput[c]),
-                    );
+                    partial.add(patch, frame as usize, c, Partial::quantise(base[c] * throughput[c]));
                 }
             }
             // Step 4: Russian roulette with q = max_c rho[c].
@@ -246,17 +204,10 @@ impl Renderer {
             if self.settings.walk == WalkMode::Discrete {
                 point = surface.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
             }
-            let facing = if direction.dot(surface.normal) < 0.0 {
-                surface.normal
-            } else {
-                -surface.normal
-            };
+            let facing = if direction.dot(surface.normal) < 0.0 { surface.normal } else { -surface.normal };
             direction = cosine_hemisphere(facing, &mut rng);
             stats.rays_nearest += 1;
-            let Some(next) = self
-                .accel
-                .nearest(point, direction, &self.patch_planes[patch])
-            else {
+            let Some(next) = self.accel.nearest(point, direction, &self.patch_planes[patch]) else {
                 stats.escaped += 1;
                 return;
             };
@@ -289,10 +240,7 @@ impl Renderer {
             }
             if m != j {
                 stats.rays_shadow += 1;
-                if self
-                    .accel
-                    .occluded(y, &self.patch_planes[patch], xm, &self.light_planes[m])
-                {
+                if self.accel.occluded(y, &self.patch_planes[patch], xm, &self.light_planes[m]) {
                     continue;
                 }
             }

@@ -8,8 +8,8 @@ pub const MIN_TOKEN_BYTES: usize = 16;
 
 /// Reads a token file (surrounding whitespace ignored).
 pub fn read_token(path: &std::path::Path) -> Result<String, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("{}: cannot read the token file: {e}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read the token file: {e}", path.display()))?;
     let token = text.trim().to_string();
     if token.len() < MIN_TOKEN_BYTES || token.contains(char::is_whitespace) {
         return Err(format!(
@@ -29,10 +29,7 @@ pub fn random_token() -> String {
             let mut h = std::collections::hash_map::RandomState::new().build_hasher();
             h.write_u64(i);
             h.write_u128(
-                std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .unwrap_or_default()
-                    .as_nanos(),
+                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos(),
             );
             format!("{:016x}", h.finish())
         })
@@ -55,25 +52,17 @@ pub struct TokenCheck {
 
 impl TokenCheck {
     pub fn new(token: &str) -> TokenCheck {
-        TokenCheck {
-            expected: std::sync::Arc::new(format!("Bearer {token}").into_bytes()),
-        }
+        TokenCheck { expected: std::sync::Arc::new(format!("Bearer {token}").into_bytes()) }
     }
 }
 
 impl tonic::service::Interceptor for TokenCheck {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        let given = request
-            .metadata()
-            .get("authorization")
-            .map(|v| v.as_bytes())
-            .unwrap_or(b"");
+        let given = request.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or(b"");
         if constant_time_eq(given, &self.expected) {
             Ok(request)
         } else {
-            Err(Status::unauthenticated(
-                "wrong or missing token: give the coordinator's token with --token-file",
-            ))
+            Err(Status::unauthenticated("wrong or missing token: give the coordinator's token with --token-file"))
         }
     }
 }

@@ -34,14 +34,7 @@ pub fn encode(key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Vec<u
     let mut out = Vec::with_capacity(128 + done.len() * 40 + sum.values.len() * 8);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&key.content_hash);
-    for word in [
-        key.total_paths,
-        key.batch_size,
-        key.batches,
-        key.patches,
-        key.frames,
-        done.len() as u64,
-    ] {
+    for word in [key.total_paths, key.batch_size, key.batches, key.patches, key.frames, done.len() as u64] {
         out.extend_from_slice(&word.to_le_bytes());
     }
     for (id, digest) in done {
@@ -71,9 +64,7 @@ impl Reader<'_> {
         Ok(slice)
     }
     fn word(&mut self) -> Result<u64, String> {
-        Ok(u64::from_le_bytes(
-            self.take(8)?.try_into().expect("8 bytes"),
-        ))
+        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
     }
     fn digest(&mut self) -> Result<[u8; 32], String> {
         Ok(self.take(32)?.try_into().expect("32 bytes"))
@@ -90,57 +81,24 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
     }
     let mut r = Reader { bytes: body, at: 8 };
     let content_hash = r.digest()?;
-    let [total_paths, batch_size, batches, patches, frames, done_count] = [
-        r.word()?,
-        r.word()?,
-        r.word()?,
-        r.word()?,
-        r.word()?,
-        r.word()?,
-    ];
-    let key = PlanKey {
-        content_hash,
-        total_paths,
-        batch_size,
-        batches,
-        patches,
-        frames,
-    };
+    let [total_paths, batch_size, batches, patches, frames, done_count] =
+        [r.word()?, r.word()?, r.word()?, r.word()?, r.word()?, r.word()?];
+    let key = PlanKey { content_hash, total_paths, batch_size, batches, patches, frames };
     if done_count > batches {
         return Err("more done batches than batches".into());
     }
-    let done = (0..done_count)
-        .map(|_| Ok((r.word()?, r.digest()?)))
-        .collect::<Result<Vec<_>, String>>()?;
+    let done = (0..done_count).map(|_| Ok((r.word()?, r.digest()?))).collect::<Result<Vec<_>, String>>()?;
     if done.iter().any(|(id, _)| *id >= batches) {
         return Err("a done batch id is out of range".into());
     }
-    let stats = TraceStats::from_words([
-        r.word()?,
-        r.word()?,
-        r.word()?,
-        r.word()?,
-        r.word()?,
-        r.word()?,
-    ]);
-    let count = (patches as usize)
-        .checked_mul(frames as usize)
-        .and_then(|n| n.checked_mul(3))
-        .ok_or("shape overflows")?;
+    let stats = TraceStats::from_words([r.word()?, r.word()?, r.word()?, r.word()?, r.word()?, r.word()?]);
+    let count =
+        (patches as usize).checked_mul(frames as usize).and_then(|n| n.checked_mul(3)).ok_or("shape overflows")?;
     if body.len() - r.at != count * 8 {
         return Err("accumulator size does not match its shape".into());
     }
-    let values = body[r.at..]
-        .chunks_exact(8)
-        .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
-        .collect();
-    let sum = Partial {
-        patches: patches as usize,
-        frames: frames as usize,
-        values,
-        stats,
-        overflowed: false,
-    };
+    let values = body[r.at..].chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
+    let sum = Partial { patches: patches as usize, frames: frames as usize, values, stats, overflowed: false };
     Ok(Checkpoint { key, done, sum })
 }
 
@@ -156,7 +114,6 @@ pub fn write(path: &Path, bytes: &[u8]) -> Result<(), String> {
 }
 
 pub fn read(path: &Path) -> Result<Checkpoint, String> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| format!("{}: cannot read the checkpoint: {e}", path.display()))?;
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read the checkpoint: {e}", path.display()))?;
     decode(&bytes).map_err(|e| format!("{}: {e}: delete it to start over", path.display()))
 }

@@ -33,6 +33,8 @@ pub struct Config {
     pub max_batches_per_worker: usize,
     /// Most workers that may register.
     pub max_workers: usize,
+    /// A leased batch gets a speculative second copy only after being out this long.
+    pub speculate_after_millis: u64,
 }
 
 impl Default for Config {
@@ -43,6 +45,7 @@ impl Default for Config {
             max_holders: 2,
             max_batches_per_worker: 4,
             max_workers: 4096,
+            speculate_after_millis: 10_000,
         }
     }
 }
@@ -50,8 +53,8 @@ impl Default for Config {
 #[derive(Clone, Debug, PartialEq, Eq)]
 enum State {
     Pending,
-    /// Holders and their deadlines.
-    Leased(BTreeMap<WorkerId, u64>),
+    /// Holders and their deadlines, and when the batch was first leased.
+    Leased(BTreeMap<WorkerId, u64>, u64),
     Done(Digest),
 }
 
@@ -165,28 +168,17 @@ impl Scheduler {
 
     pub fn register(&mut self, now: u64) -> Result<WorkerId, String> {
         if self.workers.len() >= self.config.max_workers {
-            return Err(format!(
-                "the coordinator takes at most {} workers",
-                self.config.max_workers
-            ));
+            return Err(format!("the coordinator takes at most {} workers", self.config.max_workers));
         }
         let id = self.next_worker;
         self.next_worker += 1;
-        self.workers.insert(
-            id,
-            Worker {
-                last_seen: now,
-                ..Worker::default()
-            },
-        );
+        self.workers.insert(id, Worker { last_seen: now, ..Worker::default() });
         Ok(id)
     }
 
     /// Whether `batch` was leased to `worker` in this run (and the worker is in good standing).
     pub fn was_leased(&self, worker: WorkerId, batch: BatchId) -> bool {
-        self.workers
-            .get(&worker)
-            .is_some_and(|w| !w.blocklisted && w.leased_ever.contains(&batch))
+        self.workers.get(&worker).is_some_and(|w| !w.blocklisted && w.leased_ever.contains(&batch))
     }
 
     pub fn is_blocklisted(&self, worker: WorkerId) -> bool {
@@ -196,9 +188,9 @@ impl Scheduler {
     fn check_worker(&self, worker: WorkerId) -> Result<(), String> {
         match self.workers.get(&worker) {
             None => Err(format!("unknown worker {worker}: register first")),
-            Some(w) if w.blocklisted => Err(format!(
-                "worker {worker} is blocklisted (it returned mismatching results)"
-            )),
+            Some(w) if w.blocklisted => {
+                Err(format!("worker {worker} is blocklisted (it returned mismatching results)"))
+            }
             Some(_) => Ok(()),
         }
     }
@@ -206,7 +198,7 @@ impl Scheduler {
     /// Drops overdue leases; each costs its batch an attempt.
     pub fn expire(&mut self, now: u64) {
         for (index, state) in self.states.iter_mut().enumerate() {
-            if let State::Leased(holders) = state {
+            if let State::Leased(holders, _) = state {
                 let before = holders.len();
                 holders.retain(|_, deadline| *deadline > now);
                 let lost = (before - holders.len()) as u32;
@@ -228,19 +220,13 @@ impl Scheduler {
     }
 
     /// Renews `worker`'s leases on `working_on`, then grants up to `max` more batches.
-    pub fn lease(
-        &mut self,
-        worker: WorkerId,
-        max: usize,
-        working_on: &[BatchId],
-        now: u64,
-    ) -> Result<Grant, String> {
+    pub fn lease(&mut self, worker: WorkerId, max: usize, working_on: &[BatchId], now: u64) -> Result<Grant, String> {
         self.check_worker(worker)?;
         let deadline = now + self.config.lease_millis;
         let mut grant = Grant::default();
         for &batch in working_on {
             match self.states.get_mut(batch as usize) {
-                Some(State::Leased(holders)) => {
+                Some(State::Leased(holders, _)) => {
                     if let Some(d) = holders.get_mut(&worker) {
                         *d = deadline;
                     }
@@ -262,35 +248,28 @@ impl Scheduler {
         }
         let held = self.held_by(worker);
         let room = max.min(self.config.max_batches_per_worker.saturating_sub(held));
-        grant.batches = self.pick(worker, room);
+        grant.batches = self.pick(worker, room, now);
         for &batch in &grant.batches {
             let state = &mut self.states[batch as usize];
             match state {
-                State::Pending => *state = State::Leased(BTreeMap::from([(worker, deadline)])),
-                State::Leased(holders) => {
+                State::Pending => *state = State::Leased(BTreeMap::from([(worker, deadline)]), now),
+                State::Leased(holders, _) => {
                     holders.insert(worker, deadline);
                 }
                 State::Done(_) => unreachable!("picked a done batch"),
             }
-            self.workers
-                .get_mut(&worker)
-                .expect("checked above")
-                .leased_ever
-                .insert(batch);
+            self.workers.get_mut(&worker).expect("checked above").leased_ever.insert(batch);
         }
         Ok(grant)
     }
 
     fn held_by(&self, worker: WorkerId) -> usize {
-        self.states
-            .iter()
-            .filter(|s| matches!(s, State::Leased(h) if h.contains_key(&worker)))
-            .count()
+        self.states.iter().filter(|s| matches!(s, State::Leased(h, _) if h.contains_key(&worker))).count()
     }
 
-    /// Pending batches first (lowest id); then speculative copies of leased stragglers, the
-    /// one with the fewest holders and lowest id first.
-    fn pick(&self, worker: WorkerId, room: usize) -> Vec<BatchId> {
+    /// Pending batches first (lowest id); then speculative copies of stragglers leased for at
+    /// least `speculate_after_millis`, the one with the fewest holders and lowest id first.
+    fn pick(&self, worker: WorkerId, room: usize, now: u64) -> Vec<BatchId> {
         let mut picked: Vec<BatchId> = self
             .states
             .iter()
@@ -305,8 +284,10 @@ impl Scheduler {
                 .iter()
                 .enumerate()
                 .filter_map(|(i, s)| match s {
-                    State::Leased(h)
-                        if h.len() < self.config.max_holders && !h.contains_key(&worker) =>
+                    State::Leased(h, since)
+                        if h.len() < self.config.max_holders
+                            && !h.contains_key(&worker)
+                            && now >= since + self.config.speculate_after_millis =>
                     {
                         Some((h.len(), i as BatchId))
                     }
@@ -337,7 +318,7 @@ impl Scheduler {
                 self.workers.get_mut(&worker).expect("checked").blocklisted = true;
                 Verdict::Mismatch
             }
-            State::Pending | State::Leased(_) => {
+            State::Pending | State::Leased(..) => {
                 *state = State::Done(digest);
                 self.done += 1;
                 Verdict::Merge
@@ -346,15 +327,11 @@ impl Scheduler {
     }
 
     pub fn counts(&self) -> Counts {
-        let mut counts = Counts {
-            done: self.done,
-            expired: self.expired,
-            ..Counts::default()
-        };
+        let mut counts = Counts { done: self.done, expired: self.expired, ..Counts::default() };
         for state in &self.states {
             match state {
                 State::Pending => counts.pending += 1,
-                State::Leased(_) => counts.leased += 1,
+                State::Leased(..) => counts.leased += 1,
                 State::Done(_) => {}
             }
         }
@@ -365,9 +342,6 @@ impl Scheduler {
 
     /// Workers heard from within the last `window` milliseconds.
     pub fn workers_alive(&self, now: u64, window: u64) -> usize {
-        self.workers
-            .values()
-            .filter(|w| !w.blocklisted && w.last_seen + window >= now)
-            .count()
+        self.workers.values().filter(|w| !w.blocklisted && w.last_seen + window >= now).count()
     }
 }

@@ -43,8 +43,8 @@ pub struct Options {
     pub worker_threads: Option<usize>,
 }
 
-/// What a finished serve reports besides the sum.
-#[derive(Clone, Debug, Default)]
+/// What a finished serve reports besides the sum (in `run.json` as `cluster`).
+#[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Report {
     pub batches: usize,
     pub resumed_batches: usize,
@@ -54,6 +54,23 @@ pub struct Report {
     pub merge_seconds: f64,
     pub received_bytes: u64,
     pub trace_seconds: f64,
+    pub merged_batches: u64,
+    pub bytes_per_batch: f64,
+    pub merge_seconds_per_batch: f64,
+    /// CPU seconds of the coordinator process and of its local workers (Linux; else absent).
+    pub coordinator_cpu_seconds: Option<f64>,
+    pub local_workers_cpu_seconds: Option<f64>,
+    pub local_workers: usize,
+}
+
+/// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
+fn cpu_seconds() -> Option<(f64, f64)> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
+    let tick = 100.0; // USER_HZ on Linux
+    let get = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok());
+    // After the command name: state is field 0, utime 11, stime 12, cutime 13, cstime 14.
+    Some(((get(11)? + get(12)?) / tick, (get(13)? + get(14)?) / tick))
 }
 
 /// The job as the coordinator sends it.
@@ -117,16 +134,10 @@ async fn run_async(
         patches: patches as u64,
         frames: frames as u64,
     };
-    let config = Config {
-        lease_millis: options.lease_millis,
-        ..Config::default()
-    };
+    let config = Config { lease_millis: options.lease_millis, ..Config::default() };
     let mut scheduler = Scheduler::new(plan.len(), config);
     let mut sum = Partial::zeroed(patches, frames);
-    let mut report = Report {
-        batches: plan.len(),
-        ..Report::default()
-    };
+    let mut report = Report { batches: plan.len(), ..Report::default() };
     if options.resume && options.checkpoint.exists() {
         let saved = checkpoint::read(&options.checkpoint)?;
         if saved.key != key {
@@ -137,11 +148,7 @@ async fn run_async(
         }
         scheduler.restore(&saved.done);
         report.resumed_batches = saved.done.len();
-        eprintln!(
-            "relight: resuming: {} of {} batches already summed",
-            saved.done.len(),
-            plan.len()
-        );
+        eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
         sum = saved.sum;
     }
     let quiet = options.quiet;
@@ -160,69 +167,47 @@ async fn run_async(
         Some(bar) => bar.println(format!("relight: {line}")),
         None => eprintln!("relight: {line}"),
     });
-    let mut state = State::new(
-        scheduler,
-        sum,
-        plan.clone(),
-        job_reply(bundle, job, options.batch_size, total),
-        log,
-    );
+    let mut state = State::new(scheduler, sum, plan.clone(), job_reply(bundle, job, options.batch_size, total), log);
     state.verbose = !quiet;
     let state = Arc::new(state);
 
-    let std_listener = std::net::TcpListener::bind(options.listen)
-        .map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
-    std_listener
-        .set_nonblocking(true)
-        .map_err(|e| e.to_string())?;
+    let std_listener =
+        std::net::TcpListener::bind(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
     let address = std_listener.local_addr().map_err(|e| e.to_string())?;
     let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
     eprintln!("relight: listening on {address}");
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<CoordinatorServer<Service>>().await;
-    let coordinator = CoordinatorServer::new(Service {
-        state: state.clone(),
-    })
-    .max_decoding_message_size(MAX_MESSAGE_BYTES)
-    .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let authenticated = tonic::service::interceptor::InterceptedService::new(
-        coordinator,
-        TokenCheck::new(&options.token),
-    );
+    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let authenticated =
+        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
     let mut builder = Server::builder()
         .timeout(Duration::from_secs(120))
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
         .concurrency_limit_per_connection(64);
     if let Some(files) = &options.tls {
-        builder = builder
-            .tls_config(tls_config(files)?)
-            .map_err(|e| format!("TLS: {e}"))?;
+        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(
-        builder
-            .add_service(health_service)
-            .add_service(authenticated)
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listener),
-                async {
-                    let _ = stop_rx.await;
-                },
-            ),
-    );
+    let server =
+        tokio::spawn(builder.add_service(health_service).add_service(authenticated).serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            async {
+                let _ = stop_rx.await;
+            },
+        ));
 
     let mut children = spawn_local_workers(options, address)?;
     let start = Instant::now();
     let mut last_checkpoint = Instant::now();
     let resumed_paths: u64 = {
         let scheduler = state.scheduler.lock().expect("lock");
-        scheduler
-            .done_batches()
-            .iter()
-            .map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start)
-            .sum()
+        scheduler.done_batches().iter().map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start).sum()
     };
     let outcome = loop {
         tokio::select! {
@@ -233,26 +218,13 @@ async fn run_async(
         let (counts, failure, done, done_paths) = {
             let mut scheduler = state.scheduler.lock().expect("lock");
             scheduler.expire(now);
-            let done_paths: u64 = scheduler
-                .done_batches()
-                .iter()
-                .map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start)
-                .sum();
-            (
-                scheduler.counts(),
-                scheduler.failure().map(str::to_string),
-                scheduler.is_done(),
-                done_paths,
-            )
+            let done_paths: u64 =
+                scheduler.done_batches().iter().map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start).sum();
+            (scheduler.counts(), scheduler.failure().map(str::to_string), scheduler.is_done(), done_paths)
         };
         if let Some(bar) = &bar {
-            let alive = state
-                .scheduler
-                .lock()
-                .expect("lock")
-                .workers_alive(now, 3 * options.lease_millis);
-            let rate =
-                (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
+            let alive = state.scheduler.lock().expect("lock").workers_alive(now, 3 * options.lease_millis);
+            let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
             bar.set_position(done_paths);
             bar.set_message(format!(
                 "batches {}/{} done, {} leased, {} expired; {} workers; {:.0} paths/s",
@@ -274,19 +246,10 @@ async fn run_async(
             save_checkpoint(&state, &key, &options.checkpoint)?;
             last_checkpoint = Instant::now();
         }
-        if let Some(status) = children
-            .iter_mut()
-            .find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success()))
-        {
-            break Err(format!(
-                "a local worker failed ({status}); see its message above"
-            ));
+        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
+            break Err(format!("a local worker failed ({status}); see its message above"));
         }
-        if !children.is_empty()
-            && children
-                .iter_mut()
-                .all(|c| matches!(c.try_wait(), Ok(Some(_))))
-        {
+        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
             break Err("every local worker exited before the job was done".into());
         }
     };
@@ -294,11 +257,7 @@ async fn run_async(
     if outcome.is_ok() {
         // Give workers a moment to hear "done" and exit 0.
         let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline
-            && !children
-                .iter_mut()
-                .all(|c| matches!(c.try_wait(), Ok(Some(_))))
-        {
+        while Instant::now() < deadline && !children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         if children.is_empty() {
@@ -328,6 +287,15 @@ async fn run_async(
     report.duplicate_results = meters.duplicates.load(Ordering::Relaxed);
     report.merge_seconds = meters.merge_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
     report.received_bytes = meters.received_bytes.load(Ordering::Relaxed);
+    report.merged_batches = meters.merged_batches.load(Ordering::Relaxed);
+    let batches = report.merged_batches.max(1) as f64;
+    report.bytes_per_batch = report.received_bytes as f64 / batches;
+    report.merge_seconds_per_batch = report.merge_seconds / batches;
+    report.local_workers = options.local_workers;
+    if let Some((own, children)) = cpu_seconds() {
+        report.coordinator_cpu_seconds = Some(own);
+        report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
+    }
     let sum = state.sum.lock().expect("lock").clone();
     Ok((sum, report))
 }
@@ -342,40 +310,23 @@ fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), Stri
 }
 
 /// Starts `relight-worker` processes next to this executable, pointed at `address`.
-fn spawn_local_workers(
-    options: &Options,
-    address: SocketAddr,
-) -> Result<Vec<std::process::Child>, String> {
+fn spawn_local_workers(options: &Options, address: SocketAddr) -> Result<Vec<std::process::Child>, String> {
     if options.local_workers == 0 {
         return Ok(Vec::new());
     }
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
     let worker = exe.with_file_name("relight-worker");
     if !worker.exists() {
-        return Err(format!(
-            "{} not found: build it with `cargo build -p relight-worker`",
-            worker.display()
-        ));
+        return Err(format!("{} not found: build it with `cargo build -p relight-worker`", worker.display()));
     }
-    let token_file =
-        std::env::temp_dir().join(format!("relight-local-token-{}", std::process::id()));
+    let token_file = std::env::temp_dir().join(format!("relight-local-token-{}", std::process::id()));
     write_private(&token_file, &options.token)?;
-    let cores = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
-    let threads = options
-        .worker_threads
-        .unwrap_or((cores / options.local_workers).max(1));
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = options.worker_threads.unwrap_or((cores / options.local_workers).max(1));
     (0..options.local_workers)
         .map(|_| {
             std::process::Command::new(&worker)
-                .args([
-                    "--coordinator",
-                    &format!("http://{address}"),
-                    "--threads",
-                    &threads.to_string(),
-                    "--quiet",
-                ])
+                .args(["--coordinator", &format!("http://{address}"), "--threads", &threads.to_string(), "--quiet"])
                 .arg("--token-file")
                 .arg(&token_file)
                 .stdin(std::process::Stdio::null())
@@ -393,9 +344,6 @@ fn write_private(path: &Path, text: &str) -> Result<(), String> {
     options.write(true).create(true).truncate(true);
     #[cfg(unix)]
     options.mode(0o600);
-    let mut file = options
-        .open(path)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    file.write_all(text.as_bytes())
-        .map_err(|e| format!("{}: {e}", path.display()))
+    let mut file = options.open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    file.write_all(text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
 }

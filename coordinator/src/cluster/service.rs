@@ -5,8 +5,7 @@ use super::scheduler::{Scheduler, Verdict};
 use relight_engine::{Partial, TraceStats};
 use relight_proto::v1::coordinator_server::Coordinator;
 use relight_proto::v1::{
-    Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest,
-    ResultChunk, SubmitReply,
+    Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest, ResultChunk, SubmitReply,
 };
 use relight_proto::{MAX_CHUNK_VALUES, PROTOCOL_VERSION};
 use std::ops::Range;
@@ -99,9 +98,7 @@ impl State {
         let mut scheduler = self.scheduler();
         let mut sum = self.sum.lock().expect("sum lock poisoned");
         if sum.would_overflow(&partial) {
-            return Err(format!(
-                "result for batch {batch} overflows the accumulators"
-            ));
+            return Err(format!("result for batch {batch} overflows the accumulators"));
         }
         match scheduler.submit(worker, batch, digest) {
             Verdict::Merge => {
@@ -118,7 +115,9 @@ impl State {
                 self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
                 Ok("duplicate of the merged result (equal bits): dropped")
             }
-            Verdict::Mismatch => Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted")),
+            Verdict::Mismatch => {
+                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
+            }
             Verdict::Refused(why) => Err(why),
         }
     }
@@ -138,14 +137,9 @@ pub struct Service {
 
 #[tonic::async_trait]
 impl Coordinator for Service {
-    async fn register(
-        &self,
-        request: Request<RegisterRequest>,
-    ) -> Result<Response<RegisterReply>, Status> {
+    async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
         let r = request.into_inner();
-        if r.protocol_version != PROTOCOL_VERSION
-            || r.engine_version != relight_engine::ENGINE_VERSION
-        {
+        if r.protocol_version != PROTOCOL_VERSION || r.engine_version != relight_engine::ENGINE_VERSION {
             return Err(Status::failed_precondition(format!(
                 "incompatible worker: protocol {} engine {}, the coordinator runs protocol {PROTOCOL_VERSION} engine {}: use the same relight release",
                 r.protocol_version,
@@ -155,16 +149,11 @@ impl Coordinator for Service {
         }
         let now = self.state.now();
         let mut scheduler = self.state.scheduler();
-        let worker = scheduler
-            .register(now)
-            .map_err(Status::resource_exhausted)?;
+        let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
         let lease_millis = scheduler.config().lease_millis as u32;
         drop(scheduler);
         if self.state.verbose {
-            (self.state.log)(format!(
-                "worker {worker} joined: {} ({} threads)",
-                r.name, r.threads
-            ));
+            (self.state.log)(format!("worker {worker} joined: {} ({} threads)", r.name, r.threads));
         }
         Ok(Response::new(RegisterReply {
             worker_id: worker,
@@ -177,9 +166,7 @@ impl Coordinator for Service {
     async fn get_job(&self, request: Request<GetJobRequest>) -> Result<Response<JobReply>, Status> {
         let worker = request.into_inner().worker_id;
         if self.state.scheduler().is_blocklisted(worker) {
-            return Err(Status::permission_denied(format!(
-                "worker {worker} is blocklisted"
-            )));
+            return Err(Status::permission_denied(format!("worker {worker} is blocklisted")));
         }
         Ok(Response::new(self.state.job.clone()))
     }
@@ -188,66 +175,37 @@ impl Coordinator for Service {
         let r = request.into_inner();
         let now = self.state.now();
         let max = r.max_batches.min(MAX_LEASE_BATCHES) as usize;
-        let grant = self
-            .state
-            .scheduler()
-            .lease(r.worker_id, max, &r.working_on, now)
-            .map_err(|why| {
-                if why.starts_with("unknown worker") {
-                    Status::not_found(why)
-                } else {
-                    Status::permission_denied(why)
-                }
-            })?;
+        let grant = self.state.scheduler().lease(r.worker_id, max, &r.working_on, now).map_err(|why| {
+            if why.starts_with("unknown worker") {
+                Status::not_found(why)
+            } else {
+                Status::permission_denied(why)
+            }
+        })?;
         let batches = grant
             .batches
             .iter()
             .map(|&id| {
                 let range = &self.state.plan[id as usize];
-                Batch {
-                    id,
-                    start: range.start,
-                    end: range.end,
-                }
+                Batch { id, start: range.start, end: range.end }
             })
             .collect::<Vec<_>>();
-        let retry_after_millis = if batches.is_empty() && !grant.done {
-            500
-        } else {
-            0
-        };
-        Ok(Response::new(LeaseReply {
-            batches,
-            done: grant.done,
-            retry_after_millis,
-            cancelled: grant.cancelled,
-        }))
+        let retry_after_millis = if batches.is_empty() && !grant.done { 500 } else { 0 };
+        Ok(Response::new(LeaseReply { batches, done: grant.done, retry_after_millis, cancelled: grant.cancelled }))
     }
 
-    async fn submit(
-        &self,
-        request: Request<Streaming<ResultChunk>>,
-    ) -> Result<Response<SubmitReply>, Status> {
-        let _permit = self
-            .state
-            .submits
-            .acquire()
-            .await
-            .map_err(|_| Status::unavailable("shutting down"))?;
+    async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
+        let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
         let mut assembly: Option<Assembly> = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
-            self.state.meters.received_bytes.fetch_add(
-                prost::Message::encoded_len(&chunk) as u64,
-                Ordering::Relaxed,
-            );
+            self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
             let a = match assembly.as_mut() {
                 Some(a) => a,
-                None => assembly.insert(
-                    Assembly::start(&self.state, &chunk)
-                        .map_err(|m| self.state.refuse(worker, m))?,
-                ),
+                None => {
+                    assembly.insert(Assembly::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
+                }
             };
             a.add(chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
@@ -255,10 +213,7 @@ impl Coordinator for Service {
         let (worker, batch) = (a.worker, a.batch);
         let partial = a.finish().map_err(|m| self.state.refuse(worker, m))?;
         match self.state.judge(worker, batch, partial) {
-            Ok(message) => Ok(Response::new(SubmitReply {
-                accepted: true,
-                message: message.into(),
-            })),
+            Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),
         }
     }
@@ -271,27 +226,15 @@ impl Coordinator for Service {
 fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
     let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
-    if stats.hits > max_hits
-        || stats.rays_nearest < stats.hits
-        || stats.escaped > stats.rays_nearest
-    {
+    if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
     let bound = (stats.hits as u128 + partial.frames as u128) * unit;
     for channel in 0..3 {
-        let total: u128 = partial
-            .values
-            .iter()
-            .skip(channel)
-            .step_by(3)
-            .map(|&v| v as u128)
-            .sum();
+        let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
         if total > bound {
-            return Err(format!(
-                "values of channel {channel} exceed what {} hits can deposit",
-                stats.hits
-            ));
+            return Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits));
         }
     }
     Ok(())
@@ -328,10 +271,7 @@ impl Assembly {
         let total = state.patches * state.frames * 3;
         let max_chunks = total.div_ceil(MAX_CHUNK_VALUES).max(1) as u32;
         if first.chunk_count == 0 || first.chunk_count > max_chunks {
-            return Err(format!(
-                "{} chunks: a result has 1 to {max_chunks}",
-                first.chunk_count
-            ));
+            return Err(format!("{} chunks: a result has 1 to {max_chunks}", first.chunk_count));
         }
         Ok(Assembly {
             worker,
@@ -347,34 +287,21 @@ impl Assembly {
     }
 
     fn add(&mut self, chunk: ResultChunk) -> Result<(), String> {
-        if (chunk.worker_id, chunk.batch_id, chunk.chunk_count)
-            != (self.worker, self.batch, self.chunk_count)
-        {
+        if (chunk.worker_id, chunk.batch_id, chunk.chunk_count) != (self.worker, self.batch, self.chunk_count) {
             return Err("a result stream mixes batches, workers or chunk counts".into());
         }
         if chunk.chunk_index != self.next_chunk || chunk.offset as usize != self.filled {
-            return Err(format!(
-                "chunk {} at offset {} out of order",
-                chunk.chunk_index, chunk.offset
-            ));
+            return Err(format!("chunk {} at offset {} out of order", chunk.chunk_index, chunk.offset));
         }
-        if chunk.values.len() > MAX_CHUNK_VALUES
-            || self.filled + chunk.values.len() > self.values.len()
-        {
+        if chunk.values.len() > MAX_CHUNK_VALUES || self.filled + chunk.values.len() > self.values.len() {
             return Err("a chunk carries more values than the result's shape".into());
         }
         self.values[self.filled..self.filled + chunk.values.len()].copy_from_slice(&chunk.values);
         self.filled += chunk.values.len();
         self.next_chunk += 1;
         if let Some(s) = chunk.stats {
-            self.stats = Some(TraceStats::from_words([
-                s.paths,
-                s.rays_nearest,
-                s.rays_shadow,
-                s.hits,
-                s.escaped,
-                s.truncated,
-            ]));
+            self.stats =
+                Some(TraceStats::from_words([s.paths, s.rays_nearest, s.rays_shadow, s.hits, s.escaped, s.truncated]));
         }
         Ok(())
     }
@@ -390,12 +317,6 @@ impl Assembly {
             ));
         }
         let stats = self.stats.ok_or("a result without counters")?;
-        Ok(Partial {
-            patches: self.patches,
-            frames: self.frames,
-            values: self.values,
-            stats,
-            overflowed: false,
-        })
+        Ok(Partial { patches: self.patches, frames: self.frames, values: self.values, stats, overflowed: false })
     }
 }

@@ -4,9 +4,7 @@
 use crate::Args;
 use relight_engine::{Bundle, Job, Method, Overrides, Partial, Renderer};
 use relight_proto::v1::coordinator_client::CoordinatorClient;
-use relight_proto::v1::{
-    GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats,
-};
+use relight_proto::v1::{GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats};
 use relight_proto::{MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -29,10 +27,7 @@ pub struct Failure {
 }
 
 fn fail(code: i32, message: impl Into<String>) -> Failure {
-    Failure {
-        code,
-        message: message.into(),
-    }
+    Failure { code, message: message.into() }
 }
 
 #[derive(Clone)]
@@ -40,9 +35,7 @@ struct Bearer(MetadataValue<tonic::metadata::Ascii>);
 
 impl Interceptor for Bearer {
     fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
-        request
-            .metadata_mut()
-            .insert("authorization", self.0.clone());
+        request.metadata_mut().insert("authorization", self.0.clone());
         Ok(request)
     }
 }
@@ -52,15 +45,9 @@ type Client = CoordinatorClient<InterceptedService<Channel, Bearer>>;
 /// Errors that end the worker, as opposed to those it rides out.
 fn fatal(status: &Status) -> Option<Failure> {
     match status.code() {
-        Code::Unauthenticated => Some(fail(
-            3,
-            format!("the coordinator refused the token: {}", status.message()),
-        )),
+        Code::Unauthenticated => Some(fail(3, format!("the coordinator refused the token: {}", status.message()))),
         Code::FailedPrecondition => Some(fail(4, status.message().to_string())),
-        Code::PermissionDenied => Some(fail(
-            5,
-            format!("the coordinator stopped this worker: {}", status.message()),
-        )),
+        Code::PermissionDenied => Some(fail(5, format!("the coordinator stopped this worker: {}", status.message()))),
         _ => None,
     }
 }
@@ -71,15 +58,7 @@ fn read_file(path: &std::path::Path) -> Result<Vec<u8>, Failure> {
 
 fn endpoint(args: &Args) -> Result<Endpoint, Failure> {
     let mut endpoint = Endpoint::from_shared(args.coordinator.clone())
-        .map_err(|e| {
-            fail(
-                2,
-                format!(
-                    "--coordinator {}: {e}: give a URL like http://host:7878",
-                    args.coordinator
-                ),
-            )
-        })?
+        .map_err(|e| fail(2, format!("--coordinator {}: {e}: give a URL like http://host:7878", args.coordinator)))?
         .connect_timeout(Duration::from_secs(5))
         .timeout(SUBMIT_DEADLINE)
         .tcp_keepalive(Some(Duration::from_secs(30)))
@@ -94,9 +73,7 @@ fn endpoint(args: &Args) -> Result<Endpoint, Failure> {
         if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
             tls = tls.identity(Identity::from_pem(read_file(cert)?, read_file(key)?));
         }
-        endpoint = endpoint
-            .tls_config(tls)
-            .map_err(|e| fail(2, format!("TLS: {e}")))?;
+        endpoint = endpoint.tls_config(tls).map_err(|e| fail(2, format!("TLS: {e}")))?;
     }
     Ok(endpoint)
 }
@@ -116,10 +93,7 @@ async fn connect(args: &Args, token: &Bearer) -> Result<Client, Failure> {
             Err(e) if Instant::now() >= deadline => {
                 return Err(fail(
                     1,
-                    format!(
-                        "cannot reach the coordinator at {} for {} s: {e}",
-                        args.coordinator, args.connect_timeout
-                    ),
+                    format!("cannot reach the coordinator at {} for {} s: {e}", args.coordinator, args.connect_timeout),
                 ))
             }
             Err(_) => {
@@ -149,26 +123,11 @@ fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
         files: reply.files.clone().into_iter().collect(),
     };
     if bundle.content_hash().as_slice() != reply.content_hash.as_slice() {
-        return Err(fail(
-            1,
-            "the job received does not match its content hash: refusing to trace it",
-        ));
+        return Err(fail(1, "the job received does not match its content hash: refusing to trace it"));
     }
-    let mut job: Job = bundle
-        .job()
-        .map_err(|e| fail(1, format!("the coordinator's job is invalid here: {e}")))?;
-    let method = reply
-        .method
-        .as_deref()
-        .map(str::parse::<Method>)
-        .transpose()
-        .map_err(|e| fail(1, e))?;
-    job.apply(&Overrides {
-        method,
-        paths: reply.paths,
-        seed: reply.seed,
-    })
-    .map_err(|e| fail(1, e))?;
+    let mut job: Job = bundle.job().map_err(|e| fail(1, format!("the coordinator's job is invalid here: {e}")))?;
+    let method = reply.method.as_deref().map(str::parse::<Method>).transpose().map_err(|e| fail(1, e))?;
+    job.apply(&Overrides { method, paths: reply.paths, seed: reply.seed }).map_err(|e| fail(1, e))?;
     let renderer = relight_engine::prepare(&bundle, &job)
         .map_err(|e| fail(1, format!("the coordinator's scene is invalid here: {e}")))?;
     if renderer.total_paths() != reply.total_paths {
@@ -181,10 +140,7 @@ fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
             ),
         ));
     }
-    Ok(Prepared {
-        hash: reply.content_hash.clone(),
-        renderer: Arc::new(renderer),
-    })
+    Ok(Prepared { hash: reply.content_hash.clone(), renderer: Arc::new(renderer) })
 }
 
 /// Splits a batch's partial into chunks of at most `MAX_CHUNK_VALUES` values.
@@ -236,38 +192,15 @@ enum SessionEnd {
 }
 
 pub async fn run(args: Args) -> Result<(), Failure> {
-    let token = std::fs::read_to_string(&args.token_file).map_err(|e| {
-        fail(
-            2,
-            format!(
-                "{}: cannot read the token file: {e}",
-                args.token_file.display()
-            ),
-        )
+    let token = std::fs::read_to_string(&args.token_file)
+        .map_err(|e| fail(2, format!("{}: cannot read the token file: {e}", args.token_file.display())))?;
+    let value = format!("Bearer {}", token.trim()).parse::<MetadataValue<_>>().map_err(|_| {
+        fail(2, format!("{}: the token has characters not allowed in a header", args.token_file.display()))
     })?;
-    let value = format!("Bearer {}", token.trim())
-        .parse::<MetadataValue<_>>()
-        .map_err(|_| {
-            fail(
-                2,
-                format!(
-                    "{}: the token has characters not allowed in a header",
-                    args.token_file.display()
-                ),
-            )
-        })?;
     let bearer = Bearer(value);
-    let threads = args.threads.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
-    let pool = Arc::new(
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .map_err(|e| fail(1, e.to_string()))?,
-    );
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let pool =
+        Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| fail(1, e.to_string()))?);
     let mut cache: Option<Prepared> = None;
     let started = Instant::now();
     // When the coordinator last answered a registration: a connection that keeps failing after
@@ -278,10 +211,7 @@ pub async fn run(args: Args) -> Result<(), Failure> {
         match session(&args, &mut client, &pool, threads, &mut cache, &mut last_answer).await {
             Ok(SessionEnd::Done) => {
                 if !args.quiet {
-                    eprintln!(
-                        "relight-worker: the job is done ({:.1} s)",
-                        started.elapsed().as_secs_f64()
-                    );
+                    eprintln!("relight-worker: the job is done ({:.1} s)", started.elapsed().as_secs_f64());
                 }
                 return Ok(());
             }
@@ -291,13 +221,18 @@ pub async fn run(args: Args) -> Result<(), Failure> {
                     return Err(failure);
                 }
                 if last_answer.elapsed() > Duration::from_secs(args.connect_timeout) {
-                    return Err(fail(1, format!("the coordinator at {} has not answered for {} s: {}", args.coordinator, args.connect_timeout, status.message())));
+                    return Err(fail(
+                        1,
+                        format!(
+                            "the coordinator at {} has not answered for {} s: {}",
+                            args.coordinator,
+                            args.connect_timeout,
+                            status.message()
+                        ),
+                    ));
                 }
                 if !args.quiet {
-                    eprintln!(
-                        "relight-worker: lost the coordinator ({}), reconnecting",
-                        status.message()
-                    );
+                    eprintln!("relight-worker: lost the coordinator ({}), reconnecting", status.message());
                 }
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
@@ -327,13 +262,9 @@ async fn session(
     let worker = registered.worker_id;
     *last_answer = Instant::now();
     if cache.as_ref().map(|p| &p.hash) != Some(&registered.content_hash) {
-        let reply = client
-            .get_job(with_deadline(GetJobRequest { worker_id: worker }))
-            .await?
-            .into_inner();
-        let prepared = tokio::task::spawn_blocking(move || prepare(&reply))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?;
+        let reply = client.get_job(with_deadline(GetJobRequest { worker_id: worker })).await?.into_inner();
+        let prepared =
+            tokio::task::spawn_blocking(move || prepare(&reply)).await.map_err(|e| Status::internal(e.to_string()))?;
         *cache = Some(prepared.map_err(|f| Status::failed_precondition(f.message))?);
     }
     let renderer = cache.as_ref().expect("prepared above").renderer.clone();
@@ -355,17 +286,13 @@ async fn session(
             return Ok(SessionEnd::Done);
         }
         if grant.batches.is_empty() {
-            tokio::time::sleep(Duration::from_millis(
-                grant.retry_after_millis.clamp(50, 5_000) as u64,
-            ))
-            .await;
+            tokio::time::sleep(Duration::from_millis(grant.retry_after_millis.clamp(50, 5_000) as u64)).await;
             continue;
         }
         for batch in grant.batches {
             let (r, p) = (renderer.clone(), pool.clone());
-            let mut tracing = tokio::task::spawn_blocking(move || {
-                p.install(|| r.trace_range(batch.start..batch.end, None))
-            });
+            let mut tracing =
+                tokio::task::spawn_blocking(move || p.install(|| r.trace_range(batch.start..batch.end, None)));
             let partial = loop {
                 tokio::select! {
                     result = &mut tracing => break result.map_err(|e| Status::internal(format!("tracing failed: {e}")))?,
@@ -387,13 +314,7 @@ async fn session(
     }
 }
 
-async fn submit(
-    args: &Args,
-    client: &mut Client,
-    worker: u64,
-    batch: u64,
-    partial: &Partial,
-) -> Result<(), Status> {
+async fn submit(args: &Args, client: &mut Client, worker: u64, batch: u64, partial: &Partial) -> Result<(), Status> {
     for attempt in 1..=SUBMIT_ATTEMPTS {
         let mut request = Request::new(tokio_stream::iter(chunks(worker, batch, partial)));
         request.set_timeout(SUBMIT_DEADLINE);

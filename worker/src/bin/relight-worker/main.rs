@@ -11,11 +11,7 @@ use clap::Parser;
 use std::path::PathBuf;
 
 #[derive(Parser, Debug, Clone)]
-#[command(
-    name = "relight-worker",
-    version,
-    about = "Trace relight path batches for a coordinator"
-)]
+#[command(name = "relight-worker", version, about = "Trace relight path batches for a coordinator")]
 pub struct Args {
     /// The coordinator's address, e.g. http://host:7878 (https:// with TLS).
     #[arg(long)]
@@ -47,11 +43,7 @@ pub struct Args {
 
 fn main() {
     let args = Args::parse();
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
+    let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(r) => r,
         Err(e) => {
             eprintln!("relight-worker: cannot start the runtime: {e}");
