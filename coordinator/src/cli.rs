@@ -164,9 +164,12 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
     }
 }
 
-/// The default batch size with workers: about 64 batches, at least one chunk each.
-fn cluster_batch_size(total: u64) -> u64 {
-    total.div_ceil(64).max(relight_engine::trace::CHUNK)
+/// The default batch size with workers: about 64 batches, but never so small that returning a
+/// result (`patches x frames x 3` values) costs more than tracing it (at least one path per 16
+/// values), and at least one chunk.
+fn cluster_batch_size(renderer: &relight_engine::Renderer) -> u64 {
+    let values = (renderer.patches() * renderer.frames() * 3) as u64;
+    renderer.total_paths().div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
 }
 
 fn run_render(args: RenderArgs) -> Result<(), Failure> {
@@ -180,7 +183,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     create_out(out)?;
     let total = renderer.total_paths();
     let (partial, batch_size, cluster_report) = if args.local_workers > 0 {
-        let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(total));
+        let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
@@ -224,7 +227,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         }
     };
     let batch_size =
-        positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(renderer.total_paths()));
+        positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
