@@ -394,3 +394,44 @@ fn mutual_tls_reproduces_the_render_and_refuses_clients_without_a_certificate() 
     assert!(out == reference(), "radiosity.npy differs over mutual TLS");
     assert_eq!(stderr_of(good).0, 0);
 }
+
+#[test]
+fn prometheus_metrics_are_served_on_the_opt_in_address() {
+    let dir = scratch("metrics");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--metrics", "127.0.0.1:0"]);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let address = loop {
+        let found = coordinator.lines.lock().unwrap().iter().find_map(|l| {
+            l.strip_prefix("relight: metrics on http://").map(|a| a.trim_end_matches("/metrics").to_string())
+        });
+        if let Some(a) = found {
+            break a;
+        }
+        assert!(Instant::now() < deadline, "no metrics address printed");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let get = |path: &str| {
+        use std::io::{Read, Write};
+        let mut stream = std::net::TcpStream::connect(&address).unwrap();
+        write!(stream, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        let mut text = String::new();
+        stream.read_to_string(&mut text).unwrap();
+        text
+    };
+    let body = get("/metrics");
+    assert!(body.starts_with("HTTP/1.1 200"), "{body}");
+    for name in [
+        "relight_batches ",
+        "relight_batches_done 0",
+        "relight_paths_done 0",
+        "relight_workers_alive",
+        "relight_eta_seconds",
+        "relight_leases_expired_total",
+    ] {
+        assert!(body.contains(name), "{name} missing from {body}");
+    }
+    assert!(get("/other").starts_with("HTTP/1.1 404"));
+    let w = coordinator.worker(&[]);
+    assert!(coordinator.finish() == reference());
+    assert_eq!(stderr_of(w).0, 0);
+}

@@ -96,6 +96,9 @@ struct ServeArgs {
     /// Continue from `OUT/checkpoint.bin` (after a crash or kill).
     #[arg(long)]
     resume: bool,
+    /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address).
+    #[arg(long)]
+    metrics: Option<std::net::SocketAddr>,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -196,6 +199,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             quiet: args.job.quiet,
             local_workers: args.local_workers,
             worker_threads: args.threads,
+            metrics: None,
         };
         let (sum, report) = cluster::serve::run(&bundle, &job, renderer.patches(), renderer.frames(), &options)
             .map_err(Failure::Other)?;
@@ -226,8 +230,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds")))
         }
     };
-    let batch_size =
-        positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
+    let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -244,6 +247,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         quiet: args.job.quiet,
         local_workers: 0,
         worker_threads: None,
+        metrics: args.metrics,
     };
     let (sum, report) =
         cluster::serve::run(&bundle, &job, renderer.patches(), renderer.frames(), &options).map_err(Failure::Other)?;

@@ -41,6 +41,8 @@ pub struct Options {
     /// Spawn this many `relight-worker` processes on loopback.
     pub local_workers: usize,
     pub worker_threads: Option<usize>,
+    /// Serve Prometheus metrics here (opt-in).
+    pub metrics: Option<SocketAddr>,
 }
 
 /// What a finished serve reports besides the sum (in `run.json` as `cluster`).
@@ -202,6 +204,16 @@ async fn run_async(
             },
         ));
 
+    let metrics = match options.metrics {
+        Some(addr) => {
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
+            eprintln!("relight: metrics on http://{}/metrics", listener.local_addr().map_err(|e| e.to_string())?);
+            Some(tokio::spawn(super::metrics::serve(listener, state.clone())))
+        }
+        None => None,
+    };
     let mut children = spawn_local_workers(options, address)?;
     let start = Instant::now();
     let mut last_checkpoint = Instant::now();
@@ -270,6 +282,9 @@ async fn run_async(
     }
     let _ = stop_tx.send(());
     let _ = server.await;
+    if let Some(task) = metrics {
+        task.abort();
+    }
     if let Some(bar) = &bar {
         bar.finish();
     }
