@@ -197,3 +197,30 @@ pub fn solved_irradiance(renderer: &Renderer) -> Vec<f64> {
     }
     out
 }
+
+/// A `k x k` unit room job with the given method, paths, seed, extra top-level keys and light.
+pub fn room(k: usize, mtl: &str, method: &str, paths: u64, seed: u64, extra: &str, positions: &[[f32; 3]]) -> Bundle {
+    bundle("room", &job_text(method, paths, seed, extra, &ceiling_light(positions)), &box_room_obj(k), mtl)
+}
+
+/// Asserts that an estimate with standard errors agrees with a reference: mean z^2 within
+/// `[0.6, 1.6]` and max |z| < 6 (the suite's stated bound for hundreds of seeded z-scores).
+pub fn assert_agrees(what: &str, mean: &[f64], error: &[f64], reference: &[f64]) {
+    let (mean_sq, max, count) = z_summary(&z_scores(mean, error, reference));
+    eprintln!("{what}: mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}");
+    assert!(count > 0, "{what}: nothing to compare");
+    assert!((0.6..1.6).contains(&mean_sq) && max < 6.0, "{what}: mean z^2 {mean_sq}, max |z| {max}");
+}
+
+/// Two independent estimates agree within their combined standard errors.
+pub fn assert_estimates_agree(what: &str, a: &[Vec<f64>], b: &[Vec<f64>]) {
+    let (ma, sa) = mean_and_error(a);
+    let (mb, sb) = mean_and_error(b);
+    let combined: Vec<f64> = sa.iter().zip(&sb).map(|(x, y)| (x * x + y * y).sqrt()).collect();
+    assert_agrees(what, &ma, &combined, &mb);
+}
+
+/// The deterministic reference irradiance of every frame (form factors + direct term).
+pub fn reference_of(bundle: &Bundle) -> Vec<f64> {
+    solved_irradiance(&renderer(bundle))
+}

@@ -8,18 +8,6 @@ use relight_tests::*;
 
 const BLOCKS: u64 = 16;
 
-fn room(
-    k: usize,
-    mtl: &str,
-    method: &str,
-    paths: u64,
-    seed: u64,
-    extra: &str,
-    positions: &[[f32; 3]],
-) -> relight_engine::Bundle {
-    bundle("room", &job_text(method, paths, seed, extra, &ceiling_light(positions)), &box_room_obj(k), mtl)
-}
-
 const THREE: [[f32; 3]; 3] = [[0.35, 0.95, 0.5], [0.5, 0.95, 0.5], [0.65, 0.95, 0.45]];
 
 /// Check 1: with one position the reuse weight is exactly 1, so reuse equals classical bit for bit.

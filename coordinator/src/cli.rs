@@ -154,8 +154,7 @@ fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine:
     let scene = bundle.scene(&job)?;
     let load = start.elapsed().as_secs_f64();
     let bvh_start = Instant::now();
-    let settings = relight_engine::Settings { method: job.method, paths: job.paths, seed: job.seed, walk: job.walk };
-    let renderer = relight_engine::Renderer::new(scene, job.light.clone(), settings);
+    let renderer = relight_engine::Renderer::new(scene, job.light.clone(), job.settings());
     let timings = Timings { load, bvh_build: bvh_start.elapsed().as_secs_f64(), ..Timings::default() };
     Ok((bundle, job, renderer, timings))
 }
@@ -294,6 +293,10 @@ fn finish(
     let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
     summary.cluster = cluster;
+    assess_reuse(renderer, &mut summary);
+    for warning in &summary.warnings {
+        eprintln!("warning: {warning}");
+    }
     output::write_summary(out, &summary).map_err(Failure::Other)?;
     if args.json {
         println!("{}", serde_json::to_string(&summary).expect("the summary serialises"));
@@ -349,6 +352,46 @@ pub fn summarise(
         rays_per_second: stats.rays() as f64 / wall_seconds.trace.max(1e-9),
         threads,
         wall_seconds,
+        mixture_overlap: Vec::new(),
+        predicted_reuse_gain: Vec::new(),
+        warnings: Vec::new(),
         cluster: None,
     }
+}
+
+/// Shadow-ray cost as a fraction of a nearest-hit ray, for the gain prediction (the paper's
+/// implementation measured about 0.5; relight's is measured in docs/performance.md).
+const SHADOW_COST: f64 = 0.5;
+/// Pilot paths per position for the mixture overlap.
+const OVERLAP_PILOT: u64 = 256;
+
+/// Where reuse is weak, say so: predicted gain per frame
+/// `overlap_k |T_k| l / (l + (S - 1) c)` (the paper's (8) with the measured overlap and a
+/// shadow-ray cost `c`; `S` positions in a path's reach), and a warning where it is below 1.
+fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSummary) {
+    if renderer.settings.method != relight_engine::Method::Reuse || renderer.frames() < 2 {
+        return;
+    }
+    let overlap = renderer.mixture_overlap(OVERLAP_PILOT);
+    let l = summary.mean_path_length.max(1.0);
+    let n = renderer.frames();
+    let reach = renderer.settings.window.map_or(n, |w| (4 * w as usize + 1).min(n));
+    let gain: Vec<f64> = overlap
+        .iter()
+        .enumerate()
+        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + (reach - 1) as f64 * SHADOW_COST))
+        .collect();
+    let weak: Vec<usize> = (0..n).filter(|&k| gain[k] < 1.0).collect();
+    if let (Some(first), Some(last)) = (weak.first(), weak.last()) {
+        let worst = weak.iter().map(|&k| overlap[k]).fold(f64::INFINITY, f64::min);
+        summary.warnings.push(format!(
+            "path reuse is likely worse than classical at equal time for {} of {n} frames ({}..{}): mixture overlap as low as {worst:.3} \
+             (positions far apart or hidden from each other); use --method classical or a reuse_window",
+            weak.len(),
+            first + 1,
+            last + 1
+        ));
+    }
+    summary.mixture_overlap = overlap;
+    summary.predicted_reuse_gain = gain;
 }

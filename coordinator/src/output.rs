@@ -46,6 +46,13 @@ pub struct RunSummary {
     pub rays_per_second: f64,
     pub threads: usize,
     pub wall_seconds: Timings,
+    /// Reuse only: mixture overlap per frame (pilot of 256 paths per position) and the
+    /// predicted equal-error gain over classical per frame; warnings where reuse is weak.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub mixture_overlap: Vec<f64>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub predicted_reuse_gain: Vec<f64>,
+    pub warnings: Vec<String>,
     /// Present when the run went through the cluster (`serve`, `--local-workers`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cluster: Option<crate::cluster::serve::Report>,

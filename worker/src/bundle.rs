@@ -5,7 +5,7 @@ use crate::error::{InputError, Result};
 use crate::job::Job;
 use crate::obj::{self, Material};
 use crate::scene::Scene;
-use crate::trace::{Renderer, Settings};
+use crate::trace::Renderer;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -128,6 +128,5 @@ impl Bundle {
 /// Builds the renderer for `job` (already parsed from `bundle`, possibly with overrides).
 pub fn prepare(bundle: &Bundle, job: &Job) -> Result<Renderer> {
     let scene = bundle.scene(job)?;
-    let settings = Settings { method: job.method, paths: job.paths, seed: job.seed, walk: job.walk };
-    Ok(Renderer::new(scene, job.light.clone(), settings))
+    Ok(Renderer::new(scene, job.light.clone(), job.settings()))
 }

@@ -113,6 +113,8 @@ pub struct Job {
     pub seed: u64,
     pub patch_size: Option<f32>,
     pub walk: WalkMode,
+    /// Windowed reuse: mix only positions within this many frames of each other.
+    pub reuse_window: Option<u32>,
     pub light: Light,
     pub camera: Option<Camera>,
 }
@@ -129,6 +131,7 @@ struct JobFile {
     patch_size: Option<f64>,
     #[serde(default = "default_walk")]
     walk: WalkMode,
+    reuse_window: Option<i64>,
     light: LightFile,
     camera: Option<CameraFile>,
 }
@@ -151,6 +154,18 @@ struct LightFile {
     power: [f64; 3],
     positions: Option<Vec<[f64; 3]>>,
     path: Option<PathFile>,
+    /// Power per frame (replaces `power` frame by frame): a light that dims.
+    powers: Option<Vec<[f64; 3]>>,
+    /// A light that turns: rotated about `axis` (through its centre) from 0 at the first frame
+    /// to `degrees` at the last, evenly.
+    turn: Option<TurnFile>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TurnFile {
+    axis: [f64; 3],
+    degrees: f64,
 }
 
 #[derive(Deserialize)]
@@ -211,6 +226,11 @@ impl Job {
             Some(size) => return Err(key("patch_size", format!("{size}: use a positive length in scene units"))),
         };
         let light = light_from_file(path, &file.light)?;
+        let reuse_window = match file.reuse_window {
+            None => None,
+            Some(w) if (0..=MAX_FRAMES as i64).contains(&w) => Some(w as u32),
+            Some(w) => return Err(key("reuse_window", format!("{w}: use 0 to {MAX_FRAMES} frames"))),
+        };
         let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;
         if file.scene.trim().is_empty() {
             return Err(key("scene", "empty: name the OBJ file, relative to the job file".into()));
@@ -225,6 +245,7 @@ impl Job {
             seed: file.seed,
             patch_size,
             walk: file.walk,
+            reuse_window,
             light,
             camera,
         })
@@ -245,6 +266,17 @@ impl Job {
             self.seed = seed;
         }
         Ok(())
+    }
+
+    /// What the estimator needs of the job.
+    pub fn settings(&self) -> crate::trace::Settings {
+        crate::trace::Settings {
+            method: self.method,
+            paths: self.paths,
+            seed: self.seed,
+            walk: self.walk,
+            window: self.reuse_window,
+        }
     }
 
     /// Number of frames (light positions), `n`.
@@ -321,7 +353,50 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
     if centres.len() > MAX_FRAMES {
         return Err(key("light.positions", format!("{} frames: at most {MAX_FRAMES}", centres.len())));
     }
-    let poses = centres.into_iter().map(|centre| LightPose::new(centre, u, v, power)).collect();
+    let n = centres.len();
+    let powers = match &file.powers {
+        None => vec![power; n],
+        Some(list) if list.len() == n => list
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let p = vec3(path, &format!("light.powers[{k}]"), *p)?;
+                if p.min_element() < 0.0 {
+                    return Err(key(&format!("light.powers[{k}]"), "is negative: power is W per channel, >= 0".into()));
+                }
+                Ok(p)
+            })
+            .collect::<Result<Vec<_>>>()?,
+        Some(list) => {
+            return Err(key("light.powers", format!("{} entries for {n} frames: give one per frame", list.len())))
+        }
+    };
+    let turn = match &file.turn {
+        None => None,
+        Some(t) => {
+            let axis = vec3(path, "light.turn.axis", t.axis)?;
+            if !(axis.length() > 0.0) || !t.degrees.is_finite() {
+                return Err(key("light.turn", "give a non-zero `axis` and a finite `degrees`".into()));
+            }
+            Some((axis.as_dvec3().normalize(), t.degrees.to_radians()))
+        }
+    };
+    let poses = centres
+        .into_iter()
+        .zip(powers)
+        .enumerate()
+        .map(|(k, (centre, power))| {
+            let (u, v) = match turn {
+                None => (u, v),
+                Some((axis, radians)) => {
+                    let angle = if n == 1 { 0.0 } else { radians * k as f64 / (n - 1) as f64 };
+                    let rotation = glam::DQuat::from_axis_angle(axis, angle);
+                    ((rotation * u.as_dvec3()).as_vec3(), (rotation * v.as_dvec3()).as_vec3())
+                }
+            };
+            LightPose::new(centre, u, v, power)
+        })
+        .collect();
     Ok(Light::new(poses))
 }
 

@@ -47,6 +47,8 @@ pub struct Settings {
     pub paths: u64,
     pub seed: u64,
     pub walk: WalkMode,
+    /// Windowed reuse: mix only positions within this many frames (None: all of them).
+    pub window: Option<u32>,
 }
 
 /// A scene, its BVH and light, ready to trace paths. Tracing is pure: the same ids give the
@@ -72,10 +74,13 @@ pub struct Progress {
     pub rays: AtomicU64,
 }
 
-/// Per-thread scratch: the frames a path deposits into and their base deposit per channel.
+/// Per-thread scratch: the frames a path deposits into and their base deposit per channel,
+/// and the densities `F(x_m, y)` of the positions in reach.
 #[derive(Default)]
 pub struct Scratch {
     frames: Vec<(u32, [f64; 3])>,
+    weights: Vec<(u32, f64)>,
+    densities: Vec<f64>,
 }
 
 impl Renderer {
@@ -145,6 +150,17 @@ impl Renderer {
         sum.unwrap_or_else(|| Partial::zeroed(patches, frames))
     }
 
+    /// Step 1 of path `(j, p)`: its light point `x_j(s_p, t_p)` (from the stream of `p` alone,
+    /// shared by every position), its cosine direction at pose `j`, and its walk stream.
+    fn start_with_stream(&self, j: usize, p: u64) -> (Vec3, Vec3, (f32, f32), Stream) {
+        let mut light_point = Stream::new(self.settings.seed, StreamKind::LightPoint, 0, p);
+        let (s, t) = (light_point.next_f32() - 0.5, light_point.next_f32() - 0.5);
+        let mut rng = Stream::new(self.settings.seed, StreamKind::Walk, j as u64, p);
+        let pose = &self.light.poses[j];
+        let direction = cosine_hemisphere(pose.normal, &mut rng);
+        (pose.point(s, t), direction, (s, t), rng)
+    }
+
     /// Traces path `id` and adds its deposits to `partial`.
     pub fn trace_path(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch) {
         let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
@@ -156,12 +172,7 @@ impl Renderer {
         let n_paths = self.settings.paths;
         let (j, p) = ((id / n_paths) as usize, id % n_paths);
         // Step 1: the light point (shared by every position) and a cosine direction at pose j.
-        let mut light_point = Stream::new(self.settings.seed, StreamKind::LightPoint, 0, p);
-        let (s, t) = (light_point.next_f32() - 0.5, light_point.next_f32() - 0.5);
-        let mut rng = Stream::new(self.settings.seed, StreamKind::Walk, j as u64, p);
-        let pose = &self.light.poses[j];
-        let x = pose.point(s, t);
-        let mut direction = cosine_hemisphere(pose.normal, &mut rng);
+        let (x, mut direction, (s, t), mut rng) = self.start_with_stream(j, p);
         // Step 2: the first hit y.
         stats.rays_nearest += 1;
         let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else {
@@ -216,21 +227,56 @@ impl Renderer {
         }
     }
 
-    /// The mixture weights (4) of first hit `y` on `patch` for a path from pose `j`.
+    /// The frames a reuse path from pose `j` with first hit `y` serves, with
+    /// `w_k * Phi_k / Phi_ref` per channel.
     fn reuse_weights(
         &self,
         j: usize,
-        (s, t): (f32, f32),
+        st: (f32, f32),
         y: Vec3,
         patch: usize,
         scratch: &mut Scratch,
         stats: &mut TraceStats,
     ) {
+        let mut weights = std::mem::take(&mut scratch.weights);
+        self.mixture_weights(j, st, y, patch, &mut scratch.densities, &mut weights, stats);
+        scratch.frames.clear();
+        for &(frame, w) in &weights {
+            let power = self.relative_power[frame as usize];
+            scratch.frames.push((frame, [w * power[0], w * power[1], w * power[2]]));
+        }
+        scratch.weights = weights;
+    }
+
+    /// The balance-heuristic weights of first hit `y` (on `patch`) of a path from pose `j`:
+    /// `(frame k, w_k)` for every frame the path serves, `w_k > 0`.
+    ///
+    /// Full reuse (the paper's (4)): `w_k = F(x_k, y) / sum_m F(x_m, y)` over all `n` positions.
+    /// Windowed reuse (`window = W`): frame `k` mixes only the techniques `T_k = {m : |m-k| <= W}`,
+    /// so a path from `j` serves the frames `|k - j| <= W` with
+    /// `w_k = F(x_k, y) / sum_{m in T_k} F(x_m, y)`. For every frame the weights of its techniques
+    /// still sum to 1 wherever `F(x_k, y) > 0` (each technique draws N samples), so the estimator
+    /// stays unbiased, and a path needs only the densities of `|m - j| <= 2W`: O(W) shadow rays.
+    #[allow(clippy::too_many_arguments)]
+    pub fn mixture_weights(
+        &self,
+        j: usize,
+        (s, t): (f32, f32),
+        y: Vec3,
+        patch: usize,
+        densities: &mut Vec<f64>,
+        out: &mut Vec<(u32, f64)>,
+        stats: &mut TraceStats,
+    ) {
+        let n = self.frames();
+        let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
+        let (lo, hi) = (j.saturating_sub(2 * reach), (j + 2 * reach).min(n - 1));
         let normal = self.scene.patches[patch].normal.as_dvec3();
         let y64 = y.as_dvec3();
-        let mut sum = 0.0f64;
-        scratch.frames.clear();
-        for (m, pose) in self.light.poses.iter().enumerate() {
+        densities.clear();
+        densities.resize(n, 0.0);
+        for m in lo..=hi {
+            let pose = &self.light.poses[m];
             let xm = pose.point(s, t);
             let d: DVec3 = y64 - xm.as_dvec3();
             let r2 = d.length_squared().max(self.min_r2);
@@ -244,23 +290,72 @@ impl Renderer {
                     continue;
                 }
             }
-            // F(x_m, y) * pi = cos_x cos_y / r^2, with both cosines' 1/r folded into r^4.
-            let f = cos_x * d.dot(normal).abs() / (r2 * r2);
-            if f > 0.0 {
-                sum += f;
-                scratch.frames.push((m as u32, [f, 0.0, 0.0]));
+            // pi F(x_m, y) = cos_x cos_y / r^2, with both cosines' 1/r folded into r^4.
+            densities[m] = cos_x * d.dot(normal).abs() / (r2 * r2);
+        }
+        out.clear();
+        let full = reach >= n - 1;
+        let total: f64 = if full { densities.iter().sum() } else { 0.0 };
+        let (k_lo, k_hi) = (j.saturating_sub(reach), (j + reach).min(n - 1));
+        for k in k_lo..=k_hi {
+            let f = densities[k];
+            if !(f > 0.0) {
+                continue;
+            }
+            let sum =
+                if full { total } else { densities[k.saturating_sub(reach)..=(k + reach).min(n - 1)].iter().sum() };
+            if sum > 0.0 && sum.is_finite() {
+                out.push((k as u32, f / sum));
             }
         }
-        if !(sum > 0.0 && sum.is_finite()) {
-            scratch.frames.clear();
-            scratch.frames.push((j as u32, self.relative_power[j]));
-            return;
+        if out.is_empty() {
+            // Every density vanished numerically: the path keeps its own frame (weights remain
+            // a partition of unity, see the file's head).
+            out.push((j as u32, 1.0));
         }
-        for (frame, base) in scratch.frames.iter_mut() {
-            let w = base[0] / sum;
-            let power = self.relative_power[*frame as usize];
-            *base = [w * power[0], w * power[1], w * power[2]];
+    }
+
+    /// The techniques frame `k` mixes: `T_k = {m : |m - k| <= W}` (all frames
+    /// without a window).
+    pub fn techniques(&self, k: usize) -> std::ops::RangeInclusive<usize> {
+        let n = self.frames();
+        let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
+        k.saturating_sub(reach)..=(k + reach).min(n - 1)
+    }
+
+    /// Mixture overlap per frame from a pilot of `pilot` paths per position (first hits only,
+    /// sequential, so deterministic): the effective sample size `(sum w)^2 / sum w^2` of frame
+    /// `k`'s weights, as a fraction of the pilot paths of its techniques `T_k`. 1 when the
+    /// positions coincide; about `1/|T_k|` when they share nothing (reuse then only adds
+    /// shadow rays).
+    pub fn mixture_overlap(&self, pilot: u64) -> Vec<f64> {
+        let n = self.frames();
+        let pilot = pilot.min(self.settings.paths).max(1);
+        let (mut sum, mut sum_sq) = (vec![0.0f64; n], vec![0.0f64; n]);
+        let mut stats = TraceStats::default();
+        let (mut densities, mut weights) = (Vec::new(), Vec::new());
+        for j in 0..n {
+            for p in 0..pilot {
+                let (x, direction, st, _) = self.start_with_stream(j, p);
+                let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
+                let y = x + direction * hit.distance;
+                self.mixture_weights(j, st, y, hit.patch as usize, &mut densities, &mut weights, &mut stats);
+                for &(k, w) in &weights {
+                    sum[k as usize] += w;
+                    sum_sq[k as usize] += w * w;
+                }
+            }
         }
+        (0..n)
+            .map(|k| {
+                let paths = (self.techniques(k).count() as u64 * pilot) as f64;
+                if sum_sq[k] > 0.0 {
+                    sum[k] * sum[k] / sum_sq[k] / paths
+                } else {
+                    0.0
+                }
+            })
+            .collect()
     }
 
     /// Irradiance `H[k][i]` (W/m^2), frame-major `[(frame * patches + patch) * 3 + c]`, from the
