@@ -212,3 +212,18 @@ fn error_shrinks_as_one_over_sqrt_n() {
         assert!((1.6..2.5).contains(&(a / b)), "ratio {} (errors {e1}, {e4}, {e16})", a / b);
     }
 }
+
+/// The factored solver (used for long animations) agrees with Gauss–Seidel to 1e-9.
+#[test]
+fn factored_solve_matches_gauss_seidel() {
+    let r = renderer(&room(4, &coloured_mtl(), "reuse", 1, 1, "", &THREE[..1]));
+    let ff = reference::form_factors(&r.scene);
+    let direct = reference::direct_irradiance(&r.scene, &r.light.poses[0]);
+    let iterative = reference::solve(&r.scene, &ff, &direct);
+    let factored = reference::Solver::new(&r.scene, &ff).solve(&direct);
+    for (a, b) in iterative.iter().zip(&factored) {
+        for c in 0..3 {
+            assert!((a[c] - b[c]).abs() <= 1e-9 * a[c].abs().max(1e-12), "{a:?} vs {b:?}");
+        }
+    }
+}

@@ -25,6 +25,22 @@ enum Command {
     Render(RenderArgs),
     /// Coordinate a cluster: serve the job's batches to `relight-worker`s, then write the outputs.
     Serve(ServeArgs),
+    /// Accuracy against speed: sweep renders, measure MSE against a reference, write charts.
+    Study(StudyArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct StudyArgs {
+    /// The study file (TOML).
+    study: PathBuf,
+    /// Output folder for points.csv/json, summary.json, report.md and the charts.
+    #[arg(long, default_value = "study")]
+    out: PathBuf,
+    /// Threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -122,6 +138,10 @@ pub fn main() -> i32 {
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
+        Command::Study(args) => {
+            let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            crate::study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
+        }
     };
     match result {
         Ok(()) => 0,

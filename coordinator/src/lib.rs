@@ -9,6 +9,7 @@
 //! - [`output`]: the output files and `run.json`; [`npy`], [`image`]: their formats.
 //! - [`progress`]: the progress bar.
 
+pub mod charts;
 pub mod cli;
 pub mod cluster;
 pub mod image;
@@ -16,3 +17,4 @@ pub mod npy;
 pub mod output;
 pub mod progress;
 pub mod render;
+pub mod study;

@@ -184,15 +184,83 @@ pub fn solve(scene: &Scene, form_factors: &FormFactors, direct: &[[f64; 3]]) -> 
     h
 }
 
+/// `H = (I - F rho)^-1 H_direct` factored once per channel (LU, no pivoting: the matrix is
+/// strictly diagonally dominant by rows since `sum_j F_ij rho_j < 1`), so many frames — one
+/// direct term each — are solved for the price of matrix-vector products.
+pub struct Solver {
+    patches: usize,
+    /// Per channel, L (unit lower, below the diagonal) and U (on and above) in one matrix.
+    lu: [Vec<f64>; 3],
+}
+
+impl Solver {
+    pub fn new(scene: &Scene, form_factors: &FormFactors) -> Solver {
+        let p = scene.patches.len();
+        let factor = |c: usize| {
+            let mut a = vec![0.0f64; p * p];
+            for i in 0..p {
+                for j in 0..p {
+                    a[i * p + j] = -form_factors.get(i, j) * scene.patches[j].reflectance[c] as f64;
+                }
+                a[i * p + i] += 1.0;
+            }
+            for k in 0..p {
+                let pivot = a[k * p + k];
+                assert!(pivot > 0.0, "the radiosity system is singular (reflectance >= 1?)");
+                let (top, rest) = a.split_at_mut((k + 1) * p);
+                let row_k = &top[k * p..(k + 1) * p];
+                rest.par_chunks_mut(p).for_each(|row| {
+                    let factor = row[k] / pivot;
+                    row[k] = factor;
+                    if factor != 0.0 {
+                        for j in k + 1..p {
+                            row[j] -= factor * row_k[j];
+                        }
+                    }
+                });
+            }
+            a
+        };
+        Solver { patches: p, lu: [factor(0), factor(1), factor(2)] }
+    }
+
+    /// Solves for one frame's irradiance given its direct term.
+    pub fn solve(&self, direct: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        let p = self.patches;
+        let mut h = vec![[0.0; 3]; p];
+        for c in 0..3 {
+            let a = &self.lu[c];
+            let mut x: Vec<f64> = direct.iter().map(|d| d[c]).collect();
+            for i in 0..p {
+                let mut sum = x[i];
+                for j in 0..i {
+                    sum -= a[i * p + j] * x[j];
+                }
+                x[i] = sum;
+            }
+            for i in (0..p).rev() {
+                let mut sum = x[i];
+                for j in i + 1..p {
+                    sum -= a[i * p + j] * x[j];
+                }
+                x[i] = sum / a[i * p + i];
+            }
+            for i in 0..p {
+                h[i][c] = x[i];
+            }
+        }
+        h
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn parallel_unit_squares_match_the_closed_form() {
-        // A unit square seen from the centre of a parallel unit square at distance 1: the
-        // point form factor is 4 * (1/(2 pi)) * (a/sqrt(1+a^2)) atan(a/sqrt(1+a^2)) with a = 1/2
-        // per quarter... checked here against direct numerical integration instead.
+    fn point_form_factor_matches_numerical_integration() {
+        // A unit square at distance 1 above the receiving point, against a 400 x 400 midpoint
+        // integration of cos cos / (pi r^2).
         let square = vec![
             DVec3::new(-0.5, -0.5, 1.0),
             DVec3::new(0.5, -0.5, 1.0),

@@ -1,0 +1,557 @@
+//! `relight study STUDY.toml --out DIR`: accuracy against speed, measured and charted.
+//!
+//! Every point is a real in-process render (all threads, the normal code path) whose trace time
+//! is measured and whose per-frame MSE of the radiosity `B` is taken against a reference the
+//! project computes itself:
+//! - `reference = "solve"`: the deterministic form-factor solve (convex scenes, discrete walk:
+//!   exact up to the stated quadrature error), recomputed for every set of light positions;
+//! - `reference = "converged"`: the mean of `reference_runs` independent high-sample reuse
+//!   renders; its own variance (from their spread) is subtracted from every MSE and stated.
+//!
+//! Charts: (1) time vs MSE per method for chosen frames (the paper's Fig. 2); (2) MSE per frame
+//! at equal time; (3) equal-error speed-up vs n against `l n / (l + n - 1)` (8); (4) speed-up vs
+//! how far apart the positions are, with the point where reuse stops paying; (5) windowed vs
+//! full reuse vs classical on long animations. Equal-error speed-up of reuse over classical for
+//! frame k: `(MSE_c T_c) / (MSE_r T_r)` from renders of the same N (MSE x T does not depend on N).
+
+use crate::charts::{write_chart, Chart, Series};
+use relight_engine::light::{Light, LightPose};
+use relight_engine::scene::Scene;
+use relight_engine::{reference, Bundle, Method, Renderer, Settings, WalkMode};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StudyFile {
+    job: String,
+    reference: String,
+    #[serde(default = "default_ref_paths")]
+    reference_paths: u64,
+    #[serde(default = "default_ref_runs")]
+    reference_runs: u64,
+    paths: Vec<u64>,
+    /// Classical renders of the sweep use this many times the paths, so both methods cover
+    /// the same range of time (the equal-error ratio does not depend on N).
+    #[serde(default = "default_factor")]
+    classical_paths_factor: u64,
+    #[serde(default = "default_seeds")]
+    seeds: Vec<u64>,
+    /// 1-based frame numbers for chart 1.
+    frames: Vec<usize>,
+    #[serde(default)]
+    n_values: Vec<usize>,
+    #[serde(default)]
+    spreads: Vec<f64>,
+    #[serde(default)]
+    long: Option<LongFile>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LongFile {
+    from: [f32; 3],
+    to: [f32; 3],
+    frames: Vec<usize>,
+    window: u32,
+    paths: u64,
+}
+
+fn default_ref_paths() -> u64 {
+    20_000
+}
+fn default_ref_runs() -> u64 {
+    4
+}
+fn default_factor() -> u64 {
+    1
+}
+fn default_seeds() -> Vec<u64> {
+    vec![1]
+}
+
+/// One measured render.
+#[derive(Clone, Debug, Serialize)]
+pub struct Point {
+    pub experiment: String,
+    pub method: &'static str,
+    pub window: Option<u32>,
+    pub n: usize,
+    pub spread: f64,
+    pub paths: u64,
+    pub seed: u64,
+    pub trace_seconds: f64,
+    pub rays_nearest: u64,
+    pub rays_shadow: u64,
+    pub mean_path_length: f64,
+    /// Per frame: MSE of B over patches and channels, (W/m^2)^2, reference noise subtracted.
+    pub mse: Vec<f64>,
+}
+
+struct Study {
+    scene: Scene,
+    light: Light,
+    walk: WalkMode,
+    threads: usize,
+    out: PathBuf,
+    points: Vec<Point>,
+    log: Vec<String>,
+    /// The factored radiosity system (form factors do not depend on the light).
+    solver: std::cell::OnceCell<reference::Solver>,
+    classical_factor: u64,
+    /// The form factors' largest row-sum error (the solve's stated accuracy).
+    rows: std::cell::OnceCell<f64>,
+}
+
+/// A reference radiosity `[frame][patch][rgb]` and its own per-element variance (0 for solves).
+struct Reference {
+    b: Vec<f64>,
+    variance: f64,
+}
+
+fn err(path: &Path, m: impl std::fmt::Display) -> String {
+    format!("{}: {m}", path.display())
+}
+
+pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result<(), String> {
+    let text = std::fs::read_to_string(study_path).map_err(|e| err(study_path, format!("cannot read: {e}")))?;
+    let file: StudyFile = toml::from_str(&text).map_err(|e| err(study_path, e.message().trim()))?;
+    let job_path = study_path.parent().unwrap_or(Path::new(".")).join(&file.job);
+    let bundle = Bundle::load(&job_path).map_err(|e| e.to_string())?;
+    let job = bundle.job().map_err(|e| e.to_string())?;
+    let scene = bundle.scene(&job).map_err(|e| e.to_string())?;
+    std::fs::create_dir_all(out).map_err(|e| err(out, format!("cannot create: {e}")))?;
+    if file.reference == "solve" && job.walk != WalkMode::Discrete {
+        return Err(err(&job_path, "reference = \"solve\" needs walk = \"discrete\" (the solve is the discrete walk's limit)"));
+    }
+    let mut study = Study { scene, light: job.light.clone(), walk: job.walk, threads, out: out.to_path_buf(), points: vec![], log: vec![], solver: Default::default(), classical_factor: file.classical_paths_factor.max(1), rows: Default::default() };
+    let bar = (!quiet).then(|| indicatif::ProgressBar::new_spinner());
+    let say = |bar: &Option<indicatif::ProgressBar>, m: String| match bar {
+        Some(b) => b.set_message(m),
+        None => {}
+    };
+    say(&bar, "reference".into());
+    let base = study.light.clone();
+    let reference = study.reference(&file, &base)?;
+    study.log.push(match study.rows.get() {
+        Some(rows) => format!(
+            "reference: deterministic form-factor solve; quadrature accuracy: form-factor rows sum to 1 within {rows:.1e} (closed room)"
+        ),
+        None => format!(
+            "reference: mean of {} reuse renders of N = {} per position; RMS of its own error {:.3e} W/m^2 (subtracted from every MSE)",
+            file.reference_runs.max(2),
+            file.reference_paths,
+            reference.variance.sqrt()
+        ),
+    });
+    // 1 and 2: the sweep over N.
+    for &paths in &file.paths {
+        for &seed in &file.seeds {
+            for method in [Method::Classical, Method::Reuse] {
+                let n_paths = if method == Method::Classical { paths * study.classical_factor } else { paths };
+                say(&bar, format!("sweep: {} N={n_paths} seed={seed}", method.name()));
+                let p = study.measure("sweep", &base, method, None, n_paths, seed, 0.0, &reference)?;
+                study.points.push(p);
+            }
+        }
+    }
+    // 3: n.
+    let middle = *file.paths.get(file.paths.len() / 2).unwrap_or(&1000);
+    for &n in &file.n_values {
+        let n = n.min(base.poses.len()).max(1);
+        let light = Light::new(base.poses[..n].to_vec());
+        let sub = Reference { b: reference.b[..n * study.scene.patches.len() * 3].to_vec(), variance: reference.variance };
+        for method in [Method::Classical, Method::Reuse] {
+            say(&bar, format!("n = {n}: {}", method.name()));
+            let p = study.measure("n", &light, method, None, middle, 1, 0.0, &sub)?;
+            study.points.push(p);
+        }
+    }
+    // 4: spread (needs a reference per set of positions: solve only).
+    if !file.spreads.is_empty() && file.reference != "solve" {
+        study.log.push("spread sweep skipped: it needs reference = \"solve\" (one reference per set of positions)".into());
+    } else {
+        for &spread in &file.spreads {
+            let light = spread_light(&base, spread);
+            let r = study.solve_reference(&light);
+            for method in [Method::Classical, Method::Reuse] {
+                say(&bar, format!("spread x{spread}: {}", method.name()));
+                let p = study.measure("spread", &light, method, None, middle, 1, spread, &r)?;
+                study.points.push(p);
+            }
+        }
+    }
+    // 5: long animations.
+    if let Some(long) = &file.long {
+        if file.reference != "solve" {
+            study.log.push("long-animation sweep skipped: it needs reference = \"solve\"".into());
+        } else {
+            for &n in &long.frames {
+                let light = line_light(&base.poses[0], long.from, long.to, n);
+                let r = study.solve_reference(&light);
+                for (method, window) in [(Method::Classical, None), (Method::Reuse, None), (Method::Reuse, Some(long.window))] {
+                    say(&bar, format!("long n = {n}: {} {window:?}", method.name()));
+                    let p = study.measure("long", &light, method, window, long.paths, 1, 0.0, &r)?;
+                    study.points.push(p);
+                }
+            }
+        }
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    study.write(&file)
+}
+
+/// Positions scaled about their centroid by `spread` (1 = as in the job).
+fn spread_light(base: &Light, spread: f64) -> Light {
+    let n = base.poses.len() as f32;
+    let centre = base.poses.iter().map(|p| p.centre).sum::<glam::Vec3>() / n;
+    Light::new(
+        base.poses
+            .iter()
+            .map(|p| LightPose::new(centre + (p.centre - centre) * spread as f32, p.u, p.v, p.power))
+            .collect(),
+    )
+}
+
+/// `n` positions evenly from `from` to `to`, with the first pose's shape and power.
+fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light {
+    let (a, b) = (glam::Vec3::from(from), glam::Vec3::from(to));
+    Light::new(
+        (0..n)
+            .map(|k| LightPose::new(a.lerp(b, if n == 1 { 0.0 } else { k as f32 / (n - 1) as f32 }), pose.u, pose.v, pose.power))
+            .collect(),
+    )
+}
+
+impl Study {
+    fn renderer(&self, light: &Light, method: Method, window: Option<u32>, paths: u64, seed: u64) -> Renderer {
+        let settings = Settings { method, paths, seed, walk: self.walk, window };
+        Renderer::new(self.scene.clone(), light.clone(), settings)
+    }
+
+    fn trace(&self, r: &Renderer) -> Result<(relight_engine::Partial, f64), String> {
+        crate::render::trace_all(r, self.threads, r.total_paths().max(1), false)
+    }
+
+    fn radiosity64(r: &Renderer, partial: &relight_engine::Partial) -> Vec<f64> {
+        let patches = r.patches();
+        r.irradiance(partial)
+            .iter()
+            .enumerate()
+            .map(|(i, h)| h * r.scene.patches[(i / 3) % patches].reflectance[i % 3] as f64)
+            .collect()
+    }
+
+    fn reference(&self, file: &StudyFile, light: &Light) -> Result<Reference, String> {
+        match file.reference.as_str() {
+            "solve" => Ok(self.solve_reference(light)),
+            "converged" => {
+                let runs = file.reference_runs.max(2);
+                let mut estimates = Vec::new();
+                for run in 0..runs {
+                    let r = self.renderer(light, Method::Reuse, None, file.reference_paths, 1_000_000 + run);
+                    let (partial, _) = self.trace(&r)?;
+                    estimates.push(Self::radiosity64(&r, &partial));
+                }
+                let k = runs as f64;
+                let len = estimates[0].len();
+                let mut mean = vec![0.0; len];
+                let mut variance = 0.0;
+                for i in 0..len {
+                    let m = estimates.iter().map(|e| e[i]).sum::<f64>() / k;
+                    variance += estimates.iter().map(|e| (e[i] - m).powi(2)).sum::<f64>() / (k - 1.0) / k;
+                    mean[i] = m;
+                }
+                Ok(Reference { b: mean, variance: variance / len as f64 })
+            }
+            other => Err(format!("reference = \"{other}\": use \"solve\" or \"converged\"")),
+        }
+    }
+
+    fn solve_reference(&self, light: &Light) -> Reference {
+        let solver = self.solver.get_or_init(|| {
+            let ff = reference::form_factors(&self.scene);
+            self.rows.set(ff.row_sum_error()).ok();
+            reference::Solver::new(&self.scene, &ff)
+        });
+        let mut b = Vec::with_capacity(light.poses.len() * self.scene.patches.len() * 3);
+        for pose in &light.poses {
+            let h = solver.solve(&reference::direct_irradiance(&self.scene, pose));
+            for (patch, hh) in self.scene.patches.iter().zip(h) {
+                for c in 0..3 {
+                    b.push(hh[c] * patch.reflectance[c] as f64);
+                }
+            }
+        }
+        Reference { b, variance: 0.0 }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn measure(
+        &self,
+        experiment: &str,
+        light: &Light,
+        method: Method,
+        window: Option<u32>,
+        paths: u64,
+        seed: u64,
+        spread: f64,
+        reference: &Reference,
+    ) -> Result<Point, String> {
+        let r = self.renderer(light, method, window, paths, seed);
+        let start = Instant::now();
+        let (partial, _) = self.trace(&r)?;
+        let trace_seconds = start.elapsed().as_secs_f64();
+        let b = Self::radiosity64(&r, &partial);
+        let per_frame = r.patches() * 3;
+        let mse = (0..r.frames())
+            .map(|k| {
+                let range = k * per_frame..(k + 1) * per_frame;
+                let sum: f64 = b[range.clone()].iter().zip(&reference.b[range]).map(|(x, y)| (x - y).powi(2)).sum();
+                (sum / per_frame as f64 - reference.variance).max(0.0)
+            })
+            .collect();
+        let stats = partial.stats;
+        Ok(Point {
+            experiment: experiment.into(),
+            method: method.name(),
+            window,
+            n: r.frames(),
+            spread,
+            paths,
+            seed,
+            trace_seconds,
+            rays_nearest: stats.rays_nearest,
+            rays_shadow: stats.rays_shadow,
+            mean_path_length: stats.hits as f64 / stats.paths.max(1) as f64,
+            mse,
+        })
+    }
+
+    /// Median over matched (same N, seed) pairs of `(MSE_c T_c) / (MSE_r T_r)` for frame `k`.
+    fn speedup(&self, experiment: &str, select: impl Fn(&Point) -> bool, k: usize, reuse_window: Option<u32>) -> Option<f64> {
+        let of = |method: &str, window: Option<u32>| -> Vec<&Point> {
+            self.points.iter().filter(|p| p.experiment == experiment && p.method == method && p.window == window && select(p)).collect()
+        };
+        let (classical, reuse) = (of("classical", None), of("reuse", reuse_window));
+        let mut ratios: Vec<f64> = reuse
+            .iter()
+            .filter_map(|r| {
+                let factor = if experiment == "sweep" { self.classical_factor } else { 1 };
+                let c = classical.iter().find(|c| c.paths == r.paths * factor && c.seed == r.seed && c.n == r.n)?;
+                let (mc, mr) = (*c.mse.get(k)?, *r.mse.get(k)?);
+                (mr > 0.0).then(|| (mc * c.trace_seconds) / (mr * r.trace_seconds))
+            })
+            .collect();
+        ratios.sort_by(f64::total_cmp);
+        ratios.get(ratios.len() / 2).copied()
+    }
+
+    fn mean_speedup(&self, experiment: &str, select: impl Fn(&Point) -> bool + Copy, n: usize, window: Option<u32>) -> Option<f64> {
+        let values: Vec<f64> = (0..n).filter_map(|k| self.speedup(experiment, select, k, window)).collect();
+        (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+    }
+
+    fn write(&self, file: &StudyFile) -> Result<(), String> {
+        let out = &self.out;
+        let json = serde_json::to_string_pretty(&self.points).expect("points serialise");
+        std::fs::write(out.join("points.json"), json).map_err(|e| err(out, e))?;
+        let mut csv = String::from("experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow\n");
+        for p in &self.points {
+            for (k, m) in p.mse.iter().enumerate() {
+                csv.push_str(&format!(
+                    "{},{},{},{},{},{},{},{},{:e},{},{},{}\n",
+                    p.experiment,
+                    p.method,
+                    p.window.map_or(String::new(), |w| w.to_string()),
+                    p.n,
+                    p.spread,
+                    p.paths,
+                    p.seed,
+                    k + 1,
+                    m,
+                    p.trace_seconds,
+                    p.rays_nearest,
+                    p.rays_shadow
+                ));
+            }
+        }
+        std::fs::write(out.join("points.csv"), csv).map_err(|e| err(out, e))?;
+        let n = self.light.poses.len();
+        let l = self.points.iter().find(|p| p.method == "classical").map_or(1.0, |p| p.mean_path_length);
+        let mut summary = serde_json::Map::new();
+        let mut report = vec!["## Measured".to_string(), String::new()];
+        // Chart 1: time vs MSE for chosen frames.
+        for &frame in &file.frames {
+            let k = frame.saturating_sub(1).min(n - 1);
+            let series = ["classical", "reuse"]
+                .iter()
+                .map(|m| Series {
+                    label: m.to_string(),
+                    points: sorted(self.points.iter().filter(|p| p.experiment == "sweep" && p.method == *m).map(|p| (p.trace_seconds, p.mse[k])).collect()),
+                    dashed: false,
+                })
+                .collect();
+            let name = format!("fig1_time_vs_mse_frame{:02}", k + 1);
+            write_chart(&Chart { title: format!("Time vs MSE, frame {} of {n}", k + 1), x_label: "trace seconds".into(), y_label: "MSE of B (W/m^2)^2".into(), log_x: true, log_y: true, series, markers: vec![] }, &out.join(&name))?;
+            let s = self.speedup("sweep", |_| true, k, None);
+            summary.insert(format!("speedup_frame_{}", k + 1), serde_json::json!(s));
+            report.push(format!("- Frame {} of {n}: equal-error speed-up of reuse over classical **{}**. ![]({name}.png)", k + 1, fmt(s)));
+        }
+        // Chart 2: MSE per frame at equal time (scale each method's MSE to 1 s of tracing).
+        let per_frame = |m: &str| -> Vec<(f64, f64)> {
+            let pts: Vec<&Point> = self.points.iter().filter(|p| p.experiment == "sweep" && p.method == m).collect();
+            (0..n)
+                .map(|k| {
+                    let v: Vec<f64> = pts.iter().map(|p| p.mse[k] * p.trace_seconds).collect();
+                    ((k + 1) as f64, v.iter().sum::<f64>() / v.len().max(1) as f64)
+                })
+                .collect()
+        };
+        write_chart(
+            &Chart {
+                title: "MSE per frame at equal time (1 s of tracing)".into(),
+                x_label: "frame".into(),
+                y_label: "MSE x trace seconds".into(),
+                log_x: false,
+                log_y: true,
+                series: vec![
+                    Series { label: "classical".into(), points: per_frame("classical"), dashed: false },
+                    Series { label: "reuse".into(), points: per_frame("reuse"), dashed: false },
+                ],
+                markers: vec![],
+            },
+            &out.join("fig2_mse_per_frame"),
+        )?;
+        let all = self.mean_speedup("sweep", |_| true, n, None);
+        let middle = self.speedup("sweep", |_| true, n / 2, None);
+        let ends = [self.speedup("sweep", |_| true, 0, None), self.speedup("sweep", |_| true, n - 1, None)];
+        let expected = l * n as f64 / (l + n as f64 - 1.0);
+        summary.insert("mean_path_length".into(), serde_json::json!(l));
+        summary.insert("expected_speedup_eq8".into(), serde_json::json!(expected));
+        summary.insert("speedup_mean_over_frames".into(), serde_json::json!(all));
+        summary.insert("speedup_middle_frame".into(), serde_json::json!(middle));
+        summary.insert("speedup_end_frames".into(), serde_json::json!(ends));
+        report.push(format!(
+            "- n = {n}, measured l = {l:.2}: expected speed-up (8) `l n / (l + n - 1)` = **{expected:.2}**; measured equal-error speed-up, mean over frames **{}**, middle frame ({}) **{}**, end frames (1, {n}) **{}** / **{}**. ![](fig2_mse_per_frame.png)",
+            fmt(all), n / 2 + 1, fmt(middle), fmt(ends[0]), fmt(ends[1])
+        ));
+        // Chart 3: speed-up vs n.
+        if !file.n_values.is_empty() {
+            let measured: Vec<(f64, f64)> = file
+                .n_values
+                .iter()
+                .filter_map(|&nn| {
+                    let nn = nn.min(n).max(1);
+                    self.mean_speedup("n", |p| p.n == nn, nn, None).map(|s| (nn as f64, s))
+                })
+                .collect();
+            let theory: Vec<(f64, f64)> = file.n_values.iter().map(|&nn| (nn as f64, l * nn as f64 / (l + nn as f64 - 1.0))).collect();
+            summary.insert("speedup_vs_n".into(), serde_json::json!(measured));
+            write_chart(
+                &Chart {
+                    title: "Equal-error speed-up vs number of positions".into(),
+                    x_label: "n (positions)".into(),
+                    y_label: "speed-up over classical".into(),
+                    log_x: true,
+                    log_y: false,
+                    series: vec![
+                        Series { label: "measured".into(), points: measured.clone(), dashed: false },
+                        Series { label: "(8): l n / (l + n - 1)".into(), points: theory, dashed: true },
+                    ],
+                    markers: vec![],
+                },
+                &out.join("fig3_speedup_vs_n"),
+            )?;
+            report.push(format!("- Speed-up vs n (mean over frames): {} ![](fig3_speedup_vs_n.png)", table(&measured)));
+        }
+        // Chart 4: speed-up vs spread.
+        if self.points.iter().any(|p| p.experiment == "spread") {
+            let measured: Vec<(f64, f64)> =
+                file.spreads.iter().filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, None).map(|v| (s, v))).collect();
+            let crossing = measured.windows(2).find(|w| w[0].1 >= 1.0 && w[1].1 < 1.0).map(|w| {
+                let t = (w[0].1 - 1.0) / (w[0].1 - w[1].1);
+                w[0].0 * (w[1].0 / w[0].0).powf(t)
+            });
+            summary.insert("speedup_vs_spread".into(), serde_json::json!(measured));
+            summary.insert("reuse_stops_paying_at_spread".into(), serde_json::json!(crossing));
+            let markers = crossing.map(|c| vec![(c, format!("reuse stops paying (x{c:.1})"))]).unwrap_or_default();
+            write_chart(
+                &Chart {
+                    title: "Speed-up vs spread of the light positions".into(),
+                    x_label: "spread (x the job's positions about their centre)".into(),
+                    y_label: "speed-up over classical".into(),
+                    log_x: true,
+                    log_y: true,
+                    series: vec![
+                        Series { label: "reuse".into(), points: measured.clone(), dashed: false },
+                        Series { label: "break-even".into(), points: measured.iter().map(|(x, _)| (*x, 1.0)).collect(), dashed: true },
+                    ],
+                    markers,
+                },
+                &out.join("fig4_speedup_vs_spread"),
+            )?;
+            report.push(format!(
+                "- Speed-up vs spread: {}; reuse stops paying at spread x{}. ![](fig4_speedup_vs_spread.png)",
+                table(&measured),
+                crossing.map_or("(not reached)".into(), |c| format!("{c:.2}"))
+            ));
+        }
+        // Chart 5: long animations.
+        if let Some(long) = &file.long {
+            let series_for = |window: Option<u32>, label: &str| Series {
+                label: label.into(),
+                points: long
+                    .frames
+                    .iter()
+                    .filter_map(|&nn| self.mean_speedup("long", |p| p.n == nn, nn, window).map(|s| (nn as f64, s)))
+                    .collect(),
+                dashed: false,
+            };
+            let full = series_for(None, "full reuse");
+            let windowed = series_for(Some(long.window), &format!("windowed reuse (W = {})", long.window));
+            summary.insert("long_full".into(), serde_json::json!(full.points));
+            summary.insert("long_windowed".into(), serde_json::json!(windowed.points));
+            report.push(format!(
+                "- Long animations, speed-up over classical: full reuse {}, windowed (W = {}) {}. ![](fig5_windowed.png)",
+                table(&full.points),
+                long.window,
+                table(&windowed.points)
+            ));
+            let classical = Series { label: "classical".into(), points: long.frames.iter().map(|&nn| (nn as f64, 1.0)).collect(), dashed: true };
+            write_chart(
+                &Chart {
+                    title: "Long animations: windowed vs full reuse vs classical".into(),
+                    x_label: "n (frames)".into(),
+                    y_label: "speed-up over classical".into(),
+                    log_x: true,
+                    log_y: true,
+                    series: vec![full, windowed, classical],
+                    markers: vec![],
+                },
+                &out.join("fig5_windowed"),
+            )?;
+        }
+        report.push(String::new());
+        report.extend(self.log.iter().map(|l| format!("- {l}")));
+        std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serialises")).map_err(|e| err(out, e))?;
+        std::fs::write(out.join("report.md"), report.join("\n") + "\n").map_err(|e| err(out, e))?;
+        Ok(())
+    }
+}
+
+fn sorted(mut points: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
+    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+    points
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or("n/a".into(), |v| format!("{v:.2}"))
+}
+
+fn table(points: &[(f64, f64)]) -> String {
+    points.iter().map(|(x, y)| format!("{x}: {y:.2}")).collect::<Vec<_>>().join(", ")
+}
