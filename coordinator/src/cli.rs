@@ -27,6 +27,20 @@ enum Command {
     Serve(ServeArgs),
     /// Accuracy against speed: sweep renders, measure MSE against a reference, write charts.
     Study(StudyArgs),
+    /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct BenchArgs {
+    /// The job whose scene and light to use.
+    job: PathBuf,
+    /// Where to write the triangles and rays.
+    #[arg(long, default_value = "bench")]
+    out: PathBuf,
+    /// Number of rays of each kind.
+    #[arg(long, default_value_t = 1_000_000)]
+    rays: usize,
 }
 
 #[derive(clap::Args, Debug)]
@@ -138,6 +152,7 @@ pub fn main() -> i32 {
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
+        Command::Bench(args) => run_bench(args),
         Command::Study(args) => {
             let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
             crate::study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
@@ -372,6 +387,7 @@ pub fn summarise(
         rays_per_second: stats.rays() as f64 / wall_seconds.trace.max(1e-9),
         threads,
         wall_seconds,
+        peak_rss_mib: output::peak_rss_mib(),
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
         warnings: Vec::new(),
@@ -414,4 +430,12 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
     }
     summary.mixture_overlap = overlap;
     summary.predicted_reuse_gain = gain;
+}
+
+fn run_bench(args: BenchArgs) -> Result<(), Failure> {
+    let job_args = JobArgs { job: Some(args.job.clone()), out: args.out.clone(), method: None, paths: None, seed: None, quiet: true, json: true };
+    let (_, _, renderer, _) = build(&job_args)?;
+    let report = crate::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
+    println!("{}", serde_json::to_string(&report).expect("serialises"));
+    Ok(())
 }

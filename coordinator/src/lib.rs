@@ -9,6 +9,7 @@
 //! - [`output`]: the output files and `run.json`; [`npy`], [`image`]: their formats.
 //! - [`progress`]: the progress bar.
 
+pub mod bench;
 pub mod charts;
 pub mod cli;
 pub mod cluster;

@@ -46,6 +46,8 @@ pub struct RunSummary {
     pub rays_per_second: f64,
     pub threads: usize,
     pub wall_seconds: Timings,
+    /// Peak resident memory of this process, MiB (Linux `VmHWM`; absent elsewhere).
+    pub peak_rss_mib: Option<f64>,
     /// Reuse only: mixture overlap per frame (pilot of 256 paths per position) and the
     /// predicted equal-error gain over classical per frame; warnings where reuse is weak.
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -98,4 +100,12 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
         std::fs::rename(&tmp, path)
     })();
     result.map_err(|e| format!("{}: cannot write: {e}", path.display()))
+}
+
+/// Peak resident set size of this process in MiB, from /proc/self/status (Linux).
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
 }

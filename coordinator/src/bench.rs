@@ -1,0 +1,115 @@
+//! `relight bench JOB --out DIR`: ray throughput on the real query path (`Accel::nearest`,
+//! `Accel::occluded`) with fixed, seeded, incoherent rays of the kind the walks trace — origins
+//! uniform on the patches (area-weighted), cosine directions about the patch normal; shadow
+//! segments from such origins to uniform points of the light. Measured on 1 and 2 threads.
+//! The scene's triangles and the rays are written to DIR (`triangles.f32`, `rays.f32`,
+//! `segments.f32`, little-endian) so that `docs/bench/embree.py` traces exactly the same rays.
+
+use relight_engine::rng::{Stream, StreamKind};
+use relight_engine::sampling::cosine_hemisphere;
+use relight_engine::Renderer;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::path::Path;
+use std::time::Instant;
+
+#[derive(Serialize)]
+pub struct RayBench {
+    pub triangles: usize,
+    pub rays: usize,
+    pub nearest_rays_per_second: [f64; 2],
+    pub occlusion_rays_per_second: [f64; 2],
+    pub nearest_hits: usize,
+    pub occluded: usize,
+    /// Segments where the any-hit answer differs from a nearest-hit query along the segment
+    /// (must be 0 but for hits within float noise of the segment's end).
+    pub occlusion_disagreements: usize,
+}
+
+struct Rays {
+    origins: Vec<glam::Vec3>,
+    directions: Vec<glam::Vec3>,
+    planes: Vec<usize>,
+    targets: Vec<glam::Vec3>,
+}
+
+fn make_rays(renderer: &Renderer, count: usize) -> Rays {
+    let patches = &renderer.scene.patches;
+    let total: f64 = patches.iter().map(|p| p.area).sum();
+    let mut cumulative = Vec::with_capacity(patches.len());
+    let mut sum = 0.0;
+    for p in patches {
+        sum += p.area / total;
+        cumulative.push(sum);
+    }
+    let mut rng = Stream::new(0xBE7C4, StreamKind::Walk, 0, 0);
+    let pose = &renderer.light.poses[renderer.frames() / 2];
+    let mut rays = Rays { origins: vec![], directions: vec![], planes: vec![], targets: vec![] };
+    for _ in 0..count {
+        let u = rng.next_f32() as f64;
+        let i = cumulative.partition_point(|c| *c < u).min(patches.len() - 1);
+        let patch = &patches[i];
+        let origin = patch.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
+        let normal = patch.normal; // scenes face their rooms: walks leave patches on this side
+        rays.origins.push(origin);
+        rays.directions.push(cosine_hemisphere(normal, &mut rng));
+        rays.planes.push(i);
+        rays.targets.push(pose.point(rng.next_f32() - 0.5, rng.next_f32() - 0.5));
+    }
+    rays
+}
+
+fn write_f32(path: &Path, values: impl Iterator<Item = f32>) -> Result<(), String> {
+    let bytes: Vec<u8> = values.flat_map(f32::to_le_bytes).collect();
+    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Rays per second of `query` over all rays on a pool of `threads`, best of three passes.
+fn rate(threads: usize, count: usize, query: &(dyn Fn(usize) -> bool + Sync)) -> (f64, usize) {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a pool");
+    let mut best = 0.0f64;
+    let mut positives = 0;
+    for _ in 0..3 {
+        let start = Instant::now();
+        positives = pool.install(|| (0..count).into_par_iter().with_min_len(1024).filter(|&i| query(i)).count());
+        best = best.max(count as f64 / start.elapsed().as_secs_f64());
+    }
+    (best, positives)
+}
+
+pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, String> {
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let rays = make_rays(renderer, count);
+    let triangles: Vec<[glam::Vec3; 3]> = renderer.scene.patches.iter().flat_map(|p| p.fan().collect::<Vec<_>>()).collect();
+    write_f32(&out.join("triangles.f32"), triangles.iter().flat_map(|t| t.iter().flat_map(|v| v.to_array())))?;
+    write_f32(&out.join("rays.f32"), rays.origins.iter().zip(&rays.directions).flat_map(|(o, d)| o.to_array().into_iter().chain(d.to_array())))?;
+    write_f32(&out.join("segments.f32"), rays.origins.iter().zip(&rays.targets).flat_map(|(o, t)| o.to_array().into_iter().chain(t.to_array())))?;
+    let planes: Vec<relight_engine::bvh::Plane> =
+        renderer.scene.patches.iter().map(|p| relight_engine::bvh::Plane::new(p.normal, p.vertices[0])).collect();
+    let pose = &renderer.light.poses[renderer.frames() / 2];
+    let light_plane = relight_engine::bvh::Plane::new(pose.normal, pose.centre);
+    let nearest = |i: usize| renderer.accel.nearest(rays.origins[i], rays.directions[i], &planes[rays.planes[i]]).is_some();
+    let occluded = |i: usize| renderer.accel.occluded(rays.origins[i], &planes[rays.planes[i]], rays.targets[i], &light_plane);
+    let (n1, hits) = rate(1, count, &nearest);
+    let (n2, _) = rate(2, count, &nearest);
+    let (o1, blocked) = rate(1, count, &occluded);
+    let (o2, _) = rate(2, count, &occluded);
+    let disagreements = (0..count)
+        .into_par_iter()
+        .filter(|&i| {
+            let (o, t) = (rays.origins[i], rays.targets[i]);
+            let d = (t - o).normalize();
+            let by_nearest = renderer.accel.nearest(o, d, &planes[rays.planes[i]]).is_some_and(|h| h.distance < o.distance(t));
+            by_nearest != occluded(i)
+        })
+        .count();
+    Ok(RayBench {
+        occlusion_disagreements: disagreements,
+        triangles: triangles.len(),
+        rays: count,
+        nearest_rays_per_second: [n1, n2],
+        occlusion_rays_per_second: [o1, o2],
+        nearest_hits: hits,
+        occluded: blocked,
+    })
+}
