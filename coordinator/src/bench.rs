@@ -5,10 +5,10 @@
 //! The scene's triangles and the rays are written to DIR (`triangles.f32`, `rays.f32`,
 //! `segments.f32`, little-endian) so that `docs/bench/embree.py` traces exactly the same rays.
 
+use rayon::prelude::*;
 use relight_engine::rng::{Stream, StreamKind};
 use relight_engine::sampling::cosine_hemisphere;
 use relight_engine::Renderer;
-use rayon::prelude::*;
 use serde::Serialize;
 use std::path::Path;
 use std::time::Instant;
@@ -80,16 +80,25 @@ fn rate(threads: usize, count: usize, query: &(dyn Fn(usize) -> bool + Sync)) ->
 pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let rays = make_rays(renderer, count);
-    let triangles: Vec<[glam::Vec3; 3]> = renderer.scene.patches.iter().flat_map(|p| p.fan().collect::<Vec<_>>()).collect();
+    let triangles: Vec<[glam::Vec3; 3]> =
+        renderer.scene.patches.iter().flat_map(|p| p.fan().collect::<Vec<_>>()).collect();
     write_f32(&out.join("triangles.f32"), triangles.iter().flat_map(|t| t.iter().flat_map(|v| v.to_array())))?;
-    write_f32(&out.join("rays.f32"), rays.origins.iter().zip(&rays.directions).flat_map(|(o, d)| o.to_array().into_iter().chain(d.to_array())))?;
-    write_f32(&out.join("segments.f32"), rays.origins.iter().zip(&rays.targets).flat_map(|(o, t)| o.to_array().into_iter().chain(t.to_array())))?;
+    write_f32(
+        &out.join("rays.f32"),
+        rays.origins.iter().zip(&rays.directions).flat_map(|(o, d)| o.to_array().into_iter().chain(d.to_array())),
+    )?;
+    write_f32(
+        &out.join("segments.f32"),
+        rays.origins.iter().zip(&rays.targets).flat_map(|(o, t)| o.to_array().into_iter().chain(t.to_array())),
+    )?;
     let planes: Vec<relight_engine::bvh::Plane> =
         renderer.scene.patches.iter().map(|p| relight_engine::bvh::Plane::new(p.normal, p.vertices[0])).collect();
     let pose = &renderer.light.poses[renderer.frames() / 2];
     let light_plane = relight_engine::bvh::Plane::new(pose.normal, pose.centre);
-    let nearest = |i: usize| renderer.accel.nearest(rays.origins[i], rays.directions[i], &planes[rays.planes[i]]).is_some();
-    let occluded = |i: usize| renderer.accel.occluded(rays.origins[i], &planes[rays.planes[i]], rays.targets[i], &light_plane);
+    let nearest =
+        |i: usize| renderer.accel.nearest(rays.origins[i], rays.directions[i], &planes[rays.planes[i]]).is_some();
+    let occluded =
+        |i: usize| renderer.accel.occluded(rays.origins[i], &planes[rays.planes[i]], rays.targets[i], &light_plane);
     let (n1, hits) = rate(1, count, &nearest);
     let (n2, _) = rate(2, count, &nearest);
     let (o1, blocked) = rate(1, count, &occluded);
@@ -99,7 +108,8 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         .filter(|&i| {
             let (o, t) = (rays.origins[i], rays.targets[i]);
             let d = (t - o).normalize();
-            let by_nearest = renderer.accel.nearest(o, d, &planes[rays.planes[i]]).is_some_and(|h| h.distance < o.distance(t));
+            let by_nearest =
+                renderer.accel.nearest(o, d, &planes[rays.planes[i]]).is_some_and(|h| h.distance < o.distance(t));
             by_nearest != occluded(i)
         })
         .count();

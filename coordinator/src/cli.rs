@@ -154,7 +154,8 @@ pub fn main() -> i32 {
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
         Command::Study(args) => {
-            let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let threads =
+                args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
             crate::study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
         }
     };
@@ -433,7 +434,15 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
 }
 
 fn run_bench(args: BenchArgs) -> Result<(), Failure> {
-    let job_args = JobArgs { job: Some(args.job.clone()), out: args.out.clone(), method: None, paths: None, seed: None, quiet: true, json: true };
+    let job_args = JobArgs {
+        job: Some(args.job.clone()),
+        out: args.out.clone(),
+        method: None,
+        paths: None,
+        seed: None,
+        quiet: true,
+        json: true,
+    };
     let (_, _, renderer, _) = build(&job_args)?;
     let report = crate::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));

@@ -123,9 +123,23 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     let scene = bundle.scene(&job).map_err(|e| e.to_string())?;
     std::fs::create_dir_all(out).map_err(|e| err(out, format!("cannot create: {e}")))?;
     if file.reference == "solve" && job.walk != WalkMode::Discrete {
-        return Err(err(&job_path, "reference = \"solve\" needs walk = \"discrete\" (the solve is the discrete walk's limit)"));
+        return Err(err(
+            &job_path,
+            "reference = \"solve\" needs walk = \"discrete\" (the solve is the discrete walk's limit)",
+        ));
     }
-    let mut study = Study { scene, light: job.light.clone(), walk: job.walk, threads, out: out.to_path_buf(), points: vec![], log: vec![], solver: Default::default(), classical_factor: file.classical_paths_factor.max(1), rows: Default::default() };
+    let mut study = Study {
+        scene,
+        light: job.light.clone(),
+        walk: job.walk,
+        threads,
+        out: out.to_path_buf(),
+        points: vec![],
+        log: vec![],
+        solver: Default::default(),
+        classical_factor: file.classical_paths_factor.max(1),
+        rows: Default::default(),
+    };
     let bar = (!quiet).then(|| indicatif::ProgressBar::new_spinner());
     let say = |bar: &Option<indicatif::ProgressBar>, m: String| match bar {
         Some(b) => b.set_message(m),
@@ -161,7 +175,8 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     for &n in &file.n_values {
         let n = n.min(base.poses.len()).max(1);
         let light = Light::new(base.poses[..n].to_vec());
-        let sub = Reference { b: reference.b[..n * study.scene.patches.len() * 3].to_vec(), variance: reference.variance };
+        let sub =
+            Reference { b: reference.b[..n * study.scene.patches.len() * 3].to_vec(), variance: reference.variance };
         for method in [Method::Classical, Method::Reuse] {
             say(&bar, format!("n = {n}: {}", method.name()));
             let p = study.measure("n", &light, method, None, middle, 1, 0.0, &sub)?;
@@ -170,7 +185,9 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     }
     // 4: spread (needs a reference per set of positions: solve only).
     if !file.spreads.is_empty() && file.reference != "solve" {
-        study.log.push("spread sweep skipped: it needs reference = \"solve\" (one reference per set of positions)".into());
+        study
+            .log
+            .push("spread sweep skipped: it needs reference = \"solve\" (one reference per set of positions)".into());
     } else {
         for &spread in &file.spreads {
             let light = spread_light(&base, spread);
@@ -190,7 +207,9 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
             for &n in &long.frames {
                 let light = line_light(&base.poses[0], long.from, long.to, n);
                 let r = study.solve_reference(&light);
-                for (method, window) in [(Method::Classical, None), (Method::Reuse, None), (Method::Reuse, Some(long.window))] {
+                for (method, window) in
+                    [(Method::Classical, None), (Method::Reuse, None), (Method::Reuse, Some(long.window))]
+                {
                     say(&bar, format!("long n = {n}: {} {window:?}", method.name()));
                     let p = study.measure("long", &light, method, window, long.paths, 1, 0.0, &r)?;
                     study.points.push(p);
@@ -221,7 +240,14 @@ fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light
     let (a, b) = (glam::Vec3::from(from), glam::Vec3::from(to));
     Light::new(
         (0..n)
-            .map(|k| LightPose::new(a.lerp(b, if n == 1 { 0.0 } else { k as f32 / (n - 1) as f32 }), pose.u, pose.v, pose.power))
+            .map(|k| {
+                LightPose::new(
+                    a.lerp(b, if n == 1 { 0.0 } else { k as f32 / (n - 1) as f32 }),
+                    pose.u,
+                    pose.v,
+                    pose.power,
+                )
+            })
             .collect(),
     )
 }
@@ -332,9 +358,18 @@ impl Study {
     }
 
     /// Median over matched (same N, seed) pairs of `(MSE_c T_c) / (MSE_r T_r)` for frame `k`.
-    fn speedup(&self, experiment: &str, select: impl Fn(&Point) -> bool, k: usize, reuse_window: Option<u32>) -> Option<f64> {
+    fn speedup(
+        &self,
+        experiment: &str,
+        select: impl Fn(&Point) -> bool,
+        k: usize,
+        reuse_window: Option<u32>,
+    ) -> Option<f64> {
         let of = |method: &str, window: Option<u32>| -> Vec<&Point> {
-            self.points.iter().filter(|p| p.experiment == experiment && p.method == method && p.window == window && select(p)).collect()
+            self.points
+                .iter()
+                .filter(|p| p.experiment == experiment && p.method == method && p.window == window && select(p))
+                .collect()
         };
         let (classical, reuse) = (of("classical", None), of("reuse", reuse_window));
         let mut ratios: Vec<f64> = reuse
@@ -350,7 +385,13 @@ impl Study {
         ratios.get(ratios.len() / 2).copied()
     }
 
-    fn mean_speedup(&self, experiment: &str, select: impl Fn(&Point) -> bool + Copy, n: usize, window: Option<u32>) -> Option<f64> {
+    fn mean_speedup(
+        &self,
+        experiment: &str,
+        select: impl Fn(&Point) -> bool + Copy,
+        n: usize,
+        window: Option<u32>,
+    ) -> Option<f64> {
         let values: Vec<f64> = (0..n).filter_map(|k| self.speedup(experiment, select, k, window)).collect();
         (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
     }
@@ -359,7 +400,9 @@ impl Study {
         let out = &self.out;
         let json = serde_json::to_string_pretty(&self.points).expect("points serialise");
         std::fs::write(out.join("points.json"), json).map_err(|e| err(out, e))?;
-        let mut csv = String::from("experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow\n");
+        let mut csv = String::from(
+            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow\n",
+        );
         for p in &self.points {
             for (k, m) in p.mse.iter().enumerate() {
                 csv.push_str(&format!(
@@ -391,15 +434,36 @@ impl Study {
                 .iter()
                 .map(|m| Series {
                     label: m.to_string(),
-                    points: sorted(self.points.iter().filter(|p| p.experiment == "sweep" && p.method == *m).map(|p| (p.trace_seconds, p.mse[k])).collect()),
+                    points: sorted(
+                        self.points
+                            .iter()
+                            .filter(|p| p.experiment == "sweep" && p.method == *m)
+                            .map(|p| (p.trace_seconds, p.mse[k]))
+                            .collect(),
+                    ),
                     dashed: false,
                 })
                 .collect();
             let name = format!("fig1_time_vs_mse_frame{:02}", k + 1);
-            write_chart(&Chart { title: format!("Time vs MSE, frame {} of {n}", k + 1), x_label: "trace seconds".into(), y_label: "MSE of B (W/m^2)^2".into(), log_x: true, log_y: true, series, markers: vec![] }, &out.join(&name))?;
+            write_chart(
+                &Chart {
+                    title: format!("Time vs MSE, frame {} of {n}", k + 1),
+                    x_label: "trace seconds".into(),
+                    y_label: "MSE of B (W/m^2)^2".into(),
+                    log_x: true,
+                    log_y: true,
+                    series,
+                    markers: vec![],
+                },
+                &out.join(&name),
+            )?;
             let s = self.speedup("sweep", |_| true, k, None);
             summary.insert(format!("speedup_frame_{}", k + 1), serde_json::json!(s));
-            report.push(format!("- Frame {} of {n}: equal-error speed-up of reuse over classical **{}**. ![]({name}.png)", k + 1, fmt(s)));
+            report.push(format!(
+                "- Frame {} of {n}: equal-error speed-up of reuse over classical **{}**. ![]({name}.png)",
+                k + 1,
+                fmt(s)
+            ));
         }
         // Chart 2: MSE per frame at equal time (scale each method's MSE to 1 s of tracing).
         let per_frame = |m: &str| -> Vec<(f64, f64)> {
@@ -449,7 +513,8 @@ impl Study {
                     self.mean_speedup("n", |p| p.n == nn, nn, None).map(|s| (nn as f64, s))
                 })
                 .collect();
-            let theory: Vec<(f64, f64)> = file.n_values.iter().map(|&nn| (nn as f64, l * nn as f64 / (l + nn as f64 - 1.0))).collect();
+            let theory: Vec<(f64, f64)> =
+                file.n_values.iter().map(|&nn| (nn as f64, l * nn as f64 / (l + nn as f64 - 1.0))).collect();
             summary.insert("speedup_vs_n".into(), serde_json::json!(measured));
             write_chart(
                 &Chart {
@@ -470,8 +535,11 @@ impl Study {
         }
         // Chart 4: speed-up vs spread.
         if self.points.iter().any(|p| p.experiment == "spread") {
-            let measured: Vec<(f64, f64)> =
-                file.spreads.iter().filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, None).map(|v| (s, v))).collect();
+            let measured: Vec<(f64, f64)> = file
+                .spreads
+                .iter()
+                .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, None).map(|v| (s, v)))
+                .collect();
             let crossing = measured.windows(2).find(|w| w[0].1 >= 1.0 && w[1].1 < 1.0).map(|w| {
                 let t = (w[0].1 - 1.0) / (w[0].1 - w[1].1);
                 w[0].0 * (w[1].0 / w[0].0).powf(t)
@@ -488,7 +556,11 @@ impl Study {
                     log_y: true,
                     series: vec![
                         Series { label: "reuse".into(), points: measured.clone(), dashed: false },
-                        Series { label: "break-even".into(), points: measured.iter().map(|(x, _)| (*x, 1.0)).collect(), dashed: true },
+                        Series {
+                            label: "break-even".into(),
+                            points: measured.iter().map(|(x, _)| (*x, 1.0)).collect(),
+                            dashed: true,
+                        },
                     ],
                     markers,
                 },
@@ -521,7 +593,11 @@ impl Study {
                 long.window,
                 table(&windowed.points)
             ));
-            let classical = Series { label: "classical".into(), points: long.frames.iter().map(|&nn| (nn as f64, 1.0)).collect(), dashed: true };
+            let classical = Series {
+                label: "classical".into(),
+                points: long.frames.iter().map(|&nn| (nn as f64, 1.0)).collect(),
+                dashed: true,
+            };
             write_chart(
                 &Chart {
                     title: "Long animations: windowed vs full reuse vs classical".into(),
@@ -537,7 +613,8 @@ impl Study {
         }
         report.push(String::new());
         report.extend(self.log.iter().map(|l| format!("- {l}")));
-        std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serialises")).map_err(|e| err(out, e))?;
+        std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serialises"))
+            .map_err(|e| err(out, e))?;
         std::fs::write(out.join("report.md"), report.join("\n") + "\n").map_err(|e| err(out, e))?;
         Ok(())
     }
