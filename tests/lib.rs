@@ -224,3 +224,14 @@ pub fn assert_estimates_agree(what: &str, a: &[Vec<f64>], b: &[Vec<f64>]) {
 pub fn reference_of(bundle: &Bundle) -> Vec<f64> {
     solved_irradiance(&renderer(bundle))
 }
+
+/// The direct term of every frame by Lambert's formula (no occlusion), `[frame][patch][rgb]`.
+pub fn direct_reference(renderer: &Renderer) -> Vec<f64> {
+    let mut expected = Vec::new();
+    for pose in &renderer.light.poses {
+        for h in relight_engine::reference::direct_irradiance(&renderer.scene, pose) {
+            expected.extend_from_slice(&h);
+        }
+    }
+    expected
+}

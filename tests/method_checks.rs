@@ -44,12 +44,7 @@ fn coincident_positions_reuse_matches_classical_with_n_times_the_paths() {
         }
     }
     let first: Vec<Vec<f64>> = frames.iter().map(|b| b[..patches].to_vec()).collect();
-    let (ma, sa) = mean_and_error(&first);
-    let (mb, sb) = mean_and_error(&block_estimates(&classical, BLOCKS));
-    let combined: Vec<f64> = sa.iter().zip(&sb).map(|(a, b)| (a * a + b * b).sqrt()).collect();
-    let (mean_sq, max, count) = z_summary(&z_scores(&ma, &combined, &mb));
-    eprintln!("coincident: mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}");
-    assert!((0.6..1.6).contains(&mean_sq) && max < 6.0, "mean z^2 {mean_sq}, max |z| {max}");
+    assert_estimates_agree("coincident", &first, &block_estimates(&classical, BLOCKS));
 }
 
 /// Check 3: in a closed room all emitted power is absorbed: sum_i A_i H_i (1 - rho_i) = Phi per
@@ -121,16 +116,8 @@ fn direct_term_matches_lamberts_polygon_formula() {
     let black = grey_mtl(0.0);
     for method in ["reuse", "classical"] {
         let r = renderer(&room(6, &black, method, 16_000, 21, "", &THREE));
-        let mut expected = Vec::new();
-        for pose in &r.light.poses {
-            for h in reference::direct_irradiance(&r.scene, pose) {
-                expected.extend_from_slice(&h);
-            }
-        }
         let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
-        let (mean_sq, max, count) = z_summary(&z_scores(&mean, &error, &expected));
-        eprintln!("{method} direct: mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}");
-        assert!((0.6..1.5).contains(&mean_sq) && max < 6.0, "{method}: mean z^2 {mean_sq}, max |z| {max}");
+        assert_agrees(&format!("{method} direct"), &mean, &error, &direct_reference(&r));
     }
 }
 
@@ -145,11 +132,8 @@ fn discrete_walk_matches_the_form_factor_solve() {
         assert!(row_error < 2e-3, "form-factor rows sum to 1 within {row_error}");
         let expected = solved_irradiance(&r);
         let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
-        let (mean_sq, max, count) = z_summary(&z_scores(&mean, &error, &expected));
-        eprintln!(
-            "{method} discrete: rows within {row_error:.1e}; mean z^2 {mean_sq:.3}, max |z| {max:.2} over {count}"
-        );
-        assert!((0.6..1.6).contains(&mean_sq) && max < 6.0, "{method}: mean z^2 {mean_sq}, max |z| {max}");
+        eprintln!("{method} discrete: form-factor rows sum to 1 within {row_error:.1e}");
+        assert_agrees(&format!("{method} discrete"), &mean, &error, &expected);
     }
 }
 

@@ -4,7 +4,6 @@
 //! asserts no NaN. Where reuse is worse than classical at equal time, relight must say so.
 //! (n = 1 and coincident positions are METHOD.md checks 1 and 2, in method_checks.rs.)
 
-use relight_engine::reference;
 use relight_tests::*;
 use std::process::Command;
 
@@ -159,13 +158,7 @@ fn a_light_touching_or_crossing_a_surface_stays_finite() {
         let r = renderer(&b);
         let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
         assert!(all_finite(&mean));
-        let mut expected = Vec::new();
-        for pose in &r.light.poses {
-            for h in reference::direct_irradiance(&r.scene, pose) {
-                expected.extend_from_slice(&h);
-            }
-        }
-        assert_agrees(&format!("{method}, light touching the ceiling"), &mean, &error, &expected);
+        assert_agrees(&format!("{method}, light touching the ceiling"), &mean, &error, &direct_reference(&r));
         let crossing =
             unit_room(method, 4_000, 10, "", &light(&[[1.0, 0.9, 0.5], [0.95, 0.9, 0.5]], ""), &coloured_mtl());
         let (_, h) = irradiance(&crossing);

@@ -38,23 +38,6 @@ pub struct ObjMesh {
     pub materials: Vec<Material>,
 }
 
-/// Reads an OBJ file and the MTL libraries it references (paths relative to the OBJ).
-pub fn load_obj(path: &Path) -> Result<ObjMesh> {
-    let text = read_text(path)?;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    parse_obj(path, &text, &mut |name, line| {
-        let mtl_path = dir.join(name);
-        let text = read_text(&mtl_path).map_err(|e| {
-            InputError::line(
-                path,
-                line,
-                format!("cannot read material library `{name}` ({}): check the `mtllib` name", e.message),
-            )
-        })?;
-        parse_mtl(&mtl_path, &text)
-    })
-}
-
 /// Reads a whole text file, mapping I/O failures to a one-line error.
 pub fn read_text(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).map_err(|e| InputError::file(path, format!("cannot read file: {e}")))?;
