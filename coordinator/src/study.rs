@@ -140,12 +140,31 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
         classical_factor: file.classical_paths_factor.max(1),
         rows: Default::default(),
     };
-    let bar = (!quiet).then(|| indicatif::ProgressBar::new_spinner());
-    let say = |bar: &Option<indicatif::ProgressBar>, m: String| match bar {
-        Some(b) => b.set_message(m),
-        None => {}
+    let renders = 2 * file.paths.len() * file.seeds.len()
+        + 2 * file.n_values.len()
+        + 2 * file.spreads.len()
+        + file.long.as_ref().map_or(0, |l| 3 * l.frames.len());
+    let bar = (!quiet).then(|| {
+        let bar = indicatif::ProgressBar::new(renders as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} renders  {msg}  ETA {eta}",
+            )
+            .expect("valid template"),
+        );
+        bar.enable_steady_tick(std::time::Duration::from_millis(200));
+        bar
+    });
+    // Announces the next render and counts the previous one done.
+    let say = |bar: &Option<indicatif::ProgressBar>, m: String| {
+        if let Some(b) = bar {
+            if !m.starts_with("reference") {
+                b.inc(1);
+            }
+            b.set_message(m);
+        }
     };
-    say(&bar, "reference".into());
+    say(&bar, format!("reference ({})", file.reference));
     let base = study.light.clone();
     let reference = study.reference(&file, &base)?;
     study.log.push(match study.rows.get() {
