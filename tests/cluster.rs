@@ -93,6 +93,42 @@ impl Coordinator {
         std::fs::read(self.dir.join("out/radiosity.npy")).unwrap()
     }
 
+    /// The metrics address (start the coordinator with `--metrics 127.0.0.1:0`).
+    fn metrics_address(&self) -> String {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            let found = self.lines.lock().unwrap().iter().find_map(|l| {
+                l.strip_prefix("relight: metrics on http://").map(|a| a.trim_end_matches("/metrics").to_string())
+            });
+            if let Some(a) = found {
+                return a;
+            }
+            assert!(Instant::now() < deadline, "no metrics address printed");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// A metric's current value.
+    fn metric(&self, name: &str) -> f64 {
+        use std::io::{Read, Write};
+        let mut stream = std::net::TcpStream::connect(self.metrics_address()).unwrap();
+        write!(stream, "GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        let mut text = String::new();
+        stream.read_to_string(&mut text).unwrap();
+        let prefix = format!("{name} ");
+        text.lines().find_map(|l| l.strip_prefix(&prefix)).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
+    }
+
+    /// Waits until at least `count` batches are summed (so a fault lands mid-run, whatever
+    /// the machine's speed).
+    fn wait_for_batches(&self, count: f64) {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !(self.metric("relight_batches_done") >= count) {
+            assert!(Instant::now() < deadline, "no batch was summed within 60 s");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
     fn printed(&self, needle: &str) -> bool {
         self.lines.lock().unwrap().iter().any(|l| l.contains(needle))
     }
@@ -176,10 +212,14 @@ fn serve_with_separate_workers_and_a_late_joiner() {
 #[test]
 fn a_worker_killed_mid_run_loses_nothing() {
     let dir = scratch("kill-worker");
-    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250", "--lease-seconds", "1"]);
+    let coordinator = Coordinator::start(
+        &dir,
+        "127.0.0.1:0",
+        &["--batch-size", "250", "--lease-seconds", "1", "--metrics", "127.0.0.1:0"],
+    );
     let mut victim = coordinator.worker(&[]);
+    coordinator.wait_for_batches(2.0);
     let survivor = coordinator.worker(&[]);
-    std::thread::sleep(Duration::from_millis(400));
     assert!(victim.try_wait().unwrap().is_none(), "the victim finished before it could be killed: make the job longer");
     victim.kill().unwrap(); // SIGKILL, mid-run
     let _ = victim.wait();
@@ -190,9 +230,13 @@ fn a_worker_killed_mid_run_loses_nothing() {
 #[test]
 fn a_stalled_worker_loses_its_leases_to_others() {
     let dir = scratch("stall");
-    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250", "--lease-seconds", "1"]);
+    let coordinator = Coordinator::start(
+        &dir,
+        "127.0.0.1:0",
+        &["--batch-size", "250", "--lease-seconds", "1", "--metrics", "127.0.0.1:0"],
+    );
     let stalled = coordinator.worker(&[]);
-    std::thread::sleep(Duration::from_millis(300));
+    coordinator.wait_for_batches(2.0);
     let mut stalled = stalled;
     assert!(stalled.try_wait().unwrap().is_none(), "the worker finished before it could stall: make the job longer");
     signal(&stalled, "STOP");
@@ -208,22 +252,25 @@ fn a_stalled_worker_loses_its_leases_to_others() {
 #[test]
 fn a_killed_coordinator_resumes_to_the_same_bits() {
     let dir = scratch("resume");
-    let first = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "200", "--checkpoint-seconds", "0.1"]);
+    let first = Coordinator::start(
+        &dir,
+        "127.0.0.1:0",
+        &["--batch-size", "200", "--checkpoint-seconds", "0.1", "--metrics", "127.0.0.1:0"],
+    );
     let address = first.address.clone();
     let w = first.worker(&["--connect-timeout", "60"]);
     let checkpoint = dir.join("out/checkpoint.bin");
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !(checkpoint.exists() && std::fs::metadata(&checkpoint).unwrap().len() > 0) {
-        assert!(Instant::now() < deadline, "no checkpoint written");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    std::thread::sleep(Duration::from_millis(150));
+    first.wait_for_batches(3.0);
+    std::thread::sleep(Duration::from_millis(300)); // a checkpoint with those batches is written
+    assert!(first.metric("relight_batches_pending") > 0.0, "the job finished before the coordinator could be killed");
     drop(first); // SIGKILL, mid-run
     let second =
         Coordinator::start(&dir, &address, &["--batch-size", "200", "--checkpoint-seconds", "0.1", "--resume"]);
-    let resumed = second.printed("resuming:");
+    let resumed = second.lines.lock().unwrap().iter().find_map(|l| {
+        l.strip_prefix("relight: resuming: ").and_then(|r| r.split(' ').next()).and_then(|n| n.parse::<u64>().ok())
+    });
     let out = second.finish();
-    assert!(resumed, "the second coordinator did not resume from the checkpoint");
+    assert!(resumed.is_some_and(|n| n > 0), "the second coordinator did not resume summed batches: {resumed:?}");
     assert!(out == reference(), "radiosity.npy differs after a coordinator restart");
     assert_eq!(stderr_of(w).0, 0, "the worker should ride out the restart");
     assert!(!checkpoint.exists(), "the checkpoint is removed after success");
