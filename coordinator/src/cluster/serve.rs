@@ -239,7 +239,7 @@ async fn run_async(
             let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
             bar.set_position(done_paths);
             bar.set_message(format!(
-                "batches {}/{} done, {} leased, {} expired; {} workers; {:.0} paths/s",
+                "batches {}/{} done, {} leased, {} failed (leases lost); {} workers alive; {:.0} paths/s",
                 counts.done,
                 plan.len(),
                 counts.leased,
