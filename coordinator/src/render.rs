@@ -36,11 +36,16 @@ pub fn trace_all(
     let progress = Arc::new(Progress::default());
     let bar = show_progress.then(|| ProgressBar::start(total, progress.clone()));
     let start = Instant::now();
-    let mut sum = Partial::zeroed(renderer.patches(), renderer.frames());
+    // The first batch's partial becomes the sum (no extra zeroed copy of the accumulators).
+    let mut sum: Option<Partial> = None;
     for batch in plan(total, batch_size) {
         let partial = pool.install(|| renderer.trace_range(batch, Some(&progress)));
-        sum.merge(&partial);
+        match sum.as_mut() {
+            None => sum = Some(partial),
+            Some(total) => total.merge(&partial),
+        }
     }
+    let sum = sum.unwrap_or_else(|| Partial::zeroed(renderer.patches(), renderer.frames()));
     let seconds = start.elapsed().as_secs_f64();
     if let Some(bar) = bar {
         bar.finish();
