@@ -194,6 +194,24 @@ fn local_workers_reproduce_the_in_process_render() {
     }
 }
 
+/// Classical batches carry only their own frames over the wire; the sum is still the same bits.
+#[test]
+fn classical_through_workers_reproduces_the_in_process_render() {
+    let render = |dir: &Path, extra: &[&str]| {
+        let status = Command::new(binary("relight"))
+            .args(["render", job().to_str().unwrap(), "--quiet", "--paths", "3000", "--method", "classical", "--out"])
+            .arg(dir.join("out"))
+            .args(extra)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+    };
+    let inproc = render(&scratch("classical-a"), &[]);
+    let cluster = render(&scratch("classical-b"), &["--local-workers", "2", "--batch-size", "700"]);
+    assert!(inproc == cluster, "classical: radiosity.npy differs through workers");
+}
+
 #[test]
 fn serve_with_separate_workers_and_a_late_joiner() {
     let dir = scratch("serve");
@@ -359,6 +377,7 @@ fn forged_and_wrong_shaped_results_are_refused() {
             chunk_count: 1,
             patches,
             frames,
+            frame_offset: 0,
             offset: 0,
             values,
             stats: Some(stats),

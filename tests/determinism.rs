@@ -55,3 +55,31 @@ fn radiosity_npy_is_byte_identical_across_threads_and_batches() {
     assert_eq!(summary["rays_escaped"], 0);
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// Batches of classical and windowed-reuse paths carry only the frames they can reach, so a
+/// long animation's results stay small; and the sums are the same bits however they are cut.
+#[test]
+fn partials_cover_only_reachable_frames_and_sum_to_the_same_bits() {
+    let positions: Vec<[f32; 3]> = (0..12).map(|k| [0.25 + 0.04 * k as f32, 0.95, 0.5]).collect();
+    for (method, extra, reach) in [("classical", "", 0usize), ("reuse", "reuse_window = 1", 1), ("reuse", "", 12)] {
+        let b = bundle(
+            "span",
+            &job_text(method, 600, 3, extra, &ceiling_light(&positions)),
+            &box_room_obj(3),
+            &coloured_mtl(),
+        );
+        let r = renderer(&b);
+        let one_position = r.trace_range(5 * 600..6 * 600, None);
+        let expected = (2 * reach + 1).min(12);
+        assert_eq!(
+            (one_position.frames, one_position.frame_offset),
+            (expected, 5usize.saturating_sub(reach).min(12 - expected)),
+            "{method} {extra}"
+        );
+        assert_eq!(one_position.values.len(), r.patches() * expected * 3);
+        let whole = trace(&r, 2, 1 << 40);
+        for batch in [1, 599, 600, 1300] {
+            assert_eq!(trace(&r, 2, batch), whole, "{method} {extra}: batches of {batch}");
+        }
+    }
+}

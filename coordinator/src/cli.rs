@@ -236,8 +236,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             worker_threads: args.threads,
             metrics: None,
         };
-        let (sum, report) = cluster::serve::run(&bundle, &job, renderer.patches(), renderer.frames(), &options)
-            .map_err(Failure::Other)?;
+        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
         timings.trace = report.trace_seconds;
         (sum, batch_size, Some(report))
     } else {
@@ -284,8 +283,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         worker_threads: None,
         metrics: args.metrics,
     };
-    let (sum, report) =
-        cluster::serve::run(&bundle, &job, renderer.patches(), renderer.frames(), &options).map_err(Failure::Other)?;
+    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
     timings.trace = report.trace_seconds;
     let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
     finish(&args.job, &bundle, &job, &renderer, run, start)?;

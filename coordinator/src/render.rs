@@ -41,7 +41,12 @@ pub fn trace_all(
     for batch in plan(total, batch_size) {
         let partial = pool.install(|| renderer.trace_range(batch, Some(&progress)));
         match sum.as_mut() {
-            None => sum = Some(partial),
+            None if partial.is_full(renderer.frames()) => sum = Some(partial),
+            None => {
+                let mut total = Partial::zeroed(renderer.patches(), renderer.frames());
+                total.merge(&partial);
+                sum = Some(total);
+            }
             Some(total) => total.merge(&partial),
         }
     }

@@ -56,12 +56,18 @@ impl TraceStats {
     }
 }
 
-/// A partial result: the exact sums of some paths' deposits, and their counters.
+/// A partial result: the exact sums of some paths' deposits, and their counters, over the
+/// frames `frame_offset .. frame_offset + frames` (a batch of classical or windowed-reuse paths
+/// touches only the frames near its positions, so its accumulators — and its result on the
+/// wire — stay that small however long the animation).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Partial {
     pub patches: usize,
+    /// Frames stored (the span's length).
     pub frames: usize,
-    /// `values[(patch * frames + frame) * 3 + channel]`.
+    /// First frame stored.
+    pub frame_offset: usize,
+    /// `values[(patch * frames + (frame - frame_offset)) * 3 + channel]`.
     pub values: Vec<u64>,
     pub stats: TraceStats,
     /// Set if any addition overflowed; such a partial must not be used.
@@ -70,13 +76,47 @@ pub struct Partial {
 
 impl Partial {
     pub fn zeroed(patches: usize, frames: usize) -> Partial {
+        Self::zeroed_span(patches, 0, frames)
+    }
+
+    /// Zeroed accumulators for frames `frame_offset .. frame_offset + frames`.
+    pub fn zeroed_span(patches: usize, frame_offset: usize, frames: usize) -> Partial {
         Partial {
             patches,
             frames,
+            frame_offset,
             values: vec![0; patches * frames * 3],
             stats: TraceStats::default(),
             overflowed: false,
         }
+    }
+
+    /// Whether this partial stores every frame of an `n`-frame job.
+    pub fn is_full(&self, n: usize) -> bool {
+        self.frame_offset == 0 && self.frames == n
+    }
+
+    /// For each patch: the range of this partial's values covering `other`'s frames, and the
+    /// range of `other`'s values. Panics unless this partial covers `other`'s frames.
+    fn aligned<'a>(
+        &'a self,
+        other: &'a Partial,
+    ) -> impl Iterator<Item = (std::ops::Range<usize>, std::ops::Range<usize>)> + 'a {
+        assert_eq!(self.patches, other.patches, "partials of different patch counts");
+        assert!(
+            other.frame_offset >= self.frame_offset
+                && other.frame_offset + other.frames <= self.frame_offset + self.frames,
+            "a partial over frames {}..{} cannot take one over {}..{}",
+            self.frame_offset,
+            self.frame_offset + self.frames,
+            other.frame_offset,
+            other.frame_offset + other.frames
+        );
+        let width = other.frames * 3;
+        (0..self.patches).map(move |patch| {
+            let mine = (patch * self.frames + other.frame_offset - self.frame_offset) * 3;
+            (mine..mine + width, patch * width..(patch + 1) * width)
+        })
     }
 
     /// Converts a deposit (units of `Phi_ref / N`, in `[0, 1]`) to fixed point.
@@ -89,28 +129,33 @@ impl Partial {
     /// Adds the fixed-point `amount` at `(patch, frame, channel)`.
     #[inline(always)]
     pub fn add(&mut self, patch: usize, frame: usize, channel: usize, amount: u64) {
-        let slot = &mut self.values[(patch * self.frames + frame) * 3 + channel];
+        let slot = &mut self.values[(patch * self.frames + frame - self.frame_offset) * 3 + channel];
         let (sum, carry) = slot.overflowing_add(amount);
         *slot = sum;
         self.overflowed |= carry;
     }
 
-    /// Adds another partial of the same shape; commutative and associative, exactly.
+    /// Adds another partial whose frames this one covers; commutative and associative, exactly.
     pub fn merge(&mut self, other: &Partial) {
-        assert_eq!((self.patches, self.frames), (other.patches, other.frames), "merging partials of different shapes");
-        for (a, b) in self.values.iter_mut().zip(&other.values) {
-            let (sum, carry) = a.overflowing_add(*b);
-            *a = sum;
-            self.overflowed |= carry;
+        let pairs: Vec<_> = self.aligned(other).collect();
+        let mut carry_any = false;
+        for (mine, theirs) in pairs {
+            for (a, b) in self.values[mine].iter_mut().zip(&other.values[theirs]) {
+                let (sum, carry) = a.overflowing_add(*b);
+                *a = sum;
+                carry_any |= carry;
+            }
         }
-        self.overflowed |= other.overflowed;
+        self.overflowed |= carry_any | other.overflowed;
         self.stats.add(&other.stats);
     }
 
     /// Whether adding `other` would overflow any accumulator (checked before merging results
     /// from the network).
     pub fn would_overflow(&self, other: &Partial) -> bool {
-        self.values.iter().zip(&other.values).any(|(a, b)| a.checked_add(*b).is_none())
+        self.aligned(other).any(|(mine, theirs)| {
+            self.values[mine].iter().zip(&other.values[theirs]).any(|(a, b)| a.checked_add(*b).is_none())
+        })
     }
 
     /// A 256-bit digest of the shape, counters and values: equal digests mean equal bits
@@ -120,7 +165,7 @@ impl Partial {
         const K: [u64; 4] =
             [0x9E37_79B9_7F4A_7C15, 0xC2B2_AE3D_27D4_EB4F, 0x1656_67B1_9E37_79F9, 0x85EB_CA77_C2B2_AE63];
         let mut lanes = [0x243F_6A88_85A3_08D3u64, 0x1319_8A2E_0370_7344, 0xA409_3822_299F_31D0, 0x082E_FA98_EC4E_6C89];
-        let header = [self.patches as u64, self.frames as u64, self.values.len() as u64];
+        let header = [self.patches as u64, self.frames as u64, self.frame_offset as u64, self.values.len() as u64];
         let stats = self.stats.to_words();
         let words = header.iter().chain(stats.iter()).chain(self.values.iter());
         for (i, &w) in words.enumerate() {
@@ -136,6 +181,6 @@ impl Partial {
 
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
     pub fn units(&self, patch: usize, frame: usize, channel: usize) -> f64 {
-        self.values[(patch * self.frames + frame) * 3 + channel] as f64 / SCALE
+        self.values[(patch * self.frames + frame - self.frame_offset) * 3 + channel] as f64 / SCALE
     }
 }

@@ -117,7 +117,8 @@ impl Renderer {
     pub fn trace_range(&self, range: Range<u64>, progress: Option<&Progress>) -> Partial {
         assert!(range.end <= self.total_paths(), "path ids {range:?} beyond the job's {}", self.total_paths());
         let chunks = (range.end - range.start).div_ceil(CHUNK);
-        let (patches, frames) = (self.patches(), self.frames());
+        let patches = self.patches();
+        let (offset, frames) = self.frame_span(&range);
         // One accumulator per pool thread (integer sums: which thread adds what cannot change
         // the total), so memory is threads x patches x frames however fine the chunks are.
         let slots: Vec<Mutex<Option<(Partial, Scratch)>>> =
@@ -126,7 +127,7 @@ impl Renderer {
             let slot = rayon::current_thread_index().unwrap_or(0) % slots.len();
             let mut guard = slots[slot].lock().expect("a tracing thread panicked");
             let (partial, scratch) =
-                guard.get_or_insert_with(|| (Partial::zeroed(patches, frames), Scratch::default()));
+                guard.get_or_insert_with(|| (Partial::zeroed_span(patches, offset, frames), Scratch::default()));
             let start = range.start + chunk * CHUNK;
             let end = (start + CHUNK).min(range.end);
             let rays_before = partial.stats.rays();
@@ -147,7 +148,24 @@ impl Renderer {
                 }
             }
         }
-        sum.unwrap_or_else(|| Partial::zeroed(patches, frames))
+        sum.unwrap_or_else(|| Partial::zeroed_span(patches, offset, frames))
+    }
+
+    /// The frames the paths with ids in `range` can deposit into, as `(first, count)`: their own
+    /// positions for classical, those within the window for windowed reuse, all for full reuse.
+    pub fn frame_span(&self, range: &Range<u64>) -> (usize, usize) {
+        let n = self.frames();
+        if range.start >= range.end {
+            return (0, 0);
+        }
+        let (first, last) =
+            ((range.start / self.settings.paths) as usize, ((range.end - 1) / self.settings.paths) as usize);
+        let reach = match self.settings.method {
+            Method::Classical => 0,
+            Method::Reuse => self.settings.window.map_or(n, |w| (w as usize).min(n)),
+        };
+        let (lo, hi) = (first.saturating_sub(reach), (last + reach).min(n - 1));
+        (lo, hi + 1 - lo)
     }
 
     /// Step 1 of path `(j, p)`: its light point `x_j(s_p, t_p)` (from the stream of `p` alone,
@@ -362,7 +380,7 @@ impl Renderer {
     /// summed deposits of all `n * N` paths (step 5 without the `rho`).
     pub fn irradiance(&self, partial: &Partial) -> Vec<f64> {
         let (patches, frames) = (self.patches(), self.frames());
-        assert_eq!((partial.patches, partial.frames), (patches, frames));
+        assert!(partial.patches == patches && partial.is_full(frames), "irradiance needs every frame's sums");
         let unit = self.phi_ref / self.settings.paths as f64;
         let mut out = vec![0.0; patches * frames * 3];
         for (i, patch) in self.scene.patches.iter().enumerate() {

@@ -98,7 +98,14 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
         return Err("accumulator size does not match its shape".into());
     }
     let values = body[r.at..].chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
-    let sum = Partial { patches: patches as usize, frames: frames as usize, values, stats, overflowed: false };
+    let sum = Partial {
+        patches: patches as usize,
+        frames: frames as usize,
+        frame_offset: 0,
+        values,
+        stats,
+        overflowed: false,
+    };
     Ok(Checkpoint { key, done, sum })
 }
 

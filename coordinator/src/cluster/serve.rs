@@ -7,7 +7,7 @@ use super::checkpoint::{self, PlanKey};
 use super::scheduler::{Config, Scheduler};
 use super::service::{Service, State};
 use crate::render;
-use relight_engine::{Bundle, Job, Partial};
+use relight_engine::{Bundle, Job, Partial, Renderer};
 use relight_proto::v1::coordinator_server::CoordinatorServer;
 use relight_proto::v1::JobReply;
 use relight_proto::MAX_MESSAGE_BYTES;
@@ -104,28 +104,22 @@ fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
 }
 
 /// Runs the coordinator to completion and returns the exact sum of every batch.
-pub fn run(
-    bundle: &Bundle,
-    job: &Job,
-    patches: usize,
-    frames: usize,
-    options: &Options,
-) -> Result<(Partial, Report), String> {
+pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<(Partial, Report), String> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .map_err(|e| format!("cannot start the network runtime: {e}"))?;
-    runtime.block_on(run_async(bundle, job, patches, frames, options))
+    runtime.block_on(run_async(bundle, job, renderer, options))
 }
 
 async fn run_async(
     bundle: &Bundle,
     job: &Job,
-    patches: usize,
-    frames: usize,
+    renderer: &Renderer,
     options: &Options,
 ) -> Result<(Partial, Report), String> {
+    let (patches, frames) = (renderer.patches(), renderer.frames());
     let total = frames as u64 * job.paths;
     let plan = render::plan(total, options.batch_size);
     let key = PlanKey {
@@ -169,7 +163,9 @@ async fn run_async(
         Some(bar) => bar.println(format!("relight: {line}")),
         None => eprintln!("relight: {line}"),
     });
-    let mut state = State::new(scheduler, sum, plan.clone(), job_reply(bundle, job, options.batch_size, total), log);
+    let spans = plan.iter().map(|range| renderer.frame_span(range)).collect();
+    let mut state =
+        State::new(scheduler, sum, plan.clone(), spans, job_reply(bundle, job, options.batch_size, total), log);
     state.verbose = !quiet;
     let state = Arc::new(state);
 

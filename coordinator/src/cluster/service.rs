@@ -37,6 +37,8 @@ pub struct State {
     pub scheduler: Mutex<Scheduler>,
     pub sum: Mutex<Partial>,
     pub plan: Vec<Range<u64>>,
+    /// Per batch, the frames its result covers `(first, count)`.
+    pub spans: Vec<(usize, usize)>,
     pub job: JobReply,
     pub patches: usize,
     pub frames: usize,
@@ -55,6 +57,7 @@ impl State {
         scheduler: Scheduler,
         sum: Partial,
         plan: Vec<Range<u64>>,
+        spans: Vec<(usize, usize)>,
         job: JobReply,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
@@ -63,6 +66,7 @@ impl State {
             scheduler: Mutex::new(scheduler),
             sum: Mutex::new(sum),
             plan,
+            spans,
             job,
             patches,
             frames,
@@ -251,6 +255,7 @@ struct Assembly {
     stats: Option<TraceStats>,
     patches: usize,
     frames: usize,
+    frame_offset: usize,
 }
 
 impl Assembly {
@@ -262,13 +267,14 @@ impl Assembly {
         if !state.scheduler().was_leased(worker, batch) {
             return Err(format!("batch {batch} was never leased to worker {worker}"));
         }
-        if (first.patches, first.frames) != (state.patches as u64, state.frames as u64) {
+        let (offset, frames) = state.spans[batch as usize];
+        if (first.patches, first.frames, first.frame_offset) != (state.patches as u64, frames as u64, offset as u64) {
             return Err(format!(
-                "result shape {} patches x {} frames, the job has {} x {}",
-                first.patches, first.frames, state.patches, state.frames
+                "result shape {} patches x {} frames from frame {}, batch {batch} covers {} x {frames} from frame {offset}",
+                first.patches, first.frames, first.frame_offset, state.patches
             ));
         }
-        let total = state.patches * state.frames * 3;
+        let total = state.patches * frames * 3;
         let max_chunks = total.div_ceil(MAX_CHUNK_VALUES).max(1) as u32;
         if first.chunk_count == 0 || first.chunk_count > max_chunks {
             return Err(format!("{} chunks: a result has 1 to {max_chunks}", first.chunk_count));
@@ -282,7 +288,8 @@ impl Assembly {
             values: vec![0; total],
             stats: None,
             patches: state.patches,
-            frames: state.frames,
+            frames,
+            frame_offset: offset,
         })
     }
 
@@ -317,6 +324,13 @@ impl Assembly {
             ));
         }
         let stats = self.stats.ok_or("a result without counters")?;
-        Ok(Partial { patches: self.patches, frames: self.frames, values: self.values, stats, overflowed: false })
+        Ok(Partial {
+            patches: self.patches,
+            frames: self.frames,
+            frame_offset: self.frame_offset,
+            values: self.values,
+            stats,
+            overflowed: false,
+        })
     }
 }

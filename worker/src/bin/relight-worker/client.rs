@@ -166,6 +166,7 @@ fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
             chunk_count: count,
             patches: partial.patches as u64,
             frames: partial.frames as u64,
+            frame_offset: partial.frame_offset as u64,
             offset: (i * MAX_CHUNK_VALUES) as u64,
             values: values.to_vec(),
             stats: None,
@@ -178,6 +179,7 @@ fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
             chunk_count: 1,
             patches: partial.patches as u64,
             frames: partial.frames as u64,
+            frame_offset: partial.frame_offset as u64,
             ..Default::default()
         });
     }
