@@ -108,13 +108,19 @@ impl Coordinator {
         }
     }
 
-    /// A metric's current value.
-    fn metric(&self, name: &str) -> f64 {
+    /// The raw HTTP reply of the metrics endpoint to `GET path`.
+    fn get(&self, path: &str) -> String {
         use std::io::{Read, Write};
         let mut stream = std::net::TcpStream::connect(self.metrics_address()).unwrap();
-        write!(stream, "GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        stream.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes()).unwrap();
         let mut text = String::new();
         stream.read_to_string(&mut text).unwrap();
+        text
+    }
+
+    /// A metric's current value.
+    fn metric(&self, name: &str) -> f64 {
+        let text = self.get("/metrics");
         let prefix = format!("{name} ");
         text.lines().find_map(|l| l.strip_prefix(&prefix)).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
     }
@@ -465,26 +471,7 @@ fn mutual_tls_reproduces_the_render_and_refuses_clients_without_a_certificate() 
 fn prometheus_metrics_are_served_on_the_opt_in_address() {
     let dir = scratch("metrics");
     let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--metrics", "127.0.0.1:0"]);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let address = loop {
-        let found = coordinator.lines.lock().unwrap().iter().find_map(|l| {
-            l.strip_prefix("relight: metrics on http://").map(|a| a.trim_end_matches("/metrics").to_string())
-        });
-        if let Some(a) = found {
-            break a;
-        }
-        assert!(Instant::now() < deadline, "no metrics address printed");
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let get = |path: &str| {
-        use std::io::{Read, Write};
-        let mut stream = std::net::TcpStream::connect(&address).unwrap();
-        write!(stream, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
-        let mut text = String::new();
-        stream.read_to_string(&mut text).unwrap();
-        text
-    };
-    let body = get("/metrics");
+    let body = coordinator.get("/metrics");
     assert!(body.starts_with("HTTP/1.1 200"), "{body}");
     for name in [
         "relight_batches ",
@@ -496,7 +483,7 @@ fn prometheus_metrics_are_served_on_the_opt_in_address() {
     ] {
         assert!(body.contains(name), "{name} missing from {body}");
     }
-    assert!(get("/other").starts_with("HTTP/1.1 404"));
+    assert!(coordinator.get("/other").starts_with("HTTP/1.1 404"));
     let w = coordinator.worker(&[]);
     assert!(coordinator.finish() == reference());
     assert_eq!(stderr_of(w).0, 0);

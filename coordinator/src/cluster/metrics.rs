@@ -17,9 +17,7 @@ pub fn render(state: &State) -> String {
     let now = state.now();
     let (counts, alive, done_paths) = {
         let s = state.scheduler.lock().expect("lock");
-        let done_paths: u64 =
-            s.done_batches().iter().map(|(b, _)| state.plan[*b as usize].end - state.plan[*b as usize].start).sum();
-        (s.counts(), s.workers_alive(now, 3 * s.config().lease_millis), done_paths)
+        (s.counts(), s.workers_alive(now, 3 * s.config().lease_millis), state.done_paths(&s))
     };
     let stats = state.sum.lock().expect("lock").stats;
     let total: u64 = state.plan.last().map_or(0, |r| r.end);
@@ -78,10 +76,16 @@ pub async fn serve(listener: tokio::net::TcpListener, state: Arc<State>) {
         let state = state.clone();
         tokio::spawn(async move {
             let _permit = permit;
+            // Read the whole request head (it may arrive in pieces): closing a socket with unread
+            // bytes resets the connection and the client would lose the reply.
             let mut buffer = vec![0u8; MAX_REQUEST_BYTES];
-            let Ok(Ok(n)) = tokio::time::timeout(Duration::from_secs(2), socket.read(&mut buffer)).await else {
-                return;
-            };
+            let mut n = 0;
+            while n < buffer.len() && !buffer[..n].windows(4).any(|w| w == b"\r\n\r\n") {
+                match tokio::time::timeout(Duration::from_secs(2), socket.read(&mut buffer[n..])).await {
+                    Ok(Ok(0)) | Ok(Err(_)) | Err(_) => break,
+                    Ok(Ok(read)) => n += read,
+                }
+            }
             let request = String::from_utf8_lossy(&buffer[..n]);
             let (status, body) = if request.starts_with("GET /metrics") {
                 ("200 OK", render(&state))
@@ -93,6 +97,7 @@ pub async fn serve(listener: tokio::net::TcpListener, state: Arc<State>) {
                 body.len()
             );
             let _ = tokio::time::timeout(Duration::from_secs(2), socket.write_all(reply.as_bytes())).await;
+            let _ = socket.shutdown().await;
         });
     }
 }

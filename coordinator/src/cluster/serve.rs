@@ -213,10 +213,7 @@ async fn run_async(
     let mut children = spawn_local_workers(options, address)?;
     let start = Instant::now();
     let mut last_checkpoint = Instant::now();
-    let resumed_paths: u64 = {
-        let scheduler = state.scheduler.lock().expect("lock");
-        scheduler.done_batches().iter().map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start).sum()
-    };
+    let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
     let outcome = loop {
         tokio::select! {
             _ = state.done.notified() => {}
@@ -226,8 +223,7 @@ async fn run_async(
         let (counts, failure, done, done_paths) = {
             let mut scheduler = state.scheduler.lock().expect("lock");
             scheduler.expire(now);
-            let done_paths: u64 =
-                scheduler.done_batches().iter().map(|(b, _)| plan[*b as usize].end - plan[*b as usize].start).sum();
+            let done_paths = state.done_paths(&scheduler);
             (scheduler.counts(), scheduler.failure().map(str::to_string), scheduler.is_done(), done_paths)
         };
         if let Some(bar) = &bar {

@@ -79,6 +79,11 @@ impl State {
         }
     }
 
+    /// Path ids in the batches `scheduler` has summed.
+    pub fn done_paths(&self, scheduler: &Scheduler) -> u64 {
+        scheduler.done_batches().iter().map(|(b, _)| self.plan[*b as usize].end - self.plan[*b as usize].start).sum()
+    }
+
     pub fn now(&self) -> u64 {
         self.start.elapsed().as_millis() as u64
     }
