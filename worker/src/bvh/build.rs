@@ -1,0 +1,93 @@
+//! Building the 4-wide BVH: obvhs builds a binary tree (PLOC, reinsertion optimisation, leaf
+//! collapse by SAH cost), and we collapse it into [`Node4`]s, opening the largest child box
+//! first, with each leaf's triangles stored contiguously in traversal order.
+
+use super::node::{Child, Node4, MAX_LEAF};
+use super::triangle::Tri;
+use glam::Vec3A;
+use obvhs::bvh2::builder::build_bvh2_from_tris;
+use obvhs::bvh2::Bvh2;
+use obvhs::triangle::Triangle;
+use obvhs::BvhBuildParams;
+use std::time::Duration;
+
+/// Triangles per leaf the binary builder may collapse into one (one SSE register's worth).
+const LEAF_SIZE: u32 = 4;
+
+/// The nodes (root first) and the triangles in leaf order.
+pub struct Built {
+    pub nodes: Vec<Node4>,
+    pub tris: Vec<Tri>,
+    /// The most children a traversal ever has pending: a bound on its stack.
+    pub max_pending: usize,
+}
+
+pub fn build(tris: &[Tri]) -> Built {
+    if tris.is_empty() {
+        return Built { nodes: vec![Node4::empty()], tris: Vec::new(), max_pending: 0 };
+    }
+    let shapes: Vec<Triangle> = tris.iter().map(|t| Triangle { v0: t.v0, v1: t.v0 + t.e1, v2: t.v0 + t.e2 }).collect();
+    // medium_build() with search_depth_threshold = 0: the default 3 builds a poor tree on
+    // grid-like scenes (DEVELOPERS.md).
+    let mut params = BvhBuildParams::medium_build();
+    params.search_depth_threshold = 0;
+    params.max_prims_per_leaf = LEAF_SIZE;
+    let bvh2 = build_bvh2_from_tris(&shapes, params, &mut Duration::default());
+    let mut out = Built { nodes: Vec::new(), tris: Vec::with_capacity(tris.len()), max_pending: 0 };
+    collapse(&bvh2, 0, tris, &mut out, 0);
+    out
+}
+
+/// Emits the 4-wide node for binary node `index` and, recursively, its subtree; returns its
+/// position. `pending` counts the siblings left on a traversal stack above it.
+fn collapse(bvh2: &Bvh2, index: usize, tris: &[Tri], out: &mut Built, pending: usize) -> u32 {
+    let position = out.nodes.len();
+    out.nodes.push(Node4::empty());
+    let slots = open_children(bvh2, index);
+    out.max_pending = out.max_pending.max(pending + slots.len());
+    let mut node = Node4::empty();
+    for (slot, &child) in slots.iter().enumerate() {
+        let binary = &bvh2.nodes[child];
+        let encoded = if binary.prim_count > 0 {
+            assert!(binary.prim_count <= MAX_LEAF, "a leaf of {} triangles", binary.prim_count);
+            let first = out.tris.len() as u32;
+            let range = binary.first_index as usize..(binary.first_index + binary.prim_count) as usize;
+            out.tris.extend(bvh2.primitive_indices[range].iter().map(|&i| tris[i as usize]));
+            Child::leaf(first, binary.prim_count)
+        } else {
+            Child::inner(collapse(bvh2, child, tris, out, pending + slots.len() - 1))
+        };
+        node.set(slot, binary.aabb.min, binary.aabb.max, encoded);
+    }
+    out.nodes[position] = node;
+    position as u32
+}
+
+/// Up to four binary nodes whose boxes together cover binary node `index`: its children, with
+/// the inner child of largest surface area replaced by its own two children while room is left.
+/// A root that is itself a leaf is its own single slot.
+fn open_children(bvh2: &Bvh2, index: usize) -> Vec<usize> {
+    let node = &bvh2.nodes[index];
+    if node.prim_count > 0 {
+        return vec![index];
+    }
+    let first = node.first_index as usize;
+    let mut slots = vec![first, first + 1];
+    while slots.len() < 4 {
+        let largest = slots
+            .iter()
+            .enumerate()
+            .filter(|&(_, &c)| bvh2.nodes[c].prim_count == 0)
+            .max_by(|a, b| area(bvh2, *a.1).total_cmp(&area(bvh2, *b.1)))
+            .map(|(i, _)| i);
+        let Some(i) = largest else { break };
+        let opened = bvh2.nodes[slots[i]].first_index as usize;
+        slots.splice(i..=i, [opened, opened + 1]);
+    }
+    slots
+}
+
+fn area(bvh2: &Bvh2, index: usize) -> f32 {
+    let d: Vec3A = bvh2.nodes[index].aabb.max - bvh2.nodes[index].aabb.min;
+    d.x * d.y + d.y * d.z + d.z * d.x
+}

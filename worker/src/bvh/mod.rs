@@ -1,0 +1,336 @@
+//! Ray queries over the patches: nearest hit and any-hit occlusion, on our own 4-wide BVH
+//! (built from an obvhs binary tree, [`build`]), traversed with SSE box tests ([`node`]) and
+//! Möller–Trumbore triangle tests ([`triangle`]); the shadow rays of one path vertex are traced
+//! together as packets ([`packet`]).
+//!
+//! Answers are functions of the triangle tests alone: box tests are conservative ([`node`]),
+//! and the nearest hit is the least `(t, patch)` over all triangles that pass, so ties between
+//! triangles at one distance (shared edges overlap by the barycentric tolerance) do not depend
+//! on the tree or the order of traversal. `tests::queries_match_brute_force` checks this
+//! against a loop over every triangle.
+//!
+//! Every ray starts [`Accel::backoff`] *behind* its true origin, with `tmin = backoff`
+//! (obvhs's CwBvh, used before, culled nodes closer than 1e-4; the offset is kept so that the
+//! output bits stay those of earlier versions).
+//!
+//! Self-hits are rejected by plane, not by distance: a hit on a triangle coplanar with the
+//! surface a ray leaves (the source patch and its coplanar neighbours, or the light's plane) is
+//! ignored, since a ray leaving a plane cannot truly hit that plane again. Near-corner hits at
+//! any distance are kept.
+
+mod build;
+mod node;
+mod packet;
+mod triangle;
+
+pub use packet::ShadowTarget;
+
+use crate::scene::Scene;
+use glam::{Vec3, Vec3A};
+use node::{BoxRay, Node4, MARGIN};
+use triangle::{Ray, Tri};
+
+/// Entries of a traversal stack; [`Accel::build`] checks that the tree never needs more.
+const STACK: usize = 128;
+
+/// A plane `normal . x = offset` whose coplanar triangles a ray ignores.
+#[derive(Clone, Copy, Debug)]
+pub struct Plane {
+    pub normal: Vec3A,
+    pub offset: f32,
+}
+
+impl Plane {
+    /// Excludes nothing.
+    pub const NONE: Plane = Plane { normal: Vec3A::ZERO, offset: 0.0 };
+    pub fn new(normal: Vec3, point: Vec3) -> Plane {
+        Plane { normal: normal.into(), offset: normal.dot(point) }
+    }
+}
+
+/// A nearest hit: the patch and the distance from the true origin.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    pub patch: u32,
+    pub distance: f32,
+}
+
+/// The acceleration structure over a scene's triangles.
+pub struct Accel {
+    /// 4-wide nodes, the root first.
+    nodes: Vec<Node4>,
+    /// Triangles in leaf order (leaves address them by range).
+    tris: Vec<Tri>,
+    /// How far behind its origin every ray starts.
+    backoff: f32,
+    /// Distance under which a parallel triangle counts as coplanar with an excluded plane.
+    plane_eps: f32,
+}
+
+impl Accel {
+    /// Builds the BVH over the scene's patches (each a triangle fan).
+    ///
+    /// Panics if the tree would need a traversal stack deeper than [`STACK`] (a binary tree
+    /// more than about 80 levels deep, far beyond any scene of 134 M triangles or fewer).
+    pub fn build(scene: &Scene) -> Accel {
+        let mut tris = Vec::new();
+        for (index, patch) in scene.patches.iter().enumerate() {
+            for [a, b, c] in patch.fan() {
+                tris.push(Tri::new(a.into(), b.into(), c.into(), patch.normal.into(), index as u32));
+            }
+        }
+        let built = build::build(&tris);
+        assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
+        let scale = scene.scale();
+        Accel { nodes: built.nodes, tris: built.tris, backoff: 2e-4 + scale * 1e-6, plane_eps: scale * 1e-5 }
+    }
+
+    #[inline(always)]
+    fn excluded(&self, tri: &Tri, plane: &Plane) -> bool {
+        tri.normal.dot(plane.normal).abs() > 0.99999 && (plane.normal.dot(tri.v0) - plane.offset).abs() < self.plane_eps
+    }
+
+    /// The ray from `backoff` behind `origin` along the unit `direction`, hits counting from
+    /// `origin` on and before `max` past it.
+    #[inline(always)]
+    fn ray(&self, origin: Vec3, direction: Vec3, max: f32) -> Ray {
+        let d = Vec3A::from(direction);
+        Ray {
+            origin: Vec3A::from(origin) - d * self.backoff,
+            direction: d,
+            tmin: self.backoff,
+            tmax: self.backoff + max,
+        }
+    }
+
+    /// The ray of the open segment `from -> to`, or None when it has no length.
+    #[inline(always)]
+    fn segment(&self, from: Vec3, to: Vec3) -> Option<Ray> {
+        let delta = to - from;
+        let length = delta.length();
+        (length > 0.0).then(|| self.ray(from, delta / length, length))
+    }
+
+    /// The nearest patch hit along the unit `direction`, ignoring triangles in `skip`'s plane.
+    #[inline]
+    pub fn nearest(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+        let ray = self.ray(origin, direction, f32::INFINITY);
+        let boxes = BoxRay::new(ray.origin, ray.direction);
+        // The least (t, patch) so far.
+        let (mut best_t, mut best_patch) = (f32::INFINITY, u32::MAX);
+        let mut stack = [(0u32, 0f32); STACK];
+        let mut top = 0;
+        let mut node = 0usize;
+        loop {
+            let (mask, near) = self.nodes[node].hit(&boxes, best_t);
+            let mut inner = [(0u32, 0f32); 4];
+            let mut count = 0;
+            let mut bits = mask;
+            while bits != 0 {
+                let slot = bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                match self.nodes[node].children[slot].decode() {
+                    Ok(range) => {
+                        for tri in &self.tris[range] {
+                            let t = tri.intersect(&ray);
+                            if t < f32::INFINITY
+                                && t <= best_t
+                                && (t < best_t || tri.patch < best_patch)
+                                && !self.excluded(tri, skip)
+                            {
+                                (best_t, best_patch) = (t, tri.patch);
+                            }
+                        }
+                    }
+                    Err(child) => {
+                        inner[count] = (child as u32, near[slot]);
+                        count += 1;
+                    }
+                }
+            }
+            // Nearest child next; the others wait on the stack, farthest deepest.
+            let pending = &mut inner[..count];
+            pending.sort_unstable_by(|a, b| b.1.total_cmp(&a.1));
+            for &entry in pending.iter() {
+                stack[top] = entry;
+                top += 1;
+            }
+            let limit = best_t * (1.0 + MARGIN);
+            loop {
+                if top == 0 {
+                    return (best_patch != u32::MAX)
+                        .then(|| Hit { patch: best_patch, distance: best_t - self.backoff });
+                }
+                top -= 1;
+                let (next, entry) = stack[top];
+                if entry <= limit {
+                    node = next as usize;
+                    break;
+                }
+            }
+        }
+    }
+
+    /// Whether anything blocks the open segment `from -> to`, ignoring triangles in either
+    /// end's plane. Any-hit: stops at the first blocker.
+    #[inline]
+    pub fn occluded(&self, from: Vec3, from_plane: &Plane, to: Vec3, to_plane: &Plane) -> bool {
+        let Some(ray) = self.segment(from, to) else { return false };
+        let boxes = BoxRay::new(ray.origin, ray.direction);
+        let mut stack = [0u32; STACK];
+        let mut top = 0;
+        let mut node = 0usize;
+        loop {
+            let (mask, _) = self.nodes[node].hit(&boxes, ray.tmax);
+            let mut bits = mask;
+            while bits != 0 {
+                let slot = bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                match self.nodes[node].children[slot].decode() {
+                    Ok(range) => {
+                        for tri in &self.tris[range] {
+                            if tri.intersect(&ray) < f32::INFINITY
+                                && !self.excluded(tri, from_plane)
+                                && !self.excluded(tri, to_plane)
+                            {
+                                return true;
+                            }
+                        }
+                    }
+                    Err(child) => {
+                        stack[top] = child as u32;
+                        top += 1;
+                    }
+                }
+            }
+            if top == 0 {
+                return false;
+            }
+            top -= 1;
+            node = stack[top] as usize;
+        }
+    }
+
+    pub fn triangle_count(&self) -> usize {
+        self.tris.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bundle::Bundle;
+    use rand_core::{RngCore, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    fn unit(rng: &mut Xoshiro256PlusPlus) -> f32 {
+        (rng.next_u32() >> 8) as f32 / (1u32 << 24) as f32
+    }
+
+    fn brute_nearest(accel: &Accel, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+        let ray = accel.ray(origin, direction, f32::INFINITY);
+        let best = accel
+            .tris
+            .iter()
+            .map(|tri| (tri.intersect(&ray), tri))
+            .filter(|(t, tri)| *t < f32::INFINITY && !accel.excluded(tri, skip))
+            .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.patch.cmp(&b.1.patch)));
+        best.map(|(t, tri)| Hit { patch: tri.patch, distance: t - accel.backoff })
+    }
+
+    fn brute_occluded(accel: &Accel, from: Vec3, from_plane: &Plane, to: Vec3, to_plane: &Plane) -> bool {
+        let Some(ray) = accel.segment(from, to) else { return false };
+        accel.tris.iter().any(|tri| {
+            tri.intersect(&ray) < f32::INFINITY && !accel.excluded(tri, from_plane) && !accel.excluded(tri, to_plane)
+        })
+    }
+
+    /// A direction about `normal`: mostly cosine-like, one in four grazing the surface.
+    fn direction(rng: &mut Xoshiro256PlusPlus, normal: Vec3) -> Vec3 {
+        let (tangent, bitangent) = normal.any_orthonormal_pair();
+        let phi = unit(rng) * std::f32::consts::TAU;
+        let up = if rng.next_u32() % 4 == 0 { unit(rng) * 1e-3 } else { unit(rng).sqrt() };
+        let side = (1.0 - up * up).max(0.0).sqrt();
+        (normal * up + tangent * side * phi.cos() + bitangent * side * phi.sin()).normalize()
+    }
+
+    fn check_scene(scene: &Scene, rays: usize, seed: u64) {
+        let accel = Accel::build(scene);
+        let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let (mut hits, mut blocked_count) = (0, 0);
+        let mut scratch = packet::PacketScratch::default();
+        let mut blocked = Vec::new();
+        for _ in 0..rays {
+            let index = rng.next_u32() as usize % scene.patches.len();
+            let patch = &scene.patches[index];
+            let origin = patch.uniform_point(unit(&mut rng), unit(&mut rng), unit(&mut rng));
+            let side = if rng.next_u32() % 2 == 0 { patch.normal } else { -patch.normal };
+            let d = direction(&mut rng, side);
+            let found = accel.nearest(origin, d, &planes[index]);
+            assert_eq!(found, brute_nearest(&accel, origin, d, &planes[index]), "nearest from {origin} along {d}");
+            hits += found.is_some() as u32;
+            // Segments to a cluster of nearby points (like a path vertex's shadow rays), some
+            // ending on a surface, traced one by one and as packets.
+            let centre = origin + d * unit(&mut rng) * scene.scale();
+            let targets: Vec<ShadowTarget> = (0..13)
+                .map(|k| {
+                    let jitter = Vec3::new(unit(&mut rng), unit(&mut rng), unit(&mut rng)) - 0.5;
+                    let point = if k == 0 { found.map_or(centre, |h| origin + d * h.distance) } else { centre };
+                    ShadowTarget { point: point + jitter * 0.05 * k as f32, plane: Plane::NONE }
+                })
+                .collect();
+            accel.occluded_many(origin, &planes[index], &targets, &mut blocked, &mut scratch);
+            for (target, &packet_answer) in targets.iter().zip(&blocked) {
+                let single = accel.occluded(origin, &planes[index], target.point, &target.plane);
+                let brute = brute_occluded(&accel, origin, &planes[index], target.point, &target.plane);
+                assert_eq!(single, brute, "occluded from {origin} to {}", target.point);
+                assert_eq!(packet_answer, brute, "packet occluded from {origin} to {}", target.point);
+                blocked_count += brute as u32;
+            }
+        }
+        let segments = rays as u32 * 13;
+        assert!(hits > rays as u32 / 4, "only {hits} of {rays} rays hit: the test rays are not meaningful");
+        assert!(
+            blocked_count > segments / 10 && blocked_count < segments * 9 / 10,
+            "{blocked_count} of {segments} segments blocked: the test segments are not meaningful"
+        );
+    }
+
+    #[test]
+    fn queries_match_brute_force_cornell() {
+        let bundle = Bundle::embedded();
+        let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
+        check_scene(&scene, 3000, 11);
+    }
+
+    #[test]
+    fn queries_match_brute_force_paper_room() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+        let bundle = Bundle::load(&path).unwrap();
+        let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
+        check_scene(&scene, 1500, 12);
+    }
+
+    #[test]
+    fn tiny_scenes() {
+        // One patch: the root is a leaf. A ray hits it from either side, never from within.
+        let bundle = Bundle::embedded();
+        let mut scene = bundle.scene(&bundle.job().unwrap()).unwrap();
+        scene.patches.truncate(1);
+        let scene = Scene::from_patches(scene.patches);
+        let accel = Accel::build(&scene);
+        let patch = &scene.patches[0];
+        let centre = patch.uniform_point(0.3, 0.3, 0.3);
+        let above = centre + patch.normal;
+        let hit = accel.nearest(above, -patch.normal, &Plane::NONE).expect("straight down onto the patch");
+        assert_eq!(hit.patch, 0);
+        assert!((hit.distance - 1.0).abs() < 1e-5, "{hit:?}");
+        assert!(accel.nearest(above, patch.normal, &Plane::NONE).is_none());
+        assert!(accel.occluded(above, &Plane::NONE, centre - patch.normal, &Plane::NONE));
+        // No patches at all: nothing is ever hit.
+        let empty = Accel::build(&Scene::from_patches(Vec::new()));
+        assert!(empty.nearest(Vec3::ZERO, Vec3::X, &Plane::NONE).is_none());
+        assert!(!empty.occluded(Vec3::ZERO, &Plane::NONE, Vec3::X, &Plane::NONE));
+    }
+}

@@ -1,0 +1,174 @@
+//! The 4-wide BVH node and its ray–box tests: one ray against four child boxes in one SSE
+//! register per slab, and a packet of rays against the same four boxes by interval arithmetic.
+//!
+//! Both tests are conservative: they may keep a box a ray misses, never drop one it enters.
+//! Far distances are widened by [`MARGIN`] so that rounding in the slab test or in the triangle
+//! test cannot cull a box holding a hit (flat boxes around axis-aligned walls are the rule in
+//! radiosity scenes, so this matters).
+
+use glam::{Vec3A, Vec4};
+
+/// Relative widening of every far distance (and of the current nearest hit) in box tests.
+pub const MARGIN: f32 = 1.0 / 4096.0;
+
+/// A child slot: an inner node, or a leaf (bit 31) holding `count` triangles from `first`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Child(u32);
+
+const LEAF_BIT: u32 = 1 << 31;
+/// Bits of a leaf's triangle count.
+const COUNT_BITS: u32 = 4;
+/// The largest triangle count of one leaf.
+pub const MAX_LEAF: u32 = (1 << COUNT_BITS) - 1;
+/// The largest first-triangle index a leaf can name (so at most about 134 M triangles).
+pub const MAX_FIRST: u32 = (1 << (31 - COUNT_BITS)) - 1;
+
+impl Child {
+    /// An empty slot; its box is empty too, and [`Node4::valid`] excludes it.
+    pub const EMPTY: Child = Child(u32::MAX);
+
+    pub fn inner(index: u32) -> Child {
+        assert!(index < LEAF_BIT, "node index {index} overflows the child encoding");
+        Child(index)
+    }
+
+    pub fn leaf(first: u32, count: u32) -> Child {
+        assert!((1..=MAX_LEAF).contains(&count), "a leaf holds 1..={MAX_LEAF} triangles, not {count}");
+        assert!(first <= MAX_FIRST, "triangle index {first} overflows the leaf encoding");
+        Child(LEAF_BIT | first << COUNT_BITS | count)
+    }
+
+    /// The triangle range of a leaf, or the node index of an inner child.
+    #[inline(always)]
+    pub fn decode(self) -> Result<std::ops::Range<usize>, usize> {
+        if self.0 & LEAF_BIT != 0 {
+            let first = ((self.0 & !LEAF_BIT) >> COUNT_BITS) as usize;
+            Ok(first..first + (self.0 & MAX_LEAF) as usize)
+        } else {
+            Err(self.0 as usize)
+        }
+    }
+}
+
+/// Four child boxes in structure-of-arrays form and their slots. 112 bytes, cache-line aligned.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+pub struct Node4 {
+    /// `[min x, min y, min z, max x, max y, max z]`, one lane per child.
+    pub bounds: [Vec4; 6],
+    pub children: [Child; 4],
+    /// Bit `i` is set when slot `i` is used.
+    pub valid: u32,
+}
+
+impl Node4 {
+    pub fn empty() -> Node4 {
+        let (lo, hi) = (Vec4::splat(f32::INFINITY), Vec4::splat(f32::NEG_INFINITY));
+        Node4 { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; 4], valid: 0 }
+    }
+
+    pub fn set(&mut self, slot: usize, min: Vec3A, max: Vec3A, child: Child) {
+        for axis in 0..3 {
+            self.bounds[axis][slot] = min[axis];
+            self.bounds[axis + 3][slot] = max[axis];
+        }
+        self.children[slot] = child;
+        self.valid |= 1 << slot;
+    }
+
+    /// One ray against the four boxes: the mask of boxes entered before `t_max` and their
+    /// entry distances.
+    #[inline(always)]
+    pub fn hit(&self, ray: &BoxRay, t_max: f32) -> (u32, Vec4) {
+        let mut near = Vec4::ZERO;
+        let mut far = Vec4::splat(t_max);
+        for axis in 0..3 {
+            let t0 = (self.bounds[ray.near[axis]] - ray.origin[axis]) * ray.inv[axis];
+            let t1 = (self.bounds[ray.far[axis]] - ray.origin[axis]) * ray.inv[axis];
+            // max/min keep their second operand when the first is NaN (0 * inf: the origin on
+            // a slab plane of a parallel ray), so a NaN slab constrains nothing.
+            near = t0.max(near);
+            far = t1.min(far);
+        }
+        let far = far * (1.0 + MARGIN);
+        (near.cmple(far).bitmask() & self.valid, near)
+    }
+
+    /// A packet of rays from one origin against the four boxes: the mask of boxes that some
+    /// ray of the packet may enter within its distance interval.
+    #[inline(always)]
+    pub fn hit_packet(&self, packet: &BoxPacket) -> u32 {
+        let mut near = Vec4::splat(packet.t_min);
+        let mut far = Vec4::splat(packet.t_max);
+        for axis in 0..3 {
+            let a = self.bounds[packet.near[axis]] - packet.origin[axis];
+            let b = self.bounds[packet.far[axis]] - packet.origin[axis];
+            // The entry distance is linear in 1/d: its least value over the packet's interval
+            // of 1/d is at an end, and likewise the greatest exit distance.
+            let t0 = (a * packet.inv_lo[axis]).min(a * packet.inv_hi[axis]);
+            let t1 = (b * packet.inv_lo[axis]).max(b * packet.inv_hi[axis]);
+            near = t0.max(near);
+            far = t1.min(far);
+        }
+        let far = far * (1.0 + MARGIN);
+        near.cmple(far).bitmask() & self.valid
+    }
+}
+
+/// A ray prepared for box tests: origin and reciprocal direction splatted, and which bound is
+/// the near one per axis.
+pub struct BoxRay {
+    origin: [Vec4; 3],
+    inv: [Vec4; 3],
+    near: [usize; 3],
+    far: [usize; 3],
+}
+
+impl BoxRay {
+    pub fn new(origin: Vec3A, direction: Vec3A) -> BoxRay {
+        let inv = direction.recip();
+        // The sign of 1/d, not of d, picks the near bound, so that d = -0 (1/d = -inf) is
+        // consistent.
+        let negative = [inv.x < 0.0, inv.y < 0.0, inv.z < 0.0];
+        BoxRay {
+            origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
+            inv: [Vec4::splat(inv.x), Vec4::splat(inv.y), Vec4::splat(inv.z)],
+            near: std::array::from_fn(|a| a + 3 * negative[a] as usize),
+            far: std::array::from_fn(|a| a + 3 * !negative[a] as usize),
+        }
+    }
+}
+
+/// A packet of rays from one origin whose directions agree in sign per axis, prepared for the
+/// interval box test: per axis the least and greatest `1/d`, and one distance interval
+/// covering every ray's.
+pub struct BoxPacket {
+    origin: [Vec4; 3],
+    inv_lo: [Vec4; 3],
+    inv_hi: [Vec4; 3],
+    near: [usize; 3],
+    far: [usize; 3],
+    t_min: f32,
+    t_max: f32,
+}
+
+impl BoxPacket {
+    /// `negative[a]`: whether every ray's `1/d_a` is negative (the caller groups rays so).
+    pub fn new(origin: Vec3A, inv: &[Vec3A], negative: [bool; 3], t_min: f32, t_max: f32) -> BoxPacket {
+        let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
+        for i in inv {
+            debug_assert!((0..3).all(|a| (i[a] < 0.0) == negative[a]), "a packet mixes direction signs");
+            lo = lo.min(*i);
+            hi = hi.max(*i);
+        }
+        BoxPacket {
+            origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
+            inv_lo: [Vec4::splat(lo.x), Vec4::splat(lo.y), Vec4::splat(lo.z)],
+            inv_hi: [Vec4::splat(hi.x), Vec4::splat(hi.y), Vec4::splat(hi.z)],
+            near: std::array::from_fn(|a| a + 3 * negative[a] as usize),
+            far: std::array::from_fn(|a| a + 3 * !negative[a] as usize),
+            t_min,
+            t_max,
+        }
+    }
+}

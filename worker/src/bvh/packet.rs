@@ -1,0 +1,152 @@
+//! Shadow rays as packets: the segments from one path vertex `y` to the light points `x_m` of
+//! the other positions (the paper's `V(x_m, y)`, (5)) share their origin and nearly their
+//! direction. They are grouped by the signs of their directions and traced up to
+//! [`PACKET`] at a time through one traversal: one interval box test per node for the whole
+//! packet ([`super::node::Node4::hit_packet`]), triangle tests four rays at a time ([`Tri::hits4`]), and a
+//! ray leaves the packet at its first blocker.
+//!
+//! Each answer equals [`Accel::occluded`]'s for the same segment: the same rays, the same
+//! triangle test lane by lane, and a conservative node test.
+
+use super::node::BoxPacket;
+use super::triangle::{Ray, Rays4, Tri};
+use super::{Accel, Plane, STACK};
+use glam::{Vec3, Vec3A};
+
+/// Rays per packet: one bit each in a `u32` mask.
+pub const PACKET: usize = 32;
+
+/// The far end of a shadow ray: a light point and the plane whose triangles the ray ignores.
+#[derive(Clone, Copy, Debug)]
+pub struct ShadowTarget {
+    pub point: Vec3,
+    pub plane: Plane,
+}
+
+/// Reusable buffers of [`Accel::occluded_many`].
+#[derive(Default)]
+pub struct PacketScratch {
+    /// `(sign code, target index, ray)` per segment of non-zero length.
+    rays: Vec<(u8, u32, Ray)>,
+}
+
+impl Accel {
+    /// `blocked[i] = occluded(from, from_plane, targets[i].point, targets[i].plane)` for every
+    /// target, traced as packets.
+    pub fn occluded_many(
+        &self,
+        from: Vec3,
+        from_plane: &Plane,
+        targets: &[ShadowTarget],
+        blocked: &mut Vec<bool>,
+        scratch: &mut PacketScratch,
+    ) {
+        blocked.clear();
+        blocked.resize(targets.len(), false);
+        scratch.rays.clear();
+        for (index, target) in targets.iter().enumerate() {
+            if let Some(ray) = self.segment(from, target.point) {
+                let inv = ray.direction.recip();
+                let code = (inv.x < 0.0) as u8 | ((inv.y < 0.0) as u8) << 1 | ((inv.z < 0.0) as u8) << 2;
+                scratch.rays.push((code, index as u32, ray));
+            }
+        }
+        scratch.rays.sort_by_key(|&(code, _, _)| code);
+        for group in scratch.rays.chunk_by(|a, b| a.0 == b.0) {
+            for packet in group.chunks(PACKET) {
+                self.trace_packet(Vec3A::from(from), from_plane, packet, targets, blocked);
+            }
+        }
+    }
+
+    /// Traces one packet of same-signed segments from `from`, setting `blocked` for each one hit.
+    fn trace_packet(
+        &self,
+        from: Vec3A,
+        from_plane: &Plane,
+        packet: &[(u8, u32, Ray)],
+        targets: &[ShadowTarget],
+        blocked: &mut [bool],
+    ) {
+        debug_assert!(!packet.is_empty() && packet.len() <= PACKET);
+        let code = packet[0].0;
+        let mut lanes = [Rays4::EMPTY; PACKET / 4];
+        let mut inverses = [Vec3A::ZERO; PACKET];
+        let mut farthest = 0f32;
+        for (k, (_, _, ray)) in packet.iter().enumerate() {
+            lanes[k / 4].set(k % 4, ray);
+            inverses[k] = ray.direction.recip();
+            farthest = farthest.max(ray.tmax);
+        }
+        // Box distances are measured from `from`, which lies `backoff` ahead of each ray's
+        // origin: hits lie in [0, length) from it.
+        let negative = [code & 1 != 0, code & 2 != 0, code & 4 != 0];
+        let boxes = BoxPacket::new(from, &inverses[..packet.len()], negative, -2.0 * self.backoff, farthest);
+        let groups = packet.len().div_ceil(4);
+        let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
+        let mut stack = [0u32; STACK];
+        let mut top = 0;
+        let mut node = 0usize;
+        loop {
+            let mask = self.nodes[node].hit_packet(&boxes);
+            let mut bits = mask;
+            while bits != 0 {
+                let slot = bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                match self.nodes[node].children[slot].decode() {
+                    Ok(range) => {
+                        for tri in &self.tris[range] {
+                            active = self.block(tri, &lanes[..groups], active, from_plane, packet, targets, blocked);
+                        }
+                        if active == 0 {
+                            return;
+                        }
+                    }
+                    Err(child) => {
+                        stack[top] = child as u32;
+                        top += 1;
+                    }
+                }
+            }
+            if top == 0 {
+                return;
+            }
+            top -= 1;
+            node = stack[top] as usize;
+        }
+    }
+
+    /// Tests the active rays of a packet against `tri`; marks and retires those it blocks.
+    /// Returns the rays still active.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn block(
+        &self,
+        tri: &Tri,
+        lanes: &[Rays4],
+        mut active: u32,
+        from_plane: &Plane,
+        packet: &[(u8, u32, Ray)],
+        targets: &[ShadowTarget],
+        blocked: &mut [bool],
+    ) -> u32 {
+        for (group, rays) in lanes.iter().enumerate() {
+            let live = active >> (4 * group) & 0xF;
+            if live == 0 {
+                continue;
+            }
+            let mut hits = tri.hits4(rays) & live;
+            while hits != 0 {
+                let lane = hits.trailing_zeros() as usize;
+                hits &= hits - 1;
+                let k = 4 * group + lane;
+                let target = packet[k].1 as usize;
+                if !self.excluded(tri, from_plane) && !self.excluded(tri, &targets[target].plane) {
+                    blocked[target] = true;
+                    active &= !(1 << k);
+                }
+            }
+        }
+        active
+    }
+}

@@ -1,0 +1,178 @@
+//! The ray–triangle test: Möller–Trumbore with a small barycentric tolerance, for one ray and
+//! for four rays at once (one SSE lane each).
+//!
+//! Both forms perform the same IEEE operations in the same order — cross products as
+//! `a.y b.z - a.z b.y`, dot products as `(x + y) + z`, one true division — so a lane's answer is
+//! bit for bit the single-ray answer (tested in `tests::lanes_match_single_rays`).
+
+use glam::{Vec3A, Vec4};
+
+/// Barycentric tolerance of the triangle test: neighbouring triangles overlap by this much
+/// instead of leaving cracks along shared edges.
+pub const BARY_EPS: f32 = 1e-6;
+
+/// A ray as the triangle test sees it: hits count for `tmin <= t < tmax`.
+#[derive(Clone, Copy, Debug)]
+pub struct Ray {
+    pub origin: Vec3A,
+    pub direction: Vec3A,
+    pub tmin: f32,
+    pub tmax: f32,
+}
+
+/// A triangle with precomputed edges, the normal of its patch, and the patch it belongs to.
+#[derive(Clone, Copy, Debug)]
+pub struct Tri {
+    pub v0: Vec3A,
+    pub e1: Vec3A,
+    pub e2: Vec3A,
+    pub normal: Vec3A,
+    pub patch: u32,
+}
+
+impl Tri {
+    pub fn new(a: Vec3A, b: Vec3A, c: Vec3A, normal: Vec3A, patch: u32) -> Tri {
+        Tri { v0: a, e1: b - a, e2: c - a, normal, patch }
+    }
+
+    /// Möller–Trumbore: the distance `t` along `ray` with `tmin <= t < tmax`, or `INFINITY`.
+    #[inline(always)]
+    pub fn intersect(&self, ray: &Ray) -> f32 {
+        let p = cross(ray.direction, self.e2);
+        let det = dot(self.e1, p);
+        if det == 0.0 {
+            return f32::INFINITY;
+        }
+        let inv = 1.0 / det;
+        let s = ray.origin - self.v0;
+        let u = dot(s, p) * inv;
+        if !(u >= -BARY_EPS && u <= 1.0 + BARY_EPS) {
+            return f32::INFINITY;
+        }
+        let q = cross(s, self.e1);
+        let v = dot(ray.direction, q) * inv;
+        if !(v >= -BARY_EPS && u + v <= 1.0 + BARY_EPS) {
+            return f32::INFINITY;
+        }
+        let t = dot(self.e2, q) * inv;
+        if t >= ray.tmin && t < ray.tmax {
+            t
+        } else {
+            f32::INFINITY
+        }
+    }
+
+    /// [`Tri::intersect`] for four rays at once: bit `i` of the result is set when lane `i` hits.
+    #[inline(always)]
+    pub fn hits4(&self, rays: &Rays4) -> u32 {
+        let [dx, dy, dz] = rays.direction;
+        let (e1, e2) = (splat3(self.e1), splat3(self.e2));
+        // p = d x e2
+        let p = [dy * e2[2] - dz * e2[1], dz * e2[0] - dx * e2[2], dx * e2[1] - dy * e2[0]];
+        let det = dot4(e1, p);
+        let inv = Vec4::ONE / det;
+        let v0 = splat3(self.v0);
+        let s = [rays.origin[0] - v0[0], rays.origin[1] - v0[1], rays.origin[2] - v0[2]];
+        let u = dot4(s, p) * inv;
+        // q = s x e1
+        let q = [s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]];
+        let v = dot4(rays.direction, q) * inv;
+        let t = dot4(e2, q) * inv;
+        let (lo, hi) = (Vec4::splat(-BARY_EPS), Vec4::splat(1.0 + BARY_EPS));
+        let hit = det.cmpne(Vec4::ZERO)
+            & u.cmpge(lo)
+            & u.cmple(hi)
+            & v.cmpge(lo)
+            & (u + v).cmple(hi)
+            & t.cmpge(rays.tmin)
+            & t.cmplt(rays.tmax);
+        hit.bitmask()
+    }
+}
+
+/// Four rays in structure-of-arrays form, one per SSE lane. Unused lanes have `tmax = -inf`.
+#[derive(Clone, Copy, Debug)]
+pub struct Rays4 {
+    pub origin: [Vec4; 3],
+    pub direction: [Vec4; 3],
+    pub tmin: Vec4,
+    pub tmax: Vec4,
+}
+
+impl Rays4 {
+    pub const EMPTY: Rays4 =
+        Rays4 { origin: [Vec4::ZERO; 3], direction: [Vec4::ONE; 3], tmin: Vec4::ZERO, tmax: Vec4::NEG_INFINITY };
+
+    pub fn set(&mut self, lane: usize, ray: &Ray) {
+        for axis in 0..3 {
+            self.origin[axis][lane] = ray.origin[axis];
+            self.direction[axis][lane] = ray.direction[axis];
+        }
+        self.tmin[lane] = ray.tmin;
+        self.tmax[lane] = ray.tmax;
+    }
+}
+
+/// `(a.x b.x + a.y b.y) + a.z b.z`, spelled out so that every platform rounds alike.
+#[inline(always)]
+fn dot(a: Vec3A, b: Vec3A) -> f32 {
+    a.x * b.x + a.y * b.y + a.z * b.z
+}
+
+/// `a x b` as `(a.y b.z - a.z b.y, a.z b.x - a.x b.z, a.x b.y - a.y b.x)`.
+#[inline(always)]
+fn cross(a: Vec3A, b: Vec3A) -> Vec3A {
+    Vec3A::new(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x)
+}
+
+#[inline(always)]
+fn splat3(v: Vec3A) -> [Vec4; 3] {
+    [Vec4::splat(v.x), Vec4::splat(v.y), Vec4::splat(v.z)]
+}
+
+/// [`dot`] lane by lane.
+#[inline(always)]
+fn dot4(a: [Vec4; 3], b: [Vec4; 3]) -> Vec4 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_core::{RngCore, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    fn unit(rng: &mut Xoshiro256PlusPlus) -> f32 {
+        (rng.next_u32() >> 8) as f32 / (1u32 << 24) as f32
+    }
+
+    fn vec(rng: &mut Xoshiro256PlusPlus) -> Vec3A {
+        Vec3A::new(unit(rng) * 2.0 - 1.0, unit(rng) * 2.0 - 1.0, unit(rng) * 2.0 - 1.0)
+    }
+
+    #[test]
+    fn lanes_match_single_rays() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+        let mut hits = 0;
+        for _ in 0..20_000 {
+            let tri = Tri::new(vec(&mut rng), vec(&mut rng), vec(&mut rng), Vec3A::Y, 0);
+            let mut lanes = Rays4::EMPTY;
+            let mut rays = Vec::new();
+            for lane in 0..4 {
+                // Aim near the triangle so that about half the rays hit, some on its edges.
+                let origin = vec(&mut rng) * 3.0;
+                let target = tri.v0 + tri.e1 * unit(&mut rng) * 0.7 + tri.e2 * unit(&mut rng) * 0.7;
+                let ray = Ray { origin, direction: (target - origin).normalize(), tmin: 1e-4, tmax: 10.0 };
+                lanes.set(lane, &ray);
+                rays.push(ray);
+            }
+            let mask = tri.hits4(&lanes);
+            for (lane, ray) in rays.iter().enumerate() {
+                let single = tri.intersect(ray) < f32::INFINITY;
+                assert_eq!(mask >> lane & 1 == 1, single, "lane {lane} of {tri:?} on {ray:?}");
+                hits += single as u32;
+            }
+        }
+        assert!(hits > 20_000 && hits < 76_000, "{hits} of 80000 rays hit: the test should see both hits and misses");
+    }
+}
