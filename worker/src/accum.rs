@@ -123,7 +123,25 @@ impl Partial {
     #[inline(always)]
     pub fn quantise(deposit: f64) -> u64 {
         debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
-        (deposit * SCALE).round() as u64
+        let scaled = deposit * SCALE;
+        // `scaled.round() as u64` (half away from zero) without libm's call: below 2^53 the
+        // integer part converts exactly and `scaled - whole` is exact, so the result is the
+        // same for every input (NaN and negatives give 0 either way).
+        let whole = scaled as u64;
+        whole.saturating_add((scaled - whole as f64 >= 0.5) as u64)
+    }
+
+    /// Adds the fixed-point `amounts` of the three channels at `(patch, frame)`.
+    #[inline(always)]
+    pub fn add_rgb(&mut self, patch: usize, frame: usize, amounts: [u64; 3]) {
+        let start = (patch * self.frames + frame - self.frame_offset) * 3;
+        let mut carried = false;
+        for (slot, amount) in self.values[start..start + 3].iter_mut().zip(amounts) {
+            let (sum, carry) = slot.overflowing_add(amount);
+            *slot = sum;
+            carried |= carry;
+        }
+        self.overflowed |= carried;
     }
 
     /// Adds the fixed-point `amount` at `(patch, frame, channel)`.
@@ -182,5 +200,25 @@ impl Partial {
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
     pub fn units(&self, patch: usize, frame: usize, channel: usize) -> f64 {
         self.values[(patch * self.frames + frame - self.frame_offset) * 3 + channel] as f64 / SCALE
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_core::{RngCore, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    #[test]
+    fn quantise_rounds_like_f64_round() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+        let reference = |x: f64| (x * SCALE).round() as u64;
+        let ties = (0..1000u64).map(|k| (k as f64 + 0.5) / SCALE);
+        let edges = [0.0, -0.0, -1e-300, 1.0, 1.0 + 1e-9, f64::MIN_POSITIVE, 0.5 / SCALE, f64::NAN, -0.7 / SCALE];
+        let random = (0..200_000).map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64);
+        let nearby = (0..1000u64).map(|k| f64::from_bits((0.5 / SCALE).to_bits() + k - 500));
+        for x in ties.chain(edges).chain(random).chain(nearby) {
+            assert_eq!(Partial::quantise(x), reference(x), "quantise({x:e})");
+        }
     }
 }

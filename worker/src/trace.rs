@@ -21,7 +21,7 @@
 //! Patches are two-sided: a walk reflects about the normal facing the side it arrived from.
 
 use crate::accum::{Partial, TraceStats};
-use crate::bvh::{Accel, Plane};
+use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind};
@@ -75,12 +75,24 @@ pub struct Progress {
 }
 
 /// Per-thread scratch: the frames a path deposits into and their base deposit per channel,
-/// and the densities `F(x_m, y)` of the positions in reach.
+/// and the buffers of the mixture weights.
 #[derive(Default)]
 pub struct Scratch {
     frames: Vec<(u32, [f64; 3])>,
     weights: Vec<(u32, f64)>,
+    mixture: MixtureScratch,
+}
+
+/// Buffers of [`Renderer::mixture_weights`]: the densities `F(x_m, y)` of the positions in
+/// reach, and the shadow rays that decide their visibility.
+#[derive(Default)]
+pub struct MixtureScratch {
     densities: Vec<f64>,
+    /// `(m, F(x_m, y) if visible)` for the positions whose visibility a shadow ray decides.
+    unshadowed: Vec<(usize, f64)>,
+    targets: Vec<ShadowTarget>,
+    blocked: Vec<bool>,
+    packets: PacketScratch,
 }
 
 impl Renderer {
@@ -211,9 +223,8 @@ impl Renderer {
             // Step 3: deposit into every frame the path serves.
             stats.hits += 1;
             for &(frame, base) in &scratch.frames {
-                for c in 0..3 {
-                    partial.add(patch, frame as usize, c, Partial::quantise(base[c] * throughput[c]));
-                }
+                let amounts = std::array::from_fn(|c| Partial::quantise(base[c] * throughput[c]));
+                partial.add_rgb(patch, frame as usize, amounts);
             }
             // Step 4: Russian roulette with q = max_c rho[c].
             let rho = self.scene.patches[patch].reflectance;
@@ -257,7 +268,7 @@ impl Renderer {
         stats: &mut TraceStats,
     ) {
         let mut weights = std::mem::take(&mut scratch.weights);
-        self.mixture_weights(j, st, y, patch, &mut scratch.densities, &mut weights, stats);
+        self.mixture_weights(j, st, y, patch, &mut scratch.mixture, &mut weights, stats);
         scratch.frames.clear();
         for &(frame, w) in &weights {
             let power = self.relative_power[frame as usize];
@@ -282,7 +293,7 @@ impl Renderer {
         (s, t): (f32, f32),
         y: Vec3,
         patch: usize,
-        densities: &mut Vec<f64>,
+        scratch: &mut MixtureScratch,
         out: &mut Vec<(u32, f64)>,
         stats: &mut TraceStats,
     ) {
@@ -291,8 +302,11 @@ impl Renderer {
         let (lo, hi) = (j.saturating_sub(2 * reach), (j + 2 * reach).min(n - 1));
         let normal = self.scene.patches[patch].normal.as_dvec3();
         let y64 = y.as_dvec3();
+        let MixtureScratch { densities, unshadowed, targets, blocked, packets } = scratch;
         densities.clear();
         densities.resize(n, 0.0);
+        unshadowed.clear();
+        targets.clear();
         for m in lo..=hi {
             let pose = &self.light.poses[m];
             let xm = pose.point(s, t);
@@ -302,14 +316,22 @@ impl Renderer {
             if !(cos_x > 0.0) {
                 continue;
             }
-            if m != j {
-                stats.rays_shadow += 1;
-                if self.accel.occluded(y, &self.patch_planes[patch], xm, &self.light_planes[m]) {
-                    continue;
-                }
-            }
             // pi F(x_m, y) = cos_x cos_y / r^2, with both cosines' 1/r folded into r^4.
-            densities[m] = cos_x * d.dot(normal).abs() / (r2 * r2);
+            let density = cos_x * d.dot(normal).abs() / (r2 * r2);
+            if m == j {
+                densities[m] = density;
+            } else {
+                unshadowed.push((m, density));
+                targets.push(ShadowTarget { point: xm, plane: self.light_planes[m] });
+            }
+        }
+        // V(x_m, y) for every other position: one packet traversal for all the shadow rays.
+        stats.rays_shadow += targets.len() as u64;
+        self.accel.occluded_many(y, &self.patch_planes[patch], targets, blocked, packets);
+        for (&(m, density), &shadowed) in unshadowed.iter().zip(blocked.iter()) {
+            if !shadowed {
+                densities[m] = density;
+            }
         }
         out.clear();
         let full = reach >= n - 1;
@@ -351,13 +373,13 @@ impl Renderer {
         let pilot = pilot.min(self.settings.paths).max(1);
         let (mut sum, mut sum_sq) = (vec![0.0f64; n], vec![0.0f64; n]);
         let mut stats = TraceStats::default();
-        let (mut densities, mut weights) = (Vec::new(), Vec::new());
+        let (mut mixture, mut weights) = (MixtureScratch::default(), Vec::new());
         for j in 0..n {
             for p in 0..pilot {
                 let (x, direction, st, _) = self.start_with_stream(j, p);
                 let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
                 let y = x + direction * hit.distance;
-                self.mixture_weights(j, st, y, hit.patch as usize, &mut densities, &mut weights, &mut stats);
+                self.mixture_weights(j, st, y, hit.patch as usize, &mut mixture, &mut weights, &mut stats);
                 for &(k, w) in &weights {
                     sum[k as usize] += w;
                     sum_sq[k as usize] += w * w;

@@ -23,15 +23,58 @@ mod node;
 mod packet;
 mod triangle;
 
-pub use packet::ShadowTarget;
+pub use packet::{PacketScratch, ShadowTarget};
 
 use crate::scene::Scene;
-use glam::{Vec3, Vec3A};
+use glam::{Vec3, Vec3A, Vec4};
 use node::{BoxRay, Node4, MARGIN};
-use triangle::{Ray, Tri};
+use triangle::{Ray, SplatRay, Tri, Tri4};
+
+/// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
+const PARALLEL: f32 = 0.99999;
 
 /// Entries of a traversal stack; [`Accel::build`] checks that the tree never needs more.
 const STACK: usize = 128;
+
+/// Sorts up to four `(node, entry distance)` pairs farthest first.
+#[inline(always)]
+fn sort_far_to_near(pairs: &mut [(u32, f32)]) {
+    for i in 1..pairs.len() {
+        let mut j = i;
+        while j > 0 && pairs[j - 1].1 < pairs[j].1 {
+            pairs.swap(j - 1, j);
+            j -= 1;
+        }
+    }
+}
+
+/// A traversal stack of at most [`STACK`] entries, left uninitialised (a zeroed one costs a
+/// noticeable share of a ray).
+struct Stack<T: Copy> {
+    entries: [std::mem::MaybeUninit<T>; STACK],
+    len: usize,
+}
+
+impl<T: Copy> Stack<T> {
+    #[inline(always)]
+    fn new() -> Self {
+        Stack { entries: [std::mem::MaybeUninit::uninit(); STACK], len: 0 }
+    }
+
+    #[inline(always)]
+    fn push(&mut self, entry: T) {
+        // Build checks that no traversal needs more than STACK entries; indexing checks anyway.
+        self.entries[self.len] = std::mem::MaybeUninit::new(entry);
+        self.len += 1;
+    }
+
+    #[inline(always)]
+    fn pop(&mut self) -> Option<T> {
+        self.len = self.len.checked_sub(1)?;
+        // SAFETY: entries[..len + 1] were all written by `push` before this pop.
+        Some(unsafe { self.entries[self.len].assume_init() })
+    }
+}
 
 /// A plane `normal . x = offset` whose coplanar triangles a ray ignores.
 #[derive(Clone, Copy, Debug)]
@@ -59,8 +102,10 @@ pub struct Hit {
 pub struct Accel {
     /// 4-wide nodes, the root first.
     nodes: Vec<Node4>,
-    /// Triangles in leaf order (leaves address them by range).
+    /// Triangles in leaf order, four per leaf (padded with [`Tri::NONE`]).
     tris: Vec<Tri>,
+    /// The leaves' triangles as SIMD blocks, `blocks[b]` = `tris[4b..4b + 4]`.
+    blocks: Vec<Tri4>,
     /// How far behind its origin every ray starts.
     backoff: f32,
     /// Distance under which a parallel triangle counts as coplanar with an excluded plane.
@@ -82,12 +127,27 @@ impl Accel {
         let built = build::build(&tris);
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
         let scale = scene.scale();
-        Accel { nodes: built.nodes, tris: built.tris, backoff: 2e-4 + scale * 1e-6, plane_eps: scale * 1e-5 }
+        Accel {
+            nodes: built.nodes,
+            tris: built.tris,
+            blocks: built.blocks,
+            backoff: 2e-4 + scale * 1e-6,
+            plane_eps: scale * 1e-5,
+        }
     }
 
+    /// Whether `tri` lies in `plane`: parallel, and within `plane_eps` of it.
     #[inline(always)]
     fn excluded(&self, tri: &Tri, plane: &Plane) -> bool {
-        tri.normal.dot(plane.normal).abs() > 0.99999 && (plane.normal.dot(tri.v0) - plane.offset).abs() < self.plane_eps
+        tri.normal.dot(plane.normal).abs() > PARALLEL
+            && (plane.normal.dot(tri.v0) - plane.offset).abs() < self.plane_eps
+    }
+
+    /// [`Accel::excluded`] for the four lanes of a leaf.
+    #[inline(always)]
+    fn excluded4(&self, block: &Tri4, plane: &Plane) -> u32 {
+        let normal = [Vec4::splat(plane.normal.x), Vec4::splat(plane.normal.y), Vec4::splat(plane.normal.z)];
+        block.in_plane(normal, Vec4::splat(plane.offset), Vec4::splat(self.plane_eps))
     }
 
     /// The ray from `backoff` behind `origin` along the unit `direction`, hits counting from
@@ -116,53 +176,56 @@ impl Accel {
     pub fn nearest(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
         let ray = self.ray(origin, direction, f32::INFINITY);
         let boxes = BoxRay::new(ray.origin, ray.direction);
+        let splat = SplatRay::new(&ray);
         // The least (t, patch) so far.
         let (mut best_t, mut best_patch) = (f32::INFINITY, u32::MAX);
-        let mut stack = [(0u32, 0f32); STACK];
-        let mut top = 0;
+        let mut stack = Stack::<(u32, f32)>::new();
         let mut node = 0usize;
         loop {
-            let (mask, near) = self.nodes[node].hit(&boxes, best_t);
-            let mut inner = [(0u32, 0f32); 4];
-            let mut count = 0;
-            let mut bits = mask;
-            while bits != 0 {
-                let slot = bits.trailing_zeros() as usize;
-                bits &= bits - 1;
-                match self.nodes[node].children[slot].decode() {
-                    Ok(range) => {
-                        for tri in &self.tris[range] {
-                            let t = tri.intersect(&ray);
-                            if t < f32::INFINITY
-                                && t <= best_t
-                                && (t < best_t || tri.patch < best_patch)
-                                && !self.excluded(tri, skip)
-                            {
-                                (best_t, best_patch) = (t, tri.patch);
-                            }
-                        }
-                    }
-                    Err(child) => {
-                        inner[count] = (child as u32, near[slot]);
-                        count += 1;
+            let current = &self.nodes[node];
+            let (mask, near) = current.hit(&boxes, best_t);
+            // Leaves first: their hits shorten the ray before the inner children are ordered.
+            let mut leaves = mask & current.leaves;
+            while leaves != 0 {
+                let slot = leaves.trailing_zeros() as usize;
+                leaves &= leaves - 1;
+                let Ok(range) = current.children[slot].decode() else { unreachable!("slot {slot} is a leaf") };
+                let block = &self.blocks[range.start / 4];
+                let t4 = block.intersect(&splat);
+                let mut lanes = (t4.cmplt(Vec4::INFINITY) & t4.cmple(Vec4::splat(best_t))).bitmask();
+                if lanes != 0 {
+                    lanes &= !self.excluded4(block, skip);
+                }
+                while lanes != 0 {
+                    let lane = lanes.trailing_zeros() as usize;
+                    lanes &= lanes - 1;
+                    let (t, patch) = (t4[lane], block.patch[lane]);
+                    if t < best_t || (t == best_t && patch < best_patch) {
+                        (best_t, best_patch) = (t, patch);
                     }
                 }
             }
-            // Nearest child next; the others wait on the stack, farthest deepest.
-            let pending = &mut inner[..count];
-            pending.sort_unstable_by(|a, b| b.1.total_cmp(&a.1));
-            for &entry in pending.iter() {
-                stack[top] = entry;
-                top += 1;
+            // Inner children: the nearest next, the others onto the stack, farthest deepest.
+            let mut inner = mask & !current.leaves;
+            let mut pending = [(0u32, 0f32); 4];
+            let mut count = 0;
+            while inner != 0 {
+                let slot = inner.trailing_zeros() as usize;
+                inner &= inner - 1;
+                let Err(child) = current.children[slot].decode() else { unreachable!("slot {slot} is inner") };
+                pending[count] = (child as u32, near[slot]);
+                count += 1;
+            }
+            sort_far_to_near(&mut pending[..count]);
+            for &entry in &pending[..count] {
+                stack.push(entry);
             }
             let limit = best_t * (1.0 + MARGIN);
             loop {
-                if top == 0 {
+                let Some((next, entry)) = stack.pop() else {
                     return (best_patch != u32::MAX)
                         .then(|| Hit { patch: best_patch, distance: best_t - self.backoff });
-                }
-                top -= 1;
-                let (next, entry) = stack[top];
+                };
                 if entry <= limit {
                     node = next as usize;
                     break;
@@ -175,10 +238,15 @@ impl Accel {
     /// end's plane. Any-hit: stops at the first blocker.
     #[inline]
     pub fn occluded(&self, from: Vec3, from_plane: &Plane, to: Vec3, to_plane: &Plane) -> bool {
-        let Some(ray) = self.segment(from, to) else { return false };
+        self.segment(from, to).is_some_and(|ray| self.occluded_ray(&ray, from_plane, to_plane))
+    }
+
+    /// Whether a triangle not in either plane blocks `ray` within `[tmin, tmax)`.
+    #[inline(always)]
+    fn occluded_ray(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
         let boxes = BoxRay::new(ray.origin, ray.direction);
-        let mut stack = [0u32; STACK];
-        let mut top = 0;
+        let splat = SplatRay::new(ray);
+        let mut stack = Stack::<u32>::new();
         let mut node = 0usize;
         loop {
             let (mask, _) = self.nodes[node].hit(&boxes, ray.tmax);
@@ -188,31 +256,26 @@ impl Accel {
                 bits &= bits - 1;
                 match self.nodes[node].children[slot].decode() {
                     Ok(range) => {
-                        for tri in &self.tris[range] {
-                            if tri.intersect(&ray) < f32::INFINITY
-                                && !self.excluded(tri, from_plane)
-                                && !self.excluded(tri, to_plane)
-                            {
-                                return true;
-                            }
+                        let block = &self.blocks[range.start / 4];
+                        let hits = block.intersect(&splat).cmplt(Vec4::INFINITY).bitmask();
+                        if hits != 0
+                            && hits & !self.excluded4(block, from_plane) & !self.excluded4(block, to_plane) != 0
+                        {
+                            return true;
                         }
                     }
-                    Err(child) => {
-                        stack[top] = child as u32;
-                        top += 1;
-                    }
+                    Err(child) => stack.push(child as u32),
                 }
             }
-            if top == 0 {
-                return false;
+            match stack.pop() {
+                Some(next) => node = next as usize,
+                None => return false,
             }
-            top -= 1;
-            node = stack[top] as usize;
         }
     }
 
     pub fn triangle_count(&self) -> usize {
-        self.tris.len()
+        self.tris.iter().filter(|t| t.patch != u32::MAX).count()
     }
 }
 
@@ -332,5 +395,56 @@ mod tests {
         let empty = Accel::build(&Scene::from_patches(Vec::new()));
         assert!(empty.nearest(Vec3::ZERO, Vec3::X, &Plane::NONE).is_none());
         assert!(!empty.occluded(Vec3::ZERO, &Plane::NONE, Vec3::X, &Plane::NONE));
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+    use crate::bundle::Bundle;
+    use rand_core::{RngCore, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// Not a test: `cargo test -p relight-worker --lib speed -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn rays_per_second() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+        let bundle = Bundle::load(&path).unwrap();
+        let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
+        let t0 = std::time::Instant::now();
+        let accel = Accel::build(&scene);
+        eprintln!("build {:?}, {} nodes, {} tris", t0.elapsed(), accel.nodes.len(), accel.tris.len());
+        let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        let u = |r: &mut Xoshiro256PlusPlus| (r.next_u32() >> 8) as f32 / (1u32 << 24) as f32;
+        let rays: Vec<(Vec3, Vec3, usize)> = (0..1_000_000)
+            .map(|_| {
+                let index = rng.next_u32() as usize % scene.patches.len();
+                let patch = &scene.patches[index];
+                let o = patch.uniform_point(u(&mut rng), u(&mut rng), u(&mut rng));
+                let (t, b) = patch.normal.any_orthonormal_pair();
+                let phi = u(&mut rng) * std::f32::consts::TAU;
+                let up = u(&mut rng).sqrt();
+                let side = (1.0 - up * up).sqrt();
+                (o, (patch.normal * up + t * side * phi.cos() + b * side * phi.sin()).normalize(), index)
+            })
+            .collect();
+        for _ in 0..3 {
+            let t0 = std::time::Instant::now();
+            let mut hits = 0u64;
+            for &(o, d, i) in &rays {
+                hits += accel.nearest(o, d, &planes[i]).map_or(0, |h| h.patch as u64);
+            }
+            let nearest = rays.len() as f64 / t0.elapsed().as_secs_f64();
+            let t0 = std::time::Instant::now();
+            let mut blocked = 0u64;
+            let light = Vec3::new(2.9, 2.99, 2.5);
+            for &(o, _, i) in &rays {
+                blocked += accel.occluded(o, &planes[i], light, &Plane::NONE) as u64;
+            }
+            let occlusion = rays.len() as f64 / t0.elapsed().as_secs_f64();
+            eprintln!("nearest {:.2} M/s, occlusion {:.2} M/s ({hits} {blocked})", nearest / 1e6, occlusion / 1e6);
+        }
     }
 }

@@ -59,12 +59,14 @@ pub struct Node4 {
     pub children: [Child; 4],
     /// Bit `i` is set when slot `i` is used.
     pub valid: u32,
+    /// Bit `i` is set when slot `i` is a leaf.
+    pub leaves: u32,
 }
 
 impl Node4 {
     pub fn empty() -> Node4 {
         let (lo, hi) = (Vec4::splat(f32::INFINITY), Vec4::splat(f32::NEG_INFINITY));
-        Node4 { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; 4], valid: 0 }
+        Node4 { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; 4], valid: 0, leaves: 0 }
     }
 
     pub fn set(&mut self, slot: usize, min: Vec3A, max: Vec3A, child: Child) {
@@ -74,6 +76,7 @@ impl Node4 {
         }
         self.children[slot] = child;
         self.valid |= 1 << slot;
+        self.leaves |= (child.decode().is_ok() as u32) << slot;
     }
 
     /// One ray against the four boxes: the mask of boxes entered before `t_max` and their

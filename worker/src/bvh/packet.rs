@@ -1,20 +1,27 @@
 //! Shadow rays as packets: the segments from one path vertex `y` to the light points `x_m` of
 //! the other positions (the paper's `V(x_m, y)`, (5)) share their origin and nearly their
-//! direction. They are grouped by the signs of their directions and traced up to
-//! [`PACKET`] at a time through one traversal: one interval box test per node for the whole
-//! packet ([`super::node::Node4::hit_packet`]), triangle tests four rays at a time ([`Tri::hits4`]), and a
-//! ray leaves the packet at its first blocker.
+//! direction. Consecutive rays with the same direction signs and within a narrow cone
+//! ([`COHERENT`]) form a packet of up to [`PACKET`] rays, traced through one traversal: one
+//! interval box test per node for the whole packet ([`super::node::Node4::hit_packet`]),
+//! triangle tests four rays at a time ([`Tri::hits4`]), and a ray leaves the packet at its
+//! first blocker. A ray with no coherent neighbour is traced alone.
 //!
 //! Each answer equals [`Accel::occluded`]'s for the same segment: the same rays, the same
 //! triangle test lane by lane, and a conservative node test.
 
 use super::node::BoxPacket;
 use super::triangle::{Ray, Rays4, Tri};
-use super::{Accel, Plane, STACK};
+use super::{Accel, Plane, Stack};
 use glam::{Vec3, Vec3A};
 
 /// Rays per packet: one bit each in a `u32` mask.
 pub const PACKET: usize = 32;
+
+/// A packet holds rays whose directions are within about 2.6 degrees of its first ray's
+/// (`cos >= 0.999`): wider packets visit so many more nodes that single rays are cheaper
+/// (measured on the Cornell box, whose light positions are spread; the paper scene's close
+/// positions gain most from packets).
+const COHERENT: f32 = 0.999;
 
 /// The far end of a shadow ray: a light point and the plane whose triangles the ray ignores.
 #[derive(Clone, Copy, Debug)]
@@ -45,17 +52,36 @@ impl Accel {
         blocked.resize(targets.len(), false);
         scratch.rays.clear();
         for (index, target) in targets.iter().enumerate() {
-            if let Some(ray) = self.segment(from, target.point) {
-                let inv = ray.direction.recip();
-                let code = (inv.x < 0.0) as u8 | ((inv.y < 0.0) as u8) << 1 | ((inv.z < 0.0) as u8) << 2;
-                scratch.rays.push((code, index as u32, ray));
+            let Some(ray) = self.segment(from, target.point) else { continue };
+            let inv = ray.direction.recip();
+            let code = (inv.x < 0.0) as u8 | ((inv.y < 0.0) as u8) << 1 | ((inv.z < 0.0) as u8) << 2;
+            // A packet holds consecutive rays within a narrow cone of its first one.
+            if let Some(&(first_code, _, first)) = scratch.rays.first() {
+                if code != first_code || ray.direction.dot(first.direction) < COHERENT || scratch.rays.len() == PACKET {
+                    self.flush(Vec3A::from(from), from_plane, &scratch.rays, targets, blocked);
+                    scratch.rays.clear();
+                }
             }
+            scratch.rays.push((code, index as u32, ray));
         }
-        scratch.rays.sort_by_key(|&(code, _, _)| code);
-        for group in scratch.rays.chunk_by(|a, b| a.0 == b.0) {
-            for packet in group.chunks(PACKET) {
-                self.trace_packet(Vec3A::from(from), from_plane, packet, targets, blocked);
+        self.flush(Vec3A::from(from), from_plane, &scratch.rays, targets, blocked);
+    }
+
+    /// Traces a group of coherent rays: alone if it is one, else as a packet.
+    fn flush(
+        &self,
+        from: Vec3A,
+        from_plane: &Plane,
+        rays: &[(u8, u32, Ray)],
+        targets: &[ShadowTarget],
+        blocked: &mut [bool],
+    ) {
+        match rays {
+            [] => {}
+            [(_, index, ray)] => {
+                blocked[*index as usize] = self.occluded_ray(ray, from_plane, &targets[*index as usize].plane)
             }
+            _ => self.trace_packet(from, from_plane, rays, targets, blocked),
         }
     }
 
@@ -84,8 +110,7 @@ impl Accel {
         let boxes = BoxPacket::new(from, &inverses[..packet.len()], negative, -2.0 * self.backoff, farthest);
         let groups = packet.len().div_ceil(4);
         let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
-        let mut stack = [0u32; STACK];
-        let mut top = 0;
+        let mut stack = Stack::<u32>::new();
         let mut node = 0usize;
         loop {
             let mask = self.nodes[node].hit_packet(&boxes);
@@ -102,17 +127,13 @@ impl Accel {
                             return;
                         }
                     }
-                    Err(child) => {
-                        stack[top] = child as u32;
-                        top += 1;
-                    }
+                    Err(child) => stack.push(child as u32),
                 }
             }
-            if top == 0 {
-                return;
+            match stack.pop() {
+                Some(next) => node = next as usize,
+                None => return,
             }
-            top -= 1;
-            node = stack[top] as usize;
         }
     }
 

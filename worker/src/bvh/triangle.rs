@@ -31,11 +31,18 @@ pub struct Tri {
 }
 
 impl Tri {
+    /// A degenerate triangle that no ray hits (padding of a leaf).
+    pub const NONE: Tri =
+        Tri { v0: Vec3A::ZERO, e1: Vec3A::ZERO, e2: Vec3A::ZERO, normal: Vec3A::ZERO, patch: u32::MAX };
+
     pub fn new(a: Vec3A, b: Vec3A, c: Vec3A, normal: Vec3A, patch: u32) -> Tri {
         Tri { v0: a, e1: b - a, e2: c - a, normal, patch }
     }
 
     /// Möller–Trumbore: the distance `t` along `ray` with `tmin <= t < tmax`, or `INFINITY`.
+    /// The reference that [`Tri4::intersect`] and [`Tri::hits4`] reproduce lane by lane (the
+    /// traversals use those).
+    #[cfg_attr(not(test), allow(dead_code))]
     #[inline(always)]
     pub fn intersect(&self, ray: &Ray) -> f32 {
         let p = cross(ray.direction, self.e2);
@@ -90,6 +97,98 @@ impl Tri {
     }
 }
 
+/// Four triangles in structure-of-arrays form, one per SSE lane (a BVH leaf). Unused lanes are
+/// degenerate (`det = 0`) and never hit.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+pub struct Tri4 {
+    v0: [Vec4; 3],
+    e1: [Vec4; 3],
+    e2: [Vec4; 3],
+    /// The patches' normals, for plane exclusion without touching [`Tri`]s.
+    normal: [Vec4; 3],
+    pub patch: [u32; 4],
+}
+
+impl Tri4 {
+    /// The triangles `tris` (at most four) in lanes `0..tris.len()`.
+    pub fn new(tris: &[Tri]) -> Tri4 {
+        assert!(tris.len() <= 4, "a Tri4 holds at most 4 triangles");
+        let mut block = Tri4 {
+            v0: [Vec4::ZERO; 3],
+            e1: [Vec4::ZERO; 3],
+            e2: [Vec4::ZERO; 3],
+            normal: [Vec4::ZERO; 3],
+            patch: [u32::MAX; 4],
+        };
+        for (lane, tri) in tris.iter().enumerate() {
+            for axis in 0..3 {
+                block.v0[axis][lane] = tri.v0[axis];
+                block.e1[axis][lane] = tri.e1[axis];
+                block.e2[axis][lane] = tri.e2[axis];
+                block.normal[axis][lane] = tri.normal[axis];
+            }
+            block.patch[lane] = tri.patch;
+        }
+        block
+    }
+
+    /// [`Tri::intersect`] of one ray against the four triangles: `t` per lane, `INFINITY` for a
+    /// miss.
+    #[inline(always)]
+    pub fn intersect(&self, ray: &SplatRay) -> Vec4 {
+        let [dx, dy, dz] = ray.direction;
+        let (e1, e2) = (self.e1, self.e2);
+        let p = [dy * e2[2] - dz * e2[1], dz * e2[0] - dx * e2[2], dx * e2[1] - dy * e2[0]];
+        let det = dot4(e1, p);
+        let inv = Vec4::ONE / det;
+        let s = [ray.origin[0] - self.v0[0], ray.origin[1] - self.v0[1], ray.origin[2] - self.v0[2]];
+        let u = dot4(s, p) * inv;
+        let q = [s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]];
+        let v = dot4(ray.direction, q) * inv;
+        let t = dot4(e2, q) * inv;
+        let (lo, hi) = (Vec4::splat(-BARY_EPS), Vec4::splat(1.0 + BARY_EPS));
+        let hit = det.cmpne(Vec4::ZERO)
+            & u.cmpge(lo)
+            & u.cmple(hi)
+            & v.cmpge(lo)
+            & (u + v).cmple(hi)
+            & t.cmpge(ray.tmin)
+            & t.cmplt(ray.tmax);
+        Vec4::select(hit, t, Vec4::INFINITY)
+    }
+}
+
+impl Tri4 {
+    /// The lanes whose triangle lies in `plane` (within `eps`): `Accel::excluded` lane by lane,
+    /// with the same operations.
+    #[inline(always)]
+    pub fn in_plane(&self, normal: [Vec4; 3], offset: Vec4, eps: Vec4) -> u32 {
+        let parallel = dot4(self.normal, normal).abs().cmpgt(Vec4::splat(super::PARALLEL));
+        let near = (dot4(normal, self.v0) - offset).abs().cmplt(eps);
+        (parallel & near).bitmask()
+    }
+}
+
+/// One ray with every component splatted across the four lanes, for [`Tri4::intersect`].
+pub struct SplatRay {
+    origin: [Vec4; 3],
+    direction: [Vec4; 3],
+    tmin: Vec4,
+    tmax: Vec4,
+}
+
+impl SplatRay {
+    pub fn new(ray: &Ray) -> SplatRay {
+        SplatRay {
+            origin: splat3(ray.origin),
+            direction: splat3(ray.direction),
+            tmin: Vec4::splat(ray.tmin),
+            tmax: Vec4::splat(ray.tmax),
+        }
+    }
+}
+
 /// Four rays in structure-of-arrays form, one per SSE lane. Unused lanes have `tmax = -inf`.
 #[derive(Clone, Copy, Debug)]
 pub struct Rays4 {
@@ -114,12 +213,14 @@ impl Rays4 {
 }
 
 /// `(a.x b.x + a.y b.y) + a.z b.z`, spelled out so that every platform rounds alike.
+#[cfg_attr(not(test), allow(dead_code))]
 #[inline(always)]
 fn dot(a: Vec3A, b: Vec3A) -> f32 {
     a.x * b.x + a.y * b.y + a.z * b.z
 }
 
 /// `a x b` as `(a.y b.z - a.z b.y, a.z b.x - a.x b.z, a.x b.y - a.y b.x)`.
+#[cfg_attr(not(test), allow(dead_code))]
 #[inline(always)]
 fn cross(a: Vec3A, b: Vec3A) -> Vec3A {
     Vec3A::new(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x)
@@ -167,9 +268,18 @@ mod tests {
                 rays.push(ray);
             }
             let mask = tri.hits4(&lanes);
+            let block = Tri4::new(&[Tri::new(Vec3A::ZERO, Vec3A::X, Vec3A::Y, Vec3A::Z, 1), tri]);
             for (lane, ray) in rays.iter().enumerate() {
                 let single = tri.intersect(ray) < f32::INFINITY;
                 assert_eq!(mask >> lane & 1 == 1, single, "lane {lane} of {tri:?} on {ray:?}");
+                let t = tri.intersect(ray);
+                let t4 = block.intersect(&SplatRay::new(ray));
+                assert_eq!(t4[1].to_bits(), t.to_bits(), "Tri4 lane of {tri:?} on {ray:?}");
+                assert_eq!(
+                    t4[0].to_bits(),
+                    Tri::new(Vec3A::ZERO, Vec3A::X, Vec3A::Y, Vec3A::Z, 1).intersect(ray).to_bits()
+                );
+                assert_eq!((t4[2], t4[3]), (f32::INFINITY, f32::INFINITY), "unused lanes never hit");
                 hits += single as u32;
             }
         }
