@@ -56,6 +56,30 @@ fn radiosity_npy_is_byte_identical_across_threads_and_batches() {
     let _ = std::fs::remove_dir_all(&tmp);
 }
 
+/// The pictures too: every EXR and PNG frame of the embedded Cornell box (which has a camera)
+/// is byte-identical for 1 and 2 threads.
+#[test]
+fn frames_are_byte_identical_across_threads() {
+    let tmp = std::env::temp_dir().join(format!("relight-det-frames-{}", std::process::id()));
+    let frames = |name: &str, threads: &str| {
+        let out = tmp.join(name);
+        let status = Command::new(binary("relight"))
+            .args(["render", "--out", out.to_str().unwrap(), "--quiet", "--paths", "300", "--threads", threads])
+            .status()
+            .expect("run relight");
+        assert!(status.success(), "relight render --threads {threads} failed");
+        let mut files: Vec<_> = std::fs::read_dir(out.join("frames")).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        files.into_iter().map(|f| (f.file_name().unwrap().to_owned(), std::fs::read(&f).unwrap())).collect::<Vec<_>>()
+    };
+    let (one, two) = (frames("a", "1"), frames("b", "2"));
+    assert!(one.len() >= 2 * 24, "expected an EXR and a PNG per frame, got {} files", one.len());
+    for ((name, a), (_, b)) in one.iter().zip(&two) {
+        assert!(a == b, "{name:?} differs between 1 and 2 threads");
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
 /// Batches of classical and windowed-reuse paths carry only the frames they can reach, so a
 /// long animation's results stay small; and the sums are the same bits however they are cut.
 #[test]

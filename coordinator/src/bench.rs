@@ -2,10 +2,16 @@
 //! `Accel::occluded`) with fixed, seeded, incoherent rays of the kind the walks trace — origins
 //! uniform on the patches (area-weighted), cosine directions about the patch normal; shadow
 //! segments from such origins to uniform points of the light. Measured on 1 and 2 threads.
+//!
+//! The reuse loop's shadow rays are measured as they are traced there: from first hits `y` of
+//! light paths of the middle position to the same light point at every other position that
+//! faces `y`, all of one vertex at a time through `Accel::occluded_many` (packets), on one
+//! thread; their cost is reported as a fraction of a nearest-hit ray.
 //! The scene's triangles and the rays are written to DIR (`triangles.f32`, `rays.f32`,
 //! `segments.f32`, little-endian) so that `docs/bench/embree.py` traces exactly the same rays.
 
 use rayon::prelude::*;
+use relight_engine::bvh::{PacketScratch, Plane, ShadowTarget};
 use relight_engine::rng::{Stream, StreamKind};
 use relight_engine::sampling::cosine_hemisphere;
 use relight_engine::Renderer;
@@ -20,6 +26,13 @@ pub struct RayBench {
     pub nearest_rays_per_second: [f64; 2],
     pub occlusion_rays_per_second: [f64; 2],
     pub nearest_hits: usize,
+    /// Shadow rays per second through `Accel::occluded_many` on one thread (reuse-loop rays).
+    pub packet_shadow_rays_per_second: f64,
+    /// The time of one such shadow ray over that of one nearest-hit ray (one thread).
+    pub shadow_ray_cost: f64,
+    /// Shadow rays whose packet answer differs from `Accel::occluded` on the same segment
+    /// (must be 0).
+    pub packet_disagreements: usize,
     pub occluded: usize,
     /// Segments where the any-hit answer differs from a nearest-hit query along the segment
     /// (must be 0 but for hits within float noise of the segment's end).
@@ -77,6 +90,35 @@ fn rate(threads: usize, count: usize, query: &(dyn Fn(usize) -> bool + Sync)) ->
     (best, positives)
 }
 
+/// The reuse loop's shadow rays: per first hit `y` of a light path from the middle position,
+/// the segments to the same light point at the other positions facing `y`.
+struct ShadowSets {
+    vertices: Vec<(glam::Vec3, usize)>,
+    targets: Vec<Vec<ShadowTarget>>,
+}
+
+fn make_shadow_sets(renderer: &Renderer, count: usize) -> ShadowSets {
+    let mut rng = Stream::new(0x5AD0, StreamKind::Walk, 0, 0);
+    let poses = &renderer.light.poses;
+    let j = poses.len() / 2;
+    let light_planes: Vec<Plane> = poses.iter().map(|p| Plane::new(p.normal, p.centre)).collect();
+    let mut sets = ShadowSets { vertices: vec![], targets: vec![] };
+    while sets.vertices.len() < count {
+        let (s, t) = (rng.next_f32() - 0.5, rng.next_f32() - 0.5);
+        let x = poses[j].point(s, t);
+        let direction = cosine_hemisphere(poses[j].normal, &mut rng);
+        let Some(hit) = renderer.accel.nearest(x, direction, &light_planes[j]) else { continue };
+        let y = x + direction * hit.distance;
+        let targets = (0..poses.len())
+            .filter(|&m| m != j && (y - poses[m].point(s, t)).dot(poses[m].normal) > 0.0)
+            .map(|m| ShadowTarget { point: poses[m].point(s, t), plane: light_planes[m] })
+            .collect();
+        sets.vertices.push((y, hit.patch as usize));
+        sets.targets.push(targets);
+    }
+    sets
+}
+
 pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let rays = make_rays(renderer, count);
@@ -91,10 +133,9 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         &out.join("segments.f32"),
         rays.origins.iter().zip(&rays.targets).flat_map(|(o, t)| o.to_array().into_iter().chain(t.to_array())),
     )?;
-    let planes: Vec<relight_engine::bvh::Plane> =
-        renderer.scene.patches.iter().map(|p| relight_engine::bvh::Plane::new(p.normal, p.vertices[0])).collect();
+    let planes: Vec<Plane> = renderer.scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
     let pose = &renderer.light.poses[renderer.frames() / 2];
-    let light_plane = relight_engine::bvh::Plane::new(pose.normal, pose.centre);
+    let light_plane = Plane::new(pose.normal, pose.centre);
     let nearest =
         |i: usize| renderer.accel.nearest(rays.origins[i], rays.directions[i], &planes[rays.planes[i]]).is_some();
     let occluded =
@@ -113,7 +154,11 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
             by_nearest != occluded(i)
         })
         .count();
+    let (packet_rate, packet_disagreements) = shadow_packets(renderer, &planes, count / 16);
     Ok(RayBench {
+        packet_shadow_rays_per_second: packet_rate,
+        shadow_ray_cost: n1 / packet_rate,
+        packet_disagreements,
         occlusion_disagreements: disagreements,
         triangles: triangles.len(),
         rays: count,
@@ -122,4 +167,31 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         nearest_hits: hits,
         occluded: blocked,
     })
+}
+
+/// Shadow rays per second through `occluded_many` on one thread, best of three passes, and the
+/// number of answers differing from single-ray `occluded`.
+fn shadow_packets(renderer: &Renderer, planes: &[Plane], vertices: usize) -> (f64, usize) {
+    let sets = make_shadow_sets(renderer, vertices.max(1));
+    let rays: usize = sets.targets.iter().map(Vec::len).sum();
+    let (mut blocked, mut scratch) = (Vec::new(), PacketScratch::default());
+    let mut best = 0.0f64;
+    for _ in 0..3 {
+        let start = Instant::now();
+        for ((y, patch), targets) in sets.vertices.iter().zip(&sets.targets) {
+            renderer.accel.occluded_many(*y, &planes[*patch], targets, &mut blocked, &mut scratch);
+            std::hint::black_box(&blocked);
+        }
+        best = best.max(rays as f64 / start.elapsed().as_secs_f64());
+    }
+    let mut disagreements = 0;
+    for ((y, patch), targets) in sets.vertices.iter().zip(&sets.targets) {
+        renderer.accel.occluded_many(*y, &planes[*patch], targets, &mut blocked, &mut scratch);
+        disagreements += targets
+            .iter()
+            .zip(&blocked)
+            .filter(|(t, &b)| renderer.accel.occluded(*y, &planes[*patch], t.point, &t.plane) != b)
+            .count();
+    }
+    (best, disagreements)
 }

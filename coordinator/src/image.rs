@@ -204,14 +204,20 @@ fn locate(renderer: &Renderer, table: &[Vec<u32>], patch: usize, point: Vec3) ->
     (best.0, best.1)
 }
 
-/// Writes a linear-RGB OpenEXR file.
+/// Writes a linear-RGB OpenEXR file. Compressed sequentially: exr's parallel writer stores
+/// chunks in completion order, so the same pixels could give different bytes.
 pub fn write_exr(path: &Path, image: &Image) -> Result<(), String> {
-    let w = image.width as usize;
-    exr::prelude::write_rgb_file(path, w, image.height as usize, |x, y| {
+    use exr::prelude::*;
+    let (w, h) = (image.width as usize, image.height as usize);
+    let channels = SpecificChannels::rgb(|Vec2(x, y): Vec2<usize>| {
         let p = image.pixels[y * w + x];
         (p[0], p[1], p[2])
-    })
-    .map_err(|e| format!("{}: cannot write EXR: {e}", path.display()))
+    });
+    Image::from_channels((w, h), channels)
+        .write()
+        .non_parallel()
+        .to_file(path)
+        .map_err(|e| format!("{}: cannot write EXR: {e}", path.display()))
 }
 
 /// One exposure for the whole animation (no flicker): it maps the 99th percentile of the

@@ -4,6 +4,13 @@ use std::io::Write;
 
 /// Encodes `data` (row-major, C order) with the given `shape` as `.npy` bytes.
 pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(128 + data.len() * 4);
+    write_f32(&mut out, shape, data).expect("writing to a Vec cannot fail");
+    out
+}
+
+/// Writes `data` with the given `shape` as `.npy` to `writer`, streaming (no copy of the data).
+pub fn write_f32(writer: &mut impl Write, shape: &[usize], data: &[f32]) -> std::io::Result<()> {
     assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match the data");
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
@@ -13,14 +20,14 @@ pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
     let unpadded = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
     header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + data.len() * 4);
-    out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for value in data {
-        out.write_all(&value.to_le_bytes()).expect("writing to a Vec cannot fail");
+    writer.write_all(b"\x93NUMPY\x01\x00")?;
+    writer.write_all(&(header.len() as u16).to_le_bytes())?;
+    writer.write_all(header.as_bytes())?;
+    for chunk in data.chunks(1 << 14) {
+        let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
+        writer.write_all(&bytes)?;
     }
-    out
+    Ok(())
 }
 
 /// Decodes a float32 `.npy` written by [`encode_f32`]: `(shape, data)`.

@@ -62,8 +62,8 @@ pub struct RunSummary {
 
 /// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2.
 pub fn write_radiosity(out: &Path, renderer: &Renderer, radiosity: &[f32]) -> Result<(), String> {
-    let bytes = npy::encode_f32(&[renderer.frames(), renderer.patches(), 3], radiosity);
-    write_atomic(&out.join("radiosity.npy"), &bytes)
+    let shape = [renderer.frames(), renderer.patches(), 3];
+    write_atomic_with(&out.join("radiosity.npy"), |file| npy::write_f32(file, &shape, radiosity))
 }
 
 /// Writes one EXR and one PNG per frame when the job has a camera.
@@ -91,11 +91,19 @@ pub fn write_summary(out: &Path, summary: &RunSummary) -> Result<(), String> {
 
 /// Writes a file atomically: a temporary file, fsync, rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    use std::io::Write;
+    write_atomic_with(path, |file| std::io::Write::write_all(file, bytes))
+}
+
+/// [`write_atomic`] with the contents streamed by `write` through a buffer.
+pub fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> std::io::Result<()>,
+) -> Result<(), String> {
     let tmp = path.with_extension("tmp");
     let result = (|| {
-        let mut file = std::fs::File::create(&tmp)?;
-        file.write_all(bytes)?;
+        let mut file = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+        write(&mut file)?;
+        let file = file.into_inner().map_err(|e| e.into_error())?;
         file.sync_all()?;
         std::fs::rename(&tmp, path)
     })();

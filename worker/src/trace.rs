@@ -415,16 +415,21 @@ impl Renderer {
         out
     }
 
-    /// Radiosity `B[k][i] = rho_i H[k][i]` (W/m^2), frame-major, as f32 (step 5).
+    /// Radiosity `B[k][i] = rho_i H[k][i]` (W/m^2), frame-major, as f32 (step 5). Computed
+    /// element by element like [`Renderer::irradiance`], without its f64 copy of every frame.
     pub fn radiosity(&self, partial: &Partial) -> Vec<f32> {
-        let h = self.irradiance(partial);
-        let patches = self.patches();
-        h.iter()
-            .enumerate()
-            .map(|(index, &value)| {
-                let (patch, c) = ((index / 3) % patches, index % 3);
-                (self.scene.patches[patch].reflectance[c] as f64 * value) as f32
-            })
-            .collect()
+        let (patches, frames) = (self.patches(), self.frames());
+        assert!(partial.patches == patches && partial.is_full(frames), "radiosity needs every frame's sums");
+        let unit = self.phi_ref / self.settings.paths as f64;
+        let mut out = vec![0.0f32; patches * frames * 3];
+        for (i, patch) in self.scene.patches.iter().enumerate() {
+            for k in 0..frames {
+                for c in 0..3 {
+                    let h = partial.units(i, k, c) * unit / patch.area;
+                    out[(k * patches + i) * 3 + c] = (patch.reflectance[c] as f64 * h) as f32;
+                }
+            }
+        }
+        out
     }
 }
