@@ -9,6 +9,7 @@
 use super::scheduler::{BatchId, Digest};
 use relight_engine::{Partial, TraceStats};
 use sha2::{Digest as _, Sha256};
+use std::io::Write;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"RLCKPT01";
@@ -30,26 +31,45 @@ pub struct Checkpoint {
     pub sum: Partial,
 }
 
-pub fn encode(key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Vec<u8> {
-    let mut out = Vec::with_capacity(128 + done.len() * 40 + sum.values.len() * 8);
-    out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&key.content_hash);
+/// Streams the checkpoint to `writer` (no copy of the sum in memory), hashing as it goes.
+pub fn encode_to(
+    writer: &mut impl Write,
+    key: &PlanKey,
+    done: &[(BatchId, Digest)],
+    sum: &Partial,
+) -> std::io::Result<()> {
+    let mut out = Hashing { inner: writer, hash: Sha256::new() };
+    out.write_all(MAGIC)?;
+    out.write_all(&key.content_hash)?;
     for word in [key.total_paths, key.batch_size, key.batches, key.patches, key.frames, done.len() as u64] {
-        out.extend_from_slice(&word.to_le_bytes());
+        out.write_all(&word.to_le_bytes())?;
     }
     for (id, digest) in done {
-        out.extend_from_slice(&id.to_le_bytes());
-        out.extend_from_slice(digest);
+        out.write_all(&id.to_le_bytes())?;
+        out.write_all(digest)?;
     }
     for word in sum.stats.to_words() {
-        out.extend_from_slice(&word.to_le_bytes());
+        out.write_all(&word.to_le_bytes())?;
     }
-    for v in &sum.values {
-        out.extend_from_slice(&v.to_le_bytes());
+    for chunk in sum.values.chunks(1 << 13) {
+        let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
+        out.write_all(&bytes)?;
     }
-    let hash: [u8; 32] = Sha256::digest(&out).into();
-    out.extend_from_slice(&hash);
-    out
+    let hash: [u8; 32] = out.hash.finalize().into();
+    out.inner.write_all(&hash)
+}
+
+/// A writer that hashes everything written through it.
+struct Hashing<'a, W: Write> {
+    inner: &'a mut W,
+    hash: Sha256,
+}
+
+impl<W: Write> Hashing<'_, W> {
+    fn write_all(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.hash.update(bytes);
+        self.inner.write_all(bytes)
+    }
 }
 
 struct Reader<'a> {
@@ -110,8 +130,8 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
 }
 
 /// Writes atomically (temporary file, fsync, rename, fsync of the folder).
-pub fn write(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    crate::output::write_atomic(path, bytes)?;
+pub fn write(path: &Path, key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Result<(), String> {
+    crate::output::write_atomic_with(path, |file| encode_to(file, key, done, sum))?;
     if let Some(dir) = path.parent() {
         if let Ok(d) = std::fs::File::open(dir) {
             let _ = d.sync_all();

@@ -303,17 +303,21 @@ async fn run_async(
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
     }
-    let sum = state.sum.lock().expect("lock").clone();
+    // Every RPC has stopped: take the sum rather than copy it.
+    let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
     Ok((sum, report))
 }
 
+/// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that
+/// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
+/// released before the write, and no batch can become done while the sum is held (a merge
+/// needs it), so the list of done batches matches the sum written.
 fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
-    let bytes = {
-        let scheduler = state.scheduler.lock().expect("lock");
-        let sum = state.sum.lock().expect("lock");
-        checkpoint::encode(key, &scheduler.done_batches(), &sum)
-    };
-    checkpoint::write(path, &bytes)
+    let scheduler = state.scheduler.lock().expect("lock");
+    let sum = state.sum.lock().expect("lock");
+    let done = scheduler.done_batches();
+    drop(scheduler);
+    checkpoint::write(path, key, &done, &sum)
 }
 
 /// Starts `relight-worker` processes next to this executable, pointed at `address`.
