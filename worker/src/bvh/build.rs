@@ -1,8 +1,8 @@
-//! Building the 4-wide BVH: obvhs builds a binary tree (PLOC, reinsertion optimisation, leaf
-//! collapse by SAH cost), and we collapse it into [`Node4`]s, opening the largest child box
+//! Building the wide BVH: obvhs builds a binary tree (PLOC, reinsertion optimisation, leaf
+//! collapse by SAH cost), and we collapse it into [`Node`]s, opening the largest child box
 //! first, with each leaf's triangles stored contiguously in traversal order.
 
-use super::node::{Child, Node4};
+use super::node::{Child, Node, WIDTH};
 use super::triangle::{Tri, Tri4};
 use glam::Vec3A;
 use obvhs::bvh2::builder::build_bvh2_from_tris;
@@ -16,7 +16,7 @@ const LEAF_SIZE: u32 = 4;
 
 /// The nodes (root first) and the triangles in leaf order.
 pub struct Built {
-    pub nodes: Vec<Node4>,
+    pub nodes: Vec<Node>,
     /// Four triangles per leaf, padded with [`Tri::NONE`]: leaf `b` holds `tris[4b..4b + 4]`.
     pub tris: Vec<Tri>,
     /// The same leaves as SIMD blocks: `blocks[b]`.
@@ -27,7 +27,7 @@ pub struct Built {
 
 pub fn build(tris: &[Tri]) -> Built {
     if tris.is_empty() {
-        return Built { nodes: vec![Node4::empty()], tris: Vec::new(), blocks: Vec::new(), max_pending: 0 };
+        return Built { nodes: vec![Node::empty()], tris: Vec::new(), blocks: Vec::new(), max_pending: 0 };
     }
     let shapes: Vec<Triangle> = tris.iter().map(|t| Triangle { v0: t.v0, v1: t.v0 + t.e1, v2: t.v0 + t.e2 }).collect();
     // medium_build() with search_depth_threshold = 0: the default 3 builds a poor tree on
@@ -41,14 +41,14 @@ pub fn build(tris: &[Tri]) -> Built {
     out
 }
 
-/// Emits the 4-wide node for binary node `index` and, recursively, its subtree; returns its
+/// Emits the wide node for binary node `index` and, recursively, its subtree; returns its
 /// position. `pending` counts the siblings left on a traversal stack above it.
 fn collapse(bvh2: &Bvh2, index: usize, tris: &[Tri], out: &mut Built, pending: usize) -> u32 {
     let position = out.nodes.len();
-    out.nodes.push(Node4::empty());
+    out.nodes.push(Node::empty());
     let slots = open_children(bvh2, index);
     out.max_pending = out.max_pending.max(pending + slots.len());
-    let mut node = Node4::empty();
+    let mut node = Node::empty();
     for (slot, &child) in slots.iter().enumerate() {
         let binary = &bvh2.nodes[child];
         let encoded = if binary.prim_count > 0 {
@@ -68,7 +68,7 @@ fn collapse(bvh2: &Bvh2, index: usize, tris: &[Tri], out: &mut Built, pending: u
     position as u32
 }
 
-/// Up to four binary nodes whose boxes together cover binary node `index`: its children, with
+/// Up to [`WIDTH`] binary nodes whose boxes together cover binary node `index`: its children, with
 /// the inner child of largest surface area replaced by its own two children while room is left.
 /// A root that is itself a leaf is its own single slot.
 fn open_children(bvh2: &Bvh2, index: usize) -> Vec<usize> {
@@ -78,7 +78,7 @@ fn open_children(bvh2: &Bvh2, index: usize) -> Vec<usize> {
     }
     let first = node.first_index as usize;
     let mut slots = vec![first, first + 1];
-    while slots.len() < 4 {
+    while slots.len() < WIDTH {
         let largest = slots
             .iter()
             .enumerate()

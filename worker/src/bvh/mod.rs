@@ -1,4 +1,4 @@
-//! Ray queries over the patches: nearest hit and any-hit occlusion, on our own 4-wide BVH
+//! Ray queries over the patches: nearest hit and any-hit occlusion, on our own wide BVH ([`node::WIDTH`] children per node)
 //! (built from an obvhs binary tree, [`build`]), traversed with SSE box tests ([`node`]) and
 //! Möller–Trumbore triangle tests ([`triangle`]); the shadow rays of one path vertex are traced
 //! together as packets ([`packet`]).
@@ -27,7 +27,7 @@ pub use packet::{PacketScratch, ShadowTarget};
 
 use crate::scene::Scene;
 use glam::{Vec3, Vec3A, Vec4};
-use node::{BoxRay, Node4, MARGIN};
+use node::{BoxRay, Node, MARGIN, WIDTH};
 use triangle::{Ray, SplatRay, Tri, Tri4};
 
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
@@ -36,7 +36,7 @@ const PARALLEL: f32 = 0.99999;
 /// Entries of a traversal stack; [`Accel::build`] checks that the tree never needs more.
 const STACK: usize = 128;
 
-/// Sorts up to four `(node, entry distance)` pairs farthest first.
+/// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
 #[inline(always)]
 fn sort_far_to_near(pairs: &mut [(u32, f32)]) {
     for i in 1..pairs.len() {
@@ -100,8 +100,8 @@ pub struct Hit {
 
 /// The acceleration structure over a scene's triangles.
 pub struct Accel {
-    /// 4-wide nodes, the root first.
-    nodes: Vec<Node4>,
+    /// Wide nodes, the root first.
+    nodes: Vec<Node>,
     /// Triangles in leaf order, four per leaf (padded with [`Tri::NONE`]).
     tris: Vec<Tri>,
     /// The leaves' triangles as SIMD blocks, `blocks[b]` = `tris[4b..4b + 4]`.
@@ -207,13 +207,13 @@ impl Accel {
             }
             // Inner children: the nearest next, the others onto the stack, farthest deepest.
             let mut inner = mask & !current.leaves;
-            let mut pending = [(0u32, 0f32); 4];
+            let mut pending = [(0u32, 0f32); WIDTH];
             let mut count = 0;
             while inner != 0 {
                 let slot = inner.trailing_zeros() as usize;
                 inner &= inner - 1;
                 let Err(child) = current.children[slot].decode() else { unreachable!("slot {slot} is inner") };
-                pending[count] = (child as u32, near[slot]);
+                pending[count] = (child as u32, near[slot / 4][slot % 4]);
                 count += 1;
             }
             sort_far_to_near(&mut pending[..count]);

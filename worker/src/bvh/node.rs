@@ -1,5 +1,5 @@
-//! The 4-wide BVH node and its ray–box tests: one ray against four child boxes in one SSE
-//! register per slab, and a packet of rays against the same four boxes by interval arithmetic.
+//! The wide BVH node and its ray–box tests: one ray against [`WIDTH`] child boxes, four per SSE
+//! register, and a packet of rays against the same boxes by interval arithmetic.
 //!
 //! Both tests are conservative: they may keep a box a ray misses, never drop one it enters.
 //! Far distances are widened by [`MARGIN`] so that rounding in the slab test or in the triangle
@@ -24,7 +24,7 @@ pub const MAX_LEAF: u32 = (1 << COUNT_BITS) - 1;
 pub const MAX_FIRST: u32 = (1 << (31 - COUNT_BITS)) - 1;
 
 impl Child {
-    /// An empty slot; its box is empty too, and [`Node4::valid`] excludes it.
+    /// An empty slot; its box is empty too, and [`Node::valid`] excludes it.
     pub const EMPTY: Child = Child(u32::MAX);
 
     pub fn inner(index: u32) -> Child {
@@ -50,71 +50,84 @@ impl Child {
     }
 }
 
-/// Four child boxes in structure-of-arrays form and their slots. 112 bytes, cache-line aligned.
+/// Children per node.
+pub const WIDTH: usize = 8;
+/// SSE registers per row of child bounds.
+const HALVES: usize = WIDTH / 4;
+
+/// [`WIDTH`] child boxes in structure-of-arrays form and their slots, cache-line aligned.
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
-pub struct Node4 {
-    /// `[min x, min y, min z, max x, max y, max z]`, one lane per child.
-    pub bounds: [Vec4; 6],
-    pub children: [Child; 4],
+pub struct Node {
+    /// `[min x, min y, min z, max x, max y, max z]`, one lane per child, four per register.
+    pub bounds: [[Vec4; HALVES]; 6],
+    pub children: [Child; WIDTH],
     /// Bit `i` is set when slot `i` is used.
     pub valid: u32,
     /// Bit `i` is set when slot `i` is a leaf.
     pub leaves: u32,
 }
 
-impl Node4 {
-    pub fn empty() -> Node4 {
-        let (lo, hi) = (Vec4::splat(f32::INFINITY), Vec4::splat(f32::NEG_INFINITY));
-        Node4 { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; 4], valid: 0, leaves: 0 }
+impl Node {
+    pub fn empty() -> Node {
+        let (lo, hi) = ([Vec4::splat(f32::INFINITY); HALVES], [Vec4::splat(f32::NEG_INFINITY); HALVES]);
+        Node { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; WIDTH], valid: 0, leaves: 0 }
     }
 
     pub fn set(&mut self, slot: usize, min: Vec3A, max: Vec3A, child: Child) {
         for axis in 0..3 {
-            self.bounds[axis][slot] = min[axis];
-            self.bounds[axis + 3][slot] = max[axis];
+            self.bounds[axis][slot / 4][slot % 4] = min[axis];
+            self.bounds[axis + 3][slot / 4][slot % 4] = max[axis];
         }
         self.children[slot] = child;
         self.valid |= 1 << slot;
         self.leaves |= (child.decode().is_ok() as u32) << slot;
     }
 
-    /// One ray against the four boxes: the mask of boxes entered before `t_max` and their
-    /// entry distances.
+    /// One ray against the boxes: the mask of boxes entered before `t_max` and their entry
+    /// distances (slot `i` at `[i / 4][i % 4]`).
     #[inline(always)]
-    pub fn hit(&self, ray: &BoxRay, t_max: f32) -> (u32, Vec4) {
-        let mut near = Vec4::ZERO;
-        let mut far = Vec4::splat(t_max);
-        for axis in 0..3 {
-            let t0 = (self.bounds[ray.near[axis]] - ray.origin[axis]) * ray.inv[axis];
-            let t1 = (self.bounds[ray.far[axis]] - ray.origin[axis]) * ray.inv[axis];
-            // max/min keep their second operand when the first is NaN (0 * inf: the origin on
-            // a slab plane of a parallel ray), so a NaN slab constrains nothing.
-            near = t0.max(near);
-            far = t1.min(far);
+    pub fn hit(&self, ray: &BoxRay, t_max: f32) -> (u32, [Vec4; HALVES]) {
+        let mut mask = 0;
+        let mut entries = [Vec4::ZERO; HALVES];
+        for (half, entry) in entries.iter_mut().enumerate() {
+            let mut near = Vec4::ZERO;
+            let mut far = Vec4::splat(t_max);
+            for axis in 0..3 {
+                let t0 = (self.bounds[ray.near[axis]][half] - ray.origin[axis]) * ray.inv[axis];
+                let t1 = (self.bounds[ray.far[axis]][half] - ray.origin[axis]) * ray.inv[axis];
+                // max/min keep their second operand when the first is NaN (0 * inf: the origin
+                // on a slab plane of a parallel ray), so a NaN slab constrains nothing.
+                near = t0.max(near);
+                far = t1.min(far);
+            }
+            mask |= near.cmple(far * (1.0 + MARGIN)).bitmask() << (4 * half);
+            *entry = near;
         }
-        let far = far * (1.0 + MARGIN);
-        (near.cmple(far).bitmask() & self.valid, near)
+        (mask & self.valid, entries)
     }
 
-    /// A packet of rays from one origin against the four boxes: the mask of boxes that some
-    /// ray of the packet may enter within its distance interval.
+    /// A packet of rays from one origin against the boxes: the mask of boxes that some ray of
+    /// the packet may enter within its distance interval.
     #[inline(always)]
     pub fn hit_packet(&self, packet: &BoxPacket) -> u32 {
-        let mut near = Vec4::splat(packet.t_min);
-        let mut far = Vec4::splat(packet.t_max);
-        for axis in 0..3 {
-            let a = self.bounds[packet.near[axis]] - packet.origin[axis];
-            let b = self.bounds[packet.far[axis]] - packet.origin[axis];
-            // The entry distance is linear in 1/d: its least value over the packet's interval
-            // of 1/d is at an end, and likewise the greatest exit distance.
-            let t0 = (a * packet.inv_lo[axis]).min(a * packet.inv_hi[axis]);
-            let t1 = (b * packet.inv_lo[axis]).max(b * packet.inv_hi[axis]);
-            near = t0.max(near);
-            far = t1.min(far);
+        let mut mask = 0;
+        for half in 0..HALVES {
+            let mut near = Vec4::splat(packet.t_min);
+            let mut far = Vec4::splat(packet.t_max);
+            for axis in 0..3 {
+                let a = self.bounds[packet.near[axis]][half] - packet.origin[axis];
+                let b = self.bounds[packet.far[axis]][half] - packet.origin[axis];
+                // The entry distance is linear in 1/d: its least value over the packet's
+                // interval of 1/d is at an end, and likewise the greatest exit distance.
+                let t0 = (a * packet.inv_lo[axis]).min(a * packet.inv_hi[axis]);
+                let t1 = (b * packet.inv_lo[axis]).max(b * packet.inv_hi[axis]);
+                near = t0.max(near);
+                far = t1.min(far);
+            }
+            mask |= near.cmple(far * (1.0 + MARGIN)).bitmask() << (4 * half);
         }
-        let far = far * (1.0 + MARGIN);
-        near.cmple(far).bitmask() & self.valid
+        mask & self.valid
     }
 }
 

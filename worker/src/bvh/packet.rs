@@ -2,7 +2,7 @@
 //! the other positions (the paper's `V(x_m, y)`, (5)) share their origin and nearly their
 //! direction. Consecutive rays with the same direction signs and within a narrow cone
 //! ([`COHERENT`]) form a packet of up to [`PACKET`] rays, traced through one traversal: one
-//! interval box test per node for the whole packet ([`super::node::Node4::hit_packet`]),
+//! interval box test per node for the whole packet ([`super::node::Node::hit_packet`]),
 //! triangle tests four rays at a time ([`Tri::hits4`]), and a ray leaves the packet at its
 //! first blocker. A ray with no coherent neighbour is traced alone.
 //!
