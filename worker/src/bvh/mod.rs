@@ -27,7 +27,7 @@ pub use packet::{PacketScratch, ShadowTarget};
 
 use crate::scene::Scene;
 use glam::{Vec3, Vec3A, Vec4};
-use node::{BoxRay, Node, MARGIN, WIDTH};
+use node::{BoxRay, BoxTest, Node, MARGIN, WIDTH};
 use triangle::{Ray, SplatRay, Tri, Tri4};
 
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
@@ -35,6 +35,14 @@ const PARALLEL: f32 = 0.99999;
 
 /// Entries of a traversal stack; [`Accel::build`] checks that the tree never needs more.
 const STACK: usize = 128;
+
+/// Whether this CPU runs the AVX2 + FMA box test.
+fn avx_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
 
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
 #[inline(always)]
@@ -110,6 +118,8 @@ pub struct Accel {
     backoff: f32,
     /// Distance under which a parallel triangle counts as coplanar with an excluded plane.
     plane_eps: f32,
+    /// Whether single-ray box tests use AVX2 + FMA (detected at build; answers are the same).
+    avx: bool,
 }
 
 impl Accel {
@@ -133,6 +143,7 @@ impl Accel {
             blocks: built.blocks,
             backoff: 2e-4 + scale * 1e-6,
             plane_eps: scale * 1e-5,
+            avx: avx_available(),
         }
     }
 
@@ -174,8 +185,24 @@ impl Accel {
     /// The nearest patch hit along the unit `direction`, ignoring triangles in `skip`'s plane.
     #[inline]
     pub fn nearest(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx {
+            // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
+            return unsafe { self.nearest_avx(origin, direction, skip) };
+        }
+        self.nearest_with::<BoxRay>(origin, direction, skip)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn nearest_avx(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+        self.nearest_with::<node::AvxRay>(origin, direction, skip)
+    }
+
+    #[inline(always)]
+    fn nearest_with<B: BoxTest>(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
         let ray = self.ray(origin, direction, f32::INFINITY);
-        let boxes = BoxRay::new(ray.origin, ray.direction);
+        let boxes = B::new(ray.origin, ray.direction);
         let splat = SplatRay::new(&ray);
         // The least (t, patch) so far.
         let (mut best_t, mut best_patch) = (f32::INFINITY, u32::MAX);
@@ -183,7 +210,7 @@ impl Accel {
         let mut node = 0usize;
         loop {
             let current = &self.nodes[node];
-            let (mask, near) = current.hit(&boxes, best_t);
+            let (mask, near) = boxes.hit(current, best_t);
             // Leaves first: their hits shorten the ray before the inner children are ordered.
             let mut leaves = mask & current.leaves;
             while leaves != 0 {
@@ -213,7 +240,7 @@ impl Accel {
                 let slot = inner.trailing_zeros() as usize;
                 inner &= inner - 1;
                 let Err(child) = current.children[slot].decode() else { unreachable!("slot {slot} is inner") };
-                pending[count] = (child as u32, near[slot / 4][slot % 4]);
+                pending[count] = (child as u32, near[slot]);
                 count += 1;
             }
             sort_far_to_near(&mut pending[..count]);
@@ -244,12 +271,28 @@ impl Accel {
     /// Whether a triangle not in either plane blocks `ray` within `[tmin, tmax)`.
     #[inline(always)]
     fn occluded_ray(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
-        let boxes = BoxRay::new(ray.origin, ray.direction);
+        #[cfg(target_arch = "x86_64")]
+        if self.avx {
+            // SAFETY: as in `nearest`.
+            return unsafe { self.occluded_avx(ray, from_plane, to_plane) };
+        }
+        self.occluded_with::<BoxRay>(ray, from_plane, to_plane)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn occluded_avx(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
+        self.occluded_with::<node::AvxRay>(ray, from_plane, to_plane)
+    }
+
+    #[inline(always)]
+    fn occluded_with<B: BoxTest>(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
+        let boxes = B::new(ray.origin, ray.direction);
         let splat = SplatRay::new(ray);
         let mut stack = Stack::<u32>::new();
         let mut node = 0usize;
         loop {
-            let (mask, _) = self.nodes[node].hit(&boxes, ray.tmax);
+            let (mask, _) = boxes.hit(&self.nodes[node], ray.tmax);
             let mut bits = mask;
             while bits != 0 {
                 let slot = bits.trailing_zeros() as usize;
@@ -318,7 +361,14 @@ mod tests {
     }
 
     fn check_scene(scene: &Scene, rays: usize, seed: u64) {
-        let accel = Accel::build(scene);
+        let mut accel = Accel::build(scene);
+        for avx in [false, avx_available()] {
+            accel.avx = avx;
+            check_accel(&accel, scene, rays, seed);
+        }
+    }
+
+    fn check_accel(accel: &Accel, scene: &Scene, rays: usize, seed: u64) {
         let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let (mut hits, mut blocked_count) = (0, 0);

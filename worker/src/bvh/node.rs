@@ -131,6 +131,90 @@ impl Node {
     }
 }
 
+/// A single-ray test of a node's child boxes: the mask of boxes entered before `t_max`, and
+/// their entry distances by slot. Implementations may round differently (FMA or not) but are
+/// all conservative, so answers never depend on which one ran.
+pub trait BoxTest {
+    fn new(origin: Vec3A, direction: Vec3A) -> Self;
+    fn hit(&self, node: &Node, t_max: f32) -> (u32, [f32; WIDTH]);
+}
+
+impl BoxTest for BoxRay {
+    #[inline(always)]
+    fn new(origin: Vec3A, direction: Vec3A) -> Self {
+        BoxRay::new(origin, direction)
+    }
+
+    #[inline(always)]
+    fn hit(&self, node: &Node, t_max: f32) -> (u32, [f32; WIDTH]) {
+        let (mask, halves) = node.hit(self, t_max);
+        let mut entries = [0.0; WIDTH];
+        for (half, values) in halves.iter().enumerate() {
+            entries[4 * half..4 * half + 4].copy_from_slice(&values.to_array());
+        }
+        (mask, entries)
+    }
+}
+
+/// The ray of [`BoxRay`] for AVX2 + FMA: all eight boxes in one register per slab, with
+/// `t = b (1/d) - o (1/d)` fused. Only constructed where the CPU has both features.
+#[cfg(target_arch = "x86_64")]
+pub struct AvxRay {
+    inv: [std::arch::x86_64::__m256; 3],
+    origin_inv: [std::arch::x86_64::__m256; 3],
+    near: [usize; 3],
+    far: [usize; 3],
+}
+
+#[cfg(target_arch = "x86_64")]
+const _: () = assert!(WIDTH == 8, "AvxRay tests eight children per register");
+
+#[cfg(target_arch = "x86_64")]
+impl BoxTest for AvxRay {
+    #[inline(always)]
+    fn new(origin: Vec3A, direction: Vec3A) -> Self {
+        use std::arch::x86_64::_mm256_set1_ps;
+        let plain = BoxRay::new(origin, direction);
+        let inv = direction.recip();
+        // SAFETY (all intrinsics here and in `hit`): callers run only after detecting AVX2 and
+        // FMA (`Accel::build`), inside `#[target_feature(enable = "avx2,fma")]` functions.
+        unsafe {
+            AvxRay {
+                inv: [_mm256_set1_ps(inv.x), _mm256_set1_ps(inv.y), _mm256_set1_ps(inv.z)],
+                origin_inv: [
+                    _mm256_set1_ps(origin.x * inv.x),
+                    _mm256_set1_ps(origin.y * inv.y),
+                    _mm256_set1_ps(origin.z * inv.z),
+                ],
+                near: plain.near,
+                far: plain.far,
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn hit(&self, node: &Node, t_max: f32) -> (u32, [f32; WIDTH]) {
+        use std::arch::x86_64::*;
+        unsafe {
+            let row = |r: usize| _mm256_load_ps(node.bounds[r].as_ptr() as *const f32);
+            let mut near = _mm256_setzero_ps();
+            let mut far = _mm256_set1_ps(t_max);
+            for axis in 0..3 {
+                let t0 = _mm256_fmsub_ps(row(self.near[axis]), self.inv[axis], self.origin_inv[axis]);
+                let t1 = _mm256_fmsub_ps(row(self.far[axis]), self.inv[axis], self.origin_inv[axis]);
+                // As in `Node::hit`: a NaN slab (now also inf - inf on a parallel ray) is ignored.
+                near = _mm256_max_ps(t0, near);
+                far = _mm256_min_ps(t1, far);
+            }
+            let far = _mm256_mul_ps(far, _mm256_set1_ps(1.0 + MARGIN));
+            let mask = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(near, far)) as u32;
+            let mut entries = [0.0f32; WIDTH];
+            _mm256_storeu_ps(entries.as_mut_ptr(), near);
+            (mask & node.valid, entries)
+        }
+    }
+}
+
 /// A ray prepared for box tests: origin and reciprocal direction splatted, and which bound is
 /// the near one per axis.
 pub struct BoxRay {
