@@ -124,11 +124,15 @@ impl Partial {
     pub fn quantise(deposit: f64) -> u64 {
         debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
         let scaled = deposit * SCALE;
-        // `scaled.round() as u64` (half away from zero) without libm's call: below 2^53 the
-        // integer part converts exactly and `scaled - whole` is exact, so the result is the
-        // same for every input (NaN and negatives give 0 either way).
-        let whole = scaled as u64;
-        whole.saturating_add((scaled - whole as f64 >= 0.5) as u64)
+        // `scaled.round() as u64` (half away from zero) without libm's call and with the
+        // one-instruction signed conversions: below 2^53 the integer part converts exactly and
+        // `scaled - whole` is exact, so the result is the same for every input (NaN and
+        // negatives give 0 either way; huge values saturate as `as u64` does).
+        if !(scaled < 9.0e15) {
+            return if scaled.is_nan() { 0 } else { scaled as u64 };
+        }
+        let whole = scaled as i64;
+        (whole + (scaled - whole as f64 >= 0.5) as i64).max(0) as u64
     }
 
     /// Adds the fixed-point `amounts` of the three channels at `(patch, frame)`.
@@ -214,7 +218,24 @@ mod tests {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
         let reference = |x: f64| (x * SCALE).round() as u64;
         let ties = (0..1000u64).map(|k| (k as f64 + 0.5) / SCALE);
-        let edges = [0.0, -0.0, -1e-300, 1.0, 1.0 + 1e-9, f64::MIN_POSITIVE, 0.5 / SCALE, f64::NAN, -0.7 / SCALE];
+        let edges = [
+            0.0,
+            -0.0,
+            -1e-300,
+            1.0,
+            1.0 + 1e-9,
+            f64::MIN_POSITIVE,
+            0.5 / SCALE,
+            f64::NAN,
+            -0.7 / SCALE,
+            -3.5 / SCALE,
+            -1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            9.0e15 / SCALE,
+            1e20 / SCALE,
+            1e30,
+        ];
         let random = (0..200_000).map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64);
         let nearby = (0..1000u64).map(|k| f64::from_bits((0.5 / SCALE).to_bits() + k - 500));
         for x in ties.chain(edges).chain(random).chain(nearby) {
