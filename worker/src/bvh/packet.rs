@@ -120,8 +120,11 @@ impl Accel {
                 bits &= bits - 1;
                 match self.nodes[node].children[slot].decode() {
                     Ok(range) => {
-                        for tri in &self.tris[range] {
-                            active = self.block(tri, &lanes[..groups], active, from_plane, packet, targets, blocked);
+                        // The leaf's block is in cache after the first triangle; `tris` is cold.
+                        let block = &self.blocks[range.start / 4];
+                        for lane in 0..range.len() {
+                            let tri = block.lane(lane);
+                            active = self.block(&tri, &lanes[..groups], active, from_plane, packet, targets, blocked);
                         }
                         if active == 0 {
                             return;

@@ -160,6 +160,19 @@ impl Tri4 {
 }
 
 impl Tri4 {
+    /// The triangle in `lane` (the same values [`Tri4::new`] was given).
+    #[inline(always)]
+    pub fn lane(&self, lane: usize) -> Tri {
+        let pick = |v: &[Vec4; 3]| Vec3A::new(v[0][lane], v[1][lane], v[2][lane]);
+        Tri {
+            v0: pick(&self.v0),
+            e1: pick(&self.e1),
+            e2: pick(&self.e2),
+            normal: pick(&self.normal),
+            patch: self.patch[lane],
+        }
+    }
+
     /// The lanes whose triangle lies in `plane` (within `eps`): `Accel::excluded` lane by lane,
     /// with the same operations.
     #[inline(always)]
