@@ -118,6 +118,9 @@ pub struct Accel {
     backoff: f32,
     /// Distance under which a parallel triangle counts as coplanar with an excluded plane.
     plane_eps: f32,
+    /// How far from a triangle's plane both ends of a packet must lie for the packet to skip
+    /// it ([`triangle::Tri4::apart`]): `1e-4 * scale`, some 800 times the coordinates' rounding.
+    side_margin: f32,
     /// Whether single-ray box tests use AVX2 + FMA (detected at build; answers are the same).
     avx: bool,
 }
@@ -143,6 +146,7 @@ impl Accel {
             blocks: built.blocks,
             backoff: 2e-4 + scale * 1e-6,
             plane_eps: scale * 1e-5,
+            side_margin: scale * 1e-4,
             avx: avx_available(),
         }
     }

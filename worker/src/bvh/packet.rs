@@ -99,11 +99,15 @@ impl Accel {
         let mut lanes = [Rays4::EMPTY; PACKET / 4];
         let mut inverses = [Vec3A::ZERO; PACKET];
         let mut farthest = 0f32;
-        for (k, (_, _, ray)) in packet.iter().enumerate() {
+        let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
+        for (k, (_, index, ray)) in packet.iter().enumerate() {
             lanes[k / 4].set(k % 4, ray);
             inverses[k] = ray.direction.recip();
             farthest = farthest.max(ray.tmax);
+            let end = Vec3A::from(targets[*index as usize].point);
+            (lo, hi) = (lo.min(end), hi.max(end));
         }
+        let (centre, half) = ((lo + hi) * 0.5, (hi - lo) * 0.5);
         // Box distances are measured from `from`, which lies `backoff` ahead of each ray's
         // origin: hits lie in [0, length) from it.
         let negative = [code & 1 != 0, code & 2 != 0, code & 4 != 0];
@@ -120,9 +124,12 @@ impl Accel {
                 bits &= bits - 1;
                 match self.nodes[node].children[slot].decode() {
                     Ok(range) => {
-                        // The leaf's block is in cache after the first triangle; `tris` is cold.
+                        // Triangles in the vertex's own plane never block, nor those with the
+                        // vertex and every light point on one side: neither needs a ray test.
                         let block = &self.blocks[range.start / 4];
-                        for lane in 0..range.len() {
+                        let skip =
+                            self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
+                        for lane in (0..range.len()).filter(|lane| skip >> lane & 1 == 0) {
                             let tri = block.lane(lane);
                             active = self.block(&tri, &lanes[..groups], active, from_plane, packet, targets, blocked);
                         }

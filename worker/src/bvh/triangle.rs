@@ -107,6 +107,9 @@ pub struct Tri4 {
     e2: [Vec4; 3],
     /// The patches' normals, for plane exclusion without touching [`Tri`]s.
     normal: [Vec4; 3],
+    /// Each triangle's own unit normal (`e1 x e2`, zero when degenerate), for
+    /// [`Tri4::apart`].
+    plane: [Vec4; 3],
     pub patch: [u32; 4],
 }
 
@@ -119,6 +122,7 @@ impl Tri4 {
             e1: [Vec4::ZERO; 3],
             e2: [Vec4::ZERO; 3],
             normal: [Vec4::ZERO; 3],
+            plane: [Vec4::ZERO; 3],
             patch: [u32::MAX; 4],
         };
         for (lane, tri) in tris.iter().enumerate() {
@@ -127,6 +131,10 @@ impl Tri4 {
                 block.e1[axis][lane] = tri.e1[axis];
                 block.e2[axis][lane] = tri.e2[axis];
                 block.normal[axis][lane] = tri.normal[axis];
+            }
+            let own = tri.e1.as_dvec3().cross(tri.e2.as_dvec3()).normalize_or_zero().as_vec3();
+            for axis in 0..3 {
+                block.plane[axis][lane] = own[axis];
             }
             block.patch[lane] = tri.patch;
         }
@@ -171,6 +179,26 @@ impl Tri4 {
             normal: pick(&self.normal),
             patch: self.patch[lane],
         }
+    }
+
+    /// The lanes whose triangle's plane has `from` and the whole box `centre +- half` strictly on
+    /// one side, farther than `margin`: no segment from `from` into the box can cross it.
+    ///
+    /// Conservative for the triangle test: a segment whose ends are both `margin` from the
+    /// plane stays that far from it throughout, while Möller–Trumbore's hit point is off the
+    /// plane only by rounding of the coordinates (about `scale * 2^-23`), so with `margin` far
+    /// above that a skipped triangle would never have been reported hit.
+    #[inline(always)]
+    pub fn apart(&self, from: Vec3A, centre: Vec3A, half: Vec3A, margin: f32) -> u32 {
+        let offset =
+            |p: Vec3A| [Vec4::splat(p.x) - self.v0[0], Vec4::splat(p.y) - self.v0[1], Vec4::splat(p.z) - self.v0[2]];
+        let at_from = dot4(self.plane, offset(from));
+        let at_centre = dot4(self.plane, offset(centre));
+        let reach = dot4([self.plane[0].abs(), self.plane[1].abs(), self.plane[2].abs()], splat3(half));
+        let m = Vec4::splat(margin);
+        let above = at_from.cmpgt(m) & (at_centre - reach).cmpgt(m);
+        let below = at_from.cmplt(-m) & (at_centre + reach).cmplt(-m);
+        (above | below).bitmask()
     }
 
     /// The lanes whose triangle lies in `plane` (within `eps`): `Accel::excluded` lane by lane,
