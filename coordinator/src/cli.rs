@@ -318,10 +318,9 @@ fn finish(
     let partial = &partial;
     let out = &args.out;
     let output_start = Instant::now();
-    let radiosity = renderer.radiosity(partial);
-    output::write_radiosity(out, renderer, &radiosity).map_err(Failure::Other)?;
+    output::write_radiosity(out, renderer, partial).map_err(Failure::Other)?;
     if let Some(camera) = &job.camera {
-        output::write_frames(out, renderer, camera, &radiosity).map_err(Failure::Other)?;
+        output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?;
     }
     timings.output = output_start.elapsed().as_secs_f64();
     let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);

@@ -77,11 +77,10 @@ impl View {
         View { camera: camera.clone(), samples, rays, patch_corners, corner_count }
     }
 
-    /// Shades frame `frame` of `radiosity` (frame-major, `[frame][patch][rgb]`). Also returns
-    /// whether each pixel shows the emitter (left out of the exposure).
-    pub fn shade(&self, renderer: &Renderer, radiosity: &[f32], frame: usize) -> (Image, Vec<bool>) {
-        let patches = renderer.patches();
-        let values = &radiosity[frame * patches * 3..(frame + 1) * patches * 3];
+    /// Shades frame `frame` from its radiosity `values` (`[patch][rgb]`). Also returns whether
+    /// each pixel shows the emitter (left out of the exposure).
+    pub fn shade(&self, renderer: &Renderer, values: &[f32], frame: usize) -> (Image, Vec<bool>) {
+        assert_eq!(values.len(), renderer.patches() * 3, "one frame's radiosity");
         let value = |patch: usize| [values[patch * 3], values[patch * 3 + 1], values[patch * 3 + 2]];
         let corners = match self.camera.shading {
             Shading::Smooth => corner_values(renderer, &self.patch_corners, self.corner_count, values),

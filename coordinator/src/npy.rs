@@ -12,6 +12,12 @@ pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
 /// Writes `data` with the given `shape` as `.npy` to `writer`, streaming (no copy of the data).
 pub fn write_f32(writer: &mut impl Write, shape: &[usize], data: &[f32]) -> std::io::Result<()> {
     assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match the data");
+    write_header(writer, shape)?;
+    write_values(writer, data)
+}
+
+/// The `.npy` header of a float32 array of `shape`; the values follow with [`write_values`].
+pub fn write_header(writer: &mut impl Write, shape: &[usize]) -> std::io::Result<()> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
@@ -22,7 +28,11 @@ pub fn write_f32(writer: &mut impl Write, shape: &[usize], data: &[f32]) -> std:
     header.push('\n');
     writer.write_all(b"\x93NUMPY\x01\x00")?;
     writer.write_all(&(header.len() as u16).to_le_bytes())?;
-    writer.write_all(header.as_bytes())?;
+    writer.write_all(header.as_bytes())
+}
+
+/// Appends float32 values (little-endian) after a [`write_header`].
+pub fn write_values(writer: &mut impl Write, data: &[f32]) -> std::io::Result<()> {
     for chunk in data.chunks(1 << 14) {
         let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
         writer.write_all(&bytes)?;

@@ -3,7 +3,7 @@
 use crate::image::{self, View};
 use crate::npy;
 use rayon::prelude::*;
-use relight_engine::Renderer;
+use relight_engine::{Partial, Renderer};
 use serde::Serialize;
 use std::path::Path;
 
@@ -60,10 +60,13 @@ pub struct RunSummary {
     pub cluster: Option<crate::cluster::serve::Report>,
 }
 
-/// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2.
-pub fn write_radiosity(out: &Path, renderer: &Renderer, radiosity: &[f32]) -> Result<(), String> {
+/// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2, one frame at a time.
+pub fn write_radiosity(out: &Path, renderer: &Renderer, partial: &Partial) -> Result<(), String> {
     let shape = [renderer.frames(), renderer.patches(), 3];
-    write_atomic_with(&out.join("radiosity.npy"), |file| npy::write_f32(file, &shape, radiosity))
+    write_atomic_with(&out.join("radiosity.npy"), |file| {
+        npy::write_header(file, &shape)?;
+        (0..renderer.frames()).try_for_each(|k| npy::write_values(file, &renderer.radiosity_frame(partial, k)))
+    })
 }
 
 /// Writes one EXR and one PNG per frame when the job has a camera.
@@ -71,12 +74,15 @@ pub fn write_frames(
     out: &Path,
     renderer: &Renderer,
     camera: &relight_engine::job::Camera,
-    radiosity: &[f32],
+    partial: &Partial,
 ) -> Result<(), String> {
     let dir = out.join("frames");
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
     let view = View::new(renderer, camera);
-    let frames: Vec<_> = (0..renderer.frames()).into_par_iter().map(|k| view.shade(renderer, radiosity, k)).collect();
+    let frames: Vec<_> = (0..renderer.frames())
+        .into_par_iter()
+        .map(|k| view.shade(renderer, &renderer.radiosity_frame(partial, k), k))
+        .collect();
     let exposure = image::exposure(&frames);
     frames.par_iter().enumerate().try_for_each(|(k, (im, _))| {
         image::write_exr(&dir.join(format!("frame.{:04}.exr", k + 1)), im)?;

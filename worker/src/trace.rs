@@ -415,19 +415,24 @@ impl Renderer {
         out
     }
 
-    /// Radiosity `B[k][i] = rho_i H[k][i]` (W/m^2), frame-major, as f32 (step 5). Computed
-    /// element by element like [`Renderer::irradiance`], without its f64 copy of every frame.
+    /// Radiosity `B[k][i] = rho_i H[k][i]` (W/m^2), frame-major, as f32 (step 5).
     pub fn radiosity(&self, partial: &Partial) -> Vec<f32> {
-        let (patches, frames) = (self.patches(), self.frames());
-        assert!(partial.patches == patches && partial.is_full(frames), "radiosity needs every frame's sums");
+        (0..self.frames()).flat_map(|k| self.radiosity_frame(partial, k)).collect()
+    }
+
+    /// Frame `k` of [`Renderer::radiosity`], `[patch][rgb]`: computed element by element like
+    /// [`Renderer::irradiance`], so a long animation's outputs never hold every frame at once.
+    pub fn radiosity_frame(&self, partial: &Partial, k: usize) -> Vec<f32> {
+        assert!(
+            partial.patches == self.patches() && partial.is_full(self.frames()),
+            "radiosity needs every frame's sums"
+        );
         let unit = self.phi_ref / self.settings.paths as f64;
-        let mut out = vec![0.0f32; patches * frames * 3];
+        let mut out = Vec::with_capacity(self.patches() * 3);
         for (i, patch) in self.scene.patches.iter().enumerate() {
-            for k in 0..frames {
-                for c in 0..3 {
-                    let h = partial.units(i, k, c) * unit / patch.area;
-                    out[(k * patches + i) * 3 + c] = (patch.reflectance[c] as f64 * h) as f32;
-                }
+            for c in 0..3 {
+                let h = partial.units(i, k, c) * unit / patch.area;
+                out.push((patch.reflectance[c] as f64 * h) as f32);
             }
         }
         out
