@@ -60,12 +60,19 @@ pub struct RunSummary {
     pub cluster: Option<crate::cluster::serve::Report>,
 }
 
-/// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2, one frame at a time.
+/// Frames per block when writing outputs (a block's radiosity is all that is held at once).
+const FRAME_BLOCK: usize = 16;
+
+/// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2, a block of frames at
+/// a time.
 pub fn write_radiosity(out: &Path, renderer: &Renderer, partial: &Partial) -> Result<(), String> {
     let shape = [renderer.frames(), renderer.patches(), 3];
     write_atomic_with(&out.join("radiosity.npy"), |file| {
         npy::write_header(file, &shape)?;
-        (0..renderer.frames()).try_for_each(|k| npy::write_values(file, &renderer.radiosity_frame(partial, k)))
+        (0..renderer.frames()).step_by(FRAME_BLOCK).try_for_each(|first| {
+            let block = first..(first + FRAME_BLOCK).min(renderer.frames());
+            npy::write_values(file, &renderer.radiosity_frames(partial, block))
+        })
     })
 }
 
@@ -81,7 +88,7 @@ pub fn write_frames(
     let view = View::new(renderer, camera);
     let frames: Vec<_> = (0..renderer.frames())
         .into_par_iter()
-        .map(|k| view.shade(renderer, &renderer.radiosity_frame(partial, k), k))
+        .map(|k| view.shade(renderer, &renderer.radiosity_frames(partial, k..k + 1), k))
         .collect();
     let exposure = image::exposure(&frames);
     frames.par_iter().enumerate().try_for_each(|(k, (im, _))| {

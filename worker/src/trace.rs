@@ -417,22 +417,26 @@ impl Renderer {
 
     /// Radiosity `B[k][i] = rho_i H[k][i]` (W/m^2), frame-major, as f32 (step 5).
     pub fn radiosity(&self, partial: &Partial) -> Vec<f32> {
-        (0..self.frames()).flat_map(|k| self.radiosity_frame(partial, k)).collect()
+        self.radiosity_frames(partial, 0..self.frames())
     }
 
-    /// Frame `k` of [`Renderer::radiosity`], `[patch][rgb]`: computed element by element like
-    /// [`Renderer::irradiance`], so a long animation's outputs never hold every frame at once.
-    pub fn radiosity_frame(&self, partial: &Partial, k: usize) -> Vec<f32> {
+    /// Frames `frames` of [`Renderer::radiosity`], frame-major `[frame][patch][rgb]`: computed
+    /// element by element like [`Renderer::irradiance`], so a long animation's outputs can be
+    /// written a block of frames at a time.
+    pub fn radiosity_frames(&self, partial: &Partial, frames: Range<usize>) -> Vec<f32> {
         assert!(
             partial.patches == self.patches() && partial.is_full(self.frames()),
             "radiosity needs every frame's sums"
         );
         let unit = self.phi_ref / self.settings.paths as f64;
-        let mut out = Vec::with_capacity(self.patches() * 3);
+        let patches = self.patches();
+        let mut out = vec![0.0f32; frames.len() * patches * 3];
         for (i, patch) in self.scene.patches.iter().enumerate() {
-            for c in 0..3 {
-                let h = partial.units(i, k, c) * unit / patch.area;
-                out.push((patch.reflectance[c] as f64 * h) as f32);
+            for (row, k) in frames.clone().enumerate() {
+                for c in 0..3 {
+                    let h = partial.units(i, k, c) * unit / patch.area;
+                    out[(row * patches + i) * 3 + c] = (patch.reflectance[c] as f64 * h) as f32;
+                }
             }
         }
         out

@@ -213,6 +213,7 @@ async fn run_async(
     let mut children = spawn_local_workers(options, address)?;
     let start = Instant::now();
     let mut last_checkpoint = Instant::now();
+    let mut checkpoint_gap = options.checkpoint_every;
     let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
     let outcome = loop {
         tokio::select! {
@@ -246,8 +247,12 @@ async fn run_async(
         if done {
             break Ok(());
         }
-        if last_checkpoint.elapsed() >= options.checkpoint_every {
+        if last_checkpoint.elapsed() >= checkpoint_gap {
+            let began = Instant::now();
             save_checkpoint(&state, &key, &options.checkpoint)?;
+            // Writing holds the sum, so merges wait: space checkpoints at least ten times their
+            // own duration apart, keeping them under a tenth of the run even for huge sums.
+            checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
             last_checkpoint = Instant::now();
         }
         if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
