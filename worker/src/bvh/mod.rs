@@ -28,6 +28,7 @@ pub use packet::{PacketScratch, ShadowTarget};
 use crate::scene::Scene;
 use glam::{Vec3, Vec3A, Vec4};
 use node::{BoxRay, BoxTest, Node, MARGIN, WIDTH};
+use std::ops::Range;
 use triangle::{Ray, SplatRay, Tri, Tri4};
 
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
@@ -293,21 +294,31 @@ impl Accel {
     fn occluded_with<B: BoxTest>(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
         let boxes = B::new(ray.origin, ray.direction);
         let splat = SplatRay::new(ray);
+        self.traverse_any(
+            |node| boxes.hit(node, ray.tmax).0,
+            |range| {
+                let block = &self.blocks[range.start / 4];
+                let hits = block.intersect(&splat).cmplt(Vec4::INFINITY).bitmask();
+                hits != 0 && hits & !self.excluded4(block, from_plane) & !self.excluded4(block, to_plane) != 0
+            },
+        )
+    }
+
+    /// Depth-first traversal for any-hit queries: enters the children `enter(node)` selects,
+    /// calls `leaf` on each leaf's triangle range, and stops as soon as `leaf` returns true.
+    /// Returns whether it stopped.
+    #[inline(always)]
+    fn traverse_any(&self, mut enter: impl FnMut(&Node) -> u32, mut leaf: impl FnMut(Range<usize>) -> bool) -> bool {
         let mut stack = Stack::<u32>::new();
         let mut node = 0usize;
         loop {
-            let (mask, _) = boxes.hit(&self.nodes[node], ray.tmax);
-            let mut bits = mask;
+            let mut bits = enter(&self.nodes[node]);
             while bits != 0 {
                 let slot = bits.trailing_zeros() as usize;
                 bits &= bits - 1;
                 match self.nodes[node].children[slot].decode() {
                     Ok(range) => {
-                        let block = &self.blocks[range.start / 4];
-                        let hits = block.intersect(&splat).cmplt(Vec4::INFINITY).bitmask();
-                        if hits != 0
-                            && hits & !self.excluded4(block, from_plane) & !self.excluded4(block, to_plane) != 0
-                        {
+                        if leaf(range) {
                             return true;
                         }
                     }

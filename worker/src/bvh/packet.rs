@@ -11,7 +11,7 @@
 
 use super::node::BoxPacket;
 use super::triangle::{Ray, Rays4, Tri};
-use super::{Accel, Plane, Stack};
+use super::{Accel, Plane};
 use glam::{Vec3, Vec3A};
 
 /// Rays per packet: one bit each in a `u32` mask.
@@ -114,37 +114,20 @@ impl Accel {
         let boxes = BoxPacket::new(from, &inverses[..packet.len()], negative, -2.0 * self.backoff, farthest);
         let groups = packet.len().div_ceil(4);
         let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
-        let mut stack = Stack::<u32>::new();
-        let mut node = 0usize;
-        loop {
-            let mask = self.nodes[node].hit_packet(&boxes);
-            let mut bits = mask;
-            while bits != 0 {
-                let slot = bits.trailing_zeros() as usize;
-                bits &= bits - 1;
-                match self.nodes[node].children[slot].decode() {
-                    Ok(range) => {
-                        // Triangles in the vertex's own plane never block, nor those with the
-                        // vertex and every light point on one side: neither needs a ray test.
-                        let block = &self.blocks[range.start / 4];
-                        let skip =
-                            self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
-                        for lane in (0..range.len()).filter(|lane| skip >> lane & 1 == 0) {
-                            let tri = block.lane(lane);
-                            active = self.block(&tri, &lanes[..groups], active, from_plane, packet, targets, blocked);
-                        }
-                        if active == 0 {
-                            return;
-                        }
-                    }
-                    Err(child) => stack.push(child as u32),
+        self.traverse_any(
+            |node| node.hit_packet(&boxes),
+            |range| {
+                // Triangles in the vertex's own plane never block, nor those with the vertex
+                // and every light point on one side: neither needs a ray test.
+                let block = &self.blocks[range.start / 4];
+                let skip = self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
+                for lane in (0..range.len()).filter(|lane| skip >> lane & 1 == 0) {
+                    let tri = block.lane(lane);
+                    active = self.block(&tri, &lanes[..groups], active, from_plane, packet, targets, blocked);
                 }
-            }
-            match stack.pop() {
-                Some(next) => node = next as usize,
-                None => return,
-            }
-        }
+                active == 0
+            },
+        );
     }
 
     /// Tests the active rays of a packet against `tri`; marks and retires those it blocks.

@@ -72,27 +72,13 @@ impl Tri {
     /// [`Tri::intersect`] for four rays at once: bit `i` of the result is set when lane `i` hits.
     #[inline(always)]
     pub fn hits4(&self, rays: &Rays4) -> u32 {
-        let [dx, dy, dz] = rays.direction;
-        let (e1, e2) = (splat3(self.e1), splat3(self.e2));
-        // p = d x e2
-        let p = [dy * e2[2] - dz * e2[1], dz * e2[0] - dx * e2[2], dx * e2[1] - dy * e2[0]];
-        let det = dot4(e1, p);
-        let inv = Vec4::ONE / det;
-        let v0 = splat3(self.v0);
-        let s = [rays.origin[0] - v0[0], rays.origin[1] - v0[1], rays.origin[2] - v0[2]];
-        let u = dot4(s, p) * inv;
-        // q = s x e1
-        let q = [s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]];
-        let v = dot4(rays.direction, q) * inv;
-        let t = dot4(e2, q) * inv;
-        let (lo, hi) = (Vec4::splat(-BARY_EPS), Vec4::splat(1.0 + BARY_EPS));
-        let hit = det.cmpne(Vec4::ZERO)
-            & u.cmpge(lo)
-            & u.cmple(hi)
-            & v.cmpge(lo)
-            & (u + v).cmple(hi)
-            & t.cmpge(rays.tmin)
-            & t.cmplt(rays.tmax);
+        let (_, hit) = moller4(
+            rays.origin,
+            rays.direction,
+            [splat3(self.v0), splat3(self.e1), splat3(self.e2)],
+            rays.tmin,
+            rays.tmax,
+        );
         hit.bitmask()
     }
 }
@@ -145,24 +131,7 @@ impl Tri4 {
     /// miss.
     #[inline(always)]
     pub fn intersect(&self, ray: &SplatRay) -> Vec4 {
-        let [dx, dy, dz] = ray.direction;
-        let (e1, e2) = (self.e1, self.e2);
-        let p = [dy * e2[2] - dz * e2[1], dz * e2[0] - dx * e2[2], dx * e2[1] - dy * e2[0]];
-        let det = dot4(e1, p);
-        let inv = Vec4::ONE / det;
-        let s = [ray.origin[0] - self.v0[0], ray.origin[1] - self.v0[1], ray.origin[2] - self.v0[2]];
-        let u = dot4(s, p) * inv;
-        let q = [s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]];
-        let v = dot4(ray.direction, q) * inv;
-        let t = dot4(e2, q) * inv;
-        let (lo, hi) = (Vec4::splat(-BARY_EPS), Vec4::splat(1.0 + BARY_EPS));
-        let hit = det.cmpne(Vec4::ZERO)
-            & u.cmpge(lo)
-            & u.cmple(hi)
-            & v.cmpge(lo)
-            & (u + v).cmple(hi)
-            & t.cmpge(ray.tmin)
-            & t.cmplt(ray.tmax);
+        let (t, hit) = moller4(ray.origin, ray.direction, [self.v0, self.e1, self.e2], ray.tmin, ray.tmax);
         Vec4::select(hit, t, Vec4::INFINITY)
     }
 }
@@ -251,6 +220,38 @@ impl Rays4 {
         self.tmin[lane] = ray.tmin;
         self.tmax[lane] = ray.tmax;
     }
+}
+
+/// Möller–Trumbore on four lanes, each lane exactly [`Tri::intersect`]'s operations: `t` and
+/// the mask of lanes with a hit in `[tmin, tmax)`. `triangle` is `[v0, e1, e2]`.
+#[inline(always)]
+fn moller4(
+    origin: [Vec4; 3],
+    direction: [Vec4; 3],
+    [v0, e1, e2]: [[Vec4; 3]; 3],
+    tmin: Vec4,
+    tmax: Vec4,
+) -> (Vec4, glam::BVec4A) {
+    let [dx, dy, dz] = direction;
+    // p = d x e2
+    let p = [dy * e2[2] - dz * e2[1], dz * e2[0] - dx * e2[2], dx * e2[1] - dy * e2[0]];
+    let det = dot4(e1, p);
+    let inv = Vec4::ONE / det;
+    let s = [origin[0] - v0[0], origin[1] - v0[1], origin[2] - v0[2]];
+    let u = dot4(s, p) * inv;
+    // q = s x e1
+    let q = [s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]];
+    let v = dot4(direction, q) * inv;
+    let t = dot4(e2, q) * inv;
+    let (lo, hi) = (Vec4::splat(-BARY_EPS), Vec4::splat(1.0 + BARY_EPS));
+    let hit = det.cmpne(Vec4::ZERO)
+        & u.cmpge(lo)
+        & u.cmple(hi)
+        & v.cmpge(lo)
+        & (u + v).cmple(hi)
+        & t.cmpge(tmin)
+        & t.cmplt(tmax);
+    (t, hit)
 }
 
 /// `(a.x b.x + a.y b.y) + a.z b.z`, spelled out so that every platform rounds alike.
