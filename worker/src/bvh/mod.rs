@@ -249,10 +249,16 @@ impl Accel {
                 count += 1;
             }
             sort_far_to_near(&mut pending[..count]);
-            for &entry in &pending[..count] {
-                stack.push(entry);
-            }
             let limit = best_t * (1.0 + MARGIN);
+            if let Some((&(nearest, entry), farther)) = pending[..count].split_last() {
+                for &pair in farther {
+                    stack.push(pair);
+                }
+                if entry <= limit {
+                    node = nearest as usize;
+                    continue;
+                }
+            }
             loop {
                 let Some((next, entry)) = stack.pop() else {
                     return (best_patch != u32::MAX)
