@@ -1,6 +1,6 @@
 //! Shadow rays as packets: the segments from one path vertex `y` to the light points `x_m` of
 //! the other positions (the paper's `V(x_m, y)`, (5)) share their origin and nearly their
-//! direction. Consecutive rays with the same direction signs and within a narrow cone
+//! direction. Consecutive rays with the same direction signs and within a cone
 //! ([`COHERENT`]) form a packet of up to [`PACKET`] rays, traced through one traversal: one
 //! interval box test per node for the whole packet ([`super::node::Node::hit_packet`]),
 //! triangle tests four rays at a time ([`Tri::hits4`]), and a ray leaves the packet at its
@@ -17,11 +17,13 @@ use glam::{Vec3, Vec3A};
 /// Rays per packet: one bit each in a `u32` mask.
 pub const PACKET: usize = 32;
 
-/// A packet holds rays whose directions are within about 2.6 degrees of its first ray's
-/// (`cos >= 0.999`): wider packets visit so many more nodes that single rays are cheaper
-/// (measured on the Cornell box, whose light positions are spread; the paper scene's close
-/// positions gain most from packets).
-const COHERENT: f32 = 0.999;
+/// A packet holds rays whose directions are within about 26 degrees of its first ray's
+/// (`cos >= 0.9`). Wider packets enter more nodes, but most of the triangles they meet are
+/// skipped whole ([`super::triangle::Tri4::apart`]); measured with `relight bench`, packets this
+/// wide beat single rays on the spread positions of the Cornell box (shadow-ray cost about 0.45
+/// of a nearest ray against 0.6) and on the close ones of the paper scene (about 0.09 against
+/// 0.15 with 2.6-degree packets).
+const COHERENT: f32 = 0.9;
 
 /// The far end of a shadow ray: a light point and the plane whose triangles the ray ignores.
 #[derive(Clone, Copy, Debug)]
@@ -55,7 +57,7 @@ impl Accel {
             let Some(ray) = self.segment(from, target.point) else { continue };
             let inv = ray.direction.recip();
             let code = (inv.x < 0.0) as u8 | ((inv.y < 0.0) as u8) << 1 | ((inv.z < 0.0) as u8) << 2;
-            // A packet holds consecutive rays within a narrow cone of its first one.
+            // A packet holds consecutive rays within a cone of its first one.
             if let Some(&(first_code, _, first)) = scratch.rays.first() {
                 if code != first_code || ray.direction.dot(first.direction) < COHERENT || scratch.rays.len() == PACKET {
                     self.flush(Vec3A::from(from), from_plane, &scratch.rays, targets, blocked);
