@@ -4,7 +4,10 @@
 //! ([`COHERENT`]) form a packet of up to [`PACKET`] rays, traced through one traversal: one
 //! interval box test per node for the whole packet ([`super::node::Node::hit_packet`]),
 //! triangle tests four rays at a time ([`Tri::hits4`]), and a ray leaves the packet at its
-//! first blocker. A ray with no coherent neighbour is traced alone.
+//! first blocker. A ray with no coherent neighbour is traced alone. Before any ray test, a
+//! leaf's triangles in the vertex's own plane are dropped (they never block), and so are those
+//! whose plane has the vertex and every light point of the packet on one side
+//! ([`super::triangle::Tri4::apart`]): most triangles a packet meets.
 //!
 //! Each answer equals [`Accel::occluded`]'s for the same segment: the same rays, the same
 //! triangle test lane by lane, and a conservative node test.
