@@ -66,7 +66,7 @@ lines += ["Shadow rays as the reuse loop traces them (from first hits of light p
 for scene, r in bench.items():
     lines.append(f"| {scene} | {r['packet_shadow_rays_per_second']/1e6:.2f} M | **{r['shadow_ray_cost']:.2f}** | {r['packet_disagreements']} |")
 lines += ["", "The paper scene's 30 positions lie within 29 cm, so a vertex's shadow rays form narrow packets; the Cornell "
-          "box's positions are spread across the ceiling, most rays fall outside any packet's cone and are traced alone.", ""]
+          "box's positions are spread across the box, so its packets are wide (up to 26 degrees) and fewer triangles can be skipped whole.", ""]
 lines += ["Occlusion answers differ: Embree reports about a third more segments blocked on the paper scene, since a "
           "segment leaving a surface at a grazing angle re-hits its own plane there (no plane rejection); relight's "
           "any-hit answers agree with its nearest-hit answers on every segment (`occlusion_disagreements` = 0 in "
