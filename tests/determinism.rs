@@ -56,6 +56,29 @@ fn radiosity_npy_is_byte_identical_across_threads_and_batches() {
     let _ = std::fs::remove_dir_all(&tmp);
 }
 
+/// The same bits whichever box test the CPU runs: the baseline SSE path (`RELIGHT_SIMD=sse`,
+/// what a CPU without AVX2 runs) and the default (AVX2 where available), for both methods.
+#[test]
+fn simd_paths_give_the_same_bits() {
+    let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+    let tmp = std::env::temp_dir().join(format!("relight-simd-{}", std::process::id()));
+    for method in ["reuse", "classical"] {
+        let run = |name: &str, simd: &str| {
+            let out = tmp.join(format!("{method}-{name}"));
+            let status = Command::new(binary("relight"))
+                .args(["render", job.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet"])
+                .args(["--method", method, "--paths", "300"])
+                .env("RELIGHT_SIMD", simd)
+                .status()
+                .expect("run relight");
+            assert!(status.success(), "relight render with RELIGHT_SIMD={simd} failed");
+            std::fs::read(out.join("radiosity.npy")).unwrap()
+        };
+        assert!(run("sse", "sse") == run("default", ""), "{method}: SSE and AVX2 paths differ");
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
 /// The pictures too: every EXR and PNG frame of the embedded Cornell box (which has a camera)
 /// is byte-identical for 1 and 2 threads.
 #[test]

@@ -45,6 +45,12 @@ fn avx_available() -> bool {
     false
 }
 
+/// Whether to use the AVX2 box test: where the CPU has it, unless `RELIGHT_SIMD=sse` asks for
+/// the baseline path (to check on one machine that both give the same bits).
+fn use_avx() -> bool {
+    avx_available() && std::env::var("RELIGHT_SIMD").map_or(true, |v| v != "sse")
+}
+
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
 #[inline(always)]
 fn sort_far_to_near(pairs: &mut [(u32, f32)]) {
@@ -148,7 +154,7 @@ impl Accel {
             backoff: 2e-4 + scale * 1e-6,
             plane_eps: scale * 1e-5,
             side_margin: scale * 1e-4,
-            avx: avx_available(),
+            avx: use_avx(),
         }
     }
 
