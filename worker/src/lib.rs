@@ -14,7 +14,7 @@
 //! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (built from obvhs).
 //! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge.
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`.
-//! - [`reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
+//! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
 //!
 //! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);
 //! no clock, thread id or global RNG reaches it, and merging is exact integer addition.

@@ -1,15 +1,15 @@
-//! Ray queries over the patches: nearest hit and any-hit occlusion, on our own wide BVH ([`node::WIDTH`] children per node)
-//! (built from an obvhs binary tree, [`build`]), traversed with SSE box tests ([`node`]) and
-//! Möller–Trumbore triangle tests ([`triangle`]); the shadow rays of one path vertex are traced
-//! together as packets ([`packet`]).
+//! Ray queries over the patches: nearest hit and any-hit occlusion, on our own wide BVH
+//! (8 children per node, built from an obvhs binary tree by `build.rs`), traversed
+//! with SSE or AVX2 box tests (`node.rs`) and SIMD Möller–Trumbore triangle tests (`triangle.rs`);
+//! the shadow rays of one path vertex are traced together as packets (`packet.rs`).
 //!
-//! Answers are functions of the triangle tests alone: box tests are conservative ([`node`]),
+//! Answers are functions of the triangle tests alone: box tests are conservative (`node.rs`),
 //! and the nearest hit is the least `(t, patch)` over all triangles that pass, so ties between
 //! triangles at one distance (shared edges overlap by the barycentric tolerance) do not depend
 //! on the tree or the order of traversal. `tests::queries_match_brute_force` checks this
 //! against a loop over every triangle.
 //!
-//! Every ray starts [`Accel::backoff`] *behind* its true origin, with `tmin = backoff`
+//! Every ray starts `backoff` (`2e-4 + 1e-6 scale`) *behind* its true origin, with `tmin = backoff`
 //! (obvhs's CwBvh, used before, culled nodes closer than 1e-4; the offset is kept so that the
 //! output bits stay those of earlier versions).
 //!
@@ -135,7 +135,7 @@ pub struct Accel {
 impl Accel {
     /// Builds the BVH over the scene's patches (each a triangle fan).
     ///
-    /// Panics if the tree would need a traversal stack deeper than [`STACK`] (a binary tree
+    /// Panics if the tree would need a traversal stack deeper than 128 entries (a binary tree
     /// more than about 80 levels deep, far beyond any scene of 134 M triangles or fewer).
     pub fn build(scene: &Scene) -> Accel {
         let mut tris = Vec::new();
@@ -161,8 +161,9 @@ impl Accel {
     /// Whether `tri` lies in `plane`: parallel, and within `plane_eps` of it.
     #[inline(always)]
     fn excluded(&self, tri: &Tri, plane: &Plane) -> bool {
-        tri.normal.dot(plane.normal).abs() > PARALLEL
-            && (plane.normal.dot(tri.v0) - plane.offset).abs() < self.plane_eps
+        // Dot products spelled out in the SIMD lanes' order, so that every platform agrees.
+        triangle::dot(tri.normal, plane.normal).abs() > PARALLEL
+            && (triangle::dot(plane.normal, tri.v0) - plane.offset).abs() < self.plane_eps
     }
 
     /// [`Accel::excluded`] for the four lanes of a leaf.

@@ -1,7 +1,8 @@
 //! The wide BVH node and its ray–box tests: one ray against [`WIDTH`] child boxes, four per SSE
-//! register, and a packet of rays against the same boxes by interval arithmetic.
+//! register ([`BoxRay`]) or all eight in one AVX2 register with FMA ([`AvxRay`], where the CPU
+//! has it), and a packet of rays against the same boxes by interval arithmetic ([`BoxPacket`]).
 //!
-//! Both tests are conservative: they may keep a box a ray misses, never drop one it enters.
+//! All tests are conservative: they may keep a box a ray misses, never drop one it enters.
 //! Far distances are widened by [`MARGIN`] so that rounding in the slab test or in the triangle
 //! test cannot cull a box holding a hit (flat boxes around axis-aligned walls are the rule in
 //! radiosity scenes, so this matters).

@@ -1,7 +1,8 @@
-//! The ray–triangle test: Möller–Trumbore with a small barycentric tolerance, for one ray and
-//! for four rays at once (one SSE lane each).
+//! The ray–triangle test: Möller–Trumbore with a small barycentric tolerance — the scalar
+//! reference, one ray against a leaf's four triangles ([`Tri4`]), and four rays against one
+//! triangle ([`Tri::hits4`], for packets), one SSE lane each.
 //!
-//! Both forms perform the same IEEE operations in the same order — cross products as
+//! All forms perform the same IEEE operations in the same order — cross products as
 //! `a.y b.z - a.z b.y`, dot products as `(x + y) + z`, one true division — so a lane's answer is
 //! bit for bit the single-ray answer (tested in `tests::lanes_match_single_rays`).
 
@@ -255,9 +256,8 @@ fn moller4(
 }
 
 /// `(a.x b.x + a.y b.y) + a.z b.z`, spelled out so that every platform rounds alike.
-#[cfg_attr(not(test), allow(dead_code))]
 #[inline(always)]
-fn dot(a: Vec3A, b: Vec3A) -> f32 {
+pub fn dot(a: Vec3A, b: Vec3A) -> f32 {
     a.x * b.x + a.y * b.y + a.z * b.z
 }
 
