@@ -17,9 +17,7 @@ const LEAF_SIZE: u32 = 4;
 /// The nodes (root first) and the triangles in leaf order.
 pub struct Built {
     pub nodes: Vec<Node>,
-    /// Four triangles per leaf, padded with [`Tri::NONE`]: leaf `b` holds `tris[4b..4b + 4]`.
-    pub tris: Vec<Tri>,
-    /// The same leaves as SIMD blocks: `blocks[b]`.
+    /// The leaves' triangles as SIMD blocks (at most four each, unused lanes degenerate).
     pub blocks: Vec<Tri4>,
     /// The most children a traversal ever has pending: a bound on its stack.
     pub max_pending: usize,
@@ -27,7 +25,7 @@ pub struct Built {
 
 pub fn build(tris: &[Tri]) -> Built {
     if tris.is_empty() {
-        return Built { nodes: vec![Node::empty()], tris: Vec::new(), blocks: Vec::new(), max_pending: 0 };
+        return Built { nodes: vec![Node::empty()], blocks: Vec::new(), max_pending: 0 };
     }
     let shapes: Vec<Triangle> = tris.iter().map(|t| Triangle { v0: t.v0, v1: t.v0 + t.e1, v2: t.v0 + t.e2 }).collect();
     // medium_build() with search_depth_threshold = 0: the default 3 builds a poor tree on
@@ -36,7 +34,7 @@ pub fn build(tris: &[Tri]) -> Built {
     params.search_depth_threshold = 0;
     params.max_prims_per_leaf = LEAF_SIZE;
     let bvh2 = build_bvh2_from_tris(&shapes, params, &mut Duration::default());
-    let mut out = Built { nodes: Vec::new(), tris: Vec::new(), blocks: Vec::new(), max_pending: 0 };
+    let mut out = Built { nodes: Vec::new(), blocks: Vec::new(), max_pending: 0 };
     collapse(&bvh2, 0, tris, &mut out, 0);
     out
 }
@@ -53,11 +51,10 @@ fn collapse(bvh2: &Bvh2, index: usize, tris: &[Tri], out: &mut Built, pending: u
         let binary = &bvh2.nodes[child];
         let encoded = if binary.prim_count > 0 {
             assert!(binary.prim_count <= LEAF_SIZE, "a leaf of {} triangles", binary.prim_count);
-            let first = out.tris.len() as u32;
+            let first = 4 * out.blocks.len() as u32;
             let range = binary.first_index as usize..(binary.first_index + binary.prim_count) as usize;
             let leaf: Vec<Tri> = bvh2.primitive_indices[range].iter().map(|&i| tris[i as usize]).collect();
             out.blocks.push(Tri4::new(&leaf));
-            out.tris.extend(leaf.iter().chain(std::iter::repeat(&Tri::NONE)).take(4));
             Child::leaf(first, binary.prim_count)
         } else {
             Child::inner(collapse(bvh2, child, tris, out, pending + slots.len() - 1))

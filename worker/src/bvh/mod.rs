@@ -51,6 +51,17 @@ fn use_avx() -> bool {
     avx_available() && std::env::var("RELIGHT_SIMD").map_or(true, |v| v != "sse")
 }
 
+/// The scene's triangles: each patch's fan, with the patch's normal and index.
+fn triangles(scene: &Scene) -> Vec<Tri> {
+    let mut tris = Vec::new();
+    for (index, patch) in scene.patches.iter().enumerate() {
+        for [a, b, c] in patch.fan() {
+            tris.push(Tri::new(a.into(), b.into(), c.into(), patch.normal.into(), index as u32));
+        }
+    }
+    tris
+}
+
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
 #[inline(always)]
 fn sort_far_to_near(pairs: &mut [(u32, f32)]) {
@@ -117,9 +128,8 @@ pub struct Hit {
 pub struct Accel {
     /// Wide nodes, the root first.
     nodes: Vec<Node>,
-    /// Triangles in leaf order, four per leaf (padded with [`Tri::NONE`]).
-    tris: Vec<Tri>,
-    /// The leaves' triangles as SIMD blocks, `blocks[b]` = `tris[4b..4b + 4]`.
+    /// The leaves' triangles as SIMD blocks: a leaf naming triangles `4b..4b + count` holds
+    /// them in lanes `0..count` of `blocks[b]`.
     blocks: Vec<Tri4>,
     /// How far behind its origin every ray starts.
     backoff: f32,
@@ -138,18 +148,11 @@ impl Accel {
     /// Panics if the tree would need a traversal stack deeper than 128 entries (a binary tree
     /// more than about 80 levels deep, far beyond any scene of 134 M triangles or fewer).
     pub fn build(scene: &Scene) -> Accel {
-        let mut tris = Vec::new();
-        for (index, patch) in scene.patches.iter().enumerate() {
-            for [a, b, c] in patch.fan() {
-                tris.push(Tri::new(a.into(), b.into(), c.into(), patch.normal.into(), index as u32));
-            }
-        }
-        let built = build::build(&tris);
+        let built = build::build(&triangles(scene));
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
         let scale = scene.scale();
         Accel {
             nodes: built.nodes,
-            tris: built.tris,
             blocks: built.blocks,
             backoff: 2e-4 + scale * 1e-6,
             plane_eps: scale * 1e-5,
@@ -346,7 +349,7 @@ impl Accel {
     }
 
     pub fn triangle_count(&self) -> usize {
-        self.tris.iter().filter(|t| t.patch != u32::MAX).count()
+        self.blocks.iter().flat_map(|b| b.patch).filter(|&p| p != u32::MAX).count()
     }
 }
 
@@ -361,10 +364,10 @@ mod tests {
         (rng.next_u32() >> 8) as f32 / (1u32 << 24) as f32
     }
 
-    fn brute_nearest(accel: &Accel, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+    /// The least `(t, patch)` over every triangle of the scene, without the BVH.
+    fn brute_nearest(accel: &Accel, tris: &[Tri], origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
         let ray = accel.ray(origin, direction, f32::INFINITY);
-        let best = accel
-            .tris
+        let best = tris
             .iter()
             .map(|tri| (tri.intersect(&ray), tri))
             .filter(|(t, tri)| *t < f32::INFINITY && !accel.excluded(tri, skip))
@@ -372,9 +375,9 @@ mod tests {
         best.map(|(t, tri)| Hit { patch: tri.patch, distance: t - accel.backoff })
     }
 
-    fn brute_occluded(accel: &Accel, from: Vec3, from_plane: &Plane, to: Vec3, to_plane: &Plane) -> bool {
+    fn brute_occluded(accel: &Accel, tris: &[Tri], from: Vec3, from_plane: &Plane, to: Vec3, to_plane: &Plane) -> bool {
         let Some(ray) = accel.segment(from, to) else { return false };
-        accel.tris.iter().any(|tri| {
+        tris.iter().any(|tri| {
             tri.intersect(&ray) < f32::INFINITY && !accel.excluded(tri, from_plane) && !accel.excluded(tri, to_plane)
         })
     }
@@ -397,6 +400,8 @@ mod tests {
     }
 
     fn check_accel(accel: &Accel, scene: &Scene, rays: usize, seed: u64) {
+        let tris = triangles(scene);
+        assert_eq!(accel.triangle_count(), tris.len(), "the BVH holds every triangle once");
         let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let (mut hits, mut blocked_count) = (0, 0);
@@ -409,7 +414,11 @@ mod tests {
             let side = if rng.next_u32() % 2 == 0 { patch.normal } else { -patch.normal };
             let d = direction(&mut rng, side);
             let found = accel.nearest(origin, d, &planes[index]);
-            assert_eq!(found, brute_nearest(&accel, origin, d, &planes[index]), "nearest from {origin} along {d}");
+            assert_eq!(
+                found,
+                brute_nearest(accel, &tris, origin, d, &planes[index]),
+                "nearest from {origin} along {d}"
+            );
             hits += found.is_some() as u32;
             // Segments to a cluster of nearby points (like a path vertex's shadow rays), some
             // ending on a surface, traced one by one and as packets.
@@ -424,7 +433,7 @@ mod tests {
             accel.occluded_many(origin, &planes[index], &targets, &mut blocked, &mut scratch);
             for (target, &packet_answer) in targets.iter().zip(&blocked) {
                 let single = accel.occluded(origin, &planes[index], target.point, &target.plane);
-                let brute = brute_occluded(&accel, origin, &planes[index], target.point, &target.plane);
+                let brute = brute_occluded(accel, &tris, origin, &planes[index], target.point, &target.plane);
                 assert_eq!(single, brute, "occluded from {origin} to {}", target.point);
                 assert_eq!(packet_answer, brute, "packet occluded from {origin} to {}", target.point);
                 blocked_count += brute as u32;
@@ -492,7 +501,7 @@ mod speed {
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         let t0 = std::time::Instant::now();
         let accel = Accel::build(&scene);
-        eprintln!("build {:?}, {} nodes, {} tris", t0.elapsed(), accel.nodes.len(), accel.tris.len());
+        eprintln!("build {:?}, {} nodes, {} tris", t0.elapsed(), accel.nodes.len(), accel.triangle_count());
         let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
         let u = |r: &mut Xoshiro256PlusPlus| (r.next_u32() >> 8) as f32 / (1u32 << 24) as f32;

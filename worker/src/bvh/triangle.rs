@@ -32,10 +32,6 @@ pub struct Tri {
 }
 
 impl Tri {
-    /// A degenerate triangle that no ray hits (padding of a leaf).
-    pub const NONE: Tri =
-        Tri { v0: Vec3A::ZERO, e1: Vec3A::ZERO, e2: Vec3A::ZERO, normal: Vec3A::ZERO, patch: u32::MAX };
-
     pub fn new(a: Vec3A, b: Vec3A, c: Vec3A, normal: Vec3A, patch: u32) -> Tri {
         Tri { v0: a, e1: b - a, e2: c - a, normal, patch }
     }
