@@ -2,20 +2,6 @@
 
 use std::io::Write;
 
-/// Encodes `data` (row-major, C order) with the given `shape` as `.npy` bytes.
-pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(128 + data.len() * 4);
-    write_f32(&mut out, shape, data).expect("writing to a Vec cannot fail");
-    out
-}
-
-/// Writes `data` with the given `shape` as `.npy` to `writer`, streaming (no copy of the data).
-pub fn write_f32(writer: &mut impl Write, shape: &[usize], data: &[f32]) -> std::io::Result<()> {
-    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match the data");
-    write_header(writer, shape)?;
-    write_values(writer, data)
-}
-
 /// The `.npy` header of a float32 array of `shape`; the values follow with [`write_values`].
 pub fn write_header(writer: &mut impl Write, shape: &[usize]) -> std::io::Result<()> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
@@ -40,7 +26,7 @@ pub fn write_values(writer: &mut impl Write, data: &[f32]) -> std::io::Result<()
     Ok(())
 }
 
-/// Decodes a float32 `.npy` written by [`encode_f32`]: `(shape, data)`.
+/// Decodes a float32 `.npy` written by [`write_header`] and [`write_values`]: `(shape, data)`.
 pub fn decode_f32(bytes: &[u8]) -> Option<(Vec<usize>, Vec<f32>)> {
     if bytes.len() < 10 || &bytes[..8] != b"\x93NUMPY\x01\x00" {
         return None;
@@ -66,7 +52,9 @@ mod tests {
     #[test]
     fn round_trips_and_aligns_the_header() {
         let data: Vec<f32> = (0..24).map(|i| i as f32 * 0.5).collect();
-        let bytes = encode_f32(&[2, 4, 3], &data);
+        let mut bytes = Vec::new();
+        write_header(&mut bytes, &[2, 4, 3]).unwrap();
+        write_values(&mut bytes, &data).unwrap();
         let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
         assert_eq!((10 + header_len) % 64, 0);
         assert_eq!(decode_f32(&bytes), Some((vec![2, 4, 3], data)));

@@ -148,15 +148,6 @@ impl Partial {
         self.overflowed |= carried;
     }
 
-    /// Adds the fixed-point `amount` at `(patch, frame, channel)`.
-    #[inline(always)]
-    pub fn add(&mut self, patch: usize, frame: usize, channel: usize, amount: u64) {
-        let slot = &mut self.values[(patch * self.frames + frame - self.frame_offset) * 3 + channel];
-        let (sum, carry) = slot.overflowing_add(amount);
-        *slot = sum;
-        self.overflowed |= carry;
-    }
-
     /// Adds another partial whose frames this one covers; commutative and associative, exactly.
     pub fn merge(&mut self, other: &Partial) {
         let pairs: Vec<_> = self.aligned(other).collect();

@@ -401,18 +401,7 @@ impl Renderer {
     /// Irradiance `H[k][i]` (W/m^2), frame-major `[(frame * patches + patch) * 3 + c]`, from the
     /// summed deposits of all `n * N` paths (step 5 without the `rho`).
     pub fn irradiance(&self, partial: &Partial) -> Vec<f64> {
-        let (patches, frames) = (self.patches(), self.frames());
-        assert!(partial.patches == patches && partial.is_full(frames), "irradiance needs every frame's sums");
-        let unit = self.phi_ref / self.settings.paths as f64;
-        let mut out = vec![0.0; patches * frames * 3];
-        for (i, patch) in self.scene.patches.iter().enumerate() {
-            for k in 0..frames {
-                for c in 0..3 {
-                    out[(k * patches + i) * 3 + c] = partial.units(i, k, c) * unit / patch.area;
-                }
-            }
-        }
-        out
+        self.frame_major(partial, 0..self.frames(), |_, h| h)
     }
 
     /// Radiosity `B[k][i] = rho_i H[k][i]` (W/m^2), frame-major, as f32 (step 5).
@@ -420,22 +409,28 @@ impl Renderer {
         self.radiosity_frames(partial, 0..self.frames())
     }
 
-    /// Frames `frames` of [`Renderer::radiosity`], frame-major `[frame][patch][rgb]`: computed
-    /// element by element like [`Renderer::irradiance`], so a long animation's outputs can be
-    /// written a block of frames at a time.
+    /// Frames `frames` of [`Renderer::radiosity`], frame-major `[frame][patch][rgb]`, so that a
+    /// long animation's outputs can be written a block of frames at a time.
     pub fn radiosity_frames(&self, partial: &Partial, frames: Range<usize>) -> Vec<f32> {
-        assert!(
-            partial.patches == self.patches() && partial.is_full(self.frames()),
-            "radiosity needs every frame's sums"
-        );
-        let unit = self.phi_ref / self.settings.paths as f64;
+        self.frame_major(partial, frames, |rho, h| (rho as f64 * h) as f32)
+    }
+
+    /// `value(rho_i[c], H[k][i][c])` for the frames `frames`, frame-major `[k][i][c]`.
+    fn frame_major<T: Copy + Default>(
+        &self,
+        partial: &Partial,
+        frames: Range<usize>,
+        value: impl Fn(f32, f64) -> T,
+    ) -> Vec<T> {
         let patches = self.patches();
-        let mut out = vec![0.0f32; frames.len() * patches * 3];
+        assert!(partial.patches == patches && partial.is_full(self.frames()), "the outputs need every frame's sums");
+        let unit = self.phi_ref / self.settings.paths as f64;
+        let mut out = vec![T::default(); frames.len() * patches * 3];
         for (i, patch) in self.scene.patches.iter().enumerate() {
             for (row, k) in frames.clone().enumerate() {
                 for c in 0..3 {
                     let h = partial.units(i, k, c) * unit / patch.area;
-                    out[(row * patches + i) * 3 + c] = (patch.reflectance[c] as f64 * h) as f32;
+                    out[(row * patches + i) * 3 + c] = value(patch.reflectance[c], h);
                 }
             }
         }

@@ -51,11 +51,11 @@ fn collapse(bvh2: &Bvh2, index: usize, tris: &[Tri], out: &mut Built, pending: u
         let binary = &bvh2.nodes[child];
         let encoded = if binary.prim_count > 0 {
             assert!(binary.prim_count <= LEAF_SIZE, "a leaf of {} triangles", binary.prim_count);
-            let first = 4 * out.blocks.len() as u32;
+            let block = out.blocks.len() as u32;
             let range = binary.first_index as usize..(binary.first_index + binary.prim_count) as usize;
             let leaf: Vec<Tri> = bvh2.primitive_indices[range].iter().map(|&i| tris[i as usize]).collect();
             out.blocks.push(Tri4::new(&leaf));
-            Child::leaf(first, binary.prim_count)
+            Child::leaf(block, binary.prim_count)
         } else {
             Child::inner(collapse(bvh2, child, tris, out, pending + slots.len() - 1))
         };

@@ -28,8 +28,7 @@ pub use packet::{PacketScratch, ShadowTarget};
 use crate::scene::Scene;
 use glam::{Vec3, Vec3A, Vec4};
 use node::{BoxRay, BoxTest, Node, MARGIN, WIDTH};
-use std::ops::Range;
-use triangle::{Ray, SplatRay, Tri, Tri4};
+use triangle::{Ray, Rays4, Tri, Tri4};
 
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
 const PARALLEL: f32 = 0.99999;
@@ -218,7 +217,7 @@ impl Accel {
     fn nearest_with<B: BoxTest>(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
         let ray = self.ray(origin, direction, f32::INFINITY);
         let boxes = B::new(ray.origin, ray.direction);
-        let splat = SplatRay::new(&ray);
+        let splat = Rays4::splat(&ray);
         // The least (t, patch) so far.
         let (mut best_t, mut best_patch) = (f32::INFINITY, u32::MAX);
         let mut stack = Stack::<(u32, f32)>::new();
@@ -231,8 +230,8 @@ impl Accel {
             while leaves != 0 {
                 let slot = leaves.trailing_zeros() as usize;
                 leaves &= leaves - 1;
-                let Ok(range) = current.children[slot].decode() else { unreachable!("slot {slot} is a leaf") };
-                let block = &self.blocks[range.start / 4];
+                let Ok((block, _)) = current.children[slot].decode() else { unreachable!("slot {slot} is a leaf") };
+                let block = &self.blocks[block];
                 let t4 = block.intersect(&splat);
                 let mut lanes = (t4.cmplt(Vec4::INFINITY) & t4.cmple(Vec4::splat(best_t))).bitmask();
                 if lanes != 0 {
@@ -309,11 +308,11 @@ impl Accel {
     #[inline(always)]
     fn occluded_with<B: BoxTest>(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
         let boxes = B::new(ray.origin, ray.direction);
-        let splat = SplatRay::new(ray);
+        let splat = Rays4::splat(ray);
         self.traverse_any(
             |node| boxes.hit(node, ray.tmax).0,
-            |range| {
-                let block = &self.blocks[range.start / 4];
+            |block, _| {
+                let block = &self.blocks[block];
                 let hits = block.intersect(&splat).cmplt(Vec4::INFINITY).bitmask();
                 hits != 0 && hits & !self.excluded4(block, from_plane) & !self.excluded4(block, to_plane) != 0
             },
@@ -321,10 +320,10 @@ impl Accel {
     }
 
     /// Depth-first traversal for any-hit queries: enters the children `enter(node)` selects,
-    /// calls `leaf` on each leaf's triangle range, and stops as soon as `leaf` returns true.
-    /// Returns whether it stopped.
+    /// calls `leaf(block, triangle count)` on each leaf, and stops as soon as `leaf` returns
+    /// true. Returns whether it stopped.
     #[inline(always)]
-    fn traverse_any(&self, mut enter: impl FnMut(&Node) -> u32, mut leaf: impl FnMut(Range<usize>) -> bool) -> bool {
+    fn traverse_any(&self, mut enter: impl FnMut(&Node) -> u32, mut leaf: impl FnMut(usize, usize) -> bool) -> bool {
         let mut stack = Stack::<u32>::new();
         let mut node = 0usize;
         loop {
@@ -333,8 +332,8 @@ impl Accel {
                 let slot = bits.trailing_zeros() as usize;
                 bits &= bits - 1;
                 match self.nodes[node].children[slot].decode() {
-                    Ok(range) => {
-                        if leaf(range) {
+                    Ok((block, count)) => {
+                        if leaf(block, count) {
                             return true;
                         }
                     }

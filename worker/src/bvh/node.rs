@@ -12,17 +12,18 @@ use glam::{Vec3A, Vec4};
 /// Relative widening of every far distance (and of the current nearest hit) in box tests.
 pub const MARGIN: f32 = 1.0 / 4096.0;
 
-/// A child slot: an inner node, or a leaf (bit 31) holding `count` triangles from `first`.
+/// A child slot: an inner node, or a leaf (bit 31): `count` triangles in lanes `0..count` of
+/// leaf block `block`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Child(u32);
 
 const LEAF_BIT: u32 = 1 << 31;
 /// Bits of a leaf's triangle count.
 const COUNT_BITS: u32 = 4;
-/// The largest triangle count of one leaf.
-pub const MAX_LEAF: u32 = (1 << COUNT_BITS) - 1;
-/// The largest first-triangle index a leaf can name (so at most about 134 M triangles).
-pub const MAX_FIRST: u32 = (1 << (31 - COUNT_BITS)) - 1;
+/// The largest triangle count of one leaf (a block holds four).
+pub const MAX_LEAF: u32 = 4;
+/// The largest block index a leaf can name (so at most about 537 M triangles).
+pub const MAX_BLOCK: u32 = (1 << (31 - COUNT_BITS)) - 1;
 
 impl Child {
     /// An empty slot; its box is empty too, and [`Node::valid`] excludes it.
@@ -33,18 +34,17 @@ impl Child {
         Child(index)
     }
 
-    pub fn leaf(first: u32, count: u32) -> Child {
+    pub fn leaf(block: u32, count: u32) -> Child {
         assert!((1..=MAX_LEAF).contains(&count), "a leaf holds 1..={MAX_LEAF} triangles, not {count}");
-        assert!(first <= MAX_FIRST, "triangle index {first} overflows the leaf encoding");
-        Child(LEAF_BIT | first << COUNT_BITS | count)
+        assert!(block <= MAX_BLOCK, "leaf block {block} overflows the leaf encoding");
+        Child(LEAF_BIT | block << COUNT_BITS | count)
     }
 
-    /// The triangle range of a leaf, or the node index of an inner child.
+    /// A leaf's `(block, triangle count)`, or the node index of an inner child.
     #[inline(always)]
-    pub fn decode(self) -> Result<std::ops::Range<usize>, usize> {
+    pub fn decode(self) -> Result<(usize, usize), usize> {
         if self.0 & LEAF_BIT != 0 {
-            let first = ((self.0 & !LEAF_BIT) >> COUNT_BITS) as usize;
-            Ok(first..first + (self.0 & MAX_LEAF) as usize)
+            Ok((((self.0 & !LEAF_BIT) >> COUNT_BITS) as usize, (self.0 & ((1 << COUNT_BITS) - 1)) as usize))
         } else {
             Err(self.0 as usize)
         }
@@ -85,29 +85,6 @@ impl Node {
         self.leaves |= (child.decode().is_ok() as u32) << slot;
     }
 
-    /// One ray against the boxes: the mask of boxes entered before `t_max` and their entry
-    /// distances (slot `i` at `[i / 4][i % 4]`).
-    #[inline(always)]
-    pub fn hit(&self, ray: &BoxRay, t_max: f32) -> (u32, [Vec4; HALVES]) {
-        let mut mask = 0;
-        let mut entries = [Vec4::ZERO; HALVES];
-        for (half, entry) in entries.iter_mut().enumerate() {
-            let mut near = Vec4::ZERO;
-            let mut far = Vec4::splat(t_max);
-            for axis in 0..3 {
-                let t0 = (self.bounds[ray.near[axis]][half] - ray.origin[axis]) * ray.inv[axis];
-                let t1 = (self.bounds[ray.far[axis]][half] - ray.origin[axis]) * ray.inv[axis];
-                // max/min keep their second operand when the first is NaN (0 * inf: the origin
-                // on a slab plane of a parallel ray), so a NaN slab constrains nothing.
-                near = t0.max(near);
-                far = t1.min(far);
-            }
-            mask |= near.cmple(far * (1.0 + MARGIN)).bitmask() << (4 * half);
-            *entry = near;
-        }
-        (mask & self.valid, entries)
-    }
-
     /// A packet of rays from one origin against the boxes: the mask of boxes that some ray of
     /// the packet may enter within its distance interval.
     #[inline(always)]
@@ -143,17 +120,36 @@ pub trait BoxTest {
 impl BoxTest for BoxRay {
     #[inline(always)]
     fn new(origin: Vec3A, direction: Vec3A) -> Self {
-        BoxRay::new(origin, direction)
+        let inv = direction.recip();
+        let (near, far) = slab_rows(inv);
+        BoxRay {
+            origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
+            inv: [Vec4::splat(inv.x), Vec4::splat(inv.y), Vec4::splat(inv.z)],
+            near,
+            far,
+        }
     }
 
+    /// Four boxes per SSE register.
     #[inline(always)]
     fn hit(&self, node: &Node, t_max: f32) -> (u32, [f32; WIDTH]) {
-        let (mask, halves) = node.hit(self, t_max);
+        let mut mask = 0;
         let mut entries = [0.0; WIDTH];
-        for (half, values) in halves.iter().enumerate() {
-            entries[4 * half..4 * half + 4].copy_from_slice(&values.to_array());
+        for half in 0..HALVES {
+            let mut near = Vec4::ZERO;
+            let mut far = Vec4::splat(t_max);
+            for axis in 0..3 {
+                let t0 = (node.bounds[self.near[axis]][half] - self.origin[axis]) * self.inv[axis];
+                let t1 = (node.bounds[self.far[axis]][half] - self.origin[axis]) * self.inv[axis];
+                // max/min keep their second operand when the first is NaN (0 * inf: the origin
+                // on a slab plane of a parallel ray), so a NaN slab constrains nothing.
+                near = t0.max(near);
+                far = t1.min(far);
+            }
+            mask |= near.cmple(far * (1.0 + MARGIN)).bitmask() << (4 * half);
+            entries[4 * half..4 * half + 4].copy_from_slice(&near.to_array());
         }
-        (mask, entries)
+        (mask & node.valid, entries)
     }
 }
 
@@ -175,8 +171,8 @@ impl BoxTest for AvxRay {
     #[inline(always)]
     fn new(origin: Vec3A, direction: Vec3A) -> Self {
         use std::arch::x86_64::_mm256_set1_ps;
-        let plain = BoxRay::new(origin, direction);
         let inv = direction.recip();
+        let (near, far) = slab_rows(inv);
         // SAFETY (all intrinsics here and in `hit`): callers run only after detecting AVX2 and
         // FMA (`Accel::build`), inside `#[target_feature(enable = "avx2,fma")]` functions.
         unsafe {
@@ -187,8 +183,8 @@ impl BoxTest for AvxRay {
                     _mm256_set1_ps(origin.y * inv.y),
                     _mm256_set1_ps(origin.z * inv.z),
                 ],
-                near: plain.near,
-                far: plain.far,
+                near,
+                far,
             }
         }
     }
@@ -203,7 +199,7 @@ impl BoxTest for AvxRay {
             for axis in 0..3 {
                 let t0 = _mm256_fmsub_ps(row(self.near[axis]), self.inv[axis], self.origin_inv[axis]);
                 let t1 = _mm256_fmsub_ps(row(self.far[axis]), self.inv[axis], self.origin_inv[axis]);
-                // As in `Node::hit`: a NaN slab (now also inf - inf on a parallel ray) is ignored.
+                // As in `BoxRay::hit`: a NaN slab (now also inf - inf on a parallel ray) is ignored.
                 near = _mm256_max_ps(t0, near);
                 far = _mm256_min_ps(t1, far);
             }
@@ -225,19 +221,13 @@ pub struct BoxRay {
     far: [usize; 3],
 }
 
-impl BoxRay {
-    pub fn new(origin: Vec3A, direction: Vec3A) -> BoxRay {
-        let inv = direction.recip();
-        // The sign of 1/d, not of d, picks the near bound, so that d = -0 (1/d = -inf) is
-        // consistent.
-        let negative = [inv.x < 0.0, inv.y < 0.0, inv.z < 0.0];
-        BoxRay {
-            origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
-            inv: [Vec4::splat(inv.x), Vec4::splat(inv.y), Vec4::splat(inv.z)],
-            near: std::array::from_fn(|a| a + 3 * negative[a] as usize),
-            far: std::array::from_fn(|a| a + 3 * !negative[a] as usize),
-        }
-    }
+/// The rows of [`Node::bounds`] holding each axis's near and far planes for a ray of reciprocal
+/// direction `inv`. The sign of 1/d, not of d, decides, so that d = -0 (1/d = -inf) is
+/// consistent.
+#[inline(always)]
+fn slab_rows(inv: Vec3A) -> ([usize; 3], [usize; 3]) {
+    let negative = [inv.x < 0.0, inv.y < 0.0, inv.z < 0.0];
+    (std::array::from_fn(|a| a + 3 * negative[a] as usize), std::array::from_fn(|a| a + 3 * !negative[a] as usize))
 }
 
 /// A packet of rays from one origin whose directions agree in sign per axis, prepared for the
@@ -254,11 +244,13 @@ pub struct BoxPacket {
 }
 
 impl BoxPacket {
-    /// `negative[a]`: whether every ray's `1/d_a` is negative (the caller groups rays so).
-    pub fn new(origin: Vec3A, inv: &[Vec3A], negative: [bool; 3], t_min: f32, t_max: f32) -> BoxPacket {
+    /// `inv`: the rays' reciprocal directions, all of one sign per axis (the caller groups
+    /// rays so), at least one.
+    pub fn new(origin: Vec3A, inv: &[Vec3A], t_min: f32, t_max: f32) -> BoxPacket {
+        let (near, far) = slab_rows(inv[0]);
         let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
         for i in inv {
-            debug_assert!((0..3).all(|a| (i[a] < 0.0) == negative[a]), "a packet mixes direction signs");
+            debug_assert!(slab_rows(*i) == (near, far), "a packet mixes direction signs");
             lo = lo.min(*i);
             hi = hi.max(*i);
         }
@@ -266,8 +258,8 @@ impl BoxPacket {
             origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
             inv_lo: [Vec4::splat(lo.x), Vec4::splat(lo.y), Vec4::splat(lo.z)],
             inv_hi: [Vec4::splat(hi.x), Vec4::splat(hi.y), Vec4::splat(hi.z)],
-            near: std::array::from_fn(|a| a + 3 * negative[a] as usize),
-            far: std::array::from_fn(|a| a + 3 * !negative[a] as usize),
+            near,
+            far,
             t_min,
             t_max,
         }

@@ -38,8 +38,8 @@ pub struct ShadowTarget {
 /// Reusable buffers of [`Accel::occluded_many`].
 #[derive(Default)]
 pub struct PacketScratch {
-    /// `(sign code, target index, ray)` per segment of non-zero length.
-    rays: Vec<(u8, u32, Ray)>,
+    /// `(target index, ray)` of the packet being gathered.
+    rays: Vec<(u32, Ray)>,
 }
 
 impl Accel {
@@ -58,16 +58,18 @@ impl Accel {
         scratch.rays.clear();
         for (index, target) in targets.iter().enumerate() {
             let Some(ray) = self.segment(from, target.point) else { continue };
-            let inv = ray.direction.recip();
-            let code = (inv.x < 0.0) as u8 | ((inv.y < 0.0) as u8) << 1 | ((inv.z < 0.0) as u8) << 2;
-            // A packet holds consecutive rays within a cone of its first one.
-            if let Some(&(first_code, _, first)) = scratch.rays.first() {
-                if code != first_code || ray.direction.dot(first.direction) < COHERENT || scratch.rays.len() == PACKET {
+            // A packet holds consecutive rays with the direction signs of its first one (the
+            // signs of d are those of 1/d, -0 included) and within a cone of it.
+            if let Some(&(_, first)) = scratch.rays.first() {
+                if ray.direction.is_negative_bitmask() != first.direction.is_negative_bitmask()
+                    || ray.direction.dot(first.direction) < COHERENT
+                    || scratch.rays.len() == PACKET
+                {
                     self.flush(Vec3A::from(from), from_plane, &scratch.rays, targets, blocked);
                     scratch.rays.clear();
                 }
             }
-            scratch.rays.push((code, index as u32, ray));
+            scratch.rays.push((index as u32, ray));
         }
         self.flush(Vec3A::from(from), from_plane, &scratch.rays, targets, blocked);
     }
@@ -77,13 +79,13 @@ impl Accel {
         &self,
         from: Vec3A,
         from_plane: &Plane,
-        rays: &[(u8, u32, Ray)],
+        rays: &[(u32, Ray)],
         targets: &[ShadowTarget],
         blocked: &mut [bool],
     ) {
         match rays {
             [] => {}
-            [(_, index, ray)] => {
+            [(index, ray)] => {
                 blocked[*index as usize] = self.occluded_ray(ray, from_plane, &targets[*index as usize].plane)
             }
             _ => self.trace_packet(from, from_plane, rays, targets, blocked),
@@ -95,17 +97,16 @@ impl Accel {
         &self,
         from: Vec3A,
         from_plane: &Plane,
-        packet: &[(u8, u32, Ray)],
+        packet: &[(u32, Ray)],
         targets: &[ShadowTarget],
         blocked: &mut [bool],
     ) {
         debug_assert!(!packet.is_empty() && packet.len() <= PACKET);
-        let code = packet[0].0;
         let mut lanes = [Rays4::EMPTY; PACKET / 4];
         let mut inverses = [Vec3A::ZERO; PACKET];
         let mut farthest = 0f32;
         let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
-        for (k, (_, index, ray)) in packet.iter().enumerate() {
+        for (k, (index, ray)) in packet.iter().enumerate() {
             lanes[k / 4].set(k % 4, ray);
             inverses[k] = ray.direction.recip();
             farthest = farthest.max(ray.tmax);
@@ -115,37 +116,33 @@ impl Accel {
         let (centre, half) = ((lo + hi) * 0.5, (hi - lo) * 0.5);
         // Box distances are measured from `from`, which lies `backoff` ahead of each ray's
         // origin: hits lie in [0, length) from it.
-        let negative = [code & 1 != 0, code & 2 != 0, code & 4 != 0];
-        let boxes = BoxPacket::new(from, &inverses[..packet.len()], negative, -2.0 * self.backoff, farthest);
+        let boxes = BoxPacket::new(from, &inverses[..packet.len()], -2.0 * self.backoff, farthest);
         let groups = packet.len().div_ceil(4);
         let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
         self.traverse_any(
             |node| node.hit_packet(&boxes),
-            |range| {
+            |block, count| {
                 // Triangles in the vertex's own plane never block, nor those with the vertex
                 // and every light point on one side: neither needs a ray test.
-                let block = &self.blocks[range.start / 4];
+                let block = &self.blocks[block];
                 let skip = self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
-                for lane in (0..range.len()).filter(|lane| skip >> lane & 1 == 0) {
-                    let tri = block.lane(lane);
-                    active = self.block(&tri, &lanes[..groups], active, from_plane, packet, targets, blocked);
+                for lane in (0..count).filter(|lane| skip >> lane & 1 == 0) {
+                    active = self.block(&block.lane(lane), &lanes[..groups], active, packet, targets, blocked);
                 }
                 active == 0
             },
         );
     }
 
-    /// Tests the active rays of a packet against `tri`; marks and retires those it blocks.
-    /// Returns the rays still active.
+    /// Tests the active rays of a packet against `tri` (not in the vertex's plane: the caller
+    /// has dropped those); marks and retires those it blocks. Returns the rays still active.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     fn block(
         &self,
         tri: &Tri,
         lanes: &[Rays4],
         mut active: u32,
-        from_plane: &Plane,
-        packet: &[(u8, u32, Ray)],
+        packet: &[(u32, Ray)],
         targets: &[ShadowTarget],
         blocked: &mut [bool],
     ) -> u32 {
@@ -159,8 +156,8 @@ impl Accel {
                 let lane = hits.trailing_zeros() as usize;
                 hits &= hits - 1;
                 let k = 4 * group + lane;
-                let target = packet[k].1 as usize;
-                if !self.excluded(tri, from_plane) && !self.excluded(tri, &targets[target].plane) {
+                let target = packet[k].0 as usize;
+                if !self.excluded(tri, &targets[target].plane) {
                     blocked[target] = true;
                     active &= !(1 << k);
                 }

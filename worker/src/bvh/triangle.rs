@@ -127,13 +127,11 @@ impl Tri4 {
     /// [`Tri::intersect`] of one ray against the four triangles: `t` per lane, `INFINITY` for a
     /// miss.
     #[inline(always)]
-    pub fn intersect(&self, ray: &SplatRay) -> Vec4 {
+    pub fn intersect(&self, ray: &Rays4) -> Vec4 {
         let (t, hit) = moller4(ray.origin, ray.direction, [self.v0, self.e1, self.e2], ray.tmin, ray.tmax);
         Vec4::select(hit, t, Vec4::INFINITY)
     }
-}
 
-impl Tri4 {
     /// The triangle in `lane` (the same values [`Tri4::new`] was given).
     #[inline(always)]
     pub fn lane(&self, lane: usize) -> Tri {
@@ -177,25 +175,6 @@ impl Tri4 {
     }
 }
 
-/// One ray with every component splatted across the four lanes, for [`Tri4::intersect`].
-pub struct SplatRay {
-    origin: [Vec4; 3],
-    direction: [Vec4; 3],
-    tmin: Vec4,
-    tmax: Vec4,
-}
-
-impl SplatRay {
-    pub fn new(ray: &Ray) -> SplatRay {
-        SplatRay {
-            origin: splat3(ray.origin),
-            direction: splat3(ray.direction),
-            tmin: Vec4::splat(ray.tmin),
-            tmax: Vec4::splat(ray.tmax),
-        }
-    }
-}
-
 /// Four rays in structure-of-arrays form, one per SSE lane. Unused lanes have `tmax = -inf`.
 #[derive(Clone, Copy, Debug)]
 pub struct Rays4 {
@@ -208,6 +187,16 @@ pub struct Rays4 {
 impl Rays4 {
     pub const EMPTY: Rays4 =
         Rays4 { origin: [Vec4::ZERO; 3], direction: [Vec4::ONE; 3], tmin: Vec4::ZERO, tmax: Vec4::NEG_INFINITY };
+
+    /// One ray in all four lanes (for [`Tri4::intersect`]).
+    pub fn splat(ray: &Ray) -> Rays4 {
+        Rays4 {
+            origin: splat3(ray.origin),
+            direction: splat3(ray.direction),
+            tmin: Vec4::splat(ray.tmin),
+            tmax: Vec4::splat(ray.tmax),
+        }
+    }
 
     pub fn set(&mut self, lane: usize, ray: &Ray) {
         for axis in 0..3 {
@@ -311,7 +300,7 @@ mod tests {
                 let single = tri.intersect(ray) < f32::INFINITY;
                 assert_eq!(mask >> lane & 1 == 1, single, "lane {lane} of {tri:?} on {ray:?}");
                 let t = tri.intersect(ray);
-                let t4 = block.intersect(&SplatRay::new(ray));
+                let t4 = block.intersect(&Rays4::splat(ray));
                 assert_eq!(t4[1].to_bits(), t.to_bits(), "Tri4 lane of {tri:?} on {ray:?}");
                 assert_eq!(
                     t4[0].to_bits(),
