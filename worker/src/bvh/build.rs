@@ -3,11 +3,11 @@
 //! first, with each leaf's triangles stored contiguously in traversal order.
 
 use super::node::{Child, Node, WIDTH};
-use super::triangle::{Tri, Tri4};
+use super::triangle::{Tri, Tri4, BARY_EPS};
 use glam::Vec3A;
-use obvhs::bvh2::builder::build_bvh2_from_tris;
+use obvhs::aabb::Aabb;
+use obvhs::bvh2::builder::build_bvh2;
 use obvhs::bvh2::Bvh2;
-use obvhs::triangle::Triangle;
 use obvhs::BvhBuildParams;
 use std::time::Duration;
 
@@ -27,13 +27,13 @@ pub fn build(tris: &[Tri]) -> Built {
     if tris.is_empty() {
         return Built { nodes: vec![Node::empty()], blocks: Vec::new(), max_pending: 0 };
     }
-    let shapes: Vec<Triangle> = tris.iter().map(|t| Triangle { v0: t.v0, v1: t.v0 + t.e1, v2: t.v0 + t.e2 }).collect();
     // medium_build() with search_depth_threshold = 0: the default 3 builds a poor tree on
     // grid-like scenes (DEVELOPERS.md).
     let mut params = BvhBuildParams::medium_build();
     params.search_depth_threshold = 0;
     params.max_prims_per_leaf = LEAF_SIZE;
-    let bvh2 = build_bvh2_from_tris(&shapes, params, &mut Duration::default());
+    let boxes = padded_boxes(tris);
+    let bvh2 = build_bvh2(&boxes, params, &mut Duration::default());
     let mut out = Built { nodes: Vec::new(), blocks: Vec::new(), max_pending: 0 };
     collapse(&bvh2, 0, tris, &mut out, 0);
     out
@@ -92,4 +92,24 @@ fn open_children(bvh2: &Bvh2, index: usize) -> Vec<usize> {
 fn area(bvh2: &Bvh2, index: usize) -> f32 {
     let d: Vec3A = bvh2.nodes[index].aabb.max - bvh2.nodes[index].aabb.min;
     d.x * d.y + d.y * d.z + d.z * d.x
+}
+
+/// Each primitive's bounds, grown so that a box test never culls a hit the triangle test
+/// reports: by the barycentric tolerance (hits up to `BARY_EPS` of each edge outside the
+/// primitive count), and by four units of rounding of the scene's largest coordinate (slab
+/// distances `(bound - origin) / d` round at that scale; a ray grazing a wall meets the edges
+/// of the patches standing on it exactly at their bounds).
+fn padded_boxes(tris: &[Tri]) -> Vec<Aabb> {
+    let largest = tris.iter().flat_map(|t| t.corners()).map(|c| c.abs().max_element()).fold(0.0f32, f32::max);
+    let rounding = 4.0 * f32::EPSILON * largest;
+    tris.iter()
+        .map(|tri| {
+            let mut aabb = Aabb::INVALID;
+            for corner in tri.corners() {
+                aabb.extend(corner);
+            }
+            let pad = 2.0 * BARY_EPS * (tri.e1.length() + tri.e2.length()) + rounding;
+            Aabb { min: aabb.min - pad, max: aabb.max + pad }
+        })
+        .collect()
 }

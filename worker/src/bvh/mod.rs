@@ -50,15 +50,34 @@ fn use_avx() -> bool {
     avx_available() && std::env::var("RELIGHT_SIMD").map_or(true, |v| v != "sse")
 }
 
-/// The scene's triangles: each patch's fan, with the patch's normal and index.
+/// The scene's primitives: a patch that is a parallelogram as one, any other as its fan of
+/// triangles, each with the patch's index.
 fn triangles(scene: &Scene) -> Vec<Tri> {
     let mut tris = Vec::new();
     for (index, patch) in scene.patches.iter().enumerate() {
+        let v = &patch.vertices;
+        if is_parallelogram(v) {
+            tris.push(Tri::parallelogram(v[0].into(), v[1].into(), v[3].into(), index as u32));
+            continue;
+        }
         for [a, b, c] in patch.fan() {
-            tris.push(Tri::new(a.into(), b.into(), c.into(), patch.normal.into(), index as u32));
+            tris.push(Tri::new(a.into(), b.into(), c.into(), index as u32));
         }
     }
     tris
+}
+
+/// Whether the quadrilateral `v0 v1 v2 v3` is a parallelogram: `v2` lies within the triangle
+/// test's own tolerance (`BARY_EPS` of the patch's size) of `v1 + v3 - v0`, so that the
+/// parallelogram test covers the patch's fan up to the overlap the fan already grants along its
+/// edges. Grid cells of rectangular faces are exact (their corners are grid points).
+fn is_parallelogram(v: &[Vec3]) -> bool {
+    if v.len() != 4 {
+        return false;
+    }
+    let [a, b, c, d] = [v[0], v[1], v[2], v[3]].map(|p| p.as_dvec3());
+    let size = (b - a).length().max((d - a).length());
+    (b + d - a - c).length() <= triangle::BARY_EPS as f64 * size
 }
 
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
@@ -142,7 +161,7 @@ pub struct Accel {
 }
 
 impl Accel {
-    /// Builds the BVH over the scene's patches (each a triangle fan).
+    /// Builds the BVH over the scene's patches (each one parallelogram or a triangle fan).
     ///
     /// Panics if the tree would need a traversal stack deeper than 128 entries (a binary tree
     /// more than about 80 levels deep, far beyond any scene of 134 M triangles or fewer).
@@ -216,7 +235,7 @@ impl Accel {
     #[inline(always)]
     fn nearest_with<B: BoxTest>(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
         let ray = self.ray(origin, direction, f32::INFINITY);
-        let boxes = B::new(ray.origin, ray.direction);
+        let boxes = B::new(ray.origin, ray.direction, ray.tmin);
         let splat = Rays4::splat(&ray);
         // The least (t, patch) so far.
         let (mut best_t, mut best_patch) = (f32::INFINITY, u32::MAX);
@@ -307,7 +326,7 @@ impl Accel {
 
     #[inline(always)]
     fn occluded_with<B: BoxTest>(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
-        let boxes = B::new(ray.origin, ray.direction);
+        let boxes = B::new(ray.origin, ray.direction, ray.tmin);
         let splat = Rays4::splat(ray);
         self.traverse_any(
             |node| boxes.hit(node, ray.tmax).0,
@@ -347,7 +366,8 @@ impl Accel {
         }
     }
 
-    pub fn triangle_count(&self) -> usize {
+    /// Primitives (triangles and parallelograms) in the leaves.
+    pub fn primitive_count(&self) -> usize {
         self.blocks.iter().flat_map(|b| b.patch).filter(|&p| p != u32::MAX).count()
     }
 }
@@ -400,7 +420,7 @@ mod tests {
 
     fn check_accel(accel: &Accel, scene: &Scene, rays: usize, seed: u64) {
         let tris = triangles(scene);
-        assert_eq!(accel.triangle_count(), tris.len(), "the BVH holds every triangle once");
+        assert_eq!(accel.primitive_count(), tris.len(), "the BVH holds every primitive once");
         let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let (mut hits, mut blocked_count) = (0, 0);
@@ -500,7 +520,7 @@ mod speed {
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         let t0 = std::time::Instant::now();
         let accel = Accel::build(&scene);
-        eprintln!("build {:?}, {} nodes, {} tris", t0.elapsed(), accel.nodes.len(), accel.triangle_count());
+        eprintln!("build {:?}, {} nodes, {} tris", t0.elapsed(), accel.nodes.len(), accel.primitive_count());
         let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
         let u = |r: &mut Xoshiro256PlusPlus| (r.next_u32() >> 8) as f32 / (1u32 << 24) as f32;

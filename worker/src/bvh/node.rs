@@ -109,20 +109,23 @@ impl Node {
     }
 }
 
-/// A single-ray test of a node's child boxes: the mask of boxes entered before `t_max`, and
-/// their entry distances by slot. Implementations may round differently (FMA or not) but are
+/// A single-ray test of a node's child boxes: the mask of boxes the ray is inside of somewhere
+/// in `[t_min, t_max]`, and their entry distances (at least `t_min`) by slot. Implementations may round differently (FMA or not) but are
 /// all conservative, so answers never depend on which one ran.
 pub trait BoxTest {
-    fn new(origin: Vec3A, direction: Vec3A) -> Self;
+    /// `t_min`: where the ray's hits begin. Boxes it leaves before then are culled, such as
+    /// the flat box of the wall a walk ray starts on, which it leaves within its backoff.
+    fn new(origin: Vec3A, direction: Vec3A, t_min: f32) -> Self;
     fn hit(&self, node: &Node, t_max: f32) -> (u32, [f32; WIDTH]);
 }
 
 impl BoxTest for BoxRay {
     #[inline(always)]
-    fn new(origin: Vec3A, direction: Vec3A) -> Self {
+    fn new(origin: Vec3A, direction: Vec3A, t_min: f32) -> Self {
         let inv = direction.recip();
         let (near, far) = slab_rows(inv);
         BoxRay {
+            t_min: Vec4::splat(t_min),
             origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
             inv: [Vec4::splat(inv.x), Vec4::splat(inv.y), Vec4::splat(inv.z)],
             near,
@@ -136,7 +139,7 @@ impl BoxTest for BoxRay {
         let mut mask = 0;
         let mut entries = [0.0; WIDTH];
         for half in 0..HALVES {
-            let mut near = Vec4::ZERO;
+            let mut near = self.t_min;
             let mut far = Vec4::splat(t_max);
             for axis in 0..3 {
                 let t0 = (node.bounds[self.near[axis]][half] - self.origin[axis]) * self.inv[axis];
@@ -157,6 +160,7 @@ impl BoxTest for BoxRay {
 /// `t = b (1/d) - o (1/d)` fused. Only constructed where the CPU has both features.
 #[cfg(target_arch = "x86_64")]
 pub struct AvxRay {
+    t_min: std::arch::x86_64::__m256,
     inv: [std::arch::x86_64::__m256; 3],
     origin_inv: [std::arch::x86_64::__m256; 3],
     near: [usize; 3],
@@ -169,7 +173,7 @@ const _: () = assert!(WIDTH == 8, "AvxRay tests eight children per register");
 #[cfg(target_arch = "x86_64")]
 impl BoxTest for AvxRay {
     #[inline(always)]
-    fn new(origin: Vec3A, direction: Vec3A) -> Self {
+    fn new(origin: Vec3A, direction: Vec3A, t_min: f32) -> Self {
         use std::arch::x86_64::_mm256_set1_ps;
         let inv = direction.recip();
         let (near, far) = slab_rows(inv);
@@ -177,6 +181,7 @@ impl BoxTest for AvxRay {
         // FMA (`Accel::build`), inside `#[target_feature(enable = "avx2,fma")]` functions.
         unsafe {
             AvxRay {
+                t_min: _mm256_set1_ps(t_min),
                 inv: [_mm256_set1_ps(inv.x), _mm256_set1_ps(inv.y), _mm256_set1_ps(inv.z)],
                 origin_inv: [
                     _mm256_set1_ps(origin.x * inv.x),
@@ -194,7 +199,7 @@ impl BoxTest for AvxRay {
         use std::arch::x86_64::*;
         unsafe {
             let row = |r: usize| _mm256_load_ps(node.bounds[r].as_ptr() as *const f32);
-            let mut near = _mm256_setzero_ps();
+            let mut near = self.t_min;
             let mut far = _mm256_set1_ps(t_max);
             for axis in 0..3 {
                 let t0 = _mm256_fmsub_ps(row(self.near[axis]), self.inv[axis], self.origin_inv[axis]);
@@ -215,6 +220,7 @@ impl BoxTest for AvxRay {
 /// A ray prepared for box tests: origin and reciprocal direction splatted, and which bound is
 /// the near one per axis.
 pub struct BoxRay {
+    t_min: Vec4,
     origin: [Vec4; 3],
     inv: [Vec4; 3],
     near: [usize; 3],

@@ -2,6 +2,12 @@
 //! reference, one ray against a leaf's four triangles ([`Tri4`]), and four rays against one
 //! triangle ([`Tri::hits4`], for packets), one SSE lane each.
 //!
+//! A "triangle" here is `v0 + u e1 + v e2` over `u, v >= 0` and either `u + v <= 1` (a
+//! triangle) or `u, v <= 1` (a parallelogram: a quadrilateral patch whose corners are `v0`,
+//! `v0 + e1`, `v0 + e1 + e2`, `v0 + e2`, tested as one primitive instead of two triangles, which
+//! halves the leaves of grid-split radiosity scenes). The two differ only in the bound on `v`:
+//! `v + w u <= 1` with `w` one or zero, so one test serves both.
+//!
 //! All forms perform the same IEEE operations in the same order — cross products as
 //! `a.y b.z - a.z b.y`, dot products as `(x + y) + z`, one true division — so a lane's answer is
 //! bit for bit the single-ray answer (tested in `tests::lanes_match_single_rays`).
@@ -21,19 +27,40 @@ pub struct Ray {
     pub tmax: f32,
 }
 
-/// A triangle with precomputed edges, the normal of its patch, and the patch it belongs to.
+/// A triangle or parallelogram with precomputed edges, its unit normal, and its patch.
 #[derive(Clone, Copy, Debug)]
 pub struct Tri {
     pub v0: Vec3A,
     pub e1: Vec3A,
     pub e2: Vec3A,
+    /// Weight of `u` in the bound `v + w u <= 1`: 1 for a triangle, 0 for a parallelogram.
+    pub w: f32,
+    /// `e1 x e2` normalised (in f64), zero when degenerate: for plane exclusion and
+    /// [`Tri4::apart`].
     pub normal: Vec3A,
     pub patch: u32,
 }
 
 impl Tri {
-    pub fn new(a: Vec3A, b: Vec3A, c: Vec3A, normal: Vec3A, patch: u32) -> Tri {
-        Tri { v0: a, e1: b - a, e2: c - a, normal, patch }
+    /// The triangle `a b c`.
+    pub fn new(a: Vec3A, b: Vec3A, c: Vec3A, patch: u32) -> Tri {
+        Tri::with_edges(a, b - a, c - a, 1.0, patch)
+    }
+
+    /// The parallelogram with corners `a`, `b`, `b + d - a`, `d`.
+    pub fn parallelogram(a: Vec3A, b: Vec3A, d: Vec3A, patch: u32) -> Tri {
+        Tri::with_edges(a, b - a, d - a, 0.0, patch)
+    }
+
+    fn with_edges(v0: Vec3A, e1: Vec3A, e2: Vec3A, w: f32, patch: u32) -> Tri {
+        let normal = e1.as_dvec3().cross(e2.as_dvec3()).normalize_or_zero().as_vec3a();
+        Tri { v0, e1, e2, w, normal, patch }
+    }
+
+    /// The corners spanned: three for a triangle, four for a parallelogram.
+    pub fn corners(&self) -> impl Iterator<Item = Vec3A> + '_ {
+        let far = (self.w == 0.0).then_some(self.v0 + self.e1 + self.e2);
+        [self.v0, self.v0 + self.e1, self.v0 + self.e2].into_iter().chain(far)
     }
 
     /// Möller–Trumbore: the distance `t` along `ray` with `tmin <= t < tmax`, or `INFINITY`.
@@ -55,7 +82,7 @@ impl Tri {
         }
         let q = cross(s, self.e1);
         let v = dot(ray.direction, q) * inv;
-        if !(v >= -BARY_EPS && u + v <= 1.0 + BARY_EPS) {
+        if !(v >= -BARY_EPS && v + self.w * u <= 1.0 + BARY_EPS) {
             return f32::INFINITY;
         }
         let t = dot(self.e2, q) * inv;
@@ -73,6 +100,7 @@ impl Tri {
             rays.origin,
             rays.direction,
             [splat3(self.v0), splat3(self.e1), splat3(self.e2)],
+            Vec4::splat(self.w),
             rays.tmin,
             rays.tmax,
         );
@@ -81,19 +109,19 @@ impl Tri {
 }
 
 /// Four triangles in structure-of-arrays form, one per SSE lane (a BVH leaf). Unused lanes are
-/// degenerate (`det = 0`) and never hit.
+/// degenerate (`det = 0`) and never hit. What a nearest-hit test reads comes first, in the first
+/// three cache lines; the normals (read on a hit, and by packets) last.
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
 pub struct Tri4 {
     v0: [Vec4; 3],
     e1: [Vec4; 3],
     e2: [Vec4; 3],
-    /// The patches' normals, for plane exclusion without touching [`Tri`]s.
-    normal: [Vec4; 3],
-    /// Each triangle's own unit normal (`e1 x e2`, zero when degenerate), for
-    /// [`Tri4::apart`].
-    plane: [Vec4; 3],
+    /// [`Tri::w`] per lane.
+    w: Vec4,
     pub patch: [u32; 4],
+    /// [`Tri::normal`] per lane.
+    normal: [Vec4; 3],
 }
 
 impl Tri4 {
@@ -104,9 +132,9 @@ impl Tri4 {
             v0: [Vec4::ZERO; 3],
             e1: [Vec4::ZERO; 3],
             e2: [Vec4::ZERO; 3],
-            normal: [Vec4::ZERO; 3],
-            plane: [Vec4::ZERO; 3],
+            w: Vec4::ONE,
             patch: [u32::MAX; 4],
+            normal: [Vec4::ZERO; 3],
         };
         for (lane, tri) in tris.iter().enumerate() {
             for axis in 0..3 {
@@ -115,10 +143,7 @@ impl Tri4 {
                 block.e2[axis][lane] = tri.e2[axis];
                 block.normal[axis][lane] = tri.normal[axis];
             }
-            let own = tri.e1.as_dvec3().cross(tri.e2.as_dvec3()).normalize_or_zero().as_vec3();
-            for axis in 0..3 {
-                block.plane[axis][lane] = own[axis];
-            }
+            block.w[lane] = tri.w;
             block.patch[lane] = tri.patch;
         }
         block
@@ -128,7 +153,7 @@ impl Tri4 {
     /// miss.
     #[inline(always)]
     pub fn intersect(&self, ray: &Rays4) -> Vec4 {
-        let (t, hit) = moller4(ray.origin, ray.direction, [self.v0, self.e1, self.e2], ray.tmin, ray.tmax);
+        let (t, hit) = moller4(ray.origin, ray.direction, [self.v0, self.e1, self.e2], self.w, ray.tmin, ray.tmax);
         Vec4::select(hit, t, Vec4::INFINITY)
     }
 
@@ -140,6 +165,7 @@ impl Tri4 {
             v0: pick(&self.v0),
             e1: pick(&self.e1),
             e2: pick(&self.e2),
+            w: self.w[lane],
             normal: pick(&self.normal),
             patch: self.patch[lane],
         }
@@ -156,9 +182,9 @@ impl Tri4 {
     pub fn apart(&self, from: Vec3A, centre: Vec3A, half: Vec3A, margin: f32) -> u32 {
         let offset =
             |p: Vec3A| [Vec4::splat(p.x) - self.v0[0], Vec4::splat(p.y) - self.v0[1], Vec4::splat(p.z) - self.v0[2]];
-        let at_from = dot4(self.plane, offset(from));
-        let at_centre = dot4(self.plane, offset(centre));
-        let reach = dot4([self.plane[0].abs(), self.plane[1].abs(), self.plane[2].abs()], splat3(half));
+        let at_from = dot4(self.normal, offset(from));
+        let at_centre = dot4(self.normal, offset(centre));
+        let reach = dot4([self.normal[0].abs(), self.normal[1].abs(), self.normal[2].abs()], splat3(half));
         let m = Vec4::splat(margin);
         let above = at_from.cmpgt(m) & (at_centre - reach).cmpgt(m);
         let below = at_from.cmplt(-m) & (at_centre + reach).cmplt(-m);
@@ -209,12 +235,14 @@ impl Rays4 {
 }
 
 /// Möller–Trumbore on four lanes, each lane exactly [`Tri::intersect`]'s operations: `t` and
-/// the mask of lanes with a hit in `[tmin, tmax)`. `triangle` is `[v0, e1, e2]`.
+/// the mask of lanes with a hit in `[tmin, tmax)`. `triangle` is `[v0, e1, e2]`, `w` the
+/// weight of `u` in the bound on `v` ([`Tri::w`]).
 #[inline(always)]
 fn moller4(
     origin: [Vec4; 3],
     direction: [Vec4; 3],
     [v0, e1, e2]: [[Vec4; 3]; 3],
+    w: Vec4,
     tmin: Vec4,
     tmax: Vec4,
 ) -> (Vec4, glam::BVec4A) {
@@ -234,7 +262,7 @@ fn moller4(
         & u.cmpge(lo)
         & u.cmple(hi)
         & v.cmpge(lo)
-        & (u + v).cmple(hi)
+        & (v + w * u).cmple(hi)
         & t.cmpge(tmin)
         & t.cmplt(tmax);
     (t, hit)
@@ -283,7 +311,9 @@ mod tests {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
         let mut hits = 0;
         for _ in 0..20_000 {
-            let tri = Tri::new(vec(&mut rng), vec(&mut rng), vec(&mut rng), Vec3A::Y, 0);
+            let (a, b, c) = (vec(&mut rng), vec(&mut rng), vec(&mut rng));
+            // Every other one a parallelogram, so both bounds on v are checked lane by lane.
+            let tri = if rng.next_u32() % 2 == 0 { Tri::new(a, b, c, 0) } else { Tri::parallelogram(a, b, c, 0) };
             let mut lanes = Rays4::EMPTY;
             let mut rays = Vec::new();
             for lane in 0..4 {
@@ -295,21 +325,55 @@ mod tests {
                 rays.push(ray);
             }
             let mask = tri.hits4(&lanes);
-            let block = Tri4::new(&[Tri::new(Vec3A::ZERO, Vec3A::X, Vec3A::Y, Vec3A::Z, 1), tri]);
+            let block = Tri4::new(&[Tri::new(Vec3A::ZERO, Vec3A::X, Vec3A::Y, 1), tri]);
             for (lane, ray) in rays.iter().enumerate() {
                 let single = tri.intersect(ray) < f32::INFINITY;
                 assert_eq!(mask >> lane & 1 == 1, single, "lane {lane} of {tri:?} on {ray:?}");
                 let t = tri.intersect(ray);
                 let t4 = block.intersect(&Rays4::splat(ray));
                 assert_eq!(t4[1].to_bits(), t.to_bits(), "Tri4 lane of {tri:?} on {ray:?}");
-                assert_eq!(
-                    t4[0].to_bits(),
-                    Tri::new(Vec3A::ZERO, Vec3A::X, Vec3A::Y, Vec3A::Z, 1).intersect(ray).to_bits()
-                );
+                assert_eq!(t4[0].to_bits(), Tri::new(Vec3A::ZERO, Vec3A::X, Vec3A::Y, 1).intersect(ray).to_bits());
                 assert_eq!((t4[2], t4[3]), (f32::INFINITY, f32::INFINITY), "unused lanes never hit");
                 hits += single as u32;
             }
         }
         assert!(hits > 20_000 && hits < 76_000, "{hits} of 80000 rays hit: the test should see both hits and misses");
+    }
+
+    /// A parallelogram is hit exactly where one of its two fan triangles is, away from the
+    /// tolerance band along their edges, at the same distance up to rounding.
+    #[test]
+    fn parallelogram_covers_its_fan() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(8);
+        let (mut hits, mut misses) = (0, 0);
+        for _ in 0..2_000 {
+            let (a, b, d) = (vec(&mut rng), vec(&mut rng), vec(&mut rng));
+            let c = b + d - a;
+            let quad = Tri::parallelogram(a, b, d, 0);
+            let fan = [Tri::new(a, b, c, 0), Tri::new(a, c, d, 0)];
+            for _ in 0..20 {
+                let origin = vec(&mut rng) * 3.0;
+                // Aim at the parallelogram's plane, inside or just outside it.
+                let (u, v) = (unit(&mut rng) * 1.4 - 0.2, unit(&mut rng) * 1.4 - 0.2);
+                let target = a + (b - a) * u + (d - a) * v;
+                let ray = Ray { origin, direction: (target - origin).normalize(), tmin: 1e-4, tmax: 10.0 };
+                let on_edge = [u, v, 1.0 - u, 1.0 - v].iter().any(|e| e.abs() < 1e-3) || (u - v).abs() < 1e-3;
+                let grazing = ray.direction.dot(quad.normal).abs() < 0.1;
+                let skinny = (b - a).cross(d - a).length() < 0.1 * (b - a).length() * (d - a).length();
+                if on_edge || grazing || skinny {
+                    continue; // rounding decides there
+                }
+                let [t0, t1] = fan.map(|t| t.intersect(&ray));
+                let t = quad.intersect(&ray);
+                assert_eq!(t < f32::INFINITY, t0.min(t1) < f32::INFINITY, "{quad:?} on {ray:?}");
+                if t < f32::INFINITY {
+                    assert!((t - t0.min(t1)).abs() <= 1e-4 * t, "{t} against the fan's {t0} {t1}");
+                    hits += 1;
+                } else {
+                    misses += 1;
+                }
+            }
+        }
+        assert!(hits > 5_000 && misses > 5_000, "{hits} hits and {misses} misses: both must be seen");
     }
 }
