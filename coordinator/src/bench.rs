@@ -22,6 +22,8 @@ use std::time::Instant;
 #[derive(Serialize)]
 pub struct RayBench {
     pub triangles: usize,
+    /// Primitives relight traces the same surfaces as (a parallelogram patch is one, not two).
+    pub primitives: usize,
     pub rays: usize,
     pub nearest_rays_per_second: [f64; 2],
     pub occlusion_rays_per_second: [f64; 2],
@@ -161,6 +163,7 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         packet_disagreements,
         occlusion_disagreements: disagreements,
         triangles: triangles.len(),
+        primitives: renderer.accel.primitive_count(),
         rays: count,
         nearest_rays_per_second: [n1, n2],
         occlusion_rays_per_second: [o1, o2],

@@ -218,7 +218,7 @@ fn split_quad(q: &[Vec3], size: f32) -> Vec<Vec<Vec3>> {
     let (m, k) = (cells(q[0].distance(q[1]), size), cells(q[0].distance(q[3]), size));
     let at = |i: usize, j: usize| {
         let (a, b) = (i as f32 / m as f32, j as f32 / k as f32);
-        q[0].lerp(q[1], a).lerp(q[3].lerp(q[2], a), b)
+        lerp(lerp(q[0], q[1], a), lerp(q[3], q[2], a), b)
     };
     let mut out = Vec::with_capacity(m * k);
     for j in 0..k {
@@ -227,6 +227,18 @@ fn split_quad(q: &[Vec3], size: f32) -> Vec<Vec<Vec3>> {
         }
     }
     out
+}
+
+/// `a + (b - a) s`, exactly `a` at 0 and `b` at 1, and exactly `a` along any axis where
+/// `a == b`: so the cells of an axis-aligned rectangle have exact grid corners and are exact
+/// parallelograms (one ray-test primitive each, `bvh::is_parallelogram`), and cells on a face's
+/// edge end exactly at its corners.
+fn lerp(a: Vec3, b: Vec3, s: f32) -> Vec3 {
+    if s == 1.0 {
+        b
+    } else {
+        a + (b - a) * s
+    }
 }
 
 fn split_triangle(a: Vec3, b: Vec3, c: Vec3, size: f32) -> Vec<Vec<Vec3>> {
@@ -243,4 +255,28 @@ fn split_triangle(a: Vec3, b: Vec3, c: Vec3, size: f32) -> Vec<Vec<Vec3>> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Cells of an axis-aligned rectangle are exact parallelograms on an exact grid, and the
+    /// cells on its border end exactly at its corners (so neighbouring faces meet without cracks).
+    #[test]
+    fn rectangle_cells_are_exact_parallelograms() {
+        let q =
+            [Vec3::new(0.3, 1.7, 4.2), Vec3::new(5.9, 1.7, 4.2), Vec3::new(5.9, 2.9, 4.2), Vec3::new(0.3, 2.9, 4.2)];
+        let cells = split_quad(&q, 0.13);
+        assert_eq!(cells.len(), 44 * 10);
+        for c in &cells {
+            let [a, b, c2, d] = [c[0], c[1], c[2], c[3]].map(|v| v.as_dvec3());
+            assert_eq!(b + d - a - c2, DVec3::ZERO, "cell {c:?} is not an exact parallelogram");
+        }
+        let xs: std::collections::BTreeSet<u32> = cells.iter().flatten().map(|v| v.x.to_bits()).collect();
+        assert_eq!(xs.len(), 45, "one x per grid column");
+        for corner in q {
+            assert!(cells.iter().flatten().any(|&v| v == corner), "corner {corner} is a cell corner");
+        }
+    }
 }
