@@ -1,6 +1,6 @@
 //! Building the wide BVH: obvhs builds a binary tree (PLOC, reinsertion optimisation, leaf
 //! collapse by SAH cost), and we collapse it into [`Node`]s, opening the largest child box
-//! first, with each leaf's triangles stored contiguously in traversal order.
+//! first, with each leaf's primitives stored as one SIMD block.
 
 use super::node::{Child, Node, WIDTH};
 use super::triangle::{Tri, Tri4, BARY_EPS};
@@ -14,10 +14,10 @@ use std::time::Duration;
 /// Triangles per leaf the binary builder may collapse into one: one [`Tri4`].
 const LEAF_SIZE: u32 = 4;
 
-/// The nodes (root first) and the triangles in leaf order.
+/// The nodes (root first) and the leaves' primitives.
 pub struct Built {
     pub nodes: Vec<Node>,
-    /// The leaves' triangles as SIMD blocks (at most four each, unused lanes degenerate).
+    /// The leaves' primitives as SIMD blocks (at most four each, unused lanes degenerate).
     pub blocks: Vec<Tri4>,
     /// The most children a traversal ever has pending: a bound on its stack.
     pub max_pending: usize,
@@ -50,7 +50,7 @@ fn collapse(bvh2: &Bvh2, index: usize, tris: &[Tri], out: &mut Built, pending: u
     for (slot, &child) in slots.iter().enumerate() {
         let binary = &bvh2.nodes[child];
         let encoded = if binary.prim_count > 0 {
-            assert!(binary.prim_count <= LEAF_SIZE, "a leaf of {} triangles", binary.prim_count);
+            assert!(binary.prim_count <= LEAF_SIZE, "a leaf of {} primitives", binary.prim_count);
             let block = out.blocks.len() as u32;
             let range = binary.first_index as usize..(binary.first_index + binary.prim_count) as usize;
             let leaf: Vec<Tri> = bvh2.primitive_indices[range].iter().map(|&i| tris[i as usize]).collect();

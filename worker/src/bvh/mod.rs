@@ -1,6 +1,7 @@
 //! Ray queries over the patches: nearest hit and any-hit occlusion, on our own wide BVH
 //! (8 children per node, built from an obvhs binary tree by `build.rs`), traversed
-//! with SSE or AVX2 box tests (`node.rs`) and SIMD Möller–Trumbore triangle tests (`triangle.rs`);
+//! with SSE or AVX2 box tests (`node.rs`) and SIMD Möller–Trumbore tests of triangles and
+//! parallelograms (`triangle.rs`);
 //! the shadow rays of one path vertex are traced together as packets (`packet.rs`).
 //!
 //! Answers are functions of the triangle tests alone: box tests are conservative (`node.rs`),
@@ -52,7 +53,7 @@ fn use_avx() -> bool {
 
 /// The scene's primitives: a patch that is a parallelogram as one, any other as its fan of
 /// triangles, each with the patch's index.
-fn triangles(scene: &Scene) -> Vec<Tri> {
+fn primitives(scene: &Scene) -> Vec<Tri> {
     let mut tris = Vec::new();
     for (index, patch) in scene.patches.iter().enumerate() {
         let v = &patch.vertices;
@@ -142,12 +143,12 @@ pub struct Hit {
     pub distance: f32,
 }
 
-/// The acceleration structure over a scene's triangles.
+/// The acceleration structure over a scene's primitives (triangles and parallelograms).
 pub struct Accel {
     /// Wide nodes, the root first.
     nodes: Vec<Node>,
-    /// The leaves' triangles as SIMD blocks: a leaf naming triangles `4b..4b + count` holds
-    /// them in lanes `0..count` of `blocks[b]`.
+    /// The leaves' primitives as SIMD blocks: a leaf naming block `b` and `count` holds them
+    /// in lanes `0..count` of `blocks[b]`.
     blocks: Vec<Tri4>,
     /// How far behind its origin every ray starts.
     backoff: f32,
@@ -166,7 +167,7 @@ impl Accel {
     /// Panics if the tree would need a traversal stack deeper than 128 entries (a binary tree
     /// more than about 80 levels deep, far beyond any scene of 134 M triangles or fewer).
     pub fn build(scene: &Scene) -> Accel {
-        let built = build::build(&triangles(scene));
+        let built = build::build(&primitives(scene));
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
         let scale = scene.scale();
         Accel {
@@ -419,7 +420,7 @@ mod tests {
     }
 
     fn check_accel(accel: &Accel, scene: &Scene, rays: usize, seed: u64) {
-        let tris = triangles(scene);
+        let tris = primitives(scene);
         assert_eq!(accel.primitive_count(), tris.len(), "the BVH holds every primitive once");
         let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
@@ -520,7 +521,7 @@ mod speed {
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         let t0 = std::time::Instant::now();
         let accel = Accel::build(&scene);
-        eprintln!("build {:?}, {} nodes, {} tris", t0.elapsed(), accel.nodes.len(), accel.primitive_count());
+        eprintln!("build {:?}, {} nodes, {} primitives", t0.elapsed(), accel.nodes.len(), accel.primitive_count());
         let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
         let u = |r: &mut Xoshiro256PlusPlus| (r.next_u32() >> 8) as f32 / (1u32 << 24) as f32;

@@ -110,8 +110,9 @@ impl Node {
 }
 
 /// A single-ray test of a node's child boxes: the mask of boxes the ray is inside of somewhere
-/// in `[t_min, t_max]`, and their entry distances (at least `t_min`) by slot. Implementations may round differently (FMA or not) but are
-/// all conservative, so answers never depend on which one ran.
+/// in `[t_min, t_max]`, and their entry distances (at least `t_min`) by slot. Implementations
+/// may round differently (FMA or not) but are all conservative, so answers never depend on
+/// which one ran.
 pub trait BoxTest {
     /// `t_min`: where the ray's hits begin. Boxes it leaves before then are culled, such as
     /// the flat box of the wall a walk ray starts on, which it leaves within its backoff.
