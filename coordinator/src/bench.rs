@@ -11,7 +11,7 @@
 //! `segments.f32`, little-endian) so that `docs/bench/embree.py` traces exactly the same rays.
 
 use rayon::prelude::*;
-use relight_engine::bvh::{PacketScratch, Plane, ShadowTarget};
+use relight_engine::bvh::{PacketScratch, Plane, ShadowTarget, Visits};
 use relight_engine::rng::{Stream, StreamKind};
 use relight_engine::sampling::cosine_hemisphere;
 use relight_engine::Renderer;
@@ -28,6 +28,12 @@ pub struct RayBench {
     pub nearest_rays_per_second: [f64; 2],
     pub occlusion_rays_per_second: [f64; 2],
     pub nearest_hits: usize,
+    /// BVH nodes and leaf blocks a nearest-hit ray visits on average: the tree's quality,
+    /// free of timing noise.
+    pub nodes_per_nearest_ray: f64,
+    /// Wide nodes of the BVH.
+    pub nodes: usize,
+    pub blocks_per_nearest_ray: f64,
     /// Shadow rays per second through `Accel::occluded_many` on one thread (reuse-loop rays).
     pub packet_shadow_rays_per_second: f64,
     /// The time of one such shadow ray over that of one nearest-hit ray (one thread).
@@ -157,6 +163,11 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         })
         .count();
     let (packet_rate, packet_disagreements) = shadow_packets(renderer, &planes, count / 16);
+    let mut visits = Visits::default();
+    for i in 0..count {
+        renderer.accel.nearest_counted(rays.origins[i], rays.directions[i], &planes[rays.planes[i]], &mut visits);
+    }
+    let per_ray = |total: u64| total as f64 / count.max(1) as f64;
     Ok(RayBench {
         packet_shadow_rays_per_second: packet_rate,
         shadow_ray_cost: n1 / packet_rate,
@@ -168,6 +179,9 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         nearest_rays_per_second: [n1, n2],
         occlusion_rays_per_second: [o1, o2],
         nearest_hits: hits,
+        nodes_per_nearest_ray: per_ray(visits.nodes),
+        nodes: renderer.accel.node_count(),
+        blocks_per_nearest_ray: per_ray(visits.blocks),
         occluded: blocked,
     })
 }

@@ -11,7 +11,7 @@
 //! - [`scene`]: patches, their validation and `patch_size` splitting.
 //! - [`light`]: the rectangular emitter's pose per frame.
 //! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
-//! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (built from obvhs).
+//! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (binned SAH).
 //! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge.
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.

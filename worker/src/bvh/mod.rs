@@ -1,5 +1,5 @@
 //! Ray queries over the patches: nearest hit and any-hit occlusion, on our own wide BVH
-//! (8 children per node, built from an obvhs binary tree by `build.rs`), traversed
+//! (8 children per node, built top-down by binned SAH in `sah.rs` and `build.rs`), traversed
 //! with SSE or AVX2 box tests (`node.rs`) and SIMD Möller–Trumbore tests of triangles and
 //! parallelograms (`triangle.rs`);
 //! the shadow rays of one path vertex are traced together as packets (`packet.rs`).
@@ -22,6 +22,7 @@
 mod build;
 mod node;
 mod packet;
+mod sah;
 mod triangle;
 
 pub use packet::{PacketScratch, ShadowTarget};
@@ -34,8 +35,11 @@ use triangle::{Ray, Rays4, Tri, Tri4};
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
 const PARALLEL: f32 = 0.99999;
 
-/// Entries of a traversal stack; [`Accel::build`] checks that the tree never needs more.
-const STACK: usize = 128;
+/// Entries of a traversal stack; [`Accel::build`] checks that the tree never needs more. Below
+/// 2^32 primitives a tree is at most `sah::SAH_DEPTH + 11` levels deep (median splits into 8
+/// equal children from that depth on), and a traversal keeps at most 7 siblings per level.
+const STACK: usize = 256;
+const _: () = assert!((sah::SAH_DEPTH + 11) * (WIDTH - 1) <= STACK);
 
 /// Whether this CPU runs the AVX2 + FMA box test.
 fn avx_available() -> bool {
@@ -136,6 +140,37 @@ impl Plane {
     }
 }
 
+/// Nodes and leaf blocks visited by traversals ([`Accel::nearest_counted`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Visits {
+    pub nodes: u64,
+    pub blocks: u64,
+}
+
+/// What a traversal counts: nothing (`()`, compiled away) or [`Visits`].
+trait Tally {
+    fn node(&mut self);
+    fn block(&mut self);
+}
+
+impl Tally for () {
+    #[inline(always)]
+    fn node(&mut self) {}
+    #[inline(always)]
+    fn block(&mut self) {}
+}
+
+impl Tally for Visits {
+    #[inline(always)]
+    fn node(&mut self) {
+        self.nodes += 1;
+    }
+    #[inline(always)]
+    fn block(&mut self) {
+        self.blocks += 1;
+    }
+}
+
 /// A nearest hit: the patch and the distance from the true origin.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Hit {
@@ -164,8 +199,8 @@ pub struct Accel {
 impl Accel {
     /// Builds the BVH over the scene's patches (each one parallelogram or a triangle fan).
     ///
-    /// Panics if the tree would need a traversal stack deeper than 128 entries (a binary tree
-    /// more than about 80 levels deep, far beyond any scene of 134 M triangles or fewer).
+    /// Panics if the tree would need a traversal stack deeper than [`STACK`] entries, which the
+    /// builder's depth limit rules out (`sah::SAH_DEPTH`).
     pub fn build(scene: &Scene) -> Accel {
         let built = build::build(&primitives(scene));
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
@@ -219,22 +254,39 @@ impl Accel {
     /// The nearest patch hit along the unit `direction`, ignoring triangles in `skip`'s plane.
     #[inline]
     pub fn nearest(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+        self.nearest_tallied(origin, direction, skip, &mut ())
+    }
+
+    /// [`Accel::nearest`], adding the nodes and leaf blocks it visits to `visits` (for
+    /// benchmarks: how good a tree is, free of timing noise).
+    pub fn nearest_counted(&self, origin: Vec3, direction: Vec3, skip: &Plane, visits: &mut Visits) -> Option<Hit> {
+        self.nearest_tallied(origin, direction, skip, visits)
+    }
+
+    #[inline(always)]
+    fn nearest_tallied<T: Tally>(&self, origin: Vec3, direction: Vec3, skip: &Plane, tally: &mut T) -> Option<Hit> {
         #[cfg(target_arch = "x86_64")]
         if self.avx {
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
-            return unsafe { self.nearest_avx(origin, direction, skip) };
+            return unsafe { self.nearest_avx(origin, direction, skip, tally) };
         }
-        self.nearest_with::<BoxRay>(origin, direction, skip)
+        self.nearest_with::<BoxRay, T>(origin, direction, skip, tally)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn nearest_avx(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
-        self.nearest_with::<node::AvxRay>(origin, direction, skip)
+    unsafe fn nearest_avx<T: Tally>(&self, origin: Vec3, direction: Vec3, skip: &Plane, tally: &mut T) -> Option<Hit> {
+        self.nearest_with::<node::AvxRay, T>(origin, direction, skip, tally)
     }
 
     #[inline(always)]
-    fn nearest_with<B: BoxTest>(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+    fn nearest_with<B: BoxTest, T: Tally>(
+        &self,
+        origin: Vec3,
+        direction: Vec3,
+        skip: &Plane,
+        tally: &mut T,
+    ) -> Option<Hit> {
         let ray = self.ray(origin, direction, f32::INFINITY);
         let boxes = B::new(ray.origin, ray.direction, ray.tmin);
         let splat = Rays4::splat(&ray);
@@ -244,6 +296,7 @@ impl Accel {
         let mut node = 0usize;
         loop {
             let current = &self.nodes[node];
+            tally.node();
             let (mask, near) = boxes.hit(current, best_t);
             // Leaves first: their hits shorten the ray before the inner children are ordered.
             let mut leaves = mask & current.leaves;
@@ -252,6 +305,7 @@ impl Accel {
                 leaves &= leaves - 1;
                 let Ok((block, _)) = current.children[slot].decode() else { unreachable!("slot {slot} is a leaf") };
                 let block = &self.blocks[block];
+                tally.block();
                 let t4 = block.intersect(&splat);
                 let mut lanes = (t4.cmplt(Vec4::INFINITY) & t4.cmple(Vec4::splat(best_t))).bitmask();
                 if lanes != 0 {
@@ -365,6 +419,11 @@ impl Accel {
                 None => return false,
             }
         }
+    }
+
+    /// Wide nodes of the tree.
+    pub fn node_count(&self) -> usize {
+        self.nodes.len()
     }
 
     /// Primitives (triangles and parallelograms) in the leaves.
@@ -512,11 +571,15 @@ mod speed {
     use rand_core::{RngCore, SeedableRng};
     use rand_xoshiro::Xoshiro256PlusPlus;
 
-    /// Not a test: `cargo test -p relight-worker --lib speed -- --ignored --nocapture`.
+    /// Not a test: `cargo test --release -p relight-worker --lib speed -- --ignored --nocapture`;
+    /// `SCENE=cornell` (a folder of `scenes/`) or `SCENE=/path/to/job.toml` picks the scene.
     #[test]
     #[ignore]
     fn rays_per_second() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(std::env::var("SCENE").map_or(
+            "../scenes/paper/job.toml".into(),
+            |s| if s.starts_with('/') { s } else { format!("../scenes/{s}/job.toml") },
+        ));
         let bundle = Bundle::load(&path).unwrap();
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         let t0 = std::time::Instant::now();
@@ -544,6 +607,12 @@ mod speed {
                 hits += accel.nearest(o, d, &planes[i]).map_or(0, |h| h.patch as u64);
             }
             let nearest = rays.len() as f64 / t0.elapsed().as_secs_f64();
+            let mut visits = Visits::default();
+            for &(o, d, i) in &rays {
+                accel.nearest_counted(o, d, &planes[i], &mut visits);
+            }
+            let per_ray = |count: u64| count as f64 / rays.len() as f64;
+            eprintln!("per nearest ray: {:.2} nodes, {:.2} leaf blocks", per_ray(visits.nodes), per_ray(visits.blocks));
             let t0 = std::time::Instant::now();
             let mut blocked = 0u64;
             let light = Vec3::new(2.9, 2.99, 2.5);

@@ -1,0 +1,258 @@
+//! A top-down, binned surface-area-heuristic builder that makes [`WIDTH`]-wide nodes directly:
+//! a node's primitives are split in two by the best binned SAH plane, then the child of largest
+//! surface area is split again, until the node has [`WIDTH`] children or none can be split.
+//! A set of at most [`LEAF_SIZE`] primitives is one leaf (one SIMD block); larger sets become
+//! inner nodes.
+//!
+//! The cost of a split counts SIMD blocks, not primitives (`area x ceil(count / 4)`), since a
+//! leaf block costs the same ray test whether it holds one primitive or four.
+
+use glam::Vec3A;
+
+/// Primitives per leaf: one [`super::triangle::Tri4`] block.
+pub const LEAF_SIZE: usize = 4;
+/// Bins per axis of the SAH search.
+const BINS: usize = 32;
+/// Node depth from which sets are split at their median (into 8 equal children) instead of by
+/// SAH, which keeps any tree within `SAH_DEPTH + log8(primitives / 4) + 1` levels and so its
+/// traversals within their stack. SAH alone, peeling a few primitives off per level from
+/// coordinates spread exponentially, could go deeper; the scenes here stay within 6 levels
+/// (the 107,219-patch room's deepest node is at depth 5).
+pub const SAH_DEPTH: usize = 24;
+
+/// An axis-aligned box.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Aabb {
+    pub min: Vec3A,
+    pub max: Vec3A,
+}
+
+impl Aabb {
+    pub const EMPTY: Aabb = Aabb { min: Vec3A::INFINITY, max: Vec3A::NEG_INFINITY };
+
+    pub fn union(self, other: Aabb) -> Aabb {
+        Aabb { min: self.min.min(other.min), max: self.max.max(other.max) }
+    }
+
+    /// Half the surface area (zero when empty).
+    pub fn half_area(self) -> f32 {
+        let d = (self.max - self.min).max(Vec3A::ZERO);
+        d.x * d.y + d.y * d.z + d.z * d.x
+    }
+
+    pub fn centre(self) -> Vec3A {
+        (self.min + self.max) * 0.5
+    }
+}
+
+/// A primitive as the builder sees it: its (padded) box and its index in the input.
+#[derive(Clone, Copy, Debug)]
+pub struct Item {
+    pub bounds: Aabb,
+    pub index: u32,
+}
+
+/// One child of a node being built: a range of the item array and its bounds.
+#[derive(Clone, Debug)]
+pub struct Set {
+    pub range: std::ops::Range<usize>,
+    pub bounds: Aabb,
+}
+
+impl Set {
+    pub fn new(items: &[Item], range: std::ops::Range<usize>) -> Set {
+        let bounds = items[range.clone()].iter().fold(Aabb::EMPTY, |b, item| b.union(item.bounds));
+        Set { range, bounds }
+    }
+
+    pub fn len(&self) -> usize {
+        self.range.len()
+    }
+
+    pub fn is_leaf(&self) -> bool {
+        self.len() <= LEAF_SIZE
+    }
+}
+
+/// SIMD blocks a set of `count` primitives needs as leaves.
+fn blocks(count: usize) -> f32 {
+    count.div_ceil(LEAF_SIZE) as f32
+}
+
+/// The children of the node at `depth` over `set`: at most `width` sets partitioning its range
+/// (reordering `items` within it). Splits the splittable child of largest area (of most items
+/// from [`SAH_DEPTH`] on, so that median splits make the node's children equal) until the node
+/// is full.
+pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> Vec<Set> {
+    let median = depth >= SAH_DEPTH;
+    let mut children = vec![set];
+    while children.len() < width {
+        let priority = |c: &Set| if median { c.len() as f32 } else { c.bounds.half_area() };
+        let widest = children
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| !c.is_leaf())
+            .max_by(|a, b| priority(a.1).total_cmp(&priority(b.1)))
+            .map(|(i, _)| i);
+        let Some(i) = widest else { break };
+        let (left, right) = if median { split_median(items, &children[i]) } else { split(items, &children[i]) };
+        children.splice(i..=i, [left, right]);
+    }
+    children
+}
+
+/// The bounds of the centres of a set's items.
+fn centroid_bounds(items: &[Item]) -> Aabb {
+    items.iter().fold(Aabb::EMPTY, |b, item| Aabb {
+        min: b.min.min(item.bounds.centre()),
+        max: b.max.max(item.bounds.centre()),
+    })
+}
+
+/// Splits a set of at least two items in halves by their centres along the axis where those
+/// spread most (ties by index, so the split is the same on every run).
+fn split_median(items: &mut [Item], set: &Set) -> (Set, Set) {
+    let range = set.range.clone();
+    let extent = {
+        let c = centroid_bounds(&items[range.clone()]);
+        c.max - c.min
+    };
+    let axis = if extent.x >= extent.y && extent.x >= extent.z {
+        0
+    } else if extent.y >= extent.z {
+        1
+    } else {
+        2
+    };
+    items[range.clone()]
+        .sort_by(|a, b| a.bounds.centre()[axis].total_cmp(&b.bounds.centre()[axis]).then(a.index.cmp(&b.index)));
+    let middle = range.start + range.len() / 2;
+    (Set::new(items, range.start..middle), Set::new(items, middle..range.end))
+}
+
+/// Splits a set of more than one item in two non-empty sets by the least-cost binned SAH plane
+/// over the three axes of its centroids' bounds, or at the median index when every centroid
+/// coincides.
+fn split(items: &mut [Item], set: &Set) -> (Set, Set) {
+    let range = set.range.clone();
+    assert!(range.len() >= 2, "splitting a set of {} items", range.len());
+    let centroids = centroid_bounds(&items[range.clone()]);
+    let extent = centroids.max - centroids.min;
+    let mut best: Option<(f32, usize, usize)> = None; // (cost, axis, bins on the left)
+    for axis in 0..3 {
+        // (Also skips a NaN extent; scenes are validated finite.)
+        if extent[axis].is_nan() || extent[axis] <= 0.0 {
+            continue;
+        }
+        let bin_of = |item: &Item| bin(item.bounds.centre()[axis], centroids.min[axis], extent[axis]);
+        let mut counts = [0usize; BINS];
+        let mut bounds = [Aabb::EMPTY; BINS];
+        for item in &items[range.clone()] {
+            let b = bin_of(item);
+            counts[b] += 1;
+            bounds[b] = bounds[b].union(item.bounds);
+        }
+        // Right-to-left sweep: the cost of the right side of every plane.
+        let mut right_cost = [0f32; BINS];
+        let (mut area, mut count) = (Aabb::EMPTY, 0);
+        for b in (1..BINS).rev() {
+            area = area.union(bounds[b]);
+            count += counts[b];
+            right_cost[b] = area.half_area() * blocks(count);
+        }
+        let (mut area, mut count) = (Aabb::EMPTY, 0);
+        for b in 0..BINS - 1 {
+            area = area.union(bounds[b]);
+            count += counts[b];
+            if count == 0 || count == range.len() {
+                continue;
+            }
+            let cost = area.half_area() * blocks(count) + right_cost[b + 1];
+            if best.is_none_or(|(c, _, _)| cost < c) {
+                best = Some((cost, axis, b + 1));
+            }
+        }
+    }
+    let middle = match best {
+        Some((_, axis, left_bins)) => {
+            let slice = &mut items[range.clone()];
+            let left =
+                partition(slice, |item| bin(item.bounds.centre()[axis], centroids.min[axis], extent[axis]) < left_bins);
+            range.start + left
+        }
+        None => range.start + range.len() / 2,
+    };
+    (Set::new(items, range.start..middle), Set::new(items, middle..range.end))
+}
+
+/// The bin of centroid coordinate `c` over `[min, min + extent]`.
+#[inline]
+fn bin(c: f32, min: f32, extent: f32) -> usize {
+    (((c - min) / extent * BINS as f32) as usize).min(BINS - 1)
+}
+
+/// Moves the items satisfying `left` to the front, keeping both sides in their order (so the
+/// build does not depend on how a sort breaks ties); returns how many went left.
+fn partition(items: &mut [Item], left: impl Fn(&Item) -> bool) -> usize {
+    let (l, r): (Vec<Item>, Vec<Item>) = items.iter().partition(|item| left(item));
+    let count = l.len();
+    for (slot, item) in items.iter_mut().zip(l.into_iter().chain(r)) {
+        *slot = item;
+    }
+    count
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn item(x: f32, index: u32) -> Item {
+        Item { bounds: Aabb { min: Vec3A::new(x, 0.0, 0.0), max: Vec3A::new(x + 1.0, 1.0, 0.0) }, index }
+    }
+
+    #[test]
+    fn splits_partition_the_set_into_at_most_width_children() {
+        let mut items: Vec<Item> = (0..100).map(|i| item((i * 37 % 100) as f32, i)).collect();
+        let set = Set::new(&items, 0..100);
+        let children = split_node(&mut items, set, 8, 0);
+        assert_eq!(children.len(), 8);
+        assert_eq!(children.iter().map(Set::len).sum::<usize>(), 100);
+        for pair in children.windows(2) {
+            assert_eq!(pair[0].range.end, pair[1].range.start);
+        }
+        let mut seen: Vec<u32> = items.iter().map(|i| i.index).collect();
+        seen.sort();
+        assert!(seen.iter().copied().eq(0..100));
+    }
+
+    #[test]
+    fn deep_nodes_split_into_equal_children() {
+        let mut items: Vec<Item> = (0..64).map(|i| item(1.1f32.powi(i), i as u32)).collect();
+        let set = Set::new(&items, 0..64);
+        let children = split_node(&mut items, set, 8, SAH_DEPTH);
+        assert!(children.iter().all(|c| c.len() == 8), "{:?}", children.iter().map(Set::len).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn coincident_centroids_split_at_the_median() {
+        let mut items: Vec<Item> = (0..9).map(|i| item(0.0, i)).collect();
+        let children = {
+            let set = Set::new(&items, 0..9);
+            split_node(&mut items, set, 8, 0)
+        };
+        assert!(children.iter().all(Set::is_leaf));
+        assert_eq!(children.iter().map(Set::len).sum::<usize>(), 9);
+    }
+
+    #[test]
+    fn a_row_splits_between_its_halves() {
+        // Two clusters far apart: the first split separates them.
+        let mut items: Vec<Item> = (0..8).map(|i| item(if i < 4 { i as f32 } else { 100.0 + i as f32 }, i)).collect();
+        let children = {
+            let set = Set::new(&items, 0..8);
+            split_node(&mut items, set, 2, 0)
+        };
+        assert_eq!(children.len(), 2);
+        assert!(children.iter().all(|c| c.len() == 4));
+    }
+}
