@@ -28,12 +28,12 @@ pub struct RayBench {
     pub nearest_rays_per_second: [f64; 2],
     pub occlusion_rays_per_second: [f64; 2],
     pub nearest_hits: usize,
-    /// BVH nodes and leaf blocks a nearest-hit ray visits on average: the tree's quality,
-    /// free of timing noise.
+    /// BVH nodes and leaves a nearest-hit ray visits on average: the tree's quality, free of
+    /// timing noise.
     pub nodes_per_nearest_ray: f64,
+    pub leaves_per_nearest_ray: f64,
     /// Wide nodes of the BVH.
     pub nodes: usize,
-    pub blocks_per_nearest_ray: f64,
     /// Shadow rays per second through `Accel::occluded_many` on one thread (reuse-loop rays).
     pub packet_shadow_rays_per_second: f64,
     /// The time of one such shadow ray over that of one nearest-hit ray (one thread).
@@ -181,7 +181,7 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         nearest_hits: hits,
         nodes_per_nearest_ray: per_ray(visits.nodes),
         nodes: renderer.accel.node_count(),
-        blocks_per_nearest_ray: per_ray(visits.blocks),
+        leaves_per_nearest_ray: per_ray(visits.leaves),
         occluded: blocked,
     })
 }

@@ -69,11 +69,11 @@ for scene in ["paper", "cornell"]:
                  f"{rn[0]/e['nearest_rays_per_second']:.2f} | {ro[0]/1e6:.2f} M | {ro[1]/1e6:.2f} M | {e['occlusion_rays_per_second']/1e6:.2f} M | "
                  f"{ro[0]/e['occlusion_rays_per_second']:.2f} |")
     lines.append("")
-lines += ["The tree (relight's own binned-SAH 8-wide BVH): its nodes, and the nodes and 4-primitive leaf blocks a nearest-hit "
-          "ray of the table above visits on average (counted, so free of timing noise):", "",
-          "| scene | nodes | nodes per nearest ray | leaf blocks per nearest ray |", "|---|---|---|---|"]
+lines += ["The tree (relight's own binned-SAH 8-wide BVH, leaves of up to 8 primitives): its nodes, and the nodes and leaves a "
+          "nearest-hit ray of the table above visits on average (counted, so free of timing noise):", "",
+          "| scene | nodes | nodes per nearest ray | leaves per nearest ray |", "|---|---|---|---|"]
 for scene, r in bench.items():
-    lines.append(f"| {scene} | {r['nodes']} | {r['nodes_per_nearest_ray']:.2f} | {r['blocks_per_nearest_ray']:.2f} |")
+    lines.append(f"| {scene} | {r['nodes']} | {r['nodes_per_nearest_ray']:.2f} | {r['leaves_per_nearest_ray']:.2f} |")
 lines += ["", "Shadow rays as the reuse loop traces them (from first hits of light paths to the same light point at the "
           "other positions, one vertex's rays at a time through `Accel::occluded_many`: coherent ones as packets, one thread):", "",
           "| scene | shadow rays/s | cost of one shadow ray / one nearest-hit ray | answers differing from single rays |", "|---|---|---|---|"]

@@ -1,6 +1,6 @@
 //! Building the wide BVH: the binned-SAH splitter ([`super::sah`]) cuts each node's primitives
 //! into up to [`WIDTH`] children, and we emit them depth first as [`Node`]s, each leaf's
-//! primitives stored as one SIMD block.
+//! primitives stored as one or two consecutive SIMD blocks.
 //!
 //! This replaced a collapse of obvhs's binary PLOC tree, whose 8-wide nodes a walk ray visited
 //! 12 to 17 % more often (8.03 against 7.15 nodes per ray on the paper scene, 10.74 against
@@ -13,7 +13,8 @@ use super::triangle::{Tri, Tri4, BARY_EPS};
 /// The nodes (root first) and the leaves' primitives.
 pub struct Built {
     pub nodes: Vec<Node>,
-    /// The leaves' primitives as SIMD blocks (at most four each, unused lanes degenerate).
+    /// The leaves' primitives as SIMD blocks (four each, unused lanes degenerate); a leaf of
+    /// more than four primitives fills two consecutive blocks.
     pub blocks: Vec<Tri4>,
     /// The most children a traversal ever has pending: a bound on its stack.
     pub max_pending: usize,
@@ -57,7 +58,7 @@ fn emit(items: &mut [Item], set: Set, tris: &[Tri], out: &mut Built, depth: usiz
 fn leaf(items: &[Item], set: &Set, tris: &[Tri], out: &mut Built) -> Child {
     let prims: Vec<Tri> = items[set.range.clone()].iter().map(|item| tris[item.index as usize]).collect();
     let block = out.blocks.len() as u32;
-    out.blocks.push(Tri4::new(&prims));
+    out.blocks.extend(prims.chunks(4).map(Tri4::new));
     Child::leaf(block, prims.len() as u32)
 }
 

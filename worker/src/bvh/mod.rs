@@ -20,6 +20,7 @@
 //! any distance are kept.
 
 mod build;
+mod leaf;
 mod node;
 mod packet;
 mod sah;
@@ -29,8 +30,9 @@ pub use packet::{PacketScratch, ShadowTarget};
 
 use crate::scene::Scene;
 use glam::{Vec3, Vec3A, Vec4};
+use leaf::{LeafTest, SseLeaf};
 use node::{BoxRay, BoxTest, Node, MARGIN, WIDTH};
-use triangle::{Ray, Rays4, Tri, Tri4};
+use triangle::{Ray, Tri, Tri4};
 
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
 const PARALLEL: f32 = 0.99999;
@@ -140,24 +142,25 @@ impl Plane {
     }
 }
 
-/// Nodes and leaf blocks visited by traversals ([`Accel::nearest_counted`]).
+/// Nodes and leaves visited by traversals ([`Accel::nearest_counted`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Visits {
     pub nodes: u64,
-    pub blocks: u64,
+    /// Leaves tested (each one or two blocks, one SIMD test on AVX2).
+    pub leaves: u64,
 }
 
 /// What a traversal counts: nothing (`()`, compiled away) or [`Visits`].
 trait Tally {
     fn node(&mut self);
-    fn block(&mut self);
+    fn leaf(&mut self);
 }
 
 impl Tally for () {
     #[inline(always)]
     fn node(&mut self) {}
     #[inline(always)]
-    fn block(&mut self) {}
+    fn leaf(&mut self) {}
 }
 
 impl Tally for Visits {
@@ -166,8 +169,8 @@ impl Tally for Visits {
         self.nodes += 1;
     }
     #[inline(always)]
-    fn block(&mut self) {
-        self.blocks += 1;
+    fn leaf(&mut self) {
+        self.leaves += 1;
     }
 }
 
@@ -183,7 +186,7 @@ pub struct Accel {
     /// Wide nodes, the root first.
     nodes: Vec<Node>,
     /// The leaves' primitives as SIMD blocks: a leaf naming block `b` and `count` holds them
-    /// in lanes `0..count` of `blocks[b]`.
+    /// in lanes `0..count` of `blocks[b..]` (four per block, so one or two blocks).
     blocks: Vec<Tri4>,
     /// How far behind its origin every ray starts.
     backoff: f32,
@@ -223,11 +226,23 @@ impl Accel {
             && (triangle::dot(plane.normal, tri.v0) - plane.offset).abs() < self.plane_eps
     }
 
-    /// [`Accel::excluded`] for the four lanes of a leaf.
+    /// [`Accel::excluded`] for the four lanes of a block.
     #[inline(always)]
     fn excluded4(&self, block: &Tri4, plane: &Plane) -> u32 {
         let normal = [Vec4::splat(plane.normal.x), Vec4::splat(plane.normal.y), Vec4::splat(plane.normal.z)];
         block.in_plane(normal, Vec4::splat(plane.offset), Vec4::splat(self.plane_eps))
+    }
+
+    /// [`Accel::excluded`] for the lanes of a leaf's blocks (lanes `4 b..` from block `b`).
+    #[inline(always)]
+    fn excluded_lanes(&self, blocks: &[Tri4], plane: &Plane) -> u32 {
+        blocks.iter().enumerate().fold(0, |mask, (b, block)| mask | self.excluded4(block, plane) << (4 * b))
+    }
+
+    /// The blocks of the leaf of `count` primitives starting at block `first`.
+    #[inline(always)]
+    fn leaf_blocks(&self, first: usize, count: usize) -> &[Tri4] {
+        &self.blocks[first..first + count.div_ceil(4)]
     }
 
     /// The ray from `backoff` behind `origin` along the unit `direction`, hits counting from
@@ -257,7 +272,7 @@ impl Accel {
         self.nearest_tallied(origin, direction, skip, &mut ())
     }
 
-    /// [`Accel::nearest`], adding the nodes and leaf blocks it visits to `visits` (for
+    /// [`Accel::nearest`], adding the nodes and leaves it visits to `visits` (for
     /// benchmarks: how good a tree is, free of timing noise).
     pub fn nearest_counted(&self, origin: Vec3, direction: Vec3, skip: &Plane, visits: &mut Visits) -> Option<Hit> {
         self.nearest_tallied(origin, direction, skip, visits)
@@ -270,17 +285,17 @@ impl Accel {
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
             return unsafe { self.nearest_avx(origin, direction, skip, tally) };
         }
-        self.nearest_with::<BoxRay, T>(origin, direction, skip, tally)
+        self.nearest_with::<BoxRay, SseLeaf, T>(origin, direction, skip, tally)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn nearest_avx<T: Tally>(&self, origin: Vec3, direction: Vec3, skip: &Plane, tally: &mut T) -> Option<Hit> {
-        self.nearest_with::<node::AvxRay, T>(origin, direction, skip, tally)
+        self.nearest_with::<node::AvxRay, leaf::AvxLeaf, T>(origin, direction, skip, tally)
     }
 
     #[inline(always)]
-    fn nearest_with<B: BoxTest, T: Tally>(
+    fn nearest_with<B: BoxTest, L: LeafTest, T: Tally>(
         &self,
         origin: Vec3,
         direction: Vec3,
@@ -289,7 +304,7 @@ impl Accel {
     ) -> Option<Hit> {
         let ray = self.ray(origin, direction, f32::INFINITY);
         let boxes = B::new(ray.origin, ray.direction, ray.tmin);
-        let splat = Rays4::splat(&ray);
+        let leaf = L::new(&ray);
         // The least (t, patch) so far.
         let (mut best_t, mut best_patch) = (f32::INFINITY, u32::MAX);
         let mut stack = Stack::<(u32, f32)>::new();
@@ -303,18 +318,17 @@ impl Accel {
             while leaves != 0 {
                 let slot = leaves.trailing_zeros() as usize;
                 leaves &= leaves - 1;
-                let Ok((block, _)) = current.children[slot].decode() else { unreachable!("slot {slot} is a leaf") };
-                let block = &self.blocks[block];
-                tally.block();
-                let t4 = block.intersect(&splat);
-                let mut lanes = (t4.cmplt(Vec4::INFINITY) & t4.cmple(Vec4::splat(best_t))).bitmask();
+                let Ok((first, count)) = current.children[slot].decode() else { unreachable!("slot {slot} is a leaf") };
+                let blocks = self.leaf_blocks(first, count);
+                tally.leaf();
+                let (ts, mut lanes) = leaf.hits(blocks, best_t);
                 if lanes != 0 {
-                    lanes &= !self.excluded4(block, skip);
+                    lanes &= !self.excluded_lanes(blocks, skip);
                 }
                 while lanes != 0 {
                     let lane = lanes.trailing_zeros() as usize;
                     lanes &= lanes - 1;
-                    let (t, patch) = (t4[lane], block.patch[lane]);
+                    let (t, patch) = (ts[lane], blocks[lane / 4].patch[lane % 4]);
                     if t < best_t || (t == best_t && patch < best_patch) {
                         (best_t, best_patch) = (t, patch);
                     }
@@ -370,31 +384,32 @@ impl Accel {
             // SAFETY: as in `nearest`.
             return unsafe { self.occluded_avx(ray, from_plane, to_plane) };
         }
-        self.occluded_with::<BoxRay>(ray, from_plane, to_plane)
+        self.occluded_with::<BoxRay, SseLeaf>(ray, from_plane, to_plane)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn occluded_avx(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
-        self.occluded_with::<node::AvxRay>(ray, from_plane, to_plane)
+        self.occluded_with::<node::AvxRay, leaf::AvxLeaf>(ray, from_plane, to_plane)
     }
 
     #[inline(always)]
-    fn occluded_with<B: BoxTest>(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
+    fn occluded_with<B: BoxTest, L: LeafTest>(&self, ray: &Ray, from_plane: &Plane, to_plane: &Plane) -> bool {
         let boxes = B::new(ray.origin, ray.direction, ray.tmin);
-        let splat = Rays4::splat(ray);
+        let leaf = L::new(ray);
         self.traverse_any(
             |node| boxes.hit(node, ray.tmax).0,
-            |block, _| {
-                let block = &self.blocks[block];
-                let hits = block.intersect(&splat).cmplt(Vec4::INFINITY).bitmask();
-                hits != 0 && hits & !self.excluded4(block, from_plane) & !self.excluded4(block, to_plane) != 0
+            |first, count| {
+                let blocks = self.leaf_blocks(first, count);
+                let (_, hits) = leaf.hits(blocks, f32::INFINITY);
+                hits != 0
+                    && hits & !self.excluded_lanes(blocks, from_plane) & !self.excluded_lanes(blocks, to_plane) != 0
             },
         )
     }
 
     /// Depth-first traversal for any-hit queries: enters the children `enter(node)` selects,
-    /// calls `leaf(block, triangle count)` on each leaf, and stops as soon as `leaf` returns
+    /// calls `leaf(first block, primitive count)` on each leaf, and stops as soon as `leaf` returns
     /// true. Returns whether it stopped.
     #[inline(always)]
     fn traverse_any(&self, mut enter: impl FnMut(&Node) -> u32, mut leaf: impl FnMut(usize, usize) -> bool) -> bool {
@@ -612,7 +627,7 @@ mod speed {
                 accel.nearest_counted(o, d, &planes[i], &mut visits);
             }
             let per_ray = |count: u64| count as f64 / rays.len() as f64;
-            eprintln!("per nearest ray: {:.2} nodes, {:.2} leaf blocks", per_ray(visits.nodes), per_ray(visits.blocks));
+            eprintln!("per nearest ray: {:.2} nodes, {:.2} leaves", per_ray(visits.nodes), per_ray(visits.leaves));
             let t0 = std::time::Instant::now();
             let mut blocked = 0u64;
             let light = Vec3::new(2.9, 2.99, 2.5);

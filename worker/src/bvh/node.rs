@@ -12,16 +12,16 @@ use glam::{Vec3A, Vec4};
 /// Relative widening of every far distance (and of the current nearest hit) in box tests.
 pub const MARGIN: f32 = 1.0 / 4096.0;
 
-/// A child slot: an inner node, or a leaf (bit 31): `count` triangles in lanes `0..count` of
-/// leaf block `block`.
+/// A child slot: an inner node, or a leaf (bit 31): `count` primitives in lanes `0..count` of
+/// the leaf blocks from `block` on (four per block).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Child(u32);
 
 const LEAF_BIT: u32 = 1 << 31;
 /// Bits of a leaf's triangle count.
 const COUNT_BITS: u32 = 4;
-/// The largest triangle count of one leaf (a block holds four).
-pub const MAX_LEAF: u32 = 4;
+/// The largest primitive count of one leaf (two blocks of four: one AVX register's lanes).
+pub const MAX_LEAF: u32 = 8;
 /// The largest block index a leaf can name (so at most about 537 M triangles).
 pub const MAX_BLOCK: u32 = (1 << (31 - COUNT_BITS)) - 1;
 
@@ -35,7 +35,7 @@ impl Child {
     }
 
     pub fn leaf(block: u32, count: u32) -> Child {
-        assert!((1..=MAX_LEAF).contains(&count), "a leaf holds 1..={MAX_LEAF} triangles, not {count}");
+        assert!((1..=MAX_LEAF).contains(&count), "a leaf holds 1..={MAX_LEAF} primitives, not {count}");
         assert!(block <= MAX_BLOCK, "leaf block {block} overflows the leaf encoding");
         Child(LEAF_BIT | block << COUNT_BITS | count)
     }

@@ -121,13 +121,14 @@ impl Accel {
         let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
         self.traverse_any(
             |node| node.hit_packet(&boxes),
-            |block, count| {
+            |first, count| {
                 // Triangles in the vertex's own plane never block, nor those with the vertex
                 // and every light point on one side: neither needs a ray test.
-                let block = &self.blocks[block];
-                let skip = self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
-                for lane in (0..count).filter(|lane| skip >> lane & 1 == 0) {
-                    active = self.block(&block.lane(lane), &lanes[..groups], active, packet, targets, blocked);
+                for (b, block) in self.leaf_blocks(first, count).iter().enumerate() {
+                    let skip = self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
+                    for lane in (0..(count - 4 * b).min(4)).filter(|lane| skip >> lane & 1 == 0) {
+                        active = self.block(&block.lane(lane), &lanes[..groups], active, packet, targets, blocked);
+                    }
                 }
                 active == 0
             },

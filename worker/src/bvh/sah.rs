@@ -1,16 +1,19 @@
 //! A top-down, binned surface-area-heuristic builder that makes [`WIDTH`]-wide nodes directly:
 //! a node's primitives are split in two by the best binned SAH plane, then the child of largest
 //! surface area is split again, until the node has [`WIDTH`] children or none can be split.
-//! A set of at most [`LEAF_SIZE`] primitives is one leaf (one SIMD block); larger sets become
-//! inner nodes.
+//! A set of at most [`LEAF_SIZE`] primitives is one leaf (one or two [`super::triangle::Tri4`]
+//! blocks, tested by one eight-lane AVX test); larger sets become inner nodes.
 //!
-//! The cost of a split counts SIMD blocks, not primitives (`area x ceil(count / 4)`), since a
-//! leaf block costs the same ray test whether it holds one primitive or four.
+//! The cost of a split counts leaf tests, not primitives (`area x ceil(count / 8)`), since a
+//! leaf costs the same ray test whether it holds one primitive or eight. (Counting 4-primitive
+//! blocks instead measured the same within noise, with 570 nodes instead of 526 on the paper
+//! scene.)
 
 use glam::Vec3A;
 
-/// Primitives per leaf: one [`super::triangle::Tri4`] block.
-pub const LEAF_SIZE: usize = 4;
+/// Primitives per leaf: at most two [`super::triangle::Tri4`] blocks, one AVX register's lanes
+/// ([`super::leaf`]).
+pub const LEAF_SIZE: usize = 8;
 /// Bins per axis of the SAH search.
 const BINS: usize = 32;
 /// Node depth from which sets are split at their median (into 8 equal children) instead of by
@@ -74,7 +77,7 @@ impl Set {
     }
 }
 
-/// SIMD blocks a set of `count` primitives needs as leaves.
+/// Leaf tests a set of `count` primitives needs as leaves.
 fn blocks(count: usize) -> f32 {
     count.div_ceil(LEAF_SIZE) as f32
 }
@@ -235,24 +238,24 @@ mod tests {
 
     #[test]
     fn coincident_centroids_split_at_the_median() {
-        let mut items: Vec<Item> = (0..9).map(|i| item(0.0, i)).collect();
+        let mut items: Vec<Item> = (0..17).map(|i| item(0.0, i)).collect();
         let children = {
-            let set = Set::new(&items, 0..9);
+            let set = Set::new(&items, 0..17);
             split_node(&mut items, set, 8, 0)
         };
         assert!(children.iter().all(Set::is_leaf));
-        assert_eq!(children.iter().map(Set::len).sum::<usize>(), 9);
+        assert_eq!(children.iter().map(Set::len).sum::<usize>(), 17);
     }
 
     #[test]
     fn a_row_splits_between_its_halves() {
         // Two clusters far apart: the first split separates them.
-        let mut items: Vec<Item> = (0..8).map(|i| item(if i < 4 { i as f32 } else { 100.0 + i as f32 }, i)).collect();
+        let mut items: Vec<Item> = (0..16).map(|i| item(if i < 8 { i as f32 } else { 100.0 + i as f32 }, i)).collect();
         let children = {
-            let set = Set::new(&items, 0..8);
+            let set = Set::new(&items, 0..16);
             split_node(&mut items, set, 2, 0)
         };
         assert_eq!(children.len(), 2);
-        assert!(children.iter().all(|c| c.len() == 4));
+        assert!(children.iter().all(|c| c.len() == 8));
     }
 }

@@ -1,5 +1,5 @@
 //! The ray–triangle test: Möller–Trumbore with a small barycentric tolerance — the scalar
-//! reference, one ray against a leaf's four triangles ([`Tri4`]), and four rays against one
+//! reference, one ray against a block of four triangles ([`Tri4`]), and four rays against one
 //! triangle ([`Tri::hits4`], for packets), one SSE lane each.
 //!
 //! A "triangle" here is `v0 + u e1 + v e2` over `u, v >= 0` and either `u + v <= 1` (a
@@ -114,11 +114,11 @@ impl Tri {
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
 pub struct Tri4 {
-    v0: [Vec4; 3],
-    e1: [Vec4; 3],
-    e2: [Vec4; 3],
+    pub(super) v0: [Vec4; 3],
+    pub(super) e1: [Vec4; 3],
+    pub(super) e2: [Vec4; 3],
     /// [`Tri::w`] per lane.
-    w: Vec4,
+    pub(super) w: Vec4,
     pub patch: [u32; 4],
     /// [`Tri::normal`] per lane.
     normal: [Vec4; 3],

@@ -1,0 +1,179 @@
+//! The leaf test: one ray against a leaf's one or two [`Tri4`] blocks (up to eight primitives),
+//! four lanes at a time on SSE ([`SseLeaf`]) or all eight in one AVX register ([`AvxLeaf`]).
+//! Both perform [`super::triangle::Tri::intersect`]'s IEEE operations lane by lane (no fused
+//! multiply-adds), so every lane's `t` is bit for bit the scalar reference's (tested in
+//! `tests::avx_lanes_match_sse_lanes`).
+
+use super::triangle::{Ray, Rays4, Tri4};
+use glam::Vec4;
+
+/// Blocks a leaf may span.
+pub const MAX_BLOCKS: usize = 2;
+
+/// One ray prepared for leaf tests.
+pub trait LeafTest {
+    fn new(ray: &Ray) -> Self;
+    /// `t` per lane of `blocks` (lanes `4 b..4 b + 4` from `blocks[b]`; `INFINITY` for a miss or
+    /// a missing block) and the mask of lanes hit at `t <= best`.
+    fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32);
+}
+
+/// Four lanes per SSE register: the blocks one after the other.
+pub struct SseLeaf(Rays4);
+
+impl LeafTest for SseLeaf {
+    #[inline(always)]
+    fn new(ray: &Ray) -> Self {
+        SseLeaf(Rays4::splat(ray))
+    }
+
+    #[inline(always)]
+    fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32) {
+        debug_assert!((1..=MAX_BLOCKS).contains(&blocks.len()));
+        let mut ts = [f32::INFINITY; 4 * MAX_BLOCKS];
+        let mut mask = 0;
+        for (b, block) in blocks.iter().enumerate() {
+            let t = block.intersect(&self.0);
+            mask |= (t.cmplt(Vec4::INFINITY) & t.cmple(Vec4::splat(best))).bitmask() << (4 * b);
+            ts[4 * b..4 * b + 4].copy_from_slice(&t.to_array());
+        }
+        (ts, mask)
+    }
+}
+
+/// All eight lanes in one AVX register: a second block fills the upper half. Only constructed
+/// where the CPU has AVX2 (`Accel::build`).
+#[cfg(target_arch = "x86_64")]
+pub struct AvxLeaf {
+    sse: SseLeaf,
+    origin: [std::arch::x86_64::__m256; 3],
+    direction: [std::arch::x86_64::__m256; 3],
+    tmin: std::arch::x86_64::__m256,
+    tmax: std::arch::x86_64::__m256,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl LeafTest for AvxLeaf {
+    #[inline(always)]
+    fn new(ray: &Ray) -> Self {
+        use std::arch::x86_64::_mm256_set1_ps;
+        // SAFETY (all intrinsics here): constructed and used only inside functions compiled
+        // with `#[target_feature(enable = "avx2,fma")]`, called after detecting both.
+        unsafe {
+            let splat3 = |v: glam::Vec3A| [_mm256_set1_ps(v.x), _mm256_set1_ps(v.y), _mm256_set1_ps(v.z)];
+            AvxLeaf {
+                sse: SseLeaf::new(ray),
+                origin: splat3(ray.origin),
+                direction: splat3(ray.direction),
+                tmin: _mm256_set1_ps(ray.tmin),
+                tmax: _mm256_set1_ps(ray.tmax),
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32) {
+        use std::arch::x86_64::*;
+        let [a, b] = blocks else { return self.sse.hits(blocks, best) };
+        // SAFETY: as in `new`.
+        unsafe {
+            let pair = |row: fn(&Tri4) -> &[Vec4; 3]| -> [__m256; 3] {
+                std::array::from_fn(|axis| _mm256_set_m128(row(b)[axis].into(), row(a)[axis].into()))
+            };
+            let (v0, e1, e2) = (pair(|x| &x.v0), pair(|x| &x.e1), pair(|x| &x.e2));
+            let w = _mm256_set_m128(b.w.into(), a.w.into());
+            let (mul, sub, add) = (_mm256_mul_ps, _mm256_sub_ps, _mm256_add_ps);
+            let dot = |x: [__m256; 3], y: [__m256; 3]| add(add(mul(x[0], y[0]), mul(x[1], y[1])), mul(x[2], y[2]));
+            let [dx, dy, dz] = self.direction;
+            // The operations of `triangle::moller4`, in its order.
+            let p = [
+                sub(mul(dy, e2[2]), mul(dz, e2[1])),
+                sub(mul(dz, e2[0]), mul(dx, e2[2])),
+                sub(mul(dx, e2[1]), mul(dy, e2[0])),
+            ];
+            let det = dot(e1, p);
+            let inv = _mm256_div_ps(_mm256_set1_ps(1.0), det);
+            let s = [sub(self.origin[0], v0[0]), sub(self.origin[1], v0[1]), sub(self.origin[2], v0[2])];
+            let u = mul(dot(s, p), inv);
+            let q = [
+                sub(mul(s[1], e1[2]), mul(s[2], e1[1])),
+                sub(mul(s[2], e1[0]), mul(s[0], e1[2])),
+                sub(mul(s[0], e1[1]), mul(s[1], e1[0])),
+            ];
+            let v = mul(dot(self.direction, q), inv);
+            let t = mul(dot(e2, q), inv);
+            let (lo, hi) =
+                (_mm256_set1_ps(-super::triangle::BARY_EPS), _mm256_set1_ps(1.0 + super::triangle::BARY_EPS));
+            let and = _mm256_and_ps;
+            let hit = and(
+                and(
+                    and(_mm256_cmp_ps::<_CMP_NEQ_UQ>(det, _mm256_setzero_ps()), _mm256_cmp_ps::<_CMP_GE_OQ>(u, lo)),
+                    and(_mm256_cmp_ps::<_CMP_LE_OQ>(u, hi), _mm256_cmp_ps::<_CMP_GE_OQ>(v, lo)),
+                ),
+                and(
+                    and(_mm256_cmp_ps::<_CMP_LE_OQ>(add(v, mul(w, u)), hi), _mm256_cmp_ps::<_CMP_GE_OQ>(t, self.tmin)),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(t, self.tmax),
+                ),
+            );
+            let t = _mm256_blendv_ps(_mm256_set1_ps(f32::INFINITY), t, hit);
+            let mut ts = [0.0f32; 4 * MAX_BLOCKS];
+            _mm256_storeu_ps(ts.as_mut_ptr(), t);
+            let within = and(hit, _mm256_cmp_ps::<_CMP_LE_OQ>(t, _mm256_set1_ps(best)));
+            (ts, _mm256_movemask_ps(within) as u32)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bvh::triangle::Tri;
+    use glam::Vec3A;
+    use rand_core::{RngCore, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    fn point(rng: &mut Xoshiro256PlusPlus) -> Vec3A {
+        let mut unit = || (rng.next_u32() >> 8) as f32 / (1u32 << 24) as f32 - 0.5;
+        Vec3A::new(unit(), unit(), unit())
+    }
+
+    /// Both leaf tests give the same `t` bits and masks on every lane, for leaves of one block
+    /// and of two, triangles and parallelograms, with and without a bound on `t`.
+    #[test]
+    fn avx_lanes_match_sse_lanes() {
+        #[cfg(target_arch = "x86_64")]
+        if super::super::avx_available() {
+            // SAFETY: AVX2 and FMA were just detected.
+            unsafe { compare_avx_with_sse() };
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn compare_avx_with_sse() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(17);
+        let mut hits = 0;
+        for round in 0..20_000 {
+            let prims: Vec<Tri> = (0..1 + rng.next_u32() % 8)
+                .map(|i| {
+                    let (a, b, c) = (point(&mut rng), point(&mut rng), point(&mut rng));
+                    if rng.next_u32() % 2 == 0 {
+                        Tri::new(a, b, c, i)
+                    } else {
+                        Tri::parallelogram(a, b, c, i)
+                    }
+                })
+                .collect();
+            let blocks: Vec<Tri4> = prims.chunks(4).map(Tri4::new).collect();
+            let origin = point(&mut rng) * 4.0;
+            let target = prims[0].v0 + prims[0].e1 * 0.3 + prims[0].e2 * 0.3 + point(&mut rng) * 0.5;
+            let ray = Ray { origin, direction: (target - origin).normalize(), tmin: 0.01, tmax: 10.0 };
+            let best = if round % 3 == 0 { f32::INFINITY } else { 1.0 + point(&mut rng).x * 4.0 };
+            let (sse, avx) = (SseLeaf::new(&ray).hits(&blocks, best), AvxLeaf::new(&ray).hits(&blocks, best));
+            assert_eq!(sse.1, avx.1, "masks of round {round}");
+            assert_eq!(sse.0.map(f32::to_bits), avx.0.map(f32::to_bits), "t of round {round}");
+            hits += sse.1.count_ones();
+        }
+        assert!(hits > 5_000, "only {hits} lane hits: the test rays are not meaningful");
+    }
+}
