@@ -135,6 +135,24 @@ impl Partial {
         (whole + (scaled - whole as f64 >= 0.5) as i64).max(0) as u64
     }
 
+    /// Asks the cache for the accumulators of `patch` over `frames` (a hint: no effect on
+    /// values). They are contiguous, patch-major.
+    #[inline(always)]
+    pub fn prefetch(&self, patch: usize, frames: std::ops::Range<usize>) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let start = (patch * self.frames + frames.start - self.frame_offset) * 3;
+            let end = (patch * self.frames + frames.end - self.frame_offset) * 3;
+            let base = self.values.as_ptr() as *const i8;
+            // Every cache line of the range, 8 values per line.
+            for word in (start..end).step_by(8).chain(std::iter::once(end - 1)) {
+                // SAFETY: prefetching never faults, whatever the address.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(word * 8)) };
+            }
+        }
+    }
+
     /// Adds the fixed-point `amounts` of the three channels at `(patch, frame)`.
     #[inline(always)]
     pub fn add_rgb(&mut self, patch: usize, frame: usize, amounts: [u64; 3]) {

@@ -220,39 +220,52 @@ impl Renderer {
         let mut throughput = [1.0f64; 3];
         let mut bounces = 0u32;
         loop {
-            // Step 3: deposit into every frame the path serves.
             stats.hits += 1;
-            for &(frame, base) in &scratch.frames {
-                let amounts = std::array::from_fn(|c| Partial::quantise(base[c] * throughput[c]));
-                partial.add_rgb(patch, frame as usize, amounts);
+            // Step 3 comes after the next ray: this hit's accumulators are requested from memory
+            // now and added to once that ray is traced, when they have arrived (a classical
+            // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
+            let (hit_patch, hit_throughput) = (patch, throughput);
+            if let (Some(&(first, _)), Some(&(last, _))) = (scratch.frames.first(), scratch.frames.last()) {
+                partial.prefetch(hit_patch, first as usize..last as usize + 1);
             }
-            // Step 4: Russian roulette with q = max_c rho[c].
-            let rho = self.scene.patches[patch].reflectance;
-            let q = rho[0].max(rho[1]).max(rho[2]);
-            if !(rng.next_f32() < q) {
-                return;
-            }
-            bounces += 1;
-            if bounces == MAX_BOUNCES {
-                stats.truncated += 1;
-                return;
-            }
-            for c in 0..3 {
-                throughput[c] *= rho[c] as f64 / q as f64;
-            }
-            let surface = &self.scene.patches[patch];
-            if self.settings.walk == WalkMode::Discrete {
-                point = surface.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
-            }
-            let facing = if direction.dot(surface.normal) < 0.0 { surface.normal } else { -surface.normal };
-            direction = cosine_hemisphere(facing, &mut rng);
-            stats.rays_nearest += 1;
-            let Some(next) = self.accel.nearest(point, direction, &self.patch_planes[patch]) else {
-                stats.escaped += 1;
-                return;
+            let walks_on = 'bounce: {
+                // Step 4: Russian roulette with q = max_c rho[c].
+                let rho = self.scene.patches[patch].reflectance;
+                let q = rho[0].max(rho[1]).max(rho[2]);
+                if !(rng.next_f32() < q) {
+                    break 'bounce false;
+                }
+                bounces += 1;
+                if bounces == MAX_BOUNCES {
+                    stats.truncated += 1;
+                    break 'bounce false;
+                }
+                for c in 0..3 {
+                    throughput[c] *= rho[c] as f64 / q as f64;
+                }
+                let surface = &self.scene.patches[patch];
+                if self.settings.walk == WalkMode::Discrete {
+                    point = surface.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
+                }
+                let facing = if direction.dot(surface.normal) < 0.0 { surface.normal } else { -surface.normal };
+                direction = cosine_hemisphere(facing, &mut rng);
+                stats.rays_nearest += 1;
+                let Some(next) = self.accel.nearest(point, direction, &self.patch_planes[patch]) else {
+                    stats.escaped += 1;
+                    break 'bounce false;
+                };
+                patch = next.patch as usize;
+                point += direction * next.distance;
+                true
             };
-            patch = next.patch as usize;
-            point += direction * next.distance;
+            // Step 3: deposit the hit into every frame the path serves.
+            for &(frame, base) in &scratch.frames {
+                let amounts = std::array::from_fn(|c| Partial::quantise(base[c] * hit_throughput[c]));
+                partial.add_rgb(hit_patch, frame as usize, amounts);
+            }
+            if !walks_on {
+                return;
+            }
         }
     }
 
