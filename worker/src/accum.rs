@@ -153,6 +153,64 @@ impl Partial {
         }
     }
 
+    /// Adds one hit's deposits on `patch`: for each `(frame, base)` of `frames`,
+    /// `quantise(base[c] * throughput[c])` per channel (the walk's step 3; with reuse, one entry
+    /// per frame the path serves). `avx`: take the AVX2 path (four lanes per frame; the same
+    /// integers, tested in `tests::avx_deposits_equal_scalar_ones`); only where the CPU has AVX2.
+    #[inline(always)]
+    pub fn deposit(&mut self, patch: usize, frames: &[(u32, [f64; 3])], throughput: [f64; 3], avx: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if avx {
+            // SAFETY: callers pass `avx` only where the CPU has AVX2 (`crate::simd::use_avx`).
+            return unsafe { self.deposit_avx(patch, frames, throughput) };
+        }
+        self.deposit_scalar(patch, frames, throughput);
+    }
+
+    fn deposit_scalar(&mut self, patch: usize, frames: &[(u32, [f64; 3])], throughput: [f64; 3]) {
+        for &(frame, base) in frames {
+            let amounts = std::array::from_fn(|c| Partial::quantise(base[c] * throughput[c]));
+            self.add_rgb(patch, frame as usize, amounts);
+        }
+    }
+
+    /// [`Partial::deposit`] with a frame's three channels in the lanes of one AVX2 register.
+    /// [`Partial::quantise`] for `0 <= scaled < 2^51` (every deposit but degenerate ones; others
+    /// take the scalar path): `trunc` is `(x + 2^52) - 2^52`, less one where that rounded up, and
+    /// the integer is read from the bits of `q + 2^52`. All exact, so the same integers.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn deposit_avx(&mut self, patch: usize, frames: &[(u32, [f64; 3])], throughput: [f64; 3]) {
+        use std::arch::x86_64::*;
+        let magic = _mm256_set1_pd((1u64 << 52) as f64);
+        let (one, half, limit) = (_mm256_set1_pd(1.0), _mm256_set1_pd(0.5), _mm256_set1_pd((1u64 << 51) as f64));
+        let lanes = _mm256_set_pd(0.0, throughput[2], throughput[1], throughput[0]);
+        let scale = _mm256_set1_pd(SCALE);
+        for &(frame, base) in frames {
+            let scaled = _mm256_mul_pd(_mm256_mul_pd(_mm256_set_pd(0.0, base[2], base[1], base[0]), lanes), scale);
+            let in_range = _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_GE_OQ>(scaled, _mm256_setzero_pd()),
+                _mm256_cmp_pd::<_CMP_LT_OQ>(scaled, limit),
+            );
+            if _mm256_movemask_pd(in_range) & 0b111 != 0b111 {
+                self.deposit_scalar(patch, &[(frame, base)], throughput);
+                continue;
+            }
+            let nearest = _mm256_sub_pd(_mm256_add_pd(scaled, magic), magic);
+            let whole = _mm256_sub_pd(nearest, _mm256_and_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(nearest, scaled), one));
+            let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(scaled, whole), half), one);
+            let units = _mm256_sub_epi64(
+                _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
+                _mm256_castpd_si256(magic),
+            );
+            // Scalar adds: masked vector loads and stores of neighbouring frames' slots stall
+            // on store forwarding.
+            let mut amounts = [0u64; 4];
+            _mm256_storeu_si256(amounts.as_mut_ptr() as *mut __m256i, units);
+            self.add_rgb(patch, frame as usize, [amounts[0], amounts[1], amounts[2]]);
+        }
+    }
+
     /// Adds the fixed-point `amounts` of the three channels at `(patch, frame)`.
     #[inline(always)]
     pub fn add_rgb(&mut self, patch: usize, frame: usize, amounts: [u64; 3]) {
@@ -221,6 +279,55 @@ mod tests {
     use super::*;
     use rand_core::{RngCore, SeedableRng};
     use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// The AVX2 deposits give the scalar ones' integers and overflow flag: random deposits,
+    /// ties at half a unit, values near the fast path's bounds, negatives, NaN and infinities.
+    #[test]
+    fn avx_deposits_equal_scalar_ones() {
+        if !crate::simd::avx_available() {
+            return;
+        }
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
+        let special = [
+            0.0,
+            -0.0,
+            0.5 / SCALE,
+            1.5 / SCALE,
+            2.5 / SCALE,
+            1.0,
+            2f64.powi(14),
+            2f64.powi(15) * 0.999_999_9,
+            2f64.powi(15),
+            2f64.powi(16) + 0.5 / SCALE,
+            -1e-300,
+            -3.5 / SCALE,
+            f64::NAN,
+            f64::INFINITY,
+            1e300,
+        ];
+        let pick = |rng: &mut Xoshiro256PlusPlus| match rng.next_u32() % 4 {
+            0 => special[rng.next_u32() as usize % special.len()],
+            1 => (rng.next_u64() % 4096) as f64 / SCALE + 0.5 / SCALE,
+            _ => (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64,
+        };
+        let (patches, frames) = (7, 5);
+        let mut scalar = Partial::zeroed_span(patches, 3, frames);
+        let mut avx = scalar.clone();
+        for _ in 0..20_000 {
+            let patch = rng.next_u32() as usize % patches;
+            let mut served = Vec::new();
+            for f in 0..frames as u32 {
+                if rng.next_u32() % 3 != 0 {
+                    served.push((3 + f, [pick(&mut rng), pick(&mut rng), pick(&mut rng)]));
+                }
+            }
+            let throughput = [pick(&mut rng).abs().min(1.0), 1.0, pick(&mut rng).abs().min(1.0)];
+            scalar.deposit(patch, &served, throughput, false);
+            avx.deposit(patch, &served, throughput, true);
+        }
+        assert_eq!(avx, scalar);
+        assert!(scalar.overflowed, "the test should reach an overflow (1e300 deposits saturate)");
+    }
 
     #[test]
     fn quantise_rounds_like_f64_round() {

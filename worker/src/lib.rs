@@ -13,6 +13,7 @@
 //! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
 //! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (binned SAH).
 //! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge.
+//! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
 //!
@@ -30,6 +31,7 @@ pub mod reference;
 pub mod rng;
 pub mod sampling;
 pub mod scene;
+pub mod simd;
 pub mod trace;
 
 pub use accum::{Partial, TraceStats};

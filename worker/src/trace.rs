@@ -65,6 +65,8 @@ pub struct Renderer {
     phi_ref: f64,
     /// Squared distances are clamped to at least this in the weights.
     min_r2: f64,
+    /// Whether deposits take the AVX2 path ([`Partial::deposit`]; the same integers).
+    avx: bool,
 }
 
 /// Live counters for a progress display (relaxed atomics; they never feed the result).
@@ -108,7 +110,8 @@ impl Renderer {
             .map(|p| [p.power.x as f64 / phi_ref, p.power.y as f64 / phi_ref, p.power.z as f64 / phi_ref])
             .collect();
         let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
-        Renderer { scene, accel, light, settings, patch_planes, light_planes, relative_power, phi_ref, min_r2 }
+        let avx = crate::simd::use_avx();
+        Renderer { scene, accel, light, settings, patch_planes, light_planes, relative_power, phi_ref, min_r2, avx }
     }
 
     pub fn frames(&self) -> usize {
@@ -259,10 +262,7 @@ impl Renderer {
                 true
             };
             // Step 3: deposit the hit into every frame the path serves.
-            for &(frame, base) in &scratch.frames {
-                let amounts = std::array::from_fn(|c| Partial::quantise(base[c] * hit_throughput[c]));
-                partial.add_rgb(hit_patch, frame as usize, amounts);
-            }
+            partial.deposit(hit_patch, &scratch.frames, hit_throughput, self.avx);
             if !walks_on {
                 return;
             }

@@ -142,7 +142,7 @@ mod tests {
     #[test]
     fn avx_lanes_match_sse_lanes() {
         #[cfg(target_arch = "x86_64")]
-        if super::super::avx_available() {
+        if crate::simd::avx_available() {
             // SAFETY: AVX2 and FMA were just detected.
             unsafe { compare_avx_with_sse() };
         }

@@ -43,19 +43,7 @@ const PARALLEL: f32 = 0.99999;
 const STACK: usize = 256;
 const _: () = assert!((sah::SAH_DEPTH + 11) * (WIDTH - 1) <= STACK);
 
-/// Whether this CPU runs the AVX2 + FMA box test.
-fn avx_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
-/// Whether to use the AVX2 box test: where the CPU has it, unless `RELIGHT_SIMD=sse` asks for
-/// the baseline path (to check on one machine that both give the same bits).
-fn use_avx() -> bool {
-    avx_available() && std::env::var("RELIGHT_SIMD").map_or(true, |v| v != "sse")
-}
+use crate::simd::use_avx;
 
 /// The scene's primitives: a patch that is a parallelogram as one, any other as its fan of
 /// triangles, each with the patch's index.
@@ -487,7 +475,7 @@ mod tests {
 
     fn check_scene(scene: &Scene, rays: usize, seed: u64) {
         let mut accel = Accel::build(scene);
-        for avx in [false, avx_available()] {
+        for avx in [false, crate::simd::avx_available()] {
             accel.avx = avx;
             check_accel(&accel, scene, rays, seed);
         }
