@@ -153,62 +153,24 @@ impl Partial {
         }
     }
 
-    /// Adds one hit's deposits on `patch`: for each `(frame, base)` of `frames`,
-    /// `quantise(base[c] * throughput[c])` per channel (the walk's step 3; with reuse, one entry
-    /// per frame the path serves). `avx`: take the AVX2 path (four lanes per frame; the same
-    /// integers, tested in `tests::avx_deposits_equal_scalar_ones`); only where the CPU has AVX2.
+    /// Adds one hit's deposits on `patch` (the walk's step 3) into the frames
+    /// `first..first + bases.len() / 3`: `quantise(bases[3 i + c] * throughput[c])` into channel
+    /// `c` of frame `first + i` (a base of 0, for a frame the path does not serve, adds 0). The
+    /// frames' accumulators are one contiguous run, patch-major. `avx`: take the AVX2 path (four
+    /// values per register, the same integers: `tests::avx_deposits_equal_scalar_ones`); only
+    /// where the CPU has AVX2.
     #[inline(always)]
-    pub fn deposit(&mut self, patch: usize, frames: &[(u32, [f64; 3])], throughput: [f64; 3], avx: bool) {
+    pub fn deposit(&mut self, patch: usize, first: usize, bases: &[f64], throughput: [f64; 3], avx: bool) {
+        assert!(bases.len() % 3 == 0, "bases come in threes, not {}", bases.len());
+        let start = (patch * self.frames + first - self.frame_offset) * 3;
+        let run = &mut self.values[start..start + bases.len()];
         #[cfg(target_arch = "x86_64")]
         if avx {
             // SAFETY: callers pass `avx` only where the CPU has AVX2 (`crate::simd::use_avx`).
-            return unsafe { self.deposit_avx(patch, frames, throughput) };
+            self.overflowed |= unsafe { deposit_avx(run, bases, throughput) };
+            return;
         }
-        self.deposit_scalar(patch, frames, throughput);
-    }
-
-    fn deposit_scalar(&mut self, patch: usize, frames: &[(u32, [f64; 3])], throughput: [f64; 3]) {
-        for &(frame, base) in frames {
-            let amounts = std::array::from_fn(|c| Partial::quantise(base[c] * throughput[c]));
-            self.add_rgb(patch, frame as usize, amounts);
-        }
-    }
-
-    /// [`Partial::deposit`] with a frame's three channels in the lanes of one AVX2 register.
-    /// [`Partial::quantise`] for `0 <= scaled < 2^51` (every deposit but degenerate ones; others
-    /// take the scalar path): `trunc` is `(x + 2^52) - 2^52`, less one where that rounded up, and
-    /// the integer is read from the bits of `q + 2^52`. All exact, so the same integers.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn deposit_avx(&mut self, patch: usize, frames: &[(u32, [f64; 3])], throughput: [f64; 3]) {
-        use std::arch::x86_64::*;
-        let magic = _mm256_set1_pd((1u64 << 52) as f64);
-        let (one, half, limit) = (_mm256_set1_pd(1.0), _mm256_set1_pd(0.5), _mm256_set1_pd((1u64 << 51) as f64));
-        let lanes = _mm256_set_pd(0.0, throughput[2], throughput[1], throughput[0]);
-        let scale = _mm256_set1_pd(SCALE);
-        for &(frame, base) in frames {
-            let scaled = _mm256_mul_pd(_mm256_mul_pd(_mm256_set_pd(0.0, base[2], base[1], base[0]), lanes), scale);
-            let in_range = _mm256_and_pd(
-                _mm256_cmp_pd::<_CMP_GE_OQ>(scaled, _mm256_setzero_pd()),
-                _mm256_cmp_pd::<_CMP_LT_OQ>(scaled, limit),
-            );
-            if _mm256_movemask_pd(in_range) & 0b111 != 0b111 {
-                self.deposit_scalar(patch, &[(frame, base)], throughput);
-                continue;
-            }
-            let nearest = _mm256_sub_pd(_mm256_add_pd(scaled, magic), magic);
-            let whole = _mm256_sub_pd(nearest, _mm256_and_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(nearest, scaled), one));
-            let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(scaled, whole), half), one);
-            let units = _mm256_sub_epi64(
-                _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
-                _mm256_castpd_si256(magic),
-            );
-            // Scalar adds: masked vector loads and stores of neighbouring frames' slots stall
-            // on store forwarding.
-            let mut amounts = [0u64; 4];
-            _mm256_storeu_si256(amounts.as_mut_ptr() as *mut __m256i, units);
-            self.add_rgb(patch, frame as usize, [amounts[0], amounts[1], amounts[2]]);
-        }
+        self.overflowed |= deposit_scalar(run, bases, throughput);
     }
 
     /// Adds the fixed-point `amounts` of the three channels at `(patch, frame)`.
@@ -274,6 +236,73 @@ impl Partial {
     }
 }
 
+/// [`Partial::deposit`]'s additions, one value at a time; returns whether any carried out.
+fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
+    let mut carried = false;
+    for (values, bases) in run.chunks_exact_mut(3).zip(bases.chunks_exact(3)) {
+        for c in 0..3 {
+            let (sum, carry) = values[c].overflowing_add(Partial::quantise(bases[c] * throughput[c]));
+            values[c] = sum;
+            carried |= carry;
+        }
+    }
+    carried
+}
+
+/// [`deposit_scalar`] twelve values (four frames) at a time in three AVX2 registers, the
+/// throughput's channels repeating across them. [`Partial::quantise`] for `0 <= x < 2^51`
+/// (every deposit but degenerate ones; a block holding another value, and the last values,
+/// take the scalar path): `trunc x` is `(x + 2^52) - 2^52`, less one where that rounded up, and
+/// the integer is read from the bits of `q + 2^52`. All exact, so the same integers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
+    use std::arch::x86_64::*;
+    let [r, g, b] = throughput;
+    let pattern = [_mm256_set_pd(r, b, g, r), _mm256_set_pd(g, r, b, g), _mm256_set_pd(b, g, r, b)];
+    let magic = _mm256_set1_pd((1u64 << 52) as f64);
+    let (one, half, limit) = (_mm256_set1_pd(1.0), _mm256_set1_pd(0.5), _mm256_set1_pd((1u64 << 51) as f64));
+    let (scale, sign) = (_mm256_set1_pd(SCALE), _mm256_set1_epi64x(i64::MIN));
+    let mut carries = _mm256_setzero_si256();
+    let mut carried = false;
+    let blocks = bases.len() / 12;
+    for (values, bases) in run.chunks_exact_mut(12).zip(bases.chunks_exact(12)) {
+        let scaled: [__m256d; 3] = std::array::from_fn(|k| {
+            _mm256_mul_pd(_mm256_mul_pd(_mm256_loadu_pd(bases[4 * k..].as_ptr()), pattern[k]), scale)
+        });
+        let in_range = scaled.iter().fold(0b1111, |mask, &x| {
+            let ok = _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()),
+                _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit),
+            );
+            mask & _mm256_movemask_pd(ok)
+        });
+        if in_range != 0b1111 {
+            carried |= deposit_scalar(values, bases, throughput);
+            continue;
+        }
+        for (k, x) in scaled.into_iter().enumerate() {
+            let nearest = _mm256_sub_pd(_mm256_add_pd(x, magic), magic);
+            let whole = _mm256_sub_pd(nearest, _mm256_and_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(nearest, x), one));
+            let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(x, whole), half), one);
+            let units = _mm256_sub_epi64(
+                _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
+                _mm256_castpd_si256(magic),
+            );
+            let at = values[4 * k..].as_mut_ptr() as *mut __m256i;
+            let old = _mm256_loadu_si256(at);
+            let sum = _mm256_add_epi64(old, units);
+            // Unsigned `sum < old`: a carry out.
+            carries =
+                _mm256_or_si256(carries, _mm256_cmpgt_epi64(_mm256_xor_si256(old, sign), _mm256_xor_si256(sum, sign)));
+            _mm256_storeu_si256(at, sum);
+        }
+    }
+    // The last values, fewer than twelve (channels still in step: blocks hold whole frames).
+    carried |= deposit_scalar(&mut run[12 * blocks..], &bases[12 * blocks..], throughput);
+    carried || _mm256_movemask_epi8(carries) != 0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -310,20 +339,18 @@ mod tests {
             1 => (rng.next_u64() % 4096) as f64 / SCALE + 0.5 / SCALE,
             _ => (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64,
         };
-        let (patches, frames) = (7, 5);
+        let (patches, frames) = (7, 9);
         let mut scalar = Partial::zeroed_span(patches, 3, frames);
         let mut avx = scalar.clone();
         for _ in 0..20_000 {
             let patch = rng.next_u32() as usize % patches;
-            let mut served = Vec::new();
-            for f in 0..frames as u32 {
-                if rng.next_u32() % 3 != 0 {
-                    served.push((3 + f, [pick(&mut rng), pick(&mut rng), pick(&mut rng)]));
-                }
-            }
+            let first = rng.next_u32() as usize % frames;
+            let count = 1 + rng.next_u32() as usize % (frames - first);
+            let bases: Vec<f64> =
+                (0..3 * count).map(|_| if rng.next_u32() % 5 == 0 { 0.0 } else { pick(&mut rng) }).collect();
             let throughput = [pick(&mut rng).abs().min(1.0), 1.0, pick(&mut rng).abs().min(1.0)];
-            scalar.deposit(patch, &served, throughput, false);
-            avx.deposit(patch, &served, throughput, true);
+            scalar.deposit(patch, 3 + first, &bases, throughput, false);
+            avx.deposit(patch, 3 + first, &bases, throughput, true);
         }
         assert_eq!(avx, scalar);
         assert!(scalar.overflowed, "the test should reach an overflow (1e300 deposits saturate)");

@@ -80,7 +80,10 @@ pub struct Progress {
 /// and the buffers of the mixture weights.
 #[derive(Default)]
 pub struct Scratch {
-    frames: Vec<(u32, [f64; 3])>,
+    /// The frames a path deposits into, `first_frame..first_frame + bases.len() / 3`, and per
+    /// frame and channel `w_k Phi_k / Phi_ref` (zero for a frame it does not serve).
+    first_frame: usize,
+    bases: Vec<f64>,
     weights: Vec<(u32, f64)>,
     mixture: MixtureScratch,
 }
@@ -215,9 +218,12 @@ impl Renderer {
         let mut patch = hit.patch as usize;
         let mut point = x + direction * hit.distance;
         // The frames this path deposits into, with w_k * Phi_k / Phi_ref.
-        scratch.frames.clear();
         match self.settings.method {
-            Method::Classical => scratch.frames.push((j as u32, self.relative_power[j])),
+            Method::Classical => {
+                scratch.first_frame = j;
+                scratch.bases.clear();
+                scratch.bases.extend(self.relative_power[j]);
+            }
             Method::Reuse => self.reuse_weights(j, (s, t), point, patch, scratch, stats),
         }
         let mut throughput = [1.0f64; 3];
@@ -228,9 +234,7 @@ impl Renderer {
             // now and added to once that ray is traced, when they have arrived (a classical
             // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
             let (hit_patch, hit_throughput) = (patch, throughput);
-            if let (Some(&(first, _)), Some(&(last, _))) = (scratch.frames.first(), scratch.frames.last()) {
-                partial.prefetch(hit_patch, first as usize..last as usize + 1);
-            }
+            partial.prefetch(hit_patch, scratch.first_frame..scratch.first_frame + scratch.bases.len() / 3);
             let walks_on = 'bounce: {
                 // Step 4: Russian roulette with q = max_c rho[c].
                 let rho = self.scene.patches[patch].reflectance;
@@ -262,7 +266,7 @@ impl Renderer {
                 true
             };
             // Step 3: deposit the hit into every frame the path serves.
-            partial.deposit(hit_patch, &scratch.frames, hit_throughput, self.avx);
+            partial.deposit(hit_patch, scratch.first_frame, &scratch.bases, hit_throughput, self.avx);
             if !walks_on {
                 return;
             }
@@ -282,10 +286,16 @@ impl Renderer {
     ) {
         let mut weights = std::mem::take(&mut scratch.weights);
         self.mixture_weights(j, st, y, patch, &mut scratch.mixture, &mut weights, stats);
-        scratch.frames.clear();
+        // Frames ascend (`mixture_weights`), so they span `first..=last`.
+        let (first, last) = (weights[0].0 as usize, weights[weights.len() - 1].0 as usize);
+        scratch.first_frame = first;
+        scratch.bases.clear();
+        scratch.bases.resize(3 * (last + 1 - first), 0.0);
         for &(frame, w) in &weights {
             let power = self.relative_power[frame as usize];
-            scratch.frames.push((frame, [w * power[0], w * power[1], w * power[2]]));
+            let at = 3 * (frame as usize - first);
+            debug_assert!(scratch.bases[at..at + 3] == [0.0; 3], "frames repeat or descend");
+            scratch.bases[at..at + 3].copy_from_slice(&[w * power[0], w * power[1], w * power[2]]);
         }
         scratch.weights = weights;
     }
