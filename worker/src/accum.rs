@@ -145,8 +145,9 @@ impl Partial {
             let start = (patch * self.frames + frames.start - self.frame_offset) * 3;
             let end = (patch * self.frames + frames.end - self.frame_offset) * 3;
             let base = self.values.as_ptr() as *const i8;
-            // Every cache line of the range, 8 values per line.
-            for word in (start..end).step_by(8).chain(std::iter::once(end - 1)) {
+            // Every cache line of the range, 8 values per line (none for an empty range).
+            let last = (start < end).then(|| end - 1);
+            for word in (start..end).step_by(8).chain(last) {
                 // SAFETY: prefetching never faults, whatever the address.
                 unsafe { _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(word * 8)) };
             }

@@ -29,6 +29,7 @@ mod triangle;
 pub use packet::{PacketScratch, ShadowTarget};
 
 use crate::scene::Scene;
+use crate::simd::use_avx;
 use glam::{Vec3, Vec3A, Vec4};
 use leaf::{LeafTest, SseLeaf};
 use node::{BoxRay, BoxTest, Node, MARGIN, WIDTH};
@@ -42,8 +43,6 @@ const PARALLEL: f32 = 0.99999;
 /// equal children from that depth on), and a traversal keeps at most 7 siblings per level.
 const STACK: usize = 256;
 const _: () = assert!((sah::SAH_DEPTH + 11) * (WIDTH - 1) <= STACK);
-
-use crate::simd::use_avx;
 
 /// The scene's primitives: a patch that is a parallelogram as one, any other as its fan of
 /// triangles, each with the patch's index.
