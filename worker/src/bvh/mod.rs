@@ -189,7 +189,7 @@ pub struct Accel {
 impl Accel {
     /// Builds the BVH over the scene's patches (each one parallelogram or a triangle fan).
     ///
-    /// Panics if the tree would need a traversal stack deeper than [`STACK`] entries, which the
+    /// Panics if the tree would need a traversal stack deeper than 256 entries, which the
     /// builder's depth limit rules out (`sah::SAH_DEPTH`).
     pub fn build(scene: &Scene) -> Accel {
         let built = build::build(&primitives(scene));
