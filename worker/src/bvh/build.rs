@@ -9,6 +9,7 @@
 use super::node::{Child, Node, WIDTH};
 use super::sah::{self, Aabb, Item, Set};
 use super::triangle::{Tri, Tri4, BARY_EPS};
+use rayon::prelude::*;
 
 /// The nodes (root first) and the leaves' primitives.
 pub struct Built {
@@ -20,46 +21,104 @@ pub struct Built {
     pub max_pending: usize,
 }
 
+/// Sets of at least this many primitives build their inner children's subtrees in parallel.
+const PARALLEL_SET: usize = 1 << 14;
+
 pub fn build(tris: &[Tri]) -> Built {
-    let mut out = Built { nodes: Vec::new(), blocks: Vec::new(), max_pending: 0 };
+    build_with(tris, PARALLEL_SET)
+}
+
+/// [`build`], building in parallel below sets of at least `parallel_from` primitives. The tree
+/// is the same however it is built: subtrees are spliced in slot order, depth first, exactly
+/// where a sequential build emits them (`tests::parallel_builds_equal_sequential_ones`).
+fn build_with(tris: &[Tri], parallel_from: usize) -> Built {
     if tris.is_empty() {
-        out.nodes.push(Node::empty());
-        return out;
+        return Built { nodes: vec![Node::empty()], blocks: Vec::new(), max_pending: 0 };
     }
     let mut items: Vec<Item> =
         padded_boxes(tris).into_iter().enumerate().map(|(i, bounds)| Item { bounds, index: i as u32 }).collect();
-    let root = Set::new(&items, 0..items.len());
-    emit(&mut items, root, tris, &mut out, 0, 0);
-    out
+    let bounds = Set::new(&items, 0..items.len()).bounds;
+    subtree(&mut items, bounds, tris, Level { depth: 0, pending: 0, parallel_from })
 }
 
-/// Emits the node over `set` at `depth` and, recursively, its subtree; returns its position.
-/// `pending` counts the siblings left on a traversal stack above it. A root set small enough
-/// for one leaf becomes a node with that single leaf.
-fn emit(items: &mut [Item], set: Set, tris: &[Tri], out: &mut Built, depth: usize, pending: usize) -> u32 {
-    let position = out.nodes.len();
-    out.nodes.push(Node::empty());
-    let children = if set.is_leaf() { vec![set] } else { sah::split_node(items, set, WIDTH, depth) };
-    out.max_pending = out.max_pending.max(pending + children.len());
+/// Where a subtree starts: its depth, the siblings a traversal has pending above it, and the
+/// set size from which to build in parallel.
+#[derive(Clone, Copy)]
+struct Level {
+    depth: usize,
+    pending: usize,
+    parallel_from: usize,
+}
+
+/// The subtree over `items` (one set, of `bounds`): its node first, then each child's leaf
+/// blocks or subtree in slot order, with node and block indices local to it. A set small
+/// enough for one leaf becomes a node with that single leaf (only ever the root).
+fn subtree(items: &mut [Item], bounds: Aabb, tris: &[Tri], level: Level) -> Built {
+    let size = items.len();
+    let set = Set { range: 0..size, bounds };
+    let children = if set.is_leaf() { vec![set] } else { sah::split_node(items, set, WIDTH, level.depth) };
+    let below = Level { depth: level.depth + 1, pending: level.pending + children.len() - 1, ..level };
+    // Each child's items: the children partition the range in order.
+    let mut parts: Vec<&mut [Item]> = Vec::with_capacity(children.len());
+    let mut rest = items;
+    for child in &children {
+        let (part, tail) = std::mem::take(&mut rest).split_at_mut(child.len());
+        parts.push(part);
+        rest = tail;
+    }
+    let mut leaves: Vec<Option<Vec<Tri4>>> =
+        children.iter().zip(&parts).map(|(child, part)| child.is_leaf().then(|| leaf_blocks(part, tris))).collect();
+    let inner: Vec<(&mut [Item], Aabb)> = children
+        .iter()
+        .zip(parts)
+        .filter(|(child, _)| !child.is_leaf())
+        .map(|(child, part)| (part, child.bounds))
+        .collect();
+    let build = |(part, bounds): (&mut [Item], Aabb)| subtree(part, bounds, tris, below);
+    let subtrees: Vec<Built> = if size >= level.parallel_from {
+        inner.into_par_iter().map(build).collect()
+    } else {
+        inner.into_iter().map(build).collect()
+    };
+    let mut out = Built { nodes: vec![Node::empty()], blocks: Vec::new(), max_pending: level.pending + children.len() };
+    let mut subtrees = subtrees.into_iter();
     let mut node = Node::empty();
     for (slot, child) in children.iter().enumerate() {
-        let encoded = if child.is_leaf() {
-            leaf(items, child, tris, out)
-        } else {
-            Child::inner(emit(items, child.clone(), tris, out, depth + 1, pending + children.len() - 1))
+        let encoded = match leaves[slot].take() {
+            Some(blocks) => {
+                let first = out.blocks.len() as u32;
+                out.blocks.extend(blocks);
+                Child::leaf(first, child.len() as u32)
+            }
+            None => {
+                let at = out.nodes.len() as u32;
+                out.append(subtrees.next().expect("a subtree per inner child"));
+                Child::inner(at)
+            }
         };
         node.set(slot, child.bounds.min, child.bounds.max, encoded);
     }
-    out.nodes[position] = node;
-    position as u32
+    out.nodes[0] = node;
+    out
 }
 
-/// Stores a leaf set's primitives as one block.
-fn leaf(items: &[Item], set: &Set, tris: &[Tri], out: &mut Built) -> Child {
-    let prims: Vec<Tri> = items[set.range.clone()].iter().map(|item| tris[item.index as usize]).collect();
-    let block = out.blocks.len() as u32;
-    out.blocks.extend(prims.chunks(4).map(Tri4::new));
-    Child::leaf(block, prims.len() as u32)
+impl Built {
+    /// Appends a subtree built on its own, moving its node and block indices past ours.
+    fn append(&mut self, sub: Built) {
+        let (nodes, blocks) = (self.nodes.len() as u32, self.blocks.len() as u32);
+        self.nodes.extend(sub.nodes.into_iter().map(|mut node| {
+            node.relocate(nodes, blocks);
+            node
+        }));
+        self.blocks.extend(sub.blocks);
+        self.max_pending = self.max_pending.max(sub.max_pending);
+    }
+}
+
+/// A leaf's primitives as one or two blocks.
+fn leaf_blocks(items: &[Item], tris: &[Tri]) -> Vec<Tri4> {
+    let prims: Vec<Tri> = items.iter().map(|item| tris[item.index as usize]).collect();
+    prims.chunks(4).map(Tri4::new).collect()
 }
 
 /// Each primitive's bounds, grown so that a box test never culls a hit the triangle test
@@ -77,4 +136,21 @@ fn padded_boxes(tris: &[Tri]) -> Vec<Aabb> {
             Aabb { min: bounds.min - pad, max: bounds.max + pad }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bundle::Bundle;
+
+    #[test]
+    fn parallel_builds_equal_sequential_ones() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+        let bundle = Bundle::load(&path).unwrap();
+        let tris = super::super::primitives(&bundle.scene(&bundle.job().unwrap()).unwrap());
+        let (sequential, parallel) = (build_with(&tris, usize::MAX), build_with(&tris, 1));
+        assert!(sequential.nodes.len() > 100);
+        assert!(sequential.nodes == parallel.nodes && sequential.blocks == parallel.blocks);
+        assert_eq!(sequential.max_pending, parallel.max_pending);
+    }
 }

@@ -57,7 +57,7 @@ pub const WIDTH: usize = 8;
 const HALVES: usize = WIDTH / 4;
 
 /// [`WIDTH`] child boxes in structure-of-arrays form and their slots, cache-line aligned.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 #[repr(C, align(64))]
 pub struct Node {
     /// `[min x, min y, min z, max x, max y, max z]`, one lane per child, four per register.
@@ -83,6 +83,16 @@ impl Node {
         self.children[slot] = child;
         self.valid |= 1 << slot;
         self.leaves |= (child.decode().is_ok() as u32) << slot;
+    }
+
+    /// Moves the children's indices on: inner nodes by `nodes`, leaf blocks by `blocks`.
+    pub fn relocate(&mut self, nodes: u32, blocks: u32) {
+        for slot in (0..WIDTH).filter(|slot| self.valid >> slot & 1 == 1) {
+            self.children[slot] = match self.children[slot].decode() {
+                Ok((block, count)) => Child::leaf(block as u32 + blocks, count as u32),
+                Err(index) => Child::inner(index as u32 + nodes),
+            };
+        }
     }
 
     /// A packet of rays from one origin against the boxes: the mask of boxes that some ray of

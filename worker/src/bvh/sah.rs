@@ -197,11 +197,19 @@ fn bin(c: f32, min: f32, extent: f32) -> usize {
 /// Moves the items satisfying `left` to the front, keeping both sides in their order (so the
 /// build does not depend on how a sort breaks ties); returns how many went left.
 fn partition(items: &mut [Item], left: impl Fn(&Item) -> bool) -> usize {
-    let (l, r): (Vec<Item>, Vec<Item>) = items.iter().partition(|item| left(item));
-    let count = l.len();
-    for (slot, item) in items.iter_mut().zip(l.into_iter().chain(r)) {
-        *slot = item;
+    // The left ones move forward in place; the right ones wait in a buffer.
+    let mut right = Vec::new();
+    let mut count = 0;
+    for i in 0..items.len() {
+        let item = items[i];
+        if left(&item) {
+            items[count] = item;
+            count += 1;
+        } else {
+            right.push(item);
+        }
     }
+    items[count..].copy_from_slice(&right);
     count
 }
 

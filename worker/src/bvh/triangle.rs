@@ -111,7 +111,7 @@ impl Tri {
 /// Four triangles in structure-of-arrays form, one per SSE lane (a BVH leaf). Unused lanes are
 /// degenerate (`det = 0`) and never hit. What a nearest-hit test reads comes first, in the first
 /// three cache lines; the normals (read on a hit, and by packets) last.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 #[repr(C, align(64))]
 pub struct Tri4 {
     pub(super) v0: [Vec4; 3],
