@@ -98,7 +98,7 @@ impl Node {
     /// A packet of rays from one origin against the boxes: the mask of boxes that some ray of
     /// the packet may enter within its distance interval.
     #[inline(always)]
-    pub fn hit_packet(&self, packet: &BoxPacket) -> u32 {
+    fn hit_packet(&self, packet: &BoxPacket) -> u32 {
         let mut mask = 0;
         for half in 0..HALVES {
             let mut near = Vec4::splat(packet.t_min);
@@ -258,6 +258,79 @@ pub struct BoxPacket {
     far: [usize; 3],
     t_min: f32,
     t_max: f32,
+}
+
+/// An interval box test of a packet against a node's children ([`BoxPacket`] on SSE,
+/// [`AvxPacket`] with all eight children per AVX register); both conservative.
+pub trait PacketTest {
+    fn new(packet: BoxPacket) -> Self;
+    fn hit(&self, node: &Node) -> u32;
+}
+
+impl PacketTest for BoxPacket {
+    #[inline(always)]
+    fn new(packet: BoxPacket) -> Self {
+        packet
+    }
+
+    #[inline(always)]
+    fn hit(&self, node: &Node) -> u32 {
+        node.hit_packet(self)
+    }
+}
+
+/// [`BoxPacket`] in AVX registers. Only constructed where the CPU has AVX2 (`Accel::build`).
+#[cfg(target_arch = "x86_64")]
+pub struct AvxPacket {
+    origin: [std::arch::x86_64::__m256; 3],
+    inv_lo: [std::arch::x86_64::__m256; 3],
+    inv_hi: [std::arch::x86_64::__m256; 3],
+    near: [usize; 3],
+    far: [usize; 3],
+    t_min: std::arch::x86_64::__m256,
+    t_max: std::arch::x86_64::__m256,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl PacketTest for AvxPacket {
+    #[inline(always)]
+    fn new(packet: BoxPacket) -> Self {
+        use std::arch::x86_64::_mm256_set1_ps;
+        // SAFETY (all intrinsics here and in `hit`): only inside functions compiled with
+        // `#[target_feature(enable = "avx2,fma")]`, called after detecting both.
+        unsafe {
+            let wide = |v: [Vec4; 3]| [_mm256_set1_ps(v[0].x), _mm256_set1_ps(v[1].x), _mm256_set1_ps(v[2].x)];
+            AvxPacket {
+                origin: wide(packet.origin),
+                inv_lo: wide(packet.inv_lo),
+                inv_hi: wide(packet.inv_hi),
+                near: packet.near,
+                far: packet.far,
+                t_min: _mm256_set1_ps(packet.t_min),
+                t_max: _mm256_set1_ps(packet.t_max),
+            }
+        }
+    }
+
+    /// [`Node::hit_packet`] on all eight children at once, the same operations.
+    #[inline(always)]
+    fn hit(&self, node: &Node) -> u32 {
+        use std::arch::x86_64::*;
+        unsafe {
+            let row = |r: usize| _mm256_load_ps(node.bounds[r].as_ptr() as *const f32);
+            let (mut near, mut far) = (self.t_min, self.t_max);
+            for axis in 0..3 {
+                let a = _mm256_sub_ps(row(self.near[axis]), self.origin[axis]);
+                let b = _mm256_sub_ps(row(self.far[axis]), self.origin[axis]);
+                let t0 = _mm256_min_ps(_mm256_mul_ps(a, self.inv_lo[axis]), _mm256_mul_ps(a, self.inv_hi[axis]));
+                let t1 = _mm256_max_ps(_mm256_mul_ps(b, self.inv_lo[axis]), _mm256_mul_ps(b, self.inv_hi[axis]));
+                near = _mm256_max_ps(t0, near);
+                far = _mm256_min_ps(t1, far);
+            }
+            let far = _mm256_mul_ps(far, _mm256_set1_ps(1.0 + MARGIN));
+            _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(near, far)) as u32 & node.valid
+        }
+    }
 }
 
 impl BoxPacket {

@@ -2,7 +2,8 @@
 //! the other positions (the paper's `V(x_m, y)`, (5)) share their origin and nearly their
 //! direction. Consecutive rays with the same direction signs and within a cone
 //! ([`COHERENT`]) form a packet of up to [`PACKET`] rays, traced through one traversal: one
-//! interval box test per node for the whole packet ([`super::node::Node::hit_packet`]),
+//! interval box test per node for the whole packet ([`super::node::PacketTest`]; all eight children
+//! in one AVX register where the CPU has it),
 //! triangle tests four rays at a time ([`Tri::hits4`]), and a ray leaves the packet at its
 //! first blocker. A ray with no coherent neighbour is traced alone. Before any ray test, a
 //! leaf's triangles in the vertex's own plane are dropped (they never block), and so are those
@@ -12,7 +13,7 @@
 //! Each answer equals [`Accel::occluded`]'s for the same segment: the same rays, the same
 //! triangle test lane by lane, and a conservative node test.
 
-use super::node::BoxPacket;
+use super::node::{BoxPacket, PacketTest};
 use super::triangle::{Ray, Rays4, Tri};
 use super::{Accel, Plane};
 use glam::{Vec3, Vec3A};
@@ -88,12 +89,29 @@ impl Accel {
             [(index, ray)] => {
                 blocked[*index as usize] = self.occluded_ray(ray, from_plane, &targets[*index as usize].plane)
             }
-            _ => self.trace_packet(from, from_plane, rays, targets, blocked),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
+            _ if self.avx => unsafe { self.trace_packet_avx(from, from_plane, rays, targets, blocked) },
+            _ => self.trace_packet::<BoxPacket>(from, from_plane, rays, targets, blocked),
         }
     }
 
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn trace_packet_avx(
+        &self,
+        from: Vec3A,
+        from_plane: &Plane,
+        packet: &[(u32, Ray)],
+        targets: &[ShadowTarget],
+        blocked: &mut [bool],
+    ) {
+        self.trace_packet::<super::node::AvxPacket>(from, from_plane, packet, targets, blocked)
+    }
+
     /// Traces one packet of same-signed segments from `from`, setting `blocked` for each one hit.
-    fn trace_packet(
+    #[inline(always)]
+    fn trace_packet<P: PacketTest>(
         &self,
         from: Vec3A,
         from_plane: &Plane,
@@ -116,11 +134,11 @@ impl Accel {
         let (centre, half) = ((lo + hi) * 0.5, (hi - lo) * 0.5);
         // Box distances are measured from `from`, which lies `backoff` ahead of each ray's
         // origin: hits lie in [0, length) from it.
-        let boxes = BoxPacket::new(from, &inverses[..packet.len()], -2.0 * self.backoff, farthest);
+        let boxes = P::new(BoxPacket::new(from, &inverses[..packet.len()], -2.0 * self.backoff, farthest));
         let groups = packet.len().div_ceil(4);
         let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
         self.traverse_any(
-            |node| node.hit_packet(&boxes),
+            |node| boxes.hit(node),
             |first, count| {
                 // Triangles in the vertex's own plane never block, nor those with the vertex
                 // and every light point on one side: neither needs a ray test.
