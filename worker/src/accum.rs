@@ -135,6 +135,12 @@ impl Partial {
         (whole + (scaled - whole as f64 >= 0.5) as i64).max(0) as u64
     }
 
+    /// Where `(patch, frame)`'s three channels start in `values`.
+    #[inline(always)]
+    fn slot(&self, patch: usize, frame: usize) -> usize {
+        (patch * self.frames + frame - self.frame_offset) * 3
+    }
+
     /// Asks the cache for the accumulators of `patch` over `frames` (a hint: no effect on
     /// values). They are contiguous, patch-major.
     #[inline(always)]
@@ -142,8 +148,7 @@ impl Partial {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            let start = (patch * self.frames + frames.start - self.frame_offset) * 3;
-            let end = (patch * self.frames + frames.end - self.frame_offset) * 3;
+            let (start, end) = (self.slot(patch, frames.start), self.slot(patch, frames.end));
             let base = self.values.as_ptr() as *const i8;
             // Every cache line of the range, 8 values per line (none for an empty range).
             let last = (start < end).then(|| end - 1);
@@ -163,7 +168,7 @@ impl Partial {
     #[inline(always)]
     pub fn deposit(&mut self, patch: usize, first: usize, bases: &[f64], throughput: [f64; 3], avx: bool) {
         assert!(bases.len() % 3 == 0, "bases come in threes, not {}", bases.len());
-        let start = (patch * self.frames + first - self.frame_offset) * 3;
+        let start = self.slot(patch, first);
         let run = &mut self.values[start..start + bases.len()];
         #[cfg(target_arch = "x86_64")]
         if avx {
@@ -172,19 +177,6 @@ impl Partial {
             return;
         }
         self.overflowed |= deposit_scalar(run, bases, throughput);
-    }
-
-    /// Adds the fixed-point `amounts` of the three channels at `(patch, frame)`.
-    #[inline(always)]
-    pub fn add_rgb(&mut self, patch: usize, frame: usize, amounts: [u64; 3]) {
-        let start = (patch * self.frames + frame - self.frame_offset) * 3;
-        let mut carried = false;
-        for (slot, amount) in self.values[start..start + 3].iter_mut().zip(amounts) {
-            let (sum, carry) = slot.overflowing_add(amount);
-            *slot = sum;
-            carried |= carry;
-        }
-        self.overflowed |= carried;
     }
 
     /// Adds another partial whose frames this one covers; commutative and associative, exactly.
@@ -233,7 +225,7 @@ impl Partial {
 
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
     pub fn units(&self, patch: usize, frame: usize, channel: usize) -> f64 {
-        self.values[(patch * self.frames + frame - self.frame_offset) * 3 + channel] as f64 / SCALE
+        self.values[self.slot(patch, frame) + channel] as f64 / SCALE
     }
 }
 

@@ -94,29 +94,6 @@ impl Node {
             };
         }
     }
-
-    /// A packet of rays from one origin against the boxes: the mask of boxes that some ray of
-    /// the packet may enter within its distance interval.
-    #[inline(always)]
-    fn hit_packet(&self, packet: &BoxPacket) -> u32 {
-        let mut mask = 0;
-        for half in 0..HALVES {
-            let mut near = Vec4::splat(packet.t_min);
-            let mut far = Vec4::splat(packet.t_max);
-            for axis in 0..3 {
-                let a = self.bounds[packet.near[axis]][half] - packet.origin[axis];
-                let b = self.bounds[packet.far[axis]][half] - packet.origin[axis];
-                // The entry distance is linear in 1/d: its least value over the packet's
-                // interval of 1/d is at an end, and likewise the greatest exit distance.
-                let t0 = (a * packet.inv_lo[axis]).min(a * packet.inv_hi[axis]);
-                let t1 = (b * packet.inv_lo[axis]).max(b * packet.inv_hi[axis]);
-                near = t0.max(near);
-                far = t1.min(far);
-            }
-            mask |= near.cmple(far * (1.0 + MARGIN)).bitmask() << (4 * half);
-        }
-        mask & self.valid
-    }
 }
 
 /// A single-ray test of a node's child boxes: the mask of boxes the ray is inside of somewhere
@@ -273,9 +250,27 @@ impl PacketTest for BoxPacket {
         packet
     }
 
+    /// A packet of rays from one origin against the boxes: the mask of boxes that some ray of
+    /// the packet may enter within its distance interval.
     #[inline(always)]
     fn hit(&self, node: &Node) -> u32 {
-        node.hit_packet(self)
+        let mut mask = 0;
+        for half in 0..HALVES {
+            let mut near = Vec4::splat(self.t_min);
+            let mut far = Vec4::splat(self.t_max);
+            for axis in 0..3 {
+                let a = node.bounds[self.near[axis]][half] - self.origin[axis];
+                let b = node.bounds[self.far[axis]][half] - self.origin[axis];
+                // The entry distance is linear in 1/d: its least value over the packet's
+                // interval of 1/d is at an end, and likewise the greatest exit distance.
+                let t0 = (a * self.inv_lo[axis]).min(a * self.inv_hi[axis]);
+                let t1 = (b * self.inv_lo[axis]).max(b * self.inv_hi[axis]);
+                near = t0.max(near);
+                far = t1.min(far);
+            }
+            mask |= near.cmple(far * (1.0 + MARGIN)).bitmask() << (4 * half);
+        }
+        mask & node.valid
     }
 }
 
@@ -312,7 +307,7 @@ impl PacketTest for AvxPacket {
         }
     }
 
-    /// [`Node::hit_packet`] on all eight children at once, the same operations.
+    /// [`BoxPacket`]'s test on all eight children at once, the same operations.
     #[inline(always)]
     fn hit(&self, node: &Node) -> u32 {
         use std::arch::x86_64::*;
