@@ -4,6 +4,8 @@
 //! multiply-adds), so every lane's `t` is bit for bit the scalar reference's (tested in
 //! `tests::avx_lanes_match_sse_lanes`).
 
+#[cfg(target_arch = "x86_64")]
+use super::triangle::moller8;
 use super::triangle::{Ray, Rays4, Tri4};
 use glam::Vec4;
 
@@ -82,43 +84,11 @@ impl LeafTest for AvxLeaf {
             };
             let (v0, e1, e2) = (pair(|x| &x.v0), pair(|x| &x.e1), pair(|x| &x.e2));
             let w = _mm256_set_m128(b.w.into(), a.w.into());
-            let (mul, sub, add) = (_mm256_mul_ps, _mm256_sub_ps, _mm256_add_ps);
-            let dot = |x: [__m256; 3], y: [__m256; 3]| add(add(mul(x[0], y[0]), mul(x[1], y[1])), mul(x[2], y[2]));
-            let [dx, dy, dz] = self.direction;
-            // The operations of `triangle::moller4`, in its order.
-            let p = [
-                sub(mul(dy, e2[2]), mul(dz, e2[1])),
-                sub(mul(dz, e2[0]), mul(dx, e2[2])),
-                sub(mul(dx, e2[1]), mul(dy, e2[0])),
-            ];
-            let det = dot(e1, p);
-            let inv = _mm256_div_ps(_mm256_set1_ps(1.0), det);
-            let s = [sub(self.origin[0], v0[0]), sub(self.origin[1], v0[1]), sub(self.origin[2], v0[2])];
-            let u = mul(dot(s, p), inv);
-            let q = [
-                sub(mul(s[1], e1[2]), mul(s[2], e1[1])),
-                sub(mul(s[2], e1[0]), mul(s[0], e1[2])),
-                sub(mul(s[0], e1[1]), mul(s[1], e1[0])),
-            ];
-            let v = mul(dot(self.direction, q), inv);
-            let t = mul(dot(e2, q), inv);
-            let (lo, hi) =
-                (_mm256_set1_ps(-super::triangle::BARY_EPS), _mm256_set1_ps(1.0 + super::triangle::BARY_EPS));
-            let and = _mm256_and_ps;
-            let hit = and(
-                and(
-                    and(_mm256_cmp_ps::<_CMP_NEQ_UQ>(det, _mm256_setzero_ps()), _mm256_cmp_ps::<_CMP_GE_OQ>(u, lo)),
-                    and(_mm256_cmp_ps::<_CMP_LE_OQ>(u, hi), _mm256_cmp_ps::<_CMP_GE_OQ>(v, lo)),
-                ),
-                and(
-                    and(_mm256_cmp_ps::<_CMP_LE_OQ>(add(v, mul(w, u)), hi), _mm256_cmp_ps::<_CMP_GE_OQ>(t, self.tmin)),
-                    _mm256_cmp_ps::<_CMP_LT_OQ>(t, self.tmax),
-                ),
-            );
+            let (t, hit) = moller8(self.origin, self.direction, [v0, e1, e2], w, self.tmin, self.tmax);
             let t = _mm256_blendv_ps(_mm256_set1_ps(f32::INFINITY), t, hit);
             let mut ts = [0.0f32; 4 * MAX_BLOCKS];
             _mm256_storeu_ps(ts.as_mut_ptr(), t);
-            let within = and(hit, _mm256_cmp_ps::<_CMP_LE_OQ>(t, _mm256_set1_ps(best)));
+            let within = _mm256_and_ps(hit, _mm256_cmp_ps::<_CMP_LE_OQ>(t, _mm256_set1_ps(best)));
             (ts, _mm256_movemask_ps(within) as u32)
         }
     }

@@ -226,9 +226,12 @@ fn slab_rows(inv: Vec3A) -> ([usize; 3], [usize; 3]) {
 
 /// A packet of rays from one origin whose directions agree in sign per axis, prepared for the
 /// interval box test: per axis the least and greatest `1/d`, and one distance interval
-/// covering every ray's.
+/// covering every ray's; and a box holding every segment (the hull's bounds), which culls the
+/// boxes beside or beyond the packet's ends that the interval test keeps.
 pub struct BoxPacket {
     origin: [Vec4; 3],
+    hull_lo: [Vec4; 3],
+    hull_hi: [Vec4; 3],
     inv_lo: [Vec4; 3],
     inv_hi: [Vec4; 3],
     near: [usize; 3],
@@ -268,7 +271,12 @@ impl PacketTest for BoxPacket {
                 near = t0.max(near);
                 far = t1.min(far);
             }
-            mask |= near.cmple(far * (1.0 + MARGIN)).bitmask() << (4 * half);
+            let overlap = (0..3).fold(near.cmple(far * (1.0 + MARGIN)), |inside, axis| {
+                inside
+                    & node.bounds[axis][half].cmple(self.hull_hi[axis])
+                    & node.bounds[axis + 3][half].cmpge(self.hull_lo[axis])
+            });
+            mask |= overlap.bitmask() << (4 * half);
         }
         mask & node.valid
     }
@@ -278,6 +286,8 @@ impl PacketTest for BoxPacket {
 #[cfg(target_arch = "x86_64")]
 pub struct AvxPacket {
     origin: [std::arch::x86_64::__m256; 3],
+    hull_lo: [std::arch::x86_64::__m256; 3],
+    hull_hi: [std::arch::x86_64::__m256; 3],
     inv_lo: [std::arch::x86_64::__m256; 3],
     inv_hi: [std::arch::x86_64::__m256; 3],
     near: [usize; 3],
@@ -297,6 +307,8 @@ impl PacketTest for AvxPacket {
             let wide = |v: [Vec4; 3]| [_mm256_set1_ps(v[0].x), _mm256_set1_ps(v[1].x), _mm256_set1_ps(v[2].x)];
             AvxPacket {
                 origin: wide(packet.origin),
+                hull_lo: wide(packet.hull_lo),
+                hull_hi: wide(packet.hull_hi),
                 inv_lo: wide(packet.inv_lo),
                 inv_hi: wide(packet.inv_hi),
                 near: packet.near,
@@ -323,15 +335,22 @@ impl PacketTest for AvxPacket {
                 far = _mm256_min_ps(t1, far);
             }
             let far = _mm256_mul_ps(far, _mm256_set1_ps(1.0 + MARGIN));
-            _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(near, far)) as u32 & node.valid
+            let mut inside = _mm256_cmp_ps::<_CMP_LE_OQ>(near, far);
+            for axis in 0..3 {
+                let below = _mm256_cmp_ps::<_CMP_LE_OQ>(row(axis), self.hull_hi[axis]);
+                let above = _mm256_cmp_ps::<_CMP_GE_OQ>(row(axis + 3), self.hull_lo[axis]);
+                inside = _mm256_and_ps(inside, _mm256_and_ps(below, above));
+            }
+            _mm256_movemask_ps(inside) as u32 & node.valid
         }
     }
 }
 
 impl BoxPacket {
     /// `inv`: the rays' reciprocal directions, all of one sign per axis (the caller groups
-    /// rays so), at least one.
-    pub fn new(origin: Vec3A, inv: &[Vec3A], t_min: f32, t_max: f32) -> BoxPacket {
+    /// rays so), at least one; `hull`: a box (lower and upper corner) holding every point
+    /// where the packet's hits may lie.
+    pub fn new(origin: Vec3A, inv: &[Vec3A], t_min: f32, t_max: f32, hull: (Vec3A, Vec3A)) -> BoxPacket {
         let (near, far) = slab_rows(inv[0]);
         let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
         for i in inv {
@@ -339,8 +358,11 @@ impl BoxPacket {
             lo = lo.min(*i);
             hi = hi.max(*i);
         }
+        let splat = |v: Vec3A| [Vec4::splat(v.x), Vec4::splat(v.y), Vec4::splat(v.z)];
         BoxPacket {
-            origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
+            origin: splat(origin),
+            hull_lo: splat(hull.0),
+            hull_hi: splat(hull.1),
             inv_lo: [Vec4::splat(lo.x), Vec4::splat(lo.y), Vec4::splat(lo.z)],
             inv_hi: [Vec4::splat(hi.x), Vec4::splat(hi.y), Vec4::splat(hi.z)],
             near,

@@ -14,7 +14,7 @@
 //! triangle test lane by lane, and a conservative node test.
 
 use super::node::{BoxPacket, PacketTest};
-use super::triangle::{Ray, Rays4, Tri};
+use super::triangle::{Ray, RayGroup, Rays4, Tri};
 use super::{Accel, Plane};
 use glam::{Vec3, Vec3A};
 
@@ -92,7 +92,7 @@ impl Accel {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
             _ if self.avx => unsafe { self.trace_packet_avx(from, from_plane, rays, targets, blocked) },
-            _ => self.trace_packet::<BoxPacket>(from, from_plane, rays, targets, blocked),
+            _ => self.trace_packet::<BoxPacket, Rays4>(from, from_plane, rays, targets, blocked),
         }
     }
 
@@ -106,12 +106,12 @@ impl Accel {
         targets: &[ShadowTarget],
         blocked: &mut [bool],
     ) {
-        self.trace_packet::<super::node::AvxPacket>(from, from_plane, packet, targets, blocked)
+        self.trace_packet::<super::node::AvxPacket, super::triangle::Rays8>(from, from_plane, packet, targets, blocked)
     }
 
     /// Traces one packet of same-signed segments from `from`, setting `blocked` for each one hit.
     #[inline(always)]
-    fn trace_packet<P: PacketTest>(
+    fn trace_packet<P: PacketTest, R: RayGroup>(
         &self,
         from: Vec3A,
         from_plane: &Plane,
@@ -120,12 +120,12 @@ impl Accel {
         blocked: &mut [bool],
     ) {
         debug_assert!(!packet.is_empty() && packet.len() <= PACKET);
-        let mut lanes = [Rays4::EMPTY; PACKET / 4];
+        let mut groups = R::packet();
         let mut inverses = [Vec3A::ZERO; PACKET];
         let mut farthest = 0f32;
         let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
         for (k, (index, ray)) in packet.iter().enumerate() {
-            lanes[k / 4].set(k % 4, ray);
+            groups.as_mut()[k / R::LANES].set(k % R::LANES, ray);
             inverses[k] = ray.direction.recip();
             farthest = farthest.max(ray.tmax);
             let end = Vec3A::from(targets[*index as usize].point);
@@ -134,8 +134,10 @@ impl Accel {
         let (centre, half) = ((lo + hi) * 0.5, (hi - lo) * 0.5);
         // Box distances are measured from `from`, which lies `backoff` ahead of each ray's
         // origin: hits lie in [0, length) from it.
-        let boxes = P::new(BoxPacket::new(from, &inverses[..packet.len()], -2.0 * self.backoff, farthest));
-        let groups = packet.len().div_ceil(4);
+        // Hits lie on the segments, within rounding (far below `side_margin`) of their bounds.
+        let hull = (lo.min(from) - self.side_margin, hi.max(from) + self.side_margin);
+        let boxes = P::new(BoxPacket::new(from, &inverses[..packet.len()], -2.0 * self.backoff, farthest, hull));
+        let groups = &groups.as_ref()[..packet.len().div_ceil(R::LANES)];
         let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
         self.traverse_any(
             |node| boxes.hit(node),
@@ -145,7 +147,7 @@ impl Accel {
                 for (b, block) in self.leaf_blocks(first, count).iter().enumerate() {
                     let skip = self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
                     for lane in (0..(count - 4 * b).min(4)).filter(|lane| skip >> lane & 1 == 0) {
-                        active = self.block(&block.lane(lane), &lanes[..groups], active, packet, targets, blocked);
+                        active = self.block(&block.lane(lane), groups, active, packet, targets, blocked);
                     }
                 }
                 active == 0
@@ -156,25 +158,26 @@ impl Accel {
     /// Tests the active rays of a packet against `tri` (not in the vertex's plane: the caller
     /// has dropped those); marks and retires those it blocks. Returns the rays still active.
     #[inline(always)]
-    fn block(
+    fn block<R: RayGroup>(
         &self,
         tri: &Tri,
-        lanes: &[Rays4],
+        groups: &[R],
         mut active: u32,
         packet: &[(u32, Ray)],
         targets: &[ShadowTarget],
         blocked: &mut [bool],
     ) -> u32 {
-        for (group, rays) in lanes.iter().enumerate() {
-            let live = active >> (4 * group) & 0xF;
+        let all = (1u32 << R::LANES) - 1;
+        for (group, rays) in groups.iter().enumerate() {
+            let live = active >> (R::LANES * group) & all;
             if live == 0 {
                 continue;
             }
-            let mut hits = tri.hits4(rays) & live;
+            let mut hits = rays.hits(tri) & live;
             while hits != 0 {
                 let lane = hits.trailing_zeros() as usize;
                 hits &= hits - 1;
-                let k = 4 * group + lane;
+                let k = R::LANES * group + lane;
                 let target = packet[k].0 as usize;
                 if !self.excluded(tri, &targets[target].plane) {
                     blocked[target] = true;

@@ -215,6 +215,7 @@ impl Rays4 {
         Rays4 { origin: [Vec4::ZERO; 3], direction: [Vec4::ONE; 3], tmin: Vec4::ZERO, tmax: Vec4::NEG_INFINITY };
 
     /// One ray in all four lanes (for [`Tri4::intersect`]).
+    #[inline(always)]
     pub fn splat(ray: &Ray) -> Rays4 {
         Rays4 {
             origin: splat3(ray.origin),
@@ -231,6 +232,95 @@ impl Rays4 {
         }
         self.tmin[lane] = ray.tmin;
         self.tmax[lane] = ray.tmax;
+    }
+}
+
+/// A group of a packet's rays tested together against one triangle ([`super::packet`]): four
+/// in SSE lanes ([`Rays4`]) or eight in AVX lanes ([`Rays8`]). Lanes beyond the rays set
+/// never hit.
+pub trait RayGroup: Copy {
+    /// Rays per group.
+    const LANES: usize;
+    /// Enough groups for a packet of [`super::packet::PACKET`] rays.
+    type Packet: AsRef<[Self]> + AsMut<[Self]>;
+    /// A packet's groups, every lane unused.
+    fn packet() -> Self::Packet;
+    fn set(&mut self, lane: usize, ray: &Ray);
+    /// [`Tri::intersect`] lane by lane: bit `i` is set when lane `i` hits `tri`.
+    fn hits(&self, tri: &Tri) -> u32;
+}
+
+impl RayGroup for Rays4 {
+    const LANES: usize = 4;
+    type Packet = [Rays4; super::packet::PACKET / 4];
+
+    fn packet() -> Self::Packet {
+        [Rays4::EMPTY; super::packet::PACKET / 4]
+    }
+
+    #[inline(always)]
+    fn set(&mut self, lane: usize, ray: &Ray) {
+        Rays4::set(self, lane, ray)
+    }
+
+    #[inline(always)]
+    fn hits(&self, tri: &Tri) -> u32 {
+        tri.hits4(self)
+    }
+}
+
+/// Eight rays in structure-of-arrays form, one per AVX lane (`[axis][lane]`). Unused lanes
+/// have `tmax = -inf`. Tested only where the CPU has AVX2 (`Accel::build`).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
+pub struct Rays8 {
+    origin: [[f32; 8]; 3],
+    direction: [[f32; 8]; 3],
+    tmin: [f32; 8],
+    tmax: [f32; 8],
+}
+
+#[cfg(target_arch = "x86_64")]
+impl RayGroup for Rays8 {
+    const LANES: usize = 8;
+    type Packet = [Rays8; super::packet::PACKET / 8];
+
+    fn packet() -> Self::Packet {
+        let empty =
+            Rays8 { origin: [[0.0; 8]; 3], direction: [[1.0; 8]; 3], tmin: [0.0; 8], tmax: [f32::NEG_INFINITY; 8] };
+        [empty; super::packet::PACKET / 8]
+    }
+
+    #[inline(always)]
+    fn set(&mut self, lane: usize, ray: &Ray) {
+        for axis in 0..3 {
+            self.origin[axis][lane] = ray.origin[axis];
+            self.direction[axis][lane] = ray.direction[axis];
+        }
+        self.tmin[lane] = ray.tmin;
+        self.tmax[lane] = ray.tmax;
+    }
+
+    #[inline(always)]
+    fn hits(&self, tri: &Tri) -> u32 {
+        use std::arch::x86_64::*;
+        // SAFETY: only called inside functions compiled with AVX2 enabled, after detecting it
+        // (`Accel::trace_packet_avx`); the rows are 32-byte aligned (`repr(align(32))`).
+        unsafe {
+            let load = |row: &[f32; 8]| _mm256_load_ps(row.as_ptr());
+            let rows = |rows: &[[f32; 8]; 3]| [load(&rows[0]), load(&rows[1]), load(&rows[2])];
+            let splat = |v: Vec3A| [_mm256_set1_ps(v.x), _mm256_set1_ps(v.y), _mm256_set1_ps(v.z)];
+            let (_, hit) = moller8(
+                rows(&self.origin),
+                rows(&self.direction),
+                [splat(tri.v0), splat(tri.e1), splat(tri.e2)],
+                _mm256_set1_ps(tri.w),
+                load(&self.tmin),
+                load(&self.tmax),
+            );
+            _mm256_movemask_ps(hit) as u32
+        }
     }
 }
 
@@ -265,6 +355,53 @@ fn moller4(
         & (v + w * u).cmple(hi)
         & t.cmpge(tmin)
         & t.cmplt(tmax);
+    (t, hit)
+}
+
+/// [`moller4`] on eight AVX lanes, the same IEEE operations in the same order (no fused
+/// multiply-adds), so each lane's `t` and hit are bit for bit [`Tri::intersect`]'s: `t` and the
+/// mask of lanes with a hit in `[tmin, tmax)`, all ones or all zeros per lane.
+///
+/// # Safety
+/// The CPU must have AVX; call only from functions compiled with AVX enabled.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub unsafe fn moller8(
+    origin: [std::arch::x86_64::__m256; 3],
+    direction: [std::arch::x86_64::__m256; 3],
+    [v0, e1, e2]: [[std::arch::x86_64::__m256; 3]; 3],
+    w: std::arch::x86_64::__m256,
+    tmin: std::arch::x86_64::__m256,
+    tmax: std::arch::x86_64::__m256,
+) -> (std::arch::x86_64::__m256, std::arch::x86_64::__m256) {
+    use std::arch::x86_64::*;
+    let (mul, sub, add, and) = (_mm256_mul_ps, _mm256_sub_ps, _mm256_add_ps, _mm256_and_ps);
+    let dot = |x: [__m256; 3], y: [__m256; 3]| add(add(mul(x[0], y[0]), mul(x[1], y[1])), mul(x[2], y[2]));
+    let [dx, dy, dz] = direction;
+    let p =
+        [sub(mul(dy, e2[2]), mul(dz, e2[1])), sub(mul(dz, e2[0]), mul(dx, e2[2])), sub(mul(dx, e2[1]), mul(dy, e2[0]))];
+    let det = dot(e1, p);
+    let inv = _mm256_div_ps(_mm256_set1_ps(1.0), det);
+    let s = [sub(origin[0], v0[0]), sub(origin[1], v0[1]), sub(origin[2], v0[2])];
+    let u = mul(dot(s, p), inv);
+    let q = [
+        sub(mul(s[1], e1[2]), mul(s[2], e1[1])),
+        sub(mul(s[2], e1[0]), mul(s[0], e1[2])),
+        sub(mul(s[0], e1[1]), mul(s[1], e1[0])),
+    ];
+    let v = mul(dot(direction, q), inv);
+    let t = mul(dot(e2, q), inv);
+    let (lo, hi) = (_mm256_set1_ps(-BARY_EPS), _mm256_set1_ps(1.0 + BARY_EPS));
+    let hit = and(
+        and(
+            and(_mm256_cmp_ps::<_CMP_NEQ_UQ>(det, _mm256_setzero_ps()), _mm256_cmp_ps::<_CMP_GE_OQ>(u, lo)),
+            and(_mm256_cmp_ps::<_CMP_LE_OQ>(u, hi), _mm256_cmp_ps::<_CMP_GE_OQ>(v, lo)),
+        ),
+        and(
+            and(_mm256_cmp_ps::<_CMP_LE_OQ>(add(v, mul(w, u)), hi), _mm256_cmp_ps::<_CMP_GE_OQ>(t, tmin)),
+            _mm256_cmp_ps::<_CMP_LT_OQ>(t, tmax),
+        ),
+    );
     (t, hit)
 }
 
@@ -338,6 +475,44 @@ mod tests {
             }
         }
         assert!(hits > 20_000 && hits < 76_000, "{hits} of 80000 rays hit: the test should see both hits and misses");
+    }
+
+    /// Eight rays in AVX lanes ([`Rays8`]) are hit exactly where the same rays in two SSE
+    /// groups ([`Rays4`]) are, and unused lanes never are.
+    #[test]
+    fn avx_groups_match_sse_groups() {
+        #[cfg(target_arch = "x86_64")]
+        if crate::simd::avx_available() {
+            // SAFETY: AVX2 and FMA were just detected.
+            unsafe { compare_groups() };
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn compare_groups() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(9);
+        let mut hits = 0;
+        for round in 0..10_000 {
+            let (a, b, c) = (vec(&mut rng), vec(&mut rng), vec(&mut rng));
+            let tri = if round % 2 == 0 { Tri::new(a, b, c, 0) } else { Tri::parallelogram(a, b, c, 0) };
+            let used = 1 + rng.next_u32() as usize % 8;
+            let mut wide = Rays8::packet()[0];
+            let mut narrow = [Rays4::EMPTY; 2];
+            for lane in 0..used {
+                let origin = vec(&mut rng) * 3.0;
+                let target = tri.v0 + tri.e1 * unit(&mut rng) * 0.7 + tri.e2 * unit(&mut rng) * 0.7;
+                let length = (target - origin).length() * (0.5 + unit(&mut rng));
+                let ray = Ray { origin, direction: (target - origin).normalize(), tmin: 1e-4, tmax: length };
+                RayGroup::set(&mut wide, lane, &ray);
+                RayGroup::set(&mut narrow[lane / 4], lane % 4, &ray);
+            }
+            let expected = narrow[0].hits(&tri) | narrow[1].hits(&tri) << 4;
+            assert_eq!(wide.hits(&tri), expected, "round {round}: {tri:?}");
+            assert_eq!(expected >> used, 0, "unused lanes never hit");
+            hits += expected.count_ones();
+        }
+        assert!(hits > 5_000, "only {hits} lane hits: the test rays are not meaningful");
     }
 
     /// A parallelogram is hit exactly where one of its two fan triangles is, away from the
