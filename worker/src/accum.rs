@@ -145,17 +145,11 @@ impl Partial {
     /// values). They are contiguous, patch-major.
     #[inline(always)]
     pub fn prefetch(&self, patch: usize, frames: std::ops::Range<usize>) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            let (start, end) = (self.slot(patch, frames.start), self.slot(patch, frames.end));
-            let base = self.values.as_ptr() as *const i8;
-            // Every cache line of the range, 8 values per line (none for an empty range).
-            let last = (start < end).then(|| end - 1);
-            for word in (start..end).step_by(8).chain(last) {
-                // SAFETY: prefetching never faults, whatever the address.
-                unsafe { _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(word * 8)) };
-            }
+        let (start, end) = (self.slot(patch, frames.start), self.slot(patch, frames.end));
+        // Every cache line of the range, 8 values per line (none for an empty range).
+        let last = (start < end).then(|| end - 1);
+        for word in (start..end).step_by(8).chain(last) {
+            crate::simd::prefetch(self.values.as_ptr().wrapping_add(word));
         }
     }
 

@@ -1,6 +1,7 @@
 //! Which SIMD paths run: AVX2 + FMA where the CPU has them (detected at run time), else the
 //! SSE baseline. Both give the same bits everywhere they are used (box tests, leaf tests,
 //! deposits); `RELIGHT_SIMD=sse` forces the baseline, so that one machine can check that.
+//! Also the one cache hint the engine uses, [`prefetch`].
 
 /// Whether this CPU has AVX2 and FMA.
 pub fn avx_available() -> bool {
@@ -14,4 +15,16 @@ pub fn avx_available() -> bool {
 /// the baseline.
 pub fn use_avx() -> bool {
     avx_available() && std::env::var("RELIGHT_SIMD").map_or(true, |v| v != "sse")
+}
+
+/// Asks the cache for the line holding `address` (a hint: never faults, changes no value).
+#[inline(always)]
+pub fn prefetch<T>(address: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: prefetching never faults, whatever the address.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(address as *const i8)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = address;
 }

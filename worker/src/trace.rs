@@ -216,6 +216,7 @@ impl Renderer {
             return;
         };
         let mut patch = hit.patch as usize;
+        self.prefetch_surface(patch);
         let mut point = x + direction * hit.distance;
         // The frames this path deposits into, with w_k * Phi_k / Phi_ref.
         match self.settings.method {
@@ -233,6 +234,7 @@ impl Renderer {
             // Step 3 comes after the next ray: this hit's accumulators are requested from memory
             // now and added to once that ray is traced, when they have arrived (a classical
             // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
+            // The next hit's surface is requested before that deposit, for the same reason.
             let (hit_patch, hit_throughput) = (patch, throughput);
             partial.prefetch(hit_patch, scratch.first_frame..scratch.first_frame + scratch.bases.len() / 3);
             let walks_on = 'bounce: {
@@ -262,6 +264,7 @@ impl Renderer {
                     break 'bounce false;
                 };
                 patch = next.patch as usize;
+                self.prefetch_surface(patch);
                 point += direction * next.distance;
                 true
             };
@@ -271,6 +274,14 @@ impl Renderer {
                 return;
             }
         }
+    }
+
+    /// Asks the cache for what the walk reads of `patch` at its next bounce: its reflectance
+    /// and normal, and its plane (a hint: no effect on values).
+    #[inline(always)]
+    fn prefetch_surface(&self, patch: usize) {
+        crate::simd::prefetch(&self.scene.patches[patch].reflectance);
+        crate::simd::prefetch(&self.patch_planes[patch]);
     }
 
     /// The frames a reuse path from pose `j` with first hit `y` serves, with
