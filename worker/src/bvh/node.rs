@@ -145,12 +145,18 @@ impl BoxTest for BoxRay {
 }
 
 /// The ray of [`BoxRay`] for AVX2 + FMA: all eight boxes in one register per slab, with
-/// `t = b (1/d) - o (1/d)` fused. Only constructed where the CPU has both features.
+/// `t = b (1/d) - o (1/d)` fused. The far slabs use `1/d` and `o/d` widened by [`MARGIN`]
+/// beforehand, and the slabs are combined as a tree (`max(max(x, y), max(z, t_min))`), which
+/// shortens a node test's chain of dependent operations from seven to five. Only constructed
+/// where the CPU has both features.
 #[cfg(target_arch = "x86_64")]
 pub struct AvxRay {
     t_min: std::arch::x86_64::__m256,
     inv: [std::arch::x86_64::__m256; 3],
     origin_inv: [std::arch::x86_64::__m256; 3],
+    /// `inv` and `origin_inv` times `1 + MARGIN`, for the far slabs.
+    inv_far: [std::arch::x86_64::__m256; 3],
+    origin_inv_far: [std::arch::x86_64::__m256; 3],
     near: [usize; 3],
     far: [usize; 3],
 }
@@ -165,17 +171,18 @@ impl BoxTest for AvxRay {
         use std::arch::x86_64::_mm256_set1_ps;
         let inv = direction.recip();
         let (near, far) = slab_rows(inv);
+        let (origin_inv, widen) = (origin * inv, 1.0 + MARGIN);
+        let (inv_far, origin_inv_far) = (inv * widen, origin_inv * widen);
         // SAFETY (all intrinsics here and in `hit`): callers run only after detecting AVX2 and
         // FMA (`Accel::build`), inside `#[target_feature(enable = "avx2,fma")]` functions.
         unsafe {
+            let splat = |v: Vec3A| [_mm256_set1_ps(v.x), _mm256_set1_ps(v.y), _mm256_set1_ps(v.z)];
             AvxRay {
                 t_min: _mm256_set1_ps(t_min),
-                inv: [_mm256_set1_ps(inv.x), _mm256_set1_ps(inv.y), _mm256_set1_ps(inv.z)],
-                origin_inv: [
-                    _mm256_set1_ps(origin.x * inv.x),
-                    _mm256_set1_ps(origin.y * inv.y),
-                    _mm256_set1_ps(origin.z * inv.z),
-                ],
+                inv: splat(inv),
+                origin_inv: splat(origin_inv),
+                inv_far: splat(inv_far),
+                origin_inv_far: splat(origin_inv_far),
                 near,
                 far,
             }
@@ -187,16 +194,19 @@ impl BoxTest for AvxRay {
         use std::arch::x86_64::*;
         unsafe {
             let row = |r: usize| _mm256_load_ps(node.bounds[r].as_ptr() as *const f32);
-            let mut near = self.t_min;
-            let mut far = _mm256_set1_ps(t_max);
-            for axis in 0..3 {
-                let t0 = _mm256_fmsub_ps(row(self.near[axis]), self.inv[axis], self.origin_inv[axis]);
-                let t1 = _mm256_fmsub_ps(row(self.far[axis]), self.inv[axis], self.origin_inv[axis]);
-                // As in `BoxRay::hit`: a NaN slab (now also inf - inf on a parallel ray) is ignored.
-                near = _mm256_max_ps(t0, near);
-                far = _mm256_min_ps(t1, far);
-            }
-            let far = _mm256_mul_ps(far, _mm256_set1_ps(1.0 + MARGIN));
+            let t0: [__m256; 3] =
+                std::array::from_fn(|a| _mm256_fmsub_ps(row(self.near[a]), self.inv[a], self.origin_inv[a]));
+            let t1: [__m256; 3] =
+                std::array::from_fn(|a| _mm256_fmsub_ps(row(self.far[a]), self.inv_far[a], self.origin_inv_far[a]));
+            // As in `BoxRay::hit`, a NaN slab (also inf - inf on a parallel ray) constrains
+            // nothing: max/min return their second operand when either is NaN, so a NaN in x or
+            // y drops at most the x and y slabs (more boxes kept), and `t_min`/`t_max` are never
+            // NaN.
+            let near = _mm256_max_ps(_mm256_max_ps(t0[0], t0[1]), _mm256_max_ps(t0[2], self.t_min));
+            let far = _mm256_min_ps(
+                _mm256_min_ps(t1[0], t1[1]),
+                _mm256_min_ps(t1[2], _mm256_set1_ps(t_max * (1.0 + MARGIN))),
+            );
             let mask = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(near, far)) as u32;
             let mut entries = [0.0f32; WIDTH];
             _mm256_storeu_ps(entries.as_mut_ptr(), near);
