@@ -2,10 +2,11 @@
 //! the other positions (the paper's `V(x_m, y)`, (5)) share their origin and nearly their
 //! direction. Consecutive rays with the same direction signs and within a cone
 //! ([`COHERENT`]) form a packet of up to [`PACKET`] rays, traced through one traversal: one
-//! interval box test per node for the whole packet ([`super::node::PacketTest`]; all eight children
-//! in one AVX register where the CPU has it),
-//! triangle tests four rays at a time ([`Tri::hits4`]), and a ray leaves the packet at its
-//! first blocker. A ray with no coherent neighbour is traced alone. Before any ray test, a
+//! box test per node for the whole packet ([`super::node::PacketTest`]: interval arithmetic on
+//! the rays' `1/d`, and the box holding every segment, which culls the boxes beside or beyond
+//! the packet's ends that intervals keep; all eight children in one AVX register where the CPU
+//! has it), triangle tests four or eight rays at a time ([`RayGroup`]: SSE or AVX lanes), and a
+//! ray leaves the packet at its first blocker. A ray with no coherent neighbour is traced alone. Before any ray test, a
 //! leaf's triangles in the vertex's own plane are dropped (they never block), and so are those
 //! whose plane has the vertex and every light point of the packet on one side
 //! ([`super::triangle::Tri4::apart`]): most triangles a packet meets.

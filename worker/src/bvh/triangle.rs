@@ -1,6 +1,7 @@
 //! The ray–triangle test: Möller–Trumbore with a small barycentric tolerance — the scalar
 //! reference, one ray against a block of four triangles ([`Tri4`]), and four rays against one
-//! triangle ([`Tri::hits4`], for packets), one SSE lane each.
+//! triangle ([`Tri::hits4`], for packets), one SSE lane each; and the same on eight AVX lanes
+//! ([`moller8`]: a leaf's two blocks, or a packet's [`Rays8`]).
 //!
 //! A "triangle" here is `v0 + u e1 + v e2` over `u, v >= 0` and either `u + v <= 1` (a
 //! triangle) or `u, v <= 1` (a parallelogram: a quadrilateral patch whose corners are `v0`,
