@@ -68,8 +68,7 @@ for scene in ["paper", "cornell"]:
     lines.append(f"| {scene} | {r['triangles']} | {r['primitives']} | {rn[0]/1e6:.2f} M | {rn[1]/1e6:.2f} M | {e['nearest_rays_per_second']/1e6:.2f} M | "
                  f"{rn[0]/e['nearest_rays_per_second']:.2f} | {ro[0]/1e6:.2f} M | {ro[1]/1e6:.2f} M | {e['occlusion_rays_per_second']/1e6:.2f} M | "
                  f"{ro[0]/e['occlusion_rays_per_second']:.2f} |")
-    lines.append("")
-lines += ["The tree (relight's own binned-SAH 8-wide BVH, leaves of up to 8 primitives): its nodes, and the nodes and leaves a "
+lines += ["", "The tree (relight's own binned-SAH 8-wide BVH, leaves of up to 8 primitives): its nodes, and the nodes and leaves a "
           "nearest-hit ray of the table above visits on average (counted, so free of timing noise):", "",
           "| scene | nodes | nodes per nearest ray | leaves per nearest ray |", "|---|---|---|---|"]
 for scene, r in bench.items():
