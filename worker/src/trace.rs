@@ -239,7 +239,8 @@ impl Renderer {
             partial.prefetch(hit_patch, scratch.first_frame..scratch.first_frame + scratch.bases.len() / 3);
             let walks_on = 'bounce: {
                 // Step 4: Russian roulette with q = max_c rho[c].
-                let rho = self.scene.patches[patch].reflectance;
+                let surface = &self.scene.patches[patch];
+                let rho = surface.reflectance;
                 let q = rho[0].max(rho[1]).max(rho[2]);
                 if !(rng.next_f32() < q) {
                     break 'bounce false;
@@ -252,7 +253,6 @@ impl Renderer {
                 for c in 0..3 {
                     throughput[c] *= rho[c] as f64 / q as f64;
                 }
-                let surface = &self.scene.patches[patch];
                 if self.settings.walk == WalkMode::Discrete {
                     point = surface.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
                 }
@@ -276,8 +276,9 @@ impl Renderer {
         }
     }
 
-    /// Asks the cache for what the walk reads of `patch` at its next bounce: its reflectance
-    /// and normal, and its plane (a hint: no effect on values).
+    /// Asks the cache for what the walk reads of `patch` at its next bounce: the line holding
+    /// its reflectance (its normal is in the same 72-byte record, mostly on that line), and its
+    /// plane (a hint: no effect on values).
     #[inline(always)]
     fn prefetch_surface(&self, patch: usize) {
         crate::simd::prefetch(&self.scene.patches[patch].reflectance);

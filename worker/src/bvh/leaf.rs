@@ -5,7 +5,7 @@
 //! `tests::avx_lanes_match_sse_lanes`).
 
 #[cfg(target_arch = "x86_64")]
-use super::triangle::moller8;
+use super::triangle::{moller8, splat8};
 use super::triangle::{Ray, Rays4, Tri4};
 use glam::Vec4;
 
@@ -62,11 +62,10 @@ impl LeafTest for AvxLeaf {
         // SAFETY (all intrinsics here): constructed and used only inside functions compiled
         // with `#[target_feature(enable = "avx2,fma")]`, called after detecting both.
         unsafe {
-            let splat3 = |v: glam::Vec3A| [_mm256_set1_ps(v.x), _mm256_set1_ps(v.y), _mm256_set1_ps(v.z)];
             AvxLeaf {
                 sse: SseLeaf::new(ray),
-                origin: splat3(ray.origin),
-                direction: splat3(ray.direction),
+                origin: splat8(ray.origin),
+                direction: splat8(ray.direction),
                 tmin: _mm256_set1_ps(ray.tmin),
                 tmax: _mm256_set1_ps(ray.tmax),
             }

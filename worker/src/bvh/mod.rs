@@ -216,8 +216,7 @@ impl Accel {
     /// [`Accel::excluded`] for the four lanes of a block.
     #[inline(always)]
     fn excluded4(&self, block: &Tri4, plane: &Plane) -> u32 {
-        let normal = [Vec4::splat(plane.normal.x), Vec4::splat(plane.normal.y), Vec4::splat(plane.normal.z)];
-        block.in_plane(normal, Vec4::splat(plane.offset), Vec4::splat(self.plane_eps))
+        block.in_plane(triangle::splat3(plane.normal), Vec4::splat(plane.offset), Vec4::splat(self.plane_eps))
     }
 
     /// [`Accel::excluded`] for the lanes of a leaf's blocks (lanes `4 b..` from block `b`).

@@ -7,6 +7,9 @@
 //! test cannot cull a box holding a hit (flat boxes around axis-aligned walls are the rule in
 //! radiosity scenes, so this matters).
 
+use super::triangle::splat3;
+#[cfg(target_arch = "x86_64")]
+use super::triangle::splat8;
 use glam::{Vec3A, Vec4};
 
 /// Relative widening of every far distance (and of the current nearest hit) in box tests.
@@ -112,13 +115,7 @@ impl BoxTest for BoxRay {
     fn new(origin: Vec3A, direction: Vec3A, t_min: f32) -> Self {
         let inv = direction.recip();
         let (near, far) = slab_rows(inv);
-        BoxRay {
-            t_min: Vec4::splat(t_min),
-            origin: [Vec4::splat(origin.x), Vec4::splat(origin.y), Vec4::splat(origin.z)],
-            inv: [Vec4::splat(inv.x), Vec4::splat(inv.y), Vec4::splat(inv.z)],
-            near,
-            far,
-        }
+        BoxRay { t_min: Vec4::splat(t_min), origin: splat3(origin), inv: splat3(inv), near, far }
     }
 
     /// Four boxes per SSE register.
@@ -176,13 +173,12 @@ impl BoxTest for AvxRay {
         // SAFETY (all intrinsics here and in `hit`): callers run only after detecting AVX2 and
         // FMA (`Accel::build`), inside `#[target_feature(enable = "avx2,fma")]` functions.
         unsafe {
-            let splat = |v: Vec3A| [_mm256_set1_ps(v.x), _mm256_set1_ps(v.y), _mm256_set1_ps(v.z)];
             AvxRay {
                 t_min: _mm256_set1_ps(t_min),
-                inv: splat(inv),
-                origin_inv: splat(origin_inv),
-                inv_far: splat(inv_far),
-                origin_inv_far: splat(origin_inv_far),
+                inv: splat8(inv),
+                origin_inv: splat8(origin_inv),
+                inv_far: splat8(inv_far),
+                origin_inv_far: splat8(origin_inv_far),
                 near,
                 far,
             }
@@ -357,24 +353,18 @@ impl PacketTest for AvxPacket {
 }
 
 impl BoxPacket {
-    /// `inv`: the rays' reciprocal directions, all of one sign per axis (the caller groups
-    /// rays so), at least one; `hull`: a box (lower and upper corner) holding every point
-    /// where the packet's hits may lie.
-    pub fn new(origin: Vec3A, inv: &[Vec3A], t_min: f32, t_max: f32, hull: (Vec3A, Vec3A)) -> BoxPacket {
-        let (near, far) = slab_rows(inv[0]);
-        let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
-        for i in inv {
-            debug_assert!(slab_rows(*i) == (near, far), "a packet mixes direction signs");
-            lo = lo.min(*i);
-            hi = hi.max(*i);
-        }
-        let splat = |v: Vec3A| [Vec4::splat(v.x), Vec4::splat(v.y), Vec4::splat(v.z)];
+    /// `inv`: the least and the greatest reciprocal direction of the rays per axis, of one sign
+    /// per axis (the caller groups rays so); `hull`: a box (lower and upper corner) holding
+    /// every point where the packet's hits may lie.
+    pub fn new(origin: Vec3A, inv: (Vec3A, Vec3A), t_min: f32, t_max: f32, hull: (Vec3A, Vec3A)) -> BoxPacket {
+        let (near, far) = slab_rows(inv.0);
+        debug_assert!(slab_rows(inv.1) == (near, far), "a packet mixes direction signs");
         BoxPacket {
-            origin: splat(origin),
-            hull_lo: splat(hull.0),
-            hull_hi: splat(hull.1),
-            inv_lo: [Vec4::splat(lo.x), Vec4::splat(lo.y), Vec4::splat(lo.z)],
-            inv_hi: [Vec4::splat(hi.x), Vec4::splat(hi.y), Vec4::splat(hi.z)],
+            origin: splat3(origin),
+            hull_lo: splat3(hull.0),
+            hull_hi: splat3(hull.1),
+            inv_lo: splat3(inv.0),
+            inv_hi: splat3(inv.1),
             near,
             far,
             t_min,

@@ -6,10 +6,10 @@
 //! the rays' `1/d`, and the box holding every segment, which culls the boxes beside or beyond
 //! the packet's ends that intervals keep; all eight children in one AVX register where the CPU
 //! has it), triangle tests four or eight rays at a time ([`RayGroup`]: SSE or AVX lanes), and a
-//! ray leaves the packet at its first blocker. A ray with no coherent neighbour is traced alone. Before any ray test, a
-//! leaf's triangles in the vertex's own plane are dropped (they never block), and so are those
-//! whose plane has the vertex and every light point of the packet on one side
-//! ([`super::triangle::Tri4::apart`]): most triangles a packet meets.
+//! ray leaves the packet at its first blocker. A ray with no coherent neighbour is traced
+//! alone. Before any ray test, a leaf's triangles in the vertex's own plane are dropped (they
+//! never block), and so are those whose plane has the vertex and every light point of the
+//! packet on one side ([`super::triangle::Tri4::apart`]): most triangles a packet meets.
 //!
 //! Each answer equals [`Accel::occluded`]'s for the same segment: the same rays, the same
 //! triangle test lane by lane, and a conservative node test.
@@ -44,6 +44,15 @@ pub struct PacketScratch {
     rays: Vec<(u32, Ray)>,
 }
 
+/// Coherent segments from one vertex, traced together: the vertex, its plane, the
+/// `(target index, ray)` of each segment, and all of the vertex's targets.
+struct Packet<'a> {
+    from: Vec3A,
+    from_plane: &'a Plane,
+    rays: &'a [(u32, Ray)],
+    targets: &'a [ShadowTarget],
+}
+
 impl Accel {
     /// `blocked[i] = occluded(from, from_plane, targets[i].point, targets[i].plane)` for every
     /// target, traced as packets.
@@ -58,6 +67,7 @@ impl Accel {
         blocked.clear();
         blocked.resize(targets.len(), false);
         scratch.rays.clear();
+        let vertex = Vec3A::from(from);
         for (index, target) in targets.iter().enumerate() {
             let Some(ray) = self.segment(from, target.point) else { continue };
             // A packet holds consecutive rays with the direction signs of its first one (the
@@ -67,88 +77,71 @@ impl Accel {
                     || ray.direction.dot(first.direction) < COHERENT
                     || scratch.rays.len() == PACKET
                 {
-                    self.flush(Vec3A::from(from), from_plane, &scratch.rays, targets, blocked);
+                    self.flush(&Packet { from: vertex, from_plane, rays: &scratch.rays, targets }, blocked);
                     scratch.rays.clear();
                 }
             }
             scratch.rays.push((index as u32, ray));
         }
-        self.flush(Vec3A::from(from), from_plane, &scratch.rays, targets, blocked);
+        self.flush(&Packet { from: vertex, from_plane, rays: &scratch.rays, targets }, blocked);
     }
 
     /// Traces a group of coherent rays: alone if it is one, else as a packet.
-    fn flush(
-        &self,
-        from: Vec3A,
-        from_plane: &Plane,
-        rays: &[(u32, Ray)],
-        targets: &[ShadowTarget],
-        blocked: &mut [bool],
-    ) {
-        match rays {
+    fn flush(&self, packet: &Packet, blocked: &mut [bool]) {
+        match packet.rays {
             [] => {}
             [(index, ray)] => {
-                blocked[*index as usize] = self.occluded_ray(ray, from_plane, &targets[*index as usize].plane)
+                let target = &packet.targets[*index as usize];
+                blocked[*index as usize] = self.occluded_ray(ray, packet.from_plane, &target.plane)
             }
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
-            _ if self.avx => unsafe { self.trace_packet_avx(from, from_plane, rays, targets, blocked) },
-            _ => self.trace_packet::<BoxPacket, Rays4>(from, from_plane, rays, targets, blocked),
+            _ if self.avx => unsafe { self.trace_packet_avx(packet, blocked) },
+            _ => self.trace_packet::<BoxPacket, Rays4>(packet, blocked),
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn trace_packet_avx(
-        &self,
-        from: Vec3A,
-        from_plane: &Plane,
-        packet: &[(u32, Ray)],
-        targets: &[ShadowTarget],
-        blocked: &mut [bool],
-    ) {
-        self.trace_packet::<super::node::AvxPacket, super::triangle::Rays8>(from, from_plane, packet, targets, blocked)
+    unsafe fn trace_packet_avx(&self, packet: &Packet, blocked: &mut [bool]) {
+        self.trace_packet::<super::node::AvxPacket, super::triangle::Rays8>(packet, blocked)
     }
 
-    /// Traces one packet of same-signed segments from `from`, setting `blocked` for each one hit.
+    /// Traces one packet of same-signed segments, setting `blocked` for each one hit.
     #[inline(always)]
-    fn trace_packet<P: PacketTest, R: RayGroup>(
-        &self,
-        from: Vec3A,
-        from_plane: &Plane,
-        packet: &[(u32, Ray)],
-        targets: &[ShadowTarget],
-        blocked: &mut [bool],
-    ) {
-        debug_assert!(!packet.is_empty() && packet.len() <= PACKET);
+    fn trace_packet<P: PacketTest, R: RayGroup>(&self, packet: &Packet, blocked: &mut [bool]) {
+        let (from, rays) = (packet.from, packet.rays);
+        debug_assert!(!rays.is_empty() && rays.len() <= PACKET);
         let mut groups = R::packet();
-        let mut inverses = [Vec3A::ZERO; PACKET];
         let mut farthest = 0f32;
         let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
-        for (k, (index, ray)) in packet.iter().enumerate() {
+        let (mut inv_lo, mut inv_hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);
+        for (k, (index, ray)) in rays.iter().enumerate() {
             groups.as_mut()[k / R::LANES].set(k % R::LANES, ray);
-            inverses[k] = ray.direction.recip();
+            let inverse = ray.direction.recip();
+            (inv_lo, inv_hi) = (inv_lo.min(inverse), inv_hi.max(inverse));
             farthest = farthest.max(ray.tmax);
-            let end = Vec3A::from(targets[*index as usize].point);
+            let end = Vec3A::from(packet.targets[*index as usize].point);
             (lo, hi) = (lo.min(end), hi.max(end));
         }
         let (centre, half) = ((lo + hi) * 0.5, (hi - lo) * 0.5);
         // Box distances are measured from `from`, which lies `backoff` ahead of each ray's
-        // origin: hits lie in [0, length) from it.
-        // Hits lie on the segments, within rounding (far below `side_margin`) of their bounds.
+        // origin: hits lie in [0, length) from it, and on the segments, within rounding (far
+        // below `side_margin`) of their bounds.
         let hull = (lo.min(from) - self.side_margin, hi.max(from) + self.side_margin);
-        let boxes = P::new(BoxPacket::new(from, &inverses[..packet.len()], -2.0 * self.backoff, farthest, hull));
-        let groups = &groups.as_ref()[..packet.len().div_ceil(R::LANES)];
-        let mut active: u32 = if packet.len() == PACKET { u32::MAX } else { (1 << packet.len()) - 1 };
+        let boxes = P::new(BoxPacket::new(from, (inv_lo, inv_hi), -2.0 * self.backoff, farthest, hull));
+        let groups = &groups.as_ref()[..rays.len().div_ceil(R::LANES)];
+        let mut active: u32 = if rays.len() == PACKET { u32::MAX } else { (1 << rays.len()) - 1 };
         self.traverse_any(
             |node| boxes.hit(node),
             |first, count| {
                 // Triangles in the vertex's own plane never block, nor those with the vertex
                 // and every light point on one side: neither needs a ray test.
                 for (b, block) in self.leaf_blocks(first, count).iter().enumerate() {
-                    let skip = self.excluded4(block, from_plane) | block.apart(from, centre, half, self.side_margin);
+                    let skip =
+                        self.excluded4(block, packet.from_plane) | block.apart(from, centre, half, self.side_margin);
                     for lane in (0..(count - 4 * b).min(4)).filter(|lane| skip >> lane & 1 == 0) {
-                        active = self.block(&block.lane(lane), groups, active, packet, targets, blocked);
+                        active = self.block(&block.lane(lane), groups, active, packet, blocked);
                     }
                 }
                 active == 0
@@ -164,8 +157,7 @@ impl Accel {
         tri: &Tri,
         groups: &[R],
         mut active: u32,
-        packet: &[(u32, Ray)],
-        targets: &[ShadowTarget],
+        packet: &Packet,
         blocked: &mut [bool],
     ) -> u32 {
         let all = (1u32 << R::LANES) - 1;
@@ -179,8 +171,8 @@ impl Accel {
                 let lane = hits.trailing_zeros() as usize;
                 hits &= hits - 1;
                 let k = R::LANES * group + lane;
-                let target = packet[k].0 as usize;
-                if !self.excluded(tri, &targets[target].plane) {
+                let target = packet.rays[k].0 as usize;
+                if !self.excluded(tri, &packet.targets[target].plane) {
                     blocked[target] = true;
                     active &= !(1 << k);
                 }

@@ -271,7 +271,7 @@ impl RayGroup for Rays4 {
 }
 
 /// Eight rays in structure-of-arrays form, one per AVX lane (`[axis][lane]`). Unused lanes
-/// have `tmax = -inf`. Tested only where the CPU has AVX2 (`Accel::build`).
+/// have `tmax = -inf`. Used only where the CPU has AVX2 (`Accel::build`).
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(32))]
@@ -283,14 +283,19 @@ pub struct Rays8 {
 }
 
 #[cfg(target_arch = "x86_64")]
+impl Rays8 {
+    /// Every lane unused (as [`Rays4::EMPTY`]).
+    pub const EMPTY: Rays8 =
+        Rays8 { origin: [[0.0; 8]; 3], direction: [[1.0; 8]; 3], tmin: [0.0; 8], tmax: [f32::NEG_INFINITY; 8] };
+}
+
+#[cfg(target_arch = "x86_64")]
 impl RayGroup for Rays8 {
     const LANES: usize = 8;
     type Packet = [Rays8; super::packet::PACKET / 8];
 
     fn packet() -> Self::Packet {
-        let empty =
-            Rays8 { origin: [[0.0; 8]; 3], direction: [[1.0; 8]; 3], tmin: [0.0; 8], tmax: [f32::NEG_INFINITY; 8] };
-        [empty; super::packet::PACKET / 8]
+        [Rays8::EMPTY; super::packet::PACKET / 8]
     }
 
     #[inline(always)]
@@ -311,11 +316,10 @@ impl RayGroup for Rays8 {
         unsafe {
             let load = |row: &[f32; 8]| _mm256_load_ps(row.as_ptr());
             let rows = |rows: &[[f32; 8]; 3]| [load(&rows[0]), load(&rows[1]), load(&rows[2])];
-            let splat = |v: Vec3A| [_mm256_set1_ps(v.x), _mm256_set1_ps(v.y), _mm256_set1_ps(v.z)];
             let (_, hit) = moller8(
                 rows(&self.origin),
                 rows(&self.direction),
-                [splat(tri.v0), splat(tri.e1), splat(tri.e2)],
+                [splat8(tri.v0), splat8(tri.e1), splat8(tri.e2)],
                 _mm256_set1_ps(tri.w),
                 load(&self.tmin),
                 load(&self.tmax),
@@ -419,9 +423,21 @@ fn cross(a: Vec3A, b: Vec3A) -> Vec3A {
     Vec3A::new(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x)
 }
 
+/// `v`'s coordinates, each in all four lanes.
 #[inline(always)]
-fn splat3(v: Vec3A) -> [Vec4; 3] {
+pub(super) fn splat3(v: Vec3A) -> [Vec4; 3] {
     [Vec4::splat(v.x), Vec4::splat(v.y), Vec4::splat(v.z)]
+}
+
+/// `v`'s coordinates, each in all eight AVX lanes.
+///
+/// # Safety
+/// The CPU must have AVX; call only from functions compiled with AVX enabled.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(super) unsafe fn splat8(v: Vec3A) -> [std::arch::x86_64::__m256; 3] {
+    use std::arch::x86_64::_mm256_set1_ps;
+    [_mm256_set1_ps(v.x), _mm256_set1_ps(v.y), _mm256_set1_ps(v.z)]
 }
 
 /// [`dot`] lane by lane.
@@ -498,7 +514,7 @@ mod tests {
             let (a, b, c) = (vec(&mut rng), vec(&mut rng), vec(&mut rng));
             let tri = if round % 2 == 0 { Tri::new(a, b, c, 0) } else { Tri::parallelogram(a, b, c, 0) };
             let used = 1 + rng.next_u32() as usize % 8;
-            let mut wide = Rays8::packet()[0];
+            let mut wide = Rays8::EMPTY;
             let mut narrow = [Rays4::EMPTY; 2];
             for lane in 0..used {
                 let origin = vec(&mut rng) * 3.0;
