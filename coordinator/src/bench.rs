@@ -109,7 +109,7 @@ fn make_shadow_sets(renderer: &Renderer, count: usize) -> ShadowSets {
     let mut rng = Stream::new(0x5AD0, StreamKind::Walk, 0, 0);
     let poses = &renderer.light.poses;
     let j = poses.len() / 2;
-    let light_planes: Vec<Plane> = poses.iter().map(|p| Plane::new(p.normal, p.centre)).collect();
+    let light_planes: Vec<Plane> = poses.iter().map(|p| renderer.accel.plane(p.normal, p.centre)).collect();
     let mut sets = ShadowSets { vertices: vec![], targets: vec![] };
     while sets.vertices.len() < count {
         let (s, t) = (rng.next_f32() - 0.5, rng.next_f32() - 0.5);
@@ -141,9 +141,9 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         &out.join("segments.f32"),
         rays.origins.iter().zip(&rays.targets).flat_map(|(o, t)| o.to_array().into_iter().chain(t.to_array())),
     )?;
-    let planes: Vec<Plane> = renderer.scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
+    let planes: Vec<Plane> = renderer.scene.patches.iter().map(|p| renderer.accel.plane(p.normal, p.vertices[0])).collect();
     let pose = &renderer.light.poses[renderer.frames() / 2];
-    let light_plane = Plane::new(pose.normal, pose.centre);
+    let light_plane = renderer.accel.plane(pose.normal, pose.centre);
     let nearest =
         |i: usize| renderer.accel.nearest(rays.origins[i], rays.directions[i], &planes[rays.planes[i]]).is_some();
     let occluded =

@@ -104,8 +104,8 @@ impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
-        let patch_planes = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
-        let light_planes = light.poses.iter().map(|p| Plane::new(p.normal, p.centre)).collect();
+        let patch_planes = scene.patches.iter().map(|p| accel.plane(p.normal, p.vertices[0])).collect();
+        let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
         let phi_ref = light.reference_power();
         let relative_power = light
             .poses

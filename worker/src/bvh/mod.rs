@@ -17,12 +17,15 @@
 //! Self-hits are rejected by plane, not by distance: a hit on a triangle coplanar with the
 //! surface a ray leaves (the source patch and its coplanar neighbours, or the light's plane) is
 //! ignored, since a ray leaving a plane cannot truly hit that plane again. Near-corner hits at
-//! any distance are kept.
+//! any distance are kept. A plane made by [`Accel::plane`] that is one of the scene's axis planes
+//! also culls, untested, the node slots whose primitives all lie in it (`planar.rs`): the wall a
+//! ray leaves, whose boxes it starts in.
 
 mod build;
 mod leaf;
 mod node;
 mod packet;
+mod planar;
 mod sah;
 mod triangle;
 
@@ -33,6 +36,7 @@ use crate::simd::use_avx;
 use glam::{Vec3, Vec3A, Vec4};
 use leaf::{LeafTest, SseLeaf};
 use node::{BoxRay, BoxTest, Node, MARGIN, WIDTH};
+use planar::{AxisPlanes, NO_PLANE};
 use triangle::{Ray, Tri, Tri4};
 
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
@@ -119,13 +123,17 @@ impl<T: Copy> Stack<T> {
 pub struct Plane {
     pub normal: Vec3A,
     pub offset: f32,
+    /// The id of the axis plane it is, whose flat subtrees a ray ignoring it culls whole
+    /// ([`Accel::plane`]; `planar.rs`), or none: a plane made by [`Plane::new`] culls nothing
+    /// but excludes the same triangles.
+    label: u16,
 }
 
 impl Plane {
     /// Excludes nothing.
-    pub const NONE: Plane = Plane { normal: Vec3A::ZERO, offset: 0.0 };
+    pub const NONE: Plane = Plane { normal: Vec3A::ZERO, offset: 0.0, label: NO_PLANE };
     pub fn new(normal: Vec3, point: Vec3) -> Plane {
-        Plane { normal: normal.into(), offset: normal.dot(point) }
+        Plane { normal: normal.into(), offset: normal.dot(point), label: NO_PLANE }
     }
 }
 
@@ -184,6 +192,8 @@ pub struct Accel {
     side_margin: f32,
     /// Whether single-ray box tests use AVX2 + FMA (detected at build; answers are the same).
     avx: bool,
+    /// The axis planes labelling flat subtrees.
+    axis_planes: AxisPlanes,
 }
 
 impl Accel {
@@ -192,10 +202,12 @@ impl Accel {
     /// Panics if the tree would need a traversal stack deeper than 256 entries, which the
     /// builder's depth limit rules out (`sah::SAH_DEPTH`).
     pub fn build(scene: &Scene) -> Accel {
-        let built = build::build(&primitives(scene));
+        let mut built = build::build(&primitives(scene));
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
+        let axis_planes = AxisPlanes::label(&mut built.nodes, &built.blocks);
         let scale = scene.scale();
         Accel {
+            axis_planes,
             nodes: built.nodes,
             blocks: built.blocks,
             backoff: 2e-4 + scale * 1e-6,
@@ -203,6 +215,13 @@ impl Accel {
             side_margin: scale * 1e-4,
             avx: use_avx(),
         }
+    }
+
+    /// The plane through `point` with unit `normal` ([`Plane::new`]), labelled for culling
+    /// when it is one of the scene's axis planes (`planar.rs`).
+    pub fn plane(&self, normal: Vec3, point: Vec3) -> Plane {
+        let label = if self.plane_eps > 0.0 { self.axis_planes.find(normal, point) } else { NO_PLANE };
+        Plane { label, ..Plane::new(normal, point) }
     }
 
     /// Whether `tri` lies in `plane`: parallel, and within `plane_eps` of it.
@@ -299,6 +318,7 @@ impl Accel {
             let current = &self.nodes[node];
             tally.node();
             let (mask, near) = boxes.hit(current, best_t);
+            let mask = mask & !current.in_plane(skip.label);
             // Leaves first: their hits shorten the ray before the inner children are ordered.
             let mut leaves = mask & current.leaves;
             while leaves != 0 {
@@ -384,7 +404,7 @@ impl Accel {
         let boxes = B::new(ray.origin, ray.direction, ray.tmin);
         let leaf = L::new(ray);
         self.traverse_any(
-            |node| boxes.hit(node, ray.tmax).0,
+            |node| boxes.hit(node, ray.tmax).0 & !(node.in_plane(from_plane.label) | node.in_plane(to_plane.label)),
             |first, count| {
                 let blocks = self.leaf_blocks(first, count);
                 let (_, hits) = leaf.hits(blocks, f32::INFINITY);
@@ -482,7 +502,8 @@ mod tests {
     fn check_accel(accel: &Accel, scene: &Scene, rays: usize, seed: u64) {
         let tris = primitives(scene);
         assert_eq!(accel.primitive_count(), tris.len(), "the BVH holds every primitive once");
-        let planes: Vec<Plane> = scene.patches.iter().map(|p| Plane::new(p.normal, p.vertices[0])).collect();
+        // Labelled planes, so that flat subtrees are culled as in rendering (`planar.rs`).
+        let planes: Vec<Plane> = scene.patches.iter().map(|p| accel.plane(p.normal, p.vertices[0])).collect();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let (mut hits, mut blocked_count) = (0, 0);
         let mut scratch = packet::PacketScratch::default();

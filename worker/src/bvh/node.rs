@@ -7,10 +7,13 @@
 //! test cannot cull a box holding a hit (flat boxes around axis-aligned walls are the rule in
 //! radiosity scenes, so this matters).
 
+use super::planar::NO_PLANE;
 use super::triangle::splat3;
 #[cfg(target_arch = "x86_64")]
 use super::triangle::splat8;
 use glam::{Vec3A, Vec4};
+
+const _: () = assert!(std::mem::size_of::<Node>() == 256, "a node is four cache lines");
 
 /// Relative widening of every far distance (and of the current nearest hit) in box tests.
 pub const MARGIN: f32 = 1.0 / 4096.0;
@@ -70,12 +73,14 @@ pub struct Node {
     pub valid: u32,
     /// Bit `i` is set when slot `i` is a leaf.
     pub leaves: u32,
+    /// The axis plane holding every primitive below slot `i`, or [`NO_PLANE`] (`planar.rs`).
+    pub planes: [u16; WIDTH],
 }
 
 impl Node {
     pub fn empty() -> Node {
         let (lo, hi) = ([Vec4::splat(f32::INFINITY); HALVES], [Vec4::splat(f32::NEG_INFINITY); HALVES]);
-        Node { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; WIDTH], valid: 0, leaves: 0 }
+        Node { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; WIDTH], valid: 0, leaves: 0, planes: [NO_PLANE; WIDTH] }
     }
 
     pub fn set(&mut self, slot: usize, min: Vec3A, max: Vec3A, child: Child) {

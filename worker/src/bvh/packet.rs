@@ -133,7 +133,7 @@ impl Accel {
         let groups = &groups.as_ref()[..rays.len().div_ceil(R::LANES)];
         let mut active: u32 = if rays.len() == PACKET { u32::MAX } else { (1 << rays.len()) - 1 };
         self.traverse_any(
-            |node| boxes.hit(node),
+            |node| boxes.hit(node) & !node.in_plane(packet.from_plane.label),
             |first, count| {
                 // Triangles in the vertex's own plane never block, nor those with the vertex
                 // and every light point on one side: neither needs a ray test.
