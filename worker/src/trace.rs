@@ -58,7 +58,8 @@ pub struct Renderer {
     pub accel: Accel,
     pub light: Light,
     pub settings: Settings,
-    patch_planes: Vec<Plane>,
+    /// Per patch, what a walk reads at each bounce.
+    surfaces: Vec<Surface>,
     light_planes: Vec<Plane>,
     /// `Phi_k[c] / Phi_ref` per frame.
     relative_power: Vec<[f64; 3]>,
@@ -67,6 +68,17 @@ pub struct Renderer {
     min_r2: f64,
     /// Whether deposits take the AVX2 path ([`Partial::deposit`]; the same integers).
     avx: bool,
+}
+
+/// What a walk reads of a patch at each bounce, in one cache line: the plane its rays leave
+/// (the patch's normal and offset, labelled for culling: [`Accel::plane`]) and its reflectance.
+/// The patches themselves (72 bytes each, reflectance and normal on different lines for some)
+/// are read only by the discrete walk.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+struct Surface {
+    plane: Plane,
+    reflectance: [f32; 3],
 }
 
 /// Live counters for a progress display (relaxed atomics; they never feed the result).
@@ -104,7 +116,11 @@ impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
-        let patch_planes = scene.patches.iter().map(|p| accel.plane(p.normal, p.vertices[0])).collect();
+        let surfaces = scene
+            .patches
+            .iter()
+            .map(|p| Surface { plane: accel.plane(p.normal, p.vertices[0]), reflectance: p.reflectance })
+            .collect();
         let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
         let phi_ref = light.reference_power();
         let relative_power = light
@@ -114,7 +130,7 @@ impl Renderer {
             .collect();
         let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
         let avx = crate::simd::use_avx();
-        Renderer { scene, accel, light, settings, patch_planes, light_planes, relative_power, phi_ref, min_r2, avx }
+        Renderer { scene, accel, light, settings, surfaces, light_planes, relative_power, phi_ref, min_r2, avx }
     }
 
     pub fn frames(&self) -> usize {
@@ -239,7 +255,7 @@ impl Renderer {
             partial.prefetch(hit_patch, scratch.first_frame..scratch.first_frame + scratch.bases.len() / 3);
             let walks_on = 'bounce: {
                 // Step 4: Russian roulette with q = max_c rho[c].
-                let surface = &self.scene.patches[patch];
+                let surface = &self.surfaces[patch];
                 let rho = surface.reflectance;
                 let q = rho[0].max(rho[1]).max(rho[2]);
                 if !(rng.next_f32() < q) {
@@ -254,12 +270,14 @@ impl Renderer {
                     throughput[c] *= rho[c] as f64 / q as f64;
                 }
                 if self.settings.walk == WalkMode::Discrete {
-                    point = surface.uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
+                    point = self.scene.patches[patch].uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
                 }
-                let facing = if direction.dot(surface.normal) < 0.0 { surface.normal } else { -surface.normal };
+                // The patch's normal, as the plane holds it (the same bits).
+                let normal = Vec3::from(surface.plane.normal);
+                let facing = if direction.dot(normal) < 0.0 { normal } else { -normal };
                 direction = cosine_hemisphere(facing, &mut rng);
                 stats.rays_nearest += 1;
-                let Some(next) = self.accel.nearest(point, direction, &self.patch_planes[patch]) else {
+                let Some(next) = self.accel.nearest(point, direction, &surface.plane) else {
                     stats.escaped += 1;
                     break 'bounce false;
                 };
@@ -276,13 +294,11 @@ impl Renderer {
         }
     }
 
-    /// Asks the cache for what the walk reads of `patch` at its next bounce: the line holding
-    /// its reflectance (its normal is in the same 72-byte record, mostly on that line), and its
-    /// plane (a hint: no effect on values).
+    /// Asks the cache for what the walk reads of `patch` at its next bounce: its [`Surface`],
+    /// one line (a hint: no effect on values).
     #[inline(always)]
     fn prefetch_surface(&self, patch: usize) {
-        crate::simd::prefetch(&self.scene.patches[patch].reflectance);
-        crate::simd::prefetch(&self.patch_planes[patch]);
+        crate::simd::prefetch(&self.surfaces[patch]);
     }
 
     /// The frames a reuse path from pose `j` with first hit `y` serves, with
@@ -362,7 +378,7 @@ impl Renderer {
         }
         // V(x_m, y) for every other position: one packet traversal for all the shadow rays.
         stats.rays_shadow += targets.len() as u64;
-        self.accel.occluded_many(y, &self.patch_planes[patch], targets, blocked, packets);
+        self.accel.occluded_many(y, &self.surfaces[patch].plane, targets, blocked, packets);
         for (&(m, density), &shadowed) in unshadowed.iter().zip(blocked.iter()) {
             if !shadowed {
                 densities[m] = density;
