@@ -18,6 +18,13 @@ pub fn basis(n: Vec3) -> (Vec3, Vec3) {
 /// of the unit disk by rejection, lifted to the hemisphere (Malley's method).
 #[inline]
 pub fn cosine_hemisphere(n: Vec3, rng: &mut Stream) -> Vec3 {
+    lift(n, cosine_disk(rng))
+}
+
+/// The random part of [`cosine_hemisphere`], which needs no normal: a uniform point `(a, b)` of
+/// the unit disk by rejection and its height `z = sqrt(1 - a^2 - b^2) > 0`.
+#[inline]
+pub fn cosine_disk(rng: &mut Stream) -> [f32; 3] {
     loop {
         let a = 2.0 * rng.next_f32() - 1.0;
         let b = 2.0 * rng.next_f32() - 1.0;
@@ -25,11 +32,17 @@ pub fn cosine_hemisphere(n: Vec3, rng: &mut Stream) -> Vec3 {
         if r2 < 1.0 {
             let z = (1.0 - r2).sqrt();
             if z > 0.0 {
-                let (t, bt) = basis(n);
-                return (a * t + b * bt + z * n).normalize();
+                return [a, b, z];
             }
         }
     }
+}
+
+/// The rest of [`cosine_hemisphere`]: the disk point `(a, b, z)` as a direction about unit `n`.
+#[inline]
+pub fn lift(n: Vec3, [a, b, z]: [f32; 3]) -> Vec3 {
+    let (t, bt) = basis(n);
+    (a * t + b * bt + z * n).normalize()
 }
 
 /// A uniform point of the triangle `(a, b, c)` from two uniform numbers (square-root warp).

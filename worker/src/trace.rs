@@ -25,7 +25,7 @@ use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind};
-use crate::sampling::cosine_hemisphere;
+use crate::sampling::{cosine_disk, cosine_hemisphere, lift};
 use crate::scene::Scene;
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
@@ -254,11 +254,18 @@ impl Renderer {
             let (hit_patch, hit_throughput) = (patch, throughput);
             partial.prefetch(hit_patch, scratch.first_frame..scratch.first_frame + scratch.bases.len() / 3);
             let walks_on = 'bounce: {
+                // The numbers this bounce may use are drawn first, in the order the walk uses
+                // them (roulette, the discrete walk's point, the direction's disk point), so that
+                // the work runs while the surface is still on its way from memory. A walk that
+                // stops draws some it does not use; its stream ends with it, so no bit changes.
+                let survival = rng.next_f32();
+                let spot = (self.settings.walk == WalkMode::Discrete).then(|| [(); 3].map(|_| rng.next_f32()));
+                let disk = cosine_disk(&mut rng);
                 // Step 4: Russian roulette with q = max_c rho[c].
                 let surface = &self.surfaces[patch];
                 let rho = surface.reflectance;
                 let q = rho[0].max(rho[1]).max(rho[2]);
-                if !(rng.next_f32() < q) {
+                if !(survival < q) {
                     break 'bounce false;
                 }
                 bounces += 1;
@@ -269,13 +276,13 @@ impl Renderer {
                 for c in 0..3 {
                     throughput[c] *= rho[c] as f64 / q as f64;
                 }
-                if self.settings.walk == WalkMode::Discrete {
-                    point = self.scene.patches[patch].uniform_point(rng.next_f32(), rng.next_f32(), rng.next_f32());
+                if let Some([u1, u2, u3]) = spot {
+                    point = self.scene.patches[patch].uniform_point(u1, u2, u3);
                 }
                 // The patch's normal, as the plane holds it (the same bits).
                 let normal = Vec3::from(surface.plane.normal);
                 let facing = if direction.dot(normal) < 0.0 { normal } else { -normal };
-                direction = cosine_hemisphere(facing, &mut rng);
+                direction = lift(facing, disk);
                 stats.rays_nearest += 1;
                 let Some(next) = self.accel.nearest(point, direction, &surface.plane) else {
                     stats.escaped += 1;
