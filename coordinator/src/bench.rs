@@ -7,8 +7,12 @@
 //! light paths of the middle position to the same light point at every other position that
 //! faces `y`, all of one vertex at a time through `Accel::occluded_many` (packets), on one
 //! thread; their cost is reported as a fraction of a nearest-hit ray.
+//! The pipeline's own rays are measured too: the nearest-hit rays the walks of paths spread over
+//! every frame trace (first rays from the light, then every bounce), recorded by
+//! `Renderer::walk_rays`, on one thread: the rays the classical pipeline's rate counts.
 //! The scene's triangles and the rays are written to DIR (`triangles.f32`, `rays.f32`,
-//! `segments.f32`, little-endian) so that `docs/bench/embree.py` traces exactly the same rays.
+//! `segments.f32`, `walk_rays.f32`, little-endian) so that `docs/bench/embree.py` traces exactly
+//! the same rays.
 
 use rayon::prelude::*;
 use relight_engine::bvh::{PacketScratch, Plane, ShadowTarget, Visits};
@@ -28,6 +32,12 @@ pub struct RayBench {
     pub nearest_rays_per_second: [f64; 2],
     pub occlusion_rays_per_second: [f64; 2],
     pub nearest_hits: usize,
+    /// The walks' own nearest-hit rays (`Renderer::walk_rays`): how many, their rate on one
+    /// thread, and the nodes and leaves one visits.
+    pub walk_rays: usize,
+    pub walk_nearest_rays_per_second: f64,
+    pub nodes_per_walk_ray: f64,
+    pub leaves_per_walk_ray: f64,
     /// BVH nodes and leaves a nearest-hit ray visits on average: the tree's quality, free of
     /// timing noise.
     pub nodes_per_nearest_ray: f64,
@@ -77,6 +87,17 @@ fn make_rays(renderer: &Renderer, count: usize) -> Rays {
         rays.planes.push(i);
         rays.targets.push(pose.point(rng.next_f32() - 0.5, rng.next_f32() - 0.5));
     }
+    rays
+}
+
+/// About `count` nearest-hit rays of the walks of paths spread evenly over the job's ids (so
+/// over every frame), in the order the walks trace them.
+fn walk_rays(renderer: &Renderer, count: usize) -> Vec<(glam::Vec3, glam::Vec3, Plane)> {
+    let total = renderer.total_paths();
+    // A path traces about 1 / (1 - rho) rays; a third of the count in paths is plenty.
+    let paths = (count as u64 / 3).clamp(1, total.max(1));
+    let mut rays = renderer.walk_rays((0..paths).map(|k| k * total / paths));
+    rays.truncate(count);
     rays
 }
 
@@ -141,6 +162,13 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         &out.join("segments.f32"),
         rays.origins.iter().zip(&rays.targets).flat_map(|(o, t)| o.to_array().into_iter().chain(t.to_array())),
     )?;
+    let walk = walk_rays(renderer, count);
+    write_f32(
+        &out.join("walk_rays.f32"),
+        walk.iter().flat_map(|(o, d, _)| o.to_array().into_iter().chain(d.to_array())),
+    )?;
+    let walk_nearest = |i: usize| renderer.accel.nearest(walk[i].0, walk[i].1, &walk[i].2).is_some();
+    let (w1, _) = rate(1, walk.len(), &walk_nearest);
     let planes: Vec<Plane> = renderer.scene.patches.iter().map(|p| renderer.accel.plane(p.normal, p.vertices[0])).collect();
     let pose = &renderer.light.poses[renderer.frames() / 2];
     let light_plane = renderer.accel.plane(pose.normal, pose.centre);
@@ -167,7 +195,12 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
     for i in 0..count {
         renderer.accel.nearest_counted(rays.origins[i], rays.directions[i], &planes[rays.planes[i]], &mut visits);
     }
+    let mut walk_visits = Visits::default();
+    for (o, d, plane) in &walk {
+        renderer.accel.nearest_counted(*o, *d, plane, &mut walk_visits);
+    }
     let per_ray = |total: u64| total as f64 / count.max(1) as f64;
+    let per_walk_ray = |total: u64| total as f64 / walk.len().max(1) as f64;
     Ok(RayBench {
         packet_shadow_rays_per_second: packet_rate,
         shadow_ray_cost: n1 / packet_rate,
@@ -179,6 +212,10 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         nearest_rays_per_second: [n1, n2],
         occlusion_rays_per_second: [o1, o2],
         nearest_hits: hits,
+        walk_rays: walk.len(),
+        walk_nearest_rays_per_second: w1,
+        nodes_per_walk_ray: per_walk_ray(walk_visits.nodes),
+        leaves_per_walk_ray: per_walk_ray(walk_visits.leaves),
         nodes_per_nearest_ray: per_ray(visits.nodes),
         nodes: renderer.accel.node_count(),
         leaves_per_nearest_ray: per_ray(visits.leaves),

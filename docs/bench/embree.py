@@ -36,6 +36,17 @@ near_rate, ids = best(lambda: scene.run(o, directions, query="INTERSECT"))
 so = (seg_o + seg_d * eps).astype(np.float32)
 far = (length - 2 * eps).astype(np.float32)
 occ_rate, occ = best(lambda: scene.run(so, seg_d, query="OCCLUDED", dists=far))
-print(json.dumps({"triangles": len(tris), "rays": len(origins), "nearest_rays_per_second": near_rate,
+# The walks' own nearest-hit rays (relight bench's walk_rays.f32), nudged the same way.
+walk = np.fromfile(f"{d}/walk_rays.f32", dtype="<f4").reshape(-1, 6)
+walk_d = walk[:, 3:].copy()
+walk_o = (walk[:, :3] + walk_d * eps).astype(np.float32)
+times = []
+for _ in range(3):
+    t = time.perf_counter()
+    scene.run(walk_o, walk_d, query="INTERSECT")
+    times.append(time.perf_counter() - t)
+walk_rate = len(walk) / min(times)
+print(json.dumps({"triangles": len(tris), "rays": len(origins), "walk_nearest_rays_per_second": walk_rate,
+                  "nearest_rays_per_second": near_rate,
                   "occlusion_rays_per_second": occ_rate, "nearest_hits": int((np.asarray(ids) >= 0).sum()),
                   "occluded": int((np.asarray(occ) >= 0).sum() if np.asarray(occ).dtype != bool else np.asarray(occ).sum())}))

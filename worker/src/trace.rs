@@ -81,6 +81,23 @@ struct Surface {
     reflectance: [f32; 3],
 }
 
+/// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
+/// ([`Renderer::walk_rays`]).
+trait RayLog {
+    fn ray(&mut self, origin: Vec3, direction: Vec3, skip: &Plane);
+}
+
+impl RayLog for () {
+    #[inline(always)]
+    fn ray(&mut self, _: Vec3, _: Vec3, _: &Plane) {}
+}
+
+impl RayLog for Vec<(Vec3, Vec3, Plane)> {
+    fn ray(&mut self, origin: Vec3, direction: Vec3, skip: &Plane) {
+        self.push((origin, direction, *skip));
+    }
+}
+
 /// Live counters for a progress display (relaxed atomics; they never feed the result).
 #[derive(Debug, Default)]
 pub struct Progress {
@@ -216,17 +233,31 @@ impl Renderer {
     /// Traces path `id` and adds its deposits to `partial`.
     pub fn trace_path(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch) {
         let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
-        self.walk(id, partial, scratch, &mut stats);
+        self.walk(id, partial, scratch, &mut stats, &mut ());
         partial.stats.add(&stats);
     }
 
-    fn walk(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch, stats: &mut TraceStats) {
+    /// The nearest-hit rays the walks of the paths `ids` trace, in order, as `(origin,
+    /// direction, the plane the ray ignores)`: for benchmarks that time the engine, and other
+    /// engines, on exactly the rays the pipeline traces.
+    pub fn walk_rays(&self, ids: impl Iterator<Item = u64>) -> Vec<(Vec3, Vec3, Plane)> {
+        let (mut rays, mut scratch) = (Vec::new(), Scratch::default());
+        // The deposits go nowhere: one partial takes them all.
+        let mut partial = Partial::zeroed_span(self.patches(), 0, self.frames());
+        for id in ids {
+            self.walk(id, &mut partial, &mut scratch, &mut TraceStats::default(), &mut rays);
+        }
+        rays
+    }
+
+    fn walk<L: RayLog>(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch, stats: &mut TraceStats, log: &mut L) {
         let n_paths = self.settings.paths;
         let (j, p) = ((id / n_paths) as usize, id % n_paths);
         // Step 1: the light point (shared by every position) and a cosine direction at pose j.
         let (x, mut direction, (s, t), mut rng) = self.start_with_stream(j, p);
         // Step 2: the first hit y.
         stats.rays_nearest += 1;
+        log.ray(x, direction, &self.light_planes[j]);
         let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else {
             stats.escaped += 1;
             return;
@@ -284,6 +315,7 @@ impl Renderer {
                 let facing = if direction.dot(normal) < 0.0 { normal } else { -normal };
                 direction = lift(facing, disk);
                 stats.rays_nearest += 1;
+                log.ray(point, direction, &surface.plane);
                 let Some(next) = self.accel.nearest(point, direction, &surface.plane) else {
                     stats.escaped += 1;
                     break 'bounce false;
