@@ -194,7 +194,6 @@ pub struct Accel {
     avx: bool,
     /// The axis planes labelling flat subtrees.
     axis_planes: AxisPlanes,
-    pub variant: bool,
 }
 
 impl Accel {
@@ -215,7 +214,6 @@ impl Accel {
             plane_eps: scale * 1e-5,
             side_margin: scale * 1e-4,
             avx: use_avx(),
-            variant: false,
         }
     }
 
@@ -298,91 +296,11 @@ impl Accel {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn nearest_avx<T: Tally>(&self, origin: Vec3, direction: Vec3, skip: &Plane, tally: &mut T) -> Option<Hit> {
-        if self.variant {
-            self.nearest_with::<node::AvxRay, leaf::AvxLeaf, T>(origin, direction, skip, tally)
-        } else {
-            self.nearest_with_old::<node::AvxRay, leaf::AvxLeaf, T>(origin, direction, skip, tally)
-        }
+        self.nearest_with::<node::AvxRay, leaf::AvxLeaf, T>(origin, direction, skip, tally)
     }
 
     #[inline(always)]
     fn nearest_with<B: BoxTest, L: LeafTest, T: Tally>(
-        &self,
-        origin: Vec3,
-        direction: Vec3,
-        skip: &Plane,
-        tally: &mut T,
-    ) -> Option<Hit> {
-        let ray = self.ray(origin, direction, f32::INFINITY);
-        let boxes = B::new(ray.origin, ray.direction, ray.tmin);
-        let leaf = L::new(&ray);
-        // The least (t, patch) so far.
-        let (mut best_t, mut best_patch) = (f32::INFINITY, u32::MAX);
-        let mut stack = Stack::<(u32, f32)>::new();
-        let mut node = 0usize;
-        loop {
-            let current = &self.nodes[node];
-            tally.node();
-            let (mask, near) = boxes.hit(current, best_t);
-            let mask = mask & !current.in_plane(skip.label);
-            // Leaves first: their hits shorten the ray before the inner children are ordered.
-            let mut leaves = mask & current.leaves;
-            while leaves != 0 {
-                let slot = leaves.trailing_zeros() as usize;
-                leaves &= leaves - 1;
-                let Ok((first, count)) = current.children[slot].decode() else { unreachable!("slot {slot} is a leaf") };
-                let blocks = self.leaf_blocks(first, count);
-                tally.leaf();
-                let (ts, mut lanes) = leaf.hits(blocks, best_t);
-                if lanes != 0 {
-                    lanes &= !self.excluded_lanes(blocks, skip);
-                }
-                while lanes != 0 {
-                    let lane = lanes.trailing_zeros() as usize;
-                    lanes &= lanes - 1;
-                    let (t, patch) = (ts[lane], blocks[lane / 4].patch[lane % 4]);
-                    if t < best_t || (t == best_t && patch < best_patch) {
-                        (best_t, best_patch) = (t, patch);
-                    }
-                }
-            }
-            // Inner children: the nearest next, the others onto the stack, farthest deepest.
-            let mut inner = mask & !current.leaves;
-            let mut pending = [(0u32, 0f32); WIDTH];
-            let mut count = 0;
-            while inner != 0 {
-                let slot = inner.trailing_zeros() as usize;
-                inner &= inner - 1;
-                let Err(child) = current.children[slot].decode() else { unreachable!("slot {slot} is inner") };
-                pending[count] = (child as u32, near[slot]);
-                count += 1;
-            }
-            sort_far_to_near(&mut pending[..count]);
-            let limit = best_t * (1.0 + MARGIN);
-            if let Some((&(nearest, entry), farther)) = pending[..count].split_last() {
-                for &pair in farther {
-                    stack.push(pair);
-                }
-                if entry <= limit {
-                    node = nearest as usize;
-                    continue;
-                }
-            }
-            loop {
-                let Some((next, entry)) = stack.pop() else {
-                    return (best_patch != u32::MAX)
-                        .then(|| Hit { patch: best_patch, distance: best_t - self.backoff });
-                };
-                if entry <= limit {
-                    node = next as usize;
-                    break;
-                }
-            }
-        }
-    }
-
-    #[inline(always)]
-    fn nearest_with_old<B: BoxTest, L: LeafTest, T: Tally>(
         &self,
         origin: Vec3,
         direction: Vec3,
@@ -725,54 +643,6 @@ mod speed {
             }
             let occlusion = rays.len() as f64 / t0.elapsed().as_secs_f64();
             eprintln!("nearest {:.2} M/s, occlusion {:.2} M/s ({hits} {blocked})", nearest / 1e6, occlusion / 1e6);
-        }
-    }
-    #[test]
-    #[ignore]
-    fn ab() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(std::env::var("SCENE").map_or(
-            "../scenes/paper/job.toml".into(),
-            |s| if s.starts_with('/') { s } else { format!("../scenes/{s}/job.toml") },
-        ));
-        let bundle = Bundle::load(&path).unwrap();
-        let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
-        let mut accel = Accel::build(&scene);
-        let planes: Vec<Plane> = scene.patches.iter().map(|p| accel.plane(p.normal, p.vertices[0])).collect();
-        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
-        let u = |r: &mut Xoshiro256PlusPlus| (r.next_u32() >> 8) as f32 / (1u32 << 24) as f32;
-        let rays: Vec<(Vec3, Vec3, usize)> = (0..100_000)
-            .map(|_| {
-                let index = rng.next_u32() as usize % scene.patches.len();
-                let patch = &scene.patches[index];
-                let o = patch.uniform_point(u(&mut rng), u(&mut rng), u(&mut rng));
-                let (t, b) = patch.normal.any_orthonormal_pair();
-                let phi = u(&mut rng) * std::f32::consts::TAU;
-                let up = u(&mut rng).sqrt();
-                let side = (1.0 - up * up).sqrt();
-                (o, (patch.normal * up + t * side * phi.cos() + b * side * phi.sin()).normalize(), index)
-            })
-            .collect();
-        let mut times = [Vec::new(), Vec::new()];
-        let mut sums = [0u64; 2];
-        for round in 0..80 {
-            let v = round % 2;
-            accel.variant = v == 1;
-            let t0 = std::time::Instant::now();
-            let mut hits = 0u64;
-            for &(o, d, i) in &rays {
-                hits += accel.nearest(o, d, &planes[i]).map_or(0, |h| h.patch as u64 ^ h.distance.to_bits() as u64);
-            }
-            times[v].push(rays.len() as f64 / t0.elapsed().as_secs_f64() / 1e6);
-            sums[v] = hits;
-        }
-        if std::env::var("SAME").is_ok() { assert_eq!(sums[0], sums[1], "variants disagree"); }
-        let mut ratios: Vec<f64> = times[1].iter().zip(&times[0]).map(|(b, a)| b / a).collect();
-        ratios.sort_by(f64::total_cmp);
-        eprintln!("paired ratio new/old: median {:.3} (quartiles {:.3} {:.3})", ratios[ratios.len() / 2], ratios[ratios.len() / 4], ratios[3 * ratios.len() / 4]);
-        for v in 0..2 {
-            let t = &mut times[v];
-            t.sort_by(f64::total_cmp);
-            eprintln!("variant {v}: best {:.3} median {:.3} M/s", t[t.len() - 1], t[t.len() / 2]);
         }
     }
 }
