@@ -130,3 +130,24 @@ fn partials_cover_only_reachable_frames_and_sum_to_the_same_bits() {
         }
     }
 }
+
+/// `relight bench` times the engines on `Renderer::walk_rays`: they must be the rays rendering
+/// traces. As many as the render counts for the same paths, and chained as walks are: each
+/// bounce ray starts where the ray before it hits.
+#[test]
+fn recorded_walk_rays_are_the_rays_rendering_traces() {
+    let r = renderer(&room_bundle("classical", 4));
+    let ids = 0..300;
+    let rays = r.walk_rays(ids.clone());
+    assert_eq!(rays.len() as u64, r.trace_range(ids, None).stats.rays_nearest);
+    let chained = rays
+        .windows(2)
+        .filter(|pair| {
+            let ((origin, direction, plane), (next, _, _)) = (pair[0], pair[1]);
+            r.accel.nearest(origin, direction, &plane).is_some_and(|hit| origin + direction * hit.distance == next)
+        })
+        .count();
+    // About 1 / (1 - rho) rays per path: all but a path's last ray lead to the next one.
+    let paths = 300;
+    assert!(chained >= rays.len() - paths && chained < rays.len(), "{chained} of {} rays chain", rays.len());
+}
