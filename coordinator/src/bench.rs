@@ -169,7 +169,7 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
     )?;
     let walk_nearest = |i: usize| renderer.accel.nearest(walk[i].0, walk[i].1, &walk[i].2).is_some();
     let (w1, _) = rate(1, walk.len(), &walk_nearest);
-    let planes: Vec<Plane> = renderer.scene.patches.iter().map(|p| renderer.accel.plane(p.normal, p.vertices[0])).collect();
+    let planes = renderer.accel.patch_planes(&renderer.scene);
     let pose = &renderer.light.poses[renderer.frames() / 2];
     let light_plane = renderer.accel.plane(pose.normal, pose.centre);
     let nearest =

@@ -70,15 +70,16 @@ pub struct Renderer {
     avx: bool,
 }
 
-/// What a walk reads of a patch at each bounce, in one cache line: the plane its rays leave
-/// (the patch's normal and offset, labelled for culling: [`Accel::plane`]) and its reflectance.
-/// The patches themselves (72 bytes each, reflectance and normal on different lines for some)
-/// are read only by the discrete walk.
+/// What a walk reads of a patch at each bounce, in one cache line: the plane its rays ignore
+/// ([`Accel::patch_planes`]: its plane class's, labelled for culling), its reflectance and its
+/// normal. The patches themselves (72 bytes each, reflectance and normal on different lines
+/// for some) are read only by the discrete walk.
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
 struct Surface {
     plane: Plane,
     reflectance: [f32; 3],
+    normal: Vec3,
 }
 
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
@@ -133,10 +134,8 @@ impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
-        let surfaces = scene
-            .patches
-            .iter()
-            .map(|p| Surface { plane: accel.plane(p.normal, p.vertices[0]), reflectance: p.reflectance })
+        let surfaces = (scene.patches.iter().zip(accel.patch_planes(&scene)))
+            .map(|(p, plane)| Surface { plane, reflectance: p.reflectance, normal: p.normal })
             .collect();
         let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
         let phi_ref = light.reference_power();
@@ -310,8 +309,7 @@ impl Renderer {
                 if let Some([u1, u2, u3]) = spot {
                     point = self.scene.patches[patch].uniform_point(u1, u2, u3);
                 }
-                // The patch's normal, as the plane holds it (the same bits).
-                let normal = Vec3::from(surface.plane.normal);
+                let normal = surface.normal;
                 let facing = if direction.dot(normal) < 0.0 { normal } else { -normal };
                 direction = lift(facing, disk);
                 stats.rays_nearest += 1;

@@ -17,9 +17,9 @@
 //! Self-hits are rejected by plane, not by distance: a hit on a triangle coplanar with the
 //! surface a ray leaves (the source patch and its coplanar neighbours, or the light's plane) is
 //! ignored, since a ray leaving a plane cannot truly hit that plane again. Near-corner hits at
-//! any distance are kept. A plane made by [`Accel::plane`] that is one of the scene's axis planes
-//! also culls, untested, the node slots whose primitives all lie in it (`planar.rs`): the wall a
-//! ray leaves, whose boxes it starts in.
+//! any distance are kept. The plane a ray leaving a patch ignores is its plane class's
+//! ([`Accel::patch_planes`]), which also culls, untested, the node slots whose primitives it
+//! excludes, every one (`planar.rs`): the wall a ray leaves, whose boxes it starts in.
 
 mod build;
 mod leaf;
@@ -36,7 +36,7 @@ use crate::simd::use_avx;
 use glam::{Vec3, Vec3A, Vec4};
 use leaf::{LeafTest, SseLeaf};
 use node::{BoxRay, BoxTest, Node, MARGIN, WIDTH};
-use planar::{AxisPlanes, NO_PLANE};
+use planar::{PlaneClasses, NO_PLANE};
 use triangle::{Ray, Tri, Tri4};
 
 /// `|n_tri . n_plane|` above this counts as parallel for plane exclusion.
@@ -76,6 +76,12 @@ fn is_parallelogram(v: &[Vec3]) -> bool {
     let [a, b, c, d] = [v[0], v[1], v[2], v[3]].map(|p| p.as_dvec3());
     let size = (b - a).length().max((d - a).length());
     (b + d - a - c).length() <= triangle::BARY_EPS as f64 * size
+}
+
+/// `Accel::excluded` for the four lanes of a block, with the plane tolerance `plane_eps`.
+#[inline(always)]
+fn excluded_block(block: &Tri4, plane: &Plane, plane_eps: f32) -> u32 {
+    block.in_plane(triangle::splat3(plane.normal), Vec4::splat(plane.offset), Vec4::splat(plane_eps))
 }
 
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
@@ -123,9 +129,9 @@ impl<T: Copy> Stack<T> {
 pub struct Plane {
     pub normal: Vec3A,
     pub offset: f32,
-    /// The id of the axis plane it is, whose flat subtrees a ray ignoring it culls whole
-    /// ([`Accel::plane`]; `planar.rs`), or none: a plane made by [`Plane::new`] culls nothing
-    /// but excludes the same triangles.
+    /// The id of the plane class it is the plane of, whose flat subtrees a ray ignoring it
+    /// culls whole ([`Accel::patch_planes`], [`Accel::plane`]; `planar.rs`), or none: a plane
+    /// made by [`Plane::new`] culls nothing but excludes the same triangles.
     label: u16,
 }
 
@@ -192,8 +198,8 @@ pub struct Accel {
     side_margin: f32,
     /// Whether single-ray box tests use AVX2 + FMA (detected at build; answers are the same).
     avx: bool,
-    /// The axis planes labelling flat subtrees.
-    axis_planes: AxisPlanes,
+    /// The scene's plane classes, which label flat subtrees.
+    classes: PlaneClasses,
 }
 
 impl Accel {
@@ -204,24 +210,33 @@ impl Accel {
     pub fn build(scene: &Scene) -> Accel {
         let mut built = build::build(&primitives(scene));
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
-        let axis_planes = AxisPlanes::label(&mut built.nodes, &built.blocks);
         let scale = scene.scale();
+        let plane_eps = scale * 1e-5;
+        let classes = PlaneClasses::of(scene);
+        classes.label(&mut built.nodes, &built.blocks, |block, plane| excluded_block(block, plane, plane_eps));
         Accel {
-            axis_planes,
+            classes,
             nodes: built.nodes,
             blocks: built.blocks,
             backoff: 2e-4 + scale * 1e-6,
-            plane_eps: scale * 1e-5,
+            plane_eps,
             side_margin: scale * 1e-4,
             avx: use_avx(),
         }
     }
 
     /// The plane through `point` with unit `normal` ([`Plane::new`]), labelled for culling
-    /// when it is one of the scene's axis planes (`planar.rs`).
+    /// when it is exactly the plane of one of the scene's plane classes (`planar.rs`).
     pub fn plane(&self, normal: Vec3, point: Vec3) -> Plane {
-        let label = if self.plane_eps > 0.0 { self.axis_planes.find(normal, point) } else { NO_PLANE };
-        Plane { label, ..Plane::new(normal, point) }
+        let plane = Plane::new(normal, point);
+        Plane { label: self.classes.find(&plane), ..plane }
+    }
+
+    /// The plane the rays leaving each patch of `scene` (the scene this was built from) ignore:
+    /// its plane class's, labelled for culling (`planar.rs`), or its own.
+    pub fn patch_planes(&self, scene: &Scene) -> Vec<Plane> {
+        let own = |patch: &crate::scene::Patch| Plane::new(patch.normal, patch.vertices[0]);
+        scene.patches.iter().enumerate().map(|(i, p)| self.classes.of_patch(i).unwrap_or_else(|| own(p))).collect()
     }
 
     /// Whether `tri` lies in `plane`: parallel, and within `plane_eps` of it.
@@ -235,7 +250,7 @@ impl Accel {
     /// [`Accel::excluded`] for the four lanes of a block.
     #[inline(always)]
     fn excluded4(&self, block: &Tri4, plane: &Plane) -> u32 {
-        block.in_plane(triangle::splat3(plane.normal), Vec4::splat(plane.offset), Vec4::splat(self.plane_eps))
+        excluded_block(block, plane, self.plane_eps)
     }
 
     /// [`Accel::excluded`] for the lanes of a leaf's blocks (lanes `4 b..` from block `b`).
@@ -453,6 +468,31 @@ impl Accel {
     }
 }
 
+/// The paper room turned 20 degrees about the axis `(1, 1, 1)` through its centre: no wall is
+/// axis-aligned, so no cell of a split face is an exact grid cell (for tests of plane handling
+/// in general position).
+#[cfg(test)]
+pub(crate) fn tilted_room() -> Scene {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+    let mut bundle = crate::bundle::Bundle::load(&path).unwrap();
+    let axis = glam::DVec3::ONE.normalize();
+    let turn = glam::DQuat::from_axis_angle(axis, 20f64.to_radians());
+    let centre = glam::DVec3::new(3.0, 1.5, 2.5);
+    let obj = bundle.files.get_mut("room.obj").expect("the paper room's OBJ");
+    *obj = obj
+        .lines()
+        .map(|line| match line.strip_prefix("v ") {
+            Some(rest) => {
+                let v: Vec<f64> = rest.split_whitespace().map(|x| x.parse().unwrap()).collect();
+                let p = turn * (glam::DVec3::new(v[0], v[1], v[2]) - centre) + centre;
+                format!("v {:.9} {:.9} {:.9}\n", p.x, p.y, p.z)
+            }
+            None => format!("{line}\n"),
+        })
+        .collect();
+    bundle.scene(&bundle.job().unwrap()).unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -502,8 +542,8 @@ mod tests {
     fn check_accel(accel: &Accel, scene: &Scene, rays: usize, seed: u64) {
         let tris = primitives(scene);
         assert_eq!(accel.primitive_count(), tris.len(), "the BVH holds every primitive once");
-        // Labelled planes, so that flat subtrees are culled as in rendering (`planar.rs`).
-        let planes: Vec<Plane> = scene.patches.iter().map(|p| accel.plane(p.normal, p.vertices[0])).collect();
+        // The patches' planes as rendering uses them, so that flat subtrees are culled too.
+        let planes = accel.patch_planes(scene);
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let (mut hits, mut blocked_count) = (0, 0);
         let mut scratch = packet::PacketScratch::default();
@@ -561,6 +601,11 @@ mod tests {
         let bundle = Bundle::load(&path).unwrap();
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         check_scene(&scene, 1500, 12);
+    }
+
+    #[test]
+    fn queries_match_brute_force_tilted_room() {
+        check_scene(&tilted_room(), 1500, 13);
     }
 
     #[test]

@@ -1,106 +1,130 @@
-//! Flat subtrees: a node slot whose every primitive lies exactly in one axis plane carries that
-//! plane's id ([`Node::planes`]), and a ray that ignores the plane — the wall a walk or shadow
-//! ray leaves, a [`super::Plane`] made by [`super::Accel::plane`] — culls the slot without testing it.
-//! Rooms are built of axis-aligned walls, and a ray leaving one used to enter the wall's own
-//! subtree first (it starts inside the wall's boxes) and test leaves whose every hit the plane
-//! exclusion then dropped: a fifth of all leaf tests on the paper scene.
+//! Flat subtrees: the scene's coplanar patches form plane classes, every patch's rays ignore its
+//! class's one plane ([`super::Accel::patch_plane`]), and a node slot whose primitives that
+//! plane excludes, every one, carries the class's id ([`Node::planes`]). A ray leaving a patch
+//! culls those slots untested: a room's walls, whose boxes a ray leaving them starts in, and
+//! whose leaves' every hit the plane exclusion used to drop (a fifth of all leaf tests on the
+//! paper scene).
 //!
-//! The cull changes no answer. A primitive is labelled with the plane `x_a = c` only when its
-//! normal is exactly `±e_a` up to rounding of the length (both other components `0.0`,
-//! `|n_a| > AXIAL`) and its `v0` has `v0_a = c`; a plane gets the id only when its normal has the
-//! same form and the point it was made from has coordinate `c`. Then `Accel::excluded`'s two
-//! tests hold for every such primitive, as computed in f32: `|n_tri . n_plane| = |n_tri,a n_a| >
-//! AXIAL^2 > PARALLEL` (the other products are zeros), and `n_plane . v0 - offset =
-//! fl(n_a c) - fl(n_a c) = 0 < plane_eps` (`offset = n . point` rounds the same single product).
-//! So the primitives of a culled slot are all excluded anyway, and answers, which are the least
-//! `(t, patch)` or the any-hit over the primitives not excluded, are the same bits.
+//! The cull changes no answer. A slot is labelled with class `k` only when [`Tri4::in_plane`]
+//! (`Accel::excluded4`, the test traversals run) excludes every primitive below it from the
+//! class's plane, checked at build; a ray carries label `k` only with that very plane. So the
+//! primitives of a culled slot would all be excluded anyway, and answers — the least
+//! `(t, patch)`, or the any-hit, over the primitives not excluded — are the same bits.
+//!
+//! A class's plane is that of its first patch (`Plane::new(normal, vertices[0])`); the other
+//! patches of the class trade theirs for it. Patches join a class by the plane's normal and
+//! offset rounded to `1e-4` (of the scene's scale for the offset), so they lie in one plane to
+//! well within the exclusion's own tolerances (`PARALLEL`, `plane_eps`); a triangle's exclusion
+//! could differ between two such planes only at those tolerances' very edge. The cells of an
+//! axis-aligned face all have the face's exact plane, so there nothing changes at all.
 
 use super::node::{Node, WIDTH};
-#[cfg(test)]
-use super::node::Child;
 use super::triangle::Tri4;
-#[cfg(test)]
 use super::Plane;
-use glam::{Vec3, Vec3A};
+use crate::scene::Scene;
 use std::collections::HashMap;
 
-/// A slot holding no single axis plane (and a plane that is no labelled axis plane).
+/// A slot whose primitives no one class's plane excludes (and a plane of no class).
 pub const NO_PLANE: u16 = u16::MAX;
 
-/// A normal counts as axial when both other components are zero and this one exceeds this.
-const AXIAL: f32 = 0.999_999;
-const _: () = assert!(AXIAL * AXIAL > super::PARALLEL, "axial normals must pass the parallel test");
-
-/// An axis plane `x_axis = c`: the axis and the bits of `c` (`-0.0` taken as `0.0`).
-type AxisPlane = (usize, u32);
-
-/// The axis of `normal` if it is axial.
-fn axis_of(normal: Vec3A) -> Option<usize> {
-    let axis = normal.abs().max_position();
-    let others_zero = (0..3).all(|a| a == axis || normal[a] == 0.0);
-    (others_zero && normal[axis].abs() > AXIAL).then_some(axis)
+/// The scene's plane classes.
+pub struct PlaneClasses {
+    /// Each class's plane, labelled with its id.
+    planes: Vec<Plane>,
+    /// Each patch's class, or [`NO_PLANE`] once ids run out.
+    of_patch: Vec<u16>,
+    /// The classes by their planes' bits, for planes made elsewhere (the light's).
+    by_bits: HashMap<[u32; 4], u16>,
 }
 
-fn axis_plane(normal: Vec3A, point: Vec3A) -> Option<AxisPlane> {
-    axis_of(normal).map(|axis| (axis, (point[axis] + 0.0).to_bits()))
+/// A plane's bits: normal and offset.
+fn bits(plane: &Plane) -> [u32; 4] {
+    [plane.normal.x, plane.normal.y, plane.normal.z, plane.offset].map(f32::to_bits)
 }
 
-/// The ids of the axis planes that label some slot.
-#[derive(Default)]
-pub struct AxisPlanes {
-    ids: HashMap<AxisPlane, u16>,
-}
+impl PlaneClasses {
+    /// Groups the scene's patches by plane.
+    pub fn of(scene: &Scene) -> PlaneClasses {
+        let scale = scene.scale() as f64;
+        let mut classes = PlaneClasses { planes: Vec::new(), of_patch: Vec::new(), by_bits: HashMap::new() };
+        let mut by_key: HashMap<[i64; 4], u16> = HashMap::new();
+        for patch in &scene.patches {
+            let own = Plane::new(patch.normal, patch.vertices[0]);
+            let id = match by_key.get(&key(&own, scale)) {
+                Some(&id) => id,
+                None if classes.planes.len() < NO_PLANE as usize => {
+                    let id = classes.planes.len() as u16;
+                    by_key.insert(key(&own, scale), id);
+                    classes.by_bits.insert(bits(&own), id);
+                    classes.planes.push(Plane { label: id, ..own });
+                    id
+                }
+                None => NO_PLANE,
+            };
+            classes.of_patch.push(id);
+        }
+        classes
+    }
 
-impl AxisPlanes {
-    /// Labels every slot of `nodes` (children after their parents, as [`super::build`] emits
-    /// them) whose primitives, in `blocks`, all lie in one axis plane.
-    pub fn label(nodes: &mut [Node], blocks: &[Tri4]) -> AxisPlanes {
-        let mut planes = AxisPlanes::default();
-        // The plane of each node's whole subtree, filled from the last node up.
-        let mut subtree: Vec<Option<AxisPlane>> = vec![None; nodes.len()];
+    /// The plane a ray leaving patch `index` ignores: its class's, labelled.
+    pub fn of_patch(&self, index: usize) -> Option<Plane> {
+        self.of_patch.get(index).and_then(|&id| self.planes.get(id as usize)).copied()
+    }
+
+    /// The class whose plane is exactly `plane`, if any.
+    pub fn find(&self, plane: &Plane) -> u16 {
+        self.by_bits.get(&bits(plane)).copied().unwrap_or(NO_PLANE)
+    }
+
+    /// Labels every slot of `nodes` (children after their parents, as `build` emits them)
+    /// whose primitives, in `blocks`, one class's plane excludes; `excluded4` is the exclusion
+    /// the traversals run.
+    pub fn label(&self, nodes: &mut [Node], blocks: &[Tri4], excluded4: impl Fn(&Tri4, &Plane) -> u32) {
+        // The class of each node's whole subtree, filled from the last node up.
+        let mut subtree = vec![NO_PLANE; nodes.len()];
         for index in (0..nodes.len()).rev() {
             let node = &mut nodes[index];
-            let mut common: Option<Option<AxisPlane>> = None;
+            let mut common = None;
             for slot in (0..WIDTH).filter(|slot| node.valid >> slot & 1 == 1) {
-                let plane = match node.children[slot].decode() {
-                    Ok((first, count)) => leaf_plane(blocks, first, count),
+                let id = match node.children[slot].decode() {
+                    Ok((first, count)) => self.leaf_class(&blocks[first..first + count.div_ceil(4)], count, &excluded4),
                     Err(child) => subtree[child],
                 };
-                node.planes[slot] = plane.map_or(NO_PLANE, |plane| planes.id(plane));
-                common = Some(if common.is_none_or(|c| c == plane) { plane } else { None });
+                node.planes[slot] = id;
+                common = Some(if common.is_none_or(|c| c == id) { id } else { NO_PLANE });
             }
-            subtree[index] = common.flatten();
+            subtree[index] = common.unwrap_or(NO_PLANE);
         }
-        planes
     }
 
-    /// The id of `plane`, a new one if it has none; [`NO_PLANE`] once ids run out.
-    fn id(&mut self, plane: AxisPlane) -> u16 {
-        let next = self.ids.len();
-        if next >= NO_PLANE as usize {
-            return self.ids.get(&plane).copied().unwrap_or(NO_PLANE);
+    /// The class of a leaf's first primitive, if its plane excludes all of the leaf's.
+    fn leaf_class(&self, blocks: &[Tri4], count: usize, excluded4: &impl Fn(&Tri4, &Plane) -> u32) -> u16 {
+        let Some(&id) = self.of_patch.get(blocks[0].patch[0] as usize) else { return NO_PLANE };
+        let Some(plane) = self.planes.get(id as usize) else { return NO_PLANE };
+        let all = blocks.iter().enumerate().all(|(b, block)| {
+            let lanes = (1u32 << (count - 4 * b).min(4)) - 1;
+            excluded4(block, plane) & lanes == lanes
+        });
+        if all {
+            id
+        } else {
+            NO_PLANE
         }
-        *self.ids.entry(plane).or_insert(next as u16)
-    }
-
-    /// The id of the plane through `point` with unit `normal`, if it labels some slot.
-    pub fn find(&self, normal: Vec3, point: Vec3) -> u16 {
-        axis_plane(normal.into(), point.into()).and_then(|plane| self.ids.get(&plane).copied()).unwrap_or(NO_PLANE)
     }
 }
 
-/// The axis plane of every primitive of a leaf, if they share one.
-fn leaf_plane(blocks: &[Tri4], first: usize, count: usize) -> Option<AxisPlane> {
-    let mut lanes = (0..count).map(|lane| {
-        let (normal, v0) = blocks[first + lane / 4].lane_plane(lane % 4);
-        axis_plane(normal, v0)
-    });
-    let plane = lanes.next()??;
-    lanes.all(|other| other == Some(plane)).then_some(plane)
+/// Which class a plane joins: its normal with the sign that makes the largest component
+/// positive, and offset to match, rounded to `1e-4` (the offset to `1e-4` of `scale`).
+fn key(plane: &Plane, scale: f64) -> [i64; 4] {
+    let n = plane.normal.as_dvec3();
+    let largest = n.abs().max_position();
+    let sign = if n[largest] < 0.0 { -1.0 } else { 1.0 };
+    let round = |x: f64, unit: f64| (x * sign / unit).round() as i64;
+    [round(n.x, 1e-4), round(n.y, 1e-4), round(n.z, 1e-4), round(plane.offset as f64, 1e-4 * scale)]
 }
 
 impl Node {
-    /// The mask of slots labelled with plane `id` (none for [`NO_PLANE`]).
+    /// The mask of slots labelled with class `id` (none for [`NO_PLANE`]).
     #[inline(always)]
     pub fn in_plane(&self, id: u16) -> u32 {
         if id == NO_PLANE {
@@ -123,14 +147,14 @@ impl Node {
 mod tests {
     use super::*;
     use crate::bundle::Bundle;
-    use crate::bvh::Accel;
+    use crate::bvh::{node::Child, tilted_room, Accel};
 
-    fn accel_of(job: &str) -> Accel {
+    fn scene(job: &str) -> Scene {
         let bundle = match job {
             "" => Bundle::embedded(),
             job => Bundle::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(job)).unwrap(),
         };
-        Accel::build(&bundle.scene(&bundle.job().unwrap()).unwrap())
+        bundle.scene(&bundle.job().unwrap()).unwrap()
     }
 
     /// The lanes of every leaf below `child`, as `(block, lane mask)`.
@@ -150,56 +174,68 @@ mod tests {
         }
     }
 
-    /// The invariant the cull rests on: every primitive below a slot labelled with a plane is
-    /// excluded by that plane, made as rendering makes it (either orientation of the normal).
-    fn check_labels(accel: &Accel) -> usize {
-        let mut labelled = 0;
-        for (&(axis, bits), &id) in &accel.axis_planes.ids {
-            let mut point = Vec3::ZERO;
-            point[axis] = f32::from_bits(bits);
-            let planes = [1.0, -1.0].map(|sign| accel.plane(Vec3::AXES[axis] * sign, point));
-            assert!(planes.iter().all(|p| p.label == id), "plane {axis} {point} is not found by its id {id}");
-            for node in &accel.nodes {
-                for slot in (0..WIDTH).filter(|&slot| node.planes[slot] == id) {
-                    labelled += 1;
-                    assert!(node.in_plane(id) >> slot & 1 == 1, "slot {slot} labelled {id} is not in the mask");
-                    let mut leaves = Vec::new();
-                    leaves_below(accel, node.children[slot], &mut leaves);
-                    for (block, lanes) in leaves {
-                        for plane in &planes {
-                            let excluded = accel.excluded4(&accel.blocks[block], plane);
-                            assert_eq!(excluded & lanes, lanes, "block {block} below a slot labelled {id} leaves the plane");
-                        }
-                    }
+    /// The invariant the cull rests on: every primitive below a slot labelled with a class is
+    /// excluded by the class's plane, the plane its patches' rays carry. Returns the share of
+    /// slots labelled.
+    fn check_labels(scene: &Scene) -> f64 {
+        let accel = Accel::build(scene);
+        let planes = accel.patch_planes(scene);
+        let (mut labelled, mut slots) = (0, 0);
+        for node in &accel.nodes {
+            for slot in (0..WIDTH).filter(|slot| node.valid >> slot & 1 == 1) {
+                slots += 1;
+                let id = node.planes[slot];
+                if id == NO_PLANE {
+                    continue;
+                }
+                labelled += 1;
+                assert_eq!(node.in_plane(id) >> slot & 1, 1, "slot {slot} labelled {id} is not in the mask");
+                let plane = accel.classes.planes[id as usize];
+                assert!(planes.iter().any(|p| p.label == id && p.offset == plane.offset), "no patch carries class {id}");
+                let mut leaves = Vec::new();
+                leaves_below(&accel, node.children[slot], &mut leaves);
+                for (block, lanes) in leaves {
+                    let excluded = accel.excluded4(&accel.blocks[block], &plane);
+                    assert_eq!(excluded & lanes, lanes, "block {block} below a slot of class {id} leaves its plane");
                 }
             }
         }
-        labelled
+        labelled as f64 / slots as f64
     }
 
     #[test]
     fn labelled_subtrees_lie_in_their_planes() {
-        for job in ["", "../scenes/paper/job.toml", "../scenes/convex_room/job.toml"] {
-            let accel = accel_of(job);
-            let labelled = check_labels(&accel);
-            assert!(labelled > 0 || job.contains("convex"), "no slot of {job:?} is labelled: the test checks nothing");
+        for (name, scene) in [("cornell", scene("")), ("paper", scene("../scenes/paper/job.toml")), ("tilted", tilted_room())] {
+            let share = check_labels(&scene);
+            assert!(share > 0.2, "only {share:.3} of {name}'s slots are labelled: the test checks little");
         }
     }
 
+    /// On axis-aligned faces a patch's class plane excludes what its own plane does: the same
+    /// normal and offset, or both negated (the exclusion is two-sided).
     #[test]
-    fn only_exact_axis_planes_are_labelled() {
-        let accel = accel_of("../scenes/paper/job.toml");
-        let (&(axis, bits), _) = accel.axis_planes.ids.iter().next().expect("the paper room has axis planes");
-        let mut point = Vec3::ZERO;
-        point[axis] = f32::from_bits(bits);
-        assert!(accel.plane(Vec3::AXES[axis], point).label != NO_PLANE);
-        // A normal a rounding off the axis, or a point a rounding off the plane: no label.
-        let mut tilted = Vec3::AXES[axis];
-        tilted[(axis + 1) % 3] = 1e-30;
-        assert_eq!(accel.plane(tilted, point).label, NO_PLANE);
-        let mut beside = point;
-        beside[axis] = f32::from_bits(bits).next_up();
-        assert_eq!(accel.plane(Vec3::AXES[axis], beside).label, NO_PLANE);
-        assert_eq!(Plane::new(Vec3::AXES[axis], point).label, NO_PLANE, "Plane::new never labels");
+    fn axis_aligned_patches_keep_their_planes() {
+        let scene = scene("../scenes/paper/job.toml");
+        let accel = Accel::build(&scene);
+        for (patch, class) in scene.patches.iter().zip(accel.patch_planes(&scene)) {
+            let own = Plane::new(patch.normal, patch.vertices[0]);
+            let same = class.normal == own.normal && class.offset == own.offset;
+            let negated = class.normal == -own.normal && class.offset == -own.offset;
+            assert!(same || negated, "patch on face {} trades its plane for another", patch.face);
+            assert_ne!(class.label, NO_PLANE);
+        }
+    }
+
+    /// Planes made elsewhere get a label only when they are exactly a class's plane.
+    #[test]
+    fn only_exact_class_planes_are_found() {
+        let scene = scene("../scenes/paper/job.toml");
+        let accel = Accel::build(&scene);
+        let patch = &scene.patches[0];
+        let plane = accel.plane(patch.normal, patch.vertices[0]);
+        assert_eq!(plane.label, accel.patch_planes(&scene)[0].label);
+        let beside = patch.vertices[0] + patch.normal * 1e-3;
+        assert_eq!(accel.plane(patch.normal, beside).label, NO_PLANE);
+        assert_eq!(Plane::new(patch.normal, patch.vertices[0]).label, NO_PLANE, "Plane::new never labels");
     }
 }

@@ -126,12 +126,6 @@ pub struct Tri4 {
 }
 
 impl Tri4 {
-    /// The normal and `v0` of `lane`: all that plane exclusion reads.
-    pub fn lane_plane(&self, lane: usize) -> (Vec3A, Vec3A) {
-        let pick = |rows: &[Vec4; 3]| Vec3A::new(rows[0][lane], rows[1][lane], rows[2][lane]);
-        (pick(&self.normal), pick(&self.v0))
-    }
-
     /// The triangles `tris` (at most four) in lanes `0..tris.len()`.
     pub fn new(tris: &[Tri]) -> Tri4 {
         assert!(tris.len() <= 4, "a Tri4 holds at most 4 triangles");
