@@ -249,7 +249,14 @@ impl Renderer {
         rays
     }
 
-    fn walk<L: RayLog>(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch, stats: &mut TraceStats, log: &mut L) {
+    fn walk<L: RayLog>(
+        &self,
+        id: u64,
+        partial: &mut Partial,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+        log: &mut L,
+    ) {
         let n_paths = self.settings.paths;
         let (j, p) = ((id / n_paths) as usize, id % n_paths);
         // Step 1: the light point (shared by every position) and a cosine direction at pose j.

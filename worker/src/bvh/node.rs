@@ -80,7 +80,13 @@ pub struct Node {
 impl Node {
     pub fn empty() -> Node {
         let (lo, hi) = ([Vec4::splat(f32::INFINITY); HALVES], [Vec4::splat(f32::NEG_INFINITY); HALVES]);
-        Node { bounds: [lo, lo, lo, hi, hi, hi], children: [Child::EMPTY; WIDTH], valid: 0, leaves: 0, planes: [NO_PLANE; WIDTH] }
+        Node {
+            bounds: [lo, lo, lo, hi, hi, hi],
+            children: [Child::EMPTY; WIDTH],
+            valid: 0,
+            leaves: 0,
+            planes: [NO_PLANE; WIDTH],
+        }
     }
 
     pub fn set(&mut self, slot: usize, min: Vec3A, max: Vec3A, child: Child) {

@@ -191,7 +191,10 @@ mod tests {
                 labelled += 1;
                 assert_eq!(node.in_plane(id) >> slot & 1, 1, "slot {slot} labelled {id} is not in the mask");
                 let plane = accel.classes.planes[id as usize];
-                assert!(planes.iter().any(|p| p.label == id && p.offset == plane.offset), "no patch carries class {id}");
+                assert!(
+                    planes.iter().any(|p| p.label == id && p.offset == plane.offset),
+                    "no patch carries class {id}"
+                );
                 let mut leaves = Vec::new();
                 leaves_below(&accel, node.children[slot], &mut leaves);
                 for (block, lanes) in leaves {
@@ -205,7 +208,9 @@ mod tests {
 
     #[test]
     fn labelled_subtrees_lie_in_their_planes() {
-        for (name, scene) in [("cornell", scene("")), ("paper", scene("../scenes/paper/job.toml")), ("tilted", tilted_room())] {
+        for (name, scene) in
+            [("cornell", scene("")), ("paper", scene("../scenes/paper/job.toml")), ("tilted", tilted_room())]
+        {
             let share = check_labels(&scene);
             assert!(share > 0.2, "only {share:.3} of {name}'s slots are labelled: the test checks little");
         }
