@@ -82,6 +82,8 @@ struct Surface {
     normal: Vec3,
 }
 
+const _: () = assert!(std::mem::size_of::<Surface>() == 64, "a surface is one cache line");
+
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
 /// ([`Renderer::walk_rays`]).
 trait RayLog {
