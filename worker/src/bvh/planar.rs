@@ -1,5 +1,5 @@
 //! Flat subtrees: the scene's coplanar patches form plane classes, every patch's rays ignore its
-//! class's one plane ([`super::Accel::patch_plane`]), and a node slot whose primitives that
+//! class's one plane ([`super::Accel::patch_planes`]), and a node slot whose primitives that
 //! plane excludes, every one, carries the class's id ([`Node::planes`]). A ray leaving a patch
 //! culls those slots untested: a room's walls, whose boxes a ray leaving them starts in, and
 //! whose leaves' every hit the plane exclusion used to drop (a fifth of all leaf tests on the
@@ -15,8 +15,9 @@
 //! patches of the class trade theirs for it. Patches join a class by the plane's normal and
 //! offset rounded to `1e-4` (of the scene's scale for the offset), so they lie in one plane to
 //! well within the exclusion's own tolerances (`PARALLEL`, `plane_eps`); a triangle's exclusion
-//! could differ between two such planes only at those tolerances' very edge. The cells of an
-//! axis-aligned face all have the face's exact plane, so there nothing changes at all.
+//! could differ between two such planes only at those tolerances' very edge. Patches on one
+//! axis-aligned plane all have that exact plane (or its negation, which excludes the same
+//! triangles), so there nothing changes at all (`tests::axis_aligned_patches_keep_their_planes`).
 
 use super::node::{Node, WIDTH};
 use super::triangle::Tri4;
@@ -24,7 +25,7 @@ use super::Plane;
 use crate::scene::Scene;
 use std::collections::HashMap;
 
-/// A slot whose primitives no one class's plane excludes (and a plane of no class).
+/// The label of a slot not culled for any class (and of a plane of no class).
 pub const NO_PLANE: u16 = u16::MAX;
 
 /// The scene's plane classes.
