@@ -191,16 +191,9 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         })
         .count();
     let (packet_rate, packet_disagreements) = shadow_packets(renderer, &planes, count / 16);
-    let mut visits = Visits::default();
-    for i in 0..count {
-        renderer.accel.nearest_counted(rays.origins[i], rays.directions[i], &planes[rays.planes[i]], &mut visits);
-    }
-    let mut walk_visits = Visits::default();
-    for (o, d, plane) in &walk {
-        renderer.accel.nearest_counted(*o, *d, plane, &mut walk_visits);
-    }
-    let per_ray = |total: u64| total as f64 / count.max(1) as f64;
-    let per_walk_ray = |total: u64| total as f64 / walk.len().max(1) as f64;
+    let (nodes_per_nearest_ray, leaves_per_nearest_ray) =
+        visits_per_ray(renderer, (0..count).map(|i| (rays.origins[i], rays.directions[i], &planes[rays.planes[i]])));
+    let (nodes_per_walk_ray, leaves_per_walk_ray) = visits_per_ray(renderer, walk.iter().map(|(o, d, p)| (*o, *d, p)));
     Ok(RayBench {
         packet_shadow_rays_per_second: packet_rate,
         shadow_ray_cost: n1 / packet_rate,
@@ -214,13 +207,27 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
         nearest_hits: hits,
         walk_rays: walk.len(),
         walk_nearest_rays_per_second: w1,
-        nodes_per_walk_ray: per_walk_ray(walk_visits.nodes),
-        leaves_per_walk_ray: per_walk_ray(walk_visits.leaves),
-        nodes_per_nearest_ray: per_ray(visits.nodes),
+        nodes_per_walk_ray,
+        leaves_per_walk_ray,
+        nodes_per_nearest_ray,
         nodes: renderer.accel.node_count(),
-        leaves_per_nearest_ray: per_ray(visits.leaves),
+        leaves_per_nearest_ray,
         occluded: blocked,
     })
+}
+
+/// The nodes and leaves a nearest-hit query visits on average over `rays`.
+fn visits_per_ray<'a>(
+    renderer: &Renderer,
+    rays: impl Iterator<Item = (glam::Vec3, glam::Vec3, &'a Plane)>,
+) -> (f64, f64) {
+    let (mut visits, mut count) = (Visits::default(), 0u64);
+    for (origin, direction, plane) in rays {
+        renderer.accel.nearest_counted(origin, direction, plane, &mut visits);
+        count += 1;
+    }
+    let per_ray = |total: u64| total as f64 / count.max(1) as f64;
+    (per_ray(visits.nodes), per_ray(visits.leaves))
 }
 
 /// Shadow rays per second through `occluded_many` on one thread, best of three passes, and the

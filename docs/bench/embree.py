@@ -22,13 +22,13 @@ seg_d = segs[:, 3:] - seg_o
 length = np.linalg.norm(seg_d, axis=1)
 seg_d = (seg_d / length[:, None]).astype(np.float32)
 
-def best(f):
+def best(f, rays=len(origins)):
     times = []
     for _ in range(3):
         t = time.perf_counter()
         out = f()
         times.append(time.perf_counter() - t)
-    return len(origins) / min(times), out
+    return rays / min(times), out
 
 # Nearest hit: origins nudged off the surface along the direction (Embree has no plane filter).
 o = (origins + directions * eps).astype(np.float32)
@@ -40,12 +40,7 @@ occ_rate, occ = best(lambda: scene.run(so, seg_d, query="OCCLUDED", dists=far))
 walk = np.fromfile(f"{d}/walk_rays.f32", dtype="<f4").reshape(-1, 6)
 walk_d = walk[:, 3:].copy()
 walk_o = (walk[:, :3] + walk_d * eps).astype(np.float32)
-times = []
-for _ in range(3):
-    t = time.perf_counter()
-    scene.run(walk_o, walk_d, query="INTERSECT")
-    times.append(time.perf_counter() - t)
-walk_rate = len(walk) / min(times)
+walk_rate, _ = best(lambda: scene.run(walk_o, walk_d, query="INTERSECT"), len(walk))
 print(json.dumps({"triangles": len(tris), "rays": len(origins), "walk_nearest_rays_per_second": walk_rate,
                   "nearest_rays_per_second": near_rate,
                   "occlusion_rays_per_second": occ_rate, "nearest_hits": int((np.asarray(ids) >= 0).sum()),

@@ -72,8 +72,9 @@ pub struct Renderer {
 
 /// What a walk reads of a patch at each bounce, in one cache line: the plane its rays ignore
 /// ([`Accel::patch_planes`]: its plane class's, labelled for culling), its reflectance and its
-/// normal. The patches themselves (72 bytes each, reflectance and normal on different lines
-/// for some) are read only by the discrete walk.
+/// normal (the patch's own, for the walk's side and the reuse weights' `cos theta_y`). The
+/// patches themselves (72 bytes each, reflectance and normal on different lines for some) are
+/// read only by the discrete walk.
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
 struct Surface {
@@ -397,7 +398,7 @@ impl Renderer {
         let n = self.frames();
         let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
         let (lo, hi) = (j.saturating_sub(2 * reach), (j + 2 * reach).min(n - 1));
-        let normal = self.scene.patches[patch].normal.as_dvec3();
+        let normal = self.surfaces[patch].normal.as_dvec3();
         let y64 = y.as_dvec3();
         let MixtureScratch { densities, unshadowed, targets, blocked, packets } = scratch;
         densities.clear();

@@ -84,6 +84,18 @@ fn excluded_block(block: &Tri4, plane: &Plane, plane_eps: f32) -> u32 {
     block.in_plane(triangle::splat3(plane.normal), Vec4::splat(plane.offset), Vec4::splat(plane_eps))
 }
 
+/// [`excluded_block`] for the lanes of a leaf's blocks (lanes `4 b..` from block `b`).
+#[inline(always)]
+fn excluded_lanes(blocks: &[Tri4], plane: &Plane, plane_eps: f32) -> u32 {
+    blocks.iter().enumerate().fold(0, |mask, (b, block)| mask | excluded_block(block, plane, plane_eps) << (4 * b))
+}
+
+/// The blocks of the leaf of `count` primitives starting at block `first`.
+#[inline(always)]
+fn leaf_of(blocks: &[Tri4], first: usize, count: usize) -> &[Tri4] {
+    &blocks[first..first + count.div_ceil(4)]
+}
+
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
 #[inline(always)]
 fn sort_far_to_near(pairs: &mut [(u32, f32)]) {
@@ -213,7 +225,7 @@ impl Accel {
         let scale = scene.scale();
         let plane_eps = scale * 1e-5;
         let classes = PlaneClasses::of(scene);
-        classes.label(&mut built.nodes, &built.blocks, |block, plane| excluded_block(block, plane, plane_eps));
+        classes.label(&mut built.nodes, &built.blocks, plane_eps);
         Accel {
             classes,
             nodes: built.nodes,
@@ -256,13 +268,13 @@ impl Accel {
     /// [`Accel::excluded`] for the lanes of a leaf's blocks (lanes `4 b..` from block `b`).
     #[inline(always)]
     fn excluded_lanes(&self, blocks: &[Tri4], plane: &Plane) -> u32 {
-        blocks.iter().enumerate().fold(0, |mask, (b, block)| mask | self.excluded4(block, plane) << (4 * b))
+        excluded_lanes(blocks, plane, self.plane_eps)
     }
 
     /// The blocks of the leaf of `count` primitives starting at block `first`.
     #[inline(always)]
     fn leaf_blocks(&self, first: usize, count: usize) -> &[Tri4] {
-        &self.blocks[first..first + count.div_ceil(4)]
+        leaf_of(&self.blocks, first, count)
     }
 
     /// The ray from `backoff` behind `origin` along the unit `direction`, hits counting from

@@ -6,7 +6,7 @@
 //! paper scene).
 //!
 //! The cull changes no answer. A slot is labelled with class `k` only when [`Tri4::in_plane`]
-//! (`Accel::excluded4`, the test traversals run) excludes every primitive below it from the
+//! (`excluded_lanes`, the test traversals run) excludes every primitive below it from the
 //! class's plane, checked at build; a ray carries label `k` only with that very plane. So the
 //! primitives of a culled slot would all be excluded anyway, and answers — the least
 //! `(t, patch)`, or the any-hit, over the primitives not excluded — are the same bits.
@@ -21,7 +21,7 @@
 
 use super::node::{Node, WIDTH};
 use super::triangle::Tri4;
-use super::Plane;
+use super::{excluded_lanes, leaf_of, Plane};
 use crate::scene::Scene;
 use std::collections::HashMap;
 
@@ -51,11 +51,12 @@ impl PlaneClasses {
         let mut by_key: HashMap<[i64; 4], u16> = HashMap::new();
         for patch in &scene.patches {
             let own = Plane::new(patch.normal, patch.vertices[0]);
-            let id = match by_key.get(&key(&own, scale)) {
+            let key = key(&own, scale);
+            let id = match by_key.get(&key) {
                 Some(&id) => id,
                 None if classes.planes.len() < NO_PLANE as usize => {
                     let id = classes.planes.len() as u16;
-                    by_key.insert(key(&own, scale), id);
+                    by_key.insert(key, id);
                     classes.by_bits.insert(bits(&own), id);
                     classes.planes.push(Plane { label: id, ..own });
                     id
@@ -78,9 +79,9 @@ impl PlaneClasses {
     }
 
     /// Labels every slot of `nodes` (children after their parents, as `build` emits them)
-    /// whose primitives, in `blocks`, one class's plane excludes; `excluded4` is the exclusion
-    /// the traversals run.
-    pub fn label(&self, nodes: &mut [Node], blocks: &[Tri4], excluded4: impl Fn(&Tri4, &Plane) -> u32) {
+    /// whose primitives, in `blocks`, one class's plane excludes, by the exclusion the
+    /// traversals run with tolerance `plane_eps`.
+    pub fn label(&self, nodes: &mut [Node], blocks: &[Tri4], plane_eps: f32) {
         // The class of each node's whole subtree, filled from the last node up.
         let mut subtree = vec![NO_PLANE; nodes.len()];
         for index in (0..nodes.len()).rev() {
@@ -88,7 +89,7 @@ impl PlaneClasses {
             let mut common = None;
             for slot in (0..WIDTH).filter(|slot| node.valid >> slot & 1 == 1) {
                 let id = match node.children[slot].decode() {
-                    Ok((first, count)) => self.leaf_class(&blocks[first..first + count.div_ceil(4)], count, &excluded4),
+                    Ok((first, count)) => self.leaf_class(leaf_of(blocks, first, count), count, plane_eps),
                     Err(child) => subtree[child],
                 };
                 node.planes[slot] = id;
@@ -99,14 +100,11 @@ impl PlaneClasses {
     }
 
     /// The class of a leaf's first primitive, if its plane excludes all of the leaf's.
-    fn leaf_class(&self, blocks: &[Tri4], count: usize, excluded4: &impl Fn(&Tri4, &Plane) -> u32) -> u16 {
+    fn leaf_class(&self, blocks: &[Tri4], count: usize, plane_eps: f32) -> u16 {
         let Some(&id) = self.of_patch.get(blocks[0].patch[0] as usize) else { return NO_PLANE };
         let Some(plane) = self.planes.get(id as usize) else { return NO_PLANE };
-        let all = blocks.iter().enumerate().all(|(b, block)| {
-            let lanes = (1u32 << (count - 4 * b).min(4)) - 1;
-            excluded4(block, plane) & lanes == lanes
-        });
-        if all {
+        let lanes = (1u32 << count) - 1;
+        if excluded_lanes(blocks, plane, plane_eps) & lanes == lanes {
             id
         } else {
             NO_PLANE
