@@ -125,14 +125,15 @@ impl Partial {
         debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
         let scaled = deposit * SCALE;
         // `scaled.round() as u64` (half away from zero) without libm's call and with the
-        // one-instruction signed conversions: below 2^53 the integer part converts exactly and
+        // one-instruction signed conversions: on [0, 2^53) the integer part converts exactly and
         // `scaled - whole` is exact, so the result is the same for every input (NaN and
-        // negatives give 0 either way; huge values saturate as `as u64` does).
-        if !(scaled < 9.0e15) {
+        // negatives give 0, huge values saturate, as `as u64` does).
+        if !(0.0..9.0e15).contains(&scaled) {
             return if scaled.is_nan() { 0 } else { scaled as u64 };
         }
-        let whole = scaled as i64;
-        (whole + (scaled - whole as f64 >= 0.5) as i64).max(0) as u64
+        // SAFETY: 0 <= scaled < 9e15 is finite and within i64's range.
+        let whole: i64 = unsafe { scaled.to_int_unchecked() };
+        (whole + (scaled - whole as f64 >= 0.5) as i64) as u64
     }
 
     /// Where `(patch, frame)`'s three channels start in `values`.
@@ -146,10 +147,15 @@ impl Partial {
     #[inline(always)]
     pub fn prefetch(&self, patch: usize, frames: std::ops::Range<usize>) {
         let (start, end) = (self.slot(patch, frames.start), self.slot(patch, frames.end));
-        // Every cache line of the range, 8 values per line (none for an empty range).
-        let last = (start < end).then(|| end - 1);
-        for word in (start..end).step_by(8).chain(last) {
-            crate::simd::prefetch(self.values.as_ptr().wrapping_add(word));
+        if start >= end {
+            return;
+        }
+        // Every cache line from the first value's to the last one's.
+        const LINE: usize = 64;
+        let base = self.values.as_ptr();
+        let (first, last) = (base.wrapping_add(start) as usize & !(LINE - 1), base.wrapping_add(end - 1) as usize);
+        for line in (first..=last).step_by(LINE) {
+            crate::simd::prefetch(line as *const u8);
         }
     }
 
@@ -161,9 +167,14 @@ impl Partial {
     /// where the CPU has AVX2.
     #[inline(always)]
     pub fn deposit(&mut self, patch: usize, first: usize, bases: &[f64], throughput: [f64; 3], avx: bool) {
-        assert!(bases.len() % 3 == 0, "bases come in threes, not {}", bases.len());
         let start = self.slot(patch, first);
         let run = &mut self.values[start..start + bases.len()];
+        // One frame (every classical deposit): three additions, inline.
+        if let (Ok(one), Ok(base)) = (<&mut [u64; 3]>::try_from(&mut *run), <&[f64; 3]>::try_from(bases)) {
+            self.overflowed |= deposit_frame(one, base, throughput);
+            return;
+        }
+        assert!(bases.len() % 3 == 0, "bases come in threes, not {}", bases.len());
         #[cfg(target_arch = "x86_64")]
         if avx {
             // SAFETY: callers pass `avx` only where the CPU has AVX2 (`crate::simd::use_avx`).
@@ -227,11 +238,19 @@ impl Partial {
 fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
     let mut carried = false;
     for (values, bases) in run.chunks_exact_mut(3).zip(bases.chunks_exact(3)) {
-        for c in 0..3 {
-            let (sum, carry) = values[c].overflowing_add(Partial::quantise(bases[c] * throughput[c]));
-            values[c] = sum;
-            carried |= carry;
-        }
+        carried |= deposit_frame(values.try_into().expect("threes"), bases.try_into().expect("threes"), throughput);
+    }
+    carried
+}
+
+/// One frame's three additions of [`deposit_scalar`]; returns whether any carried out.
+#[inline(always)]
+fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) -> bool {
+    let mut carried = false;
+    for c in 0..3 {
+        let (sum, carry) = values[c].overflowing_add(Partial::quantise(bases[c] * throughput[c]));
+        values[c] = sum;
+        carried |= carry;
     }
     carried
 }

@@ -8,8 +8,20 @@ use glam::Vec3;
 /// revisited"): returns `(t, b)` with `t x b = n`.
 #[inline]
 pub fn basis(n: Vec3) -> (Vec3, Vec3) {
+    basis_with(n, basis_factor(n))
+}
+
+/// The one division of [`basis`], `-1 / (sign(n.z) + n.z)`. For `-n` it is exactly the
+/// negation of `n`'s (`sign` and `n.z` both flip), so a patch can keep one for both sides.
+#[inline]
+pub fn basis_factor(n: Vec3) -> f32 {
+    -1.0 / (1.0f32.copysign(n.z) + n.z)
+}
+
+/// [`basis`] given its division `a = basis_factor(n)`: the same bits.
+#[inline]
+pub fn basis_with(n: Vec3, a: f32) -> (Vec3, Vec3) {
     let sign = 1.0f32.copysign(n.z);
-    let a = -1.0 / (sign + n.z);
     let b = n.x * n.y * a;
     (Vec3::new(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x), Vec3::new(b, sign + n.y * n.y * a, -n.y))
 }
@@ -40,8 +52,14 @@ pub fn cosine_disk(rng: &mut Stream) -> [f32; 3] {
 
 /// The rest of [`cosine_hemisphere`]: the disk point `(a, b, z)` as a direction about unit `n`.
 #[inline]
-pub fn lift(n: Vec3, [a, b, z]: [f32; 3]) -> Vec3 {
-    let (t, bt) = basis(n);
+pub fn lift(n: Vec3, disk: [f32; 3]) -> Vec3 {
+    lift_with(n, basis_factor(n), disk)
+}
+
+/// [`lift`] given [`basis_factor`]`(n)`: the same bits.
+#[inline]
+pub fn lift_with(n: Vec3, factor: f32, [a, b, z]: [f32; 3]) -> Vec3 {
+    let (t, bt) = basis_with(n, factor);
     (a * t + b * bt + z * n).normalize()
 }
 
@@ -51,4 +69,31 @@ pub fn uniform_triangle(a: Vec3, b: Vec3, c: Vec3, u1: f32, u2: f32) -> Vec3 {
     let su = u1.sqrt();
     let (w_b, w_c) = (su * (1.0 - u2), su * u2);
     a + w_b * (b - a) + w_c * (c - a)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A patch's one factor serves both its sides bit for bit: `basis_with(-n, -basis_factor(n))`
+    /// is `basis(-n)`, also where `n.z` is a signed zero.
+    #[test]
+    fn one_factor_serves_both_sides() {
+        let mut rng = Stream::new(3, crate::rng::StreamKind::Walk, 0, 0);
+        let mut normals =
+            vec![Vec3::X, Vec3::Y, Vec3::Z, -Vec3::Z, Vec3::new(0.6, 0.8, 0.0), Vec3::new(0.6, 0.8, -0.0)];
+        for _ in 0..10_000 {
+            normals.push(cosine_hemisphere(Vec3::new(0.3, -0.5, 0.81).normalize(), &mut rng));
+        }
+        for n in normals {
+            let a = basis_factor(n);
+            assert_eq!(basis_factor(-n).to_bits(), (-a).to_bits(), "{n}");
+            for (side, factor) in [(n, a), (-n, -a)] {
+                let (t, b) = basis(side);
+                let (t2, b2) = basis_with(side, factor);
+                let bits = |v: Vec3| v.to_array().map(f32::to_bits);
+                assert_eq!((bits(t), bits(b)), (bits(t2), bits(b2)), "{side}");
+            }
+        }
+    }
 }

@@ -25,7 +25,7 @@ use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind};
-use crate::sampling::{cosine_disk, cosine_hemisphere, lift};
+use crate::sampling::{basis_factor, cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
@@ -71,9 +71,10 @@ pub struct Renderer {
 }
 
 /// What a walk reads of a patch at each bounce, in one cache line: the plane its rays ignore
-/// ([`Accel::patch_planes`]: its plane class's, labelled for culling), its reflectance and its
-/// normal (the patch's own, for the walk's side and the reuse weights' `cos theta_y`). The
-/// patches themselves (72 bytes each, reflectance and normal on different lines for some) are
+/// ([`Accel::patch_planes`]: its plane class's, labelled for culling), its reflectance, its
+/// normal (the patch's own, for the walk's side and the reuse weights' `cos theta_y`) and the
+/// division of that normal's tangent frame, precomputed: one division fewer between a hit and
+/// its next ray. The patches themselves (72 bytes each, reflectance and normal on different lines for some) are
 /// read only by the discrete walk.
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
@@ -81,6 +82,8 @@ struct Surface {
     plane: Plane,
     reflectance: [f32; 3],
     normal: Vec3,
+    /// [`basis_factor`]`(normal)`, the division of the tangent frame of either side.
+    basis_factor: f32,
 }
 
 const _: () = assert!(std::mem::size_of::<Surface>() == 64, "a surface is one cache line");
@@ -99,6 +102,24 @@ impl RayLog for () {
 impl RayLog for Vec<(Vec3, Vec3, Plane)> {
     fn ray(&mut self, origin: Vec3, direction: Vec3, skip: &Plane) {
         self.push((origin, direction, *skip));
+    }
+}
+
+/// The random numbers of one bounce, in the order the walk uses them: roulette, the discrete
+/// walk's re-emission point, the direction's disk point ([`cosine_disk`]).
+#[derive(Clone, Copy)]
+struct Draws {
+    survival: f32,
+    spot: Option<[f32; 3]>,
+    disk: [f32; 3],
+}
+
+impl Draws {
+    #[inline(always)]
+    fn new(rng: &mut Stream, walk: WalkMode) -> Draws {
+        let survival = rng.next_f32();
+        let spot = (walk == WalkMode::Discrete).then(|| [(); 3].map(|_| rng.next_f32()));
+        Draws { survival, spot, disk: cosine_disk(rng) }
     }
 }
 
@@ -138,7 +159,12 @@ impl Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
         let surfaces = (scene.patches.iter().zip(accel.patch_planes(&scene)))
-            .map(|(p, plane)| Surface { plane, reflectance: p.reflectance, normal: p.normal })
+            .map(|(p, plane)| Surface {
+                plane,
+                reflectance: p.reflectance,
+                normal: p.normal,
+                basis_factor: basis_factor(p.normal),
+            })
             .collect();
         let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
         let phi_ref = light.reference_power();
@@ -264,6 +290,11 @@ impl Renderer {
         let (j, p) = ((id / n_paths) as usize, id % n_paths);
         // Step 1: the light point (shared by every position) and a cosine direction at pose j.
         let (x, mut direction, (s, t), mut rng) = self.start_with_stream(j, p);
+        // The numbers of a bounce are drawn before the ray that reaches it is traced, in the
+        // order the walk uses them, so that they are ready when its hit is: the walk's chain
+        // from one hit to the next ray then holds only the surface's geometry. A walk that stops
+        // draws some it does not use; its stream ends with it, so no bit changes.
+        let mut draws = Draws::new(&mut rng, self.settings.walk);
         // Step 2: the first hit y.
         stats.rays_nearest += 1;
         log.ray(x, direction, &self.light_planes[j]);
@@ -294,13 +325,7 @@ impl Renderer {
             let (hit_patch, hit_throughput) = (patch, throughput);
             partial.prefetch(hit_patch, scratch.first_frame..scratch.first_frame + scratch.bases.len() / 3);
             let walks_on = 'bounce: {
-                // The numbers this bounce may use are drawn first, in the order the walk uses
-                // them (roulette, the discrete walk's point, the direction's disk point), so that
-                // the work runs while the surface is still on its way from memory. A walk that
-                // stops draws some it does not use; its stream ends with it, so no bit changes.
-                let survival = rng.next_f32();
-                let spot = (self.settings.walk == WalkMode::Discrete).then(|| [(); 3].map(|_| rng.next_f32()));
-                let disk = cosine_disk(&mut rng);
+                let Draws { survival, spot, disk } = draws;
                 // Step 4: Russian roulette with q = max_c rho[c].
                 let surface = &self.surfaces[patch];
                 let rho = surface.reflectance;
@@ -319,9 +344,11 @@ impl Renderer {
                 if let Some([u1, u2, u3]) = spot {
                     point = self.scene.patches[patch].uniform_point(u1, u2, u3);
                 }
-                let normal = surface.normal;
-                let facing = if direction.dot(normal) < 0.0 { normal } else { -normal };
-                direction = lift(facing, disk);
+                // The normal facing the side the walk arrived from, and its basis factor.
+                let (normal, factor) = (surface.normal, surface.basis_factor);
+                let (facing, factor) = if direction.dot(normal) < 0.0 { (normal, factor) } else { (-normal, -factor) };
+                direction = lift_with(facing, factor, disk);
+                draws = Draws::new(&mut rng, self.settings.walk);
                 stats.rays_nearest += 1;
                 log.ray(point, direction, &surface.plane);
                 let Some(next) = self.accel.nearest(point, direction, &surface.plane) else {
