@@ -181,7 +181,7 @@ impl Partial {
             self.overflowed |= unsafe { deposit_avx(run, bases, throughput) };
             return;
         }
-        self.overflowed |= deposit_scalar(run, bases, throughput);
+        self.overflowed |= deposit_scalar(run, bases, throughput, 0);
     }
 
     /// Adds another partial whose frames this one covers; commutative and associative, exactly.
@@ -234,16 +234,20 @@ impl Partial {
     }
 }
 
-/// [`Partial::deposit`]'s additions, one value at a time; returns whether any carried out.
-fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
+/// [`Partial::deposit`]'s additions, one value at a time, into a run whose first value is
+/// channel `channel` (runs of whole frames start at 0); returns whether any carried out.
+fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3], channel: usize) -> bool {
     let mut carried = false;
-    for (values, bases) in run.chunks_exact_mut(3).zip(bases.chunks_exact(3)) {
-        carried |= deposit_frame(values.try_into().expect("threes"), bases.try_into().expect("threes"), throughput);
+    for (i, (value, base)) in run.iter_mut().zip(bases).enumerate() {
+        let (sum, carry) = value.overflowing_add(Partial::quantise(base * throughput[(channel + i) % 3]));
+        *value = sum;
+        carried |= carry;
     }
     carried
 }
 
-/// One frame's three additions of [`deposit_scalar`]; returns whether any carried out.
+/// [`deposit_scalar`] of one frame, its three additions spelled out; returns whether any
+/// carried out.
 #[inline(always)]
 fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) -> bool {
     let mut carried = false;
@@ -255,39 +259,32 @@ fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) 
     carried
 }
 
-/// [`deposit_scalar`] twelve values (four frames) at a time in three AVX2 registers, the
-/// throughput's channels repeating across them. [`Partial::quantise`] for `0 <= x < 2^51`
-/// (every deposit but degenerate ones; a block holding another value, and the last values,
-/// take the scalar path): `trunc x` is `(x + 2^52) - 2^52`, less one where that rounded up, and
-/// the integer is read from the bits of `q + 2^52`. All exact, so the same integers.
+/// [`deposit_scalar`] four values at a time in AVX2 registers, the throughput's channels
+/// rotating from register to register (a run starts at channel 0). [`Partial::quantise`] for
+/// `0 <= x < 2^51` (every deposit but degenerate ones; a register holding another value, and
+/// the last values, take the scalar path): `trunc x` is `(x + 2^52) - 2^52`, less one where
+/// that rounded up, and the integer is read from the bits of `q + 2^52`. All exact, so the same
+/// integers.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
     use std::arch::x86_64::*;
     let [r, g, b] = throughput;
+    // The channels of values 4i..4i + 4 are those of `pattern[i % 3]`.
     let pattern = [_mm256_set_pd(r, b, g, r), _mm256_set_pd(g, r, b, g), _mm256_set_pd(b, g, r, b)];
     let magic = _mm256_set1_pd((1u64 << 52) as f64);
     let (one, half, limit) = (_mm256_set1_pd(1.0), _mm256_set1_pd(0.5), _mm256_set1_pd((1u64 << 51) as f64));
     let (scale, sign) = (_mm256_set1_pd(SCALE), _mm256_set1_epi64x(i64::MIN));
     let mut carries = _mm256_setzero_si256();
     let mut carried = false;
-    let blocks = bases.len() / 12;
-    for (values, bases) in run.chunks_exact_mut(12).zip(bases.chunks_exact(12)) {
-        let scaled: [__m256d; 3] = std::array::from_fn(|k| {
-            _mm256_mul_pd(_mm256_mul_pd(_mm256_loadu_pd(bases[4 * k..].as_ptr()), pattern[k]), scale)
-        });
-        let in_range = scaled.iter().fold(0b1111, |mask, &x| {
-            let ok = _mm256_and_pd(
-                _mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()),
-                _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit),
-            );
-            mask & _mm256_movemask_pd(ok)
-        });
-        if in_range != 0b1111 {
-            carried |= deposit_scalar(values, bases, throughput);
-            continue;
-        }
-        for (k, x) in scaled.into_iter().enumerate() {
+    let mut turn = 0;
+    for (values, bases) in run.chunks_exact_mut(4).zip(bases.chunks_exact(4)) {
+        let x = _mm256_mul_pd(_mm256_mul_pd(_mm256_loadu_pd(bases.as_ptr()), pattern[turn]), scale);
+        let in_range =
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()), _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit));
+        if _mm256_movemask_pd(in_range) != 0b1111 {
+            carried |= deposit_scalar(values, bases, throughput, turn);
+        } else {
             let nearest = _mm256_sub_pd(_mm256_add_pd(x, magic), magic);
             let whole = _mm256_sub_pd(nearest, _mm256_and_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(nearest, x), one));
             let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(x, whole), half), one);
@@ -295,7 +292,7 @@ unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> b
                 _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
                 _mm256_castpd_si256(magic),
             );
-            let at = values[4 * k..].as_mut_ptr() as *mut __m256i;
+            let at = values.as_mut_ptr() as *mut __m256i;
             let old = _mm256_loadu_si256(at);
             let sum = _mm256_add_epi64(old, units);
             // Unsigned `sum < old`: a carry out.
@@ -303,9 +300,11 @@ unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> b
                 _mm256_or_si256(carries, _mm256_cmpgt_epi64(_mm256_xor_si256(old, sign), _mm256_xor_si256(sum, sign)));
             _mm256_storeu_si256(at, sum);
         }
+        turn = if turn == 2 { 0 } else { turn + 1 };
     }
-    // The last values, fewer than twelve (channels still in step: blocks hold whole frames).
-    carried |= deposit_scalar(&mut run[12 * blocks..], &bases[12 * blocks..], throughput);
+    // The last values, fewer than four, from channel `4 * registers % 3`, which is `turn`.
+    let done = run.len() / 4 * 4;
+    carried |= deposit_scalar(&mut run[done..], &bases[done..], throughput, turn);
     carried || _mm256_movemask_epi8(carries) != 0
 }
 
