@@ -78,15 +78,17 @@ embree_near, embree_walk, bench = {}, {}, {}
 paper = root / "scenes/paper/job.toml"
 # The whole classical pipeline on one thread (and a reuse render of the same job), run in the
 # same rounds as Embree so that their ratio compares runs minutes apart at most.
-classical_runs, reuse_runs = [], []
+classical_runs, reuse_runs, paper_embree_walk = [], [], []
 for scene in ["paper", "cornell", "tilted"]:
     d = tmp / f"bench-{scene}"
-    # Alternate the two engines three times and keep each one's best: the machine is noisy.
+    # Alternate the two engines (three rounds, five on the paper scene, whose rounds also run the
+    # pipeline) and keep each one's best: the machine is noisy.
     runs = []
-    for _ in range(3):
+    for _ in range(5 if scene == "paper" else 3):
         runs.append((json.loads(sh([relight, "bench", str(jobs[scene]), "--out", str(d), "--rays", "500000"])),
                      json.loads(sh(["python3", str(root / "docs/bench/embree.py"), str(d)]))))
         if scene == "paper":
+            paper_embree_walk.append(runs[-1][1]["walk_nearest_rays_per_second"])
             classical_runs.append(render(paper, "--method", "classical", "--threads", "1", "--paths", "20000"))
             reuse_runs.append(render(paper, "--method", "reuse", "--threads", "1", "--paths", "4000"))
     r = max((run[0] for run in runs), key=lambda x: x["nearest_rays_per_second"][0])
@@ -139,13 +141,26 @@ r = min(reuse_runs, key=lambda run: run["wall_seconds"]["trace"])
 pipeline = c["rays_nearest"] / c["wall_seconds"]["trace"]
 per_nearest = c["wall_seconds"]["trace"] / c["rays_nearest"]
 per_shadow = (r["wall_seconds"]["trace"] - per_nearest * r["rays_nearest"]) / r["rays_shadow"]
+# The same two measures round by round: each round's pipeline against that round's Embree run, and
+# each reuse run against the classical run just before it (seconds apart, so the machine's slow
+# and fast phases cancel better than in a ratio of bests).
+def shadow_cost(classical, reuse):
+    nearest = classical["wall_seconds"]["trace"] / classical["rays_nearest"]
+    return (reuse["wall_seconds"]["trace"] - nearest * reuse["rays_nearest"]) / reuse["rays_shadow"] / nearest
+paired_pipeline = sorted(cl["rays_nearest"] / cl["wall_seconds"]["trace"] / e_walk
+                         for cl, e_walk in zip(classical_runs, paper_embree_walk))
+paired_shadow = sorted(shadow_cost(cl, re) for cl, re in zip(classical_runs, reuse_runs))
 lines += ["## The whole pipeline", "",
-          f"- Classical, paper scene, one thread, everything included (sampling, traversal, deposits, roulette; best of 3): "
+          f"- Classical, paper scene, one thread, everything included (sampling, traversal, deposits, roulette; best of {len(classical_runs)}): "
           f"**{pipeline/1e6:.2f} M nearest rays/s**: **{pipeline/embree_walk['paper']:.2f}x** bare Embree's nearest-hit rate on the walks' own rays, "
           f"{pipeline/embree_near['paper']:.2f}x its rate on the random rays (goal: 0.8x). The engine alone traces the walks' rays at "
-          f"{bench['paper']['walk_nearest_rays_per_second']/embree_walk['paper']:.2f}x Embree's rate; the rest is the walk's own work.",
+          f"{bench['paper']['walk_nearest_rays_per_second']/embree_walk['paper']:.2f}x Embree's rate; the rest is the walk's own work. "
+          f"Round by round (each pipeline run against the Embree run of its round): median **{paired_pipeline[len(paired_pipeline) // 2]:.2f}x**, "
+          f"{paired_pipeline[0]:.2f}–{paired_pipeline[-1]:.2f} over {len(paired_pipeline)} rounds.",
           f"- Reuse (n = 30), same job: a shadow ray, with its share of the n deposits, costs **{per_shadow/per_nearest:.2f}** of a "
-          f"nearest-hit ray of the classical pipeline (paper: about 0.5; goal: at most 0.25).",
+          f"nearest-hit ray of the classical pipeline (paper: about 0.5; goal: at most 0.25). Round by round (each reuse run "
+          f"against the classical run just before it): median **{paired_shadow[len(paired_shadow) // 2]:.2f}**, "
+          f"{paired_shadow[0]:.2f}–{paired_shadow[-1]:.2f}.",
           f"- Peak memory: classical {c['peak_rss_mib']:.0f} MiB, reuse {r['peak_rss_mib']:.0f} MiB "
           f"({c['patches']} patches x {c['frames']} frames).", ""]
 
