@@ -40,5 +40,6 @@ pub use error::InputError;
 pub use job::{Job, Method, Overrides, WalkMode};
 pub use trace::{Progress, Renderer, Settings};
 
-/// The engine's version, recorded in every `run.json` and checked between cluster peers.
+/// The engine's version, recorded in every `run.json` and checkpoint and checked between cluster
+/// peers. Raised whenever output bits change, so that partial sums of different bits are never mixed.
 pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");

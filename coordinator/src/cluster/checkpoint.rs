@@ -2,9 +2,11 @@
 //! fsync, rename) so `relight serve --resume` after a kill -9 continues and ends with identical
 //! output. Nothing already summed is lost.
 //!
-//! Format (little-endian): magic `RLCKPT01`, job content hash (32), total paths, batch size,
-//! batches, patches, frames, done count, then per done batch its id and digest (32), the six
-//! counters, the values, and last a SHA-256 of everything before it.
+//! Format (little-endian): magic `RLCKPT02`, job content hash (32), engine hash (32: a SHA-256
+//! of `relight_engine::ENGINE_VERSION`, so that a sum is never resumed by an engine whose bits
+//! differ), total paths, batch size, batches, patches, frames, done count, then per done batch its
+//! id and digest (32), the six counters, the values, and last a SHA-256 of everything before it.
+//! Format `01` (no engine hash) is refused with its own message.
 
 use super::scheduler::{BatchId, Digest};
 use relight_engine::{Partial, TraceStats};
@@ -12,17 +14,27 @@ use sha2::{Digest as _, Sha256};
 use std::io::Write;
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"RLCKPT01";
+const MAGIC: &[u8; 8] = b"RLCKPT02";
+/// The magic of the format before the engine hash; its sums came from engines with other bits.
+const MAGIC_01: &[u8; 8] = b"RLCKPT01";
 
 /// What identifies the plan a checkpoint belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct PlanKey {
     pub content_hash: [u8; 32],
+    /// [`engine_hash`] of the engine that wrote the sum.
+    pub engine_hash: [u8; 32],
     pub total_paths: u64,
     pub batch_size: u64,
     pub batches: u64,
     pub patches: u64,
     pub frames: u64,
+}
+
+/// The SHA-256 of this engine's version: partial sums of engines with other versions may differ
+/// in their bits (the version changes whenever output bits do), so they must not be mixed.
+pub fn engine_hash() -> [u8; 32] {
+    Sha256::digest(relight_engine::ENGINE_VERSION.as_bytes()).into()
 }
 
 pub struct Checkpoint {
@@ -41,6 +53,7 @@ pub fn encode_to(
     let mut out = Hashing { inner: writer, hash: Sha256::new() };
     out.write_all(MAGIC)?;
     out.write_all(&key.content_hash)?;
+    out.write_all(&key.engine_hash)?;
     for word in [key.total_paths, key.batch_size, key.batches, key.patches, key.frames, done.len() as u64] {
         out.write_all(&word.to_le_bytes())?;
     }
@@ -97,7 +110,10 @@ impl Reader<'_> {
 }
 
 pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
-    if bytes.len() < 8 + 32 + 48 + 32 || &bytes[..8] != MAGIC {
+    if bytes.starts_with(MAGIC_01) {
+        return Err("written by an older relight engine (checkpoint format 01), whose bits differ".into());
+    }
+    if bytes.len() < 8 + 32 + 32 + 48 + 32 || &bytes[..8] != MAGIC {
         return Err("not a relight checkpoint".into());
     }
     let (body, hash) = bytes.split_at(bytes.len() - 32);
@@ -105,10 +121,10 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
         return Err("checksum mismatch (the file is damaged)".into());
     }
     let mut r = Reader { bytes: body, at: 8 };
-    let content_hash = r.digest()?;
+    let (content_hash, engine_hash) = (r.digest()?, r.digest()?);
     let [total_paths, batch_size, batches, patches, frames, done_count] =
         [r.word()?, r.word()?, r.word()?, r.word()?, r.word()?, r.word()?];
-    let key = PlanKey { content_hash, total_paths, batch_size, batches, patches, frames };
+    let key = PlanKey { content_hash, engine_hash, total_paths, batch_size, batches, patches, frames };
     if done_count > batches {
         return Err("more done batches than batches".into());
     }
@@ -148,4 +164,68 @@ pub fn write(path: &Path, key: &PlanKey, done: &[(BatchId, Digest)], sum: &Parti
 pub fn read(path: &Path) -> Result<Checkpoint, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read the checkpoint: {e}", path.display()))?;
     decode(&bytes).map_err(|e| format!("{}: {e}: delete it to start over", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> (PlanKey, Vec<(BatchId, Digest)>, Partial) {
+        let key = PlanKey {
+            content_hash: [7; 32],
+            engine_hash: engine_hash(),
+            total_paths: 1000,
+            batch_size: 100,
+            batches: 10,
+            patches: 2,
+            frames: 3,
+        };
+        let mut sum = Partial::zeroed(2, 3);
+        sum.values.iter_mut().enumerate().for_each(|(i, v)| *v = i as u64 * 977);
+        sum.stats.paths = 300;
+        (key, vec![(0, [1; 32]), (4, [2; 32]), (9, [3; 32])], sum)
+    }
+
+    fn encoded(key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        encode_to(&mut bytes, key, done, sum).expect("writing to memory");
+        bytes
+    }
+
+    #[test]
+    fn round_trip_keeps_key_batches_and_sum() {
+        let (key, done, sum) = sample();
+        let back = decode(&encoded(&key, &done, &sum)).expect("a valid checkpoint");
+        assert_eq!(back.key, key);
+        assert_eq!(back.done, done);
+        assert_eq!(back.sum, sum);
+    }
+
+    /// Every damaged byte is caught by the checksum, every truncation by the checksum or the
+    /// shape, and a checkpoint of the format before engine hashes by its own message.
+    #[test]
+    fn damaged_truncated_and_old_checkpoints_are_refused() {
+        let (key, done, sum) = sample();
+        let bytes = encoded(&key, &done, &sum);
+        for at in 0..bytes.len() {
+            let mut bad = bytes.clone();
+            bad[at] ^= 0x10;
+            assert!(decode(&bad).is_err(), "a flipped bit at byte {at} was accepted");
+        }
+        for len in 0..bytes.len() {
+            assert!(decode(&bytes[..len]).is_err(), "a checkpoint cut to {len} bytes was accepted");
+        }
+        let mut old = bytes.clone();
+        old[..8].copy_from_slice(MAGIC_01);
+        let message = decode(&old).err().expect("format 01 is refused");
+        assert!(message.contains("older relight engine"), "{message}");
+    }
+
+    /// Another engine's sum is told apart by the key, so `serve --resume` refuses it.
+    #[test]
+    fn another_engine_gives_another_key() {
+        let (key, done, sum) = sample();
+        let other = PlanKey { engine_hash: Sha256::digest(b"0.0.0").into(), ..key };
+        assert_ne!(decode(&encoded(&other, &done, &sum)).expect("valid").key, key);
+    }
 }

@@ -124,6 +124,7 @@ async fn run_async(
     let plan = render::plan(total, options.batch_size);
     let key = PlanKey {
         content_hash: bundle.content_hash(),
+        engine_hash: checkpoint::engine_hash(),
         total_paths: total,
         batch_size: options.batch_size,
         batches: plan.len() as u64,
@@ -136,6 +137,12 @@ async fn run_async(
     let mut report = Report { batches: plan.len(), ..Report::default() };
     if options.resume && options.checkpoint.exists() {
         let saved = checkpoint::read(&options.checkpoint)?;
+        if saved.key.engine_hash != key.engine_hash {
+            return Err(format!(
+                "{}: the checkpoint was written by another relight engine version, whose bits may differ: run without --resume or delete it",
+                options.checkpoint.display()
+            ));
+        }
         if saved.key != key {
             return Err(format!(
                 "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
