@@ -262,9 +262,9 @@ fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) 
 /// [`deposit_scalar`] four values at a time in AVX2 registers, the throughput's channels
 /// rotating from register to register (a run starts at channel 0). [`Partial::quantise`] for
 /// `0 <= x < 2^51` (every deposit but degenerate ones; a register holding another value, and
-/// the last values, take the scalar path): `trunc x` is `(x + 2^52) - 2^52`, less one where
-/// that rounded up, and the integer is read from the bits of `q + 2^52`. All exact, so the same
-/// integers.
+/// the last values, take the scalar path): `trunc x` rounded toward zero, one more where
+/// `x - trunc x >= 1/2`, and the integer read from the bits of `q + 2^52`. All exact, so the
+/// same integers.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
@@ -274,7 +274,7 @@ unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> b
     let pattern = [_mm256_set_pd(r, b, g, r), _mm256_set_pd(g, r, b, g), _mm256_set_pd(b, g, r, b)];
     let magic = _mm256_set1_pd((1u64 << 52) as f64);
     let (one, half, limit) = (_mm256_set1_pd(1.0), _mm256_set1_pd(0.5), _mm256_set1_pd((1u64 << 51) as f64));
-    let (scale, sign) = (_mm256_set1_pd(SCALE), _mm256_set1_epi64x(i64::MIN));
+    let scale = _mm256_set1_pd(SCALE);
     let mut carries = _mm256_setzero_si256();
     let mut carried = false;
     let mut turn = 0;
@@ -285,8 +285,7 @@ unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> b
         if _mm256_movemask_pd(in_range) != 0b1111 {
             carried |= deposit_scalar(values, bases, throughput, turn);
         } else {
-            let nearest = _mm256_sub_pd(_mm256_add_pd(x, magic), magic);
-            let whole = _mm256_sub_pd(nearest, _mm256_and_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(nearest, x), one));
+            let whole = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(x);
             let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(x, whole), half), one);
             let units = _mm256_sub_epi64(
                 _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
@@ -295,9 +294,9 @@ unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> b
             let at = values.as_mut_ptr() as *mut __m256i;
             let old = _mm256_loadu_si256(at);
             let sum = _mm256_add_epi64(old, units);
-            // Unsigned `sum < old`: a carry out.
-            carries =
-                _mm256_or_si256(carries, _mm256_cmpgt_epi64(_mm256_xor_si256(old, sign), _mm256_xor_si256(sum, sign)));
+            // units < 2^51, so a carry out of `old + units` leaves `old`'s top bit set and the
+            // sum's clear, and no sum without a carry does.
+            carries = _mm256_or_si256(carries, _mm256_andnot_si256(sum, old));
             _mm256_storeu_si256(at, sum);
         }
         turn = if turn == 2 { 0 } else { turn + 1 };
@@ -305,7 +304,7 @@ unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> b
     // The last values, fewer than four, from channel `4 * registers % 3`, which is `turn`.
     let done = run.len() / 4 * 4;
     carried |= deposit_scalar(&mut run[done..], &bases[done..], throughput, turn);
-    carried || _mm256_movemask_epi8(carries) != 0
+    carried || _mm256_movemask_pd(_mm256_castsi256_pd(carries)) != 0
 }
 
 #[cfg(test)]
@@ -359,6 +358,24 @@ mod tests {
         }
         assert_eq!(avx, scalar);
         assert!(scalar.overflowed, "the test should reach an overflow (1e300 deposits saturate)");
+
+        // Carries out of in-range deposits (the vector path's own carry test): accumulators
+        // just below 2^64, and just below 2^63, where no carry may be reported.
+        for (start, carries) in [(u64::MAX - (1 << 20), true), ((1u64 << 63) - (1 << 20), false)] {
+            let (mut scalar, mut avx) = (Partial::zeroed(1, 8), Partial::zeroed(1, 8));
+            scalar.values.fill(start);
+            avx.values.fill(start);
+            for lane in 0..24 {
+                let mut bases = vec![0.0; 24];
+                bases[lane] = 2.0 * (1u64 << 20) as f64 / SCALE;
+                scalar.deposit(0, 0, &bases, [1.0; 3], false);
+                avx.deposit(0, 0, &bases, [1.0; 3], true);
+                assert_eq!(avx, scalar, "lane {lane} from {start}");
+                assert_eq!(avx.overflowed, carries, "lane {lane} from {start}");
+                scalar.overflowed = false;
+                avx.overflowed = false;
+            }
+        }
     }
 
     #[test]
