@@ -166,7 +166,8 @@ impl Partial {
     /// values per register, the same integers: `tests::avx_deposits_equal_scalar_ones`); only
     /// where the CPU has AVX2.
     #[inline(always)]
-    pub fn deposit(&mut self, patch: usize, first: usize, bases: &[f64], throughput: [f64; 3], avx: bool) {
+    pub fn deposit(&mut self, patch: usize, first: usize, bases: Bases, throughput: [f64; 3], avx: bool) {
+        let Bases { values: bases, unit } = bases;
         let start = self.slot(patch, first);
         let run = &mut self.values[start..start + bases.len()];
         // One frame (every classical deposit): three additions, inline.
@@ -177,8 +178,16 @@ impl Partial {
         assert!(bases.len() % 3 == 0, "bases come in threes, not {}", bases.len());
         #[cfg(target_arch = "x86_64")]
         if avx {
+            // Every value is in the vector path's range when bases and throughput lie in [0, 1].
+            let in_range = unit && throughput.iter().all(|t| (0.0..=1.0).contains(t));
             // SAFETY: callers pass `avx` only where the CPU has AVX2 (`crate::simd::use_avx`).
-            self.overflowed |= unsafe { deposit_avx(run, bases, throughput) };
+            self.overflowed |= unsafe {
+                if in_range {
+                    deposit_avx::<false>(run, bases, throughput)
+                } else {
+                    deposit_avx::<true>(run, bases, throughput)
+                }
+            };
             return;
         }
         self.overflowed |= deposit_scalar(run, bases, throughput, 0);
@@ -234,6 +243,31 @@ impl Partial {
     }
 }
 
+/// A run of base deposits of one path (per frame and channel, in units of `Phi_ref / N`) and
+/// whether every one lies in `[0, 1]`, found once when the run is made: then a deposit with a
+/// throughput in `[0, 1]` (every real one) lies in `[0, 2^36]`, and the vector kernel need not
+/// check its values one by one.
+#[derive(Clone, Copy, Debug)]
+pub struct Bases<'a> {
+    values: &'a [f64],
+    unit: bool,
+}
+
+impl<'a> Bases<'a> {
+    pub fn new(values: &'a [f64]) -> Bases<'a> {
+        Bases { values, unit: values.iter().all(|b| (0.0..=1.0).contains(b)) }
+    }
+
+    /// Values, three per frame.
+    pub fn len(&self) -> usize {
+        self.values.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.values.is_empty()
+    }
+}
+
 /// [`Partial::deposit`]'s additions, one value at a time, into a run whose first value is
 /// channel `channel` (runs of whole frames start at 0); returns whether any carried out.
 fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3], channel: usize) -> bool {
@@ -261,13 +295,13 @@ fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) 
 
 /// [`deposit_scalar`] four values at a time in AVX2 registers, the throughput's channels
 /// rotating from register to register (a run starts at channel 0). [`Partial::quantise`] for
-/// `0 <= x < 2^51` (every deposit but degenerate ones; a register holding another value, and
-/// the last values, take the scalar path): `trunc x` rounded toward zero, one more where
-/// `x - trunc x >= 1/2`, and the integer read from the bits of `q + 2^52`. All exact, so the
-/// same integers.
+/// `0 <= x < 2^51` (every deposit but degenerate ones; with `CHECKED`, a register holding
+/// another value takes the scalar path, and without, the caller knows there is none; the last
+/// values take it either way): `trunc x` rounded toward zero, one more where `x - trunc x >= 1/2`,
+/// and the integer read from the bits of `q + 2^52`. All exact, so the same integers.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
+unsafe fn deposit_avx<const CHECKED: bool>(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
     use std::arch::x86_64::*;
     let [r, g, b] = throughput;
     // The channels of values 4i..4i + 4 are those of `pattern[i % 3]`.
@@ -280,9 +314,10 @@ unsafe fn deposit_avx(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> b
     let mut turn = 0;
     for (values, bases) in run.chunks_exact_mut(4).zip(bases.chunks_exact(4)) {
         let x = _mm256_mul_pd(_mm256_mul_pd(_mm256_loadu_pd(bases.as_ptr()), pattern[turn]), scale);
-        let in_range =
-            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()), _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit));
-        if _mm256_movemask_pd(in_range) != 0b1111 {
+        let in_range = || {
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()), _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit))
+        };
+        if CHECKED && _mm256_movemask_pd(in_range()) != 0b1111 {
             carried |= deposit_scalar(values, bases, throughput, turn);
         } else {
             let whole = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(x);
@@ -353,8 +388,8 @@ mod tests {
             let bases: Vec<f64> =
                 (0..3 * count).map(|_| if rng.next_u32() % 5 == 0 { 0.0 } else { pick(&mut rng) }).collect();
             let throughput = [pick(&mut rng).abs().min(1.0), 1.0, pick(&mut rng).abs().min(1.0)];
-            scalar.deposit(patch, 3 + first, &bases, throughput, false);
-            avx.deposit(patch, 3 + first, &bases, throughput, true);
+            scalar.deposit(patch, 3 + first, Bases::new(&bases), throughput, false);
+            avx.deposit(patch, 3 + first, Bases::new(&bases), throughput, true);
         }
         assert_eq!(avx, scalar);
         assert!(scalar.overflowed, "the test should reach an overflow (1e300 deposits saturate)");
@@ -368,8 +403,8 @@ mod tests {
             for lane in 0..24 {
                 let mut bases = vec![0.0; 24];
                 bases[lane] = 2.0 * (1u64 << 20) as f64 / SCALE;
-                scalar.deposit(0, 0, &bases, [1.0; 3], false);
-                avx.deposit(0, 0, &bases, [1.0; 3], true);
+                scalar.deposit(0, 0, Bases::new(&bases), [1.0; 3], false);
+                avx.deposit(0, 0, Bases::new(&bases), [1.0; 3], true);
                 assert_eq!(avx, scalar, "lane {lane} from {start}");
                 assert_eq!(avx.overflowed, carries, "lane {lane} from {start}");
                 scalar.overflowed = false;

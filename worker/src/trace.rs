@@ -20,7 +20,7 @@
 //! Russian roulette survives with `q = max_c rho_i[c]` and scales the throughput by `rho_i / q`.
 //! Patches are two-sided: a walk reflects about the normal facing the side it arrived from.
 
-use crate::accum::{Partial, TraceStats};
+use crate::accum::{Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Method, WalkMode};
 use crate::light::Light;
@@ -314,6 +314,8 @@ impl Renderer {
             }
             Method::Reuse => self.reuse_weights(j, (s, t), point, patch, scratch, stats),
         }
+        let (bases, first_frame) = (Bases::new(&scratch.bases), scratch.first_frame);
+        let frames = first_frame..first_frame + bases.len() / 3;
         let mut throughput = [1.0f64; 3];
         let mut bounces = 0u32;
         loop {
@@ -323,7 +325,7 @@ impl Renderer {
             // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
             // The next hit's surface is requested before that deposit, for the same reason.
             let (hit_patch, hit_throughput) = (patch, throughput);
-            partial.prefetch(hit_patch, scratch.first_frame..scratch.first_frame + scratch.bases.len() / 3);
+            partial.prefetch(hit_patch, frames.clone());
             let walks_on = 'bounce: {
                 let Draws { survival, spot, disk } = draws;
                 // Step 4: Russian roulette with q = max_c rho[c].
@@ -361,7 +363,7 @@ impl Renderer {
                 true
             };
             // Step 3: deposit the hit into every frame the path serves.
-            partial.deposit(hit_patch, scratch.first_frame, &scratch.bases, hit_throughput, self.avx);
+            partial.deposit(hit_patch, first_frame, bases, hit_throughput, self.avx);
             if !walks_on {
                 return;
             }
