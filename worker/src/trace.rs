@@ -74,8 +74,8 @@ pub struct Renderer {
 /// ([`Accel::patch_planes`]: its plane class's, labelled for culling), its reflectance, its
 /// normal (the patch's own, for the walk's side and the reuse weights' `cos theta_y`) and the
 /// division of that normal's tangent frame, precomputed: one division fewer between a hit and
-/// its next ray. The patches themselves (72 bytes each, reflectance and normal on different lines for some) are
-/// read only by the discrete walk.
+/// its next ray. The patches themselves (72 bytes each, reflectance and normal on different
+/// lines for some) are read only by the discrete walk.
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
 struct Surface {
