@@ -96,6 +96,16 @@ fn leaf_of(blocks: &[Tri4], first: usize, count: usize) -> &[Tri4] {
     &blocks[first..first + count.div_ceil(4)]
 }
 
+/// The inner child in the lowest slot of `inner` (which loses that slot), as `(node, entry
+/// distance)` with the slots' entry distances `near`.
+#[inline(always)]
+fn take_inner(node: &Node, inner: &mut u32, near: &[f32; WIDTH]) -> (u32, f32) {
+    let slot = inner.trailing_zeros() as usize;
+    *inner &= *inner - 1;
+    let Err(child) = node.children[slot].decode() else { unreachable!("slot {slot} is inner") };
+    (child as u32, near[slot])
+}
+
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
 #[inline(always)]
 fn sort_far_to_near(pairs: &mut [(u32, f32)]) {
@@ -367,25 +377,30 @@ impl Accel {
                     }
                 }
             }
-            // Inner children: the nearest next, the others onto the stack, farthest deepest.
+            // Inner children: the nearest next, the others onto the stack, farthest deepest. The
+            // nearest is carried in registers, not through the stack: most visits enter one inner
+            // child, and the way from a node to the next is the traversal's critical chain.
             let mut inner = mask & !current.leaves;
-            let mut pending = [(0u32, 0f32); WIDTH];
-            let mut count = 0;
-            while inner != 0 {
-                let slot = inner.trailing_zeros() as usize;
-                inner &= inner - 1;
-                let Err(child) = current.children[slot].decode() else { unreachable!("slot {slot} is inner") };
-                pending[count] = (child as u32, near[slot]);
-                count += 1;
-            }
-            sort_far_to_near(&mut pending[..count]);
             let limit = best_t * (1.0 + MARGIN);
-            if let Some((&(nearest, entry), farther)) = pending[..count].split_last() {
-                for &pair in farther {
-                    stack.push(pair);
+            if inner != 0 {
+                let mut nearest = take_inner(current, &mut inner, &near);
+                if inner != 0 {
+                    let mut farther = [(0u32, 0f32); WIDTH];
+                    let mut count = 0;
+                    while inner != 0 {
+                        let candidate = take_inner(current, &mut inner, &near);
+                        let keep = if candidate.1 < nearest.1 { candidate } else { nearest };
+                        farther[count] = if candidate.1 < nearest.1 { nearest } else { candidate };
+                        nearest = keep;
+                        count += 1;
+                    }
+                    sort_far_to_near(&mut farther[..count]);
+                    for &pair in &farther[..count] {
+                        stack.push(pair);
+                    }
                 }
-                if entry <= limit {
-                    node = nearest as usize;
+                if nearest.1 <= limit {
+                    node = nearest.0 as usize;
                     continue;
                 }
             }
