@@ -1,6 +1,7 @@
 //! Building the wide BVH: the binned-SAH splitter ([`super::sah`]) cuts each node's primitives
-//! into up to [`WIDTH`] children, and we emit them depth first as [`Node`]s, each leaf's
-//! primitives stored as one or two consecutive SIMD blocks.
+//! into up to [`WIDTH`] children, and we emit them as [`Node`]s, each node's inner children side
+//! by side in its first slots (so a traversal computes a child's index instead of loading it),
+//! each leaf's primitives stored as one or two consecutive SIMD blocks.
 //!
 //! This replaced a collapse of obvhs's binary PLOC tree, whose 8-wide nodes a walk ray visited
 //! 12 to 17 % more often (8.03 against 7.15 nodes per ray on the paper scene, 10.74 against
@@ -66,7 +67,7 @@ fn subtree(items: &mut [Item], bounds: Aabb, tris: &[Tri], level: Level) -> Buil
         parts.push(part);
         rest = tail;
     }
-    let mut leaves: Vec<Option<Vec<Tri4>>> =
+    let leaves: Vec<Option<Vec<Tri4>>> =
         children.iter().zip(&parts).map(|(child, part)| child.is_leaf().then(|| leaf_blocks(part, tris))).collect();
     let inner: Vec<(&mut [Item], Aabb)> = children
         .iter()
@@ -80,36 +81,44 @@ fn subtree(items: &mut [Item], bounds: Aabb, tris: &[Tri], level: Level) -> Buil
     } else {
         inner.into_iter().map(build).collect()
     };
-    let mut out = Built { nodes: vec![Node::empty()], blocks: Vec::new(), max_pending: level.pending + children.len() };
-    let mut subtrees = subtrees.into_iter();
+    // The layout: this node, its inner children's roots side by side (slots 0.., so that a
+    // traversal finds child `s` at `first + s` with no load on its way from node to node), then
+    // the rest of each inner child's subtree in slot order; the leaves take the last slots.
+    let max_pending = level.pending + children.len();
+    let inner_count = subtrees.len();
+    let mut out = Built { nodes: vec![Node::empty(); 1 + inner_count], blocks: Vec::new(), max_pending };
     let mut node = Node::empty();
-    for (slot, child) in children.iter().enumerate() {
-        let encoded = match leaves[slot].take() {
-            Some(blocks) => {
-                let first = out.blocks.len() as u32;
-                out.blocks.extend(blocks);
-                Child::leaf(first, child.len() as u32)
-            }
-            None => {
-                let at = out.nodes.len() as u32;
-                out.append(subtrees.next().expect("a subtree per inner child"));
-                Child::inner(at)
-            }
-        };
-        node.set(slot, child.bounds.min, child.bounds.max, encoded);
+    let inner_bounds = children.iter().filter(|child| !child.is_leaf()).map(|child| child.bounds);
+    for (slot, (sub, bounds)) in subtrees.into_iter().zip(inner_bounds).enumerate() {
+        let root = 1 + slot as u32;
+        out.splice(sub, root);
+        node.set(slot, bounds.min, bounds.max, Child::inner(root));
+    }
+    let leaf_children = children.iter().zip(leaves).filter_map(|(child, blocks)| Some((child, blocks?)));
+    for (slot, (child, blocks)) in (inner_count..).zip(leaf_children) {
+        let first = out.blocks.len() as u32;
+        out.blocks.extend(blocks);
+        node.set(slot, child.bounds.min, child.bounds.max, Child::leaf(first, child.len() as u32));
     }
     out.nodes[0] = node;
     out
 }
 
 impl Built {
-    /// Appends a subtree built on its own, moving its node and block indices past ours.
-    fn append(&mut self, sub: Built) {
-        let (nodes, blocks) = (self.nodes.len() as u32, self.blocks.len() as u32);
-        self.nodes.extend(sub.nodes.into_iter().map(|mut node| {
-            node.relocate(nodes, blocks);
-            node
-        }));
+    /// Takes in a subtree built on its own: its root at `root` (a place already reserved), its
+    /// other nodes appended, and its blocks appended, every index in it moved accordingly.
+    fn splice(&mut self, sub: Built, root: u32) {
+        let (rest, blocks) = (self.nodes.len() as u32, self.blocks.len() as u32);
+        // The subtree's node 0 is its root, which no node of it names; the others move as one.
+        let place = |index: u32| if index == 0 { root } else { rest + index - 1 };
+        for (index, mut node) in sub.nodes.into_iter().enumerate() {
+            node.relocate(place, blocks);
+            if index == 0 {
+                self.nodes[root as usize] = node;
+            } else {
+                self.nodes.push(node);
+            }
+        }
         self.blocks.extend(sub.blocks);
         self.max_pending = self.max_pending.max(sub.max_pending);
     }

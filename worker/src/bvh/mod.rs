@@ -102,8 +102,8 @@ fn leaf_of(blocks: &[Tri4], first: usize, count: usize) -> &[Tri4] {
 fn take_inner(node: &Node, inner: &mut u32, near: &[f32; WIDTH]) -> (u32, f32) {
     let slot = inner.trailing_zeros() as usize;
     *inner &= *inner - 1;
-    let Err(child) = node.children[slot].decode() else { unreachable!("slot {slot} is inner") };
-    (child as u32, near[slot])
+    // No load between the hit mask and the child's index (the traversal's critical chain).
+    (node.inner_child(slot), near[slot])
 }
 
 /// Sorts up to [`WIDTH`] `(node, entry distance)` pairs farthest first.
@@ -232,6 +232,7 @@ impl Accel {
     pub fn build(scene: &Scene) -> Accel {
         let mut built = build::build(&primitives(scene));
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
+        assert!(built.nodes.iter().all(Node::inner_children_side_by_side), "inner children are not side by side");
         let scale = scene.scale();
         let plane_eps = scale * 1e-5;
         let classes = PlaneClasses::of(scene);

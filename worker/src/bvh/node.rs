@@ -99,12 +99,28 @@ impl Node {
         self.leaves |= (child.decode().is_ok() as u32) << slot;
     }
 
-    /// Moves the children's indices on: inner nodes by `nodes`, leaf blocks by `blocks`.
-    pub fn relocate(&mut self, nodes: u32, blocks: u32) {
+    /// The node index of the inner child in `slot`: inner children fill the first slots and
+    /// lie side by side from slot 0's (`build.rs`; [`Node::inner_children_side_by_side`] is
+    /// checked for every node at build). Meaningful only for an inner slot.
+    #[inline(always)]
+    pub fn inner_child(&self, slot: usize) -> u32 {
+        self.children[0].0 + slot as u32
+    }
+
+    /// Whether the inner children fill slots `0..k` and are the nodes `first..first + k`.
+    pub fn inner_children_side_by_side(&self) -> bool {
+        let inner = self.valid & !self.leaves;
+        let k = inner.count_ones() as usize;
+        inner == (1u32 << k) - 1
+            && (0..k).all(|slot| self.children[slot] == Child::inner(self.children[0].0 + slot as u32))
+    }
+
+    /// Moves the children's indices: inner node `i` to `place(i)`, leaf blocks on by `blocks`.
+    pub fn relocate(&mut self, place: impl Fn(u32) -> u32, blocks: u32) {
         for slot in (0..WIDTH).filter(|slot| self.valid >> slot & 1 == 1) {
             self.children[slot] = match self.children[slot].decode() {
                 Ok((block, count)) => Child::leaf(block as u32 + blocks, count as u32),
-                Err(index) => Child::inner(index as u32 + nodes),
+                Err(index) => Child::inner(place(index as u32)),
             };
         }
     }
