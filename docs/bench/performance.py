@@ -139,14 +139,14 @@ lines += ["Occlusion answers differ: Embree reports about a third more segments 
 c = max(classical_runs, key=lambda run: run["rays_nearest"] / run["wall_seconds"]["trace"])
 r = min(reuse_runs, key=lambda run: run["wall_seconds"]["trace"])
 pipeline = c["rays_nearest"] / c["wall_seconds"]["trace"]
-per_nearest = c["wall_seconds"]["trace"] / c["rays_nearest"]
-per_shadow = (r["wall_seconds"]["trace"] - per_nearest * r["rays_nearest"]) / r["rays_shadow"]
+def shadow_cost(classical, reuse):
+    """A reuse shadow ray's all-in cost (the reuse trace less its nearest-hit rays at the classical
+    run's cost, per shadow ray) as a fraction of one classical nearest-hit ray."""
+    nearest = classical["wall_seconds"]["trace"] / classical["rays_nearest"]
+    return (reuse["wall_seconds"]["trace"] - nearest * reuse["rays_nearest"]) / reuse["rays_shadow"] / nearest
 # The same two measures round by round: each round's pipeline against that round's Embree run, and
 # each reuse run against the classical run just before it (seconds apart, so the machine's slow
 # and fast phases cancel better than in a ratio of bests).
-def shadow_cost(classical, reuse):
-    nearest = classical["wall_seconds"]["trace"] / classical["rays_nearest"]
-    return (reuse["wall_seconds"]["trace"] - nearest * reuse["rays_nearest"]) / reuse["rays_shadow"] / nearest
 paired_pipeline = sorted(cl["rays_nearest"] / cl["wall_seconds"]["trace"] / e_walk
                          for cl, e_walk in zip(classical_runs, paper_embree_walk))
 paired_shadow = sorted(shadow_cost(cl, re) for cl, re in zip(classical_runs, reuse_runs))
@@ -157,7 +157,7 @@ lines += ["## The whole pipeline", "",
           f"{bench['paper']['walk_nearest_rays_per_second']/embree_walk['paper']:.2f}x Embree's rate; the rest is the walk's own work. "
           f"Round by round (each pipeline run against the Embree run of its round): median **{paired_pipeline[len(paired_pipeline) // 2]:.2f}x**, "
           f"{paired_pipeline[0]:.2f}–{paired_pipeline[-1]:.2f} over {len(paired_pipeline)} rounds.",
-          f"- Reuse (n = 30), same job: a shadow ray, with its share of the n deposits, costs **{per_shadow/per_nearest:.2f}** of a "
+          f"- Reuse (n = 30), same job: a shadow ray, with its share of the n deposits, costs **{shadow_cost(c, r):.2f}** of a "
           f"nearest-hit ray of the classical pipeline (paper: about 0.5; goal: at most 0.25). Round by round (each reuse run "
           f"against the classical run just before it): median **{paired_shadow[len(paired_shadow) // 2]:.2f}**, "
           f"{paired_shadow[0]:.2f}–{paired_shadow[-1]:.2f}.",

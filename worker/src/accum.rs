@@ -273,9 +273,7 @@ impl<'a> Bases<'a> {
 fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3], channel: usize) -> bool {
     let mut carried = false;
     for (i, (value, base)) in run.iter_mut().zip(bases).enumerate() {
-        let (sum, carry) = value.overflowing_add(Partial::quantise(base * throughput[(channel + i) % 3]));
-        *value = sum;
-        carried |= carry;
+        carried |= add_deposit(value, base * throughput[(channel + i) % 3]);
     }
     carried
 }
@@ -284,13 +282,15 @@ fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3], channel:
 /// carried out.
 #[inline(always)]
 fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) -> bool {
-    let mut carried = false;
-    for c in 0..3 {
-        let (sum, carry) = values[c].overflowing_add(Partial::quantise(bases[c] * throughput[c]));
-        values[c] = sum;
-        carried |= carry;
-    }
-    carried
+    (0..3).fold(false, |carried, c| carried | add_deposit(&mut values[c], bases[c] * throughput[c]))
+}
+
+/// Adds `quantise(deposit)` to `value`; returns whether it carried out.
+#[inline(always)]
+fn add_deposit(value: &mut u64, deposit: f64) -> bool {
+    let (sum, carry) = value.overflowing_add(Partial::quantise(deposit));
+    *value = sum;
+    carry
 }
 
 /// [`deposit_scalar`] four values at a time in AVX2 registers, the throughput's channels

@@ -390,6 +390,9 @@ impl Accel {
                     let mut count = 0;
                     while inner != 0 {
                         let candidate = take_inner(current, &mut inner, &near);
+                        // Written as two selects on purpose: this form compiles to branch-free moves,
+                        // while a pair swap or one shared `closer` test compiled to branches
+                        // (simulated mispredicts 7.7 -> 8.3 and 9.2 per ray, walk rays slower).
                         let keep = if candidate.1 < nearest.1 { candidate } else { nearest };
                         farther[count] = if candidate.1 < nearest.1 { nearest } else { candidate };
                         nearest = keep;

@@ -73,7 +73,8 @@ pub struct Node {
     pub valid: u32,
     /// Bit `i` is set when slot `i` is a leaf.
     pub leaves: u32,
-    /// The axis plane holding every primitive below slot `i`, or [`NO_PLANE`] (`planar.rs`).
+    /// The plane class whose plane excludes every primitive below slot `i`, or [`NO_PLANE`]
+    /// (`planar.rs`).
     pub planes: [u16; WIDTH],
 }
 
