@@ -81,14 +81,8 @@ impl Partial {
 
     /// Zeroed accumulators for frames `frame_offset .. frame_offset + frames`.
     pub fn zeroed_span(patches: usize, frame_offset: usize, frames: usize) -> Partial {
-        Partial {
-            patches,
-            frames,
-            frame_offset,
-            values: vec![0; patches * frames * 3],
-            stats: TraceStats::default(),
-            overflowed: false,
-        }
+        let values = crate::pages::zeroed_u64s(patches * frames * 3);
+        Partial { patches, frames, frame_offset, values, stats: TraceStats::default(), overflowed: false }
     }
 
     /// Whether this partial stores every frame of an `n`-frame job.

@@ -13,6 +13,7 @@
 //! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
 //! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (binned SAH).
 //! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge.
+//! - [`pages`]: the huge-page hint for large, randomly accessed arrays (accumulators, BVH, surfaces).
 //! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
@@ -27,6 +28,7 @@ pub mod error;
 pub mod job;
 pub mod light;
 pub mod obj;
+pub mod pages;
 pub mod reference;
 pub mod rng;
 pub mod sampling;

@@ -158,7 +158,7 @@ impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
-        let surfaces = (scene.patches.iter().zip(accel.patch_planes(&scene)))
+        let surfaces: Vec<Surface> = (scene.patches.iter().zip(accel.patch_planes(&scene)))
             .map(|(p, plane)| Surface {
                 plane,
                 reflectance: p.reflectance,
@@ -166,6 +166,7 @@ impl Renderer {
                 basis_factor: basis_factor(p.normal),
             })
             .collect();
+        let surfaces = crate::pages::copied(&surfaces);
         let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
         let phi_ref = light.reference_power();
         let relative_power = light

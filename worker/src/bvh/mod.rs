@@ -239,8 +239,8 @@ impl Accel {
         classes.label(&mut built.nodes, &built.blocks, plane_eps);
         Accel {
             classes,
-            nodes: built.nodes,
-            blocks: built.blocks,
+            nodes: crate::pages::copied(&built.nodes),
+            blocks: crate::pages::copied(&built.blocks),
             backoff: 2e-4 + scale * 1e-6,
             plane_eps,
             side_margin: scale * 1e-4,
