@@ -140,17 +140,7 @@ impl Partial {
     /// values). They are contiguous, patch-major.
     #[inline(always)]
     pub fn prefetch(&self, patch: usize, frames: std::ops::Range<usize>) {
-        let (start, end) = (self.slot(patch, frames.start), self.slot(patch, frames.end));
-        if start >= end {
-            return;
-        }
-        // Every cache line from the first value's to the last one's.
-        const LINE: usize = 64;
-        let base = self.values.as_ptr();
-        let (first, last) = (base.wrapping_add(start) as usize & !(LINE - 1), base.wrapping_add(end - 1) as usize);
-        for line in (first..=last).step_by(LINE) {
-            crate::simd::prefetch(line as *const u8);
-        }
+        prefetch_values(&self.values, self.slot(patch, frames.start)..self.slot(patch, frames.end));
     }
 
     /// Adds one hit's deposits on `patch` (the walk's step 3) into the frames
@@ -237,13 +227,56 @@ impl Partial {
     }
 }
 
+/// Asks the cache for every line of `values[run]` (a hint: no effect on values; an empty run
+/// asks nothing).
+#[inline(always)]
+pub(crate) fn prefetch_values(values: &[u64], run: std::ops::Range<usize>) {
+    if run.start >= run.end {
+        return;
+    }
+    const LINE: usize = 64;
+    let base = values.as_ptr();
+    let (first, last) = (base.wrapping_add(run.start) as usize & !(LINE - 1), base.wrapping_add(run.end - 1) as usize);
+    for line in (first..=last).step_by(LINE) {
+        crate::simd::prefetch(line as *const u8);
+    }
+}
+
+/// Where a walk's deposits go ([`crate::trace`]): a [`Partial`], patch-major, where a reuse
+/// hit's frames are one run, or [`crate::slabs::FrameSlabs`], frame-major, where the patches of
+/// a classical path's one frame are one small array. The same integers either way.
+pub trait Accumulate {
+    /// Asks the cache for the accumulators of `patch` over `frames`.
+    fn prefetch(&self, patch: usize, frames: std::ops::Range<usize>);
+    /// [`Partial::deposit`].
+    fn deposit(&mut self, patch: usize, first: usize, bases: Bases, throughput: [f64; 3], avx: bool);
+    /// The counters of the paths traced into it.
+    fn stats_mut(&mut self) -> &mut TraceStats;
+}
+
+impl Accumulate for Partial {
+    #[inline(always)]
+    fn prefetch(&self, patch: usize, frames: std::ops::Range<usize>) {
+        Partial::prefetch(self, patch, frames)
+    }
+
+    #[inline(always)]
+    fn deposit(&mut self, patch: usize, first: usize, bases: Bases, throughput: [f64; 3], avx: bool) {
+        Partial::deposit(self, patch, first, bases, throughput, avx)
+    }
+
+    fn stats_mut(&mut self) -> &mut TraceStats {
+        &mut self.stats
+    }
+}
+
 /// A run of base deposits of one path (per frame and channel, in units of `Phi_ref / N`) and
 /// whether every one lies in `[0, 1]`, found once when the run is made: then a deposit with a
 /// throughput in `[0, 1]` (every real one) lies in `[0, 2^36]`, and the vector kernel need not
 /// check its values one by one.
 #[derive(Clone, Copy, Debug)]
 pub struct Bases<'a> {
-    values: &'a [f64],
+    pub(crate) values: &'a [f64],
     unit: bool,
 }
 
@@ -275,7 +308,7 @@ fn deposit_scalar(run: &mut [u64], bases: &[f64], throughput: [f64; 3], channel:
 /// [`deposit_scalar`] of one frame, its three additions spelled out; returns whether any
 /// carried out.
 #[inline(always)]
-fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) -> bool {
+pub(crate) fn deposit_frame(values: &mut [u64; 3], bases: &[f64; 3], throughput: [f64; 3]) -> bool {
     (0..3).fold(false, |carried, c| carried | add_deposit(&mut values[c], bases[c] * throughput[c]))
 }
 

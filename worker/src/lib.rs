@@ -12,7 +12,8 @@
 //! - [`light`]: the rectangular emitter's pose per frame.
 //! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
 //! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (binned SAH).
-//! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge.
+//! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge; [`slabs`]: the
+//!   frame-major ones classical paths trace into (`FrameSlabs`).
 //! - [`pages`]: the huge-page hint for large, randomly accessed arrays (accumulators, BVH, surfaces).
 //! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`.
@@ -34,6 +35,7 @@ pub mod rng;
 pub mod sampling;
 pub mod scene;
 pub mod simd;
+pub mod slabs;
 pub mod trace;
 
 pub use accum::{Partial, TraceStats};

@@ -20,13 +20,14 @@
 //! Russian roulette survives with `q = max_c rho_i[c]` and scales the throughput by `rho_i / q`.
 //! Patches are two-sided: a walk reflects about the normal facing the side it arrived from.
 
-use crate::accum::{Bases, Partial, TraceStats};
+use crate::accum::{Accumulate, Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind};
 use crate::sampling::{basis_factor, cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
+use crate::slabs::FrameSlabs;
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use std::ops::Range;
@@ -196,39 +197,62 @@ impl Renderer {
     /// to `progress`. The result does not depend on the pool's size.
     pub fn trace_range(&self, range: Range<u64>, progress: Option<&Progress>) -> Partial {
         assert!(range.end <= self.total_paths(), "path ids {range:?} beyond the job's {}", self.total_paths());
-        let chunks = (range.end - range.start).div_ceil(CHUNK);
         let patches = self.patches();
         let (offset, frames) = self.frame_span(&range);
+        match self.settings.method {
+            // A classical path deposits into one frame: frame-major slabs keep its deposits in
+            // a small array (`slabs.rs`), laid out patch-major once at the end.
+            Method::Classical => self
+                .trace_into(range, progress, || FrameSlabs::zeroed_span(patches, offset, frames), FrameSlabs::merge)
+                .into_partial(),
+            Method::Reuse => self.trace_into(
+                range,
+                progress,
+                || Partial::zeroed_span(patches, offset, frames),
+                |sum, partial| sum.merge(&partial),
+            ),
+        }
+    }
+
+    /// [`Renderer::trace_range`] into accumulators of kind `A`, made by `zeroed` and summed by
+    /// `merge`.
+    fn trace_into<A: Accumulate + Send>(
+        &self,
+        range: Range<u64>,
+        progress: Option<&Progress>,
+        zeroed: impl Fn() -> A + Sync,
+        merge: impl Fn(&mut A, A),
+    ) -> A {
+        let chunks = (range.end - range.start).div_ceil(CHUNK);
         // One accumulator per pool thread (integer sums: which thread adds what cannot change
         // the total), so memory is threads x patches x frames however fine the chunks are.
-        let slots: Vec<Mutex<Option<(Partial, Scratch)>>> =
+        let slots: Vec<Mutex<Option<(A, Scratch)>>> =
             (0..rayon::current_num_threads()).map(|_| Mutex::new(None)).collect();
         (0..chunks).into_par_iter().for_each(|chunk| {
             let slot = rayon::current_thread_index().unwrap_or(0) % slots.len();
             let mut guard = slots[slot].lock().expect("a tracing thread panicked");
-            let (partial, scratch) =
-                guard.get_or_insert_with(|| (Partial::zeroed_span(patches, offset, frames), Scratch::default()));
+            let (sums, scratch) = guard.get_or_insert_with(|| (zeroed(), Scratch::default()));
             let start = range.start + chunk * CHUNK;
             let end = (start + CHUNK).min(range.end);
-            let rays_before = partial.stats.rays();
+            let rays_before = sums.stats_mut().rays();
             for id in start..end {
-                self.trace_path(id, partial, scratch);
+                self.trace_path(id, sums, scratch);
             }
             if let Some(progress) = progress {
                 progress.paths.fetch_add(end - start, Ordering::Relaxed);
-                progress.rays.fetch_add(partial.stats.rays() - rays_before, Ordering::Relaxed);
+                progress.rays.fetch_add(sums.stats_mut().rays() - rays_before, Ordering::Relaxed);
             }
         });
-        let mut sum: Option<Partial> = None;
+        let mut total: Option<A> = None;
         for slot in slots {
-            if let Some((partial, _)) = slot.into_inner().expect("a tracing thread panicked") {
-                match sum.as_mut() {
-                    None => sum = Some(partial),
-                    Some(total) => total.merge(&partial),
+            if let Some((sums, _)) = slot.into_inner().expect("a tracing thread panicked") {
+                match total.as_mut() {
+                    None => total = Some(sums),
+                    Some(total) => merge(total, sums),
                 }
             }
         }
-        sum.unwrap_or_else(|| Partial::zeroed_span(patches, offset, frames))
+        total.unwrap_or_else(zeroed)
     }
 
     /// The frames the paths with ids in `range` can deposit into, as `(first, count)`: their own
@@ -260,10 +284,10 @@ impl Renderer {
     }
 
     /// Traces path `id` and adds its deposits to `partial`.
-    pub fn trace_path(&self, id: u64, partial: &mut Partial, scratch: &mut Scratch) {
+    pub fn trace_path<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch) {
         let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
-        self.walk(id, partial, scratch, &mut stats, &mut ());
-        partial.stats.add(&stats);
+        self.walk(id, sums, scratch, &mut stats, &mut ());
+        sums.stats_mut().add(&stats);
     }
 
     /// The nearest-hit rays the walks of the paths `ids` trace, in order, as `(origin,
@@ -279,10 +303,10 @@ impl Renderer {
         rays
     }
 
-    fn walk<L: RayLog>(
+    fn walk<A: Accumulate, L: RayLog>(
         &self,
         id: u64,
-        partial: &mut Partial,
+        partial: &mut A,
         scratch: &mut Scratch,
         stats: &mut TraceStats,
         log: &mut L,
