@@ -61,6 +61,8 @@ pub struct Renderer {
     pub settings: Settings,
     /// Per patch, what a walk reads at each bounce.
     surfaces: Vec<Surface>,
+    /// The planes rays leaving patches ignore ([`Accel::ray_planes`]; [`Surface::plane`]).
+    ray_planes: Vec<Plane>,
     light_planes: Vec<Plane>,
     /// `Phi_k[c] / Phi_ref` per frame.
     relative_power: Vec<[f64; 3]>,
@@ -71,23 +73,26 @@ pub struct Renderer {
     avx: bool,
 }
 
-/// What a walk reads of a patch at each bounce, in one cache line: the plane its rays ignore
-/// ([`Accel::patch_planes`]: its plane class's, labelled for culling), its reflectance, its
-/// normal (the patch's own, for the walk's side and the reuse weights' `cos theta_y`) and the
-/// division of that normal's tangent frame, precomputed: one division fewer between a hit and
-/// its next ray. The patches themselves (72 bytes each, reflectance and normal on different
-/// lines for some) are read only by the discrete walk.
+/// What a walk reads of a patch at each bounce, in half a cache line: its reflectance, its
+/// normal (the patch's own, for the walk's side and the reuse weights' `cos theta_y`), the
+/// division of that normal's tangent frame, precomputed (one division fewer between a hit and
+/// its next ray), and which plane its rays ignore ([`Accel::ray_planes`]: its plane class's,
+/// labelled for culling; the paper room has 125, a table that stays in L1). Small on
+/// purpose: the surfaces of all patches are read at random, and they share L2 with the BVH
+/// (surfaces of 128 bytes made the classical pipeline 11 % slower than 64; 32 are faster still).
+/// The patches themselves (72 bytes each) are read only by the discrete walk.
 #[derive(Clone, Copy, Debug)]
-#[repr(C, align(64))]
+#[repr(C, align(32))]
 struct Surface {
-    plane: Plane,
     reflectance: [f32; 3],
     normal: Vec3,
     /// [`basis_factor`]`(normal)`, the division of the tangent frame of either side.
     basis_factor: f32,
+    /// The index of the plane its rays ignore in [`Renderer::ray_planes`].
+    plane: u32,
 }
 
-const _: () = assert!(std::mem::size_of::<Surface>() == 64, "a surface is one cache line");
+const _: () = assert!(std::mem::size_of::<Surface>() == 32, "a surface is half a cache line");
 
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
 /// ([`Renderer::walk_rays`]).
@@ -159,7 +164,8 @@ impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
-        let surfaces: Vec<Surface> = (scene.patches.iter().zip(accel.patch_planes(&scene)))
+        let (ray_planes, plane_of_patch) = accel.ray_planes(&scene);
+        let surfaces: Vec<Surface> = (scene.patches.iter().zip(plane_of_patch))
             .map(|(p, plane)| Surface {
                 plane,
                 reflectance: p.reflectance,
@@ -177,7 +183,19 @@ impl Renderer {
             .collect();
         let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
         let avx = crate::simd::use_avx();
-        Renderer { scene, accel, light, settings, surfaces, light_planes, relative_power, phi_ref, min_r2, avx }
+        Renderer {
+            scene,
+            accel,
+            light,
+            settings,
+            surfaces,
+            ray_planes,
+            light_planes,
+            relative_power,
+            phi_ref,
+            min_r2,
+            avx,
+        }
     }
 
     pub fn frames(&self) -> usize {
@@ -377,8 +395,9 @@ impl Renderer {
                 direction = lift_with(facing, factor, disk);
                 draws = Draws::new(&mut rng, self.settings.walk);
                 stats.rays_nearest += 1;
-                log.ray(point, direction, &surface.plane);
-                let Some(next) = self.accel.nearest(point, direction, &surface.plane) else {
+                let skip = &self.ray_planes[surface.plane as usize];
+                log.ray(point, direction, skip);
+                let Some(next) = self.accel.nearest(point, direction, skip) else {
                     stats.escaped += 1;
                     break 'bounce false;
                 };
@@ -479,7 +498,7 @@ impl Renderer {
         }
         // V(x_m, y) for every other position: one packet traversal for all the shadow rays.
         stats.rays_shadow += targets.len() as u64;
-        self.accel.occluded_many(y, &self.surfaces[patch].plane, targets, blocked, packets);
+        self.accel.occluded_many(y, &self.ray_planes[self.surfaces[patch].plane as usize], targets, blocked, packets);
         for (&(m, density), &shadowed) in unshadowed.iter().zip(blocked.iter()) {
             if !shadowed {
                 densities[m] = density;

@@ -258,8 +258,24 @@ impl Accel {
     /// The plane the rays leaving each patch of `scene` (the scene this was built from) ignore:
     /// its plane class's, labelled for culling (`planar.rs`), or its own.
     pub fn patch_planes(&self, scene: &Scene) -> Vec<Plane> {
-        let own = |patch: &crate::scene::Patch| Plane::new(patch.normal, patch.vertices[0]);
-        scene.patches.iter().enumerate().map(|(i, p)| self.classes.of_patch(i).unwrap_or_else(|| own(p))).collect()
+        let (planes, of_patch) = self.ray_planes(scene);
+        of_patch.iter().map(|&index| planes[index as usize]).collect()
+    }
+
+    /// [`Accel::patch_planes`] without repeats: the distinct planes (the classes', in id order,
+    /// then the own planes of patches without a class) and each patch's index among them.
+    pub fn ray_planes(&self, scene: &Scene) -> (Vec<Plane>, Vec<u32>) {
+        let mut planes = self.classes.planes().to_vec();
+        let of_patch = (scene.patches.iter().enumerate())
+            .map(|(i, patch)| match self.classes.of_patch(i) {
+                Some(class) => class as u32,
+                None => {
+                    planes.push(Plane::new(patch.normal, patch.vertices[0]));
+                    planes.len() as u32 - 1
+                }
+            })
+            .collect();
+        (planes, of_patch)
     }
 
     /// Whether `tri` lies in `plane`: parallel, and within `plane_eps` of it.

@@ -68,9 +68,14 @@ impl PlaneClasses {
         classes
     }
 
-    /// The plane a ray leaving patch `index` ignores: its class's, labelled.
-    pub fn of_patch(&self, index: usize) -> Option<Plane> {
-        self.of_patch.get(index).and_then(|&id| self.planes.get(id as usize)).copied()
+    /// Each class's plane, labelled with its id (the class of id `k` is `planes()[k]`).
+    pub fn planes(&self) -> &[Plane] {
+        &self.planes
+    }
+
+    /// The class of patch `index`, if it has one.
+    pub fn of_patch(&self, index: usize) -> Option<u16> {
+        self.of_patch.get(index).copied().filter(|&id| id != NO_PLANE)
     }
 
     /// The class whose plane is exactly `plane`, if any.
@@ -227,6 +232,29 @@ mod tests {
             let negated = class.normal == -own.normal && class.offset == -own.offset;
             assert!(same || negated, "patch on face {} trades its plane for another", patch.face);
             assert_ne!(class.label, NO_PLANE);
+        }
+    }
+
+    /// The distinct ray planes are the classes' planes, one each (the paper room has 125, for 11,115 patches), and
+    /// each patch's index names its class's plane; in the tilted room too.
+    #[test]
+    fn ray_planes_are_the_classes_planes() {
+        for scene in [scene("../scenes/paper/job.toml"), tilted_room()] {
+            let accel = Accel::build(&scene);
+            let (planes, of_patch) = accel.ray_planes(&scene);
+            assert_eq!(of_patch.len(), scene.patches.len());
+            assert!(
+                planes.len() * 50 < scene.patches.len(),
+                "{} planes for {} patches",
+                planes.len(),
+                scene.patches.len()
+            );
+            for (id, plane) in planes.iter().enumerate() {
+                assert_eq!(plane.label as usize, id, "a class's plane carries its id");
+            }
+            for (patch, &index) in of_patch.iter().enumerate() {
+                assert_eq!(Some(index as u16), accel.classes.of_patch(patch));
+            }
         }
     }
 
