@@ -304,6 +304,13 @@ impl Renderer {
     /// Traces path `id` and adds its deposits to `partial`.
     pub fn trace_path<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch) {
         let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
+        #[cfg(target_arch = "x86_64")]
+        if self.avx {
+            // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`simd::use_avx`).
+            unsafe { self.walk_avx(id, sums, scratch, &mut stats) };
+            sums.stats_mut().add(&stats);
+            return;
+        }
         self.walk(id, sums, scratch, &mut stats, &mut ());
         sums.stats_mut().add(&stats);
     }
@@ -321,6 +328,17 @@ impl Renderer {
         rays
     }
 
+    /// [`Renderer::walk`] compiled for AVX2, so that the nearest-hit traversal (`nearest_avx`)
+    /// is inlined into it: no call between a hit and the walk's next step, and no spills of the
+    /// walk's state around one (classical pipeline +2.6 % and +1.4 %, medians of 12 and 16
+    /// alternating pairs). The same IEEE operations (no fused multiply-adds), so the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn walk_avx<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch, stats: &mut TraceStats) {
+        self.walk(id, sums, scratch, stats, &mut ())
+    }
+
+    #[inline(always)]
     fn walk<A: Accumulate, L: RayLog>(
         &self,
         id: u64,

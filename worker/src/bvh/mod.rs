@@ -349,6 +349,7 @@ impl Accel {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
+    #[inline] // into `Renderer::walk_avx`
     unsafe fn nearest_avx<T: Tally>(&self, origin: Vec3, direction: Vec3, skip: &Plane, tally: &mut T) -> Option<Hit> {
         self.nearest_with::<node::AvxRay, leaf::AvxLeaf, T>(origin, direction, skip, tally)
     }
