@@ -22,6 +22,24 @@ fn accumulators_are_identical_for_any_thread_count_and_batch_size() {
     }
 }
 
+/// Classical batches trace into frame-major slabs when they have at least as many paths as
+/// accumulators (or one frame), into the patch-major partial otherwise (`trace_range`): both
+/// kinds, mixed, give the same bits. 2400 patches x 3 frames = 7200 accumulators.
+#[test]
+fn classical_slabs_and_partials_give_the_same_bits() {
+    let positions = [[0.3, 0.95, 0.5], [0.5, 0.95, 0.5], [0.7, 0.95, 0.55]];
+    let job = job_text("classical", 2_500, 4, "", &ceiling_light(&positions));
+    let r = renderer(&bundle("slabs", &job, &box_room_obj(20), &coloured_mtl()));
+    assert_eq!(r.patches() * r.frames(), 7_200);
+    // 7500 paths: slabs over 3 frames. 2500 per batch: one frame each, slabs. 3000: two frames,
+    // fewer paths than 4800 accumulators, the partial. 1: slabs of one frame.
+    let whole = trace(&r, 1, 1 << 40);
+    for (threads, batch) in [(2, 2_500), (2, 3_000), (1, 1)] {
+        assert_eq!(trace(&r, threads, batch), whole, "{threads} threads, batches of {batch}");
+    }
+    assert!(whole.stats.hits > 10_000, "only {} hits", whole.stats.hits);
+}
+
 #[test]
 fn another_seed_gives_other_bits() {
     let a = trace(&renderer(&room_bundle("reuse", 1)), 2, 1 << 40);

@@ -9,59 +9,46 @@
 
 use crate::accum::{deposit_frame, prefetch_values, Accumulate, Bases, Partial, TraceStats};
 
-/// Exact accumulators over the frames `frame_offset..frame_offset + slabs.len()`, frame by
-/// frame (the values of `(patch, frame)` are `slabs[frame - frame_offset][3 patch..3 patch + 3]`).
+/// Exact accumulators over the frames `frame_offset..frame_offset + frames`, frame-major: the
+/// values of `(patch, frame)` are `values[((frame - frame_offset) patches + patch) 3..][..3]`.
+/// One array with the huge-page hint ([`crate::pages`]), as a [`Partial`]'s: slabs of their own
+/// would each fault in their pages one by one (on a 107k-patch scene, 47 thousand page faults
+/// more than the partial's, a fifth of a short job's trace time).
 #[derive(Debug)]
 pub struct FrameSlabs {
     patches: usize,
     frame_offset: usize,
-    /// One per frame, made at the frame's first deposit (empty until then: a batch's paths
-    /// may reach few of its frames).
-    slabs: Vec<Vec<u64>>,
+    frames: usize,
+    values: Vec<u64>,
     pub stats: TraceStats,
     /// Set if any addition overflowed (as [`Partial::overflowed`]).
     overflowed: bool,
 }
 
 impl FrameSlabs {
-    /// Zero accumulators for frames `frame_offset..frame_offset + frames` (no slab made yet).
+    /// Zero accumulators for frames `frame_offset..frame_offset + frames`.
     pub fn zeroed_span(patches: usize, frame_offset: usize, frames: usize) -> FrameSlabs {
-        FrameSlabs {
-            patches,
-            frame_offset,
-            slabs: vec![Vec::new(); frames],
-            stats: TraceStats::default(),
-            overflowed: false,
-        }
+        let values = crate::pages::zeroed_u64s(patches * frames * 3);
+        FrameSlabs { patches, frame_offset, frames, values, stats: TraceStats::default(), overflowed: false }
     }
 
-    /// The slab of `frame`, made (zeroed) at its first use.
+    /// Where `(patch, frame)`'s three channels start in `values`.
     #[inline(always)]
-    fn slab(&mut self, frame: usize) -> &mut [u64] {
-        let slab = &mut self.slabs[frame - self.frame_offset];
-        if slab.is_empty() {
-            *slab = crate::pages::zeroed_u64s(self.patches * 3);
-        }
-        slab
+    fn slot(&self, patch: usize, frame: usize) -> usize {
+        ((frame - self.frame_offset) * self.patches + patch) * 3
     }
 
     /// Adds another thread's accumulators over the same frames; exact, in any order.
     pub fn merge(&mut self, other: FrameSlabs) {
         assert_eq!(
-            (self.patches, self.frame_offset, self.slabs.len()),
-            (other.patches, other.frame_offset, other.slabs.len()),
+            (self.patches, self.frame_offset, self.frames),
+            (other.patches, other.frame_offset, other.frames),
             "slabs of different spans"
         );
-        for (mine, theirs) in self.slabs.iter_mut().zip(other.slabs) {
-            if mine.is_empty() {
-                *mine = theirs;
-                continue;
-            }
-            for (a, b) in mine.iter_mut().zip(&theirs) {
-                let (sum, carry) = a.overflowing_add(*b);
-                *a = sum;
-                self.overflowed |= carry;
-            }
+        for (a, b) in self.values.iter_mut().zip(&other.values) {
+            let (sum, carry) = a.overflowing_add(*b);
+            *a = sum;
+            self.overflowed |= carry;
         }
         self.overflowed |= other.overflowed;
         self.stats.add(&other.stats);
@@ -71,38 +58,38 @@ impl FrameSlabs {
     /// already that layout and becomes the partial's values; over more frames the sums are
     /// held twice while they are copied (no more than two threads' accumulators held before).
     pub fn into_partial(self) -> Partial {
-        let FrameSlabs { patches, frame_offset, slabs, stats, overflowed } = self;
-        let frames = slabs.len();
-        let values = match <[Vec<u64>; 1]>::try_from(slabs) {
-            Ok([slab]) if !slab.is_empty() => slab,
-            Ok(_) => vec![0; patches * 3],
-            Err(slabs) => patch_major(patches, &slabs),
-        };
+        let FrameSlabs { patches, frame_offset, frames, values, stats, overflowed } = self;
+        let values = if frames == 1 { values } else { patch_major(patches, frames, &values) };
         Partial { patches, frames, frame_offset, values, stats, overflowed }
     }
 }
 
-/// The values of `slabs` (one per frame, empty for a frame without deposits) patch-major.
-fn patch_major(patches: usize, slabs: &[Vec<u64>]) -> Vec<u64> {
-    let frames = slabs.len();
-    let mut values = vec![0; patches * frames * 3];
-    for (frame, slab) in slabs.iter().enumerate().filter(|(_, slab)| !slab.is_empty()) {
-        for (patch, channels) in slab.chunks_exact(3).enumerate() {
-            let at = (patch * frames + frame) * 3;
-            values[at..at + 3].copy_from_slice(channels);
+/// Patches copied together by [`patch_major`]: their values in the patch-major array
+/// (`PATCH_BLOCK x frames x 24` bytes, 92 KB for 30 frames) stay in cache while every frame
+/// adds its part, so each line of the result is written once, not once per frame.
+const PATCH_BLOCK: usize = 128;
+
+/// Frame-major `values` of `patches x frames` patch-major.
+fn patch_major(patches: usize, frames: usize, values: &[u64]) -> Vec<u64> {
+    let mut out = crate::pages::zeroed_u64s(patches * frames * 3);
+    for block in (0..patches).step_by(PATCH_BLOCK) {
+        let block = block..(block + PATCH_BLOCK).min(patches);
+        for frame in 0..frames {
+            for patch in block.clone() {
+                let (from, to) = ((frame * patches + patch) * 3, (patch * frames + frame) * 3);
+                out[to..to + 3].copy_from_slice(&values[from..from + 3]);
+            }
         }
     }
-    values
+    out
 }
 
 impl Accumulate for FrameSlabs {
     #[inline(always)]
     fn prefetch(&self, patch: usize, frames: std::ops::Range<usize>) {
         for frame in frames {
-            let slab = &self.slabs[frame - self.frame_offset];
-            if !slab.is_empty() {
-                prefetch_values(slab, 3 * patch..3 * patch + 3);
-            }
+            let at = self.slot(patch, frame);
+            prefetch_values(&self.values, at..at + 3);
         }
     }
 
@@ -112,8 +99,8 @@ impl Accumulate for FrameSlabs {
     fn deposit(&mut self, patch: usize, first: usize, bases: Bases, throughput: [f64; 3], _avx: bool) {
         assert!(bases.len() % 3 == 0, "bases come in threes, not {}", bases.len());
         for (i, base) in bases.values.chunks_exact(3).enumerate() {
-            let values: &mut [u64; 3] =
-                (&mut self.slab(first + i)[3 * patch..3 * patch + 3]).try_into().expect("three channels");
+            let at = self.slot(patch, first + i);
+            let values: &mut [u64; 3] = (&mut self.values[at..at + 3]).try_into().expect("three channels");
             let carried = deposit_frame(values, base.try_into().expect("three channels"), throughput);
             self.overflowed |= carried;
         }
@@ -157,7 +144,7 @@ mod tests {
 
         // An overflow in a slab is reported by the partial.
         let mut near_top = FrameSlabs::zeroed_span(1, 0, 1);
-        near_top.slab(0)[0] = u64::MAX;
+        near_top.values[0] = u64::MAX;
         Accumulate::deposit(&mut near_top, 0, 0, Bases::new(&[1.0, 0.0, 0.0]), [1.0; 3], false);
         assert!(near_top.into_partial().overflowed);
     }
@@ -181,8 +168,8 @@ mod tests {
     fn merges_report_overflow_and_refuse_other_spans() {
         let mut a = FrameSlabs::zeroed_span(2, 0, 1);
         let mut b = FrameSlabs::zeroed_span(2, 0, 1);
-        a.slab(0)[5] = u64::MAX;
-        b.slab(0)[5] = 1;
+        a.values[5] = u64::MAX;
+        b.values[5] = 1;
         a.merge(b);
         assert!(a.into_partial().overflowed);
         let refused =

@@ -217,13 +217,17 @@ impl Renderer {
         assert!(range.end <= self.total_paths(), "path ids {range:?} beyond the job's {}", self.total_paths());
         let patches = self.patches();
         let (offset, frames) = self.frame_span(&range);
+        // A classical path deposits into one frame: frame-major slabs keep its deposits in a
+        // small array (`slabs.rs`), laid out patch-major once at the end. That costs a pass over
+        // every accumulator, which pays only when there are more paths than accumulators (or
+        // one frame, which needs no pass): on the 107k-patch paper scene at 2000 paths per
+        // frame (60k paths, 3.2M accumulators) slabs made the trace 46 % slower.
+        let slabs_pay = frames == 1 || range.end - range.start >= (patches * frames) as u64;
         match self.settings.method {
-            // A classical path deposits into one frame: frame-major slabs keep its deposits in
-            // a small array (`slabs.rs`), laid out patch-major once at the end.
-            Method::Classical => self
+            Method::Classical if slabs_pay => self
                 .trace_into(range, progress, || FrameSlabs::zeroed_span(patches, offset, frames), FrameSlabs::merge)
                 .into_partial(),
-            Method::Reuse => self.trace_into(
+            Method::Classical | Method::Reuse => self.trace_into(
                 range,
                 progress,
                 || Partial::zeroed_span(patches, offset, frames),
