@@ -221,7 +221,7 @@ impl Renderer {
         // small array (`slabs.rs`), laid out patch-major once at the end. That costs a pass over
         // every accumulator, which pays only when there are more paths than accumulators (or
         // one frame, which needs no pass): on the 107k-patch paper scene at 2000 paths per
-        // frame (60k paths, 3.2M accumulators) slabs made the trace 22 % slower (0.614 s, not 0.502).
+        // frame (60k paths, 3.2M accumulators) slabs took 0.61 s to trace, the partial 0.42 s.
         let slabs_pay = frames == 1 || range.end - range.start >= (patches * frames) as u64;
         match self.settings.method {
             Method::Classical if slabs_pay => self
