@@ -182,11 +182,7 @@ impl Partial {
         let pairs: Vec<_> = self.aligned(other).collect();
         let mut carry_any = false;
         for (mine, theirs) in pairs {
-            for (a, b) in self.values[mine].iter_mut().zip(&other.values[theirs]) {
-                let (sum, carry) = a.overflowing_add(*b);
-                *a = sum;
-                carry_any |= carry;
-            }
+            carry_any |= add_values(&mut self.values[mine], &other.values[theirs]);
         }
         self.overflowed |= carry_any | other.overflowed;
         self.stats.add(&other.stats);
@@ -225,6 +221,16 @@ impl Partial {
     pub fn units(&self, patch: usize, frame: usize, channel: usize) -> f64 {
         self.values[self.slot(patch, frame) + channel] as f64 / SCALE
     }
+}
+
+/// Adds `theirs` to `mine` value by value (the same length); returns whether any carried out.
+pub(crate) fn add_values(mine: &mut [u64], theirs: &[u64]) -> bool {
+    debug_assert_eq!(mine.len(), theirs.len());
+    mine.iter_mut().zip(theirs).fold(false, |carried, (a, b)| {
+        let (sum, carry) = a.overflowing_add(*b);
+        *a = sum;
+        carried | carry
+    })
 }
 
 /// Asks the cache for every line of `values[run]` (a hint: no effect on values; an empty run

@@ -7,7 +7,7 @@
 //! classical paths into [`FrameSlabs`], and [`FrameSlabs::into_partial`] lays the sums out
 //! patch-major once at the end: the same integers, so the same bits.
 
-use crate::accum::{deposit_frame, prefetch_values, Accumulate, Bases, Partial, TraceStats};
+use crate::accum::{add_values, deposit_frame, prefetch_values, Accumulate, Bases, Partial, TraceStats};
 
 /// Exact accumulators over the frames `frame_offset..frame_offset + frames`, frame-major: the
 /// values of `(patch, frame)` are `values[((frame - frame_offset) patches + patch) 3..][..3]`.
@@ -45,12 +45,7 @@ impl FrameSlabs {
             (other.patches, other.frame_offset, other.frames),
             "slabs of different spans"
         );
-        for (a, b) in self.values.iter_mut().zip(&other.values) {
-            let (sum, carry) = a.overflowing_add(*b);
-            *a = sum;
-            self.overflowed |= carry;
-        }
-        self.overflowed |= other.overflowed;
+        self.overflowed |= add_values(&mut self.values, &other.values) | other.overflowed;
         self.stats.add(&other.stats);
     }
 

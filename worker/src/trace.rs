@@ -305,16 +305,17 @@ impl Renderer {
         (pose.point(s, t), direction, (s, t), rng)
     }
 
-    /// Traces path `id` and adds its deposits to `partial`.
+    /// Traces path `id` and adds its deposits to `sums`.
     pub fn trace_path<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch) {
         let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
         #[cfg(target_arch = "x86_64")]
         if self.avx {
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`simd::use_avx`).
             unsafe { self.walk_avx(id, sums, scratch, &mut stats) };
-            sums.stats_mut().add(&stats);
-            return;
+        } else {
+            self.walk(id, sums, scratch, &mut stats, &mut ());
         }
+        #[cfg(not(target_arch = "x86_64"))]
         self.walk(id, sums, scratch, &mut stats, &mut ());
         sums.stats_mut().add(&stats);
     }
@@ -346,7 +347,7 @@ impl Renderer {
     fn walk<A: Accumulate, L: RayLog>(
         &self,
         id: u64,
-        partial: &mut A,
+        sums: &mut A,
         scratch: &mut Scratch,
         stats: &mut TraceStats,
         log: &mut L,
@@ -390,7 +391,7 @@ impl Renderer {
             // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
             // The next hit's surface is requested before that deposit, for the same reason.
             let (hit_patch, hit_throughput) = (patch, throughput);
-            partial.prefetch(hit_patch, frames.clone());
+            sums.prefetch(hit_patch, frames.clone());
             let walks_on = 'bounce: {
                 let Draws { survival, spot, disk } = draws;
                 // Step 4: Russian roulette with q = max_c rho[c].
@@ -417,7 +418,7 @@ impl Renderer {
                 direction = lift_with(facing, factor, disk);
                 draws = Draws::new(&mut rng, self.settings.walk);
                 stats.rays_nearest += 1;
-                let skip = &self.ray_planes[surface.plane as usize];
+                let skip = self.ray_plane(surface);
                 log.ray(point, direction, skip);
                 let Some(next) = self.accel.nearest(point, direction, skip) else {
                     stats.escaped += 1;
@@ -429,11 +430,17 @@ impl Renderer {
                 true
             };
             // Step 3: deposit the hit into every frame the path serves.
-            partial.deposit(hit_patch, first_frame, bases, hit_throughput, self.avx);
+            sums.deposit(hit_patch, first_frame, bases, hit_throughput, self.avx);
             if !walks_on {
                 return;
             }
         }
+    }
+
+    /// The plane the rays leaving `surface` ignore.
+    #[inline(always)]
+    fn ray_plane(&self, surface: &Surface) -> &Plane {
+        &self.ray_planes[surface.plane as usize]
     }
 
     /// Asks the cache for what the walk reads of `patch` at its next bounce: its [`Surface`],
@@ -520,7 +527,7 @@ impl Renderer {
         }
         // V(x_m, y) for every other position: one packet traversal for all the shadow rays.
         stats.rays_shadow += targets.len() as u64;
-        self.accel.occluded_many(y, &self.ray_planes[self.surfaces[patch].plane as usize], targets, blocked, packets);
+        self.accel.occluded_many(y, self.ray_plane(&self.surfaces[patch]), targets, blocked, packets);
         for (&(m, density), &shadowed) in unshadowed.iter().zip(blocked.iter()) {
             if !shadowed {
                 densities[m] = density;

@@ -235,8 +235,8 @@ mod tests {
         }
     }
 
-    /// The distinct ray planes are the classes' planes, one each (the paper room has 125, for 11,115 patches), and
-    /// each patch's index names its class's plane; in the tilted room too.
+    /// The distinct ray planes are the classes' planes, one each (the paper room has 125, for
+    /// 11,115 patches), and each patch's index names its class's plane; in the tilted room too.
     #[test]
     fn ray_planes_are_the_classes_planes() {
         for scene in [scene("../scenes/paper/job.toml"), tilted_room()] {
