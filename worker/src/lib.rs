@@ -16,7 +16,8 @@
 //!   frame-major ones classical paths trace into (`FrameSlabs`).
 //! - [`pages`]: the huge-page hint for large, randomly accessed arrays (accumulators, BVH, surfaces).
 //! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
-//! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`.
+//! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`; its `mixture.rs`: the
+//!   reuse weights (4), (5), the densities of all positions four at a time.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
 //!
 //! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);

@@ -28,11 +28,14 @@ use crate::rng::{Stream, StreamKind};
 use crate::sampling::{basis_factor, cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
 use crate::slabs::FrameSlabs;
-use glam::{DVec3, Vec3};
+use glam::Vec3;
+use mixture::PoseTable;
 use rayon::prelude::*;
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
+
+mod mixture;
 
 /// A walk is stopped after this many hits (counted in `TraceStats::truncated`); with
 /// `rho <= 0.99` the chance of reaching it is below `1e-4000`.
@@ -64,6 +67,8 @@ pub struct Renderer {
     /// The planes rays leaving patches ignore ([`Accel::ray_planes`]; [`Surface::plane`]).
     ray_planes: Vec<Plane>,
     light_planes: Vec<Plane>,
+    /// The poses, one array per coordinate, for the reuse weights (`mixture.rs`).
+    poses: PoseTable,
     /// `Phi_k[c] / Phi_ref` per frame.
     relative_power: Vec<[f64; 3]>,
     phi_ref: f64,
@@ -144,12 +149,11 @@ pub struct Scratch {
     /// frame and channel `w_k Phi_k / Phi_ref` (zero for a frame it does not serve).
     first_frame: usize,
     bases: Vec<f64>,
-    weights: Vec<(u32, f64)>,
     mixture: MixtureScratch,
 }
 
 /// Buffers of [`Renderer::mixture_weights`]: the densities `F(x_m, y)` of the positions in
-/// reach, and the shadow rays that decide their visibility.
+/// reach, the shadow rays that decide their visibility, and the weights of the frames served.
 #[derive(Default)]
 pub struct MixtureScratch {
     densities: Vec<f64>,
@@ -158,6 +162,7 @@ pub struct MixtureScratch {
     targets: Vec<ShadowTarget>,
     blocked: Vec<bool>,
     packets: PacketScratch,
+    weights: Vec<f64>,
 }
 
 impl Renderer {
@@ -175,6 +180,7 @@ impl Renderer {
             .collect();
         let surfaces = crate::pages::copied(&surfaces);
         let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
+        let poses = PoseTable::new(&light);
         let phi_ref = light.reference_power();
         let relative_power = light
             .poses
@@ -191,6 +197,7 @@ impl Renderer {
             surfaces,
             ray_planes,
             light_planes,
+            poses,
             relative_power,
             phi_ref,
             min_r2,
@@ -448,154 +455,6 @@ impl Renderer {
     #[inline(always)]
     fn prefetch_surface(&self, patch: usize) {
         crate::simd::prefetch(&self.surfaces[patch]);
-    }
-
-    /// The frames a reuse path from pose `j` with first hit `y` serves, with
-    /// `w_k * Phi_k / Phi_ref` per channel.
-    fn reuse_weights(
-        &self,
-        j: usize,
-        st: (f32, f32),
-        y: Vec3,
-        patch: usize,
-        scratch: &mut Scratch,
-        stats: &mut TraceStats,
-    ) {
-        let mut weights = std::mem::take(&mut scratch.weights);
-        self.mixture_weights(j, st, y, patch, &mut scratch.mixture, &mut weights, stats);
-        // Frames ascend (`mixture_weights`), so they span `first..=last`.
-        let (first, last) = (weights[0].0 as usize, weights[weights.len() - 1].0 as usize);
-        scratch.first_frame = first;
-        scratch.bases.clear();
-        scratch.bases.resize(3 * (last + 1 - first), 0.0);
-        for &(frame, w) in &weights {
-            let power = self.relative_power[frame as usize];
-            let at = 3 * (frame as usize - first);
-            debug_assert!(scratch.bases[at..at + 3] == [0.0; 3], "frames repeat or descend");
-            scratch.bases[at..at + 3].copy_from_slice(&[w * power[0], w * power[1], w * power[2]]);
-        }
-        scratch.weights = weights;
-    }
-
-    /// The balance-heuristic weights of first hit `y` (on `patch`) of a path from pose `j`:
-    /// `(frame k, w_k)` for every frame the path serves, `w_k > 0`.
-    ///
-    /// Full reuse (the paper's (4)): `w_k = F(x_k, y) / sum_m F(x_m, y)` over all `n` positions.
-    /// Windowed reuse (`window = W`): frame `k` mixes only the techniques `T_k = {m : |m-k| <= W}`,
-    /// so a path from `j` serves the frames `|k - j| <= W` with
-    /// `w_k = F(x_k, y) / sum_{m in T_k} F(x_m, y)`. For every frame the weights of its techniques
-    /// still sum to 1 wherever `F(x_k, y) > 0` (each technique draws N samples), so the estimator
-    /// stays unbiased, and a path needs only the densities of `|m - j| <= 2W`: O(W) shadow rays.
-    #[allow(clippy::too_many_arguments)]
-    pub fn mixture_weights(
-        &self,
-        j: usize,
-        (s, t): (f32, f32),
-        y: Vec3,
-        patch: usize,
-        scratch: &mut MixtureScratch,
-        out: &mut Vec<(u32, f64)>,
-        stats: &mut TraceStats,
-    ) {
-        let n = self.frames();
-        let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
-        let (lo, hi) = (j.saturating_sub(2 * reach), (j + 2 * reach).min(n - 1));
-        let normal = self.surfaces[patch].normal.as_dvec3();
-        let y64 = y.as_dvec3();
-        let MixtureScratch { densities, unshadowed, targets, blocked, packets } = scratch;
-        densities.clear();
-        densities.resize(n, 0.0);
-        unshadowed.clear();
-        targets.clear();
-        for m in lo..=hi {
-            let pose = &self.light.poses[m];
-            let xm = pose.point(s, t);
-            let d: DVec3 = y64 - xm.as_dvec3();
-            let r2 = d.length_squared().max(self.min_r2);
-            let cos_x = d.dot(pose.normal.as_dvec3());
-            if !(cos_x > 0.0) {
-                continue;
-            }
-            // pi F(x_m, y) = cos_x cos_y / r^2, with both cosines' 1/r folded into r^4.
-            let density = cos_x * d.dot(normal).abs() / (r2 * r2);
-            if m == j {
-                densities[m] = density;
-            } else {
-                unshadowed.push((m, density));
-                targets.push(ShadowTarget { point: xm, plane: self.light_planes[m] });
-            }
-        }
-        // V(x_m, y) for every other position: one packet traversal for all the shadow rays.
-        stats.rays_shadow += targets.len() as u64;
-        self.accel.occluded_many(y, self.ray_plane(&self.surfaces[patch]), targets, blocked, packets);
-        for (&(m, density), &shadowed) in unshadowed.iter().zip(blocked.iter()) {
-            if !shadowed {
-                densities[m] = density;
-            }
-        }
-        out.clear();
-        let full = reach >= n - 1;
-        let total: f64 = if full { densities.iter().sum() } else { 0.0 };
-        let (k_lo, k_hi) = (j.saturating_sub(reach), (j + reach).min(n - 1));
-        for k in k_lo..=k_hi {
-            let f = densities[k];
-            if !(f > 0.0) {
-                continue;
-            }
-            let sum =
-                if full { total } else { densities[k.saturating_sub(reach)..=(k + reach).min(n - 1)].iter().sum() };
-            if sum > 0.0 && sum.is_finite() {
-                out.push((k as u32, f / sum));
-            }
-        }
-        if out.is_empty() {
-            // Every density vanished numerically: the path keeps its own frame (weights remain
-            // a partition of unity, see the file's head).
-            out.push((j as u32, 1.0));
-        }
-    }
-
-    /// The techniques frame `k` mixes: `T_k = {m : |m - k| <= W}` (all frames
-    /// without a window).
-    pub fn techniques(&self, k: usize) -> std::ops::RangeInclusive<usize> {
-        let n = self.frames();
-        let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
-        k.saturating_sub(reach)..=(k + reach).min(n - 1)
-    }
-
-    /// Mixture overlap per frame from a pilot of `pilot` paths per position (first hits only,
-    /// sequential, so deterministic): the effective sample size `(sum w)^2 / sum w^2` of frame
-    /// `k`'s weights, as a fraction of the pilot paths of its techniques `T_k`. 1 when the
-    /// positions coincide; about `1/|T_k|` when they share nothing (reuse then only adds
-    /// shadow rays).
-    pub fn mixture_overlap(&self, pilot: u64) -> Vec<f64> {
-        let n = self.frames();
-        let pilot = pilot.min(self.settings.paths).max(1);
-        let (mut sum, mut sum_sq) = (vec![0.0f64; n], vec![0.0f64; n]);
-        let mut stats = TraceStats::default();
-        let (mut mixture, mut weights) = (MixtureScratch::default(), Vec::new());
-        for j in 0..n {
-            for p in 0..pilot {
-                let (x, direction, st, _) = self.start_with_stream(j, p);
-                let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
-                let y = x + direction * hit.distance;
-                self.mixture_weights(j, st, y, hit.patch as usize, &mut mixture, &mut weights, &mut stats);
-                for &(k, w) in &weights {
-                    sum[k as usize] += w;
-                    sum_sq[k as usize] += w * w;
-                }
-            }
-        }
-        (0..n)
-            .map(|k| {
-                let paths = (self.techniques(k).count() as u64 * pilot) as f64;
-                if sum_sq[k] > 0.0 {
-                    sum[k] * sum[k] / sum_sq[k] / paths
-                } else {
-                    0.0
-                }
-            })
-            .collect()
     }
 
     /// Irradiance `H[k][i]` (W/m^2), frame-major `[(frame * patches + patch) * 3 + c]`, from the

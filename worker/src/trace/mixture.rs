@@ -1,0 +1,291 @@
+//! The reuse weights: the balance heuristic (the paper's (4)) over the densities `F(x_m, y)`
+//! (5) of the light positions, with their visibility from shadow packets (METHOD.md, "Path
+//! reuse").
+//!
+//! The densities of a path's positions are computed from [`PoseTable`], the poses one array per
+//! coordinate, in one loop without branches that the compiler turns into four-wide f64 code
+//! where the CPU has AVX2 ([`Renderer::reuse_weights`]). The operations are those of the
+//! formula, one by one and in the same order (no fused multiply-adds), so every lane gives the
+//! bits the scalar formula gives.
+
+use super::{MixtureScratch, Renderer, Scratch};
+use crate::accum::TraceStats;
+use crate::bvh::ShadowTarget;
+use crate::light::Light;
+use glam::DVec3;
+use std::ops::{Range, RangeInclusive};
+
+/// The light's poses, one array per coordinate: centres, `u` and `v` (f32, as the poses hold
+/// them) and normals (in f64, as the weights use them).
+pub(super) struct PoseTable {
+    centre: [Vec<f32>; 3],
+    u: [Vec<f32>; 3],
+    v: [Vec<f32>; 3],
+    normal: [Vec<f64>; 3],
+}
+
+/// A density slot's value for a position that cannot produce `y` (`cos theta_x <= 0`): below
+/// every density, which is at least 0 (or NaN).
+const BACK: f64 = -1.0;
+/// A weight slot's value for a frame the path does not serve.
+const UNSERVED: f64 = -1.0;
+
+/// Whether a density slot holds a position that can produce `y` ([`BACK`] cannot; a NaN can,
+/// as in the formula, and then poisons the sum).
+#[inline(always)]
+fn produces(density: f64) -> bool {
+    !(density < 0.0)
+}
+
+impl PoseTable {
+    pub(super) fn new(light: &Light) -> PoseTable {
+        let column = |f: &dyn Fn(&crate::light::LightPose) -> f32| light.poses.iter().map(f).collect::<Vec<f32>>();
+        let axes = |f: fn(&crate::light::LightPose) -> glam::Vec3| [0, 1, 2].map(|axis| column(&|pose| f(pose)[axis]));
+        let normal = axes(|pose| pose.normal).map(|column| column.iter().map(|&x| x as f64).collect());
+        PoseTable { centre: axes(|pose| pose.centre), u: axes(|pose| pose.u), v: axes(|pose| pose.v), normal }
+    }
+
+    /// `out[i]` = `pi F(x_m, y)` for position `m = range.start + i`, without visibility:
+    /// `cos_x |cos_y| / r^4` with `d = y - x_m(s, t)`, `r^2 = max(|d|^2, min_r2)`,
+    /// `cos_x = d . n_m` and `cos_y = d . normal` (both cosines' `1/r` folded into `r^4`), or
+    /// [`BACK`] where `!(cos_x > 0)`. `x_m(s, t) = (c_m + s u_m) + t v_m` in f32, as
+    /// [`crate::light::LightPose::point`] computes it.
+    #[inline(always)]
+    fn densities(
+        &self,
+        range: Range<usize>,
+        (s, t): (f32, f32),
+        y: DVec3,
+        normal: DVec3,
+        min_r2: f64,
+        out: &mut [f64],
+    ) {
+        let len = out.len();
+        assert_eq!(range.len(), len, "one density per position");
+        let ([cx, cy, cz], [ux, uy, uz]) = (columns(&self.centre, &range, len), columns(&self.u, &range, len));
+        let ([vx, vy, vz], [nx, ny, nz]) = (columns(&self.v, &range, len), columns(&self.normal, &range, len));
+        for i in 0..len {
+            let dx = y.x - (cx[i] + s * ux[i] + t * vx[i]) as f64;
+            let dy = y.y - (cy[i] + s * uy[i] + t * vy[i]) as f64;
+            let dz = y.z - (cz[i] + s * uz[i] + t * vz[i]) as f64;
+            let r2 = (dx * dx + dy * dy + dz * dz).max(min_r2);
+            let cos_x = dx * nx[i] + dy * ny[i] + dz * nz[i];
+            let cos_y = dx * normal.x + dy * normal.y + dz * normal.z;
+            let density = cos_x * cos_y.abs() / (r2 * r2);
+            out[i] = if cos_x > 0.0 { density } else { BACK };
+        }
+    }
+}
+
+/// The rows `range` of three columns, each of exactly `len` rows (so that loops to `len` need
+/// no bounds checks).
+#[inline(always)]
+fn columns<'a, T>(columns: &'a [Vec<T>; 3], range: &Range<usize>, len: usize) -> [&'a [T]; 3] {
+    let rows = |column: &'a Vec<T>| &column[range.clone()][..len];
+    [rows(&columns[0]), rows(&columns[1]), rows(&columns[2])]
+}
+
+impl Renderer {
+    /// The frames a reuse path from pose `j` with first hit `y` (on `patch`) serves, with
+    /// `w_k * Phi_k / Phi_ref` per channel, into `scratch`'s `first_frame` and `bases`.
+    pub(super) fn reuse_weights(
+        &self,
+        j: usize,
+        st: (f32, f32),
+        y: glam::Vec3,
+        patch: usize,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx {
+            // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`simd::use_avx`).
+            return unsafe { self.reuse_weights_avx(j, st, y, patch, scratch, stats) };
+        }
+        self.reuse_weights_with(j, st, y, patch, scratch, stats)
+    }
+
+    /// [`Renderer::reuse_weights`] compiled for AVX2: the densities four at a time. A function of
+    /// its own, called once per path, so that the walk stays small enough to keep its
+    /// nearest-hit traversal inlined.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn reuse_weights_avx(
+        &self,
+        j: usize,
+        st: (f32, f32),
+        y: glam::Vec3,
+        patch: usize,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+    ) {
+        self.reuse_weights_with(j, st, y, patch, scratch, stats)
+    }
+
+    #[inline(always)]
+    fn reuse_weights_with(
+        &self,
+        j: usize,
+        st: (f32, f32),
+        y: glam::Vec3,
+        patch: usize,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+    ) {
+        let frames = self.weights(j, st, y, patch, &mut scratch.mixture, stats);
+        let weights = &scratch.mixture.weights;
+        let served = weights.iter().position(|&w| produces(w)).map(|first| {
+            let last = weights.iter().rposition(|&w| produces(w)).expect("a first served frame is a last one");
+            first..=last
+        });
+        scratch.bases.clear();
+        let Some(served) = served else {
+            // Every density vanished numerically: the path keeps its own frame with weight 1
+            // (the weights remain a partition of unity, see `trace.rs`'s head).
+            scratch.first_frame = j;
+            scratch.bases.extend(self.relative_power[j].map(|p| 1.0 * p));
+            return;
+        };
+        scratch.first_frame = frames.start + served.start();
+        for (i, &w) in weights[served.clone()].iter().enumerate() {
+            let power = self.relative_power[scratch.first_frame + i];
+            scratch.bases.extend(power.map(|p| if produces(w) { w * p } else { 0.0 }));
+        }
+    }
+
+    /// The balance-heuristic weights of first hit `y` (on `patch`) of a path from pose `j`:
+    /// `(frame k, w_k)` for every frame the path serves, frames ascending.
+    ///
+    /// Full reuse (the paper's (4)): `w_k = F(x_k, y) / sum_m F(x_m, y)` over all `n` positions.
+    /// Windowed reuse (`window = W`): frame `k` mixes only the techniques `T_k = {m : |m-k| <= W}`,
+    /// so a path from `j` serves the frames `|k - j| <= W` with
+    /// `w_k = F(x_k, y) / sum_{m in T_k} F(x_m, y)`. For every frame the weights of its techniques
+    /// still sum to 1 wherever `F(x_k, y) > 0` (each technique draws N samples), so the estimator
+    /// stays unbiased, and a path needs only the densities of `|m - j| <= 2W`: O(W) shadow rays.
+    #[allow(clippy::too_many_arguments)]
+    pub fn mixture_weights(
+        &self,
+        j: usize,
+        st: (f32, f32),
+        y: glam::Vec3,
+        patch: usize,
+        scratch: &mut MixtureScratch,
+        out: &mut Vec<(u32, f64)>,
+        stats: &mut TraceStats,
+    ) {
+        let frames = self.weights(j, st, y, patch, scratch, stats);
+        out.clear();
+        let served = frames.zip(&scratch.weights).filter(|&(_, &w)| produces(w));
+        out.extend(served.map(|(k, &w)| (k as u32, w)));
+        if out.is_empty() {
+            out.push((j as u32, 1.0));
+        }
+    }
+
+    /// The weights of [`Renderer::mixture_weights`] as a run: `scratch.weights[i]` is `w_k` of
+    /// frame `k = start + i` of the returned frames, or [`UNSERVED`]. Every density vanishing
+    /// numerically leaves every frame unserved (the callers then keep the path's own frame).
+    #[inline(always)]
+    fn weights(
+        &self,
+        j: usize,
+        st: (f32, f32),
+        y: glam::Vec3,
+        patch: usize,
+        scratch: &mut MixtureScratch,
+        stats: &mut TraceStats,
+    ) -> Range<usize> {
+        let n = self.frames();
+        let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
+        // The positions whose densities the served frames' sums need.
+        let (lo, hi) = (j.saturating_sub(2 * reach), (j + 2 * reach).min(n - 1));
+        let MixtureScratch { densities, unshadowed, targets, blocked, packets, weights } = scratch;
+        densities.clear();
+        densities.resize(hi + 1 - lo, 0.0);
+        let surface = &self.surfaces[patch];
+        let (y64, normal) = (y.as_dvec3(), surface.normal.as_dvec3());
+        self.poses.densities(lo..hi + 1, st, y64, normal, self.min_r2, densities);
+        unshadowed.clear();
+        targets.clear();
+        for (m, density) in (lo..).zip(densities.iter_mut()) {
+            if !produces(*density) {
+                *density = 0.0;
+            } else if m != j {
+                // V(x_j, y) = 1 by construction; the others' wait for their shadow rays.
+                unshadowed.push((m, *density));
+                targets
+                    .push(ShadowTarget { point: self.light.poses[m].point(st.0, st.1), plane: self.light_planes[m] });
+                *density = 0.0;
+            }
+        }
+        // V(x_m, y) for every other position: one packet traversal for all the shadow rays.
+        stats.rays_shadow += targets.len() as u64;
+        self.accel.occluded_many(y, self.ray_plane(surface), targets, blocked, packets);
+        for (&(m, density), &shadowed) in unshadowed.iter().zip(blocked.iter()) {
+            if !shadowed {
+                densities[m - lo] = density;
+            }
+        }
+        let (k_lo, k_hi) = (j.saturating_sub(reach), (j + reach).min(n - 1));
+        weights.clear();
+        weights.resize(k_hi + 1 - k_lo, UNSERVED);
+        let served = |f: f64, sum: f64| if f > 0.0 && sum > 0.0 && sum.is_finite() { f / sum } else { UNSERVED };
+        if reach >= n - 1 {
+            // Every frame mixes every technique: one sum, and a loop without branches.
+            let total: f64 = densities.iter().sum();
+            for (w, &f) in weights.iter_mut().zip(&densities[k_lo - lo..=k_hi - lo]) {
+                *w = served(f, total);
+            }
+        } else {
+            for (w, k) in weights.iter_mut().zip(k_lo..=k_hi) {
+                let techniques = self.techniques(k);
+                let sum = densities[techniques.start() - lo..=techniques.end() - lo].iter().sum();
+                *w = served(densities[k - lo], sum);
+            }
+        }
+        k_lo..k_hi + 1
+    }
+
+    /// The techniques frame `k` mixes: `T_k = {m : |m - k| <= W}` (all frames
+    /// without a window).
+    pub fn techniques(&self, k: usize) -> RangeInclusive<usize> {
+        let n = self.frames();
+        let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
+        k.saturating_sub(reach)..=(k + reach).min(n - 1)
+    }
+
+    /// Mixture overlap per frame from a pilot of `pilot` paths per position (first hits only,
+    /// sequential, so deterministic): the effective sample size `(sum w)^2 / sum w^2` of frame
+    /// `k`'s weights, as a fraction of the pilot paths of its techniques `T_k`. 1 when the
+    /// positions coincide; about `1/|T_k|` when they share nothing (reuse then only adds
+    /// shadow rays).
+    pub fn mixture_overlap(&self, pilot: u64) -> Vec<f64> {
+        let n = self.frames();
+        let pilot = pilot.min(self.settings.paths).max(1);
+        let (mut sum, mut sum_sq) = (vec![0.0f64; n], vec![0.0f64; n]);
+        let mut stats = TraceStats::default();
+        let (mut mixture, mut weights) = (MixtureScratch::default(), Vec::new());
+        for j in 0..n {
+            for p in 0..pilot {
+                let (x, direction, st, _) = self.start_with_stream(j, p);
+                let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
+                let y = x + direction * hit.distance;
+                self.mixture_weights(j, st, y, hit.patch as usize, &mut mixture, &mut weights, &mut stats);
+                for &(k, w) in &weights {
+                    sum[k as usize] += w;
+                    sum_sq[k as usize] += w * w;
+                }
+            }
+        }
+        (0..n)
+            .map(|k| {
+                let paths = (self.techniques(k).count() as u64 * pilot) as f64;
+                if sum_sq[k] > 0.0 {
+                    sum[k] * sum[k] / sum_sq[k] / paths
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    }
+}
