@@ -165,11 +165,12 @@ impl Partial {
             // Every value is in the vector path's range when bases and throughput lie in [0, 1].
             let in_range = unit && throughput.iter().all(|t| (0.0..=1.0).contains(t));
             // SAFETY: callers pass `avx` only where the CPU has AVX2 (`crate::simd::use_avx`).
+            let [r, g, b] = throughput;
             self.overflowed |= unsafe {
                 if in_range {
-                    deposit_avx::<false>(run, bases, throughput)
+                    deposit_avx::<false>(run, bases, r, g, b)
                 } else {
-                    deposit_avx::<true>(run, bases, throughput)
+                    deposit_avx::<true>(run, bases, r, g, b)
                 }
             };
             return;
@@ -326,17 +327,20 @@ fn add_deposit(value: &mut u64, deposit: f64) -> bool {
     carry
 }
 
-/// [`deposit_scalar`] four values at a time in AVX2 registers, the throughput's channels
-/// rotating from register to register (a run starts at channel 0). [`Partial::quantise`] for
-/// `0 <= x < 2^51` (every deposit but degenerate ones; with `CHECKED`, a register holding
-/// another value takes the scalar path, and without, the caller knows there is none; the last
-/// values take it either way): `trunc x` rounded toward zero, one more where `x - trunc x >= 1/2`,
-/// and the integer read from the bits of `q + 2^52`. All exact, so the same integers.
+/// [`deposit_scalar`] four values at a time in AVX2 registers, the throughput `(r, g, b)`'s
+/// channels rotating from register to register (a run starts at channel 0): twelve values, the
+/// rotation's period, per loop turn. [`Partial::quantise`] for `0 <= x < 2^51` (every deposit but
+/// degenerate ones; with `CHECKED`, a register holding another value takes the scalar path, and
+/// without, the caller knows there is none): `trunc x` rounded toward zero, one more where
+/// `x - trunc x >= 1/2`, and the integer read from the bits of `q + 2^52`. All exact, so the same
+/// integers. The last values, fewer than four, take masked loads and stores (unchecked) or the
+/// scalar path (checked). The throughput comes in three registers, not through memory (an
+/// array argument was read back with one wide load the CPU could not forward from its stores).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn deposit_avx<const CHECKED: bool>(run: &mut [u64], bases: &[f64], throughput: [f64; 3]) -> bool {
+unsafe fn deposit_avx<const CHECKED: bool>(run: &mut [u64], bases: &[f64], r: f64, g: f64, b: f64) -> bool {
     use std::arch::x86_64::*;
-    let [r, g, b] = throughput;
+    assert_eq!(run.len(), bases.len(), "one base per value");
     // The channels of values 4i..4i + 4 are those of `pattern[i % 3]`.
     let pattern = [_mm256_set_pd(r, b, g, r), _mm256_set_pd(g, r, b, g), _mm256_set_pd(b, g, r, b)];
     let magic = _mm256_set1_pd((1u64 << 52) as f64);
@@ -344,34 +348,66 @@ unsafe fn deposit_avx<const CHECKED: bool>(run: &mut [u64], bases: &[f64], throu
     let scale = _mm256_set1_pd(SCALE);
     let mut carries = _mm256_setzero_si256();
     let mut carried = false;
-    let mut turn = 0;
-    for (values, bases) in run.chunks_exact_mut(4).zip(bases.chunks_exact(4)) {
-        let x = _mm256_mul_pd(_mm256_mul_pd(_mm256_loadu_pd(bases.as_ptr()), pattern[turn]), scale);
-        let in_range = || {
-            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()), _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit))
-        };
-        if CHECKED && _mm256_movemask_pd(in_range()) != 0b1111 {
-            carried |= deposit_scalar(values, bases, throughput, turn);
-        } else {
-            let whole = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(x);
-            let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(x, whole), half), one);
-            let units = _mm256_sub_epi64(
-                _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
-                _mm256_castpd_si256(magic),
-            );
-            let at = values.as_mut_ptr() as *mut __m256i;
-            let old = _mm256_loadu_si256(at);
-            let sum = _mm256_add_epi64(old, units);
-            // units < 2^51, so a carry out of `old + units` leaves `old`'s top bit set and the
-            // sum's clear, and no sum without a carry does.
-            carries = _mm256_or_si256(carries, _mm256_andnot_si256(sum, old));
-            _mm256_storeu_si256(at, sum);
+    // `x = base * throughput * SCALE` of four values, and their units when in range.
+    let deposits = |bases: __m256d, turn: usize| _mm256_mul_pd(_mm256_mul_pd(bases, pattern[turn]), scale);
+    let in_range = |x: __m256d| {
+        _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()), _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit))
+    };
+    let units = |x: __m256d| {
+        let whole = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(x);
+        let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(x, whole), half), one);
+        _mm256_sub_epi64(
+            _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
+            _mm256_castpd_si256(magic),
+        )
+    };
+    // `old + units` and whether it carried: units < 2^51, so a carry out leaves `old`'s top bit
+    // set and the sum's clear, and no sum without a carry does.
+    let add = |old: __m256i, units: __m256i, carries: &mut __m256i| {
+        let sum = _mm256_add_epi64(old, units);
+        *carries = _mm256_or_si256(*carries, _mm256_andnot_si256(sum, old));
+        sum
+    };
+    let (len, values, bases_at) = (run.len(), run.as_mut_ptr(), bases.as_ptr());
+    // Values `at..at + 4`, whose channels are `pattern[turn]`'s. SAFETY (here and in the tail):
+    // callers pass `at + 4 <= len`, and the tail's masked lanes stop at `len`.
+    let register = |at: usize, turn: usize, carries: &mut __m256i| {
+        let x = deposits(_mm256_loadu_pd(bases_at.add(at)), turn);
+        if CHECKED && _mm256_movemask_pd(in_range(x)) != 0b1111 {
+            let (values, bases) =
+                (std::slice::from_raw_parts_mut(values.add(at), 4), std::slice::from_raw_parts(bases_at.add(at), 4));
+            return deposit_scalar(values, bases, [r, g, b], turn);
         }
-        turn = if turn == 2 { 0 } else { turn + 1 };
+        let slot = values.add(at) as *mut __m256i;
+        _mm256_storeu_si256(slot, add(_mm256_loadu_si256(slot), units(x), carries));
+        false
+    };
+    let mut at = 0;
+    while at + 12 <= len {
+        for turn in 0..3 {
+            carried |= register(at + 4 * turn, turn, &mut carries);
+        }
+        at += 12;
     }
-    // The last values, fewer than four, from channel `4 * registers % 3`, which is `turn`.
-    let done = run.len() / 4 * 4;
-    carried |= deposit_scalar(&mut run[done..], &bases[done..], throughput, turn);
+    // Then at most two whole registers, and the last values from channel `turn`.
+    let mut turn = 0;
+    while at + 4 <= len {
+        carried |= register(at, turn, &mut carries);
+        (at, turn) = (at + 4, turn + 1);
+    }
+    if at < len {
+        if CHECKED {
+            carried |= deposit_scalar(&mut run[at..], &bases[at..], [r, g, b], turn);
+        } else {
+            // Lanes past the run load 0 (bases and values), add 0 and are not stored.
+            let lanes = (len - at) as i64;
+            let mask = _mm256_cmpgt_epi64(_mm256_set1_epi64x(lanes), _mm256_set_epi64x(3, 2, 1, 0));
+            let x = deposits(_mm256_maskload_pd(bases_at.add(at), mask), turn);
+            let slot = values.add(at) as *mut i64;
+            let sum = add(_mm256_maskload_epi64(slot, mask), units(x), &mut carries);
+            _mm256_maskstore_epi64(slot, mask, sum);
+        }
+    }
     carried || _mm256_movemask_pd(_mm256_castsi256_pd(carries)) != 0
 }
 
