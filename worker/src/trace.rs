@@ -320,10 +320,10 @@ impl Renderer {
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`simd::use_avx`).
             unsafe { self.walk_avx(id, sums, scratch, &mut stats) };
         } else {
-            self.walk(id, sums, scratch, &mut stats, &mut ());
+            self.walk::<A, (), false>(id, sums, scratch, &mut stats, &mut ());
         }
         #[cfg(not(target_arch = "x86_64"))]
-        self.walk(id, sums, scratch, &mut stats, &mut ());
+        self.walk::<A, (), false>(id, sums, scratch, &mut stats, &mut ());
         sums.stats_mut().add(&stats);
     }
 
@@ -335,23 +335,39 @@ impl Renderer {
         // The deposits go nowhere: one partial takes them all.
         let mut partial = Partial::zeroed_span(self.patches(), 0, self.frames());
         for id in ids {
-            self.walk(id, &mut partial, &mut scratch, &mut TraceStats::default(), &mut rays);
+            self.walk::<_, _, false>(id, &mut partial, &mut scratch, &mut TraceStats::default(), &mut rays);
         }
         rays
     }
 
-    /// [`Renderer::walk`] compiled for AVX2, so that the nearest-hit traversal (`nearest_avx`)
-    /// is inlined into it: no call between a hit and the walk's next step, and no spills of the
-    /// walk's state around one (classical pipeline +2.6 % and +1.4 %, medians of 12 and 16
-    /// alternating pairs). The same IEEE operations (no fused multiply-adds), so the same bits.
+    /// [`Renderer::walk`] compiled for AVX2, with the nearest-hit traversal inlined into it
+    /// ([`Renderer::nearest`]): no call between a hit and the walk's next step, and no spills of
+    /// the walk's state around one. Compiling the walk for AVX2 gave the classical pipeline
+    /// +2.6 % and +1.4 % (medians of 12 and 16 alternating pairs), but `objdump` later showed the
+    /// traversal still behind a call (`Accel::nearest`, which the compiler did not inline);
+    /// inlining it for real: +5.5 % and +1.2 % (12 pairs each, noisy), reuse unchanged. The same
+    /// IEEE operations (no fused multiply-adds), so the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn walk_avx<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch, stats: &mut TraceStats) {
-        self.walk(id, sums, scratch, stats, &mut ())
+        self.walk::<A, (), true>(id, sums, scratch, stats, &mut ())
+    }
+
+    /// The nearest hit along a walk's ray: `AVX`, the traversal inlined into a walk compiled for
+    /// AVX2 ([`Renderer::walk_avx`]).
+    #[inline(always)]
+    fn nearest<const AVX: bool>(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<crate::bvh::Hit> {
+        #[cfg(target_arch = "x86_64")]
+        if AVX {
+            // SAFETY: `AVX` walks are compiled only into `walk_avx`, which is compiled for AVX2 and
+            // FMA and runs only where the CPU has them.
+            return unsafe { self.accel.nearest_inlined_avx(origin, direction, skip) };
+        }
+        self.accel.nearest(origin, direction, skip)
     }
 
     #[inline(always)]
-    fn walk<A: Accumulate, L: RayLog>(
+    fn walk<A: Accumulate, L: RayLog, const AVX: bool>(
         &self,
         id: u64,
         sums: &mut A,
@@ -371,7 +387,7 @@ impl Renderer {
         // Step 2: the first hit y.
         stats.rays_nearest += 1;
         log.ray(x, direction, &self.light_planes[j]);
-        let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else {
+        let Some(hit) = self.nearest::<AVX>(x, direction, &self.light_planes[j]) else {
             stats.escaped += 1;
             return;
         };
@@ -427,7 +443,7 @@ impl Renderer {
                 stats.rays_nearest += 1;
                 let skip = self.ray_plane(surface);
                 log.ray(point, direction, skip);
-                let Some(next) = self.accel.nearest(point, direction, skip) else {
+                let Some(next) = self.nearest::<AVX>(point, direction, skip) else {
                     stats.escaped += 1;
                     break 'bounce false;
                 };

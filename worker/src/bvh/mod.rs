@@ -354,6 +354,17 @@ impl Accel {
         self.nearest_with::<node::AvxRay, leaf::AvxLeaf, T>(origin, direction, skip, tally)
     }
 
+    /// [`Accel::nearest`]'s AVX2 traversal, inlined into its caller.
+    ///
+    /// # Safety
+    /// Only from a function compiled with `#[target_feature(enable = "avx2,fma")]` (and so only
+    /// where the CPU has them): the traversal's vector code is compiled as part of it.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) unsafe fn nearest_inlined_avx(&self, origin: Vec3, direction: Vec3, skip: &Plane) -> Option<Hit> {
+        self.nearest_with::<node::AvxRay, leaf::AvxLeaf, ()>(origin, direction, skip, &mut ())
+    }
+
     #[inline(always)]
     fn nearest_with<B: BoxTest, L: LeafTest, T: Tally>(
         &self,
