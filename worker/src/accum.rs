@@ -329,37 +329,41 @@ fn add_deposit(value: &mut u64, deposit: f64) -> bool {
 
 /// [`deposit_scalar`] four values at a time in AVX2 registers, the throughput `(r, g, b)`'s
 /// channels rotating from register to register (a run starts at channel 0): twelve values, the
-/// rotation's period, per loop turn. [`Partial::quantise`] for `0 <= x < 2^51` (every deposit but
-/// degenerate ones; with `CHECKED`, a register holding another value takes the scalar path, and
-/// without, the caller knows there is none): `trunc x` rounded toward zero, one more where
-/// `x - trunc x >= 1/2`, and the integer read from the bits of `q + 2^52`. All exact, so the same
-/// integers. The last values, fewer than four, take masked loads and stores (unchecked) or the
-/// scalar path (checked). The throughput comes in three registers, not through memory (an
-/// array argument was read back with one wide load the CPU could not forward from its stores).
+/// rotation's period, per loop turn. The same integers as [`Partial::quantise`]:
+/// - `x = base * (throughput * SCALE)`: `throughput * SCALE` is exact (a power of two), and so
+///   is scaling `base * throughput` by it wherever that product is normal; where it is not, both
+///   orders give `x < 2^-900`, 0 units.
+/// - For `0 <= x < 2^51` (every deposit but degenerate ones; with `CHECKED`, a register holding
+///   another value takes the scalar path, and without, the caller knows there is none), `x`
+///   rounded half away from zero is `trunc(x + 1/2)` where `x >= 1/2`, else 0: the addition is
+///   exact or, for `x` just below a power of two, rounds without reaching the next integer; the
+///   one `x` it carries past one, the largest double below `1/2`, is below `1/2`. The integer is
+///   read from the bits of `q + 2^52`.
+///
+/// The last values, fewer than four, take masked loads and stores (unchecked) or the scalar path
+/// (checked). The throughput comes in three registers, not through memory (an array argument was
+/// read back with one wide load the CPU could not forward from its stores).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn deposit_avx<const CHECKED: bool>(run: &mut [u64], bases: &[f64], r: f64, g: f64, b: f64) -> bool {
     use std::arch::x86_64::*;
     assert_eq!(run.len(), bases.len(), "one base per value");
-    // The channels of values 4i..4i + 4 are those of `pattern[i % 3]`.
-    let pattern = [_mm256_set_pd(r, b, g, r), _mm256_set_pd(g, r, b, g), _mm256_set_pd(b, g, r, b)];
+    // The channels of values 4i..4i + 4 are those of `pattern[i % 3]`, scaled to units.
+    let (sr, sg, sb) = (r * SCALE, g * SCALE, b * SCALE);
+    let pattern = [_mm256_set_pd(sr, sb, sg, sr), _mm256_set_pd(sg, sr, sb, sg), _mm256_set_pd(sb, sg, sr, sb)];
     let magic = _mm256_set1_pd((1u64 << 52) as f64);
-    let (one, half, limit) = (_mm256_set1_pd(1.0), _mm256_set1_pd(0.5), _mm256_set1_pd((1u64 << 51) as f64));
-    let scale = _mm256_set1_pd(SCALE);
+    let (half, limit) = (_mm256_set1_pd(0.5), _mm256_set1_pd((1u64 << 51) as f64));
     let mut carries = _mm256_setzero_si256();
     let mut carried = false;
     // `x = base * throughput * SCALE` of four values, and their units when in range.
-    let deposits = |bases: __m256d, turn: usize| _mm256_mul_pd(_mm256_mul_pd(bases, pattern[turn]), scale);
+    let deposits = |bases: __m256d, turn: usize| _mm256_mul_pd(bases, pattern[turn]);
     let in_range = |x: __m256d| {
         _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, _mm256_setzero_pd()), _mm256_cmp_pd::<_CMP_LT_OQ>(x, limit))
     };
     let units = |x: __m256d| {
-        let whole = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(x);
-        let up = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(x, whole), half), one);
-        _mm256_sub_epi64(
-            _mm256_castpd_si256(_mm256_add_pd(_mm256_add_pd(whole, up), magic)),
-            _mm256_castpd_si256(magic),
-        )
+        let rounded = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(_mm256_add_pd(x, half));
+        let rounded = _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(x, half), rounded);
+        _mm256_sub_epi64(_mm256_castpd_si256(_mm256_add_pd(rounded, magic)), _mm256_castpd_si256(magic))
     };
     // `old + units` and whether it carried: units < 2^51, so a carry out leaves `old`'s top bit
     // set and the sum's clear, and no sum without a carry does.
@@ -478,6 +482,39 @@ mod tests {
                 assert_eq!(avx.overflowed, carries, "lane {lane} from {start}");
                 scalar.overflowed = false;
                 avx.overflowed = false;
+            }
+        }
+    }
+
+    /// The vector path's rounding at its edges: every deposit of `x` units for `x` at and around
+    /// ties (`k + 1/2`), around powers of two and their halves, the largest double below `1/2`,
+    /// and up to the top of the unchecked range (`2^36`), with a unit throughput and with
+    /// throughputs that move the product off the grid.
+    #[test]
+    fn avx_rounding_edges_equal_scalar_ones() {
+        if !crate::simd::avx_available() {
+            return;
+        }
+        let around = |x: f64| (0..9u64).map(move |k| f64::from_bits(x.to_bits() + k - 4));
+        let mut units: Vec<f64> = vec![0.0, 0.5f64.next_down(), 0.5, 1.0, 1.5, 2.5, 3.5, (1u64 << 36) as f64];
+        for e in 0..36 {
+            let power = (1u64 << e) as f64;
+            units.extend(around(power).chain(around(power - 0.5)).chain(around(power + 0.5)));
+        }
+        units.extend((0..1000).map(|k| k as f64 + 0.5).flat_map(around));
+        let units: Vec<f64> = units.into_iter().filter(|x| (0.0..=(1u64 << 36) as f64).contains(x)).collect();
+        for throughput in [[1.0; 3], [0.5, 0.75, 1.0 / 3.0], [0.999_999_999, 1e-3, 0.7]] {
+            for chunk in units.chunks(3 * 11) {
+                let bases: Vec<f64> = chunk.iter().map(|x| x / SCALE).collect();
+                let bases = &bases[..bases.len() / 3 * 3];
+                let frames = bases.len() / 3;
+                if frames == 0 {
+                    continue;
+                }
+                let (mut scalar, mut avx) = (Partial::zeroed(1, frames), Partial::zeroed(1, frames));
+                scalar.deposit(0, 0, Bases::new(bases), throughput, false);
+                avx.deposit(0, 0, Bases::new(bases), throughput, true);
+                assert_eq!(avx.values, scalar.values, "throughput {throughput:?}, bases {bases:?}");
             }
         }
     }
