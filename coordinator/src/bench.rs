@@ -124,6 +124,8 @@ fn rate(threads: usize, count: usize, query: &(dyn Fn(usize) -> bool + Sync)) ->
 struct ShadowSets {
     vertices: Vec<(glam::Vec3, usize)>,
     targets: Vec<Vec<ShadowTarget>>,
+    /// The light's plane per position, which the targets index.
+    light_planes: Vec<Plane>,
 }
 
 fn make_shadow_sets(renderer: &Renderer, count: usize) -> ShadowSets {
@@ -131,7 +133,7 @@ fn make_shadow_sets(renderer: &Renderer, count: usize) -> ShadowSets {
     let poses = &renderer.light.poses;
     let j = poses.len() / 2;
     let light_planes: Vec<Plane> = poses.iter().map(|p| renderer.accel.plane(p.normal, p.centre)).collect();
-    let mut sets = ShadowSets { vertices: vec![], targets: vec![] };
+    let mut sets = ShadowSets { vertices: vec![], targets: vec![], light_planes: light_planes.clone() };
     while sets.vertices.len() < count {
         let (s, t) = (rng.next_f32() - 0.5, rng.next_f32() - 0.5);
         let x = poses[j].point(s, t);
@@ -140,7 +142,7 @@ fn make_shadow_sets(renderer: &Renderer, count: usize) -> ShadowSets {
         let y = x + direction * hit.distance;
         let targets = (0..poses.len())
             .filter(|&m| m != j && (y - poses[m].point(s, t)).dot(poses[m].normal) > 0.0)
-            .map(|m| ShadowTarget { point: poses[m].point(s, t), plane: light_planes[m] })
+            .map(|m| ShadowTarget { point: poses[m].point(s, t), plane: m as u32 })
             .collect();
         sets.vertices.push((y, hit.patch as usize));
         sets.targets.push(targets);
@@ -240,18 +242,20 @@ fn shadow_packets(renderer: &Renderer, planes: &[Plane], vertices: usize) -> (f6
     for _ in 0..3 {
         let start = Instant::now();
         for ((y, patch), targets) in sets.vertices.iter().zip(&sets.targets) {
-            renderer.accel.occluded_many(*y, &planes[*patch], targets, &mut blocked, &mut scratch);
+            renderer.accel.occluded_many(*y, &planes[*patch], &sets.light_planes, targets, &mut blocked, &mut scratch);
             std::hint::black_box(&blocked);
         }
         best = best.max(rays as f64 / start.elapsed().as_secs_f64());
     }
     let mut disagreements = 0;
     for ((y, patch), targets) in sets.vertices.iter().zip(&sets.targets) {
-        renderer.accel.occluded_many(*y, &planes[*patch], targets, &mut blocked, &mut scratch);
+        renderer.accel.occluded_many(*y, &planes[*patch], &sets.light_planes, targets, &mut blocked, &mut scratch);
         disagreements += targets
             .iter()
             .zip(&blocked)
-            .filter(|(t, &b)| renderer.accel.occluded(*y, &planes[*patch], t.point, &t.plane) != b)
+            .filter(|(t, &b)| {
+                renderer.accel.occluded(*y, &planes[*patch], t.point, &sets.light_planes[t.plane as usize]) != b
+            })
             .count();
     }
     (best, disagreements)

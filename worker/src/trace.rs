@@ -157,8 +157,8 @@ pub struct Scratch {
 #[derive(Default)]
 pub struct MixtureScratch {
     densities: Vec<f64>,
-    /// `(m, F(x_m, y) if visible)` for the positions whose visibility a shadow ray decides.
-    unshadowed: Vec<(usize, f64)>,
+    /// The light points whose visibility a shadow ray decides; each one's plane is its
+    /// position's in `light_planes`, so the plane index is the position.
     targets: Vec<ShadowTarget>,
     blocked: Vec<bool>,
     packets: PacketScratch,

@@ -627,13 +627,13 @@ mod tests {
                 .map(|k| {
                     let jitter = Vec3::new(unit(&mut rng), unit(&mut rng), unit(&mut rng)) - 0.5;
                     let point = if k == 0 { found.map_or(centre, |h| origin + d * h.distance) } else { centre };
-                    ShadowTarget { point: point + jitter * 0.05 * k as f32, plane: Plane::NONE }
+                    ShadowTarget { point: point + jitter * 0.05 * k as f32, plane: 0 }
                 })
                 .collect();
-            accel.occluded_many(origin, &planes[index], &targets, &mut blocked, &mut scratch);
+            accel.occluded_many(origin, &planes[index], &[Plane::NONE], &targets, &mut blocked, &mut scratch);
             for (target, &packet_answer) in targets.iter().zip(&blocked) {
-                let single = accel.occluded(origin, &planes[index], target.point, &target.plane);
-                let brute = brute_occluded(accel, &tris, origin, &planes[index], target.point, &target.plane);
+                let single = accel.occluded(origin, &planes[index], target.point, &Plane::NONE);
+                let brute = brute_occluded(accel, &tris, origin, &planes[index], target.point, &Plane::NONE);
                 assert_eq!(single, brute, "occluded from {origin} to {}", target.point);
                 assert_eq!(packet_answer, brute, "packet occluded from {origin} to {}", target.point);
                 blocked_count += brute as u32;

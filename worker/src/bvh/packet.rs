@@ -30,11 +30,13 @@ pub const PACKET: usize = 32;
 /// 0.15 with 2.6-degree packets).
 const COHERENT: f32 = 0.9;
 
-/// The far end of a shadow ray: a light point and the plane whose triangles the ray ignores.
+/// The far end of a shadow ray: a light point and the index, in the caller's table of planes,
+/// of the plane whose triangles the ray ignores (16 bytes: a reuse path writes one per other
+/// position).
 #[derive(Clone, Copy, Debug)]
 pub struct ShadowTarget {
     pub point: Vec3,
-    pub plane: Plane,
+    pub plane: u32,
 }
 
 /// Reusable buffers of [`Accel::occluded_many`].
@@ -45,21 +47,23 @@ pub struct PacketScratch {
 }
 
 /// Coherent segments from one vertex, traced together: the vertex, its plane, the
-/// `(target index, ray)` of each segment, and all of the vertex's targets.
+/// `(target index, ray)` of each segment, all of the vertex's targets and their planes' table.
 struct Packet<'a> {
     from: Vec3A,
     from_plane: &'a Plane,
+    planes: &'a [Plane],
     rays: &'a [(u32, Ray)],
     targets: &'a [ShadowTarget],
 }
 
 impl Accel {
-    /// `blocked[i] = occluded(from, from_plane, targets[i].point, targets[i].plane)` for every
-    /// target, traced as packets.
+    /// `blocked[i] = occluded(from, from_plane, targets[i].point, &planes[targets[i].plane])` for
+    /// every target, traced as packets.
     pub fn occluded_many(
         &self,
         from: Vec3,
         from_plane: &Plane,
+        planes: &[Plane],
         targets: &[ShadowTarget],
         blocked: &mut Vec<bool>,
         scratch: &mut PacketScratch,
@@ -77,13 +81,13 @@ impl Accel {
                     || ray.direction.dot(first.direction) < COHERENT
                     || scratch.rays.len() == PACKET
                 {
-                    self.flush(&Packet { from: vertex, from_plane, rays: &scratch.rays, targets }, blocked);
+                    self.flush(&Packet { from: vertex, from_plane, planes, rays: &scratch.rays, targets }, blocked);
                     scratch.rays.clear();
                 }
             }
             scratch.rays.push((index as u32, ray));
         }
-        self.flush(&Packet { from: vertex, from_plane, rays: &scratch.rays, targets }, blocked);
+        self.flush(&Packet { from: vertex, from_plane, planes, rays: &scratch.rays, targets }, blocked);
     }
 
     /// Traces a group of coherent rays: alone if it is one, else as a packet.
@@ -92,7 +96,8 @@ impl Accel {
             [] => {}
             [(index, ray)] => {
                 let target = &packet.targets[*index as usize];
-                blocked[*index as usize] = self.occluded_ray(ray, packet.from_plane, &target.plane)
+                blocked[*index as usize] =
+                    self.occluded_ray(ray, packet.from_plane, &packet.planes[target.plane as usize])
             }
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
@@ -172,7 +177,7 @@ impl Accel {
                 hits &= hits - 1;
                 let k = R::LANES * group + lane;
                 let target = packet.rays[k].0 as usize;
-                if !self.excluded(tri, &packet.targets[target].plane) {
+                if !self.excluded(tri, &packet.planes[packet.targets[target].plane as usize]) {
                     blocked[target] = true;
                     active &= !(1 << k);
                 }

@@ -147,9 +147,13 @@ impl Renderer {
             return;
         };
         scratch.first_frame = frames.start + served.start();
-        for (i, &w) in weights[served.clone()].iter().enumerate() {
-            let power = self.relative_power[scratch.first_frame + i];
-            scratch.bases.extend(power.map(|p| if produces(w) { w * p } else { 0.0 }));
+        let weights = &weights[served];
+        let powers = &self.relative_power[scratch.first_frame..scratch.first_frame + weights.len()];
+        scratch.bases.resize(3 * weights.len(), 0.0);
+        for ((bases, &w), power) in scratch.bases.chunks_exact_mut(3).zip(weights).zip(powers) {
+            if produces(w) {
+                bases.copy_from_slice(&[w * power[0], w * power[1], w * power[2]]);
+            }
         }
     }
 
@@ -199,31 +203,28 @@ impl Renderer {
         let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
         // The positions whose densities the served frames' sums need.
         let (lo, hi) = (j.saturating_sub(2 * reach), (j + 2 * reach).min(n - 1));
-        let MixtureScratch { densities, unshadowed, targets, blocked, packets, weights } = scratch;
+        let MixtureScratch { densities, targets, blocked, packets, weights } = scratch;
         densities.clear();
         densities.resize(hi + 1 - lo, 0.0);
         let surface = &self.surfaces[patch];
         let (y64, normal) = (y.as_dvec3(), surface.normal.as_dvec3());
         self.poses.densities(lo..hi + 1, st, y64, normal, self.min_r2, densities);
-        unshadowed.clear();
         targets.clear();
         for (m, density) in (lo..).zip(densities.iter_mut()) {
             if !produces(*density) {
                 *density = 0.0;
             } else if m != j {
-                // V(x_j, y) = 1 by construction; the others' wait for their shadow rays.
-                unshadowed.push((m, *density));
-                targets
-                    .push(ShadowTarget { point: self.light.poses[m].point(st.0, st.1), plane: self.light_planes[m] });
-                *density = 0.0;
+                // V(x_j, y) = 1 by construction; the others' visibility is a shadow ray's.
+                let point = self.light.poses[m].point(st.0, st.1);
+                targets.push(ShadowTarget { point, plane: m as u32 });
             }
         }
         // V(x_m, y) for every other position: one packet traversal for all the shadow rays.
         stats.rays_shadow += targets.len() as u64;
-        self.accel.occluded_many(y, self.ray_plane(surface), targets, blocked, packets);
-        for (&(m, density), &shadowed) in unshadowed.iter().zip(blocked.iter()) {
-            if !shadowed {
-                densities[m - lo] = density;
+        self.accel.occluded_many(y, self.ray_plane(surface), &self.light_planes, targets, blocked, packets);
+        for (target, &shadowed) in targets.iter().zip(blocked.iter()) {
+            if shadowed {
+                densities[target.plane as usize - lo] = 0.0;
             }
         }
         let (k_lo, k_hi) = (j.saturating_sub(reach), (j + reach).min(n - 1));
