@@ -25,7 +25,7 @@ use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind};
-use crate::sampling::{basis_factor, cosine_disk, cosine_hemisphere, lift_with};
+use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
 use crate::slabs::FrameSlabs;
 use glam::Vec3;
@@ -34,8 +34,10 @@ use rayon::prelude::*;
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
+use surfaces::{DirectSurfaces, SharedSurfaces, Surface, SurfaceTable, Surfaces};
 
 mod mixture;
+mod surfaces;
 
 /// A walk is stopped after this many hits (counted in `TraceStats::truncated`); with
 /// `rho <= 0.99` the chance of reaching it is below `1e-4000`.
@@ -62,8 +64,8 @@ pub struct Renderer {
     pub accel: Accel,
     pub light: Light,
     pub settings: Settings,
-    /// Per patch, what a walk reads at each bounce.
-    surfaces: Vec<Surface>,
+    /// Per patch, what a walk reads at each bounce (`surfaces.rs`).
+    surfaces: Surfaces,
     /// The planes rays leaving patches ignore ([`Accel::ray_planes`]; [`Surface::plane`]).
     ray_planes: Vec<Plane>,
     light_planes: Vec<Plane>,
@@ -77,27 +79,6 @@ pub struct Renderer {
     /// Whether deposits take the AVX2 path ([`Partial::deposit`]; the same integers).
     avx: bool,
 }
-
-/// What a walk reads of a patch at each bounce, in half a cache line: its reflectance, its
-/// normal (the patch's own, for the walk's side and the reuse weights' `cos theta_y`), the
-/// division of that normal's tangent frame, precomputed (one division fewer between a hit and
-/// its next ray), and which plane its rays ignore ([`Accel::ray_planes`]: its plane class's,
-/// labelled for culling; the paper room has 125, a table that stays in L1). Small on
-/// purpose: the surfaces of all patches are read at random, and they share L2 with the BVH
-/// (surfaces of 128 bytes made the classical pipeline 11 % slower than 64; 32 are faster still).
-/// The patches themselves (72 bytes each) are read only by the discrete walk.
-#[derive(Clone, Copy, Debug)]
-#[repr(C, align(32))]
-struct Surface {
-    reflectance: [f32; 3],
-    normal: Vec3,
-    /// [`basis_factor`]`(normal)`, the division of the tangent frame of either side.
-    basis_factor: f32,
-    /// The index of the plane its rays ignore in [`Renderer::ray_planes`].
-    plane: u32,
-}
-
-const _: () = assert!(std::mem::size_of::<Surface>() == 32, "a surface is half a cache line");
 
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
 /// ([`Renderer::walk_rays`]).
@@ -170,15 +151,7 @@ impl Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
         let (ray_planes, plane_of_patch) = accel.ray_planes(&scene);
-        let surfaces: Vec<Surface> = (scene.patches.iter().zip(plane_of_patch))
-            .map(|(p, plane)| Surface {
-                plane,
-                reflectance: p.reflectance,
-                normal: p.normal,
-                basis_factor: basis_factor(p.normal),
-            })
-            .collect();
-        let surfaces = crate::pages::copied(&surfaces);
+        let surfaces = Surfaces::new(&scene, &plane_of_patch, &ray_planes);
         let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
         let poses = PoseTable::new(&light);
         let phi_ref = light.reference_power();
@@ -315,16 +288,31 @@ impl Renderer {
     /// Traces path `id` and adds its deposits to `sums`.
     pub fn trace_path<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch) {
         let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
+        match &self.surfaces {
+            Surfaces::Direct(surfaces) => self.trace_with(DirectSurfaces(surfaces), id, sums, scratch, &mut stats),
+            Surfaces::Shared { of_patch, classes } => {
+                self.trace_with(SharedSurfaces { of_patch, classes }, id, sums, scratch, &mut stats)
+            }
+        }
+        sums.stats_mut().add(&stats);
+    }
+
+    /// [`Renderer::trace_path`] with the surfaces read from `surfaces`.
+    #[inline(always)]
+    fn trace_with<A: Accumulate, S: SurfaceTable>(
+        &self,
+        surfaces: S,
+        id: u64,
+        sums: &mut A,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+    ) {
         #[cfg(target_arch = "x86_64")]
         if self.avx {
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`simd::use_avx`).
-            unsafe { self.walk_avx(id, sums, scratch, &mut stats) };
-        } else {
-            self.walk::<A, (), false>(id, sums, scratch, &mut stats, &mut ());
+            return unsafe { self.walk_avx(surfaces, id, sums, scratch, stats) };
         }
-        #[cfg(not(target_arch = "x86_64"))]
-        self.walk::<A, (), false>(id, sums, scratch, &mut stats, &mut ());
-        sums.stats_mut().add(&stats);
+        self.walk::<A, S, (), false>(surfaces, id, sums, scratch, stats, &mut ());
     }
 
     /// The nearest-hit rays the walks of the paths `ids` trace, in order, as `(origin,
@@ -335,7 +323,21 @@ impl Renderer {
         // The deposits go nowhere: one partial takes them all.
         let mut partial = Partial::zeroed_span(self.patches(), 0, self.frames());
         for id in ids {
-            self.walk::<_, _, false>(id, &mut partial, &mut scratch, &mut TraceStats::default(), &mut rays);
+            let stats = &mut TraceStats::default();
+            match &self.surfaces {
+                Surfaces::Direct(surfaces) => self.walk::<_, _, _, false>(
+                    DirectSurfaces(surfaces),
+                    id,
+                    &mut partial,
+                    &mut scratch,
+                    stats,
+                    &mut rays,
+                ),
+                Surfaces::Shared { of_patch, classes } => {
+                    let surfaces = SharedSurfaces { of_patch, classes };
+                    self.walk::<_, _, _, false>(surfaces, id, &mut partial, &mut scratch, stats, &mut rays)
+                }
+            }
         }
         rays
     }
@@ -349,8 +351,15 @@ impl Renderer {
     /// IEEE operations (no fused multiply-adds), so the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn walk_avx<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch, stats: &mut TraceStats) {
-        self.walk::<A, (), true>(id, sums, scratch, stats, &mut ())
+    unsafe fn walk_avx<A: Accumulate, S: SurfaceTable>(
+        &self,
+        surfaces: S,
+        id: u64,
+        sums: &mut A,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+    ) {
+        self.walk::<A, S, (), true>(surfaces, id, sums, scratch, stats, &mut ())
     }
 
     /// The nearest hit along a walk's ray: `AVX`, the traversal inlined into a walk compiled for
@@ -367,8 +376,9 @@ impl Renderer {
     }
 
     #[inline(always)]
-    fn walk<A: Accumulate, L: RayLog, const AVX: bool>(
+    fn walk<A: Accumulate, S: SurfaceTable, L: RayLog, const AVX: bool>(
         &self,
+        surfaces: S,
         id: u64,
         sums: &mut A,
         scratch: &mut Scratch,
@@ -392,7 +402,7 @@ impl Renderer {
             return;
         };
         let mut patch = hit.patch as usize;
-        self.prefetch_surface(patch);
+        surfaces.prefetch(patch);
         let mut point = x + direction * hit.distance;
         // The frames this path deposits into, with w_k * Phi_k / Phi_ref.
         match self.settings.method {
@@ -418,7 +428,7 @@ impl Renderer {
             let walks_on = 'bounce: {
                 let Draws { survival, spot, disk } = draws;
                 // Step 4: Russian roulette with q = max_c rho[c].
-                let surface = &self.surfaces[patch];
+                let surface = surfaces.surface(patch);
                 let rho = surface.reflectance;
                 let q = rho[0].max(rho[1]).max(rho[2]);
                 if !(survival < q) {
@@ -448,7 +458,7 @@ impl Renderer {
                     break 'bounce false;
                 };
                 patch = next.patch as usize;
-                self.prefetch_surface(patch);
+                surfaces.prefetch(patch);
                 point += direction * next.distance;
                 true
             };
@@ -464,13 +474,6 @@ impl Renderer {
     #[inline(always)]
     fn ray_plane(&self, surface: &Surface) -> &Plane {
         &self.ray_planes[surface.plane as usize]
-    }
-
-    /// Asks the cache for what the walk reads of `patch` at its next bounce: its [`Surface`],
-    /// one line (a hint: no effect on values).
-    #[inline(always)]
-    fn prefetch_surface(&self, patch: usize) {
-        crate::simd::prefetch(&self.surfaces[patch]);
     }
 
     /// Irradiance `H[k][i]` (W/m^2), frame-major `[(frame * patches + patch) * 3 + c]`, from the

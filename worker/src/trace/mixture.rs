@@ -206,7 +206,7 @@ impl Renderer {
         let MixtureScratch { densities, targets, blocked, packets, weights } = scratch;
         densities.clear();
         densities.resize(hi + 1 - lo, 0.0);
-        let surface = &self.surfaces[patch];
+        let surface = self.surfaces.get(patch);
         let (y64, normal) = (y.as_dvec3(), surface.normal.as_dvec3());
         self.poses.densities(lo..hi + 1, st, y64, normal, self.min_r2, densities);
         targets.clear();
