@@ -29,6 +29,7 @@ use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
 use crate::slabs::FrameSlabs;
 use glam::Vec3;
+pub use mixture::FirstHit;
 use mixture::PoseTable;
 use rayon::prelude::*;
 use std::ops::Range;
@@ -411,7 +412,9 @@ impl Renderer {
                 scratch.bases.clear();
                 scratch.bases.extend(self.relative_power[j]);
             }
-            Method::Reuse => self.reuse_weights(j, (s, t), point, patch, scratch, stats),
+            Method::Reuse => {
+                self.reuse_weights(&FirstHit { pose: j, light_point: (s, t), point, patch }, scratch, stats)
+            }
         }
         let (bases, first_frame) = (Bases::new(&scratch.bases), scratch.first_frame);
         let frames = first_frame..first_frame + bases.len() / 3;

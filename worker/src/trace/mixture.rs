@@ -85,24 +85,26 @@ fn columns<'a, T>(columns: &'a [Vec<T>; 3], range: &Range<usize>, len: usize) ->
     [rows(&columns[0]), rows(&columns[1]), rows(&columns[2])]
 }
 
+/// A path's first hit `y`: the path's pose `j` and light point `(s, t)`, the hit point and the
+/// patch it lies on. The reuse weights depend on nothing else.
+#[derive(Clone, Copy, Debug)]
+pub struct FirstHit {
+    pub pose: usize,
+    pub light_point: (f32, f32),
+    pub point: glam::Vec3,
+    pub patch: usize,
+}
+
 impl Renderer {
     /// The frames a reuse path from pose `j` with first hit `y` (on `patch`) serves, with
     /// `w_k * Phi_k / Phi_ref` per channel, into `scratch`'s `first_frame` and `bases`.
-    pub(super) fn reuse_weights(
-        &self,
-        j: usize,
-        st: (f32, f32),
-        y: glam::Vec3,
-        patch: usize,
-        scratch: &mut Scratch,
-        stats: &mut TraceStats,
-    ) {
+    pub(super) fn reuse_weights(&self, hit: &FirstHit, scratch: &mut Scratch, stats: &mut TraceStats) {
         #[cfg(target_arch = "x86_64")]
         if self.avx {
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`simd::use_avx`).
-            return unsafe { self.reuse_weights_avx(j, st, y, patch, scratch, stats) };
+            return unsafe { self.reuse_weights_avx(hit, scratch, stats) };
         }
-        self.reuse_weights_with(j, st, y, patch, scratch, stats)
+        self.reuse_weights_with(hit, scratch, stats)
     }
 
     /// [`Renderer::reuse_weights`] compiled for AVX2: the densities four at a time. A function of
@@ -110,29 +112,14 @@ impl Renderer {
     /// nearest-hit traversal inlined.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn reuse_weights_avx(
-        &self,
-        j: usize,
-        st: (f32, f32),
-        y: glam::Vec3,
-        patch: usize,
-        scratch: &mut Scratch,
-        stats: &mut TraceStats,
-    ) {
-        self.reuse_weights_with(j, st, y, patch, scratch, stats)
+    unsafe fn reuse_weights_avx(&self, hit: &FirstHit, scratch: &mut Scratch, stats: &mut TraceStats) {
+        self.reuse_weights_with(hit, scratch, stats)
     }
 
     #[inline(always)]
-    fn reuse_weights_with(
-        &self,
-        j: usize,
-        st: (f32, f32),
-        y: glam::Vec3,
-        patch: usize,
-        scratch: &mut Scratch,
-        stats: &mut TraceStats,
-    ) {
-        let frames = self.weights(j, st, y, patch, &mut scratch.mixture, stats);
+    fn reuse_weights_with(&self, hit: &FirstHit, scratch: &mut Scratch, stats: &mut TraceStats) {
+        let j = hit.pose;
+        let frames = self.weights(hit, &mut scratch.mixture, stats);
         let weights = &scratch.mixture.weights;
         let served = weights.iter().position(|&w| produces(w)).map(|first| {
             let last = weights.iter().rposition(|&w| produces(w)).expect("a first served frame is a last one");
@@ -157,8 +144,8 @@ impl Renderer {
         }
     }
 
-    /// The balance-heuristic weights of first hit `y` (on `patch`) of a path from pose `j`:
-    /// `(frame k, w_k)` for every frame the path serves, frames ascending.
+    /// The balance-heuristic weights of first hit `y` of a path from pose `j`: `(frame k, w_k)`
+    /// for every frame the path serves, frames ascending.
     ///
     /// Full reuse (the paper's (4)): `w_k = F(x_k, y) / sum_m F(x_m, y)` over all `n` positions.
     /// Windowed reuse (`window = W`): frame `k` mixes only the techniques `T_k = {m : |m-k| <= W}`,
@@ -166,18 +153,15 @@ impl Renderer {
     /// `w_k = F(x_k, y) / sum_{m in T_k} F(x_m, y)`. For every frame the weights of its techniques
     /// still sum to 1 wherever `F(x_k, y) > 0` (each technique draws N samples), so the estimator
     /// stays unbiased, and a path needs only the densities of `|m - j| <= 2W`: O(W) shadow rays.
-    #[allow(clippy::too_many_arguments)]
     pub fn mixture_weights(
         &self,
-        j: usize,
-        st: (f32, f32),
-        y: glam::Vec3,
-        patch: usize,
+        hit: &FirstHit,
         scratch: &mut MixtureScratch,
         out: &mut Vec<(u32, f64)>,
         stats: &mut TraceStats,
     ) {
-        let frames = self.weights(j, st, y, patch, scratch, stats);
+        let j = hit.pose;
+        let frames = self.weights(hit, scratch, stats);
         out.clear();
         let served = frames.zip(&scratch.weights).filter(|&(_, &w)| produces(w));
         out.extend(served.map(|(k, &w)| (k as u32, w)));
@@ -190,15 +174,8 @@ impl Renderer {
     /// frame `k = start + i` of the returned frames, or [`UNSERVED`]. Every density vanishing
     /// numerically leaves every frame unserved (the callers then keep the path's own frame).
     #[inline(always)]
-    fn weights(
-        &self,
-        j: usize,
-        st: (f32, f32),
-        y: glam::Vec3,
-        patch: usize,
-        scratch: &mut MixtureScratch,
-        stats: &mut TraceStats,
-    ) -> Range<usize> {
+    fn weights(&self, hit: &FirstHit, scratch: &mut MixtureScratch, stats: &mut TraceStats) -> Range<usize> {
+        let FirstHit { pose: j, light_point: st, point: y, patch } = *hit;
         let n = self.frames();
         let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
         // The positions whose densities the served frames' sums need.
@@ -271,7 +248,8 @@ impl Renderer {
                 let (x, direction, st, _) = self.start_with_stream(j, p);
                 let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
                 let y = x + direction * hit.distance;
-                self.mixture_weights(j, st, y, hit.patch as usize, &mut mixture, &mut weights, &mut stats);
+                let hit = FirstHit { pose: j, light_point: st, point: y, patch: hit.patch as usize };
+                self.mixture_weights(&hit, &mut mixture, &mut weights, &mut stats);
                 for &(k, w) in &weights {
                     sum[k as usize] += w;
                     sum_sq[k as usize] += w * w;
