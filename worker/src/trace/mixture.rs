@@ -8,6 +8,8 @@
 //! formula, one by one and in the same order (no fused multiply-adds), so every lane gives the
 //! bits the scalar formula gives.
 
+#[cfg(test)]
+use super::Settings;
 use super::{MixtureScratch, Renderer, Scratch};
 use crate::accum::TraceStats;
 use crate::bvh::ShadowTarget;
@@ -266,5 +268,98 @@ impl Renderer {
                 }
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::job::Method;
+
+    /// [`Renderer::mixture_weights`] against the formula spelled out one position at a time, in
+    /// f64 with `DVec3` operations and a single-ray occlusion test per position: the same
+    /// `(frame, weight)` bits, for full and windowed reuse, on the Cornell box, whose positions
+    /// spread across the ceiling (so that some are shadowed), tilted, and every third turned
+    /// upwards (so that some face away from a hit).
+    #[test]
+    fn weights_equal_the_formula_position_by_position() {
+        let bundle = crate::Bundle::embedded();
+        let job = bundle.job().unwrap();
+        let scene = bundle.scene(&job).unwrap();
+        // The poses tilted a little (no zero coordinates in u and v, so that every operation of
+        // a light point rounds), and every third turned to emit upwards (u and v swapped), so
+        // that it faces away from the hits of the others.
+        let tilt = glam::Quat::from_axis_angle(glam::Vec3::new(1.0, 1.0, 1.0).normalize(), 0.2);
+        let mut light = job.light.clone();
+        for (m, pose) in light.poses.iter_mut().enumerate() {
+            let (u, v) = (tilt * pose.u, tilt * pose.v);
+            let (u, v) = if m % 3 == 1 { (v, u) } else { (u, v) };
+            *pose = crate::light::LightPose::new(pose.centre, u, v, pose.power);
+        }
+        let (mut shadowed, mut back) = (0, 0);
+        for window in [None, Some(1), Some(3)] {
+            let settings = Settings { method: Method::Reuse, window, ..job.settings() };
+            let renderer = Renderer::new(scene.clone(), light.clone(), settings);
+            let n = renderer.frames();
+            let (mut mixture, mut weights) = (MixtureScratch::default(), Vec::new());
+            let mut stats = TraceStats::default();
+            for id in 0..600u64 {
+                let (j, p) = ((id % n as u64) as usize, id / n as u64);
+                let (x, direction, st, _) = renderer.start_with_stream(j, p);
+                let Some(found) = renderer.accel.nearest(x, direction, &renderer.light_planes[j]) else { continue };
+                let y = x + direction * found.distance;
+                let hit = FirstHit { pose: j, light_point: st, point: y, patch: found.patch as usize };
+                renderer.mixture_weights(&hit, &mut mixture, &mut weights, &mut stats);
+                let (expected, counts) = formula(&renderer, &hit);
+                shadowed += counts.0;
+                back += counts.1;
+                let bits = |w: &[(u32, f64)]| w.iter().map(|&(k, w)| (k, w.to_bits())).collect::<Vec<_>>();
+                assert_eq!(bits(&weights), bits(&expected), "path {id}, window {window:?}");
+            }
+        }
+        assert!(
+            shadowed > 0 && back > 0,
+            "the test should meet shadowed ({shadowed}) and back-facing ({back}) positions"
+        );
+    }
+
+    /// The weights of `hit` from the paper's (4) and (5), one position at a time; and how many
+    /// positions were shadowed and how many faced away.
+    fn formula(renderer: &Renderer, hit: &FirstHit) -> (Vec<(u32, f64)>, (usize, usize)) {
+        let FirstHit { pose: j, light_point: (s, t), point: y, patch } = *hit;
+        let n = renderer.frames();
+        let reach = renderer.settings.window.map_or(n, |w| (w as usize).min(n));
+        let surface = renderer.surfaces.get(patch);
+        let (normal, y64) = (surface.normal.as_dvec3(), y.as_dvec3());
+        let mut densities = vec![0.0f64; n];
+        let (mut shadowed, mut back) = (0, 0);
+        for m in j.saturating_sub(2 * reach)..=(j + 2 * reach).min(n - 1) {
+            let pose = &renderer.light.poses[m];
+            let xm = pose.point(s, t);
+            let d: DVec3 = y64 - xm.as_dvec3();
+            let r2 = d.length_squared().max(renderer.min_r2);
+            let cos_x = d.dot(pose.normal.as_dvec3());
+            if !(cos_x > 0.0) {
+                back += 1;
+                continue;
+            }
+            let visible =
+                m == j || !renderer.accel.occluded(y, renderer.ray_plane(surface), xm, &renderer.light_planes[m]);
+            shadowed += !visible as usize;
+            if visible {
+                densities[m] = cos_x * d.dot(normal).abs() / (r2 * r2);
+            }
+        }
+        let mut out = Vec::new();
+        for k in j.saturating_sub(reach)..=(j + reach).min(n - 1) {
+            let sum: f64 = densities[renderer.techniques(k)].iter().sum();
+            if densities[k] > 0.0 && sum > 0.0 && sum.is_finite() {
+                out.push((k as u32, densities[k] / sum));
+            }
+        }
+        if out.is_empty() {
+            out.push((j as u32, 1.0));
+        }
+        (out, (shadowed, back))
     }
 }
