@@ -133,12 +133,12 @@ fn make_shadow_sets(renderer: &Renderer, count: usize) -> ShadowSets {
     let poses = &renderer.light.poses;
     let j = poses.len() / 2;
     let light_planes: Vec<Plane> = poses.iter().map(|p| renderer.accel.plane(p.normal, p.centre)).collect();
-    let mut sets = ShadowSets { vertices: vec![], targets: vec![], light_planes: light_planes.clone() };
+    let mut sets = ShadowSets { vertices: vec![], targets: vec![], light_planes };
     while sets.vertices.len() < count {
         let (s, t) = (rng.next_f32() - 0.5, rng.next_f32() - 0.5);
         let x = poses[j].point(s, t);
         let direction = cosine_hemisphere(poses[j].normal, &mut rng);
-        let Some(hit) = renderer.accel.nearest(x, direction, &light_planes[j]) else { continue };
+        let Some(hit) = renderer.accel.nearest(x, direction, &sets.light_planes[j]) else { continue };
         let y = x + direction * hit.distance;
         let targets = (0..poses.len())
             .filter(|&m| m != j && (y - poses[m].point(s, t)).dot(poses[m].normal) > 0.0)

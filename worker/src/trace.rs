@@ -152,7 +152,7 @@ impl Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         let accel = Accel::build(&scene);
         let (ray_planes, plane_of_patch) = accel.ray_planes(&scene);
-        let surfaces = Surfaces::new(&scene, &plane_of_patch, &ray_planes);
+        let surfaces = Surfaces::new(&scene, &plane_of_patch);
         let light_planes = light.poses.iter().map(|p| accel.plane(p.normal, p.centre)).collect();
         let poses = PoseTable::new(&light);
         let phi_ref = light.reference_power();
@@ -289,31 +289,46 @@ impl Renderer {
     /// Traces path `id` and adds its deposits to `sums`.
     pub fn trace_path<A: Accumulate>(&self, id: u64, sums: &mut A, scratch: &mut Scratch) {
         let mut stats = TraceStats { paths: 1, ..TraceStats::default() };
-        match &self.surfaces {
-            Surfaces::Direct(surfaces) => self.trace_with(DirectSurfaces(surfaces), id, sums, scratch, &mut stats),
-            Surfaces::Shared { of_patch, classes } => {
-                self.trace_with(SharedSurfaces { of_patch, classes }, id, sums, scratch, &mut stats)
-            }
-        }
+        self.walk_path(id, sums, scratch, &mut stats, &mut ());
         sums.stats_mut().add(&stats);
     }
 
-    /// [`Renderer::trace_path`] with the surfaces read from `surfaces`.
+    /// Walks path `id` with the walk compiled for the surfaces' layout, and for AVX2 where the
+    /// CPU has it.
     #[inline(always)]
-    fn trace_with<A: Accumulate, S: SurfaceTable>(
+    fn walk_path<A: Accumulate, L: RayLog>(
+        &self,
+        id: u64,
+        sums: &mut A,
+        scratch: &mut Scratch,
+        stats: &mut TraceStats,
+        log: &mut L,
+    ) {
+        match &self.surfaces {
+            Surfaces::Direct(surfaces) => self.walk_with(DirectSurfaces(surfaces), id, sums, scratch, stats, log),
+            Surfaces::Shared { of_patch, classes } => {
+                self.walk_with(SharedSurfaces { of_patch, classes }, id, sums, scratch, stats, log)
+            }
+        }
+    }
+
+    /// [`Renderer::walk_path`] in one surface layout.
+    #[inline(always)]
+    fn walk_with<'s, A: Accumulate, S: SurfaceTable<'s>, L: RayLog>(
         &self,
         surfaces: S,
         id: u64,
         sums: &mut A,
         scratch: &mut Scratch,
         stats: &mut TraceStats,
+        log: &mut L,
     ) {
         #[cfg(target_arch = "x86_64")]
         if self.avx {
             // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`simd::use_avx`).
-            return unsafe { self.walk_avx(surfaces, id, sums, scratch, stats) };
+            return unsafe { self.walk_avx(surfaces, id, sums, scratch, stats, log) };
         }
-        self.walk::<A, S, (), false>(surfaces, id, sums, scratch, stats, &mut ());
+        self.walk::<A, S, L, false>(surfaces, id, sums, scratch, stats, log);
     }
 
     /// The nearest-hit rays the walks of the paths `ids` trace, in order, as `(origin,
@@ -324,21 +339,7 @@ impl Renderer {
         // The deposits go nowhere: one partial takes them all.
         let mut partial = Partial::zeroed_span(self.patches(), 0, self.frames());
         for id in ids {
-            let stats = &mut TraceStats::default();
-            match &self.surfaces {
-                Surfaces::Direct(surfaces) => self.walk::<_, _, _, false>(
-                    DirectSurfaces(surfaces),
-                    id,
-                    &mut partial,
-                    &mut scratch,
-                    stats,
-                    &mut rays,
-                ),
-                Surfaces::Shared { of_patch, classes } => {
-                    let surfaces = SharedSurfaces { of_patch, classes };
-                    self.walk::<_, _, _, false>(surfaces, id, &mut partial, &mut scratch, stats, &mut rays)
-                }
-            }
+            self.walk_path(id, &mut partial, &mut scratch, &mut TraceStats::default(), &mut rays);
         }
         rays
     }
@@ -352,15 +353,16 @@ impl Renderer {
     /// IEEE operations (no fused multiply-adds), so the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn walk_avx<A: Accumulate, S: SurfaceTable>(
+    unsafe fn walk_avx<'s, A: Accumulate, S: SurfaceTable<'s>, L: RayLog>(
         &self,
         surfaces: S,
         id: u64,
         sums: &mut A,
         scratch: &mut Scratch,
         stats: &mut TraceStats,
+        log: &mut L,
     ) {
-        self.walk::<A, S, (), true>(surfaces, id, sums, scratch, stats, &mut ())
+        self.walk::<A, S, L, true>(surfaces, id, sums, scratch, stats, log)
     }
 
     /// The nearest hit along a walk's ray: `AVX`, the traversal inlined into a walk compiled for
@@ -377,7 +379,7 @@ impl Renderer {
     }
 
     #[inline(always)]
-    fn walk<A: Accumulate, S: SurfaceTable, L: RayLog, const AVX: bool>(
+    fn walk<'s, A: Accumulate, S: SurfaceTable<'s>, L: RayLog, const AVX: bool>(
         &self,
         surfaces: S,
         id: u64,

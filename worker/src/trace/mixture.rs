@@ -41,8 +41,9 @@ fn produces(density: f64) -> bool {
 
 impl PoseTable {
     pub(super) fn new(light: &Light) -> PoseTable {
-        let column = |f: &dyn Fn(&crate::light::LightPose) -> f32| light.poses.iter().map(f).collect::<Vec<f32>>();
-        let axes = |f: fn(&crate::light::LightPose) -> glam::Vec3| [0, 1, 2].map(|axis| column(&|pose| f(pose)[axis]));
+        let axes = |f: fn(&crate::light::LightPose) -> glam::Vec3| {
+            [0, 1, 2].map(|axis| light.poses.iter().map(|pose| f(pose)[axis]).collect::<Vec<f32>>())
+        };
         let normal = axes(|pose| pose.normal).map(|column| column.iter().map(|&x| x as f64).collect());
         PoseTable { centre: axes(|pose| pose.centre), u: axes(|pose| pose.u), v: axes(|pose| pose.v), normal }
     }

@@ -8,7 +8,6 @@
 //! for 11,115 patches, the Cornell box 224 for 1,914), so where they do, each patch keeps only a
 //! 2-byte index into a table of the distinct ones, which stays in L1: [`Surfaces::Shared`].
 
-use crate::bvh::Plane;
 use crate::sampling::basis_factor;
 use crate::scene::Scene;
 use glam::Vec3;
@@ -53,12 +52,14 @@ pub(super) enum Surfaces {
 const PATCHES_PER_CLASS: usize = 4;
 
 impl Surfaces {
-    /// The surfaces of `scene`'s patches, whose rays ignore `ray_planes[plane_of_patch[i]]`.
-    pub(super) fn new(scene: &Scene, plane_of_patch: &[u32], ray_planes: &[Plane]) -> Surfaces {
+    /// The surfaces of `scene`'s patches, whose rays ignore the ray plane `plane_of_patch[i]`.
+    pub(super) fn new(scene: &Scene, plane_of_patch: &[u32]) -> Surfaces {
         let surfaces: Vec<Surface> = (scene.patches.iter().zip(plane_of_patch))
-            .map(|(p, &plane)| {
-                debug_assert!((plane as usize) < ray_planes.len());
-                Surface { plane, reflectance: p.reflectance, normal: p.normal, basis_factor: basis_factor(p.normal) }
+            .map(|(p, &plane)| Surface {
+                plane,
+                reflectance: p.reflectance,
+                normal: p.normal,
+                basis_factor: basis_factor(p.normal),
             })
             .collect();
         let mut index = HashMap::new();
@@ -83,30 +84,30 @@ impl Surfaces {
     #[inline(always)]
     pub(super) fn get(&self, patch: usize) -> &Surface {
         match self {
-            Surfaces::Direct(surfaces) => &surfaces[patch],
-            Surfaces::Shared { of_patch, classes } => &classes[of_patch[patch] as usize],
+            Surfaces::Direct(surfaces) => DirectSurfaces(surfaces).surface(patch),
+            Surfaces::Shared { of_patch, classes } => SharedSurfaces { of_patch, classes }.surface(patch),
         }
     }
 }
 
 /// A layout of [`Surfaces`], which the walk is compiled for, one instance per layout.
-pub(super) trait SurfaceTable: Copy {
-    fn surface(&self, patch: usize) -> &Surface;
+pub(super) trait SurfaceTable<'a>: Copy {
+    fn surface(self, patch: usize) -> &'a Surface;
     /// Asks the cache for what [`SurfaceTable::surface`] will read first (a hint).
-    fn prefetch(&self, patch: usize);
+    fn prefetch(self, patch: usize);
 }
 
 #[derive(Clone, Copy)]
 pub(super) struct DirectSurfaces<'a>(pub(super) &'a [Surface]);
 
-impl SurfaceTable for DirectSurfaces<'_> {
+impl<'a> SurfaceTable<'a> for DirectSurfaces<'a> {
     #[inline(always)]
-    fn surface(&self, patch: usize) -> &Surface {
+    fn surface(self, patch: usize) -> &'a Surface {
         &self.0[patch]
     }
 
     #[inline(always)]
-    fn prefetch(&self, patch: usize) {
+    fn prefetch(self, patch: usize) {
         crate::simd::prefetch(self.0.as_ptr().wrapping_add(patch));
     }
 }
@@ -117,15 +118,15 @@ pub(super) struct SharedSurfaces<'a> {
     pub(super) classes: &'a [Surface],
 }
 
-impl SurfaceTable for SharedSurfaces<'_> {
+impl<'a> SurfaceTable<'a> for SharedSurfaces<'a> {
     #[inline(always)]
-    fn surface(&self, patch: usize) -> &Surface {
+    fn surface(self, patch: usize) -> &'a Surface {
         &self.classes[self.of_patch[patch] as usize]
     }
 
     /// The patch's index: the table stays in L1.
     #[inline(always)]
-    fn prefetch(&self, patch: usize) {
+    fn prefetch(self, patch: usize) {
         crate::simd::prefetch(self.of_patch.as_ptr().wrapping_add(patch));
     }
 }
@@ -142,7 +143,7 @@ mod tests {
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         let accel = crate::bvh::Accel::build(&scene);
         let (planes, plane_of_patch) = accel.ray_planes(&scene);
-        let surfaces = Surfaces::new(&scene, &plane_of_patch, &planes);
+        let surfaces = Surfaces::new(&scene, &plane_of_patch);
         assert!(matches!(surfaces, Surfaces::Shared { .. }), "the Cornell box's walls share surfaces");
         for (i, patch) in scene.patches.iter().enumerate() {
             let surface = surfaces.get(i);
@@ -161,7 +162,7 @@ mod tests {
         for (i, patch) in unique.patches.iter_mut().enumerate() {
             patch.reflectance[0] = (i as f32 + 1.0) / (count + 2.0);
         }
-        assert!(matches!(Surfaces::new(&unique, &plane_of_patch, &planes), Surfaces::Direct(_)));
+        assert!(matches!(Surfaces::new(&unique, &plane_of_patch), Surfaces::Direct(_)));
     }
 
     /// Walks read the same surfaces from either layout: the same partial, bit for bit, classical
