@@ -118,23 +118,27 @@ fn sort_far_to_near(pairs: &mut [(u32, f32)]) {
     }
 }
 
-/// A traversal stack of at most [`STACK`] entries, left uninitialised (a zeroed one costs a
-/// noticeable share of a ray).
+/// A traversal stack of at most [`STACK`] entries, left uninitialised: zeroing its 2 KiB cost
+/// the release build (16 codegen units) a third of its ray rate, where LLVM turned the
+/// construction of an array of `MaybeUninit` and a zero length into one 2,056-byte `memset`
+/// per ray. One uninitialised array, with the length kept apart, leaves nothing to fill.
 struct Stack<T: Copy> {
-    entries: [std::mem::MaybeUninit<T>; STACK],
     len: usize,
+    entries: std::mem::MaybeUninit<[T; STACK]>,
 }
 
 impl<T: Copy> Stack<T> {
     #[inline(always)]
     fn new() -> Self {
-        Stack { entries: [std::mem::MaybeUninit::uninit(); STACK], len: 0 }
+        Stack { len: 0, entries: std::mem::MaybeUninit::uninit() }
     }
 
     #[inline(always)]
     fn push(&mut self, entry: T) {
-        // Build checks that no traversal needs more than STACK entries; indexing checks anyway.
-        self.entries[self.len] = std::mem::MaybeUninit::new(entry);
+        // Build checks that no traversal needs more than STACK entries; this checks anyway.
+        assert!(self.len < STACK, "traversal stack overflow");
+        // SAFETY: `len < STACK`, so the write stays inside the array.
+        unsafe { (self.entries.as_mut_ptr() as *mut T).add(self.len).write(entry) };
         self.len += 1;
     }
 
@@ -142,7 +146,7 @@ impl<T: Copy> Stack<T> {
     fn pop(&mut self) -> Option<T> {
         self.len = self.len.checked_sub(1)?;
         // SAFETY: entries[..len + 1] were all written by `push` before this pop.
-        Some(unsafe { self.entries[self.len].assume_init() })
+        Some(unsafe { (self.entries.as_ptr() as *const T).add(self.len).read() })
     }
 }
 
