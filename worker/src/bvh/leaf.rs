@@ -47,7 +47,6 @@ impl LeafTest for SseLeaf {
 /// where the CPU has AVX2 (`Accel::build`).
 #[cfg(target_arch = "x86_64")]
 pub struct AvxLeaf {
-    sse: SseLeaf,
     origin: [std::arch::x86_64::__m256; 3],
     direction: [std::arch::x86_64::__m256; 3],
     tmin: std::arch::x86_64::__m256,
@@ -63,7 +62,6 @@ impl LeafTest for AvxLeaf {
         // with `#[target_feature(enable = "avx2,fma")]`, called after detecting both.
         unsafe {
             AvxLeaf {
-                sse: SseLeaf::new(ray),
                 origin: splat8(ray.origin),
                 direction: splat8(ray.direction),
                 tmin: _mm256_set1_ps(ray.tmin),
@@ -75,7 +73,13 @@ impl LeafTest for AvxLeaf {
     #[inline(always)]
     fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32) {
         use std::arch::x86_64::*;
-        let [a, b] = blocks else { return self.sse.hits(blocks, best) };
+        // A leaf of one block takes it in both halves, and the upper half's lanes are masked
+        // off: the ray's state stays eight AVX registers, with no SSE copy of it beside them.
+        let (a, b, upper) = match blocks {
+            [a] => (a, a, 0),
+            [a, b] => (a, b, -1),
+            _ => unreachable!("a leaf spans one or two blocks"),
+        };
         // SAFETY: as in `new`.
         unsafe {
             let pair = |row: fn(&Tri4) -> &[Vec4; 3]| -> [__m256; 3] {
@@ -84,6 +88,8 @@ impl LeafTest for AvxLeaf {
             let (v0, e1, e2) = (pair(|x| &x.v0), pair(|x| &x.e1), pair(|x| &x.e2));
             let w = _mm256_set_m128(b.w.into(), a.w.into());
             let (t, hit) = moller8(self.origin, self.direction, [v0, e1, e2], w, self.tmin, self.tmax);
+            let hit =
+                _mm256_and_ps(hit, _mm256_castsi256_ps(_mm256_set_epi32(upper, upper, upper, upper, -1, -1, -1, -1)));
             let t = _mm256_blendv_ps(_mm256_set1_ps(f32::INFINITY), t, hit);
             let mut ts = [0.0f32; 4 * MAX_BLOCKS];
             _mm256_storeu_ps(ts.as_mut_ptr(), t);

@@ -170,18 +170,17 @@ impl BoxTest for BoxRay {
 }
 
 /// The ray of [`BoxRay`] for AVX2 + FMA: all eight boxes in one register per slab, with
-/// `t = b (1/d) - o (1/d)` fused. The far slabs use `1/d` and `o/d` widened by [`MARGIN`]
-/// beforehand, and the slabs are combined as a tree (`max(max(x, y), max(z, t_min))`), which
-/// shortens a node test's chain of dependent operations from seven to five. Only constructed
-/// where the CPU has both features.
+/// `t = b (1/d) - o (1/d)` fused, and the slabs combined as a tree
+/// (`max(max(x, y), max(z, t_min))`), which shortens a node test's chain of dependent
+/// operations. The far distance is widened by [`MARGIN`] once, after the slabs are combined:
+/// the ray then holds seven registers, not thirteen (with the far slabs' own widened `1/d` and
+/// `o/d`, the walk that inlines the traversal spilled them to the stack and reloaded them at
+/// every node). Only constructed where the CPU has both features.
 #[cfg(target_arch = "x86_64")]
 pub struct AvxRay {
     t_min: std::arch::x86_64::__m256,
     inv: [std::arch::x86_64::__m256; 3],
     origin_inv: [std::arch::x86_64::__m256; 3],
-    /// `inv` and `origin_inv` times `1 + MARGIN`, for the far slabs.
-    inv_far: [std::arch::x86_64::__m256; 3],
-    origin_inv_far: [std::arch::x86_64::__m256; 3],
     near: [usize; 3],
     far: [usize; 3],
 }
@@ -196,20 +195,10 @@ impl BoxTest for AvxRay {
         use std::arch::x86_64::_mm256_set1_ps;
         let inv = direction.recip();
         let (near, far) = slab_rows(inv);
-        let (origin_inv, widen) = (origin * inv, 1.0 + MARGIN);
-        let (inv_far, origin_inv_far) = (inv * widen, origin_inv * widen);
         // SAFETY (all intrinsics here and in `hit`): callers run only after detecting AVX2 and
         // FMA (`Accel::build`), inside `#[target_feature(enable = "avx2,fma")]` functions.
         unsafe {
-            AvxRay {
-                t_min: _mm256_set1_ps(t_min),
-                inv: splat8(inv),
-                origin_inv: splat8(origin_inv),
-                inv_far: splat8(inv_far),
-                origin_inv_far: splat8(origin_inv_far),
-                near,
-                far,
-            }
+            AvxRay { t_min: _mm256_set1_ps(t_min), inv: splat8(inv), origin_inv: splat8(origin * inv), near, far }
         }
     }
 
@@ -221,16 +210,14 @@ impl BoxTest for AvxRay {
             let t0: [__m256; 3] =
                 std::array::from_fn(|a| _mm256_fmsub_ps(row(self.near[a]), self.inv[a], self.origin_inv[a]));
             let t1: [__m256; 3] =
-                std::array::from_fn(|a| _mm256_fmsub_ps(row(self.far[a]), self.inv_far[a], self.origin_inv_far[a]));
+                std::array::from_fn(|a| _mm256_fmsub_ps(row(self.far[a]), self.inv[a], self.origin_inv[a]));
             // As in `BoxRay::hit`, a NaN slab (also inf - inf on a parallel ray) constrains
             // nothing: max/min return their second operand when either is NaN, so a NaN in x or
             // y drops at most the x and y slabs (more boxes kept), and `t_min`/`t_max` are never
             // NaN.
             let near = _mm256_max_ps(_mm256_max_ps(t0[0], t0[1]), _mm256_max_ps(t0[2], self.t_min));
-            let far = _mm256_min_ps(
-                _mm256_min_ps(t1[0], t1[1]),
-                _mm256_min_ps(t1[2], _mm256_set1_ps(t_max * (1.0 + MARGIN))),
-            );
+            let far = _mm256_min_ps(_mm256_min_ps(t1[0], t1[1]), _mm256_min_ps(t1[2], _mm256_set1_ps(t_max)));
+            let far = _mm256_mul_ps(far, _mm256_set1_ps(1.0 + MARGIN));
             let mask = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(near, far)) as u32;
             let mut entries = [0.0f32; WIDTH];
             _mm256_storeu_ps(entries.as_mut_ptr(), near);
