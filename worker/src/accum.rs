@@ -243,6 +243,14 @@ pub(crate) fn prefetch_values(values: &[u64], run: std::ops::Range<usize>) {
     }
     const LINE: usize = 64;
     let base = values.as_ptr();
+    // A run no longer than a line (one frame's three values) spans one line or two: its ends
+    // name them. The loop below would branch on which, at random for a classical deposit
+    // (callgrind's branch simulation: 0.77 mispredicts per classical ray, the walk's largest).
+    if run.end - run.start <= LINE / std::mem::size_of::<u64>() {
+        crate::simd::prefetch(base.wrapping_add(run.start) as *const u8);
+        crate::simd::prefetch(base.wrapping_add(run.end - 1) as *const u8);
+        return;
+    }
     let (first, last) = (base.wrapping_add(run.start) as usize & !(LINE - 1), base.wrapping_add(run.end - 1) as usize);
     for line in (first..=last).step_by(LINE) {
         crate::simd::prefetch(line as *const u8);
