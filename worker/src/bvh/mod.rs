@@ -536,18 +536,24 @@ impl Accel {
 /// in general position).
 #[cfg(test)]
 pub(crate) fn tilted_room() -> Scene {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
-    let mut bundle = crate::bundle::Bundle::load(&path).unwrap();
     let axis = glam::DVec3::ONE.normalize();
     let turn = glam::DQuat::from_axis_angle(axis, 20f64.to_radians());
     let centre = glam::DVec3::new(3.0, 1.5, 2.5);
+    moved_room(|p| turn * (p - centre) + centre)
+}
+
+/// The paper room with every vertex moved by `place`.
+#[cfg(test)]
+pub(crate) fn moved_room(place: impl Fn(glam::DVec3) -> glam::DVec3) -> Scene {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+    let mut bundle = crate::bundle::Bundle::load(&path).unwrap();
     let obj = bundle.files.get_mut("room.obj").expect("the paper room's OBJ");
     *obj = obj
         .lines()
         .map(|line| match line.strip_prefix("v ") {
             Some(rest) => {
                 let v: Vec<f64> = rest.split_whitespace().map(|x| x.parse().unwrap()).collect();
-                let p = turn * (glam::DVec3::new(v[0], v[1], v[2]) - centre) + centre;
+                let p = place(glam::DVec3::new(v[0], v[1], v[2]));
                 format!("v {:.9} {:.9} {:.9}\n", p.x, p.y, p.z)
             }
             None => format!("{line}\n"),
@@ -669,6 +675,45 @@ mod tests {
     #[test]
     fn queries_match_brute_force_tilted_room() {
         check_scene(&tilted_room(), 1500, 13);
+    }
+
+    /// Rays along the axes (direction components exactly 0, so 1/d is infinite) from patch
+    /// corners and edge midpoints, which lie exactly on the planes of the boxes around them:
+    /// the slab tests must keep every box such a ray grazes (`AvxRay::new`'s NaN slabs), and
+    /// answers must equal the brute force's, on either box test.
+    #[test]
+    fn axis_parallel_rays_match_brute_force() {
+        // Centred on the origin, so that boxes straddle the coordinate planes and ray origins
+        // have either sign (where 0 * inf and inf - inf differ from plane to plane).
+        let scene = moved_room(|p| p - glam::DVec3::new(3.0, 1.5, 2.5));
+        let mut accel = Accel::build(&scene);
+        let tris = primitives(&scene);
+        let planes = accel.patch_planes(&scene);
+        let axes = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z];
+        let mut hits = 0;
+        for avx in [false, crate::simd::avx_available()] {
+            accel.avx = avx;
+            for (index, patch) in scene.patches.iter().enumerate().step_by(7) {
+                let [a, b] = [patch.vertices[0], patch.vertices[1]];
+                for (k, origin) in [a, (a + b) * 0.5].into_iter().enumerate() {
+                    let d = axes[(index + k) % axes.len()];
+                    let found = accel.nearest(origin, d, &planes[index]);
+                    assert_eq!(
+                        found,
+                        brute_nearest(&accel, &tris, origin, d, &planes[index]),
+                        "from {origin} along {d}"
+                    );
+                    hits += found.is_some() as u32;
+                    let to = origin + d * 2.0;
+                    assert_eq!(
+                        accel.occluded(origin, &planes[index], to, &Plane::NONE),
+                        brute_occluded(&accel, &tris, origin, &planes[index], to, &Plane::NONE),
+                        "segment from {origin} to {to}"
+                    );
+                }
+            }
+        }
+        assert!(hits > 1000, "only {hits} axis-parallel rays hit: the test rays are not meaningful");
     }
 
     #[test]

@@ -181,8 +181,6 @@ pub struct AvxRay {
     t_min: std::arch::x86_64::__m256,
     inv: [std::arch::x86_64::__m256; 3],
     origin_inv: [std::arch::x86_64::__m256; 3],
-    near: [usize; 3],
-    far: [usize; 3],
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -194,12 +192,14 @@ impl BoxTest for AvxRay {
     fn new(origin: Vec3A, direction: Vec3A, t_min: f32) -> Self {
         use std::arch::x86_64::_mm256_set1_ps;
         let inv = direction.recip();
-        let (near, far) = slab_rows(inv);
+        // An axis whose o/d is not finite (d = 0, or so small that o/d overflows) gets NaN for
+        // it, which makes both of its planes' distances NaN in `hit`: that slab then constrains
+        // nothing (conservative), where a lone infinite or NaN distance could not be ordered.
+        let origin_inv = origin * inv;
+        let origin_inv = Vec3A::select(origin_inv.is_finite_mask(), origin_inv, Vec3A::NAN);
         // SAFETY (all intrinsics here and in `hit`): callers run only after detecting AVX2 and
         // FMA (`Accel::build`), inside `#[target_feature(enable = "avx2,fma")]` functions.
-        unsafe {
-            AvxRay { t_min: _mm256_set1_ps(t_min), inv: splat8(inv), origin_inv: splat8(origin * inv), near, far }
-        }
+        unsafe { AvxRay { t_min: _mm256_set1_ps(t_min), inv: splat8(inv), origin_inv: splat8(origin_inv) } }
     }
 
     #[inline(always)]
@@ -207,14 +207,24 @@ impl BoxTest for AvxRay {
         use std::arch::x86_64::*;
         unsafe {
             let row = |r: usize| _mm256_load_ps(node.bounds[r].as_ptr() as *const f32);
-            let t0: [__m256; 3] =
-                std::array::from_fn(|a| _mm256_fmsub_ps(row(self.near[a]), self.inv[a], self.origin_inv[a]));
-            let t1: [__m256; 3] =
-                std::array::from_fn(|a| _mm256_fmsub_ps(row(self.far[a]), self.inv[a], self.origin_inv[a]));
-            // As in `BoxRay::hit`, a NaN slab (also inf - inf on a parallel ray) constrains
-            // nothing: max/min return their second operand when either is NaN, so a NaN in x or
-            // y drops at most the x and y slabs (more boxes kept), and `t_min`/`t_max` are never
-            // NaN.
+            // Both planes of each slab, ordered by min/max rather than picked by the sign of
+            // 1/d: the loads then sit at fixed offsets of the node, and the ray needs no row
+            // indices (six registers fewer in the walk that inlines the traversal). With 1/d and
+            // o/d finite, `b/d - o/d` is never NaN (an empty slot's infinite bounds give
+            // infinities) and its one rounding is monotonic in `b`, so the lesser distance is the
+            // one the sign of 1/d would pick. Otherwise o/d is NaN (`new`), both distances are
+            // NaN, and so are their min and max.
+            let slab = |a: usize| {
+                let lo = _mm256_fmsub_ps(row(a), self.inv[a], self.origin_inv[a]);
+                let hi = _mm256_fmsub_ps(row(a + 3), self.inv[a], self.origin_inv[a]);
+                (_mm256_min_ps(lo, hi), _mm256_max_ps(lo, hi))
+            };
+            let (x, y, z) = (slab(0), slab(1), slab(2));
+            let (t0, t1) = ([x.0, y.0, z.0], [x.1, y.1, z.1]);
+            // As in `BoxRay::hit`, a NaN slab (a parallel ray) constrains nothing: max/min
+            // return their second operand when either is NaN, so a NaN in x or y drops at most
+            // the x and y slabs (more boxes kept), and `t_min`/`t_max` are never NaN. (An empty
+            // slot's inverted box spans everything here; `valid` drops it.)
             let near = _mm256_max_ps(_mm256_max_ps(t0[0], t0[1]), _mm256_max_ps(t0[2], self.t_min));
             let far = _mm256_min_ps(_mm256_min_ps(t1[0], t1[1]), _mm256_min_ps(t1[2], _mm256_set1_ps(t_max)));
             let far = _mm256_mul_ps(far, _mm256_set1_ps(1.0 + MARGIN));
