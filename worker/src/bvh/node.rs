@@ -210,10 +210,9 @@ impl BoxTest for AvxRay {
             // Both planes of each slab, ordered by min/max rather than picked by the sign of
             // 1/d: the loads then sit at fixed offsets of the node, and the ray needs no row
             // indices (six registers fewer in the walk that inlines the traversal). With 1/d and
-            // o/d finite, `b/d - o/d` is never NaN (an empty slot's infinite bounds give
-            // infinities) and its one rounding is monotonic in `b`, so the lesser distance is the
-            // one the sign of 1/d would pick. Otherwise o/d is NaN (`new`), both distances are
-            // NaN, and so are their min and max.
+            // o/d finite, `b/d - o/d` is never NaN and its one rounding is monotonic in `b`, so
+            // the lesser distance is the one the sign of 1/d would pick. Otherwise o/d is NaN
+            // (`new`), and both distances, their min and their max are NaN.
             let slab = |a: usize| {
                 let lo = _mm256_fmsub_ps(row(a), self.inv[a], self.origin_inv[a]);
                 let hi = _mm256_fmsub_ps(row(a + 3), self.inv[a], self.origin_inv[a]);
@@ -221,10 +220,10 @@ impl BoxTest for AvxRay {
             };
             let (x, y, z) = (slab(0), slab(1), slab(2));
             let (t0, t1) = ([x.0, y.0, z.0], [x.1, y.1, z.1]);
-            // As in `BoxRay::hit`, a NaN slab (a parallel ray) constrains nothing: max/min
-            // return their second operand when either is NaN, so a NaN in x or y drops at most
-            // the x and y slabs (more boxes kept), and `t_min`/`t_max` are never NaN. (An empty
-            // slot's inverted box spans everything here; `valid` drops it.)
+            // A NaN slab constrains nothing: max/min return their second operand when either is
+            // NaN, so a NaN in x or y drops at most those slabs (more boxes kept), and
+            // `t_min`/`t_max` are never NaN. An empty slot's inverted box gives infinities that
+            // span everything here; `valid` drops it.
             let near = _mm256_max_ps(_mm256_max_ps(t0[0], t0[1]), _mm256_max_ps(t0[2], self.t_min));
             let far = _mm256_min_ps(_mm256_min_ps(t1[0], t1[1]), _mm256_min_ps(t1[2], _mm256_set1_ps(t_max)));
             let far = _mm256_mul_ps(far, _mm256_set1_ps(1.0 + MARGIN));
