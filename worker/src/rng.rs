@@ -29,13 +29,41 @@ pub enum StreamKind {
 /// A path's random stream.
 pub struct Stream(Xoshiro256PlusPlus);
 
+/// What the streams of one (seed, kind, position) share: the first three steps of the hash
+/// [`Stream::new`] mixes, so that a walk's stream costs one step and the generator's seeding
+/// (a renderer keeps one prefix per position).
+#[derive(Clone, Copy, Debug)]
+pub struct StreamPrefix(u64);
+
+impl StreamPrefix {
+    pub fn new(seed: u64, kind: StreamKind, position: u64) -> Self {
+        StreamPrefix(splitmix64(splitmix64(splitmix64(seed) ^ kind as u64) ^ position))
+    }
+
+    /// The stream of `index`: exactly [`Stream::new`]'s.
+    #[inline]
+    pub fn stream(self, index: u64) -> Stream {
+        Stream::seeded(splitmix64(self.0 ^ index))
+    }
+}
+
 impl Stream {
     pub fn new(seed: u64, kind: StreamKind, position: u64, index: u64) -> Self {
-        let mut h = splitmix64(seed);
-        h = splitmix64(h ^ kind as u64);
-        h = splitmix64(h ^ position);
-        h = splitmix64(h ^ index);
-        Stream(Xoshiro256PlusPlus::seed_from_u64(h))
+        StreamPrefix::new(seed, kind, position).stream(index)
+    }
+
+    /// `Xoshiro256PlusPlus::seed_from_u64(h)`, inlined: that fills the state with the next four
+    /// outputs of a SplitMix64 generator started at `h`, which are `splitmix64(h + k * phi)` for
+    /// `k = 0..4`, little-endian (`tests::seeding_matches_the_crate`). The crate's call cost 85
+    /// instructions per stream, with a byte-wise fill.
+    #[inline]
+    fn seeded(h: u64) -> Self {
+        const PHI: u64 = 0x9E37_79B9_7F4A_7C15;
+        let mut seed = [0u8; 32];
+        for (k, bytes) in seed.chunks_exact_mut(8).enumerate() {
+            bytes.copy_from_slice(&splitmix64(h.wrapping_add(PHI.wrapping_mul(k as u64))).to_le_bytes());
+        }
+        Stream(Xoshiro256PlusPlus::from_seed(seed))
     }
 
     /// A uniform number in `[0, 1)` with 24 bits: exactly representable in f32.
@@ -47,5 +75,34 @@ impl Stream {
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
         self.0.next_u64()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The inlined seeding gives the crate's generator, and a prefix's streams are the full
+    /// hash's, over seeds, kinds, positions and indices with high bits set too.
+    #[test]
+    fn seeding_matches_the_crate() {
+        let mut mixer = Xoshiro256PlusPlus::seed_from_u64(3);
+        for round in 0..2000u64 {
+            let (seed, position, index) = (mixer.next_u64(), mixer.next_u64() >> (round % 64), mixer.next_u64());
+            for kind in [StreamKind::LightPoint, StreamKind::Walk] {
+                let mut h = splitmix64(seed);
+                h = splitmix64(h ^ kind as u64);
+                h = splitmix64(h ^ position);
+                h = splitmix64(h ^ index);
+                let mut expected = Xoshiro256PlusPlus::seed_from_u64(h);
+                let mut stream = StreamPrefix::new(seed, kind, position).stream(index);
+                let mut direct = Stream::new(seed, kind, position, index);
+                for _ in 0..4 {
+                    let value = expected.next_u64();
+                    assert_eq!(stream.next_u64(), value);
+                    assert_eq!(direct.next_u64(), value);
+                }
+            }
+        }
     }
 }

@@ -24,7 +24,7 @@ use crate::accum::{Accumulate, Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Method, WalkMode};
 use crate::light::Light;
-use crate::rng::{Stream, StreamKind};
+use crate::rng::{Stream, StreamKind, StreamPrefix};
 use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
 use crate::slabs::FrameSlabs;
@@ -79,6 +79,22 @@ pub struct Renderer {
     min_r2: f64,
     /// Whether deposits take the AVX2 path ([`Partial::deposit`]; the same integers).
     avx: bool,
+    /// The light points `(s_p, t_p)` of the first [`LIGHT_POINT_TABLE`] indices, drawn once
+    /// rather than once per position (their streams depend on `p` alone); the same bits.
+    light_points: Vec<(f32, f32)>,
+    /// Per position `j`, what the walk streams of `(j, p)` share ([`StreamPrefix`]).
+    walk_streams: Vec<StreamPrefix>,
+}
+
+/// At most this many light points are kept drawn ([`Renderer::light_points`], 8 bytes each): a
+/// job with more paths per position draws the rest per path.
+pub const LIGHT_POINT_TABLE: u64 = 1 << 20;
+
+/// The light point `(s_p, t_p)` of index `p`, centred on the emitter: from the stream of `p`
+/// alone, so every position uses the same points (the paper's coherence).
+fn light_point(seed: u64, p: u64) -> (f32, f32) {
+    let mut stream = Stream::new(seed, StreamKind::LightPoint, 0, p);
+    (stream.next_f32() - 0.5, stream.next_f32() - 0.5)
 }
 
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
@@ -163,6 +179,9 @@ impl Renderer {
             .collect();
         let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
         let avx = crate::simd::use_avx();
+        let light_points = (0..settings.paths.min(LIGHT_POINT_TABLE)).map(|p| light_point(settings.seed, p)).collect();
+        let walk_streams =
+            (0..light.poses.len() as u64).map(|j| StreamPrefix::new(settings.seed, StreamKind::Walk, j)).collect();
         Renderer {
             scene,
             accel,
@@ -176,6 +195,8 @@ impl Renderer {
             phi_ref,
             min_r2,
             avx,
+            light_points,
+            walk_streams,
         }
     }
 
@@ -278,9 +299,11 @@ impl Renderer {
     /// Step 1 of path `(j, p)`: its light point `x_j(s_p, t_p)` (from the stream of `p` alone,
     /// shared by every position), its cosine direction at pose `j`, and its walk stream.
     fn start_with_stream(&self, j: usize, p: u64) -> (Vec3, Vec3, (f32, f32), Stream) {
-        let mut light_point = Stream::new(self.settings.seed, StreamKind::LightPoint, 0, p);
-        let (s, t) = (light_point.next_f32() - 0.5, light_point.next_f32() - 0.5);
-        let mut rng = Stream::new(self.settings.seed, StreamKind::Walk, j as u64, p);
+        let (s, t) = match self.light_points.get(p as usize) {
+            Some(&st) => st,
+            None => light_point(self.settings.seed, p),
+        };
+        let mut rng = self.walk_streams[j].stream(p);
         let pose = &self.light.poses[j];
         let direction = cosine_hemisphere(pose.normal, &mut rng);
         (pose.point(s, t), direction, (s, t), rng)

@@ -142,7 +142,7 @@ mod tests {
         let bundle = crate::Bundle::embedded();
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         let accel = crate::bvh::Accel::build(&scene);
-        let (planes, plane_of_patch) = accel.ray_planes(&scene);
+        let (_, plane_of_patch) = accel.ray_planes(&scene);
         let surfaces = Surfaces::new(&scene, &plane_of_patch);
         assert!(matches!(surfaces, Surfaces::Shared { .. }), "the Cornell box's walls share surfaces");
         for (i, patch) in scene.patches.iter().enumerate() {
