@@ -543,3 +543,26 @@ impl Renderer {
         out
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Light points past the table are drawn per path with the same bits: a renderer whose table
+    /// holds only the first few gives the same partial, classical and reuse.
+    #[test]
+    fn light_points_past_the_table_give_the_same_bits() {
+        let bundle = crate::Bundle::embedded();
+        let job = bundle.job().unwrap();
+        for method in [Method::Classical, Method::Reuse] {
+            let settings = Settings { method, paths: 200, ..job.settings() };
+            let mut renderer = Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings);
+            assert_eq!(renderer.light_points.len(), 200);
+            let tabled = renderer.trace_range(0..renderer.total_paths(), None);
+            renderer.light_points.truncate(7);
+            let drawn = renderer.trace_range(0..renderer.total_paths(), None);
+            assert!(tabled.stats.hits > 1000, "{method:?}: the walks should hit");
+            assert_eq!(tabled, drawn, "{method:?}");
+        }
+    }
+}
