@@ -68,6 +68,41 @@ impl Accel {
         blocked: &mut Vec<bool>,
         scratch: &mut PacketScratch,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx {
+            // SAFETY: `avx` is set only where the CPU has AVX2 and FMA (`Accel::build`).
+            return unsafe { self.occluded_many_avx(from, from_plane, planes, targets, blocked, scratch) };
+        }
+        self.occluded_many_with(from, from_plane, planes, targets, blocked, scratch)
+    }
+
+    /// [`Accel::occluded_many`] compiled for AVX2: the segments are gathered with three-operand
+    /// instructions (the SSE build copied registers around every one). The same IEEE operations
+    /// (no fused multiply-adds), so the same rays.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn occluded_many_avx(
+        &self,
+        from: Vec3,
+        from_plane: &Plane,
+        planes: &[Plane],
+        targets: &[ShadowTarget],
+        blocked: &mut Vec<bool>,
+        scratch: &mut PacketScratch,
+    ) {
+        self.occluded_many_with(from, from_plane, planes, targets, blocked, scratch)
+    }
+
+    #[inline(always)]
+    fn occluded_many_with(
+        &self,
+        from: Vec3,
+        from_plane: &Plane,
+        planes: &[Plane],
+        targets: &[ShadowTarget],
+        blocked: &mut Vec<bool>,
+        scratch: &mut PacketScratch,
+    ) {
         blocked.clear();
         blocked.resize(targets.len(), false);
         scratch.rays.clear();
