@@ -88,7 +88,7 @@ pub struct Renderer {
 
 /// At most this many light points are kept drawn ([`Renderer::light_points`], 8 bytes each): a
 /// job with more paths per position draws the rest per path.
-pub const LIGHT_POINT_TABLE: u64 = 1 << 20;
+const LIGHT_POINT_TABLE: u64 = 1 << 20;
 
 /// The light point `(s_p, t_p)` of index `p`, centred on the emitter: from the stream of `p`
 /// alone, so every position uses the same points (the paper's coherence).
@@ -545,24 +545,33 @@ impl Renderer {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// Traces every path of the embedded Cornell box at `paths` per position, classical and
+    /// reuse, once as built and once after `change`; asserts that the walks hit and that both
+    /// partials are the same bits.
+    pub(crate) fn assert_same_bits_after(paths: u64, change: impl Fn(&mut Renderer)) {
+        let bundle = crate::Bundle::embedded();
+        let job = bundle.job().unwrap();
+        for method in [Method::Classical, Method::Reuse] {
+            let settings = Settings { method, paths, ..job.settings() };
+            let mut renderer = Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings);
+            let before = renderer.trace_range(0..renderer.total_paths(), None);
+            change(&mut renderer);
+            let after = renderer.trace_range(0..renderer.total_paths(), None);
+            assert!(before.stats.hits > 1000, "{method:?}: the walks should hit");
+            assert_eq!(before, after, "{method:?}");
+        }
+    }
 
     /// Light points past the table are drawn per path with the same bits: a renderer whose table
     /// holds only the first few gives the same partial, classical and reuse.
     #[test]
     fn light_points_past_the_table_give_the_same_bits() {
-        let bundle = crate::Bundle::embedded();
-        let job = bundle.job().unwrap();
-        for method in [Method::Classical, Method::Reuse] {
-            let settings = Settings { method, paths: 200, ..job.settings() };
-            let mut renderer = Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings);
+        assert_same_bits_after(200, |renderer| {
             assert_eq!(renderer.light_points.len(), 200);
-            let tabled = renderer.trace_range(0..renderer.total_paths(), None);
             renderer.light_points.truncate(7);
-            let drawn = renderer.trace_range(0..renderer.total_paths(), None);
-            assert!(tabled.stats.hits > 1000, "{method:?}: the walks should hit");
-            assert_eq!(tabled, drawn, "{method:?}");
-        }
+        });
     }
 }

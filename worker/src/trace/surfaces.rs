@@ -170,18 +170,10 @@ mod tests {
     /// one surface per patch.
     #[test]
     fn walks_give_the_same_bits_with_either_layout() {
-        let bundle = crate::Bundle::embedded();
-        let job = bundle.job().unwrap();
-        for method in [crate::job::Method::Classical, crate::job::Method::Reuse] {
-            let settings = super::super::Settings { method, paths: 300, ..job.settings() };
-            let mut renderer = super::super::Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings);
+        super::super::tests::assert_same_bits_after(300, |renderer| {
             assert!(matches!(renderer.surfaces, Surfaces::Shared { .. }));
-            let shared = renderer.trace_range(0..renderer.total_paths(), None);
             let direct: Vec<Surface> = (0..renderer.patches()).map(|i| *renderer.surfaces.get(i)).collect();
             renderer.surfaces = Surfaces::Direct(direct);
-            let direct = renderer.trace_range(0..renderer.total_paths(), None);
-            assert!(shared.stats.hits > 1000, "{method:?}: the walks should hit");
-            assert_eq!(shared, direct, "{method:?}");
-        }
+        });
     }
 }
