@@ -7,6 +7,7 @@
 #[cfg(target_arch = "x86_64")]
 use super::triangle::{moller8, splat8};
 use super::triangle::{Ray, Rays4, Tri4};
+use super::Plane;
 use glam::Vec4;
 
 /// Blocks a leaf may span.
@@ -18,6 +19,9 @@ pub trait LeafTest {
     /// `t` per lane of `blocks` (lanes `4 b..4 b + 4` from `blocks[b]`; `INFINITY` for a miss or
     /// a missing block) and the mask of lanes hit at `t <= best`.
     fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32);
+    /// The lanes of `blocks` whose primitive lies in `plane` (within `eps`): the lanes of
+    /// [`super::excluded_lanes`], with the same operations lane by lane.
+    fn excluded(&self, blocks: &[Tri4], plane: &Plane, eps: f32) -> u32;
 }
 
 /// Four lanes per SSE register: the blocks one after the other.
@@ -40,6 +44,11 @@ impl LeafTest for SseLeaf {
             ts[4 * b..4 * b + 4].copy_from_slice(&t.to_array());
         }
         (ts, mask)
+    }
+
+    #[inline(always)]
+    fn excluded(&self, blocks: &[Tri4], plane: &Plane, eps: f32) -> u32 {
+        super::excluded_lanes(blocks, plane, eps)
     }
 }
 
@@ -82,9 +91,7 @@ impl LeafTest for AvxLeaf {
         };
         // SAFETY: as in `new`.
         unsafe {
-            let pair = |row: fn(&Tri4) -> &[Vec4; 3]| -> [__m256; 3] {
-                std::array::from_fn(|axis| _mm256_set_m128(row(b)[axis].into(), row(a)[axis].into()))
-            };
+            let pair = |row: fn(&Tri4) -> &[Vec4; 3]| pair_rows(a, b, row);
             let (v0, e1, e2) = (pair(|x| &x.v0), pair(|x| &x.e1), pair(|x| &x.e2));
             let w = _mm256_set_m128(b.w.into(), a.w.into());
             let (t, hit) = moller8(self.origin, self.direction, [v0, e1, e2], w, self.tmin, self.tmax);
@@ -97,6 +104,50 @@ impl LeafTest for AvxLeaf {
             (ts, _mm256_movemask_ps(within) as u32)
         }
     }
+
+    /// [`Tri4::in_plane`] of both blocks in one register: a leaf's hits are asked about in one
+    /// eight-lane test rather than two four-lane ones.
+    #[inline(always)]
+    fn excluded(&self, blocks: &[Tri4], plane: &Plane, eps: f32) -> u32 {
+        use std::arch::x86_64::*;
+        let (a, b, lanes) = match blocks {
+            [a] => (a, a, 0x0f),
+            [a, b] => (a, b, 0xff),
+            _ => unreachable!("a leaf spans one or two blocks"),
+        };
+        // SAFETY: as in `new`.
+        unsafe {
+            let (normals, v0) = (pair_rows(a, b, Tri4::normals), pair_rows(a, b, |x| &x.v0));
+            let normal = splat8(plane.normal);
+            let abs = |x| _mm256_andnot_ps(_mm256_set1_ps(-0.0), x);
+            let parallel = _mm256_cmp_ps::<_CMP_GT_OQ>(abs(dot8(normals, normal)), _mm256_set1_ps(super::PARALLEL));
+            let offset = _mm256_sub_ps(dot8(normal, v0), _mm256_set1_ps(plane.offset));
+            let near = _mm256_cmp_ps::<_CMP_LT_OQ>(abs(offset), _mm256_set1_ps(eps));
+            _mm256_movemask_ps(_mm256_and_ps(parallel, near)) as u32 & lanes
+        }
+    }
+}
+
+/// One row of `a` in the lower half of each register and of `b` in the upper.
+///
+/// # Safety
+/// Only inside functions compiled with AVX.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn pair_rows(a: &Tri4, b: &Tri4, row: fn(&Tri4) -> &[Vec4; 3]) -> [std::arch::x86_64::__m256; 3] {
+    use std::arch::x86_64::_mm256_set_m128;
+    std::array::from_fn(|axis| _mm256_set_m128(row(b)[axis].into(), row(a)[axis].into()))
+}
+
+/// `x . y` lane by lane, in [`super::triangle::dot`]'s order (no fused multiply-adds).
+///
+/// # Safety
+/// Only inside functions compiled with AVX.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn dot8(x: [std::arch::x86_64::__m256; 3], y: [std::arch::x86_64::__m256; 3]) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::{_mm256_add_ps, _mm256_mul_ps};
+    _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(x[0], y[0]), _mm256_mul_ps(x[1], y[1])), _mm256_mul_ps(x[2], y[2]))
 }
 
 #[cfg(test)]
@@ -150,5 +201,49 @@ mod tests {
             hits += sse.1.count_ones();
         }
         assert!(hits > 5_000, "only {hits} lane hits: the test rays are not meaningful");
+    }
+
+    /// The AVX leaf test excludes the same lanes as `excluded_lanes`, for leaves of one block and
+    /// of two, against planes through a primitive (its own, tilted, shifted by about the
+    /// tolerance) and random ones.
+    #[test]
+    fn avx_exclusion_matches_the_blocks() {
+        #[cfg(target_arch = "x86_64")]
+        if crate::simd::avx_available() {
+            // SAFETY: AVX2 and FMA were just detected.
+            unsafe { compare_exclusions() };
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn compare_exclusions() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(23);
+        let eps = 1e-3;
+        let (mut excluded, mut kept) = (0, 0);
+        for round in 0..20_000 {
+            let (a, b, c) = (point(&mut rng), point(&mut rng), point(&mut rng));
+            // Every other primitive shares the first one's plane, up to a small tilt or shift.
+            let prims: Vec<Tri> = (0..1 + rng.next_u32() % 8)
+                .map(|i| {
+                    let shift = if i % 2 == 0 { Vec3A::ZERO } else { Vec3A::splat(point(&mut rng).x * 4e-3) };
+                    Tri::new(a + point(&mut rng) * 0.2 + shift, b + shift, c + shift, i)
+                })
+                .collect();
+            let blocks: Vec<Tri4> = prims.chunks(4).map(Tri4::new).collect();
+            let normal = match round % 3 {
+                0 => prims[0].normal,
+                1 => (prims[0].normal + point(&mut rng) * 1e-2).normalize(),
+                _ => point(&mut rng).normalize(),
+            };
+            let plane = Plane::new(normal.into(), (prims[0].v0 + normal * point(&mut rng).x * 4e-3).into());
+            let ray = Ray { origin: Vec3A::ZERO, direction: Vec3A::X, tmin: 0.0, tmax: 1.0 };
+            let lanes = (1u32 << prims.len()) - 1;
+            let want = crate::bvh::excluded_lanes(&blocks, &plane, eps) & lanes;
+            assert_eq!(AvxLeaf::new(&ray).excluded(&blocks, &plane, eps), want, "AVX, round {round}");
+            excluded += want.count_ones();
+            kept += lanes.count_ones() - want.count_ones();
+        }
+        assert!(excluded > 5_000 && kept > 5_000, "{excluded} lanes excluded, {kept} kept: not a meaningful mix");
     }
 }

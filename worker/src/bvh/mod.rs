@@ -296,12 +296,6 @@ impl Accel {
         excluded_block(block, plane, self.plane_eps)
     }
 
-    /// [`Accel::excluded`] for the lanes of a leaf's blocks (lanes `4 b..` from block `b`).
-    #[inline(always)]
-    fn excluded_lanes(&self, blocks: &[Tri4], plane: &Plane) -> u32 {
-        excluded_lanes(blocks, plane, self.plane_eps)
-    }
-
     /// The blocks of the leaf of `count` primitives starting at block `first`.
     #[inline(always)]
     fn leaf_blocks(&self, first: usize, count: usize) -> &[Tri4] {
@@ -399,7 +393,7 @@ impl Accel {
                 tally.leaf();
                 let (ts, mut lanes) = leaf.hits(blocks, best_t);
                 if lanes != 0 {
-                    lanes &= !self.excluded_lanes(blocks, skip);
+                    lanes &= !leaf.excluded(blocks, skip, self.plane_eps);
                 }
                 while lanes != 0 {
                     let lane = lanes.trailing_zeros() as usize;
@@ -487,7 +481,10 @@ impl Accel {
                 let blocks = self.leaf_blocks(first, count);
                 let (_, hits) = leaf.hits(blocks, f32::INFINITY);
                 hits != 0
-                    && hits & !self.excluded_lanes(blocks, from_plane) & !self.excluded_lanes(blocks, to_plane) != 0
+                    && hits
+                        & !leaf.excluded(blocks, from_plane, self.plane_eps)
+                        & !leaf.excluded(blocks, to_plane, self.plane_eps)
+                        != 0
             },
         )
     }

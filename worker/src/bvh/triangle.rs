@@ -192,6 +192,12 @@ impl Tri4 {
         (above | below).bitmask()
     }
 
+    /// [`Tri::normal`] per lane.
+    #[inline(always)]
+    pub fn normals(&self) -> &[Vec4; 3] {
+        &self.normal
+    }
+
     /// The lanes whose triangle lies in `plane` (within `eps`): `Accel::excluded` lane by lane,
     /// with the same operations.
     #[inline(always)]
