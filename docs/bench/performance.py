@@ -2,7 +2,8 @@
 """Regenerates docs/performance.md: relight's ray engine and reuse loop against bare Embree,
 all measured in one run on this machine (ratios, not seconds).
 
-    cargo build --release && python3 docs/bench/performance.py      (needs numpy and embreex from PyPI)
+    cargo build --release && python3 docs/bench/performance.py      (needs numpy and embreex from PyPI;
+                                                                     perf and valgrind for the profiles)
 
 It times the release binaries, which the README and the Docker image run.
 """
@@ -166,6 +167,42 @@ lines += ["## The whole pipeline", "",
           f"{paired_shadow[0]:.2f}–{paired_shadow[-1]:.2f}.",
           f"- Peak memory: classical {c['peak_rss_mib']:.0f} MiB, reuse {r['peak_rss_mib']:.0f} MiB "
           f"({c['patches']} patches x {c['frames']} frames).", ""]
+
+
+def instructions(method, paths):
+    """Instructions inside the walk (`Renderer::walk_avx` and all it calls) per function of a
+    one-thread render, counted by callgrind, and the render's report."""
+    out, profile = tmp / f"cg-{method}", tmp / f"cg-{method}.out"
+    sh(["valgrind", "--tool=callgrind", "--toggle-collect=*Renderer::walk_avx*", f"--callgrind-out-file={profile}",
+        relight, "render", str(paper), "--method", method, "--threads", "1", "--paths", str(paths), "--quiet", "--out", str(out)])
+    report = json.loads((out / "run.json").read_text())
+    inclusive = {}
+    for line in sh(["callgrind_annotate", "--inclusive=yes", "--threshold=100", str(profile)]).splitlines():
+        m = re.match(r"\s*([0-9,]+) \(\s*[0-9.]+%\)\s+(.*)", line)
+        if m:
+            for name in ["Renderer::walk_avx", "reuse_weights_avx", "occluded_many_avx", "deposit_avx"]:
+                if re.search(rf"(::|>::){name}( |$)", m.group(2)):
+                    inclusive[name] = max(inclusive.get(name, 0), int(m.group(1).replace(",", "")))
+    return inclusive, report
+
+
+# The same two goals in instructions (callgrind): free of the machine's speed, which moves the
+# timed shares above by a third between runs (the reuse loop's memory traffic suffers more from
+# a busy neighbour than the classical walk).
+try:
+    (ci, cr), (ri, rr) = instructions("classical", 300), instructions("reuse", 300)
+    per_ray = ci["Renderer::walk_avx"] / cr["rays_nearest"]
+    share = lambda count: count / rr["rays_shadow"] / per_ray
+    packets, weights = ri["occluded_many_avx"], ri["reuse_weights_avx"] - ri["occluded_many_avx"]
+    everything = ri["Renderer::walk_avx"] - per_ray * rr["rays_nearest"]
+    lines += ["In instructions (callgrind, N = 300, inside the walk): a classical nearest-hit ray, everything included, takes "
+              f"**{per_ray:.0f}**. Per reuse shadow ray, as a fraction of that: the shadow packets themselves (segments, "
+              f"grouping, traversal) **{share(packets):.2f}**, the weights' own arithmetic {share(weights):.2f}, the n deposits "
+              f"{share(ri.get('deposit_avx', 0)):.2f}; all of the reuse loop's extra work {share(everything):.2f}. Fewer "
+              "instructions are not proportionally less time here: the shadow work runs more instructions per second "
+              "than traversal does.", ""]
+except (subprocess.CalledProcessError, FileNotFoundError, KeyError) as why:
+    lines += [f"(callgrind unavailable: {why})", ""]
 
 # Time per path vs n and vs patch count.
 lines += ["## Time per path", "", "| n (frames) | reuse: µs per path id | shadow rays per path | peak MiB |", "|---|---|---|---|"]
