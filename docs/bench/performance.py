@@ -85,10 +85,10 @@ paper = root / "scenes/paper/job.toml"
 classical_runs, reuse_runs, paper_embree_walk = [], [], []
 for scene in ["paper", "cornell", "tilted"]:
     d = tmp / f"bench-{scene}"
-    # Alternate the two engines (three rounds, five on the paper scene, whose rounds also run the
+    # Alternate the two engines (three rounds, nine on the paper scene, whose rounds also run the
     # pipeline) and keep each one's best: the machine is noisy.
     runs = []
-    for _ in range(5 if scene == "paper" else 3):
+    for _ in range(9 if scene == "paper" else 3):
         runs.append((json.loads(sh([relight, "bench", str(jobs[scene]), "--out", str(d), "--rays", "500000"])),
                      json.loads(sh(["python3", str(root / "docs/bench/embree.py"), str(d)]))))
         if scene == "paper":
