@@ -20,8 +20,9 @@ pub trait LeafTest {
     /// a missing block) and the mask of lanes hit at `t <= best`.
     fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32);
     /// The lanes of `blocks` whose primitive lies in `plane` (within `eps`): the lanes of
-    /// [`super::excluded_lanes`], with the same operations lane by lane.
-    fn excluded(&self, blocks: &[Tri4], plane: &Plane, eps: f32) -> u32;
+    /// [`super::excluded_lanes`], with the same operations lane by lane. A property of the
+    /// blocks alone (no ray), here so that it takes the same instruction set as the hits.
+    fn excluded(blocks: &[Tri4], plane: &Plane, eps: f32) -> u32;
 }
 
 /// Four lanes per SSE register: the blocks one after the other.
@@ -47,7 +48,7 @@ impl LeafTest for SseLeaf {
     }
 
     #[inline(always)]
-    fn excluded(&self, blocks: &[Tri4], plane: &Plane, eps: f32) -> u32 {
+    fn excluded(blocks: &[Tri4], plane: &Plane, eps: f32) -> u32 {
         super::excluded_lanes(blocks, plane, eps)
     }
 }
@@ -82,13 +83,8 @@ impl LeafTest for AvxLeaf {
     #[inline(always)]
     fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32) {
         use std::arch::x86_64::*;
-        // A leaf of one block takes it in both halves, and the upper half's lanes are masked
-        // off: the ray's state stays eight AVX registers, with no SSE copy of it beside them.
-        let (a, b, upper) = match blocks {
-            [a] => (a, a, 0),
-            [a, b] => (a, b, -1),
-            _ => unreachable!("a leaf spans one or two blocks"),
-        };
+        let (a, b, two) = halves(blocks);
+        let upper = if two { -1 } else { 0 };
         // SAFETY: as in `new`.
         unsafe {
             let pair = |row: fn(&Tri4) -> &[Vec4; 3]| pair_rows(a, b, row);
@@ -108,16 +104,13 @@ impl LeafTest for AvxLeaf {
     /// [`Tri4::in_plane`] of both blocks in one register: a leaf's hits are asked about in one
     /// eight-lane test rather than two four-lane ones.
     #[inline(always)]
-    fn excluded(&self, blocks: &[Tri4], plane: &Plane, eps: f32) -> u32 {
+    fn excluded(blocks: &[Tri4], plane: &Plane, eps: f32) -> u32 {
         use std::arch::x86_64::*;
-        let (a, b, lanes) = match blocks {
-            [a] => (a, a, 0x0f),
-            [a, b] => (a, b, 0xff),
-            _ => unreachable!("a leaf spans one or two blocks"),
-        };
+        let (a, b, two) = halves(blocks);
+        let lanes = if two { 0xff } else { 0x0f };
         // SAFETY: as in `new`.
         unsafe {
-            let (normals, v0) = (pair_rows(a, b, Tri4::normals), pair_rows(a, b, |x| &x.v0));
+            let (normals, v0) = (pair_rows(a, b, |x| &x.normal), pair_rows(a, b, |x| &x.v0));
             let normal = splat8(plane.normal);
             let abs = |x| _mm256_andnot_ps(_mm256_set1_ps(-0.0), x);
             let parallel = _mm256_cmp_ps::<_CMP_GT_OQ>(abs(dot8(normals, normal)), _mm256_set1_ps(super::PARALLEL));
@@ -125,6 +118,19 @@ impl LeafTest for AvxLeaf {
             let near = _mm256_cmp_ps::<_CMP_LT_OQ>(abs(offset), _mm256_set1_ps(eps));
             _mm256_movemask_ps(_mm256_and_ps(parallel, near)) as u32 & lanes
         }
+    }
+}
+
+/// A leaf's blocks as the two halves of the AVX registers, and whether there are two: a leaf of
+/// one block takes it in both halves, and the callers mask the upper half's lanes off (the
+/// ray's state then stays eight AVX registers, with no SSE copy of it beside them).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn halves(blocks: &[Tri4]) -> (&Tri4, &Tri4, bool) {
+    match blocks {
+        [a] => (a, a, false),
+        [a, b] => (a, b, true),
+        _ => unreachable!("a leaf spans one or two blocks"),
     }
 }
 
@@ -237,10 +243,9 @@ mod tests {
                 _ => point(&mut rng).normalize(),
             };
             let plane = Plane::new(normal.into(), (prims[0].v0 + normal * point(&mut rng).x * 4e-3).into());
-            let ray = Ray { origin: Vec3A::ZERO, direction: Vec3A::X, tmin: 0.0, tmax: 1.0 };
             let lanes = (1u32 << prims.len()) - 1;
             let want = crate::bvh::excluded_lanes(&blocks, &plane, eps) & lanes;
-            assert_eq!(AvxLeaf::new(&ray).excluded(&blocks, &plane, eps), want, "AVX, round {round}");
+            assert_eq!(AvxLeaf::excluded(&blocks, &plane, eps), want, "AVX, round {round}");
             excluded += want.count_ones();
             kept += lanes.count_ones() - want.count_ones();
         }

@@ -393,7 +393,7 @@ impl Accel {
                 tally.leaf();
                 let (ts, mut lanes) = leaf.hits(blocks, best_t);
                 if lanes != 0 {
-                    lanes &= !leaf.excluded(blocks, skip, self.plane_eps);
+                    lanes &= !L::excluded(blocks, skip, self.plane_eps);
                 }
                 while lanes != 0 {
                     let lane = lanes.trailing_zeros() as usize;
@@ -482,8 +482,8 @@ impl Accel {
                 let (_, hits) = leaf.hits(blocks, f32::INFINITY);
                 hits != 0
                     && hits
-                        & !leaf.excluded(blocks, from_plane, self.plane_eps)
-                        & !leaf.excluded(blocks, to_plane, self.plane_eps)
+                        & !L::excluded(blocks, from_plane, self.plane_eps)
+                        & !L::excluded(blocks, to_plane, self.plane_eps)
                         != 0
             },
         )

@@ -122,7 +122,7 @@ pub struct Tri4 {
     pub(super) w: Vec4,
     pub patch: [u32; 4],
     /// [`Tri::normal`] per lane.
-    normal: [Vec4; 3],
+    pub(super) normal: [Vec4; 3],
 }
 
 impl Tri4 {
@@ -190,12 +190,6 @@ impl Tri4 {
         let above = at_from.cmpgt(m) & (at_centre - reach).cmpgt(m);
         let below = at_from.cmplt(-m) & (at_centre + reach).cmplt(-m);
         (above | below).bitmask()
-    }
-
-    /// [`Tri::normal`] per lane.
-    #[inline(always)]
-    pub fn normals(&self) -> &[Vec4; 3] {
-        &self.normal
     }
 
     /// The lanes whose triangle lies in `plane` (within `eps`): `Accel::excluded` lane by lane,
