@@ -109,6 +109,75 @@ fn a_tiny_closed_room_leaks_no_rays() {
     assert_eq!(partial.stats.escaped, 0, "rays escaped a closed room of side {scale}");
 }
 
+/// A room's answers depend neither on where it stands nor on its coordinates' last digits. The
+/// unit room, tilted (so that no wall is axis-aligned and every coordinate rounds), is rendered
+/// as it is, moved 10 km from the world's origin (where f32 coordinates have a 1 mm grain: the
+/// scene is measured from its own centre, `Scene::origin`), and with every vertex moved by up
+/// to 1e-5, the rounding of a file written with 5 or 6 significant digits (its walls' cells
+/// then lie in planes up to 1e-5 apart, and before `PlaneClasses::of` checked them, a ray that
+/// re-hit its own cell turned back out through its wall: 7 % of rays leaked). None leaks a ray, and each agrees with the room as it is (independent seeds;
+/// mean z^2 in [0.6, 1.6], max |z| < 6 over 216 patches x 3 channels x 3 frames).
+#[test]
+fn a_room_far_from_the_origin_or_with_rounded_coordinates_is_the_same_room() {
+    let rotation = glam::DQuat::from_axis_angle(glam::DVec3::ONE.normalize(), 20f64.to_radians());
+    let place = |p: [f64; 3], offset: f64| {
+        let centre = glam::DVec3::splat(0.5);
+        (rotation * (glam::DVec3::from_array(p) - centre) + centre + offset).to_array()
+    };
+    // Each room: its vertices' and light centres' text, from a point of the unit room.
+    let room_at = |name: &str, seed: u64, write: &dyn Fn([f64; 3]) -> String| {
+        let obj: String = box_room_obj(6)
+            .lines()
+            .map(|line| match line.strip_prefix("v ") {
+                Some(rest) => {
+                    let v: Vec<f64> = rest.split(' ').map(|x| x.parse().unwrap()).collect();
+                    format!("v {}\n", write([v[0], v[1], v[2]]))
+                }
+                None => format!("{line}\n"),
+            })
+            .collect();
+        let edge = |e: [f64; 3]| {
+            let e = rotation * glam::DVec3::from_array(e);
+            format!("[{:?}, {:?}, {:?}]", e.x, e.y, e.z)
+        };
+        let centres: Vec<String> =
+            THREE.iter().map(|p| format!("[{}]", write(p.map(|x| x as f64)).replace(' ', ", "))).collect();
+        let light = format!(
+            "u = {}\nv = {}\npower = [10.0, 10.0, 10.0]\npositions = [{}]\n",
+            edge([0.2, 0.0, 0.0]),
+            edge([0.0, 0.0, 0.2]),
+            centres.join(", ")
+        );
+        let r = renderer(&bundle(name, &job_text("reuse", 16_000, seed, "", &light), &obj, &coloured_mtl()));
+        assert_eq!(trace(&r, 2, 1 << 40).stats.escaped, 0, "{name}: rays escaped a closed room");
+        r
+    };
+    let exact = |offset: f64| {
+        move |p: [f64; 3]| {
+            let [x, y, z] = place(p, offset);
+            format!("{x:?} {y:?} {z:?}")
+        }
+    };
+    // Every coordinate moved by up to 1e-5, the same at a corner its cells share (no cracks).
+    let jittered = |p: [f64; 3]| {
+        let grid = p.map(|x| (x * 6.0).round() as u64);
+        let [x, y, z] = place(p, 0.0);
+        let jitter = |axis: u64| {
+            let h = relight_engine::rng::splitmix64(grid[0] << 40 ^ grid[1] << 20 ^ grid[2] ^ axis << 60);
+            (h >> 11) as f64 / (1u64 << 53) as f64 * 2e-5 - 1e-5
+        };
+        format!("{:?} {:?} {:?}", x + jitter(1), y + jitter(2), z + jitter(3))
+    };
+    let tilted = room_at("tilted", 41, &exact(0.0));
+    let reference = block_estimates(&tilted, BLOCKS);
+    let far = room_at("far", 42, &exact(1e4));
+    assert_ne!(far.scene.origin, glam::DVec3::ZERO, "the far room is measured from its own centre");
+    assert_eq!(tilted.scene.origin, glam::DVec3::ZERO, "a room near the origin keeps its coordinates");
+    assert_estimates_agree("10 km away", &block_estimates(&far, BLOCKS), &reference);
+    let jittered = room_at("jittered", 43, &jittered);
+    assert_estimates_agree("jittered by 1e-5", &block_estimates(&jittered, BLOCKS), &reference);
+}
+
 /// Check 4: with black walls only the direct term remains; both estimators agree with the
 /// patch means of Lambert's contour formula (reference quadrature error below 1e-4 relative).
 #[test]

@@ -49,7 +49,10 @@ pub struct View {
 impl View {
     pub fn new(renderer: &Renderer, camera: &Camera) -> View {
         let (patch_corners, corner_count) = corner_table(renderer);
-        let forward = (camera.look_at - camera.eye).normalize();
+        // The camera is given in world coordinates; the scene may be measured from an origin of
+        // its own (`Scene::origin`).
+        let eye = (camera.eye.as_dvec3() - renderer.scene.origin).as_vec3();
+        let forward = (camera.look_at.as_dvec3() - camera.eye.as_dvec3()).normalize().as_vec3();
         let right = forward.cross(camera.up).normalize();
         let up = right.cross(forward);
         let tan_half = (camera.fov_y_deg.to_radians() * 0.5).tan();
@@ -60,7 +63,7 @@ impl View {
                 let (x, y) = (i % sw, i / sw);
                 let px = ((x as f32 + 0.5) / sw as f32 * 2.0 - 1.0) * tan_half * aspect;
                 let py = (1.0 - (y as f32 + 0.5) / sh as f32 * 2.0) * tan_half;
-                (camera.eye, (forward + px * right + py * up).normalize())
+                (eye, (forward + px * right + py * up).normalize())
             })
             .collect();
         let samples = rays

@@ -193,7 +193,7 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     let middle = *file.paths.get(file.paths.len() / 2).unwrap_or(&1000);
     for &n in &file.n_values {
         let n = n.min(base.poses.len()).max(1);
-        let light = Light::new(base.poses[..n].to_vec());
+        let light = base.first(n);
         let sub =
             Reference { b: reference.b[..n * study.scene.patches.len() * 3].to_vec(), variance: reference.variance };
         for method in [Method::Classical, Method::Reuse] {
@@ -323,7 +323,8 @@ impl Study {
             reference::Solver::new(&self.scene, &ff)
         });
         let mut b = Vec::with_capacity(light.poses.len() * self.scene.patches.len() * 3);
-        for pose in &light.poses {
+        // In the scene's own coordinates, as a renderer takes it (`Scene::origin`).
+        for pose in &light.relative_to(self.scene.origin).poses {
             let h = solver.solve(&reference::direct_irradiance(&self.scene, pose));
             for (patch, hh) in self.scene.patches.iter().zip(h) {
                 for c in 0..3 {

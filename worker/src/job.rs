@@ -335,7 +335,7 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
         (Some(list), None) => list
             .iter()
             .enumerate()
-            .map(|(i, p)| vec3(path, &format!("light.positions[{i}]"), *p))
+            .map(|(i, p)| Ok((vec3(path, &format!("light.positions[{i}]"), *p)?, glam::DVec3::from_array(*p))))
             .collect::<Result<Vec<_>>>()?,
         (None, Some(p)) => {
             if p.frames < 1 || p.frames as usize > MAX_FRAMES {
@@ -343,8 +343,16 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
             }
             let from = vec3(path, "light.path.from", p.from)?;
             let to = vec3(path, "light.path.to", p.to)?;
+            let exact = (glam::DVec3::from_array(p.from), glam::DVec3::from_array(p.to));
             let n = p.frames as usize;
-            (0..n).map(|k| if n == 1 { from } else { from.lerp(to, k as f32 / (n - 1) as f32) }).collect()
+            let at = |k: usize| {
+                if n == 1 {
+                    (from, exact.0)
+                } else {
+                    (from.lerp(to, k as f32 / (n - 1) as f32), exact.0.lerp(exact.1, k as f64 / (n - 1) as f64))
+                }
+            };
+            (0..n).map(at).collect()
         }
     };
     if centres.is_empty() {
@@ -381,6 +389,7 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
             Some((axis.as_dvec3().normalize(), t.degrees.to_radians()))
         }
     };
+    let (centres, exact_centres): (Vec<Vec3>, Vec<glam::DVec3>) = centres.into_iter().unzip();
     let poses = centres
         .into_iter()
         .zip(powers)
@@ -397,7 +406,7 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
             LightPose::new(centre, u, v, power)
         })
         .collect();
-    Ok(Light::new(poses))
+    Ok(Light::with_exact_centres(poses, exact_centres))
 }
 
 fn camera_from_file(path: &Path, file: &CameraFile) -> Result<Camera> {

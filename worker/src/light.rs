@@ -4,7 +4,7 @@
 //! `[-1/2, 1/2]^2` is `x_k(s, t) = c_k + s u_k + t v_k`. It emits from the side `u_k x v_k` only
 //! and is not geometry: it neither blocks nor reflects.
 
-use glam::Vec3;
+use glam::{DVec3, Vec3};
 
 /// The light in one frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -44,12 +44,40 @@ impl LightPose {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Light {
     pub poses: Vec<LightPose>,
+    /// Each pose's centre as the job gives it, in f64 (the poses hold it rounded to f32): what
+    /// [`Light::relative_to`] moves.
+    pub exact_centres: Vec<DVec3>,
 }
 
 impl Light {
     pub fn new(poses: Vec<LightPose>) -> Self {
+        let exact_centres = poses.iter().map(|pose| pose.centre.as_dvec3()).collect();
+        Light::with_exact_centres(poses, exact_centres)
+    }
+
+    /// A light whose centres, before rounding to f32, were `exact_centres`.
+    pub fn with_exact_centres(poses: Vec<LightPose>, exact_centres: Vec<DVec3>) -> Self {
         assert!(!poses.is_empty(), "a light needs at least one frame (validated by the job reader)");
-        Light { poses }
+        assert_eq!(poses.len(), exact_centres.len(), "one exact centre per pose");
+        Light { poses, exact_centres }
+    }
+
+    /// The first `n` poses.
+    pub fn first(&self, n: usize) -> Light {
+        Light::with_exact_centres(self.poses[..n].to_vec(), self.exact_centres[..n].to_vec())
+    }
+
+    /// The light in the coordinates of a scene measured from `origin` ([`crate::scene::Scene::origin`]):
+    /// itself for the world's origin, else every centre moved in f64 and then rounded.
+    pub fn relative_to(&self, origin: DVec3) -> Light {
+        if origin == DVec3::ZERO {
+            return self.clone();
+        }
+        let exact_centres: Vec<DVec3> = self.exact_centres.iter().map(|&c| c - origin).collect();
+        let poses = (self.poses.iter().zip(&exact_centres))
+            .map(|(pose, centre)| LightPose { centre: centre.as_vec3(), ..*pose })
+            .collect();
+        Light::with_exact_centres(poses, exact_centres)
     }
 
     /// The largest power of any channel in any frame; deposits are stored relative to it.

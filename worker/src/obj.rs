@@ -6,7 +6,7 @@
 //! `o`, `g`, `s`, `l`, `p`. MTL: `newmtl`, `Kd`; every other MTL statement is ignored.
 
 use crate::error::{InputError, Result};
-use glam::Vec3;
+use glam::{DVec3, Vec3};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -33,7 +33,11 @@ pub struct ObjFace {
 #[derive(Clone, Debug, Default)]
 pub struct ObjMesh {
     pub path: PathBuf,
+    /// The vertices, each coordinate parsed as an f32.
     pub positions: Vec<Vec3>,
+    /// The same vertices parsed as f64: what a scene far from the world's origin measures from
+    /// an origin of its own ([`crate::scene::Scene::origin`]) before rounding to f32.
+    pub exact: Vec<DVec3>,
     pub faces: Vec<ObjFace>,
     pub materials: Vec<Material>,
 }
@@ -68,7 +72,9 @@ pub fn parse_obj(
                 if mesh.positions.len() >= MAX_VERTICES {
                     return Err(err(format!("more than {MAX_VERTICES} vertices")));
                 }
-                mesh.positions.push(parse_vertex(words).map_err(err)?);
+                let (position, exact) = parse_vertex(words).map_err(err)?;
+                mesh.positions.push(position);
+                mesh.exact.push(exact);
             }
             "f" => {
                 let Some(material) = current else {
@@ -111,14 +117,17 @@ fn rest_of_line<'a>(content: &'a str, keyword: &str) -> &'a str {
     content[keyword.len()..].trim()
 }
 
-fn parse_vertex<'a>(mut words: impl Iterator<Item = &'a str>) -> std::result::Result<Vec3, String> {
-    let mut xyz = [0.0f32; 3];
-    for (axis, slot) in xyz.iter_mut().enumerate() {
+/// A vertex's coordinates as f32 and as f64.
+fn parse_vertex<'a>(mut words: impl Iterator<Item = &'a str>) -> std::result::Result<(Vec3, DVec3), String> {
+    let (mut xyz, mut exact) = ([0.0f32; 3], [0.0f64; 3]);
+    for axis in 0..3 {
         let word = words.next().ok_or_else(|| format!("vertex needs 3 coordinates, found {axis}"))?;
-        *slot = parse_finite(word).map_err(|m| format!("vertex coordinate {}: {m}", axis + 1))?;
+        xyz[axis] = parse_finite(word).map_err(|m| format!("vertex coordinate {}: {m}", axis + 1))?;
+        // A finite f32 is a finite f64.
+        exact[axis] = word.parse().expect("a number as f32 is one as f64");
     }
     // An optional 4th component (w) is allowed by the format; colours after it are not ours.
-    Ok(Vec3::from_array(xyz))
+    Ok((Vec3::from_array(xyz), DVec3::from_array(exact)))
 }
 
 /// Parses a finite decimal number; NaN and infinities are rejected.

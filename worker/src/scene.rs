@@ -82,14 +82,46 @@ pub struct Scene {
     /// Axis-aligned bounds of all patches.
     pub bounds_min: Vec3,
     pub bounds_max: Vec3,
+    /// The world point the patches' coordinates are measured from: zero, unless the OBJ lies far
+    /// from the world's origin for its size ([`FAR`]). There f32 coordinates would be too coarse
+    /// for the tolerances, which follow the scene's size (a unit room at 10 km has a grain of
+    /// 1 mm, and rays leaked through its corners), so the scene is moved to the centre of its
+    /// bounds, in f64, before its coordinates are rounded to f32; the light and the camera,
+    /// given in world coordinates, are moved with it ([`crate::light::Light::relative_to`]).
+    /// Answers do not depend on where the world's origin is, only their precision does.
+    pub origin: DVec3,
+}
+
+/// A scene lies far from the world's origin when a coordinate's magnitude exceeds this many
+/// times the diagonal of its bounds. Scenes nearer keep their coordinates as the OBJ gives them
+/// (so their bits are those of earlier versions).
+pub const FAR: f64 = 4.0;
+
+/// The origin a scene with vertices `exact` is measured from ([`Scene::origin`]).
+fn origin_of(exact: &[DVec3]) -> DVec3 {
+    let (lo, hi) = exact.iter().fold((DVec3::INFINITY, DVec3::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let magnitude = lo.abs().max(hi.abs()).max_element();
+    if magnitude > FAR * (hi - lo).length() {
+        (lo + hi) * 0.5
+    } else {
+        DVec3::ZERO
+    }
 }
 
 impl Scene {
     /// Validates the OBJ's faces and turns them into patches.
     pub fn from_obj(mesh: &ObjMesh, patch_size: Option<f32>) -> Result<Scene> {
+        let origin = origin_of(&mesh.exact);
+        let local: Vec<Vec3>;
+        let positions = if origin == DVec3::ZERO {
+            &mesh.positions
+        } else {
+            local = mesh.exact.iter().map(|&v| (v - origin).as_vec3()).collect();
+            &local
+        };
         let mut patches = Vec::new();
         for (index, face) in mesh.faces.iter().enumerate() {
-            let corners: Vec<Vec3> = face.vertices.iter().map(|&v| mesh.positions[v]).collect();
+            let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
             check_polygon(&corners).map_err(err)?;
             let reflectance = mesh.materials[face.material].reflectance;
@@ -103,7 +135,7 @@ impl Scene {
                 })?);
             }
         }
-        Ok(Scene::from_patches(patches))
+        Ok(Scene { origin, ..Scene::from_patches(patches) })
     }
 
     pub fn from_patches(patches: Vec<Patch>) -> Scene {
@@ -113,7 +145,7 @@ impl Scene {
             lo = lo.min(*v);
             hi = hi.max(*v);
         }
-        Scene { patches, bounds_min: lo, bounds_max: hi }
+        Scene { patches, bounds_min: lo, bounds_max: hi, origin: DVec3::ZERO }
     }
 
     /// The length of the bounds' diagonal: the scene's scale for tolerances.
@@ -158,9 +190,13 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<(), String> {
     }
     let unit = n / n.length();
     let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
+    // A vertex may be off the plane by its coordinates' rounding to f32 too: a few units in the
+    // last place of the largest of them, however small the face.
+    let magnitude = corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64;
+    let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude;
     for c in corners {
         let off = (c.as_dvec3() - centre).dot(unit);
-        if off.abs() > 1e-4 * diameter {
+        if off.abs() > tolerance {
             return Err(format!(
                 "non-planar face (a vertex is {:.3e} off its plane): split it into triangles",
                 off.abs()

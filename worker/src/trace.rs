@@ -164,8 +164,10 @@ pub struct MixtureScratch {
 }
 
 impl Renderer {
+    /// The renderer of `light` (in world coordinates) in `scene`, with `settings`.
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
+        let light = light.relative_to(scene.origin);
         let accel = Accel::build(&scene);
         let (ray_planes, plane_of_patch) = accel.ray_planes(&scene);
         let surfaces = Surfaces::new(&scene, &plane_of_patch);

@@ -78,6 +78,14 @@ fn is_parallelogram(v: &[Vec3]) -> bool {
     (b + d - a - c).length() <= triangle::BARY_EPS as f64 * size
 }
 
+/// Whether `plane` excludes `tri`: they are parallel, and `tri` lies within `plane_eps` of it.
+#[inline(always)]
+fn excludes(plane: &Plane, tri: &Tri, plane_eps: f32) -> bool {
+    // Dot products spelled out in the SIMD lanes' order, so that every platform agrees.
+    triangle::dot(tri.normal, plane.normal).abs() > PARALLEL
+        && (triangle::dot(plane.normal, tri.v0) - plane.offset).abs() < plane_eps
+}
+
 /// `Accel::excluded` for the four lanes of a block, with the plane tolerance `plane_eps`.
 #[inline(always)]
 fn excluded_block(block: &Tri4, plane: &Plane, plane_eps: f32) -> u32 {
@@ -234,12 +242,13 @@ impl Accel {
     /// Panics if the tree would need a traversal stack deeper than 256 entries, which the
     /// builder's depth limit rules out (`sah::SAH_DEPTH`).
     pub fn build(scene: &Scene) -> Accel {
-        let mut built = build::build(&primitives(scene));
+        let primitives = primitives(scene);
+        let mut built = build::build(&primitives);
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
         assert!(built.nodes.iter().all(Node::inner_children_side_by_side), "inner children are not side by side");
         let scale = scene.scale();
         let plane_eps = scale * 1e-5;
-        let classes = PlaneClasses::of(scene);
+        let classes = PlaneClasses::of(scene, &primitives, plane_eps);
         classes.label(&mut built.nodes, &built.blocks, plane_eps);
         Accel {
             classes,
@@ -282,12 +291,10 @@ impl Accel {
         (planes, of_patch)
     }
 
-    /// Whether `tri` lies in `plane`: parallel, and within `plane_eps` of it.
+    /// Whether `tri` lies in `plane` ([`excludes`]).
     #[inline(always)]
     fn excluded(&self, tri: &Tri, plane: &Plane) -> bool {
-        // Dot products spelled out in the SIMD lanes' order, so that every platform agrees.
-        triangle::dot(tri.normal, plane.normal).abs() > PARALLEL
-            && (triangle::dot(plane.normal, tri.v0) - plane.offset).abs() < self.plane_eps
+        excludes(plane, tri, self.plane_eps)
     }
 
     /// [`Accel::excluded`] for the four lanes of a block.

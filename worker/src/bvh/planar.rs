@@ -20,8 +20,9 @@
 //! triangles), so there nothing changes at all (`tests::axis_aligned_patches_keep_their_planes`).
 
 use super::node::{Node, WIDTH};
+use super::triangle::Tri;
 use super::triangle::Tri4;
-use super::{excluded_lanes, leaf_of, Plane};
+use super::{excluded_lanes, excludes, leaf_of, Plane};
 use crate::scene::Scene;
 use std::collections::HashMap;
 
@@ -44,27 +45,40 @@ fn bits(plane: &Plane) -> [u32; 4] {
 }
 
 impl PlaneClasses {
-    /// Groups the scene's patches by plane.
-    pub fn of(scene: &Scene) -> PlaneClasses {
+    /// Groups the scene's patches by plane. `primitives` are the scene's, in patch order (as
+    /// [`super::primitives`] makes them); a patch joins the class of its plane's key only if
+    /// the class's plane excludes every one of its primitives, by the exclusion the traversals
+    /// run with tolerance `plane_eps`, and else starts a class of its own plane. So a ray leaving
+    /// a patch never meets the patch again, however imprecise the scene's coordinates: patches of
+    /// one key may lie in planes farther apart than `plane_eps` (a wall whose vertices carry
+    /// the rounding of 6-digit numbers), and a ray that re-hits its own patch turns back out
+    /// through the wall it has just left (such rooms leaked a few percent of their rays).
+    pub fn of(scene: &Scene, primitives: &[Tri], plane_eps: f32) -> PlaneClasses {
         let scale = scene.scale() as f64;
         let mut classes = PlaneClasses { planes: Vec::new(), of_patch: Vec::new(), by_bits: HashMap::new() };
         let mut by_key: HashMap<[i64; 4], u16> = HashMap::new();
-        for patch in &scene.patches {
+        let mut rest = primitives;
+        for (index, patch) in scene.patches.iter().enumerate() {
+            let count = rest.iter().take_while(|tri| tri.patch as usize == index).count();
+            let (own_primitives, later) = rest.split_at(count);
+            rest = later;
             let own = Plane::new(patch.normal, patch.vertices[0]);
             let key = key(&own, scale);
+            let excludes_all = |plane: &Plane| own_primitives.iter().all(|tri| excludes(plane, tri, plane_eps));
             let id = match by_key.get(&key) {
-                Some(&id) => id,
-                None if classes.planes.len() < NO_PLANE as usize => {
+                Some(&id) if excludes_all(&classes.planes[id as usize]) => id,
+                _ if classes.planes.len() < NO_PLANE as usize => {
                     let id = classes.planes.len() as u16;
                     by_key.insert(key, id);
-                    classes.by_bits.insert(bits(&own), id);
+                    classes.by_bits.entry(bits(&own)).or_insert(id);
                     classes.planes.push(Plane { label: id, ..own });
                     id
                 }
-                None => NO_PLANE,
+                _ => NO_PLANE,
             };
             classes.of_patch.push(id);
         }
+        assert!(rest.is_empty(), "primitives of patches beyond the scene's");
         classes
     }
 
