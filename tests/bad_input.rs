@@ -145,10 +145,30 @@ fn zero_area_face() {
     case.expect_error(&["room.obj:9:", "zero-area"]);
 }
 
+/// Not bad input: a non-planar quad (the original Cornell box data has them) renders, as its two
+/// fan triangles, with a warning naming its line.
 #[test]
-fn non_planar_face() {
+fn non_planar_face_is_traced_as_triangles() {
     let case = Case::new("nonplanar", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 0.3 1"), GOOD_MTL);
-    case.expect_error(&["room.obj:7:", "non-planar"]);
+    let output = Command::new(binary("relight"))
+        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
+        .arg(case.dir.join("out"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(stderr.contains("room.obj:7: non-planar face") && stderr.contains("2 fan triangles"), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(summary["patches"], 2, "one patch per fan triangle");
+    assert!(summary["warnings"][0].as_str().unwrap().contains("non-planar"), "{summary}");
+}
+
+/// A non-planar face that is not convex either is an error (its fan would overlap itself).
+#[test]
+fn non_planar_non_convex_face() {
+    let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 0\nv 1 0.2 0.3\nv 1 0 2\nf 1 4 3 2\n";
+    let case = Case::new("nonplanarconvex", GOOD_JOB, obj, GOOD_MTL);
+    case.expect_error(&["room.obj:7:", "non-convex"]);
 }
 
 #[test]

@@ -388,7 +388,7 @@ pub fn summarise(
         peak_rss_mib: output::peak_rss_mib(),
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
-        warnings: Vec::new(),
+        warnings: renderer.scene.notes.clone(),
         cluster: None,
     }
 }

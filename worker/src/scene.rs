@@ -6,6 +6,9 @@
 //! - a triangle becomes `m^2` similar triangles, `m = ceil(longest edge / s)`, ordered by rows
 //!   from edge `v0 v1` towards `v2`, each row's upward triangle before its downward one;
 //! - a larger polygon is split into a fan of triangles from `v0`, each split as above.
+//! A face whose vertices are not in one plane (beyond `1e-4` of its size: the original Cornell
+//! box's data has such quads) becomes its fan of triangles from `v0` first, each then split as
+//! above, and the scene notes it ([`Scene::notes`]).
 //! Patch order is the face order of the OBJ, and within a face the order above.
 
 use crate::error::{InputError, Result};
@@ -90,6 +93,9 @@ pub struct Scene {
     /// given in world coordinates, are moved with it ([`crate::light::Light::relative_to`]).
     /// Answers do not depend on where the world's origin is, only their precision does.
     pub origin: DVec3,
+    /// What reading the OBJ changed about its faces, one line each naming the face (the run
+    /// summary shows them as warnings).
+    pub notes: Vec<String>,
 }
 
 /// A scene lies far from the world's origin when a coordinate's magnitude exceeds this many
@@ -119,13 +125,29 @@ impl Scene {
             local = mesh.exact.iter().map(|&v| (v - origin).as_vec3()).collect();
             &local
         };
-        let mut patches = Vec::new();
+        let (mut patches, mut notes) = (Vec::new(), Vec::new());
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
-            check_polygon(&corners).map_err(err)?;
+            let pieces = match check_polygon(&corners).map_err(err)? {
+                Shape::Planar => vec![corners],
+                Shape::Warped { off } => {
+                    let fan: Vec<Vec<Vec3>> =
+                        (1..corners.len() - 1).map(|k| vec![corners[0], corners[k], corners[k + 1]]).collect();
+                    for triangle in &fan {
+                        check_polygon(triangle).map_err(err)?;
+                    }
+                    notes.push(format!(
+                        "{}:{}: non-planar face (a vertex is {off:.3e} off its plane): traced as its {} fan triangles, a patch each",
+                        mesh.path.display(),
+                        face.line,
+                        fan.len()
+                    ));
+                    fan
+                }
+            };
             let reflectance = mesh.materials[face.material].reflectance;
-            for cell in split_face(&corners, patch_size) {
+            for cell in pieces.iter().flat_map(|piece| split_face(piece, patch_size)) {
                 if patches.len() == MAX_PATCHES {
                     return Err(err(format!("more than {MAX_PATCHES} patches: use a larger patch_size")));
                 }
@@ -135,7 +157,7 @@ impl Scene {
                 })?);
             }
         }
-        Ok(Scene { origin, ..Scene::from_patches(patches) })
+        Ok(Scene { origin, notes, ..Scene::from_patches(patches) })
     }
 
     pub fn from_patches(patches: Vec<Patch>) -> Scene {
@@ -145,7 +167,7 @@ impl Scene {
             lo = lo.min(*v);
             hi = hi.max(*v);
         }
-        Scene { patches, bounds_min: lo, bounds_max: hi, origin: DVec3::ZERO }
+        Scene { patches, bounds_min: lo, bounds_max: hi, origin: DVec3::ZERO, notes: Vec::new() }
     }
 
     /// The length of the bounds' diagonal: the scene's scale for tolerances.
@@ -177,8 +199,20 @@ fn newell(corners: &[Vec3]) -> DVec3 {
     n
 }
 
-/// Rejects zero-area, non-planar and non-convex polygons, each with its fix.
-pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<(), String> {
+/// Whether a valid polygon lies in one plane ([`check_polygon`]).
+#[derive(Debug, PartialEq)]
+pub enum Shape {
+    Planar,
+    /// Its vertices leave its plane by up to `off`, more than `1e-4` of its size (and the
+    /// rounding of its coordinates): it is traced as its fan of triangles.
+    Warped {
+        off: f64,
+    },
+}
+
+/// Rejects zero-area and non-convex polygons (convex as seen along their mean normal), each with
+/// its fix, and says whether the polygon is planar.
+pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
     let n = newell(corners);
     let diameter = corners
         .iter()
@@ -189,20 +223,6 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<(), String> {
         return Err("zero-area face (its vertices are collinear or repeated): remove it".into());
     }
     let unit = n / n.length();
-    let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
-    // A vertex may be off the plane by its coordinates' rounding to f32 too: a few units in the
-    // last place of the largest of them, however small the face.
-    let magnitude = corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64;
-    let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude;
-    for c in corners {
-        let off = (c.as_dvec3() - centre).dot(unit);
-        if off.abs() > tolerance {
-            return Err(format!(
-                "non-planar face (a vertex is {:.3e} off its plane): split it into triangles",
-                off.abs()
-            ));
-        }
-    }
     for i in 0..corners.len() {
         let a = corners[i].as_dvec3();
         let b = corners[(i + 1) % corners.len()].as_dvec3();
@@ -211,7 +231,13 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<(), String> {
             return Err("non-convex face: split it into convex polygons or triangles".into());
         }
     }
-    Ok(())
+    let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
+    // A vertex may be off the plane by its coordinates' rounding to f32 too: a few units in the
+    // last place of the largest of them, however small the face.
+    let magnitude = corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64;
+    let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude;
+    let off = corners.iter().map(|c| (c.as_dvec3() - centre).dot(unit).abs()).fold(0.0, f64::max);
+    Ok(if off > tolerance { Shape::Warped { off } } else { Shape::Planar })
 }
 
 fn make_patch(vertices: Vec<Vec3>, reflectance: [f32; 3], face: usize) -> Option<Patch> {
@@ -296,6 +322,29 @@ fn split_triangle(a: Vec3, b: Vec3, c: Vec3, size: f32) -> Vec<Vec<Vec3>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A warped quad (the left wall of the original Cornell box data, 0.8 off its plane) becomes
+    /// its two fan triangles, in order, covering its area; the scene notes its line; a planar
+    /// face next to it stays one patch.
+    #[test]
+    fn a_warped_quad_becomes_its_fan_triangles() {
+        let text =
+            "mtllib m.mtl\nusemtl red\nv 552.8 0 0\nv 549.6 0 559.2\nv 556 548.8 559.2\nv 556 548.8 0\nf 1 2 3 4\n\
+                    v 0 0 0\nv 1 0 0\nv 1 0 1\nv 0 0 1\nf 5 8 7 6\n";
+        let red = crate::obj::Material { name: "red".into(), reflectance: [0.63, 0.065, 0.05] };
+        let mesh =
+            crate::obj::parse_obj(std::path::Path::new("box.obj"), text, &mut |_, _| Ok(vec![red.clone()])).unwrap();
+        let scene = Scene::from_obj(&mesh, None).unwrap();
+        assert_eq!(scene.patches.len(), 3);
+        let [a, b, c, d] = [0, 1, 2, 3].map(|i| mesh.positions[i]);
+        assert_eq!(scene.patches[0].vertices, vec![a, b, c]);
+        assert_eq!(scene.patches[1].vertices, vec![a, c, d]);
+        let fan_area = triangle_area(a, b, c) + triangle_area(a, c, d);
+        assert!((scene.patches[0].area + scene.patches[1].area - fan_area).abs() < 1e-9 * fan_area);
+        assert_eq!(scene.patches[2].vertices.len(), 4, "the planar face stays one patch");
+        assert_eq!(scene.notes.len(), 1);
+        assert!(scene.notes[0].starts_with("box.obj:7: non-planar face (a vertex is 8.0"), "{}", scene.notes[0]);
+    }
 
     /// Cells of an axis-aligned rectangle are exact parallelograms on an exact grid, and the
     /// cells on its border end exactly at its corners (so neighbouring faces meet without cracks).
