@@ -47,6 +47,26 @@ impl Case {
     }
 }
 
+impl Case {
+    /// The render succeeds, warns with every one of `needles` on stderr and in run.json's
+    /// warnings, and has `patches` patches.
+    fn expect_warning(&self, needles: &[&str], patches: u64) {
+        let output = Command::new(binary("relight"))
+            .args(["render", self.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
+            .arg(self.dir.join("out"))
+            .output()
+            .expect("run relight (built by `cargo test --workspace`)");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(output.status.success(), "{stderr}");
+        let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        let warning = summary["warnings"][0].as_str().unwrap_or_default();
+        for needle in needles {
+            assert!(stderr.contains(needle) && warning.contains(needle), "`{needle}` missing from: {stderr}");
+        }
+        assert_eq!(summary["patches"], patches, "one patch per triangle");
+    }
+}
+
 impl Drop for Case {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.dir);
@@ -150,32 +170,31 @@ fn zero_area_face() {
 #[test]
 fn non_planar_face_is_traced_as_triangles() {
     let case = Case::new("nonplanar", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "v 1 0.3 1"), GOOD_MTL);
-    let output = Command::new(binary("relight"))
-        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
-        .arg(case.dir.join("out"))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stderr}");
-    assert!(stderr.contains("room.obj:7: non-planar face") && stderr.contains("2 fan triangles"), "{stderr}");
-    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-    assert_eq!(summary["patches"], 2, "one patch per fan triangle");
-    assert!(summary["warnings"][0].as_str().unwrap().contains("non-planar"), "{summary}");
+    case.expect_warning(&["room.obj:7: non-planar face", "2 fan triangles"], 2);
 }
 
-/// A non-planar face that is not convex either is an error (its fan would overlap itself).
+/// A non-planar face that is not convex either is ear-clipped along its mean normal.
 #[test]
-fn non_planar_non_convex_face() {
+fn non_planar_non_convex_face_is_traced_as_triangles() {
     let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 0\nv 1 0.2 0.3\nv 1 0 2\nf 1 4 3 2\n";
     let case = Case::new("nonplanarconvex", GOOD_JOB, obj, GOOD_MTL);
-    case.expect_error(&["room.obj:7:", "non-convex"]);
+    case.expect_warning(&["room.obj:7: non-convex face", "2 triangles"], 2);
+}
+
+/// Not bad input either: a non-convex face (a dart) renders as the triangles of its ear
+/// clipping, with a warning naming its line.
+#[test]
+fn non_convex_face_is_traced_as_triangles() {
+    let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 0\nv 1 0 0.3\nv 1 0 2\nf 1 4 3 2\n";
+    let case = Case::new("nonconvex", GOOD_JOB, obj, GOOD_MTL);
+    case.expect_warning(&["room.obj:7: non-convex face", "2 triangles"], 2);
 }
 
 #[test]
-fn non_convex_face() {
-    let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 0\nv 1 0 0.3\nv 1 0 2\nf 1 4 3 2\n";
-    let case = Case::new("nonconvex", GOOD_JOB, obj, GOOD_MTL);
-    case.expect_error(&["room.obj:7:", "non-convex"]);
+fn self_intersecting_face() {
+    let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 1\nv 2 0 0\nv 0 0 2\nf 1 2 3 4\n";
+    let case = Case::new("bowtie", GOOD_JOB, obj, GOOD_MTL);
+    case.expect_error(&["room.obj:7:", "self-intersecting"]);
 }
 
 #[test]

@@ -7,8 +7,9 @@
 //!   from edge `v0 v1` towards `v2`, each row's upward triangle before its downward one;
 //! - a larger polygon is split into a fan of triangles from `v0`, each split as above.
 //! A face whose vertices are not in one plane (beyond `1e-4` of its size: the original Cornell
-//! box's data has such quads) becomes its fan of triangles from `v0` first, each then split as
-//! above, and the scene notes it ([`Scene::notes`]).
+//! box's data has such quads) becomes its fan of triangles from `v0` first, and a face that is
+//! not convex the triangles of its ear clipping ([`ear_clip`]), each then split as above; the
+//! scene notes each such face ([`Scene::notes`]).
 //! Patch order is the face order of the OBJ, and within a face the order above.
 
 use crate::error::{InputError, Result};
@@ -129,23 +130,32 @@ impl Scene {
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
-            let pieces = match check_polygon(&corners).map_err(err)? {
-                Shape::Planar => vec![corners],
+            let (pieces, note) = match check_polygon(&corners).map_err(err)? {
+                Shape::Planar => (vec![corners], None),
                 Shape::Warped { off } => {
-                    let fan: Vec<Vec<Vec3>> =
+                    let fan: Vec<_> =
                         (1..corners.len() - 1).map(|k| vec![corners[0], corners[k], corners[k + 1]]).collect();
-                    for triangle in &fan {
-                        check_polygon(triangle).map_err(err)?;
-                    }
-                    notes.push(format!(
-                        "{}:{}: non-planar face (a vertex is {off:.3e} off its plane): traced as its {} fan triangles, a patch each",
-                        mesh.path.display(),
-                        face.line,
+                    let note = format!(
+                        "non-planar face (a vertex is {off:.3e} off its plane): traced as its {} fan triangles",
                         fan.len()
-                    ));
-                    fan
+                    );
+                    (fan, Some(note))
+                }
+                Shape::Concave => {
+                    let ears = ear_clip(&corners).ok_or_else(|| {
+                        err("self-intersecting face (its edges cross): split it into simple polygons or triangles"
+                            .into())
+                    })?;
+                    let note = format!("non-convex face: traced as {} triangles (ear clipping)", ears.len());
+                    (ears, Some(note))
                 }
             };
+            if let Some(note) = note {
+                for triangle in &pieces {
+                    check_polygon(triangle).map_err(err)?;
+                }
+                notes.push(format!("{}:{}: {note}, a patch each", mesh.path.display(), face.line));
+            }
             let reflectance = mesh.materials[face.material].reflectance;
             for cell in pieces.iter().flat_map(|piece| split_face(piece, patch_size)) {
                 if patches.len() == MAX_PATCHES {
@@ -199,19 +209,20 @@ fn newell(corners: &[Vec3]) -> DVec3 {
     n
 }
 
-/// Whether a valid polygon lies in one plane ([`check_polygon`]).
+/// What a valid polygon is ([`check_polygon`]).
 #[derive(Debug, PartialEq)]
 pub enum Shape {
+    /// Convex and planar: one patch.
     Planar,
-    /// Its vertices leave its plane by up to `off`, more than `1e-4` of its size (and the
-    /// rounding of its coordinates): it is traced as its fan of triangles.
-    Warped {
-        off: f64,
-    },
+    /// Convex as seen along its mean normal, but its vertices leave its plane by up to `off`,
+    /// more than `1e-4` of its size (and the rounding of its coordinates): it is traced as its
+    /// fan of triangles.
+    Warped { off: f64 },
+    /// Not convex: it is traced as the triangles of its ear clipping ([`ear_clip`]).
+    Concave,
 }
 
-/// Rejects zero-area and non-convex polygons (convex as seen along their mean normal), each with
-/// its fix, and says whether the polygon is planar.
+/// Rejects zero-area polygons, with the fix, and says what the polygon is.
 pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
     let n = newell(corners);
     let diameter = corners
@@ -228,7 +239,7 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
         let b = corners[(i + 1) % corners.len()].as_dvec3();
         let c = corners[(i + 2) % corners.len()].as_dvec3();
         if (b - a).cross(c - b).dot(unit) < -1e-9 * diameter * diameter {
-            return Err("non-convex face: split it into convex polygons or triangles".into());
+            return Ok(Shape::Concave);
         }
     }
     let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
@@ -238,6 +249,52 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
     let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude;
     let off = corners.iter().map(|c| (c.as_dvec3() - centre).dot(unit).abs()).fold(0.0, f64::max);
     Ok(if off > tolerance { Shape::Warped { off } } else { Shape::Planar })
+}
+
+/// The triangles of a simple polygon, by ear clipping along its mean normal, in a fixed order
+/// (each ear as it is cut, scanning on from the vertex after the last cut); a vertex on a
+/// straight line between its neighbours is dropped without a triangle. None if the polygon
+/// crosses itself (no ear is left to cut).
+pub fn ear_clip(corners: &[Vec3]) -> Option<Vec<Vec<Vec3>>> {
+    let points: Vec<DVec3> = corners.iter().map(|c| c.as_dvec3()).collect();
+    let unit = newell(corners).normalize();
+    let size = points.iter().flat_map(|a| points.iter().map(move |b| a.distance(*b))).fold(0.0, f64::max);
+    let eps = 1e-9 * size * size;
+    // Twice the signed area of (a, b, c) as seen along the normal.
+    let turn = |a: DVec3, b: DVec3, c: DVec3| (b - a).cross(c - b).dot(unit);
+    let mut left: Vec<usize> = (0..points.len()).collect();
+    let mut triangles = Vec::new();
+    let (mut at, mut misses) = (0, 0);
+    while left.len() > 3 {
+        if misses == left.len() {
+            return None;
+        }
+        let n = left.len();
+        let (prev, here, next) = (left[(at + n - 1) % n], left[at], left[(at + 1) % n]);
+        let (a, b, c) = (points[prev], points[here], points[next]);
+        let t = turn(a, b, c);
+        let inside = |p: DVec3| turn(a, b, p) >= -eps && turn(b, c, p) >= -eps && turn(c, a, p) >= -eps;
+        let straight = t.abs() <= eps && (b - a).dot(c - b) > 0.0;
+        if straight || (t > eps && !left.iter().any(|&k| ![prev, here, next].contains(&k) && inside(points[k]))) {
+            if !straight {
+                triangles.push(vec![corners[prev], corners[here], corners[next]]);
+            }
+            left.remove(at);
+            misses = 0;
+        } else {
+            (at, misses) = (at + 1, misses + 1);
+        }
+        at %= left.len();
+    }
+    let last = (left[0], left[1], left[2]);
+    let t = turn(points[last.0], points[last.1], points[last.2]);
+    if t < -eps {
+        return None;
+    }
+    if t > eps {
+        triangles.push(vec![corners[last.0], corners[last.1], corners[last.2]]);
+    }
+    (!triangles.is_empty()).then_some(triangles)
 }
 
 fn make_patch(vertices: Vec<Vec3>, reflectance: [f32; 3], face: usize) -> Option<Patch> {
@@ -344,6 +401,40 @@ mod tests {
         assert_eq!(scene.patches[2].vertices.len(), 4, "the planar face stays one patch");
         assert_eq!(scene.notes.len(), 1);
         assert!(scene.notes[0].starts_with("box.obj:7: non-planar face (a vertex is 8.0"), "{}", scene.notes[0]);
+    }
+
+    /// Ear clipping cuts simple non-convex polygons (an L, an L with a vertex on a straight edge,
+    /// a dart, a tilted comb of 12 teeth) into triangles that cover exactly their area, each
+    /// turning the polygon's way; and refuses a polygon whose edges cross.
+    #[test]
+    fn ear_clipping_covers_simple_polygons() {
+        let flat = |xy: &[(f32, f32)]| xy.iter().map(|&(x, z)| Vec3::new(x, 0.0, z)).collect::<Vec<_>>();
+        let tilt = glam::Quat::from_axis_angle(Vec3::new(1.0, 2.0, 3.0).normalize(), 0.7);
+        let mut comb = vec![(0.0, 0.0)];
+        for tooth in 0..12 {
+            let x = tooth as f32;
+            comb.extend([(x, 3.0), (x + 0.5, 3.0), (x + 0.5, 1.0), (x + 1.0, 1.0)]);
+        }
+        comb.push((12.0, 0.0));
+        let comb: Vec<Vec3> = flat(&comb).into_iter().map(|p| tilt * p).collect();
+        let polygons = [
+            flat(&[(0.0, 0.0), (0.0, 2.0), (1.0, 2.0), (1.0, 1.0), (2.0, 1.0), (2.0, 0.0)]),
+            flat(&[(0.0, 0.0), (0.0, 2.0), (1.0, 2.0), (1.0, 1.0), (1.5, 1.0), (2.0, 1.0), (2.0, 0.0)]),
+            flat(&[(0.0, 0.0), (1.0, 2.0), (1.0, 0.3), (2.0, 0.0)]),
+            comb,
+        ];
+        for corners in &polygons {
+            assert_eq!(check_polygon(corners), Ok(Shape::Concave));
+            let triangles = ear_clip(corners).expect("a simple polygon has ears");
+            let normal = newell(corners).normalize();
+            let area: f64 = 0.5 * newell(corners).length();
+            let covered: f64 = triangles.iter().map(|t| triangle_area(t[0], t[1], t[2])).sum();
+            assert!((covered - area).abs() < 1e-5 * area, "{covered} of {area}");
+            for t in &triangles {
+                assert!(newell(t).dot(normal) > 0.0, "a triangle turns the other way: {t:?}");
+            }
+        }
+        assert_eq!(ear_clip(&flat(&[(0.0, 0.0), (2.0, 1.0), (2.0, 0.0), (0.0, 2.0)])), None, "a bow-tie");
     }
 
     /// Cells of an axis-aligned rectangle are exact parallelograms on an exact grid, and the
