@@ -130,30 +130,8 @@ impl Scene {
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
-            let (pieces, note) = match check_polygon(&corners).map_err(err)? {
-                Shape::Planar => (vec![corners], None),
-                Shape::Warped { off } => {
-                    let fan: Vec<_> =
-                        (1..corners.len() - 1).map(|k| vec![corners[0], corners[k], corners[k + 1]]).collect();
-                    let note = format!(
-                        "non-planar face (a vertex is {off:.3e} off its plane): traced as its {} fan triangles",
-                        fan.len()
-                    );
-                    (fan, Some(note))
-                }
-                Shape::Concave => {
-                    let ears = ear_clip(&corners).ok_or_else(|| {
-                        err("self-intersecting face (its edges cross): split it into simple polygons or triangles"
-                            .into())
-                    })?;
-                    let note = format!("non-convex face: traced as {} triangles (ear clipping)", ears.len());
-                    (ears, Some(note))
-                }
-            };
+            let (pieces, note) = pieces_of(corners).map_err(err)?;
             if let Some(note) = note {
-                for triangle in &pieces {
-                    check_polygon(triangle).map_err(err)?;
-                }
                 notes.push(format!("{}:{}: {note}, a patch each", mesh.path.display(), face.line));
             }
             let reflectance = mesh.materials[face.material].reflectance;
@@ -249,6 +227,33 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
     let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude;
     let off = corners.iter().map(|c| (c.as_dvec3() - centre).dot(unit).abs()).fold(0.0, f64::max);
     Ok(if off > tolerance { Shape::Warped { off } } else { Shape::Planar })
+}
+
+/// The polygons a valid face is traced as, before `patch_size` splits them: itself, or the
+/// triangles it is cut into and a note saying so ([`Shape`]).
+fn pieces_of(corners: Vec<Vec3>) -> std::result::Result<(Vec<Vec<Vec3>>, Option<String>), String> {
+    let (pieces, note) = match check_polygon(&corners)? {
+        Shape::Planar => return Ok((vec![corners], None)),
+        Shape::Warped { off } => {
+            let fan: Vec<_> = (1..corners.len() - 1).map(|k| vec![corners[0], corners[k], corners[k + 1]]).collect();
+            let note = format!(
+                "non-planar face (a vertex is {off:.3e} off its plane): traced as its {} fan triangles",
+                fan.len()
+            );
+            (fan, note)
+        }
+        Shape::Concave => {
+            let ears = ear_clip(&corners).ok_or_else(|| {
+                "self-intersecting face (its edges cross): split it into simple polygons or triangles".to_string()
+            })?;
+            let note = format!("non-convex face: traced as {} triangles (ear clipping)", ears.len());
+            (ears, note)
+        }
+    };
+    for triangle in &pieces {
+        check_polygon(triangle)?;
+    }
+    Ok((pieces, Some(note)))
 }
 
 /// The triangles of a simple polygon, by ear clipping along its mean normal, in a fixed order
