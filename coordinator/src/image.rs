@@ -50,9 +50,14 @@ impl View {
     pub fn new(renderer: &Renderer, camera: &Camera) -> View {
         let (patch_corners, corner_count) = corner_table(renderer);
         // The camera is given in world coordinates; the scene may be measured from an origin of
-        // its own (`Scene::origin`).
-        let eye = (camera.eye.as_dvec3() - renderer.scene.origin).as_vec3();
-        let forward = (camera.look_at.as_dvec3() - camera.eye.as_dvec3()).normalize().as_vec3();
+        // its own (`Scene::origin`), and then the eye is moved to it in f64.
+        let origin = renderer.scene.origin;
+        let (eye, forward) = if origin == glam::DVec3::ZERO {
+            let (eye, look_at) = (camera.eye.as_vec3(), camera.look_at.as_vec3());
+            (eye, (look_at - eye).normalize())
+        } else {
+            ((camera.eye - origin).as_vec3(), (camera.look_at - camera.eye).normalize().as_vec3())
+        };
         let right = forward.cross(camera.up).normalize();
         let up = right.cross(forward);
         let tan_half = (camera.fov_y_deg.to_radians() * 0.5).tan();
@@ -259,4 +264,58 @@ pub fn write_png(path: &Path, image: &Image, exposure: f32) -> Result<(), String
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header().map_err(|e| format!("{}: {e}", path.display()))?;
     writer.write_image_data(&bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use relight_engine::light::Light;
+    use relight_engine::Bundle;
+
+    /// The camera moves with a scene measured from its own origin (`Scene::origin`): the
+    /// embedded Cornell box moved 100 km away, its light and camera with it, shows the same
+    /// patch in (almost) every supersample as at home. Without the move, f32 eye rays 100 km
+    /// out have a grain of 8 mm and the picture frays (a camera kept in f32 saw a quarter of
+    /// the supersamples on another patch).
+    #[test]
+    fn a_far_scene_is_seen_as_at_home() {
+        let home = Bundle::embedded();
+        let job = home.job().unwrap();
+        let camera = job.camera.clone().expect("the example has a camera");
+        let offset = glam::DVec3::splat(1e5);
+        let mut far = home.clone();
+        for text in far.files.values_mut() {
+            *text = text
+                .lines()
+                .map(|line| match line.strip_prefix("v ") {
+                    Some(rest) => {
+                        let v: Vec<f64> = rest.split_whitespace().map(|x| x.parse().unwrap()).collect();
+                        format!("v {:?} {:?} {:?}\n", v[0] + offset.x, v[1] + offset.y, v[2] + offset.z)
+                    }
+                    None => format!("{line}\n"),
+                })
+                .collect();
+        }
+        let view = |bundle: &Bundle, shift: glam::DVec3| {
+            let scene = bundle.scene(&job).unwrap();
+            let centres = job.light.exact_centres.iter().map(|&c| c + shift).collect();
+            let light = Light::with_exact_centres(job.light.poses.clone(), centres);
+            let renderer = Renderer::new(scene, light, job.settings());
+            let camera = Camera { eye: camera.eye + shift, look_at: camera.look_at + shift, ..camera.clone() };
+            let patches: Vec<Option<u32>> = View::new(&renderer, &camera)
+                .samples
+                .iter()
+                .map(|s| match s {
+                    Sample::Miss => None,
+                    Sample::Patch { patch, .. } => Some(*patch),
+                })
+                .collect();
+            (renderer.scene.origin, patches)
+        };
+        let ((home_origin, at_home), (far_origin, far_away)) = (view(&home, glam::DVec3::ZERO), view(&far, offset));
+        assert_eq!(home_origin, glam::DVec3::ZERO);
+        assert!((far_origin - offset).length() < 1e3, "the far scene is measured from near its centre");
+        let same = at_home.iter().zip(&far_away).filter(|(a, b)| a == b).count();
+        assert!(same as f64 >= 0.999 * at_home.len() as f64, "{same} of {} samples see the same patch", at_home.len());
+    }
 }

@@ -82,8 +82,10 @@ pub enum Shading {
 /// A pinhole camera for the EXR/PNG frames.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Camera {
-    pub eye: Vec3,
-    pub look_at: Vec3,
+    /// The eye and the point it looks at, in world coordinates as the job gives them (f64: a
+    /// scene far from the world's origin is seen from its own, `Scene::origin`).
+    pub eye: glam::DVec3,
+    pub look_at: glam::DVec3,
     pub up: Vec3,
     pub fov_y_deg: f32,
     pub width: u32,
@@ -411,8 +413,7 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
 
 fn camera_from_file(path: &Path, file: &CameraFile) -> Result<Camera> {
     let key = |k: &str, m: String| InputError::key(path, k, m);
-    let eye = vec3(path, "camera.eye", file.eye)?;
-    let look_at = vec3(path, "camera.look_at", file.look_at)?;
+    let (eye, look_at) = (vec3(path, "camera.eye", file.eye)?, vec3(path, "camera.look_at", file.look_at)?);
     let up = vec3(path, "camera.up", file.up)?;
     let forward = look_at - eye;
     if !(forward.length() > 0.0) {
@@ -432,8 +433,8 @@ fn camera_from_file(path: &Path, file: &CameraFile) -> Result<Camera> {
         }
     };
     Ok(Camera {
-        eye,
-        look_at,
+        eye: glam::DVec3::from_array(file.eye),
+        look_at: glam::DVec3::from_array(file.look_at),
         up,
         fov_y_deg: file.fov_y_deg as f32,
         width: side("camera.width", file.width)?,
