@@ -190,6 +190,14 @@ fn non_convex_face_is_traced_as_triangles() {
     case.expect_warning(&["room.obj:7: non-convex face", "2 triangles"], 2);
 }
 
+/// A material without `Kd` is black, and the run says so, naming the first face that uses it.
+#[test]
+fn material_without_kd_is_black_with_a_warning() {
+    let obj = format!("{GOOD_OBJ}f 1 3 2\n");
+    let case = Case::new("nokd", GOOD_JOB, &obj, "newmtl white\nKa 0.1 0.1 0.1\n");
+    case.expect_warning(&["room.obj:7: material `white` has no `Kd`", "black"], 2);
+}
+
 #[test]
 fn self_intersecting_face() {
     let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 1\nv 2 0 0\nv 0 0 2\nf 1 2 3 4\n";

@@ -14,11 +14,12 @@ use std::path::{Path, PathBuf};
 pub const MAX_VERTICES: usize = 50_000_000;
 pub const MAX_FACE_VERTICES: usize = 64;
 
-/// A diffuse material: its MTL name and its reflectance `Kd` (each channel in `[0, 1)`).
+/// A diffuse material: its MTL name and its reflectance `Kd` (each channel in `[0, 1)`), or
+/// None where the MTL gives it no `Kd` (it is then black, and the scene says so).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Material {
     pub name: String,
-    pub reflectance: [f32; 3],
+    pub reflectance: Option<[f32; 3]>,
 }
 
 /// One `f` statement: 0-based vertex indices, its material and where it was read.
@@ -183,11 +184,11 @@ pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {
                 if name.is_empty() {
                     return Err(err("`newmtl` without a name".into()));
                 }
-                materials.push(Material { name: name.to_string(), reflectance: [0.0; 3] });
+                materials.push(Material { name: name.to_string(), reflectance: None });
             }
             Some("Kd") => {
                 let material = materials.last_mut().ok_or_else(|| err("`Kd` before any `newmtl`".into()))?;
-                material.reflectance = parse_reflectance(words).map_err(err)?;
+                material.reflectance = Some(parse_reflectance(words).map_err(err)?);
             }
             _ => {}
         }

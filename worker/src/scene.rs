@@ -126,7 +126,7 @@ impl Scene {
             local = mesh.exact.iter().map(|&v| (v - origin).as_vec3()).collect();
             &local
         };
-        let (mut patches, mut notes) = (Vec::new(), Vec::new());
+        let (mut patches, mut notes, mut black) = (Vec::new(), Vec::new(), Vec::new());
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
@@ -134,7 +134,19 @@ impl Scene {
             if let Some(note) = note {
                 notes.push(format!("{}:{}: {note}, a patch each", mesh.path.display(), face.line));
             }
-            let reflectance = mesh.materials[face.material].reflectance;
+            let material = &mesh.materials[face.material];
+            let reflectance = material.reflectance.unwrap_or_else(|| {
+                if !black.contains(&face.material) {
+                    black.push(face.material);
+                    notes.push(format!(
+                        "{}:{}: material `{}` has no `Kd`: it is black (reflects nothing); give it `Kd r g b` in its MTL",
+                        mesh.path.display(),
+                        face.line,
+                        material.name
+                    ));
+                }
+                [0.0; 3]
+            });
             for cell in pieces.iter().flat_map(|piece| split_face(piece, patch_size)) {
                 if patches.len() == MAX_PATCHES {
                     return Err(err(format!("more than {MAX_PATCHES} patches: use a larger patch_size")));
@@ -393,7 +405,7 @@ mod tests {
         let text =
             "mtllib m.mtl\nusemtl red\nv 552.8 0 0\nv 549.6 0 559.2\nv 556 548.8 559.2\nv 556 548.8 0\nf 1 2 3 4\n\
                     v 0 0 0\nv 1 0 0\nv 1 0 1\nv 0 0 1\nf 5 8 7 6\n";
-        let red = crate::obj::Material { name: "red".into(), reflectance: [0.63, 0.065, 0.05] };
+        let red = crate::obj::Material { name: "red".into(), reflectance: Some([0.63, 0.065, 0.05]) };
         let mesh =
             crate::obj::parse_obj(std::path::Path::new("box.obj"), text, &mut |_, _| Ok(vec![red.clone()])).unwrap();
         let scene = Scene::from_obj(&mesh, None).unwrap();
