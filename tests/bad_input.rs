@@ -198,6 +198,25 @@ fn material_without_kd_is_black_with_a_warning() {
     case.expect_warning(&["room.obj:7: material `white` has no `Kd`", "black"], 2);
 }
 
+/// Not bad input: `mtllib` may name several files, as the format allows.
+#[test]
+fn mtllib_with_several_files() {
+    let obj = GOOD_OBJ.replace("mtllib room.mtl", "mtllib room.mtl more.mtl") + "usemtl grey\nf 1 3 2\n";
+    let case = Case::new("mtllibs", GOOD_JOB, &obj, GOOD_MTL);
+    std::fs::write(case.dir.join("more.mtl"), "newmtl grey\nKd 0.3 0.3 0.3\n").unwrap();
+    let output = Command::new(binary("relight"))
+        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
+        .arg(case.dir.join("out"))
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(summary["patches"], 2);
+    // A missing one of them is reported as the statement's error.
+    std::fs::remove_file(case.dir.join("more.mtl")).unwrap();
+    case.expect_error(&["room.obj:1:", "room.mtl more.mtl"]);
+}
+
 #[test]
 fn self_intersecting_face() {
     let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 1\nv 2 0 0\nv 0 0 2\nf 1 2 3 4\n";

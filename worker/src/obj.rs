@@ -95,7 +95,7 @@ pub fn parse_obj(
                 if name.is_empty() {
                     return Err(err("`mtllib` without a file name".into()));
                 }
-                for material in load_mtl(name, line)? {
+                for material in load_libraries(name, line, load_mtl)? {
                     by_name.insert(material.name.clone(), mesh.materials.len());
                     mesh.materials.push(material);
                 }
@@ -112,6 +112,26 @@ pub fn parse_obj(
         return Err(InputError::file(path, "the OBJ has no faces (`f` lines): a scene needs at least one patch"));
     }
     Ok(mesh)
+}
+
+/// The materials of an `mtllib` statement: the file its whole rest names (a name may hold
+/// spaces), or else, as the format allows, each of the several files it lists; the first
+/// error is the one reported.
+fn load_libraries(
+    names: &str,
+    line: usize,
+    load_mtl: &mut dyn FnMut(&str, usize) -> Result<Vec<Material>>,
+) -> Result<Vec<Material>> {
+    let whole = load_mtl(names, line);
+    let several: Vec<&str> = names.split_whitespace().collect();
+    if whole.is_ok() || several.len() < 2 {
+        return whole;
+    }
+    let mut materials = Vec::new();
+    for name in several {
+        materials.extend(load_mtl(name, line).map_err(|_| whole.clone().unwrap_err())?);
+    }
+    Ok(materials)
 }
 
 fn rest_of_line<'a>(content: &'a str, keyword: &str) -> &'a str {
