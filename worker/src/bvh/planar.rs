@@ -13,15 +13,16 @@
 //!
 //! A class's plane is that of its first patch (`Plane::new(normal, vertices[0])`); the other
 //! patches of the class trade theirs for it. Patches join a class by the plane's normal and
-//! offset rounded to `1e-4` (of the scene's scale for the offset), so they lie in one plane to
-//! well within the exclusion's own tolerances (`PARALLEL`, `plane_eps`); a triangle's exclusion
-//! could differ between two such planes only at those tolerances' very edge. Patches on one
+//! offset rounded to `1e-4` (of the scene's scale for the offset), and only where the class's
+//! plane excludes every one of their own primitives ([`PlaneClasses::of`]): in a precise scene
+//! they lie in one plane to well within the exclusion's own tolerances (`PARALLEL`,
+//! `plane_eps`) and all join; in one whose coordinates carry rounding, a patch the class's plane
+//! would not exclude starts a class of its own. Patches on one
 //! axis-aligned plane all have that exact plane (or its negation, which excludes the same
 //! triangles), so there nothing changes at all (`tests::axis_aligned_patches_keep_their_planes`).
 
 use super::node::{Node, WIDTH};
-use super::triangle::Tri;
-use super::triangle::Tri4;
+use super::triangle::{Tri, Tri4};
 use super::{excluded_lanes, excludes, leaf_of, Plane};
 use crate::scene::Scene;
 use std::collections::HashMap;
