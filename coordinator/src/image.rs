@@ -50,7 +50,8 @@ impl View {
     pub fn new(renderer: &Renderer, camera: &Camera) -> View {
         let (patch_corners, corner_count) = corner_table(renderer);
         // The camera is given in world coordinates; the scene may be measured from an origin of
-        // its own (`Scene::origin`), and then the eye is moved to it in f64.
+        // its own (`Scene::origin`), and then the eye is moved to it in f64. At the world's
+        // origin the view is computed in f32, as before, so that frames keep their bits.
         let origin = renderer.scene.origin;
         let (eye, forward) = if origin == glam::DVec3::ZERO {
             let (eye, look_at) = (camera.eye.as_vec3(), camera.look_at.as_vec3());

@@ -34,7 +34,8 @@ pub struct ObjFace {
 #[derive(Clone, Debug, Default)]
 pub struct ObjMesh {
     pub path: PathBuf,
-    /// The vertices, each coordinate parsed as an f32.
+    /// The vertices, each coordinate parsed as an f32 (directly, not rounded from `exact`,
+    /// whose double rounding could differ: scenes near the origin keep their bits).
     pub positions: Vec<Vec3>,
     /// The same vertices parsed as f64: what a scene far from the world's origin measures from
     /// an origin of its own ([`crate::scene::Scene::origin`]) before rounding to f32.

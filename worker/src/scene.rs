@@ -130,19 +130,18 @@ impl Scene {
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
-            let (pieces, note) = pieces_of(corners).map_err(err)?;
-            if let Some(note) = note {
-                notes.push(format!("{}:{}: {note}, a patch each", mesh.path.display(), face.line));
+            let mut note = |what: String| notes.push(format!("{}:{}: {what}", mesh.path.display(), face.line));
+            let (pieces, shape) = pieces_of(corners).map_err(err)?;
+            if let Some(shape) = shape {
+                note(format!("{shape}, a patch each"));
             }
             let material = &mesh.materials[face.material];
             let reflectance = material.reflectance.unwrap_or_else(|| {
                 if !black.contains(&face.material) {
                     black.push(face.material);
-                    notes.push(format!(
-                        "{}:{}: material `{}` has no `Kd`: it is black (reflects nothing); give it `Kd r g b` in its MTL",
-                        mesh.path.display(),
-                        face.line,
-                        material.name
+                    let name = &material.name;
+                    note(format!(
+                        "material `{name}` has no `Kd`: it is black (reflects nothing); give it `Kd r g b` in its MTL"
                     ));
                 }
                 [0.0; 3]
@@ -212,23 +211,29 @@ pub enum Shape {
     Concave,
 }
 
+/// The largest distance between two of `corners`.
+fn diameter(corners: &[Vec3]) -> f64 {
+    corners.iter().flat_map(|a| corners.iter().map(move |b| a.as_dvec3().distance(b.as_dvec3()))).fold(0.0, f64::max)
+}
+
+/// Twice the signed area of the triangle `(a, b, c)` as seen along `unit`: positive where the
+/// corners turn counter-clockwise about it.
+fn turn(a: DVec3, b: DVec3, c: DVec3, unit: DVec3) -> f64 {
+    (b - a).cross(c - b).dot(unit)
+}
+
 /// Rejects zero-area polygons, with the fix, and says what the polygon is.
 pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
     let n = newell(corners);
-    let diameter = corners
-        .iter()
-        .flat_map(|a| corners.iter().map(move |b| a.as_dvec3().distance(b.as_dvec3())))
-        .fold(0.0, f64::max);
+    let diameter = diameter(corners);
     let area = 0.5 * n.length();
     if !(area > 1e-12 * diameter * diameter) || area == 0.0 {
         return Err("zero-area face (its vertices are collinear or repeated): remove it".into());
     }
     let unit = n / n.length();
     for i in 0..corners.len() {
-        let a = corners[i].as_dvec3();
-        let b = corners[(i + 1) % corners.len()].as_dvec3();
-        let c = corners[(i + 2) % corners.len()].as_dvec3();
-        if (b - a).cross(c - b).dot(unit) < -1e-9 * diameter * diameter {
+        let [a, b, c] = [i, i + 1, i + 2].map(|k| corners[k % corners.len()].as_dvec3());
+        if turn(a, b, c, unit) < -1e-9 * diameter * diameter {
             return Ok(Shape::Concave);
         }
     }
@@ -275,10 +280,8 @@ fn pieces_of(corners: Vec<Vec3>) -> std::result::Result<(Vec<Vec<Vec3>>, Option<
 pub fn ear_clip(corners: &[Vec3]) -> Option<Vec<Vec<Vec3>>> {
     let points: Vec<DVec3> = corners.iter().map(|c| c.as_dvec3()).collect();
     let unit = newell(corners).normalize();
-    let size = points.iter().flat_map(|a| points.iter().map(move |b| a.distance(*b))).fold(0.0, f64::max);
-    let eps = 1e-9 * size * size;
-    // Twice the signed area of (a, b, c) as seen along the normal.
-    let turn = |a: DVec3, b: DVec3, c: DVec3| (b - a).cross(c - b).dot(unit);
+    let eps = 1e-9 * diameter(corners).powi(2);
+    let turn = |a: DVec3, b: DVec3, c: DVec3| turn(a, b, c, unit);
     let mut left: Vec<usize> = (0..points.len()).collect();
     let mut triangles = Vec::new();
     let (mut at, mut misses) = (0, 0);
