@@ -63,7 +63,7 @@ impl Case {
         for needle in needles {
             assert!(stderr.contains(needle) && warning.contains(needle), "`{needle}` missing from: {stderr}");
         }
-        assert_eq!(summary["patches"], patches, "one patch per triangle");
+        assert_eq!(summary["patches"], patches, "patches");
     }
 }
 
@@ -178,16 +178,41 @@ fn non_planar_face_is_traced_as_triangles() {
 fn non_planar_non_convex_face_is_traced_as_triangles() {
     let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 0\nv 1 0.2 0.3\nv 1 0 2\nf 1 4 3 2\n";
     let case = Case::new("nonplanarconvex", GOOD_JOB, obj, GOOD_MTL);
-    case.expect_warning(&["room.obj:7: non-convex face", "2 triangles"], 2);
+    case.expect_warning(&["room.obj:7: non-planar", "non-convex face", "2 triangles", "a patch each"], 2);
 }
 
-/// Not bad input either: a non-convex face (a dart) renders as the triangles of its ear
-/// clipping, with a warning naming its line.
+/// Not bad input either: a non-convex face (a dart) is one patch, traced as the triangles of its
+/// ear clipping, with a warning naming its line.
 #[test]
-fn non_convex_face_is_traced_as_triangles() {
+fn non_convex_face_is_one_patch_of_triangles() {
     let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 2 0 0\nv 1 0 0.3\nv 1 0 2\nf 1 4 3 2\n";
     let case = Case::new("nonconvex", GOOD_JOB, obj, GOOD_MTL);
-    case.expect_warning(&["room.obj:7: non-convex face", "2 triangles"], 2);
+    case.expect_warning(&["room.obj:7: non-convex face: one patch", "2 triangles"], 1);
+}
+
+/// A scene with many changed faces shows the first 8 notes on stderr and says how many more
+/// there are; run.json lists them all.
+#[test]
+fn many_changed_faces_are_summarised_on_stderr() {
+    let mut obj = String::from("mtllib room.mtl\nusemtl white\n");
+    for dart in 0..12 {
+        let x = dart as f32 * 3.0;
+        obj += &format!("v {x} 0 0\nv {} 0 0\nv {} 0 0.3\nv {} 0 2\n", x + 2.0, x + 1.0, x + 1.0);
+        obj += &format!("f {} {} {} {}\n", 4 * dart + 1, 4 * dart + 4, 4 * dart + 3, 4 * dart + 2);
+    }
+    let case = Case::new("manynotes", GOOD_JOB, &obj, GOOD_MTL);
+    let output = Command::new(binary("relight"))
+        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
+        .arg(case.dir.join("out"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert_eq!(stderr.matches("non-convex face").count(), 8, "{stderr}");
+    assert!(stderr.contains("and 4 more faces like those above"), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(summary["warnings"].as_array().unwrap().len(), 12);
+    assert_eq!(summary["patches"], 12);
 }
 
 /// A material without `Kd` is black, and the run says so, naming the first face that uses it.

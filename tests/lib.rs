@@ -8,6 +8,16 @@ use std::path::PathBuf;
 /// The six walls of the unit cube `[0,1]^3`, each split into `k x k` quads, normals inward.
 /// Materials: `floor`, `ceiling`, `wall0` .. `wall3`.
 pub fn box_room_obj(k: usize) -> String {
+    let cell = |i: usize, j: usize| {
+        let at = |di: usize, dj: usize| ((i + di) as f32 / k as f32, (j + dj) as f32 / k as f32);
+        vec![at(0, 0), at(1, 0), at(1, 1), at(0, 1)]
+    };
+    box_room_with_faces(&(0..k * k).map(|c| cell(c % k, c / k)).collect::<Vec<_>>())
+}
+
+/// The unit room with every wall made of the faces `faces`: polygons in the wall's coordinates
+/// `(s, t)` in `[0, 1]^2`, counter-clockwise (`s` along the wall's first edge, `t` its second).
+pub fn box_room_with_faces(faces: &[Vec<(f32, f32)>]) -> String {
     let mut obj = String::from("mtllib room.mtl\n");
     let mut vertices = 0usize;
     // (material, origin, edge a, edge b): a x b points into the room.
@@ -21,18 +31,14 @@ pub fn box_room_obj(k: usize) -> String {
     ];
     for (material, o, a, b) in walls {
         obj.push_str(&format!("usemtl {material}\n"));
-        for j in 0..k {
-            for i in 0..k {
-                let at = |di: usize, dj: usize| {
-                    let (s, t) = ((i + di) as f32 / k as f32, (j + dj) as f32 / k as f32);
-                    [o[0] + s * a[0] + t * b[0], o[1] + s * a[1] + t * b[1], o[2] + s * a[2] + t * b[2]]
-                };
-                for p in [at(0, 0), at(1, 0), at(1, 1), at(0, 1)] {
-                    obj.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
-                }
-                obj.push_str(&format!("f {} {} {} {}\n", vertices + 1, vertices + 2, vertices + 3, vertices + 4));
-                vertices += 4;
+        for face in faces {
+            for &(s, t) in face {
+                let p: [f32; 3] = std::array::from_fn(|axis| o[axis] + s * a[axis] + t * b[axis]);
+                obj.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
             }
+            let indices: Vec<String> = (1..=face.len()).map(|i| (vertices + i).to_string()).collect();
+            obj.push_str(&format!("f {}\n", indices.join(" ")));
+            vertices += face.len();
         }
     }
     obj

@@ -206,6 +206,30 @@ fn discrete_walk_matches_the_form_factor_solve() {
     }
 }
 
+/// Check 5 on non-convex patches: every wall is an L-shaped face (one patch, traced as its ear
+/// triangles) and the square in its notch, and a U-shaped face with a bar across its gap; the
+/// discrete walk still converges to the form-factor solve of these polygons (ray tests, uniform
+/// points and areas of the ears cover each L and U exactly once).
+#[test]
+fn non_convex_patches_match_the_form_factor_solve() {
+    let faces = [
+        vec![(0.0, 0.0), (1.0, 0.0), (1.0, 0.5), (0.5, 0.5), (0.5, 0.7), (0.0, 0.7)],
+        vec![(0.5, 0.5), (1.0, 0.5), (1.0, 0.7), (0.5, 0.7)],
+        vec![(0.0, 0.7), (0.3, 0.7), (0.3, 0.9), (0.6, 0.9), (0.6, 0.7), (1.0, 0.7), (1.0, 1.0), (0.0, 1.0)],
+        vec![(0.3, 0.7), (0.6, 0.7), (0.6, 0.9), (0.3, 0.9)],
+    ];
+    let obj = box_room_with_faces(&faces);
+    let job = job_text("reuse", 16_000, 51, "walk = \"discrete\"", &ceiling_light(&THREE[..2]));
+    let r = renderer(&bundle("non-convex", &job, &obj, &coloured_mtl()));
+    assert_eq!(r.patches(), 6 * faces.len(), "one patch per face");
+    assert_eq!(r.scene.patches.iter().filter(|p| p.ears.is_some()).count(), 12, "an L and a U per wall");
+    let ff = reference::form_factors(&r.scene);
+    let row_error = ff.row_sum_error();
+    assert!(row_error < 2e-3, "form-factor rows sum to 1 within {row_error}");
+    let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
+    assert_agrees("non-convex patches, discrete", &mean, &error, &solved_irradiance(&r));
+}
+
 /// Check 5, hit-point form: the paper's walk converges to patch means of the continuous
 /// solution, not to the piecewise-constant solve. On a coarse room (2x2 patches per wall, where
 /// the discretisation error is large) the z-scores against the coarse solve are far above 1,

@@ -154,7 +154,7 @@ pub fn run(renderer: &Renderer, count: usize, out: &Path) -> Result<RayBench, St
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let rays = make_rays(renderer, count);
     let triangles: Vec<[glam::Vec3; 3]> =
-        renderer.scene.patches.iter().flat_map(|p| p.fan().collect::<Vec<_>>()).collect();
+        renderer.scene.patches.iter().flat_map(|p| p.triangles().collect::<Vec<_>>()).collect();
     write_f32(&out.join("triangles.f32"), triangles.iter().flat_map(|t| t.iter().flat_map(|v| v.to_array())))?;
     write_f32(
         &out.join("rays.f32"),

@@ -5,7 +5,7 @@ use crate::output::{self, RunSummary, Timings};
 use crate::{cluster, render};
 use clap::{Parser, Subcommand};
 use relight_engine::{Bundle, Method, Overrides, ENGINE_VERSION};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Parser, Debug)]
@@ -327,9 +327,7 @@ fn finish(
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
     summary.cluster = cluster;
     assess_reuse(renderer, &mut summary);
-    for warning in &summary.warnings {
-        eprintln!("warning: {warning}");
-    }
+    print_warnings(&summary.warnings, renderer.scene.notes.len(), out);
     output::write_summary(out, &summary).map_err(Failure::Other)?;
     if args.json {
         println!("{}", serde_json::to_string(&summary).expect("the summary serialises"));
@@ -398,6 +396,25 @@ pub fn summarise(
 const SHADOW_COST: f64 = 0.5;
 /// Pilot paths per position for the mixture overlap.
 const OVERLAP_PILOT: u64 = 256;
+
+/// The scene's notes shown on stderr at most; all of them are in `run.json`.
+const SHOWN_NOTES: usize = 8;
+
+/// Prints the run's warnings, the first `notes` of which are the scene's (one per changed face:
+/// a large scene may have thousands, so only [`SHOWN_NOTES`] are shown); the others always.
+fn print_warnings(warnings: &[String], notes: usize, out: &Path) {
+    let (scene, run) = warnings.split_at(notes);
+    for warning in scene.iter().take(SHOWN_NOTES).chain(run) {
+        eprintln!("warning: {warning}");
+    }
+    if scene.len() > SHOWN_NOTES {
+        let more = scene.len() - SHOWN_NOTES;
+        eprintln!(
+            "warning: and {more} more faces like those above: see `warnings` in {}",
+            out.join("run.json").display()
+        );
+    }
+}
 
 /// Where reuse is weak, say so: predicted gain per frame
 /// `overlap_k |T_k| l / (l + (S - 1) c)` (the paper's (8) with the measured overlap and a

@@ -191,13 +191,14 @@ fn corner_values(renderer: &Renderer, table: &[Vec<u32>], count: usize, values: 
     sums.iter().map(|(s, a)| [(s[0] / a) as f32, (s[1] / a) as f32, (s[2] / a) as f32]).collect()
 }
 
-/// The fan triangle of `patch` containing `point` (or nearest to containing it), as corner
+/// The triangle of `patch` containing `point` (or nearest to containing it), as corner
 /// ids and clamped barycentric weights.
 fn locate(renderer: &Renderer, table: &[Vec<u32>], patch: usize, point: Vec3) -> ([u32; 3], [f32; 3]) {
     let p = &renderer.scene.patches[patch];
     let ids = &table[patch];
     let mut best = ([0u32; 3], [1.0f32, 0.0, 0.0], f32::NEG_INFINITY);
-    for (k, [a, b, c]) in p.fan().enumerate() {
+    for corners in p.triangle_corners() {
+        let [a, b, c] = corners.map(|i| p.vertices[i]);
         let area = (b - a).cross(c - a).dot(p.normal);
         let wa = (b - point).cross(c - point).dot(p.normal) / area;
         let wb = (c - point).cross(a - point).dot(p.normal) / area;
@@ -206,7 +207,7 @@ fn locate(renderer: &Renderer, table: &[Vec<u32>], patch: usize, point: Vec3) ->
         if inside > best.2 {
             let w = [wa.max(0.0), wb.max(0.0), wc.max(0.0)];
             let sum = (w[0] + w[1] + w[2]).max(f32::MIN_POSITIVE);
-            best = ([ids[0], ids[k + 1], ids[k + 2]], [w[0] / sum, w[1] / sum, w[2] / sum], inside);
+            best = (corners.map(|i| ids[i]), [w[0] / sum, w[1] / sum, w[2] / sum], inside);
         }
     }
     (best.0, best.1)

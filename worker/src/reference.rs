@@ -59,11 +59,11 @@ pub fn point_form_factor(y: DVec3, n: DVec3, polygon: &[DVec3]) -> f64 {
     lambert(&clip(polygon, y, n), y, n) + lambert(&clip(polygon, y, -n), y, -n)
 }
 
-/// Centroid-rule quadrature points `(point, weight)` over a patch: each fan triangle split into
+/// Centroid-rule quadrature points `(point, weight)` over a patch: each of its triangles split into
 /// `m^2` similar sub-triangles. Weights sum to the patch area.
 pub fn quadrature(patch: &Patch, m: usize) -> Vec<(DVec3, f64)> {
     let mut points = Vec::new();
-    for [a, b, c] in patch.fan() {
+    for [a, b, c] in patch.triangles() {
         let (a, b, c) = (a.as_dvec3(), b.as_dvec3(), c.as_dvec3());
         let weight = triangle_area(a.as_vec3(), b.as_vec3(), c.as_vec3()) / (m * m) as f64;
         let at = |i: usize, j: usize| a + (b - a) * (i as f64 / m as f64) + (c - a) * (j as f64 / m as f64);

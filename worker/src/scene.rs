@@ -6,10 +6,12 @@
 //! - a triangle becomes `m^2` similar triangles, `m = ceil(longest edge / s)`, ordered by rows
 //!   from edge `v0 v1` towards `v2`, each row's upward triangle before its downward one;
 //! - a larger polygon is split into a fan of triangles from `v0`, each split as above.
-//! A face whose vertices are not in one plane (beyond `1e-4` of its size: the original Cornell
-//! box's data has such quads) becomes its fan of triangles from `v0` first, and a face that is
-//! not convex the triangles of its ear clipping ([`ear_clip`]), each then split as above; the
-//! scene notes each such face ([`Scene::notes`]).
+//! A face that is planar but not convex (an L-shaped wall) is still one patch, traced as the
+//! triangles of its ear clipping ([`ear_clip`], [`Patch::triangles`]); with a `patch_size`
+//! smaller than its diameter, those triangles are split as above instead. A face whose vertices
+//! are not in one plane (beyond `1e-4` of its size: the original Cornell box's data has such
+//! quads) cannot be one planar patch: it becomes its fan of triangles from `v0`, each then split
+//! as above. The scene notes each such face ([`Scene::notes`]).
 //! Patch order is the face order of the OBJ, and within a face the order above.
 
 use crate::error::{InputError, Result};
@@ -20,11 +22,18 @@ use glam::{DVec3, Vec3};
 /// Most patches a scene may have.
 pub const MAX_PATCHES: usize = 20_000_000;
 
-/// One diffuse planar convex patch.
+/// How near a primitive must lie to a patch's plane, as a fraction of the scene's scale, for the
+/// rays leaving the patch to ignore it (`bvh::excludes`, which tests a triangle's first corner).
+pub const PLANE_EPS: f32 = 1e-5;
+
+/// One diffuse planar patch: a convex polygon, or a simple non-convex one cut into triangles.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Patch {
     /// Polygon corners, counter-clockwise about `normal`.
     pub vertices: Vec<Vec3>,
+    /// The corners (indices into `vertices`) of the triangles of a non-convex polygon (its ear
+    /// clipping); `None` for a convex one, whose triangles are its fan from `v0`.
+    pub ears: Option<Box<[[u8; 3]]>>,
     /// Unit normal (right-hand rule on the vertex order).
     pub normal: Vec3,
     /// Plane offset: `normal . x = offset` on the patch.
@@ -38,14 +47,22 @@ pub struct Patch {
 }
 
 impl Patch {
-    /// The fan triangles `(v0, v_k, v_k+1)` of the polygon.
-    pub fn fan(&self) -> impl Iterator<Item = [Vec3; 3]> + '_ {
-        (1..self.vertices.len() - 1).map(|k| [self.vertices[0], self.vertices[k], self.vertices[k + 1]])
+    /// The corners (indices into `vertices`) of the patch's triangles, which cover it exactly
+    /// once: its ears, or else its fan `(v0, v_k, v_k+1)`.
+    pub fn triangle_corners(&self) -> impl Iterator<Item = [usize; 3]> + '_ {
+        let fan = self.ears.is_none().then(|| (1..self.vertices.len() - 1).map(|k| [0, k, k + 1]));
+        let ears = self.ears.iter().flat_map(|ears| ears.iter().map(|corners| corners.map(usize::from)));
+        fan.into_iter().flatten().chain(ears)
+    }
+
+    /// The patch's triangles ([`Patch::triangle_corners`]).
+    pub fn triangles(&self) -> impl Iterator<Item = [Vec3; 3]> + '_ {
+        self.triangle_corners().map(|corners| corners.map(|i| self.vertices[i]))
     }
 
     pub fn centroid(&self) -> Vec3 {
         let mut weighted = DVec3::ZERO;
-        for [a, b, c] in self.fan() {
+        for [a, b, c] in self.triangles() {
             let area = triangle_area(a, b, c);
             weighted += (a + b + c).as_dvec3() / 3.0 * area;
         }
@@ -57,7 +74,7 @@ impl Patch {
         let target = u0 as f64 * self.area;
         let mut sum = 0.0;
         let mut last = [self.vertices[0]; 3];
-        for tri in self.fan() {
+        for tri in self.triangles() {
             sum += triangle_area(tri[0], tri[1], tri[2]);
             last = tri;
             if target < sum {
@@ -126,14 +143,20 @@ impl Scene {
             local = mesh.exact.iter().map(|&v| (v - origin).as_vec3()).collect();
             &local
         };
+        // The scene's scale (its patches' bounds are its faces'), and a quarter of the rays'
+        // plane tolerance at that scale: a vertex `off` the mean plane may lie `2 off` from the
+        // plane through `v0` that the rays use, and that plane is rounded to f32.
+        let corners = mesh.faces.iter().flat_map(|face| face.vertices.iter().map(|&v| positions[v]));
+        let (lo, hi) = corners.fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let flat = 0.25 * (PLANE_EPS * (hi - lo).length()) as f64;
         let (mut patches, mut notes, mut black) = (Vec::new(), Vec::new(), Vec::new());
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
             let mut note = |what: String| notes.push(format!("{}:{}: {what}", mesh.path.display(), face.line));
-            let (pieces, shape) = pieces_of(corners).map_err(err)?;
+            let (pieces, shape) = pieces_of(corners, patch_size, flat).map_err(err)?;
             if let Some(shape) = shape {
-                note(format!("{shape}, a patch each"));
+                note(shape);
             }
             let material = &mesh.materials[face.material];
             let reflectance = material.reflectance.unwrap_or_else(|| {
@@ -146,7 +169,11 @@ impl Scene {
                 }
                 [0.0; 3]
             });
-            for cell in pieces.iter().flat_map(|piece| split_face(piece, patch_size)) {
+            let cells = pieces.into_iter().flat_map(|piece| match piece.ears {
+                Some(_) => vec![piece],
+                None => split_face(&piece.corners, patch_size).into_iter().map(Piece::convex).collect(),
+            });
+            for cell in cells {
                 if patches.len() == MAX_PATCHES {
                     return Err(err(format!("more than {MAX_PATCHES} patches: use a larger patch_size")));
                 }
@@ -199,16 +226,21 @@ fn newell(corners: &[Vec3]) -> DVec3 {
 }
 
 /// What a valid polygon is ([`check_polygon`]).
-#[derive(Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Shape {
     /// Convex and planar: one patch.
     Planar,
     /// Convex as seen along its mean normal, but its vertices leave its plane by up to `off`,
     /// more than `1e-4` of its size (and the rounding of its coordinates): it is traced as its
-    /// fan of triangles.
+    /// fan of triangles, a patch each.
     Warped { off: f64 },
-    /// Not convex: it is traced as the triangles of its ear clipping ([`ear_clip`]).
-    Concave,
+    /// Planar but not convex, its vertices within `off` of its plane: traced as the triangles of
+    /// its ear clipping ([`ear_clip`]), one patch if they lie in one plane to the rays'
+    /// tolerance, else a patch each ([`pieces_of`]).
+    Concave { off: f64 },
+    /// Neither planar nor convex: the triangles of its ear clipping along its mean normal, a
+    /// patch each.
+    WarpedConcave { off: f64 },
 }
 
 /// The largest distance between two of `corners`.
@@ -231,53 +263,93 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
         return Err("zero-area face (its vertices are collinear or repeated): remove it".into());
     }
     let unit = n / n.length();
-    for i in 0..corners.len() {
+    let concave = (0..corners.len()).any(|i| {
         let [a, b, c] = [i, i + 1, i + 2].map(|k| corners[k % corners.len()].as_dvec3());
-        if turn(a, b, c, unit) < -1e-9 * diameter * diameter {
-            return Ok(Shape::Concave);
-        }
-    }
+        turn(a, b, c, unit) < -1e-9 * diameter * diameter
+    });
     let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
     // A vertex may be off the plane by its coordinates' rounding to f32 too: a few units in the
     // last place of the largest of them, however small the face.
     let magnitude = corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64;
     let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude;
     let off = corners.iter().map(|c| (c.as_dvec3() - centre).dot(unit).abs()).fold(0.0, f64::max);
-    Ok(if off > tolerance { Shape::Warped { off } } else { Shape::Planar })
+    Ok(match (concave, off > tolerance) {
+        (false, false) => Shape::Planar,
+        (false, true) => Shape::Warped { off },
+        (true, false) => Shape::Concave { off },
+        (true, true) => Shape::WarpedConcave { off },
+    })
 }
 
-/// The polygons a valid face is traced as, before `patch_size` splits them: itself, or the
-/// triangles it is cut into and a note saying so ([`Shape`]).
-fn pieces_of(corners: Vec<Vec3>) -> std::result::Result<(Vec<Vec<Vec3>>, Option<String>), String> {
-    let (pieces, note) = match check_polygon(&corners)? {
-        Shape::Planar => return Ok((vec![corners], None)),
-        Shape::Warped { off } => {
-            let fan: Vec<_> = (1..corners.len() - 1).map(|k| vec![corners[0], corners[k], corners[k + 1]]).collect();
-            let note = format!(
-                "non-planar face (a vertex is {off:.3e} off its plane): traced as its {} fan triangles",
-                fan.len()
-            );
-            (fan, note)
-        }
-        Shape::Concave => {
-            let ears = ear_clip(&corners).ok_or_else(|| {
-                "self-intersecting face (its edges cross): split it into simple polygons or triangles".to_string()
-            })?;
-            let note = format!("non-convex face: traced as {} triangles (ear clipping)", ears.len());
-            (ears, note)
-        }
+/// A polygon patches are made of: convex, or with the triangles that cut it ([`Patch::ears`]).
+struct Piece {
+    corners: Vec<Vec3>,
+    ears: Option<Box<[[u8; 3]]>>,
+}
+
+// Ears index a face's corners in a byte.
+const _: () = assert!(crate::obj::MAX_FACE_VERTICES <= 256);
+
+impl Piece {
+    fn convex(corners: Vec<Vec3>) -> Piece {
+        Piece { corners, ears: None }
+    }
+}
+
+/// The polygons a valid face is traced as, before `patch_size` splits the convex ones: itself,
+/// or the triangles it is cut into, and a note saying what was done ([`Shape`]). A non-convex
+/// face is one patch only if its vertices lie within `flat` of its plane: a ray leaving a patch
+/// ignores the primitives whose first corner lies within [`PLANE_EPS`] of the scene's scale of
+/// the patch's plane, and an ear's first corner may be any of the face's (a fan's triangles all
+/// start at the patch's own `v0`).
+fn pieces_of(
+    corners: Vec<Vec3>,
+    patch_size: Option<f32>,
+    flat: f64,
+) -> std::result::Result<(Vec<Piece>, Option<String>), String> {
+    let shape = check_polygon(&corners)?;
+    let triangles: Vec<[usize; 3]> = match shape {
+        Shape::Planar => return Ok((vec![Piece::convex(corners)], None)),
+        Shape::Warped { .. } => (1..corners.len() - 1).map(|k| [0, k, k + 1]).collect(),
+        Shape::Concave { .. } | Shape::WarpedConcave { .. } => ear_clip(&corners).ok_or_else(|| {
+            "self-intersecting face (its edges cross): split it into simple polygons or triangles".to_string()
+        })?,
     };
-    for triangle in &pieces {
+    let polygons: Vec<Vec<Vec3>> = triangles.iter().map(|t| t.map(|i| corners[i]).to_vec()).collect();
+    for triangle in &polygons {
         check_polygon(triangle)?;
     }
-    Ok((pieces, Some(note)))
+    let count = triangles.len();
+    let separate = |note: String| (polygons.into_iter().map(Piece::convex).collect(), Some(note));
+    Ok(match shape {
+        Shape::Warped { off } => separate(format!(
+            "non-planar face (a vertex is {off:.3e} off its plane): traced as its {count} fan triangles, a patch each"
+        )),
+        Shape::WarpedConcave { off } => separate(format!(
+            "non-planar (a vertex is {off:.3e} off its plane), non-convex face: traced as the {count} triangles of its \
+             ear clipping, a patch each"
+        )),
+        Shape::Concave { off } if off > flat => separate(format!(
+            "non-convex face (a vertex is {off:.3e} off its plane, too far for one patch): traced as the {count} \
+             triangles of its ear clipping, a patch each"
+        )),
+        Shape::Concave { .. } if patch_size.is_some_and(|size| diameter(&corners) > size as f64) => {
+            separate(format!("non-convex face: split by patch_size from the {count} triangles of its ear clipping"))
+        }
+        Shape::Planar => unreachable!("a planar convex face returned above"),
+        Shape::Concave { .. } => {
+            let ears = triangles.iter().map(|t| t.map(|i| i as u8)).collect();
+            let note = format!("non-convex face: one patch, traced as the {count} triangles of its ear clipping");
+            (vec![Piece { corners, ears: Some(ears) }], Some(note))
+        }
+    })
 }
 
 /// The triangles of a simple polygon, by ear clipping along its mean normal, in a fixed order
 /// (each ear as it is cut, scanning on from the vertex after the last cut); a vertex on a
-/// straight line between its neighbours is dropped without a triangle. None if the polygon
-/// crosses itself (no ear is left to cut).
-pub fn ear_clip(corners: &[Vec3]) -> Option<Vec<Vec<Vec3>>> {
+/// straight line between its neighbours is dropped without a triangle. Triangles are given as
+/// indices into `corners`. None if the polygon crosses itself (no ear is left to cut).
+pub fn ear_clip(corners: &[Vec3]) -> Option<Vec<[usize; 3]>> {
     let points: Vec<DVec3> = corners.iter().map(|c| c.as_dvec3()).collect();
     let unit = newell(corners).normalize();
     let eps = 1e-9 * diameter(corners).powi(2);
@@ -297,7 +369,7 @@ pub fn ear_clip(corners: &[Vec3]) -> Option<Vec<Vec<Vec3>>> {
         let straight = t.abs() <= eps && (b - a).dot(c - b) > 0.0;
         if straight || (t > eps && !left.iter().any(|&k| ![prev, here, next].contains(&k) && inside(points[k]))) {
             if !straight {
-                triangles.push(vec![corners[prev], corners[here], corners[next]]);
+                triangles.push([prev, here, next]);
             }
             left.remove(at);
             misses = 0;
@@ -312,12 +384,12 @@ pub fn ear_clip(corners: &[Vec3]) -> Option<Vec<Vec<Vec3>>> {
         return None;
     }
     if t > eps {
-        triangles.push(vec![corners[last.0], corners[last.1], corners[last.2]]);
+        triangles.push([last.0, last.1, last.2]);
     }
     (!triangles.is_empty()).then_some(triangles)
 }
 
-fn make_patch(vertices: Vec<Vec3>, reflectance: [f32; 3], face: usize) -> Option<Patch> {
+fn make_patch(Piece { corners: vertices, ears }: Piece, reflectance: [f32; 3], face: usize) -> Option<Patch> {
     let n = newell(&vertices);
     let area = 0.5 * n.length();
     if !(area > 0.0) {
@@ -325,7 +397,7 @@ fn make_patch(vertices: Vec<Vec3>, reflectance: [f32; 3], face: usize) -> Option
     }
     let normal = (n / n.length()).as_vec3();
     let offset = normal.dot(vertices[0]);
-    Some(Patch { vertices, normal, offset, area, reflectance, face })
+    Some(Patch { vertices, ears, normal, offset, area, reflectance, face })
 }
 
 fn cells(length: f32, size: f32) -> usize {
@@ -423,6 +495,47 @@ mod tests {
         assert!(scene.notes[0].starts_with("box.obj:7: non-planar face (a vertex is 8.0"), "{}", scene.notes[0]);
     }
 
+    /// A planar non-convex face (an L) is one patch whose ears cover it, with a note; a
+    /// `patch_size` below its diameter splits its ears instead, and one above leaves it whole; a
+    /// face off its plane by more than the rays' tolerance becomes its ears, a patch each.
+    #[test]
+    fn a_non_convex_face_is_one_patch_if_flat_and_not_split() {
+        let text = "mtllib m.mtl\nusemtl grey\nv 0 0 0\nv 0 0 2\nv 1 0 2\nv 1 0 1\nv 2 0 1\nv 2 0 0\nf 1 2 3 4 5 6\n";
+        let grey = crate::obj::Material { name: "grey".into(), reflectance: Some([0.5; 3]) };
+        let mesh =
+            crate::obj::parse_obj(std::path::Path::new("l.obj"), text, &mut |_, _| Ok(vec![grey.clone()])).unwrap();
+        let whole = Scene::from_obj(&mesh, None).unwrap();
+        assert_eq!(whole.patches.len(), 1);
+        let l = &whole.patches[0];
+        assert_eq!(l.vertices, mesh.positions, "the patch keeps the face's corners");
+        assert!((l.area - 3.0).abs() < 1e-12, "area {}", l.area);
+        let covered: f64 = l.triangles().map(|[a, b, c]| triangle_area(a, b, c)).sum();
+        assert!((covered - 3.0).abs() < 1e-12, "its triangles cover {covered}");
+        assert!(l.triangles().all(|t| newell(&t).dot(l.normal.as_dvec3()) > 0.0), "triangles turn the patch's way");
+        let centroid = l.centroid();
+        assert!(centroid.distance(Vec3::new(5.0 / 6.0, 0.0, 5.0 / 6.0)) < 1e-6, "centroid {centroid}");
+        assert!(whole.notes[0].starts_with("l.obj:9: non-convex face: one patch"), "{}", whole.notes[0]);
+        assert_eq!(Scene::from_obj(&mesh, Some(3.0)).unwrap().patches, whole.patches);
+        let split = Scene::from_obj(&mesh, Some(0.5)).unwrap();
+        assert!(split.patches.iter().all(|p| p.ears.is_none() && p.vertices.len() == 3));
+        let area: f64 = split.patches.iter().map(|p| p.area).sum();
+        assert!((area - 3.0).abs() < 1e-9, "split cells cover {area}");
+        assert!(split.notes[0].contains("split by patch_size"), "{}", split.notes[0]);
+        // A vertex 5e-5 off the plane is within the face's planarity tolerance, but not within
+        // the rays' (1e-5 of the scene's scale): each ear becomes a patch of its own plane.
+        let off = crate::obj::parse_obj(
+            std::path::Path::new("l.obj"),
+            &text.replace("v 1 0 1", "v 1 0.00005 1"),
+            &mut |_, _| Ok(vec![grey.clone()]),
+        )
+        .unwrap();
+        assert!(matches!(check_polygon(&off.positions), Ok(Shape::Concave { .. })));
+        let ears = Scene::from_obj(&off, None).unwrap();
+        assert_eq!(ears.patches.len(), 4, "{:?}", ears.notes);
+        assert!(ears.patches.iter().all(|p| p.ears.is_none() && p.vertices.len() == 3));
+        assert!(ears.notes[0].contains("too far for one patch"), "{}", ears.notes[0]);
+    }
+
     /// Ear clipping cuts simple non-convex polygons (an L, an L with a vertex on a straight edge,
     /// a dart, a tilted comb of 12 teeth) into triangles that cover exactly their area, each
     /// turning the polygon's way; and refuses a polygon whose edges cross.
@@ -444,8 +557,9 @@ mod tests {
             comb,
         ];
         for corners in &polygons {
-            assert_eq!(check_polygon(corners), Ok(Shape::Concave));
-            let triangles = ear_clip(corners).expect("a simple polygon has ears");
+            assert!(matches!(check_polygon(corners), Ok(Shape::Concave { .. })), "{corners:?}");
+            let ears = ear_clip(corners).expect("a simple polygon has ears");
+            let triangles: Vec<Vec<Vec3>> = ears.iter().map(|t| t.map(|i| corners[i]).to_vec()).collect();
             let normal = newell(corners).normalize();
             let area: f64 = 0.5 * newell(corners).length();
             let covered: f64 = triangles.iter().map(|t| triangle_area(t[0], t[1], t[2])).sum();

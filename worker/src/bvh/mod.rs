@@ -48,17 +48,17 @@ const PARALLEL: f32 = 0.99999;
 const STACK: usize = 256;
 const _: () = assert!((sah::SAH_DEPTH + 11) * (WIDTH - 1) <= STACK);
 
-/// The scene's primitives: a patch that is a parallelogram as one, any other as its fan of
-/// triangles, each with the patch's index.
+/// The scene's primitives: a patch that is a parallelogram as one, any other as its triangles
+/// (its fan, or its ears if it is not convex), each with the patch's index.
 fn primitives(scene: &Scene) -> Vec<Tri> {
     let mut tris = Vec::new();
     for (index, patch) in scene.patches.iter().enumerate() {
         let v = &patch.vertices;
-        if is_parallelogram(v) {
+        if patch.ears.is_none() && is_parallelogram(v) {
             tris.push(Tri::parallelogram(v[0].into(), v[1].into(), v[3].into(), index as u32));
             continue;
         }
-        for [a, b, c] in patch.fan() {
+        for [a, b, c] in patch.triangles() {
             tris.push(Tri::new(a.into(), b.into(), c.into(), index as u32));
         }
     }
@@ -247,7 +247,7 @@ impl Accel {
         assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
         assert!(built.nodes.iter().all(Node::inner_children_side_by_side), "inner children are not side by side");
         let scale = scene.scale();
-        let plane_eps = scale * 1e-5;
+        let plane_eps = scale * crate::scene::PLANE_EPS;
         let classes = PlaneClasses::of(scene, &primitives, plane_eps);
         classes.label(&mut built.nodes, &built.blocks, plane_eps);
         Accel {
