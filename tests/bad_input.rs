@@ -48,17 +48,22 @@ impl Case {
 }
 
 impl Case {
-    /// The render succeeds, warns with every one of `needles` on stderr and in run.json's
-    /// warnings, and has `patches` patches.
-    fn expect_warning(&self, needles: &[&str], patches: u64) {
+    /// Runs `relight render --json`, checks that it succeeds, and returns its stderr and summary.
+    fn render(&self) -> (String, serde_json::Value) {
         let output = Command::new(binary("relight"))
             .args(["render", self.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
             .arg(self.dir.join("out"))
             .output()
             .expect("run relight (built by `cargo test --workspace`)");
-        let stderr = String::from_utf8_lossy(&output.stderr);
+        let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
         assert!(output.status.success(), "{stderr}");
-        let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        (stderr, serde_json::from_slice(&output.stdout).unwrap())
+    }
+
+    /// The render succeeds, warns with every one of `needles` on stderr and in run.json's
+    /// warnings, and has `patches` patches.
+    fn expect_warning(&self, needles: &[&str], patches: u64) {
+        let (stderr, summary) = self.render();
         let warning = summary["warnings"][0].as_str().unwrap_or_default();
         for needle in needles {
             assert!(stderr.contains(needle) && warning.contains(needle), "`{needle}` missing from: {stderr}");
@@ -200,19 +205,30 @@ fn many_changed_faces_are_summarised_on_stderr() {
         obj += &format!("v {x} 0 0\nv {} 0 0\nv {} 0 0.3\nv {} 0 2\n", x + 2.0, x + 1.0, x + 1.0);
         obj += &format!("f {} {} {} {}\n", 4 * dart + 1, 4 * dart + 4, 4 * dart + 3, 4 * dart + 2);
     }
-    let case = Case::new("manynotes", GOOD_JOB, &obj, GOOD_MTL);
-    let output = Command::new(binary("relight"))
-        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
-        .arg(case.dir.join("out"))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stderr}");
+    let (stderr, summary) = Case::new("manynotes", GOOD_JOB, &obj, GOOD_MTL).render();
     assert_eq!(stderr.matches("non-convex face").count(), 8, "{stderr}");
     assert!(stderr.contains("and 4 more faces like those above"), "{stderr}");
-    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert_eq!(summary["warnings"].as_array().unwrap().len(), 12);
     assert_eq!(summary["patches"], 12);
+}
+
+/// Not bad input: files as Windows editors and old exporters write them render like plain ones:
+/// a byte-order mark on the job, OBJ and MTL, CRLF line ends, and Latin-1 bytes in an OBJ
+/// comment and in a material name the OBJ and MTL spell alike.
+#[test]
+fn byte_order_marks_crlf_and_latin1_are_read() {
+    let case = Case::new("encodings", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    let plain = case.render().1;
+    let bom = |text: &str| [b"\xef\xbb\xbf".as_slice(), text.as_bytes()].concat();
+    let latin1 = |text: &str| text.replace("white", "caf\u{e9}").chars().map(|c| c as u8).collect::<Vec<u8>>();
+    let obj = format!("# cr\u{e9}\u{e9} par un exporteur\n{GOOD_OBJ}").replace('\n', "\r\n");
+    std::fs::write(case.dir.join("job.toml"), bom(GOOD_JOB)).unwrap();
+    std::fs::write(case.dir.join("room.obj"), [bom("").as_slice(), &latin1(&obj)].concat()).unwrap();
+    std::fs::write(case.dir.join("room.mtl"), [bom("").as_slice(), &latin1(GOOD_MTL)].concat()).unwrap();
+    let (stderr, summary) = case.render();
+    assert!(stderr.is_empty(), "{stderr}");
+    assert_eq!(summary["patches"], plain["patches"]);
+    assert_eq!(summary["rays_nearest"], plain["rays_nearest"], "the same scene, the same walks");
 }
 
 /// A material without `Kd` is black, and the run says so, naming the first face that uses it.
@@ -229,14 +245,7 @@ fn mtllib_with_several_files() {
     let obj = GOOD_OBJ.replace("mtllib room.mtl", "mtllib room.mtl more.mtl") + "usemtl grey\nf 1 3 2\n";
     let case = Case::new("mtllibs", GOOD_JOB, &obj, GOOD_MTL);
     std::fs::write(case.dir.join("more.mtl"), "newmtl grey\nKd 0.3 0.3 0.3\n").unwrap();
-    let output = Command::new(binary("relight"))
-        .args(["render", case.dir.join("job.toml").to_str().unwrap(), "--quiet", "--json", "--out"])
-        .arg(case.dir.join("out"))
-        .output()
-        .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
-    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-    assert_eq!(summary["patches"], 2);
+    assert_eq!(case.render().1["patches"], 2);
     // A missing one of them is reported as the statement's error.
     std::fs::remove_file(case.dir.join("more.mtl")).unwrap();
     case.expect_error(&["room.obj:1:", "room.mtl more.mtl"]);

@@ -44,12 +44,28 @@ pub struct ObjMesh {
     pub materials: Vec<Material>,
 }
 
-/// Reads a whole text file, mapping I/O failures to a one-line error.
+/// Reads a whole UTF-8 text file (a job), mapping I/O failures to a one-line error. A leading
+/// byte-order mark, which Windows editors write, is dropped.
 pub fn read_text(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| InputError::file(path, format!("cannot read file: {e}")))?;
-    String::from_utf8(bytes).map_err(|e| {
+    let text = String::from_utf8(read_bytes(path)?).map_err(|e| {
         InputError::file(path, format!("not UTF-8 text (byte {}): save it as UTF-8", e.utf8_error().valid_up_to()))
-    })
+    })?;
+    Ok(without_bom(&text).to_string())
+}
+
+/// Reads a whole OBJ or MTL file as text. Exporters still write Latin-1 or other 8-bit text
+/// (in comments, or in names, which OBJ and MTL then spell alike), so bytes that are not UTF-8
+/// become U+FFFD instead of an error: the statements relight reads are ASCII.
+pub fn read_scene_text(path: &Path) -> Result<String> {
+    Ok(without_bom(&String::from_utf8_lossy(&read_bytes(path)?)).to_string())
+}
+
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| InputError::file(path, format!("cannot read file: {e}")))
+}
+
+fn without_bom(text: &str) -> &str {
+    text.strip_prefix('\u{feff}').unwrap_or(text)
 }
 
 /// Parses OBJ text. `load_mtl(name, line)` resolves each `mtllib`.
