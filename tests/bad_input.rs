@@ -134,6 +134,25 @@ fn malformed_obj_line() {
 }
 
 #[test]
+fn unknown_obj_statement() {
+    let case = Case::new("objkeyword", GOOD_JOB, &GOOD_OBJ.replace("v 1 0 1", "vv 1 0 1"), GOOD_MTL);
+    case.expect_error(&["room.obj:5:", "unknown OBJ statement `vv`"]);
+}
+
+/// Not bad input: display statements are skipped silently, free-form geometry (which relight
+/// does not trace) with one warning naming the first line, the count and the keywords.
+#[test]
+fn free_form_geometry_is_skipped_with_a_warning() {
+    let obj = format!("{GOOD_OBJ}mg 1\nlod 2\nvp 0.5\ncstype bspline\ndeg 2\ncurv 0 1 1 2 3\nparm u 0 0 1 1\nend\ncurv 0 1 3 2 1\nend\n");
+    let case = Case::new("freeform", GOOD_JOB, &obj, GOOD_MTL);
+    case.expect_warning(
+        &["room.obj:11: free-form geometry skipped (7 statements: cstype, deg, curv, parm, end)", "polygons"],
+        1,
+    );
+    assert_eq!(case.render().1["warnings"].as_array().unwrap().len(), 1, "one warning for them all");
+}
+
+#[test]
 fn face_index_out_of_range() {
     let case = Case::new("objindex", GOOD_JOB, &GOOD_OBJ.replace("f 1 4 3 2", "f 1 4 9 2"), GOOD_MTL);
     case.expect_error(&["room.obj:7:", "does not exist"]);

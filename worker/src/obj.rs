@@ -42,7 +42,44 @@ pub struct ObjMesh {
     pub exact: Vec<DVec3>,
     pub faces: Vec<ObjFace>,
     pub materials: Vec<Material>,
+    /// The free-form geometry statements skipped: relight traces polygons only.
+    pub free_form: Skipped,
 }
+
+/// Statements skipped: how many, the first one's line, and their keywords.
+#[derive(Clone, Debug, Default)]
+pub struct Skipped {
+    pub statements: usize,
+    pub first_line: usize,
+    pub keywords: Vec<String>,
+}
+
+/// Statements that only affect display or other renderers: skipped without a word.
+const DISPLAY_STATEMENTS: [&str; 19] = [
+    "vn",
+    "vt",
+    "vp",
+    "o",
+    "g",
+    "s",
+    "l",
+    "p",
+    "mg",
+    "usemap",
+    "maplib",
+    "lod",
+    "bevel",
+    "c_interp",
+    "d_interp",
+    "shadow_obj",
+    "trace_obj",
+    "ctech",
+    "stech",
+];
+
+/// Free-form curve and surface statements: geometry relight does not trace, skipped with a note.
+const FREE_FORM_STATEMENTS: [&str; 14] =
+    ["cstype", "deg", "bmat", "step", "curv", "curv2", "surf", "parm", "trim", "hole", "scrv", "sp", "end", "con"];
 
 /// Reads a whole UTF-8 text file (a job), mapping I/O failures to a one-line error. A leading
 /// byte-order mark, which Windows editors write, is dropped.
@@ -96,7 +133,9 @@ pub fn parse_obj(
             }
             "f" => {
                 let Some(material) = current else {
-                    return Err(err("face before any `usemtl`: add `usemtl NAME` (a material of the MTL) above it".into()));
+                    return Err(err(
+                        "face before any `usemtl`: add `usemtl NAME` (a material of the MTL) above it".into()
+                    ));
                 };
                 let vertices = parse_face(words, mesh.positions.len()).map_err(err)?;
                 mesh.faces.push(ObjFace { vertices, material, line });
@@ -104,7 +143,9 @@ pub fn parse_obj(
             "usemtl" => {
                 let name = rest_of_line(content, keyword);
                 current = Some(*by_name.get(name).ok_or_else(|| {
-                    err(format!("unknown material `{name}`: define it with `newmtl {name}` in the MTL named by `mtllib`"))
+                    err(format!(
+                        "unknown material `{name}`: define it with `newmtl {name}` in the MTL named by `mtllib`"
+                    ))
                 })?);
             }
             "mtllib" => {
@@ -117,10 +158,21 @@ pub fn parse_obj(
                     mesh.materials.push(material);
                 }
             }
-            "vn" | "vt" | "vp" | "o" | "g" | "s" | "l" | "p" => {}
+            display if DISPLAY_STATEMENTS.contains(&display) => {}
+            free_form if FREE_FORM_STATEMENTS.contains(&free_form) => {
+                let skipped = &mut mesh.free_form;
+                if skipped.statements == 0 {
+                    skipped.first_line = line;
+                }
+                skipped.statements += 1;
+                if !skipped.keywords.iter().any(|k| k == free_form) {
+                    skipped.keywords.push(free_form.to_string());
+                }
+            }
             other => {
                 return Err(err(format!(
-                    "unsupported OBJ statement `{other}`: relight reads v, f, usemtl and mtllib (and skips vn, vt, o, g, s)"
+                    "unknown OBJ statement `{other}`: relight reads v, f, usemtl and mtllib (and skips vn, vt, o, g, s \
+                     and the other display statements)"
                 )))
             }
         }

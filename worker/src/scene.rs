@@ -149,7 +149,19 @@ impl Scene {
         let corners = mesh.faces.iter().flat_map(|face| face.vertices.iter().map(|&v| positions[v]));
         let (lo, hi) = corners.fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
         let flat = 0.25 * (PLANE_EPS * (hi - lo).length()) as f64;
-        let (mut patches, mut notes, mut black) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut patches, mut black) = (Vec::new(), Vec::new());
+        let mut notes = Vec::new();
+        let free_form = &mesh.free_form;
+        if free_form.statements > 0 {
+            notes.push(format!(
+                "{}:{}: free-form geometry skipped ({} statements: {}): relight traces polygons (`f`) only; convert \
+                 curves and surfaces to polygons",
+                mesh.path.display(),
+                free_form.first_line,
+                free_form.statements,
+                free_form.keywords.join(", ")
+            ));
+        }
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
