@@ -145,9 +145,11 @@ fn light_hit(pose: &LightPose, origin: Vec3, direction: Vec3) -> Option<f32> {
     if t <= 0.0 {
         return None;
     }
+    // The hit's `(s, r)` with `local = s u + r v`, by the dual basis: `u` and `v` need not be
+    // orthogonal (the emitter may be a parallelogram).
     let local = origin + direction * t - pose.centre;
-    let s = local.dot(pose.u) / pose.u.length_squared();
-    let r = local.dot(pose.v) / pose.v.length_squared();
+    let s = local.cross(pose.v).dot(pose.normal) / pose.area;
+    let r = pose.u.cross(local).dot(pose.normal) / pose.area;
     (s.abs() <= 0.5 && r.abs() <= 0.5).then_some(t)
 }
 
@@ -273,6 +275,24 @@ mod tests {
     use super::*;
     use relight_engine::light::Light;
     use relight_engine::Bundle;
+
+    /// A ray meets the emitter exactly where its local coordinates along `u` and `v` lie in
+    /// `[-1/2, 1/2]`, also for a parallelogram emitter (a projection on `u` and `v` would draw
+    /// it as another shape).
+    #[test]
+    fn the_emitter_is_drawn_as_its_parallelogram() {
+        let (u, v) = (Vec3::new(0.4, 0.0, 0.0), Vec3::new(0.3, 0.0, 0.2));
+        let pose = LightPose::new(Vec3::new(1.0, 2.0, 3.0), u, v, Vec3::ONE);
+        let below = -pose.normal;
+        for i in -10..=10 {
+            for j in -10..=10 {
+                let (s, r) = (i as f32 * 0.06, j as f32 * 0.06);
+                let origin = pose.point(s, r) - below * 5.0;
+                let seen = light_hit(&pose, origin, below).is_some();
+                assert_eq!(seen, s.abs() <= 0.5 && r.abs() <= 0.5, "at (s, r) = ({s}, {r})");
+            }
+        }
+    }
 
     /// The camera moves with a scene measured from its own origin (`Scene::origin`): the
     /// embedded Cornell box moved 100 km away, its light and camera with it, shows the same
