@@ -44,6 +44,20 @@ pub fn box_room_with_faces(faces: &[Vec<(f32, f32)>]) -> String {
     obj
 }
 
+/// `obj` with every vertex line's coordinates rewritten by `write` (which returns the text of
+/// the three coordinates).
+pub fn map_vertices(obj: &str, write: impl Fn([f64; 3]) -> String) -> String {
+    obj.lines()
+        .map(|line| match line.strip_prefix("v ") {
+            Some(rest) => {
+                let v: Vec<f64> = rest.split(' ').map(|x| x.parse().unwrap()).collect();
+                format!("v {}\n", write([v[0], v[1], v[2]]))
+            }
+            None => format!("{line}\n"),
+        })
+        .collect()
+}
+
 /// An MTL for [`box_room_obj`] with the given reflectance per material.
 pub fn box_room_mtl(floor: [f32; 3], ceiling: [f32; 3], walls: [[f32; 3]; 4]) -> String {
     let mut mtl = String::new();

@@ -126,16 +126,7 @@ fn a_room_far_from_the_origin_or_with_rounded_coordinates_is_the_same_room() {
     };
     // Each room: its vertices' and light centres' text, from a point of the unit room.
     let room_at = |name: &str, seed: u64, write: &dyn Fn([f64; 3]) -> String| {
-        let obj: String = box_room_obj(6)
-            .lines()
-            .map(|line| match line.strip_prefix("v ") {
-                Some(rest) => {
-                    let v: Vec<f64> = rest.split(' ').map(|x| x.parse().unwrap()).collect();
-                    format!("v {}\n", write([v[0], v[1], v[2]]))
-                }
-                None => format!("{line}\n"),
-            })
-            .collect();
+        let obj = map_vertices(&box_room_obj(6), write);
         let edge = |e: [f64; 3]| {
             let e = rotation * glam::DVec3::from_array(e);
             format!("[{:?}, {:?}, {:?}]", e.x, e.y, e.z)
@@ -209,7 +200,9 @@ fn discrete_walk_matches_the_form_factor_solve() {
 /// Check 5 on non-convex patches: every wall is an L-shaped face (one patch, traced as its ear
 /// triangles) and the square in its notch, and a U-shaped face with a bar across its gap; the
 /// discrete walk still converges to the form-factor solve of these polygons (ray tests, uniform
-/// points and areas of the ears cover each L and U exactly once).
+/// points and areas of the ears cover each L and U exactly once). So does the room turned 20
+/// degrees, whose faces are planar only to their coordinates' rounding, and no ray leaks from it
+/// (a ray leaving an L ignores all of its ears).
 #[test]
 fn non_convex_patches_match_the_form_factor_solve() {
     let faces = [
@@ -218,16 +211,25 @@ fn non_convex_patches_match_the_form_factor_solve() {
         vec![(0.0, 0.7), (0.3, 0.7), (0.3, 0.9), (0.6, 0.9), (0.6, 0.7), (1.0, 0.7), (1.0, 1.0), (0.0, 1.0)],
         vec![(0.3, 0.7), (0.6, 0.7), (0.6, 0.9), (0.3, 0.9)],
     ];
-    let obj = box_room_with_faces(&faces);
-    let job = job_text("reuse", 16_000, 51, "walk = \"discrete\"", &ceiling_light(&THREE[..2]));
-    let r = renderer(&bundle("non-convex", &job, &obj, &coloured_mtl()));
-    assert_eq!(r.patches(), 6 * faces.len(), "one patch per face");
-    assert_eq!(r.scene.patches.iter().filter(|p| p.ears.is_some()).count(), 12, "an L and a U per wall");
-    let ff = reference::form_factors(&r.scene);
-    let row_error = ff.row_sum_error();
-    assert!(row_error < 2e-3, "form-factor rows sum to 1 within {row_error}");
-    let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
-    assert_agrees("non-convex patches, discrete", &mean, &error, &solved_irradiance(&r));
+    let rotation = glam::DQuat::from_axis_angle(glam::DVec3::ONE.normalize(), 20f64.to_radians());
+    let turn = |p: [f64; 3]| {
+        let [x, y, z] = (rotation * (glam::DVec3::from_array(p) - 0.5) + 0.5).to_array();
+        format!("{x:?} {y:?} {z:?}")
+    };
+    let upright = box_room_with_faces(&faces);
+    for (name, obj, seed) in [("upright", upright.clone(), 51), ("turned", map_vertices(&upright, turn), 52)] {
+        let job = job_text("reuse", 16_000, seed, "walk = \"discrete\"", &ceiling_light(&THREE[..2]));
+        let r = renderer(&bundle("non-convex", &job, &obj, &coloured_mtl()));
+        assert_eq!(r.patches(), 6 * faces.len(), "{name}: one patch per face");
+        assert_eq!(r.scene.patches.iter().filter(|p| p.ears.is_some()).count(), 12, "{name}: an L and a U per wall");
+        let ff = reference::form_factors(&r.scene);
+        let row_error = ff.row_sum_error();
+        assert!(row_error < 2e-3, "{name}: form-factor rows sum to 1 within {row_error}");
+        let blocks = block_estimates(&r, BLOCKS);
+        let (mean, error) = mean_and_error(&blocks);
+        assert_agrees(&format!("{name} non-convex patches, discrete"), &mean, &error, &solved_irradiance(&r));
+        assert_eq!(trace(&r, 2, 1 << 40).stats.escaped, 0, "{name}: rays escaped a closed room");
+    }
 }
 
 /// Check 5, hit-point form: the paper's walk converges to patch means of the continuous

@@ -19,12 +19,26 @@ use crate::scene::{triangle_area, Patch, Scene};
 use glam::DVec3;
 use rayon::prelude::*;
 
-/// Clips a polygon to the half-space `(p - y) . n >= 0` (Sutherland–Hodgman).
+/// Clips a polygon to the half-space `(p - y) . n >= 0` (Sutherland–Hodgman). A vertex within
+/// `1e-6` of the polygon's distance from `y` of the plane counts as on it: the corners of a
+/// patch coplanar with `y`'s (a neighbour on a turned wall) lie off that plane by their f32
+/// rounding only, and clipping at that noise cut the polygon into fragments whose closing edges
+/// could wind around `y` (a coplanar patch then had form factors near 1, not 0). Kept whole, it
+/// adds nothing: in its plane, Lambert's sum is the winding angle around `y`, 0 outside it.
 fn clip(polygon: &[DVec3], y: DVec3, n: DVec3) -> Vec<DVec3> {
+    let reach = polygon.iter().map(|&a| (a - y).length()).fold(0.0, f64::max);
+    let height = |p: DVec3| {
+        let d = (p - y).dot(n);
+        if d.abs() <= 1e-6 * reach {
+            0.0
+        } else {
+            d
+        }
+    };
     let mut out = Vec::with_capacity(polygon.len() + 2);
     for (i, &a) in polygon.iter().enumerate() {
         let b = polygon[(i + 1) % polygon.len()];
-        let (da, db) = ((a - y).dot(n), (b - y).dot(n));
+        let (da, db) = (height(a), height(b));
         if da >= 0.0 {
             out.push(a);
         }
