@@ -250,6 +250,16 @@ fn byte_order_marks_crlf_and_latin1_are_read() {
     assert_eq!(summary["rays_nearest"], plain["rays_nearest"], "the same scene, the same walks");
 }
 
+/// Not bad input: a square with a vertex on its edge next to `v0` (as T-junction fixes leave
+/// them) splits by `patch_size`: its fan's empty triangle is skipped, the other two give 25
+/// cells each (it was refused, "cells too small").
+#[test]
+fn a_vertex_on_a_straight_edge_splits_with_patch_size() {
+    let obj = "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 0 0 0.5\nv 0 0 1\nv 1 0 1\nv 1 0 0\nf 1 2 3 4 5\n";
+    let job = job_with("seed = 1\n", "seed = 1\npatch_size = 0.3\n");
+    assert_eq!(Case::new("straightvertex", &job, obj, GOOD_MTL).render().1["patches"], 50);
+}
+
 /// A material without `Kd` is black, and the run says so, naming the first face that uses it.
 #[test]
 fn material_without_kd_is_black_with_a_warning() {

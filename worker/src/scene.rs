@@ -266,6 +266,17 @@ fn turn(a: DVec3, b: DVec3, c: DVec3, unit: DVec3) -> f64 {
     (b - a).cross(c - b).dot(unit)
 }
 
+/// How far from straight a corner's [`turn`] may be and still count as straight: a vertex on a
+/// straight edge, written in f32 (or computed, as T-junction fixes are), leaves the line by its
+/// rounding, a few units in the last place of the largest coordinate; classed as a turn, that
+/// noise made convex faces "non-convex" and cut them into slivers that `patch_size` could not
+/// split (cells of zero area).
+fn straight_tolerance(corners: &[Vec3]) -> f64 {
+    let diameter = diameter(corners);
+    let magnitude = corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64;
+    1e-9 * diameter * diameter + 8.0 * f32::EPSILON as f64 * magnitude * diameter
+}
+
 /// Rejects zero-area polygons, with the fix, and says what the polygon is.
 pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
     let n = newell(corners);
@@ -275,9 +286,10 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
         return Err("zero-area face (its vertices are collinear or repeated): remove it".into());
     }
     let unit = n / n.length();
+    let straight = straight_tolerance(corners);
     let concave = (0..corners.len()).any(|i| {
         let [a, b, c] = [i, i + 1, i + 2].map(|k| corners[k % corners.len()].as_dvec3());
-        turn(a, b, c, unit) < -1e-9 * diameter * diameter
+        turn(a, b, c, unit) < -straight
     });
     let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
     // A vertex may be off the plane by its coordinates' rounding to f32 too: a few units in the
@@ -364,7 +376,7 @@ fn pieces_of(
 pub fn ear_clip(corners: &[Vec3]) -> Option<Vec<[usize; 3]>> {
     let points: Vec<DVec3> = corners.iter().map(|c| c.as_dvec3()).collect();
     let unit = newell(corners).normalize();
-    let eps = 1e-9 * diameter(corners).powi(2);
+    let eps = straight_tolerance(corners);
     let turn = |a: DVec3, b: DVec3, c: DVec3| turn(a, b, c, unit);
     let mut left: Vec<usize> = (0..points.len()).collect();
     let mut triangles = Vec::new();
@@ -427,12 +439,15 @@ fn split_face(corners: &[Vec3], patch_size: Option<f32>) -> Vec<Vec<Vec3>> {
         _ => {
             let diameter = corners.iter().flat_map(|a| corners.iter().map(move |b| a.distance(*b))).fold(0.0, f32::max);
             if diameter <= size {
-                vec![corners.to_vec()]
-            } else {
-                (1..corners.len() - 1)
-                    .flat_map(|k| split_triangle(corners[0], corners[k], corners[k + 1], size))
-                    .collect()
+                return vec![corners.to_vec()];
             }
+            // A vertex on a straight edge next to `v0` makes a fan triangle of no area: none
+            // of its cells could be a patch, and it covers nothing.
+            let straight = straight_tolerance(corners);
+            (1..corners.len() - 1)
+                .filter(|&k| 2.0 * triangle_area(corners[0], corners[k], corners[k + 1]) > straight)
+                .flat_map(|k| split_triangle(corners[0], corners[k], corners[k + 1], size))
+                .collect()
         }
     }
 }
@@ -581,6 +596,78 @@ mod tests {
             }
         }
         assert_eq!(ear_clip(&flat(&[(0.0, 0.0), (2.0, 1.0), (2.0, 0.0), (0.0, 2.0)])), None, "a bow-tie");
+    }
+
+    /// Random faces never fail the engine's invariants: simple polygons (vertices sorted by angle
+    /// around a point, with random radii: non-convex, sometimes with vertices on straight
+    /// edges), in random tilted planes, always load, and their patches cover exactly their area;
+    /// vertex soups (self-intersecting, off-plane) load or are refused with an error. Every
+    /// patch has a positive area that its triangles cover exactly, turning its normal's way.
+    #[test]
+    fn random_faces_give_consistent_patches() {
+        let mut state = 7u64;
+        let mut unit = move || {
+            state = crate::rng::splitmix64(state);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let grey = crate::obj::Material { name: "grey".into(), reflectance: Some([0.5; 3]) };
+        let (mut loaded, mut one_patch) = (0, 0);
+        for round in 0..3000 {
+            let count = 3 + (unit() * 14.0) as usize;
+            let simple = round % 3 != 0;
+            // Angles in order with gaps below half a turn: the polygon winds once around 0.
+            let step = std::f32::consts::TAU / count as f32;
+            let mut local: Vec<Vec3> = (0..count)
+                .map(|i| match simple {
+                    true => {
+                        let angle = (i as f32 + 0.5 * unit()) * step;
+                        Vec3::new(angle.cos(), 0.0, angle.sin()) * (0.2 + unit())
+                    }
+                    false => Vec3::new(unit(), unit() * 0.3, unit()),
+                })
+                .collect();
+            // Every fourth vertex of a simple polygon on the straight line between its neighbours.
+            for i in (3..count - 1).step_by(4).filter(|_| simple) {
+                local[i] = (local[i - 1] + local[i + 1]) * 0.5;
+            }
+            let tilt = glam::Quat::from_axis_angle(Vec3::new(unit(), unit(), unit() + 0.1).normalize(), unit() * 3.0);
+            let corners: Vec<Vec3> = local.iter().map(|&p| tilt * p + Vec3::splat(5.0)).collect();
+            let mut text = String::from("mtllib m.mtl\nusemtl grey\n");
+            for c in &corners {
+                text += &format!("v {:?} {:?} {:?}\n", c.x, c.y, c.z);
+            }
+            text += &format!("f {}\n", (1..=count).map(|i| i.to_string()).collect::<Vec<_>>().join(" "));
+            let mesh = crate::obj::parse_obj(std::path::Path::new("r.obj"), &text, &mut |_, _| Ok(vec![grey.clone()]))
+                .unwrap();
+            for patch_size in [None, Some(0.4)] {
+                let scene = match Scene::from_obj(&mesh, patch_size) {
+                    Ok(scene) => scene,
+                    Err(e) if !simple => {
+                        assert!(!e.to_string().contains('\n'));
+                        continue;
+                    }
+                    Err(e) => panic!("a simple polygon was refused: {e}\n{text}"),
+                };
+                loaded += 1;
+                one_patch += scene.patches.iter().filter(|p| p.ears.is_some()).count();
+                for patch in &scene.patches {
+                    assert!(patch.area > 0.0 && patch.area.is_finite(), "area {}", patch.area);
+                    assert!((patch.normal.length() - 1.0).abs() < 1e-5);
+                    let covered: f64 = patch.triangles().map(|[a, b, c]| triangle_area(a, b, c)).sum();
+                    assert!((covered - patch.area).abs() <= 1e-5 * patch.area, "{covered} of {}\n{text}", patch.area);
+                    for t in patch.triangles() {
+                        let turn = newell(&t).dot(patch.normal.as_dvec3());
+                        assert!(turn >= -1e-6 * patch.area, "a triangle turns the other way\n{text}");
+                    }
+                }
+                if simple {
+                    let total: f64 = scene.patches.iter().map(|p| p.area).sum();
+                    let area = 0.5 * newell(&corners).length();
+                    assert!((total - area).abs() <= 1e-4 * area, "patches cover {total} of {area}\n{text}");
+                }
+            }
+        }
+        assert!(loaded > 4000 && one_patch > 1000, "{loaded} scenes loaded, {one_patch} non-convex patches");
     }
 
     /// Cells of an axis-aligned rectangle are exact parallelograms on an exact grid, and the
