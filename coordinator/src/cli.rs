@@ -192,6 +192,8 @@ fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine:
     let bvh_start = Instant::now();
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), job.settings());
     let timings = Timings { load, bvh_build: bvh_start.elapsed().as_secs_f64(), ..Timings::default() };
+    // Before the trace, which may take hours: what reading the scene changed.
+    print_scene_notes(&renderer.scene.notes, &args.out);
     Ok((bundle, job, renderer, timings))
 }
 
@@ -327,7 +329,10 @@ fn finish(
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
     summary.cluster = cluster;
     assess_reuse(renderer, &mut summary);
-    print_warnings(&summary.warnings, renderer.scene.notes.len(), out);
+    // The scene's notes were shown before the trace; the run's own warnings follow it.
+    for warning in &summary.warnings[renderer.scene.notes.len()..] {
+        eprintln!("warning: {warning}");
+    }
     output::write_summary(out, &summary).map_err(Failure::Other)?;
     if args.json {
         println!("{}", serde_json::to_string(&summary).expect("the summary serialises"));
@@ -400,15 +405,14 @@ const OVERLAP_PILOT: u64 = 256;
 /// The scene's notes shown on stderr at most; all of them are in `run.json`.
 const SHOWN_NOTES: usize = 8;
 
-/// Prints the run's warnings, the first `notes` of which are the scene's (one per changed face:
-/// a large scene may have thousands, so only [`SHOWN_NOTES`] are shown); the others always.
-fn print_warnings(warnings: &[String], notes: usize, out: &Path) {
-    let (scene, run) = warnings.split_at(notes);
-    for warning in scene.iter().take(SHOWN_NOTES).chain(run) {
-        eprintln!("warning: {warning}");
+/// Prints the scene's notes as warnings: one per changed face, and a large scene may have
+/// thousands, so only the first [`SHOWN_NOTES`] and a count (`run.json` in `out` lists all).
+fn print_scene_notes(notes: &[String], out: &Path) {
+    for note in notes.iter().take(SHOWN_NOTES) {
+        eprintln!("warning: {note}");
     }
-    if scene.len() > SHOWN_NOTES {
-        let more = scene.len() - SHOWN_NOTES;
+    if notes.len() > SHOWN_NOTES {
+        let more = notes.len() - SHOWN_NOTES;
         eprintln!(
             "warning: and {more} more faces like those above: see `warnings` in {}",
             out.join("run.json").display()
