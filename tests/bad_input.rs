@@ -152,6 +152,21 @@ fn free_form_geometry_is_skipped_with_a_warning() {
     assert_eq!(case.render().1["warnings"].as_array().unwrap().len(), 1, "one warning for them all");
 }
 
+/// A disc of 256 vertices (a CAD cylinder's cap) is one patch; one of 257 is refused.
+#[test]
+fn faces_of_up_to_256_vertices() {
+    let disc = |count: usize| {
+        let mut obj = String::from("mtllib room.mtl\nusemtl white\n");
+        for k in 0..count {
+            let angle = k as f64 / count as f64 * std::f64::consts::TAU;
+            obj += &format!("v {} 0 {}\n", 0.5 + 0.5 * angle.sin(), 0.5 + 0.5 * angle.cos());
+        }
+        obj + &format!("f {}\n", (1..=count).map(|i| i.to_string()).collect::<Vec<_>>().join(" "))
+    };
+    assert_eq!(Case::new("disc256", GOOD_JOB, &disc(256), GOOD_MTL).render().1["patches"], 1);
+    Case::new("disc257", GOOD_JOB, &disc(257), GOOD_MTL).expect_error(&["room.obj:260:", "more than 256 vertices"]);
+}
+
 #[test]
 fn face_index_out_of_range() {
     let case = Case::new("objindex", GOOD_JOB, &GOOD_OBJ.replace("f 1 4 3 2", "f 1 4 9 2"), GOOD_MTL);

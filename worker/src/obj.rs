@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 /// Upper bounds that keep a hostile file from exhausting memory.
 pub const MAX_VERTICES: usize = 50_000_000;
-pub const MAX_FACE_VERTICES: usize = 64;
+pub const MAX_FACE_VERTICES: usize = 256;
 
 /// A diffuse material: its MTL name and its reflectance `Kd` (each channel in `[0, 1)`), or
 /// None where the MTL gives it no `Kd` (it is then black, and the scene says so).
@@ -237,7 +237,7 @@ fn parse_face<'a>(
     let mut indices = Vec::new();
     for word in words {
         if indices.len() == MAX_FACE_VERTICES {
-            return Err(format!("face has more than {MAX_FACE_VERTICES} vertices"));
+            return Err(format!("face has more than {MAX_FACE_VERTICES} vertices: split it into smaller polygons"));
         }
         let first = word.split('/').next().unwrap_or("");
         let raw: i64 = first.parse().map_err(|_| format!("face vertex `{word}` is not an index"))?;
