@@ -283,6 +283,21 @@ fn material_without_kd_is_black_with_a_warning() {
     case.expect_warning(&["room.obj:7: material `white` has no `Kd`", "black"], 2);
 }
 
+/// Not bad input: what an MTL asks for that relight does not do (an emission above zero, a
+/// diffuse texture) is noted at the first face using it; `Ke 0 0 0`, many exporters' default,
+/// is not.
+#[test]
+fn emission_and_textures_are_noted() {
+    let quiet = Case::new("ke0", GOOD_JOB, GOOD_OBJ, &format!("{GOOD_MTL}Ke 0.000 0.000 0.000\n"));
+    assert_eq!(quiet.render().1["warnings"].as_array().unwrap().len(), 0);
+    let mtl = format!("{GOOD_MTL}Ke 5 5 5\nmap_Kd wood.png\n");
+    let (stderr, summary) = Case::new("ke", GOOD_JOB, &format!("{GOOD_OBJ}f 1 3 2\n"), &mtl).render();
+    let warnings = summary["warnings"].as_array().unwrap();
+    assert_eq!(warnings.len(), 2, "one note each, at the first face: {stderr}");
+    assert!(warnings[0].as_str().unwrap().contains("room.obj:7: material `white`: its `Ke` emission is ignored"));
+    assert!(warnings[1].as_str().unwrap().contains("its `map_Kd` texture is ignored"));
+}
+
 /// Not bad input: `mtllib` may name several files, as the format allows.
 #[test]
 fn mtllib_with_several_files() {

@@ -16,10 +16,13 @@ pub const MAX_FACE_VERTICES: usize = 256;
 
 /// A diffuse material: its MTL name and its reflectance `Kd` (each channel in `[0, 1)`), or
 /// None where the MTL gives it no `Kd` (it is then black, and the scene says so).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Material {
     pub name: String,
     pub reflectance: Option<[f32; 3]>,
+    /// What its MTL asks for that relight does not do, for the scene's notes: an emission
+    /// (`Ke` above zero) or a diffuse texture (`map_Kd`).
+    pub ignored: Vec<&'static str>,
 }
 
 /// One `f` statement: 0-based vertex indices, its material and where it was read.
@@ -273,11 +276,22 @@ pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {
                 if name.is_empty() {
                     return Err(err("`newmtl` without a name".into()));
                 }
-                materials.push(Material { name: name.to_string(), reflectance: None });
+                materials.push(Material { name: name.to_string(), ..Material::default() });
             }
             Some("Kd") => {
                 let material = materials.last_mut().ok_or_else(|| err("`Kd` before any `newmtl`".into()))?;
                 material.reflectance = Some(parse_reflectance(words).map_err(err)?);
+            }
+            // Ke 0 0 0 is many exporters' default: only an emission above zero is worth a note.
+            Some("Ke") if words.any(|w| w.parse::<f32>().is_ok_and(|v| v > 0.0)) => {
+                if let Some(material) = materials.last_mut() {
+                    material.ignored.push("its `Ke` emission is ignored (the job's [light] is relight's only emitter)");
+                }
+            }
+            Some("map_Kd") => {
+                if let Some(material) = materials.last_mut() {
+                    material.ignored.push("its `map_Kd` texture is ignored (relight uses `Kd` alone)");
+                }
             }
             _ => {}
         }

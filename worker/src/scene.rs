@@ -149,7 +149,7 @@ impl Scene {
         let corners = mesh.faces.iter().flat_map(|face| face.vertices.iter().map(|&v| positions[v]));
         let (lo, hi) = corners.fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
         let flat = 0.25 * (PLANE_EPS * (hi - lo).length()) as f64;
-        let (mut patches, mut black) = (Vec::new(), Vec::new());
+        let (mut patches, mut noted) = (Vec::new(), Vec::new());
         let mut notes = Vec::new();
         let free_form = &mesh.free_form;
         if free_form.statements > 0 {
@@ -171,16 +171,20 @@ impl Scene {
                 note(shape);
             }
             let material = &mesh.materials[face.material];
-            let reflectance = material.reflectance.unwrap_or_else(|| {
-                if !black.contains(&face.material) {
-                    black.push(face.material);
-                    let name = &material.name;
+            // What the material lacks or asks for in vain, noted at the first face using it.
+            if !noted.contains(&face.material) {
+                noted.push(face.material);
+                let name = &material.name;
+                if material.reflectance.is_none() {
                     note(format!(
                         "material `{name}` has no `Kd`: it is black (reflects nothing); give it `Kd r g b` in its MTL"
                     ));
                 }
-                [0.0; 3]
-            });
+                for ignored in &material.ignored {
+                    note(format!("material `{name}`: {ignored}"));
+                }
+            }
+            let reflectance = material.reflectance.unwrap_or([0.0; 3]);
             let cells = pieces.into_iter().flat_map(|piece| match piece.ears {
                 Some(_) => vec![piece],
                 None => split_face(&piece.corners, patch_size).into_iter().map(Piece::convex).collect(),
@@ -507,7 +511,8 @@ mod tests {
         let text =
             "mtllib m.mtl\nusemtl red\nv 552.8 0 0\nv 549.6 0 559.2\nv 556 548.8 559.2\nv 556 548.8 0\nf 1 2 3 4\n\
                     v 0 0 0\nv 1 0 0\nv 1 0 1\nv 0 0 1\nf 5 8 7 6\n";
-        let red = crate::obj::Material { name: "red".into(), reflectance: Some([0.63, 0.065, 0.05]) };
+        let red =
+            crate::obj::Material { name: "red".into(), reflectance: Some([0.63, 0.065, 0.05]), ..Default::default() };
         let mesh =
             crate::obj::parse_obj(std::path::Path::new("box.obj"), text, &mut |_, _| Ok(vec![red.clone()])).unwrap();
         let scene = Scene::from_obj(&mesh, None).unwrap();
@@ -528,7 +533,7 @@ mod tests {
     #[test]
     fn a_non_convex_face_is_one_patch_if_flat_and_not_split() {
         let text = "mtllib m.mtl\nusemtl grey\nv 0 0 0\nv 0 0 2\nv 1 0 2\nv 1 0 1\nv 2 0 1\nv 2 0 0\nf 1 2 3 4 5 6\n";
-        let grey = crate::obj::Material { name: "grey".into(), reflectance: Some([0.5; 3]) };
+        let grey = crate::obj::Material { name: "grey".into(), reflectance: Some([0.5; 3]), ..Default::default() };
         let mesh =
             crate::obj::parse_obj(std::path::Path::new("l.obj"), text, &mut |_, _| Ok(vec![grey.clone()])).unwrap();
         let whole = Scene::from_obj(&mesh, None).unwrap();
@@ -610,7 +615,7 @@ mod tests {
             state = crate::rng::splitmix64(state);
             (state >> 40) as f32 / (1u64 << 24) as f32
         };
-        let grey = crate::obj::Material { name: "grey".into(), reflectance: Some([0.5; 3]) };
+        let grey = crate::obj::Material { name: "grey".into(), reflectance: Some([0.5; 3]), ..Default::default() };
         let (mut loaded, mut one_patch) = (0, 0);
         for round in 0..3000 {
             let count = 3 + (unit() * 14.0) as usize;
