@@ -152,6 +152,8 @@ impl Partial {
     #[inline(always)]
     pub fn deposit(&mut self, patch: usize, first: usize, bases: Bases, throughput: [f64; 3], avx: bool) {
         let Bases { values: bases, unit } = bases;
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (avx, unit); // the AVX2 path's inputs
         let start = self.slot(patch, first);
         let run = &mut self.values[start..start + bases.len()];
         // One frame (every classical deposit): three additions, inline.

@@ -156,7 +156,8 @@ unsafe fn dot8(x: [std::arch::x86_64::__m256; 3], y: [std::arch::x86_64::__m256;
     _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(x[0], y[0]), _mm256_mul_ps(x[1], y[1])), _mm256_mul_ps(x[2], y[2]))
 }
 
-#[cfg(test)]
+// The AVX2 leaf test against the SSE one: x86_64 only.
+#[cfg(all(test, target_arch = "x86_64"))]
 mod tests {
     use super::*;
     use crate::bvh::triangle::Tri;

@@ -231,6 +231,7 @@ pub struct Accel {
     /// it ([`triangle::Tri4::apart`]): `1e-4 * scale`, some 800 times the coordinates' rounding.
     side_margin: f32,
     /// Whether single-ray box tests use AVX2 + FMA (detected at build; answers are the same).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     avx: bool,
     /// The scene's plane classes, which label flat subtrees.
     classes: PlaneClasses,

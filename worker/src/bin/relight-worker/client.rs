@@ -208,12 +208,17 @@ pub async fn run(args: Args) -> Result<(), Failure> {
     // When the coordinator last answered a registration: a connection that keeps failing after
     // it is up (e.g. TLS refused, the coordinator gone for good) ends the worker in time.
     let mut last_answer = Instant::now();
+    // Batches whose results the coordinator took, for the closing line.
+    let mut accepted = 0u64;
     loop {
         let mut client = connect(&args, &bearer).await?;
-        match session(&args, &mut client, &pool, threads, &mut cache, &mut last_answer).await {
+        match session(&args, &mut client, &pool, threads, &mut cache, &mut last_answer, &mut accepted).await {
             Ok(SessionEnd::Done) => {
                 if !args.quiet {
-                    eprintln!("relight-worker: the job is done ({:.1} s)", started.elapsed().as_secs_f64());
+                    eprintln!(
+                        "relight-worker: the job is done ({:.1} s, {accepted} batches traced and accepted)",
+                        started.elapsed().as_secs_f64()
+                    );
                 }
                 return Ok(());
             }
@@ -249,6 +254,7 @@ async fn session(
     threads: usize,
     cache: &mut Option<Prepared>,
     last_answer: &mut Instant,
+    accepted: &mut u64,
 ) -> Result<SessionEnd, Status> {
     let name = format!("pid {}", std::process::id());
     let registered = client
@@ -311,26 +317,28 @@ async fn session(
                     }
                 }
             };
-            submit(args, client, worker, batch.id, &partial).await?;
+            *accepted += submit(args, client, worker, batch.id, &partial).await? as u64;
         }
     }
 }
 
-async fn submit(args: &Args, client: &mut Client, worker: u64, batch: u64, partial: &Partial) -> Result<(), Status> {
+/// Sends a batch's result; whether the coordinator took it (a refusal is reported and the
+/// worker goes on).
+async fn submit(args: &Args, client: &mut Client, worker: u64, batch: u64, partial: &Partial) -> Result<bool, Status> {
     for attempt in 1..=SUBMIT_ATTEMPTS {
         let mut request = Request::new(tokio_stream::iter(chunks(worker, batch, partial)));
         request.set_timeout(SUBMIT_DEADLINE);
         match client.submit(request).await {
-            Ok(_) => return Ok(()),
+            Ok(_) => return Ok(true),
             Err(s) if s.code() == Code::InvalidArgument || s.code() == Code::NotFound => {
                 if !args.quiet {
                     eprintln!("relight-worker: batch {batch} refused: {}", s.message());
                 }
-                return Ok(());
+                return Ok(false);
             }
             Err(s) if fatal(&s).is_some() || attempt == SUBMIT_ATTEMPTS => return Err(s),
             Err(_) => tokio::time::sleep(Duration::from_millis(200 * attempt as u64)).await,
         }
     }
-    Ok(())
+    Ok(false)
 }
