@@ -3,6 +3,7 @@
 # run under qemu-user must give byte-identical radiosity.npy (and frames) to the x86_64 build
 # in target/debug, and an aarch64 worker in a cluster with an x86_64 coordinator and worker
 # must give the in-process render's bits. Needs `cargo build` first (the x86_64 binaries).
+# Then that the workspace compiles for Windows.
 #
 #     bash .ci/cross-arch.sh
 #
@@ -79,5 +80,22 @@ if [ "${arm_batches:-0}" -gt 0 ]; then
 else
   echo "FAIL cluster: the aarch64 worker traced no batch: $(cat "$work/arm.log")"
   failed=1
+fi
+
+# Windows: that it compiles (`cargo check`, with MinGW for the C parts of dependencies). Running
+# it needs Wine with bcryptprimitives.dll, which Rust's standard library imports and Debian 12's
+# Wine lacks, so the bits are not compared there.
+windows=x86_64-pc-windows-gnu
+if { rustup target list --installed | grep -qx "$windows" || rustup target add "$windows" >/dev/null 2>&1; } &&
+  { command -v x86_64-w64-mingw32-gcc >/dev/null || apt-get install -y -qq gcc-mingw-w64-x86-64 >/dev/null 2>&1; }; then
+  if cargo check --locked --quiet --target "$windows" --workspace --all-targets 2>"$work/windows.log" &&
+    ! grep -q '^warning' "$work/windows.log"; then
+    echo "ok   windows ($windows): the workspace compiles without warnings"
+  else
+    echo "FAIL windows ($windows): $(grep -m1 -E '^(error|warning)' "$work/windows.log")"
+    failed=1
+  fi
+else
+  echo "windows: skipped: cannot install the $windows target or MinGW"
 fi
 exit $failed
