@@ -369,8 +369,13 @@ fn unknown_material() {
     case.expect_error(&["room.obj:2:", "black"]);
 }
 
-/// Parsers never panic: thousands of seeded mutations of valid job, OBJ and MTL texts each
-/// either load or fail with an error (the panic-free guarantee; the error text is tested above).
+/// An L-shaped face: one non-convex patch.
+const L_OBJ: &str =
+    "mtllib room.mtl\nusemtl white\nv 0 0 0\nv 0 0 2\nv 1 0 2\nv 1 0 1\nv 2 0 1\nv 2 0 0\nf 1 2 3 4 5 6\n";
+
+/// Parsers never panic: thousands of seeded mutations of valid job, OBJ (a quad, or an L) and
+/// MTL texts each either load or fail with an error (the panic-free guarantee; the error text is
+/// tested above).
 #[test]
 fn mutated_inputs_never_panic() {
     let corpus: Vec<u8> = b"0123456789 -.e/#[]{}=\"\nvfKd".to_vec();
@@ -381,7 +386,9 @@ fn mutated_inputs_never_panic() {
     };
     let mut failures = 0;
     for round in 0..3000 {
-        let mut texts = [GOOD_JOB.as_bytes().to_vec(), GOOD_OBJ.as_bytes().to_vec(), GOOD_MTL.as_bytes().to_vec()];
+        // Every other OBJ round mutates an L-shaped face, which takes the ear-clipping paths.
+        let obj = if round % 2 == 0 { GOOD_OBJ } else { L_OBJ };
+        let mut texts = [GOOD_JOB.as_bytes().to_vec(), obj.as_bytes().to_vec(), GOOD_MTL.as_bytes().to_vec()];
         let target = (round % 3) as usize;
         for _ in 0..1 + next() % 4 {
             let text = &mut texts[target];
