@@ -284,19 +284,20 @@ pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {
             }
             // Ke 0 0 0 is many exporters' default: only an emission above zero is worth a note.
             Some("Ke") if words.any(|w| w.parse::<f32>().is_ok_and(|v| v > 0.0)) => {
-                if let Some(material) = materials.last_mut() {
-                    material.ignored.push("its `Ke` emission is ignored (the job's [light] is relight's only emitter)");
-                }
+                ignore(&mut materials, "its `Ke` emission is ignored (the job's [light] is relight's only emitter)")
             }
-            Some("map_Kd") => {
-                if let Some(material) = materials.last_mut() {
-                    material.ignored.push("its `map_Kd` texture is ignored (relight uses `Kd` alone)");
-                }
-            }
+            Some("map_Kd") => ignore(&mut materials, "its `map_Kd` texture is ignored (relight uses `Kd` alone)"),
             _ => {}
         }
     }
     Ok(materials)
+}
+
+/// Notes on the material being read (the last one) something its MTL asks for in vain.
+fn ignore(materials: &mut [Material], what: &'static str) {
+    if let Some(material) = materials.last_mut() {
+        material.ignored.push(what);
+    }
 }
 
 fn parse_reflectance<'a>(words: impl Iterator<Item = &'a str>) -> std::result::Result<[f32; 3], String> {

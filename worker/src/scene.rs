@@ -121,6 +121,35 @@ pub struct Scene {
 /// (so their bits are those of earlier versions).
 pub const FAR: f64 = 4.0;
 
+/// The axis-aligned bounds of `points` (infinite and inverted for none).
+fn bounds(points: impl Iterator<Item = Vec3>) -> (Vec3, Vec3) {
+    points.fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
+}
+
+/// The note for the OBJ's skipped free-form geometry, if it has any.
+fn free_form_note(mesh: &ObjMesh) -> Option<String> {
+    let skipped = &mesh.free_form;
+    (skipped.statements > 0).then(|| {
+        format!(
+            "{}:{}: free-form geometry skipped ({} statements: {}): relight traces polygons (`f`) only; convert \
+             curves and surfaces to polygons",
+            mesh.path.display(),
+            skipped.first_line,
+            skipped.statements,
+            skipped.keywords.join(", ")
+        )
+    })
+}
+
+/// What a material lacks (`Kd`) or asks for that relight does not do, one note each.
+fn material_notes(material: &crate::obj::Material) -> impl Iterator<Item = String> + '_ {
+    let name = &material.name;
+    let black = material.reflectance.is_none().then(|| {
+        format!("material `{name}` has no `Kd`: it is black (reflects nothing); give it `Kd r g b` in its MTL")
+    });
+    black.into_iter().chain(material.ignored.iter().map(move |ignored| format!("material `{name}`: {ignored}")))
+}
+
 /// The origin a scene with vertices `exact` is measured from ([`Scene::origin`]).
 fn origin_of(exact: &[DVec3]) -> DVec3 {
     let (lo, hi) = exact.iter().fold((DVec3::INFINITY, DVec3::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
@@ -146,22 +175,10 @@ impl Scene {
         // The scene's scale (its patches' bounds are its faces'), and a quarter of the rays'
         // plane tolerance at that scale: a vertex `off` the mean plane may lie `2 off` from the
         // plane through `v0` that the rays use, and that plane is rounded to f32.
-        let corners = mesh.faces.iter().flat_map(|face| face.vertices.iter().map(|&v| positions[v]));
-        let (lo, hi) = corners.fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let (lo, hi) = bounds(mesh.faces.iter().flat_map(|face| face.vertices.iter().map(|&v| positions[v])));
         let flat = 0.25 * (PLANE_EPS * (hi - lo).length()) as f64;
         let (mut patches, mut noted) = (Vec::new(), Vec::new());
-        let mut notes = Vec::new();
-        let free_form = &mesh.free_form;
-        if free_form.statements > 0 {
-            notes.push(format!(
-                "{}:{}: free-form geometry skipped ({} statements: {}): relight traces polygons (`f`) only; convert \
-                 curves and surfaces to polygons",
-                mesh.path.display(),
-                free_form.first_line,
-                free_form.statements,
-                free_form.keywords.join(", ")
-            ));
-        }
+        let mut notes: Vec<String> = free_form_note(mesh).into_iter().collect();
         for (index, face) in mesh.faces.iter().enumerate() {
             let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
@@ -174,15 +191,7 @@ impl Scene {
             // What the material lacks or asks for in vain, noted at the first face using it.
             if !noted.contains(&face.material) {
                 noted.push(face.material);
-                let name = &material.name;
-                if material.reflectance.is_none() {
-                    note(format!(
-                        "material `{name}` has no `Kd`: it is black (reflects nothing); give it `Kd r g b` in its MTL"
-                    ));
-                }
-                for ignored in &material.ignored {
-                    note(format!("material `{name}`: {ignored}"));
-                }
+                material_notes(material).for_each(&mut note);
             }
             let reflectance = material.reflectance.unwrap_or([0.0; 3]);
             let cells = pieces.into_iter().flat_map(|piece| match piece.ears {
@@ -203,12 +212,7 @@ impl Scene {
     }
 
     pub fn from_patches(patches: Vec<Patch>) -> Scene {
-        let mut lo = Vec3::splat(f32::INFINITY);
-        let mut hi = Vec3::splat(f32::NEG_INFINITY);
-        for v in patches.iter().flat_map(|p| p.vertices.iter()) {
-            lo = lo.min(*v);
-            hi = hi.max(*v);
-        }
+        let (lo, hi) = bounds(patches.iter().flat_map(|p| p.vertices.iter().copied()));
         Scene { patches, bounds_min: lo, bounds_max: hi, origin: DVec3::ZERO, notes: Vec::new() }
     }
 
@@ -277,8 +281,12 @@ fn turn(a: DVec3, b: DVec3, c: DVec3, unit: DVec3) -> f64 {
 /// split (cells of zero area).
 fn straight_tolerance(corners: &[Vec3]) -> f64 {
     let diameter = diameter(corners);
-    let magnitude = corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64;
-    1e-9 * diameter * diameter + 8.0 * f32::EPSILON as f64 * magnitude * diameter
+    1e-9 * diameter * diameter + 8.0 * f32::EPSILON as f64 * magnitude(corners) * diameter
+}
+
+/// The largest coordinate's magnitude: what the corners' rounding to f32 is relative to.
+fn magnitude(corners: &[Vec3]) -> f64 {
+    corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64
 }
 
 /// Rejects zero-area polygons, with the fix, and says what the polygon is.
@@ -298,8 +306,7 @@ pub fn check_polygon(corners: &[Vec3]) -> std::result::Result<Shape, String> {
     let centre = corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / corners.len() as f64;
     // A vertex may be off the plane by its coordinates' rounding to f32 too: a few units in the
     // last place of the largest of them, however small the face.
-    let magnitude = corners.iter().map(|c| c.abs().max_element()).fold(0.0f32, f32::max) as f64;
-    let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude;
+    let tolerance = 1e-4 * diameter + 4.0 * f32::EPSILON as f64 * magnitude(corners);
     let off = corners.iter().map(|c| (c.as_dvec3() - centre).dot(unit).abs()).fold(0.0, f64::max);
     Ok(match (concave, off > tolerance) {
         (false, false) => Shape::Planar,
@@ -441,8 +448,7 @@ fn split_face(corners: &[Vec3], patch_size: Option<f32>) -> Vec<Vec<Vec3>> {
         3 => split_triangle(corners[0], corners[1], corners[2], size),
         4 => split_quad(corners, size),
         _ => {
-            let diameter = corners.iter().flat_map(|a| corners.iter().map(move |b| a.distance(*b))).fold(0.0, f32::max);
-            if diameter <= size {
+            if diameter(corners) <= size as f64 {
                 return vec![corners.to_vec()];
             }
             // A vertex on a straight edge next to `v0` makes a fan triangle of no area: none
