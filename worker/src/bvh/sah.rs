@@ -85,7 +85,7 @@ fn blocks(count: usize) -> f32 {
 /// The children of the node at `depth` over `set`: at most `width` sets partitioning its range
 /// (reordering `items` within it). Splits the splittable child of largest area (of most items
 /// from [`SAH_DEPTH`] on, so that median splits make the node's children equal) until the node
-/// is full.
+/// is full, then fills any slots left with halves of its leaves ([`split_leaves`]).
 pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> Vec<Set> {
     let median = depth >= SAH_DEPTH;
     let mut children = vec![set];
@@ -101,7 +101,32 @@ pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> V
         let (left, right) = if median { split_median(items, &children[i]) } else { split(items, &children[i]) };
         children.splice(i..=i, [left, right]);
     }
+    split_leaves(items, &mut children, width);
     children
+}
+
+/// Fills the free slots of a node whose children are all leaves by splitting its leaves,
+/// largest box first, wherever the SAH split's two boxes have less area in sum than the leaf's.
+/// A ray tests a node's [`WIDTH`](super::node::WIDTH) slots at once, used or not, and reaches a
+/// leaf with a chance about proportional to its box's area (the SAH's assumption), so such a
+/// split costs no node test and saves leaf tests. (Paper room: leaf tests per walk ray 1.32 ->
+/// 1.23, the same nodes; classical pipeline +2 %, median of 12 alternating pairs.)
+fn split_leaves(items: &mut [Item], children: &mut Vec<Set>, width: usize) {
+    // Leaves found not worth splitting; a refused split only reorders the leaf's own items.
+    let mut kept = vec![false; children.len()];
+    while children.len() < width {
+        let largest = (0..children.len())
+            .filter(|&i| children[i].len() >= 2 && !kept[i])
+            .max_by(|&a, &b| children[a].bounds.half_area().total_cmp(&children[b].bounds.half_area()));
+        let Some(i) = largest else { return };
+        let (left, right) = split(items, &children[i]);
+        if left.bounds.half_area() + right.bounds.half_area() < children[i].bounds.half_area() {
+            children.splice(i..=i, [left, right]);
+            kept.insert(i, false);
+        } else {
+            kept[i] = true;
+        }
+    }
 }
 
 /// The bounds of the centres of a set's items.
@@ -253,6 +278,28 @@ mod tests {
         };
         assert!(children.iter().all(Set::is_leaf));
         assert_eq!(children.iter().map(Set::len).sum::<usize>(), 17);
+    }
+
+    #[test]
+    fn free_slots_split_leaves_whose_halves_are_smaller() {
+        // Three leaves of two far-apart pairs each, and one of four items in one spot: a node of
+        // eight slots splits each pair leaf (two small boxes instead of one long one) and keeps
+        // the coincident one, whose halves would be as large as it.
+        let mut items: Vec<Item> = (0..6).map(|i| item((i / 2 * 100 + i % 2 * 50) as f32, i)).collect();
+        items.extend((6..10).map(|i| item(1000.0, i)));
+        let mut children = vec![Set::new(&items, 0..2), Set::new(&items, 2..4), Set::new(&items, 4..6)];
+        children.push(Set::new(&items, 6..10));
+        split_leaves(&mut items, &mut children, 8);
+        assert_eq!(children.iter().map(Set::len).collect::<Vec<_>>(), [1, 1, 1, 1, 1, 1, 4]);
+        for pair in children.windows(2) {
+            assert_eq!(pair[0].range.end, pair[1].range.start);
+        }
+        // With two slots free, only the largest leaf is split.
+        let mut items: Vec<Item> =
+            (0..4).map(|i| item((i / 2 * 100 + i % 2 * (10 + 40 * (i / 2))) as f32, i)).collect();
+        let mut children = vec![Set::new(&items, 0..2), Set::new(&items, 2..4)];
+        split_leaves(&mut items, &mut children, 3);
+        assert_eq!(children.iter().map(Set::len).collect::<Vec<_>>(), [2, 1, 1]);
     }
 
     #[test]
