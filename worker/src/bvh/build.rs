@@ -25,19 +25,23 @@ pub struct Built {
 /// Sets of at least this many primitives build their inner children's subtrees in parallel.
 const PARALLEL_SET: usize = 1 << 14;
 
-pub fn build(tris: &[Tri]) -> Built {
-    build_with(tris, PARALLEL_SET)
+/// The tree over `tris`, given each one's plane class (`planar.rs`; [`sah::MIXED`] for none),
+/// which the builder uses to keep walls in subtrees of their own ([`sah`]).
+pub fn build(tris: &[Tri], classes: &[u32]) -> Built {
+    build_with(tris, classes, PARALLEL_SET)
 }
 
 /// [`build`], building in parallel below sets of at least `parallel_from` primitives. The tree
 /// is the same however it is built: subtrees are spliced in slot order, depth first, exactly
 /// where a sequential build emits them (`tests::parallel_builds_equal_sequential_ones`).
-fn build_with(tris: &[Tri], parallel_from: usize) -> Built {
+fn build_with(tris: &[Tri], classes: &[u32], parallel_from: usize) -> Built {
+    assert_eq!(tris.len(), classes.len(), "one plane class per primitive");
     if tris.is_empty() {
         return Built { nodes: vec![Node::empty()], blocks: Vec::new(), max_pending: 0 };
     }
-    let mut items: Vec<Item> =
-        padded_boxes(tris).into_iter().enumerate().map(|(i, bounds)| Item { bounds, index: i as u32 }).collect();
+    let mut items: Vec<Item> = (padded_boxes(tris).into_iter().zip(tris).zip(classes).enumerate())
+        .map(|(i, ((bounds, tri), &class))| Item { bounds, index: i as u32, area: tri.area(), class })
+        .collect();
     let bounds = Set::new(&items, 0..items.len()).bounds;
     subtree(&mut items, bounds, tris, Level { depth: 0, pending: 0, parallel_from })
 }
@@ -56,7 +60,7 @@ struct Level {
 /// enough for one leaf becomes a node with that single leaf (only ever the root).
 fn subtree(items: &mut [Item], bounds: Aabb, tris: &[Tri], level: Level) -> Built {
     let size = items.len();
-    let set = Set { range: 0..size, bounds };
+    let set = Set { bounds, ..Set::new(items, 0..size) };
     let children = if set.is_leaf() { vec![set] } else { sah::split_node(items, set, WIDTH, level.depth) };
     let below = Level { depth: level.depth + 1, pending: level.pending + children.len() - 1, ..level };
     // Each child's items: the children partition the range in order.
@@ -156,8 +160,11 @@ mod tests {
     fn parallel_builds_equal_sequential_ones() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
         let bundle = Bundle::load(&path).unwrap();
-        let tris = super::super::primitives(&bundle.scene(&bundle.job().unwrap()).unwrap());
-        let (sequential, parallel) = (build_with(&tris, usize::MAX), build_with(&tris, 1));
+        let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
+        let tris = super::super::primitives(&scene);
+        let eps = scene.scale() * crate::scene::PLANE_EPS;
+        let classes = super::super::planar::PlaneClasses::of(&scene, &tris, eps).of_primitives(&tris);
+        let (sequential, parallel) = (build_with(&tris, &classes, usize::MAX), build_with(&tris, &classes, 1));
         assert!(sequential.nodes.len() > 100);
         assert!(sequential.nodes == parallel.nodes && sequential.blocks == parallel.blocks);
         assert_eq!(sequential.max_pending, parallel.max_pending);

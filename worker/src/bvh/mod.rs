@@ -244,12 +244,12 @@ impl Accel {
     /// builder's depth limit rules out (`sah::SAH_DEPTH`).
     pub fn build(scene: &Scene) -> Accel {
         let primitives = primitives(scene);
-        let mut built = build::build(&primitives);
-        assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
-        assert!(built.nodes.iter().all(Node::inner_children_side_by_side), "inner children are not side by side");
         let scale = scene.scale();
         let plane_eps = scale * crate::scene::PLANE_EPS;
         let classes = PlaneClasses::of(scene, &primitives, plane_eps);
+        let mut built = build::build(&primitives, &classes.of_primitives(&primitives));
+        assert!(built.max_pending <= STACK, "BVH needs a stack of {} entries, more than {STACK}", built.max_pending);
+        assert!(built.nodes.iter().all(Node::inner_children_side_by_side), "inner children are not side by side");
         classes.label(&mut built.nodes, &built.blocks, plane_eps);
         Accel {
             classes,

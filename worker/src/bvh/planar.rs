@@ -22,6 +22,7 @@
 //! triangles), so there nothing changes at all (`tests::axis_aligned_patches_keep_their_planes`).
 
 use super::node::{Node, WIDTH};
+use super::sah;
 use super::triangle::{Tri, Tri4};
 use super::{excluded_lanes, excludes, leaf_of, Plane};
 use crate::scene::Scene;
@@ -91,6 +92,11 @@ impl PlaneClasses {
     /// The class of patch `index`, if it has one.
     pub fn of_patch(&self, index: usize) -> Option<u16> {
         self.of_patch.get(index).copied().filter(|&id| id != NO_PLANE)
+    }
+
+    /// Each primitive's class for the builder (`sah.rs`), [`sah::MIXED`] where its patch has none.
+    pub fn of_primitives(&self, primitives: &[Tri]) -> Vec<u32> {
+        primitives.iter().map(|tri| self.of_patch(tri.patch as usize).map_or(sah::MIXED, u32::from)).collect()
     }
 
     /// The class whose plane is exactly `plane`, if any.

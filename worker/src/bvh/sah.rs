@@ -4,10 +4,17 @@
 //! A set of at most [`LEAF_SIZE`] primitives is one leaf (one or two [`super::triangle::Tri4`]
 //! blocks, tested by one eight-lane AVX test); larger sets become inner nodes.
 //!
-//! The cost of a split counts leaf tests, not primitives (`area x ceil(count / 8)`), since a
+//! The cost of a split counts leaf tests, not primitives (`visits x ceil(count / 8)`), since a
 //! leaf costs the same ray test whether it holds one primitive or eight. (Counting 4-primitive
 //! blocks instead measured the same within noise, with 570 nodes instead of 526 on the paper
 //! scene.)
+//!
+//! A side's expected visits ([`VisitWeights`]) are the classical SAH's for rays from outside,
+//! its box's surface area, plus a term for the walks' rays, which start on the scene's surfaces:
+//! a ray starting inside a box visits it, unless every primitive below it lies in the ray's own
+//! plane (a flat subtree, which the traversal culls: `planar.rs`). So a side that is not flat
+//! also weighs the area of its primitives, and the builder prefers splits that leave walls in
+//! subtrees of their own.
 
 use glam::Vec3A;
 
@@ -48,24 +55,107 @@ impl Aabb {
     }
 }
 
-/// A primitive as the builder sees it: its (padded) box and its index in the input.
+/// A primitive as the builder sees it: its (padded) box, its index in the input, its area and
+/// its plane class (`planar.rs`), or [`MIXED`] if it has none.
 #[derive(Clone, Copy, Debug)]
 pub struct Item {
     pub bounds: Aabb,
     pub index: u32,
+    pub area: f32,
+    pub class: u32,
 }
 
-/// One child of a node being built: a range of the item array and its bounds.
+/// The class of a set whose primitives do not all share one plane class.
+pub const MIXED: u32 = u32::MAX;
+/// The class of a set of no primitives.
+const NO_ITEMS: u32 = u32::MAX - 1;
+
+/// What a set's primitives have in common, folded item by item or bin by bin.
+#[derive(Clone, Copy, Debug)]
+struct Summary {
+    bounds: Aabb,
+    /// The primitives' total area.
+    area: f32,
+    /// Their common plane class, [`MIXED`] or [`NO_ITEMS`].
+    class: u32,
+    count: usize,
+}
+
+impl Summary {
+    const EMPTY: Summary = Summary { bounds: Aabb::EMPTY, area: 0.0, class: NO_ITEMS, count: 0 };
+
+    fn of(item: &Item) -> Summary {
+        Summary { bounds: item.bounds, area: item.area, class: item.class, count: 1 }
+    }
+
+    fn union(self, other: Summary) -> Summary {
+        let class = match (self.class, other.class) {
+            (NO_ITEMS, c) | (c, NO_ITEMS) => c,
+            (a, b) if a == b => a,
+            _ => MIXED,
+        };
+        Summary {
+            bounds: self.bounds.union(other.bounds),
+            area: self.area + other.area,
+            class,
+            count: self.count + other.count,
+        }
+    }
+
+    fn of_items(items: &[Item]) -> Summary {
+        items.iter().fold(Summary::EMPTY, |s, item| s.union(Summary::of(item)))
+    }
+}
+
+/// How much more likely than its share of the parent's surface area a walk ray is to start
+/// inside a set that is not flat, per its share of the parent's primitive area. Tuned on node
+/// and leaf visits per walk ray (1 to 3 tried; `relight bench`), on the paper room upright,
+/// turned and at 107k patches, and the Cornell box.
+const ORIGIN_WEIGHT: f32 = 1.5;
+
+/// The expected visits of the sets a node's primitives are split into, up to a common factor:
+/// `half_area(box) + [not flat] ORIGIN_WEIGHT area (half_area(parent) / area(parent))`, the
+/// first term the chance that a ray from outside hits the box, the second that a ray starting
+/// on the parent's surfaces starts on the set's.
+#[derive(Clone, Copy)]
+struct VisitWeights {
+    per_area: f32,
+}
+
+impl VisitWeights {
+    fn of(parent: &Set) -> VisitWeights {
+        let per_area = if parent.area > 0.0 { ORIGIN_WEIGHT * parent.bounds.half_area() / parent.area } else { 0.0 };
+        VisitWeights { per_area }
+    }
+
+    fn visits(self, bounds: Aabb, area: f32, class: u32) -> f32 {
+        bounds.half_area() + if class == MIXED { self.per_area * area } else { 0.0 }
+    }
+
+    fn of_set(self, set: &Set) -> f32 {
+        self.visits(set.bounds, set.area, set.class)
+    }
+
+    /// The SAH cost of a side: its visits times its leaf tests.
+    fn cost(self, side: &Summary) -> f32 {
+        self.visits(side.bounds, side.area, side.class) * blocks(side.count)
+    }
+}
+
+/// One child of a node being built: a range of the item array, its bounds, its primitives'
+/// area and their common plane class (or [`MIXED`]).
 #[derive(Clone, Debug)]
 pub struct Set {
     pub range: std::ops::Range<usize>,
     pub bounds: Aabb,
+    pub area: f32,
+    pub class: u32,
 }
 
 impl Set {
     pub fn new(items: &[Item], range: std::ops::Range<usize>) -> Set {
-        let bounds = items[range.clone()].iter().fold(Aabb::EMPTY, |b, item| b.union(item.bounds));
-        Set { range, bounds }
+        let Summary { bounds, area, class, .. } = Summary::of_items(&items[range.clone()]);
+        Set { range, bounds, area, class }
     }
 
     pub fn len(&self) -> usize {
@@ -83,14 +173,15 @@ fn blocks(count: usize) -> f32 {
 }
 
 /// The children of the node at `depth` over `set`: at most `width` sets partitioning its range
-/// (reordering `items` within it). Splits the splittable child of largest area (of most items
-/// from [`SAH_DEPTH`] on, so that median splits make the node's children equal) until the node
-/// is full, then fills any slots left with halves of its leaves ([`split_leaves`]).
+/// (reordering `items` within it). Splits the splittable child of most expected visits (of most
+/// items from [`SAH_DEPTH`] on, so that median splits make the node's children equal) until the
+/// node is full, then fills any slots left with halves of its leaves ([`split_leaves`]).
 pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> Vec<Set> {
     let median = depth >= SAH_DEPTH;
+    let weights = VisitWeights::of(&set);
     let mut children = vec![set];
     while children.len() < width {
-        let priority = |c: &Set| if median { c.len() as f32 } else { c.bounds.half_area() };
+        let priority = |c: &Set| if median { c.len() as f32 } else { weights.of_set(c) };
         let widest = children
             .iter()
             .enumerate()
@@ -101,26 +192,25 @@ pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> V
         let (left, right) = if median { split_median(items, &children[i]) } else { split(items, &children[i]) };
         children.splice(i..=i, [left, right]);
     }
-    split_leaves(items, &mut children, width);
+    split_leaves(items, &mut children, width, weights);
     children
 }
 
-/// Fills the free slots of a node whose children are all leaves by splitting its leaves,
-/// largest box first, wherever the SAH split's two boxes have less area in sum than the leaf's.
-/// A ray tests a node's [`WIDTH`](super::node::WIDTH) slots at once, used or not, and reaches a
-/// leaf with a chance about proportional to its box's area (the SAH's assumption), so such a
-/// split costs no node test and saves leaf tests. (Paper room: leaf tests per walk ray 1.32 ->
-/// 1.23, the same nodes; classical pipeline +2 %, median of 12 alternating pairs.)
-fn split_leaves(items: &mut [Item], children: &mut Vec<Set>, width: usize) {
+/// Fills the free slots of a node whose children are all leaves by splitting its leaves, most
+/// visited first, wherever the SAH split's two halves have fewer expected visits in sum than
+/// the leaf. A ray tests a node's [`WIDTH`](super::node::WIDTH) slots at once, used or not, so
+/// such a split costs no node test and saves leaf tests. (Paper room: leaf tests per walk ray
+/// 1.32 -> 1.23, the same nodes; classical pipeline +2 %, median of 12 alternating pairs.)
+fn split_leaves(items: &mut [Item], children: &mut Vec<Set>, width: usize, weights: VisitWeights) {
     // Leaves found not worth splitting; a refused split only reorders the leaf's own items.
     let mut kept = vec![false; children.len()];
     while children.len() < width {
-        let largest = (0..children.len())
+        let most_visited = (0..children.len())
             .filter(|&i| children[i].len() >= 2 && !kept[i])
-            .max_by(|&a, &b| children[a].bounds.half_area().total_cmp(&children[b].bounds.half_area()));
-        let Some(i) = largest else { return };
+            .max_by(|&a, &b| weights.of_set(&children[a]).total_cmp(&weights.of_set(&children[b])));
+        let Some(i) = most_visited else { return };
         let (left, right) = split(items, &children[i]);
-        if left.bounds.half_area() + right.bounds.half_area() < children[i].bounds.half_area() {
+        if weights.of_set(&left) + weights.of_set(&right) < weights.of_set(&children[i]) {
             children.splice(i..=i, [left, right]);
             kept.insert(i, false);
         } else {
@@ -166,6 +256,7 @@ fn split(items: &mut [Item], set: &Set) -> (Set, Set) {
     assert!(range.len() >= 2, "splitting a set of {} items", range.len());
     let centroids = centroid_bounds(&items[range.clone()]);
     let extent = centroids.max - centroids.min;
+    let weights = VisitWeights::of(set);
     let mut best: Option<(f32, usize, usize)> = None; // (cost, axis, bins on the left)
     for axis in 0..3 {
         // (Also skips a NaN extent; scenes are validated finite.)
@@ -173,29 +264,25 @@ fn split(items: &mut [Item], set: &Set) -> (Set, Set) {
             continue;
         }
         let bin_of = |item: &Item| bin(item.bounds.centre()[axis], centroids.min[axis], extent[axis]);
-        let mut counts = [0usize; BINS];
-        let mut bounds = [Aabb::EMPTY; BINS];
+        let mut bins = [Summary::EMPTY; BINS];
         for item in &items[range.clone()] {
             let b = bin_of(item);
-            counts[b] += 1;
-            bounds[b] = bounds[b].union(item.bounds);
+            bins[b] = bins[b].union(Summary::of(item));
         }
         // Right-to-left sweep: the cost of the right side of every plane.
         let mut right_cost = [0f32; BINS];
-        let (mut area, mut count) = (Aabb::EMPTY, 0);
+        let mut right = Summary::EMPTY;
         for b in (1..BINS).rev() {
-            area = area.union(bounds[b]);
-            count += counts[b];
-            right_cost[b] = area.half_area() * blocks(count);
+            right = right.union(bins[b]);
+            right_cost[b] = weights.cost(&right);
         }
-        let (mut area, mut count) = (Aabb::EMPTY, 0);
+        let mut left = Summary::EMPTY;
         for b in 0..BINS - 1 {
-            area = area.union(bounds[b]);
-            count += counts[b];
-            if count == 0 || count == range.len() {
+            left = left.union(bins[b]);
+            if left.count == 0 || left.count == range.len() {
                 continue;
             }
-            let cost = area.half_area() * blocks(count) + right_cost[b + 1];
+            let cost = weights.cost(&left) + right_cost[b + 1];
             if best.is_none_or(|(c, _, _)| cost < c) {
                 best = Some((cost, axis, b + 1));
             }
@@ -243,7 +330,12 @@ mod tests {
     use super::*;
 
     fn item(x: f32, index: u32) -> Item {
-        Item { bounds: Aabb { min: Vec3A::new(x, 0.0, 0.0), max: Vec3A::new(x + 1.0, 1.0, 0.0) }, index }
+        Item {
+            bounds: Aabb { min: Vec3A::new(x, 0.0, 0.0), max: Vec3A::new(x + 1.0, 1.0, 0.0) },
+            index,
+            area: 1.0,
+            class: MIXED,
+        }
     }
 
     #[test]
@@ -289,7 +381,7 @@ mod tests {
         items.extend((6..10).map(|i| item(1000.0, i)));
         let mut children = vec![Set::new(&items, 0..2), Set::new(&items, 2..4), Set::new(&items, 4..6)];
         children.push(Set::new(&items, 6..10));
-        split_leaves(&mut items, &mut children, 8);
+        split_leaves(&mut items, &mut children, 8, VisitWeights { per_area: 0.0 });
         assert_eq!(children.iter().map(Set::len).collect::<Vec<_>>(), [1, 1, 1, 1, 1, 1, 4]);
         for pair in children.windows(2) {
             assert_eq!(pair[0].range.end, pair[1].range.start);
@@ -298,8 +390,34 @@ mod tests {
         let mut items: Vec<Item> =
             (0..4).map(|i| item((i / 2 * 100 + i % 2 * (10 + 40 * (i / 2))) as f32, i)).collect();
         let mut children = vec![Set::new(&items, 0..2), Set::new(&items, 2..4)];
-        split_leaves(&mut items, &mut children, 3);
+        split_leaves(&mut items, &mut children, 3, VisitWeights { per_area: 0.0 });
         assert_eq!(children.iter().map(Set::len).collect::<Vec<_>>(), [2, 1, 1]);
+    }
+
+    /// A floor and a ceiling 0.1 above it, eight unit cells each: by box area alone the best cut
+    /// is across both (two boxes of 4 x 1 x 0.1), but a ray starting on a cell visits a mixed
+    /// box, so with plane classes the split keeps each plane in a flat set of its own.
+    #[test]
+    fn splits_keep_planes_apart_where_rays_start_on_them() {
+        let cell = |x: usize, y: f32, class: u32| Item {
+            bounds: Aabb { min: Vec3A::new(x as f32, y, 0.0), max: Vec3A::new(x as f32 + 1.0, y, 1.0) },
+            index: (x + 8 * class as usize) as u32,
+            area: 1.0,
+            class,
+        };
+        let room = |classes: [u32; 2]| -> Vec<Item> {
+            (0..8).map(|x| cell(x, 0.0, classes[0])).chain((0..8).map(|x| cell(x, 0.1, classes[1]))).collect()
+        };
+        let mut items = room([0, 1]);
+        let set = Set::new(&items, 0..16);
+        assert_eq!(set.class, MIXED);
+        let (a, b) = split(&mut items, &set);
+        assert_eq!((a.class, b.class, a.len(), b.len()), (0, 1, 8, 8));
+        // Without classes (no cull to gain), the same cells are cut across.
+        let mut items = room([MIXED, MIXED]);
+        let set = Set::new(&items, 0..16);
+        let (a, b) = split(&mut items, &set);
+        assert!(a.bounds.max.x <= 4.0 && b.bounds.min.x >= 4.0, "{a:?} {b:?}");
     }
 
     #[test]

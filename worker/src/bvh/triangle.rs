@@ -64,6 +64,11 @@ impl Tri {
         [self.v0, self.v0 + self.e1, self.v0 + self.e2].into_iter().chain(far)
     }
 
+    /// The area spanned: `|e1 x e2|` for a parallelogram, half that for a triangle.
+    pub fn area(&self) -> f32 {
+        self.e1.cross(self.e2).length() * if self.w == 0.0 { 1.0 } else { 0.5 }
+    }
+
     /// Möller–Trumbore: the distance `t` along `ray` with `tmin <= t < tmax`, or `INFINITY`.
     /// The reference that [`Tri4::intersect`] and [`Tri::hits4`] reproduce lane by lane (the
     /// traversals use those).
