@@ -177,9 +177,68 @@ fn blocks(count: usize) -> f32 {
 /// items from [`SAH_DEPTH`] on, so that median splits make the node's children equal) until the
 /// node is full, then fills any slots left with halves of its leaves ([`split_leaves`]).
 pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> Vec<Set> {
-    let median = depth >= SAH_DEPTH;
     let weights = VisitWeights::of(&set);
-    let mut children = vec![set];
+    let mut children = if depth >= SAH_DEPTH {
+        split_children(items, vec![set], width, true, weights)
+    } else {
+        // Each candidate reorders the items; the best is built again.
+        let walls = walls(items, &set, width - 1);
+        let cost = |items: &[Item], children: &[Set]| -> f32 {
+            children.iter().map(|c| weights.cost(&Summary::of_items(&items[c.range.clone()]))).sum()
+        };
+        let (_, best) = (0..=walls.len())
+            .map(|own| {
+                let children = with_walls(items, &set, &walls[..own], width, weights);
+                (cost(items, &children), own)
+            })
+            .fold((f32::INFINITY, 0), |best, candidate| if candidate.0 < best.0 { candidate } else { best });
+        with_walls(items, &set, &walls[..best], width, weights)
+    };
+    split_leaves(items, &mut children, width, weights);
+    children
+}
+
+/// A plane class smaller than this share of a set's primitive area is not tried as a child of
+/// its own ([`walls`]): such candidates rarely win, and trying every one of a finely curved
+/// mesh's classes tripled its build time.
+const WALL_SHARE: f32 = 1.0 / 64.0;
+
+/// The plane classes of `set`'s primitives worth a child of their own: at most `most`, by their
+/// area, most first (ties by id), each at least [`WALL_SHARE`] of the set's area.
+fn walls(items: &[Item], set: &Set, most: usize) -> Vec<u32> {
+    let mut classes: std::collections::BTreeMap<u32, f32> = Default::default();
+    for item in items[set.range.clone()].iter().filter(|item| item.class != MIXED) {
+        *classes.entry(item.class).or_insert(0.0) += item.area;
+    }
+    let mut walls: Vec<(u32, f32)> = classes.into_iter().filter(|&(_, area)| area >= WALL_SHARE * set.area).collect();
+    walls.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    walls.into_iter().take(most).map(|(class, _)| class).collect()
+}
+
+/// `set`'s children: one flat child per class of `walls` and one of the rest, then split by
+/// space ([`split_children`]) until there are `width`.
+fn with_walls(items: &mut [Item], set: &Set, walls: &[u32], width: usize, weights: VisitWeights) -> Vec<Set> {
+    let group = |item: &Item| walls.iter().position(|&c| c == item.class).unwrap_or(walls.len());
+    items[set.range.clone()].sort_by_key(group);
+    let mut children = Vec::new();
+    let mut start = set.range.start;
+    while start < set.range.end {
+        let first = group(&items[start]);
+        let len = items[start..set.range.end].iter().take_while(|item| group(item) == first).count();
+        children.push(Set::new(items, start..start + len));
+        start += len;
+    }
+    split_children(items, children, width, false, weights)
+}
+
+/// Splits the splittable set of most expected visits among `children` until there are `width`.
+fn split_children(
+    items: &mut [Item],
+    mut children: Vec<Set>,
+    width: usize,
+    median: bool,
+    weights: VisitWeights,
+) -> Vec<Set> {
     while children.len() < width {
         let priority = |c: &Set| if median { c.len() as f32 } else { weights.of_set(c) };
         let widest = children
@@ -192,7 +251,6 @@ pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> V
         let (left, right) = if median { split_median(items, &children[i]) } else { split(items, &children[i]) };
         children.splice(i..=i, [left, right]);
     }
-    split_leaves(items, &mut children, width, weights);
     children
 }
 
@@ -418,6 +476,46 @@ mod tests {
         let set = Set::new(&items, 0..16);
         let (a, b) = split(&mut items, &set);
         assert!(a.bounds.max.x <= 4.0 && b.bounds.min.x >= 4.0, "{a:?} {b:?}");
+    }
+
+    /// The six walls of a unit box, 4 x 4 cells each, and a block of 64 cells of no class in its
+    /// middle: no child of the root mixes a wall with another or with the block (a ray leaving
+    /// a wall then culls all of its wall's cells in that child at once).
+    #[test]
+    fn a_room_s_walls_are_children_of_their_own() {
+        let mut items = Vec::new();
+        for wall in 0..6u32 {
+            let (axis, side) = ((wall / 2) as usize, (wall % 2) as f32);
+            for cell in 0..16 {
+                let (u, v) = ((cell % 4) as f32 * 0.25, (cell / 4) as f32 * 0.25);
+                let mut min = Vec3A::splat(side);
+                min[(axis + 1) % 3] = u;
+                min[(axis + 2) % 3] = v;
+                let mut max = min + Vec3A::splat(0.25);
+                max[axis] = side;
+                items.push(Item { bounds: Aabb { min, max }, index: items.len() as u32, area: 0.0625, class: wall });
+            }
+        }
+        for cell in 0..64 {
+            let min = Vec3A::new(
+                0.4 + (cell % 4) as f32 * 0.05,
+                0.4 + (cell / 4 % 4) as f32 * 0.05,
+                0.4 + (cell / 16) as f32 * 0.05,
+            );
+            items.push(Item {
+                bounds: Aabb { min, max: min + 0.05 },
+                index: items.len() as u32,
+                area: 0.0025,
+                class: MIXED,
+            });
+        }
+        let set = Set::new(&items, 0..items.len());
+        let children = split_node(&mut items, set, 8, 0);
+        assert_eq!(children.len(), 8);
+        for child in &children {
+            let block = items[child.range.clone()].iter().all(|item| item.class == MIXED);
+            assert!(child.class != MIXED || block, "a child mixes walls: {child:?}");
+        }
     }
 
     #[test]
