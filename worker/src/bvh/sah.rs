@@ -1,6 +1,8 @@
 //! A top-down, binned surface-area-heuristic builder that makes [`WIDTH`]-wide nodes directly:
-//! a node's primitives are split in two by the best binned SAH plane, then the child of largest
-//! surface area is split again, until the node has [`WIDTH`] children or none can be split.
+//! a node's primitives are split in two by the best binned SAH plane, then the child of most
+//! expected visits is split again, until the node has [`WIDTH`] children or none can be split.
+//! Each node also tries its largest plane classes as children of their own ([`walls`]) and keeps
+//! whichever partition costs less.
 //! A set of at most [`LEAF_SIZE`] primitives is one leaf (one or two [`super::triangle::Tri4`]
 //! blocks, tested by one eight-lane AVX test); larger sets become inner nodes.
 //!
@@ -199,8 +201,13 @@ pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> V
 }
 
 /// A plane class smaller than this share of a set's primitive area is not tried as a child of
-/// its own ([`walls`]): such candidates rarely win, and trying every one of a finely curved
-/// mesh's classes tripled its build time.
+/// its own ([`walls`]): such candidates rarely win, and trying them all on a 135k-face sphere in
+/// a room tripled its build time (0.20 -> 0.57 s; 0.43 s with this bound).
+///
+/// Greedy binary splits cannot find walls as children of their own: peeling one wall off a room
+/// costs more than halving the room, peeling off all of them costs less. With the candidates,
+/// nodes per walk ray went 5.77 -> 4.82 on the paper room, 4.20 -> 3.27 on the Cornell box,
+/// 7.42 -> 5.97 at 107k patches (classical pipeline 1.13x, 1.12x, 1.09x).
 const WALL_SHARE: f32 = 1.0 / 64.0;
 
 /// The plane classes of `set`'s primitives worth a child of their own: at most `most`, by their
