@@ -7,12 +7,12 @@ merge time per batch and bytes per batch result, all read from run.json's `clust
 which the coordinator measures on its real code path. Also checks that every K gives the same
 radiosity.npy bytes as the in-process render.
 
-    cargo build && python3 docs/bench/cluster.py [--paths 2000]
+    cargo build --release && python3 docs/bench/cluster.py [--paths 2000]
 """
 import argparse, json, pathlib, subprocess, tempfile, platform, os
 
 root = pathlib.Path(__file__).resolve().parents[2]
-relight = root / "target" / "debug" / "relight"
+relight = root / "target" / "release" / "relight"
 
 def run(out, extra):
     cmd = [str(relight), "render", str(root / "scenes/paper/job.toml"), "--out", str(out), "--quiet", "--json"] + extra

@@ -277,48 +277,134 @@ async fn session(
     }
     let renderer = cache.as_ref().expect("prepared above").renderer.clone();
     let heartbeat = Duration::from_millis(registered.heartbeat_millis.max(1) as u64);
+    let mut pipeline = Pipeline::new(renderer, pool.clone(), args.max_batches.max(1) as usize);
+    let mut beat = tokio::time::interval(heartbeat);
+    beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    beat.reset();
+    // When an empty grant said to ask again.
+    let mut ask_after = Instant::now();
     loop {
-        let grant = match client
-            .lease(with_deadline(LeaseRequest {
-                worker_id: worker,
-                max_batches: args.max_batches.max(1),
-                working_on: vec![],
-            }))
-            .await
-        {
-            Ok(reply) => reply.into_inner(),
-            Err(s) if s.code() == Code::NotFound => return Ok(SessionEnd::Reregister),
-            Err(s) => return Err(s),
-        };
-        if grant.done {
-            return Ok(SessionEnd::Done);
+        pipeline.start_next();
+        let wanted = pipeline.room();
+        if wanted > 0 && Instant::now() >= ask_after {
+            let request = LeaseRequest { worker_id: worker, max_batches: wanted as u32, working_on: pipeline.held() };
+            let grant = match client.lease(with_deadline(request)).await {
+                Ok(reply) => reply.into_inner(),
+                Err(s) if s.code() == Code::NotFound => return Ok(SessionEnd::Reregister),
+                Err(s) => return Err(s),
+            };
+            beat.reset();
+            if grant.done {
+                return Ok(SessionEnd::Done);
+            }
+            pipeline.cancel(&grant.cancelled);
+            if grant.batches.is_empty() {
+                ask_after = Instant::now() + Duration::from_millis(grant.retry_after_millis.clamp(50, 5_000) as u64);
+            }
+            pipeline.queue.extend(grant.batches);
+            pipeline.start_next();
         }
-        if grant.batches.is_empty() {
-            tokio::time::sleep(Duration::from_millis(grant.retry_after_millis.clamp(50, 5_000) as u64)).await;
+        if pipeline.is_idle() {
+            tokio::time::sleep_until(ask_after.into()).await;
             continue;
         }
-        for batch in grant.batches {
-            let (r, p) = (renderer.clone(), pool.clone());
-            let mut tracing =
-                tokio::task::spawn_blocking(move || p.install(|| r.trace_range(batch.start..batch.end, None)));
-            let partial = loop {
-                tokio::select! {
-                    result = &mut tracing => break result.map_err(|e| Status::internal(format!("tracing failed: {e}")))?,
-                    _ = tokio::time::sleep(heartbeat) => {
-                        let beat = LeaseRequest { worker_id: worker, max_batches: 0, working_on: vec![batch.id] };
-                        if let Err(s) = client.lease(with_deadline(beat)).await {
-                            if s.code() == Code::NotFound {
-                                return Ok(SessionEnd::Reregister);
-                            }
-                            if fatal(&s).is_some() {
-                                return Err(s);
-                            }
-                        }
-                    }
+        tokio::select! {
+            traced = traced(&mut pipeline.tracing) => {
+                let (batch, partial) = traced?;
+                // One upload at a time: the previous one ends before this one starts, while the
+                // next batch traces.
+                if let Some(upload) = pipeline.upload.take() {
+                    *accepted += upload.await? as u64;
                 }
-            };
-            *accepted += submit(args, client, worker, batch.id, &partial).await? as u64;
+                pipeline.start_next();
+                let (args, mut client) = (args.clone(), client.clone());
+                pipeline.upload = Some(Box::pin(async move { submit(&args, &mut client, worker, batch, &partial).await }));
+            }
+            uploaded = uploaded(&mut pipeline.upload) => {
+                pipeline.upload = None;
+                *accepted += uploaded? as u64;
+            }
+            _ = beat.tick() => {
+                let request = LeaseRequest { worker_id: worker, max_batches: 0, working_on: pipeline.held() };
+                match client.lease(with_deadline(request)).await {
+                    Ok(reply) => pipeline.cancel(&reply.into_inner().cancelled),
+                    Err(s) if s.code() == Code::NotFound => return Ok(SessionEnd::Reregister),
+                    Err(s) if fatal(&s).is_some() => return Err(s),
+                    Err(_) => {}
+                }
+            }
         }
+    }
+}
+
+/// A batch's upload: whether the coordinator took its result.
+type Upload = std::pin::Pin<Box<dyn std::future::Future<Output = Result<bool, Status>> + Send>>;
+
+/// The batches a worker holds, in order: leased ahead (`queue`), tracing (at most one, on the
+/// pool) and uploading (at most one, while the next traces). Holding one leased ahead starts
+/// the next trace the moment one ends, with no lease round trip between them; uploading while
+/// the next traces keeps the cores busy through the upload. At most `most + 1` batches are
+/// held (`most` for tracing, one uploading); the coordinator caps them too.
+struct Pipeline {
+    renderer: Arc<Renderer>,
+    pool: Arc<rayon::ThreadPool>,
+    /// Batches held for tracing at once: the one tracing and those leased ahead.
+    most: usize,
+    queue: std::collections::VecDeque<relight_proto::v1::Batch>,
+    tracing: Option<(u64, tokio::task::JoinHandle<Partial>)>,
+    upload: Option<Upload>,
+}
+
+impl Pipeline {
+    fn new(renderer: Arc<Renderer>, pool: Arc<rayon::ThreadPool>, most: usize) -> Pipeline {
+        Pipeline { renderer, pool, most, queue: Default::default(), tracing: None, upload: None }
+    }
+
+    /// Starts tracing the next leased batch if none is tracing.
+    fn start_next(&mut self) {
+        if self.tracing.is_some() {
+            return;
+        }
+        if let Some(batch) = self.queue.pop_front() {
+            let (r, p) = (self.renderer.clone(), self.pool.clone());
+            let handle = tokio::task::spawn_blocking(move || p.install(|| r.trace_range(batch.start..batch.end, None)));
+            self.tracing = Some((batch.id, handle));
+        }
+    }
+
+    /// How many more batches to lease.
+    fn room(&self) -> usize {
+        self.most.saturating_sub(self.queue.len() + self.tracing.is_some() as usize)
+    }
+
+    /// The ids of the batches held for tracing, for the coordinator to renew their leases.
+    fn held(&self) -> Vec<u64> {
+        self.tracing.iter().map(|(id, _)| *id).chain(self.queue.iter().map(|b| b.id)).collect()
+    }
+
+    /// Drops leased-ahead batches that others have finished (a batch tracing runs on).
+    fn cancel(&mut self, cancelled: &[u64]) {
+        self.queue.retain(|batch| !cancelled.contains(&batch.id));
+    }
+
+    fn is_idle(&self) -> bool {
+        self.tracing.is_none() && self.upload.is_none() && self.queue.is_empty()
+    }
+}
+
+/// The batch that finishes tracing, and its partial (pending forever if none is tracing).
+async fn traced(tracing: &mut Option<(u64, tokio::task::JoinHandle<Partial>)>) -> Result<(u64, Partial), Status> {
+    let Some((id, handle)) = tracing.as_mut() else { return std::future::pending().await };
+    let (id, partial) = (*id, handle.await);
+    *tracing = None;
+    Ok((id, partial.map_err(|e| Status::internal(format!("tracing failed: {e}")))?))
+}
+
+/// Whether the upload in flight was taken (pending forever if none is in flight).
+async fn uploaded(upload: &mut Option<Upload>) -> Result<bool, Status> {
+    match upload.as_mut() {
+        Some(upload) => upload.await,
+        None => std::future::pending().await,
     }
 }
 

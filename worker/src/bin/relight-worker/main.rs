@@ -33,8 +33,10 @@ pub struct Args {
     /// How long to keep trying to reach the coordinator before giving up, seconds.
     #[arg(long, default_value_t = 60)]
     pub connect_timeout: u64,
-    /// Batches to ask for at once.
-    #[arg(long, default_value_t = 1)]
+    /// Batches to hold for tracing at once: the one tracing and those leased ahead, so that the
+    /// next trace starts as soon as one ends (1: lease each batch when the last one is traced).
+    /// A batch's upload overlaps the next one's trace either way.
+    #[arg(long, default_value_t = 2)]
     pub max_batches: u32,
     /// Only errors on stderr.
     #[arg(long)]
