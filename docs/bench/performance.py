@@ -260,7 +260,8 @@ for frames in [250, 1000]:
     summary, worker, coordinator, size = long_animation(frames)
     lines.append(f"| {frames} | {summary['patches']} | {worker:.0f} | {coordinator:.0f} | {size/1e6:.0f} | {summary['wall_seconds']['trace']:.1f} |")
 lines += ["", "The worker's memory does not grow with the animation's length: a batch's accumulators span only its "
-          "positions and the window. The coordinator holds the whole sum (patches x frames x 24 bytes) and nothing "
+          "positions and the window (and the worker holds one more batch's result, and its encoded copy, while it uploads "
+          "during the next trace). The coordinator holds the whole sum (patches x frames x 24 bytes) and nothing "
           "else of that size: checkpoints stream the sum to disk without a copy, and the outputs are written 16 frames "
           "at a time.", ""]
 
