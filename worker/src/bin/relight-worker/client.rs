@@ -313,12 +313,13 @@ async fn session(
                 let (batch, partial) = traced?;
                 // One upload at a time: the previous one ends before this one starts, while the
                 // next batch traces.
-                if let Some(upload) = pipeline.upload.take() {
+                if let Some((_, upload)) = pipeline.upload.take() {
                     *accepted += upload.await? as u64;
                 }
                 pipeline.start_next();
                 let (args, mut client) = (args.clone(), client.clone());
-                pipeline.upload = Some(Box::pin(async move { submit(&args, &mut client, worker, batch, &partial).await }));
+                let upload: Upload = Box::pin(async move { submit(&args, &mut client, worker, batch, &partial).await });
+                pipeline.upload = Some((batch, upload));
             }
             uploaded = uploaded(&mut pipeline.upload) => {
                 pipeline.upload = None;
@@ -352,7 +353,7 @@ struct Pipeline {
     most: usize,
     queue: std::collections::VecDeque<relight_proto::v1::Batch>,
     tracing: Option<(u64, tokio::task::JoinHandle<Partial>)>,
-    upload: Option<Upload>,
+    upload: Option<(u64, Upload)>,
 }
 
 impl Pipeline {
@@ -377,9 +378,10 @@ impl Pipeline {
         self.most.saturating_sub(self.queue.len() + self.tracing.is_some() as usize)
     }
 
-    /// The ids of the batches held for tracing, for the coordinator to renew their leases.
+    /// The ids of the batches held, for the coordinator to renew their leases.
     fn held(&self) -> Vec<u64> {
-        self.tracing.iter().map(|(id, _)| *id).chain(self.queue.iter().map(|b| b.id)).collect()
+        let (uploading, tracing) = (self.upload.iter().map(|(id, _)| *id), self.tracing.iter().map(|(id, _)| *id));
+        uploading.chain(tracing).chain(self.queue.iter().map(|b| b.id)).collect()
     }
 
     /// Drops leased-ahead batches that others have finished (a batch tracing runs on).
@@ -401,9 +403,9 @@ async fn traced(tracing: &mut Option<(u64, tokio::task::JoinHandle<Partial>)>) -
 }
 
 /// Whether the upload in flight was taken (pending forever if none is in flight).
-async fn uploaded(upload: &mut Option<Upload>) -> Result<bool, Status> {
+async fn uploaded(upload: &mut Option<(u64, Upload)>) -> Result<bool, Status> {
     match upload.as_mut() {
-        Some(upload) => upload.await,
+        Some((_, upload)) => upload.await,
         None => std::future::pending().await,
     }
 }
