@@ -53,8 +53,12 @@ struct Coordinator {
 
 impl Coordinator {
     fn start(dir: &Path, listen: &str, extra: &[&str]) -> Coordinator {
+        Coordinator::start_with_paths(dir, listen, PATHS, extra)
+    }
+
+    fn start_with_paths(dir: &Path, listen: &str, paths: &str, extra: &[&str]) -> Coordinator {
         let mut child = Command::new(binary("relight"))
-            .args(["serve", job().to_str().unwrap(), "--quiet", "--paths", PATHS, "--listen", listen, "--token-file"])
+            .args(["serve", job().to_str().unwrap(), "--quiet", "--paths", paths, "--listen", listen, "--token-file"])
             .arg(dir.join("token"))
             .arg("--out")
             .arg(dir.join("out"))
@@ -249,6 +253,29 @@ fn a_worker_killed_mid_run_loses_nothing() {
     let _ = victim.wait();
     assert!(coordinator.finish() == reference(), "radiosity.npy differs after a worker was killed");
     assert_eq!(stderr_of(survivor).0, 0);
+}
+
+/// A worker does not hold only the batch it traces (as one that leased, traced and uploaded in
+/// turn did: this fails with that worker) but also one leased ahead or uploading, and its
+/// heartbeats keep every lease: none expires. (The job is longer than the others' so that
+/// batches take tens of milliseconds and the metrics are read while the worker holds them.)
+#[test]
+fn a_worker_leases_one_batch_ahead_and_keeps_its_leases() {
+    let dir = scratch("ahead");
+    let extra = ["--batch-size", "20000", "--lease-seconds", "5", "--metrics", "127.0.0.1:0"];
+    let coordinator = Coordinator::start_with_paths(&dir, "127.0.0.1:0", "200000", &extra);
+    let total = coordinator.metric("relight_batches");
+    assert!(total >= 40.0, "{total} batches: too few to watch the worker hold two");
+    let mut worker = coordinator.worker(&[]);
+    let mut most = 0.0f64;
+    while worker.try_wait().unwrap().is_none() && !(coordinator.metric("relight_batches_done") >= total - 2.0) {
+        most = most.max(coordinator.metric("relight_batches_leased"));
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(most == 2.0 || most == 3.0, "the worker held at most {most} batches, not one ahead of its trace");
+    assert_eq!(coordinator.metric("relight_leases_expired_total"), 0.0);
+    let _ = coordinator.finish();
+    assert_eq!(stderr_of(worker).0, 0);
 }
 
 #[test]
