@@ -42,8 +42,8 @@ fn build_with(tris: &[Tri], classes: &[u32], parallel_from: usize) -> Built {
     let mut items: Vec<Item> = (padded_boxes(tris).into_iter().zip(tris).zip(classes).enumerate())
         .map(|(i, ((bounds, tri), &class))| Item { bounds, index: i as u32, area: tri.area(), class })
         .collect();
-    let bounds = Set::new(&items, 0..items.len()).bounds;
-    subtree(&mut items, bounds, tris, Level { depth: 0, pending: 0, parallel_from })
+    let set = Set::new(&items, 0..items.len());
+    subtree(&mut items, set, tris, Level { depth: 0, pending: 0, parallel_from })
 }
 
 /// Where a subtree starts: its depth, the siblings a traversal has pending above it, and the
@@ -55,12 +55,12 @@ struct Level {
     parallel_from: usize,
 }
 
-/// The subtree over `items` (one set, of `bounds`): its node first, then each child's leaf
-/// blocks or subtree in slot order, with node and block indices local to it. A set small
-/// enough for one leaf becomes a node with that single leaf (only ever the root).
-fn subtree(items: &mut [Item], bounds: Aabb, tris: &[Tri], level: Level) -> Built {
+/// The subtree over `items`, which `set` describes (its range all of `items`): its node first,
+/// then each child's leaf blocks or subtree in slot order, with node and block indices local to
+/// it. A set small enough for one leaf becomes a node with that single leaf (only ever the root).
+fn subtree(items: &mut [Item], set: Set, tris: &[Tri], level: Level) -> Built {
     let size = items.len();
-    let set = Set { bounds, ..Set::new(items, 0..size) };
+    debug_assert_eq!(set.range, 0..size, "a subtree's set spans its items");
     let children = if set.is_leaf() { vec![set] } else { sah::split_node(items, set, WIDTH, level.depth) };
     let below = Level { depth: level.depth + 1, pending: level.pending + children.len() - 1, ..level };
     // Each child's items: the children partition the range in order.
@@ -73,13 +73,14 @@ fn subtree(items: &mut [Item], bounds: Aabb, tris: &[Tri], level: Level) -> Buil
     }
     let leaves: Vec<Option<Vec<Tri4>>> =
         children.iter().zip(&parts).map(|(child, part)| child.is_leaf().then(|| leaf_blocks(part, tris))).collect();
-    let inner: Vec<(&mut [Item], Aabb)> = children
+    // Each inner child's set, its range made local to its part.
+    let inner: Vec<(&mut [Item], Set)> = children
         .iter()
         .zip(parts)
         .filter(|(child, _)| !child.is_leaf())
-        .map(|(child, part)| (part, child.bounds))
+        .map(|(child, part)| (part, Set { range: 0..child.len(), ..child.clone() }))
         .collect();
-    let build = |(part, bounds): (&mut [Item], Aabb)| subtree(part, bounds, tris, below);
+    let build = |(part, set): (&mut [Item], Set)| subtree(part, set, tris, below);
     let subtrees: Vec<Built> = if size >= level.parallel_from {
         inner.into_par_iter().map(build).collect()
     } else {

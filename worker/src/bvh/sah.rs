@@ -142,6 +142,11 @@ impl VisitWeights {
     fn cost(self, side: &Summary) -> f32 {
         self.visits(side.bounds, side.area, side.class) * blocks(side.count)
     }
+
+    /// [`VisitWeights::cost`] of a set, from what it already holds.
+    fn cost_of_set(self, set: &Set) -> f32 {
+        self.of_set(set) * blocks(set.len())
+    }
 }
 
 /// One child of a node being built: a range of the item array, its bounds, its primitives'
@@ -185,13 +190,10 @@ pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> V
     } else {
         // Each candidate reorders the items; the best is built again.
         let walls = walls(items, &set, width - 1);
-        let cost = |items: &[Item], children: &[Set]| -> f32 {
-            children.iter().map(|c| weights.cost(&Summary::of_items(&items[c.range.clone()]))).sum()
-        };
         let (_, best) = (0..=walls.len())
             .map(|own| {
                 let children = with_walls(items, &set, &walls[..own], width, weights);
-                (cost(items, &children), own)
+                (children.iter().map(|c| weights.cost_of_set(c)).sum::<f32>(), own)
             })
             .fold((f32::INFINITY, 0), |best, candidate| if candidate.0 < best.0 { candidate } else { best });
         with_walls(items, &set, &walls[..best], width, weights)

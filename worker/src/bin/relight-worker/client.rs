@@ -284,7 +284,6 @@ async fn session(
     // When an empty grant said to ask again.
     let mut ask_after = Instant::now();
     loop {
-        pipeline.start_next();
         let wanted = pipeline.room();
         if wanted > 0 && Instant::now() >= ask_after {
             let request = LeaseRequest { worker_id: worker, max_batches: wanted as u32, working_on: pipeline.held() };
@@ -302,8 +301,8 @@ async fn session(
                 ask_after = Instant::now() + Duration::from_millis(grant.retry_after_millis.clamp(50, 5_000) as u64);
             }
             pipeline.queue.extend(grant.batches);
-            pipeline.start_next();
         }
+        pipeline.start_next();
         if pipeline.is_idle() {
             tokio::time::sleep_until(ask_after.into()).await;
             continue;
@@ -311,12 +310,12 @@ async fn session(
         tokio::select! {
             traced = traced(&mut pipeline.tracing) => {
                 let (batch, partial) = traced?;
+                pipeline.start_next();
                 // One upload at a time: the previous one ends before this one starts, while the
                 // next batch traces.
                 if let Some((_, upload)) = pipeline.upload.take() {
                     *accepted += upload.await? as u64;
                 }
-                pipeline.start_next();
                 let (args, mut client) = (args.clone(), client.clone());
                 let upload: Upload = Box::pin(async move { submit(&args, &mut client, worker, batch, &partial).await });
                 pipeline.upload = Some((batch, upload));
