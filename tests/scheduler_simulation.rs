@@ -4,7 +4,7 @@
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
-use relight_coordinator::cluster::scheduler::{Config, Digest, Scheduler, Verdict};
+use relight_cluster::scheduler::{Config, Digest, Scheduler, Verdict};
 use relight_engine::rng::splitmix64;
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap};

@@ -1,10 +1,12 @@
 //! Command-line interface. Exit codes: 0 done, 2 bad input (one line on stderr naming the file
 //! and line or key), 1 any other failure (e.g. the output folder cannot be written).
 
-use crate::output::{self, RunSummary, Timings};
-use crate::{cluster, render};
+use crate::progress;
 use clap::{Parser, Subcommand};
+use relight_cluster as cluster;
+use relight_engine::render;
 use relight_engine::{Bundle, Method, Overrides, ENGINE_VERSION};
+use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -156,7 +158,7 @@ pub fn main() -> i32 {
         Command::Study(args) => {
             let threads =
                 args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            crate::study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
+            relight_study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
         }
     };
     match result {
@@ -245,7 +247,8 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         let batch_size =
             positive("--batch-size", args.batch_size)?.unwrap_or_else(|| render::default_batch_size(total));
         let (partial, trace) =
-            render::trace_all(&renderer, threads, batch_size, !args.job.quiet).map_err(Failure::Other)?;
+            progress::shown(total, !args.job.quiet, |p| render::trace_all(&renderer, threads, batch_size, p))
+                .map_err(Failure::Other)?;
         timings.trace = trace;
         (partial, batch_size, None)
     };
@@ -304,7 +307,7 @@ struct Run {
     threads: usize,
     batch_size: u64,
     timings: Timings,
-    cluster: Option<cluster::serve::Report>,
+    cluster: Option<ClusterReport>,
 }
 
 /// Writes `radiosity.npy`, the frames and `run.json`, and prints the summary.
@@ -462,7 +465,7 @@ fn run_bench(args: BenchArgs) -> Result<(), Failure> {
         json: true,
     };
     let (_, _, renderer, _) = build(&job_args)?;
-    let report = crate::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
+    let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));
     Ok(())
 }

@@ -2,20 +2,13 @@
 //!
 //! The `relight` command: `relight render JOB --out DIR` reads a job, traces it in this process
 //! on all cores (or the given thread count) and writes `radiosity.npy`, per-frame EXR/PNG and
-//! `run.json`. The engine lives in `relight_engine` (crate `relight-worker`).
+//! `run.json`. A thin layer over the other crates: the engine (`relight_engine`, with the
+//! in-process render `relight_engine::render`), the outputs (`relight_output`), the cluster
+//! (`relight_cluster`: `relight serve`, `--local-workers`) and the studies and bench
+//! (`relight_study`).
 //!
 //! - [`cli`]: argument parsing and the commands.
-//! - [`render`]: planning path ids into batches, tracing them with progress, exact merge.
-//! - [`output`]: the output files and `run.json`; [`npy`], [`image`]: their formats.
 //! - [`progress`]: the progress bar.
 
-pub mod bench;
-pub mod charts;
 pub mod cli;
-pub mod cluster;
-pub mod image;
-pub mod npy;
-pub mod output;
 pub mod progress;
-pub mod render;
-pub mod study;

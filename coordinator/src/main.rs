@@ -1,3 +1,3 @@
 fn main() {
-    std::process::exit(relight_coordinator::cli::main());
+    std::process::exit(relight::cli::main());
 }

@@ -49,3 +49,15 @@ impl ProgressBar {
         }
     }
 }
+
+/// Runs `work` with a fresh [`Progress`] to count into, drawn as a bar of `total` paths while it
+/// runs when `show`.
+pub fn shown<T>(total: u64, show: bool, work: impl FnOnce(&Progress) -> T) -> T {
+    let progress = Arc::new(Progress::default());
+    let bar = show.then(|| ProgressBar::start(total, progress.clone()));
+    let result = work(&progress);
+    if let Some(bar) = bar {
+        bar.finish();
+    }
+    result
+}

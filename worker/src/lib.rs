@@ -1,50 +1,66 @@
-//! # relight_engine — light-source animation in radiosity
+//! `relight-worker`: joins a coordinator, traces the path batches it leases against every light
+//! position, and returns exact partial accumulators. The gRPC edge of the engine: wire types
+//! live here and in `relight-proto`, never in the engine library.
 //!
-//! The light-transport engine of relight: it reads a job (TOML) and its scene (OBJ + MTL),
-//! builds the patches and a BVH, and traces shooting random walks for an animated light with
-//! either the classical estimator or the paper's path reuse (see `../shared/METHOD.md`).
+//! Exit codes: 0 the job is done; 2 bad arguments or token file; 3 the coordinator refused
+//! the token; 4 incompatible versions; 5 blocklisted by the coordinator; 1 anything else (e.g. the coordinator never answered).
 //!
-//! Map (one concept per file):
-//! - [`error`]: one-line input errors naming file, line or key.
-//! - [`job`]: the job file, validated; [`bundle`]: a job and its files as text (disk, embedded, wire).
-//! - [`obj`]: the OBJ/MTL reader.
-//! - [`scene`]: patches, their validation and `patch_size` splitting.
-//! - [`light`]: the rectangular emitter's pose per frame.
-//! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
-//! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (binned SAH).
-//! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge; [`slabs`]: the
-//!   frame-major ones classical paths trace into (`FrameSlabs`).
-//! - [`pages`]: the huge-page hint for large, randomly accessed arrays (accumulators, BVH, surfaces).
-//! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
-//! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`; its `mixture.rs`: the
-//!   reuse weights (4), (5), the densities of all positions four at a time.
-//! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
-//!
-//! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);
-//! no clock, thread id or global RNG reaches it, and merging is exact integer addition.
+//! The library holds it all (the arguments, [`client`]: the worker loop and its `Pipeline`);
+//! the binary (`src/main.rs`) only calls [`main`].
 
-pub mod accum;
-pub mod bundle;
-pub mod bvh;
-pub mod error;
-pub mod job;
-pub mod light;
-pub mod obj;
-pub mod pages;
-pub mod reference;
-pub mod rng;
-pub mod sampling;
-pub mod scene;
-pub mod simd;
-pub mod slabs;
-pub mod trace;
+pub mod client;
 
-pub use accum::{Partial, TraceStats};
-pub use bundle::{prepare, Bundle};
-pub use error::InputError;
-pub use job::{Job, Method, Overrides, WalkMode};
-pub use trace::{Progress, Renderer, Settings};
+use clap::Parser;
+use std::path::PathBuf;
 
-/// The engine's version, recorded in every `run.json` and checkpoint and checked between cluster
-/// peers. Raised whenever output bits change, so that partial sums of different bits are never mixed.
-pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
+#[derive(Parser, Debug, Clone)]
+#[command(name = "relight-worker", version, about = "Trace relight path batches for a coordinator")]
+pub struct Args {
+    /// The coordinator's address, e.g. http://host:7878 (https:// with TLS).
+    #[arg(long)]
+    pub coordinator: String,
+    /// File holding the shared token.
+    #[arg(long)]
+    pub token_file: PathBuf,
+    /// Threads to trace with (default: all cores). Results do not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// CA certificate (PEM) to verify the coordinator's TLS certificate.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// Client certificate and key (PEM) for mutual TLS.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// How long to keep trying to reach the coordinator before giving up, seconds.
+    #[arg(long, default_value_t = 60)]
+    pub connect_timeout: u64,
+    /// Batches to hold for tracing at once: the one tracing and those leased ahead, so that the
+    /// next trace starts as soon as one ends (1: lease each batch when the last one is traced).
+    /// A batch's upload overlaps the next one's trace either way.
+    #[arg(long, default_value_t = 2)]
+    pub max_batches: u32,
+    /// Only errors on stderr.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Parses the arguments, runs the worker to the end of the job and returns the exit code.
+pub fn main() -> i32 {
+    let args = Args::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("relight-worker: cannot start the runtime: {e}");
+            return 1;
+        }
+    };
+    match runtime.block_on(client::run(args)) {
+        Ok(()) => 0,
+        Err(failure) => {
+            eprintln!("relight-worker: {}", failure.message);
+            failure.code
+        }
+    }
+}

@@ -1,9 +1,7 @@
 //! The in-process render: plan the job's path ids into batches, trace them on a rayon pool
-//! with a progress bar, merge the partials exactly.
+//! (reporting into a `Progress` the caller may display), merge the partials exactly.
 
-use crate::progress::ProgressBar;
-use relight_engine::{Partial, Progress, Renderer};
-use std::sync::Arc;
+use crate::{Partial, Progress, Renderer};
 use std::time::Instant;
 
 /// A batch: a contiguous range of path ids.
@@ -21,25 +19,24 @@ pub fn default_batch_size(total: u64) -> u64 {
     total.max(1)
 }
 
-/// Traces every batch on `threads` threads and returns the exact sum and the trace seconds.
+/// Traces every batch on `threads` threads, counting into `progress`, and returns the exact sum
+/// and the trace seconds.
 pub fn trace_all(
     renderer: &Renderer,
     threads: usize,
     batch_size: u64,
-    show_progress: bool,
+    progress: &Progress,
 ) -> Result<(Partial, f64), String> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .map_err(|e| format!("cannot start {threads} threads: {e}"))?;
     let total = renderer.total_paths();
-    let progress = Arc::new(Progress::default());
-    let bar = show_progress.then(|| ProgressBar::start(total, progress.clone()));
     let start = Instant::now();
     // The first batch's partial becomes the sum (no extra zeroed copy of the accumulators).
     let mut sum: Option<Partial> = None;
     for batch in plan(total, batch_size) {
-        let partial = pool.install(|| renderer.trace_range(batch, Some(&progress)));
+        let partial = pool.install(|| renderer.trace_range(batch, Some(progress)));
         match sum.as_mut() {
             None if partial.is_full(renderer.frames()) => sum = Some(partial),
             None => {
@@ -52,9 +49,6 @@ pub fn trace_all(
     }
     let sum = sum.unwrap_or_else(|| Partial::zeroed(renderer.patches(), renderer.frames()));
     let seconds = start.elapsed().as_secs_f64();
-    if let Some(bar) = bar {
-        bar.finish();
-    }
     if sum.overflowed {
         return Err(
             "an accumulator overflowed: the job's deposits exceed the fixed-point range (please report this job)"

@@ -1,7 +1,11 @@
 //! The files a render writes: `radiosity.npy`, `frames/frame.NNNN.{exr,png}`, `run.json`.
+//!
+//! - [`npy`], [`image`]: their formats; [`write_atomic`]: every file is written whole or not at all.
 
-use crate::image::{self, View};
-use crate::npy;
+pub mod image;
+pub mod npy;
+
+use crate::image::View;
 use rayon::prelude::*;
 use relight_engine::{Partial, Renderer};
 use serde::Serialize;
@@ -57,7 +61,27 @@ pub struct RunSummary {
     pub warnings: Vec<String>,
     /// Present when the run went through the cluster (`serve`, `--local-workers`).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub cluster: Option<crate::cluster::serve::Report>,
+    pub cluster: Option<ClusterReport>,
+}
+
+/// What a finished serve reports besides the sum (in `run.json` as `cluster`).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ClusterReport {
+    pub batches: usize,
+    pub resumed_batches: usize,
+    pub expired_leases: u64,
+    pub refused_results: u64,
+    pub duplicate_results: u64,
+    pub merge_seconds: f64,
+    pub received_bytes: u64,
+    pub trace_seconds: f64,
+    pub merged_batches: u64,
+    pub bytes_per_batch: f64,
+    pub merge_seconds_per_batch: f64,
+    /// CPU seconds of the coordinator process and of its local workers (Linux; else absent).
+    pub coordinator_cpu_seconds: Option<f64>,
+    pub local_workers_cpu_seconds: Option<f64>,
+    pub local_workers: usize,
 }
 
 /// Frames per block when writing outputs (a block's radiosity is all that is held at once).

@@ -13,6 +13,12 @@
 //! how far apart the positions are, with the point where reuse stops paying; (5) windowed vs
 //! full reuse vs classical on long animations. Equal-error speed-up of reuse over classical for
 //! frame k: `(MSE_c T_c) / (MSE_r T_r)` from renders of the same N (MSE x T does not depend on N).
+//!
+//! - [`charts`]: the SVG/PNG charts (plotters and its font live only in this crate).
+//! - [`bench`]: `relight bench`, ray throughput with fixed rays and the walks' own rays.
+
+pub mod bench;
+pub mod charts;
 
 use crate::charts::{write_chart, Chart, Series};
 use relight_engine::light::{Light, LightPose};
@@ -278,7 +284,7 @@ impl Study {
     }
 
     fn trace(&self, r: &Renderer) -> Result<(relight_engine::Partial, f64), String> {
-        crate::render::trace_all(r, self.threads, r.total_paths().max(1), false)
+        relight_engine::render::trace_all(r, self.threads, r.total_paths().max(1), &relight_engine::Progress::default())
     }
 
     fn radiosity64(r: &Renderer, partial: &relight_engine::Partial) -> Vec<f64> {

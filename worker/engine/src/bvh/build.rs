@@ -159,7 +159,7 @@ mod tests {
 
     #[test]
     fn parallel_builds_equal_sequential_ones() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/paper/job.toml");
         let bundle = Bundle::load(&path).unwrap();
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         let tris = super::super::primitives(&scene);

@@ -6,8 +6,9 @@ use super::auth::TokenCheck;
 use super::checkpoint::{self, PlanKey};
 use super::scheduler::{Config, Scheduler};
 use super::service::{Service, State};
-use crate::render;
+use relight_engine::render;
 use relight_engine::{Bundle, Job, Partial, Renderer};
+use relight_output::ClusterReport as Report;
 use relight_proto::v1::coordinator_server::CoordinatorServer;
 use relight_proto::v1::JobReply;
 use relight_proto::MAX_MESSAGE_BYTES;
@@ -43,26 +44,6 @@ pub struct Options {
     pub worker_threads: Option<usize>,
     /// Serve Prometheus metrics here (opt-in).
     pub metrics: Option<SocketAddr>,
-}
-
-/// What a finished serve reports besides the sum (in `run.json` as `cluster`).
-#[derive(Clone, Debug, Default, serde::Serialize)]
-pub struct Report {
-    pub batches: usize,
-    pub resumed_batches: usize,
-    pub expired_leases: u64,
-    pub refused_results: u64,
-    pub duplicate_results: u64,
-    pub merge_seconds: f64,
-    pub received_bytes: u64,
-    pub trace_seconds: f64,
-    pub merged_batches: u64,
-    pub bytes_per_batch: f64,
-    pub merge_seconds_per_batch: f64,
-    /// CPU seconds of the coordinator process and of its local workers (Linux; else absent).
-    pub coordinator_cpu_seconds: Option<f64>,
-    pub local_workers_cpu_seconds: Option<f64>,
-    pub local_workers: usize,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.

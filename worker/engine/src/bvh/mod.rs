@@ -550,7 +550,7 @@ pub(crate) fn tilted_room() -> Scene {
 /// The paper room with every vertex moved by `place`.
 #[cfg(test)]
 pub(crate) fn moved_room(place: impl Fn(glam::DVec3) -> glam::DVec3) -> Scene {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/paper/job.toml");
     let mut bundle = crate::bundle::Bundle::load(&path).unwrap();
     let obj = bundle.files.get_mut("room.obj").expect("the paper room's OBJ");
     *obj = obj
@@ -671,7 +671,7 @@ mod tests {
 
     #[test]
     fn queries_match_brute_force_paper_room() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/paper/job.toml");
         let bundle = Bundle::load(&path).unwrap();
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();
         check_scene(&scene, 1500, 12);
@@ -757,8 +757,8 @@ mod speed {
     #[ignore]
     fn rays_per_second() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(std::env::var("SCENE").map_or(
-            "../scenes/paper/job.toml".into(),
-            |s| if s.starts_with('/') { s } else { format!("../scenes/{s}/job.toml") },
+            "../../scenes/paper/job.toml".into(),
+            |s| if s.starts_with('/') { s } else { format!("../../scenes/{s}/job.toml") },
         ));
         let bundle = Bundle::load(&path).unwrap();
         let scene = bundle.scene(&bundle.job().unwrap()).unwrap();

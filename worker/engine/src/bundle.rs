@@ -12,10 +12,10 @@ use std::path::{Path, PathBuf};
 /// The example scene compiled into the binary: the Cornell box animation.
 pub mod embedded {
     pub const JOB_NAME: &str = "cornell/job.toml";
-    pub const JOB: &str = include_str!("../../scenes/cornell/job.toml");
+    pub const JOB: &str = include_str!("../../../scenes/cornell/job.toml");
     pub const FILES: &[(&str, &str)] = &[
-        ("cornell.obj", include_str!("../../scenes/cornell/cornell.obj")),
-        ("cornell.mtl", include_str!("../../scenes/cornell/cornell.mtl")),
+        ("cornell.obj", include_str!("../../../scenes/cornell/cornell.obj")),
+        ("cornell.mtl", include_str!("../../../scenes/cornell/cornell.mtl")),
     ];
 }
 

@@ -234,7 +234,7 @@ mod tests {
     #[test]
     fn labelled_subtrees_lie_in_their_planes() {
         for (name, scene) in
-            [("cornell", scene("")), ("paper", scene("../scenes/paper/job.toml")), ("tilted", tilted_room())]
+            [("cornell", scene("")), ("paper", scene("../../scenes/paper/job.toml")), ("tilted", tilted_room())]
         {
             let share = check_labels(&scene);
             assert!(share > 0.2, "only {share:.3} of {name}'s slots are labelled: the test checks little");
@@ -245,7 +245,7 @@ mod tests {
     /// normal and offset, or both negated (the exclusion is two-sided).
     #[test]
     fn axis_aligned_patches_keep_their_planes() {
-        let scene = scene("../scenes/paper/job.toml");
+        let scene = scene("../../scenes/paper/job.toml");
         let accel = Accel::build(&scene);
         for (patch, class) in scene.patches.iter().zip(accel.patch_planes(&scene)) {
             let own = Plane::new(patch.normal, patch.vertices[0]);
@@ -260,7 +260,7 @@ mod tests {
     /// 11,115 patches), and each patch's index names its class's plane; in the tilted room too.
     #[test]
     fn ray_planes_are_the_classes_planes() {
-        for scene in [scene("../scenes/paper/job.toml"), tilted_room()] {
+        for scene in [scene("../../scenes/paper/job.toml"), tilted_room()] {
             let accel = Accel::build(&scene);
             let (planes, of_patch) = accel.ray_planes(&scene);
             assert_eq!(of_patch.len(), scene.patches.len());
@@ -282,7 +282,7 @@ mod tests {
     /// Planes made elsewhere get a label only when they are exactly a class's plane.
     #[test]
     fn only_exact_class_planes_are_found() {
-        let scene = scene("../scenes/paper/job.toml");
+        let scene = scene("../../scenes/paper/job.toml");
         let accel = Accel::build(&scene);
         let patch = &scene.patches[0];
         let plane = accel.plane(patch.normal, patch.vertices[0]);

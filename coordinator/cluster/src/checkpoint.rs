@@ -152,7 +152,7 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
 
 /// Writes atomically (temporary file, fsync, rename, fsync of the folder).
 pub fn write(path: &Path, key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Result<(), String> {
-    crate::output::write_atomic_with(path, |file| encode_to(file, key, done, sum))?;
+    relight_output::write_atomic_with(path, |file| encode_to(file, key, done, sum))?;
     if let Some(dir) = path.parent() {
         if let Ok(d) = std::fs::File::open(dir) {
             let _ = d.sync_all();

@@ -1,0 +1,52 @@
+//! # relight_engine — light-source animation in radiosity
+//!
+//! The light-transport engine of relight: it reads a job (TOML) and its scene (OBJ + MTL),
+//! builds the patches and a BVH, and traces shooting random walks for an animated light with
+//! either the classical estimator or the paper's path reuse (see `../shared/METHOD.md`).
+//!
+//! Map (one concept per file):
+//! - [`error`]: one-line input errors naming file, line or key.
+//! - [`job`]: the job file, validated; [`bundle`]: a job and its files as text (disk, embedded, wire).
+//! - [`obj`]: the OBJ/MTL reader.
+//! - [`scene`]: patches, their validation and `patch_size` splitting.
+//! - [`light`]: the rectangular emitter's pose per frame.
+//! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
+//! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (binned SAH).
+//! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge; [`slabs`]: the
+//!   frame-major ones classical paths trace into (`FrameSlabs`).
+//! - [`pages`]: the huge-page hint for large, randomly accessed arrays (accumulators, BVH, surfaces).
+//! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
+//! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`; its `mixture.rs`: the
+//!   reuse weights (4), (5), the densities of all positions four at a time.
+//! - [`render`]: the in-process render: the path ids planned into batches, traced on a pool, summed.
+//! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
+//!
+//! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);
+//! no clock, thread id or global RNG reaches it, and merging is exact integer addition.
+
+pub mod accum;
+pub mod bundle;
+pub mod bvh;
+pub mod error;
+pub mod job;
+pub mod light;
+pub mod obj;
+pub mod pages;
+pub mod reference;
+pub mod render;
+pub mod rng;
+pub mod sampling;
+pub mod scene;
+pub mod simd;
+pub mod slabs;
+pub mod trace;
+
+pub use accum::{Partial, TraceStats};
+pub use bundle::{prepare, Bundle};
+pub use error::InputError;
+pub use job::{Job, Method, Overrides, WalkMode};
+pub use trace::{Progress, Renderer, Settings};
+
+/// The engine's version, recorded in every `run.json` and checkpoint and checked between cluster
+/// peers. Raised whenever output bits change, so that partial sums of different bits are never mixed.
+pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
