@@ -1,4 +1,4 @@
-//! METHOD.md's checks 1–6, each on a small room, seeded (so each run is the same run) with the
+//! The checks 1–6 of docs/method.md §8, each on a small room, seeded (so each run is the same run) with the
 //! statistical bound it uses stated. Standard errors come from disjoint blocks of path indices
 //! (16 blocks unless said): for an unbiased estimator the z-scores against an exact reference
 //! have mean square about 1; a bias of a fraction of the noise already pushes it well above.

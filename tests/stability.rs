@@ -2,7 +2,7 @@
 //! its bound, checks against a reference the project computes itself (the deterministic
 //! form-factor solve for convex rooms, an independent estimator where there is occlusion), and
 //! asserts no NaN. Where reuse is worse than classical at equal time, relight must say so.
-//! (n = 1 and coincident positions are METHOD.md checks 1 and 2, in method_checks.rs.)
+//! (n = 1 and coincident positions are checks 1 and 2 of docs/method.md §8, in method_checks.rs.)
 
 use relight_tests::*;
 use std::process::Command;

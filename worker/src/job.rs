@@ -34,7 +34,7 @@ pub const MAX_IMAGE_SIDE: u32 = 16_384;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
-    /// A fresh shooting random walk per frame (METHOD.md, "Classical").
+    /// A fresh shooting random walk per frame (docs/method.md §2).
     Classical,
     /// Every path is used for every frame through the mixture weights (4).
     Reuse,
@@ -67,7 +67,7 @@ pub enum WalkMode {
     /// From the hit point itself (the paper): converges to patch means of the continuous solution.
     HitPoint,
     /// From a uniform point of the hit patch: converges to the piecewise-constant
-    /// form-factor solution (METHOD.md check 5).
+    /// form-factor solution (docs/method.md §8, check 5).
     Discrete,
 }
 

@@ -2,7 +2,7 @@
 //!
 //! The light-transport engine of relight: it reads a job (TOML) and its scene (OBJ + MTL),
 //! builds the patches and a BVH, and traces shooting random walks for an animated light with
-//! either the classical estimator or the paper's path reuse (see `../shared/METHOD.md`).
+//! either the classical estimator or the paper's path reuse (see `docs/method.md`).
 //!
 //! Map (one concept per file):
 //! - [`error`]: one-line input errors naming file, line or key.

@@ -1,4 +1,4 @@
-//! The rectangular Lambertian emitter and its pose per frame (METHOD.md, "The problem").
+//! The rectangular Lambertian emitter and its pose per frame (docs/method.md §1).
 //!
 //! Frame `k` has the light at centre `c_k`; the point with local coordinates `(s, t)` in
 //! `[-1/2, 1/2]^2` is `x_k(s, t) = c_k + s u_k + t v_k`. It emits from the side `u_k x v_k` only

@@ -313,7 +313,7 @@ fn parse_reflectance<'a>(words: impl Iterator<Item = &'a str>) -> std::result::R
 }
 
 /// A reflectance must lie in `[0, 1)` per channel: `rho >= 1` has no finite solution in a closed
-/// room (METHOD.md, "Details that decide correctness").
+/// room (docs/method.md §6).
 pub fn check_reflectance(rgb: [f32; 3]) -> std::result::Result<(), String> {
     for value in rgb {
         if !(0.0..1.0).contains(&value) {

@@ -1,4 +1,4 @@
-//! Deterministic references for scenes without occlusion (METHOD.md checks 4 and 5).
+//! Deterministic references for scenes without occlusion (docs/method.md §8, checks 4 and 5).
 //!
 //! - [`point_form_factor`]: Lambert's contour formula for the form factor from a differential
 //!   area at `y` (normal `n`) to a polygon, `F = 1/(2 pi) sum_e theta_e (Gamma_e . n)`, with the

@@ -1,4 +1,4 @@
-//! Per-path random streams (METHOD.md, "Deterministic by construction").
+//! Per-path random streams (docs/method.md §7).
 //!
 //! A path's numbers come only from the run seed and the path's id: SplitMix64 of a hash of
 //! (seed, stream kind, position, index) seeds a Xoshiro256++ generator. No stream depends on

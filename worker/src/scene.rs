@@ -1,4 +1,4 @@
-//! Patches: the diffuse planar polygons of the scene (METHOD.md, "The problem").
+//! Patches: the diffuse planar polygons of the scene (docs/method.md §1).
 //!
 //! Each OBJ face becomes one patch, or — with `patch_size` — a grid of patches:
 //! - a quadrilateral `v0 v1 v2 v3` becomes `ceil(|v1-v0|/s) x ceil(|v3-v0|/s)` bilinear cells,

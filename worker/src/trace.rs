@@ -1,4 +1,4 @@
-//! The estimators: classical shooting random walk and path reuse (METHOD.md; the paper's (1)–(5)).
+//! The estimators: classical shooting random walk and path reuse (docs/method.md §2, §3; the paper's (1)–(5)).
 //!
 //! Path ids: the job's paths are numbered `g = j * N + p` for position `j` in `0..n` and index
 //! `p` in `0..N`. Path `(j, p)` starts at light point `(s_p, t_p)` — drawn from a stream of `p`

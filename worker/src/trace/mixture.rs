@@ -1,6 +1,5 @@
 //! The reuse weights: the balance heuristic (the paper's (4)) over the densities `F(x_m, y)`
-//! (5) of the light positions, with their visibility from shadow packets (METHOD.md, "Path
-//! reuse").
+//! (5) of the light positions, with their visibility from shadow packets (docs/method.md §3).
 //!
 //! The densities of a path's positions are computed from [`PoseTable`], the poses one array per
 //! coordinate, in one loop without branches that the compiler turns into four-wide f64 code
