@@ -270,17 +270,6 @@ impl Job {
         Ok(())
     }
 
-    /// What the estimator needs of the job.
-    pub fn settings(&self) -> crate::trace::Settings {
-        crate::trace::Settings {
-            method: self.method,
-            paths: self.paths,
-            seed: self.seed,
-            walk: self.walk,
-            window: self.reuse_window,
-        }
-    }
-
     /// Number of frames (light positions), `n`.
     pub fn frames(&self) -> usize {
         self.light.poses.len()

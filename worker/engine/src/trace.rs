@@ -22,7 +22,7 @@
 
 use crate::accum::{Accumulate, Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
-use crate::job::{Method, WalkMode};
+use crate::job::{Job, Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind, StreamPrefix};
 use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
@@ -56,6 +56,14 @@ pub struct Settings {
     pub walk: WalkMode,
     /// Windowed reuse: mix only positions within this many frames (None: all of them).
     pub window: Option<u32>,
+}
+
+/// Here rather than in `job.rs`, so that the estimator depends on the job file and not the reverse.
+impl Job {
+    /// What the estimator needs of the job.
+    pub fn settings(&self) -> Settings {
+        Settings { method: self.method, paths: self.paths, seed: self.seed, walk: self.walk, window: self.reuse_window }
+    }
 }
 
 /// A scene, its BVH and light, ready to trace paths. Tracing is pure: the same ids give the
