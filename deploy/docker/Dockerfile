@@ -9,18 +9,25 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock rustfmt.toml ./
 COPY proto/Cargo.toml proto/build.rs proto/relight.proto proto/
 COPY worker/Cargo.toml worker/
+COPY worker/engine/Cargo.toml worker/engine/
 COPY coordinator/Cargo.toml coordinator/
+COPY coordinator/output/Cargo.toml coordinator/output/
+COPY coordinator/cluster/Cargo.toml coordinator/cluster/
+COPY coordinator/study/Cargo.toml coordinator/study/
 COPY tests/Cargo.toml tests/
-RUN mkdir -p proto/src worker/src/bin/relight-worker coordinator/src tests scenes/cornell \
+RUN for c in worker/engine worker coordinator/output coordinator/cluster coordinator/study coordinator; do \
+      mkdir -p "$c/src" && touch "$c/src/lib.rs"; done \
+ && mkdir -p proto/src tests scenes/cornell \
  && echo 'pub mod v1 { tonic::include_proto!("relight.v1"); }' > proto/src/lib.rs \
- && touch worker/src/lib.rs coordinator/src/lib.rs tests/lib.rs \
- && echo 'fn main() {}' > worker/src/bin/relight-worker/main.rs \
+ && touch tests/lib.rs \
+ && echo 'fn main() {}' > worker/src/main.rs \
  && echo 'fn main() {}' > coordinator/src/main.rs \
  && for t in $(sed -n 's/^path = "\(.*\)"/\1/p' tests/Cargo.toml); do touch "tests/$t"; done \
  && cargo build --release --locked -p relight -p relight-worker
-# 2. The sources.
+# 2. The sources (touched, so that cargo rebuilds the crates the empty stubs stood for).
 COPY . .
-RUN touch proto/src/lib.rs worker/src/lib.rs coordinator/src/lib.rs coordinator/src/main.rs worker/src/bin/relight-worker/main.rs \
+RUN touch proto/src/lib.rs worker/engine/src/lib.rs worker/src/lib.rs worker/src/main.rs coordinator/output/src/lib.rs \
+      coordinator/cluster/src/lib.rs coordinator/study/src/lib.rs coordinator/src/lib.rs coordinator/src/main.rs \
  && cargo build --release --locked -p relight -p relight-worker
 
 FROM debian:bookworm-slim
