@@ -29,6 +29,8 @@ enum Command {
     Study(StudyArgs),
     /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
     Bench(BenchArgs),
+    /// Walk around a run's radiosity in a web page: serve the viewer of OUT (prints its URL).
+    View(crate::view::command::ViewArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -153,6 +155,7 @@ pub fn main() -> i32 {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
+        Command::View(args) => crate::view::command::run(args),
         Command::Study(args) => {
             let threads =
                 args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
@@ -221,6 +224,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     };
     let out = &args.job.out;
     create_out(out)?;
+    write_view_files(out, &renderer, &job)?;
     let total = renderer.total_paths();
     let (partial, batch_size, cluster_report) = if args.local_workers > 0 {
         let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
@@ -259,6 +263,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
     create_out(out)?;
+    write_view_files(out, &renderer, &job)?;
     let seconds = |flag: &str, s: f64| {
         if s.is_finite() && s > 0.0 {
             Ok(std::time::Duration::from_secs_f64(s))
@@ -298,6 +303,11 @@ fn create_out(out: &std::path::Path) -> Result<(), Failure> {
         .map_err(|e| Failure::Other(format!("{}: cannot create the output folder: {e}", out.display())))
 }
 
+/// The viewer's `mesh.bin` and `view.json`, before the trace (a running job can be viewed).
+fn write_view_files(out: &Path, renderer: &relight_engine::Renderer, job: &relight_engine::Job) -> Result<(), Failure> {
+    crate::view::scene_file::write(out, &renderer.scene, &renderer.light, job.camera.as_ref()).map_err(Failure::Other)
+}
+
 /// A finished trace: the exact sum and how it was made.
 struct Run {
     partial: relight_engine::Partial,
@@ -321,13 +331,15 @@ fn finish(
     let out = &args.out;
     let output_start = Instant::now();
     output::write_radiosity(out, renderer, partial).map_err(Failure::Other)?;
-    if let Some(camera) = &job.camera {
-        output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?;
-    }
+    let png_exposure = match &job.camera {
+        Some(camera) => Some(output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?),
+        None => None,
+    };
     timings.output = output_start.elapsed().as_secs_f64();
     let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
     summary.cluster = cluster;
+    summary.png_exposure = png_exposure;
     assess_reuse(renderer, &mut summary);
     // The scene's notes were shown before the trace; the run's own warnings follow it.
     for warning in &summary.warnings[renderer.scene.notes.len()..] {
@@ -392,6 +404,7 @@ pub fn summarise(
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
         warnings: renderer.scene.notes.clone(),
+        png_exposure: None,
         cluster: None,
     }
 }

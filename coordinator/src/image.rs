@@ -48,7 +48,7 @@ pub struct View {
 
 impl View {
     pub fn new(renderer: &Renderer, camera: &Camera) -> View {
-        let (patch_corners, corner_count) = corner_table(renderer);
+        let (patch_corners, corner_count) = corner_table(&renderer.scene);
         // The camera is given in world coordinates; the scene may be measured from an origin of
         // its own (`Scene::origin`), and then the eye is moved to it in f64. At the world's
         // origin the view is computed in f32, as before, so that frames keep their bits.
@@ -153,12 +153,13 @@ fn light_hit(pose: &LightPose, origin: Vec3, direction: Vec3) -> Option<f32> {
     (s.abs() <= 0.5 && r.abs() <= 0.5).then_some(t)
 }
 
-/// Gives every patch vertex a corner id; coplanar patches meeting at a point share it.
-fn corner_table(renderer: &Renderer) -> (Vec<Vec<u32>>, usize) {
-    let q = renderer.scene.scale() * 1e-5;
+/// Gives every patch vertex a corner id; coplanar patches meeting at a point share it. Smooth
+/// shading gives a corner the area-weighted mean radiosity of its patches (`corner_values`;
+/// the viewer does the same from `OUT/mesh.bin`).
+pub fn corner_table(scene: &relight_engine::scene::Scene) -> (Vec<Vec<u32>>, usize) {
+    let q = scene.scale() * 1e-5;
     let mut ids: HashMap<([i64; 3], [i64; 3]), u32> = HashMap::new();
-    let table = renderer
-        .scene
+    let table = scene
         .patches
         .iter()
         .map(|patch| {
@@ -253,10 +254,29 @@ pub fn exposure(frames: &[(Image, Vec<bool>)]) -> f32 {
     }
 }
 
+/// The PNG previews' tone map: `linear * exposure`, clamped to `[0, 1]`, then the sRGB transfer
+/// curve (IEC 61966-2-1): `12.92 x` up to `SRGB_LINEAR_LIMIT`, `1.055 x^(1/2.4) - 0.055` above.
+/// The viewer's shader uses these same constants (served in `/api/scene`).
+pub mod tone {
+    pub const SRGB_LINEAR_LIMIT: f32 = 0.003_130_8;
+    pub const SRGB_LINEAR_SLOPE: f32 = 12.92;
+    pub const SRGB_SCALE: f32 = 1.055;
+    pub const SRGB_OFFSET: f32 = 0.055;
+    pub const SRGB_GAMMA: f32 = 2.4;
+
+    /// The sRGB-encoded value in `[0, 1]` of a linear value (clamped first).
+    pub fn srgb_encode(linear: f32) -> f32 {
+        let x = linear.clamp(0.0, 1.0);
+        if x <= SRGB_LINEAR_LIMIT {
+            SRGB_LINEAR_SLOPE * x
+        } else {
+            SRGB_SCALE * x.powf(1.0 / SRGB_GAMMA) - SRGB_OFFSET
+        }
+    }
+}
+
 fn srgb(linear: f32) -> u8 {
-    let x = linear.clamp(0.0, 1.0);
-    let encoded = if x <= 0.003_130_8 { 12.92 * x } else { 1.055 * x.powf(1.0 / 2.4) - 0.055 };
-    (encoded * 255.0 + 0.5) as u8
+    (tone::srgb_encode(linear) * 255.0 + 0.5) as u8
 }
 
 /// Writes a tone-mapped (exposure, clamp, sRGB) 8-bit PNG preview.

@@ -8,6 +8,7 @@
 //! - [`render`]: planning path ids into batches, tracing them with progress, exact merge.
 //! - [`output`]: the output files and `run.json`; [`npy`], [`image`]: their formats.
 //! - [`progress`]: the progress bar.
+//! - [`view`]: `relight view` and the web pages (viewer, live page).
 
 pub mod bench;
 pub mod charts;
@@ -19,3 +20,4 @@ pub mod output;
 pub mod progress;
 pub mod render;
 pub mod study;
+pub mod view;

@@ -55,6 +55,10 @@ pub struct RunSummary {
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub predicted_reuse_gain: Vec<f64>,
     pub warnings: Vec<String>,
+    /// The exposure the PNG frames were tone-mapped with (when the job has a camera); the
+    /// viewer (`relight view`) starts from it, so its view from the job's camera matches them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub png_exposure: Option<f32>,
     /// Present when the run went through the cluster (`serve`, `--local-workers`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cluster: Option<crate::cluster::serve::Report>,
@@ -76,13 +80,13 @@ pub fn write_radiosity(out: &Path, renderer: &Renderer, partial: &Partial) -> Re
     })
 }
 
-/// Writes one EXR and one PNG per frame when the job has a camera.
+/// Writes one EXR and one PNG per frame when the job has a camera; returns the PNGs' exposure.
 pub fn write_frames(
     out: &Path,
     renderer: &Renderer,
     camera: &relight_engine::job::Camera,
     partial: &Partial,
-) -> Result<(), String> {
+) -> Result<f32, String> {
     let dir = out.join("frames");
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
     let view = View::new(renderer, camera);
@@ -94,7 +98,8 @@ pub fn write_frames(
     frames.par_iter().enumerate().try_for_each(|(k, (im, _))| {
         image::write_exr(&dir.join(format!("frame.{:04}.exr", k + 1)), im)?;
         image::write_png(&dir.join(format!("frame.{:04}.png", k + 1)), im, exposure)
-    })
+    })?;
+    Ok(exposure)
 }
 
 pub fn write_summary(out: &Path, summary: &RunSummary) -> Result<(), String> {
