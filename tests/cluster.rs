@@ -97,7 +97,8 @@ impl Coordinator {
         std::fs::read(self.dir.join("out/radiosity.npy")).unwrap()
     }
 
-    /// The metrics address (start the coordinator with `--metrics 127.0.0.1:0`).
+    /// The metrics and live page address (start the coordinator with `--metrics ADDR`), to
+    /// connect to (an unspecified address as 127.0.0.1).
     fn metrics_address(&self) -> String {
         let deadline = Instant::now() + Duration::from_secs(10);
         loop {
@@ -105,7 +106,7 @@ impl Coordinator {
                 l.strip_prefix("relight: metrics on http://").map(|a| a.trim_end_matches("/metrics").to_string())
             });
             if let Some(a) = found {
-                return a;
+                return a.replace("0.0.0.0", "127.0.0.1");
             }
             assert!(Instant::now() < deadline, "no metrics address printed");
             std::thread::sleep(Duration::from_millis(20));
@@ -114,12 +115,15 @@ impl Coordinator {
 
     /// The raw HTTP reply of the metrics endpoint to `GET path`.
     fn get(&self, path: &str) -> String {
-        use std::io::{Read, Write};
-        let mut stream = std::net::TcpStream::connect(self.metrics_address()).unwrap();
-        stream.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes()).unwrap();
-        let mut text = String::new();
-        stream.read_to_string(&mut text).unwrap();
-        text
+        let reply = relight_tests::http(&self.metrics_address(), "GET", path, &[], b"");
+        format!("{}\r\n\r\n{}", reply.head, reply.text())
+    }
+
+    /// `/live/status` as JSON, with `headers`.
+    fn live_status(&self, headers: &[(&str, &str)]) -> serde_json::Value {
+        let reply = relight_tests::http(&self.metrics_address(), "GET", "/live/status", headers, b"");
+        assert_eq!(reply.status, 200, "{}", reply.text());
+        serde_json::from_slice(&reply.body).unwrap()
     }
 
     /// A metric's current value.
@@ -511,7 +515,57 @@ fn prometheus_metrics_are_served_on_the_opt_in_address() {
         assert!(body.contains(name), "{name} missing from {body}");
     }
     assert!(coordinator.get("/other").starts_with("HTTP/1.1 404"));
+    // On loopback the live page needs no token.
+    assert_eq!(coordinator.live_status(&[])["batches"]["done"], 0);
     let w = coordinator.worker(&[]);
     assert!(coordinator.finish() == reference());
     assert_eq!(stderr_of(w).0, 0);
+}
+
+/// The live page lists the workers (where they connect from, their threads, what they had
+/// merged) and the counts move; bound off loopback it needs the token for everything but
+/// `/metrics`, and no answer contains the token.
+#[test]
+fn the_live_page_shows_the_workers_and_needs_the_token_off_loopback() {
+    let dir = scratch("live");
+    let coordinator = Coordinator::start_with_paths(&dir, "127.0.0.1:0", "120000", &["--metrics", "0.0.0.0:0"]);
+    let address = coordinator.metrics_address();
+    let get = |path: &str, headers: &[(&str, &str)]| relight_tests::http(&address, "GET", path, headers, b"");
+    assert!(get("/metrics", &[("Host", "prometheus.internal:9100")]).status == 200, "/metrics needs no token");
+    for path in ["/live", "/live/status", "/view/", "/view/api/scene", "/view/api/frame/1"] {
+        let reply = get(path, &[("Accept", "text/html")]);
+        assert_eq!(reply.status, 401, "{path} without the token");
+        assert!(!reply.text().contains(TOKEN));
+    }
+    let bearer = format!("Bearer {TOKEN}");
+    let auth = [("Authorization", bearer.as_str())];
+    let page = get("/live", &auth);
+    assert!(page.status == 200 && page.text().contains("live.js") && !page.text().contains(TOKEN));
+    assert_eq!(get("/view/api/scene", &auth).status, 200);
+    let worker = coordinator.worker(&[]);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let done = |s: &serde_json::Value| s["paths_done"].as_u64().unwrap();
+    let mut first = None;
+    let later = loop {
+        let status = coordinator.live_status(&auth);
+        match &first {
+            None if done(&status) > 0 => first = Some(status),
+            Some(first) if done(&status) > done(first) => break status,
+            _ => {}
+        }
+        assert!(Instant::now() < deadline, "the summed paths did not move within 60 s");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let workers = later["workers"].as_array().unwrap();
+    assert_eq!(workers.len(), 1, "{later}");
+    let w = &workers[0];
+    assert!(w["address"].as_str().unwrap().starts_with("127.0.0.1:"), "{w}");
+    assert_eq!(w["threads"], 1);
+    assert!(w["batches_merged"].as_u64().unwrap() >= 1 && w["paths_per_second"].as_f64().unwrap() > 0.0, "{w}");
+    assert_eq!(w["blocklisted"], false);
+    assert_eq!(later["paths_total"], 8 * 120_000);
+    assert!(!later.to_string().contains(TOKEN));
+    let out = coordinator.finish();
+    assert_eq!(stderr_of(worker).0, 0);
+    assert!(!out.is_empty());
 }

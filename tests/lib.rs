@@ -255,3 +255,116 @@ pub fn direct_reference(renderer: &Renderer) -> Vec<f64> {
     }
     expected
 }
+
+/// An HTTP/1.1 reply: status, head (status line and headers) and body.
+pub struct HttpReply {
+    pub status: u16,
+    pub head: String,
+    pub body: Vec<u8>,
+}
+
+impl HttpReply {
+    pub fn text(&self) -> String {
+        String::from_utf8_lossy(&self.body).into_owned()
+    }
+
+    /// The first value of header `name` (case-insensitive).
+    pub fn header(&self, name: &str) -> Option<String> {
+        self.head.lines().find_map(|line| {
+            let (key, value) = line.split_once(':')?;
+            key.eq_ignore_ascii_case(name).then(|| value.trim().to_string())
+        })
+    }
+}
+
+/// One request to `address` (`host:port`) with `Connection: close`, the reply read to its end.
+/// `Host` is `address` unless `headers` name one.
+pub fn http(address: &str, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> HttpReply {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(address).expect("connect");
+    stream.set_read_timeout(Some(std::time::Duration::from_secs(30))).unwrap();
+    let mut head = format!("{method} {path} HTTP/1.1\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+    if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("host")) {
+        head.push_str(&format!("Host: {address}\r\n"));
+    }
+    for (key, value) in headers {
+        head.push_str(&format!("{key}: {value}\r\n"));
+    }
+    stream.write_all(format!("{head}\r\n").as_bytes()).unwrap();
+    stream.write_all(body).unwrap();
+    let mut reply = Vec::new();
+    stream.read_to_end(&mut reply).unwrap();
+    let split = reply.windows(4).position(|w| w == b"\r\n\r\n").expect("a reply head");
+    let head = String::from_utf8_lossy(&reply[..split]).into_owned();
+    let status = head.split_whitespace().nth(1).and_then(|s| s.parse().ok()).expect("a status code");
+    HttpReply { status, head, body: reply[split + 4..].to_vec() }
+}
+
+/// A running `relight view` and the URL it printed.
+pub struct ViewServer {
+    child: std::process::Child,
+    pub url: String,
+    /// `host:port`.
+    pub address: String,
+}
+
+impl ViewServer {
+    /// Starts `relight view OUT --port 0 EXTRA`; `Err((exit code, stderr))` if it exits instead.
+    pub fn start(out: &std::path::Path, extra: &[&str]) -> Result<ViewServer, (i32, String)> {
+        use std::io::{BufRead, Read};
+        use std::process::{Command, Stdio};
+        let mut child = Command::new(binary("relight"))
+            .arg("view")
+            .arg(out)
+            .args(["--port", "0"])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start relight view");
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        if line.trim().is_empty() {
+            let status = child.wait().unwrap();
+            let mut stderr = String::new();
+            child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+            return Err((status.code().unwrap_or(-1), stderr));
+        }
+        let url = line.trim().to_string();
+        let address = url.trim_start_matches("http://").trim_end_matches('/').to_string();
+        Ok(ViewServer { child, url, address })
+    }
+}
+
+impl Drop for ViewServer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A fresh folder under the system's temporary folder, for test `name` of this process.
+pub fn scratch_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relight-tests-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The embedded Cornell box animation rendered once per test process (24 frames with their PNGs;
+/// `paths` per position): its output folder.
+pub fn rendered_cornell(paths: u64) -> PathBuf {
+    static DONE: std::sync::Mutex<Option<PathBuf>> = std::sync::Mutex::new(None);
+    let mut done = DONE.lock().unwrap();
+    done.get_or_insert_with(|| {
+        let out = scratch_dir("cornell").join("out");
+        let status = std::process::Command::new(binary("relight"))
+            .args(["render", "--quiet", "--paths", &paths.to_string(), "--out"])
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(status.success(), "relight render failed");
+        out
+    })
+    .clone()
+}

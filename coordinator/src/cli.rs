@@ -128,7 +128,8 @@ struct ServeArgs {
     /// Continue from `OUT/checkpoint.bin` (after a crash or kill).
     #[arg(long)]
     resume: bool,
-    /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address).
+    /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address) and the
+    /// live page at http://ADDR/live (off loopback it asks for the token).
     #[arg(long)]
     metrics: Option<std::net::SocketAddr>,
 }
@@ -241,6 +242,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             local_workers: args.local_workers,
             worker_threads: args.threads,
             metrics: None,
+            out: out.clone(),
         };
         let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
         timings.trace = report.trace_seconds;
@@ -289,6 +291,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         local_workers: 0,
         worker_threads: None,
         metrics: args.metrics,
+        out: out.clone(),
     };
     let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
     timings.trace = report.trace_seconds;

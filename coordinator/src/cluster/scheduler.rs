@@ -100,6 +100,16 @@ pub struct Counts {
     pub blocklisted: usize,
 }
 
+/// A worker as the scheduler sees it (`Scheduler::worker_views`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WorkerView {
+    pub id: WorkerId,
+    /// When its last lease call (or heartbeat) came, milliseconds.
+    pub last_seen: u64,
+    pub blocklisted: bool,
+    pub held: usize,
+}
+
 #[derive(Clone, Debug)]
 pub struct Scheduler {
     config: Config,
@@ -338,6 +348,20 @@ impl Scheduler {
         counts.workers = self.workers.values().filter(|w| !w.blocklisted).count();
         counts.blocklisted = self.workers.values().filter(|w| w.blocklisted).count();
         counts
+    }
+
+    /// Every registered worker: when it was last heard from, whether it is blocklisted, and how
+    /// many batches it holds now.
+    pub fn worker_views(&self) -> Vec<WorkerView> {
+        self.workers
+            .iter()
+            .map(|(&id, w)| WorkerView {
+                id,
+                last_seen: w.last_seen,
+                blocklisted: w.blocklisted,
+                held: self.held_by(id),
+            })
+            .collect()
     }
 
     /// Workers heard from within the last `window` milliseconds.

@@ -41,8 +41,10 @@ pub struct Options {
     /// Spawn this many `relight-worker` processes on loopback.
     pub local_workers: usize,
     pub worker_threads: Option<usize>,
-    /// Serve Prometheus metrics here (opt-in).
+    /// Serve Prometheus metrics and the live page here (opt-in).
     pub metrics: Option<SocketAddr>,
+    /// The output folder (the live page's viewer reads it).
+    pub out: PathBuf,
 }
 
 /// What a finished serve reports besides the sum (in `run.json` as `cluster`).
@@ -212,8 +214,10 @@ async fn run_async(
             let listener = tokio::net::TcpListener::bind(addr)
                 .await
                 .map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
-            eprintln!("relight: metrics on http://{}/metrics", listener.local_addr().map_err(|e| e.to_string())?);
-            Some(tokio::spawn(super::metrics::serve(listener, state.clone())))
+            let bound = listener.local_addr().map_err(|e| e.to_string())?;
+            eprintln!("relight: metrics on http://{bound}/metrics");
+            eprintln!("relight: live page on http://{bound}/live");
+            Some(tokio::spawn(super::live::serve(listener, state.clone(), options.out.clone(), options.token.clone())))
         }
         None => None,
     };

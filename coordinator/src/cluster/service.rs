@@ -45,6 +45,8 @@ pub struct State {
     pub start: Instant,
     pub done: Notify,
     pub meters: Meters,
+    /// The workers' names, addresses and merged work, for the live page.
+    pub roster: super::roster::Roster,
     /// Where warnings go (always shown).
     pub log: Box<dyn Fn(String) + Send + Sync>,
     /// Whether routine events (joins) are logged too.
@@ -73,6 +75,7 @@ impl State {
             start: Instant::now(),
             done: Notify::new(),
             meters: Meters::default(),
+            roster: super::roster::Roster::default(),
             log,
             verbose: true,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
@@ -115,6 +118,7 @@ impl State {
                 sum.merge(&partial);
                 self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
                 self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
+                self.roster.merged(worker, range.end - range.start);
                 if scheduler.is_done() {
                     self.done.notify_waiters();
                 }
@@ -147,6 +151,7 @@ pub struct Service {
 #[tonic::async_trait]
 impl Coordinator for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
+        let address = request.remote_addr();
         let r = request.into_inner();
         if r.protocol_version != PROTOCOL_VERSION || r.engine_version != relight_engine::ENGINE_VERSION {
             return Err(Status::failed_precondition(format!(
@@ -161,6 +166,7 @@ impl Coordinator for Service {
         let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
         let lease_millis = scheduler.config().lease_millis as u32;
         drop(scheduler);
+        self.state.roster.joined(worker, &r.name, address, r.threads, now);
         if self.state.verbose {
             (self.state.log)(format!("worker {worker} joined: {} ({} threads)", r.name, r.threads));
         }

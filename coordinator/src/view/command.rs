@@ -29,11 +29,12 @@ pub fn run(args: ViewArgs) -> Result<(), Failure> {
     let folder = OutFolder::open(&args.out).map_err(Failure::Input)?;
     let token = args.token_file.as_deref().map(crate::cluster::auth::read_token).transpose().map_err(Failure::Input)?;
     let address = SocketAddr::new(args.host, args.port);
-    let access = Arc::new(Access::new(address, token.as_deref()).map_err(Failure::Input)?);
+    Access::new(address, token.as_deref()).map_err(Failure::Input)?; // refuse before binding
     let listener =
         std::net::TcpListener::bind(address).map_err(|e| Failure::Other(format!("cannot listen on {address}: {e}")))?;
     listener.set_nonblocking(true).map_err(|e| Failure::Other(e.to_string()))?;
     let bound = listener.local_addr().map_err(|e| Failure::Other(e.to_string()))?;
+    let access = Arc::new(Access::new(bound, token.as_deref()).map_err(Failure::Input)?);
     let status = folder.status().map_err(Failure::Input)?;
     if folder.rebuilt {
         eprintln!(
@@ -54,7 +55,7 @@ pub fn run(args: ViewArgs) -> Result<(), Failure> {
         .route("/", get(routes::page))
         .merge(routes::data_routes(Arc::new(folder)))
         .layer(axum::middleware::from_fn_with_state(access.clone(), access::guard));
-    let app = guarded.merge(access::login_routes(access));
+    let app = guarded.merge(routes::asset_routes()).merge(access::login_routes(access));
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

@@ -1,7 +1,7 @@
 //! The viewer's HTTP endpoints over one output folder. Paths are relative to where the page is
 //! mounted (`/` for `relight view`, `/view/` on the live page):
 //!
-//! - `GET ./` — the page; `GET ./assets/NAME` — its scripts and three.js.
+//! - `GET ./` — the page; `GET ./assets/NAME` — its scripts and three.js (no token needed).
 //! - `GET ./api/scene` — `view.json`, the frames final now, the PNG exposure, the tone map.
 //! - `GET ./api/mesh` — `mesh.bin`.
 //! - `GET ./api/status` — the frames final now (polled while a job streams them).
@@ -25,7 +25,7 @@ struct Viewer {
     mesh: Bytes,
 }
 
-/// The endpoints but the page itself (`./api/...`, `./assets/...`).
+/// The run's data (`./api/...`): behind the access guard.
 pub fn data_routes(folder: Arc<OutFolder>) -> Router {
     let mesh = Bytes::from(folder.mesh.clone());
     Router::new()
@@ -33,8 +33,14 @@ pub fn data_routes(folder: Arc<OutFolder>) -> Router {
         .route("/api/mesh", get(mesh_bytes))
         .route("/api/status", get(status))
         .route("/api/frame/{k}", get(frame))
-        .route("/assets/{*name}", get(|Path(name): Path<String>| async move { super::assets::response(&name) }))
         .with_state(Viewer { folder, mesh })
+}
+
+/// The pages' static files (`./assets/NAME`): open, so that the login form has its style; they
+/// hold nothing of the run.
+pub fn asset_routes() -> Router {
+    Router::new()
+        .route("/assets/{*name}", get(|Path(name): Path<String>| async move { super::assets::response(&name) }))
 }
 
 /// The viewer page.
