@@ -25,7 +25,10 @@ async function open(browser, url, viewport = { width: 1000, height: 760 }) {
   const page = await browser.newPage({ viewport, deviceScaleFactor: 1 });
   const errors = [];
   page.on('pageerror', (e) => errors.push(e.message));
-  page.on('console', (m) => { if (m.type() === 'error' && !m.text().includes('favicon')) errors.push(m.text()); });
+  page.on('console', (m) => {
+    if (m.type() === 'error' && !m.text().startsWith('Failed to load resource')) errors.push(m.text());
+  });
+  page.on('response', (r) => { if (r.status() >= 400) errors.push(`${r.status()} ${r.url()}`); });
   await page.goto(url);
   return { page, errors };
 }
@@ -125,6 +128,7 @@ const scenarios = {
     const { page, errors } = await open(browser, `${url}/live`);
     const result = { loginForm: await page.locator('input[name=token]').count() };
     if (result.loginForm) {
+      result.beforeLogin = errors.splice(0); // the page itself answers 401 until then
       await page.fill('input[name=token]', token);
       await Promise.all([page.waitForNavigation(), page.click('button[type=submit]')]);
     }

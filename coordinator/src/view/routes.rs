@@ -41,6 +41,7 @@ pub fn data_routes(folder: Arc<OutFolder>) -> Router {
 pub fn asset_routes() -> Router {
     Router::new()
         .route("/assets/{*name}", get(|Path(name): Path<String>| async move { super::assets::response(&name) }))
+        .route("/favicon.ico", get(|| async { StatusCode::NO_CONTENT }))
 }
 
 /// The viewer page.

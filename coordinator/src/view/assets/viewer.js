@@ -108,6 +108,7 @@ in uvec2 aRow;
 in uvec2 aCorner;
 out vec3 vFront;
 out vec3 vBack;
+out vec3 vView;
 flat out uvec2 vRow;
 vec3 valueOf(uint id) { return texelFetch(uValues, ivec2(int(id & 4095u), int(id >> 12)), 0).rgb; }
 void main() {
@@ -115,24 +116,38 @@ void main() {
   vFront = valueOf(ids.x);
   vBack = valueOf(ids.y);
   vRow = aRow;
-  gl_Position = projectionMatrix * modelViewMatrix * vec4(position, 1.0);
+  vec4 view = modelViewMatrix * vec4(position, 1.0);
+  vView = view.xyz;
+  gl_Position = projectionMatrix * view;
 }`;
 
+// Until a frame is final (uPreview), the patches are drawn grey by how squarely they face the
+// eye, so that a job's scene can be looked around while it runs.
 const FRAGMENT = (tone) => `precision highp float;
 precision highp int;
 uniform float uExposure;
+uniform bool uPreview;
 in vec3 vFront;
 in vec3 vBack;
+in vec3 vView;
 flat in uvec2 vRow;
 out vec4 colour;
 ${toneDefines(tone)}
-void main() { colour = vec4(srgb((gl_FrontFacing ? vFront : vBack) * uExposure), 1.0); }`;
+void main() {
+  if (uPreview) {
+    vec3 normal = normalize(cross(dFdx(vView), dFdy(vView)));
+    colour = vec4(vec3(0.12 + 0.3 * abs(dot(normal, normalize(vView)))), 1.0);
+    return;
+  }
+  colour = vec4(srgb((gl_FrontFacing ? vFront : vBack) * uExposure), 1.0);
+}`;
 
 // Picking: the row under the pointer, plus one, in the four bytes of the pixel (0: none).
 const PICK_FRAGMENT = `precision highp float;
 precision highp int;
 in vec3 vFront;
 in vec3 vBack;
+in vec3 vView;
 flat in uvec2 vRow;
 out vec4 colour;
 void main() {
@@ -205,6 +220,7 @@ class Viewer {
     this.cornerTexture = valueTexture(m.corners);
     this.uniforms = {
       uValues: { value: this.cornerTexture }, uSmooth: { value: true }, uExposure: { value: 1 },
+      uPreview: { value: true },
     };
     const side = THREE.DoubleSide; // sides = "both": one row seen from either side
     this.material = new THREE.RawShaderMaterial({
@@ -419,6 +435,7 @@ class Viewer {
     this.uniforms.uExposure.value = this.baseExposure() * Math.pow(2, Number(ui.ev.value));
     this.outline.visible = ui.outline.checked && this.values !== null;
     this.light.visible = this.values !== null;
+    this.uniforms.uPreview.value = this.values === null;
     this.renderer.render(this.scene, this.camera);
     probe.renders = (probe.renders || 0) + 1;
   }
