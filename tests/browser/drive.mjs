@@ -63,6 +63,25 @@ async function playbackFps(page, seconds) {
     fps: (after[0] - before[0]) / ((after[1] - before[1]) / 1000) };
 }
 
+// Milliseconds to shade and draw the frame shown, waited for to the last pixel (readPixels),
+// the median of `count`.
+async function drawMs(page, count) {
+  return page.evaluate((count) => {
+    const viewer = window.relightViewer;
+    const gl = viewer.renderer.getContext();
+    const pixel = new Uint8Array(4);
+    const times = [];
+    for (let i = 0; i < count; i++) {
+      const start = performance.now();
+      viewer.upload();
+      viewer.render();
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
+      times.push(performance.now() - start);
+    }
+    return times.sort((a, b) => a - b)[Math.floor(count / 2)];
+  }, count);
+}
+
 const scenarios = {
   async viewer(browser) {
     const { url, last } = args;
@@ -160,7 +179,10 @@ const scenarios = {
       await page.goto(`${url}?frame=1`);
       await settled(page, 1);
       firstPicture.push(await page.evaluate(() => window.relight.firstPictureMs));
-      if (i === runs - 1) playback = await playbackFps(page, seconds);
+      if (i === runs - 1) {
+        playback = await playbackFps(page, seconds);
+        playback.drawMs = await drawMs(page, 10);
+      }
       await context.close();
     }
     return { firstPictureMs: firstPicture, playback };

@@ -590,12 +590,21 @@ function pollStatus(viewer) {
   }, STATUS_POLL_MS);
 }
 
+// Milliseconds since navigation at each step of the first picture (docs/viewer.md).
+function mark(name) {
+  probe.marks = probe.marks || {};
+  probe.marks[name] = Math.round(performance.now());
+}
+
 async function main() {
+  mark('script');
   const [info, meshBuffer] = await Promise.all([
     fetchOk('api/scene').then((r) => r.json()),
     fetchOk('api/mesh').then((r) => r.arrayBuffer()),
   ]);
+  mark('fetched');
   const viewer = new Viewer(info, decodeMesh(meshBuffer, info.view));
+  mark('built');
   window.relightViewer = viewer;
   document.title = `relight viewer: ${info.title}`;
   ui.title.textContent = `${info.title} · ${info.view.patches} patches · ${info.view.frames} frames` +
@@ -605,6 +614,7 @@ async function main() {
   wire(viewer);
   if (viewer.finalFrames > 0) {
     await goTo(viewer, viewer.wanted);
+    mark('frame');
   } else {
     ui.message.textContent = 'no frame is final yet: waiting for the job';
     viewer.requestRender();
