@@ -22,7 +22,8 @@ pub const RUN_FILE: &str = "run.json";
 pub struct OutFolder {
     pub dir: PathBuf,
     pub info: ViewInfo,
-    pub mesh: Vec<u8>,
+    /// `mesh.bin`'s bytes, shared with the answers that send them (no copy per request).
+    pub mesh: std::sync::Arc<[u8]>,
     /// Whether `view.json` and `mesh.bin` were rebuilt from the job (an older run).
     pub rebuilt: bool,
 }
@@ -48,7 +49,7 @@ impl OutFolder {
             Some(files) => (files, false),
             None => (rebuild(dir)?, true),
         };
-        let folder = OutFolder { dir: dir.to_path_buf(), info: files.info, mesh: files.mesh, rebuilt };
+        let folder = OutFolder { dir: dir.to_path_buf(), info: files.info, mesh: files.mesh.into(), rebuilt };
         folder.status()?;
         Ok(folder)
     }
@@ -275,7 +276,7 @@ mod tests {
         let rebuilt = OutFolder::open(&out.dir).unwrap();
         assert!(rebuilt.rebuilt);
         assert_eq!(rebuilt.info, expected);
-        assert_eq!(rebuilt.mesh, out.mesh);
+        assert_eq!(rebuilt.mesh[..], out.mesh[..]);
         let gone = serde_json::json!({"job": "/no/such/job.toml", "frames": frames, "patches": expected.patches});
         std::fs::write(out.dir.join(RUN_FILE), gone.to_string()).unwrap();
         let error = OutFolder::open(&out.dir).err().unwrap();

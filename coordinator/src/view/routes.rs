@@ -27,7 +27,7 @@ struct Viewer {
 
 /// The run's data (`./api/...`): behind the access guard.
 pub fn data_routes(folder: Arc<OutFolder>) -> Router {
-    let mesh = Bytes::from(folder.mesh.clone());
+    let mesh = Bytes::from_owner(folder.mesh.clone());
     Router::new()
         .route("/api/scene", get(scene))
         .route("/api/mesh", get(mesh_bytes))

@@ -608,7 +608,7 @@ async function main() {
   window.relightViewer = viewer;
   document.title = `relight viewer: ${info.title}`;
   ui.title.textContent = `${info.title} · ${info.view.patches} patches · ${info.view.frames} frames` +
-    (info.png_exposure ? '' : ' · exposure from the first frame shown (no PNG frames)');
+    (info.png_exposure ? ' · exposure of the PNG frames' : ' · exposure from the first frame shown (no PNG exposure in run.json)');
   probe.finalFrames = viewer.finalFrames;
   viewer.wanted = readUrl(viewer);
   wire(viewer);
