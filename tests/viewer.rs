@@ -162,3 +162,14 @@ fn off_loopback_every_request_needs_the_token() {
     let long = vec![b'a'; 10_000];
     assert_eq!(http(&address, "POST", "/login", &[], &long).status, 413, "login forms are bounded");
 }
+
+/// Request heads are bounded (16 KiB): a larger one is refused before it is read whole.
+#[test]
+fn oversized_requests_are_refused() {
+    let out = rendered_cornell(PATHS);
+    let server = ViewServer::start(&out, &[]).unwrap();
+    let big = "a".repeat(20_000);
+    assert_eq!(http(&server.address, "GET", "/api/status", &[("X-Padding", &big)], b"").status, 431);
+    let fits = "a".repeat(8_000);
+    assert_eq!(http(&server.address, "GET", "/api/status", &[("X-Padding", &fits)], b"").status, 200);
+}
