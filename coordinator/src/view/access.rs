@@ -1,8 +1,9 @@
 //! Who may read the web pages (`relight view`, and the live page of `relight serve`).
 //!
 //! - Bound to a loopback address, nobody needs a token: only this machine can connect. Requests
-//!   must still name a loopback host (`Host: 127.0.0.1:PORT`, `localhost:PORT`, `[::1]:PORT`),
-//!   so that a web page elsewhere cannot read them through a DNS name rebound to 127.0.0.1.
+//!   must still name a loopback host (`Host: 127.0.0.1`, `localhost` or `[::1]`, any port, so
+//!   that an SSH tunnel's local port works), so that a web page elsewhere cannot read them
+//!   through a DNS name rebound to 127.0.0.1.
 //! - Bound to any other address, every request carries the token: `Authorization: Bearer
 //!   TOKEN` (scripts), or the session cookie that `POST /login` with the token sets (browsers).
 //!   The cookie holds a random session key drawn at start, never the token; no page contains
@@ -28,7 +29,6 @@ const WRONG_TOKEN_DELAY: Duration = Duration::from_secs(1);
 pub struct Access {
     /// `None` on loopback: no token needed.
     secrets: Option<Secrets>,
-    port: u16,
     /// Serialises wrong guesses.
     guesses: tokio::sync::Mutex<()>,
 }
@@ -60,7 +60,7 @@ impl Access {
                 Some(Secrets { token: digest(token.as_bytes()), session_digest: digest(session.as_bytes()), session })
             }
         };
-        Ok(Access { secrets, port: bound.port(), guesses: tokio::sync::Mutex::new(()) })
+        Ok(Access { secrets, guesses: tokio::sync::Mutex::new(()) })
     }
 
     /// Whether requests need the token.
@@ -84,14 +84,15 @@ impl Access {
             .any(|ok| ok)
     }
 
-    /// The `Host` header names this machine: `127.x.x.x`, `[::1]` or `localhost`, with our port.
+    /// The `Host` header names this machine: `127.x.x.x`, `[::1]` or `localhost`, with or
+    /// without a port.
     fn names_loopback(&self, headers: &HeaderMap) -> bool {
         let Some(host) = headers.get(header::HOST).and_then(|h| h.to_str().ok()) else { return false };
-        let Some((name, port)) = host.rsplit_once(':') else { return false };
-        let loopback = name == "localhost"
-            || name.parse::<std::net::Ipv4Addr>().is_ok_and(|ip| ip.is_loopback())
-            || name == "[::1]";
-        loopback && port.parse() == Ok(self.port)
+        let name = match host.rsplit_once(':') {
+            Some((name, port)) if !name.ends_with(':') && port.bytes().all(|b| b.is_ascii_digit()) => name,
+            _ => host,
+        };
+        name == "localhost" || name == "[::1]" || name.parse::<std::net::Ipv4Addr>().is_ok_and(|ip| ip.is_loopback())
     }
 
     /// `POST /login`'s answer to the form body `token=...`: the session cookie and a redirect
@@ -193,15 +194,17 @@ mod tests {
         pairs.iter().map(|(k, v)| (k.clone(), v.parse().unwrap())).collect()
     }
 
-    /// Loopback: no token, but only loopback host names (a rebound DNS name is refused).
+    /// Loopback: no token, but only loopback host names, on any port (a tunnel's); a rebound DNS
+    /// name is refused.
     #[test]
     fn loopback_needs_no_token_but_a_loopback_host() {
         let access = Access::new("127.0.0.1:8123".parse().unwrap(), None).unwrap();
         assert!(!access.needs_token());
-        for host in ["127.0.0.1:8123", "localhost:8123", "[::1]:8123", "127.0.0.7:8123"] {
+        for host in ["127.0.0.1:8123", "localhost:8123", "[::1]:8123", "127.0.0.7:8123", "localhost:9000", "127.0.0.1"]
+        {
             assert!(access.allows(&headers(&[(header::HOST, host)])), "{host}");
         }
-        for host in ["evil.example:8123", "127.0.0.1:80", "127.0.0.1", "10.0.0.1:8123"] {
+        for host in ["evil.example:8123", "evil.example", "10.0.0.1:8123", "127.0.0.1.evil.example:80", "[::2]:8123"] {
             assert!(!access.allows(&headers(&[(header::HOST, host)])), "{host}");
         }
         assert!(!access.allows(&HeaderMap::new()));

@@ -330,6 +330,8 @@ mod tests {
         for (i, patch) in scene.patches.iter().enumerate() {
             let range = mesh.first_vertex[i] as usize..mesh.first_vertex[i + 1] as usize;
             assert_eq!(mesh.corners[range.clone()].iter().map(|c| c[0]).collect::<Vec<_>>(), table[i]);
+            let positions: Vec<[f32; 3]> = patch.vertices.iter().map(|v| v.to_array()).collect();
+            assert_eq!(mesh.positions[range], positions[..]);
             assert_eq!(mesh.rows[i], [i as u32; 2]);
         }
         for t in &mesh.triangles {
