@@ -9,6 +9,8 @@
 //!
 //! - [`cli`]: argument parsing and the commands.
 //! - [`progress`]: the progress bar.
+//! - [`view`]: `relight view` (the pages themselves are `relight_view`'s).
 
 pub mod cli;
 pub mod progress;
+pub mod view;
