@@ -440,7 +440,7 @@ impl Renderer {
                 scratch.bases.extend(self.relative_power[j]);
             }
             Method::Reuse => {
-                self.reuse_weights(&FirstHit { pose: j, light_point: (s, t), point, patch }, scratch, stats)
+                self.reuse_weights(&FirstHit { pose: j, light_point: (s, t), point, patch, direction }, scratch, stats)
             }
         }
         let (bases, first_frame) = (Bases::new(&scratch.bases), scratch.first_frame);

@@ -50,20 +50,25 @@ impl PoseTable {
     /// `out[i]` = `pi F(x_m, y)` for position `m = range.start + i`, without visibility:
     /// `cos_x |cos_y| / r^4` with `d = y - x_m(s, t)`, `r^2 = max(|d|^2, min_r2)`,
     /// `cos_x = d . n_m` and `cos_y = d . normal` (both cosines' `1/r` folded into `r^4`), or
-    /// [`BACK`] where `!(cos_x > 0)`. `x_m(s, t) = (c_m + s u_m) + t v_m` in f32, as
-    /// [`crate::light::LightPose::point`] computes it.
+    /// [`BACK`] where `!(cos_x > 0)` or where `x_m` reaches `y` on the other side of its plane
+    /// than the path arrived on, `!(cos_y * arrival.sign() < 0)` (the side rule, docs/method.md
+    /// §5: such a position cannot produce the path's continuation). `x_m(s, t) = (c_m + s u_m) +
+    /// t v_m` in f32, as [`crate::light::LightPose::point`] computes it.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn densities(
         &self,
         range: Range<usize>,
         (s, t): (f32, f32),
         y: DVec3,
         normal: DVec3,
+        arrival: Arrival,
         min_r2: f64,
         out: &mut [f64],
     ) {
         let len = out.len();
         assert_eq!(range.len(), len, "one density per position");
+        let side = arrival.sign();
         let ([cx, cy, cz], [ux, uy, uz]) = (columns(&self.centre, &range, len), columns(&self.u, &range, len));
         let ([vx, vy, vz], [nx, ny, nz]) = (columns(&self.v, &range, len), columns(&self.normal, &range, len));
         for i in 0..len {
@@ -74,7 +79,9 @@ impl PoseTable {
             let cos_x = dx * nx[i] + dy * ny[i] + dz * nz[i];
             let cos_y = dx * normal.x + dy * normal.y + dz * normal.z;
             let density = cos_x * cos_y.abs() / (r2 * r2);
-            out[i] = if cos_x > 0.0 { density } else { BACK };
+            // A multiplication by +-1 is exact: the side test costs one lane operation.
+            let same_side = cos_y * side < 0.0;
+            out[i] = if cos_x > 0.0 && same_side { density } else { BACK };
         }
     }
 }
@@ -87,14 +94,48 @@ fn columns<'a, T>(columns: &'a [Vec<T>; 3], range: &Range<usize>, len: usize) ->
     [rows(&columns[0]), rows(&columns[1]), rows(&columns[2])]
 }
 
-/// A path's first hit `y`: the path's pose `j` and light point `(s, t)`, the hit point and the
-/// patch it lies on. The reuse weights depend on nothing else.
+/// A path's first hit `y`: the path's pose `j` and light point `(s, t)`, the hit point, the
+/// patch it lies on and the direction the path arrived in (which decides the side of the patch
+/// the walk goes on into). The reuse weights depend on nothing else.
 #[derive(Clone, Copy, Debug)]
 pub struct FirstHit {
     pub pose: usize,
     pub light_point: (f32, f32),
     pub point: glam::Vec3,
     pub patch: usize,
+    pub direction: glam::Vec3,
+}
+
+/// The side of a patch a ray arrives on: the front is the side its normal points to (the OBJ
+/// winding's), reached by a ray against the normal. The walk reflects into the arrival side
+/// (`trace.rs`), and with `sides = "split"` deposits into that side's row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Arrival {
+    Front,
+    Back,
+}
+
+impl Arrival {
+    /// The side a ray in `direction` reaches a patch of `normal` on: the walk's own test (the
+    /// same f32 operations, so the deposit's row, the reflection and the side rule agree).
+    #[inline(always)]
+    pub fn of(direction: glam::Vec3, normal: glam::Vec3) -> Arrival {
+        if direction.dot(normal) < 0.0 {
+            Arrival::Front
+        } else {
+            Arrival::Back
+        }
+    }
+
+    /// +1 on the front, -1 on the back: a ray from `x` reaches `y` on this side where
+    /// `(y - x) . normal * sign < 0`.
+    #[inline(always)]
+    fn sign(self) -> f64 {
+        match self {
+            Arrival::Front => 1.0,
+            Arrival::Back => -1.0,
+        }
+    }
 }
 
 impl Renderer {
@@ -177,7 +218,7 @@ impl Renderer {
     /// numerically leaves every frame unserved (the callers then keep the path's own frame).
     #[inline(always)]
     fn weights(&self, hit: &FirstHit, scratch: &mut MixtureScratch, stats: &mut TraceStats) -> Range<usize> {
-        let FirstHit { pose: j, light_point: st, point: y, patch } = *hit;
+        let FirstHit { pose: j, light_point: st, point: y, patch, direction } = *hit;
         let n = self.frames();
         let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
         // The positions whose densities the served frames' sums need.
@@ -187,7 +228,8 @@ impl Renderer {
         densities.resize(hi + 1 - lo, 0.0);
         let surface = self.surfaces.get(patch);
         let (y64, normal) = (y.as_dvec3(), surface.normal.as_dvec3());
-        self.poses.densities(lo..hi + 1, st, y64, normal, self.min_r2, densities);
+        let arrival = Arrival::of(direction, surface.normal);
+        self.poses.densities(lo..hi + 1, st, y64, normal, arrival, self.min_r2, densities);
         targets.clear();
         for (m, density) in (lo..).zip(densities.iter_mut()) {
             if !produces(*density) {
@@ -250,7 +292,7 @@ impl Renderer {
                 let (x, direction, st, _) = self.start_with_stream(j, p);
                 let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
                 let y = x + direction * hit.distance;
-                let hit = FirstHit { pose: j, light_point: st, point: y, patch: hit.patch as usize };
+                let hit = FirstHit { pose: j, light_point: st, point: y, patch: hit.patch as usize, direction };
                 self.mixture_weights(&hit, &mut mixture, &mut weights, &mut stats);
                 for &(k, w) in &weights {
                     sum[k as usize] += w;
@@ -296,7 +338,7 @@ mod tests {
             let (u, v) = if m % 3 == 1 { (v, u) } else { (u, v) };
             *pose = crate::light::LightPose::new(pose.centre, u, v, pose.power);
         }
-        let (mut shadowed, mut back) = (0, 0);
+        let (mut shadowed, mut back, mut other_side) = (0, 0, 0);
         for window in [None, Some(1), Some(3)] {
             let settings = Settings { method: Method::Reuse, window, ..job.settings() };
             let renderer = Renderer::new(scene.clone(), light.clone(), settings);
@@ -308,31 +350,45 @@ mod tests {
                 let (x, direction, st, _) = renderer.start_with_stream(j, p);
                 let Some(found) = renderer.accel.nearest(x, direction, &renderer.light_planes[j]) else { continue };
                 let y = x + direction * found.distance;
-                let hit = FirstHit { pose: j, light_point: st, point: y, patch: found.patch as usize };
+                let hit = FirstHit { pose: j, light_point: st, point: y, patch: found.patch as usize, direction };
                 renderer.mixture_weights(&hit, &mut mixture, &mut weights, &mut stats);
                 let (expected, counts) = formula(&renderer, &hit);
-                shadowed += counts.0;
-                back += counts.1;
+                shadowed += counts.shadowed;
+                back += counts.back;
+                other_side += counts.other_side;
                 let bits = |w: &[(u32, f64)]| w.iter().map(|&(k, w)| (k, w.to_bits())).collect::<Vec<_>>();
                 assert_eq!(bits(&weights), bits(&expected), "path {id}, window {window:?}");
             }
         }
         assert!(
-            shadowed > 0 && back > 0,
-            "the test should meet shadowed ({shadowed}) and back-facing ({back}) positions"
+            shadowed > 0 && back > 0 && other_side > 0,
+            "the test should meet shadowed ({shadowed}), back-facing ({back}) and other-side ({other_side}) positions"
         );
     }
 
-    /// The weights of `hit` from the paper's (4) and (5), one position at a time; and how many
-    /// positions were shadowed and how many faced away.
-    fn formula(renderer: &Renderer, hit: &FirstHit) -> (Vec<(u32, f64)>, (usize, usize)) {
-        let FirstHit { pose: j, light_point: (s, t), point: y, patch } = *hit;
+    /// How many positions [`formula`] found shadowed, facing away, and on the other side of the
+    /// hit's plane.
+    #[derive(Default)]
+    struct Counts {
+        shadowed: usize,
+        back: usize,
+        other_side: usize,
+    }
+
+    /// The weights of `hit` from the paper's (4) and (5) with the side rule (docs/method.md §5),
+    /// one position at a time; and how many positions were shadowed, faced away, or lay on the
+    /// other side of the hit's plane.
+    fn formula(renderer: &Renderer, hit: &FirstHit) -> (Vec<(u32, f64)>, Counts) {
+        let FirstHit { pose: j, light_point: (s, t), point: y, patch, direction } = *hit;
         let n = renderer.frames();
         let reach = renderer.settings.window.map_or(n, |w| (w as usize).min(n));
         let surface = renderer.surfaces.get(patch);
         let (normal, y64) = (surface.normal.as_dvec3(), y.as_dvec3());
+        // The side the path arrived on (the walk's own test): the front where it travelled
+        // against the normal.
+        let arrived_on_front = direction.dot(surface.normal) < 0.0;
         let mut densities = vec![0.0f64; n];
-        let (mut shadowed, mut back) = (0, 0);
+        let mut counts = Counts::default();
         for m in j.saturating_sub(2 * reach)..=(j + 2 * reach).min(n - 1) {
             let pose = &renderer.light.poses[m];
             let xm = pose.point(s, t);
@@ -340,14 +396,21 @@ mod tests {
             let r2 = d.length_squared().max(renderer.min_r2);
             let cos_x = d.dot(pose.normal.as_dvec3());
             if !(cos_x > 0.0) {
-                back += 1;
+                counts.back += 1;
+                continue;
+            }
+            // x_m produces the path only if it reaches y on the side the path arrived on.
+            let cos_y = d.dot(normal);
+            let same_side = if arrived_on_front { cos_y < 0.0 } else { cos_y > 0.0 };
+            if !same_side {
+                counts.other_side += 1;
                 continue;
             }
             let visible =
                 m == j || !renderer.accel.occluded(y, renderer.ray_plane(surface), xm, &renderer.light_planes[m]);
-            shadowed += !visible as usize;
+            counts.shadowed += !visible as usize;
             if visible {
-                densities[m] = cos_x * d.dot(normal).abs() / (r2 * r2);
+                densities[m] = cos_x * cos_y.abs() / (r2 * r2);
             }
         }
         let mut out = Vec::new();
@@ -360,6 +423,6 @@ mod tests {
         if out.is_empty() {
             out.push((j as u32, 1.0));
         }
-        (out, (shadowed, back))
+        (out, counts)
     }
 }
