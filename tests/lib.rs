@@ -114,7 +114,7 @@ pub fn renderer(bundle: &Bundle) -> Renderer {
 pub fn trace(renderer: &Renderer, threads: usize, batch: u64) -> Partial {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool");
     let total = renderer.total_paths();
-    let mut sum = Partial::zeroed(renderer.patches(), renderer.frames());
+    let mut sum = Partial::zeroed(renderer.rows(), renderer.frames());
     let mut start = 0;
     while start < total {
         let end = (start + batch).min(total);
@@ -187,7 +187,7 @@ pub fn block_estimates(renderer: &Renderer, blocks: u64) -> Vec<Vec<f64>> {
     let size = n_paths / blocks;
     (0..blocks)
         .map(|b| {
-            let mut partial = Partial::zeroed(renderer.patches(), renderer.frames());
+            let mut partial = Partial::zeroed(renderer.rows(), renderer.frames());
             for j in 0..renderer.frames() as u64 {
                 let start = j * n_paths + b * size;
                 partial.merge(&renderer.trace_range(start..start + size, None));

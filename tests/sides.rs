@@ -224,3 +224,109 @@ fn reuse_is_unbiased_above_and_below_a_table_top() {
 fn reuse_is_unbiased_through_a_doorway() {
     check_one_side(doorway());
 }
+
+fn check_split_sides(scene: SideScene) {
+    let regions: Vec<usize> = scene.faces.iter().flat_map(|f| [f.front, f.back]).collect();
+    check_reuse_against_classical(&scene, "sides = \"split\"", &regions, &scene.split);
+}
+
+/// Each side its own radiosity: with `sides = "split"`, reuse agrees with classical per side
+/// (the partition's side in each room counted with that room, the table top's top with the
+/// region above and its underside with the region below).
+#[test]
+fn split_sides_are_unbiased_across_a_partition_wall() {
+    check_split_sides(partition());
+}
+
+#[test]
+fn split_sides_are_unbiased_above_and_below_a_table_top() {
+    check_split_sides(table());
+}
+
+#[test]
+fn split_sides_are_unbiased_through_a_doorway() {
+    check_split_sides(doorway());
+}
+
+/// The same paths deposit the same integers with split sides, only into the row of the side
+/// they arrive on: a face's one value is exactly the sum of its two sides', for both methods
+/// and walks, full and windowed reuse. The outside of the closed rooms is never lit, and
+/// classical's one-sided partition (the glow) shows: the wall's side in the dark room
+/// gathers only what reaches that room.
+#[test]
+fn split_sides_sum_to_the_one_value_bit_for_bit() {
+    let scene = doorway();
+    for walk in ["hit_point", "discrete"] {
+        for (method, more) in [("classical", ""), ("reuse", ""), ("reuse", "reuse_window = 1")] {
+            let keys = |sides: &str| format!("walk = \"{walk}\"\n{more}\nsides = \"{sides}\"");
+            let one = renderer(&scene.bundle(method, 21, &keys("one")));
+            let split = renderer(&scene.bundle(method, 21, &keys("split")));
+            let (a, b) = (trace(&one, 2, 1 << 40), trace(&split, 2, 5_000));
+            assert_eq!((one.rows(), split.rows()), (scene.faces.len(), 2 * scene.faces.len()));
+            assert_eq!(a.stats, b.stats, "{method} {more} {walk}: the same paths");
+            let frames = one.frames();
+            for (i, face) in scene.faces.iter().enumerate() {
+                for k in 0..frames {
+                    for c in 0..3 {
+                        let at = |p: &relight_engine::Partial, row: usize| p.values[(row * frames + k) * 3 + c];
+                        let (front, back) = (at(&b, 2 * i), at(&b, 2 * i + 1));
+                        assert_eq!(at(&a, i), front + back, "{method} {more} {walk}: face {i}, frame {k}");
+                        if face.back == 2 {
+                            assert_eq!(back, 0, "{method} {more} {walk}: the outside of face {i} is lit");
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A closed room of thick geometry (a unit box, light inside) gives with split sides exactly
+/// the one-sided values on the fronts and zero on the backs; and the outputs say which row is
+/// which (run.json's `sides`, `rows`, `patch_rows`; radiosity.npy has twice the rows).
+#[test]
+fn split_sides_of_a_closed_room_are_its_fronts() {
+    let job = |sides: &str| {
+        job_text(
+            "reuse",
+            2_000,
+            3,
+            &format!("sides = \"{sides}\""),
+            &ceiling_light(&[[0.4, 0.95, 0.5], [0.6, 0.95, 0.5]]),
+        )
+    };
+    let closed = |sides: &str| renderer(&bundle("closed", &job(sides), &box_room_obj(2), &coloured_mtl()));
+    let (one, split) = (closed("one"), closed("split"));
+    let (a, b) = (one.radiosity(&trace(&one, 2, 1 << 40)), split.radiosity(&trace(&split, 2, 1 << 40)));
+    for k in 0..one.frames() {
+        for i in 0..one.patches() {
+            for c in 0..3 {
+                let value = |v: &[f32], row: usize, rows: usize| v[(k * rows + row) * 3 + c];
+                assert_eq!(value(&b, 2 * i, 2 * one.patches()).to_bits(), value(&a, i, one.patches()).to_bits());
+                assert_eq!(value(&b, 2 * i + 1, 2 * one.patches()), 0.0, "the outside of patch {i}");
+            }
+        }
+    }
+    let dir = std::env::temp_dir().join(format!("relight-sides-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(
+        dir.join("job.toml"),
+        job("split") + "[camera]\neye = [0.5, 0.5, 0.9]\nlook_at = [0.5, 0.5, 0.0]\nwidth = 16\nheight = 16\n",
+    )
+    .unwrap();
+    std::fs::write(dir.join("room.obj"), box_room_obj(2)).unwrap();
+    std::fs::write(dir.join("room.mtl"), coloured_mtl()).unwrap();
+    let output = std::process::Command::new(binary("relight"))
+        .args(["render", dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
+        .arg(dir.join("out"))
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/run.json")).unwrap()).unwrap();
+    assert_eq!((summary["sides"].as_str(), summary["rows"].as_u64()), (Some("split"), Some(48)));
+    assert!(summary["patch_rows"].as_str().unwrap().contains("2i+1"), "{summary}");
+    let npy = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
+    assert!(String::from_utf8_lossy(&npy[..128]).contains("(2, 48, 3)"), "radiosity.npy's shape");
+    assert!(dir.join("out/frames/frame.0002.png").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -205,10 +205,10 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
 }
 
 /// The default batch size with workers: about 64 batches, but never so small that returning a
-/// result (`patches x frames x 3` values) costs more than tracing it (at least one path per 16
+/// result (`rows x frames x 3` values) costs more than tracing it (at least one path per 16
 /// values), and at least one chunk.
 fn cluster_batch_size(renderer: &relight_engine::Renderer) -> u64 {
-    let values = (renderer.patches() * renderer.frames() * 3) as u64;
+    let values = (renderer.rows() * renderer.frames() * 3) as u64;
     renderer.total_paths().div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
 }
 
@@ -374,6 +374,9 @@ pub fn summarise(
         seed: job.seed,
         frames: renderer.frames(),
         patches: renderer.patches(),
+        sides: job.sides.name(),
+        rows: renderer.rows(),
+        patch_rows: job.sides.describe_rows(),
         paths: job.paths,
         total_paths: renderer.total_paths(),
         batch_size,
@@ -421,20 +424,22 @@ fn print_scene_notes(notes: &[String], out: &Path) {
 }
 
 /// Where reuse is weak, say so: predicted gain per frame
-/// `overlap_k |T_k| l / (l + (S - 1) c)` (the paper's (8) with the measured overlap and a
-/// shadow-ray cost `c`; `S` positions in a path's reach), and a warning where it is below 1.
+/// `overlap_k |T_k| l / (l + s c)` (the paper's (8) with the measured overlap, the pilot's
+/// shadow rays per path `s` — at most `S - 1` for `S` positions in a path's reach, fewer where
+/// positions face away or lie on the other side of the first hit — and a shadow-ray cost `c`),
+/// and a warning where it is below 1.
 fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSummary) {
     if renderer.settings.method != relight_engine::Method::Reuse || renderer.frames() < 2 {
         return;
     }
-    let overlap = renderer.mixture_overlap(OVERLAP_PILOT);
+    let pilot = renderer.mixture_pilot(OVERLAP_PILOT);
+    let (overlap, shadow_rays) = (pilot.overlap, pilot.shadow_rays_per_path);
     let l = summary.mean_path_length.max(1.0);
     let n = renderer.frames();
-    let reach = renderer.settings.window.map_or(n, |w| (4 * w as usize + 1).min(n));
     let gain: Vec<f64> = overlap
         .iter()
         .enumerate()
-        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + (reach - 1) as f64 * SHADOW_COST))
+        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + shadow_rays * SHADOW_COST))
         .collect();
     let weak: Vec<usize> = (0..n).filter(|&k| gain[k] < 1.0).collect();
     if let (Some(first), Some(last)) = (weak.first(), weak.last()) {

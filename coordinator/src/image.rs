@@ -2,12 +2,14 @@
 //! shading of the radiosity, written as linear-RGB OpenEXR and tone-mapped sRGB PNG.
 //!
 //! The emitter is drawn where the camera sees its emitting side, with its exitance `Phi / A_L`.
+//! With `sides = "split"` a patch shows the radiosity of the side facing the camera.
 
 use glam::Vec3;
 use rayon::prelude::*;
 use relight_engine::bvh::Plane;
 use relight_engine::job::{Camera, Shading};
 use relight_engine::light::LightPose;
+use relight_engine::sides::Arrival;
 use relight_engine::Renderer;
 use std::collections::HashMap;
 use std::path::Path;
@@ -26,9 +28,10 @@ pub struct Image {
 #[derive(Clone, Copy)]
 enum Sample {
     Miss,
-    /// A patch, the corner ids of the fan triangle hit and the barycentric weights.
+    /// A patch hit, as the row of its side the camera sees (the patch itself unless the sides
+    /// are split), the corner ids of the fan triangle hit and the barycentric weights.
     Patch {
-        patch: u32,
+        row: u32,
         corners: [u32; 3],
         weights: [f32; 3],
         distance: f32,
@@ -41,7 +44,7 @@ pub struct View {
     camera: Camera,
     samples: Vec<Sample>,
     rays: Vec<(Vec3, Vec3)>,
-    /// Per patch, the corner id of each of its vertices.
+    /// Per row (a patch, or a side of one), the corner id of each of its patch's vertices.
     patch_corners: Vec<Vec<u32>>,
     corner_count: usize,
 }
@@ -78,18 +81,21 @@ impl View {
                 None => Sample::Miss,
                 Some(hit) => {
                     let point = origin + direction * hit.distance;
-                    let (corners, weights) = locate(renderer, &patch_corners, hit.patch as usize, point);
-                    Sample::Patch { patch: hit.patch, corners, weights, distance: hit.distance }
+                    let patch = hit.patch as usize;
+                    let side = || Arrival::of(direction, renderer.scene.patches[patch].normal);
+                    let row = renderer.settings.sides.row(patch, side);
+                    let (corners, weights) = locate(renderer, &patch_corners, patch, row, point);
+                    Sample::Patch { row: row as u32, corners, weights, distance: hit.distance }
                 }
             })
             .collect();
         View { camera: camera.clone(), samples, rays, patch_corners, corner_count }
     }
 
-    /// Shades frame `frame` from its radiosity `values` (`[patch][rgb]`). Also returns whether
+    /// Shades frame `frame` from its radiosity `values` (`[row][rgb]`). Also returns whether
     /// each pixel shows the emitter (left out of the exposure).
     pub fn shade(&self, renderer: &Renderer, values: &[f32], frame: usize) -> (Image, Vec<bool>) {
-        assert_eq!(values.len(), renderer.patches() * 3, "one frame's radiosity");
+        assert_eq!(values.len(), renderer.rows() * 3, "one frame's radiosity");
         let value = |patch: usize| [values[patch * 3], values[patch * 3 + 1], values[patch * 3 + 2]];
         let corners = match self.camera.shading {
             Shading::Smooth => corner_values(renderer, &self.patch_corners, self.corner_count, values),
@@ -114,8 +120,8 @@ impl View {
                     exitance
                 }
                 (_, Sample::Miss) => [0.0; 3],
-                (_, Sample::Patch { patch, corners: ids, weights, .. }) => match self.camera.shading {
-                    Shading::Flat => value(*patch as usize),
+                (_, Sample::Patch { row, corners: ids, weights, .. }) => match self.camera.shading {
+                    Shading::Flat => value(*row as usize),
                     Shading::Smooth => {
                         let mut out = [0.0; 3];
                         for (id, wt) in ids.iter().zip(weights) {
@@ -153,16 +159,19 @@ fn light_hit(pose: &LightPose, origin: Vec3, direction: Vec3) -> Option<f32> {
     (s.abs() <= 0.5 && r.abs() <= 0.5).then_some(t)
 }
 
-/// Gives every patch vertex a corner id; coplanar patches meeting at a point share it.
+/// Gives every vertex of every row (a patch, or a side of one) a corner id; coplanar patches
+/// meeting at a point share it, on the same side (a back's corners are keyed by the reversed
+/// normal, so the two sides of a face never share one).
 fn corner_table(renderer: &Renderer) -> (Vec<Vec<u32>>, usize) {
     let q = renderer.scene.scale() * 1e-5;
     let mut ids: HashMap<([i64; 3], [i64; 3]), u32> = HashMap::new();
-    let table = renderer
-        .scene
-        .patches
-        .iter()
-        .map(|patch| {
-            let n = (patch.normal * 1e3).round();
+    let sides = renderer.settings.sides;
+    let table = (0..renderer.rows())
+        .map(|row| {
+            let (patch, side) = sides.patch_of(row);
+            let patch = &renderer.scene.patches[patch];
+            let facing = if side == Some(Arrival::Back) { -patch.normal } else { patch.normal };
+            let n = (facing * 1e3).round();
             patch
                 .vertices
                 .iter()
@@ -178,10 +187,11 @@ fn corner_table(renderer: &Renderer) -> (Vec<Vec<u32>>, usize) {
     (table, ids.len())
 }
 
-/// Radiosity at each corner: the area-weighted mean of the patches sharing it.
+/// Radiosity at each corner: the area-weighted mean of the rows sharing it.
 fn corner_values(renderer: &Renderer, table: &[Vec<u32>], count: usize, values: &[f32]) -> Vec<[f32; 3]> {
     let mut sums = vec![([0.0f64; 3], 0.0f64); count];
-    for (i, (patch, ids)) in renderer.scene.patches.iter().zip(table).enumerate() {
+    for (i, ids) in table.iter().enumerate() {
+        let patch = &renderer.scene.patches[renderer.settings.sides.patch_of(i).0];
         for &id in ids {
             let entry = &mut sums[id as usize];
             for c in 0..3 {
@@ -193,11 +203,11 @@ fn corner_values(renderer: &Renderer, table: &[Vec<u32>], count: usize, values: 
     sums.iter().map(|(s, a)| [(s[0] / a) as f32, (s[1] / a) as f32, (s[2] / a) as f32]).collect()
 }
 
-/// The triangle of `patch` containing `point` (or nearest to containing it), as corner
-/// ids and clamped barycentric weights.
-fn locate(renderer: &Renderer, table: &[Vec<u32>], patch: usize, point: Vec3) -> ([u32; 3], [f32; 3]) {
+/// The triangle of `patch` containing `point` (or nearest to containing it), as the corner
+/// ids of `row` (the side seen) and clamped barycentric weights.
+fn locate(renderer: &Renderer, table: &[Vec<u32>], patch: usize, row: usize, point: Vec3) -> ([u32; 3], [f32; 3]) {
     let p = &renderer.scene.patches[patch];
-    let ids = &table[patch];
+    let ids = &table[row];
     let mut best = ([0u32; 3], [1.0f32, 0.0, 0.0], f32::NEG_INFINITY);
     for corners in p.triangle_corners() {
         let [a, b, c] = corners.map(|i| p.vertices[i]);
@@ -329,7 +339,7 @@ mod tests {
                 .iter()
                 .map(|s| match s {
                     Sample::Miss => None,
-                    Sample::Patch { patch, .. } => Some(*patch),
+                    Sample::Patch { row, .. } => Some(*row),
                 })
                 .collect();
             (renderer.scene.origin, patches)

@@ -27,6 +27,11 @@ pub struct RunSummary {
     pub seed: u64,
     pub frames: usize,
     pub patches: usize,
+    /// `"one"` (a value per patch) or `"split"` (a value per side), the job's `sides`; `rows`
+    /// is the second axis of `radiosity.npy` and `patch_rows` says which row is which.
+    pub sides: &'static str,
+    pub rows: usize,
+    pub patch_rows: &'static str,
     /// N, paths per light position.
     pub paths: u64,
     /// n * N path ids traced.
@@ -63,10 +68,10 @@ pub struct RunSummary {
 /// Frames per block when writing outputs (a block's radiosity is all that is held at once).
 const FRAME_BLOCK: usize = 16;
 
-/// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2, a block of frames at
-/// a time.
+/// Writes `radiosity.npy`, shape `(frames, rows, 3)`, float32, W/m^2, a block of frames at
+/// a time: a row per patch, or with `sides = "split"` per side (`2 i` front, `2 i + 1` back).
 pub fn write_radiosity(out: &Path, renderer: &Renderer, partial: &Partial) -> Result<(), String> {
-    let shape = [renderer.frames(), renderer.patches(), 3];
+    let shape = [renderer.frames(), renderer.rows(), 3];
     write_atomic_with(&out.join("radiosity.npy"), |file| {
         npy::write_header(file, &shape)?;
         (0..renderer.frames()).step_by(FRAME_BLOCK).try_for_each(|first| {

@@ -43,14 +43,14 @@ pub fn trace_all(
         match sum.as_mut() {
             None if partial.is_full(renderer.frames()) => sum = Some(partial),
             None => {
-                let mut total = Partial::zeroed(renderer.patches(), renderer.frames());
+                let mut total = Partial::zeroed(renderer.rows(), renderer.frames());
                 total.merge(&partial);
                 sum = Some(total);
             }
             Some(total) => total.merge(&partial),
         }
     }
-    let sum = sum.unwrap_or_else(|| Partial::zeroed(renderer.patches(), renderer.frames()));
+    let sum = sum.unwrap_or_else(|| Partial::zeroed(renderer.rows(), renderer.frames()));
     let seconds = start.elapsed().as_secs_f64();
     if let Some(bar) = bar {
         bar.finish();

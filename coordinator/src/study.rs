@@ -17,7 +17,7 @@
 use crate::charts::{write_chart, Chart, Series};
 use relight_engine::light::{Light, LightPose};
 use relight_engine::scene::Scene;
-use relight_engine::{reference, Bundle, Method, Renderer, Settings, WalkMode};
+use relight_engine::{reference, Bundle, Method, Renderer, Settings, Sides, WalkMode};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -122,6 +122,14 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     let job = bundle.job().map_err(|e| e.to_string())?;
     let scene = bundle.scene(&job).map_err(|e| e.to_string())?;
     std::fs::create_dir_all(out).map_err(|e| err(out, format!("cannot create: {e}")))?;
+    if job.sides != Sides::One {
+        // The references (form-factor solve, converged runs compared patch by patch) and the
+        // MSE are one value per patch; a per-side solve is not implemented.
+        return Err(err(
+            &job_path,
+            "sides = \"split\": studies compare one value per patch with their reference; use sides = \"one\" (the default)",
+        ));
+    }
     if file.reference == "solve" && job.walk != WalkMode::Discrete {
         return Err(err(
             &job_path,
@@ -273,7 +281,7 @@ fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light
 
 impl Study {
     fn renderer(&self, light: &Light, method: Method, window: Option<u32>, paths: u64, seed: u64) -> Renderer {
-        let settings = Settings { method, paths, seed, walk: self.walk, window };
+        let settings = Settings { method, paths, seed, walk: self.walk, window, sides: Sides::One };
         Renderer::new(self.scene.clone(), light.clone(), settings)
     }
 

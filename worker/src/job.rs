@@ -7,6 +7,7 @@
 //! seed = 1
 //! patch_size = 0.05         # optional: split larger faces into a grid of patches
 //! walk = "hit_point"        # or "discrete" (re-emit from a uniform point of the hit patch)
+//! sides = "one"             # or "split": each side of a patch its own radiosity (front, back)
 //! [light]
 //! u = [0.2, 0.0, 0.0]       # edge vectors; the light emits on the side u x v
 //! v = [0.0, 0.0, 0.2]
@@ -19,6 +20,7 @@
 
 use crate::error::{InputError, Location, Result};
 use crate::light::{Light, LightPose};
+use crate::sides::Sides;
 use glam::Vec3;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -117,6 +119,8 @@ pub struct Job {
     pub walk: WalkMode,
     /// Windowed reuse: mix only positions within this many frames of each other.
     pub reuse_window: Option<u32>,
+    /// One value per patch, or one per side (`sides.rs`).
+    pub sides: Sides,
     pub light: Light,
     pub camera: Option<Camera>,
 }
@@ -134,6 +138,8 @@ struct JobFile {
     #[serde(default = "default_walk")]
     walk: WalkMode,
     reuse_window: Option<i64>,
+    #[serde(default)]
+    sides: Sides,
     light: LightFile,
     camera: Option<CameraFile>,
 }
@@ -248,6 +254,7 @@ impl Job {
             patch_size,
             walk: file.walk,
             reuse_window,
+            sides: file.sides,
             light,
             camera,
         })
@@ -278,6 +285,7 @@ impl Job {
             seed: self.seed,
             walk: self.walk,
             window: self.reuse_window,
+            sides: self.sides,
         }
     }
 

@@ -18,6 +18,7 @@
 //! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`; its `mixture.rs`: the
 //!   reuse weights (4), (5), the densities of all positions four at a time.
+//! - [`sides`]: which side of a patch a ray arrives on; one row per patch or one per side.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
 //!
 //! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);
@@ -35,6 +36,7 @@ pub mod reference;
 pub mod rng;
 pub mod sampling;
 pub mod scene;
+pub mod sides;
 pub mod simd;
 pub mod slabs;
 pub mod trace;
@@ -43,6 +45,7 @@ pub use accum::{Partial, TraceStats};
 pub use bundle::{prepare, Bundle};
 pub use error::InputError;
 pub use job::{Job, Method, Overrides, WalkMode};
+pub use sides::Sides;
 pub use trace::{Progress, Renderer, Settings};
 
 /// The engine's version, recorded in every `run.json` and checkpoint and checked between cluster

@@ -18,7 +18,9 @@
 //!
 //! Everything after the first hit is shared by all frames: traced once, deposited `n` times.
 //! Russian roulette survives with `q = max_c rho_i[c]` and scales the throughput by `rho_i / q`.
-//! Patches are two-sided: a walk reflects about the normal facing the side it arrived from.
+//! Patches are two-sided: a walk reflects about the normal facing the side it arrived from, and with
+//! `sides = "split"` deposits into that side's row (`sides.rs`). The reuse weights count only the
+//! positions that reach the first hit on that side (the side rule, docs/method.md §5).
 
 use crate::accum::{Accumulate, Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
@@ -27,10 +29,11 @@ use crate::light::Light;
 use crate::rng::{Stream, StreamKind, StreamPrefix};
 use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
+use crate::sides::{Arrival, Sides};
 use crate::slabs::FrameSlabs;
 use glam::Vec3;
-pub use mixture::FirstHit;
 use mixture::PoseTable;
+pub use mixture::{FirstHit, MixturePilot};
 use rayon::prelude::*;
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -56,6 +59,8 @@ pub struct Settings {
     pub walk: WalkMode,
     /// Windowed reuse: mix only positions within this many frames (None: all of them).
     pub window: Option<u32>,
+    /// One accumulator row per patch, or one per side (`sides.rs`).
+    pub sides: Sides,
 }
 
 /// A scene, its BVH and light, ready to trace paths. Tracing is pure: the same ids give the
@@ -210,6 +215,12 @@ impl Renderer {
         self.scene.patches.len()
     }
 
+    /// The accumulator rows: one per patch, or two with `sides = "split"` (front `2 i`, back
+    /// `2 i + 1`). Every `Partial` of the job, and the outputs, have this many.
+    pub fn rows(&self) -> usize {
+        self.patches() * self.settings.sides.per_patch()
+    }
+
     /// `n * N`: the number of path ids of the job.
     pub fn total_paths(&self) -> u64 {
         self.frames() as u64 * self.settings.paths
@@ -219,7 +230,7 @@ impl Renderer {
     /// to `progress`. The result does not depend on the pool's size.
     pub fn trace_range(&self, range: Range<u64>, progress: Option<&Progress>) -> Partial {
         assert!(range.end <= self.total_paths(), "path ids {range:?} beyond the job's {}", self.total_paths());
-        let patches = self.patches();
+        let patches = self.rows();
         let (offset, frames) = self.frame_span(&range);
         // A classical path deposits into one frame: frame-major slabs keep its deposits in a
         // small array (`slabs.rs`), laid out patch-major once at the end. That costs a pass over
@@ -362,7 +373,7 @@ impl Renderer {
     pub fn walk_rays(&self, ids: impl Iterator<Item = u64>) -> Vec<(Vec3, Vec3, Plane)> {
         let (mut rays, mut scratch) = (Vec::new(), Scratch::default());
         // The deposits go nowhere: one partial takes them all.
-        let mut partial = Partial::zeroed_span(self.patches(), 0, self.frames());
+        let mut partial = Partial::zeroed_span(self.rows(), 0, self.frames());
         for id in ids {
             self.walk_path(id, &mut partial, &mut scratch, &mut TraceStats::default(), &mut rays);
         }
@@ -447,14 +458,18 @@ impl Renderer {
         let frames = first_frame..first_frame + bases.len() / 3;
         let mut throughput = [1.0f64; 3];
         let mut bounces = 0u32;
+        let sides = self.settings.sides;
         loop {
             stats.hits += 1;
+            // The row this hit deposits into: the patch's, or with split sides the side it
+            // arrived on (the side the walk goes on into, below).
+            let hit_row = sides.row(patch, || Arrival::of(direction, surfaces.surface(patch).normal));
             // Step 3 comes after the next ray: this hit's accumulators are requested from memory
             // now and added to once that ray is traced, when they have arrived (a classical
             // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
             // The next hit's surface is requested before that deposit, for the same reason.
-            let (hit_patch, hit_throughput) = (patch, throughput);
-            sums.prefetch(hit_patch, frames.clone());
+            let hit_throughput = throughput;
+            sums.prefetch(hit_row, frames.clone());
             let walks_on = 'bounce: {
                 let Draws { survival, spot, disk } = draws;
                 // Step 4: Russian roulette with q = max_c rho[c].
@@ -477,7 +492,10 @@ impl Renderer {
                 }
                 // The normal facing the side the walk arrived from, and its basis factor.
                 let (normal, factor) = (surface.normal, surface.basis_factor);
-                let (facing, factor) = if direction.dot(normal) < 0.0 { (normal, factor) } else { (-normal, -factor) };
+                let (facing, factor) = match Arrival::of(direction, normal) {
+                    Arrival::Front => (normal, factor),
+                    Arrival::Back => (-normal, -factor),
+                };
                 direction = lift_with(facing, factor, disk);
                 draws = Draws::new(&mut rng, self.settings.walk);
                 stats.rays_nearest += 1;
@@ -493,7 +511,7 @@ impl Renderer {
                 true
             };
             // Step 3: deposit the hit into every frame the path serves.
-            sums.deposit(hit_patch, first_frame, bases, hit_throughput, self.avx);
+            sums.deposit(hit_row, first_frame, bases, hit_throughput, self.avx);
             if !walks_on {
                 return;
             }
@@ -506,8 +524,9 @@ impl Renderer {
         &self.ray_planes[surface.plane as usize]
     }
 
-    /// Irradiance `H[k][i]` (W/m^2), frame-major `[(frame * patches + patch) * 3 + c]`, from the
-    /// summed deposits of all `n * N` paths (step 5 without the `rho`).
+    /// Irradiance `H[k][i]` (W/m^2), frame-major `[(frame * rows + row) * 3 + c]`, from the
+    /// summed deposits of all `n * N` paths (step 5 without the `rho`). A row is a patch, or
+    /// with `sides = "split"` one side of one ([`Renderer::rows`]).
     pub fn irradiance(&self, partial: &Partial) -> Vec<f64> {
         self.frame_major(partial, 0..self.frames(), |_, h| h)
     }
@@ -530,15 +549,16 @@ impl Renderer {
         frames: Range<usize>,
         value: impl Fn(f32, f64) -> T,
     ) -> Vec<T> {
-        let patches = self.patches();
-        assert!(partial.patches == patches && partial.is_full(self.frames()), "the outputs need every frame's sums");
+        let rows = self.rows();
+        assert!(partial.patches == rows && partial.is_full(self.frames()), "the outputs need every frame's sums");
         let unit = self.phi_ref / self.settings.paths as f64;
-        let mut out = vec![T::default(); frames.len() * patches * 3];
-        for (i, patch) in self.scene.patches.iter().enumerate() {
-            for (row, k) in frames.clone().enumerate() {
+        let mut out = vec![T::default(); frames.len() * rows * 3];
+        for i in 0..rows {
+            let patch = &self.scene.patches[self.settings.sides.patch_of(i).0];
+            for (line, k) in frames.clone().enumerate() {
                 for c in 0..3 {
                     let h = partial.units(i, k, c) * unit / patch.area;
-                    out[(row * patches + i) * 3 + c] = value(patch.reflectance[c], h);
+                    out[(line * rows + i) * 3 + c] = value(patch.reflectance[c], h);
                 }
             }
         }

@@ -119,7 +119,7 @@ async fn run_async(
     renderer: &Renderer,
     options: &Options,
 ) -> Result<(Partial, Report), String> {
-    let (patches, frames) = (renderer.patches(), renderer.frames());
+    let (patches, frames) = (renderer.rows(), renderer.frames());
     let total = frames as u64 * job.paths;
     let plan = render::plan(total, options.batch_size);
     let key = PlanKey {

@@ -13,6 +13,7 @@ use super::{MixtureScratch, Renderer, Scratch};
 use crate::accum::TraceStats;
 use crate::bvh::ShadowTarget;
 use crate::light::Light;
+use crate::sides::Arrival;
 use glam::DVec3;
 use std::ops::{Range, RangeInclusive};
 
@@ -94,6 +95,15 @@ fn columns<'a, T>(columns: &'a [Vec<T>; 3], range: &Range<usize>, len: usize) ->
     [rows(&columns[0]), rows(&columns[1]), rows(&columns[2])]
 }
 
+/// What a pilot of reuse paths measured ([`Renderer::mixture_pilot`]).
+#[derive(Clone, Debug)]
+pub struct MixturePilot {
+    /// The mixture overlap per frame.
+    pub overlap: Vec<f64>,
+    /// Shadow rays per pilot path (escaped paths included, with none).
+    pub shadow_rays_per_path: f64,
+}
+
 /// A path's first hit `y`: the path's pose `j` and light point `(s, t)`, the hit point, the
 /// patch it lies on and the direction the path arrived in (which decides the side of the patch
 /// the walk goes on into). The reuse weights depend on nothing else.
@@ -104,38 +114,6 @@ pub struct FirstHit {
     pub point: glam::Vec3,
     pub patch: usize,
     pub direction: glam::Vec3,
-}
-
-/// The side of a patch a ray arrives on: the front is the side its normal points to (the OBJ
-/// winding's), reached by a ray against the normal. The walk reflects into the arrival side
-/// (`trace.rs`), and with `sides = "split"` deposits into that side's row.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Arrival {
-    Front,
-    Back,
-}
-
-impl Arrival {
-    /// The side a ray in `direction` reaches a patch of `normal` on: the walk's own test (the
-    /// same f32 operations, so the deposit's row, the reflection and the side rule agree).
-    #[inline(always)]
-    pub fn of(direction: glam::Vec3, normal: glam::Vec3) -> Arrival {
-        if direction.dot(normal) < 0.0 {
-            Arrival::Front
-        } else {
-            Arrival::Back
-        }
-    }
-
-    /// +1 on the front, -1 on the back: a ray from `x` reaches `y` on this side where
-    /// `(y - x) . normal * sign < 0`.
-    #[inline(always)]
-    fn sign(self) -> f64 {
-        match self {
-            Arrival::Front => 1.0,
-            Arrival::Back => -1.0,
-        }
-    }
 }
 
 impl Renderer {
@@ -282,6 +260,13 @@ impl Renderer {
     /// positions coincide; about `1/|T_k|` when they share nothing (reuse then only adds
     /// shadow rays).
     pub fn mixture_overlap(&self, pilot: u64) -> Vec<f64> {
+        self.mixture_pilot(pilot).overlap
+    }
+
+    /// [`Renderer::mixture_overlap`] and the shadow rays the pilot's paths cast, per path: the
+    /// same weights as the render's, side rule included, so positions a path cannot serve (the
+    /// other side of its first hit's plane, facing away) cost it nothing in the prediction.
+    pub fn mixture_pilot(&self, pilot: u64) -> MixturePilot {
         let n = self.frames();
         let pilot = pilot.min(self.settings.paths).max(1);
         let (mut sum, mut sum_sq) = (vec![0.0f64; n], vec![0.0f64; n]);
@@ -300,7 +285,7 @@ impl Renderer {
                 }
             }
         }
-        (0..n)
+        let overlap = (0..n)
             .map(|k| {
                 let paths = (self.techniques(k).count() as u64 * pilot) as f64;
                 if sum_sq[k] > 0.0 {
@@ -309,7 +294,8 @@ impl Renderer {
                     0.0
                 }
             })
-            .collect()
+            .collect();
+        MixturePilot { overlap, shadow_rays_per_path: stats.rays_shadow as f64 / (n as u64 * pilot) as f64 }
     }
 }
 
