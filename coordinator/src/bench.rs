@@ -16,6 +16,7 @@
 
 use rayon::prelude::*;
 use relight_engine::bvh::{PacketScratch, Plane, ShadowTarget, Visits};
+use relight_engine::sides::Arrival;
 use relight_engine::rng::{Stream, StreamKind};
 use relight_engine::sampling::cosine_hemisphere;
 use relight_engine::Renderer;
@@ -120,7 +121,8 @@ fn rate(threads: usize, count: usize, query: &(dyn Fn(usize) -> bool + Sync)) ->
 }
 
 /// The reuse loop's shadow rays: per first hit `y` of a light path from the middle position,
-/// the segments to the same light point at the other positions facing `y`.
+/// the segments to the same light point at the other positions facing `y` and on the side of
+/// `y`'s plane the path arrived on (the side rule: the reuse loop casts no others).
 struct ShadowSets {
     vertices: Vec<(glam::Vec3, usize)>,
     targets: Vec<Vec<ShadowTarget>>,
@@ -140,8 +142,14 @@ fn make_shadow_sets(renderer: &Renderer, count: usize) -> ShadowSets {
         let direction = cosine_hemisphere(poses[j].normal, &mut rng);
         let Some(hit) = renderer.accel.nearest(x, direction, &sets.light_planes[j]) else { continue };
         let y = x + direction * hit.distance;
+        let normal = renderer.scene.patches[hit.patch as usize].normal;
+        let arrival = Arrival::of(direction, normal);
+        let serves = |m: usize| {
+            let d = y - poses[m].point(s, t);
+            d.dot(poses[m].normal) > 0.0 && Arrival::of(d, normal) == arrival
+        };
         let targets = (0..poses.len())
-            .filter(|&m| m != j && (y - poses[m].point(s, t)).dot(poses[m].normal) > 0.0)
+            .filter(|&m| m != j && serves(m))
             .map(|m| ShadowTarget { point: poses[m].point(s, t), plane: m as u32 })
             .collect();
         sets.vertices.push((y, hit.patch as usize));

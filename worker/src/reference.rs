@@ -9,6 +9,11 @@
 //!   system with patch-averaged form factors `F_ij = 1/A_i int_{A_i} F(y -> P_j) dy`, solved by
 //!   Gauss–Seidel iteration.
 //!
+//! Receivers are two-sided: a point's form factor and direct term count the light arriving on
+//! both sides of its patch, which is the one value per patch of `sides = "one"`. Split sides
+//! (`sides.rs`) would need each side's half-space alone; studies refuse them rather than compare
+//! them with this.
+//!
 //! Accuracy: the inner integral is exact; the outer one is a centroid rule on `m^2`
 //! sub-triangles per fan triangle, `m` growing as patches get close. [`FormFactors::row_sum_error`]
 //! states it: in a closed convex room every row must sum to 1. None of this knows about
