@@ -16,9 +16,9 @@
 
 use rayon::prelude::*;
 use relight_engine::bvh::{PacketScratch, Plane, ShadowTarget, Visits};
-use relight_engine::sides::Arrival;
 use relight_engine::rng::{Stream, StreamKind};
 use relight_engine::sampling::cosine_hemisphere;
+use relight_engine::sides::Arrival;
 use relight_engine::Renderer;
 use serde::Serialize;
 use std::path::Path;
