@@ -419,3 +419,28 @@ fn mutated_inputs_never_panic() {
     }
     assert!(failures > 500, "the mutations should break most inputs ({failures} errors)");
 }
+
+#[test]
+fn unknown_sides() {
+    let job = job_with("seed = 1\n", "seed = 1\nsides = \"both\"\n");
+    Case::new("sides", &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml:5:", "both", "one", "split"]);
+}
+
+/// A study of a job with split sides is refused with one line naming the job and the fix: its
+/// references are one value per patch.
+#[test]
+fn a_study_of_split_sides_is_refused() {
+    let job = job_with("seed = 1\n", "seed = 1\nsides = \"split\"\n");
+    let case = Case::new("study-sides", &job, GOOD_OBJ, GOOD_MTL);
+    let study = "job = \"job.toml\"\nreference = \"solve\"\npaths = [10]\nframes = [1]\n";
+    std::fs::write(case.dir.join("study.toml"), study).unwrap();
+    let output = Command::new(binary("relight"))
+        .args(["study", case.dir.join("study.toml").to_str().unwrap(), "--quiet", "--out"])
+        .arg(case.dir.join("out"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "{stderr}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
+    assert!(stderr.contains("job.toml") && stderr.contains("sides = \"one\""), "{stderr}");
+}
