@@ -222,6 +222,30 @@ fn classical_through_workers_reproduces_the_in_process_render() {
     assert!(inproc == cluster, "classical: radiosity.npy differs through workers");
 }
 
+/// The shipped two-rooms job (windowed reuse, W = 4; split sides: twice the rows) through
+/// workers gives the in-process bits. Its one-face wall and doorway give windowed weights that
+/// add up to more than 1 over a path's frames, which the coordinator's plausibility bound
+/// refused as forged before it allowed the window's frames per hit.
+#[test]
+fn windowed_split_sides_through_workers_reproduce_the_in_process_render() {
+    let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/two_rooms/job.toml");
+    let render = |dir: &Path, extra: &[&str]| {
+        let output = Command::new(binary("relight"))
+            .args(["render", job.to_str().unwrap(), "--quiet", "--paths", "1000", "--out"])
+            .arg(dir.join("out"))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!stderr.contains("refused"), "{stderr}");
+        std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+    };
+    let inproc = render(&scratch("two-rooms-a"), &[]);
+    let cluster = render(&scratch("two-rooms-b"), &["--local-workers", "2", "--batch-size", "3000"]);
+    assert!(inproc == cluster, "two rooms: radiosity.npy differs through workers");
+}
+
 #[test]
 fn serve_with_separate_workers_and_a_late_joiner() {
     let dir = scratch("serve");

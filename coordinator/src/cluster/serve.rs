@@ -174,6 +174,7 @@ async fn run_async(
     let mut state =
         State::new(scheduler, sum, plan.clone(), spans, job_reply(bundle, job, options.batch_size, total), log);
     state.verbose = !quiet;
+    state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
 
     let std_listener =

@@ -49,6 +49,9 @@ pub struct State {
     pub log: Box<dyn Fn(String) + Send + Sync>,
     /// Whether routine events (joins) are logged too.
     pub verbose: bool,
+    /// What a hit's deposits can add up to over the frames, in whole units
+    /// (`Renderer::most_weight_per_hit`), for the plausibility bound.
+    pub weight_per_hit: u64,
     submits: Semaphore,
 }
 
@@ -75,6 +78,7 @@ impl State {
             meters: Meters::default(),
             log,
             verbose: true,
+            weight_per_hit: 1,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
         }
     }
@@ -102,7 +106,7 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(&partial, range.end - range.start)?;
+        check_plausible(&partial, range.end - range.start, self.weight_per_hit)?;
         let digest = partial.digest();
         let mut scheduler = self.scheduler();
         let mut sum = self.sum.lock().expect("sum lock poisoned");
@@ -229,17 +233,18 @@ impl Coordinator for Service {
 }
 
 /// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most
-/// one unit over every frame (weights are a partition of unity; powers are relative to the
-/// largest), so a channel's total is at most `(hits + frames) * 2^FRACTION_BITS` (rounding
-/// included); hits are at most `paths * MAX_BOUNCES`.
-fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
+/// `weight_per_hit` units over every frame (one for classical and full reuse, whose weights of
+/// a path sum to 1; the window's frames for windowed reuse; powers are relative to the
+/// largest), so a channel's total is at most `(hits * weight_per_hit + frames) * 2^FRACTION_BITS`
+/// (rounding included); hits are at most `paths * MAX_BOUNCES`.
+fn check_plausible(partial: &Partial, paths: u64, weight_per_hit: u64) -> Result<(), String> {
     let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
-    let bound = (stats.hits as u128 + partial.frames as u128) * unit;
+    let bound = (stats.hits as u128 * weight_per_hit as u128 + partial.frames as u128) * unit;
     for channel in 0..3 {
         let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
         if total > bound {

@@ -12,6 +12,7 @@ use super::Settings;
 use super::{MixtureScratch, Renderer, Scratch};
 use crate::accum::TraceStats;
 use crate::bvh::ShadowTarget;
+use crate::job::Method;
 use crate::light::Light;
 use crate::sides::Arrival;
 use glam::DVec3;
@@ -254,6 +255,19 @@ impl Renderer {
         k.saturating_sub(reach)..=(k + reach).min(n - 1)
     }
 
+    /// The most a hit's deposits can add up to over the frames, in units of the hit's own
+    /// classical deposit: 1 for classical and full reuse (the weights (4) of a path sum to 1
+    /// over the frames), but up to the `2W + 1` frames a path serves with windowed reuse, whose
+    /// weights sum to 1 per frame over its techniques, not per path over its frames (positions
+    /// `j - 1` and `j + 1` seeing `y` well and `j` barely give both frames a weight near 1).
+    pub fn most_weight_per_hit(&self) -> u64 {
+        let n = self.frames();
+        match (self.settings.method, self.settings.window) {
+            (Method::Reuse, Some(w)) if (w as usize) < n - 1 => (2 * w as u64 + 1).min(n as u64),
+            _ => 1,
+        }
+    }
+
     /// Mixture overlap per frame from a pilot of `pilot` paths per position (first hits only,
     /// sequential, so deterministic): the effective sample size `(sum w)^2 / sum w^2` of frame
     /// `k`'s weights, as a fraction of the pilot paths of its techniques `T_k`. 1 when the
@@ -302,7 +316,6 @@ impl Renderer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::job::Method;
 
     /// [`Renderer::mixture_weights`] against the formula spelled out one position at a time, in
     /// f64 with `DVec3` operations and a single-ray occlusion test per position: the same
