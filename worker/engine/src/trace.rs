@@ -24,7 +24,7 @@
 
 use crate::accum::{Accumulate, Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
-use crate::job::{Method, WalkMode};
+use crate::job::{Job, Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind, StreamPrefix};
 use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
@@ -61,6 +61,21 @@ pub struct Settings {
     pub window: Option<u32>,
     /// One accumulator row per patch, or one per side (`sides.rs`).
     pub sides: Sides,
+}
+
+/// Here rather than in `job.rs`, so that the estimator depends on the job file and not the reverse.
+impl Job {
+    /// What the estimator needs of the job.
+    pub fn settings(&self) -> Settings {
+        Settings {
+            method: self.method,
+            paths: self.paths,
+            seed: self.seed,
+            walk: self.walk,
+            window: self.reuse_window,
+            sides: self.sides,
+        }
+    }
 }
 
 /// A scene, its BVH and light, ready to trace paths. Tracing is pure: the same ids give the
