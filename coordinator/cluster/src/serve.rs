@@ -102,7 +102,7 @@ async fn run_async(
     renderer: &Renderer,
     options: &Options,
 ) -> Result<(Partial, Report), String> {
-    let (patches, frames) = (renderer.patches(), renderer.frames());
+    let (patches, frames) = (renderer.rows(), renderer.frames());
     let total = frames as u64 * job.paths;
     let plan = render::plan(total, options.batch_size);
     let key = PlanKey {
@@ -157,6 +157,7 @@ async fn run_async(
     let mut state =
         State::new(scheduler, sum, plan.clone(), spans, job_reply(bundle, job, options.batch_size, total), log);
     state.verbose = !quiet;
+    state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
 
     let std_listener =
