@@ -30,20 +30,33 @@ impl Case {
         self.expect_error_with(&[], needles)
     }
 
+    /// Runs `relight render JOB FLAGS` within [`TIME_LIMIT`] and [`MEMORY_LIMIT`] (an input that
+    /// would take the machine down fails the test instead) and checks the refusal as above.
     fn expect_error_with(&self, flags: &[&str], needles: &[&str]) {
-        let output = Command::new(binary("relight"))
+        let mut command = Command::new(binary("relight"));
+        command
             .args(["render", self.dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
             .arg(self.dir.join("out"))
-            .args(flags)
-            .output()
-            .expect("run relight (built by `cargo test --workspace`)");
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert_eq!(output.status.code(), Some(2), "exit code for {needles:?}; stderr: {stderr}");
-        assert!(!stderr.contains("panicked"), "panic: {stderr}");
-        assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
-        for needle in needles {
-            assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
-        }
+            .args(flags);
+        expect_refusal(&mut command, needles);
+    }
+}
+
+/// Seconds and bytes of address space a bad input may cost before it is refused.
+const TIME_LIMIT: u64 = 60;
+const MEMORY_LIMIT: u64 = 4 << 30;
+
+/// Runs `command` bounded and checks: exit 2, exactly one stderr line, no panic, and that the
+/// line contains every `needle`.
+fn expect_refusal(command: &mut Command, needles: &[&str]) {
+    let run = run_bounded(command, TIME_LIMIT, MEMORY_LIMIT);
+    let stderr = &run.stderr;
+    assert!(!run.timed_out, "still running after {TIME_LIMIT} s for {needles:?}; stderr: {stderr}");
+    assert_eq!(run.code, Some(2), "exit code for {needles:?}; stderr: {stderr}");
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
+    for needle in needles {
+        assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
     }
 }
 
@@ -418,4 +431,78 @@ fn mutated_inputs_never_panic() {
         }
     }
     assert!(failures > 500, "the mutations should break most inputs ({failures} errors)");
+}
+
+/// A vector of the job is exactly three numbers: a fourth was dropped without a word (and two
+/// refused), in every vector key.
+#[test]
+fn vectors_of_other_than_three_numbers_are_refused() {
+    for (from, to, key, count) in [
+        ("u = [0.2, 0.0, 0.0]", "u = [0.2, 0.0, 0.0, 9.0]", "light.u", "got 4 numbers"),
+        ("v = [0.0, 0.0, 0.2]", "v = [0.0, 0.2]", "light.v", "got 2 numbers"),
+        ("power = [10.0, 10.0, 10.0]", "power = [10.0, 10.0, 10.0, 10.0]", "light.power", "got 4 numbers"),
+        ("[[0.5, 0.9, 0.5]]", "[[0.5, 0.9, 0.5, 1.0]]", "light.positions[0]", "got 4 numbers"),
+        (
+            "[[0.5, 0.9, 0.5]]",
+            "[[0.5, 0.9, 0.5]]\n[camera]\neye = [0.5, 0.5, -1, 2]\nlook_at = [0.5, 0.5, 0]",
+            "camera.eye",
+            "got 4 numbers",
+        ),
+    ] {
+        let case =
+            Case::new(&format!("vector-{}", key.replace(['[', ']', '.'], "")), &job_with(from, to), GOOD_OBJ, GOOD_MTL);
+        case.expect_error(&["job.toml", key, count, "exactly three"]);
+    }
+}
+
+/// Inputs are read only from regular files: a scene that is a device never ends (it was read
+/// until memory ran out), a FIFO with no writer blocked forever, and a folder is no file.
+#[test]
+fn inputs_that_are_not_regular_files_are_refused() {
+    let case = Case::new("devices", &job_with("scene = \"room.obj\"", "scene = \"/dev/zero\""), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["/dev/zero", "not a regular file"]);
+    let obj = GOOD_OBJ.replace("mtllib room.mtl", "mtllib /dev/urandom");
+    Case::new("urandom", GOOD_JOB, &obj, GOOD_MTL).expect_error(&["room.obj:1:", "/dev/urandom", "not a regular file"]);
+    let fifo = Case::new("fifo", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    std::fs::remove_file(fifo.dir.join("room.obj")).unwrap();
+    let status = Command::new("mkfifo").arg(fifo.dir.join("room.obj")).status().expect("mkfifo (coreutils)");
+    assert!(status.success());
+    fifo.expect_error(&["room.obj", "not a regular file"]);
+    let folder = Case::new("folder", &job_with("scene = \"room.obj\"", "scene = \".\""), GOOD_OBJ, GOOD_MTL);
+    folder.expect_error(&["is a folder, not a regular file"]);
+}
+
+/// Each kind of input has a size cap, checked before the file is read whole: a job file of
+/// 17 MiB (a valid one: the rest is a comment) is refused.
+#[test]
+fn a_job_file_over_its_cap_is_refused() {
+    let job = format!("{GOOD_JOB}# {}\n", "x".repeat(17 << 20));
+    Case::new("bigjob", &job, GOOD_OBJ, GOOD_MTL)
+        .expect_error(&["job.toml", "17 MiB is more than a job file may be (16 MiB)"]);
+}
+
+/// An MTL that is not an MTL is refused, naming its line: the OBJ itself, the job file, bytes
+/// of a picture (each was read as a library without complaint, and gave no materials or black
+/// ones); a genuine MTL with the statements exporters write still loads.
+#[test]
+fn an_mtl_that_is_not_a_material_library_is_refused() {
+    let obj_as_mtl = GOOD_OBJ.replace("mtllib room.mtl", "mtllib room.obj");
+    Case::new("objmtl", GOOD_JOB, &obj_as_mtl, GOOD_MTL).expect_error(&["room.obj:1:", "`mtllib` is an OBJ statement"]);
+    let job_as_mtl = GOOD_OBJ.replace("mtllib room.mtl", "mtllib job.toml");
+    Case::new("jobmtl", GOOD_JOB, &job_as_mtl, GOOD_MTL)
+        .expect_error(&["job.toml:1:", "unknown MTL statement `scene`"]);
+    let picture = Case::new("pngmtl", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    std::fs::write(picture.dir.join("room.mtl"), b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR\0\0\x01\0").unwrap();
+    picture.expect_error(&["room.mtl:1:", "unknown MTL statement"]);
+    Case::new("nonewmtl", GOOD_JOB, GOOD_OBJ, "Kd 0.5 0.5 0.5\n").expect_error(&["room.mtl:1:", "before any `newmtl`"]);
+    Case::new("onlyskipped", GOOD_JOB, GOOD_OBJ, "Ns 10\nillum 2\n").expect_error(&["room.mtl:1:", "without `newmtl`"]);
+    let exported = "# Blender MTL File\nnewmtl white\nNs 250\nKa 1 1 1\nKd 0.5 0.5 0.5\nKs 0.5 0.5 0.5\nKe 0 0 0\nNi 1.45\nd 1\nillum 2\nmap_Bump -bm 1 n.png\nPr 0.5\nTf 1 1 1\n";
+    assert_eq!(Case::new("blendermtl", GOOD_JOB, GOOD_OBJ, exported).render().1["patches"], 1);
+}
+
+/// A patch_size that rounds to zero in f32 (where faces are split) is refused like zero.
+#[test]
+fn a_patch_size_that_rounds_to_zero_is_refused() {
+    let job = job_with("seed = 1\n", "seed = 1\npatch_size = 1e-50\n");
+    Case::new("patch0", &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml", "patch_size", "positive length"]);
 }

@@ -255,3 +255,58 @@ pub fn direct_reference(renderer: &Renderer) -> Vec<f64> {
     }
     expected
 }
+
+/// What a bounded run of a command gave ([`run_bounded`]).
+pub struct Bounded {
+    /// The exit code; None if a signal (or the time limit) ended it.
+    pub code: Option<i32>,
+    pub stdout: Vec<u8>,
+    pub stderr: String,
+    pub timed_out: bool,
+}
+
+/// Runs `command` with at most `seconds` of wall time and `memory` bytes of address space
+/// (`RLIMIT_AS`), so that an input that would take the machine down (an allocation of
+/// hundreds of gigabytes, a file that never ends) fails this run instead; stdout and stderr
+/// are captured.
+pub fn run_bounded(command: &mut std::process::Command, seconds: u64, memory: u64) -> Bounded {
+    use std::io::Read;
+    use std::os::unix::process::CommandExt;
+    let limit = libc::rlimit { rlim_cur: memory, rlim_max: memory };
+    // SAFETY: setrlimit is async-signal-safe and touches only the child.
+    unsafe {
+        command.pre_exec(move || match libc::setrlimit(libc::RLIMIT_AS, &limit) {
+            0 => Ok(()),
+            _ => Err(std::io::Error::last_os_error()),
+        });
+    }
+    let mut child = command
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start the command");
+    let (mut out, mut err) = (child.stdout.take().unwrap(), child.stderr.take().unwrap());
+    let stdout = std::thread::spawn(move || {
+        let mut bytes = Vec::new();
+        let _ = out.read_to_end(&mut bytes);
+        bytes
+    });
+    let stderr = std::thread::spawn(move || {
+        let mut bytes = Vec::new();
+        let _ = err.read_to_end(&mut bytes);
+        String::from_utf8_lossy(&bytes).into_owned()
+    });
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(seconds);
+    let (status, timed_out) = loop {
+        if let Some(status) = child.try_wait().expect("wait for the command") {
+            break (status, false);
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            break (child.wait().expect("wait for the command"), true);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    };
+    Bounded { code: status.code(), stdout: stdout.join().unwrap(), stderr: stderr.join().unwrap(), timed_out }
+}

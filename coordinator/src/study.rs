@@ -115,7 +115,7 @@ fn err(path: &Path, m: impl std::fmt::Display) -> String {
 }
 
 pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result<(), String> {
-    let text = std::fs::read_to_string(study_path).map_err(|e| err(study_path, format!("cannot read: {e}")))?;
+    let text = relight_engine::obj::read_text(study_path).map_err(|e| e.to_string())?;
     let file: StudyFile = toml::from_str(&text).map_err(|e| err(study_path, e.message().trim()))?;
     let job_path = study_path.parent().unwrap_or(Path::new(".")).join(&file.job);
     let bundle = Bundle::load(&job_path).map_err(|e| e.to_string())?;

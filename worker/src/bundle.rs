@@ -2,6 +2,7 @@
 //! embedded example, or (in a cluster) from the coordinator.
 
 use crate::error::{InputError, Result};
+use crate::files;
 use crate::job::Job;
 use crate::obj::{self, Material};
 use crate::scene::Scene;
@@ -35,7 +36,7 @@ impl Bundle {
         let job_text = obj::read_text(job_path)?;
         let job = Job::parse(job_path, &job_text)?;
         let mut files = BTreeMap::new();
-        let obj_text = obj::read_scene_text(&job.scene_path)?;
+        let obj_text = obj::read_scene_text(&job.scene_path, files::MAX_OBJ_BYTES, "OBJ file")?;
         let dir = job_path.parent().unwrap_or(Path::new("."));
         let obj_dir = Path::new(&job.scene).parent().unwrap_or(Path::new("")).to_path_buf();
         // Parse once with a loader that reads each MTL from disk, so the bundle holds exactly
@@ -43,7 +44,7 @@ impl Bundle {
         obj::parse_obj(&job.scene_path, &obj_text, &mut |name, line| {
             let relative = obj_dir.join(name).to_string_lossy().into_owned();
             let path = dir.join(&relative);
-            let text = obj::read_scene_text(&path).map_err(|e| {
+            let text = obj::read_scene_text(&path, files::MAX_MTL_BYTES, "MTL file").map_err(|e| {
                 InputError::line(
                     &job.scene_path,
                     line,

@@ -151,13 +151,13 @@ fn default_walk() -> WalkMode {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct LightFile {
-    u: [f64; 3],
-    v: [f64; 3],
-    power: [f64; 3],
-    positions: Option<Vec<[f64; 3]>>,
+    u: Vec<f64>,
+    v: Vec<f64>,
+    power: Vec<f64>,
+    positions: Option<Vec<Vec<f64>>>,
     path: Option<PathFile>,
     /// Power per frame (replaces `power` frame by frame): a light that dims.
-    powers: Option<Vec<[f64; 3]>>,
+    powers: Option<Vec<Vec<f64>>>,
     /// A light that turns: rotated about `axis` (through its centre) from 0 at the first frame
     /// to `degrees` at the last, evenly.
     turn: Option<TurnFile>,
@@ -166,25 +166,25 @@ struct LightFile {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct TurnFile {
-    axis: [f64; 3],
+    axis: Vec<f64>,
     degrees: f64,
 }
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PathFile {
-    from: [f64; 3],
-    to: [f64; 3],
+    from: Vec<f64>,
+    to: Vec<f64>,
     frames: i64,
 }
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CameraFile {
-    eye: [f64; 3],
-    look_at: [f64; 3],
+    eye: Vec<f64>,
+    look_at: Vec<f64>,
     #[serde(default = "default_up")]
-    up: [f64; 3],
+    up: Vec<f64>,
     #[serde(default = "default_fov")]
     fov_y_deg: f64,
     #[serde(default = "default_side")]
@@ -195,8 +195,8 @@ struct CameraFile {
     shading: Shading,
 }
 
-fn default_up() -> [f64; 3] {
-    [0.0, 1.0, 0.0]
+fn default_up() -> Vec<f64> {
+    vec![0.0, 1.0, 0.0]
 }
 fn default_fov() -> f64 {
     40.0
@@ -224,7 +224,8 @@ impl Job {
         }
         let patch_size = match file.patch_size {
             None => None,
-            Some(size) if size.is_finite() && size > 0.0 => Some(size as f32),
+            // Patches are split in f32: a size that rounds to 0 or infinity is no size.
+            Some(size) if (size as f32).is_finite() && size as f32 > 0.0 => Some(size as f32),
             Some(size) => return Err(key("patch_size", format!("{size}: use a positive length in scene units"))),
         };
         let light = light_from_file(path, &file.light)?;
@@ -304,19 +305,32 @@ fn toml_error(path: &Path, text: &str, error: &toml::de::Error) -> InputError {
     InputError::new(path, location, format!("{message}{fix}"))
 }
 
-fn vec3(path: &Path, key: &str, value: [f64; 3]) -> Result<Vec3> {
-    if value.iter().all(|c| c.is_finite() && c.abs() < 1e30) {
-        Ok(Vec3::new(value[0] as f32, value[1] as f32, value[2] as f32))
+/// A vector of the job: exactly three finite numbers (a fourth was once dropped without a word).
+fn triple(path: &Path, key: &str, value: &[f64]) -> Result<[f64; 3]> {
+    let Ok(xyz) = <[f64; 3]>::try_from(value) else {
+        let count = match value.len() {
+            1 => "1 number".to_string(),
+            n => format!("{n} numbers"),
+        };
+        return Err(InputError::key(path, key, format!("got {count}: give exactly three, [x, y, z]")));
+    };
+    if xyz.iter().all(|c| c.is_finite() && c.abs() < 1e30) {
+        Ok(xyz)
     } else {
         Err(InputError::key(path, key, format!("{value:?} is not finite: use ordinary numbers")))
     }
 }
 
+fn vec3(path: &Path, key: &str, value: &[f64]) -> Result<Vec3> {
+    let [x, y, z] = triple(path, key, value)?;
+    Ok(Vec3::new(x as f32, y as f32, z as f32))
+}
+
 fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
     let key = |k: &str, m: String| InputError::key(path, k, m);
-    let u = vec3(path, "light.u", file.u)?;
-    let v = vec3(path, "light.v", file.v)?;
-    let power = vec3(path, "light.power", file.power)?;
+    let u = vec3(path, "light.u", &file.u)?;
+    let v = vec3(path, "light.v", &file.v)?;
+    let power = vec3(path, "light.power", &file.power)?;
     if power.min_element() < 0.0 {
         return Err(key("light.power", format!("{:?} is negative: power is W per channel, >= 0", file.power)));
     }
@@ -337,15 +351,21 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
         (Some(list), None) => list
             .iter()
             .enumerate()
-            .map(|(i, p)| Ok((vec3(path, &format!("light.positions[{i}]"), *p)?, glam::DVec3::from_array(*p))))
+            .map(|(i, p)| {
+                let key = format!("light.positions[{i}]");
+                Ok((vec3(path, &key, p)?, glam::DVec3::from_array(triple(path, &key, p)?)))
+            })
             .collect::<Result<Vec<_>>>()?,
         (None, Some(p)) => {
             if p.frames < 1 || p.frames as usize > MAX_FRAMES {
                 return Err(key("light.path.frames", format!("{}: use 1 to {MAX_FRAMES} frames", p.frames)));
             }
-            let from = vec3(path, "light.path.from", p.from)?;
-            let to = vec3(path, "light.path.to", p.to)?;
-            let exact = (glam::DVec3::from_array(p.from), glam::DVec3::from_array(p.to));
+            let from = vec3(path, "light.path.from", &p.from)?;
+            let to = vec3(path, "light.path.to", &p.to)?;
+            let exact = (
+                glam::DVec3::from_array(triple(path, "light.path.from", &p.from)?),
+                glam::DVec3::from_array(triple(path, "light.path.to", &p.to)?),
+            );
             let n = p.frames as usize;
             let at = |k: usize| {
                 if n == 1 {
@@ -370,7 +390,7 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
             .iter()
             .enumerate()
             .map(|(k, p)| {
-                let p = vec3(path, &format!("light.powers[{k}]"), *p)?;
+                let p = vec3(path, &format!("light.powers[{k}]"), p)?;
                 if p.min_element() < 0.0 {
                     return Err(key(&format!("light.powers[{k}]"), "is negative: power is W per channel, >= 0".into()));
                 }
@@ -384,7 +404,7 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
     let turn = match &file.turn {
         None => None,
         Some(t) => {
-            let axis = vec3(path, "light.turn.axis", t.axis)?;
+            let axis = vec3(path, "light.turn.axis", &t.axis)?;
             if !(axis.length() > 0.0) || !t.degrees.is_finite() {
                 return Err(key("light.turn", "give a non-zero `axis` and a finite `degrees`".into()));
             }
@@ -413,8 +433,8 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
 
 fn camera_from_file(path: &Path, file: &CameraFile) -> Result<Camera> {
     let key = |k: &str, m: String| InputError::key(path, k, m);
-    let (eye, look_at) = (vec3(path, "camera.eye", file.eye)?, vec3(path, "camera.look_at", file.look_at)?);
-    let up = vec3(path, "camera.up", file.up)?;
+    let (eye, look_at) = (vec3(path, "camera.eye", &file.eye)?, vec3(path, "camera.look_at", &file.look_at)?);
+    let up = vec3(path, "camera.up", &file.up)?;
     let forward = look_at - eye;
     if !(forward.length() > 0.0) {
         return Err(key("camera.look_at", "equals camera.eye: look at a point away from the eye".into()));
@@ -433,8 +453,8 @@ fn camera_from_file(path: &Path, file: &CameraFile) -> Result<Camera> {
         }
     };
     Ok(Camera {
-        eye: glam::DVec3::from_array(file.eye),
-        look_at: glam::DVec3::from_array(file.look_at),
+        eye: glam::DVec3::from_array(triple(path, "camera.eye", &file.eye)?),
+        look_at: glam::DVec3::from_array(triple(path, "camera.look_at", &file.look_at)?),
         up,
         fov_y_deg: file.fov_y_deg as f32,
         width: side("camera.width", file.width)?,

@@ -5,7 +5,8 @@
 //! either the classical estimator or the paper's path reuse (see `../shared/METHOD.md`).
 //!
 //! Map (one concept per file):
-//! - [`error`]: one-line input errors naming file, line or key.
+//! - [`error`]: one-line input errors naming file, line or key; [`files`]: reading them (regular
+//!   files only, each kind with a size cap).
 //! - [`job`]: the job file, validated; [`bundle`]: a job and its files as text (disk, embedded, wire).
 //! - [`obj`]: the OBJ/MTL reader.
 //! - [`scene`]: patches, their validation and `patch_size` splitting.
@@ -27,6 +28,7 @@ pub mod accum;
 pub mod bundle;
 pub mod bvh;
 pub mod error;
+pub mod files;
 pub mod job;
 pub mod light;
 pub mod obj;

@@ -3,9 +3,11 @@
 //! relight needs only positions, polygonal faces and a diffuse reflectance per face, and it
 //! must name the exact line of any problem, so it reads the format itself rather than through a
 //! general mesh loader. Statements read: `v`, `f`, `usemtl`, `mtllib`; ignored: `vn`, `vt`, `vp`,
-//! `o`, `g`, `s`, `l`, `p`. MTL: `newmtl`, `Kd`; every other MTL statement is ignored.
+//! `o`, `g`, `s`, `l`, `p`. MTL: `newmtl`, `Kd`; the other material statements are skipped, and a
+//! file with statements of no material library is refused.
 
 use crate::error::{InputError, Result};
+use crate::files;
 use glam::{DVec3, Vec3};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -84,24 +86,30 @@ const DISPLAY_STATEMENTS: [&str; 19] = [
 const FREE_FORM_STATEMENTS: [&str; 14] =
     ["cstype", "deg", "bmat", "step", "curv", "curv2", "surf", "parm", "trim", "hole", "scrv", "sp", "end", "con"];
 
-/// Reads a whole UTF-8 text file (a job), mapping I/O failures to a one-line error. A leading
-/// byte-order mark, which Windows editors write, is dropped.
+/// Reads a whole UTF-8 text file (a job, at most [`files::MAX_JOB_BYTES`]), mapping I/O
+/// failures to a one-line error. A leading byte-order mark, which Windows editors write, is dropped.
 pub fn read_text(path: &Path) -> Result<String> {
-    let text = String::from_utf8(read_bytes(path)?).map_err(|e| {
+    let bytes = files::read_capped(path, files::MAX_JOB_BYTES, "job file")?;
+    let text = String::from_utf8(bytes).map_err(|e| {
         InputError::file(path, format!("not UTF-8 text (byte {}): save it as UTF-8", e.utf8_error().valid_up_to()))
     })?;
     Ok(without_bom(&text).to_string())
 }
 
-/// Reads a whole OBJ or MTL file as text. Exporters still write Latin-1 or other 8-bit text
-/// (in comments, or in names, which OBJ and MTL then spell alike), so bytes that are not UTF-8
-/// become U+FFFD instead of an error: the statements relight reads are ASCII.
-pub fn read_scene_text(path: &Path) -> Result<String> {
-    Ok(without_bom(&String::from_utf8_lossy(&read_bytes(path)?)).to_string())
-}
-
-fn read_bytes(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| InputError::file(path, format!("cannot read file: {e}")))
+/// Reads a whole OBJ or MTL file as text (at most `cap` bytes; `what` names it in errors).
+/// Exporters still write Latin-1 or other 8-bit text (in comments, or in names, which OBJ and
+/// MTL then spell alike), so bytes that are not UTF-8 become U+FFFD instead of an error: the
+/// statements relight reads are ASCII.
+pub fn read_scene_text(path: &Path, cap: u64, what: &str) -> Result<String> {
+    let bytes = files::read_capped(path, cap, what)?;
+    let mut text = match String::from_utf8(bytes) {
+        Ok(text) => text,
+        Err(e) => String::from_utf8_lossy(e.as_bytes()).into_owned(),
+    };
+    if text.starts_with('\u{feff}') {
+        text.drain(..'\u{feff}'.len_utf8());
+    }
+    Ok(text)
 }
 
 fn without_bom(text: &str) -> &str {
@@ -262,35 +270,100 @@ fn parse_face<'a>(
     Ok(indices)
 }
 
-/// Parses MTL text: `newmtl NAME` then `Kd r g b` (or one grey value).
+/// MTL statements skipped (matched without regard to case, as exporters vary it): the format's
+/// other colours, exponents, transparency and illumination model, its bump and reflection maps,
+/// and the PBR extension. Any `map_...` texture statement is skipped too (`map_Kd` with a note).
+const MTL_SKIPPED: [&str; 24] = [
+    "Ka",
+    "Ks",
+    "Ke",
+    "Km",
+    "Tf",
+    "Tr",
+    "d",
+    "Ns",
+    "Ni",
+    "Nv",
+    "illum",
+    "sharpness",
+    "bump",
+    "disp",
+    "decal",
+    "refl",
+    "norm",
+    "Pr",
+    "Pm",
+    "Ps",
+    "Pc",
+    "Pcr",
+    "aniso",
+    "anisor",
+];
+
+/// OBJ statements: in an MTL file they mean `mtllib` names something else (often the OBJ itself).
+const OBJ_ONLY: [&str; 6] = ["v", "f", "usemtl", "mtllib", "vt", "vn"];
+
+/// Parses MTL text: `newmtl NAME` then `Kd r g b` (or one grey value); the other material
+/// statements ([`MTL_SKIPPED`], `map_...`) are skipped. A file with an OBJ statement, any other
+/// statement, or statements but no `newmtl` is not a material library and is refused, naming
+/// the line (it was read as one without complaint, giving black materials or none).
 pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {
     let mut materials: Vec<Material> = Vec::new();
+    let mut first_statement = None;
     for (index, raw) in text.lines().enumerate() {
         let line = index + 1;
         let err = |msg: String| InputError::line(path, line, msg);
         let content = raw.split('#').next().unwrap_or("").trim();
         let mut words = content.split_whitespace();
-        match words.next() {
-            Some("newmtl") => {
+        let Some(keyword) = words.next() else {
+            continue;
+        };
+        first_statement.get_or_insert(line);
+        match keyword {
+            "newmtl" => {
                 let name = rest_of_line(content, "newmtl");
                 if name.is_empty() {
                     return Err(err("`newmtl` without a name".into()));
                 }
                 materials.push(Material { name: name.to_string(), ..Material::default() });
             }
-            Some("Kd") => {
+            "Kd" => {
                 let material = materials.last_mut().ok_or_else(|| err("`Kd` before any `newmtl`".into()))?;
                 material.reflectance = Some(parse_reflectance(words).map_err(err)?);
             }
             // Ke 0 0 0 is many exporters' default: only an emission above zero is worth a note.
-            Some("Ke") if words.any(|w| w.parse::<f32>().is_ok_and(|v| v > 0.0)) => {
+            "Ke" if words.any(|w| w.parse::<f32>().is_ok_and(|v| v > 0.0)) => {
                 ignore(&mut materials, "its `Ke` emission is ignored (the job's [light] is relight's only emitter)")
             }
-            Some("map_Kd") => ignore(&mut materials, "its `map_Kd` texture is ignored (relight uses `Kd` alone)"),
-            _ => {}
+            "map_Kd" => ignore(&mut materials, "its `map_Kd` texture is ignored (relight uses `Kd` alone)"),
+            skipped if is_skipped_mtl_statement(skipped) => {}
+            obj if OBJ_ONLY.contains(&obj) || DISPLAY_STATEMENTS.contains(&obj) => {
+                return Err(err(format!(
+                    "`{obj}` is an OBJ statement: this is not a material library (does `mtllib` name the OBJ itself?)"
+                )))
+            }
+            other => {
+                return Err(err(format!(
+                "unknown MTL statement `{}`: relight reads newmtl and Kd and skips Ka, Ks, Ns, d, illum, map_... and \
+                     the other material statements; is this file a material library?",
+                other.chars().take(40).collect::<String>()
+            )))
+            }
         }
     }
-    Ok(materials)
+    match first_statement {
+        Some(line) if materials.is_empty() => Err(InputError::line(
+            path,
+            line,
+            "a material library without `newmtl`: each material starts with `newmtl NAME`".to_string(),
+        )),
+        _ => Ok(materials),
+    }
+}
+
+fn is_skipped_mtl_statement(keyword: &str) -> bool {
+    let texture = keyword.get(..4).is_some_and(|prefix| prefix.eq_ignore_ascii_case("map_"));
+    texture || MTL_SKIPPED.iter().any(|s| s.eq_ignore_ascii_case(keyword))
 }
 
 /// Notes on the material being read (the last one) something its MTL asks for in vain.

@@ -6,10 +6,15 @@ use tonic::{Request, Status};
 /// Shortest token accepted.
 pub const MIN_TOKEN_BYTES: usize = 16;
 
-/// Reads a token file (surrounding whitespace ignored).
+/// Largest token file read.
+pub const MAX_TOKEN_FILE_BYTES: u64 = 64 << 10;
+
+/// Reads a token file (surrounding whitespace ignored): a regular file of at most
+/// [`MAX_TOKEN_FILE_BYTES`].
 pub fn read_token(path: &std::path::Path) -> Result<String, String> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read the token file: {e}", path.display()))?;
+    let bytes = relight_engine::files::read_capped(path, MAX_TOKEN_FILE_BYTES, "token file")
+        .map_err(|e| format!("{e} (the token file)"))?;
+    let text = String::from_utf8_lossy(&bytes);
     let token = text.trim().to_string();
     if token.len() < MIN_TOKEN_BYTES || token.contains(char::is_whitespace) {
         return Err(format!(

@@ -90,8 +90,11 @@ pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) 
     }
 }
 
+/// Largest certificate or key file (PEM) read.
+const MAX_PEM_BYTES: u64 = 1 << 20;
+
 fn read_pem(path: &Path) -> Result<Vec<u8>, String> {
-    std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))
+    relight_engine::files::read_capped(path, MAX_PEM_BYTES, "PEM file").map_err(|e| e.to_string())
 }
 
 fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {

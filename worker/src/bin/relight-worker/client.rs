@@ -52,8 +52,12 @@ fn fatal(status: &Status) -> Option<Failure> {
     }
 }
 
+/// Largest token or PEM file read: regular files only ([`relight_engine::files`]).
+const MAX_SECRET_FILE_BYTES: u64 = 1 << 20;
+
 fn read_file(path: &std::path::Path) -> Result<Vec<u8>, Failure> {
-    std::fs::read(path).map_err(|e| fail(2, format!("{}: cannot read: {e}", path.display())))
+    relight_engine::files::read_capped(path, MAX_SECRET_FILE_BYTES, "token or PEM file")
+        .map_err(|e| fail(2, e.to_string()))
 }
 
 fn endpoint(args: &Args) -> Result<Endpoint, Failure> {
@@ -194,8 +198,7 @@ enum SessionEnd {
 }
 
 pub async fn run(args: Args) -> Result<(), Failure> {
-    let token = std::fs::read_to_string(&args.token_file)
-        .map_err(|e| fail(2, format!("{}: cannot read the token file: {e}", args.token_file.display())))?;
+    let token = String::from_utf8_lossy(&read_file(&args.token_file)?).into_owned();
     let value = format!("Bearer {}", token.trim()).parse::<MetadataValue<_>>().map_err(|_| {
         fail(2, format!("{}: the token has characters not allowed in a header", args.token_file.display()))
     })?;
