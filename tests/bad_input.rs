@@ -506,3 +506,60 @@ fn a_patch_size_that_rounds_to_zero_is_refused() {
     let job = job_with("seed = 1\n", "seed = 1\npatch_size = 1e-50\n");
     Case::new("patch0", &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml", "patch_size", "positive length"]);
 }
+
+/// A `patch_size` far below the scene's size is refused before a face is split, naming the
+/// key, the patch count and a size that fits: 1e-9 panicked (capacity overflow), 1e-6 aborted
+/// allocating 240 GB, 1e-4 grew until killed (here: until the test's 4 GiB limit).
+#[test]
+fn a_patch_size_far_below_the_scene_is_refused_before_splitting() {
+    for (size, count) in [("1e-9", "1.00e18 patches"), ("1e-6", "1.00e12 patches"), ("1e-4", "100000000 patches")] {
+        let job = job_with("seed = 1\n", &format!("seed = 1\npatch_size = {size}\n"));
+        let case = Case::new(&format!("tiny{size}"), &job, GOOD_OBJ, GOOD_MTL);
+        case.expect_error(&["job.toml: key `patch_size`", count, "more than the 20000000 relight takes", "or more"]);
+    }
+}
+
+/// Every size a job implies is checked against the machine's memory before it is allocated:
+/// a sum of 100,000 frames x 1,000,000 patches (2.2 TiB), the pictures of 100 frames of
+/// 16,384 x 16,384 pixels (the view alone 60 GiB), and, with RELIGHT_MEMORY_LIMIT, a job just
+/// larger than the limit; each is one line naming the key, the size and the fix.
+#[test]
+fn a_job_larger_than_memory_is_refused_before_allocating() {
+    let long = job_with(
+        "positions = [[0.5, 0.9, 0.5]]",
+        "path = { from = [0.4, 0.9, 0.5], to = [0.6, 0.9, 0.5], frames = 100000 }",
+    )
+    .replace("seed = 1\n", "seed = 1\npatch_size = 0.001\n")
+    .replace("paths = 10", "paths = 1");
+    Case::new("hugesum", &long, GOOD_OBJ, GOOD_MTL).expect_error(&[
+        "job.toml: key `light`: the sums of 100000 frames x 1000000 patches (x 3 channels x 8 bytes) a thread holds",
+        "2.2 TiB",
+        "more than the",
+        "use fewer frames",
+    ]);
+    let positions = format!("positions = [{}]", vec!["[0.5, 0.9, 0.5]"; 100].join(", "));
+    let camera = "[camera]\neye = [0.5, 0.5, -1]\nlook_at = [0.5, 0.5, 0]\nwidth = 16384\nheight = 16384";
+    let job = job_with("positions = [[0.5, 0.9, 0.5]]", &format!("{positions}\n{camera}"));
+    Case::new("hugepictures", &job, GOOD_OBJ, GOOD_MTL)
+        .expect_error(&["key `camera`: 100 pictures of 16384 x 16384 pixels", "use a smaller camera.width"]);
+    let limited = Case::new("limit", &job_with("seed = 1\n", "seed = 1\npatch_size = 0.01\n"), GOOD_OBJ, GOOD_MTL);
+    let mut command = Command::new(binary("relight"));
+    command
+        .args(["render", limited.dir.join("job.toml").to_str().unwrap(), "--quiet", "--threads", "1", "--out"])
+        .arg(limited.dir.join("out"));
+    expect_refusal(
+        command.env("RELIGHT_MEMORY_LIMIT", "4M"),
+        &["key `patch_size`: the scene's 10000 patches and their BVH", "more than the 4 MiB RELIGHT_MEMORY_LIMIT"],
+    );
+    assert!(limited.render().1["patches"] == 10000, "the same job renders without the limit");
+}
+
+/// `--threads` and `--local-workers` are bounded (4 per core, at most 1024 and 64): 100,000
+/// threads started hundreds and hung; 100,000 local workers started 1,500 processes.
+#[test]
+fn threads_and_local_workers_are_bounded() {
+    let case = Case::new("threads", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    case.expect_error_with(&["--threads", "100000"], &["--threads 100000: use 1 to", "per core"]);
+    case.expect_error_with(&["--local-workers", "100000"], &["--local-workers 100000: use 0 to", "relight serve"]);
+    case.expect_error_with(&["--threads", "0"], &["--threads 0: use 1 to"]);
+}

@@ -4,7 +4,7 @@
 use crate::output::{self, RunSummary, Timings};
 use crate::{cluster, render};
 use clap::{Parser, Subcommand};
-use relight_engine::{Bundle, Method, Overrides, ENGINE_VERSION};
+use relight_engine::{budget, Bundle, Method, Overrides, ENGINE_VERSION};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -85,14 +85,15 @@ pub struct JobArgs {
 struct RenderArgs {
     #[command(flatten)]
     job: JobArgs,
-    /// Threads (default: all cores). The output bits do not depend on it.
+    /// Threads (default: all cores; at most 4 per core, and 1024). The output bits do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
     /// Path ids per batch (default: the whole job in-process, about 64 batches with workers).
     /// The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
-    /// Trace in this many local `relight-worker` processes on loopback instead of in-process.
+    /// Trace in this many local `relight-worker` processes on loopback instead of in-process
+    /// (at most 4 per core, and 64).
     #[arg(long, default_value_t = 0)]
     local_workers: usize,
 }
@@ -153,11 +154,8 @@ pub fn main() -> i32 {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
-        Command::Study(args) => {
-            let threads =
-                args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            crate::study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
-        }
+        Command::Study(args) => threads(args.threads)
+            .and_then(|threads| crate::study::run(&args.study, &args.out, threads, args.quiet).map_err(Failure::Input)),
     };
     match result {
         Ok(()) => 0,
@@ -183,11 +181,20 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
     Ok((bundle, job))
 }
 
-/// The scene and renderer of a job, with load and BVH timings.
-fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
+/// How a run holds sums given its job and patch count ([`budget::Run`]), for the size check.
+type RunOf<'a> = &'a dyn Fn(&relight_engine::Job, u128) -> budget::Run;
+
+/// The scene and renderer of a job, with load and BVH timings; the job is refused before its
+/// faces are split unless what `run_of` holds fits this machine.
+fn build(
+    args: &JobArgs,
+    run_of: RunOf,
+) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
     let start = Instant::now();
     let (bundle, job) = load_job(args)?;
-    let scene = bundle.scene(&job)?;
+    let memory = budget::Memory::available();
+    let scene =
+        bundle.scene_within(&job, &mut |patches| budget::check(&job, patches, &run_of(&job, patches), memory))?;
     let load = start.elapsed().as_secs_f64();
     let bvh_start = Instant::now();
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), job.settings());
@@ -207,23 +214,46 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
 /// The default batch size with workers: about 64 batches, but never so small that returning a
 /// result (`patches x frames x 3` values) costs more than tracing it (at least one path per 16
 /// values), and at least one chunk.
-fn cluster_batch_size(renderer: &relight_engine::Renderer) -> u64 {
-    let values = (renderer.patches() * renderer.frames() * 3) as u64;
-    renderer.total_paths().div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
+fn cluster_batch_size(job: &relight_engine::Job, patches: u128) -> u64 {
+    let total = job.frames() as u64 * job.paths;
+    let values = (patches * job.frames() as u128 * 3).min(u64::MAX as u128) as u64;
+    total.div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
+}
+
+/// `--threads`, checked ([`budget::check_threads`]); by default every core.
+fn threads(flag: Option<usize>) -> Result<usize, Failure> {
+    budget::check_threads("--threads", flag.unwrap_or_else(budget::cores)).map_err(Failure::Input)
+}
+
+/// What a coordinator holds: the sum, the results it receives at once, the pictures.
+fn coordinator_holds(batch_paths: u64) -> budget::Holder {
+    let receiving = cluster::service::MAX_CONCURRENT_SUBMITS;
+    budget::Holder { threads: 0, batch_paths, sum: true, receiving, pictures: true }
 }
 
 fn run_render(args: RenderArgs) -> Result<(), Failure> {
     let start = Instant::now();
-    let (bundle, job, renderer, mut timings) = build(&args.job)?;
-    let threads = match positive("--threads", args.threads.map(|t| t as u64))? {
-        Some(t) => t as usize,
-        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+    let threads = threads(args.threads)?;
+    let local_workers = budget::check_local_workers(args.local_workers).map_err(Failure::Input)?;
+    let batch_flag = positive("--batch-size", args.batch_size)?;
+    let worker_threads = args.threads.unwrap_or((budget::cores() / local_workers.max(1)).max(1));
+    let run_of = |job: &relight_engine::Job, patches: u128| match local_workers {
+        0 => {
+            let total = job.frames() as u64 * job.paths;
+            budget::Run::in_process(threads, batch_flag.unwrap_or(total), total)
+        }
+        workers => {
+            let batch = batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches));
+            let worker = budget::Run::worker(worker_threads, batch).main;
+            budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+        }
     };
+    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let out = &args.job.out;
     create_out(out)?;
     let total = renderer.total_paths();
-    let (partial, batch_size, cluster_report) = if args.local_workers > 0 {
-        let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
+    let (partial, batch_size, cluster_report) = if local_workers > 0 {
+        let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
@@ -234,16 +264,15 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             checkpoint_every: std::time::Duration::from_secs(3600),
             resume: false,
             quiet: args.job.quiet,
-            local_workers: args.local_workers,
-            worker_threads: args.threads,
+            local_workers,
+            worker_threads: Some(worker_threads),
             metrics: None,
         };
         let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
         timings.trace = report.trace_seconds;
         (sum, batch_size, Some(report))
     } else {
-        let batch_size =
-            positive("--batch-size", args.batch_size)?.unwrap_or_else(|| render::default_batch_size(total));
+        let batch_size = batch_flag.unwrap_or_else(|| render::default_batch_size(total));
         let (partial, trace) =
             render::trace_all(&renderer, threads, batch_size, !args.job.quiet).map_err(Failure::Other)?;
         timings.trace = trace;
@@ -255,7 +284,12 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
-    let (bundle, job, renderer, mut timings) = build(&args.job)?;
+    let batch_flag = positive("--batch-size", args.batch_size)?;
+    let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
+        main: coordinator_holds(batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches))),
+        ..budget::Run::default()
+    };
+    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
     create_out(out)?;
@@ -266,7 +300,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds")))
         }
     };
-    let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
+    let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -461,7 +495,7 @@ fn run_bench(args: BenchArgs) -> Result<(), Failure> {
         quiet: true,
         json: true,
     };
-    let (_, _, renderer, _) = build(&job_args)?;
+    let (_, _, renderer, _) = build(&job_args, &|_, _| budget::Run::scene_only())?;
     let report = crate::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));
     Ok(())

@@ -1,6 +1,7 @@
 //! A job and every file it needs, as text: the unit a render reads, whether from disk, from the
 //! embedded example, or (in a cluster) from the coordinator.
 
+use crate::budget;
 use crate::error::{InputError, Result};
 use crate::files;
 use crate::job::Job;
@@ -84,8 +85,21 @@ impl Bundle {
             .ok_or_else(|| InputError::file(path, "not in the job's bundle: check the file name"))
     }
 
-    /// Builds the patches of `job`'s scene from the bundle's texts.
+    /// Builds the patches of `job`'s scene from the bundle's texts, once their count is known to
+    /// fit the patch limit and the machine's memory for the scene alone ([`crate::budget`]).
     pub fn scene(&self, job: &Job) -> Result<Scene> {
+        self.scene_for(job, &budget::Run::scene_only())
+    }
+
+    /// [`Bundle::scene`], refused before the faces are split unless the job fits `run` (its
+    /// sums, threads, pictures and local workers) on this machine.
+    pub fn scene_for(&self, job: &Job, run: &budget::Run) -> Result<Scene> {
+        let memory = budget::Memory::available();
+        self.scene_within(job, &mut |patches| budget::check(job, patches, run, memory))
+    }
+
+    /// [`Bundle::scene`] with `fits(patches)` asked before the faces are split.
+    pub fn scene_within(&self, job: &Job, fits: &mut dyn FnMut(u128) -> Result<()>) -> Result<Scene> {
         let obj_text = self.text(&job.scene, &job.scene_path)?;
         let obj_dir = Path::new(&job.scene).parent().unwrap_or(Path::new("")).to_path_buf();
         let mesh = obj::parse_obj(&job.scene_path, obj_text, &mut |name, line| -> Result<Vec<Material>> {
@@ -100,7 +114,7 @@ impl Bundle {
             })?;
             obj::parse_mtl(&path, text)
         })?;
-        Scene::from_obj(&mesh, job.patch_size)
+        Scene::from_obj_within(&mesh, job.patch_size, fits)
     }
 
     /// SHA-256 of the texts (job text, then each file's name and text, in name order, each

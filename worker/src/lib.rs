@@ -9,6 +9,8 @@
 //!   files only, each kind with a size cap).
 //! - [`job`]: the job file, validated; [`bundle`]: a job and its files as text (disk, embedded, wire).
 //! - [`obj`]: the OBJ/MTL reader.
+//! - [`budget`]: what a job costs (patches, sums, threads, pictures, processes), checked against
+//!   stated limits and the machine's memory before any of it is allocated.
 //! - [`scene`]: patches, their validation and `patch_size` splitting.
 //! - [`light`]: the rectangular emitter's pose per frame.
 //! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
@@ -25,6 +27,7 @@
 //! no clock, thread id or global RNG reaches it, and merging is exact integer addition.
 
 pub mod accum;
+pub mod budget;
 pub mod bundle;
 pub mod bvh;
 pub mod error;

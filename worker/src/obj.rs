@@ -148,6 +148,10 @@ pub fn parse_obj(
                         "face before any `usemtl`: add `usemtl NAME` (a material of the MTL) above it".into()
                     ));
                 };
+                // Each face is at least one patch: more could never render, and would only fill memory.
+                if mesh.faces.len() >= crate::scene::MAX_PATCHES {
+                    return Err(err(format!("more than {} faces: use a simpler scene", crate::scene::MAX_PATCHES)));
+                }
                 let vertices = parse_face(words, mesh.positions.len()).map_err(err)?;
                 mesh.faces.push(ObjFace { vertices, material, line });
             }

@@ -161,9 +161,28 @@ fn origin_of(exact: &[DVec3]) -> DVec3 {
     }
 }
 
+/// A face as validated, before `patch_size` splits it: the polygons it is traced as, and its
+/// reflectance.
+struct ValidFace {
+    pieces: Vec<Piece>,
+    reflectance: [f32; 3],
+    line: usize,
+}
+
 impl Scene {
-    /// Validates the OBJ's faces and turns them into patches.
+    /// Validates the OBJ's faces and turns them into patches (at most [`MAX_PATCHES`]).
     pub fn from_obj(mesh: &ObjMesh, patch_size: Option<f32>) -> Result<Scene> {
+        Scene::from_obj_within(mesh, patch_size, &mut |_| Ok(()))
+    }
+
+    /// [`Scene::from_obj`], asking `fits(patches)` before any face is split: the count is exact
+    /// ([`cell_count`] mirrors [`split_face`]), so a `patch_size` far below the scene's size is
+    /// refused before it allocates anything (`crate::budget`).
+    pub fn from_obj_within(
+        mesh: &ObjMesh,
+        patch_size: Option<f32>,
+        fits: &mut dyn FnMut(u128) -> Result<()>,
+    ) -> Result<Scene> {
         let origin = origin_of(&mesh.exact);
         let local: Vec<Vec3>;
         let positions = if origin == DVec3::ZERO {
@@ -172,42 +191,31 @@ impl Scene {
             local = mesh.exact.iter().map(|&v| (v - origin).as_vec3()).collect();
             &local
         };
-        // The scene's scale (its patches' bounds are its faces'), and a quarter of the rays'
-        // plane tolerance at that scale: a vertex `off` the mean plane may lie `2 off` from the
-        // plane through `v0` that the rays use, and that plane is rounded to f32.
-        let (lo, hi) = bounds(mesh.faces.iter().flat_map(|face| face.vertices.iter().map(|&v| positions[v])));
-        let flat = 0.25 * (PLANE_EPS * (hi - lo).length()) as f64;
-        let (mut patches, mut noted) = (Vec::new(), Vec::new());
-        let mut notes: Vec<String> = free_form_note(mesh).into_iter().collect();
-        for (index, face) in mesh.faces.iter().enumerate() {
-            let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
+        let (faces, notes) = validate_faces(mesh, positions, patch_size)?;
+        let count =
+            faces.iter().flat_map(|f| &f.pieces).map(|p| cell_count(p, patch_size)).fold(0, u128::saturating_add);
+        fits(count)?;
+        if count > MAX_PATCHES as u128 {
+            return Err(InputError::file(
+                &mesh.path,
+                format!("{count} patches, more than {MAX_PATCHES}: use a larger patch_size"),
+            ));
+        }
+        let mut patches = Vec::with_capacity(count as usize);
+        for (index, face) in faces.into_iter().enumerate() {
             let err = |m: String| InputError::line(&mesh.path, face.line, m);
-            let mut note = |what: String| notes.push(format!("{}:{}: {what}", mesh.path.display(), face.line));
-            let (pieces, shape) = pieces_of(corners, patch_size, flat).map_err(err)?;
-            if let Some(shape) = shape {
-                note(shape);
-            }
-            let material = &mesh.materials[face.material];
-            // What the material lacks or asks for in vain, noted at the first face using it.
-            if !noted.contains(&face.material) {
-                noted.push(face.material);
-                material_notes(material).for_each(&mut note);
-            }
-            let reflectance = material.reflectance.unwrap_or([0.0; 3]);
-            let cells = pieces.into_iter().flat_map(|piece| match piece.ears {
+            let cells = face.pieces.into_iter().flat_map(|piece| match piece.ears {
                 Some(_) => vec![piece],
                 None => split_face(&piece.corners, patch_size).into_iter().map(Piece::convex).collect(),
             });
             for cell in cells {
-                if patches.len() == MAX_PATCHES {
-                    return Err(err(format!("more than {MAX_PATCHES} patches: use a larger patch_size")));
-                }
                 // Cells of a valid face are valid; re-derive their plane from their own corners.
-                patches.push(make_patch(cell, reflectance, index).ok_or_else(|| {
+                patches.push(make_patch(cell, face.reflectance, index).ok_or_else(|| {
                     err("patch_size splits this face into cells too small to represent: use a larger patch_size".into())
                 })?);
             }
         }
+        assert_eq!(patches.len() as u128, count, "the patches counted before splitting are the patches made");
         Ok(Scene { origin, notes, ..Scene::from_patches(patches) })
     }
 
@@ -227,6 +235,54 @@ impl Scene {
         let weighted: f64 =
             self.patches.iter().map(|p| p.area * p.reflectance.iter().map(|&r| r as f64).sum::<f64>() / 3.0).sum();
         weighted / area
+    }
+}
+
+/// Every face checked and cut into the polygons it is traced as, with the scene's notes: what
+/// reading changed about a face, and what its material lacks (at the first face using it).
+fn validate_faces(
+    mesh: &ObjMesh,
+    positions: &[Vec3],
+    patch_size: Option<f32>,
+) -> Result<(Vec<ValidFace>, Vec<String>)> {
+    // The scene's scale (its patches' bounds are its faces'), and a quarter of the rays'
+    // plane tolerance at that scale: a vertex `off` the mean plane may lie `2 off` from the
+    // plane through `v0` that the rays use, and that plane is rounded to f32.
+    let (lo, hi) = bounds(mesh.faces.iter().flat_map(|face| face.vertices.iter().map(|&v| positions[v])));
+    let flat = 0.25 * (PLANE_EPS * (hi - lo).length()) as f64;
+    let (mut faces, mut noted) = (Vec::with_capacity(mesh.faces.len()), Vec::new());
+    let mut notes: Vec<String> = free_form_note(mesh).into_iter().collect();
+    for face in &mesh.faces {
+        let corners: Vec<Vec3> = face.vertices.iter().map(|&v| positions[v]).collect();
+        let err = |m: String| InputError::line(&mesh.path, face.line, m);
+        let mut note = |what: String| notes.push(format!("{}:{}: {what}", mesh.path.display(), face.line));
+        let (pieces, shape) = pieces_of(corners, patch_size, flat).map_err(err)?;
+        if let Some(shape) = shape {
+            note(shape);
+        }
+        let material = &mesh.materials[face.material];
+        // What the material lacks or asks for in vain, noted at the first face using it.
+        if !noted.contains(&face.material) {
+            noted.push(face.material);
+            material_notes(material).for_each(&mut note);
+        }
+        faces.push(ValidFace { pieces, reflectance: material.reflectance.unwrap_or([0.0; 3]), line: face.line });
+    }
+    Ok((faces, notes))
+}
+
+/// How many patches a piece becomes: one if it has ears, else the cells [`split_face`] cuts
+/// (the same counts, the same skipped fan triangles), counted without making them.
+fn cell_count(piece: &Piece, patch_size: Option<f32>) -> u128 {
+    let (Some(size), None) = (patch_size, &piece.ears) else {
+        return 1;
+    };
+    let c = &piece.corners;
+    match c.len() {
+        3 => triangle_cells(c[0], c[1], c[2], size).pow(2),
+        4 => cells(c[0].distance(c[1]), size).saturating_mul(cells(c[0].distance(c[3]), size)),
+        _ if diameter(c) <= size as f64 => 1,
+        _ => fan_triangles(c).map(|k| triangle_cells(c[0], c[k], c[k + 1], size).pow(2)).fold(0, u128::saturating_add),
     }
 }
 
@@ -435,8 +491,23 @@ fn make_patch(Piece { corners: vertices, ears }: Piece, reflectance: [f32; 3], f
     Some(Patch { vertices, ears, normal, offset, area, reflectance, face })
 }
 
-fn cells(length: f32, size: f32) -> usize {
-    ((length / size).ceil() as usize).max(1)
+/// Cells of `size` along an edge of `length` (at least one; saturating, never overflowing, for
+/// sizes far below the length: [`cell_count`] is asked before anything is split).
+fn cells(length: f32, size: f32) -> u128 {
+    (((length / size).ceil() as u64).max(1)) as u128
+}
+
+/// Cells along each edge of a triangle: those of its longest edge.
+fn triangle_cells(a: Vec3, b: Vec3, c: Vec3, size: f32) -> u128 {
+    cells(a.distance(b).max(b.distance(c)).max(c.distance(a)), size)
+}
+
+/// The fan triangles `(v0, v_k, v_k+1)` of a larger polygon that `patch_size` splits: a vertex
+/// on a straight edge next to `v0` makes one of no area, which none of its cells could be a
+/// patch of and which covers nothing, so it is skipped.
+fn fan_triangles(corners: &[Vec3]) -> impl Iterator<Item = usize> + '_ {
+    let straight = straight_tolerance(corners);
+    (1..corners.len() - 1).filter(move |&k| 2.0 * triangle_area(corners[0], corners[k], corners[k + 1]) > straight)
 }
 
 /// Splits one face into grid cells as documented at the top of this file.
@@ -451,19 +522,14 @@ fn split_face(corners: &[Vec3], patch_size: Option<f32>) -> Vec<Vec<Vec3>> {
             if diameter(corners) <= size as f64 {
                 return vec![corners.to_vec()];
             }
-            // A vertex on a straight edge next to `v0` makes a fan triangle of no area: none
-            // of its cells could be a patch, and it covers nothing.
-            let straight = straight_tolerance(corners);
-            (1..corners.len() - 1)
-                .filter(|&k| 2.0 * triangle_area(corners[0], corners[k], corners[k + 1]) > straight)
-                .flat_map(|k| split_triangle(corners[0], corners[k], corners[k + 1], size))
-                .collect()
+            fan_triangles(corners).flat_map(|k| split_triangle(corners[0], corners[k], corners[k + 1], size)).collect()
         }
     }
 }
 
 fn split_quad(q: &[Vec3], size: f32) -> Vec<Vec<Vec3>> {
-    let (m, k) = (cells(q[0].distance(q[1]), size), cells(q[0].distance(q[3]), size));
+    // Counted before splitting ([`cell_count`]): at most `MAX_PATCHES` cells.
+    let (m, k) = (cells(q[0].distance(q[1]), size) as usize, cells(q[0].distance(q[3]), size) as usize);
     let at = |i: usize, j: usize| {
         let (a, b) = (i as f32 / m as f32, j as f32 / k as f32);
         lerp(lerp(q[0], q[1], a), lerp(q[3], q[2], a), b)
@@ -490,8 +556,7 @@ fn lerp(a: Vec3, b: Vec3, s: f32) -> Vec3 {
 }
 
 fn split_triangle(a: Vec3, b: Vec3, c: Vec3, size: f32) -> Vec<Vec<Vec3>> {
-    let longest = a.distance(b).max(b.distance(c)).max(c.distance(a));
-    let m = cells(longest, size);
+    let m = triangle_cells(a, b, c, size) as usize;
     let at = |i: usize, j: usize| a + (b - a) * (i as f32 / m as f32) + (c - a) * (j as f32 / m as f32);
     let mut out = Vec::with_capacity(m * m);
     for j in 0..m {

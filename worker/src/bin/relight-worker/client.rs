@@ -2,7 +2,7 @@
 //! and submit until the coordinator says the job is done.
 
 use crate::Args;
-use relight_engine::{Bundle, Job, Method, Overrides, Partial, Renderer};
+use relight_engine::{budget, Bundle, Job, Method, Overrides, Partial, Renderer};
 use relight_proto::v1::coordinator_client::CoordinatorClient;
 use relight_proto::v1::{GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats};
 use relight_proto::{MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
@@ -120,7 +120,7 @@ struct Prepared {
     renderer: Arc<Renderer>,
 }
 
-fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
+fn prepare(reply: &JobReply, threads: usize) -> Result<Prepared, Failure> {
     let bundle = Bundle {
         job_path: reply.job_path.clone().into(),
         job_text: reply.job_text.clone(),
@@ -132,8 +132,11 @@ fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
     let mut job: Job = bundle.job().map_err(|e| fail(1, format!("the coordinator's job is invalid here: {e}")))?;
     let method = reply.method.as_deref().map(str::parse::<Method>).transpose().map_err(|e| fail(1, e))?;
     job.apply(&Overrides { method, paths: reply.paths, seed: reply.seed }).map_err(|e| fail(1, e))?;
-    let renderer = relight_engine::prepare(&bundle, &job)
-        .map_err(|e| fail(1, format!("the coordinator's scene is invalid here: {e}")))?;
+    // Refused before the faces are split if this worker's partial sums cannot fit its memory.
+    let scene = bundle
+        .scene_for(&job, &budget::Run::worker(threads, reply.batch_size))
+        .map_err(|e| fail(1, format!("the coordinator's job cannot be traced here: {e}")))?;
+    let renderer = Renderer::new(scene, job.light.clone(), job.settings());
     if renderer.total_paths() != reply.total_paths {
         return Err(fail(
             4,
@@ -203,7 +206,8 @@ pub async fn run(args: Args) -> Result<(), Failure> {
         fail(2, format!("{}: the token has characters not allowed in a header", args.token_file.display()))
     })?;
     let bearer = Bearer(value);
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let threads =
+        budget::check_threads("--threads", args.threads.unwrap_or_else(budget::cores)).map_err(|e| fail(2, e))?;
     let pool =
         Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| fail(1, e.to_string()))?);
     let mut cache: Option<Prepared> = None;
@@ -274,8 +278,9 @@ async fn session(
     *last_answer = Instant::now();
     if cache.as_ref().map(|p| &p.hash) != Some(&registered.content_hash) {
         let reply = client.get_job(with_deadline(GetJobRequest { worker_id: worker })).await?.into_inner();
-        let prepared =
-            tokio::task::spawn_blocking(move || prepare(&reply)).await.map_err(|e| Status::internal(e.to_string()))?;
+        let prepared = tokio::task::spawn_blocking(move || prepare(&reply, threads))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
         *cache = Some(prepared.map_err(|f| Status::failed_precondition(f.message))?);
     }
     let renderer = cache.as_ref().expect("prepared above").renderer.clone();

@@ -19,7 +19,8 @@ pub struct Args {
     /// File holding the shared token.
     #[arg(long)]
     pub token_file: PathBuf,
-    /// Threads to trace with (default: all cores). Results do not depend on it.
+    /// Threads to trace with (default: all cores; at most 4 per core, and 1024). Results do not
+    /// depend on it.
     #[arg(long)]
     pub threads: Option<usize>,
     /// CA certificate (PEM) to verify the coordinator's TLS certificate.

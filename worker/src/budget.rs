@@ -1,0 +1,387 @@
+//! What a job costs, computed before it is paid: the patches a `patch_size` makes, the bytes of
+//! the sum (patches x frames x 3 x 8), of every thread's partial sums, of the pictures and of
+//! local worker processes, checked against stated limits and the machine's memory before any of
+//! it is allocated. A job that does not fit gets one line naming the key, the size it implies
+//! and the fix (`patch_size` 1e-6 once aborted allocating 240 GB; 1e-4 grew until killed).
+
+use crate::error::{InputError, Result};
+use crate::files::human_bytes;
+use crate::job::{Job, Method};
+use crate::scene::MAX_PATCHES;
+
+/// Bytes per patch of the scene, its BVH with the build's scratch, and the walk's tables: 550
+/// measured at the peak of a 1,002,506-patch scene's BVH build (538.8 MiB with one frame on one
+/// thread), and a margin.
+pub const SCENE_BYTES_PER_PATCH: u128 = 640;
+/// One accumulator: a patch's three channels in one frame, a `u64` each.
+pub const ACCUMULATOR_BYTES: u128 = 24;
+/// Per camera pixel: the view's 2 x 2 supersamples, what each sees (36 bytes) and its ray (24).
+pub const VIEW_BYTES_PER_PIXEL: u128 = 4 * 60;
+/// Per pixel and frame: the picture (12 bytes), its emitter mask (1) and its value among those
+/// the exposure's percentile is taken of (4); every frame is held until the exposure is known.
+pub const FRAME_BYTES_PER_PIXEL: u128 = 17;
+/// The memory a run may take where the machine's is unknown (no `/proc/meminfo`).
+pub const DEFAULT_MEMORY_LIMIT: u64 = 16 << 30;
+/// Most threads a process traces with, whatever the machine: a multiple of the cores beyond
+/// which more threads add only memory (each holds partial sums of its own).
+pub const MAX_THREADS: usize = 1024;
+/// Threads per core at most (tracing is CPU-bound: more never ran faster).
+pub const THREADS_PER_CORE: usize = 4;
+/// Most local worker processes (`relight render --local-workers`).
+pub const MAX_LOCAL_WORKERS: usize = 64;
+
+/// The cores this process may use.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+/// Most threads: [`THREADS_PER_CORE`] per core, at least 4, at most [`MAX_THREADS`].
+pub fn max_threads() -> usize {
+    (THREADS_PER_CORE * cores()).clamp(4, MAX_THREADS)
+}
+
+/// Most local workers: [`THREADS_PER_CORE`] per core, at least 4, at most [`MAX_LOCAL_WORKERS`].
+pub fn max_local_workers() -> usize {
+    (THREADS_PER_CORE * cores()).clamp(4, MAX_LOCAL_WORKERS)
+}
+
+/// A `--threads` value, checked: 1 to [`max_threads`].
+pub fn check_threads(flag: &str, threads: usize) -> std::result::Result<usize, String> {
+    let most = max_threads();
+    if (1..=most).contains(&threads) {
+        Ok(threads)
+    } else {
+        Err(format!(
+            "{flag} {threads}: use 1 to {most} ({THREADS_PER_CORE} per core of this machine's {}, at most {MAX_THREADS})",
+            cores()
+        ))
+    }
+}
+
+/// A `--local-workers` value, checked: 0 to [`max_local_workers`].
+pub fn check_local_workers(workers: usize) -> std::result::Result<usize, String> {
+    let most = max_local_workers();
+    if workers <= most {
+        Ok(workers)
+    } else {
+        Err(format!(
+            "--local-workers {workers}: use 0 to {most} ({THREADS_PER_CORE} per core of this machine's {}, at most \
+             {MAX_LOCAL_WORKERS}); to use more machines, run `relight serve` and start workers there",
+            cores()
+        ))
+    }
+}
+
+/// The frames the sum holds at once. Today every frame, whatever the method: the in-process
+/// render and the coordinator sum into patches x frames. A sum that streams frames (classical
+/// and windowed reuse hold only the span not yet finished) changes this function alone, and
+/// [`frames_fix`] with it.
+pub fn frames_held(job: &Job) -> usize {
+    job.frames()
+}
+
+/// What to do about a sum of too many frames ([`frames_held`]).
+fn frames_fix() -> &'static str {
+    "use fewer frames (render the animation as several jobs) or a larger patch_size"
+}
+
+/// The most frames a batch of `batch_paths` consecutive path ids deposits into (its partial
+/// sums' span, `Renderer::frame_span`): the positions it starts from, widened by what their
+/// paths reach (none for classical, the window for windowed reuse, every frame for full reuse).
+pub fn batch_span(job: &Job, batch_paths: u64) -> usize {
+    let n = job.frames();
+    let positions = (batch_paths.div_ceil(job.paths).saturating_add(1)).min(n as u64) as usize;
+    let reach = match job.method {
+        Method::Classical => 0,
+        Method::Reuse => job.reuse_window.map_or(n, |w| (w as usize).min(n)),
+    };
+    (positions + 2 * reach).min(n)
+}
+
+/// How one process of a run holds sums and pictures.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Holder {
+    /// Threads tracing, each with partial sums of its own.
+    pub threads: usize,
+    /// Path ids per batch (the span of a partial sum follows from it, [`batch_span`]).
+    pub batch_paths: u64,
+    /// Whether it holds the whole sum besides its threads' partials.
+    pub sum: bool,
+    /// Results it receives at once (a coordinator: `service::MAX_CONCURRENT_SUBMITS`).
+    pub receiving: usize,
+    /// Whether it draws the job's pictures.
+    pub pictures: bool,
+}
+
+/// What a run holds on this machine: its main process and its local workers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Run {
+    pub main: Holder,
+    pub local_workers: usize,
+    pub worker: Holder,
+}
+
+impl Run {
+    /// One process that traces `total_paths` on `threads` threads in batches of `batch_paths`:
+    /// the first batch's partial sums become the sum, so it holds one more only with more batches.
+    pub fn in_process(threads: usize, batch_paths: u64, total_paths: u64) -> Run {
+        let sum = batch_paths < total_paths;
+        let main = Holder { threads, batch_paths, sum, receiving: 0, pictures: true };
+        Run { main, ..Run::default() }
+    }
+
+    /// A worker: the scene, and partial sums of `threads` threads plus the result it uploads
+    /// and that result's encoded copy.
+    pub fn worker(threads: usize, batch_paths: u64) -> Run {
+        Run { main: Holder { threads: threads + 2, batch_paths, ..Holder::default() }, ..Run::default() }
+    }
+
+    /// The least any run holds: the scene alone.
+    pub fn scene_only() -> Run {
+        Run::default()
+    }
+}
+
+/// The machine's memory available to a run, and where that figure comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Memory {
+    pub bytes: u64,
+    pub source: &'static str,
+}
+
+impl Memory {
+    /// `RELIGHT_MEMORY_LIMIT` (bytes, or with a K/M/G/T suffix, binary) if set; else the least
+    /// of Linux's `MemAvailable` and the cgroup's `memory.max` less `memory.current` (a
+    /// container's limit); else [`DEFAULT_MEMORY_LIMIT`].
+    pub fn available() -> Memory {
+        if let Some(bytes) = std::env::var("RELIGHT_MEMORY_LIMIT").ok().and_then(|v| parse_bytes(&v)) {
+            return Memory { bytes, source: "RELIGHT_MEMORY_LIMIT" };
+        }
+        let system = meminfo_available().map(|bytes| Memory { bytes, source: "available on this machine" });
+        let cgroup = cgroup_available().map(|bytes| Memory { bytes, source: "left under this container's memory.max" });
+        match (system, cgroup) {
+            (Some(a), Some(b)) => std::cmp::min_by_key(a, b, |m| m.bytes),
+            (a, b) => a.or(b).unwrap_or(Memory { bytes: DEFAULT_MEMORY_LIMIT, source: "relight's default limit" }),
+        }
+    }
+}
+
+/// `123`, `64K`, `512M`, `2G`, `1T` (binary units; a trailing `iB` or `B` is allowed).
+pub fn parse_bytes(text: &str) -> Option<u64> {
+    let text = text.trim();
+    let digits = text.trim_end_matches(|c: char| c.is_ascii_alphabetic());
+    let unit = text[digits.len()..].to_ascii_uppercase();
+    let shift = match unit.trim_end_matches("IB").trim_end_matches('B') {
+        "" => 0,
+        "K" => 10,
+        "M" => 20,
+        "G" => 30,
+        "T" => 40,
+        _ => return None,
+    };
+    digits.trim().parse::<u64>().ok()?.checked_mul(1 << shift)
+}
+
+fn meminfo_available() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    line.split_whitespace().nth(1)?.parse::<u64>().ok()?.checked_mul(1024)
+}
+
+fn cgroup_available() -> Option<u64> {
+    let max: u64 = std::fs::read_to_string("/sys/fs/cgroup/memory.max").ok()?.trim().parse().ok()?;
+    let current: u64 = std::fs::read_to_string("/sys/fs/cgroup/memory.current").ok()?.trim().parse().ok()?;
+    Some(max.saturating_sub(current))
+}
+
+/// The patches a `patch_size` makes, checked against [`MAX_PATCHES`] before any is made; the
+/// fix names the least `patch_size` that fits (cells per face fall with its square).
+pub fn check_patch_count(job: &Job, patches: u128) -> Result<()> {
+    if patches <= MAX_PATCHES as u128 {
+        return Ok(());
+    }
+    let count = format!("{} patches, more than the {MAX_PATCHES} relight takes", large(patches));
+    Err(match job.patch_size {
+        Some(size) => {
+            let least = size as f64 * (patches as f64 / MAX_PATCHES as f64).sqrt() * 1.05;
+            InputError::key(
+                &job.path,
+                "patch_size",
+                format!("{size} splits the scene into {count}: use {least:.2e} or more"),
+            )
+        }
+        None => InputError::file(&job.scene_path, format!("{count}: use a scene with fewer faces")),
+    })
+}
+
+/// One thing a run holds, what it is, the key that sets its size and the fix.
+struct Part {
+    bytes: u128,
+    key: String,
+    what: String,
+    fix: String,
+}
+
+/// Checks that `job`, split into `patches` patches, fits `run` on a machine with `memory`: one
+/// line naming the key of the largest thing held, its size, the total and the fix.
+pub fn check(job: &Job, patches: u128, run: &Run, memory: Memory) -> Result<()> {
+    check_patch_count(job, patches)?;
+    let parts = parts(job, patches, run);
+    let total: u128 = parts.iter().map(|p| p.bytes).sum();
+    if total <= memory.bytes as u128 {
+        return Ok(());
+    }
+    // The first of the largest: the sum before partial sums as large.
+    let largest = parts.iter().reduce(|a, b| if b.bytes > a.bytes { b } else { a }).expect("the scene is always held");
+    Err(InputError::key(
+        &job.path,
+        &largest.key,
+        format!(
+            "{}: {} of the {} this run needs, more than the {} {}: {}",
+            largest.what,
+            human_bytes(largest.bytes),
+            human_bytes(total),
+            human_bytes(memory.bytes as u128),
+            memory.source,
+            largest.fix
+        ),
+    ))
+}
+
+/// The bytes of a process holding `holder` and the scene, part by part.
+fn holder_parts(job: &Job, patches: u128, holder: &Holder, parts: &mut Vec<Part>) {
+    let frames = job.frames() as u128;
+    let scene_key = if job.patch_size.is_some() { "patch_size" } else { "scene" };
+    parts.push(Part {
+        bytes: patches * SCENE_BYTES_PER_PATCH,
+        key: scene_key.into(),
+        what: format!("the scene's {patches} patches and their BVH"),
+        fix: "use a larger patch_size or a scene with fewer faces".into(),
+    });
+    if holder.sum {
+        parts.push(Part {
+            bytes: patches * frames_held(job) as u128 * ACCUMULATOR_BYTES,
+            key: "light".into(),
+            what: format!("the sum of {frames} frames x {patches} patches (x 3 channels x 8 bytes)"),
+            fix: frames_fix().into(),
+        });
+    }
+    // One thread's sums no run can do without; then the other threads', and results received.
+    let span = batch_span(job, holder.batch_paths) as u128;
+    let sums = format!("{span} frames x {patches} patches (x 3 channels x 8 bytes)");
+    let partial = |count: u128, key: &str, what: String, fix: &str| Part {
+        bytes: count * patches * span * ACCUMULATOR_BYTES,
+        key: key.into(),
+        what,
+        fix: fix.into(),
+    };
+    if holder.threads > 0 {
+        parts.push(partial(1, "light", format!("the sums of {sums} a thread holds"), frames_fix()));
+    }
+    if holder.threads > 1 {
+        let more = holder.threads as u128 - 1;
+        let fix = "use fewer --threads (each holds sums of its own)";
+        parts.push(partial(more, "--threads", format!("the sums of {sums} {more} more threads hold"), fix));
+    }
+    if holder.receiving > 0 {
+        let count = holder.receiving as u128;
+        let what = format!("{count} results of {sums} received at once");
+        parts.push(partial(count, "--batch-size", what, "use a smaller --batch-size (a result is held whole)"));
+    }
+    if let Some(camera) = job.camera.as_ref().filter(|_| holder.pictures) {
+        let pixels = camera.width as u128 * camera.height as u128;
+        parts.push(Part {
+            bytes: pixels * (VIEW_BYTES_PER_PIXEL + frames * FRAME_BYTES_PER_PIXEL),
+            key: "camera".into(),
+            what: format!("{frames} pictures of {} x {} pixels", camera.width, camera.height),
+            fix: "use a smaller camera.width and camera.height, or fewer frames".into(),
+        });
+    }
+}
+
+/// A count as people read it: exact up to a billion, else to three digits (`1.68e20`).
+fn large(count: u128) -> String {
+    if count < 1_000_000_000 {
+        count.to_string()
+    } else {
+        format!("{:.2e}", count as f64)
+    }
+}
+
+fn parts(job: &Job, patches: u128, run: &Run) -> Vec<Part> {
+    let mut parts = Vec::new();
+    holder_parts(job, patches, &run.main, &mut parts);
+    if run.local_workers > 0 {
+        let mut each = Vec::new();
+        holder_parts(job, patches, &run.worker, &mut each);
+        let workers = run.local_workers as u128;
+        parts.push(Part {
+            bytes: workers * each.iter().map(|p| p.bytes).sum::<u128>(),
+            key: "--local-workers".into(),
+            what: format!("{workers} local workers (each the scene and {} partial sums)", run.worker.threads),
+            fix: "use fewer --local-workers or --threads".into(),
+        });
+    }
+    parts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(extra: &str, light: &str) -> Job {
+        let text = format!(
+            "scene = \"room.obj\"\npaths = 1000\n{extra}\n[light]\nu = [0.2, 0, 0]\nv = [0, 0, 0.2]\n\
+             power = [1, 1, 1]\n{light}\n"
+        );
+        Job::parse(std::path::Path::new("job.toml"), &text).unwrap()
+    }
+
+    const GIB: u64 = 1 << 30;
+
+    #[test]
+    fn sizes_follow_the_documented_formulas() {
+        let long = job("", "path = { from = [0, 0, 0], to = [1, 0, 0], frames = 100000 }");
+        let run = Run::in_process(1, 1000, 1000 * 100_000);
+        // 1,000,000 patches x 100,000 frames x 24 bytes = 2.2 TiB for the sum, as much for the
+        // partial sums of a batch of full reuse, and 610 MiB for the scene.
+        let e = check(&long, 1_000_000, &run, Memory { bytes: 64 * GIB, source: "test" }).unwrap_err().to_string();
+        assert!(e.starts_with("job.toml: key `light`: the sum of 100000 frames x 1000000 patches"), "{e}");
+        assert!(
+            e.contains("(x 3 channels x 8 bytes): 2.2 TiB of the 4.4 TiB this run needs, more than the 64 GiB test"),
+            "{e}"
+        );
+        assert!(check(&long, 10, &run, Memory { bytes: 64 * GIB, source: "test" }).is_ok());
+        let small = job("", "positions = [[0, 0, 0]]");
+        let threads = check(&small, 1_000_000, &Run::in_process(64, 1000, 1000), Memory { bytes: GIB, source: "test" });
+        assert!(threads.unwrap_err().to_string().contains(
+            "key `--threads`: the sums of 1 frames x 1000000 patches (x 3 channels x 8 bytes) 63 more threads hold"
+        ));
+    }
+
+    #[test]
+    fn a_batch_spans_its_positions_and_their_reach() {
+        let frames = "path = { from = [0, 0, 0], to = [1, 0, 0], frames = 50 }";
+        assert_eq!(batch_span(&job("method = \"classical\"", frames), 1000), 2);
+        assert_eq!(batch_span(&job("method = \"classical\"", frames), 50_000), 50);
+        assert_eq!(batch_span(&job("reuse_window = 3", frames), 2500), 4 + 6);
+        assert_eq!(batch_span(&job("", frames), 1), 50);
+    }
+
+    #[test]
+    fn too_many_patches_name_the_least_patch_size_that_fits() {
+        let e = check_patch_count(&job("patch_size = 1e-4", "positions = [[0, 0, 0]]"), 3 * 10u128.pow(13));
+        let message = e.unwrap_err().to_string();
+        assert!(message.starts_with("job.toml: key `patch_size`: 0.0001 splits the scene into 3.00e13 patches"));
+        assert!(message.contains("more than the 20000000 relight takes: use 1.29e-1 or more"), "{message}");
+    }
+
+    #[test]
+    fn byte_counts_parse_with_binary_units() {
+        assert_eq!(parse_bytes("123"), Some(123));
+        assert_eq!(parse_bytes("64M"), Some(64 << 20));
+        assert_eq!(parse_bytes("2GiB"), Some(2 << 30));
+        assert_eq!(parse_bytes("1 T"), Some(1 << 40));
+        assert_eq!(parse_bytes("lots"), None);
+    }
+}
