@@ -515,3 +515,334 @@ fn prometheus_metrics_are_served_on_the_opt_in_address() {
     assert!(coordinator.finish() == reference());
     assert_eq!(stderr_of(w).0, 0);
 }
+
+/// A checkpoint of a seed-7 run of the convex room (`--paths 12000 --batch-size 200`) killed
+/// with some batches summed and some not: made once, copied into each resume test's folder.
+fn seed_7_checkpoint() -> Vec<u8> {
+    static CHECKPOINT: Mutex<Option<Vec<u8>>> = Mutex::new(None);
+    let mut cached = CHECKPOINT.lock().unwrap();
+    cached
+        .get_or_insert_with(|| {
+            let dir = scratch("seed7");
+            let extra =
+                ["--seed", "7", "--batch-size", "200", "--checkpoint-seconds", "0.1", "--metrics", "127.0.0.1:0"];
+            let first = Coordinator::start(&dir, "127.0.0.1:0", &extra);
+            let mut w = first.worker(&[]);
+            first.wait_for_batches(5.0);
+            std::thread::sleep(Duration::from_millis(400)); // a checkpoint with those batches is written
+            assert!(first.metric("relight_batches_pending") > 0.0, "the job finished before it could be killed");
+            let bytes = std::fs::read(dir.join("out/checkpoint.bin")).expect("a checkpoint was written");
+            drop(first);
+            let _ = w.kill();
+            let _ = w.wait();
+            bytes
+        })
+        .clone()
+}
+
+/// A copy of the convex room's job folder with `edit` applied to each file's text.
+fn job_copy(dir: &Path, edit: impl Fn(&str, String) -> String) -> PathBuf {
+    let source = job().parent().unwrap().to_path_buf();
+    let target = dir.join("job");
+    std::fs::create_dir_all(&target).unwrap();
+    for name in ["job.toml", "room.obj", "room.mtl"] {
+        let text = std::fs::read_to_string(source.join(name)).unwrap();
+        std::fs::write(target.join(name), edit(name, text)).unwrap();
+    }
+    target.join("job.toml")
+}
+
+/// `relight serve JOB --resume FLAGS` on a copy of `checkpoint`, bounded; its exit code and stderr.
+fn resume_with(dir: &Path, job: &Path, checkpoint: &[u8], flags: &[&str]) -> (Option<i32>, String) {
+    std::fs::create_dir_all(dir.join("out")).unwrap();
+    std::fs::write(dir.join("out/checkpoint.bin"), checkpoint).unwrap();
+    let mut command = Command::new(binary("relight"));
+    command
+        .args(["serve", job.to_str().unwrap(), "--quiet", "--resume", "--listen", "127.0.0.1:0", "--token-file"])
+        .arg(dir.join("token"))
+        .arg("--out")
+        .arg(dir.join("out"))
+        .args(flags);
+    let run = relight_tests::run_bounded(&mut command, 30, 4 << 30);
+    assert!(!run.timed_out, "`serve --resume {flags:?}` was not refused within 30 s: {}", run.stderr);
+    (run.code, run.stderr)
+}
+
+/// Resuming the seed-7 checkpoint with `flags` on the job edited by `edit` is refused: exit 2,
+/// one line naming the option and both values (each once summed silently into a wrong result).
+fn expect_resume_refused(name: &str, edit: impl Fn(&str, String) -> String, flags: &[&str], needle: &str) {
+    let dir = scratch(name);
+    let job = job_copy(&dir, edit);
+    let mut all = vec!["--paths", PATHS, "--seed", "7", "--batch-size", "200"];
+    for pair in flags.chunks(2) {
+        let at = all.iter().position(|f| *f == pair[0]);
+        match at {
+            Some(i) => all[i + 1] = pair[1],
+            None => all.extend(pair),
+        }
+    }
+    let (code, stderr) = resume_with(&dir, &job, &seed_7_checkpoint(), &all);
+    assert_eq!(code, Some(2), "{stderr}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
+    assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
+    assert!(stderr.contains("or run without --resume to start over"), "{stderr}");
+}
+
+fn unchanged(_: &str, text: String) -> String {
+    text
+}
+
+fn in_job(from: &'static str, to: &'static str) -> impl Fn(&str, String) -> String {
+    move |name, text| if name == "job.toml" { text.replacen(from, to, 1) } else { text }
+}
+
+#[test]
+fn resume_with_another_seed_is_refused() {
+    let needle = "written with seed = 7, this run has seed = 8: rerun with --seed 7";
+    expect_resume_refused("resume-seed", unchanged, &["--seed", "8"], needle);
+}
+
+#[test]
+fn resume_with_another_method_is_refused() {
+    let needle = "written with method = reuse, this run has method = classical: rerun with --method reuse";
+    expect_resume_refused("resume-method", unchanged, &["--method", "classical"], needle);
+}
+
+#[test]
+fn resume_with_other_paths_is_refused() {
+    let needle = "written with paths = 12000, this run has paths = 12001: rerun with --paths 12000";
+    expect_resume_refused("resume-paths", unchanged, &["--paths", "12001"], needle);
+}
+
+#[test]
+fn resume_with_another_batch_size_is_refused() {
+    let needle = "written with --batch-size 200, this run has --batch-size 300: rerun with --batch-size 200";
+    expect_resume_refused("resume-batch", unchanged, &["--batch-size", "300"], needle);
+}
+
+#[test]
+fn resume_with_a_reuse_window_is_refused() {
+    let edit = in_job("seed = 1", "seed = 1\nreuse_window = 2");
+    let needle = "written with reuse_window = none, this run has reuse_window = 2: remove `reuse_window`";
+    expect_resume_refused("resume-window", edit, &[], needle);
+}
+
+#[test]
+fn resume_with_another_walk_is_refused() {
+    let edit = in_job("seed = 1", "seed = 1\nwalk = \"discrete\"");
+    let needle = "written with walk = hit_point, this run has walk = discrete: restore `walk = \"hit_point\"`";
+    expect_resume_refused("resume-walk", edit, &[], needle);
+}
+
+#[test]
+fn resume_with_a_patch_size_is_refused() {
+    let edit = in_job("seed = 1", "seed = 1\npatch_size = 0.5");
+    expect_resume_refused("resume-patch", edit, &[], "written with patch_size = none, this run has patch_size = 0.5");
+}
+
+#[test]
+fn resume_with_another_light_power_is_refused() {
+    let edit = in_job("power = [10.0, 10.0, 10.0]", "power = [10.0, 10.0, 11.0]");
+    expect_resume_refused("resume-power", edit, &[], "written with light = 8 poses, sha256 ");
+}
+
+#[test]
+fn resume_with_other_light_positions_is_refused() {
+    let edit = in_job("to = [0.7, 0.95, 0.5]", "to = [0.7, 0.95, 0.51]");
+    expect_resume_refused("resume-positions", edit, &[], "restore the job's [light] table as it was");
+}
+
+#[test]
+fn resume_with_another_scene_is_refused() {
+    // One more face: a scene of 601 patches.
+    let obj = |name: &str, text: String| match name {
+        "room.obj" => text + "v 0.5 0.5 0.5\nv 0.6 0.5 0.5\nv 0.5 0.6 0.5\nf -3 -2 -1\n",
+        _ => text,
+    };
+    expect_resume_refused("resume-obj", obj, &[], "written with file room.obj = sha256 ");
+    let mtl =
+        |name: &str, text: String| if name == "room.mtl" { text.replacen("Kd ", "Kd 0.1 0.1 0.1 #", 1) } else { text };
+    expect_resume_refused("resume-mtl", mtl, &[], "restore room.mtl as it was");
+}
+
+/// The camera does not change the sum: a checkpoint resumed with another camera is the same
+/// run, and gives the very bits and pictures of a fresh render with that camera.
+#[test]
+fn resume_with_another_camera_gives_a_fresh_run_s_bits() {
+    let dir = scratch("resume-camera");
+    let job = job_copy(&dir, in_job("fov_y_deg = 75.0", "fov_y_deg = 60.0"));
+    let (code, stderr) = {
+        std::fs::create_dir_all(dir.join("out")).unwrap();
+        std::fs::write(dir.join("out/checkpoint.bin"), seed_7_checkpoint()).unwrap();
+        let coordinator = Coordinator {
+            child: Command::new(binary("relight"))
+                .args(["serve", job.to_str().unwrap(), "--quiet", "--resume", "--paths", PATHS, "--seed", "7"])
+                .args(["--batch-size", "200", "--listen", "127.0.0.1:0", "--token-file"])
+                .arg(dir.join("token"))
+                .arg("--out")
+                .arg(dir.join("out"))
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap(),
+            address: String::new(),
+            lines: Arc::new(Mutex::new(Vec::new())),
+            dir: dir.clone(),
+        };
+        resumed_to_the_end(coordinator)
+    };
+    assert_eq!(code, 0, "{stderr}");
+    assert!(stderr.contains("relight: resuming: "), "{stderr}");
+    let fresh = dir.join("fresh");
+    let status = Command::new(binary("relight"))
+        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", PATHS, "--seed", "7", "--out"])
+        .arg(&fresh)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for file in ["radiosity.npy", "frames/frame.0004.exr", "frames/frame.0004.png"] {
+        let (a, b) = (std::fs::read(dir.join("out").join(file)).unwrap(), std::fs::read(fresh.join(file)).unwrap());
+        assert!(a == b, "{file} differs from a fresh render with the new camera");
+    }
+}
+
+/// Waits for a coordinator started by hand to print its address, runs a worker against it to
+/// the end, and returns its exit code and stderr.
+fn resumed_to_the_end(mut coordinator: Coordinator) -> (i32, String) {
+    let stderr = coordinator.child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let lines = coordinator.lines.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(address) = line.strip_prefix("relight: listening on ") {
+                let _ = tx.send(address.to_string());
+            }
+            lines.lock().unwrap().push(line);
+        }
+    });
+    coordinator.address = rx.recv_timeout(Duration::from_secs(30)).expect("the coordinator listens");
+    let w = coordinator.worker(&[]);
+    let status = wait(&mut coordinator.child, 120);
+    let _ = stderr_of(w);
+    std::thread::sleep(Duration::from_millis(100));
+    let text = coordinator.lines.lock().unwrap().join("\n");
+    (status.code().unwrap_or(-1), text)
+}
+
+/// A checkpoint a tool edited and re-checksummed is refused when what it holds is impossible:
+/// a batch id listed twice, every batch marked done, a path count other than its batches'.
+#[test]
+fn edited_checkpoints_are_refused() {
+    use relight_coordinator::cluster::checkpoint::{decode, encode_to};
+    let original = decode(&seed_7_checkpoint()).expect("a valid checkpoint");
+    assert!(original.done.len() >= 2, "the checkpoint should hold a few batches");
+    let reencoded = |done: &[(u64, [u8; 32])], paths: u64| {
+        let mut sum = original.sum.clone();
+        sum.stats.paths = paths;
+        let mut bytes = Vec::new();
+        encode_to(&mut bytes, &original.key, done, &sum).unwrap();
+        bytes
+    };
+    let mut duplicated = original.done.clone();
+    duplicated.insert(1, original.done[0]);
+    let all: Vec<_> = (0..original.key.plan.batches).map(|b| (b, [0u8; 32])).collect();
+    let paths = original.sum.stats.paths;
+    let cases = [
+        ("duplicate", reencoded(&duplicated, paths), format!("batch {} is listed as done twice", original.done[0].0)),
+        ("all-done", reencoded(&all, paths), format!("the sum counts {paths} paths, its 480 done batches hold 96000")),
+        ("paths", reencoded(&original.done, paths + 1), format!("the sum counts {} paths", paths + 1)),
+    ];
+    for (name, bytes, needle) in cases {
+        let dir = scratch(&format!("edited-{name}"));
+        let flags = ["--paths", PATHS, "--seed", "7", "--batch-size", "200"];
+        let (code, stderr) = resume_with(&dir, &job(), &bytes, &flags);
+        assert_eq!(code, Some(2), "{name}: {stderr}");
+        assert!(stderr.contains(&needle) && stderr.contains("delete it to start over"), "{name}: {stderr}");
+    }
+}
+
+/// The pids of `parent`'s living children (Linux /proc; zombies count as gone).
+fn children_of(parent: u32) -> Vec<u32> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(stat) = std::fs::read_to_string(entry.path().join("stat")) else { continue };
+        let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+        if fields.get(1).and_then(|p| p.parse::<u32>().ok()) == Some(parent) && fields.first() != Some(&"Z") {
+            found.extend(entry.file_name().to_str().and_then(|p| p.parse::<u32>().ok()));
+        }
+    }
+    found
+}
+
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .is_ok_and(|stat| stat.rsplit(')').next().and_then(|r| r.split_whitespace().next()) != Some("Z"))
+}
+
+/// `relight render --local-workers 2` on a job of `paths` per position, and its two workers' pids.
+fn render_with_two_local_workers(dir: &Path, paths: &str) -> (Child, Vec<u32>) {
+    let render = Command::new(binary("relight"))
+        .args(["render", job().to_str().unwrap(), "--quiet", "--paths", paths, "--local-workers", "2", "--out"])
+        .arg(dir.join("out"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let workers = children_of(render.id());
+        if workers.len() == 2 {
+            return (render, workers);
+        }
+        assert!(Instant::now() < deadline, "the local workers did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Local workers die with their coordinator: SIGKILL the coordinator and they are gone within
+/// five seconds (they were orphaned, and went on reconnecting).
+#[test]
+fn local_workers_die_with_their_coordinator() {
+    let dir = scratch("orphans");
+    let (mut render, workers) = render_with_two_local_workers(&dir, "3000000");
+    std::thread::sleep(Duration::from_millis(500));
+    render.kill().unwrap(); // SIGKILL
+    let _ = render.wait();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while workers.iter().any(|&w| alive(w)) {
+        assert!(Instant::now() < deadline, "local workers {workers:?} outlived their coordinator by 5 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// After a local worker dies, the message names a command that goes on from the checkpoint, and
+/// running it completes the job with the bits of the in-process render (it said "rerun with
+/// --resume", which `render` refused).
+#[test]
+fn the_hint_after_a_local_worker_dies_is_a_command_that_works() {
+    let dir = scratch("hint");
+    let paths = "600000";
+    let (mut render, workers) = render_with_two_local_workers(&dir, paths);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(render.try_wait().unwrap().is_none(), "the render finished before a worker could be killed");
+    let status = Command::new("kill").args(["-KILL", &workers[0].to_string()]).status().unwrap();
+    assert!(status.success());
+    let (code, stderr) = stderr_of(render);
+    assert_eq!(code, 1, "{stderr}");
+    let hint = stderr.lines().find_map(|l| l.split_once("to go on from them, run: ")).map(|(_, c)| c).expect(&stderr);
+    let command = hint.strip_suffix(')').unwrap_or(hint);
+    assert!(command.contains("--resume"), "{command}");
+    let resumed = Command::new("sh").arg("-c").arg(command).output().unwrap();
+    let text = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "the hint `{command}` failed: {text}");
+    let reference = scratch("hint-reference").join("out");
+    let status = Command::new(binary("relight"))
+        .args(["render", job().to_str().unwrap(), "--quiet", "--paths", paths, "--out"])
+        .arg(&reference)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let (got, expected) = (
+        std::fs::read(dir.join("out/radiosity.npy")).unwrap(),
+        std::fs::read(reference.join("radiosity.npy")).unwrap(),
+    );
+    assert!(got == expected, "the resumed render differs from the in-process one");
+}

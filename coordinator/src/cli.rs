@@ -96,6 +96,9 @@ struct RenderArgs {
     /// (at most 4 per core, and 64).
     #[arg(long, default_value_t = 0)]
     local_workers: usize,
+    /// With --local-workers: continue from `OUT/checkpoint.bin` (after a worker or this process died).
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -145,6 +148,34 @@ pub enum Failure {
 impl From<relight_engine::InputError> for Failure {
     fn from(e: relight_engine::InputError) -> Self {
         Failure::Input(e.to_string())
+    }
+}
+
+impl From<cluster::serve::ServeError> for Failure {
+    fn from(e: cluster::serve::ServeError) -> Self {
+        match e {
+            cluster::serve::ServeError::BadInput(message) => Failure::Input(message),
+            cluster::serve::ServeError::Failed(message) => Failure::Other(message),
+        }
+    }
+}
+
+/// This very command line with `--resume` (added if missing), quoted for a POSIX shell: what
+/// goes on from the checkpoint after a failure.
+fn rerun_command() -> String {
+    let mut args: Vec<String> = std::env::args().collect();
+    if !args.iter().any(|a| a == "--resume") {
+        args.push("--resume".into());
+    }
+    args.iter().map(|a| shell_quoted(a)).collect::<Vec<_>>().join(" ")
+}
+
+fn shell_quoted(arg: &str) -> String {
+    let plain = |c: char| c.is_ascii_alphanumeric() || "_-./:=@%+,".contains(c);
+    if !arg.is_empty() && arg.chars().all(plain) {
+        arg.to_string()
+    } else {
+        format!("'{}'", arg.replace('\'', "'\\''"))
     }
 }
 
@@ -236,6 +267,13 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     let threads = threads(args.threads)?;
     let local_workers = budget::check_local_workers(args.local_workers).map_err(Failure::Input)?;
     let batch_flag = positive("--batch-size", args.batch_size)?;
+    if args.resume && local_workers == 0 {
+        return Err(Failure::Input(
+            "--resume goes on from the checkpoint of a --local-workers run (an in-process render keeps none): add \
+             --local-workers K, or use `relight serve --resume`"
+                .into(),
+        ));
+    }
     let worker_threads = args.threads.unwrap_or((budget::cores() / local_workers.max(1)).max(1));
     let run_of = |job: &relight_engine::Job, patches: u128| match local_workers {
         0 => {
@@ -261,14 +299,15 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             batch_size,
             lease_millis: 15_000,
             checkpoint: out.join("checkpoint.bin"),
-            checkpoint_every: std::time::Duration::from_secs(3600),
-            resume: false,
+            checkpoint_every: std::time::Duration::from_secs(30),
+            resume: args.resume,
             quiet: args.job.quiet,
             local_workers,
             worker_threads: Some(worker_threads),
             metrics: None,
+            rerun: rerun_command(),
         };
-        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
         timings.trace = report.trace_seconds;
         (sum, batch_size, Some(report))
     } else {
@@ -278,8 +317,13 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         timings.trace = trace;
         (partial, batch_size, None)
     };
+    let through_workers = cluster_report.is_some();
     let run = Run { partial, threads, batch_size, timings, cluster: cluster_report };
-    finish(&args.job, &bundle, &job, &renderer, run, start)
+    finish(&args.job, &bundle, &job, &renderer, run, start)?;
+    if through_workers {
+        let _ = std::fs::remove_file(out.join("checkpoint.bin"));
+    }
+    Ok(())
 }
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
@@ -318,8 +362,9 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         local_workers: 0,
         worker_threads: None,
         metrics: args.metrics,
+        rerun: rerun_command(),
     };
-    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     timings.trace = report.trace_seconds;
     let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
     finish(&args.job, &bundle, &job, &renderer, run, start)?;

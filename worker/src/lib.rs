@@ -8,6 +8,8 @@
 //! - [`error`]: one-line input errors naming file, line or key; [`files`]: reading them (regular
 //!   files only, each kind with a size cap).
 //! - [`job`]: the job file, validated; [`bundle`]: a job and its files as text (disk, embedded, wire).
+//! - [`identity`]: a run's identity, every input that changes the sum's bits (job after its
+//!   overrides, scene files, engine), as `key = value` lines: checkpoints and workers compare it.
 //! - [`obj`]: the OBJ/MTL reader.
 //! - [`budget`]: what a job costs (patches, sums, threads, pictures, processes), checked against
 //!   stated limits and the machine's memory before any of it is allocated.
@@ -32,6 +34,7 @@ pub mod bundle;
 pub mod bvh;
 pub mod error;
 pub mod files;
+pub mod identity;
 pub mod job;
 pub mod light;
 pub mod obj;

@@ -1,29 +1,30 @@
 //! Checkpoints: the summed accumulators and which batches are in, written atomically (write,
 //! fsync, rename) so `relight serve --resume` after a kill -9 continues and ends with identical
-//! output. Nothing already summed is lost.
+//! output. Nothing already summed is lost. What makes one resumable (the same run, a possible
+//! state) is `resume.rs`.
 //!
-//! Format (little-endian): magic `RLCKPT02`, job content hash (32), engine hash (32: a SHA-256
-//! of `relight_engine::ENGINE_VERSION`, so that a sum is never resumed by an engine whose bits
-//! differ), total paths, batch size, batches, patches, frames, done count, then per done batch its
-//! id and digest (32), the six counters, the values, and last a SHA-256 of everything before it.
-//! Format `01` (no engine hash) is refused with its own message.
+//! Format (little-endian): magic `RLCKPT03`, the run's identity (its length, then its text:
+//! `relight_engine::identity`, every input that changes the sum's bits, engine version
+//! included), then total paths, batch size, batches, patches, frames, done count, then per done
+//! batch its id and digest (32), the six counters, the values, and last a SHA-256 of everything
+//! before it. Formats `01` and `02`, whose keys did not cover the command line's overrides, are
+//! refused with their own message.
 
 use super::scheduler::{BatchId, Digest};
+use relight_engine::identity::{Identity, MAX_IDENTITY_BYTES};
 use relight_engine::{Partial, TraceStats};
 use sha2::{Digest as _, Sha256};
 use std::io::Write;
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"RLCKPT02";
-/// The magic of the format before the engine hash; its sums came from engines with other bits.
-const MAGIC_01: &[u8; 8] = b"RLCKPT01";
+const MAGIC: &[u8; 8] = b"RLCKPT03";
+/// The magics of earlier formats: `01` had no engine hash, `02` keyed the job files but not the
+/// flags that override them (a seed-7 checkpoint was resumed by `--seed 8`).
+const OLDER: [(&[u8; 8], &str); 2] = [(b"RLCKPT01", "01"), (b"RLCKPT02", "02")];
 
-/// What identifies the plan a checkpoint belongs to.
+/// The plan a checkpoint's batch ids refer to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct PlanKey {
-    pub content_hash: [u8; 32],
-    /// [`engine_hash`] of the engine that wrote the sum.
-    pub engine_hash: [u8; 32],
+pub struct Plan {
     pub total_paths: u64,
     pub batch_size: u64,
     pub batches: u64,
@@ -31,30 +32,36 @@ pub struct PlanKey {
     pub frames: u64,
 }
 
-/// The SHA-256 of this engine's version: partial sums of engines with other versions may differ
-/// in their bits (the version changes whenever output bits do), so they must not be mixed.
-pub fn engine_hash() -> [u8; 32] {
-    Sha256::digest(relight_engine::ENGINE_VERSION.as_bytes()).into()
+/// What a checkpoint belongs to: the run's identity and its plan.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Key {
+    pub identity: Identity,
+    pub plan: Plan,
 }
 
 pub struct Checkpoint {
-    pub key: PlanKey,
+    pub key: Key,
     pub done: Vec<(BatchId, Digest)>,
     pub sum: Partial,
 }
 
+/// The largest checkpoint of a run with `plan`: its header (an identity of at most
+/// [`MAX_IDENTITY_BYTES`]), every batch done, and the sum.
+pub fn max_bytes(plan: &Plan) -> u64 {
+    let header = 8 + 8 + MAX_IDENTITY_BYTES as u64 + 6 * 8 + 6 * 8 + 32;
+    let values = plan.patches.saturating_mul(plan.frames).saturating_mul(3 * 8);
+    header.saturating_add(plan.batches.saturating_mul(40)).saturating_add(values)
+}
+
 /// Streams the checkpoint to `writer` (no copy of the sum in memory), hashing as it goes.
-pub fn encode_to(
-    writer: &mut impl Write,
-    key: &PlanKey,
-    done: &[(BatchId, Digest)],
-    sum: &Partial,
-) -> std::io::Result<()> {
+pub fn encode_to(writer: &mut impl Write, key: &Key, done: &[(BatchId, Digest)], sum: &Partial) -> std::io::Result<()> {
     let mut out = Hashing { inner: writer, hash: Sha256::new() };
+    let identity = key.identity.to_text();
+    let plan = &key.plan;
     out.write_all(MAGIC)?;
-    out.write_all(&key.content_hash)?;
-    out.write_all(&key.engine_hash)?;
-    for word in [key.total_paths, key.batch_size, key.batches, key.patches, key.frames, done.len() as u64] {
+    out.write_all(&(identity.len() as u64).to_le_bytes())?;
+    out.write_all(identity.as_bytes())?;
+    for word in [plan.total_paths, plan.batch_size, plan.batches, plan.patches, plan.frames, done.len() as u64] {
         out.write_all(&word.to_le_bytes())?;
     }
     for (id, digest) in done {
@@ -109,11 +116,16 @@ impl Reader<'_> {
     }
 }
 
+/// Reads a checkpoint's bytes, checking their integrity (magic, checksum, lengths); whether it
+/// may be resumed is `resume.rs`'s to say.
 pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
-    if bytes.starts_with(MAGIC_01) {
-        return Err("written by an older relight engine (checkpoint format 01), whose bits differ".into());
+    if let Some((_, format)) = OLDER.iter().find(|(magic, _)| bytes.starts_with(*magic)) {
+        return Err(format!(
+            "written by an older relight (checkpoint format {format}), whose key does not cover the command line's \
+             overrides (--seed, --method): it cannot be resumed safely"
+        ));
     }
-    if bytes.len() < 8 + 32 + 32 + 48 + 32 || &bytes[..8] != MAGIC {
+    if bytes.len() < 8 + 8 + 48 + 48 + 32 || &bytes[..8] != MAGIC {
         return Err("not a relight checkpoint".into());
     }
     let (body, hash) = bytes.split_at(bytes.len() - 32);
@@ -121,21 +133,23 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
         return Err("checksum mismatch (the file is damaged)".into());
     }
     let mut r = Reader { bytes: body, at: 8 };
-    let (content_hash, engine_hash) = (r.digest()?, r.digest()?);
+    let length = r.word()?;
+    if length > MAX_IDENTITY_BYTES as u64 {
+        return Err(format!("an identity of {length} bytes (at most {MAX_IDENTITY_BYTES})"));
+    }
+    let text = std::str::from_utf8(r.take(length as usize)?).map_err(|_| "an identity that is not UTF-8 text")?;
+    let identity = Identity::parse(text)?;
     let [total_paths, batch_size, batches, patches, frames, done_count] =
         [r.word()?, r.word()?, r.word()?, r.word()?, r.word()?, r.word()?];
-    let key = PlanKey { content_hash, engine_hash, total_paths, batch_size, batches, patches, frames };
+    let plan = Plan { total_paths, batch_size, batches, patches, frames };
     if done_count > batches {
-        return Err("more done batches than batches".into());
+        return Err(format!("{done_count} batches done of {batches}"));
     }
     let done = (0..done_count).map(|_| Ok((r.word()?, r.digest()?))).collect::<Result<Vec<_>, String>>()?;
-    if done.iter().any(|(id, _)| *id >= batches) {
-        return Err("a done batch id is out of range".into());
-    }
     let stats = TraceStats::from_words([r.word()?, r.word()?, r.word()?, r.word()?, r.word()?, r.word()?]);
     let count =
         (patches as usize).checked_mul(frames as usize).and_then(|n| n.checked_mul(3)).ok_or("shape overflows")?;
-    if body.len() - r.at != count * 8 {
+    if (body.len() - r.at) as u128 != count as u128 * 8 {
         return Err("accumulator size does not match its shape".into());
     }
     let values = body[r.at..].chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
@@ -147,11 +161,11 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
         stats,
         overflowed: false,
     };
-    Ok(Checkpoint { key, done, sum })
+    Ok(Checkpoint { key: Key { identity, plan }, done, sum })
 }
 
 /// Writes atomically (temporary file, fsync, rename, fsync of the folder).
-pub fn write(path: &Path, key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Result<(), String> {
+pub fn write(path: &Path, key: &Key, done: &[(BatchId, Digest)], sum: &Partial) -> Result<(), String> {
     crate::output::write_atomic_with(path, |file| encode_to(file, key, done, sum))?;
     if let Some(dir) = path.parent() {
         if let Ok(d) = std::fs::File::open(dir) {
@@ -161,32 +175,30 @@ pub fn write(path: &Path, key: &PlanKey, done: &[(BatchId, Digest)], sum: &Parti
     Ok(())
 }
 
-pub fn read(path: &Path) -> Result<Checkpoint, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read the checkpoint: {e}", path.display()))?;
+/// Reads the checkpoint at `path` for a run of `plan`: a regular file, at most as large as a
+/// checkpoint of that plan can be ([`max_bytes`]), whose bytes are intact.
+pub fn read(path: &Path, plan: &Plan) -> Result<Checkpoint, String> {
+    let bytes = relight_engine::files::read_capped(path, max_bytes(plan), "checkpoint of this job")
+        .map_err(|e| format!("{e}: delete it to start over"))?;
     decode(&bytes).map_err(|e| format!("{}: {e}: delete it to start over", path.display()))
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn sample() -> (PlanKey, Vec<(BatchId, Digest)>, Partial) {
-        let key = PlanKey {
-            content_hash: [7; 32],
-            engine_hash: engine_hash(),
-            total_paths: 1000,
-            batch_size: 100,
-            batches: 10,
-            patches: 2,
-            frames: 3,
-        };
+    pub(crate) fn sample() -> (Key, Vec<(BatchId, Digest)>, Partial) {
+        let identity = Identity::parse("engine = 0.4.0\nseed = 7\nmethod = reuse\n").unwrap();
+        let plan = Plan { total_paths: 1000, batch_size: 100, batches: 10, patches: 2, frames: 3 };
         let mut sum = Partial::zeroed(2, 3);
         sum.values.iter_mut().enumerate().for_each(|(i, v)| *v = i as u64 * 977);
         sum.stats.paths = 300;
-        (key, vec![(0, [1; 32]), (4, [2; 32]), (9, [3; 32])], sum)
+        sum.stats.hits = 300;
+        sum.stats.rays_nearest = 600;
+        (Key { identity, plan }, vec![(0, [1; 32]), (4, [2; 32]), (9, [3; 32])], sum)
     }
 
-    fn encoded(key: &PlanKey, done: &[(BatchId, Digest)], sum: &Partial) -> Vec<u8> {
+    pub(crate) fn encoded(key: &Key, done: &[(BatchId, Digest)], sum: &Partial) -> Vec<u8> {
         let mut bytes = Vec::new();
         encode_to(&mut bytes, key, done, sum).expect("writing to memory");
         bytes
@@ -202,7 +214,7 @@ mod tests {
     }
 
     /// Every damaged byte is caught by the checksum, every truncation by the checksum or the
-    /// shape, and a checkpoint of the format before engine hashes by its own message.
+    /// shape, and checkpoints of the formats before this one by their own message.
     #[test]
     fn damaged_truncated_and_old_checkpoints_are_refused() {
         let (key, done, sum) = sample();
@@ -215,17 +227,11 @@ mod tests {
         for len in 0..bytes.len() {
             assert!(decode(&bytes[..len]).is_err(), "a checkpoint cut to {len} bytes was accepted");
         }
-        let mut old = bytes.clone();
-        old[..8].copy_from_slice(MAGIC_01);
-        let message = decode(&old).err().expect("format 01 is refused");
-        assert!(message.contains("older relight engine"), "{message}");
-    }
-
-    /// Another engine's sum is told apart by the key, so `serve --resume` refuses it.
-    #[test]
-    fn another_engine_gives_another_key() {
-        let (key, done, sum) = sample();
-        let other = PlanKey { engine_hash: Sha256::digest(b"0.0.0").into(), ..key };
-        assert_ne!(decode(&encoded(&other, &done, &sum)).expect("valid").key, key);
+        for (magic, format) in OLDER {
+            let mut old = bytes.clone();
+            old[..8].copy_from_slice(magic);
+            let message = decode(&old).err().expect("older formats are refused");
+            assert!(message.contains(&format!("older relight (checkpoint format {format})")), "{message}");
+        }
     }
 }

@@ -3,12 +3,16 @@
 //! - [`scheduler`]: the pure lease/merge state machine (simulated in tests/scheduler_simulation.rs).
 //! - [`service`]: the gRPC service over the shared state; results become `Partial`s here.
 //! - [`auth`]: the bearer-token interceptor (constant-time compare).
-//! - [`checkpoint`]: atomic checkpoints of the sum and the done batches; `--resume`.
+//! - [`checkpoint`]: atomic checkpoints of the sum and the done batches; [`resume`]: whether one
+//!   may be resumed (the same run's identity and plan, a possible state).
 //! - [`metrics`]: Prometheus text metrics on an opt-in address.
-//! - [`serve`]: running it all: listener, health, TLS, progress, local workers.
+//! - [`serve`]: running it all: listener, health, TLS, progress; [`local`]: local worker
+//!   processes, which die with their coordinator.
 pub mod auth;
 pub mod checkpoint;
+pub mod local;
 pub mod metrics;
+pub mod resume;
 pub mod scheduler;
 pub mod serve;
 pub mod service;

@@ -3,7 +3,8 @@
 //! batch is summed, then hand back the exact sum.
 
 use super::auth::TokenCheck;
-use super::checkpoint::{self, PlanKey};
+use super::checkpoint::{self, Key, Plan};
+use super::local::LocalWorkers;
 use super::scheduler::{Config, Scheduler};
 use super::service::{Service, State};
 use crate::render;
@@ -16,7 +17,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+use tonic::transport::{Certificate, Identity as TlsIdentity, Server, ServerTlsConfig};
 
 /// TLS files: the server's certificate and key, and optionally a CA for client certificates
 /// (mutual TLS).
@@ -43,6 +44,8 @@ pub struct Options {
     pub worker_threads: Option<usize>,
     /// Serve Prometheus metrics here (opt-in).
     pub metrics: Option<SocketAddr>,
+    /// The command that goes on from the checkpoint after a failure (this one with `--resume`).
+    pub rerun: String,
 }
 
 /// What a finished serve reports besides the sum (in `run.json` as `cluster`).
@@ -75,6 +78,20 @@ fn cpu_seconds() -> Option<(f64, f64)> {
     Some(((get(11)? + get(12)?) / tick, (get(13)? + get(14)?) / tick))
 }
 
+/// Why a serve ended without a sum: bad input (exit code 2: a checkpoint of another run, or an
+/// impossible one), or anything else.
+#[derive(Debug)]
+pub enum ServeError {
+    BadInput(String),
+    Failed(String),
+}
+
+impl From<String> for ServeError {
+    fn from(message: String) -> Self {
+        ServeError::Failed(message)
+    }
+}
+
 /// The job as the coordinator sends it.
 pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) -> JobReply {
     JobReply {
@@ -87,6 +104,7 @@ pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) 
         seed: Some(job.seed),
         batch_size,
         total_paths,
+        identity: relight_engine::identity::Identity::of(bundle, job).to_text(),
     }
 }
 
@@ -98,7 +116,7 @@ fn read_pem(path: &Path) -> Result<Vec<u8>, String> {
 }
 
 fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
-    let identity = Identity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
+    let identity = TlsIdentity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
     let mut config = ServerTlsConfig::new().identity(identity);
     if let Some(ca) = &files.client_ca {
         config = config.client_ca_root(Certificate::from_pem(read_pem(ca)?));
@@ -107,7 +125,12 @@ fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
 }
 
 /// Runs the coordinator to completion and returns the exact sum of every batch.
-pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<(Partial, Report), String> {
+pub fn run(
+    bundle: &Bundle,
+    job: &Job,
+    renderer: &Renderer,
+    options: &Options,
+) -> Result<(Partial, Report), ServeError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -116,42 +139,45 @@ pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -
     runtime.block_on(run_async(bundle, job, renderer, options))
 }
 
+/// The sum and done batches of the checkpoint at `options.checkpoint`, if it is this run's
+/// (`resume.rs`), for the scheduler to skip.
+fn resumed(options: &Options, key: &Key) -> Result<checkpoint::Checkpoint, ServeError> {
+    let path = &options.checkpoint;
+    let saved = checkpoint::read(path, &key.plan).map_err(ServeError::BadInput)?;
+    super::resume::check_same_run(path, &saved.key, key).map_err(ServeError::BadInput)?;
+    super::resume::check_consistent(&saved)
+        .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
+    Ok(saved)
+}
+
 async fn run_async(
     bundle: &Bundle,
     job: &Job,
     renderer: &Renderer,
     options: &Options,
-) -> Result<(Partial, Report), String> {
+) -> Result<(Partial, Report), ServeError> {
     let (patches, frames) = (renderer.patches(), renderer.frames());
     let total = frames as u64 * job.paths;
     let plan = render::plan(total, options.batch_size);
-    let key = PlanKey {
-        content_hash: bundle.content_hash(),
-        engine_hash: checkpoint::engine_hash(),
-        total_paths: total,
-        batch_size: options.batch_size,
-        batches: plan.len() as u64,
-        patches: patches as u64,
-        frames: frames as u64,
+    let key = Key {
+        identity: relight_engine::identity::Identity::of(bundle, job),
+        plan: Plan {
+            total_paths: total,
+            batch_size: options.batch_size,
+            batches: plan.len() as u64,
+            patches: patches as u64,
+            frames: frames as u64,
+        },
     };
     let config = Config { lease_millis: options.lease_millis, ..Config::default() };
     let mut scheduler = Scheduler::new(plan.len(), config);
     let mut sum = Partial::zeroed(patches, frames);
     let mut report = Report { batches: plan.len(), ..Report::default() };
+    if options.resume && !options.checkpoint.exists() {
+        eprintln!("relight: no checkpoint at {}: starting from the first batch", options.checkpoint.display());
+    }
     if options.resume && options.checkpoint.exists() {
-        let saved = checkpoint::read(&options.checkpoint)?;
-        if saved.key.engine_hash != key.engine_hash {
-            return Err(format!(
-                "{}: the checkpoint was written by another relight engine version, whose bits may differ: run without --resume or delete it",
-                options.checkpoint.display()
-            ));
-        }
-        if saved.key != key {
-            return Err(format!(
-                "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
-                options.checkpoint.display()
-            ));
-        }
+        let saved = resumed(options, &key)?;
         scheduler.restore(&saved.done);
         report.resumed_batches = saved.done.len();
         eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
@@ -220,7 +246,7 @@ async fn run_async(
         }
         None => None,
     };
-    let mut children = spawn_local_workers(options, address)?;
+    let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
     let mut last_checkpoint = Instant::now();
     let mut checkpoint_gap = options.checkpoint_every;
@@ -265,10 +291,10 @@ async fn run_async(
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
             last_checkpoint = Instant::now();
         }
-        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
+        if let Some(status) = children.failed() {
             break Err(format!("a local worker failed ({status}); see its message above"));
         }
-        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        if !children.is_empty() && children.all_exited() {
             break Err("every local worker exited before the job was done".into());
         }
     };
@@ -276,17 +302,14 @@ async fn run_async(
     if outcome.is_ok() {
         // Give workers a moment to hear "done" and exit 0.
         let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline && !children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        while Instant::now() < deadline && !children.all_exited() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         if children.is_empty() {
             tokio::time::sleep(Duration::from_millis(1500)).await;
         }
     }
-    for child in &mut children {
-        let _ = child.kill();
-        let _ = child.wait();
-    }
+    drop(children);
     let _ = stop_tx.send(());
     let _ = server.await;
     if let Some(task) = metrics {
@@ -297,11 +320,12 @@ async fn run_async(
     }
     if let Err(why) = outcome {
         save_checkpoint(&state, &key, &options.checkpoint)?;
-        return Err(format!(
-            "{why} (the {} summed batches are kept in {}; rerun with --resume)",
+        return Err(ServeError::Failed(format!(
+            "{why} (the {} summed batches are kept in {}; to go on from them, run: {})",
             state.scheduler.lock().expect("lock").counts().done,
-            options.checkpoint.display()
-        ));
+            options.checkpoint.display(),
+            options.rerun
+        )));
     }
     let meters = &state.meters;
     report.expired_leases = state.scheduler.lock().expect("lock").counts().expired;
@@ -327,49 +351,10 @@ async fn run_async(
 /// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
 /// released before the write, and no batch can become done while the sum is held (a merge
 /// needs it), so the list of done batches matches the sum written.
-fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
+fn save_checkpoint(state: &State, key: &Key, path: &Path) -> Result<(), String> {
     let scheduler = state.scheduler.lock().expect("lock");
     let sum = state.sum.lock().expect("lock");
     let done = scheduler.done_batches();
     drop(scheduler);
     checkpoint::write(path, key, &done, &sum)
-}
-
-/// Starts `relight-worker` processes next to this executable, pointed at `address`.
-fn spawn_local_workers(options: &Options, address: SocketAddr) -> Result<Vec<std::process::Child>, String> {
-    if options.local_workers == 0 {
-        return Ok(Vec::new());
-    }
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    let worker = exe.with_file_name("relight-worker");
-    if !worker.exists() {
-        return Err(format!("{} not found: build it with `cargo build -p relight-worker`", worker.display()));
-    }
-    let token_file = std::env::temp_dir().join(format!("relight-local-token-{}", std::process::id()));
-    write_private(&token_file, &options.token)?;
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let threads = options.worker_threads.unwrap_or((cores / options.local_workers).max(1));
-    (0..options.local_workers)
-        .map(|_| {
-            std::process::Command::new(&worker)
-                .args(["--coordinator", &format!("http://{address}"), "--threads", &threads.to_string(), "--quiet"])
-                .arg("--token-file")
-                .arg(&token_file)
-                .stdin(std::process::Stdio::null())
-                .spawn()
-                .map_err(|e| format!("cannot start {}: {e}", worker.display()))
-        })
-        .collect()
-}
-
-fn write_private(path: &Path, text: &str) -> Result<(), String> {
-    use std::io::Write;
-    #[cfg(unix)]
-    use std::os::unix::fs::OpenOptionsExt;
-    let mut options = std::fs::OpenOptions::new();
-    options.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    options.mode(0o600);
-    let mut file = options.open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    file.write_all(text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
 }

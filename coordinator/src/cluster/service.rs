@@ -102,7 +102,7 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(&partial, range.end - range.start)?;
+        check_plausible(&partial, range.end - range.start, 1)?;
         let digest = partial.digest();
         let mut scheduler = self.scheduler();
         let mut sum = self.sum.lock().expect("sum lock poisoned");
@@ -228,18 +228,19 @@ impl Coordinator for Service {
     }
 }
 
-/// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most
-/// one unit over every frame (weights are a partition of unity; powers are relative to the
-/// largest), so a channel's total is at most `(hits + frames) * 2^FRACTION_BITS` (rounding
-/// included); hits are at most `paths * MAX_BOUNCES`.
-fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
+/// Rejects values no honest sum of `batches` batches of `paths` paths in all can hold: per
+/// channel, all deposits of a hit sum to at most one unit over every frame (weights are a
+/// partition of unity; powers are relative to the largest), so a batch's channel total is at
+/// most `(hits + frames) * 2^FRACTION_BITS` (rounding included); hits are at most
+/// `paths * MAX_BOUNCES`. (A result is one batch; a checkpoint's sum is its done batches.)
+pub fn check_plausible(partial: &Partial, paths: u64, batches: u64) -> Result<(), String> {
     let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
-    let bound = (stats.hits as u128 + partial.frames as u128) * unit;
+    let bound = (stats.hits as u128 + batches as u128 * partial.frames as u128) * unit;
     for channel in 0..3 {
         let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
         if total > bound {

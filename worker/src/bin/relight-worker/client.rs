@@ -2,6 +2,7 @@
 //! and submit until the coordinator says the job is done.
 
 use crate::Args;
+use relight_engine::identity::Identity as RunIdentity;
 use relight_engine::{budget, Bundle, Job, Method, Overrides, Partial, Renderer};
 use relight_proto::v1::coordinator_client::CoordinatorClient;
 use relight_proto::v1::{GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats};
@@ -132,6 +133,19 @@ fn prepare(reply: &JobReply, threads: usize) -> Result<Prepared, Failure> {
     let mut job: Job = bundle.job().map_err(|e| fail(1, format!("the coordinator's job is invalid here: {e}")))?;
     let method = reply.method.as_deref().map(str::parse::<Method>).transpose().map_err(|e| fail(1, e))?;
     job.apply(&Overrides { method, paths: reply.paths, seed: reply.seed }).map_err(|e| fail(1, e))?;
+    // Every input that changes the bits, as this worker resolves them, must be the coordinator's:
+    // an override it did not send (or sent and this worker does not apply) would mix sums.
+    let theirs =
+        RunIdentity::parse(&reply.identity).map_err(|e| fail(4, format!("the coordinator's job identity: {e}")))?;
+    if let Some(d) = RunIdentity::of(&bundle, &job).first_difference(&theirs) {
+        return Err(fail(
+            4,
+            format!(
+                "this worker resolves the job to {} = {}, the coordinator to {} = {}: use the same relight release",
+                d.key, d.this, d.key, d.written
+            ),
+        ));
+    }
     // Refused before the faces are split if this worker's partial sums cannot fit its memory.
     let scene = bundle
         .scene_for(&job, &budget::Run::worker(threads, reply.batch_size))
