@@ -846,3 +846,92 @@ fn the_hint_after_a_local_worker_dies_is_a_command_that_works() {
     );
     assert!(got == expected, "the resumed render differs from the in-process one");
 }
+
+/// 4,095 registrations that never lease (a leaked token, a buggy client) once filled the
+/// coordinator's table for good: real workers were refused ("at most 4096 workers") and the job
+/// never finished. Now a real worker still joins (the longest silent idle one makes room) and
+/// the job ends with the in-process render's bits.
+#[test]
+fn a_flood_of_idle_registrations_does_not_keep_a_real_worker_out() {
+    let dir = scratch("flood");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "1000"]);
+    runtime().block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(coordinator.url()).unwrap().connect().await.unwrap();
+        let bearer: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().unwrap();
+        let mut client = CoordinatorClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert("authorization", bearer.clone());
+            Ok(r)
+        });
+        for _ in 0..4096 {
+            let request = RegisterRequest {
+                protocol_version: relight_proto::PROTOCOL_VERSION,
+                engine_version: relight_engine::ENGINE_VERSION.into(),
+                name: "idle".into(),
+                threads: 1,
+                capabilities: vec![],
+            };
+            client.register(request).await.unwrap();
+        }
+    });
+    let w = coordinator.worker(&["--connect-timeout", "20"]);
+    assert!(coordinator.finish() == reference(), "radiosity.npy differs after a flood of registrations");
+    assert_eq!(stderr_of(w).0, 0);
+}
+
+/// Idle connections are closed: 250 that never send a byte and 250 that send HTTP/2's preface
+/// and nothing more are all closed by the coordinator within `--idle-seconds 2` (plus two
+/// seconds of slack for a loaded machine), while a worker finishes the job through it. They were held through a whole run.
+#[test]
+fn idle_connections_are_closed() {
+    use std::io::{Read, Write};
+    let dir = scratch("idle");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--idle-seconds", "2"]);
+    let preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00";
+    let opened = Instant::now();
+    let mut idle: Vec<std::net::TcpStream> = (0..500)
+        .map(|i| {
+            let mut stream = std::net::TcpStream::connect(&coordinator.address).unwrap();
+            if i % 2 == 1 {
+                stream.write_all(preface).unwrap();
+            }
+            stream
+        })
+        .collect();
+    let w = coordinator.worker(&[]);
+    let mut closed_after = Vec::new();
+    for (i, stream) in idle.iter_mut().enumerate() {
+        stream.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+        let mut buffer = [0u8; 4096];
+        loop {
+            match stream.read(&mut buffer) {
+                Ok(0) => break,
+                Ok(_) => continue, // the server's SETTINGS, a ping
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    assert!(opened.elapsed() < Duration::from_secs(4), "idle connection {i} is open after 4 s");
+                }
+                Err(_) => break, // reset: closed too
+            }
+        }
+        closed_after.push(opened.elapsed().as_secs_f64());
+    }
+    let last = closed_after.iter().copied().fold(0.0, f64::max);
+    eprintln!("500 idle connections closed within {last:.2} s of opening (--idle-seconds 2)");
+    assert!(coordinator.finish() == reference(), "radiosity.npy differs with idle connections held");
+    assert_eq!(stderr_of(w).0, 0);
+}
+
+/// `serve` on a non-loopback address without TLS says once that the token crosses the network
+/// in clear; on loopback, or with TLS, it says nothing.
+#[test]
+fn a_public_bind_without_tls_warns_once() {
+    let dir = scratch("warn");
+    let public = Coordinator::start(&dir, "0.0.0.0:0", &[]);
+    std::thread::sleep(Duration::from_millis(200));
+    let warnings = public.lines.lock().unwrap().iter().filter(|l| l.contains("without TLS")).count();
+    assert_eq!(warnings, 1, "{:?}", public.lines.lock().unwrap());
+    assert!(public.printed("the token and the job cross the network in clear"));
+    drop(public);
+    let private = Coordinator::start(&scratch("nowarn"), "127.0.0.1:0", &[]);
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(!private.printed("without TLS"));
+}

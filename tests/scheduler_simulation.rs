@@ -1,6 +1,8 @@
 //! A deterministic simulation of the batch scheduler: a fake clock and network, and a seeded
 //! fault schedule per run — lost replies, lost and duplicated results, delays, stalls longer
-//! than a lease, crashes, late joiners. Thousands of schedules; after each, the invariants:
+//! than a lease, crashes, late joiners, floods of registrations that never lease (which evict
+//! idle workers; those register again, as the real worker does on "unknown worker"). Thousands
+//! of schedules; after each, the invariants:
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
@@ -33,10 +35,10 @@ fn digest_of(batch: u64) -> Digest {
 enum Event {
     /// The worker asks for work / heartbeats.
     Poll(usize),
-    /// The worker finished tracing a batch.
-    Finish(usize, u64),
+    /// The worker finished tracing a batch (in its registration number `.2`).
+    Finish(usize, u64, u32),
     /// A result arrives at the coordinator (possibly late, possibly twice).
-    Arrive(usize, u64),
+    Arrive(usize, u64, u32),
 }
 
 struct SimWorker {
@@ -44,10 +46,18 @@ struct SimWorker {
     tracing: Vec<u64>,
     crashed: bool,
     stalls: bool,
+    /// Registrations so far: an evicted worker registers again and drops what it traced.
+    generation: u32,
+}
+
+/// What the schedules did, over all of them (to show the floods were felt).
+#[derive(Default)]
+struct Tally {
+    reregistered: u64,
 }
 
 /// Runs one schedule; returns (merges per batch, failure).
-fn run(seed: u64) -> Result<(), String> {
+fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
     let mut rng = Rng(seed);
     let batches = 1 + rng.below(40) as usize;
     let workers = 1 + rng.below(6) as usize;
@@ -59,10 +69,17 @@ fn run(seed: u64) -> Result<(), String> {
         max_batches_per_worker: 1 + rng.below(3) as usize,
         max_workers: 64,
         speculate_after_millis: rng.below(2 * lease),
+        evict_after_millis: 10 * lease,
     };
     let mut scheduler = Scheduler::new(batches, config);
     let mut sim: Vec<SimWorker> = (0..workers)
-        .map(|w| SimWorker { id: None, tracing: vec![], crashed: false, stalls: w > 0 && rng.chance(30) })
+        .map(|w| SimWorker {
+            id: None,
+            tracing: vec![],
+            crashed: false,
+            stalls: w > 0 && rng.chance(30),
+            generation: 0,
+        })
         .collect();
     let mut queue: BinaryHeap<Reverse<(u64, u64, Event)>> = BinaryHeap::new();
     let mut seq = 0u64;
@@ -99,8 +116,26 @@ fn run(seed: u64) -> Result<(), String> {
                         id
                     }
                 };
+                if rng.chance(3) {
+                    // A flood of registrations that never lease (a leaked token): it may evict idle workers.
+                    for _ in 0..30 {
+                        let _ = scheduler.register(now);
+                    }
+                }
                 let working = sim[w].tracing.clone();
-                let grant = scheduler.lease(id, 1 + rng.below(2) as usize, &working, now).map_err(|e| e.to_string())?;
+                let grant = match scheduler.lease(id, 1 + rng.below(2) as usize, &working, now) {
+                    Ok(grant) => grant,
+                    Err(why) if why.starts_with("unknown worker") => {
+                        // Evicted while idle: register again, dropping what it held, as the worker does.
+                        tally.reregistered += 1;
+                        let worker = &mut sim[w];
+                        (worker.id, worker.generation) = (None, worker.generation + 1);
+                        worker.tracing.clear();
+                        push(&mut queue, now + 100, Event::Poll(w));
+                        continue;
+                    }
+                    Err(why) => return Err(why),
+                };
                 if grant.done {
                     continue; // the worker exits
                 }
@@ -111,28 +146,31 @@ fn run(seed: u64) -> Result<(), String> {
                     for b in grant.batches {
                         sim[w].tracing.push(b);
                         let stall = if sim[w].stalls && rng.chance(40) { 3 * lease } else { 0 };
-                        push(&mut queue, now + 50 + rng.below(800) + stall, Event::Finish(w, b));
+                        push(&mut queue, now + 50 + rng.below(800) + stall, Event::Finish(w, b, sim[w].generation));
                     }
                 }
                 // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
                 let gap = if sim[w].stalls && rng.chance(20) { 2 * lease } else { 200 + rng.below(200) };
                 push(&mut queue, now + gap, Event::Poll(w));
             }
-            Event::Finish(w, b) => {
-                if sim[w].crashed {
+            Event::Finish(w, b, generation) => {
+                if sim[w].crashed || generation != sim[w].generation {
                     continue;
                 }
                 sim[w].tracing.retain(|x| *x != b);
                 if rng.chance(10) {
                     continue; // the result is lost on the way
                 }
-                push(&mut queue, now + rng.below(300), Event::Arrive(w, b));
+                push(&mut queue, now + rng.below(300), Event::Arrive(w, b, generation));
                 if rng.chance(10) {
-                    push(&mut queue, now + rng.below(3_000), Event::Arrive(w, b));
+                    push(&mut queue, now + rng.below(3_000), Event::Arrive(w, b, generation));
                     // retried / duplicated
                 }
             }
-            Event::Arrive(w, b) => {
+            Event::Arrive(w, b, generation) => {
+                if generation != sim[w].generation {
+                    continue; // traced before it was evicted: dropped with its session
+                }
                 let id = sim[w].id.expect("a worker that traced has registered");
                 match scheduler.submit(id, b, digest_of(b)) {
                     Verdict::Merge => {
@@ -141,6 +179,8 @@ fn run(seed: u64) -> Result<(), String> {
                     }
                     Verdict::Duplicate => {}
                     Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
+                    // Evicted after its lease on `b` expired: the batch is someone else's now.
+                    Verdict::Refused(why) if why.starts_with("unknown worker") => {}
                     Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
                 }
             }
@@ -151,7 +191,7 @@ fn run(seed: u64) -> Result<(), String> {
         // Keep one worker alive so the job can finish: worker 0 never crashes; if every
         // worker stopped polling, a late joiner arrives.
         if queue.is_empty() {
-            sim.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false });
+            sim.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false, generation: 0 });
             let w = sim.len() - 1;
             push(&mut queue, now + 100, Event::Poll(w));
         }
@@ -181,12 +221,13 @@ fn run(seed: u64) -> Result<(), String> {
 
 #[test]
 fn thousands_of_fault_schedules_keep_every_invariant() {
-    let mut failures = Vec::new();
+    let (mut failures, mut tally) = (Vec::new(), Tally::default());
     for seed in 0..3_000 {
-        if let Err(why) = run(seed) {
+        if let Err(why) = run(seed, &mut tally) {
             failures.push(format!("seed {seed}: {why}"));
         }
     }
+    assert!(tally.reregistered > 100, "floods evicted idle workers only {} times", tally.reregistered);
     assert!(
         failures.is_empty(),
         "{} schedules broke an invariant:\n{}",
@@ -232,5 +273,32 @@ fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     assert_eq!(s.submit(a, 2, digest_of(2)), Verdict::Merge);
     assert_eq!(s.submit(b, 2, digest_of(7)), Verdict::Mismatch);
     assert!(s.is_blocklisted(b));
+    assert!(s.is_done());
+}
+
+/// A flood of registrations that never lease (4,095 of them once filled the table for good, so
+/// real workers were refused and the job never finished): a real worker still registers at
+/// once (the longest silent worker holding nothing makes room, never one holding a batch), and
+/// the flood is forgotten after `evict_after_millis` without a call.
+#[test]
+fn a_flood_of_idle_registrations_never_keeps_real_workers_out() {
+    let config = Config { max_workers: 4096, lease_millis: 1_000, evict_after_millis: 3_000, ..Config::default() };
+    let mut s = Scheduler::new(2, config);
+    let holder = s.register(0).unwrap();
+    assert_eq!(s.lease(holder, 1, &[], 0).unwrap().batches, vec![0]);
+    for _ in 0..4095 {
+        s.register(1).unwrap();
+    }
+    assert_eq!(s.counts().workers, 4096, "the table is full");
+    let real = s.register(2).expect("a real worker gets in while the table is full");
+    assert_eq!(s.lease(real, 1, &[], 2).unwrap().batches, vec![1]);
+    assert_eq!(s.submit(real, 1, digest_of(1)), Verdict::Merge);
+    // The holder, registered first (the longest silent), kept its place and its lease.
+    assert!(s.lease(holder, 0, &[0], 900).is_ok(), "the holder was evicted");
+    // Once the flood has been silent for `evict_after_millis`, it is forgotten; the two stay.
+    assert!(s.lease(holder, 0, &[0], 1_800).is_ok() && s.lease(real, 0, &[], 1_800).is_ok());
+    s.expire(3_500);
+    assert_eq!(s.counts().workers, 2, "the flood is evicted, the holder and the real worker stay");
+    assert_eq!(s.submit(holder, 0, digest_of(0)), Verdict::Merge);
     assert!(s.is_done());
 }

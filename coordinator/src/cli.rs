@@ -133,6 +133,10 @@ struct ServeArgs {
     /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address).
     #[arg(long)]
     metrics: Option<std::net::SocketAddr>,
+    /// A connection without a request this long is closed, seconds (one that sends none at
+    /// all: after 10 s at most). Workers make one every 2 s.
+    #[arg(long, default_value_t = 300.0)]
+    idle_seconds: f64,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -306,6 +310,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             worker_threads: Some(worker_threads),
             metrics: None,
             rerun: rerun_command(),
+            idle: std::time::Duration::from_secs(300),
         };
         let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
         timings.trace = report.trace_seconds;
@@ -363,6 +368,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         worker_threads: None,
         metrics: args.metrics,
         rerun: rerun_command(),
+        idle: seconds("--idle-seconds", args.idle_seconds)?,
     };
     let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     timings.trace = report.trace_seconds;

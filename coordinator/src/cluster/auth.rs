@@ -65,6 +65,10 @@ impl tonic::service::Interceptor for TokenCheck {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
         let given = request.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or(b"");
         if constant_time_eq(given, &self.expected) {
+            // An authenticated request: its connection is not idle (`connections.rs`).
+            if let Some(activity) = super::connections::Activity::of(request.extensions()) {
+                activity.touch();
+            }
             Ok(request)
         } else {
             Err(Status::unauthenticated("wrong or missing token: give the coordinator's token with --token-file"))

@@ -2,7 +2,8 @@
 //!
 //! - [`scheduler`]: the pure lease/merge state machine (simulated in tests/scheduler_simulation.rs).
 //! - [`service`]: the gRPC service over the shared state; results become `Partial`s here.
-//! - [`auth`]: the bearer-token interceptor (constant-time compare).
+//! - [`auth`]: the bearer-token interceptor (constant-time compare); [`connections`]: at most
+//!   so many at once, each closed when idle (no request for `--idle-seconds`).
 //! - [`checkpoint`]: atomic checkpoints of the sum and the done batches; [`resume`]: whether one
 //!   may be resumed (the same run's identity and plan, a possible state).
 //! - [`metrics`]: Prometheus text metrics on an opt-in address.
@@ -10,6 +11,7 @@
 //!   processes, which die with their coordinator.
 pub mod auth;
 pub mod checkpoint;
+pub mod connections;
 pub mod local;
 pub mod metrics;
 pub mod resume;

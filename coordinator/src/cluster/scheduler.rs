@@ -14,6 +14,10 @@
 //! - A result is accepted only from a worker the batch was leased to in this run. The first
 //!   accepted result is merged and its digest kept; a later one for the same batch is compared
 //!   with it: equal bits are dropped as a duplicate, different bits blocklist the sender.
+//! - A worker that holds no batch and has not been heard from for `evict_after_millis` is
+//!   forgotten, and when every place is taken a registration evicts the longest silent worker
+//!   holding none: registrations that never lease (a leaked token, a buggy client) once filled
+//!   the table for good and kept real workers out. A worker holding a batch is never evicted.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -35,6 +39,8 @@ pub struct Config {
     pub max_workers: usize,
     /// A leased batch gets a speculative second copy only after being out this long.
     pub speculate_after_millis: u64,
+    /// A worker holding no batch is forgotten after this long without a call.
+    pub evict_after_millis: u64,
 }
 
 impl Default for Config {
@@ -46,6 +52,7 @@ impl Default for Config {
             max_batches_per_worker: 4,
             max_workers: 4096,
             speculate_after_millis: 10_000,
+            evict_after_millis: 90_000,
         }
     }
 }
@@ -167,8 +174,17 @@ impl Scheduler {
     }
 
     pub fn register(&mut self, now: u64) -> Result<WorkerId, String> {
+        self.evict_idle(now);
         if self.workers.len() >= self.config.max_workers {
-            return Err(format!("the coordinator takes at most {} workers", self.config.max_workers));
+            // Every place taken: the longest silent worker that holds nothing makes room.
+            let holders = self.holders();
+            let silent = self.workers.iter().filter(|(id, _)| !holders.contains(id)).min_by_key(|(_, w)| w.last_seen);
+            match silent.map(|(id, _)| *id) {
+                Some(id) => {
+                    self.workers.remove(&id);
+                }
+                None => return Err(format!("the coordinator takes at most {} workers", self.config.max_workers)),
+            }
         }
         let id = self.next_worker;
         self.next_worker += 1;
@@ -195,8 +211,32 @@ impl Scheduler {
         }
     }
 
-    /// Drops overdue leases; each costs its batch an attempt.
+    /// Every worker holding a lease.
+    fn holders(&self) -> BTreeSet<WorkerId> {
+        let leases = self.states.iter().filter_map(|s| match s {
+            State::Leased(holders, _) => Some(holders.keys().copied()),
+            _ => None,
+        });
+        leases.flatten().collect()
+    }
+
+    /// Forgets the workers that hold no batch and were last heard from `evict_after_millis` ago.
+    fn evict_idle(&mut self, now: u64) {
+        let after = self.config.evict_after_millis;
+        if !self.workers.values().any(|w| w.last_seen.saturating_add(after) < now) {
+            return;
+        }
+        let holders = self.holders();
+        self.workers.retain(|id, w| holders.contains(id) || w.last_seen.saturating_add(after) >= now);
+    }
+
+    /// Drops overdue leases (each costs its batch an attempt), then forgets idle workers.
     pub fn expire(&mut self, now: u64) {
+        self.expire_leases(now);
+        self.evict_idle(now);
+    }
+
+    fn expire_leases(&mut self, now: u64) {
         for (index, state) in self.states.iter_mut().enumerate() {
             if let State::Leased(holders, _) = state {
                 let before = holders.len();
@@ -222,6 +262,8 @@ impl Scheduler {
     /// Renews `worker`'s leases on `working_on`, then grants up to `max` more batches.
     pub fn lease(&mut self, worker: WorkerId, max: usize, working_on: &[BatchId], now: u64) -> Result<Grant, String> {
         self.check_worker(worker)?;
+        // Heard from now: before `expire`, which forgets workers long silent.
+        self.workers.get_mut(&worker).expect("checked above").last_seen = now;
         let deadline = now + self.config.lease_millis;
         let mut grant = Grant::default();
         for &batch in working_on {
@@ -236,9 +278,6 @@ impl Scheduler {
             }
         }
         self.expire(now);
-        if let Some(w) = self.workers.get_mut(&worker) {
-            w.last_seen = now;
-        }
         if self.is_done() {
             grant.done = true;
             return Ok(grant);

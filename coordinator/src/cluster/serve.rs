@@ -4,6 +4,7 @@
 
 use super::auth::TokenCheck;
 use super::checkpoint::{self, Key, Plan};
+use super::connections;
 use super::local::LocalWorkers;
 use super::scheduler::{Config, Scheduler};
 use super::service::{Service, State};
@@ -46,6 +47,8 @@ pub struct Options {
     pub metrics: Option<SocketAddr>,
     /// The command that goes on from the checkpoint after a failure (this one with `--resume`).
     pub rerun: String,
+    /// A connection without a request this long is closed (`connections.rs`).
+    pub idle: Duration,
 }
 
 /// What a finished serve reports besides the sum (in `run.json` as `cluster`).
@@ -169,7 +172,12 @@ async fn run_async(
             frames: frames as u64,
         },
     };
-    let config = Config { lease_millis: options.lease_millis, ..Config::default() };
+    // A worker heartbeats a few times per lease: four leases of silence and no batch, it is gone.
+    let config = Config {
+        lease_millis: options.lease_millis,
+        evict_after_millis: 4 * options.lease_millis,
+        ..Config::default()
+    };
     let mut scheduler = Scheduler::new(plan.len(), config);
     let mut sum = Partial::zeroed(patches, frames);
     let mut report = Report { batches: plan.len(), ..Report::default() };
@@ -205,12 +213,16 @@ async fn run_async(
     state.verbose = !quiet;
     let state = Arc::new(state);
 
-    let std_listener =
-        std::net::TcpListener::bind(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
-    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
-    let address = std_listener.local_addr().map_err(|e| e.to_string())?;
-    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
+    let listener =
+        connections::listen(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    let address = listener.local_addr().map_err(|e| e.to_string())?;
     eprintln!("relight: listening on {address}");
+    if !address.ip().is_loopback() && options.tls.is_none() {
+        eprintln!(
+            "relight: warning: listening on {address} without TLS: the token and the job cross the network in clear \
+             (give --tls-cert and --tls-key, or listen on a private network)"
+        );
+    }
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<CoordinatorServer<Service>>().await;
@@ -219,6 +231,13 @@ async fn run_async(
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let authenticated =
         tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
+    // A health check counts as a request: a probe's connection is not idle.
+    let health = tonic::service::interceptor::InterceptedService::new(health_service, |request: tonic::Request<()>| {
+        if let Some(activity) = connections::Activity::of(request.extensions()) {
+            activity.touch();
+        }
+        Ok(request)
+    });
     let mut builder = Server::builder()
         .timeout(Duration::from_secs(120))
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
@@ -228,13 +247,12 @@ async fn run_async(
         builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server =
-        tokio::spawn(builder.add_service(health_service).add_service(authenticated).serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            async {
-                let _ = stop_rx.await;
-            },
-        ));
+    let server = tokio::spawn(builder.add_service(health).add_service(authenticated).serve_with_incoming_shutdown(
+        connections::incoming(listener, connections::Timeouts::new(options.idle), |line| eprintln!("relight: {line}")),
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
 
     let metrics = match options.metrics {
         Some(addr) => {
