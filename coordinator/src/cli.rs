@@ -184,7 +184,7 @@ fn shell_quoted(arg: &str) -> String {
 }
 
 pub fn main() -> i32 {
-    let cli = Cli::parse();
+    let cli = parse_command_line();
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
@@ -203,6 +203,20 @@ pub fn main() -> i32 {
             1
         }
     }
+}
+
+/// The command line; a mistake in it is one line on stderr (clap's first, which names the flag,
+/// and where to look) and exit code 2, like every other bad input. Help and version print whole.
+fn parse_command_line() -> Cli {
+    Cli::try_parse().unwrap_or_else(|e| {
+        use clap::error::ErrorKind::{DisplayHelp, DisplayHelpOnMissingArgumentOrSubcommand, DisplayVersion};
+        if matches!(e.kind(), DisplayHelp | DisplayVersion | DisplayHelpOnMissingArgumentOrSubcommand) {
+            e.exit()
+        }
+        let text = e.render().to_string();
+        eprintln!("{} (see --help)", text.lines().next().unwrap_or("error: bad arguments"));
+        std::process::exit(2)
+    })
 }
 
 /// Reads the job (or the embedded example) and applies the flags.
@@ -292,8 +306,11 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     };
     let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let out = &args.job.out;
-    create_out(out)?;
     let total = renderer.total_paths();
+    if let Some(batch) = batch_flag {
+        budget::check_batches(total, batch).map_err(Failure::Input)?;
+    }
+    create_out(out)?;
     let (partial, batch_size, cluster_report) = if local_workers > 0 {
         let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
         let options = cluster::serve::Options {
@@ -342,14 +359,16 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
     create_out(out)?;
+    // At most a week: lease deadlines are milliseconds in a u64, and a longer wait is a mistake.
     let seconds = |flag: &str, s: f64| {
-        if s.is_finite() && s > 0.0 {
+        if s.is_finite() && s > 0.0 && s <= 604_800.0 {
             Ok(std::time::Duration::from_secs_f64(s))
         } else {
-            Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds")))
+            Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds, at most 604800 (a week)")))
         }
     };
     let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
+    budget::check_batches(renderer.total_paths(), batch_size).map_err(Failure::Input)?;
     let options = cluster::serve::Options {
         listen: args.listen,
         token,

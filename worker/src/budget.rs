@@ -29,6 +29,9 @@ pub const MAX_THREADS: usize = 1024;
 pub const THREADS_PER_CORE: usize = 4;
 /// Most local worker processes (`relight render --local-workers`).
 pub const MAX_LOCAL_WORKERS: usize = 64;
+/// Most batches a job is cut into: the plan, the scheduler and the checkpoint hold a few
+/// dozen bytes per batch (`--batch-size 1` on a long job once asked for terabytes of them).
+pub const MAX_BATCHES: u64 = 1 << 24;
 
 /// The cores this process may use.
 pub fn cores() -> usize {
@@ -70,6 +73,19 @@ pub fn check_local_workers(workers: usize) -> std::result::Result<usize, String>
             cores()
         ))
     }
+}
+
+/// A `--batch-size` for `total_paths`, checked: at most [`MAX_BATCHES`] batches.
+pub fn check_batches(total_paths: u64, batch_size: u64) -> std::result::Result<(), String> {
+    let batches = total_paths.div_ceil(batch_size.max(1));
+    if batches <= MAX_BATCHES {
+        return Ok(());
+    }
+    Err(format!(
+        "--batch-size {batch_size}: {total_paths} paths make {batches} batches, more than {MAX_BATCHES}: use --batch-size {} \
+         or more",
+        total_paths.div_ceil(MAX_BATCHES)
+    ))
 }
 
 /// The frames the sum holds at once. Today every frame, whatever the method: the in-process

@@ -45,7 +45,16 @@ pub struct Args {
 }
 
 fn main() {
-    let args = Args::parse();
+    // A mistake on the command line is one line and exit code 2 (help and version print whole).
+    let args = Args::try_parse().unwrap_or_else(|e| {
+        use clap::error::ErrorKind::{DisplayHelp, DisplayVersion};
+        if matches!(e.kind(), DisplayHelp | DisplayVersion) {
+            e.exit()
+        }
+        let text = e.render().to_string();
+        eprintln!("relight-worker: {} (see --help)", text.lines().next().unwrap_or("error: bad arguments"));
+        std::process::exit(2)
+    });
     let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(r) => r,
         Err(e) => {
