@@ -57,8 +57,13 @@ impl Coordinator {
     }
 
     fn start_with_paths(dir: &Path, listen: &str, paths: &str, extra: &[&str]) -> Coordinator {
+        Coordinator::start_job(&job(), dir, listen, paths, extra)
+    }
+
+    /// `relight serve JOB` with `--paths paths` and `extra`, its outputs in `dir/out`.
+    fn start_job(job: &Path, dir: &Path, listen: &str, paths: &str, extra: &[&str]) -> Coordinator {
         let mut child = Command::new(binary("relight"))
-            .args(["serve", job().to_str().unwrap(), "--quiet", "--paths", paths, "--listen", listen, "--token-file"])
+            .args(["serve", job.to_str().unwrap(), "--quiet", "--paths", paths, "--listen", listen, "--token-file"])
             .arg(dir.join("token"))
             .arg("--out")
             .arg(dir.join("out"))
@@ -360,29 +365,43 @@ fn unauthenticated_clients_get_nothing_but_health() {
     });
 }
 
+/// Puts the test token on every request.
+#[derive(Clone)]
+struct WithToken(tonic::metadata::MetadataValue<tonic::metadata::Ascii>);
+
+impl tonic::service::Interceptor for WithToken {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        request.metadata_mut().insert("authorization", self.0.clone());
+        Ok(request)
+    }
+}
+
+/// A client of the coordinator at `url` that sends the test token.
+async fn client_with_token(
+    url: String,
+) -> CoordinatorClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, WithToken>> {
+    let channel = tonic::transport::Endpoint::from_shared(url).unwrap().connect().await.unwrap();
+    CoordinatorClient::with_interceptor(channel, WithToken(format!("Bearer {TOKEN}").parse().unwrap()))
+}
+
+/// A registration of this release's protocol and engine.
+fn registration(name: &str) -> RegisterRequest {
+    RegisterRequest {
+        protocol_version: relight_proto::PROTOCOL_VERSION,
+        engine_version: relight_engine::ENGINE_VERSION.into(),
+        name: name.into(),
+        threads: 1,
+        capabilities: vec![],
+    }
+}
+
 #[test]
 fn forged_and_wrong_shaped_results_are_refused() {
     let dir = scratch("forged");
     let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "1000"]);
     runtime().block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(coordinator.url()).unwrap().connect().await.unwrap();
-        let bearer: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().unwrap();
-        let mut client = CoordinatorClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
-            r.metadata_mut().insert("authorization", bearer.clone());
-            Ok(r)
-        });
-        let me = client
-            .register(RegisterRequest {
-                protocol_version: relight_proto::PROTOCOL_VERSION,
-                engine_version: relight_engine::ENGINE_VERSION.into(),
-                name: "forger".into(),
-                threads: 1,
-                capabilities: vec![],
-            })
-            .await
-            .unwrap()
-            .into_inner()
-            .worker_id;
+        let mut client = client_with_token(coordinator.url()).await;
+        let me = client.register(registration("forger")).await.unwrap().into_inner().worker_id;
         let old = client
             .register(RegisterRequest {
                 protocol_version: 0,
@@ -596,60 +615,36 @@ fn in_job(from: &'static str, to: &'static str) -> impl Fn(&str, String) -> Stri
     move |name, text| if name == "job.toml" { text.replacen(from, to, 1) } else { text }
 }
 
-#[test]
-fn resume_with_another_seed_is_refused() {
-    let needle = "written with seed = 7, this run has seed = 8: rerun with --seed 7";
-    expect_resume_refused("resume-seed", unchanged, &["--seed", "8"], needle);
+/// One test per option that changes the sum's bits: resuming the seed-7 checkpoint with it
+/// changed (a flag, or the job file edited) is refused, naming it and both values.
+macro_rules! resume_with_a_change_is_refused {
+    ($($name:ident: $edit:expr, $flags:expr, $needle:expr;)*) => {$(
+        #[test]
+        fn $name() {
+            expect_resume_refused(stringify!($name), $edit, $flags, $needle);
+        }
+    )*};
 }
 
-#[test]
-fn resume_with_another_method_is_refused() {
-    let needle = "written with method = reuse, this run has method = classical: rerun with --method reuse";
-    expect_resume_refused("resume-method", unchanged, &["--method", "classical"], needle);
-}
-
-#[test]
-fn resume_with_other_paths_is_refused() {
-    let needle = "written with paths = 12000, this run has paths = 12001: rerun with --paths 12000";
-    expect_resume_refused("resume-paths", unchanged, &["--paths", "12001"], needle);
-}
-
-#[test]
-fn resume_with_another_batch_size_is_refused() {
-    let needle = "written with --batch-size 200, this run has --batch-size 300: rerun with --batch-size 200";
-    expect_resume_refused("resume-batch", unchanged, &["--batch-size", "300"], needle);
-}
-
-#[test]
-fn resume_with_a_reuse_window_is_refused() {
-    let edit = in_job("seed = 1", "seed = 1\nreuse_window = 2");
-    let needle = "written with reuse_window = none, this run has reuse_window = 2: remove `reuse_window`";
-    expect_resume_refused("resume-window", edit, &[], needle);
-}
-
-#[test]
-fn resume_with_another_walk_is_refused() {
-    let edit = in_job("seed = 1", "seed = 1\nwalk = \"discrete\"");
-    let needle = "written with walk = hit_point, this run has walk = discrete: restore `walk = \"hit_point\"`";
-    expect_resume_refused("resume-walk", edit, &[], needle);
-}
-
-#[test]
-fn resume_with_a_patch_size_is_refused() {
-    let edit = in_job("seed = 1", "seed = 1\npatch_size = 0.5");
-    expect_resume_refused("resume-patch", edit, &[], "written with patch_size = none, this run has patch_size = 0.5");
-}
-
-#[test]
-fn resume_with_another_light_power_is_refused() {
-    let edit = in_job("power = [10.0, 10.0, 10.0]", "power = [10.0, 10.0, 11.0]");
-    expect_resume_refused("resume-power", edit, &[], "written with light = 8 poses, sha256 ");
-}
-
-#[test]
-fn resume_with_other_light_positions_is_refused() {
-    let edit = in_job("to = [0.7, 0.95, 0.5]", "to = [0.7, 0.95, 0.51]");
-    expect_resume_refused("resume-positions", edit, &[], "restore the job's [light] table as it was");
+resume_with_a_change_is_refused! {
+    resume_with_another_seed_is_refused: unchanged, &["--seed", "8"],
+        "written with seed = 7, this run has seed = 8: rerun with --seed 7";
+    resume_with_another_method_is_refused: unchanged, &["--method", "classical"],
+        "written with method = reuse, this run has method = classical: rerun with --method reuse";
+    resume_with_other_paths_is_refused: unchanged, &["--paths", "12001"],
+        "written with paths = 12000, this run has paths = 12001: rerun with --paths 12000";
+    resume_with_another_batch_size_is_refused: unchanged, &["--batch-size", "300"],
+        "written with --batch-size 200, this run has --batch-size 300: rerun with --batch-size 200";
+    resume_with_a_reuse_window_is_refused: in_job("seed = 1", "seed = 1\nreuse_window = 2"), &[],
+        "written with reuse_window = none, this run has reuse_window = 2: remove `reuse_window`";
+    resume_with_another_walk_is_refused: in_job("seed = 1", "seed = 1\nwalk = \"discrete\""), &[],
+        "written with walk = hit_point, this run has walk = discrete: restore `walk = \"hit_point\"`";
+    resume_with_a_patch_size_is_refused: in_job("seed = 1", "seed = 1\npatch_size = 0.5"), &[],
+        "written with patch_size = none, this run has patch_size = 0.5";
+    resume_with_another_light_power_is_refused: in_job("power = [10.0, 10.0, 10.0]", "power = [10.0, 10.0, 11.0]"), &[],
+        "written with light = 8 poses, sha256 ";
+    resume_with_other_light_positions_is_refused: in_job("to = [0.7, 0.95, 0.5]", "to = [0.7, 0.95, 0.51]"), &[],
+        "restore the job's [light] table as it was";
 }
 
 #[test]
@@ -671,27 +666,15 @@ fn resume_with_another_scene_is_refused() {
 fn resume_with_another_camera_gives_a_fresh_run_s_bits() {
     let dir = scratch("resume-camera");
     let job = job_copy(&dir, in_job("fov_y_deg = 75.0", "fov_y_deg = 60.0"));
-    let (code, stderr) = {
-        std::fs::create_dir_all(dir.join("out")).unwrap();
-        std::fs::write(dir.join("out/checkpoint.bin"), seed_7_checkpoint()).unwrap();
-        let coordinator = Coordinator {
-            child: Command::new(binary("relight"))
-                .args(["serve", job.to_str().unwrap(), "--quiet", "--resume", "--paths", PATHS, "--seed", "7"])
-                .args(["--batch-size", "200", "--listen", "127.0.0.1:0", "--token-file"])
-                .arg(dir.join("token"))
-                .arg("--out")
-                .arg(dir.join("out"))
-                .stderr(Stdio::piped())
-                .spawn()
-                .unwrap(),
-            address: String::new(),
-            lines: Arc::new(Mutex::new(Vec::new())),
-            dir: dir.clone(),
-        };
-        resumed_to_the_end(coordinator)
-    };
-    assert_eq!(code, 0, "{stderr}");
-    assert!(stderr.contains("relight: resuming: "), "{stderr}");
+    std::fs::create_dir_all(dir.join("out")).unwrap();
+    std::fs::write(dir.join("out/checkpoint.bin"), seed_7_checkpoint()).unwrap();
+    let extra = ["--resume", "--seed", "7", "--batch-size", "200"];
+    let coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", PATHS, &extra);
+    let w = coordinator.worker(&[]);
+    std::thread::sleep(Duration::from_millis(100));
+    assert!(coordinator.printed("relight: resuming: "), "the checkpoint was not resumed");
+    let _ = coordinator.finish();
+    assert_eq!(stderr_of(w).0, 0);
     let fresh = dir.join("fresh");
     let status = Command::new(binary("relight"))
         .args(["render", job.to_str().unwrap(), "--quiet", "--paths", PATHS, "--seed", "7", "--out"])
@@ -703,29 +686,6 @@ fn resume_with_another_camera_gives_a_fresh_run_s_bits() {
         let (a, b) = (std::fs::read(dir.join("out").join(file)).unwrap(), std::fs::read(fresh.join(file)).unwrap());
         assert!(a == b, "{file} differs from a fresh render with the new camera");
     }
-}
-
-/// Waits for a coordinator started by hand to print its address, runs a worker against it to
-/// the end, and returns its exit code and stderr.
-fn resumed_to_the_end(mut coordinator: Coordinator) -> (i32, String) {
-    let stderr = coordinator.child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    let lines = coordinator.lines.clone();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(address) = line.strip_prefix("relight: listening on ") {
-                let _ = tx.send(address.to_string());
-            }
-            lines.lock().unwrap().push(line);
-        }
-    });
-    coordinator.address = rx.recv_timeout(Duration::from_secs(30)).expect("the coordinator listens");
-    let w = coordinator.worker(&[]);
-    let status = wait(&mut coordinator.child, 120);
-    let _ = stderr_of(w);
-    std::thread::sleep(Duration::from_millis(100));
-    let text = coordinator.lines.lock().unwrap().join("\n");
-    (status.code().unwrap_or(-1), text)
 }
 
 /// A checkpoint a tool edited and re-checksummed is refused when what it holds is impossible:
@@ -856,21 +816,9 @@ fn a_flood_of_idle_registrations_does_not_keep_a_real_worker_out() {
     let dir = scratch("flood");
     let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "1000"]);
     runtime().block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(coordinator.url()).unwrap().connect().await.unwrap();
-        let bearer: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().unwrap();
-        let mut client = CoordinatorClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
-            r.metadata_mut().insert("authorization", bearer.clone());
-            Ok(r)
-        });
+        let mut client = client_with_token(coordinator.url()).await;
         for _ in 0..4096 {
-            let request = RegisterRequest {
-                protocol_version: relight_proto::PROTOCOL_VERSION,
-                engine_version: relight_engine::ENGINE_VERSION.into(),
-                name: "idle".into(),
-                threads: 1,
-                capabilities: vec![],
-            };
-            client.register(request).await.unwrap();
+            client.register(registration("idle")).await.unwrap();
         }
     });
     let w = coordinator.worker(&["--connect-timeout", "20"]);
