@@ -525,7 +525,7 @@ class Suite:
             code, seconds, mib, stderr, timed_out = case.run()
             case.code, case.seconds, case.mib = code, seconds, mib
             case.verdict, case.outcome = judge(case, code, timed_out, stderr)
-            case.outcome = case.outcome.replace(str(self.tmp) + "/", "")
+            case.outcome = case.outcome.replace(str(self.tmp) + "/", "").replace(str(self.tmp), "TMP")
         self.run_rpcs()
         self.cases += self.failed_early
 

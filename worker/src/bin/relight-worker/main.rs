@@ -31,13 +31,13 @@ pub struct Args {
     pub tls_cert: Option<PathBuf>,
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
-    /// How long to keep trying to reach the coordinator before giving up, seconds.
-    #[arg(long, default_value_t = 60)]
+    /// How long to keep trying to reach the coordinator before giving up, seconds (at most a week).
+    #[arg(long, default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..=604_800))]
     pub connect_timeout: u64,
     /// Batches to hold for tracing at once: the one tracing and those leased ahead, so that the
     /// next trace starts as soon as one ends (1: lease each batch when the last one is traced).
-    /// A batch's upload overlaps the next one's trace either way.
-    #[arg(long, default_value_t = 2)]
+    /// A batch's upload overlaps the next one's trace either way. At most 16 (a lease call's most).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub max_batches: u32,
     /// Only errors on stderr.
     #[arg(long)]
