@@ -16,7 +16,7 @@ RUN mkdir -p proto/src worker/src/bin/relight-worker coordinator/src tests scene
  && touch worker/src/lib.rs coordinator/src/lib.rs tests/lib.rs \
  && echo 'fn main() {}' > worker/src/bin/relight-worker/main.rs \
  && echo 'fn main() {}' > coordinator/src/main.rs \
- && for t in $(sed -n 's/^path = "\(.*\)"/\1/p' tests/Cargo.toml); do touch "tests/$t"; done \
+ && for t in $(sed -n 's/^path = "\(.*\)"/\1/p' tests/Cargo.toml); do mkdir -p "$(dirname "tests/$t")" && touch "tests/$t"; done \
  && cargo build --release --locked -p relight -p relight-worker
 # 2. The sources.
 COPY . .

@@ -45,12 +45,13 @@ pub struct Checkpoint {
     pub sum: Partial,
 }
 
-/// The largest checkpoint of a run with `plan`: its header (an identity of at most
-/// [`MAX_IDENTITY_BYTES`]), every batch done, and the sum.
+/// The largest checkpoint worth reading for a run with `plan`: a header (an identity of at most
+/// [`MAX_IDENTITY_BYTES`]), as many done batches as any plan may have (one of another
+/// `--batch-size` is read, to be refused by name), and the sum.
 pub fn max_bytes(plan: &Plan) -> u64 {
     let header = 8 + 8 + MAX_IDENTITY_BYTES as u64 + 6 * 8 + 6 * 8 + 32;
     let values = plan.patches.saturating_mul(plan.frames).saturating_mul(3 * 8);
-    header.saturating_add(plan.batches.saturating_mul(40)).saturating_add(values)
+    header.saturating_add(relight_engine::budget::MAX_BATCHES * 40).saturating_add(values)
 }
 
 /// Streams the checkpoint to `writer` (no copy of the sum in memory), hashing as it goes.
