@@ -326,6 +326,11 @@ fn vec3(path: &Path, key: &str, value: &[f64]) -> Result<Vec3> {
     Ok(Vec3::new(x as f32, y as f32, z as f32))
 }
 
+/// A light centre: in f32 for the poses, and in f64 as written (`Light::relative_to`).
+fn centre(path: &Path, key: &str, value: &[f64]) -> Result<(Vec3, glam::DVec3)> {
+    Ok((vec3(path, key, value)?, glam::DVec3::from_array(triple(path, key, value)?)))
+}
+
 fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
     let key = |k: &str, m: String| InputError::key(path, k, m);
     let u = vec3(path, "light.u", &file.u)?;
@@ -351,21 +356,15 @@ fn light_from_file(path: &Path, file: &LightFile) -> Result<Light> {
         (Some(list), None) => list
             .iter()
             .enumerate()
-            .map(|(i, p)| {
-                let key = format!("light.positions[{i}]");
-                Ok((vec3(path, &key, p)?, glam::DVec3::from_array(triple(path, &key, p)?)))
-            })
+            .map(|(i, p)| centre(path, &format!("light.positions[{i}]"), p))
             .collect::<Result<Vec<_>>>()?,
         (None, Some(p)) => {
             if p.frames < 1 || p.frames as usize > MAX_FRAMES {
                 return Err(key("light.path.frames", format!("{}: use 1 to {MAX_FRAMES} frames", p.frames)));
             }
-            let from = vec3(path, "light.path.from", &p.from)?;
-            let to = vec3(path, "light.path.to", &p.to)?;
-            let exact = (
-                glam::DVec3::from_array(triple(path, "light.path.from", &p.from)?),
-                glam::DVec3::from_array(triple(path, "light.path.to", &p.to)?),
-            );
+            let ((from, exact_from), (to, exact_to)) =
+                (centre(path, "light.path.from", &p.from)?, centre(path, "light.path.to", &p.to)?);
+            let exact = (exact_from, exact_to);
             let n = p.frames as usize;
             let at = |k: usize| {
                 if n == 1 {

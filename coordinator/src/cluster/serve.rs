@@ -213,46 +213,7 @@ async fn run_async(
     state.verbose = !quiet;
     let state = Arc::new(state);
 
-    let listener =
-        connections::listen(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
-    let address = listener.local_addr().map_err(|e| e.to_string())?;
-    eprintln!("relight: listening on {address}");
-    if !address.ip().is_loopback() && options.tls.is_none() {
-        eprintln!(
-            "relight: warning: listening on {address} without TLS: the token and the job cross the network in clear \
-             (give --tls-cert and --tls-key, or listen on a private network)"
-        );
-    }
-
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<CoordinatorServer<Service>>().await;
-    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let authenticated =
-        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
-    // A health check counts as a request: a probe's connection is not idle.
-    let health = tonic::service::interceptor::InterceptedService::new(health_service, |request: tonic::Request<()>| {
-        if let Some(activity) = connections::Activity::of(request.extensions()) {
-            activity.touch();
-        }
-        Ok(request)
-    });
-    let mut builder = Server::builder()
-        .timeout(Duration::from_secs(120))
-        .http2_keepalive_interval(Some(Duration::from_secs(10)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-        .concurrency_limit_per_connection(64);
-    if let Some(files) = &options.tls {
-        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
-    }
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(builder.add_service(health).add_service(authenticated).serve_with_incoming_shutdown(
-        connections::incoming(listener, connections::Timeouts::new(options.idle), |line| eprintln!("relight: {line}")),
-        async {
-            let _ = stop_rx.await;
-        },
-    ));
+    let (address, stop_tx, server) = start_server(options, &state).await?;
 
     let metrics = match options.metrics {
         Some(addr) => {
@@ -363,6 +324,59 @@ async fn run_async(
     // Every RPC has stopped: take the sum rather than copy it.
     let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
     Ok((sum, report))
+}
+
+/// A stopped server's outcome.
+type Serving = tokio::task::JoinHandle<Result<(), tonic::transport::Error>>;
+
+/// Binds `options.listen` and serves the coordinator and health on it (TLS if given, idle
+/// connections closed); warns once if the token would cross a network in clear. Returns the
+/// address, the switch that stops it, and the server's task.
+async fn start_server(
+    options: &Options,
+    state: &Arc<State>,
+) -> Result<(SocketAddr, tokio::sync::oneshot::Sender<()>, Serving), String> {
+    let listener =
+        connections::listen(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    let address = listener.local_addr().map_err(|e| e.to_string())?;
+    eprintln!("relight: listening on {address}");
+    if !address.ip().is_loopback() && options.tls.is_none() {
+        eprintln!(
+            "relight: warning: listening on {address} without TLS: the token and the job cross the network in clear \
+             (give --tls-cert and --tls-key, or listen on a private network)"
+        );
+    }
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<CoordinatorServer<Service>>().await;
+    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let authenticated =
+        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
+    // A health check counts as a request: a probe's connection is not idle.
+    let health = tonic::service::interceptor::InterceptedService::new(health_service, |request: tonic::Request<()>| {
+        if let Some(activity) = connections::Activity::of(request.extensions()) {
+            activity.touch();
+        }
+        Ok(request)
+    });
+    let mut builder = Server::builder()
+        .timeout(Duration::from_secs(120))
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .concurrency_limit_per_connection(64);
+    if let Some(files) = &options.tls {
+        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(builder.add_service(health).add_service(authenticated).serve_with_incoming_shutdown(
+        connections::incoming(listener, connections::Timeouts::new(options.idle), |line| eprintln!("relight: {line}")),
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    Ok((address, stop_tx, server))
 }
 
 /// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that
