@@ -5,7 +5,7 @@ use crate::progress;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
 use relight_engine::render;
-use relight_engine::{Bundle, Method, Overrides, ENGINE_VERSION};
+use relight_engine::{budget, Bundle, Method, Overrides, ENGINE_VERSION};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -89,16 +89,20 @@ pub struct JobArgs {
 struct RenderArgs {
     #[command(flatten)]
     job: JobArgs,
-    /// Threads (default: all cores). The output bits do not depend on it.
+    /// Threads (default: all cores; at most 4 per core, and 1024). The output bits do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
     /// Path ids per batch (default: the whole job in-process, about 64 batches with workers).
     /// The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
-    /// Trace in this many local `relight-worker` processes on loopback instead of in-process.
+    /// Trace in this many local `relight-worker` processes on loopback instead of in-process
+    /// (at most 4 per core, and 64).
     #[arg(long, default_value_t = 0)]
     local_workers: usize,
+    /// With --local-workers: continue from `OUT/checkpoint.bin` (after a worker or this process died).
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -134,6 +138,10 @@ struct ServeArgs {
     /// live page at http://ADDR/live (off loopback it asks for the token).
     #[arg(long)]
     metrics: Option<std::net::SocketAddr>,
+    /// A connection without a request this long is closed, seconds (one that sends none at
+    /// all: after 10 s at most). Workers make one every 2 s.
+    #[arg(long, default_value_t = 300.0)]
+    idle_seconds: f64,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -152,18 +160,44 @@ impl From<relight_engine::InputError> for Failure {
     }
 }
 
+impl From<cluster::serve::ServeError> for Failure {
+    fn from(e: cluster::serve::ServeError) -> Self {
+        match e {
+            cluster::serve::ServeError::BadInput(message) => Failure::Input(message),
+            cluster::serve::ServeError::Failed(message) => Failure::Other(message),
+        }
+    }
+}
+
+/// This very command line with `--resume` (added if missing), quoted for a POSIX shell: what
+/// goes on from the checkpoint after a failure.
+fn rerun_command() -> String {
+    let mut args: Vec<String> = std::env::args().collect();
+    if !args.iter().any(|a| a == "--resume") {
+        args.push("--resume".into());
+    }
+    args.iter().map(|a| shell_quoted(a)).collect::<Vec<_>>().join(" ")
+}
+
+fn shell_quoted(arg: &str) -> String {
+    let plain = |c: char| c.is_ascii_alphanumeric() || "_-./:=@%+,".contains(c);
+    if !arg.is_empty() && arg.chars().all(plain) {
+        arg.to_string()
+    } else {
+        format!("'{}'", arg.replace('\'', "'\\''"))
+    }
+}
+
 pub fn main() -> i32 {
-    let cli = Cli::parse();
+    let cli = parse_command_line();
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
         Command::View(args) => crate::view::run(args),
-        Command::Study(args) => {
-            let threads =
-                args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            relight_study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
-        }
+        Command::Study(args) => threads(args.threads).and_then(|threads| {
+            relight_study::run(&args.study, &args.out, threads, args.quiet).map_err(Failure::Input)
+        }),
     };
     match result {
         Ok(()) => 0,
@@ -178,6 +212,20 @@ pub fn main() -> i32 {
     }
 }
 
+/// The command line; a mistake in it is one line on stderr (clap's first, which names the flag,
+/// and where to look) and exit code 2, like every other bad input. Help and version print whole.
+fn parse_command_line() -> Cli {
+    Cli::try_parse().unwrap_or_else(|e| {
+        use clap::error::ErrorKind::{DisplayHelp, DisplayHelpOnMissingArgumentOrSubcommand, DisplayVersion};
+        if matches!(e.kind(), DisplayHelp | DisplayVersion | DisplayHelpOnMissingArgumentOrSubcommand) {
+            e.exit()
+        }
+        let text = e.render().to_string();
+        eprintln!("{} (see --help)", text.lines().next().unwrap_or("error: bad arguments"));
+        std::process::exit(2)
+    })
+}
+
 /// Reads the job (or the embedded example) and applies the flags.
 pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure> {
     let bundle = match &args.job {
@@ -189,11 +237,20 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
     Ok((bundle, job))
 }
 
-/// The scene and renderer of a job, with load and BVH timings.
-fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
+/// How a run holds sums given its job and patch count ([`budget::Run`]), for the size check.
+type RunOf<'a> = &'a dyn Fn(&relight_engine::Job, u128) -> budget::Run;
+
+/// The scene and renderer of a job, with load and BVH timings; the job is refused before its
+/// faces are split unless what `run_of` holds fits this machine.
+fn build(
+    args: &JobArgs,
+    run_of: RunOf,
+) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
     let start = Instant::now();
     let (bundle, job) = load_job(args)?;
-    let scene = bundle.scene(&job)?;
+    let memory = budget::Memory::available();
+    let scene =
+        bundle.scene_within(&job, &mut |patches| budget::check(&job, patches, &run_of(&job, patches), memory))?;
     let load = start.elapsed().as_secs_f64();
     let bvh_start = Instant::now();
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), job.settings());
@@ -213,24 +270,58 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
 /// The default batch size with workers: about 64 batches, but never so small that returning a
 /// result (`rows x frames x 3` values) costs more than tracing it (at least one path per 16
 /// values), and at least one chunk.
-fn cluster_batch_size(renderer: &relight_engine::Renderer) -> u64 {
-    let values = (renderer.rows() * renderer.frames() * 3) as u64;
-    renderer.total_paths().div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
+fn cluster_batch_size(job: &relight_engine::Job, patches: u128) -> u64 {
+    let total = job.frames() as u64 * job.paths;
+    let rows = patches * job.sides.per_patch() as u128;
+    let values = (rows * job.frames() as u128 * 3).min(u64::MAX as u128) as u64;
+    total.div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
+}
+
+/// `--threads`, checked ([`budget::check_threads`]); by default every core.
+fn threads(flag: Option<usize>) -> Result<usize, Failure> {
+    budget::check_threads("--threads", flag.unwrap_or_else(budget::cores)).map_err(Failure::Input)
+}
+
+/// What a coordinator holds: the sum, the results it receives at once, the pictures.
+fn coordinator_holds(batch_paths: u64) -> budget::Holder {
+    let receiving = cluster::service::MAX_CONCURRENT_SUBMITS;
+    budget::Holder { threads: 0, batch_paths, sum: true, receiving, pictures: true }
 }
 
 fn run_render(args: RenderArgs) -> Result<(), Failure> {
     let start = Instant::now();
-    let (bundle, job, renderer, mut timings) = build(&args.job)?;
-    let threads = match positive("--threads", args.threads.map(|t| t as u64))? {
-        Some(t) => t as usize,
-        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+    let threads = threads(args.threads)?;
+    let local_workers = budget::check_local_workers(args.local_workers).map_err(Failure::Input)?;
+    let batch_flag = positive("--batch-size", args.batch_size)?;
+    if args.resume && local_workers == 0 {
+        return Err(Failure::Input(
+            "--resume goes on from the checkpoint of a --local-workers run (an in-process render keeps none): add \
+             --local-workers K, or use `relight serve --resume`"
+                .into(),
+        ));
+    }
+    let worker_threads = args.threads.unwrap_or((budget::cores() / local_workers.max(1)).max(1));
+    let run_of = |job: &relight_engine::Job, patches: u128| match local_workers {
+        0 => {
+            let total = job.frames() as u64 * job.paths;
+            budget::Run::in_process(threads, batch_flag.unwrap_or(total), total)
+        }
+        workers => {
+            let batch = batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches));
+            let worker = budget::Run::worker(worker_threads, batch).main;
+            budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+        }
     };
+    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let out = &args.job.out;
+    let total = renderer.total_paths();
+    if let Some(batch) = batch_flag {
+        budget::check_batches(total, batch).map_err(Failure::Input)?;
+    }
     create_out(out)?;
     write_view_files(out, &renderer, &job)?;
-    let total = renderer.total_paths();
-    let (partial, batch_size, cluster_report) = if args.local_workers > 0 {
-        let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
+    let (partial, batch_size, cluster_report) = if local_workers > 0 {
+        let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
@@ -238,45 +329,58 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             batch_size,
             lease_millis: 15_000,
             checkpoint: out.join("checkpoint.bin"),
-            checkpoint_every: std::time::Duration::from_secs(3600),
-            resume: false,
+            checkpoint_every: std::time::Duration::from_secs(30),
+            resume: args.resume,
             quiet: args.job.quiet,
-            local_workers: args.local_workers,
-            worker_threads: args.threads,
+            local_workers,
+            worker_threads: Some(worker_threads),
             metrics: None,
             out: out.clone(),
+            rerun: rerun_command(),
+            idle: std::time::Duration::from_secs(300),
         };
-        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
         timings.trace = report.trace_seconds;
         (sum, batch_size, Some(report))
     } else {
-        let batch_size =
-            positive("--batch-size", args.batch_size)?.unwrap_or_else(|| render::default_batch_size(total));
+        let batch_size = batch_flag.unwrap_or_else(|| render::default_batch_size(total));
         let (partial, trace) =
             progress::shown(total, !args.job.quiet, |p| render::trace_all(&renderer, threads, batch_size, p))
                 .map_err(Failure::Other)?;
         timings.trace = trace;
         (partial, batch_size, None)
     };
+    let through_workers = cluster_report.is_some();
     let run = Run { partial, threads, batch_size, timings, cluster: cluster_report };
-    finish(&args.job, &bundle, &job, &renderer, run, start)
+    finish(&args.job, &bundle, &job, &renderer, run, start)?;
+    if through_workers {
+        let _ = std::fs::remove_file(out.join("checkpoint.bin"));
+    }
+    Ok(())
 }
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
-    let (bundle, job, renderer, mut timings) = build(&args.job)?;
+    let batch_flag = positive("--batch-size", args.batch_size)?;
+    let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
+        main: coordinator_holds(batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches))),
+        ..budget::Run::default()
+    };
+    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
     create_out(out)?;
     write_view_files(out, &renderer, &job)?;
+    // At most a week: lease deadlines are milliseconds in a u64, and a longer wait is a mistake.
     let seconds = |flag: &str, s: f64| {
-        if s.is_finite() && s > 0.0 {
+        if s.is_finite() && s > 0.0 && s <= 604_800.0 {
             Ok(std::time::Duration::from_secs_f64(s))
         } else {
-            Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds")))
+            Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds, at most 604800 (a week)")))
         }
     };
-    let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
+    let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
+    budget::check_batches(renderer.total_paths(), batch_size).map_err(Failure::Input)?;
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -295,8 +399,10 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         worker_threads: None,
         metrics: args.metrics,
         out: out.clone(),
+        rerun: rerun_command(),
+        idle: seconds("--idle-seconds", args.idle_seconds)?,
     };
-    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     timings.trace = report.trace_seconds;
     let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
     finish(&args.job, &bundle, &job, &renderer, run, start)?;
@@ -486,7 +592,7 @@ fn run_bench(args: BenchArgs) -> Result<(), Failure> {
         quiet: true,
         json: true,
     };
-    let (_, _, renderer, _) = build(&job_args)?;
+    let (_, _, renderer, _) = build(&job_args, &|_, _| budget::Run::scene_only())?;
     let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));
     Ok(())

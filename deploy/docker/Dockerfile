@@ -22,7 +22,7 @@ RUN for c in worker/engine worker coordinator/output coordinator/cluster coordin
  && touch tests/lib.rs \
  && echo 'fn main() {}' > worker/src/main.rs \
  && echo 'fn main() {}' > coordinator/src/main.rs \
- && for t in $(sed -n 's/^path = "\(.*\)"/\1/p' tests/Cargo.toml); do touch "tests/$t"; done \
+ && for t in $(sed -n 's/^path = "\(.*\)"/\1/p' tests/Cargo.toml); do mkdir -p "$(dirname "tests/$t")" && touch "tests/$t"; done \
  && cargo build --release --locked -p relight -p relight-worker
 # 2. The sources (touched, so that cargo rebuilds the crates the empty stubs stood for).
 COPY . .

@@ -22,7 +22,8 @@ pub struct Args {
     /// File holding the shared token.
     #[arg(long)]
     pub token_file: PathBuf,
-    /// Threads to trace with (default: all cores). Results do not depend on it.
+    /// Threads to trace with (default: all cores; at most 4 per core, and 1024). Results do not
+    /// depend on it.
     #[arg(long)]
     pub threads: Option<usize>,
     /// CA certificate (PEM) to verify the coordinator's TLS certificate.
@@ -33,13 +34,13 @@ pub struct Args {
     pub tls_cert: Option<PathBuf>,
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
-    /// How long to keep trying to reach the coordinator before giving up, seconds.
-    #[arg(long, default_value_t = 60)]
+    /// How long to keep trying to reach the coordinator before giving up, seconds (at most a week).
+    #[arg(long, default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..=604_800))]
     pub connect_timeout: u64,
     /// Batches to hold for tracing at once: the one tracing and those leased ahead, so that the
     /// next trace starts as soon as one ends (1: lease each batch when the last one is traced).
-    /// A batch's upload overlaps the next one's trace either way.
-    #[arg(long, default_value_t = 2)]
+    /// A batch's upload overlaps the next one's trace either way. At most 16 (a lease call's most).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub max_batches: u32,
     /// Only errors on stderr.
     #[arg(long)]
@@ -48,7 +49,16 @@ pub struct Args {
 
 /// Parses the arguments, runs the worker to the end of the job and returns the exit code.
 pub fn main() -> i32 {
-    let args = Args::parse();
+    // A mistake on the command line is one line and exit code 2 (help and version print whole).
+    let args = Args::try_parse().unwrap_or_else(|e| {
+        use clap::error::ErrorKind::{DisplayHelp, DisplayVersion};
+        if matches!(e.kind(), DisplayHelp | DisplayVersion) {
+            e.exit()
+        }
+        let text = e.render().to_string();
+        eprintln!("relight-worker: {} (see --help)", text.lines().next().unwrap_or("error: bad arguments"));
+        std::process::exit(2)
+    });
     let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(r) => r,
         Err(e) => {

@@ -3,7 +3,9 @@
 //! batch is summed, then hand back the exact sum.
 
 use super::auth::TokenCheck;
-use super::checkpoint::{self, PlanKey};
+use super::checkpoint::{self, Key, Plan};
+use super::connections;
+use super::local::LocalWorkers;
 use super::scheduler::{Config, Scheduler};
 use super::service::{Service, State};
 use relight_engine::render;
@@ -17,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+use tonic::transport::{Certificate, Identity as TlsIdentity, Server, ServerTlsConfig};
 
 /// TLS files: the server's certificate and key, and optionally a CA for client certificates
 /// (mutual TLS).
@@ -46,6 +48,10 @@ pub struct Options {
     pub metrics: Option<SocketAddr>,
     /// The output folder (the live page's viewer reads it).
     pub out: PathBuf,
+    /// The command that goes on from the checkpoint after a failure (this one with `--resume`).
+    pub rerun: String,
+    /// A connection without a request this long is closed (`connections.rs`).
+    pub idle: Duration,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
@@ -56,6 +62,20 @@ fn cpu_seconds() -> Option<(f64, f64)> {
     let get = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok());
     // After the command name: state is field 0, utime 11, stime 12, cutime 13, cstime 14.
     Some(((get(11)? + get(12)?) / tick, (get(13)? + get(14)?) / tick))
+}
+
+/// Why a serve ended without a sum: bad input (exit code 2: a checkpoint of another run, or an
+/// impossible one), or anything else.
+#[derive(Debug)]
+pub enum ServeError {
+    BadInput(String),
+    Failed(String),
+}
+
+impl From<String> for ServeError {
+    fn from(message: String) -> Self {
+        ServeError::Failed(message)
+    }
 }
 
 /// The job as the coordinator sends it.
@@ -70,15 +90,19 @@ pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) 
         seed: Some(job.seed),
         batch_size,
         total_paths,
+        identity: relight_engine::identity::Identity::of(bundle, job).to_text(),
     }
 }
 
+/// Largest certificate or key file (PEM) read.
+const MAX_PEM_BYTES: u64 = 1 << 20;
+
 fn read_pem(path: &Path) -> Result<Vec<u8>, String> {
-    std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))
+    relight_engine::files::read_capped(path, MAX_PEM_BYTES, "PEM file").map_err(|e| e.to_string())
 }
 
 fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
-    let identity = Identity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
+    let identity = TlsIdentity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
     let mut config = ServerTlsConfig::new().identity(identity);
     if let Some(ca) = &files.client_ca {
         config = config.client_ca_root(Certificate::from_pem(read_pem(ca)?));
@@ -87,7 +111,12 @@ fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
 }
 
 /// Runs the coordinator to completion and returns the exact sum of every batch.
-pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<(Partial, Report), String> {
+pub fn run(
+    bundle: &Bundle,
+    job: &Job,
+    renderer: &Renderer,
+    options: &Options,
+) -> Result<(Partial, Report), ServeError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -96,42 +125,50 @@ pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -
     runtime.block_on(run_async(bundle, job, renderer, options))
 }
 
+/// The sum and done batches of the checkpoint at `options.checkpoint`, if it is this run's
+/// (`resume.rs`), for the scheduler to skip.
+fn resumed(options: &Options, key: &Key, weight_per_hit: u64) -> Result<checkpoint::Checkpoint, ServeError> {
+    let path = &options.checkpoint;
+    let saved = checkpoint::read(path, &key.plan).map_err(ServeError::BadInput)?;
+    super::resume::check_same_run(path, &saved.key, key).map_err(ServeError::BadInput)?;
+    super::resume::check_consistent(&saved, weight_per_hit)
+        .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
+    Ok(saved)
+}
+
 async fn run_async(
     bundle: &Bundle,
     job: &Job,
     renderer: &Renderer,
     options: &Options,
-) -> Result<(Partial, Report), String> {
+) -> Result<(Partial, Report), ServeError> {
     let (patches, frames) = (renderer.rows(), renderer.frames());
     let total = frames as u64 * job.paths;
     let plan = render::plan(total, options.batch_size);
-    let key = PlanKey {
-        content_hash: bundle.content_hash(),
-        engine_hash: checkpoint::engine_hash(),
-        total_paths: total,
-        batch_size: options.batch_size,
-        batches: plan.len() as u64,
-        patches: patches as u64,
-        frames: frames as u64,
+    let key = Key {
+        identity: relight_engine::identity::Identity::of(bundle, job),
+        plan: Plan {
+            total_paths: total,
+            batch_size: options.batch_size,
+            batches: plan.len() as u64,
+            patches: patches as u64,
+            frames: frames as u64,
+        },
     };
-    let config = Config { lease_millis: options.lease_millis, ..Config::default() };
+    // A worker heartbeats a few times per lease: four leases of silence and no batch, it is gone.
+    let config = Config {
+        lease_millis: options.lease_millis,
+        evict_after_millis: 4 * options.lease_millis,
+        ..Config::default()
+    };
     let mut scheduler = Scheduler::new(plan.len(), config);
     let mut sum = Partial::zeroed(patches, frames);
     let mut report = Report { batches: plan.len(), ..Report::default() };
+    if options.resume && !options.checkpoint.exists() {
+        eprintln!("relight: no checkpoint at {}: starting from the first batch", options.checkpoint.display());
+    }
     if options.resume && options.checkpoint.exists() {
-        let saved = checkpoint::read(&options.checkpoint)?;
-        if saved.key.engine_hash != key.engine_hash {
-            return Err(format!(
-                "{}: the checkpoint was written by another relight engine version, whose bits may differ: run without --resume or delete it",
-                options.checkpoint.display()
-            ));
-        }
-        if saved.key != key {
-            return Err(format!(
-                "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
-                options.checkpoint.display()
-            ));
-        }
+        let saved = resumed(options, &key, renderer.most_weight_per_hit())?;
         scheduler.restore(&saved.done);
         report.resumed_batches = saved.done.len();
         eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
@@ -160,36 +197,7 @@ async fn run_async(
     state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
 
-    let std_listener =
-        std::net::TcpListener::bind(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
-    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
-    let address = std_listener.local_addr().map_err(|e| e.to_string())?;
-    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
-    eprintln!("relight: listening on {address}");
-
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<CoordinatorServer<Service>>().await;
-    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let authenticated =
-        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
-    let mut builder = Server::builder()
-        .timeout(Duration::from_secs(120))
-        .http2_keepalive_interval(Some(Duration::from_secs(10)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-        .concurrency_limit_per_connection(64);
-    if let Some(files) = &options.tls {
-        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
-    }
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server =
-        tokio::spawn(builder.add_service(health_service).add_service(authenticated).serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            async {
-                let _ = stop_rx.await;
-            },
-        ));
+    let (address, stop_tx, server) = start_server(options, &state).await?;
 
     let metrics = match options.metrics {
         Some(addr) => {
@@ -203,7 +211,7 @@ async fn run_async(
         }
         None => None,
     };
-    let mut children = spawn_local_workers(options, address)?;
+    let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
     let mut last_checkpoint = Instant::now();
     let mut checkpoint_gap = options.checkpoint_every;
@@ -248,10 +256,10 @@ async fn run_async(
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
             last_checkpoint = Instant::now();
         }
-        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
+        if let Some(status) = children.failed() {
             break Err(format!("a local worker failed ({status}); see its message above"));
         }
-        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        if !children.is_empty() && children.all_exited() {
             break Err("every local worker exited before the job was done".into());
         }
     };
@@ -259,17 +267,14 @@ async fn run_async(
     if outcome.is_ok() {
         // Give workers a moment to hear "done" and exit 0.
         let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline && !children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        while Instant::now() < deadline && !children.all_exited() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         if children.is_empty() {
             tokio::time::sleep(Duration::from_millis(1500)).await;
         }
     }
-    for child in &mut children {
-        let _ = child.kill();
-        let _ = child.wait();
-    }
+    drop(children);
     let _ = stop_tx.send(());
     let _ = server.await;
     if let Some(task) = metrics {
@@ -280,11 +285,12 @@ async fn run_async(
     }
     if let Err(why) = outcome {
         save_checkpoint(&state, &key, &options.checkpoint)?;
-        return Err(format!(
-            "{why} (the {} summed batches are kept in {}; rerun with --resume)",
+        return Err(ServeError::Failed(format!(
+            "{why} (the {} summed batches are kept in {}; to go on from them, run: {})",
             state.scheduler.lock().expect("lock").counts().done,
-            options.checkpoint.display()
-        ));
+            options.checkpoint.display(),
+            options.rerun
+        )));
     }
     let meters = &state.meters;
     report.expired_leases = state.scheduler.lock().expect("lock").counts().expired;
@@ -306,53 +312,67 @@ async fn run_async(
     Ok((sum, report))
 }
 
+/// A stopped server's outcome.
+type Serving = tokio::task::JoinHandle<Result<(), tonic::transport::Error>>;
+
+/// Binds `options.listen` and serves the coordinator and health on it (TLS if given, idle
+/// connections closed); warns once if the token would cross a network in clear. Returns the
+/// address, the switch that stops it, and the server's task.
+async fn start_server(
+    options: &Options,
+    state: &Arc<State>,
+) -> Result<(SocketAddr, tokio::sync::oneshot::Sender<()>, Serving), String> {
+    let listener =
+        connections::listen(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    let address = listener.local_addr().map_err(|e| e.to_string())?;
+    eprintln!("relight: listening on {address}");
+    if !address.ip().is_loopback() && options.tls.is_none() {
+        eprintln!(
+            "relight: warning: listening on {address} without TLS: the token and the job cross the network in clear \
+             (give --tls-cert and --tls-key, or listen on a private network)"
+        );
+    }
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<CoordinatorServer<Service>>().await;
+    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let authenticated =
+        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
+    // A health check counts as a request: a probe's connection is not idle.
+    let health = tonic::service::interceptor::InterceptedService::new(health_service, |request: tonic::Request<()>| {
+        if let Some(activity) = connections::Activity::of(request.extensions()) {
+            activity.touch();
+        }
+        Ok(request)
+    });
+    let mut builder = Server::builder()
+        .timeout(Duration::from_secs(120))
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .concurrency_limit_per_connection(64);
+    if let Some(files) = &options.tls {
+        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(builder.add_service(health).add_service(authenticated).serve_with_incoming_shutdown(
+        connections::incoming(listener, connections::Timeouts::new(options.idle), |line| eprintln!("relight: {line}")),
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    Ok((address, stop_tx, server))
+}
+
 /// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that
 /// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
 /// released before the write, and no batch can become done while the sum is held (a merge
 /// needs it), so the list of done batches matches the sum written.
-fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
+fn save_checkpoint(state: &State, key: &Key, path: &Path) -> Result<(), String> {
     let scheduler = state.scheduler.lock().expect("lock");
     let sum = state.sum.lock().expect("lock");
     let done = scheduler.done_batches();
     drop(scheduler);
     checkpoint::write(path, key, &done, &sum)
-}
-
-/// Starts `relight-worker` processes next to this executable, pointed at `address`.
-fn spawn_local_workers(options: &Options, address: SocketAddr) -> Result<Vec<std::process::Child>, String> {
-    if options.local_workers == 0 {
-        return Ok(Vec::new());
-    }
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    let worker = exe.with_file_name("relight-worker");
-    if !worker.exists() {
-        return Err(format!("{} not found: build it with `cargo build -p relight-worker`", worker.display()));
-    }
-    let token_file = std::env::temp_dir().join(format!("relight-local-token-{}", std::process::id()));
-    write_private(&token_file, &options.token)?;
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let threads = options.worker_threads.unwrap_or((cores / options.local_workers).max(1));
-    (0..options.local_workers)
-        .map(|_| {
-            std::process::Command::new(&worker)
-                .args(["--coordinator", &format!("http://{address}"), "--threads", &threads.to_string(), "--quiet"])
-                .arg("--token-file")
-                .arg(&token_file)
-                .stdin(std::process::Stdio::null())
-                .spawn()
-                .map_err(|e| format!("cannot start {}: {e}", worker.display()))
-        })
-        .collect()
-}
-
-fn write_private(path: &Path, text: &str) -> Result<(), String> {
-    use std::io::Write;
-    #[cfg(unix)]
-    use std::os::unix::fs::OpenOptionsExt;
-    let mut options = std::fs::OpenOptions::new();
-    options.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    options.mode(0o600);
-    let mut file = options.open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    file.write_all(text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
 }
