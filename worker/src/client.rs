@@ -111,12 +111,13 @@ fn with_deadline<T>(message: T) -> Request<T> {
 }
 
 /// The job, verified against its content hash, and its renderer.
-struct Prepared {
-    hash: Vec<u8>,
-    renderer: Arc<Renderer>,
+pub struct Prepared {
+    pub hash: Vec<u8>,
+    pub renderer: Arc<Renderer>,
 }
 
-fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
+/// The renderer of the job the coordinator sent, checked against its content hash and plan.
+pub fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
     let bundle = Bundle {
         job_path: reply.job_path.clone().into(),
         job_text: reply.job_text.clone(),
@@ -144,7 +145,7 @@ fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
 }
 
 /// Splits a batch's partial into chunks of at most `MAX_CHUNK_VALUES` values.
-fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
+pub fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
     let pieces: Vec<&[u64]> = partial.values.chunks(MAX_CHUNK_VALUES).collect();
     let count = pieces.len().max(1) as u32;
     let s = partial.stats;
