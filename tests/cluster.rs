@@ -412,8 +412,10 @@ fn forged_and_wrong_shaped_results_are_refused() {
             frames,
             frame_offset: 0,
             offset: 0,
-            values,
+            count: values.len() as u64,
+            encoded: relight_proto::values::encode(&values),
             stats: Some(stats),
+            ..Default::default()
         };
         let full = (patches * frames * 3) as usize;
         let cases = vec![
@@ -434,11 +436,40 @@ fn forged_and_wrong_shaped_results_are_refused() {
                 ),
             ),
             ("wrong path count", result(batch.id, patches, vec![0; full], Stats { paths: 1, ..good_stats })),
+            (
+                "values past the count",
+                ResultChunk { count: 10, ..result(batch.id, patches, vec![0; full], good_stats) },
+            ),
+            (
+                "a non-canonical encoding",
+                ResultChunk {
+                    encoded: [vec![1u8], vec![0; 16], relight_proto::values::encode(&vec![0; full - 16])].concat(),
+                    ..result(batch.id, patches, vec![0; full], good_stats)
+                },
+            ),
         ];
         for (what, chunk) in cases {
             let err = client.submit(tokio_stream::iter(vec![chunk])).await.expect_err(what);
             assert_eq!(err.code(), tonic::Code::InvalidArgument, "{what}: {err:?}");
         }
+        // Plausible values (the counters claim enough hits) that overflow the sum only with
+        // another batch's: the second is refused after the scheduler's verdict, the sum is left
+        // as it was, and its batch is pending again (the next lease hands it out again).
+        let many_hits = Stats { rays_nearest: 1 << 29, hits: 1 << 29, ..good_stats };
+        let with_top = |at: usize, v: u64| {
+            let mut values = vec![0; full];
+            values[at] = v;
+            values
+        };
+        let poison = result(batch.id, patches, with_top(5, u64::MAX), many_hits);
+        client.submit(tokio_stream::iter(vec![poison])).await.expect("plausible values are merged");
+        let lease = LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] };
+        let next = client.lease(lease.clone()).await.unwrap().into_inner().batches[0].clone();
+        let overflow = result(next.id, patches, with_top(5, 1), Stats { paths: next.end - next.start, ..many_hits });
+        let err = client.submit(tokio_stream::iter(vec![overflow])).await.expect_err("an overflow is refused");
+        assert!(err.code() == tonic::Code::InvalidArgument && err.message().contains("overflows"), "{err:?}");
+        let again = client.lease(lease).await.unwrap().into_inner().batches;
+        assert_eq!(again.first().map(|b| b.id), Some(next.id), "the overflowing batch is pending again");
     });
     // The forger's batch is re-leased when its lease expires; a real worker finishes the job.
     assert!(coordinator.printed("refused a result"), "refusals are logged");

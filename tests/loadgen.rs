@@ -48,8 +48,7 @@ struct Options {
 fn options() -> Result<Options, String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let job = args.first().filter(|a| !a.starts_with("--")).ok_or("usage: loadgen JOB [--paths N] ...")?;
-    let mut o =
-        Options { job: job.into(), paths: 20_000_000, batch_size: None, record: 4, workers: 64, seconds: 15.0 };
+    let mut o = Options { job: job.into(), paths: 20_000_000, batch_size: None, record: 4, workers: 64, seconds: 15.0 };
     for pair in args[1..].chunks(2) {
         let value = pair.get(1).ok_or(format!("{}: give a value", pair[0]))?;
         let number = || value.parse::<f64>().map_err(|e| format!("{} {value}: {e}", pair[0]));
@@ -109,7 +108,8 @@ impl Drop for Serve {
     }
 }
 
-type Client = CoordinatorClient<InterceptedService<Channel, fn(tonic::Request<()>) -> tonic::Result<tonic::Request<()>>>>;
+type Client =
+    CoordinatorClient<InterceptedService<Channel, fn(tonic::Request<()>) -> tonic::Result<tonic::Request<()>>>>;
 
 fn bearer(mut request: tonic::Request<()>) -> tonic::Result<tonic::Request<()>> {
     request.metadata_mut().insert("authorization", format!("Bearer {TOKEN}").parse().expect("ASCII"));

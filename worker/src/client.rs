@@ -5,7 +5,7 @@ use crate::Args;
 use relight_engine::{Bundle, Job, Method, Overrides, Partial, Renderer};
 use relight_proto::v1::coordinator_client::CoordinatorClient;
 use relight_proto::v1::{GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats};
-use relight_proto::{MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use relight_proto::{values, MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tonic::codegen::InterceptedService;
@@ -144,47 +144,43 @@ pub fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
     Ok(Prepared { hash: reply.content_hash.clone(), renderer: Arc::new(renderer) })
 }
 
-/// Splits a batch's partial into chunks of at most `MAX_CHUNK_VALUES` values.
+/// Splits a batch's partial into chunks of at most `MAX_CHUNK_VALUES` values, each encoded as
+/// `relight_proto::values` says (continuing the previous chunk's differences).
 pub fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
     let pieces: Vec<&[u64]> = partial.values.chunks(MAX_CHUNK_VALUES).collect();
     let count = pieces.len().max(1) as u32;
+    let shape = ResultChunk {
+        worker_id: worker,
+        batch_id: batch,
+        chunk_count: count,
+        patches: partial.patches as u64,
+        frames: partial.frames as u64,
+        frame_offset: partial.frame_offset as u64,
+        ..Default::default()
+    };
+    let mut encoder = values::Encoder::default();
+    let mut out: Vec<ResultChunk> = pieces
+        .iter()
+        .enumerate()
+        .map(|(i, values)| {
+            let mut encoded = Vec::with_capacity(values.len() * 6);
+            encoder.encode(values, &mut encoded);
+            let (chunk_index, offset, count) = (i as u32, (i * MAX_CHUNK_VALUES) as u64, values.len() as u64);
+            ResultChunk { chunk_index, offset, count, encoded, ..shape.clone() }
+        })
+        .collect();
+    if out.is_empty() {
+        out.push(shape);
+    }
     let s = partial.stats;
-    let stats = Stats {
+    out.last_mut().expect("at least one chunk").stats = Some(Stats {
         paths: s.paths,
         rays_nearest: s.rays_nearest,
         rays_shadow: s.rays_shadow,
         hits: s.hits,
         escaped: s.escaped,
         truncated: s.truncated,
-    };
-    let mut out: Vec<ResultChunk> = pieces
-        .iter()
-        .enumerate()
-        .map(|(i, values)| ResultChunk {
-            worker_id: worker,
-            batch_id: batch,
-            chunk_index: i as u32,
-            chunk_count: count,
-            patches: partial.patches as u64,
-            frames: partial.frames as u64,
-            frame_offset: partial.frame_offset as u64,
-            offset: (i * MAX_CHUNK_VALUES) as u64,
-            values: values.to_vec(),
-            stats: None,
-        })
-        .collect();
-    if out.is_empty() {
-        out.push(ResultChunk {
-            worker_id: worker,
-            batch_id: batch,
-            chunk_count: 1,
-            patches: partial.patches as u64,
-            frames: partial.frames as u64,
-            frame_offset: partial.frame_offset as u64,
-            ..Default::default()
-        });
-    }
-    out.last_mut().expect("at least one chunk").stats = Some(stats);
+    });
     out
 }
 

@@ -2,11 +2,12 @@
 //! fsync, rename) so `relight serve --resume` after a kill -9 continues and ends with identical
 //! output. Nothing already summed is lost.
 //!
-//! Format (little-endian): magic `RLCKPT02`, job content hash (32), engine hash (32: a SHA-256
+//! Format (little-endian): magic `RLCKPT03`, job content hash (32), engine hash (32: a SHA-256
 //! of `relight_engine::ENGINE_VERSION`, so that a sum is never resumed by an engine whose bits
 //! differ), total paths, batch size, batches, patches, frames, done count, then per done batch its
-//! id and digest (32), the six counters, the values, and last a SHA-256 of everything before it.
-//! Format `01` (no engine hash) is refused with its own message.
+//! id and digest (32: BLAKE3, see `receive.rs`), the six counters, the values, and last a SHA-256
+//! of everything before it. Formats `01` (no engine hash) and `02` (other batch digests) are
+//! refused with their own messages.
 
 use super::scheduler::{BatchId, Digest};
 use relight_engine::{Partial, TraceStats};
@@ -14,9 +15,12 @@ use sha2::{Digest as _, Sha256};
 use std::io::Write;
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"RLCKPT02";
+const MAGIC: &[u8; 8] = b"RLCKPT03";
 /// The magic of the format before the engine hash; its sums came from engines with other bits.
 const MAGIC_01: &[u8; 8] = b"RLCKPT01";
+/// The magic of the format whose batch digests were a multiply-xorshift of the values, not the
+/// BLAKE3 of their encoding: its digests cannot be compared with new results'.
+const MAGIC_02: &[u8; 8] = b"RLCKPT02";
 
 /// What identifies the plan a checkpoint belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -113,6 +117,9 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
     if bytes.starts_with(MAGIC_01) {
         return Err("written by an older relight engine (checkpoint format 01), whose bits differ".into());
     }
+    if bytes.starts_with(MAGIC_02) {
+        return Err("written by an older relight (checkpoint format 02), whose batch digests differ".into());
+    }
     if bytes.len() < 8 + 32 + 32 + 48 + 32 || &bytes[..8] != MAGIC {
         return Err("not a relight checkpoint".into());
     }
@@ -202,7 +209,8 @@ mod tests {
     }
 
     /// Every damaged byte is caught by the checksum, every truncation by the checksum or the
-    /// shape, and a checkpoint of the format before engine hashes by its own message.
+    /// shape, and checkpoints of the formats before engine hashes and before BLAKE3 digests by
+    /// their own messages.
     #[test]
     fn damaged_truncated_and_old_checkpoints_are_refused() {
         let (key, done, sum) = sample();
@@ -219,6 +227,9 @@ mod tests {
         old[..8].copy_from_slice(MAGIC_01);
         let message = decode(&old).err().expect("format 01 is refused");
         assert!(message.contains("older relight engine"), "{message}");
+        old[..8].copy_from_slice(MAGIC_02);
+        let message = decode(&old).err().expect("format 02 is refused");
+        assert!(message.contains("format 02") && message.contains("digests"), "{message}");
     }
 
     /// Another engine's sum is told apart by the key, so `serve --resume` refuses it.

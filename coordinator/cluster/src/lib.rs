@@ -1,7 +1,9 @@
 //! The cluster: a coordinator serving seeded path batches over gRPC to `relight-worker`s.
 //!
 //! - [`scheduler`]: the pure lease/merge state machine (simulated in tests/scheduler_simulation.rs).
-//! - [`service`]: the gRPC service over the shared state; results become `Partial`s here.
+//! - [`service`]: the gRPC service over the shared state: judges results and merges them.
+//! - [`receive`]: one result arriving: chunks checked and decoded into a `Partial` in one pass.
+//! - [`sum`]: the running sum and the batches in it, under one lock.
 //! - [`auth`]: the bearer-token interceptor (constant-time compare).
 //! - [`checkpoint`]: atomic checkpoints of the sum and the done batches; `--resume`.
 //! - [`metrics`]: Prometheus text metrics on an opt-in address.
@@ -9,6 +11,8 @@
 pub mod auth;
 pub mod checkpoint;
 pub mod metrics;
+pub mod receive;
 pub mod scheduler;
 pub mod serve;
 pub mod service;
+pub mod sum;

@@ -19,7 +19,7 @@ pub fn render(state: &State) -> String {
         let s = state.scheduler.lock().expect("lock");
         (s.counts(), s.workers_alive(now, 3 * s.config().lease_millis), state.done_paths(&s))
     };
-    let stats = state.sum.lock().expect("lock").stats;
+    let stats = state.sum.lock().expect("lock").partial.stats;
     let total: u64 = state.plan.last().map_or(0, |r| r.end);
     let elapsed = now as f64 / 1000.0;
     let rate = done_paths as f64 / elapsed.max(1e-3);

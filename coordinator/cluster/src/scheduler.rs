@@ -326,6 +326,17 @@ impl Scheduler {
         }
     }
 
+    /// Takes back a `Merge` verdict whose result could not be merged (it would overflow the
+    /// sum): the batch is pending again, and costs an attempt.
+    pub fn revoke(&mut self, batch: BatchId) {
+        let index = batch as usize;
+        if matches!(self.states.get(index), Some(State::Done(_))) {
+            self.states[index] = State::Pending;
+            self.done -= 1;
+            self.attempts[index] += 1;
+        }
+    }
+
     pub fn counts(&self) -> Counts {
         let mut counts = Counts { done: self.done, expired: self.expired, ..Counts::default() };
         for state in &self.states {

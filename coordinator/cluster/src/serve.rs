@@ -6,6 +6,7 @@ use super::auth::TokenCheck;
 use super::checkpoint::{self, PlanKey};
 use super::scheduler::{Config, Scheduler};
 use super::service::{Service, State};
+use super::sum::Sum;
 use relight_engine::render;
 use relight_engine::{Bundle, Job, Partial, Renderer};
 use relight_output::ClusterReport as Report;
@@ -114,7 +115,7 @@ async fn run_async(
     };
     let config = Config { lease_millis: options.lease_millis, ..Config::default() };
     let mut scheduler = Scheduler::new(plan.len(), config);
-    let mut sum = Partial::zeroed(patches, frames);
+    let mut sum = Sum::new(Partial::zeroed(patches, frames), Vec::new());
     let mut report = Report { batches: plan.len(), ..Report::default() };
     if options.resume && options.checkpoint.exists() {
         let saved = checkpoint::read(&options.checkpoint)?;
@@ -133,7 +134,7 @@ async fn run_async(
         scheduler.restore(&saved.done);
         report.resumed_batches = saved.done.len();
         eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
-        sum = saved.sum;
+        sum = Sum::new(saved.sum, saved.done);
     }
     let quiet = options.quiet;
     let bar = (!quiet).then(|| {
@@ -209,12 +210,15 @@ async fn run_async(
             _ = tokio::time::sleep(Duration::from_millis(200)) => {}
         }
         let now = state.now();
-        let (counts, failure, done, done_paths) = {
+        let (counts, failure, done_paths) = {
             let mut scheduler = state.scheduler.lock().expect("lock");
             scheduler.expire(now);
             let done_paths = state.done_paths(&scheduler);
-            (scheduler.counts(), scheduler.failure().map(str::to_string), scheduler.is_done(), done_paths)
+            (scheduler.counts(), scheduler.failure().map(str::to_string), done_paths)
         };
+        // Done when every batch is in the sum (the scheduler says a batch is done at its
+        // verdict, a moment before its merge).
+        let done = state.all_merged();
         if let Some(bar) = &bar {
             let alive = state.scheduler.lock().expect("lock").workers_alive(now, 3 * options.lease_millis);
             let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
@@ -237,7 +241,11 @@ async fn run_async(
         }
         if last_checkpoint.elapsed() >= checkpoint_gap {
             let began = Instant::now();
-            save_checkpoint(&state, &key, &options.checkpoint)?;
+            // Off the runtime's threads: leases and heartbeats are served while it writes.
+            let (writer, path) = (state.clone(), options.checkpoint.clone());
+            tokio::task::spawn_blocking(move || save_checkpoint(&writer, &key, &path))
+                .await
+                .map_err(|e| format!("the checkpoint writer failed: {e}"))??;
             // Writing holds the sum, so merges wait: space checkpoints at least ten times their
             // own duration apart, keeping them under a tenth of the run even for huge sums.
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
@@ -297,20 +305,17 @@ async fn run_async(
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
     }
     // Every RPC has stopped: take the sum rather than copy it.
-    let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
+    let sum = std::mem::replace(&mut state.sum.lock().expect("lock").partial, Partial::zeroed_span(0, 0, 0));
     Ok((sum, report))
 }
 
-/// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that
-/// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
-/// released before the write, and no batch can become done while the sum is held (a merge
-/// needs it), so the list of done batches matches the sum written.
+/// Streams the sum to the checkpoint under the sum's lock alone, with no second copy of a sum
+/// that may be gigabytes: the list of batches written is the sum's own, so it matches the values
+/// written, and the scheduler (leases, heartbeats, verdicts) never waits for the disk. Merges
+/// wait for it.
 fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
-    let scheduler = state.scheduler.lock().expect("lock");
     let sum = state.sum.lock().expect("lock");
-    let done = scheduler.done_batches();
-    drop(scheduler);
-    checkpoint::write(path, key, &done, &sum)
+    checkpoint::write(path, key, &sum.merged, &sum.partial)
 }
 
 /// Starts `relight-worker` processes next to this executable, pointed at `address`.

@@ -1,13 +1,15 @@
 //! The coordinator's gRPC service: registration, the job, leases and result submission, over
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
-use super::scheduler::{Scheduler, Verdict};
-use relight_engine::{Partial, TraceStats};
+use super::receive::{Buffers, Incoming, Received};
+use super::scheduler::{BatchId, Digest, Scheduler, Verdict};
+use super::sum::Sum;
+use relight_engine::Partial;
 use relight_proto::v1::coordinator_server::Coordinator;
 use relight_proto::v1::{
     Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest, ResultChunk, SubmitReply,
 };
-use relight_proto::{MAX_CHUNK_VALUES, PROTOCOL_VERSION};
+use relight_proto::PROTOCOL_VERSION;
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -35,7 +37,9 @@ pub struct Meters {
 /// Everything the service shares with the serve loop.
 pub struct State {
     pub scheduler: Mutex<Scheduler>,
-    pub sum: Mutex<Partial>,
+    /// The sum and the batches in it. Lock order: scheduler, then sum; no code path holds both
+    /// but checkpoints' readers of neither (a merge takes the sum alone, after the verdict).
+    pub sum: Mutex<Sum>,
     pub plan: Vec<Range<u64>>,
     /// Per batch, the frames its result covers `(first, count)`.
     pub spans: Vec<(usize, usize)>,
@@ -50,18 +54,20 @@ pub struct State {
     /// Whether routine events (joins) are logged too.
     pub verbose: bool,
     submits: Semaphore,
+    /// Value buffers of results being received, reused.
+    pub buffers: Buffers,
 }
 
 impl State {
     pub fn new(
         scheduler: Scheduler,
-        sum: Partial,
+        sum: Sum,
         plan: Vec<Range<u64>>,
         spans: Vec<(usize, usize)>,
         job: JobReply,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
-        let (patches, frames) = (sum.patches, sum.frames);
+        let (patches, frames) = (sum.partial.patches, sum.partial.frames);
         State {
             scheduler: Mutex::new(scheduler),
             sum: Mutex::new(sum),
@@ -76,6 +82,7 @@ impl State {
             log,
             verbose: true,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
+            buffers: Buffers::default(),
         }
     }
 
@@ -92,8 +99,35 @@ impl State {
         self.scheduler.lock().expect("scheduler lock poisoned")
     }
 
-    /// Judges and merges an assembled result. Locks: scheduler, then sum (always this order).
-    fn judge(&self, worker: u64, batch: u64, partial: Partial) -> Result<&'static str, String> {
+    /// Whether every batch of the plan is in the sum.
+    pub fn all_merged(&self) -> bool {
+        self.sum.lock().expect("sum lock poisoned").merged.len() == self.plan.len()
+    }
+
+    /// Judges a received result and merges it: the checks, then the scheduler's verdict under
+    /// the scheduler's lock alone, then the merge under the sum's lock alone (leases and
+    /// heartbeats never wait for a merge). Its buffer goes back to the pool either way.
+    fn judge(&self, received: Received) -> Result<&'static str, String> {
+        let Received { worker, batch, partial, digest, channel_totals } = received;
+        let verdict =
+            self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
+        let outcome = match verdict {
+            Err(why) | Ok(Verdict::Refused(why)) => Err(why),
+            Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| "merged"),
+            Ok(Verdict::Duplicate) => {
+                self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
+                Ok("duplicate of the merged result (equal bits): dropped")
+            }
+            Ok(Verdict::Mismatch) => {
+                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
+            }
+        };
+        self.buffers.give_back(partial.values, MAX_CONCURRENT_SUBMITS);
+        outcome
+    }
+
+    /// The checks that need the whole result: its path count and plausibility.
+    fn check(&self, batch: u64, partial: &Partial, channel_totals: &[u128; 3]) -> Result<(), String> {
         let range = &self.plan[batch as usize];
         if partial.stats.paths != range.end - range.start {
             return Err(format!(
@@ -102,33 +136,24 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(&partial, range.end - range.start)?;
-        let digest = partial.digest();
-        let mut scheduler = self.scheduler();
-        let mut sum = self.sum.lock().expect("sum lock poisoned");
-        if sum.would_overflow(&partial) {
-            return Err(format!("result for batch {batch} overflows the accumulators"));
+        check_plausible(partial, channel_totals, range.end - range.start)
+    }
+
+    /// Adds a batch the scheduler judged new to the sum (the one place a result enters it). If
+    /// it would overflow, the sum is left as it was and the batch goes back to pending.
+    fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial) -> Result<(), String> {
+        let start = Instant::now();
+        let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial);
+        if let Err(why) = added {
+            self.scheduler().revoke(batch);
+            return Err(why);
         }
-        match scheduler.submit(worker, batch, digest) {
-            Verdict::Merge => {
-                let start = Instant::now();
-                sum.merge(&partial);
-                self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
-                self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
-                if scheduler.is_done() {
-                    self.done.notify_waiters();
-                }
-                Ok("merged")
-            }
-            Verdict::Duplicate => {
-                self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
-                Ok("duplicate of the merged result (equal bits): dropped")
-            }
-            Verdict::Mismatch => {
-                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
-            }
-            Verdict::Refused(why) => Err(why),
+        self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
+        if self.all_merged() {
+            self.done.notify_waiters();
         }
+        Ok(())
     }
 
     fn refuse(&self, worker: u64, message: String) -> Status {
@@ -206,22 +231,22 @@ impl Coordinator for Service {
     async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
-        let mut assembly: Option<Assembly> = None;
+        let mut incoming: Option<Incoming> = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
-            let a = match assembly.as_mut() {
-                Some(a) => a,
+            let result = match incoming.as_mut() {
+                Some(result) => result,
                 None => {
-                    assembly.insert(Assembly::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
+                    incoming.insert(Incoming::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
                 }
             };
-            a.add(chunk).map_err(|m| self.state.refuse(worker, m))?;
+            result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
-        let a = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
-        let (worker, batch) = (a.worker, a.batch);
-        let partial = a.finish().map_err(|m| self.state.refuse(worker, m))?;
-        match self.state.judge(worker, batch, partial) {
+        let result = incoming.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
+        let worker = result.worker();
+        let received = result.finish(&self.state).map_err(|m| self.state.refuse(worker, m))?;
+        match self.state.judge(received) {
             Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),
         }
@@ -231,8 +256,9 @@ impl Coordinator for Service {
 /// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most
 /// one unit over every frame (weights are a partition of unity; powers are relative to the
 /// largest), so a channel's total is at most `(hits + frames) * 2^FRACTION_BITS` (rounding
-/// included); hits are at most `paths * MAX_BOUNCES`.
-fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
+/// included); hits are at most `paths * MAX_BOUNCES`. The channel totals are summed while the
+/// values are decoded ([`Incoming::add`]).
+fn check_plausible(partial: &Partial, channel_totals: &[u128; 3], paths: u64) -> Result<(), String> {
     let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
@@ -240,102 +266,8 @@ fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
     let bound = (stats.hits as u128 + partial.frames as u128) * unit;
-    for channel in 0..3 {
-        let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
-        if total > bound {
-            return Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits));
-        }
-    }
-    Ok(())
-}
-
-/// One result being received: validated chunk by chunk.
-struct Assembly {
-    worker: u64,
-    batch: u64,
-    chunk_count: u32,
-    next_chunk: u32,
-    filled: usize,
-    values: Vec<u64>,
-    stats: Option<TraceStats>,
-    patches: usize,
-    frames: usize,
-    frame_offset: usize,
-}
-
-impl Assembly {
-    fn start(state: &State, first: &ResultChunk) -> Result<Assembly, String> {
-        let (worker, batch) = (first.worker_id, first.batch_id);
-        if batch as usize >= state.plan.len() {
-            return Err(format!("unknown batch {batch}"));
-        }
-        if !state.scheduler().was_leased(worker, batch) {
-            return Err(format!("batch {batch} was never leased to worker {worker}"));
-        }
-        let (offset, frames) = state.spans[batch as usize];
-        if (first.patches, first.frames, first.frame_offset) != (state.patches as u64, frames as u64, offset as u64) {
-            return Err(format!(
-                "result shape {} patches x {} frames from frame {}, batch {batch} covers {} x {frames} from frame {offset}",
-                first.patches, first.frames, first.frame_offset, state.patches
-            ));
-        }
-        let total = state.patches * frames * 3;
-        let max_chunks = total.div_ceil(MAX_CHUNK_VALUES).max(1) as u32;
-        if first.chunk_count == 0 || first.chunk_count > max_chunks {
-            return Err(format!("{} chunks: a result has 1 to {max_chunks}", first.chunk_count));
-        }
-        Ok(Assembly {
-            worker,
-            batch,
-            chunk_count: first.chunk_count,
-            next_chunk: 0,
-            filled: 0,
-            values: vec![0; total],
-            stats: None,
-            patches: state.patches,
-            frames,
-            frame_offset: offset,
-        })
-    }
-
-    fn add(&mut self, chunk: ResultChunk) -> Result<(), String> {
-        if (chunk.worker_id, chunk.batch_id, chunk.chunk_count) != (self.worker, self.batch, self.chunk_count) {
-            return Err("a result stream mixes batches, workers or chunk counts".into());
-        }
-        if chunk.chunk_index != self.next_chunk || chunk.offset as usize != self.filled {
-            return Err(format!("chunk {} at offset {} out of order", chunk.chunk_index, chunk.offset));
-        }
-        if chunk.values.len() > MAX_CHUNK_VALUES || self.filled + chunk.values.len() > self.values.len() {
-            return Err("a chunk carries more values than the result's shape".into());
-        }
-        self.values[self.filled..self.filled + chunk.values.len()].copy_from_slice(&chunk.values);
-        self.filled += chunk.values.len();
-        self.next_chunk += 1;
-        if let Some(s) = chunk.stats {
-            self.stats =
-                Some(TraceStats::from_words([s.paths, s.rays_nearest, s.rays_shadow, s.hits, s.escaped, s.truncated]));
-        }
-        Ok(())
-    }
-
-    fn finish(self) -> Result<Partial, String> {
-        if self.next_chunk != self.chunk_count || self.filled != self.values.len() {
-            return Err(format!(
-                "incomplete result: {} of {} chunks, {} of {} values",
-                self.next_chunk,
-                self.chunk_count,
-                self.filled,
-                self.values.len()
-            ));
-        }
-        let stats = self.stats.ok_or("a result without counters")?;
-        Ok(Partial {
-            patches: self.patches,
-            frames: self.frames,
-            frame_offset: self.frame_offset,
-            values: self.values,
-            stats,
-            overflowed: false,
-        })
+    match channel_totals.iter().position(|&total| total > bound) {
+        Some(channel) => Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits)),
+        None => Ok(()),
     }
 }

@@ -191,33 +191,24 @@ impl Partial {
         self.stats.add(&other.stats);
     }
 
-    /// Whether adding `other` would overflow any accumulator (checked before merging results
-    /// from the network).
-    pub fn would_overflow(&self, other: &Partial) -> bool {
-        self.aligned(other).any(|(mine, theirs)| {
-            self.values[mine].iter().zip(&other.values[theirs]).any(|(a, b)| a.checked_add(*b).is_none())
-        })
-    }
-
-    /// A 256-bit digest of the shape, counters and values: equal digests mean equal bits
-    /// (for honest peers; not a defence against a forger, who is kept out by the token). Four
-    /// independent multiply-xorshift lanes over the words, fast enough to run on every result.
-    pub fn digest(&self) -> [u8; 32] {
-        const K: [u64; 4] =
-            [0x9E37_79B9_7F4A_7C15, 0xC2B2_AE3D_27D4_EB4F, 0x1656_67B1_9E37_79F9, 0x85EB_CA77_C2B2_AE63];
-        let mut lanes = [0x243F_6A88_85A3_08D3u64, 0x1319_8A2E_0370_7344, 0xA409_3822_299F_31D0, 0x082E_FA98_EC4E_6C89];
-        let header = [self.patches as u64, self.frames as u64, self.frame_offset as u64, self.values.len() as u64];
-        let stats = self.stats.to_words();
-        let words = header.iter().chain(stats.iter()).chain(self.values.iter());
-        for (i, &w) in words.enumerate() {
-            let lane = &mut lanes[i % 4];
-            *lane = (*lane ^ w).wrapping_mul(K[i % 4]).rotate_left(29);
+    /// Adds `other` (a result from the network) unless an accumulator would overflow: then this
+    /// partial is left exactly as it was (the additions are undone: wrapping addition and
+    /// subtraction are inverse) and the answer is false. One pass when nothing overflows.
+    pub fn try_merge(&mut self, other: &Partial) -> bool {
+        let pairs: Vec<_> = self.aligned(other).collect();
+        let mut carried = false;
+        for (mine, theirs) in &pairs {
+            carried |= add_values(&mut self.values[mine.clone()], &other.values[theirs.clone()]);
         }
-        let mut out = [0u8; 32];
-        for (i, lane) in lanes.iter().enumerate() {
-            out[i * 8..i * 8 + 8].copy_from_slice(&crate::rng::splitmix64(*lane ^ K[(i + 1) % 4]).to_le_bytes());
+        if carried {
+            for (mine, theirs) in pairs {
+                self.values[mine].iter_mut().zip(&other.values[theirs]).for_each(|(a, b)| *a = a.wrapping_sub(*b));
+            }
+            return false;
         }
-        out
+        self.overflowed |= other.overflowed;
+        self.stats.add(&other.stats);
+        true
     }
 
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
@@ -527,6 +518,25 @@ mod tests {
                 assert_eq!(avx.values, scalar.values, "throughput {throughput:?}, bases {bases:?}");
             }
         }
+    }
+
+    /// An overflowing merge leaves the sum as it was; one that fits adds exactly.
+    #[test]
+    fn try_merge_adds_or_leaves_the_sum_untouched() {
+        let mut sum = Partial::zeroed_span(2, 1, 3);
+        sum.values.iter_mut().enumerate().for_each(|(i, v)| *v = (i as u64) << 60);
+        let before = sum.clone();
+        let mut part = Partial::zeroed_span(2, 2, 2);
+        part.values.fill(3);
+        part.stats.paths = 7;
+        part.values[5] = u64::MAX - 1; // patch 0, frame 3, blue: meets 8 << 60 and carries
+        assert!(!sum.try_merge(&part));
+        assert_eq!(sum, before);
+        part.values[5] = 1;
+        assert!(sum.try_merge(&part));
+        assert_eq!(sum.values[3..6], [before.values[3] + 3, before.values[4] + 3, before.values[5] + 3]);
+        assert_eq!(sum.values[..3], before.values[..3]);
+        assert_eq!(sum.stats.paths, 7);
     }
 
     #[test]
