@@ -413,7 +413,7 @@ fn forged_and_wrong_shaped_results_are_refused() {
             frame_offset: 0,
             offset: 0,
             count: values.len() as u64,
-            encoded: relight_proto::values::encode(&values),
+            encoded: relight_proto::values::encode(&values).into(),
             stats: Some(stats),
             ..Default::default()
         };
@@ -443,7 +443,9 @@ fn forged_and_wrong_shaped_results_are_refused() {
             (
                 "a non-canonical encoding",
                 ResultChunk {
-                    encoded: [vec![1u8], vec![0; 16], relight_proto::values::encode(&vec![0; full - 16])].concat(),
+                    encoded: [vec![1u8], vec![0; 16], relight_proto::values::encode(&vec![0; full - 16])]
+                        .concat()
+                        .into(),
                     ..result(batch.id, patches, vec![0; full], good_stats)
                 },
             ),

@@ -84,85 +84,125 @@ pub fn encode(values: &[u64]) -> Vec<u8> {
     out
 }
 
-/// Decodes chunk after chunk of one value array, refusing any encoding but the canonical one.
+/// Decodes chunk after chunk of one value array, refusing any encoding but the canonical one,
+/// and sums every third value on the way (the values of one channel, in a `[..][rgb]` array).
 #[derive(Default)]
 pub struct Decoder {
+    /// The last `STRIDE` values, oldest first, and the sums of the values at their positions
+    /// modulo `STRIDE` (the oldest's first: the next value adds to `sums[0]`).
     previous: [u64; STRIDE],
+    sums: [u128; STRIDE],
+    decoded: usize,
 }
 
 impl Decoder {
-    /// Decodes the next chunk's `count` values from `bytes`, handing them to `sink` one block at a
-    /// time (the last may be shorter) in order. Errors name what is wrong; the values handed out
-    /// before an error are not to be used.
-    pub fn decode(&mut self, bytes: &[u8], count: usize, mut sink: impl FnMut(&[u64])) -> Result<(), String> {
-        let (mut at, mut left) = (0usize, count);
+    /// Decodes the next chunk's values from `bytes` into `out` (as many as it holds). Errors name
+    /// what is wrong; `out` is not to be used after one.
+    pub fn decode(&mut self, bytes: &[u8], out: &mut [u64]) -> Result<(), String> {
+        let mut at = 0usize;
         // Whether the last header was a zero run short of the longest (another may not follow).
         let mut short_run = false;
-        while left > 0 {
+        let mut blocks = out.chunks_mut(BLOCK);
+        while let Some(block) = blocks.next() {
             let header = *bytes.get(at).ok_or("encoded values end early")? as usize;
             at += 1;
             if header > 8 {
-                let blocks = header - 8;
-                if short_run || blocks * BLOCK > left.next_multiple_of(BLOCK) {
+                let run = header - 8;
+                if short_run || run > 1 + blocks.len() {
                     return Err("encoded values: a zero run that is split or runs past the values".into());
                 }
-                let n = (blocks * BLOCK).min(left);
-                self.zeros(n, &mut sink);
-                (left, short_run) = (left - n, blocks < MAX_ZERO_BLOCKS);
+                self.zeros(block);
+                (1..run).for_each(|_| self.zeros(blocks.next().expect("counted above")));
+                short_run = run < MAX_ZERO_BLOCKS;
                 continue;
             }
-            let n = left.min(BLOCK);
-            let end = at + header * n;
-            let body = bytes.get(at..end).ok_or("encoded values end early")?;
-            let block = self.literal(body, header, n)?;
-            sink(&block[..n]);
-            (at, left, short_run) = (end, left - n, false);
+            let end = at + header * block.len();
+            if end > bytes.len() {
+                return Err("encoded values end early".into());
+            }
+            self.literal(&bytes[at..], header, block)?;
+            (at, short_run) = (end, false);
         }
         if at != bytes.len() {
             return Err(format!("{} bytes after the encoded values", bytes.len() - at));
         }
+        self.decoded += out.len();
         Ok(())
     }
 
-    /// `n` zero differences: each value repeats the one three before it.
-    fn zeros(&mut self, n: usize, sink: &mut impl FnMut(&[u64])) {
-        let mut block = [0u64; BLOCK];
-        for start in (0..n).step_by(BLOCK) {
-            let len = (n - start).min(BLOCK);
-            for v in &mut block[..len] {
-                *v = self.previous[0];
-                self.previous = [self.previous[1], self.previous[2], *v];
-            }
-            sink(&block[..len]);
-        }
+    /// Per position modulo 3 (per channel), the sum of every value decoded so far.
+    pub fn sums_by_channel(&self) -> [u128; STRIDE] {
+        let shift = self.decoded % STRIDE;
+        std::array::from_fn(|channel| self.sums[(channel + STRIDE - shift) % STRIDE])
     }
 
-    /// One literal block of `n` differences `w` bytes wide.
+    /// A block of zero differences: each value repeats the one three before it.
+    fn zeros(&mut self, block: &mut [u64]) {
+        let ([mut a, mut b, mut c], [mut sa, mut sb, mut sc]) = (self.previous, self.sums);
+        for v in block {
+            *v = a;
+            (a, b, c, sa, sb, sc) = (b, c, a, sb, sc, sa + a as u128);
+        }
+        (self.previous, self.sums) = ([a, b, c], [sa, sb, sc]);
+    }
+
+    /// One literal block, `w` bytes a difference, from the start of `rest` (which holds it and
+    /// may run on: a full block far from the chunk's end is read in whole words, by a loop
+    /// compiled for its width).
     #[inline(always)]
-    fn literal(&mut self, body: &[u8], w: usize, n: usize) -> Result<[u64; BLOCK], String> {
-        if w == 0 {
-            return Err("encoded values: header 0".into());
-        }
-        let mask = if w == 8 { u64::MAX } else { (1u64 << (8 * w)) - 1 };
-        let mut block = [0u64; BLOCK];
-        let mut widest = 0u64;
-        let [mut a, mut b, mut c] = self.previous;
-        for (i, v) in block[..n].iter_mut().enumerate() {
-            let d = read_le(body, i * w) & mask;
-            widest |= d;
-            let value = a.wrapping_add(unzigzag(d));
-            (a, b, c) = (b, c, value);
-            *v = value;
-        }
-        self.previous = [a, b, c];
+    fn literal(&mut self, rest: &[u8], w: usize, block: &mut [u64]) -> Result<(), String> {
+        let n = block.len();
+        let differences = match rest.get(..(BLOCK - 1) * w + 8) {
+            Some(words) if n == BLOCK => match w {
+                1 => words_of::<1>(words),
+                2 => words_of::<2>(words),
+                3 => words_of::<3>(words),
+                4 => words_of::<4>(words),
+                5 => words_of::<5>(words),
+                6 => words_of::<6>(words),
+                7 => words_of::<7>(words),
+                8 => words_of::<8>(words),
+                _ => return Err("encoded values: header 0".into()),
+            },
+            _ if w == 0 => return Err("encoded values: header 0".into()),
+            _ => {
+                let mask = if w == 8 { u64::MAX } else { (1u64 << (8 * w)) - 1 };
+                std::array::from_fn(|i| if i < n { read_le(&rest[..n * w], i * w) & mask } else { 0 })
+            }
+        };
+        let widest = differences.iter().fold(0, |a, &d| a | d);
         if width(widest) != w {
             return Err(format!(
                 "encoded values: a block {w} bytes wide whose widest difference needs {}",
                 width(widest)
             ));
         }
-        Ok(block)
+        match <&mut [u64; BLOCK]>::try_from(&mut *block) {
+            Ok(full) => self.add_up(full, &differences),
+            Err(_) => self.add_up(block, &differences[..n]),
+        }
+        Ok(())
     }
+
+    /// Each value is the one three before it plus its difference; the sums follow.
+    #[inline(always)]
+    fn add_up(&mut self, block: &mut [u64], differences: &[u64]) {
+        let ([mut a, mut b, mut c], [mut sa, mut sb, mut sc]) = (self.previous, self.sums);
+        for (v, &d) in block.iter_mut().zip(differences) {
+            let value = a.wrapping_add(unzigzag(d));
+            *v = value;
+            (a, b, c, sa, sb, sc) = (b, c, value, sb, sc, sa + value as u128);
+        }
+        (self.previous, self.sums) = ([a, b, c], [sa, sb, sc]);
+    }
+}
+
+/// A full block's differences `W` bytes wide from `words` (which holds `15 W + 8` bytes).
+#[inline(always)]
+fn words_of<const W: usize>(words: &[u8]) -> [u64; BLOCK] {
+    let words = &words[..(BLOCK - 1) * W + 8];
+    let mask = if W == 8 { u64::MAX } else { (1u64 << (8 * W)) - 1 };
+    std::array::from_fn(|i| u64::from_le_bytes(words[i * W..i * W + 8].try_into().expect("8 bytes")) & mask)
 }
 
 /// The 8 bytes at `at` as a little-endian word, zero past the end of `bytes` (the caller masks).
@@ -186,8 +226,12 @@ mod tests {
     fn decode_all(chunks: &[(Vec<u8>, usize)]) -> Result<Vec<u64>, String> {
         let (mut decoder, mut out) = (Decoder::default(), Vec::new());
         for (bytes, count) in chunks {
-            decoder.decode(bytes, *count, |block| out.extend_from_slice(block))?;
+            let at = out.len();
+            out.resize(at + count, 0);
+            decoder.decode(bytes, &mut out[at..])?;
         }
+        let sums: [u128; 3] = std::array::from_fn(|c| out.iter().skip(c).step_by(3).map(|&v| v as u128).sum());
+        assert_eq!(decoder.sums_by_channel(), sums, "the channel sums");
         Ok(out)
     }
 
@@ -248,5 +292,34 @@ mod tests {
         }
         let longest_then_one = decode_all(&[(vec![255, 9], 16 * 248)]).expect("a longest run may be followed");
         assert!(longest_then_one.len() == 16 * 248 && longest_then_one.iter().all(|&v| v == 0));
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    /// Decoding speed on a dense reuse-like array (values near 2^33 that drift frame to frame):
+    /// `cargo test -p relight-proto --lib speed -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn decode_speed() {
+        let mut state = 1u64;
+        let values: Vec<u64> = (0..1_000_350u64)
+            .map(|i| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (1 << 33) + (i % 90) * (1 << 24) + (state >> 40)
+            })
+            .collect();
+        let bytes = encode(&values);
+        let mut out = vec![0; values.len()];
+        let start = std::time::Instant::now();
+        let rounds = 50;
+        for _ in 0..rounds {
+            Decoder::default().decode(&bytes, &mut out).unwrap();
+        }
+        let ns = start.elapsed().as_nanos() as f64 / (rounds * values.len()) as f64;
+        assert_eq!(out, values);
+        eprintln!("{} bytes for {} values; decode {ns:.2} ns/value", bytes.len(), values.len());
     }
 }

@@ -166,7 +166,7 @@ pub fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
             let mut encoded = Vec::with_capacity(values.len() * 6);
             encoder.encode(values, &mut encoded);
             let (chunk_index, offset, count) = (i as u32, (i * MAX_CHUNK_VALUES) as u64, values.len() as u64);
-            ResultChunk { chunk_index, offset, count, encoded, ..shape.clone() }
+            ResultChunk { chunk_index, offset, count, encoded: encoded.into(), ..shape.clone() }
         })
         .collect();
     if out.is_empty() {

@@ -1,12 +1,12 @@
 //! One result being received: its chunks checked in order and decoded, in one pass over each
 //! chunk's bytes, into a reused buffer, while the pass also sums every channel (for the
-//! plausibility check) and the bytes are hashed (the batch's digest). Nothing here takes a lock
+//! plausibility check; `values::Decoder`), and the bytes are hashed (the batch's digest). Nothing here takes a lock
 //! but the buffer pool's, for a moment; judging and merging are the caller's.
 
 use super::service::State;
 use relight_engine::{Partial, TraceStats};
 use relight_proto::v1::ResultChunk;
-use relight_proto::values::{Decoder, BLOCK};
+use relight_proto::values::Decoder;
 use relight_proto::MAX_CHUNK_VALUES;
 use std::sync::Mutex;
 
@@ -21,8 +21,7 @@ impl Buffers {
     }
 
     /// Keeps `values`' memory for the next result (at most `most` buffers are kept).
-    pub fn give_back(&self, mut values: Vec<u64>, most: usize) {
-        values.clear();
+    pub fn give_back(&self, values: Vec<u64>, most: usize) {
         let mut pool = self.0.lock().expect("buffer pool lock");
         if pool.len() < most {
             pool.push(values);
@@ -39,6 +38,8 @@ pub struct Received {
     pub digest: [u8; 32],
     /// Per channel, the sum of the values (u128: no sum of u64 values overflows it).
     pub channel_totals: [u128; 3],
+    /// Its chunks' size on the wire.
+    pub bytes: u64,
 }
 
 pub struct Incoming {
@@ -46,13 +47,12 @@ pub struct Incoming {
     batch: u64,
     chunk_count: u32,
     next_chunk: u32,
-    expected: usize,
+    /// Values decoded so far (the buffer's length is the result's, its values past these stale).
+    filled: usize,
     decoder: Decoder,
     values: Vec<u64>,
-    /// `totals[r][i]`: the sum of lane `i` of the blocks `b` with `b % 3 == r`; lane `i` of
-    /// block `b` is value `16 b + i`, of channel `(b + i) % 3` (16 = 1 mod 3).
-    totals: Box<[[u128; BLOCK]; 3]>,
-    blocks: usize,
+    /// Encoded bytes of the chunks received.
+    bytes: u64,
     hasher: blake3::Hasher,
     stats: Option<TraceStats>,
     patches: usize,
@@ -83,8 +83,10 @@ impl Incoming {
         if first.chunk_count == 0 || first.chunk_count > max_chunks {
             return Err(format!("{} chunks: a result has 1 to {max_chunks}", first.chunk_count));
         }
+        // Every value is written before the result is used (`finish` checks they all came), so
+        // a reused buffer is not zeroed again.
         let mut values = state.buffers.take();
-        values.reserve(expected);
+        values.resize(expected, 0);
         let mut hasher = blake3::Hasher::new();
         for word in [state.patches, frames, offset, expected] {
             hasher.update(&(word as u64).to_le_bytes());
@@ -94,11 +96,10 @@ impl Incoming {
             batch,
             chunk_count: first.chunk_count,
             next_chunk: 0,
-            expected,
+            filled: 0,
             decoder: Decoder::default(),
             values,
-            totals: Box::new([[0; BLOCK]; 3]),
-            blocks: 0,
+            bytes: 0,
             hasher,
             stats: None,
             patches: state.patches,
@@ -116,26 +117,20 @@ impl Incoming {
         if (chunk.worker_id, chunk.batch_id, chunk.chunk_count) != (self.worker, self.batch, self.chunk_count) {
             return Err("a result stream mixes batches, workers or chunk counts".into());
         }
-        let (filled, count) = (self.values.len(), chunk.count as usize);
+        let (filled, count) = (self.filled, chunk.count as usize);
         if chunk.chunk_index != self.next_chunk || chunk.offset as usize != filled {
             return Err(format!("chunk {} at offset {} out of order", chunk.chunk_index, chunk.offset));
         }
         let last = chunk.chunk_index + 1 == self.chunk_count;
-        if count > MAX_CHUNK_VALUES || filled + count > self.expected || (!last && count != MAX_CHUNK_VALUES) {
+        if count > MAX_CHUNK_VALUES || filled + count > self.values.len() || (!last && count != MAX_CHUNK_VALUES) {
             return Err(format!(
                 "chunk {} says {count} values: chunks hold {MAX_CHUNK_VALUES}, the last the rest of the result's",
                 chunk.chunk_index
             ));
         }
-        let (values, totals, blocks) = (&mut self.values, &mut self.totals, &mut self.blocks);
-        self.decoder.decode(&chunk.encoded, count, |block| {
-            let row = &mut totals[*blocks % 3];
-            for (total, &v) in row.iter_mut().zip(block) {
-                *total += v as u128;
-            }
-            values.extend_from_slice(block);
-            *blocks += 1;
-        })?;
+        self.decoder.decode(&chunk.encoded, &mut self.values[filled..filled + count])?;
+        self.filled += count;
+        self.bytes += prost::Message::encoded_len(chunk) as u64;
         self.hasher.update(&chunk.encoded);
         self.next_chunk += 1;
         if let Some(s) = chunk.stats {
@@ -147,15 +142,15 @@ impl Incoming {
 
     /// The whole result, once every chunk is in; its buffer goes back to the pool on refusal.
     pub fn finish(mut self, state: &State) -> Result<Received, String> {
-        if self.next_chunk != self.chunk_count || self.values.len() != self.expected {
+        if self.next_chunk != self.chunk_count || self.filled != self.values.len() {
             let message = format!(
                 "incomplete result: {} of {} chunks, {} of {} values",
                 self.next_chunk,
                 self.chunk_count,
-                self.values.len(),
-                self.expected
+                self.filled,
+                self.values.len()
             );
-            state.buffers.give_back(std::mem::take(&mut self.values), crate::service::MAX_CONCURRENT_SUBMITS);
+            state.buffers.give_back(self.values, crate::service::MAX_CONCURRENT_SUBMITS);
             return Err(message);
         }
         let Some(stats) = self.stats else {
@@ -165,12 +160,7 @@ impl Incoming {
         for word in stats.to_words() {
             self.hasher.update(&word.to_le_bytes());
         }
-        let mut channel_totals = [0u128; 3];
-        for (r, row) in self.totals.iter().enumerate() {
-            for (i, total) in row.iter().enumerate() {
-                channel_totals[(r + i) % 3] += total;
-            }
-        }
+        let channel_totals = self.decoder.sums_by_channel();
         let partial = Partial {
             patches: self.patches,
             frames: self.frames,
@@ -180,6 +170,6 @@ impl Incoming {
             overflowed: false,
         };
         let digest = self.hasher.finalize().into();
-        Ok(Received { worker: self.worker, batch: self.batch, partial, digest, channel_totals })
+        Ok(Received { worker: self.worker, batch: self.batch, partial, digest, channel_totals, bytes: self.bytes })
     }
 }

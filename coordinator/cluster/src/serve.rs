@@ -295,6 +295,7 @@ async fn run_async(
     report.duplicate_results = meters.duplicates.load(Ordering::Relaxed);
     report.merge_seconds = meters.merge_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
     report.received_bytes = meters.received_bytes.load(Ordering::Relaxed);
+    report.resent_bytes = report.received_bytes.saturating_sub(meters.merged_bytes.load(Ordering::Relaxed));
     report.merged_batches = meters.merged_batches.load(Ordering::Relaxed);
     let batches = report.merged_batches.max(1) as f64;
     report.bytes_per_batch = report.received_bytes as f64 / batches;

@@ -30,6 +30,8 @@ pub struct Meters {
     pub merge_nanos: AtomicU64,
     pub merged_batches: AtomicU64,
     pub received_bytes: AtomicU64,
+    /// Bytes of the results merged (the rest of `received_bytes` was sent again or refused).
+    pub merged_bytes: AtomicU64,
     pub refused: AtomicU64,
     pub duplicates: AtomicU64,
 }
@@ -108,12 +110,15 @@ impl State {
     /// the scheduler's lock alone, then the merge under the sum's lock alone (leases and
     /// heartbeats never wait for a merge). Its buffer goes back to the pool either way.
     fn judge(&self, received: Received) -> Result<&'static str, String> {
-        let Received { worker, batch, partial, digest, channel_totals } = received;
+        let Received { worker, batch, partial, digest, channel_totals, bytes } = received;
         let verdict =
             self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
         let outcome = match verdict {
             Err(why) | Ok(Verdict::Refused(why)) => Err(why),
-            Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| "merged"),
+            Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
+                self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
+                "merged"
+            }),
             Ok(Verdict::Duplicate) => {
                 self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
                 Ok("duplicate of the merged result (equal bits): dropped")

@@ -74,6 +74,9 @@ pub struct ClusterReport {
     pub duplicate_results: u64,
     pub merge_seconds: f64,
     pub received_bytes: u64,
+    /// Received bytes beyond one copy of each merged result: results sent again (after a lost
+    /// lease, a reset connection or a retry), duplicates and refusals.
+    pub resent_bytes: u64,
     pub trace_seconds: f64,
     pub merged_batches: u64,
     pub bytes_per_batch: f64,
