@@ -1,61 +1,246 @@
 #!/usr/bin/env python3
-"""Cluster benchmark (issue: coordinator and workers): regenerates docs/cluster-benchmark.md.
+"""Cluster benchmark (issue #24): regenerates docs/cluster-benchmark.md.
 
-Runs `relight render --local-workers K` on the 11,115-patch paper scene for K = 1, 2, 8 (one
-run each, same machine, ratios in one run) and reports paths/s, the coordinator's CPU share,
-merge time per batch and bytes per batch result, all read from run.json's `cluster` section,
-which the coordinator measures on its real code path. Also checks that every K gives the same
-radiosity.npy bytes as the in-process render.
+1. Runs `relight render --local-workers K` on the 11,115-patch paper scene for K = 1, 2, 4, 8 (one
+   run each, same machine, ratios in one run) and reports paths/s, the coordinator's CPU share,
+   merge time per batch and bytes per batch result, all read from run.json's `cluster` section,
+   which the coordinator measures on its real code path; every K must give the in-process bytes.
+2. Coordinator capacity: the load generator (`loadgen`, tests/loadgen.rs) replays real results of
+   the paper room from many simulated workers over loopback; results and path ids per coordinator
+   CPU-second, divided by one worker thread's paths/s measured in the same run.
+3. Where a result's coordinator time goes: `perf record` of the coordinator under the load
+   generator (where perf works), its symbols grouped into stages, in ms per result.
+4. The network test (tests/netns.rs, as root): wall time over delayed, lossy, partitioned links
+   against loopback, leases lost, bytes resent.
 
-    cargo build --release && python3 docs/bench/cluster.py [--paths 2000]
+    cargo build --release -p relight -p relight-worker -p relight-tests --bins
+    python3 docs/bench/cluster.py [--paths 80000] [--seconds 15]
 """
-import argparse, json, pathlib, subprocess, tempfile, platform, os
+import argparse, json, pathlib, re, shutil, subprocess, tempfile, time, platform, os
 
 root = pathlib.Path(__file__).resolve().parents[2]
 relight = root / "target" / "release" / "relight"
+loadgen = root / "target" / "release" / "loadgen"
+paper = root / "scenes/paper/job.toml"
+# Today's default batch on the paper room as shipped (N = 50,000): max(total / 64, values / 16).
+DEFAULT_BATCH = 11115 * 30 * 3 // 16
+
+# A result's coordinator time, by stage: perf symbols (regular expressions) per stage, first match.
+STAGES = [
+    ("decode (varints / values codec)", r"values::Decoder|prost::encoding|merge_loop|BytesMut::advance"),
+    ("plausibility check", r"StepBy|check_plausible"),
+    ("digest", r"Partial::digest|blake3"),
+    ("overflow check", r"would_overflow"),
+    ("merge", r"Partial::merge|try_merge|add_values"),
+    ("assembly / receive loop", r"Service as .*submit|Incoming::|Assembly"),
+    ("memory copies (memmove, memset)", r"__mem(move|set|cpy)"),
+    ("page faults (fresh buffers)", r"page_fault|clear_page|do_anonymous_page|handle_mm_fault|folio|unmap_page|alloc_frozen_pages|free_frozen_pages|memcg"),
+    ("allocator", r"_int_malloc|_int_free|_int_realloc|unlink_chunk|malloc|cfree"),
+    ("kernel network and scheduling", r"^\[k\]"),
+]
+
+# Measured once with the same procedure (loadgen, 64 simulated workers, batch DEFAULT_BATCH,
+# perf record -F 499 of the coordinator for 8 s) at commit 30790d2, before the coordinator's
+# receive path changed (packed varints, multiply-xorshift digest, assembly copy, separate
+# plausibility and overflow passes, merge under both locks): 46.65 results per coordinator
+# CPU-second, and perf's shares of its samples.
+BEFORE_MS_PER_RESULT = 1000 / 46.65
+BEFORE_SHARES = {
+    "decode (varints / values codec)": 40.40, "plausibility check": 4.55, "digest": 4.95,
+    "overflow check": 4.15, "merge": 2.79, "assembly / receive loop": 2.85,
+    "memory copies (memmove, memset)": 12.86, "page faults (fresh buffers)": 5.87, "allocator": 1.76,
+    "kernel network and scheduling": 15.65, "other": 4.35,
+}
 
 def run(out, extra):
     cmd = [str(relight), "render", str(root / "scenes/paper/job.toml"), "--out", str(out), "--quiet", "--json"] + extra
     summary = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     return summary, (out / "radiosity.npy").read_bytes()
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--paths", default="20000")
-    args = ap.parse_args()
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
-    base, reference = run(tmp / "inproc", ["--paths", args.paths])
-    single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
+def stage_shares(report_text):
+    """perf report --sort symbol lines -> percent per stage."""
+    shares = {name: 0.0 for name, _ in STAGES}
+    shares["other"] = 0.0
+    for line in report_text.splitlines():
+        m = re.match(r"\s+([0-9.]+)%\s+(\[[.k]\])\s+(.*?)\s+-\s+-\s*$", line) or re.match(r"\s+([0-9.]+)%\s+(\[[.k]\])\s+(.*)$", line)
+        if not m:
+            continue
+        share, symbol = float(m.group(1)), f"{m.group(2)} {m.group(3).strip()}"
+        stage = next((name for name, pattern in STAGES if re.search(pattern, symbol)), "other")
+        shares[stage] += share
+    return shares
+
+def children(pid):
+    found = []
+    for task in pathlib.Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            found += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return found
+
+def run_loadgen(batch, seconds, workers=64, record=4, profile=None):
+    """One loadgen run (JSON); with `profile`, perf records the coordinator meanwhile."""
+    cmd = [str(loadgen), str(paper), "--paths", "20000000", "--batch-size", str(batch), "--workers", str(workers),
+           "--record", str(record), "--seconds", str(seconds)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    perf = None
+    if profile:
+        deadline = time.time() + 120
+        while not children(proc.pid) and time.time() < deadline:
+            time.sleep(0.2)
+        # Recording and warm-up take some seconds; sample the middle of the measurement.
+        time.sleep(2 + record * batch / 100000.0)
+        serve = children(proc.pid)
+        if serve:
+            perf = subprocess.run(["perf", "record", "-e", "cpu-clock", "-F", "499", "-p", str(serve[0]), "-o", profile,
+                                   "--", "sleep", str(max(2, seconds - 4))], capture_output=True)
+    out, _ = proc.communicate()
+    return json.loads(out.strip().splitlines()[-1])
+
+def perf_works():
+    if not shutil.which("perf"):
+        return False
+    probe = subprocess.run(["perf", "record", "-e", "cpu-clock", "-o", "/dev/null", "--", "true"], capture_output=True)
+    return probe.returncode == 0
+
+def breakdown(seconds, tmp):
+    """The after column: stage shares of a profiled loadgen run, in ms per result."""
+    if not perf_works():
+        return None
+    data = str(tmp / "perf.data")
+    load = run_loadgen(DEFAULT_BATCH, seconds, profile=data)
+    report = subprocess.run(["perf", "report", "-i", data, "--stdio", "--no-children", "--sort", "symbol"],
+                            capture_output=True, text=True).stdout
+    return stage_shares(report), 1000 / load["results_per_coordinator_cpu_second"]
+
+def netns_run():
+    """The network test's summary line (None where it skipped or failed)."""
+    test = subprocess.run(["cargo", "test", "-q", "-p", "relight-tests", "--test", "netns", "--", "--nocapture"],
+                          cwd=root, capture_output=True, text=True)
+    for line in (test.stdout + test.stderr).splitlines():
+        if line.startswith("netns-summary: "):
+            return json.loads(line[len("netns-summary: "):])
+    return None
+
+def local_worker_rows(args, tmp, reference):
     rows = []
-    for k in (1, 2, 8):
+    for k in (1, 2, 4, 8):
         # One tracing thread per worker, so 1 -> 2 workers shows scaling on a 2-core machine.
         s, npy = run(tmp / f"w{k}", ["--paths", args.paths, "--local-workers", str(k), "--threads", "1"])
         c = s["cluster"]
         coord, workers = c["coordinator_cpu_seconds"], c["local_workers_cpu_seconds"]
         rows.append((k, s["total_paths"] / c["trace_seconds"], coord / (coord + workers), c["merge_seconds_per_batch"] * 1e3,
                      c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference))
+    return rows
+
+def capacity_lines(loads):
+    lines = [
+        "| batch (path ids) | results / coordinator CPU-s | ms per result | path ids / coordinator CPU-s | one worker thread, paths/s | worker threads per coordinator core | bytes / result |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for batch, load in loads:
+        lines.append(f"| {batch:,} | {load['results_per_coordinator_cpu_second']:.1f} | {1000 / load['results_per_coordinator_cpu_second']:.2f} | "
+                     f"{load['path_ids_per_coordinator_cpu_second']:,.0f} | {load['worker_thread_paths_per_second']:,.0f} | "
+                     f"**{load['worker_threads_per_coordinator_core']:,.0f}** | {load['bytes_per_result'] / 1e6:.2f} MB |")
+    return lines
+
+def breakdown_lines(after):
+    lines = ["| stage | before: % of samples | before: ms / result | after: % of samples | after: ms / result |", "|---|---|---|---|---|"]
+    names = [name for name, _ in STAGES] + ["other"]
+    for name in names:
+        b = BEFORE_SHARES.get(name, 0.0)
+        row = f"| {name} | {b:.1f} | {b / 100 * BEFORE_MS_PER_RESULT:.2f} |"
+        if after:
+            a = after[0].get(name, 0.0)
+            row += f" {a:.1f} | {a / 100 * after[1]:.2f} |"
+        else:
+            row += " (perf unavailable) | |"
+        lines.append(row)
+    total_after = f"{after[1]:.2f}" if after else "?"
+    lines.append(f"| **total** | 100 | **{BEFORE_MS_PER_RESULT:.2f}** | 100 | **{total_after}** |")
+    return lines
+
+def netns_lines(net):
+    if not net:
+        return ["The network test did not run here (it needs root and `ip netns`; see tests/netns.rs)."]
+    p = net.get("proxy", {})
+    return [
+        "| wall time over the network | on loopback | ratio | leases lost | bytes received | bytes resent | duplicates dropped | proxy: connections / stalls / resets |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| {net['wall_seconds']:.1f} s | {net['loopback_seconds']:.1f} s | {net['wall_seconds'] / net['loopback_seconds']:.1f}x | {net['leases_lost']} | "
+        f"{net['received_bytes']:,} | {net['resent_bytes']:,} | {net['duplicates']} | {p.get('connections', '?')} / {p.get('stalls', '?')} / {p.get('resets', '?')} |",
+    ]
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--paths", default="20000")
+    ap.add_argument("--seconds", type=float, default=15)
+    ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 20)
+    args = ap.parse_args()
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
+    base, reference = run(tmp / "inproc", ["--paths", args.paths])
+    single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
+    rows = local_worker_rows(args, tmp, reference)
+    loads = [(DEFAULT_BATCH, run_loadgen(DEFAULT_BATCH, args.seconds)),
+             (args.large_batch, run_loadgen(args.large_batch, args.seconds, record=2))]
+    after = breakdown(args.seconds, tmp)
+    net = netns_run()
     one = rows[0][1]
     lines = [
         "# Cluster benchmark",
         "",
-        f"Generated by `python3 docs/bench/cluster.py --paths {args.paths}` on {os.cpu_count()} cores ({platform.machine()}).",
+        f"Generated by `python3 docs/bench/cluster.py --paths {args.paths} --seconds {args.seconds:g}` on {os.cpu_count()} cores ({platform.machine()}).",
         f"Scene: `scenes/paper` ({base['patches']} patches, {base['frames']} frames, reuse, N = {args.paths}, "
         f"{base['total_paths']} path ids, default batch size). One run per row, all in one session: compare ratios, not seconds.",
         f"In-process render: {base['total_paths'] / base['wall_seconds']['trace']:.0f} paths/s on all cores, "
         f"{single['total_paths'] / single['wall_seconds']['trace']:.0f} paths/s on one thread.",
         "",
+        "## Local workers",
+        "",
         "| local workers (1 thread each) | paths/s | vs 1 worker | coordinator CPU share | merge ms / batch | bytes / batch result | results merged | duplicates dropped | radiosity.npy == in-process |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for k, rate, share, merge, size, merged, dups, same in rows:
-        lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.0f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
+        lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.1f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
     lines += [
         "",
         "Coordinator CPU share = coordinator process CPU / (coordinator + local workers' CPU) while serving",
         "(from /proc; the coordinator's output phase is not included). Merge time is the exact integer",
         "merge of one batch into the sum, measured in the coordinator. Bytes per batch are the encoded",
-        "`ResultChunk` messages (packed varints) of one result.",
-    ]
+        "`ResultChunk` messages of one result.",
+        "",
+        "## Coordinator capacity (load generator)",
+        "",
+        f"`loadgen` (tests/loadgen.rs): `relight serve` on the paper room (N = 20,000,000, so the job outlasts the run),",
+        f"real results of its first batches traced on one thread, replayed by 64 simulated workers over loopback for",
+        f"{args.seconds:g} s. Worker threads per coordinator core = path ids per coordinator CPU-second / one worker",
+        "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
+        "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
+        f"{DEFAULT_BATCH:,} is today's default batch on the paper room as shipped (N = 50,000: one path per 16 values);",
+        f"{args.large_batch:,} is a batch of a few seconds of one thread, what a default following a target batch time gives.",
+        "",
+    ] + capacity_lines(loads) + [
+        "",
+        "## Where a result's coordinator time goes",
+        "",
+        "`perf record` (cpu-clock) of the coordinator under the load generator at the default batch, its samples",
+        "grouped by symbol into stages, times the coordinator CPU per result of the same run. *Before*: measured",
+        "once the same way at commit 30790d2 (packed varints decoded by prost, an assembly copy into a fresh",
+        "zeroed array, a multiply-xorshift digest, plausibility and overflow checks as passes of their own, the",
+        "merge under the scheduler and sum locks). *After*: this run.",
+        "",
+    ] + breakdown_lines(after) + [
+        "",
+        "## The network test (tests/netns.rs)",
+        "",
+        "Coordinator and two one-thread workers each in a network namespace of its own, through netproxy in a",
+        "middle namespace (every chunk delayed 25 ms each way, a seeded share of connections stalled 1.5 s or reset);",
+        "one worker's link down 5 s with 2 s leases, then healed. The loopback column is the same job, coordinator",
+        "and workers on 127.0.0.1. radiosity.npy is byte-identical to the in-process render in both (the test fails",
+        "otherwise).",
+        "",
+    ] + netns_lines(net)
     (root / "docs" / "cluster-benchmark.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
