@@ -18,29 +18,14 @@ fn job() -> PathBuf {
 }
 
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relight-cluster-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("token"), TOKEN).unwrap();
-    dir
+    relight_tests::scratch_with_token("cluster", name, TOKEN)
 }
 
 /// The in-process render of the same job: the bits every cluster run must reproduce.
 fn reference() -> Vec<u8> {
     static REFERENCE: Mutex<Option<Vec<u8>>> = Mutex::new(None);
     let mut cached = REFERENCE.lock().unwrap();
-    cached
-        .get_or_insert_with(|| {
-            let dir = scratch("reference");
-            let status = Command::new(binary("relight"))
-                .args(["render", job().to_str().unwrap(), "--quiet", "--paths", PATHS, "--out"])
-                .arg(dir.join("out"))
-                .status()
-                .unwrap();
-            assert!(status.success());
-            std::fs::read(dir.join("out/radiosity.npy")).unwrap()
-        })
-        .clone()
+    cached.get_or_insert_with(|| relight_tests::in_process_radiosity(&job(), PATHS, &scratch("reference"))).clone()
 }
 
 /// A `relight serve` process and what it printed.

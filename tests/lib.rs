@@ -168,6 +168,27 @@ pub fn rms_relative_error(estimate: &[f64], reference: &[f64]) -> f64 {
     (pairs.iter().sum::<f64>() / pairs.len() as f64).sqrt()
 }
 
+/// A fresh scratch folder `relight-<suite>-<pid>-<name>` in the temporary folder, holding a
+/// `token` file with `token`.
+pub fn scratch_with_token(suite: &str, name: &str, token: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relight-{suite}-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("token"), token).unwrap();
+    dir
+}
+
+/// `relight render JOB --paths PATHS` in one process, into `dir/out`; its radiosity.npy bytes.
+pub fn in_process_radiosity(job: &std::path::Path, paths: &str, dir: &std::path::Path) -> Vec<u8> {
+    let status = std::process::Command::new(binary("relight"))
+        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", paths, "--out"])
+        .arg(dir.join("out"))
+        .status()
+        .unwrap();
+    assert!(status.success(), "the in-process render failed");
+    std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+}
+
 /// The path of a built binary of this workspace (built by `cargo test` for the test crates).
 pub fn binary(name: &str) -> PathBuf {
     let mut dir = std::env::current_exe().expect("the test's own path");

@@ -154,22 +154,7 @@ fn finish(serve: &mut Process, start: Instant, what: &str) -> f64 {
 }
 
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relight-netns-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("token"), TOKEN).unwrap();
-    dir
-}
-
-fn reference() -> Vec<u8> {
-    let dir = scratch("reference");
-    let status = Command::new(binary("relight"))
-        .args(["render", job().to_str().unwrap(), "--quiet", "--paths", PATHS, "--out"])
-        .arg(dir.join("out"))
-        .status()
-        .unwrap();
-    assert!(status.success());
-    std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+    relight_tests::scratch_with_token("netns", name, TOKEN)
 }
 
 /// The same job, coordinator and two workers on loopback: the wall time to compare with.
@@ -198,7 +183,7 @@ fn a_delayed_lossy_partitioned_network_gives_the_same_bits() {
             return;
         }
     };
-    let expected = reference();
+    let expected = relight_tests::in_process_radiosity(&job(), PATHS, &scratch("reference"));
     let loopback = loopback_seconds(&expected);
     let dir = scratch("net");
     let stats = dir.join("proxy.json");
