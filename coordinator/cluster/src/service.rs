@@ -51,6 +51,8 @@ pub struct State {
     pub start: Instant,
     pub done: Notify,
     pub meters: Meters,
+    /// The workers' names, addresses and merged work, for the live page.
+    pub roster: super::roster::Roster,
     /// Where warnings go (always shown).
     pub log: Box<dyn Fn(String) + Send + Sync>,
     /// Whether routine events (joins) are logged too.
@@ -81,6 +83,7 @@ impl State {
             start: Instant::now(),
             done: Notify::new(),
             meters: Meters::default(),
+            roster: super::roster::Roster::default(),
             log,
             verbose: true,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
@@ -117,6 +120,7 @@ impl State {
             Err(why) | Ok(Verdict::Refused(why)) => Err(why),
             Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
                 self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
+                self.roster.merged(worker, partial.stats.paths);
                 "merged"
             }),
             Ok(Verdict::Duplicate) => {
@@ -177,6 +181,7 @@ pub struct Service {
 #[tonic::async_trait]
 impl Coordinator for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
+        let address = request.remote_addr();
         let r = request.into_inner();
         if r.protocol_version != PROTOCOL_VERSION || r.engine_version != relight_engine::ENGINE_VERSION {
             return Err(Status::failed_precondition(format!(
@@ -191,6 +196,7 @@ impl Coordinator for Service {
         let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
         let lease_millis = scheduler.config().lease_millis as u32;
         drop(scheduler);
+        self.state.roster.joined(worker, &r.name, address, r.threads, now);
         if self.state.verbose {
             (self.state.log)(format!("worker {worker} joined: {} ({} threads)", r.name, r.threads));
         }
