@@ -463,6 +463,11 @@ fn forged_and_wrong_shaped_results_are_refused() {
         assert_eq!(again.first().map(|b| b.id), Some(next.id), "the overflowing batch is pending again");
     });
     // The forger's batch is re-leased when its lease expires; a real worker finishes the job.
+    // (Its stderr is read by another thread: give a loaded machine time to read it.)
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !coordinator.printed("refused a result") && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
     assert!(coordinator.printed("refused a result"), "refusals are logged");
     drop(coordinator);
 }
