@@ -136,13 +136,14 @@ def local_worker_rows(args, tmp, reference):
 
 def capacity_lines(loads):
     lines = [
-        "| batch (path ids) | results / coordinator CPU-s | ms per result | path ids / coordinator CPU-s | one worker thread, paths/s | worker threads per coordinator core | bytes / result |",
-        "|---|---|---|---|---|---|---|",
+        "| batch (path ids) | results / coordinator CPU-s | ms per result | path ids / coordinator CPU-s | one worker thread, paths/s | worker threads per coordinator core | coordinator share of all CPU | bytes / result |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for batch, load in loads:
+        threads = load['worker_threads_per_coordinator_core']
         lines.append(f"| {batch:,} | {load['results_per_coordinator_cpu_second']:.1f} | {1000 / load['results_per_coordinator_cpu_second']:.2f} | "
                      f"{load['path_ids_per_coordinator_cpu_second']:,.0f} | {load['worker_thread_paths_per_second']:,.0f} | "
-                     f"**{load['worker_threads_per_coordinator_core']:,.0f}** | {load['bytes_per_result'] / 1e6:.2f} MB |")
+                     f"**{threads:,.0f}** | {100 / (1 + threads):.2f} % | {load['bytes_per_result'] / 1e6:.2f} MB |")
     return lines
 
 def breakdown_lines(after):
@@ -219,6 +220,8 @@ def main():
         "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
         f"{DEFAULT_BATCH:,} is today's default batch on the paper room as shipped (N = 50,000: one path per 16 values);",
         f"{args.large_batch:,} is a batch of a few seconds of one thread, what a default following a target batch time gives.",
+        "The coordinator's share of all CPU at that batch is 1 / (1 + worker threads per coordinator core): what the",
+        "local-worker table's share would read with batches that size.",
         "",
     ] + capacity_lines(loads) + [
         "",

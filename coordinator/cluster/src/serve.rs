@@ -320,7 +320,9 @@ async fn run_async(
 /// wait for it.
 fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
     let sum = state.sum.lock().expect("lock");
-    checkpoint::write(path, key, &sum.merged, &sum.partial)
+    let mut done = sum.merged.clone();
+    done.sort_unstable(); // in batch order, as the scheduler lists them
+    checkpoint::write(path, key, &done, &sum.partial)
 }
 
 /// Starts `relight-worker` processes next to this executable, pointed at `address`.
