@@ -21,6 +21,7 @@
 use relight_engine::job::{Camera, Shading};
 use relight_engine::light::Light;
 use relight_engine::scene::Scene;
+use relight_engine::sides::Sides;
 use relight_output::image;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -77,8 +78,8 @@ pub struct SceneFiles {
 
 impl SceneFiles {
     /// The files of `scene` lit by `light` (in the scene's coordinates, as `Renderer::light`).
-    pub fn of(scene: &Scene, light: &Light, camera: Option<&Camera>) -> SceneFiles {
-        let mesh = Mesh::of(scene, light);
+    pub fn of(scene: &Scene, light: &Light, camera: Option<&Camera>, sides: Sides) -> SceneFiles {
+        let mesh = Mesh::of(scene, light, sides);
         let bytes = mesh.encode();
         let origin = scene.origin;
         let camera = camera.map(|c| CameraInfo {
@@ -123,8 +124,8 @@ impl SceneFiles {
 }
 
 /// Writes the viewer's files of a run into `out` (`light` in the scene's coordinates).
-pub fn write(out: &Path, scene: &Scene, light: &Light, camera: Option<&Camera>) -> Result<(), String> {
-    SceneFiles::of(scene, light, camera).write(out)
+pub fn write(out: &Path, scene: &Scene, light: &Light, camera: Option<&Camera>, sides: Sides) -> Result<(), String> {
+    SceneFiles::of(scene, light, camera, sides).write(out)
 }
 
 /// `mesh.bin`'s sections, as arrays.
@@ -141,15 +142,24 @@ struct Mesh {
 }
 
 impl Mesh {
-    fn of(scene: &Scene, light: &Light) -> Mesh {
-        let (corner_table, corner_count) = image::corner_table(scene);
+    /// The mesh of `scene`: each patch's front and back rows and corners (the same row and corner
+    /// for both sides unless `sides` splits them).
+    fn of(scene: &Scene, light: &Light, sides: Sides) -> Mesh {
+        let (corner_table, corner_count) = image::corner_table(scene, sides);
+        let per_patch = sides.per_patch();
+        let side_rows = |i: usize| [per_patch * i, per_patch * i + per_patch - 1];
         let mut mesh = Mesh {
             areas: scene.patches.iter().map(|p| p.area).collect(),
             positions: Vec::new(),
             first_vertex: vec![0],
             triangles: Vec::new(),
-            rows: (0..scene.patches.len() as u32).map(|i| [i, i]).collect(),
-            corners: corner_table.iter().flatten().map(|&c| [c, c]).collect(),
+            rows: (0..scene.patches.len()).map(|i| side_rows(i).map(|row| row as u32)).collect(),
+            corners: (0..scene.patches.len())
+                .flat_map(|i| {
+                    let [front, back] = side_rows(i).map(|row| &corner_table[row]);
+                    front.iter().zip(back).map(|(&f, &b)| [f, b])
+                })
+                .collect(),
             corner_count,
             light: light.poses.iter().map(light_values).collect(),
         };
@@ -319,13 +329,13 @@ mod tests {
     #[test]
     fn the_mesh_round_trips_and_faces_its_normals() {
         let (scene, light, camera) = cornell();
-        let files = SceneFiles::of(&scene, &light, camera.as_ref());
+        let files = SceneFiles::of(&scene, &light, camera.as_ref(), Sides::One);
         let mesh = Mesh::decode(&files.mesh).unwrap();
-        assert_eq!(mesh, Mesh::of(&scene, &light));
+        assert_eq!(mesh, Mesh::of(&scene, &light, Sides::One));
         check(&files.info, &files.mesh).unwrap();
         assert_eq!(files.info.frames, light.poses.len());
         assert_eq!(files.mesh.len() as u64, files.info.mesh_bytes);
-        let (table, count) = image::corner_table(&scene);
+        let (table, count) = image::corner_table(&scene, Sides::One);
         assert_eq!(mesh.corner_count, count);
         for (i, patch) in scene.patches.iter().enumerate() {
             let range = mesh.first_vertex[i] as usize..mesh.first_vertex[i + 1] as usize;
@@ -345,11 +355,30 @@ mod tests {
         assert_eq!(mesh.light[3][9], pose.power.x / pose.area);
     }
 
+    /// With split sides, patch `i`'s front is row `2i` and its back row `2i + 1`, and the two sides
+    /// of a face never share a smooth-shading corner (image.rs's table of those rows).
+    #[test]
+    fn split_sides_give_each_patch_a_front_and_a_back_row() {
+        let (scene, light, camera) = cornell();
+        let files = SceneFiles::of(&scene, &light, camera.as_ref(), Sides::Split);
+        let mesh = Mesh::decode(&files.mesh).unwrap();
+        let (table, count) = image::corner_table(&scene, Sides::Split);
+        assert_eq!(mesh.corner_count, count);
+        for i in 0..scene.patches.len() {
+            assert_eq!(mesh.rows[i], [2 * i as u32, 2 * i as u32 + 1]);
+            let range = mesh.first_vertex[i] as usize..mesh.first_vertex[i + 1] as usize;
+            let corners = &mesh.corners[range];
+            assert_eq!(corners.iter().map(|c| c[0]).collect::<Vec<_>>(), table[2 * i]);
+            assert_eq!(corners.iter().map(|c| c[1]).collect::<Vec<_>>(), table[2 * i + 1]);
+            assert!(corners.iter().all(|[front, back]| front != back), "patch {i}'s sides share a corner");
+        }
+    }
+
     /// A torn, foreign or mismatched mesh is refused with the reason.
     #[test]
     fn torn_and_foreign_meshes_are_refused() {
         let (scene, light, camera) = cornell();
-        let files = SceneFiles::of(&scene, &light, camera.as_ref());
+        let files = SceneFiles::of(&scene, &light, camera.as_ref(), Sides::One);
         let torn = &files.mesh[..files.mesh.len() - 4];
         assert!(check(&files.info, torn).unwrap_err().contains("bytes"));
         assert!(check(&files.info, b"\x89PNG\r\n\x1a\n and more").unwrap_err().contains("magic"));
