@@ -177,7 +177,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--paths", default="20000")
     ap.add_argument("--seconds", type=float, default=15)
-    ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 20)
+    ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 40)
     args = ap.parse_args()
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
     base, reference = run(tmp / "inproc", ["--paths", args.paths])
@@ -219,7 +219,7 @@ def main():
         "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
         "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
         f"{DEFAULT_BATCH:,} is today's default batch on the paper room as shipped (N = 50,000: one path per 16 values);",
-        f"{args.large_batch:,} is a batch of a few seconds of one thread, what a default following a target batch time gives.",
+        f"{args.large_batch:,} is 40 times that, some seconds of one thread: what a default following a target batch time gives.",
         "The coordinator's share of all CPU at that batch is 1 / (1 + worker threads per coordinator core): what the",
         "local-worker table's share would read with batches that size.",
         "",
