@@ -154,7 +154,7 @@ async fn record(url: &str, count: usize) -> (Vec<Recorded>, f64, u64) {
     let mut client = connect(url).await;
     let worker = register(&mut client).await;
     let job = client.get_job(GetJobRequest { worker_id: worker }).await.expect("the job").into_inner();
-    let prepared = relight_worker::client::prepare(&job).unwrap_or_else(|f| panic!("{}", f.message));
+    let prepared = relight_worker::client::prepare(&job, 1).unwrap_or_else(|f| panic!("{}", f.message));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("one thread");
     let (mut recorded, mut traced, mut seconds) = (Vec::new(), 0, 0.0);
     while recorded.len() < count {

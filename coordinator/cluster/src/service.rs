@@ -149,7 +149,7 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(partial, channel_totals, range.end - range.start, self.weight_per_hit)
+        check_plausible_totals(partial, channel_totals, range.end - range.start, 1, self.weight_per_hit)
     }
 
     /// Adds a batch the scheduler judged new to the sum (the one place a result enters it). If
@@ -185,7 +185,7 @@ pub struct Service {
 #[tonic::async_trait]
 impl Coordinator for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
-        let address = request.remote_addr();
+        let address = super::connections::peer_address(&request);
         let r = request.into_inner();
         if r.protocol_version != PROTOCOL_VERSION || r.engine_version != relight_engine::ENGINE_VERSION {
             return Err(Status::failed_precondition(format!(
@@ -268,16 +268,24 @@ impl Coordinator for Service {
     }
 }
 
-/// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most
-/// `weight_per_hit` units over every frame (one for classical and full reuse, whose weights of
-/// a path sum to 1; the window's frames for windowed reuse; powers are relative to the
-/// largest), so a channel's total is at most `(hits * weight_per_hit + frames) * 2^FRACTION_BITS`
-/// (rounding included); hits are at most `paths * MAX_BOUNCES`. The channel totals are summed
-/// while the values are decoded ([`Incoming::add`]).
-fn check_plausible(
+/// Rejects values no honest sum of `batches` batches of `paths` paths in all can hold: per
+/// channel, all deposits of a hit sum to at most `weight_per_hit` units over every frame (one for
+/// classical and full reuse, whose weights of a path sum to 1; the window's frames for windowed
+/// reuse; powers are relative to the largest), so a batch's channel total is at most
+/// `(hits * weight_per_hit + frames) * 2^FRACTION_BITS` (rounding included); hits are at most
+/// `paths * MAX_BOUNCES`. (A result is one batch; a checkpoint's sum is its done batches.)
+pub fn check_plausible(partial: &Partial, paths: u64, batches: u64, weight_per_hit: u64) -> Result<(), String> {
+    let totals = std::array::from_fn(|c| partial.values.iter().skip(c).step_by(3).map(|&v| v as u128).sum());
+    check_plausible_totals(partial, &totals, paths, batches, weight_per_hit)
+}
+
+/// [`check_plausible`] with the channel totals already summed (a result's, while it was decoded:
+/// [`Incoming::add`]).
+fn check_plausible_totals(
     partial: &Partial,
     channel_totals: &[u128; 3],
     paths: u64,
+    batches: u64,
     weight_per_hit: u64,
 ) -> Result<(), String> {
     let stats = &partial.stats;
@@ -286,7 +294,7 @@ fn check_plausible(
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
-    let bound = (stats.hits as u128 * weight_per_hit as u128 + partial.frames as u128) * unit;
+    let bound = (stats.hits as u128 * weight_per_hit as u128 + batches as u128 * partial.frames as u128) * unit;
     match channel_totals.iter().position(|&total| total > bound) {
         Some(channel) => Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits)),
         None => Ok(()),
