@@ -167,7 +167,8 @@ impl Probe {
                     frames: n("frames", 0),
                     frame_offset: n("frame_offset", 0),
                     offset: n("offset", 0),
-                    values: vec![n("fill", 0); n("values_len", 0) as usize],
+                    count: n("values_len", 0),
+                    encoded: relight_proto::values::encode(&vec![n("fill", 0); n("values_len", 0) as usize]).into(),
                     stats,
                 });
             }

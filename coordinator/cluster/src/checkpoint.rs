@@ -3,12 +3,13 @@
 //! output. Nothing already summed is lost. What makes one resumable (the same run, a possible
 //! state) is `resume.rs`.
 //!
-//! Format (little-endian): magic `RLCKPT03`, the run's identity (its length, then its text:
+//! Format (little-endian): magic `RLCKPT04`, the run's identity (its length, then its text:
 //! `relight_engine::identity`, every input that changes the sum's bits, engine version
 //! included), then total paths, batch size, batches, patches, frames, done count, then per done
-//! batch its id and digest (32), the six counters, the values, and last a SHA-256 of everything
-//! before it. Formats `01` and `02`, whose keys did not cover the command line's overrides, are
-//! refused with their own message.
+//! batch its id and digest (32: BLAKE3 of the result's encoding, see `receive.rs`), the six
+//! counters, the values, and last a SHA-256 of everything before it. Formats `01` and `02`, whose
+//! keys did not cover the command line's overrides, and `03`, whose batch digests were another
+//! hash, are refused with their own messages.
 
 use super::scheduler::{BatchId, Digest};
 use relight_engine::identity::{Identity, MAX_IDENTITY_BYTES};
@@ -17,10 +18,13 @@ use sha2::{Digest as _, Sha256};
 use std::io::Write;
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"RLCKPT03";
+const MAGIC: &[u8; 8] = b"RLCKPT04";
 /// The magics of earlier formats: `01` had no engine hash, `02` keyed the job files but not the
 /// flags that override them (a seed-7 checkpoint was resumed by `--seed 8`).
 const OLDER: [(&[u8; 8], &str); 2] = [(b"RLCKPT01", "01"), (b"RLCKPT02", "02")];
+/// The magic of the format whose batch digests were a multiply-xorshift of the values, not the
+/// BLAKE3 of their encoding: its digests cannot be compared with new results'.
+const MAGIC_03: &[u8; 8] = b"RLCKPT03";
 
 /// The plan a checkpoint's batch ids refer to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -126,6 +130,9 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
              overrides (--seed, --method): it cannot be resumed safely"
         ));
     }
+    if bytes.starts_with(MAGIC_03) {
+        return Err("written by an older relight (checkpoint format 03), whose batch digests differ".into());
+    }
     if bytes.len() < 8 + 8 + 48 + 48 + 32 || &bytes[..8] != MAGIC {
         return Err("not a relight checkpoint".into());
     }
@@ -215,7 +222,7 @@ pub(crate) mod tests {
     }
 
     /// Every damaged byte is caught by the checksum, every truncation by the checksum or the
-    /// shape, and checkpoints of the formats before this one by their own message.
+    /// shape, and checkpoints of the formats before this one by their own messages.
     #[test]
     fn damaged_truncated_and_old_checkpoints_are_refused() {
         let (key, done, sum) = sample();
@@ -234,5 +241,9 @@ pub(crate) mod tests {
             let message = decode(&old).err().expect("older formats are refused");
             assert!(message.contains(&format!("older relight (checkpoint format {format})")), "{message}");
         }
+        let mut old = bytes.clone();
+        old[..8].copy_from_slice(MAGIC_03);
+        let message = decode(&old).err().expect("format 03 is refused");
+        assert!(message.contains("format 03") && message.contains("digests"), "{message}");
     }
 }
