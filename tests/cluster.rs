@@ -405,6 +405,7 @@ fn registration(name: &str) -> RegisterRequest {
         name: name.into(),
         threads: 1,
         capabilities: vec![],
+        worker_key: vec![],
     }
 }
 
@@ -422,6 +423,7 @@ fn forged_and_wrong_shaped_results_are_refused() {
                 name: "old".into(),
                 threads: 1,
                 capabilities: vec![],
+                worker_key: vec![],
             })
             .await
             .unwrap_err();
@@ -983,4 +985,87 @@ fn a_public_bind_without_tls_warns_once() {
     let private = Coordinator::start(&scratch("nowarn"), "127.0.0.1:0", &[]);
     std::thread::sleep(Duration::from_millis(200));
     assert!(!private.printed("without TLS"));
+}
+
+/// A worker started with its own key file (an identity of its own) and `env`.
+fn keyed_worker(coordinator: &Coordinator, key: &str, env: &[(&str, &str)]) -> Child {
+    let mut command = Command::new(binary("relight-worker"));
+    command
+        .args(["--coordinator", &coordinator.url(), "--threads", "1", "--quiet", "--token-file"])
+        .arg(coordinator.dir.join("token"))
+        .arg("--key-file")
+        .arg(coordinator.dir.join(format!("{key}.key")))
+        .stderr(Stdio::piped());
+    for (name, value) in env {
+        command.env(name, value);
+    }
+    command.spawn().expect("start relight-worker")
+}
+
+/// The number in "N of its merged results taken back out" of the coordinator's catch line.
+fn taken_back(coordinator: &Coordinator) -> Option<u64> {
+    let lines = coordinator.lines.lock().unwrap();
+    let line = lines.iter().find(|l| l.contains("returned a wrong result"))?;
+    line.split("; ")
+        .find_map(|part| {
+            part.strip_suffix(" of its merged results taken back out of the sum, their batches traced again")
+        })?
+        .parse()
+        .ok()
+}
+
+/// Issue #25 part 1: a worker that alters every result by one unit (no plausibility bound sees
+/// it), alone at first: its first result is in probation, no other identity can audit it, so
+/// the coordinator traces it and catches it; the worker is named, told why, exits 5, and is
+/// refused when it registers again with its key; two healthy workers then finish the job, and
+/// radiosity.npy is byte-identical to the in-process render (its results were taken out).
+#[test]
+fn a_corrupting_worker_is_caught_blocklisted_for_good_and_leaves_no_trace() {
+    let dir = scratch("corrupt-alone");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250"]);
+    let bad = keyed_worker(&coordinator, "bad", &[("RELIGHT_FAULT_CORRUPT_EVERY", "1")]);
+    let (code, text) = stderr_of(bad);
+    assert_eq!(code, 5, "the corrupting worker did not exit as blocklisted: {text}");
+    assert!(text.contains("blocklisted") && text.contains("differs from the coordinator's own trace"), "{text}");
+    assert!(text.contains("fault injection"), "the fault switch did nothing: {text}");
+    let again = keyed_worker(&coordinator, "bad", &[]);
+    let (code, text) = stderr_of(again);
+    assert_eq!(code, 5, "registering again with the same key was not refused: {text}");
+    assert!(text.contains("blocklisted for this run"), "{text}");
+    let healthy = [keyed_worker(&coordinator, "a", &[]), keyed_worker(&coordinator, "b", &[])];
+    assert!(coordinator.printed("returned a wrong result"), "the coordinator did not name the worker");
+    assert!(taken_back(&coordinator).is_some_and(|n| n >= 1), "nothing was taken back out of the sum");
+    let run_json = dir.join("out/run.json");
+    let out = coordinator.finish();
+    assert!(out == reference(), "radiosity.npy differs after a corrupting worker");
+    for child in healthy {
+        let (code, text) = stderr_of(child);
+        assert_eq!(code, 0, "a healthy worker failed: {text}");
+    }
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
+    let verification = &run["cluster"]["verification"];
+    assert_eq!(verification["caught_identities"], 1, "{verification}");
+    assert!(verification["revoked_batches"].as_u64().unwrap() >= 1, "{verification}");
+}
+
+/// A worker that alters only its third result, among two healthy ones, with a probation of four
+/// results: its first two results are right and merged, the third is audited by a healthy
+/// worker, the bits differ, the coordinator's own trace decides; the worker's two right results
+/// leave the sum with the wrong one (exact integer subtraction) and the job ends with the
+/// in-process render's bits.
+#[test]
+fn a_worker_caught_later_has_all_its_merged_results_taken_back_exactly() {
+    let dir = scratch("corrupt-third");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250", "--probation", "4"]);
+    let healthy = [keyed_worker(&coordinator, "a", &[]), keyed_worker(&coordinator, "b", &[])];
+    let bad = keyed_worker(&coordinator, "bad", &[("RELIGHT_FAULT_CORRUPT_EVERY", "3")]);
+    let (code, text) = stderr_of(bad);
+    assert_eq!(code, 5, "the corrupting worker did not exit as blocklisted: {text}");
+    let taken = taken_back(&coordinator);
+    assert!(taken.is_some_and(|n| n >= 3), "its right results were not taken back with the wrong one: {taken:?}");
+    let out = coordinator.finish();
+    assert!(out == reference(), "radiosity.npy differs after a corrupting worker");
+    for child in healthy {
+        assert_eq!(stderr_of(child).0, 0);
+    }
 }

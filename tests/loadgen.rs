@@ -131,6 +131,7 @@ async fn register(client: &mut Client) -> u64 {
         name: "loadgen".into(),
         threads: 1,
         capabilities: vec![],
+        worker_key: vec![],
     };
     client.register(request).await.expect("registered").into_inner().worker_id
 }

@@ -142,6 +142,14 @@ struct ServeArgs {
     /// all: after 10 s at most). Workers make one every 2 s.
     #[arg(long, default_value_t = 300.0)]
     idle_seconds: f64,
+    /// Each worker identity's first results re-traced by another worker (or this coordinator)
+    /// before the job may end: a fault there is caught for certain (docs/reliability.md).
+    #[arg(long, default_value_t = 1)]
+    probation: u64,
+    /// The chance that any later result is re-traced too (0 to 1; the cost, as a share of the
+    /// trace). A caught worker's results all leave the sum and are traced again.
+    #[arg(long, default_value_t = 0.02)]
+    audit_rate: f64,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -338,6 +346,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             out: out.clone(),
             rerun: rerun_command(),
             idle: std::time::Duration::from_secs(300),
+            verification: cluster::verify::Settings::default(),
         };
         let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
         timings.trace = report.trace_seconds;
@@ -401,6 +410,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         out: out.clone(),
         rerun: rerun_command(),
         idle: seconds("--idle-seconds", args.idle_seconds)?,
+        verification: verification(args.probation, args.audit_rate)?,
     };
     let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     timings.trace = report.trace_seconds;
@@ -408,6 +418,14 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     finish(&args.job, &bundle, &job, &renderer, run, start)?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
+}
+
+/// `--probation` and `--audit-rate`, checked.
+fn verification(probation: u64, audit_rate: f64) -> Result<cluster::verify::Settings, Failure> {
+    if !(0.0..=1.0).contains(&audit_rate) {
+        return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.02)")));
+    }
+    Ok(cluster::verify::Settings { probation, audit_rate })
 }
 
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {

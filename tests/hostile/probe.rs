@@ -195,6 +195,7 @@ fn register(protocol: u32, engine: &str, name_len: u64, threads: u64, capabiliti
         name: "n".repeat(name_len as usize),
         threads: threads as u32,
         capabilities: vec!["reuse".to_string(); capabilities as usize],
+        worker_key: vec![],
     }
 }
 

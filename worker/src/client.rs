@@ -217,6 +217,16 @@ pub async fn run(args: Args) -> Result<(), Failure> {
         fail(2, format!("{}: the token has characters not allowed in a header", args.token_file.display()))
     })?;
     let bearer = Bearer(value);
+    crate::faults::init(crate::faults::corrupt_every().map_err(|e| fail(2, e))?);
+    let key = match args.key_file.clone().or_else(crate::key::default_path) {
+        Some(path) if args.key_file.is_some() => crate::key::load_or_create(&path).map_err(|e| fail(2, e))?,
+        Some(path) => crate::key::load_or_create(&path).unwrap_or_else(|why| {
+            eprintln!("relight-worker: {why}: using a key for this process only (give --key-file to keep one)");
+            crate::key::fresh()
+        }),
+        None => crate::key::fresh(),
+    };
+    let who = Who { key, name: format!("{} pid {}", crate::key::host_name(), std::process::id()) };
     let threads =
         budget::check_threads("--threads", args.threads.unwrap_or_else(budget::cores)).map_err(|e| fail(2, e))?;
     let pool =
@@ -230,7 +240,7 @@ pub async fn run(args: Args) -> Result<(), Failure> {
     let mut accepted = 0u64;
     loop {
         let mut client = connect(&args, &bearer).await?;
-        match session(&args, &mut client, &pool, threads, &mut cache, &mut last_answer, &mut accepted).await {
+        match session(&args, &who, &mut client, &pool, threads, &mut cache, &mut last_answer, &mut accepted).await {
             Ok(SessionEnd::Done) => {
                 if !args.quiet {
                     eprintln!(
@@ -265,8 +275,16 @@ pub async fn run(args: Args) -> Result<(), Failure> {
     }
 }
 
+/// What the worker tells the coordinator about itself at registration.
+struct Who {
+    key: Vec<u8>,
+    name: String,
+}
+
+#[allow(clippy::too_many_arguments)]
 async fn session(
     args: &Args,
+    who: &Who,
     client: &mut Client,
     pool: &Arc<rayon::ThreadPool>,
     threads: usize,
@@ -274,14 +292,14 @@ async fn session(
     last_answer: &mut Instant,
     accepted: &mut u64,
 ) -> Result<SessionEnd, Status> {
-    let name = format!("pid {}", std::process::id());
     let registered = client
         .register(with_deadline(RegisterRequest {
             protocol_version: PROTOCOL_VERSION,
             engine_version: relight_engine::ENGINE_VERSION.to_string(),
-            name,
+            name: who.name.clone(),
             threads: threads as u32,
             capabilities: vec!["reuse".into(), "classical".into(), "discrete".into()],
+            worker_key: who.key.clone(),
         }))
         .await?
         .into_inner();
@@ -328,7 +346,8 @@ async fn session(
         }
         tokio::select! {
             traced = traced(&mut pipeline.tracing) => {
-                let (batch, partial) = traced?;
+                let (batch, mut partial) = traced?;
+                crate::faults::apply(batch, &mut partial);
                 pipeline.start_next();
                 // One upload at a time: the previous one ends before this one starts, while the
                 // next batch traces.

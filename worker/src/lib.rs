@@ -2,13 +2,17 @@
 //! position, and returns exact partial accumulators. The gRPC edge of the engine: wire types
 //! live here and in `relight-proto`, never in the engine library.
 //!
-//! Exit codes: 0 the job is done; 2 bad arguments or token file; 3 the coordinator refused
-//! the token; 4 incompatible versions; 5 blocklisted by the coordinator; 1 anything else (e.g. the coordinator never answered).
+//! Exit codes: 0 the job is done; 2 bad arguments, token or key file, or fault switch; 3 the
+//! coordinator refused the token; 4 incompatible versions; 5 blocklisted by the coordinator (a
+//! wrong result of this worker's key was caught: also when it registers again); 1 anything else
+//! (e.g. the coordinator never answered).
 //!
 //! The library holds it all (the arguments, [`client`]: the worker loop and its `Pipeline`);
 //! the binary (`src/main.rs`) only calls [`main`].
 
 pub mod client;
+pub mod faults;
+pub mod key;
 
 use clap::Parser;
 use std::path::PathBuf;
@@ -42,6 +46,12 @@ pub struct Args {
     /// A batch's upload overlaps the next one's trace either way. At most 16 (a lease call's most).
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub max_batches: u32,
+    /// The file holding this worker's key, made if absent: who it is to the coordinator across
+    /// reconnections and restarts (default: one per user and machine,
+    /// `~/.local/state/relight/worker.key`). A worker caught returning wrong results stays
+    /// blocklisted under its key for the rest of the run.
+    #[arg(long)]
+    pub key_file: Option<PathBuf>,
     /// Only errors on stderr.
     #[arg(long)]
     pub quiet: bool,

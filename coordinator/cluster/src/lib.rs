@@ -13,9 +13,11 @@
 //!   [`roster`]: what it shows.
 //! - [`serve`]: running it all: listener, health, TLS, progress; [`local`]: local worker
 //!   processes, which die with their coordinator.
+pub mod audit;
 pub mod auth;
 pub mod checkpoint;
 pub mod connections;
+pub mod ledger;
 pub mod live;
 pub mod local;
 pub mod metrics;
@@ -27,3 +29,4 @@ pub mod scheduler;
 pub mod serve;
 pub mod service;
 pub mod sum;
+pub mod verify;

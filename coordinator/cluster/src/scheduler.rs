@@ -18,12 +18,26 @@
 //!   forgotten, and when every place is taken a registration evicts the longest silent worker
 //!   holding none: registrations that never lease (a leaked token, a buggy client) once filled
 //!   the table for good and kept real workers out. A worker holding a batch is never evicted.
+//! - Verification (`audit.rs`): every worker registers with a key (its identity, kept in a
+//!   file on its machine); the first `probation` results of an identity, and those the caller
+//!   samples, are audited by a worker of another identity or by the coordinator. A result for a
+//!   done batch with different bits opens a dispute the coordinator settles with its own trace
+//!   (`settle`): an identity whose bits differ from the coordinator's is caught — blocklisted
+//!   for the run, across re-registrations, and every batch it merged goes back to pending (the
+//!   caller takes its results out of the sum exactly). The job is done when every batch is done
+//!   and no audit is open.
 
+use super::audit::{Audits, IdentityIndex};
 use std::collections::{BTreeMap, BTreeSet};
 
 pub type WorkerId = u64;
 pub type BatchId = u64;
 pub type Digest = [u8; 32];
+/// What a worker presents at registration to say who it is (BLAKE3 of its key file's bytes).
+pub type WorkerKey = [u8; 32];
+
+/// The identity of batches restored from a checkpoint (trusted: never caught).
+pub const RESUMED: IdentityIndex = 0;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Config {
@@ -41,6 +55,10 @@ pub struct Config {
     pub speculate_after_millis: u64,
     /// A worker holding no batch is forgotten after this long without a call.
     pub evict_after_millis: u64,
+    /// Results of each identity audited before its results are only sampled (0: none).
+    pub probation: u64,
+    /// An audit nobody took in this long is traced by the coordinator.
+    pub audit_wait_millis: u64,
 }
 
 impl Default for Config {
@@ -53,6 +71,8 @@ impl Default for Config {
             max_workers: 4096,
             speculate_after_millis: 10_000,
             evict_after_millis: 90_000,
+            probation: 0,
+            audit_wait_millis: 10_000,
         }
     }
 }
@@ -62,28 +82,51 @@ enum State {
     Pending,
     /// Holders and their deadlines, and when the batch was first leased.
     Leased(BTreeMap<WorkerId, u64>, u64),
-    Done(Digest),
+    /// Merged: the result's digest and its author's identity.
+    Done(Digest, IdentityIndex),
 }
 
 #[derive(Clone, Debug, Default)]
 struct Worker {
+    identity: IdentityIndex,
     blocklisted: bool,
     /// Batches ever leased to this worker in this run (results for others are refused).
     leased_ever: BTreeSet<BatchId>,
     last_seen: u64,
 }
 
+/// An identity: its key, how many of its results were merged, and why it was caught.
+#[derive(Clone, Debug, Default)]
+struct Standing {
+    key: WorkerKey,
+    merged: u64,
+    caught: Option<String>,
+}
+
 /// What `submit` decided about a result.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Verdict {
-    /// First result for the batch: merge it.
+    /// First result for the batch: merge it (under the author's identity).
     Merge,
-    /// Same bits as the merged result: drop it.
+    /// Same bits as the merged result, from its own identity (or no audit open): drop it.
     Duplicate,
-    /// Different bits from the merged result: the sender is now blocklisted.
-    Mismatch,
+    /// Same bits as the merged result from another identity: its audit passed; drop it.
+    Confirmed,
+    /// Different bits from the merged result: the coordinator must trace the batch (`settle`).
+    Disputed,
     /// Refused without effect (unknown worker or batch, not leased to it, blocklisted).
     Refused(String),
+}
+
+/// An identity found wrong by `settle`: its workers are blocklisted, its batches pending again.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Caught {
+    pub identity: IdentityIndex,
+    pub key: WorkerKey,
+    pub workers: Vec<WorkerId>,
+    /// The batches it had merged, now pending: the caller takes them out of the sum.
+    pub batches: Vec<BatchId>,
+    pub reason: String,
 }
 
 /// What `lease` hands back.
@@ -105,6 +148,15 @@ pub struct Counts {
     pub expired: u64,
     pub workers: usize,
     pub blocklisted: usize,
+    /// Audits open now, opened so far, confirmed by workers, traced by the coordinator; disputes.
+    pub audits_open: usize,
+    pub audits_opened: u64,
+    pub audits_confirmed: u64,
+    pub audits_by_coordinator: u64,
+    pub disputes: u64,
+    /// Identities caught, and batches taken back out of the sum because of them.
+    pub caught: usize,
+    pub revoked_batches: u64,
 }
 
 /// A worker as the scheduler sees it (`Scheduler::worker_views`).
@@ -127,6 +179,11 @@ pub struct Scheduler {
     done: usize,
     expired: u64,
     failure: Option<String>,
+    /// Every identity that registered (index 0: the checkpoint's), and the index of each key.
+    identities: Vec<Standing>,
+    by_key: BTreeMap<WorkerKey, IdentityIndex>,
+    audits: Audits,
+    revoked: u64,
 }
 
 impl Scheduler {
@@ -141,14 +198,18 @@ impl Scheduler {
             done: 0,
             expired: 0,
             failure: None,
+            identities: vec![Standing::default()],
+            by_key: BTreeMap::new(),
+            audits: Audits::default(),
+            revoked: 0,
         }
     }
 
     /// Marks batches as already summed (a resumed checkpoint), with their digests.
     pub fn restore(&mut self, done: &[(BatchId, Digest)]) {
         for &(batch, digest) in done {
-            if !matches!(self.states[batch as usize], State::Done(_)) {
-                self.states[batch as usize] = State::Done(digest);
+            if !matches!(self.states[batch as usize], State::Done(..)) {
+                self.states[batch as usize] = State::Done(digest, RESUMED);
                 self.done += 1;
             }
         }
@@ -162,8 +223,9 @@ impl Scheduler {
         self.states.len()
     }
 
+    /// Every batch done and no audit open.
     pub fn is_done(&self) -> bool {
-        self.done == self.states.len()
+        self.done == self.states.len() && self.audits.is_empty()
     }
 
     /// Why the job failed, if it did.
@@ -177,13 +239,39 @@ impl Scheduler {
             .iter()
             .enumerate()
             .filter_map(|(i, s)| match s {
-                State::Done(d) => Some((i as BatchId, *d)),
+                State::Done(d, _) => Some((i as BatchId, *d)),
                 _ => None,
             })
             .collect()
     }
 
+    /// Registers a worker of an identity of its own (tests and tools; workers present a key).
     pub fn register(&mut self, now: u64) -> Result<WorkerId, String> {
+        let mut key = [0xff; 32];
+        key[..8].copy_from_slice(&self.next_worker.to_le_bytes());
+        self.register_keyed(now, key)
+    }
+
+    /// Why the identity of `key` was caught, if it was (it may not register again in this run).
+    pub fn caught(&self, key: &WorkerKey) -> Option<&str> {
+        self.by_key.get(key).and_then(|&i| self.identities[i as usize].caught.as_deref())
+    }
+
+    /// The identity of `key`, added if new.
+    fn identity_of(&mut self, key: WorkerKey) -> IdentityIndex {
+        let next = self.identities.len() as IdentityIndex;
+        let index = *self.by_key.entry(key).or_insert(next);
+        if index == next {
+            self.identities.push(Standing { key, ..Standing::default() });
+        }
+        index
+    }
+
+    /// Registers a worker presenting `key`; refused if that identity was caught in this run.
+    pub fn register_keyed(&mut self, now: u64, key: WorkerKey) -> Result<WorkerId, String> {
+        if let Some(why) = self.caught(&key) {
+            return Err(format!("blocklisted: {why}"));
+        }
         self.evict_idle(now);
         if self.workers.len() >= self.config.max_workers {
             // Every place taken: the longest silent worker that holds nothing makes room.
@@ -198,7 +286,8 @@ impl Scheduler {
         }
         let id = self.next_worker;
         self.next_worker += 1;
-        self.workers.insert(id, Worker { last_seen: now, ..Worker::default() });
+        let identity = self.identity_of(key);
+        self.workers.insert(id, Worker { identity, last_seen: now, ..Worker::default() });
         Ok(id)
     }
 
@@ -214,9 +303,10 @@ impl Scheduler {
     fn check_worker(&self, worker: WorkerId) -> Result<(), String> {
         match self.workers.get(&worker) {
             None => Err(format!("unknown worker {worker}: register first")),
-            Some(w) if w.blocklisted => {
-                Err(format!("worker {worker} is blocklisted (it returned mismatching results)"))
-            }
+            Some(w) if w.blocklisted => Err(format!(
+                "worker {worker} is blocklisted: {}",
+                self.identities[w.identity as usize].caught.as_deref().unwrap_or("it returned wrong results")
+            )),
             Some(_) => Ok(()),
         }
     }
@@ -227,7 +317,9 @@ impl Scheduler {
             State::Leased(holders, _) => Some(holders.keys().copied()),
             _ => None,
         });
-        leases.flatten().collect()
+        let mut holders: BTreeSet<WorkerId> = leases.flatten().collect();
+        holders.extend(self.workers.keys().copied().filter(|&w| self.audits.held_by(w) > 0));
+        holders
     }
 
     /// Forgets the workers that hold no batch and were last heard from `evict_after_millis` ago.
@@ -243,6 +335,7 @@ impl Scheduler {
     /// Drops overdue leases (each costs its batch an attempt), then forgets idle workers.
     pub fn expire(&mut self, now: u64) {
         self.expire_leases(now);
+        self.audits.expire(now);
         self.evict_idle(now);
     }
 
@@ -283,7 +376,8 @@ impl Scheduler {
                         *d = deadline;
                     }
                 }
-                Some(State::Done(_)) => grant.cancelled.push(batch),
+                Some(State::Done(..)) if self.audits.renew(batch, worker, deadline) => {}
+                Some(State::Done(..)) => grant.cancelled.push(batch),
                 _ => {}
             }
         }
@@ -297,7 +391,11 @@ impl Scheduler {
         }
         let held = self.held_by(worker);
         let room = max.min(self.config.max_batches_per_worker.saturating_sub(held));
-        grant.batches = self.pick(worker, room, now);
+        // Audits first: the sooner a result is checked, the sooner its frames may be final.
+        let identity = self.workers[&worker].identity;
+        let audits = self.audits.offer(worker, identity, room, deadline);
+        self.workers.get_mut(&worker).expect("checked above").leased_ever.extend(&audits);
+        grant.batches = self.pick(worker, room - audits.len(), now);
         for &batch in &grant.batches {
             let state = &mut self.states[batch as usize];
             match state {
@@ -305,15 +403,17 @@ impl Scheduler {
                 State::Leased(holders, _) => {
                     holders.insert(worker, deadline);
                 }
-                State::Done(_) => unreachable!("picked a done batch"),
+                State::Done(..) => unreachable!("picked a done batch"),
             }
             self.workers.get_mut(&worker).expect("checked above").leased_ever.insert(batch);
         }
+        grant.batches.splice(0..0, audits);
         Ok(grant)
     }
 
     fn held_by(&self, worker: WorkerId) -> usize {
-        self.states.iter().filter(|s| matches!(s, State::Leased(h, _) if h.contains_key(&worker))).count()
+        let leased = self.states.iter().filter(|s| matches!(s, State::Leased(h, _) if h.contains_key(&worker))).count();
+        leased + self.audits.held_by(worker)
     }
 
     /// Pending batches first (lowest id); then speculative copies of stragglers leased for at
@@ -349,40 +449,144 @@ impl Scheduler {
         picked
     }
 
-    /// Judges a result for `batch` from `worker` whose bits hash to `digest`.
+    /// Judges a result for `batch` from `worker` whose bits hash to `digest` (never sampled for
+    /// an audit: probation alone decides; see [`Scheduler::submit_sampled`]).
     pub fn submit(&mut self, worker: WorkerId, batch: BatchId, digest: Digest) -> Verdict {
+        self.submit_sampled(worker, batch, digest, false, 0)
+    }
+
+    /// Judges a result for `batch` from `worker` whose bits hash to `digest`; a first result is
+    /// audited if its identity is in probation or `sampled` (the caller's random draw).
+    pub fn submit_sampled(
+        &mut self,
+        worker: WorkerId,
+        batch: BatchId,
+        digest: Digest,
+        sampled: bool,
+        now: u64,
+    ) -> Verdict {
         if let Err(message) = self.check_worker(worker) {
             return Verdict::Refused(message);
         }
         let Some(state) = self.states.get_mut(batch as usize) else {
             return Verdict::Refused(format!("unknown batch {batch}"));
         };
-        let leased_to_it = self.workers[&worker].leased_ever.contains(&batch);
-        if !leased_to_it {
+        let sender = &self.workers[&worker];
+        if !sender.leased_ever.contains(&batch) {
             return Verdict::Refused(format!("batch {batch} was never leased to worker {worker}"));
         }
-        match state {
-            State::Done(first) if *first == digest => Verdict::Duplicate,
-            State::Done(_) => {
-                self.workers.get_mut(&worker).expect("checked").blocklisted = true;
-                Verdict::Mismatch
+        let identity = sender.identity;
+        match *state {
+            State::Done(first, author) if first == digest => {
+                if author != identity && self.audits.is_open(batch) {
+                    self.audits.confirm(batch);
+                    Verdict::Confirmed
+                } else {
+                    Verdict::Duplicate
+                }
+            }
+            State::Done(_, author) => {
+                self.audits.dispute(batch, author, (worker, identity, digest), now);
+                Verdict::Disputed
             }
             State::Pending | State::Leased(..) => {
-                *state = State::Done(digest);
+                *state = State::Done(digest, identity);
                 self.done += 1;
+                let standing = &mut self.identities[identity as usize];
+                if standing.merged < self.config.probation || sampled {
+                    self.audits.open(batch, identity, now);
+                }
+                standing.merged += 1;
                 Verdict::Merge
             }
         }
+    }
+
+    /// The identity `worker` registered with (for the sum's ledger), if it is known.
+    pub fn identity(&self, worker: WorkerId) -> Option<IdentityIndex> {
+        self.workers.get(&worker).map(|w| w.identity)
+    }
+
+    /// The key of an identity.
+    pub fn key(&self, identity: IdentityIndex) -> WorkerKey {
+        self.identities[identity as usize].key
+    }
+
+    /// An audit the coordinator should trace itself now (`Audits::for_coordinator`).
+    pub fn take_audit(&mut self, now: u64) -> Option<BatchId> {
+        let (workers, identities) = (&self.workers, &self.identities);
+        let auditor_exists = |author: IdentityIndex| {
+            workers
+                .values()
+                .any(|w| !w.blocklisted && w.identity != author && identities[w.identity as usize].caught.is_none())
+        };
+        self.audits.for_coordinator(now, self.config.audit_wait_millis, auditor_exists)
+    }
+
+    /// The coordinator traced `batch` itself and its bits hash to `truth`: every identity whose
+    /// result for it differs is caught; the audit is closed.
+    pub fn settle(&mut self, batch: BatchId, truth: Digest) -> Vec<Caught> {
+        let mut wrong: Vec<IdentityIndex> = Vec::new();
+        if let Some(State::Done(digest, author)) = self.states.get(batch as usize) {
+            if *digest != truth && *author != RESUMED {
+                wrong.push(*author);
+            }
+        }
+        if let Some(audit) = self.audits.close(batch) {
+            self.audits.traced_by_coordinator += 1;
+            wrong.extend(audit.claims.iter().filter(|c| c.2 != truth).map(|c| c.1));
+        }
+        wrong.sort_unstable();
+        wrong.dedup();
+        let reason = format!("its result for batch {batch} differs from the coordinator's own trace of it");
+        wrong.into_iter().filter_map(|identity| self.catch(identity, &reason)).collect()
+    }
+
+    /// Blocklists every worker of `identity` for the rest of the run and sends every batch it
+    /// merged back to pending (none if it was caught already).
+    fn catch(&mut self, identity: IdentityIndex, reason: &str) -> Option<Caught> {
+        let standing = &mut self.identities[identity as usize];
+        if standing.caught.is_some() || identity == RESUMED {
+            return None;
+        }
+        standing.caught = Some(reason.to_string());
+        let key = standing.key;
+        let mut workers = Vec::new();
+        for (&id, worker) in self.workers.iter_mut().filter(|(_, w)| w.identity == identity) {
+            worker.blocklisted = true;
+            workers.push(id);
+        }
+        let mut batches = Vec::new();
+        for (index, state) in self.states.iter_mut().enumerate() {
+            match state {
+                State::Done(_, author) if *author == identity => {
+                    *state = State::Pending;
+                    batches.push(index as BatchId);
+                }
+                State::Leased(holders, _) => {
+                    holders.retain(|w, _| !workers.contains(w));
+                    if holders.is_empty() {
+                        *state = State::Pending;
+                    }
+                }
+                _ => {}
+            }
+        }
+        self.done -= batches.len();
+        self.revoked += batches.len() as u64;
+        self.audits.forget_identity(identity, &workers);
+        Some(Caught { identity, key, workers, batches, reason: reason.to_string() })
     }
 
     /// Takes back a `Merge` verdict whose result could not be merged (it would overflow the
     /// sum): the batch is pending again, and costs an attempt.
     pub fn revoke(&mut self, batch: BatchId) {
         let index = batch as usize;
-        if matches!(self.states.get(index), Some(State::Done(_))) {
+        if matches!(self.states.get(index), Some(State::Done(..))) {
             self.states[index] = State::Pending;
             self.done -= 1;
             self.attempts[index] += 1;
+            self.audits.close(batch);
         }
     }
 
@@ -392,9 +596,16 @@ impl Scheduler {
             match state {
                 State::Pending => counts.pending += 1,
                 State::Leased(..) => counts.leased += 1,
-                State::Done(_) => {}
+                State::Done(..) => {}
             }
         }
+        counts.audits_open = self.audits.len();
+        counts.audits_opened = self.audits.opened_total;
+        counts.audits_confirmed = self.audits.confirmed_by_workers;
+        counts.audits_by_coordinator = self.audits.traced_by_coordinator;
+        counts.disputes = self.audits.disputes;
+        counts.caught = self.identities.iter().filter(|s| s.caught.is_some()).count();
+        counts.revoked_batches = self.revoked;
         counts.workers = self.workers.values().filter(|w| !w.blocklisted).count();
         counts.blocklisted = self.workers.values().filter(|w| w.blocklisted).count();
         counts

@@ -53,6 +53,8 @@ pub struct Options {
     pub rerun: String,
     /// A connection without a request this long is closed (`connections.rs`).
     pub idle: Duration,
+    /// Probation and audit rate (`verify.rs`).
+    pub verification: super::verify::Settings,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
@@ -160,6 +162,9 @@ async fn run_async(
     let config = Config {
         lease_millis: options.lease_millis,
         evict_after_millis: 4 * options.lease_millis,
+        probation: options.verification.probation,
+        // An audit no worker took within a third of a lease: the coordinator traces it.
+        audit_wait_millis: options.lease_millis / 3,
         ..Config::default()
     };
     let mut scheduler = Scheduler::new(plan.len(), config);
@@ -196,6 +201,7 @@ async fn run_async(
         State::new(scheduler, sum, plan.clone(), spans, job_reply(bundle, job, options.batch_size, total), log);
     state.verbose = !quiet;
     state.weight_per_hit = renderer.most_weight_per_hit();
+    state.verification = options.verification;
     let state = Arc::new(state);
 
     let (address, stop_tx, server) = start_server(options, &state).await?;
@@ -229,8 +235,10 @@ async fn run_async(
             let done_paths = state.done_paths(&scheduler);
             (scheduler.counts(), scheduler.failure().map(str::to_string), done_paths)
         };
+        // Disputes and audits no other identity can take: the coordinator traces them itself.
+        tokio::task::block_in_place(|| super::verify::audit_one(&state, renderer));
         // Done when every batch is in the sum (the scheduler says a batch is done at its
-        // verdict, a moment before its merge).
+        // verdict, a moment before its merge) and no audit is open.
         let done = state.all_merged();
         if let Some(bar) = &bar {
             let alive = state.scheduler.lock().expect("lock").workers_alive(now, 3 * options.lease_millis);
@@ -312,6 +320,7 @@ async fn run_async(
     report.bytes_per_batch = report.received_bytes as f64 / batches;
     report.merge_seconds_per_batch = report.merge_seconds / batches;
     report.local_workers = options.local_workers;
+    report.verification = verification_report(&state, options, report.resumed_batches);
     if let Some((own, children)) = cpu_seconds() {
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
@@ -319,6 +328,25 @@ async fn run_async(
     // Every RPC has stopped: take the sum rather than copy it.
     let sum = std::mem::replace(&mut state.sum.lock().expect("lock").partial, Partial::zeroed_span(0, 0, 0));
     Ok((sum, report))
+}
+
+/// What was verified and what trusted (`run.json`'s `cluster.verification`).
+fn verification_report(state: &State, options: &Options, resumed: usize) -> relight_output::VerificationReport {
+    let counts = state.scheduler.lock().expect("lock").counts();
+    let checked = counts.audits_confirmed + counts.audits_by_coordinator;
+    let settings = options.verification;
+    relight_output::VerificationReport {
+        probation: settings.probation,
+        audit_rate: settings.audit_rate,
+        audits: counts.audits_opened,
+        confirmed_by_workers: counts.audits_confirmed,
+        traced_by_coordinator: counts.audits_by_coordinator,
+        disputes: counts.disputes,
+        caught_identities: counts.caught as u64,
+        revoked_batches: counts.revoked_batches,
+        unchecked_results: (state.plan.len() - resumed) as u64 - checked.min((state.plan.len() - resumed) as u64),
+        resumed_batches_trusted: resumed,
+    }
 }
 
 /// A stopped server's outcome.

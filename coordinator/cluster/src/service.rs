@@ -1,9 +1,10 @@
 //! The coordinator's gRPC service: registration, the job, leases and result submission, over
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
+use super::audit::IdentityIndex;
 use super::receive::{Buffers, Incoming, Received};
 use super::scheduler::{BatchId, Digest, Scheduler, Verdict};
-use super::sum::Sum;
+use super::sum::{AddError, Sum};
 use relight_engine::Partial;
 use relight_proto::v1::coordinator_server::Coordinator;
 use relight_proto::v1::{
@@ -21,6 +22,8 @@ use tonic::{Request, Response, Status, Streaming};
 pub const MAX_CONCURRENT_SUBMITS: usize = 4;
 /// Most batches one Lease call may ask for.
 pub const MAX_LEASE_BATCHES: u32 = 16;
+/// Largest worker key a registration may present (a key file's bytes).
+pub const MAX_WORKER_KEY_BYTES: usize = 4096;
 /// How often workers must heartbeat, milliseconds.
 pub const HEARTBEAT_MILLIS: u32 = 2_000;
 
@@ -34,6 +37,8 @@ pub struct Meters {
     pub merged_bytes: AtomicU64,
     pub refused: AtomicU64,
     pub duplicates: AtomicU64,
+    /// Identities caught returning wrong results (`verify.rs`).
+    pub caught: AtomicU64,
 }
 
 /// Everything the service shares with the serve loop.
@@ -63,6 +68,9 @@ pub struct State {
     submits: Semaphore,
     /// Value buffers of results being received, reused.
     pub buffers: Buffers,
+    /// How results are verified, and the draws of which to audit (`verify.rs`).
+    pub verification: super::verify::Settings,
+    pub sampler: super::verify::Sampler,
 }
 
 impl State {
@@ -92,6 +100,8 @@ impl State {
             weight_per_hit: 1,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
             buffers: Buffers::default(),
+            verification: super::verify::Settings::default(),
+            sampler: super::verify::Sampler::new(),
         }
     }
 
@@ -108,9 +118,11 @@ impl State {
         self.scheduler.lock().expect("scheduler lock poisoned")
     }
 
-    /// Whether every batch of the plan is in the sum.
+    /// Whether every batch of the plan is in the sum and verified as the settings ask (no
+    /// audit open).
     pub fn all_merged(&self) -> bool {
-        self.sum.lock().expect("sum lock poisoned").merged.len() == self.plan.len()
+        let merged = self.sum.lock().expect("sum lock poisoned").merged.len() == self.plan.len();
+        merged && self.scheduler().is_done()
     }
 
     /// Judges a received result and merges it: the checks, then the scheduler's verdict under
@@ -118,21 +130,29 @@ impl State {
     /// heartbeats never wait for a merge). Its buffer goes back to the pool either way.
     fn judge(&self, received: Received) -> Result<&'static str, String> {
         let Received { worker, batch, partial, digest, channel_totals, bytes } = received;
-        let verdict =
-            self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
+        let verdict = self.check(batch, &partial, &channel_totals).map(|()| {
+            let sampled = self.sampler.draw(self.verification.audit_rate);
+            let mut scheduler = self.scheduler();
+            let verdict = scheduler.submit_sampled(worker, batch, digest, sampled, self.now());
+            (verdict, scheduler.identity(worker).unwrap_or(super::scheduler::RESUMED))
+        });
         let outcome = match verdict {
-            Err(why) | Ok(Verdict::Refused(why)) => Err(why),
-            Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
+            Err(why) | Ok((Verdict::Refused(why), _)) => Err(why),
+            Ok((Verdict::Merge, identity)) => self.merge(batch, digest, &partial, identity).map(|()| {
                 self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
                 self.roster.merged(worker, partial.stats.paths);
                 "merged"
             }),
-            Ok(Verdict::Duplicate) => {
+            Ok((Verdict::Duplicate, _)) => {
                 self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
                 Ok("duplicate of the merged result (equal bits): dropped")
             }
-            Ok(Verdict::Mismatch) => {
-                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
+            Ok((Verdict::Confirmed, _)) => Ok("confirms the merged result (equal bits): audit passed"),
+            Ok((Verdict::Disputed, _)) => {
+                (self.log)(format!(
+                    "worker {worker}'s result for batch {batch} differs from the merged one: the coordinator traces it"
+                ));
+                Ok("differs from the merged result: the coordinator traces the batch to decide")
             }
         };
         self.buffers.give_back(partial.values, MAX_CONCURRENT_SUBMITS);
@@ -154,12 +174,16 @@ impl State {
 
     /// Adds a batch the scheduler judged new to the sum (the one place a result enters it). If
     /// it would overflow, the sum is left as it was and the batch goes back to pending.
-    fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial) -> Result<(), String> {
+    fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial, identity: IdentityIndex) -> Result<(), String> {
         let start = Instant::now();
-        let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial);
-        if let Err(why) = added {
-            self.scheduler().revoke(batch);
-            return Err(why);
+        let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial, identity);
+        match added {
+            Err(AddError::Overflow(why)) => {
+                self.scheduler().revoke(batch);
+                return Err(why);
+            }
+            Err(AddError::Caught) => return Err(format!("batch {batch}: this worker's results are no longer taken")),
+            Ok(()) => {}
         }
         self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
         self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
@@ -195,9 +219,27 @@ impl Coordinator for Service {
                 relight_engine::ENGINE_VERSION
             )));
         }
+        if r.worker_key.len() > MAX_WORKER_KEY_BYTES {
+            return Err(Status::invalid_argument(format!(
+                "a worker key of {} bytes: at most {MAX_WORKER_KEY_BYTES}",
+                r.worker_key.len()
+            )));
+        }
         let now = self.state.now();
         let mut scheduler = self.state.scheduler();
-        let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
+        let worker = if r.worker_key.is_empty() {
+            scheduler.register(now)
+        } else {
+            let key = super::verify::key_of(&r.worker_key);
+            if let Some(why) = scheduler.caught(&key) {
+                return Err(Status::permission_denied(format!(
+                    "this worker (key {}) is blocklisted for this run: {why}",
+                    super::verify::short(&key)
+                )));
+            }
+            scheduler.register_keyed(now, key)
+        }
+        .map_err(Status::resource_exhausted)?;
         let lease_millis = scheduler.config().lease_millis as u32;
         drop(scheduler);
         self.state.roster.joined(worker, &r.name, address, r.threads, now);

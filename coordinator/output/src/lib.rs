@@ -94,6 +94,28 @@ pub struct ClusterReport {
     pub coordinator_cpu_seconds: Option<f64>,
     pub local_workers_cpu_seconds: Option<f64>,
     pub local_workers: usize,
+    pub verification: VerificationReport,
+}
+
+/// What the cluster verified and what it trusted (docs/reliability.md, "Verified results").
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct VerificationReport {
+    /// Each worker identity's first results re-traced by another, and the chance of any later one.
+    pub probation: u64,
+    pub audit_rate: f64,
+    /// Audits opened; closed by a worker of another identity with equal bits; traced by the
+    /// coordinator itself (disputes, and audits no other identity could take); disputes.
+    pub audits: u64,
+    pub confirmed_by_workers: u64,
+    pub traced_by_coordinator: u64,
+    pub disputes: u64,
+    /// Identities caught returning wrong results, and batches taken out of the sum for them.
+    pub caught_identities: u64,
+    pub revoked_batches: u64,
+    /// Results in the sum that no second trace checked: trusted on their identity's audits.
+    pub unchecked_results: u64,
+    /// Batches restored from a checkpoint, trusted as they were written.
+    pub resumed_batches_trusted: usize,
 }
 
 /// Frames per block when writing outputs (a block's radiosity is all that is held at once).

@@ -54,6 +54,13 @@ impl TraceStats {
         self.escaped += other.escaped;
         self.truncated += other.truncated;
     }
+
+    /// Takes back counters `add`ed before.
+    pub fn subtract(&mut self, other: &TraceStats) {
+        let (mine, theirs) = (self.to_words(), other.to_words());
+        assert!(mine.iter().zip(&theirs).all(|(a, b)| a >= b), "subtracting counters never added");
+        *self = TraceStats::from_words(std::array::from_fn(|i| mine[i] - theirs[i]));
+    }
 }
 
 /// A partial result: the exact sums of some paths' deposits, and their counters, over the
@@ -209,6 +216,20 @@ impl Partial {
         self.overflowed |= other.overflowed;
         self.stats.add(&other.stats);
         true
+    }
+
+    /// Takes `other` — a sum of results merged into this one before — back out, exactly: the
+    /// sums are integers, so a wrong result found later leaves no trace (the cluster's
+    /// verification, docs/reliability.md). Asserts that every value was there to take.
+    pub fn subtract(&mut self, other: &Partial) {
+        let pairs: Vec<_> = self.aligned(other).collect();
+        for (mine, theirs) in pairs {
+            for (a, b) in self.values[mine].iter_mut().zip(&other.values[theirs]) {
+                assert!(*a >= *b, "subtracting a value never added");
+                *a -= *b;
+            }
+        }
+        self.stats.subtract(&other.stats);
     }
 
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
@@ -521,6 +542,21 @@ mod tests {
     }
 
     /// An overflowing merge leaves the sum as it was; one that fits adds exactly.
+    #[test]
+    fn subtract_takes_a_merged_part_back_out_exactly() {
+        let mut sum = Partial::zeroed_span(2, 0, 4);
+        sum.values.iter_mut().enumerate().for_each(|(i, v)| *v = 1000 + i as u64);
+        sum.stats.paths = 10;
+        let before = sum.clone();
+        let mut part = Partial::zeroed_span(2, 1, 2);
+        part.values.iter_mut().enumerate().for_each(|(i, v)| *v = (i as u64) << 40);
+        part.stats.paths = 3;
+        sum.merge(&part);
+        assert_ne!(sum, before);
+        sum.subtract(&part);
+        assert_eq!(sum, before);
+    }
+
     #[test]
     fn try_merge_adds_or_leaves_the_sum_untouched() {
         let mut sum = Partial::zeroed_span(2, 1, 3);

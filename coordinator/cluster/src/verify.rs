@@ -1,0 +1,123 @@
+//! Verified results, the coordinator's side (docs/reliability.md, "Verified results"): which
+//! results are audited (probation, then a random sample), the coordinator's own trace of a
+//! batch (the authority when bits disagree, and the auditor when no other identity can be), and
+//! what happens when an identity is caught: its workers are blocklisted for the run, every
+//! result it merged is taken back out of the sum exactly, and its batches are traced again.
+
+use super::scheduler::{Caught, Digest, WorkerKey};
+use super::service::State;
+use relight_engine::{Partial, Renderer};
+use relight_proto::values::Encoder;
+use relight_proto::MAX_CHUNK_VALUES;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// How results are verified.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Settings {
+    /// Each identity's first results re-traced by another (certain detection of a fault there).
+    pub probation: u64,
+    /// The chance that any later result is re-traced (a random sample the worker cannot see).
+    pub audit_rate: f64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings { probation: 1, audit_rate: 0.02 }
+    }
+}
+
+/// The coordinator's draws of which results to audit: seeded from the clock and process id, so
+/// that no worker can know them in advance. A draw never changes a bit of the output.
+pub struct Sampler(AtomicU64);
+
+impl Sampler {
+    pub fn new() -> Sampler {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+        Sampler(AtomicU64::new(nanos as u64 ^ ((std::process::id() as u64) << 32)))
+    }
+
+    /// True with probability `rate` (SplitMix64 steps; `rate` 1 always, 0 never).
+    pub fn draw(&self, rate: f64) -> bool {
+        let state = self.0.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed);
+        let x = relight_engine::rng::splitmix64(state);
+        (x >> 11) as f64 * (1.0 / (1u64 << 53) as f64) < rate
+    }
+}
+
+impl Default for Sampler {
+    fn default() -> Self {
+        Sampler::new()
+    }
+}
+
+/// The digest of a result as `receive.rs` computes it from the wire: BLAKE3 of the shape, the
+/// canonical encoding of the values (chunk by chunk, as a worker sends them) and the counters.
+pub fn digest(partial: &Partial) -> Digest {
+    let mut hasher = blake3::Hasher::new();
+    for word in [partial.patches, partial.frames, partial.frame_offset, partial.values.len()] {
+        hasher.update(&(word as u64).to_le_bytes());
+    }
+    let (mut encoder, mut encoded) = (Encoder::default(), Vec::new());
+    for chunk in partial.values.chunks(MAX_CHUNK_VALUES) {
+        encoded.clear();
+        encoder.encode(chunk, &mut encoded);
+        hasher.update(&encoded);
+    }
+    for word in partial.stats.to_words() {
+        hasher.update(&word.to_le_bytes());
+    }
+    hasher.finalize().into()
+}
+
+/// A key as the logs show it: its first 8 bytes in hex.
+pub fn short(key: &WorkerKey) -> String {
+    key[..8].iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The identity a worker's key bytes stand for (what it cannot shed by registering again).
+pub fn key_of(bytes: &[u8]) -> WorkerKey {
+    blake3::hash(bytes).into()
+}
+
+/// Traces one audit the scheduler hands the coordinator (a dispute, or an audit no other
+/// identity took), settles it with the coordinator's own bits and takes any identity caught out
+/// of the sum. Whether there was one. Blocks for the batch's trace (on the calling thread and
+/// the engine's thread pool).
+pub fn audit_one(state: &State, renderer: &Renderer) -> bool {
+    let Some(batch) = state.scheduler.lock().expect("scheduler lock poisoned").take_audit(state.now()) else {
+        return false;
+    };
+    let range = state.plan[batch as usize].clone();
+    let truth = digest(&renderer.trace_range(range, None));
+    // Both locks, in order: between the verdict and the sum no merge of a caught identity lands.
+    let mut scheduler = state.scheduler.lock().expect("scheduler lock poisoned");
+    let caught = scheduler.settle(batch, truth);
+    let mut sum = state.sum.lock().expect("sum lock poisoned");
+    for one in caught {
+        let taken = sum.take_out(one.identity);
+        assert!(taken.iter().all(|b| one.batches.contains(b)), "the sum held a batch the scheduler did not revoke");
+        report_caught(state, &one, taken.len());
+    }
+    true
+}
+
+/// Names the caught identity's workers in the log, with why and what was undone.
+fn report_caught(state: &State, caught: &Caught, taken: usize) {
+    let roster = state.roster.entries();
+    let names: Vec<String> = caught
+        .workers
+        .iter()
+        .map(|w| match roster.get(w) {
+            Some(e) => format!("worker {w} ({}, {})", e.name, e.address.map_or("?".into(), |a| a.to_string())),
+            None => format!("worker {w}"),
+        })
+        .collect();
+    state.meters.caught.fetch_add(1, Ordering::Relaxed);
+    (state.log)(format!(
+        "{} with key {} returned a wrong result: {}; blocklisted for this run (also if it registers again); \
+         {taken} of its merged results taken back out of the sum, their batches traced again",
+        names.join(", "),
+        short(&caught.key),
+        caught.reason
+    ));
+}
