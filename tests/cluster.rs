@@ -1056,7 +1056,8 @@ fn a_corrupting_worker_is_caught_blocklisted_for_good_and_leaves_no_trace() {
 #[test]
 fn a_worker_caught_later_has_all_its_merged_results_taken_back_exactly() {
     let dir = scratch("corrupt-third");
-    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250", "--probation", "4"]);
+    let coordinator =
+        Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "250", "--probation", "4", "--audit-budget", "1"]);
     let healthy = [keyed_worker(&coordinator, "a", &[]), keyed_worker(&coordinator, "b", &[])];
     let bad = keyed_worker(&coordinator, "bad", &[("RELIGHT_FAULT_CORRUPT_EVERY", "3")]);
     let (code, text) = stderr_of(bad);

@@ -128,6 +128,7 @@ fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
         evict_after_millis: 10 * lease,
         probation,
         audit_wait_millis: rng.below(2 * lease),
+        max_audits: if rng.chance(50) { u64::MAX } else { rng.below(6) },
     };
     let mut scheduler = Scheduler::new(batches, config);
     // Worker 0 is honest and never crashes (the job can always finish); others may corrupt.
@@ -154,6 +155,7 @@ fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
     let mut sum: BTreeMap<u64, Vec<Merged>> = BTreeMap::new();
     let mut merges_by_worker: BTreeMap<usize, u64> = BTreeMap::new();
     let mut caught_workers: BTreeSet<usize> = BTreeSet::new();
+    let mut chosen_audits = 0u64;
     let mut steps = 0;
     while let Some(Reverse((now, _, event))) = queue.pop() {
         steps += 1;
@@ -269,12 +271,15 @@ fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
                 let Some(id) = sim[w].id else { continue };
                 let sampled = rng.below(100) < audit_percent;
                 let opened = scheduler.counts().audits_opened;
+                let within_budget = chosen_audits < scheduler.config().max_audits;
                 match scheduler.submit_sampled(id, b, digest, sampled, now) {
                     Verdict::Merge => {
                         let audited = scheduler.counts().audits_opened > opened;
                         let index = merges_by_worker.entry(w).or_default();
                         *index += 1;
-                        if audited != (*index <= probation || sampled) && !caught_workers.contains(&w) {
+                        let chosen = *index <= probation || sampled;
+                        chosen_audits += (chosen && within_budget) as u64;
+                        if audited != (chosen && within_budget) && !caught_workers.contains(&w) {
                             // (A restarted worker keeps its identity's count: the check is per key.)
                             return Err(format!("merge {index} of worker {w}: audited {audited}, sampled {sampled}"));
                         }

@@ -150,6 +150,10 @@ struct ServeArgs {
     /// trace). A caught worker's results all leave the sum and are traced again.
     #[arg(long, default_value_t = 0.02)]
     audit_rate: f64,
+    /// Most batches probation and sampling re-trace, as a share of all (0 to 1): the bound on
+    /// the verification's cost on a healthy cluster. Disputes are always traced.
+    #[arg(long, default_value_t = 0.05)]
+    audit_budget: f64,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -410,7 +414,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         out: out.clone(),
         rerun: rerun_command(),
         idle: seconds("--idle-seconds", args.idle_seconds)?,
-        verification: verification(args.probation, args.audit_rate)?,
+        verification: verification(args.probation, args.audit_rate, args.audit_budget)?,
     };
     let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     timings.trace = report.trace_seconds;
@@ -420,12 +424,15 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     Ok(())
 }
 
-/// `--probation` and `--audit-rate`, checked.
-fn verification(probation: u64, audit_rate: f64) -> Result<cluster::verify::Settings, Failure> {
+/// `--probation`, `--audit-rate` and `--audit-budget`, checked.
+fn verification(probation: u64, audit_rate: f64, budget: f64) -> Result<cluster::verify::Settings, Failure> {
     if !(0.0..=1.0).contains(&audit_rate) {
         return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.02)")));
     }
-    Ok(cluster::verify::Settings { probation, audit_rate })
+    if !(0.0..=1.0).contains(&budget) {
+        return Err(Failure::Input(format!("--audit-budget {budget}: give a share from 0 to 1 (default 0.05)")));
+    }
+    Ok(cluster::verify::Settings { probation, audit_rate, budget })
 }
 
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {

@@ -1,7 +1,10 @@
 //! Fault injection for tests (docs/testing.md): `RELIGHT_FAULT_CORRUPT_EVERY=K` in a worker's
-//! environment makes it add one to one accumulator of every K-th result it traces — a change no
-//! plausibility bound can see, as a flipped low bit in memory or a miscompiled build would
-//! make — so that tests can check the coordinator's verification catches it.
+//! environment makes it add one unit (`Phi_ref / N`, one full-weight deposit: bit 36 of the
+//! fixed point) to one accumulator of every K-th result it traces — a change no plausibility
+//! bound can see (a hit deposits up to a unit), as a flipped bit in memory or a miscompiled
+//! build would make, and large enough to show in radiosity.npy's f32 values (a change of the
+//! last fixed-point bit alone mostly rounds away there) — so that tests can check the
+//! coordinator's verification catches it.
 
 use relight_engine::Partial;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -28,8 +31,8 @@ pub fn init(every: Option<u64>) {
     let _ = EVERY.set(every);
 }
 
-/// Counts one traced result and alters it if it is a K-th: one value, one unit of the last
-/// fixed-point bit. Says so on stderr (the worker's log), with the batch.
+/// Counts one traced result and alters it if it is a K-th: one value, one unit. Says so on
+/// stderr (the worker's log), with the batch.
 pub fn apply(batch: u64, partial: &mut Partial) {
     let Some(every) = EVERY.get().copied().flatten() else { return };
     let n = TRACED.fetch_add(1, Ordering::Relaxed) + 1;
@@ -37,6 +40,6 @@ pub fn apply(batch: u64, partial: &mut Partial) {
         return;
     }
     let index = (n.wrapping_mul(0x9E37_79B9) % partial.values.len() as u64) as usize;
-    partial.values[index] = partial.values[index].wrapping_add(1);
-    eprintln!("relight-worker: fault injection: result {n} (batch {batch}) altered: value {index} + 1");
+    partial.values[index] = partial.values[index].wrapping_add(1 << relight_engine::accum::FRACTION_BITS);
+    eprintln!("relight-worker: fault injection: result {n} (batch {batch}) altered: value {index} + 1 unit");
 }

@@ -42,6 +42,8 @@ pub struct Audits {
     pub traced_by_coordinator: u64,
     pub disputes: u64,
     pub opened_total: u64,
+    /// Audits opened by probation or sampling (not disputes): what `max_audits` bounds.
+    pub chosen: u64,
 }
 
 impl Audits {

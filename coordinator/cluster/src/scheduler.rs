@@ -20,7 +20,7 @@
 //!   the table for good and kept real workers out. A worker holding a batch is never evicted.
 //! - Verification (`audit.rs`): every worker registers with a key (its identity, kept in a
 //!   file on its machine); the first `probation` results of an identity, and those the caller
-//!   samples, are audited by a worker of another identity or by the coordinator. A result for a
+//!   samples, are audited (at most `max_audits` in the run) by a worker of another identity or by the coordinator. A result for a
 //!   done batch with different bits opens a dispute the coordinator settles with its own trace
 //!   (`settle`): an identity whose bits differ from the coordinator's is caught — blocklisted
 //!   for the run, across re-registrations, and every batch it merged goes back to pending (the
@@ -59,6 +59,9 @@ pub struct Config {
     pub probation: u64,
     /// An audit nobody took in this long is traced by the coordinator.
     pub audit_wait_millis: u64,
+    /// Most audits probation and sampling open in the run (the cost bound on a healthy cluster;
+    /// disputes are never bounded).
+    pub max_audits: u64,
 }
 
 impl Default for Config {
@@ -73,6 +76,7 @@ impl Default for Config {
             evict_after_millis: 90_000,
             probation: 0,
             audit_wait_millis: 10_000,
+            max_audits: u64::MAX,
         }
     }
 }
@@ -493,7 +497,9 @@ impl Scheduler {
                 *state = State::Done(digest, identity);
                 self.done += 1;
                 let standing = &mut self.identities[identity as usize];
-                if standing.merged < self.config.probation || sampled {
+                let chosen = standing.merged < self.config.probation || sampled;
+                if chosen && self.audits.chosen < self.config.max_audits {
+                    self.audits.chosen += 1;
                     self.audits.open(batch, identity, now);
                 }
                 standing.merged += 1;

@@ -165,6 +165,7 @@ async fn run_async(
         probation: options.verification.probation,
         // An audit no worker took within a third of a lease: the coordinator traces it.
         audit_wait_millis: options.lease_millis / 3,
+        max_audits: options.verification.max_audits(plan.len()),
         ..Config::default()
     };
     let mut scheduler = Scheduler::new(plan.len(), config);
@@ -338,6 +339,7 @@ fn verification_report(state: &State, options: &Options, resumed: usize) -> reli
     relight_output::VerificationReport {
         probation: settings.probation,
         audit_rate: settings.audit_rate,
+        max_audits: settings.max_audits(state.plan.len()),
         audits: counts.audits_opened,
         confirmed_by_workers: counts.audits_confirmed,
         traced_by_coordinator: counts.audits_by_coordinator,

@@ -18,11 +18,25 @@ pub struct Settings {
     pub probation: u64,
     /// The chance that any later result is re-traced (a random sample the worker cannot see).
     pub audit_rate: f64,
+    /// Most audits probation and sampling may open, as a share of the batches: the bound on
+    /// the verification's cost on a healthy cluster (disputes are traced whatever it is).
+    pub budget: f64,
 }
 
 impl Default for Settings {
     fn default() -> Self {
-        Settings { probation: 1, audit_rate: 0.02 }
+        Settings { probation: 1, audit_rate: 0.02, budget: 0.05 }
+    }
+}
+
+impl Settings {
+    /// Most audits in a run of `batches` batches: at least one unless the budget is 0 (so a
+    /// single worker's first result is checked even in a small job).
+    pub fn max_audits(&self, batches: usize) -> u64 {
+        if self.budget <= 0.0 {
+            return 0;
+        }
+        ((self.budget * batches as f64).floor() as u64).max(1)
     }
 }
 

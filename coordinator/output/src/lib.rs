@@ -103,6 +103,8 @@ pub struct VerificationReport {
     /// Each worker identity's first results re-traced by another, and the chance of any later one.
     pub probation: u64,
     pub audit_rate: f64,
+    /// Most audits probation and sampling could open (the cost bound: a share of the batches).
+    pub max_audits: u64,
     /// Audits opened; closed by a worker of another identity with equal bits; traced by the
     /// coordinator itself (disputes, and audits no other identity could take); disputes.
     pub audits: u64,
