@@ -47,7 +47,7 @@ class Run:
         self.workers = rng.randint(1, 8)
         self.threads = rng.choice([1, 2])
         self.batch = rng.choice([None, 1000, 3000, 10000])
-        self.paths = rng.choice([20000, 40000])
+        self.paths = rng.choice([60000, 120000])
         f = self.faults = {}
         if rng.random() < 0.35:
             f["kill-worker"] = (rng.uniform(0.2, 2.0), rng.random() < 0.5)
@@ -68,24 +68,28 @@ class Run:
         self.dir = work / f"run{index}"
         self.procs, self.worker_procs = [], []
         self.netns = None
+        self.applied = set()
 
     def describe(self):
+        """The faults, each timed one marked if the job ended before it came."""
         parts = []
         for name, value in self.faults.items():
             if name == "kill-worker":
-                parts.append(f"kill worker at {value[0]:.1f}s{' + restart' if value[1] else ''}")
+                text = f"kill worker at {value[0]:.1f}s{' + restart' if value[1] else ''}"
             elif name == "stop-worker":
-                parts.append(f"SIGSTOP worker {value[1]:.1f}s at {value[0]:.1f}s")
+                text = f"SIGSTOP worker {value[1]:.1f}s at {value[0]:.1f}s"
             elif name == "kill-coordinator":
-                parts.append(f"kill coordinator at {value:.1f}s + resume")
+                text = f"kill coordinator at {value:.1f}s + resume"
             elif name == "partition":
-                parts.append(f"partition {value[1]:.1f}s at {value[0]:.1f}s")
+                text = f"partition {value[1]:.1f}s at {value[0]:.1f}s"
             elif name == "proxy":
-                parts.append(f"proxy {value} ms, stalls, resets")
+                text = f"proxy {value} ms, stalls, resets"
             elif name == "full-disk":
-                parts.append(f"disk {value} KiB")
-            elif name == "corrupt":
-                parts.append(f"corrupt every {value}")
+                text = f"disk {value} KiB"
+            else:
+                text = f"corrupt every {value}"
+            timed = name in ("kill-worker", "stop-worker", "kill-coordinator", "partition")
+            parts.append(text + (" (after the end)" if timed and name not in self.applied else ""))
         return "; ".join(parts) or "none"
 
     # --- processes -------------------------------------------------------------------------
@@ -222,6 +226,28 @@ class Run:
         elif what == "heal":
             sh("ip", "link", "set", self.veth, "up")
 
+    def wait_coordinator(self):
+        """The coordinator's exit code (None after RUN_SECONDS). Workers that exited while it
+        runs (told the job was done by a coordinator killed before its outputs) are started
+        again after 3 s, as an operator would."""
+        deadline, idle_since = time.monotonic() + RUN_SECONDS, None
+        while self.coordinator.poll() is None:
+            if time.monotonic() > deadline:
+                return None
+            gone = [k for k, p in enumerate(self.worker_procs) if p.poll() is not None
+                    and not ("corrupt" in self.faults and k == self.corrupting) and p is not self.stopped]
+            if len(gone) == len(self.worker_procs) - ("corrupt" in self.faults):
+                idle_since = idle_since or time.monotonic()
+                if time.monotonic() - idle_since > 3:
+                    self.restarted = True
+                    for k in gone:
+                        self.start_worker(k)
+                    idle_since = None
+            else:
+                idle_since = None
+            time.sleep(0.05)
+        return self.coordinator.returncode
+
     def last_error(self):
         lines = [l for l in Path(self.coordinator_log).read_text().splitlines() if l.startswith("error:")]
         return lines[-1] if lines else ""
@@ -229,7 +255,7 @@ class Run:
     def execute(self, reference):
         start = time.monotonic()
         self.setup()
-        self.stopped = None
+        self.stopped, self.restarted = None, False
         self.start_coordinator()
         self.worker_procs = [None] * self.workers
         for k in range(self.workers):
@@ -240,9 +266,9 @@ class Run:
             if self.coordinator.poll() is not None and what != "heal" and what != "cont-worker":
                 continue
             self.act(what)
-        try:
-            code = self.coordinator.wait(timeout=RUN_SECONDS)
-        except subprocess.TimeoutExpired:
+            self.applied.add({"cont-worker": "stop-worker", "heal": "partition"}.get(what, what))
+        code = self.wait_coordinator()
+        if code is None:
             return "FAIL: the coordinator did not finish in time", time.monotonic() - start
         outcome = ""
         if code != 0:
@@ -256,9 +282,8 @@ class Run:
                 if p.poll() is not None and not ("corrupt" in self.faults and k == self.corrupting):
                     self.start_worker(k)
             self.start_coordinator(resume=True)
-            try:
-                code = self.coordinator.wait(timeout=RUN_SECONDS)
-            except subprocess.TimeoutExpired:
+            code = self.wait_coordinator()
+            if code is None:
                 return outcome + "FAIL: the resumed coordinator did not finish", time.monotonic() - start
             if code != 0:
                 return outcome + f"FAIL: exit {code}: {self.last_error()[:120]}", time.monotonic() - start
@@ -275,6 +300,8 @@ class Run:
             if worker_code != 5 and caught:
                 return outcome + f"FAIL: the caught worker exited {worker_code}, not 5", time.monotonic() - start
             outcome += "caught, " if caught else "not caught (its wrong results were never sent), "
+        if self.restarted:
+            outcome += "workers started again, "
         return outcome + "same bits", time.monotonic() - start
 
 

@@ -259,7 +259,15 @@ async fn run_async(
             break Err(why);
         }
         if done {
-            break Ok(());
+            // Every batch is in: a checkpoint of them all first, so that a coordinator killed
+            // while it writes the outputs (its workers already told the job is done and gone)
+            // resumes to the outputs at once, with no worker (the fault matrix found one that
+            // waited for workers forever).
+            let (writer, path, written) = (state.clone(), options.checkpoint.clone(), key.clone());
+            break tokio::task::spawn_blocking(move || save_checkpoint(&writer, &written, &path))
+                .await
+                .map_err(|e| format!("the checkpoint writer failed: {e}"))
+                .and_then(|saved| saved);
         }
         if last_checkpoint.elapsed() >= checkpoint_gap {
             let began = Instant::now();
