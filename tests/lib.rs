@@ -390,6 +390,25 @@ pub fn rendered_cornell(paths: u64) -> PathBuf {
     .clone()
 }
 
+/// Has the child start with at most `memory` bytes of address space (`RLIMIT_AS`).
+#[cfg(unix)]
+fn limit_address_space(command: &mut std::process::Command, memory: u64) {
+    use std::os::unix::process::CommandExt;
+    let limit = libc::rlimit { rlim_cur: memory, rlim_max: memory };
+    // SAFETY: setrlimit is async-signal-safe and touches only the child.
+    unsafe {
+        command.pre_exec(move || match libc::setrlimit(libc::RLIMIT_AS, &limit) {
+            0 => Ok(()),
+            _ => Err(std::io::Error::last_os_error()),
+        });
+    }
+}
+
+/// Elsewhere the tests run without the memory bound (they are run on Linux; this keeps the
+/// workspace compiling for the Windows check of .ci/cross-arch.sh).
+#[cfg(not(unix))]
+fn limit_address_space(_: &mut std::process::Command, _: u64) {}
+
 /// What a bounded run of a command gave ([`run_bounded`]).
 pub struct Bounded {
     /// The exit code; None if a signal (or the time limit) ended it.
@@ -405,15 +424,7 @@ pub struct Bounded {
 /// are captured.
 pub fn run_bounded(command: &mut std::process::Command, seconds: u64, memory: u64) -> Bounded {
     use std::io::Read;
-    use std::os::unix::process::CommandExt;
-    let limit = libc::rlimit { rlim_cur: memory, rlim_max: memory };
-    // SAFETY: setrlimit is async-signal-safe and touches only the child.
-    unsafe {
-        command.pre_exec(move || match libc::setrlimit(libc::RLIMIT_AS, &limit) {
-            0 => Ok(()),
-            _ => Err(std::io::Error::last_os_error()),
-        });
-    }
+    limit_address_space(command, memory);
     let mut child = command
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::piped())
