@@ -419,7 +419,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     timings.trace = report.trace_seconds;
     let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
-    finish(&args.job, &bundle, &job, &renderer, run, start)?;
+    finish(&args.job, &bundle, &job, &renderer, run, start).map_err(|failure| kept_for_resume(failure, out))?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
 }
@@ -433,6 +433,19 @@ fn verification(probation: u64, audit_rate: f64, budget: f64) -> Result<cluster:
         return Err(Failure::Input(format!("--audit-budget {budget}: give a share from 0 to 1 (default 0.05)")));
     }
     Ok(cluster::verify::Settings { probation, audit_rate, budget })
+}
+
+/// An output that could not be written (a full disk): every batch is in the checkpoint, which
+/// stays, so the message names the command that writes the outputs from it.
+fn kept_for_resume(failure: Failure, out: &Path) -> Failure {
+    match failure {
+        Failure::Other(why) => Failure::Other(format!(
+            "{why} (every batch is kept in {}; make room, then write the outputs from it with: {})",
+            out.join("checkpoint.bin").display(),
+            rerun_command()
+        )),
+        other => other,
+    }
 }
 
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {

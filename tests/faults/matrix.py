@@ -214,7 +214,7 @@ class Run:
         elif what == "stop-worker":
             victim.send_signal(signal.SIGSTOP)
             self.stopped = victim
-        elif what == "cont-worker":
+        elif what == "cont-worker" and self.stopped is not None:
             self.stopped.send_signal(signal.SIGCONT)
         elif what == "kill-coordinator":
             self.coordinator.kill()
@@ -273,7 +273,10 @@ class Run:
         outcome = ""
         if code != 0:
             message = self.last_error()
-            if not message or "--resume" not in message:
+            # Clear: one line naming the command that goes on, or (nothing summed yet: no
+            # checkpoint) naming the cause; either way a rerun with --resume completes it.
+            nothing_yet = not (self.out / "checkpoint.bin").exists()
+            if not message or ("--resume" not in message and not nothing_yet):
                 return f"FAIL: exit {code} without a clear message ({message[:120]!r})", time.monotonic() - start
             outcome = f"failed ({short(message)}), then --resume: "
             if "full-disk" in self.faults:

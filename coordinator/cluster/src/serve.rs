@@ -273,9 +273,13 @@ async fn run_async(
             let began = Instant::now();
             // Off the runtime's threads: leases and heartbeats are served while it writes.
             let (writer, path, written) = (state.clone(), options.checkpoint.clone(), key.clone());
-            tokio::task::spawn_blocking(move || save_checkpoint(&writer, &written, &path))
+            let saved = tokio::task::spawn_blocking(move || save_checkpoint(&writer, &written, &path))
                 .await
-                .map_err(|e| format!("the checkpoint writer failed: {e}"))??;
+                .map_err(|e| format!("the checkpoint writer failed: {e}"))
+                .and_then(|saved| saved);
+            if let Err(why) = saved {
+                break Err(why); // e.g. a full disk: said with the command that goes on, below
+            }
             // Writing holds the sum, so merges wait: space checkpoints at least ten times their
             // own duration apart, keeping them under a tenth of the run even for huge sums.
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
@@ -309,10 +313,16 @@ async fn run_async(
         bar.finish();
     }
     if let Err(why) = outcome {
-        save_checkpoint(&state, &key, &options.checkpoint)?;
+        let kept = match save_checkpoint(&state, &key, &options.checkpoint) {
+            Ok(()) => format!("the {} summed batches are kept in", state.scheduler.lock().expect("lock").counts().done),
+            // A full disk: the last checkpoint written whole (atomic rename) is still there.
+            Err(e) if options.checkpoint.exists() => {
+                format!("the last checkpoint could not be written ({e}); the one before it is kept in")
+            }
+            Err(e) => format!("no checkpoint could be written ({e}), none is kept in"),
+        };
         return Err(ServeError::Failed(format!(
-            "{why} (the {} summed batches are kept in {}; to go on from them, run: {})",
-            state.scheduler.lock().expect("lock").counts().done,
+            "{why} ({kept} {}; to go on from them, run: {})",
             options.checkpoint.display(),
             options.rerun
         )));
