@@ -148,7 +148,7 @@ struct ServeArgs {
     probation: u64,
     /// The chance that any later result is re-traced too (0 to 1; the cost, as a share of the
     /// trace). A caught worker's results all leave the sum and are traced again.
-    #[arg(long, default_value_t = 0.02)]
+    #[arg(long, default_value_t = 0.04)]
     audit_rate: f64,
     /// Most batches probation and sampling re-trace, as a share of all (0 to 1): the bound on
     /// the verification's cost on a healthy cluster. Disputes are always traced.
@@ -383,7 +383,9 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
     create_out(out)?;
-    write_view_files(out, &renderer, &job)?;
+    // A resumed run that cannot rewrite the viewer's files (a full disk) keeps its checkpoint.
+    let resumable = args.resume && out.join("checkpoint.bin").exists();
+    write_view_files(out, &renderer, &job).map_err(|f| if resumable { kept_for_resume(f, out) } else { f })?;
     // At most a week: lease deadlines are milliseconds in a u64, and a longer wait is a mistake.
     let seconds = |flag: &str, s: f64| {
         if s.is_finite() && s > 0.0 && s <= 604_800.0 {
@@ -427,7 +429,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
 /// `--probation`, `--audit-rate` and `--audit-budget`, checked.
 fn verification(probation: u64, audit_rate: f64, budget: f64) -> Result<cluster::verify::Settings, Failure> {
     if !(0.0..=1.0).contains(&audit_rate) {
-        return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.02)")));
+        return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.04)")));
     }
     if !(0.0..=1.0).contains(&budget) {
         return Err(Failure::Input(format!("--audit-budget {budget}: give a share from 0 to 1 (default 0.05)")));
@@ -435,12 +437,12 @@ fn verification(probation: u64, audit_rate: f64, budget: f64) -> Result<cluster:
     Ok(cluster::verify::Settings { probation, audit_rate, budget })
 }
 
-/// An output that could not be written (a full disk): every batch is in the checkpoint, which
-/// stays, so the message names the command that writes the outputs from it.
+/// An output that could not be written (a full disk): the summed batches are in the checkpoint,
+/// which stays, so the message names the command that goes on from it.
 fn kept_for_resume(failure: Failure, out: &Path) -> Failure {
     match failure {
         Failure::Other(why) => Failure::Other(format!(
-            "{why} (every batch is kept in {}; make room, then write the outputs from it with: {})",
+            "{why} (the summed batches are kept in {}; make room, then go on with: {})",
             out.join("checkpoint.bin").display(),
             rerun_command()
         )),

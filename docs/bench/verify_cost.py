@@ -125,7 +125,7 @@ def section(args, cost_rows, ratios, detect_rows):
            f"docs/reliability.md` on {time.strftime('%Y-%m-%d')} (2 shared cores, other work running: wall times "
            "are noisy; the re-traced share is exact). Job: `scenes/convex_room` at "
            f"{args.paths:,} paths per position, {batches} batches (the default batch size), {args.workers} workers "
-           "of their own keys with one thread each; `on` is the defaults (probation 1, audit rate 0.02, budget "
+           "of their own keys with one thread each; `on` is the defaults (probation 1, audit rate 0.04, budget "
            "0.05), `off` is `--probation 0 --audit-rate 0 --audit-budget 0`. Every run gave the in-process "
            "bytes.", "",
            "| pair | verification | wall s | batches | audits | confirmed by workers | traced by coordinator | re-traced share |",

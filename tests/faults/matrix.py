@@ -27,6 +27,17 @@ TOKEN = "matrix-token-0123456789abcdef"
 RUN_SECONDS = 240
 IS_ROOT = os.geteuid() == 0
 
+# How each drawn fault reads in the table.
+DESCRIBE = {
+    "kill-worker": lambda v: f"kill worker at {v[0]:.1f}s{' + restart' if v[1] else ''}",
+    "stop-worker": lambda v: f"SIGSTOP worker {v[1]:.1f}s at {v[0]:.1f}s",
+    "kill-coordinator": lambda v: f"kill coordinator at {v:.1f}s + resume",
+    "partition": lambda v: f"partition {v[1]:.1f}s at {v[0]:.1f}s",
+    "proxy": lambda v: f"proxy {v} ms, stalls, resets",
+    "full-disk": lambda v: f"disk {v} KiB",
+    "corrupt": lambda v: f"corrupt every {v}",
+}
+
 
 def free_port():
     with socket.socket() as s:
@@ -74,20 +85,7 @@ class Run:
         """The faults, each timed one marked if the job ended before it came."""
         parts = []
         for name, value in self.faults.items():
-            if name == "kill-worker":
-                text = f"kill worker at {value[0]:.1f}s{' + restart' if value[1] else ''}"
-            elif name == "stop-worker":
-                text = f"SIGSTOP worker {value[1]:.1f}s at {value[0]:.1f}s"
-            elif name == "kill-coordinator":
-                text = f"kill coordinator at {value:.1f}s + resume"
-            elif name == "partition":
-                text = f"partition {value[1]:.1f}s at {value[0]:.1f}s"
-            elif name == "proxy":
-                text = f"proxy {value} ms, stalls, resets"
-            elif name == "full-disk":
-                text = f"disk {value} KiB"
-            else:
-                text = f"corrupt every {value}"
+            text = DESCRIBE[name](value)
             timed = name in ("kill-worker", "stop-worker", "kill-coordinator", "partition")
             parts.append(text + (" (after the end)" if timed and name not in self.applied else ""))
         return "; ".join(parts) or "none"

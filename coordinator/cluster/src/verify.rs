@@ -25,7 +25,7 @@ pub struct Settings {
 
 impl Default for Settings {
     fn default() -> Self {
-        Settings { probation: 1, audit_rate: 0.02, budget: 0.05 }
+        Settings { probation: 1, audit_rate: 0.04, budget: 0.05 }
     }
 }
 
