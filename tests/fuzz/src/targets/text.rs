@@ -1,12 +1,13 @@
 //! The job TOML, OBJ and MTL readers, through the `Bundle` a render reads: the job parsed and
-//! validated, its identity, and the scene built from the OBJ and its MTL libraries (patches
-//! counted and checked by `budget::check` before any face is split). An input is one context
+//! validated, its identity, the scene built from the OBJ and its MTL libraries (patches
+//! counted and checked by `budget::check` before any face is split), the renderer built on it
+//! and a few paths traced. An input is one context
 //! byte (which shipped scene the other files come from) and then the text being fuzzed. Oracle:
 //! an error is one line that names a file of the bundle.
 
 use crate::driver::{Outcome, Target};
 use relight_engine::identity::Identity;
-use relight_engine::{budget, Bundle, InputError};
+use relight_engine::{budget, Bundle, InputError, Renderer};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -79,9 +80,10 @@ const SMALL_JOB: &str = "scene = \"room.obj\"\nmethod = \"reuse\"\npaths = 10\ns
 /// Most patches a fuzzed scene may have (a stated limit of the fuzzer, far under
 /// `MAX_PATCHES`, so that an execution stays cheap; the hostile suite holds the real limits).
 pub const MAX_FUZZ_PATCHES: u128 = 4_096;
-/// Live bytes one execution may reach: a 64 KiB text, its scene of at most 4,096 patches and a
-/// light path of up to 100,000 frames fit many times over.
-const MEMORY_LIMIT: usize = 64 << 20;
+/// Live bytes one execution may reach: a 64 KiB text, its scene of at most 4,096 patches, a
+/// light path of up to 100,000 frames, the renderer (its first 2^20 light points: 8 MiB) and
+/// what `budget::check` allows on a machine of 48 MiB fit.
+const MEMORY_LIMIT: usize = 96 << 20;
 
 const JOB_WORDS: [&[u8]; 40] = [
     b"scene = ",
@@ -211,20 +213,31 @@ fn as_text(part: Part, bytes: &[u8]) -> Result<String, String> {
     Ok(text.strip_prefix('\u{feff}').map(str::to_string).unwrap_or(text))
 }
 
-/// Reads the bundle as a render does, up to the scene (its patches capped for the fuzzer).
+/// Paths traced for an accepted input (a few walks through the scene the input made).
+const TRACED_PATHS: u64 = 8;
+/// The memory `budget::check` is told the machine has: a run that needs more is refused by the
+/// budget's own message, as it would be on a machine that small.
+const FUZZ_MACHINE: budget::Memory = budget::Memory { bytes: 48 << 20, source: "the fuzzer's stated limit" };
+
+/// Reads the bundle as a render does: the job, its identity, the scene (its patches counted and
+/// checked by `budget::check` for a one-thread render of a few paths, on a machine of 48 MiB,
+/// and capped for the fuzzer), then the renderer built and a few paths traced.
 fn read(bundle: &Bundle) -> Result<(), InputError> {
     let job = bundle.job()?;
     let _ = Identity::of(bundle, &job);
-    let memory = budget::Memory::available();
-    let run = budget::Run::scene_only();
+    let total = job.light.poses.len() as u64 * job.paths;
+    let run = budget::Run::in_process(1, TRACED_PATHS.min(total), total);
     let scene = bundle.scene_within(&job, &mut |patches| {
-        budget::check(&job, patches, &run, memory)?;
+        budget::check(&job, patches, &run, FUZZ_MACHINE)?;
         if patches > MAX_FUZZ_PATCHES {
             return Err(InputError::file(&job.scene_path, format!("{patches} patches: over the fuzzer's cap")));
         }
         Ok(())
     })?;
     assert!(scene.patches.len() as u128 <= MAX_FUZZ_PATCHES);
+    let renderer = Renderer::new(scene, job.light.clone(), job.settings());
+    let partial = renderer.trace_range(0..TRACED_PATHS.min(renderer.total_paths()), None);
+    assert!(!partial.overflowed, "a few paths overflowed the accumulators");
     Ok(())
 }
 
