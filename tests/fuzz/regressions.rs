@@ -48,3 +48,49 @@ fn every_target_runs_cleanly_from_its_seeds() {
     }
     let _ = std::fs::remove_dir_all(&options.findings);
 }
+
+/// A target that does what the guards are there to catch, by its input's first byte.
+struct Misbehaving;
+
+impl driver::Target for Misbehaving {
+    fn name(&self) -> &'static str {
+        "misbehaving"
+    }
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        vec![vec![0]]
+    }
+    fn dictionary(&self) -> &[&'static [u8]] {
+        &[]
+    }
+    fn max_len(&self) -> usize {
+        16
+    }
+    fn memory_limit(&self) -> usize {
+        1 << 20
+    }
+    fn execute(&mut self, input: &[u8]) -> Result<driver::Outcome, String> {
+        match input.first() {
+            Some(1) => {
+                let big = std::hint::black_box(vec![1u8; 2 << 20]);
+                Ok(if big[12345] == 1 { driver::Outcome::Accepted } else { driver::Outcome::Refused })
+            }
+            Some(2) => panic!("a parser's bug"),
+            Some(3) => Err("an oracle's finding".into()),
+            _ => Ok(driver::Outcome::Refused),
+        }
+    }
+}
+
+/// The guards see what they must: an execution over its memory limit (counted by the global
+/// allocator), a panic (with its place), an oracle's finding; and nothing in a clean one.
+#[test]
+fn the_guards_catch_memory_panics_and_oracle_findings() {
+    let mut target = Misbehaving;
+    let kind = |target: &mut Misbehaving, byte: u8| driver::guarded(target, &[byte]).0.err().map(|(k, m)| (k, m));
+    assert_eq!(kind(&mut target, 0), None);
+    let (k, m) = kind(&mut target, 1).expect("over the limit");
+    assert!(k == "memory" && m.ends_with("bytes live at once, the limit is 1048576"), "{k}: {m}");
+    let (k, m) = kind(&mut target, 2).expect("a panic");
+    assert!(k == "panic" && m.contains("a parser's bug") && m.contains("regressions.rs"), "{k}: {m}");
+    assert_eq!(kind(&mut target, 3), Some(("oracle", "an oracle's finding".to_string())));
+}

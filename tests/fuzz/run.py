@@ -40,13 +40,18 @@ BEGIN, END = "<!-- fuzz:begin -->", "<!-- fuzz:end -->"
 def build(coverage):
     env = dict(os.environ)
     command = ["cargo", "build", "--locked", "-p", "relight-fuzz"]
-    target_dir = ROOT / "target"
+    binary = ROOT / "target/debug/relight-fuzz"
     if coverage:
-        target_dir = ROOT / "target/fuzz-coverage"
+        # With --target, build scripts and their dependencies are host crates the wrapper
+        # leaves uninstrumented (they link without the fuzzer's counter hooks).
+        triple = subprocess.run(["rustc", "-vV"], capture_output=True, text=True, check=True).stdout
+        triple = next(line.split()[1] for line in triple.splitlines() if line.startswith("host:"))
+        command += ["--target", triple]
         env["RUSTC_WRAPPER"] = str(ROOT / "tests/fuzz/sancov-rustc")
-        env["CARGO_TARGET_DIR"] = str(target_dir)
+        env["CARGO_TARGET_DIR"] = str(ROOT / "target/fuzz-coverage")
+        binary = ROOT / "target/fuzz-coverage" / triple / "debug/relight-fuzz"
     subprocess.run(command, cwd=ROOT, env=env, check=True)
-    return target_dir / "debug/relight-fuzz"
+    return binary
 
 
 def run_target(binary, target, args, findings):

@@ -79,23 +79,39 @@ const MAX_CORPUS: usize = 20_000;
 
 static PANIC: Mutex<Option<String>> = Mutex::new(None);
 
-/// Panics are caught per execution; the hook keeps the message and place instead of printing.
+static QUIET: std::sync::Once = std::sync::Once::new();
+
+thread_local! {
+    static EXECUTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Panics are caught per execution; the hook keeps the message and place instead of printing
+/// (a panic outside an execution, on any thread, goes to the hook there was before).
 fn quiet_panics() {
-    std::panic::set_hook(Box::new(|info| {
-        let message = match info.payload().downcast_ref::<&str>() {
-            Some(s) => s.to_string(),
-            None => info.payload().downcast_ref::<String>().cloned().unwrap_or_default(),
-        };
-        let place = info.location().map(|l| format!("{}:{}", l.file(), l.line())).unwrap_or_default();
-        *PANIC.lock().unwrap_or_else(|e| e.into_inner()) = Some(format!("{message} at {place}"));
-    }));
+    QUIET.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !EXECUTING.with(|e| e.get()) {
+                return previous(info);
+            }
+            let message = match info.payload().downcast_ref::<&str>() {
+                Some(s) => s.to_string(),
+                None => info.payload().downcast_ref::<String>().cloned().unwrap_or_default(),
+            };
+            let place = info.location().map(|l| format!("{}:{}", l.file(), l.line())).unwrap_or_default();
+            *PANIC.lock().unwrap_or_else(|e| e.into_inner()) = Some(format!("{message} at {place}"));
+        }));
+    });
 }
 
 /// One execution under the guards: the outcome, or a finding's kind and message.
 pub fn guarded(target: &mut dyn Target, input: &[u8]) -> (Result<Outcome, (&'static str, String)>, usize) {
+    quiet_panics();
     crate::guard::executing(input);
     crate::alloc::start_execution();
+    EXECUTING.with(|e| e.set(true));
     let result = std::panic::catch_unwind(AssertUnwindSafe(|| target.execute(input)));
+    EXECUTING.with(|e| e.set(false));
     let peak = crate::alloc::execution_peak();
     crate::guard::finished();
     let outcome = match result {
@@ -122,7 +138,6 @@ fn save(dir: &Path, target: &str, kind: &str, number: usize, input: &[u8]) -> Pa
 
 /// Fuzzes `target` until `options.executions` or `options.seconds`, whichever comes first.
 pub fn run(target: &mut dyn Target, options: &Options) -> Report {
-    quiet_panics();
     let name = target.name();
     let dir = &options.findings;
     let _ = std::fs::create_dir_all(dir);

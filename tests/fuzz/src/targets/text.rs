@@ -127,7 +127,7 @@ const JOB_WORDS: [&[u8]; 40] = [
     b"}",
     b" = ",
 ];
-const OBJ_WORDS: [&[u8]; 24] = [
+const OBJ_WORDS: [&[u8]; 27] = [
     b"v ",
     b"vt ",
     b"vn ",
@@ -152,6 +152,9 @@ const OBJ_WORDS: [&[u8]; 24] = [
     b"f 1 2 3\n",
     b"f -1 -2 -3 -4\n",
     b"\xEF\xBB\xBF",
+    b"v 1e-30 0 0\nv 0 1e-30 0\nv 0 0 1e-30\nf -1 -2 -3\n",
+    b"v 1e30 0 0\nv 0 1e30 0\nv 1e30 1e30 1e-30\nf -1 -2 -3\n",
+    b"f 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16\n",
 ];
 const MTL_WORDS: [&[u8]; 18] = [
     b"newmtl ",
