@@ -27,9 +27,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 TARGETS = ["job", "obj", "mtl", "checkpoint", "values", "messages"]
 WHAT = {
-    "job": "job TOML: parsed, validated, its identity, the scene built (patches capped at 4,096)",
-    "obj": "OBJ reader: the scene built from it and its MTL (7 shipped and test scenes)",
-    "mtl": "MTL reader: the scene built with it",
+    "job": "job TOML: parsed, validated, identity, budget, scene (at most 4,096 patches), renderer, 8 paths",
+    "obj": "OBJ reader: the scene with its MTL (7 shipped and test scenes), renderer, 8 paths",
+    "mtl": "MTL reader: the scene with it, renderer, 8 paths",
     "checkpoint": "checkpoint reader: decode, same run, consistent (3 in 4 mutants re-checksummed)",
     "values": "result values: the canonical block encoding, chunk after chunk (re-encoding oracle)",
     "messages": "worker messages: Register, GetJob, Lease, Submit streams (gRPC bytes) to the service",
@@ -109,7 +109,16 @@ def table(reports, args, total):
         out += [f"- {t}: {f['kind']}: {f['message'][:200]}" for t, f in found]
     else:
         out.append("No panic, hang, allocation over a limit or oracle finding in this run.")
-    out += ["", END]
+    out += ["", "The fuzzer is an in-process structured mutator (tests/fuzz/src/), not cargo-fuzz or AFL: cargo-fuzz "
+            "needs nightly for its sanitizer flags and builds libFuzzer's C++, cargo-afl builds AFL++; stable "
+            "rustc's `-C passes=sancov-module` gives the same edge counters, which the fuzzer reads itself "
+            "(`--coverage`: tests/fuzz/sancov-rustc instruments relight's crates, toml, prost and tonic; "
+            "`edges` counts those). Seeds: the shipped scenes' jobs, OBJ and MTL, small test texts, real "
+            "checkpoints of a small run (every subset of its batches done), real results encoded as workers "
+            "encode them, and recorded sessions of real workers (register, job, lease, heartbeat, submit, "
+            "duplicates, two and three workers; a run whose results are two chunks). Bad inputs this work "
+            "found: none (each saved finding would go to tests/fuzz/regressions/TARGET/, replayed by "
+            "`cargo test -p relight-fuzz`).", "", END]
     return "\n".join(out)
 
 
