@@ -377,7 +377,6 @@ fn forged_and_wrong_shaped_results_are_refused() {
                 engine_version: relight_engine::ENGINE_VERSION.into(),
                 name: "forger".into(),
                 threads: 1,
-                capabilities: vec![],
             })
             .await
             .unwrap()
@@ -389,7 +388,6 @@ fn forged_and_wrong_shaped_results_are_refused() {
                 engine_version: "0.0.0".into(),
                 name: "old".into(),
                 threads: 1,
-                capabilities: vec![],
             })
             .await
             .unwrap_err();

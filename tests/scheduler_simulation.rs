@@ -4,7 +4,7 @@
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
-use relight_cluster::scheduler::{Config, Digest, Scheduler, Verdict};
+use relight_cluster::scheduler::{Config, Digest, JobFailure, Refusal, Scheduler, Verdict};
 use relight_engine::rng::splitmix64;
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap};
@@ -206,7 +206,9 @@ fn a_batch_that_is_lost_everywhere_fails_the_job_clearly() {
         now += 1_000;
         scheduler.expire(now);
     }
-    let why = scheduler.failure().expect("the job failed");
+    let failure = scheduler.failure().expect("the job failed");
+    assert!(matches!(failure, JobFailure::BatchLost { times: 4, .. }), "{failure:?}");
+    let why = failure.to_string();
     assert!(why.contains("batch") && why.contains("giving up"), "{why}");
 }
 
@@ -214,11 +216,19 @@ fn a_batch_that_is_lost_everywhere_fails_the_job_clearly() {
 fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     let mut s = Scheduler::new(3, Config::default());
     let (a, b) = (s.register(0).unwrap(), s.register(0).unwrap());
-    assert!(matches!(s.submit(a, 0, digest_of(0)), Verdict::Refused(_)), "never leased");
-    assert!(matches!(s.submit(a, 99, digest_of(0)), Verdict::Refused(_)), "unknown batch");
+    assert_eq!(
+        s.submit(a, 0, digest_of(0)),
+        Verdict::Refused(Refusal::NotLeased { worker: a, batch: 0 }),
+        "never leased"
+    );
+    assert_eq!(s.submit(a, 99, digest_of(0)), Verdict::Refused(Refusal::UnknownBatch(99)), "unknown batch");
     let grant = s.lease(a, 1, &[], 0).unwrap();
     assert_eq!(grant.batches, vec![0]);
-    assert!(matches!(s.submit(b, 0, digest_of(0)), Verdict::Refused(_)), "leased to another");
+    assert_eq!(
+        s.submit(b, 0, digest_of(0)),
+        Verdict::Refused(Refusal::NotLeased { worker: b, batch: 0 }),
+        "leased to another"
+    );
     assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Merge);
     assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Duplicate);
     // b takes batch 1 and 2, a speculative copy of nothing (0 is done); then b lies about 0?
@@ -232,5 +242,7 @@ fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     assert_eq!(s.submit(a, 2, digest_of(2)), Verdict::Merge);
     assert_eq!(s.submit(b, 2, digest_of(7)), Verdict::Mismatch);
     assert!(s.is_blocklisted(b));
+    assert_eq!(s.lease(b, 1, &[], 20_000), Err(Refusal::Blocklisted(b)));
+    assert_eq!(s.lease(99, 1, &[], 20_000), Err(Refusal::UnknownWorker(99)));
     assert!(s.is_done());
 }

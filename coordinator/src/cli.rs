@@ -120,7 +120,7 @@ struct ServeArgs {
     #[arg(long)]
     batch_size: Option<u64>,
     /// A lease lasts this long without a heartbeat, seconds.
-    #[arg(long, default_value_t = 15.0)]
+    #[arg(long, default_value_t = cluster::scheduler::DEFAULT_LEASE_SECONDS as f64)]
     lease_seconds: f64,
     /// Checkpoint interval, seconds.
     #[arg(long, default_value_t = 10.0)]
@@ -231,7 +231,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             token: cluster::auth::random_token(),
             tls: None,
             batch_size,
-            lease_millis: 15_000,
+            lease_millis: cluster::scheduler::DEFAULT_LEASE_SECONDS * 1000,
             checkpoint: out.join("checkpoint.bin"),
             checkpoint_every: std::time::Duration::from_secs(3600),
             resume: false,

@@ -1,7 +1,12 @@
-//! relight's wire types and gRPC stubs, generated from `relight.proto` at build time.
+//! relight's wire: the gRPC types and stubs generated from `relight.proto` at build time
+//! ([`v1`]), the protocol's limits, and every conversion between wire messages and engine types
+//! ([`convert`]), in one place that both ends (the coordinator's service in `relight-cluster`,
+//! the worker's client in `relight-worker`) use.
 //!
-//! Wire types stay at the edge: the engine (`relight_engine`) never sees them; the coordinator
-//! and worker convert at their gRPC layers.
+//! The engine (`relight_engine`) never sees wire types: this crate depends on it, not the
+//! reverse.
+
+pub mod convert;
 
 pub mod v1 {
     tonic::include_proto!("relight.v1");

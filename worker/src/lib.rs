@@ -1,17 +1,28 @@
 //! `relight-worker`: joins a coordinator, traces the path batches it leases against every light
-//! position, and returns exact partial accumulators. The gRPC edge of the engine: wire types
-//! live here and in `relight-proto`, never in the engine library.
+//! position, and returns exact partial accumulators. The worker side of the cluster's gRPC
+//! protocol; wire types and their conversions live in `relight-proto`, never in the engine.
 //!
-//! Exit codes: 0 the job is done; 2 bad arguments or token file; 3 the coordinator refused
-//! the token; 4 incompatible versions; 5 blocklisted by the coordinator; 1 anything else (e.g. the coordinator never answered).
+//! The library holds it all, so that tests run the real worker loop in process (over an
+//! in-memory connection: `tests/in_memory.rs`); the binary (`src/main.rs`) only calls [`main`].
 //!
-//! The library holds it all (the arguments, [`client`]: the worker loop and its `Pipeline`);
-//! the binary (`src/main.rs`) only calls [`main`].
+//! - [`client`]: the worker loop ([`run`]: register, verify the job, lease, trace, heartbeat,
+//!   submit) and its [`Config`].
+//! - [`pipeline`]: the batches held at once: one leased ahead, one tracing, one uploading.
+//! - [`connect`]: the endpoint (TLS, keepalives), the bearer token, [`Dial`].
+//! - [`exit`]: the exit codes ([`ExitCode`]: README's table is tested against it) and [`Failure`].
 
 pub mod client;
+pub mod connect;
+pub mod exit;
+pub mod pipeline;
+
+pub use client::{run, Config, Finished};
+pub use connect::Dial;
+pub use exit::{ExitCode, Failure};
 
 use clap::Parser;
 use std::path::PathBuf;
+use std::time::Duration;
 
 #[derive(Parser, Debug, Clone)]
 #[command(name = "relight-worker", version, about = "Trace relight path batches for a coordinator")]
@@ -46,6 +57,25 @@ pub struct Args {
     pub quiet: bool,
 }
 
+impl Args {
+    /// The worker's configuration: the token read from its file, the thread count resolved.
+    pub fn config(&self) -> Result<Config, Failure> {
+        let file = self.token_file.display();
+        let token = std::fs::read_to_string(&self.token_file)
+            .map_err(|e| Failure::new(ExitCode::BadArguments, format!("{file}: cannot read the token file: {e}")))?;
+        connect::Bearer::new(&token).map_err(|f| Failure { message: format!("{file}: {}", f.message), ..f })?;
+        let cores = || std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        Ok(Config {
+            coordinator: self.coordinator.clone(),
+            token: token.trim().to_string(),
+            threads: self.threads.unwrap_or_else(cores),
+            max_batches: self.max_batches,
+            connect_timeout: Duration::from_secs(self.connect_timeout),
+            quiet: self.quiet,
+        })
+    }
+}
+
 /// Parses the arguments, runs the worker to the end of the job and returns the exit code.
 pub fn main() -> i32 {
     let args = Args::parse();
@@ -53,14 +83,18 @@ pub fn main() -> i32 {
         Ok(r) => r,
         Err(e) => {
             eprintln!("relight-worker: cannot start the runtime: {e}");
-            return 1;
+            return ExitCode::Failed.code();
         }
     };
-    match runtime.block_on(client::run(args)) {
-        Ok(()) => 0,
+    let ended = runtime.block_on(async {
+        let (config, endpoint) = (args.config()?, connect::endpoint(&args)?);
+        run(&config, &endpoint).await
+    });
+    match ended {
+        Ok(_) => ExitCode::Done.code(),
         Err(failure) => {
-            eprintln!("relight-worker: {}", failure.message);
-            failure.code
+            eprintln!("relight-worker: {failure}");
+            failure.exit.code()
         }
     }
 }

@@ -16,10 +16,15 @@
 //!   with it: equal bits are dropped as a duplicate, different bits blocklist the sender.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::fmt;
 
 pub type WorkerId = u64;
 pub type BatchId = u64;
 pub type Digest = [u8; 32];
+
+/// How long a lease lasts without a heartbeat, by default (`relight serve --lease-seconds`, and
+/// the local workers of `relight render --local-workers`).
+pub const DEFAULT_LEASE_SECONDS: u64 = 15;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Config {
@@ -40,7 +45,7 @@ pub struct Config {
 impl Default for Config {
     fn default() -> Self {
         Config {
-            lease_millis: 30_000,
+            lease_millis: DEFAULT_LEASE_SECONDS * 1000,
             max_attempts: 8,
             max_holders: 2,
             max_batches_per_worker: 4,
@@ -75,8 +80,58 @@ pub enum Verdict {
     Duplicate,
     /// Different bits from the merged result: the sender is now blocklisted.
     Mismatch,
-    /// Refused without effect (unknown worker or batch, not leased to it, blocklisted).
-    Refused(String),
+    /// Refused without effect.
+    Refused(Refusal),
+}
+
+/// Why the scheduler refused a registration, a lease or a result. The service maps each to
+/// a gRPC status (`service.rs`), and the worker acts on that status (register again, stop).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Refusal {
+    /// The worker id is not registered in this run (e.g. the coordinator restarted).
+    UnknownWorker(WorkerId),
+    /// The worker returned bits that differ from an accepted result of the same batch.
+    Blocklisted(WorkerId),
+    /// `Config::max_workers` are registered already.
+    TooManyWorkers(usize),
+    /// No such batch in the plan.
+    UnknownBatch(BatchId),
+    /// A result for a batch that was never leased to the sender in this run.
+    NotLeased { worker: WorkerId, batch: BatchId },
+}
+
+impl fmt::Display for Refusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Refusal::UnknownWorker(worker) => write!(f, "unknown worker {worker}: register first"),
+            Refusal::Blocklisted(worker) => {
+                write!(f, "worker {worker} is blocklisted (it returned mismatching results)")
+            }
+            Refusal::TooManyWorkers(most) => write!(f, "the coordinator takes at most {most} workers"),
+            Refusal::UnknownBatch(batch) => write!(f, "unknown batch {batch}"),
+            Refusal::NotLeased { worker, batch } => write!(f, "batch {batch} was never leased to worker {worker}"),
+        }
+    }
+}
+
+impl std::error::Error for Refusal {}
+
+/// Why a job failed for good.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum JobFailure {
+    /// A batch's leases expired more than `Config::max_attempts` times.
+    BatchLost { batch: BatchId, times: u32 },
+}
+
+impl fmt::Display for JobFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            JobFailure::BatchLost { batch, times } => write!(
+                f,
+                "batch {batch} was lost {times} times (leases expired on every worker that took it): giving up"
+            ),
+        }
+    }
 }
 
 /// What `lease` hands back.
@@ -109,7 +164,7 @@ pub struct Scheduler {
     next_worker: WorkerId,
     done: usize,
     expired: u64,
-    failure: Option<String>,
+    failure: Option<JobFailure>,
 }
 
 impl Scheduler {
@@ -141,17 +196,13 @@ impl Scheduler {
         &self.config
     }
 
-    pub fn batches(&self) -> usize {
-        self.states.len()
-    }
-
     pub fn is_done(&self) -> bool {
         self.done == self.states.len()
     }
 
     /// Why the job failed, if it did.
-    pub fn failure(&self) -> Option<&str> {
-        self.failure.as_deref()
+    pub fn failure(&self) -> Option<&JobFailure> {
+        self.failure.as_ref()
     }
 
     /// The done batches and their digests (for checkpoints).
@@ -166,9 +217,9 @@ impl Scheduler {
             .collect()
     }
 
-    pub fn register(&mut self, now: u64) -> Result<WorkerId, String> {
+    pub fn register(&mut self, now: u64) -> Result<WorkerId, Refusal> {
         if self.workers.len() >= self.config.max_workers {
-            return Err(format!("the coordinator takes at most {} workers", self.config.max_workers));
+            return Err(Refusal::TooManyWorkers(self.config.max_workers));
         }
         let id = self.next_worker;
         self.next_worker += 1;
@@ -185,12 +236,10 @@ impl Scheduler {
         self.workers.get(&worker).is_some_and(|w| w.blocklisted)
     }
 
-    fn check_worker(&self, worker: WorkerId) -> Result<(), String> {
+    fn check_worker(&self, worker: WorkerId) -> Result<(), Refusal> {
         match self.workers.get(&worker) {
-            None => Err(format!("unknown worker {worker}: register first")),
-            Some(w) if w.blocklisted => {
-                Err(format!("worker {worker} is blocklisted (it returned mismatching results)"))
-            }
+            None => Err(Refusal::UnknownWorker(worker)),
+            Some(w) if w.blocklisted => Err(Refusal::Blocklisted(worker)),
             Some(_) => Ok(()),
         }
     }
@@ -206,10 +255,8 @@ impl Scheduler {
                     self.expired += lost as u64;
                     self.attempts[index] += lost;
                     if self.attempts[index] > self.config.max_attempts && self.failure.is_none() {
-                        self.failure = Some(format!(
-                            "batch {index} was lost {} times (leases expired on every worker that took it): giving up",
-                            self.attempts[index]
-                        ));
+                        self.failure =
+                            Some(JobFailure::BatchLost { batch: index as BatchId, times: self.attempts[index] });
                     }
                 }
                 if holders.is_empty() {
@@ -220,7 +267,7 @@ impl Scheduler {
     }
 
     /// Renews `worker`'s leases on `working_on`, then grants up to `max` more batches.
-    pub fn lease(&mut self, worker: WorkerId, max: usize, working_on: &[BatchId], now: u64) -> Result<Grant, String> {
+    pub fn lease(&mut self, worker: WorkerId, max: usize, working_on: &[BatchId], now: u64) -> Result<Grant, Refusal> {
         self.check_worker(worker)?;
         let deadline = now + self.config.lease_millis;
         let mut grant = Grant::default();
@@ -302,15 +349,15 @@ impl Scheduler {
 
     /// Judges a result for `batch` from `worker` whose bits hash to `digest`.
     pub fn submit(&mut self, worker: WorkerId, batch: BatchId, digest: Digest) -> Verdict {
-        if let Err(message) = self.check_worker(worker) {
-            return Verdict::Refused(message);
+        if let Err(refusal) = self.check_worker(worker) {
+            return Verdict::Refused(refusal);
         }
         let Some(state) = self.states.get_mut(batch as usize) else {
-            return Verdict::Refused(format!("unknown batch {batch}"));
+            return Verdict::Refused(Refusal::UnknownBatch(batch));
         };
         let leased_to_it = self.workers[&worker].leased_ever.contains(&batch);
         if !leased_to_it {
-            return Verdict::Refused(format!("batch {batch} was never leased to worker {worker}"));
+            return Verdict::Refused(Refusal::NotLeased { worker, batch });
         }
         match state {
             State::Done(first) if *first == digest => Verdict::Duplicate,

@@ -2,16 +2,12 @@
 //! batches, serve them over gRPC with health, leases, checkpoints and progress — until every
 //! batch is summed, then hand back the exact sum.
 
-use super::auth::TokenCheck;
 use super::checkpoint::{self, PlanKey};
-use super::scheduler::{Config, Scheduler};
-use super::service::{Service, State};
-use relight_engine::render;
+use super::scheduler::Config;
+use super::service::{self, Service, State};
 use relight_engine::{Bundle, Job, Partial, Renderer};
 use relight_output::ClusterReport as Report;
 use relight_proto::v1::coordinator_server::CoordinatorServer;
-use relight_proto::v1::JobReply;
-use relight_proto::MAX_MESSAGE_BYTES;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -56,21 +52,6 @@ fn cpu_seconds() -> Option<(f64, f64)> {
     Some(((get(11)? + get(12)?) / tick, (get(13)? + get(14)?) / tick))
 }
 
-/// The job as the coordinator sends it.
-pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) -> JobReply {
-    JobReply {
-        content_hash: bundle.content_hash().to_vec(),
-        job_path: bundle.job_path.display().to_string(),
-        job_text: bundle.job_text.clone(),
-        files: bundle.files.clone().into_iter().collect(),
-        method: Some(job.method.name().to_string()),
-        paths: Some(job.paths),
-        seed: Some(job.seed),
-        batch_size,
-        total_paths,
-    }
-}
-
 fn read_pem(path: &Path) -> Result<Vec<u8>, String> {
     std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))
 }
@@ -100,172 +81,31 @@ async fn run_async(
     renderer: &Renderer,
     options: &Options,
 ) -> Result<(Partial, Report), String> {
-    let (patches, frames) = (renderer.patches(), renderer.frames());
-    let total = frames as u64 * job.paths;
-    let plan = render::plan(total, options.batch_size);
-    let key = PlanKey {
-        content_hash: bundle.content_hash(),
-        engine_hash: checkpoint::engine_hash(),
-        total_paths: total,
-        batch_size: options.batch_size,
-        batches: plan.len() as u64,
-        patches: patches as u64,
-        frames: frames as u64,
-    };
+    let bar = progress_bar(renderer.total_paths(), options.quiet);
     let config = Config { lease_millis: options.lease_millis, ..Config::default() };
-    let mut scheduler = Scheduler::new(plan.len(), config);
-    let mut sum = Partial::zeroed(patches, frames);
-    let mut report = Report { batches: plan.len(), ..Report::default() };
+    let mut state = State::of_job(bundle, job, renderer, options.batch_size, config, log_to(&bar));
+    state.verbose = !options.quiet;
+    let key = plan_key(bundle, renderer, &state, options.batch_size);
+    let mut report = Report { batches: state.plan.len(), ..Report::default() };
     if options.resume && options.checkpoint.exists() {
-        let saved = checkpoint::read(&options.checkpoint)?;
-        if saved.key.engine_hash != key.engine_hash {
-            return Err(format!(
-                "{}: the checkpoint was written by another relight engine version, whose bits may differ: run without --resume or delete it",
-                options.checkpoint.display()
-            ));
-        }
-        if saved.key != key {
-            return Err(format!(
-                "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
-                options.checkpoint.display()
-            ));
-        }
-        scheduler.restore(&saved.done);
-        report.resumed_batches = saved.done.len();
-        eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
-        sum = saved.sum;
+        report.resumed_batches = resume(&state, &key, &options.checkpoint)?;
     }
-    let quiet = options.quiet;
-    let bar = (!quiet).then(|| {
-        let bar = indicatif::ProgressBar::new(total);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} paths  {msg}  ETA {eta}",
-            )
-            .expect("the template is valid"),
-        );
-        bar
-    });
-    let log_bar = bar.clone();
-    let log: Box<dyn Fn(String) + Send + Sync> = Box::new(move |line| match &log_bar {
-        Some(bar) => bar.println(format!("relight: {line}")),
-        None => eprintln!("relight: {line}"),
-    });
-    let spans = plan.iter().map(|range| renderer.frame_span(range)).collect();
-    let mut state =
-        State::new(scheduler, sum, plan.clone(), spans, job_reply(bundle, job, options.batch_size, total), log);
-    state.verbose = !quiet;
     let state = Arc::new(state);
-
-    let std_listener =
-        std::net::TcpListener::bind(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
-    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
-    let address = std_listener.local_addr().map_err(|e| e.to_string())?;
-    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
-    eprintln!("relight: listening on {address}");
-
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<CoordinatorServer<Service>>().await;
-    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let authenticated =
-        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
-    let mut builder = Server::builder()
-        .timeout(Duration::from_secs(120))
-        .http2_keepalive_interval(Some(Duration::from_secs(10)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-        .concurrency_limit_per_connection(64);
-    if let Some(files) = &options.tls {
-        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
-    }
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server =
-        tokio::spawn(builder.add_service(health_service).add_service(authenticated).serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            async {
-                let _ = stop_rx.await;
-            },
-        ));
-
-    let metrics = match options.metrics {
-        Some(addr) => {
-            let listener = tokio::net::TcpListener::bind(addr)
-                .await
-                .map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
-            eprintln!("relight: metrics on http://{}/metrics", listener.local_addr().map_err(|e| e.to_string())?);
-            Some(tokio::spawn(super::metrics::serve(listener, state.clone())))
-        }
-        None => None,
-    };
+    let (listener, address) = listen(options.listen)?;
+    let (server, stop) = start_server(&state, options, listener).await?;
+    let metrics = start_metrics(options.metrics, &state).await?;
     let mut children = spawn_local_workers(options, address)?;
     let start = Instant::now();
-    let mut last_checkpoint = Instant::now();
-    let mut checkpoint_gap = options.checkpoint_every;
-    let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
-    let outcome = loop {
-        tokio::select! {
-            _ = state.done.notified() => {}
-            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
-        }
-        let now = state.now();
-        let (counts, failure, done, done_paths) = {
-            let mut scheduler = state.scheduler.lock().expect("lock");
-            scheduler.expire(now);
-            let done_paths = state.done_paths(&scheduler);
-            (scheduler.counts(), scheduler.failure().map(str::to_string), scheduler.is_done(), done_paths)
-        };
-        if let Some(bar) = &bar {
-            let alive = state.scheduler.lock().expect("lock").workers_alive(now, 3 * options.lease_millis);
-            let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
-            bar.set_position(done_paths);
-            bar.set_message(format!(
-                "batches {}/{} done, {} leased, {} failed (leases lost); {} workers alive; {:.0} paths/s",
-                counts.done,
-                plan.len(),
-                counts.leased,
-                counts.expired,
-                alive,
-                rate
-            ));
-        }
-        if let Some(why) = failure {
-            break Err(why);
-        }
-        if done {
-            break Ok(());
-        }
-        if last_checkpoint.elapsed() >= checkpoint_gap {
-            let began = Instant::now();
-            save_checkpoint(&state, &key, &options.checkpoint)?;
-            // Writing holds the sum, so merges wait: space checkpoints at least ten times their
-            // own duration apart, keeping them under a tenth of the run even for huge sums.
-            checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
-            last_checkpoint = Instant::now();
-        }
-        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
-            break Err(format!("a local worker failed ({status}); see its message above"));
-        }
-        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
-            break Err("every local worker exited before the job was done".into());
-        }
-    };
+    let outcome = watch(&state, &key, options, bar.as_ref(), &mut children).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
-        // Give workers a moment to hear "done" and exit 0.
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline && !children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        if children.is_empty() {
-            tokio::time::sleep(Duration::from_millis(1500)).await;
-        }
+        let_workers_hear_done(&mut children).await;
     }
     for child in &mut children {
         let _ = child.kill();
         let _ = child.wait();
     }
-    let _ = stop_tx.send(());
+    let _ = stop.send(());
     let _ = server.await;
     if let Some(task) = metrics {
         task.abort();
@@ -281,6 +121,196 @@ async fn run_async(
             options.checkpoint.display()
         ));
     }
+    fill_report(&state, options, &mut report);
+    // Every RPC has stopped: take the sum rather than copy it.
+    let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
+    Ok((sum, report))
+}
+
+/// The progress bar of a run (none when quiet).
+fn progress_bar(total: u64, quiet: bool) -> Option<indicatif::ProgressBar> {
+    (!quiet).then(|| {
+        let bar = indicatif::ProgressBar::new(total);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} paths  {msg}  ETA {eta}",
+            )
+            .expect("the template is valid"),
+        );
+        bar
+    })
+}
+
+/// Where the service's log lines go: above the progress bar, or stderr.
+fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + Sync> {
+    let bar = bar.clone();
+    Box::new(move |line| match &bar {
+        Some(bar) => bar.println(format!("relight: {line}")),
+        None => eprintln!("relight: {line}"),
+    })
+}
+
+/// What a checkpoint must match to be resumed: the job, the engine and the plan.
+fn plan_key(bundle: &Bundle, renderer: &Renderer, state: &State, batch_size: u64) -> PlanKey {
+    PlanKey {
+        content_hash: bundle.content_hash(),
+        engine_hash: checkpoint::engine_hash(),
+        total_paths: renderer.total_paths(),
+        batch_size,
+        batches: state.plan.len() as u64,
+        patches: state.patches as u64,
+        frames: state.frames as u64,
+    }
+}
+
+/// Restores the batches and the sum of the checkpoint at `path` into a fresh `state`; how many
+/// batches it held.
+fn resume(state: &State, key: &PlanKey, path: &Path) -> Result<usize, String> {
+    let saved = checkpoint::read(path)?;
+    if saved.key.engine_hash != key.engine_hash {
+        return Err(format!(
+            "{}: the checkpoint was written by another relight engine version, whose bits may differ: run without --resume or delete it",
+            path.display()
+        ));
+    }
+    if saved.key != *key {
+        return Err(format!(
+            "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
+            path.display()
+        ));
+    }
+    state.scheduler.lock().expect("lock").restore(&saved.done);
+    eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), state.plan.len());
+    *state.sum.lock().expect("lock") = saved.sum;
+    Ok(saved.done.len())
+}
+
+/// Binds the listening socket (port 0: any free port) and prints its address.
+fn listen(address: SocketAddr) -> Result<(tokio::net::TcpListener, SocketAddr), String> {
+    let std_listener = std::net::TcpListener::bind(address).map_err(|e| format!("cannot listen on {address}: {e}"))?;
+    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
+    let bound = std_listener.local_addr().map_err(|e| e.to_string())?;
+    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
+    eprintln!("relight: listening on {bound}");
+    Ok((listener, bound))
+}
+
+type ServerTask = tokio::task::JoinHandle<Result<(), tonic::transport::Error>>;
+
+/// Serves health (without a token) and the coordinator (with one) on `listener`, with TLS if
+/// asked, until the returned sender is used or dropped.
+async fn start_server(
+    state: &Arc<State>,
+    options: &Options,
+    listener: tokio::net::TcpListener,
+) -> Result<(ServerTask, tokio::sync::oneshot::Sender<()>), String> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<CoordinatorServer<Service>>().await;
+    let mut builder = Server::builder()
+        .timeout(Duration::from_secs(120))
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .concurrency_limit_per_connection(64);
+    if let Some(files) = &options.tls {
+        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let router = builder.add_service(health_service).add_service(service::authenticated(state.clone(), &options.token));
+    let server = tokio::spawn(router.serve_with_incoming_shutdown(
+        tokio_stream::wrappers::TcpListenerStream::new(listener),
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    Ok((server, stop_tx))
+}
+
+/// Serves the Prometheus metrics if an address is given.
+async fn start_metrics(
+    address: Option<SocketAddr>,
+    state: &Arc<State>,
+) -> Result<Option<tokio::task::JoinHandle<()>>, String> {
+    let Some(address) = address else { return Ok(None) };
+    let listener =
+        tokio::net::TcpListener::bind(address).await.map_err(|e| format!("cannot serve metrics on {address}: {e}"))?;
+    eprintln!("relight: metrics on http://{}/metrics", listener.local_addr().map_err(|e| e.to_string())?);
+    Ok(Some(tokio::spawn(super::metrics::serve(listener, state.clone()))))
+}
+
+/// Watches the run until every batch is summed or it fails: expires leases, shows progress,
+/// checkpoints, and notices local workers that died.
+async fn watch(
+    state: &State,
+    key: &PlanKey,
+    options: &Options,
+    bar: Option<&indicatif::ProgressBar>,
+    children: &mut [std::process::Child],
+) -> Result<(), String> {
+    let start = Instant::now();
+    let mut last_checkpoint = Instant::now();
+    let mut checkpoint_gap = options.checkpoint_every;
+    let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
+    loop {
+        tokio::select! {
+            _ = state.done.notified() => {}
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+        }
+        let now = state.now();
+        let (counts, failure, done, done_paths, alive) = {
+            let mut scheduler = state.scheduler.lock().expect("lock");
+            scheduler.expire(now);
+            let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
+            let failure = scheduler.failure().map(ToString::to_string);
+            (scheduler.counts(), failure, scheduler.is_done(), state.done_paths(&scheduler), alive)
+        };
+        if let Some(bar) = bar {
+            let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
+            bar.set_position(done_paths);
+            bar.set_message(format!(
+                "batches {}/{} done, {} leased, {} failed (leases lost); {alive} workers alive; {rate:.0} paths/s",
+                counts.done,
+                state.plan.len(),
+                counts.leased,
+                counts.expired,
+            ));
+        }
+        if let Some(why) = failure {
+            return Err(why);
+        }
+        if done {
+            return Ok(());
+        }
+        if last_checkpoint.elapsed() >= checkpoint_gap {
+            let began = Instant::now();
+            save_checkpoint(state, key, &options.checkpoint)?;
+            // Writing holds the sum, so merges wait: space checkpoints at least ten times their
+            // own duration apart, keeping them under a tenth of the run even for huge sums.
+            checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
+            last_checkpoint = Instant::now();
+        }
+        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
+            return Err(format!("a local worker failed ({status}); see its message above"));
+        }
+        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+            return Err("every local worker exited before the job was done".into());
+        }
+    }
+}
+
+/// Gives workers a moment to hear "done" and exit 0: local ones until they have exited (5 s at
+/// most), others 1.5 s.
+async fn let_workers_hear_done(children: &mut [std::process::Child]) {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline && !children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    if children.is_empty() {
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+    }
+}
+
+/// The run's `cluster` section of `run.json`, from the service's meters.
+fn fill_report(state: &State, options: &Options, report: &mut Report) {
     let meters = &state.meters;
     report.expired_leases = state.scheduler.lock().expect("lock").counts().expired;
     report.refused_results = meters.refused.load(Ordering::Relaxed);
@@ -296,9 +326,6 @@ async fn run_async(
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
     }
-    // Every RPC has stopped: take the sum rather than copy it.
-    let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
-    Ok((sum, report))
 }
 
 /// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that

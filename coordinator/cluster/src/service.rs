@@ -1,18 +1,21 @@
 //! The coordinator's gRPC service: registration, the job, leases and result submission, over
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
-use super::scheduler::{Scheduler, Verdict};
-use relight_engine::{Partial, TraceStats};
-use relight_proto::v1::coordinator_server::Coordinator;
+use super::auth::TokenCheck;
+use super::scheduler::{Config, Refusal, Scheduler, Verdict};
+use relight_engine::{render, Bundle, Job, Partial, Renderer};
+use relight_proto::convert::{self, Assembly, Shape};
+use relight_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
 use relight_proto::v1::{
     Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest, ResultChunk, SubmitReply,
 };
-use relight_proto::{MAX_CHUNK_VALUES, PROTOCOL_VERSION};
+use relight_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 use tokio::sync::{Notify, Semaphore};
+use tonic::service::interceptor::InterceptedService;
 use tonic::{Request, Response, Status, Streaming};
 
 /// Most results being received at once (each holds one batch's accumulators in memory).
@@ -53,21 +56,24 @@ pub struct State {
 }
 
 impl State {
-    pub fn new(
-        scheduler: Scheduler,
-        sum: Partial,
-        plan: Vec<Range<u64>>,
-        spans: Vec<(usize, usize)>,
-        job: JobReply,
+    /// The state of a fresh run of `job`: its plan of `batch_size` path ids per batch, every
+    /// batch pending, a zero sum, and the job as workers receive it.
+    pub fn of_job(
+        bundle: &Bundle,
+        job: &Job,
+        renderer: &Renderer,
+        batch_size: u64,
+        config: Config,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
-        let (patches, frames) = (sum.patches, sum.frames);
+        let (patches, frames) = (renderer.patches(), renderer.frames());
+        let plan = render::plan(renderer.total_paths(), batch_size);
         State {
-            scheduler: Mutex::new(scheduler),
-            sum: Mutex::new(sum),
+            scheduler: Mutex::new(Scheduler::new(plan.len(), config)),
+            sum: Mutex::new(Partial::zeroed(patches, frames)),
+            spans: plan.iter().map(|range| renderer.frame_span(range)).collect(),
             plan,
-            spans,
-            job,
+            job: convert::job_reply(bundle, job, renderer.total_paths()),
             patches,
             frames,
             start: Instant::now(),
@@ -127,14 +133,49 @@ impl State {
             Verdict::Mismatch => {
                 Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
             }
-            Verdict::Refused(why) => Err(why),
+            Verdict::Refused(refusal) => Err(refusal.to_string()),
         }
+    }
+
+    /// Starts assembling a result from its first chunk: of a batch in the plan, leased to the
+    /// sender, with the batch's shape.
+    fn assembly(&self, first: &ResultChunk) -> Result<Assembly, String> {
+        let (worker, batch) = (first.worker_id, first.batch_id);
+        if batch as usize >= self.plan.len() {
+            return Err(Refusal::UnknownBatch(batch).to_string());
+        }
+        if !self.scheduler().was_leased(worker, batch) {
+            return Err(Refusal::NotLeased { worker, batch }.to_string());
+        }
+        let (frame_offset, frames) = self.spans[batch as usize];
+        Assembly::start(first, Shape { patches: self.patches, frame_offset, frames })
     }
 
     fn refuse(&self, worker: u64, message: String) -> Status {
         self.meters.refused.fetch_add(1, Ordering::Relaxed);
         (self.log)(format!("refused a result from worker {worker}: {message}"));
         Status::invalid_argument(message)
+    }
+}
+
+/// The coordinator's service as served: the shared token checked on every call, the protocol's
+/// message limits set. (`grpc.health.v1` is served beside it without a token: `serve.rs`.)
+pub fn authenticated(state: Arc<State>, token: &str) -> InterceptedService<CoordinatorServer<Service>, TokenCheck> {
+    let coordinator = CoordinatorServer::new(Service { state })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    InterceptedService::new(coordinator, TokenCheck::new(token))
+}
+
+/// The gRPC status of a scheduler's refusal, which tells the worker what to do: register again
+/// (`NOT_FOUND`), stop (`PERMISSION_DENIED`: exit code 5), or come back later.
+pub fn status_of(refusal: &Refusal) -> Status {
+    let message = refusal.to_string();
+    match refusal {
+        Refusal::UnknownWorker(_) => Status::not_found(message),
+        Refusal::Blocklisted(_) => Status::permission_denied(message),
+        Refusal::TooManyWorkers(_) => Status::resource_exhausted(message),
+        Refusal::UnknownBatch(_) | Refusal::NotLeased { .. } => Status::invalid_argument(message),
     }
 }
 
@@ -158,8 +199,8 @@ impl Coordinator for Service {
         }
         let now = self.state.now();
         let mut scheduler = self.state.scheduler();
-        let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
-        let lease_millis = scheduler.config().lease_millis as u32;
+        let worker = scheduler.register(now).map_err(|refusal| status_of(&refusal))?;
+        let lease_millis = scheduler.config().lease_millis;
         drop(scheduler);
         if self.state.verbose {
             (self.state.log)(format!("worker {worker} joined: {} ({} threads)", r.name, r.threads));
@@ -167,8 +208,7 @@ impl Coordinator for Service {
         Ok(Response::new(RegisterReply {
             worker_id: worker,
             content_hash: self.state.job.content_hash.clone(),
-            lease_millis,
-            heartbeat_millis: HEARTBEAT_MILLIS.min(lease_millis / 3).max(1),
+            heartbeat_millis: HEARTBEAT_MILLIS.min((lease_millis / 3) as u32).max(1),
         }))
     }
 
@@ -184,13 +224,11 @@ impl Coordinator for Service {
         let r = request.into_inner();
         let now = self.state.now();
         let max = r.max_batches.min(MAX_LEASE_BATCHES) as usize;
-        let grant = self.state.scheduler().lease(r.worker_id, max, &r.working_on, now).map_err(|why| {
-            if why.starts_with("unknown worker") {
-                Status::not_found(why)
-            } else {
-                Status::permission_denied(why)
-            }
-        })?;
+        let grant = self
+            .state
+            .scheduler()
+            .lease(r.worker_id, max, &r.working_on, now)
+            .map_err(|refusal| status_of(&refusal))?;
         let batches = grant
             .batches
             .iter()
@@ -212,9 +250,7 @@ impl Coordinator for Service {
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
             let a = match assembly.as_mut() {
                 Some(a) => a,
-                None => {
-                    assembly.insert(Assembly::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
-                }
+                None => assembly.insert(self.state.assembly(&chunk).map_err(|m| self.state.refuse(worker, m))?),
             };
             a.add(chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
@@ -247,95 +283,4 @@ fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
         }
     }
     Ok(())
-}
-
-/// One result being received: validated chunk by chunk.
-struct Assembly {
-    worker: u64,
-    batch: u64,
-    chunk_count: u32,
-    next_chunk: u32,
-    filled: usize,
-    values: Vec<u64>,
-    stats: Option<TraceStats>,
-    patches: usize,
-    frames: usize,
-    frame_offset: usize,
-}
-
-impl Assembly {
-    fn start(state: &State, first: &ResultChunk) -> Result<Assembly, String> {
-        let (worker, batch) = (first.worker_id, first.batch_id);
-        if batch as usize >= state.plan.len() {
-            return Err(format!("unknown batch {batch}"));
-        }
-        if !state.scheduler().was_leased(worker, batch) {
-            return Err(format!("batch {batch} was never leased to worker {worker}"));
-        }
-        let (offset, frames) = state.spans[batch as usize];
-        if (first.patches, first.frames, first.frame_offset) != (state.patches as u64, frames as u64, offset as u64) {
-            return Err(format!(
-                "result shape {} patches x {} frames from frame {}, batch {batch} covers {} x {frames} from frame {offset}",
-                first.patches, first.frames, first.frame_offset, state.patches
-            ));
-        }
-        let total = state.patches * frames * 3;
-        let max_chunks = total.div_ceil(MAX_CHUNK_VALUES).max(1) as u32;
-        if first.chunk_count == 0 || first.chunk_count > max_chunks {
-            return Err(format!("{} chunks: a result has 1 to {max_chunks}", first.chunk_count));
-        }
-        Ok(Assembly {
-            worker,
-            batch,
-            chunk_count: first.chunk_count,
-            next_chunk: 0,
-            filled: 0,
-            values: vec![0; total],
-            stats: None,
-            patches: state.patches,
-            frames,
-            frame_offset: offset,
-        })
-    }
-
-    fn add(&mut self, chunk: ResultChunk) -> Result<(), String> {
-        if (chunk.worker_id, chunk.batch_id, chunk.chunk_count) != (self.worker, self.batch, self.chunk_count) {
-            return Err("a result stream mixes batches, workers or chunk counts".into());
-        }
-        if chunk.chunk_index != self.next_chunk || chunk.offset as usize != self.filled {
-            return Err(format!("chunk {} at offset {} out of order", chunk.chunk_index, chunk.offset));
-        }
-        if chunk.values.len() > MAX_CHUNK_VALUES || self.filled + chunk.values.len() > self.values.len() {
-            return Err("a chunk carries more values than the result's shape".into());
-        }
-        self.values[self.filled..self.filled + chunk.values.len()].copy_from_slice(&chunk.values);
-        self.filled += chunk.values.len();
-        self.next_chunk += 1;
-        if let Some(s) = chunk.stats {
-            self.stats =
-                Some(TraceStats::from_words([s.paths, s.rays_nearest, s.rays_shadow, s.hits, s.escaped, s.truncated]));
-        }
-        Ok(())
-    }
-
-    fn finish(self) -> Result<Partial, String> {
-        if self.next_chunk != self.chunk_count || self.filled != self.values.len() {
-            return Err(format!(
-                "incomplete result: {} of {} chunks, {} of {} values",
-                self.next_chunk,
-                self.chunk_count,
-                self.filled,
-                self.values.len()
-            ));
-        }
-        let stats = self.stats.ok_or("a result without counters")?;
-        Ok(Partial {
-            patches: self.patches,
-            frames: self.frames,
-            frame_offset: self.frame_offset,
-            values: self.values,
-            stats,
-            overflowed: false,
-        })
-    }
 }

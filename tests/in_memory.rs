@@ -1,0 +1,179 @@
+//! The cluster in one process over in-memory connections (`tokio::io::duplex`, the way tonic's
+//! own examples test services): the real coordinator service (`relight_cluster::service`) and
+//! the real worker loop (`relight_worker::run`), with no port and no process. The same runs
+//! through processes and ports are in `cluster.rs`.
+
+use relight_cluster::scheduler::Config;
+use relight_cluster::service::{self, State};
+use relight_engine::{Bundle, Job, Overrides, Partial, Renderer};
+use relight_proto::convert;
+use relight_proto::v1::{GetJobRequest, LeaseRequest, RegisterRequest};
+use relight_worker::{connect, Dial, ExitCode};
+use std::future::Future;
+use std::path::Path;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::io::DuplexStream;
+use tokio::sync::mpsc;
+use tokio_stream::StreamExt;
+use tonic::transport::{Channel, Endpoint, Server, Uri};
+use tonic::Code;
+
+const TOKEN: &str = "in-memory-token-0123456789";
+
+/// Dials the in-memory coordinator: each connection is a fresh duplex pipe whose other end is
+/// handed to the server.
+struct InMemory {
+    endpoint: Endpoint,
+    to_server: mpsc::UnboundedSender<DuplexStream>,
+}
+
+impl Dial for InMemory {
+    fn dial(&self) -> Pin<Box<dyn Future<Output = Result<Channel, tonic::transport::Error>> + Send + '_>> {
+        let to_server = self.to_server.clone();
+        Box::pin(self.endpoint.connect_with_connector(tower::service_fn(move |_: Uri| {
+            let to_server = to_server.clone();
+            async move {
+                let (client, server) = tokio::io::duplex(1 << 16);
+                to_server.send(server).map_err(|_| std::io::Error::other("the coordinator has stopped"))?;
+                Ok::<_, std::io::Error>(hyper_util::rt::TokioIo::new(client))
+            }
+        })))
+    }
+}
+
+/// The coordinator's service on in-memory connections, and what it logged.
+struct Coordinator {
+    state: Arc<State>,
+    dial: InMemory,
+    log: Arc<Mutex<Vec<String>>>,
+}
+
+impl Coordinator {
+    /// Serves `job` in batches of `batch_size` path ids (call inside a runtime).
+    fn start(bundle: &Bundle, job: &Job, renderer: &Renderer, batch_size: u64) -> Coordinator {
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let sink = log.clone();
+        let log_line = Box::new(move |line: String| sink.lock().unwrap().push(line));
+        let state = Arc::new(State::of_job(bundle, job, renderer, batch_size, Config::default(), log_line));
+        let (to_server, connections) = mpsc::unbounded_channel::<DuplexStream>();
+        let incoming = tokio_stream::wrappers::UnboundedReceiverStream::new(connections).map(Ok::<_, std::io::Error>);
+        let routes = Server::builder().add_service(service::authenticated(state.clone(), TOKEN));
+        tokio::spawn(routes.serve_with_incoming(incoming));
+        let endpoint = Endpoint::from_static("http://in-memory.invalid");
+        Coordinator { state, dial: InMemory { endpoint, to_server }, log }
+    }
+
+    /// A raw client with the token, for protocol cases the worker loop never makes.
+    async fn client(&self) -> connect::Client {
+        connect::client(self.dial.dial().await.unwrap(), &connect::Bearer::new(TOKEN).unwrap())
+    }
+
+    fn sum(&self) -> Partial {
+        self.state.sum.lock().unwrap().clone()
+    }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
+}
+
+/// The convex room's job (8 positions) with `paths` per position, as `--paths` would set it.
+fn job(paths: u64) -> (Bundle, Job, Renderer) {
+    let bundle = Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room/job.toml")).unwrap();
+    let mut job = bundle.job().unwrap();
+    job.apply(&Overrides { paths: Some(paths), ..Overrides::default() }).unwrap();
+    let renderer = relight_engine::prepare(&bundle, &job).unwrap();
+    (bundle, job, renderer)
+}
+
+fn config(token: &str) -> relight_worker::Config {
+    relight_worker::Config {
+        coordinator: "in-memory".into(),
+        token: token.into(),
+        threads: 1,
+        max_batches: 2,
+        connect_timeout: Duration::from_secs(10),
+        quiet: true,
+    }
+}
+
+/// Two real worker loops trace a job of uneven batches through the real service; the sum is
+/// the in-process render's, bit for bit, and every batch was merged once.
+#[test]
+fn workers_in_memory_reproduce_the_in_process_sum() {
+    let (bundle, job, renderer) = job(3_000);
+    let expected = relight_tests::trace(&renderer, 2, 1 << 40);
+    runtime().block_on(async {
+        let coordinator = Coordinator::start(&bundle, &job, &renderer, 700);
+        let batches = coordinator.state.plan.len() as u64;
+        assert!(batches >= 30, "{batches} batches: too few to share between two workers");
+        let config = config(TOKEN);
+        let both = async {
+            tokio::join!(
+                relight_worker::run(&config, &coordinator.dial),
+                relight_worker::run(&config, &coordinator.dial)
+            )
+        };
+        let (a, b) = tokio::time::timeout(Duration::from_secs(120), both).await.expect("the job ends within 120 s");
+        let (a, b) = (a.unwrap(), b.unwrap());
+        assert!(a.accepted_batches + b.accepted_batches >= batches, "{a:?} {b:?} of {batches}");
+        assert!(coordinator.state.scheduler.lock().unwrap().is_done());
+        let merged = coordinator.state.meters.merged_batches.load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(merged, batches, "every batch merged exactly once");
+        let sum = coordinator.sum();
+        assert!(sum.values == expected.values, "the in-memory cluster's sum differs from the in-process render");
+        assert_eq!(sum.stats, expected.stats);
+    });
+}
+
+/// A worker with the wrong token stops at once with exit code 3 and says why.
+#[test]
+fn a_wrong_token_ends_the_worker_with_its_exit_code() {
+    let (bundle, job, renderer) = job(100);
+    runtime().block_on(async {
+        let coordinator = Coordinator::start(&bundle, &job, &renderer, 100);
+        let failure = relight_worker::run(&config("not-the-token-0123456789"), &coordinator.dial).await.unwrap_err();
+        assert_eq!(failure.exit, ExitCode::WrongToken, "{failure}");
+        assert!(failure.message.contains("token"), "{failure}");
+        assert_eq!(coordinator.state.scheduler.lock().unwrap().counts().workers, 0, "nobody registered");
+    });
+}
+
+/// An unknown worker is told to register (NOT_FOUND), an old one is refused (FAILED_PRECONDITION),
+/// a result for a batch not leased is refused (INVALID_ARGUMENT), and a worker whose result
+/// differs from the merged one is stopped (PERMISSION_DENIED) on its next call.
+#[test]
+fn protocol_refusals_in_memory() {
+    let (bundle, job, renderer) = job(100);
+    runtime().block_on(async {
+        let coordinator = Coordinator::start(&bundle, &job, &renderer, 100);
+        let mut client = coordinator.client().await;
+        let lease = |worker_id| LeaseRequest { worker_id, max_batches: 1, working_on: vec![] };
+        assert_eq!(client.lease(lease(99)).await.unwrap_err().code(), Code::NotFound);
+        let register = |protocol_version| RegisterRequest {
+            protocol_version,
+            engine_version: relight_engine::ENGINE_VERSION.into(),
+            name: "test".into(),
+            threads: 1,
+        };
+        assert_eq!(client.register(register(0)).await.unwrap_err().code(), Code::FailedPrecondition);
+        let me = client.register(register(relight_proto::PROTOCOL_VERSION)).await.unwrap().into_inner().worker_id;
+        let batch = client.lease(lease(me)).await.unwrap().into_inner().batches[0];
+        let partial = renderer.trace_range(batch.start..batch.end, None);
+        let not_leased = convert::chunks(me, batch.id + 1, &partial);
+        let refused = client.submit(tokio_stream::iter(not_leased)).await.unwrap_err();
+        assert_eq!(refused.code(), Code::InvalidArgument, "{refused:?}");
+        assert!(refused.message().contains("never leased"), "{refused:?}");
+        client.submit(tokio_stream::iter(convert::chunks(me, batch.id, &partial))).await.unwrap();
+        let mut other = partial.clone();
+        other.values[0] += 1;
+        let mismatch = client.submit(tokio_stream::iter(convert::chunks(me, batch.id, &other))).await.unwrap_err();
+        assert_eq!(mismatch.code(), Code::InvalidArgument, "{mismatch:?}");
+        assert_eq!(client.lease(lease(me)).await.unwrap_err().code(), Code::PermissionDenied);
+        let get_job = client.get_job(GetJobRequest { worker_id: me }).await.unwrap_err();
+        assert_eq!(get_job.code(), Code::PermissionDenied);
+        assert!(coordinator.log.lock().unwrap().iter().any(|l| l.contains("blocklisted")), "the mismatch is logged");
+    });
+}
