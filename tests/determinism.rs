@@ -78,6 +78,8 @@ fn radiosity_npy_is_byte_identical_across_threads_and_batches() {
 /// what a CPU without AVX2 runs) and the default (AVX2 where available), for both methods.
 #[test]
 fn simd_paths_give_the_same_bits() {
+    // Without AVX2 both runs take the SSE path: the comparison still runs, but proves less.
+    relight_engine::simd::avx_or_report_skip("simd_paths_give_the_same_bits");
     let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
     let tmp = std::env::temp_dir().join(format!("relight-simd-{}", std::process::id()));
     for method in ["reuse", "classical"] {

@@ -81,7 +81,8 @@ fn closed_room_absorbs_all_emitted_power() {
 }
 
 /// The same, with light and walks pressed into corners: the BVH must not drop hits closer than
-/// 1e-4 (as obvhs's CwBvh, used once, did; DEVELOPERS.md), here on a room 1e-3 the size of the unit room.
+/// 1e-4 (as a BVH library relight once used did: `docs/engine-notes.md#backoff`), here on a room
+/// 1e-3 the size of the unit room.
 #[test]
 fn a_tiny_closed_room_leaks_no_rays() {
     let scale = 1e-3f32;

@@ -46,137 +46,208 @@ struct SimWorker {
     stalls: bool,
 }
 
-/// Runs one schedule; returns (merges per batch, failure).
+type Queue = BinaryHeap<Reverse<(u64, u64, Event)>>;
+
+/// One schedule being run: the scheduler, the simulated workers, the events to come (ordered
+/// by time, then by when they were queued), and what was merged.
+struct Sim {
+    rng: Rng,
+    lease: u64,
+    batches: usize,
+    scheduler: Scheduler,
+    workers: Vec<SimWorker>,
+    queue: Queue,
+    seq: u64,
+    merged: BTreeMap<u64, u32>,
+    sum: u64,
+}
+
+/// What an event's handler asks of the loop.
+enum Next {
+    /// Check whether the job is done (and keep a worker alive).
+    Check,
+    /// Go straight to the next event.
+    Skip,
+}
+
+impl Sim {
+    fn new(seed: u64) -> Sim {
+        let mut rng = Rng(seed);
+        let batches = 1 + rng.below(40) as usize;
+        let workers = 1 + rng.below(6) as usize;
+        let lease = 1_000;
+        let config = Config {
+            lease_millis: lease,
+            max_attempts: 10_000,
+            max_holders: 2,
+            max_batches_per_worker: 1 + rng.below(3) as usize,
+            max_workers: 64,
+            speculate_after_millis: rng.below(2 * lease),
+        };
+        let sim_workers = (0..workers)
+            .map(|w| SimWorker { id: None, tracing: vec![], crashed: false, stalls: w > 0 && rng.chance(30) })
+            .collect();
+        let scheduler = Scheduler::new(batches, config);
+        let mut sim = Sim {
+            rng,
+            lease,
+            batches,
+            scheduler,
+            workers: sim_workers,
+            queue: Queue::new(),
+            seq: 0,
+            merged: BTreeMap::new(),
+            sum: 0,
+        };
+        for w in 0..workers {
+            let join = if w == 0 { 0 } else { sim.rng.below(5_000) };
+            sim.push(join, Event::Poll(w));
+        }
+        sim
+    }
+
+    fn push(&mut self, at: u64, event: Event) {
+        self.seq += 1;
+        self.queue.push(Reverse((at, self.seq, event)));
+    }
+
+    /// The worker asks for work and heartbeats; it may crash, lose the reply or stall.
+    fn poll(&mut self, w: usize, now: u64) -> Result<Next, String> {
+        if self.workers[w].crashed {
+            return Ok(Next::Skip);
+        }
+        if w > 0 && self.rng.chance(2) {
+            self.workers[w].crashed = true; // a crash: its leases must expire
+            return Ok(Next::Skip);
+        }
+        let id = match self.workers[w].id {
+            Some(id) => id,
+            None => {
+                let id = self.scheduler.register(now).map_err(|e| e.to_string())?;
+                self.workers[w].id = Some(id);
+                id
+            }
+        };
+        let working = self.workers[w].tracing.clone();
+        let max = 1 + self.rng.below(2) as usize;
+        let grant = self.scheduler.lease(id, max, &working, now).map_err(|e| e.to_string())?;
+        if grant.done {
+            return Ok(Next::Skip); // the worker exits
+        }
+        self.workers[w].tracing.retain(|b| !grant.cancelled.contains(b));
+        if self.rng.chance(10) {
+            // The reply is lost: the lease exists but the worker never hears of it.
+        } else {
+            for b in grant.batches {
+                self.workers[w].tracing.push(b);
+                let stall = if self.workers[w].stalls && self.rng.chance(40) { 3 * self.lease } else { 0 };
+                let at = now + 50 + self.rng.below(800) + stall;
+                self.push(at, Event::Finish(w, b));
+            }
+        }
+        // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
+        let gap =
+            if self.workers[w].stalls && self.rng.chance(20) { 2 * self.lease } else { 200 + self.rng.below(200) };
+        self.push(now + gap, Event::Poll(w));
+        Ok(Next::Check)
+    }
+
+    /// The worker finished tracing: its result may be lost, delayed or sent twice.
+    fn finish(&mut self, w: usize, b: u64, now: u64) -> Next {
+        if self.workers[w].crashed {
+            return Next::Skip;
+        }
+        self.workers[w].tracing.retain(|x| *x != b);
+        if self.rng.chance(10) {
+            return Next::Skip; // the result is lost on the way
+        }
+        let at = now + self.rng.below(300);
+        self.push(at, Event::Arrive(w, b));
+        if self.rng.chance(10) {
+            let at = now + self.rng.below(3_000);
+            self.push(at, Event::Arrive(w, b)); // retried / duplicated
+        }
+        Next::Check
+    }
+
+    /// A result arrives: an honest one is merged once, or dropped as a duplicate.
+    fn arrive(&mut self, w: usize, b: u64) -> Result<Next, String> {
+        let id = self.workers[w].id.expect("a worker that traced has registered");
+        match self.scheduler.submit(id, b, digest_of(b)) {
+            Verdict::Merge => {
+                *self.merged.entry(b).or_default() += 1;
+                self.sum += b + 1;
+            }
+            Verdict::Duplicate => {}
+            Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
+            Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
+        }
+        Ok(Next::Check)
+    }
+
+    /// Runs events until the job is done or the queue runs dry.
+    fn run_events(&mut self) -> Result<(), String> {
+        let mut steps = 0;
+        while let Some(Reverse((now, _, event))) = self.queue.pop() {
+            steps += 1;
+            if steps > 200_000 || now > 10_000_000 {
+                return Err(format!("no progress: {:?}", self.scheduler.counts()));
+            }
+            let next = match event {
+                Event::Poll(w) => self.poll(w, now)?,
+                Event::Finish(w, b) => self.finish(w, b, now),
+                Event::Arrive(w, b) => self.arrive(w, b)?,
+            };
+            if matches!(next, Next::Skip) {
+                continue;
+            }
+            if self.scheduler.is_done() {
+                break;
+            }
+            // Keep one worker alive so the job can finish: worker 0 never crashes; if every
+            // worker stopped polling, a late joiner arrives.
+            if self.queue.is_empty() {
+                self.workers.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false });
+                let w = self.workers.len() - 1;
+                self.push(now + 100, Event::Poll(w));
+            }
+        }
+        Ok(())
+    }
+
+    /// The invariants at the end of a schedule.
+    fn check(mut self) -> Result<(), String> {
+        let scheduler = &mut self.scheduler;
+        if !scheduler.is_done() {
+            return Err(format!("not done: {:?}", scheduler.counts()));
+        }
+        if let Some(why) = scheduler.failure() {
+            return Err(format!("failed: {why}"));
+        }
+        let batches = self.batches;
+        for b in 0..batches as u64 {
+            if self.merged.get(&b) != Some(&1) {
+                return Err(format!("batch {b} merged {:?} times", self.merged.get(&b)));
+            }
+        }
+        let expected: u64 = (1..=batches as u64).sum();
+        if self.sum != expected {
+            return Err(format!("sum {} != {expected}", self.sum));
+        }
+        let id = scheduler.register(0).unwrap();
+        let grant = scheduler.lease(id, 1, &[], u64::MAX / 2).unwrap();
+        if !grant.done || !grant.batches.is_empty() {
+            return Err("a finished job still leases work".into());
+        }
+        Ok(())
+    }
+}
+
+/// Runs one schedule and checks its invariants.
 fn run(seed: u64) -> Result<(), String> {
-    let mut rng = Rng(seed);
-    let batches = 1 + rng.below(40) as usize;
-    let workers = 1 + rng.below(6) as usize;
-    let lease = 1_000;
-    let config = Config {
-        lease_millis: lease,
-        max_attempts: 10_000,
-        max_holders: 2,
-        max_batches_per_worker: 1 + rng.below(3) as usize,
-        max_workers: 64,
-        speculate_after_millis: rng.below(2 * lease),
-    };
-    let mut scheduler = Scheduler::new(batches, config);
-    let mut sim: Vec<SimWorker> = (0..workers)
-        .map(|w| SimWorker { id: None, tracing: vec![], crashed: false, stalls: w > 0 && rng.chance(30) })
-        .collect();
-    let mut queue: BinaryHeap<Reverse<(u64, u64, Event)>> = BinaryHeap::new();
-    let mut seq = 0u64;
-    let mut push = |queue: &mut BinaryHeap<Reverse<(u64, u64, Event)>>, at: u64, e: Event| {
-        seq += 1;
-        queue.push(Reverse((at, seq, e)));
-    };
-    for w in 0..workers {
-        let join = if w == 0 { 0 } else { rng.below(5_000) };
-        push(&mut queue, join, Event::Poll(w));
-    }
-    let mut merged: BTreeMap<u64, u32> = BTreeMap::new();
-    let mut sum: u64 = 0;
-    let mut steps = 0;
-    while let Some(Reverse((now, _, event))) = queue.pop() {
-        steps += 1;
-        if steps > 200_000 || now > 10_000_000 {
-            return Err(format!("no progress: {:?}", scheduler.counts()));
-        }
-        match event {
-            Event::Poll(w) => {
-                if sim[w].crashed {
-                    continue;
-                }
-                if w > 0 && rng.chance(2) {
-                    sim[w].crashed = true; // a crash: its leases must expire
-                    continue;
-                }
-                let id = match sim[w].id {
-                    Some(id) => id,
-                    None => {
-                        let id = scheduler.register(now).map_err(|e| e.to_string())?;
-                        sim[w].id = Some(id);
-                        id
-                    }
-                };
-                let working = sim[w].tracing.clone();
-                let grant = scheduler.lease(id, 1 + rng.below(2) as usize, &working, now).map_err(|e| e.to_string())?;
-                if grant.done {
-                    continue; // the worker exits
-                }
-                sim[w].tracing.retain(|b| !grant.cancelled.contains(b));
-                if rng.chance(10) {
-                    // The reply is lost: the lease exists but the worker never hears of it.
-                } else {
-                    for b in grant.batches {
-                        sim[w].tracing.push(b);
-                        let stall = if sim[w].stalls && rng.chance(40) { 3 * lease } else { 0 };
-                        push(&mut queue, now + 50 + rng.below(800) + stall, Event::Finish(w, b));
-                    }
-                }
-                // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
-                let gap = if sim[w].stalls && rng.chance(20) { 2 * lease } else { 200 + rng.below(200) };
-                push(&mut queue, now + gap, Event::Poll(w));
-            }
-            Event::Finish(w, b) => {
-                if sim[w].crashed {
-                    continue;
-                }
-                sim[w].tracing.retain(|x| *x != b);
-                if rng.chance(10) {
-                    continue; // the result is lost on the way
-                }
-                push(&mut queue, now + rng.below(300), Event::Arrive(w, b));
-                if rng.chance(10) {
-                    push(&mut queue, now + rng.below(3_000), Event::Arrive(w, b));
-                    // retried / duplicated
-                }
-            }
-            Event::Arrive(w, b) => {
-                let id = sim[w].id.expect("a worker that traced has registered");
-                match scheduler.submit(id, b, digest_of(b)) {
-                    Verdict::Merge => {
-                        *merged.entry(b).or_default() += 1;
-                        sum += b + 1;
-                    }
-                    Verdict::Duplicate => {}
-                    Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
-                    Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
-                }
-            }
-        }
-        if scheduler.is_done() {
-            break;
-        }
-        // Keep one worker alive so the job can finish: worker 0 never crashes; if every
-        // worker stopped polling, a late joiner arrives.
-        if queue.is_empty() {
-            sim.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false });
-            let w = sim.len() - 1;
-            push(&mut queue, now + 100, Event::Poll(w));
-        }
-    }
-    if !scheduler.is_done() {
-        return Err(format!("not done: {:?}", scheduler.counts()));
-    }
-    if let Some(why) = scheduler.failure() {
-        return Err(format!("failed: {why}"));
-    }
-    for b in 0..batches as u64 {
-        if merged.get(&b) != Some(&1) {
-            return Err(format!("batch {b} merged {:?} times", merged.get(&b)));
-        }
-    }
-    let expected: u64 = (1..=batches as u64).sum();
-    if sum != expected {
-        return Err(format!("sum {sum} != {expected}"));
-    }
-    let id = scheduler.register(0).unwrap();
-    let grant = scheduler.lease(id, 1, &[], u64::MAX / 2).unwrap();
-    if !grant.done || !grant.batches.is_empty() {
-        return Err("a finished job still leases work".into());
-    }
-    Ok(())
+    let mut sim = Sim::new(seed);
+    sim.run_events()?;
+    sim.check()
 }
 
 #[test]

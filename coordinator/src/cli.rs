@@ -28,35 +28,11 @@ enum Command {
     /// Coordinate a cluster: serve the job's batches to `relight-worker`s, then write the outputs.
     Serve(ServeArgs),
     /// Accuracy against speed: sweep renders, measure MSE against a reference, write charts.
-    Study(StudyArgs),
+    #[cfg(feature = "study")]
+    Study(crate::study::StudyArgs),
     /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
-    Bench(BenchArgs),
-}
-
-#[derive(clap::Args, Debug)]
-struct BenchArgs {
-    /// The job whose scene and light to use.
-    job: PathBuf,
-    /// Where to write the triangles and rays.
-    #[arg(long, default_value = "bench")]
-    out: PathBuf,
-    /// Number of rays of each kind.
-    #[arg(long, default_value_t = 1_000_000)]
-    rays: usize,
-}
-
-#[derive(clap::Args, Debug)]
-struct StudyArgs {
-    /// The study file (TOML).
-    study: PathBuf,
-    /// Output folder for points.csv/json, summary.json, report.md and the charts.
-    #[arg(long, default_value = "study")]
-    out: PathBuf,
-    /// Threads (default: all cores).
-    #[arg(long)]
-    threads: Option<usize>,
-    #[arg(long)]
-    quiet: bool,
+    #[cfg(feature = "study")]
+    Bench(crate::study::BenchArgs),
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -149,27 +125,32 @@ impl From<relight_engine::InputError> for Failure {
     }
 }
 
+impl Failure {
+    /// The exit code: 2 for bad input, 1 for anything else.
+    pub fn code(&self) -> i32 {
+        match self {
+            Failure::Input(_) => 2,
+            Failure::Other(_) => 1,
+        }
+    }
+}
+
 pub fn main() -> i32 {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
-        Command::Bench(args) => run_bench(args),
-        Command::Study(args) => {
-            let threads =
-                args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            relight_study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
-        }
+        #[cfg(feature = "study")]
+        Command::Bench(args) => crate::study::run_bench(args),
+        #[cfg(feature = "study")]
+        Command::Study(args) => crate::study::run_study(args),
     };
     match result {
         Ok(()) => 0,
-        Err(Failure::Input(message)) => {
+        Err(failure) => {
+            let (Failure::Input(message) | Failure::Other(message)) = &failure;
             eprintln!("error: {message}");
-            2
-        }
-        Err(Failure::Other(message)) => {
-            eprintln!("error: {message}");
-            1
+            failure.code()
         }
     }
 }
@@ -186,7 +167,9 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
 }
 
 /// The scene and renderer of a job, with load and BVH timings.
-fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
+pub(crate) fn build(
+    args: &JobArgs,
+) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
     let start = Instant::now();
     let (bundle, job) = load_job(args)?;
     let scene = bundle.scene(&job)?;
@@ -452,20 +435,4 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
     }
     summary.mixture_overlap = overlap;
     summary.predicted_reuse_gain = gain;
-}
-
-fn run_bench(args: BenchArgs) -> Result<(), Failure> {
-    let job_args = JobArgs {
-        job: Some(args.job.clone()),
-        out: args.out.clone(),
-        method: None,
-        paths: None,
-        seed: None,
-        quiet: true,
-        json: true,
-    };
-    let (_, _, renderer, _) = build(&job_args)?;
-    let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
-    println!("{}", serde_json::to_string(&report).expect("serialises"));
-    Ok(())
 }

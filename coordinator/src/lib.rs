@@ -7,8 +7,12 @@
 //! (`relight_cluster`: `relight serve`, `--local-workers`) and the studies and bench
 //! (`relight_study`).
 //!
-//! - [`cli`]: argument parsing and the commands.
+//! - [`cli`]: argument parsing, exit codes and the commands `render` and `serve`.
 //! - [`progress`]: the progress bar.
+//! - `study`: the commands `study` and `bench` (feature `study`, on by default; a coordinator
+//!   deployment builds without it, and so without plotters).
 
 pub mod cli;
 pub mod progress;
+#[cfg(feature = "study")]
+pub mod study;

@@ -1,4 +1,5 @@
-# relight: coordinator (`relight`) and worker (`relight-worker`) in one small image.
+# relight: coordinator (`relight`) and worker (`relight-worker`) in one small image, built
+# without the `study` feature (`relight study` and `relight bench`, and plotters with them).
 # Build from the repository root:  docker build -f deploy/docker/Dockerfile -t relight .
 # syntax=docker/dockerfile:1
 
@@ -23,12 +24,12 @@ RUN for c in worker/engine worker coordinator/output coordinator/cluster coordin
  && echo 'fn main() {}' > worker/src/main.rs \
  && echo 'fn main() {}' > coordinator/src/main.rs \
  && for t in $(sed -n 's/^path = "\(.*\)"/\1/p' tests/Cargo.toml); do touch "tests/$t"; done \
- && cargo build --release --locked -p relight -p relight-worker
+ && cargo build --release --locked --no-default-features -p relight -p relight-worker
 # 2. The sources (touched, so that cargo rebuilds the crates the empty stubs stood for).
 COPY . .
 RUN touch proto/src/lib.rs worker/engine/src/lib.rs worker/src/lib.rs worker/src/main.rs coordinator/output/src/lib.rs \
       coordinator/cluster/src/lib.rs coordinator/study/src/lib.rs coordinator/src/lib.rs coordinator/src/main.rs \
- && cargo build --release --locked -p relight -p relight-worker
+ && cargo build --release --locked --no-default-features -p relight -p relight-worker
 
 FROM debian:bookworm-slim
 RUN useradd --system --uid 10001 --home-dir /work --create-home relight

@@ -14,13 +14,17 @@
 //! full reuse vs classical on long animations. Equal-error speed-up of reuse over classical for
 //! frame k: `(MSE_c T_c) / (MSE_r T_r)` from renders of the same N (MSE x T does not depend on N).
 //!
+//! - `report.rs`: the outputs: points, charts, `summary.json`, `report.md`.
 //! - [`charts`]: the SVG/PNG charts (plotters and its font live only in this crate).
 //! - [`bench`]: `relight bench`, ray throughput with fixed rays and the walks' own rays.
+//!
+//! Failures are [`Failure`]s: bad input (the study file, its job or scene: exit code 2 in the
+//! CLI) or anything else (an output that cannot be written, a render that fails: exit code 1).
 
 pub mod bench;
 pub mod charts;
+mod report;
 
-use crate::charts::{write_chart, Chart, Series};
 use relight_engine::light::{Light, LightPose};
 use relight_engine::scene::Scene;
 use relight_engine::{reference, Bundle, Method, Renderer, Settings, WalkMode};
@@ -32,7 +36,7 @@ use std::time::Instant;
 #[serde(deny_unknown_fields)]
 struct StudyFile {
     job: String,
-    reference: String,
+    reference: ReferenceKind,
     #[serde(default = "default_ref_paths")]
     reference_paths: u64,
     #[serde(default = "default_ref_runs")]
@@ -52,6 +56,25 @@ struct StudyFile {
     spreads: Vec<f64>,
     #[serde(default)]
     long: Option<LongFile>,
+}
+
+/// How a study's reference is computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum ReferenceKind {
+    /// The deterministic form-factor solve (convex scenes, discrete walk).
+    Solve,
+    /// The mean of `reference_runs` high-sample reuse renders.
+    Converged,
+}
+
+impl ReferenceKind {
+    fn name(self) -> &'static str {
+        match self {
+            ReferenceKind::Solve => "solve",
+            ReferenceKind::Converged => "converged",
+        }
+    }
 }
 
 #[derive(Deserialize)]
@@ -116,25 +139,69 @@ struct Reference {
     variance: f64,
 }
 
+/// Why a study stopped.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Failure {
+    /// The study file, its job or its scene is wrong (the message names the file and line or key).
+    Input(String),
+    /// Anything else: an output that cannot be written, a render that failed.
+    Other(String),
+}
+
+impl std::fmt::Display for Failure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Failure::Input(message) | Failure::Other(message) => f.write_str(message),
+        }
+    }
+}
+
+impl From<relight_engine::InputError> for Failure {
+    fn from(e: relight_engine::InputError) -> Failure {
+        Failure::Input(e.to_string())
+    }
+}
+
 fn err(path: &Path, m: impl std::fmt::Display) -> String {
     format!("{}: {m}", path.display())
 }
 
-pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result<(), String> {
-    let text = std::fs::read_to_string(study_path).map_err(|e| err(study_path, format!("cannot read: {e}")))?;
-    let file: StudyFile = toml::from_str(&text).map_err(|e| err(study_path, e.message().trim()))?;
+/// Runs the study of `study_path`, writing its outputs into `out`.
+pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result<(), Failure> {
+    let (file, mut study) = load(study_path, out, threads)?;
+    let bar = progress_bar(renders(&file), quiet);
+    let say = |m: String| announce(bar.as_ref(), m);
+    say(format!("reference ({})", file.reference.name()));
+    let base = study.light.clone();
+    let reference = study.reference(&file, &base)?;
+    study.log.push(study.reference_note(&file, &reference));
+    study.sweep(&file, &base, &reference, &say)?;
+    study.sweep_n(&file, &base, &reference, &say)?;
+    study.sweep_spread(&file, &base, &say)?;
+    study.sweep_long(&file, &base, &say)?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    study.write(&file)
+}
+
+/// Reads the study file, its job and scene, and creates the output folder.
+fn load(study_path: &Path, out: &Path, threads: usize) -> Result<(StudyFile, Study), Failure> {
+    let input = |m: String| Failure::Input(err(study_path, m));
+    let text = std::fs::read_to_string(study_path).map_err(|e| input(format!("cannot read: {e}")))?;
+    let file: StudyFile = toml::from_str(&text).map_err(|e| input(e.message().trim().to_string()))?;
     let job_path = study_path.parent().unwrap_or(Path::new(".")).join(&file.job);
-    let bundle = Bundle::load(&job_path).map_err(|e| e.to_string())?;
-    let job = bundle.job().map_err(|e| e.to_string())?;
-    let scene = bundle.scene(&job).map_err(|e| e.to_string())?;
-    std::fs::create_dir_all(out).map_err(|e| err(out, format!("cannot create: {e}")))?;
-    if file.reference == "solve" && job.walk != WalkMode::Discrete {
-        return Err(err(
+    let bundle = Bundle::load(&job_path)?;
+    let job = bundle.job()?;
+    let scene = bundle.scene(&job)?;
+    if file.reference == ReferenceKind::Solve && job.walk != WalkMode::Discrete {
+        return Err(Failure::Input(err(
             &job_path,
             "reference = \"solve\" needs walk = \"discrete\" (the solve is the discrete walk's limit)",
-        ));
+        )));
     }
-    let mut study = Study {
+    std::fs::create_dir_all(out).map_err(|e| Failure::Other(err(out, format!("cannot create: {e}"))))?;
+    let study = Study {
         scene,
         light: job.light.clone(),
         walk: job.walk,
@@ -146,11 +213,19 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
         classical_factor: file.classical_paths_factor.max(1),
         rows: Default::default(),
     };
-    let renders = 2 * file.paths.len() * file.seeds.len()
+    Ok((file, study))
+}
+
+/// Renders a study makes, for its progress bar.
+fn renders(file: &StudyFile) -> usize {
+    2 * file.paths.len() * file.seeds.len()
         + 2 * file.n_values.len()
         + 2 * file.spreads.len()
-        + file.long.as_ref().map_or(0, |l| 3 * l.frames.len());
-    let bar = (!quiet).then(|| {
+        + file.long.as_ref().map_or(0, |l| 3 * l.frames.len())
+}
+
+fn progress_bar(renders: usize, quiet: bool) -> Option<indicatif::ProgressBar> {
+    (!quiet).then(|| {
         let bar = indicatif::ProgressBar::new(renders as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template(
@@ -160,92 +235,28 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
         );
         bar.enable_steady_tick(std::time::Duration::from_millis(200));
         bar
-    });
-    // Announces the next render and counts the previous one done.
-    let say = |bar: &Option<indicatif::ProgressBar>, m: String| {
-        if let Some(b) = bar {
-            if !m.starts_with("reference") {
-                b.inc(1);
-            }
-            b.set_message(m);
-        }
-    };
-    say(&bar, format!("reference ({})", file.reference));
-    let base = study.light.clone();
-    let reference = study.reference(&file, &base)?;
-    study.log.push(match study.rows.get() {
-        Some(rows) => format!(
-            "reference: deterministic form-factor solve; quadrature accuracy: form-factor rows sum to 1 within {rows:.1e} (closed room)"
-        ),
-        None => format!(
-            "reference: mean of {} reuse renders of N = {} per position; RMS of its own error {:.3e} W/m^2 (subtracted from every MSE)",
-            file.reference_runs.max(2),
-            file.reference_paths,
-            reference.variance.sqrt()
-        ),
-    });
-    // 1 and 2: the sweep over N.
-    for &paths in &file.paths {
-        for &seed in &file.seeds {
-            for method in [Method::Classical, Method::Reuse] {
-                let n_paths = if method == Method::Classical { paths * study.classical_factor } else { paths };
-                say(&bar, format!("sweep: {} N={n_paths} seed={seed}", method.name()));
-                let p = study.measure("sweep", &base, method, None, n_paths, seed, 0.0, &reference)?;
-                study.points.push(p);
-            }
-        }
-    }
-    // 3: n.
-    let middle = *file.paths.get(file.paths.len() / 2).unwrap_or(&1000);
-    for &n in &file.n_values {
-        let n = n.min(base.poses.len()).max(1);
-        let light = base.first(n);
-        let sub =
-            Reference { b: reference.b[..n * study.scene.patches.len() * 3].to_vec(), variance: reference.variance };
-        for method in [Method::Classical, Method::Reuse] {
-            say(&bar, format!("n = {n}: {}", method.name()));
-            let p = study.measure("n", &light, method, None, middle, 1, 0.0, &sub)?;
-            study.points.push(p);
-        }
-    }
-    // 4: spread (needs a reference per set of positions: solve only).
-    if !file.spreads.is_empty() && file.reference != "solve" {
-        study
-            .log
-            .push("spread sweep skipped: it needs reference = \"solve\" (one reference per set of positions)".into());
-    } else {
-        for &spread in &file.spreads {
-            let light = spread_light(&base, spread);
-            let r = study.solve_reference(&light);
-            for method in [Method::Classical, Method::Reuse] {
-                say(&bar, format!("spread x{spread}: {}", method.name()));
-                let p = study.measure("spread", &light, method, None, middle, 1, spread, &r)?;
-                study.points.push(p);
-            }
-        }
-    }
-    // 5: long animations.
-    if let Some(long) = &file.long {
-        if file.reference != "solve" {
-            study.log.push("long-animation sweep skipped: it needs reference = \"solve\"".into());
-        } else {
-            for &n in &long.frames {
-                let light = line_light(&base.poses[0], long.from, long.to, n);
-                let r = study.solve_reference(&light);
-                for (method, window) in
-                    [(Method::Classical, None), (Method::Reuse, None), (Method::Reuse, Some(long.window))]
-                {
-                    say(&bar, format!("long n = {n}: {} {window:?}", method.name()));
-                    let p = study.measure("long", &light, method, window, long.paths, 1, 0.0, &r)?;
-                    study.points.push(p);
-                }
-            }
-        }
-    }
+    })
+}
+
+/// Announces the next render and counts the previous one done.
+fn announce(bar: Option<&indicatif::ProgressBar>, m: String) {
     if let Some(b) = bar {
-        b.finish_and_clear();
+        if !m.starts_with("reference") {
+            b.inc(1);
+        }
+        b.set_message(m);
     }
-    study.write(&file)
+}
+
+/// One render of a study: which experiment, light, method and sample count.
+struct Case<'a> {
+    experiment: &'static str,
+    light: &'a Light,
+    method: Method,
+    window: Option<u32>,
+    paths: u64,
+    seed: u64,
+    spread: f64,
 }
 
 /// Positions scaled about their centroid by `spread` (1 = as in the job).
@@ -283,8 +294,9 @@ impl Study {
         Renderer::new(self.scene.clone(), light.clone(), settings)
     }
 
-    fn trace(&self, r: &Renderer) -> Result<(relight_engine::Partial, f64), String> {
+    fn trace(&self, r: &Renderer) -> Result<(relight_engine::Partial, f64), Failure> {
         relight_engine::render::trace_all(r, self.threads, r.total_paths().max(1), &relight_engine::Progress::default())
+            .map_err(Failure::Other)
     }
 
     fn radiosity64(r: &Renderer, partial: &relight_engine::Partial) -> Vec<f64> {
@@ -296,10 +308,10 @@ impl Study {
             .collect()
     }
 
-    fn reference(&self, file: &StudyFile, light: &Light) -> Result<Reference, String> {
-        match file.reference.as_str() {
-            "solve" => Ok(self.solve_reference(light)),
-            "converged" => {
+    fn reference(&self, file: &StudyFile, light: &Light) -> Result<Reference, Failure> {
+        match file.reference {
+            ReferenceKind::Solve => Ok(self.solve_reference(light)),
+            ReferenceKind::Converged => {
                 let runs = file.reference_runs.max(2);
                 let mut estimates = Vec::new();
                 for run in 0..runs {
@@ -318,8 +330,123 @@ impl Study {
                 }
                 Ok(Reference { b: mean, variance: variance / len as f64 })
             }
-            other => Err(format!("reference = \"{other}\": use \"solve\" or \"converged\"")),
         }
+    }
+
+    /// The report's line on how the reference was made and how accurate it is.
+    fn reference_note(&self, file: &StudyFile, reference: &Reference) -> String {
+        match self.rows.get() {
+            Some(rows) => format!(
+                "reference: deterministic form-factor solve; quadrature accuracy: form-factor rows sum to 1 within {rows:.1e} (closed room)"
+            ),
+            None => format!(
+                "reference: mean of {} reuse renders of N = {} per position; RMS of its own error {:.3e} W/m^2 (subtracted from every MSE)",
+                file.reference_runs.max(2),
+                file.reference_paths,
+                reference.variance.sqrt()
+            ),
+        }
+    }
+
+    /// Renders `case` and keeps its measured point.
+    fn record(&mut self, case: Case, reference: &Reference) -> Result<(), Failure> {
+        let point = self.measure(case, reference)?;
+        self.points.push(point);
+        Ok(())
+    }
+
+    /// Charts 1 and 2: both methods over the file's N and seeds.
+    fn sweep(
+        &mut self,
+        file: &StudyFile,
+        base: &Light,
+        reference: &Reference,
+        say: &dyn Fn(String),
+    ) -> Result<(), Failure> {
+        for &paths in &file.paths {
+            for &seed in &file.seeds {
+                for method in [Method::Classical, Method::Reuse] {
+                    let paths = if method == Method::Classical { paths * self.classical_factor } else { paths };
+                    say(format!("sweep: {} N={paths} seed={seed}", method.name()));
+                    let case =
+                        Case { experiment: "sweep", light: base, method, window: None, paths, seed, spread: 0.0 };
+                    self.record(case, reference)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The middle of the file's N, for the sweeps over n, spread and long animations.
+    fn middle_paths(file: &StudyFile) -> u64 {
+        *file.paths.get(file.paths.len() / 2).unwrap_or(&1000)
+    }
+
+    /// Chart 3: the first n positions of the job, for each n of the file.
+    fn sweep_n(
+        &mut self,
+        file: &StudyFile,
+        base: &Light,
+        reference: &Reference,
+        say: &dyn Fn(String),
+    ) -> Result<(), Failure> {
+        let paths = Self::middle_paths(file);
+        for &n in &file.n_values {
+            let n = n.min(base.poses.len()).max(1);
+            let light = base.first(n);
+            let sub =
+                Reference { b: reference.b[..n * self.scene.patches.len() * 3].to_vec(), variance: reference.variance };
+            for method in [Method::Classical, Method::Reuse] {
+                say(format!("n = {n}: {}", method.name()));
+                let case = Case { experiment: "n", light: &light, method, window: None, paths, seed: 1, spread: 0.0 };
+                self.record(case, &sub)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Chart 4: the positions spread about their centre (needs a reference per set of positions:
+    /// solve only).
+    fn sweep_spread(&mut self, file: &StudyFile, base: &Light, say: &dyn Fn(String)) -> Result<(), Failure> {
+        if !file.spreads.is_empty() && file.reference != ReferenceKind::Solve {
+            self.log.push(
+                "spread sweep skipped: it needs reference = \"solve\" (one reference per set of positions)".into(),
+            );
+            return Ok(());
+        }
+        let paths = Self::middle_paths(file);
+        for &spread in &file.spreads {
+            let light = spread_light(base, spread);
+            let r = self.solve_reference(&light);
+            for method in [Method::Classical, Method::Reuse] {
+                say(format!("spread x{spread}: {}", method.name()));
+                let case = Case { experiment: "spread", light: &light, method, window: None, paths, seed: 1, spread };
+                self.record(case, &r)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Chart 5: long animations along a line, classical, full and windowed reuse (solve only).
+    fn sweep_long(&mut self, file: &StudyFile, base: &Light, say: &dyn Fn(String)) -> Result<(), Failure> {
+        let Some(long) = &file.long else { return Ok(()) };
+        if file.reference != ReferenceKind::Solve {
+            self.log.push("long-animation sweep skipped: it needs reference = \"solve\"".into());
+            return Ok(());
+        }
+        for &n in &long.frames {
+            let light = line_light(&base.poses[0], long.from, long.to, n);
+            let r = self.solve_reference(&light);
+            for (method, window) in
+                [(Method::Classical, None), (Method::Reuse, None), (Method::Reuse, Some(long.window))]
+            {
+                say(format!("long n = {n}: {} {window:?}", method.name()));
+                let case =
+                    Case { experiment: "long", light: &light, method, window, paths: long.paths, seed: 1, spread: 0.0 };
+                self.record(case, &r)?;
+            }
+        }
+        Ok(())
     }
 
     fn solve_reference(&self, light: &Light) -> Reference {
@@ -341,18 +468,8 @@ impl Study {
         Reference { b, variance: 0.0 }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn measure(
-        &self,
-        experiment: &str,
-        light: &Light,
-        method: Method,
-        window: Option<u32>,
-        paths: u64,
-        seed: u64,
-        spread: f64,
-        reference: &Reference,
-    ) -> Result<Point, String> {
+    fn measure(&self, case: Case, reference: &Reference) -> Result<Point, Failure> {
+        let Case { experiment, light, method, window, paths, seed, spread } = case;
         let r = self.renderer(light, method, window, paths, seed);
         let start = Instant::now();
         let (partial, _) = self.trace(&r)?;
@@ -421,240 +538,4 @@ impl Study {
         let values: Vec<f64> = (0..n).filter_map(|k| self.speedup(experiment, select, k, window)).collect();
         (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
     }
-
-    fn write(&self, file: &StudyFile) -> Result<(), String> {
-        let out = &self.out;
-        let json = serde_json::to_string_pretty(&self.points).expect("points serialise");
-        std::fs::write(out.join("points.json"), json).map_err(|e| err(out, e))?;
-        let mut csv = String::from(
-            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow\n",
-        );
-        for p in &self.points {
-            for (k, m) in p.mse.iter().enumerate() {
-                csv.push_str(&format!(
-                    "{},{},{},{},{},{},{},{},{:e},{},{},{}\n",
-                    p.experiment,
-                    p.method,
-                    p.window.map_or(String::new(), |w| w.to_string()),
-                    p.n,
-                    p.spread,
-                    p.paths,
-                    p.seed,
-                    k + 1,
-                    m,
-                    p.trace_seconds,
-                    p.rays_nearest,
-                    p.rays_shadow
-                ));
-            }
-        }
-        std::fs::write(out.join("points.csv"), csv).map_err(|e| err(out, e))?;
-        let n = self.light.poses.len();
-        let l = self.points.iter().find(|p| p.method == "classical").map_or(1.0, |p| p.mean_path_length);
-        let mut summary = serde_json::Map::new();
-        let mut report = vec!["## Measured".to_string(), String::new()];
-        // Chart 1: time vs MSE for chosen frames.
-        for &frame in &file.frames {
-            let k = frame.saturating_sub(1).min(n - 1);
-            let series = ["classical", "reuse"]
-                .iter()
-                .map(|m| Series {
-                    label: m.to_string(),
-                    points: sorted(
-                        self.points
-                            .iter()
-                            .filter(|p| p.experiment == "sweep" && p.method == *m)
-                            .map(|p| (p.trace_seconds, p.mse[k]))
-                            .collect(),
-                    ),
-                    dashed: false,
-                })
-                .collect();
-            let name = format!("fig1_time_vs_mse_frame{:02}", k + 1);
-            write_chart(
-                &Chart {
-                    title: format!("Time vs MSE, frame {} of {n}", k + 1),
-                    x_label: "trace seconds".into(),
-                    y_label: "MSE of B (W/m^2)^2".into(),
-                    log_x: true,
-                    log_y: true,
-                    series,
-                    markers: vec![],
-                },
-                &out.join(&name),
-            )?;
-            let s = self.speedup("sweep", |_| true, k, None);
-            summary.insert(format!("speedup_frame_{}", k + 1), serde_json::json!(s));
-            report.push(format!(
-                "- Frame {} of {n}: equal-error speed-up of reuse over classical **{}**. ![]({name}.png)",
-                k + 1,
-                fmt(s)
-            ));
-        }
-        // Chart 2: MSE per frame at equal time (scale each method's MSE to 1 s of tracing).
-        let per_frame = |m: &str| -> Vec<(f64, f64)> {
-            let pts: Vec<&Point> = self.points.iter().filter(|p| p.experiment == "sweep" && p.method == m).collect();
-            (0..n)
-                .map(|k| {
-                    let v: Vec<f64> = pts.iter().map(|p| p.mse[k] * p.trace_seconds).collect();
-                    ((k + 1) as f64, v.iter().sum::<f64>() / v.len().max(1) as f64)
-                })
-                .collect()
-        };
-        write_chart(
-            &Chart {
-                title: "MSE per frame at equal time (1 s of tracing)".into(),
-                x_label: "frame".into(),
-                y_label: "MSE x trace seconds".into(),
-                log_x: false,
-                log_y: true,
-                series: vec![
-                    Series { label: "classical".into(), points: per_frame("classical"), dashed: false },
-                    Series { label: "reuse".into(), points: per_frame("reuse"), dashed: false },
-                ],
-                markers: vec![],
-            },
-            &out.join("fig2_mse_per_frame"),
-        )?;
-        let all = self.mean_speedup("sweep", |_| true, n, None);
-        let middle = self.speedup("sweep", |_| true, n / 2, None);
-        let ends = [self.speedup("sweep", |_| true, 0, None), self.speedup("sweep", |_| true, n - 1, None)];
-        let expected = l * n as f64 / (l + n as f64 - 1.0);
-        summary.insert("mean_path_length".into(), serde_json::json!(l));
-        summary.insert("expected_speedup_eq8".into(), serde_json::json!(expected));
-        summary.insert("speedup_mean_over_frames".into(), serde_json::json!(all));
-        summary.insert("speedup_middle_frame".into(), serde_json::json!(middle));
-        summary.insert("speedup_end_frames".into(), serde_json::json!(ends));
-        report.push(format!(
-            "- n = {n}, measured l = {l:.2}: expected speed-up (8) `l n / (l + n - 1)` = **{expected:.2}**; measured equal-error speed-up, mean over frames **{}**, middle frame ({}) **{}**, end frames (1, {n}) **{}** / **{}**. ![](fig2_mse_per_frame.png)",
-            fmt(all), n / 2 + 1, fmt(middle), fmt(ends[0]), fmt(ends[1])
-        ));
-        // Chart 3: speed-up vs n.
-        if !file.n_values.is_empty() {
-            let measured: Vec<(f64, f64)> = file
-                .n_values
-                .iter()
-                .filter_map(|&nn| {
-                    let nn = nn.min(n).max(1);
-                    self.mean_speedup("n", |p| p.n == nn, nn, None).map(|s| (nn as f64, s))
-                })
-                .collect();
-            let theory: Vec<(f64, f64)> =
-                file.n_values.iter().map(|&nn| (nn as f64, l * nn as f64 / (l + nn as f64 - 1.0))).collect();
-            summary.insert("speedup_vs_n".into(), serde_json::json!(measured));
-            write_chart(
-                &Chart {
-                    title: "Equal-error speed-up vs number of positions".into(),
-                    x_label: "n (positions)".into(),
-                    y_label: "speed-up over classical".into(),
-                    log_x: true,
-                    log_y: false,
-                    series: vec![
-                        Series { label: "measured".into(), points: measured.clone(), dashed: false },
-                        Series { label: "(8): l n / (l + n - 1)".into(), points: theory, dashed: true },
-                    ],
-                    markers: vec![],
-                },
-                &out.join("fig3_speedup_vs_n"),
-            )?;
-            report.push(format!("- Speed-up vs n (mean over frames): {} ![](fig3_speedup_vs_n.png)", table(&measured)));
-        }
-        // Chart 4: speed-up vs spread.
-        if self.points.iter().any(|p| p.experiment == "spread") {
-            let measured: Vec<(f64, f64)> = file
-                .spreads
-                .iter()
-                .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, None).map(|v| (s, v)))
-                .collect();
-            let crossing = measured.windows(2).find(|w| w[0].1 >= 1.0 && w[1].1 < 1.0).map(|w| {
-                let t = (w[0].1 - 1.0) / (w[0].1 - w[1].1);
-                w[0].0 * (w[1].0 / w[0].0).powf(t)
-            });
-            summary.insert("speedup_vs_spread".into(), serde_json::json!(measured));
-            summary.insert("reuse_stops_paying_at_spread".into(), serde_json::json!(crossing));
-            let markers = crossing.map(|c| vec![(c, format!("reuse stops paying (x{c:.1})"))]).unwrap_or_default();
-            write_chart(
-                &Chart {
-                    title: "Speed-up vs spread of the light positions".into(),
-                    x_label: "spread (x the job's positions about their centre)".into(),
-                    y_label: "speed-up over classical".into(),
-                    log_x: true,
-                    log_y: true,
-                    series: vec![
-                        Series { label: "reuse".into(), points: measured.clone(), dashed: false },
-                        Series {
-                            label: "break-even".into(),
-                            points: measured.iter().map(|(x, _)| (*x, 1.0)).collect(),
-                            dashed: true,
-                        },
-                    ],
-                    markers,
-                },
-                &out.join("fig4_speedup_vs_spread"),
-            )?;
-            report.push(format!(
-                "- Speed-up vs spread: {}; reuse stops paying at spread x{}. ![](fig4_speedup_vs_spread.png)",
-                table(&measured),
-                crossing.map_or("(not reached)".into(), |c| format!("{c:.2}"))
-            ));
-        }
-        // Chart 5: long animations.
-        if let Some(long) = &file.long {
-            let series_for = |window: Option<u32>, label: &str| Series {
-                label: label.into(),
-                points: long
-                    .frames
-                    .iter()
-                    .filter_map(|&nn| self.mean_speedup("long", |p| p.n == nn, nn, window).map(|s| (nn as f64, s)))
-                    .collect(),
-                dashed: false,
-            };
-            let full = series_for(None, "full reuse");
-            let windowed = series_for(Some(long.window), &format!("windowed reuse (W = {})", long.window));
-            summary.insert("long_full".into(), serde_json::json!(full.points));
-            summary.insert("long_windowed".into(), serde_json::json!(windowed.points));
-            report.push(format!(
-                "- Long animations, speed-up over classical: full reuse {}, windowed (W = {}) {}. ![](fig5_windowed.png)",
-                table(&full.points),
-                long.window,
-                table(&windowed.points)
-            ));
-            let classical = Series {
-                label: "classical".into(),
-                points: long.frames.iter().map(|&nn| (nn as f64, 1.0)).collect(),
-                dashed: true,
-            };
-            write_chart(
-                &Chart {
-                    title: "Long animations: windowed vs full reuse vs classical".into(),
-                    x_label: "n (frames)".into(),
-                    y_label: "speed-up over classical".into(),
-                    log_x: true,
-                    log_y: true,
-                    series: vec![full, windowed, classical],
-                    markers: vec![],
-                },
-                &out.join("fig5_windowed"),
-            )?;
-        }
-        report.push(String::new());
-        report.extend(self.log.iter().map(|l| format!("- {l}")));
-        std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serialises"))
-            .map_err(|e| err(out, e))?;
-        std::fs::write(out.join("report.md"), report.join("\n") + "\n").map_err(|e| err(out, e))?;
-        Ok(())
-    }
-}
-
-fn sorted(mut points: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
-    points.sort_by(|a, b| a.0.total_cmp(&b.0));
-    points
-}
-
-fn fmt(v: Option<f64>) -> String {
-    v.map_or("n/a".into(), |v| format!("{v:.2}"))
-}
-
-fn table(points: &[(f64, f64)]) -> String {
-    points.iter().map(|(x, y)| format!("{x}: {y:.2}")).collect::<Vec<_>>().join(", ")
 }

@@ -116,7 +116,9 @@ impl Partial {
     /// Converts a deposit (units of `Phi_ref / N`, in `[0, 1]`) to fixed point.
     #[inline(always)]
     pub fn quantise(deposit: f64) -> u64 {
-        debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
+        // Not asserted per deposit (this is the walk's innermost step): a value outside [0, 1]
+        // saturates below, deterministically, and the coordinator bounds every result's sums
+        // (`check_plausible` in relight-cluster's service).
         let scaled = deposit * SCALE;
         // `scaled.round() as u64` (half away from zero) without libm's call and with the
         // one-instruction signed conversions: on [0, 2^53) the integer part converts exactly and
@@ -228,7 +230,7 @@ impl Partial {
 
 /// Adds `theirs` to `mine` value by value (the same length); returns whether any carried out.
 pub(crate) fn add_values(mine: &mut [u64], theirs: &[u64]) -> bool {
-    debug_assert_eq!(mine.len(), theirs.len());
+    assert_eq!(mine.len(), theirs.len(), "values added to values of another shape");
     mine.iter_mut().zip(theirs).fold(false, |carried, (a, b)| {
         let (sum, carry) = a.overflowing_add(*b);
         *a = sum;
@@ -246,8 +248,8 @@ pub(crate) fn prefetch_values(values: &[u64], run: std::ops::Range<usize>) {
     const LINE: usize = 64;
     let base = values.as_ptr();
     // A run no longer than a line (one frame's three values) spans one line or two: its ends
-    // name them. The loop below would branch on which, at random for a classical deposit
-    // (callgrind's branch simulation: 0.77 mispredicts per classical ray, the walk's largest).
+    // name them. The loop below would branch on which, at random for a classical deposit: the
+    // walk's worst-predicted branch (`docs/engine-notes.md#prefetch`).
     if run.end - run.start <= LINE / std::mem::size_of::<u64>() {
         crate::simd::prefetch(base.wrapping_add(run.start) as *const u8);
         crate::simd::prefetch(base.wrapping_add(run.end - 1) as *const u8);
@@ -435,7 +437,7 @@ mod tests {
     /// ties at half a unit, values near the fast path's bounds, negatives, NaN and infinities.
     #[test]
     fn avx_deposits_equal_scalar_ones() {
-        if !crate::simd::avx_available() {
+        if !crate::simd::avx_or_report_skip("avx_deposits_equal_scalar_ones") {
             return;
         }
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
@@ -502,7 +504,7 @@ mod tests {
     /// throughputs that move the product off the grid.
     #[test]
     fn avx_rounding_edges_equal_scalar_ones() {
-        if !crate::simd::avx_available() {
+        if !crate::simd::avx_or_report_skip("avx_rounding_edges_equal_scalar_ones") {
             return;
         }
         let around = |x: f64| (0..9u64).map(move |k| f64::from_bits(x.to_bits() + k - 4));

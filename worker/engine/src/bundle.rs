@@ -118,11 +118,6 @@ impl Bundle {
         }
         h.finalize().into()
     }
-
-    /// Total size of the texts, bytes.
-    pub fn size(&self) -> usize {
-        self.job_text.len() + self.files.values().map(String::len).sum::<usize>()
-    }
 }
 
 /// Builds the renderer for `job` (already parsed from `bundle`, possibly with overrides).

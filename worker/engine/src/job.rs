@@ -209,12 +209,6 @@ fn default_shading() -> Shading {
 }
 
 impl Job {
-    /// Reads and validates a job file.
-    pub fn load(path: &Path) -> Result<Job> {
-        let text = crate::obj::read_text(path)?;
-        Job::parse(path, &text)
-    }
-
     /// Parses job text; `path` names it in errors and anchors the scene path.
     pub fn parse(path: &Path, text: &str) -> Result<Job> {
         let file: JobFile = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
@@ -268,11 +262,6 @@ impl Job {
             self.seed = seed;
         }
         Ok(())
-    }
-
-    /// Number of frames (light positions), `n`.
-    pub fn frames(&self) -> usize {
-        self.light.poses.len()
     }
 }
 

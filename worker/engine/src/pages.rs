@@ -7,10 +7,8 @@
 //! nothing on other systems or where the kernel declines.
 //!
 //! The price: a huge page is resident whole once any byte of it is written, so a sparse array
-//! (a small batch's accumulators over many patches) takes more memory. Measured on the 250-frame,
-//! 107k-patch windowed job of `docs/performance.md` (batches of 200 ids): worker peak 203 MiB with
-//! the hint on every partial, 161 MiB with it only on partials with as many paths as 4 KiB pages,
-//! but trace time 10.1-12.3 s against 14.4-15.8 s (three alternating pairs): every partial keeps it.
+//! (a small batch's accumulators over many patches) takes more memory. Every partial keeps the
+//! hint anyway: the trace time it saves outweighs the memory (`docs/engine-notes.md#huge-pages`).
 
 /// The huge page size the hint aims at (x86_64 and aarch64 with 4 KiB base pages).
 const HUGE_PAGE: usize = 2 << 20;

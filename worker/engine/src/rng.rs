@@ -54,8 +54,8 @@ impl Stream {
 
     /// `Xoshiro256PlusPlus::seed_from_u64(h)`, inlined: that fills the state with the next four
     /// outputs of a SplitMix64 generator started at `h`, which are `splitmix64(h + k * phi)` for
-    /// `k = 0..4`, little-endian (`tests::seeding_matches_the_crate`). The crate's call cost 85
-    /// instructions per stream, with a byte-wise fill.
+    /// `k = 0..4`, little-endian (`tests::seeding_matches_the_crate`). The crate's call fills
+    /// bytewise and costs several times more (`docs/engine-notes.md#seeding`).
     #[inline]
     fn seeded(h: u64) -> Self {
         const PHI: u64 = 0x9E37_79B9_7F4A_7C15;

@@ -54,7 +54,7 @@ pub fn cosine_disk(rng: &mut Stream) -> [f32; 3] {
 /// `a t + b b' + z n` in the basis `(t, b', n)` of [`basis`]. It is unit up to rounding (the
 /// basis is orthonormal and `a^2 + b^2 + z^2 = 1`, each to a few ulps; tested to 1e-6), which
 /// is all a ray needs, so it is not normalised again: that square root and division sat between
-/// every hit of a walk and its next ray (the classical pipeline is 4 % faster without them).
+/// every hit of a walk and its next ray (`docs/engine-notes.md#lift`).
 #[inline]
 pub fn lift(n: Vec3, disk: [f32; 3]) -> Vec3 {
     lift_with(n, basis_factor(n), disk)

@@ -11,6 +11,20 @@ pub fn avx_available() -> bool {
     false
 }
 
+/// Whether a test that compares the AVX2 paths with the baseline can run here. Where the CPU
+/// lacks AVX2 + FMA it says so on stderr — written to the stream itself, which the test
+/// harness does not capture, so the skip shows in every `cargo test` run — and the test checks
+/// only what the baseline can.
+pub fn avx_or_report_skip(test: &str) -> bool {
+    use std::io::Write;
+    let here = avx_available();
+    if !here {
+        let _ =
+            writeln!(std::io::stderr(), "skipped: {test}: this CPU has no AVX2 + FMA, so its AVX2 paths are untested");
+    }
+    here
+}
+
 /// Whether to take the AVX2 paths: where the CPU has them, unless `RELIGHT_SIMD=sse` asks for
 /// the baseline.
 pub fn use_avx() -> bool {

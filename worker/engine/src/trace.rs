@@ -379,11 +379,9 @@ impl Renderer {
 
     /// [`Renderer::walk`] compiled for AVX2, with the nearest-hit traversal inlined into it
     /// ([`Renderer::nearest`]): no call between a hit and the walk's next step, and no spills of
-    /// the walk's state around one. Compiling the walk for AVX2 gave the classical pipeline
-    /// +2.6 % and +1.4 % (medians of 12 and 16 alternating pairs), but `objdump` later showed the
-    /// traversal still behind a call (`Accel::nearest`, which the compiler did not inline);
-    /// inlining it for real: +5.5 % and +1.2 % (12 pairs each, noisy), reuse unchanged. The same
-    /// IEEE operations (no fused multiply-adds), so the same bits.
+    /// the walk's state around one (the traversal stays behind a call unless inlined here:
+    /// `docs/engine-notes.md#walk-avx`). The same IEEE operations (no fused multiply-adds), so
+    /// the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn walk_avx<'s, A: Accumulate, S: SurfaceTable<'s>, L: RayLog>(

@@ -1,11 +1,8 @@
 //! Building the wide BVH: the binned-SAH splitter ([`super::sah`]) cuts each node's primitives
 //! into up to [`WIDTH`] children, and we emit them as [`Node`]s, each node's inner children side
 //! by side in its first slots (so a traversal computes a child's index instead of loading it),
-//! each leaf's primitives stored as one or two consecutive SIMD blocks.
-//!
-//! This replaced a collapse of obvhs's binary PLOC tree, whose 8-wide nodes a walk ray visited
-//! 12 to 17 % more often (8.03 against 7.15 nodes per ray on the paper scene, 10.74 against
-//! 9.20 at 107,219 patches; `docs/performance.md`).
+//! each leaf's primitives stored as one or two consecutive SIMD blocks. (Why our own build and
+//! not a library's tree: `docs/engine-notes.md#own-bvh`.)
 
 use super::node::{Child, Node, WIDTH};
 use super::sah::{self, Aabb, Item, Set};
@@ -60,7 +57,7 @@ struct Level {
 /// it. A set small enough for one leaf becomes a node with that single leaf (only ever the root).
 fn subtree(items: &mut [Item], set: Set, tris: &[Tri], level: Level) -> Built {
     let size = items.len();
-    debug_assert_eq!(set.range, 0..size, "a subtree's set spans its items");
+    assert_eq!(set.range, 0..size, "a subtree's set spans its items");
     let children = if set.is_leaf() { vec![set] } else { sah::split_node(items, set, WIDTH, level.depth) };
     let below = Level { depth: level.depth + 1, pending: level.pending + children.len() - 1, ..level };
     // Each child's items: the children partition the range in order.

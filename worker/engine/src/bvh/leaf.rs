@@ -36,7 +36,8 @@ impl LeafTest for SseLeaf {
 
     #[inline(always)]
     fn hits(&self, blocks: &[Tri4], best: f32) -> ([f32; 4 * MAX_BLOCKS], u32) {
-        debug_assert!((1..=MAX_BLOCKS).contains(&blocks.len()));
+        // Not asserted (one test per leaf a ray visits): more than MAX_BLOCKS blocks would
+        // overrun `ts` and panic on its bounds check; none would report no hit.
         let mut ts = [f32::INFINITY; 4 * MAX_BLOCKS];
         let mut mask = 0;
         for (b, block) in blocks.iter().enumerate() {
@@ -175,7 +176,7 @@ mod tests {
     #[test]
     fn avx_lanes_match_sse_lanes() {
         #[cfg(target_arch = "x86_64")]
-        if crate::simd::avx_available() {
+        if crate::simd::avx_or_report_skip("avx_lanes_match_sse_lanes") {
             // SAFETY: AVX2 and FMA were just detected.
             unsafe { compare_avx_with_sse() };
         }
@@ -216,7 +217,7 @@ mod tests {
     #[test]
     fn avx_exclusion_matches_the_blocks() {
         #[cfg(target_arch = "x86_64")]
-        if crate::simd::avx_available() {
+        if crate::simd::avx_or_report_skip("avx_exclusion_matches_the_blocks") {
             // SAFETY: AVX2 and FMA were just detected.
             unsafe { compare_exclusions() };
         }

@@ -10,9 +10,8 @@
 //! on the tree or the order of traversal. `tests::queries_match_brute_force` checks this
 //! against a loop over every triangle.
 //!
-//! Every ray starts `backoff` (`2e-4 + 1e-6 scale`) *behind* its true origin, with `tmin = backoff`
-//! (obvhs's CwBvh, used before, culled nodes closer than 1e-4; the offset is kept so that the
-//! output bits stay those of earlier versions).
+//! Every ray starts `backoff` (`2e-4 + 1e-6 scale`) *behind* its true origin, with `tmin = backoff`,
+//! so that output bits stay those of earlier engine versions (`docs/engine-notes.md#backoff`).
 //!
 //! Self-hits are rejected by plane, not by distance: a hit on a triangle coplanar with the
 //! surface a ray leaves (the source patch and its coplanar neighbours, or the light's plane) is
@@ -607,7 +606,7 @@ mod tests {
 
     fn check_scene(scene: &Scene, rays: usize, seed: u64) {
         let mut accel = Accel::build(scene);
-        for avx in [false, crate::simd::avx_available()] {
+        for avx in [false, crate::simd::avx_or_report_skip("queries_match_brute_force (AVX2 traversal)")] {
             accel.avx = avx;
             check_accel(&accel, scene, rays, seed);
         }
@@ -696,7 +695,7 @@ mod tests {
         let planes = accel.patch_planes(&scene);
         let axes = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z];
         let mut hits = 0;
-        for avx in [false, crate::simd::avx_available()] {
+        for avx in [false, crate::simd::avx_or_report_skip("axis_parallel_rays_match_brute_force (AVX2 traversal)")] {
             accel.avx = avx;
             for (index, patch) in scene.patches.iter().enumerate().step_by(7) {
                 let [a, b] = [patch.vertices[0], patch.vertices[1]];

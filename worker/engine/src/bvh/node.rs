@@ -382,7 +382,7 @@ impl BoxPacket {
     /// every point where the packet's hits may lie.
     pub fn new(origin: Vec3A, inv: (Vec3A, Vec3A), t_min: f32, t_max: f32, hull: (Vec3A, Vec3A)) -> BoxPacket {
         let (near, far) = slab_rows(inv.0);
-        debug_assert!(slab_rows(inv.1) == (near, far), "a packet mixes direction signs");
+        assert!(slab_rows(inv.1) == (near, far), "a packet mixes direction signs");
         BoxPacket {
             origin: splat3(origin),
             hull_lo: splat3(hull.0),

@@ -24,10 +24,8 @@ pub const PACKET: usize = 32;
 
 /// A packet holds rays whose directions are within about 26 degrees of its first ray's
 /// (`cos >= 0.9`). Wider packets enter more nodes, but most of the triangles they meet are
-/// skipped whole ([`super::triangle::Tri4::apart`]); measured with `relight bench`, packets this
-/// wide beat single rays on the spread positions of the Cornell box (shadow-ray cost about 0.45
-/// of a nearest ray against 0.6) and on the close ones of the paper scene (about 0.09 against
-/// 0.15 with 2.6-degree packets).
+/// skipped whole ([`super::triangle::Tri4::apart`]), so packets this wide beat both single rays
+/// and narrower packets, on spread and on close positions (`docs/engine-notes.md#packets`).
 const COHERENT: f32 = 0.9;
 
 /// The far end of a shadow ray: a light point and the index, in the caller's table of planes,
@@ -151,7 +149,7 @@ impl Accel {
     #[inline(always)]
     fn trace_packet<P: PacketTest, R: RayGroup>(&self, packet: &Packet, blocked: &mut [bool]) {
         let (from, rays) = (packet.from, packet.rays);
-        debug_assert!(!rays.is_empty() && rays.len() <= PACKET);
+        assert!(!rays.is_empty() && rays.len() <= PACKET, "a packet holds 1 to {PACKET} rays");
         let mut groups = R::packet();
         let mut farthest = 0f32;
         let (mut lo, mut hi) = (Vec3A::INFINITY, Vec3A::NEG_INFINITY);

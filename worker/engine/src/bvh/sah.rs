@@ -7,9 +7,8 @@
 //! blocks, tested by one eight-lane AVX test); larger sets become inner nodes.
 //!
 //! The cost of a split counts leaf tests, not primitives (`visits x ceil(count / 8)`), since a
-//! leaf costs the same ray test whether it holds one primitive or eight. (Counting 4-primitive
-//! blocks instead measured the same within noise, with 570 nodes instead of 526 on the paper
-//! scene.)
+//! leaf costs the same ray test whether it holds one primitive or eight (counting 4-primitive
+//! blocks measured no better: `docs/engine-notes.md#leaf-cost`).
 //!
 //! A side's expected visits ([`VisitWeights`]) are the classical SAH's for rays from outside,
 //! its box's surface area, plus a term for the walks' rays, which start on the scene's surfaces:
@@ -203,13 +202,12 @@ pub fn split_node(items: &mut [Item], set: Set, width: usize, depth: usize) -> V
 }
 
 /// A plane class smaller than this share of a set's primitive area is not tried as a child of
-/// its own ([`walls`]): such candidates rarely win, and trying them all on a 135k-face sphere in
-/// a room tripled its build time (0.20 -> 0.57 s; 0.43 s with this bound).
+/// its own ([`walls`]): such candidates rarely win, and trying them all multiplies the build
+/// time of a finely tessellated scene.
 ///
 /// Greedy binary splits cannot find walls as children of their own: peeling one wall off a room
-/// costs more than halving the room, peeling off all of them costs less. With the candidates,
-/// nodes per walk ray went 5.77 -> 4.82 on the paper room, 4.20 -> 3.27 on the Cornell box,
-/// 7.42 -> 5.97 at 107k patches (classical pipeline 1.13x, 1.12x, 1.09x).
+/// costs more than halving the room, peeling off all of them costs less. The candidates cut the
+/// nodes a walk ray visits by a fifth on rooms (measured: `docs/engine-notes.md#walls`).
 const WALL_SHARE: f32 = 1.0 / 64.0;
 
 /// The plane classes of `set`'s primitives worth a child of their own: at most `most`, by their
@@ -266,8 +264,7 @@ fn split_children(
 /// Fills the free slots of a node whose children are all leaves by splitting its leaves, most
 /// visited first, wherever the SAH split's two halves have fewer expected visits in sum than
 /// the leaf. A ray tests a node's [`WIDTH`](super::node::WIDTH) slots at once, used or not, so
-/// such a split costs no node test and saves leaf tests. (Paper room: leaf tests per walk ray
-/// 1.32 -> 1.23, the same nodes; classical pipeline +2 %, median of 12 alternating pairs.)
+/// such a split costs no node test and saves leaf tests (`docs/engine-notes.md#split-leaves`).
 fn split_leaves(items: &mut [Item], children: &mut Vec<Set>, width: usize, weights: VisitWeights) {
     // Leaves found not worth splitting; a refused split only reorders the leaf's own items.
     let mut kept = vec![false; children.len()];

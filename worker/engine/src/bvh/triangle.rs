@@ -504,7 +504,7 @@ mod tests {
     #[test]
     fn avx_groups_match_sse_groups() {
         #[cfg(target_arch = "x86_64")]
-        if crate::simd::avx_available() {
+        if crate::simd::avx_or_report_skip("avx_groups_match_sse_groups") {
             // SAFETY: AVX2 and FMA were just detected.
             unsafe { compare_groups() };
         }

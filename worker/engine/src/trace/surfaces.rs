@@ -2,8 +2,7 @@
 //! patches in one of two layouts ([`Surfaces`]).
 //!
 //! The surfaces are read at random, one per bounce, and share the cache with the BVH, so their
-//! footprint counts: surfaces of 128 bytes made the classical pipeline 11 % slower than 64, and 32
-//! were faster still. Most patches of a scene share their surface with many others (a wall split
+//! footprint counts: the smaller, the faster (`docs/engine-notes.md#surfaces`). Most patches of a scene share their surface with many others (a wall split
 //! into cells: one reflectance, one normal, one plane; the paper room has 143 distinct surfaces
 //! for 11,115 patches, the Cornell box 224 for 1,914), so where they do, each patch keeps only a
 //! 2-byte index into a table of the distinct ones, which stays in L1: [`Surfaces::Shared`].

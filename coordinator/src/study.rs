@@ -1,0 +1,62 @@
+//! `relight study` and `relight bench` (the `study` feature, on by default): the commands of
+//! `relight-study`, which brings plotters and its font. A coordinator deployment builds
+//! without them (`--no-default-features`, as `deploy/docker/Dockerfile` does).
+
+use crate::cli::{build, Failure, JobArgs};
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// The job whose scene and light to use.
+    job: PathBuf,
+    /// Where to write the triangles and rays.
+    #[arg(long, default_value = "bench")]
+    out: PathBuf,
+    /// Number of rays of each kind.
+    #[arg(long, default_value_t = 1_000_000)]
+    rays: usize,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct StudyArgs {
+    /// The study file (TOML).
+    study: PathBuf,
+    /// Output folder for points.csv/json, summary.json, report.md and the charts.
+    #[arg(long, default_value = "study")]
+    out: PathBuf,
+    /// Threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl From<relight_study::Failure> for Failure {
+    fn from(e: relight_study::Failure) -> Self {
+        match e {
+            relight_study::Failure::Input(message) => Failure::Input(message),
+            relight_study::Failure::Other(message) => Failure::Other(message),
+        }
+    }
+}
+
+pub fn run_study(args: StudyArgs) -> Result<(), Failure> {
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    relight_study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::from)
+}
+
+pub fn run_bench(args: BenchArgs) -> Result<(), Failure> {
+    let job_args = JobArgs {
+        job: Some(args.job.clone()),
+        out: args.out.clone(),
+        method: None,
+        paths: None,
+        seed: None,
+        quiet: true,
+        json: true,
+    };
+    let (_, _, renderer, _) = build(&job_args)?;
+    let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
+    println!("{}", serde_json::to_string(&report).expect("serialises"));
+    Ok(())
+}
