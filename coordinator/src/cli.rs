@@ -125,6 +125,16 @@ impl From<relight_engine::InputError> for Failure {
     }
 }
 
+#[cfg(feature = "study")]
+impl From<relight_study::Failure> for Failure {
+    fn from(e: relight_study::Failure) -> Self {
+        match e {
+            relight_study::Failure::Input(message) => Failure::Input(message),
+            relight_study::Failure::Other(message) => Failure::Other(message),
+        }
+    }
+}
+
 impl Failure {
     /// The exit code: 2 for bad input, 1 for anything else.
     pub fn code(&self) -> i32 {
@@ -141,9 +151,9 @@ pub fn main() -> i32 {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
         #[cfg(feature = "study")]
-        Command::Bench(args) => crate::study::run_bench(args),
+        Command::Bench(args) => crate::study::run_bench(args).map_err(Failure::from),
         #[cfg(feature = "study")]
-        Command::Study(args) => crate::study::run_study(args),
+        Command::Study(args) => crate::study::run_study(args).map_err(Failure::from),
     };
     match result {
         Ok(()) => 0,
@@ -167,9 +177,7 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
 }
 
 /// The scene and renderer of a job, with load and BVH timings.
-pub(crate) fn build(
-    args: &JobArgs,
-) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
+fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
     let start = Instant::now();
     let (bundle, job) = load_job(args)?;
     let scene = bundle.scene(&job)?;

@@ -2,7 +2,8 @@
 //! `relight-study`, which brings plotters and its font. A coordinator deployment builds
 //! without them (`--no-default-features`, as `deploy/docker/Dockerfile` does).
 
-use crate::cli::{build, Failure, JobArgs};
+use relight_engine::Bundle;
+use relight_study::Failure;
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -31,31 +32,14 @@ pub struct StudyArgs {
     quiet: bool,
 }
 
-impl From<relight_study::Failure> for Failure {
-    fn from(e: relight_study::Failure) -> Self {
-        match e {
-            relight_study::Failure::Input(message) => Failure::Input(message),
-            relight_study::Failure::Other(message) => Failure::Other(message),
-        }
-    }
-}
-
 pub fn run_study(args: StudyArgs) -> Result<(), Failure> {
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    relight_study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::from)
+    relight_study::run(&args.study, &args.out, threads.max(1), args.quiet)
 }
 
 pub fn run_bench(args: BenchArgs) -> Result<(), Failure> {
-    let job_args = JobArgs {
-        job: Some(args.job.clone()),
-        out: args.out.clone(),
-        method: None,
-        paths: None,
-        seed: None,
-        quiet: true,
-        json: true,
-    };
-    let (_, _, renderer, _) = build(&job_args)?;
+    let bundle = Bundle::load(&args.job)?;
+    let renderer = relight_engine::prepare(&bundle, &bundle.job()?)?;
     let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));
     Ok(())

@@ -316,3 +316,21 @@ async fn submit(client: &mut Client, quiet: bool, worker: u64, batch: u64, parti
     }
     Ok(false)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The statuses a coordinator ends a worker with, and the exit code each gives; every other
+    /// status is ridden out.
+    #[test]
+    fn fatal_statuses_give_their_exit_codes() {
+        let exit = |status: Status| fatal(&status).map(|f| f.exit);
+        assert_eq!(exit(Status::unauthenticated("token")), Some(ExitCode::WrongToken));
+        assert_eq!(exit(Status::failed_precondition("version")), Some(ExitCode::IncompatibleVersion));
+        assert_eq!(exit(Status::permission_denied("blocklisted")), Some(ExitCode::Blocklisted));
+        for ridden_out in [Status::unavailable("gone"), Status::not_found("forgot us"), Status::invalid_argument("x")] {
+            assert_eq!(exit(ridden_out), None);
+        }
+    }
+}

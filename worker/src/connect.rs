@@ -1,9 +1,8 @@
-//! Reaching the coordinator: the endpoint (TCP, optional TLS, keepalives), the bearer token on
-//! every call, and [`Dial`], which opens a connection — over the network for the binary, over
+//! Reaching the coordinator: the bearer token on every call, the client, and [`Dial`], which
+//! opens a connection — over the network for the binary (an `Endpoint`: `Args::endpoint`), over
 //! an in-memory pipe in tests (`tests/in_memory.rs`).
 
 use crate::exit::{ExitCode, Failure};
-use crate::Args;
 use relight_proto::v1::coordinator_client::CoordinatorClient;
 use relight_proto::MAX_MESSAGE_BYTES;
 use std::future::Future;
@@ -12,7 +11,7 @@ use std::time::Duration;
 use tonic::codegen::InterceptedService;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
-use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
+use tonic::transport::{Channel, Endpoint};
 use tonic::{Request, Status};
 
 /// Deadline of one result upload (and so of the connection's requests).
@@ -59,33 +58,4 @@ pub fn client(channel: Channel, bearer: &Bearer) -> Client {
     CoordinatorClient::with_interceptor(channel, bearer.clone())
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
-}
-
-fn read_file(path: &std::path::Path) -> Result<Vec<u8>, Failure> {
-    std::fs::read(path)
-        .map_err(|e| Failure::new(ExitCode::BadArguments, format!("{}: cannot read: {e}", path.display())))
-}
-
-/// The coordinator's endpoint from the command line: its URL, TLS files and keepalives.
-pub fn endpoint(args: &Args) -> Result<Endpoint, Failure> {
-    let bad = |message: String| Failure::new(ExitCode::BadArguments, message);
-    let mut endpoint = Endpoint::from_shared(args.coordinator.clone())
-        .map_err(|e| bad(format!("--coordinator {}: {e}: give a URL like http://host:7878", args.coordinator)))?
-        .connect_timeout(Duration::from_secs(5))
-        .timeout(SUBMIT_DEADLINE)
-        .tcp_keepalive(Some(Duration::from_secs(30)))
-        .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(20))
-        .keep_alive_while_idle(true);
-    if args.coordinator.starts_with("https://") || args.tls_ca.is_some() {
-        let mut tls = ClientTlsConfig::new();
-        if let Some(ca) = &args.tls_ca {
-            tls = tls.ca_certificate(Certificate::from_pem(read_file(ca)?));
-        }
-        if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
-            tls = tls.identity(Identity::from_pem(read_file(cert)?, read_file(key)?));
-        }
-        endpoint = endpoint.tls_config(tls).map_err(|e| bad(format!("TLS: {e}")))?;
-    }
-    Ok(endpoint)
 }
