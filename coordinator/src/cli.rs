@@ -1,6 +1,7 @@
 //! Command-line interface. Exit codes: 0 done, 2 bad input (one line on stderr naming the file
 //! and line or key), 1 any other failure (e.g. the output folder cannot be written).
 
+pub use crate::failure::Failure;
 use crate::progress;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
@@ -33,6 +34,8 @@ enum Command {
     /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
     #[cfg(feature = "study")]
     Bench(crate::study::BenchArgs),
+    /// Walk around a run's radiosity in a web page: serve the viewer of OUT (prints its URL).
+    View(crate::view::ViewArgs),
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -104,45 +107,14 @@ struct ServeArgs {
     /// Continue from `OUT/checkpoint.bin` (after a crash or kill).
     #[arg(long)]
     resume: bool,
-    /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address).
+    /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address) and the
+    /// live page at http://ADDR/live (off loopback it asks for the token).
     #[arg(long)]
     metrics: Option<std::net::SocketAddr>,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
     s.parse()
-}
-
-/// An error and the exit code it maps to.
-pub enum Failure {
-    Input(String),
-    Other(String),
-}
-
-impl From<relight_engine::InputError> for Failure {
-    fn from(e: relight_engine::InputError) -> Self {
-        Failure::Input(e.to_string())
-    }
-}
-
-#[cfg(feature = "study")]
-impl From<relight_study::Failure> for Failure {
-    fn from(e: relight_study::Failure) -> Self {
-        match e {
-            relight_study::Failure::Input(message) => Failure::Input(message),
-            relight_study::Failure::Other(message) => Failure::Other(message),
-        }
-    }
-}
-
-impl Failure {
-    /// The exit code: 2 for bad input, 1 for anything else.
-    pub fn code(&self) -> i32 {
-        match self {
-            Failure::Input(_) => 2,
-            Failure::Other(_) => 1,
-        }
-    }
 }
 
 pub fn main() -> i32 {
@@ -154,6 +126,7 @@ pub fn main() -> i32 {
         Command::Bench(args) => crate::study::run_bench(args).map_err(Failure::from),
         #[cfg(feature = "study")]
         Command::Study(args) => crate::study::run_study(args).map_err(Failure::from),
+        Command::View(args) => crate::view::run(args),
     };
     match result {
         Ok(()) => 0,
@@ -214,6 +187,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     };
     let out = &args.job.out;
     create_out(out)?;
+    write_view_files(out, &renderer, &job)?;
     let total = renderer.total_paths();
     let (partial, batch_size, cluster_report) = if args.local_workers > 0 {
         let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
@@ -230,6 +204,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             local_workers: args.local_workers,
             worker_threads: args.threads,
             metrics: None,
+            out: out.clone(),
         };
         let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
         timings.trace = report.trace_seconds;
@@ -253,6 +228,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
     create_out(out)?;
+    write_view_files(out, &renderer, &job)?;
     let seconds = |flag: &str, s: f64| {
         if s.is_finite() && s > 0.0 {
             Ok(std::time::Duration::from_secs_f64(s))
@@ -278,6 +254,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         local_workers: 0,
         worker_threads: None,
         metrics: args.metrics,
+        out: out.clone(),
     };
     let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
     timings.trace = report.trace_seconds;
@@ -290,6 +267,11 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {
     std::fs::create_dir_all(out)
         .map_err(|e| Failure::Other(format!("{}: cannot create the output folder: {e}", out.display())))
+}
+
+/// The viewer's `mesh.bin` and `view.json`, before the trace (a running job can be viewed).
+fn write_view_files(out: &Path, renderer: &relight_engine::Renderer, job: &relight_engine::Job) -> Result<(), Failure> {
+    relight_view::scene_file::write(out, &renderer.scene, &renderer.light, job.camera.as_ref()).map_err(Failure::Other)
 }
 
 /// A finished trace: the exact sum and how it was made.
@@ -315,13 +297,15 @@ fn finish(
     let out = &args.out;
     let output_start = Instant::now();
     output::write_radiosity(out, renderer, partial).map_err(Failure::Other)?;
-    if let Some(camera) = &job.camera {
-        output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?;
-    }
+    let png_exposure = match &job.camera {
+        Some(camera) => Some(output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?),
+        None => None,
+    };
     timings.output = output_start.elapsed().as_secs_f64();
     let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
     summary.cluster = cluster;
+    summary.png_exposure = png_exposure;
     assess_reuse(renderer, &mut summary);
     // The scene's notes were shown before the trace; the run's own warnings follow it.
     for warning in &summary.warnings[renderer.scene.notes.len()..] {
@@ -386,6 +370,7 @@ pub fn summarise(
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
         warnings: renderer.scene.notes.clone(),
+        png_exposure: None,
         cluster: None,
     }
 }

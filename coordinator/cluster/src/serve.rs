@@ -38,8 +38,10 @@ pub struct Options {
     /// Spawn this many `relight-worker` processes on loopback.
     pub local_workers: usize,
     pub worker_threads: Option<usize>,
-    /// Serve Prometheus metrics here (opt-in).
+    /// Serve Prometheus metrics and the live page here (opt-in).
     pub metrics: Option<SocketAddr>,
+    /// The output folder (the live page's viewer reads it).
+    pub out: PathBuf,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
@@ -93,7 +95,7 @@ async fn run_async(
     let state = Arc::new(state);
     let (listener, address) = listen(options.listen)?;
     let (server, stop) = start_server(&state, options, listener).await?;
-    let metrics = start_metrics(options.metrics, &state).await?;
+    let metrics = start_metrics(&state, options).await?;
     let mut children = spawn_local_workers(options, address)?;
     let start = Instant::now();
     let outcome = watch(&state, &key, options, bar.as_ref(), &mut children).await;
@@ -225,16 +227,17 @@ async fn start_server(
     Ok((server, stop_tx))
 }
 
-/// Serves the Prometheus metrics if an address is given.
-async fn start_metrics(
-    address: Option<SocketAddr>,
-    state: &Arc<State>,
-) -> Result<Option<tokio::task::JoinHandle<()>>, String> {
-    let Some(address) = address else { return Ok(None) };
+/// Serves the Prometheus metrics and the live page (with the viewer of the output folder) if
+/// an address is given.
+async fn start_metrics(state: &Arc<State>, options: &Options) -> Result<Option<tokio::task::JoinHandle<()>>, String> {
+    let Some(address) = options.metrics else { return Ok(None) };
     let listener =
         tokio::net::TcpListener::bind(address).await.map_err(|e| format!("cannot serve metrics on {address}: {e}"))?;
-    eprintln!("relight: metrics on http://{}/metrics", listener.local_addr().map_err(|e| e.to_string())?);
-    Ok(Some(tokio::spawn(super::metrics::serve(listener, state.clone()))))
+    let bound = listener.local_addr().map_err(|e| e.to_string())?;
+    eprintln!("relight: metrics on http://{bound}/metrics");
+    eprintln!("relight: live page on http://{bound}/live");
+    let (out, token) = (options.out.clone(), options.token.clone());
+    Ok(Some(tokio::spawn(super::live::serve(listener, state.clone(), out, token))))
 }
 
 /// Watches the run until every batch is summed or it fails: expires leases, shows progress,
