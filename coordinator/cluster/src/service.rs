@@ -54,6 +54,9 @@ pub struct State {
     pub log: Box<dyn Fn(String) + Send + Sync>,
     /// Whether routine events (joins) are logged too.
     pub verbose: bool,
+    /// What a hit's deposits can add up to over the frames, in whole units
+    /// (`Renderer::most_weight_per_hit`), for the plausibility bound.
+    pub weight_per_hit: u64,
     submits: Semaphore,
 }
 
@@ -68,7 +71,8 @@ impl State {
         config: Config,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
-        let (patches, frames) = (renderer.patches(), renderer.frames());
+        // A partial has a row per patch side ("patches" on the wire): one per patch, or two with split sides.
+        let (patches, frames) = (renderer.rows(), renderer.frames());
         let plan = render::plan(renderer.total_paths(), batch_size);
         State {
             scheduler: Mutex::new(Scheduler::new(plan.len(), config)),
@@ -84,6 +88,7 @@ impl State {
             roster: super::roster::Roster::default(),
             log,
             verbose: true,
+            weight_per_hit: renderer.most_weight_per_hit(),
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
         }
     }
@@ -111,7 +116,7 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(&partial, range.end - range.start)?;
+        check_plausible(&partial, range.end - range.start, self.weight_per_hit)?;
         let digest = partial.digest();
         let mut scheduler = self.scheduler();
         let mut sum = self.sum.lock().expect("sum lock poisoned");
@@ -271,17 +276,18 @@ impl Coordinator for Service {
 }
 
 /// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most
-/// one unit over every frame (weights are a partition of unity; powers are relative to the
-/// largest), so a channel's total is at most `(hits + frames) * 2^FRACTION_BITS` (rounding
-/// included); hits are at most `paths * MAX_BOUNCES`.
-fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
+/// `weight_per_hit` units over every frame (one for classical and full reuse, whose weights of
+/// a path sum to 1; the window's frames for windowed reuse; powers are relative to the
+/// largest), so a channel's total is at most `(hits * weight_per_hit + frames) * 2^FRACTION_BITS`
+/// (rounding included); hits are at most `paths * MAX_BOUNCES`.
+fn check_plausible(partial: &Partial, paths: u64, weight_per_hit: u64) -> Result<(), String> {
     let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
-    let bound = (stats.hits as u128 + partial.frames as u128) * unit;
+    let bound = (stats.hits as u128 * weight_per_hit as u128 + partial.frames as u128) * unit;
     for channel in 0..3 {
         let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
         if total > bound {

@@ -27,7 +27,7 @@ mod report;
 
 use relight_engine::light::{Light, LightPose};
 use relight_engine::scene::Scene;
-use relight_engine::{reference, Bundle, Method, Renderer, Settings, WalkMode};
+use relight_engine::{reference, Bundle, Method, Renderer, Settings, Sides, WalkMode};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -194,6 +194,14 @@ fn load(study_path: &Path, out: &Path, threads: usize) -> Result<(StudyFile, Stu
     let bundle = Bundle::load(&job_path)?;
     let job = bundle.job()?;
     let scene = bundle.scene(&job)?;
+    if job.sides != Sides::One {
+        // The references (form-factor solve, converged runs compared patch by patch) and the
+        // MSE are one value per patch; a per-side solve is not implemented.
+        return Err(Failure::Input(err(
+            &job_path,
+            "sides = \"split\": studies compare one value per patch with their reference; use sides = \"one\" (the default)",
+        )));
+    }
     if file.reference == ReferenceKind::Solve && job.walk != WalkMode::Discrete {
         return Err(Failure::Input(err(
             &job_path,
@@ -290,7 +298,7 @@ fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light
 
 impl Study {
     fn renderer(&self, light: &Light, method: Method, window: Option<u32>, paths: u64, seed: u64) -> Renderer {
-        let settings = Settings { method, paths, seed, walk: self.walk, window };
+        let settings = Settings { method, paths, seed, walk: self.walk, window, sides: Sides::One };
         Renderer::new(self.scene.clone(), light.clone(), settings)
     }
 

@@ -181,7 +181,7 @@ fn rebuild(dir: &Path) -> Result<SceneFiles, String> {
     let job = bundle.job().map_err(|e| unusable(e.to_string()))?;
     let scene = bundle.scene(&job).map_err(|e| unusable(e.to_string()))?;
     let light = job.light.relative_to(scene.origin);
-    let files = SceneFiles::of(&scene, &light, job.camera.as_ref());
+    let files = SceneFiles::of(&scene, &light, job.camera.as_ref(), job.sides);
     let (frames, patches) = (field("frames")?.as_u64(), field("patches")?.as_u64());
     if (frames, patches) != (Some(files.info.frames as u64), Some(files.info.patches as u64)) {
         return Err(unusable(format!(
@@ -211,7 +211,7 @@ mod tests {
         let job = bundle.job().unwrap();
         let scene = bundle.scene(&job).unwrap();
         let light = job.light.relative_to(scene.origin);
-        scene_file::write(&dir, &scene, &light, job.camera.as_ref()).unwrap();
+        scene_file::write(&dir, &scene, &light, job.camera.as_ref(), job.sides).unwrap();
         let (frames, rows) = (light.poses.len(), scene.patches.len());
         let mut bytes = Vec::new();
         npy::write_header(&mut bytes, &[frames, rows, 3]).unwrap();
