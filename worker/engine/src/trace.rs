@@ -427,6 +427,11 @@ impl Renderer {
         self.accel.nearest(origin, direction, skip)
     }
 
+    /// One path's walk: its light point, then bounce by bounce the nearest hit, the deposit into
+    /// every frame it serves (eqs. (4), (5)) and the next direction. The engine's hot loop, and
+    /// its one function over 100 lines: kept whole so that a bounce's state stays in registers
+    /// from one ray to the next and every change to it is measured as instructions per ray
+    /// (`docs/bench/instructions.sh`) on the loop as it runs.
     #[inline(always)]
     fn walk<'s, A: Accumulate, S: SurfaceTable<'s>, L: RayLog, const AVX: bool>(
         &self,
