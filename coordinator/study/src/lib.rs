@@ -16,7 +16,7 @@
 //!
 //! - `report.rs`: the outputs: points, charts, `summary.json`, `report.md`.
 //! - [`charts`]: the SVG/PNG charts (plotters and its font live only in this crate).
-//! - [`bench`]: `relight bench`, ray throughput with fixed rays and the walks' own rays.
+//! - [`bench`](mod@bench): `relight bench`, ray throughput with fixed rays and the walks' own rays.
 //!
 //! Failures are [`Failure`]s: bad input (the study file, its job or scene: exit code 2 in the
 //! CLI) or anything else (an output that cannot be written, a render that fails: exit code 1).
