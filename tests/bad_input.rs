@@ -30,20 +30,33 @@ impl Case {
         self.expect_error_with(&[], needles)
     }
 
+    /// Runs `relight render JOB FLAGS` within [`TIME_LIMIT`] and [`MEMORY_LIMIT`] (an input that
+    /// would take the machine down fails the test instead) and checks the refusal as above.
     fn expect_error_with(&self, flags: &[&str], needles: &[&str]) {
-        let output = Command::new(binary("relight"))
+        let mut command = Command::new(binary("relight"));
+        command
             .args(["render", self.dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
             .arg(self.dir.join("out"))
-            .args(flags)
-            .output()
-            .expect("run relight (built by `cargo test --workspace`)");
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert_eq!(output.status.code(), Some(2), "exit code for {needles:?}; stderr: {stderr}");
-        assert!(!stderr.contains("panicked"), "panic: {stderr}");
-        assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
-        for needle in needles {
-            assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
-        }
+            .args(flags);
+        expect_refusal(&mut command, needles);
+    }
+}
+
+/// Seconds and bytes of address space a bad input may cost before it is refused.
+const TIME_LIMIT: u64 = 60;
+const MEMORY_LIMIT: u64 = 4 << 30;
+
+/// Runs `command` bounded and checks: exit 2, exactly one stderr line, no panic, and that the
+/// line contains every `needle`.
+fn expect_refusal(command: &mut Command, needles: &[&str]) {
+    let run = run_bounded(command, TIME_LIMIT, MEMORY_LIMIT);
+    let stderr = &run.stderr;
+    assert!(!run.timed_out, "still running after {TIME_LIMIT} s for {needles:?}; stderr: {stderr}");
+    assert_eq!(run.code, Some(2), "exit code for {needles:?}; stderr: {stderr}");
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
+    for needle in needles {
+        assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
     }
 }
 
@@ -443,4 +456,135 @@ fn a_study_of_split_sides_is_refused() {
     assert_eq!(output.status.code(), Some(2), "{stderr}");
     assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
     assert!(stderr.contains("job.toml") && stderr.contains("sides = \"one\""), "{stderr}");
+}
+
+/// A vector of the job is exactly three numbers: a fourth was dropped without a word (and two
+/// refused), in every vector key.
+#[test]
+fn vectors_of_other_than_three_numbers_are_refused() {
+    for (from, to, key, count) in [
+        ("u = [0.2, 0.0, 0.0]", "u = [0.2, 0.0, 0.0, 9.0]", "light.u", "got 4 numbers"),
+        ("v = [0.0, 0.0, 0.2]", "v = [0.0, 0.2]", "light.v", "got 2 numbers"),
+        ("power = [10.0, 10.0, 10.0]", "power = [10.0, 10.0, 10.0, 10.0]", "light.power", "got 4 numbers"),
+        ("[[0.5, 0.9, 0.5]]", "[[0.5, 0.9, 0.5, 1.0]]", "light.positions[0]", "got 4 numbers"),
+        (
+            "[[0.5, 0.9, 0.5]]",
+            "[[0.5, 0.9, 0.5]]\n[camera]\neye = [0.5, 0.5, -1, 2]\nlook_at = [0.5, 0.5, 0]",
+            "camera.eye",
+            "got 4 numbers",
+        ),
+    ] {
+        let case =
+            Case::new(&format!("vector-{}", key.replace(['[', ']', '.'], "")), &job_with(from, to), GOOD_OBJ, GOOD_MTL);
+        case.expect_error(&["job.toml", key, count, "exactly three"]);
+    }
+}
+
+/// Inputs are read only from regular files: a scene that is a device never ends (it was read
+/// until memory ran out), a FIFO with no writer blocked forever, and a folder is no file.
+#[test]
+fn inputs_that_are_not_regular_files_are_refused() {
+    let case = Case::new("devices", &job_with("scene = \"room.obj\"", "scene = \"/dev/zero\""), GOOD_OBJ, GOOD_MTL);
+    case.expect_error(&["/dev/zero", "not a regular file"]);
+    let obj = GOOD_OBJ.replace("mtllib room.mtl", "mtllib /dev/urandom");
+    Case::new("urandom", GOOD_JOB, &obj, GOOD_MTL).expect_error(&["room.obj:1:", "/dev/urandom", "not a regular file"]);
+    let fifo = Case::new("fifo", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    std::fs::remove_file(fifo.dir.join("room.obj")).unwrap();
+    let status = Command::new("mkfifo").arg(fifo.dir.join("room.obj")).status().expect("mkfifo (coreutils)");
+    assert!(status.success());
+    fifo.expect_error(&["room.obj", "not a regular file"]);
+    let folder = Case::new("folder", &job_with("scene = \"room.obj\"", "scene = \".\""), GOOD_OBJ, GOOD_MTL);
+    folder.expect_error(&["is a folder, not a regular file"]);
+}
+
+/// Each kind of input has a size cap, checked before the file is read whole: a job file of
+/// 17 MiB (a valid one: the rest is a comment) is refused.
+#[test]
+fn a_job_file_over_its_cap_is_refused() {
+    let job = format!("{GOOD_JOB}# {}\n", "x".repeat(17 << 20));
+    Case::new("bigjob", &job, GOOD_OBJ, GOOD_MTL)
+        .expect_error(&["job.toml", "17 MiB is more than a job file may be (16 MiB)"]);
+}
+
+/// An MTL that is not an MTL is refused, naming its line: the OBJ itself, the job file, bytes
+/// of a picture (each was read as a library without complaint, and gave no materials or black
+/// ones); a genuine MTL with the statements exporters write still loads.
+#[test]
+fn an_mtl_that_is_not_a_material_library_is_refused() {
+    let obj_as_mtl = GOOD_OBJ.replace("mtllib room.mtl", "mtllib room.obj");
+    Case::new("objmtl", GOOD_JOB, &obj_as_mtl, GOOD_MTL).expect_error(&["room.obj:1:", "`mtllib` is an OBJ statement"]);
+    let job_as_mtl = GOOD_OBJ.replace("mtllib room.mtl", "mtllib job.toml");
+    Case::new("jobmtl", GOOD_JOB, &job_as_mtl, GOOD_MTL)
+        .expect_error(&["job.toml:1:", "unknown MTL statement `scene`"]);
+    let picture = Case::new("pngmtl", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    std::fs::write(picture.dir.join("room.mtl"), b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR\0\0\x01\0").unwrap();
+    picture.expect_error(&["room.mtl:1:", "unknown MTL statement"]);
+    Case::new("nonewmtl", GOOD_JOB, GOOD_OBJ, "Kd 0.5 0.5 0.5\n").expect_error(&["room.mtl:1:", "before any `newmtl`"]);
+    Case::new("onlyskipped", GOOD_JOB, GOOD_OBJ, "Ns 10\nillum 2\n").expect_error(&["room.mtl:1:", "without `newmtl`"]);
+    let exported = "# Blender MTL File\nnewmtl white\nNs 250\nKa 1 1 1\nKd 0.5 0.5 0.5\nKs 0.5 0.5 0.5\nKe 0 0 0\nNi 1.45\nd 1\nillum 2\nmap_Bump -bm 1 n.png\nPr 0.5\nTf 1 1 1\n";
+    assert_eq!(Case::new("blendermtl", GOOD_JOB, GOOD_OBJ, exported).render().1["patches"], 1);
+}
+
+/// A patch_size that rounds to zero in f32 (where faces are split) is refused like zero.
+#[test]
+fn a_patch_size_that_rounds_to_zero_is_refused() {
+    let job = job_with("seed = 1\n", "seed = 1\npatch_size = 1e-50\n");
+    Case::new("patch0", &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml", "patch_size", "positive length"]);
+}
+
+/// A `patch_size` far below the scene's size is refused before a face is split, naming the
+/// key, the patch count and a size that fits: 1e-9 panicked (capacity overflow), 1e-6 aborted
+/// allocating 240 GB, 1e-4 grew until killed (here: until the test's 4 GiB limit).
+#[test]
+fn a_patch_size_far_below_the_scene_is_refused_before_splitting() {
+    for (size, count) in [("1e-9", "1.00e18 patches"), ("1e-6", "1.00e12 patches"), ("1e-4", "100000000 patches")] {
+        let job = job_with("seed = 1\n", &format!("seed = 1\npatch_size = {size}\n"));
+        let case = Case::new(&format!("tiny{size}"), &job, GOOD_OBJ, GOOD_MTL);
+        case.expect_error(&["job.toml: key `patch_size`", count, "more than the 20000000 relight takes", "or more"]);
+    }
+}
+
+/// Every size a job implies is checked against the machine's memory before it is allocated:
+/// a sum of 100,000 frames x 1,000,000 patches (2.2 TiB), the pictures of 100 frames of
+/// 16,384 x 16,384 pixels (the view alone 60 GiB), and, with RELIGHT_MEMORY_LIMIT, a job just
+/// larger than the limit; each is one line naming the key, the size and the fix.
+#[test]
+fn a_job_larger_than_memory_is_refused_before_allocating() {
+    let long = job_with(
+        "positions = [[0.5, 0.9, 0.5]]",
+        "path = { from = [0.4, 0.9, 0.5], to = [0.6, 0.9, 0.5], frames = 100000 }",
+    )
+    .replace("seed = 1\n", "seed = 1\npatch_size = 0.001\n")
+    .replace("paths = 10", "paths = 1");
+    Case::new("hugesum", &long, GOOD_OBJ, GOOD_MTL).expect_error(&[
+        "job.toml: key `light`: the sums of 100000 frames x 1000000 patches (x 3 channels x 8 bytes) a thread holds",
+        "2.2 TiB",
+        "more than the",
+        "use fewer frames",
+    ]);
+    let positions = format!("positions = [{}]", vec!["[0.5, 0.9, 0.5]"; 100].join(", "));
+    let camera = "[camera]\neye = [0.5, 0.5, -1]\nlook_at = [0.5, 0.5, 0]\nwidth = 16384\nheight = 16384";
+    let job = job_with("positions = [[0.5, 0.9, 0.5]]", &format!("{positions}\n{camera}"));
+    Case::new("hugepictures", &job, GOOD_OBJ, GOOD_MTL)
+        .expect_error(&["key `camera`: 100 pictures of 16384 x 16384 pixels", "use a smaller camera.width"]);
+    let limited = Case::new("limit", &job_with("seed = 1\n", "seed = 1\npatch_size = 0.01\n"), GOOD_OBJ, GOOD_MTL);
+    let mut command = Command::new(binary("relight"));
+    command
+        .args(["render", limited.dir.join("job.toml").to_str().unwrap(), "--quiet", "--threads", "1", "--out"])
+        .arg(limited.dir.join("out"));
+    expect_refusal(
+        command.env("RELIGHT_MEMORY_LIMIT", "4M"),
+        &["key `patch_size`: the scene's 10000 patches and their BVH", "more than the 4 MiB RELIGHT_MEMORY_LIMIT"],
+    );
+    assert!(limited.render().1["patches"] == 10000, "the same job renders without the limit");
+}
+
+/// `--threads` and `--local-workers` are bounded (4 per core, at most 1024 and 64): 100,000
+/// threads started hundreds and hung; 100,000 local workers started 1,500 processes.
+#[test]
+fn threads_and_local_workers_are_bounded() {
+    let case = Case::new("threads", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    case.expect_error_with(&["--threads", "100000"], &["--threads 100000: use 1 to", "per core"]);
+    case.expect_error_with(&["--local-workers", "100000"], &["--local-workers 100000: use 0 to", "relight serve"]);
+    case.expect_error_with(&["--threads", "0"], &["--threads 0: use 1 to"]);
 }

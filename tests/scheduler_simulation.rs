@@ -1,6 +1,8 @@
 //! A deterministic simulation of the batch scheduler: a fake clock and network, and a seeded
 //! fault schedule per run — lost replies, lost and duplicated results, delays, stalls longer
-//! than a lease, crashes, late joiners. Thousands of schedules; after each, the invariants:
+//! than a lease, crashes, late joiners, floods of registrations that never lease (which evict
+//! idle workers; those register again, as the real worker does on "unknown worker"). Thousands
+//! of schedules; after each, the invariants:
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
@@ -33,10 +35,10 @@ fn digest_of(batch: u64) -> Digest {
 enum Event {
     /// The worker asks for work / heartbeats.
     Poll(usize),
-    /// The worker finished tracing a batch.
-    Finish(usize, u64),
+    /// The worker finished tracing a batch (in its registration number `.2`).
+    Finish(usize, u64, u32),
     /// A result arrives at the coordinator (possibly late, possibly twice).
-    Arrive(usize, u64),
+    Arrive(usize, u64, u32),
 }
 
 struct SimWorker {
@@ -44,6 +46,20 @@ struct SimWorker {
     tracing: Vec<u64>,
     crashed: bool,
     stalls: bool,
+    /// Registrations so far: an evicted worker registers again and drops what it traced.
+    generation: u32,
+}
+
+/// What the schedules did, over all of them (to show the floods were felt).
+#[derive(Default)]
+struct Tally {
+    reregistered: u64,
+}
+
+impl SimWorker {
+    fn new() -> SimWorker {
+        SimWorker { id: None, tracing: vec![], crashed: false, stalls: false, generation: 0 }
+    }
 }
 
 type Queue = BinaryHeap<Reverse<(u64, u64, Event)>>;
@@ -60,6 +76,8 @@ struct Sim {
     seq: u64,
     merged: BTreeMap<u64, u32>,
     sum: u64,
+    /// Workers evicted while idle that registered again.
+    reregistered: u64,
 }
 
 /// What an event's handler asks of the loop.
@@ -83,10 +101,10 @@ impl Sim {
             max_batches_per_worker: 1 + rng.below(3) as usize,
             max_workers: 64,
             speculate_after_millis: rng.below(2 * lease),
+            evict_after_millis: 10 * lease,
         };
-        let sim_workers = (0..workers)
-            .map(|w| SimWorker { id: None, tracing: vec![], crashed: false, stalls: w > 0 && rng.chance(30) })
-            .collect();
+        let sim_workers =
+            (0..workers).map(|w| SimWorker { stalls: w > 0 && rng.chance(30), ..SimWorker::new() }).collect();
         let scheduler = Scheduler::new(batches, config);
         let mut sim = Sim {
             rng,
@@ -98,6 +116,7 @@ impl Sim {
             seq: 0,
             merged: BTreeMap::new(),
             sum: 0,
+            reregistered: 0,
         };
         for w in 0..workers {
             let join = if w == 0 { 0 } else { sim.rng.below(5_000) };
@@ -128,9 +147,27 @@ impl Sim {
                 id
             }
         };
+        if self.rng.chance(3) {
+            // A flood of registrations that never lease (a leaked token): it may evict idle workers.
+            for _ in 0..30 {
+                let _ = self.scheduler.register(now);
+            }
+        }
         let working = self.workers[w].tracing.clone();
         let max = 1 + self.rng.below(2) as usize;
-        let grant = self.scheduler.lease(id, max, &working, now).map_err(|e| e.to_string())?;
+        let grant = match self.scheduler.lease(id, max, &working, now) {
+            Ok(grant) => grant,
+            Err(Refusal::UnknownWorker(_)) => {
+                // Evicted while idle: register again, dropping what it held, as the worker does.
+                self.reregistered += 1;
+                let worker = &mut self.workers[w];
+                (worker.id, worker.generation) = (None, worker.generation + 1);
+                worker.tracing.clear();
+                self.push(now + 100, Event::Poll(w));
+                return Ok(Next::Skip);
+            }
+            Err(why) => return Err(why.to_string()),
+        };
         if grant.done {
             return Ok(Next::Skip); // the worker exits
         }
@@ -142,7 +179,7 @@ impl Sim {
                 self.workers[w].tracing.push(b);
                 let stall = if self.workers[w].stalls && self.rng.chance(40) { 3 * self.lease } else { 0 };
                 let at = now + 50 + self.rng.below(800) + stall;
-                self.push(at, Event::Finish(w, b));
+                self.push(at, Event::Finish(w, b, self.workers[w].generation));
             }
         }
         // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
@@ -153,8 +190,8 @@ impl Sim {
     }
 
     /// The worker finished tracing: its result may be lost, delayed or sent twice.
-    fn finish(&mut self, w: usize, b: u64, now: u64) -> Next {
-        if self.workers[w].crashed {
+    fn finish(&mut self, w: usize, b: u64, generation: u32, now: u64) -> Next {
+        if self.workers[w].crashed || generation != self.workers[w].generation {
             return Next::Skip;
         }
         self.workers[w].tracing.retain(|x| *x != b);
@@ -162,16 +199,19 @@ impl Sim {
             return Next::Skip; // the result is lost on the way
         }
         let at = now + self.rng.below(300);
-        self.push(at, Event::Arrive(w, b));
+        self.push(at, Event::Arrive(w, b, generation));
         if self.rng.chance(10) {
             let at = now + self.rng.below(3_000);
-            self.push(at, Event::Arrive(w, b)); // retried / duplicated
+            self.push(at, Event::Arrive(w, b, generation)); // retried / duplicated
         }
         Next::Check
     }
 
     /// A result arrives: an honest one is merged once, or dropped as a duplicate.
-    fn arrive(&mut self, w: usize, b: u64) -> Result<Next, String> {
+    fn arrive(&mut self, w: usize, b: u64, generation: u32) -> Result<Next, String> {
+        if generation != self.workers[w].generation {
+            return Ok(Next::Skip); // traced before it was evicted: dropped with its session
+        }
         let id = self.workers[w].id.expect("a worker that traced has registered");
         match self.scheduler.submit(id, b, digest_of(b)) {
             Verdict::Merge => {
@@ -180,6 +220,8 @@ impl Sim {
             }
             Verdict::Duplicate => {}
             Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
+            // Evicted after its lease on `b` expired: the batch is someone else's now.
+            Verdict::Refused(Refusal::UnknownWorker(_)) => {}
             Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
         }
         Ok(Next::Check)
@@ -195,8 +237,8 @@ impl Sim {
             }
             let next = match event {
                 Event::Poll(w) => self.poll(w, now)?,
-                Event::Finish(w, b) => self.finish(w, b, now),
-                Event::Arrive(w, b) => self.arrive(w, b)?,
+                Event::Finish(w, b, generation) => self.finish(w, b, generation, now),
+                Event::Arrive(w, b, generation) => self.arrive(w, b, generation)?,
             };
             if matches!(next, Next::Skip) {
                 continue;
@@ -207,7 +249,7 @@ impl Sim {
             // Keep one worker alive so the job can finish: worker 0 never crashes; if every
             // worker stopped polling, a late joiner arrives.
             if self.queue.is_empty() {
-                self.workers.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false });
+                self.workers.push(SimWorker::new());
                 let w = self.workers.len() - 1;
                 self.push(now + 100, Event::Poll(w));
             }
@@ -244,20 +286,23 @@ impl Sim {
 }
 
 /// Runs one schedule and checks its invariants.
-fn run(seed: u64) -> Result<(), String> {
+fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
     let mut sim = Sim::new(seed);
-    sim.run_events()?;
+    let ran = sim.run_events();
+    tally.reregistered += sim.reregistered;
+    ran?;
     sim.check()
 }
 
 #[test]
 fn thousands_of_fault_schedules_keep_every_invariant() {
-    let mut failures = Vec::new();
+    let (mut failures, mut tally) = (Vec::new(), Tally::default());
     for seed in 0..3_000 {
-        if let Err(why) = run(seed) {
+        if let Err(why) = run(seed, &mut tally) {
             failures.push(format!("seed {seed}: {why}"));
         }
     }
+    assert!(tally.reregistered > 100, "floods evicted idle workers only {} times", tally.reregistered);
     assert!(
         failures.is_empty(),
         "{} schedules broke an invariant:\n{}",
@@ -315,5 +360,32 @@ fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     assert!(s.is_blocklisted(b));
     assert_eq!(s.lease(b, 1, &[], 20_000), Err(Refusal::Blocklisted(b)));
     assert_eq!(s.lease(99, 1, &[], 20_000), Err(Refusal::UnknownWorker(99)));
+    assert!(s.is_done());
+}
+
+/// A flood of registrations that never lease (4,095 of them once filled the table for good, so
+/// real workers were refused and the job never finished): a real worker still registers at
+/// once (the longest silent worker holding nothing makes room, never one holding a batch), and
+/// the flood is forgotten after `evict_after_millis` without a call.
+#[test]
+fn a_flood_of_idle_registrations_never_keeps_real_workers_out() {
+    let config = Config { max_workers: 4096, lease_millis: 1_000, evict_after_millis: 3_000, ..Config::default() };
+    let mut s = Scheduler::new(2, config);
+    let holder = s.register(0).unwrap();
+    assert_eq!(s.lease(holder, 1, &[], 0).unwrap().batches, vec![0]);
+    for _ in 0..4095 {
+        s.register(1).unwrap();
+    }
+    assert_eq!(s.counts().workers, 4096, "the table is full");
+    let real = s.register(2).expect("a real worker gets in while the table is full");
+    assert_eq!(s.lease(real, 1, &[], 2).unwrap().batches, vec![1]);
+    assert_eq!(s.submit(real, 1, digest_of(1)), Verdict::Merge);
+    // The holder, registered first (the longest silent), kept its place and its lease.
+    assert!(s.lease(holder, 0, &[0], 900).is_ok(), "the holder was evicted");
+    // Once the flood has been silent for `evict_after_millis`, it is forgotten; the two stay.
+    assert!(s.lease(holder, 0, &[0], 1_800).is_ok() && s.lease(real, 0, &[], 1_800).is_ok());
+    s.expire(3_500);
+    assert_eq!(s.counts().workers, 2, "the flood is evicted, the holder and the real worker stay");
+    assert_eq!(s.submit(holder, 0, digest_of(0)), Verdict::Merge);
     assert!(s.is_done());
 }

@@ -14,6 +14,15 @@ impl From<relight_engine::InputError> for Failure {
     }
 }
 
+impl From<relight_cluster::serve::ServeError> for Failure {
+    fn from(e: relight_cluster::serve::ServeError) -> Self {
+        match e {
+            relight_cluster::serve::ServeError::BadInput(message) => Failure::Input(message),
+            relight_cluster::serve::ServeError::Failed(message) => Failure::Other(message),
+        }
+    }
+}
+
 #[cfg(feature = "study")]
 impl From<relight_study::Failure> for Failure {
     fn from(e: relight_study::Failure) -> Self {

@@ -2,7 +2,7 @@
 //! `relight-study`, which brings plotters and its font. A coordinator deployment builds
 //! without them (`--no-default-features`, as `deploy/docker/Dockerfile` does).
 
-use relight_engine::Bundle;
+use relight_engine::{budget, Bundle};
 use relight_study::Failure;
 use std::path::PathBuf;
 
@@ -33,8 +33,9 @@ pub struct StudyArgs {
 }
 
 pub fn run_study(args: StudyArgs) -> Result<(), Failure> {
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    relight_study::run(&args.study, &args.out, threads.max(1), args.quiet)
+    let threads =
+        budget::check_threads("--threads", args.threads.unwrap_or_else(budget::cores)).map_err(Failure::Input)?;
+    relight_study::run(&args.study, &args.out, threads, args.quiet)
 }
 
 pub fn run_bench(args: BenchArgs) -> Result<(), Failure> {

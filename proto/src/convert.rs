@@ -9,12 +9,14 @@
 
 use crate::v1::{JobReply, ResultChunk, Stats};
 use crate::MAX_CHUNK_VALUES;
+use relight_engine::identity::Identity;
 use relight_engine::{Bundle, Job, Method, Overrides, Partial, TraceStats};
 
 /// The job as the coordinator sends it: the bundle's texts, with the command-line settings
-/// that replaced the job file's (`method`, `paths`, `seed`) and the plan's path count, which a
-/// worker checks against its own.
-pub fn job_reply(bundle: &Bundle, job: &Job, total_paths: u64) -> JobReply {
+/// that replaced the job file's (`method`, `paths`, `seed`), the plan's batch size (a worker
+/// sizes its memory by it), its path count and the run's identity, which a worker checks
+/// against its own.
+pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) -> JobReply {
     JobReply {
         content_hash: bundle.content_hash().to_vec(),
         job_path: bundle.job_path.display().to_string(),
@@ -23,7 +25,9 @@ pub fn job_reply(bundle: &Bundle, job: &Job, total_paths: u64) -> JobReply {
         method: Some(job.method.name().to_string()),
         paths: Some(job.paths),
         seed: Some(job.seed),
+        batch_size,
         total_paths,
+        identity: Identity::of(bundle, job).to_text(),
     }
 }
 

@@ -5,6 +5,7 @@ use crate::client::Config;
 use crate::connect::{Bearer, SUBMIT_DEADLINE};
 use crate::exit::{ExitCode, Failure};
 use clap::Parser;
+use relight_engine::budget;
 use std::path::PathBuf;
 use std::time::Duration;
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
@@ -18,7 +19,8 @@ pub struct Args {
     /// File holding the shared token.
     #[arg(long)]
     pub token_file: PathBuf,
-    /// Threads to trace with (default: all cores). Results do not depend on it.
+    /// Threads to trace with (default: all cores; at most 4 per core, and 1024). Results do not
+    /// depend on it.
     #[arg(long)]
     pub threads: Option<usize>,
     /// CA certificate (PEM) to verify the coordinator's TLS certificate.
@@ -29,13 +31,13 @@ pub struct Args {
     pub tls_cert: Option<PathBuf>,
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
-    /// How long to keep trying to reach the coordinator before giving up, seconds.
-    #[arg(long, default_value_t = 60)]
+    /// How long to keep trying to reach the coordinator before giving up, seconds (at most a week).
+    #[arg(long, default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..=604_800))]
     pub connect_timeout: u64,
     /// Batches to hold for tracing at once: the one tracing and those leased ahead, so that the
     /// next trace starts as soon as one ends (1: lease each batch when the last one is traced).
-    /// A batch's upload overlaps the next one's trace either way.
-    #[arg(long, default_value_t = 2)]
+    /// A batch's upload overlaps the next one's trace either way. At most 16 (a lease call's most).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub max_batches: u32,
     /// Only errors on stderr.
     #[arg(long)]
@@ -46,14 +48,14 @@ impl Args {
     /// The worker's configuration: the token read from its file, the thread count resolved.
     pub fn config(&self) -> Result<Config, Failure> {
         let file = self.token_file.display();
-        let token = std::fs::read_to_string(&self.token_file)
-            .map_err(|e| Failure::new(ExitCode::BadArguments, format!("{file}: cannot read the token file: {e}")))?;
+        let token = String::from_utf8_lossy(&read_file(&self.token_file)?).into_owned();
         Bearer::new(&token).map_err(|f| Failure { message: format!("{file}: {}", f.message), ..f })?;
-        let cores = || std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let threads = budget::check_threads("--threads", self.threads.unwrap_or_else(budget::cores))
+            .map_err(|e| Failure::new(ExitCode::BadArguments, e))?;
         Ok(Config {
             coordinator: self.coordinator.clone(),
             token: token.trim().to_string(),
-            threads: self.threads.unwrap_or_else(cores),
+            threads,
             max_batches: self.max_batches,
             connect_timeout: Duration::from_secs(self.connect_timeout),
             quiet: self.quiet,
@@ -85,7 +87,10 @@ impl Args {
     }
 }
 
+/// Largest token or PEM file read: regular files only ([`relight_engine::files`]).
+const MAX_SECRET_FILE_BYTES: u64 = 1 << 20;
+
 fn read_file(path: &std::path::Path) -> Result<Vec<u8>, Failure> {
-    std::fs::read(path)
-        .map_err(|e| Failure::new(ExitCode::BadArguments, format!("{}: cannot read: {e}", path.display())))
+    relight_engine::files::read_capped(path, MAX_SECRET_FILE_BYTES, "token or PEM file")
+        .map_err(|e| Failure::new(ExitCode::BadArguments, e.to_string()))
 }

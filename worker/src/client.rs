@@ -4,7 +4,8 @@
 use crate::connect::{self, Bearer, Client, Dial};
 use crate::exit::{ExitCode, Failure};
 use crate::pipeline::{self, Pipeline, Upload};
-use relight_engine::{Partial, Renderer};
+use relight_engine::identity::Identity as RunIdentity;
+use relight_engine::{budget, Partial, Renderer};
 use relight_proto::convert;
 use relight_proto::v1::{GetJobRequest, JobReply, LeaseRequest, RegisterReply, RegisterRequest};
 use relight_proto::PROTOCOL_VERSION;
@@ -68,13 +69,27 @@ struct Prepared {
     renderer: Arc<Renderer>,
 }
 
-fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
+fn prepare(reply: &JobReply, threads: usize) -> Result<Prepared, Failure> {
     let failed = |message: String| Failure::new(ExitCode::Failed, message);
     let (bundle, overrides) = convert::job_of(reply).map_err(failed)?;
     let mut job = bundle.job().map_err(|e| failed(format!("the coordinator's job is invalid here: {e}")))?;
     job.apply(&overrides).map_err(failed)?;
-    let renderer = relight_engine::prepare(&bundle, &job)
-        .map_err(|e| failed(format!("the coordinator's scene is invalid here: {e}")))?;
+    // Every input that changes the bits, as this worker resolves them, must be the coordinator's:
+    // an override it did not send (or sent and this worker does not apply) would mix sums.
+    let incompatible = |message: String| Failure::new(ExitCode::IncompatibleVersion, message);
+    let theirs = RunIdentity::parse(&reply.identity)
+        .map_err(|e| incompatible(format!("the coordinator's job identity: {e}")))?;
+    if let Some(d) = RunIdentity::of(&bundle, &job).first_difference(&theirs) {
+        return Err(incompatible(format!(
+            "this worker resolves the job to {} = {}, the coordinator to {} = {}: use the same relight release",
+            d.key, d.this, d.key, d.written
+        )));
+    }
+    // Refused before the faces are split if this worker's partial sums cannot fit its memory.
+    let scene = bundle
+        .scene_for(&job, &budget::Run::worker(threads, reply.batch_size))
+        .map_err(|e| failed(format!("the coordinator's job cannot be traced here: {e}")))?;
+    let renderer = Renderer::new(scene, job.light.clone(), job.settings());
     if renderer.total_paths() != reply.total_paths {
         return Err(Failure::new(
             ExitCode::IncompatibleVersion,
@@ -216,7 +231,8 @@ impl Worker<'_> {
         if self.prepared.as_ref().map(|p| &p.hash) != Some(&registered.content_hash) {
             let request = GetJobRequest { worker_id: registered.worker_id };
             let reply = client.get_job(with_deadline(request)).await?.into_inner();
-            let prepared = tokio::task::spawn_blocking(move || prepare(&reply))
+            let threads = self.pool.current_num_threads();
+            let prepared = tokio::task::spawn_blocking(move || prepare(&reply, threads))
                 .await
                 .map_err(|e| Interrupted::Failed(Failure::new(ExitCode::Failed, format!("preparing the job: {e}"))))?;
             self.prepared = Some(prepared.map_err(Interrupted::Failed)?);

@@ -2,7 +2,9 @@
 //! batches, serve them over gRPC with health, leases, checkpoints and progress — until every
 //! batch is summed, then hand back the exact sum.
 
-use super::checkpoint::{self, PlanKey};
+use super::checkpoint::{self, Key, Plan};
+use super::connections;
+use super::local::LocalWorkers;
 use super::scheduler::Config;
 use super::service::{self, Service, State};
 use relight_engine::{Bundle, Job, Partial, Renderer};
@@ -13,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+use tonic::transport::{Certificate, Identity as TlsIdentity, Server, ServerTlsConfig};
 
 /// TLS files: the server's certificate and key, and optionally a CA for client certificates
 /// (mutual TLS).
@@ -42,6 +44,10 @@ pub struct Options {
     pub metrics: Option<SocketAddr>,
     /// The output folder (the live page's viewer reads it).
     pub out: PathBuf,
+    /// The command that goes on from the checkpoint after a failure (this one with `--resume`).
+    pub rerun: String,
+    /// A connection without a request this long is closed (`connections.rs`).
+    pub idle: Duration,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
@@ -54,12 +60,29 @@ fn cpu_seconds() -> Option<(f64, f64)> {
     Some(((get(11)? + get(12)?) / tick, (get(13)? + get(14)?) / tick))
 }
 
+/// Why a serve ended without a sum: bad input (exit code 2: a checkpoint of another run, or an
+/// impossible one), or anything else.
+#[derive(Debug)]
+pub enum ServeError {
+    BadInput(String),
+    Failed(String),
+}
+
+impl From<String> for ServeError {
+    fn from(message: String) -> Self {
+        ServeError::Failed(message)
+    }
+}
+
+/// Largest certificate or key file (PEM) read.
+const MAX_PEM_BYTES: u64 = 1 << 20;
+
 fn read_pem(path: &Path) -> Result<Vec<u8>, String> {
-    std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))
+    relight_engine::files::read_capped(path, MAX_PEM_BYTES, "PEM file").map_err(|e| e.to_string())
 }
 
 fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
-    let identity = Identity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
+    let identity = TlsIdentity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
     let mut config = ServerTlsConfig::new().identity(identity);
     if let Some(ca) = &files.client_ca {
         config = config.client_ca_root(Certificate::from_pem(read_pem(ca)?));
@@ -68,7 +91,12 @@ fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
 }
 
 /// Runs the coordinator to completion and returns the exact sum of every batch.
-pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<(Partial, Report), String> {
+pub fn run(
+    bundle: &Bundle,
+    job: &Job,
+    renderer: &Renderer,
+    options: &Options,
+) -> Result<(Partial, Report), ServeError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -82,31 +110,35 @@ async fn run_async(
     job: &Job,
     renderer: &Renderer,
     options: &Options,
-) -> Result<(Partial, Report), String> {
+) -> Result<(Partial, Report), ServeError> {
     let bar = progress_bar(renderer.total_paths(), options.quiet);
-    let config = Config { lease_millis: options.lease_millis, ..Config::default() };
+    // A worker heartbeats a few times per lease: four leases of silence and no batch, it is gone.
+    let config = Config {
+        lease_millis: options.lease_millis,
+        evict_after_millis: 4 * options.lease_millis,
+        ..Config::default()
+    };
     let mut state = State::of_job(bundle, job, renderer, options.batch_size, config, log_to(&bar));
     state.verbose = !options.quiet;
-    let key = plan_key(bundle, renderer, &state, options.batch_size);
+    let key = run_key(bundle, job, renderer, &state, options.batch_size);
     let mut report = Report { batches: state.plan.len(), ..Report::default() };
+    if options.resume && !options.checkpoint.exists() {
+        eprintln!("relight: no checkpoint at {}: starting from the first batch", options.checkpoint.display());
+    }
     if options.resume && options.checkpoint.exists() {
-        report.resumed_batches = resume(&state, &key, &options.checkpoint)?;
+        report.resumed_batches = resume(&state, &key, options, renderer.most_weight_per_hit())?;
     }
     let state = Arc::new(state);
-    let (listener, address) = listen(options.listen)?;
-    let (server, stop) = start_server(&state, options, listener).await?;
+    let (address, stop, server) = start_server(&state, options).await?;
     let metrics = start_metrics(&state, options).await?;
-    let mut children = spawn_local_workers(options, address)?;
+    let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
     let outcome = watch(&state, &key, options, bar.as_ref(), &mut children).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
         let_workers_hear_done(&mut children).await;
     }
-    for child in &mut children {
-        let _ = child.kill();
-        let _ = child.wait();
-    }
+    drop(children);
     let _ = stop.send(());
     let _ = server.await;
     if let Some(task) = metrics {
@@ -117,11 +149,12 @@ async fn run_async(
     }
     if let Err(why) = outcome {
         save_checkpoint(&state, &key, &options.checkpoint)?;
-        return Err(format!(
-            "{why} (the {} summed batches are kept in {}; rerun with --resume)",
+        return Err(ServeError::Failed(format!(
+            "{why} (the {} summed batches are kept in {}; to go on from them, run: {})",
             state.scheduler.lock().expect("lock").counts().done,
-            options.checkpoint.display()
-        ));
+            options.checkpoint.display(),
+            options.rerun
+        )));
     }
     fill_report(&state, options, &mut report);
     // Every RPC has stopped: take the sum rather than copy it.
@@ -152,62 +185,64 @@ fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + S
     })
 }
 
-/// What a checkpoint must match to be resumed: the job, the engine and the plan.
-fn plan_key(bundle: &Bundle, renderer: &Renderer, state: &State, batch_size: u64) -> PlanKey {
-    PlanKey {
-        content_hash: bundle.content_hash(),
-        engine_hash: checkpoint::engine_hash(),
-        total_paths: renderer.total_paths(),
-        batch_size,
-        batches: state.plan.len() as u64,
-        patches: state.patches as u64,
-        frames: state.frames as u64,
+/// What a checkpoint must match to be resumed: the run's identity (every input that changes
+/// the bits) and its plan.
+fn run_key(bundle: &Bundle, job: &Job, renderer: &Renderer, state: &State, batch_size: u64) -> Key {
+    Key {
+        identity: relight_engine::identity::Identity::of(bundle, job),
+        plan: Plan {
+            total_paths: renderer.total_paths(),
+            batch_size,
+            batches: state.plan.len() as u64,
+            patches: state.patches as u64,
+            frames: state.frames as u64,
+        },
     }
 }
 
-/// Restores the batches and the sum of the checkpoint at `path` into a fresh `state`; how many
-/// batches it held.
-fn resume(state: &State, key: &PlanKey, path: &Path) -> Result<usize, String> {
-    let saved = checkpoint::read(path)?;
-    if saved.key.engine_hash != key.engine_hash {
-        return Err(format!(
-            "{}: the checkpoint was written by another relight engine version, whose bits may differ: run without --resume or delete it",
-            path.display()
-        ));
-    }
-    if saved.key != *key {
-        return Err(format!(
-            "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
-            path.display()
-        ));
-    }
+/// Restores the batches and the sum of the checkpoint at `options.checkpoint`, if it is this
+/// run's and possible (`resume.rs`), into a fresh `state`; how many batches it held.
+fn resume(state: &State, key: &Key, options: &Options, weight_per_hit: u64) -> Result<usize, ServeError> {
+    let path = &options.checkpoint;
+    let saved = checkpoint::read(path, &key.plan).map_err(ServeError::BadInput)?;
+    super::resume::check_same_run(path, &saved.key, key).map_err(ServeError::BadInput)?;
+    super::resume::check_consistent(&saved, weight_per_hit)
+        .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
     state.scheduler.lock().expect("lock").restore(&saved.done);
     eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), state.plan.len());
     *state.sum.lock().expect("lock") = saved.sum;
     Ok(saved.done.len())
 }
 
-/// Binds the listening socket (port 0: any free port) and prints its address.
-fn listen(address: SocketAddr) -> Result<(tokio::net::TcpListener, SocketAddr), String> {
-    let std_listener = std::net::TcpListener::bind(address).map_err(|e| format!("cannot listen on {address}: {e}"))?;
-    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
-    let bound = std_listener.local_addr().map_err(|e| e.to_string())?;
-    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
-    eprintln!("relight: listening on {bound}");
-    Ok((listener, bound))
-}
+/// A stopped server's outcome.
+type Serving = tokio::task::JoinHandle<Result<(), tonic::transport::Error>>;
 
-type ServerTask = tokio::task::JoinHandle<Result<(), tonic::transport::Error>>;
-
-/// Serves health (without a token) and the coordinator (with one) on `listener`, with TLS if
-/// asked, until the returned sender is used or dropped.
+/// Binds `options.listen` and serves health (without a token) and the coordinator (with one) on
+/// it (TLS if given, idle connections closed); warns once if the token would cross a network in
+/// clear. Returns the address, the switch that stops it, and the server's task.
 async fn start_server(
     state: &Arc<State>,
     options: &Options,
-    listener: tokio::net::TcpListener,
-) -> Result<(ServerTask, tokio::sync::oneshot::Sender<()>), String> {
+) -> Result<(SocketAddr, tokio::sync::oneshot::Sender<()>, Serving), String> {
+    let listener =
+        connections::listen(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    let address = listener.local_addr().map_err(|e| e.to_string())?;
+    eprintln!("relight: listening on {address}");
+    if !address.ip().is_loopback() && options.tls.is_none() {
+        eprintln!(
+            "relight: warning: listening on {address} without TLS: the token and the job cross the network in clear \
+             (give --tls-cert and --tls-key, or listen on a private network)"
+        );
+    }
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<CoordinatorServer<Service>>().await;
+    // A health check counts as a request: a probe's connection is not idle.
+    let health = tonic::service::interceptor::InterceptedService::new(health_service, |request: tonic::Request<()>| {
+        if let Some(activity) = connections::Activity::of(request.extensions()) {
+            activity.touch();
+        }
+        Ok(request)
+    });
     let mut builder = Server::builder()
         .timeout(Duration::from_secs(120))
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
@@ -217,14 +252,14 @@ async fn start_server(
         builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let router = builder.add_service(health_service).add_service(service::authenticated(state.clone(), &options.token));
+    let router = builder.add_service(health).add_service(service::authenticated(state.clone(), &options.token));
     let server = tokio::spawn(router.serve_with_incoming_shutdown(
-        tokio_stream::wrappers::TcpListenerStream::new(listener),
+        connections::incoming(listener, connections::Timeouts::new(options.idle), |line| eprintln!("relight: {line}")),
         async {
             let _ = stop_rx.await;
         },
     ));
-    Ok((server, stop_tx))
+    Ok((address, stop_tx, server))
 }
 
 /// Serves the Prometheus metrics and the live page (with the viewer of the output folder) if
@@ -244,10 +279,10 @@ async fn start_metrics(state: &Arc<State>, options: &Options) -> Result<Option<t
 /// checkpoints, and notices local workers that died.
 async fn watch(
     state: &State,
-    key: &PlanKey,
+    key: &Key,
     options: &Options,
     bar: Option<&indicatif::ProgressBar>,
-    children: &mut [std::process::Child],
+    children: &mut LocalWorkers,
 ) -> Result<(), String> {
     let start = Instant::now();
     let mut last_checkpoint = Instant::now();
@@ -291,10 +326,10 @@ async fn watch(
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
             last_checkpoint = Instant::now();
         }
-        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
+        if let Some(status) = children.failed() {
             return Err(format!("a local worker failed ({status}); see its message above"));
         }
-        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        if !children.is_empty() && children.all_exited() {
             return Err("every local worker exited before the job was done".into());
         }
     }
@@ -302,9 +337,9 @@ async fn watch(
 
 /// Gives workers a moment to hear "done" and exit 0: local ones until they have exited (5 s at
 /// most), others 1.5 s.
-async fn let_workers_hear_done(children: &mut [std::process::Child]) {
+async fn let_workers_hear_done(children: &mut LocalWorkers) {
     let deadline = Instant::now() + Duration::from_secs(5);
-    while Instant::now() < deadline && !children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+    while Instant::now() < deadline && !children.all_exited() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     if children.is_empty() {
@@ -335,49 +370,10 @@ fn fill_report(state: &State, options: &Options, report: &mut Report) {
 /// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
 /// released before the write, and no batch can become done while the sum is held (a merge
 /// needs it), so the list of done batches matches the sum written.
-fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
+fn save_checkpoint(state: &State, key: &Key, path: &Path) -> Result<(), String> {
     let scheduler = state.scheduler.lock().expect("lock");
     let sum = state.sum.lock().expect("lock");
     let done = scheduler.done_batches();
     drop(scheduler);
     checkpoint::write(path, key, &done, &sum)
-}
-
-/// Starts `relight-worker` processes next to this executable, pointed at `address`.
-fn spawn_local_workers(options: &Options, address: SocketAddr) -> Result<Vec<std::process::Child>, String> {
-    if options.local_workers == 0 {
-        return Ok(Vec::new());
-    }
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    let worker = exe.with_file_name("relight-worker");
-    if !worker.exists() {
-        return Err(format!("{} not found: build it with `cargo build -p relight-worker`", worker.display()));
-    }
-    let token_file = std::env::temp_dir().join(format!("relight-local-token-{}", std::process::id()));
-    write_private(&token_file, &options.token)?;
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let threads = options.worker_threads.unwrap_or((cores / options.local_workers).max(1));
-    (0..options.local_workers)
-        .map(|_| {
-            std::process::Command::new(&worker)
-                .args(["--coordinator", &format!("http://{address}"), "--threads", &threads.to_string(), "--quiet"])
-                .arg("--token-file")
-                .arg(&token_file)
-                .stdin(std::process::Stdio::null())
-                .spawn()
-                .map_err(|e| format!("cannot start {}: {e}", worker.display()))
-        })
-        .collect()
-}
-
-fn write_private(path: &Path, text: &str) -> Result<(), String> {
-    use std::io::Write;
-    #[cfg(unix)]
-    use std::os::unix::fs::OpenOptionsExt;
-    let mut options = std::fs::OpenOptions::new();
-    options.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    options.mode(0o600);
-    let mut file = options.open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    file.write_all(text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
 }

@@ -188,7 +188,7 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
 /// Reads the study file, its job and scene, and creates the output folder.
 fn load(study_path: &Path, out: &Path, threads: usize) -> Result<(StudyFile, Study), Failure> {
     let input = |m: String| Failure::Input(err(study_path, m));
-    let text = std::fs::read_to_string(study_path).map_err(|e| input(format!("cannot read: {e}")))?;
+    let text = relight_engine::obj::read_text(study_path)?;
     let file: StudyFile = toml::from_str(&text).map_err(|e| input(e.message().trim().to_string()))?;
     let job_path = study_path.parent().unwrap_or(Path::new(".")).join(&file.job);
     let bundle = Bundle::load(&job_path)?;
