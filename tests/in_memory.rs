@@ -71,7 +71,7 @@ impl Coordinator {
     }
 
     fn sum(&self) -> Partial {
-        self.state.sum.lock().unwrap().clone()
+        self.state.sum.lock().unwrap().partial.clone()
     }
 }
 

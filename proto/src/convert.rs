@@ -5,10 +5,11 @@
 //!   against its content hash on arrival.
 //! - [`Stats`] <-> [`TraceStats`] (`From` both ways).
 //! - [`chunks`] / [`Assembly`]: a batch's [`Partial`] <-> its stream of [`ResultChunk`]s of at
-//!   most [`MAX_CHUNK_VALUES`] values, reassembled and checked chunk by chunk.
+//!   most [`MAX_CHUNK_VALUES`] values in the block encoding of [`values`], reassembled, decoded
+//!   and checked chunk by chunk, with the result's digest ([`Received`]).
 
 use crate::v1::{JobReply, ResultChunk, Stats};
-use crate::MAX_CHUNK_VALUES;
+use crate::{values, MAX_CHUNK_VALUES};
 use relight_engine::identity::Identity;
 use relight_engine::{Bundle, Job, Method, Overrides, Partial, TraceStats};
 
@@ -73,25 +74,32 @@ impl From<&Stats> for TraceStats {
 }
 
 /// Splits a batch's partial into chunks of at most [`MAX_CHUNK_VALUES`] values (one, empty, if
-/// it has none); the last carries the counters.
+/// it has none), each encoded as [`values`] says (continuing the previous chunk's
+/// differences); the last carries the counters.
 pub fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
     let pieces: Vec<&[u64]> = partial.values.chunks(MAX_CHUNK_VALUES).collect();
-    let count = pieces.len().max(1) as u32;
-    let chunk = |index: usize, values: &[u64]| ResultChunk {
+    let shape = ResultChunk {
         worker_id: worker,
         batch_id: batch,
-        chunk_index: index as u32,
-        chunk_count: count,
+        chunk_count: pieces.len().max(1) as u32,
         patches: partial.patches as u64,
         frames: partial.frames as u64,
         frame_offset: partial.frame_offset as u64,
-        offset: (index * MAX_CHUNK_VALUES) as u64,
-        values: values.to_vec(),
-        stats: None,
+        ..Default::default()
     };
-    let mut out: Vec<ResultChunk> = pieces.iter().enumerate().map(|(i, values)| chunk(i, values)).collect();
+    let mut encoder = values::Encoder::default();
+    let mut out: Vec<ResultChunk> = pieces
+        .iter()
+        .enumerate()
+        .map(|(i, values)| {
+            let mut encoded = Vec::with_capacity(values.len() * 6);
+            encoder.encode(values, &mut encoded);
+            let (chunk_index, offset, count) = (i as u32, (i * MAX_CHUNK_VALUES) as u64, values.len() as u64);
+            ResultChunk { chunk_index, offset, count, encoded: encoded.into(), ..shape.clone() }
+        })
+        .collect();
     if out.is_empty() {
-        out.push(chunk(0, &[]));
+        out.push(shape);
     }
     out.last_mut().expect("at least one chunk").stats = Some(Stats::from(&partial.stats));
     out
@@ -112,23 +120,47 @@ impl Shape {
     }
 }
 
-/// One result being received, checked chunk by chunk against the shape it must have: chunks
-/// in order, of one worker and batch, no more values than the shape holds; then complete, with
-/// counters. Which batches and workers may send results is the caller's to check.
+/// A result received whole: its partial, and what the receiving pass learnt on the way.
+pub struct Received {
+    pub worker: u64,
+    pub batch: u64,
+    pub partial: Partial,
+    /// BLAKE3 of the shape, the canonical encoding of the values and the counters: equal
+    /// digests, equal bits (the encoding is canonical).
+    pub digest: [u8; 32],
+    /// Per channel, the sum of the values (u128: no sum of u64 values overflows it).
+    pub channel_totals: [u128; 3],
+    /// Its chunks' size on the wire.
+    pub bytes: u64,
+}
+
+/// One result being received, checked chunk by chunk against the shape it must have (chunks in
+/// order, of one worker and batch, each of `MAX_CHUNK_VALUES` values but the last, no more than
+/// the shape holds; then complete, with counters) and decoded in one pass over each chunk's
+/// bytes, which also sums every channel (`values::Decoder`) and hashes the bytes (the digest).
+/// Which batches and workers may send results is the caller's to check.
 pub struct Assembly {
     pub worker: u64,
     pub batch: u64,
     chunk_count: u32,
     next_chunk: u32,
+    /// Values decoded so far (the buffer's length is the result's, its values past these stale).
     filled: usize,
+    decoder: values::Decoder,
     values: Vec<u64>,
+    /// Encoded bytes of the chunks received.
+    bytes: u64,
+    hasher: blake3::Hasher,
     stats: Option<TraceStats>,
     shape: Shape,
 }
 
 impl Assembly {
-    /// Starts from a stream's first chunk, for a batch whose result has `shape`.
-    pub fn start(first: &ResultChunk, shape: Shape) -> Result<Assembly, String> {
+    /// Starts from a stream's first chunk, for a batch whose result has `shape`, decoding into
+    /// the buffer `buffer()` gives once the first chunk is accepted (a reused one: every value
+    /// is written before the result is used, since `finish` checks they all came, so it is not
+    /// zeroed again).
+    pub fn start(first: &ResultChunk, shape: Shape, buffer: impl FnOnce() -> Vec<u64>) -> Result<Assembly, String> {
         let (worker, batch) = (first.worker_id, first.batch_id);
         let given = (first.patches, first.frames, first.frame_offset);
         if given != (shape.patches as u64, shape.frames as u64, shape.frame_offset as u64) {
@@ -141,31 +173,47 @@ impl Assembly {
         if first.chunk_count == 0 || first.chunk_count > max_chunks {
             return Err(format!("{} chunks: a result has 1 to {max_chunks}", first.chunk_count));
         }
+        let mut values = buffer();
+        values.resize(shape.values(), 0);
+        let mut hasher = blake3::Hasher::new();
+        for word in [shape.patches, shape.frames, shape.frame_offset, shape.values()] {
+            hasher.update(&(word as u64).to_le_bytes());
+        }
         Ok(Assembly {
             worker,
             batch,
             chunk_count: first.chunk_count,
             next_chunk: 0,
             filled: 0,
-            values: vec![0; shape.values()],
+            decoder: values::Decoder::default(),
+            values,
+            bytes: 0,
+            hasher,
             stats: None,
             shape,
         })
     }
 
-    /// Adds the next chunk (the first one too).
-    pub fn add(&mut self, chunk: ResultChunk) -> Result<(), String> {
+    /// Checks the next chunk's place (the first one too) and decodes its values.
+    pub fn add(&mut self, chunk: &ResultChunk) -> Result<(), String> {
         if (chunk.worker_id, chunk.batch_id, chunk.chunk_count) != (self.worker, self.batch, self.chunk_count) {
             return Err("a result stream mixes batches, workers or chunk counts".into());
         }
-        if chunk.chunk_index != self.next_chunk || chunk.offset as usize != self.filled {
+        let (filled, count) = (self.filled, chunk.count as usize);
+        if chunk.chunk_index != self.next_chunk || chunk.offset as usize != filled {
             return Err(format!("chunk {} at offset {} out of order", chunk.chunk_index, chunk.offset));
         }
-        if chunk.values.len() > MAX_CHUNK_VALUES || self.filled + chunk.values.len() > self.values.len() {
-            return Err("a chunk carries more values than the result's shape".into());
+        let last = chunk.chunk_index + 1 == self.chunk_count;
+        if count > MAX_CHUNK_VALUES || filled + count > self.values.len() || (!last && count != MAX_CHUNK_VALUES) {
+            return Err(format!(
+                "chunk {} says {count} values: chunks hold {MAX_CHUNK_VALUES}, the last the rest of the result's",
+                chunk.chunk_index
+            ));
         }
-        self.values[self.filled..self.filled + chunk.values.len()].copy_from_slice(&chunk.values);
-        self.filled += chunk.values.len();
+        self.decoder.decode(&chunk.encoded, &mut self.values[filled..filled + count])?;
+        self.filled += count;
+        self.bytes += prost::Message::encoded_len(chunk) as u64;
+        self.hasher.update(&chunk.encoded);
         self.next_chunk += 1;
         if let Some(stats) = &chunk.stats {
             self.stats = Some(TraceStats::from(stats));
@@ -173,25 +221,36 @@ impl Assembly {
         Ok(())
     }
 
-    /// The partial, once every chunk and the counters have arrived.
-    pub fn finish(self) -> Result<Partial, String> {
+    /// The whole result, once every chunk and the counters have arrived; on refusal the buffer
+    /// goes to `give_back`.
+    pub fn finish(mut self, give_back: impl FnOnce(Vec<u64>)) -> Result<Received, String> {
         if self.next_chunk != self.chunk_count || self.filled != self.values.len() {
-            return Err(format!(
+            let message = format!(
                 "incomplete result: {} of {} chunks, {} of {} values",
                 self.next_chunk,
                 self.chunk_count,
                 self.filled,
                 self.values.len()
-            ));
+            );
+            give_back(self.values);
+            return Err(message);
         }
-        let stats = self.stats.ok_or("a result without counters")?;
-        Ok(Partial {
-            patches: self.shape.patches,
-            frames: self.shape.frames,
-            frame_offset: self.shape.frame_offset,
-            values: self.values,
-            stats,
-            overflowed: false,
+        let Some(stats) = self.stats else {
+            give_back(self.values);
+            return Err("a result without counters".into());
+        };
+        for word in stats.to_words() {
+            self.hasher.update(&word.to_le_bytes());
+        }
+        let Shape { patches, frames, frame_offset } = self.shape;
+        let partial = Partial { patches, frames, frame_offset, values: self.values, stats, overflowed: false };
+        Ok(Received {
+            worker: self.worker,
+            batch: self.batch,
+            partial,
+            digest: self.hasher.finalize().into(),
+            channel_totals: self.decoder.sums_by_channel(),
+            bytes: self.bytes,
         })
     }
 }
@@ -210,11 +269,11 @@ mod tests {
     }
 
     fn reassembled(chunks: Vec<ResultChunk>, shape: Shape) -> Result<Partial, String> {
-        let mut assembly = Assembly::start(&chunks[0], shape)?;
-        for chunk in chunks {
+        let mut assembly = Assembly::start(&chunks[0], shape, Vec::new)?;
+        for chunk in &chunks {
             assembly.add(chunk)?;
         }
-        assembly.finish()
+        assembly.finish(drop).map(|received| received.partial)
     }
 
     /// Several chunks, one partial chunk, and an empty result: each comes back bit for bit.
@@ -230,6 +289,30 @@ mod tests {
         }
     }
 
+    /// The digest and channel totals of the receiving pass: the same bits give the same digest,
+    /// one value more or other counters another; the totals are the values' own.
+    #[test]
+    fn the_digest_follows_the_bits_and_the_totals_the_values() {
+        let p = partial(MAX_CHUNK_VALUES / 3 + 5, 1, 2);
+        let shape = Shape { patches: p.patches, frame_offset: 1, frames: 2 };
+        let receive = |p: &Partial| {
+            let sent = chunks(4, 9, p);
+            let mut assembly = Assembly::start(&sent[0], shape, Vec::new).unwrap();
+            sent.iter().for_each(|chunk| assembly.add(chunk).unwrap());
+            assembly.finish(drop).ok().unwrap()
+        };
+        let first = receive(&p);
+        assert_eq!(first.digest, receive(&p).digest);
+        let totals: [u128; 3] = std::array::from_fn(|c| p.values.iter().skip(c).step_by(3).map(|&v| v as u128).sum());
+        assert_eq!(first.channel_totals, totals);
+        let mut other = p.clone();
+        other.values[MAX_CHUNK_VALUES + 1] = other.values[MAX_CHUNK_VALUES + 1].wrapping_add(1);
+        assert_ne!(receive(&other).digest, first.digest, "a value changed");
+        let mut other = p.clone();
+        other.stats.hits += 1;
+        assert_ne!(receive(&other).digest, first.digest, "a counter changed");
+    }
+
     #[test]
     fn wrong_shapes_missing_and_reordered_chunks_are_refused() {
         let p = partial(MAX_CHUNK_VALUES / 3 + 5, 0, 2);
@@ -240,7 +323,7 @@ mod tests {
         assert!(reassembled(sent.clone(), other).unwrap_err().contains("result shape"));
         assert!(reassembled(sent[..1].to_vec(), shape).unwrap_err().contains("incomplete"));
         let reordered: Vec<ResultChunk> = sent.iter().rev().cloned().collect();
-        assert!(Assembly::start(&reordered[0], shape).unwrap().add(reordered[0].clone()).is_err());
+        assert!(Assembly::start(&reordered[0], shape, Vec::new).unwrap().add(&reordered[0]).is_err());
         let mut no_counters = sent.clone();
         no_counters.last_mut().unwrap().stats = None;
         assert!(reassembled(no_counters, shape).unwrap_err().contains("counters"));
@@ -251,11 +334,12 @@ mod tests {
         let bundle = Bundle::embedded();
         let mut job = bundle.job().unwrap();
         job.paths = 123;
-        let mut reply = job_reply(&bundle, &job, 456);
+        let mut reply = job_reply(&bundle, &job, 789, 456);
         let (received, overrides) = job_of(&reply).unwrap();
         assert_eq!(received, bundle);
         assert_eq!(overrides, Overrides { method: Some(job.method), paths: Some(123), seed: Some(job.seed) });
-        assert_eq!(reply.total_paths, 456);
+        assert_eq!((reply.batch_size, reply.total_paths), (789, 456));
+        assert_eq!(reply.identity, Identity::of(&bundle, &job).to_text());
         reply.job_text.push(' ');
         assert!(job_of(&reply).unwrap_err().contains("content hash"));
     }

@@ -64,12 +64,14 @@ fn with_deadline<T>(message: T) -> Request<T> {
 }
 
 /// The job, verified against its content hash, and its renderer.
-struct Prepared {
-    hash: Vec<u8>,
-    renderer: Arc<Renderer>,
+pub struct Prepared {
+    pub hash: Vec<u8>,
+    pub renderer: Arc<Renderer>,
 }
 
-fn prepare(reply: &JobReply, threads: usize) -> Result<Prepared, Failure> {
+/// The renderer of the job the coordinator sent, checked against its content hash, its
+/// identity and its plan, and refused if this worker's sums cannot fit its memory.
+pub fn prepare(reply: &JobReply, threads: usize) -> Result<Prepared, Failure> {
     let failed = |message: String| Failure::new(ExitCode::Failed, message);
     let (bundle, overrides) = convert::job_of(reply).map_err(failed)?;
     let mut job = bundle.job().map_err(|e| failed(format!("the coordinator's job is invalid here: {e}")))?;

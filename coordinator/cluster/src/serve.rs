@@ -7,6 +7,7 @@ use super::connections;
 use super::local::LocalWorkers;
 use super::scheduler::Config;
 use super::service::{self, Service, State};
+use super::sum::Sum;
 use relight_engine::{Bundle, Job, Partial, Renderer};
 use relight_output::ClusterReport as Report;
 use relight_proto::v1::coordinator_server::CoordinatorServer;
@@ -158,7 +159,7 @@ async fn run_async(
     }
     fill_report(&state, options, &mut report);
     // Every RPC has stopped: take the sum rather than copy it.
-    let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
+    let sum = std::mem::replace(&mut state.sum.lock().expect("lock").partial, Partial::zeroed_span(0, 0, 0));
     Ok((sum, report))
 }
 
@@ -210,8 +211,9 @@ fn resume(state: &State, key: &Key, options: &Options, weight_per_hit: u64) -> R
         .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
     state.scheduler.lock().expect("lock").restore(&saved.done);
     eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), state.plan.len());
-    *state.sum.lock().expect("lock") = saved.sum;
-    Ok(saved.done.len())
+    let resumed = saved.done.len();
+    *state.sum.lock().expect("lock") = Sum::new(saved.sum, saved.done);
+    Ok(resumed)
 }
 
 /// A stopped server's outcome.
@@ -278,7 +280,7 @@ async fn start_metrics(state: &Arc<State>, options: &Options) -> Result<Option<t
 /// Watches the run until every batch is summed or it fails: expires leases, shows progress,
 /// checkpoints, and notices local workers that died.
 async fn watch(
-    state: &State,
+    state: &Arc<State>,
     key: &Key,
     options: &Options,
     bar: Option<&indicatif::ProgressBar>,
@@ -294,13 +296,16 @@ async fn watch(
             _ = tokio::time::sleep(Duration::from_millis(200)) => {}
         }
         let now = state.now();
-        let (counts, failure, done, done_paths, alive) = {
+        let (counts, failure, done_paths, alive) = {
             let mut scheduler = state.scheduler.lock().expect("lock");
             scheduler.expire(now);
             let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
             let failure = scheduler.failure().map(ToString::to_string);
-            (scheduler.counts(), failure, scheduler.is_done(), state.done_paths(&scheduler), alive)
+            (scheduler.counts(), failure, state.done_paths(&scheduler), alive)
         };
+        // Done when every batch is in the sum (the scheduler says a batch is done at its
+        // verdict, a moment before its merge).
+        let done = state.all_merged();
         if let Some(bar) = bar {
             let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
             bar.set_position(done_paths);
@@ -320,7 +325,11 @@ async fn watch(
         }
         if last_checkpoint.elapsed() >= checkpoint_gap {
             let began = Instant::now();
-            save_checkpoint(state, key, &options.checkpoint)?;
+            // Off the runtime's threads: leases and heartbeats are served while it writes.
+            let (writer, path, written) = (state.clone(), options.checkpoint.clone(), key.clone());
+            tokio::task::spawn_blocking(move || save_checkpoint(&writer, &written, &path))
+                .await
+                .map_err(|e| format!("the checkpoint writer failed: {e}"))??;
             // Writing holds the sum, so merges wait: space checkpoints at least ten times their
             // own duration apart, keeping them under a tenth of the run even for huge sums.
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
@@ -355,6 +364,7 @@ fn fill_report(state: &State, options: &Options, report: &mut Report) {
     report.duplicate_results = meters.duplicates.load(Ordering::Relaxed);
     report.merge_seconds = meters.merge_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
     report.received_bytes = meters.received_bytes.load(Ordering::Relaxed);
+    report.resent_bytes = report.received_bytes.saturating_sub(meters.merged_bytes.load(Ordering::Relaxed));
     report.merged_batches = meters.merged_batches.load(Ordering::Relaxed);
     let batches = report.merged_batches.max(1) as f64;
     report.bytes_per_batch = report.received_bytes as f64 / batches;
@@ -366,14 +376,13 @@ fn fill_report(state: &State, options: &Options, report: &mut Report) {
     }
 }
 
-/// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that
-/// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
-/// released before the write, and no batch can become done while the sum is held (a merge
-/// needs it), so the list of done batches matches the sum written.
+/// Streams the sum to the checkpoint under the sum's lock alone, with no second copy of a sum
+/// that may be gigabytes: the list of batches written is the sum's own, so it matches the values
+/// written, and the scheduler (leases, heartbeats, verdicts) never waits for the disk. Merges
+/// wait for it.
 fn save_checkpoint(state: &State, key: &Key, path: &Path) -> Result<(), String> {
-    let scheduler = state.scheduler.lock().expect("lock");
     let sum = state.sum.lock().expect("lock");
-    let done = scheduler.done_batches();
-    drop(scheduler);
-    checkpoint::write(path, key, &done, &sum)
+    let mut done = sum.merged.clone();
+    done.sort_unstable(); // in batch order, as the scheduler lists them
+    checkpoint::write(path, key, &done, &sum.partial)
 }

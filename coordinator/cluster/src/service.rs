@@ -2,9 +2,11 @@
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
 use super::auth::TokenCheck;
-use super::scheduler::{Config, Refusal, Scheduler, Verdict};
+use super::receive::{self, Buffers};
+use super::scheduler::{BatchId, Config, Digest, Refusal, Scheduler, Verdict};
+use super::sum::Sum;
 use relight_engine::{render, Bundle, Job, Partial, Renderer};
-use relight_proto::convert::{self, Assembly, Shape};
+use relight_proto::convert::{self, Received};
 use relight_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
 use relight_proto::v1::{
     Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest, ResultChunk, SubmitReply,
@@ -31,6 +33,8 @@ pub struct Meters {
     pub merge_nanos: AtomicU64,
     pub merged_batches: AtomicU64,
     pub received_bytes: AtomicU64,
+    /// Bytes of the results merged (the rest of `received_bytes` was sent again or refused).
+    pub merged_bytes: AtomicU64,
     pub refused: AtomicU64,
     pub duplicates: AtomicU64,
 }
@@ -38,7 +42,9 @@ pub struct Meters {
 /// Everything the service shares with the serve loop.
 pub struct State {
     pub scheduler: Mutex<Scheduler>,
-    pub sum: Mutex<Partial>,
+    /// The sum and the batches in it. Lock order: scheduler, then sum; no code path holds both
+    /// but checkpoints' readers of neither (a merge takes the sum alone, after the verdict).
+    pub sum: Mutex<Sum>,
     pub plan: Vec<Range<u64>>,
     /// Per batch, the frames its result covers `(first, count)`.
     pub spans: Vec<(usize, usize)>,
@@ -58,6 +64,8 @@ pub struct State {
     /// (`Renderer::most_weight_per_hit`), for the plausibility bound.
     pub weight_per_hit: u64,
     submits: Semaphore,
+    /// Value buffers of results being received, reused.
+    pub buffers: Buffers,
 }
 
 impl State {
@@ -76,7 +84,7 @@ impl State {
         let plan = render::plan(renderer.total_paths(), batch_size);
         State {
             scheduler: Mutex::new(Scheduler::new(plan.len(), config)),
-            sum: Mutex::new(Partial::zeroed(patches, frames)),
+            sum: Mutex::new(Sum::new(Partial::zeroed(patches, frames), Vec::new())),
             spans: plan.iter().map(|range| renderer.frame_span(range)).collect(),
             plan,
             job: convert::job_reply(bundle, job, batch_size, renderer.total_paths()),
@@ -90,6 +98,7 @@ impl State {
             verbose: true,
             weight_per_hit: renderer.most_weight_per_hit(),
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
+            buffers: Buffers::default(),
         }
     }
 
@@ -106,8 +115,40 @@ impl State {
         self.scheduler.lock().expect("scheduler lock poisoned")
     }
 
-    /// Judges and merges an assembled result. Locks: scheduler, then sum (always this order).
-    fn judge(&self, worker: u64, batch: u64, partial: Partial) -> Result<&'static str, String> {
+    /// Whether every batch of the plan is in the sum.
+    pub fn all_merged(&self) -> bool {
+        self.sum.lock().expect("sum lock poisoned").merged.len() == self.plan.len()
+    }
+
+    /// Judges a received result and merges it: the checks, then the scheduler's verdict under
+    /// the scheduler's lock alone, then the merge under the sum's lock alone (leases and
+    /// heartbeats never wait for a merge). Its buffer goes back to the pool either way.
+    fn judge(&self, received: Received) -> Result<&'static str, String> {
+        let Received { worker, batch, partial, digest, channel_totals, bytes } = received;
+        let verdict =
+            self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
+        let outcome = match verdict {
+            Err(why) => Err(why),
+            Ok(Verdict::Refused(refusal)) => Err(refusal.to_string()),
+            Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
+                self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
+                self.roster.merged(worker, partial.stats.paths);
+                "merged"
+            }),
+            Ok(Verdict::Duplicate) => {
+                self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
+                Ok("duplicate of the merged result (equal bits): dropped")
+            }
+            Ok(Verdict::Mismatch) => {
+                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
+            }
+        };
+        self.buffers.give_back(partial.values);
+        outcome
+    }
+
+    /// The checks that need the whole result: its path count and plausibility.
+    fn check(&self, batch: u64, partial: &Partial, channel_totals: &[u128; 3]) -> Result<(), String> {
         let range = &self.plan[batch as usize];
         if partial.stats.paths != range.end - range.start {
             return Err(format!(
@@ -116,48 +157,24 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(&partial, range.end - range.start, 1, self.weight_per_hit)?;
-        let digest = partial.digest();
-        let mut scheduler = self.scheduler();
-        let mut sum = self.sum.lock().expect("sum lock poisoned");
-        if sum.would_overflow(&partial) {
-            return Err(format!("result for batch {batch} overflows the accumulators"));
-        }
-        match scheduler.submit(worker, batch, digest) {
-            Verdict::Merge => {
-                let start = Instant::now();
-                sum.merge(&partial);
-                self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
-                self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
-                self.roster.merged(worker, range.end - range.start);
-                if scheduler.is_done() {
-                    self.done.notify_waiters();
-                }
-                Ok("merged")
-            }
-            Verdict::Duplicate => {
-                self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
-                Ok("duplicate of the merged result (equal bits): dropped")
-            }
-            Verdict::Mismatch => {
-                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
-            }
-            Verdict::Refused(refusal) => Err(refusal.to_string()),
-        }
+        check_plausible_totals(partial, channel_totals, range.end - range.start, 1, self.weight_per_hit)
     }
 
-    /// Starts assembling a result from its first chunk: of a batch in the plan, leased to the
-    /// sender, with the batch's shape.
-    fn assembly(&self, first: &ResultChunk) -> Result<Assembly, String> {
-        let (worker, batch) = (first.worker_id, first.batch_id);
-        if batch as usize >= self.plan.len() {
-            return Err(Refusal::UnknownBatch(batch).to_string());
+    /// Adds a batch the scheduler judged new to the sum (the one place a result enters it). If
+    /// it would overflow, the sum is left as it was and the batch goes back to pending.
+    fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial) -> Result<(), String> {
+        let start = Instant::now();
+        let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial);
+        if let Err(why) = added {
+            self.scheduler().revoke(batch);
+            return Err(why);
         }
-        if !self.scheduler().was_leased(worker, batch) {
-            return Err(Refusal::NotLeased { worker, batch }.to_string());
+        self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
+        if self.all_merged() {
+            self.done.notify_waiters();
         }
-        let (frame_offset, frames) = self.spans[batch as usize];
-        Assembly::start(first, Shape { patches: self.patches, frame_offset, frames })
+        Ok(())
     }
 
     fn refuse(&self, worker: u64, message: String) -> Status {
@@ -255,20 +272,20 @@ impl Coordinator for Service {
     async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
-        let mut assembly: Option<Assembly> = None;
+        let mut assembly: Option<convert::Assembly> = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
-            let a = match assembly.as_mut() {
-                Some(a) => a,
-                None => assembly.insert(self.state.assembly(&chunk).map_err(|m| self.state.refuse(worker, m))?),
+            let result = match assembly.as_mut() {
+                Some(result) => result,
+                None => assembly.insert(receive::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?),
             };
-            a.add(chunk).map_err(|m| self.state.refuse(worker, m))?;
+            result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
-        let a = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
-        let (worker, batch) = (a.worker, a.batch);
-        let partial = a.finish().map_err(|m| self.state.refuse(worker, m))?;
-        match self.state.judge(worker, batch, partial) {
+        let result = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
+        let worker = result.worker;
+        let received = receive::finish(&self.state, result).map_err(|m| self.state.refuse(worker, m))?;
+        match self.state.judge(received) {
             Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),
         }
@@ -282,6 +299,19 @@ impl Coordinator for Service {
 /// `(hits * weight_per_hit + frames) * 2^FRACTION_BITS` (rounding included); hits are at most
 /// `paths * MAX_BOUNCES`. (A result is one batch; a checkpoint's sum is its done batches.)
 pub fn check_plausible(partial: &Partial, paths: u64, batches: u64, weight_per_hit: u64) -> Result<(), String> {
+    let totals = std::array::from_fn(|c| partial.values.iter().skip(c).step_by(3).map(|&v| v as u128).sum());
+    check_plausible_totals(partial, &totals, paths, batches, weight_per_hit)
+}
+
+/// [`check_plausible`] with the channel totals already summed (a result's, while it was decoded:
+/// [`convert::Assembly::add`]).
+fn check_plausible_totals(
+    partial: &Partial,
+    channel_totals: &[u128; 3],
+    paths: u64,
+    batches: u64,
+    weight_per_hit: u64,
+) -> Result<(), String> {
     let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
@@ -289,11 +319,8 @@ pub fn check_plausible(partial: &Partial, paths: u64, batches: u64, weight_per_h
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
     let bound = (stats.hits as u128 * weight_per_hit as u128 + batches as u128 * partial.frames as u128) * unit;
-    for channel in 0..3 {
-        let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
-        if total > bound {
-            return Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits));
-        }
+    match channel_totals.iter().position(|&total| total > bound) {
+        Some(channel) => Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits)),
+        None => Ok(()),
     }
-    Ok(())
 }
