@@ -389,10 +389,12 @@ impl tonic::service::Interceptor for WithToken {
     }
 }
 
+/// A client of the coordinator that sends the test token.
+type TokenClient =
+    CoordinatorClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, WithToken>>;
+
 /// A client of the coordinator at `url` that sends the test token.
-async fn client_with_token(
-    url: String,
-) -> CoordinatorClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, WithToken>> {
+async fn client_with_token(url: String) -> TokenClient {
     let channel = tonic::transport::Endpoint::from_shared(url).unwrap().connect().await.unwrap();
     CoordinatorClient::with_interceptor(channel, WithToken(format!("Bearer {TOKEN}").parse().unwrap()))
 }
@@ -407,6 +409,27 @@ fn registration(name: &str) -> RegisterRequest {
     }
 }
 
+/// The shape of the results `forged_and_wrong_shaped_results_are_refused` sends (its job's).
+const FORGED_SHAPE: (u64, u64) = (600, 8);
+
+/// A whole result of `patches x FORGED_SHAPE.1` values in one chunk, from `worker`.
+fn whole_result(worker: u64, batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats) -> ResultChunk {
+    ResultChunk {
+        worker_id: worker,
+        batch_id,
+        chunk_index: 0,
+        chunk_count: 1,
+        patches,
+        frames: FORGED_SHAPE.1,
+        frame_offset: 0,
+        offset: 0,
+        count: values.len() as u64,
+        encoded: relight_proto::values::encode(&values).into(),
+        stats: Some(stats),
+        ..Default::default()
+    }
+}
+
 #[test]
 fn forged_and_wrong_shaped_results_are_refused() {
     let dir = scratch("forged");
@@ -414,57 +437,23 @@ fn forged_and_wrong_shaped_results_are_refused() {
     runtime().block_on(async {
         let mut client = client_with_token(coordinator.url()).await;
         let me = client.register(registration("forger")).await.unwrap().into_inner().worker_id;
-        let old = client
-            .register(RegisterRequest {
-                protocol_version: 0,
-                engine_version: "0.0.0".into(),
-                name: "old".into(),
-                threads: 1,
-            })
-            .await
-            .unwrap_err();
-        assert_eq!(old.code(), tonic::Code::FailedPrecondition);
-        let batch = client
-            .lease(LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] })
-            .await
-            .unwrap()
-            .into_inner()
-            .batches[0]
-            .clone();
-        let (patches, frames) = (600u64, 8u64);
+        let old = RegisterRequest { protocol_version: 0, engine_version: "0.0.0".into(), ..registration("old") };
+        assert_eq!(client.register(old).await.unwrap_err().code(), tonic::Code::FailedPrecondition);
+        let lease = LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] };
+        let batch = client.lease(lease).await.unwrap().into_inner().batches[0].clone();
+        let (patches, frames) = FORGED_SHAPE;
         let good_stats = Stats { paths: batch.end - batch.start, rays_nearest: 10, hits: 10, ..Default::default() };
-        let result = |batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats| ResultChunk {
-            worker_id: me,
-            batch_id,
-            chunk_index: 0,
-            chunk_count: 1,
-            patches,
-            frames,
-            frame_offset: 0,
-            offset: 0,
-            count: values.len() as u64,
-            encoded: relight_proto::values::encode(&values).into(),
-            stats: Some(stats),
-            ..Default::default()
+        let result = |batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats| {
+            whole_result(me, batch_id, patches, values, stats)
         };
         let full = (patches * frames * 3) as usize;
+        let mut overflowing = vec![0; full];
+        overflowing[5] = u64::MAX;
         let cases = vec![
             ("wrong shape", result(batch.id, patches + 1, vec![0; full], good_stats)),
             ("not leased", result(batch.id + 1, patches, vec![0; full], good_stats)),
             ("too few values", result(batch.id, patches, vec![0; 10], good_stats)),
-            (
-                "overflowing values",
-                result(
-                    batch.id,
-                    patches,
-                    {
-                        let mut v = vec![0; full];
-                        v[5] = u64::MAX;
-                        v
-                    },
-                    good_stats,
-                ),
-            ),
+            ("overflowing values", result(batch.id, patches, overflowing, good_stats)),
             ("wrong path count", result(batch.id, patches, vec![0; full], Stats { paths: 1, ..good_stats })),
             (
                 "values past the count",
@@ -484,24 +473,7 @@ fn forged_and_wrong_shaped_results_are_refused() {
             let err = client.submit(tokio_stream::iter(vec![chunk])).await.expect_err(what);
             assert_eq!(err.code(), tonic::Code::InvalidArgument, "{what}: {err:?}");
         }
-        // Plausible values (the counters claim enough hits) that overflow the sum only with
-        // another batch's: the second is refused after the scheduler's verdict, the sum is left
-        // as it was, and its batch is pending again (the next lease hands it out again).
-        let many_hits = Stats { rays_nearest: 1 << 29, hits: 1 << 29, ..good_stats };
-        let with_top = |at: usize, v: u64| {
-            let mut values = vec![0; full];
-            values[at] = v;
-            values
-        };
-        let poison = result(batch.id, patches, with_top(5, u64::MAX), many_hits);
-        client.submit(tokio_stream::iter(vec![poison])).await.expect("plausible values are merged");
-        let lease = LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] };
-        let next = client.lease(lease.clone()).await.unwrap().into_inner().batches[0].clone();
-        let overflow = result(next.id, patches, with_top(5, 1), Stats { paths: next.end - next.start, ..many_hits });
-        let err = client.submit(tokio_stream::iter(vec![overflow])).await.expect_err("an overflow is refused");
-        assert!(err.code() == tonic::Code::InvalidArgument && err.message().contains("overflows"), "{err:?}");
-        let again = client.lease(lease).await.unwrap().into_inner().batches;
-        assert_eq!(again.first().map(|b| b.id), Some(next.id), "the overflowing batch is pending again");
+        an_overflow_of_the_sum_is_undone(&mut client, me, &batch).await;
     });
     // The forger's batch is re-leased when its lease expires; a real worker finishes the job.
     // (Its stderr is read by another thread: give a loaded machine time to read it.)
@@ -511,6 +483,30 @@ fn forged_and_wrong_shaped_results_are_refused() {
     }
     assert!(coordinator.printed("refused a result"), "refusals are logged");
     drop(coordinator);
+}
+
+/// Plausible values (the counters claim enough hits) that overflow the sum only with another
+/// batch's: the second is refused after the scheduler's verdict, the sum is left as it was, and
+/// its batch is pending again (the next lease hands it out again).
+async fn an_overflow_of_the_sum_is_undone(client: &mut TokenClient, me: u64, batch: &relight_proto::v1::Batch) {
+    let (patches, frames) = FORGED_SHAPE;
+    let many_hits =
+        Stats { paths: batch.end - batch.start, rays_nearest: 1 << 29, hits: 1 << 29, ..Default::default() };
+    let with_top = |at: usize, v: u64| {
+        let mut values = vec![0; (patches * frames * 3) as usize];
+        values[at] = v;
+        values
+    };
+    let poison = whole_result(me, batch.id, patches, with_top(5, u64::MAX), many_hits);
+    client.submit(tokio_stream::iter(vec![poison])).await.expect("plausible values are merged");
+    let lease = LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] };
+    let next = client.lease(lease.clone()).await.unwrap().into_inner().batches[0].clone();
+    let stats = Stats { paths: next.end - next.start, ..many_hits };
+    let overflow = whole_result(me, next.id, patches, with_top(5, 1), stats);
+    let err = client.submit(tokio_stream::iter(vec![overflow])).await.expect_err("an overflow is refused");
+    assert!(err.code() == tonic::Code::InvalidArgument && err.message().contains("overflows"), "{err:?}");
+    let again = client.lease(lease).await.unwrap().into_inner().batches;
+    assert_eq!(again.first().map(|b| b.id), Some(next.id), "the overflowing batch is pending again");
 }
 
 /// Makes a CA, a server certificate for 127.0.0.1 and a client certificate (openssl CLI).

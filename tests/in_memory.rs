@@ -53,10 +53,23 @@ struct Coordinator {
 impl Coordinator {
     /// Serves `job` in batches of `batch_size` path ids (call inside a runtime).
     fn start(bundle: &Bundle, job: &Job, renderer: &Renderer, batch_size: u64) -> Coordinator {
+        Coordinator::start_edited(bundle, job, renderer, batch_size, |_| {})
+    }
+
+    /// [`Coordinator::start`] with the state changed by `edit` before it is served.
+    fn start_edited(
+        bundle: &Bundle,
+        job: &Job,
+        renderer: &Renderer,
+        batch_size: u64,
+        edit: impl FnOnce(&mut State),
+    ) -> Coordinator {
         let log = Arc::new(Mutex::new(Vec::new()));
         let sink = log.clone();
         let log_line = Box::new(move |line: String| sink.lock().unwrap().push(line));
-        let state = Arc::new(State::of_job(bundle, job, renderer, batch_size, Config::default(), log_line));
+        let mut state = State::of_job(bundle, job, renderer, batch_size, Config::default(), log_line);
+        edit(&mut state);
+        let state = Arc::new(state);
         let (to_server, connections) = mpsc::unbounded_channel::<DuplexStream>();
         let incoming = tokio_stream::wrappers::UnboundedReceiverStream::new(connections).map(Ok::<_, std::io::Error>);
         let routes = Server::builder().add_service(service::authenticated(state.clone(), TOKEN));
@@ -138,6 +151,24 @@ fn a_wrong_token_ends_the_worker_with_its_exit_code() {
         assert_eq!(failure.exit, ExitCode::WrongToken, "{failure}");
         assert!(failure.message.contains("token"), "{failure}");
         assert_eq!(coordinator.state.scheduler.lock().unwrap().counts().workers, 0, "nobody registered");
+    });
+}
+
+/// A worker that resolves the job to another run than the coordinator's (the coordinator's
+/// identity says another seed, as an override this worker did not apply would) stops with exit
+/// code 4, naming the key, and traces nothing.
+#[test]
+fn a_worker_that_resolves_another_run_ends_with_exit_code_4() {
+    let (bundle, job, renderer) = job(100);
+    runtime().block_on(async {
+        let other = Job { seed: job.seed + 1, ..job.clone() };
+        let identity = relight_engine::identity::Identity::of(&bundle, &other).to_text();
+        let coordinator =
+            Coordinator::start_edited(&bundle, &job, &renderer, 100, |state| state.job.identity = identity);
+        let failure = relight_worker::run(&config(TOKEN), &coordinator.dial).await.unwrap_err();
+        assert_eq!(failure.exit, ExitCode::IncompatibleVersion, "{failure}");
+        assert!(failure.message.contains("seed"), "{failure}");
+        assert_eq!(coordinator.state.meters.merged_batches.load(std::sync::atomic::Ordering::Relaxed), 0);
     });
 }
 

@@ -16,7 +16,8 @@ pub enum ExitCode {
     BadArguments = 2,
     /// The coordinator refused the token.
     WrongToken = 3,
-    /// The coordinator runs another protocol or engine version, or plans the job otherwise.
+    /// The coordinator runs another protocol or engine version, plans the job otherwise, or
+    /// resolves it to another run (`relight_engine::identity`).
     IncompatibleVersion = 4,
     /// The coordinator blocklisted this worker (it returned bits that differ from another's).
     Blocklisted = 5,
@@ -45,7 +46,9 @@ impl ExitCode {
             ExitCode::Failed => "the coordinator is unreachable (after `--connect-timeout`, 60 s), or another failure",
             ExitCode::BadArguments => "bad arguments or token file",
             ExitCode::WrongToken => "the coordinator refused the token",
-            ExitCode::IncompatibleVersion => "incompatible version (protocol, engine, or the job's plan)",
+            ExitCode::IncompatibleVersion => {
+                "incompatible version (protocol, engine, the job's plan, or the run's identity)"
+            }
             ExitCode::Blocklisted => "blocklisted: this worker returned bits that differ from another's",
         }
     }

@@ -6,7 +6,7 @@
 //! Format (little-endian): magic `RLCKPT04`, the run's identity (its length, then its text:
 //! `relight_engine::identity`, every input that changes the sum's bits, engine version
 //! included), then total paths, batch size, batches, patches, frames, done count, then per done
-//! batch its id and digest (32: BLAKE3 of the result's encoding, see `receive.rs`), the six
+//! batch its id and digest (32: BLAKE3 of the result's encoding, see `relight_proto::convert::Assembly`), the six
 //! counters, the values, and last a SHA-256 of everything before it. Formats `01` and `02`, whose
 //! keys did not cover the command line's overrides, and `03`, whose batch digests were another
 //! hash, are refused with their own messages.

@@ -2,7 +2,7 @@
 //!
 //! - [`scheduler`]: the pure lease/merge state machine (simulated in tests/scheduler_simulation.rs).
 //! - [`service`]: the gRPC service over the shared state: judges results and merges them.
-//! - [`receive`]: one result arriving: chunks checked and decoded into a `Partial` in one pass.
+//! - [`buffers`]: the value buffers results are decoded into, reused from result to result.
 //! - [`sum`]: the running sum and the batches in it, under one lock.
 //! - [`auth`]: the bearer-token interceptor (constant-time compare); [`connections`]: at most
 //!   so many at once, each closed when idle (no request for `--idle-seconds`).
@@ -14,13 +14,13 @@
 //! - [`serve`]: running it all: listener, health, TLS, progress; [`local`]: local worker
 //!   processes, which die with their coordinator.
 pub mod auth;
+pub mod buffers;
 pub mod checkpoint;
 pub mod connections;
 pub mod live;
 pub mod local;
 pub mod metrics;
 pub mod progress;
-pub mod receive;
 pub mod resume;
 pub mod roster;
 pub mod scheduler;

@@ -2,11 +2,11 @@
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
 use super::auth::TokenCheck;
-use super::receive::{self, Buffers};
+use super::buffers::Buffers;
 use super::scheduler::{BatchId, Config, Digest, Refusal, Scheduler, Verdict};
 use super::sum::Sum;
 use relight_engine::{render, Bundle, Job, Partial, Renderer};
-use relight_proto::convert::{self, Received};
+use relight_proto::convert::{self, Assembly, Received, Shape};
 use relight_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
 use relight_proto::v1::{
     Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest, ResultChunk, SubmitReply,
@@ -98,7 +98,7 @@ impl State {
             verbose: true,
             weight_per_hit: renderer.most_weight_per_hit(),
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
-            buffers: Buffers::default(),
+            buffers: Buffers::new(MAX_CONCURRENT_SUBMITS),
         }
     }
 
@@ -175,6 +175,22 @@ impl State {
             self.done.notify_waiters();
         }
         Ok(())
+    }
+
+    /// Starts receiving the result whose first chunk is `first`: refused unless its batch is in
+    /// the plan, was leased to its worker, and the chunk has the batch's shape. It is decoded
+    /// into a buffer of the pool (`relight_proto::convert::Assembly`, where the wire's encoding
+    /// is read).
+    fn receive(&self, first: &ResultChunk) -> Result<Assembly, String> {
+        let (worker, batch) = (first.worker_id, first.batch_id);
+        if batch as usize >= self.plan.len() {
+            return Err(Refusal::UnknownBatch(batch).to_string());
+        }
+        if !self.scheduler().was_leased(worker, batch) {
+            return Err(Refusal::NotLeased { worker, batch }.to_string());
+        }
+        let (frame_offset, frames) = self.spans[batch as usize];
+        Assembly::start(first, Shape { patches: self.patches, frame_offset, frames }, || self.buffers.take())
     }
 
     fn refuse(&self, worker: u64, message: String) -> Status {
@@ -272,19 +288,20 @@ impl Coordinator for Service {
     async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
-        let mut assembly: Option<convert::Assembly> = None;
+        let mut assembly: Option<Assembly> = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
             let result = match assembly.as_mut() {
                 Some(result) => result,
-                None => assembly.insert(receive::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?),
+                None => assembly.insert(self.state.receive(&chunk).map_err(|m| self.state.refuse(worker, m))?),
             };
             result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
         let result = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
         let worker = result.worker;
-        let received = receive::finish(&self.state, result).map_err(|m| self.state.refuse(worker, m))?;
+        let received = result.finish(|values| self.state.buffers.give_back(values));
+        let received = received.map_err(|m| self.state.refuse(worker, m))?;
         match self.state.judge(received) {
             Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),

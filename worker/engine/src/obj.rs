@@ -15,6 +15,9 @@ use std::path::{Path, PathBuf};
 /// Upper bounds that keep a hostile file from exhausting memory.
 pub const MAX_VERTICES: usize = 50_000_000;
 pub const MAX_FACE_VERTICES: usize = 256;
+/// Each face is at least one patch, so an OBJ of more faces than a scene's patches
+/// (`scene::MAX_PATCHES`, which scene.rs checks is this) could never render.
+pub const MAX_FACES: usize = 20_000_000;
 
 /// A diffuse material: its MTL name and its reflectance `Kd` (each channel in `[0, 1)`), or
 /// None where the MTL gives it no `Kd` (it is then black, and the scene says so).
@@ -149,8 +152,8 @@ pub fn parse_obj(
                     ));
                 };
                 // Each face is at least one patch: more could never render, and would only fill memory.
-                if mesh.faces.len() >= crate::scene::MAX_PATCHES {
-                    return Err(err(format!("more than {} faces: use a simpler scene", crate::scene::MAX_PATCHES)));
+                if mesh.faces.len() >= MAX_FACES {
+                    return Err(err(format!("more than {MAX_FACES} faces: use a simpler scene")));
                 }
                 let vertices = parse_face(words, mesh.positions.len()).map_err(err)?;
                 mesh.faces.push(ObjFace { vertices, material, line });

@@ -380,6 +380,7 @@ struct Piece {
 
 // Ears index a face's corners in a byte.
 const _: () = assert!(crate::obj::MAX_FACE_VERTICES <= 256);
+const _: () = assert!(crate::obj::MAX_FACES == MAX_PATCHES);
 
 impl Piece {
     fn convex(corners: Vec<Vec3>) -> Piece {
