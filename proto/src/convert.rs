@@ -47,29 +47,17 @@ pub fn job_of(reply: &JobReply) -> Result<(Bundle, Overrides), String> {
     Ok((bundle, Overrides { method, paths: reply.paths, seed: reply.seed }))
 }
 
+/// The counters in `TraceStats::to_words` order, as the wire's `Stats` has them.
 impl From<&TraceStats> for Stats {
     fn from(s: &TraceStats) -> Stats {
-        Stats {
-            paths: s.paths,
-            rays_nearest: s.rays_nearest,
-            rays_shadow: s.rays_shadow,
-            hits: s.hits,
-            escaped: s.escaped,
-            truncated: s.truncated,
-        }
+        let [paths, rays_nearest, rays_shadow, hits, escaped, truncated] = s.to_words();
+        Stats { paths, rays_nearest, rays_shadow, hits, escaped, truncated }
     }
 }
 
 impl From<&Stats> for TraceStats {
     fn from(s: &Stats) -> TraceStats {
-        TraceStats {
-            paths: s.paths,
-            rays_nearest: s.rays_nearest,
-            rays_shadow: s.rays_shadow,
-            hits: s.hits,
-            escaped: s.escaped,
-            truncated: s.truncated,
-        }
+        TraceStats::from_words([s.paths, s.rays_nearest, s.rays_shadow, s.hits, s.escaped, s.truncated])
     }
 }
 
