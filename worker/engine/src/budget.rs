@@ -91,7 +91,7 @@ pub fn check_batches(total_paths: u64, batch_size: u64) -> std::result::Result<(
 /// The frames the sum holds at once. Today every frame, whatever the method: the in-process
 /// render and the coordinator sum into patches x frames. A sum that streams frames (classical
 /// and windowed reuse hold only the span not yet finished) changes this function alone, and
-/// [`frames_fix`] with it.
+/// `frames_fix` with it.
 pub fn frames_held(job: &Job) -> usize {
     job.frames()
 }

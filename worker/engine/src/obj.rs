@@ -311,7 +311,7 @@ const MTL_SKIPPED: [&str; 24] = [
 const OBJ_ONLY: [&str; 6] = ["v", "f", "usemtl", "mtllib", "vt", "vn"];
 
 /// Parses MTL text: `newmtl NAME` then `Kd r g b` (or one grey value); the other material
-/// statements ([`MTL_SKIPPED`], `map_...`) are skipped. A file with an OBJ statement, any other
+/// statements (`MTL_SKIPPED`, `map_...`) are skipped. A file with an OBJ statement, any other
 /// statement, or statements but no `newmtl` is not a material library and is refused, naming
 /// the line (it was read as one without complaint, giving black materials or none).
 pub fn parse_mtl(path: &Path, text: &str) -> Result<Vec<Material>> {

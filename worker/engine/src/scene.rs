@@ -176,7 +176,7 @@ impl Scene {
     }
 
     /// [`Scene::from_obj`], asking `fits(patches)` before any face is split: the count is exact
-    /// ([`cell_count`] mirrors [`split_face`]), so a `patch_size` far below the scene's size is
+    /// (`cell_count` mirrors `split_face`), so a `patch_size` far below the scene's size is
     /// refused before it allocates anything (`crate::budget`).
     pub fn from_obj_within(
         mesh: &ObjMesh,
@@ -312,7 +312,7 @@ pub enum Shape {
     Warped { off: f64 },
     /// Planar but not convex, its vertices within `off` of its plane: traced as the triangles of
     /// its ear clipping ([`ear_clip`]), one patch if they lie in one plane to the rays'
-    /// tolerance, else a patch each ([`pieces_of`]).
+    /// tolerance, else a patch each (`pieces_of`).
     Concave { off: f64 },
     /// Neither planar nor convex: the triangles of its ear clipping along its mean normal, a
     /// patch each.
