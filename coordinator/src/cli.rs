@@ -29,6 +29,17 @@ enum Command {
     Study(StudyArgs),
     /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
     Bench(BenchArgs),
+    /// Write the job's patches (corners, normal, area, reflectance; radiosity.npy's order) and light poses as JSON.
+    Patches(PatchesArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct PatchesArgs {
+    /// The job whose scene (after `patch_size` splitting) to write.
+    job: PathBuf,
+    /// The JSON file to write.
+    #[arg(long, default_value = "patches.json")]
+    out: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]
@@ -153,6 +164,7 @@ pub fn main() -> i32 {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
+        Command::Patches(args) => run_patches(args),
         Command::Study(args) => {
             let threads =
                 args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
@@ -465,4 +477,11 @@ fn run_bench(args: BenchArgs) -> Result<(), Failure> {
     let report = crate::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));
     Ok(())
+}
+
+fn run_patches(args: PatchesArgs) -> Result<(), Failure> {
+    let bundle = Bundle::load(&args.job)?;
+    let job = bundle.job()?;
+    let scene = bundle.scene(&job)?;
+    crate::patches::write(&scene, &job.light, &args.out).map_err(Failure::Other)
 }

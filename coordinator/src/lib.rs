@@ -8,6 +8,7 @@
 //! - [`render`]: planning path ids into batches, tracing them with progress, exact merge.
 //! - [`output`]: the output files and `run.json`; [`npy`], [`image`]: their formats.
 //! - [`progress`]: the progress bar.
+//! - [`patches`]: `relight patches`, the job's patches as JSON for other tools.
 
 pub mod bench;
 pub mod charts;
@@ -16,6 +17,7 @@ pub mod cluster;
 pub mod image;
 pub mod npy;
 pub mod output;
+pub mod patches;
 pub mod progress;
 pub mod render;
 pub mod study;
