@@ -1,0 +1,712 @@
+#!/usr/bin/env python3
+"""Regenerates docs/peers.md and docs/peers/*.svg: relight against Radiance on the same scenes,
+on the same machine, in one run.
+
+    python3 docs/bench/peers.py            (about 30 minutes on 2 cores)
+    python3 docs/bench/peers.py --quick    (a smoke test of every step: minutes, numbers meaningless)
+
+It installs Radiance from PyPI (`pyradiance` ships rtrace, rcontrib, oconv and obj2rad) with
+numpy and matplotlib into docs/bench/.venv (git-ignored) if they are missing, builds relight's
+release binary, and then, per scene:
+
+- relight writes its patches and light poses (`relight patches`), so Radiance's sensors sit on
+  exactly the patches relight reports, and its emitters exactly where relight's light is;
+- the reference: the mean of REFERENCE_RUNS independent high-sample relight renders (reuse,
+  hit-point walk: the continuous problem's patch means), whose own variance is subtracted from
+  every MSE (as `relight study` does);
+- relight at several N, and Radiance by two routes at several quality settings, each timed (wall
+  and CPU seconds, 2 threads / processes) and scored by the MSE of the radiosity B = rho H over
+  patches and channels against the reference.
+
+The Radiance commands are printed into docs/peers.md. Compare ratios within one run: the machine
+is shared and noisy.
+"""
+import argparse, importlib.metadata, json, math, os, pathlib, re, resource, shutil, subprocess, sys, tempfile, time
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+VENV = ROOT / "docs/bench/.venv"
+PACKAGES = ["pyradiance==1.3.1", "numpy", "matplotlib"]
+
+
+def ensure_venv():
+    """Re-runs this script inside docs/bench/.venv, creating it and installing PACKAGES if needed."""
+    python = VENV / "bin/python"
+    if pathlib.Path(sys.prefix).resolve() == VENV.resolve():
+        return
+    if not python.exists():
+        subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
+    probe = subprocess.run([str(python), "-c", "import pyradiance, numpy, matplotlib"], capture_output=True)
+    if probe.returncode != 0:
+        subprocess.run([str(python), "-m", "pip", "install", "-q", *PACKAGES], check=True)
+    os.execv(str(python), [str(python), __file__, *sys.argv[1:]])
+
+
+ensure_venv()
+
+import numpy as np  # noqa: E402  (after the venv is in place)
+import pyradiance  # noqa: E402
+
+RADIANCE_BIN = pathlib.Path(pyradiance.__file__).parent / "bin"
+RADIANCE_ENV = dict(os.environ, PATH=f"{RADIANCE_BIN}:{os.environ['PATH']}",
+                    RAYPATH=f".:{pathlib.Path(pyradiance.__file__).parent / 'lib'}")
+RELIGHT = ROOT / "target/release/relight"
+THREADS = 2
+REFERENCE_RUNS = 4
+
+
+# ----------------------------------------------------------------------------------------------
+# Running and timing
+# ----------------------------------------------------------------------------------------------
+
+class Timed:
+    """Wall and CPU seconds (user + system of the process and every child it waited for)."""
+
+    def __init__(self):
+        self.wall = 0.0
+        self.cpu = 0.0
+
+    def run(self, args, stdin=None, cwd=None, env=None):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        done = subprocess.run([str(a) for a in args], input=stdin, capture_output=True, cwd=cwd, env=env)
+        self.wall += time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        self.cpu += (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        if done.returncode != 0:
+            raise SystemExit(f"{args[0]} failed ({done.returncode}): {done.stderr.decode(errors='replace')[-2000:]}")
+        return done.stdout
+
+
+def radiance(timer, tool, *args, stdin=None, cwd=None):
+    return timer.run([RADIANCE_BIN / tool, *args], stdin=stdin, cwd=cwd, env=RADIANCE_ENV)
+
+
+# ----------------------------------------------------------------------------------------------
+# The scenes, as relight sees them
+# ----------------------------------------------------------------------------------------------
+
+class Scene:
+    """A job variant for this comparison (hit-point walk, no camera: neither tool draws pictures),
+    its patches and light poses from `relight patches`."""
+
+    def __init__(self, name, title, job, work):
+        self.name, self.title = name, title
+        self.work = work / name
+        self.work.mkdir(parents=True)
+        self.job = self.work / "job.toml"
+        self.job.write_text(job_variant(ROOT / job))
+        self.obj = scene_path(ROOT / job)
+        subprocess.run([RELIGHT, "patches", self.job, "--out", self.work / "patches.json"], check=True)
+        data = json.loads((self.work / "patches.json").read_text())
+        self.patches = data["patches"]
+        self.poses = data["light"]
+        self.rho = np.array([p["reflectance"] for p in self.patches], dtype=np.float64)
+        self.frames = len(self.poses)
+
+
+def scene_path(job):
+    scene = re.search(r'^scene = "(.*)"$', job.read_text(), re.M).group(1)
+    return (job.parent / scene).resolve()
+
+
+def job_variant(job):
+    """The job with an absolute scene path, the hit-point walk and no camera."""
+    text = job.read_text()
+    text = re.sub(r'^scene = ".*"$', f'scene = "{scene_path(job)}"', text, flags=re.M)
+    text = re.sub(r'^walk = .*\n', "", text, flags=re.M)
+    text = text.split("[camera]")[0]
+    return 'walk = "hit_point"\n' + text
+
+
+# ----------------------------------------------------------------------------------------------
+# relight
+# ----------------------------------------------------------------------------------------------
+
+def relight_render(scene, paths, seed, tag):
+    """One in-process relight render (reuse, 2 threads): radiosity [frame][patch][rgb] and times."""
+    out = scene.work / f"relight-{tag}"
+    timer = Timed()
+    timer.run([RELIGHT, "render", scene.job, "--out", out, "--paths", paths, "--seed", seed,
+               "--threads", THREADS, "--quiet"])
+    b = np.load(out / "radiosity.npy").astype(np.float64)
+    trace = json.loads((out / "run.json").read_text())["wall_seconds"]["trace"]
+    shutil.rmtree(out)
+    return b, timer, trace
+
+
+class Reference:
+    """The mean of independent high-sample relight renders; `variance` is its own per-element
+    variance (the spread of the runs / runs), subtracted from every MSE."""
+
+    def __init__(self, scene, paths, runs):
+        estimates = [relight_render(scene, paths, 1_000_000 + r, f"ref{r}")[0] for r in range(runs)]
+        stack = np.stack(estimates)
+        self.b = stack.mean(axis=0)
+        self.variance = float((stack.var(axis=0, ddof=1) / runs).mean())
+        self.paths, self.runs = paths, runs
+
+    def mse(self, b, frames=None):
+        """Mean over `frames` (all by default) of each frame's MSE over patches and channels."""
+        frames = range(self.b.shape[0]) if frames is None else frames
+        per_frame = [float(((b[i] - self.b[k]) ** 2).mean()) - self.variance for i, k in enumerate(frames)]
+        return float(np.mean(per_frame))
+
+
+# ----------------------------------------------------------------------------------------------
+# Radiance: the scene, the emitters, the sensors
+# ----------------------------------------------------------------------------------------------
+
+def mtl_materials(obj):
+    """Radiance plastic (no specular: Lambertian) of each MTL material's Kd."""
+    lib = re.search(r"^mtllib (.*)$", obj.read_text(), re.M).group(1).split()[0]
+    lines, name = [], None
+    for line in (obj.parent / lib).read_text().splitlines():
+        words = line.split()
+        if words[:1] == ["newmtl"]:
+            name = words[1]
+        elif words[:1] == ["Kd"] and name:
+            lines.append(f"void plastic {name} 0 0 5 {' '.join(words[1:4])} 0 0")
+    return "\n".join(lines) + "\n"
+
+
+def radiance_of(pose):
+    """Radiance of relight's Lambertian emitter, L = Phi / (pi A_L) per channel."""
+    area = np.linalg.norm(np.cross(pose["u"], pose["v"]))
+    return [p / (math.pi * area) for p in pose["power"]]
+
+
+def polygon(material, name, corners):
+    points = "\n".join("  " + " ".join(f"{c:.9g}" for c in p) for p in corners)
+    return f"{material} polygon {name}\n0\n0\n{3 * len(corners)}\n{points}\n"
+
+
+def emitter(pose, name, s=(-0.5, 0.5), t=(-0.5, 0.5)):
+    """An `illum` with no alternate material over the part [s0,s1] x [t0,t1] of the light's
+    rectangle (local coordinates of `LightPose::point`), emitting on the side u x v: Radiance
+    samples it as a source with shadow rays and every other ray passes through it from behind;
+    from the front, Radiance's indirect rays stop on it (source.c, `badcomponent`: its light is
+    counted by the shadow rays), where relight's light is no geometry at all (see docs/peers.md)."""
+    c, u, v = (np.array(pose[k], dtype=np.float64) for k in ("centre", "u", "v"))
+    corners = [c + a * u + b * v for a, b in ((s[0], t[0]), (s[1], t[0]), (s[1], t[1]), (s[0], t[1]))]
+    value = " ".join(f"{x:.9g}" for x in radiance_of(pose))
+    return f"void illum {name}\n0\n0\n3 {value}\n" + polygon(name, f"{name}.surface", corners)
+
+
+def cells(poses):
+    """Cuts the union of the light's rectangles into cells by every rectangle's edges, so that
+    each position's rectangle is exactly a union of cells: returns the cells as (s, t) ranges in
+    the first pose's local coordinates, and the matrix M[k, cell] (1 if the cell lies in the
+    rectangle of position k). Needs every pose to be a translation of the first in its plane."""
+    first = poses[0]
+    c0, u, v = (np.array(first[k], dtype=np.float64) for k in ("centre", "u", "v"))
+    assert abs(u @ v) < 1e-9 * (u @ u + v @ v), "cells need orthogonal edges u, v"
+    normal = np.cross(u, v)
+    offsets = []
+    for p in poses:
+        assert p["u"] == first["u"] and p["v"] == first["v"], "cells need one rectangle translated"
+        d = np.array(p["centre"]) - c0
+        assert abs(d @ normal) < 1e-9 * np.linalg.norm(normal), "cells need positions in one plane"
+        offsets.append((d @ u / (u @ u), d @ v / (v @ v)))
+    offsets = np.array(offsets)
+    edges = [np.unique(np.round(np.concatenate([offsets[:, i] - 0.5, offsets[:, i] + 0.5]), 9)) for i in (0, 1)]
+    result, members = [], []
+    for s0, s1 in zip(edges[0][:-1], edges[0][1:]):
+        for t0, t1 in zip(edges[1][:-1], edges[1][1:]):
+            centre = np.array([(s0 + s1) / 2, (t0 + t1) / 2])
+            inside = np.all(np.abs(offsets - centre) < 0.5, axis=1)
+            if inside.any():
+                result.append(((s0, s1), (t0, t1)))
+                members.append(inside)
+    return result, np.array(members, dtype=np.float64).T
+
+
+def sensors(scene, per_side, seed):
+    """`per_side`^2 jittered stratified points on each patch (origin and the patch normal as
+    direction, 6 numbers a ray), patch after patch: uniform over the patch's area for the
+    parallelograms all patches here are (the general case samples its triangles by area)."""
+    rng = np.random.default_rng(seed)
+    m = per_side
+    grid = (np.stack(np.meshgrid(np.arange(m), np.arange(m), indexing="ij"), -1).reshape(-1, 2) + 0.5) / m
+    rays = []
+    for patch in scene.patches:
+        v = np.array(patch["vertices"], dtype=np.float64)
+        st = grid + (rng.random(grid.shape) - 0.5) / m
+        if len(v) == 4 and np.allclose(v[0] + v[2], v[1] + v[3], atol=1e-9 * np.abs(v).max()):
+            points = v[0] + st[:, :1] * (v[1] - v[0]) + st[:, 1:] * (v[3] - v[0])
+        else:
+            points = triangle_points(v, patch["triangles"], st)
+        normal = np.broadcast_to(np.array(patch["normal"], dtype=np.float64), points.shape)
+        rays.append(np.hstack([points, normal]))
+    return np.vstack(rays)
+
+
+def triangle_points(v, triangles, st):
+    """Points of a patch's triangles, one per (s, t): s picks the triangle by area, then a uniform
+    point in it."""
+    tris = v[np.array(triangles)]
+    areas = np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    cdf = np.cumsum(areas) / areas.sum()
+    out = []
+    for s, t in st:
+        k = min(int(np.searchsorted(cdf, s)), len(tris) - 1)
+        s = (s - (cdf[k - 1] if k else 0.0)) / (cdf[k] - (cdf[k - 1] if k else 0.0))
+        a, b = (s, t) if s + t <= 1 else (1 - s, 1 - t)
+        out.append(tris[k, 0] + a * (tris[k, 1] - tris[k, 0]) + b * (tris[k, 2] - tris[k, 0]))
+    return np.array(out)
+
+
+class RadianceScene:
+    """The scene for Radiance: the OBJ through obj2rad, its MTL's Kd as plastic, the sensors."""
+
+    def __init__(self, scene, per_side):
+        self.scene = scene
+        self.dir = scene.work / "radiance"
+        self.dir.mkdir()
+        setup = Timed()
+        (self.dir / "materials.rad").write_text(mtl_materials(scene.obj))
+        (self.dir / "room.rad").write_bytes(radiance(setup, "obj2rad", scene.obj))
+        self.per_patch = per_side * per_side
+        self.rays = sensors(scene, per_side, seed=7)
+        self.ray_bytes = self.rays.astype(np.float64).tobytes()
+        self.patches = len(scene.patches)
+
+    def octree(self, timer, name, lights):
+        (self.dir / f"{name}.rad").write_text(lights)
+        octree = radiance(timer, "oconv", "materials.rad", "room.rad", f"{name}.rad", cwd=self.dir)
+        (self.dir / f"{name}.oct").write_bytes(octree)
+        return f"{name}.oct"
+
+    def patch_means(self, out, values_per_ray):
+        """rtrace output (one RGB per sensor) -> per-patch means [patch][value][rgb]."""
+        data = np.frombuffer(out, dtype=np.float64).reshape(self.patches, self.per_patch, values_per_ray, 3)
+        return data.mean(axis=1)
+
+
+def rtrace_route(rs, options, frames):
+    """Radiance's per-frame route: for each frame an octree with that frame's emitter and one
+    rtrace -I+ pass over all sensors with a fresh ambient cache (shared by the -n processes
+    through its file). Returns B [frame][patch][rgb] for `frames`, the timer, the command."""
+    timer = Timed()
+    b = []
+    command = ""
+    for k in frames:
+        octree = rs.octree(timer, f"frame{k}", emitter(rs.scene.poses[k], "lamp"))
+        ambient = rs.dir / f"frame{k}.amb"
+        ambient.unlink(missing_ok=True)
+        args = ["-h", "-I+", "-fdd", "-n", THREADS, *options, "-af", ambient.name, octree]
+        out = radiance(timer, "rtrace", *args, stdin=rs.ray_bytes, cwd=rs.dir)
+        b.append(rs.patch_means(out, 1)[:, 0] * rs.scene.rho)
+        command = "rtrace " + " ".join(str(a) for a in args) + " < sensors"
+        ambient.unlink(missing_ok=True)
+    return np.stack(b), timer, command
+
+
+def front_only(pose):
+    """rcontrib's bin expression that keeps only rays reaching a cell from its emitting side:
+    rcontrib credits a modifier with every ray that hits its surface (rcontrib.c,
+    `trace_contrib`), so an indirect ray passing through an illum from behind would be counted
+    as that cell's contribution with all the radiance seen through it (the ceiling above the
+    light came out twice too bright). Shadow rays to a cell always arrive from the front; a
+    negative bin is ignored."""
+    n = np.cross(pose["u"], pose["v"])
+    n = n / np.linalg.norm(n)
+    return f"if(-(Dx*{n[0]:.9g}+Dy*{n[1]:.9g}+Dz*{n[2]:.9g}),0,-1)"
+
+
+def rcontrib_route(rs, options):
+    """Radiance's one-pass route: the union of the light's rectangles cut into cells (`cells`),
+    each cell an emitter of unit radiance with a modifier of its own, and one rcontrib -I+ pass
+    that gathers every cell's contribution to every sensor at once (-c: a record is the mean of
+    a patch's sensors); a frame is the sum of its rectangle's cells times its radiance."""
+    timer = Timed()
+    parts, members = cells(rs.scene.poses)
+    unit = dict(rs.scene.poses[0], power=[math.pi * float(np.linalg.norm(np.cross(rs.scene.poses[0]["u"],
+                                                                          rs.scene.poses[0]["v"])))] * 3)
+    lights = "".join(emitter(unit, f"cell{j}", s, t) for j, (s, t) in enumerate(parts))
+    octree = rs.octree(timer, "cells", lights)
+    (rs.dir / "cells.txt").write_text("".join(f"cell{j}\n" for j in range(len(parts))))
+    args = ["-h", "-I+", "-V+", "-fdd", "-c", rs.per_patch, "-n", THREADS, *options,
+            "-b", front_only(rs.scene.poses[0]), "-bn", 1, "-M", "cells.txt", octree]
+    out = radiance(timer, "rcontrib", *args, stdin=rs.ray_bytes, cwd=rs.dir)
+    per_cell = np.frombuffer(out, dtype=np.float64).reshape(rs.patches, len(parts), 3)
+    h = np.einsum("kc,pcx->kpx", members, per_cell)
+    radiances = np.array([radiance_of(p) for p in rs.scene.poses])
+    b = h * radiances[:, None, :] * rs.scene.rho[None]
+    return b, timer, "rcontrib " + " ".join(str(a) for a in args) + " < sensors", len(parts)
+
+
+def back_side_check(rs, frame):
+    """Irradiance on the back of every patch (the side away from its normal) in one frame, cheap
+    quality: relight counts light arriving on either side, the Radiance routes sense the front
+    only, which is right when every back side is dark (inside a closed box or outside the room)."""
+    timer = Timed()
+    octree = rs.octree(timer, "backs", emitter(rs.scene.poses[frame], "lamp"))
+    centres = np.array([np.mean(p["vertices"], axis=0) for p in rs.scene.patches])
+    normals = np.array([p["normal"] for p in rs.scene.patches], dtype=np.float64)
+    rays = np.hstack([centres, -normals]).tobytes()
+    out = radiance(timer, "rtrace", "-h", "-I+", "-fdd", "-n", THREADS, "-ab", 2, "-aa", 0, "-ad", 64, "-lw", 1e-3,
+                   octree, stdin=rays, cwd=rs.dir)
+    return np.frombuffer(out, dtype=np.float64).reshape(-1, 3)
+
+
+# ----------------------------------------------------------------------------------------------
+# The sweep
+# ----------------------------------------------------------------------------------------------
+
+# Direct light: rtrace samples its one emitter at sub-source centres (-dj 0) fine enough for the
+# near field (-ds 0.1); rcontrib's cells are narrow already, one jittered sample each (-ds 0 -dj 1).
+# No source culling (-dt 0 -dc 1); Russian roulette without a depth cap (-lr 0).
+RTRACE_COMMON = ["-dj", 0, "-ds", 0.1, "-dt", 0, "-dc", 1, "-lr", 0]
+RCONTRIB_COMMON = ["-dj", 1, "-ds", 0, "-dt", 0, "-dc", 1, "-lr", 0]
+CACHED = "rtrace per frame, ambient cache"
+UNCACHED = "rtrace per frame, no cache"
+ONE_PASS = "rcontrib, one pass"
+
+
+def cache_settings(bounces):
+    """(label, options): ambient cache settings from coarse to fine."""
+    return [(f"-ab {ab} -ad {ad} -as {ad // 2} -aa {aa} -ar {ar}",
+             ["-ab", ab, "-ad", ad, "-as", ad // 2, "-aa", aa, "-ar", ar, "-lw", 1e-4])
+            for ab, ad, aa, ar in bounces]
+
+
+def path_settings(bounces, divisions):
+    """(label, options) without a cache (-aa 0, as rcontrib always is): -ad from coarse to fine;
+    -lw about half the first bounce's ray weight, so Russian roulette (unbiased) ends paths soon
+    after it instead of at the -ab cap; no super-samples (-as 0)."""
+    return [(f"-ab {bounces} -ad {ad} -lw {0.5 / ad:.3g}",
+             ["-ab", bounces, "-aa", 0, "-as", 0, "-ad", ad, "-lw", f"{0.5 / ad:.3g}"]) for ad in divisions]
+
+
+SWEEPS = {
+    "closed_room": dict(
+        title="Closed room: 600 patches, 30 positions 1 cm apart, mean reflectance 0.52",
+        job="scenes/closed_room/job.toml", reference_paths=300_000,
+        relight_paths=[500, 2000, 8000, 32000],
+        routes={ONE_PASS: path_settings(12, [1, 4, 16, 64]),
+                UNCACHED: path_settings(12, [1, 4, 16]),
+                CACHED: cache_settings([(4, 64, 0.25, 8), (4, 128, 0.2, 16), (6, 256, 0.15, 32)])},
+        rtrace_frames=[0, 15]),
+    "paper": dict(
+        title="Paper room: 11,115 patches, 30 positions 1 cm apart, mean reflectance 0.80",
+        job="scenes/paper/job.toml", reference_paths=150_000,
+        relight_paths=[250, 1000, 4000, 16000],
+        routes={ONE_PASS: path_settings(24, [1, 4]),
+                UNCACHED: path_settings(24, [1, 4]),
+                CACHED: cache_settings([(8, 128, 0.2, 32), (16, 128, 0.2, 32), (16, 256, 0.15, 64)])},
+        rtrace_frames=[16]),
+}
+QUICK = {
+    "closed_room": dict(reference_paths=20_000, relight_paths=[500, 2000], rtrace_frames=[0],
+                        routes={ONE_PASS: path_settings(4, [1]), UNCACHED: path_settings(4, [1]),
+                                CACHED: cache_settings([(2, 32, 0.3, 8)])}),
+    "paper": dict(reference_paths=2_000, relight_paths=[250], rtrace_frames=[16],
+                  routes={ONE_PASS: path_settings(2, [1]), UNCACHED: path_settings(2, [1]),
+                          CACHED: cache_settings([(2, 32, 0.3, 8)])}),
+}
+SEEDS = [1, 2]
+PER_SIDE = 2  # Radiance sensors per patch: PER_SIDE x PER_SIDE, stratified
+
+
+def point(tool, route, setting, frames, b, timer, reference, scene, **extra):
+    """One measured run; times are for the whole animation (per-frame routes measured on
+    `frames` and scaled by frames / measured)."""
+    scale = scene.frames / len(frames)
+    mse = reference.mse(b, frames)
+    bias = float(b.sum() / reference.b[list(frames)].sum() - 1.0)
+    return dict(scene=scene.name, tool=tool, route=route, setting=setting, frames=len(frames),
+                mse=mse, wall=timer.wall * scale, cpu=timer.cpu * scale, bias=bias, **extra)
+
+
+def measure_scene(name, sweep, work, log):
+    scene = Scene(name, sweep["title"], sweep["job"], work)
+    log(f"{name}: reference, {REFERENCE_RUNS} relight renders of N = {sweep['reference_paths']}")
+    reference = Reference(scene, sweep["reference_paths"], REFERENCE_RUNS)
+    points = []
+    everything = list(range(scene.frames))
+    for paths in sweep["relight_paths"]:
+        for seed in SEEDS:
+            b, timer, trace = relight_render(scene, paths, seed, f"{paths}-{seed}")
+            points.append(point("relight", "reuse", f"N = {paths}, seed {seed}", everything, b, timer, reference,
+                                scene, trace=trace * 1.0))
+            log(f"  relight N={paths} seed={seed}: MSE {points[-1]['mse']:.3g}, {timer.wall:.2f} s")
+    rs = RadianceScene(scene, PER_SIDE)
+    backs = back_side_check(rs, scene.frames // 2)
+    commands = {}
+    for route, settings in sweep["routes"].items():
+        for label, options in settings:
+            if route == ONE_PASS:
+                b, timer, commands[route], n_cells = rcontrib_route(rs, RCONTRIB_COMMON + options)
+                frames = everything
+            else:
+                frames = sweep["rtrace_frames"]
+                b, timer, commands[route] = rtrace_route(rs, RTRACE_COMMON + options, frames)
+            points.append(point("Radiance", route, label, frames, b, timer, reference, scene))
+            log(f"  {route} {label}: MSE {points[-1]['mse']:.3g}, {timer.wall:.1f} s (frames {len(frames)})")
+    facts = dict(name=name, title=sweep["title"], patches=len(scene.patches), frames=scene.frames,
+                 reference_paths=reference.paths, reference_runs=reference.runs,
+                 reference_rms=math.sqrt(reference.variance), mean_b=float(reference.b.mean()),
+                 back_max=float(backs.max()), front_mean=float((reference.b / scene.rho).mean()),
+                 cells=n_cells, sensors=len(rs.rays), rtrace_frames=sweep["rtrace_frames"], commands=commands)
+    return points, facts
+
+
+# ----------------------------------------------------------------------------------------------
+# The report
+# ----------------------------------------------------------------------------------------------
+
+def best(points, tool, key):
+    """The point of `tool` with the least MSE x time (`key`: "wall" or "cpu")."""
+    candidates = [p for p in points if p["tool"] == tool and p["mse"] > 0]
+    return min(candidates, key=lambda p: p["mse"] * p[key])
+
+
+def chart(points, facts, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    plt.rcParams["svg.fonttype"] = "none"
+    fig, ax = plt.subplots(figsize=(7, 4.6))
+    styles = {("relight", "reuse"): ("o", "C0"), ("Radiance", ONE_PASS): ("s", "C3"),
+              ("Radiance", UNCACHED): ("v", "C1"), ("Radiance", CACHED): ("^", "C2")}
+    for (tool, route), (marker, colour) in styles.items():
+        chosen = [p for p in points if p["tool"] == tool and p["route"] == route]
+        settings = list(dict.fromkeys(p["setting"].split(", seed")[0] for p in chosen))
+        line = []  # one point per setting: the mean over its seeds
+        for setting in settings:
+            group = [p for p in chosen if p["setting"].split(", seed")[0] == setting]
+            line.append((np.mean([p["wall"] for p in group]), np.mean([max(p["mse"], 1e-12) for p in group])))
+        if line:
+            ax.plot(*zip(*line), marker=marker, color=colour, linestyle="-" if tool == "relight" else "--",
+                    label=f"{tool}: {route}")
+    top = best(points, "relight", "wall")
+    xs = np.geomspace(min(p["wall"] for p in points) / 2, max(p["wall"] for p in points) * 2, 50)
+    for factor, style in ((1, ":"), (10, "-.")):
+        ax.plot(xs, factor * top["mse"] * top["wall"] / xs, style, color="grey", linewidth=0.8,
+                label="relight's best MSE x time" + (" x 10" if factor > 1 else ""))
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("wall seconds for all 30 frames (2 threads)")
+    ax.set_ylabel("MSE of B, (W/m$^2$)$^2$")
+    ax.set_title(facts["title"], fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def table(points):
+    rows = ["| tool | route | setting | frames measured | MSE of B | wall s | CPU s | MSE x wall | MSE x CPU | mean B vs reference |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for p in points:
+        rows.append(f"| {p['tool']} | {p['route']} | `{p['setting']}` | {p['frames']} | {p['mse']:.3g} | {p['wall']:.3g} | "
+                    f"{p['cpu']:.3g} | {p['mse'] * p['wall']:.3g} | {p['mse'] * p['cpu']:.3g} | {100 * p['bias']:+.2f} % |")
+    return "\n".join(rows)
+
+
+def ratios(points):
+    out = {}
+    for key in ("wall", "cpu"):
+        r, q = best(points, "relight", key), best(points, "Radiance", key)
+        out[key] = (q["mse"] * q[key]) / (r["mse"] * r[key]), r, q
+    return out
+
+
+def radiance_version():
+    out = subprocess.run([RADIANCE_BIN / "rtrace", "-version"], capture_output=True, text=True, env=RADIANCE_ENV)
+    return (out.stdout or out.stderr).strip()
+
+
+def summary_rows(results):
+    rows = ["| scene | relight's best | Radiance's best | Radiance's MSE x wall / relight's | the same with CPU seconds |",
+            "|---|---|---|---|---|"]
+    for points, facts in results:
+        r = ratios(points)
+        ratio_wall, rw, qw = r["wall"]
+        ratio_cpu, _, _ = r["cpu"]
+        rows.append(f"| {facts['name']} | reuse `{rw['setting']}`: MSE {rw['mse']:.3g} in {rw['wall']:.3g} s | "
+                    f"{qw['route']} `{qw['setting']}`: MSE {qw['mse']:.3g} in {qw['wall']:.3g} s | "
+                    f"**{ratio_wall:.0f}** | {ratio_cpu:.0f} |")
+    return "\n".join(rows)
+
+
+def commands(results, route):
+    """The command of a route's finest setting on the first scene."""
+    return results[0][1]["commands"].get(route, "")
+
+
+def finest_bias(points, route):
+    chosen = [p for p in points if p["route"] == route]
+    return chosen[-1]["bias"] if chosen else float("nan")
+
+
+def report(results, meta):
+    verdicts = []
+    for points, facts in results:
+        ratio = ratios(points)["wall"][0]
+        verdicts.append(f"{facts['name']} {ratio:.0f}x")
+    met = all(ratios(points)["wall"][0] >= 10 for points, _ in results)
+    lines = [
+        "# relight and Radiance, side by side",
+        "",
+        f"Regenerated by `python3 docs/bench/peers.py` on {meta['cores']} cores, {meta['date']}, in "
+        f"{meta['minutes']:.0f} minutes; {meta['radiance']} from PyPI (pyradiance {meta['pyradiance']}). "
+        f"The machine is shared with other work (load average {meta['load_start']:.1f} at the start, "
+        f"{meta['load_end']:.1f} at the end): every number below comes from this one run, and CPU seconds "
+        "(user + system of the tool and its children), which other processes disturb less, stand beside wall seconds.",
+        "",
+        "## Result",
+        "",
+        "Figure of merit: MSE x time, the time for all 30 frames (for a Monte Carlo method it does not depend on "
+        "the sample count; a biased method only gets worse with more time once its bias dominates). "
+        f"Goal: relight >= 10x better than Radiance's best route on both scenes: **{'met' if met else 'not met'}** "
+        f"({', '.join(verdicts)}, wall seconds).",
+        "",
+        summary_rows(results),
+        "",
+        "## What is compared",
+        "",
+        "- The quantity: every patch's mean radiosity `B = rho H` per frame (`H`: irradiance, W/m^2), the MSE over "
+        "patches and RGB channels of each frame against the reference, averaged over the frames measured, minus "
+        "the reference's own variance.",
+        "- The problem: the continuous one (relight's hit-point walk: a path continues from the point it hit), "
+        "which Radiance solves too. The closed room's study job uses the discrete walk, whose exact reference is "
+        "the patch-constant form-factor solve; its patch means differ from the continuous problem's by the "
+        "discretisation error (about 0.5 % RMS), so here both tools are scored on the continuous problem.",
+        f"- The reference, per scene: the mean of {REFERENCE_RUNS} independent relight renders (reuse, hit-point "
+        "walk, seeds 1000000..) at high N; its own variance (the spread of the renders / their number) is "
+        "subtracted from every MSE, as `relight study` does. It is not Radiance's answer: where Radiance's model "
+        "differs from relight's (below), that shows as Radiance's error.",
+        "- Time: the whole animation on 2 threads. relight: one `relight render` process (reading the scene, "
+        "the BVH, the trace, the reuse overlap pilot, writing `radiosity.npy`). Radiance: `oconv` and "
+        "`rtrace`/`rcontrib` (the per-frame route is run on the frames listed and its time scaled to 30 "
+        "frames: its frames are independent). Converting the scene and writing sensors are not timed.",
+        "",
+        "## How relight runs",
+        "",
+        "The scene's job with `walk = \"hit_point\"` and without its camera (neither tool draws pictures), "
+        "relight's default method (path reuse):",
+        "",
+        "    relight render job.toml --out DIR --paths N --seed S --threads 2 --quiet",
+        "",
+        "## How Radiance runs: its two routes for per-patch irradiance of many light positions",
+        "",
+        "Scene: the same OBJ through Radiance's own converter, each MTL `Kd` as a Lambertian material; sensors: "
+        f"{PER_SIDE} x {PER_SIDE} jittered stratified points on every relight patch (`relight patches` writes "
+        "them in `radiosity.npy`'s order), facing along the patch normal (`-I+` moves each 1e-4 off the "
+        "surface); the emitter: relight's rectangle, radiance `L = Phi / (pi A_L)` per channel, emitting on its "
+        "`u x v` side:",
+        "",
+        "    obj2rad room.obj > room.rad",
+        "    # materials.rad, one line per MTL material:   void plastic NAME 0 0 5 Kd_r Kd_g Kd_b 0 0",
+        "    # an emitter:   void illum lamp 0 0 3 L L L   lamp polygon lamp.surface 0 0 12 (its 4 corners)",
+        "",
+        "1. **rcontrib, one pass for all positions** (Radiance's way to get many sources' contributions at once, "
+        "as for daylight coefficients; Monte Carlo path tracing from the sensors with a shadow ray to every "
+        "source at every vertex, no ambient cache: rcontrib forces `-aa 0`). One modifier per light position "
+        "cannot work here: the 30 rectangles overlap, and each would shadow the others (a shadow ray to one "
+        "source that hits another is discarded, source.c). So the union of the rectangles is cut along every "
+        "rectangle's edges into cells "
+        f"({' and '.join(str(f['cells']) for _, f in results)} strips in the two scenes), each cell an emitter of "
+        "unit radiance with a modifier of its own: each position's rectangle is exactly a union of cells, and "
+        "a frame is `L_k` times the sum of its cells' contributions. One pass gathers all cells (`-c`: a record "
+        "is the mean over a patch's sensors; `-M cells.txt`: the cells' modifier names):",
+        "",
+        "        oconv materials.rad room.rad cells.rad > cells.oct",
+        f"        {commands(results, ONE_PASS)}",
+        "",
+        "   Quality: `-ad` (first-bounce rays per sensor; every later bounce continues one ray, there being no "
+        "cache), `-lw` (Russian roulette below that weight, unbiased with `-lr 0`), `-ab` high enough that the "
+        "bounce cap costs little. Each cell gets one jittered shadow ray per path vertex (`-ds 0 -dj 1`).",
+        "2. **rtrace per frame, no cache**: the same path tracing, one frame at a time with that frame's "
+        "emitter (one shadow ray per sub-source instead of one per cell):",
+        "",
+        "        oconv materials.rad room.rad frameK.rad > frameK.oct",
+        f"        {commands(results, UNCACHED)}",
+        "",
+        "3. **rtrace per frame, with the ambient cache** (the usual route for illuminance at many points: "
+        "irradiance caching interpolates indirect light between cached hemisphere samples, fast per point "
+        "but biased), a fresh cache file per frame shared by the 2 processes:",
+        "",
+        f"        {commands(results, CACHED)}",
+        "",
+        "   Quality: `-ab` (bounces), `-ad`/`-as` (hemisphere samples and super-samples per cached value), "
+        "`-aa`/`-ar` (cache accuracy and resolution).",
+        "",
+        "The rtrace routes sample the emitter at sub-sources of at most 0.1 of their distance, at their "
+        "centres (`-ds 0.1 -dj 0`); no route culls sources (`-dt 0 -dc 1`).",
+        "",
+        "## Where the models differ, and what it costs Radiance",
+        "",
+        "- **Radiance's light is a surface.** relight's light is no geometry: it neither blocks nor reflects. "
+        "An `illum` with no alternate material comes closest: rays pass through it from behind (the ceiling "
+        "above it still sees the room; a `light` polygon would be black there), but an indirect ray that "
+        "reaches its emitting side stops (source.c, `badcomponent`: its light is already counted by the "
+        "shadow rays), so the ceiling behind the emitter is hidden from the room. In the one-pass route all "
+        "cells are present at once, so what is hidden is the union of the 30 rectangles, not one. Measured "
+        "as the mean B against the reference at each route's finest setting: rcontrib "
+        + ", ".join(f"{facts['name']} {100 * finest_bias(points, ONE_PASS):+.2f} %" for points, facts in results)
+        + "; rtrace without cache " + ", ".join(f"{facts['name']} {100 * finest_bias(points, UNCACHED):+.2f} %"
+                                                for points, facts in results)
+        + " (this includes each route's own bias: the bounce cap, the cache).",
+        "- **rcontrib credits a modifier with every ray that hits its surface** (rcontrib.c, `trace_contrib`), "
+        "including indirect rays passing through an `illum` from behind, with all the radiance seen through "
+        "it: the ceiling above the light came out about twice as bright. The bin expression `-b` keeps only "
+        "rays that reach a cell from its emitting side (a negative bin is ignored); shadow rays always do.",
+        "- **Bounces.** relight's walks end by absorption only; Radiance caps them at `-ab`. With mean "
+        "reflectance 0.8 (the paper room) `-ab 8` leaves out about 0.8^9 = 13 % of the light's second and "
+        "later bounces: the rtrace row with `-ab 8` shows it.",
+        "- **Both sides.** relight counts light arriving on either side of a patch; the sensors face the "
+        "front only. Every back side here is dark (inside a closed box or outside the room): a check with "
+        "sensors on the back of every patch found at most "
+        + ", ".join(f"{facts['name']} {facts['back_max']:.2g} W/m^2 (mean front H {facts['front_mean']:.2g})"
+                    for _, facts in results) + ".",
+        "",
+    ]
+    for points, facts in results:
+        lines += [
+            f"## {facts['title']}",
+            "",
+            f"{facts['patches']} patches, {facts['frames']} frames; Radiance: {facts['sensors']} sensors, "
+            f"{facts['cells']} cells for rcontrib, rtrace measured on frames "
+            f"{', '.join(str(k + 1) for k in facts['rtrace_frames'])}. Reference: {facts['reference_runs']} relight "
+            f"renders of N = {facts['reference_paths']} per position; RMS of its own error "
+            f"{facts['reference_rms']:.2g} W/m^2 (mean B {facts['mean_b']:.3g} W/m^2).",
+            "",
+            f"![time against error](peers/{facts['name']}.svg)",
+            "",
+            table(points),
+            "",
+        ]
+    lines += ["Raw points: [`peers/points.json`](peers/points.json).", ""]
+    return "\n".join(lines)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="a smoke test of every step (numbers meaningless)")
+    args = parser.parse_args()
+    subprocess.run(["cargo", "build", "--release", "-q", "-p", "relight"], cwd=ROOT, check=True)
+    work = pathlib.Path(tempfile.mkdtemp(prefix="relight-peers-"))
+    started, load_start = time.time(), os.getloadavg()[0]
+    log = lambda m: print(f"[{time.time() - started:6.0f} s] {m}", flush=True)  # noqa: E731
+    results = []
+    for name, sweep in SWEEPS.items():
+        results.append(measure_scene(name, dict(sweep, **QUICK[name]) if args.quick else sweep, work, log))
+    meta = dict(cores=os.cpu_count(), date=time.strftime("%Y-%m-%d", time.gmtime()), minutes=(time.time() - started) / 60,
+                radiance=radiance_version(), pyradiance=importlib.metadata.version("pyradiance"), load_start=load_start,
+                load_end=os.getloadavg()[0])
+    out = work if args.quick else ROOT / "docs"
+    (out / "peers").mkdir(exist_ok=True)
+    for points, facts in results:
+        chart(points, facts, out / "peers" / f"{facts['name']}.svg")
+    (out / "peers/points.json").write_text(json.dumps([p for points, _ in results for p in points], indent=1) + "\n")
+    (out / "peers.md").write_text(report(results, meta))
+    log(f"wrote {out / 'peers.md'}")
+    if not args.quick:
+        shutil.rmtree(work)
+
+
+if __name__ == "__main__":
+    main()
