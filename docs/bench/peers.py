@@ -192,32 +192,62 @@ def emitter(pose, name, s=(-0.5, 0.5), t=(-0.5, 0.5)):
     return f"void illum {name}\n0\n0\n3 {value}\n" + polygon(name, f"{name}.surface", corners)
 
 
-def cells(poses):
-    """Cuts the union of the light's rectangles into cells by every rectangle's edges, so that
-    each position's rectangle is exactly a union of cells: returns the cells as (s, t) ranges in
-    the first pose's local coordinates, and the matrix M[k, cell] (1 if the cell lies in the
-    rectangle of position k). Needs every pose to be a translation of the first in its plane."""
-    first = poses[0]
-    c0, u, v = (np.array(first[k], dtype=np.float64) for k in ("centre", "u", "v"))
-    assert abs(u @ v) < 1e-9 * (u @ u + v @ v), "cells need orthogonal edges u, v"
-    normal = np.cross(u, v)
-    offsets = []
-    for p in poses:
-        assert p["u"] == first["u"] and p["v"] == first["v"], "cells need one rectangle translated"
-        d = np.array(p["centre"]) - c0
-        assert abs(d @ normal) < 1e-9 * np.linalg.norm(normal), "cells need positions in one plane"
-        offsets.append((d @ u / (u @ u), d @ v / (v @ v)))
-    offsets = np.array(offsets)
-    edges = [np.unique(np.round(np.concatenate([offsets[:, i] - 0.5, offsets[:, i] + 0.5]), 9)) for i in (0, 1)]
-    result, members = [], []
-    for s0, s1 in zip(edges[0][:-1], edges[0][1:]):
-        for t0, t1 in zip(edges[1][:-1], edges[1][1:]):
-            centre = np.array([(s0 + s1) / 2, (t0 + t1) / 2])
-            inside = np.all(np.abs(offsets - centre) < 0.5, axis=1)
-            if inside.any():
-                result.append(((s0, s1), (t0, t1)))
-                members.append(inside)
-    return result, np.array(members, dtype=np.float64).T
+class LightGrid:
+    """The light's swept area cut along every position's rectangle edges: a grid of cells such
+    that each position's rectangle is exactly a union of cells. Coordinates (s, t) are the first
+    pose's local ones (`LightPose::point`); cell (i, j) spans [s_i, s_i+1] x [t_j, t_j+1] and has
+    index i + j (len(s) - 1). `members[k, cell]` is 1 if the cell lies in position k's rectangle.
+    Needs every pose to be the first one translated in its own plane."""
+
+    def __init__(self, poses):
+        first = poses[0]
+        self.pose = first
+        self.c0, self.u, self.v = (np.array(first[k], dtype=np.float64) for k in ("centre", "u", "v"))
+        u, v = self.u, self.v
+        assert abs(u @ v) < 1e-9 * (u @ u + v @ v), "the cells need orthogonal edges u, v"
+        normal = np.cross(u, v)
+        self.normal = normal / np.linalg.norm(normal)
+        offsets = []
+        for p in poses:
+            assert p["u"] == first["u"] and p["v"] == first["v"] and p["power"] == first["power"], \
+                "the cells need one rectangle of one power, translated"
+            d = np.array(p["centre"]) - self.c0
+            assert abs(d @ self.normal) < 1e-9 * np.linalg.norm(u), "the cells need positions in one plane"
+            offsets.append((d @ u / (u @ u), d @ v / (v @ v)))
+        offsets = np.array(offsets)
+        self.s, self.t = (np.unique(np.round(np.concatenate([offsets[:, i] - 0.5, offsets[:, i] + 0.5]), 9))
+                          for i in (0, 1))
+        centres = [((s0 + s1) / 2, (t0 + t1) / 2) for t0, t1 in zip(self.t[:-1], self.t[1:])
+                   for s0, s1 in zip(self.s[:-1], self.s[1:])]
+        self.ranges = [((s0, s1), (t0, t1)) for t0, t1 in zip(self.t[:-1], self.t[1:])
+                       for s0, s1 in zip(self.s[:-1], self.s[1:])]
+        self.members = np.array([[float(np.all(np.abs(o - c) < 0.5)) for c in centres] for o in offsets])
+
+    def used(self):
+        """Indices of the cells inside some position's rectangle."""
+        return [i for i in range(len(self.ranges)) if self.members[:, i].any()]
+
+    def unit_pose(self):
+        """The first pose with the power that gives radiance 1 (`radiance_of`)."""
+        area = float(np.linalg.norm(np.cross(self.u, self.v)))
+        return dict(self.pose, power=[math.pi * area] * 3)
+
+    def front(self):
+        """An expression positive for rays arriving on the emitting side (rcontrib's Dx, Dy, Dz)."""
+        n = self.normal
+        return f"-(Dx*{n[0]:.9g}+Dy*{n[1]:.9g}+Dz*{n[2]:.9g})"
+
+    def bin(self):
+        """rcontrib's bin expression: the cell index of the hit point (Px, Py, Pz), counting the
+        interior grid edges below it along u and v; -1 (ignored) for rays from behind."""
+        def coordinate(axis):
+            w = axis / (axis @ axis)
+            c = self.c0
+            return (f"((Px-{c[0]:.9g})*{w[0]:.9g}+(Py-{c[1]:.9g})*{w[1]:.9g}+(Pz-{c[2]:.9g})*{w[2]:.9g})")
+        count = lambda var, edges: "+".join(f"if({var}-{e:.9g},1,0)" for e in edges[1:-1]) or "0"  # noqa: E731
+        return (f"cell_s = {coordinate(self.u)};\ncell_t = {coordinate(self.v)};\n"
+                f"cell_bin = if({self.front()}, {count('cell_s', self.s)} + "
+                f"{len(self.s) - 1}*({count('cell_t', self.t)}), -1);\n")
 
 
 def sensors(scene, per_side, seed):
@@ -260,7 +290,7 @@ class RadianceScene:
 
     def __init__(self, scene, per_side):
         self.scene = scene
-        self.dir = scene.work / "radiance"
+        self.dir = scene.work / f"radiance-{per_side}"
         self.dir.mkdir()
         setup = Timed()
         (self.dir / "materials.rad").write_text(mtl_materials(scene.obj))
@@ -301,38 +331,53 @@ def rtrace_route(rs, options, frames):
     return np.stack(b), timer, command
 
 
-def front_only(pose):
-    """rcontrib's bin expression that keeps only rays reaching a cell from its emitting side:
-    rcontrib credits a modifier with every ray that hits its surface (rcontrib.c,
-    `trace_contrib`), so an indirect ray passing through an illum from behind would be counted
-    as that cell's contribution with all the radiance seen through it (the ceiling above the
-    light came out twice too bright). Shadow rays to a cell always arrive from the front; a
-    negative bin is ignored."""
-    n = np.cross(pose["u"], pose["v"])
-    n = n / np.linalg.norm(n)
-    return f"if(-(Dx*{n[0]:.9g}+Dy*{n[1]:.9g}+Dz*{n[2]:.9g}),0,-1)"
-
-
-def rcontrib_route(rs, options):
-    """Radiance's one-pass route: the union of the light's rectangles cut into cells (`cells`),
-    each cell an emitter of unit radiance with a modifier of its own, and one rcontrib -I+ pass
-    that gathers every cell's contribution to every sensor at once (-c: a record is the mean of
-    a patch's sensors); a frame is the sum of its rectangle's cells times its radiance."""
-    timer = Timed()
-    parts, members = cells(rs.scene.poses)
-    unit = dict(rs.scene.poses[0], power=[math.pi * float(np.linalg.norm(np.cross(rs.scene.poses[0]["u"],
-                                                                          rs.scene.poses[0]["v"])))] * 3)
-    lights = "".join(emitter(unit, f"cell{j}", s, t) for j, (s, t) in enumerate(parts))
-    octree = rs.octree(timer, "cells", lights)
-    (rs.dir / "cells.txt").write_text("".join(f"cell{j}\n" for j in range(len(parts))))
-    args = ["-h", "-I+", "-V+", "-fdd", "-c", rs.per_patch, "-n", THREADS, *options,
-            "-b", front_only(rs.scene.poses[0]), "-bn", 1, "-M", "cells.txt", octree]
-    out = radiance(timer, "rcontrib", *args, stdin=rs.ray_bytes, cwd=rs.dir)
-    per_cell = np.frombuffer(out, dtype=np.float64).reshape(rs.patches, len(parts), 3)
-    h = np.einsum("kc,pcx->kpx", members, per_cell)
+def frames_from_cells(rs, grid, per_cell):
+    """Per-patch contributions of unit-radiance cells [patch][cell][rgb] -> B [frame][patch][rgb]:
+    a frame is its rectangle's cells times its radiance, times the patch's reflectance."""
+    h = np.einsum("kc,pcx->kpx", grid.members, per_cell)
     radiances = np.array([radiance_of(p) for p in rs.scene.poses])
-    b = h * radiances[:, None, :] * rs.scene.rho[None]
-    return b, timer, "rcontrib " + " ".join(str(a) for a in args) + " < sensors", len(parts)
+    return h * radiances[:, None, :] * rs.scene.rho[None]
+
+
+def rcontrib_cells_route(rs, options):
+    """One rcontrib -I+ pass, each used cell of the light's grid an emitter with a modifier of its
+    own (-M: the list of names): every path vertex sends a shadow ray to every cell. The bin
+    expression keeps only rays arriving on a cell's emitting side: rcontrib credits a modifier
+    with every ray that hits its surface (rcontrib.c, `trace_contrib`), so an indirect ray passing
+    through an illum from behind would count as that cell's, with all the radiance seen through it
+    (the ceiling above the light came out twice too bright); shadow rays always arrive in front."""
+    timer = Timed()
+    grid = LightGrid(rs.scene.poses)
+    used = grid.used()
+    unit = grid.unit_pose()
+    lights = "".join(emitter(unit, f"cell{i}", *grid.ranges[i]) for i in used)
+    octree = rs.octree(timer, "cells", lights)
+    (rs.dir / "cells.txt").write_text("".join(f"cell{i}\n" for i in used))
+    args = ["-h", "-I+", "-V+", "-fdd", "-c", rs.per_patch, "-n", THREADS, *options,
+            "-b", f"if({grid.front()},0,-1)", "-bn", 1, "-M", "cells.txt", octree]
+    out = radiance(timer, "rcontrib", *args, stdin=rs.ray_bytes, cwd=rs.dir)
+    per_cell = np.zeros((rs.patches, len(grid.ranges), 3))
+    per_cell[:, used] = np.frombuffer(out, dtype=np.float64).reshape(rs.patches, len(used), 3)
+    return frames_from_cells(rs, grid, per_cell), timer, "rcontrib " + " ".join(map(str, args)) + " < sensors"
+
+
+def rcontrib_bins_route(rs, options):
+    """One rcontrib -I+ pass with one emitter over the light's whole swept area, its contribution
+    split into the grid's cells by where each shadow ray hits it (-b: the bin expression of
+    `LightGrid.bin`, in bins.cal; the daylight-coefficient idiom, with cells for sky patches).
+    Radiance samples the emitter as one source cut into sub-sources by -ds, each sampled at a
+    jittered point (-dj 1, so that a cell's share is unbiased): a few shadow rays per vertex,
+    whatever the number of cells."""
+    timer = Timed()
+    grid = LightGrid(rs.scene.poses)
+    octree = rs.octree(timer, "swept", emitter(grid.unit_pose(), "swept", (grid.s[0], grid.s[-1]),
+                                                   (grid.t[0], grid.t[-1])))
+    (rs.dir / "bins.cal").write_text(grid.bin())
+    args = ["-h", "-I+", "-V+", "-fdd", "-c", rs.per_patch, "-n", THREADS, *options,
+            "-f", "bins.cal", "-b", "cell_bin", "-bn", len(grid.ranges), "-m", "swept", octree]
+    out = radiance(timer, "rcontrib", *args, stdin=rs.ray_bytes, cwd=rs.dir)
+    per_cell = np.frombuffer(out, dtype=np.float64).reshape(rs.patches, len(grid.ranges), 3)
+    return frames_from_cells(rs, grid, per_cell), timer, "rcontrib " + " ".join(map(str, args)) + " < sensors"
 
 
 def back_side_check(rs, frame):
@@ -353,29 +398,38 @@ def back_side_check(rs, frame):
 # The sweep
 # ----------------------------------------------------------------------------------------------
 
-# Direct light: rtrace samples its one emitter at sub-source centres (-dj 0) fine enough for the
-# near field (-ds 0.1); rcontrib's cells are narrow already, one jittered sample each (-ds 0 -dj 1).
-# No source culling (-dt 0 -dc 1); Russian roulette without a depth cap (-lr 0).
-RTRACE_COMMON = ["-dj", 0, "-ds", 0.1, "-dt", 0, "-dc", 1, "-lr", 0]
-RCONTRIB_COMMON = ["-dj", 1, "-ds", 0, "-dt", 0, "-dc", 1, "-lr", 0]
+# Direct light. rtrace samples its one emitter at sub-source centres (-dj 0), sub-sources at most
+# 0.1 of their distance across (-ds 0.1); rcontrib's cells are narrow already, one jittered shadow
+# ray each (-ds 0 -dj 1); its one swept emitter in bins is cut into sub-sources of Radiance's
+# default size (-ds 0.2), jittered (-dj 1) so that each bin's share is unbiased. No source culling
+# (-dt 0 -dc 1); Russian roulette without a depth cap (-lr 0).
 CACHED = "rtrace per frame, ambient cache"
 UNCACHED = "rtrace per frame, no cache"
-ONE_PASS = "rcontrib, one pass"
+CELLS = "rcontrib, one pass, an emitter per cell"
+BINS = "rcontrib, one pass, one emitter in bins"
+SHARED = ["-dt", 0, "-dc", 1, "-lr", 0]
+COMMON = {CELLS: ["-ds", 0, "-dj", 1, *SHARED], BINS: ["-ds", 0.2, "-dj", 1, *SHARED],
+          UNCACHED: ["-ds", 0.1, "-dj", 0, *SHARED], CACHED: ["-ds", 0.1, "-dj", 0, *SHARED]}
+
+
+PER_SIDE = 2  # Radiance sensors per patch: PER_SIDE x PER_SIDE, stratified (unless a setting says)
 
 
 def cache_settings(bounces):
-    """(label, options): ambient cache settings from coarse to fine."""
+    """(label, options, sensors per side): ambient cache settings from coarse to fine."""
     return [(f"-ab {ab} -ad {ad} -as {ad // 2} -aa {aa} -ar {ar}",
-             ["-ab", ab, "-ad", ad, "-as", ad // 2, "-aa", aa, "-ar", ar, "-lw", 1e-4])
+             ["-ab", ab, "-ad", ad, "-as", ad // 2, "-aa", aa, "-ar", ar, "-lw", 1e-4], PER_SIDE)
             for ab, ad, aa, ar in bounces]
 
 
-def path_settings(bounces, divisions):
-    """(label, options) without a cache (-aa 0, as rcontrib always is): -ad from coarse to fine;
-    -lw about half the first bounce's ray weight, so Russian roulette (unbiased) ends paths soon
-    after it instead of at the -ab cap; no super-samples (-as 0)."""
-    return [(f"-ab {bounces} -ad {ad} -lw {0.5 / ad:.3g}",
-             ["-ab", bounces, "-aa", 0, "-as", 0, "-ad", ad, "-lw", f"{0.5 / ad:.3g}"]) for ad in divisions]
+def path_settings(bounces, divisions, per_side=None):
+    """(label, options, sensors per side) without a cache (-aa 0, as rcontrib always is): -ad
+    from coarse to fine (and, if given, the sensors per patch side for -ad 1); -lw about half the
+    first bounce's ray weight, so Russian roulette (unbiased) ends paths soon after it instead of
+    at the -ab cap; no super-samples (-as 0)."""
+    pairs = [(m, 1) for m in per_side or []] + [(PER_SIDE, ad) for ad in divisions]
+    return [(f"{m}x{m} sensors, -ab {bounces} -ad {ad} -lw {0.5 / ad:.3g}",
+             ["-ab", bounces, "-aa", 0, "-as", 0, "-ad", ad, "-lw", f"{0.5 / ad:.3g}"], m) for m, ad in pairs]
 
 
 SWEEPS = {
@@ -383,29 +437,28 @@ SWEEPS = {
         title="Closed room: 600 patches, 30 positions 1 cm apart, mean reflectance 0.52",
         job="scenes/closed_room/job.toml", reference_paths=300_000,
         relight_paths=[500, 2000, 8000, 32000],
-        routes={ONE_PASS: path_settings(12, [1, 4, 16, 64]),
+        routes={BINS: path_settings(12, [1, 4, 16, 64], per_side=[1, 3, 4]), CELLS: path_settings(12, [1, 4, 16]),
                 UNCACHED: path_settings(12, [1, 4, 16]),
                 CACHED: cache_settings([(4, 64, 0.25, 8), (4, 128, 0.2, 16), (6, 256, 0.15, 32)])},
         rtrace_frames=[0, 15]),
     "paper": dict(
         title="Paper room: 11,115 patches, 30 positions 1 cm apart, mean reflectance 0.80",
         job="scenes/paper/job.toml", reference_paths=150_000,
-        relight_paths=[250, 1000, 4000, 16000],
-        routes={ONE_PASS: path_settings(24, [1, 4]),
+        relight_paths=[250, 1000, 4000, 16000, 64000],
+        routes={BINS: path_settings(24, [1, 4, 16], per_side=[1, 3, 4]), CELLS: path_settings(24, [1]),
                 UNCACHED: path_settings(24, [1, 4]),
-                CACHED: cache_settings([(8, 128, 0.2, 32), (16, 128, 0.2, 32), (16, 256, 0.15, 64)])},
+                CACHED: cache_settings([(12, 32, 0.3, 8), (10, 64, 0.25, 16), (8, 128, 0.2, 32)])},
         rtrace_frames=[16]),
 }
 QUICK = {
     "closed_room": dict(reference_paths=20_000, relight_paths=[500, 2000], rtrace_frames=[0],
-                        routes={ONE_PASS: path_settings(4, [1]), UNCACHED: path_settings(4, [1]),
+                        routes={BINS: path_settings(4, [1]), CELLS: path_settings(4, [1]), UNCACHED: path_settings(4, [1]),
                                 CACHED: cache_settings([(2, 32, 0.3, 8)])}),
     "paper": dict(reference_paths=2_000, relight_paths=[250], rtrace_frames=[16],
-                  routes={ONE_PASS: path_settings(2, [1]), UNCACHED: path_settings(2, [1]),
+                  routes={BINS: path_settings(2, [1]), CELLS: path_settings(2, [1]), UNCACHED: path_settings(2, [1]),
                           CACHED: cache_settings([(2, 32, 0.3, 8)])}),
 }
 SEEDS = [1, 2]
-PER_SIDE = 2  # Radiance sensors per patch: PER_SIDE x PER_SIDE, stratified
 
 
 def point(tool, route, setting, frames, b, timer, reference, scene, **extra):
@@ -418,36 +471,90 @@ def point(tool, route, setting, frames, b, timer, reference, scene, **extra):
                 mse=mse, wall=timer.wall * scale, cpu=timer.cpu * scale, bias=bias, **extra)
 
 
+PAIRED_ROUNDS = 5
+
+
+class Runs:
+    """The runs of one scene, each a function that measures once and returns a point, so that
+    the best of each tool can be timed again."""
+
+    def __init__(self, scene, reference):
+        self.scene, self.reference = scene, reference
+        self.radiance = {}  # RadianceScene by sensors per patch side
+        self.commands = {}
+
+    def relight(self, paths, seed):
+        def run():
+            b, timer, trace = relight_render(self.scene, paths, seed, f"{paths}-{seed}")
+            return point("relight", "reuse", f"N = {paths}, seed {seed}", range(self.scene.frames), b, timer,
+                         self.reference, self.scene, trace=trace)
+        return run
+
+    def radiance_scene(self, per_side):
+        if per_side not in self.radiance:
+            self.radiance[per_side] = RadianceScene(self.scene, per_side)
+        return self.radiance[per_side]
+
+    def route(self, route, label, options, per_side, rtrace_frames):
+        def run():
+            rs = self.radiance_scene(per_side)
+            if route in (CELLS, BINS):
+                one_pass = rcontrib_cells_route if route == CELLS else rcontrib_bins_route
+                b, timer, command = one_pass(rs, COMMON[route] + options)
+                frames = range(self.scene.frames)
+            else:
+                frames = rtrace_frames
+                b, timer, command = rtrace_route(rs, COMMON[route] + options, frames)
+            if per_side == PER_SIDE:
+                self.commands[route] = command  # the report shows each route's finest usual setting
+            return point("Radiance", route, label, frames, b, timer, self.reference, self.scene)
+        return run
+
+
+def paired(points, runs, log):
+    """Times each tool's best setting of the sweep (least MSE x wall) again in PAIRED_ROUNDS
+    alternating rounds, relight then Radiance: the machine's load drifts, and a round's two runs
+    see about the same. Returns the two settings, every round's points, and the median over the
+    rounds of the ratio of their MSE x wall (and x CPU)."""
+    chosen = {tool: best(points, tool, "wall") for tool in ("relight", "Radiance")}
+    again = {tool: runs[points.index(p)] for tool, p in chosen.items()}
+    rounds = []
+    for r in range(PAIRED_ROUNDS):
+        rounds.append({tool: again[tool]() for tool in ("relight", "Radiance")})
+        log(f"  paired round {r + 1}: Radiance / relight MSE x wall "
+            f"{ratio_of(rounds[-1], 'wall'):.1f}, x CPU {ratio_of(rounds[-1], 'cpu'):.1f}")
+    return dict(settings={tool: p["setting"] for tool, p in chosen.items()},
+                routes={tool: p["route"] for tool, p in chosen.items()}, rounds=rounds,
+                wall=float(np.median([ratio_of(x, "wall") for x in rounds])),
+                cpu=float(np.median([ratio_of(x, "cpu") for x in rounds])))
+
+
+def ratio_of(pair, key):
+    q, r = pair["Radiance"], pair["relight"]
+    return (q["mse"] * q[key]) / (r["mse"] * r[key])
+
+
 def measure_scene(name, sweep, work, log):
     scene = Scene(name, sweep["title"], sweep["job"], work)
     log(f"{name}: reference, {REFERENCE_RUNS} relight renders of N = {sweep['reference_paths']}")
     reference = Reference(scene, sweep["reference_paths"], REFERENCE_RUNS)
+    runs = Runs(scene, reference)
+    sweep_runs = [runs.relight(paths, seed) for paths in sweep["relight_paths"] for seed in SEEDS]
+    sweep_runs += [runs.route(route, label, options, per_side, sweep["rtrace_frames"])
+                   for route, settings in sweep["routes"].items() for label, options, per_side in settings]
+    backs = back_side_check(runs.radiance_scene(PER_SIDE), scene.frames // 2)
     points = []
-    everything = list(range(scene.frames))
-    for paths in sweep["relight_paths"]:
-        for seed in SEEDS:
-            b, timer, trace = relight_render(scene, paths, seed, f"{paths}-{seed}")
-            points.append(point("relight", "reuse", f"N = {paths}, seed {seed}", everything, b, timer, reference,
-                                scene, trace=trace * 1.0))
-            log(f"  relight N={paths} seed={seed}: MSE {points[-1]['mse']:.3g}, {timer.wall:.2f} s")
-    rs = RadianceScene(scene, PER_SIDE)
-    backs = back_side_check(rs, scene.frames // 2)
-    commands = {}
-    for route, settings in sweep["routes"].items():
-        for label, options in settings:
-            if route == ONE_PASS:
-                b, timer, commands[route], n_cells = rcontrib_route(rs, RCONTRIB_COMMON + options)
-                frames = everything
-            else:
-                frames = sweep["rtrace_frames"]
-                b, timer, commands[route] = rtrace_route(rs, RTRACE_COMMON + options, frames)
-            points.append(point("Radiance", route, label, frames, b, timer, reference, scene))
-            log(f"  {route} {label}: MSE {points[-1]['mse']:.3g}, {timer.wall:.1f} s (frames {len(frames)})")
+    for run in sweep_runs:
+        points.append(run())
+        p = points[-1]
+        log(f"  {p['tool']} {p['route']} {p['setting']}: MSE {p['mse']:.3g}, {p['wall']:.2f} s for all frames")
     facts = dict(name=name, title=sweep["title"], patches=len(scene.patches), frames=scene.frames,
                  reference_paths=reference.paths, reference_runs=reference.runs,
                  reference_rms=math.sqrt(reference.variance), mean_b=float(reference.b.mean()),
                  back_max=float(backs.max()), front_mean=float((reference.b / scene.rho).mean()),
-                 cells=n_cells, sensors=len(rs.rays), rtrace_frames=sweep["rtrace_frames"], commands=commands)
+                 cells=len(LightGrid(scene.poses).used()), sensors=len(runs.radiance_scene(PER_SIDE).rays),
+                 rtrace_frames=sweep["rtrace_frames"], commands=runs.commands,
+                 paired=paired(points, sweep_runs, log))
     return points, facts
 
 
@@ -467,7 +574,7 @@ def chart(points, facts, path):
     import matplotlib.pyplot as plt
     plt.rcParams["svg.fonttype"] = "none"
     fig, ax = plt.subplots(figsize=(7, 4.6))
-    styles = {("relight", "reuse"): ("o", "C0"), ("Radiance", ONE_PASS): ("s", "C3"),
+    styles = {("relight", "reuse"): ("o", "C0"), ("Radiance", BINS): ("D", "C3"), ("Radiance", CELLS): ("s", "C4"),
               ("Radiance", UNCACHED): ("v", "C1"), ("Radiance", CACHED): ("^", "C2")}
     for (tool, route), (marker, colour) in styles.items():
         chosen = [p for p in points if p["tool"] == tool and p["route"] == route]
@@ -477,6 +584,7 @@ def chart(points, facts, path):
             group = [p for p in chosen if p["setting"].split(", seed")[0] == setting]
             line.append((np.mean([p["wall"] for p in group]), np.mean([max(p["mse"], 1e-12) for p in group])))
         if line:
+            line.sort()
             ax.plot(*zip(*line), marker=marker, color=colour, linestyle="-" if tool == "relight" else "--",
                     label=f"{tool}: {route}")
     top = best(points, "relight", "wall")
@@ -521,13 +629,14 @@ def radiance_version():
 def summary_rows(results):
     rows = ["| scene | relight's best | Radiance's best | Radiance's MSE x wall / relight's | the same with CPU seconds |",
             "|---|---|---|---|---|"]
-    for points, facts in results:
-        r = ratios(points)
-        ratio_wall, rw, qw = r["wall"]
-        ratio_cpu, _, _ = r["cpu"]
-        rows.append(f"| {facts['name']} | reuse `{rw['setting']}`: MSE {rw['mse']:.3g} in {rw['wall']:.3g} s | "
-                    f"{qw['route']} `{qw['setting']}`: MSE {qw['mse']:.3g} in {qw['wall']:.3g} s | "
-                    f"**{ratio_wall:.0f}** | {ratio_cpu:.0f} |")
+    for _, facts in results:
+        pair = facts["paired"]
+        median = {tool: {key: float(np.median([x[tool][key] for x in pair["rounds"]])) for key in ("mse", "wall")}
+                  for tool in ("relight", "Radiance")}
+        r, q = median["relight"], median["Radiance"]
+        rows.append(f"| {facts['name']} | reuse `{pair['settings']['relight']}`: MSE {r['mse']:.3g} in {r['wall']:.3g} s | "
+                    f"{pair['routes']['Radiance']} `{pair['settings']['Radiance']}`: MSE {q['mse']:.3g} in "
+                    f"{q['wall']:.3g} s | **{pair['wall']:.1f}** | {pair['cpu']:.1f} |")
     return "\n".join(rows)
 
 
@@ -536,17 +645,41 @@ def commands(results, route):
     return results[0][1]["commands"].get(route, "")
 
 
+def ab8_bias(results):
+    found = [p for points, _ in results for p in points if p["route"] == CACHED and p["setting"].startswith("-ab 8 ")]
+    return f"{100 * found[0]['bias']:+.1f} %" if found else "(not measured)"
+
+
 def finest_bias(points, route):
     chosen = [p for p in points if p["route"] == route]
     return chosen[-1]["bias"] if chosen else float("nan")
 
 
-def report(results, meta):
-    verdicts = []
+def best_route_notes(results):
+    """What the result says, from the numbers: how the margin was measured, per scene."""
+    lines = [f"Each tool's best setting in the sweep below (least MSE x wall) was timed again in {PAIRED_ROUNDS} "
+             "alternating rounds (relight, then Radiance); the ratios are the medians over the rounds of the "
+             "round's ratio, the MSE and seconds above their medians. Per scene:", ""]
     for points, facts in results:
-        ratio = ratios(points)["wall"][0]
-        verdicts.append(f"{facts['name']} {ratio:.0f}x")
-    met = all(ratios(points)["wall"][0] >= 10 for points, _ in results)
+        pair = facts["paired"]
+        rounds = ", ".join(f"{ratio_of(x, 'wall'):.1f}" for x in pair["rounds"])
+        sweep_ratio = ratios(points)["wall"][0]
+        lines.append(f"- {facts['name']}: Radiance's MSE x wall over relight's in the rounds: {rounds} "
+                     f"(median {pair['wall']:.1f}; in the sweep {sweep_ratio:.1f}); in CPU seconds, median {pair['cpu']:.1f}.")
+    if all(facts["paired"]["routes"]["Radiance"] == BINS for _, facts in results):
+        lines.append("- Radiance's strongest route is the one-pass rcontrib with one emitter binned by cell: like relight's "
+                     "path reuse it uses every path for all 30 positions (the positions are parts of one swept emitter, "
+                     "and each shadow ray's contribution lands in the cell it hit), with a shadow ray or two per path "
+                     "vertex for all positions at once. Per-frame routes pay for every frame again: rtrace without a "
+                     "cache is the same path tracer 30 times over, and the ambient cache, rebuilt for every frame, "
+                     "costs more than it saves at these accuracies.")
+    lines.append("")
+    return lines
+
+
+def report(results, meta):
+    verdicts = [f"{facts['name']} {facts['paired']['wall']:.1f}x" for _, facts in results]
+    met = all(facts["paired"]["wall"] >= 10 for _, facts in results)
     lines = [
         "# relight and Radiance, side by side",
         "",
@@ -565,6 +698,7 @@ def report(results, meta):
         "",
         summary_rows(results),
         "",
+        *best_route_notes(results),
         "## What is compared",
         "",
         "- The quantity: every patch's mean radiosity `B = rho H` per frame (`H`: irradiance, W/m^2), the MSE over "
@@ -603,22 +737,34 @@ def report(results, meta):
         "    # an emitter:   void illum lamp 0 0 3 L L L   lamp polygon lamp.surface 0 0 12 (its 4 corners)",
         "",
         "1. **rcontrib, one pass for all positions** (Radiance's way to get many sources' contributions at once, "
-        "as for daylight coefficients; Monte Carlo path tracing from the sensors with a shadow ray to every "
-        "source at every vertex, no ambient cache: rcontrib forces `-aa 0`). One modifier per light position "
-        "cannot work here: the 30 rectangles overlap, and each would shadow the others (a shadow ray to one "
-        "source that hits another is discarded, source.c). So the union of the rectangles is cut along every "
-        "rectangle's edges into cells "
-        f"({' and '.join(str(f['cells']) for _, f in results)} strips in the two scenes), each cell an emitter of "
-        "unit radiance with a modifier of its own: each position's rectangle is exactly a union of cells, and "
-        "a frame is `L_k` times the sum of its cells' contributions. One pass gathers all cells (`-c`: a record "
-        "is the mean over a patch's sensors; `-M cells.txt`: the cells' modifier names):",
+        "as for daylight coefficients: Monte Carlo path tracing from the sensors with shadow rays to the sources "
+        "at every vertex, no ambient cache, which rcontrib forbids). One modifier per light position cannot "
+        "work here: the 30 rectangles overlap, and each would shadow the others (a shadow ray to one source "
+        "that hits another is discarded, source.c). So the light's swept area is cut along every rectangle's "
+        f"edges into cells ({' and '.join(str(f['cells']) for _, f in results)} strips in the two scenes): each "
+        "position's rectangle is exactly a union of cells, and frame `k` is `L_k` times the sum of its cells' "
+        "contributions of unit radiance. `-c` makes a record the mean over a patch's sensors. Two ways:",
         "",
-        "        oconv materials.rad room.rad cells.rad > cells.oct",
-        f"        {commands(results, ONE_PASS)}",
+        "   a. **one emitter over the swept area, its contribution binned by cell**: the bin of a contribution "
+        "is the cell holding the point where its shadow ray hit the emitter (`-f bins.cal -b cell_bin`, the "
+        "idiom of sky patches in daylight coefficients). Radiance samples the emitter as one source cut into "
+        "sub-sources (`-ds 0.2`), each at a jittered point (`-dj 1`, which makes each cell's share unbiased): "
+        "a few shadow rays per vertex, however many cells:",
+        "",
+        "          oconv materials.rad room.rad swept.rad > swept.oct",
+        f"          {commands(results, BINS)}",
+        "",
+        "   b. **an emitter per cell**, each with a modifier of its own (`-M cells.txt`, the names): every vertex "
+        "sends a shadow ray to every cell, one jittered point each (`-ds 0 -dj 1`); more rays, less noise per "
+        "vertex:",
+        "",
+        "          oconv materials.rad room.rad cells.rad > cells.oct",
+        f"          {commands(results, CELLS)}",
         "",
         "   Quality: `-ad` (first-bounce rays per sensor; every later bounce continues one ray, there being no "
         "cache), `-lw` (Russian roulette below that weight, unbiased with `-lr 0`), `-ab` high enough that the "
-        "bounce cap costs little. Each cell gets one jittered shadow ray per path vertex (`-ds 0 -dj 1`).",
+        "bounce cap costs little. The bin expression also drops rays that reach an emitter from behind: "
+        "see below.",
         "2. **rtrace per frame, no cache**: the same path tracing, one frame at a time with that frame's "
         "emitter (one shadow ray per sub-source instead of one per cell):",
         "",
@@ -646,7 +792,7 @@ def report(results, meta):
         "shadow rays), so the ceiling behind the emitter is hidden from the room. In the one-pass route all "
         "cells are present at once, so what is hidden is the union of the 30 rectangles, not one. Measured "
         "as the mean B against the reference at each route's finest setting: rcontrib "
-        + ", ".join(f"{facts['name']} {100 * finest_bias(points, ONE_PASS):+.2f} %" for points, facts in results)
+        + ", ".join(f"{facts['name']} {100 * finest_bias(points, BINS):+.2f} %" for points, facts in results)
         + "; rtrace without cache " + ", ".join(f"{facts['name']} {100 * finest_bias(points, UNCACHED):+.2f} %"
                                                 for points, facts in results)
         + " (this includes each route's own bias: the bounce cap, the cache).",
@@ -654,14 +800,25 @@ def report(results, meta):
         "including indirect rays passing through an `illum` from behind, with all the radiance seen through "
         "it: the ceiling above the light came out about twice as bright. The bin expression `-b` keeps only "
         "rays that reach a cell from its emitting side (a negative bin is ignored); shadow rays always do.",
-        "- **Bounces.** relight's walks end by absorption only; Radiance caps them at `-ab`. With mean "
-        "reflectance 0.8 (the paper room) `-ab 8` leaves out about 0.8^9 = 13 % of the light's second and "
-        "later bounces: the rtrace row with `-ab 8` shows it.",
+        "- **Bounces.** relight's walks end by absorption only; Radiance caps them at `-ab` (beyond it, the "
+        "ambient value `-av`, here 0). With mean reflectance 0.8 (the paper room) `-ab 8` leaves out roughly "
+        f"0.8^9 = 13 % of the light: the ambient-cache row with `-ab 8` is {ab8_bias(results)} off in mean B. "
+        "The path-tracing routes set `-ab` at 12 and 24 and end paths by Russian roulette well before.",
         "- **Both sides.** relight counts light arriving on either side of a patch; the sensors face the "
         "front only. Every back side here is dark (inside a closed box or outside the room): a check with "
         "sensors on the back of every patch found at most "
         + ", ".join(f"{facts['name']} {facts['back_max']:.2g} W/m^2 (mean front H {facts['front_mean']:.2g})"
                     for _, facts in results) + ".",
+        "",
+    ]
+    lines += [
+        "## Not tried",
+        "",
+        "- Photon mapping (`mkpmap -apC`, contribution photons, which rcontrib can read): density estimates, "
+        "biased by their bandwidth, a different trade of accuracy for time; this page compares estimators "
+        "that converge to the answer.",
+        "- Reusing an ambient cache across frames: its values hold the indirect light of one light position.",
+        "- `rfluxmtx`: a front end that builds rcontrib commands; the engine is the same.",
         "",
     ]
     for points, facts in results:
@@ -679,14 +836,31 @@ def report(results, meta):
             table(points),
             "",
         ]
-    lines += ["Raw points: [`peers/points.json`](peers/points.json).", ""]
+    lines += ["Raw results: [`peers/results.json`](peers/results.json) (`python3 docs/bench/peers.py --report-only` "
+              "rewrites this page and the charts from it).", ""]
     return "\n".join(lines)
+
+
+def write_outputs(out, results, meta):
+    """The charts, the raw results (everything the report is made of) and the report."""
+    (out / "peers").mkdir(exist_ok=True)
+    for points, facts in results:
+        chart(points, facts, out / "peers" / f"{facts['name']}.svg")
+    raw = dict(meta=meta, scenes=[dict(facts=facts, points=points) for points, facts in results])
+    (out / "peers/results.json").write_text(json.dumps(raw, indent=1) + "\n")
+    (out / "peers.md").write_text(report(results, meta))
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a smoke test of every step (numbers meaningless)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="rewrite docs/peers.md and the charts from docs/peers/results.json, measuring nothing")
     args = parser.parse_args()
+    if args.report_only:
+        raw = json.loads((ROOT / "docs/peers/results.json").read_text())
+        write_outputs(ROOT / "docs", [(s["points"], s["facts"]) for s in raw["scenes"]], raw["meta"])
+        return
     subprocess.run(["cargo", "build", "--release", "-q", "-p", "relight"], cwd=ROOT, check=True)
     work = pathlib.Path(tempfile.mkdtemp(prefix="relight-peers-"))
     started, load_start = time.time(), os.getloadavg()[0]
@@ -698,11 +872,7 @@ def main():
                 radiance=radiance_version(), pyradiance=importlib.metadata.version("pyradiance"), load_start=load_start,
                 load_end=os.getloadavg()[0])
     out = work if args.quick else ROOT / "docs"
-    (out / "peers").mkdir(exist_ok=True)
-    for points, facts in results:
-        chart(points, facts, out / "peers" / f"{facts['name']}.svg")
-    (out / "peers/points.json").write_text(json.dumps([p for points, _ in results for p in points], indent=1) + "\n")
-    (out / "peers.md").write_text(report(results, meta))
+    write_outputs(out, results, meta)
     log(f"wrote {out / 'peers.md'}")
     if not args.quick:
         shutil.rmtree(work)
