@@ -57,8 +57,13 @@ impl Coordinator {
     }
 
     fn start_with_paths(dir: &Path, listen: &str, paths: &str, extra: &[&str]) -> Coordinator {
+        Coordinator::start_job(&job(), dir, listen, paths, extra)
+    }
+
+    /// `relight serve JOB` with `--paths paths` and `extra`, its outputs in `dir/out`.
+    fn start_job(job: &Path, dir: &Path, listen: &str, paths: &str, extra: &[&str]) -> Coordinator {
         let mut child = Command::new(binary("relight"))
-            .args(["serve", job().to_str().unwrap(), "--quiet", "--paths", paths, "--listen", listen, "--token-file"])
+            .args(["serve", job.to_str().unwrap(), "--quiet", "--paths", paths, "--listen", listen, "--token-file"])
             .arg(dir.join("token"))
             .arg("--out")
             .arg(dir.join("out"))
@@ -97,7 +102,8 @@ impl Coordinator {
         std::fs::read(self.dir.join("out/radiosity.npy")).unwrap()
     }
 
-    /// The metrics address (start the coordinator with `--metrics 127.0.0.1:0`).
+    /// The metrics and live page address (start the coordinator with `--metrics ADDR`), to
+    /// connect to (an unspecified address as 127.0.0.1).
     fn metrics_address(&self) -> String {
         let deadline = Instant::now() + Duration::from_secs(10);
         loop {
@@ -105,7 +111,7 @@ impl Coordinator {
                 l.strip_prefix("relight: metrics on http://").map(|a| a.trim_end_matches("/metrics").to_string())
             });
             if let Some(a) = found {
-                return a;
+                return a.replace("0.0.0.0", "127.0.0.1");
             }
             assert!(Instant::now() < deadline, "no metrics address printed");
             std::thread::sleep(Duration::from_millis(20));
@@ -114,12 +120,15 @@ impl Coordinator {
 
     /// The raw HTTP reply of the metrics endpoint to `GET path`.
     fn get(&self, path: &str) -> String {
-        use std::io::{Read, Write};
-        let mut stream = std::net::TcpStream::connect(self.metrics_address()).unwrap();
-        stream.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes()).unwrap();
-        let mut text = String::new();
-        stream.read_to_string(&mut text).unwrap();
-        text
+        let reply = relight_tests::http(&self.metrics_address(), "GET", path, &[], b"");
+        format!("{}\r\n\r\n{}", reply.head, reply.text())
+    }
+
+    /// `/live/status` as JSON, with `headers`.
+    fn live_status(&self, headers: &[(&str, &str)]) -> serde_json::Value {
+        let reply = relight_tests::http(&self.metrics_address(), "GET", "/live/status", headers, b"");
+        assert_eq!(reply.status, 200, "{}", reply.text());
+        serde_json::from_slice(&reply.body).unwrap()
     }
 
     /// A metric's current value.
@@ -220,6 +229,30 @@ fn classical_through_workers_reproduces_the_in_process_render() {
     let inproc = render(&scratch("classical-a"), &[]);
     let cluster = render(&scratch("classical-b"), &["--local-workers", "2", "--batch-size", "700"]);
     assert!(inproc == cluster, "classical: radiosity.npy differs through workers");
+}
+
+/// The shipped two-rooms job (windowed reuse, W = 4; split sides: twice the rows) through
+/// workers gives the in-process bits. Its one-face wall and doorway give windowed weights that
+/// add up to more than 1 over a path's frames, which the coordinator's plausibility bound
+/// refused as forged before it allowed the window's frames per hit.
+#[test]
+fn windowed_split_sides_through_workers_reproduce_the_in_process_render() {
+    let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/two_rooms/job.toml");
+    let render = |dir: &Path, extra: &[&str]| {
+        let output = Command::new(binary("relight"))
+            .args(["render", job.to_str().unwrap(), "--quiet", "--paths", "1000", "--out"])
+            .arg(dir.join("out"))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!stderr.contains("refused"), "{stderr}");
+        std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+    };
+    let inproc = render(&scratch("two-rooms-a"), &[]);
+    let cluster = render(&scratch("two-rooms-b"), &["--local-workers", "2", "--batch-size", "3000"]);
+    assert!(inproc == cluster, "two rooms: radiosity.npy differs through workers");
 }
 
 #[test]
@@ -360,29 +393,43 @@ fn unauthenticated_clients_get_nothing_but_health() {
     });
 }
 
+/// Puts the test token on every request.
+#[derive(Clone)]
+struct WithToken(tonic::metadata::MetadataValue<tonic::metadata::Ascii>);
+
+impl tonic::service::Interceptor for WithToken {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        request.metadata_mut().insert("authorization", self.0.clone());
+        Ok(request)
+    }
+}
+
+/// A client of the coordinator at `url` that sends the test token.
+async fn client_with_token(
+    url: String,
+) -> CoordinatorClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, WithToken>> {
+    let channel = tonic::transport::Endpoint::from_shared(url).unwrap().connect().await.unwrap();
+    CoordinatorClient::with_interceptor(channel, WithToken(format!("Bearer {TOKEN}").parse().unwrap()))
+}
+
+/// A registration of this release's protocol and engine.
+fn registration(name: &str) -> RegisterRequest {
+    RegisterRequest {
+        protocol_version: relight_proto::PROTOCOL_VERSION,
+        engine_version: relight_engine::ENGINE_VERSION.into(),
+        name: name.into(),
+        threads: 1,
+        capabilities: vec![],
+    }
+}
+
 #[test]
 fn forged_and_wrong_shaped_results_are_refused() {
     let dir = scratch("forged");
     let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "1000"]);
     runtime().block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(coordinator.url()).unwrap().connect().await.unwrap();
-        let bearer: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().unwrap();
-        let mut client = CoordinatorClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
-            r.metadata_mut().insert("authorization", bearer.clone());
-            Ok(r)
-        });
-        let me = client
-            .register(RegisterRequest {
-                protocol_version: relight_proto::PROTOCOL_VERSION,
-                engine_version: relight_engine::ENGINE_VERSION.into(),
-                name: "forger".into(),
-                threads: 1,
-                capabilities: vec![],
-            })
-            .await
-            .unwrap()
-            .into_inner()
-            .worker_id;
+        let mut client = client_with_token(coordinator.url()).await;
+        let me = client.register(registration("forger")).await.unwrap().into_inner().worker_id;
         let old = client
             .register(RegisterRequest {
                 protocol_version: 0,
@@ -511,7 +558,406 @@ fn prometheus_metrics_are_served_on_the_opt_in_address() {
         assert!(body.contains(name), "{name} missing from {body}");
     }
     assert!(coordinator.get("/other").starts_with("HTTP/1.1 404"));
+    // On loopback the live page needs no token.
+    assert_eq!(coordinator.live_status(&[])["batches"]["done"], 0);
     let w = coordinator.worker(&[]);
     assert!(coordinator.finish() == reference());
     assert_eq!(stderr_of(w).0, 0);
+}
+
+/// The live page lists the workers (where they connect from, their threads, what they had
+/// merged) and the counts move; bound off loopback it needs the token for everything but
+/// `/metrics`, and no answer contains the token.
+#[test]
+fn the_live_page_shows_the_workers_and_needs_the_token_off_loopback() {
+    let dir = scratch("live");
+    let coordinator = Coordinator::start_with_paths(&dir, "127.0.0.1:0", "120000", &["--metrics", "0.0.0.0:0"]);
+    let address = coordinator.metrics_address();
+    let get = |path: &str, headers: &[(&str, &str)]| relight_tests::http(&address, "GET", path, headers, b"");
+    assert!(get("/metrics", &[("Host", "prometheus.internal:9100")]).status == 200, "/metrics needs no token");
+    for path in ["/live", "/live/status", "/view/", "/view/api/scene", "/view/api/frame/1"] {
+        let reply = get(path, &[("Accept", "text/html")]);
+        assert_eq!(reply.status, 401, "{path} without the token");
+        assert!(!reply.text().contains(TOKEN));
+    }
+    let bearer = format!("Bearer {TOKEN}");
+    let auth = [("Authorization", bearer.as_str())];
+    let page = get("/live", &auth);
+    assert!(page.status == 200 && page.text().contains("live.js") && !page.text().contains(TOKEN));
+    assert_eq!(get("/view/api/scene", &auth).status, 200);
+    let worker = coordinator.worker(&[]);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let done = |s: &serde_json::Value| s["paths_done"].as_u64().unwrap();
+    let mut first = None;
+    let later = loop {
+        let status = coordinator.live_status(&auth);
+        match &first {
+            None if done(&status) > 0 => first = Some(status),
+            Some(first) if done(&status) > done(first) => break status,
+            _ => {}
+        }
+        assert!(Instant::now() < deadline, "the summed paths did not move within 60 s");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let workers = later["workers"].as_array().unwrap();
+    assert_eq!(workers.len(), 1, "{later}");
+    let w = &workers[0];
+    assert!(w["address"].as_str().unwrap().starts_with("127.0.0.1:"), "{w}");
+    assert_eq!(w["threads"], 1);
+    assert!(w["batches_merged"].as_u64().unwrap() >= 1 && w["paths_per_second"].as_f64().unwrap() > 0.0, "{w}");
+    assert_eq!(w["blocklisted"], false);
+    assert_eq!(later["paths_total"], 8 * 120_000);
+    assert!(!later.to_string().contains(TOKEN));
+    let out = coordinator.finish();
+    assert_eq!(stderr_of(worker).0, 0);
+    assert!(!out.is_empty());
+}
+
+/// A checkpoint of a seed-7 run of the convex room (`--paths 12000 --batch-size 200`) killed
+/// with some batches summed and some not: made once, copied into each resume test's folder.
+fn seed_7_checkpoint() -> Vec<u8> {
+    static CHECKPOINT: Mutex<Option<Vec<u8>>> = Mutex::new(None);
+    let mut cached = CHECKPOINT.lock().unwrap();
+    cached
+        .get_or_insert_with(|| {
+            let dir = scratch("seed7");
+            let extra =
+                ["--seed", "7", "--batch-size", "200", "--checkpoint-seconds", "0.1", "--metrics", "127.0.0.1:0"];
+            let first = Coordinator::start(&dir, "127.0.0.1:0", &extra);
+            let mut w = first.worker(&[]);
+            first.wait_for_batches(5.0);
+            std::thread::sleep(Duration::from_millis(400)); // a checkpoint with those batches is written
+            assert!(first.metric("relight_batches_pending") > 0.0, "the job finished before it could be killed");
+            let bytes = std::fs::read(dir.join("out/checkpoint.bin")).expect("a checkpoint was written");
+            drop(first);
+            let _ = w.kill();
+            let _ = w.wait();
+            bytes
+        })
+        .clone()
+}
+
+/// A copy of the convex room's job folder with `edit` applied to each file's text.
+fn job_copy(dir: &Path, edit: impl Fn(&str, String) -> String) -> PathBuf {
+    let source = job().parent().unwrap().to_path_buf();
+    let target = dir.join("job");
+    std::fs::create_dir_all(&target).unwrap();
+    for name in ["job.toml", "room.obj", "room.mtl"] {
+        let text = std::fs::read_to_string(source.join(name)).unwrap();
+        std::fs::write(target.join(name), edit(name, text)).unwrap();
+    }
+    target.join("job.toml")
+}
+
+/// `relight serve JOB --resume FLAGS` on a copy of `checkpoint`, bounded; its exit code and stderr.
+fn resume_with(dir: &Path, job: &Path, checkpoint: &[u8], flags: &[&str]) -> (Option<i32>, String) {
+    std::fs::create_dir_all(dir.join("out")).unwrap();
+    std::fs::write(dir.join("out/checkpoint.bin"), checkpoint).unwrap();
+    let mut command = Command::new(binary("relight"));
+    command
+        .args(["serve", job.to_str().unwrap(), "--quiet", "--resume", "--listen", "127.0.0.1:0", "--token-file"])
+        .arg(dir.join("token"))
+        .arg("--out")
+        .arg(dir.join("out"))
+        .args(flags);
+    let run = relight_tests::run_bounded(&mut command, 30, 4 << 30);
+    assert!(!run.timed_out, "`serve --resume {flags:?}` was not refused within 30 s: {}", run.stderr);
+    (run.code, run.stderr)
+}
+
+/// Resuming the seed-7 checkpoint with `flags` on the job edited by `edit` is refused: exit 2,
+/// one line naming the option and both values (each once summed silently into a wrong result).
+fn expect_resume_refused(name: &str, edit: impl Fn(&str, String) -> String, flags: &[&str], needle: &str) {
+    let dir = scratch(name);
+    let job = job_copy(&dir, edit);
+    let mut all = vec!["--paths", PATHS, "--seed", "7", "--batch-size", "200"];
+    for pair in flags.chunks(2) {
+        let at = all.iter().position(|f| *f == pair[0]);
+        match at {
+            Some(i) => all[i + 1] = pair[1],
+            None => all.extend(pair),
+        }
+    }
+    let (code, stderr) = resume_with(&dir, &job, &seed_7_checkpoint(), &all);
+    assert_eq!(code, Some(2), "{stderr}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
+    assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
+    assert!(stderr.contains("or run without --resume to start over"), "{stderr}");
+}
+
+fn unchanged(_: &str, text: String) -> String {
+    text
+}
+
+fn in_job(from: &'static str, to: &'static str) -> impl Fn(&str, String) -> String {
+    move |name, text| if name == "job.toml" { text.replacen(from, to, 1) } else { text }
+}
+
+/// One test per option that changes the sum's bits: resuming the seed-7 checkpoint with it
+/// changed (a flag, or the job file edited) is refused, naming it and both values.
+macro_rules! resume_with_a_change_is_refused {
+    ($($name:ident: $edit:expr, $flags:expr, $needle:expr;)*) => {$(
+        #[test]
+        fn $name() {
+            expect_resume_refused(stringify!($name), $edit, $flags, $needle);
+        }
+    )*};
+}
+
+resume_with_a_change_is_refused! {
+    resume_with_another_seed_is_refused: unchanged, &["--seed", "8"],
+        "written with seed = 7, this run has seed = 8: rerun with --seed 7";
+    resume_with_another_method_is_refused: unchanged, &["--method", "classical"],
+        "written with method = reuse, this run has method = classical: rerun with --method reuse";
+    resume_with_other_paths_is_refused: unchanged, &["--paths", "12001"],
+        "written with paths = 12000, this run has paths = 12001: rerun with --paths 12000";
+    resume_with_another_batch_size_is_refused: unchanged, &["--batch-size", "300"],
+        "written with --batch-size 200, this run has --batch-size 300: rerun with --batch-size 200";
+    resume_with_a_reuse_window_is_refused: in_job("seed = 1", "seed = 1\nreuse_window = 2"), &[],
+        "written with reuse_window = none, this run has reuse_window = 2: remove `reuse_window`";
+    resume_with_another_walk_is_refused: in_job("seed = 1", "seed = 1\nwalk = \"discrete\""), &[],
+        "written with walk = hit_point, this run has walk = discrete: restore `walk = \"hit_point\"`";
+    resume_with_a_patch_size_is_refused: in_job("seed = 1", "seed = 1\npatch_size = 0.5"), &[],
+        "written with patch_size = none, this run has patch_size = 0.5";
+    resume_with_another_light_power_is_refused: in_job("power = [10.0, 10.0, 10.0]", "power = [10.0, 10.0, 11.0]"), &[],
+        "written with light = 8 poses, sha256 ";
+    resume_with_other_light_positions_is_refused: in_job("to = [0.7, 0.95, 0.5]", "to = [0.7, 0.95, 0.51]"), &[],
+        "restore the job's [light] table as it was";
+}
+
+#[test]
+fn resume_with_another_scene_is_refused() {
+    // One more face: a scene of 601 patches.
+    let obj = |name: &str, text: String| match name {
+        "room.obj" => text + "v 0.5 0.5 0.5\nv 0.6 0.5 0.5\nv 0.5 0.6 0.5\nf -3 -2 -1\n",
+        _ => text,
+    };
+    expect_resume_refused("resume-obj", obj, &[], "written with file room.obj = sha256 ");
+    let mtl =
+        |name: &str, text: String| if name == "room.mtl" { text.replacen("Kd ", "Kd 0.1 0.1 0.1 #", 1) } else { text };
+    expect_resume_refused("resume-mtl", mtl, &[], "restore room.mtl as it was");
+}
+
+/// The camera does not change the sum: a checkpoint resumed with another camera is the same
+/// run, and gives the very bits and pictures of a fresh render with that camera.
+#[test]
+fn resume_with_another_camera_gives_a_fresh_run_s_bits() {
+    let dir = scratch("resume-camera");
+    let job = job_copy(&dir, in_job("fov_y_deg = 75.0", "fov_y_deg = 60.0"));
+    std::fs::create_dir_all(dir.join("out")).unwrap();
+    std::fs::write(dir.join("out/checkpoint.bin"), seed_7_checkpoint()).unwrap();
+    let extra = ["--resume", "--seed", "7", "--batch-size", "200"];
+    let coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", PATHS, &extra);
+    let w = coordinator.worker(&[]);
+    std::thread::sleep(Duration::from_millis(100));
+    assert!(coordinator.printed("relight: resuming: "), "the checkpoint was not resumed");
+    let _ = coordinator.finish();
+    assert_eq!(stderr_of(w).0, 0);
+    let fresh = dir.join("fresh");
+    let status = Command::new(binary("relight"))
+        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", PATHS, "--seed", "7", "--out"])
+        .arg(&fresh)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for file in ["radiosity.npy", "frames/frame.0004.exr", "frames/frame.0004.png"] {
+        let (a, b) = (std::fs::read(dir.join("out").join(file)).unwrap(), std::fs::read(fresh.join(file)).unwrap());
+        assert!(a == b, "{file} differs from a fresh render with the new camera");
+    }
+}
+
+/// A checkpoint a tool edited and re-checksummed is refused when what it holds is impossible:
+/// a batch id listed twice, every batch marked done, a path count other than its batches'.
+#[test]
+fn edited_checkpoints_are_refused() {
+    use relight_cluster::checkpoint::{decode, encode_to};
+    let original = decode(&seed_7_checkpoint()).expect("a valid checkpoint");
+    assert!(original.done.len() >= 2, "the checkpoint should hold a few batches");
+    let reencoded = |done: &[(u64, [u8; 32])], paths: u64| {
+        let mut sum = original.sum.clone();
+        sum.stats.paths = paths;
+        let mut bytes = Vec::new();
+        encode_to(&mut bytes, &original.key, done, &sum).unwrap();
+        bytes
+    };
+    let mut duplicated = original.done.clone();
+    duplicated.insert(1, original.done[0]);
+    let all: Vec<_> = (0..original.key.plan.batches).map(|b| (b, [0u8; 32])).collect();
+    let paths = original.sum.stats.paths;
+    let cases = [
+        ("duplicate", reencoded(&duplicated, paths), format!("batch {} is listed as done twice", original.done[0].0)),
+        ("all-done", reencoded(&all, paths), format!("the sum counts {paths} paths, its 480 done batches hold 96000")),
+        ("paths", reencoded(&original.done, paths + 1), format!("the sum counts {} paths", paths + 1)),
+    ];
+    for (name, bytes, needle) in cases {
+        let dir = scratch(&format!("edited-{name}"));
+        let flags = ["--paths", PATHS, "--seed", "7", "--batch-size", "200"];
+        let (code, stderr) = resume_with(&dir, &job(), &bytes, &flags);
+        assert_eq!(code, Some(2), "{name}: {stderr}");
+        assert!(stderr.contains(&needle) && stderr.contains("delete it to start over"), "{name}: {stderr}");
+    }
+}
+
+/// The pids of `parent`'s living children (Linux /proc; zombies count as gone).
+fn children_of(parent: u32) -> Vec<u32> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(stat) = std::fs::read_to_string(entry.path().join("stat")) else { continue };
+        let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+        if fields.get(1).and_then(|p| p.parse::<u32>().ok()) == Some(parent) && fields.first() != Some(&"Z") {
+            found.extend(entry.file_name().to_str().and_then(|p| p.parse::<u32>().ok()));
+        }
+    }
+    found
+}
+
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .is_ok_and(|stat| stat.rsplit(')').next().and_then(|r| r.split_whitespace().next()) != Some("Z"))
+}
+
+/// `relight render --local-workers 2` on a job of `paths` per position, and its two workers' pids.
+fn render_with_two_local_workers(dir: &Path, paths: &str) -> (Child, Vec<u32>) {
+    let render = Command::new(binary("relight"))
+        .args(["render", job().to_str().unwrap(), "--quiet", "--paths", paths, "--local-workers", "2", "--out"])
+        .arg(dir.join("out"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let workers = children_of(render.id());
+        if workers.len() == 2 {
+            return (render, workers);
+        }
+        assert!(Instant::now() < deadline, "the local workers did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Local workers die with their coordinator: SIGKILL the coordinator and they are gone within
+/// five seconds (they were orphaned, and went on reconnecting).
+#[test]
+fn local_workers_die_with_their_coordinator() {
+    let dir = scratch("orphans");
+    let (mut render, workers) = render_with_two_local_workers(&dir, "3000000");
+    std::thread::sleep(Duration::from_millis(500));
+    render.kill().unwrap(); // SIGKILL
+    let _ = render.wait();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while workers.iter().any(|&w| alive(w)) {
+        assert!(Instant::now() < deadline, "local workers {workers:?} outlived their coordinator by 5 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// After a local worker dies, the message names a command that goes on from the checkpoint, and
+/// running it completes the job with the bits of the in-process render (it said "rerun with
+/// --resume", which `render` refused).
+#[test]
+fn the_hint_after_a_local_worker_dies_is_a_command_that_works() {
+    let dir = scratch("hint");
+    let paths = "600000";
+    let (mut render, workers) = render_with_two_local_workers(&dir, paths);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(render.try_wait().unwrap().is_none(), "the render finished before a worker could be killed");
+    let status = Command::new("kill").args(["-KILL", &workers[0].to_string()]).status().unwrap();
+    assert!(status.success());
+    let (code, stderr) = stderr_of(render);
+    assert_eq!(code, 1, "{stderr}");
+    let hint = stderr.lines().find_map(|l| l.split_once("to go on from them, run: ")).map(|(_, c)| c).expect(&stderr);
+    let command = hint.strip_suffix(')').unwrap_or(hint);
+    assert!(command.contains("--resume"), "{command}");
+    let resumed = Command::new("sh").arg("-c").arg(command).output().unwrap();
+    let text = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "the hint `{command}` failed: {text}");
+    let reference = scratch("hint-reference").join("out");
+    let status = Command::new(binary("relight"))
+        .args(["render", job().to_str().unwrap(), "--quiet", "--paths", paths, "--out"])
+        .arg(&reference)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let (got, expected) = (
+        std::fs::read(dir.join("out/radiosity.npy")).unwrap(),
+        std::fs::read(reference.join("radiosity.npy")).unwrap(),
+    );
+    assert!(got == expected, "the resumed render differs from the in-process one");
+}
+
+/// 4,095 registrations that never lease (a leaked token, a buggy client) once filled the
+/// coordinator's table for good: real workers were refused ("at most 4096 workers") and the job
+/// never finished. Now a real worker still joins (the longest silent idle one makes room) and
+/// the job ends with the in-process render's bits.
+#[test]
+fn a_flood_of_idle_registrations_does_not_keep_a_real_worker_out() {
+    let dir = scratch("flood");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--batch-size", "1000"]);
+    runtime().block_on(async {
+        let mut client = client_with_token(coordinator.url()).await;
+        for _ in 0..4096 {
+            client.register(registration("idle")).await.unwrap();
+        }
+    });
+    let w = coordinator.worker(&["--connect-timeout", "20"]);
+    assert!(coordinator.finish() == reference(), "radiosity.npy differs after a flood of registrations");
+    assert_eq!(stderr_of(w).0, 0);
+}
+
+/// Idle connections are closed: 250 that never send a byte and 250 that send HTTP/2's preface
+/// and nothing more are all closed by the coordinator within `--idle-seconds 2` (plus two
+/// seconds of slack for a loaded machine), while a worker finishes the job through it. They were held through a whole run.
+#[test]
+fn idle_connections_are_closed() {
+    use std::io::{Read, Write};
+    let dir = scratch("idle");
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &["--idle-seconds", "2"]);
+    let preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00";
+    let opened = Instant::now();
+    let mut idle: Vec<std::net::TcpStream> = (0..500)
+        .map(|i| {
+            let mut stream = std::net::TcpStream::connect(&coordinator.address).unwrap();
+            if i % 2 == 1 {
+                stream.write_all(preface).unwrap();
+            }
+            stream
+        })
+        .collect();
+    let w = coordinator.worker(&[]);
+    let mut closed_after = Vec::new();
+    for (i, stream) in idle.iter_mut().enumerate() {
+        stream.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+        let mut buffer = [0u8; 4096];
+        loop {
+            match stream.read(&mut buffer) {
+                Ok(0) => break,
+                Ok(_) => continue, // the server's SETTINGS, a ping
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    assert!(opened.elapsed() < Duration::from_secs(4), "idle connection {i} is open after 4 s");
+                }
+                Err(_) => break, // reset: closed too
+            }
+        }
+        closed_after.push(opened.elapsed().as_secs_f64());
+    }
+    let last = closed_after.iter().copied().fold(0.0, f64::max);
+    eprintln!("500 idle connections closed within {last:.2} s of opening (--idle-seconds 2)");
+    assert!(coordinator.finish() == reference(), "radiosity.npy differs with idle connections held");
+    assert_eq!(stderr_of(w).0, 0);
+}
+
+/// `serve` on a non-loopback address without TLS says once that the token crosses the network
+/// in clear; on loopback, or with TLS, it says nothing.
+#[test]
+fn a_public_bind_without_tls_warns_once() {
+    let dir = scratch("warn");
+    let public = Coordinator::start(&dir, "0.0.0.0:0", &[]);
+    std::thread::sleep(Duration::from_millis(200));
+    let warnings = public.lines.lock().unwrap().iter().filter(|l| l.contains("without TLS")).count();
+    assert_eq!(warnings, 1, "{:?}", public.lines.lock().unwrap());
+    assert!(public.printed("the token and the job cross the network in clear"));
+    drop(public);
+    let private = Coordinator::start(&scratch("nowarn"), "127.0.0.1:0", &[]);
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(!private.printed("without TLS"));
 }

@@ -3,10 +3,13 @@
 //! them to Radiance) can place sensors on exactly the patches relight reports and emitters where
 //! relight's light is. Everything is in world coordinates (`Scene::origin` added back, in f64);
 //! a patch's `triangles` index its corners and cover it once (its fan, or its ear clipping when
-//! it is not convex); a pose's light emits on the side `u x v` (`LightPose`).
+//! it is not convex); a pose's light emits on the side `u x v` (`LightPose`). `sides` and `rows`
+//! say how the rows of `radiosity.npy` map to patches (one per patch, or front and back with
+//! `sides = "split"`).
 
 use relight_engine::light::Light;
 use relight_engine::scene::Scene;
+use relight_engine::sides::Sides;
 use serde::Serialize;
 use std::path::Path;
 
@@ -30,6 +33,8 @@ struct PoseRecord {
 
 #[derive(Serialize)]
 struct PatchFile {
+    sides: Sides,
+    rows: &'static str,
     patches: Vec<PatchRecord>,
     light: Vec<PoseRecord>,
 }
@@ -61,11 +66,12 @@ fn pose_records(light: &Light) -> Vec<PoseRecord> {
         .collect()
 }
 
-/// Writes the scene's patches and the light's poses to `out` as JSON.
-pub fn write(scene: &Scene, light: &Light, out: &Path) -> Result<(), String> {
-    let file = PatchFile { patches: patch_records(scene), light: pose_records(light) };
+/// Writes the scene's patches, the light's poses and the rows' sides rule to `out` as JSON.
+pub fn write(scene: &Scene, light: &Light, sides: Sides, out: &Path) -> Result<(), String> {
+    let file =
+        PatchFile { sides, rows: sides.describe_rows(), patches: patch_records(scene), light: pose_records(light) };
     let text = serde_json::to_string(&file).expect("patches serialise");
-    std::fs::write(out, text).map_err(|e| format!("{}: cannot write: {e}", out.display()))
+    relight_output::write_atomic(out, text.as_bytes())
 }
 
 #[cfg(test)]

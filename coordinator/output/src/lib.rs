@@ -1,0 +1,166 @@
+//! The files a render writes: `radiosity.npy`, `frames/frame.NNNN.{exr,png}`, `run.json`.
+//!
+//! - [`npy`], [`image`]: their formats; [`write_atomic`]: every file is written whole or not at all.
+
+pub mod image;
+pub mod npy;
+
+use crate::image::View;
+use rayon::prelude::*;
+use relight_engine::{Partial, Renderer};
+use serde::Serialize;
+use std::path::Path;
+
+/// Wall-clock seconds per phase.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Timings {
+    pub total: f64,
+    pub load: f64,
+    pub bvh_build: f64,
+    pub trace: f64,
+    pub output: f64,
+}
+
+/// The contents of `run.json` (and of `--json` on stdout).
+#[derive(Clone, Debug, Serialize)]
+pub struct RunSummary {
+    pub engine_version: &'static str,
+    pub job: String,
+    pub method: &'static str,
+    pub walk: &'static str,
+    pub seed: u64,
+    pub frames: usize,
+    pub patches: usize,
+    /// `"one"` (a value per patch) or `"split"` (a value per side), the job's `sides`; `rows`
+    /// is the second axis of `radiosity.npy` and `patch_rows` says which row is which.
+    pub sides: &'static str,
+    pub rows: usize,
+    pub patch_rows: &'static str,
+    /// N, paths per light position.
+    pub paths: u64,
+    /// n * N path ids traced.
+    pub total_paths: u64,
+    pub batch_size: u64,
+    pub rays_nearest: u64,
+    pub rays_shadow: u64,
+    pub rays_escaped: u64,
+    pub truncated_paths: u64,
+    /// Hits (deposits) per path, `l` measured.
+    pub mean_path_length: f64,
+    /// Area-weighted mean reflectance and `l = 1 / (1 - rho_mean)`.
+    pub mean_reflectance: f64,
+    pub expected_path_length: f64,
+    /// Paper (8): `l n / (l + n - 1)` with the measured `l`.
+    pub expected_reuse_speedup: f64,
+    pub rays_per_second: f64,
+    pub threads: usize,
+    pub wall_seconds: Timings,
+    /// Peak resident memory of this process, MiB (Linux `VmHWM`; absent elsewhere).
+    pub peak_rss_mib: Option<f64>,
+    /// Reuse only: mixture overlap per frame (pilot of 256 paths per position) and the
+    /// predicted equal-error gain over classical per frame; warnings where reuse is weak.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub mixture_overlap: Vec<f64>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub predicted_reuse_gain: Vec<f64>,
+    pub warnings: Vec<String>,
+    /// The exposure the PNG frames were tone-mapped with (when the job has a camera); the
+    /// viewer (`relight view`) starts from it, so its view from the job's camera matches them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub png_exposure: Option<f32>,
+    /// Present when the run went through the cluster (`serve`, `--local-workers`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cluster: Option<ClusterReport>,
+}
+
+/// What a finished serve reports besides the sum (in `run.json` as `cluster`).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ClusterReport {
+    pub batches: usize,
+    pub resumed_batches: usize,
+    pub expired_leases: u64,
+    pub refused_results: u64,
+    pub duplicate_results: u64,
+    pub merge_seconds: f64,
+    pub received_bytes: u64,
+    pub trace_seconds: f64,
+    pub merged_batches: u64,
+    pub bytes_per_batch: f64,
+    pub merge_seconds_per_batch: f64,
+    /// CPU seconds of the coordinator process and of its local workers (Linux; else absent).
+    pub coordinator_cpu_seconds: Option<f64>,
+    pub local_workers_cpu_seconds: Option<f64>,
+    pub local_workers: usize,
+}
+
+/// Frames per block when writing outputs (a block's radiosity is all that is held at once).
+const FRAME_BLOCK: usize = 16;
+
+/// Writes `radiosity.npy`, shape `(frames, rows, 3)`, float32, W/m^2, a block of frames at
+/// a time: a row per patch, or with `sides = "split"` per side (`2 i` front, `2 i + 1` back).
+pub fn write_radiosity(out: &Path, renderer: &Renderer, partial: &Partial) -> Result<(), String> {
+    let shape = [renderer.frames(), renderer.rows(), 3];
+    write_atomic_with(&out.join("radiosity.npy"), |file| {
+        npy::write_header(file, &shape)?;
+        (0..renderer.frames()).step_by(FRAME_BLOCK).try_for_each(|first| {
+            let block = first..(first + FRAME_BLOCK).min(renderer.frames());
+            npy::write_values(file, &renderer.radiosity_frames(partial, block))
+        })
+    })
+}
+
+/// Writes one EXR and one PNG per frame when the job has a camera; returns the PNGs' exposure.
+pub fn write_frames(
+    out: &Path,
+    renderer: &Renderer,
+    camera: &relight_engine::job::Camera,
+    partial: &Partial,
+) -> Result<f32, String> {
+    let dir = out.join("frames");
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
+    let view = View::new(renderer, camera);
+    let frames: Vec<_> = (0..renderer.frames())
+        .into_par_iter()
+        .map(|k| view.shade(renderer, &renderer.radiosity_frames(partial, k..k + 1), k))
+        .collect();
+    let exposure = image::exposure(&frames);
+    frames.par_iter().enumerate().try_for_each(|(k, (im, _))| {
+        image::write_exr(&dir.join(format!("frame.{:04}.exr", k + 1)), im)?;
+        image::write_png(&dir.join(format!("frame.{:04}.png", k + 1)), im, exposure)
+    })?;
+    Ok(exposure)
+}
+
+pub fn write_summary(out: &Path, summary: &RunSummary) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(summary).expect("the summary serialises");
+    write_atomic(&out.join("run.json"), format!("{text}\n").as_bytes())
+}
+
+/// Writes a file atomically: a temporary file, fsync, rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    write_atomic_with(path, |file| std::io::Write::write_all(file, bytes))
+}
+
+/// [`write_atomic`] with the contents streamed by `write` through a buffer.
+pub fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> std::io::Result<()>,
+) -> Result<(), String> {
+    let tmp = path.with_extension("tmp");
+    let result = (|| {
+        let mut file = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+        write(&mut file)?;
+        let file = file.into_inner().map_err(|e| e.into_error())?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    result.map_err(|e| format!("{}: cannot write: {e}", path.display()))
+}
+
+/// Peak resident set size of this process in MiB, from /proc/self/status (Linux).
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
