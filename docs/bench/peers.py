@@ -408,7 +408,7 @@ UNCACHED = "rtrace per frame, no cache"
 CELLS = "rcontrib, one pass, an emitter per cell"
 BINS = "rcontrib, one pass, one emitter in bins"
 SHARED = ["-dt", 0, "-dc", 1, "-lr", 0]
-COMMON = {CELLS: ["-ds", 0, "-dj", 1, *SHARED], BINS: ["-ds", 0.2, "-dj", 1, *SHARED],
+COMMON = {CELLS: ["-ds", 0, "-dj", 1, *SHARED], BINS: ["-dj", 1, *SHARED],
           UNCACHED: ["-ds", 0.1, "-dj", 0, *SHARED], CACHED: ["-ds", 0.1, "-dj", 0, *SHARED]}
 
 
@@ -422,14 +422,32 @@ def cache_settings(bounces):
             for ab, ad, aa, ar in bounces]
 
 
+def path_setting(bounces, per_side, divisions):
+    """(label, options, sensors per side) without a cache (-aa 0, as rcontrib always is):
+    `divisions` first-bounce rays (-ad) per sensor; -lw about half the first bounce's ray weight,
+    so Russian roulette (unbiased) ends paths soon after it instead of at the -ab cap; no
+    super-samples (-as 0)."""
+    ad, lw = divisions, f"{0.5 / divisions:.3g}"
+    return (f"{per_side}x{per_side} sensors, -ab {bounces} -ad {ad} -lw {lw}",
+            ["-ab", bounces, "-aa", 0, "-as", 0, "-ad", ad, "-lw", lw], per_side)
+
+
 def path_settings(bounces, divisions, per_side=None):
-    """(label, options, sensors per side) without a cache (-aa 0, as rcontrib always is): -ad
-    from coarse to fine (and, if given, the sensors per patch side for -ad 1); -lw about half the
-    first bounce's ray weight, so Russian roulette (unbiased) ends paths soon after it instead of
-    at the -ab cap; no super-samples (-as 0)."""
+    """`path_setting`s: -ad from coarse to fine (and, if given, the sensors per patch side for -ad 1)."""
     pairs = [(m, 1) for m in per_side or []] + [(PER_SIDE, ad) for ad in divisions]
-    return [(f"{m}x{m} sensors, -ab {bounces} -ad {ad} -lw {0.5 / ad:.3g}",
-             ["-ab", bounces, "-aa", 0, "-as", 0, "-ad", ad, "-lw", f"{0.5 / ad:.3g}"], m) for m, ad in pairs]
+    return [path_setting(bounces, m, ad) for m, ad in pairs]
+
+
+def bins_settings(bounces, triples):
+    """`path_setting`s of the binned one-pass route, each with its sub-source size: (-ds, sensors
+    per side, -ad) triples. A bin's share is exact only as the sub-sources shrink (a jittered
+    point is uniform over a sub-source's area, its weight the sub-source's whole solid angle), so
+    -ds trades shadow rays per vertex against that bias; the sweep measures where it pays."""
+    out = []
+    for ds, per_side, divisions in triples:
+        label, options, m = path_setting(bounces, per_side, divisions)
+        out.append((f"-ds {ds}, {label}", ["-ds", ds, *options], m))
+    return out
 
 
 SWEEPS = {
@@ -437,7 +455,10 @@ SWEEPS = {
         title="Closed room: 600 patches, 30 positions 1 cm apart, mean reflectance 0.52",
         job="scenes/closed_room/job.toml", reference_paths=300_000,
         relight_paths=[500, 2000, 8000, 32000],
-        routes={BINS: path_settings(12, [1, 4, 16, 64], per_side=[1, 3, 4]), CELLS: path_settings(12, [1, 4, 16]),
+        routes={BINS: bins_settings(12, [(0.2, 1, 1), (0.2, 3, 1), (0.2, 4, 1), (0.2, 2, 1), (0.2, 2, 4),
+                                         (0.2, 2, 16), (0.05, 2, 4), (0.05, 2, 16), (0.05, 4, 1), (0.05, 4, 4),
+                                         (0.025, 2, 16), (0.025, 4, 4)]),
+                CELLS: path_settings(12, [1, 4, 16]),
                 UNCACHED: path_settings(12, [1, 4, 16]),
                 CACHED: cache_settings([(4, 64, 0.25, 8), (4, 128, 0.2, 16), (6, 256, 0.15, 32)])},
         rtrace_frames=[0, 15]),
@@ -445,17 +466,19 @@ SWEEPS = {
         title="Paper room: 11,115 patches, 30 positions 1 cm apart, mean reflectance 0.80",
         job="scenes/paper/job.toml", reference_paths=150_000,
         relight_paths=[250, 1000, 4000, 16000, 64000],
-        routes={BINS: path_settings(24, [1, 4, 16], per_side=[1, 3, 4]), CELLS: path_settings(24, [1]),
+        routes={BINS: bins_settings(24, [(0.2, 1, 1), (0.2, 3, 1), (0.2, 4, 1), (0.2, 2, 1), (0.2, 2, 4),
+                                         (0.05, 4, 1), (0.05, 2, 4), (0.025, 4, 1)]),
+                CELLS: path_settings(24, [1]),
                 UNCACHED: path_settings(24, [1, 4]),
                 CACHED: cache_settings([(12, 32, 0.3, 8), (10, 64, 0.25, 16), (8, 128, 0.2, 32)])},
         rtrace_frames=[16]),
 }
 QUICK = {
     "closed_room": dict(reference_paths=20_000, relight_paths=[500, 2000], rtrace_frames=[0],
-                        routes={BINS: path_settings(4, [1]), CELLS: path_settings(4, [1]), UNCACHED: path_settings(4, [1]),
+                        routes={BINS: bins_settings(4, [(0.2, 2, 1), (0.05, 3, 2)]), CELLS: path_settings(4, [1]), UNCACHED: path_settings(4, [1]),
                                 CACHED: cache_settings([(2, 32, 0.3, 8)])}),
     "paper": dict(reference_paths=2_000, relight_paths=[250], rtrace_frames=[16],
-                  routes={BINS: path_settings(2, [1]), CELLS: path_settings(2, [1]), UNCACHED: path_settings(2, [1]),
+                  routes={BINS: bins_settings(2, [(0.2, 2, 1)]), CELLS: path_settings(2, [1]), UNCACHED: path_settings(2, [1]),
                           CACHED: cache_settings([(2, 32, 0.3, 8)])}),
 }
 SEEDS = [1, 2]
