@@ -365,9 +365,10 @@ def rcontrib_bins_route(rs, options):
     """One rcontrib -I+ pass with one emitter over the light's whole swept area, its contribution
     split into the grid's cells by where each shadow ray hits it (-b: the bin expression of
     `LightGrid.bin`, in bins.cal; the daylight-coefficient idiom, with cells for sky patches).
-    Radiance samples the emitter as one source cut into sub-sources by -ds, each sampled at a
-    jittered point (-dj 1, so that a cell's share is unbiased): a few shadow rays per vertex,
-    whatever the number of cells."""
+    Radiance samples the emitter as one source cut into sub-sources by -ds, each at a jittered
+    point (-dj 1) that carries the sub-source's whole solid angle into the cell it falls in: a
+    cell's share is right only as the sub-sources shrink (the sweep sets -ds), and the shadow rays
+    per vertex grow with 1 / ds^2, whatever the number of cells."""
     timer = Timed()
     grid = LightGrid(rs.scene.poses)
     octree = rs.octree(timer, "swept", emitter(grid.unit_pose(), "swept", (grid.s[0], grid.s[-1]),
@@ -400,8 +401,8 @@ def back_side_check(rs, frame):
 
 # Direct light. rtrace samples its one emitter at sub-source centres (-dj 0), sub-sources at most
 # 0.1 of their distance across (-ds 0.1); rcontrib's cells are narrow already, one jittered shadow
-# ray each (-ds 0 -dj 1); its one swept emitter in bins is cut into sub-sources of Radiance's
-# default size (-ds 0.2), jittered (-dj 1) so that each bin's share is unbiased. No source culling
+# ray each (-ds 0 -dj 1); its one swept emitter in bins is cut into sub-sources of the size each
+# setting gives (bins_settings: -ds 0.2, Radiance's default, down to 0.025), jittered (-dj 1). No source culling
 # (-dt 0 -dc 1); Russian roulette without a depth cap (-lr 0).
 CACHED = "rtrace per frame, ambient cache"
 UNCACHED = "rtrace per frame, no cache"
@@ -591,48 +592,93 @@ def best(points, tool, key):
     return min(candidates, key=lambda p: p["mse"] * p[key])
 
 
-def chart(points, facts, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    plt.rcParams["svg.fonttype"] = "none"
-    fig, ax = plt.subplots(figsize=(7, 4.6))
-    styles = {("relight", "reuse"): ("o", "C0"), ("Radiance", BINS): ("D", "C3"), ("Radiance", CELLS): ("s", "C4"),
-              ("Radiance", UNCACHED): ("v", "C1"), ("Radiance", CACHED): ("^", "C2")}
-    for (tool, route), (marker, colour) in styles.items():
+CHART_STYLES = {("relight", "reuse"): ("o", "C0"), ("Radiance", BINS): ("D", "C3"), ("Radiance", CELLS): ("s", "C4"),
+                ("Radiance", UNCACHED): ("v", "C1"), ("Radiance", CACHED): ("^", "C2")}
+
+
+def chart_panel(ax, points, key):
+    """Time (`key`: "wall" or "cpu") against MSE, a line per route (the binned route's settings
+    vary -ds and the sensors as well as -ad, so its points stand alone), and relight's best MSE x time."""
+    for (tool, route), (marker, colour) in CHART_STYLES.items():
         chosen = [p for p in points if p["tool"] == tool and p["route"] == route]
         settings = list(dict.fromkeys(p["setting"].split(", seed")[0] for p in chosen))
         line = []  # one point per setting: the mean over its seeds
         for setting in settings:
             group = [p for p in chosen if p["setting"].split(", seed")[0] == setting]
-            line.append((np.mean([p["wall"] for p in group]), np.mean([max(p["mse"], 1e-12) for p in group])))
+            line.append((np.mean([p[key] for p in group]), np.mean([max(p["mse"], 1e-12) for p in group])))
         if line:
             line.sort()
-            ax.plot(*zip(*line), marker=marker, color=colour, linestyle="-" if tool == "relight" else "--",
-                    label=f"{tool}: {route}")
-    top = best(points, "relight", "wall")
-    xs = np.geomspace(min(p["wall"] for p in points) / 2, max(p["wall"] for p in points) * 2, 50)
+            style = "-" if tool == "relight" else ("none" if route == BINS else "--")
+            ax.plot(*zip(*line), marker=marker, color=colour, linestyle=style, label=f"{tool}: {route}")
+    top = best(points, "relight", key)
+    xs = np.geomspace(min(p[key] for p in points) / 2, max(p[key] for p in points) * 2, 50)
     for factor, style in ((1, ":"), (10, "-.")):
-        ax.plot(xs, factor * top["mse"] * top["wall"] / xs, style, color="grey", linewidth=0.8,
+        ax.plot(xs, factor * top["mse"] * top[key] / xs, style, color="grey", linewidth=0.8,
                 label="relight's best MSE x time" + (" x 10" if factor > 1 else ""))
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("wall seconds for all 30 frames (2 threads)")
+    ax.set_ylim(min(p["mse"] for p in points if p["mse"] > 0) / 3, max(p["mse"] for p in points) * 3)
+    ax.set_xlabel(("wall" if key == "wall" else "CPU") + " seconds for all 30 frames (2 threads)")
     ax.set_ylabel("MSE of B, (W/m$^2$)$^2$")
-    ax.set_title(facts["title"], fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+
+
+def chart(points, facts, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    plt.rcParams["svg.fonttype"] = "none"
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    for ax, key in zip(axes, ("wall", "cpu")):
+        chart_panel(ax, points, key)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(facts["title"], fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
 
 
+def relight_curve(points):
+    """relight's sweep as (MSE, wall) per N, the mean over its seeds, from the largest error down."""
+    chosen = [p for p in points if p["tool"] == "relight"]
+    settings = dict.fromkeys(p["setting"].split(", seed")[0] for p in chosen)
+    curve = []
+    for setting in settings:
+        group = [p for p in chosen if p["setting"].split(", seed")[0] == setting]
+        curve.append((float(np.mean([p["mse"] for p in group])), float(np.mean([p["wall"] for p in group]))))
+    return sorted(curve, reverse=True)
+
+
+def relight_time_at(curve, mse):
+    """relight's wall seconds for an MSE, read off its sweep (log-log between its points). Above
+    its largest error: the time of that run, an upper bound ("<="; a process's start-up sets a
+    floor); below its smallest: that run's MSE x time held constant (its variance regime, "~")."""
+    (worst, slowest), (best_mse, fastest) = curve[0], curve[-1]
+    if mse >= worst:
+        return slowest, "<= "
+    if mse <= best_mse:
+        return best_mse * fastest / mse, "~"
+    for (m0, t0), (m1, t1) in zip(curve, curve[1:]):
+        if m1 <= mse <= m0:
+            f = math.log(mse / m0) / math.log(m1 / m0)
+            return math.exp(math.log(t0) + f * math.log(t1 / t0)), ""
+    raise AssertionError("the curve covers every MSE between its ends")
+
+
 def table(points):
-    rows = ["| tool | route | setting | frames measured | MSE of B | wall s | CPU s | MSE x wall | MSE x CPU | mean B vs reference |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    """Every run, and for Radiance's the time relight needs for the same MSE (equal-error speed-up)."""
+    curve = relight_curve(points)
+    rows = ["| tool | route | setting | frames measured | MSE of B | wall s | CPU s | MSE x wall | MSE x CPU | "
+            "mean B vs reference | relight's wall s at this MSE | Radiance's wall / relight's at equal MSE |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in points:
+        equal = "| |"
+        if p["tool"] == "Radiance" and p["mse"] > 0:
+            seconds, mark = relight_time_at(curve, p["mse"])
+            equal = f"| {mark}{seconds:.3g} | {'>= ' if mark == '<= ' else mark}{p['wall'] / seconds:.3g} |"
         rows.append(f"| {p['tool']} | {p['route']} | `{p['setting']}` | {p['frames']} | {p['mse']:.3g} | {p['wall']:.3g} | "
-                    f"{p['cpu']:.3g} | {p['mse'] * p['wall']:.3g} | {p['mse'] * p['cpu']:.3g} | {100 * p['bias']:+.2f} % |")
+                    f"{p['cpu']:.3g} | {p['mse'] * p['wall']:.3g} | {p['mse'] * p['cpu']:.3g} | {100 * p['bias']:+.2f} % "
+                    f"{equal}")
     return "\n".join(rows)
 
 
@@ -692,17 +738,68 @@ def best_route_notes(results):
     if all(facts["paired"]["routes"]["Radiance"] == BINS for _, facts in results):
         lines.append("- Radiance's strongest route is the one-pass rcontrib with one emitter binned by cell: like relight's "
                      "path reuse it uses every path for all 30 positions (the positions are parts of one swept emitter, "
-                     "and each shadow ray's contribution lands in the cell it hit), with a shadow ray or two per path "
+                     "and each shadow ray's contribution lands in the cell it hit), with a few shadow rays per path "
                      "vertex for all positions at once. Per-frame routes pay for every frame again: rtrace without a "
                      "cache is the same path tracer 30 times over, and the ambient cache, rebuilt for every frame, "
                      "costs more than it saves at these accuracies.")
+    lines += accuracy_notes(results)
     lines.append("")
     return lines
 
 
+def accuracy_notes(results):
+    """Equal error and the least error each tool reached, per scene, from the sweep."""
+    lines = []
+    for points, facts in results:
+        curve = relight_curve(points)
+        q = best(points, "Radiance", "wall")
+        seconds, mark = relight_time_at(curve, q["mse"])
+        floor = min((p for p in points if p["tool"] == "Radiance"), key=lambda p: p["mse"])
+        ours = min((p for p in points if p["tool"] == "relight"), key=lambda p: p["mse"])
+        lines.append(
+            f"- {facts['name']}, at equal error: Radiance's best point (MSE {q['mse']:.3g} in {q['wall']:.3g} s) "
+            f"relight reaches in {mark}{seconds:.3g} s ({'>= ' if mark == '<= ' else mark}{q['wall'] / seconds:.3g}x "
+            f"faster; the last columns of the tables below do this for every Radiance run). The least MSE "
+            f"Radiance reached: {floor['mse']:.3g} ({floor['route']}, `{floor['setting']}`, {floor['wall']:.3g} s, "
+            f"mean B {100 * floor['bias']:+.2f} % against the reference); relight's: {ours['mse']:.3g} "
+            f"(`{ours['setting']}`, {ours['wall']:.3g} s).")
+    return lines
+
+
+def noise_notes(results, meta):
+    """How much of a core each tool got in the paired rounds (CPU / wall), and what that means."""
+    share = {tool: [x[tool]["cpu"] / x[tool]["wall"] for _, f in results for x in f["paired"]["rounds"]]
+             for tool in ("relight", "Radiance")}
+    span = {tool: f"{min(v):.2f}-{max(v):.2f}" for tool, v in share.items()}
+    bias_share = []
+    for points, facts in results:
+        q = best(points, "Radiance", "wall")
+        offset = (q["bias"] * facts["mean_b"]) ** 2
+        bias_share.append(f"{facts['name']} {100 * offset / q['mse']:.1f} %")
+    return [
+        "### Noise",
+        "",
+        f"- In the paired rounds relight's process got {span['relight']} CPU seconds per wall second (of the "
+        f"2 its threads could use), Radiance's {span['Radiance']}, on a machine whose load average went from "
+        f"{meta['load_start']:.1f} to {meta['load_end']:.1f} during the run (2 cores). When relight gets much "
+        "less of a core per wall second than Radiance, the wall ratios above are the loaded machine's, and the "
+        "CPU ratios, which count each tool's own work, are closer to what an idle machine would give if both "
+        "scale alike on 2 cores. Why the shares differed in the run of 2026-12-19 (load 9 to 15, other "
+        "helpers' compilers): `top` during it showed relight's two threads, which never sleep, at their fair "
+        "share of about 14 % each, while an rcontrib process, whose processes wait on pipes to each other and "
+        "are favoured by the scheduler on waking, stood at 62 %. No idle machine was available to settle it.",
+        "- The part of Radiance's best point's MSE that is its uniform offset from the reference "
+        f"((mean B offset x mean B)^2): {', '.join(bias_share)}; the rest is noise and the patch-to-patch "
+        "shape of the model differences below.",
+        "",
+    ]
+
+
 def report(results, meta):
-    verdicts = [f"{facts['name']} {facts['paired']['wall']:.1f}x" for _, facts in results]
-    met = all(facts["paired"]["wall"] >= 10 for _, facts in results)
+    def verdict(key):
+        met = all(facts["paired"][key] >= 10 for _, facts in results)
+        ratios_ = ", ".join(f"{facts['name']} {facts['paired'][key]:.1f}x" for _, facts in results)
+        return f"**{'met' if met else 'not met'}** in {'wall' if key == 'wall' else 'CPU'} seconds ({ratios_})"
     lines = [
         "# relight and Radiance, side by side",
         "",
@@ -716,12 +813,13 @@ def report(results, meta):
         "",
         "Figure of merit: MSE x time, the time for all 30 frames (for a Monte Carlo method it does not depend on "
         "the sample count; a biased method only gets worse with more time once its bias dominates). "
-        f"Goal: relight >= 10x better than Radiance's best route on both scenes: **{'met' if met else 'not met'}** "
-        f"({', '.join(verdicts)}, wall seconds).",
+        f"Goal: relight >= 10x better than Radiance's best route on both scenes: {verdict('wall')}; "
+        f"{verdict('cpu')}. Which of the two stands for an idle machine is argued under *Noise* below.",
         "",
         summary_rows(results),
         "",
         *best_route_notes(results),
+        *noise_notes(results, meta),
         "## What is compared",
         "",
         "- The quantity: every patch's mean radiosity `B = rho H` per frame (`H`: irradiance, W/m^2), the MSE over "
@@ -771,8 +869,11 @@ def report(results, meta):
         "   a. **one emitter over the swept area, its contribution binned by cell**: the bin of a contribution "
         "is the cell holding the point where its shadow ray hit the emitter (`-f bins.cal -b cell_bin`, the "
         "idiom of sky patches in daylight coefficients). Radiance samples the emitter as one source cut into "
-        "sub-sources (`-ds 0.2`), each at a jittered point (`-dj 1`, which makes each cell's share unbiased): "
-        "a few shadow rays per vertex, however many cells:",
+        "sub-sources (`-ds`), each by one shadow ray to a jittered point (`-dj 1`) that carries the "
+        "sub-source's whole solid angle into the cell it falls in. So a cell's share is right only as the "
+        "sub-sources shrink: at Radiance's default `-ds 0.2` the closed room's MSE stops falling near 0.02 "
+        "whatever `-ad`; the sweep tries `-ds` 0.2, 0.05 and 0.025 (shadow rays per vertex grow as "
+        "1 / ds^2, but not with the number of cells):",
         "",
         "          oconv materials.rad room.rad swept.rad > swept.oct",
         f"          {commands(results, BINS)}",
@@ -784,7 +885,10 @@ def report(results, meta):
         "          oconv materials.rad room.rad cells.rad > cells.oct",
         f"          {commands(results, CELLS)}",
         "",
-        "   Quality: `-ad` (first-bounce rays per sensor; every later bounce continues one ray, there being no "
+        "   These are the first scene's commands at one setting; every row of the tables below is the same command "
+        "with its row's setting (`-ds`, `-ab`, `-ad`, `-lw`; `-c` the sensors per patch: 1, 4, 9 or 16 for "
+        "1 x 1 to 4 x 4; the paper room's `-bn` is its number of cells). "
+        "Quality: `-ad` (first-bounce rays per sensor; every later bounce continues one ray, there being no "
         "cache), `-lw` (Russian roulette below that weight, unbiased with `-lr 0`), `-ab` high enough that the "
         "bounce cap costs little. The bin expression also drops rays that reach an emitter from behind: "
         "see below.",
@@ -821,12 +925,14 @@ def report(results, meta):
         + " (this includes each route's own bias: the bounce cap, the cache).",
         "- **rcontrib credits a modifier with every ray that hits its surface** (rcontrib.c, `trace_contrib`), "
         "including indirect rays passing through an `illum` from behind, with all the radiance seen through "
-        "it: the ceiling above the light came out about twice as bright. The bin expression `-b` keeps only "
+        "it: in a trial without the test below, the ceiling above the light came out about twice as bright. The bin expression `-b` keeps only "
         "rays that reach a cell from its emitting side (a negative bin is ignored); shadow rays always do.",
         "- **Bounces.** relight's walks end by absorption only; Radiance caps them at `-ab` (beyond it, the "
         "ambient value `-av`, here 0). With mean reflectance 0.8 (the paper room) `-ab 8` leaves out roughly "
         f"0.8^9 = 13 % of the light: the ambient-cache row with `-ab 8` is {ab8_bias(results)} off in mean B. "
-        "The path-tracing routes set `-ab` at 12 and 24 and end paths by Russian roulette well before.",
+        "The path-tracing routes set `-ab` at 12 and 24 and end paths by Russian roulette well before (a check "
+        "on the paper room, binned rcontrib at `-ds 0.2`, 1 x 1 sensors: `-ab 64` instead of 24 moved the mean B "
+        "by 0.05 %, within that run's noise).",
         "- **Both sides.** relight counts light arriving on either side of a patch; the sensors face the "
         "front only. Every back side here is dark (inside a closed box or outside the room): a check with "
         "sensors on the back of every patch found at most "
@@ -855,6 +961,9 @@ def report(results, meta):
             f"{facts['reference_rms']:.2g} W/m^2 (mean B {facts['mean_b']:.3g} W/m^2).",
             "",
             f"![time against error](peers/{facts['name']}.svg)",
+            "",
+            "Left: wall seconds; right: CPU seconds (both tools' user + system time). Each Radiance marker of the "
+            "binned route is one setting (`-ds`, sensors, `-ad` vary together); the lines join settings of one knob.",
             "",
             table(points),
             "",
