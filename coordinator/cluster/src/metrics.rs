@@ -10,7 +10,7 @@ use std::sync::atomic::Ordering;
 /// The metrics text for the current state.
 pub fn render(state: &State) -> String {
     let progress = Progress::of(state);
-    let stats = state.sum.lock().expect("lock").stats;
+    let stats = state.sum.lock().expect("lock").partial.stats;
     let b = &progress.batches;
     let m = &state.meters;
     let mut out = String::new();

@@ -8,6 +8,7 @@ use super::connections;
 use super::local::LocalWorkers;
 use super::scheduler::{Config, Scheduler};
 use super::service::{Service, State};
+use super::sum::Sum;
 use relight_engine::render;
 use relight_engine::{Bundle, Job, Partial, Renderer};
 use relight_output::ClusterReport as Report;
@@ -162,7 +163,7 @@ async fn run_async(
         ..Config::default()
     };
     let mut scheduler = Scheduler::new(plan.len(), config);
-    let mut sum = Partial::zeroed(patches, frames);
+    let mut sum = Sum::new(Partial::zeroed(patches, frames), Vec::new());
     let mut report = Report { batches: plan.len(), ..Report::default() };
     if options.resume && !options.checkpoint.exists() {
         eprintln!("relight: no checkpoint at {}: starting from the first batch", options.checkpoint.display());
@@ -172,7 +173,7 @@ async fn run_async(
         scheduler.restore(&saved.done);
         report.resumed_batches = saved.done.len();
         eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
-        sum = saved.sum;
+        sum = Sum::new(saved.sum, saved.done);
     }
     let quiet = options.quiet;
     let bar = (!quiet).then(|| {
@@ -222,12 +223,15 @@ async fn run_async(
             _ = tokio::time::sleep(Duration::from_millis(200)) => {}
         }
         let now = state.now();
-        let (counts, failure, done, done_paths) = {
+        let (counts, failure, done_paths) = {
             let mut scheduler = state.scheduler.lock().expect("lock");
             scheduler.expire(now);
             let done_paths = state.done_paths(&scheduler);
-            (scheduler.counts(), scheduler.failure().map(str::to_string), scheduler.is_done(), done_paths)
+            (scheduler.counts(), scheduler.failure().map(str::to_string), done_paths)
         };
+        // Done when every batch is in the sum (the scheduler says a batch is done at its
+        // verdict, a moment before its merge).
+        let done = state.all_merged();
         if let Some(bar) = &bar {
             let alive = state.scheduler.lock().expect("lock").workers_alive(now, 3 * options.lease_millis);
             let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
@@ -250,7 +254,11 @@ async fn run_async(
         }
         if last_checkpoint.elapsed() >= checkpoint_gap {
             let began = Instant::now();
-            save_checkpoint(&state, &key, &options.checkpoint)?;
+            // Off the runtime's threads: leases and heartbeats are served while it writes.
+            let (writer, path, written) = (state.clone(), options.checkpoint.clone(), key.clone());
+            tokio::task::spawn_blocking(move || save_checkpoint(&writer, &written, &path))
+                .await
+                .map_err(|e| format!("the checkpoint writer failed: {e}"))??;
             // Writing holds the sum, so merges wait: space checkpoints at least ten times their
             // own duration apart, keeping them under a tenth of the run even for huge sums.
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
@@ -298,6 +306,7 @@ async fn run_async(
     report.duplicate_results = meters.duplicates.load(Ordering::Relaxed);
     report.merge_seconds = meters.merge_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
     report.received_bytes = meters.received_bytes.load(Ordering::Relaxed);
+    report.resent_bytes = report.received_bytes.saturating_sub(meters.merged_bytes.load(Ordering::Relaxed));
     report.merged_batches = meters.merged_batches.load(Ordering::Relaxed);
     let batches = report.merged_batches.max(1) as f64;
     report.bytes_per_batch = report.received_bytes as f64 / batches;
@@ -308,7 +317,7 @@ async fn run_async(
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
     }
     // Every RPC has stopped: take the sum rather than copy it.
-    let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
+    let sum = std::mem::replace(&mut state.sum.lock().expect("lock").partial, Partial::zeroed_span(0, 0, 0));
     Ok((sum, report))
 }
 
@@ -365,14 +374,13 @@ async fn start_server(
     Ok((address, stop_tx, server))
 }
 
-/// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that
-/// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
-/// released before the write, and no batch can become done while the sum is held (a merge
-/// needs it), so the list of done batches matches the sum written.
+/// Streams the sum to the checkpoint under the sum's lock alone, with no second copy of a sum
+/// that may be gigabytes: the list of batches written is the sum's own, so it matches the values
+/// written, and the scheduler (leases, heartbeats, verdicts) never waits for the disk. Merges
+/// wait for it.
 fn save_checkpoint(state: &State, key: &Key, path: &Path) -> Result<(), String> {
-    let scheduler = state.scheduler.lock().expect("lock");
     let sum = state.sum.lock().expect("lock");
-    let done = scheduler.done_batches();
-    drop(scheduler);
-    checkpoint::write(path, key, &done, &sum)
+    let mut done = sum.merged.clone();
+    done.sort_unstable(); // in batch order, as the scheduler lists them
+    checkpoint::write(path, key, &done, &sum.partial)
 }
