@@ -108,6 +108,24 @@ fn the_good_case_renders() {
 }
 
 #[test]
+fn patches_writes_the_good_case_and_refuses_a_bad_one_in_one_line() {
+    let case = Case::new("patches", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    let out = case.dir.join("patches.json");
+    let patches = |job: &str| {
+        let mut command = Command::new(binary("relight"));
+        command.args(["patches", case.dir.join(job).to_str().unwrap(), "--out"]).arg(&out);
+        command
+    };
+    assert!(patches("job.toml").status().unwrap().success());
+    let written: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(written["sides"], "one");
+    assert_eq!(written["patches"].as_array().unwrap().len(), 1);
+    assert_eq!(written["light"].as_array().unwrap().len(), 1);
+    std::fs::write(case.dir.join("room.obj"), GOOD_OBJ.replace("f 1 4 3 2", "f 1 4 3 9")).unwrap();
+    expect_refusal(&mut patches("job.toml"), &["room.obj:7:", "does not exist"]);
+}
+
+#[test]
 fn missing_job_file() {
     let case = Case::new("nojob", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
     std::fs::remove_file(case.dir.join("job.toml")).unwrap();
