@@ -922,7 +922,12 @@ def report(results, meta):
         + ", ".join(f"{facts['name']} {100 * finest_bias(points, BINS):+.2f} %" for points, facts in results)
         + "; rtrace without cache " + ", ".join(f"{facts['name']} {100 * finest_bias(points, UNCACHED):+.2f} %"
                                                 for points, facts in results)
-        + " (this includes each route's own bias: the bounce cap, the cache).",
+        + " (this includes each route's own bias: the bounce cap, the cache). Whose offset it is: on the closed "
+        "room relight's hit-point walk is checked against an independent finer form-factor solve averaged back "
+        "(`tests/method_checks.rs`, `hit_point_walk_matches_a_finer_solve_averaged_back`), and the per-frame "
+        "route, with one rectangle present, is offset less than the one-pass route, with all 30: the offset "
+        "follows the hidden area. The paper room has no reference independent of relight; its offset is not "
+        "split here between the hidden ceiling and any other cause.",
         "- **rcontrib credits a modifier with every ray that hits its surface** (rcontrib.c, `trace_contrib`), "
         "including indirect rays passing through an `illum` from behind, with all the radiance seen through "
         "it: in a trial without the test below, the ceiling above the light came out about twice as bright. The bin expression `-b` keeps only "
