@@ -33,6 +33,17 @@ enum Command {
     Bench(BenchArgs),
     /// Walk around a run's radiosity in a web page: serve the viewer of OUT (prints its URL).
     View(crate::view::ViewArgs),
+    /// Write the job's patches (corners, normal, area, reflectance; radiosity.npy's order) and light poses as JSON.
+    Patches(PatchesArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct PatchesArgs {
+    /// The job whose scene (after `patch_size` splitting) to write.
+    job: PathBuf,
+    /// The JSON file to write.
+    #[arg(long, default_value = "patches.json")]
+    out: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]
@@ -195,6 +206,7 @@ pub fn main() -> i32 {
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
         Command::View(args) => crate::view::run(args),
+        Command::Patches(args) => run_patches(args),
         Command::Study(args) => threads(args.threads).and_then(|threads| {
             relight_study::run(&args.study, &args.out, threads, args.quiet).map_err(Failure::Input)
         }),
@@ -596,4 +608,11 @@ fn run_bench(args: BenchArgs) -> Result<(), Failure> {
     let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));
     Ok(())
+}
+
+fn run_patches(args: PatchesArgs) -> Result<(), Failure> {
+    let bundle = Bundle::load(&args.job)?;
+    let job = bundle.job()?;
+    let scene = bundle.scene(&job)?;
+    crate::patches::write(&scene, &job.light, job.sides, &args.out).map_err(Failure::Other)
 }

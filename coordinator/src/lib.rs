@@ -10,7 +10,9 @@
 //! - [`cli`]: argument parsing and the commands.
 //! - [`progress`]: the progress bar.
 //! - [`view`]: `relight view` (the pages themselves are `relight_view`'s).
+//! - [`patches`]: `relight patches`, the job's patches as JSON for other tools.
 
 pub mod cli;
+pub mod patches;
 pub mod progress;
 pub mod view;
