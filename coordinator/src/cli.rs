@@ -36,6 +36,17 @@ enum Command {
     Bench(crate::study::BenchArgs),
     /// Walk around a run's radiosity in a web page: serve the viewer of OUT (prints its URL).
     View(crate::view::ViewArgs),
+    /// Write the job's patches (corners, normal, area, reflectance; radiosity.npy's order) and light poses as JSON.
+    Patches(PatchesArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct PatchesArgs {
+    /// The job whose scene (after `patch_size` splitting) to write.
+    job: PathBuf,
+    /// The JSON file to write.
+    #[arg(long, default_value = "patches.json")]
+    out: PathBuf,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -154,6 +165,7 @@ pub fn main() -> i32 {
         #[cfg(feature = "study")]
         Command::Study(args) => crate::study::run_study(args).map_err(Failure::from),
         Command::View(args) => crate::view::run(args),
+        Command::Patches(args) => run_patches(args),
     };
     match result {
         Ok(()) => 0,
@@ -533,4 +545,11 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
     }
     summary.mixture_overlap = overlap;
     summary.predicted_reuse_gain = gain;
+}
+
+fn run_patches(args: PatchesArgs) -> Result<(), Failure> {
+    let bundle = Bundle::load(&args.job)?;
+    let job = bundle.job()?;
+    let scene = bundle.scene(&job)?;
+    crate::patches::write(&scene, &job.light, job.sides, &args.out).map_err(Failure::Other)
 }

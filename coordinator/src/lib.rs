@@ -13,9 +13,11 @@
 //! - `study`: the commands `study` and `bench` (feature `study`, on by default; a coordinator
 //!   deployment builds without it, and so without plotters).
 //! - [`view`]: `relight view` (the pages themselves are `relight_view`'s).
+//! - [`patches`]: `relight patches`, the job's patches as JSON for other tools.
 
 pub mod cli;
 pub mod failure;
+pub mod patches;
 pub mod progress;
 #[cfg(feature = "study")]
 pub mod study;
