@@ -1,6 +1,7 @@
 //! Command-line interface. Exit codes: 0 done, 2 bad input (one line on stderr naming the file
 //! and line or key), 1 any other failure (e.g. the output folder cannot be written).
 
+pub use crate::failure::Failure;
 use crate::progress;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
@@ -28,9 +29,11 @@ enum Command {
     /// Coordinate a cluster: serve the job's batches to `relight-worker`s, then write the outputs.
     Serve(ServeArgs),
     /// Accuracy against speed: sweep renders, measure MSE against a reference, write charts.
-    Study(StudyArgs),
+    #[cfg(feature = "study")]
+    Study(crate::study::StudyArgs),
     /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
-    Bench(BenchArgs),
+    #[cfg(feature = "study")]
+    Bench(crate::study::BenchArgs),
     /// Walk around a run's radiosity in a web page: serve the viewer of OUT (prints its URL).
     View(crate::view::ViewArgs),
     /// Write the job's patches (corners, normal, area, reflectance; radiosity.npy's order) and light poses as JSON.
@@ -44,32 +47,6 @@ struct PatchesArgs {
     /// The JSON file to write.
     #[arg(long, default_value = "patches.json")]
     out: PathBuf,
-}
-
-#[derive(clap::Args, Debug)]
-struct BenchArgs {
-    /// The job whose scene and light to use.
-    job: PathBuf,
-    /// Where to write the triangles and rays.
-    #[arg(long, default_value = "bench")]
-    out: PathBuf,
-    /// Number of rays of each kind.
-    #[arg(long, default_value_t = 1_000_000)]
-    rays: usize,
-}
-
-#[derive(clap::Args, Debug)]
-struct StudyArgs {
-    /// The study file (TOML).
-    study: PathBuf,
-    /// Output folder for points.csv/json, summary.json, report.md and the charts.
-    #[arg(long, default_value = "study")]
-    out: PathBuf,
-    /// Threads (default: all cores).
-    #[arg(long)]
-    threads: Option<usize>,
-    #[arg(long)]
-    quiet: bool,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -137,7 +114,7 @@ struct ServeArgs {
     #[arg(long)]
     batch_size: Option<u64>,
     /// A lease lasts this long without a heartbeat, seconds.
-    #[arg(long, default_value_t = 15.0)]
+    #[arg(long, default_value_t = cluster::scheduler::DEFAULT_LEASE_SECONDS as f64)]
     lease_seconds: f64,
     /// Checkpoint interval, seconds.
     #[arg(long, default_value_t = 10.0)]
@@ -157,27 +134,6 @@ struct ServeArgs {
 
 fn parse_method(s: &str) -> Result<Method, String> {
     s.parse()
-}
-
-/// An error and the exit code it maps to.
-pub enum Failure {
-    Input(String),
-    Other(String),
-}
-
-impl From<relight_engine::InputError> for Failure {
-    fn from(e: relight_engine::InputError) -> Self {
-        Failure::Input(e.to_string())
-    }
-}
-
-impl From<cluster::serve::ServeError> for Failure {
-    fn from(e: cluster::serve::ServeError) -> Self {
-        match e {
-            cluster::serve::ServeError::BadInput(message) => Failure::Input(message),
-            cluster::serve::ServeError::Failed(message) => Failure::Other(message),
-        }
-    }
 }
 
 /// This very command line with `--resume` (added if missing), quoted for a POSIX shell: what
@@ -204,22 +160,19 @@ pub fn main() -> i32 {
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
-        Command::Bench(args) => run_bench(args),
+        #[cfg(feature = "study")]
+        Command::Bench(args) => crate::study::run_bench(args).map_err(Failure::from),
+        #[cfg(feature = "study")]
+        Command::Study(args) => crate::study::run_study(args).map_err(Failure::from),
         Command::View(args) => crate::view::run(args),
         Command::Patches(args) => run_patches(args),
-        Command::Study(args) => threads(args.threads).and_then(|threads| {
-            relight_study::run(&args.study, &args.out, threads, args.quiet).map_err(Failure::Input)
-        }),
     };
     match result {
         Ok(()) => 0,
-        Err(Failure::Input(message)) => {
+        Err(failure) => {
+            let (Failure::Input(message) | Failure::Other(message)) = &failure;
             eprintln!("error: {message}");
-            2
-        }
-        Err(Failure::Other(message)) => {
-            eprintln!("error: {message}");
-            1
+            failure.code()
         }
     }
 }
@@ -339,7 +292,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             token: cluster::auth::random_token(),
             tls: None,
             batch_size,
-            lease_millis: 15_000,
+            lease_millis: cluster::scheduler::DEFAULT_LEASE_SECONDS * 1000,
             checkpoint: out.join("checkpoint.bin"),
             checkpoint_every: std::time::Duration::from_secs(30),
             resume: args.resume,
@@ -592,22 +545,6 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
     }
     summary.mixture_overlap = overlap;
     summary.predicted_reuse_gain = gain;
-}
-
-fn run_bench(args: BenchArgs) -> Result<(), Failure> {
-    let job_args = JobArgs {
-        job: Some(args.job.clone()),
-        out: args.out.clone(),
-        method: None,
-        paths: None,
-        seed: None,
-        quiet: true,
-        json: true,
-    };
-    let (_, _, renderer, _) = build(&job_args, &|_, _| budget::Run::scene_only())?;
-    let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
-    println!("{}", serde_json::to_string(&report).expect("serialises"));
-    Ok(())
 }
 
 fn run_patches(args: PatchesArgs) -> Result<(), Failure> {

@@ -1,6 +1,6 @@
 //! `relight view OUT`: serve the viewer of an output folder until Ctrl-C.
 
-use crate::cli::Failure;
+use crate::failure::Failure;
 use axum::routing::get;
 use axum::Router;
 use relight_view::access::{self, Access};

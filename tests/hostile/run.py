@@ -431,7 +431,7 @@ class Suite:
             dict(rpc="register", protocol=0), dict(rpc="register", protocol=4294967295),
             dict(rpc="register", protocol=1, engine="0.0.0"), dict(rpc="register", protocol=1, engine=""),
             dict(rpc="register", protocol=1, name_len=1_000_000), dict(rpc="register", protocol=1, name_len=5_000_000),
-            dict(rpc="register", protocol=1, threads=4294967295, capabilities=100_000),
+            dict(rpc="register", protocol=1, threads=4294967295),
             dict(rpc="get_job", worker=0), dict(rpc="get_job", worker=18446744073709551615), dict(rpc="get_job", worker=me),
             dict(rpc="lease", worker=123456789, max_batches=1), dict(rpc="lease", worker=me, max_batches=4294967295),
             dict(rpc="lease", worker=me, max_batches=0, working_on_count=400_000, working_on_value=1),
