@@ -7,10 +7,18 @@
 //! (`relight_cluster`: `relight serve`, `--local-workers`) and the studies and bench
 //! (`relight_study`).
 //!
-//! - [`cli`]: argument parsing and the commands.
+//! - [`cli`]: argument parsing and the commands `render` and `serve`.
+//! - [`failure`]: how a command fails, and its exit code.
 //! - [`progress`]: the progress bar.
+//! - `study`: the commands `study` and `bench` (feature `study`, on by default; a coordinator
+//!   deployment builds without it, and so without plotters).
 //! - [`view`]: `relight view` (the pages themselves are `relight_view`'s).
+//! - [`patches`]: `relight patches`, the job's patches as JSON for other tools.
 
 pub mod cli;
+pub mod failure;
+pub mod patches;
 pub mod progress;
+#[cfg(feature = "study")]
+pub mod study;
 pub mod view;

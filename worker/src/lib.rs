@@ -1,51 +1,29 @@
 //! `relight-worker`: joins a coordinator, traces the path batches it leases against every light
-//! position, and returns exact partial accumulators. The gRPC edge of the engine: wire types
-//! live here and in `relight-proto`, never in the engine library.
+//! position, and returns exact partial accumulators. The worker side of the cluster's gRPC
+//! protocol; wire types and their conversions live in `relight-proto`, never in the engine.
 //!
-//! Exit codes: 0 the job is done; 2 bad arguments or token file; 3 the coordinator refused
-//! the token; 4 incompatible versions; 5 blocklisted by the coordinator; 1 anything else (e.g. the coordinator never answered).
+//! The library holds it all, so that tests run the real worker loop in process (over an
+//! in-memory connection: `tests/in_memory.rs`); the binary (`src/main.rs`) only calls [`main`].
 //!
-//! The library holds it all (the arguments, [`client`]: the worker loop and its `Pipeline`);
-//! the binary (`src/main.rs`) only calls [`main`].
+//! - [`client`]: the worker loop ([`run`]: register, verify the job, lease, trace, heartbeat,
+//!   submit) and its [`Config`].
+//! - [`pipeline`]: the batches held at once: one leased ahead, one tracing, one uploading.
+//! - [`args`]: the command line, and the [`Config`] and endpoint (TLS, keepalives) it gives.
+//! - [`connect`]: the bearer token, the client, [`Dial`].
+//! - [`exit`]: the exit codes ([`ExitCode`]: README's table is tested against it) and [`Failure`].
 
+pub mod args;
 pub mod client;
+pub mod connect;
+pub mod exit;
+pub mod pipeline;
+
+pub use args::Args;
+pub use client::{run, Config, Finished};
+pub use connect::Dial;
+pub use exit::{ExitCode, Failure};
 
 use clap::Parser;
-use std::path::PathBuf;
-
-#[derive(Parser, Debug, Clone)]
-#[command(name = "relight-worker", version, about = "Trace relight path batches for a coordinator")]
-pub struct Args {
-    /// The coordinator's address, e.g. http://host:7878 (https:// with TLS).
-    #[arg(long)]
-    pub coordinator: String,
-    /// File holding the shared token.
-    #[arg(long)]
-    pub token_file: PathBuf,
-    /// Threads to trace with (default: all cores; at most 4 per core, and 1024). Results do not
-    /// depend on it.
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// CA certificate (PEM) to verify the coordinator's TLS certificate.
-    #[arg(long)]
-    pub tls_ca: Option<PathBuf>,
-    /// Client certificate and key (PEM) for mutual TLS.
-    #[arg(long, requires = "tls_key")]
-    pub tls_cert: Option<PathBuf>,
-    #[arg(long, requires = "tls_cert")]
-    pub tls_key: Option<PathBuf>,
-    /// How long to keep trying to reach the coordinator before giving up, seconds (at most a week).
-    #[arg(long, default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..=604_800))]
-    pub connect_timeout: u64,
-    /// Batches to hold for tracing at once: the one tracing and those leased ahead, so that the
-    /// next trace starts as soon as one ends (1: lease each batch when the last one is traced).
-    /// A batch's upload overlaps the next one's trace either way. At most 16 (a lease call's most).
-    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
-    pub max_batches: u32,
-    /// Only errors on stderr.
-    #[arg(long)]
-    pub quiet: bool,
-}
 
 /// Parses the arguments, runs the worker to the end of the job and returns the exit code.
 pub fn main() -> i32 {
@@ -63,14 +41,18 @@ pub fn main() -> i32 {
         Ok(r) => r,
         Err(e) => {
             eprintln!("relight-worker: cannot start the runtime: {e}");
-            return 1;
+            return ExitCode::Failed.code();
         }
     };
-    match runtime.block_on(client::run(args)) {
-        Ok(()) => 0,
+    let ended = runtime.block_on(async {
+        let (config, endpoint) = (args.config()?, args.endpoint()?);
+        run(&config, &endpoint).await
+    });
+    match ended {
+        Ok(_) => ExitCode::Done.code(),
         Err(failure) => {
-            eprintln!("relight-worker: {}", failure.message);
-            failure.code
+            eprintln!("relight-worker: {failure}");
+            failure.exit.code()
         }
     }
 }

@@ -1,20 +1,23 @@
 //! The coordinator's gRPC service: registration, the job, leases and result submission, over
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
-use super::receive::{Buffers, Incoming, Received};
-use super::scheduler::{BatchId, Digest, Scheduler, Verdict};
+use super::auth::TokenCheck;
+use super::buffers::Buffers;
+use super::scheduler::{BatchId, Config, Digest, Refusal, Scheduler, Verdict};
 use super::sum::Sum;
-use relight_engine::Partial;
-use relight_proto::v1::coordinator_server::Coordinator;
+use relight_engine::{render, Bundle, Job, Partial, Renderer};
+use relight_proto::convert::{self, Assembly, Received, Shape};
+use relight_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
 use relight_proto::v1::{
     Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest, ResultChunk, SubmitReply,
 };
-use relight_proto::PROTOCOL_VERSION;
+use relight_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 use tokio::sync::{Notify, Semaphore};
+use tonic::service::interceptor::InterceptedService;
 use tonic::{Request, Response, Status, Streaming};
 
 /// Most results being received at once (each holds one batch's accumulators in memory).
@@ -66,21 +69,25 @@ pub struct State {
 }
 
 impl State {
-    pub fn new(
-        scheduler: Scheduler,
-        sum: Sum,
-        plan: Vec<Range<u64>>,
-        spans: Vec<(usize, usize)>,
-        job: JobReply,
+    /// The state of a fresh run of `job`: its plan of `batch_size` path ids per batch, every
+    /// batch pending, a zero sum, and the job as workers receive it.
+    pub fn of_job(
+        bundle: &Bundle,
+        job: &Job,
+        renderer: &Renderer,
+        batch_size: u64,
+        config: Config,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
-        let (patches, frames) = (sum.partial.patches, sum.partial.frames);
+        // A partial has a row per patch side ("patches" on the wire): one per patch, or two with split sides.
+        let (patches, frames) = (renderer.rows(), renderer.frames());
+        let plan = render::plan(renderer.total_paths(), batch_size);
         State {
-            scheduler: Mutex::new(scheduler),
-            sum: Mutex::new(sum),
+            scheduler: Mutex::new(Scheduler::new(plan.len(), config)),
+            sum: Mutex::new(Sum::new(Partial::zeroed(patches, frames), Vec::new())),
+            spans: plan.iter().map(|range| renderer.frame_span(range)).collect(),
             plan,
-            spans,
-            job,
+            job: convert::job_reply(bundle, job, batch_size, renderer.total_paths()),
             patches,
             frames,
             start: Instant::now(),
@@ -89,9 +96,9 @@ impl State {
             roster: super::roster::Roster::default(),
             log,
             verbose: true,
-            weight_per_hit: 1,
+            weight_per_hit: renderer.most_weight_per_hit(),
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
-            buffers: Buffers::default(),
+            buffers: Buffers::new(MAX_CONCURRENT_SUBMITS),
         }
     }
 
@@ -121,7 +128,8 @@ impl State {
         let verdict =
             self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
         let outcome = match verdict {
-            Err(why) | Ok(Verdict::Refused(why)) => Err(why),
+            Err(why) => Err(why),
+            Ok(Verdict::Refused(refusal)) => Err(refusal.to_string()),
             Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
                 self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
                 self.roster.merged(worker, partial.stats.paths);
@@ -135,7 +143,7 @@ impl State {
                 Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
             }
         };
-        self.buffers.give_back(partial.values, MAX_CONCURRENT_SUBMITS);
+        self.buffers.give_back(partial.values);
         outcome
     }
 
@@ -169,10 +177,47 @@ impl State {
         Ok(())
     }
 
+    /// Starts receiving the result whose first chunk is `first`: refused unless its batch is in
+    /// the plan, was leased to its worker, and the chunk has the batch's shape. It is decoded
+    /// into a buffer of the pool (`relight_proto::convert::Assembly`, where the wire's encoding
+    /// is read).
+    fn receive(&self, first: &ResultChunk) -> Result<Assembly, String> {
+        let (worker, batch) = (first.worker_id, first.batch_id);
+        if batch as usize >= self.plan.len() {
+            return Err(Refusal::UnknownBatch(batch).to_string());
+        }
+        if !self.scheduler().was_leased(worker, batch) {
+            return Err(Refusal::NotLeased { worker, batch }.to_string());
+        }
+        let (frame_offset, frames) = self.spans[batch as usize];
+        Assembly::start(first, Shape { patches: self.patches, frame_offset, frames }, || self.buffers.take())
+    }
+
     fn refuse(&self, worker: u64, message: String) -> Status {
         self.meters.refused.fetch_add(1, Ordering::Relaxed);
         (self.log)(format!("refused a result from worker {worker}: {message}"));
         Status::invalid_argument(message)
+    }
+}
+
+/// The coordinator's service as served: the shared token checked on every call, the protocol's
+/// message limits set. (`grpc.health.v1` is served beside it without a token: `serve.rs`.)
+pub fn authenticated(state: Arc<State>, token: &str) -> InterceptedService<CoordinatorServer<Service>, TokenCheck> {
+    let coordinator = CoordinatorServer::new(Service { state })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    InterceptedService::new(coordinator, TokenCheck::new(token))
+}
+
+/// The gRPC status of a scheduler's refusal, which tells the worker what to do: register again
+/// (`NOT_FOUND`), stop (`PERMISSION_DENIED`: exit code 5), or come back later.
+pub fn status_of(refusal: &Refusal) -> Status {
+    let message = refusal.to_string();
+    match refusal {
+        Refusal::UnknownWorker(_) => Status::not_found(message),
+        Refusal::Blocklisted(_) => Status::permission_denied(message),
+        Refusal::TooManyWorkers(_) => Status::resource_exhausted(message),
+        Refusal::UnknownBatch(_) | Refusal::NotLeased { .. } => Status::invalid_argument(message),
     }
 }
 
@@ -197,8 +242,8 @@ impl Coordinator for Service {
         }
         let now = self.state.now();
         let mut scheduler = self.state.scheduler();
-        let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
-        let lease_millis = scheduler.config().lease_millis as u32;
+        let worker = scheduler.register(now).map_err(|refusal| status_of(&refusal))?;
+        let lease_millis = scheduler.config().lease_millis;
         drop(scheduler);
         self.state.roster.joined(worker, &r.name, address, r.threads, now);
         if self.state.verbose {
@@ -207,8 +252,7 @@ impl Coordinator for Service {
         Ok(Response::new(RegisterReply {
             worker_id: worker,
             content_hash: self.state.job.content_hash.clone(),
-            lease_millis,
-            heartbeat_millis: HEARTBEAT_MILLIS.min(lease_millis / 3).max(1),
+            heartbeat_millis: HEARTBEAT_MILLIS.min((lease_millis / 3) as u32).max(1),
         }))
     }
 
@@ -224,13 +268,11 @@ impl Coordinator for Service {
         let r = request.into_inner();
         let now = self.state.now();
         let max = r.max_batches.min(MAX_LEASE_BATCHES) as usize;
-        let grant = self.state.scheduler().lease(r.worker_id, max, &r.working_on, now).map_err(|why| {
-            if why.starts_with("unknown worker") {
-                Status::not_found(why)
-            } else {
-                Status::permission_denied(why)
-            }
-        })?;
+        let grant = self
+            .state
+            .scheduler()
+            .lease(r.worker_id, max, &r.working_on, now)
+            .map_err(|refusal| status_of(&refusal))?;
         let batches = grant
             .batches
             .iter()
@@ -246,21 +288,20 @@ impl Coordinator for Service {
     async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
-        let mut incoming: Option<Incoming> = None;
+        let mut assembly: Option<Assembly> = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
-            let result = match incoming.as_mut() {
+            let result = match assembly.as_mut() {
                 Some(result) => result,
-                None => {
-                    incoming.insert(Incoming::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
-                }
+                None => assembly.insert(self.state.receive(&chunk).map_err(|m| self.state.refuse(worker, m))?),
             };
             result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
-        let result = incoming.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
-        let worker = result.worker();
-        let received = result.finish(&self.state).map_err(|m| self.state.refuse(worker, m))?;
+        let result = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
+        let worker = result.worker;
+        let received = result.finish(|values| self.state.buffers.give_back(values));
+        let received = received.map_err(|m| self.state.refuse(worker, m))?;
         match self.state.judge(received) {
             Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),
@@ -280,7 +321,7 @@ pub fn check_plausible(partial: &Partial, paths: u64, batches: u64, weight_per_h
 }
 
 /// [`check_plausible`] with the channel totals already summed (a result's, while it was decoded:
-/// [`Incoming::add`]).
+/// [`convert::Assembly::add`]).
 fn check_plausible_totals(
     partial: &Partial,
     channel_totals: &[u128; 3],

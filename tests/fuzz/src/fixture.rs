@@ -4,13 +4,12 @@
 //! one (10,584 patches, 9 frames: 285,768 values a result) has results of two chunks.
 
 use relight_cluster::checkpoint::{Key, Plan};
-use relight_cluster::receive::Incoming;
-use relight_cluster::scheduler::{Config, Scheduler};
+use relight_cluster::scheduler::Config;
 use relight_cluster::service::State;
-use relight_cluster::sum::Sum;
 use relight_engine::identity::Identity;
 use relight_engine::{Bundle, Job, Partial, Renderer};
-use relight_proto::v1::{JobReply, ResultChunk};
+use relight_proto::convert::{self, Assembly, Shape};
+use relight_proto::v1::ResultChunk;
 use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::PathBuf;
@@ -31,10 +30,6 @@ pub struct Fixture {
     pub plan: Vec<Range<u64>>,
     /// Every batch's result as the engine traces it.
     pub results: Vec<Partial>,
-    /// The job as the coordinator sends it, and each batch's frames (made once: a state per
-    /// execution copies them).
-    reply: JobReply,
-    spans: Vec<(usize, usize)>,
 }
 
 impl Fixture {
@@ -49,10 +44,7 @@ impl Fixture {
         let renderer = relight_engine::prepare(&bundle, &job).expect("the fixture's scene is valid");
         let plan = relight_engine::render::plan(renderer.frames() as u64 * job.paths, batch_size);
         let results = plan.iter().map(|range| renderer.trace_range(range.clone(), None)).collect();
-        let total = renderer.frames() as u64 * job.paths;
-        let reply = relight_cluster::serve::job_reply(&bundle, &job, batch_size, total);
-        let spans = plan.iter().map(|range| renderer.frame_span(range)).collect();
-        Fixture { bundle, job, renderer, batch_size, plan, results, reply, spans }
+        Fixture { bundle, job, renderer, batch_size, plan, results }
     }
 
     pub fn small() -> Fixture {
@@ -80,45 +72,29 @@ impl Fixture {
     /// A fresh coordinator state for this run, as `serve` builds it (nothing summed, nobody
     /// registered), logging nowhere (to stderr with `RELIGHT_FUZZ_LOG=1`, for a replay).
     pub fn state(&self) -> State {
-        let (rows, frames) = (self.renderer.rows(), self.renderer.frames());
-        let scheduler = Scheduler::new(self.plan.len(), Config::default());
-        let sum = Sum::new(Partial::zeroed(rows, frames), Vec::new());
-        let (spans, reply) = (self.spans.clone(), self.reply.clone());
         let log: Box<dyn Fn(String) + Send + Sync> = match std::env::var_os("RELIGHT_FUZZ_LOG") {
             Some(_) => Box::new(|line| eprintln!("coordinator: {line}")),
             None => Box::new(|_| {}),
         };
-        let mut state = State::new(scheduler, sum, self.plan.clone(), spans, reply, log);
+        let mut state = State::of_job(&self.bundle, &self.job, &self.renderer, self.batch_size, Config::default(), log);
         state.verbose = false;
-        state.weight_per_hit = self.renderer.most_weight_per_hit();
         state
     }
 
-    /// Batch `batch`'s result as worker `worker` sends it (`relight_worker::client::chunks`).
+    /// Batch `batch`'s result as worker `worker` sends it (`relight_proto::convert::chunks`).
     pub fn chunks(&self, worker: u64, batch: u64) -> Vec<ResultChunk> {
-        relight_worker::client::chunks(worker, batch, &self.results[batch as usize])
+        convert::chunks(worker, batch, &self.results[batch as usize])
     }
 
-    /// Batch `batch`'s digest as the coordinator computes it on receipt (`receive.rs`), through
-    /// a state where `worker` leased it.
+    /// Batch `batch`'s digest as the coordinator computes it on receipt (`convert::Assembly`).
     pub fn digest(&self, batch: u64) -> [u8; 32] {
-        let state = self.state();
-        let worker = {
-            let mut scheduler = state.scheduler.lock().expect("scheduler lock");
-            let worker = scheduler.register(0).expect("room for a worker");
-            let mut granted = Vec::new();
-            while !granted.contains(&batch) {
-                let grant = scheduler.lease(worker, 4, &[], 0).expect("a lease");
-                assert!(!grant.batches.is_empty(), "batch {batch} is never leased");
-                granted.extend(grant.batches);
-            }
-            worker
-        };
-        let chunks = self.chunks(worker, batch);
-        let mut incoming = Incoming::start(&state, &chunks[0]).expect("a leased batch");
+        let chunks = self.chunks(1, batch);
+        let (frame_offset, frames) = self.renderer.frame_span(&self.plan[batch as usize]);
+        let shape = Shape { patches: self.renderer.rows(), frame_offset, frames };
+        let mut assembly = Assembly::start(&chunks[0], shape, Vec::new).expect("the batch's shape");
         for chunk in &chunks {
-            incoming.add(chunk).expect("the worker's own chunks");
+            assembly.add(chunk).expect("the worker's own chunks");
         }
-        incoming.finish(&state).expect("a whole result").digest
+        assembly.finish(drop).expect("a whole result").digest
     }
 }

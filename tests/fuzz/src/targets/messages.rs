@@ -81,7 +81,6 @@ fn register_request(name: &str) -> RegisterRequest {
         engine_version: relight_engine::ENGINE_VERSION.to_string(),
         name: name.to_string(),
         threads: 2,
-        capabilities: vec!["reuse".into(), "classical".into()],
     }
 }
 
