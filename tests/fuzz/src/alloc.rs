@@ -1,11 +1,13 @@
-//! A counting global allocator: the bytes live now, the most live since the last
-//! [`start_execution`], allocations counted, and a hard cap. An execution whose peak exceeds the
+//! A counting global allocator: the bytes live now, the most live on this thread since its
+//! last [`start_execution`] (per thread, so executions on parallel test threads do not see
+//! each other's bytes), allocations counted, and a hard cap on the whole process. An execution whose peak exceeds the
 //! fuzzer's stated limit is a finding ([`crate::driver`]); a single request that would take the
 //! live total past [`HARD_CAP`] is refused (null: the process aborts through
 //! `handle_alloc_error`, and the abort handler of [`crate::guard`] saves the input first), so an
 //! input that asks for a terabyte is caught, not given the machine.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Live bytes past which any allocation is refused: far above every target's limit, far below
@@ -15,10 +17,23 @@ pub const HARD_CAP: usize = 2 << 30;
 pub struct Counting;
 
 static LIVE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
 static COUNT: AtomicUsize = AtomicUsize::new(0);
-/// Live bytes when the execution started (setup's own memory is not the input's).
-static BASE: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    /// Bytes this thread allocated less those it freed, and the most since the execution
+    /// started (const-initialised cells: no destructor, usable inside the allocator).
+    static THREAD_LIVE: Cell<isize> = const { Cell::new(0) };
+    static THREAD_PEAK: Cell<isize> = const { Cell::new(0) };
+    /// This thread's live bytes when the execution started (setup's memory is not the input's).
+    static THREAD_BASE: Cell<isize> = const { Cell::new(0) };
+}
+
+fn on_thread(change: isize) {
+    let _ = THREAD_LIVE.try_with(|live| {
+        live.set(live.get() + change);
+        let _ = THREAD_PEAK.try_with(|peak| peak.set(peak.get().max(live.get())));
+    });
+}
 
 fn grow(size: usize) -> bool {
     let live = LIVE.fetch_add(size, Ordering::Relaxed) + size;
@@ -26,9 +41,14 @@ fn grow(size: usize) -> bool {
         LIVE.fetch_sub(size, Ordering::Relaxed);
         return false;
     }
-    PEAK.fetch_max(live, Ordering::Relaxed);
+    on_thread(size as isize);
     COUNT.fetch_add(1, Ordering::Relaxed);
     true
+}
+
+fn shrink(size: usize) {
+    LIVE.fetch_sub(size, Ordering::Relaxed);
+    on_thread(-(size as isize));
 }
 
 // SAFETY: every call goes to the system allocator with the caller's layout; the counters are
@@ -38,27 +58,19 @@ unsafe impl GlobalAlloc for Counting {
         if !grow(layout.size()) {
             return std::ptr::null_mut();
         }
-        let p = System.alloc(layout);
-        if p.is_null() {
-            LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
-        }
-        p
+        checked(System.alloc(layout), layout.size())
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         if !grow(layout.size()) {
             return std::ptr::null_mut();
         }
-        let p = System.alloc_zeroed(layout);
-        if p.is_null() {
-            LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
-        }
-        p
+        checked(System.alloc_zeroed(layout), layout.size())
     }
 
     unsafe fn dealloc(&self, p: *mut u8, layout: Layout) {
         System.dealloc(p, layout);
-        LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
+        shrink(layout.size());
     }
 
     unsafe fn realloc(&self, p: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
@@ -69,25 +81,33 @@ unsafe impl GlobalAlloc for Counting {
         let q = System.realloc(p, layout, new_size);
         if q.is_null() {
             if new_size > old {
-                LIVE.fetch_sub(new_size - old, Ordering::Relaxed);
+                shrink(new_size - old);
             }
         } else if new_size < old {
-            LIVE.fetch_sub(old - new_size, Ordering::Relaxed);
+            shrink(old - new_size);
         }
         q
     }
 }
 
-/// Starts measuring one execution: its peak is counted from the bytes live now.
-pub fn start_execution() {
-    let live = LIVE.load(Ordering::Relaxed);
-    BASE.store(live, Ordering::Relaxed);
-    PEAK.store(live, Ordering::Relaxed);
+/// A system allocation's result: counted back out if it failed.
+fn checked(p: *mut u8, size: usize) -> *mut u8 {
+    if p.is_null() {
+        shrink(size);
+    }
+    p
 }
 
-/// The most bytes the execution had live beyond those live when it started.
+/// Starts measuring one execution on this thread: its peak is counted from the bytes live now.
+pub fn start_execution() {
+    let live = THREAD_LIVE.with(Cell::get);
+    THREAD_BASE.with(|base| base.set(live));
+    THREAD_PEAK.with(|peak| peak.set(live));
+}
+
+/// The most bytes this thread's execution had live beyond those live when it started.
 pub fn execution_peak() -> usize {
-    PEAK.load(Ordering::Relaxed).saturating_sub(BASE.load(Ordering::Relaxed))
+    (THREAD_PEAK.with(Cell::get) - THREAD_BASE.with(Cell::get)).max(0) as usize
 }
 
 /// Allocations since the process started.
