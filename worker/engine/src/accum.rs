@@ -222,7 +222,13 @@ impl Partial {
 
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
     pub fn units(&self, patch: usize, frame: usize, channel: usize) -> f64 {
-        self.values[self.slot(patch, frame) + channel] as f64 / SCALE
+        Self::units_of(self.values[self.slot(patch, frame) + channel])
+    }
+
+    /// A fixed-point sum in units of `Phi_ref / N`.
+    #[inline(always)]
+    pub fn units_of(value: u64) -> f64 {
+        value as f64 / SCALE
     }
 }
 

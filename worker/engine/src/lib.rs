@@ -18,7 +18,9 @@
 //! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`; its `mixture.rs`: the
 //!   reuse weights (4), (5), the densities of all positions four at a time.
-//! - [`render`]: the in-process render: the path ids planned into batches, traced on a pool, summed.
+//! - [`render`]: the in-process render: the path ids planned into batches, traced on a pool, summed
+//!   whole or streamed frame by frame; [`plan`]: the default batch size from a pilot's timing;
+//!   [`rolling`]: the sum of the frames not yet final (`RollingSum`); [`memory`]: what a run may take.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
 //!
 //! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);
@@ -30,11 +32,14 @@ pub mod bvh;
 pub mod error;
 pub mod job;
 pub mod light;
+pub mod memory;
 pub mod obj;
 pub mod pages;
+pub mod plan;
 pub mod reference;
 pub mod render;
 pub mod rng;
+pub mod rolling;
 pub mod sampling;
 pub mod scene;
 pub mod simd;

@@ -25,6 +25,7 @@ use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Job, Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind, StreamPrefix};
+use crate::rolling::FinalFrames;
 use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
 use crate::slabs::FrameSlabs;
@@ -531,7 +532,30 @@ impl Renderer {
         self.frame_major(partial, frames, |rho, h| (rho as f64 * h) as f32)
     }
 
-    /// `value(rho_i[c], H[k][i][c])` for the frames `frames`, frame-major `[k][i][c]`.
+    /// [`Renderer::radiosity_frames`] of frames taken from a [`crate::rolling::RollingSum`] once final: the same
+    /// values, bit for bit, whichever layout held them.
+    pub fn radiosity_final(&self, finals: &FinalFrames, frames: Range<usize>) -> Vec<f32> {
+        let held = finals.range();
+        assert!(held.start <= frames.start && frames.end <= held.end, "frames {frames:?} are not among {held:?}");
+        if let Some(whole) = finals.whole() {
+            return self.radiosity_frames(whole, frames);
+        }
+        let unit = self.phi_ref / self.settings.paths as f64;
+        let mut out = Vec::with_capacity(frames.len() * self.patches() * 3);
+        for k in frames {
+            let slab = finals.slab(k).expect("a held frame has its slab");
+            for (i, patch) in self.scene.patches.iter().enumerate() {
+                for c in 0..3 {
+                    let h = Partial::units_of(slab[i * 3 + c]) * unit / patch.area;
+                    out.push((patch.reflectance[c] as f64 * h) as f32);
+                }
+            }
+        }
+        out
+    }
+
+    /// `value(rho_i[c], H[k][i][c])` for the frames `frames`, frame-major `[k][i][c]` (step 5:
+    /// `H = units * (Phi_ref / N) / A_i`).
     fn frame_major<T: Copy + Default>(
         &self,
         partial: &Partial,

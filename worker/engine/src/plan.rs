@@ -1,0 +1,373 @@
+//! Plans that fit the farm: how many path ids a batch gets by default, from what a pilot measured.
+//!
+//! A batch's result is `patches x span x 3` values whatever its length, so its cost to whoever
+//! sums it is fixed while its trace time grows with its paths. The default batch size:
+//! - takes about a target time: [`TARGET_THREAD_SECONDS`] of one worker thread in a cluster (the
+//!   pilot's seconds per path measure it), so a long job keeps any number of worker threads busy,
+//!   and at most a [`MIN_BATCHES`]-th of the job, so a short one still spreads over a farm;
+//! - is at least what keeps the summer's cost per result (values x measured seconds per value)
+//!   under [`MAX_OVERHEAD`] of the trace time it represents;
+//! - is at most what keeps a batch's span within [`BATCH_BYTES`] of accumulators (worker and
+//!   coordinator memory), but never below two positions plus the window;
+//! - is a whole number of positions when it spans more than one (batches then never straddle a
+//!   position, and their spans stay least).
+//!
+//! Where the bounds disagree, memory wins (the span), then the overhead, then the target. The
+//! result never depends on the batch size, so neither the pilot's timing nor these choices can
+//! change a bit; a checkpoint keeps the size chosen, and `--resume` reuses it.
+
+use crate::accum::Partial;
+use crate::error::InputError;
+use crate::job::Method;
+use crate::memory::Memory;
+use crate::rolling::RollingSum;
+use crate::trace::{Renderer, Scratch};
+use serde::Serialize;
+use std::time::Instant;
+
+/// Seconds of one worker thread a cluster batch should take.
+pub const TARGET_THREAD_SECONDS: f64 = 20.0;
+/// Wall seconds an in-process batch should take on all its threads.
+pub const IN_PROCESS_SECONDS: f64 = 1.0;
+/// A short job is still cut into at least this many batches (where the overhead bound allows).
+pub const MIN_BATCHES: u64 = 64;
+/// Most of a batch's trace time its result may cost whoever sums it.
+pub const MAX_OVERHEAD: f64 = 0.01;
+/// Most bytes of accumulators a batch's span should take (one thread's partial sums, one result).
+pub const BATCH_BYTES: u64 = 32 << 20;
+/// Most batches a plan has (the scheduler keeps a state per batch).
+pub const MAX_BATCHES: u64 = 1 << 20;
+/// Wall seconds the pilot traces for, at most, and the share of the job it may take.
+const PILOT_SECONDS: f64 = 0.25;
+const PILOT_SHARE: f64 = 0.01;
+/// Positions the pilot samples.
+const PILOT_POSITIONS: usize = 4;
+/// Bytes of one accumulator: three channels of `u64`.
+const ACCUMULATOR_BYTES: u64 = 24;
+
+/// What the pilot measured: one thread's seconds per path, on a deterministic sample (paths
+/// `0, 1, ...` of a few positions spread over the animation), and the accumulators they filled.
+pub struct Pilot {
+    pub path_seconds: f64,
+    pub paths: u64,
+    /// The last sampled position's partial (a batch of one position's span).
+    pub sample: Partial,
+}
+
+/// The plan chosen and why, as `run.json` records it.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PlanReport {
+    pub batch_size: u64,
+    pub batches: u64,
+    /// Which bound set the size: `given`, `resumed`, `target time`, `job spread`, `overhead`,
+    /// `threads busy`, `span cap`, `batch count cap`, `one batch`.
+    pub bound: &'static str,
+    /// Most frames a batch's result covers.
+    pub max_span: usize,
+    /// The pilot's seconds per path on one thread, and the summer's measured seconds per value.
+    pub pilot_path_seconds: f64,
+    pub value_seconds: f64,
+    pub target_thread_seconds: f64,
+}
+
+/// Times paths of a few positions spread over the animation on this thread (the timing never
+/// reaches a result).
+pub fn pilot(renderer: &Renderer) -> Pilot {
+    let (n, paths) = (renderer.frames(), renderer.settings.paths);
+    let positions = n.min(PILOT_POSITIONS);
+    let budget = PILOT_SECONDS;
+    let most = ((renderer.total_paths() as f64 * PILOT_SHARE) as u64).max(16);
+    let (mut seconds, mut traced) = (0.0, 0u64);
+    let mut sample = None;
+    for m in 0..positions {
+        let j = ((2 * m + 1) * n / (2 * positions)) as u64;
+        let ids = j * paths..(j + 1) * paths;
+        let (offset, frames) = renderer.frame_span(&ids);
+        let mut sums = Partial::zeroed_span(renderer.patches(), offset, frames);
+        let mut scratch = Scratch::default();
+        let share = budget / positions as f64;
+        let start = Instant::now();
+        for id in ids.take((most / positions as u64).max(1) as usize) {
+            renderer.trace_path(id, &mut sums, &mut scratch);
+            traced += 1;
+            if start.elapsed().as_secs_f64() >= share {
+                break;
+            }
+        }
+        seconds += start.elapsed().as_secs_f64();
+        sample = Some(sums);
+    }
+    Pilot { path_seconds: seconds / traced.max(1) as f64, paths: traced, sample: sample.expect("a job has a frame") }
+}
+
+/// Seconds per value this process spends on a result it sums in-process: zeroing a partial,
+/// merging it into another, and into a rolling sum (measured on `sample`).
+pub fn merge_value_seconds(sample: &Partial) -> f64 {
+    let (patches, offset, frames) = (sample.patches, sample.frame_offset, sample.frames);
+    let start = Instant::now();
+    let mut copy = Partial::zeroed_span(patches, offset, frames);
+    copy.merge(sample);
+    // One frame more than the span, so the rolling sum keeps slabs (as a streaming job does).
+    let mut rolling = RollingSum::new(patches, offset + frames + 1, vec![(offset, frames)]);
+    rolling.merge(0, copy);
+    start.elapsed().as_secs_f64() / sample.values.len().max(1) as f64
+}
+
+/// Frames batch `b` of a windowed or classical job reaches on each side of its positions; `None`
+/// for full reuse (every frame).
+fn reach(renderer: &Renderer) -> Option<usize> {
+    let n = renderer.frames();
+    match renderer.settings.method {
+        Method::Classical => Some(0),
+        Method::Reuse => renderer.settings.window.map(|w| w as usize).filter(|&w| 2 * w + 1 < n),
+    }
+}
+
+/// The most frames a batch of `size` ids can reach (its partial's span, [`Renderer::frame_span`]):
+/// the positions it can touch (a whole number where `size` is a multiple of `N`, one where it
+/// divides `N`, else up to two more than whole) widened by the reach.
+pub fn span_for(renderer: &Renderer, size: u64) -> usize {
+    let (n, paths) = (renderer.frames() as u64, renderer.settings.paths);
+    let Some(reach) = reach(renderer) else { return n as usize };
+    let positions = if size % paths == 0 {
+        size / paths
+    } else if paths % size == 0 {
+        1
+    } else {
+        size / paths + 2
+    };
+    (positions + 2 * reach as u64).min(n) as usize
+}
+
+/// The most frames a batch's span may cover: [`BATCH_BYTES`] of accumulators, but at least two
+/// positions and their reach (fewer would multiply the values per frame sent and merged).
+pub fn max_span(renderer: &Renderer) -> usize {
+    let n = renderer.frames();
+    let Some(reach) = reach(renderer) else { return n };
+    let frame_bytes = renderer.patches() as u64 * ACCUMULATOR_BYTES;
+    ((BATCH_BYTES / frame_bytes.max(1)) as usize).max(2 + 2 * reach).min(n)
+}
+
+/// What a default batch size is chosen for.
+pub struct Target {
+    /// Seconds of one thread a batch should take.
+    pub thread_seconds: f64,
+    /// Seconds of one thread the summer spends per value of a batch's result.
+    pub value_seconds: f64,
+    /// Batches the job should at least be cut into.
+    pub min_batches: u64,
+    /// Paths a batch should at least have.
+    pub min_paths: u64,
+}
+
+/// A cluster batch: about [`TARGET_THREAD_SECONDS`], the coordinator's cost per result
+/// (`value_seconds` per value, measured on its own result path) under [`MAX_OVERHEAD`].
+pub fn cluster_batch_size(renderer: &Renderer, pilot: &Pilot, value_seconds: f64) -> PlanReport {
+    let target = Target {
+        thread_seconds: TARGET_THREAD_SECONDS,
+        value_seconds,
+        min_batches: MIN_BATCHES,
+        min_paths: crate::trace::CHUNK,
+    };
+    batch_size(renderer, pilot.path_seconds, &target)
+}
+
+/// An in-process batch: about [`IN_PROCESS_SECONDS`] on `threads` threads, at least 16 chunks per
+/// thread (so none idles at a batch's end for long), and its fixed cost (every thread's partial
+/// zeroed and merged, `value_seconds` per value each) under [`MAX_OVERHEAD`]. Full reuse holds every
+/// frame anyway: one batch, as before streaming.
+pub fn in_process_batch_size(renderer: &Renderer, threads: usize, pilot: &Pilot, value_seconds: f64) -> PlanReport {
+    if reach(renderer).is_none() {
+        let total = renderer.total_paths().max(1);
+        return PlanReport {
+            batch_size: total,
+            batches: 1,
+            bound: "one batch",
+            max_span: renderer.frames(),
+            ..Default::default()
+        };
+    }
+    let threads = threads.max(1) as u64;
+    let target = Target {
+        thread_seconds: IN_PROCESS_SECONDS * threads as f64,
+        value_seconds: value_seconds * threads as f64,
+        min_batches: 1,
+        min_paths: 16 * threads * crate::trace::CHUNK,
+    };
+    batch_size(renderer, pilot.path_seconds, &target)
+}
+
+/// The batch size for `target`, given one thread's seconds per path (module docs: the bounds
+/// and their order).
+pub fn batch_size(renderer: &Renderer, path_seconds: f64, target: &Target) -> PlanReport {
+    let (total, paths) = (renderer.total_paths().max(1), renderer.settings.paths);
+    let path_seconds = path_seconds.max(1e-12);
+    let base = (target.thread_seconds / path_seconds).max(1.0) as u64;
+    let spread = total.div_ceil(target.min_batches.max(1));
+    let (mut size, mut bound) = if base <= spread { (base, "target time") } else { (spread, "job spread") };
+    let least = least_for_overhead(renderer, path_seconds, target.value_seconds);
+    if size < least {
+        (size, bound) = (least, "overhead");
+    }
+    if size < target.min_paths {
+        (size, bound) = (target.min_paths, "threads busy");
+    }
+    let span = max_span(renderer);
+    let most = largest_within_span(renderer, span);
+    if size > most {
+        (size, bound) = (most, "span cap");
+    }
+    if size < total.div_ceil(MAX_BATCHES) {
+        (size, bound) = (total.div_ceil(MAX_BATCHES), "batch count cap");
+    }
+    if size >= paths {
+        size = size / paths * paths;
+    }
+    let size = size.clamp(1, total);
+    PlanReport {
+        batch_size: size,
+        batches: total.div_ceil(size),
+        bound,
+        max_span: span_for(renderer, size),
+        pilot_path_seconds: path_seconds,
+        value_seconds: target.value_seconds,
+        target_thread_seconds: target.thread_seconds,
+    }
+}
+
+/// The least batch size whose result costs at most [`MAX_OVERHEAD`] of its trace time:
+/// `3 patches span(size) value_seconds <= MAX_OVERHEAD size path_seconds`. The span grows with
+/// the size, so the least size is a fixed point, found by iterating from one path; where the cost
+/// of a frame's values exceeds the trace of a position's paths no size meets it: the whole job.
+fn least_for_overhead(renderer: &Renderer, path_seconds: f64, value_seconds: f64) -> u64 {
+    let total = renderer.total_paths().max(1);
+    let per_span_frame = 3.0 * renderer.patches() as f64 * value_seconds / (MAX_OVERHEAD * path_seconds);
+    let mut size = 1u64;
+    for _ in 0..64 {
+        let needed = (per_span_frame * span_for(renderer, size) as f64).ceil();
+        if needed <= size as f64 {
+            return size;
+        }
+        if needed >= total as f64 {
+            return total;
+        }
+        size = needed as u64;
+    }
+    total
+}
+
+/// The largest batch size whose span is within `span` frames: whole positions up to the span
+/// less the reach (full reuse: any size).
+fn largest_within_span(renderer: &Renderer, span: usize) -> u64 {
+    let total = renderer.total_paths().max(1);
+    match reach(renderer) {
+        None => total,
+        Some(reach) => {
+            ((span.saturating_sub(2 * reach)).max(1) as u64).saturating_mul(renderer.settings.paths).min(total)
+        }
+    }
+}
+
+/// Full reuse holds every frame's sum at once, `copies` times (each thread's partial sums, the sum,
+/// results received): before such a job starts, the one line saying it will not fit and the fix.
+pub fn check_full_sum(
+    renderer: &Renderer,
+    job: &std::path::Path,
+    copies: u64,
+    memory: Memory,
+) -> Result<(), InputError> {
+    if reach(renderer).is_some() {
+        return Ok(());
+    }
+    let (n, patches) = (renderer.frames() as u128, renderer.patches() as u128);
+    let bytes = copies as u128 * n * patches * ACCUMULATOR_BYTES as u128;
+    if bytes <= memory.bytes as u128 {
+        return Ok(());
+    }
+    Err(InputError::key(
+        job,
+        "reuse_window",
+        format!(
+            "full reuse holds every frame's sum at once: {copies} x {n} frames x {patches} patches x 24 bytes = {}, \
+             more than the {} {}: use reuse_window = 4 (frames then stream out as they are final)",
+            crate::memory::human(bytes),
+            crate::memory::human(memory.bytes as u128),
+            memory.source
+        ),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::job::Method;
+    use crate::Bundle;
+
+    fn renderer(method: Method, window: Option<u32>, frames: usize, paths: u64) -> Renderer {
+        let bundle = Bundle::embedded();
+        let mut job = bundle.job().unwrap();
+        let pose = job.light.poses[0].clone();
+        let centres = (0..frames).map(|_| job.light.exact_centres[0]).collect();
+        job.light = crate::light::Light::with_exact_centres(vec![pose; frames], centres);
+        let settings = crate::Settings { method, paths, window, ..job.settings() };
+        Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings)
+    }
+
+    /// The spans the closed form gives are at least every batch's real one, and equal for some.
+    #[test]
+    fn span_for_bounds_every_batch_span() {
+        for (method, window) in [(Method::Classical, None), (Method::Reuse, Some(2)), (Method::Reuse, None)] {
+            let r = renderer(method, window, 20, 100);
+            for size in [1, 7, 50, 100, 130, 250, 300, 2000] {
+                let spans = crate::render::plan(r.total_paths(), size).iter().map(|b| r.frame_span(b).1).max();
+                let bound = span_for(&r, size);
+                assert!(spans.unwrap() <= bound, "{method:?} {window:?} size {size}: {spans:?} > {bound}");
+                assert!(spans.unwrap() + 1 >= bound || size % 100 == 0, "{method:?} size {size}: a loose bound");
+            }
+        }
+    }
+
+    /// The bounds in their order: a cheap-to-merge, slow-to-trace job gets the target time; a
+    /// job whose results cost more than 1 % of any batch gets the span cap (memory first); full
+    /// reuse in-process is one batch.
+    #[test]
+    fn sizes_follow_the_bounds() {
+        let r = renderer(Method::Reuse, Some(2), 2000, 10_000);
+        let target = Target { thread_seconds: 20.0, value_seconds: 1e-12, min_batches: 64, min_paths: 128 };
+        let plan = batch_size(&r, 1e-4, &target);
+        assert_eq!((plan.bound, plan.batch_size), ("target time", 200_000));
+        assert_eq!(plan.max_span, 20 + 4);
+        let costly = Target { value_seconds: 1e-3, ..target };
+        let plan = batch_size(&r, 1e-6, &costly);
+        assert_eq!(plan.bound, "span cap");
+        assert!(plan.max_span <= max_span(&r) && plan.batches > 1, "{plan:?}");
+        let pricey = Target { value_seconds: 1e-9, ..target };
+        let plan = batch_size(&r, 1e-6, &pricey);
+        let values = 3.0 * r.patches() as f64 * plan.max_span as f64;
+        assert!(values * 1e-9 <= MAX_OVERHEAD * plan.batch_size as f64 * 1e-6 * 1.0001, "{plan:?}");
+        let full = renderer(Method::Reuse, None, 40, 100);
+        let pilot = Pilot { path_seconds: 1e-6, paths: 1, sample: Partial::zeroed(1, 1) };
+        assert_eq!(in_process_batch_size(&full, 2, &pilot, 1e-9).batches, 1);
+    }
+
+    #[test]
+    fn the_pilot_times_real_paths() {
+        let r = renderer(Method::Reuse, Some(1), 10, 300);
+        let pilot = pilot(&r);
+        assert!(pilot.paths >= 4 && pilot.path_seconds > 0.0);
+        assert!(pilot.sample.stats.hits > 0 && merge_value_seconds(&pilot.sample) > 0.0);
+    }
+
+    #[test]
+    fn a_full_sum_too_big_is_refused_in_one_line() {
+        let r = renderer(Method::Reuse, None, 40, 100);
+        let tiny = Memory { bytes: 1 << 20, source: "RELIGHT_MEMORY_LIMIT" };
+        let e = check_full_sum(&r, std::path::Path::new("job.toml"), 3, tiny).unwrap_err().to_string();
+        assert!(
+            e.starts_with("job.toml: key `reuse_window`: full reuse holds every frame's sum at once: 3 x 40 frames"),
+            "{e}"
+        );
+        assert!(e.contains("use reuse_window = 4") && !e.contains('\n'), "{e}");
+        assert!(check_full_sum(&renderer(Method::Reuse, Some(3), 40, 100), "j".as_ref(), 3, tiny).is_ok());
+    }
+}

@@ -1,0 +1,488 @@
+//! The rolling sum: the exact accumulators of the frames not yet final, and nothing else.
+//!
+//! Batches are ranges of path ids, and ids ascend with positions (`g = j N + p`), so a plan is
+//! in frame order: batch `b` reaches the frames `spans[b] = (first, count)` ([`Renderer::frame_span`]),
+//! and `first` never decreases with `b`. Frame `k` is final once every batch whose span covers it
+//! is merged; since spans ascend, the frames before `spans[b].0` of the lowest unmerged batch `b`
+//! are final. Those are taken out ([`RollingSum::take_final_frames`]), written and freed, so the
+//! sum holds patches x (frames not yet final, up to the last merged batch's end) and its memory does
+//! not grow with the animation.
+//!
+//! Two layouts (docs/cluster-benchmark.md has their measured merge costs):
+//! - frame-major slabs, one `patches x 3` array per held frame, for classical and windowed reuse:
+//!   merging a patch-major batch result scatters each patch's run over the span's slabs (a few
+//!   sequential streams), and a final frame leaves the sum as its slab, with no copy;
+//! - one patch-major [`Partial`] over every frame where some batch reaches every frame (full reuse,
+//!   or a single batch): no frame is final before the last batch, so this is the whole sum, merged
+//!   as contiguous runs, and the first full result becomes it without a copy.
+//!
+//! Integer addition: the merge order never changes a bit.
+
+use crate::accum::{add_values, Partial, TraceStats};
+use std::collections::VecDeque;
+use std::ops::Range;
+
+/// The sum of the merged batches over the frames not yet taken.
+#[derive(Debug)]
+pub struct RollingSum {
+    patches: usize,
+    frames: usize,
+    /// Per batch, the frames it reaches `(first, count)`, `first` non-decreasing.
+    spans: Vec<(usize, usize)>,
+    merged: Vec<bool>,
+    /// The lowest batch id not merged (`spans.len()` once all are).
+    first_unmerged: usize,
+    /// Frames before this one were taken out.
+    first_held: usize,
+    store: Store,
+    stats: TraceStats,
+    overflowed: bool,
+}
+
+#[derive(Debug)]
+enum Store {
+    /// `slabs[i]` is frame `first_held + i`, `values[patch * 3 + channel]`.
+    Slabs(VecDeque<Vec<u64>>),
+    /// Every frame, patch-major; `None` until the first merge and after the take.
+    Whole(Option<Partial>),
+}
+
+/// Frames taken out of the sum once final, in frame order: `first .. first + len`.
+#[derive(Debug)]
+pub struct FinalFrames {
+    first: usize,
+    frames: Frames,
+}
+
+#[derive(Debug)]
+enum Frames {
+    Slabs(Vec<Vec<u64>>),
+    Whole(Partial),
+}
+
+impl FinalFrames {
+    /// The frames held, in order.
+    pub fn range(&self) -> Range<usize> {
+        let len = match &self.frames {
+            Frames::Slabs(slabs) => slabs.len(),
+            Frames::Whole(partial) => partial.frames,
+        };
+        self.first..self.first + len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.range().is_empty()
+    }
+
+    /// Frame `frame`'s accumulators, `[patch * 3 + channel]`, where frames are stored
+    /// frame-major (classical, windowed reuse).
+    pub fn slab(&self, frame: usize) -> Option<&[u64]> {
+        match &self.frames {
+            Frames::Slabs(slabs) => frame.checked_sub(self.first).and_then(|i| slabs.get(i)).map(Vec::as_slice),
+            Frames::Whole(_) => None,
+        }
+    }
+
+    /// The whole sum, where every frame was held at once (full reuse).
+    pub fn whole(&self) -> Option<&Partial> {
+        match &self.frames {
+            Frames::Whole(partial) => Some(partial),
+            Frames::Slabs(_) => None,
+        }
+    }
+}
+
+/// What a checkpoint stores of a rolling sum besides the done batches.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Held {
+    /// Frames before this one are final and were written.
+    pub first_held: usize,
+    /// Frames held from `first_held` on.
+    pub frames: usize,
+    /// Whether the values are the whole sum, patch-major (else frame-major slabs).
+    pub whole: bool,
+    pub stats: TraceStats,
+    /// In storage order: frame after frame (slabs) or patch-major over every frame (whole).
+    pub values: Vec<u64>,
+}
+
+impl RollingSum {
+    /// An empty sum of `patches` x `frames` for the batches whose spans are `spans`.
+    pub fn new(patches: usize, frames: usize, spans: Vec<(usize, usize)>) -> RollingSum {
+        assert!(frames > 0, "a job has at least one frame");
+        assert!(
+            spans.windows(2).all(|w| w[0].0 <= w[1].0) && spans.iter().all(|&(first, count)| first + count <= frames),
+            "batch spans ascend and lie within the frames"
+        );
+        let whole = spans.iter().any(|&(first, count)| first == 0 && count == frames);
+        let store = if whole { Store::Whole(None) } else { Store::Slabs(VecDeque::new()) };
+        let merged = vec![false; spans.len()];
+        RollingSum {
+            patches,
+            frames,
+            spans,
+            merged,
+            first_unmerged: 0,
+            first_held: 0,
+            store,
+            stats: TraceStats::default(),
+            overflowed: false,
+        }
+    }
+
+    pub fn patches(&self) -> usize {
+        self.patches
+    }
+
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Counters of every merged batch (also of those whose frames were taken).
+    pub fn stats(&self) -> TraceStats {
+        self.stats
+    }
+
+    /// Whether any merge overflowed an accumulator (the sum must not be used).
+    pub fn overflowed(&self) -> bool {
+        self.overflowed
+    }
+
+    /// Whether every batch is merged.
+    pub fn is_complete(&self) -> bool {
+        self.first_unmerged == self.spans.len()
+    }
+
+    /// Frames before this one were taken out (and so are final).
+    pub fn first_held(&self) -> usize {
+        self.first_held
+    }
+
+    /// Frames held now, from [`RollingSum::first_held`] on.
+    pub fn held_frames(&self) -> usize {
+        match &self.store {
+            Store::Slabs(slabs) => slabs.len(),
+            Store::Whole(sum) => sum.as_ref().map_or(0, |s| s.frames),
+        }
+    }
+
+    /// Frames final so far (taken or not): those before the lowest unmerged batch's span.
+    pub fn final_frames(&self) -> usize {
+        self.spans.get(self.first_unmerged).map_or(self.frames, |&(first, _)| first)
+    }
+
+    /// Whether adding batch `batch`'s `partial` would overflow an accumulator (checked before
+    /// merging results from the network).
+    pub fn would_overflow(&self, partial: &Partial) -> bool {
+        match &self.store {
+            Store::Whole(Some(sum)) => sum.would_overflow(partial),
+            Store::Whole(None) => false,
+            Store::Slabs(slabs) => self.scattered(partial).any(|(frame, patch, theirs)| {
+                let Some(slab) = frame.checked_sub(self.first_held).and_then(|i| slabs.get(i)) else { return false };
+                slab[patch * 3..patch * 3 + 3].iter().zip(theirs).any(|(a, b)| a.checked_add(*b).is_none())
+            }),
+        }
+    }
+
+    /// Adds batch `batch`'s result, which covers exactly its span; each batch at most once.
+    pub fn merge(&mut self, batch: usize, mut partial: Partial) {
+        let (first, count) = self.spans[batch];
+        assert!(!self.merged[batch], "batch {batch} merged twice");
+        assert_eq!(
+            (partial.patches, partial.frame_offset, partial.frames),
+            (self.patches, first, count),
+            "batch {batch}'s result does not cover its span"
+        );
+        assert!(first >= self.first_held, "batch {batch} reaches frames already taken");
+        self.stats.add(&partial.stats);
+        self.overflowed |= partial.overflowed;
+        match &mut self.store {
+            Store::Whole(sum @ None) if partial.is_full(self.frames) => {
+                partial.stats = TraceStats::default();
+                *sum = Some(partial);
+            }
+            Store::Whole(sum) => {
+                // The counters are this sum's own (`stats`); the whole partial's are not read.
+                let sum = sum.get_or_insert_with(|| Partial::zeroed(self.patches, self.frames));
+                sum.merge(&partial);
+                self.overflowed |= sum.overflowed;
+            }
+            Store::Slabs(slabs) => {
+                let end = first + count - self.first_held;
+                while slabs.len() < end {
+                    slabs.push_back(crate::pages::zeroed_u64s(self.patches * 3));
+                }
+                self.overflowed |= scatter(slabs, first - self.first_held, &partial);
+            }
+        }
+        self.merged[batch] = true;
+        while self.merged.get(self.first_unmerged) == Some(&true) {
+            self.first_unmerged += 1;
+        }
+    }
+
+    /// For each patch of `partial` and each frame of its span: (frame, patch, its three values).
+    fn scattered<'a>(&self, partial: &'a Partial) -> impl Iterator<Item = (usize, usize, &'a [u64])> + 'a {
+        let (offset, frames) = (partial.frame_offset, partial.frames);
+        (0..partial.patches).flat_map(move |patch| {
+            (0..frames).map(move |f| {
+                let at = (patch * frames + f) * 3;
+                (offset + f, patch, &partial.values[at..at + 3])
+            })
+        })
+    }
+
+    /// Takes the frames that became final since the last take, in frame order, and frees them.
+    pub fn take_final_frames(&mut self) -> FinalFrames {
+        let first = self.first_held;
+        let end = self.final_frames();
+        let frames = match &mut self.store {
+            Store::Slabs(slabs) => {
+                assert!(first + slabs.len() >= end, "frames {first}..{end} are final but not all held");
+                Frames::Slabs(slabs.drain(..end.saturating_sub(first)).collect())
+            }
+            Store::Whole(sum) if end == self.frames && first < end => {
+                Frames::Whole(sum.take().unwrap_or_else(|| Partial::zeroed(self.patches, self.frames)))
+            }
+            Store::Whole(_) => Frames::Slabs(Vec::new()),
+        };
+        let taken = FinalFrames { first, frames };
+        self.first_held = taken.range().end;
+        taken
+    }
+
+    /// What a checkpoint keeps: the held frames' accumulators, where they start, the counters.
+    pub fn held(&self) -> Held {
+        let (whole, values) = match &self.store {
+            Store::Slabs(slabs) => (false, slabs.iter().flatten().copied().collect()),
+            Store::Whole(sum) => (true, sum.as_ref().map_or_else(Vec::new, |s| s.values.clone())),
+        };
+        Held { first_held: self.first_held, frames: self.held_frames(), whole, stats: self.stats, values }
+    }
+
+    /// Streams the held values in storage order (as [`Held::values`]) without copying them.
+    pub fn for_each_held_chunk(&self, mut write: impl FnMut(&[u64]) -> std::io::Result<()>) -> std::io::Result<()> {
+        match &self.store {
+            Store::Slabs(slabs) => slabs.iter().try_for_each(|slab| write(slab)),
+            Store::Whole(sum) => sum.as_ref().map_or(Ok(()), |s| s.values.chunks(1 << 16).try_for_each(write)),
+        }
+    }
+
+    /// The layout [`Held::whole`] of this sum.
+    pub fn is_whole(&self) -> bool {
+        matches!(self.store, Store::Whole(_))
+    }
+
+    /// The sum a checkpoint held, with the batches `done` merged into it. Refuses what this plan
+    /// could not have produced (a checkpoint of another layout or span).
+    pub fn restore(
+        patches: usize,
+        frames: usize,
+        spans: Vec<(usize, usize)>,
+        done: &[usize],
+        held: Held,
+    ) -> Result<RollingSum, String> {
+        let mut sum = RollingSum::new(patches, frames, spans);
+        if held.whole != sum.is_whole() {
+            return Err("its sum has another layout than this plan's".into());
+        }
+        for &batch in done {
+            if batch >= sum.spans.len() || std::mem::replace(&mut sum.merged[batch], true) {
+                return Err(format!("done batch {batch} is out of range or repeated"));
+            }
+        }
+        while sum.merged.get(sum.first_unmerged) == Some(&true) {
+            sum.first_unmerged += 1;
+        }
+        let reached = done.iter().map(|&b| sum.spans[b].0 + sum.spans[b].1).max().unwrap_or(0).max(held.first_held);
+        let expected_frames = match held.whole {
+            true if done.is_empty() || held.first_held == frames => 0,
+            true => frames,
+            false => reached - held.first_held,
+        };
+        if held.first_held > sum.final_frames() || held.frames != expected_frames {
+            return Err(format!(
+                "it holds frames {}..{}, but its done batches make frames before {} final and reach frame {reached}",
+                held.first_held,
+                held.first_held + held.frames,
+                sum.final_frames()
+            ));
+        }
+        if held.values.len() != held.frames * patches * 3 {
+            return Err("its accumulators do not match their shape".into());
+        }
+        sum.first_held = held.first_held;
+        sum.stats = held.stats;
+        sum.store = if held.whole {
+            let values = held.values;
+            let partial = (!values.is_empty()).then(|| Partial {
+                patches,
+                frames,
+                frame_offset: 0,
+                values,
+                stats: TraceStats::default(),
+                overflowed: false,
+            });
+            Store::Whole(partial)
+        } else {
+            Store::Slabs(held.values.chunks(patches * 3).map(<[u64]>::to_vec).collect())
+        };
+        Ok(sum)
+    }
+}
+
+/// Adds `partial` (patch-major) into the frame-major `slabs`, its first frame at `slabs[at]`:
+/// patch by patch, each patch's run over the span scattered into the span's slabs (a stream per
+/// slab; measured faster than frame by frame). Returns whether any addition carried out.
+fn scatter(slabs: &mut VecDeque<Vec<u64>>, at: usize, partial: &Partial) -> bool {
+    let frames = partial.frames;
+    let (front, back) = slabs.as_mut_slices();
+    let mut span: Vec<&mut Vec<u64>> = front.iter_mut().chain(back.iter_mut()).skip(at).take(frames).collect();
+    assert_eq!(span.len(), frames, "the slabs of the span are held");
+    let mut carried = false;
+    for (patch, run) in partial.values.chunks_exact(frames * 3).enumerate() {
+        for (slab, theirs) in span.iter_mut().zip(run.chunks_exact(3)) {
+            carried |= add_values(&mut slab[patch * 3..patch * 3 + 3], theirs);
+        }
+    }
+    carried
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_core::{RngCore, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// A plan of `batches` batches over `frames` frames, each reaching `reach` frames either side
+    /// of `per_batch` positions, and a random partial per batch.
+    fn plan(frames: usize, per_batch: usize, reach: usize, patches: usize) -> (Vec<(usize, usize)>, Vec<Partial>) {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(frames as u64 * 31 + reach as u64);
+        let spans: Vec<(usize, usize)> = (0..frames.div_ceil(per_batch))
+            .map(|b| {
+                let (lo, hi) = (b * per_batch, ((b + 1) * per_batch).min(frames) - 1);
+                let (lo, hi) = (lo.saturating_sub(reach), (hi + reach).min(frames - 1));
+                (lo, hi + 1 - lo)
+            })
+            .collect();
+        let partials = spans
+            .iter()
+            .map(|&(first, count)| {
+                let mut p = Partial::zeroed_span(patches, first, count);
+                p.values.iter_mut().for_each(|v| *v = rng.next_u64() >> 8);
+                p.stats.paths = 1;
+                p
+            })
+            .collect();
+        (spans, partials)
+    }
+
+    /// The whole sum of the same partials, patch-major, and frame `k` of it as a slab.
+    fn whole(patches: usize, frames: usize, partials: &[Partial]) -> Partial {
+        let mut sum = Partial::zeroed(patches, frames);
+        partials.iter().for_each(|p| sum.merge(p));
+        sum
+    }
+
+    fn frame_of(sum: &Partial, k: usize) -> Vec<u64> {
+        (0..sum.patches).flat_map(|i| (0..3).map(move |c| sum.values[(i * sum.frames + k) * 3 + c])).collect()
+    }
+
+    /// In any merge order, frames come out in order, each once, as soon as every batch reaching
+    /// them is merged, equal to the whole sum's; the sum holds no more than the frames from the
+    /// first not final to the last merged batch's end.
+    #[test]
+    fn frames_leave_in_order_once_final_and_equal_the_whole_sum() {
+        for (frames, per_batch, reach) in [(40, 3, 2), (17, 1, 0), (25, 4, 4), (9, 2, 8), (12, 12, 0)] {
+            let patches = 5;
+            let (spans, partials) = plan(frames, per_batch, reach, patches);
+            let expected = whole(patches, frames, &partials);
+            let mut rng = Xoshiro256PlusPlus::seed_from_u64(frames as u64);
+            let mut order: Vec<usize> = (0..spans.len()).collect();
+            for i in (1..order.len()).rev() {
+                order.swap(i, rng.next_u32() as usize % (i + 1));
+            }
+            let mut sum = RollingSum::new(patches, frames, spans.clone());
+            let mut next = 0;
+            for &b in &order {
+                sum.merge(b, partials[b].clone());
+                let taken = sum.take_final_frames();
+                assert_eq!(taken.range().start, next, "frames leave in order");
+                for k in taken.range() {
+                    let got = match taken.whole() {
+                        Some(w) => frame_of(w, k),
+                        None => taken.slab(k).unwrap().to_vec(),
+                    };
+                    assert_eq!(got, frame_of(&expected, k), "frame {k}");
+                    assert!(spans.iter().zip(&sum.merged).all(|(&(f, c), &m)| m || !(f..f + c).contains(&k)));
+                }
+                next = taken.range().end;
+                assert_eq!(next, sum.final_frames(), "every final frame is taken");
+                let reached = order.iter().take_while(|&&x| x != b).chain([&b]).map(|&x| spans[x].0 + spans[x].1);
+                assert!(sum.is_whole() || sum.held_frames() <= reached.max().unwrap().saturating_sub(next));
+            }
+            assert_eq!(next, frames);
+            assert!(sum.is_complete() && !sum.overflowed());
+            assert_eq!(sum.stats().paths, spans.len() as u64);
+        }
+    }
+
+    /// A checkpoint's held part restores to a sum that finishes with the same frames.
+    #[test]
+    fn a_restored_sum_finishes_like_the_original() {
+        let (frames, patches) = (30, 4);
+        let (spans, partials) = plan(frames, 2, 3, patches);
+        let expected = whole(patches, frames, &partials);
+        let mut sum = RollingSum::new(patches, frames, spans.clone());
+        let done = [0, 1, 2, 3, 5, 6];
+        for &b in &done {
+            sum.merge(b, partials[b].clone());
+        }
+        let first = sum.take_final_frames();
+        assert!(!first.is_empty());
+        let held = sum.held();
+        let mut streamed = Vec::new();
+        sum.for_each_held_chunk(|c| Ok(streamed.extend_from_slice(c))).unwrap();
+        assert_eq!(streamed, held.values);
+        let mut back = RollingSum::restore(patches, frames, spans.clone(), &done, held.clone()).unwrap();
+        assert!(RollingSum::restore(patches, frames, spans.clone(), &done[..3], held.clone()).is_err());
+        let short = Held { frames: held.frames - 1, ..held };
+        assert!(RollingSum::restore(patches, frames, spans.clone(), &done, short).is_err());
+        let mut next = first.range().end;
+        for b in (0..spans.len()).filter(|b| !done.contains(b)) {
+            back.merge(b, partials[b].clone());
+            let taken = back.take_final_frames();
+            assert_eq!(taken.range().start, next);
+            for k in taken.range() {
+                assert_eq!(taken.slab(k).unwrap(), frame_of(&expected, k), "frame {k}");
+            }
+            next = taken.range().end;
+        }
+        assert_eq!(next, frames);
+    }
+
+    /// Where a batch reaches every frame, the first full result becomes the sum and the whole of
+    /// it leaves at the end; overflow is detected in both layouts.
+    #[test]
+    fn full_spans_keep_one_sum_and_overflow_is_caught() {
+        let (spans, partials) = plan(6, 2, 6, 3);
+        let mut sum = RollingSum::new(3, 6, spans.clone());
+        assert!(sum.is_whole());
+        sum.merge(0, partials[0].clone());
+        assert!(sum.take_final_frames().is_empty());
+        let mut huge = partials[1].clone();
+        huge.values[4] = u64::MAX;
+        assert!(sum.would_overflow(&huge));
+        sum.merge(1, partials[1].clone());
+        sum.merge(2, partials[2].clone());
+        let taken = sum.take_final_frames();
+        assert_eq!(taken.whole().unwrap().values, whole(3, 6, &partials).values);
+
+        let (spans, partials) = plan(10, 2, 1, 3);
+        let mut sum = RollingSum::new(3, 10, spans);
+        sum.merge(1, partials[1].clone());
+        let mut huge = partials[1].clone();
+        huge.values[7] = u64::MAX;
+        assert!(sum.would_overflow(&huge) && !sum.would_overflow(&partials[0]));
+    }
+}
