@@ -4,7 +4,7 @@
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
-use relight_cluster::scheduler::{Config, Digest, Scheduler, Verdict};
+use relight_cluster::scheduler::{Config, Digest, LookAhead, Scheduler, Verdict};
 use relight_engine::rng::splitmix64;
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap};
@@ -60,7 +60,24 @@ fn run(seed: u64) -> Result<(), String> {
         max_workers: 64,
         speculate_after_millis: rng.below(2 * lease),
     };
-    let mut scheduler = Scheduler::new(batches, config);
+    // Half the schedules stream frames: batches in frame order, leased within a look-ahead.
+    let look_ahead = rng.chance(50).then(|| {
+        let (per_batch, reach) = (1 + rng.below(3) as usize, rng.below(3) as usize);
+        let frames = batches * per_batch;
+        let spans = (0..batches)
+            .map(|b| {
+                let (lo, hi) = ((b * per_batch).saturating_sub(reach), ((b + 1) * per_batch + reach).min(frames));
+                (lo, hi - lo)
+            })
+            .collect();
+        LookAhead { spans, frames_per_batch: per_batch as f64, cap_frames: rng.below(12) as usize }
+    });
+    let mut scheduler = match &look_ahead {
+        Some(look) => Scheduler::with_look_ahead(config, look.clone()),
+        None => Scheduler::new(batches, config),
+    };
+    // The most frames a batch handed out may end past the floor: the cap, or one batch's span.
+    let most_ahead = look_ahead.as_ref().map(|l| l.cap_frames.max(l.spans.iter().map(|s| s.1).max().unwrap()));
     let mut sim: Vec<SimWorker> = (0..workers)
         .map(|w| SimWorker { id: None, tracing: vec![], crashed: false, stalls: w > 0 && rng.chance(30) })
         .collect();
@@ -100,7 +117,16 @@ fn run(seed: u64) -> Result<(), String> {
                     }
                 };
                 let working = sim[w].tracing.clone();
+                let floor = scheduler.frame_floor();
                 let grant = scheduler.lease(id, 1 + rng.below(2) as usize, &working, now).map_err(|e| e.to_string())?;
+                if let (Some(look), Some(floor), Some(most)) = (&look_ahead, floor, most_ahead) {
+                    for &b in &grant.batches {
+                        let end = look.spans[b as usize].0 + look.spans[b as usize].1;
+                        if end > floor + most {
+                            return Err(format!("batch {b} ends at frame {end}, past {floor} + {most}"));
+                        }
+                    }
+                }
                 if grant.done {
                     continue; // the worker exits
                 }
@@ -138,6 +164,10 @@ fn run(seed: u64) -> Result<(), String> {
                     Verdict::Merge => {
                         *merged.entry(b).or_default() += 1;
                         sum += b + 1;
+                        // The frames made final are written, at once or a little later.
+                        if let Some(done) = scheduler.frames_final().filter(|_| rng.chance(70)) {
+                            scheduler.set_frames_written(done);
+                        }
                     }
                     Verdict::Duplicate => {}
                     Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
@@ -147,6 +177,9 @@ fn run(seed: u64) -> Result<(), String> {
         }
         if scheduler.is_done() {
             break;
+        }
+        if let Some(done) = scheduler.frames_final().filter(|_| rng.chance(5)) {
+            scheduler.set_frames_written(done);
         }
         // Keep one worker alive so the job can finish: worker 0 never crashes; if every
         // worker stopped polling, a late joiner arrives.
@@ -233,4 +266,37 @@ fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     assert_eq!(s.submit(b, 2, digest_of(7)), Verdict::Mismatch);
     assert!(s.is_blocklisted(b));
     assert!(s.is_done());
+}
+
+/// Streaming frames: batches are leased in id order only as far as the look-ahead reaches past
+/// the lowest frame still held; a straggler on that frame stops the others at the limit (so the
+/// span held, and the coordinator's memory, cannot grow) until it is copied speculatively.
+#[test]
+fn the_look_ahead_bounds_the_span_and_a_straggler_is_copied() {
+    let spans: Vec<(usize, usize)> =
+        (0..100).map(|b: usize| (b.saturating_sub(1), if b == 0 { 2 } else { 3 })).collect();
+    let config = Config { lease_millis: 60_000, speculate_after_millis: 5_000, ..Config::default() };
+    let look = LookAhead { spans, frames_per_batch: 1.0, cap_frames: 10 };
+    let mut s = Scheduler::with_look_ahead(config, look);
+    let (slow, fast) = (s.register(0).unwrap(), s.register(0).unwrap());
+    assert_eq!(s.lease(slow, 1, &[], 0).unwrap().batches, vec![0]);
+    // Two workers alive x 4 batches x 1 frame + a span of 3 = 11, capped at 10 frames past frame 0.
+    assert_eq!(s.look_ahead_frames(2), Some(10));
+    let mut leased = Vec::new();
+    for t in 1..20 {
+        let grant = s.lease(fast, 1, &[], t).unwrap();
+        for &b in &grant.batches {
+            assert_eq!(s.submit(fast, b, digest_of(b)), Verdict::Merge);
+        }
+        leased.extend(grant.batches);
+    }
+    assert_eq!(leased, (1..=8).collect::<Vec<_>>(), "batches ending past frame 10 wait for batch 0");
+    assert_eq!(s.frames_final(), Some(0));
+    let grant = s.lease(fast, 1, &[], 6_000).unwrap();
+    assert_eq!(grant.batches, vec![0], "the straggler holding the lowest frame is copied");
+    assert_eq!(s.submit(fast, 0, digest_of(0)), Verdict::Merge);
+    assert_eq!(s.frames_final(), Some(8));
+    assert!(s.lease(fast, 1, &[], 6_001).unwrap().batches.is_empty(), "frames 0..8 are not written yet");
+    s.set_frames_written(8);
+    assert_eq!(s.lease(fast, 1, &[], 6_002).unwrap().batches, vec![9]);
 }

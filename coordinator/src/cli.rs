@@ -1,11 +1,11 @@
 //! Command-line interface. Exit codes: 0 done, 2 bad input (one line on stderr naming the file
 //! and line or key), 1 any other failure (e.g. the output folder cannot be written).
 
-use crate::progress;
+use crate::inprocess;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
-use relight_engine::render;
-use relight_engine::{Bundle, Method, Overrides, ENGINE_VERSION};
+use relight_engine::plan::{self, PlanReport};
+use relight_engine::{Bundle, Method, Overrides, TraceStats, ENGINE_VERSION};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -90,8 +90,8 @@ struct RenderArgs {
     /// Threads (default: all cores). The output bits do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
-    /// Path ids per batch (default: the whole job in-process, about 64 batches with workers).
-    /// The output bits do not depend on it.
+    /// Path ids per batch (default: about a second of all threads in-process, 20 s of one worker
+    /// thread with workers; see README). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
     /// Trace in this many local `relight-worker` processes on loopback instead of in-process.
@@ -116,7 +116,8 @@ struct ServeArgs {
     tls_key: Option<PathBuf>,
     #[arg(long, requires = "tls_cert")]
     tls_client_ca: Option<PathBuf>,
-    /// Path ids per batch (default: about 64 batches). The output bits do not depend on it.
+    /// Path ids per batch (default: about 20 s of one worker thread, from a pilot; on --resume,
+    /// the checkpoint's). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
     /// A lease lasts this long without a heartbeat, seconds.
@@ -206,31 +207,44 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
     }
 }
 
-/// The default batch size with workers: about 64 batches, but never so small that returning a
-/// result (`patches x frames x 3` values) costs more than tracing it (at least one path per 16
-/// values), and at least one chunk.
-fn cluster_batch_size(renderer: &relight_engine::Renderer) -> u64 {
-    let values = (renderer.patches() * renderer.frames() * 3) as u64;
-    renderer.total_paths().div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
+/// The threads of an in-process render (default: all cores).
+fn render_threads(threads: Option<usize>) -> Result<usize, Failure> {
+    Ok(match positive("--threads", threads.map(|t| t as u64))? {
+        Some(t) => t as usize,
+        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+    })
+}
+
+/// Full reuse holds every frame's sum at once, `copies` times: before a job whose sums will not
+/// fit starts, one line saying so (exit 2) and the fix.
+fn check_full_sums(
+    renderer: &relight_engine::Renderer,
+    job: &relight_engine::Job,
+    copies: usize,
+) -> Result<(), Failure> {
+    let memory = relight_engine::memory::Memory::available();
+    Ok(plan::check_full_sum(renderer, &job.path, copies as u64, memory)?)
 }
 
 fn run_render(args: RenderArgs) -> Result<(), Failure> {
     let start = Instant::now();
     let (bundle, job, renderer, mut timings) = build(&args.job)?;
-    let threads = match positive("--threads", args.threads.map(|t| t as u64))? {
-        Some(t) => t as usize,
-        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-    };
+    let threads = render_threads(args.threads)?;
     let out = &args.job.out;
-    create_out(out)?;
-    let total = renderer.total_paths();
-    let (partial, batch_size, cluster_report) = if args.local_workers > 0 {
-        let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
+    let batch_size = positive("--batch-size", args.batch_size)?;
+    if args.local_workers > 0 {
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let worker_threads = args.threads.unwrap_or((cores / args.local_workers).max(1));
+        // The coordinator's sum and a result received; each worker's threads' sums, its upload
+        // and the upload's encoded copy.
+        check_full_sums(&renderer, &job, 2 + args.local_workers * (worker_threads + 2))?;
+        create_out(out)?;
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
             tls: None,
             batch_size,
+            out: out.clone(),
             lease_millis: 15_000,
             checkpoint: out.join("checkpoint.bin"),
             checkpoint_every: std::time::Duration::from_secs(3600),
@@ -240,19 +254,28 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             worker_threads: args.threads,
             metrics: None,
         };
-        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
-        timings.trace = report.trace_seconds;
-        (sum, batch_size, Some(report))
-    } else {
-        let batch_size =
-            positive("--batch-size", args.batch_size)?.unwrap_or_else(|| render::default_batch_size(total));
-        let (partial, trace) =
-            progress::shown(total, !args.job.quiet, |p| render::trace_all(&renderer, threads, batch_size, p))
-                .map_err(Failure::Other)?;
-        timings.trace = trace;
-        (partial, batch_size, None)
+        let served = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+        (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
+        let run = Run {
+            stats: served.stats,
+            threads,
+            plan: served.plan,
+            png_exposure: served.png_exposure,
+            timings,
+            cluster: Some(served.report),
+        };
+        return finish(&args.job, &bundle, &job, &renderer, run, start);
+    }
+    check_full_sums(&renderer, &job, threads)?;
+    let plan = match batch_size {
+        Some(size) => plan::given_plan(&renderer, size, "given").map_err(Failure::Input)?,
+        None => plan::in_process_plan(&renderer, threads),
     };
-    let run = Run { partial, threads, batch_size, timings, cluster: cluster_report };
+    create_out(out)?;
+    let rendered =
+        inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;
+    (timings.trace, timings.output) = (rendered.trace_seconds, rendered.output_seconds);
+    let run = Run { stats: rendered.stats, threads, plan, png_exposure: rendered.png_exposure, timings, cluster: None };
     finish(&args.job, &bundle, &job, &renderer, run, start)
 }
 
@@ -261,7 +284,6 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let (bundle, job, renderer, mut timings) = build(&args.job)?;
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
-    create_out(out)?;
     let seconds = |flag: &str, s: f64| {
         if s.is_finite() && s > 0.0 {
             Ok(std::time::Duration::from_secs_f64(s))
@@ -269,7 +291,6 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds")))
         }
     };
-    let batch_size = positive("--batch-size", args.batch_size)?.unwrap_or_else(|| cluster_batch_size(&renderer));
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -278,7 +299,8 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             key: args.tls_key.expect("clap requires it"),
             client_ca: args.tls_client_ca,
         }),
-        batch_size,
+        batch_size: positive("--batch-size", args.batch_size)?,
+        out: out.clone(),
         lease_millis: seconds("--lease-seconds", args.lease_seconds)?.as_millis() as u64,
         checkpoint: out.join("checkpoint.bin"),
         checkpoint_every: seconds("--checkpoint-seconds", args.checkpoint_seconds)?,
@@ -288,9 +310,19 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         worker_threads: None,
         metrics: args.metrics,
     };
-    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
-    timings.trace = report.trace_seconds;
-    let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
+    // The sum and one result being received.
+    check_full_sums(&renderer, &job, 2)?;
+    create_out(out)?;
+    let served = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+    (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
+    let run = Run {
+        stats: served.stats,
+        threads: 0,
+        plan: served.plan,
+        png_exposure: served.png_exposure,
+        timings,
+        cluster: Some(served.report),
+    };
     finish(&args.job, &bundle, &job, &renderer, run, start)?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
@@ -301,16 +333,17 @@ fn create_out(out: &std::path::Path) -> Result<(), Failure> {
         .map_err(|e| Failure::Other(format!("{}: cannot create the output folder: {e}", out.display())))
 }
 
-/// A finished trace: the exact sum and how it was made.
+/// A finished render (its outputs written as frames were final): its counters and how it was made.
 struct Run {
-    partial: relight_engine::Partial,
+    stats: TraceStats,
     threads: usize,
-    batch_size: u64,
+    plan: PlanReport,
+    png_exposure: Option<f32>,
     timings: Timings,
     cluster: Option<ClusterReport>,
 }
 
-/// Writes `radiosity.npy`, the frames and `run.json`, and prints the summary.
+/// Writes `run.json` (the frames' outputs are written by then) and prints the summary.
 fn finish(
     args: &JobArgs,
     bundle: &Bundle,
@@ -319,18 +352,9 @@ fn finish(
     run: Run,
     start: Instant,
 ) -> Result<(), Failure> {
-    let Run { partial, threads, batch_size, mut timings, cluster } = run;
-    let partial = &partial;
     let out = &args.out;
-    let output_start = Instant::now();
-    output::write_radiosity(out, renderer, partial).map_err(Failure::Other)?;
-    if let Some(camera) = &job.camera {
-        output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?;
-    }
-    timings.output = output_start.elapsed().as_secs_f64();
-    let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
+    let mut summary = summarise(bundle, job, renderer, run);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
-    summary.cluster = cluster;
     assess_reuse(renderer, &mut summary);
     // The scene's notes were shown before the trace; the run's own warnings follow it.
     for warning in &summary.warnings[renderer.scene.notes.len()..] {
@@ -353,16 +377,8 @@ fn finish(
     Ok(())
 }
 
-pub fn summarise(
-    bundle: &Bundle,
-    job: &relight_engine::Job,
-    renderer: &relight_engine::Renderer,
-    partial: &relight_engine::Partial,
-    threads: usize,
-    batch_size: u64,
-    wall_seconds: Timings,
-) -> RunSummary {
-    let stats = &partial.stats;
+fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engine::Renderer, run: Run) -> RunSummary {
+    let Run { stats, threads, plan, png_exposure, timings: wall_seconds, cluster } = run;
     let l = stats.hits as f64 / stats.paths.max(1) as f64;
     let n = renderer.frames() as f64;
     let rho = renderer.scene.mean_reflectance();
@@ -379,7 +395,7 @@ pub fn summarise(
         patches: renderer.patches(),
         paths: job.paths,
         total_paths: renderer.total_paths(),
-        batch_size,
+        batch_size: plan.batch_size,
         rays_nearest: stats.rays_nearest,
         rays_shadow: stats.rays_shadow,
         rays_escaped: stats.escaped,
@@ -395,7 +411,9 @@ pub fn summarise(
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
         warnings: renderer.scene.notes.clone(),
-        cluster: None,
+        png_exposure,
+        plan,
+        cluster,
     }
 }
 

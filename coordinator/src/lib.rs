@@ -8,7 +8,9 @@
 //! (`relight_study`).
 //!
 //! - [`cli`]: argument parsing and the commands.
+//! - [`inprocess`]: the in-process render, frames written by a writer thread as they are final.
 //! - [`progress`]: the progress bar.
 
 pub mod cli;
+pub mod inprocess;
 pub mod progress;

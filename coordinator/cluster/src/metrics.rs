@@ -19,7 +19,10 @@ pub fn render(state: &State) -> String {
         let s = state.scheduler.lock().expect("lock");
         (s.counts(), s.workers_alive(now, 3 * s.config().lease_millis), state.done_paths(&s))
     };
-    let stats = state.sum.lock().expect("lock").stats;
+    let (stats, held) = {
+        let sum = state.sum.lock().expect("lock");
+        (sum.stats(), sum.held_frames())
+    };
     let total: u64 = state.plan.last().map_or(0, |r| r.end);
     let elapsed = now as f64 / 1000.0;
     let rate = done_paths as f64 / elapsed.max(1e-3);
@@ -47,6 +50,14 @@ pub fn render(state: &State) -> String {
         m.duplicates.load(Ordering::Relaxed) as f64,
     );
     metric("paths", "gauge", "Path ids in the job.", total as f64);
+    metric("frames", "gauge", "Frames in the job.", state.frames as f64);
+    metric(
+        "frames_written",
+        "gauge",
+        "Frames final and written to the outputs.",
+        state.frames_written.load(Ordering::Relaxed) as f64,
+    );
+    metric("frames_held", "gauge", "Frames whose sums the coordinator holds now.", held as f64);
     metric("paths_done", "gauge", "Path ids summed.", done_paths as f64);
     metric("rays_total", "counter", "Rays traced in summed batches (nearest and shadow).", stats.rays() as f64);
     metric("workers_alive", "gauge", "Workers heard from within three lease periods.", alive as f64);

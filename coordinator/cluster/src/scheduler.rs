@@ -9,6 +9,10 @@
 //! - `lease` renews the deadlines of the batches a worker says it is still tracing, expires
 //!   overdue leases, then hands out Pending batches in id order; when none are Pending it
 //!   re-leases straggling batches speculatively (at most `max_holders` workers per batch).
+//! - With a [`LookAhead`] (streaming frames), ids are in frame order and a Pending batch is
+//!   handed out only if its frames end within the look-ahead of the lowest frame still held
+//!   ([`Scheduler::frame_floor`]): so a straggler cannot let the held span, and the
+//!   coordinator's memory, grow; it is re-leased speculatively instead, as at the job's end.
 //! - Every expired lease costs the batch one attempt; past `max_attempts` the job fails with a
 //!   message naming the batch.
 //! - A result is accepted only from a worker the batch was leased to in this run. The first
@@ -47,6 +51,32 @@ impl Default for Config {
             max_workers: 4096,
             speculate_after_millis: 10_000,
         }
+    }
+}
+
+/// Leasing in frame order with a bounded look-ahead: the held span (from the lowest frame still
+/// held to the end of the last batch handed out) is at most
+/// `max span + workers alive x max_batches_per_worker x frames_per_batch` frames (enough for
+/// every worker to hold its batches), and never more than `cap_frames` (memory), nor less than
+/// one batch's span (or nothing could be leased).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LookAhead {
+    /// Per batch, the frames its result covers `(first, count)`; `first` and `first + count`
+    /// never decrease with the id.
+    pub spans: Vec<(usize, usize)>,
+    /// Frames the batches advance by, on average (paths per batch / paths per position).
+    pub frames_per_batch: f64,
+    /// Most frames held at once (from the memory available).
+    pub cap_frames: usize,
+}
+
+impl LookAhead {
+    fn max_span(&self) -> usize {
+        self.spans.iter().map(|s| s.1).max().unwrap_or(0)
+    }
+
+    fn end(&self, batch: usize) -> usize {
+        self.spans[batch].0 + self.spans[batch].1
     }
 }
 
@@ -108,8 +138,14 @@ pub struct Scheduler {
     workers: BTreeMap<WorkerId, Worker>,
     next_worker: WorkerId,
     done: usize,
+    /// The lowest batch id not done (`states.len()` once all are).
+    first_not_done: usize,
     expired: u64,
     failure: Option<String>,
+    look_ahead: Option<LookAhead>,
+    /// Frames before this one have left the sum (written); the look-ahead counts from the lower
+    /// of it and the lowest frame not final.
+    written: usize,
 }
 
 impl Scheduler {
@@ -122,9 +158,20 @@ impl Scheduler {
             workers: BTreeMap::new(),
             next_worker: 1,
             done: 0,
+            first_not_done: 0,
             expired: 0,
             failure: None,
+            look_ahead: None,
+            written: 0,
         }
+    }
+
+    /// A scheduler of the batches `look_ahead.spans`, leasing in frame order within the look-ahead.
+    pub fn with_look_ahead(config: Config, look_ahead: LookAhead) -> Scheduler {
+        let spans = &look_ahead.spans;
+        assert!(spans.windows(2).all(|w| w[0].0 <= w[1].0 && w[0].0 + w[0].1 <= w[1].0 + w[1].1), "batch spans ascend");
+        let batches = spans.len();
+        Scheduler { look_ahead: Some(look_ahead), ..Scheduler::new(batches, config) }
     }
 
     /// Marks batches as already summed (a resumed checkpoint), with their digests.
@@ -135,6 +182,44 @@ impl Scheduler {
                 self.done += 1;
             }
         }
+        self.advance();
+    }
+
+    fn advance(&mut self) {
+        while matches!(self.states.get(self.first_not_done), Some(State::Done(_))) {
+            self.first_not_done += 1;
+        }
+    }
+
+    /// Frames final (every batch reaching them done): those before the lowest not-done batch's
+    /// span. `None` without a look-ahead.
+    pub fn frames_final(&self) -> Option<usize> {
+        let look = self.look_ahead.as_ref()?;
+        Some(
+            look.spans
+                .get(self.first_not_done)
+                .map_or_else(|| look.spans.iter().map(|s| s.0 + s.1).max().unwrap_or(0), |s| s.0),
+        )
+    }
+
+    /// Tells the scheduler that the frames before `frame` have left the sum (they were written).
+    pub fn set_frames_written(&mut self, frame: usize) {
+        self.written = frame;
+    }
+
+    /// The lowest frame the sum may still hold: the look-ahead counts from here.
+    pub fn frame_floor(&self) -> Option<usize> {
+        self.frames_final().map(|f| f.min(self.written))
+    }
+
+    /// How many frames past [`Scheduler::frame_floor`] a batch handed out may end (see
+    /// [`LookAhead`]), with `workers` alive.
+    pub fn look_ahead_frames(&self, workers: usize) -> Option<usize> {
+        let look = self.look_ahead.as_ref()?;
+        let span = look.max_span();
+        let wanted =
+            span + (workers as f64 * self.config.max_batches_per_worker as f64 * look.frames_per_batch).ceil() as usize;
+        Some(wanted.min(look.cap_frames).max(span))
     }
 
     pub fn config(&self) -> &Config {
@@ -267,15 +352,21 @@ impl Scheduler {
         self.states.iter().filter(|s| matches!(s, State::Leased(h, _) if h.contains_key(&worker))).count()
     }
 
-    /// Pending batches first (lowest id); then speculative copies of stragglers leased for at
-    /// least `speculate_after_millis`, the one with the fewest holders and lowest id first.
+    /// Pending batches first (lowest id; with a look-ahead, only those ending within it); then
+    /// speculative copies of stragglers leased for at least `speculate_after_millis`, the one
+    /// with the fewest holders and lowest id first.
     fn pick(&self, worker: WorkerId, room: usize, now: u64) -> Vec<BatchId> {
-        let mut picked: Vec<BatchId> = self
-            .states
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| matches!(s, State::Pending))
-            .map(|(i, _)| i as BatchId)
+        let limit = self.look_ahead_frames(self.workers_alive(now, 3 * self.config.lease_millis));
+        let floor = self.frame_floor().unwrap_or(0);
+        let within = |batch: usize| match (&self.look_ahead, limit) {
+            (Some(look), Some(limit)) => look.end(batch) <= floor + limit,
+            _ => true,
+        };
+        // Ends ascend with ids, so the first batch beyond the look-ahead ends the search.
+        let mut picked: Vec<BatchId> = (self.first_not_done..self.states.len())
+            .take_while(|&i| within(i))
+            .filter(|&i| matches!(self.states[i], State::Pending))
+            .map(|i| i as BatchId)
             .take(room)
             .collect();
         if picked.is_empty() && room > 0 {
@@ -283,6 +374,7 @@ impl Scheduler {
                 .states
                 .iter()
                 .enumerate()
+                .skip(self.first_not_done)
                 .filter_map(|(i, s)| match s {
                     State::Leased(h, since)
                         if h.len() < self.config.max_holders
@@ -321,6 +413,7 @@ impl Scheduler {
             State::Pending | State::Leased(..) => {
                 *state = State::Done(digest);
                 self.done += 1;
+                self.advance();
                 Verdict::Merge
             }
         }

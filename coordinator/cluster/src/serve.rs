@@ -1,14 +1,18 @@
 //! `relight serve` (and `relight render --local-workers K`): run the coordinator — plan the
 //! batches, serve them over gRPC with health, leases, checkpoints and progress — until every
-//! batch is summed, then hand back the exact sum.
+//! batch is summed, writing each frame's outputs as soon as it is final (`FrameWriter`) and
+//! freeing its sums, so the coordinator holds the frames not yet final only.
 
 use super::auth::TokenCheck;
-use super::checkpoint::{self, PlanKey};
-use super::scheduler::{Config, Scheduler};
-use super::service::{Service, State};
-use relight_engine::render;
-use relight_engine::{Bundle, Job, Partial, Renderer};
-use relight_output::ClusterReport as Report;
+use super::checkpoint::{self, Checkpoint, PlanKey};
+use super::scheduler::{Config, LookAhead, Scheduler};
+use super::service::{self, Service, State};
+use relight_engine::memory::Memory;
+use relight_engine::plan::{self, PlanReport};
+use relight_engine::rolling::RollingSum;
+use relight_engine::{render, TraceStats};
+use relight_engine::{Bundle, Job, Renderer};
+use relight_output::{ClusterReport as Report, FrameWriter};
 use relight_proto::v1::coordinator_server::CoordinatorServer;
 use relight_proto::v1::JobReply;
 use relight_proto::MAX_MESSAGE_BYTES;
@@ -33,7 +37,10 @@ pub struct Options {
     pub listen: SocketAddr,
     pub token: String,
     pub tls: Option<TlsFiles>,
-    pub batch_size: u64,
+    /// Path ids per batch; `None`: the checkpoint's when resuming, else the pilot's choice.
+    pub batch_size: Option<u64>,
+    /// The output folder (`radiosity.npy`, `frames/`).
+    pub out: PathBuf,
     pub lease_millis: u64,
     pub checkpoint: PathBuf,
     pub checkpoint_every: Duration,
@@ -84,8 +91,18 @@ fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
     Ok(config)
 }
 
-/// Runs the coordinator to completion and returns the exact sum of every batch.
-pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<(Partial, Report), String> {
+/// What a finished serve hands back: the counters of every batch, the cluster's report, the
+/// plan it ran, and the PNG exposure (with a camera). The outputs are written by then.
+pub struct Served {
+    pub stats: TraceStats,
+    pub report: Report,
+    pub plan: PlanReport,
+    pub png_exposure: Option<f32>,
+}
+
+/// Runs the coordinator to completion: every batch summed and every frame written to
+/// `options.out` as soon as it was final.
+pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, String> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -94,47 +111,111 @@ pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -
     runtime.block_on(run_async(bundle, job, renderer, options))
 }
 
-async fn run_async(
-    bundle: &Bundle,
-    job: &Job,
-    renderer: &Renderer,
-    options: &Options,
-) -> Result<(Partial, Report), String> {
-    let (patches, frames) = (renderer.patches(), renderer.frames());
-    let total = frames as u64 * job.paths;
-    let plan = render::plan(total, options.batch_size);
-    let key = PlanKey {
-        content_hash: bundle.content_hash(),
-        engine_hash: checkpoint::engine_hash(),
-        total_paths: total,
-        batch_size: options.batch_size,
-        batches: plan.len() as u64,
-        patches: patches as u64,
-        frames: frames as u64,
-    };
-    let config = Config { lease_millis: options.lease_millis, ..Config::default() };
-    let mut scheduler = Scheduler::new(plan.len(), config);
-    let mut sum = Partial::zeroed(patches, frames);
-    let mut report = Report { batches: plan.len(), ..Report::default() };
-    if options.resume && options.checkpoint.exists() {
-        let saved = checkpoint::read(&options.checkpoint)?;
+/// The batch size: given, kept by the checkpoint being resumed, or chosen from the pilot's
+/// timing and the measured cost of a result here (`relight_engine::plan`).
+fn choose_plan(renderer: &Renderer, options: &Options, saved: Option<&Checkpoint>) -> Result<PlanReport, String> {
+    match (options.batch_size, saved) {
+        (Some(size), _) => plan::given_plan(renderer, size, "given"),
+        (None, Some(saved)) => plan::given_plan(renderer, saved.key.batch_size.max(1), "resumed"),
+        (None, None) => Ok(plan::cluster_plan(renderer, service::result_value_seconds)),
+    }
+}
+
+/// Everything a run starts from: fresh, or as the checkpoint left it.
+struct Start<'a> {
+    plan: Vec<render::Batch>,
+    key: PlanKey,
+    scheduler: Scheduler,
+    sum: RollingSum,
+    writer: FrameWriter<'a>,
+    report: Report,
+}
+
+impl<'a> Start<'a> {
+    fn new(
+        bundle: &Bundle,
+        job: &Job,
+        renderer: &'a Renderer,
+        options: &Options,
+        plan_report: &PlanReport,
+        saved: Option<Checkpoint>,
+    ) -> Result<Start<'a>, String> {
+        let (patches, frames) = (renderer.patches(), renderer.frames());
+        let total = renderer.total_paths();
+        let plan = render::plan(total, plan_report.batch_size);
+        let spans = render::spans(renderer, &plan);
+        let key = PlanKey {
+            content_hash: bundle.content_hash(),
+            engine_hash: checkpoint::engine_hash(),
+            total_paths: total,
+            batch_size: plan_report.batch_size,
+            batches: plan.len() as u64,
+            patches: patches as u64,
+            frames: frames as u64,
+        };
+        let config = Config { lease_millis: options.lease_millis, ..Config::default() };
+        let look_ahead = LookAhead {
+            spans: spans.clone(),
+            frames_per_batch: plan_report.batch_size as f64 / job.paths as f64,
+            cap_frames: held_frames_cap(renderer),
+        };
+        let mut scheduler = Scheduler::with_look_ahead(config, look_ahead);
+        let mut report = Report { batches: plan.len(), ..Report::default() };
+        let camera = job.camera.as_ref();
+        let Some(saved) = saved else {
+            let sum = RollingSum::new(patches, frames, spans);
+            let writer = FrameWriter::create(&options.out, renderer, camera)?;
+            return Ok(Start { plan, key, scheduler, sum, writer, report });
+        };
+        let refuse = |why: &str| format!("{}: {why}: run without --resume or delete it", options.checkpoint.display());
         if saved.key.engine_hash != key.engine_hash {
-            return Err(format!(
-                "{}: the checkpoint was written by another relight engine version, whose bits may differ: run without --resume or delete it",
-                options.checkpoint.display()
-            ));
+            return Err(refuse("the checkpoint was written by another relight engine version, whose bits may differ"));
         }
         if saved.key != key {
-            return Err(format!(
-                "{}: the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed): run without --resume or delete it",
-                options.checkpoint.display()
+            return Err(refuse(
+                "the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed)",
             ));
         }
+        let done: Vec<usize> = saved.done.iter().map(|&(b, _)| b as usize).collect();
+        let written = saved.held.first_held;
+        let sum = RollingSum::restore(patches, frames, spans, &done, saved.held).map_err(|e| refuse(&e))?;
         scheduler.restore(&saved.done);
-        report.resumed_batches = saved.done.len();
-        eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
-        sum = saved.sum;
+        scheduler.set_frames_written(written);
+        let writer = FrameWriter::resume(&options.out, renderer, camera, written)?;
+        (report.resumed_batches, report.resumed_frames) = (done.len(), written);
+        eprintln!(
+            "relight: resuming: {} of {} batches already summed, {written} of {frames} frames written",
+            done.len(),
+            plan.len()
+        );
+        Ok(Start { plan, key, scheduler, sum, writer, report })
     }
+}
+
+/// The most frames the sum may hold: a quarter of the memory available, but at least one batch's
+/// span (the scheduler needs no more to go on).
+fn held_frames_cap(renderer: &Renderer) -> usize {
+    let frame_bytes = (renderer.patches() as u64 * 24).max(1);
+    (Memory::available().bytes / 4 / frame_bytes) as usize
+}
+
+/// Why a serve stopped before its end.
+enum Stop {
+    /// The job failed (a batch lost too often, the workers gone): checkpoint and say so.
+    Job(String),
+    /// Writing the outputs failed: the last checkpoint (consistent with the files) is kept.
+    Output(String),
+}
+
+async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, String> {
+    let saved = match options.resume && options.checkpoint.exists() {
+        true => Some(checkpoint::read(&options.checkpoint)?),
+        false => None,
+    };
+    let plan_report = choose_plan(renderer, options, saved.as_ref())?;
+    let Start { plan, key, scheduler, sum, mut writer, mut report } =
+        Start::new(bundle, job, renderer, options, &plan_report, saved)?;
+    let total = renderer.total_paths();
     let quiet = options.quiet;
     let bar = (!quiet).then(|| {
         let bar = indicatif::ProgressBar::new(total);
@@ -151,43 +232,14 @@ async fn run_async(
         Some(bar) => bar.println(format!("relight: {line}")),
         None => eprintln!("relight: {line}"),
     });
-    let spans = plan.iter().map(|range| renderer.frame_span(range)).collect();
-    let mut state =
-        State::new(scheduler, sum, plan.clone(), spans, job_reply(bundle, job, options.batch_size, total), log);
+    let spans = render::spans(renderer, &plan);
+    let reply = job_reply(bundle, job, plan_report.batch_size, total);
+    let mut state = State::new(scheduler, sum, plan.clone(), spans, reply, log);
     state.verbose = !quiet;
+    state.frames_written.store(writer.frames_written() as u64, Ordering::Relaxed);
     let state = Arc::new(state);
 
-    let std_listener =
-        std::net::TcpListener::bind(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
-    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
-    let address = std_listener.local_addr().map_err(|e| e.to_string())?;
-    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
-    eprintln!("relight: listening on {address}");
-
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<CoordinatorServer<Service>>().await;
-    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let authenticated =
-        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
-    let mut builder = Server::builder()
-        .timeout(Duration::from_secs(120))
-        .http2_keepalive_interval(Some(Duration::from_secs(10)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-        .concurrency_limit_per_connection(64);
-    if let Some(files) = &options.tls {
-        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
-    }
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server =
-        tokio::spawn(builder.add_service(health_service).add_service(authenticated).serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            async {
-                let _ = stop_rx.await;
-            },
-        ));
-
+    let (address, server, stop_tx) = listen(&state, options).await?;
     let metrics = match options.metrics {
         Some(addr) => {
             let listener = tokio::net::TcpListener::bind(addr)
@@ -220,34 +272,41 @@ async fn run_async(
             let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
             bar.set_position(done_paths);
             bar.set_message(format!(
-                "batches {}/{} done, {} leased, {} failed (leases lost); {} workers alive; {:.0} paths/s",
+                "batches {}/{} done, {} leased, {} failed (leases lost); {} workers alive; {:.0} paths/s; {} frames written",
                 counts.done,
                 plan.len(),
                 counts.leased,
                 counts.expired,
                 alive,
-                rate
+                rate,
+                writer.frames_written()
             ));
         }
         if let Some(why) = failure {
-            break Err(why);
+            break Err(Stop::Job(why));
+        }
+        // Every batch merged before `done` was read, so its frames are all written here.
+        if let Err(why) = write_final_frames(&state, &mut writer) {
+            break Err(Stop::Output(why));
         }
         if done {
             break Ok(());
         }
         if last_checkpoint.elapsed() >= checkpoint_gap {
             let began = Instant::now();
-            save_checkpoint(&state, &key, &options.checkpoint)?;
+            if let Err(why) = save_checkpoint(&state, &key, &options.checkpoint, &mut writer) {
+                break Err(Stop::Output(why));
+            }
             // Writing holds the sum, so merges wait: space checkpoints at least ten times their
             // own duration apart, keeping them under a tenth of the run even for huge sums.
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
             last_checkpoint = Instant::now();
         }
         if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
-            break Err(format!("a local worker failed ({status}); see its message above"));
+            break Err(Stop::Job(format!("a local worker failed ({status}); see its message above")));
         }
         if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
-            break Err("every local worker exited before the job was done".into());
+            break Err(Stop::Job("every local worker exited before the job was done".into()));
         }
     };
     report.trace_seconds = start.elapsed().as_secs_f64();
@@ -273,14 +332,76 @@ async fn run_async(
     if let Some(bar) = &bar {
         bar.finish();
     }
-    if let Err(why) = outcome {
-        save_checkpoint(&state, &key, &options.checkpoint)?;
-        return Err(format!(
-            "{why} (the {} summed batches are kept in {}; rerun with --resume)",
-            state.scheduler.lock().expect("lock").counts().done,
-            options.checkpoint.display()
-        ));
+    match outcome {
+        Ok(()) => {}
+        Err(Stop::Job(why)) => {
+            save_checkpoint(&state, &key, &options.checkpoint, &mut writer)?;
+            return Err(format!(
+                "{why} (the {} summed batches and {} frames written are kept in {}; rerun with --resume)",
+                state.scheduler.lock().expect("lock").counts().done,
+                writer.frames_written(),
+                options.checkpoint.display()
+            ));
+        }
+        Err(Stop::Output(why)) => {
+            return Err(format!(
+                "{why} (the last checkpoint, {}, is kept: rerun with --resume)",
+                options.checkpoint.display()
+            ))
+        }
     }
+    let finishing = Instant::now();
+    let png_exposure = writer.finish()?;
+    report.output_seconds = finishing.elapsed().as_secs_f64();
+    fill_report(&mut report, &state, options);
+    let stats = state.sum.lock().expect("lock").stats();
+    Ok(Served { stats, report, plan: plan_report, png_exposure })
+}
+
+/// Binds the listener and starts the gRPC server (health, the token check, TLS); returns the
+/// address, the server's task and what stops it.
+async fn listen(
+    state: &Arc<State>,
+    options: &Options,
+) -> Result<
+    (SocketAddr, tokio::task::JoinHandle<Result<(), tonic::transport::Error>>, tokio::sync::oneshot::Sender<()>),
+    String,
+> {
+    let std_listener =
+        std::net::TcpListener::bind(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
+    let address = std_listener.local_addr().map_err(|e| e.to_string())?;
+    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
+    eprintln!("relight: listening on {address}");
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<CoordinatorServer<Service>>().await;
+    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let authenticated =
+        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
+    let mut builder = Server::builder()
+        .timeout(Duration::from_secs(120))
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .concurrency_limit_per_connection(64);
+    if let Some(files) = &options.tls {
+        builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server =
+        tokio::spawn(builder.add_service(health_service).add_service(authenticated).serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            async {
+                let _ = stop_rx.await;
+            },
+        ));
+    Ok((address, server, stop_tx))
+}
+
+/// The counters a finished serve reports.
+fn fill_report(report: &mut Report, state: &State, options: &Options) {
     let meters = &state.meters;
     report.expired_leases = state.scheduler.lock().expect("lock").counts().expired;
     report.refused_results = meters.refused.load(Ordering::Relaxed);
@@ -292,25 +413,43 @@ async fn run_async(
     report.bytes_per_batch = report.received_bytes as f64 / batches;
     report.merge_seconds_per_batch = report.merge_seconds / batches;
     report.local_workers = options.local_workers;
+    report.peak_frames_held = state.sum.lock().expect("lock").peak_held_frames();
     if let Some((own, children)) = cpu_seconds() {
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
     }
-    // Every RPC has stopped: take the sum rather than copy it.
-    let sum = std::mem::replace(&mut *state.sum.lock().expect("lock"), Partial::zeroed_span(0, 0, 0));
-    Ok((sum, report))
 }
 
-/// Streams the sum to the checkpoint under the sum's lock, with no second copy of a sum that
-/// may be gigabytes. Locks in the service's order (scheduler, then sum); the scheduler is
-/// released before the write, and no batch can become done while the sum is held (a merge
-/// needs it), so the list of done batches matches the sum written.
-fn save_checkpoint(state: &State, key: &PlanKey, path: &Path) -> Result<(), String> {
-    let scheduler = state.scheduler.lock().expect("lock");
-    let sum = state.sum.lock().expect("lock");
-    let done = scheduler.done_batches();
-    drop(scheduler);
-    checkpoint::write(path, key, &done, &sum)
+/// Takes the frames that became final out of the sum (briefly holding its lock) and writes them
+/// (without it, so merges go on); then lets the scheduler lease further ahead.
+fn write_final_frames(state: &State, writer: &mut FrameWriter) -> Result<(), String> {
+    let finals = state.sum.lock().expect("lock").take_final_frames();
+    if finals.is_empty() {
+        return Ok(());
+    }
+    tokio::task::block_in_place(|| writer.write(&finals))?;
+    let written = writer.frames_written();
+    state.frames_written.store(written as u64, Ordering::Relaxed);
+    state.scheduler.lock().expect("lock").set_frames_written(written);
+    Ok(())
+}
+
+/// Streams the held frames' sums to the checkpoint under the sum's lock, with no second copy of a
+/// sum that may be gigabytes, after making the frames written durable. Locks in the service's
+/// order (scheduler, then sum); the scheduler is released before the write, and no batch can
+/// become done while the sum is held (a merge needs it), so the list of done batches matches the
+/// sum written. Frames taken from the sum are written before this runs (the serve loop does both),
+/// so the frames the checkpoint calls final are those in `radiosity.npy`.
+fn save_checkpoint(state: &State, key: &PlanKey, path: &Path, writer: &mut FrameWriter) -> Result<(), String> {
+    tokio::task::block_in_place(|| {
+        writer.sync()?;
+        let scheduler = state.scheduler.lock().expect("lock");
+        let sum = state.sum.lock().expect("lock");
+        assert_eq!(sum.first_held(), writer.frames_written(), "every frame taken from the sum is written");
+        let done = scheduler.done_batches();
+        drop(scheduler);
+        checkpoint::write(path, key, &done, &sum)
+    })
 }
 
 /// Starts `relight-worker` processes next to this executable, pointed at `address`.

@@ -2,6 +2,7 @@
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
 use super::scheduler::{Scheduler, Verdict};
+use relight_engine::rolling::RollingSum;
 use relight_engine::{Partial, TraceStats};
 use relight_proto::v1::coordinator_server::Coordinator;
 use relight_proto::v1::{
@@ -17,6 +18,9 @@ use tonic::{Request, Response, Status, Streaming};
 
 /// Most results being received at once (each holds one batch's accumulators in memory).
 pub const MAX_CONCURRENT_SUBMITS: usize = 4;
+/// Most MiB of results being received at once (one result at least, however large): with a
+/// million patches a result of ten frames is 244 MiB, and four of them would outweigh the sum.
+pub const RECEIVE_BUDGET_MIB: u32 = 256;
 /// Most batches one Lease call may ask for.
 pub const MAX_LEASE_BATCHES: u32 = 16;
 /// How often workers must heartbeat, milliseconds.
@@ -35,7 +39,8 @@ pub struct Meters {
 /// Everything the service shares with the serve loop.
 pub struct State {
     pub scheduler: Mutex<Scheduler>,
-    pub sum: Mutex<Partial>,
+    /// The frames not yet written (the serve loop takes the final ones out and writes them).
+    pub sum: Mutex<RollingSum>,
     pub plan: Vec<Range<u64>>,
     /// Per batch, the frames its result covers `(first, count)`.
     pub spans: Vec<(usize, usize)>,
@@ -49,19 +54,23 @@ pub struct State {
     pub log: Box<dyn Fn(String) + Send + Sync>,
     /// Whether routine events (joins) are logged too.
     pub verbose: bool,
+    /// Frames written to the outputs (for metrics).
+    pub frames_written: AtomicU64,
     submits: Semaphore,
+    /// MiB of results being received ([`RECEIVE_BUDGET_MIB`]).
+    receiving: Semaphore,
 }
 
 impl State {
     pub fn new(
         scheduler: Scheduler,
-        sum: Partial,
+        sum: RollingSum,
         plan: Vec<Range<u64>>,
         spans: Vec<(usize, usize)>,
         job: JobReply,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
-        let (patches, frames) = (sum.patches, sum.frames);
+        let (patches, frames) = (sum.patches(), sum.frames());
         State {
             scheduler: Mutex::new(scheduler),
             sum: Mutex::new(sum),
@@ -75,8 +84,16 @@ impl State {
             meters: Meters::default(),
             log,
             verbose: true,
+            frames_written: AtomicU64::new(0),
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
+            receiving: Semaphore::new(RECEIVE_BUDGET_MIB as usize),
         }
+    }
+
+    /// MiB of [`RECEIVE_BUDGET_MIB`] a result for `batch` takes while it is received (at most all).
+    fn receive_mib(&self, batch: u64) -> u32 {
+        let values = self.spans.get(batch as usize).map_or(0, |s| s.1) * self.patches * 3;
+        ((values * 8).div_ceil(1 << 20) as u32).clamp(1, RECEIVE_BUDGET_MIB)
     }
 
     /// Path ids in the batches `scheduler` has summed.
@@ -112,7 +129,7 @@ impl State {
         match scheduler.submit(worker, batch, digest) {
             Verdict::Merge => {
                 let start = Instant::now();
-                sum.merge(&partial);
+                sum.merge(batch as usize, partial);
                 self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
                 self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
                 if scheduler.is_done() {
@@ -207,12 +224,17 @@ impl Coordinator for Service {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
         let mut assembly: Option<Assembly> = None;
+        let mut _budget = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
             let a = match assembly.as_mut() {
                 Some(a) => a,
                 None => {
+                    // The result's accumulators are allocated once its share of the budget is free.
+                    let mib = self.state.receive_mib(chunk.batch_id);
+                    let permit = self.state.receiving.acquire_many(mib).await;
+                    _budget = Some(permit.map_err(|_| Status::unavailable("shutting down"))?);
                     assembly.insert(Assembly::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
                 }
             };
@@ -226,6 +248,38 @@ impl Coordinator for Service {
             Err(message) => Err(self.state.refuse(worker, message)),
         }
     }
+}
+
+/// Seconds the coordinator spends per value of a result on its own result path — decoding the
+/// chunks, assembling them, the plausibility check, the digest, the overflow check and the merge
+/// into a rolling sum — measured on `sample` (a result of the pilot's), for the plan's bound on
+/// the cost per result (`relight_engine::plan`). The wire's framing is left out.
+pub fn result_value_seconds(sample: &Partial) -> f64 {
+    use prost::Message;
+    let (patches, frames) = (sample.patches, sample.frames);
+    let encoded: Vec<Vec<u8>> = sample
+        .values
+        .chunks(MAX_CHUNK_VALUES)
+        .map(|values| ResultChunk { values: values.to_vec(), ..Default::default() }.encode_to_vec())
+        .collect();
+    let seconds = relight_engine::plan::least_seconds(|| {
+        let mut values = vec![0u64; sample.values.len()];
+        let mut filled = 0;
+        for bytes in &encoded {
+            let chunk = ResultChunk::decode(bytes.as_slice()).expect("a chunk encoded here decodes");
+            values[filled..filled + chunk.values.len()].copy_from_slice(&chunk.values);
+            filled += chunk.values.len();
+        }
+        // The span moved to frame 0 (a streaming sum holds no frames before a batch's), and one
+        // frame more in the job, so the sum keeps slabs as a streaming job's does.
+        let partial = Partial { patches, frames, frame_offset: 0, values, stats: sample.stats, overflowed: false };
+        let _ = check_plausible(&partial, sample.stats.paths);
+        std::hint::black_box(partial.digest());
+        let mut sum = RollingSum::new(patches, frames + 1, vec![(0, frames)]);
+        std::hint::black_box(sum.would_overflow(&partial));
+        sum.merge(0, partial);
+    });
+    seconds / sample.values.len().max(1) as f64
 }
 
 /// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most

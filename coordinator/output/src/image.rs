@@ -231,8 +231,9 @@ pub fn write_exr(path: &Path, image: &Image) -> Result<(), String> {
         .map_err(|e| format!("{}: cannot write EXR: {e}", path.display()))
 }
 
-/// One exposure for the whole animation (no flicker): it maps the 99th percentile of the
-/// scene's pixel values over all frames, the emitter left out, to 1.
+/// One exposure for the frames given (the first of the animation, `writer::EXPOSURE_FRAMES`, for
+/// every PNG of it: no flicker): it maps the 99th percentile of the scene's pixel values over
+/// them, the emitter left out, to 1.
 pub fn exposure(frames: &[(Image, Vec<bool>)]) -> f32 {
     let mut values: Vec<f32> = frames
         .iter()

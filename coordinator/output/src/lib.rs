@@ -1,13 +1,15 @@
 //! The files a render writes: `radiosity.npy`, `frames/frame.NNNN.{exr,png}`, `run.json`.
 //!
-//! - [`npy`], [`image`]: their formats; [`write_atomic`]: every file is written whole or not at all.
+//! - [`npy`], [`image`]: their formats; [`writer`]: each frame's outputs as it is final
+//!   (`FrameWriter`); [`write_atomic`]: `run.json` (and checkpoints) written whole or not at all.
 
 pub mod image;
 pub mod npy;
+pub mod writer;
 
-use crate::image::View;
-use rayon::prelude::*;
-use relight_engine::{Partial, Renderer};
+pub use writer::FrameWriter;
+
+use relight_engine::plan::PlanReport;
 use serde::Serialize;
 use std::path::Path;
 
@@ -59,6 +61,12 @@ pub struct RunSummary {
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub predicted_reuse_gain: Vec<f64>,
     pub warnings: Vec<String>,
+    /// The PNG frames' exposure (their linear values are scaled by it before the sRGB curve):
+    /// from the first `writer::EXPOSURE_FRAMES` frames; absent without a camera.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub png_exposure: Option<f32>,
+    /// How the job was cut into batches and why (`relight_engine::plan`).
+    pub plan: PlanReport,
     /// Present when the run went through the cluster (`serve`, `--local-workers`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cluster: Option<ClusterReport>,
@@ -69,12 +77,18 @@ pub struct RunSummary {
 pub struct ClusterReport {
     pub batches: usize,
     pub resumed_batches: usize,
+    /// Frames already written when the run resumed.
+    pub resumed_frames: usize,
+    /// The most frames whose sums the coordinator held at once.
+    pub peak_frames_held: usize,
     pub expired_leases: u64,
     pub refused_results: u64,
     pub duplicate_results: u64,
     pub merge_seconds: f64,
     pub received_bytes: u64,
     pub trace_seconds: f64,
+    /// Seconds the outputs took after the last batch (frames are written as they are final).
+    pub output_seconds: f64,
     pub merged_batches: u64,
     pub bytes_per_batch: f64,
     pub merge_seconds_per_batch: f64,
@@ -82,43 +96,6 @@ pub struct ClusterReport {
     pub coordinator_cpu_seconds: Option<f64>,
     pub local_workers_cpu_seconds: Option<f64>,
     pub local_workers: usize,
-}
-
-/// Frames per block when writing outputs (a block's radiosity is all that is held at once).
-const FRAME_BLOCK: usize = 16;
-
-/// Writes `radiosity.npy`, shape `(frames, patches, 3)`, float32, W/m^2, a block of frames at
-/// a time.
-pub fn write_radiosity(out: &Path, renderer: &Renderer, partial: &Partial) -> Result<(), String> {
-    let shape = [renderer.frames(), renderer.patches(), 3];
-    write_atomic_with(&out.join("radiosity.npy"), |file| {
-        npy::write_header(file, &shape)?;
-        (0..renderer.frames()).step_by(FRAME_BLOCK).try_for_each(|first| {
-            let block = first..(first + FRAME_BLOCK).min(renderer.frames());
-            npy::write_values(file, &renderer.radiosity_frames(partial, block))
-        })
-    })
-}
-
-/// Writes one EXR and one PNG per frame when the job has a camera.
-pub fn write_frames(
-    out: &Path,
-    renderer: &Renderer,
-    camera: &relight_engine::job::Camera,
-    partial: &Partial,
-) -> Result<(), String> {
-    let dir = out.join("frames");
-    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
-    let view = View::new(renderer, camera);
-    let frames: Vec<_> = (0..renderer.frames())
-        .into_par_iter()
-        .map(|k| view.shade(renderer, &renderer.radiosity_frames(partial, k..k + 1), k))
-        .collect();
-    let exposure = image::exposure(&frames);
-    frames.par_iter().enumerate().try_for_each(|(k, (im, _))| {
-        image::write_exr(&dir.join(format!("frame.{:04}.exr", k + 1)), im)?;
-        image::write_png(&dir.join(format!("frame.{:04}.png", k + 1)), im, exposure)
-    })
 }
 
 pub fn write_summary(out: &Path, summary: &RunSummary) -> Result<(), String> {

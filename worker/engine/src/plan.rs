@@ -16,7 +16,7 @@
 //! result never depends on the batch size, so neither the pilot's timing nor these choices can
 //! change a bit; a checkpoint keeps the size chosen, and `--resume` reuses it.
 
-use crate::accum::Partial;
+use crate::accum::{add_values, Partial};
 use crate::error::InputError;
 use crate::job::Method;
 use crate::memory::Memory;
@@ -34,7 +34,7 @@ pub const MIN_BATCHES: u64 = 64;
 /// Most of a batch's trace time its result may cost whoever sums it.
 pub const MAX_OVERHEAD: f64 = 0.01;
 /// Most bytes of accumulators a batch's span should take (one thread's partial sums, one result).
-pub const BATCH_BYTES: u64 = 32 << 20;
+pub const BATCH_BYTES: u64 = 16 << 20;
 /// Most batches a plan has (the scheduler keeps a state per batch).
 pub const MAX_BATCHES: u64 = 1 << 20;
 /// Wall seconds the pilot traces for, at most, and the share of the job it may take.
@@ -59,8 +59,8 @@ pub struct Pilot {
 pub struct PlanReport {
     pub batch_size: u64,
     pub batches: u64,
-    /// Which bound set the size: `given`, `resumed`, `target time`, `job spread`, `overhead`,
-    /// `threads busy`, `span cap`, `batch count cap`, `one batch`.
+    /// Which bound set the size: `given`, `resumed`, `target time`, `job spread`, `whole job`,
+    /// `overhead`, `threads busy`, `span cap`, `batch count cap`, `one batch` (full reuse in-process).
     pub bound: &'static str,
     /// Most frames a batch's result covers.
     pub max_span: usize,
@@ -100,17 +100,34 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
     Pilot { path_seconds: seconds / traced.max(1) as f64, paths: traced, sample: sample.expect("a job has a frame") }
 }
 
+/// Times of a measurement repeated: the least of this many (a shared machine preempts some).
+const PROBE_REPEATS: usize = 5;
+
+/// The least seconds `measure` takes over [`PROBE_REPEATS`] runs: the cost of the work itself,
+/// without the pauses another process imposes on some runs.
+pub fn least_seconds(mut measure: impl FnMut()) -> f64 {
+    (0..PROBE_REPEATS)
+        .map(|_| {
+            let start = Instant::now();
+            measure();
+            start.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
 /// Seconds per value this process spends on a result it sums in-process: zeroing a partial,
 /// merging it into another, and into a rolling sum (measured on `sample`).
 pub fn merge_value_seconds(sample: &Partial) -> f64 {
-    let (patches, offset, frames) = (sample.patches, sample.frame_offset, sample.frames);
-    let start = Instant::now();
-    let mut copy = Partial::zeroed_span(patches, offset, frames);
-    copy.merge(sample);
-    // One frame more than the span, so the rolling sum keeps slabs (as a streaming job does).
-    let mut rolling = RollingSum::new(patches, offset + frames + 1, vec![(offset, frames)]);
-    rolling.merge(0, copy);
-    start.elapsed().as_secs_f64() / sample.values.len().max(1) as f64
+    let (patches, frames) = (sample.patches, sample.frames);
+    let seconds = least_seconds(|| {
+        // The sample's span moved to frame 0 (a streaming sum holds no frames before a batch's),
+        // and one frame more in the job, so the rolling sum keeps slabs as a streaming job's does.
+        let mut copy = Partial::zeroed_span(patches, 0, frames);
+        add_values(&mut copy.values, &sample.values);
+        let mut rolling = RollingSum::new(patches, frames + 1, vec![(0, frames)]);
+        rolling.merge(0, copy);
+    });
+    seconds / sample.values.len().max(1) as f64
 }
 
 /// Frames batch `b` of a windowed or classical job reaches on each side of its positions; `None`
@@ -160,12 +177,14 @@ pub struct Target {
     pub min_paths: u64,
 }
 
-/// A cluster batch: about [`TARGET_THREAD_SECONDS`], the coordinator's cost per result
-/// (`value_seconds` per value, measured on its own result path) under [`MAX_OVERHEAD`].
-pub fn cluster_batch_size(renderer: &Renderer, pilot: &Pilot, value_seconds: f64) -> PlanReport {
+/// A cluster batch: about [`TARGET_THREAD_SECONDS`], the coordinator's cost per result (seconds
+/// per value, which `value_seconds` measures on a result of the pilot's on the coordinator's own
+/// result path) under [`MAX_OVERHEAD`].
+pub fn cluster_plan(renderer: &Renderer, value_seconds: impl FnOnce(&Partial) -> f64) -> PlanReport {
+    let pilot = pilot(renderer);
     let target = Target {
         thread_seconds: TARGET_THREAD_SECONDS,
-        value_seconds,
+        value_seconds: value_seconds(&pilot.sample),
         min_batches: MIN_BATCHES,
         min_paths: crate::trace::CHUNK,
     };
@@ -174,9 +193,9 @@ pub fn cluster_batch_size(renderer: &Renderer, pilot: &Pilot, value_seconds: f64
 
 /// An in-process batch: about [`IN_PROCESS_SECONDS`] on `threads` threads, at least 16 chunks per
 /// thread (so none idles at a batch's end for long), and its fixed cost (every thread's partial
-/// zeroed and merged, `value_seconds` per value each) under [`MAX_OVERHEAD`]. Full reuse holds every
-/// frame anyway: one batch, as before streaming.
-pub fn in_process_batch_size(renderer: &Renderer, threads: usize, pilot: &Pilot, value_seconds: f64) -> PlanReport {
+/// zeroed and merged, [`merge_value_seconds`] per value each) under [`MAX_OVERHEAD`]. Full reuse
+/// holds every frame anyway: one batch, as before streaming (and no pilot).
+pub fn in_process_plan(renderer: &Renderer, threads: usize) -> PlanReport {
     if reach(renderer).is_none() {
         let total = renderer.total_paths().max(1);
         return PlanReport {
@@ -187,14 +206,30 @@ pub fn in_process_batch_size(renderer: &Renderer, threads: usize, pilot: &Pilot,
             ..Default::default()
         };
     }
+    let pilot = pilot(renderer);
     let threads = threads.max(1) as u64;
     let target = Target {
         thread_seconds: IN_PROCESS_SECONDS * threads as f64,
-        value_seconds: value_seconds * threads as f64,
+        value_seconds: merge_value_seconds(&pilot.sample) * threads as f64,
         min_batches: 1,
         min_paths: 16 * threads * crate::trace::CHUNK,
     };
     batch_size(renderer, pilot.path_seconds, &target)
+}
+
+/// A batch size given (`--batch-size`) or kept by a checkpoint (`bound` says which), checked
+/// against [`MAX_BATCHES`].
+pub fn given_plan(renderer: &Renderer, size: u64, bound: &'static str) -> Result<PlanReport, String> {
+    let total = renderer.total_paths().max(1);
+    let batches = total.div_ceil(size.max(1));
+    if batches > MAX_BATCHES {
+        return Err(format!(
+            "--batch-size {size}: cuts the job's {total} paths into {batches} batches, more than the {MAX_BATCHES} a plan may \
+             have: use {} or more",
+            total.div_ceil(MAX_BATCHES)
+        ));
+    }
+    Ok(PlanReport { batch_size: size, batches, bound, max_span: span_for(renderer, size), ..Default::default() })
 }
 
 /// The batch size for `target`, given one thread's seconds per path (module docs: the bounds
@@ -204,7 +239,11 @@ pub fn batch_size(renderer: &Renderer, path_seconds: f64, target: &Target) -> Pl
     let path_seconds = path_seconds.max(1e-12);
     let base = (target.thread_seconds / path_seconds).max(1.0) as u64;
     let spread = total.div_ceil(target.min_batches.max(1));
-    let (mut size, mut bound) = if base <= spread { (base, "target time") } else { (spread, "job spread") };
+    let (mut size, mut bound) = match (base <= spread, spread >= total) {
+        (true, _) => (base, "target time"),
+        (false, true) => (spread, "whole job"),
+        (false, false) => (spread, "job spread"),
+    };
     let least = least_for_overhead(renderer, path_seconds, target.value_seconds);
     if size < least {
         (size, bound) = (least, "overhead");
@@ -345,9 +384,8 @@ mod tests {
         let plan = batch_size(&r, 1e-6, &pricey);
         let values = 3.0 * r.patches() as f64 * plan.max_span as f64;
         assert!(values * 1e-9 <= MAX_OVERHEAD * plan.batch_size as f64 * 1e-6 * 1.0001, "{plan:?}");
-        let full = renderer(Method::Reuse, None, 40, 100);
-        let pilot = Pilot { path_seconds: 1e-6, paths: 1, sample: Partial::zeroed(1, 1) };
-        assert_eq!(in_process_batch_size(&full, 2, &pilot, 1e-9).batches, 1);
+        assert_eq!(in_process_plan(&renderer(Method::Reuse, None, 40, 100), 2).batches, 1);
+        assert!(given_plan(&r, 10, "given").is_err() && given_plan(&r, 100, "given").is_ok());
     }
 
     #[test]

@@ -34,6 +34,8 @@ pub struct RollingSum {
     first_unmerged: usize,
     /// Frames before this one were taken out.
     first_held: usize,
+    /// The most frames held at once so far.
+    peak_held: usize,
     store: Store,
     stats: TraceStats,
     overflowed: bool,
@@ -124,6 +126,7 @@ impl RollingSum {
             merged,
             first_unmerged: 0,
             first_held: 0,
+            peak_held: 0,
             store,
             stats: TraceStats::default(),
             overflowed: false,
@@ -219,6 +222,12 @@ impl RollingSum {
         while self.merged.get(self.first_unmerged) == Some(&true) {
             self.first_unmerged += 1;
         }
+        self.peak_held = self.peak_held.max(self.held_frames());
+    }
+
+    /// The most frames held at once so far (for reports).
+    pub fn peak_held_frames(&self) -> usize {
+        self.peak_held
     }
 
     /// For each patch of `partial` and each frame of its span: (frame, patch, its three values).
