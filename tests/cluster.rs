@@ -13,8 +13,12 @@ use std::time::{Duration, Instant};
 const TOKEN: &str = "test-token-0123456789abcdef";
 const PATHS: &str = "12000";
 
+fn job_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room")
+}
+
 fn job() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room/job.toml")
+    job_dir().join("job.toml")
 }
 
 fn scratch(name: &str) -> PathBuf {
@@ -57,8 +61,12 @@ impl Coordinator {
     }
 
     fn start_with_paths(dir: &Path, listen: &str, paths: &str, extra: &[&str]) -> Coordinator {
+        Coordinator::start_job(&job(), dir, listen, paths, extra)
+    }
+
+    fn start_job(job: &Path, dir: &Path, listen: &str, paths: &str, extra: &[&str]) -> Coordinator {
         let mut child = Command::new(binary("relight"))
-            .args(["serve", job().to_str().unwrap(), "--quiet", "--paths", paths, "--listen", listen, "--token-file"])
+            .args(["serve", job.to_str().unwrap(), "--quiet", "--paths", paths, "--listen", listen, "--token-file"])
             .arg(dir.join("token"))
             .arg("--out")
             .arg(dir.join("out"))
@@ -325,6 +333,75 @@ fn a_killed_coordinator_resumes_to_the_same_bits() {
     assert!(out == reference(), "radiosity.npy differs after a coordinator restart");
     assert_eq!(stderr_of(w).0, 0, "the worker should ride out the restart");
     assert!(!checkpoint.exists(), "the checkpoint is removed after success");
+}
+
+/// The frames a checkpoint says are final and written (its `first_held` word, after the magic,
+/// two hashes and six words), if one is there.
+fn checkpoint_frames_written(path: &Path) -> Option<u64> {
+    let bytes = std::fs::read(path).ok()?;
+    Some(u64::from_le_bytes(bytes.get(120..128)?.try_into().ok()?))
+}
+
+/// A long animation (300 frames of the convex room, windowed, with pictures) whose coordinator
+/// is killed twice after frames were written: each restart continues after the frames its
+/// checkpoint calls final (`radiosity.npy` holds at least those when it is killed) and the end is
+/// byte-identical to the in-process render: `radiosity.npy` and every EXR and PNG (whose exposure
+/// comes from the first 8 frames, read back from `radiosity.npy` on resume).
+#[test]
+fn a_coordinator_killed_after_frames_were_written_resumes_to_the_same_bytes() {
+    let dir = scratch("resume-frames");
+    let job = dir.join("job.toml");
+    for file in ["room.obj", "room.mtl"] {
+        std::fs::copy(job_dir().join(file), dir.join(file)).unwrap();
+    }
+    let text = std::fs::read_to_string(job_dir().join("job.toml")).unwrap();
+    let text = text.replace("frames = 8 }", "frames = 300 }").replace("[light]", "reuse_window = 2\n[light]");
+    std::fs::write(&job, text.replace("width = 128\nheight = 128", "width = 24\nheight = 16")).unwrap();
+    let status = Command::new(binary("relight"))
+        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", "600", "--out"])
+        .arg(dir.join("reference"))
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let extra = ["--batch-size", "600", "--checkpoint-seconds", "0.05", "--lease-seconds", "2"];
+    let checkpoint = dir.join("out/checkpoint.bin");
+    let mut coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", "600", &extra);
+    let address = coordinator.address.clone();
+    let worker = coordinator.worker(&["--connect-timeout", "60"]);
+    let mut resumed = Vec::new();
+    for least in [1, 40] {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !checkpoint_frames_written(&checkpoint).is_some_and(|f| f >= least) {
+            assert!(Instant::now() < deadline, "no checkpoint with {least} frames written within 60 s");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        drop(coordinator); // SIGKILL, mid-run
+        let written = checkpoint_frames_written(&checkpoint).unwrap();
+        let npy = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
+        assert!(npy.len() as u64 >= 128 + written * 600 * 12, "radiosity.npy holds fewer frames than its checkpoint");
+        assert!(written < 300, "the job ended before the coordinator could be killed");
+        let mut args = extra.to_vec();
+        args.push("--resume");
+        coordinator = Coordinator::start_job(&job, &dir, &address, "600", &args);
+        let line = coordinator.lines.lock().unwrap().iter().find(|l| l.starts_with("relight: resuming: ")).cloned();
+        assert!(line.as_ref().is_some_and(|l| l.contains(&format!(", {written} of 300 frames written"))), "{line:?}");
+        resumed.push(written);
+    }
+    let out = coordinator.finish();
+    assert!(out == std::fs::read(dir.join("reference/radiosity.npy")).unwrap(), "radiosity.npy differs after restarts");
+    let files = |folder: &Path| {
+        let mut names: Vec<_> = std::fs::read_dir(folder).unwrap().map(|e| e.unwrap().file_name()).collect();
+        names.sort();
+        names
+    };
+    let (frames, reference) = (dir.join("out/frames"), dir.join("reference/frames"));
+    assert_eq!(files(&frames), files(&reference));
+    assert_eq!(files(&frames).len(), 600, "an EXR and a PNG per frame");
+    for name in files(&reference) {
+        let same = std::fs::read(frames.join(&name)).unwrap() == std::fs::read(reference.join(&name)).unwrap();
+        assert!(same, "{name:?} differs after restarts at frames {resumed:?}");
+    }
+    assert_eq!(stderr_of(worker).0, 0, "the worker should ride out the restarts");
 }
 
 #[test]

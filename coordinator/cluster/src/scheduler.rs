@@ -116,6 +116,9 @@ pub struct Grant {
     /// Batches the worker holds that are already done (it may stop tracing them).
     pub cancelled: Vec<BatchId>,
     pub done: bool,
+    /// Pending batches exist but none was granted: they lie beyond the look-ahead (or the
+    /// worker holds its most). The worker should ask again soon, as frames are written.
+    pub withheld: bool,
 }
 
 /// Counts for progress displays and metrics.
@@ -334,6 +337,7 @@ impl Scheduler {
         let held = self.held_by(worker);
         let room = max.min(self.config.max_batches_per_worker.saturating_sub(held));
         grant.batches = self.pick(worker, room, now);
+        grant.withheld = grant.batches.is_empty() && self.states[self.first_not_done..].contains(&State::Pending);
         for &batch in &grant.batches {
             let state = &mut self.states[batch as usize];
             match state {

@@ -258,6 +258,7 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     let outcome = loop {
         tokio::select! {
             _ = state.done.notified() => {}
+            _ = state.finals.notified() => {}
             _ = tokio::time::sleep(Duration::from_millis(200)) => {}
         }
         let now = state.now();

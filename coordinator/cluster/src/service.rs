@@ -49,6 +49,9 @@ pub struct State {
     pub frames: usize,
     pub start: Instant,
     pub done: Notify,
+    /// Signalled when a merge made frames final (the serve loop writes them and lets the
+    /// scheduler lease further).
+    pub finals: Notify,
     pub meters: Meters,
     /// Where warnings go (always shown).
     pub log: Box<dyn Fn(String) + Send + Sync>,
@@ -81,6 +84,7 @@ impl State {
             frames,
             start: Instant::now(),
             done: Notify::new(),
+            finals: Notify::new(),
             meters: Meters::default(),
             log,
             verbose: true,
@@ -132,6 +136,9 @@ impl State {
                 sum.merge(batch as usize, partial);
                 self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
                 self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
+                if sum.final_frames() > sum.first_held() {
+                    self.finals.notify_one();
+                }
                 if scheduler.is_done() {
                     self.done.notify_waiters();
                 }
@@ -216,7 +223,13 @@ impl Coordinator for Service {
                 Batch { id, start: range.start, end: range.end }
             })
             .collect::<Vec<_>>();
-        let retry_after_millis = if batches.is_empty() && !grant.done { 500 } else { 0 };
+        let retry_after_millis = match (batches.is_empty() && !grant.done, grant.withheld) {
+            (false, _) => 0,
+            // Batches wait for frames to be written, which takes milliseconds: ask again soon,
+            // but keep the calls of many waiting workers to about 500 a second.
+            (true, true) => (2 * self.state.scheduler().counts().workers as u32).clamp(50, 500),
+            (true, false) => 500,
+        };
         Ok(Response::new(LeaseReply { batches, done: grant.done, retry_after_millis, cancelled: grant.cancelled }))
     }
 
