@@ -402,6 +402,7 @@ fn a_coordinator_killed_after_frames_were_written_resumes_to_the_same_bytes() {
         assert!(same, "{name:?} differs after restarts at frames {resumed:?}");
     }
     assert_eq!(stderr_of(worker).0, 0, "the worker should ride out the restarts");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

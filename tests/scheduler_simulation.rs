@@ -70,7 +70,8 @@ fn run(seed: u64) -> Result<(), String> {
                 (lo, hi - lo)
             })
             .collect();
-        LookAhead { spans, frames_per_batch: per_batch as f64, cap_frames: rng.below(12) as usize }
+        let batches_per_worker = 1 + rng.below(4) as usize;
+        LookAhead { spans, frames_per_batch: per_batch as f64, batches_per_worker, cap_frames: rng.below(12) as usize }
     });
     let mut scheduler = match &look_ahead {
         Some(look) => Scheduler::with_look_ahead(config, look.clone()),
@@ -276,7 +277,7 @@ fn the_look_ahead_bounds_the_span_and_a_straggler_is_copied() {
     let spans: Vec<(usize, usize)> =
         (0..100).map(|b: usize| (b.saturating_sub(1), if b == 0 { 2 } else { 3 })).collect();
     let config = Config { lease_millis: 60_000, speculate_after_millis: 5_000, ..Config::default() };
-    let look = LookAhead { spans, frames_per_batch: 1.0, cap_frames: 10 };
+    let look = LookAhead { spans, frames_per_batch: 1.0, batches_per_worker: 4, cap_frames: 10 };
     let mut s = Scheduler::with_look_ahead(config, look);
     let (slow, fast) = (s.register(0).unwrap(), s.register(0).unwrap());
     assert_eq!(s.lease(slow, 1, &[], 0).unwrap().batches, vec![0]);

@@ -5,11 +5,15 @@ Runs `relight render --local-workers K` on the 11,115-patch paper scene for K = 
 run each, same machine, ratios in one run) and reports paths/s, the coordinator's CPU share,
 merge time per batch and bytes per batch result, all read from run.json's `cluster` section,
 which the coordinator measures on its real code path. Also checks that every K gives the same
-radiosity.npy bytes as the in-process render.
+radiosity.npy bytes as the in-process render. Then the long animations of docs/bench/long.py
+(memory that does not grow with the animation; the plan of the issue's 2,000-frame job).
 
     cargo build --release && python3 docs/bench/cluster.py [--paths 2000]
 """
-import argparse, json, pathlib, subprocess, tempfile, platform, os
+import argparse, json, pathlib, subprocess, sys, tempfile, platform, os, time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import long  # noqa: E402
 
 root = pathlib.Path(__file__).resolve().parents[2]
 relight = root / "target" / "release" / "relight"
@@ -54,8 +58,14 @@ def main():
         "Coordinator CPU share = coordinator process CPU / (coordinator + local workers' CPU) while serving",
         "(from /proc; the coordinator's output phase is not included). Merge time is the exact integer",
         "merge of one batch into the sum, measured in the coordinator. Bytes per batch are the encoded",
-        "`ResultChunk` messages (packed varints) of one result.",
+        "`ResultChunk` messages (packed varints) of one result. The batch size is the default plan's "
+        f"({base['plan']['batches']} batches in-process; with workers {s['plan']['batches']} batches of "
+        f"{s['plan']['batch_size']} path ids, bound: {s['plan']['bound']}).",
+        "",
     ]
+    began = time.time()
+    lines += long.section()
+    lines += [f"(The long animations took {(time.time() - began) / 60:.0f} minutes in all.)"]
     (root / "docs" / "cluster-benchmark.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -261,9 +261,9 @@ for frames in [250, 1000]:
     lines.append(f"| {frames} | {summary['patches']} | {worker:.0f} | {coordinator:.0f} | {size/1e6:.0f} | {summary['wall_seconds']['trace']:.1f} |")
 lines += ["", "The worker's memory does not grow with the animation's length: a batch's accumulators span only its "
           "positions and the window (and the worker holds one more batch's result, and its encoded copy, while it uploads "
-          "during the next trace). The coordinator holds the whole sum (patches x frames x 24 bytes) and nothing "
-          "else of that size: checkpoints stream the sum to disk without a copy, and the outputs are written 16 frames "
-          "at a time.", ""]
+          "during the next trace). Neither does the coordinator's: it holds the sums of the frames not yet final only, "
+          "and writes each frame's outputs as it is final (`docs/cluster-benchmark.md` measures both on longer "
+          "animations).", ""]
 
 # Where the time goes: sampling profiles of one-thread renders (outputs included).
 def profile(method):

@@ -56,9 +56,9 @@ impl Default for Config {
 
 /// Leasing in frame order with a bounded look-ahead: the held span (from the lowest frame still
 /// held to the end of the last batch handed out) is at most
-/// `max span + workers alive x max_batches_per_worker x frames_per_batch` frames (enough for
-/// every worker to hold its batches), and never more than `cap_frames` (memory), nor less than
-/// one batch's span (or nothing could be leased).
+/// `max span + workers alive x batches_per_worker x frames_per_batch` frames (enough for every
+/// worker to hold its batches), and never more than `cap_frames` (memory), nor less than one
+/// batch's span (or nothing could be leased).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LookAhead {
     /// Per batch, the frames its result covers `(first, count)`; `first` and `first + count`
@@ -66,6 +66,8 @@ pub struct LookAhead {
     pub spans: Vec<(usize, usize)>,
     /// Frames the batches advance by, on average (paths per batch / paths per position).
     pub frames_per_batch: f64,
+    /// Batches a worker holds at once (a worker's pipeline: two for tracing, one uploading).
+    pub batches_per_worker: usize,
     /// Most frames held at once (from the memory available).
     pub cap_frames: usize,
 }

@@ -157,6 +157,7 @@ impl<'a> Start<'a> {
         let look_ahead = LookAhead {
             spans: spans.clone(),
             frames_per_batch: plan_report.batch_size as f64 / job.paths as f64,
+            batches_per_worker: BATCHES_PER_WORKER,
             cap_frames: held_frames_cap(renderer),
         };
         let mut scheduler = Scheduler::with_look_ahead(config, look_ahead);
@@ -191,6 +192,10 @@ impl<'a> Start<'a> {
         Ok(Start { plan, key, scheduler, sum, writer, report })
     }
 }
+
+/// Batches a worker holds at once, for the look-ahead: its pipeline's two for tracing (the one
+/// tracing and one leased ahead, `relight-worker --max-batches 2`) and one uploading.
+const BATCHES_PER_WORKER: usize = 3;
 
 /// The most frames the sum may hold: a quarter of the memory available, but at least one batch's
 /// span (the scheduler needs no more to go on).

@@ -269,6 +269,7 @@ impl Coordinator for Service {
 /// the cost per result (`relight_engine::plan`). The wire's framing is left out.
 pub fn result_value_seconds(sample: &Partial) -> f64 {
     use prost::Message;
+    let sample = &relight_engine::plan::probe_sample(sample);
     let (patches, frames) = (sample.patches, sample.frames);
     let encoded: Vec<Vec<u8>> = sample
         .values

@@ -23,8 +23,10 @@ use std::path::{Path, PathBuf};
 
 /// The PNG exposure is taken from this many first frames (all of them if fewer).
 pub const EXPOSURE_FRAMES: usize = 8;
-/// Frames converted and shaded at once (their radiosity and pictures are all that is held).
+/// Frames converted and shaded at once (their radiosity and pictures are all that is held): at
+/// most this many, and at most [`BLOCK_BYTES`] of radiosity (one frame at least).
 const FRAME_BLOCK: usize = 8;
+const BLOCK_BYTES: u64 = 16 << 20;
 
 /// Writes final frames' outputs into an output folder.
 pub struct FrameWriter<'a> {
@@ -111,8 +113,9 @@ impl<'a> FrameWriter<'a> {
     pub fn write(&mut self, finals: &FinalFrames) -> Result<(), String> {
         let range = finals.range();
         assert_eq!(range.start, self.written, "frames are written in order");
-        for first in range.clone().step_by(FRAME_BLOCK) {
-            let block = first..(first + FRAME_BLOCK).min(range.end);
+        let step = ((BLOCK_BYTES / row_bytes(self.renderer)) as usize).clamp(1, FRAME_BLOCK);
+        for first in range.clone().step_by(step) {
+            let block = first..(first + step).min(range.end);
             let radiosity = self.renderer.radiosity_final(finals, block.clone());
             // Pictures first: a frame whose rows a reader sees has its EXR too.
             if let Some(pictures) = self.pictures.as_mut() {
@@ -124,9 +127,14 @@ impl<'a> FrameWriter<'a> {
         self.npy.flush().map_err(|e| cannot(&self.path, "write", e))
     }
 
-    /// Makes the rows written durable (before a checkpoint says they are final).
+    /// Makes the rows written durable (before a checkpoint says they are final). A file that
+    /// cannot be synced by nature (`EINVAL`: a device, as `/dev/null` behind a link) is taken as is.
     pub fn sync(&mut self) -> Result<(), String> {
-        self.npy.flush().and_then(|_| self.npy.get_ref().sync_data()).map_err(|e| cannot(&self.path, "sync", e))
+        let synced = self.npy.flush().and_then(|_| self.npy.get_ref().sync_data());
+        match synced {
+            Err(e) if e.kind() != std::io::ErrorKind::InvalidInput => Err(cannot(&self.path, "sync", e)),
+            _ => Ok(()),
+        }
     }
 
     /// Ends a job whose every frame is written; returns the PNG exposure (with a camera).

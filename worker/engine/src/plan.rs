@@ -34,7 +34,7 @@ pub const MIN_BATCHES: u64 = 64;
 /// Most of a batch's trace time its result may cost whoever sums it.
 pub const MAX_OVERHEAD: f64 = 0.01;
 /// Most bytes of accumulators a batch's span should take (one thread's partial sums, one result).
-pub const BATCH_BYTES: u64 = 16 << 20;
+pub const BATCH_BYTES: u64 = 12 << 20;
 /// Most batches a plan has (the scheduler keeps a state per batch).
 pub const MAX_BATCHES: u64 = 1 << 20;
 /// Wall seconds the pilot traces for, at most, and the share of the job it may take.
@@ -100,24 +100,44 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
     Pilot { path_seconds: seconds / traced.max(1) as f64, paths: traced, sample: sample.expect("a job has a frame") }
 }
 
-/// Times of a measurement repeated: the least of this many (a shared machine preempts some).
+/// Times of a measurement repeated: the least of this many (a shared machine preempts some),
+/// within this many seconds (at least one run).
 const PROBE_REPEATS: usize = 5;
+const PROBE_SECONDS: f64 = 0.25;
+/// Values a measurement of the cost per value works on at most (the sample's first patches).
+const PROBE_VALUES: usize = 1 << 22;
 
 /// The least seconds `measure` takes over [`PROBE_REPEATS`] runs: the cost of the work itself,
 /// without the pauses another process imposes on some runs.
 pub fn least_seconds(mut measure: impl FnMut()) -> f64 {
-    (0..PROBE_REPEATS)
-        .map(|_| {
-            let start = Instant::now();
-            measure();
-            start.elapsed().as_secs_f64()
-        })
-        .fold(f64::INFINITY, f64::min)
+    let began = Instant::now();
+    let mut least = f64::INFINITY;
+    for _ in 0..PROBE_REPEATS {
+        let start = Instant::now();
+        measure();
+        least = least.min(start.elapsed().as_secs_f64());
+        if began.elapsed().as_secs_f64() > PROBE_SECONDS {
+            break;
+        }
+    }
+    least
+}
+
+/// The first patches of `sample`, at most [`PROBE_VALUES`] values: what a cost per value is
+/// measured on (a million-patch batch's span is hundreds of MB; its cost per value is that of any
+/// part as large as the caches).
+pub fn probe_sample(sample: &Partial) -> Partial {
+    let per_patch = (sample.frames * 3).max(1);
+    let patches = (PROBE_VALUES / per_patch).clamp(1, sample.patches.max(1)).min(sample.patches);
+    let values = sample.values[..patches * per_patch].to_vec();
+    let (frames, frame_offset, stats) = (sample.frames, sample.frame_offset, sample.stats);
+    Partial { patches, frames, frame_offset, values, stats, overflowed: false }
 }
 
 /// Seconds per value this process spends on a result it sums in-process: zeroing a partial,
 /// merging it into another, and into a rolling sum (measured on `sample`).
 pub fn merge_value_seconds(sample: &Partial) -> f64 {
+    let sample = &probe_sample(sample);
     let (patches, frames) = (sample.patches, sample.frames);
     let seconds = least_seconds(|| {
         // The sample's span moved to frame 0 (a streaming sum holds no frames before a batch's),

@@ -174,16 +174,27 @@ impl RollingSum {
         self.spans.get(self.first_unmerged).map_or(self.frames, |&(first, _)| first)
     }
 
-    /// Whether adding batch `batch`'s `partial` would overflow an accumulator (checked before
-    /// merging results from the network).
+    /// Whether adding `partial` would overflow an accumulator (checked before merging results
+    /// from the network).
     pub fn would_overflow(&self, partial: &Partial) -> bool {
         match &self.store {
             Store::Whole(Some(sum)) => sum.would_overflow(partial),
             Store::Whole(None) => false,
-            Store::Slabs(slabs) => self.scattered(partial).any(|(frame, patch, theirs)| {
-                let Some(slab) = frame.checked_sub(self.first_held).and_then(|i| slabs.get(i)) else { return false };
-                slab[patch * 3..patch * 3 + 3].iter().zip(theirs).any(|(a, b)| a.checked_add(*b).is_none())
-            }),
+            Store::Slabs(slabs) => {
+                // A batch reaching frames taken out is merged already (a duplicate): nothing to add to.
+                let Some(at) = partial.frame_offset.checked_sub(self.first_held) else { return false };
+                let span: Vec<&[u64]> = slabs.iter().skip(at).take(partial.frames).map(Vec::as_slice).collect();
+                // Frames not yet held are zeros: adding to them cannot overflow.
+                let mut overflows = false;
+                for_each_block(partial, span.len(), |patches, f, theirs| {
+                    let mine = &span[f][patches.start * 3..patches.end * 3];
+                    overflows |= mine
+                        .chunks_exact(3)
+                        .zip(theirs)
+                        .any(|(a, b)| a.iter().zip(b).any(|(x, y)| x.checked_add(*y).is_none()));
+                });
+                overflows
+            }
         }
     }
 
@@ -228,17 +239,6 @@ impl RollingSum {
     /// The most frames held at once so far (for reports).
     pub fn peak_held_frames(&self) -> usize {
         self.peak_held
-    }
-
-    /// For each patch of `partial` and each frame of its span: (frame, patch, its three values).
-    fn scattered<'a>(&self, partial: &'a Partial) -> impl Iterator<Item = (usize, usize, &'a [u64])> + 'a {
-        let (offset, frames) = (partial.frame_offset, partial.frames);
-        (0..partial.patches).flat_map(move |patch| {
-            (0..frames).map(move |f| {
-                let at = (patch * frames + f) * 3;
-                (offset + f, patch, &partial.values[at..at + 3])
-            })
-        })
     }
 
     /// Takes the frames that became final since the last take, in frame order, and frees them.
@@ -340,20 +340,44 @@ impl RollingSum {
     }
 }
 
-/// Adds `partial` (patch-major) into the frame-major `slabs`, its first frame at `slabs[at]`:
-/// patch by patch, each patch's run over the span scattered into the span's slabs (a stream per
-/// slab; measured faster than frame by frame). Returns whether any addition carried out.
+/// Patches per block of [`for_each_block`]: a block's runs over a span of a hundred frames
+/// (32 x 100 x 24 bytes) stay in L2 while each frame's slab takes its part.
+const BLOCK: usize = 32;
+
+/// Calls `visit(patches, f, runs)` for blocks of [`BLOCK`] patches of the patch-major `partial`
+/// and each of its first `frames` frames `f`: `runs` yields, per patch of the block, its three
+/// values of frame `f`. So a frame-major store is walked slab by slab within a block (sequential
+/// writes, reads from cache): measured faster than patch by patch once spans reach tens of frames.
+fn for_each_block<'a>(
+    partial: &'a Partial,
+    frames: usize,
+    mut visit: impl FnMut(std::ops::Range<usize>, usize, &mut dyn Iterator<Item = &'a [u64]>),
+) {
+    let width = partial.frames * 3;
+    for first in (0..partial.patches).step_by(BLOCK) {
+        let patches = first..(first + BLOCK).min(partial.patches);
+        for f in 0..frames {
+            let block = &partial.values[patches.start * width..patches.end * width];
+            let mut runs = block.chunks_exact(width).map(|run| &run[f * 3..f * 3 + 3]);
+            visit(patches.clone(), f, &mut runs);
+        }
+    }
+}
+
+/// Adds `partial` (patch-major) into the frame-major `slabs`, its first frame at `slabs[at]`
+/// ([`for_each_block`]). Returns whether any addition carried out.
 fn scatter(slabs: &mut VecDeque<Vec<u64>>, at: usize, partial: &Partial) -> bool {
     let frames = partial.frames;
     let (front, back) = slabs.as_mut_slices();
     let mut span: Vec<&mut Vec<u64>> = front.iter_mut().chain(back.iter_mut()).skip(at).take(frames).collect();
     assert_eq!(span.len(), frames, "the slabs of the span are held");
     let mut carried = false;
-    for (patch, run) in partial.values.chunks_exact(frames * 3).enumerate() {
-        for (slab, theirs) in span.iter_mut().zip(run.chunks_exact(3)) {
-            carried |= add_values(&mut slab[patch * 3..patch * 3 + 3], theirs);
+    for_each_block(partial, frames, |patches, f, runs| {
+        let mine = &mut span[f][patches.start * 3..patches.end * 3];
+        for (slot, theirs) in mine.chunks_exact_mut(3).zip(runs) {
+            carried |= add_values(slot, theirs);
         }
-    }
+    });
     carried
 }
 
@@ -493,5 +517,9 @@ mod tests {
         let mut huge = partials[1].clone();
         huge.values[7] = u64::MAX;
         assert!(sum.would_overflow(&huge) && !sum.would_overflow(&partials[0]));
+        // A duplicate of a batch whose frames were taken out has nothing to overflow.
+        sum.merge(0, partials[0].clone());
+        assert!(!sum.take_final_frames().is_empty());
+        assert!(!sum.would_overflow(&partials[0]));
     }
 }
