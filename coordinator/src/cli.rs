@@ -31,6 +31,8 @@ enum Command {
     Study(StudyArgs),
     /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
     Bench(BenchArgs),
+    /// Walk around a run's radiosity in a web page: serve the viewer of OUT (prints its URL).
+    View(crate::view::ViewArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -129,7 +131,8 @@ struct ServeArgs {
     /// Continue from `OUT/checkpoint.bin` (after a crash or kill).
     #[arg(long)]
     resume: bool,
-    /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address).
+    /// Serve Prometheus metrics at http://ADDR/metrics (no token: use a private address) and the
+    /// live page at http://ADDR/live (off loopback it asks for the token).
     #[arg(long)]
     metrics: Option<std::net::SocketAddr>,
 }
@@ -156,6 +159,7 @@ pub fn main() -> i32 {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
+        Command::View(args) => crate::view::run(args),
         Command::Study(args) => {
             let threads =
                 args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
@@ -238,7 +242,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         // The coordinator's sum and a result received; each worker's threads' sums, its upload
         // and the upload's encoded copy.
         check_full_sums(&renderer, &job, 2 + args.local_workers * (worker_threads + 2))?;
-        create_out(out)?;
+        prepare_out(out, &renderer, &job)?;
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
@@ -271,7 +275,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         Some(size) => plan::given_plan(&renderer, size, "given").map_err(Failure::Input)?,
         None => plan::in_process_plan(&renderer, threads),
     };
-    create_out(out)?;
+    prepare_out(out, &renderer, &job)?;
     let rendered =
         inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;
     (timings.trace, timings.output) = (rendered.trace_seconds, rendered.output_seconds);
@@ -312,7 +316,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     };
     // The sum and one result being received.
     check_full_sums(&renderer, &job, 2)?;
-    create_out(out)?;
+    prepare_out(out, &renderer, &job)?;
     let served = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
     (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
     let run = Run {
@@ -331,6 +335,18 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {
     std::fs::create_dir_all(out)
         .map_err(|e| Failure::Other(format!("{}: cannot create the output folder: {e}", out.display())))
+}
+
+/// The output folder, with the viewer's files in it before the trace.
+fn prepare_out(out: &Path, renderer: &relight_engine::Renderer, job: &relight_engine::Job) -> Result<(), Failure> {
+    create_out(out)?;
+    write_view_files(out, renderer, job)
+}
+
+/// The viewer's `mesh.bin` and `view.json`, before the trace (a running job can be viewed).
+fn write_view_files(out: &Path, renderer: &relight_engine::Renderer, job: &relight_engine::Job) -> Result<(), Failure> {
+    relight_view::scene_file::write(out, &renderer.scene, &renderer.light, job.camera.as_ref(), renderer.settings.sides)
+        .map_err(Failure::Other)
 }
 
 /// A finished render (its outputs written as frames were final): its counters and how it was made.
@@ -393,6 +409,9 @@ fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engi
         seed: job.seed,
         frames: renderer.frames(),
         patches: renderer.patches(),
+        sides: job.sides.name(),
+        rows: renderer.rows(),
+        patch_rows: job.sides.describe_rows(),
         paths: job.paths,
         total_paths: renderer.total_paths(),
         batch_size: plan.batch_size,
@@ -442,20 +461,22 @@ fn print_scene_notes(notes: &[String], out: &Path) {
 }
 
 /// Where reuse is weak, say so: predicted gain per frame
-/// `overlap_k |T_k| l / (l + (S - 1) c)` (the paper's (8) with the measured overlap and a
-/// shadow-ray cost `c`; `S` positions in a path's reach), and a warning where it is below 1.
+/// `overlap_k |T_k| l / (l + s c)` (the paper's (8) with the measured overlap, the pilot's
+/// shadow rays per path `s` — at most `S - 1` for `S` positions in a path's reach, fewer where
+/// positions face away or lie on the other side of the first hit — and a shadow-ray cost `c`),
+/// and a warning where it is below 1.
 fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSummary) {
     if renderer.settings.method != relight_engine::Method::Reuse || renderer.frames() < 2 {
         return;
     }
-    let overlap = renderer.mixture_overlap(OVERLAP_PILOT);
+    let pilot = renderer.mixture_pilot(OVERLAP_PILOT);
+    let (overlap, shadow_rays) = (pilot.overlap, pilot.shadow_rays_per_path);
     let l = summary.mean_path_length.max(1.0);
     let n = renderer.frames();
-    let reach = renderer.settings.window.map_or(n, |w| (4 * w as usize + 1).min(n));
     let gain: Vec<f64> = overlap
         .iter()
         .enumerate()
-        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + (reach - 1) as f64 * SHADOW_COST))
+        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + shadow_rays * SHADOW_COST))
         .collect();
     let weak: Vec<usize> = (0..n).filter(|&k| gain[k] < 1.0).collect();
     if let (Some(first), Some(last)) = (weak.first(), weak.last()) {

@@ -10,7 +10,9 @@
 //! - [`cli`]: argument parsing and the commands.
 //! - [`inprocess`]: the in-process render, frames written by a writer thread as they are final.
 //! - [`progress`]: the progress bar.
+//! - [`view`]: `relight view` (the pages themselves are `relight_view`'s).
 
 pub mod cli;
 pub mod inprocess;
 pub mod progress;
+pub mod view;

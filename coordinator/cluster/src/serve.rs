@@ -39,8 +39,6 @@ pub struct Options {
     pub tls: Option<TlsFiles>,
     /// Path ids per batch; `None`: the checkpoint's when resuming, else the pilot's choice.
     pub batch_size: Option<u64>,
-    /// The output folder (`radiosity.npy`, `frames/`).
-    pub out: PathBuf,
     pub lease_millis: u64,
     pub checkpoint: PathBuf,
     pub checkpoint_every: Duration,
@@ -49,8 +47,11 @@ pub struct Options {
     /// Spawn this many `relight-worker` processes on loopback.
     pub local_workers: usize,
     pub worker_threads: Option<usize>,
-    /// Serve Prometheus metrics here (opt-in).
+    /// Serve Prometheus metrics and the live page here (opt-in).
     pub metrics: Option<SocketAddr>,
+    /// The output folder: frames are written there as they are final (and the live page's
+    /// viewer reads it).
+    pub out: PathBuf,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
@@ -140,7 +141,7 @@ impl<'a> Start<'a> {
         plan_report: &PlanReport,
         saved: Option<Checkpoint>,
     ) -> Result<Start<'a>, String> {
-        let (patches, frames) = (renderer.patches(), renderer.frames());
+        let (patches, frames) = (renderer.rows(), renderer.frames());
         let total = renderer.total_paths();
         let plan = render::plan(total, plan_report.batch_size);
         let spans = render::spans(renderer, &plan);
@@ -200,7 +201,7 @@ const BATCHES_PER_WORKER: usize = 3;
 /// The most frames the sum may hold: a quarter of the memory available, but at least one batch's
 /// span (the scheduler needs no more to go on).
 fn held_frames_cap(renderer: &Renderer) -> usize {
-    let frame_bytes = (renderer.patches() as u64 * 24).max(1);
+    let frame_bytes = (renderer.rows() as u64 * 24).max(1);
     (Memory::available().bytes / 4 / frame_bytes) as usize
 }
 
@@ -242,6 +243,7 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     let mut state = State::new(scheduler, sum, plan.clone(), spans, reply, log);
     state.verbose = !quiet;
     state.frames_written.store(writer.frames_written() as u64, Ordering::Relaxed);
+    state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
 
     let (address, server, stop_tx) = listen(&state, options).await?;
@@ -250,8 +252,10 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
             let listener = tokio::net::TcpListener::bind(addr)
                 .await
                 .map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
-            eprintln!("relight: metrics on http://{}/metrics", listener.local_addr().map_err(|e| e.to_string())?);
-            Some(tokio::spawn(super::metrics::serve(listener, state.clone())))
+            let bound = listener.local_addr().map_err(|e| e.to_string())?;
+            eprintln!("relight: metrics on http://{bound}/metrics");
+            eprintln!("relight: live page on http://{bound}/live");
+            Some(tokio::spawn(super::live::serve(listener, state.clone(), options.out.clone(), options.token.clone())))
         }
         None => None,
     };

@@ -53,12 +53,17 @@ pub struct State {
     /// scheduler lease further).
     pub finals: Notify,
     pub meters: Meters,
+    /// The workers' names, addresses and merged work, for the live page.
+    pub roster: super::roster::Roster,
     /// Where warnings go (always shown).
     pub log: Box<dyn Fn(String) + Send + Sync>,
     /// Whether routine events (joins) are logged too.
     pub verbose: bool,
     /// Frames written to the outputs (for metrics).
     pub frames_written: AtomicU64,
+    /// What a hit's deposits can add up to over the frames, in whole units
+    /// (`Renderer::most_weight_per_hit`), for the plausibility bound.
+    pub weight_per_hit: u64,
     submits: Semaphore,
     /// MiB of results being received ([`RECEIVE_BUDGET_MIB`]).
     receiving: Semaphore,
@@ -86,9 +91,11 @@ impl State {
             done: Notify::new(),
             finals: Notify::new(),
             meters: Meters::default(),
+            roster: super::roster::Roster::default(),
             log,
             verbose: true,
             frames_written: AtomicU64::new(0),
+            weight_per_hit: 1,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
             receiving: Semaphore::new(RECEIVE_BUDGET_MIB as usize),
         }
@@ -123,7 +130,7 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(&partial, range.end - range.start)?;
+        check_plausible(&partial, range.end - range.start, self.weight_per_hit)?;
         let digest = partial.digest();
         let mut scheduler = self.scheduler();
         let mut sum = self.sum.lock().expect("sum lock poisoned");
@@ -136,6 +143,7 @@ impl State {
                 sum.merge(batch as usize, partial);
                 self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
                 self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
+                self.roster.merged(worker, range.end - range.start);
                 if sum.final_frames() > sum.first_held() {
                     self.finals.notify_one();
                 }
@@ -171,6 +179,7 @@ pub struct Service {
 #[tonic::async_trait]
 impl Coordinator for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
+        let address = request.remote_addr();
         let r = request.into_inner();
         if r.protocol_version != PROTOCOL_VERSION || r.engine_version != relight_engine::ENGINE_VERSION {
             return Err(Status::failed_precondition(format!(
@@ -185,6 +194,7 @@ impl Coordinator for Service {
         let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
         let lease_millis = scheduler.config().lease_millis as u32;
         drop(scheduler);
+        self.state.roster.joined(worker, &r.name, address, r.threads, now);
         if self.state.verbose {
             (self.state.log)(format!("worker {worker} joined: {} ({} threads)", r.name, r.threads));
         }
@@ -287,7 +297,7 @@ pub fn result_value_seconds(sample: &Partial) -> f64 {
         // The span moved to frame 0 (a streaming sum holds no frames before a batch's), and one
         // frame more in the job, so the sum keeps slabs as a streaming job's does.
         let partial = Partial { patches, frames, frame_offset: 0, values, stats: sample.stats, overflowed: false };
-        let _ = check_plausible(&partial, sample.stats.paths);
+        let _ = check_plausible(&partial, sample.stats.paths, 1);
         std::hint::black_box(partial.digest());
         let mut sum = RollingSum::new(patches, frames + 1, vec![(0, frames)]);
         std::hint::black_box(sum.would_overflow(&partial));
@@ -297,17 +307,18 @@ pub fn result_value_seconds(sample: &Partial) -> f64 {
 }
 
 /// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most
-/// one unit over every frame (weights are a partition of unity; powers are relative to the
-/// largest), so a channel's total is at most `(hits + frames) * 2^FRACTION_BITS` (rounding
-/// included); hits are at most `paths * MAX_BOUNCES`.
-fn check_plausible(partial: &Partial, paths: u64) -> Result<(), String> {
+/// `weight_per_hit` units over every frame (one for classical and full reuse, whose weights of
+/// a path sum to 1; the window's frames for windowed reuse; powers are relative to the
+/// largest), so a channel's total is at most `(hits * weight_per_hit + frames) * 2^FRACTION_BITS`
+/// (rounding included); hits are at most `paths * MAX_BOUNCES`.
+fn check_plausible(partial: &Partial, paths: u64, weight_per_hit: u64) -> Result<(), String> {
     let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
-    let bound = (stats.hits as u128 + partial.frames as u128) * unit;
+    let bound = (stats.hits as u128 * weight_per_hit as u128 + partial.frames as u128) * unit;
     for channel in 0..3 {
         let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
         if total > bound {

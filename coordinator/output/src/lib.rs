@@ -33,6 +33,11 @@ pub struct RunSummary {
     pub seed: u64,
     pub frames: usize,
     pub patches: usize,
+    /// `"one"` (a value per patch) or `"split"` (a value per side), the job's `sides`; `rows`
+    /// is the second axis of `radiosity.npy` and `patch_rows` says which row is which.
+    pub sides: &'static str,
+    pub rows: usize,
+    pub patch_rows: &'static str,
     /// N, paths per light position.
     pub paths: u64,
     /// n * N path ids traced.
@@ -61,8 +66,10 @@ pub struct RunSummary {
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub predicted_reuse_gain: Vec<f64>,
     pub warnings: Vec<String>,
-    /// The PNG frames' exposure (their linear values are scaled by it before the sRGB curve):
-    /// from the first `writer::EXPOSURE_FRAMES` frames; absent without a camera.
+    /// The exposure the PNG frames were tone-mapped with (their linear values are scaled by it
+    /// before the sRGB curve; when the job has a camera): from the first `writer::EXPOSURE_FRAMES`
+    /// frames. The viewer (`relight view`) starts from it, so its view from the job's camera
+    /// matches them.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub png_exposure: Option<f32>,
     /// How the job was cut into batches and why (`relight_engine::plan`).

@@ -165,7 +165,7 @@ impl Pictures {
     /// Shades the frames `block` (`radiosity` frame-major) and writes their EXR, and their PNG
     /// once the exposure is known.
     fn write(&mut self, renderer: &Renderer, radiosity: &[f32], block: std::ops::Range<usize>) -> Result<(), String> {
-        let per_frame = renderer.patches() * 3;
+        let per_frame = renderer.rows() * 3;
         let images: Vec<(Image, Vec<bool>)> = block
             .clone()
             .into_par_iter()
@@ -206,13 +206,13 @@ impl Pictures {
 /// The `.npy` header of the job's final shape.
 fn header(renderer: &Renderer) -> Vec<u8> {
     let mut bytes = Vec::new();
-    npy::write_header(&mut bytes, &[renderer.frames(), renderer.patches(), 3]).expect("writing to memory");
+    npy::write_header(&mut bytes, &[renderer.frames(), renderer.rows(), 3]).expect("writing to memory");
     bytes
 }
 
 /// Bytes of one frame's rows in `radiosity.npy`.
 fn row_bytes(renderer: &Renderer) -> u64 {
-    renderer.patches() as u64 * 3 * 4
+    renderer.rows() as u64 * 3 * 4
 }
 
 fn cannot(path: &Path, what: &str, e: std::io::Error) -> String {

@@ -21,6 +21,7 @@
 //! - [`render`]: the in-process render: the path ids planned into batches, traced on a pool, summed
 //!   whole or streamed frame by frame; [`plan`]: the default batch size from a pilot's timing;
 //!   [`rolling`]: the sum of the frames not yet final (`RollingSum`); [`memory`]: what a run may take.
+//! - [`sides`]: which side of a patch a ray arrives on; one row per patch or one per side.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
 //!
 //! Invariant: tracing is pure. The bits of a `Partial` depend only on (job, range of path ids);
@@ -42,6 +43,7 @@ pub mod rng;
 pub mod rolling;
 pub mod sampling;
 pub mod scene;
+pub mod sides;
 pub mod simd;
 pub mod slabs;
 pub mod trace;
@@ -50,6 +52,7 @@ pub use accum::{Partial, TraceStats};
 pub use bundle::{prepare, Bundle};
 pub use error::InputError;
 pub use job::{Job, Method, Overrides, WalkMode};
+pub use sides::Sides;
 pub use trace::{Progress, Renderer, Settings};
 
 /// The engine's version, recorded in every `run.json` and checkpoint and checked between cluster

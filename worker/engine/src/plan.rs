@@ -1,6 +1,6 @@
 //! Plans that fit the farm: how many path ids a batch gets by default, from what a pilot measured.
 //!
-//! A batch's result is `patches x span x 3` values whatever its length, so its cost to whoever
+//! A batch's result is `rows x span x 3` values (a row per patch, or per side) whatever its length, so its cost to whoever
 //! sums it is fixed while its trace time grows with its paths. The default batch size:
 //! - takes about a target time: [`TARGET_THREAD_SECONDS`] of one worker thread in a cluster (the
 //!   pilot's seconds per path measure it), so a long job keeps any number of worker threads busy,
@@ -83,7 +83,7 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
         let j = ((2 * m + 1) * n / (2 * positions)) as u64;
         let ids = j * paths..(j + 1) * paths;
         let (offset, frames) = renderer.frame_span(&ids);
-        let mut sums = Partial::zeroed_span(renderer.patches(), offset, frames);
+        let mut sums = Partial::zeroed_span(renderer.rows(), offset, frames);
         let mut scratch = Scratch::default();
         let share = budget / positions as f64;
         let start = Instant::now();
@@ -181,7 +181,7 @@ pub fn span_for(renderer: &Renderer, size: u64) -> usize {
 pub fn max_span(renderer: &Renderer) -> usize {
     let n = renderer.frames();
     let Some(reach) = reach(renderer) else { return n };
-    let frame_bytes = renderer.patches() as u64 * ACCUMULATOR_BYTES;
+    let frame_bytes = renderer.rows() as u64 * ACCUMULATOR_BYTES;
     ((BATCH_BYTES / frame_bytes.max(1)) as usize).max(2 + 2 * reach).min(n)
 }
 
@@ -300,7 +300,7 @@ pub fn batch_size(renderer: &Renderer, path_seconds: f64, target: &Target) -> Pl
 /// of a frame's values exceeds the trace of a position's paths no size meets it: the whole job.
 fn least_for_overhead(renderer: &Renderer, path_seconds: f64, value_seconds: f64) -> u64 {
     let total = renderer.total_paths().max(1);
-    let per_span_frame = 3.0 * renderer.patches() as f64 * value_seconds / (MAX_OVERHEAD * path_seconds);
+    let per_span_frame = 3.0 * renderer.rows() as f64 * value_seconds / (MAX_OVERHEAD * path_seconds);
     let mut size = 1u64;
     for _ in 0..64 {
         let needed = (per_span_frame * span_for(renderer, size) as f64).ceil();
@@ -338,8 +338,12 @@ pub fn check_full_sum(
     if reach(renderer).is_some() {
         return Ok(());
     }
-    let (n, patches) = (renderer.frames() as u128, renderer.patches() as u128);
-    let bytes = copies as u128 * n * patches * ACCUMULATOR_BYTES as u128;
+    let (n, rows) = (renderer.frames() as u128, renderer.rows() as u128);
+    let bytes = copies as u128 * n * rows * ACCUMULATOR_BYTES as u128;
+    let rows = match rows == renderer.patches() as u128 {
+        true => format!("{rows} patches"),
+        false => format!("{rows} patch sides"),
+    };
     if bytes <= memory.bytes as u128 {
         return Ok(());
     }
@@ -347,7 +351,7 @@ pub fn check_full_sum(
         job,
         "reuse_window",
         format!(
-            "full reuse holds every frame's sum at once: {copies} x {n} frames x {patches} patches x 24 bytes = {}, \
+            "full reuse holds every frame's sum at once: {copies} x {n} frames x {rows} x 24 bytes = {}, \
              more than the {} {}: use reuse_window = 4 (frames then stream out as they are final)",
             crate::memory::human(bytes),
             crate::memory::human(memory.bytes as u128),
@@ -402,7 +406,7 @@ mod tests {
         assert!(plan.max_span <= max_span(&r) && plan.batches > 1, "{plan:?}");
         let pricey = Target { value_seconds: 1e-9, ..target };
         let plan = batch_size(&r, 1e-6, &pricey);
-        let values = 3.0 * r.patches() as f64 * plan.max_span as f64;
+        let values = 3.0 * r.rows() as f64 * plan.max_span as f64;
         assert!(values * 1e-9 <= MAX_OVERHEAD * plan.batch_size as f64 * 1e-6 * 1.0001, "{plan:?}");
         assert_eq!(in_process_plan(&renderer(Method::Reuse, None, 40, 100), 2).batches, 1);
         assert!(given_plan(&r, 10, "given").is_err() && given_plan(&r, 100, "given").is_ok());

@@ -44,7 +44,7 @@ pub fn stream(
 ) -> Result<(TraceStats, f64), String> {
     let pool = pool(threads)?;
     let plan = plan(renderer.total_paths(), batch_size);
-    let mut sum = RollingSum::new(renderer.patches(), renderer.frames(), spans(renderer, &plan));
+    let mut sum = RollingSum::new(renderer.rows(), renderer.frames(), spans(renderer, &plan));
     let start = Instant::now();
     for (index, batch) in plan.into_iter().enumerate() {
         let partial = pool.install(|| renderer.trace_range(batch, Some(progress)));
@@ -79,14 +79,14 @@ pub fn trace_all(
         match sum.as_mut() {
             None if partial.is_full(renderer.frames()) => sum = Some(partial),
             None => {
-                let mut total = Partial::zeroed(renderer.patches(), renderer.frames());
+                let mut total = Partial::zeroed(renderer.rows(), renderer.frames());
                 total.merge(&partial);
                 sum = Some(total);
             }
             Some(total) => total.merge(&partial),
         }
     }
-    let sum = sum.unwrap_or_else(|| Partial::zeroed(renderer.patches(), renderer.frames()));
+    let sum = sum.unwrap_or_else(|| Partial::zeroed(renderer.rows(), renderer.frames()));
     let seconds = start.elapsed().as_secs_f64();
     if sum.overflowed {
         return Err(OVERFLOW.into());
@@ -113,7 +113,7 @@ mod tests {
             for batch in [7, 60, 250, r.total_paths()] {
                 let mut got = Vec::new();
                 let mut emit = |finals: FinalFrames| {
-                    assert_eq!(finals.range().start * r.patches() * 3, got.len(), "frames in order");
+                    assert_eq!(finals.range().start * r.rows() * 3, got.len(), "frames in order");
                     got.extend(r.radiosity_final(&finals, finals.range()));
                     Ok(())
                 };
