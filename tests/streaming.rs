@@ -55,12 +55,13 @@ fn npy_header(bytes: &[u8]) -> Option<(Vec<usize>, usize)> {
 
 /// The bits of the radiosity of every frame of the job in `dir` from the whole sum of every
 /// path (`trace_all`, one batch), as `radiosity.npy` held them before frames streamed.
-fn whole_sum_bits(dir: &Path) -> Vec<u32> {
+fn whole_sum_bits(dir: &Path) -> (Vec<usize>, Vec<u32>) {
     let bundle = Bundle::load(&dir.join("job.toml")).unwrap();
     let job = bundle.job().unwrap();
     let renderer = relight_engine::prepare(&bundle, &job).unwrap();
     let (sum, _) = render::trace_all(&renderer, 2, renderer.total_paths(), &Progress::default()).unwrap();
-    renderer.radiosity(&sum).iter().map(|v| v.to_bits()).collect()
+    let shape = vec![renderer.frames(), renderer.rows(), 3];
+    (shape, renderer.radiosity(&sum).iter().map(|v| v.to_bits()).collect())
 }
 
 fn npy_bits(path: &Path) -> (Vec<usize>, Vec<u32>) {
@@ -72,14 +73,19 @@ fn npy_bits(path: &Path) -> (Vec<usize>, Vec<u32>) {
 
 /// Every way of running a job streams the same bits as the whole sum: in process and through
 /// two local workers, default and odd batch sizes (batches within a position, across positions,
-/// a whole number of them), classical, windowed and full reuse.
+/// a whole number of them), classical, windowed (also with a row per side) and full reuse.
 #[test]
 fn streamed_radiosity_equals_the_whole_sum() {
-    for (name, method, extra) in
-        [("classical", "classical", ""), ("window", "reuse", "reuse_window = 2"), ("full", "reuse", "")]
-    {
+    let cases = [
+        ("classical", "classical", ""),
+        ("window", "reuse", "reuse_window = 2"),
+        ("split", "reuse", "reuse_window = 1\nsides = \"split\""),
+        ("full", "reuse", ""),
+    ];
+    for (name, method, extra) in cases {
         let dir = job_dir(name, 40, 150, method, extra, false);
-        let expected = whole_sum_bits(&dir);
+        let (expected_shape, expected) = whole_sum_bits(&dir);
+        assert_eq!(expected_shape[1], if name == "split" { 1200 } else { 600 });
         let runs: [&[&str]; 5] = [
             &[],
             &["--batch-size", "130"],
@@ -91,7 +97,7 @@ fn streamed_radiosity_equals_the_whole_sum() {
             let (status, stderr) = render(&dir, &format!("out{i}"), flags, &[]);
             assert_eq!(status, Some(0), "{name} {flags:?}: {stderr}");
             let (shape, bits) = npy_bits(&dir.join(format!("out{i}/radiosity.npy")));
-            assert_eq!(shape, vec![40, 600, 3], "{name} {flags:?}");
+            assert_eq!(shape, expected_shape, "{name} {flags:?}");
             assert!(bits == expected, "{name} {flags:?}: radiosity.npy differs from the whole sum");
         }
         let _ = std::fs::remove_dir_all(&dir);
