@@ -391,7 +391,7 @@ fn a_coordinator_killed_after_frames_were_written_resumes_to_the_same_bytes() {
         .status()
         .unwrap();
     assert!(status.success());
-    let extra = ["--batch-size", "600", "--checkpoint-seconds", "0.05", "--lease-seconds", "2"];
+    let extra = ["--batch-size", "600", "--checkpoint-seconds", "0.05"];
     let checkpoint = dir.join("out/checkpoint.bin");
     let mut coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", "600", &extra);
     let address = coordinator.address.clone();

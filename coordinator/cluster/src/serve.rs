@@ -222,17 +222,7 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     let Start { plan, key, scheduler, sum, mut writer, mut report } =
         Start::new(bundle, job, renderer, options, &plan_report, saved)?;
     let total = renderer.total_paths();
-    let quiet = options.quiet;
-    let bar = (!quiet).then(|| {
-        let bar = indicatif::ProgressBar::new(total);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} paths  {msg}  ETA {eta}",
-            )
-            .expect("the template is valid"),
-        );
-        bar
-    });
+    let bar = (!options.quiet).then(|| progress_bar(total));
     let log_bar = bar.clone();
     let log: Box<dyn Fn(String) + Send + Sync> = Box::new(move |line| match &log_bar {
         Some(bar) => bar.println(format!("relight: {line}")),
@@ -240,85 +230,17 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     });
     let spans = render::spans(renderer, &plan);
     let reply = job_reply(bundle, job, plan_report.batch_size, total);
-    let mut state = State::new(scheduler, sum, plan.clone(), spans, reply, log);
-    state.verbose = !quiet;
+    let mut state = State::new(scheduler, sum, plan, spans, reply, log);
+    state.verbose = !options.quiet;
     state.frames_written.store(writer.frames_written() as u64, Ordering::Relaxed);
     state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
 
     let (address, server, stop_tx) = listen(&state, options).await?;
-    let metrics = match options.metrics {
-        Some(addr) => {
-            let listener = tokio::net::TcpListener::bind(addr)
-                .await
-                .map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
-            let bound = listener.local_addr().map_err(|e| e.to_string())?;
-            eprintln!("relight: metrics on http://{bound}/metrics");
-            eprintln!("relight: live page on http://{bound}/live");
-            Some(tokio::spawn(super::live::serve(listener, state.clone(), options.out.clone(), options.token.clone())))
-        }
-        None => None,
-    };
+    let metrics = serve_metrics(&state, options).await?;
     let mut children = spawn_local_workers(options, address)?;
     let start = Instant::now();
-    let mut last_checkpoint = Instant::now();
-    let mut checkpoint_gap = options.checkpoint_every;
-    let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
-    let outcome = loop {
-        tokio::select! {
-            _ = state.done.notified() => {}
-            _ = state.finals.notified() => {}
-            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
-        }
-        let now = state.now();
-        let (counts, failure, done, done_paths) = {
-            let mut scheduler = state.scheduler.lock().expect("lock");
-            scheduler.expire(now);
-            let done_paths = state.done_paths(&scheduler);
-            (scheduler.counts(), scheduler.failure().map(str::to_string), scheduler.is_done(), done_paths)
-        };
-        if let Some(bar) = &bar {
-            let alive = state.scheduler.lock().expect("lock").workers_alive(now, 3 * options.lease_millis);
-            let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
-            bar.set_position(done_paths);
-            bar.set_message(format!(
-                "batches {}/{} done, {} leased, {} failed (leases lost); {} workers alive; {:.0} paths/s; {} frames written",
-                counts.done,
-                plan.len(),
-                counts.leased,
-                counts.expired,
-                alive,
-                rate,
-                writer.frames_written()
-            ));
-        }
-        if let Some(why) = failure {
-            break Err(Stop::Job(why));
-        }
-        // Every batch merged before `done` was read, so its frames are all written here.
-        if let Err(why) = write_final_frames(&state, &mut writer) {
-            break Err(Stop::Output(why));
-        }
-        if done {
-            break Ok(());
-        }
-        if last_checkpoint.elapsed() >= checkpoint_gap {
-            let began = Instant::now();
-            if let Err(why) = save_checkpoint(&state, &key, &options.checkpoint, &mut writer) {
-                break Err(Stop::Output(why));
-            }
-            // Writing holds the sum, so merges wait: space checkpoints at least ten times their
-            // own duration apart, keeping them under a tenth of the run even for huge sums.
-            checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
-            last_checkpoint = Instant::now();
-        }
-        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
-            break Err(Stop::Job(format!("a local worker failed ({status}); see its message above")));
-        }
-        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
-            break Err(Stop::Job("every local worker exited before the job was done".into()));
-        }
-    };
+    let outcome = serve_until_done(&state, &key, options, &mut writer, &mut children, bar.as_ref()).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
         // Give workers a moment to hear "done" and exit 0.
@@ -366,6 +288,96 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     fill_report(&mut report, &state, options);
     let stats = state.sum.lock().expect("lock").stats();
     Ok(Served { stats, report, plan: plan_report, png_exposure })
+}
+
+/// The progress bar of a serve.
+fn progress_bar(total: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total);
+    let template = "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} paths  {msg}  ETA {eta}";
+    bar.set_style(indicatif::ProgressStyle::with_template(template).expect("the template is valid"));
+    bar
+}
+
+/// Prometheus metrics and the live page on the opt-in address.
+async fn serve_metrics(state: &Arc<State>, options: &Options) -> Result<Option<tokio::task::JoinHandle<()>>, String> {
+    let Some(addr) = options.metrics else { return Ok(None) };
+    let listener =
+        tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
+    let bound = listener.local_addr().map_err(|e| e.to_string())?;
+    eprintln!("relight: metrics on http://{bound}/metrics");
+    eprintln!("relight: live page on http://{bound}/live");
+    Ok(Some(tokio::spawn(super::live::serve(listener, state.clone(), options.out.clone(), options.token.clone()))))
+}
+
+/// The serve loop: wakes when a merge makes frames final (or every 200 ms), expires leases,
+/// shows progress, writes the final frames, checkpoints, and watches local workers, until every
+/// batch is summed (and every frame written) or the job cannot go on.
+async fn serve_until_done(
+    state: &State,
+    key: &PlanKey,
+    options: &Options,
+    writer: &mut FrameWriter<'_>,
+    children: &mut [std::process::Child],
+    bar: Option<&indicatif::ProgressBar>,
+) -> Result<(), Stop> {
+    let start = Instant::now();
+    let mut last_checkpoint = Instant::now();
+    let mut checkpoint_gap = options.checkpoint_every;
+    let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
+    loop {
+        tokio::select! {
+            _ = state.done.notified() => {}
+            _ = state.finals.notified() => {}
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+        }
+        let now = state.now();
+        let (counts, failure, done, done_paths, alive) = {
+            let mut scheduler = state.scheduler.lock().expect("lock");
+            scheduler.expire(now);
+            let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
+            (
+                scheduler.counts(),
+                scheduler.failure().map(str::to_string),
+                scheduler.is_done(),
+                state.done_paths(&scheduler),
+                alive,
+            )
+        };
+        if let Some(bar) = bar {
+            let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
+            bar.set_position(done_paths);
+            bar.set_message(format!(
+                "batches {}/{} done, {} leased, {} failed (leases lost); {alive} workers alive; {rate:.0} paths/s; {} frames written",
+                counts.done,
+                state.plan.len(),
+                counts.leased,
+                counts.expired,
+                writer.frames_written()
+            ));
+        }
+        if let Some(why) = failure {
+            return Err(Stop::Job(why));
+        }
+        // Every batch merged before `done` was read, so its frames are all written here.
+        write_final_frames(state, writer).map_err(Stop::Output)?;
+        if done {
+            return Ok(());
+        }
+        if last_checkpoint.elapsed() >= checkpoint_gap {
+            let began = Instant::now();
+            save_checkpoint(state, key, &options.checkpoint, writer).map_err(Stop::Output)?;
+            // Writing holds the sum, so merges wait: space checkpoints at least ten times their
+            // own duration apart, keeping them under a tenth of the run even for huge sums.
+            checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
+            last_checkpoint = Instant::now();
+        }
+        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
+            return Err(Stop::Job(format!("a local worker failed ({status}); see its message above")));
+        }
+        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+            return Err(Stop::Job("every local worker exited before the job was done".into()));
+        }
+    }
 }
 
 /// Binds the listener and starts the gRPC server (health, the token check, TLS); returns the
