@@ -270,11 +270,12 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         };
         return finish(&args.job, &bundle, &job, &renderer, run, start);
     }
-    check_full_sums(&renderer, &job, threads)?;
     let plan = match batch_size {
         Some(size) => plan::given_plan(&renderer, size, "given").map_err(Failure::Input)?,
         None => plan::in_process_plan(&renderer, threads),
     };
+    // Each thread's sums (the first batch's become the sum), and the sum besides them after it.
+    check_full_sums(&renderer, &job, threads + (plan.batches > 1) as usize)?;
     prepare_out(out, &renderer, &job)?;
     let rendered =
         inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;

@@ -72,16 +72,19 @@ def served(folder, job_path, name, workers=2, threads=1):
             address = line.split()[-1]
             break
     assert address, "the coordinator did not listen"
-    threading.Thread(target=lambda: serve.stderr.read(), daemon=True).start()
+    said = []  # the coordinator's last lines, for a failure's message
+    threading.Thread(target=lambda: [said.append(l) for l in serve.stderr], daemon=True).start()
     ws = [timed([worker_binary, "--coordinator", f"http://{address}", "--token-file", token, "--threads", threads],
                 folder / f"{name}-worker{i}.rss", stderr=subprocess.PIPE, text=True) for i in range(workers)]
     stdout = serve.stdout.read()
     serve.wait()
     wall = time.time() - start
-    assert serve.returncode == 0, "relight serve failed"
+    assert serve.returncode == 0, "relight serve failed: " + "".join(said[-20:])
     traced = []
     for w in ws:
         _, err = w.communicate()
+        if w.returncode != 0:
+            print(f"a worker exited {w.returncode}: {err[-2000:]}", file=sys.stderr)
         m = re.search(r"(\d+) batches traced and accepted", err)
         traced.append(int(m.group(1)) if m else 0)
     worker_peaks = [peak_mib(folder / f"{name}-worker{i}.rss") for i in range(workers)]
