@@ -168,6 +168,27 @@ pub fn rms_relative_error(estimate: &[f64], reference: &[f64]) -> f64 {
     (pairs.iter().sum::<f64>() / pairs.len() as f64).sqrt()
 }
 
+/// A fresh scratch folder `relight-<suite>-<pid>-<name>` in the temporary folder, holding a
+/// `token` file with `token`.
+pub fn scratch_with_token(suite: &str, name: &str, token: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relight-{suite}-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("token"), token).unwrap();
+    dir
+}
+
+/// `relight render JOB --paths PATHS` in one process, into `dir/out`; its radiosity.npy bytes.
+pub fn in_process_radiosity(job: &std::path::Path, paths: &str, dir: &std::path::Path) -> Vec<u8> {
+    let status = std::process::Command::new(binary("relight"))
+        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", paths, "--out"])
+        .arg(dir.join("out"))
+        .status()
+        .unwrap();
+    assert!(status.success(), "the in-process render failed");
+    std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+}
+
 /// The path of a built binary of this workspace (built by `cargo test` for the test crates).
 pub fn binary(name: &str) -> PathBuf {
     let mut dir = std::env::current_exe().expect("the test's own path");
@@ -367,4 +388,59 @@ pub fn rendered_cornell(paths: u64) -> PathBuf {
         out
     })
     .clone()
+}
+
+/// What a bounded run of a command gave ([`run_bounded`]).
+pub struct Bounded {
+    /// The exit code; None if a signal (or the time limit) ended it.
+    pub code: Option<i32>,
+    pub stdout: Vec<u8>,
+    pub stderr: String,
+    pub timed_out: bool,
+}
+
+/// Runs `command` with at most `seconds` of wall time and `memory` bytes of address space
+/// (`RLIMIT_AS`), so that an input that would take the machine down (an allocation of
+/// hundreds of gigabytes, a file that never ends) fails this run instead; stdout and stderr
+/// are captured.
+pub fn run_bounded(command: &mut std::process::Command, seconds: u64, memory: u64) -> Bounded {
+    use std::io::Read;
+    use std::os::unix::process::CommandExt;
+    let limit = libc::rlimit { rlim_cur: memory, rlim_max: memory };
+    // SAFETY: setrlimit is async-signal-safe and touches only the child.
+    unsafe {
+        command.pre_exec(move || match libc::setrlimit(libc::RLIMIT_AS, &limit) {
+            0 => Ok(()),
+            _ => Err(std::io::Error::last_os_error()),
+        });
+    }
+    let mut child = command
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start the command");
+    let (mut out, mut err) = (child.stdout.take().unwrap(), child.stderr.take().unwrap());
+    let stdout = std::thread::spawn(move || {
+        let mut bytes = Vec::new();
+        let _ = out.read_to_end(&mut bytes);
+        bytes
+    });
+    let stderr = std::thread::spawn(move || {
+        let mut bytes = Vec::new();
+        let _ = err.read_to_end(&mut bytes);
+        String::from_utf8_lossy(&bytes).into_owned()
+    });
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(seconds);
+    let (status, timed_out) = loop {
+        if let Some(status) = child.try_wait().expect("wait for the command") {
+            break (status, false);
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            break (child.wait().expect("wait for the command"), true);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    };
+    Bounded { code: status.code(), stdout: stdout.join().unwrap(), stderr: stderr.join().unwrap(), timed_out }
 }

@@ -178,9 +178,9 @@ fn a_full_reuse_job_too_big_for_memory_is_refused_in_one_line() {
     assert_eq!(status, Some(2), "{stderr}");
     assert_eq!(stderr.trim_end().lines().count(), 1, "not one line: {stderr}");
     for needle in [
-        "job.toml: key `reuse_window`: full reuse holds every frame's sum at once",
+        "job.toml: key `reuse_window`: ",
         "400 frames x 600 patches",
-        "use reuse_window = 4",
+        "more than the 8 MiB RELIGHT_MEMORY_LIMIT: full reuse holds every frame's sum at once: use reuse_window = 4",
     ] {
         assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
     }

@@ -5,7 +5,7 @@ use crate::inprocess;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
 use relight_engine::plan::{self, PlanReport};
-use relight_engine::{Bundle, Method, Overrides, TraceStats, ENGINE_VERSION};
+use relight_engine::{budget, Bundle, Method, Overrides, TraceStats, ENGINE_VERSION};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -89,16 +89,20 @@ pub struct JobArgs {
 struct RenderArgs {
     #[command(flatten)]
     job: JobArgs,
-    /// Threads (default: all cores). The output bits do not depend on it.
+    /// Threads (default: all cores; at most 4 per core, and 1024). The output bits do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
     /// Path ids per batch (default: about a second of all threads in-process, 20 s of one worker
     /// thread with workers; see README). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
-    /// Trace in this many local `relight-worker` processes on loopback instead of in-process.
+    /// Trace in this many local `relight-worker` processes on loopback instead of in-process
+    /// (at most 4 per core, and 64).
     #[arg(long, default_value_t = 0)]
     local_workers: usize,
+    /// With --local-workers: continue from `OUT/checkpoint.bin` (after a worker or this process died).
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -135,6 +139,10 @@ struct ServeArgs {
     /// live page at http://ADDR/live (off loopback it asks for the token).
     #[arg(long)]
     metrics: Option<std::net::SocketAddr>,
+    /// A connection without a request this long is closed, seconds (one that sends none at
+    /// all: after 10 s at most). Workers make one every 2 s.
+    #[arg(long, default_value_t = 300.0)]
+    idle_seconds: f64,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -153,18 +161,44 @@ impl From<relight_engine::InputError> for Failure {
     }
 }
 
+impl From<cluster::serve::ServeError> for Failure {
+    fn from(e: cluster::serve::ServeError) -> Self {
+        match e {
+            cluster::serve::ServeError::BadInput(message) => Failure::Input(message),
+            cluster::serve::ServeError::Failed(message) => Failure::Other(message),
+        }
+    }
+}
+
+/// This very command line with `--resume` (added if missing), quoted for a POSIX shell: what
+/// goes on from the checkpoint after a failure.
+fn rerun_command() -> String {
+    let mut args: Vec<String> = std::env::args().collect();
+    if !args.iter().any(|a| a == "--resume") {
+        args.push("--resume".into());
+    }
+    args.iter().map(|a| shell_quoted(a)).collect::<Vec<_>>().join(" ")
+}
+
+fn shell_quoted(arg: &str) -> String {
+    let plain = |c: char| c.is_ascii_alphanumeric() || "_-./:=@%+,".contains(c);
+    if !arg.is_empty() && arg.chars().all(plain) {
+        arg.to_string()
+    } else {
+        format!("'{}'", arg.replace('\'', "'\\''"))
+    }
+}
+
 pub fn main() -> i32 {
-    let cli = Cli::parse();
+    let cli = parse_command_line();
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
         Command::Bench(args) => run_bench(args),
         Command::View(args) => crate::view::run(args),
-        Command::Study(args) => {
-            let threads =
-                args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            relight_study::run(&args.study, &args.out, threads.max(1), args.quiet).map_err(Failure::Input)
-        }
+        Command::Study(args) => threads(args.threads).and_then(|threads| {
+            relight_study::run(&args.study, &args.out, threads, args.quiet).map_err(Failure::Input)
+        }),
     };
     match result {
         Ok(()) => 0,
@@ -179,6 +213,20 @@ pub fn main() -> i32 {
     }
 }
 
+/// The command line; a mistake in it is one line on stderr (clap's first, which names the flag,
+/// and where to look) and exit code 2, like every other bad input. Help and version print whole.
+fn parse_command_line() -> Cli {
+    Cli::try_parse().unwrap_or_else(|e| {
+        use clap::error::ErrorKind::{DisplayHelp, DisplayHelpOnMissingArgumentOrSubcommand, DisplayVersion};
+        if matches!(e.kind(), DisplayHelp | DisplayVersion | DisplayHelpOnMissingArgumentOrSubcommand) {
+            e.exit()
+        }
+        let text = e.render().to_string();
+        eprintln!("{} (see --help)", text.lines().next().unwrap_or("error: bad arguments"));
+        std::process::exit(2)
+    })
+}
+
 /// Reads the job (or the embedded example) and applies the flags.
 pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure> {
     let bundle = match &args.job {
@@ -190,11 +238,20 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
     Ok((bundle, job))
 }
 
-/// The scene and renderer of a job, with load and BVH timings.
-fn build(args: &JobArgs) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
+/// How a run holds sums given its job and patch count ([`budget::Run`]), for the size check.
+type RunOf<'a> = &'a dyn Fn(&relight_engine::Job, u128) -> budget::Run;
+
+/// The scene and renderer of a job, with load and BVH timings; the job is refused before its
+/// faces are split unless what `run_of` holds fits this machine.
+fn build(
+    args: &JobArgs,
+    run_of: RunOf,
+) -> Result<(Bundle, relight_engine::Job, relight_engine::Renderer, Timings), Failure> {
     let start = Instant::now();
     let (bundle, job) = load_job(args)?;
-    let scene = bundle.scene(&job)?;
+    let memory = budget::Memory::available();
+    let scene =
+        bundle.scene_within(&job, &mut |patches| budget::check(&job, patches, &run_of(&job, patches), memory))?;
     let load = start.elapsed().as_secs_f64();
     let bvh_start = Instant::now();
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), job.settings());
@@ -211,54 +268,73 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
     }
 }
 
-/// The threads of an in-process render (default: all cores).
-fn render_threads(threads: Option<usize>) -> Result<usize, Failure> {
-    Ok(match positive("--threads", threads.map(|t| t as u64))? {
-        Some(t) => t as usize,
-        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-    })
+/// `--threads`, checked ([`budget::check_threads`]); by default every core.
+fn threads(flag: Option<usize>) -> Result<usize, Failure> {
+    budget::check_threads("--threads", flag.unwrap_or_else(budget::cores)).map_err(Failure::Input)
 }
 
-/// Full reuse holds every frame's sum at once, `copies` times: before a job whose sums will not
-/// fit starts, one line saying so (exit 2) and the fix.
-fn check_full_sums(
-    renderer: &relight_engine::Renderer,
-    job: &relight_engine::Job,
-    copies: usize,
-) -> Result<(), Failure> {
-    let memory = relight_engine::memory::Memory::available();
-    Ok(plan::check_full_sum(renderer, &job.path, copies as u64, memory)?)
+/// What a coordinator holds: the frames not yet final, the results it receives at once, the
+/// pictures.
+fn coordinator_holds(batch_paths: u64) -> budget::Holder {
+    let receiving = cluster::service::MAX_CONCURRENT_SUBMITS;
+    budget::Holder { threads: 0, batch_paths, sum: true, receiving, pictures: true }
+}
+
+/// The batch the size check assumes: the one given, else the largest a default plan makes
+/// (the pilot chooses it once the scene is built).
+fn budget_batch(flag: Option<u64>, job: &relight_engine::Job, patches: u128) -> u64 {
+    let rows = patches * job.sides.per_patch() as u128;
+    flag.unwrap_or_else(|| budget::default_batch_bound(job, rows, budget::Memory::available()))
 }
 
 fn run_render(args: RenderArgs) -> Result<(), Failure> {
     let start = Instant::now();
-    let (bundle, job, renderer, mut timings) = build(&args.job)?;
-    let threads = render_threads(args.threads)?;
+    let threads = threads(args.threads)?;
+    let local_workers = budget::check_local_workers(args.local_workers).map_err(Failure::Input)?;
+    let batch_flag = positive("--batch-size", args.batch_size)?;
+    if args.resume && local_workers == 0 {
+        return Err(Failure::Input(
+            "--resume goes on from the checkpoint of a --local-workers run (an in-process render keeps none): add \
+             --local-workers K, or use `relight serve --resume`"
+                .into(),
+        ));
+    }
+    let worker_threads = args.threads.unwrap_or((budget::cores() / local_workers.max(1)).max(1));
+    let run_of = |job: &relight_engine::Job, patches: u128| {
+        let batch = budget_batch(batch_flag, job, patches);
+        match local_workers {
+            0 => budget::Run::in_process(threads, batch, job.frames() as u64 * job.paths),
+            workers => {
+                let worker = budget::Run::worker(worker_threads, batch).main;
+                budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+            }
+        }
+    };
+    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let out = &args.job.out;
-    let batch_size = positive("--batch-size", args.batch_size)?;
-    if args.local_workers > 0 {
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        let worker_threads = args.threads.unwrap_or((cores / args.local_workers).max(1));
-        // The coordinator's sum and a result received; each worker's threads' sums, its upload
-        // and the upload's encoded copy.
-        check_full_sums(&renderer, &job, 2 + args.local_workers * (worker_threads + 2))?;
+    if let Some(batch) = batch_flag {
+        budget::check_batches(renderer.total_paths(), batch).map_err(Failure::Input)?;
+    }
+    if local_workers > 0 {
         prepare_out(out, &renderer, &job)?;
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
             tls: None,
-            batch_size,
-            out: out.clone(),
+            batch_size: batch_flag,
             lease_millis: 15_000,
             checkpoint: out.join("checkpoint.bin"),
-            checkpoint_every: std::time::Duration::from_secs(3600),
-            resume: false,
+            checkpoint_every: std::time::Duration::from_secs(30),
+            resume: args.resume,
             quiet: args.job.quiet,
-            local_workers: args.local_workers,
-            worker_threads: args.threads,
+            local_workers,
+            worker_threads: Some(worker_threads),
             metrics: None,
+            out: out.clone(),
+            rerun: rerun_command(),
+            idle: std::time::Duration::from_secs(300),
         };
-        let served = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+        let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
         (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
         let run = Run {
             stats: served.stats,
@@ -268,14 +344,14 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             timings,
             cluster: Some(served.report),
         };
-        return finish(&args.job, &bundle, &job, &renderer, run, start);
+        finish(&args.job, &bundle, &job, &renderer, run, start)?;
+        let _ = std::fs::remove_file(out.join("checkpoint.bin"));
+        return Ok(());
     }
-    let plan = match batch_size {
+    let plan = match batch_flag {
         Some(size) => plan::given_plan(&renderer, size, "given").map_err(Failure::Input)?,
         None => plan::in_process_plan(&renderer, threads),
     };
-    // Each thread's sums (the first batch's become the sum), and the sum besides them after it.
-    check_full_sums(&renderer, &job, threads + (plan.batches > 1) as usize)?;
     prepare_out(out, &renderer, &job)?;
     let rendered =
         inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;
@@ -286,16 +362,25 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
-    let (bundle, job, renderer, mut timings) = build(&args.job)?;
+    let batch_flag = positive("--batch-size", args.batch_size)?;
+    let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
+        main: coordinator_holds(budget_batch(batch_flag, job, patches)),
+        ..budget::Run::default()
+    };
+    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
+    // At most a week: lease deadlines are milliseconds in a u64, and a longer wait is a mistake.
     let seconds = |flag: &str, s: f64| {
-        if s.is_finite() && s > 0.0 {
+        if s.is_finite() && s > 0.0 && s <= 604_800.0 {
             Ok(std::time::Duration::from_secs_f64(s))
         } else {
-            Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds")))
+            Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds, at most 604800 (a week)")))
         }
     };
+    if let Some(batch) = batch_flag {
+        budget::check_batches(renderer.total_paths(), batch).map_err(Failure::Input)?;
+    }
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -304,8 +389,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             key: args.tls_key.expect("clap requires it"),
             client_ca: args.tls_client_ca,
         }),
-        batch_size: positive("--batch-size", args.batch_size)?,
-        out: out.clone(),
+        batch_size: batch_flag,
         lease_millis: seconds("--lease-seconds", args.lease_seconds)?.as_millis() as u64,
         checkpoint: out.join("checkpoint.bin"),
         checkpoint_every: seconds("--checkpoint-seconds", args.checkpoint_seconds)?,
@@ -314,11 +398,12 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         local_workers: 0,
         worker_threads: None,
         metrics: args.metrics,
+        out: out.clone(),
+        rerun: rerun_command(),
+        idle: seconds("--idle-seconds", args.idle_seconds)?,
     };
-    // The sum and one result being received.
-    check_full_sums(&renderer, &job, 2)?;
     prepare_out(out, &renderer, &job)?;
-    let served = cluster::serve::run(&bundle, &job, &renderer, &options).map_err(Failure::Other)?;
+    let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
     let run = Run {
         stats: served.stats,
@@ -504,7 +589,7 @@ fn run_bench(args: BenchArgs) -> Result<(), Failure> {
         quiet: true,
         json: true,
     };
-    let (_, _, renderer, _) = build(&job_args)?;
+    let (_, _, renderer, _) = build(&job_args, &|_, _| budget::Run::scene_only())?;
     let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
     println!("{}", serde_json::to_string(&report).expect("serialises"));
     Ok(())

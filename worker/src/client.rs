@@ -2,10 +2,11 @@
 //! and submit until the coordinator says the job is done.
 
 use crate::Args;
-use relight_engine::{Bundle, Job, Method, Overrides, Partial, Renderer};
+use relight_engine::identity::Identity as RunIdentity;
+use relight_engine::{budget, Bundle, Job, Method, Overrides, Partial, Renderer};
 use relight_proto::v1::coordinator_client::CoordinatorClient;
 use relight_proto::v1::{GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats};
-use relight_proto::{MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use relight_proto::{values, MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tonic::codegen::InterceptedService;
@@ -52,8 +53,12 @@ fn fatal(status: &Status) -> Option<Failure> {
     }
 }
 
+/// Largest token or PEM file read: regular files only ([`relight_engine::files`]).
+const MAX_SECRET_FILE_BYTES: u64 = 1 << 20;
+
 fn read_file(path: &std::path::Path) -> Result<Vec<u8>, Failure> {
-    std::fs::read(path).map_err(|e| fail(2, format!("{}: cannot read: {e}", path.display())))
+    relight_engine::files::read_capped(path, MAX_SECRET_FILE_BYTES, "token or PEM file")
+        .map_err(|e| fail(2, e.to_string()))
 }
 
 fn endpoint(args: &Args) -> Result<Endpoint, Failure> {
@@ -111,12 +116,13 @@ fn with_deadline<T>(message: T) -> Request<T> {
 }
 
 /// The job, verified against its content hash, and its renderer.
-struct Prepared {
-    hash: Vec<u8>,
-    renderer: Arc<Renderer>,
+pub struct Prepared {
+    pub hash: Vec<u8>,
+    pub renderer: Arc<Renderer>,
 }
 
-fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
+/// The renderer of the job the coordinator sent, checked against its content hash and plan.
+pub fn prepare(reply: &JobReply, threads: usize) -> Result<Prepared, Failure> {
     let bundle = Bundle {
         job_path: reply.job_path.clone().into(),
         job_text: reply.job_text.clone(),
@@ -128,8 +134,24 @@ fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
     let mut job: Job = bundle.job().map_err(|e| fail(1, format!("the coordinator's job is invalid here: {e}")))?;
     let method = reply.method.as_deref().map(str::parse::<Method>).transpose().map_err(|e| fail(1, e))?;
     job.apply(&Overrides { method, paths: reply.paths, seed: reply.seed }).map_err(|e| fail(1, e))?;
-    let renderer = relight_engine::prepare(&bundle, &job)
-        .map_err(|e| fail(1, format!("the coordinator's scene is invalid here: {e}")))?;
+    // Every input that changes the bits, as this worker resolves them, must be the coordinator's:
+    // an override it did not send (or sent and this worker does not apply) would mix sums.
+    let theirs =
+        RunIdentity::parse(&reply.identity).map_err(|e| fail(4, format!("the coordinator's job identity: {e}")))?;
+    if let Some(d) = RunIdentity::of(&bundle, &job).first_difference(&theirs) {
+        return Err(fail(
+            4,
+            format!(
+                "this worker resolves the job to {} = {}, the coordinator to {} = {}: use the same relight release",
+                d.key, d.this, d.key, d.written
+            ),
+        ));
+    }
+    // Refused before the faces are split if this worker's partial sums cannot fit its memory.
+    let scene = bundle
+        .scene_for(&job, &budget::Run::worker(threads, reply.batch_size))
+        .map_err(|e| fail(1, format!("the coordinator's job cannot be traced here: {e}")))?;
+    let renderer = Renderer::new(scene, job.light.clone(), job.settings());
     if renderer.total_paths() != reply.total_paths {
         return Err(fail(
             4,
@@ -143,47 +165,43 @@ fn prepare(reply: &JobReply) -> Result<Prepared, Failure> {
     Ok(Prepared { hash: reply.content_hash.clone(), renderer: Arc::new(renderer) })
 }
 
-/// Splits a batch's partial into chunks of at most `MAX_CHUNK_VALUES` values.
-fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
+/// Splits a batch's partial into chunks of at most `MAX_CHUNK_VALUES` values, each encoded as
+/// `relight_proto::values` says (continuing the previous chunk's differences).
+pub fn chunks(worker: u64, batch: u64, partial: &Partial) -> Vec<ResultChunk> {
     let pieces: Vec<&[u64]> = partial.values.chunks(MAX_CHUNK_VALUES).collect();
     let count = pieces.len().max(1) as u32;
+    let shape = ResultChunk {
+        worker_id: worker,
+        batch_id: batch,
+        chunk_count: count,
+        patches: partial.patches as u64,
+        frames: partial.frames as u64,
+        frame_offset: partial.frame_offset as u64,
+        ..Default::default()
+    };
+    let mut encoder = values::Encoder::default();
+    let mut out: Vec<ResultChunk> = pieces
+        .iter()
+        .enumerate()
+        .map(|(i, values)| {
+            let mut encoded = Vec::with_capacity(values.len() * 6);
+            encoder.encode(values, &mut encoded);
+            let (chunk_index, offset, count) = (i as u32, (i * MAX_CHUNK_VALUES) as u64, values.len() as u64);
+            ResultChunk { chunk_index, offset, count, encoded: encoded.into(), ..shape.clone() }
+        })
+        .collect();
+    if out.is_empty() {
+        out.push(shape);
+    }
     let s = partial.stats;
-    let stats = Stats {
+    out.last_mut().expect("at least one chunk").stats = Some(Stats {
         paths: s.paths,
         rays_nearest: s.rays_nearest,
         rays_shadow: s.rays_shadow,
         hits: s.hits,
         escaped: s.escaped,
         truncated: s.truncated,
-    };
-    let mut out: Vec<ResultChunk> = pieces
-        .iter()
-        .enumerate()
-        .map(|(i, values)| ResultChunk {
-            worker_id: worker,
-            batch_id: batch,
-            chunk_index: i as u32,
-            chunk_count: count,
-            patches: partial.patches as u64,
-            frames: partial.frames as u64,
-            frame_offset: partial.frame_offset as u64,
-            offset: (i * MAX_CHUNK_VALUES) as u64,
-            values: values.to_vec(),
-            stats: None,
-        })
-        .collect();
-    if out.is_empty() {
-        out.push(ResultChunk {
-            worker_id: worker,
-            batch_id: batch,
-            chunk_count: 1,
-            patches: partial.patches as u64,
-            frames: partial.frames as u64,
-            frame_offset: partial.frame_offset as u64,
-            ..Default::default()
-        });
-    }
-    out.last_mut().expect("at least one chunk").stats = Some(stats);
+    });
     out
 }
 
@@ -194,13 +212,13 @@ enum SessionEnd {
 }
 
 pub async fn run(args: Args) -> Result<(), Failure> {
-    let token = std::fs::read_to_string(&args.token_file)
-        .map_err(|e| fail(2, format!("{}: cannot read the token file: {e}", args.token_file.display())))?;
+    let token = String::from_utf8_lossy(&read_file(&args.token_file)?).into_owned();
     let value = format!("Bearer {}", token.trim()).parse::<MetadataValue<_>>().map_err(|_| {
         fail(2, format!("{}: the token has characters not allowed in a header", args.token_file.display()))
     })?;
     let bearer = Bearer(value);
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let threads =
+        budget::check_threads("--threads", args.threads.unwrap_or_else(budget::cores)).map_err(|e| fail(2, e))?;
     let pool =
         Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| fail(1, e.to_string()))?);
     let mut cache: Option<Prepared> = None;
@@ -271,8 +289,9 @@ async fn session(
     *last_answer = Instant::now();
     if cache.as_ref().map(|p| &p.hash) != Some(&registered.content_hash) {
         let reply = client.get_job(with_deadline(GetJobRequest { worker_id: worker })).await?.into_inner();
-        let prepared =
-            tokio::task::spawn_blocking(move || prepare(&reply)).await.map_err(|e| Status::internal(e.to_string()))?;
+        let prepared = tokio::task::spawn_blocking(move || prepare(&reply, threads))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
         *cache = Some(prepared.map_err(|f| Status::failed_precondition(f.message))?);
     }
     let renderer = cache.as_ref().expect("prepared above").renderer.clone();

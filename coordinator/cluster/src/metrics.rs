@@ -12,7 +12,7 @@ pub fn render(state: &State) -> String {
     let progress = Progress::of(state);
     let (stats, held) = {
         let sum = state.sum.lock().expect("lock");
-        (sum.stats(), sum.held_frames())
+        (sum.rolling.stats(), sum.rolling.held_frames())
     };
     let b = &progress.batches;
     let m = &state.meters;

@@ -4,10 +4,14 @@
 //! freeing its sums, so the coordinator holds the frames not yet final only.
 
 use super::auth::TokenCheck;
-use super::checkpoint::{self, Checkpoint, PlanKey};
+use super::checkpoint::{self, Checkpoint, Key, Plan};
+use super::connections;
+use super::local::LocalWorkers;
 use super::scheduler::{Config, LookAhead, Scheduler};
 use super::service::{self, Service, State};
-use relight_engine::memory::Memory;
+use super::sum::Sum;
+use relight_engine::budget::Memory;
+use relight_engine::identity::Identity;
 use relight_engine::plan::{self, PlanReport};
 use relight_engine::rolling::RollingSum;
 use relight_engine::{render, TraceStats};
@@ -21,7 +25,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+use tonic::transport::{Certificate, Identity as TlsIdentity, Server, ServerTlsConfig};
 
 /// TLS files: the server's certificate and key, and optionally a CA for client certificates
 /// (mutual TLS).
@@ -52,6 +56,10 @@ pub struct Options {
     /// The output folder: frames are written there as they are final (and the live page's
     /// viewer reads it).
     pub out: PathBuf,
+    /// The command that goes on from the checkpoint after a failure (this one with `--resume`).
+    pub rerun: String,
+    /// A connection without a request this long is closed (`connections.rs`).
+    pub idle: Duration,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
@@ -62,6 +70,20 @@ fn cpu_seconds() -> Option<(f64, f64)> {
     let get = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok());
     // After the command name: state is field 0, utime 11, stime 12, cutime 13, cstime 14.
     Some(((get(11)? + get(12)?) / tick, (get(13)? + get(14)?) / tick))
+}
+
+/// Why a serve ended without its outputs: bad input (exit code 2: a checkpoint of another run,
+/// or an impossible one), or anything else.
+#[derive(Debug)]
+pub enum ServeError {
+    BadInput(String),
+    Failed(String),
+}
+
+impl From<String> for ServeError {
+    fn from(message: String) -> Self {
+        ServeError::Failed(message)
+    }
 }
 
 /// The job as the coordinator sends it.
@@ -76,15 +98,19 @@ pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) 
         seed: Some(job.seed),
         batch_size,
         total_paths,
+        identity: Identity::of(bundle, job).to_text(),
     }
 }
 
+/// Largest certificate or key file (PEM) read.
+const MAX_PEM_BYTES: u64 = 1 << 20;
+
 fn read_pem(path: &Path) -> Result<Vec<u8>, String> {
-    std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))
+    relight_engine::files::read_capped(path, MAX_PEM_BYTES, "PEM file").map_err(|e| e.to_string())
 }
 
 fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
-    let identity = Identity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
+    let identity = TlsIdentity::from_pem(read_pem(&files.cert)?, read_pem(&files.key)?);
     let mut config = ServerTlsConfig::new().identity(identity);
     if let Some(ca) = &files.client_ca {
         config = config.client_ca_root(Certificate::from_pem(read_pem(ca)?));
@@ -103,7 +129,7 @@ pub struct Served {
 
 /// Runs the coordinator to completion: every batch summed and every frame written to
 /// `options.out` as soon as it was final.
-pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, String> {
+pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, ServeError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -117,7 +143,7 @@ pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -
 fn choose_plan(renderer: &Renderer, options: &Options, saved: Option<&Checkpoint>) -> Result<PlanReport, String> {
     match (options.batch_size, saved) {
         (Some(size), _) => plan::given_plan(renderer, size, "given"),
-        (None, Some(saved)) => plan::given_plan(renderer, saved.key.batch_size.max(1), "resumed"),
+        (None, Some(saved)) => plan::given_plan(renderer, saved.key.plan.batch_size.max(1), "resumed"),
         (None, None) => Ok(plan::cluster_plan(renderer, service::result_value_seconds)),
     }
 }
@@ -125,9 +151,9 @@ fn choose_plan(renderer: &Renderer, options: &Options, saved: Option<&Checkpoint
 /// Everything a run starts from: fresh, or as the checkpoint left it.
 struct Start<'a> {
     plan: Vec<render::Batch>,
-    key: PlanKey,
+    key: Key,
     scheduler: Scheduler,
-    sum: RollingSum,
+    sum: Sum,
     writer: FrameWriter<'a>,
     report: Report,
 }
@@ -140,21 +166,27 @@ impl<'a> Start<'a> {
         options: &Options,
         plan_report: &PlanReport,
         saved: Option<Checkpoint>,
-    ) -> Result<Start<'a>, String> {
+    ) -> Result<Start<'a>, ServeError> {
         let (patches, frames) = (renderer.rows(), renderer.frames());
         let total = renderer.total_paths();
         let plan = render::plan(total, plan_report.batch_size);
         let spans = render::spans(renderer, &plan);
-        let key = PlanKey {
-            content_hash: bundle.content_hash(),
-            engine_hash: checkpoint::engine_hash(),
-            total_paths: total,
-            batch_size: plan_report.batch_size,
-            batches: plan.len() as u64,
-            patches: patches as u64,
-            frames: frames as u64,
+        let key = Key {
+            identity: Identity::of(bundle, job),
+            plan: Plan {
+                total_paths: total,
+                batch_size: plan_report.batch_size,
+                batches: plan.len() as u64,
+                patches: patches as u64,
+                frames: frames as u64,
+            },
         };
-        let config = Config { lease_millis: options.lease_millis, ..Config::default() };
+        // A worker heartbeats a few times per lease: four leases of silence and no batch, it is gone.
+        let config = Config {
+            lease_millis: options.lease_millis,
+            evict_after_millis: 4 * options.lease_millis,
+            ..Config::default()
+        };
         let look_ahead = LookAhead {
             spans: spans.clone(),
             frames_per_batch: plan_report.batch_size as f64 / job.paths as f64,
@@ -165,23 +197,17 @@ impl<'a> Start<'a> {
         let mut report = Report { batches: plan.len(), ..Report::default() };
         let camera = job.camera.as_ref();
         let Some(saved) = saved else {
-            let sum = RollingSum::new(patches, frames, spans);
+            let sum = Sum::new(RollingSum::new(patches, frames, spans), Vec::new());
             let writer = FrameWriter::create(&options.out, renderer, camera)?;
             return Ok(Start { plan, key, scheduler, sum, writer, report });
         };
-        let refuse = |why: &str| format!("{}: {why}: run without --resume or delete it", options.checkpoint.display());
-        if saved.key.engine_hash != key.engine_hash {
-            return Err(refuse("the checkpoint was written by another relight engine version, whose bits may differ"));
-        }
-        if saved.key != key {
-            return Err(refuse(
-                "the checkpoint is of another job or plan (scene, job, --paths, --seed, --method or --batch-size changed)",
-            ));
-        }
-        let done: Vec<usize> = saved.done.iter().map(|&(b, _)| b as usize).collect();
+        let path = &options.checkpoint;
+        super::resume::check_same_run(path, &saved.key, &key).map_err(ServeError::BadInput)?;
+        let done = saved.done.clone();
         let written = saved.held.first_held;
-        let sum = RollingSum::restore(patches, frames, spans, &done, saved.held).map_err(|e| refuse(&e))?;
-        scheduler.restore(&saved.done);
+        let rolling = super::resume::restore(saved, spans, renderer.most_weight_per_hit())
+            .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
+        scheduler.restore(&done);
         scheduler.set_frames_written(written);
         let writer = FrameWriter::resume(&options.out, renderer, camera, written)?;
         (report.resumed_batches, report.resumed_frames) = (done.len(), written);
@@ -190,7 +216,7 @@ impl<'a> Start<'a> {
             done.len(),
             plan.len()
         );
-        Ok(Start { plan, key, scheduler, sum, writer, report })
+        Ok(Start { plan, key, scheduler, sum: Sum::new(rolling, done), writer, report })
     }
 }
 
@@ -213,11 +239,23 @@ enum Stop {
     Output(String),
 }
 
-async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, String> {
-    let saved = match options.resume && options.checkpoint.exists() {
-        true => Some(checkpoint::read(&options.checkpoint)?),
-        false => None,
-    };
+/// The checkpoint at `options.checkpoint` when resuming and one is there (its bytes intact;
+/// whether it is this run's, and possible, is checked once the plan is known: `resume.rs`).
+fn saved_checkpoint(options: &Options, renderer: &Renderer) -> Result<Option<Checkpoint>, ServeError> {
+    let path = &options.checkpoint;
+    if !options.resume {
+        return Ok(None);
+    }
+    if !path.exists() {
+        eprintln!("relight: no checkpoint at {}: starting from the first batch", path.display());
+        return Ok(None);
+    }
+    let (rows, frames) = (renderer.rows() as u64, renderer.frames() as u64);
+    checkpoint::read(path, rows, frames).map(Some).map_err(ServeError::BadInput)
+}
+
+async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, ServeError> {
+    let saved = saved_checkpoint(options, renderer)?;
     let plan_report = choose_plan(renderer, options, saved.as_ref())?;
     let Start { plan, key, scheduler, sum, mut writer, mut report } =
         Start::new(bundle, job, renderer, options, &plan_report, saved)?;
@@ -236,26 +274,23 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
 
-    let (address, server, stop_tx) = listen(&state, options).await?;
+    let (address, stop_tx, server) = start_server(options, &state).await?;
     let metrics = serve_metrics(&state, options).await?;
-    let mut children = spawn_local_workers(options, address)?;
+    let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
     let outcome = serve_until_done(&state, &key, options, &mut writer, &mut children, bar.as_ref()).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
         // Give workers a moment to hear "done" and exit 0.
         let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline && !children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        while Instant::now() < deadline && !children.all_exited() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         if children.is_empty() {
             tokio::time::sleep(Duration::from_millis(1500)).await;
         }
     }
-    for child in &mut children {
-        let _ = child.kill();
-        let _ = child.wait();
-    }
+    drop(children);
     let _ = stop_tx.send(());
     let _ = server.await;
     if let Some(task) = metrics {
@@ -268,25 +303,27 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
         Ok(()) => {}
         Err(Stop::Job(why)) => {
             save_checkpoint(&state, &key, &options.checkpoint, &mut writer)?;
-            return Err(format!(
-                "{why} (the {} summed batches and {} frames written are kept in {}; rerun with --resume)",
-                state.scheduler.lock().expect("lock").counts().done,
+            return Err(ServeError::Failed(format!(
+                "{why} (the {} summed batches and {} frames written are kept in {}; to go on from them, run: {})",
+                state.sum.lock().expect("lock").merged.len(),
                 writer.frames_written(),
-                options.checkpoint.display()
-            ));
+                options.checkpoint.display(),
+                options.rerun
+            )));
         }
         Err(Stop::Output(why)) => {
-            return Err(format!(
-                "{why} (the last checkpoint, {}, is kept: rerun with --resume)",
-                options.checkpoint.display()
-            ))
+            return Err(ServeError::Failed(format!(
+                "{why} (the last checkpoint, {}, is kept; to go on from it, run: {})",
+                options.checkpoint.display(),
+                options.rerun
+            )))
         }
     }
     let finishing = Instant::now();
     let png_exposure = writer.finish()?;
     report.output_seconds = finishing.elapsed().as_secs_f64();
     fill_report(&mut report, &state, options);
-    let stats = state.sum.lock().expect("lock").stats();
+    let stats = state.sum.lock().expect("lock").rolling.stats();
     Ok(Served { stats, report, plan: plan_report, png_exposure })
 }
 
@@ -314,10 +351,10 @@ async fn serve_metrics(state: &Arc<State>, options: &Options) -> Result<Option<t
 /// batch is summed (and every frame written) or the job cannot go on.
 async fn serve_until_done(
     state: &State,
-    key: &PlanKey,
+    key: &Key,
     options: &Options,
     writer: &mut FrameWriter<'_>,
-    children: &mut [std::process::Child],
+    children: &mut LocalWorkers,
     bar: Option<&indicatif::ProgressBar>,
 ) -> Result<(), Stop> {
     let start = Instant::now();
@@ -331,18 +368,15 @@ async fn serve_until_done(
             _ = tokio::time::sleep(Duration::from_millis(200)) => {}
         }
         let now = state.now();
-        let (counts, failure, done, done_paths, alive) = {
+        let (counts, failure, done_paths, alive) = {
             let mut scheduler = state.scheduler.lock().expect("lock");
             scheduler.expire(now);
             let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
-            (
-                scheduler.counts(),
-                scheduler.failure().map(str::to_string),
-                scheduler.is_done(),
-                state.done_paths(&scheduler),
-                alive,
-            )
+            (scheduler.counts(), scheduler.failure().map(str::to_string), state.done_paths(&scheduler), alive)
         };
+        // Done when every batch is in the sum (the scheduler says a batch is done at its
+        // verdict, a moment before its merge).
+        let done = state.all_merged();
         if let Some(bar) = bar {
             let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
             bar.set_position(done_paths);
@@ -371,30 +405,35 @@ async fn serve_until_done(
             checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
             last_checkpoint = Instant::now();
         }
-        if let Some(status) = children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success())) {
+        if let Some(status) = children.failed() {
             return Err(Stop::Job(format!("a local worker failed ({status}); see its message above")));
         }
-        if !children.is_empty() && children.iter_mut().all(|c| matches!(c.try_wait(), Ok(Some(_)))) {
+        if !children.is_empty() && children.all_exited() {
             return Err(Stop::Job("every local worker exited before the job was done".into()));
         }
     }
 }
 
-/// Binds the listener and starts the gRPC server (health, the token check, TLS); returns the
-/// address, the server's task and what stops it.
-async fn listen(
-    state: &Arc<State>,
+/// A stopped server's outcome.
+type Serving = tokio::task::JoinHandle<Result<(), tonic::transport::Error>>;
+
+/// Binds `options.listen` and serves the coordinator and health on it (TLS if given, idle
+/// connections closed); warns once if the token would cross a network in clear. Returns the
+/// address, the switch that stops it, and the server's task.
+async fn start_server(
     options: &Options,
-) -> Result<
-    (SocketAddr, tokio::task::JoinHandle<Result<(), tonic::transport::Error>>, tokio::sync::oneshot::Sender<()>),
-    String,
-> {
-    let std_listener =
-        std::net::TcpListener::bind(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
-    std_listener.set_nonblocking(true).map_err(|e| e.to_string())?;
-    let address = std_listener.local_addr().map_err(|e| e.to_string())?;
-    let listener = tokio::net::TcpListener::from_std(std_listener).map_err(|e| e.to_string())?;
+    state: &Arc<State>,
+) -> Result<(SocketAddr, tokio::sync::oneshot::Sender<()>, Serving), String> {
+    let listener =
+        connections::listen(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
+    let address = listener.local_addr().map_err(|e| e.to_string())?;
     eprintln!("relight: listening on {address}");
+    if !address.ip().is_loopback() && options.tls.is_none() {
+        eprintln!(
+            "relight: warning: listening on {address} without TLS: the token and the job cross the network in clear \
+             (give --tls-cert and --tls-key, or listen on a private network)"
+        );
+    }
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<CoordinatorServer<Service>>().await;
@@ -403,6 +442,13 @@ async fn listen(
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let authenticated =
         tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
+    // A health check counts as a request: a probe's connection is not idle.
+    let health = tonic::service::interceptor::InterceptedService::new(health_service, |request: tonic::Request<()>| {
+        if let Some(activity) = connections::Activity::of(request.extensions()) {
+            activity.touch();
+        }
+        Ok(request)
+    });
     let mut builder = Server::builder()
         .timeout(Duration::from_secs(120))
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
@@ -412,14 +458,13 @@ async fn listen(
         builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server =
-        tokio::spawn(builder.add_service(health_service).add_service(authenticated).serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            async {
-                let _ = stop_rx.await;
-            },
-        ));
-    Ok((address, server, stop_tx))
+    let server = tokio::spawn(builder.add_service(health).add_service(authenticated).serve_with_incoming_shutdown(
+        connections::incoming(listener, connections::Timeouts::new(options.idle), |line| eprintln!("relight: {line}")),
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    Ok((address, stop_tx, server))
 }
 
 /// The counters a finished serve reports.
@@ -430,12 +475,13 @@ fn fill_report(report: &mut Report, state: &State, options: &Options) {
     report.duplicate_results = meters.duplicates.load(Ordering::Relaxed);
     report.merge_seconds = meters.merge_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
     report.received_bytes = meters.received_bytes.load(Ordering::Relaxed);
+    report.resent_bytes = report.received_bytes.saturating_sub(meters.merged_bytes.load(Ordering::Relaxed));
     report.merged_batches = meters.merged_batches.load(Ordering::Relaxed);
     let batches = report.merged_batches.max(1) as f64;
     report.bytes_per_batch = report.received_bytes as f64 / batches;
     report.merge_seconds_per_batch = report.merge_seconds / batches;
     report.local_workers = options.local_workers;
-    report.peak_frames_held = state.sum.lock().expect("lock").peak_held_frames();
+    report.peak_frames_held = state.sum.lock().expect("lock").rolling.peak_held_frames();
     if let Some((own, children)) = cpu_seconds() {
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
@@ -445,7 +491,7 @@ fn fill_report(report: &mut Report, state: &State, options: &Options) {
 /// Takes the frames that became final out of the sum (briefly holding its lock) and writes them
 /// (without it, so merges go on); then lets the scheduler lease further ahead.
 fn write_final_frames(state: &State, writer: &mut FrameWriter) -> Result<(), String> {
-    let finals = state.sum.lock().expect("lock").take_final_frames();
+    let finals = state.sum.lock().expect("lock").rolling.take_final_frames();
     if finals.is_empty() {
         return Ok(());
     }
@@ -456,59 +502,19 @@ fn write_final_frames(state: &State, writer: &mut FrameWriter) -> Result<(), Str
     Ok(())
 }
 
-/// Streams the held frames' sums to the checkpoint under the sum's lock, with no second copy of a
-/// sum that may be gigabytes, after making the frames written durable. Locks in the service's
-/// order (scheduler, then sum); the scheduler is released before the write, and no batch can
-/// become done while the sum is held (a merge needs it), so the list of done batches matches the
-/// sum written. Frames taken from the sum are written before this runs (the serve loop does both),
-/// so the frames the checkpoint calls final are those in `radiosity.npy`.
-fn save_checkpoint(state: &State, key: &PlanKey, path: &Path, writer: &mut FrameWriter) -> Result<(), String> {
+/// Streams the held frames' sums to the checkpoint under the sum's lock alone, with no second
+/// copy of a sum that may be gigabytes, after making the frames written durable: the list of
+/// batches written is the sum's own, so it matches the values written, and the scheduler (leases,
+/// heartbeats, verdicts) never waits for the disk; merges wait for it. Frames taken from the sum
+/// are written before this runs (the serve loop does both), so the frames the checkpoint calls
+/// final are those in `radiosity.npy`. Off the runtime's thread (`block_in_place`).
+fn save_checkpoint(state: &State, key: &Key, path: &Path, writer: &mut FrameWriter) -> Result<(), String> {
     tokio::task::block_in_place(|| {
         writer.sync()?;
-        let scheduler = state.scheduler.lock().expect("lock");
         let sum = state.sum.lock().expect("lock");
-        assert_eq!(sum.first_held(), writer.frames_written(), "every frame taken from the sum is written");
-        let done = scheduler.done_batches();
-        drop(scheduler);
-        checkpoint::write(path, key, &done, &sum)
+        assert_eq!(sum.rolling.first_held(), writer.frames_written(), "every frame taken from the sum is written");
+        let mut done = sum.merged.clone();
+        done.sort_unstable(); // in batch order, as the scheduler lists them
+        checkpoint::write(path, key, &done, &sum.rolling)
     })
-}
-
-/// Starts `relight-worker` processes next to this executable, pointed at `address`.
-fn spawn_local_workers(options: &Options, address: SocketAddr) -> Result<Vec<std::process::Child>, String> {
-    if options.local_workers == 0 {
-        return Ok(Vec::new());
-    }
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    let worker = exe.with_file_name("relight-worker");
-    if !worker.exists() {
-        return Err(format!("{} not found: build it with `cargo build -p relight-worker`", worker.display()));
-    }
-    let token_file = std::env::temp_dir().join(format!("relight-local-token-{}", std::process::id()));
-    write_private(&token_file, &options.token)?;
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let threads = options.worker_threads.unwrap_or((cores / options.local_workers).max(1));
-    (0..options.local_workers)
-        .map(|_| {
-            std::process::Command::new(&worker)
-                .args(["--coordinator", &format!("http://{address}"), "--threads", &threads.to_string(), "--quiet"])
-                .arg("--token-file")
-                .arg(&token_file)
-                .stdin(std::process::Stdio::null())
-                .spawn()
-                .map_err(|e| format!("cannot start {}: {e}", worker.display()))
-        })
-        .collect()
-}
-
-fn write_private(path: &Path, text: &str) -> Result<(), String> {
-    use std::io::Write;
-    #[cfg(unix)]
-    use std::os::unix::fs::OpenOptionsExt;
-    let mut options = std::fs::OpenOptions::new();
-    options.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    options.mode(0o600);
-    let mut file = options.open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    file.write_all(text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
 }

@@ -1,7 +1,9 @@
 //! The coordinator's gRPC service: registration, the job, leases and result submission, over
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
-use super::scheduler::{Scheduler, Verdict};
+use super::receive::{Buffers, Incoming, Received};
+use super::scheduler::{BatchId, Digest, Scheduler, Verdict};
+use super::sum::Sum;
 use relight_engine::rolling::RollingSum;
 use relight_engine::{Partial, TraceStats};
 use relight_proto::v1::coordinator_server::Coordinator;
@@ -18,9 +20,10 @@ use tonic::{Request, Response, Status, Streaming};
 
 /// Most results being received at once (each holds one batch's accumulators in memory).
 pub const MAX_CONCURRENT_SUBMITS: usize = 4;
-/// Most MiB of results being received at once (one result at least, however large): with a
-/// million patches a result of ten frames is 244 MiB, and four of them would outweigh the sum.
-pub const RECEIVE_BUDGET_MIB: u32 = 256;
+/// Most MiB of results being received at once (one result at least, however large), and of
+/// value buffers kept for reuse: with a million patches a result of ten frames is 244 MiB, and
+/// four of them would outweigh the sum.
+pub const RECEIVE_BUDGET_MIB: u32 = (relight_engine::budget::RECEIVE_BYTES >> 20) as u32;
 /// Most batches one Lease call may ask for.
 pub const MAX_LEASE_BATCHES: u32 = 16;
 /// How often workers must heartbeat, milliseconds.
@@ -32,6 +35,8 @@ pub struct Meters {
     pub merge_nanos: AtomicU64,
     pub merged_batches: AtomicU64,
     pub received_bytes: AtomicU64,
+    /// Bytes of the results merged (the rest of `received_bytes` was sent again or refused).
+    pub merged_bytes: AtomicU64,
     pub refused: AtomicU64,
     pub duplicates: AtomicU64,
 }
@@ -39,8 +44,10 @@ pub struct Meters {
 /// Everything the service shares with the serve loop.
 pub struct State {
     pub scheduler: Mutex<Scheduler>,
-    /// The frames not yet written (the serve loop takes the final ones out and writes them).
-    pub sum: Mutex<RollingSum>,
+    /// The frames not yet written and the batches in the sum (the serve loop takes the final
+    /// frames out and writes them). Lock order: scheduler, then sum; no code path holds both (a
+    /// merge takes the sum alone, after the verdict; checkpoints and the serve loop's take too).
+    pub sum: Mutex<Sum>,
     pub plan: Vec<Range<u64>>,
     /// Per batch, the frames its result covers `(first, count)`.
     pub spans: Vec<(usize, usize)>,
@@ -67,18 +74,20 @@ pub struct State {
     submits: Semaphore,
     /// MiB of results being received ([`RECEIVE_BUDGET_MIB`]).
     receiving: Semaphore,
+    /// Value buffers of results being received, reused.
+    pub buffers: Buffers,
 }
 
 impl State {
     pub fn new(
         scheduler: Scheduler,
-        sum: RollingSum,
+        sum: Sum,
         plan: Vec<Range<u64>>,
         spans: Vec<(usize, usize)>,
         job: JobReply,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
-        let (patches, frames) = (sum.patches(), sum.frames());
+        let (patches, frames) = (sum.rolling.patches(), sum.rolling.frames());
         State {
             scheduler: Mutex::new(scheduler),
             sum: Mutex::new(sum),
@@ -98,6 +107,7 @@ impl State {
             weight_per_hit: 1,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
             receiving: Semaphore::new(RECEIVE_BUDGET_MIB as usize),
+            buffers: Buffers::default(),
         }
     }
 
@@ -120,8 +130,39 @@ impl State {
         self.scheduler.lock().expect("scheduler lock poisoned")
     }
 
-    /// Judges and merges an assembled result. Locks: scheduler, then sum (always this order).
-    fn judge(&self, worker: u64, batch: u64, partial: Partial) -> Result<&'static str, String> {
+    /// Whether every batch of the plan is in the sum.
+    pub fn all_merged(&self) -> bool {
+        self.sum.lock().expect("sum lock poisoned").merged.len() == self.plan.len()
+    }
+
+    /// Judges a received result and merges it: the checks, then the scheduler's verdict under
+    /// the scheduler's lock alone, then the merge under the sum's lock alone (leases and
+    /// heartbeats never wait for a merge). Its buffer goes back to the pool either way.
+    fn judge(&self, received: Received) -> Result<&'static str, String> {
+        let Received { worker, batch, partial, digest, channel_totals, bytes } = received;
+        let verdict =
+            self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
+        let outcome = match verdict {
+            Err(why) | Ok(Verdict::Refused(why)) => Err(why),
+            Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
+                self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
+                self.roster.merged(worker, partial.stats.paths);
+                "merged"
+            }),
+            Ok(Verdict::Duplicate) => {
+                self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
+                Ok("duplicate of the merged result (equal bits): dropped")
+            }
+            Ok(Verdict::Mismatch) => {
+                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
+            }
+        };
+        self.buffers.give_back(partial.values);
+        outcome
+    }
+
+    /// The checks that need the whole result: its path count and plausibility.
+    fn check(&self, batch: u64, partial: &Partial, channel_totals: &[u128; 3]) -> Result<(), String> {
         let range = &self.plan[batch as usize];
         if partial.stats.paths != range.end - range.start {
             return Err(format!(
@@ -130,37 +171,35 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible(&partial, range.end - range.start, self.weight_per_hit)?;
-        let digest = partial.digest();
-        let mut scheduler = self.scheduler();
-        let mut sum = self.sum.lock().expect("sum lock poisoned");
-        if sum.would_overflow(&partial) {
-            return Err(format!("result for batch {batch} overflows the accumulators"));
+        check_plausible_totals(
+            &partial.stats,
+            partial.frames,
+            channel_totals,
+            range.end - range.start,
+            1,
+            self.weight_per_hit,
+        )
+    }
+
+    /// Adds a batch the scheduler judged new to the sum (the one place a result enters it). If
+    /// it would overflow, the sum is left as it was and the batch goes back to pending.
+    fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial) -> Result<(), String> {
+        let start = Instant::now();
+        let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial);
+        match added {
+            Err(why) => {
+                self.scheduler().revoke(batch);
+                return Err(why);
+            }
+            Ok(true) => self.finals.notify_one(),
+            Ok(false) => {}
         }
-        match scheduler.submit(worker, batch, digest) {
-            Verdict::Merge => {
-                let start = Instant::now();
-                sum.merge(batch as usize, partial);
-                self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
-                self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
-                self.roster.merged(worker, range.end - range.start);
-                if sum.final_frames() > sum.first_held() {
-                    self.finals.notify_one();
-                }
-                if scheduler.is_done() {
-                    self.done.notify_waiters();
-                }
-                Ok("merged")
-            }
-            Verdict::Duplicate => {
-                self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
-                Ok("duplicate of the merged result (equal bits): dropped")
-            }
-            Verdict::Mismatch => {
-                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
-            }
-            Verdict::Refused(why) => Err(why),
+        self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
+        if self.all_merged() {
+            self.done.notify_waiters();
         }
+        Ok(())
     }
 
     fn refuse(&self, worker: u64, message: String) -> Status {
@@ -179,7 +218,7 @@ pub struct Service {
 #[tonic::async_trait]
 impl Coordinator for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
-        let address = request.remote_addr();
+        let address = super::connections::peer_address(&request);
         let r = request.into_inner();
         if r.protocol_version != PROTOCOL_VERSION || r.engine_version != relight_engine::ENGINE_VERSION {
             return Err(Status::failed_precondition(format!(
@@ -246,175 +285,117 @@ impl Coordinator for Service {
     async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
-        let mut assembly: Option<Assembly> = None;
+        let mut incoming: Option<Incoming> = None;
         let mut _budget = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
-            let a = match assembly.as_mut() {
-                Some(a) => a,
+            let result = match incoming.as_mut() {
+                Some(result) => result,
                 None => {
-                    // The result's accumulators are allocated once its share of the budget is free.
+                    // The result's values are allocated once its share of the budget is free.
                     let mib = self.state.receive_mib(chunk.batch_id);
                     let permit = self.state.receiving.acquire_many(mib).await;
                     _budget = Some(permit.map_err(|_| Status::unavailable("shutting down"))?);
-                    assembly.insert(Assembly::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
+                    incoming.insert(Incoming::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
                 }
             };
-            a.add(chunk).map_err(|m| self.state.refuse(worker, m))?;
+            result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
-        let a = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
-        let (worker, batch) = (a.worker, a.batch);
-        let partial = a.finish().map_err(|m| self.state.refuse(worker, m))?;
-        match self.state.judge(worker, batch, partial) {
+        let result = incoming.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
+        let worker = result.worker();
+        let received = result.finish(&self.state).map_err(|m| self.state.refuse(worker, m))?;
+        match self.state.judge(received) {
             Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),
         }
     }
 }
 
-/// Seconds the coordinator spends per value of a result on its own result path — decoding the
-/// chunks, assembling them, the plausibility check, the digest, the overflow check and the merge
-/// into a rolling sum — measured on `sample` (a result of the pilot's), for the plan's bound on
-/// the cost per result (`relight_engine::plan`). The wire's framing is left out.
+/// Seconds the coordinator spends per value of a result on its own result path — the chunks'
+/// messages decoded, their values decoded (summing the channels) and hashed (the digest), the
+/// plausibility check and the merge into a rolling sum (overflow checked in the same pass) —
+/// measured on `sample` (a result of the pilot's, encoded as a worker does), for the plan's
+/// bound on the cost per result (`relight_engine::plan`). The wire's framing is left out.
 pub fn result_value_seconds(sample: &Partial) -> f64 {
     use prost::Message;
     let sample = &relight_engine::plan::probe_sample(sample);
     let (patches, frames) = (sample.patches, sample.frames);
+    let mut encoder = relight_proto::values::Encoder::default();
     let encoded: Vec<Vec<u8>> = sample
         .values
         .chunks(MAX_CHUNK_VALUES)
-        .map(|values| ResultChunk { values: values.to_vec(), ..Default::default() }.encode_to_vec())
+        .map(|values| {
+            let mut bytes = Vec::new();
+            encoder.encode(values, &mut bytes);
+            ResultChunk { count: values.len() as u64, encoded: bytes.into(), ..Default::default() }.encode_to_vec()
+        })
         .collect();
+    let mut values = vec![0u64; sample.values.len()];
     let seconds = relight_engine::plan::least_seconds(|| {
-        let mut values = vec![0u64; sample.values.len()];
-        let mut filled = 0;
+        let (mut decoder, mut hasher, mut filled) =
+            (relight_proto::values::Decoder::default(), blake3::Hasher::new(), 0);
         for bytes in &encoded {
             let chunk = ResultChunk::decode(bytes.as_slice()).expect("a chunk encoded here decodes");
-            values[filled..filled + chunk.values.len()].copy_from_slice(&chunk.values);
-            filled += chunk.values.len();
+            let count = chunk.count as usize;
+            decoder.decode(&chunk.encoded, &mut values[filled..filled + count]).expect("a canonical encoding");
+            hasher.update(&chunk.encoded);
+            filled += count;
         }
+        std::hint::black_box(hasher.finalize());
+        let _ = check_plausible_totals(&sample.stats, frames, &decoder.sums_by_channel(), sample.stats.paths, 1, 1);
         // The span moved to frame 0 (a streaming sum holds no frames before a batch's), and one
         // frame more in the job, so the sum keeps slabs as a streaming job's does.
-        let partial = Partial { patches, frames, frame_offset: 0, values, stats: sample.stats, overflowed: false };
-        let _ = check_plausible(&partial, sample.stats.paths, 1);
-        std::hint::black_box(partial.digest());
+        let partial = Partial {
+            patches,
+            frames,
+            frame_offset: 0,
+            values: std::mem::take(&mut values),
+            stats: sample.stats,
+            overflowed: false,
+        };
         let mut sum = RollingSum::new(patches, frames + 1, vec![(0, frames)]);
-        std::hint::black_box(sum.would_overflow(&partial));
-        sum.merge(0, partial);
+        std::hint::black_box(sum.try_merge(0, &partial));
+        values = partial.values;
     });
     seconds / sample.values.len().max(1) as f64
 }
 
-/// Rejects values no honest batch can produce: per channel, all deposits of a hit sum to at most
-/// `weight_per_hit` units over every frame (one for classical and full reuse, whose weights of
-/// a path sum to 1; the window's frames for windowed reuse; powers are relative to the
-/// largest), so a channel's total is at most `(hits * weight_per_hit + frames) * 2^FRACTION_BITS`
-/// (rounding included); hits are at most `paths * MAX_BOUNCES`.
-fn check_plausible(partial: &Partial, paths: u64, weight_per_hit: u64) -> Result<(), String> {
-    let stats = &partial.stats;
+/// Rejects values no honest sum of `batches` batches of `paths` paths in all can hold: per
+/// channel, all deposits of a hit sum to at most `weight_per_hit` units over every frame (one for
+/// classical and full reuse, whose weights of a path sum to 1; the window's frames for windowed
+/// reuse; powers are relative to the largest), so a batch's channel total is at most
+/// `(hits * weight_per_hit + frames) * 2^FRACTION_BITS` (rounding included); hits are at most
+/// `paths * MAX_BOUNCES`. (A result is one batch; a checkpoint's sum is its done batches.)
+pub fn check_plausible(partial: &Partial, paths: u64, batches: u64, weight_per_hit: u64) -> Result<(), String> {
+    let totals = channel_totals(&partial.values);
+    check_plausible_totals(&partial.stats, partial.frames, &totals, paths, batches, weight_per_hit)
+}
+
+/// Per channel, the sum of `values` (`[.. * 3 + channel]`).
+pub fn channel_totals(values: &[u64]) -> [u128; 3] {
+    std::array::from_fn(|c| values.iter().skip(c).step_by(3).map(|&v| v as u128).sum())
+}
+
+/// [`check_plausible`] of a sum over `frames` frames with counters `stats`, its channel totals
+/// already summed (a result's, while it was decoded: [`Incoming::add`]; a checkpoint's held
+/// frames, part of its sum's).
+pub fn check_plausible_totals(
+    stats: &TraceStats,
+    frames: usize,
+    channel_totals: &[u128; 3],
+    paths: u64,
+    batches: u64,
+    weight_per_hit: u64,
+) -> Result<(), String> {
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
-    let bound = (stats.hits as u128 * weight_per_hit as u128 + partial.frames as u128) * unit;
-    for channel in 0..3 {
-        let total: u128 = partial.values.iter().skip(channel).step_by(3).map(|&v| v as u128).sum();
-        if total > bound {
-            return Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits));
-        }
-    }
-    Ok(())
-}
-
-/// One result being received: validated chunk by chunk.
-struct Assembly {
-    worker: u64,
-    batch: u64,
-    chunk_count: u32,
-    next_chunk: u32,
-    filled: usize,
-    values: Vec<u64>,
-    stats: Option<TraceStats>,
-    patches: usize,
-    frames: usize,
-    frame_offset: usize,
-}
-
-impl Assembly {
-    fn start(state: &State, first: &ResultChunk) -> Result<Assembly, String> {
-        let (worker, batch) = (first.worker_id, first.batch_id);
-        if batch as usize >= state.plan.len() {
-            return Err(format!("unknown batch {batch}"));
-        }
-        if !state.scheduler().was_leased(worker, batch) {
-            return Err(format!("batch {batch} was never leased to worker {worker}"));
-        }
-        let (offset, frames) = state.spans[batch as usize];
-        if (first.patches, first.frames, first.frame_offset) != (state.patches as u64, frames as u64, offset as u64) {
-            return Err(format!(
-                "result shape {} patches x {} frames from frame {}, batch {batch} covers {} x {frames} from frame {offset}",
-                first.patches, first.frames, first.frame_offset, state.patches
-            ));
-        }
-        let total = state.patches * frames * 3;
-        let max_chunks = total.div_ceil(MAX_CHUNK_VALUES).max(1) as u32;
-        if first.chunk_count == 0 || first.chunk_count > max_chunks {
-            return Err(format!("{} chunks: a result has 1 to {max_chunks}", first.chunk_count));
-        }
-        Ok(Assembly {
-            worker,
-            batch,
-            chunk_count: first.chunk_count,
-            next_chunk: 0,
-            filled: 0,
-            values: vec![0; total],
-            stats: None,
-            patches: state.patches,
-            frames,
-            frame_offset: offset,
-        })
-    }
-
-    fn add(&mut self, chunk: ResultChunk) -> Result<(), String> {
-        if (chunk.worker_id, chunk.batch_id, chunk.chunk_count) != (self.worker, self.batch, self.chunk_count) {
-            return Err("a result stream mixes batches, workers or chunk counts".into());
-        }
-        if chunk.chunk_index != self.next_chunk || chunk.offset as usize != self.filled {
-            return Err(format!("chunk {} at offset {} out of order", chunk.chunk_index, chunk.offset));
-        }
-        if chunk.values.len() > MAX_CHUNK_VALUES || self.filled + chunk.values.len() > self.values.len() {
-            return Err("a chunk carries more values than the result's shape".into());
-        }
-        self.values[self.filled..self.filled + chunk.values.len()].copy_from_slice(&chunk.values);
-        self.filled += chunk.values.len();
-        self.next_chunk += 1;
-        if let Some(s) = chunk.stats {
-            self.stats =
-                Some(TraceStats::from_words([s.paths, s.rays_nearest, s.rays_shadow, s.hits, s.escaped, s.truncated]));
-        }
-        Ok(())
-    }
-
-    fn finish(self) -> Result<Partial, String> {
-        if self.next_chunk != self.chunk_count || self.filled != self.values.len() {
-            return Err(format!(
-                "incomplete result: {} of {} chunks, {} of {} values",
-                self.next_chunk,
-                self.chunk_count,
-                self.filled,
-                self.values.len()
-            ));
-        }
-        let stats = self.stats.ok_or("a result without counters")?;
-        Ok(Partial {
-            patches: self.patches,
-            frames: self.frames,
-            frame_offset: self.frame_offset,
-            values: self.values,
-            stats,
-            overflowed: false,
-        })
+    let bound = (stats.hits as u128 * weight_per_hit as u128 + batches as u128 * frames as u128) * unit;
+    match channel_totals.iter().position(|&total| total > bound) {
+        Some(channel) => Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits)),
+        None => Ok(()),
     }
 }

@@ -22,7 +22,7 @@ use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 /// The PNG exposure is taken from this many first frames (all of them if fewer).
-pub const EXPOSURE_FRAMES: usize = 8;
+pub const EXPOSURE_FRAMES: usize = relight_engine::budget::EXPOSURE_FRAMES;
 /// Frames converted and shaded at once (their radiosity and pictures are all that is held): at
 /// most this many, and at most [`BLOCK_BYTES`] of radiosity (one frame at least).
 const FRAME_BLOCK: usize = 8;

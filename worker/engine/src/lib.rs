@@ -5,9 +5,14 @@
 //! either the classical estimator or the paper's path reuse (see `docs/method.md`).
 //!
 //! Map (one concept per file):
-//! - [`error`]: one-line input errors naming file, line or key.
+//! - [`error`]: one-line input errors naming file, line or key; [`files`]: reading them (regular
+//!   files only, each kind with a size cap).
 //! - [`job`]: the job file, validated; [`bundle`]: a job and its files as text (disk, embedded, wire).
+//! - [`identity`]: a run's identity, every input that changes the sum's bits (job after its
+//!   overrides, scene files, engine), as `key = value` lines: checkpoints and workers compare it.
 //! - [`obj`]: the OBJ/MTL reader.
+//! - [`budget`]: what a job costs (patches, sums, threads, pictures, processes), checked against
+//!   stated limits and the machine's memory before any of it is allocated.
 //! - [`scene`]: patches, their validation and `patch_size` splitting.
 //! - [`light`]: the rectangular emitter's pose per frame.
 //! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
@@ -28,12 +33,14 @@
 //! no clock, thread id or global RNG reaches it, and merging is exact integer addition.
 
 pub mod accum;
+pub mod budget;
 pub mod bundle;
 pub mod bvh;
 pub mod error;
+pub mod files;
+pub mod identity;
 pub mod job;
 pub mod light;
-pub mod memory;
 pub mod obj;
 pub mod pages;
 pub mod plan;

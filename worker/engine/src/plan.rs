@@ -8,7 +8,8 @@
 //! - is at least what keeps the summer's cost per result (values x measured seconds per value)
 //!   under [`MAX_OVERHEAD`] of the trace time it represents;
 //! - is at most what keeps a batch's span within [`BATCH_BYTES`] of accumulators (worker and
-//!   coordinator memory), but never below two positions plus the window;
+//!   coordinator memory) and a 16th of the memory available (`budget::max_span`), but never below
+//!   two positions plus the window;
 //! - is a whole number of positions when it spans more than one (batches then never straddle a
 //!   position, and their spans stay least).
 //!
@@ -17,9 +18,7 @@
 //! change a bit; a checkpoint keeps the size chosen, and `--resume` reuses it.
 
 use crate::accum::{add_values, Partial};
-use crate::error::InputError;
-use crate::job::Method;
-use crate::memory::Memory;
+pub use crate::budget::{BATCH_BYTES, MAX_BATCHES};
 use crate::rolling::RollingSum;
 use crate::trace::{Renderer, Scratch};
 use serde::Serialize;
@@ -33,17 +32,11 @@ pub const IN_PROCESS_SECONDS: f64 = 1.0;
 pub const MIN_BATCHES: u64 = 64;
 /// Most of a batch's trace time its result may cost whoever sums it.
 pub const MAX_OVERHEAD: f64 = 0.01;
-/// Most bytes of accumulators a batch's span should take (one thread's partial sums, one result).
-pub const BATCH_BYTES: u64 = 12 << 20;
-/// Most batches a plan has (the scheduler keeps a state per batch).
-pub const MAX_BATCHES: u64 = 1 << 20;
 /// Wall seconds the pilot traces for, at most, and the share of the job it may take.
 const PILOT_SECONDS: f64 = 0.25;
 const PILOT_SHARE: f64 = 0.01;
 /// Positions the pilot samples.
 const PILOT_POSITIONS: usize = 4;
-/// Bytes of one accumulator: three channels of `u64`.
-const ACCUMULATOR_BYTES: u64 = 24;
 
 /// What the pilot measured: one thread's seconds per path, on a deterministic sample (paths
 /// `0, 1, ...` of a few positions spread over the animation), and the accumulators they filled.
@@ -150,14 +143,10 @@ pub fn merge_value_seconds(sample: &Partial) -> f64 {
     seconds / sample.values.len().max(1) as f64
 }
 
-/// Frames batch `b` of a windowed or classical job reaches on each side of its positions; `None`
-/// for full reuse (every frame).
+/// Frames a batch of a windowed or classical job reaches on each side of its positions; `None`
+/// where a batch reaches every frame ([`crate::budget::reach`]).
 fn reach(renderer: &Renderer) -> Option<usize> {
-    let n = renderer.frames();
-    match renderer.settings.method {
-        Method::Classical => Some(0),
-        Method::Reuse => renderer.settings.window.map(|w| w as usize).filter(|&w| 2 * w + 1 < n),
-    }
+    crate::budget::reach(renderer.settings.method, renderer.settings.window, renderer.frames())
 }
 
 /// The most frames a batch of `size` ids can reach (its partial's span, [`Renderer::frame_span`]):
@@ -176,13 +165,10 @@ pub fn span_for(renderer: &Renderer, size: u64) -> usize {
     (positions + 2 * reach as u64).min(n) as usize
 }
 
-/// The most frames a batch's span may cover: [`BATCH_BYTES`] of accumulators, but at least two
-/// positions and their reach (fewer would multiply the values per frame sent and merged).
+/// The most frames a batch's span may cover ([`crate::budget::max_span`]).
 pub fn max_span(renderer: &Renderer) -> usize {
-    let n = renderer.frames();
-    let Some(reach) = reach(renderer) else { return n };
-    let frame_bytes = renderer.rows() as u64 * ACCUMULATOR_BYTES;
-    ((BATCH_BYTES / frame_bytes.max(1)) as usize).max(2 + 2 * reach).min(n)
+    let memory = crate::budget::Memory::available();
+    crate::budget::max_span(renderer.frames(), reach(renderer), renderer.rows() as u128, memory)
 }
 
 /// What a default batch size is chosen for.
@@ -238,17 +224,11 @@ pub fn in_process_plan(renderer: &Renderer, threads: usize) -> PlanReport {
 }
 
 /// A batch size given (`--batch-size`) or kept by a checkpoint (`bound` says which), checked
-/// against [`MAX_BATCHES`].
+/// against [`MAX_BATCHES`] (`budget::check_batches`).
 pub fn given_plan(renderer: &Renderer, size: u64, bound: &'static str) -> Result<PlanReport, String> {
     let total = renderer.total_paths().max(1);
+    crate::budget::check_batches(total, size)?;
     let batches = total.div_ceil(size.max(1));
-    if batches > MAX_BATCHES {
-        return Err(format!(
-            "--batch-size {size}: cuts the job's {total} paths into {batches} batches, more than the {MAX_BATCHES} a plan may \
-             have: use {} or more",
-            total.div_ceil(MAX_BATCHES)
-        ));
-    }
     Ok(PlanReport { batch_size: size, batches, bound, max_span: span_for(renderer, size), ..Default::default() })
 }
 
@@ -315,49 +295,9 @@ fn least_for_overhead(renderer: &Renderer, path_seconds: f64, value_seconds: f64
     total
 }
 
-/// The largest batch size whose span is within `span` frames: whole positions up to the span
-/// less the reach (full reuse: any size).
+/// The largest batch size whose span is within `span` frames ([`crate::budget::largest_within_span`]).
 fn largest_within_span(renderer: &Renderer, span: usize) -> u64 {
-    let total = renderer.total_paths().max(1);
-    match reach(renderer) {
-        None => total,
-        Some(reach) => {
-            ((span.saturating_sub(2 * reach)).max(1) as u64).saturating_mul(renderer.settings.paths).min(total)
-        }
-    }
-}
-
-/// Full reuse holds every frame's sum at once, `copies` times (each thread's partial sums, the sum,
-/// results received): before such a job starts, the one line saying it will not fit and the fix.
-pub fn check_full_sum(
-    renderer: &Renderer,
-    job: &std::path::Path,
-    copies: u64,
-    memory: Memory,
-) -> Result<(), InputError> {
-    if reach(renderer).is_some() {
-        return Ok(());
-    }
-    let (n, rows) = (renderer.frames() as u128, renderer.rows() as u128);
-    let bytes = copies as u128 * n * rows * ACCUMULATOR_BYTES as u128;
-    let rows = match rows == renderer.patches() as u128 {
-        true => format!("{rows} patches"),
-        false => format!("{rows} patch sides"),
-    };
-    if bytes <= memory.bytes as u128 {
-        return Ok(());
-    }
-    Err(InputError::key(
-        job,
-        "reuse_window",
-        format!(
-            "full reuse holds every frame's sum at once: {copies} x {n} frames x {rows} x 24 bytes = {}, \
-             more than the {} {}: use reuse_window = 4 (frames then stream out as they are final)",
-            crate::memory::human(bytes),
-            crate::memory::human(memory.bytes as u128),
-            memory.source
-        ),
-    ))
+    crate::budget::largest_within_span(renderer.total_paths(), renderer.settings.paths, reach(renderer), span)
 }
 
 #[cfg(test)]
@@ -409,7 +349,7 @@ mod tests {
         let values = 3.0 * r.rows() as f64 * plan.max_span as f64;
         assert!(values * 1e-9 <= MAX_OVERHEAD * plan.batch_size as f64 * 1e-6 * 1.0001, "{plan:?}");
         assert_eq!(in_process_plan(&renderer(Method::Reuse, None, 40, 100), 2).batches, 1);
-        assert!(given_plan(&r, 10, "given").is_err() && given_plan(&r, 100, "given").is_ok());
+        assert!(given_plan(&r, 1, "given").is_err() && given_plan(&r, 100, "given").is_ok());
     }
 
     #[test]
@@ -418,18 +358,5 @@ mod tests {
         let pilot = pilot(&r);
         assert!(pilot.paths >= 4 && pilot.path_seconds > 0.0);
         assert!(pilot.sample.stats.hits > 0 && merge_value_seconds(&pilot.sample) > 0.0);
-    }
-
-    #[test]
-    fn a_full_sum_too_big_is_refused_in_one_line() {
-        let r = renderer(Method::Reuse, None, 40, 100);
-        let tiny = Memory { bytes: 1 << 20, source: "RELIGHT_MEMORY_LIMIT" };
-        let e = check_full_sum(&r, std::path::Path::new("job.toml"), 3, tiny).unwrap_err().to_string();
-        assert!(
-            e.starts_with("job.toml: key `reuse_window`: full reuse holds every frame's sum at once: 3 x 40 frames"),
-            "{e}"
-        );
-        assert!(e.contains("use reuse_window = 4") && !e.contains('\n'), "{e}");
-        assert!(check_full_sum(&renderer(Method::Reuse, Some(3), 40, 100), "j".as_ref(), 3, tiny).is_ok());
     }
 }

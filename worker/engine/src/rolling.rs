@@ -18,7 +18,7 @@
 //!
 //! Integer addition: the merge order never changes a bit.
 
-use crate::accum::{add_values, Partial, TraceStats};
+use crate::accum::{Partial, TraceStats};
 use std::collections::VecDeque;
 use std::ops::Range;
 
@@ -174,32 +174,9 @@ impl RollingSum {
         self.spans.get(self.first_unmerged).map_or(self.frames, |&(first, _)| first)
     }
 
-    /// Whether adding `partial` would overflow an accumulator (checked before merging results
-    /// from the network).
-    pub fn would_overflow(&self, partial: &Partial) -> bool {
-        match &self.store {
-            Store::Whole(Some(sum)) => sum.would_overflow(partial),
-            Store::Whole(None) => false,
-            Store::Slabs(slabs) => {
-                // A batch reaching frames taken out is merged already (a duplicate): nothing to add to.
-                let Some(at) = partial.frame_offset.checked_sub(self.first_held) else { return false };
-                let span: Vec<&[u64]> = slabs.iter().skip(at).take(partial.frames).map(Vec::as_slice).collect();
-                // Frames not yet held are zeros: adding to them cannot overflow.
-                let mut overflows = false;
-                for_each_block(partial, span.len(), |patches, f, theirs| {
-                    let mine = &span[f][patches.start * 3..patches.end * 3];
-                    overflows |= mine
-                        .chunks_exact(3)
-                        .zip(theirs)
-                        .any(|(a, b)| a.iter().zip(b).any(|(x, y)| x.checked_add(*y).is_none()));
-                });
-                overflows
-            }
-        }
-    }
-
-    /// Adds batch `batch`'s result, which covers exactly its span; each batch at most once.
-    pub fn merge(&mut self, batch: usize, mut partial: Partial) {
+    /// Checks that batch `batch`'s result may be merged: once, over exactly its span, none of
+    /// whose frames were taken (they are final only once every batch reaching them is merged).
+    fn check_mergeable(&self, batch: usize, partial: &Partial) {
         let (first, count) = self.spans[batch];
         assert!(!self.merged[batch], "batch {batch} merged twice");
         assert_eq!(
@@ -208,8 +185,61 @@ impl RollingSum {
             "batch {batch}'s result does not cover its span"
         );
         assert!(first >= self.first_held, "batch {batch} reaches frames already taken");
-        self.stats.add(&partial.stats);
-        self.overflowed |= partial.overflowed;
+    }
+
+    /// Counts batch `batch` merged.
+    fn merged_batch(&mut self, batch: usize, stats: &TraceStats, overflowed: bool) {
+        self.stats.add(stats);
+        self.overflowed |= overflowed;
+        self.merged[batch] = true;
+        while self.merged.get(self.first_unmerged) == Some(&true) {
+            self.first_unmerged += 1;
+        }
+        self.peak_held = self.peak_held.max(self.held_frames());
+    }
+
+    /// Adds batch `batch`'s result (one from the network) unless an accumulator would overflow:
+    /// then the sum is left exactly as it was (the additions undone, as wrapping addition and
+    /// subtraction are inverse, and any slab made for it dropped) and the answer is false. One
+    /// pass over the values when nothing overflows. Each batch at most once.
+    pub fn try_merge(&mut self, batch: usize, partial: &Partial) -> bool {
+        self.check_mergeable(batch, partial);
+        let (first, count) = self.spans[batch];
+        let fits = match &mut self.store {
+            Store::Whole(sum) => {
+                let fresh = sum.is_none();
+                let fits = sum.get_or_insert_with(|| Partial::zeroed(self.patches, self.frames)).try_merge(partial);
+                if !fits && fresh {
+                    *sum = None;
+                }
+                fits
+            }
+            Store::Slabs(slabs) => {
+                let before = slabs.len();
+                while slabs.len() < first + count - self.first_held {
+                    slabs.push_back(crate::pages::zeroed_u64s(self.patches * 3));
+                }
+                let at = first - self.first_held;
+                let carried = scatter(slabs, at, partial, u64::overflowing_add);
+                if carried {
+                    scatter(slabs, at, partial, u64::overflowing_sub);
+                    slabs.truncate(before);
+                }
+                !carried
+            }
+        };
+        if fits {
+            self.merged_batch(batch, &partial.stats, partial.overflowed);
+        }
+        fits
+    }
+
+    /// Adds batch `batch`'s result, which covers exactly its span; each batch at most once (an
+    /// overflow is recorded: [`RollingSum::overflowed`]). The first result of a whole sum becomes it.
+    pub fn merge(&mut self, batch: usize, mut partial: Partial) {
+        self.check_mergeable(batch, &partial);
+        let (first, count) = self.spans[batch];
+        let (stats, overflowed) = (partial.stats, partial.overflowed);
         match &mut self.store {
             Store::Whole(sum @ None) if partial.is_full(self.frames) => {
                 partial.stats = TraceStats::default();
@@ -226,14 +256,10 @@ impl RollingSum {
                 while slabs.len() < end {
                     slabs.push_back(crate::pages::zeroed_u64s(self.patches * 3));
                 }
-                self.overflowed |= scatter(slabs, first - self.first_held, &partial);
+                self.overflowed |= scatter(slabs, first - self.first_held, &partial, u64::overflowing_add);
             }
         }
-        self.merged[batch] = true;
-        while self.merged.get(self.first_unmerged) == Some(&true) {
-            self.first_unmerged += 1;
-        }
-        self.peak_held = self.peak_held.max(self.held_frames());
+        self.merged_batch(batch, &stats, overflowed);
     }
 
     /// The most frames held at once so far (for reports).
@@ -364,9 +390,10 @@ fn for_each_block<'a>(
     }
 }
 
-/// Adds `partial` (patch-major) into the frame-major `slabs`, its first frame at `slabs[at]`
-/// ([`for_each_block`]). Returns whether any addition carried out.
-fn scatter(slabs: &mut VecDeque<Vec<u64>>, at: usize, partial: &Partial) -> bool {
+/// Adds (or, with `u64::overflowing_sub`, takes away) `partial` (patch-major) into the
+/// frame-major `slabs`, its first frame at `slabs[at]` ([`for_each_block`]). Returns whether any
+/// operation carried out (or borrowed).
+fn scatter(slabs: &mut VecDeque<Vec<u64>>, at: usize, partial: &Partial, op: impl Fn(u64, u64) -> (u64, bool)) -> bool {
     let frames = partial.frames;
     let (front, back) = slabs.as_mut_slices();
     let mut span: Vec<&mut Vec<u64>> = front.iter_mut().chain(back.iter_mut()).skip(at).take(frames).collect();
@@ -375,7 +402,11 @@ fn scatter(slabs: &mut VecDeque<Vec<u64>>, at: usize, partial: &Partial) -> bool
     for_each_block(partial, frames, |patches, f, runs| {
         let mine = &mut span[f][patches.start * 3..patches.end * 3];
         for (slot, theirs) in mine.chunks_exact_mut(3).zip(runs) {
-            carried |= add_values(slot, theirs);
+            for (a, &b) in slot.iter_mut().zip(theirs) {
+                let (value, carry) = op(*a, b);
+                *a = value;
+                carried |= carry;
+            }
         }
     });
     carried
@@ -495,18 +526,23 @@ mod tests {
     }
 
     /// Where a batch reaches every frame, the first full result becomes the sum and the whole of
-    /// it leaves at the end; overflow is detected in both layouts.
+    /// it leaves at the end; a result that would overflow leaves either layout exactly as it was
+    /// (slabs made for it dropped) and is not counted, and the batch can be merged afterwards.
     #[test]
-    fn full_spans_keep_one_sum_and_overflow_is_caught() {
+    fn full_spans_keep_one_sum_and_an_overflow_leaves_the_sum_as_it_was() {
         let (spans, partials) = plan(6, 2, 6, 3);
         let mut sum = RollingSum::new(3, 6, spans.clone());
         assert!(sum.is_whole());
+        let mut huge = partials[0].clone();
+        huge.values[4] = u64::MAX;
+        assert!(sum.try_merge(0, &huge) && sum.held().frames == 6);
+        let mut sum = RollingSum::new(3, 6, spans.clone());
         sum.merge(0, partials[0].clone());
         assert!(sum.take_final_frames().is_empty());
-        let mut huge = partials[1].clone();
-        huge.values[4] = u64::MAX;
-        assert!(sum.would_overflow(&huge));
-        sum.merge(1, partials[1].clone());
+        let before = sum.held();
+        assert!(!sum.try_merge(1, &huge));
+        assert_eq!(sum.held(), before, "an overflowing merge is undone");
+        assert!(sum.try_merge(1, &partials[1]));
         sum.merge(2, partials[2].clone());
         let taken = sum.take_final_frames();
         assert_eq!(taken.whole().unwrap().values, whole(3, 6, &partials).values);
@@ -514,12 +550,13 @@ mod tests {
         let (spans, partials) = plan(10, 2, 1, 3);
         let mut sum = RollingSum::new(3, 10, spans);
         sum.merge(1, partials[1].clone());
-        let mut huge = partials[1].clone();
-        huge.values[7] = u64::MAX;
-        assert!(sum.would_overflow(&huge) && !sum.would_overflow(&partials[0]));
-        // A duplicate of a batch whose frames were taken out has nothing to overflow.
-        sum.merge(0, partials[0].clone());
-        assert!(!sum.take_final_frames().is_empty());
-        assert!(!sum.would_overflow(&partials[0]));
+        let before = sum.held();
+        let mut huge = partials[2].clone();
+        huge.values[0] = u64::MAX; // frame 3, which batch 1 reaches too
+        assert!(!sum.try_merge(2, &huge));
+        assert_eq!(sum.held(), before, "the sum and its slabs are as they were");
+        assert!(sum.try_merge(2, &partials[2]) && sum.try_merge(0, &partials[0]));
+        assert_eq!(sum.take_final_frames().range(), 0..5);
+        assert_eq!(sum.stats().paths, 3);
     }
 }
