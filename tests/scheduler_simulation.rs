@@ -341,6 +341,12 @@ fn the_look_ahead_bounds_the_span_and_a_straggler_is_copied() {
     assert!(s.lease(fast, 1, &[], 6_001).unwrap().batches.is_empty(), "frames 0..8 are not written yet");
     s.set_frames_written(8);
     assert_eq!(s.lease(fast, 1, &[], 6_002).unwrap().batches, vec![9]);
+    // A merge that overflowed takes its verdict back: the batch's frames are not final after all.
+    assert_eq!(s.submit(fast, 9, digest_of(9)), Verdict::Merge);
+    assert_eq!(s.frames_final(), Some(9));
+    s.revoke(9);
+    assert_eq!(s.frames_final(), Some(8), "the look-ahead counts from the revoked batch again");
+    assert_eq!(s.lease(fast, 1, &[], 6_003).unwrap().batches, vec![9], "the revoked batch is leased again");
 }
 
 /// A flood of registrations that never lease (4,095 of them once filled the table for good, so

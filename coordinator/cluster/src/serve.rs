@@ -408,7 +408,10 @@ async fn serve_until_done(
         if let Some(status) = children.failed() {
             return Err(Stop::Job(format!("a local worker failed ({status}); see its message above")));
         }
-        if !children.is_empty() && children.all_exited() {
+        // Workers exit once told the job is done, which may be after `done` was read above: a
+        // worker's last submit returns after its merge, so once all exited the sum is complete
+        // unless the job really was left unfinished.
+        if !children.is_empty() && children.all_exited() && !state.all_merged() {
             return Err(Stop::Job("every local worker exited before the job was done".into()));
         }
     }
