@@ -244,7 +244,7 @@ def main():
         "",
         "## Where a result's coordinator time goes",
         "",
-        "`perf record` (cpu-clock) of the coordinator under the load generator at the default batch, its samples",
+        "`perf record` (cpu-clock) of the coordinator under the load generator at the old default batch, its samples",
         "grouped by symbol into stages, times the coordinator CPU per result of the same run. *Before*: measured",
         "once the same way at commit 30790d2 (packed varints decoded by prost, an assembly copy into a fresh",
         "zeroed array, a multiply-xorshift digest, plausibility and overflow checks as passes of their own, the",

@@ -340,6 +340,7 @@ class Suite:
         worker.kill()
         serve.wait()
         worker.wait()
+        self.checkpoint_out = d / "out"  # the frames written before it (a resume needs them)
         return data
 
     def checkpoints(self):
@@ -398,7 +399,7 @@ class Suite:
 
         def untouched():
             d = self.folder()
-            (d / "out").mkdir()
+            shutil.copytree(self.checkpoint_out, d / "out")
             (d / "out/checkpoint.bin").write_bytes(original)
             return self.resume_to_the_end(d, job)
         self.cases.append(Case("checkpoint", "the untouched checkpoint resumes to the in-process bits", "accept",
@@ -550,7 +551,8 @@ def wait_for_address(log):
         if found:
             return found[0]
         time.sleep(0.02)
-    raise SystemExit("the coordinator did not start")
+    log.seek(0)
+    raise SystemExit("the coordinator did not start: " + log.read()[-2000:])
 
 
 def rss_mib(pid):

@@ -209,7 +209,12 @@ impl<'a> Start<'a> {
             .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
         scheduler.restore(&done);
         scheduler.set_frames_written(written);
-        let writer = FrameWriter::resume(&options.out, renderer, camera, written)?;
+        let writer = FrameWriter::resume(&options.out, renderer, camera, written).map_err(|e| {
+            let path = path.display();
+            ServeError::BadInput(format!(
+                "{path}: says {written} frames were written, but {e}: restore them, or delete it to start over"
+            ))
+        })?;
         (report.resumed_batches, report.resumed_frames) = (done.len(), written);
         eprintln!(
             "relight: resuming: {} of {} batches already summed, {written} of {frames} frames written",
