@@ -140,7 +140,8 @@ def local_worker_rows(args, tmp, reference):
         c = s["cluster"]
         coord, workers = c["coordinator_cpu_seconds"], c["local_workers_cpu_seconds"]
         rows.append((k, s["total_paths"] / c["trace_seconds"], coord / (coord + workers), c["merge_seconds_per_batch"] * 1e3,
-                     c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference, s["plan"]))
+                     c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference, s["plan"],
+                     coord, workers))
     return rows
 
 def capacity_lines(loads):
@@ -182,6 +183,42 @@ def netns_lines(net):
         f"{net['received_bytes']:,} | {net['resent_bytes']:,} | {net['duplicates']} | {p.get('connections', '?')} / {p.get('stalls', '?')} / {p.get('resets', '?')} |",
     ]
 
+def goal_lines(rows, loads, measured):
+    """The issue's goals against this run's numbers; a miss says by how much, and what the run shows of why."""
+    mark = lambda ok: "met" if ok else "**missed**"
+    threads = loads[1][1]["worker_threads_per_coordinator_core"]
+    old_ms = 1000 / loads[0][1]["results_per_coordinator_cpu_second"]
+    new_ms = 1000 / loads[1][1]["results_per_coordinator_cpu_second"]
+    lines = ["## Goals of #24 (this run)", "",
+             "| goal | measured | |", "|---|---|---|"]
+    for key, what in [("ten_coordinator", "10,000 frames: coordinator peak RSS <= 256 MiB"),
+                      ("ten_inproc", "10,000 frames: in-process peak RSS <= 256 MiB"),
+                      ("ten_workers", "10,000 frames: worker peak RSS <= 256 MiB")]:
+        lines.append(f"| {what} | {measured[key]:.0f} MiB | {mark(measured[key] <= 256)} |")
+    big = measured["big_coordinator"]
+    lines.append(f"| 1,000 frames x 1.07M patches: coordinator peak <= 2 GiB | {big:.0f} MiB ({measured['big_wall']:.0f} s) | {mark(big <= 2048)} |")
+    lines.append(f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
+                 f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
+    for k, _, share, _, _, merged, _, _, plan, coord, workers in rows:
+        # The results' part of the coordinator's CPU, at the loadgen's ms per result of the nearest batch.
+        per_result = old_ms / 1000 * merged
+        lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.1f} % (its results' part, at "
+                     f"{old_ms:.1f} ms each: {100 * per_result / (coord + workers):.1f} %) | {mark(share <= 0.01)} |")
+    lines += ["",
+              f"Why the misses, as this run shows them. Coordinator share: the local-worker job is short ({rows[0][10]:.1f} s "
+              f"of worker CPU with one worker); of the coordinator's {rows[0][9]:.2f} CPU-s there, its {rows[0][5]} results at "
+              f"{old_ms:.1f} ms each are {old_ms / 1000 * rows[0][5]:.2f} s (the part in brackets), the other "
+              f"{rows[0][9] - old_ms / 1000 * rows[0][5]:.2f} s its start (the scene, the BVH, the pilot, the cost probe) "
+              "and its serving loop, which a longer job spreads over more work. The plan's overhead bound also takes "
+              f"the cost probe's {rows[0][8]['value_seconds'] * 1e9:.1f} ns per value (least of five, warm caches, no "
+              f"network), while the load generator measures {old_ms:.1f} ms per result of 1,000,350 values here "
+              f"({old_ms / 1.00035:.1f} ns per value, the kernel's network and scheduling included): batches the bound "
+              "sizes for 1 % cost about that ratio more. Worker threads per core: at the default plan's batch a result "
+              f"cost the coordinator {new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's "
+              "rate in the same run varied between the load generator's runs (column above); the machine was shared "
+              "(load average above)."]
+    return lines
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--paths", default="20000")
@@ -214,7 +251,7 @@ def main():
         "| local workers (1 thread each) | paths/s | vs 1 worker | coordinator CPU share | merge ms / batch | bytes / batch result | results merged | duplicates dropped | radiosity.npy == in-process |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for k, rate, share, merge, size, merged, dups, same, _ in rows:
+    for k, rate, share, merge, size, merged, dups, same, *_ in rows:
         lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.1f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
     lines += [
         "",
@@ -223,9 +260,9 @@ def main():
         "merge of one batch into the sum, measured in the coordinator. Bytes per batch are the encoded",
         "`ResultChunk` messages of one result. The batch size is the default plan's "
         f"({base['plan']['batches']} batches in-process; with workers {rows[0][8]['batches']} batches of "
-        f"{rows[0][8]['batch_size']:,} path ids, bound: {rows[0][8]['bound']}): on this short job the plan cuts it",
-        "into at least 64 batches, so a result's values weigh on few paths; the capacity section below measures the",
-        "default plan on a long job.",
+        f"{rows[0][8]['batch_size']:,} path ids, bound: {rows[0][8]['bound']}; the coordinator's measured cost "
+        f"{rows[0][8]['value_seconds'] * 1e9:.1f} ns per value). The coordinator's CPU includes its start: reading the scene,",
+        "the BVH, the pilot (at most 0.25 s) and the cost probe; the Goals section below splits it.",
         "",
         "## Coordinator capacity (load generator)",
         "",
@@ -262,8 +299,10 @@ def main():
         "",
     ] + netns_lines(net) + [""]
     began = time.time()
-    lines += long.section()
-    lines += [f"(The long animations took {(time.time() - began) / 60:.0f} minutes in all.)"]
+    measured = {}
+    lines += long.section(measured)
+    lines += [f"(The long animations took {(time.time() - began) / 60:.0f} minutes in all.)", ""]
+    lines += goal_lines(rows, loads, measured)
     shutil.rmtree(tmp, ignore_errors=True)
     (root / "docs" / "cluster-benchmark.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
