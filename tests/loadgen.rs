@@ -130,7 +130,6 @@ async fn register(client: &mut Client) -> u64 {
         engine_version: relight_engine::ENGINE_VERSION.into(),
         name: "loadgen".into(),
         threads: 1,
-        capabilities: vec![],
     };
     client.register(request).await.expect("registered").into_inner().worker_id
 }
@@ -164,7 +163,7 @@ async fn record(url: &str, count: usize) -> (Vec<Recorded>, f64, u64) {
         let partial = pool.install(|| prepared.renderer.trace_range(batch.start..batch.end, None));
         seconds += began.elapsed().as_secs_f64();
         traced += batch.end - batch.start;
-        let chunks = relight_worker::client::chunks(worker, batch.id, &partial);
+        let chunks = relight_proto::convert::chunks(worker, batch.id, &partial);
         client.submit(tokio_stream::iter(chunks.clone())).await.expect("a real result is accepted");
         recorded.push(Recorded { paths: batch.end - batch.start, chunks });
     }

@@ -6,7 +6,7 @@
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
-use relight_cluster::scheduler::{Config, Digest, LookAhead, Scheduler, Verdict};
+use relight_cluster::scheduler::{Config, Digest, JobFailure, LookAhead, Refusal, Scheduler, Verdict};
 use relight_engine::rng::splitmix64;
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap};
@@ -56,201 +56,292 @@ struct Tally {
     reregistered: u64,
 }
 
-/// Runs one schedule; returns (merges per batch, failure).
-fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
-    let mut rng = Rng(seed);
-    let batches = 1 + rng.below(40) as usize;
-    let workers = 1 + rng.below(6) as usize;
-    let lease = 1_000;
-    let config = Config {
-        lease_millis: lease,
-        max_attempts: 10_000,
-        max_holders: 2,
-        max_batches_per_worker: 1 + rng.below(3) as usize,
-        max_workers: 64,
-        speculate_after_millis: rng.below(2 * lease),
-        evict_after_millis: 10 * lease,
-    };
-    // Half the schedules stream frames: batches in frame order, leased within a look-ahead.
-    let look_ahead = rng.chance(50).then(|| {
-        let (per_batch, reach) = (1 + rng.below(3) as usize, rng.below(3) as usize);
-        let frames = batches * per_batch;
-        let spans = (0..batches)
-            .map(|b| {
-                let (lo, hi) = ((b * per_batch).saturating_sub(reach), ((b + 1) * per_batch + reach).min(frames));
-                (lo, hi - lo)
-            })
-            .collect();
-        let batches_per_worker = 1 + rng.below(4) as usize;
-        LookAhead { spans, frames_per_batch: per_batch as f64, batches_per_worker, cap_frames: rng.below(12) as usize }
-    });
-    let mut scheduler = match &look_ahead {
-        Some(look) => Scheduler::with_look_ahead(config, look.clone()),
-        None => Scheduler::new(batches, config),
-    };
-    // The most frames a batch handed out may end past the floor: the cap, or one batch's span.
-    let most_ahead = look_ahead.as_ref().map(|l| l.cap_frames.max(l.spans.iter().map(|s| s.1).max().unwrap()));
-    let mut sim: Vec<SimWorker> = (0..workers)
-        .map(|w| SimWorker {
-            id: None,
-            tracing: vec![],
-            crashed: false,
-            stalls: w > 0 && rng.chance(30),
-            generation: 0,
+impl SimWorker {
+    fn new() -> SimWorker {
+        SimWorker { id: None, tracing: vec![], crashed: false, stalls: false, generation: 0 }
+    }
+}
+
+type Queue = BinaryHeap<Reverse<(u64, u64, Event)>>;
+
+/// One schedule being run: the scheduler, the simulated workers, the events to come (ordered
+/// by time, then by when they were queued), and what was merged.
+struct Sim {
+    rng: Rng,
+    lease: u64,
+    batches: usize,
+    scheduler: Scheduler,
+    workers: Vec<SimWorker>,
+    queue: Queue,
+    seq: u64,
+    merged: BTreeMap<u64, u32>,
+    sum: u64,
+    /// Workers evicted while idle that registered again.
+    reregistered: u64,
+    /// Where the schedule streams frames: batches in frame order, leased within a look-ahead.
+    look_ahead: Option<LookAhead>,
+    /// The most frames a batch handed out may end past the floor: the cap, or one batch's span.
+    most_ahead: Option<usize>,
+}
+
+/// What an event's handler asks of the loop.
+enum Next {
+    /// Check whether the job is done (and keep a worker alive).
+    Check,
+    /// Go straight to the next event.
+    Skip,
+}
+
+impl Sim {
+    fn new(seed: u64) -> Sim {
+        let mut rng = Rng(seed);
+        let batches = 1 + rng.below(40) as usize;
+        let workers = 1 + rng.below(6) as usize;
+        let lease = 1_000;
+        let config = Config {
+            lease_millis: lease,
+            max_attempts: 10_000,
+            max_holders: 2,
+            max_batches_per_worker: 1 + rng.below(3) as usize,
+            max_workers: 64,
+            speculate_after_millis: rng.below(2 * lease),
+            evict_after_millis: 10 * lease,
+        };
+        // Half the schedules stream frames: batches in frame order, leased within a look-ahead.
+        let look_ahead = rng.chance(50).then(|| random_look_ahead(&mut rng, batches));
+        let scheduler = match &look_ahead {
+            Some(look) => Scheduler::with_look_ahead(config, look.clone()),
+            None => Scheduler::new(batches, config),
+        };
+        let most_ahead = look_ahead.as_ref().map(|l| l.cap_frames.max(l.spans.iter().map(|s| s.1).max().unwrap()));
+        let sim_workers =
+            (0..workers).map(|w| SimWorker { stalls: w > 0 && rng.chance(30), ..SimWorker::new() }).collect();
+        let mut sim = Sim {
+            rng,
+            lease,
+            batches,
+            scheduler,
+            workers: sim_workers,
+            queue: Queue::new(),
+            seq: 0,
+            merged: BTreeMap::new(),
+            sum: 0,
+            reregistered: 0,
+            look_ahead,
+            most_ahead,
+        };
+        for w in 0..workers {
+            let join = if w == 0 { 0 } else { sim.rng.below(5_000) };
+            sim.push(join, Event::Poll(w));
+        }
+        sim
+    }
+
+    fn push(&mut self, at: u64, event: Event) {
+        self.seq += 1;
+        self.queue.push(Reverse((at, self.seq, event)));
+    }
+
+    /// The worker asks for work and heartbeats; it may crash, lose the reply or stall.
+    fn poll(&mut self, w: usize, now: u64) -> Result<Next, String> {
+        if self.workers[w].crashed {
+            return Ok(Next::Skip);
+        }
+        if w > 0 && self.rng.chance(2) {
+            self.workers[w].crashed = true; // a crash: its leases must expire
+            return Ok(Next::Skip);
+        }
+        let id = match self.workers[w].id {
+            Some(id) => id,
+            None => {
+                let id = self.scheduler.register(now).map_err(|e| e.to_string())?;
+                self.workers[w].id = Some(id);
+                id
+            }
+        };
+        if self.rng.chance(3) {
+            // A flood of registrations that never lease (a leaked token): it may evict idle workers.
+            for _ in 0..30 {
+                let _ = self.scheduler.register(now);
+            }
+        }
+        let working = self.workers[w].tracing.clone();
+        let max = 1 + self.rng.below(2) as usize;
+        let floor = self.scheduler.frame_floor();
+        let grant = match self.scheduler.lease(id, max, &working, now) {
+            Ok(grant) => grant,
+            Err(Refusal::UnknownWorker(_)) => {
+                // Evicted while idle: register again, dropping what it held, as the worker does.
+                self.reregistered += 1;
+                let worker = &mut self.workers[w];
+                (worker.id, worker.generation) = (None, worker.generation + 1);
+                worker.tracing.clear();
+                self.push(now + 100, Event::Poll(w));
+                return Ok(Next::Skip);
+            }
+            Err(why) => return Err(why.to_string()),
+        };
+        self.check_look_ahead(floor, &grant.batches)?;
+        if grant.done {
+            return Ok(Next::Skip); // the worker exits
+        }
+        self.workers[w].tracing.retain(|b| !grant.cancelled.contains(b));
+        if self.rng.chance(10) {
+            // The reply is lost: the lease exists but the worker never hears of it.
+        } else {
+            for b in grant.batches {
+                self.workers[w].tracing.push(b);
+                let stall = if self.workers[w].stalls && self.rng.chance(40) { 3 * self.lease } else { 0 };
+                let at = now + 50 + self.rng.below(800) + stall;
+                self.push(at, Event::Finish(w, b, self.workers[w].generation));
+            }
+        }
+        // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
+        let gap =
+            if self.workers[w].stalls && self.rng.chance(20) { 2 * self.lease } else { 200 + self.rng.below(200) };
+        self.push(now + gap, Event::Poll(w));
+        Ok(Next::Check)
+    }
+
+    /// No batch handed out ends more than the look-ahead past the lowest frame held.
+    fn check_look_ahead(&self, floor: Option<usize>, batches: &[u64]) -> Result<(), String> {
+        let (Some(look), Some(floor), Some(most)) = (&self.look_ahead, floor, self.most_ahead) else { return Ok(()) };
+        for &b in batches {
+            let end = look.spans[b as usize].0 + look.spans[b as usize].1;
+            if end > floor + most {
+                return Err(format!("batch {b} ends at frame {end}, past {floor} + {most}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// With `percent` chance, the frames already final are written (the serve loop's part).
+    fn maybe_write_frames(&mut self, percent: u64) {
+        if let Some(done) = self.scheduler.frames_final().filter(|_| self.rng.chance(percent)) {
+            self.scheduler.set_frames_written(done);
+        }
+    }
+
+    /// The worker finished tracing: its result may be lost, delayed or sent twice.
+    fn finish(&mut self, w: usize, b: u64, generation: u32, now: u64) -> Next {
+        if self.workers[w].crashed || generation != self.workers[w].generation {
+            return Next::Skip;
+        }
+        self.workers[w].tracing.retain(|x| *x != b);
+        if self.rng.chance(10) {
+            return Next::Skip; // the result is lost on the way
+        }
+        let at = now + self.rng.below(300);
+        self.push(at, Event::Arrive(w, b, generation));
+        if self.rng.chance(10) {
+            let at = now + self.rng.below(3_000);
+            self.push(at, Event::Arrive(w, b, generation)); // retried / duplicated
+        }
+        Next::Check
+    }
+
+    /// A result arrives: an honest one is merged once, or dropped as a duplicate.
+    fn arrive(&mut self, w: usize, b: u64, generation: u32) -> Result<Next, String> {
+        if generation != self.workers[w].generation {
+            return Ok(Next::Skip); // traced before it was evicted: dropped with its session
+        }
+        let id = self.workers[w].id.expect("a worker that traced has registered");
+        match self.scheduler.submit(id, b, digest_of(b)) {
+            Verdict::Merge => {
+                *self.merged.entry(b).or_default() += 1;
+                self.sum += b + 1;
+                // The frames made final are written, at once or a little later.
+                self.maybe_write_frames(70);
+            }
+            Verdict::Duplicate => {}
+            Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
+            // Evicted after its lease on `b` expired: the batch is someone else's now.
+            Verdict::Refused(Refusal::UnknownWorker(_)) => {}
+            Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
+        }
+        Ok(Next::Check)
+    }
+
+    /// Runs events until the job is done or the queue runs dry.
+    fn run_events(&mut self) -> Result<(), String> {
+        let mut steps = 0;
+        while let Some(Reverse((now, _, event))) = self.queue.pop() {
+            steps += 1;
+            if steps > 200_000 || now > 10_000_000 {
+                return Err(format!("no progress: {:?}", self.scheduler.counts()));
+            }
+            let next = match event {
+                Event::Poll(w) => self.poll(w, now)?,
+                Event::Finish(w, b, generation) => self.finish(w, b, generation, now),
+                Event::Arrive(w, b, generation) => self.arrive(w, b, generation)?,
+            };
+            if matches!(next, Next::Skip) {
+                continue;
+            }
+            if self.scheduler.is_done() {
+                break;
+            }
+            self.maybe_write_frames(5);
+            // Keep one worker alive so the job can finish: worker 0 never crashes; if every
+            // worker stopped polling, a late joiner arrives.
+            if self.queue.is_empty() {
+                self.workers.push(SimWorker::new());
+                let w = self.workers.len() - 1;
+                self.push(now + 100, Event::Poll(w));
+            }
+        }
+        Ok(())
+    }
+
+    /// The invariants at the end of a schedule.
+    fn check(mut self) -> Result<(), String> {
+        let scheduler = &mut self.scheduler;
+        if !scheduler.is_done() {
+            return Err(format!("not done: {:?}", scheduler.counts()));
+        }
+        if let Some(why) = scheduler.failure() {
+            return Err(format!("failed: {why}"));
+        }
+        let batches = self.batches;
+        for b in 0..batches as u64 {
+            if self.merged.get(&b) != Some(&1) {
+                return Err(format!("batch {b} merged {:?} times", self.merged.get(&b)));
+            }
+        }
+        let expected: u64 = (1..=batches as u64).sum();
+        if self.sum != expected {
+            return Err(format!("sum {} != {expected}", self.sum));
+        }
+        let id = scheduler.register(0).unwrap();
+        let grant = scheduler.lease(id, 1, &[], u64::MAX / 2).unwrap();
+        if !grant.done || !grant.batches.is_empty() {
+            return Err("a finished job still leases work".into());
+        }
+        Ok(())
+    }
+}
+
+/// A look-ahead over `batches` batches of 1-3 frames each reaching 0-2 frames either side.
+fn random_look_ahead(rng: &mut Rng, batches: usize) -> LookAhead {
+    let (per_batch, reach) = (1 + rng.below(3) as usize, rng.below(3) as usize);
+    let frames = batches * per_batch;
+    let spans = (0..batches)
+        .map(|b| {
+            let (lo, hi) = ((b * per_batch).saturating_sub(reach), ((b + 1) * per_batch + reach).min(frames));
+            (lo, hi - lo)
         })
         .collect();
-    let mut queue: BinaryHeap<Reverse<(u64, u64, Event)>> = BinaryHeap::new();
-    let mut seq = 0u64;
-    let mut push = |queue: &mut BinaryHeap<Reverse<(u64, u64, Event)>>, at: u64, e: Event| {
-        seq += 1;
-        queue.push(Reverse((at, seq, e)));
-    };
-    for w in 0..workers {
-        let join = if w == 0 { 0 } else { rng.below(5_000) };
-        push(&mut queue, join, Event::Poll(w));
-    }
-    let mut merged: BTreeMap<u64, u32> = BTreeMap::new();
-    let mut sum: u64 = 0;
-    let mut steps = 0;
-    while let Some(Reverse((now, _, event))) = queue.pop() {
-        steps += 1;
-        if steps > 200_000 || now > 10_000_000 {
-            return Err(format!("no progress: {:?}", scheduler.counts()));
-        }
-        match event {
-            Event::Poll(w) => {
-                if sim[w].crashed {
-                    continue;
-                }
-                if w > 0 && rng.chance(2) {
-                    sim[w].crashed = true; // a crash: its leases must expire
-                    continue;
-                }
-                let id = match sim[w].id {
-                    Some(id) => id,
-                    None => {
-                        let id = scheduler.register(now).map_err(|e| e.to_string())?;
-                        sim[w].id = Some(id);
-                        id
-                    }
-                };
-                if rng.chance(3) {
-                    // A flood of registrations that never lease (a leaked token): it may evict idle workers.
-                    for _ in 0..30 {
-                        let _ = scheduler.register(now);
-                    }
-                }
-                let working = sim[w].tracing.clone();
-                let floor = scheduler.frame_floor();
-                let grant = match scheduler.lease(id, 1 + rng.below(2) as usize, &working, now) {
-                    Ok(grant) => grant,
-                    Err(why) if why.starts_with("unknown worker") => {
-                        // Evicted while idle: register again, dropping what it held, as the worker does.
-                        tally.reregistered += 1;
-                        let worker = &mut sim[w];
-                        (worker.id, worker.generation) = (None, worker.generation + 1);
-                        worker.tracing.clear();
-                        push(&mut queue, now + 100, Event::Poll(w));
-                        continue;
-                    }
-                    Err(why) => return Err(why),
-                };
-                if let (Some(look), Some(floor), Some(most)) = (&look_ahead, floor, most_ahead) {
-                    for &b in &grant.batches {
-                        let end = look.spans[b as usize].0 + look.spans[b as usize].1;
-                        if end > floor + most {
-                            return Err(format!("batch {b} ends at frame {end}, past {floor} + {most}"));
-                        }
-                    }
-                }
-                if grant.done {
-                    continue; // the worker exits
-                }
-                sim[w].tracing.retain(|b| !grant.cancelled.contains(b));
-                if rng.chance(10) {
-                    // The reply is lost: the lease exists but the worker never hears of it.
-                } else {
-                    for b in grant.batches {
-                        sim[w].tracing.push(b);
-                        let stall = if sim[w].stalls && rng.chance(40) { 3 * lease } else { 0 };
-                        push(&mut queue, now + 50 + rng.below(800) + stall, Event::Finish(w, b, sim[w].generation));
-                    }
-                }
-                // Heartbeat well within the lease (a stalled worker's heartbeats stop with it).
-                let gap = if sim[w].stalls && rng.chance(20) { 2 * lease } else { 200 + rng.below(200) };
-                push(&mut queue, now + gap, Event::Poll(w));
-            }
-            Event::Finish(w, b, generation) => {
-                if sim[w].crashed || generation != sim[w].generation {
-                    continue;
-                }
-                sim[w].tracing.retain(|x| *x != b);
-                if rng.chance(10) {
-                    continue; // the result is lost on the way
-                }
-                push(&mut queue, now + rng.below(300), Event::Arrive(w, b, generation));
-                if rng.chance(10) {
-                    push(&mut queue, now + rng.below(3_000), Event::Arrive(w, b, generation));
-                    // retried / duplicated
-                }
-            }
-            Event::Arrive(w, b, generation) => {
-                if generation != sim[w].generation {
-                    continue; // traced before it was evicted: dropped with its session
-                }
-                let id = sim[w].id.expect("a worker that traced has registered");
-                match scheduler.submit(id, b, digest_of(b)) {
-                    Verdict::Merge => {
-                        *merged.entry(b).or_default() += 1;
-                        sum += b + 1;
-                        // The frames made final are written, at once or a little later.
-                        if let Some(done) = scheduler.frames_final().filter(|_| rng.chance(70)) {
-                            scheduler.set_frames_written(done);
-                        }
-                    }
-                    Verdict::Duplicate => {}
-                    Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
-                    // Evicted after its lease on `b` expired: the batch is someone else's now.
-                    Verdict::Refused(why) if why.starts_with("unknown worker") => {}
-                    Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
-                }
-            }
-        }
-        if scheduler.is_done() {
-            break;
-        }
-        if let Some(done) = scheduler.frames_final().filter(|_| rng.chance(5)) {
-            scheduler.set_frames_written(done);
-        }
-        // Keep one worker alive so the job can finish: worker 0 never crashes; if every
-        // worker stopped polling, a late joiner arrives.
-        if queue.is_empty() {
-            sim.push(SimWorker { id: None, tracing: vec![], crashed: false, stalls: false, generation: 0 });
-            let w = sim.len() - 1;
-            push(&mut queue, now + 100, Event::Poll(w));
-        }
-    }
-    if !scheduler.is_done() {
-        return Err(format!("not done: {:?}", scheduler.counts()));
-    }
-    if let Some(why) = scheduler.failure() {
-        return Err(format!("failed: {why}"));
-    }
-    for b in 0..batches as u64 {
-        if merged.get(&b) != Some(&1) {
-            return Err(format!("batch {b} merged {:?} times", merged.get(&b)));
-        }
-    }
-    let expected: u64 = (1..=batches as u64).sum();
-    if sum != expected {
-        return Err(format!("sum {sum} != {expected}"));
-    }
-    let id = scheduler.register(0).unwrap();
-    let grant = scheduler.lease(id, 1, &[], u64::MAX / 2).unwrap();
-    if !grant.done || !grant.batches.is_empty() {
-        return Err("a finished job still leases work".into());
-    }
-    Ok(())
+    let batches_per_worker = 1 + rng.below(4) as usize;
+    LookAhead { spans, frames_per_batch: per_batch as f64, batches_per_worker, cap_frames: rng.below(12) as usize }
+}
+
+/// Runs one schedule and checks its invariants.
+fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
+    let mut sim = Sim::new(seed);
+    let ran = sim.run_events();
+    tally.reregistered += sim.reregistered;
+    ran?;
+    sim.check()
 }
 
 #[test]
@@ -281,7 +372,9 @@ fn a_batch_that_is_lost_everywhere_fails_the_job_clearly() {
         now += 1_000;
         scheduler.expire(now);
     }
-    let why = scheduler.failure().expect("the job failed");
+    let failure = scheduler.failure().expect("the job failed");
+    assert!(matches!(failure, JobFailure::BatchLost { times: 4, .. }), "{failure:?}");
+    let why = failure.to_string();
     assert!(why.contains("batch") && why.contains("giving up"), "{why}");
 }
 
@@ -289,11 +382,19 @@ fn a_batch_that_is_lost_everywhere_fails_the_job_clearly() {
 fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     let mut s = Scheduler::new(3, Config::default());
     let (a, b) = (s.register(0).unwrap(), s.register(0).unwrap());
-    assert!(matches!(s.submit(a, 0, digest_of(0)), Verdict::Refused(_)), "never leased");
-    assert!(matches!(s.submit(a, 99, digest_of(0)), Verdict::Refused(_)), "unknown batch");
+    assert_eq!(
+        s.submit(a, 0, digest_of(0)),
+        Verdict::Refused(Refusal::NotLeased { worker: a, batch: 0 }),
+        "never leased"
+    );
+    assert_eq!(s.submit(a, 99, digest_of(0)), Verdict::Refused(Refusal::UnknownBatch(99)), "unknown batch");
     let grant = s.lease(a, 1, &[], 0).unwrap();
     assert_eq!(grant.batches, vec![0]);
-    assert!(matches!(s.submit(b, 0, digest_of(0)), Verdict::Refused(_)), "leased to another");
+    assert_eq!(
+        s.submit(b, 0, digest_of(0)),
+        Verdict::Refused(Refusal::NotLeased { worker: b, batch: 0 }),
+        "leased to another"
+    );
     assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Merge);
     assert_eq!(s.submit(a, 0, digest_of(0)), Verdict::Duplicate);
     // b takes batch 1 and 2, a speculative copy of nothing (0 is done); then b lies about 0?
@@ -307,6 +408,8 @@ fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     assert_eq!(s.submit(a, 2, digest_of(2)), Verdict::Merge);
     assert_eq!(s.submit(b, 2, digest_of(7)), Verdict::Mismatch);
     assert!(s.is_blocklisted(b));
+    assert_eq!(s.lease(b, 1, &[], 20_000), Err(Refusal::Blocklisted(b)));
+    assert_eq!(s.lease(99, 1, &[], 20_000), Err(Refusal::UnknownWorker(99)));
     assert!(s.is_done());
 }
 

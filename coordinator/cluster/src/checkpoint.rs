@@ -11,8 +11,8 @@
 //! included), then total paths, batch size, batches, patches (rows), frames, done count, frames
 //! final (written), frames held, layout (0: frame after frame, 1: the whole sum patch-major),
 //! then per done batch its id and digest (32: BLAKE3 of the result's encoding, see
-//! `receive.rs`), the six counters, the held values, and last a SHA-256 of everything before it.
-//! Earlier formats are refused, each with its own message ([`OLDER`]).
+//! `relight_proto::convert::Assembly`), the six counters, the held values, and last a SHA-256 of
+//! everything before it. Earlier formats are refused, each with its own message ([`OLDER`]).
 
 use super::scheduler::{BatchId, Digest};
 use relight_engine::identity::{Identity, MAX_IDENTITY_BYTES};

@@ -3,7 +3,6 @@
 //! batch is summed, writing each frame's outputs as soon as it is final (`FrameWriter`) and
 //! freeing its sums, so the coordinator holds the frames not yet final only.
 
-use super::auth::TokenCheck;
 use super::checkpoint::{self, Checkpoint, Key, Plan};
 use super::connections;
 use super::local::LocalWorkers;
@@ -17,9 +16,8 @@ use relight_engine::rolling::RollingSum;
 use relight_engine::{render, TraceStats};
 use relight_engine::{Bundle, Job, Renderer};
 use relight_output::{ClusterReport as Report, FrameWriter};
+use relight_proto::convert;
 use relight_proto::v1::coordinator_server::CoordinatorServer;
-use relight_proto::v1::JobReply;
-use relight_proto::MAX_MESSAGE_BYTES;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -83,22 +81,6 @@ pub enum ServeError {
 impl From<String> for ServeError {
     fn from(message: String) -> Self {
         ServeError::Failed(message)
-    }
-}
-
-/// The job as the coordinator sends it.
-pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) -> JobReply {
-    JobReply {
-        content_hash: bundle.content_hash().to_vec(),
-        job_path: bundle.job_path.display().to_string(),
-        job_text: bundle.job_text.clone(),
-        files: bundle.files.clone().into_iter().collect(),
-        method: Some(job.method.name().to_string()),
-        paths: Some(job.paths),
-        seed: Some(job.seed),
-        batch_size,
-        total_paths,
-        identity: Identity::of(bundle, job).to_text(),
     }
 }
 
@@ -265,38 +247,27 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     let Start { plan, key, scheduler, sum, mut writer, mut report } =
         Start::new(bundle, job, renderer, options, &plan_report, saved)?;
     let total = renderer.total_paths();
-    let bar = (!options.quiet).then(|| progress_bar(total));
-    let log_bar = bar.clone();
-    let log: Box<dyn Fn(String) + Send + Sync> = Box::new(move |line| match &log_bar {
-        Some(bar) => bar.println(format!("relight: {line}")),
-        None => eprintln!("relight: {line}"),
-    });
+    let bar = progress_bar(total, options.quiet);
+    let log = log_to(&bar);
     let spans = render::spans(renderer, &plan);
-    let reply = job_reply(bundle, job, plan_report.batch_size, total);
+    let reply = convert::job_reply(bundle, job, plan_report.batch_size, total);
     let mut state = State::new(scheduler, sum, plan, spans, reply, log);
     state.verbose = !options.quiet;
     state.frames_written.store(writer.frames_written() as u64, Ordering::Relaxed);
     state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
 
-    let (address, stop_tx, server) = start_server(options, &state).await?;
+    let (address, stop, server) = start_server(&state, options).await?;
     let metrics = serve_metrics(&state, options).await?;
     let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
     let outcome = serve_until_done(&state, &key, options, &mut writer, &mut children, bar.as_ref()).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
-        // Give workers a moment to hear "done" and exit 0.
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline && !children.all_exited() {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        if children.is_empty() {
-            tokio::time::sleep(Duration::from_millis(1500)).await;
-        }
+        let_workers_hear_done(&mut children).await;
     }
     drop(children);
-    let _ = stop_tx.send(());
+    let _ = stop.send(());
     let _ = server.await;
     if let Some(task) = metrics {
         task.abort();
@@ -330,14 +301,6 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     fill_report(&mut report, &state, options);
     let stats = state.sum.lock().expect("lock").rolling.stats();
     Ok(Served { stats, report, plan: plan_report, png_exposure })
-}
-
-/// The progress bar of a serve.
-fn progress_bar(total: u64) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(total);
-    let template = "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} paths  {msg}  ETA {eta}";
-    bar.set_style(indicatif::ProgressStyle::with_template(template).expect("the template is valid"));
-    bar
 }
 
 /// Prometheus metrics and the live page on the opt-in address.
@@ -377,7 +340,7 @@ async fn serve_until_done(
             let mut scheduler = state.scheduler.lock().expect("lock");
             scheduler.expire(now);
             let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
-            (scheduler.counts(), scheduler.failure().map(str::to_string), state.done_paths(&scheduler), alive)
+            (scheduler.counts(), scheduler.failure().map(ToString::to_string), state.done_paths(&scheduler), alive)
         };
         // Done when every batch is in the sum (the scheduler says a batch is done at its
         // verdict, a moment before its merge).
@@ -422,15 +385,38 @@ async fn serve_until_done(
     }
 }
 
+/// The progress bar of a run (none when quiet).
+fn progress_bar(total: u64, quiet: bool) -> Option<indicatif::ProgressBar> {
+    (!quiet).then(|| {
+        let bar = indicatif::ProgressBar::new(total);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} paths  {msg}  ETA {eta}",
+            )
+            .expect("the template is valid"),
+        );
+        bar
+    })
+}
+
+/// Where the service's log lines go: above the progress bar, or stderr.
+fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + Sync> {
+    let bar = bar.clone();
+    Box::new(move |line| match &bar {
+        Some(bar) => bar.println(format!("relight: {line}")),
+        None => eprintln!("relight: {line}"),
+    })
+}
+
 /// A stopped server's outcome.
 type Serving = tokio::task::JoinHandle<Result<(), tonic::transport::Error>>;
 
-/// Binds `options.listen` and serves the coordinator and health on it (TLS if given, idle
-/// connections closed); warns once if the token would cross a network in clear. Returns the
-/// address, the switch that stops it, and the server's task.
+/// Binds `options.listen` and serves health (without a token) and the coordinator (with one) on
+/// it (TLS if given, idle connections closed); warns once if the token would cross a network in
+/// clear. Returns the address, the switch that stops it, and the server's task.
 async fn start_server(
-    options: &Options,
     state: &Arc<State>,
+    options: &Options,
 ) -> Result<(SocketAddr, tokio::sync::oneshot::Sender<()>, Serving), String> {
     let listener =
         connections::listen(options.listen).map_err(|e| format!("cannot listen on {}: {e}", options.listen))?;
@@ -442,14 +428,8 @@ async fn start_server(
              (give --tls-cert and --tls-key, or listen on a private network)"
         );
     }
-
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<CoordinatorServer<Service>>().await;
-    let coordinator = CoordinatorServer::new(Service { state: state.clone() })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let authenticated =
-        tonic::service::interceptor::InterceptedService::new(coordinator, TokenCheck::new(&options.token));
     // A health check counts as a request: a probe's connection is not idle.
     let health = tonic::service::interceptor::InterceptedService::new(health_service, |request: tonic::Request<()>| {
         if let Some(activity) = connections::Activity::of(request.extensions()) {
@@ -466,13 +446,26 @@ async fn start_server(
         builder = builder.tls_config(tls_config(files)?).map_err(|e| format!("TLS: {e}"))?;
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(builder.add_service(health).add_service(authenticated).serve_with_incoming_shutdown(
+    let router = builder.add_service(health).add_service(service::authenticated(state.clone(), &options.token));
+    let server = tokio::spawn(router.serve_with_incoming_shutdown(
         connections::incoming(listener, connections::Timeouts::new(options.idle), |line| eprintln!("relight: {line}")),
         async {
             let _ = stop_rx.await;
         },
     ));
     Ok((address, stop_tx, server))
+}
+
+/// Gives workers a moment to hear "done" and exit 0: local ones until they have exited (5 s at
+/// most), others 1.5 s.
+async fn let_workers_hear_done(children: &mut LocalWorkers) {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline && !children.all_exited() {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    if children.is_empty() {
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+    }
 }
 
 /// The counters a finished serve reports.

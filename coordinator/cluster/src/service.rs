@@ -1,21 +1,24 @@
 //! The coordinator's gRPC service: registration, the job, leases and result submission, over
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
-use super::receive::{Buffers, Incoming, Received};
-use super::scheduler::{BatchId, Digest, Scheduler, Verdict};
+use super::auth::TokenCheck;
+use super::buffers::Buffers;
+use super::scheduler::{BatchId, Config, Digest, Refusal, Scheduler, Verdict};
 use super::sum::Sum;
 use relight_engine::rolling::RollingSum;
-use relight_engine::{Partial, TraceStats};
-use relight_proto::v1::coordinator_server::Coordinator;
+use relight_engine::{render, Bundle, Job, Partial, Renderer, TraceStats};
+use relight_proto::convert::{self, Assembly, Received, Shape};
+use relight_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
 use relight_proto::v1::{
     Batch, GetJobRequest, JobReply, LeaseReply, LeaseRequest, RegisterReply, RegisterRequest, ResultChunk, SubmitReply,
 };
-use relight_proto::{MAX_CHUNK_VALUES, PROTOCOL_VERSION};
+use relight_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 use tokio::sync::{Notify, Semaphore};
+use tonic::service::interceptor::InterceptedService;
 use tonic::{Request, Response, Status, Streaming};
 
 /// Most results being received at once (each holds one batch's accumulators in memory).
@@ -79,6 +82,8 @@ pub struct State {
 }
 
 impl State {
+    /// The state of a run over `plan` (`spans` its batches' frames), from `scheduler` and `sum`
+    /// as a fresh run or a checkpoint left them; `job` is what workers receive.
     pub fn new(
         scheduler: Scheduler,
         sum: Sum,
@@ -87,6 +92,7 @@ impl State {
         job: JobReply,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
+        // A sum has a row per patch side ("patches" on the wire): one per patch, or two with split sides.
         let (patches, frames) = (sum.rolling.patches(), sum.rolling.frames());
         State {
             scheduler: Mutex::new(scheduler),
@@ -107,8 +113,28 @@ impl State {
             weight_per_hit: 1,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
             receiving: Semaphore::new(RECEIVE_BUDGET_MIB as usize),
-            buffers: Buffers::default(),
+            buffers: Buffers::new(MAX_CONCURRENT_SUBMITS, (RECEIVE_BUDGET_MIB as usize) << 20),
         }
+    }
+
+    /// The state of a fresh run of `job`: its plan of `batch_size` path ids per batch, every
+    /// batch pending (leased in id order, no look-ahead), a zero sum, and the job as workers
+    /// receive it.
+    pub fn of_job(
+        bundle: &Bundle,
+        job: &Job,
+        renderer: &Renderer,
+        batch_size: u64,
+        config: Config,
+        log: Box<dyn Fn(String) + Send + Sync>,
+    ) -> State {
+        let plan = render::plan(renderer.total_paths(), batch_size);
+        let spans = render::spans(renderer, &plan);
+        let sum = Sum::new(RollingSum::new(renderer.rows(), renderer.frames(), spans.clone()), Vec::new());
+        let reply = convert::job_reply(bundle, job, batch_size, renderer.total_paths());
+        let mut state = State::new(Scheduler::new(plan.len(), config), sum, plan, spans, reply, log);
+        state.weight_per_hit = renderer.most_weight_per_hit();
+        state
     }
 
     /// MiB of [`RECEIVE_BUDGET_MIB`] a result for `batch` takes while it is received (at most all).
@@ -143,7 +169,8 @@ impl State {
         let verdict =
             self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
         let outcome = match verdict {
-            Err(why) | Ok(Verdict::Refused(why)) => Err(why),
+            Err(why) => Err(why),
+            Ok(Verdict::Refused(refusal)) => Err(refusal.to_string()),
             Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
                 self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
                 self.roster.merged(worker, partial.stats.paths);
@@ -202,10 +229,47 @@ impl State {
         Ok(())
     }
 
+    /// Starts receiving the result whose first chunk is `first`: refused unless its batch is in
+    /// the plan, was leased to its worker, and the chunk has the batch's shape. It is decoded
+    /// into a buffer of the pool (`relight_proto::convert::Assembly`, where the wire's encoding
+    /// is read).
+    fn receive(&self, first: &ResultChunk) -> Result<Assembly, String> {
+        let (worker, batch) = (first.worker_id, first.batch_id);
+        if batch as usize >= self.plan.len() {
+            return Err(Refusal::UnknownBatch(batch).to_string());
+        }
+        if !self.scheduler().was_leased(worker, batch) {
+            return Err(Refusal::NotLeased { worker, batch }.to_string());
+        }
+        let (frame_offset, frames) = self.spans[batch as usize];
+        Assembly::start(first, Shape { patches: self.patches, frame_offset, frames }, || self.buffers.take())
+    }
+
     fn refuse(&self, worker: u64, message: String) -> Status {
         self.meters.refused.fetch_add(1, Ordering::Relaxed);
         (self.log)(format!("refused a result from worker {worker}: {message}"));
         Status::invalid_argument(message)
+    }
+}
+
+/// The coordinator's service as served: the shared token checked on every call, the protocol's
+/// message limits set. (`grpc.health.v1` is served beside it without a token: `serve.rs`.)
+pub fn authenticated(state: Arc<State>, token: &str) -> InterceptedService<CoordinatorServer<Service>, TokenCheck> {
+    let coordinator = CoordinatorServer::new(Service { state })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    InterceptedService::new(coordinator, TokenCheck::new(token))
+}
+
+/// The gRPC status of a scheduler's refusal, which tells the worker what to do: register again
+/// (`NOT_FOUND`), stop (`PERMISSION_DENIED`: exit code 5), or come back later.
+pub fn status_of(refusal: &Refusal) -> Status {
+    let message = refusal.to_string();
+    match refusal {
+        Refusal::UnknownWorker(_) => Status::not_found(message),
+        Refusal::Blocklisted(_) => Status::permission_denied(message),
+        Refusal::TooManyWorkers(_) => Status::resource_exhausted(message),
+        Refusal::UnknownBatch(_) | Refusal::NotLeased { .. } => Status::invalid_argument(message),
     }
 }
 
@@ -230,8 +294,8 @@ impl Coordinator for Service {
         }
         let now = self.state.now();
         let mut scheduler = self.state.scheduler();
-        let worker = scheduler.register(now).map_err(Status::resource_exhausted)?;
-        let lease_millis = scheduler.config().lease_millis as u32;
+        let worker = scheduler.register(now).map_err(|refusal| status_of(&refusal))?;
+        let lease_millis = scheduler.config().lease_millis;
         drop(scheduler);
         self.state.roster.joined(worker, &r.name, address, r.threads, now);
         if self.state.verbose {
@@ -240,8 +304,7 @@ impl Coordinator for Service {
         Ok(Response::new(RegisterReply {
             worker_id: worker,
             content_hash: self.state.job.content_hash.clone(),
-            lease_millis,
-            heartbeat_millis: HEARTBEAT_MILLIS.min(lease_millis / 3).max(1),
+            heartbeat_millis: HEARTBEAT_MILLIS.min((lease_millis / 3) as u32).max(1),
         }))
     }
 
@@ -257,13 +320,11 @@ impl Coordinator for Service {
         let r = request.into_inner();
         let now = self.state.now();
         let max = r.max_batches.min(MAX_LEASE_BATCHES) as usize;
-        let grant = self.state.scheduler().lease(r.worker_id, max, &r.working_on, now).map_err(|why| {
-            if why.starts_with("unknown worker") {
-                Status::not_found(why)
-            } else {
-                Status::permission_denied(why)
-            }
-        })?;
+        let grant = self
+            .state
+            .scheduler()
+            .lease(r.worker_id, max, &r.working_on, now)
+            .map_err(|refusal| status_of(&refusal))?;
         let batches = grant
             .batches
             .iter()
@@ -285,26 +346,27 @@ impl Coordinator for Service {
     async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
-        let mut incoming: Option<Incoming> = None;
+        let mut assembly: Option<Assembly> = None;
         let mut _budget = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
-            let result = match incoming.as_mut() {
+            let result = match assembly.as_mut() {
                 Some(result) => result,
                 None => {
                     // The result's values are allocated once its share of the budget is free.
                     let mib = self.state.receive_mib(chunk.batch_id);
                     let permit = self.state.receiving.acquire_many(mib).await;
                     _budget = Some(permit.map_err(|_| Status::unavailable("shutting down"))?);
-                    incoming.insert(Incoming::start(&self.state, &chunk).map_err(|m| self.state.refuse(worker, m))?)
+                    assembly.insert(self.state.receive(&chunk).map_err(|m| self.state.refuse(worker, m))?)
                 }
             };
             result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
-        let result = incoming.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
-        let worker = result.worker();
-        let received = result.finish(&self.state).map_err(|m| self.state.refuse(worker, m))?;
+        let result = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
+        let worker = result.worker;
+        let received = result.finish(|values| self.state.buffers.give_back(values));
+        let received = received.map_err(|m| self.state.refuse(worker, m))?;
         match self.state.judge(received) {
             Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),
@@ -321,42 +383,27 @@ pub fn result_value_seconds(sample: &Partial) -> f64 {
     use prost::Message;
     let sample = &relight_engine::plan::probe_sample(sample);
     let (patches, frames) = (sample.patches, sample.frames);
-    let mut encoder = relight_proto::values::Encoder::default();
-    let encoded: Vec<Vec<u8>> = sample
-        .values
-        .chunks(MAX_CHUNK_VALUES)
-        .map(|values| {
-            let mut bytes = Vec::new();
-            encoder.encode(values, &mut bytes);
-            ResultChunk { count: values.len() as u64, encoded: bytes.into(), ..Default::default() }.encode_to_vec()
-        })
-        .collect();
-    let mut values = vec![0u64; sample.values.len()];
+    let encoded: Vec<Vec<u8>> = convert::chunks(0, 0, sample).iter().map(Message::encode_to_vec).collect();
+    let shape = Shape { patches, frame_offset: sample.frame_offset, frames };
+    let mut buffer = Some(vec![0u64; sample.values.len()]);
     let seconds = relight_engine::plan::least_seconds(|| {
-        let (mut decoder, mut hasher, mut filled) =
-            (relight_proto::values::Decoder::default(), blake3::Hasher::new(), 0);
-        for bytes in &encoded {
-            let chunk = ResultChunk::decode(bytes.as_slice()).expect("a chunk encoded here decodes");
-            let count = chunk.count as usize;
-            decoder.decode(&chunk.encoded, &mut values[filled..filled + count]).expect("a canonical encoding");
-            hasher.update(&chunk.encoded);
-            filled += count;
+        let chunks: Vec<ResultChunk> =
+            encoded.iter().map(|bytes| ResultChunk::decode(bytes.as_slice()).expect("a chunk encoded here")).collect();
+        let mut assembly =
+            Assembly::start(&chunks[0], shape, || buffer.take().unwrap_or_default()).expect("the sample's shape");
+        for chunk in &chunks {
+            assembly.add(chunk).expect("a canonical encoding");
         }
-        std::hint::black_box(hasher.finalize());
-        let _ = check_plausible_totals(&sample.stats, frames, &decoder.sums_by_channel(), sample.stats.paths, 1, 1);
+        let received = assembly.finish(|_| {}).expect("a whole result");
+        let totals = &received.channel_totals;
+        let _ = check_plausible_totals(&sample.stats, frames, totals, sample.stats.paths, 1, 1);
         // The span moved to frame 0 (a streaming sum holds no frames before a batch's), and one
         // frame more in the job, so the sum keeps slabs as a streaming job's does.
-        let partial = Partial {
-            patches,
-            frames,
-            frame_offset: 0,
-            values: std::mem::take(&mut values),
-            stats: sample.stats,
-            overflowed: false,
-        };
+        let mut partial = received.partial;
+        partial.frame_offset = 0;
         let mut sum = RollingSum::new(patches, frames + 1, vec![(0, frames)]);
         std::hint::black_box(sum.try_merge(0, &partial));
-        values = partial.values;
+        buffer = Some(partial.values);
     });
     seconds / sample.values.len().max(1) as f64
 }
@@ -378,8 +425,8 @@ pub fn channel_totals(values: &[u64]) -> [u128; 3] {
 }
 
 /// [`check_plausible`] of a sum over `frames` frames with counters `stats`, its channel totals
-/// already summed (a result's, while it was decoded: [`Incoming::add`]; a checkpoint's held
-/// frames, part of its sum's).
+/// already summed (a result's, while it was decoded: [`convert::Assembly::add`]; a checkpoint's
+/// held frames, part of its sum's).
 pub fn check_plausible_totals(
     stats: &TraceStats,
     frames: usize,
