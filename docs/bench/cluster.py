@@ -151,6 +151,9 @@ def capacity_lines(loads):
     ]
     for label, load in loads:
         threads = load['worker_threads_per_coordinator_core']
+        if not load['results_per_coordinator_cpu_second']:
+            lines.append(f"| {load['batch_size']:,} ({label}) | no result merged in the window: {json.dumps(load)} | | | | | | |")
+            continue
         lines.append(f"| {load['batch_size']:,} ({label}) | {load['results_per_coordinator_cpu_second']:.1f} | {1000 / load['results_per_coordinator_cpu_second']:.2f} | "
                      f"{load['path_ids_per_coordinator_cpu_second']:,.0f} | {load['worker_thread_paths_per_second']:,.0f} | "
                      f"**{threads:,.0f}** | {100 / (1 + threads):.2f} % | {load['bytes_per_result'] / 1e6:.2f} MB |")
@@ -187,8 +190,8 @@ def goal_lines(rows, loads, measured):
     """The issue's goals against this run's numbers; a miss says by how much, and what the run shows of why."""
     mark = lambda ok: "met" if ok else "**missed**"
     threads = loads[1][1]["worker_threads_per_coordinator_core"]
-    old_ms = 1000 / loads[0][1]["results_per_coordinator_cpu_second"]
-    new_ms = 1000 / loads[1][1]["results_per_coordinator_cpu_second"]
+    old_ms = 1000 / max(loads[0][1]["results_per_coordinator_cpu_second"], 1e-9)
+    new_ms = 1000 / max(loads[1][1]["results_per_coordinator_cpu_second"], 1e-9)
     lines = ["## Goals of #24 (this run)", "",
              "| goal | measured | |", "|---|---|---|"]
     for key, what in [("ten_coordinator", "10,000 frames: coordinator peak RSS <= 256 MiB"),
