@@ -141,7 +141,7 @@ def local_worker_rows(args, tmp, reference):
         coord, workers = c["coordinator_cpu_seconds"], c["local_workers_cpu_seconds"]
         rows.append((k, s["total_paths"] / c["trace_seconds"], coord / (coord + workers), c["merge_seconds_per_batch"] * 1e3,
                      c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference, s["plan"],
-                     coord, workers))
+                     coord, workers, s["total_paths"]))
     return rows
 
 def capacity_lines(loads):
@@ -202,7 +202,7 @@ def goal_lines(rows, loads, measured):
     lines.append(f"| 1,000 frames x 1.07M patches: coordinator peak <= 2 GiB | {big:.0f} MiB ({measured['big_wall']:.0f} s) | {mark(big <= 2048)} |")
     lines.append(f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
                  f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
-    for k, _, share, _, _, merged, _, _, plan, coord, workers in rows:
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _ in rows:
         # The results' part of the coordinator's CPU, at the loadgen's ms per result of the nearest batch.
         per_result = old_ms / 1000 * merged
         lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.1f} % (its results' part, at "
@@ -212,12 +212,13 @@ def goal_lines(rows, loads, measured):
               f"of worker CPU with one worker); of the coordinator's {rows[0][9]:.2f} CPU-s there, its {rows[0][5]} results at "
               f"{old_ms:.1f} ms each are {old_ms / 1000 * rows[0][5]:.2f} s (the part in brackets), the other "
               f"{rows[0][9] - old_ms / 1000 * rows[0][5]:.2f} s its start (the scene, the BVH, the pilot, the cost probe) "
-              "and its serving loop, which a longer job spreads over more work. The plan's overhead bound also takes "
-              f"the cost probe's {rows[0][8]['value_seconds'] * 1e9:.1f} ns per value (least of five, warm caches, no "
-              f"network), while the load generator measures {old_ms:.1f} ms per result of 1,000,350 values here "
-              f"({old_ms / 1.00035:.1f} ns per value, the kernel's network and scheduling included): batches the bound "
-              "sizes for 1 % cost about that ratio more. Worker threads per core: at the default plan's batch a result "
-              f"cost the coordinator {new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's "
+              "and its serving loop, which a longer job spreads over more work. Its results' part is over 1 % because "
+              "the plan's overhead bound sizes the batch from the pilot's seconds per path and the probe's seconds per "
+              f"value: {rows[0][8]['pilot_path_seconds'] * 1e6:.1f} µs and {rows[0][8]['value_seconds'] * 1e9:.1f} ns "
+              f"here, while the worker spent {rows[0][10] / rows[0][11] * 1e6:.1f} µs of CPU per path and the load "
+              f"generator measures {old_ms / 1.00035:.1f} ns per value (the kernel's network and scheduling included). "
+              "Worker threads per core: at the default plan's batch a result cost the coordinator "
+              f"{new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's "
               "rate in the same run varied between the load generator's runs (column above); the machine was shared "
               "(load average above)."]
     return lines
