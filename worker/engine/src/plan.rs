@@ -79,7 +79,7 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
         let mut sums = Partial::zeroed_span(renderer.rows(), offset, frames);
         let mut scratch = Scratch::default();
         let share = budget / positions as f64;
-        let start = Instant::now();
+        let (start, cpu_start) = (Instant::now(), thread_cpu_seconds());
         for id in ids.take((most / positions as u64).max(1) as usize) {
             renderer.trace_path(id, &mut sums, &mut scratch);
             traced += 1;
@@ -87,10 +87,31 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
                 break;
             }
         }
-        seconds += start.elapsed().as_secs_f64();
+        // This thread's CPU time where the system keeps it: on a shared machine the wall clock
+        // also counts the time other processes held the core (a pilot under load average 6 on 2
+        // cores read 13.3 us per path where the workers spent 3.4 us of CPU).
+        seconds += match (cpu_start, thread_cpu_seconds()) {
+            (Some(a), Some(b)) if b > a => b - a,
+            _ => start.elapsed().as_secs_f64(),
+        };
         sample = Some(sums);
     }
     Pilot { path_seconds: seconds / traced.max(1) as f64, paths: traced, sample: sample.expect("a job has a frame") }
+}
+
+/// This thread's CPU seconds so far (`CLOCK_THREAD_CPUTIME_ID`), where the system has it.
+fn thread_cpu_seconds() -> Option<f64> {
+    #[cfg(unix)]
+    {
+        let mut time = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: `time` is a valid timespec to write; the call reads nothing else.
+        let status = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut time) };
+        (status == 0).then(|| time.tv_sec as f64 + time.tv_nsec as f64 * 1e-9)
+    }
+    #[cfg(not(unix))]
+    {
+        None
+    }
 }
 
 /// Times of a measurement repeated: the least of this many (a shared machine preempts some),
