@@ -6,7 +6,7 @@
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
-use relight_cluster::scheduler::{Config, Digest, JobFailure, Refusal, Scheduler, Verdict};
+use relight_cluster::scheduler::{Config, Digest, JobFailure, LookAhead, Refusal, Scheduler, Verdict};
 use relight_engine::rng::splitmix64;
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap};
@@ -78,6 +78,10 @@ struct Sim {
     sum: u64,
     /// Workers evicted while idle that registered again.
     reregistered: u64,
+    /// Where the schedule streams frames: batches in frame order, leased within a look-ahead.
+    look_ahead: Option<LookAhead>,
+    /// The most frames a batch handed out may end past the floor: the cap, or one batch's span.
+    most_ahead: Option<usize>,
 }
 
 /// What an event's handler asks of the loop.
@@ -103,9 +107,15 @@ impl Sim {
             speculate_after_millis: rng.below(2 * lease),
             evict_after_millis: 10 * lease,
         };
+        // Half the schedules stream frames: batches in frame order, leased within a look-ahead.
+        let look_ahead = rng.chance(50).then(|| random_look_ahead(&mut rng, batches));
+        let scheduler = match &look_ahead {
+            Some(look) => Scheduler::with_look_ahead(config, look.clone()),
+            None => Scheduler::new(batches, config),
+        };
+        let most_ahead = look_ahead.as_ref().map(|l| l.cap_frames.max(l.spans.iter().map(|s| s.1).max().unwrap()));
         let sim_workers =
             (0..workers).map(|w| SimWorker { stalls: w > 0 && rng.chance(30), ..SimWorker::new() }).collect();
-        let scheduler = Scheduler::new(batches, config);
         let mut sim = Sim {
             rng,
             lease,
@@ -117,6 +127,8 @@ impl Sim {
             merged: BTreeMap::new(),
             sum: 0,
             reregistered: 0,
+            look_ahead,
+            most_ahead,
         };
         for w in 0..workers {
             let join = if w == 0 { 0 } else { sim.rng.below(5_000) };
@@ -155,6 +167,7 @@ impl Sim {
         }
         let working = self.workers[w].tracing.clone();
         let max = 1 + self.rng.below(2) as usize;
+        let floor = self.scheduler.frame_floor();
         let grant = match self.scheduler.lease(id, max, &working, now) {
             Ok(grant) => grant,
             Err(Refusal::UnknownWorker(_)) => {
@@ -168,6 +181,7 @@ impl Sim {
             }
             Err(why) => return Err(why.to_string()),
         };
+        self.check_look_ahead(floor, &grant.batches)?;
         if grant.done {
             return Ok(Next::Skip); // the worker exits
         }
@@ -187,6 +201,25 @@ impl Sim {
             if self.workers[w].stalls && self.rng.chance(20) { 2 * self.lease } else { 200 + self.rng.below(200) };
         self.push(now + gap, Event::Poll(w));
         Ok(Next::Check)
+    }
+
+    /// No batch handed out ends more than the look-ahead past the lowest frame held.
+    fn check_look_ahead(&self, floor: Option<usize>, batches: &[u64]) -> Result<(), String> {
+        let (Some(look), Some(floor), Some(most)) = (&self.look_ahead, floor, self.most_ahead) else { return Ok(()) };
+        for &b in batches {
+            let end = look.spans[b as usize].0 + look.spans[b as usize].1;
+            if end > floor + most {
+                return Err(format!("batch {b} ends at frame {end}, past {floor} + {most}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// With `percent` chance, the frames already final are written (the serve loop's part).
+    fn maybe_write_frames(&mut self, percent: u64) {
+        if let Some(done) = self.scheduler.frames_final().filter(|_| self.rng.chance(percent)) {
+            self.scheduler.set_frames_written(done);
+        }
     }
 
     /// The worker finished tracing: its result may be lost, delayed or sent twice.
@@ -217,6 +250,8 @@ impl Sim {
             Verdict::Merge => {
                 *self.merged.entry(b).or_default() += 1;
                 self.sum += b + 1;
+                // The frames made final are written, at once or a little later.
+                self.maybe_write_frames(70);
             }
             Verdict::Duplicate => {}
             Verdict::Mismatch => return Err(format!("honest worker {w} blocklisted on batch {b}")),
@@ -246,6 +281,7 @@ impl Sim {
             if self.scheduler.is_done() {
                 break;
             }
+            self.maybe_write_frames(5);
             // Keep one worker alive so the job can finish: worker 0 never crashes; if every
             // worker stopped polling, a late joiner arrives.
             if self.queue.is_empty() {
@@ -283,6 +319,20 @@ impl Sim {
         }
         Ok(())
     }
+}
+
+/// A look-ahead over `batches` batches of 1-3 frames each reaching 0-2 frames either side.
+fn random_look_ahead(rng: &mut Rng, batches: usize) -> LookAhead {
+    let (per_batch, reach) = (1 + rng.below(3) as usize, rng.below(3) as usize);
+    let frames = batches * per_batch;
+    let spans = (0..batches)
+        .map(|b| {
+            let (lo, hi) = ((b * per_batch).saturating_sub(reach), ((b + 1) * per_batch + reach).min(frames));
+            (lo, hi - lo)
+        })
+        .collect();
+    let batches_per_worker = 1 + rng.below(4) as usize;
+    LookAhead { spans, frames_per_batch: per_batch as f64, batches_per_worker, cap_frames: rng.below(12) as usize }
 }
 
 /// Runs one schedule and checks its invariants.
@@ -361,6 +411,45 @@ fn results_are_refused_unless_leased_and_mismatches_blocklist() {
     assert_eq!(s.lease(b, 1, &[], 20_000), Err(Refusal::Blocklisted(b)));
     assert_eq!(s.lease(99, 1, &[], 20_000), Err(Refusal::UnknownWorker(99)));
     assert!(s.is_done());
+}
+
+/// Streaming frames: batches are leased in id order only as far as the look-ahead reaches past
+/// the lowest frame still held; a straggler on that frame stops the others at the limit (so the
+/// span held, and the coordinator's memory, cannot grow) until it is copied speculatively.
+#[test]
+fn the_look_ahead_bounds_the_span_and_a_straggler_is_copied() {
+    let spans: Vec<(usize, usize)> =
+        (0..100).map(|b: usize| (b.saturating_sub(1), if b == 0 { 2 } else { 3 })).collect();
+    let config = Config { lease_millis: 60_000, speculate_after_millis: 5_000, ..Config::default() };
+    let look = LookAhead { spans, frames_per_batch: 1.0, batches_per_worker: 4, cap_frames: 10 };
+    let mut s = Scheduler::with_look_ahead(config, look);
+    let (slow, fast) = (s.register(0).unwrap(), s.register(0).unwrap());
+    assert_eq!(s.lease(slow, 1, &[], 0).unwrap().batches, vec![0]);
+    // Two workers alive x 4 batches x 1 frame + a span of 3 = 11, capped at 10 frames past frame 0.
+    assert_eq!(s.look_ahead_frames(2), Some(10));
+    let mut leased = Vec::new();
+    for t in 1..20 {
+        let grant = s.lease(fast, 1, &[], t).unwrap();
+        for &b in &grant.batches {
+            assert_eq!(s.submit(fast, b, digest_of(b)), Verdict::Merge);
+        }
+        leased.extend(grant.batches);
+    }
+    assert_eq!(leased, (1..=8).collect::<Vec<_>>(), "batches ending past frame 10 wait for batch 0");
+    assert_eq!(s.frames_final(), Some(0));
+    let grant = s.lease(fast, 1, &[], 6_000).unwrap();
+    assert_eq!(grant.batches, vec![0], "the straggler holding the lowest frame is copied");
+    assert_eq!(s.submit(fast, 0, digest_of(0)), Verdict::Merge);
+    assert_eq!(s.frames_final(), Some(8));
+    assert!(s.lease(fast, 1, &[], 6_001).unwrap().batches.is_empty(), "frames 0..8 are not written yet");
+    s.set_frames_written(8);
+    assert_eq!(s.lease(fast, 1, &[], 6_002).unwrap().batches, vec![9]);
+    // A merge that overflowed takes its verdict back: the batch's frames are not final after all.
+    assert_eq!(s.submit(fast, 9, digest_of(9)), Verdict::Merge);
+    assert_eq!(s.frames_final(), Some(9));
+    s.revoke(9);
+    assert_eq!(s.frames_final(), Some(8), "the look-ahead counts from the revoked batch again");
+    assert_eq!(s.lease(fast, 1, &[], 6_003).unwrap().batches, vec![9], "the revoked batch is leased again");
 }
 
 /// A flood of registrations that never lease (4,095 of them once filled the table for good, so

@@ -1,15 +1,22 @@
 //! `relight serve` (and `relight render --local-workers K`): run the coordinator — plan the
 //! batches, serve them over gRPC with health, leases, checkpoints and progress — until every
-//! batch is summed, then hand back the exact sum.
+//! batch is summed, writing each frame's outputs as soon as it is final (`FrameWriter`) and
+//! freeing its sums, so the coordinator holds the frames not yet final only.
 
-use super::checkpoint::{self, Key, Plan};
+use super::checkpoint::{self, Checkpoint, Key, Plan};
 use super::connections;
 use super::local::LocalWorkers;
-use super::scheduler::Config;
+use super::scheduler::{Config, LookAhead, Scheduler};
 use super::service::{self, Service, State};
 use super::sum::Sum;
-use relight_engine::{Bundle, Job, Partial, Renderer};
-use relight_output::ClusterReport as Report;
+use relight_engine::budget::Memory;
+use relight_engine::identity::Identity;
+use relight_engine::plan::{self, PlanReport};
+use relight_engine::rolling::RollingSum;
+use relight_engine::{render, TraceStats};
+use relight_engine::{Bundle, Job, Renderer};
+use relight_output::{ClusterReport as Report, FrameWriter};
+use relight_proto::convert;
 use relight_proto::v1::coordinator_server::CoordinatorServer;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -32,7 +39,8 @@ pub struct Options {
     pub listen: SocketAddr,
     pub token: String,
     pub tls: Option<TlsFiles>,
-    pub batch_size: u64,
+    /// Path ids per batch; `None`: the checkpoint's when resuming, else the pilot's choice.
+    pub batch_size: Option<u64>,
     pub lease_millis: u64,
     pub checkpoint: PathBuf,
     pub checkpoint_every: Duration,
@@ -43,7 +51,8 @@ pub struct Options {
     pub worker_threads: Option<usize>,
     /// Serve Prometheus metrics and the live page here (opt-in).
     pub metrics: Option<SocketAddr>,
-    /// The output folder (the live page's viewer reads it).
+    /// The output folder: frames are written there as they are final (and the live page's
+    /// viewer reads it).
     pub out: PathBuf,
     /// The command that goes on from the checkpoint after a failure (this one with `--resume`).
     pub rerun: String,
@@ -61,8 +70,8 @@ fn cpu_seconds() -> Option<(f64, f64)> {
     Some(((get(11)? + get(12)?) / tick, (get(13)? + get(14)?) / tick))
 }
 
-/// Why a serve ended without a sum: bad input (exit code 2: a checkpoint of another run, or an
-/// impossible one), or anything else.
+/// Why a serve ended without its outputs: bad input (exit code 2: a checkpoint of another run,
+/// or an impossible one), or anything else.
 #[derive(Debug)]
 pub enum ServeError {
     BadInput(String),
@@ -91,13 +100,18 @@ fn tls_config(files: &TlsFiles) -> Result<ServerTlsConfig, String> {
     Ok(config)
 }
 
-/// Runs the coordinator to completion and returns the exact sum of every batch.
-pub fn run(
-    bundle: &Bundle,
-    job: &Job,
-    renderer: &Renderer,
-    options: &Options,
-) -> Result<(Partial, Report), ServeError> {
+/// What a finished serve hands back: the counters of every batch, the cluster's report, the
+/// plan it ran, and the PNG exposure (with a camera). The outputs are written by then.
+pub struct Served {
+    pub stats: TraceStats,
+    pub report: Report,
+    pub plan: PlanReport,
+    pub png_exposure: Option<f32>,
+}
+
+/// Runs the coordinator to completion: every batch summed and every frame written to
+/// `options.out` as soon as it was final.
+pub fn run(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, ServeError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -106,35 +120,148 @@ pub fn run(
     runtime.block_on(run_async(bundle, job, renderer, options))
 }
 
-async fn run_async(
-    bundle: &Bundle,
-    job: &Job,
-    renderer: &Renderer,
-    options: &Options,
-) -> Result<(Partial, Report), ServeError> {
-    let bar = progress_bar(renderer.total_paths(), options.quiet);
-    // A worker heartbeats a few times per lease: four leases of silence and no batch, it is gone.
-    let config = Config {
-        lease_millis: options.lease_millis,
-        evict_after_millis: 4 * options.lease_millis,
-        ..Config::default()
-    };
-    let mut state = State::of_job(bundle, job, renderer, options.batch_size, config, log_to(&bar));
+/// The batch size: given, kept by the checkpoint being resumed, or chosen from the pilot's
+/// timing and the measured cost of a result here (`relight_engine::plan`).
+fn choose_plan(renderer: &Renderer, options: &Options, saved: Option<&Checkpoint>) -> Result<PlanReport, String> {
+    match (options.batch_size, saved) {
+        (Some(size), _) => plan::given_plan(renderer, size, "given"),
+        (None, Some(saved)) => plan::given_plan(renderer, saved.key.plan.batch_size.max(1), "resumed"),
+        (None, None) => Ok(plan::cluster_plan(renderer, service::result_value_seconds)),
+    }
+}
+
+/// Everything a run starts from: fresh, or as the checkpoint left it.
+struct Start<'a> {
+    plan: Vec<render::Batch>,
+    key: Key,
+    scheduler: Scheduler,
+    sum: Sum,
+    writer: FrameWriter<'a>,
+    report: Report,
+}
+
+impl<'a> Start<'a> {
+    fn new(
+        bundle: &Bundle,
+        job: &Job,
+        renderer: &'a Renderer,
+        options: &Options,
+        plan_report: &PlanReport,
+        saved: Option<Checkpoint>,
+    ) -> Result<Start<'a>, ServeError> {
+        let (patches, frames) = (renderer.rows(), renderer.frames());
+        let total = renderer.total_paths();
+        let plan = render::plan(total, plan_report.batch_size);
+        let spans = render::spans(renderer, &plan);
+        let key = Key {
+            identity: Identity::of(bundle, job),
+            plan: Plan {
+                total_paths: total,
+                batch_size: plan_report.batch_size,
+                batches: plan.len() as u64,
+                patches: patches as u64,
+                frames: frames as u64,
+            },
+        };
+        // A worker heartbeats a few times per lease: four leases of silence and no batch, it is gone.
+        let config = Config {
+            lease_millis: options.lease_millis,
+            evict_after_millis: 4 * options.lease_millis,
+            ..Config::default()
+        };
+        let look_ahead = LookAhead {
+            spans: spans.clone(),
+            frames_per_batch: plan_report.batch_size as f64 / job.paths as f64,
+            batches_per_worker: BATCHES_PER_WORKER,
+            cap_frames: held_frames_cap(renderer),
+        };
+        let mut scheduler = Scheduler::with_look_ahead(config, look_ahead);
+        let mut report = Report { batches: plan.len(), ..Report::default() };
+        let camera = job.camera.as_ref();
+        let Some(saved) = saved else {
+            let sum = Sum::new(RollingSum::new(patches, frames, spans), Vec::new());
+            let writer = FrameWriter::create(&options.out, renderer, camera)?;
+            return Ok(Start { plan, key, scheduler, sum, writer, report });
+        };
+        let path = &options.checkpoint;
+        super::resume::check_same_run(path, &saved.key, &key).map_err(ServeError::BadInput)?;
+        let done = saved.done.clone();
+        let written = saved.held.first_held;
+        let rolling = super::resume::restore(saved, spans, renderer.most_weight_per_hit())
+            .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
+        scheduler.restore(&done);
+        scheduler.set_frames_written(written);
+        let writer = FrameWriter::resume(&options.out, renderer, camera, written).map_err(|e| {
+            let path = path.display();
+            ServeError::BadInput(format!(
+                "{path}: says {written} frames were written, but {e}: restore them, or delete it to start over"
+            ))
+        })?;
+        (report.resumed_batches, report.resumed_frames) = (done.len(), written);
+        eprintln!(
+            "relight: resuming: {} of {} batches already summed, {written} of {frames} frames written",
+            done.len(),
+            plan.len()
+        );
+        Ok(Start { plan, key, scheduler, sum: Sum::new(rolling, done), writer, report })
+    }
+}
+
+/// Batches a worker holds at once, for the look-ahead: its pipeline's two for tracing (the one
+/// tracing and one leased ahead, `relight-worker --max-batches 2`) and one uploading.
+const BATCHES_PER_WORKER: usize = 3;
+
+/// The most frames the sum may hold: a quarter of the memory available, but at least one batch's
+/// span (the scheduler needs no more to go on).
+fn held_frames_cap(renderer: &Renderer) -> usize {
+    let frame_bytes = (renderer.rows() as u64 * 24).max(1);
+    (Memory::available().bytes / 4 / frame_bytes) as usize
+}
+
+/// Why a serve stopped before its end.
+enum Stop {
+    /// The job failed (a batch lost too often, the workers gone): checkpoint and say so.
+    Job(String),
+    /// Writing the outputs failed: the last checkpoint (consistent with the files) is kept.
+    Output(String),
+}
+
+/// The checkpoint at `options.checkpoint` when resuming and one is there (its bytes intact;
+/// whether it is this run's, and possible, is checked once the plan is known: `resume.rs`).
+fn saved_checkpoint(options: &Options, renderer: &Renderer) -> Result<Option<Checkpoint>, ServeError> {
+    let path = &options.checkpoint;
+    if !options.resume {
+        return Ok(None);
+    }
+    if !path.exists() {
+        eprintln!("relight: no checkpoint at {}: starting from the first batch", path.display());
+        return Ok(None);
+    }
+    let (rows, frames) = (renderer.rows() as u64, renderer.frames() as u64);
+    checkpoint::read(path, rows, frames).map(Some).map_err(ServeError::BadInput)
+}
+
+async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Options) -> Result<Served, ServeError> {
+    let saved = saved_checkpoint(options, renderer)?;
+    let plan_report = choose_plan(renderer, options, saved.as_ref())?;
+    let Start { plan, key, scheduler, sum, mut writer, mut report } =
+        Start::new(bundle, job, renderer, options, &plan_report, saved)?;
+    let total = renderer.total_paths();
+    let bar = progress_bar(total, options.quiet);
+    let log = log_to(&bar);
+    let spans = render::spans(renderer, &plan);
+    let reply = convert::job_reply(bundle, job, plan_report.batch_size, total);
+    let mut state = State::new(scheduler, sum, plan, spans, reply, log);
     state.verbose = !options.quiet;
-    let key = run_key(bundle, job, renderer, &state, options.batch_size);
-    let mut report = Report { batches: state.plan.len(), ..Report::default() };
-    if options.resume && !options.checkpoint.exists() {
-        eprintln!("relight: no checkpoint at {}: starting from the first batch", options.checkpoint.display());
-    }
-    if options.resume && options.checkpoint.exists() {
-        report.resumed_batches = resume(&state, &key, options, renderer.most_weight_per_hit())?;
-    }
+    state.frames_written.store(writer.frames_written() as u64, Ordering::Relaxed);
+    state.weight_per_hit = renderer.most_weight_per_hit();
     let state = Arc::new(state);
+
     let (address, stop, server) = start_server(&state, options).await?;
-    let metrics = start_metrics(&state, options).await?;
+    let metrics = serve_metrics(&state, options).await?;
     let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
-    let outcome = watch(&state, &key, options, bar.as_ref(), &mut children).await;
+    let outcome = serve_until_done(&state, &key, options, &mut writer, &mut children, bar.as_ref()).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
         let_workers_hear_done(&mut children).await;
@@ -148,19 +275,114 @@ async fn run_async(
     if let Some(bar) = &bar {
         bar.finish();
     }
-    if let Err(why) = outcome {
-        save_checkpoint(&state, &key, &options.checkpoint)?;
-        return Err(ServeError::Failed(format!(
-            "{why} (the {} summed batches are kept in {}; to go on from them, run: {})",
-            state.scheduler.lock().expect("lock").counts().done,
-            options.checkpoint.display(),
-            options.rerun
-        )));
+    match outcome {
+        Ok(()) => {}
+        Err(Stop::Job(why)) => {
+            save_checkpoint(&state, &key, &options.checkpoint, &mut writer)?;
+            return Err(ServeError::Failed(format!(
+                "{why} (the {} summed batches and {} frames written are kept in {}; to go on from them, run: {})",
+                state.sum.lock().expect("lock").merged.len(),
+                writer.frames_written(),
+                options.checkpoint.display(),
+                options.rerun
+            )));
+        }
+        Err(Stop::Output(why)) => {
+            return Err(ServeError::Failed(format!(
+                "{why} (the last checkpoint, {}, is kept; to go on from it, run: {})",
+                options.checkpoint.display(),
+                options.rerun
+            )))
+        }
     }
-    fill_report(&state, options, &mut report);
-    // Every RPC has stopped: take the sum rather than copy it.
-    let sum = std::mem::replace(&mut state.sum.lock().expect("lock").partial, Partial::zeroed_span(0, 0, 0));
-    Ok((sum, report))
+    let finishing = Instant::now();
+    let png_exposure = writer.finish()?;
+    report.output_seconds = finishing.elapsed().as_secs_f64();
+    fill_report(&mut report, &state, options);
+    let stats = state.sum.lock().expect("lock").rolling.stats();
+    Ok(Served { stats, report, plan: plan_report, png_exposure })
+}
+
+/// Prometheus metrics and the live page on the opt-in address.
+async fn serve_metrics(state: &Arc<State>, options: &Options) -> Result<Option<tokio::task::JoinHandle<()>>, String> {
+    let Some(addr) = options.metrics else { return Ok(None) };
+    let listener =
+        tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
+    let bound = listener.local_addr().map_err(|e| e.to_string())?;
+    eprintln!("relight: metrics on http://{bound}/metrics");
+    eprintln!("relight: live page on http://{bound}/live");
+    Ok(Some(tokio::spawn(super::live::serve(listener, state.clone(), options.out.clone(), options.token.clone()))))
+}
+
+/// The serve loop: wakes when a merge makes frames final (or every 200 ms), expires leases,
+/// shows progress, writes the final frames, checkpoints, and watches local workers, until every
+/// batch is summed (and every frame written) or the job cannot go on.
+async fn serve_until_done(
+    state: &State,
+    key: &Key,
+    options: &Options,
+    writer: &mut FrameWriter<'_>,
+    children: &mut LocalWorkers,
+    bar: Option<&indicatif::ProgressBar>,
+) -> Result<(), Stop> {
+    let start = Instant::now();
+    let mut last_checkpoint = Instant::now();
+    let mut checkpoint_gap = options.checkpoint_every;
+    let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
+    loop {
+        tokio::select! {
+            _ = state.done.notified() => {}
+            _ = state.finals.notified() => {}
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+        }
+        let now = state.now();
+        let (counts, failure, done_paths, alive) = {
+            let mut scheduler = state.scheduler.lock().expect("lock");
+            scheduler.expire(now);
+            let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
+            (scheduler.counts(), scheduler.failure().map(ToString::to_string), state.done_paths(&scheduler), alive)
+        };
+        // Done when every batch is in the sum (the scheduler says a batch is done at its
+        // verdict, a moment before its merge).
+        let done = state.all_merged();
+        if let Some(bar) = bar {
+            let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
+            bar.set_position(done_paths);
+            bar.set_message(format!(
+                "batches {}/{} done, {} leased, {} failed (leases lost); {alive} workers alive; {rate:.0} paths/s; {} frames written",
+                counts.done,
+                state.plan.len(),
+                counts.leased,
+                counts.expired,
+                writer.frames_written()
+            ));
+        }
+        if let Some(why) = failure {
+            return Err(Stop::Job(why));
+        }
+        // Every batch merged before `done` was read, so its frames are all written here.
+        write_final_frames(state, writer).map_err(Stop::Output)?;
+        if done {
+            return Ok(());
+        }
+        if last_checkpoint.elapsed() >= checkpoint_gap {
+            let began = Instant::now();
+            save_checkpoint(state, key, &options.checkpoint, writer).map_err(Stop::Output)?;
+            // Writing holds the sum, so merges wait: space checkpoints at least ten times their
+            // own duration apart, keeping them under a tenth of the run even for huge sums.
+            checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
+            last_checkpoint = Instant::now();
+        }
+        if let Some(status) = children.failed() {
+            return Err(Stop::Job(format!("a local worker failed ({status}); see its message above")));
+        }
+        // Workers exit once told the job is done, which may be after `done` was read above: a
+        // worker's last submit returns after its merge, so once all exited the sum is complete
+        // unless the job really was left unfinished.
+        if !children.is_empty() && children.all_exited() && !state.all_merged() {
+            return Err(Stop::Job("every local worker exited before the job was done".into()));
+        }
+    }
 }
 
 /// The progress bar of a run (none when quiet).
@@ -184,36 +406,6 @@ fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + S
         Some(bar) => bar.println(format!("relight: {line}")),
         None => eprintln!("relight: {line}"),
     })
-}
-
-/// What a checkpoint must match to be resumed: the run's identity (every input that changes
-/// the bits) and its plan.
-fn run_key(bundle: &Bundle, job: &Job, renderer: &Renderer, state: &State, batch_size: u64) -> Key {
-    Key {
-        identity: relight_engine::identity::Identity::of(bundle, job),
-        plan: Plan {
-            total_paths: renderer.total_paths(),
-            batch_size,
-            batches: state.plan.len() as u64,
-            patches: state.patches as u64,
-            frames: state.frames as u64,
-        },
-    }
-}
-
-/// Restores the batches and the sum of the checkpoint at `options.checkpoint`, if it is this
-/// run's and possible (`resume.rs`), into a fresh `state`; how many batches it held.
-fn resume(state: &State, key: &Key, options: &Options, weight_per_hit: u64) -> Result<usize, ServeError> {
-    let path = &options.checkpoint;
-    let saved = checkpoint::read(path, &key.plan).map_err(ServeError::BadInput)?;
-    super::resume::check_same_run(path, &saved.key, key).map_err(ServeError::BadInput)?;
-    super::resume::check_consistent(&saved, weight_per_hit)
-        .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
-    state.scheduler.lock().expect("lock").restore(&saved.done);
-    eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), state.plan.len());
-    let resumed = saved.done.len();
-    *state.sum.lock().expect("lock") = Sum::new(saved.sum, saved.done);
-    Ok(resumed)
 }
 
 /// A stopped server's outcome.
@@ -264,86 +456,6 @@ async fn start_server(
     Ok((address, stop_tx, server))
 }
 
-/// Serves the Prometheus metrics and the live page (with the viewer of the output folder) if
-/// an address is given.
-async fn start_metrics(state: &Arc<State>, options: &Options) -> Result<Option<tokio::task::JoinHandle<()>>, String> {
-    let Some(address) = options.metrics else { return Ok(None) };
-    let listener =
-        tokio::net::TcpListener::bind(address).await.map_err(|e| format!("cannot serve metrics on {address}: {e}"))?;
-    let bound = listener.local_addr().map_err(|e| e.to_string())?;
-    eprintln!("relight: metrics on http://{bound}/metrics");
-    eprintln!("relight: live page on http://{bound}/live");
-    let (out, token) = (options.out.clone(), options.token.clone());
-    Ok(Some(tokio::spawn(super::live::serve(listener, state.clone(), out, token))))
-}
-
-/// Watches the run until every batch is summed or it fails: expires leases, shows progress,
-/// checkpoints, and notices local workers that died.
-async fn watch(
-    state: &Arc<State>,
-    key: &Key,
-    options: &Options,
-    bar: Option<&indicatif::ProgressBar>,
-    children: &mut LocalWorkers,
-) -> Result<(), String> {
-    let start = Instant::now();
-    let mut last_checkpoint = Instant::now();
-    let mut checkpoint_gap = options.checkpoint_every;
-    let resumed_paths = state.done_paths(&state.scheduler.lock().expect("lock"));
-    loop {
-        tokio::select! {
-            _ = state.done.notified() => {}
-            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
-        }
-        let now = state.now();
-        let (counts, failure, done_paths, alive) = {
-            let mut scheduler = state.scheduler.lock().expect("lock");
-            scheduler.expire(now);
-            let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
-            let failure = scheduler.failure().map(ToString::to_string);
-            (scheduler.counts(), failure, state.done_paths(&scheduler), alive)
-        };
-        // Done when every batch is in the sum (the scheduler says a batch is done at its
-        // verdict, a moment before its merge).
-        let done = state.all_merged();
-        if let Some(bar) = bar {
-            let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
-            bar.set_position(done_paths);
-            bar.set_message(format!(
-                "batches {}/{} done, {} leased, {} failed (leases lost); {alive} workers alive; {rate:.0} paths/s",
-                counts.done,
-                state.plan.len(),
-                counts.leased,
-                counts.expired,
-            ));
-        }
-        if let Some(why) = failure {
-            return Err(why);
-        }
-        if done {
-            return Ok(());
-        }
-        if last_checkpoint.elapsed() >= checkpoint_gap {
-            let began = Instant::now();
-            // Off the runtime's threads: leases and heartbeats are served while it writes.
-            let (writer, path, written) = (state.clone(), options.checkpoint.clone(), key.clone());
-            tokio::task::spawn_blocking(move || save_checkpoint(&writer, &written, &path))
-                .await
-                .map_err(|e| format!("the checkpoint writer failed: {e}"))??;
-            // Writing holds the sum, so merges wait: space checkpoints at least ten times their
-            // own duration apart, keeping them under a tenth of the run even for huge sums.
-            checkpoint_gap = options.checkpoint_every.max(began.elapsed() * 10);
-            last_checkpoint = Instant::now();
-        }
-        if let Some(status) = children.failed() {
-            return Err(format!("a local worker failed ({status}); see its message above"));
-        }
-        if !children.is_empty() && children.all_exited() {
-            return Err("every local worker exited before the job was done".into());
-        }
-    }
-}
-
 /// Gives workers a moment to hear "done" and exit 0: local ones until they have exited (5 s at
 /// most), others 1.5 s.
 async fn let_workers_hear_done(children: &mut LocalWorkers) {
@@ -356,8 +468,8 @@ async fn let_workers_hear_done(children: &mut LocalWorkers) {
     }
 }
 
-/// The run's `cluster` section of `run.json`, from the service's meters.
-fn fill_report(state: &State, options: &Options, report: &mut Report) {
+/// The counters a finished serve reports.
+fn fill_report(report: &mut Report, state: &State, options: &Options) {
     let meters = &state.meters;
     report.expired_leases = state.scheduler.lock().expect("lock").counts().expired;
     report.refused_results = meters.refused.load(Ordering::Relaxed);
@@ -370,19 +482,40 @@ fn fill_report(state: &State, options: &Options, report: &mut Report) {
     report.bytes_per_batch = report.received_bytes as f64 / batches;
     report.merge_seconds_per_batch = report.merge_seconds / batches;
     report.local_workers = options.local_workers;
+    report.peak_frames_held = state.sum.lock().expect("lock").rolling.peak_held_frames();
     if let Some((own, children)) = cpu_seconds() {
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
     }
 }
 
-/// Streams the sum to the checkpoint under the sum's lock alone, with no second copy of a sum
-/// that may be gigabytes: the list of batches written is the sum's own, so it matches the values
-/// written, and the scheduler (leases, heartbeats, verdicts) never waits for the disk. Merges
-/// wait for it.
-fn save_checkpoint(state: &State, key: &Key, path: &Path) -> Result<(), String> {
-    let sum = state.sum.lock().expect("lock");
-    let mut done = sum.merged.clone();
-    done.sort_unstable(); // in batch order, as the scheduler lists them
-    checkpoint::write(path, key, &done, &sum.partial)
+/// Takes the frames that became final out of the sum (briefly holding its lock) and writes them
+/// (without it, so merges go on); then lets the scheduler lease further ahead.
+fn write_final_frames(state: &State, writer: &mut FrameWriter) -> Result<(), String> {
+    let finals = state.sum.lock().expect("lock").rolling.take_final_frames();
+    if finals.is_empty() {
+        return Ok(());
+    }
+    tokio::task::block_in_place(|| writer.write(&finals))?;
+    let written = writer.frames_written();
+    state.frames_written.store(written as u64, Ordering::Relaxed);
+    state.scheduler.lock().expect("lock").set_frames_written(written);
+    Ok(())
+}
+
+/// Streams the held frames' sums to the checkpoint under the sum's lock alone, with no second
+/// copy of a sum that may be gigabytes, after making the frames written durable: the list of
+/// batches written is the sum's own, so it matches the values written, and the scheduler (leases,
+/// heartbeats, verdicts) never waits for the disk; merges wait for it. Frames taken from the sum
+/// are written before this runs (the serve loop does both), so the frames the checkpoint calls
+/// final are those in `radiosity.npy`. Off the runtime's thread (`block_in_place`).
+fn save_checkpoint(state: &State, key: &Key, path: &Path, writer: &mut FrameWriter) -> Result<(), String> {
+    tokio::task::block_in_place(|| {
+        writer.sync()?;
+        let sum = state.sum.lock().expect("lock");
+        assert_eq!(sum.rolling.first_held(), writer.frames_written(), "every frame taken from the sum is written");
+        let mut done = sum.merged.clone();
+        done.sort_unstable(); // in batch order, as the scheduler lists them
+        checkpoint::write(path, key, &done, &sum.rolling)
+    })
 }

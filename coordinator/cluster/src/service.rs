@@ -5,7 +5,8 @@ use super::auth::TokenCheck;
 use super::buffers::Buffers;
 use super::scheduler::{BatchId, Config, Digest, Refusal, Scheduler, Verdict};
 use super::sum::Sum;
-use relight_engine::{render, Bundle, Job, Partial, Renderer};
+use relight_engine::rolling::RollingSum;
+use relight_engine::{render, Bundle, Job, Partial, Renderer, TraceStats};
 use relight_proto::convert::{self, Assembly, Received, Shape};
 use relight_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
 use relight_proto::v1::{
@@ -22,6 +23,10 @@ use tonic::{Request, Response, Status, Streaming};
 
 /// Most results being received at once (each holds one batch's accumulators in memory).
 pub const MAX_CONCURRENT_SUBMITS: usize = 4;
+/// Most MiB of results being received at once (one result at least, however large), and of
+/// value buffers kept for reuse: with a million patches a result of ten frames is 244 MiB, and
+/// four of them would outweigh the sum.
+pub const RECEIVE_BUDGET_MIB: u32 = (relight_engine::budget::RECEIVE_BYTES >> 20) as u32;
 /// Most batches one Lease call may ask for.
 pub const MAX_LEASE_BATCHES: u32 = 16;
 /// How often workers must heartbeat, milliseconds.
@@ -42,8 +47,9 @@ pub struct Meters {
 /// Everything the service shares with the serve loop.
 pub struct State {
     pub scheduler: Mutex<Scheduler>,
-    /// The sum and the batches in it. Lock order: scheduler, then sum; no code path holds both
-    /// but checkpoints' readers of neither (a merge takes the sum alone, after the verdict).
+    /// The frames not yet written and the batches in the sum (the serve loop takes the final
+    /// frames out and writes them). Lock order: scheduler, then sum; no code path holds both (a
+    /// merge takes the sum alone, after the verdict; checkpoints and the serve loop's take too).
     pub sum: Mutex<Sum>,
     pub plan: Vec<Range<u64>>,
     /// Per batch, the frames its result covers `(first, count)`.
@@ -53,6 +59,9 @@ pub struct State {
     pub frames: usize,
     pub start: Instant,
     pub done: Notify,
+    /// Signalled when a merge made frames final (the serve loop writes them and lets the
+    /// scheduler lease further).
+    pub finals: Notify,
     pub meters: Meters,
     /// The workers' names, addresses and merged work, for the live page.
     pub roster: super::roster::Roster,
@@ -60,17 +69,57 @@ pub struct State {
     pub log: Box<dyn Fn(String) + Send + Sync>,
     /// Whether routine events (joins) are logged too.
     pub verbose: bool,
+    /// Frames written to the outputs (for metrics).
+    pub frames_written: AtomicU64,
     /// What a hit's deposits can add up to over the frames, in whole units
     /// (`Renderer::most_weight_per_hit`), for the plausibility bound.
     pub weight_per_hit: u64,
     submits: Semaphore,
+    /// MiB of results being received ([`RECEIVE_BUDGET_MIB`]).
+    receiving: Semaphore,
     /// Value buffers of results being received, reused.
     pub buffers: Buffers,
 }
 
 impl State {
+    /// The state of a run over `plan` (`spans` its batches' frames), from `scheduler` and `sum`
+    /// as a fresh run or a checkpoint left them; `job` is what workers receive.
+    pub fn new(
+        scheduler: Scheduler,
+        sum: Sum,
+        plan: Vec<Range<u64>>,
+        spans: Vec<(usize, usize)>,
+        job: JobReply,
+        log: Box<dyn Fn(String) + Send + Sync>,
+    ) -> State {
+        // A sum has a row per patch side ("patches" on the wire): one per patch, or two with split sides.
+        let (patches, frames) = (sum.rolling.patches(), sum.rolling.frames());
+        State {
+            scheduler: Mutex::new(scheduler),
+            sum: Mutex::new(sum),
+            plan,
+            spans,
+            job,
+            patches,
+            frames,
+            start: Instant::now(),
+            done: Notify::new(),
+            finals: Notify::new(),
+            meters: Meters::default(),
+            roster: super::roster::Roster::default(),
+            log,
+            verbose: true,
+            frames_written: AtomicU64::new(0),
+            weight_per_hit: 1,
+            submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
+            receiving: Semaphore::new(RECEIVE_BUDGET_MIB as usize),
+            buffers: Buffers::new(MAX_CONCURRENT_SUBMITS, (RECEIVE_BUDGET_MIB as usize) << 20),
+        }
+    }
+
     /// The state of a fresh run of `job`: its plan of `batch_size` path ids per batch, every
-    /// batch pending, a zero sum, and the job as workers receive it.
+    /// batch pending (leased in id order, no look-ahead), a zero sum, and the job as workers
+    /// receive it.
     pub fn of_job(
         bundle: &Bundle,
         job: &Job,
@@ -79,27 +128,19 @@ impl State {
         config: Config,
         log: Box<dyn Fn(String) + Send + Sync>,
     ) -> State {
-        // A partial has a row per patch side ("patches" on the wire): one per patch, or two with split sides.
-        let (patches, frames) = (renderer.rows(), renderer.frames());
         let plan = render::plan(renderer.total_paths(), batch_size);
-        State {
-            scheduler: Mutex::new(Scheduler::new(plan.len(), config)),
-            sum: Mutex::new(Sum::new(Partial::zeroed(patches, frames), Vec::new())),
-            spans: plan.iter().map(|range| renderer.frame_span(range)).collect(),
-            plan,
-            job: convert::job_reply(bundle, job, batch_size, renderer.total_paths()),
-            patches,
-            frames,
-            start: Instant::now(),
-            done: Notify::new(),
-            meters: Meters::default(),
-            roster: super::roster::Roster::default(),
-            log,
-            verbose: true,
-            weight_per_hit: renderer.most_weight_per_hit(),
-            submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
-            buffers: Buffers::new(MAX_CONCURRENT_SUBMITS),
-        }
+        let spans = render::spans(renderer, &plan);
+        let sum = Sum::new(RollingSum::new(renderer.rows(), renderer.frames(), spans.clone()), Vec::new());
+        let reply = convert::job_reply(bundle, job, batch_size, renderer.total_paths());
+        let mut state = State::new(Scheduler::new(plan.len(), config), sum, plan, spans, reply, log);
+        state.weight_per_hit = renderer.most_weight_per_hit();
+        state
+    }
+
+    /// MiB of [`RECEIVE_BUDGET_MIB`] a result for `batch` takes while it is received (at most all).
+    fn receive_mib(&self, batch: u64) -> u32 {
+        let values = self.spans.get(batch as usize).map_or(0, |s| s.1) * self.patches * 3;
+        ((values * 8).div_ceil(1 << 20) as u32).clamp(1, RECEIVE_BUDGET_MIB)
     }
 
     /// Path ids in the batches `scheduler` has summed.
@@ -157,7 +198,14 @@ impl State {
                 range.end - range.start
             ));
         }
-        check_plausible_totals(partial, channel_totals, range.end - range.start, 1, self.weight_per_hit)
+        check_plausible_totals(
+            &partial.stats,
+            partial.frames,
+            channel_totals,
+            range.end - range.start,
+            1,
+            self.weight_per_hit,
+        )
     }
 
     /// Adds a batch the scheduler judged new to the sum (the one place a result enters it). If
@@ -165,9 +213,13 @@ impl State {
     fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial) -> Result<(), String> {
         let start = Instant::now();
         let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial);
-        if let Err(why) = added {
-            self.scheduler().revoke(batch);
-            return Err(why);
+        match added {
+            Err(why) => {
+                self.scheduler().revoke(batch);
+                return Err(why);
+            }
+            Ok(true) => self.finals.notify_one(),
+            Ok(false) => {}
         }
         self.meters.merge_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
         self.meters.merged_batches.fetch_add(1, Ordering::Relaxed);
@@ -281,7 +333,13 @@ impl Coordinator for Service {
                 Batch { id, start: range.start, end: range.end }
             })
             .collect::<Vec<_>>();
-        let retry_after_millis = if batches.is_empty() && !grant.done { 500 } else { 0 };
+        let retry_after_millis = match (batches.is_empty() && !grant.done, grant.withheld) {
+            (false, _) => 0,
+            // Batches wait for frames to be written, which takes milliseconds: ask again soon,
+            // but keep the calls of many waiting workers to about 500 a second.
+            (true, true) => (2 * self.state.scheduler().counts().workers as u32).clamp(50, 500),
+            (true, false) => 500,
+        };
         Ok(Response::new(LeaseReply { batches, done: grant.done, retry_after_millis, cancelled: grant.cancelled }))
     }
 
@@ -289,12 +347,19 @@ impl Coordinator for Service {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
         let mut assembly: Option<Assembly> = None;
+        let mut _budget = None;
         while let Some(chunk) = stream.message().await? {
             let worker = chunk.worker_id;
             self.state.meters.received_bytes.fetch_add(prost::Message::encoded_len(&chunk) as u64, Ordering::Relaxed);
             let result = match assembly.as_mut() {
                 Some(result) => result,
-                None => assembly.insert(self.state.receive(&chunk).map_err(|m| self.state.refuse(worker, m))?),
+                None => {
+                    // The result's values are allocated once its share of the budget is free.
+                    let mib = self.state.receive_mib(chunk.batch_id);
+                    let permit = self.state.receiving.acquire_many(mib).await;
+                    _budget = Some(permit.map_err(|_| Status::unavailable("shutting down"))?);
+                    assembly.insert(self.state.receive(&chunk).map_err(|m| self.state.refuse(worker, m))?)
+                }
             };
             result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
         }
@@ -309,6 +374,40 @@ impl Coordinator for Service {
     }
 }
 
+/// Seconds the coordinator spends per value of a result on its own result path — the chunks'
+/// messages decoded, their values decoded (summing the channels) and hashed (the digest), the
+/// plausibility check and the merge into a rolling sum (overflow checked in the same pass) —
+/// measured on `sample` (a result of the pilot's, encoded as a worker does), for the plan's
+/// bound on the cost per result (`relight_engine::plan`). The wire's framing is left out.
+pub fn result_value_seconds(sample: &Partial) -> f64 {
+    use prost::Message;
+    let sample = &relight_engine::plan::probe_sample(sample);
+    let (patches, frames) = (sample.patches, sample.frames);
+    let encoded: Vec<Vec<u8>> = convert::chunks(0, 0, sample).iter().map(Message::encode_to_vec).collect();
+    let shape = Shape { patches, frame_offset: sample.frame_offset, frames };
+    let mut buffer = Some(vec![0u64; sample.values.len()]);
+    let seconds = relight_engine::plan::least_seconds(|| {
+        let chunks: Vec<ResultChunk> =
+            encoded.iter().map(|bytes| ResultChunk::decode(bytes.as_slice()).expect("a chunk encoded here")).collect();
+        let mut assembly =
+            Assembly::start(&chunks[0], shape, || buffer.take().unwrap_or_default()).expect("the sample's shape");
+        for chunk in &chunks {
+            assembly.add(chunk).expect("a canonical encoding");
+        }
+        let received = assembly.finish(|_| {}).expect("a whole result");
+        let totals = &received.channel_totals;
+        let _ = check_plausible_totals(&sample.stats, frames, totals, sample.stats.paths, 1, 1);
+        // The span moved to frame 0 (a streaming sum holds no frames before a batch's), and one
+        // frame more in the job, so the sum keeps slabs as a streaming job's does.
+        let mut partial = received.partial;
+        partial.frame_offset = 0;
+        let mut sum = RollingSum::new(patches, frames + 1, vec![(0, frames)]);
+        std::hint::black_box(sum.try_merge(0, &partial));
+        buffer = Some(partial.values);
+    });
+    seconds / sample.values.len().max(1) as f64
+}
+
 /// Rejects values no honest sum of `batches` batches of `paths` paths in all can hold: per
 /// channel, all deposits of a hit sum to at most `weight_per_hit` units over every frame (one for
 /// classical and full reuse, whose weights of a path sum to 1; the window's frames for windowed
@@ -316,26 +415,32 @@ impl Coordinator for Service {
 /// `(hits * weight_per_hit + frames) * 2^FRACTION_BITS` (rounding included); hits are at most
 /// `paths * MAX_BOUNCES`. (A result is one batch; a checkpoint's sum is its done batches.)
 pub fn check_plausible(partial: &Partial, paths: u64, batches: u64, weight_per_hit: u64) -> Result<(), String> {
-    let totals = std::array::from_fn(|c| partial.values.iter().skip(c).step_by(3).map(|&v| v as u128).sum());
-    check_plausible_totals(partial, &totals, paths, batches, weight_per_hit)
+    let totals = channel_totals(&partial.values);
+    check_plausible_totals(&partial.stats, partial.frames, &totals, paths, batches, weight_per_hit)
 }
 
-/// [`check_plausible`] with the channel totals already summed (a result's, while it was decoded:
-/// [`convert::Assembly::add`]).
-fn check_plausible_totals(
-    partial: &Partial,
+/// Per channel, the sum of `values` (`[.. * 3 + channel]`).
+pub fn channel_totals(values: &[u64]) -> [u128; 3] {
+    std::array::from_fn(|c| values.iter().skip(c).step_by(3).map(|&v| v as u128).sum())
+}
+
+/// [`check_plausible`] of a sum over `frames` frames with counters `stats`, its channel totals
+/// already summed (a result's, while it was decoded: [`convert::Assembly::add`]; a checkpoint's
+/// held frames, part of its sum's).
+pub fn check_plausible_totals(
+    stats: &TraceStats,
+    frames: usize,
     channel_totals: &[u128; 3],
     paths: u64,
     batches: u64,
     weight_per_hit: u64,
 ) -> Result<(), String> {
-    let stats = &partial.stats;
     let max_hits = paths.saturating_mul(relight_engine::trace::MAX_BOUNCES as u64);
     if stats.hits > max_hits || stats.rays_nearest < stats.hits || stats.escaped > stats.rays_nearest {
         return Err(format!("implausible counters {stats:?} for {paths} paths"));
     }
     let unit = 1u128 << relight_engine::accum::FRACTION_BITS;
-    let bound = (stats.hits as u128 * weight_per_hit as u128 + batches as u128 * partial.frames as u128) * unit;
+    let bound = (stats.hits as u128 * weight_per_hit as u128 + batches as u128 * frames as u128) * unit;
     match channel_totals.iter().position(|&total| total > bound) {
         Some(channel) => Err(format!("values of channel {channel} exceed what {} hits can deposit", stats.hits)),
         None => Ok(()),
