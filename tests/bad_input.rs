@@ -575,10 +575,10 @@ fn a_job_larger_than_memory_is_refused_before_allocating() {
     .replace("seed = 1\n", "seed = 1\npatch_size = 0.001\n")
     .replace("paths = 10", "paths = 1");
     Case::new("hugesum", &long, GOOD_OBJ, GOOD_MTL).expect_error(&[
-        "job.toml: key `light`: the sums of 100000 frames x 1000000 patches (x 3 channels x 8 bytes) a thread holds",
+        "job.toml: key `reuse_window`: the sums of 100000 frames x 1000000 patches (x 3 channels x 8 bytes) a thread holds",
         "2.2 TiB",
         "more than the",
-        "use fewer frames",
+        "full reuse holds every frame's sum at once: use reuse_window = 4",
     ]);
     let positions = format!("positions = [{}]", vec!["[0.5, 0.9, 0.5]"; 100].join(", "));
     let camera = "[camera]\neye = [0.5, 0.5, -1]\nlook_at = [0.5, 0.5, 0]\nwidth = 16384\nheight = 16384";

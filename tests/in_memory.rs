@@ -83,8 +83,26 @@ impl Coordinator {
         connect::client(self.dial.dial().await.unwrap(), &connect::Bearer::new(TOKEN).unwrap())
     }
 
+    /// The whole sum of a finished job: every frame taken out of the rolling sum at once (no
+    /// serve loop writes frames here), laid out patch-major as the in-process render's.
     fn sum(&self) -> Partial {
-        self.state.sum.lock().unwrap().partial.clone()
+        let mut sum = self.state.sum.lock().unwrap();
+        let (patches, frames, stats) = (sum.rolling.patches(), sum.rolling.frames(), sum.rolling.stats());
+        let finals = sum.rolling.take_final_frames();
+        assert_eq!(finals.range(), 0..frames, "every frame is final and none was taken before");
+        if let Some(whole) = finals.whole() {
+            return whole.clone();
+        }
+        let mut partial = Partial::zeroed(patches, frames);
+        for frame in 0..frames {
+            let slab = finals.slab(frame).expect("a frame-major frame");
+            for patch in 0..patches {
+                let to = (patch * frames + frame) * 3;
+                partial.values[to..to + 3].copy_from_slice(&slab[patch * 3..patch * 3 + 3]);
+            }
+        }
+        partial.stats = stats;
+        partial
     }
 }
 

@@ -2,11 +2,11 @@
 //! and line or key), 1 any other failure (e.g. the output folder cannot be written).
 
 pub use crate::failure::Failure;
-use crate::progress;
+use crate::inprocess;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
-use relight_engine::render;
-use relight_engine::{budget, Bundle, Method, Overrides, ENGINE_VERSION};
+use relight_engine::plan::{self, PlanReport};
+use relight_engine::{budget, Bundle, Method, Overrides, TraceStats, ENGINE_VERSION};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -80,8 +80,8 @@ struct RenderArgs {
     /// Threads (default: all cores; at most 4 per core, and 1024). The output bits do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
-    /// Path ids per batch (default: the whole job in-process, about 64 batches with workers).
-    /// The output bits do not depend on it.
+    /// Path ids per batch (default: about a second of all threads in-process, 20 s of one worker
+    /// thread with workers; see README). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
     /// Trace in this many local `relight-worker` processes on loopback instead of in-process
@@ -110,7 +110,8 @@ struct ServeArgs {
     tls_key: Option<PathBuf>,
     #[arg(long, requires = "tls_cert")]
     tls_client_ca: Option<PathBuf>,
-    /// Path ids per batch (default: about 64 batches). The output bits do not depend on it.
+    /// Path ids per batch (default: about 20 s of one worker thread, from a pilot; on --resume,
+    /// the checkpoint's). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
     /// A lease lasts this long without a heartbeat, seconds.
@@ -232,25 +233,23 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
     }
 }
 
-/// The default batch size with workers: about 64 batches, but never so small that returning a
-/// result (`rows x frames x 3` values) costs more than tracing it (at least one path per 16
-/// values), and at least one chunk.
-fn cluster_batch_size(job: &relight_engine::Job, patches: u128) -> u64 {
-    let total = job.frames() as u64 * job.paths;
-    let rows = patches * job.sides.per_patch() as u128;
-    let values = (rows * job.frames() as u128 * 3).min(u64::MAX as u128) as u64;
-    total.div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
-}
-
 /// `--threads`, checked ([`budget::check_threads`]); by default every core.
 fn threads(flag: Option<usize>) -> Result<usize, Failure> {
     budget::check_threads("--threads", flag.unwrap_or_else(budget::cores)).map_err(Failure::Input)
 }
 
-/// What a coordinator holds: the sum, the results it receives at once, the pictures.
+/// What a coordinator holds: the frames not yet final, the results it receives at once, the
+/// pictures.
 fn coordinator_holds(batch_paths: u64) -> budget::Holder {
     let receiving = cluster::service::MAX_CONCURRENT_SUBMITS;
     budget::Holder { threads: 0, batch_paths, sum: true, receiving, pictures: true }
+}
+
+/// The batch the size check assumes: the one given, else the largest a default plan makes
+/// (the pilot chooses it once the scene is built).
+fn budget_batch(flag: Option<u64>, job: &relight_engine::Job, patches: u128) -> u64 {
+    let rows = patches * job.sides.per_patch() as u128;
+    flag.unwrap_or_else(|| budget::default_batch_bound(job, rows, budget::Memory::available()))
 }
 
 fn run_render(args: RenderArgs) -> Result<(), Failure> {
@@ -266,32 +265,28 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         ));
     }
     let worker_threads = args.threads.unwrap_or((budget::cores() / local_workers.max(1)).max(1));
-    let run_of = |job: &relight_engine::Job, patches: u128| match local_workers {
-        0 => {
-            let total = job.frames() as u64 * job.paths;
-            budget::Run::in_process(threads, batch_flag.unwrap_or(total), total)
-        }
-        workers => {
-            let batch = batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches));
-            let worker = budget::Run::worker(worker_threads, batch).main;
-            budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+    let run_of = |job: &relight_engine::Job, patches: u128| {
+        let batch = budget_batch(batch_flag, job, patches);
+        match local_workers {
+            0 => budget::Run::in_process(threads, batch, job.frames() as u64 * job.paths),
+            workers => {
+                let worker = budget::Run::worker(worker_threads, batch).main;
+                budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+            }
         }
     };
     let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let out = &args.job.out;
-    let total = renderer.total_paths();
     if let Some(batch) = batch_flag {
-        budget::check_batches(total, batch).map_err(Failure::Input)?;
+        budget::check_batches(renderer.total_paths(), batch).map_err(Failure::Input)?;
     }
-    create_out(out)?;
-    write_view_files(out, &renderer, &job)?;
-    let (partial, batch_size, cluster_report) = if local_workers > 0 {
-        let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
+    if local_workers > 0 {
+        prepare_out(out, &renderer, &job)?;
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
             tls: None,
-            batch_size,
+            batch_size: batch_flag,
             lease_millis: cluster::scheduler::DEFAULT_LEASE_SECONDS * 1000,
             checkpoint: out.join("checkpoint.bin"),
             checkpoint_every: std::time::Duration::from_secs(30),
@@ -304,38 +299,42 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             rerun: rerun_command(),
             idle: std::time::Duration::from_secs(300),
         };
-        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
-        timings.trace = report.trace_seconds;
-        (sum, batch_size, Some(report))
-    } else {
-        let batch_size = batch_flag.unwrap_or_else(|| render::default_batch_size(total));
-        let (partial, trace) =
-            progress::shown(total, !args.job.quiet, |p| render::trace_all(&renderer, threads, batch_size, p))
-                .map_err(Failure::Other)?;
-        timings.trace = trace;
-        (partial, batch_size, None)
-    };
-    let through_workers = cluster_report.is_some();
-    let run = Run { partial, threads, batch_size, timings, cluster: cluster_report };
-    finish(&args.job, &bundle, &job, &renderer, run, start)?;
-    if through_workers {
+        let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
+        (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
+        let run = Run {
+            stats: served.stats,
+            threads,
+            plan: served.plan,
+            png_exposure: served.png_exposure,
+            timings,
+            cluster: Some(served.report),
+        };
+        finish(&args.job, &bundle, &job, &renderer, run, start)?;
         let _ = std::fs::remove_file(out.join("checkpoint.bin"));
+        return Ok(());
     }
-    Ok(())
+    let plan = match batch_flag {
+        Some(size) => plan::given_plan(&renderer, size, "given").map_err(Failure::Input)?,
+        None => plan::in_process_plan(&renderer, threads),
+    };
+    prepare_out(out, &renderer, &job)?;
+    let rendered =
+        inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;
+    (timings.trace, timings.output) = (rendered.trace_seconds, rendered.output_seconds);
+    let run = Run { stats: rendered.stats, threads, plan, png_exposure: rendered.png_exposure, timings, cluster: None };
+    finish(&args.job, &bundle, &job, &renderer, run, start)
 }
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
     let batch_flag = positive("--batch-size", args.batch_size)?;
     let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
-        main: coordinator_holds(batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches))),
+        main: coordinator_holds(budget_batch(batch_flag, job, patches)),
         ..budget::Run::default()
     };
     let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
-    create_out(out)?;
-    write_view_files(out, &renderer, &job)?;
     // At most a week: lease deadlines are milliseconds in a u64, and a longer wait is a mistake.
     let seconds = |flag: &str, s: f64| {
         if s.is_finite() && s > 0.0 && s <= 604_800.0 {
@@ -344,8 +343,9 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds, at most 604800 (a week)")))
         }
     };
-    let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
-    budget::check_batches(renderer.total_paths(), batch_size).map_err(Failure::Input)?;
+    if let Some(batch) = batch_flag {
+        budget::check_batches(renderer.total_paths(), batch).map_err(Failure::Input)?;
+    }
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -354,7 +354,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             key: args.tls_key.expect("clap requires it"),
             client_ca: args.tls_client_ca,
         }),
-        batch_size,
+        batch_size: batch_flag,
         lease_millis: seconds("--lease-seconds", args.lease_seconds)?.as_millis() as u64,
         checkpoint: out.join("checkpoint.bin"),
         checkpoint_every: seconds("--checkpoint-seconds", args.checkpoint_seconds)?,
@@ -367,9 +367,17 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         rerun: rerun_command(),
         idle: seconds("--idle-seconds", args.idle_seconds)?,
     };
-    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
-    timings.trace = report.trace_seconds;
-    let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
+    prepare_out(out, &renderer, &job)?;
+    let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
+    (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
+    let run = Run {
+        stats: served.stats,
+        threads: 0,
+        plan: served.plan,
+        png_exposure: served.png_exposure,
+        timings,
+        cluster: Some(served.report),
+    };
     finish(&args.job, &bundle, &job, &renderer, run, start)?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
@@ -380,22 +388,29 @@ fn create_out(out: &std::path::Path) -> Result<(), Failure> {
         .map_err(|e| Failure::Other(format!("{}: cannot create the output folder: {e}", out.display())))
 }
 
+/// The output folder, with the viewer's files in it before the trace.
+fn prepare_out(out: &Path, renderer: &relight_engine::Renderer, job: &relight_engine::Job) -> Result<(), Failure> {
+    create_out(out)?;
+    write_view_files(out, renderer, job)
+}
+
 /// The viewer's `mesh.bin` and `view.json`, before the trace (a running job can be viewed).
 fn write_view_files(out: &Path, renderer: &relight_engine::Renderer, job: &relight_engine::Job) -> Result<(), Failure> {
     relight_view::scene_file::write(out, &renderer.scene, &renderer.light, job.camera.as_ref(), renderer.settings.sides)
         .map_err(Failure::Other)
 }
 
-/// A finished trace: the exact sum and how it was made.
+/// A finished render (its outputs written as frames were final): its counters and how it was made.
 struct Run {
-    partial: relight_engine::Partial,
+    stats: TraceStats,
     threads: usize,
-    batch_size: u64,
+    plan: PlanReport,
+    png_exposure: Option<f32>,
     timings: Timings,
     cluster: Option<ClusterReport>,
 }
 
-/// Writes `radiosity.npy`, the frames and `run.json`, and prints the summary.
+/// Writes `run.json` (the frames' outputs are written by then) and prints the summary.
 fn finish(
     args: &JobArgs,
     bundle: &Bundle,
@@ -404,20 +419,9 @@ fn finish(
     run: Run,
     start: Instant,
 ) -> Result<(), Failure> {
-    let Run { partial, threads, batch_size, mut timings, cluster } = run;
-    let partial = &partial;
     let out = &args.out;
-    let output_start = Instant::now();
-    output::write_radiosity(out, renderer, partial).map_err(Failure::Other)?;
-    let png_exposure = match &job.camera {
-        Some(camera) => Some(output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?),
-        None => None,
-    };
-    timings.output = output_start.elapsed().as_secs_f64();
-    let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
+    let mut summary = summarise(bundle, job, renderer, run);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
-    summary.cluster = cluster;
-    summary.png_exposure = png_exposure;
     assess_reuse(renderer, &mut summary);
     // The scene's notes were shown before the trace; the run's own warnings follow it.
     for warning in &summary.warnings[renderer.scene.notes.len()..] {
@@ -440,16 +444,8 @@ fn finish(
     Ok(())
 }
 
-pub fn summarise(
-    bundle: &Bundle,
-    job: &relight_engine::Job,
-    renderer: &relight_engine::Renderer,
-    partial: &relight_engine::Partial,
-    threads: usize,
-    batch_size: u64,
-    wall_seconds: Timings,
-) -> RunSummary {
-    let stats = &partial.stats;
+fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engine::Renderer, run: Run) -> RunSummary {
+    let Run { stats, threads, plan, png_exposure, timings: wall_seconds, cluster } = run;
     let l = stats.hits as f64 / stats.paths.max(1) as f64;
     let n = renderer.frames() as f64;
     let rho = renderer.scene.mean_reflectance();
@@ -469,7 +465,7 @@ pub fn summarise(
         patch_rows: job.sides.describe_rows(),
         paths: job.paths,
         total_paths: renderer.total_paths(),
-        batch_size,
+        batch_size: plan.batch_size,
         rays_nearest: stats.rays_nearest,
         rays_shadow: stats.rays_shadow,
         rays_escaped: stats.escaped,
@@ -485,8 +481,9 @@ pub fn summarise(
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
         warnings: renderer.scene.notes.clone(),
-        png_exposure: None,
-        cluster: None,
+        png_exposure,
+        plan,
+        cluster,
     }
 }
 

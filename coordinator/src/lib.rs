@@ -7,8 +7,9 @@
 //! (`relight_cluster`: `relight serve`, `--local-workers`) and the studies and bench
 //! (`relight_study`).
 //!
-//! - [`cli`]: argument parsing and the commands `render` and `serve`.
+//! - [`cli`]: argument parsing and the commands.
 //! - [`failure`]: how a command fails, and its exit code.
+//! - [`inprocess`]: the in-process render, frames written by a writer thread as they are final.
 //! - [`progress`]: the progress bar.
 //! - `study`: the commands `study` and `bench` (feature `study`, on by default; a coordinator
 //!   deployment builds without it, and so without plotters).
@@ -17,6 +18,7 @@
 
 pub mod cli;
 pub mod failure;
+pub mod inprocess;
 pub mod patches;
 pub mod progress;
 #[cfg(feature = "study")]

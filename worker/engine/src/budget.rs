@@ -18,8 +18,21 @@ pub const ACCUMULATOR_BYTES: u128 = 24;
 /// Per camera pixel: the view's 2 x 2 supersamples, what each sees (36 bytes) and its ray (24).
 pub const VIEW_BYTES_PER_PIXEL: u128 = 4 * 60;
 /// Per pixel and frame: the picture (12 bytes), its emitter mask (1) and its value among those
-/// the exposure's percentile is taken of (4); every frame is held until the exposure is known.
+/// the exposure's percentile is taken of (4); the first [`EXPOSURE_FRAMES`] are held until the
+/// exposure is known, then each frame's while it is written.
 pub const FRAME_BYTES_PER_PIXEL: u128 = 17;
+/// The PNG exposure is taken from the first this many frames (`relight_output`'s writer): their
+/// pictures are held until then.
+pub const EXPOSURE_FRAMES: usize = 8;
+/// Most bytes of accumulators a default batch's span takes (one thread's partial sums, one
+/// result: `plan`'s span cap), and at most [`BATCH_MEMORY_SHARE`] of the memory available, but
+/// never fewer frames than two positions and their reach.
+pub const BATCH_BYTES: u64 = 12 << 20;
+/// A default batch's span takes at most this share of the memory available: a run holds a few
+/// dozen of them at once (each thread's, the frames not yet final, the results received).
+pub const BATCH_MEMORY_SHARE: u64 = 16;
+/// Most bytes of results a coordinator receives at once (`relight_cluster`'s receive budget).
+pub const RECEIVE_BYTES: u128 = 256 << 20;
 /// The memory a run may take where the machine's is unknown (no `/proc/meminfo`).
 pub const DEFAULT_MEMORY_LIMIT: u64 = 16 << 30;
 /// Most threads a process traces with, whatever the machine: a multiple of the cores beyond
@@ -88,17 +101,74 @@ pub fn check_batches(total_paths: u64, batch_size: u64) -> std::result::Result<(
     ))
 }
 
-/// The frames the sum holds at once. Today every frame, whatever the method: the in-process
-/// render and the coordinator sum into patches x frames. A sum that streams frames (classical
-/// and windowed reuse hold only the span not yet finished) changes this function alone, and
-/// `frames_fix` with it.
-pub fn frames_held(job: &Job) -> usize {
-    job.frames()
+/// Frames a batch's paths reach on either side of its positions: none for classical, the window
+/// for windowed reuse; `None` where a batch reaches every frame (full reuse, or a window as wide
+/// as the animation), so no frame is final before the last batch.
+pub fn reach(method: Method, window: Option<u32>, frames: usize) -> Option<usize> {
+    match method {
+        Method::Classical => Some(0),
+        Method::Reuse => window.map(|w| w as usize).filter(|&w| 2 * w + 1 < frames),
+    }
+}
+
+fn job_reach(job: &Job) -> Option<usize> {
+    reach(job.method, job.reuse_window, job.frames())
+}
+
+/// The most frames a default batch's span covers: [`BATCH_BYTES`] of accumulators of `rows` rows,
+/// and a [`BATCH_MEMORY_SHARE`]th of `memory`, but at least two positions and their reach (fewer
+/// would multiply the values per frame sent and merged); every frame where a batch reaches them all.
+pub fn max_span(frames: usize, reach: Option<usize>, rows: u128, memory: Memory) -> usize {
+    let Some(reach) = reach else { return frames };
+    let frame_bytes = (rows * ACCUMULATOR_BYTES).max(1);
+    let bytes = BATCH_BYTES.min(memory.bytes / BATCH_MEMORY_SHARE) as u128;
+    ((bytes / frame_bytes) as usize).max(2 + 2 * reach).min(frames)
+}
+
+/// The largest batch size whose span is within `span` frames: whole positions up to the span
+/// less the reach (where a batch reaches every frame: the whole job).
+pub fn largest_within_span(total_paths: u64, paths: u64, reach: Option<usize>, span: usize) -> u64 {
+    let total = total_paths.max(1);
+    match reach {
+        None => total,
+        Some(reach) => ((span.saturating_sub(2 * reach)).max(1) as u64).saturating_mul(paths).min(total),
+    }
+}
+
+/// The largest batch a default plan makes for `job` of `rows` rows (`plan::batch_size` caps its
+/// span at [`max_span`]): what the size check assumes before the pilot has chosen one.
+pub fn default_batch_bound(job: &Job, rows: u128, memory: Memory) -> u64 {
+    let reach = job_reach(job);
+    let total = (job.frames() as u64).saturating_mul(job.paths);
+    largest_within_span(total, job.paths, reach, max_span(job.frames(), reach, rows, memory))
+}
+
+/// The frames a sum holds at once with batches of `batch_paths`: every frame where a batch
+/// reaches them all (full reuse); else the frames not yet final, about two batches' spans (the
+/// batch being merged and the frames the one before left unfinished; a coordinator's look-ahead
+/// adds what its workers hold, within a quarter of the memory: `serve.rs`).
+pub fn frames_held(job: &Job, batch_paths: u64) -> usize {
+    match job_reach(job) {
+        None => job.frames(),
+        Some(_) => (2 * batch_span(job, batch_paths)).min(job.frames()),
+    }
+}
+
+/// Where a full-reuse job holds every frame and a window would stream them: the fix.
+fn full_reuse_fix(job: &Job) -> Option<&'static str> {
+    let window_streams = reach(job.method, Some(4), job.frames()).is_some();
+    (job.method == Method::Reuse && job.reuse_window.is_none() && window_streams).then_some(
+        "full reuse holds every frame's sum at once: use reuse_window = 4 (frames then stream out as they are final)",
+    )
 }
 
 /// What to do about a sum of too many frames ([`frames_held`]).
-fn frames_fix() -> &'static str {
-    "use fewer frames (render the animation as several jobs) or a larger patch_size"
+fn frames_fix(job: &Job) -> &'static str {
+    match (full_reuse_fix(job), job_reach(job)) {
+        (Some(fix), _) => fix,
+        (None, None) => "use fewer frames (render the animation as several jobs) or a larger patch_size",
+        (None, Some(_)) => "use a smaller --batch-size or a larger patch_size",
+    }
 }
 
 /// The most frames a batch of `batch_paths` consecutive path ids deposits into (its partial
@@ -277,42 +347,69 @@ fn holder_parts(job: &Job, patches: u128, holder: &Holder, parts: &mut Vec<Part>
         what: format!("the scene's {patches} patches and their BVH"),
         fix: "use a larger patch_size or a scene with fewer faces".into(),
     });
+    // Where full reuse holds every frame, every sum's fix is a window first.
+    let full = full_reuse_fix(job);
+    let key_or_window = |key: &str| full.map_or(key, |_| "reuse_window").to_string();
+    let fix_or_window = |fix: &str| full.map_or_else(|| fix.to_string(), |window| format!("{window}, or {fix}"));
     if holder.sum {
+        let held = frames_held(job, holder.batch_paths) as u128;
+        let what = match held == frames {
+            true => format!("the sum of {frames} frames x {rows} {rows_are} (x 3 channels x 8 bytes)"),
+            false => {
+                format!("the sum of the {held} frames of {frames} not yet final x {rows} {rows_are} (x 3 x 8 bytes)")
+            }
+        };
         parts.push(Part {
-            bytes: rows * frames_held(job) as u128 * ACCUMULATOR_BYTES,
-            key: "light".into(),
-            what: format!("the sum of {frames} frames x {rows} {rows_are} (x 3 channels x 8 bytes)"),
-            fix: frames_fix().into(),
+            bytes: rows * held * ACCUMULATOR_BYTES,
+            key: key_or_window("light"),
+            what,
+            fix: frames_fix(job).into(),
         });
     }
     // One thread's sums no run can do without; then the other threads', and results received.
     let span = batch_span(job, holder.batch_paths) as u128;
     let sums = format!("{span} frames x {rows} {rows_are} (x 3 channels x 8 bytes)");
-    let partial = |count: u128, key: &str, what: String, fix: &str| Part {
+    let partial = |count: u128, key: String, what: String, fix: String| Part {
         bytes: count * rows * span * ACCUMULATOR_BYTES,
-        key: key.into(),
+        key,
         what,
-        fix: fix.into(),
+        fix,
     };
     if holder.threads > 0 {
-        parts.push(partial(1, "light", format!("the sums of {sums} a thread holds"), frames_fix()));
+        parts.push(partial(
+            1,
+            key_or_window("light"),
+            format!("the sums of {sums} a thread holds"),
+            frames_fix(job).into(),
+        ));
     }
     if holder.threads > 1 {
         let more = holder.threads as u128 - 1;
-        let fix = "use fewer --threads (each holds sums of its own)";
-        parts.push(partial(more, "--threads", format!("the sums of {sums} {more} more threads hold"), fix));
+        let fix = fix_or_window("use fewer --threads (each holds sums of its own)");
+        parts.push(partial(
+            more,
+            key_or_window("--threads"),
+            format!("the sums of {sums} {more} more threads hold"),
+            fix,
+        ));
     }
     if holder.receiving > 0 {
-        let count = holder.receiving as u128;
+        // Results received at once are bounded by bytes too (`service::RECEIVE_BUDGET_MIB`), but
+        // one is always received, however large.
+        let result = rows * span * ACCUMULATOR_BYTES;
+        let count = (holder.receiving as u128).min((RECEIVE_BYTES / result.max(1)).max(1));
         let what = format!("{count} results of {sums} received at once");
-        parts.push(partial(count, "--batch-size", what, "use a smaller --batch-size (a result is held whole)"));
+        let fix = fix_or_window("use a smaller --batch-size (a result is held whole)");
+        parts.push(partial(count, key_or_window("--batch-size"), what, fix));
     }
     if let Some(camera) = job.camera.as_ref().filter(|_| holder.pictures) {
         let pixels = camera.width as u128 * camera.height as u128;
+        // The first frames' pictures until the exposure is known, and one more being written.
+        let held = frames.min(EXPOSURE_FRAMES as u128 + 1);
         parts.push(Part {
-            bytes: pixels * (VIEW_BYTES_PER_PIXEL + frames * FRAME_BYTES_PER_PIXEL),
+            bytes: pixels * (VIEW_BYTES_PER_PIXEL + held * FRAME_BYTES_PER_PIXEL),
             key: "camera".into(),
-            what: format!("{frames} pictures of {} x {} pixels", camera.width, camera.height),
+            what: format!("{frames} pictures of {} x {} pixels ({held} held at once)", camera.width, camera.height),
             fix: "use a smaller camera.width and camera.height, or fewer frames".into(),
         });
     }
@@ -365,12 +462,20 @@ mod tests {
         // 1,000,000 patches x 100,000 frames x 24 bytes = 2.2 TiB for the sum, as much for the
         // partial sums of a batch of full reuse, and 610 MiB for the scene.
         let e = check(&long, 1_000_000, &run, Memory { bytes: 64 * GIB, source: "test" }).unwrap_err().to_string();
-        assert!(e.starts_with("job.toml: key `light`: the sum of 100000 frames x 1000000 patches"), "{e}");
+        assert!(e.starts_with("job.toml: key `reuse_window`: the sum of 100000 frames x 1000000 patches"), "{e}");
         assert!(
             e.contains("(x 3 channels x 8 bytes): 2.2 TiB of the 4.4 TiB this run needs, more than the 64 GiB test"),
             "{e}"
         );
+        assert!(e.ends_with("full reuse holds every frame's sum at once: use reuse_window = 4 (frames then stream out as they are final)"), "{e}");
         assert!(check(&long, 10, &run, Memory { bytes: 64 * GIB, source: "test" }).is_ok());
+        // With a window the frames stream: the sum holds two batches' spans (2 x (2 + 8) frames),
+        // 458 MiB, a thread 229 MiB, the scene 610 MiB.
+        let windowed = job("reuse_window = 4", "path = { from = [0, 0, 0], to = [1, 0, 0], frames = 100000 }");
+        assert_eq!(frames_held(&windowed, 1000), 20);
+        assert!(check(&windowed, 1_000_000, &run, Memory { bytes: 2 * GIB, source: "test" }).is_ok());
+        let e = check(&windowed, 1_000_000, &run, Memory { bytes: GIB, source: "test" }).unwrap_err().to_string();
+        assert!(e.contains("the scene's 1000000 patches"), "{e}");
         let small = job("", "positions = [[0, 0, 0]]");
         let threads = check(&small, 1_000_000, &Run::in_process(64, 1000, 1000), Memory { bytes: GIB, source: "test" });
         assert!(threads.unwrap_err().to_string().contains(

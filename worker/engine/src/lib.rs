@@ -23,7 +23,9 @@
 //! - [`simd`]: which SIMD paths run (AVX2 + FMA where present; `RELIGHT_SIMD=sse` forces SSE).
 //! - [`trace`]: the classical and reuse estimators; `Renderer::trace_range`; its `mixture.rs`: the
 //!   reuse weights (4), (5), the densities of all positions four at a time.
-//! - [`render`]: the in-process render: the path ids planned into batches, traced on a pool, summed.
+//! - [`render`]: the in-process render: the path ids planned into batches, traced on a pool, summed
+//!   whole or streamed frame by frame; [`plan`]: the default batch size from a pilot's timing;
+//!   [`rolling`]: the sum of the frames not yet final (`RollingSum`); [`memory`]: what a run may take.
 //! - [`sides`]: which side of a patch a ray arrives on; one row per patch or one per side.
 //! - [`mod@reference`]: deterministic references — Lambert's polygon formula, a form-factor solve.
 //!
@@ -41,9 +43,11 @@ pub mod job;
 pub mod light;
 pub mod obj;
 pub mod pages;
+pub mod plan;
 pub mod reference;
 pub mod render;
 pub mod rng;
+pub mod rolling;
 pub mod sampling;
 pub mod scene;
 pub mod sides;

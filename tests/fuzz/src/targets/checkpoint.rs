@@ -10,7 +10,7 @@ use crate::fixture::Fixture;
 use crate::mutate::Rng;
 use relight_cluster::checkpoint::{self, Key};
 use relight_cluster::{resume, sum::Sum};
-use relight_engine::Partial;
+use relight_engine::rolling::RollingSum;
 use sha2::{Digest as _, Sha256};
 use std::path::Path;
 
@@ -18,7 +18,7 @@ use std::path::Path;
 /// decoded copy, the plan and messages fit many times over.
 const MEMORY_LIMIT: usize = 16 << 20;
 
-const WORDS: [&[u8]; 6] = [b"RLCKPT04", b"RLCKPT03", b"RLCKPT02", b"RLCKPT01", b"engine = ", b" = "];
+const WORDS: [&[u8]; 7] = [b"RLCKPT05", b"RLCKPT04", b"RLCKPT03", b"RLCKPT02", b"RLCKPT01", b"engine = ", b" = "];
 
 pub struct CheckpointTarget {
     fixture: Fixture,
@@ -35,12 +35,13 @@ impl CheckpointTarget {
     /// The checkpoint with the batches in `done` summed (in order), as `serve` writes it.
     pub fn checkpoint(&self, done: &[u64]) -> Vec<u8> {
         let f = &self.fixture;
-        let mut sum = Sum::new(Partial::zeroed(f.renderer.rows(), f.renderer.frames()), Vec::new());
+        let spans = relight_engine::render::spans(&f.renderer, &f.plan);
+        let mut sum = Sum::new(RollingSum::new(f.renderer.rows(), f.renderer.frames(), spans), Vec::new());
         for &batch in done {
             sum.add(batch, f.digest(batch), &f.results[batch as usize]).expect("no overflow");
         }
         let mut bytes = Vec::new();
-        checkpoint::encode_to(&mut bytes, &self.key, &sum.merged, &sum.partial).expect("writing to memory");
+        checkpoint::encode_to(&mut bytes, &self.key, &sum.merged, &sum.rolling).expect("writing to memory");
         bytes
     }
 }
@@ -106,11 +107,14 @@ impl Target for CheckpointTarget {
         if let Err(why) = resume::check_same_run(path, &saved.key, &self.key) {
             return refused(why);
         }
-        if let Err(why) = resume::check_consistent(&saved, self.fixture.renderer.most_weight_per_hit()) {
-            return refused(why);
-        }
+        let (key, done) = (saved.key.clone(), saved.done.clone());
+        let spans = relight_engine::render::spans(&self.fixture.renderer, &self.fixture.plan);
+        let rolling = match resume::restore(saved, spans, self.fixture.renderer.most_weight_per_hit()) {
+            Ok(rolling) => rolling,
+            Err(why) => return refused(why),
+        };
         let mut again = Vec::new();
-        checkpoint::encode_to(&mut again, &saved.key, &saved.done, &saved.sum).expect("writing to memory");
+        checkpoint::encode_to(&mut again, &key, &done, &rolling).expect("writing to memory");
         if again != input {
             return Err("an accepted checkpoint does not re-encode to its own bytes".into());
         }
