@@ -929,7 +929,7 @@ fn local_workers_die_with_their_coordinator() {
 #[test]
 fn the_hint_after_a_local_worker_dies_is_a_command_that_works() {
     let dir = scratch("hint");
-    let paths = "600000";
+    let paths = "2000000";
     let (mut render, workers) = render_with_two_local_workers(&dir, paths);
     std::thread::sleep(Duration::from_millis(1500));
     assert!(render.try_wait().unwrap().is_none(), "the render finished before a worker could be killed");
