@@ -13,8 +13,12 @@ use std::time::{Duration, Instant};
 const TOKEN: &str = "test-token-0123456789abcdef";
 const PATHS: &str = "12000";
 
+fn job_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room")
+}
+
 fn job() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room/job.toml")
+    job_dir().join("job.toml")
 }
 
 fn scratch(name: &str) -> PathBuf {
@@ -345,6 +349,76 @@ fn a_killed_coordinator_resumes_to_the_same_bits() {
     assert!(!checkpoint.exists(), "the checkpoint is removed after success");
 }
 
+/// The frames a checkpoint says are final and written (its `first_held` word, after the magic,
+/// two hashes and six words), if one is there.
+fn checkpoint_frames_written(path: &Path) -> Option<u64> {
+    let bytes = std::fs::read(path).ok()?;
+    Some(relight_cluster::checkpoint::decode(&bytes).ok()?.held.first_held as u64)
+}
+
+/// A long animation (300 frames of the convex room, windowed, with pictures) whose coordinator
+/// is killed twice after frames were written: each restart continues after the frames its
+/// checkpoint calls final (`radiosity.npy` holds at least those when it is killed) and the end is
+/// byte-identical to the in-process render: `radiosity.npy` and every EXR and PNG (whose exposure
+/// comes from the first 8 frames, read back from `radiosity.npy` on resume).
+#[test]
+fn a_coordinator_killed_after_frames_were_written_resumes_to_the_same_bytes() {
+    let dir = scratch("resume-frames");
+    let job = dir.join("job.toml");
+    for file in ["room.obj", "room.mtl"] {
+        std::fs::copy(job_dir().join(file), dir.join(file)).unwrap();
+    }
+    let text = std::fs::read_to_string(job_dir().join("job.toml")).unwrap();
+    let text = text.replace("frames = 8 }", "frames = 300 }").replace("[light]", "reuse_window = 2\n[light]");
+    std::fs::write(&job, text.replace("width = 128\nheight = 128", "width = 24\nheight = 16")).unwrap();
+    let status = Command::new(binary("relight"))
+        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", "600", "--out"])
+        .arg(dir.join("reference"))
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let extra = ["--batch-size", "600", "--checkpoint-seconds", "0.05"];
+    let checkpoint = dir.join("out/checkpoint.bin");
+    let mut coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", "600", &extra);
+    let address = coordinator.address.clone();
+    let worker = coordinator.worker(&["--connect-timeout", "60"]);
+    let mut resumed = Vec::new();
+    for least in [1, 40] {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !checkpoint_frames_written(&checkpoint).is_some_and(|f| f >= least) {
+            assert!(Instant::now() < deadline, "no checkpoint with {least} frames written within 60 s");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        drop(coordinator); // SIGKILL, mid-run
+        let written = checkpoint_frames_written(&checkpoint).unwrap();
+        let npy = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
+        assert!(npy.len() as u64 >= 128 + written * 600 * 12, "radiosity.npy holds fewer frames than its checkpoint");
+        assert!(written < 300, "the job ended before the coordinator could be killed");
+        let mut args = extra.to_vec();
+        args.push("--resume");
+        coordinator = Coordinator::start_job(&job, &dir, &address, "600", &args);
+        let line = coordinator.lines.lock().unwrap().iter().find(|l| l.starts_with("relight: resuming: ")).cloned();
+        assert!(line.as_ref().is_some_and(|l| l.contains(&format!(", {written} of 300 frames written"))), "{line:?}");
+        resumed.push(written);
+    }
+    let out = coordinator.finish();
+    assert!(out == std::fs::read(dir.join("reference/radiosity.npy")).unwrap(), "radiosity.npy differs after restarts");
+    let files = |folder: &Path| {
+        let mut names: Vec<_> = std::fs::read_dir(folder).unwrap().map(|e| e.unwrap().file_name()).collect();
+        names.sort();
+        names
+    };
+    let (frames, reference) = (dir.join("out/frames"), dir.join("reference/frames"));
+    assert_eq!(files(&frames), files(&reference));
+    assert_eq!(files(&frames).len(), 600, "an EXR and a PNG per frame");
+    for name in files(&reference) {
+        let same = std::fs::read(frames.join(&name)).unwrap() == std::fs::read(reference.join(&name)).unwrap();
+        assert!(same, "{name:?} differs after restarts at frames {resumed:?}");
+    }
+    assert_eq!(stderr_of(worker).0, 0, "the worker should ride out the restarts");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_wrong_token_is_refused_clearly() {
     let dir = scratch("token");
@@ -389,10 +463,12 @@ impl tonic::service::Interceptor for WithToken {
     }
 }
 
+/// A client of the coordinator that sends the test token.
+type TokenClient =
+    CoordinatorClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, WithToken>>;
+
 /// A client of the coordinator at `url` that sends the test token.
-async fn client_with_token(
-    url: String,
-) -> CoordinatorClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, WithToken>> {
+async fn client_with_token(url: String) -> TokenClient {
     let channel = tonic::transport::Endpoint::from_shared(url).unwrap().connect().await.unwrap();
     CoordinatorClient::with_interceptor(channel, WithToken(format!("Bearer {TOKEN}").parse().unwrap()))
 }
@@ -404,8 +480,28 @@ fn registration(name: &str) -> RegisterRequest {
         engine_version: relight_engine::ENGINE_VERSION.into(),
         name: name.into(),
         threads: 1,
-        capabilities: vec![],
         worker_key: vec![],
+    }
+}
+
+/// The shape of the results `forged_and_wrong_shaped_results_are_refused` sends (its job's).
+const FORGED_SHAPE: (u64, u64) = (600, 8);
+
+/// A whole result of `patches x FORGED_SHAPE.1` values in one chunk, from `worker`.
+fn whole_result(worker: u64, batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats) -> ResultChunk {
+    ResultChunk {
+        worker_id: worker,
+        batch_id,
+        chunk_index: 0,
+        chunk_count: 1,
+        patches,
+        frames: FORGED_SHAPE.1,
+        frame_offset: 0,
+        offset: 0,
+        count: values.len() as u64,
+        encoded: relight_proto::values::encode(&values).into(),
+        stats: Some(stats),
+        ..Default::default()
     }
 }
 
@@ -416,59 +512,23 @@ fn forged_and_wrong_shaped_results_are_refused() {
     runtime().block_on(async {
         let mut client = client_with_token(coordinator.url()).await;
         let me = client.register(registration("forger")).await.unwrap().into_inner().worker_id;
-        let old = client
-            .register(RegisterRequest {
-                protocol_version: 0,
-                engine_version: "0.0.0".into(),
-                name: "old".into(),
-                threads: 1,
-                capabilities: vec![],
-                worker_key: vec![],
-            })
-            .await
-            .unwrap_err();
-        assert_eq!(old.code(), tonic::Code::FailedPrecondition);
-        let batch = client
-            .lease(LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] })
-            .await
-            .unwrap()
-            .into_inner()
-            .batches[0]
-            .clone();
-        let (patches, frames) = (600u64, 8u64);
+        let old = RegisterRequest { protocol_version: 0, engine_version: "0.0.0".into(), ..registration("old") };
+        assert_eq!(client.register(old).await.unwrap_err().code(), tonic::Code::FailedPrecondition);
+        let lease = LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] };
+        let batch = client.lease(lease).await.unwrap().into_inner().batches[0].clone();
+        let (patches, frames) = FORGED_SHAPE;
         let good_stats = Stats { paths: batch.end - batch.start, rays_nearest: 10, hits: 10, ..Default::default() };
-        let result = |batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats| ResultChunk {
-            worker_id: me,
-            batch_id,
-            chunk_index: 0,
-            chunk_count: 1,
-            patches,
-            frames,
-            frame_offset: 0,
-            offset: 0,
-            count: values.len() as u64,
-            encoded: relight_proto::values::encode(&values).into(),
-            stats: Some(stats),
-            ..Default::default()
+        let result = |batch_id: u64, patches: u64, values: Vec<u64>, stats: Stats| {
+            whole_result(me, batch_id, patches, values, stats)
         };
         let full = (patches * frames * 3) as usize;
+        let mut overflowing = vec![0; full];
+        overflowing[5] = u64::MAX;
         let cases = vec![
             ("wrong shape", result(batch.id, patches + 1, vec![0; full], good_stats)),
             ("not leased", result(batch.id + 1, patches, vec![0; full], good_stats)),
             ("too few values", result(batch.id, patches, vec![0; 10], good_stats)),
-            (
-                "overflowing values",
-                result(
-                    batch.id,
-                    patches,
-                    {
-                        let mut v = vec![0; full];
-                        v[5] = u64::MAX;
-                        v
-                    },
-                    good_stats,
-                ),
-            ),
+            ("overflowing values", result(batch.id, patches, overflowing, good_stats)),
             ("wrong path count", result(batch.id, patches, vec![0; full], Stats { paths: 1, ..good_stats })),
             (
                 "values past the count",
@@ -488,24 +548,7 @@ fn forged_and_wrong_shaped_results_are_refused() {
             let err = client.submit(tokio_stream::iter(vec![chunk])).await.expect_err(what);
             assert_eq!(err.code(), tonic::Code::InvalidArgument, "{what}: {err:?}");
         }
-        // Plausible values (the counters claim enough hits) that overflow the sum only with
-        // another batch's: the second is refused after the scheduler's verdict, the sum is left
-        // as it was, and its batch is pending again (the next lease hands it out again).
-        let many_hits = Stats { rays_nearest: 1 << 29, hits: 1 << 29, ..good_stats };
-        let with_top = |at: usize, v: u64| {
-            let mut values = vec![0; full];
-            values[at] = v;
-            values
-        };
-        let poison = result(batch.id, patches, with_top(5, u64::MAX), many_hits);
-        client.submit(tokio_stream::iter(vec![poison])).await.expect("plausible values are merged");
-        let lease = LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] };
-        let next = client.lease(lease.clone()).await.unwrap().into_inner().batches[0].clone();
-        let overflow = result(next.id, patches, with_top(5, 1), Stats { paths: next.end - next.start, ..many_hits });
-        let err = client.submit(tokio_stream::iter(vec![overflow])).await.expect_err("an overflow is refused");
-        assert!(err.code() == tonic::Code::InvalidArgument && err.message().contains("overflows"), "{err:?}");
-        let again = client.lease(lease).await.unwrap().into_inner().batches;
-        assert_eq!(again.first().map(|b| b.id), Some(next.id), "the overflowing batch is pending again");
+        an_overflow_of_the_sum_is_undone(&mut client, me, &batch).await;
     });
     // The forger's batch is re-leased when its lease expires; a real worker finishes the job.
     // (Its stderr is read by another thread: give a loaded machine time to read it.)
@@ -515,6 +558,30 @@ fn forged_and_wrong_shaped_results_are_refused() {
     }
     assert!(coordinator.printed("refused a result"), "refusals are logged");
     drop(coordinator);
+}
+
+/// Plausible values (the counters claim enough hits) that overflow the sum only with another
+/// batch's: the second is refused after the scheduler's verdict, the sum is left as it was, and
+/// its batch is pending again (the next lease hands it out again).
+async fn an_overflow_of_the_sum_is_undone(client: &mut TokenClient, me: u64, batch: &relight_proto::v1::Batch) {
+    let (patches, frames) = FORGED_SHAPE;
+    let many_hits =
+        Stats { paths: batch.end - batch.start, rays_nearest: 1 << 29, hits: 1 << 29, ..Default::default() };
+    let with_top = |at: usize, v: u64| {
+        let mut values = vec![0; (patches * frames * 3) as usize];
+        values[at] = v;
+        values
+    };
+    let poison = whole_result(me, batch.id, patches, with_top(5, u64::MAX), many_hits);
+    client.submit(tokio_stream::iter(vec![poison])).await.expect("plausible values are merged");
+    let lease = LeaseRequest { worker_id: me, max_batches: 1, working_on: vec![] };
+    let next = client.lease(lease.clone()).await.unwrap().into_inner().batches[0].clone();
+    let stats = Stats { paths: next.end - next.start, ..many_hits };
+    let overflow = whole_result(me, next.id, patches, with_top(5, 1), stats);
+    let err = client.submit(tokio_stream::iter(vec![overflow])).await.expect_err("an overflow is refused");
+    assert!(err.code() == tonic::Code::InvalidArgument && err.message().contains("overflows"), "{err:?}");
+    let again = client.lease(lease).await.unwrap().into_inner().batches;
+    assert_eq!(again.first().map(|b| b.id), Some(next.id), "the overflowing batch is pending again");
 }
 
 /// Makes a CA, a server certificate for 127.0.0.1 and a client certificate (openssl CLI).
@@ -748,6 +815,9 @@ resume_with_a_change_is_refused! {
         "written with light = 8 poses, sha256 ";
     resume_with_other_light_positions_is_refused: in_job("to = [0.7, 0.95, 0.5]", "to = [0.7, 0.95, 0.51]"), &[],
         "restore the job's [light] table as it was";
+    // Frames' pictures are drawn as they are final: another camera would mix two in one animation.
+    resume_with_another_camera_is_refused: in_job("fov_y_deg = 75.0", "fov_y_deg = 60.0"), &[],
+        "restore the job's [camera] table as it was (frames already written were drawn with it)";
 }
 
 #[test]
@@ -763,52 +833,24 @@ fn resume_with_another_scene_is_refused() {
     expect_resume_refused("resume-mtl", mtl, &[], "restore room.mtl as it was");
 }
 
-/// The camera does not change the sum: a checkpoint resumed with another camera is the same
-/// run, and gives the very bits and pictures of a fresh render with that camera.
-#[test]
-fn resume_with_another_camera_gives_a_fresh_run_s_bits() {
-    let dir = scratch("resume-camera");
-    let job = job_copy(&dir, in_job("fov_y_deg = 75.0", "fov_y_deg = 60.0"));
-    std::fs::create_dir_all(dir.join("out")).unwrap();
-    std::fs::write(dir.join("out/checkpoint.bin"), seed_7_checkpoint()).unwrap();
-    let extra = ["--resume", "--seed", "7", "--batch-size", "200"];
-    let coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", PATHS, &extra);
-    let w = coordinator.worker(&[]);
-    std::thread::sleep(Duration::from_millis(100));
-    assert!(coordinator.printed("relight: resuming: "), "the checkpoint was not resumed");
-    let _ = coordinator.finish();
-    assert_eq!(stderr_of(w).0, 0);
-    let fresh = dir.join("fresh");
-    let status = Command::new(binary("relight"))
-        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", PATHS, "--seed", "7", "--out"])
-        .arg(&fresh)
-        .status()
-        .unwrap();
-    assert!(status.success());
-    for file in ["radiosity.npy", "frames/frame.0004.exr", "frames/frame.0004.png"] {
-        let (a, b) = (std::fs::read(dir.join("out").join(file)).unwrap(), std::fs::read(fresh.join(file)).unwrap());
-        assert!(a == b, "{file} differs from a fresh render with the new camera");
-    }
-}
-
 /// A checkpoint a tool edited and re-checksummed is refused when what it holds is impossible:
 /// a batch id listed twice, every batch marked done, a path count other than its batches'.
 #[test]
 fn edited_checkpoints_are_refused() {
-    use relight_cluster::checkpoint::{decode, encode_to};
+    use relight_cluster::checkpoint::{decode, encode_held_to};
     let original = decode(&seed_7_checkpoint()).expect("a valid checkpoint");
     assert!(original.done.len() >= 2, "the checkpoint should hold a few batches");
     let reencoded = |done: &[(u64, [u8; 32])], paths: u64| {
-        let mut sum = original.sum.clone();
-        sum.stats.paths = paths;
+        let mut held = original.held.clone();
+        held.stats.paths = paths;
         let mut bytes = Vec::new();
-        encode_to(&mut bytes, &original.key, done, &sum).unwrap();
+        encode_held_to(&mut bytes, &original.key, done, &held).unwrap();
         bytes
     };
     let mut duplicated = original.done.clone();
     duplicated.insert(1, original.done[0]);
     let all: Vec<_> = (0..original.key.plan.batches).map(|b| (b, [0u8; 32])).collect();
-    let paths = original.sum.stats.paths;
+    let paths = original.held.stats.paths;
     let cases = [
         ("duplicate", reencoded(&duplicated, paths), format!("batch {} is listed as done twice", original.done[0].0)),
         ("all-done", reencoded(&all, paths), format!("the sum counts {paths} paths, its 480 done batches hold 96000")),
@@ -882,7 +924,7 @@ fn local_workers_die_with_their_coordinator() {
 #[test]
 fn the_hint_after_a_local_worker_dies_is_a_command_that_works() {
     let dir = scratch("hint");
-    let paths = "600000";
+    let paths = "2000000";
     let (mut render, workers) = render_with_two_local_workers(&dir, paths);
     std::thread::sleep(Duration::from_millis(1500));
     assert!(render.try_wait().unwrap().is_none(), "the render finished before a worker could be killed");

@@ -12,17 +12,24 @@
    generator (where perf works), its symbols grouped into stages, in ms per result.
 4. The network test (tests/netns.rs, as root): wall time over delayed, lossy, partitioned links
    against loopback, leases lost, bytes resent.
+5. The long animations of docs/bench/long.py: memory that does not grow with the animation (peak
+   RSS of the coordinator, the in-process render and the workers), and the plan of the issue's
+   2,000-frame job.
 
     cargo build --release -p relight -p relight-worker -p relight-tests --bins
     python3 docs/bench/cluster.py [--paths 80000] [--seconds 15]
 """
-import argparse, json, pathlib, re, shutil, subprocess, tempfile, time, platform, os
+import argparse, json, pathlib, re, shutil, subprocess, sys, tempfile, time, platform, os
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import long  # noqa: E402
 
 root = pathlib.Path(__file__).resolve().parents[2]
 relight = root / "target" / "release" / "relight"
 loadgen = root / "target" / "release" / "loadgen"
 paper = root / "scenes/paper/job.toml"
-# Today's default batch on the paper room as shipped (N = 50,000): max(total / 64, values / 16).
+# The default batch on the paper room as shipped (N = 50,000) before plans followed the work
+# (#24 part 2): max(total / 64, values / 16).
 DEFAULT_BATCH = 11115 * 30 * 3 // 16
 
 # A result's coordinator time, by stage: perf symbols (regular expressions) per stage, first match.
@@ -80,8 +87,10 @@ def children(pid):
     return found
 
 def run_loadgen(batch, seconds, workers=64, record=4, profile=None):
-    """One loadgen run (JSON); with `profile`, perf records the coordinator meanwhile."""
-    cmd = [str(loadgen), str(paper), "--paths", "20000000", "--batch-size", str(batch), "--workers", str(workers),
+    """One loadgen run (JSON); with `profile`, perf records the coordinator meanwhile. A batch of
+    None is the coordinator's default plan (the pilot's)."""
+    size = ["--batch-size", str(batch)] if batch else []
+    cmd = [str(loadgen), str(paper), "--paths", "20000000"] + size + ["--workers", str(workers),
            "--record", str(record), "--seconds", str(seconds)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     perf = None
@@ -90,7 +99,7 @@ def run_loadgen(batch, seconds, workers=64, record=4, profile=None):
         while not children(proc.pid) and time.time() < deadline:
             time.sleep(0.2)
         # Recording and warm-up take some seconds; sample the middle of the measurement.
-        time.sleep(2 + record * batch / 100000.0)
+        time.sleep(2 + record * (batch or 3_000_000) / 100000.0)
         serve = children(proc.pid)
         if serve:
             perf = subprocess.run(["perf", "record", "-e", "cpu-clock", "-F", "499", "-p", str(serve[0]), "-o", profile,
@@ -131,7 +140,8 @@ def local_worker_rows(args, tmp, reference):
         c = s["cluster"]
         coord, workers = c["coordinator_cpu_seconds"], c["local_workers_cpu_seconds"]
         rows.append((k, s["total_paths"] / c["trace_seconds"], coord / (coord + workers), c["merge_seconds_per_batch"] * 1e3,
-                     c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference))
+                     c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference, s["plan"],
+                     coord, workers, s["total_paths"]))
     return rows
 
 def capacity_lines(loads):
@@ -139,9 +149,12 @@ def capacity_lines(loads):
         "| batch (path ids) | results / coordinator CPU-s | ms per result | path ids / coordinator CPU-s | one worker thread, paths/s | worker threads per coordinator core | coordinator share of all CPU | bytes / result |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for batch, load in loads:
+    for label, load in loads:
         threads = load['worker_threads_per_coordinator_core']
-        lines.append(f"| {batch:,} | {load['results_per_coordinator_cpu_second']:.1f} | {1000 / load['results_per_coordinator_cpu_second']:.2f} | "
+        if not load['results_per_coordinator_cpu_second']:
+            lines.append(f"| {load['batch_size']:,} ({label}) | no result merged in the window: {json.dumps(load)} | | | | | | |")
+            continue
+        lines.append(f"| {load['batch_size']:,} ({label}) | {load['results_per_coordinator_cpu_second']:.1f} | {1000 / load['results_per_coordinator_cpu_second']:.2f} | "
                      f"{load['path_ids_per_coordinator_cpu_second']:,.0f} | {load['worker_thread_paths_per_second']:,.0f} | "
                      f"**{threads:,.0f}** | {100 / (1 + threads):.2f} % | {load['bytes_per_result'] / 1e6:.2f} MB |")
     return lines
@@ -173,6 +186,43 @@ def netns_lines(net):
         f"{net['received_bytes']:,} | {net['resent_bytes']:,} | {net['duplicates']} | {p.get('connections', '?')} / {p.get('stalls', '?')} / {p.get('resets', '?')} |",
     ]
 
+def goal_lines(rows, loads, measured):
+    """The issue's goals against this run's numbers; a miss says by how much, and what the run shows of why."""
+    mark = lambda ok: "met" if ok else "**missed**"
+    threads = loads[1][1]["worker_threads_per_coordinator_core"]
+    old_ms = 1000 / max(loads[0][1]["results_per_coordinator_cpu_second"], 1e-9)
+    new_ms = 1000 / max(loads[1][1]["results_per_coordinator_cpu_second"], 1e-9)
+    lines = ["## Goals of #24 (this run)", "",
+             "| goal | measured | |", "|---|---|---|"]
+    for key, what in [("ten_coordinator", "10,000 frames: coordinator peak RSS <= 256 MiB"),
+                      ("ten_inproc", "10,000 frames: in-process peak RSS <= 256 MiB"),
+                      ("ten_workers", "10,000 frames: worker peak RSS <= 256 MiB")]:
+        lines.append(f"| {what} | {measured[key]:.0f} MiB | {mark(measured[key] <= 256)} |")
+    big = measured["big_coordinator"]
+    lines.append(f"| 1,000 frames x 1.07M patches: coordinator peak <= 2 GiB | {big:.0f} MiB ({measured['big_wall']:.0f} s) | {mark(big <= 2048)} |")
+    lines.append(f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
+                 f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _ in rows:
+        # The results' part of the coordinator's CPU, at the loadgen's ms per result of the nearest batch.
+        per_result = old_ms / 1000 * merged
+        lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.1f} % (its results' part, at "
+                     f"{old_ms:.1f} ms each: {100 * per_result / (coord + workers):.1f} %) | {mark(share <= 0.01)} |")
+    lines += ["",
+              f"Why the misses, as this run shows them. Coordinator share: the local-worker job is short ({rows[0][10]:.1f} s "
+              f"of worker CPU with one worker); of the coordinator's {rows[0][9]:.2f} CPU-s there, its {rows[0][5]} results at "
+              f"{old_ms:.1f} ms each are {old_ms / 1000 * rows[0][5]:.2f} s (the part in brackets), the other "
+              f"{rows[0][9] - old_ms / 1000 * rows[0][5]:.2f} s its start (the scene, the BVH, the pilot, the cost probe) "
+              "and its serving loop, which a longer job spreads over more work. Its results' part is over 1 % because "
+              "the plan's overhead bound sizes the batch from the pilot's seconds per path and the probe's seconds per "
+              f"value: {rows[0][8]['pilot_path_seconds'] * 1e6:.1f} µs and {rows[0][8]['value_seconds'] * 1e9:.1f} ns "
+              f"here, while the worker spent {rows[0][10] / rows[0][11] * 1e6:.1f} µs of CPU per path and the load "
+              f"generator measures {old_ms / 1.00035:.1f} ns per value (the kernel's network and scheduling included). "
+              "Worker threads per core: at the default plan's batch a result cost the coordinator "
+              f"{new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's "
+              "rate in the same run varied between the load generator's runs (column above); the machine was shared "
+              "(load average above)."]
+    return lines
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--paths", default="20000")
@@ -180,11 +230,13 @@ def main():
     ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 40)
     args = ap.parse_args()
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
+    load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
     base, reference = run(tmp / "inproc", ["--paths", args.paths])
     single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
     rows = local_worker_rows(args, tmp, reference)
-    loads = [(DEFAULT_BATCH, run_loadgen(DEFAULT_BATCH, args.seconds)),
-             (args.large_batch, run_loadgen(args.large_batch, args.seconds, record=2))]
+    loads = [("the default before #24 part 2", run_loadgen(DEFAULT_BATCH, args.seconds)),
+             ("**the default plan now**", run_loadgen(None, args.seconds, record=2)),
+             ("40x the old default", run_loadgen(args.large_batch, args.seconds, record=2))]
     after = breakdown(args.seconds, tmp)
     net = netns_run()
     one = rows[0][1]
@@ -194,6 +246,7 @@ def main():
         f"Generated by `python3 docs/bench/cluster.py --paths {args.paths} --seconds {args.seconds:g}` on {os.cpu_count()} cores ({platform.machine()}).",
         f"Scene: `scenes/paper` ({base['patches']} patches, {base['frames']} frames, reuse, N = {args.paths}, "
         f"{base['total_paths']} path ids, default batch size). One run per row, all in one session: compare ratios, not seconds.",
+        f"Load average when it started: {load_at_start}.",
         f"In-process render: {base['total_paths'] / base['wall_seconds']['trace']:.0f} paths/s on all cores, "
         f"{single['total_paths'] / single['wall_seconds']['trace']:.0f} paths/s on one thread.",
         "",
@@ -202,14 +255,18 @@ def main():
         "| local workers (1 thread each) | paths/s | vs 1 worker | coordinator CPU share | merge ms / batch | bytes / batch result | results merged | duplicates dropped | radiosity.npy == in-process |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for k, rate, share, merge, size, merged, dups, same in rows:
+    for k, rate, share, merge, size, merged, dups, same, *_ in rows:
         lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.1f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
     lines += [
         "",
         "Coordinator CPU share = coordinator process CPU / (coordinator + local workers' CPU) while serving",
         "(from /proc; the coordinator's output phase is not included). Merge time is the exact integer",
         "merge of one batch into the sum, measured in the coordinator. Bytes per batch are the encoded",
-        "`ResultChunk` messages of one result.",
+        "`ResultChunk` messages of one result. The batch size is the default plan's "
+        f"({base['plan']['batches']} batches in-process; with workers {rows[0][8]['batches']} batches of "
+        f"{rows[0][8]['batch_size']:,} path ids, bound: {rows[0][8]['bound']}; the coordinator's measured cost "
+        f"{rows[0][8]['value_seconds'] * 1e9:.1f} ns per value). The coordinator's CPU includes its start: reading the scene,",
+        "the BVH, the pilot (at most 0.25 s) and the cost probe; the Goals section below splits it.",
         "",
         "## Coordinator capacity (load generator)",
         "",
@@ -218,8 +275,9 @@ def main():
         f"{args.seconds:g} s. Worker threads per coordinator core = path ids per coordinator CPU-second / one worker",
         "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
         "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
-        f"{DEFAULT_BATCH:,} is today's default batch on the paper room as shipped (N = 50,000: one path per 16 values);",
-        f"{args.large_batch:,} is 40 times that, some seconds of one thread: what a default following a target batch time gives.",
+        f"{DEFAULT_BATCH:,} was the default batch on the paper room as shipped before #24 part 2 (N = 50,000: one path per",
+        "16 values); the default plan now is the pilot's (about 20 s of one worker thread, README's Plans); "
+        f"{args.large_batch:,} is 40 times the old default.",
         "The coordinator's share of all CPU at that batch is 1 / (1 + worker threads per coordinator core): what the",
         "local-worker table's share would read with batches that size.",
         "",
@@ -227,7 +285,7 @@ def main():
         "",
         "## Where a result's coordinator time goes",
         "",
-        "`perf record` (cpu-clock) of the coordinator under the load generator at the default batch, its samples",
+        "`perf record` (cpu-clock) of the coordinator under the load generator at the old default batch, its samples",
         "grouped by symbol into stages, times the coordinator CPU per result of the same run. *Before*: measured",
         "once the same way at commit 30790d2 (packed varints decoded by prost, an assembly copy into a fresh",
         "zeroed array, a multiply-xorshift digest, plausibility and overflow checks as passes of their own, the",
@@ -243,7 +301,13 @@ def main():
         "and workers on 127.0.0.1. radiosity.npy is byte-identical to the in-process render in both (the test fails",
         "otherwise).",
         "",
-    ] + netns_lines(net)
+    ] + netns_lines(net) + [""]
+    began = time.time()
+    measured = {}
+    lines += long.section(measured)
+    lines += [f"(The long animations took {(time.time() - began) / 60:.0f} minutes in all.)", ""]
+    lines += goal_lines(rows, loads, measured)
+    shutil.rmtree(tmp, ignore_errors=True)
     (root / "docs" / "cluster-benchmark.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -340,6 +340,7 @@ class Suite:
         worker.kill()
         serve.wait()
         worker.wait()
+        self.checkpoint_out = d / "out"  # the frames written before it (a resume needs them)
         return data
 
     def checkpoints(self):
@@ -347,7 +348,7 @@ class Suite:
         try:
             c = parse_checkpoint(original)
         except (struct.error, IndexError):
-            failed = Case("checkpoint", "making a checkpoint of format 03 to edit", "accept", None)
+            failed = Case("checkpoint", "making a checkpoint of format 05 to edit", "accept", None)
             failed.outcome = f"the coordinator wrote {len(original)} bytes of another format"
             self.failed_early = [failed]
             return
@@ -383,6 +384,8 @@ class Suite:
             ("another seed in the identity (re-checksummed)", dict(identity=c["identity"].replace(b"seed = 7",
                                                                                                  b"seed = 8"))),
             ("an identity that is not text (re-checksummed)", dict(identity=b"\xff\xfe" * 10)),
+            ("frames written that no batch made final (re-checksummed)",
+             dict(first_held=c["first_held"] + c["held"], held=0, values=b"")),
         ]
         for what, change in forged:
             resume_case(what, "refuse", write_checkpoint(dict(c, **change)))
@@ -390,12 +393,13 @@ class Suite:
         resume_case("an identity length of 2^40 (re-checksummed)", "refuse",
                     long_identity + hashlib.sha256(long_identity).digest())
         resume_case("format 02's magic", "refuse", b"RLCKPT02" + original[8:])
+        resume_case("format 04's magic (the whole sum, before frames streamed)", "refuse", b"RLCKPT04" + original[8:])
         resume_case("a checkpoint that is /dev/zero", "refuse", "/dev/zero")
         resume_case("not a checkpoint at all", "refuse", b"hello")
 
         def untouched():
             d = self.folder()
-            (d / "out").mkdir()
+            shutil.copytree(self.checkpoint_out, d / "out")
             (d / "out/checkpoint.bin").write_bytes(original)
             return self.resume_to_the_end(d, job)
         self.cases.append(Case("checkpoint", "the untouched checkpoint resumes to the in-process bits", "accept",
@@ -431,7 +435,7 @@ class Suite:
             dict(rpc="register", protocol=0), dict(rpc="register", protocol=4294967295),
             dict(rpc="register", protocol=1, engine="0.0.0"), dict(rpc="register", protocol=1, engine=""),
             dict(rpc="register", protocol=1, name_len=1_000_000), dict(rpc="register", protocol=1, name_len=5_000_000),
-            dict(rpc="register", protocol=1, threads=4294967295, capabilities=100_000),
+            dict(rpc="register", protocol=1, threads=4294967295),
             dict(rpc="get_job", worker=0), dict(rpc="get_job", worker=18446744073709551615), dict(rpc="get_job", worker=me),
             dict(rpc="lease", worker=123456789, max_batches=1), dict(rpc="lease", worker=me, max_batches=4294967295),
             dict(rpc="lease", worker=me, max_batches=0, working_on_count=400_000, working_on_value=1),
@@ -547,7 +551,8 @@ def wait_for_address(log):
         if found:
             return found[0]
         time.sleep(0.02)
-    raise SystemExit("the coordinator did not start")
+    log.seek(0)
+    raise SystemExit("the coordinator did not start: " + log.read()[-2000:])
 
 
 def rss_mib(pid):
@@ -561,14 +566,14 @@ def rss_mib(pid):
 
 
 def parse_checkpoint(data):
-    """Format RLCKPT03 (coordinator/src/cluster/checkpoint.rs)."""
+    """Format RLCKPT05 (coordinator/cluster/src/checkpoint.rs)."""
     at = 8
     (length,) = struct.unpack_from("<Q", data, at)
     at += 8
     identity = data[at:at + length]
     at += length
-    total, size, batches, patches, frames, count = struct.unpack_from("<6Q", data, at)
-    at += 48
+    total, size, batches, patches, frames, count, first_held, held, whole = struct.unpack_from("<9Q", data, at)
+    at += 72
     done = []
     for _ in range(count):
         (b,) = struct.unpack_from("<Q", data, at)
@@ -577,7 +582,8 @@ def parse_checkpoint(data):
     stats = list(struct.unpack_from("<6Q", data, at))
     at += 48
     return dict(identity=identity, total=total, size=size, batches=batches, patches=patches, frames=frames,
-                done=done, stats=stats, paths=stats[0], values=data[at:len(data) - 32], value=None)
+                done=done, first_held=first_held, held=held, whole=whole, stats=stats, paths=stats[0],
+                values=data[at:len(data) - 32], value=None)
 
 
 def write_checkpoint(c):
@@ -585,8 +591,9 @@ def write_checkpoint(c):
     if c.get("value") is not None:
         values[:8] = struct.pack("<Q", c["value"])
     stats = [c["paths"]] + c["stats"][1:]
-    body = b"RLCKPT03" + struct.pack("<Q", len(c["identity"])) + c["identity"]
-    body += struct.pack("<6Q", c["total"], c["size"], c["batches"], c["patches"], c["frames"], len(c["done"]))
+    body = b"RLCKPT05" + struct.pack("<Q", len(c["identity"])) + c["identity"]
+    body += struct.pack("<9Q", c["total"], c["size"], c["batches"], c["patches"], c["frames"], len(c["done"]),
+                        c["first_held"], c["held"], c["whole"])
     body += b"".join(struct.pack("<Q", b) + digest for b, digest in c["done"])
     body += struct.pack("<6Q", *stats) + bytes(values)
     return body + hashlib.sha256(body).digest()

@@ -55,6 +55,11 @@ impl Audits {
         self.open.len()
     }
 
+    /// The lowest batch under an open audit: its frames may not be final yet.
+    pub fn lowest(&self) -> Option<BatchId> {
+        self.open.keys().next().copied()
+    }
+
     pub fn is_open(&self, batch: BatchId) -> bool {
         self.open.contains_key(&batch)
     }

@@ -1,30 +1,35 @@
-//! Checkpoints: the summed accumulators and which batches are in, written atomically (write,
-//! fsync, rename) so `relight serve --resume` after a kill -9 continues and ends with identical
-//! output. Nothing already summed is lost. What makes one resumable (the same run, a possible
-//! state) is `resume.rs`.
+//! Checkpoints: the accumulators of the frames not yet written, how many frames are final (and
+//! written to `radiosity.npy`), and which batches are in, written atomically (write, fsync,
+//! rename) so `relight serve --resume` after a kill -9 continues after the frames already
+//! written and ends with identical output. Nothing already summed is lost. What makes one
+//! resumable (the same run, a possible state) is `resume.rs`. The batch size is in the plan, so
+//! a resumed run without `--batch-size` takes the checkpoint's (the pilot's timing is not
+//! repeated).
 //!
-//! Format (little-endian): magic `RLCKPT04`, the run's identity (its length, then its text:
+//! Format (little-endian): magic `RLCKPT05`, the run's identity (its length, then its text:
 //! `relight_engine::identity`, every input that changes the sum's bits, engine version
-//! included), then total paths, batch size, batches, patches, frames, done count, then per done
-//! batch its id and digest (32: BLAKE3 of the result's encoding, see `receive.rs`), the six
-//! counters, the values, and last a SHA-256 of everything before it. Formats `01` and `02`, whose
-//! keys did not cover the command line's overrides, and `03`, whose batch digests were another
-//! hash, are refused with their own messages.
+//! included), then total paths, batch size, batches, patches (rows), frames, done count, frames
+//! final (written), frames held, layout (0: frame after frame, 1: the whole sum patch-major),
+//! then per done batch its id and digest (32: BLAKE3 of the result's encoding, see
+//! `relight_proto::convert::Assembly`), the six counters, the held values, and last a SHA-256 of
+//! everything before it. Earlier formats are refused, each with its own message ([`OLDER`]).
 
 use super::scheduler::{BatchId, Digest};
 use relight_engine::identity::{Identity, MAX_IDENTITY_BYTES};
-use relight_engine::{Partial, TraceStats};
+use relight_engine::rolling::{Held, RollingSum};
+use relight_engine::TraceStats;
 use sha2::{Digest as _, Sha256};
 use std::io::Write;
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"RLCKPT04";
-/// The magics of earlier formats: `01` had no engine hash, `02` keyed the job files but not the
-/// flags that override them (a seed-7 checkpoint was resumed by `--seed 8`).
-const OLDER: [(&[u8; 8], &str); 2] = [(b"RLCKPT01", "01"), (b"RLCKPT02", "02")];
-/// The magic of the format whose batch digests were a multiply-xorshift of the values, not the
-/// BLAKE3 of their encoding: its digests cannot be compared with new results'.
-const MAGIC_03: &[u8; 8] = b"RLCKPT03";
+const MAGIC: &[u8; 8] = b"RLCKPT05";
+/// The magics of earlier formats and why none can be resumed.
+const OLDER: [(&[u8; 8], &str); 4] = [
+    (b"RLCKPT01", "format 01, whose key did not cover the command line's overrides (--seed, --method)"),
+    (b"RLCKPT02", "format 02, whose key did not cover the command line's overrides (--seed, --method)"),
+    (b"RLCKPT03", "format 03, whose batch digests differ"),
+    (b"RLCKPT04", "format 04, which holds the whole sum: frames were not yet written as they were final"),
+];
 
 /// The plan a checkpoint's batch ids refer to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -46,40 +51,79 @@ pub struct Key {
 pub struct Checkpoint {
     pub key: Key,
     pub done: Vec<(BatchId, Digest)>,
-    pub sum: Partial,
+    /// The rolling sum's held frames, where they start (frames final and written), its counters.
+    pub held: Held,
 }
 
-/// The largest checkpoint worth reading for a run with `plan`: a header (an identity of at most
-/// [`MAX_IDENTITY_BYTES`]), as many done batches as any plan may have (one of another
-/// `--batch-size` is read, to be refused by name), and the sum.
-pub fn max_bytes(plan: &Plan) -> u64 {
-    let header = 8 + 8 + MAX_IDENTITY_BYTES as u64 + 6 * 8 + 6 * 8 + 32;
-    let values = plan.patches.saturating_mul(plan.frames).saturating_mul(3 * 8);
+/// Words of the header after the identity: the plan, the done count and the held frames.
+const HEADER_WORDS: u64 = 9;
+
+/// The largest checkpoint worth reading for a run of `patches` rows and `frames` frames: a header
+/// (an identity of at most [`MAX_IDENTITY_BYTES`]), as many done batches as any plan may have
+/// (one of another `--batch-size` is read, to be refused by name), and a sum of every frame.
+pub fn max_bytes(patches: u64, frames: u64) -> u64 {
+    let header = 8 + 8 + MAX_IDENTITY_BYTES as u64 + HEADER_WORDS * 8 + 6 * 8 + 32;
+    let values = patches.saturating_mul(frames).saturating_mul(3 * 8);
     header.saturating_add(relight_engine::budget::MAX_BATCHES * 40).saturating_add(values)
 }
 
 /// Streams the checkpoint to `writer` (no copy of the sum in memory), hashing as it goes.
-pub fn encode_to(writer: &mut impl Write, key: &Key, done: &[(BatchId, Digest)], sum: &Partial) -> std::io::Result<()> {
+pub fn encode_to(
+    writer: &mut impl Write,
+    key: &Key,
+    done: &[(BatchId, Digest)],
+    sum: &RollingSum,
+) -> std::io::Result<()> {
+    let held = [sum.first_held() as u64, sum.held_frames() as u64, sum.is_whole() as u64];
+    encode_parts(writer, key, done, held, &sum.stats(), &mut |write| sum.for_each_held_chunk(write))
+}
+
+/// [`encode_to`] of a sum's held part as a checkpoint read it ([`Checkpoint::held`]): what a
+/// tool rewriting a checkpoint writes.
+pub fn encode_held_to(
+    writer: &mut impl Write,
+    key: &Key,
+    done: &[(BatchId, Digest)],
+    held: &Held,
+) -> std::io::Result<()> {
+    let shape = [held.first_held as u64, held.frames as u64, held.whole as u64];
+    encode_parts(writer, key, done, shape, &held.stats, &mut |write| write(&held.values))
+}
+
+/// Calls its argument with the held values, in storage order, a chunk at a time.
+type HeldChunks<'a> = dyn FnMut(&mut dyn FnMut(&[u64]) -> std::io::Result<()>) -> std::io::Result<()> + 'a;
+
+fn encode_parts(
+    writer: &mut impl Write,
+    key: &Key,
+    done: &[(BatchId, Digest)],
+    held: [u64; 3],
+    stats: &TraceStats,
+    values: &mut HeldChunks,
+) -> std::io::Result<()> {
     let mut out = Hashing { inner: writer, hash: Sha256::new() };
     let identity = key.identity.to_text();
     let plan = &key.plan;
     out.write_all(MAGIC)?;
     out.write_all(&(identity.len() as u64).to_le_bytes())?;
     out.write_all(identity.as_bytes())?;
-    for word in [plan.total_paths, plan.batch_size, plan.batches, plan.patches, plan.frames, done.len() as u64] {
+    let layout = [plan.total_paths, plan.batch_size, plan.batches, plan.patches, plan.frames, done.len() as u64];
+    for word in layout.into_iter().chain(held) {
         out.write_all(&word.to_le_bytes())?;
     }
     for (id, digest) in done {
         out.write_all(&id.to_le_bytes())?;
         out.write_all(digest)?;
     }
-    for word in sum.stats.to_words() {
+    for word in stats.to_words() {
         out.write_all(&word.to_le_bytes())?;
     }
-    for chunk in sum.values.chunks(1 << 13) {
-        let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
-        out.write_all(&bytes)?;
-    }
+    values(&mut |chunk: &[u64]| {
+        chunk.chunks(1 << 13).try_for_each(|part| {
+            let bytes: Vec<u8> = part.iter().flat_map(|v| v.to_le_bytes()).collect();
+            out.write_all(&bytes)
+        })
+    })?;
     let hash: [u8; 32] = out.hash.finalize().into();
     out.inner.write_all(&hash)
 }
@@ -109,7 +153,7 @@ struct Reader<'a> {
 
 impl Reader<'_> {
     fn take(&mut self, n: usize) -> Result<&[u8], String> {
-        let slice = self.bytes.get(self.at..self.at + n).ok_or("truncated")?;
+        let slice = self.bytes.get(self.at..self.at.saturating_add(n)).ok_or("truncated")?;
         self.at += n;
         Ok(slice)
     }
@@ -124,16 +168,10 @@ impl Reader<'_> {
 /// Reads a checkpoint's bytes, checking their integrity (magic, checksum, lengths); whether it
 /// may be resumed is `resume.rs`'s to say.
 pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
-    if let Some((_, format)) = OLDER.iter().find(|(magic, _)| bytes.starts_with(*magic)) {
-        return Err(format!(
-            "written by an older relight (checkpoint format {format}), whose key does not cover the command line's \
-             overrides (--seed, --method): it cannot be resumed safely"
-        ));
+    if let Some((_, why)) = OLDER.iter().find(|(magic, _)| bytes.starts_with(*magic)) {
+        return Err(format!("written by an older relight (checkpoint {why}): it cannot be resumed"));
     }
-    if bytes.starts_with(MAGIC_03) {
-        return Err("written by an older relight (checkpoint format 03), whose batch digests differ".into());
-    }
-    if bytes.len() < 8 + 8 + 48 + 48 + 32 || &bytes[..8] != MAGIC {
+    if bytes.len() < 8 + 8 + HEADER_WORDS as usize * 8 + 48 + 32 || &bytes[..8] != MAGIC {
         return Err("not a relight checkpoint".into());
     }
     let (body, hash) = bytes.split_at(bytes.len() - 32);
@@ -149,31 +187,27 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
     let identity = Identity::parse(text)?;
     let [total_paths, batch_size, batches, patches, frames, done_count] =
         [r.word()?, r.word()?, r.word()?, r.word()?, r.word()?, r.word()?];
+    let [first_held, held_frames, whole] = [r.word()?, r.word()?, r.word()?];
     let plan = Plan { total_paths, batch_size, batches, patches, frames };
+    if first_held.checked_add(held_frames).is_none_or(|end| end > frames) || whole > 1 {
+        return Err(format!("it holds frames {first_held} + {held_frames} (layout {whole}) of a job of {frames}"));
+    }
     if done_count > batches {
         return Err(format!("{done_count} batches done of {batches}"));
     }
     let done = (0..done_count).map(|_| Ok((r.word()?, r.digest()?))).collect::<Result<Vec<_>, String>>()?;
     let stats = TraceStats::from_words([r.word()?, r.word()?, r.word()?, r.word()?, r.word()?, r.word()?]);
-    let count =
-        (patches as usize).checked_mul(frames as usize).and_then(|n| n.checked_mul(3)).ok_or("shape overflows")?;
-    if (body.len() - r.at) as u128 != count as u128 * 8 {
+    let count = (patches as u128) * held_frames as u128 * 3;
+    if (body.len() - r.at) as u128 != count * 8 {
         return Err("accumulator size does not match its shape".into());
     }
     let values = body[r.at..].chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
-    let sum = Partial {
-        patches: patches as usize,
-        frames: frames as usize,
-        frame_offset: 0,
-        values,
-        stats,
-        overflowed: false,
-    };
-    Ok(Checkpoint { key: Key { identity, plan }, done, sum })
+    let held = Held { first_held: first_held as usize, frames: held_frames as usize, whole: whole == 1, stats, values };
+    Ok(Checkpoint { key: Key { identity, plan }, done, held })
 }
 
 /// Writes atomically (temporary file, fsync, rename, fsync of the folder).
-pub fn write(path: &Path, key: &Key, done: &[(BatchId, Digest)], sum: &Partial) -> Result<(), String> {
+pub fn write(path: &Path, key: &Key, done: &[(BatchId, Digest)], sum: &RollingSum) -> Result<(), String> {
     relight_output::write_atomic_with(path, |file| encode_to(file, key, done, sum))?;
     if let Some(dir) = path.parent() {
         if let Ok(d) = std::fs::File::open(dir) {
@@ -183,10 +217,11 @@ pub fn write(path: &Path, key: &Key, done: &[(BatchId, Digest)], sum: &Partial) 
     Ok(())
 }
 
-/// Reads the checkpoint at `path` for a run of `plan`: a regular file, at most as large as a
-/// checkpoint of that plan can be ([`max_bytes`]), whose bytes are intact.
-pub fn read(path: &Path, plan: &Plan) -> Result<Checkpoint, String> {
-    let bytes = relight_engine::files::read_capped(path, max_bytes(plan), "checkpoint of this job")
+/// Reads the checkpoint at `path` for a run of `patches` rows and `frames` frames: a regular
+/// file, at most as large as a checkpoint of such a run can be ([`max_bytes`]), whose bytes are
+/// intact (its plan is checked against the run's once that is chosen: `resume.rs`).
+pub fn read(path: &Path, patches: u64, frames: u64) -> Result<Checkpoint, String> {
+    let bytes = relight_engine::files::read_capped(path, max_bytes(patches, frames), "checkpoint of this job")
         .map_err(|e| format!("{e}: delete it to start over"))?;
     decode(&bytes).map_err(|e| format!("{}: {e}: delete it to start over", path.display()))
 }
@@ -195,30 +230,36 @@ pub fn read(path: &Path, plan: &Plan) -> Result<Checkpoint, String> {
 pub(crate) mod tests {
     use super::*;
 
-    pub(crate) fn sample() -> (Key, Vec<(BatchId, Digest)>, Partial) {
+    /// Ten batches of one frame each over 10 frames, the first three and the fifth merged (so
+    /// frames 0..3 are final and taken, frames 3..5 held).
+    pub(crate) fn sample() -> (Key, Vec<(BatchId, Digest)>, RollingSum) {
         let identity = Identity::parse("engine = 0.4.0\nseed = 7\nmethod = reuse\n").unwrap();
-        let plan = Plan { total_paths: 1000, batch_size: 100, batches: 10, patches: 2, frames: 3 };
-        let mut sum = Partial::zeroed(2, 3);
-        sum.values.iter_mut().enumerate().for_each(|(i, v)| *v = i as u64 * 977);
-        sum.stats.paths = 300;
-        sum.stats.hits = 300;
-        sum.stats.rays_nearest = 600;
-        (Key { identity, plan }, vec![(0, [1; 32]), (4, [2; 32]), (9, [3; 32])], sum)
+        let plan = Plan { total_paths: 1000, batch_size: 100, batches: 10, patches: 2, frames: 10 };
+        let mut sum = RollingSum::new(2, 10, (0..10).map(|f| (f, 1)).collect());
+        for b in [0, 1, 2, 4] {
+            let mut partial = relight_engine::Partial::zeroed_span(2, b, 1);
+            partial.values.iter_mut().enumerate().for_each(|(i, v)| *v = (i + b) as u64 * 977);
+            (partial.stats.paths, partial.stats.hits, partial.stats.rays_nearest) = (100, 100, 200);
+            sum.merge(b, partial);
+        }
+        assert_eq!(sum.take_final_frames().range(), 0..3);
+        (Key { identity, plan }, vec![(0, [1; 32]), (1, [2; 32]), (2, [3; 32]), (4, [4; 32])], sum)
     }
 
-    pub(crate) fn encoded(key: &Key, done: &[(BatchId, Digest)], sum: &Partial) -> Vec<u8> {
+    pub(crate) fn encoded(key: &Key, done: &[(BatchId, Digest)], sum: &RollingSum) -> Vec<u8> {
         let mut bytes = Vec::new();
         encode_to(&mut bytes, key, done, sum).expect("writing to memory");
         bytes
     }
 
     #[test]
-    fn round_trip_keeps_key_batches_and_sum() {
+    fn round_trip_keeps_key_batches_frames_and_sum() {
         let (key, done, sum) = sample();
         let back = decode(&encoded(&key, &done, &sum)).expect("a valid checkpoint");
         assert_eq!(back.key, key);
         assert_eq!(back.done, done);
-        assert_eq!(back.sum, sum);
+        assert_eq!(back.held, sum.held());
+        assert_eq!((back.held.first_held, back.held.frames, back.held.stats.paths), (3, 2, 400));
     }
 
     /// Every damaged byte is caught by the checksum, every truncation by the checksum or the
@@ -235,15 +276,13 @@ pub(crate) mod tests {
         for len in 0..bytes.len() {
             assert!(decode(&bytes[..len]).is_err(), "a checkpoint cut to {len} bytes was accepted");
         }
-        for (magic, format) in OLDER {
+        for (magic, why) in OLDER {
             let mut old = bytes.clone();
             old[..8].copy_from_slice(magic);
             let message = decode(&old).err().expect("older formats are refused");
-            assert!(message.contains(&format!("older relight (checkpoint format {format})")), "{message}");
+            let format = std::str::from_utf8(&magic[6..]).unwrap();
+            assert!(message.contains(&format!("older relight (checkpoint format {format}")), "{message}");
+            assert!(message.contains(why), "{message}");
         }
-        let mut old = bytes.clone();
-        old[..8].copy_from_slice(MAGIC_03);
-        let message = decode(&old).err().expect("format 03 is refused");
-        assert!(message.contains("format 03") && message.contains("digests"), "{message}");
     }
 }

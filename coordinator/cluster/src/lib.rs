@@ -2,7 +2,7 @@
 //!
 //! - [`scheduler`]: the pure lease/merge state machine (simulated in tests/scheduler_simulation.rs).
 //! - [`service`]: the gRPC service over the shared state: judges results and merges them.
-//! - [`receive`]: one result arriving: chunks checked and decoded into a `Partial` in one pass.
+//! - [`buffers`]: the value buffers results are decoded into, reused from result to result.
 //! - [`sum`]: the running sum and the batches in it, under one lock.
 //! - [`auth`]: the bearer-token interceptor (constant-time compare); [`connections`]: at most
 //!   so many at once, each closed when idle (no request for `--idle-seconds`).
@@ -15,6 +15,7 @@
 //!   processes, which die with their coordinator.
 pub mod audit;
 pub mod auth;
+pub mod buffers;
 pub mod checkpoint;
 pub mod connections;
 pub mod ledger;
@@ -22,7 +23,6 @@ pub mod live;
 pub mod local;
 pub mod metrics;
 pub mod progress;
-pub mod receive;
 pub mod resume;
 pub mod roster;
 pub mod scheduler;

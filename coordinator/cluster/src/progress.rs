@@ -39,7 +39,7 @@ impl Progress {
         let counts: Counts = scheduler.counts();
         let alive = scheduler.workers_alive(now, 3 * scheduler.config().lease_millis);
         let paths_done = state.done_paths(&scheduler);
-        let (done, failure) = (scheduler.is_done(), scheduler.failure().map(str::to_string));
+        let (done, failure) = (scheduler.is_done(), scheduler.failure().map(ToString::to_string));
         drop(scheduler);
         let paths_total = state.plan.last().map_or(0, |r| r.end);
         let elapsed_seconds = now as f64 / 1000.0;

@@ -9,6 +9,10 @@
 //! - `lease` renews the deadlines of the batches a worker says it is still tracing, expires
 //!   overdue leases, then hands out Pending batches in id order; when none are Pending it
 //!   re-leases straggling batches speculatively (at most `max_holders` workers per batch).
+//! - With a [`LookAhead`] (streaming frames), ids are in frame order and a Pending batch is
+//!   handed out only if its frames end within the look-ahead of the lowest frame still held
+//!   ([`Scheduler::frame_floor`]): so a straggler cannot let the held span, and the
+//!   coordinator's memory, grow; it is re-leased speculatively instead, as at the job's end.
 //! - Every expired lease costs the batch one attempt; past `max_attempts` the job fails with a
 //!   message naming the batch.
 //! - A result is accepted only from a worker the batch was leased to in this run. The first
@@ -29,6 +33,7 @@
 
 use super::audit::{Audits, IdentityIndex};
 use std::collections::{BTreeMap, BTreeSet};
+use std::fmt;
 
 pub type WorkerId = u64;
 pub type BatchId = u64;
@@ -38,6 +43,10 @@ pub type WorkerKey = [u8; 32];
 
 /// The identity of batches restored from a checkpoint (trusted: never caught).
 pub const RESUMED: IdentityIndex = 0;
+
+/// How long a lease lasts without a heartbeat, by default (`relight serve --lease-seconds`, and
+/// the local workers of `relight render --local-workers`).
+pub const DEFAULT_LEASE_SECONDS: u64 = 15;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Config {
@@ -67,7 +76,7 @@ pub struct Config {
 impl Default for Config {
     fn default() -> Self {
         Config {
-            lease_millis: 30_000,
+            lease_millis: DEFAULT_LEASE_SECONDS * 1000,
             max_attempts: 8,
             max_holders: 2,
             max_batches_per_worker: 4,
@@ -78,6 +87,34 @@ impl Default for Config {
             audit_wait_millis: 10_000,
             max_audits: u64::MAX,
         }
+    }
+}
+
+/// Leasing in frame order with a bounded look-ahead: the held span (from the lowest frame still
+/// held to the end of the last batch handed out) is at most
+/// `max span + workers alive x batches_per_worker x frames_per_batch` frames (enough for every
+/// worker to hold its batches), and never more than `cap_frames` (memory), nor less than one
+/// batch's span (or nothing could be leased).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LookAhead {
+    /// Per batch, the frames its result covers `(first, count)`; `first` and `first + count`
+    /// never decrease with the id.
+    pub spans: Vec<(usize, usize)>,
+    /// Frames the batches advance by, on average (paths per batch / paths per position).
+    pub frames_per_batch: f64,
+    /// Batches a worker holds at once (a worker's pipeline: two for tracing, one uploading).
+    pub batches_per_worker: usize,
+    /// Most frames held at once (from the memory available).
+    pub cap_frames: usize,
+}
+
+impl LookAhead {
+    fn max_span(&self) -> usize {
+        self.spans.iter().map(|s| s.1).max().unwrap_or(0)
+    }
+
+    fn end(&self, batch: usize) -> usize {
+        self.spans[batch].0 + self.spans[batch].1
     }
 }
 
@@ -118,17 +155,71 @@ pub enum Verdict {
     Confirmed,
     /// Different bits from the merged result: the coordinator must trace the batch (`settle`).
     Disputed,
-    /// Refused without effect (unknown worker or batch, not leased to it, blocklisted).
-    Refused(String),
+    /// Refused without effect.
+    Refused(Refusal),
 }
 
-/// An identity found wrong by `settle`: its workers are blocklisted, its batches pending again.
+/// Why the scheduler refused a registration, a lease or a result. The service maps each to
+/// a gRPC status (`service.rs`), and the worker acts on that status (register again, stop).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Refusal {
+    /// The worker id is not registered in this run (e.g. the coordinator restarted).
+    UnknownWorker(WorkerId),
+    /// The worker's identity was caught returning a wrong result (`Scheduler::settle`).
+    Blocklisted { worker: WorkerId, reason: String },
+    /// A registration presenting the key of an identity caught in this run.
+    KeyCaught { key: String, reason: String },
+    /// `Config::max_workers` are registered already.
+    TooManyWorkers(usize),
+    /// No such batch in the plan.
+    UnknownBatch(BatchId),
+    /// A result for a batch that was never leased to the sender in this run.
+    NotLeased { worker: WorkerId, batch: BatchId },
+}
+
+impl fmt::Display for Refusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Refusal::UnknownWorker(worker) => write!(f, "unknown worker {worker}: register first"),
+            Refusal::Blocklisted { worker, reason } => write!(f, "worker {worker} is blocklisted: {reason}"),
+            Refusal::KeyCaught { key, reason } => {
+                write!(f, "key {key} is blocklisted for this run: {reason}")
+            }
+            Refusal::TooManyWorkers(most) => write!(f, "the coordinator takes at most {most} workers"),
+            Refusal::UnknownBatch(batch) => write!(f, "unknown batch {batch}"),
+            Refusal::NotLeased { worker, batch } => write!(f, "batch {batch} was never leased to worker {worker}"),
+        }
+    }
+}
+
+impl std::error::Error for Refusal {}
+
+/// Why a job failed for good.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum JobFailure {
+    /// A batch's leases expired more than `Config::max_attempts` times.
+    BatchLost { batch: BatchId, times: u32 },
+}
+
+impl fmt::Display for JobFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            JobFailure::BatchLost { batch, times } => write!(
+                f,
+                "batch {batch} was lost {times} times (leases expired on every worker that took it): giving up"
+            ),
+        }
+    }
+}
+
+/// An identity found wrong by `settle`: its workers are blocklisted; the caller takes its results
+/// out of the sum and sends the batches taken out back to pending (`Scheduler::reopen`).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Caught {
     pub identity: IdentityIndex,
     pub key: WorkerKey,
     pub workers: Vec<WorkerId>,
-    /// The batches it had merged, now pending: the caller takes them out of the sum.
+    /// The batches it had merged (done): those the sum still holds go back to pending.
     pub batches: Vec<BatchId>,
     pub reason: String,
 }
@@ -140,6 +231,9 @@ pub struct Grant {
     /// Batches the worker holds that are already done (it may stop tracing them).
     pub cancelled: Vec<BatchId>,
     pub done: bool,
+    /// Pending batches exist but none was granted: they lie beyond the look-ahead (or the
+    /// worker holds its most). The worker should ask again soon, as frames are written.
+    pub withheld: bool,
 }
 
 /// Counts for progress displays and metrics.
@@ -181,13 +275,19 @@ pub struct Scheduler {
     workers: BTreeMap<WorkerId, Worker>,
     next_worker: WorkerId,
     done: usize,
+    /// The lowest batch id not done (`states.len()` once all are).
+    first_not_done: usize,
     expired: u64,
-    failure: Option<String>,
     /// Every identity that registered (index 0: the checkpoint's), and the index of each key.
     identities: Vec<Standing>,
     by_key: BTreeMap<WorkerKey, IdentityIndex>,
     audits: Audits,
     revoked: u64,
+    failure: Option<JobFailure>,
+    look_ahead: Option<LookAhead>,
+    /// Frames before this one have left the sum (written); the look-ahead counts from the lower
+    /// of it and the lowest frame not final.
+    written: usize,
 }
 
 impl Scheduler {
@@ -200,13 +300,24 @@ impl Scheduler {
             workers: BTreeMap::new(),
             next_worker: 1,
             done: 0,
+            first_not_done: 0,
             expired: 0,
             failure: None,
             identities: vec![Standing::default()],
             by_key: BTreeMap::new(),
             audits: Audits::default(),
             revoked: 0,
+            look_ahead: None,
+            written: 0,
         }
+    }
+
+    /// A scheduler of the batches `look_ahead.spans`, leasing in frame order within the look-ahead.
+    pub fn with_look_ahead(config: Config, look_ahead: LookAhead) -> Scheduler {
+        let spans = &look_ahead.spans;
+        assert!(spans.windows(2).all(|w| w[0].0 <= w[1].0 && w[0].0 + w[0].1 <= w[1].0 + w[1].1), "batch spans ascend");
+        let batches = spans.len();
+        Scheduler { look_ahead: Some(look_ahead), ..Scheduler::new(batches, config) }
     }
 
     /// Marks batches as already summed (a resumed checkpoint), with their digests.
@@ -217,6 +328,44 @@ impl Scheduler {
                 self.done += 1;
             }
         }
+        self.advance();
+    }
+
+    fn advance(&mut self) {
+        while matches!(self.states.get(self.first_not_done), Some(State::Done(..))) {
+            self.first_not_done += 1;
+        }
+    }
+
+    /// Frames final (every batch reaching them done, and none of those under an open audit: a
+    /// result that may still be taken back keeps its frames in the sum): those before the lowest
+    /// span of a not-done or audited batch. `None` without a look-ahead.
+    pub fn frames_final(&self) -> Option<usize> {
+        let look = self.look_ahead.as_ref()?;
+        let not_done = look.spans.get(self.first_not_done).map(|s| s.0);
+        let audited = self.audits.lowest().map(|batch| look.spans[batch as usize].0);
+        let end = || look.spans.iter().map(|s| s.0 + s.1).max().unwrap_or(0);
+        Some(not_done.into_iter().chain(audited).min().unwrap_or_else(end))
+    }
+
+    /// Tells the scheduler that the frames before `frame` have left the sum (they were written).
+    pub fn set_frames_written(&mut self, frame: usize) {
+        self.written = frame;
+    }
+
+    /// The lowest frame the sum may still hold: the look-ahead counts from here.
+    pub fn frame_floor(&self) -> Option<usize> {
+        self.frames_final().map(|f| f.min(self.written))
+    }
+
+    /// How many frames past [`Scheduler::frame_floor`] a batch handed out may end (see
+    /// [`LookAhead`]), with `workers` alive.
+    pub fn look_ahead_frames(&self, workers: usize) -> Option<usize> {
+        let look = self.look_ahead.as_ref()?;
+        let span = look.max_span();
+        let wanted =
+            span + (workers as f64 * self.config.max_batches_per_worker as f64 * look.frames_per_batch).ceil() as usize;
+        Some(wanted.min(look.cap_frames).max(span))
     }
 
     pub fn config(&self) -> &Config {
@@ -233,8 +382,8 @@ impl Scheduler {
     }
 
     /// Why the job failed, if it did.
-    pub fn failure(&self) -> Option<&str> {
-        self.failure.as_deref()
+    pub fn failure(&self) -> Option<&JobFailure> {
+        self.failure.as_ref()
     }
 
     /// The done batches and their digests (for checkpoints).
@@ -250,7 +399,7 @@ impl Scheduler {
     }
 
     /// Registers a worker of an identity of its own (tests and tools; workers present a key).
-    pub fn register(&mut self, now: u64) -> Result<WorkerId, String> {
+    pub fn register(&mut self, now: u64) -> Result<WorkerId, Refusal> {
         let mut key = [0xff; 32];
         key[..8].copy_from_slice(&self.next_worker.to_le_bytes());
         self.register_keyed(now, key)
@@ -272,9 +421,9 @@ impl Scheduler {
     }
 
     /// Registers a worker presenting `key`; refused if that identity was caught in this run.
-    pub fn register_keyed(&mut self, now: u64, key: WorkerKey) -> Result<WorkerId, String> {
+    pub fn register_keyed(&mut self, now: u64, key: WorkerKey) -> Result<WorkerId, Refusal> {
         if let Some(why) = self.caught(&key) {
-            return Err(format!("blocklisted: {why}"));
+            return Err(Refusal::KeyCaught { key: super::verify::short(&key), reason: why.to_string() });
         }
         self.evict_idle(now);
         if self.workers.len() >= self.config.max_workers {
@@ -285,7 +434,7 @@ impl Scheduler {
                 Some(id) => {
                     self.workers.remove(&id);
                 }
-                None => return Err(format!("the coordinator takes at most {} workers", self.config.max_workers)),
+                None => return Err(Refusal::TooManyWorkers(self.config.max_workers)),
             }
         }
         let id = self.next_worker;
@@ -304,13 +453,16 @@ impl Scheduler {
         self.workers.get(&worker).is_some_and(|w| w.blocklisted)
     }
 
-    fn check_worker(&self, worker: WorkerId) -> Result<(), String> {
+    fn check_worker(&self, worker: WorkerId) -> Result<(), Refusal> {
         match self.workers.get(&worker) {
-            None => Err(format!("unknown worker {worker}: register first")),
-            Some(w) if w.blocklisted => Err(format!(
-                "worker {worker} is blocklisted: {}",
-                self.identities[w.identity as usize].caught.as_deref().unwrap_or("it returned wrong results")
-            )),
+            None => Err(Refusal::UnknownWorker(worker)),
+            Some(w) if w.blocklisted => Err(Refusal::Blocklisted {
+                worker,
+                reason: self.identities[w.identity as usize]
+                    .caught
+                    .clone()
+                    .unwrap_or_else(|| "it returned a wrong result".into()),
+            }),
             Some(_) => Ok(()),
         }
     }
@@ -353,10 +505,8 @@ impl Scheduler {
                     self.expired += lost as u64;
                     self.attempts[index] += lost;
                     if self.attempts[index] > self.config.max_attempts && self.failure.is_none() {
-                        self.failure = Some(format!(
-                            "batch {index} was lost {} times (leases expired on every worker that took it): giving up",
-                            self.attempts[index]
-                        ));
+                        self.failure =
+                            Some(JobFailure::BatchLost { batch: index as BatchId, times: self.attempts[index] });
                     }
                 }
                 if holders.is_empty() {
@@ -367,7 +517,7 @@ impl Scheduler {
     }
 
     /// Renews `worker`'s leases on `working_on`, then grants up to `max` more batches.
-    pub fn lease(&mut self, worker: WorkerId, max: usize, working_on: &[BatchId], now: u64) -> Result<Grant, String> {
+    pub fn lease(&mut self, worker: WorkerId, max: usize, working_on: &[BatchId], now: u64) -> Result<Grant, Refusal> {
         self.check_worker(worker)?;
         // Heard from now: before `expire`, which forgets workers long silent.
         self.workers.get_mut(&worker).expect("checked above").last_seen = now;
@@ -400,6 +550,9 @@ impl Scheduler {
         let audits = self.audits.offer(worker, identity, room, deadline);
         self.workers.get_mut(&worker).expect("checked above").leased_ever.extend(&audits);
         grant.batches = self.pick(worker, room - audits.len(), now);
+        grant.withheld = grant.batches.is_empty()
+            && audits.is_empty()
+            && self.states[self.first_not_done..].contains(&State::Pending);
         for &batch in &grant.batches {
             let state = &mut self.states[batch as usize];
             match state {
@@ -420,15 +573,21 @@ impl Scheduler {
         leased + self.audits.held_by(worker)
     }
 
-    /// Pending batches first (lowest id); then speculative copies of stragglers leased for at
-    /// least `speculate_after_millis`, the one with the fewest holders and lowest id first.
+    /// Pending batches first (lowest id; with a look-ahead, only those ending within it); then
+    /// speculative copies of stragglers leased for at least `speculate_after_millis`, the one
+    /// with the fewest holders and lowest id first.
     fn pick(&self, worker: WorkerId, room: usize, now: u64) -> Vec<BatchId> {
-        let mut picked: Vec<BatchId> = self
-            .states
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| matches!(s, State::Pending))
-            .map(|(i, _)| i as BatchId)
+        let limit = self.look_ahead_frames(self.workers_alive(now, 3 * self.config.lease_millis));
+        let floor = self.frame_floor().unwrap_or(0);
+        let within = |batch: usize| match (&self.look_ahead, limit) {
+            (Some(look), Some(limit)) => look.end(batch) <= floor + limit,
+            _ => true,
+        };
+        // Ends ascend with ids, so the first batch beyond the look-ahead ends the search.
+        let mut picked: Vec<BatchId> = (self.first_not_done..self.states.len())
+            .take_while(|&i| within(i))
+            .filter(|&i| matches!(self.states[i], State::Pending))
+            .map(|i| i as BatchId)
             .take(room)
             .collect();
         if picked.is_empty() && room > 0 {
@@ -436,6 +595,7 @@ impl Scheduler {
                 .states
                 .iter()
                 .enumerate()
+                .skip(self.first_not_done)
                 .filter_map(|(i, s)| match s {
                     State::Leased(h, since)
                         if h.len() < self.config.max_holders
@@ -469,15 +629,15 @@ impl Scheduler {
         sampled: bool,
         now: u64,
     ) -> Verdict {
-        if let Err(message) = self.check_worker(worker) {
-            return Verdict::Refused(message);
+        if let Err(refusal) = self.check_worker(worker) {
+            return Verdict::Refused(refusal);
         }
         let Some(state) = self.states.get_mut(batch as usize) else {
-            return Verdict::Refused(format!("unknown batch {batch}"));
+            return Verdict::Refused(Refusal::UnknownBatch(batch));
         };
         let sender = &self.workers[&worker];
         if !sender.leased_ever.contains(&batch) {
-            return Verdict::Refused(format!("batch {batch} was never leased to worker {worker}"));
+            return Verdict::Refused(Refusal::NotLeased { worker, batch });
         }
         let identity = sender.identity;
         match *state {
@@ -503,6 +663,7 @@ impl Scheduler {
                     self.audits.open(batch, identity, now);
                 }
                 standing.merged += 1;
+                self.advance();
                 Verdict::Merge
             }
         }
@@ -565,10 +726,7 @@ impl Scheduler {
         let mut batches = Vec::new();
         for (index, state) in self.states.iter_mut().enumerate() {
             match state {
-                State::Done(_, author) if *author == identity => {
-                    *state = State::Pending;
-                    batches.push(index as BatchId);
-                }
+                State::Done(_, author) if *author == identity => batches.push(index as BatchId),
                 State::Leased(holders, _) => {
                     holders.retain(|w, _| !workers.contains(w));
                     if holders.is_empty() {
@@ -578,10 +736,22 @@ impl Scheduler {
                 _ => {}
             }
         }
-        self.done -= batches.len();
-        self.revoked += batches.len() as u64;
         self.audits.forget_identity(identity, &workers);
         Some(Caught { identity, key, workers, batches, reason: reason.to_string() })
+    }
+
+    /// Sends the batches of a caught `identity` that the sum took back out (`Sum::take_out`: those
+    /// whose frames were all still held) to pending; the others' frames were written, and stay.
+    pub fn reopen(&mut self, identity: IdentityIndex, batches: &[BatchId]) {
+        for &batch in batches {
+            let index = batch as usize;
+            if matches!(self.states.get(index), Some(State::Done(_, author)) if *author == identity) {
+                self.states[index] = State::Pending;
+                self.done -= 1;
+                self.revoked += 1;
+                self.first_not_done = self.first_not_done.min(index);
+            }
+        }
     }
 
     /// Takes back a `Merge` verdict whose result could not be merged (it would overflow the
@@ -593,6 +763,8 @@ impl Scheduler {
             self.done -= 1;
             self.attempts[index] += 1;
             self.audits.close(batch);
+            // Its frames are not final after all: the look-ahead counts from it again.
+            self.first_not_done = self.first_not_done.min(index);
         }
     }
 

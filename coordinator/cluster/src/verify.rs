@@ -4,11 +4,9 @@
 //! what happens when an identity is caught: its workers are blocklisted for the run, every
 //! result it merged is taken back out of the sum exactly, and its batches are traced again.
 
-use super::scheduler::{Caught, Digest, WorkerKey};
+use super::scheduler::{Caught, WorkerKey};
 use super::service::State;
-use relight_engine::{Partial, Renderer};
-use relight_proto::values::Encoder;
-use relight_proto::MAX_CHUNK_VALUES;
+use relight_engine::Renderer;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// How results are verified.
@@ -64,24 +62,7 @@ impl Default for Sampler {
     }
 }
 
-/// The digest of a result as `receive.rs` computes it from the wire: BLAKE3 of the shape, the
-/// canonical encoding of the values (chunk by chunk, as a worker sends them) and the counters.
-pub fn digest(partial: &Partial) -> Digest {
-    let mut hasher = blake3::Hasher::new();
-    for word in [partial.patches, partial.frames, partial.frame_offset, partial.values.len()] {
-        hasher.update(&(word as u64).to_le_bytes());
-    }
-    let (mut encoder, mut encoded) = (Encoder::default(), Vec::new());
-    for chunk in partial.values.chunks(MAX_CHUNK_VALUES) {
-        encoded.clear();
-        encoder.encode(chunk, &mut encoded);
-        hasher.update(&encoded);
-    }
-    for word in partial.stats.to_words() {
-        hasher.update(&word.to_le_bytes());
-    }
-    hasher.finalize().into()
-}
+pub use relight_proto::convert::digest;
 
 /// A key as the logs show it: its first 8 bytes in hex.
 pub fn short(key: &WorkerKey) -> String {
@@ -90,7 +71,7 @@ pub fn short(key: &WorkerKey) -> String {
 
 /// The identity a worker's key bytes stand for (what it cannot shed by registering again).
 pub fn key_of(bytes: &[u8]) -> WorkerKey {
-    blake3::hash(bytes).into()
+    relight_proto::convert::key_identity(bytes)
 }
 
 /// Traces one audit the scheduler hands the coordinator (a dispute, or an audit no other
@@ -108,8 +89,11 @@ pub fn audit_one(state: &State, renderer: &Renderer) -> bool {
     let caught = scheduler.settle(batch, truth);
     let mut sum = state.sum.lock().expect("sum lock poisoned");
     for one in caught {
+        // Only results whose frames are all held come back out (the others' frames were
+        // written: their batches were final); those go back to pending.
         let taken = sum.take_out(one.identity);
-        assert!(taken.iter().all(|b| one.batches.contains(b)), "the sum held a batch the scheduler did not revoke");
+        assert!(taken.iter().all(|b| one.batches.contains(b)), "the sum held a batch the scheduler did not list");
+        scheduler.reopen(one.identity, &taken);
         report_caught(state, &one, taken.len());
     }
     true

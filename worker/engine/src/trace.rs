@@ -27,6 +27,7 @@ use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
 use crate::job::{Job, Method, WalkMode};
 use crate::light::Light;
 use crate::rng::{Stream, StreamKind, StreamPrefix};
+use crate::rolling::FinalFrames;
 use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
 use crate::scene::Scene;
 use crate::sides::{Arrival, Sides};
@@ -397,11 +398,9 @@ impl Renderer {
 
     /// [`Renderer::walk`] compiled for AVX2, with the nearest-hit traversal inlined into it
     /// ([`Renderer::nearest`]): no call between a hit and the walk's next step, and no spills of
-    /// the walk's state around one. Compiling the walk for AVX2 gave the classical pipeline
-    /// +2.6 % and +1.4 % (medians of 12 and 16 alternating pairs), but `objdump` later showed the
-    /// traversal still behind a call (`Accel::nearest`, which the compiler did not inline);
-    /// inlining it for real: +5.5 % and +1.2 % (12 pairs each, noisy), reuse unchanged. The same
-    /// IEEE operations (no fused multiply-adds), so the same bits.
+    /// the walk's state around one (the traversal stays behind a call unless inlined here:
+    /// `docs/engine-notes.md#walk-avx`). The same IEEE operations (no fused multiply-adds), so
+    /// the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn walk_avx<'s, A: Accumulate, S: SurfaceTable<'s>, L: RayLog>(
@@ -429,6 +428,11 @@ impl Renderer {
         self.accel.nearest(origin, direction, skip)
     }
 
+    /// One path's walk: its light point, then bounce by bounce the nearest hit, the deposit into
+    /// every frame it serves (eqs. (4), (5)) and the next direction. The engine's hot loop, and
+    /// its one function over 100 lines: kept whole so that a bounce's state stays in registers
+    /// from one ray to the next and every change to it is measured as instructions per ray
+    /// (`docs/bench/instructions.sh`) on the loop as it runs.
     #[inline(always)]
     fn walk<'s, A: Accumulate, S: SurfaceTable<'s>, L: RayLog, const AVX: bool>(
         &self,
@@ -557,7 +561,31 @@ impl Renderer {
         self.frame_major(partial, frames, |rho, h| (rho as f64 * h) as f32)
     }
 
-    /// `value(rho_i[c], H[k][i][c])` for the frames `frames`, frame-major `[k][i][c]`.
+    /// [`Renderer::radiosity_frames`] of frames taken from a [`crate::rolling::RollingSum`] once final: the same
+    /// values, bit for bit, whichever layout held them.
+    pub fn radiosity_final(&self, finals: &FinalFrames, frames: Range<usize>) -> Vec<f32> {
+        let held = finals.range();
+        assert!(held.start <= frames.start && frames.end <= held.end, "frames {frames:?} are not among {held:?}");
+        if let Some(whole) = finals.whole() {
+            return self.radiosity_frames(whole, frames);
+        }
+        let unit = self.phi_ref / self.settings.paths as f64;
+        let mut out = Vec::with_capacity(frames.len() * self.rows() * 3);
+        for k in frames {
+            let slab = finals.slab(k).expect("a held frame has its slab");
+            for i in 0..self.rows() {
+                let patch = &self.scene.patches[self.settings.sides.patch_of(i).0];
+                for c in 0..3 {
+                    let h = Partial::units_of(slab[i * 3 + c]) * unit / patch.area;
+                    out.push((patch.reflectance[c] as f64 * h) as f32);
+                }
+            }
+        }
+        out
+    }
+
+    /// `value(rho_i[c], H[k][i][c])` for the frames `frames`, frame-major `[k][i][c]` (step 5:
+    /// `H = units * (Phi_ref / N) / A_i`).
     fn frame_major<T: Copy + Default>(
         &self,
         partial: &Partial,
