@@ -122,7 +122,7 @@ mod tests {
         }
         assert_eq!(sum.take_final_frames(usize::MAX).range(), 0..1);
         assert_eq!(sum.take_out(2), vec![2], "batch 0 and 1's frame was written: only batch 2 is taken back");
-        assert_eq!(sum.rolling.held().values, vec![0; 6]);
+        assert_eq!((sum.rolling.held().frames, sum.rolling.final_frames()), (0, 1), "frame 1 is held by no batch now");
     }
 
     #[test]

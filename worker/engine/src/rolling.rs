@@ -306,6 +306,23 @@ impl RollingSum {
             self.merged[batch] = false;
             self.first_unmerged = self.first_unmerged.min(batch);
         }
+        self.drop_unreached_slabs();
+    }
+
+    /// Drops the slabs past the last frame a merged batch reaches (zero after a take-back), so
+    /// that the sum holds what its merged batches make it hold (as `restore` checks).
+    fn drop_unreached_slabs(&mut self) {
+        let reached = (0..self.spans.len())
+            .filter(|&b| self.merged[b])
+            .map(|b| self.spans[b].0 + self.spans[b].1)
+            .max()
+            .unwrap_or(0)
+            .max(self.first_held);
+        if let Store::Slabs(slabs) = &mut self.store {
+            let keep = reached - self.first_held;
+            assert!(slabs.iter().skip(keep).all(|slab| slab.iter().all(|&v| v == 0)), "unreached frames hold values");
+            slabs.truncate(keep);
+        }
     }
 
     /// Takes the frames that became final since the last take, in frame order, and frees them.
