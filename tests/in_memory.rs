@@ -193,7 +193,9 @@ fn a_worker_that_resolves_another_run_ends_with_exit_code_4() {
 
 /// An unknown worker is told to register (NOT_FOUND), an old one is refused (FAILED_PRECONDITION),
 /// a result for a batch not leased is refused (INVALID_ARGUMENT), and a worker whose result
-/// differs from the merged one is stopped (PERMISSION_DENIED) on its next call.
+/// differs from the merged one opens a dispute; once the coordinator's own trace settles it
+/// (`verify::audit_one`, the serve loop's part), the worker is stopped (PERMISSION_DENIED) on its
+/// next call.
 #[test]
 fn protocol_refusals_in_memory() {
     let (bundle, job, renderer) = job(100);
@@ -220,8 +222,9 @@ fn protocol_refusals_in_memory() {
         client.submit(tokio_stream::iter(convert::chunks(me, batch.id, &partial))).await.unwrap();
         let mut other = partial.clone();
         other.values[0] += 1;
-        let mismatch = client.submit(tokio_stream::iter(convert::chunks(me, batch.id, &other))).await.unwrap_err();
-        assert_eq!(mismatch.code(), Code::InvalidArgument, "{mismatch:?}");
+        let disputed = client.submit(tokio_stream::iter(convert::chunks(me, batch.id, &other))).await.unwrap();
+        assert!(disputed.into_inner().message.contains("the coordinator traces"), "a dispute opened");
+        assert!(relight_cluster::verify::audit_one(&coordinator.state, &renderer), "the dispute is settled");
         assert_eq!(client.lease(lease(me)).await.unwrap_err().code(), Code::PermissionDenied);
         let get_job = client.get_job(GetJobRequest { worker_id: me }).await.unwrap_err();
         assert_eq!(get_job.code(), Code::PermissionDenied);

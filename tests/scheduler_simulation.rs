@@ -6,10 +6,12 @@
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
-use relight_cluster::scheduler::{Config, Digest, JobFailure, LookAhead, Refusal, Scheduler, Verdict};
+use relight_cluster::scheduler::{
+    Caught, Config, Digest, JobFailure, LookAhead, Refusal, Scheduler, Verdict, WorkerKey,
+};
 use relight_engine::rng::splitmix64;
 use std::cmp::Reverse;
-use std::collections::{BTreeMap, BinaryHeap};
+use std::collections::{BTreeMap, BTreeSet, BinaryHeap};
 
 struct Rng(u64);
 impl Rng {
@@ -31,14 +33,28 @@ fn digest_of(batch: u64) -> Digest {
     d
 }
 
+/// The bits a corrupting worker `w` returns for `batch`: wrong, and its own.
+fn wrong_digest(batch: u64, w: usize) -> Digest {
+    let mut d = digest_of(batch);
+    d[31] ^= 1 + w as u8;
+    d
+}
+
+/// Simulated worker `w`'s key (kept across its restarts).
+fn key_of(w: usize) -> WorkerKey {
+    let mut k = [0u8; 32];
+    k[..8].copy_from_slice(&(w as u64 + 1).to_le_bytes());
+    k
+}
+
 #[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord)]
 enum Event {
     /// The worker asks for work / heartbeats.
     Poll(usize),
     /// The worker finished tracing a batch (in its registration number `.2`).
     Finish(usize, u64, u32),
-    /// A result arrives at the coordinator (possibly late, possibly twice).
-    Arrive(usize, u64, u32),
+    /// A result arrives at the coordinator (possibly late, possibly twice), with its bits.
+    Arrive(usize, u64, u32, Digest),
 }
 
 struct SimWorker {
@@ -48,18 +64,51 @@ struct SimWorker {
     stalls: bool,
     /// Registrations so far: an evicted worker registers again and drops what it traced.
     generation: u32,
+    /// Every K-th result it traces has wrong bits.
+    corrupt_every: Option<u64>,
+    traced: u64,
+    /// Told it is blocklisted: it exits (and may be restarted, registering with its key again).
+    stopped: bool,
 }
 
-/// What the schedules did, over all of them (to show the floods were felt).
+/// What the schedules did, over all of them (to show the faults were felt).
 #[derive(Default)]
 struct Tally {
     reregistered: u64,
+    caught: u64,
+    refused_again: u64,
+    revoked: u64,
+    /// Results of caught identities kept because their frames were written before the catch.
+    kept_final: u64,
+    audits: u64,
+    /// Wrong results that survived (merged after probation, not sampled, never caught, or final).
+    escaped: u64,
 }
 
 impl SimWorker {
-    fn new() -> SimWorker {
-        SimWorker { id: None, tracing: vec![], crashed: false, stalls: false, generation: 0 }
+    fn new(corrupt_every: Option<u64>) -> SimWorker {
+        SimWorker {
+            id: None,
+            tracing: vec![],
+            crashed: false,
+            stalls: false,
+            generation: 0,
+            corrupt_every,
+            traced: 0,
+            stopped: false,
+        }
     }
+}
+
+/// One merged result in the simulated sum.
+#[derive(Clone, Debug)]
+struct Merged {
+    worker: usize,
+    digest: Digest,
+    /// Whether the scheduler opened an audit for it (probation or sampled).
+    audited: bool,
+    /// Its identity was caught after its frames were written: it stays, final.
+    kept_final: bool,
 }
 
 type Queue = BinaryHeap<Reverse<(u64, u64, Event)>>;
@@ -74,10 +123,16 @@ struct Sim {
     workers: Vec<SimWorker>,
     queue: Queue,
     seq: u64,
-    merged: BTreeMap<u64, u32>,
-    sum: u64,
-    /// Workers evicted while idle that registered again.
-    reregistered: u64,
+    /// Per batch, the results merged and not taken back out.
+    sum: BTreeMap<u64, Vec<Merged>>,
+    /// Frames written (with a look-ahead): results reaching only later frames may be taken back.
+    written: usize,
+    probation: u64,
+    audit_percent: u64,
+    chosen_audits: u64,
+    merges_by_worker: BTreeMap<usize, u64>,
+    caught_workers: BTreeSet<usize>,
+    tally: Tally,
     /// Where the schedule streams frames: batches in frame order, leased within a look-ahead.
     look_ahead: Option<LookAhead>,
     /// The most frames a batch handed out may end past the floor: the cap, or one batch's span.
@@ -98,6 +153,8 @@ impl Sim {
         let batches = 1 + rng.below(40) as usize;
         let workers = 1 + rng.below(6) as usize;
         let lease = 1_000;
+        let probation = rng.below(4);
+        let audit_percent = [0, 2, 10, 50, 100][rng.below(5) as usize];
         let config = Config {
             lease_millis: lease,
             max_attempts: 10_000,
@@ -106,8 +163,9 @@ impl Sim {
             max_workers: 64,
             speculate_after_millis: rng.below(2 * lease),
             evict_after_millis: 10 * lease,
-            // No verification here (honest workers only; the corrupting ones are not yet ported).
-            ..Config::default()
+            probation,
+            audit_wait_millis: rng.below(2 * lease),
+            max_audits: if rng.chance(50) { u64::MAX } else { rng.below(6) },
         };
         // Half the schedules stream frames: batches in frame order, leased within a look-ahead.
         let look_ahead = rng.chance(50).then(|| random_look_ahead(&mut rng, batches));
@@ -116,8 +174,13 @@ impl Sim {
             None => Scheduler::new(batches, config),
         };
         let most_ahead = look_ahead.as_ref().map(|l| l.cap_frames.max(l.spans.iter().map(|s| s.1).max().unwrap()));
-        let sim_workers =
-            (0..workers).map(|w| SimWorker { stalls: w > 0 && rng.chance(30), ..SimWorker::new() }).collect();
+        // Worker 0 is honest and never crashes (the job can always finish); others may corrupt.
+        let sim_workers = (0..workers)
+            .map(|w| {
+                let corrupt = (w > 0 && rng.chance(25)).then(|| 1 + rng.below(4));
+                SimWorker { stalls: w > 0 && rng.chance(30), ..SimWorker::new(corrupt) }
+            })
+            .collect();
         let mut sim = Sim {
             rng,
             lease,
@@ -126,9 +189,14 @@ impl Sim {
             workers: sim_workers,
             queue: Queue::new(),
             seq: 0,
-            merged: BTreeMap::new(),
-            sum: 0,
-            reregistered: 0,
+            sum: BTreeMap::new(),
+            written: 0,
+            probation,
+            audit_percent,
+            chosen_audits: 0,
+            merges_by_worker: BTreeMap::new(),
+            caught_workers: BTreeSet::new(),
+            tally: Tally::default(),
             look_ahead,
             most_ahead,
         };
@@ -146,20 +214,46 @@ impl Sim {
 
     /// The worker asks for work and heartbeats; it may crash, lose the reply or stall.
     fn poll(&mut self, w: usize, now: u64) -> Result<Next, String> {
+        if self.workers[w].stopped {
+            // A blocklisted worker restarted by its operator: registers again with its key.
+            if self.rng.chance(30) {
+                match self.scheduler.register_keyed(now, key_of(w)) {
+                    Err(Refusal::KeyCaught { .. }) => self.tally.refused_again += 1,
+                    other => return Err(format!("a caught worker registered again: {other:?}")),
+                }
+            }
+            return Ok(Next::Skip);
+        }
         if self.workers[w].crashed {
+            if self.rng.chance(5) {
+                // Restarted after a crash: same key, a new registration.
+                let worker = &mut self.workers[w];
+                (worker.crashed, worker.id, worker.generation) = (false, None, worker.generation + 1);
+                worker.tracing.clear();
+                self.push(now + 100, Event::Poll(w));
+            } else {
+                self.push(now + 1_000, Event::Poll(w));
+            }
             return Ok(Next::Skip);
         }
         if w > 0 && self.rng.chance(2) {
             self.workers[w].crashed = true; // a crash: its leases must expire
+            self.push(now + 1_000, Event::Poll(w));
             return Ok(Next::Skip);
         }
         let id = match self.workers[w].id {
             Some(id) => id,
-            None => {
-                let id = self.scheduler.register(now).map_err(|e| e.to_string())?;
-                self.workers[w].id = Some(id);
-                id
-            }
+            None => match self.scheduler.register_keyed(now, key_of(w)) {
+                Ok(id) => {
+                    self.workers[w].id = Some(id);
+                    id
+                }
+                Err(Refusal::KeyCaught { .. }) => {
+                    self.workers[w].stopped = true;
+                    return Ok(Next::Skip);
+                }
+                Err(why) => return Err(why.to_string()),
+            },
         };
         if self.rng.chance(3) {
             // A flood of registrations that never lease (a leaked token): it may evict idle workers.
@@ -174,11 +268,16 @@ impl Sim {
             Ok(grant) => grant,
             Err(Refusal::UnknownWorker(_)) => {
                 // Evicted while idle: register again, dropping what it held, as the worker does.
-                self.reregistered += 1;
+                self.tally.reregistered += 1;
                 let worker = &mut self.workers[w];
                 (worker.id, worker.generation) = (None, worker.generation + 1);
                 worker.tracing.clear();
                 self.push(now + 100, Event::Poll(w));
+                return Ok(Next::Skip);
+            }
+            Err(Refusal::Blocklisted { .. }) => {
+                self.workers[w].stopped = true; // told why: it exits
+                self.push(now + 500, Event::Poll(w));
                 return Ok(Next::Skip);
             }
             Err(why) => return Err(why.to_string()),
@@ -220,50 +319,109 @@ impl Sim {
     /// With `percent` chance, the frames already final are written (the serve loop's part).
     fn maybe_write_frames(&mut self, percent: u64) {
         if let Some(done) = self.scheduler.frames_final().filter(|_| self.rng.chance(percent)) {
-            self.scheduler.set_frames_written(done);
+            // Frames are written in order and never taken back (the rolling sum's rule).
+            self.written = self.written.max(done);
+            self.scheduler.set_frames_written(self.written);
         }
     }
 
     /// The worker finished tracing: its result may be lost, delayed or sent twice.
     fn finish(&mut self, w: usize, b: u64, generation: u32, now: u64) -> Next {
-        if self.workers[w].crashed || generation != self.workers[w].generation {
+        let worker = &mut self.workers[w];
+        if worker.crashed || worker.stopped || generation != worker.generation {
             return Next::Skip;
         }
-        self.workers[w].tracing.retain(|x| *x != b);
+        worker.tracing.retain(|x| *x != b);
+        worker.traced += 1;
+        let wrong = worker.corrupt_every.is_some_and(|k| worker.traced % k == 0);
+        let digest = if wrong { wrong_digest(b, w) } else { digest_of(b) };
         if self.rng.chance(10) {
             return Next::Skip; // the result is lost on the way
         }
         let at = now + self.rng.below(300);
-        self.push(at, Event::Arrive(w, b, generation));
+        self.push(at, Event::Arrive(w, b, generation, digest));
         if self.rng.chance(10) {
             let at = now + self.rng.below(3_000);
-            self.push(at, Event::Arrive(w, b, generation)); // retried / duplicated
+            self.push(at, Event::Arrive(w, b, generation, digest)); // retried / duplicated
         }
         Next::Check
     }
 
-    /// A result arrives: an honest one is merged once, or dropped as a duplicate.
-    fn arrive(&mut self, w: usize, b: u64, generation: u32) -> Result<Next, String> {
+    /// A result arrives: merged once (audited in probation or when sampled), dropped as a
+    /// duplicate, confirming or disputing an audit.
+    fn arrive(&mut self, w: usize, b: u64, generation: u32, digest: Digest, now: u64) -> Result<Next, String> {
         if generation != self.workers[w].generation {
             return Ok(Next::Skip); // traced before it was evicted: dropped with its session
         }
-        let id = self.workers[w].id.expect("a worker that traced has registered");
-        match self.scheduler.submit(id, b, digest_of(b)) {
+        let Some(id) = self.workers[w].id else { return Ok(Next::Skip) };
+        let sampled = self.rng.below(100) < self.audit_percent;
+        let opened = self.scheduler.counts().audits_opened;
+        let within_budget = self.chosen_audits < self.scheduler.config().max_audits;
+        match self.scheduler.submit_sampled(id, b, digest, sampled, now) {
             Verdict::Merge => {
-                *self.merged.entry(b).or_default() += 1;
-                self.sum += b + 1;
+                let audited = self.scheduler.counts().audits_opened > opened;
+                let index = self.merges_by_worker.entry(w).or_default();
+                *index += 1;
+                let chosen = *index <= self.probation || sampled;
+                self.chosen_audits += (chosen && within_budget) as u64;
+                if audited != (chosen && within_budget) && !self.caught_workers.contains(&w) {
+                    // (A restarted worker keeps its identity's count: the check is per key.)
+                    return Err(format!("merge {index} of worker {w}: audited {audited}, sampled {sampled}"));
+                }
+                self.sum.entry(b).or_default().push(Merged { worker: w, digest, audited, kept_final: false });
                 // The frames made final are written, at once or a little later.
                 self.maybe_write_frames(70);
             }
-            Verdict::Duplicate => {}
-            v @ (Verdict::Confirmed | Verdict::Disputed) => {
-                return Err(format!("honest worker {w} on batch {b}: {v:?} without audits"))
-            }
-            // Evicted after its lease on `b` expired: the batch is someone else's now.
-            Verdict::Refused(Refusal::UnknownWorker(_)) => {}
+            Verdict::Duplicate | Verdict::Confirmed | Verdict::Disputed => {}
+            // Evicted after its lease on `b` expired, or blocklisted meanwhile.
+            Verdict::Refused(Refusal::UnknownWorker(_) | Refusal::Blocklisted { .. }) => {}
             Verdict::Refused(why) => return Err(format!("honest result refused: {why}")),
         }
         Ok(Next::Check)
+    }
+
+    /// The coordinator's loop: it traces disputes and audits nobody else takes (the truth).
+    fn coordinator_audits(&mut self, now: u64) -> Result<(), String> {
+        while let Some(batch) = self.scheduler.take_audit(now) {
+            self.tally.audits += 1;
+            for caught in self.scheduler.settle(batch, digest_of(batch)) {
+                self.take_out(&caught)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// A caught identity's results leave the simulated sum where their frames are all held (as
+    /// `Sum::take_out` does; the others' frames were written: final); their batches go back to
+    /// pending. Only a corrupting worker may be caught, and never one whose audited result's
+    /// frames were written.
+    fn take_out(&mut self, caught: &Caught) -> Result<(), String> {
+        let w = (0..self.workers.len()).find(|&w| key_of(w) == caught.key).ok_or("an unknown identity was caught")?;
+        if self.workers[w].corrupt_every.is_none() {
+            return Err(format!("honest worker {w} caught: {}", caught.reason));
+        }
+        self.tally.caught += 1;
+        self.caught_workers.insert(w);
+        let first_frame = |b: u64| self.look_ahead.as_ref().map_or(usize::MAX, |l| l.spans[b as usize].0);
+        let written = self.written;
+        let mut taken: Vec<u64> = Vec::new();
+        for (&batch, results) in self.sum.iter_mut() {
+            let revocable = first_frame(batch) >= written;
+            for m in results.iter_mut().filter(|m| m.worker == w) {
+                m.kept_final = !revocable;
+            }
+            let before = results.len();
+            results.retain(|m| m.worker != w || !revocable);
+            taken.extend(std::iter::repeat_n(batch, before - results.len()));
+        }
+        let listed: BTreeSet<u64> = caught.batches.iter().copied().collect();
+        if let Some(b) = taken.iter().find(|b| !listed.contains(b)) {
+            return Err(format!("worker {w} caught: the sum held batch {b}, the scheduler did not list it"));
+        }
+        self.tally.revoked += taken.len() as u64;
+        self.tally.kept_final += (caught.batches.len() - taken.len()) as u64;
+        self.scheduler.reopen(caught.identity, &taken);
+        Ok(())
     }
 
     /// Runs events until the job is done or the queue runs dry.
@@ -277,8 +435,9 @@ impl Sim {
             let next = match event {
                 Event::Poll(w) => self.poll(w, now)?,
                 Event::Finish(w, b, generation) => self.finish(w, b, generation, now),
-                Event::Arrive(w, b, generation) => self.arrive(w, b, generation)?,
+                Event::Arrive(w, b, generation, digest) => self.arrive(w, b, generation, digest, now)?,
             };
+            self.coordinator_audits(now)?;
             if matches!(next, Next::Skip) {
                 continue;
             }
@@ -289,7 +448,7 @@ impl Sim {
             // Keep one worker alive so the job can finish: worker 0 never crashes; if every
             // worker stopped polling, a late joiner arrives.
             if self.queue.is_empty() {
-                self.workers.push(SimWorker::new());
+                self.workers.push(SimWorker::new(None));
                 let w = self.workers.len() - 1;
                 self.push(now + 100, Event::Poll(w));
             }
@@ -298,26 +457,31 @@ impl Sim {
     }
 
     /// The invariants at the end of a schedule.
-    fn check(mut self) -> Result<(), String> {
-        let scheduler = &mut self.scheduler;
-        if !scheduler.is_done() {
-            return Err(format!("not done: {:?}", scheduler.counts()));
+    fn check(&mut self) -> Result<(), String> {
+        if !self.scheduler.is_done() {
+            return Err(format!("not done: {:?}", self.scheduler.counts()));
         }
-        if let Some(why) = scheduler.failure() {
+        if let Some(why) = self.scheduler.failure() {
             return Err(format!("failed: {why}"));
         }
-        let batches = self.batches;
-        for b in 0..batches as u64 {
-            if self.merged.get(&b) != Some(&1) {
-                return Err(format!("batch {b} merged {:?} times", self.merged.get(&b)));
+        for b in 0..self.batches as u64 {
+            let results = self.sum.get(&b).map_or(&[][..], |v| &v[..]);
+            if results.len() != 1 {
+                return Err(format!("batch {b} merged {} times", results.len()));
+            }
+            let one = &results[0];
+            if one.digest != digest_of(b) {
+                if one.audited {
+                    return Err(format!("batch {b}: an audited wrong result from worker {} stayed", one.worker));
+                }
+                if self.caught_workers.contains(&one.worker) && !one.kept_final {
+                    return Err(format!("batch {b}: a caught worker {}'s result stayed in held frames", one.worker));
+                }
+                self.tally.escaped += 1;
             }
         }
-        let expected: u64 = (1..=batches as u64).sum();
-        if self.sum != expected {
-            return Err(format!("sum {} != {expected}", self.sum));
-        }
-        let id = scheduler.register(0).unwrap();
-        let grant = scheduler.lease(id, 1, &[], u64::MAX / 2).unwrap();
+        let id = self.scheduler.register(0).unwrap();
+        let grant = self.scheduler.lease(id, 1, &[], u64::MAX / 2).unwrap();
         if !grant.done || !grant.batches.is_empty() {
             return Err("a finished job still leases work".into());
         }
@@ -342,21 +506,40 @@ fn random_look_ahead(rng: &mut Rng, batches: usize) -> LookAhead {
 /// Runs one schedule and checks its invariants.
 fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
     let mut sim = Sim::new(seed);
-    let ran = sim.run_events();
-    tally.reregistered += sim.reregistered;
-    ran?;
-    sim.check()
+    let outcome = sim.run_events().and_then(|()| sim.check());
+    let t = &sim.tally;
+    tally.reregistered += t.reregistered;
+    tally.caught += t.caught;
+    tally.refused_again += t.refused_again;
+    tally.revoked += t.revoked;
+    tally.kept_final += t.kept_final;
+    tally.audits += t.audits;
+    tally.escaped += t.escaped;
+    outcome
 }
 
 #[test]
-fn thousands_of_fault_schedules_keep_every_invariant() {
+fn ten_thousand_fault_schedules_keep_every_invariant() {
     let (mut failures, mut tally) = (Vec::new(), Tally::default());
-    for seed in 0..3_000 {
+    for seed in 0..10_000 {
         if let Err(why) = run(seed, &mut tally) {
             failures.push(format!("seed {seed}: {why}"));
         }
     }
+    eprintln!(
+        "10,000 schedules: {} re-registrations after eviction, {} identities caught, {} refused registering \
+         again, {} batches taken back out, {} results of caught identities kept (their frames written), {} audits \
+         traced by the coordinator, {} wrong results escaped (unaudited, after probation, or final)",
+        tally.reregistered,
+        tally.caught,
+        tally.refused_again,
+        tally.revoked,
+        tally.kept_final,
+        tally.audits,
+        tally.escaped
+    );
     assert!(tally.reregistered > 100, "floods evicted idle workers only {} times", tally.reregistered);
+    assert!(tally.caught > 500 && tally.refused_again > 100 && tally.revoked > 500, "corruption was rarely caught");
     assert!(
         failures.is_empty(),
         "{} schedules broke an invariant:\n{}",
@@ -484,4 +667,65 @@ fn a_flood_of_idle_registrations_never_keeps_real_workers_out() {
     assert_eq!(s.counts().workers, 2, "the flood is evicted, the holder and the real worker stay");
     assert_eq!(s.submit(holder, 0, digest_of(0)), Verdict::Merge);
     assert!(s.is_done());
+}
+
+/// Probation: an identity's first result is audited by a worker of another identity only (two
+/// workers of one key never audit each other), and with no other identity about, the
+/// coordinator takes it at once; a sampled result after probation is audited too.
+#[test]
+fn audits_go_to_another_identity_or_the_coordinator() {
+    let config = Config { probation: 1, audit_wait_millis: 5_000, ..Config::default() };
+    let mut s = Scheduler::new(4, config);
+    let (a1, a2) = (s.register_keyed(0, key_of(1)).unwrap(), s.register_keyed(0, key_of(1)).unwrap());
+    assert_eq!(s.lease(a1, 1, &[], 0).unwrap().batches, vec![0]);
+    assert_eq!(s.submit_sampled(a1, 0, digest_of(0), false, 0), Verdict::Merge);
+    assert!(!s.is_done());
+    assert_eq!(s.lease(a2, 1, &[], 1).unwrap().batches, vec![1], "a2 shares a1's key: no audit for it");
+    assert_eq!(s.take_audit(2), Some(0), "no other identity: the coordinator audits at once");
+    assert!(s.settle(0, digest_of(0)).is_empty());
+    let b = s.register_keyed(3, key_of(2)).unwrap();
+    assert_eq!(s.submit_sampled(a2, 1, digest_of(1), true, 3), Verdict::Merge, "after probation, sampled");
+    assert_eq!(s.take_audit(4), None, "another identity exists and the audit is fresh");
+    assert_eq!(s.lease(b, 1, &[], 5).unwrap().batches, vec![1], "the audit comes before pending work");
+    assert_eq!(s.submit_sampled(b, 1, digest_of(1), false, 6), Verdict::Confirmed);
+    assert_eq!(s.counts().audits_open, 0);
+}
+
+/// Streaming frames with verification: a merged result under audit keeps its frames from being
+/// final (they may not be written while the result may still be taken back); a caught identity's
+/// batches go back to pending only where the sum took them back (`reopen`), and the frames
+/// before them stop being final again.
+#[test]
+fn an_open_audit_keeps_its_frames_from_being_final() {
+    let look = LookAhead {
+        spans: (0..4).map(|b| (b, 1)).collect(),
+        frames_per_batch: 1.0,
+        batches_per_worker: 4,
+        cap_frames: 8,
+    };
+    let config = Config { probation: 1, audit_wait_millis: 1_000, max_batches_per_worker: 4, ..Config::default() };
+    let mut s = Scheduler::with_look_ahead(config, look);
+    let (a, b) = (s.register_keyed(0, key_of(1)).unwrap(), s.register_keyed(0, key_of(2)).unwrap());
+    assert_eq!(s.lease(a, 2, &[], 0).unwrap().batches, vec![0, 1]);
+    assert_eq!(s.lease(b, 2, &[], 0).unwrap().batches, vec![2, 3]);
+    assert_eq!(s.submit_sampled(a, 0, digest_of(0), false, 1), Verdict::Merge, "a's first: audited");
+    assert_eq!(s.submit_sampled(b, 2, wrong_digest(2, 2), false, 1), Verdict::Merge, "b's first: audited");
+    assert_eq!(s.submit_sampled(a, 1, digest_of(1), false, 1), Verdict::Merge);
+    assert_eq!(s.submit_sampled(b, 3, digest_of(3), false, 1), Verdict::Merge);
+    assert_eq!(s.frames_final(), Some(0), "batch 0's audit is open: frame 0 is not final");
+    assert_eq!(s.lease(b, 1, &[], 2).unwrap().batches, vec![0], "b audits a's batch 0");
+    assert_eq!(s.submit_sampled(b, 0, digest_of(0), false, 3), Verdict::Confirmed);
+    assert_eq!(s.frames_final(), Some(2), "batch 2's audit is still open");
+    s.set_frames_written(2);
+    assert_eq!(s.take_audit(2_000), Some(2), "nobody took b's audit in time: the coordinator traces it");
+    let caught = s.settle(2, digest_of(2));
+    assert_eq!((caught.len(), caught[0].batches.clone()), (1, vec![2, 3]));
+    s.reopen(caught[0].identity, &caught[0].batches);
+    assert_eq!(s.frames_final(), Some(2), "batches 2 and 3 are pending again");
+    assert!(!s.is_done());
+    assert_eq!(s.lease(a, 2, &[], 2_001).unwrap().batches, vec![2, 3]);
+    assert_eq!(s.submit(a, 2, digest_of(2)), Verdict::Merge);
+    assert_eq!(s.submit(a, 3, digest_of(3)), Verdict::Merge);
+    assert!(s.is_done());
+    assert_eq!(s.frames_final(), Some(4));
 }

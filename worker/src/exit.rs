@@ -44,12 +44,14 @@ impl ExitCode {
         match self {
             ExitCode::Done => "the job is done",
             ExitCode::Failed => "the coordinator is unreachable (after `--connect-timeout`, 60 s), or another failure",
-            ExitCode::BadArguments => "bad arguments or token file",
+            ExitCode::BadArguments => "bad arguments, token or key file, or fault switch",
             ExitCode::WrongToken => "the coordinator refused the token",
             ExitCode::IncompatibleVersion => {
                 "incompatible version (protocol, engine, the job's plan, or the run's identity)"
             }
-            ExitCode::Blocklisted => "blocklisted: this worker returned bits that differ from another's",
+            ExitCode::Blocklisted => {
+                "blocklisted: a result of this worker's key differed from the coordinator's own trace"
+            }
         }
     }
 }

@@ -373,6 +373,11 @@ async fn serve_until_done(
         // Every batch merged before `done` was read, so its frames are all written here.
         write_final_frames(state, writer).map_err(Stop::Output)?;
         if done {
+            // Every batch is in: a checkpoint of them all first, so that a coordinator killed
+            // while it finishes the outputs (its workers already told the job is done and gone)
+            // resumes to the outputs at once, with no worker (the fault matrix found one that
+            // waited for workers forever).
+            save_checkpoint(state, key, &options.checkpoint, writer).map_err(Stop::Output)?;
             return Ok(());
         }
         if last_checkpoint.elapsed() >= checkpoint_gap {
