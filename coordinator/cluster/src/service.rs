@@ -120,7 +120,9 @@ impl State {
             frames_written: AtomicU64::new(0),
             weight_per_hit: 1,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
-            verification: super::verify::Settings::default(),
+            // Off unless the run asks (`serve` sets its options'): a state without a serve loop
+            // (tests, the fuzzer) has no coordinator to trace audits nobody else takes.
+            verification: super::verify::Settings::OFF,
             sampler: super::verify::Sampler::new(),
             receiving: Semaphore::new(RECEIVE_BUDGET_MIB as usize),
             buffers: Buffers::new(MAX_CONCURRENT_SUBMITS, (RECEIVE_BUDGET_MIB as usize) << 20),

@@ -28,6 +28,9 @@ impl Default for Settings {
 }
 
 impl Settings {
+    /// No audits at all (the scheduler's own `Config::probation` still applies).
+    pub const OFF: Settings = Settings { probation: 0, audit_rate: 0.0, budget: 0.0 };
+
     /// Most audits in a run of `batches` batches: at least one unless the budget is 0 (so a
     /// single worker's first result is checked even in a small job).
     pub fn max_audits(&self, batches: usize) -> u64 {
