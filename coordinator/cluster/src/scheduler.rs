@@ -741,7 +741,8 @@ impl Scheduler {
     }
 
     /// Sends the batches of a caught `identity` that the sum took back out (`Sum::take_out`: those
-    /// whose frames were all still held) to pending; the others' frames were written, and stay.
+    /// whose frames were all still held), or refused after the catch (`AddError::Caught`), to
+    /// pending; the others' frames were written, and stay.
     pub fn reopen(&mut self, identity: IdentityIndex, batches: &[BatchId]) {
         for &batch in batches {
             let index = batch as usize;

@@ -240,7 +240,12 @@ impl State {
                 self.scheduler().revoke(batch);
                 return Err(why);
             }
-            Err(AddError::Caught) => return Err(format!("batch {batch}: this worker's results are no longer taken")),
+            Err(AddError::Caught) => {
+                // Caught between its verdict and this merge: the catch took out only what the sum
+                // held, so this batch goes back to pending here.
+                self.scheduler().reopen(identity, &[batch]);
+                return Err(format!("batch {batch}: this worker's results are no longer taken"));
+            }
             Ok(true) => self.finals.notify_one(),
             Ok(false) => {}
         }
