@@ -43,7 +43,7 @@ fn dump(path: *const libc::c_char) {
     unsafe {
         let fd = libc::open(path, libc::O_WRONLY | libc::O_CREAT | libc::O_TRUNC, 0o644);
         if fd >= 0 {
-            libc::write(fd, data as *const libc::c_void, len);
+            libc::write(fd, data as *const libc::c_void, len as _);
             libc::close(fd);
         }
     }
@@ -54,7 +54,7 @@ extern "C" fn on_abort(_: libc::c_int) {
     let note = b"relight-fuzz: aborted; the input is saved as the target's -abort.bin finding\n";
     // SAFETY: writing a static buffer to stderr, then the default action (the abort goes on).
     unsafe {
-        libc::write(2, note.as_ptr() as *const libc::c_void, note.len());
+        libc::write(2, note.as_ptr() as *const libc::c_void, note.len() as _);
         libc::signal(libc::SIGABRT, libc::SIG_DFL);
         libc::raise(libc::SIGABRT);
     }
