@@ -300,15 +300,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             idle: std::time::Duration::from_secs(300),
         };
         let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
-        (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
-        let run = Run {
-            stats: served.stats,
-            threads,
-            plan: served.plan,
-            png_exposure: served.png_exposure,
-            timings,
-            cluster: Some(served.report),
-        };
+        let run = Run::served(served, threads, timings);
         finish(&args.job, &bundle, &job, &renderer, run, start)?;
         let _ = std::fs::remove_file(out.join("checkpoint.bin"));
         return Ok(());
@@ -332,7 +324,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         main: coordinator_holds(budget_batch(batch_flag, job, patches)),
         ..budget::Run::default()
     };
-    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
+    let (bundle, job, renderer, timings) = build(&args.job, &run_of)?;
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
     // At most a week: lease deadlines are milliseconds in a u64, and a longer wait is a mistake.
@@ -369,15 +361,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     };
     prepare_out(out, &renderer, &job)?;
     let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
-    (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
-    let run = Run {
-        stats: served.stats,
-        threads: 0,
-        plan: served.plan,
-        png_exposure: served.png_exposure,
-        timings,
-        cluster: Some(served.report),
-    };
+    let run = Run::served(served, 0, timings);
     finish(&args.job, &bundle, &job, &renderer, run, start)?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
@@ -408,6 +392,22 @@ struct Run {
     png_exposure: Option<f32>,
     timings: Timings,
     cluster: Option<ClusterReport>,
+}
+
+impl Run {
+    /// A run the coordinator served (`threads` its local workers' own, 0 for `serve`): its
+    /// trace and output times and its `cluster` section come from the coordinator's report.
+    fn served(served: cluster::serve::Served, threads: usize, mut timings: Timings) -> Run {
+        (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
+        Run {
+            stats: served.stats,
+            threads,
+            plan: served.plan,
+            png_exposure: served.png_exposure,
+            timings,
+            cluster: Some(served.report),
+        }
+    }
 }
 
 /// Writes `run.json` (the frames' outputs are written by then) and prints the summary.
