@@ -130,6 +130,7 @@ async fn register(client: &mut Client) -> u64 {
         engine_version: relight_engine::ENGINE_VERSION.into(),
         name: "loadgen".into(),
         threads: 1,
+        worker_key: vec![],
     };
     client.register(request).await.expect("registered").into_inner().worker_id
 }

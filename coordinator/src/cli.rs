@@ -131,6 +131,18 @@ struct ServeArgs {
     /// all: after 10 s at most). Workers make one every 2 s.
     #[arg(long, default_value_t = 300.0)]
     idle_seconds: f64,
+    /// Each worker identity's first results re-traced by another worker (or this coordinator)
+    /// before the job may end: a fault there is caught for certain (docs/reliability.md).
+    #[arg(long, default_value_t = 1)]
+    probation: u64,
+    /// The chance that any later result is re-traced too (0 to 1; the cost, as a share of the
+    /// trace). A caught worker's results all leave the sum and are traced again.
+    #[arg(long, default_value_t = 0.04)]
+    audit_rate: f64,
+    /// Most batches probation and sampling re-trace, as a share of all (0 to 1): the bound on
+    /// the verification's cost on a healthy cluster. Disputes are always traced.
+    #[arg(long, default_value_t = 0.05)]
+    audit_budget: f64,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -298,6 +310,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             out: out.clone(),
             rerun: rerun_command(),
             idle: std::time::Duration::from_secs(300),
+            verification: cluster::verify::Settings::default(),
         };
         let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
         let run = Run::served(served, threads, timings);
@@ -358,13 +371,40 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         out: out.clone(),
         rerun: rerun_command(),
         idle: seconds("--idle-seconds", args.idle_seconds)?,
+        verification: verification(args.probation, args.audit_rate, args.audit_budget)?,
     };
-    prepare_out(out, &renderer, &job)?;
+    // A resumed run that cannot rewrite the viewer's files (a full disk) keeps its checkpoint.
+    let resumable = args.resume && out.join("checkpoint.bin").exists();
+    prepare_out(out, &renderer, &job).map_err(|f| if resumable { kept_for_resume(f, out) } else { f })?;
     let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
     let run = Run::served(served, 0, timings);
-    finish(&args.job, &bundle, &job, &renderer, run, start)?;
+    finish(&args.job, &bundle, &job, &renderer, run, start).map_err(|failure| kept_for_resume(failure, out))?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
+}
+
+/// `--probation`, `--audit-rate` and `--audit-budget`, checked.
+fn verification(probation: u64, audit_rate: f64, budget: f64) -> Result<cluster::verify::Settings, Failure> {
+    if !(0.0..=1.0).contains(&audit_rate) {
+        return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.04)")));
+    }
+    if !(0.0..=1.0).contains(&budget) {
+        return Err(Failure::Input(format!("--audit-budget {budget}: give a share from 0 to 1 (default 0.05)")));
+    }
+    Ok(cluster::verify::Settings { probation, audit_rate, budget })
+}
+
+/// An output that could not be written (a full disk): the summed batches are in the checkpoint,
+/// which stays, so the message names the command that goes on from it.
+fn kept_for_resume(failure: Failure, out: &Path) -> Failure {
+    match failure {
+        Failure::Other(why) => Failure::Other(format!(
+            "{why} (the summed batches are kept in {}; make room, then go on with: {})",
+            out.join("checkpoint.bin").display(),
+            rerun_command()
+        )),
+        other => other,
+    }
 }
 
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {

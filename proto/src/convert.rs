@@ -243,6 +243,31 @@ impl Assembly {
     }
 }
 
+/// The digest of a result as [`Assembly`] computes it from the wire: BLAKE3 of the shape, the
+/// canonical encoding of the values (chunk by chunk, as a worker sends them) and the counters.
+/// The coordinator's verification compares its own trace's digest with a worker's by it.
+pub fn digest(partial: &Partial) -> [u8; 32] {
+    let mut hasher = blake3::Hasher::new();
+    for word in [partial.patches, partial.frames, partial.frame_offset, partial.values.len()] {
+        hasher.update(&(word as u64).to_le_bytes());
+    }
+    let (mut encoder, mut encoded) = (values::Encoder::default(), Vec::new());
+    for chunk in partial.values.chunks(MAX_CHUNK_VALUES) {
+        encoded.clear();
+        encoder.encode(chunk, &mut encoded);
+        hasher.update(&encoded);
+    }
+    for word in partial.stats.to_words() {
+        hasher.update(&word.to_le_bytes());
+    }
+    hasher.finalize().into()
+}
+
+/// Who a worker key (`RegisterRequest.worker_key`, its key file's bytes) names: their BLAKE3.
+pub fn key_identity(bytes: &[u8]) -> [u8; 32] {
+    blake3::hash(bytes).into()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -194,6 +194,7 @@ fn register(protocol: u32, engine: &str, name_len: u64, threads: u64) -> Registe
         engine_version: engine.to_string(),
         name: "n".repeat(name_len as usize),
         threads: threads as u32,
+        worker_key: vec![],
     }
 }
 

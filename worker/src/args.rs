@@ -39,6 +39,12 @@ pub struct Args {
     /// A batch's upload overlaps the next one's trace either way. At most 16 (a lease call's most).
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub max_batches: u32,
+    /// The file holding this worker's key, made if absent: who it is to the coordinator across
+    /// reconnections and restarts (default: one per user and machine,
+    /// `~/.local/state/relight/worker.key`). A worker caught returning wrong results stays
+    /// blocklisted under its key for the rest of the run.
+    #[arg(long)]
+    pub key_file: Option<PathBuf>,
     /// Only errors on stderr.
     #[arg(long)]
     pub quiet: bool,
@@ -52,7 +58,10 @@ impl Args {
         Bearer::new(&token).map_err(|f| Failure { message: format!("{file}: {}", f.message), ..f })?;
         let threads = budget::check_threads("--threads", self.threads.unwrap_or_else(budget::cores))
             .map_err(|e| Failure::new(ExitCode::BadArguments, e))?;
+        let bad = |e: String| Failure::new(ExitCode::BadArguments, e);
+        crate::faults::init(crate::faults::corrupt_every().map_err(bad)?);
         Ok(Config {
+            key: self.key()?,
             coordinator: self.coordinator.clone(),
             token: token.trim().to_string(),
             threads,
@@ -60,6 +69,21 @@ impl Args {
             connect_timeout: Duration::from_secs(self.connect_timeout),
             quiet: self.quiet,
         })
+    }
+
+    /// The key file's bytes: `--key-file` (made if absent; a failure is bad input), else the
+    /// default one, else (no home, or it cannot be made) a key for this process only.
+    fn key(&self) -> Result<Vec<u8>, Failure> {
+        match self.key_file.clone().or_else(crate::key::default_path) {
+            Some(path) if self.key_file.is_some() => {
+                crate::key::load_or_create(&path).map_err(|e| Failure::new(ExitCode::BadArguments, e))
+            }
+            Some(path) => Ok(crate::key::load_or_create(&path).unwrap_or_else(|why| {
+                eprintln!("relight-worker: {why}: using a key for this process only (give --key-file to keep one)");
+                crate::key::fresh()
+            })),
+            None => Ok(crate::key::fresh()),
+        }
     }
 
     /// The coordinator's endpoint: its URL, TLS files and keepalives.

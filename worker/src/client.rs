@@ -33,6 +33,9 @@ pub struct Config {
     pub connect_timeout: Duration,
     /// Only errors on stderr.
     pub quiet: bool,
+    /// This worker's key (the bytes of its key file, `key.rs`): who it is to the coordinator
+    /// across reconnections and restarts.
+    pub key: Vec<u8>,
 }
 
 /// A worker's run, once the job is done.
@@ -224,8 +227,9 @@ impl Worker<'_> {
             .register(with_deadline(RegisterRequest {
                 protocol_version: PROTOCOL_VERSION,
                 engine_version: relight_engine::ENGINE_VERSION.to_string(),
-                name: format!("pid {}", std::process::id()),
+                name: format!("{} pid {}", crate::key::host_name(), std::process::id()),
                 threads: self.pool.current_num_threads() as u32,
+                worker_key: self.config.key.clone(),
             }))
             .await?
             .into_inner();
@@ -282,7 +286,8 @@ impl Worker<'_> {
             }
             tokio::select! {
                 traced = pipeline::traced(&mut pipeline.tracing) => {
-                    let (batch, partial) = traced?;
+                    let (batch, mut partial) = traced?;
+                    crate::faults::apply(batch, &mut partial);
                     pipeline.start_next();
                     // One upload at a time: the previous one ends before this one starts, while the
                     // next batch traces.

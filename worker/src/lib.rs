@@ -10,12 +10,16 @@
 //! - [`pipeline`]: the batches held at once: one leased ahead, one tracing, one uploading.
 //! - [`args`]: the command line, and the [`Config`] and endpoint (TLS, keepalives) it gives.
 //! - [`connect`]: the bearer token, the client, [`Dial`].
+//! - [`key`]: the worker's key file (its identity for the coordinator's verification).
+//! - [`faults`]: `RELIGHT_FAULT_CORRUPT_EVERY=K`, a worker that corrupts every K-th result (tests).
 //! - [`exit`]: the exit codes ([`ExitCode`]: README's table is tested against it) and [`Failure`].
 
 pub mod args;
 pub mod client;
 pub mod connect;
 pub mod exit;
+pub mod faults;
+pub mod key;
 pub mod pipeline;
 
 pub use args::Args;

@@ -58,6 +58,8 @@ pub struct Options {
     pub rerun: String,
     /// A connection without a request this long is closed (`connections.rs`).
     pub idle: Duration,
+    /// Probation and audit rate (`verify.rs`).
+    pub verification: super::verify::Settings,
 }
 
 /// (own, waited-for children) CPU seconds of this process, from /proc/self/stat.
@@ -167,6 +169,10 @@ impl<'a> Start<'a> {
         let config = Config {
             lease_millis: options.lease_millis,
             evict_after_millis: 4 * options.lease_millis,
+            probation: options.verification.probation,
+            // An audit no worker took within a third of a lease: the coordinator traces it.
+            audit_wait_millis: options.lease_millis / 3,
+            max_audits: options.verification.max_audits(plan.len()),
             ..Config::default()
         };
         let look_ahead = LookAhead {
@@ -255,13 +261,14 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     state.verbose = !options.quiet;
     state.frames_written.store(writer.frames_written() as u64, Ordering::Relaxed);
     state.weight_per_hit = renderer.most_weight_per_hit();
+    state.verification = options.verification;
     let state = Arc::new(state);
 
     let (address, stop, server) = start_server(&state, options).await?;
     let metrics = serve_metrics(&state, options).await?;
     let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
-    let outcome = serve_until_done(&state, &key, options, &mut writer, &mut children, bar.as_ref()).await;
+    let outcome = serve_until_done(&state, renderer, &key, options, &mut writer, &mut children, bar.as_ref()).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
         let_workers_hear_done(&mut children).await;
@@ -319,6 +326,7 @@ async fn serve_metrics(state: &Arc<State>, options: &Options) -> Result<Option<t
 /// batch is summed (and every frame written) or the job cannot go on.
 async fn serve_until_done(
     state: &State,
+    renderer: &Renderer,
     key: &Key,
     options: &Options,
     writer: &mut FrameWriter<'_>,
@@ -342,8 +350,10 @@ async fn serve_until_done(
             let alive = scheduler.workers_alive(now, 3 * options.lease_millis);
             (scheduler.counts(), scheduler.failure().map(ToString::to_string), state.done_paths(&scheduler), alive)
         };
+        // Disputes and audits no other identity can take: the coordinator traces them itself.
+        tokio::task::block_in_place(|| super::verify::audit_one(state, renderer));
         // Done when every batch is in the sum (the scheduler says a batch is done at its
-        // verdict, a moment before its merge).
+        // verdict, a moment before its merge) and no audit is open.
         let done = state.all_merged();
         if let Some(bar) = bar {
             let rate = (done_paths - resumed_paths) as f64 / start.elapsed().as_secs_f64().max(1e-3);
@@ -363,6 +373,11 @@ async fn serve_until_done(
         // Every batch merged before `done` was read, so its frames are all written here.
         write_final_frames(state, writer).map_err(Stop::Output)?;
         if done {
+            // Every batch is in: a checkpoint of them all first, so that a coordinator killed
+            // while it finishes the outputs (its workers already told the job is done and gone)
+            // resumes to the outputs at once, with no worker (the fault matrix found one that
+            // waited for workers forever).
+            save_checkpoint(state, key, &options.checkpoint, writer).map_err(Stop::Output)?;
             return Ok(());
         }
         if last_checkpoint.elapsed() >= checkpoint_gap {
@@ -406,6 +421,26 @@ fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + S
         Some(bar) => bar.println(format!("relight: {line}")),
         None => eprintln!("relight: {line}"),
     })
+}
+
+/// What was verified and what trusted (`run.json`'s `cluster.verification`).
+fn verification_report(state: &State, options: &Options, resumed: usize) -> relight_output::VerificationReport {
+    let counts = state.scheduler.lock().expect("lock").counts();
+    let checked = counts.audits_confirmed + counts.audits_by_coordinator;
+    let settings = options.verification;
+    relight_output::VerificationReport {
+        probation: settings.probation,
+        audit_rate: settings.audit_rate,
+        max_audits: settings.max_audits(state.plan.len()),
+        audits: counts.audits_opened,
+        confirmed_by_workers: counts.audits_confirmed,
+        traced_by_coordinator: counts.audits_by_coordinator,
+        disputes: counts.disputes,
+        caught_identities: counts.caught as u64,
+        revoked_batches: counts.revoked_batches,
+        unchecked_results: (state.plan.len() - resumed) as u64 - checked.min((state.plan.len() - resumed) as u64),
+        resumed_batches_trusted: resumed,
+    }
 }
 
 /// A stopped server's outcome.
@@ -483,6 +518,7 @@ fn fill_report(report: &mut Report, state: &State, options: &Options) {
     report.merge_seconds_per_batch = report.merge_seconds / batches;
     report.local_workers = options.local_workers;
     report.peak_frames_held = state.sum.lock().expect("lock").rolling.peak_held_frames();
+    report.verification = verification_report(state, options, report.resumed_batches);
     if let Some((own, children)) = cpu_seconds() {
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
@@ -492,7 +528,9 @@ fn fill_report(report: &mut Report, state: &State, options: &Options) {
 /// Takes the frames that became final out of the sum (briefly holding its lock) and writes them
 /// (without it, so merges go on); then lets the scheduler lease further ahead.
 fn write_final_frames(state: &State, writer: &mut FrameWriter) -> Result<(), String> {
-    let finals = state.sum.lock().expect("lock").rolling.take_final_frames();
+    // Frames reached by a batch under audit stay in the sum: its result may be taken back out.
+    let limit = state.scheduler.lock().expect("lock").frames_final().unwrap_or(usize::MAX);
+    let finals = state.sum.lock().expect("lock").take_final_frames(limit);
     if finals.is_empty() {
         return Ok(());
     }

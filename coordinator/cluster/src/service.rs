@@ -1,10 +1,11 @@
 //! The coordinator's gRPC service: registration, the job, leases and result submission, over
 //! the shared [`State`]. Wire types stop here: results become `Partial`s before they are judged.
 
+use super::audit::IdentityIndex;
 use super::auth::TokenCheck;
 use super::buffers::Buffers;
 use super::scheduler::{BatchId, Config, Digest, Refusal, Scheduler, Verdict};
-use super::sum::Sum;
+use super::sum::{AddError, Sum};
 use relight_engine::rolling::RollingSum;
 use relight_engine::{render, Bundle, Job, Partial, Renderer, TraceStats};
 use relight_proto::convert::{self, Assembly, Received, Shape};
@@ -29,6 +30,8 @@ pub const MAX_CONCURRENT_SUBMITS: usize = 4;
 pub const RECEIVE_BUDGET_MIB: u32 = (relight_engine::budget::RECEIVE_BYTES >> 20) as u32;
 /// Most batches one Lease call may ask for.
 pub const MAX_LEASE_BATCHES: u32 = 16;
+/// Largest worker key a registration may present (a key file's bytes).
+pub const MAX_WORKER_KEY_BYTES: usize = 4096;
 /// How often workers must heartbeat, milliseconds.
 pub const HEARTBEAT_MILLIS: u32 = 2_000;
 
@@ -42,6 +45,8 @@ pub struct Meters {
     pub merged_bytes: AtomicU64,
     pub refused: AtomicU64,
     pub duplicates: AtomicU64,
+    /// Identities caught returning wrong results (`verify.rs`).
+    pub caught: AtomicU64,
 }
 
 /// Everything the service shares with the serve loop.
@@ -79,6 +84,9 @@ pub struct State {
     receiving: Semaphore,
     /// Value buffers of results being received, reused.
     pub buffers: Buffers,
+    /// How results are verified, and the draws of which to audit (`verify.rs`).
+    pub verification: super::verify::Settings,
+    pub sampler: super::verify::Sampler,
 }
 
 impl State {
@@ -112,6 +120,10 @@ impl State {
             frames_written: AtomicU64::new(0),
             weight_per_hit: 1,
             submits: Semaphore::new(MAX_CONCURRENT_SUBMITS),
+            // Off unless the run asks (`serve` sets its options'): a state without a serve loop
+            // (tests, the fuzzer) has no coordinator to trace audits nobody else takes.
+            verification: super::verify::Settings::OFF,
+            sampler: super::verify::Sampler::new(),
             receiving: Semaphore::new(RECEIVE_BUDGET_MIB as usize),
             buffers: Buffers::new(MAX_CONCURRENT_SUBMITS, (RECEIVE_BUDGET_MIB as usize) << 20),
         }
@@ -156,9 +168,11 @@ impl State {
         self.scheduler.lock().expect("scheduler lock poisoned")
     }
 
-    /// Whether every batch of the plan is in the sum.
+    /// Whether every batch of the plan is in the sum and verified as the settings ask (no
+    /// audit open).
     pub fn all_merged(&self) -> bool {
-        self.sum.lock().expect("sum lock poisoned").merged.len() == self.plan.len()
+        let merged = self.sum.lock().expect("sum lock poisoned").merged.len() == self.plan.len();
+        merged && self.scheduler().is_done()
     }
 
     /// Judges a received result and merges it: the checks, then the scheduler's verdict under
@@ -166,22 +180,30 @@ impl State {
     /// heartbeats never wait for a merge). Its buffer goes back to the pool either way.
     fn judge(&self, received: Received) -> Result<&'static str, String> {
         let Received { worker, batch, partial, digest, channel_totals, bytes } = received;
-        let verdict =
-            self.check(batch, &partial, &channel_totals).map(|()| self.scheduler().submit(worker, batch, digest));
+        let verdict = self.check(batch, &partial, &channel_totals).map(|()| {
+            let sampled = self.sampler.draw(self.verification.audit_rate);
+            let mut scheduler = self.scheduler();
+            let verdict = scheduler.submit_sampled(worker, batch, digest, sampled, self.now());
+            (verdict, scheduler.identity(worker).unwrap_or(super::scheduler::RESUMED))
+        });
         let outcome = match verdict {
             Err(why) => Err(why),
-            Ok(Verdict::Refused(refusal)) => Err(refusal.to_string()),
-            Ok(Verdict::Merge) => self.merge(batch, digest, &partial).map(|()| {
+            Ok((Verdict::Refused(refusal), _)) => Err(refusal.to_string()),
+            Ok((Verdict::Merge, identity)) => self.merge(batch, digest, &partial, identity).map(|()| {
                 self.meters.merged_bytes.fetch_add(bytes, Ordering::Relaxed);
                 self.roster.merged(worker, partial.stats.paths);
                 "merged"
             }),
-            Ok(Verdict::Duplicate) => {
+            Ok((Verdict::Duplicate, _)) => {
                 self.meters.duplicates.fetch_add(1, Ordering::Relaxed);
                 Ok("duplicate of the merged result (equal bits): dropped")
             }
-            Ok(Verdict::Mismatch) => {
-                Err(format!("result for batch {batch} differs from the merged one: worker {worker} is blocklisted"))
+            Ok((Verdict::Confirmed, _)) => Ok("confirms the merged result (equal bits): audit passed"),
+            Ok((Verdict::Disputed, _)) => {
+                (self.log)(format!(
+                    "worker {worker}'s result for batch {batch} differs from the merged one: the coordinator traces it"
+                ));
+                Ok("differs from the merged result: the coordinator traces the batch to decide")
             }
         };
         self.buffers.give_back(partial.values);
@@ -210,13 +232,19 @@ impl State {
 
     /// Adds a batch the scheduler judged new to the sum (the one place a result enters it). If
     /// it would overflow, the sum is left as it was and the batch goes back to pending.
-    fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial) -> Result<(), String> {
+    fn merge(&self, batch: BatchId, digest: Digest, partial: &Partial, identity: IdentityIndex) -> Result<(), String> {
         let start = Instant::now();
-        let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial);
+        let added = self.sum.lock().expect("sum lock poisoned").add(batch, digest, partial, identity);
         match added {
-            Err(why) => {
+            Err(AddError::Overflow(why)) => {
                 self.scheduler().revoke(batch);
                 return Err(why);
+            }
+            Err(AddError::Caught) => {
+                // Caught between its verdict and this merge: the catch took out only what the sum
+                // held, so this batch goes back to pending here.
+                self.scheduler().reopen(identity, &[batch]);
+                return Err(format!("batch {batch}: this worker's results are no longer taken"));
             }
             Ok(true) => self.finals.notify_one(),
             Ok(false) => {}
@@ -267,7 +295,7 @@ pub fn status_of(refusal: &Refusal) -> Status {
     let message = refusal.to_string();
     match refusal {
         Refusal::UnknownWorker(_) => Status::not_found(message),
-        Refusal::Blocklisted(_) => Status::permission_denied(message),
+        Refusal::Blocklisted { .. } | Refusal::KeyCaught { .. } => Status::permission_denied(message),
         Refusal::TooManyWorkers(_) => Status::resource_exhausted(message),
         Refusal::UnknownBatch(_) | Refusal::NotLeased { .. } => Status::invalid_argument(message),
     }
@@ -292,9 +320,20 @@ impl Coordinator for Service {
                 relight_engine::ENGINE_VERSION
             )));
         }
+        if r.worker_key.len() > MAX_WORKER_KEY_BYTES {
+            return Err(Status::invalid_argument(format!(
+                "a worker key of {} bytes: at most {MAX_WORKER_KEY_BYTES}",
+                r.worker_key.len()
+            )));
+        }
         let now = self.state.now();
         let mut scheduler = self.state.scheduler();
-        let worker = scheduler.register(now).map_err(|refusal| status_of(&refusal))?;
+        let worker = if r.worker_key.is_empty() {
+            scheduler.register(now)
+        } else {
+            scheduler.register_keyed(now, super::verify::key_of(&r.worker_key))
+        }
+        .map_err(|refusal| status_of(&refusal))?;
         let lease_millis = scheduler.config().lease_millis;
         drop(scheduler);
         self.state.roster.joined(worker, &r.name, address, r.threads, now);

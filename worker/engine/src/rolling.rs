@@ -267,10 +267,74 @@ impl RollingSum {
         self.peak_held
     }
 
+    /// The span `(first, count)` of batch `batch`.
+    pub fn span(&self, batch: usize) -> (usize, usize) {
+        self.spans[batch]
+    }
+
+    /// Takes a sum of merged results back out, exactly (the cluster's verification: a worker
+    /// caught returning a wrong result leaves no trace): `subtotal` is the sum of the results of
+    /// `batches`, which share its span and were all merged; none of its frames may have been
+    /// taken (the caller keeps a result revocable only while its frames are all held). The
+    /// batches are unmerged, to be merged again.
+    pub fn take_back(&mut self, batches: &[usize], subtotal: &Partial) {
+        for &batch in batches {
+            assert!(self.merged[batch], "batch {batch} taken back but not merged");
+            assert_eq!(
+                self.spans[batch],
+                (subtotal.frame_offset, subtotal.frames),
+                "batch {batch} outside the subtotal"
+            );
+        }
+        let first = subtotal.frame_offset;
+        assert!(first >= self.first_held, "frames from {first} on were taken: their results are final");
+        match &mut self.store {
+            Store::Whole(sum) => {
+                // The whole partial's own counters are not this sum's (`stats` is): only values.
+                let sum = sum.as_mut().expect("merged batches make the whole sum");
+                let kept = std::mem::replace(&mut sum.stats, subtotal.stats);
+                sum.subtract(subtotal);
+                sum.stats = kept;
+            }
+            Store::Slabs(slabs) => {
+                let borrowed = scatter(slabs, first - self.first_held, subtotal, u64::overflowing_sub);
+                assert!(!borrowed, "subtracting values never added");
+            }
+        }
+        self.stats.subtract(&subtotal.stats);
+        for &batch in batches {
+            self.merged[batch] = false;
+            self.first_unmerged = self.first_unmerged.min(batch);
+        }
+        self.drop_unreached_slabs();
+    }
+
+    /// Drops the slabs past the last frame a merged batch reaches (zero after a take-back), so
+    /// that the sum holds what its merged batches make it hold (as `restore` checks).
+    fn drop_unreached_slabs(&mut self) {
+        let reached = (0..self.spans.len())
+            .filter(|&b| self.merged[b])
+            .map(|b| self.spans[b].0 + self.spans[b].1)
+            .max()
+            .unwrap_or(0)
+            .max(self.first_held);
+        if let Store::Slabs(slabs) = &mut self.store {
+            let keep = reached - self.first_held;
+            assert!(slabs.iter().skip(keep).all(|slab| slab.iter().all(|&v| v == 0)), "unreached frames hold values");
+            slabs.truncate(keep);
+        }
+    }
+
     /// Takes the frames that became final since the last take, in frame order, and frees them.
     pub fn take_final_frames(&mut self) -> FinalFrames {
+        self.take_final_frames_before(usize::MAX)
+    }
+
+    /// As [`RollingSum::take_final_frames`], but none from `limit` on (frames the caller may
+    /// still take results back out of: `take_back`).
+    pub fn take_final_frames_before(&mut self, limit: usize) -> FinalFrames {
         let first = self.first_held;
-        let end = self.final_frames();
+        let end = self.final_frames().min(limit.max(first));
         let frames = match &mut self.store {
             Store::Slabs(slabs) => {
                 assert!(first + slabs.len() >= end, "frames {first}..{end} are final but not all held");

@@ -38,7 +38,7 @@ impl CheckpointTarget {
         let spans = relight_engine::render::spans(&f.renderer, &f.plan);
         let mut sum = Sum::new(RollingSum::new(f.renderer.rows(), f.renderer.frames(), spans), Vec::new());
         for &batch in done {
-            sum.add(batch, f.digest(batch), &f.results[batch as usize]).expect("no overflow");
+            sum.add(batch, f.digest(batch), &f.results[batch as usize], 1).expect("no overflow");
         }
         let mut bytes = Vec::new();
         checkpoint::encode_to(&mut bytes, &self.key, &sum.merged, &sum.rolling).expect("writing to memory");

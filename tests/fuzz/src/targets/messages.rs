@@ -81,6 +81,8 @@ fn register_request(name: &str) -> RegisterRequest {
         engine_version: relight_engine::ENGINE_VERSION.to_string(),
         name: name.to_string(),
         threads: 2,
+        // One key per worker name: each is an identity of its own to the verification.
+        worker_key: name.as_bytes().to_vec(),
     }
 }
 
