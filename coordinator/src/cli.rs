@@ -5,7 +5,7 @@ use crate::progress;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
 use relight_engine::render;
-use relight_engine::{budget, Bundle, Method, Overrides, ENGINE_VERSION};
+use relight_engine::{budget, Bundle, Method, Overrides, Sampling, ENGINE_VERSION};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -77,6 +77,10 @@ pub struct JobArgs {
     /// Run seed, overriding the job's `seed`.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// `qmc` (scrambled Sobol' points, the default) or `mc` (plain Monte Carlo), overriding the
+    /// job's `sampling`.
+    #[arg(long, value_parser = parse_sampling)]
+    pub sampling: Option<Sampling>,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -145,6 +149,10 @@ struct ServeArgs {
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
+    s.parse()
+}
+
+fn parse_sampling(s: &str) -> Result<Sampling, String> {
     s.parse()
 }
 
@@ -233,7 +241,8 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
         None => Bundle::embedded(),
     };
     let mut job = bundle.job()?;
-    job.apply(&Overrides { method: args.method, paths: args.paths, seed: args.seed }).map_err(Failure::Input)?;
+    let overrides = Overrides { method: args.method, paths: args.paths, seed: args.seed, sampling: args.sampling };
+    job.apply(&overrides).map_err(Failure::Input)?;
     Ok((bundle, job))
 }
 
@@ -589,6 +598,7 @@ fn run_bench(args: BenchArgs) -> Result<(), Failure> {
         method: None,
         paths: None,
         seed: None,
+        sampling: None,
         quiet: true,
         json: true,
     };

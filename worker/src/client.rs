@@ -3,7 +3,7 @@
 
 use crate::Args;
 use relight_engine::identity::Identity as RunIdentity;
-use relight_engine::{budget, Bundle, Job, Method, Overrides, Partial, Renderer};
+use relight_engine::{budget, Bundle, Job, Method, Overrides, Partial, Renderer, Sampling};
 use relight_proto::v1::coordinator_client::CoordinatorClient;
 use relight_proto::v1::{GetJobRequest, JobReply, LeaseRequest, RegisterRequest, ResultChunk, Stats};
 use relight_proto::{MAX_CHUNK_VALUES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
@@ -132,7 +132,8 @@ fn prepare(reply: &JobReply, threads: usize) -> Result<Prepared, Failure> {
     }
     let mut job: Job = bundle.job().map_err(|e| fail(1, format!("the coordinator's job is invalid here: {e}")))?;
     let method = reply.method.as_deref().map(str::parse::<Method>).transpose().map_err(|e| fail(1, e))?;
-    job.apply(&Overrides { method, paths: reply.paths, seed: reply.seed }).map_err(|e| fail(1, e))?;
+    let sampling = reply.sampling.as_deref().map(str::parse::<Sampling>).transpose().map_err(|e| fail(1, e))?;
+    job.apply(&Overrides { method, paths: reply.paths, seed: reply.seed, sampling }).map_err(|e| fail(1, e))?;
     // Every input that changes the bits, as this worker resolves them, must be the coordinator's:
     // an override it did not send (or sent and this worker does not apply) would mix sums.
     let theirs =

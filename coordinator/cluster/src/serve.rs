@@ -88,6 +88,7 @@ pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) 
         method: Some(job.method.name().to_string()),
         paths: Some(job.paths),
         seed: Some(job.seed),
+        sampling: Some(job.sampling.name().to_string()),
         batch_size,
         total_paths,
         identity: relight_engine::identity::Identity::of(bundle, job).to_text(),

@@ -23,7 +23,7 @@ pub mod charts;
 use crate::charts::{write_chart, Chart, Series};
 use relight_engine::light::{Light, LightPose};
 use relight_engine::scene::Scene;
-use relight_engine::{reference, Bundle, Method, Renderer, Settings, Sides, WalkMode};
+use relight_engine::{reference, Bundle, Method, Renderer, Sampling, Settings, Sides, WalkMode};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -99,6 +99,7 @@ struct Study {
     scene: Scene,
     light: Light,
     walk: WalkMode,
+    sampling: Sampling,
     threads: usize,
     out: PathBuf,
     points: Vec<Point>,
@@ -146,6 +147,7 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
         scene,
         light: job.light.clone(),
         walk: job.walk,
+        sampling: job.sampling,
         threads,
         out: out.to_path_buf(),
         points: vec![],
@@ -287,7 +289,8 @@ fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light
 
 impl Study {
     fn renderer(&self, light: &Light, method: Method, window: Option<u32>, paths: u64, seed: u64) -> Renderer {
-        let settings = Settings { method, paths, seed, walk: self.walk, window, sides: Sides::One };
+        let settings =
+            Settings { method, paths, seed, walk: self.walk, sampling: self.sampling, window, sides: Sides::One };
         Renderer::new(self.scene.clone(), light.clone(), settings)
     }
 

@@ -53,12 +53,14 @@ impl Identity {
             seed,
             patch_size,
             walk,
+            sampling,
             reuse_window,
             sides,
             light,
         } = job;
         // What the estimator reads: each from a field above (a new setting must be one).
-        let crate::trace::Settings { method: _, paths: _, seed: _, walk: _, window: _, sides: _ } = job.settings();
+        let crate::trace::Settings { method: _, paths: _, seed: _, walk: _, sampling: _, window: _, sides: _ } =
+            job.settings();
         let mut entries = vec![("engine".to_string(), crate::ENGINE_VERSION.to_string())];
         let mut add = |key: &str, value: String| entries.push((key.to_string(), value));
         add("scene", scene.clone());
@@ -70,6 +72,7 @@ impl Identity {
         add("seed", seed.to_string());
         add("patch_size", patch_size.map_or("none".to_string(), |s| format!("{s:?}")));
         add("walk", walk_name(*walk).to_string());
+        add("sampling", sampling.name().to_string());
         add("reuse_window", reuse_window.map_or("none".to_string(), |w| w.to_string()));
         add("sides", sides.name().to_string());
         add("light", light_identity(light));
@@ -167,6 +170,7 @@ mod tests {
             ("paths = 10", "paths = 11", "paths", "10", "11"),
             ("seed = 7", "seed = 7\nmethod = \"classical\"", "method", "reuse", "classical"),
             ("seed = 7", "seed = 7\nwalk = \"discrete\"", "walk", "hit_point", "discrete"),
+            ("seed = 7", "seed = 7\nsampling = \"mc\"", "sampling", "qmc", "mc"),
             ("seed = 7", "seed = 7\nreuse_window = 1", "reuse_window", "none", "1"),
             ("seed = 7", "seed = 7\npatch_size = 0.5", "patch_size", "none", "0.5"),
             ("scene = \"room.obj\"", "scene = \"./room.obj\"", "scene", "room.obj", "./room.obj"),
@@ -181,7 +185,12 @@ mod tests {
             assert_eq!(d.key, "light");
         }
         let mut overridden = bundle(JOB).job().unwrap();
-        let overrides = crate::job::Overrides { seed: Some(8), method: Some(crate::Method::Classical), paths: None };
+        let overrides = crate::job::Overrides {
+            seed: Some(8),
+            method: Some(crate::Method::Classical),
+            paths: None,
+            sampling: Some(crate::Sampling::Mc),
+        };
         overridden.apply(&overrides).unwrap();
         let d = Identity::of(&bundle(JOB), &overridden).first_difference(&base).expect("flags are in the identity");
         assert_eq!((d.key.as_str(), d.written.as_str(), d.this.as_str()), ("method", "reuse", "classical"));

@@ -7,6 +7,7 @@
 //! seed = 1
 //! patch_size = 0.05         # optional: split larger faces into a grid of patches
 //! walk = "hit_point"        # or "discrete" (re-emit from a uniform point of the hit patch)
+//! sampling = "qmc"          # or "mc": plain Monte Carlo instead of scrambled Sobol' points
 //! sides = "one"             # or "split": each side of a patch its own radiosity (front, back)
 //! [light]
 //! u = [0.2, 0.0, 0.0]       # edge vectors; the light emits on the side u x v
@@ -73,6 +74,38 @@ pub enum WalkMode {
     Discrete,
 }
 
+/// Where a path's first numbers come from (docs/method.md §7).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampling {
+    /// Randomized quasi-Monte Carlo (the default): the light point and the emission direction
+    /// of path `(j, p)` are point `p` of an Owen-scrambled Sobol' sequence (`qmc.rs`).
+    #[default]
+    Qmc,
+    /// Plain Monte Carlo: every number from the path's pseudo-random stream (the bits of 0.5.0).
+    Mc,
+}
+
+impl Sampling {
+    pub fn name(self) -> &'static str {
+        match self {
+            Sampling::Qmc => "qmc",
+            Sampling::Mc => "mc",
+        }
+    }
+}
+
+impl std::str::FromStr for Sampling {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "qmc" => Ok(Sampling::Qmc),
+            "mc" => Ok(Sampling::Mc),
+            _ => Err(format!("unknown sampling `{s}`: use `qmc` (quasi-Monte Carlo, the default) or `mc`")),
+        }
+    }
+}
+
 /// How a frame is shaded in the preview images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -101,6 +134,7 @@ pub struct Overrides {
     pub method: Option<Method>,
     pub paths: Option<u64>,
     pub seed: Option<u64>,
+    pub sampling: Option<Sampling>,
 }
 
 /// A validated job.
@@ -117,6 +151,7 @@ pub struct Job {
     pub seed: u64,
     pub patch_size: Option<f32>,
     pub walk: WalkMode,
+    pub sampling: Sampling,
     /// Windowed reuse: mix only positions within this many frames of each other.
     pub reuse_window: Option<u32>,
     /// One value per patch, or one per side (`sides.rs`).
@@ -137,6 +172,8 @@ struct JobFile {
     patch_size: Option<f64>,
     #[serde(default = "default_walk")]
     walk: WalkMode,
+    #[serde(default)]
+    sampling: Sampling,
     reuse_window: Option<i64>,
     #[serde(default)]
     sides: Sides,
@@ -254,6 +291,7 @@ impl Job {
             seed: file.seed,
             patch_size,
             walk: file.walk,
+            sampling: file.sampling,
             reuse_window,
             sides: file.sides,
             light,
@@ -274,6 +312,9 @@ impl Job {
         }
         if let Some(seed) = overrides.seed {
             self.seed = seed;
+        }
+        if let Some(sampling) = overrides.sampling {
+            self.sampling = sampling;
         }
         Ok(())
     }

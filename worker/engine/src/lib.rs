@@ -15,7 +15,8 @@
 //!   stated limits and the machine's memory before any of it is allocated.
 //! - [`scene`]: patches, their validation and `patch_size` splitting.
 //! - [`light`]: the rectangular emitter's pose per frame.
-//! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling.
+//! - [`rng`], [`sampling`]: per-path streams and IEEE-exact sampling; [`qmc`]: Owen-scrambled
+//!   Sobol' points, each from its index (randomized quasi-Monte Carlo).
 //! - [`bvh`]: nearest-hit, occlusion and shadow-packet queries on our 8-wide BVH (binned SAH).
 //! - [`accum`]: exact fixed-point accumulators (`Partial`) and their merge; [`slabs`]: the
 //!   frame-major ones classical paths trace into (`FrameSlabs`).
@@ -41,6 +42,7 @@ pub mod job;
 pub mod light;
 pub mod obj;
 pub mod pages;
+pub mod qmc;
 pub mod reference;
 pub mod render;
 pub mod rng;
@@ -54,7 +56,7 @@ pub mod trace;
 pub use accum::{Partial, TraceStats};
 pub use bundle::{prepare, Bundle};
 pub use error::InputError;
-pub use job::{Job, Method, Overrides, WalkMode};
+pub use job::{Job, Method, Overrides, Sampling, WalkMode};
 pub use sides::Sides;
 pub use trace::{Progress, Renderer, Settings};
 

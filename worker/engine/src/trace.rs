@@ -24,10 +24,10 @@
 
 use crate::accum::{Accumulate, Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
-use crate::job::{Job, Method, WalkMode};
+use crate::job::{Job, Method, Sampling, WalkMode};
 use crate::light::Light;
-use crate::rng::{Stream, StreamKind, StreamPrefix};
-use crate::sampling::{cosine_disk, cosine_hemisphere, lift_with};
+use crate::rng::Stream;
+use crate::sampling::{cosine_disk, lift, lift_with};
 use crate::scene::Scene;
 use crate::sides::{Arrival, Sides};
 use crate::slabs::FrameSlabs;
@@ -35,12 +35,14 @@ use glam::Vec3;
 use mixture::PoseTable;
 pub use mixture::{FirstHit, MixturePilot};
 use rayon::prelude::*;
+use starts::Starts;
 use std::ops::Range;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use surfaces::{DirectSurfaces, SharedSurfaces, Surface, SurfaceTable, Surfaces};
 
 mod mixture;
+mod starts;
 mod surfaces;
 
 /// A walk is stopped after this many hits (counted in `TraceStats::truncated`); with
@@ -57,6 +59,8 @@ pub struct Settings {
     pub paths: u64,
     pub seed: u64,
     pub walk: WalkMode,
+    /// Where a path's first numbers come from: scrambled Sobol' points or its stream (`starts.rs`).
+    pub sampling: Sampling,
     /// Windowed reuse: mix only positions within this many frames (None: all of them).
     pub window: Option<u32>,
     /// One accumulator row per patch, or one per side (`sides.rs`).
@@ -72,6 +76,7 @@ impl Job {
             paths: self.paths,
             seed: self.seed,
             walk: self.walk,
+            sampling: self.sampling,
             window: self.reuse_window,
             sides: self.sides,
         }
@@ -99,22 +104,8 @@ pub struct Renderer {
     min_r2: f64,
     /// Whether deposits take the AVX2 path ([`Partial::deposit`]; the same integers).
     avx: bool,
-    /// The light points `(s_p, t_p)` of the first [`LIGHT_POINT_TABLE`] indices, drawn once
-    /// rather than once per position (their streams depend on `p` alone); the same bits.
-    light_points: Vec<(f32, f32)>,
-    /// Per position `j`, what the walk streams of `(j, p)` share ([`StreamPrefix`]).
-    walk_streams: Vec<StreamPrefix>,
-}
-
-/// At most this many light points are kept drawn ([`Renderer::light_points`], 8 bytes each): a
-/// job with more paths per position draws the rest per path.
-const LIGHT_POINT_TABLE: u64 = 1 << 20;
-
-/// The light point `(s_p, t_p)` of index `p`, centred on the emitter: from the stream of `p`
-/// alone, so every position uses the same points (the paper's coherence).
-fn light_point(seed: u64, p: u64) -> (f32, f32) {
-    let mut stream = Stream::new(seed, StreamKind::LightPoint, 0, p);
-    (stream.next_f32() - 0.5, stream.next_f32() - 0.5)
+    /// Every path's light point, emission disk point and walk stream (`starts.rs`).
+    starts: Starts,
 }
 
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
@@ -201,9 +192,7 @@ impl Renderer {
             .collect();
         let min_r2 = (scene.scale() as f64 * 1e-7).powi(2);
         let avx = crate::simd::use_avx();
-        let light_points = (0..settings.paths.min(LIGHT_POINT_TABLE)).map(|p| light_point(settings.seed, p)).collect();
-        let walk_streams =
-            (0..light.poses.len() as u64).map(|j| StreamPrefix::new(settings.seed, StreamKind::Walk, j)).collect();
+        let starts = Starts::new(&settings, light.poses.len());
         Renderer {
             scene,
             accel,
@@ -217,8 +206,7 @@ impl Renderer {
             phi_ref,
             min_r2,
             avx,
-            light_points,
-            walk_streams,
+            starts,
         }
     }
 
@@ -324,17 +312,13 @@ impl Renderer {
         (lo, hi + 1 - lo)
     }
 
-    /// Step 1 of path `(j, p)`: its light point `x_j(s_p, t_p)` (from the stream of `p` alone,
-    /// shared by every position), its cosine direction at pose `j`, and its walk stream.
+    /// Step 1 of path `(j, p)`: its light point `x_j(s_p, t_p)` (of `p` alone, shared by every
+    /// position), its cosine direction at pose `j`, and its walk stream (`starts.rs`).
     fn start_with_stream(&self, j: usize, p: u64) -> (Vec3, Vec3, (f32, f32), Stream) {
-        let (s, t) = match self.light_points.get(p as usize) {
-            Some(&st) => st,
-            None => light_point(self.settings.seed, p),
-        };
-        let mut rng = self.walk_streams[j].stream(p);
+        let (s, t) = self.starts.light_point(p);
+        let (disk, rng) = self.starts.emission(j, p);
         let pose = &self.light.poses[j];
-        let direction = cosine_hemisphere(pose.normal, &mut rng);
-        (pose.point(s, t), direction, (s, t), rng)
+        (pose.point(s, t), lift(pose.normal, disk), (s, t), rng)
     }
 
     /// Traces path `id` and adds its deposits to `sums`.
@@ -607,8 +591,8 @@ pub(crate) mod tests {
     #[test]
     fn light_points_past_the_table_give_the_same_bits() {
         assert_same_bits_after(200, |renderer| {
-            assert_eq!(renderer.light_points.len(), 200);
-            renderer.light_points.truncate(7);
+            assert_eq!(renderer.starts.light_points.len(), 200);
+            renderer.starts.light_points.truncate(7);
         });
     }
 }
