@@ -213,7 +213,8 @@ fn local_workers_reproduce_the_in_process_render() {
     }
 }
 
-/// Classical batches carry only their own frames over the wire; the sum is still the same bits.
+/// Classical batches carry only their own frames over the wire; the sum is still the same bits,
+/// with either sampling (`--sampling mc` reaches the workers in the job's reply and identity).
 #[test]
 fn classical_through_workers_reproduces_the_in_process_render() {
     let render = |dir: &Path, extra: &[&str]| {
@@ -229,6 +230,10 @@ fn classical_through_workers_reproduces_the_in_process_render() {
     let inproc = render(&scratch("classical-a"), &[]);
     let cluster = render(&scratch("classical-b"), &["--local-workers", "2", "--batch-size", "700"]);
     assert!(inproc == cluster, "classical: radiosity.npy differs through workers");
+    let mc = render(&scratch("classical-mc-a"), &["--sampling", "mc"]);
+    let mc_cluster =
+        render(&scratch("classical-mc-b"), &["--sampling", "mc", "--local-workers", "2", "--batch-size", "700"]);
+    assert!(mc == mc_cluster && mc != inproc, "classical, --sampling mc: radiosity.npy differs through workers");
 }
 
 /// The shipped two-rooms job (windowed reuse, W = 4; split sides: twice the rows) through

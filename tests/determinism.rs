@@ -6,20 +6,74 @@ use std::path::Path;
 use std::process::Command;
 
 fn room_bundle(method: &str, seed: u64) -> relight_engine::Bundle {
-    let positions = [[0.3, 0.95, 0.5], [0.5, 0.95, 0.5], [0.7, 0.95, 0.55]];
-    bundle("det", &job_text(method, 3_000, seed, "", &ceiling_light(&positions)), &box_room_obj(5), &coloured_mtl())
+    room_bundle_with(method, seed, "")
 }
 
+fn room_bundle_with(method: &str, seed: u64, extra: &str) -> relight_engine::Bundle {
+    let positions = [[0.3, 0.95, 0.5], [0.5, 0.95, 0.5], [0.7, 0.95, 0.55]];
+    bundle("det", &job_text(method, 3_000, seed, extra, &ceiling_light(&positions)), &box_room_obj(5), &coloured_mtl())
+}
+
+/// For both methods and both samplings (and a window), any split of the path ids gives the
+/// same sums: a path's numbers depend on `(seed, j, p)` alone.
 #[test]
 fn accumulators_are_identical_for_any_thread_count_and_batch_size() {
-    for method in ["reuse", "classical"] {
-        let r = renderer(&room_bundle(method, 9));
+    let variants = [
+        ("reuse", "sampling = \"qmc\""),
+        ("classical", "sampling = \"qmc\""),
+        ("reuse", "sampling = \"mc\""),
+        ("classical", "sampling = \"mc\""),
+        ("reuse", "reuse_window = 1"),
+    ];
+    for (method, extra) in variants {
+        let r = renderer(&room_bundle_with(method, 9, extra));
         let reference = trace(&r, 1, 1 << 40);
         for (threads, batch) in [(2, 1 << 40), (1, 1000), (2, 337), (2, 1)] {
             let other = trace(&r, threads, batch);
-            assert_eq!(reference, other, "{method}: {threads} threads, batches of {batch} differ");
+            assert_eq!(reference, other, "{method} {extra}: {threads} threads, batches of {batch} differ");
         }
     }
+}
+
+/// `sampling = "qmc"` and `"mc"` are different estimates (so the tests of each test something).
+#[test]
+fn the_samplings_give_other_bits() {
+    let qmc = trace(&renderer(&room_bundle_with("reuse", 9, "sampling = \"qmc\"")), 2, 1 << 40);
+    let mc = trace(&renderer(&room_bundle_with("reuse", 9, "sampling = \"mc\"")), 2, 1 << 40);
+    assert_ne!(qmc.values, mc.values);
+}
+
+/// `sampling = "mc"` keeps the bits of engine 0.5.0 (before quasi-Monte Carlo): FNV-1a hashes of
+/// radiosity.npy that the 0.5.0 build (commit 12f67cc) wrote for each shipped scene, 300 paths,
+/// both methods. A change of them is a change of every plain Monte Carlo result: bump the
+/// engine version and say so.
+#[test]
+fn plain_monte_carlo_keeps_the_bits_of_engine_0_5_0() {
+    let expected = [
+        ("closed_room", "reuse", 0xe8f8_7d7a_528b_a029u64),
+        ("closed_room", "classical", 0xc8d0_b346_ed8b_f075),
+        ("convex_room", "reuse", 0xbf08_2b1c_727b_2c73),
+        ("convex_room", "classical", 0xc1a2_fa8e_8175_bc16),
+        ("cornell", "reuse", 0x1b3a_64b8_0063_0ab3),
+        ("cornell", "classical", 0xe338_f15f_7a23_6c8a),
+        ("paper", "reuse", 0x08ae_a255_e7ad_46f8),
+        ("paper", "classical", 0xf165_22c5_4051_dbce),
+        ("two_rooms", "reuse", 0xb3c0_bc7e_24b5_5759),
+        ("two_rooms", "classical", 0x508e_4ec2_d862_f556),
+    ];
+    let tmp = std::env::temp_dir().join(format!("relight-mc-bits-{}", std::process::id()));
+    let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes");
+    for (scene, method, hash) in expected {
+        let job = scenes.join(scene).join("job.toml");
+        let out = tmp.join(format!("{scene}-{method}"));
+        let npy = render(&job, &out, &["--sampling", "mc", "--method", method, "--paths", "300"]);
+        assert_eq!(fnv1a(&npy), hash, "{scene} {method}: sampling = \"mc\" no longer gives engine 0.5.0's bits");
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
 /// Classical batches trace into frame-major slabs when they have at least as many paths as

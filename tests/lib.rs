@@ -1,7 +1,7 @@
 //! Shared helpers of relight's test suite: small generated scenes, in-process renders and the
 //! statistics the Monte Carlo checks use. The tests themselves are the `[[test]]` files here.
 
-use relight_engine::{Bundle, Partial, Renderer};
+use relight_engine::{Bundle, Overrides, Partial, Renderer, Sampling};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -195,6 +195,42 @@ pub fn block_estimates(renderer: &Renderer, blocks: u64) -> Vec<Vec<f64>> {
             renderer.irradiance(&partial).into_iter().map(|h| h * blocks as f64).collect()
         })
         .collect()
+}
+
+/// Independent estimates of the irradiance for a method check's standard errors, each a
+/// full-job estimate, and the renderer of the whole job. With `sampling = "mc"` they are the
+/// [`block_estimates`] of the job itself. With `sampling = "qmc"` blocks of one scrambled
+/// sequence are not independent (together they are better stratified than each alone, so their
+/// spread overstates the error of their mean: the direct-term check measured mean z^2 0.48), so
+/// the replicas are independent scrambles instead: `count` renders of `paths / count` paths
+/// each, seeded [`replica_seed`]`(seed, k)`.
+pub fn estimates(bundle: &Bundle, count: u64) -> (Renderer, Vec<Vec<f64>>) {
+    let whole = renderer(bundle);
+    if whole.settings.sampling == Sampling::Mc {
+        let blocks = block_estimates(&whole, count);
+        return (whole, blocks);
+    }
+    let job = bundle.job().unwrap_or_else(|e| panic!("{e}"));
+    assert!(job.paths % count == 0, "paths must divide into replicas");
+    let replicas = (0..count)
+        .map(|k| {
+            let mut replica = job.clone();
+            let overrides = Overrides {
+                seed: Some(replica_seed(job.seed, k)),
+                paths: Some(job.paths / count),
+                ..Default::default()
+            };
+            replica.apply(&overrides).expect("a valid override");
+            let r = relight_engine::prepare(bundle, &replica).unwrap_or_else(|e| panic!("{e}"));
+            r.irradiance(&trace(&r, 2, 1 << 40))
+        })
+        .collect();
+    (whole, replicas)
+}
+
+/// The seed of replica `k` of a job seeded `seed` (distinct for distinct `(seed, k)`).
+pub fn replica_seed(seed: u64, k: u64) -> u64 {
+    relight_engine::rng::splitmix64(seed) ^ (k + 1)
 }
 
 /// Summary of z-scores: (mean of z^2, max |z|, count).

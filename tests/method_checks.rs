@@ -1,12 +1,18 @@
 //! The checks 1–6 of docs/method.md §8, each on a small room, seeded (so each run is the same run) with the
-//! statistical bound it uses stated. Standard errors come from disjoint blocks of path indices
-//! (16 blocks unless said): for an unbiased estimator the z-scores against an exact reference
-//! have mean square about 1; a bias of a fraction of the noise already pushes it well above.
+//! statistical bound it uses stated. Standard errors come from 16 independent estimates unless
+//! said ([`estimates`]): independent scrambles (seeds) under the default `sampling = "qmc"`,
+//! disjoint blocks of path indices under `sampling = "mc"`. For an unbiased estimator the
+//! z-scores against an exact reference have mean square about 1; a bias of a fraction of the
+//! noise already pushes it well above. The checks of the estimators themselves (2 to 6) run
+//! with both samplings ([`SAMPLINGS`]).
 
 use relight_engine::reference;
 use relight_tests::*;
 
 const BLOCKS: u64 = 16;
+
+/// Both samplings, as a job's top-level key.
+const SAMPLINGS: [&str; 2] = ["sampling = \"qmc\"", "sampling = \"mc\""];
 
 const THREE: [[f32; 3]; 3] = [[0.35, 0.95, 0.5], [0.5, 0.95, 0.5], [0.65, 0.95, 0.45]];
 
@@ -29,10 +35,15 @@ fn one_position_reuse_equals_classical_bit_for_bit() {
 /// (mean z^2 in [0.6, 1.6], max |z| < 6 over 216 patches x 3 channels).
 #[test]
 fn coincident_positions_reuse_matches_classical_with_n_times_the_paths() {
+    for sampling in SAMPLINGS {
+        coincident_positions_with(sampling);
+    }
+}
+
+fn coincident_positions_with(sampling: &str) {
     let same = [[0.4f32, 0.95, 0.55]; 4];
-    let reuse = renderer(&room(6, &coloured_mtl(), "reuse", 8_000, 3, "", &same));
-    let classical = renderer(&room(6, &coloured_mtl(), "classical", 32_000, 4, "", &same[..1]));
-    let frames = block_estimates(&reuse, BLOCKS);
+    let (reuse, frames) = estimates(&room(6, &coloured_mtl(), "reuse", 8_000, 3, sampling, &same), BLOCKS);
+    let classical = room(6, &coloured_mtl(), "classical", 32_000, 4, sampling, &same[..1]);
     let patches = reuse.patches() * 3;
     for block in &frames {
         for k in 1..4 {
@@ -44,16 +55,15 @@ fn coincident_positions_reuse_matches_classical_with_n_times_the_paths() {
         }
     }
     let first: Vec<Vec<f64>> = frames.iter().map(|b| b[..patches].to_vec()).collect();
-    assert_estimates_agree("coincident", &first, &block_estimates(&classical, BLOCKS));
+    assert_estimates_agree(&format!("coincident, {sampling}"), &first, &estimates(&classical, BLOCKS).1);
 }
 
 /// Check 3: in a closed room all emitted power is absorbed: sum_i A_i H_i (1 - rho_i) = Phi per
 /// channel and frame, within 4 standard errors; and no ray escapes (a BVH leak would).
 #[test]
 fn closed_room_absorbs_all_emitted_power() {
-    for method in ["reuse", "classical"] {
-        let r = renderer(&room(6, &coloured_mtl(), method, 16_000, 11, "", &THREE));
-        let blocks = block_estimates(&r, BLOCKS);
+    for (method, sampling) in methods_and_samplings() {
+        let (r, blocks) = estimates(&room(6, &coloured_mtl(), method, 16_000, 11, sampling, &THREE), BLOCKS);
         let absorbed: Vec<Vec<f64>> = blocks
             .iter()
             .map(|h| {
@@ -72,8 +82,12 @@ fn closed_room_absorbs_all_emitted_power() {
         let (mean, error) = mean_and_error(&absorbed);
         for (k, (m, e)) in mean.iter().zip(&error).enumerate() {
             let z = (m - 10.0) / e;
-            eprintln!("{method} frame {} channel {}: absorbed {m:.5} W of 10 W (z = {z:.2})", k / 3, k % 3);
-            assert!(z.abs() < 4.0, "{method}: absorbed {m} W, emitted 10 W, z = {z}");
+            eprintln!(
+                "{method}, {sampling}, frame {} channel {}: absorbed {m:.5} W of 10 W (z = {z:.2})",
+                k / 3,
+                k % 3
+            );
+            assert!(z.abs() < 4.0, "{method}, {sampling}: absorbed {m} W, emitted 10 W, z = {z}");
         }
         let full = trace(&r, 2, 1 << 40);
         assert_eq!(full.stats.escaped, 0, "{method}: rays escaped a closed room");
@@ -139,9 +153,10 @@ fn a_room_far_from_the_origin_or_with_rounded_coordinates_is_the_same_room() {
             edge([0.0, 0.0, 0.2]),
             centres.join(", ")
         );
-        let r = renderer(&bundle(name, &job_text("reuse", 16_000, seed, "", &light), &obj, &coloured_mtl()));
+        let (r, estimates) =
+            estimates(&bundle(name, &job_text("reuse", 16_000, seed, "", &light), &obj, &coloured_mtl()), BLOCKS);
         assert_eq!(trace(&r, 2, 1 << 40).stats.escaped, 0, "{name}: rays escaped a closed room");
-        r
+        (r, estimates)
     };
     let exact = |offset: f64| {
         move |p: [f64; 3]| {
@@ -159,14 +174,13 @@ fn a_room_far_from_the_origin_or_with_rounded_coordinates_is_the_same_room() {
         };
         format!("{:?} {:?} {:?}", x + jitter(1), y + jitter(2), z + jitter(3))
     };
-    let tilted = room_at("tilted", 41, &exact(0.0));
-    let reference = block_estimates(&tilted, BLOCKS);
-    let far = room_at("far", 42, &exact(1e4));
+    let (tilted, reference) = room_at("tilted", 41, &exact(0.0));
+    let (far, far_estimates) = room_at("far", 42, &exact(1e4));
     assert_ne!(far.scene.origin, glam::DVec3::ZERO, "the far room is measured from its own centre");
     assert_eq!(tilted.scene.origin, glam::DVec3::ZERO, "a room near the origin keeps its coordinates");
-    assert_estimates_agree("10 km away", &block_estimates(&far, BLOCKS), &reference);
-    let jittered = room_at("jittered", 43, &jittered);
-    assert_estimates_agree("jittered by 1e-5", &block_estimates(&jittered, BLOCKS), &reference);
+    assert_estimates_agree("10 km away", &far_estimates, &reference);
+    let (_, jittered) = room_at("jittered", 43, &jittered);
+    assert_estimates_agree("jittered by 1e-5", &jittered, &reference);
 }
 
 /// Check 4: with black walls only the direct term remains; both estimators agree with the
@@ -174,10 +188,10 @@ fn a_room_far_from_the_origin_or_with_rounded_coordinates_is_the_same_room() {
 #[test]
 fn direct_term_matches_lamberts_polygon_formula() {
     let black = grey_mtl(0.0);
-    for method in ["reuse", "classical"] {
-        let r = renderer(&room(6, &black, method, 16_000, 21, "", &THREE));
-        let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
-        assert_agrees(&format!("{method} direct"), &mean, &error, &direct_reference(&r));
+    for (method, sampling) in methods_and_samplings() {
+        let (r, runs) = estimates(&room(6, &black, method, 16_000, 21, sampling, &THREE), BLOCKS);
+        let (mean, error) = mean_and_error(&runs);
+        assert_agrees(&format!("{method} direct, {sampling}"), &mean, &error, &direct_reference(&r));
     }
 }
 
@@ -185,15 +199,16 @@ fn direct_term_matches_lamberts_polygon_formula() {
 /// converges to the piecewise-constant form-factor solution itself.
 #[test]
 fn discrete_walk_matches_the_form_factor_solve() {
-    for method in ["reuse", "classical"] {
-        let r = renderer(&room(6, &coloured_mtl(), method, 16_000, 31, "walk = \"discrete\"", &THREE[..2]));
+    for (method, sampling) in methods_and_samplings() {
+        let extra = format!("walk = \"discrete\"\n{sampling}");
+        let (r, runs) = estimates(&room(6, &coloured_mtl(), method, 16_000, 31, &extra, &THREE[..2]), BLOCKS);
         let ff = reference::form_factors(&r.scene);
         let row_error = ff.row_sum_error();
         assert!(row_error < 2e-3, "form-factor rows sum to 1 within {row_error}");
         let expected = solved_irradiance(&r);
-        let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
+        let (mean, error) = mean_and_error(&runs);
         eprintln!("{method} discrete: form-factor rows sum to 1 within {row_error:.1e}");
-        assert_agrees(&format!("{method} discrete"), &mean, &error, &expected);
+        assert_agrees(&format!("{method} discrete, {sampling}"), &mean, &error, &expected);
     }
 }
 
@@ -219,13 +234,12 @@ fn non_convex_patches_match_the_form_factor_solve() {
     let upright = box_room_with_faces(&faces);
     for (name, obj, seed) in [("upright", upright.clone(), 51), ("turned", map_vertices(&upright, turn), 52)] {
         let job = job_text("reuse", 16_000, seed, "walk = \"discrete\"", &ceiling_light(&THREE[..2]));
-        let r = renderer(&bundle("non-convex", &job, &obj, &coloured_mtl()));
+        let (r, blocks) = estimates(&bundle("non-convex", &job, &obj, &coloured_mtl()), BLOCKS);
         assert_eq!(r.patches(), 6 * faces.len(), "{name}: one patch per face");
         assert_eq!(r.scene.patches.iter().filter(|p| p.ears.is_some()).count(), 12, "{name}: an L and a U per wall");
         let ff = reference::form_factors(&r.scene);
         let row_error = ff.row_sum_error();
         assert!(row_error < 2e-3, "{name}: form-factor rows sum to 1 within {row_error}");
-        let blocks = block_estimates(&r, BLOCKS);
         let (mean, error) = mean_and_error(&blocks);
         assert_agrees(&format!("{name} non-convex patches, discrete"), &mean, &error, &solved_irradiance(&r));
         assert_eq!(trace(&r, 2, 1 << 40).stats.escaped, 0, "{name}: rays escaped a closed room");
@@ -239,7 +253,7 @@ fn non_convex_patches_match_the_form_factor_solve() {
 /// finer solve keeps a small discretisation error of its own).
 #[test]
 fn hit_point_walk_matches_a_finer_solve_averaged_back() {
-    let r = renderer(&room(2, &coloured_mtl(), "reuse", 1_024_000, 41, "", &THREE[..1]));
+    let (r, runs) = estimates(&room(2, &coloured_mtl(), "reuse", 1_024_000, 41, "", &THREE[..1]), BLOCKS);
     let fine = renderer(&room(2, &coloured_mtl(), "reuse", 1, 1, "patch_size = 0.125", &THREE[..1]));
     assert_eq!(fine.patches(), r.patches() * 16);
     let fine_h = solved_irradiance(&fine);
@@ -250,7 +264,7 @@ fn hit_point_walk_matches_a_finer_solve_averaged_back() {
         }
     }
     let coarse = solved_irradiance(&r);
-    let (mean, error) = mean_and_error(&block_estimates(&r, BLOCKS));
+    let (mean, error) = mean_and_error(&runs);
     let (to_fine, max_fine, _) = z_summary(&z_scores(&mean, &error, &averaged));
     let (to_coarse, max_coarse, _) = z_summary(&z_scores(&mean, &error, &coarse));
     eprintln!(
@@ -262,33 +276,30 @@ fn hit_point_walk_matches_a_finer_solve_averaged_back() {
     assert!(to_coarse > 3.0 * to_fine, "the coarse solve should be measurably further away ({to_coarse} vs {to_fine})");
 }
 
-/// Check 6: the error against the exact reference falls as 1/sqrt(N): quadrupling N halves
-/// the RMS error (ratio in [1.6, 2.5] for each step, three seeds averaged per N).
+/// Check 6: the error against the exact reference falls as 1/sqrt(N) with plain Monte Carlo:
+/// quadrupling N halves the RMS error (ratio in [1.6, 2.5] for each step, three seeds averaged
+/// per N). Scrambled Sobol' points fall at least as fast and no faster than 1/N (ratio in
+/// [1.6, 4.4]); docs/qmc.md measures their rate.
 #[test]
 fn error_shrinks_as_one_over_sqrt_n() {
     let probe = renderer(&room(4, &coloured_mtl(), "reuse", 1, 1, "walk = \"discrete\"", &THREE[..2]));
     let expected = solved_irradiance(&probe);
-    let rms = |paths: u64| -> f64 {
-        let errors: Vec<f64> = (0..3)
-            .map(|seed| {
-                let (_, h) = irradiance(&room(
-                    4,
-                    &coloured_mtl(),
-                    "reuse",
-                    paths,
-                    100 + seed,
-                    "walk = \"discrete\"",
-                    &THREE[..2],
-                ));
-                rms_relative_error(&h, &expected).powi(2)
-            })
-            .collect();
-        (errors.iter().sum::<f64>() / 3.0).sqrt()
-    };
-    let (e1, e4, e16) = (rms(2_000), rms(8_000), rms(32_000));
-    eprintln!("RMS relative error: N=2000 {e1:.4}, 8000 {e4:.4}, 32000 {e16:.4}");
-    for (a, b) in [(e1, e4), (e4, e16)] {
-        assert!((1.6..2.5).contains(&(a / b)), "ratio {} (errors {e1}, {e4}, {e16})", a / b);
+    for (sampling, ratios) in [(SAMPLINGS[0], 1.6..4.4), (SAMPLINGS[1], 1.6..2.5)] {
+        let extra = format!("walk = \"discrete\"\n{sampling}");
+        let rms = |paths: u64| -> f64 {
+            let errors: Vec<f64> = (0..3)
+                .map(|seed| {
+                    let (_, h) = irradiance(&room(4, &coloured_mtl(), "reuse", paths, 100 + seed, &extra, &THREE[..2]));
+                    rms_relative_error(&h, &expected).powi(2)
+                })
+                .collect();
+            (errors.iter().sum::<f64>() / 3.0).sqrt()
+        };
+        let (e1, e4, e16) = (rms(2_000), rms(8_000), rms(32_000));
+        eprintln!("{sampling}: RMS relative error: N=2000 {e1:.4}, 8000 {e4:.4}, 32000 {e16:.4}");
+        for (a, b) in [(e1, e4), (e4, e16)] {
+            assert!(ratios.contains(&(a / b)), "{sampling}: ratio {} (errors {e1}, {e4}, {e16})", a / b);
+        }
     }
 }
 
@@ -305,4 +316,9 @@ fn factored_solve_matches_gauss_seidel() {
             assert!((a[c] - b[c]).abs() <= 1e-9 * a[c].abs().max(1e-12), "{a:?} vs {b:?}");
         }
     }
+}
+
+/// Each method with each sampling.
+fn methods_and_samplings() -> impl Iterator<Item = (&'static str, &'static str)> {
+    ["reuse", "classical"].into_iter().flat_map(|method| SAMPLINGS.map(|sampling| (method, sampling)))
 }
