@@ -180,7 +180,9 @@ fn frames_are_byte_identical_across_threads() {
 #[test]
 fn partials_cover_only_reachable_frames_and_sum_to_the_same_bits() {
     let positions: Vec<[f32; 3]> = (0..12).map(|k| [0.25 + 0.04 * k as f32, 0.95, 0.5]).collect();
-    for (method, extra, reach) in [("classical", "", 0usize), ("reuse", "reuse_window = 1", 1), ("reuse", "", 12)] {
+    for (method, extra, reach) in
+        [("classical", "", 0usize), ("reuse", "reuse_window = 1", 1), ("reuse", "reuse_window = \"full\"", 12)]
+    {
         let b = bundle(
             "span",
             &job_text(method, 600, 3, extra, &ceiling_light(&positions)),

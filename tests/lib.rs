@@ -178,13 +178,33 @@ pub fn binary(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-/// Independent estimates of the irradiance from `blocks` disjoint blocks of path indices `p`
-/// (each block spans every position `j`, as the reuse estimator needs), each scaled to a
-/// full-job estimate. Their spread gives honest standard errors.
+/// `blocks` independent estimates of the irradiance, each scaled to a full-job estimate; their
+/// spread gives honest standard errors. With `sampling = "mc"`: disjoint blocks of path indices
+/// `p` (each block spans every position `j`, as the reuse estimator needs). With `"qmc"` blocks
+/// of one scrambled sequence are not independent (together they are better stratified than each
+/// alone, so their spread overstates the error of their mean: the direct-term check measured
+/// mean z^2 0.48 and failed), so the estimates are independent scrambles instead: renders of
+/// `paths / blocks` paths seeded [`replica_seed`]`(seed, k)`, with the window the job's
+/// renderer chose. Scenes at the world's origin only (see [`estimates`]).
 pub fn block_estimates(renderer: &Renderer, blocks: u64) -> Vec<Vec<f64>> {
     let n_paths = renderer.settings.paths;
     assert!(n_paths % blocks == 0, "paths must divide into blocks");
     let size = n_paths / blocks;
+    if renderer.settings.sampling == Sampling::Qmc {
+        assert_eq!(renderer.scene.origin, glam::DVec3::ZERO, "replicas of a renderer need a scene at the origin");
+        return (0..blocks)
+            .map(|k| {
+                let settings = relight_engine::Settings {
+                    seed: replica_seed(renderer.settings.seed, k),
+                    paths: size,
+                    auto_window: false,
+                    ..renderer.settings
+                };
+                let r = Renderer::new(renderer.scene.clone(), renderer.light.clone(), settings);
+                r.irradiance(&trace(&r, 2, 1 << 40))
+            })
+            .collect();
+    }
     (0..blocks)
         .map(|b| {
             let mut partial = Partial::zeroed(renderer.rows(), renderer.frames());
@@ -197,18 +217,15 @@ pub fn block_estimates(renderer: &Renderer, blocks: u64) -> Vec<Vec<f64>> {
         .collect()
 }
 
-/// Independent estimates of the irradiance for a method check's standard errors, each a
-/// full-job estimate, and the renderer of the whole job. With `sampling = "mc"` they are the
-/// [`block_estimates`] of the job itself. With `sampling = "qmc"` blocks of one scrambled
-/// sequence are not independent (together they are better stratified than each alone, so their
-/// spread overstates the error of their mean: the direct-term check measured mean z^2 0.48), so
-/// the replicas are independent scrambles instead: `count` renders of `paths / count` paths
-/// each, seeded [`replica_seed`]`(seed, k)`.
+/// Independent estimates of the irradiance for a check's standard errors, each a full-job
+/// estimate, and the renderer of the whole job: [`block_estimates`] of it, except for a scene
+/// far from the origin under `sampling = "qmc"`, whose replicas are renders of the job itself
+/// reseeded with [`replica_seed`] (a renderer's light is already in the scene's coordinates).
 pub fn estimates(bundle: &Bundle, count: u64) -> (Renderer, Vec<Vec<f64>>) {
     let whole = renderer(bundle);
-    if whole.settings.sampling == Sampling::Mc {
-        let blocks = block_estimates(&whole, count);
-        return (whole, blocks);
+    if whole.settings.sampling == Sampling::Mc || whole.scene.origin == glam::DVec3::ZERO {
+        let runs = block_estimates(&whole, count);
+        return (whole, runs);
     }
     let job = bundle.job().unwrap_or_else(|e| panic!("{e}"));
     assert!(job.paths % count == 0, "paths must divide into replicas");

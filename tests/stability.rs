@@ -115,22 +115,39 @@ fn positions_on_either_side_of_a_wall_are_unbiased_and_reported() {
     assert!(overlap.iter().all(|o| (o - 0.5).abs() < 0.02), "a wall between positions leaves overlap 1/n: {overlap:?}");
     let dir = std::env::temp_dir().join(format!("relight-wall-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("job.toml"), job_text("reuse", 500, 1, "", &light(&positions, ""))).unwrap();
     std::fs::write(dir.join("room.obj"), &obj).unwrap();
     std::fs::write(dir.join("room.mtl"), coloured_mtl()).unwrap();
-    let output = Command::new(binary("relight"))
-        .args(["render", dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
-        .arg(dir.join("out"))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success());
+    let run = |window: &str| {
+        let job = job_text("reuse", 500, 1, window, &light(&positions, ""));
+        std::fs::write(dir.join("job.toml"), job).unwrap();
+        let output = Command::new(binary("relight"))
+            .args(["render", dir.join("job.toml").to_str().unwrap(), "--quiet", "--out"])
+            .arg(dir.join("out"))
+            .output()
+            .unwrap();
+        assert!(output.status.success());
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("out/run.json")).unwrap()).unwrap();
+        (String::from_utf8_lossy(&output.stderr).into_owned(), summary)
+    };
+    // Full reuse, asked for: it warns.
+    let (stderr, summary) = run("reuse_window = \"full\"");
     assert!(
         stderr.contains("warning: path reuse is likely worse than classical") && stderr.contains("overlap"),
         "{stderr}"
     );
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/run.json")).unwrap()).unwrap();
     assert!(summary["predicted_reuse_gain"][0].as_f64().unwrap() < 1.0);
+    assert!(summary.get("reuse_window_chosen").is_none(), "{summary}");
+    // The default, auto: it acts, and the run is classical.
+    let (stderr, summary) = run("");
+    assert!(stderr.contains("reuse_window = \"auto\": chose classical (the run is classical)"), "{stderr}");
+    assert!(!stderr.contains("likely worse"), "{stderr}");
+    assert_eq!(summary["reuse_window"], "auto");
+    assert_eq!(summary["reuse_window_chosen"], "classical");
+    let candidates = summary["reuse_window_candidates"].as_array().unwrap();
+    assert_eq!(candidates.len(), 2, "classical and full for two positions: {candidates:?}");
+    assert!(candidates[1]["predicted_gain"].as_f64().unwrap() < 1.0, "{candidates:?}");
+    assert_eq!(summary["rays_shadow"], 0, "a classical run casts no shadow rays");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -5,7 +5,7 @@ use crate::progress;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
 use relight_engine::render;
-use relight_engine::{budget, Bundle, Method, Overrides, Sampling, ENGINE_VERSION};
+use relight_engine::{budget, Bundle, Method, Overrides, Sampling, ENGINE_VERSION, SHADOW_RAY_COST};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -264,9 +264,29 @@ fn build(
     let bvh_start = Instant::now();
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), job.settings());
     let timings = Timings { load, bvh_build: bvh_start.elapsed().as_secs_f64(), ..Timings::default() };
-    // Before the trace, which may take hours: what reading the scene changed.
+    // Before the trace, which may take hours: what reading the scene changed, what auto chose.
     print_scene_notes(&renderer.scene.notes, &args.out);
+    if let Some(choice) = &renderer.window_choice {
+        eprintln!("{}", describe_choice(choice));
+    }
     Ok((bundle, job, renderer, timings))
+}
+
+/// One line: what `reuse_window = "auto"` chose and each candidate's predicted gain.
+pub fn describe_choice(choice: &relight_engine::WindowChoice) -> String {
+    let candidates: Vec<String> =
+        choice.candidates.iter().map(|(window, gain)| format!("{} {gain:.2}", window.name())).collect();
+    let chosen = match choice.chosen {
+        relight_engine::Candidate::Classical => "classical (the run is classical)".to_string(),
+        relight_engine::Candidate::Full => "full reuse".to_string(),
+        relight_engine::Candidate::Window(w) => format!("reuse_window = {w}"),
+    };
+    format!(
+        "reuse_window = \"auto\": chose {chosen}; predicted error^2 x time gain over classical (pilot of {} paths per position, l = {:.2}): {}",
+        choice.pilot_paths,
+        choice.mean_path_length,
+        candidates.join(", ")
+    )
 }
 
 fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
@@ -528,15 +548,21 @@ pub fn summarise(
         peak_rss_mib: output::peak_rss_mib(),
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
+        sampling: job.sampling.name(),
+        reuse_window: job.reuse_window.name(),
+        reuse_window_chosen: renderer.window_choice.as_ref().map(|c| c.chosen.name()),
+        reuse_window_candidates: renderer.window_choice.as_ref().map_or(vec![], |c| {
+            c.candidates
+                .iter()
+                .map(|&(window, gain)| output::WindowCandidate { window: window.name(), predicted_gain: gain })
+                .collect()
+        }),
         warnings: renderer.scene.notes.clone(),
         png_exposure: None,
         cluster: None,
     }
 }
 
-/// Shadow-ray cost as a fraction of a nearest-hit ray, for the gain prediction (the paper's
-/// implementation measured about 0.5; relight's is measured in docs/performance.md).
-const SHADOW_COST: f64 = 0.5;
 /// Pilot paths per position for the mixture overlap.
 const OVERLAP_PILOT: u64 = 256;
 
@@ -574,7 +600,7 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
     let gain: Vec<f64> = overlap
         .iter()
         .enumerate()
-        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + shadow_rays * SHADOW_COST))
+        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + shadow_rays * SHADOW_RAY_COST))
         .collect();
     let weak: Vec<usize> = (0..n).filter(|&k| gain[k] < 1.0).collect();
     if let (Some(first), Some(last)) = (weak.first(), weak.last()) {

@@ -63,6 +63,16 @@ pub struct RunSummary {
     pub mixture_overlap: Vec<f64>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub predicted_reuse_gain: Vec<f64>,
+    /// `qmc` or `mc`.
+    pub sampling: &'static str,
+    /// The job's `reuse_window` (`auto`, `full` or W) and, with `auto`, what the pilot chose
+    /// (`classical`, `full` or W: the run is that) and every candidate's predicted equal-time
+    /// efficiency over classical.
+    pub reuse_window: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reuse_window_chosen: Option<String>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub reuse_window_candidates: Vec<WindowCandidate>,
     pub warnings: Vec<String>,
     /// The exposure the PNG frames were tone-mapped with (when the job has a camera); the
     /// viewer (`relight view`) starts from it, so its view from the job's camera matches them.
@@ -71,6 +81,13 @@ pub struct RunSummary {
     /// Present when the run went through the cluster (`serve`, `--local-workers`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cluster: Option<ClusterReport>,
+}
+
+/// A reuse window `auto` weighed, and its predicted equal-time efficiency over classical.
+#[derive(Clone, Debug, Serialize)]
+pub struct WindowCandidate {
+    pub window: String,
+    pub predicted_gain: f64,
 }
 
 /// What a finished serve reports besides the sum (in `run.json` as `cluster`).

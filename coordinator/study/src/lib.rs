@@ -19,6 +19,7 @@
 
 pub mod bench;
 pub mod charts;
+mod sampling;
 
 use crate::charts::{write_chart, Chart, Series};
 use relight_engine::light::{Light, LightPose};
@@ -52,6 +53,11 @@ struct StudyFile {
     spreads: Vec<f64>,
     #[serde(default)]
     long: Option<LongFile>,
+    /// The sampling sweep (`sampling.rs`): reuse with `qmc` and `mc` at each of these N.
+    #[serde(default)]
+    sampling_paths: Vec<u64>,
+    #[serde(default = "default_sampling_seeds")]
+    sampling_seeds: Vec<u64>,
 }
 
 #[derive(Deserialize)]
@@ -76,6 +82,9 @@ fn default_factor() -> u64 {
 fn default_seeds() -> Vec<u64> {
     vec![1]
 }
+fn default_sampling_seeds() -> Vec<u64> {
+    vec![1, 2, 3, 4]
+}
 
 /// One measured render.
 #[derive(Clone, Debug, Serialize)]
@@ -83,6 +92,8 @@ pub struct Point {
     pub experiment: String,
     pub method: &'static str,
     pub window: Option<u32>,
+    /// `qmc` or `mc` (`Sampling::name`).
+    pub sampling: &'static str,
     pub n: usize,
     pub spread: f64,
     pub paths: u64,
@@ -159,7 +170,8 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     let renders = 2 * file.paths.len() * file.seeds.len()
         + 2 * file.n_values.len()
         + 2 * file.spreads.len()
-        + file.long.as_ref().map_or(0, |l| 3 * l.frames.len());
+        + file.long.as_ref().map_or(0, |l| 3 * l.frames.len())
+        + 2 * file.sampling_paths.len() * file.sampling_seeds.len();
     let bar = (!quiet).then(|| {
         let bar = indicatif::ProgressBar::new(renders as u64);
         bar.set_style(
@@ -252,6 +264,17 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
             }
         }
     }
+    // 6: sampling.
+    for &paths in &file.sampling_paths {
+        for &seed in &file.sampling_seeds {
+            for sampling in [Sampling::Qmc, Sampling::Mc] {
+                say(&bar, format!("sampling: {} N={paths} seed={seed}", sampling.name()));
+                let p =
+                    study.measure_with("sampling", &base, Method::Reuse, None, sampling, paths, seed, &reference)?;
+                study.points.push(p);
+            }
+        }
+    }
     if let Some(b) = bar {
         b.finish_and_clear();
     }
@@ -289,8 +312,20 @@ fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light
 
 impl Study {
     fn renderer(&self, light: &Light, method: Method, window: Option<u32>, paths: u64, seed: u64) -> Renderer {
+        self.renderer_with(light, method, window, self.sampling, paths, seed)
+    }
+
+    fn renderer_with(
+        &self,
+        light: &Light,
+        method: Method,
+        window: Option<u32>,
+        sampling: Sampling,
+        paths: u64,
+        seed: u64,
+    ) -> Renderer {
         let settings =
-            Settings { method, paths, seed, walk: self.walk, sampling: self.sampling, window, sides: Sides::One };
+            Settings { method, paths, seed, walk: self.walk, sampling, window, auto_window: false, sides: Sides::One };
         Renderer::new(self.scene.clone(), light.clone(), settings)
     }
 
@@ -365,6 +400,29 @@ impl Study {
         reference: &Reference,
     ) -> Result<Point, String> {
         let r = self.renderer(light, method, window, paths, seed);
+        self.measured(experiment, r, spread, reference)
+    }
+
+    /// [`Study::measure`] with a sampling other than the job's.
+    #[allow(clippy::too_many_arguments)]
+    fn measure_with(
+        &self,
+        experiment: &str,
+        light: &Light,
+        method: Method,
+        window: Option<u32>,
+        sampling: Sampling,
+        paths: u64,
+        seed: u64,
+        reference: &Reference,
+    ) -> Result<Point, String> {
+        let r = self.renderer_with(light, method, window, sampling, paths, seed);
+        self.measured(experiment, r, 0.0, reference)
+    }
+
+    /// Traces `r` and measures its time and per-frame MSE against `reference`.
+    fn measured(&self, experiment: &str, r: Renderer, spread: f64, reference: &Reference) -> Result<Point, String> {
+        let (method, window, paths, seed) = (r.settings.method, r.settings.window, r.settings.paths, r.settings.seed);
         let start = Instant::now();
         let (partial, _) = self.trace(&r)?;
         let trace_seconds = start.elapsed().as_secs_f64();
@@ -382,6 +440,7 @@ impl Study {
             experiment: experiment.into(),
             method: method.name(),
             window,
+            sampling: r.settings.sampling.name(),
             n: r.frames(),
             spread,
             paths,
@@ -438,12 +497,12 @@ impl Study {
         let json = serde_json::to_string_pretty(&self.points).expect("points serialise");
         std::fs::write(out.join("points.json"), json).map_err(|e| err(out, e))?;
         let mut csv = String::from(
-            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow\n",
+            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow,sampling\n",
         );
         for p in &self.points {
             for (k, m) in p.mse.iter().enumerate() {
                 csv.push_str(&format!(
-                    "{},{},{},{},{},{},{},{},{:e},{},{},{}\n",
+                    "{},{},{},{},{},{},{},{},{:e},{},{},{},{}\n",
                     p.experiment,
                     p.method,
                     p.window.map_or(String::new(), |w| w.to_string()),
@@ -455,7 +514,8 @@ impl Study {
                     m,
                     p.trace_seconds,
                     p.rays_nearest,
-                    p.rays_shadow
+                    p.rays_shadow,
+                    p.sampling
                 ));
             }
         }
@@ -647,6 +707,9 @@ impl Study {
                 },
                 &out.join("fig5_windowed"),
             )?;
+        }
+        if !file.sampling_paths.is_empty() {
+            report.push(sampling::report(&self.points, &mut summary, out)?);
         }
         report.push(String::new());
         report.extend(self.log.iter().map(|l| format!("- {l}")));

@@ -109,7 +109,11 @@ pub fn batch_span(job: &Job, batch_paths: u64) -> usize {
     let positions = (batch_paths.div_ceil(job.paths).saturating_add(1)).min(n as u64) as usize;
     let reach = match job.method {
         Method::Classical => 0,
-        Method::Reuse => job.reuse_window.map_or(n, |w| (w as usize).min(n)),
+        // `auto` may choose full reuse: its span bounds every choice's.
+        Method::Reuse => match job.reuse_window {
+            crate::job::ReuseWindow::Frames(w) => (w as usize).min(n),
+            crate::job::ReuseWindow::Auto | crate::job::ReuseWindow::Full => n,
+        },
     };
     (positions + 2 * reach).min(n)
 }

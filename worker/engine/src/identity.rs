@@ -59,8 +59,16 @@ impl Identity {
             light,
         } = job;
         // What the estimator reads: each from a field above (a new setting must be one).
-        let crate::trace::Settings { method: _, paths: _, seed: _, walk: _, sampling: _, window: _, sides: _ } =
-            job.settings();
+        let crate::trace::Settings {
+            method: _,
+            paths: _,
+            seed: _,
+            walk: _,
+            sampling: _,
+            window: _,
+            auto_window: _,
+            sides: _,
+        } = job.settings();
         let mut entries = vec![("engine".to_string(), crate::ENGINE_VERSION.to_string())];
         let mut add = |key: &str, value: String| entries.push((key.to_string(), value));
         add("scene", scene.clone());
@@ -73,7 +81,7 @@ impl Identity {
         add("patch_size", patch_size.map_or("none".to_string(), |s| format!("{s:?}")));
         add("walk", walk_name(*walk).to_string());
         add("sampling", sampling.name().to_string());
-        add("reuse_window", reuse_window.map_or("none".to_string(), |w| w.to_string()));
+        add("reuse_window", reuse_window.name());
         add("sides", sides.name().to_string());
         add("light", light_identity(light));
         Identity { entries }
@@ -171,7 +179,8 @@ mod tests {
             ("seed = 7", "seed = 7\nmethod = \"classical\"", "method", "reuse", "classical"),
             ("seed = 7", "seed = 7\nwalk = \"discrete\"", "walk", "hit_point", "discrete"),
             ("seed = 7", "seed = 7\nsampling = \"mc\"", "sampling", "qmc", "mc"),
-            ("seed = 7", "seed = 7\nreuse_window = 1", "reuse_window", "none", "1"),
+            ("seed = 7", "seed = 7\nreuse_window = 1", "reuse_window", "auto", "1"),
+            ("seed = 7", "seed = 7\nreuse_window = \"full\"", "reuse_window", "auto", "full"),
             ("seed = 7", "seed = 7\npatch_size = 0.5", "patch_size", "none", "0.5"),
             ("scene = \"room.obj\"", "scene = \"./room.obj\"", "scene", "room.obj", "./room.obj"),
         ];

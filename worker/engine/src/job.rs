@@ -9,6 +9,7 @@
 //! walk = "hit_point"        # or "discrete" (re-emit from a uniform point of the hit patch)
 //! sampling = "qmc"          # or "mc": plain Monte Carlo instead of scrambled Sobol' points
 //! sides = "one"             # or "split": each side of a patch its own radiosity (front, back)
+//! reuse_window = "auto"     # or "full", or W: mix positions within W frames (reuse only)
 //! [light]
 //! u = [0.2, 0.0, 0.0]       # edge vectors; the light emits on the side u x v
 //! v = [0.0, 0.0, 0.2]
@@ -106,6 +107,38 @@ impl std::str::FromStr for Sampling {
     }
 }
 
+/// Which light positions a reuse frame mixes (docs/method.md §6).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ReuseWindow {
+    /// Chosen per job before the trace from a pilot of first hits (`trace/auto_window.rs`):
+    /// classical, a window or full reuse, whichever is predicted most efficient.
+    #[default]
+    Auto,
+    /// Every position (the paper's reuse).
+    Full,
+    /// The positions within this many frames.
+    Frames(u32),
+}
+
+impl ReuseWindow {
+    /// As the job file writes it: `auto`, `full` or the number of frames.
+    pub fn name(self) -> String {
+        match self {
+            ReuseWindow::Auto => "auto".into(),
+            ReuseWindow::Full => "full".into(),
+            ReuseWindow::Frames(w) => w.to_string(),
+        }
+    }
+}
+
+/// `reuse_window` as the TOML has it: a number, or a name.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum WindowFile {
+    Frames(i64),
+    Name(String),
+}
+
 /// How a frame is shaded in the preview images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -152,8 +185,8 @@ pub struct Job {
     pub patch_size: Option<f32>,
     pub walk: WalkMode,
     pub sampling: Sampling,
-    /// Windowed reuse: mix only positions within this many frames of each other.
-    pub reuse_window: Option<u32>,
+    /// Which positions a reuse frame mixes: chosen (`auto`, the default), all, or a window.
+    pub reuse_window: ReuseWindow,
     /// One value per patch, or one per side (`sides.rs`).
     pub sides: Sides,
     pub light: Light,
@@ -174,7 +207,7 @@ struct JobFile {
     walk: WalkMode,
     #[serde(default)]
     sampling: Sampling,
-    reuse_window: Option<i64>,
+    reuse_window: Option<WindowFile>,
     #[serde(default)]
     sides: Sides,
     light: LightFile,
@@ -273,9 +306,19 @@ impl Job {
         };
         let light = light_from_file(path, &file.light)?;
         let reuse_window = match file.reuse_window {
-            None => None,
-            Some(w) if (0..=MAX_FRAMES as i64).contains(&w) => Some(w as u32),
-            Some(w) => return Err(key("reuse_window", format!("{w}: use 0 to {MAX_FRAMES} frames"))),
+            None => ReuseWindow::Auto,
+            Some(WindowFile::Frames(w)) if (0..=MAX_FRAMES as i64).contains(&w) => ReuseWindow::Frames(w as u32),
+            Some(WindowFile::Name(name)) if name == "auto" => ReuseWindow::Auto,
+            Some(WindowFile::Name(name)) if name == "full" => ReuseWindow::Full,
+            Some(WindowFile::Frames(w)) => {
+                return Err(key("reuse_window", format!("{w}: use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames")))
+            }
+            Some(WindowFile::Name(name)) => {
+                return Err(key(
+                    "reuse_window",
+                    format!("\"{name}\": use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames"),
+                ))
+            }
         };
         let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;
         if file.scene.trim().is_empty() {

@@ -56,9 +56,9 @@ pub mod trace;
 pub use accum::{Partial, TraceStats};
 pub use bundle::{prepare, Bundle};
 pub use error::InputError;
-pub use job::{Job, Method, Overrides, Sampling, WalkMode};
+pub use job::{Job, Method, Overrides, ReuseWindow, Sampling, WalkMode};
 pub use sides::Sides;
-pub use trace::{Progress, Renderer, Settings};
+pub use trace::{Candidate, Progress, Renderer, Settings, WindowChoice, SHADOW_RAY_COST};
 
 /// The engine's version, recorded in every `run.json` and checkpoint and checked between cluster
 /// peers. Raised whenever output bits change, so that partial sums of different bits are never mixed.

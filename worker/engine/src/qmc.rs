@@ -128,10 +128,10 @@ pub fn scramble(x: u32, digits: u32, key: u64) -> u32 {
 /// The scrambles of one sequence of points: the key of each of its dimensions, for the first
 /// block of `2^32` indices (later blocks derive theirs, [`Sequence::keys`]).
 #[derive(Clone, Copy, Debug)]
-pub struct Sequence {
+pub struct Sequence<const D: usize> {
     root: u64,
-    dimensions: [usize; 2],
-    keys: [u64; 2],
+    dimensions: [usize; D],
+    keys: [u64; D],
 }
 
 /// What a sequence is for; each purpose has scrambles of its own.
@@ -146,21 +146,21 @@ pub enum Purpose {
     Emission = 0x51_0002,
 }
 
-impl Sequence {
+impl<const D: usize> Sequence<D> {
     /// Dimensions `dimensions` of the points of `purpose` at `position`, scrambled for `seed`.
-    pub fn new(seed: u64, purpose: Purpose, position: u64, dimensions: [usize; 2]) -> Sequence {
+    pub fn new(seed: u64, purpose: Purpose, position: u64, dimensions: [usize; D]) -> Sequence<D> {
         assert!(dimensions.iter().all(|&d| d < DIMENSIONS), "Sobol' dimensions {dimensions:?}");
         let root = splitmix64(splitmix64(splitmix64(seed) ^ purpose as u64) ^ position);
         Sequence { root, dimensions, keys: Self::keys_of(root, dimensions, 0) }
     }
 
-    fn keys_of(root: u64, dimensions: [usize; 2], block: u64) -> [u64; 2] {
+    fn keys_of(root: u64, dimensions: [usize; D], block: u64) -> [u64; D] {
         dimensions.map(|d| splitmix64(splitmix64(root ^ d as u64) ^ block))
     }
 
     /// The keys of the block of `2^32` indices that holds `index`.
     #[inline(always)]
-    fn keys(&self, index: u64) -> [u64; 2] {
+    fn keys(&self, index: u64) -> [u64; D] {
         match index >> 32 {
             0 => self.keys,
             block => Self::keys_of(self.root, self.dimensions, block),
@@ -170,14 +170,14 @@ impl Sequence {
     /// Point `index`: its two coordinates' [`DIGITS`] scrambled digits, each uniform on
     /// `0..2^24`.
     #[inline(always)]
-    pub fn digits(&self, index: u64) -> [u32; 2] {
+    pub fn digits(&self, index: u64) -> [u32; D] {
         let keys = self.keys(index);
-        [0, 1].map(|i| scramble(sobol(self.dimensions[i], index as u32) >> (32 - DIGITS), DIGITS, keys[i]))
+        std::array::from_fn(|i| scramble(sobol(self.dimensions[i], index as u32) >> (32 - DIGITS), DIGITS, keys[i]))
     }
 
     /// Point `index` in `[0, 1)^2`, exactly as f32 (24 digits).
     #[inline(always)]
-    pub fn point(&self, index: u64) -> [f32; 2] {
+    pub fn point(&self, index: u64) -> [f32; D] {
         self.digits(index).map(unit)
     }
 }

@@ -24,13 +24,14 @@
 
 use crate::accum::{Accumulate, Bases, Partial, TraceStats};
 use crate::bvh::{Accel, PacketScratch, Plane, ShadowTarget};
-use crate::job::{Job, Method, Sampling, WalkMode};
+use crate::job::{Job, Method, ReuseWindow, Sampling, WalkMode};
 use crate::light::Light;
 use crate::rng::Stream;
 use crate::sampling::{cosine_disk, lift, lift_with};
 use crate::scene::Scene;
 use crate::sides::{Arrival, Sides};
 use crate::slabs::FrameSlabs;
+pub use auto_window::{Candidate, WindowChoice, SHADOW_RAY_COST};
 use glam::Vec3;
 use mixture::PoseTable;
 pub use mixture::{FirstHit, MixturePilot};
@@ -41,6 +42,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use surfaces::{DirectSurfaces, SharedSurfaces, Surface, SurfaceTable, Surfaces};
 
+mod auto_window;
 mod mixture;
 mod starts;
 mod surfaces;
@@ -63,6 +65,9 @@ pub struct Settings {
     pub sampling: Sampling,
     /// Windowed reuse: mix only positions within this many frames (None: all of them).
     pub window: Option<u32>,
+    /// `reuse_window = "auto"`: [`Renderer::new`] chooses `method` and `window` from a pilot
+    /// (`trace/auto_window.rs`) and keeps what it chose in [`Renderer::window_choice`].
+    pub auto_window: bool,
     /// One accumulator row per patch, or one per side (`sides.rs`).
     pub sides: Sides,
 }
@@ -77,7 +82,11 @@ impl Job {
             seed: self.seed,
             walk: self.walk,
             sampling: self.sampling,
-            window: self.reuse_window,
+            window: match self.reuse_window {
+                ReuseWindow::Frames(w) => Some(w),
+                ReuseWindow::Auto | ReuseWindow::Full => None,
+            },
+            auto_window: self.reuse_window == ReuseWindow::Auto && self.method == Method::Reuse,
             sides: self.sides,
         }
     }
@@ -106,6 +115,8 @@ pub struct Renderer {
     avx: bool,
     /// Every path's light point, emission disk point and walk stream (`starts.rs`).
     starts: Starts,
+    /// What `reuse_window = "auto"` chose (`auto_window.rs`), already applied to `settings`.
+    pub window_choice: Option<WindowChoice>,
 }
 
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
@@ -178,6 +189,7 @@ impl Renderer {
     /// The renderer of `light` (in world coordinates) in `scene`, with `settings`.
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
+        assert!(!(settings.auto_window && settings.window.is_some()), "auto chooses the window itself");
         let light = light.relative_to(scene.origin);
         let accel = Accel::build(&scene);
         let (ray_planes, plane_of_patch) = accel.ray_planes(&scene);
@@ -207,7 +219,24 @@ impl Renderer {
             min_r2,
             avx,
             starts,
+            window_choice: None,
         }
+        .with_window_chosen()
+    }
+
+    /// With `auto_window`, the pilot's choice applied (classical, a window or full reuse).
+    fn with_window_chosen(mut self) -> Renderer {
+        if !self.settings.auto_window || self.settings.method != Method::Reuse || self.frames() < 2 {
+            return self;
+        }
+        let choice = self.choose_window();
+        match choice.chosen {
+            Candidate::Classical => self.settings.method = Method::Classical,
+            Candidate::Window(w) => self.settings.window = Some(w),
+            Candidate::Full => self.settings.window = None,
+        }
+        self.window_choice = Some(choice);
+        self
     }
 
     pub fn frames(&self) -> usize {

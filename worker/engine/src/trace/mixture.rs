@@ -196,7 +196,7 @@ impl Renderer {
     /// frame `k = start + i` of the returned frames, or [`UNSERVED`]. Every density vanishing
     /// numerically leaves every frame unserved (the callers then keep the path's own frame).
     #[inline(always)]
-    fn weights(&self, hit: &FirstHit, scratch: &mut MixtureScratch, stats: &mut TraceStats) -> Range<usize> {
+    pub(super) fn weights(&self, hit: &FirstHit, scratch: &mut MixtureScratch, stats: &mut TraceStats) -> Range<usize> {
         let FirstHit { pose: j, light_point: st, point: y, patch, direction } = *hit;
         let n = self.frames();
         let reach = self.settings.window.map_or(n, |w| (w as usize).min(n));
@@ -339,7 +339,7 @@ mod tests {
         }
         let (mut shadowed, mut back, mut other_side) = (0, 0, 0);
         for window in [None, Some(1), Some(3)] {
-            let settings = Settings { method: Method::Reuse, window, ..job.settings() };
+            let settings = Settings { method: Method::Reuse, window, auto_window: false, ..job.settings() };
             let renderer = Renderer::new(scene.clone(), light.clone(), settings);
             let n = renderer.frames();
             let (mut mixture, mut weights) = (MixtureScratch::default(), Vec::new());

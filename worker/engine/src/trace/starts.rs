@@ -8,7 +8,8 @@
 //!   paper's coherence); its dimensions 2 and 3, scrambled per (seed, j), the emission direction
 //!   through the concentric map, so each position's N (light point, direction) pairs are a 4-D
 //!   net and positions' directions are independent replicas of one another. The walk after the
-//!   first hit draws from the same stream as with `mc`.
+//!   first hit draws from the path's stream, as with `mc`: the first bounce's roulette and
+//!   direction as dimensions 4 to 6 of the same points measured no gain (docs/qmc.md).
 //!
 //! Either way a path's numbers depend on `(seed, j, p)` alone.
 
@@ -30,20 +31,30 @@ pub(super) struct Starts {
     /// per position (they depend on `p` alone); the same bits.
     pub(super) light_points: Vec<(f32, f32)>,
     /// The light points' sequence (`qmc`).
-    light: Sequence,
+    light: Sequence<2>,
     /// Per position `j`, what the walk streams of `(j, p)` share ([`StreamPrefix`]).
     walk_streams: Vec<StreamPrefix>,
     /// Per position `j`, its emission directions' sequence (`qmc`; empty with `mc`).
-    emission: Vec<Sequence>,
+    emission: Vec<Sequence<2>>,
+}
+
+/// One sequence per position `j` for `purpose` with `qmc`; none with `mc`.
+fn per_position<const D: usize>(
+    settings: &Settings,
+    positions: usize,
+    purpose: Purpose,
+    dimensions: [usize; D],
+) -> Vec<Sequence<D>> {
+    match settings.sampling {
+        Sampling::Mc => Vec::new(),
+        Sampling::Qmc => (0..positions as u64).map(|j| Sequence::new(settings.seed, purpose, j, dimensions)).collect(),
+    }
 }
 
 impl Starts {
     pub(super) fn new(settings: &Settings, positions: usize) -> Starts {
         let (sampling, seed) = (settings.sampling, settings.seed);
-        let emission = match sampling {
-            Sampling::Mc => Vec::new(),
-            Sampling::Qmc => (0..positions as u64).map(|j| Sequence::new(seed, Purpose::Emission, j, [2, 3])).collect(),
-        };
+        let emission = per_position(settings, positions, Purpose::Emission, [2, 3]);
         let mut starts = Starts {
             sampling,
             seed,
