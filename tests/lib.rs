@@ -168,6 +168,27 @@ pub fn rms_relative_error(estimate: &[f64], reference: &[f64]) -> f64 {
     (pairs.iter().sum::<f64>() / pairs.len() as f64).sqrt()
 }
 
+/// A fresh scratch folder `relight-<suite>-<pid>-<name>` in the temporary folder, holding a
+/// `token` file with `token`.
+pub fn scratch_with_token(suite: &str, name: &str, token: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relight-{suite}-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("token"), token).unwrap();
+    dir
+}
+
+/// `relight render JOB --paths PATHS` in one process, into `dir/out`; its radiosity.npy bytes.
+pub fn in_process_radiosity(job: &std::path::Path, paths: &str, dir: &std::path::Path) -> Vec<u8> {
+    let status = std::process::Command::new(binary("relight"))
+        .args(["render", job.to_str().unwrap(), "--quiet", "--paths", paths, "--out"])
+        .arg(dir.join("out"))
+        .status()
+        .unwrap();
+    assert!(status.success(), "the in-process render failed");
+    std::fs::read(dir.join("out/radiosity.npy")).unwrap()
+}
+
 /// The path of a built binary of this workspace (built by `cargo test` for the test crates).
 pub fn binary(name: &str) -> PathBuf {
     let mut dir = std::env::current_exe().expect("the test's own path");
@@ -422,6 +443,25 @@ pub fn rendered_cornell(paths: u64) -> PathBuf {
     .clone()
 }
 
+/// Has the child start with at most `memory` bytes of address space (`RLIMIT_AS`).
+#[cfg(unix)]
+fn limit_address_space(command: &mut std::process::Command, memory: u64) {
+    use std::os::unix::process::CommandExt;
+    let limit = libc::rlimit { rlim_cur: memory, rlim_max: memory };
+    // SAFETY: setrlimit is async-signal-safe and touches only the child.
+    unsafe {
+        command.pre_exec(move || match libc::setrlimit(libc::RLIMIT_AS, &limit) {
+            0 => Ok(()),
+            _ => Err(std::io::Error::last_os_error()),
+        });
+    }
+}
+
+/// Elsewhere the tests run without the memory bound (they are run on Linux; this keeps the
+/// workspace compiling for the Windows check of .ci/cross-arch.sh).
+#[cfg(not(unix))]
+fn limit_address_space(_: &mut std::process::Command, _: u64) {}
+
 /// What a bounded run of a command gave ([`run_bounded`]).
 pub struct Bounded {
     /// The exit code; None if a signal (or the time limit) ended it.
@@ -437,15 +477,7 @@ pub struct Bounded {
 /// are captured.
 pub fn run_bounded(command: &mut std::process::Command, seconds: u64, memory: u64) -> Bounded {
     use std::io::Read;
-    use std::os::unix::process::CommandExt;
-    let limit = libc::rlimit { rlim_cur: memory, rlim_max: memory };
-    // SAFETY: setrlimit is async-signal-safe and touches only the child.
-    unsafe {
-        command.pre_exec(move || match libc::setrlimit(libc::RLIMIT_AS, &limit) {
-            0 => Ok(()),
-            _ => Err(std::io::Error::last_os_error()),
-        });
-    }
+    limit_address_space(command, memory);
     let mut child = command
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::piped())
