@@ -67,7 +67,20 @@ struct LongFile {
     to: [f32; 3],
     frames: Vec<usize>,
     window: u32,
+    /// More windows to compare (besides `window`), and `auto`.
+    #[serde(default)]
+    windows: Vec<u32>,
     paths: u64,
+}
+
+impl LongFile {
+    /// `window` and `windows`, ascending, once each.
+    fn windows(&self) -> Vec<u32> {
+        let mut all: Vec<u32> = std::iter::once(self.window).chain(self.windows.iter().copied()).collect();
+        all.sort_unstable();
+        all.dedup();
+        all
+    }
 }
 
 fn default_ref_paths() -> u64 {
@@ -94,6 +107,8 @@ pub struct Point {
     pub window: Option<u32>,
     /// `qmc` or `mc` (`Sampling::name`).
     pub sampling: &'static str,
+    /// With method `auto`: what it chose (`classical`, `full` or W).
+    pub chosen: Option<String>,
     pub n: usize,
     pub spread: f64,
     pub paths: u64,
@@ -169,8 +184,8 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     };
     let renders = 2 * file.paths.len() * file.seeds.len()
         + 2 * file.n_values.len()
-        + 2 * file.spreads.len()
-        + file.long.as_ref().map_or(0, |l| 3 * l.frames.len())
+        + 3 * file.spreads.len()
+        + file.long.as_ref().map_or(0, |l| (3 + l.windows().len()) * l.frames.len())
         + 2 * file.sampling_paths.len() * file.sampling_seeds.len();
     let bar = (!quiet).then(|| {
         let bar = indicatif::ProgressBar::new(renders as u64);
@@ -244,6 +259,9 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
                 let p = study.measure("spread", &light, method, None, middle, 1, spread, &r)?;
                 study.points.push(p);
             }
+            say(&bar, format!("spread x{spread}: auto"));
+            let p = study.measure_auto("spread", &light, middle, spread, &r)?;
+            study.points.push(p);
         }
     }
     // 5: long animations.
@@ -254,13 +272,15 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
             for &n in &long.frames {
                 let light = line_light(&base.poses[0], long.from, long.to, n);
                 let r = study.solve_reference(&light);
-                for (method, window) in
-                    [(Method::Classical, None), (Method::Reuse, None), (Method::Reuse, Some(long.window))]
-                {
+                let windows = long.windows().into_iter().map(|w| (Method::Reuse, Some(w)));
+                for (method, window) in [(Method::Classical, None), (Method::Reuse, None)].into_iter().chain(windows) {
                     say(&bar, format!("long n = {n}: {} {window:?}", method.name()));
                     let p = study.measure("long", &light, method, window, long.paths, 1, 0.0, &r)?;
                     study.points.push(p);
                 }
+                say(&bar, format!("long n = {n}: auto"));
+                let p = study.measure_auto("long", &light, long.paths, 0.0, &r)?;
+                study.points.push(p);
             }
         }
     }
@@ -420,6 +440,44 @@ impl Study {
         self.measured(experiment, r, 0.0, reference)
     }
 
+    /// A render with `reuse_window = "auto"` (seed 1): its point's method is `auto`, its window
+    /// what auto chose (classical: none), `chosen` its name. The pilot's time counts.
+    fn measure_auto(
+        &self,
+        experiment: &str,
+        light: &Light,
+        paths: u64,
+        spread: f64,
+        reference: &Reference,
+    ) -> Result<Point, String> {
+        let settings = Settings {
+            method: Method::Reuse,
+            paths,
+            seed: 1,
+            walk: self.walk,
+            sampling: self.sampling,
+            window: None,
+            auto_window: true,
+            sides: Sides::One,
+        };
+        let start = Instant::now();
+        let r = Renderer::new(self.scene.clone(), light.clone(), settings);
+        let pilot_seconds = start.elapsed().as_secs_f64();
+        let chosen = r.window_choice.as_ref().map(|c| c.chosen.name());
+        let mut p = self.measured(experiment, r, spread, reference)?;
+        (p.method, p.window, p.chosen) = ("auto", None, chosen);
+        p.trace_seconds += (pilot_seconds - self.bvh_seconds(light)).max(0.0);
+        Ok(p)
+    }
+
+    /// Seconds to prepare a renderer of `light` without a pilot (what [`Study::measure_auto`]
+    /// takes off its preparation time to leave the pilot's).
+    fn bvh_seconds(&self, light: &Light) -> f64 {
+        let start = Instant::now();
+        drop(self.renderer(light, Method::Reuse, None, 1, 1));
+        start.elapsed().as_secs_f64()
+    }
+
     /// Traces `r` and measures its time and per-frame MSE against `reference`.
     fn measured(&self, experiment: &str, r: Renderer, spread: f64, reference: &Reference) -> Result<Point, String> {
         let (method, window, paths, seed) = (r.settings.method, r.settings.window, r.settings.paths, r.settings.seed);
@@ -441,6 +499,7 @@ impl Study {
             method: method.name(),
             window,
             sampling: r.settings.sampling.name(),
+            chosen: None,
             n: r.frames(),
             spread,
             paths,
@@ -453,13 +512,14 @@ impl Study {
         })
     }
 
-    /// Median over matched (same N, seed) pairs of `(MSE_c T_c) / (MSE_r T_r)` for frame `k`.
+    /// Median over matched (same N, seed) pairs of `(MSE_c T_c) / (MSE_r T_r)` for frame `k`, of
+    /// the points of `variant`: `("reuse", window)`, or `("auto", None)` for `reuse_window = "auto"`.
     fn speedup(
         &self,
         experiment: &str,
         select: impl Fn(&Point) -> bool,
         k: usize,
-        reuse_window: Option<u32>,
+        (label, reuse_window): (&str, Option<u32>),
     ) -> Option<f64> {
         let of = |method: &str, window: Option<u32>| -> Vec<&Point> {
             self.points
@@ -467,7 +527,7 @@ impl Study {
                 .filter(|p| p.experiment == experiment && p.method == method && p.window == window && select(p))
                 .collect()
         };
-        let (classical, reuse) = (of("classical", None), of("reuse", reuse_window));
+        let (classical, reuse) = (of("classical", None), of(label, reuse_window));
         let mut ratios: Vec<f64> = reuse
             .iter()
             .filter_map(|r| {
@@ -486,10 +546,80 @@ impl Study {
         experiment: &str,
         select: impl Fn(&Point) -> bool + Copy,
         n: usize,
-        window: Option<u32>,
+        variant: (&str, Option<u32>),
     ) -> Option<f64> {
-        let values: Vec<f64> = (0..n).filter_map(|k| self.speedup(experiment, select, k, window)).collect();
+        let values: Vec<f64> = (0..n).filter_map(|k| self.speedup(experiment, select, k, variant)).collect();
         (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+    }
+
+    /// Chart 5 and its lines: per n, the speed-up over classical of full reuse, each window and
+    /// `auto` (with what it chose), and auto against the best of classical and the fixed choices.
+    fn report_long(
+        &self,
+        long: &LongFile,
+        summary: &mut serde_json::Map<String, serde_json::Value>,
+        report: &mut Vec<String>,
+    ) -> Result<(), String> {
+        let series_for = |variant: (&str, Option<u32>), label: String| Series {
+            label,
+            points: long
+                .frames
+                .iter()
+                .filter_map(|&nn| self.mean_speedup("long", |p| p.n == nn, nn, variant).map(|s| (nn as f64, s)))
+                .collect(),
+            dashed: false,
+        };
+        let mut fixed = vec![series_for(("reuse", None), "full reuse".into())];
+        fixed.extend(long.windows().into_iter().map(|w| series_for(("reuse", Some(w)), format!("W = {w}"))));
+        let auto = series_for(("auto", None), "auto".into());
+        for series in &fixed {
+            report.push(format!(
+                "- Long animations, speed-up over classical, {}: {}",
+                series.label,
+                table(&series.points)
+            ));
+        }
+        summary.insert("long_full".into(), serde_json::json!(fixed[0].points));
+        summary.insert(
+            "long_windows".into(),
+            serde_json::json!(fixed[1..].iter().map(|s| (s.label.clone(), s.points.clone())).collect::<Vec<_>>()),
+        );
+        summary.insert("long_auto".into(), serde_json::json!(auto.points));
+        let mut against_best = vec![];
+        for &(nn, gain) in &auto.points {
+            let best =
+                fixed.iter().filter_map(|s| s.points.iter().find(|p| p.0 == nn)).map(|p| p.1).fold(1.0, f64::max);
+            let chosen =
+                self.points.iter().find(|p| p.experiment == "long" && p.method == "auto" && p.n == nn as usize);
+            let chosen = chosen.and_then(|p| p.chosen.clone()).unwrap_or_default();
+            against_best.push((nn, gain / best));
+            report.push(format!(
+                "- Long animation n = {nn}: auto chose **{chosen}**, speed-up {gain:.2}; best of classical, full and the windows {best:.2}; auto / best **{:.2}**",
+                gain / best
+            ));
+        }
+        summary.insert("long_auto_over_best".into(), serde_json::json!(against_best));
+        let classical = Series {
+            label: "classical".into(),
+            points: long.frames.iter().map(|&nn| (nn as f64, 1.0)).collect(),
+            dashed: true,
+        };
+        let mut series = fixed;
+        series.push(Series { label: "auto".into(), points: auto.points, dashed: false });
+        series.push(classical);
+        report.push("![](fig5_windowed.png)".into());
+        write_chart(
+            &Chart {
+                title: "Long animations: windows, full reuse and auto vs classical".into(),
+                x_label: "n (frames)".into(),
+                y_label: "speed-up over classical".into(),
+                log_x: true,
+                log_y: true,
+                series,
+                markers: vec![],
+            },
+            &self.out.join("fig5_windowed"),
+        )
     }
 
     fn write(&self, file: &StudyFile) -> Result<(), String> {
@@ -554,7 +684,7 @@ impl Study {
                 },
                 &out.join(&name),
             )?;
-            let s = self.speedup("sweep", |_| true, k, None);
+            let s = self.speedup("sweep", |_| true, k, ("reuse", None));
             summary.insert(format!("speedup_frame_{}", k + 1), serde_json::json!(s));
             report.push(format!(
                 "- Frame {} of {n}: equal-error speed-up of reuse over classical **{}**. ![]({name}.png)",
@@ -587,9 +717,12 @@ impl Study {
             },
             &out.join("fig2_mse_per_frame"),
         )?;
-        let all = self.mean_speedup("sweep", |_| true, n, None);
-        let middle = self.speedup("sweep", |_| true, n / 2, None);
-        let ends = [self.speedup("sweep", |_| true, 0, None), self.speedup("sweep", |_| true, n - 1, None)];
+        let all = self.mean_speedup("sweep", |_| true, n, ("reuse", None));
+        let middle = self.speedup("sweep", |_| true, n / 2, ("reuse", None));
+        let ends = [
+            self.speedup("sweep", |_| true, 0, ("reuse", None)),
+            self.speedup("sweep", |_| true, n - 1, ("reuse", None)),
+        ];
         let expected = l * n as f64 / (l + n as f64 - 1.0);
         summary.insert("mean_path_length".into(), serde_json::json!(l));
         summary.insert("expected_speedup_eq8".into(), serde_json::json!(expected));
@@ -607,7 +740,7 @@ impl Study {
                 .iter()
                 .filter_map(|&nn| {
                     let nn = nn.min(n).max(1);
-                    self.mean_speedup("n", |p| p.n == nn, nn, None).map(|s| (nn as f64, s))
+                    self.mean_speedup("n", |p| p.n == nn, nn, ("reuse", None)).map(|s| (nn as f64, s))
                 })
                 .collect();
             let theory: Vec<(f64, f64)> =
@@ -635,13 +768,19 @@ impl Study {
             let measured: Vec<(f64, f64)> = file
                 .spreads
                 .iter()
-                .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, None).map(|v| (s, v)))
+                .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, ("reuse", None)).map(|v| (s, v)))
                 .collect();
             let crossing = measured.windows(2).find(|w| w[0].1 >= 1.0 && w[1].1 < 1.0).map(|w| {
                 let t = (w[0].1 - 1.0) / (w[0].1 - w[1].1);
                 w[0].0 * (w[1].0 / w[0].0).powf(t)
             });
+            let auto: Vec<(f64, f64)> = file
+                .spreads
+                .iter()
+                .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, ("auto", None)).map(|v| (s, v)))
+                .collect();
             summary.insert("speedup_vs_spread".into(), serde_json::json!(measured));
+            summary.insert("auto_speedup_vs_spread".into(), serde_json::json!(auto));
             summary.insert("reuse_stops_paying_at_spread".into(), serde_json::json!(crossing));
             let markers = crossing.map(|c| vec![(c, format!("reuse stops paying (x{c:.1})"))]).unwrap_or_default();
             write_chart(
@@ -652,7 +791,8 @@ impl Study {
                     log_x: true,
                     log_y: true,
                     series: vec![
-                        Series { label: "reuse".into(), points: measured.clone(), dashed: false },
+                        Series { label: "full reuse".into(), points: measured.clone(), dashed: false },
+                        Series { label: "auto".into(), points: auto.clone(), dashed: false },
                         Series {
                             label: "break-even".into(),
                             points: measured.iter().map(|(x, _)| (*x, 1.0)).collect(),
@@ -664,49 +804,15 @@ impl Study {
                 &out.join("fig4_speedup_vs_spread"),
             )?;
             report.push(format!(
-                "- Speed-up vs spread: {}; reuse stops paying at spread x{}. ![](fig4_speedup_vs_spread.png)",
+                "- Speed-up vs spread: full reuse {}, auto {}; reuse stops paying at spread x{}. ![](fig4_speedup_vs_spread.png)",
                 table(&measured),
+                table(&auto),
                 crossing.map_or("(not reached)".into(), |c| format!("{c:.2}"))
             ));
         }
         // Chart 5: long animations.
         if let Some(long) = &file.long {
-            let series_for = |window: Option<u32>, label: &str| Series {
-                label: label.into(),
-                points: long
-                    .frames
-                    .iter()
-                    .filter_map(|&nn| self.mean_speedup("long", |p| p.n == nn, nn, window).map(|s| (nn as f64, s)))
-                    .collect(),
-                dashed: false,
-            };
-            let full = series_for(None, "full reuse");
-            let windowed = series_for(Some(long.window), &format!("windowed reuse (W = {})", long.window));
-            summary.insert("long_full".into(), serde_json::json!(full.points));
-            summary.insert("long_windowed".into(), serde_json::json!(windowed.points));
-            report.push(format!(
-                "- Long animations, speed-up over classical: full reuse {}, windowed (W = {}) {}. ![](fig5_windowed.png)",
-                table(&full.points),
-                long.window,
-                table(&windowed.points)
-            ));
-            let classical = Series {
-                label: "classical".into(),
-                points: long.frames.iter().map(|&nn| (nn as f64, 1.0)).collect(),
-                dashed: true,
-            };
-            write_chart(
-                &Chart {
-                    title: "Long animations: windowed vs full reuse vs classical".into(),
-                    x_label: "n (frames)".into(),
-                    y_label: "speed-up over classical".into(),
-                    log_x: true,
-                    log_y: true,
-                    series: vec![full, windowed, classical],
-                    markers: vec![],
-                },
-                &out.join("fig5_windowed"),
-            )?;
+            self.report_long(long, &mut summary, &mut report)?;
         }
         if !file.sampling_paths.is_empty() {
             report.push(sampling::report(&self.points, &mut summary, out)?);

@@ -1,6 +1,6 @@
 //! `reuse_window = "auto"` (the default for reuse): before the trace, a pilot of first hits
 //! predicts the equal-time efficiency of classical, of windowed reuse with `W = 1, 2, 4, 8, ...`
-//! and of full reuse, and the job runs with the best (docs/method.md §6). It only picks `W`
+//! and of full reuse, and the job runs with the best (docs/method.md §4). It only picks `W`
 //! before any path of the job is traced and `W` is then fixed, so every frame's weights stay a
 //! partition of unity and the estimate unbiased; the pilot is sequential and deterministic, so
 //! every process of a run (coordinator, workers) chooses the same.
@@ -15,8 +15,9 @@
 //! summary's `predicted_reuse_gain`), and the job's, for frames of similar variance, their
 //! harmonic mean. A reuse candidate is chosen only if it beats classical by [`MARGIN`].
 
-use super::{FirstHit, MixtureScratch, Renderer};
+use super::{FirstHit, MixtureScratch, Renderer, Settings};
 use crate::accum::TraceStats;
+use crate::job::Method;
 
 /// What one shadow ray of the reuse loop costs, with its share of the deposits, as a fraction
 /// of a nearest-hit ray of the classical pipeline (measured, docs/performance.md: 0.22 on the
@@ -26,6 +27,10 @@ pub const SHADOW_RAY_COST: f64 = 0.22;
 const PILOT_SHADOW_RAYS: u64 = 1 << 22;
 /// Pilot paths per position: at least, at most.
 const PILOT_PATHS: (u64, u64) = (16, 256);
+/// The pilot traces at most about `1/PILOT_SHARE` of the job's paths (above the minimum): its
+/// time counts against auto at equal time (the closed-room study, 200 paths per position and a
+/// 256-path pilot, measured auto at 0.42-0.71 of full reuse with the same bits).
+const PILOT_SHARE: u64 = 16;
 /// A reuse candidate must be predicted this much better than classical (the pilot's estimate
 /// is noisy; classical is never worse than itself).
 pub const MARGIN: f64 = 1.1;
@@ -71,16 +76,34 @@ pub struct WindowChoice {
     pub mean_path_length: f64,
 }
 
-/// Classical, `W = 1, 2, 4, ...` below `n - 1` (a window of `n - 1` or more is full reuse), full.
-fn candidates(n: usize) -> Vec<Candidate> {
+/// Classical, `W = 1, 2, 4, ...` below `n - 1` (a window of `n - 1` or more is full reuse) and
+/// up to `most` (the pilot's reach), and full reuse if the pilot reaches every position.
+fn candidates(n: usize, most: Option<u32>) -> Vec<Candidate> {
     let mut all = vec![Candidate::Classical];
     let mut w = 1usize;
-    while w < n - 1 {
+    while w < n - 1 && most.is_none_or(|most| w <= most as usize) {
         all.push(Candidate::Window(w as u32));
         w *= 2;
     }
-    all.push(Candidate::Full);
+    if most.is_none() {
+        all.push(Candidate::Full);
+    }
     all
+}
+
+/// The widest window the pilot weighs: every position (None) if `P_min n^2` shadow rays fit the
+/// pilot's budget, else the widest power of two `W` with `P_min n (4W + 1)` in it (a path needs
+/// the densities of `|m - j| <= 2W`), at least 1: a long animation's pilot stays bounded.
+fn pilot_reach(n: usize) -> Option<u32> {
+    let (n, least) = (n as u64, PILOT_PATHS.0);
+    if least * n * n <= PILOT_SHADOW_RAYS {
+        return None;
+    }
+    let mut w = 1u64;
+    while least * n * (4 * (2 * w) + 1) <= PILOT_SHADOW_RAYS {
+        w *= 2;
+    }
+    Some(w as u32)
 }
 
 /// Per candidate: per frame the sums of the pilot's weights and their squares, and the shadow
@@ -93,20 +116,22 @@ struct Tally {
 }
 
 impl Tally {
-    /// Adds a first hit of a path from `j` with visible densities `density` (every position;
-    /// 0 where it cannot produce the hit or is hidden) and `producing`, the other positions
-    /// that can (each a shadow ray the render would cast, if in reach).
-    fn add(&mut self, j: usize, density: &[f64], prefix: &[f64], producing: &[usize]) {
-        let n = density.len();
+    /// Adds a first hit of a path from `j` with visible densities `density` of the positions
+    /// `lo..lo + density.len()` (0 where one cannot produce the hit or is hidden; `prefix` their
+    /// running sums) and `producing`, the other positions that can (each a shadow ray the render
+    /// would cast, if in reach). The densities cover at least `|m - j| <= 2W` of this candidate.
+    fn add(&mut self, j: usize, (lo, density): (usize, &[f64]), prefix: &[f64], producing: &[usize]) {
+        let n = self.sum.len();
         let reach = self.candidate.reach(n);
+        let (density, prefix) = (|m: usize| density[m - lo], |m: usize| prefix[m - lo]);
         self.shadow_rays += producing.iter().filter(|&&m| m.abs_diff(j) <= 2 * reach).count() as u64;
         let (k_lo, k_hi) = (j.saturating_sub(reach), (j + reach).min(n - 1));
         let mut served = false;
         for k in k_lo..=k_hi {
             let (t_lo, t_hi) = (k.saturating_sub(reach), (k + reach).min(n - 1));
-            let total = prefix[t_hi + 1] - prefix[t_lo];
-            if density[k] > 0.0 && total > 0.0 {
-                let w = density[k] / total;
+            let total = prefix(t_hi + 1) - prefix(t_lo);
+            if density(k) > 0.0 && total > 0.0 {
+                let w = density(k) / total;
                 self.sum[k] += w;
                 self.sum_sq[k] += w * w;
                 served = true;
@@ -149,16 +174,31 @@ fn harmonic_mean(gains: &[Option<f64>], reached: &[bool]) -> f64 {
 }
 
 impl Renderer {
-    /// The pilot and the choice (module head). The renderer must mix every position (`window`
-    /// None) while it runs, so that the densities cover all of them.
-    pub(super) fn choose_window(&self) -> WindowChoice {
+    /// The pilot and the choice (module head), on a renderer of full reuse: it walks its pilot
+    /// paths as classical ones (for `l`) and takes the densities within the pilot's reach, then
+    /// leaves the settings as they were.
+    pub(super) fn choose_window(&mut self) -> WindowChoice {
         let n = self.frames();
-        assert!(n >= 2 && self.settings.window.is_none(), "the pilot needs every position's density");
-        let pilot = (PILOT_SHADOW_RAYS / (n as u64 * n as u64)).clamp(PILOT_PATHS.0, PILOT_PATHS.1);
-        let pilot = pilot.min(self.settings.paths);
-        let ids = (0..n as u64).flat_map(|j| (0..pilot).map(move |p| j * self.settings.paths + p));
+        let settings = self.settings;
+        assert!(n >= 2 && settings.window.is_none() && settings.method == Method::Reuse, "a full reuse renderer");
+        let most = pilot_reach(n);
+        let rays_per_path = most.map_or(n as u64, |w| 4 * w as u64 + 1).min(n as u64);
+        let by_rays = PILOT_SHADOW_RAYS / (n as u64 * rays_per_path);
+        let pilot = by_rays.min(settings.paths / PILOT_SHARE).clamp(PILOT_PATHS.0, PILOT_PATHS.1);
+        let pilot = pilot.min(settings.paths);
+        let ids = (0..n as u64).flat_map(|j| (0..pilot).map(move |p| j * settings.paths + p));
+        self.settings.method = Method::Classical;
         let mean_path_length = (self.walk_rays(ids).len() as f64 / (n as u64 * pilot) as f64).max(1.0);
-        let mut tallies: Vec<Tally> = candidates(n)
+        self.settings = Settings { window: most, ..settings };
+        let choice = self.weigh_candidates(pilot, most, mean_path_length);
+        self.settings = settings;
+        choice
+    }
+
+    /// Each candidate's predicted gain from `pilot` first hits per position, and the best.
+    fn weigh_candidates(&self, pilot: u64, most: Option<u32>, mean_path_length: f64) -> WindowChoice {
+        let n = self.frames();
+        let mut tallies: Vec<Tally> = candidates(n, most)
             .into_iter()
             .filter(|&c| c != Candidate::Classical)
             .map(|candidate| Tally { candidate, sum: vec![0.0; n], sum_sq: vec![0.0; n], shadow_rays: 0 })
@@ -172,15 +212,16 @@ impl Renderer {
                 let point = x + direction * hit.distance;
                 let first = FirstHit { pose: j, light_point, point, patch: hit.patch as usize, direction };
                 self.weights(&first, &mut scratch, &mut stats);
+                // The densities of `lo..`, as `weights` covers them for the pilot's reach.
+                let lo = most.map_or(0, |w| j.saturating_sub(2 * w as usize));
                 let density = &scratch.densities;
-                assert_eq!(density.len(), n, "full reach: a density per position");
-                for m in 0..n {
-                    prefix[m + 1] = prefix[m] + density[m];
+                for (i, d) in density.iter().enumerate() {
+                    prefix[i + 1] = prefix[i] + d;
                 }
                 producing.clear();
                 producing.extend(scratch.targets.iter().map(|t| t.plane as usize));
                 for tally in &mut tallies {
-                    tally.add(j, density, &prefix, &producing);
+                    tally.add(j, (lo, density), &prefix, &producing);
                 }
             }
         }
@@ -206,9 +247,23 @@ mod tests {
 
     #[test]
     fn candidates_double_up_to_full_reuse() {
-        assert_eq!(candidates(2), vec![Candidate::Classical, Candidate::Full]);
-        let names: Vec<String> = candidates(30).into_iter().map(Candidate::name).collect();
+        assert_eq!(candidates(2, None), vec![Candidate::Classical, Candidate::Full]);
+        let names: Vec<String> = candidates(30, None).into_iter().map(Candidate::name).collect();
         assert_eq!(names, ["classical", "1", "2", "4", "8", "16", "full"]);
+        let names: Vec<String> = candidates(5000, Some(8)).into_iter().map(Candidate::name).collect();
+        assert_eq!(names, ["classical", "1", "2", "4", "8"]);
+    }
+
+    /// The pilot's shadow rays stay within its budget however long the animation.
+    #[test]
+    fn the_pilot_is_bounded() {
+        assert_eq!(pilot_reach(30), None);
+        assert_eq!(pilot_reach(512), None);
+        for n in [513usize, 2_000, 100_000] {
+            let w = pilot_reach(n).unwrap() as u64;
+            assert!(16 * n as u64 * (4 * w + 1) <= PILOT_SHADOW_RAYS || w == 1, "n = {n}: W = {w}");
+        }
+        assert!(pilot_reach(2_000).unwrap() >= 16);
     }
 
     #[test]
