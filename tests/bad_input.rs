@@ -543,6 +543,22 @@ fn an_mtl_that_is_not_a_material_library_is_refused() {
     assert_eq!(Case::new("blendermtl", GOOD_JOB, GOOD_OBJ, exported).render().1["patches"], 1);
 }
 
+/// A `reuse_window` or `sampling` that is not one of theirs is refused in one line naming the
+/// key and what it takes (a float once gave serde's "did not match any variant of untagged enum").
+#[test]
+fn a_bad_reuse_window_or_sampling_is_refused() {
+    for (name, value, expected) in [
+        ("w-name", "\"sometimes\"", "\"sometimes\": use \"auto\", \"full\" or 0 to"),
+        ("w-negative", "-3", "-3: use \"auto\""),
+        ("w-float", "1.5", "1.5: use \"auto\""),
+    ] {
+        let job = job_with("seed = 1\n", &format!("seed = 1\nreuse_window = {value}\n"));
+        Case::new(name, &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml: key `reuse_window`", expected]);
+    }
+    let job = job_with("seed = 1\n", "seed = 1\nsampling = \"sobol\"\n");
+    Case::new("sampling", &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml:", "`sobol`", "`qmc` or `mc`"]);
+}
+
 /// A patch_size that rounds to zero in f32 (where faces are split) is refused like zero.
 #[test]
 fn a_patch_size_that_rounds_to_zero_is_refused() {

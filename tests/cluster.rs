@@ -742,7 +742,7 @@ resume_with_a_change_is_refused! {
     resume_with_another_batch_size_is_refused: unchanged, &["--batch-size", "300"],
         "written with --batch-size 200, this run has --batch-size 300: rerun with --batch-size 200";
     resume_with_a_reuse_window_is_refused: in_job("seed = 1", "seed = 1\nreuse_window = 2"), &[],
-        "written with reuse_window = none, this run has reuse_window = 2: remove `reuse_window`";
+        "written with reuse_window = auto, this run has reuse_window = 2: restore `reuse_window = \"auto\"`";
     resume_with_another_walk_is_refused: in_job("seed = 1", "seed = 1\nwalk = \"discrete\""), &[],
         "written with walk = hit_point, this run has walk = discrete: restore `walk = \"hit_point\"`";
     resume_with_a_patch_size_is_refused: in_job("seed = 1", "seed = 1\npatch_size = 0.5"), &[],

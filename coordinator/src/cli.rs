@@ -276,29 +276,9 @@ fn build(
     let bvh_start = Instant::now();
     let renderer = relight_engine::Renderer::new(scene, job.light.clone(), job.settings());
     let timings = Timings { load, bvh_build: bvh_start.elapsed().as_secs_f64(), ..Timings::default() };
-    // Before the trace, which may take hours: what reading the scene changed, what auto chose.
+    // Before the trace, which may take hours: what reading the scene changed.
     print_scene_notes(&renderer.scene.notes, &args.out);
-    if let Some(choice) = &renderer.window_choice {
-        eprintln!("{}", describe_choice(choice));
-    }
     Ok((bundle, job, renderer, timings))
-}
-
-/// One line: what `reuse_window = "auto"` chose and each candidate's predicted gain.
-pub fn describe_choice(choice: &relight_engine::WindowChoice) -> String {
-    let candidates: Vec<String> =
-        choice.candidates.iter().map(|(window, gain)| format!("{} {gain:.2}", window.name())).collect();
-    let chosen = match choice.chosen {
-        relight_engine::Candidate::Classical => "classical (the run is classical)".to_string(),
-        relight_engine::Candidate::Full => "full reuse".to_string(),
-        relight_engine::Candidate::Window(w) => format!("reuse_window = {w}"),
-    };
-    format!(
-        "reuse_window = \"auto\": chose {chosen}; predicted error^2 x time gain over classical (pilot of {} paths per position, l = {:.2}): {}",
-        choice.pilot_paths,
-        choice.mean_path_length,
-        candidates.join(", ")
-    )
 }
 
 fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
@@ -385,6 +365,10 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         (sum, batch_size, Some(report))
     } else {
         let batch_size = batch_flag.unwrap_or_else(|| render::default_batch_size(total));
+        // What auto chose, before the trace (a cluster run says it after any resume check).
+        if let Some(choice) = &renderer.window_choice {
+            eprintln!("{}", choice.describe());
+        }
         let (partial, trace) =
             progress::shown(total, !args.job.quiet, |p| render::trace_all(&renderer, threads, batch_size, p))
                 .map_err(Failure::Other)?;

@@ -176,6 +176,10 @@ async fn run_async(
         eprintln!("relight: resuming: {} of {} batches already summed", saved.done.len(), plan.len());
         sum = Sum::new(saved.sum, saved.done);
     }
+    // What reuse_window = "auto" chose: after the resume check, whose refusal is one line.
+    if let Some(choice) = &renderer.window_choice {
+        eprintln!("{}", choice.describe());
+    }
     let quiet = options.quiet;
     let bar = (!quiet).then(|| {
         let bar = indicatif::ProgressBar::new(total);

@@ -137,6 +137,8 @@ impl ReuseWindow {
 enum WindowFile {
     Frames(i64),
     Name(String),
+    /// Anything else (a float, a table): refused by name below.
+    Other(toml::Value),
 }
 
 /// How a frame is shaded in the preview images.
@@ -318,6 +320,9 @@ impl Job {
                     "reuse_window",
                     format!("\"{name}\": use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames"),
                 ))
+            }
+            Some(WindowFile::Other(value)) => {
+                return Err(key("reuse_window", format!("{value}: use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames")))
             }
         };
         let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;

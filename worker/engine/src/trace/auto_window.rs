@@ -76,6 +76,25 @@ pub struct WindowChoice {
     pub mean_path_length: f64,
 }
 
+impl WindowChoice {
+    /// One line for stderr: what was chosen and each candidate's predicted gain.
+    pub fn describe(&self) -> String {
+        let candidates: Vec<String> =
+            self.candidates.iter().map(|(window, gain)| format!("{} {gain:.2}", window.name())).collect();
+        let chosen = match self.chosen {
+            Candidate::Classical => "classical (the run is classical)".to_string(),
+            Candidate::Full => "full reuse".to_string(),
+            Candidate::Window(w) => format!("reuse_window = {w}"),
+        };
+        format!(
+            "reuse_window = \"auto\": chose {chosen}; predicted error^2 x time gain over classical (pilot of {} paths per position, l = {:.2}): {}",
+            self.pilot_paths,
+            self.mean_path_length,
+            candidates.join(", ")
+        )
+    }
+}
+
 /// Classical, `W = 1, 2, 4, ...` below `n - 1` (a window of `n - 1` or more is full reuse) and
 /// up to `most` (the pilot's reach), and full reuse if the pilot reaches every position.
 fn candidates(n: usize, most: Option<u32>) -> Vec<Candidate> {
