@@ -1,11 +1,12 @@
 //! Command-line interface. Exit codes: 0 done, 2 bad input (one line on stderr naming the file
 //! and line or key), 1 any other failure (e.g. the output folder cannot be written).
 
-use crate::progress;
+pub use crate::failure::Failure;
+use crate::inprocess;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
-use relight_engine::render;
-use relight_engine::{budget, Bundle, Method, Overrides, Sampling, ENGINE_VERSION, SHADOW_RAY_COST};
+use relight_engine::plan::{self, PlanReport};
+use relight_engine::{budget, Bundle, Method, Overrides, Sampling, TraceStats, ENGINE_VERSION, SHADOW_RAY_COST};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -28,9 +29,11 @@ enum Command {
     /// Coordinate a cluster: serve the job's batches to `relight-worker`s, then write the outputs.
     Serve(ServeArgs),
     /// Accuracy against speed: sweep renders, measure MSE against a reference, write charts.
-    Study(StudyArgs),
+    #[cfg(feature = "study")]
+    Study(crate::study::StudyArgs),
     /// Ray throughput with fixed incoherent rays (writes them for docs/bench/embree.py).
-    Bench(BenchArgs),
+    #[cfg(feature = "study")]
+    Bench(crate::study::BenchArgs),
     /// Walk around a run's radiosity in a web page: serve the viewer of OUT (prints its URL).
     View(crate::view::ViewArgs),
     /// Write the job's patches (corners, normal, area, reflectance; radiosity.npy's order) and light poses as JSON.
@@ -44,32 +47,6 @@ struct PatchesArgs {
     /// The JSON file to write.
     #[arg(long, default_value = "patches.json")]
     out: PathBuf,
-}
-
-#[derive(clap::Args, Debug)]
-struct BenchArgs {
-    /// The job whose scene and light to use.
-    job: PathBuf,
-    /// Where to write the triangles and rays.
-    #[arg(long, default_value = "bench")]
-    out: PathBuf,
-    /// Number of rays of each kind.
-    #[arg(long, default_value_t = 1_000_000)]
-    rays: usize,
-}
-
-#[derive(clap::Args, Debug)]
-struct StudyArgs {
-    /// The study file (TOML).
-    study: PathBuf,
-    /// Output folder for points.csv/json, summary.json, report.md and the charts.
-    #[arg(long, default_value = "study")]
-    out: PathBuf,
-    /// Threads (default: all cores).
-    #[arg(long)]
-    threads: Option<usize>,
-    #[arg(long)]
-    quiet: bool,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -107,8 +84,8 @@ struct RenderArgs {
     /// Threads (default: all cores; at most 4 per core, and 1024). The output bits do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
-    /// Path ids per batch (default: the whole job in-process, about 64 batches with workers).
-    /// The output bits do not depend on it.
+    /// Path ids per batch (default: about a second of all threads in-process, 20 s of one worker
+    /// thread with workers; see README). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
     /// Trace in this many local `relight-worker` processes on loopback instead of in-process
@@ -137,11 +114,12 @@ struct ServeArgs {
     tls_key: Option<PathBuf>,
     #[arg(long, requires = "tls_cert")]
     tls_client_ca: Option<PathBuf>,
-    /// Path ids per batch (default: about 64 batches). The output bits do not depend on it.
+    /// Path ids per batch (default: about 20 s of one worker thread, from a pilot; on --resume,
+    /// the checkpoint's). The output bits do not depend on it.
     #[arg(long)]
     batch_size: Option<u64>,
     /// A lease lasts this long without a heartbeat, seconds.
-    #[arg(long, default_value_t = 15.0)]
+    #[arg(long, default_value_t = cluster::scheduler::DEFAULT_LEASE_SECONDS as f64)]
     lease_seconds: f64,
     /// Checkpoint interval, seconds.
     #[arg(long, default_value_t = 10.0)]
@@ -157,6 +135,18 @@ struct ServeArgs {
     /// all: after 10 s at most). Workers make one every 2 s.
     #[arg(long, default_value_t = 300.0)]
     idle_seconds: f64,
+    /// Each worker identity's first results re-traced by another worker (or this coordinator)
+    /// before the job may end: a fault there is caught for certain (docs/reliability.md).
+    #[arg(long, default_value_t = 1)]
+    probation: u64,
+    /// The chance that any later result is re-traced too (0 to 1; the cost, as a share of the
+    /// trace). A caught worker's results all leave the sum and are traced again.
+    #[arg(long, default_value_t = 0.04)]
+    audit_rate: f64,
+    /// Most batches probation and sampling re-trace, as a share of all (0 to 1): the bound on
+    /// the verification's cost on a healthy cluster. Disputes are always traced.
+    #[arg(long, default_value_t = 0.05)]
+    audit_budget: f64,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -165,27 +155,6 @@ fn parse_method(s: &str) -> Result<Method, String> {
 
 fn parse_sampling(s: &str) -> Result<Sampling, String> {
     s.parse()
-}
-
-/// An error and the exit code it maps to.
-pub enum Failure {
-    Input(String),
-    Other(String),
-}
-
-impl From<relight_engine::InputError> for Failure {
-    fn from(e: relight_engine::InputError) -> Self {
-        Failure::Input(e.to_string())
-    }
-}
-
-impl From<cluster::serve::ServeError> for Failure {
-    fn from(e: cluster::serve::ServeError) -> Self {
-        match e {
-            cluster::serve::ServeError::BadInput(message) => Failure::Input(message),
-            cluster::serve::ServeError::Failed(message) => Failure::Other(message),
-        }
-    }
 }
 
 /// This very command line with `--resume` (added if missing), quoted for a POSIX shell: what
@@ -212,22 +181,19 @@ pub fn main() -> i32 {
     let result = match cli.command {
         Command::Render(args) => run_render(args),
         Command::Serve(args) => run_serve(args),
-        Command::Bench(args) => run_bench(args),
+        #[cfg(feature = "study")]
+        Command::Bench(args) => crate::study::run_bench(args).map_err(Failure::from),
+        #[cfg(feature = "study")]
+        Command::Study(args) => crate::study::run_study(args).map_err(Failure::from),
         Command::View(args) => crate::view::run(args),
         Command::Patches(args) => run_patches(args),
-        Command::Study(args) => threads(args.threads).and_then(|threads| {
-            relight_study::run(&args.study, &args.out, threads, args.quiet).map_err(Failure::Input)
-        }),
     };
     match result {
         Ok(()) => 0,
-        Err(Failure::Input(message)) => {
+        Err(failure) => {
+            let (Failure::Input(message) | Failure::Other(message)) = &failure;
             eprintln!("error: {message}");
-            2
-        }
-        Err(Failure::Other(message)) => {
-            eprintln!("error: {message}");
-            1
+            failure.code()
         }
     }
 }
@@ -288,25 +254,23 @@ fn positive(flag: &str, value: Option<u64>) -> Result<Option<u64>, Failure> {
     }
 }
 
-/// The default batch size with workers: about 64 batches, but never so small that returning a
-/// result (`rows x frames x 3` values) costs more than tracing it (at least one path per 16
-/// values), and at least one chunk.
-fn cluster_batch_size(job: &relight_engine::Job, patches: u128) -> u64 {
-    let total = job.frames() as u64 * job.paths;
-    let rows = patches * job.sides.per_patch() as u128;
-    let values = (rows * job.frames() as u128 * 3).min(u64::MAX as u128) as u64;
-    total.div_ceil(64).max(values / 16).max(relight_engine::trace::CHUNK)
-}
-
 /// `--threads`, checked ([`budget::check_threads`]); by default every core.
 fn threads(flag: Option<usize>) -> Result<usize, Failure> {
     budget::check_threads("--threads", flag.unwrap_or_else(budget::cores)).map_err(Failure::Input)
 }
 
-/// What a coordinator holds: the sum, the results it receives at once, the pictures.
+/// What a coordinator holds: the frames not yet final, the results it receives at once, the
+/// pictures.
 fn coordinator_holds(batch_paths: u64) -> budget::Holder {
     let receiving = cluster::service::MAX_CONCURRENT_SUBMITS;
     budget::Holder { threads: 0, batch_paths, sum: true, receiving, pictures: true }
+}
+
+/// The batch the size check assumes: the one given, else the largest a default plan makes
+/// (the pilot chooses it once the scene is built).
+fn budget_batch(flag: Option<u64>, job: &relight_engine::Job, patches: u128) -> u64 {
+    let rows = patches * job.sides.per_patch() as u128;
+    flag.unwrap_or_else(|| budget::default_batch_bound(job, rows, budget::Memory::available()))
 }
 
 fn run_render(args: RenderArgs) -> Result<(), Failure> {
@@ -322,33 +286,29 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         ));
     }
     let worker_threads = args.threads.unwrap_or((budget::cores() / local_workers.max(1)).max(1));
-    let run_of = |job: &relight_engine::Job, patches: u128| match local_workers {
-        0 => {
-            let total = job.frames() as u64 * job.paths;
-            budget::Run::in_process(threads, batch_flag.unwrap_or(total), total)
-        }
-        workers => {
-            let batch = batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches));
-            let worker = budget::Run::worker(worker_threads, batch).main;
-            budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+    let run_of = |job: &relight_engine::Job, patches: u128| {
+        let batch = budget_batch(batch_flag, job, patches);
+        match local_workers {
+            0 => budget::Run::in_process(threads, batch, job.frames() as u64 * job.paths),
+            workers => {
+                let worker = budget::Run::worker(worker_threads, batch).main;
+                budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+            }
         }
     };
     let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
     let out = &args.job.out;
-    let total = renderer.total_paths();
     if let Some(batch) = batch_flag {
-        budget::check_batches(total, batch).map_err(Failure::Input)?;
+        budget::check_batches(renderer.total_paths(), batch).map_err(Failure::Input)?;
     }
-    create_out(out)?;
-    write_view_files(out, &renderer, &job)?;
-    let (partial, batch_size, cluster_report) = if local_workers > 0 {
-        let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
+    if local_workers > 0 {
+        prepare_out(out, &renderer, &job)?;
         let options = cluster::serve::Options {
             listen: "127.0.0.1:0".parse().expect("a valid address"),
             token: cluster::auth::random_token(),
             tls: None,
-            batch_size,
-            lease_millis: 15_000,
+            batch_size: batch_flag,
+            lease_millis: cluster::scheduler::DEFAULT_LEASE_SECONDS * 1000,
             checkpoint: out.join("checkpoint.bin"),
             checkpoint_every: std::time::Duration::from_secs(30),
             resume: args.resume,
@@ -359,43 +319,40 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             out: out.clone(),
             rerun: rerun_command(),
             idle: std::time::Duration::from_secs(300),
+            verification: cluster::verify::Settings::default(),
         };
-        let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
-        timings.trace = report.trace_seconds;
-        (sum, batch_size, Some(report))
-    } else {
-        let batch_size = batch_flag.unwrap_or_else(|| render::default_batch_size(total));
-        // What auto chose, before the trace (a cluster run says it after any resume check).
-        if let Some(choice) = &renderer.window_choice {
-            eprintln!("{}", choice.describe());
-        }
-        let (partial, trace) =
-            progress::shown(total, !args.job.quiet, |p| render::trace_all(&renderer, threads, batch_size, p))
-                .map_err(Failure::Other)?;
-        timings.trace = trace;
-        (partial, batch_size, None)
-    };
-    let through_workers = cluster_report.is_some();
-    let run = Run { partial, threads, batch_size, timings, cluster: cluster_report };
-    finish(&args.job, &bundle, &job, &renderer, run, start)?;
-    if through_workers {
+        let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
+        let run = Run::served(served, threads, timings);
+        finish(&args.job, &bundle, &job, &renderer, run, start)?;
         let _ = std::fs::remove_file(out.join("checkpoint.bin"));
+        return Ok(());
     }
-    Ok(())
+    let plan = match batch_flag {
+        Some(size) => plan::given_plan(&renderer, size, "given").map_err(Failure::Input)?,
+        None => plan::in_process_plan(&renderer, threads),
+    };
+    prepare_out(out, &renderer, &job)?;
+    // What auto chose, before the trace (a cluster run says it after any resume check).
+    if let Some(choice) = &renderer.window_choice {
+        eprintln!("{}", choice.describe());
+    }
+    let rendered =
+        inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;
+    (timings.trace, timings.output) = (rendered.trace_seconds, rendered.output_seconds);
+    let run = Run { stats: rendered.stats, threads, plan, png_exposure: rendered.png_exposure, timings, cluster: None };
+    finish(&args.job, &bundle, &job, &renderer, run, start)
 }
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
     let batch_flag = positive("--batch-size", args.batch_size)?;
     let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
-        main: coordinator_holds(batch_flag.unwrap_or_else(|| cluster_batch_size(job, patches))),
+        main: coordinator_holds(budget_batch(batch_flag, job, patches)),
         ..budget::Run::default()
     };
-    let (bundle, job, renderer, mut timings) = build(&args.job, &run_of)?;
+    let (bundle, job, renderer, timings) = build(&args.job, &run_of)?;
     let token = cluster::auth::read_token(&args.token_file).map_err(Failure::Input)?;
     let out = &args.job.out;
-    create_out(out)?;
-    write_view_files(out, &renderer, &job)?;
     // At most a week: lease deadlines are milliseconds in a u64, and a longer wait is a mistake.
     let seconds = |flag: &str, s: f64| {
         if s.is_finite() && s > 0.0 && s <= 604_800.0 {
@@ -404,8 +361,9 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             Err(Failure::Input(format!("{flag} {s}: use a positive number of seconds, at most 604800 (a week)")))
         }
     };
-    let batch_size = batch_flag.unwrap_or_else(|| cluster_batch_size(&job, renderer.patches() as u128));
-    budget::check_batches(renderer.total_paths(), batch_size).map_err(Failure::Input)?;
+    if let Some(batch) = batch_flag {
+        budget::check_batches(renderer.total_paths(), batch).map_err(Failure::Input)?;
+    }
     let options = cluster::serve::Options {
         listen: args.listen,
         token,
@@ -414,7 +372,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
             key: args.tls_key.expect("clap requires it"),
             client_ca: args.tls_client_ca,
         }),
-        batch_size,
+        batch_size: batch_flag,
         lease_millis: seconds("--lease-seconds", args.lease_seconds)?.as_millis() as u64,
         checkpoint: out.join("checkpoint.bin"),
         checkpoint_every: seconds("--checkpoint-seconds", args.checkpoint_seconds)?,
@@ -426,18 +384,51 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         out: out.clone(),
         rerun: rerun_command(),
         idle: seconds("--idle-seconds", args.idle_seconds)?,
+        verification: verification(args.probation, args.audit_rate, args.audit_budget)?,
     };
-    let (sum, report) = cluster::serve::run(&bundle, &job, &renderer, &options)?;
-    timings.trace = report.trace_seconds;
-    let run = Run { partial: sum, threads: 0, batch_size, timings, cluster: Some(report) };
-    finish(&args.job, &bundle, &job, &renderer, run, start)?;
+    // A resumed run that cannot rewrite the viewer's files (a full disk) keeps its checkpoint.
+    let resumable = args.resume && out.join("checkpoint.bin").exists();
+    prepare_out(out, &renderer, &job).map_err(|f| if resumable { kept_for_resume(f, out) } else { f })?;
+    let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
+    let run = Run::served(served, 0, timings);
+    finish(&args.job, &bundle, &job, &renderer, run, start).map_err(|failure| kept_for_resume(failure, out))?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
+}
+
+/// `--probation`, `--audit-rate` and `--audit-budget`, checked.
+fn verification(probation: u64, audit_rate: f64, budget: f64) -> Result<cluster::verify::Settings, Failure> {
+    if !(0.0..=1.0).contains(&audit_rate) {
+        return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.04)")));
+    }
+    if !(0.0..=1.0).contains(&budget) {
+        return Err(Failure::Input(format!("--audit-budget {budget}: give a share from 0 to 1 (default 0.05)")));
+    }
+    Ok(cluster::verify::Settings { probation, audit_rate, budget })
+}
+
+/// An output that could not be written (a full disk): the summed batches are in the checkpoint,
+/// which stays, so the message names the command that goes on from it.
+fn kept_for_resume(failure: Failure, out: &Path) -> Failure {
+    match failure {
+        Failure::Other(why) => Failure::Other(format!(
+            "{why} (the summed batches are kept in {}; make room, then go on with: {})",
+            out.join("checkpoint.bin").display(),
+            rerun_command()
+        )),
+        other => other,
+    }
 }
 
 fn create_out(out: &std::path::Path) -> Result<(), Failure> {
     std::fs::create_dir_all(out)
         .map_err(|e| Failure::Other(format!("{}: cannot create the output folder: {e}", out.display())))
+}
+
+/// The output folder, with the viewer's files in it before the trace.
+fn prepare_out(out: &Path, renderer: &relight_engine::Renderer, job: &relight_engine::Job) -> Result<(), Failure> {
+    create_out(out)?;
+    write_view_files(out, renderer, job)
 }
 
 /// The viewer's `mesh.bin` and `view.json`, before the trace (a running job can be viewed).
@@ -446,16 +437,33 @@ fn write_view_files(out: &Path, renderer: &relight_engine::Renderer, job: &relig
         .map_err(Failure::Other)
 }
 
-/// A finished trace: the exact sum and how it was made.
+/// A finished render (its outputs written as frames were final): its counters and how it was made.
 struct Run {
-    partial: relight_engine::Partial,
+    stats: TraceStats,
     threads: usize,
-    batch_size: u64,
+    plan: PlanReport,
+    png_exposure: Option<f32>,
     timings: Timings,
     cluster: Option<ClusterReport>,
 }
 
-/// Writes `radiosity.npy`, the frames and `run.json`, and prints the summary.
+impl Run {
+    /// A run the coordinator served (`threads` its local workers' own, 0 for `serve`): its
+    /// trace and output times and its `cluster` section come from the coordinator's report.
+    fn served(served: cluster::serve::Served, threads: usize, mut timings: Timings) -> Run {
+        (timings.trace, timings.output) = (served.report.trace_seconds, served.report.output_seconds);
+        Run {
+            stats: served.stats,
+            threads,
+            plan: served.plan,
+            png_exposure: served.png_exposure,
+            timings,
+            cluster: Some(served.report),
+        }
+    }
+}
+
+/// Writes `run.json` (the frames' outputs are written by then) and prints the summary.
 fn finish(
     args: &JobArgs,
     bundle: &Bundle,
@@ -464,20 +472,9 @@ fn finish(
     run: Run,
     start: Instant,
 ) -> Result<(), Failure> {
-    let Run { partial, threads, batch_size, mut timings, cluster } = run;
-    let partial = &partial;
     let out = &args.out;
-    let output_start = Instant::now();
-    output::write_radiosity(out, renderer, partial).map_err(Failure::Other)?;
-    let png_exposure = match &job.camera {
-        Some(camera) => Some(output::write_frames(out, renderer, camera, partial).map_err(Failure::Other)?),
-        None => None,
-    };
-    timings.output = output_start.elapsed().as_secs_f64();
-    let mut summary = summarise(bundle, job, renderer, partial, threads, batch_size, timings);
+    let mut summary = summarise(bundle, job, renderer, run);
     summary.wall_seconds.total = start.elapsed().as_secs_f64();
-    summary.cluster = cluster;
-    summary.png_exposure = png_exposure;
     assess_reuse(renderer, &mut summary);
     // The scene's notes were shown before the trace; the run's own warnings follow it.
     for warning in &summary.warnings[renderer.scene.notes.len()..] {
@@ -500,16 +497,8 @@ fn finish(
     Ok(())
 }
 
-pub fn summarise(
-    bundle: &Bundle,
-    job: &relight_engine::Job,
-    renderer: &relight_engine::Renderer,
-    partial: &relight_engine::Partial,
-    threads: usize,
-    batch_size: u64,
-    wall_seconds: Timings,
-) -> RunSummary {
-    let stats = &partial.stats;
+fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engine::Renderer, run: Run) -> RunSummary {
+    let Run { stats, threads, plan, png_exposure, timings: wall_seconds, cluster } = run;
     let l = stats.hits as f64 / stats.paths.max(1) as f64;
     let n = renderer.frames() as f64;
     let rho = renderer.scene.mean_reflectance();
@@ -529,7 +518,7 @@ pub fn summarise(
         patch_rows: job.sides.describe_rows(),
         paths: job.paths,
         total_paths: renderer.total_paths(),
-        batch_size,
+        batch_size: plan.batch_size,
         rays_nearest: stats.rays_nearest,
         rays_shadow: stats.rays_shadow,
         rays_escaped: stats.escaped,
@@ -554,8 +543,9 @@ pub fn summarise(
                 .collect()
         }),
         warnings: renderer.scene.notes.clone(),
-        png_exposure: None,
-        cluster: None,
+        png_exposure,
+        plan,
+        cluster,
     }
 }
 
@@ -611,23 +601,6 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
     }
     summary.mixture_overlap = overlap;
     summary.predicted_reuse_gain = gain;
-}
-
-fn run_bench(args: BenchArgs) -> Result<(), Failure> {
-    let job_args = JobArgs {
-        job: Some(args.job.clone()),
-        out: args.out.clone(),
-        method: None,
-        paths: None,
-        seed: None,
-        sampling: None,
-        quiet: true,
-        json: true,
-    };
-    let (_, _, renderer, _) = build(&job_args, &|_, _| budget::Run::scene_only())?;
-    let report = relight_study::bench::run(&renderer, args.rays.max(1), &args.out).map_err(Failure::Other)?;
-    println!("{}", serde_json::to_string(&report).expect("serialises"));
-    Ok(())
 }
 
 fn run_patches(args: PatchesArgs) -> Result<(), Failure> {

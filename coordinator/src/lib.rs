@@ -8,11 +8,19 @@
 //! (`relight_study`).
 //!
 //! - [`cli`]: argument parsing and the commands.
+//! - [`failure`]: how a command fails, and its exit code.
+//! - [`inprocess`]: the in-process render, frames written by a writer thread as they are final.
 //! - [`progress`]: the progress bar.
+//! - `study`: the commands `study` and `bench` (feature `study`, on by default; a coordinator
+//!   deployment builds without it, and so without plotters).
 //! - [`view`]: `relight view` (the pages themselves are `relight_view`'s).
 //! - [`patches`]: `relight patches`, the job's patches as JSON for other tools.
 
 pub mod cli;
+pub mod failure;
+pub mod inprocess;
 pub mod patches;
 pub mod progress;
+#[cfg(feature = "study")]
+pub mod study;
 pub mod view;

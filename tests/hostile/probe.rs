@@ -51,7 +51,7 @@ impl Probe {
         let mut probe = Probe { url, token, channel, worker: 0, batch: Batch::default() };
         let mut client = probe.client("good");
         probe.worker = client
-            .register(register(relight_proto::PROTOCOL_VERSION, relight_engine::ENGINE_VERSION, 5, 1, 0))
+            .register(register(relight_proto::PROTOCOL_VERSION, relight_engine::ENGINE_VERSION, 5, 1))
             .await
             .expect("the probe registers")
             .into_inner()
@@ -122,7 +122,7 @@ impl Probe {
         match rpc {
             "register" => {
                 let engine = case["engine"].as_str().unwrap_or(relight_engine::ENGINE_VERSION);
-                let request = register(n("protocol") as u32, engine, n("name_len"), n("threads"), n("capabilities"));
+                let request = register(n("protocol") as u32, engine, n("name_len"), n("threads"));
                 client.register(request).await.map(|_| ())
             }
             "get_job" => client.get_job(GetJobRequest { worker_id: self.id(case, "worker") }).await.map(|_| ()),
@@ -188,13 +188,13 @@ impl Probe {
     }
 }
 
-fn register(protocol: u32, engine: &str, name_len: u64, threads: u64, capabilities: u64) -> RegisterRequest {
+fn register(protocol: u32, engine: &str, name_len: u64, threads: u64) -> RegisterRequest {
     RegisterRequest {
         protocol_version: protocol,
         engine_version: engine.to_string(),
         name: "n".repeat(name_len as usize),
         threads: threads as u32,
-        capabilities: vec!["reuse".to_string(); capabilities as usize],
+        worker_key: vec![],
     }
 }
 

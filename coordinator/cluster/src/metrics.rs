@@ -10,7 +10,10 @@ use std::sync::atomic::Ordering;
 /// The metrics text for the current state.
 pub fn render(state: &State) -> String {
     let progress = Progress::of(state);
-    let stats = state.sum.lock().expect("lock").partial.stats;
+    let (stats, held) = {
+        let sum = state.sum.lock().expect("lock");
+        (sum.rolling.stats(), sum.rolling.held_frames())
+    };
     let b = &progress.batches;
     let m = &state.meters;
     let mut out = String::new();
@@ -41,6 +44,10 @@ pub fn render(state: &State) -> String {
     );
     metric("paths", "gauge", "Path ids in the job.", progress.paths_total as f64);
     metric("paths_done", "gauge", "Path ids summed.", progress.paths_done as f64);
+    metric("frames", "gauge", "Frames in the job.", state.frames as f64);
+    let written = state.frames_written.load(Ordering::Relaxed) as f64;
+    metric("frames_written", "gauge", "Frames final and written to the outputs.", written);
+    metric("frames_held", "gauge", "Frames whose sums the coordinator holds now.", held as f64);
     metric("rays_total", "counter", "Rays traced in summed batches (nearest and shadow).", stats.rays() as f64);
     metric("workers_alive", "gauge", "Workers heard from within three lease periods.", progress.workers_alive as f64);
     let blocklisted = progress.workers_blocklisted as f64;

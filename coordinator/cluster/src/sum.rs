@@ -1,27 +1,137 @@
-//! The job's running sum and the batches in it, under one lock: whatever reads the sum (a
-//! checkpoint, the final output) reads the list of batches that made it in the same moment.
+//! The job's rolling sum (the frames not yet written, `relight_engine::rolling`) and the batches
+//! in it, under one lock: whatever reads the sum (a checkpoint, the serve loop taking final
+//! frames out) reads the list of batches that made it in the same moment. Merges take this lock
+//! alone, after the scheduler's verdict (taken under the scheduler's lock alone).
 
+use super::audit::IdentityIndex;
+use super::ledger::Ledger;
 use super::scheduler::{BatchId, Digest};
+use relight_engine::rolling::{FinalFrames, RollingSum};
 use relight_engine::Partial;
 
 pub struct Sum {
-    pub partial: Partial,
-    /// Batches merged into `partial`, with their digests, in merge order.
+    pub rolling: RollingSum,
+    /// Batches merged into `rolling`, with their digests, in merge order (those whose frames
+    /// were written included).
     pub merged: Vec<(BatchId, Digest)>,
+    /// The same results per identity, to take a caught one's back out.
+    pub ledger: Ledger,
+}
+
+/// Why a result did not enter the sum.
+#[derive(Debug, PartialEq, Eq)]
+pub enum AddError {
+    /// An accumulator would overflow: the batch must be pending again.
+    Overflow(String),
+    /// Its identity was caught after its verdict: its batches are pending already.
+    Caught,
 }
 
 impl Sum {
-    pub fn new(partial: Partial, merged: Vec<(BatchId, Digest)>) -> Sum {
-        Sum { partial, merged }
+    pub fn new(rolling: RollingSum, merged: Vec<(BatchId, Digest)>) -> Sum {
+        Sum { rolling, merged, ledger: Ledger::new() }
     }
 
-    /// Adds one batch's result, exactly; refused (and the sum left as it was) if an accumulator
-    /// would overflow. The caller merges a batch at most once (the scheduler's verdict).
-    pub fn add(&mut self, batch: BatchId, digest: Digest, result: &Partial) -> Result<(), String> {
-        if !self.partial.try_merge(result) {
-            return Err(format!("result for batch {batch} overflows the accumulators"));
+    /// Adds one batch's result from `identity`, exactly; refused (and the sum left as it was)
+    /// if an accumulator would overflow or the identity was caught. The caller merges a batch
+    /// at most once (the scheduler's verdict). Returns whether frames became final (the serve
+    /// loop then writes them).
+    pub fn add(
+        &mut self,
+        batch: BatchId,
+        digest: Digest,
+        result: &Partial,
+        identity: IdentityIndex,
+    ) -> Result<bool, AddError> {
+        if self.ledger.is_caught(identity) {
+            return Err(AddError::Caught);
         }
+        if !self.rolling.try_merge(batch as usize, result) {
+            return Err(AddError::Overflow(format!("result for batch {batch} overflows the accumulators")));
+        }
+        self.ledger.record(identity, batch, digest, result);
         self.merged.push((batch, digest));
-        Ok(())
+        Ok(self.rolling.final_frames() > self.rolling.first_held())
+    }
+
+    /// Takes the frames final in the sum and before `limit` (the scheduler's
+    /// `frames_final`, which keeps audited batches' frames held) out; their results are final
+    /// and leave the ledger.
+    pub fn take_final_frames(&mut self, limit: usize) -> FinalFrames {
+        let frames = self.rolling.take_final_frames_before(limit);
+        self.ledger.forget_before(self.rolling.first_held());
+        frames
+    }
+
+    /// Takes every result of `identity` whose frames are all held back out of the sum, exactly;
+    /// returns their batches (the scheduler sends them back to pending: `Scheduler::reopen`).
+    pub fn take_out(&mut self, identity: IdentityIndex) -> Vec<BatchId> {
+        let mut taken = Vec::new();
+        for subtotal in self.ledger.take(identity) {
+            let batches: Vec<usize> = subtotal.batches.iter().map(|&(b, _)| b as usize).collect();
+            self.rolling.take_back(&batches, &subtotal.partial);
+            for entry in &subtotal.batches {
+                let at = self.merged.iter().position(|m| m == entry).expect("a recorded batch is in the sum");
+                self.merged.swap_remove(at);
+            }
+            taken.extend(subtotal.batches.iter().map(|&(b, _)| b));
+        }
+        taken.sort_unstable();
+        taken
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Batch `b` of six spans frame `b / 2` (two batches a frame, three frames).
+    fn result(batch: u64, value: u64) -> Partial {
+        let mut p = Partial::zeroed_span(2, batch as usize / 2, 1);
+        p.values.fill(value);
+        p.stats.paths = 5;
+        p
+    }
+
+    fn sum() -> Sum {
+        Sum::new(RollingSum::new(2, 3, (0..6).map(|b| (b / 2, 1)).collect()), Vec::new())
+    }
+
+    #[test]
+    fn a_caught_identity_leaves_no_trace_in_the_held_frames() {
+        let (mut honest, mut mixed) = (sum(), sum());
+        for (batch, value) in [(0, 7), (1, 8), (2, 9)] {
+            honest.add(batch, [batch as u8; 32], &result(batch, value), 1).unwrap();
+            mixed.add(batch, [batch as u8; 32], &result(batch, value), 1).unwrap();
+        }
+        mixed.add(3, [3; 32], &result(3, 11), 2).unwrap();
+        mixed.add(4, [4; 32], &result(4, 13), 2).unwrap();
+        assert_eq!(mixed.take_out(2), vec![3, 4]);
+        assert_eq!(mixed.rolling.held(), honest.rolling.held());
+        assert_eq!(mixed.merged, honest.merged);
+        assert_eq!(mixed.add(3, [3; 32], &result(3, 1), 2), Err(AddError::Caught), "caught: nothing merged again");
+        assert_eq!(mixed.rolling.held(), honest.rolling.held());
+        assert_eq!(mixed.rolling.final_frames(), 1, "batch 3 is pending again: frame 1 is not final");
+    }
+
+    #[test]
+    fn written_frames_leave_the_ledger() {
+        let mut sum = sum();
+        for batch in 0..3 {
+            sum.add(batch, [batch as u8; 32], &result(batch, 5), 2).unwrap();
+        }
+        assert_eq!(sum.take_final_frames(usize::MAX).range(), 0..1);
+        assert_eq!(sum.take_out(2), vec![2], "batch 0 and 1's frame was written: only batch 2 is taken back");
+        assert_eq!((sum.rolling.held().frames, sum.rolling.final_frames()), (0, 1), "frame 1 is held by no batch now");
+    }
+
+    #[test]
+    fn frames_under_audit_stay_held() {
+        let mut sum = sum();
+        for batch in 0..4 {
+            sum.add(batch, [batch as u8; 32], &result(batch, 5), 1).unwrap();
+        }
+        assert_eq!(sum.take_final_frames(1).range(), 0..1, "an audit open on frame 1 keeps it held");
+        assert_eq!(sum.take_final_frames(usize::MAX).range(), 1..2);
     }
 }

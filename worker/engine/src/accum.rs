@@ -54,6 +54,13 @@ impl TraceStats {
         self.escaped += other.escaped;
         self.truncated += other.truncated;
     }
+
+    /// Takes back counters `add`ed before.
+    pub fn subtract(&mut self, other: &TraceStats) {
+        let (mine, theirs) = (self.to_words(), other.to_words());
+        assert!(mine.iter().zip(&theirs).all(|(a, b)| a >= b), "subtracting counters never added");
+        *self = TraceStats::from_words(std::array::from_fn(|i| mine[i] - theirs[i]));
+    }
 }
 
 /// A partial result: the exact sums of some paths' deposits, and their counters, over the
@@ -116,7 +123,9 @@ impl Partial {
     /// Converts a deposit (units of `Phi_ref / N`, in `[0, 1]`) to fixed point.
     #[inline(always)]
     pub fn quantise(deposit: f64) -> u64 {
-        debug_assert!((0.0..=1.0 + 1e-9).contains(&deposit), "deposit {deposit} out of [0, 1]");
+        // Not asserted per deposit (this is the walk's innermost step): a value outside [0, 1]
+        // saturates below, deterministically, and the coordinator bounds every result's sums
+        // (`check_plausible` in relight-cluster's service).
         let scaled = deposit * SCALE;
         // `scaled.round() as u64` (half away from zero) without libm's call and with the
         // one-instruction signed conversions: on [0, 2^53) the integer part converts exactly and
@@ -211,15 +220,35 @@ impl Partial {
         true
     }
 
+    /// Takes `other` — a sum of results merged into this one before — back out, exactly: the
+    /// sums are integers, so a wrong result found later leaves no trace (the cluster's
+    /// verification, docs/reliability.md). Asserts that every value was there to take.
+    pub fn subtract(&mut self, other: &Partial) {
+        let pairs: Vec<_> = self.aligned(other).collect();
+        for (mine, theirs) in pairs {
+            for (a, b) in self.values[mine].iter_mut().zip(&other.values[theirs]) {
+                assert!(*a >= *b, "subtracting a value never added");
+                *a -= *b;
+            }
+        }
+        self.stats.subtract(&other.stats);
+    }
+
     /// The summed deposit at `(patch, frame, channel)` in units of `Phi_ref / N`.
     pub fn units(&self, patch: usize, frame: usize, channel: usize) -> f64 {
-        self.values[self.slot(patch, frame) + channel] as f64 / SCALE
+        Self::units_of(self.values[self.slot(patch, frame) + channel])
+    }
+
+    /// A fixed-point sum in units of `Phi_ref / N`.
+    #[inline(always)]
+    pub fn units_of(value: u64) -> f64 {
+        value as f64 / SCALE
     }
 }
 
 /// Adds `theirs` to `mine` value by value (the same length); returns whether any carried out.
 pub(crate) fn add_values(mine: &mut [u64], theirs: &[u64]) -> bool {
-    debug_assert_eq!(mine.len(), theirs.len());
+    assert_eq!(mine.len(), theirs.len(), "values added to values of another shape");
     mine.iter_mut().zip(theirs).fold(false, |carried, (a, b)| {
         let (sum, carry) = a.overflowing_add(*b);
         *a = sum;
@@ -237,8 +266,8 @@ pub(crate) fn prefetch_values(values: &[u64], run: std::ops::Range<usize>) {
     const LINE: usize = 64;
     let base = values.as_ptr();
     // A run no longer than a line (one frame's three values) spans one line or two: its ends
-    // name them. The loop below would branch on which, at random for a classical deposit
-    // (callgrind's branch simulation: 0.77 mispredicts per classical ray, the walk's largest).
+    // name them. The loop below would branch on which, at random for a classical deposit: the
+    // walk's worst-predicted branch (`docs/engine-notes.md#prefetch`).
     if run.end - run.start <= LINE / std::mem::size_of::<u64>() {
         crate::simd::prefetch(base.wrapping_add(run.start) as *const u8);
         crate::simd::prefetch(base.wrapping_add(run.end - 1) as *const u8);
@@ -426,7 +455,7 @@ mod tests {
     /// ties at half a unit, values near the fast path's bounds, negatives, NaN and infinities.
     #[test]
     fn avx_deposits_equal_scalar_ones() {
-        if !crate::simd::avx_available() {
+        if !crate::simd::avx_or_report_skip("avx_deposits_equal_scalar_ones") {
             return;
         }
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
@@ -493,7 +522,7 @@ mod tests {
     /// throughputs that move the product off the grid.
     #[test]
     fn avx_rounding_edges_equal_scalar_ones() {
-        if !crate::simd::avx_available() {
+        if !crate::simd::avx_or_report_skip("avx_rounding_edges_equal_scalar_ones") {
             return;
         }
         let around = |x: f64| (0..9u64).map(move |k| f64::from_bits(x.to_bits() + k - 4));
@@ -521,6 +550,21 @@ mod tests {
     }
 
     /// An overflowing merge leaves the sum as it was; one that fits adds exactly.
+    #[test]
+    fn subtract_takes_a_merged_part_back_out_exactly() {
+        let mut sum = Partial::zeroed_span(2, 0, 4);
+        sum.values.iter_mut().enumerate().for_each(|(i, v)| *v = 1000 + i as u64);
+        sum.stats.paths = 10;
+        let before = sum.clone();
+        let mut part = Partial::zeroed_span(2, 1, 2);
+        part.values.iter_mut().enumerate().for_each(|(i, v)| *v = (i as u64) << 40);
+        part.stats.paths = 3;
+        sum.merge(&part);
+        assert_ne!(sum, before);
+        sum.subtract(&part);
+        assert_eq!(sum, before);
+    }
+
     #[test]
     fn try_merge_adds_or_leaves_the_sum_untouched() {
         let mut sum = Partial::zeroed_span(2, 1, 3);

@@ -8,9 +8,11 @@
 //! the flags, and `serve --resume --seed 8` summed a seed-7 checkpoint with seed-8 paths. Every
 //! field of [`Job`] and [`LightPose`] is destructured here without `..`, so a field added to
 //! either does not compile until it is put into the identity or said not to change the sum.
+//! The camera is in it too: frames' pictures are drawn as the frames are final, so a checkpoint
+//! resumed with another camera would mix pictures of two cameras in one animation.
 
 use crate::bundle::Bundle;
-use crate::job::{Job, WalkMode};
+use crate::job::{Camera, Job, Shading, WalkMode};
 use crate::light::{Light, LightPose};
 use sha2::{Digest, Sha256};
 
@@ -44,9 +46,7 @@ impl Identity {
             // Names for messages, and where the files were found: the bits are in the texts.
             path: _,
             scene_path: _,
-            // Pictures are drawn from the sum after the run: a checkpoint resumed with another
-            // camera gives exactly the pictures a fresh run with that camera gives.
-            camera: _,
+            camera,
             scene,
             method,
             paths,
@@ -84,6 +84,7 @@ impl Identity {
         add("reuse_window", reuse_window.name());
         add("sides", sides.name().to_string());
         add("light", light_identity(light));
+        add("camera", camera.as_ref().map_or("none".to_string(), camera_identity));
         Identity { entries }
     }
 
@@ -133,6 +134,21 @@ fn walk_name(walk: WalkMode) -> &'static str {
 }
 
 /// The light's frames and a hash of every bit of every pose and exact centre.
+/// The camera's every field, exactly (`{:?}` of a float reads back to its bits).
+fn camera_identity(camera: &Camera) -> String {
+    let Camera { eye, look_at, up, fov_y_deg, width, height, shading } = camera;
+    let shading = match shading {
+        Shading::Flat => "flat",
+        Shading::Smooth => "smooth",
+    };
+    format!(
+        "eye {:?} look_at {:?} up {:?} fov_y_deg {fov_y_deg:?} {width} x {height} {shading}",
+        eye.to_array(),
+        look_at.to_array(),
+        up.to_array()
+    )
+}
+
 fn light_identity(light: &Light) -> String {
     let Light { poses, exact_centres } = light;
     let mut bits = Vec::with_capacity(poses.len() * 72);
@@ -168,7 +184,7 @@ mod tests {
     }
 
     /// Every key that changes the sum's bits changes the identity, and the difference names
-    /// it with both values; the camera does not.
+    /// it with both values (the camera too: pictures are drawn as frames are final).
     #[test]
     fn every_bits_changing_key_changes_the_identity() {
         let base = identity(JOB);
@@ -204,7 +220,10 @@ mod tests {
         let d = Identity::of(&bundle(JOB), &overridden).first_difference(&base).expect("flags are in the identity");
         assert_eq!((d.key.as_str(), d.written.as_str(), d.this.as_str()), ("method", "reuse", "classical"));
         let camera = format!("{JOB}[camera]\neye = [0, 0, -1]\nlook_at = [0, 0, 0]\n");
-        assert_eq!(identity(&camera).first_difference(&base), None, "the camera does not change the sum");
+        let d = identity(&camera).first_difference(&base).expect("the camera is in the identity");
+        assert_eq!((d.key.as_str(), d.written.as_str()), ("camera", "none"));
+        let wider = identity(&camera.replace("look_at", "fov_y_deg = 50.0\nlook_at"));
+        assert_eq!(wider.first_difference(&identity(&camera)).map(|d| d.key), Some("camera".into()));
         let mut other_scene = bundle(JOB);
         other_scene.files.insert("room.obj".into(), "v 0 0 1".into());
         let d = Identity::of(&other_scene, &other_scene.job().unwrap()).first_difference(&base).unwrap();

@@ -129,6 +129,15 @@ impl ReuseWindow {
             ReuseWindow::Frames(w) => w.to_string(),
         }
     }
+
+    /// The window as a number of frames: `None` for full reuse and for `auto`, which may choose
+    /// full reuse (what a bound taken before the pilot must assume).
+    pub fn frames(self) -> Option<u32> {
+        match self {
+            ReuseWindow::Frames(w) => Some(w),
+            ReuseWindow::Auto | ReuseWindow::Full => None,
+        }
+    }
 }
 
 /// `reuse_window` as the TOML has it: a number, or a name.
@@ -287,12 +296,6 @@ fn default_shading() -> Shading {
 }
 
 impl Job {
-    /// Reads and validates a job file.
-    pub fn load(path: &Path) -> Result<Job> {
-        let text = crate::obj::read_text(path)?;
-        Job::parse(path, &text)
-    }
-
     /// Parses job text; `path` names it in errors and anchors the scene path.
     pub fn parse(path: &Path, text: &str) -> Result<Job> {
         let file: JobFile = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;

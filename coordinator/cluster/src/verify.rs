@@ -1,0 +1,124 @@
+//! Verified results, the coordinator's side (docs/reliability.md, "Verified results"): which
+//! results are audited (probation, then a random sample), the coordinator's own trace of a
+//! batch (the authority when bits disagree, and the auditor when no other identity can be), and
+//! what happens when an identity is caught: its workers are blocklisted for the run, every
+//! result it merged is taken back out of the sum exactly, and its batches are traced again.
+
+use super::scheduler::{Caught, WorkerKey};
+use super::service::State;
+use relight_engine::Renderer;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// How results are verified.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Settings {
+    /// Each identity's first results re-traced by another (certain detection of a fault there).
+    pub probation: u64,
+    /// The chance that any later result is re-traced (a random sample the worker cannot see).
+    pub audit_rate: f64,
+    /// Most audits probation and sampling may open, as a share of the batches: the bound on
+    /// the verification's cost on a healthy cluster (disputes are traced whatever it is).
+    pub budget: f64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings { probation: 1, audit_rate: 0.04, budget: 0.05 }
+    }
+}
+
+impl Settings {
+    /// No audits at all (the scheduler's own `Config::probation` still applies).
+    pub const OFF: Settings = Settings { probation: 0, audit_rate: 0.0, budget: 0.0 };
+
+    /// Most audits in a run of `batches` batches: at least one unless the budget is 0 (so a
+    /// single worker's first result is checked even in a small job).
+    pub fn max_audits(&self, batches: usize) -> u64 {
+        if self.budget <= 0.0 {
+            return 0;
+        }
+        ((self.budget * batches as f64).floor() as u64).max(1)
+    }
+}
+
+/// The coordinator's draws of which results to audit: seeded from the clock and process id, so
+/// that no worker can know them in advance. A draw never changes a bit of the output.
+pub struct Sampler(AtomicU64);
+
+impl Sampler {
+    pub fn new() -> Sampler {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+        Sampler(AtomicU64::new(nanos as u64 ^ ((std::process::id() as u64) << 32)))
+    }
+
+    /// True with probability `rate` (SplitMix64 steps; `rate` 1 always, 0 never).
+    pub fn draw(&self, rate: f64) -> bool {
+        let state = self.0.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed);
+        let x = relight_engine::rng::splitmix64(state);
+        (x >> 11) as f64 * (1.0 / (1u64 << 53) as f64) < rate
+    }
+}
+
+impl Default for Sampler {
+    fn default() -> Self {
+        Sampler::new()
+    }
+}
+
+pub use relight_proto::convert::digest;
+
+/// A key as the logs show it: its first 8 bytes in hex.
+pub fn short(key: &WorkerKey) -> String {
+    key[..8].iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The identity a worker's key bytes stand for (what it cannot shed by registering again).
+pub fn key_of(bytes: &[u8]) -> WorkerKey {
+    relight_proto::convert::key_identity(bytes)
+}
+
+/// Traces one audit the scheduler hands the coordinator (a dispute, or an audit no other
+/// identity took), settles it with the coordinator's own bits and takes any identity caught out
+/// of the sum. Whether there was one. Blocks for the batch's trace (on the calling thread and
+/// the engine's thread pool).
+pub fn audit_one(state: &State, renderer: &Renderer) -> bool {
+    let Some(batch) = state.scheduler.lock().expect("scheduler lock poisoned").take_audit(state.now()) else {
+        return false;
+    };
+    let range = state.plan[batch as usize].clone();
+    let truth = digest(&renderer.trace_range(range, None));
+    // Both locks, in order: between the verdict and the sum no merge of a caught identity lands.
+    let mut scheduler = state.scheduler.lock().expect("scheduler lock poisoned");
+    let caught = scheduler.settle(batch, truth);
+    let mut sum = state.sum.lock().expect("sum lock poisoned");
+    for one in caught {
+        // Only results whose frames are all held come back out (the others' frames were
+        // written: their batches were final); those go back to pending.
+        let taken = sum.take_out(one.identity);
+        assert!(taken.iter().all(|b| one.batches.contains(b)), "the sum held a batch the scheduler did not list");
+        scheduler.reopen(one.identity, &taken);
+        report_caught(state, &one, taken.len());
+    }
+    true
+}
+
+/// Names the caught identity's workers in the log, with why and what was undone.
+fn report_caught(state: &State, caught: &Caught, taken: usize) {
+    let roster = state.roster.entries();
+    let names: Vec<String> = caught
+        .workers
+        .iter()
+        .map(|w| match roster.get(w) {
+            Some(e) => format!("worker {w} ({}, {})", e.name, e.address.map_or("?".into(), |a| a.to_string())),
+            None => format!("worker {w}"),
+        })
+        .collect();
+    state.meters.caught.fetch_add(1, Ordering::Relaxed);
+    (state.log)(format!(
+        "{} with key {} returned a wrong result: {}; blocklisted for this run (also if it registers again); \
+         {taken} of its merged results taken back out of the sum, their batches traced again",
+        names.join(", "),
+        short(&caught.key),
+        caught.reason
+    ));
+}
