@@ -62,6 +62,28 @@ struct StudyFile {
     sampling_paths: Vec<u64>,
     #[serde(default = "default_sampling_seeds")]
     sampling_seeds: Vec<u64>,
+    /// The windows sweep (chart 7): on the job's own light, over `seeds` at the middle N,
+    /// classical, full reuse, each of these windows and `auto`.
+    #[serde(default)]
+    windows: Vec<u32>,
+    /// How a converged reference is rendered: `reuse` (full reuse, default) or `classical`
+    /// (for scenes where full reuse is the slow way).
+    #[serde(default = "default_reference_method")]
+    reference_method: Method,
+    /// The spread sweep's positions: `centroid` (scaled about their centre, default) or `along`
+    /// (the job's positions as a walk, its first `spread` share, `spread <= 1`: for scenes whose
+    /// walls a scaled walk would cross).
+    #[serde(default)]
+    spread_mode: SpreadMode,
+}
+
+/// How the spread sweep places its positions ([`spread_light`], [`along_light`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum SpreadMode {
+    #[default]
+    Centroid,
+    Along,
 }
 
 /// How a study's reference is computed.
@@ -117,6 +139,9 @@ fn default_factor() -> u64 {
 }
 fn default_seeds() -> Vec<u64> {
     vec![1]
+}
+fn default_reference_method() -> Method {
+    Method::Reuse
 }
 fn default_sampling_seeds() -> Vec<u64> {
     vec![1, 2, 3, 4]
@@ -207,6 +232,7 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     study.sweep_spread(&file, &base, &say)?;
     study.sweep_long(&file, &base, &say)?;
     study.sweep_sampling(&file, &base, &reference, &say)?;
+    study.sweep_windows(&file, &base, &reference, &say)?;
     if let Some(b) = bar {
         b.finish_and_clear();
     }
@@ -258,6 +284,7 @@ fn renders(file: &StudyFile) -> usize {
     2 * file.paths.len() * file.seeds.len()
         + 2 * file.n_values.len()
         + 3 * file.spreads.len()
+        + (3 + file.windows.len()) * file.seeds.len() * usize::from(!file.windows.is_empty())
         + file.long.as_ref().map_or(0, |l| (3 + l.windows().len()) * l.frames.len())
         + 2 * file.sampling_paths.len() * file.sampling_seeds.len()
 }
@@ -305,6 +332,33 @@ fn spread_light(base: &Light, spread: f64) -> Light {
         base.poses
             .iter()
             .map(|p| LightPose::new(centre + (p.centre - centre) * spread as f32, p.u, p.v, p.power))
+            .collect(),
+    )
+}
+
+/// `base`'s positions as a walk (a polyline through them, in order): `n` positions evenly by
+/// length along its first `share` (at most all of it), with the first pose's shape and power.
+fn along_light(base: &Light, share: f64) -> Light {
+    let centres: Vec<glam::Vec3> = base.poses.iter().map(|p| p.centre).collect();
+    let lengths: Vec<f32> = centres.windows(2).map(|w| w[0].distance(w[1])).collect();
+    let total = lengths.iter().sum::<f32>() * share.clamp(0.0, 1.0) as f32;
+    let n = centres.len();
+    let at = |mut s: f32| -> glam::Vec3 {
+        for (k, &d) in lengths.iter().enumerate() {
+            if s <= d || k + 1 == lengths.len() {
+                return centres[k].lerp(centres[k + 1], if d > 0.0 { (s / d).min(1.0) } else { 0.0 });
+            }
+            s -= d;
+        }
+        centres[0]
+    };
+    let pose = &base.poses[0];
+    Light::new(
+        (0..n)
+            .map(|k| {
+                let s = if n == 1 { 0.0 } else { total * k as f32 / (n - 1) as f32 };
+                LightPose::new(at(s), pose.u, pose.v, pose.power)
+            })
             .collect(),
     )
 }
@@ -366,7 +420,7 @@ impl Study {
                 let runs = file.reference_runs.max(2);
                 let mut estimates = Vec::new();
                 for run in 0..runs {
-                    let r = self.renderer(light, Method::Reuse, None, file.reference_paths, 1_000_000 + run);
+                    let r = self.renderer(light, file.reference_method, None, file.reference_paths, 1_000_000 + run);
                     let (partial, _) = self.trace(&r)?;
                     estimates.push(Self::radiosity64(&r, &partial));
                 }
@@ -391,8 +445,9 @@ impl Study {
                 "reference: deterministic form-factor solve; quadrature accuracy: form-factor rows sum to 1 within {rows:.1e} (closed room)"
             ),
             None => format!(
-                "reference: mean of {} reuse renders of N = {} per position; RMS of its own error {:.3e} W/m^2 (subtracted from every MSE)",
+                "reference: mean of {} {} renders of N = {} per position; RMS of its own error {:.3e} W/m^2 (subtracted from every MSE)",
                 file.reference_runs.max(2),
+                file.reference_method.name(),
                 file.reference_paths,
                 reference.variance.sqrt()
             ),
@@ -456,26 +511,24 @@ impl Study {
         Ok(())
     }
 
-    /// Chart 4: the positions spread about their centre (needs a reference per set of positions:
-    /// solve only).
+    /// Chart 4: the positions spread about their centre, or along their walk (a reference per
+    /// set of positions: solved, or converged renders of their own).
     fn sweep_spread(&mut self, file: &StudyFile, base: &Light, say: &dyn Fn(String)) -> Result<(), Failure> {
-        if !file.spreads.is_empty() && file.reference != ReferenceKind::Solve {
-            self.log.push(
-                "spread sweep skipped: it needs reference = \"solve\" (one reference per set of positions)".into(),
-            );
-            return Ok(());
-        }
         let paths = Self::middle_paths(file);
         for &spread in &file.spreads {
-            let light = spread_light(base, spread);
-            let r = self.solve_reference(&light);
+            let light = match file.spread_mode {
+                SpreadMode::Centroid => spread_light(base, spread),
+                SpreadMode::Along => along_light(base, spread),
+            };
+            say(format!("spread x{spread}: reference"));
+            let r = self.reference(file, &light)?;
             for method in [Method::Classical, Method::Reuse] {
                 say(format!("spread x{spread}: {}", method.name()));
                 let case = Case { experiment: "spread", light: &light, method, window: None, paths, seed: 1, spread };
                 self.record(case, &r)?;
             }
             say(format!("spread x{spread}: auto"));
-            let point = self.measure_auto("spread", &light, paths, spread, &r)?;
+            let point = self.measure_auto("spread", &light, paths, 1, spread, &r)?;
             self.points.push(point);
         }
         Ok(())
@@ -500,7 +553,34 @@ impl Study {
                 self.record(case, &r)?;
             }
             say(format!("long n = {n}: auto"));
-            let point = self.measure_auto("long", &light, long.paths, 0.0, &r)?;
+            let point = self.measure_auto("long", &light, long.paths, 1, 0.0, &r)?;
+            self.points.push(point);
+        }
+        Ok(())
+    }
+
+    /// Chart 7: on the job's light, per seed, classical, full reuse, each window and `auto`, at
+    /// the middle N (equal time from `MSE x T`).
+    fn sweep_windows(
+        &mut self,
+        file: &StudyFile,
+        base: &Light,
+        reference: &Reference,
+        say: &dyn Fn(String),
+    ) -> Result<(), Failure> {
+        if file.windows.is_empty() {
+            return Ok(());
+        }
+        let paths = Self::middle_paths(file);
+        for &seed in &file.seeds {
+            let windows = file.windows.iter().map(|&w| (Method::Reuse, Some(w)));
+            for (method, window) in [(Method::Classical, None), (Method::Reuse, None)].into_iter().chain(windows) {
+                say(format!("windows seed {seed}: {} {window:?}", method.name()));
+                let case = Case { experiment: "windows", light: base, method, window, paths, seed, spread: 0.0 };
+                self.record(case, reference)?;
+            }
+            say(format!("windows seed {seed}: auto"));
+            let point = self.measure_auto("windows", base, paths, seed, 0.0, reference)?;
             self.points.push(point);
         }
         Ok(())
@@ -553,20 +633,21 @@ impl Study {
         self.measured(experiment, r, spread, reference)
     }
 
-    /// A render with `reuse_window = "auto"` (seed 1): its point's method is `auto`, its window
-    /// what auto chose (classical: none), `chosen` its name. The pilot's time counts.
+    /// A render with `reuse_window = "auto"`: its point's method is `auto`, its window what auto
+    /// chose (classical: none), `chosen` its name. The pilot's time counts.
     fn measure_auto(
         &self,
         experiment: &str,
         light: &Light,
         paths: u64,
+        seed: u64,
         spread: f64,
         reference: &Reference,
     ) -> Result<Point, Failure> {
         let settings = Settings {
             method: Method::Reuse,
             paths,
-            seed: 1,
+            seed,
             walk: self.walk,
             sampling: self.sampling,
             window: None,

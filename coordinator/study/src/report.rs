@@ -1,4 +1,4 @@
-//! A study's outputs: `points.json` and `points.csv` (every render), the charts (1)-(6),
+//! A study's outputs: `points.json` and `points.csv` (every render), the charts (1)-(7),
 //! `summary.json` (the speed-ups they show) and `report.md` (the same in words, and the log).
 
 use crate::charts::{write_chart, Chart, Series};
@@ -45,6 +45,9 @@ impl Study {
         }
         if let Some(long) = &file.long {
             self.chart_long(long, &mut findings)?;
+        }
+        if !file.windows.is_empty() {
+            self.chart_windows(&file.windows, &mut findings)?;
         }
         if !file.sampling_paths.is_empty() {
             let paragraph =
@@ -302,6 +305,75 @@ impl Study {
             markers: vec![],
         };
         chart(&chart5, &self.out, "fig5_windowed")
+    }
+
+    /// Chart 7: the windows sweep, MSE per frame at equal time (`MSE x T`, mean over seeds) for
+    /// classical, full reuse, each window and `auto`; each one's equal-time speed-up over
+    /// classical (mean over frames of the per-frame median over seeds), and auto against the best.
+    fn chart_windows(&self, windows: &[u32], findings: &mut Findings) -> Result<(), Failure> {
+        let n = self.frames();
+        let mut variants =
+            vec![("classical", None, "classical".to_string()), ("reuse", None, "full reuse".to_string())];
+        variants.extend(windows.iter().map(|&w| ("reuse", Some(w), format!("W = {w}"))));
+        variants.push(("auto", None, "auto".to_string()));
+        let per_frame = |method: &str, window: Option<u32>| -> Vec<(f64, f64)> {
+            let pts: Vec<&Point> = self
+                .points
+                .iter()
+                .filter(|p| p.experiment == "windows" && p.method == method && p.window == window)
+                .collect();
+            (0..n)
+                .map(|k| {
+                    let v: Vec<f64> = pts.iter().map(|p| p.mse[k] * p.trace_seconds).collect();
+                    ((k + 1) as f64, v.iter().sum::<f64>() / v.len().max(1) as f64)
+                })
+                .collect()
+        };
+        let series = variants
+            .iter()
+            .map(|(m, w, label)| Series { label: label.clone(), points: per_frame(m, *w), dashed: *m == "classical" })
+            .collect();
+        let mut gains = vec![];
+        for (m, w, label) in &variants[1..] {
+            let gain = self.mean_speedup("windows", |_| true, n, (m, *w));
+            gains.push((label.clone(), gain));
+        }
+        let fixed_best = gains[..gains.len() - 1]
+            .iter()
+            .filter_map(|(label, g)| g.map(|g| (label.clone(), g)))
+            .fold(("classical".to_string(), 1.0), |best, (label, g)| if g > best.1 { (label, g) } else { best });
+        let auto = gains.last().and_then(|g| g.1);
+        let chosen: Vec<String> = self
+            .points
+            .iter()
+            .filter(|p| p.experiment == "windows" && p.method == "auto")
+            .map(|p| p.chosen.clone().unwrap_or_default())
+            .collect();
+        findings.note("windows_speedup", serde_json::json!(gains));
+        findings.note("windows_best_fixed", serde_json::json!(fixed_best));
+        findings.note("windows_auto_chose", serde_json::json!(chosen));
+        findings.note("windows_auto_over_best", serde_json::json!(auto.map(|a| a / fixed_best.1)));
+        let chart7 = Chart {
+            title: "MSE per frame at equal time: classical, full reuse, windows, auto".into(),
+            x_label: "frame".into(),
+            y_label: "MSE x trace seconds".into(),
+            log_x: false,
+            log_y: true,
+            series,
+            markers: vec![],
+        };
+        chart(&chart7, &self.out, "fig7_windows_per_frame")?;
+        let listed: Vec<String> = gains.iter().map(|(label, g)| format!("{label} {}", fmt(*g))).collect();
+        findings.report.push(format!(
+            "- Windows on the job's light, equal-time speed-up over classical (mean over frames): {}; best fixed choice **{}** ({:.2}); auto chose **{}**, auto / best **{}**, auto / classical **{}**. ![](fig7_windows_per_frame.png)",
+            listed.join(", "),
+            fixed_best.0,
+            fixed_best.1,
+            chosen.join(", "),
+            fmt(auto.map(|a| a / fixed_best.1)),
+            fmt(auto)
+        ));
+        Ok(())
     }
 
     /// Per n, auto's speed-up over the best of classical (1) and the fixed choices, with what
