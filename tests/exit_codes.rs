@@ -80,13 +80,16 @@ fn a_small_study_writes_every_output() {
     }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("out/summary.json")).unwrap()).unwrap();
-    for key in ["speedup_frame_1", "speedup_frame_4", "expected_speedup_eq8", "speedup_vs_n", "long_windowed"] {
+    for key in
+        ["speedup_frame_1", "speedup_frame_4", "expected_speedup_eq8", "speedup_vs_n", "long_windows", "long_auto"]
+    {
         assert!(summary.get(key).is_some(), "{key} missing from summary.json");
     }
     // One CSV row per render and frame: the sweep's 2 N x 2 methods of 4 frames, n = 1 and 2
-    // (2 methods each), 2 spreads x 2 methods of 4 frames, 3 long renders of 4 and of 6 frames.
+    // (2 methods each), 2 spreads x 3 renders (classical, full, auto) of 4 frames, 4 long renders
+    // (classical, full, the window, auto) of 4 and of 6 frames.
     let rows = std::fs::read_to_string(dir.join("out/points.csv")).unwrap().lines().count() - 1;
-    assert_eq!(rows, 4 * 4 + 2 * (1 + 2) + 2 * 2 * 4 + 3 * (4 + 6), "points.csv rows");
+    assert_eq!(rows, 4 * 4 + 2 * (1 + 2) + 2 * 3 * 4 + 4 * (4 + 6), "points.csv rows");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

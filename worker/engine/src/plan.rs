@@ -333,7 +333,7 @@ mod tests {
         let pose = job.light.poses[0].clone();
         let centres = (0..frames).map(|_| job.light.exact_centres[0]).collect();
         job.light = crate::light::Light::with_exact_centres(vec![pose; frames], centres);
-        let settings = crate::Settings { method, paths, window, ..job.settings() };
+        let settings = crate::Settings { method, paths, window, auto_window: false, ..job.settings() };
         Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings)
     }
 

@@ -106,7 +106,7 @@ mod tests {
         let bundle = crate::Bundle::embedded();
         let job = bundle.job().unwrap();
         for (method, window) in [(Method::Classical, None), (Method::Reuse, Some(2)), (Method::Reuse, None)] {
-            let settings = crate::Settings { method, paths: 60, window, ..job.settings() };
+            let settings = crate::Settings { method, paths: 60, window, auto_window: false, ..job.settings() };
             let r = Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings);
             let (whole, _) = trace_all(&r, 2, r.total_paths(), &Progress::default()).unwrap();
             let expected = r.radiosity(&whole);

@@ -27,9 +27,14 @@ pub const SHADOW_RAY_COST: f64 = 0.22;
 const PILOT_SHADOW_RAYS: u64 = 1 << 22;
 /// Pilot paths per position: at least, at most.
 const PILOT_PATHS: (u64, u64) = (16, 256);
-/// The pilot traces at most about `1/PILOT_SHARE` of the job's paths (above the minimum): its
-/// time counts against auto at equal time (the closed-room study, 200 paths per position and a
-/// 256-path pilot, measured auto at 0.42-0.71 of full reuse with the same bits).
+/// The pilot costs at most about `1/PILOT_SHARE` of the cheapest candidate's trace (classical),
+/// above the minimum: its time counts against auto at equal time. A pilot path costs its walk
+/// (at least one ray) and its densities (`r` shadow rays of [`SHADOW_RAY_COST`]), a classical
+/// path at least one ray, so `P <= N / (PILOT_SHARE (1 + r c))` (measured: the closed-room
+/// study, 200 paths per position and a 256-path pilot, put auto at 0.42-0.71 of full reuse with
+/// the same bits; on rooms_in_a_row, n = 64, the 16-path minimum at N = 200 put auto at 0.62 of
+/// the window it chose, and `N / 16` alone would give N = 2,000 a pilot of 125, 8 times that:
+/// docs/qmc.md).
 const PILOT_SHARE: u64 = 16;
 /// A reuse candidate must be predicted this much better than classical (the pilot's estimate
 /// is noisy; classical is never worse than itself).
@@ -203,7 +208,9 @@ impl Renderer {
         let most = pilot_reach(n);
         let rays_per_path = most.map_or(n as u64, |w| 4 * w as u64 + 1).min(n as u64);
         let by_rays = PILOT_SHADOW_RAYS / (n as u64 * rays_per_path);
-        let pilot = by_rays.min(settings.paths / PILOT_SHARE).clamp(PILOT_PATHS.0, PILOT_PATHS.1);
+        let path_cost = 1 + (rays_per_path as f64 * SHADOW_RAY_COST).ceil() as u64;
+        let by_cost = settings.paths / (PILOT_SHARE * path_cost);
+        let pilot = by_rays.min(by_cost).clamp(PILOT_PATHS.0, PILOT_PATHS.1);
         let pilot = pilot.min(settings.paths);
         let ids = (0..n as u64).flat_map(|j| (0..pilot).map(move |p| j * settings.paths + p));
         self.settings.method = Method::Classical;
