@@ -851,6 +851,13 @@ source). {t['faces']} faces, {t['patches']} patches with `patch_size = {fnum(t['
 radiosity); area-weighted mean reflectance {t['mean']:.3f}. The job walks a 0.3 x 0.3 m emitter
 through the doorway from the first room into the second in 24 frames (windowed reuse, W = 4),
 seen from the second room: the wall's side there stays dark while the light is next door.
+
+**rooms_in_a_row/** (its own generator, `rooms_in_a_row/generate.py`): eight rooms of
+1.2 x 1 x 1 m in a row, joined by 0.3 x 0.7 m doorways through walls 0.2 m thick that alternate
+between the two sides of the row, so no straight line passes two doorways. A 0.1 m emitter walks
+through all of them in 64 frames: each position sees its own room and little else, so full
+reuse casts 63 shadow rays per path for about 8 useful positions, and loses to classical;
+windows and `reuse_window = "auto"` win (`docs/qmc.md`, part 3; `study.toml`).
 """
     write_text(os.path.join(HERE, "README.md"), text)
 

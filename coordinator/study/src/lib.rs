@@ -23,6 +23,7 @@
 
 pub mod bench;
 pub mod charts;
+mod clock;
 mod report;
 mod sampling;
 
@@ -31,7 +32,6 @@ use relight_engine::scene::Scene;
 use relight_engine::{reference, Bundle, Method, Renderer, Sampling, Settings, Sides, WalkMode};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -75,6 +75,9 @@ struct StudyFile {
     /// walls a scaled walk would cross).
     #[serde(default)]
     spread_mode: SpreadMode,
+    /// What the points time: `wall` seconds (default) or the process's `cpu` seconds (`clock.rs`).
+    #[serde(default)]
+    clock: clock::Clock,
 }
 
 /// How the spread sweep places its positions ([`spread_light`], [`along_light`]).
@@ -174,6 +177,7 @@ struct Study {
     light: Light,
     walk: WalkMode,
     sampling: Sampling,
+    clock: clock::Clock,
     threads: usize,
     out: PathBuf,
     points: Vec<Point>,
@@ -227,6 +231,9 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     let base = study.light.clone();
     let reference = study.reference(&file, &base)?;
     study.log.push(study.reference_note(&file, &reference));
+    if file.clock == clock::Clock::Cpu {
+        study.log.push("times: the process's CPU seconds (user + system, every thread), not wall seconds".into());
+    }
     study.sweep(&file, &base, &reference, &say)?;
     study.sweep_n(&file, &base, &reference, &say)?;
     study.sweep_spread(&file, &base, &say)?;
@@ -268,6 +275,7 @@ fn load(study_path: &Path, out: &Path, threads: usize) -> Result<(StudyFile, Stu
         light: job.light.clone(),
         walk: job.walk,
         sampling: job.sampling,
+        clock: file.clock,
         threads,
         out: out.to_path_buf(),
         points: vec![],
@@ -654,9 +662,9 @@ impl Study {
             auto_window: true,
             sides: Sides::One,
         };
-        let start = Instant::now();
+        let watch = self.clock.start();
         let r = Renderer::new(self.scene.clone(), light.clone(), settings);
-        let pilot_seconds = start.elapsed().as_secs_f64();
+        let pilot_seconds = watch.seconds();
         let chosen = r.window_choice.as_ref().map(|c| c.chosen.name());
         let mut p = self.measured(experiment, r, spread, reference)?;
         (p.method, p.window, p.chosen) = ("auto", None, chosen);
@@ -667,17 +675,17 @@ impl Study {
     /// Seconds to prepare a renderer of `light` without a pilot (what [`Study::measure_auto`]
     /// takes off its preparation time to leave the pilot's).
     fn bvh_seconds(&self, light: &Light) -> f64 {
-        let start = Instant::now();
+        let watch = self.clock.start();
         drop(self.renderer(light, Method::Reuse, None, 1, 1));
-        start.elapsed().as_secs_f64()
+        watch.seconds()
     }
 
     /// Traces `r` and measures its time and per-frame MSE against `reference`.
     fn measured(&self, experiment: &str, r: Renderer, spread: f64, reference: &Reference) -> Result<Point, Failure> {
         let (method, window, paths, seed) = (r.settings.method, r.settings.window, r.settings.paths, r.settings.seed);
-        let start = Instant::now();
+        let watch = self.clock.start();
         let (partial, _) = self.trace(&r)?;
-        let trace_seconds = start.elapsed().as_secs_f64();
+        let trace_seconds = watch.seconds();
         let b = Self::radiosity64(&r, &partial);
         let per_frame = r.patches() * 3;
         let mse = (0..r.frames())
