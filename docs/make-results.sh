@@ -27,5 +27,11 @@ done
   echo "## Closed room: 600 patches, 30 close positions, exact reference"
   echo
   sed -e 's|](fig|](results/closed_room/fig|g' -e 's|^## Measured||' docs/results/closed_room/report.md
+  echo
+  echo "## Where full reuse loses: rooms in a row"
+  echo
+  echo "Eight rooms behind staggered doorways, a light walking through them: classical, full reuse,"
+  echo "windows and auto at equal time, and the break-even along the walk. Measured by its own script,"
+  echo "\`bash docs/make-rooms.sh\`, into docs/qmc.md, part 3."
 } > docs/results.md
 echo "wrote docs/results.md"
