@@ -41,7 +41,7 @@ impl Study {
             self.chart_speedup_vs_n(&file.n_values, &mut findings)?;
         }
         if self.points.iter().any(|p| p.experiment == "spread") {
-            self.chart_speedup_vs_spread(&file.spreads, &mut findings)?;
+            self.chart_speedup_vs_spread(&file.spreads, file.spread_mode == crate::SpreadMode::Along, &mut findings)?;
         }
         if let Some(long) = &file.long {
             self.chart_long(long, &mut findings)?;
@@ -216,7 +216,8 @@ impl Study {
     }
 
     /// Chart 4: speed-up vs how far apart the positions are, and where reuse stops paying.
-    fn chart_speedup_vs_spread(&self, spreads: &[f64], findings: &mut Findings) -> Result<(), Failure> {
+    /// `along`: the spreads are shares of the job's walk (`spread_mode = "along"`).
+    fn chart_speedup_vs_spread(&self, spreads: &[f64], along: bool, findings: &mut Findings) -> Result<(), Failure> {
         let n = self.frames();
         let measured: Vec<(f64, f64)> = spreads
             .iter()
@@ -237,7 +238,10 @@ impl Study {
         let break_even = measured.iter().map(|(x, _)| (*x, 1.0)).collect();
         let speedup_vs_spread = Chart {
             title: "Speed-up vs spread of the light positions".into(),
-            x_label: "spread (x the job's positions about their centre)".into(),
+            x_label: match along {
+                true => "spread (the share of the job's walk the positions cover)".into(),
+                false => "spread (x the job's positions about their centre)".into(),
+            },
             y_label: "speed-up over classical".into(),
             log_x: true,
             log_y: true,
