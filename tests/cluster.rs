@@ -202,7 +202,8 @@ fn local_workers_reproduce_the_in_process_render() {
     }
 }
 
-/// Classical batches carry only their own frames over the wire; the sum is still the same bits.
+/// Classical batches carry only their own frames over the wire; the sum is still the same bits,
+/// with either sampling (`--sampling mc` reaches the workers in the job's reply and identity).
 #[test]
 fn classical_through_workers_reproduces_the_in_process_render() {
     let render = |dir: &Path, extra: &[&str]| {
@@ -218,6 +219,10 @@ fn classical_through_workers_reproduces_the_in_process_render() {
     let inproc = render(&scratch("classical-a"), &[]);
     let cluster = render(&scratch("classical-b"), &["--local-workers", "2", "--batch-size", "700"]);
     assert!(inproc == cluster, "classical: radiosity.npy differs through workers");
+    let mc = render(&scratch("classical-mc-a"), &["--sampling", "mc"]);
+    let mc_cluster =
+        render(&scratch("classical-mc-b"), &["--sampling", "mc", "--local-workers", "2", "--batch-size", "700"]);
+    assert!(mc == mc_cluster && mc != inproc, "classical, --sampling mc: radiosity.npy differs through workers");
 }
 
 /// The shipped two-rooms job (windowed reuse, W = 4; split sides: twice the rows) through
@@ -806,7 +811,7 @@ resume_with_a_change_is_refused! {
     resume_with_another_batch_size_is_refused: unchanged, &["--batch-size", "300"],
         "written with --batch-size 200, this run has --batch-size 300: rerun with --batch-size 200";
     resume_with_a_reuse_window_is_refused: in_job("seed = 1", "seed = 1\nreuse_window = 2"), &[],
-        "written with reuse_window = none, this run has reuse_window = 2: remove `reuse_window`";
+        "written with reuse_window = auto, this run has reuse_window = 2: restore `reuse_window = \"auto\"`";
     resume_with_another_walk_is_refused: in_job("seed = 1", "seed = 1\nwalk = \"discrete\""), &[],
         "written with walk = hit_point, this run has walk = discrete: restore `walk = \"hit_point\"`";
     resume_with_a_patch_size_is_refused: in_job("seed = 1", "seed = 1\npatch_size = 0.5"), &[],
@@ -1111,4 +1116,29 @@ fn a_worker_caught_later_has_all_its_merged_results_taken_back_exactly() {
     for child in healthy {
         assert_eq!(stderr_of(child).0, 0);
     }
+}
+
+/// Issue #26 with #25: the coordinator re-traces audited batches itself, and must trace them as
+/// the job samples. A job file that says `sampling = "mc"`, served with `--sampling qmc` (the
+/// override the workers get through the job reply), one worker (so no other identity can audit
+/// it: the coordinator traces every audit) and every result audited: no dispute, nobody caught,
+/// and the in-process render's bits (of the job as shipped, qmc by default).
+#[test]
+fn a_qmc_job_with_every_result_audited_by_the_coordinator_ends_with_no_dispute() {
+    let dir = scratch("qmc-audited");
+    let job = job_copy(&dir, in_job("seed = 1\n", "seed = 1\nsampling = \"mc\"\n"));
+    let flags = ["--batch-size", "1000", "--sampling", "qmc", "--probation", "1000", "--audit-budget", "1"];
+    let coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", PATHS, &flags);
+    let only = keyed_worker(&coordinator, "only", &[]);
+    let run_json = dir.join("out/run.json");
+    let out = coordinator.finish();
+    let (code, text) = stderr_of(only);
+    assert_eq!(code, 0, "the worker failed: {text}");
+    assert!(out == reference(), "radiosity.npy differs from the in-process qmc render");
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
+    assert_eq!(run["sampling"], "qmc", "{run}");
+    let verification = &run["cluster"]["verification"];
+    assert!(verification["traced_by_coordinator"].as_u64().unwrap() >= 8, "{verification}");
+    assert_eq!(verification["disputes"], 0, "{verification}");
+    assert_eq!(verification["caught_identities"], 0, "{verification}");
 }

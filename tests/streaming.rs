@@ -172,7 +172,7 @@ fn final_frames_appear_in_order_while_a_job_runs() {
 /// `serve`; the same animation with a window streams within that memory.
 #[test]
 fn a_full_reuse_job_too_big_for_memory_is_refused_in_one_line() {
-    let dir = job_dir("big", 400, 10, "reuse", "", false);
+    let dir = job_dir("big", 400, 10, "reuse", "reuse_window = \"full\"", false);
     let limit = [("RELIGHT_MEMORY_LIMIT", "8M")];
     let (status, stderr) = render(&dir, "out", &[], &limit);
     assert_eq!(status, Some(2), "{stderr}");

@@ -6,7 +6,7 @@ use crate::inprocess;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
 use relight_engine::plan::{self, PlanReport};
-use relight_engine::{budget, Bundle, Method, Overrides, TraceStats, ENGINE_VERSION};
+use relight_engine::{budget, Bundle, Method, Overrides, Sampling, TraceStats, ENGINE_VERSION, SHADOW_RAY_COST};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -65,6 +65,10 @@ pub struct JobArgs {
     /// Run seed, overriding the job's `seed`.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// `qmc` (scrambled Sobol' points, the default) or `mc` (plain Monte Carlo), overriding the
+    /// job's `sampling`.
+    #[arg(long, value_parser = parse_sampling)]
+    pub sampling: Option<Sampling>,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -149,6 +153,10 @@ fn parse_method(s: &str) -> Result<Method, String> {
     s.parse()
 }
 
+fn parse_sampling(s: &str) -> Result<Sampling, String> {
+    s.parse()
+}
+
 /// This very command line with `--resume` (added if missing), quoted for a POSIX shell: what
 /// goes on from the checkpoint after a failure.
 fn rerun_command() -> String {
@@ -211,7 +219,8 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
         None => Bundle::embedded(),
     };
     let mut job = bundle.job()?;
-    job.apply(&Overrides { method: args.method, paths: args.paths, seed: args.seed }).map_err(Failure::Input)?;
+    let overrides = Overrides { method: args.method, paths: args.paths, seed: args.seed, sampling: args.sampling };
+    job.apply(&overrides).map_err(Failure::Input)?;
     Ok((bundle, job))
 }
 
@@ -323,6 +332,10 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
         None => plan::in_process_plan(&renderer, threads),
     };
     prepare_out(out, &renderer, &job)?;
+    // What auto chose, before the trace (a cluster run says it after any resume check).
+    if let Some(choice) = &renderer.window_choice {
+        eprintln!("{}", choice.describe());
+    }
     let rendered =
         inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;
     (timings.trace, timings.output) = (rendered.trace_seconds, rendered.output_seconds);
@@ -520,6 +533,15 @@ fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engi
         peak_rss_mib: output::peak_rss_mib(),
         mixture_overlap: Vec::new(),
         predicted_reuse_gain: Vec::new(),
+        sampling: job.sampling.name(),
+        reuse_window: job.reuse_window.name(),
+        reuse_window_chosen: renderer.window_choice.as_ref().map(|c| c.chosen.name()),
+        reuse_window_candidates: renderer.window_choice.as_ref().map_or(vec![], |c| {
+            c.candidates
+                .iter()
+                .map(|&(window, gain)| output::WindowCandidate { window: window.name(), predicted_gain: gain })
+                .collect()
+        }),
         warnings: renderer.scene.notes.clone(),
         png_exposure,
         plan,
@@ -527,9 +549,6 @@ fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engi
     }
 }
 
-/// Shadow-ray cost as a fraction of a nearest-hit ray, for the gain prediction (the paper's
-/// implementation measured about 0.5; relight's is measured in docs/performance.md).
-const SHADOW_COST: f64 = 0.5;
 /// Pilot paths per position for the mixture overlap.
 const OVERLAP_PILOT: u64 = 256;
 
@@ -567,7 +586,7 @@ fn assess_reuse(renderer: &relight_engine::Renderer, summary: &mut output::RunSu
     let gain: Vec<f64> = overlap
         .iter()
         .enumerate()
-        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + shadow_rays * SHADOW_COST))
+        .map(|(k, o)| o * renderer.techniques(k).count() as f64 * l / (l + shadow_rays * SHADOW_RAY_COST))
         .collect();
     let weak: Vec<usize> = (0..n).filter(|&k| gain[k] < 1.0).collect();
     if let (Some(first), Some(last)) = (weak.first(), weak.last()) {

@@ -11,10 +11,10 @@
 use crate::v1::{JobReply, ResultChunk, Stats};
 use crate::{values, MAX_CHUNK_VALUES};
 use relight_engine::identity::Identity;
-use relight_engine::{Bundle, Job, Method, Overrides, Partial, TraceStats};
+use relight_engine::{Bundle, Job, Method, Overrides, Partial, Sampling, TraceStats};
 
 /// The job as the coordinator sends it: the bundle's texts, with the command-line settings
-/// that replaced the job file's (`method`, `paths`, `seed`), the plan's batch size (a worker
+/// that replaced the job file's (`method`, `paths`, `seed`, `sampling`), the plan's batch size (a worker
 /// sizes its memory by it), its path count and the run's identity, which a worker checks
 /// against its own.
 pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) -> JobReply {
@@ -26,6 +26,7 @@ pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) 
         method: Some(job.method.name().to_string()),
         paths: Some(job.paths),
         seed: Some(job.seed),
+        sampling: Some(job.sampling.name().to_string()),
         batch_size,
         total_paths,
         identity: Identity::of(bundle, job).to_text(),
@@ -44,7 +45,8 @@ pub fn job_of(reply: &JobReply) -> Result<(Bundle, Overrides), String> {
         return Err("the job received does not match its content hash: refusing to trace it".into());
     }
     let method = reply.method.as_deref().map(str::parse::<Method>).transpose()?;
-    Ok((bundle, Overrides { method, paths: reply.paths, seed: reply.seed }))
+    let sampling = reply.sampling.as_deref().map(str::parse::<Sampling>).transpose()?;
+    Ok((bundle, Overrides { method, paths: reply.paths, seed: reply.seed, sampling }))
 }
 
 /// The counters in `TraceStats::to_words` order, as the wire's `Stats` has them.
@@ -347,10 +349,17 @@ mod tests {
         let bundle = Bundle::embedded();
         let mut job = bundle.job().unwrap();
         job.paths = 123;
+        job.sampling = Sampling::Mc;
         let mut reply = job_reply(&bundle, &job, 789, 456);
         let (received, overrides) = job_of(&reply).unwrap();
         assert_eq!(received, bundle);
-        assert_eq!(overrides, Overrides { method: Some(job.method), paths: Some(123), seed: Some(job.seed) });
+        let sent = Overrides {
+            method: Some(job.method),
+            paths: Some(123),
+            seed: Some(job.seed),
+            sampling: Some(Sampling::Mc),
+        };
+        assert_eq!(overrides, sent);
         assert_eq!((reply.batch_size, reply.total_paths), (789, 456));
         assert_eq!(reply.identity, Identity::of(&bundle, &job).to_text());
         reply.job_text.push(' ');

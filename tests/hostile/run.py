@@ -191,6 +191,13 @@ class Suite:
         big = dict(GOOD_JOB, camera=dict(CAMERA, width="16384", height="16384"),
                    light=dict(GOOD_JOB["light"], positions="[" + ", ".join(["[0.5, 0.9, 0.5]"] * 50) + "]"))
         self.render_case("job key", "50 pictures of 16384^2 pixels", "refuse", job=big)
+        for key, value, expect in (("sampling", '"sobol"', "refuse"), ("sampling", "1", "refuse"),
+                                   ("sampling", '"mc"', "accept"), ("reuse_window", '"wide"', "refuse"),
+                                   ("reuse_window", "2.5", "refuse"), ("reuse_window", "-1", "refuse"),
+                                   ("reuse_window", '"auto"', "accept"), ("reuse_window", '"full"', "accept")):
+            job = dict(GOOD_JOB, top=dict(GOOD_JOB["top"], **{key: value}))
+            self.render_case("job key", f"{key} = {value}", expect, job=job)
+        self.render_case("flag", "--sampling halton", "refuse", flags=["--sampling", "halton"])
         self.render_case("job key", "the good job", "accept")
         self.render_case("job key", "a job that is not TOML", "refuse", job="\x00\x01 binary [[[")
 

@@ -11,7 +11,7 @@
 //! Charts: (1) time vs MSE per method for chosen frames (the paper's Fig. 2); (2) MSE per frame
 //! at equal time; (3) equal-error speed-up vs n against `l n / (l + n - 1)` (8); (4) speed-up vs
 //! how far apart the positions are, with the point where reuse stops paying; (5) windowed vs
-//! full reuse vs classical on long animations. Equal-error speed-up of reuse over classical for
+//! full reuse vs classical on long animations; (6) `sampling.rs`: qmc against mc. Equal-error speed-up of reuse over classical for
 //! frame k: `(MSE_c T_c) / (MSE_r T_r)` from renders of the same N (MSE x T does not depend on N).
 //!
 //! - `report.rs`: the outputs: points, charts, `summary.json`, `report.md`.
@@ -23,14 +23,15 @@
 
 pub mod bench;
 pub mod charts;
+mod clock;
 mod report;
+mod sampling;
 
 use relight_engine::light::{Light, LightPose};
 use relight_engine::scene::Scene;
-use relight_engine::{reference, Bundle, Method, Renderer, Settings, Sides, WalkMode};
+use relight_engine::{reference, Bundle, Method, Renderer, Sampling, Settings, Sides, WalkMode};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -56,6 +57,36 @@ struct StudyFile {
     spreads: Vec<f64>,
     #[serde(default)]
     long: Option<LongFile>,
+    /// The sampling sweep (`sampling.rs`): reuse with `qmc` and `mc` at each of these N.
+    #[serde(default)]
+    sampling_paths: Vec<u64>,
+    #[serde(default = "default_sampling_seeds")]
+    sampling_seeds: Vec<u64>,
+    /// The windows sweep (chart 7): on the job's own light, over `seeds` at the middle N,
+    /// classical, full reuse, each of these windows and `auto`.
+    #[serde(default)]
+    windows: Vec<u32>,
+    /// How a converged reference is rendered: `reuse` (full reuse, default) or `classical`
+    /// (for scenes where full reuse is the slow way).
+    #[serde(default = "default_reference_method")]
+    reference_method: Method,
+    /// The spread sweep's positions: `centroid` (scaled about their centre, default) or `along`
+    /// (the job's positions as a walk, its first `spread` share, `spread <= 1`: for scenes whose
+    /// walls a scaled walk would cross).
+    #[serde(default)]
+    spread_mode: SpreadMode,
+    /// What the points time: `wall` seconds (default) or the process's `cpu` seconds (`clock.rs`).
+    #[serde(default)]
+    clock: clock::Clock,
+}
+
+/// How the spread sweep places its positions ([`spread_light`], [`along_light`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum SpreadMode {
+    #[default]
+    Centroid,
+    Along,
 }
 
 /// How a study's reference is computed.
@@ -84,7 +115,20 @@ struct LongFile {
     to: [f32; 3],
     frames: Vec<usize>,
     window: u32,
+    /// More windows to compare (besides `window`), and `auto`.
+    #[serde(default)]
+    windows: Vec<u32>,
     paths: u64,
+}
+
+impl LongFile {
+    /// `window` and `windows`, ascending, once each.
+    fn windows(&self) -> Vec<u32> {
+        let mut all: Vec<u32> = std::iter::once(self.window).chain(self.windows.iter().copied()).collect();
+        all.sort_unstable();
+        all.dedup();
+        all
+    }
 }
 
 fn default_ref_paths() -> u64 {
@@ -99,6 +143,12 @@ fn default_factor() -> u64 {
 fn default_seeds() -> Vec<u64> {
     vec![1]
 }
+fn default_reference_method() -> Method {
+    Method::Reuse
+}
+fn default_sampling_seeds() -> Vec<u64> {
+    vec![1, 2, 3, 4]
+}
 
 /// One measured render.
 #[derive(Clone, Debug, Serialize)]
@@ -106,6 +156,10 @@ pub struct Point {
     pub experiment: String,
     pub method: &'static str,
     pub window: Option<u32>,
+    /// `qmc` or `mc` (`Sampling::name`).
+    pub sampling: &'static str,
+    /// With method `auto`: what it chose (`classical`, `full` or W).
+    pub chosen: Option<String>,
     pub n: usize,
     pub spread: f64,
     pub paths: u64,
@@ -122,6 +176,8 @@ struct Study {
     scene: Scene,
     light: Light,
     walk: WalkMode,
+    sampling: Sampling,
+    clock: clock::Clock,
     threads: usize,
     out: PathBuf,
     points: Vec<Point>,
@@ -175,10 +231,15 @@ pub fn run(study_path: &Path, out: &Path, threads: usize, quiet: bool) -> Result
     let base = study.light.clone();
     let reference = study.reference(&file, &base)?;
     study.log.push(study.reference_note(&file, &reference));
+    if file.clock == clock::Clock::Cpu {
+        study.log.push("times: the process's CPU seconds (user + system, every thread), not wall seconds".into());
+    }
     study.sweep(&file, &base, &reference, &say)?;
     study.sweep_n(&file, &base, &reference, &say)?;
     study.sweep_spread(&file, &base, &say)?;
     study.sweep_long(&file, &base, &say)?;
+    study.sweep_sampling(&file, &base, &reference, &say)?;
+    study.sweep_windows(&file, &base, &reference, &say)?;
     if let Some(b) = bar {
         b.finish_and_clear();
     }
@@ -213,6 +274,8 @@ fn load(study_path: &Path, out: &Path, threads: usize) -> Result<(StudyFile, Stu
         scene,
         light: job.light.clone(),
         walk: job.walk,
+        sampling: job.sampling,
+        clock: file.clock,
         threads,
         out: out.to_path_buf(),
         points: vec![],
@@ -228,8 +291,10 @@ fn load(study_path: &Path, out: &Path, threads: usize) -> Result<(StudyFile, Stu
 fn renders(file: &StudyFile) -> usize {
     2 * file.paths.len() * file.seeds.len()
         + 2 * file.n_values.len()
-        + 2 * file.spreads.len()
-        + file.long.as_ref().map_or(0, |l| 3 * l.frames.len())
+        + 3 * file.spreads.len()
+        + (3 + file.windows.len()) * file.seeds.len() * usize::from(!file.windows.is_empty())
+        + file.long.as_ref().map_or(0, |l| (3 + l.windows().len()) * l.frames.len())
+        + 2 * file.sampling_paths.len() * file.sampling_seeds.len()
 }
 
 fn progress_bar(renders: usize, quiet: bool) -> Option<indicatif::ProgressBar> {
@@ -279,6 +344,33 @@ fn spread_light(base: &Light, spread: f64) -> Light {
     )
 }
 
+/// `base`'s positions as a walk (a polyline through them, in order): `n` positions evenly by
+/// length along its first `share` (at most all of it), with the first pose's shape and power.
+fn along_light(base: &Light, share: f64) -> Light {
+    let centres: Vec<glam::Vec3> = base.poses.iter().map(|p| p.centre).collect();
+    let lengths: Vec<f32> = centres.windows(2).map(|w| w[0].distance(w[1])).collect();
+    let total = lengths.iter().sum::<f32>() * share.clamp(0.0, 1.0) as f32;
+    let n = centres.len();
+    let at = |mut s: f32| -> glam::Vec3 {
+        for (k, &d) in lengths.iter().enumerate() {
+            if s <= d || k + 1 == lengths.len() {
+                return centres[k].lerp(centres[k + 1], if d > 0.0 { (s / d).min(1.0) } else { 0.0 });
+            }
+            s -= d;
+        }
+        centres[0]
+    };
+    let pose = &base.poses[0];
+    Light::new(
+        (0..n)
+            .map(|k| {
+                let s = if n == 1 { 0.0 } else { total * k as f32 / (n - 1) as f32 };
+                LightPose::new(at(s), pose.u, pose.v, pose.power)
+            })
+            .collect(),
+    )
+}
+
 /// `n` positions evenly from `from` to `to`, with the first pose's shape and power.
 fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light {
     let (a, b) = (glam::Vec3::from(from), glam::Vec3::from(to));
@@ -298,7 +390,20 @@ fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light
 
 impl Study {
     fn renderer(&self, light: &Light, method: Method, window: Option<u32>, paths: u64, seed: u64) -> Renderer {
-        let settings = Settings { method, paths, seed, walk: self.walk, window, sides: Sides::One };
+        self.renderer_with(light, method, window, self.sampling, paths, seed)
+    }
+
+    fn renderer_with(
+        &self,
+        light: &Light,
+        method: Method,
+        window: Option<u32>,
+        sampling: Sampling,
+        paths: u64,
+        seed: u64,
+    ) -> Renderer {
+        let settings =
+            Settings { method, paths, seed, walk: self.walk, sampling, window, auto_window: false, sides: Sides::One };
         Renderer::new(self.scene.clone(), light.clone(), settings)
     }
 
@@ -323,7 +428,7 @@ impl Study {
                 let runs = file.reference_runs.max(2);
                 let mut estimates = Vec::new();
                 for run in 0..runs {
-                    let r = self.renderer(light, Method::Reuse, None, file.reference_paths, 1_000_000 + run);
+                    let r = self.renderer(light, file.reference_method, None, file.reference_paths, 1_000_000 + run);
                     let (partial, _) = self.trace(&r)?;
                     estimates.push(Self::radiosity64(&r, &partial));
                 }
@@ -348,8 +453,9 @@ impl Study {
                 "reference: deterministic form-factor solve; quadrature accuracy: form-factor rows sum to 1 within {rows:.1e} (closed room)"
             ),
             None => format!(
-                "reference: mean of {} reuse renders of N = {} per position; RMS of its own error {:.3e} W/m^2 (subtracted from every MSE)",
+                "reference: mean of {} {} renders of N = {} per position; RMS of its own error {:.3e} W/m^2 (subtracted from every MSE)",
                 file.reference_runs.max(2),
+                file.reference_method.name(),
                 file.reference_paths,
                 reference.variance.sqrt()
             ),
@@ -413,29 +519,31 @@ impl Study {
         Ok(())
     }
 
-    /// Chart 4: the positions spread about their centre (needs a reference per set of positions:
-    /// solve only).
+    /// Chart 4: the positions spread about their centre, or along their walk (a reference per
+    /// set of positions: solved, or converged renders of their own).
     fn sweep_spread(&mut self, file: &StudyFile, base: &Light, say: &dyn Fn(String)) -> Result<(), Failure> {
-        if !file.spreads.is_empty() && file.reference != ReferenceKind::Solve {
-            self.log.push(
-                "spread sweep skipped: it needs reference = \"solve\" (one reference per set of positions)".into(),
-            );
-            return Ok(());
-        }
         let paths = Self::middle_paths(file);
         for &spread in &file.spreads {
-            let light = spread_light(base, spread);
-            let r = self.solve_reference(&light);
+            let light = match file.spread_mode {
+                SpreadMode::Centroid => spread_light(base, spread),
+                SpreadMode::Along => along_light(base, spread),
+            };
+            say(format!("spread x{spread}: reference"));
+            let r = self.reference(file, &light)?;
             for method in [Method::Classical, Method::Reuse] {
                 say(format!("spread x{spread}: {}", method.name()));
                 let case = Case { experiment: "spread", light: &light, method, window: None, paths, seed: 1, spread };
                 self.record(case, &r)?;
             }
+            say(format!("spread x{spread}: auto"));
+            let point = self.measure_auto("spread", &light, paths, 1, spread, &r)?;
+            self.points.push(point);
         }
         Ok(())
     }
 
-    /// Chart 5: long animations along a line, classical, full and windowed reuse (solve only).
+    /// Chart 5: long animations along a line, classical, full reuse, each window and `auto`
+    /// (solve only).
     fn sweep_long(&mut self, file: &StudyFile, base: &Light, say: &dyn Fn(String)) -> Result<(), Failure> {
         let Some(long) = &file.long else { return Ok(()) };
         if file.reference != ReferenceKind::Solve {
@@ -445,13 +553,64 @@ impl Study {
         for &n in &long.frames {
             let light = line_light(&base.poses[0], long.from, long.to, n);
             let r = self.solve_reference(&light);
-            for (method, window) in
-                [(Method::Classical, None), (Method::Reuse, None), (Method::Reuse, Some(long.window))]
-            {
+            let windows = long.windows().into_iter().map(|w| (Method::Reuse, Some(w)));
+            for (method, window) in [(Method::Classical, None), (Method::Reuse, None)].into_iter().chain(windows) {
                 say(format!("long n = {n}: {} {window:?}", method.name()));
                 let case =
                     Case { experiment: "long", light: &light, method, window, paths: long.paths, seed: 1, spread: 0.0 };
                 self.record(case, &r)?;
+            }
+            say(format!("long n = {n}: auto"));
+            let point = self.measure_auto("long", &light, long.paths, 1, 0.0, &r)?;
+            self.points.push(point);
+        }
+        Ok(())
+    }
+
+    /// Chart 7: on the job's light, per seed, classical, full reuse, each window and `auto`, at
+    /// the middle N (equal time from `MSE x T`).
+    fn sweep_windows(
+        &mut self,
+        file: &StudyFile,
+        base: &Light,
+        reference: &Reference,
+        say: &dyn Fn(String),
+    ) -> Result<(), Failure> {
+        if file.windows.is_empty() {
+            return Ok(());
+        }
+        let paths = Self::middle_paths(file);
+        for &seed in &file.seeds {
+            let windows = file.windows.iter().map(|&w| (Method::Reuse, Some(w)));
+            for (method, window) in [(Method::Classical, None), (Method::Reuse, None)].into_iter().chain(windows) {
+                say(format!("windows seed {seed}: {} {window:?}", method.name()));
+                let case = Case { experiment: "windows", light: base, method, window, paths, seed, spread: 0.0 };
+                self.record(case, reference)?;
+            }
+            say(format!("windows seed {seed}: auto"));
+            let point = self.measure_auto("windows", base, paths, seed, 0.0, reference)?;
+            self.points.push(point);
+        }
+        Ok(())
+    }
+
+    /// Chart 6 (`sampling.rs`): reuse with each sampling over the file's `sampling_paths` and
+    /// `sampling_seeds`.
+    fn sweep_sampling(
+        &mut self,
+        file: &StudyFile,
+        base: &Light,
+        reference: &Reference,
+        say: &dyn Fn(String),
+    ) -> Result<(), Failure> {
+        for &paths in &file.sampling_paths {
+            for &seed in &file.sampling_seeds {
+                for sampling in [Sampling::Qmc, Sampling::Mc] {
+                    say(format!("sampling: {} N={paths} seed={seed}", sampling.name()));
+                    let r = self.renderer_with(base, Method::Reuse, None, sampling, paths, seed);
+                    let point = self.measured("sampling", r, 0.0, reference)?;
+                    self.points.push(point);
+                }
             }
         }
         Ok(())
@@ -479,9 +638,54 @@ impl Study {
     fn measure(&self, case: Case, reference: &Reference) -> Result<Point, Failure> {
         let Case { experiment, light, method, window, paths, seed, spread } = case;
         let r = self.renderer(light, method, window, paths, seed);
-        let start = Instant::now();
+        self.measured(experiment, r, spread, reference)
+    }
+
+    /// A render with `reuse_window = "auto"`: its point's method is `auto`, its window what auto
+    /// chose (classical: none), `chosen` its name. The pilot's time counts.
+    fn measure_auto(
+        &self,
+        experiment: &str,
+        light: &Light,
+        paths: u64,
+        seed: u64,
+        spread: f64,
+        reference: &Reference,
+    ) -> Result<Point, Failure> {
+        let settings = Settings {
+            method: Method::Reuse,
+            paths,
+            seed,
+            walk: self.walk,
+            sampling: self.sampling,
+            window: None,
+            auto_window: true,
+            sides: Sides::One,
+        };
+        let watch = self.clock.start();
+        let r = Renderer::new(self.scene.clone(), light.clone(), settings);
+        let pilot_seconds = watch.seconds();
+        let chosen = r.window_choice.as_ref().map(|c| c.chosen.name());
+        let mut p = self.measured(experiment, r, spread, reference)?;
+        (p.method, p.window, p.chosen) = ("auto", None, chosen);
+        p.trace_seconds += (pilot_seconds - self.bvh_seconds(light)).max(0.0);
+        Ok(p)
+    }
+
+    /// Seconds to prepare a renderer of `light` without a pilot (what [`Study::measure_auto`]
+    /// takes off its preparation time to leave the pilot's).
+    fn bvh_seconds(&self, light: &Light) -> f64 {
+        let watch = self.clock.start();
+        drop(self.renderer(light, Method::Reuse, None, 1, 1));
+        watch.seconds()
+    }
+
+    /// Traces `r` and measures its time and per-frame MSE against `reference`.
+    fn measured(&self, experiment: &str, r: Renderer, spread: f64, reference: &Reference) -> Result<Point, Failure> {
+        let (method, window, paths, seed) = (r.settings.method, r.settings.window, r.settings.paths, r.settings.seed);
+        let watch = self.clock.start();
         let (partial, _) = self.trace(&r)?;
-        let trace_seconds = start.elapsed().as_secs_f64();
+        let trace_seconds = watch.seconds();
         let b = Self::radiosity64(&r, &partial);
         let per_frame = r.patches() * 3;
         let mse = (0..r.frames())
@@ -496,6 +700,8 @@ impl Study {
             experiment: experiment.into(),
             method: method.name(),
             window,
+            sampling: r.settings.sampling.name(),
+            chosen: None,
             n: r.frames(),
             spread,
             paths,
@@ -508,13 +714,14 @@ impl Study {
         })
     }
 
-    /// Median over matched (same N, seed) pairs of `(MSE_c T_c) / (MSE_r T_r)` for frame `k`.
+    /// Median over matched (same N, seed) pairs of `(MSE_c T_c) / (MSE_r T_r)` for frame `k`, of
+    /// the points of `variant`: `("reuse", window)`, or `("auto", None)` for `reuse_window = "auto"`.
     fn speedup(
         &self,
         experiment: &str,
         select: impl Fn(&Point) -> bool,
         k: usize,
-        reuse_window: Option<u32>,
+        (label, reuse_window): (&str, Option<u32>),
     ) -> Option<f64> {
         let of = |method: &str, window: Option<u32>| -> Vec<&Point> {
             self.points
@@ -522,7 +729,7 @@ impl Study {
                 .filter(|p| p.experiment == experiment && p.method == method && p.window == window && select(p))
                 .collect()
         };
-        let (classical, reuse) = (of("classical", None), of("reuse", reuse_window));
+        let (classical, reuse) = (of("classical", None), of(label, reuse_window));
         let mut ratios: Vec<f64> = reuse
             .iter()
             .filter_map(|r| {
@@ -541,9 +748,9 @@ impl Study {
         experiment: &str,
         select: impl Fn(&Point) -> bool + Copy,
         n: usize,
-        window: Option<u32>,
+        variant: (&str, Option<u32>),
     ) -> Option<f64> {
-        let values: Vec<f64> = (0..n).filter_map(|k| self.speedup(experiment, select, k, window)).collect();
+        let values: Vec<f64> = (0..n).filter_map(|k| self.speedup(experiment, select, k, variant)).collect();
         (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
     }
 }

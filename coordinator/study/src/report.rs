@@ -1,8 +1,8 @@
-//! A study's outputs: `points.json` and `points.csv` (every render), the charts (1)-(5),
+//! A study's outputs: `points.json` and `points.csv` (every render), the charts (1)-(7),
 //! `summary.json` (the speed-ups they show) and `report.md` (the same in words, and the log).
 
 use crate::charts::{write_chart, Chart, Series};
-use crate::{Failure, Point, Study, StudyFile};
+use crate::{Failure, LongFile, Point, Study, StudyFile};
 use std::path::Path;
 
 /// What the charts found, as `summary.json` keys and `report.md` lines.
@@ -41,10 +41,18 @@ impl Study {
             self.chart_speedup_vs_n(&file.n_values, &mut findings)?;
         }
         if self.points.iter().any(|p| p.experiment == "spread") {
-            self.chart_speedup_vs_spread(&file.spreads, &mut findings)?;
+            self.chart_speedup_vs_spread(&file.spreads, file.spread_mode == crate::SpreadMode::Along, &mut findings)?;
         }
         if let Some(long) = &file.long {
-            self.chart_long(&long.frames, long.window, &mut findings)?;
+            self.chart_long(long, &mut findings)?;
+        }
+        if !file.windows.is_empty() {
+            self.chart_windows(&file.windows, &mut findings)?;
+        }
+        if !file.sampling_paths.is_empty() {
+            let paragraph =
+                crate::sampling::report(&self.points, &mut findings.summary, out).map_err(Failure::Other)?;
+            findings.report.push(paragraph);
         }
         let Findings { summary, mut report } = findings;
         report.push(String::new());
@@ -55,12 +63,12 @@ impl Study {
 
     fn points_csv(&self) -> String {
         let mut csv = String::from(
-            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow\n",
+            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow,sampling\n",
         );
         for p in &self.points {
             for (k, m) in p.mse.iter().enumerate() {
                 csv.push_str(&format!(
-                    "{},{},{},{},{},{},{},{},{:e},{},{},{}\n",
+                    "{},{},{},{},{},{},{},{},{:e},{},{},{},{}\n",
                     p.experiment,
                     p.method,
                     p.window.map_or(String::new(), |w| w.to_string()),
@@ -72,7 +80,8 @@ impl Study {
                     m,
                     p.trace_seconds,
                     p.rays_nearest,
-                    p.rays_shadow
+                    p.rays_shadow,
+                    p.sampling
                 ));
             }
         }
@@ -118,7 +127,7 @@ impl Study {
             markers: vec![],
         };
         chart(&time_vs_mse, &self.out, &name)?;
-        let s = self.speedup("sweep", |_| true, k, None);
+        let s = self.speedup("sweep", |_| true, k, ("reuse", None));
         findings.note(&format!("speedup_frame_{}", k + 1), serde_json::json!(s));
         findings.report.push(format!(
             "- Frame {} of {n}: equal-error speed-up of reuse over classical **{}**. ![]({name}.png)",
@@ -155,9 +164,12 @@ impl Study {
         };
         chart(&mse_per_frame, &self.out, "fig2_mse_per_frame")?;
         let l = self.path_length();
-        let all = self.mean_speedup("sweep", |_| true, n, None);
-        let middle = self.speedup("sweep", |_| true, n / 2, None);
-        let ends = [self.speedup("sweep", |_| true, 0, None), self.speedup("sweep", |_| true, n - 1, None)];
+        let all = self.mean_speedup("sweep", |_| true, n, ("reuse", None));
+        let middle = self.speedup("sweep", |_| true, n / 2, ("reuse", None));
+        let ends = [
+            self.speedup("sweep", |_| true, 0, ("reuse", None)),
+            self.speedup("sweep", |_| true, n - 1, ("reuse", None)),
+        ];
         let expected = l * n as f64 / (l + n as f64 - 1.0);
         findings.note("mean_path_length", serde_json::json!(l));
         findings.note("expected_speedup_eq8", serde_json::json!(expected));
@@ -178,7 +190,7 @@ impl Study {
             .iter()
             .filter_map(|&nn| {
                 let nn = nn.min(n).max(1);
-                self.mean_speedup("n", |p| p.n == nn, nn, None).map(|s| (nn as f64, s))
+                self.mean_speedup("n", |p| p.n == nn, nn, ("reuse", None)).map(|s| (nn as f64, s))
             })
             .collect();
         let theory: Vec<(f64, f64)> =
@@ -204,75 +216,187 @@ impl Study {
     }
 
     /// Chart 4: speed-up vs how far apart the positions are, and where reuse stops paying.
-    fn chart_speedup_vs_spread(&self, spreads: &[f64], findings: &mut Findings) -> Result<(), Failure> {
+    /// `along`: the spreads are shares of the job's walk (`spread_mode = "along"`).
+    fn chart_speedup_vs_spread(&self, spreads: &[f64], along: bool, findings: &mut Findings) -> Result<(), Failure> {
         let n = self.frames();
         let measured: Vec<(f64, f64)> = spreads
             .iter()
-            .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, None).map(|v| (s, v)))
+            .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, ("reuse", None)).map(|v| (s, v)))
             .collect();
         let crossing = measured.windows(2).find(|w| w[0].1 >= 1.0 && w[1].1 < 1.0).map(|w| {
             let t = (w[0].1 - 1.0) / (w[0].1 - w[1].1);
             w[0].0 * (w[1].0 / w[0].0).powf(t)
         });
+        let auto: Vec<(f64, f64)> = spreads
+            .iter()
+            .filter_map(|&s| self.mean_speedup("spread", |p| p.spread == s, n, ("auto", None)).map(|v| (s, v)))
+            .collect();
         findings.note("speedup_vs_spread", serde_json::json!(measured));
+        findings.note("auto_speedup_vs_spread", serde_json::json!(auto));
         findings.note("reuse_stops_paying_at_spread", serde_json::json!(crossing));
         let markers = crossing.map(|c| vec![(c, format!("reuse stops paying (x{c:.1})"))]).unwrap_or_default();
         let break_even = measured.iter().map(|(x, _)| (*x, 1.0)).collect();
         let speedup_vs_spread = Chart {
             title: "Speed-up vs spread of the light positions".into(),
-            x_label: "spread (x the job's positions about their centre)".into(),
+            x_label: match along {
+                true => "spread (the share of the job's walk the positions cover)".into(),
+                false => "spread (x the job's positions about their centre)".into(),
+            },
             y_label: "speed-up over classical".into(),
             log_x: true,
             log_y: true,
             series: vec![
-                Series { label: "reuse".into(), points: measured.clone(), dashed: false },
+                Series { label: "full reuse".into(), points: measured.clone(), dashed: false },
+                Series { label: "auto".into(), points: auto.clone(), dashed: false },
                 Series { label: "break-even".into(), points: break_even, dashed: true },
             ],
             markers,
         };
         chart(&speedup_vs_spread, &self.out, "fig4_speedup_vs_spread")?;
         findings.report.push(format!(
-            "- Speed-up vs spread: {}; reuse stops paying at spread x{}. ![](fig4_speedup_vs_spread.png)",
+            "- Speed-up vs spread: full reuse {}, auto {}; reuse stops paying at spread x{}. ![](fig4_speedup_vs_spread.png)",
             table(&measured),
+            table(&auto),
             crossing.map_or("(not reached)".into(), |c| format!("{c:.2}"))
         ));
         Ok(())
     }
 
-    /// Chart 5: long animations, windowed vs full reuse vs classical.
-    fn chart_long(&self, frames: &[usize], window: u32, findings: &mut Findings) -> Result<(), Failure> {
-        let series_for = |w: Option<u32>, label: &str| Series {
-            label: label.into(),
-            points: frames
+    /// Chart 5 and its lines: per n, the speed-up over classical of full reuse, each window and
+    /// `auto` (with what it chose), and auto against the best of classical and the fixed choices.
+    fn chart_long(&self, long: &LongFile, findings: &mut Findings) -> Result<(), Failure> {
+        let series_for = |variant: (&str, Option<u32>), label: String| Series {
+            label,
+            points: long
+                .frames
                 .iter()
-                .filter_map(|&nn| self.mean_speedup("long", |p| p.n == nn, nn, w).map(|s| (nn as f64, s)))
+                .filter_map(|&nn| self.mean_speedup("long", |p| p.n == nn, nn, variant).map(|s| (nn as f64, s)))
                 .collect(),
             dashed: false,
         };
-        let full = series_for(None, "full reuse");
-        let windowed = series_for(Some(window), &format!("windowed reuse (W = {window})"));
-        findings.note("long_full", serde_json::json!(full.points));
-        findings.note("long_windowed", serde_json::json!(windowed.points));
-        findings.report.push(format!(
-            "- Long animations, speed-up over classical: full reuse {}, windowed (W = {window}) {}. ![](fig5_windowed.png)",
-            table(&full.points),
-            table(&windowed.points)
-        ));
+        let mut fixed = vec![series_for(("reuse", None), "full reuse".into())];
+        fixed.extend(long.windows().into_iter().map(|w| series_for(("reuse", Some(w)), format!("W = {w}"))));
+        let auto = series_for(("auto", None), "auto".into());
+        for series in &fixed {
+            findings.report.push(format!(
+                "- Long animations, speed-up over classical, {}: {}",
+                series.label,
+                table(&series.points)
+            ));
+        }
+        findings.note("long_full", serde_json::json!(fixed[0].points));
+        let windows: Vec<_> = fixed[1..].iter().map(|s| (s.label.clone(), s.points.clone())).collect();
+        findings.note("long_windows", serde_json::json!(windows));
+        findings.note("long_auto", serde_json::json!(auto.points));
+        let against_best = self.auto_against_best(&fixed, &auto.points, findings);
+        findings.note("long_auto_over_best", serde_json::json!(against_best));
         let classical = Series {
             label: "classical".into(),
-            points: frames.iter().map(|&nn| (nn as f64, 1.0)).collect(),
+            points: long.frames.iter().map(|&nn| (nn as f64, 1.0)).collect(),
             dashed: true,
         };
-        let long = Chart {
-            title: "Long animations: windowed vs full reuse vs classical".into(),
+        let mut series = fixed;
+        series.push(Series { label: "auto".into(), points: auto.points, dashed: false });
+        series.push(classical);
+        findings.report.push("![](fig5_windowed.png)".into());
+        let chart5 = Chart {
+            title: "Long animations: windows, full reuse and auto vs classical".into(),
             x_label: "n (frames)".into(),
             y_label: "speed-up over classical".into(),
             log_x: true,
             log_y: true,
-            series: vec![full, windowed, classical],
+            series,
             markers: vec![],
         };
-        chart(&long, &self.out, "fig5_windowed")
+        chart(&chart5, &self.out, "fig5_windowed")
+    }
+
+    /// Chart 7: the windows sweep, MSE per frame at equal time (`MSE x T`, mean over seeds) for
+    /// classical, full reuse, each window and `auto`; each one's equal-time speed-up over
+    /// classical (mean over frames of the per-frame median over seeds), and auto against the best.
+    fn chart_windows(&self, windows: &[u32], findings: &mut Findings) -> Result<(), Failure> {
+        let n = self.frames();
+        let mut variants =
+            vec![("classical", None, "classical".to_string()), ("reuse", None, "full reuse".to_string())];
+        variants.extend(windows.iter().map(|&w| ("reuse", Some(w), format!("W = {w}"))));
+        variants.push(("auto", None, "auto".to_string()));
+        let per_frame = |method: &str, window: Option<u32>| -> Vec<(f64, f64)> {
+            let pts: Vec<&Point> = self
+                .points
+                .iter()
+                .filter(|p| p.experiment == "windows" && p.method == method && p.window == window)
+                .collect();
+            (0..n)
+                .map(|k| {
+                    let v: Vec<f64> = pts.iter().map(|p| p.mse[k] * p.trace_seconds).collect();
+                    ((k + 1) as f64, v.iter().sum::<f64>() / v.len().max(1) as f64)
+                })
+                .collect()
+        };
+        let series = variants
+            .iter()
+            .map(|(m, w, label)| Series { label: label.clone(), points: per_frame(m, *w), dashed: *m == "classical" })
+            .collect();
+        let mut gains = vec![];
+        for (m, w, label) in &variants[1..] {
+            let gain = self.mean_speedup("windows", |_| true, n, (m, *w));
+            gains.push((label.clone(), gain));
+        }
+        let fixed_best = gains[..gains.len() - 1]
+            .iter()
+            .filter_map(|(label, g)| g.map(|g| (label.clone(), g)))
+            .fold(("classical".to_string(), 1.0), |best, (label, g)| if g > best.1 { (label, g) } else { best });
+        let auto = gains.last().and_then(|g| g.1);
+        let chosen: Vec<String> = self
+            .points
+            .iter()
+            .filter(|p| p.experiment == "windows" && p.method == "auto")
+            .map(|p| p.chosen.clone().unwrap_or_default())
+            .collect();
+        findings.note("windows_speedup", serde_json::json!(gains));
+        findings.note("windows_best_fixed", serde_json::json!(fixed_best));
+        findings.note("windows_auto_chose", serde_json::json!(chosen));
+        findings.note("windows_auto_over_best", serde_json::json!(auto.map(|a| a / fixed_best.1)));
+        let chart7 = Chart {
+            title: "MSE per frame at equal time: classical, full reuse, windows, auto".into(),
+            x_label: "frame".into(),
+            y_label: "MSE x trace seconds".into(),
+            log_x: false,
+            log_y: true,
+            series,
+            markers: vec![],
+        };
+        chart(&chart7, &self.out, "fig7_windows_per_frame")?;
+        let listed: Vec<String> = gains.iter().map(|(label, g)| format!("{label} {}", fmt(*g))).collect();
+        findings.report.push(format!(
+            "- Windows on the job's light, equal-time speed-up over classical (mean over frames): {}; best fixed choice **{}** ({:.2}); auto chose **{}**, auto / best **{}**, auto / classical **{}**. ![](fig7_windows_per_frame.png)",
+            listed.join(", "),
+            fixed_best.0,
+            fixed_best.1,
+            chosen.join(", "),
+            fmt(auto.map(|a| a / fixed_best.1)),
+            fmt(auto)
+        ));
+        Ok(())
+    }
+
+    /// Per n, auto's speed-up over the best of classical (1) and the fixed choices, with what
+    /// it chose, as report lines; the ratios.
+    fn auto_against_best(&self, fixed: &[Series], auto: &[(f64, f64)], findings: &mut Findings) -> Vec<(f64, f64)> {
+        let mut against_best = vec![];
+        for &(nn, gain) in auto {
+            let best =
+                fixed.iter().filter_map(|s| s.points.iter().find(|p| p.0 == nn)).map(|p| p.1).fold(1.0, f64::max);
+            let chosen =
+                self.points.iter().find(|p| p.experiment == "long" && p.method == "auto" && p.n == nn as usize);
+            let chosen = chosen.and_then(|p| p.chosen.clone()).unwrap_or_default();
+            against_best.push((nn, gain / best));
+            findings.report.push(format!(
+                "- Long animation n = {nn}: auto chose **{chosen}**, speed-up {gain:.2}; best of classical, full and the windows {best:.2}; auto / best **{:.2}**",
+                gain / best
+            ));
+        }
+        against_best
     }
 }
 

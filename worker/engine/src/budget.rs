@@ -112,7 +112,7 @@ pub fn reach(method: Method, window: Option<u32>, frames: usize) -> Option<usize
 }
 
 fn job_reach(job: &Job) -> Option<usize> {
-    reach(job.method, job.reuse_window, job.frames())
+    reach(job.method, job.reuse_window.frames(), job.frames())
 }
 
 /// The most frames a default batch's span covers: [`BATCH_BYTES`] of accumulators of `rows` rows,
@@ -154,12 +154,18 @@ pub fn frames_held(job: &Job, batch_paths: u64) -> usize {
     }
 }
 
-/// Where a full-reuse job holds every frame and a window would stream them: the fix.
+/// Where a full-reuse job holds every frame and a window would stream them: the fix. `auto` is
+/// bounded before its pilot, so as the full reuse it may choose.
 fn full_reuse_fix(job: &Job) -> Option<&'static str> {
     let window_streams = reach(job.method, Some(4), job.frames()).is_some();
-    (job.method == Method::Reuse && job.reuse_window.is_none() && window_streams).then_some(
-        "full reuse holds every frame's sum at once: use reuse_window = 4 (frames then stream out as they are final)",
-    )
+    let full = job.method == Method::Reuse && job.reuse_window.frames().is_none() && window_streams;
+    full.then_some(match job.reuse_window {
+        crate::job::ReuseWindow::Auto => {
+            "reuse_window = \"auto\" may choose full reuse, and full reuse holds every frame's sum at once: \
+             use reuse_window = 4 (frames then stream out as they are final)"
+        }
+        _ => "full reuse holds every frame's sum at once: use reuse_window = 4 (frames then stream out as they are final)",
+    })
 }
 
 /// What to do about a sum of too many frames ([`frames_held`]).
@@ -179,7 +185,8 @@ pub fn batch_span(job: &Job, batch_paths: u64) -> usize {
     let positions = (batch_paths.div_ceil(job.paths).saturating_add(1)).min(n as u64) as usize;
     let reach = match job.method {
         Method::Classical => 0,
-        Method::Reuse => job.reuse_window.map_or(n, |w| (w as usize).min(n)),
+        // `auto` may choose full reuse: its span bounds every choice's.
+        Method::Reuse => job.reuse_window.frames().map_or(n, |w| (w as usize).min(n)),
     };
     (positions + 2 * reach).min(n)
 }
@@ -467,7 +474,10 @@ mod tests {
             e.contains("(x 3 channels x 8 bytes): 2.2 TiB of the 4.4 TiB this run needs, more than the 64 GiB test"),
             "{e}"
         );
-        assert!(e.ends_with("full reuse holds every frame's sum at once: use reuse_window = 4 (frames then stream out as they are final)"), "{e}");
+        assert!(e.ends_with(": reuse_window = \"auto\" may choose full reuse, and full reuse holds every frame's sum at once: use reuse_window = 4 (frames then stream out as they are final)"), "{e}");
+        let full = job("reuse_window = \"full\"", "path = { from = [0, 0, 0], to = [1, 0, 0], frames = 100000 }");
+        let e = check(&full, 1_000_000, &run, Memory { bytes: 64 * GIB, source: "test" }).unwrap_err().to_string();
+        assert!(e.ends_with("GiB test: full reuse holds every frame's sum at once: use reuse_window = 4 (frames then stream out as they are final)"), "{e}");
         assert!(check(&long, 10, &run, Memory { bytes: 64 * GIB, source: "test" }).is_ok());
         // With a window the frames stream: the sum holds two batches' spans (2 x (2 + 8) frames),
         // 458 MiB, a thread 229 MiB, the scene 610 MiB.

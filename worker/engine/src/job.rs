@@ -7,7 +7,9 @@
 //! seed = 1
 //! patch_size = 0.05         # optional: split larger faces into a grid of patches
 //! walk = "hit_point"        # or "discrete" (re-emit from a uniform point of the hit patch)
+//! sampling = "qmc"          # or "mc": plain Monte Carlo instead of scrambled Sobol' points
 //! sides = "one"             # or "split": each side of a patch its own radiosity (front, back)
+//! reuse_window = "auto"     # or "full", or W: mix positions within W frames (reuse only)
 //! [light]
 //! u = [0.2, 0.0, 0.0]       # edge vectors; the light emits on the side u x v
 //! v = [0.0, 0.0, 0.2]
@@ -73,6 +75,81 @@ pub enum WalkMode {
     Discrete,
 }
 
+/// Where a path's first numbers come from (docs/method.md §7).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampling {
+    /// Randomized quasi-Monte Carlo (the default): the light point and the emission direction
+    /// of path `(j, p)` are point `p` of an Owen-scrambled Sobol' sequence (`qmc.rs`).
+    #[default]
+    Qmc,
+    /// Plain Monte Carlo: every number from the path's pseudo-random stream (the bits of 0.5.0).
+    Mc,
+}
+
+impl Sampling {
+    pub fn name(self) -> &'static str {
+        match self {
+            Sampling::Qmc => "qmc",
+            Sampling::Mc => "mc",
+        }
+    }
+}
+
+impl std::str::FromStr for Sampling {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "qmc" => Ok(Sampling::Qmc),
+            "mc" => Ok(Sampling::Mc),
+            _ => Err(format!("unknown sampling `{s}`: use `qmc` (quasi-Monte Carlo, the default) or `mc`")),
+        }
+    }
+}
+
+/// Which light positions a reuse frame mixes (docs/method.md §6).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ReuseWindow {
+    /// Chosen per job before the trace from a pilot of first hits (`trace/auto_window.rs`):
+    /// classical, a window or full reuse, whichever is predicted most efficient.
+    #[default]
+    Auto,
+    /// Every position (the paper's reuse).
+    Full,
+    /// The positions within this many frames.
+    Frames(u32),
+}
+
+impl ReuseWindow {
+    /// As the job file writes it: `auto`, `full` or the number of frames.
+    pub fn name(self) -> String {
+        match self {
+            ReuseWindow::Auto => "auto".into(),
+            ReuseWindow::Full => "full".into(),
+            ReuseWindow::Frames(w) => w.to_string(),
+        }
+    }
+
+    /// The window as a number of frames: `None` for full reuse and for `auto`, which may choose
+    /// full reuse (what a bound taken before the pilot must assume).
+    pub fn frames(self) -> Option<u32> {
+        match self {
+            ReuseWindow::Frames(w) => Some(w),
+            ReuseWindow::Auto | ReuseWindow::Full => None,
+        }
+    }
+}
+
+/// `reuse_window` as the TOML has it: a number, or a name.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum WindowFile {
+    Frames(i64),
+    Name(String),
+    /// Anything else (a float, a table): refused by name below.
+    Other(toml::Value),
+}
+
 /// How a frame is shaded in the preview images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -101,6 +178,7 @@ pub struct Overrides {
     pub method: Option<Method>,
     pub paths: Option<u64>,
     pub seed: Option<u64>,
+    pub sampling: Option<Sampling>,
 }
 
 /// A validated job.
@@ -117,8 +195,9 @@ pub struct Job {
     pub seed: u64,
     pub patch_size: Option<f32>,
     pub walk: WalkMode,
-    /// Windowed reuse: mix only positions within this many frames of each other.
-    pub reuse_window: Option<u32>,
+    pub sampling: Sampling,
+    /// Which positions a reuse frame mixes: chosen (`auto`, the default), all, or a window.
+    pub reuse_window: ReuseWindow,
     /// One value per patch, or one per side (`sides.rs`).
     pub sides: Sides,
     pub light: Light,
@@ -137,7 +216,9 @@ struct JobFile {
     patch_size: Option<f64>,
     #[serde(default = "default_walk")]
     walk: WalkMode,
-    reuse_window: Option<i64>,
+    #[serde(default)]
+    sampling: Sampling,
+    reuse_window: Option<WindowFile>,
     #[serde(default)]
     sides: Sides,
     light: LightFile,
@@ -230,9 +311,22 @@ impl Job {
         };
         let light = light_from_file(path, &file.light)?;
         let reuse_window = match file.reuse_window {
-            None => None,
-            Some(w) if (0..=MAX_FRAMES as i64).contains(&w) => Some(w as u32),
-            Some(w) => return Err(key("reuse_window", format!("{w}: use 0 to {MAX_FRAMES} frames"))),
+            None => ReuseWindow::Auto,
+            Some(WindowFile::Frames(w)) if (0..=MAX_FRAMES as i64).contains(&w) => ReuseWindow::Frames(w as u32),
+            Some(WindowFile::Name(name)) if name == "auto" => ReuseWindow::Auto,
+            Some(WindowFile::Name(name)) if name == "full" => ReuseWindow::Full,
+            Some(WindowFile::Frames(w)) => {
+                return Err(key("reuse_window", format!("{w}: use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames")))
+            }
+            Some(WindowFile::Name(name)) => {
+                return Err(key(
+                    "reuse_window",
+                    format!("\"{name}\": use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames"),
+                ))
+            }
+            Some(WindowFile::Other(value)) => {
+                return Err(key("reuse_window", format!("{value}: use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames")))
+            }
         };
         let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;
         if file.scene.trim().is_empty() {
@@ -248,6 +342,7 @@ impl Job {
             seed: file.seed,
             patch_size,
             walk: file.walk,
+            sampling: file.sampling,
             reuse_window,
             sides: file.sides,
             light,
@@ -268,6 +363,9 @@ impl Job {
         }
         if let Some(seed) = overrides.seed {
             self.seed = seed;
+        }
+        if let Some(sampling) = overrides.sampling {
+            self.sampling = sampling;
         }
         Ok(())
     }

@@ -85,7 +85,7 @@ pub const MAX_FUZZ_PATCHES: u128 = 4_096;
 /// what `budget::check` allows on a machine of 48 MiB fit.
 const MEMORY_LIMIT: usize = 96 << 20;
 
-const JOB_WORDS: [&[u8]; 40] = [
+const JOB_WORDS: [&[u8]; 45] = [
     b"scene = ",
     b"method = ",
     b"\"reuse\"",
@@ -97,6 +97,11 @@ const JOB_WORDS: [&[u8]; 40] = [
     b"\"discrete\"",
     b"\"hit_point\"",
     b"reuse_window = ",
+    b"\"auto\"",
+    b"\"full\"",
+    b"sampling = ",
+    b"\"qmc\"",
+    b"\"mc\"",
     b"sides = ",
     b"\"split\"",
     b"\"one\"",
