@@ -199,7 +199,22 @@ fn local_workers_reproduce_the_in_process_render() {
         assert!(cmd.status().unwrap().success());
         let got = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
         assert!(got == expected, "{workers} local workers, batch {batch:?}: radiosity.npy differs");
+        assert_cpu_split(&dir.join("out/run.json"));
     }
+}
+
+/// run.json splits the coordinator's CPU seconds into its start, its results' receive path and
+/// its verification traces, parts of the whole (/proc's 10 ms ticks against the clocks' ns).
+fn assert_cpu_split(run_json: &Path) {
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
+    let cluster = &run["cluster"];
+    let part = |key: &str| cluster[key].as_f64().unwrap_or_else(|| panic!("run.json cluster.{key}: {cluster}"));
+    let (start, results, audits) =
+        (part("startup_cpu_seconds"), part("results_cpu_seconds"), part("audit_cpu_seconds"));
+    assert!(start > 0.0 && results > 0.0 && audits >= 0.0, "{cluster}");
+    assert!(start + results + audits <= part("coordinator_cpu_seconds") + 0.03, "{cluster}");
+    // The first result of the one identity is audited, by the coordinator (no other identity).
+    assert!(cluster["verification"]["traced_by_coordinator"].as_u64() >= Some(1) && audits > 0.0, "{cluster}");
 }
 
 /// Classical batches carry only their own frames over the wire; the sum is still the same bits.

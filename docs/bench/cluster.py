@@ -27,6 +27,12 @@ import long  # noqa: E402
 root = pathlib.Path(__file__).resolve().parents[2]
 relight = root / "target" / "release" / "relight"
 loadgen = root / "target" / "release" / "loadgen"
+
+
+def use_binaries(folder):
+    """Run the binaries of `folder` (e.g. target/debug: the dev profile is optimised as release is, README.md)."""
+    global relight, loadgen
+    relight, loadgen = folder / "relight", folder / "loadgen"
 paper = root / "scenes/paper/job.toml"
 # The default batch on the paper room as shipped (N = 50,000) before plans followed the work
 # (#24 part 2): max(total / 64, values / 16).
@@ -136,13 +142,110 @@ def local_worker_rows(args, tmp, reference):
     rows = []
     for k in (1, 2, 4, 8):
         # One tracing thread per worker, so 1 -> 2 workers shows scaling on a 2-core machine.
+        load = pathlib.Path("/proc/loadavg").read_text().split()[0]
         s, npy = run(tmp / f"w{k}", ["--paths", args.paths, "--local-workers", str(k), "--threads", "1"])
         c = s["cluster"]
         coord, workers = c["coordinator_cpu_seconds"], c["local_workers_cpu_seconds"]
         rows.append((k, s["total_paths"] / c["trace_seconds"], coord / (coord + workers), c["merge_seconds_per_batch"] * 1e3,
                      c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference, s["plan"],
-                     coord, workers, s["total_paths"]))
+                     coord, workers, s["total_paths"], split_of(c), load))
     return rows
+
+
+def split_of(c):
+    """The coordinator's CPU seconds by part (run.json `cluster`): its start, its results' receive
+    path, the batches it traced to verify results, and the rest (the serving loop, leases and
+    heartbeats, the RPC framing and the kernel's network, the frames' outputs)."""
+    start, results, audits = c.get("startup_cpu_seconds") or 0.0, c.get("results_cpu_seconds", 0.0), c.get("audit_cpu_seconds", 0.0)
+    return {"start": start, "results": results, "audits": audits,
+            "rest": max(c["coordinator_cpu_seconds"] - start - results - audits, 0.0)}
+
+
+def split_lines(rows):
+    """The local-worker runs' coordinator CPU, split, as shares of all CPU (coordinator + workers)."""
+    lines = ["| local workers | all CPU-s | coordinator CPU-s | share | start | results (ms each) | verification traces (audits) | rest | share without the verification traces | plan | load average at its start |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, load in rows:
+        total = coord + workers
+        pct = lambda x: f"{100 * x / total:.2f} %"
+        lines.append(f"| {k} | {total:.1f} | {coord:.2f} | **{share * 100:.2f} %** | {pct(split['start'])} | {pct(split['results'])} "
+                     f"({1e3 * split['results'] / max(merged, 1):.1f}) | {pct(split['audits'])} | {pct(split['rest'])} | "
+                     f"**{100 * (coord - split['audits']) / (total - split['audits']):.2f} %** | {plan['batches']} x {plan['batch_size']:,} ({plan['bound']}) | {load} |")
+    return lines
+
+
+def local_section(args, base, single, rows):
+    """The local-worker section: the runs' table, the coordinator's CPU split, how it was measured."""
+    one = rows[0][1]
+    lines = [
+        "## Local workers",
+        "",
+        f"Measured by `python3 docs/bench/cluster.py --only local --paths {args.paths}` on {time.strftime('%Y-%m-%d')}: "
+        f"`relight render scenes/paper/job.toml --paths {args.paths} --local-workers K --threads 1` ({base['patches']} patches, "
+        f"{base['frames']} frames, full reuse, {base['total_paths']:,} path ids, the default plan and verification), "
+        f"{rows[0][10]:.0f} CPU-s of the workers' trace with one worker. In-process: "
+        f"{base['total_paths'] / base['wall_seconds']['trace']:.0f} paths/s on all cores, "
+        f"{single['total_paths'] / single['wall_seconds']['trace']:.0f} paths/s on one thread (wall, on a shared machine).",
+        "",
+        "| local workers (1 thread each) | paths/s | vs 1 worker | coordinator CPU share | merge ms / batch | bytes / batch result | results merged | duplicates dropped | radiosity.npy == in-process |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k, rate, share, merge, size, merged, dups, same, *_ in rows:
+        lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.2f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
+    lines += [
+        "",
+        "Coordinator CPU share = coordinator process CPU / (coordinator + local workers' CPU), from /proc, the whole",
+        "run (its start and its outputs included). Merge time is the wall time of the exact integer merge of one batch",
+        "into the sum. Bytes per batch are the encoded `ResultChunk` messages of one result.",
+        "",
+        "The coordinator's CPU, split (run.json `cluster`: `startup_cpu_seconds`, `results_cpu_seconds`,",
+        "`audit_cpu_seconds`), each as a share of all CPU: *start*, the process's CPU before it serves (job, scene,",
+        "BVH, the pilot and the cost probe, the outputs' headers); *results*, the receiving threads' CPU on the",
+        "results' path (decode, digest, checks, merge); *verification traces*, the batches the coordinator traced",
+        "itself to verify results (the local workers share one key, so no other identity audits them:",
+        "docs/reliability.md, \"Verified results\"; their cost is bounded by `--audit-budget`, 5 % of the batches);",
+        "*rest*, everything else (serving loop, leases and heartbeats, the RPC framing and the kernel's network,",
+        "the frames' outputs).",
+        "",
+    ] + split_lines(rows) + [""]
+    return lines
+
+
+def splice(doc, title, section):
+    """`doc` with its section `## title` (up to the next `## `) replaced by `section`."""
+    lines = doc.split("\n")
+    begin = next(i for i, line in enumerate(lines) if line.startswith(f"## {title}"))
+    end = next((i for i in range(begin + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(lines[:begin] + section + lines[end:])
+
+
+def share_goal_rows(rows):
+    """The goal's rows of the local-worker runs, and what they show."""
+    mark = lambda ok: "met" if ok else "**missed**"
+    lines = []
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, _ in rows:
+        without = (coord - split["audits"]) / (coord + workers - split["audits"])
+        lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.2f} % with its verification traces "
+                     f"({100 * split['audits'] / (coord + workers):.2f} %); {without * 100:.2f} % without them (start "
+                     f"{100 * split['start'] / (coord + workers):.2f} %, results {100 * split['results'] / (coord + workers):.2f} %) "
+                     f"| {mark(share <= 0.01)} with, {mark(without <= 0.01)} without |")
+    return lines
+
+
+def only_local(args):
+    """Re-measures the local-worker section and the goal's share rows of docs/cluster-benchmark.md, keeping the rest."""
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
+    base, reference = run(tmp / "inproc", ["--paths", args.paths])
+    single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
+    rows = local_worker_rows(args, tmp, reference)
+    shutil.rmtree(tmp, ignore_errors=True)
+    path = root / "docs" / "cluster-benchmark.md"
+    doc = splice(path.read_text(), "Local workers", local_section(args, base, single, rows))
+    kept = [line for line in doc.split("\n") if not line.startswith("| coordinator CPU share with ")]
+    at = next(i for i, line in enumerate(kept) if line.startswith("| worker threads one coordinator core")) + 1
+    kept[at:at] = share_goal_rows(rows)
+    path.write_text("\n".join(kept))
+    print("\n".join(local_section(args, base, single, rows) + share_goal_rows(rows)))
 
 def capacity_lines(loads):
     lines = [
@@ -202,7 +305,7 @@ def goal_lines(rows, loads, measured):
     lines.append(f"| 1,000 frames x 1.07M patches: coordinator peak <= 2 GiB | {big:.0f} MiB ({measured['big_wall']:.0f} s) | {mark(big <= 2048)} |")
     lines.append(f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
                  f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
-    for k, _, share, _, _, merged, _, _, plan, coord, workers, _ in rows:
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, *_ in rows:
         # The results' part of the coordinator's CPU, at the loadgen's ms per result of the nearest batch.
         per_result = old_ms / 1000 * merged
         lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.1f} % (its results' part, at "
@@ -228,7 +331,13 @@ def main():
     ap.add_argument("--paths", default="20000")
     ap.add_argument("--seconds", type=float, default=15)
     ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 40)
+    ap.add_argument("--bin-dir", default=str(root / "target" / "release"), help="where relight, relight-worker and loadgen are")
+    ap.add_argument("--only", choices=["local"], help="re-measure only this section (and its goal rows), keeping the rest")
     args = ap.parse_args()
+    use_binaries(pathlib.Path(args.bin_dir))
+    long.use_binaries(pathlib.Path(args.bin_dir))
+    if args.only == "local":
+        return only_local(args)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
     load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
     base, reference = run(tmp / "inproc", ["--paths", args.paths])

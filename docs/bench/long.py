@@ -20,6 +20,12 @@ import json, os, pathlib, re, shutil, subprocess, sys, tempfile, threading, time
 root = pathlib.Path(__file__).resolve().parents[2]
 relight = root / "target" / "release" / "relight"
 worker_binary = root / "target" / "release" / "relight-worker"
+
+
+def use_binaries(folder):
+    """Run the binaries of `folder` (cluster.py --bin-dir)."""
+    global relight, worker_binary
+    relight, worker_binary = folder / "relight", folder / "relight-worker"
 TOKEN = "relight-long-benchmark-token"
 
 

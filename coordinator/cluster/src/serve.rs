@@ -268,6 +268,7 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     let metrics = serve_metrics(&state, options).await?;
     let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
     let start = Instant::now();
+    report.startup_cpu_seconds = relight_engine::cpu::process_seconds();
     let outcome = serve_until_done(&state, renderer, &key, options, &mut writer, &mut children, bar.as_ref()).await;
     report.trace_seconds = start.elapsed().as_secs_f64();
     if outcome.is_ok() {
@@ -510,6 +511,8 @@ fn fill_report(report: &mut Report, state: &State, options: &Options) {
     report.refused_results = meters.refused.load(Ordering::Relaxed);
     report.duplicate_results = meters.duplicates.load(Ordering::Relaxed);
     report.merge_seconds = meters.merge_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
+    report.results_cpu_seconds = meters.results_cpu_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
+    report.audit_cpu_seconds = meters.audit_cpu_nanos.load(Ordering::Relaxed) as f64 * 1e-9;
     report.received_bytes = meters.received_bytes.load(Ordering::Relaxed);
     report.resent_bytes = report.received_bytes.saturating_sub(meters.merged_bytes.load(Ordering::Relaxed));
     report.merged_batches = meters.merged_batches.load(Ordering::Relaxed);

@@ -47,6 +47,19 @@ pub struct Meters {
     pub duplicates: AtomicU64,
     /// Identities caught returning wrong results (`verify.rs`).
     pub caught: AtomicU64,
+    /// CPU nanoseconds of the threads receiving results (decode, digest, checks, merge), and of
+    /// this process while it traced batches to verify them (`verify::audit_one`).
+    pub results_cpu_nanos: AtomicU64,
+    pub audit_cpu_nanos: AtomicU64,
+}
+
+impl Meters {
+    /// Runs `work` (a synchronous step of receiving a result) and counts its thread's CPU time.
+    fn receiving<T>(&self, work: impl FnOnce() -> T) -> T {
+        let (seconds, value) = relight_engine::cpu::thread_seconds_of(work);
+        self.results_cpu_nanos.fetch_add((seconds * 1e9) as u64, Ordering::Relaxed);
+        value
+    }
 }
 
 /// Everything the service shares with the serve loop.
@@ -385,6 +398,7 @@ impl Coordinator for Service {
     async fn submit(&self, request: Request<Streaming<ResultChunk>>) -> Result<Response<SubmitReply>, Status> {
         let _permit = self.state.submits.acquire().await.map_err(|_| Status::unavailable("shutting down"))?;
         let mut stream = request.into_inner();
+        let meters = &self.state.meters;
         let mut assembly: Option<Assembly> = None;
         let mut _budget = None;
         while let Some(chunk) = stream.message().await? {
@@ -397,16 +411,17 @@ impl Coordinator for Service {
                     let mib = self.state.receive_mib(chunk.batch_id);
                     let permit = self.state.receiving.acquire_many(mib).await;
                     _budget = Some(permit.map_err(|_| Status::unavailable("shutting down"))?);
-                    assembly.insert(self.state.receive(&chunk).map_err(|m| self.state.refuse(worker, m))?)
+                    let started = meters.receiving(|| self.state.receive(&chunk));
+                    assembly.insert(started.map_err(|m| self.state.refuse(worker, m))?)
                 }
             };
-            result.add(&chunk).map_err(|m| self.state.refuse(worker, m))?;
+            meters.receiving(|| result.add(&chunk)).map_err(|m| self.state.refuse(worker, m))?;
         }
         let result = assembly.ok_or_else(|| Status::invalid_argument("empty result stream"))?;
         let worker = result.worker;
-        let received = result.finish(|values| self.state.buffers.give_back(values));
+        let received = meters.receiving(|| result.finish(|values| self.state.buffers.give_back(values)));
         let received = received.map_err(|m| self.state.refuse(worker, m))?;
-        match self.state.judge(received) {
+        match meters.receiving(|| self.state.judge(received)) {
             Ok(message) => Ok(Response::new(SubmitReply { accepted: true, message: message.into() })),
             Err(message) => Err(self.state.refuse(worker, message)),
         }

@@ -86,7 +86,12 @@ pub fn audit_one(state: &State, renderer: &Renderer) -> bool {
         return false;
     };
     let range = state.plan[batch as usize].clone();
+    // The trace runs on the engine's pool: this process's CPU time, not this thread's, is its cost.
+    let before = relight_engine::cpu::process_seconds();
     let truth = digest(&renderer.trace_range(range, None));
+    if let (Some(a), Some(b)) = (before, relight_engine::cpu::process_seconds()) {
+        state.meters.audit_cpu_nanos.fetch_add(((b - a).max(0.0) * 1e9) as u64, Ordering::Relaxed);
+    }
     // Both locks, in order: between the verdict and the sum no merge of a caught identity lands.
     let mut scheduler = state.scheduler.lock().expect("scheduler lock poisoned");
     let caught = scheduler.settle(batch, truth);

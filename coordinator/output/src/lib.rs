@@ -105,6 +105,14 @@ pub struct ClusterReport {
     /// CPU seconds of the coordinator process and of its local workers (Linux; else absent).
     pub coordinator_cpu_seconds: Option<f64>,
     pub local_workers_cpu_seconds: Option<f64>,
+    /// The coordinator's CPU seconds split: before it served a lease (the job, the scene, the BVH,
+    /// the pilot and the cost probe, the outputs' headers), its results' receive path (decode,
+    /// digest, checks, merge: the threads' CPU time there; the kernel's network and the RPC
+    /// framing are not in it), and the batches it traced itself to verify results (audits no
+    /// worker of another identity took, and disputes).
+    pub startup_cpu_seconds: Option<f64>,
+    pub results_cpu_seconds: f64,
+    pub audit_cpu_seconds: f64,
     pub local_workers: usize,
     pub verification: VerificationReport,
 }

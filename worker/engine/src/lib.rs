@@ -36,6 +36,7 @@ pub mod accum;
 pub mod budget;
 pub mod bundle;
 pub mod bvh;
+pub mod cpu;
 pub mod error;
 pub mod files;
 pub mod identity;

@@ -61,6 +61,9 @@ pub struct PlanReport {
     pub pilot_path_seconds: f64,
     pub value_seconds: f64,
     pub target_thread_seconds: f64,
+    /// CPU seconds of the planning thread the pilot and the cost probe took (part of a run's start).
+    pub pilot_cpu_seconds: f64,
+    pub probe_cpu_seconds: f64,
 }
 
 /// Times paths of a few positions spread over the animation on this thread (the timing never
@@ -79,7 +82,7 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
         let mut sums = Partial::zeroed_span(renderer.rows(), offset, frames);
         let mut scratch = Scratch::default();
         let share = budget / positions as f64;
-        let (start, cpu_start) = (Instant::now(), thread_cpu_seconds());
+        let (start, cpu_start) = (Instant::now(), crate::cpu::thread_seconds());
         for id in ids.take((most / positions as u64).max(1) as usize) {
             renderer.trace_path(id, &mut sums, &mut scratch);
             traced += 1;
@@ -90,28 +93,13 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
         // This thread's CPU time where the system keeps it: on a shared machine the wall clock
         // also counts the time other processes held the core (a pilot under load average 6 on 2
         // cores read 13.3 us per path where the workers spent 3.4 us of CPU).
-        seconds += match (cpu_start, thread_cpu_seconds()) {
+        seconds += match (cpu_start, crate::cpu::thread_seconds()) {
             (Some(a), Some(b)) if b > a => b - a,
             _ => start.elapsed().as_secs_f64(),
         };
         sample = Some(sums);
     }
     Pilot { path_seconds: seconds / traced.max(1) as f64, paths: traced, sample: sample.expect("a job has a frame") }
-}
-
-/// This thread's CPU seconds so far (`CLOCK_THREAD_CPUTIME_ID`), where the system has it.
-fn thread_cpu_seconds() -> Option<f64> {
-    #[cfg(unix)]
-    {
-        let mut time = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-        // SAFETY: `time` is a valid timespec to write; the call reads nothing else.
-        let status = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut time) };
-        (status == 0).then(|| time.tv_sec as f64 + time.tv_nsec as f64 * 1e-9)
-    }
-    #[cfg(not(unix))]
-    {
-        None
-    }
 }
 
 /// Times of a measurement repeated: the least of this many (a shared machine preempts some),
@@ -208,14 +196,15 @@ pub struct Target {
 /// per value, which `value_seconds` measures on a result of the pilot's on the coordinator's own
 /// result path) under [`MAX_OVERHEAD`].
 pub fn cluster_plan(renderer: &Renderer, value_seconds: impl FnOnce(&Partial) -> f64) -> PlanReport {
-    let pilot = pilot(renderer);
+    let (pilot_cpu_seconds, pilot) = crate::cpu::thread_seconds_of(|| pilot(renderer));
+    let (probe_cpu_seconds, value_seconds) = crate::cpu::thread_seconds_of(|| value_seconds(&pilot.sample));
     let target = Target {
         thread_seconds: TARGET_THREAD_SECONDS,
-        value_seconds: value_seconds(&pilot.sample),
+        value_seconds,
         min_batches: MIN_BATCHES,
         min_paths: crate::trace::CHUNK,
     };
-    batch_size(renderer, pilot.path_seconds, &target)
+    PlanReport { pilot_cpu_seconds, probe_cpu_seconds, ..batch_size(renderer, pilot.path_seconds, &target) }
 }
 
 /// An in-process batch: about [`IN_PROCESS_SECONDS`] on `threads` threads, at least 16 chunks per
@@ -292,6 +281,7 @@ pub fn batch_size(renderer: &Renderer, path_seconds: f64, target: &Target) -> Pl
         pilot_path_seconds: path_seconds,
         value_seconds: target.value_seconds,
         target_thread_seconds: target.thread_seconds,
+        ..Default::default()
     }
 }
 
