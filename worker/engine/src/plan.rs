@@ -6,7 +6,8 @@
 //!   pilot's seconds per path measure it), so a long job keeps any number of worker threads busy,
 //!   and at most a [`MIN_BATCHES`]-th of the job, so a short one still spreads over a farm;
 //! - is at least what keeps the summer's cost per result (values x measured seconds per value)
-//!   under [`MAX_OVERHEAD`] of the trace time it represents;
+//!   under [`MAX_OVERHEAD`] of the trace time it represents ([`MAX_RESULT_OVERHEAD`] for a
+//!   cluster's coordinator);
 //! - is at most what keeps a batch's span within [`BATCH_BYTES`] of accumulators (worker and
 //!   coordinator memory) and a 16th of the memory available (`budget::max_span`), but never below
 //!   two positions plus the window;
@@ -30,8 +31,13 @@ pub const TARGET_THREAD_SECONDS: f64 = 20.0;
 pub const IN_PROCESS_SECONDS: f64 = 1.0;
 /// A short job is still cut into at least this many batches (where the overhead bound allows).
 pub const MIN_BATCHES: u64 = 64;
-/// Most of a batch's trace time its result may cost whoever sums it.
+/// Most of a batch's trace time its result may cost whoever sums it in-process.
 pub const MAX_OVERHEAD: f64 = 0.01;
+/// Most of a batch's trace time its result may cost the coordinator: half of the 1 % the
+/// coordinator may take of a cluster's CPU, the other half its start (scene, BVH, pilot), the
+/// frames' outputs, the RPC framing and the kernel's network that the probe leaves out, and its
+/// serving loop (docs/cluster-benchmark.md splits them).
+pub const MAX_RESULT_OVERHEAD: f64 = 0.005;
 /// Wall seconds the pilot traces for, at most, and the share of the job it may take.
 const PILOT_SECONDS: f64 = 0.25;
 const PILOT_SHARE: f64 = 0.01;
@@ -80,6 +86,11 @@ pub fn pilot(renderer: &Renderer) -> Pilot {
         let ids = j * paths..(j + 1) * paths;
         let (offset, frames) = renderer.frame_span(&ids);
         let mut sums = Partial::zeroed_span(renderer.rows(), offset, frames);
+        // The accumulators' pages are mapped before the clock starts: a batch's first deposits
+        // into fresh pages cost it a page fault each, which its millions of paths repay and the
+        // pilot's few thousand do not (the pilot of a fresh process, its accumulators 8 MB, read
+        // 12.2 us per path, 2.7 times what the same thread's later pilots and trace read).
+        std::hint::black_box(sums.values.as_mut_slice()).fill(0);
         let mut scratch = Scratch::default();
         let share = budget / positions as f64;
         let (start, cpu_start) = (Instant::now(), crate::cpu::thread_seconds());
@@ -190,11 +201,13 @@ pub struct Target {
     pub min_batches: u64,
     /// Paths a batch should at least have.
     pub min_paths: u64,
+    /// Most of a batch's trace time its result may cost the summer.
+    pub max_overhead: f64,
 }
 
 /// A cluster batch: about [`TARGET_THREAD_SECONDS`], the coordinator's cost per result (seconds
 /// per value, which `value_seconds` measures on a result of the pilot's on the coordinator's own
-/// result path) under [`MAX_OVERHEAD`].
+/// result path) under [`MAX_RESULT_OVERHEAD`].
 pub fn cluster_plan(renderer: &Renderer, value_seconds: impl FnOnce(&Partial) -> f64) -> PlanReport {
     let (pilot_cpu_seconds, pilot) = crate::cpu::thread_seconds_of(|| pilot(renderer));
     let (probe_cpu_seconds, value_seconds) = crate::cpu::thread_seconds_of(|| value_seconds(&pilot.sample));
@@ -203,6 +216,7 @@ pub fn cluster_plan(renderer: &Renderer, value_seconds: impl FnOnce(&Partial) ->
         value_seconds,
         min_batches: MIN_BATCHES,
         min_paths: crate::trace::CHUNK,
+        max_overhead: MAX_RESULT_OVERHEAD,
     };
     PlanReport { pilot_cpu_seconds, probe_cpu_seconds, ..batch_size(renderer, pilot.path_seconds, &target) }
 }
@@ -229,6 +243,7 @@ pub fn in_process_plan(renderer: &Renderer, threads: usize) -> PlanReport {
         value_seconds: merge_value_seconds(&pilot.sample) * threads as f64,
         min_batches: 1,
         min_paths: 16 * threads * crate::trace::CHUNK,
+        max_overhead: MAX_OVERHEAD,
     };
     batch_size(renderer, pilot.path_seconds, &target)
 }
@@ -254,7 +269,7 @@ pub fn batch_size(renderer: &Renderer, path_seconds: f64, target: &Target) -> Pl
         (false, true) => (spread, "whole job"),
         (false, false) => (spread, "job spread"),
     };
-    let least = least_for_overhead(renderer, path_seconds, target.value_seconds);
+    let least = least_for_overhead(renderer, path_seconds, target.value_seconds, target.max_overhead);
     if size < least {
         (size, bound) = (least, "overhead");
     }
@@ -285,13 +300,13 @@ pub fn batch_size(renderer: &Renderer, path_seconds: f64, target: &Target) -> Pl
     }
 }
 
-/// The least batch size whose result costs at most [`MAX_OVERHEAD`] of its trace time:
-/// `3 patches span(size) value_seconds <= MAX_OVERHEAD size path_seconds`. The span grows with
+/// The least batch size whose result costs at most `share` of its trace time:
+/// `3 patches span(size) value_seconds <= share size path_seconds`. The span grows with
 /// the size, so the least size is a fixed point, found by iterating from one path; where the cost
 /// of a frame's values exceeds the trace of a position's paths no size meets it: the whole job.
-fn least_for_overhead(renderer: &Renderer, path_seconds: f64, value_seconds: f64) -> u64 {
+fn least_for_overhead(renderer: &Renderer, path_seconds: f64, value_seconds: f64, share: f64) -> u64 {
     let total = renderer.total_paths().max(1);
-    let per_span_frame = 3.0 * renderer.rows() as f64 * value_seconds / (MAX_OVERHEAD * path_seconds);
+    let per_span_frame = 3.0 * renderer.rows() as f64 * value_seconds / (share * path_seconds);
     let mut size = 1u64;
     for _ in 0..64 {
         let needed = (per_span_frame * span_for(renderer, size) as f64).ceil();
@@ -347,7 +362,8 @@ mod tests {
     #[test]
     fn sizes_follow_the_bounds() {
         let r = renderer(Method::Reuse, Some(2), 2000, 10_000);
-        let target = Target { thread_seconds: 20.0, value_seconds: 1e-12, min_batches: 64, min_paths: 128 };
+        let target =
+            Target { thread_seconds: 20.0, value_seconds: 1e-12, min_batches: 64, min_paths: 128, max_overhead: 0.01 };
         let plan = batch_size(&r, 1e-4, &target);
         assert_eq!((plan.bound, plan.batch_size), ("target time", 200_000));
         assert_eq!(plan.max_span, 20 + 4);
@@ -358,7 +374,12 @@ mod tests {
         let pricey = Target { value_seconds: 1e-9, ..target };
         let plan = batch_size(&r, 1e-6, &pricey);
         let values = 3.0 * r.rows() as f64 * plan.max_span as f64;
-        assert!(values * 1e-9 <= MAX_OVERHEAD * plan.batch_size as f64 * 1e-6 * 1.0001, "{plan:?}");
+        assert!(values * 1e-9 <= 0.01 * plan.batch_size as f64 * 1e-6 * 1.0001, "{plan:?}");
+        // Half the share, at least twice the least batch (the span grows with it).
+        let dear = Target { thread_seconds: 1e-3, value_seconds: 5e-9, min_batches: 1, ..target };
+        let (full, half) = (batch_size(&r, 1e-6, &dear), batch_size(&r, 1e-6, &Target { max_overhead: 0.005, ..dear }));
+        assert!(full.bound == "overhead" && half.bound == "overhead", "{full:?} {half:?}");
+        assert!(half.batch_size >= 2 * full.batch_size, "{full:?} {half:?}");
         assert_eq!(in_process_plan(&renderer(Method::Reuse, None, 40, 100), 2).batches, 1);
         assert!(given_plan(&r, 1, "given").is_err() && given_plan(&r, 100, "given").is_ok());
     }
@@ -369,5 +390,38 @@ mod tests {
         let pilot = pilot(&r);
         assert!(pilot.paths >= 4 && pilot.path_seconds > 0.0);
         assert!(pilot.sample.stats.hits > 0 && merge_value_seconds(&pilot.sample) > 0.0);
+    }
+}
+
+#[cfg(test)]
+mod measurement {
+    use super::*;
+
+    /// A measurement, not a test (timings never pass or fail): the pilot's first reading in a
+    /// process against a batch's trace on one thread, the paper room (N = 500,000).
+    /// `cargo test -p relight-engine --lib pilot_reads -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn pilot_reads_as_the_trace() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/paper/job.toml");
+        let bundle = crate::Bundle::load(&path).unwrap();
+        let mut job = bundle.job().unwrap();
+        job.paths = 500_000;
+        let r = crate::prepare(&bundle, &job).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        for round in 0..3 {
+            let pilot = pilot(&r);
+            let (trace, partial) = pool.install(|| {
+                let before = crate::cpu::process_seconds().unwrap();
+                let partial = r.trace_range(3 * 500_000..3 * 500_000 + 100_000, None);
+                (crate::cpu::process_seconds().unwrap() - before, partial)
+            });
+            let per_path = trace / partial.stats.paths as f64;
+            eprintln!(
+                "pilot {round}: {:.2} us per path, a batch's trace {:.2} us",
+                pilot.path_seconds * 1e6,
+                per_path * 1e6
+            );
+        }
     }
 }
