@@ -17,7 +17,11 @@
    2,000-frame job.
 
     cargo build --release -p relight -p relight-worker -p relight-tests --bins
-    python3 docs/bench/cluster.py [--paths 80000] [--seconds 15]
+    python3 docs/bench/cluster.py [--paths 80000] [--seconds 15] [--bin-dir target/release]
+    python3 docs/bench/cluster.py --only local --paths 500000   # re-measure section 1 (and its goal rows) in place
+
+Section 1's runs report the coordinator's CPU split (run.json `cluster`): its start, its results'
+receive path, the batches it traced itself to verify results, and the rest.
 """
 import argparse, json, pathlib, re, shutil, subprocess, sys, tempfile, time, platform, os
 
@@ -232,6 +236,32 @@ def share_goal_rows(rows):
     return lines
 
 
+def share_paragraph(rows):
+    """What the local-worker runs show of the coordinator's share, from their own numbers."""
+    one, last = rows[0], rows[-1]
+    plan = one[8]
+    total = lambda row: row[9] + row[10]
+    pct = lambda row, part: 100 * row[12][part] / total(row)
+    return (f"Why the misses, as this run shows them (the coordinator-share rows; the other rows are an earlier run's). "
+            f"First, verification: the local workers share one key, so no other identity can audit them and the "
+            f"coordinator traces each audit itself (the first result's probation and the sampled ones, at most "
+            f"`--audit-budget` 5 % of the batches): {pct(one, 'audits'):.2f} % of all CPU with one worker, "
+            f"{min(pct(r, 'audits') for r in rows):.2f}-{max(pct(r, 'audits') for r in rows):.2f} % over the runs. "
+            f"Without it the coordinator took {min(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f}-"
+            f"{max(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f} % of a "
+            f"{one[10]:.0f} CPU-s job: its start, {one[12]['start']:.2f} s (the pilot {plan['pilot_cpu_seconds']:.2f} s and the "
+            f"cost probe {plan['probe_cpu_seconds']:.2f} s of it, the scene and the BVH), is fixed; its results' receive path "
+            f"({1e3 * one[12]['results'] / max(one[5], 1):.1f} ms each with one worker, {plan['batches']} results, bound: "
+            f"{plan['bound']}; the plan's least batch for 0.5 % comes from the pilot's {plan['pilot_path_seconds'] * 1e6:.2f} us per path against the worker's "
+            f"{one[10] / one[11] * 1e6:.2f} us of CPU, and the probe's {plan['value_seconds'] * 1e9:.1f} ns per value) is "
+            f"{pct(one, 'results'):.2f} %; the rest, {one[12]['rest']:.2f} s ({pct(one, 'rest'):.2f} %), is the RPC framing "
+            f"and the kernel's network for each result, the frames' EXR and PNG pictures and radiosity.npy (fixed per frame), "
+            f"the checkpoints (every 30 s, each the whole held sum hashed and written) and the serving loop, leases and "
+            f"heartbeats (per second of the run). The fixed parts are a smaller share of a longer job, the per-result "
+            f"part a smaller share of larger batches"
+            + ("; at this length they do not fit in 1 %." if any(r[9] - r[12]['audits'] > 0.01 * (total(r) - r[12]['audits']) for r in rows) else "."))
+
+
 def only_local(args):
     """Re-measures the local-worker section and the goal's share rows of docs/cluster-benchmark.md, keeping the rest."""
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
@@ -244,6 +274,8 @@ def only_local(args):
     kept = [line for line in doc.split("\n") if not line.startswith("| coordinator CPU share with ")]
     at = next(i for i, line in enumerate(kept) if line.startswith("| worker threads one coordinator core")) + 1
     kept[at:at] = share_goal_rows(rows)
+    why = next(i for i, line in enumerate(kept) if line.startswith("Why the misses"))
+    kept[why] = share_paragraph(rows)
     path.write_text("\n".join(kept))
     print("\n".join(local_section(args, base, single, rows) + share_goal_rows(rows)))
 
