@@ -184,7 +184,7 @@ def local_section(args, base, single, rows):
     lines = [
         "## Local workers",
         "",
-        f"Measured by `python3 docs/bench/cluster.py --only local --paths {args.paths}` on {time.strftime('%Y-%m-%d')}: "
+        f"Measured by `python3 docs/bench/cluster.py{' --only local' if args.only else ''} --paths {args.paths}` on {time.strftime('%Y-%m-%d')}: "
         f"`relight render scenes/paper/job.toml --paths {args.paths} --local-workers K --threads 1` ({base['patches']} patches, "
         f"{base['frames']} frames, full reuse, {base['total_paths']:,} path ids, the default plan and verification), "
         f"{rows[0][10]:.0f} CPU-s of the workers' trace with one worker. In-process: "
@@ -236,13 +236,14 @@ def share_goal_rows(rows):
     return lines
 
 
-def share_paragraph(rows):
-    """What the local-worker runs show of the coordinator's share, from their own numbers."""
+def share_paragraph(rows, partial=True):
+    """What the local-worker runs show of the coordinator's share, from their own numbers (`partial`:
+    the rest of the document is an earlier run's)."""
     one, last = rows[0], rows[-1]
     plan = one[8]
     total = lambda row: row[9] + row[10]
     pct = lambda row, part: 100 * row[12][part] / total(row)
-    return (f"Why the misses, as this run shows them (the coordinator-share rows; the other rows are an earlier run's). "
+    return (f"Why the misses, as this run shows them{' (the coordinator-share rows; the other rows are an earlier run' + chr(39) + 's)' if partial else ''}. "
             f"First, verification: the local workers share one key, so no other identity can audit them and the "
             f"coordinator traces each audit itself (the first result's probation and the sampled ones, at most "
             f"`--audit-budget` 5 % of the batches): {pct(one, 'audits'):.2f} % of all CPU with one worker, "
@@ -335,80 +336,16 @@ def goal_lines(rows, loads, measured):
         lines.append(f"| {what} | {measured[key]:.0f} MiB | {mark(measured[key] <= 256)} |")
     big = measured["big_coordinator"]
     lines.append(f"| 1,000 frames x 1.07M patches: coordinator peak <= 2 GiB | {big:.0f} MiB ({measured['big_wall']:.0f} s) | {mark(big <= 2048)} |")
-    lines.append(f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
-                 f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
-    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, *_ in rows:
-        # The results' part of the coordinator's CPU, at the loadgen's ms per result of the nearest batch.
-        per_result = old_ms / 1000 * merged
-        lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.1f} % (its results' part, at "
-                     f"{old_ms:.1f} ms each: {100 * per_result / (coord + workers):.1f} %) | {mark(share <= 0.01)} |")
-    lines += ["",
-              f"Why the misses, as this run shows them. Coordinator share: the local-worker job is short ({rows[0][10]:.1f} s "
-              f"of worker CPU with one worker); of the coordinator's {rows[0][9]:.2f} CPU-s there, its {rows[0][5]} results at "
-              f"{old_ms:.1f} ms each are {old_ms / 1000 * rows[0][5]:.2f} s (the part in brackets), the other "
-              f"{rows[0][9] - old_ms / 1000 * rows[0][5]:.2f} s its start (the scene, the BVH, the pilot, the cost probe) "
-              "and its serving loop, which a longer job spreads over more work. Its results' part is over 1 % because "
-              "the plan's overhead bound sizes the batch from the pilot's seconds per path and the probe's seconds per "
-              f"value: {rows[0][8]['pilot_path_seconds'] * 1e6:.1f} µs and {rows[0][8]['value_seconds'] * 1e9:.1f} ns "
-              f"here, while the worker spent {rows[0][10] / rows[0][11] * 1e6:.1f} µs of CPU per path and the load "
-              f"generator measures {old_ms / 1.00035:.1f} ns per value (the kernel's network and scheduling included). "
-              "Worker threads per core: at the default plan's batch a result cost the coordinator "
-              f"{new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's "
-              "rate in the same run varied between the load generator's runs (column above); the machine was shared "
-              "(load average above)."]
+    lines.append(threads_goal_row(loads))
+    lines += share_goal_rows(rows)
+    lines += ["", share_paragraph(rows, partial=False) + " Worker threads per core: at the default plan's batch a result "
+              f"cost the coordinator {new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's rate "
+              "in the same run varied between the load generator's runs (column above); the machine was shared (load average above)."]
     return lines
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--paths", default="20000")
-    ap.add_argument("--seconds", type=float, default=15)
-    ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 40)
-    ap.add_argument("--bin-dir", default=str(root / "target" / "release"), help="where relight, relight-worker and loadgen are")
-    ap.add_argument("--only", choices=["local"], help="re-measure only this section (and its goal rows), keeping the rest")
-    args = ap.parse_args()
-    use_binaries(pathlib.Path(args.bin_dir))
-    long.use_binaries(pathlib.Path(args.bin_dir))
-    if args.only == "local":
-        return only_local(args)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
-    load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
-    base, reference = run(tmp / "inproc", ["--paths", args.paths])
-    single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
-    rows = local_worker_rows(args, tmp, reference)
-    loads = [("the default before #24 part 2", run_loadgen(DEFAULT_BATCH, args.seconds)),
-             ("**the default plan now**", run_loadgen(None, args.seconds, record=2)),
-             ("40x the old default", run_loadgen(args.large_batch, args.seconds, record=2))]
-    after = breakdown(args.seconds, tmp)
-    net = netns_run()
-    one = rows[0][1]
-    lines = [
-        "# Cluster benchmark",
-        "",
-        f"Generated by `python3 docs/bench/cluster.py --paths {args.paths} --seconds {args.seconds:g}` on {os.cpu_count()} cores ({platform.machine()}).",
-        f"Scene: `scenes/paper` ({base['patches']} patches, {base['frames']} frames, reuse, N = {args.paths}, "
-        f"{base['total_paths']} path ids, default batch size). One run per row, all in one session: compare ratios, not seconds.",
-        f"Load average when it started: {load_at_start}.",
-        f"In-process render: {base['total_paths'] / base['wall_seconds']['trace']:.0f} paths/s on all cores, "
-        f"{single['total_paths'] / single['wall_seconds']['trace']:.0f} paths/s on one thread.",
-        "",
-        "## Local workers",
-        "",
-        "| local workers (1 thread each) | paths/s | vs 1 worker | coordinator CPU share | merge ms / batch | bytes / batch result | results merged | duplicates dropped | radiosity.npy == in-process |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for k, rate, share, merge, size, merged, dups, same, *_ in rows:
-        lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.1f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
-    lines += [
-        "",
-        "Coordinator CPU share = coordinator process CPU / (coordinator + local workers' CPU) while serving",
-        "(from /proc; the coordinator's output phase is not included). Merge time is the exact integer",
-        "merge of one batch into the sum, measured in the coordinator. Bytes per batch are the encoded",
-        "`ResultChunk` messages of one result. The batch size is the default plan's "
-        f"({base['plan']['batches']} batches in-process; with workers {rows[0][8]['batches']} batches of "
-        f"{rows[0][8]['batch_size']:,} path ids, bound: {rows[0][8]['bound']}; the coordinator's measured cost "
-        f"{rows[0][8]['value_seconds'] * 1e9:.1f} ns per value). The coordinator's CPU includes its start: reading the scene,",
-        "the BVH, the pilot (at most 0.25 s) and the cost probe; the Goals section below splits it.",
-        "",
+def capacity_section(args, loads):
+    """The load generator's section: how it was run, and its table."""
+    return [
         "## Coordinator capacity (load generator)",
         "",
         f"`loadgen` (tests/loadgen.rs): `relight serve` on the paper room (N = 20,000,000, so the job outlasts the run),",
@@ -422,7 +359,73 @@ def main():
         "The coordinator's share of all CPU at that batch is 1 / (1 + worker threads per coordinator core): what the",
         "local-worker table's share would read with batches that size.",
         "",
-    ] + capacity_lines(loads) + [
+    ] + capacity_lines(loads)
+
+
+def capacity_loads(args):
+    """The load generator at the old default batch, the default plan now, and a large batch."""
+    return [("the default before #24 part 2", run_loadgen(DEFAULT_BATCH, args.seconds)),
+            ("**the default plan now**", run_loadgen(None, args.seconds, record=2)),
+            ("40x the old default", run_loadgen(args.large_batch, args.seconds, record=2))]
+
+
+def threads_goal_row(loads):
+    """The goal's row of worker threads one coordinator core keeps busy at the default plan."""
+    mark = lambda ok: "met" if ok else "**missed**"
+    threads = loads[1][1]["worker_threads_per_coordinator_core"]
+    return (f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
+            f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
+
+
+def only_capacity(args):
+    """Re-measures the load generator's section and the goal's worker-threads row in place."""
+    load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
+    loads = capacity_loads(args)
+    section = capacity_section(args, loads) + ["", f"(Re-measured alone by `python3 docs/bench/cluster.py --only capacity --seconds "
+                                                    f"{args.seconds:g}` on {time.strftime('%Y-%m-%d')}; load average at its start: {load_at_start}.)", ""]
+    path = root / "docs" / "cluster-benchmark.md"
+    doc = splice(path.read_text(), "Coordinator capacity", section).split("\n")
+    at = next(i for i, line in enumerate(doc) if line.startswith("| worker threads one coordinator core"))
+    doc[at] = threads_goal_row(loads)
+    path.write_text("\n".join(doc))
+    print("\n".join(section + [doc[at]]))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--paths", default="20000")
+    ap.add_argument("--seconds", type=float, default=15)
+    ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 40)
+    ap.add_argument("--bin-dir", default=str(root / "target" / "release"), help="where relight, relight-worker and loadgen are")
+    ap.add_argument("--only", choices=["local", "capacity"], help="re-measure only this section (and its goal rows), keeping the rest")
+    args = ap.parse_args()
+    use_binaries(pathlib.Path(args.bin_dir))
+    long.use_binaries(pathlib.Path(args.bin_dir))
+    if args.only == "local":
+        return only_local(args)
+    if args.only == "capacity":
+        return only_capacity(args)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
+    load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
+    base, reference = run(tmp / "inproc", ["--paths", args.paths])
+    single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
+    rows = local_worker_rows(args, tmp, reference)
+    loads = capacity_loads(args)
+    after = breakdown(args.seconds, tmp)
+    net = netns_run()
+    one = rows[0][1]
+    lines = [
+        "# Cluster benchmark",
+        "",
+        f"Generated by `python3 docs/bench/cluster.py --paths {args.paths} --seconds {args.seconds:g}` on {os.cpu_count()} cores ({platform.machine()}).",
+        f"Scene: `scenes/paper` ({base['patches']} patches, {base['frames']} frames, reuse, N = {args.paths}, "
+        f"{base['total_paths']} path ids, default batch size). One run per row, all in one session: compare ratios, not seconds.",
+        f"Load average when it started: {load_at_start}.",
+        f"In-process render: {base['total_paths'] / base['wall_seconds']['trace']:.0f} paths/s on all cores, "
+        f"{single['total_paths'] / single['wall_seconds']['trace']:.0f} paths/s on one thread.",
+        "",
+    ] + local_section(args, base, single, rows) + [
+    ] + capacity_section(args, loads) + [
         "",
         "## Where a result's coordinator time goes",
         "",
