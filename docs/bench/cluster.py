@@ -207,7 +207,8 @@ def local_section(args, base, single, rows):
         "BVH, the pilot and the cost probe, the outputs' headers); *results*, the receiving threads' CPU on the",
         "results' path (decode, digest, checks, merge); *verification traces*, the batches the coordinator traced",
         "itself to verify results (the local workers share one key, so no other identity audits them:",
-        "docs/reliability.md, \"Verified results\"; their cost is bounded by `--audit-budget`, 5 % of the batches);",
+        "docs/reliability.md, \"Verified results\"; their cost is bounded by `--audit-budget`, 5 % of the batches, but",
+        "one audit at least: a plan of B batches re-traces at least a B-th of the job);",
         "*rest*, everything else (serving loop, leases and heartbeats, the RPC framing and the kernel's network,",
         "the frames' outputs).",
         "",
@@ -246,7 +247,8 @@ def share_paragraph(rows, partial=True):
     return (f"Why the misses, as this run shows them{' (the coordinator-share rows; the other rows are an earlier run' + chr(39) + 's)' if partial else ''}. "
             f"First, verification: the local workers share one key, so no other identity can audit them and the "
             f"coordinator traces each audit itself (the first result's probation and the sampled ones, at most "
-            f"`--audit-budget` 5 % of the batches): {pct(one, 'audits'):.2f} % of all CPU with one worker, "
+            f"`--audit-budget` 5 % of the batches but at least one, here 1 of {plan['batches']}: "
+            f"{100 / plan['batches']:.1f} % of the trace): {pct(one, 'audits'):.2f} % of all CPU with one worker, "
             f"{min(pct(r, 'audits') for r in rows):.2f}-{max(pct(r, 'audits') for r in rows):.2f} % over the runs. "
             f"Without it the coordinator took {min(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f}-"
             f"{max(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f} % of a "
@@ -354,7 +356,7 @@ def capacity_section(args, loads):
         "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
         "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
         f"{DEFAULT_BATCH:,} was the default batch on the paper room as shipped before #24 part 2 (N = 50,000: one path per",
-        "16 values); the default plan now is the pilot's (about 20 s of one worker thread, README's Plans); "
+        "16 values); the default plan now is the pilot's (about 20 s of one worker thread: docs/reference.md, Default batch size); "
         f"{args.large_batch:,} is 40 times the old default.",
         "The coordinator's share of all CPU at that batch is 1 / (1 + worker threads per coordinator core): what the",
         "local-worker table's share would read with batches that size.",
