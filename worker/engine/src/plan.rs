@@ -120,15 +120,18 @@ const PROBE_SECONDS: f64 = 0.25;
 /// Values a measurement of the cost per value works on at most (the sample's first patches).
 const PROBE_VALUES: usize = 1 << 22;
 
-/// The least seconds `measure` takes over [`PROBE_REPEATS`] runs: the cost of the work itself,
-/// without the pauses another process imposes on some runs.
+/// The least seconds `measure` takes over [`PROBE_REPEATS`] runs on this thread: the cost of the
+/// work itself, its CPU time where the system keeps it (the wall clock elsewhere). The wall clock
+/// counts the time other processes held the core: under load average 10-15 on 2 cores the least
+/// of five wall times read 22.8 ns per value where the coordinator's results then cost 7.0.
 pub fn least_seconds(mut measure: impl FnMut()) -> f64 {
     let began = Instant::now();
     let mut least = f64::INFINITY;
     for _ in 0..PROBE_REPEATS {
         let start = Instant::now();
-        measure();
-        least = least.min(start.elapsed().as_secs_f64());
+        let (cpu, ()) = crate::cpu::thread_seconds_of(&mut measure);
+        let seconds = if cpu > 0.0 { cpu } else { start.elapsed().as_secs_f64() };
+        least = least.min(seconds);
         if began.elapsed().as_secs_f64() > PROBE_SECONDS {
             break;
         }
