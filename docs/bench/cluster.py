@@ -17,7 +17,11 @@
    2,000-frame job.
 
     cargo build --release -p relight -p relight-worker -p relight-tests --bins
-    python3 docs/bench/cluster.py [--paths 80000] [--seconds 15]
+    python3 docs/bench/cluster.py [--paths 80000] [--seconds 15] [--bin-dir target/release]
+    python3 docs/bench/cluster.py --only local --paths 500000   # re-measure section 1 (and its goal rows) in place
+
+Section 1's runs report the coordinator's CPU split (run.json `cluster`): its start, its results'
+receive path, the batches it traced itself to verify results, and the rest.
 """
 import argparse, json, pathlib, re, shutil, subprocess, sys, tempfile, time, platform, os
 
@@ -27,6 +31,12 @@ import long  # noqa: E402
 root = pathlib.Path(__file__).resolve().parents[2]
 relight = root / "target" / "release" / "relight"
 loadgen = root / "target" / "release" / "loadgen"
+
+
+def use_binaries(folder):
+    """Run the binaries of `folder` (e.g. target/debug: the dev profile is optimised as release is, README.md)."""
+    global relight, loadgen
+    relight, loadgen = folder / "relight", folder / "loadgen"
 paper = root / "scenes/paper/job.toml"
 # The default batch on the paper room as shipped (N = 50,000) before plans followed the work
 # (#24 part 2): max(total / 64, values / 16).
@@ -136,13 +146,141 @@ def local_worker_rows(args, tmp, reference):
     rows = []
     for k in (1, 2, 4, 8):
         # One tracing thread per worker, so 1 -> 2 workers shows scaling on a 2-core machine.
+        load = pathlib.Path("/proc/loadavg").read_text().split()[0]
         s, npy = run(tmp / f"w{k}", ["--paths", args.paths, "--local-workers", str(k), "--threads", "1"])
         c = s["cluster"]
         coord, workers = c["coordinator_cpu_seconds"], c["local_workers_cpu_seconds"]
         rows.append((k, s["total_paths"] / c["trace_seconds"], coord / (coord + workers), c["merge_seconds_per_batch"] * 1e3,
                      c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference, s["plan"],
-                     coord, workers, s["total_paths"]))
+                     coord, workers, s["total_paths"], split_of(c), load))
     return rows
+
+
+def split_of(c):
+    """The coordinator's CPU seconds by part (run.json `cluster`): its start, its results' receive
+    path, the batches it traced to verify results, and the rest (the serving loop, leases and
+    heartbeats, the RPC framing and the kernel's network, the frames' outputs)."""
+    start, results, audits = c.get("startup_cpu_seconds") or 0.0, c.get("results_cpu_seconds", 0.0), c.get("audit_cpu_seconds", 0.0)
+    return {"start": start, "results": results, "audits": audits,
+            "rest": max(c["coordinator_cpu_seconds"] - start - results - audits, 0.0)}
+
+
+def split_lines(rows):
+    """The local-worker runs' coordinator CPU, split, as shares of all CPU (coordinator + workers)."""
+    lines = ["| local workers | all CPU-s | coordinator CPU-s | share | start | results (ms each) | verification traces (audits) | rest | share without the verification traces | plan | load average at its start |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, load in rows:
+        total = coord + workers
+        pct = lambda x: f"{100 * x / total:.2f} %"
+        lines.append(f"| {k} | {total:.1f} | {coord:.2f} | **{share * 100:.2f} %** | {pct(split['start'])} | {pct(split['results'])} "
+                     f"({1e3 * split['results'] / max(merged, 1):.1f}) | {pct(split['audits'])} | {pct(split['rest'])} | "
+                     f"**{100 * (coord - split['audits']) / (total - split['audits']):.2f} %** | {plan['batches']} x {plan['batch_size']:,} ({plan['bound']}) | {load} |")
+    return lines
+
+
+def local_section(args, base, single, rows):
+    """The local-worker section: the runs' table, the coordinator's CPU split, how it was measured."""
+    one = rows[0][1]
+    lines = [
+        "## Local workers",
+        "",
+        f"Measured by `python3 docs/bench/cluster.py{' --only local' if args.only else ''} --paths {args.paths}` on {time.strftime('%Y-%m-%d')}: "
+        f"`relight render scenes/paper/job.toml --paths {args.paths} --local-workers K --threads 1` ({base['patches']} patches, "
+        f"{base['frames']} frames, full reuse, {base['total_paths']:,} path ids, the default plan and verification), "
+        f"{rows[0][10]:.0f} CPU-s of the workers' trace with one worker. In-process: "
+        f"{base['total_paths'] / base['wall_seconds']['trace']:.0f} paths/s on all cores, "
+        f"{single['total_paths'] / single['wall_seconds']['trace']:.0f} paths/s on one thread (wall, on a shared machine).",
+        "",
+        "| local workers (1 thread each) | paths/s | vs 1 worker | coordinator CPU share | merge ms / batch | bytes / batch result | results merged | duplicates dropped | radiosity.npy == in-process |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k, rate, share, merge, size, merged, dups, same, *_ in rows:
+        lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.2f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
+    lines += [
+        "",
+        "Coordinator CPU share = coordinator process CPU / (coordinator + local workers' CPU), from /proc, the whole",
+        "run (its start and its outputs included). Merge time is the wall time of the exact integer merge of one batch",
+        "into the sum. Bytes per batch are the encoded `ResultChunk` messages of one result.",
+        "",
+        "The coordinator's CPU, split (run.json `cluster`: `startup_cpu_seconds`, `results_cpu_seconds`,",
+        "`audit_cpu_seconds`), each as a share of all CPU: *start*, the process's CPU before it serves (job, scene,",
+        "BVH, the pilot and the cost probe, the outputs' headers); *results*, the receiving threads' CPU on the",
+        "results' path (decode, digest, checks, merge); *verification traces*, the batches the coordinator traced",
+        "itself to verify results (the local workers share one key, so no other identity audits them:",
+        "docs/reliability.md, \"Verified results\"; their cost is bounded by `--audit-budget`, 5 % of the batches, but",
+        "one audit at least: a plan of B batches re-traces at least a B-th of the job);",
+        "*rest*, everything else (serving loop, leases and heartbeats, the RPC framing and the kernel's network,",
+        "the frames' outputs).",
+        "",
+    ] + split_lines(rows) + [""]
+    return lines
+
+
+def splice(doc, title, section):
+    """`doc` with its section `## title` (up to the next `## `) replaced by `section`."""
+    lines = doc.split("\n")
+    begin = next(i for i, line in enumerate(lines) if line.startswith(f"## {title}"))
+    end = next((i for i in range(begin + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(lines[:begin] + section + lines[end:])
+
+
+def share_goal_rows(rows):
+    """The goal's rows of the local-worker runs, and what they show."""
+    mark = lambda ok: "met" if ok else "**missed**"
+    lines = []
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, _ in rows:
+        without = (coord - split["audits"]) / (coord + workers - split["audits"])
+        lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.2f} % with its verification traces "
+                     f"({100 * split['audits'] / (coord + workers):.2f} %); {without * 100:.2f} % without them (start "
+                     f"{100 * split['start'] / (coord + workers):.2f} %, results {100 * split['results'] / (coord + workers):.2f} %) "
+                     f"| {mark(share <= 0.01)} with, {mark(without <= 0.01)} without |")
+    return lines
+
+
+def share_paragraph(rows, partial=True):
+    """What the local-worker runs show of the coordinator's share, from their own numbers (`partial`:
+    the rest of the document is an earlier run's)."""
+    one, last = rows[0], rows[-1]
+    plan = one[8]
+    total = lambda row: row[9] + row[10]
+    pct = lambda row, part: 100 * row[12][part] / total(row)
+    return (f"Why the misses, as this run shows them{' (the coordinator-share rows; the other rows are an earlier run' + chr(39) + 's)' if partial else ''}. "
+            f"First, verification: the local workers share one key, so no other identity can audit them and the "
+            f"coordinator traces each audit itself (the first result's probation and the sampled ones, at most "
+            f"`--audit-budget` 5 % of the batches but at least one, here 1 of {plan['batches']}: "
+            f"{100 / plan['batches']:.1f} % of the trace): {pct(one, 'audits'):.2f} % of all CPU with one worker, "
+            f"{min(pct(r, 'audits') for r in rows):.2f}-{max(pct(r, 'audits') for r in rows):.2f} % over the runs. "
+            f"Without it the coordinator took {min(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f}-"
+            f"{max(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f} % of a "
+            f"{one[10]:.0f} CPU-s job: its start, {one[12]['start']:.2f} s (the pilot {plan['pilot_cpu_seconds']:.2f} s and the "
+            f"cost probe {plan['probe_cpu_seconds']:.2f} s of it, the scene and the BVH), is fixed; its results' receive path "
+            f"({1e3 * one[12]['results'] / max(one[5], 1):.1f} ms each with one worker, {plan['batches']} results, bound: "
+            f"{plan['bound']}; the plan's least batch for 0.5 % comes from the pilot's {plan['pilot_path_seconds'] * 1e6:.2f} us per path against the worker's "
+            f"{one[10] / one[11] * 1e6:.2f} us of CPU, and the probe's {plan['value_seconds'] * 1e9:.1f} ns per value) is "
+            f"{pct(one, 'results'):.2f} %; the rest, {one[12]['rest']:.2f} s ({pct(one, 'rest'):.2f} %), is the RPC framing "
+            f"and the kernel's network for each result, the frames' EXR and PNG pictures and radiosity.npy (fixed per frame), "
+            f"the checkpoints (every 30 s, each the whole held sum hashed and written) and the serving loop, leases and "
+            f"heartbeats (per second of the run). The fixed parts are a smaller share of a longer job, the per-result "
+            f"part a smaller share of larger batches"
+            + ("; at this length they do not fit in 1 %." if any(r[9] - r[12]['audits'] > 0.01 * (total(r) - r[12]['audits']) for r in rows) else "."))
+
+
+def only_local(args):
+    """Re-measures the local-worker section and the goal's share rows of docs/cluster-benchmark.md, keeping the rest."""
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
+    base, reference = run(tmp / "inproc", ["--paths", args.paths])
+    single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
+    rows = local_worker_rows(args, tmp, reference)
+    shutil.rmtree(tmp, ignore_errors=True)
+    path = root / "docs" / "cluster-benchmark.md"
+    doc = splice(path.read_text(), "Local workers", local_section(args, base, single, rows))
+    kept = [line for line in doc.split("\n") if not line.startswith("| coordinator CPU share with ")]
+    at = next(i for i, line in enumerate(kept) if line.startswith("| worker threads one coordinator core")) + 1
+    kept[at:at] = share_goal_rows(rows)
+    why = next(i for i, line in enumerate(kept) if line.startswith("Why the misses"))
+    kept[why] = share_paragraph(rows)
+    path.write_text("\n".join(kept))
+    print("\n".join(local_section(args, base, single, rows) + share_goal_rows(rows)))
 
 def capacity_lines(loads):
     lines = [
@@ -200,43 +338,81 @@ def goal_lines(rows, loads, measured):
         lines.append(f"| {what} | {measured[key]:.0f} MiB | {mark(measured[key] <= 256)} |")
     big = measured["big_coordinator"]
     lines.append(f"| 1,000 frames x 1.07M patches: coordinator peak <= 2 GiB | {big:.0f} MiB ({measured['big_wall']:.0f} s) | {mark(big <= 2048)} |")
-    lines.append(f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
-                 f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
-    for k, _, share, _, _, merged, _, _, plan, coord, workers, _ in rows:
-        # The results' part of the coordinator's CPU, at the loadgen's ms per result of the nearest batch.
-        per_result = old_ms / 1000 * merged
-        lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.1f} % (its results' part, at "
-                     f"{old_ms:.1f} ms each: {100 * per_result / (coord + workers):.1f} %) | {mark(share <= 0.01)} |")
-    lines += ["",
-              f"Why the misses, as this run shows them. Coordinator share: the local-worker job is short ({rows[0][10]:.1f} s "
-              f"of worker CPU with one worker); of the coordinator's {rows[0][9]:.2f} CPU-s there, its {rows[0][5]} results at "
-              f"{old_ms:.1f} ms each are {old_ms / 1000 * rows[0][5]:.2f} s (the part in brackets), the other "
-              f"{rows[0][9] - old_ms / 1000 * rows[0][5]:.2f} s its start (the scene, the BVH, the pilot, the cost probe) "
-              "and its serving loop, which a longer job spreads over more work. Its results' part is over 1 % because "
-              "the plan's overhead bound sizes the batch from the pilot's seconds per path and the probe's seconds per "
-              f"value: {rows[0][8]['pilot_path_seconds'] * 1e6:.1f} µs and {rows[0][8]['value_seconds'] * 1e9:.1f} ns "
-              f"here, while the worker spent {rows[0][10] / rows[0][11] * 1e6:.1f} µs of CPU per path and the load "
-              f"generator measures {old_ms / 1.00035:.1f} ns per value (the kernel's network and scheduling included). "
-              "Worker threads per core: at the default plan's batch a result cost the coordinator "
-              f"{new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's "
-              "rate in the same run varied between the load generator's runs (column above); the machine was shared "
-              "(load average above)."]
+    lines.append(threads_goal_row(loads))
+    lines += share_goal_rows(rows)
+    lines += ["", share_paragraph(rows, partial=False) + " Worker threads per core: at the default plan's batch a result "
+              f"cost the coordinator {new_ms:.1f} ms ({old_ms:.1f} ms at the old default batch), and one worker thread's rate "
+              "in the same run varied between the load generator's runs (column above); the machine was shared (load average above)."]
     return lines
+
+def capacity_section(args, loads):
+    """The load generator's section: how it was run, and its table."""
+    return [
+        "## Coordinator capacity (load generator)",
+        "",
+        f"`loadgen` (tests/loadgen.rs): `relight serve` on the paper room (N = 20,000,000, so the job outlasts the run),",
+        f"real results of its first batches traced on one thread, replayed by 64 simulated workers over loopback for",
+        f"{args.seconds:g} s. Worker threads per coordinator core = path ids per coordinator CPU-second / one worker",
+        "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
+        "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
+        f"{DEFAULT_BATCH:,} was the default batch on the paper room as shipped before #24 part 2 (N = 50,000: one path per",
+        "16 values); the default plan now is the pilot's (about 20 s of one worker thread: docs/reference.md, Default batch size); "
+        f"{args.large_batch:,} is 40 times the old default.",
+        "The coordinator's share of all CPU at that batch is 1 / (1 + worker threads per coordinator core): what the",
+        "local-worker table's share would read with batches that size.",
+        "",
+    ] + capacity_lines(loads)
+
+
+def capacity_loads(args):
+    """The load generator at the old default batch, the default plan now, and a large batch."""
+    return [("the default before #24 part 2", run_loadgen(DEFAULT_BATCH, args.seconds)),
+            ("**the default plan now**", run_loadgen(None, args.seconds, record=2)),
+            ("40x the old default", run_loadgen(args.large_batch, args.seconds, record=2))]
+
+
+def threads_goal_row(loads):
+    """The goal's row of worker threads one coordinator core keeps busy at the default plan."""
+    mark = lambda ok: "met" if ok else "**missed**"
+    threads = loads[1][1]["worker_threads_per_coordinator_core"]
+    return (f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
+            f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
+
+
+def only_capacity(args):
+    """Re-measures the load generator's section and the goal's worker-threads row in place."""
+    load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
+    loads = capacity_loads(args)
+    section = capacity_section(args, loads) + ["", f"(Re-measured alone by `python3 docs/bench/cluster.py --only capacity --seconds "
+                                                    f"{args.seconds:g}` on {time.strftime('%Y-%m-%d')}; load average at its start: {load_at_start}.)", ""]
+    path = root / "docs" / "cluster-benchmark.md"
+    doc = splice(path.read_text(), "Coordinator capacity", section).split("\n")
+    at = next(i for i, line in enumerate(doc) if line.startswith("| worker threads one coordinator core"))
+    doc[at] = threads_goal_row(loads)
+    path.write_text("\n".join(doc))
+    print("\n".join(section + [doc[at]]))
+
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--paths", default="20000")
     ap.add_argument("--seconds", type=float, default=15)
     ap.add_argument("--large-batch", type=int, default=DEFAULT_BATCH * 40)
+    ap.add_argument("--bin-dir", default=str(root / "target" / "release"), help="where relight, relight-worker and loadgen are")
+    ap.add_argument("--only", choices=["local", "capacity"], help="re-measure only this section (and its goal rows), keeping the rest")
     args = ap.parse_args()
+    use_binaries(pathlib.Path(args.bin_dir))
+    long.use_binaries(pathlib.Path(args.bin_dir))
+    if args.only == "local":
+        return only_local(args)
+    if args.only == "capacity":
+        return only_capacity(args)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-bench-"))
     load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
     base, reference = run(tmp / "inproc", ["--paths", args.paths])
     single, _ = run(tmp / "inproc1", ["--paths", args.paths, "--threads", "1"])
     rows = local_worker_rows(args, tmp, reference)
-    loads = [("the default before #24 part 2", run_loadgen(DEFAULT_BATCH, args.seconds)),
-             ("**the default plan now**", run_loadgen(None, args.seconds, record=2)),
-             ("40x the old default", run_loadgen(args.large_batch, args.seconds, record=2))]
+    loads = capacity_loads(args)
     after = breakdown(args.seconds, tmp)
     net = netns_run()
     one = rows[0][1]
@@ -250,38 +426,8 @@ def main():
         f"In-process render: {base['total_paths'] / base['wall_seconds']['trace']:.0f} paths/s on all cores, "
         f"{single['total_paths'] / single['wall_seconds']['trace']:.0f} paths/s on one thread.",
         "",
-        "## Local workers",
-        "",
-        "| local workers (1 thread each) | paths/s | vs 1 worker | coordinator CPU share | merge ms / batch | bytes / batch result | results merged | duplicates dropped | radiosity.npy == in-process |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for k, rate, share, merge, size, merged, dups, same, *_ in rows:
-        lines.append(f"| {k} | {rate:.0f} | {rate / one:.2f}x | {share * 100:.1f} % | {merge:.2f} | {size / 1e6:.2f} MB | {merged} | {dups} | {'yes' if same else 'NO'} |")
-    lines += [
-        "",
-        "Coordinator CPU share = coordinator process CPU / (coordinator + local workers' CPU) while serving",
-        "(from /proc; the coordinator's output phase is not included). Merge time is the exact integer",
-        "merge of one batch into the sum, measured in the coordinator. Bytes per batch are the encoded",
-        "`ResultChunk` messages of one result. The batch size is the default plan's "
-        f"({base['plan']['batches']} batches in-process; with workers {rows[0][8]['batches']} batches of "
-        f"{rows[0][8]['batch_size']:,} path ids, bound: {rows[0][8]['bound']}; the coordinator's measured cost "
-        f"{rows[0][8]['value_seconds'] * 1e9:.1f} ns per value). The coordinator's CPU includes its start: reading the scene,",
-        "the BVH, the pilot (at most 0.25 s) and the cost probe; the Goals section below splits it.",
-        "",
-        "## Coordinator capacity (load generator)",
-        "",
-        f"`loadgen` (tests/loadgen.rs): `relight serve` on the paper room (N = 20,000,000, so the job outlasts the run),",
-        f"real results of its first batches traced on one thread, replayed by 64 simulated workers over loopback for",
-        f"{args.seconds:g} s. Worker threads per coordinator core = path ids per coordinator CPU-second / one worker",
-        "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
-        "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
-        f"{DEFAULT_BATCH:,} was the default batch on the paper room as shipped before #24 part 2 (N = 50,000: one path per",
-        "16 values); the default plan now is the pilot's (about 20 s of one worker thread, README's Plans); "
-        f"{args.large_batch:,} is 40 times the old default.",
-        "The coordinator's share of all CPU at that batch is 1 / (1 + worker threads per coordinator core): what the",
-        "local-worker table's share would read with batches that size.",
-        "",
-    ] + capacity_lines(loads) + [
+    ] + local_section(args, base, single, rows) + [
+    ] + capacity_section(args, loads) + [
         "",
         "## Where a result's coordinator time goes",
         "",

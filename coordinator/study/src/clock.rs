@@ -38,21 +38,9 @@ impl Stopwatch {
     }
 }
 
-/// The process's user + system CPU seconds, every thread (`getrusage(RUSAGE_SELF)`, microseconds).
-#[cfg(unix)]
+/// The process's CPU seconds, every thread (the engine's clock, which the plan's pilot reads too).
 fn cpu_seconds() -> Option<f64> {
-    // SAFETY: getrusage writes one `rusage` into the zeroed struct it is given.
-    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
-        return None;
-    }
-    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    Some(seconds(usage.ru_utime) + seconds(usage.ru_stime))
-}
-
-#[cfg(not(unix))]
-fn cpu_seconds() -> Option<f64> {
-    None
+    relight_engine::cpu::process_seconds()
 }
 
 #[cfg(test)]
