@@ -837,22 +837,25 @@ fn resume_with_another_scene_is_refused() {
 /// a batch id listed twice, every batch marked done, a path count other than its batches'.
 #[test]
 fn edited_checkpoints_are_refused() {
-    use relight_cluster::checkpoint::{decode, encode_held_to};
+    use relight_cluster::checkpoint::{decode, encode_checkpoint_to};
+    use relight_cluster::trust::DoneBatch;
     let original = decode(&seed_7_checkpoint()).expect("a valid checkpoint");
     assert!(original.done.len() >= 2, "the checkpoint should hold a few batches");
-    let reencoded = |done: &[(u64, [u8; 32])], paths: u64| {
-        let mut held = original.held.clone();
-        held.stats.paths = paths;
+    let reencoded = |done: &[DoneBatch], paths: u64| {
+        let mut edited = decode(&seed_7_checkpoint()).unwrap();
+        (edited.done, edited.held.stats.paths) = (done.to_vec(), paths);
         let mut bytes = Vec::new();
-        encode_held_to(&mut bytes, &original.key, done, &held).unwrap();
+        encode_checkpoint_to(&mut bytes, &edited).unwrap();
         bytes
     };
     let mut duplicated = original.done.clone();
     duplicated.insert(1, original.done[0]);
-    let all: Vec<_> = (0..original.key.plan.batches).map(|b| (b, [0u8; 32])).collect();
+    let all: Vec<_> = (0..original.key.plan.batches)
+        .map(|b| DoneBatch { id: b, paths: (b * 200, (b + 1) * 200), digest: [0; 32], author: 0 })
+        .collect();
     let paths = original.held.stats.paths;
     let cases = [
-        ("duplicate", reencoded(&duplicated, paths), format!("batch {} is listed as done twice", original.done[0].0)),
+        ("duplicate", reencoded(&duplicated, paths), format!("batch {} is listed as done twice", original.done[0].id)),
         ("all-done", reencoded(&all, paths), format!("the sum counts {paths} paths, its 480 done batches hold 96000")),
         ("paths", reencoded(&original.done, paths + 1), format!("the sum counts {} paths", paths + 1)),
     ];
@@ -1033,7 +1036,16 @@ fn a_public_bind_without_tls_warns_once() {
 fn keyed_worker(coordinator: &Coordinator, key: &str, env: &[(&str, &str)]) -> Child {
     let mut command = Command::new(binary("relight-worker"));
     command
-        .args(["--coordinator", &coordinator.url(), "--threads", "1", "--quiet", "--token-file"])
+        .args([
+            "--coordinator",
+            &coordinator.url(),
+            "--threads",
+            "1",
+            "--quiet",
+            "--connect-timeout",
+            "60",
+            "--token-file",
+        ])
         .arg(coordinator.dir.join("token"))
         .arg("--key-file")
         .arg(coordinator.dir.join(format!("{key}.key")))
@@ -1111,4 +1123,92 @@ fn a_worker_caught_later_has_all_its_merged_results_taken_back_exactly() {
     for child in healthy {
         assert_eq!(stderr_of(child).0, 0);
     }
+}
+
+/// The checkpoint at `path`, if one is there and reads.
+fn read_checkpoint(path: &Path) -> Option<relight_cluster::checkpoint::Checkpoint> {
+    relight_cluster::checkpoint::decode(&std::fs::read(path).ok()?).ok()
+}
+
+/// Waits (60 s at most) for a checkpoint at `path` that `ready` accepts, and returns it.
+fn wait_for_checkpoint(
+    path: &Path,
+    what: &str,
+    ready: impl Fn(&relight_cluster::checkpoint::Checkpoint) -> bool,
+) -> relight_cluster::checkpoint::Checkpoint {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Some(checkpoint) = read_checkpoint(path).filter(|c| ready(c)) {
+            return checkpoint;
+        }
+        assert!(Instant::now() < deadline, "no checkpoint {what} within 60 s");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Issue #25, checkpoint format 06: a coordinator killed while a corrupting worker's results are
+/// merged but not yet audited (a registered identity that never leases makes the coordinator wait
+/// a third of the 30 s lease before tracing the audits itself), then resumed: the checkpoint kept
+/// each batch's author, the open audits and the ledger, so the resumed coordinator traces the
+/// audits, catches the key and takes every one of its results in the held frames back out of the
+/// sum exactly. Killed again once the catch is checkpointed and resumed once more, the key is
+/// still refused (exit 5). Healthy workers then finish with the in-process bits.
+#[test]
+fn a_corrupting_worker_is_caught_after_a_coordinator_kill_and_stays_caught_after_another() {
+    let dir = scratch("corrupt-resume");
+    let checkpoint = dir.join("out/checkpoint.bin");
+    let flags = [
+        "--batch-size",
+        "1000",
+        "--lease-seconds",
+        "30",
+        "--probation",
+        "1000",
+        "--audit-budget",
+        "1",
+        "--checkpoint-seconds",
+        "0.1",
+    ];
+    let first = Coordinator::start(&dir, "127.0.0.1:0", &flags);
+    let address = first.address.clone();
+    runtime().block_on(async {
+        let mut client = client_with_token(first.url()).await;
+        let auditor = RegisterRequest { worker_key: b"an auditor that never leases".to_vec(), ..registration("idle") };
+        client.register(auditor).await.expect("registers");
+    });
+    let bad = keyed_worker(&first, "bad", &[("RELIGHT_FAULT_CORRUPT_EVERY", "1")]);
+    let by_bad = |c: &relight_cluster::checkpoint::Checkpoint| c.done.iter().filter(|b| b.author != 0).count();
+    let before = wait_for_checkpoint(&checkpoint, "with 3 unaudited results", |c| {
+        by_bad(c) >= 3 && c.trust.audits.len() >= 3 && !c.ledger.is_empty()
+    });
+    drop(first); // SIGKILL, with the corrupting worker's results in the sum
+    let mut resuming = flags.to_vec();
+    resuming.push("--resume");
+    let second = Coordinator::start(&dir, &address, &resuming);
+    let (code, text) = stderr_of(bad);
+    assert_eq!(code, 5, "the corrupting worker was not caught after the resume: {text}");
+    let taken = taken_back(&second);
+    assert!(
+        taken.is_some_and(|n| n as usize >= by_bad(&before)),
+        "its {} results in the resumed checkpoint were not all taken back: {taken:?}",
+        by_bad(&before)
+    );
+    wait_for_checkpoint(&checkpoint, "with the caught key", |c| c.trust.identities.iter().any(|i| i.caught.is_some()));
+    drop(second); // SIGKILL again: the blocklist must survive this one
+    let third = Coordinator::start(&dir, &address, &resuming);
+    let (code, text) = stderr_of(keyed_worker(&third, "bad", &[]));
+    assert_eq!(code, 5, "the caught key registered again after a resume: {text}");
+    assert!(text.contains("blocklisted for this run") && text.contains("differs from the coordinator's own trace"));
+    let healthy = [keyed_worker(&third, "a", &[]), keyed_worker(&third, "b", &[])];
+    let run_json = dir.join("out/run.json");
+    let out = third.finish();
+    assert!(out == reference(), "radiosity.npy differs after a corrupting worker and two coordinator kills");
+    for child in healthy {
+        let (code, text) = stderr_of(child);
+        assert_eq!(code, 0, "a healthy worker failed: {text}");
+    }
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
+    let verification = &run["cluster"]["verification"];
+    assert_eq!(verification["caught_identities"], 1, "{verification}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -348,7 +348,7 @@ class Suite:
         try:
             c = parse_checkpoint(original)
         except (struct.error, IndexError):
-            failed = Case("checkpoint", "making a checkpoint of format 05 to edit", "accept", None)
+            failed = Case("checkpoint", "making a checkpoint of format 06 to edit", "accept", None)
             failed.outcome = f"the coordinator wrote {len(original)} bytes of another format"
             self.failed_early = [failed]
             return
@@ -375,11 +375,15 @@ class Suite:
         first = c["done"][0]
         forged = [
             ("a batch id twice (re-checksummed)", dict(done=[first] + c["done"])),
-            ("every batch marked done (re-checksummed)", dict(done=[(b, b"\0" * 32) for b in range(c["batches"])])),
+            ("every batch marked done (re-checksummed)", dict(done=[done_batch(c, b) for b in range(c["batches"])])),
             ("one path more in the sum (re-checksummed)", dict(paths=c["paths"] + 1)),
-            ("a done id out of range (re-checksummed)", dict(done=c["done"][:-1] + [(c["batches"], b"\0" * 32)])),
+            ("a done id out of range (re-checksummed)", dict(done=c["done"][:-1] + [done_batch(c, c["batches"])])),
             ("ids out of order (re-checksummed)", dict(done=list(reversed(c["done"])) if len(c["done"]) > 1
-                                                       else [first, (0, b"\0" * 32)])),
+                                                       else [first, done_batch(c, 0)])),
+            ("a batch's author that is no identity (re-checksummed)",
+             dict(done=[first[:4] + (c["identities"],)] + c["done"][1:])),
+            ("a path range other than the plan's (re-checksummed)",
+             dict(done=[(first[0], first[1], first[2] - 1) + first[3:]] + c["done"][1:])),
             ("a value no batch can deposit (re-checksummed)", dict(value=1 << 62)),
             ("another seed in the identity (re-checksummed)", dict(identity=c["identity"].replace(b"seed = 7",
                                                                                                  b"seed = 8"))),
@@ -394,6 +398,7 @@ class Suite:
                     long_identity + hashlib.sha256(long_identity).digest())
         resume_case("format 02's magic", "refuse", b"RLCKPT02" + original[8:])
         resume_case("format 04's magic (the whole sum, before frames streamed)", "refuse", b"RLCKPT04" + original[8:])
+        resume_case("format 05's magic (no caught keys, authors or open audits)", "refuse", b"RLCKPT05" + original[8:])
         resume_case("a checkpoint that is /dev/zero", "refuse", "/dev/zero")
         resume_case("not a checkpoint at all", "refuse", b"hello")
 
@@ -566,24 +571,51 @@ def rss_mib(pid):
 
 
 def parse_checkpoint(data):
-    """Format RLCKPT05 (coordinator/cluster/src/checkpoint.rs)."""
+    """Format RLCKPT06 (coordinator/cluster/src/checkpoint.rs): the identities, open audits and
+    ledger are kept as their bytes (`trust`, `audits`, `ledger`), the done batches parsed."""
     at = 8
     (length,) = struct.unpack_from("<Q", data, at)
     at += 8
     identity = data[at:at + length]
     at += length
-    total, size, batches, patches, frames, count, first_held, held, whole = struct.unpack_from("<9Q", data, at)
-    at += 72
+    header = struct.unpack_from("<18Q", data, at)
+    at += 18 * 8
+    total, size, batches, patches, frames, count, first_held, held, whole, identities, audits, ledger = header[:12]
+    start = at
+    for _ in range(identities):
+        (caught,) = struct.unpack_from("<Q", data, at + 32)
+        at += 40
+        if caught:
+            (reason,) = struct.unpack_from("<Q", data, at)
+            at += 8 + reason
+    trust = data[start:at]
     done = []
     for _ in range(count):
-        (b,) = struct.unpack_from("<Q", data, at)
-        done.append((b, data[at + 8:at + 40]))
-        at += 40
+        b, first, end = struct.unpack_from("<3Q", data, at)
+        (author,) = struct.unpack_from("<Q", data, at + 56)
+        done.append((b, first, end, data[at + 24:at + 56], author))
+        at += 64
+    start = at
+    for _ in range(audits):
+        (claims,) = struct.unpack_from("<Q", data, at + 16)
+        at += 24 + 40 * claims
+    audit_bytes = data[start:at]
+    start = at
+    for _ in range(ledger):
+        (span,) = struct.unpack_from("<Q", data, at + 16)
+        at += 9 * 8 + patches * span * 3 * 8
+    ledger_bytes = data[start:at]
     stats = list(struct.unpack_from("<6Q", data, at))
     at += 48
     return dict(identity=identity, total=total, size=size, batches=batches, patches=patches, frames=frames,
                 done=done, first_held=first_held, held=held, whole=whole, stats=stats, paths=stats[0],
-                values=data[at:len(data) - 32], value=None)
+                identities=identities, audits=audits, ledger=ledger, counters=header[12:], trust=trust,
+                audit_bytes=audit_bytes, ledger_bytes=ledger_bytes, values=data[at:len(data) - 32], value=None)
+
+
+def done_batch(c, b, author=0):
+    """Batch `b` of the plan as a checkpoint lists it, by `author`, with a zero digest."""
+    return (b, b * c["size"], min((b + 1) * c["size"], c["total"]), b"\0" * 32, author)
 
 
 def write_checkpoint(c):
@@ -591,10 +623,13 @@ def write_checkpoint(c):
     if c.get("value") is not None:
         values[:8] = struct.pack("<Q", c["value"])
     stats = [c["paths"]] + c["stats"][1:]
-    body = b"RLCKPT05" + struct.pack("<Q", len(c["identity"])) + c["identity"]
-    body += struct.pack("<9Q", c["total"], c["size"], c["batches"], c["patches"], c["frames"], len(c["done"]),
-                        c["first_held"], c["held"], c["whole"])
-    body += b"".join(struct.pack("<Q", b) + digest for b, digest in c["done"])
+    body = b"RLCKPT06" + struct.pack("<Q", len(c["identity"])) + c["identity"]
+    body += struct.pack("<12Q", c["total"], c["size"], c["batches"], c["patches"], c["frames"], len(c["done"]),
+                        c["first_held"], c["held"], c["whole"], c["identities"], c["audits"], c["ledger"])
+    body += struct.pack("<6Q", *c["counters"]) + c["trust"]
+    body += b"".join(struct.pack("<3Q", b, first, end) + digest + struct.pack("<Q", author)
+                     for b, first, end, digest, author in c["done"])
+    body += c["audit_bytes"] + c["ledger_bytes"]
     body += struct.pack("<6Q", *stats) + bytes(values)
     return body + hashlib.sha256(body).digest()
 

@@ -12,6 +12,7 @@
 //! unconfirmed result never reaches a final frame unchecked.
 
 use super::scheduler::{BatchId, Digest, WorkerId};
+use super::trust::{Counters, SavedAudit, MAX_CLAIMS};
 use std::collections::BTreeMap;
 
 /// An identity (a worker key), as an index into the scheduler's table of them.
@@ -94,7 +95,12 @@ impl Audits {
         }
         let audit = self.open.get_mut(&batch).expect("opened above");
         audit.holders.remove(&claim.0);
-        audit.claims.push(claim);
+        // One claim per identity and digest is all `settle` needs; at most `MAX_CLAIMS` kept (a
+        // checkpoint's bound), the audit is disputed either way.
+        let known = audit.claims.iter().any(|c| (c.1, c.2) == (claim.1, claim.2));
+        if !known && audit.claims.len() < MAX_CLAIMS {
+            audit.claims.push(claim);
+        }
         if !audit.disputed {
             audit.disputed = true;
             self.disputes += 1;
@@ -158,6 +164,57 @@ impl Audits {
         audit.by_coordinator = true;
         audit.holders.clear();
         Some(batch)
+    }
+
+    /// The open audits and the counters, as a checkpoint keeps them (leases and who took them are
+    /// not kept: workers register again after a restart).
+    pub fn saved(&self, revoked: u64) -> (Vec<SavedAudit>, Counters) {
+        let audits = self
+            .open
+            .iter()
+            .map(|(&batch, a)| SavedAudit {
+                batch,
+                disputed: a.disputed,
+                claims: a.claims.iter().map(|&(_, identity, digest)| (identity, digest)).collect(),
+            })
+            .collect();
+        let counters = Counters {
+            chosen: self.chosen,
+            opened_total: self.opened_total,
+            confirmed_by_workers: self.confirmed_by_workers,
+            traced_by_coordinator: self.traced_by_coordinator,
+            disputes: self.disputes,
+            revoked,
+        };
+        (audits, counters)
+    }
+
+    /// The audits a checkpoint kept, opened again at `now` (`author_of` each batch's author): a
+    /// disputed one for the coordinator to trace, the others to lease to another identity.
+    pub fn restored(
+        saved: &[SavedAudit],
+        counters: &Counters,
+        now: u64,
+        author_of: impl Fn(BatchId) -> IdentityIndex,
+    ) -> Audits {
+        let open = saved
+            .iter()
+            .map(|s| {
+                // The claimants' workers are gone (worker 0 is never a registered id); their identities decide.
+                let claims = s.claims.iter().map(|&(identity, digest)| (0, identity, digest)).collect();
+                let audit =
+                    Audit { author: author_of(s.batch), claims, disputed: s.disputed, opened: now, ..Audit::default() };
+                (s.batch, audit)
+            })
+            .collect();
+        Audits {
+            open,
+            confirmed_by_workers: counters.confirmed_by_workers,
+            traced_by_coordinator: counters.traced_by_coordinator,
+            disputes: counters.disputes,
+            opened_total: counters.opened_total,
+            chosen: counters.chosen,
+        }
     }
 
     /// Forgets what the workers of a caught identity hold or claimed, and the audits of its own

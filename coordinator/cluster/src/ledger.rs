@@ -70,6 +70,31 @@ impl Ledger {
         spans.into_iter().filter_map(|key| self.subtotals.remove(&key)).collect()
     }
 
+    /// Every subtotal, in (identity, span) order: what a checkpoint keeps.
+    pub fn entries(&self) -> Vec<(IdentityIndex, &Partial)> {
+        self.subtotals.iter().map(|((identity, _), s)| (*identity, &s.partial)).collect()
+    }
+
+    /// The ledger a checkpoint kept: `subtotals` (identity, their sum, their batches; checked by
+    /// `resume.rs`) and the identities caught.
+    pub fn restore(
+        subtotals: Vec<(IdentityIndex, Subtotal)>,
+        caught: impl IntoIterator<Item = IdentityIndex>,
+    ) -> Ledger {
+        let subtotals = subtotals
+            .into_iter()
+            .map(|(identity, s)| ((identity, (s.partial.frame_offset, s.partial.frames)), s))
+            .collect();
+        Ledger { subtotals, caught: caught.into_iter().collect() }
+    }
+
+    /// Identities with a revocable result.
+    pub fn identities(&self) -> usize {
+        let mut identities: Vec<IdentityIndex> = self.subtotals.keys().map(|(i, _)| *i).collect();
+        identities.dedup();
+        identities.len()
+    }
+
     /// Bytes held by the subtotals.
     pub fn bytes(&self) -> usize {
         self.subtotals.values().map(|s| s.partial.values.len() * 8).sum()

@@ -6,8 +6,9 @@
 //! - [`sum`]: the running sum and the batches in it, under one lock.
 //! - [`auth`]: the bearer-token interceptor (constant-time compare); [`connections`]: at most
 //!   so many at once, each closed when idle (no request for `--idle-seconds`).
-//! - [`checkpoint`]: atomic checkpoints of the sum and the done batches; [`resume`]: whether one
-//!   may be resumed (the same run's identity and plan, a possible state).
+//! - [`checkpoint`]: atomic checkpoints of the sum, the done batches and the verification's state
+//!   ([`trust`]); [`resume`]: whether one may be resumed (the same run's identity and plan, a
+//!   possible state).
 //! - [`metrics`]: Prometheus text metrics on an opt-in address.
 //! - [`live`]: the live page (and the viewer of OUT) on that address; [`progress`] and
 //!   [`roster`]: what it shows.
@@ -23,10 +24,12 @@ pub mod live;
 pub mod local;
 pub mod metrics;
 pub mod progress;
+pub mod rebuild;
 pub mod resume;
 pub mod roster;
 pub mod scheduler;
 pub mod serve;
 pub mod service;
 pub mod sum;
+pub mod trust;
 pub mod verify;

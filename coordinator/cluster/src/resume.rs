@@ -7,6 +7,7 @@
 
 use super::checkpoint::{Checkpoint, Key, Plan};
 use super::service::{channel_totals, check_plausible_totals};
+use super::sum::Sum;
 use relight_engine::identity::Difference;
 use relight_engine::render;
 use relight_engine::rolling::RollingSum;
@@ -65,16 +66,17 @@ fn toml_value(value: &str) -> String {
 }
 
 /// Refuses a checkpoint whose contents are impossible for its plan: batch ids out of range,
-/// listed twice or out of order, a path count other than the done batches', counters or held
-/// values no honest sum of them can have (a hit deposits at most `weight_per_hit` units over the
-/// frames: `Renderer::most_weight_per_hit`; the held frames are part of the sum).
+/// listed twice or out of order, path ranges other than the plan's, a path count other than the
+/// done batches', counters or held values no honest sum of them can have (a hit deposits at most
+/// `weight_per_hit` units over the frames: `Renderer::most_weight_per_hit`; the held frames are
+/// part of the sum), and verification state that does not fit them (`rebuild.rs`).
 pub fn check_consistent(checkpoint: &Checkpoint, weight_per_hit: u64) -> Result<(), String> {
-    let Checkpoint { key, done, held } = checkpoint;
+    let Checkpoint { key, done, held, .. } = checkpoint;
     let plan = &key.plan;
     check_plan(plan)?;
     let sizes = render::plan(plan.total_paths, plan.batch_size);
     for pair in done.windows(2) {
-        let (a, b) = (pair[0].0, pair[1].0);
+        let (a, b) = (pair[0].id, pair[1].id);
         if b == a {
             return Err(format!("batch {a} is listed as done twice"));
         }
@@ -82,29 +84,41 @@ pub fn check_consistent(checkpoint: &Checkpoint, weight_per_hit: u64) -> Result<
             return Err(format!("done batches out of order (batch {b} after {a})"));
         }
     }
-    if let Some((id, _)) = done.iter().find(|(id, _)| *id >= plan.batches) {
-        return Err(format!("done batch {id} is out of range (the plan has {} batches)", plan.batches));
+    if let Some(batch) = done.iter().find(|b| b.id >= plan.batches) {
+        return Err(format!("done batch {} is out of range (the plan has {} batches)", batch.id, plan.batches));
+    }
+    if let Some(batch) = done.iter().find(|b| b.range() != sizes[b.id as usize]) {
+        let planned = &sizes[batch.id as usize];
+        return Err(format!(
+            "done batch {} covers paths {}..{}, the plan's batch {} paths {}..{}",
+            batch.id, batch.paths.0, batch.paths.1, batch.id, planned.start, planned.end
+        ));
     }
     if held.values.len() as u128 != held.frames as u128 * plan.patches as u128 * 3 {
         return Err(format!("{} held values for {} frames x {} patches", held.values.len(), held.frames, plan.patches));
     }
-    let paths: u64 = done.iter().map(|(id, _)| sizes[*id as usize].end - sizes[*id as usize].start).sum();
+    let paths: u64 = done.iter().map(|b| b.paths.1 - b.paths.0).sum();
     if held.stats.paths != paths {
         return Err(format!("the sum counts {} paths, its {} done batches hold {paths}", held.stats.paths, done.len()));
     }
     let totals = channel_totals(&held.values);
-    check_plausible_totals(&held.stats, plan.frames as usize, &totals, paths, done.len() as u64, weight_per_hit)
+    check_plausible_totals(&held.stats, plan.frames as usize, &totals, paths, done.len() as u64, weight_per_hit)?;
+    super::rebuild::check_identities(&checkpoint.trust, done)
 }
 
 /// The rolling sum a checkpoint of this run resumes (`spans`: each batch's frames), once
 /// [`check_consistent`]: refused unless its held frames are exactly those its done batches leave
 /// unwritten (frames before the first held are final, every one after it up to the farthest
-/// frame a done batch reaches is held) in the layout this plan sums in.
-pub fn restore(checkpoint: Checkpoint, spans: Vec<(usize, usize)>, weight_per_hit: u64) -> Result<RollingSum, String> {
+/// frame a done batch reaches is held) in the layout this plan sums in, and its open audits and
+/// ledger are those its done batches make (`rebuild.rs`).
+pub fn restore(checkpoint: Checkpoint, spans: Vec<(usize, usize)>, weight_per_hit: u64) -> Result<Sum, String> {
     check_consistent(&checkpoint, weight_per_hit)?;
-    let Checkpoint { key, done, held } = checkpoint;
-    let done: Vec<usize> = done.iter().map(|&(b, _)| b as usize).collect();
-    RollingSum::restore(key.plan.patches as usize, key.plan.frames as usize, spans, &done, held)
+    let Checkpoint { key, done, held, trust, ledger } = checkpoint;
+    let ids: Vec<usize> = done.iter().map(|b| b.id as usize).collect();
+    let rolling = RollingSum::restore(key.plan.patches as usize, key.plan.frames as usize, spans.clone(), &ids, held)?;
+    let ledger = super::rebuild::ledger(&done, &trust, ledger, &rolling, &spans)?;
+    let merged = done.iter().map(|b| (b.id, b.digest, b.author)).collect();
+    Ok(Sum::resumed(rolling, merged, ledger))
 }
 
 /// A plan's batches are the batch size's cut of its paths.
@@ -121,7 +135,8 @@ fn check_plan(plan: &Plan) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::super::checkpoint::tests::{encoded, sample};
-    use super::super::checkpoint::{decode, Checkpoint};
+    use super::super::checkpoint::{decode, encode_checkpoint_to, Checkpoint};
+    use super::super::trust::DoneBatch;
     use super::*;
     use relight_engine::identity::Identity;
 
@@ -129,52 +144,109 @@ mod tests {
         Path::new("out/checkpoint.bin")
     }
 
-    /// A checkpoint edited by a tool and re-checksummed (`encode_to` recomputes the checksum)
-    /// is refused when what it holds is impossible, each with its own message.
+    fn spans() -> Vec<(usize, usize)> {
+        (0..10).map(|f| (f, 1)).collect()
+    }
+
+    fn checkpoint() -> Checkpoint {
+        let (key, sum, trust) = sample();
+        decode(&encoded(&key, &sum, &trust)).unwrap()
+    }
+
+    /// `edited` refused through its bytes (the checksum recomputed, so only the checks of
+    /// `decode` and `restore` can refuse it), and by `restore` with `message`.
+    fn assert_refused(edited: Checkpoint, message: &str) {
+        let mut bytes = Vec::new();
+        encode_checkpoint_to(&mut bytes, &edited).expect("writing to memory");
+        assert!(decode(&bytes).map_or(true, |back| restore(back, spans(), 1).is_err()), "{message}: resumed");
+        let refused = restore(edited, spans(), 1).err().unwrap_or_else(|| panic!("{message}: resumed"));
+        assert!(refused.contains(message), "{message}: {refused}");
+    }
+
+    /// A checkpoint edited by a tool and re-checksummed (`encode_checkpoint_to` recomputes the
+    /// checksum) is refused when what it holds is impossible, each with its own message.
     #[test]
     fn edited_checkpoints_with_a_recomputed_checksum_are_refused() {
-        let (key, done, sum) = sample();
-        let valid = decode(&encoded(&key, &done, &sum)).unwrap();
-        assert_eq!(check_consistent(&valid, 1), Ok(()));
-        let held = valid.held.clone();
-        let all_done: Vec<_> = (0..10).map(|b| (b, [b as u8; 32])).collect();
-        let mut other_plan = key.clone();
-        other_plan.plan.batches = 11;
+        assert_eq!(check_consistent(&checkpoint(), 1), Ok(()));
         let edit = |change: &dyn Fn(&mut Checkpoint)| {
-            let mut edited = Checkpoint { key: key.clone(), done: done.clone(), held: held.clone() };
+            let mut edited = checkpoint();
             change(&mut edited);
             edited
         };
         let cases: Vec<(&str, Checkpoint)> = vec![
-            ("batch 4 is listed as done twice", edit(&|c| c.done.push((4, [4; 32])))),
-            ("done batches out of order (batch 0 after 4)", edit(&|c| c.done = vec![(4, [2; 32]), (0, [1; 32])])),
-            ("done batch 10 is out of range", edit(&|c| c.done.push((10, [3; 32])))),
-            ("the sum counts 400 paths, its 10 done batches hold 1000", edit(&|c| c.done = all_done.clone())),
-            ("the sum counts 500 paths, its 4 done batches hold 400", edit(&|c| c.held.stats.paths = 500)),
-            ("values of channel 0 exceed what 400 hits can deposit", edit(&|c| c.held.values[0] = u64::MAX / 2)),
-            ("a plan of 11 batches of 100 for 1000 paths", edit(&|c| c.key = other_plan.clone())),
+            ("batch 5 is listed as done twice", edit(&|c| c.done.push(c.done[4]))),
+            ("done batches out of order (batch 0 after 1)", edit(&|c| c.done.swap(0, 1))),
+            ("done batch 10 is out of range", edit(&|c| c.done[4].id = 10)),
             (
-                "11 held values for 2 frames x 2 patches",
+                "done batch 4 covers paths 400..450, the plan's batch 4 paths 400..500",
+                edit(&|c| c.done[3].paths.1 = 450),
+            ),
+            (
+                "the sum counts 500 paths, its 6 done batches hold 600",
+                edit(&|c| c.done.push(DoneBatch { id: 6, paths: (600, 700), ..c.done[4] })),
+            ),
+            ("the sum counts 600 paths, its 5 done batches hold 500", edit(&|c| c.held.stats.paths = 600)),
+            ("values of channel 0 exceed what 500 hits can deposit", edit(&|c| c.held.values[0] = u64::MAX / 2)),
+            ("a plan of 11 batches of 100 for 1000 paths", edit(&|c| c.key.plan.batches = 11)),
+            ("identities 1 and 2 have the same key", edit(&|c| c.trust.identities[2].key = c.trust.identities[1].key)),
+            ("an open audit of batch 3, which is not done", edit(&|c| c.trust.audits[0].batch = 3)),
+            ("an open audit of batch 1, whose frames were written", edit(&|c| c.trust.audits[0].batch = 1)),
+            ("an open audit of batch 5, whose author was caught", edit(&|c| c.done[4].author = 3)),
+            (
+                "batch 4 of caught identity 2 is in frames still held",
+                edit(&|c| c.trust.identities[2].caught = Some("x".into())),
+            ),
+            (
+                "its ledger has 1 subtotals, its done batches make 2",
+                edit(&|c| {
+                    c.ledger.pop();
+                }),
+            ),
+            (
+                "the first that differs: identity 1 frames 4+1 where they make identity 2 frames 4+1",
+                edit(&|c| c.ledger[1].identity = 1),
+            ),
+            (
+                "the ledger's subtotal of identity 2 frames 4+1 counts 99 paths, its batches 100",
+                edit(&|c| c.ledger[1].partial.stats.paths = 99),
+            ),
+            (
+                "the ledger's subtotals exceed the sum at frame 4, row 1, channel 2",
+                edit(&|c| c.ledger[1].partial.values[5] += 1),
+            ),
+            ("the ledger's subtotals count more than the sum", edit(&|c| c.ledger[1].partial.stats.hits = 1000)),
+            (
+                "17 held values for 3 frames x 2 patches",
                 edit(&|c| {
                     c.held.values.pop();
                 }),
             ),
         ];
         for (message, edited) in cases {
-            let (key, done, held) = (edited.key.clone(), edited.done.clone(), edited.held.clone());
-            // Through the bytes: the checksum is recomputed, so only these checks can refuse it.
-            let bytes = encoded_held(&key, &done, &held);
-            assert!(decode(&bytes).map_or(true, |back| check_consistent(&back, 1).is_err()), "{message}: resumed");
-            let refused = check_consistent(&edited, 1).expect_err(message);
-            assert!(refused.contains(message), "{message}: {refused}");
+            assert_refused(edited, message);
         }
     }
 
-    /// A checkpoint's bytes with `held` as its sum, as a tool that rewrote one writes them.
-    fn encoded_held(key: &Key, done: &[(u64, [u8; 32])], held: &relight_engine::rolling::Held) -> Vec<u8> {
-        let mut bytes = Vec::new();
-        super::super::checkpoint::encode_held_to(&mut bytes, key, done, held).expect("writing to memory");
-        bytes
+    /// A checkpoint resumes to the sum, ledger and verification it was written from: a caught
+    /// identity taken out after the resume leaves the held frames exactly as if it had never
+    /// merged, and the scheduler refuses its key and keeps the disputed audit open.
+    #[test]
+    fn a_resumed_checkpoint_takes_back_exactly_what_the_uninterrupted_run_would() {
+        let (_, mut uninterrupted, trust) = sample();
+        let mut resumed = restore(checkpoint(), spans(), 1).expect("resumes");
+        assert_eq!(resumed.rolling.held(), uninterrupted.rolling.held());
+        assert_eq!(resumed.ledger.entries(), uninterrupted.ledger.entries());
+        assert_eq!(resumed.take_out(1), uninterrupted.take_out(1));
+        assert_eq!(resumed.take_out(1), Vec::<u64>::new());
+        assert_eq!(resumed.rolling.held(), uninterrupted.rolling.held());
+        assert_eq!(resumed.ledger.is_caught(3), true, "a caught identity stays caught in the ledger");
+        let mut scheduler = super::super::scheduler::Scheduler::new(10, Default::default());
+        scheduler.restore_trusted(&checkpoint().done, &trust, 0);
+        assert_eq!(scheduler.trust(), trust, "the scheduler keeps what it resumed");
+        let refused = scheduler.register_keyed(0, trust.identities[3].key).expect_err("a caught key is refused");
+        assert!(refused.to_string().contains("its result for batch 8 differs"), "{refused}");
+        assert_eq!(scheduler.take_audit(0), Some(5), "the disputed audit is the coordinator's to trace");
+        assert!(!scheduler.is_done());
     }
 
     /// Frames held must be exactly those the done batches leave unwritten: a checkpoint that
@@ -182,24 +254,23 @@ mod tests {
     /// refused; the checkpoint as written restores.
     #[test]
     fn held_frames_other_than_the_done_batches_leave_are_refused() {
-        let (key, done, sum) = sample();
-        let spans: Vec<(usize, usize)> = (0..10).map(|f| (f, 1)).collect();
-        let restored = restore(decode(&encoded(&key, &done, &sum)).unwrap(), spans.clone(), 1).unwrap();
-        assert_eq!((restored.first_held(), restored.held_frames()), (3, 2));
-        let held = sum.held();
-        let written_too_far = relight_engine::rolling::Held {
-            first_held: 4,
-            frames: 1,
-            values: held.values[6..].to_vec(),
-            ..held.clone()
-        };
-        let too_few = relight_engine::rolling::Held { frames: 1, values: held.values[..6].to_vec(), ..held };
-        for (held, message) in [
-            (written_too_far, "it holds frames 4..5, but its done batches make frames before 3 final"),
-            (too_few, "it holds frames 3..4"),
+        let restored = restore(checkpoint(), spans(), 1).unwrap();
+        assert_eq!((restored.rolling.first_held(), restored.rolling.held_frames()), (3, 3));
+        let mut written_too_far = checkpoint();
+        written_too_far.trust.audits.clear();
+        written_too_far.ledger.clear();
+        written_too_far.done.retain(|b| b.id != 4 && b.id != 5);
+        let held = written_too_far.held.clone();
+        written_too_far.held =
+            relight_engine::rolling::Held { first_held: 4, frames: 0, values: vec![], ..held.clone() };
+        written_too_far.held.stats.paths = 300;
+        let mut too_few = checkpoint();
+        too_few.held = relight_engine::rolling::Held { frames: 2, values: held.values[..12].to_vec(), ..held };
+        for (checkpoint, message) in [
+            (written_too_far, "it holds frames 4..4, but its done batches make frames before 3 final"),
+            (too_few, "it holds frames 3..5"),
         ] {
-            let checkpoint = Checkpoint { key: key.clone(), done: done.clone(), held };
-            let refused = restore(checkpoint, spans.clone(), 1).err().expect(message);
+            let refused = restore(checkpoint, spans(), 1).err().expect(message);
             assert!(refused.contains(message), "{refused}");
         }
     }

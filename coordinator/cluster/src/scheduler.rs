@@ -32,6 +32,7 @@
 //!   and no audit is open.
 
 use super::audit::{Audits, IdentityIndex};
+use super::trust::{DoneBatch, SavedIdentity, Trust, MAX_IDENTITIES};
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 
@@ -171,6 +172,8 @@ pub enum Refusal {
     KeyCaught { key: String, reason: String },
     /// `Config::max_workers` are registered already.
     TooManyWorkers(usize),
+    /// As many keys registered in this run as it keeps (`trust::MAX_IDENTITIES`).
+    TooManyKeys(usize),
     /// No such batch in the plan.
     UnknownBatch(BatchId),
     /// A result for a batch that was never leased to the sender in this run.
@@ -186,6 +189,9 @@ impl fmt::Display for Refusal {
                 write!(f, "key {key} is blocklisted for this run: {reason}")
             }
             Refusal::TooManyWorkers(most) => write!(f, "the coordinator takes at most {most} workers"),
+            Refusal::TooManyKeys(most) => {
+                write!(f, "the coordinator takes workers of at most {most} keys in a run: reuse a worker's --key-file")
+            }
             Refusal::UnknownBatch(batch) => write!(f, "unknown batch {batch}"),
             Refusal::NotLeased { worker, batch } => write!(f, "batch {batch} was never leased to worker {worker}"),
         }
@@ -320,7 +326,7 @@ impl Scheduler {
         Scheduler { look_ahead: Some(look_ahead), ..Scheduler::new(batches, config) }
     }
 
-    /// Marks batches as already summed (a resumed checkpoint), with their digests.
+    /// Marks batches as already summed (a resumed checkpoint), with their digests, as trusted.
     pub fn restore(&mut self, done: &[(BatchId, Digest)]) {
         for &(batch, digest) in done {
             if !matches!(self.states[batch as usize], State::Done(..)) {
@@ -328,6 +334,36 @@ impl Scheduler {
                 self.done += 1;
             }
         }
+        self.advance();
+    }
+
+    /// What a checkpoint keeps of the verification: every identity, the open audits, the counters.
+    pub fn trust(&self) -> Trust {
+        let identities =
+            self.identities.iter().map(|s| SavedIdentity { key: s.key, caught: s.caught.clone() }).collect();
+        let (audits, counters) = self.audits.saved(self.revoked);
+        Trust { identities, audits, counters }
+    }
+
+    /// Resumes a checkpoint's state (checked by `resume.rs`): the done batches under their authors,
+    /// the identities (a caught key stays refused), each one's results merged so far (its probation
+    /// goes on where the checkpoint's results leave it), the open audits, opened again at `now`.
+    pub fn restore_trusted(&mut self, done: &[DoneBatch], trust: &Trust, now: u64) {
+        assert!(self.done == 0 && self.identities.len() == 1, "restored into a fresh scheduler");
+        self.identities =
+            trust.identities.iter().map(|s| Standing { key: s.key, merged: 0, caught: s.caught.clone() }).collect();
+        self.by_key = self.identities.iter().enumerate().skip(1).map(|(i, s)| (s.key, i as IdentityIndex)).collect();
+        for batch in done {
+            self.states[batch.id as usize] = State::Done(batch.digest, batch.author);
+            self.identities[batch.author as usize].merged += 1;
+            self.done += 1;
+        }
+        let author_of = |batch: BatchId| match self.states[batch as usize] {
+            State::Done(_, author) => author,
+            _ => unreachable!("an open audit of a batch not done (resume.rs refuses it)"),
+        };
+        self.audits = Audits::restored(&trust.audits, &trust.counters, now, author_of);
+        self.revoked = trust.counters.revoked;
         self.advance();
     }
 
@@ -436,6 +472,9 @@ impl Scheduler {
                 }
                 None => return Err(Refusal::TooManyWorkers(self.config.max_workers)),
             }
+        }
+        if !self.by_key.contains_key(&key) && self.identities.len() >= MAX_IDENTITIES {
+            return Err(Refusal::TooManyKeys(MAX_IDENTITIES - 1));
         }
         let id = self.next_worker;
         self.next_worker += 1;

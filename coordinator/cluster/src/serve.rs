@@ -191,11 +191,12 @@ impl<'a> Start<'a> {
         };
         let path = &options.checkpoint;
         super::resume::check_same_run(path, &saved.key, &key).map_err(ServeError::BadInput)?;
-        let done = saved.done.clone();
+        let (done, trust) = (saved.done.clone(), saved.trust.clone());
         let written = saved.held.first_held;
-        let rolling = super::resume::restore(saved, spans, renderer.most_weight_per_hit())
+        let sum = super::resume::restore(saved, spans, renderer.most_weight_per_hit())
             .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
-        scheduler.restore(&done);
+        // Audits reopen at the serve's start (its clock starts at 0).
+        scheduler.restore_trusted(&done, &trust, 0);
         scheduler.set_frames_written(written);
         let writer = FrameWriter::resume(&options.out, renderer, camera, written).map_err(|e| {
             let path = path.display();
@@ -204,12 +205,15 @@ impl<'a> Start<'a> {
             ))
         })?;
         (report.resumed_batches, report.resumed_frames) = (done.len(), written);
+        let caught = trust.identities.iter().filter(|i| i.caught.is_some()).count();
         eprintln!(
-            "relight: resuming: {} of {} batches already summed, {written} of {frames} frames written",
+            "relight: resuming: {} of {} batches already summed, {written} of {frames} frames written; \
+             {} open audits, {caught} caught keys still refused",
             done.len(),
-            plan.len()
+            plan.len(),
+            trust.audits.len()
         );
-        Ok(Start { plan, key, scheduler, sum: Sum::new(rolling, done), writer, report })
+        Ok(Start { plan, key, scheduler, sum, writer, report })
     }
 }
 
@@ -550,10 +554,15 @@ fn write_final_frames(state: &State, writer: &mut FrameWriter) -> Result<(), Str
 fn save_checkpoint(state: &State, key: &Key, path: &Path, writer: &mut FrameWriter) -> Result<(), String> {
     tokio::task::block_in_place(|| {
         writer.sync()?;
+        // Both locks, in order (as `verify::audit_one`), for one moment: the verification's state
+        // and the sum's batches and ledger agree; then the sum's alone while the bytes go out.
+        let scheduler = state.scheduler.lock().expect("lock");
         let sum = state.sum.lock().expect("lock");
+        let trust = scheduler.trust();
+        drop(scheduler);
         assert_eq!(sum.rolling.first_held(), writer.frames_written(), "every frame taken from the sum is written");
-        let mut done = sum.merged.clone();
-        done.sort_unstable(); // in batch order, as the scheduler lists them
-        checkpoint::write(path, key, &done, &sum.rolling)
+        let done = sum.done_batches(&state.plan);
+        let parts = checkpoint::Parts { done: &done, trust: &trust, ledger: sum.ledger.entries() };
+        checkpoint::write(path, key, &parts, &sum.rolling)
     })
 }

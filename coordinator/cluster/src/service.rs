@@ -296,7 +296,7 @@ pub fn status_of(refusal: &Refusal) -> Status {
     match refusal {
         Refusal::UnknownWorker(_) => Status::not_found(message),
         Refusal::Blocklisted { .. } | Refusal::KeyCaught { .. } => Status::permission_denied(message),
-        Refusal::TooManyWorkers(_) => Status::resource_exhausted(message),
+        Refusal::TooManyWorkers(_) | Refusal::TooManyKeys(_) => Status::resource_exhausted(message),
         Refusal::UnknownBatch(_) | Refusal::NotLeased { .. } => Status::invalid_argument(message),
     }
 }

@@ -6,14 +6,15 @@
 use super::audit::IdentityIndex;
 use super::ledger::Ledger;
 use super::scheduler::{BatchId, Digest};
+use super::trust::DoneBatch;
 use relight_engine::rolling::{FinalFrames, RollingSum};
 use relight_engine::Partial;
 
 pub struct Sum {
     pub rolling: RollingSum,
-    /// Batches merged into `rolling`, with their digests, in merge order (those whose frames
-    /// were written included).
-    pub merged: Vec<(BatchId, Digest)>,
+    /// Batches merged into `rolling`, with their digests and authors, in merge order (those whose
+    /// frames were written included).
+    pub merged: Vec<(BatchId, Digest, IdentityIndex)>,
     /// The same results per identity, to take a caught one's back out.
     pub ledger: Ledger,
 }
@@ -28,8 +29,28 @@ pub enum AddError {
 }
 
 impl Sum {
-    pub fn new(rolling: RollingSum, merged: Vec<(BatchId, Digest)>) -> Sum {
+    pub fn new(rolling: RollingSum, merged: Vec<(BatchId, Digest, IdentityIndex)>) -> Sum {
         Sum { rolling, merged, ledger: Ledger::new() }
+    }
+
+    /// A sum resumed from a checkpoint, with the ledger it kept.
+    pub fn resumed(rolling: RollingSum, merged: Vec<(BatchId, Digest, IdentityIndex)>, ledger: Ledger) -> Sum {
+        Sum { rolling, merged, ledger }
+    }
+
+    /// The batches in the sum in id order, with their path ranges (`plan`) and authors: what a
+    /// checkpoint lists.
+    pub fn done_batches(&self, plan: &[std::ops::Range<u64>]) -> Vec<DoneBatch> {
+        let mut done: Vec<DoneBatch> = self
+            .merged
+            .iter()
+            .map(|&(id, digest, author)| {
+                let paths = &plan[id as usize];
+                DoneBatch { id, paths: (paths.start, paths.end), digest, author }
+            })
+            .collect();
+        done.sort_unstable_by_key(|b| b.id);
+        done
     }
 
     /// Adds one batch's result from `identity`, exactly; refused (and the sum left as it was)
@@ -50,7 +71,7 @@ impl Sum {
             return Err(AddError::Overflow(format!("result for batch {batch} overflows the accumulators")));
         }
         self.ledger.record(identity, batch, digest, result);
-        self.merged.push((batch, digest));
+        self.merged.push((batch, digest, identity));
         Ok(self.rolling.final_frames() > self.rolling.first_held())
     }
 
@@ -70,8 +91,9 @@ impl Sum {
         for subtotal in self.ledger.take(identity) {
             let batches: Vec<usize> = subtotal.batches.iter().map(|&(b, _)| b as usize).collect();
             self.rolling.take_back(&batches, &subtotal.partial);
-            for entry in &subtotal.batches {
-                let at = self.merged.iter().position(|m| m == entry).expect("a recorded batch is in the sum");
+            for &(batch, digest) in &subtotal.batches {
+                let at = self.merged.iter().position(|m| *m == (batch, digest, identity));
+                let at = at.expect("a recorded batch is in the sum");
                 self.merged.swap_remove(at);
             }
             taken.extend(subtotal.batches.iter().map(|&(b, _)| b));

@@ -161,6 +161,15 @@ impl RollingSum {
         self.first_held
     }
 
+    /// The held value of `row`, `frame`, `channel`; `None` where that frame is not held.
+    pub fn held_value(&self, row: usize, frame: usize, channel: usize) -> Option<u64> {
+        let offset = frame.checked_sub(self.first_held).filter(|_| row < self.patches && channel < 3)?;
+        match &self.store {
+            Store::Slabs(slabs) => slabs.get(offset)?.get(row * 3 + channel).copied(),
+            Store::Whole(sum) => sum.as_ref()?.values.get((row * self.frames + frame) * 3 + channel).copied(),
+        }
+    }
+
     /// Frames held now, from [`RollingSum::first_held`] on.
     pub fn held_frames(&self) -> usize {
         match &self.store {

@@ -1,14 +1,18 @@
 //! The checkpoint reader as `relight serve --resume` runs it: `checkpoint::decode` (magic,
-//! checksum, lengths), `resume::check_same_run` against this run's key, `resume::check_consistent`.
-//! Seeds are real checkpoints of the small fixture (every subset of its batches done, the sum
-//! and digests as the coordinator makes them). Three mutants in four get their SHA-256
-//! recomputed, as a tool that edits a checkpoint would, so that they reach the checks behind
-//! the checksum. Oracle: a checkpoint accepted re-encodes to exactly its bytes.
+//! checksum, lengths, bounds), `resume::check_same_run` against this run's key, `resume::restore`
+//! (consistency, the ledger rebuilt) and `Scheduler::restore_trusted`. Seeds are real RLCKPT06
+//! checkpoints of the small fixture (every subset of its batches done by two identities, the sum,
+//! digests and ledger as the coordinator makes them, a caught identity, an open audit, disputed
+//! in half of them). Three mutants in four get their SHA-256 recomputed, as a tool that edits a
+//! checkpoint would, so that they reach the checks behind the checksum. Oracles: a checkpoint
+//! accepted re-encodes to exactly its bytes, and the scheduler keeps the verification it resumed.
 
 use crate::driver::{Outcome, Target};
 use crate::fixture::Fixture;
 use crate::mutate::Rng;
-use relight_cluster::checkpoint::{self, Key};
+use relight_cluster::checkpoint::{self, Key, Parts};
+use relight_cluster::scheduler::{Config, Scheduler};
+use relight_cluster::trust::{Counters, SavedAudit, SavedIdentity, Trust};
 use relight_cluster::{resume, sum::Sum};
 use relight_engine::rolling::RollingSum;
 use sha2::{Digest as _, Sha256};
@@ -18,7 +22,8 @@ use std::path::Path;
 /// decoded copy, the plan and messages fit many times over.
 const MEMORY_LIMIT: usize = 16 << 20;
 
-const WORDS: [&[u8]; 7] = [b"RLCKPT05", b"RLCKPT04", b"RLCKPT03", b"RLCKPT02", b"RLCKPT01", b"engine = ", b" = "];
+const WORDS: [&[u8]; 8] =
+    [b"RLCKPT06", b"RLCKPT05", b"RLCKPT04", b"RLCKPT03", b"RLCKPT02", b"RLCKPT01", b"engine = ", b" = "];
 
 pub struct CheckpointTarget {
     fixture: Fixture,
@@ -38,12 +43,33 @@ impl CheckpointTarget {
         let spans = relight_engine::render::spans(&f.renderer, &f.plan);
         let mut sum = Sum::new(RollingSum::new(f.renderer.rows(), f.renderer.frames(), spans), Vec::new());
         for &batch in done {
-            sum.add(batch, f.digest(batch), &f.results[batch as usize], 1).expect("no overflow");
+            sum.add(batch, f.digest(batch), &f.results[batch as usize], 1 + batch as u32 % 2).expect("no overflow");
         }
+        let trust = trust(done);
+        let done = sum.done_batches(&f.plan);
+        let parts = Parts { done: &done, trust: &trust, ledger: sum.ledger.entries() };
         let mut bytes = Vec::new();
-        checkpoint::encode_to(&mut bytes, &self.key, &sum.merged, &sum.rolling).expect("writing to memory");
+        checkpoint::encode_to(&mut bytes, &self.key, &parts, &sum.rolling).expect("writing to memory");
         bytes
     }
+}
+
+/// The verification of a checkpoint with `done` batches (authors 1 and 2 by parity): identity 3
+/// caught, the first done batch under an open audit, disputed by the other identity if even.
+fn trust(done: &[u64]) -> Trust {
+    let reason =
+        |i: u8| (i == 3).then(|| "its result for batch 2 differs from the coordinator's own trace of it".into());
+    let identities = (0..4u8).map(|i| SavedIdentity { key: [i * 41; 32], caught: reason(i) }).collect();
+    let audits = done
+        .first()
+        .map(|&batch| {
+            let disputed = batch % 2 == 0;
+            let claims = if disputed { vec![(2 - batch as u32 % 2, [7; 32])] } else { Vec::new() };
+            SavedAudit { batch, disputed, claims }
+        })
+        .into_iter()
+        .collect();
+    Trust { identities, audits, counters: Counters { chosen: 1, opened_total: 2, disputes: 1, ..Counters::default() } }
 }
 
 impl Default for CheckpointTarget {
@@ -107,16 +133,26 @@ impl Target for CheckpointTarget {
         if let Err(why) = resume::check_same_run(path, &saved.key, &self.key) {
             return refused(why);
         }
-        let (key, done) = (saved.key.clone(), saved.done.clone());
-        let spans = relight_engine::render::spans(&self.fixture.renderer, &self.fixture.plan);
-        let rolling = match resume::restore(saved, spans, self.fixture.renderer.most_weight_per_hit()) {
-            Ok(rolling) => rolling,
+        let (key, done, trust) = (saved.key.clone(), saved.done.clone(), saved.trust.clone());
+        let f = &self.fixture;
+        let spans = relight_engine::render::spans(&f.renderer, &f.plan);
+        let sum = match resume::restore(saved, spans, f.renderer.most_weight_per_hit()) {
+            Ok(sum) => sum,
             Err(why) => return refused(why),
         };
+        if sum.done_batches(&f.plan) != done {
+            return Err("the resumed sum lists other batches than its checkpoint".into());
+        }
         let mut again = Vec::new();
-        checkpoint::encode_to(&mut again, &key, &done, &rolling).expect("writing to memory");
+        let parts = Parts { done: &done, trust: &trust, ledger: sum.ledger.entries() };
+        checkpoint::encode_to(&mut again, &key, &parts, &sum.rolling).expect("writing to memory");
         if again != input {
             return Err("an accepted checkpoint does not re-encode to its own bytes".into());
+        }
+        let mut scheduler = Scheduler::new(f.plan.len(), Config::default());
+        scheduler.restore_trusted(&done, &trust, 0);
+        if scheduler.trust() != trust {
+            return Err("the scheduler does not keep the verification it resumed".into());
         }
         Ok(Outcome::Accepted)
     }

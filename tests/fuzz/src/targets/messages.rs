@@ -157,7 +157,8 @@ async fn play(service: &Service, mut rest: &[u8]) {
 /// The scheduler's done batches and the sum's merged batches are the same (digests included).
 fn agree(state: &State) -> Result<(), String> {
     let mut done = state.scheduler.lock().expect("scheduler lock").done_batches();
-    let mut merged = state.sum.lock().expect("sum lock").merged.clone();
+    let merged = state.sum.lock().expect("sum lock").merged.clone();
+    let mut merged: Vec<_> = merged.into_iter().map(|(batch, digest, _)| (batch, digest)).collect();
     done.sort();
     merged.sort();
     if done != merged {

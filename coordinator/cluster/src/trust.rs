@@ -1,0 +1,119 @@
+//! What a checkpoint keeps of the verification (docs/reliability.md, "Verified results"), so that
+//! a run resumed after a coordinator kill gives the guarantees of one never interrupted: every
+//! identity (its key, and why it was caught), each done batch's author and path range, the open
+//! audits (with a dispute's claims), the audit counters, and the ledger's subtotals (each
+//! identity's results whose frames are all held, by span), from which a caught identity's results
+//! are taken back exactly. Plain data: the scheduler snapshots and restores its part
+//! (`Scheduler::trust`, `Scheduler::restore_trusted`), the sum its ledger; `checkpoint.rs`
+//! encodes it, `resume.rs` checks it is possible.
+
+use super::audit::IdentityIndex;
+use super::scheduler::{BatchId, Digest, WorkerKey};
+use relight_engine::Partial;
+use std::ops::Range;
+
+/// Most identities a run knows (`Scheduler::register_keyed` refuses new keys beyond): a
+/// checkpoint lists them all.
+pub const MAX_IDENTITIES: usize = 1 << 16;
+/// Most bytes of the reason an identity was caught (the scheduler's own sentence, ~90 bytes).
+pub const MAX_REASON_BYTES: usize = 1024;
+/// Most differing results an open audit keeps (`Audits::dispute`): one per identity and digest.
+pub const MAX_CLAIMS: usize = 64;
+
+/// A merged batch: which paths, the digest of its result and who returned it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DoneBatch {
+    pub id: BatchId,
+    /// Its path ids (the plan's batch `id`; written so that a checkpoint describes its batches
+    /// whatever the plan's sizes, and checked against the resuming run's plan).
+    pub paths: (u64, u64),
+    pub digest: Digest,
+    pub author: IdentityIndex,
+}
+
+impl DoneBatch {
+    pub fn range(&self) -> Range<u64> {
+        self.paths.0..self.paths.1
+    }
+}
+
+/// One identity of the run: its key, and why it was caught (it stays blocklisted).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SavedIdentity {
+    pub key: WorkerKey,
+    pub caught: Option<String>,
+}
+
+/// An open audit of a done batch: whether different bits came (the coordinator must trace it)
+/// and the identities that sent them, with their digests.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SavedAudit {
+    pub batch: BatchId,
+    pub disputed: bool,
+    pub claims: Vec<(IdentityIndex, Digest)>,
+}
+
+/// The verification's counters (run.json's `cluster.verification`, and the audit budget spent).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Audits opened by probation or sampling: what the budget bounds.
+    pub chosen: u64,
+    pub opened_total: u64,
+    pub confirmed_by_workers: u64,
+    pub traced_by_coordinator: u64,
+    pub disputes: u64,
+    /// Batches taken back out of the sum from caught identities.
+    pub revoked: u64,
+}
+
+impl Counters {
+    pub const WORDS: usize = 6;
+
+    pub fn to_words(self) -> [u64; Self::WORDS] {
+        [
+            self.chosen,
+            self.opened_total,
+            self.confirmed_by_workers,
+            self.traced_by_coordinator,
+            self.disputes,
+            self.revoked,
+        ]
+    }
+
+    pub fn from_words(w: [u64; Self::WORDS]) -> Counters {
+        let [chosen, opened_total, confirmed_by_workers, traced_by_coordinator, disputes, revoked] = w;
+        Counters { chosen, opened_total, confirmed_by_workers, traced_by_coordinator, disputes, revoked }
+    }
+}
+
+/// The scheduler's part: identities (index 0 is the trusted one of batches whose author is not
+/// known), open audits in batch order, counters.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Trust {
+    pub identities: Vec<SavedIdentity>,
+    pub audits: Vec<SavedAudit>,
+    pub counters: Counters,
+}
+
+impl Default for Trust {
+    fn default() -> Self {
+        Trust {
+            identities: vec![SavedIdentity { key: [0; 32], caught: None }],
+            audits: Vec::new(),
+            counters: Counters::default(),
+        }
+    }
+}
+
+/// One subtotal of the ledger: an identity's revocable results over one span, summed.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LedgerEntry {
+    pub identity: IdentityIndex,
+    pub partial: Partial,
+}
+
+impl LedgerEntry {
+    pub fn span(&self) -> (usize, usize) {
+        (self.partial.frame_offset, self.partial.frames)
+    }
+}
