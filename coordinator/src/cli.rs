@@ -250,11 +250,11 @@ fn threads(flag: Option<usize>) -> Result<usize, Failure> {
     budget::check_threads("--threads", flag.unwrap_or_else(budget::cores)).map_err(Failure::Input)
 }
 
-/// What a coordinator holds: the frames not yet final, the results it receives at once, the
-/// pictures.
-fn coordinator_holds(batch_paths: u64) -> budget::Holder {
+/// What a coordinator holds: the frames not yet final, the ledger of `identities` worker keys'
+/// results not yet final, the results it receives at once, the pictures.
+fn coordinator_holds(batch_paths: u64, identities: usize) -> budget::Holder {
     let receiving = cluster::service::MAX_CONCURRENT_SUBMITS;
-    budget::Holder { threads: 0, batch_paths, sum: true, receiving, pictures: true }
+    budget::Holder { threads: 0, batch_paths, sum: true, receiving, pictures: true, ledger_identities: identities }
 }
 
 /// The batch the size check assumes: the one given, else the largest a default plan makes
@@ -283,7 +283,8 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             0 => budget::Run::in_process(threads, batch, job.frames() as u64 * job.paths),
             workers => {
                 let worker = budget::Run::worker(worker_threads, batch).main;
-                budget::Run { main: coordinator_holds(batch), local_workers: workers, worker }
+                // Local workers share this machine's key: one identity in the ledger.
+                budget::Run { main: coordinator_holds(batch, 1), local_workers: workers, worker }
             }
         }
     };
@@ -334,7 +335,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
     let batch_flag = positive("--batch-size", args.batch_size)?;
     let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
-        main: coordinator_holds(budget_batch(batch_flag, job, patches)),
+        main: coordinator_holds(budget_batch(batch_flag, job, patches), budget::LEDGER_IDENTITIES),
         ..budget::Run::default()
     };
     let (bundle, job, renderer, timings) = build(&args.job, &run_of)?;

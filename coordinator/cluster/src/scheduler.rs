@@ -294,6 +294,9 @@ pub struct Scheduler {
     /// Frames before this one have left the sum (written); the look-ahead counts from the lower
     /// of it and the lowest frame not final.
     written: usize,
+    /// Identities with results in the ledger: each may hold a subtotal of every held frame, so
+    /// the look-ahead's cap is shared with them.
+    ledger_identities: usize,
 }
 
 impl Scheduler {
@@ -315,6 +318,7 @@ impl Scheduler {
             revoked: 0,
             look_ahead: None,
             written: 0,
+            ledger_identities: 0,
         }
     }
 
@@ -389,6 +393,13 @@ impl Scheduler {
         self.written = frame;
     }
 
+    /// Tells the scheduler how many identities hold revocable results (`Ledger::identities`): the
+    /// frames held, and so the sum and the ledger together, stay within `LookAhead::cap_frames`'
+    /// memory (the cap divided by one plus them).
+    pub fn set_ledger_identities(&mut self, identities: usize) {
+        self.ledger_identities = identities;
+    }
+
     /// The lowest frame the sum may still hold: the look-ahead counts from here.
     pub fn frame_floor(&self) -> Option<usize> {
         self.frames_final().map(|f| f.min(self.written))
@@ -401,7 +412,7 @@ impl Scheduler {
         let span = look.max_span();
         let wanted =
             span + (workers as f64 * self.config.max_batches_per_worker as f64 * look.frames_per_batch).ceil() as usize;
-        Some(wanted.min(look.cap_frames).max(span))
+        Some(wanted.min(look.cap_frames / (1 + self.ledger_identities)).max(span))
     }
 
     pub fn config(&self) -> &Config {
@@ -846,5 +857,28 @@ impl Scheduler {
     /// Workers heard from within the last `window` milliseconds.
     pub fn workers_alive(&self, now: u64, window: u64) -> usize {
         self.workers.values().filter(|w| !w.blocklisted && w.last_seen + window >= now).count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The look-ahead's cap is shared with the ledger: with two identities holding revocable
+    /// results a third of the frames, but never less than a batch's span.
+    #[test]
+    fn identities_in_the_ledger_shrink_the_look_ahead() {
+        let look = LookAhead {
+            spans: (0..100).map(|b| (b, 2)).collect(),
+            frames_per_batch: 1.0,
+            batches_per_worker: 3,
+            cap_frames: 30,
+        };
+        let mut scheduler = Scheduler::with_look_ahead(Config::default(), look);
+        assert_eq!(scheduler.look_ahead_frames(100), Some(30));
+        scheduler.set_ledger_identities(2);
+        assert_eq!(scheduler.look_ahead_frames(100), Some(10));
+        scheduler.set_ledger_identities(100);
+        assert_eq!(scheduler.look_ahead_frames(100), Some(2), "one batch's span at least");
     }
 }

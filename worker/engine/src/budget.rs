@@ -42,6 +42,11 @@ pub const MAX_THREADS: usize = 1024;
 pub const THREADS_PER_CORE: usize = 4;
 /// Most local worker processes (`relight render --local-workers`).
 pub const MAX_LOCAL_WORKERS: usize = 64;
+/// Worker identities (keys) whose revocable results `relight serve`'s size check plans the
+/// ledger for (`relight_cluster::ledger`: per identity, up to the held frames' sums). While it
+/// runs, the coordinator's look-ahead shrinks as more identities hold revocable results, so the
+/// sum and the ledger together stay within the share of memory the look-ahead is given.
+pub const LEDGER_IDENTITIES: usize = 2;
 /// Most batches a job is cut into: the plan, the scheduler and the checkpoint hold a few
 /// dozen bytes per batch (`--batch-size 1` on a long job once asked for terabytes of them).
 pub const MAX_BATCHES: u64 = 1 << 24;
@@ -197,6 +202,9 @@ pub struct Holder {
     pub receiving: usize,
     /// Whether it draws the job's pictures.
     pub pictures: bool,
+    /// Worker identities whose revocable results it keeps besides the sum (a coordinator's
+    /// ledger), each up to the frames the sum holds.
+    pub ledger_identities: usize,
 }
 
 /// What a run holds on this machine: its main process and its local workers.
@@ -212,7 +220,7 @@ impl Run {
     /// the first batch's partial sums become the sum, so it holds one more only with more batches.
     pub fn in_process(threads: usize, batch_paths: u64, total_paths: u64) -> Run {
         let sum = batch_paths < total_paths;
-        let main = Holder { threads, batch_paths, sum, receiving: 0, pictures: true };
+        let main = Holder { threads, batch_paths, sum, receiving: 0, pictures: true, ledger_identities: 0 };
         Run { main, ..Run::default() }
     }
 
@@ -365,6 +373,18 @@ fn holder_parts(job: &Job, patches: u128, holder: &Holder, parts: &mut Vec<Part>
             what,
             fix: frames_fix(job).into(),
         });
+        if holder.ledger_identities > 0 {
+            let identities = holder.ledger_identities as u128;
+            parts.push(Part {
+                bytes: identities * rows * held * ACCUMULATOR_BYTES,
+                key: key_or_window("light"),
+                what: format!(
+                    "the ledger of {identities} worker identities' results not yet final ({held} frames x {rows} {rows_are} \
+                     x 3 x 8 bytes each)"
+                ),
+                fix: frames_fix(job).into(),
+            });
+        }
     }
     // One thread's sums no run can do without; then the other threads', and results received.
     let span = batch_span(job, holder.batch_paths) as u128;
@@ -481,6 +501,26 @@ mod tests {
         assert!(threads.unwrap_err().to_string().contains(
             "key `--threads`: the sums of 1 frames x 1000000 patches (x 3 channels x 8 bytes) 63 more threads hold"
         ));
+    }
+
+    /// A coordinator's ledger is counted: per identity up to the held frames' sum, so a run whose
+    /// sum fits alone is refused naming the ledger when the identities' subtotals do not.
+    #[test]
+    fn the_ledger_of_revocable_results_is_counted() {
+        let windowed = job("reuse_window = 4", "path = { from = [0, 0, 0], to = [1, 0, 0], frames = 100000 }");
+        let coordinator = |identities| Run {
+            main: Holder { batch_paths: 1000, sum: true, ledger_identities: identities, ..Holder::default() },
+            ..Run::default()
+        };
+        // 1,000,000 patches: the scene 610 MiB, the sum of 20 held frames 458 MiB.
+        let memory = Memory { bytes: 1200 << 20, source: "test" };
+        assert!(check(&windowed, 1_000_000, &coordinator(0), memory).is_ok());
+        let e = check(&windowed, 1_000_000, &coordinator(2), memory).unwrap_err().to_string();
+        assert!(
+            e.contains("the ledger of 2 worker identities' results not yet final (20 frames x 1000000 patches"),
+            "{e}"
+        );
+        assert!(e.contains("915.5 MiB of the 1.9 GiB this run needs"), "{e}");
     }
 
     #[test]
