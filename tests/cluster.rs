@@ -72,7 +72,11 @@ impl Coordinator {
                 sink.lock().unwrap().push(line);
             }
         });
-        let address = rx.recv_timeout(Duration::from_secs(30)).expect("the coordinator listens");
+        let Ok(address) = rx.recv_timeout(Duration::from_secs(30)) else {
+            let _ = child.wait();
+            std::thread::sleep(Duration::from_millis(100));
+            panic!("the coordinator did not listen: {:?}", lines.lock().unwrap());
+        };
         Coordinator { child, address, lines, dir: dir.to_path_buf() }
     }
 

@@ -315,12 +315,21 @@ impl RollingSum {
             self.merged[batch] = false;
             self.first_unmerged = self.first_unmerged.min(batch);
         }
-        self.drop_unreached_slabs();
+        self.drop_unreached();
     }
 
-    /// Drops the slabs past the last frame a merged batch reaches (zero after a take-back), so
-    /// that the sum holds what its merged batches make it hold (as `restore` checks).
-    fn drop_unreached_slabs(&mut self) {
+    /// Drops the slabs past the last frame a merged batch reaches (zero after a take-back), and
+    /// the whole sum when no batch is merged any more, so that the sum holds what its merged
+    /// batches make it hold (as `restore` checks: a checkpoint of a full-reuse run whose every
+    /// merged batch was taken back once could not be resumed).
+    fn drop_unreached(&mut self) {
+        if let Store::Whole(sum) = &mut self.store {
+            if !self.merged.contains(&true) {
+                assert!(sum.as_ref().is_none_or(|s| s.values.iter().all(|&v| v == 0)), "unmerged values in the sum");
+                *sum = None;
+            }
+            return;
+        }
         let reached = (0..self.spans.len())
             .filter(|&b| self.merged[b])
             .map(|b| self.spans[b].0 + self.spans[b].1)
@@ -631,5 +640,20 @@ mod tests {
         assert!(sum.try_merge(2, &partials[2]) && sum.try_merge(0, &partials[0]));
         assert_eq!(sum.take_final_frames().range(), 0..5);
         assert_eq!(sum.stats().paths, 3);
+    }
+
+    /// A whole sum whose every merged batch is taken back holds nothing, as a fresh one: its
+    /// held part restores with no batch done (a checkpoint of it once could not be resumed).
+    #[test]
+    fn a_whole_sum_with_everything_taken_back_holds_nothing() {
+        let (spans, partials) = plan(6, 2, 6, 3);
+        let mut sum = RollingSum::new(3, 6, spans.clone());
+        sum.merge(0, partials[0].clone());
+        sum.merge(1, partials[1].clone());
+        let mut both = partials[0].clone();
+        both.merge(&partials[1]);
+        sum.take_back(&[0, 1], &both);
+        assert_eq!(sum.held(), RollingSum::new(3, 6, spans.clone()).held());
+        assert!(RollingSum::restore(3, 6, spans, &[], sum.held()).is_ok());
     }
 }
