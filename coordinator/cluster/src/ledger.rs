@@ -9,8 +9,9 @@
 //! open (`Scheduler::frames_final`), so a result found wrong by its audit is always revocable.
 //!
 //! Memory: per identity, one subtotal per span of its revocable results (results of one span
-//! share a subtotal: a full-reuse job keeps one array of the sum's size per identity), so at
-//! most identities x the held frames.
+//! share a subtotal: a full-reuse job keeps one array of the sum's size per identity; with a
+//! reuse window, batches' spans overlap and each distinct span is a subtotal of its own), so at
+//! most `budget::ledger_subtotals` subtotals of each held frame.
 
 use super::audit::IdentityIndex;
 use super::scheduler::{BatchId, Digest, RESUMED};
@@ -86,13 +87,6 @@ impl Ledger {
             .map(|(identity, s)| ((identity, (s.partial.frame_offset, s.partial.frames)), s))
             .collect();
         Ledger { subtotals, caught: caught.into_iter().collect() }
-    }
-
-    /// Identities with a revocable result.
-    pub fn identities(&self) -> usize {
-        let mut identities: Vec<IdentityIndex> = self.subtotals.keys().map(|(i, _)| *i).collect();
-        identities.dedup();
-        identities.len()
     }
 
     /// Bytes held by the subtotals.

@@ -294,9 +294,9 @@ pub struct Scheduler {
     /// Frames before this one have left the sum (written); the look-ahead counts from the lower
     /// of it and the lowest frame not final.
     written: usize,
-    /// Identities with results in the ledger: each may hold a subtotal of every held frame, so
-    /// the look-ahead's cap is shared with them.
-    ledger_identities: usize,
+    /// The ledger's bytes per byte of the held sum (`set_ledger_share`): the look-ahead's cap is
+    /// shared with it.
+    ledger_share: f64,
 }
 
 impl Scheduler {
@@ -318,7 +318,7 @@ impl Scheduler {
             revoked: 0,
             look_ahead: None,
             written: 0,
-            ledger_identities: 0,
+            ledger_share: 0.0,
         }
     }
 
@@ -393,11 +393,12 @@ impl Scheduler {
         self.written = frame;
     }
 
-    /// Tells the scheduler how many identities hold revocable results (`Ledger::identities`): the
-    /// frames held, and so the sum and the ledger together, stay within `LookAhead::cap_frames`'
-    /// memory (the cap divided by one plus them).
-    pub fn set_ledger_identities(&mut self, identities: usize) {
-        self.ledger_identities = identities;
+    /// Tells the scheduler the ledger's bytes and the held sum's (`Ledger::bytes`): the ledger
+    /// grows with the frames held (each identity's revocable results over them, a subtotal per
+    /// span), so the look-ahead's cap is divided by one plus their ratio, and the sum and the
+    /// ledger together stay within `LookAhead::cap_frames`' memory.
+    pub fn set_ledger_share(&mut self, ledger_bytes: usize, sum_bytes: usize) {
+        self.ledger_share = if sum_bytes == 0 { 0.0 } else { ledger_bytes as f64 / sum_bytes as f64 };
     }
 
     /// The lowest frame the sum may still hold: the look-ahead counts from here.
@@ -412,7 +413,8 @@ impl Scheduler {
         let span = look.max_span();
         let wanted =
             span + (workers as f64 * self.config.max_batches_per_worker as f64 * look.frames_per_batch).ceil() as usize;
-        Some(wanted.min(look.cap_frames / (1 + self.ledger_identities)).max(span))
+        let cap = (look.cap_frames as f64 / (1.0 + self.ledger_share)) as usize;
+        Some(wanted.min(cap).max(span))
     }
 
     pub fn config(&self) -> &Config {
@@ -864,10 +866,10 @@ impl Scheduler {
 mod tests {
     use super::*;
 
-    /// The look-ahead's cap is shared with the ledger: with two identities holding revocable
-    /// results a third of the frames, but never less than a batch's span.
+    /// The look-ahead's cap is shared with the ledger: with a ledger twice the held sum's size a
+    /// third of the frames, but never less than a batch's span.
     #[test]
-    fn identities_in_the_ledger_shrink_the_look_ahead() {
+    fn the_ledger_shrinks_the_look_ahead() {
         let look = LookAhead {
             spans: (0..100).map(|b| (b, 2)).collect(),
             frames_per_batch: 1.0,
@@ -876,9 +878,9 @@ mod tests {
         };
         let mut scheduler = Scheduler::with_look_ahead(Config::default(), look);
         assert_eq!(scheduler.look_ahead_frames(100), Some(30));
-        scheduler.set_ledger_identities(2);
+        scheduler.set_ledger_share(2000, 1000);
         assert_eq!(scheduler.look_ahead_frames(100), Some(10));
-        scheduler.set_ledger_identities(100);
+        scheduler.set_ledger_share(100, 1);
         assert_eq!(scheduler.look_ahead_frames(100), Some(2), "one batch's span at least");
     }
 }

@@ -223,7 +223,7 @@ const BATCHES_PER_WORKER: usize = 3;
 
 /// The most frames the sum may hold: a quarter of the memory available, but at least one batch's
 /// span (the scheduler needs no more to go on); shared with the ledger while it runs
-/// (`Scheduler::set_ledger_identities`).
+/// (`Scheduler::set_ledger_share`).
 fn held_frames_cap(renderer: &Renderer) -> usize {
     let frame_bytes = (renderer.rows() as u64 * 24).max(1);
     (Memory::available().bytes / 4 / frame_bytes) as usize
@@ -358,8 +358,11 @@ async fn serve_until_done(
         // Disputes and audits no other identity can take: the coordinator traces them itself.
         tokio::task::block_in_place(|| super::verify::audit_one(state, renderer));
         // The ledger shares the look-ahead's memory (docs/reliability.md, "Cost").
-        let identities = state.sum.lock().expect("lock").ledger.identities();
-        state.scheduler.lock().expect("lock").set_ledger_identities(identities);
+        let (ledger, held) = {
+            let sum = state.sum.lock().expect("lock");
+            (sum.ledger.bytes(), sum.rolling.held_frames() * renderer.rows() * 24)
+        };
+        state.scheduler.lock().expect("lock").set_ledger_share(ledger, held);
         // Done when every batch is in the sum (the scheduler says a batch is done at its
         // verdict, a moment before its merge) and no audit is open.
         let done = state.all_merged();

@@ -43,9 +43,9 @@ pub const THREADS_PER_CORE: usize = 4;
 /// Most local worker processes (`relight render --local-workers`).
 pub const MAX_LOCAL_WORKERS: usize = 64;
 /// Worker identities (keys) whose revocable results `relight serve`'s size check plans the
-/// ledger for (`relight_cluster::ledger`: per identity, up to the held frames' sums). While it
-/// runs, the coordinator's look-ahead shrinks as more identities hold revocable results, so the
-/// sum and the ledger together stay within the share of memory the look-ahead is given.
+/// ledger for (`relight_cluster::ledger`: up to [`ledger_subtotals`] of each held frame). While it runs, the coordinator's look-ahead shrinks as the ledger grows
+/// (its bytes against the held sum's), so the sum and the ledger together stay within the share
+/// of memory the look-ahead is given.
 pub const LEDGER_IDENTITIES: usize = 2;
 /// Most batches a job is cut into: the plan, the scheduler and the checkpoint hold a few
 /// dozen bytes per batch (`--batch-size 1` on a long job once asked for terabytes of them).
@@ -187,6 +187,20 @@ pub fn batch_span(job: &Job, batch_paths: u64) -> usize {
         Method::Reuse => job.reuse_window.map_or(n, |w| (w as usize).min(n)),
     };
     (positions + 2 * reach).min(n)
+}
+
+/// How many subtotals of one held frame a coordinator's ledger may keep for `identities` worker
+/// keys (`relight_cluster::ledger`: a subtotal per identity and distinct batch span): each
+/// identity up to the distinct spans covering a frame (one with full reuse, where every batch
+/// spans every frame), and never more than the batches covering it (each batch is in one).
+pub fn ledger_subtotals(job: &Job, batch_paths: u64, identities: usize) -> u128 {
+    let span = batch_span(job, batch_paths) as u128;
+    let covering = (span * job.paths.max(1) as u128).div_ceil(batch_paths.max(1) as u128).max(1);
+    let distinct = match job_reach(job) {
+        None => 1,
+        Some(_) => span.div_ceil((batch_paths / job.paths.max(1)).max(1) as u128),
+    };
+    (identities as u128 * distinct).min(covering)
 }
 
 /// How one process of a run holds sums and pictures.
@@ -374,13 +388,14 @@ fn holder_parts(job: &Job, patches: u128, holder: &Holder, parts: &mut Vec<Part>
             fix: frames_fix(job).into(),
         });
         if holder.ledger_identities > 0 {
-            let identities = holder.ledger_identities as u128;
+            let identities = holder.ledger_identities;
+            let subtotals = ledger_subtotals(job, holder.batch_paths, identities);
             parts.push(Part {
-                bytes: identities * rows * held * ACCUMULATOR_BYTES,
+                bytes: subtotals * rows * held * ACCUMULATOR_BYTES,
                 key: key_or_window("light"),
                 what: format!(
-                    "the ledger of {identities} worker identities' results not yet final ({held} frames x {rows} {rows_are} \
-                     x 3 x 8 bytes each)"
+                    "the ledger of {identities} worker identities' results not yet final (up to {subtotals} subtotals \
+                     of each of {held} frames x {rows} {rows_are} x 3 x 8 bytes)"
                 ),
                 fix: frames_fix(job).into(),
             });
@@ -516,11 +531,15 @@ mod tests {
         let memory = Memory { bytes: 1200 << 20, source: "test" };
         assert!(check(&windowed, 1_000_000, &coordinator(0), memory).is_ok());
         let e = check(&windowed, 1_000_000, &coordinator(2), memory).unwrap_err().to_string();
-        assert!(
-            e.contains("the ledger of 2 worker identities' results not yet final (20 frames x 1000000 patches"),
-            "{e}"
-        );
-        assert!(e.contains("915.5 MiB of the 1.9 GiB this run needs"), "{e}");
+        // A batch of one position spans 10 frames: 10 batches of distinct spans cover a frame.
+        assert_eq!(ledger_subtotals(&windowed, 1000, 2), 10);
+        let most = "(up to 10 subtotals of each of 20 frames x 1000000 patches x 3 x 8 bytes): 4.5 GiB of the";
+        assert!(e.contains("the ledger of 2 worker identities' results not yet final") && e.contains(most), "{e}");
+        // Full reuse: one span, a subtotal per identity; classical: the batches covering a frame.
+        let full = job("", "positions = [[0, 0, 0], [1, 0, 0]]");
+        assert_eq!((ledger_subtotals(&full, 500, 2), ledger_subtotals(&full, 500, 9)), (2, 4));
+        let classical = job("method = \"classical\"", "positions = [[0, 0, 0], [1, 0, 0]]");
+        assert_eq!(ledger_subtotals(&classical, 1000, 8), 2);
     }
 
     #[test]
