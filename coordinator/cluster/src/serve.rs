@@ -435,7 +435,7 @@ fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + S
 }
 
 /// What was verified and what trusted (`run.json`'s `cluster.verification`).
-fn verification_report(state: &State, options: &Options, resumed: usize) -> relight_output::VerificationReport {
+fn verification_report(state: &State, options: &Options) -> relight_output::VerificationReport {
     let counts = state.scheduler.lock().expect("lock").counts();
     let checked = counts.audits_confirmed + counts.audits_by_coordinator;
     let settings = options.verification;
@@ -449,8 +449,10 @@ fn verification_report(state: &State, options: &Options, resumed: usize) -> reli
         disputes: counts.disputes,
         caught_identities: counts.caught as u64,
         revoked_batches: counts.revoked_batches,
-        unchecked_results: (state.plan.len() - resumed) as u64 - checked.min((state.plan.len() - resumed) as u64),
-        resumed_batches_trusted: resumed,
+        // The counters and every batch's author survive a resume (checkpoint format 06): resumed
+        // batches are checked or unchecked as before the restart, none trusted for being resumed.
+        unchecked_results: state.plan.len() as u64 - checked.min(state.plan.len() as u64),
+        resumed_batches_trusted: 0,
     }
 }
 
@@ -529,7 +531,7 @@ fn fill_report(report: &mut Report, state: &State, options: &Options) {
     report.merge_seconds_per_batch = report.merge_seconds / batches;
     report.local_workers = options.local_workers;
     report.peak_frames_held = state.sum.lock().expect("lock").rolling.peak_held_frames();
-    report.verification = verification_report(state, options, report.resumed_batches);
+    report.verification = verification_report(state, options);
     if let Some((own, children)) = cpu_seconds() {
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);

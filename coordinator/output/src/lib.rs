@@ -128,7 +128,8 @@ pub struct VerificationReport {
     pub revoked_batches: u64,
     /// Results in the sum that no second trace checked: trusted on their identity's audits.
     pub unchecked_results: u64,
-    /// Batches restored from a checkpoint, trusted as they were written.
+    /// Batches trusted only for having been restored from a checkpoint (0 since checkpoint
+    /// format 06, whose batches keep their authors and audits).
     pub resumed_batches_trusted: usize,
 }
 
