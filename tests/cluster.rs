@@ -1072,6 +1072,21 @@ fn taken_back(coordinator: &Coordinator) -> Option<u64> {
         .ok()
 }
 
+/// Two healthy workers of their own keys finish the job of `coordinator`, to the in-process bits
+/// (`what` went before); `run.json`'s `cluster.verification`.
+fn finished_by_healthy_workers(coordinator: Coordinator, what: &str) -> serde_json::Value {
+    let healthy = [keyed_worker(&coordinator, "a", &[]), keyed_worker(&coordinator, "b", &[])];
+    let run_json = coordinator.dir.join("out/run.json");
+    let out = coordinator.finish();
+    assert!(out == reference(), "radiosity.npy differs after {what}");
+    for child in healthy {
+        let (code, text) = stderr_of(child);
+        assert_eq!(code, 0, "a healthy worker failed: {text}");
+    }
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
+    run["cluster"]["verification"].clone()
+}
+
 /// Issue #25 part 1: a worker that alters every result by one unit (no plausibility bound sees
 /// it), alone at first: its first result is in probation, no other identity can audit it, so
 /// the coordinator traces it and catches it; the worker is named, told why, exits 5, and is
@@ -1090,18 +1105,9 @@ fn a_corrupting_worker_is_caught_blocklisted_for_good_and_leaves_no_trace() {
     let (code, text) = stderr_of(again);
     assert_eq!(code, 5, "registering again with the same key was not refused: {text}");
     assert!(text.contains("blocklisted for this run"), "{text}");
-    let healthy = [keyed_worker(&coordinator, "a", &[]), keyed_worker(&coordinator, "b", &[])];
     assert!(coordinator.printed("returned a wrong result"), "the coordinator did not name the worker");
     assert!(taken_back(&coordinator).is_some_and(|n| n >= 1), "nothing was taken back out of the sum");
-    let run_json = dir.join("out/run.json");
-    let out = coordinator.finish();
-    assert!(out == reference(), "radiosity.npy differs after a corrupting worker");
-    for child in healthy {
-        let (code, text) = stderr_of(child);
-        assert_eq!(code, 0, "a healthy worker failed: {text}");
-    }
-    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
-    let verification = &run["cluster"]["verification"];
+    let verification = finished_by_healthy_workers(coordinator, "a corrupting worker");
     assert_eq!(verification["caught_identities"], 1, "{verification}");
     assert!(verification["revoked_batches"].as_u64().unwrap() >= 1, "{verification}");
 }
@@ -1203,16 +1209,7 @@ fn a_corrupting_worker_is_caught_after_a_coordinator_kill_and_stays_caught_after
     let (code, text) = stderr_of(keyed_worker(&third, "bad", &[]));
     assert_eq!(code, 5, "the caught key registered again after a resume: {text}");
     assert!(text.contains("blocklisted for this run") && text.contains("differs from the coordinator's own trace"));
-    let healthy = [keyed_worker(&third, "a", &[]), keyed_worker(&third, "b", &[])];
-    let run_json = dir.join("out/run.json");
-    let out = third.finish();
-    assert!(out == reference(), "radiosity.npy differs after a corrupting worker and two coordinator kills");
-    for child in healthy {
-        let (code, text) = stderr_of(child);
-        assert_eq!(code, 0, "a healthy worker failed: {text}");
-    }
-    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
-    let verification = &run["cluster"]["verification"];
+    let verification = finished_by_healthy_workers(third, "a corrupting worker and two coordinator kills");
     assert_eq!(verification["caught_identities"], 1, "{verification}");
     let _ = std::fs::remove_dir_all(&dir);
 }
