@@ -567,10 +567,12 @@ fn save_checkpoint(state: &State, key: &Key, path: &Path, writer: &mut FrameWrit
         // and the sum's batches and ledger agree; then the sum's alone while the bytes go out.
         let scheduler = state.scheduler.lock().expect("lock");
         let sum = state.sum.lock().expect("lock");
-        let trust = scheduler.trust();
+        let mut trust = scheduler.trust();
         drop(scheduler);
         assert_eq!(sum.rolling.first_held(), writer.frames_written(), "every frame taken from the sum is written");
         let done = sum.done_batches(&state.plan);
+        // A verdict given and its merge not yet made: that batch is not in the checkpoint.
+        trust.keep_audits_of(&done);
         let parts = checkpoint::Parts { done: &done, trust: &trust, ledger: sum.ledger.entries() };
         checkpoint::write(path, key, &parts, &sum.rolling)
     })

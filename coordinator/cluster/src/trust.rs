@@ -95,6 +95,15 @@ pub struct Trust {
     pub counters: Counters,
 }
 
+impl Trust {
+    /// Keeps the audits of batches in `done` alone (in id order): a batch judged a moment before
+    /// the checkpoint and not yet merged into the sum is not in it, and is traced again after a
+    /// resume (its audit with it).
+    pub fn keep_audits_of(&mut self, done: &[DoneBatch]) {
+        self.audits.retain(|a| done.binary_search_by_key(&a.batch, |b| b.id).is_ok());
+    }
+}
+
 impl Default for Trust {
     fn default() -> Self {
         Trust {
@@ -115,5 +124,20 @@ pub struct LedgerEntry {
 impl LedgerEntry {
     pub fn span(&self) -> (usize, usize) {
         (self.partial.frame_offset, self.partial.frames)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn audits_of_batches_not_yet_merged_are_left_out() {
+        let done: Vec<DoneBatch> =
+            [1, 4].iter().map(|&id| DoneBatch { id, paths: (0, 1), digest: [0; 32], author: 1 }).collect();
+        let audit = |batch| SavedAudit { batch, disputed: false, claims: Vec::new() };
+        let mut trust = Trust { audits: vec![audit(1), audit(3), audit(4)], ..Trust::default() };
+        trust.keep_audits_of(&done);
+        assert_eq!(trust.audits, vec![audit(1), audit(4)]);
     }
 }
