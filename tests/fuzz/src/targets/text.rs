@@ -244,14 +244,19 @@ fn read(bundle: &Bundle) -> Result<(), InputError> {
     Ok(())
 }
 
-/// An error is one line naming a file: the job, or one in or under the job's folder (the
-/// files the job names, which may be missing).
+/// An error is one line naming a file: the job, or one in or under the job's folder, or one the
+/// job's texts name by an absolute path (`scene = "/./room.obj"` joins to itself: the first
+/// campaign on checkpoint format 06 found this oracle refusing such a message, which names the
+/// file as the job wrote it).
 fn check_message(bundle: &Bundle, message: &str) -> Result<(), String> {
     if message.contains('\n') {
         return Err(format!("a refusal of several lines: {message:?}"));
     }
     let dir = bundle.job_path.parent().unwrap_or(Path::new(""));
-    if !message.starts_with(&format!("{}/", dir.display())) {
+    let named = message.split_once(": ").map(|(file, _)| file).filter(|file| file.starts_with('/'));
+    let texts = || std::iter::once(&bundle.job_text).chain(bundle.files.values());
+    let absolute_named = named.is_some_and(|file| texts().any(|text| text.contains(file)));
+    if !message.starts_with(&format!("{}/", dir.display())) && !absolute_named {
         return Err(format!("a refusal that names no file of the job: {message:?}"));
     }
     Ok(())
