@@ -9,8 +9,9 @@
 //! open (`Scheduler::frames_final`), so a result found wrong by its audit is always revocable.
 //!
 //! Memory: per identity, one subtotal per span of its revocable results (results of one span
-//! share a subtotal: a full-reuse job keeps one array of the sum's size per identity), so at
-//! most identities x the held frames.
+//! share a subtotal: a full-reuse job keeps one array of the sum's size per identity; with a
+//! reuse window, batches' spans overlap and each distinct span is a subtotal of its own), so at
+//! most `budget::ledger_subtotals` subtotals of each held frame.
 
 use super::audit::IdentityIndex;
 use super::scheduler::{BatchId, Digest, RESUMED};
@@ -68,6 +69,24 @@ impl Ledger {
         self.caught.insert(identity);
         let spans: Vec<_> = self.subtotals.keys().filter(|(i, _)| *i == identity).copied().collect();
         spans.into_iter().filter_map(|key| self.subtotals.remove(&key)).collect()
+    }
+
+    /// Every subtotal, in (identity, span) order: what a checkpoint keeps.
+    pub fn entries(&self) -> Vec<(IdentityIndex, &Partial)> {
+        self.subtotals.iter().map(|((identity, _), s)| (*identity, &s.partial)).collect()
+    }
+
+    /// The ledger a checkpoint kept: `subtotals` (identity, their sum, their batches; checked by
+    /// `resume.rs`) and the identities caught.
+    pub fn restore(
+        subtotals: Vec<(IdentityIndex, Subtotal)>,
+        caught: impl IntoIterator<Item = IdentityIndex>,
+    ) -> Ledger {
+        let subtotals = subtotals
+            .into_iter()
+            .map(|(identity, s)| ((identity, (s.partial.frame_offset, s.partial.frames)), s))
+            .collect();
+        Ledger { subtotals, caught: caught.into_iter().collect() }
     }
 
     /// Bytes held by the subtotals.

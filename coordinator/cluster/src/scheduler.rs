@@ -32,6 +32,7 @@
 //!   and no audit is open.
 
 use super::audit::{Audits, IdentityIndex};
+use super::trust::{DoneBatch, SavedIdentity, Trust, MAX_IDENTITIES};
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 
@@ -171,6 +172,8 @@ pub enum Refusal {
     KeyCaught { key: String, reason: String },
     /// `Config::max_workers` are registered already.
     TooManyWorkers(usize),
+    /// As many keys registered in this run as it keeps (`trust::MAX_IDENTITIES`).
+    TooManyKeys(usize),
     /// No such batch in the plan.
     UnknownBatch(BatchId),
     /// A result for a batch that was never leased to the sender in this run.
@@ -186,6 +189,9 @@ impl fmt::Display for Refusal {
                 write!(f, "key {key} is blocklisted for this run: {reason}")
             }
             Refusal::TooManyWorkers(most) => write!(f, "the coordinator takes at most {most} workers"),
+            Refusal::TooManyKeys(most) => {
+                write!(f, "the coordinator takes workers of at most {most} keys in a run: reuse a worker's --key-file")
+            }
             Refusal::UnknownBatch(batch) => write!(f, "unknown batch {batch}"),
             Refusal::NotLeased { worker, batch } => write!(f, "batch {batch} was never leased to worker {worker}"),
         }
@@ -288,6 +294,9 @@ pub struct Scheduler {
     /// Frames before this one have left the sum (written); the look-ahead counts from the lower
     /// of it and the lowest frame not final.
     written: usize,
+    /// The ledger's bytes per byte of the held sum (`set_ledger_share`): the look-ahead's cap is
+    /// shared with it.
+    ledger_share: f64,
 }
 
 impl Scheduler {
@@ -309,6 +318,7 @@ impl Scheduler {
             revoked: 0,
             look_ahead: None,
             written: 0,
+            ledger_share: 0.0,
         }
     }
 
@@ -320,7 +330,7 @@ impl Scheduler {
         Scheduler { look_ahead: Some(look_ahead), ..Scheduler::new(batches, config) }
     }
 
-    /// Marks batches as already summed (a resumed checkpoint), with their digests.
+    /// Marks batches as already summed (a resumed checkpoint), with their digests, as trusted.
     pub fn restore(&mut self, done: &[(BatchId, Digest)]) {
         for &(batch, digest) in done {
             if !matches!(self.states[batch as usize], State::Done(..)) {
@@ -328,6 +338,36 @@ impl Scheduler {
                 self.done += 1;
             }
         }
+        self.advance();
+    }
+
+    /// What a checkpoint keeps of the verification: every identity, the open audits, the counters.
+    pub fn trust(&self) -> Trust {
+        let identities =
+            self.identities.iter().map(|s| SavedIdentity { key: s.key, caught: s.caught.clone() }).collect();
+        let (audits, counters) = self.audits.saved(self.revoked);
+        Trust { identities, audits, counters }
+    }
+
+    /// Resumes a checkpoint's state (checked by `resume.rs`): the done batches under their authors,
+    /// the identities (a caught key stays refused), each one's results merged so far (its probation
+    /// goes on where the checkpoint's results leave it), the open audits, opened again at `now`.
+    pub fn restore_trusted(&mut self, done: &[DoneBatch], trust: &Trust, now: u64) {
+        assert!(self.done == 0 && self.identities.len() == 1, "restored into a fresh scheduler");
+        self.identities =
+            trust.identities.iter().map(|s| Standing { key: s.key, merged: 0, caught: s.caught.clone() }).collect();
+        self.by_key = self.identities.iter().enumerate().skip(1).map(|(i, s)| (s.key, i as IdentityIndex)).collect();
+        for batch in done {
+            self.states[batch.id as usize] = State::Done(batch.digest, batch.author);
+            self.identities[batch.author as usize].merged += 1;
+            self.done += 1;
+        }
+        let author_of = |batch: BatchId| match self.states[batch as usize] {
+            State::Done(_, author) => author,
+            _ => unreachable!("an open audit of a batch not done (resume.rs refuses it)"),
+        };
+        self.audits = Audits::restored(&trust.audits, &trust.counters, now, author_of);
+        self.revoked = trust.counters.revoked;
         self.advance();
     }
 
@@ -353,6 +393,14 @@ impl Scheduler {
         self.written = frame;
     }
 
+    /// Tells the scheduler the ledger's bytes and the held sum's (`Ledger::bytes`): the ledger
+    /// grows with the frames held (each identity's revocable results over them, a subtotal per
+    /// span), so the look-ahead's cap is divided by one plus their ratio, and the sum and the
+    /// ledger together stay within `LookAhead::cap_frames`' memory.
+    pub fn set_ledger_share(&mut self, ledger_bytes: usize, sum_bytes: usize) {
+        self.ledger_share = if sum_bytes == 0 { 0.0 } else { ledger_bytes as f64 / sum_bytes as f64 };
+    }
+
     /// The lowest frame the sum may still hold: the look-ahead counts from here.
     pub fn frame_floor(&self) -> Option<usize> {
         self.frames_final().map(|f| f.min(self.written))
@@ -365,7 +413,8 @@ impl Scheduler {
         let span = look.max_span();
         let wanted =
             span + (workers as f64 * self.config.max_batches_per_worker as f64 * look.frames_per_batch).ceil() as usize;
-        Some(wanted.min(look.cap_frames).max(span))
+        let cap = (look.cap_frames as f64 / (1.0 + self.ledger_share)) as usize;
+        Some(wanted.min(cap).max(span))
     }
 
     pub fn config(&self) -> &Config {
@@ -436,6 +485,9 @@ impl Scheduler {
                 }
                 None => return Err(Refusal::TooManyWorkers(self.config.max_workers)),
             }
+        }
+        if !self.by_key.contains_key(&key) && self.identities.len() >= MAX_IDENTITIES {
+            return Err(Refusal::TooManyKeys(MAX_IDENTITIES - 1));
         }
         let id = self.next_worker;
         self.next_worker += 1;
@@ -807,5 +859,28 @@ impl Scheduler {
     /// Workers heard from within the last `window` milliseconds.
     pub fn workers_alive(&self, now: u64, window: u64) -> usize {
         self.workers.values().filter(|w| !w.blocklisted && w.last_seen + window >= now).count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The look-ahead's cap is shared with the ledger: with a ledger twice the held sum's size a
+    /// third of the frames, but never less than a batch's span.
+    #[test]
+    fn the_ledger_shrinks_the_look_ahead() {
+        let look = LookAhead {
+            spans: (0..100).map(|b| (b, 2)).collect(),
+            frames_per_batch: 1.0,
+            batches_per_worker: 3,
+            cap_frames: 30,
+        };
+        let mut scheduler = Scheduler::with_look_ahead(Config::default(), look);
+        assert_eq!(scheduler.look_ahead_frames(100), Some(30));
+        scheduler.set_ledger_share(2000, 1000);
+        assert_eq!(scheduler.look_ahead_frames(100), Some(10));
+        scheduler.set_ledger_share(100, 1);
+        assert_eq!(scheduler.look_ahead_frames(100), Some(2), "one batch's span at least");
     }
 }

@@ -191,11 +191,12 @@ impl<'a> Start<'a> {
         };
         let path = &options.checkpoint;
         super::resume::check_same_run(path, &saved.key, &key).map_err(ServeError::BadInput)?;
-        let done = saved.done.clone();
+        let (done, trust) = (saved.done.clone(), saved.trust.clone());
         let written = saved.held.first_held;
-        let rolling = super::resume::restore(saved, spans, renderer.most_weight_per_hit())
+        let sum = super::resume::restore(saved, spans, renderer.most_weight_per_hit())
             .map_err(|why| ServeError::BadInput(format!("{}: {why}: delete it to start over", path.display())))?;
-        scheduler.restore(&done);
+        // Audits reopen at the serve's start (its clock starts at 0).
+        scheduler.restore_trusted(&done, &trust, 0);
         scheduler.set_frames_written(written);
         let writer = FrameWriter::resume(&options.out, renderer, camera, written).map_err(|e| {
             let path = path.display();
@@ -204,12 +205,15 @@ impl<'a> Start<'a> {
             ))
         })?;
         (report.resumed_batches, report.resumed_frames) = (done.len(), written);
+        let caught = trust.identities.iter().filter(|i| i.caught.is_some()).count();
         eprintln!(
-            "relight: resuming: {} of {} batches already summed, {written} of {frames} frames written",
+            "relight: resuming: {} of {} batches already summed, {written} of {frames} frames written; \
+             {} open audits, {caught} caught keys still refused",
             done.len(),
-            plan.len()
+            plan.len(),
+            trust.audits.len()
         );
-        Ok(Start { plan, key, scheduler, sum: Sum::new(rolling, done), writer, report })
+        Ok(Start { plan, key, scheduler, sum, writer, report })
     }
 }
 
@@ -218,7 +222,8 @@ impl<'a> Start<'a> {
 const BATCHES_PER_WORKER: usize = 3;
 
 /// The most frames the sum may hold: a quarter of the memory available, but at least one batch's
-/// span (the scheduler needs no more to go on).
+/// span (the scheduler needs no more to go on); shared with the ledger while it runs
+/// (`Scheduler::set_ledger_share`).
 fn held_frames_cap(renderer: &Renderer) -> usize {
     let frame_bytes = (renderer.rows() as u64 * 24).max(1);
     (Memory::available().bytes / 4 / frame_bytes) as usize
@@ -357,6 +362,12 @@ async fn serve_until_done(
         };
         // Disputes and audits no other identity can take: the coordinator traces them itself.
         tokio::task::block_in_place(|| super::verify::audit_one(state, renderer));
+        // The ledger shares the look-ahead's memory (docs/reliability.md, "Cost").
+        let (ledger, held) = {
+            let sum = state.sum.lock().expect("lock");
+            (sum.ledger.bytes(), sum.rolling.held_frames() * renderer.rows() * 24)
+        };
+        state.scheduler.lock().expect("lock").set_ledger_share(ledger, held);
         // Done when every batch is in the sum (the scheduler says a batch is done at its
         // verdict, a moment before its merge) and no audit is open.
         let done = state.all_merged();
@@ -429,7 +440,7 @@ fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + S
 }
 
 /// What was verified and what trusted (`run.json`'s `cluster.verification`).
-fn verification_report(state: &State, options: &Options, resumed: usize) -> relight_output::VerificationReport {
+fn verification_report(state: &State, options: &Options) -> relight_output::VerificationReport {
     let counts = state.scheduler.lock().expect("lock").counts();
     let checked = counts.audits_confirmed + counts.audits_by_coordinator;
     let settings = options.verification;
@@ -443,8 +454,10 @@ fn verification_report(state: &State, options: &Options, resumed: usize) -> reli
         disputes: counts.disputes,
         caught_identities: counts.caught as u64,
         revoked_batches: counts.revoked_batches,
-        unchecked_results: (state.plan.len() - resumed) as u64 - checked.min((state.plan.len() - resumed) as u64),
-        resumed_batches_trusted: resumed,
+        // The counters and every batch's author survive a resume (checkpoint format 06): resumed
+        // batches are checked or unchecked as before the restart, none trusted for being resumed.
+        unchecked_results: state.plan.len() as u64 - checked.min(state.plan.len() as u64),
+        resumed_batches_trusted: 0,
     }
 }
 
@@ -525,7 +538,7 @@ fn fill_report(report: &mut Report, state: &State, options: &Options) {
     report.merge_seconds_per_batch = report.merge_seconds / batches;
     report.local_workers = options.local_workers;
     report.peak_frames_held = state.sum.lock().expect("lock").rolling.peak_held_frames();
-    report.verification = verification_report(state, options, report.resumed_batches);
+    report.verification = verification_report(state, options);
     if let Some((own, children)) = cpu_seconds() {
         report.coordinator_cpu_seconds = Some(own);
         report.local_workers_cpu_seconds = (options.local_workers > 0).then_some(children);
@@ -557,10 +570,17 @@ fn write_final_frames(state: &State, writer: &mut FrameWriter) -> Result<(), Str
 fn save_checkpoint(state: &State, key: &Key, path: &Path, writer: &mut FrameWriter) -> Result<(), String> {
     tokio::task::block_in_place(|| {
         writer.sync()?;
+        // Both locks, in order (as `verify::audit_one`), for one moment: the verification's state
+        // and the sum's batches and ledger agree; then the sum's alone while the bytes go out.
+        let scheduler = state.scheduler.lock().expect("lock");
         let sum = state.sum.lock().expect("lock");
+        let mut trust = scheduler.trust();
+        drop(scheduler);
         assert_eq!(sum.rolling.first_held(), writer.frames_written(), "every frame taken from the sum is written");
-        let mut done = sum.merged.clone();
-        done.sort_unstable(); // in batch order, as the scheduler lists them
-        checkpoint::write(path, key, &done, &sum.rolling)
+        let done = sum.done_batches(&state.plan);
+        // A verdict given and its merge not yet made: that batch is not in the checkpoint.
+        trust.keep_audits_of(&done);
+        let parts = checkpoint::Parts { done: &done, trust: &trust, ledger: sum.ledger.entries() };
+        checkpoint::write(path, key, &parts, &sum.rolling)
     })
 }
