@@ -61,7 +61,7 @@ fn plain_monte_carlo_keeps_the_bits_of_engine_0_5_0() {
         ("two_rooms", "reuse", 0xb3c0_bc7e_24b5_5759),
         ("two_rooms", "classical", 0x508e_4ec2_d862_f556),
     ];
-    let tmp = std::env::temp_dir().join(format!("relight-mc-bits-{}", std::process::id()));
+    let tmp = relight_tests::scratch_root().join("mc-bits");
     let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes");
     for (scene, method, hash) in expected {
         let job = scenes.join(scene).join("job.toml");
@@ -116,7 +116,7 @@ fn render(job: &Path, out: &Path, extra: &[&str]) -> Vec<u8> {
 #[test]
 fn radiosity_npy_is_byte_identical_across_threads_and_batches() {
     let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room/job.toml");
-    let tmp = std::env::temp_dir().join(format!("relight-det-{}", std::process::id()));
+    let tmp = relight_tests::scratch_root().join("det");
     let a = render(&job, &tmp.join("a"), &["--threads", "1", "--paths", "2000"]);
     let b = render(&job, &tmp.join("b"), &["--threads", "2", "--paths", "2000", "--batch-size", "777"]);
     let c = render(&job, &tmp.join("c"), &["--threads", "2", "--paths", "2000", "--batch-size", "128"]);
@@ -135,7 +135,7 @@ fn simd_paths_give_the_same_bits() {
     // Without AVX2 both runs take the SSE path: the comparison still runs, but proves less.
     relight_engine::simd::avx_or_report_skip("simd_paths_give_the_same_bits");
     let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/paper/job.toml");
-    let tmp = std::env::temp_dir().join(format!("relight-simd-{}", std::process::id()));
+    let tmp = relight_tests::scratch_root().join("simd");
     for method in ["reuse", "classical"] {
         let run = |name: &str, simd: &str| {
             let out = tmp.join(format!("{method}-{name}"));
@@ -157,7 +157,7 @@ fn simd_paths_give_the_same_bits() {
 /// is byte-identical for 1 and 2 threads.
 #[test]
 fn frames_are_byte_identical_across_threads() {
-    let tmp = std::env::temp_dir().join(format!("relight-det-frames-{}", std::process::id()));
+    let tmp = relight_tests::scratch_root().join("det-frames");
     let frames = |name: &str, threads: &str| {
         let out = tmp.join(name);
         let status = Command::new(binary("relight"))

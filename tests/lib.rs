@@ -3,7 +3,7 @@
 
 use relight_engine::{Bundle, Overrides, Partial, Renderer, Sampling};
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// The six walls of the unit cube `[0,1]^3`, each split into `k x k` quads, normals inward.
 /// Materials: `floor`, `ceiling`, `wall0` .. `wall3`.
@@ -168,14 +168,53 @@ pub fn rms_relative_error(estimate: &[f64], reference: &[f64]) -> f64 {
     (pairs.iter().sum::<f64>() / pairs.len() as f64).sqrt()
 }
 
-/// A fresh scratch folder `relight-<suite>-<pid>-<name>` in the temporary folder, holding a
-/// `token` file with `token`.
+/// A fresh scratch folder `<suite>-<name>` under [`scratch_root`], holding a `token` file with
+/// `token`.
 pub fn scratch_with_token(suite: &str, name: &str, token: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relight-{suite}-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch_dir(&format!("{suite}-{name}"));
     std::fs::write(dir.join("token"), token).unwrap();
     dir
+}
+
+/// This test process's scratch root, `relight-tests-<pid>` in the temporary folder. Its first use
+/// removes the roots of test processes that have ended: their files are kept only for looking at
+/// a failure, until the next test run starts, so runs do not pile up (they once left 11 GB in
+/// /tmp on the team's machine).
+pub fn scratch_root() -> &'static Path {
+    static ROOT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    ROOT.get_or_init(|| {
+        remove_roots_of_ended_test_processes();
+        let root = std::env::temp_dir().join(format!("relight-tests-{}", std::process::id()));
+        std::fs::create_dir_all(&root).unwrap();
+        root
+    })
+}
+
+fn remove_roots_of_ended_test_processes() {
+    let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let pid = name.to_str().and_then(|n| n.strip_prefix("relight-tests-")).and_then(|p| p.parse::<u32>().ok());
+        if pid.is_some_and(|pid| pid != std::process::id() && !process_runs(pid)) {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// Whether process `pid` still runs (signal 0 checks without sending; EPERM: it runs as another
+/// user).
+#[cfg(unix)]
+fn process_runs(pid: u32) -> bool {
+    let Ok(pid) = libc::pid_t::try_from(pid) else { return true };
+    // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists.
+    let exists = unsafe { libc::kill(pid, 0) } == 0;
+    exists || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+}
+
+/// Elsewhere nothing is removed.
+#[cfg(not(unix))]
+fn process_runs(_pid: u32) -> bool {
+    true
 }
 
 /// `relight render JOB --paths PATHS` in one process, into `dir/out`; its radiosity.npy bytes.
@@ -417,9 +456,9 @@ impl Drop for ViewServer {
     }
 }
 
-/// A fresh folder under the system's temporary folder, for test `name` of this process.
+/// A fresh folder `name` under [`scratch_root`].
 pub fn scratch_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relight-tests-{}-{name}", std::process::id()));
+    let dir = scratch_root().join(name);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
@@ -507,4 +546,27 @@ pub fn run_bounded(command: &mut std::process::Command, seconds: u64, memory: u6
         std::thread::sleep(std::time::Duration::from_millis(10));
     };
     Bounded { code: status.code(), stdout: stdout.join().unwrap(), stderr: stderr.join().unwrap(), timed_out }
+}
+
+#[cfg(all(test, unix))]
+mod scratch_tests {
+    use super::*;
+
+    /// The root of an ended test process goes; this process's root and another folder stay.
+    #[test]
+    fn the_roots_of_ended_test_processes_are_removed() {
+        let mut ended = std::process::Command::new("true").spawn().unwrap();
+        let pid = ended.id();
+        ended.wait().unwrap();
+        let gone = std::env::temp_dir().join(format!("relight-tests-{pid}"));
+        let kept = std::env::temp_dir().join(format!("relight-tests-{pid}-not-a-root"));
+        for dir in [&gone, &kept] {
+            std::fs::create_dir_all(dir.join("out")).unwrap();
+        }
+        let own = scratch_root();
+        remove_roots_of_ended_test_processes();
+        assert!(!gone.exists(), "{} was kept", gone.display());
+        assert!(kept.exists() && own.exists());
+        std::fs::remove_dir_all(&kept).unwrap();
+    }
 }

@@ -210,7 +210,7 @@ fn main() {
         std::process::exit(2)
     });
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
-    let serve = Serve::start(&o, &std::env::temp_dir().join(format!("relight-loadgen-{}", std::process::id())));
+    let serve = Serve::start(&o, &relight_tests::scratch_root().join("loadgen"));
     let (recorded, thread_rate, batch_size) = runtime.block_on(record(&serve.url, o.record));
     let (recorded, tally, stop) = (Arc::new(recorded), Arc::new(Tally::default()), Arc::new(AtomicBool::new(false)));
     let tasks: Vec<_> = (0..o.workers)

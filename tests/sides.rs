@@ -307,7 +307,7 @@ fn split_sides_of_a_closed_room_are_its_fronts() {
             }
         }
     }
-    let dir = std::env::temp_dir().join(format!("relight-sides-{}", std::process::id()));
+    let dir = relight_tests::scratch_root().join("sides");
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(
         dir.join("job.toml"),

@@ -12,7 +12,7 @@ use std::process::Command;
 /// A job on the shipped convex room (600 patches): `frames` positions along a line under the
 /// ceiling, `method` and `extra` keys, and a small camera when `camera`.
 fn job_dir(name: &str, frames: usize, paths: u64, method: &str, extra: &str, camera: bool) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relight-stream-{}-{name}", std::process::id()));
+    let dir = relight_tests::scratch_root().join(format!("stream-{name}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room");
