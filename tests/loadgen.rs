@@ -79,7 +79,12 @@ impl Serve {
         command.arg("serve").arg(&o.job).args(["--quiet", "--paths", &o.paths.to_string(), "--listen", "127.0.0.1:0"]);
         // Leases outlast the run: nothing is re-leased or speculated, every result is a first one.
         command.args(["--lease-seconds", "3600", "--checkpoint-seconds", "3600", "--token-file"]);
-        command.arg(dir.join("token")).arg("--out").arg(dir.join("out"));
+        command.arg(dir.join("token"));
+        // No verification: a replayed result is the recorded batch's, not the leased one's, so an
+        // audit would find every one of them wrong (and trace its batch on the coordinator). This
+        // measures the results' path; audits are verification's cost (docs/reliability.md).
+        command.args(["--probation", "0", "--audit-rate", "0", "--audit-budget", "0"]);
+        command.arg("--out").arg(dir.join("out"));
         if let Some(b) = o.batch_size {
             command.args(["--batch-size", &b.to_string()]);
         }

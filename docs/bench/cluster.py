@@ -350,7 +350,9 @@ def capacity_section(args, loads):
     return [
         "## Coordinator capacity (load generator)",
         "",
-        f"`loadgen` (tests/loadgen.rs): `relight serve` on the paper room (N = 20,000,000, so the job outlasts the run),",
+        f"`loadgen` (tests/loadgen.rs): `relight serve` on the paper room (N = 20,000,000, so the job outlasts the run;",
+        "verification off: a replayed result belongs to the recorded batch, not the leased one, so every audit would",
+        "find it wrong; audits are verification's cost, measured in docs/reliability.md),",
         f"real results of its first batches traced on one thread, replayed by 64 simulated workers over loopback for",
         f"{args.seconds:g} s. Worker threads per coordinator core = path ids per coordinator CPU-second / one worker",
         "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
