@@ -322,6 +322,7 @@ fn announce(bar: Option<&indicatif::ProgressBar>, m: String) {
 }
 
 /// One render of a study: which experiment, light, method and sample count.
+#[derive(Clone, Copy)]
 struct Case<'a> {
     experiment: &'static str,
     light: &'a Light,
@@ -535,9 +536,16 @@ impl Study {
                 let case = Case { experiment: "spread", light: &light, method, window: None, paths, seed: 1, spread };
                 self.record(case, &r)?;
             }
-            say(format!("spread x{spread}: auto"));
-            let point = self.measure_auto("spread", &light, paths, 1, spread, &r)?;
-            self.points.push(point);
+            let case = Case {
+                experiment: "spread",
+                light: &light,
+                method: Method::Reuse,
+                window: None,
+                paths,
+                seed: 1,
+                spread,
+            };
+            self.record_auto(case, &r, &format!("spread x{spread}"), say)?;
         }
         Ok(())
     }
@@ -553,16 +561,16 @@ impl Study {
         for &n in &long.frames {
             let light = line_light(&base.poses[0], long.from, long.to, n);
             let r = self.solve_reference(&light);
-            let windows = long.windows().into_iter().map(|w| (Method::Reuse, Some(w)));
-            for (method, window) in [(Method::Classical, None), (Method::Reuse, None)].into_iter().chain(windows) {
-                say(format!("long n = {n}: {} {window:?}", method.name()));
-                let case =
-                    Case { experiment: "long", light: &light, method, window, paths: long.paths, seed: 1, spread: 0.0 };
-                self.record(case, &r)?;
-            }
-            say(format!("long n = {n}: auto"));
-            let point = self.measure_auto("long", &light, long.paths, 1, 0.0, &r)?;
-            self.points.push(point);
+            let case = Case {
+                experiment: "long",
+                light: &light,
+                method: Method::Reuse,
+                window: None,
+                paths: long.paths,
+                seed: 1,
+                spread: 0.0,
+            };
+            self.compare_windows(case, &long.windows(), &r, &format!("long n = {n}"), say)?;
         }
         Ok(())
     }
@@ -581,16 +589,49 @@ impl Study {
         }
         let paths = Self::middle_paths(file);
         for &seed in &file.seeds {
-            let windows = file.windows.iter().map(|&w| (Method::Reuse, Some(w)));
-            for (method, window) in [(Method::Classical, None), (Method::Reuse, None)].into_iter().chain(windows) {
-                say(format!("windows seed {seed}: {} {window:?}", method.name()));
-                let case = Case { experiment: "windows", light: base, method, window, paths, seed, spread: 0.0 };
-                self.record(case, reference)?;
-            }
-            say(format!("windows seed {seed}: auto"));
-            let point = self.measure_auto("windows", base, paths, seed, 0.0, reference)?;
-            self.points.push(point);
+            let case = Case {
+                experiment: "windows",
+                light: base,
+                method: Method::Reuse,
+                window: None,
+                paths,
+                seed,
+                spread: 0.0,
+            };
+            self.compare_windows(case, &file.windows, reference, &format!("windows seed {seed}"), say)?;
         }
+        Ok(())
+    }
+
+    /// `case` rendered classical, with full reuse and with each of `windows`, then with `auto`
+    /// (charts 5 and 7; `case`'s method and window are set here).
+    fn compare_windows(
+        &mut self,
+        case: Case,
+        windows: &[u32],
+        reference: &Reference,
+        label: &str,
+        say: &dyn Fn(String),
+    ) -> Result<(), Failure> {
+        let windows = windows.iter().map(|&w| (Method::Reuse, Some(w)));
+        for (method, window) in [(Method::Classical, None), (Method::Reuse, None)].into_iter().chain(windows) {
+            say(format!("{label}: {} {window:?}", method.name()));
+            self.record(Case { method, window, ..case }, reference)?;
+        }
+        self.record_auto(case, reference, label, say)
+    }
+
+    /// `case` rendered with `reuse_window = "auto"` (its method and window are auto's), recorded.
+    fn record_auto(
+        &mut self,
+        case: Case,
+        reference: &Reference,
+        label: &str,
+        say: &dyn Fn(String),
+    ) -> Result<(), Failure> {
+        say(format!("{label}: auto"));
+        let point = self.measure_auto(case.experiment, case.light, case.paths, case.seed, case.spread, reference)?;
+        self.points.push(point);
         Ok(())
     }
 
