@@ -376,8 +376,7 @@ fn a_killed_coordinator_resumes_to_the_same_bits() {
 /// The frames a checkpoint says are final and written (its `first_held` word, after the magic,
 /// two hashes and six words), if one is there.
 fn checkpoint_frames_written(path: &Path) -> Option<u64> {
-    let bytes = std::fs::read(path).ok()?;
-    Some(relight_cluster::checkpoint::decode(&bytes).ok()?.held.first_held as u64)
+    read_checkpoint(path).map(|c| c.held.first_held as u64)
 }
 
 /// A long animation (300 frames of the convex room, windowed, with pictures) whose coordinator
@@ -408,11 +407,9 @@ fn a_coordinator_killed_after_frames_were_written_resumes_to_the_same_bytes() {
     let worker = coordinator.worker(&["--connect-timeout", "60"]);
     let mut resumed = Vec::new();
     for least in [1, 40] {
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while !checkpoint_frames_written(&checkpoint).is_some_and(|f| f >= least) {
-            assert!(Instant::now() < deadline, "no checkpoint with {least} frames written within 60 s");
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        wait_for_checkpoint(&checkpoint, &format!("with {least} frames written"), |c| {
+            c.held.first_held as u64 >= least
+        });
         drop(coordinator); // SIGKILL, mid-run
         let written = checkpoint_frames_written(&checkpoint).unwrap();
         let npy = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
