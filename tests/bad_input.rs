@@ -15,9 +15,7 @@ struct Case {
 
 impl Case {
     fn new(name: &str, job: &str, obj: &str, mtl: &str) -> Case {
-        let dir = relight_tests::scratch_root().join(format!("bad-{name}"));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = relight_tests::scratch_dir(&format!("bad-{name}"));
         for (file, text) in [("job.toml", job), ("room.obj", obj), ("room.mtl", mtl)] {
             std::fs::write(dir.join(file), text).unwrap();
         }

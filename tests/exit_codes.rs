@@ -31,9 +31,7 @@ fn the_readme_s_worker_exit_codes_are_the_worker_s() {
 /// A study directory holding a tiny closed room (the convex room, 8 positions, discrete walk)
 /// and a study file with `extra` lines.
 fn study(name: &str, extra: &str) -> std::path::PathBuf {
-    let dir = relight_tests::scratch_root().join(format!("study-{name}"));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = relight_tests::scratch_dir(&format!("study-{name}"));
     let room = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room");
     for file in ["room.obj", "room.mtl"] {
         std::fs::copy(room.join(file), dir.join(file)).unwrap();

@@ -307,8 +307,7 @@ fn split_sides_of_a_closed_room_are_its_fronts() {
             }
         }
     }
-    let dir = relight_tests::scratch_root().join("sides");
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = relight_tests::scratch_dir("sides");
     std::fs::write(
         dir.join("job.toml"),
         job("split") + "[camera]\neye = [0.5, 0.5, 0.9]\nlook_at = [0.5, 0.5, 0.0]\nwidth = 16\nheight = 16\n",

@@ -113,8 +113,7 @@ fn positions_on_either_side_of_a_wall_are_unbiased_and_reported() {
     let r = renderer(&bundle("wall", &job_text("reuse", 1_000, 7, "", &light(&positions, "")), &obj, &coloured_mtl()));
     let overlap = r.mixture_overlap(256);
     assert!(overlap.iter().all(|o| (o - 0.5).abs() < 0.02), "a wall between positions leaves overlap 1/n: {overlap:?}");
-    let dir = relight_tests::scratch_root().join("wall");
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = relight_tests::scratch_dir("wall");
     std::fs::write(dir.join("room.obj"), &obj).unwrap();
     std::fs::write(dir.join("room.mtl"), coloured_mtl()).unwrap();
     let run = |window: &str| {

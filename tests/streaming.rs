@@ -12,9 +12,7 @@ use std::process::Command;
 /// A job on the shipped convex room (600 patches): `frames` positions along a line under the
 /// ceiling, `method` and `extra` keys, and a small camera when `camera`.
 fn job_dir(name: &str, frames: usize, paths: u64, method: &str, extra: &str, camera: bool) -> PathBuf {
-    let dir = relight_tests::scratch_root().join(format!("stream-{name}"));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = relight_tests::scratch_dir(&format!("stream-{name}"));
     let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room");
     for file in ["room.obj", "room.mtl"] {
         std::fs::copy(scenes.join(file), dir.join(file)).unwrap();
