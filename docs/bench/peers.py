@@ -542,14 +542,19 @@ def paired(points, runs, log):
     rounds of the ratio of their MSE x wall (and x CPU)."""
     chosen = {tool: best(points, tool, "wall") for tool in ("relight", "Radiance")}
     again = {tool: runs[points.index(p)] for tool, p in chosen.items()}
+    return dict(settings={tool: p["setting"] for tool, p in chosen.items()},
+                routes={tool: p["route"] for tool, p in chosen.items()}, **timed_rounds(again, log))
+
+
+def timed_rounds(again, log):
+    """PAIRED_ROUNDS alternating rounds of `again` (a run per tool): every round's points and the
+    medians of the rounds' ratios."""
     rounds = []
     for r in range(PAIRED_ROUNDS):
         rounds.append({tool: again[tool]() for tool in ("relight", "Radiance")})
         log(f"  paired round {r + 1}: Radiance / relight MSE x wall "
             f"{ratio_of(rounds[-1], 'wall'):.1f}, x CPU {ratio_of(rounds[-1], 'cpu'):.1f}")
-    return dict(settings={tool: p["setting"] for tool, p in chosen.items()},
-                routes={tool: p["route"] for tool, p in chosen.items()}, rounds=rounds,
-                wall=float(np.median([ratio_of(x, "wall") for x in rounds])),
+    return dict(rounds=rounds, wall=float(np.median([ratio_of(x, "wall") for x in rounds])),
                 cpu=float(np.median([ratio_of(x, "cpu") for x in rounds])))
 
 
@@ -558,17 +563,29 @@ def ratio_of(pair, key):
     return (q["mse"] * q[key]) / (r["mse"] * r[key])
 
 
-def measure_scene(name, sweep, work, log):
+def sweep_runs(runs, sweep):
+    """Every run of the sweep as (tool, route, setting, run), relight's first."""
+    out = [("relight", "reuse", f"N = {paths}, seed {seed}", runs.relight(paths, seed))
+           for paths in sweep["relight_paths"] for seed in SEEDS]
+    out += [("Radiance", route, label, runs.route(route, label, options, per_side, sweep["rtrace_frames"]))
+            for route, settings in sweep["routes"].items() for label, options, per_side in settings]
+    return out
+
+
+def scene_runs(name, sweep, work, log):
+    """The scene, its reference (REFERENCE_RUNS relight renders) and the runs that score against it."""
     scene = Scene(name, sweep["title"], sweep["job"], work)
     log(f"{name}: reference, {REFERENCE_RUNS} relight renders of N = {sweep['reference_paths']}")
     reference = Reference(scene, sweep["reference_paths"], REFERENCE_RUNS)
-    runs = Runs(scene, reference)
-    sweep_runs = [runs.relight(paths, seed) for paths in sweep["relight_paths"] for seed in SEEDS]
-    sweep_runs += [runs.route(route, label, options, per_side, sweep["rtrace_frames"])
-                   for route, settings in sweep["routes"].items() for label, options, per_side in settings]
+    return scene, reference, Runs(scene, reference)
+
+
+def measure_scene(name, sweep, work, log):
+    scene, reference, runs = scene_runs(name, sweep, work, log)
+    labelled = sweep_runs(runs, sweep)
     backs = back_side_check(runs.radiance_scene(PER_SIDE), scene.frames // 2)
     points = []
-    for run in sweep_runs:
+    for *_, run in labelled:
         points.append(run())
         p = points[-1]
         log(f"  {p['tool']} {p['route']} {p['setting']}: MSE {p['mse']:.3g}, {p['wall']:.2f} s for all frames")
@@ -578,8 +595,21 @@ def measure_scene(name, sweep, work, log):
                  back_max=float(backs.max()), front_mean=float((reference.b / scene.rho).mean()),
                  cells=len(LightGrid(scene.poses).used()), sensors=len(runs.radiance_scene(PER_SIDE).rays),
                  rtrace_frames=sweep["rtrace_frames"], commands=runs.commands,
-                 paired=paired(points, sweep_runs, log))
+                 paired=paired(points, [run for *_, run in labelled], log))
     return points, facts
+
+
+def rounds_again(name, sweep, facts, work, log):
+    """The paired rounds of a stored run's two best settings timed again, against a fresh
+    reference (`--rounds-only`): the sweep stays as it was measured."""
+    _, _, runs = scene_runs(name, sweep, work, log)
+    pair = facts["paired"]
+    again = {tool: run for tool, route, setting, run in sweep_runs(runs, sweep)
+             if (route, setting) == (pair["routes"][tool], pair["settings"][tool])}
+    if set(again) != {"relight", "Radiance"}:
+        raise SystemExit(f"docs/peers/results.json: {name}'s paired settings {pair['settings']} are not in the "
+                         "sweep of this script; run the whole comparison (without --rounds-only)")
+    facts["paired"] = dict(pair, **timed_rounds(again, log))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -771,6 +801,7 @@ def noise_notes(results, meta):
     share = {tool: [x[tool]["cpu"] / x[tool]["wall"] for _, f in results for x in f["paired"]["rounds"]]
              for tool in ("relight", "Radiance")}
     span = {tool: f"{min(v):.2f}-{max(v):.2f}" for tool, v in share.items()}
+    load = meta.get("rounds", meta)
     bias_share = []
     for points, facts in results:
         q = best(points, "Radiance", "wall")
@@ -781,18 +812,29 @@ def noise_notes(results, meta):
         "",
         f"- In the paired rounds relight's process got {span['relight']} CPU seconds per wall second (of the "
         f"2 its threads could use), Radiance's {span['Radiance']}, on a machine whose load average went from "
-        f"{meta['load_start']:.1f} to {meta['load_end']:.1f} during the run (2 cores). When relight gets much "
+        f"{load['load_start']:.1f} to {load['load_end']:.1f} during them (2 cores). When relight gets much "
         "less of a core per wall second than Radiance, the wall ratios above are the loaded machine's, and the "
         "CPU ratios, which count each tool's own work, are closer to what an idle machine would give if both "
         "scale alike on 2 cores. Why the shares differed in the run of 2026-12-19 (load 9 to 15, other "
         "helpers' compilers): `top` during it showed relight's two threads, which never sleep, at their fair "
         "share of about 14 % each, while an rcontrib process, whose processes wait on pipes to each other and "
-        "are favoured by the scheduler on waking, stood at 62 %. No idle machine was available to settle it.",
+        "are favoured by the scheduler on waking, stood at 62 %." + rerun_note(meta),
         "- The part of Radiance's best point's MSE that is its uniform offset from the reference "
         f"((mean B offset x mean B)^2): {', '.join(bias_share)}; the rest is noise and the patch-to-patch "
         "shape of the model differences below.",
         "",
     ]
+
+
+def rerun_note(meta):
+    """Whether the paired rounds were timed again alone (`--rounds-only`), and when."""
+    rounds = meta.get("rounds")
+    if rounds is None:
+        return " No idle machine was available to settle it."
+    return (f" The paired rounds above were timed again on {rounds['date']} with nothing else running "
+            f"(`peers.py --rounds-only`, relight {rounds.get('relight', '')}, {rounds['minutes']:.0f} minutes, load "
+            f"average {rounds['load_start']:.1f} at their start and {rounds['load_end']:.1f} at their end); the sweep's "
+            f"tables below are the run of {meta['date']}.")
 
 
 def report(results, meta):
@@ -814,7 +856,9 @@ def report(results, meta):
         "Figure of merit: MSE x time, the time for all 30 frames (for a Monte Carlo method it does not depend on "
         "the sample count; a biased method only gets worse with more time once its bias dominates). "
         f"Goal: relight >= 10x better than Radiance's best route on both scenes: {verdict('wall')}; "
-        f"{verdict('cpu')}. Which of the two stands for an idle machine is argued under *Noise* below.",
+        f"{verdict('cpu')}. " + ("The paired rounds were timed with nothing else running (*Noise* below)."
+                                 if "rounds" in meta else "Which of the two stands for an idle machine is argued "
+                                 "under *Noise* below."),
         "",
         summary_rows(results),
         "",
@@ -988,20 +1032,45 @@ def write_outputs(out, results, meta):
     (out / "peers.md").write_text(report(results, meta))
 
 
+def start():
+    """Builds relight's release binary; returns a fresh work folder, the start time and a log."""
+    subprocess.run(["cargo", "build", "--release", "-q", "-p", "relight"], cwd=ROOT, check=True)
+    started = time.time()
+    return (pathlib.Path(tempfile.mkdtemp(prefix="relight-peers-")), started,
+            lambda m: print(f"[{time.time() - started:6.0f} s] {m}", flush=True))
+
+
+def rounds_only():
+    raw = json.loads((ROOT / "docs/peers/results.json").read_text())
+    work, started, log = start()
+    load_start = os.getloadavg()[0]
+    for scene in raw["scenes"]:
+        rounds_again(scene["facts"]["name"], SWEEPS[scene["facts"]["name"]], scene["facts"], work, log)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
+    raw["meta"]["rounds"] = dict(date=time.strftime("%Y-%m-%d", time.gmtime()), minutes=(time.time() - started) / 60,
+                                 load_start=load_start, load_end=os.getloadavg()[0], relight=commit.strip())
+    write_outputs(ROOT / "docs", [(s["points"], s["facts"]) for s in raw["scenes"]], raw["meta"])
+    log(f"wrote {ROOT / 'docs/peers.md'}")
+    shutil.rmtree(work)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a smoke test of every step (numbers meaningless)")
     parser.add_argument("--report-only", action="store_true",
                         help="rewrite docs/peers.md and the charts from docs/peers/results.json, measuring nothing")
+    parser.add_argument("--rounds-only", action="store_true",
+                        help="time the paired rounds of docs/peers/results.json's best settings again (for an idle "
+                             "machine: minutes), keeping its sweep, and rewrite docs/peers.md")
     args = parser.parse_args()
     if args.report_only:
         raw = json.loads((ROOT / "docs/peers/results.json").read_text())
         write_outputs(ROOT / "docs", [(s["points"], s["facts"]) for s in raw["scenes"]], raw["meta"])
         return
-    subprocess.run(["cargo", "build", "--release", "-q", "-p", "relight"], cwd=ROOT, check=True)
-    work = pathlib.Path(tempfile.mkdtemp(prefix="relight-peers-"))
-    started, load_start = time.time(), os.getloadavg()[0]
-    log = lambda m: print(f"[{time.time() - started:6.0f} s] {m}", flush=True)  # noqa: E731
+    if args.rounds_only:
+        return rounds_only()
+    work, started, log = start()
+    load_start = os.getloadavg()[0]
     results = []
     for name, sweep in SWEEPS.items():
         results.append(measure_scene(name, dict(sweep, **QUICK[name]) if args.quick else sweep, work, log))
