@@ -1082,9 +1082,8 @@ fn taken_back(coordinator: &Coordinator) -> Option<u64> {
     let lines = coordinator.lines.lock().unwrap();
     let line = lines.iter().find(|l| l.contains("returned a wrong result"))?;
     line.split("; ")
-        .find_map(|part| {
-            part.strip_suffix(" of its merged results taken back out of the sum, their batches traced again")
-        })?
+        .find_map(|part| part.split_once(" of its merged results taken back out of the sum"))?
+        .0
         .parse()
         .ok()
 }

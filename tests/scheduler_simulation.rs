@@ -6,6 +6,7 @@
 //! every batch summed exactly once, the sum exact, no honest worker blocklisted, and the
 //! scheduler says done.
 
+use relight_cluster::ledger::shard_of;
 use relight_cluster::scheduler::{
     Caught, Config, Digest, JobFailure, LookAhead, Refusal, Scheduler, Verdict, WorkerKey,
 };
@@ -78,6 +79,8 @@ struct Tally {
     caught: u64,
     refused_again: u64,
     revoked: u64,
+    /// Honest results taken back with a caught identity of their ledger shard (traced again).
+    shard_mates: u64,
     /// Results of caught identities kept because their frames were written before the catch.
     kept_final: u64,
     audits: u64,
@@ -104,6 +107,8 @@ impl SimWorker {
 #[derive(Clone, Debug)]
 struct Merged {
     worker: usize,
+    /// Its author's identity (its key's index): the ledger shard it is taken back with.
+    identity: u32,
     digest: Digest,
     /// Whether the scheduler opened an audit for it (probation or sampled).
     audited: bool,
@@ -368,7 +373,8 @@ impl Sim {
                     // (A restarted worker keeps its identity's count: the check is per key.)
                     return Err(format!("merge {index} of worker {w}: audited {audited}, sampled {sampled}"));
                 }
-                self.sum.entry(b).or_default().push(Merged { worker: w, digest, audited, kept_final: false });
+                let identity = self.scheduler.identity(id).ok_or("a merge from an unknown worker")?;
+                self.sum.entry(b).or_default().push(Merged { worker: w, identity, digest, audited, kept_final: false });
                 // The frames made final are written, at once or a little later.
                 self.maybe_write_frames(70);
             }
@@ -391,10 +397,10 @@ impl Sim {
         Ok(())
     }
 
-    /// A caught identity's results leave the simulated sum where their frames are all held (as
-    /// `Sum::take_out` does; the others' frames were written: final); their batches go back to
-    /// pending. Only a corrupting worker may be caught, and never one whose audited result's
-    /// frames were written.
+    /// A caught identity's results leave the simulated sum where their frames are all held, with
+    /// those of every identity of its ledger shard (as `Sum::take_out` does, `ledger::shard_of`;
+    /// the others' frames were written: final); their batches go back to pending. Only a
+    /// corrupting worker may be caught, and never one whose audited result's frames were written.
     fn take_out(&mut self, caught: &Caught) -> Result<(), String> {
         let w = (0..self.workers.len()).find(|&w| key_of(w) == caught.key).ok_or("an unknown identity was caught")?;
         if self.workers[w].corrupt_every.is_none() {
@@ -404,23 +410,26 @@ impl Sim {
         self.caught_workers.insert(w);
         let first_frame = |b: u64| self.look_ahead.as_ref().map_or(usize::MAX, |l| l.spans[b as usize].0);
         let written = self.written;
-        let mut taken: Vec<u64> = Vec::new();
+        let shard = shard_of(caught.identity);
+        let mut taken: Vec<(u64, u32)> = Vec::new();
         for (&batch, results) in self.sum.iter_mut() {
             let revocable = first_frame(batch) >= written;
             for m in results.iter_mut().filter(|m| m.worker == w) {
                 m.kept_final = !revocable;
             }
-            let before = results.len();
-            results.retain(|m| m.worker != w || !revocable);
-            taken.extend(std::iter::repeat_n(batch, before - results.len()));
+            let (out, kept) = results.drain(..).partition(|m| revocable && shard_of(m.identity) == shard);
+            *results = kept;
+            taken.extend(out.iter().map(|m: &Merged| (batch, m.identity)));
         }
+        let own: Vec<u64> = taken.iter().filter(|t| t.1 == caught.identity).map(|t| t.0).collect();
         let listed: BTreeSet<u64> = caught.batches.iter().copied().collect();
-        if let Some(b) = taken.iter().find(|b| !listed.contains(b)) {
+        if let Some(b) = own.iter().find(|b| !listed.contains(b)) {
             return Err(format!("worker {w} caught: the sum held batch {b}, the scheduler did not list it"));
         }
-        self.tally.revoked += taken.len() as u64;
-        self.tally.kept_final += (caught.batches.len() - taken.len()) as u64;
-        self.scheduler.reopen(caught.identity, &taken);
+        self.tally.revoked += own.len() as u64;
+        self.tally.shard_mates += (taken.len() - own.len()) as u64;
+        self.tally.kept_final += (caught.batches.len() - own.len()) as u64;
+        self.scheduler.reopen(&taken);
         Ok(())
     }
 
@@ -512,6 +521,7 @@ fn run(seed: u64, tally: &mut Tally) -> Result<(), String> {
     tally.caught += t.caught;
     tally.refused_again += t.refused_again;
     tally.revoked += t.revoked;
+    tally.shard_mates += t.shard_mates;
     tally.kept_final += t.kept_final;
     tally.audits += t.audits;
     tally.escaped += t.escaped;
@@ -528,18 +538,20 @@ fn ten_thousand_fault_schedules_keep_every_invariant() {
     }
     eprintln!(
         "10,000 schedules: {} re-registrations after eviction, {} identities caught, {} refused registering \
-         again, {} batches taken back out, {} results of caught identities kept (their frames written), {} audits \
+         again, {} batches taken back out ({} more of honest identities sharing a caught one's ledger shard), {} results of caught identities kept (their frames written), {} audits \
          traced by the coordinator, {} wrong results escaped (unaudited, after probation, or final)",
         tally.reregistered,
         tally.caught,
         tally.refused_again,
         tally.revoked,
+        tally.shard_mates,
         tally.kept_final,
         tally.audits,
         tally.escaped
     );
     assert!(tally.reregistered > 100, "floods evicted idle workers only {} times", tally.reregistered);
     assert!(tally.caught > 500 && tally.refused_again > 100 && tally.revoked > 500, "corruption was rarely caught");
+    assert!(tally.shard_mates > 50, "catches rarely shared a shard with honest identities");
     assert!(
         failures.is_empty(),
         "{} schedules broke an invariant:\n{}",
@@ -720,7 +732,7 @@ fn an_open_audit_keeps_its_frames_from_being_final() {
     assert_eq!(s.take_audit(2_000), Some(2), "nobody took b's audit in time: the coordinator traces it");
     let caught = s.settle(2, digest_of(2));
     assert_eq!((caught.len(), caught[0].batches.clone()), (1, vec![2, 3]));
-    s.reopen(caught[0].identity, &caught[0].batches);
+    s.reopen(&caught[0].batches.iter().map(|&b| (b, caught[0].identity)).collect::<Vec<_>>());
     assert_eq!(s.frames_final(), Some(2), "batches 2 and 3 are pending again");
     assert!(!s.is_done());
     assert_eq!(s.lease(a, 2, &[], 2_001).unwrap().batches, vec![2, 3]);

@@ -348,7 +348,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
     let batch_flag = positive("--batch-size", args.batch_size)?;
     let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
-        main: coordinator_holds(budget_batch(batch_flag, job, patches), budget::LEDGER_IDENTITIES),
+        main: coordinator_holds(budget_batch(batch_flag, job, patches), budget::LEDGER_SHARDS),
         ..budget::Run::default()
     };
     let (bundle, job, renderer, timings) = build(&args.job, &run_of)?;

@@ -30,7 +30,7 @@ WHAT = {
     "job": "job TOML: parsed, validated, identity, budget, scene (at most 4,096 patches), renderer, 8 paths",
     "obj": "OBJ reader: the scene with its MTL (7 shipped and test scenes), renderer, 8 paths",
     "mtl": "MTL reader: the scene with it, renderer, 8 paths",
-    "checkpoint": "checkpoint reader (RLCKPT06): decode, same run, restore (the ledger rebuilt), the scheduler's restore (3 in 4 mutants re-checksummed)",
+    "checkpoint": "checkpoint reader (RLCKPT07): decode, same run, restore (the ledger rebuilt), the scheduler's restore (3 in 4 mutants re-checksummed)",
     "values": "result values: the canonical block encoding, chunk after chunk (re-encoding oracle)",
     "messages": "worker messages: Register, GetJob, Lease, Submit streams (gRPC bytes) to the service",
 }

@@ -406,6 +406,7 @@ class Suite:
         resume_case("format 02's magic", "refuse", b"RLCKPT02" + original[8:])
         resume_case("format 04's magic (the whole sum, before frames streamed)", "refuse", b"RLCKPT04" + original[8:])
         resume_case("format 05's magic (no caught keys, authors or open audits)", "refuse", b"RLCKPT05" + original[8:])
+        resume_case("format 06's magic (a ledger subtotal per key, not per shard)", "refuse", b"RLCKPT06" + original[8:])
         resume_case("a checkpoint that is /dev/zero", "refuse", "/dev/zero")
         resume_case("not a checkpoint at all", "refuse", b"hello")
 
@@ -578,8 +579,9 @@ def rss_mib(pid):
 
 
 def parse_checkpoint(data):
-    """Format RLCKPT06 (coordinator/cluster/src/checkpoint.rs): the identities, open audits and
-    ledger are kept as their bytes (`trust`, `audits`, `ledger`), the done batches parsed."""
+    """Format RLCKPT07 (coordinator/cluster/src/checkpoint.rs): the identities, open audits and
+    ledger (a subtotal per shard and span) are kept as their bytes (`trust`, `audits`, `ledger`),
+    the done batches parsed."""
     at = 8
     (length,) = struct.unpack_from("<Q", data, at)
     at += 8
@@ -630,7 +632,7 @@ def write_checkpoint(c):
     if c.get("value") is not None:
         values[:8] = struct.pack("<Q", c["value"])
     stats = [c["paths"]] + c["stats"][1:]
-    body = b"RLCKPT06" + struct.pack("<Q", len(c["identity"])) + c["identity"]
+    body = b"RLCKPT07" + struct.pack("<Q", len(c["identity"])) + c["identity"]
     body += struct.pack("<12Q", c["total"], c["size"], c["batches"], c["patches"], c["frames"], len(c["done"]),
                         c["first_held"], c["held"], c["whole"], c["identities"], c["audits"], c["ledger"])
     body += struct.pack("<6Q", *c["counters"]) + c["trust"]

@@ -6,7 +6,7 @@
 //! a resumed run without `--batch-size` takes the checkpoint's (the pilot's timing is not
 //! repeated).
 //!
-//! Format (little-endian): magic `RLCKPT06`, the run's identity (its length, then its text:
+//! Format (little-endian): magic `RLCKPT07`, the run's identity (its length, then its text:
 //! `relight_engine::identity`, every input that changes the sum's bits, engine version
 //! included), then [`HEADER_WORDS`] words: total paths, batch size, batches, patches (rows),
 //! frames, done count, frames final (written), frames held, layout (0: frame after frame, 1: the
@@ -15,12 +15,13 @@
 //! whether it was caught (0 or 1, then the reason's length and text); per done batch its id, its
 //! path ids (start, end), its digest (32: BLAKE3 of the result's encoding, see
 //! `relight_proto::convert::Assembly`) and its author (an identity's index); per open audit its
-//! batch, whether disputed, its claims (identity, digest); per ledger subtotal its identity,
-//! span (first frame, frames), six counters and values (patch-major over the span). Last the
+//! batch, whether disputed, its claims (identity, digest); per ledger subtotal its shard
+//! (`ledger::shard_of`, below `ledger::SHARDS`), span (first frame, frames), six counters and values (patch-major over the span). Last the
 //! sum's six counters, the held values, and a SHA-256 of everything before it. Earlier formats
 //! are refused, each with its own message ([`OLDER`]).
 
 use super::audit::IdentityIndex;
+use super::ledger::{Shard, SHARDS};
 use super::trust::{
     Counters, DoneBatch, LedgerEntry, SavedAudit, SavedIdentity, Trust, MAX_CLAIMS, MAX_IDENTITIES, MAX_REASON_BYTES,
 };
@@ -31,9 +32,9 @@ use sha2::{Digest as _, Sha256};
 use std::io::Write;
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"RLCKPT06";
+const MAGIC: &[u8; 8] = b"RLCKPT07";
 /// The magics of earlier formats and why none can be resumed.
-const OLDER: [(&[u8; 8], &str); 5] = [
+const OLDER: [(&[u8; 8], &str); 6] = [
     (b"RLCKPT01", "format 01, whose key did not cover the command line's overrides (--seed, --method)"),
     (b"RLCKPT02", "format 02, whose key did not cover the command line's overrides (--seed, --method)"),
     (b"RLCKPT03", "format 03, whose batch digests differ"),
@@ -43,6 +44,7 @@ const OLDER: [(&[u8; 8], &str); 5] = [
         "format 05, which does not keep the caught keys, each batch's author or the open audits: a resumed run \
          could not take a caught worker's results back",
     ),
+    (b"RLCKPT06", "format 06, whose ledger keeps a subtotal per worker key where format 07 keeps one per ledger shard"),
 ];
 
 /// The plan a checkpoint's batch ids refer to.
@@ -67,7 +69,7 @@ pub struct Checkpoint {
     /// The batches in the sum (those whose frames were written included), in id order.
     pub done: Vec<DoneBatch>,
     pub trust: Trust,
-    /// The ledger's subtotals, in (identity, span) order.
+    /// The ledger's subtotals, in (shard, span) order.
     pub ledger: Vec<LedgerEntry>,
     /// The rolling sum's held frames, where they start (frames final and written), its counters.
     pub held: Held,
@@ -77,13 +79,13 @@ pub struct Checkpoint {
 pub struct Parts<'a> {
     pub done: &'a [DoneBatch],
     pub trust: &'a Trust,
-    pub ledger: Vec<(IdentityIndex, &'a Partial)>,
+    pub ledger: Vec<(Shard, &'a Partial)>,
 }
 
 impl Checkpoint {
     /// Its parts, borrowed (to write it again).
     pub fn parts(&self) -> Parts<'_> {
-        let ledger = self.ledger.iter().map(|e| (e.identity, &e.partial)).collect();
+        let ledger = self.ledger.iter().map(|e| (e.shard, &e.partial)).collect();
         Parts { done: &self.done, trust: &self.trust, ledger }
     }
 }
@@ -94,7 +96,8 @@ const HEADER_WORDS: u64 = 12 + Counters::WORDS as u64;
 /// Bytes per done batch: id, path start and end, digest, author.
 const DONE_BYTES: u64 = 3 * 8 + 32 + 8;
 /// A checkpoint's ledger holds at most this many sums' worth of values (what [`max_bytes`]
-/// reads): the subtotals of this many identities holding results in every held frame.
+/// reads): the subtotals of the `ledger::SHARDS` shards, 16 distinct spans each over every held
+/// frame (whatever the number of identities: `ledger.rs`).
 pub const LEDGER_SUMS_READ: u64 = 64;
 
 /// The largest checkpoint worth reading for a run of `patches` rows and `frames` frames: a header
@@ -150,8 +153,8 @@ fn encode_parts(
         out.write_all(&word.to_le_bytes())?;
     }
     encode_trust(&mut out, done, trust)?;
-    for (identity, partial) in ledger {
-        let head = [*identity as u64, partial.frame_offset as u64, partial.frames as u64];
+    for (shard, partial) in ledger {
+        let head = [*shard as u64, partial.frame_offset as u64, partial.frames as u64];
         write_words(&mut out, &head)?;
         write_words(&mut out, &partial.stats.to_words())?;
         write_words(&mut out, &partial.values)?;
@@ -302,7 +305,7 @@ pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
     let known = identities.len();
     let done = (0..done_count).map(|_| read_done(&mut r, known)).collect::<Result<Vec<_>, String>>()?;
     let audits = (0..audits).map(|_| read_audit(&mut r, known)).collect::<Result<Vec<_>, String>>()?;
-    let ledger = (0..ledger).map(|_| read_subtotal(&mut r, known, &plan)).collect::<Result<Vec<_>, String>>()?;
+    let ledger = (0..ledger).map(|_| read_subtotal(&mut r, &plan)).collect::<Result<Vec<_>, String>>()?;
     let stats = TraceStats::from_words(r.words()?);
     let count = (patches as u128) * held_frames as u128 * 3;
     if (body.len() - r.at) as u128 != count * 8 {
@@ -351,8 +354,12 @@ fn read_audit(r: &mut Reader, identities: usize) -> Result<SavedAudit, String> {
     Ok(SavedAudit { batch, disputed: disputed == 1, claims })
 }
 
-fn read_subtotal(r: &mut Reader, identities: usize, plan: &Plan) -> Result<LedgerEntry, String> {
-    let identity = r.identity(identities, "a ledger subtotal")?;
+fn read_subtotal(r: &mut Reader, plan: &Plan) -> Result<LedgerEntry, String> {
+    let shard = r.word()?;
+    if shard >= SHARDS as u64 {
+        return Err(format!("a ledger subtotal is shard {shard}, but there are {SHARDS}"));
+    }
+    let shard = shard as Shard;
     let [first, frames] = r.words()?;
     if frames == 0 || first.checked_add(frames).is_none_or(|end| end > plan.frames) {
         return Err(format!("a ledger subtotal over frames {first} + {frames} of a job of {}", plan.frames));
@@ -361,7 +368,7 @@ fn read_subtotal(r: &mut Reader, identities: usize, plan: &Plan) -> Result<Ledge
     let count = plan.patches as u128 * frames as u128 * 3;
     let values = r.values(count, "a ledger subtotal")?;
     let (patches, frames, frame_offset) = (plan.patches as usize, frames as usize, first as usize);
-    Ok(LedgerEntry { identity, partial: Partial { patches, frames, frame_offset, values, stats, overflowed: false } })
+    Ok(LedgerEntry { shard, partial: Partial { patches, frames, frame_offset, values, stats, overflowed: false } })
 }
 
 /// Writes atomically (temporary file, fsync, rename, fsync of the folder).
@@ -438,8 +445,8 @@ pub(crate) mod tests {
         assert_eq!(back.done, sum.done_batches(&ranges()));
         assert_eq!(back.done[3], DoneBatch { id: 4, paths: (400, 500), digest: [5; 32], author: 2 });
         assert_eq!(back.trust, trust);
-        let ledger: Vec<_> = back.ledger.iter().map(|e| (e.identity, e.span(), e.partial.stats.paths)).collect();
-        assert_eq!(ledger, vec![(1, (5, 1), 100), (2, (4, 1), 100)]);
+        let ledger: Vec<_> = back.ledger.iter().map(|e| (e.shard, e.span(), e.partial.stats.paths)).collect();
+        assert_eq!(ledger, vec![(0, (5, 1), 100), (1, (4, 1), 100)]);
         assert_eq!(back.held, sum.rolling.held());
         assert_eq!((back.held.first_held, back.held.frames, back.held.stats.paths), (3, 3, 500));
         let mut again = Vec::new();
@@ -494,7 +501,7 @@ pub(crate) mod tests {
             ("done batch 4's author is identity 9, but 4 are listed", Box::new(|c| c.done[3].author = 9)),
             ("a claim in the audit of batch 5 is identity 4", Box::new(|c| c.trust.audits[0].claims[0].0 = 4)),
             ("65 claims (at most 64)", Box::new(move |c| c.trust.audits[0].claims = many.clone())),
-            ("a ledger subtotal is identity 5", Box::new(|c| c.ledger[0].identity = 5)),
+            ("a ledger subtotal is shard 4, but there are 4", Box::new(|c| c.ledger[0].shard = 4)),
             ("identities: 0 listed", Box::new(|c| c.trust.identities.clear())),
             (
                 "open audits: 6, more than its 5 done batches",

@@ -7,7 +7,7 @@
 //! sum does not hold (`RollingSum::take_back` asserts that).
 
 use super::audit::IdentityIndex;
-use super::ledger::{Ledger, Subtotal};
+use super::ledger::{shard_of, Ledger, Shard, Subtotal};
 use super::scheduler::{BatchId, Digest, RESUMED};
 use super::trust::{DoneBatch, LedgerEntry, Trust};
 use relight_engine::rolling::RollingSum;
@@ -41,8 +41,8 @@ pub fn check_identities(trust: &Trust, done: &[DoneBatch]) -> Result<(), String>
 }
 
 /// The subtotals a ledger holds for these done batches: every result of an identity (not the
-/// trusted index 0) whose frames are all held, by (identity, span).
-type Expected = BTreeMap<(IdentityIndex, (usize, usize)), Vec<(BatchId, Digest, u64)>>;
+/// trusted index 0) whose frames are all held, by (its shard, span), with its author and paths.
+type Expected = BTreeMap<(Shard, (usize, usize)), Vec<(BatchId, Digest, IdentityIndex, u64)>>;
 
 fn expected(
     done: &[DoneBatch],
@@ -63,7 +63,7 @@ fn expected(
             ));
         }
         let paths = batch.paths.1 - batch.paths.0;
-        expected.entry((batch.author, span)).or_default().push((batch.id, batch.digest, paths));
+        expected.entry((shard_of(batch.author), span)).or_default().push((batch.id, batch.digest, batch.author, paths));
     }
     Ok(expected)
 }
@@ -89,7 +89,7 @@ pub fn ledger(
         }
     }
     let expected = expected(done, trust, first_held, spans)?;
-    let stored: Vec<_> = entries.iter().map(|e| (e.identity, e.span())).collect();
+    let stored: Vec<_> = entries.iter().map(|e| (e.shard, e.span())).collect();
     let wanted: Vec<_> = expected.keys().copied().collect();
     if stored != wanted {
         let at = stored.iter().zip(&wanted).take_while(|(a, b)| a == b).count();
@@ -97,16 +97,16 @@ pub fn ledger(
             "its ledger has {} subtotals, its done batches make {}; the first that differs: {} where they make {}",
             stored.len(),
             wanted.len(),
-            stored.get(at).map_or("none".into(), |(i, s)| format!("identity {i} frames {}+{}", s.0, s.1)),
-            wanted.get(at).map_or("none".into(), |(i, s)| format!("identity {i} frames {}+{}", s.0, s.1)),
+            stored.get(at).map_or("none".into(), |(i, s)| format!("shard {i} frames {}+{}", s.0, s.1)),
+            wanted.get(at).map_or("none".into(), |(i, s)| format!("shard {i} frames {}+{}", s.0, s.1)),
         ));
     }
     for (entry, batches) in entries.iter().zip(expected.values()) {
-        let paths: u64 = batches.iter().map(|b| b.2).sum();
+        let paths: u64 = batches.iter().map(|b| b.3).sum();
         if entry.partial.stats.paths != paths {
             return Err(format!(
-                "the ledger's subtotal of identity {} frames {}+{} counts {} paths, its batches {paths}",
-                entry.identity, entry.partial.frame_offset, entry.partial.frames, entry.partial.stats.paths
+                "the ledger's subtotal of shard {} frames {}+{} counts {} paths, its batches {paths}",
+                entry.shard, entry.partial.frame_offset, entry.partial.frames, entry.partial.stats.paths
             ));
         }
     }
@@ -115,8 +115,8 @@ pub fn ledger(
         .into_iter()
         .zip(expected.into_values())
         .map(|(entry, batches)| {
-            let batches = batches.into_iter().map(|(b, d, _)| (b, d)).collect();
-            (entry.identity, Subtotal { partial: entry.partial, batches })
+            let batches = batches.into_iter().map(|(b, d, author, _)| (b, d, author)).collect();
+            (entry.shard, Subtotal { partial: entry.partial, batches })
         })
         .collect();
     let caught = trust.identities.iter().enumerate().filter(|(_, s)| s.caught.is_some());

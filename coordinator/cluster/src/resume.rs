@@ -203,11 +203,11 @@ mod tests {
                 }),
             ),
             (
-                "the first that differs: identity 1 frames 4+1 where they make identity 2 frames 4+1",
-                edit(&|c| c.ledger[1].identity = 1),
+                "the first that differs: shard 0 frames 4+1 where they make shard 1 frames 4+1",
+                edit(&|c| c.ledger[1].shard = 0),
             ),
             (
-                "the ledger's subtotal of identity 2 frames 4+1 counts 99 paths, its batches 100",
+                "the ledger's subtotal of shard 1 frames 4+1 counts 99 paths, its batches 100",
                 edit(&|c| c.ledger[1].partial.stats.paths = 99),
             ),
             (
@@ -237,7 +237,7 @@ mod tests {
         assert_eq!(resumed.rolling.held(), uninterrupted.rolling.held());
         assert_eq!(resumed.ledger.entries(), uninterrupted.ledger.entries());
         assert_eq!(resumed.take_out(1), uninterrupted.take_out(1));
-        assert_eq!(resumed.take_out(1), Vec::<u64>::new());
+        assert_eq!(resumed.take_out(1), Vec::<(u64, u32)>::new());
         assert_eq!(resumed.rolling.held(), uninterrupted.rolling.held());
         assert_eq!(resumed.ledger.is_caught(3), true, "a caught identity stays caught in the ledger");
         let mut scheduler = super::super::scheduler::Scheduler::new(10, Default::default());

@@ -792,17 +792,23 @@ impl Scheduler {
         Some(Caught { identity, key, workers, batches, reason: reason.to_string() })
     }
 
-    /// Sends the batches of a caught `identity` that the sum took back out (`Sum::take_out`: those
-    /// whose frames were all still held), or refused after the catch (`AddError::Caught`), to
-    /// pending; the others' frames were written, and stay.
-    pub fn reopen(&mut self, identity: IdentityIndex, batches: &[BatchId]) {
-        for &batch in batches {
+    /// Sends the batches the sum took back out after a catch (`Sum::take_out`: the results of the
+    /// caught identity's ledger shard whose frames were all still held, other identities' among
+    /// them), or refused after the catch (`AddError::Caught`), to pending, each `(batch, author)`
+    /// as long as it is still done by that author; the others' frames were written, and stay. An
+    /// open audit of a batch taken back from an identity not caught closes (its result left the
+    /// sum; it is traced again and judged as a new one).
+    pub fn reopen(&mut self, taken: &[(BatchId, IdentityIndex)]) {
+        for &(batch, identity) in taken {
             let index = batch as usize;
             if matches!(self.states.get(index), Some(State::Done(_, author)) if *author == identity) {
                 self.states[index] = State::Pending;
                 self.done -= 1;
                 self.revoked += 1;
                 self.first_not_done = self.first_not_done.min(index);
+                if self.identities[identity as usize].caught.is_none() {
+                    self.audits.close(batch);
+                }
             }
         }
     }

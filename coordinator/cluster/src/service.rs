@@ -256,7 +256,7 @@ impl State {
             Err(AddError::Caught) => {
                 // Caught between its verdict and this merge: the catch took out only what the sum
                 // held, so this batch goes back to pending here.
-                self.scheduler().reopen(identity, &[batch]);
+                self.scheduler().reopen(&[(batch, identity)]);
                 return Err(format!("batch {batch}: this worker's results are no longer taken"));
             }
             Ok(true) => self.finals.notify_one(),

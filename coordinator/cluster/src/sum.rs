@@ -84,19 +84,20 @@ impl Sum {
         frames
     }
 
-    /// Takes every result of `identity` whose frames are all held back out of the sum, exactly;
-    /// returns their batches (the scheduler sends them back to pending: `Scheduler::reopen`).
-    pub fn take_out(&mut self, identity: IdentityIndex) -> Vec<BatchId> {
+    /// Takes every result of `identity`'s ledger shard whose frames are all held back out of the
+    /// sum, exactly (`ledger.rs`: with more identities than shards, other identities' results in
+    /// it too); returns their batches with their authors, in batch order (the scheduler sends them
+    /// back to pending: `Scheduler::reopen`).
+    pub fn take_out(&mut self, identity: IdentityIndex) -> Vec<(BatchId, IdentityIndex)> {
         let mut taken = Vec::new();
         for subtotal in self.ledger.take(identity) {
-            let batches: Vec<usize> = subtotal.batches.iter().map(|&(b, _)| b as usize).collect();
+            let batches: Vec<usize> = subtotal.batches.iter().map(|&(b, _, _)| b as usize).collect();
             self.rolling.take_back(&batches, &subtotal.partial);
-            for &(batch, digest) in &subtotal.batches {
-                let at = self.merged.iter().position(|m| *m == (batch, digest, identity));
-                let at = at.expect("a recorded batch is in the sum");
+            for &merged in &subtotal.batches {
+                let at = self.merged.iter().position(|m| *m == merged).expect("a recorded batch is in the sum");
                 self.merged.swap_remove(at);
             }
-            taken.extend(subtotal.batches.iter().map(|&(b, _)| b));
+            taken.extend(subtotal.batches.iter().map(|&(b, _, author)| (b, author)));
         }
         taken.sort_unstable();
         taken
@@ -128,12 +129,62 @@ mod tests {
         }
         mixed.add(3, [3; 32], &result(3, 11), 2).unwrap();
         mixed.add(4, [4; 32], &result(4, 13), 2).unwrap();
-        assert_eq!(mixed.take_out(2), vec![3, 4]);
+        assert_eq!(mixed.take_out(2), vec![(3, 2), (4, 2)]);
         assert_eq!(mixed.rolling.held(), honest.rolling.held());
         assert_eq!(mixed.merged, honest.merged);
         assert_eq!(mixed.add(3, [3; 32], &result(3, 1), 2), Err(AddError::Caught), "caught: nothing merged again");
         assert_eq!(mixed.rolling.held(), honest.rolling.held());
         assert_eq!(mixed.rolling.final_frames(), 1, "batch 3 is pending again: frame 1 is not final");
+    }
+
+    /// A sum of `batches` batches that each reach both of 2 frames (full reuse), and one result.
+    fn full(batches: usize) -> Sum {
+        Sum::new(RollingSum::new(2, 2, vec![(0, 2); batches]), Vec::new())
+    }
+
+    fn full_result(value: u64) -> Partial {
+        let mut p = Partial::zeroed_span(2, 0, 2);
+        p.values.fill(value);
+        p.stats.paths = 5;
+        p
+    }
+
+    /// The held values of a full sum of the batches in `kept` (batch `b`'s value `b + 1`).
+    fn held_of(kept: impl Iterator<Item = u64>) -> Vec<u64> {
+        vec![kept.map(|b| b + 1).sum(); 12]
+    }
+
+    /// Nine identities in four shards: the ledger keeps one subtotal per shard, a catch takes back
+    /// its shard's results alone (an honest shard-mate's with them, not the other shards'), the held
+    /// sum is then exactly the sum of the batches not taken, and the shard-mate keeps merging.
+    #[test]
+    fn more_identities_than_shards_share_them_and_a_catch_takes_back_its_shard_only() {
+        use super::super::ledger::{shard_of, SHARDS};
+        let identities = 2 * SHARDS as u32 + 1;
+        let batches = 3 * identities as u64;
+        let author = |b: u64| 1 + (b % identities as u64) as u32;
+        let mut sum = full(batches as usize);
+        for b in 0..batches {
+            sum.add(b, [b as u8; 32], &full_result(b + 1), author(b)).unwrap();
+        }
+        assert_eq!(sum.ledger.len(), SHARDS, "one subtotal per shard of the one span, not one per identity");
+        assert_eq!(sum.ledger.bytes(), SHARDS * sum.rolling.held().values.len() * 8);
+        let (caught, mate) = (3, 3 + SHARDS as u32);
+        assert_eq!(shard_of(caught), shard_of(mate));
+        let taken = sum.take_out(caught);
+        let expected: Vec<_> =
+            (0..batches).filter(|&b| [caught, mate].contains(&author(b))).map(|b| (b, author(b))).collect();
+        assert_eq!(taken, expected, "the caught identity's shard: its own results and its shard-mate's");
+        assert_eq!(sum.rolling.held().values, held_of((0..batches).filter(|b| !taken.contains(&(*b, author(*b))))));
+        assert_eq!(sum.merged.len() as u64, batches - taken.len() as u64);
+        let mate_batch = taken.iter().find(|t| t.1 == mate).unwrap().0;
+        assert_eq!(sum.add(mate_batch, [0; 32], &full_result(mate_batch + 1), mate), Ok(false), "the mate merges");
+        let caught_batch = taken.iter().find(|t| t.1 == caught).unwrap().0;
+        assert_eq!(sum.add(caught_batch, [0; 32], &full_result(1), caught), Err(AddError::Caught));
+        let second = sum.take_out(1);
+        assert!(second.iter().all(|&(_, a)| shard_of(a) == shard_of(1)) && second.len() == 9, "{second:?}");
+        let gone: Vec<u64> = taken.iter().chain(&second).map(|t| t.0).filter(|&b| b != mate_batch).collect();
+        assert_eq!(sum.rolling.held().values, held_of((0..batches).filter(|b| !gone.contains(b))));
     }
 
     #[test]
@@ -143,7 +194,7 @@ mod tests {
             sum.add(batch, [batch as u8; 32], &result(batch, 5), 2).unwrap();
         }
         assert_eq!(sum.take_final_frames(usize::MAX).range(), 0..1);
-        assert_eq!(sum.take_out(2), vec![2], "batch 0 and 1's frame was written: only batch 2 is taken back");
+        assert_eq!(sum.take_out(2), vec![(2, 2)], "batch 0 and 1's frame was written: only batch 2 is taken back");
         assert_eq!((sum.rolling.held().frames, sum.rolling.final_frames()), (0, 1), "frame 1 is held by no batch now");
     }
 

@@ -2,12 +2,13 @@
 //! a run resumed after a coordinator kill gives the guarantees of one never interrupted: every
 //! identity (its key, and why it was caught), each done batch's author and path range, the open
 //! audits (with a dispute's claims), the audit counters, and the ledger's subtotals (each
-//! identity's results whose frames are all held, by span), from which a caught identity's results
-//! are taken back exactly. Plain data: the scheduler snapshots and restores its part
+//! shard's results whose frames are all held, by span: `ledger.rs`), from which a caught
+//! identity's shard's results are taken back exactly. Plain data: the scheduler snapshots and restores its part
 //! (`Scheduler::trust`, `Scheduler::restore_trusted`), the sum its ledger; `checkpoint.rs`
 //! encodes it, `resume.rs` checks it is possible.
 
 use super::audit::IdentityIndex;
+use super::ledger::Shard;
 use super::scheduler::{BatchId, Digest, WorkerKey};
 use relight_engine::Partial;
 use std::ops::Range;
@@ -62,7 +63,8 @@ pub struct Counters {
     pub confirmed_by_workers: u64,
     pub traced_by_coordinator: u64,
     pub disputes: u64,
-    /// Batches taken back out of the sum from caught identities.
+    /// Batches taken back out of the sum after catches (the caught identities' and, with more
+    /// identities than ledger shards, those of the identities sharing their shards).
     pub revoked: u64,
 }
 
@@ -114,10 +116,10 @@ impl Default for Trust {
     }
 }
 
-/// One subtotal of the ledger: an identity's revocable results over one span, summed.
+/// One subtotal of the ledger: a shard's revocable results over one span, summed.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct LedgerEntry {
-    pub identity: IdentityIndex,
+    pub shard: Shard,
     pub partial: Partial,
 }
 

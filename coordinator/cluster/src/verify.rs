@@ -98,17 +98,20 @@ pub fn audit_one(state: &State, renderer: &Renderer) -> bool {
     let mut sum = state.sum.lock().expect("sum lock poisoned");
     for one in caught {
         // Only results whose frames are all held come back out (the others' frames were
-        // written: their batches were final); those go back to pending.
+        // written: their batches were final), with those of the identities sharing its ledger
+        // shard (`ledger.rs`); all go back to pending.
         let taken = sum.take_out(one.identity);
-        assert!(taken.iter().all(|b| one.batches.contains(b)), "the sum held a batch the scheduler did not list");
-        scheduler.reopen(one.identity, &taken);
-        report_caught(state, &one, taken.len());
+        let own = taken.iter().filter(|&&(_, author)| author == one.identity).map(|&(b, _)| b);
+        assert!(own.clone().all(|b| one.batches.contains(&b)), "the sum held a batch the scheduler did not list");
+        scheduler.reopen(&taken);
+        report_caught(state, &one, own.count(), taken.len());
     }
     true
 }
 
-/// Names the caught identity's workers in the log, with why and what was undone.
-fn report_caught(state: &State, caught: &Caught, taken: usize) {
+/// Names the caught identity's workers in the log, with why and what was undone: `own` of its
+/// results taken back, `taken` in all (its ledger shard's, `ledger::shard_of`).
+fn report_caught(state: &State, caught: &Caught, own: usize, taken: usize) {
     let roster = state.roster.entries();
     let names: Vec<String> = caught
         .workers
@@ -121,9 +124,13 @@ fn report_caught(state: &State, caught: &Caught, taken: usize) {
     state.meters.caught.fetch_add(1, Ordering::Relaxed);
     (state.log)(format!(
         "{} with key {} returned a wrong result: {}; blocklisted for this run (also if it registers again); \
-         {taken} of its merged results taken back out of the sum, their batches traced again",
+         {own} of its merged results taken back out of the sum, and {} of other keys in its ledger shard {} of {}, \
+         their batches traced again",
         names.join(", "),
         short(&caught.key),
-        caught.reason
+        caught.reason,
+        taken - own,
+        super::ledger::shard_of(caught.identity),
+        super::ledger::SHARDS,
     ));
 }

@@ -42,11 +42,17 @@ pub const MAX_THREADS: usize = 1024;
 pub const THREADS_PER_CORE: usize = 4;
 /// Most local worker processes (`relight render --local-workers`).
 pub const MAX_LOCAL_WORKERS: usize = 64;
-/// Worker identities (keys) whose revocable results `relight serve`'s size check plans the
-/// ledger for (`relight_cluster::ledger`: up to [`ledger_subtotals`] of each held frame). While it runs, the coordinator's look-ahead shrinks as the ledger grows
-/// (its bytes against the held sum's), so the sum and the ledger together stay within the share
-/// of memory the look-ahead is given.
-pub const LEDGER_IDENTITIES: usize = 2;
+/// Shards of a coordinator's ledger of revocable results (`relight_cluster::ledger`): worker
+/// identity `i` belongs to shard `(i - 1) mod LEDGER_SHARDS`, and the ledger keeps one subtotal
+/// per shard and distinct batch span, so its memory is at most this many subtotals of each held
+/// frame ([`ledger_subtotals`]) whatever the number of keys. 4: a full-reuse ledger holds at most
+/// 4 sums besides the sum itself (not one per key: 1,000 keys on the 11k-patch paper room once
+/// planned 8 GB), a catch traces again about a quarter of the revocable work (only when a key is
+/// caught), and clusters of up to 4 keys keep a shard per key, taking back a caught key's results
+/// alone. `relight serve`'s size check plans for all of them; while it runs, the coordinator's
+/// look-ahead shrinks as the ledger grows (its bytes against the held sum's), so the sum and the
+/// ledger together stay within the share of memory the look-ahead is given.
+pub const LEDGER_SHARDS: usize = 4;
 /// Most batches a job is cut into: the plan, the scheduler and the checkpoint hold a few
 /// dozen bytes per batch (`--batch-size 1` on a long job once asked for terabytes of them).
 pub const MAX_BATCHES: u64 = 1 << 24;
@@ -197,17 +203,19 @@ pub fn batch_span(job: &Job, batch_paths: u64) -> usize {
 }
 
 /// How many subtotals of one held frame a coordinator's ledger may keep for `identities` worker
-/// keys (`relight_cluster::ledger`: a subtotal per identity and distinct batch span): each
-/// identity up to the distinct spans covering a frame (one with full reuse, where every batch
-/// spans every frame), and never more than the batches covering it (each batch is in one).
+/// keys (`relight_cluster::ledger`: a subtotal per shard and distinct batch span, the keys in at
+/// most [`LEDGER_SHARDS`] shards): each shard up to the distinct spans covering a frame (one with
+/// full reuse, where every batch spans every frame), and never more than the batches covering it
+/// (each batch is in one).
 pub fn ledger_subtotals(job: &Job, batch_paths: u64, identities: usize) -> u128 {
+    let shards = identities.min(LEDGER_SHARDS) as u128;
     let span = batch_span(job, batch_paths) as u128;
     let covering = (span * job.paths.max(1) as u128).div_ceil(batch_paths.max(1) as u128).max(1);
     let distinct = match job_reach(job) {
         None => 1,
         Some(_) => span.div_ceil((batch_paths / job.paths.max(1)).max(1) as u128),
     };
-    (identities as u128 * distinct).min(covering)
+    (shards * distinct).min(covering)
 }
 
 /// How one process of a run holds sums and pictures.
@@ -224,7 +232,7 @@ pub struct Holder {
     /// Whether it draws the job's pictures.
     pub pictures: bool,
     /// Worker identities whose revocable results it keeps besides the sum (a coordinator's
-    /// ledger), each up to the frames the sum holds.
+    /// ledger, in at most [`LEDGER_SHARDS`] shards), each shard up to the frames the sum holds.
     pub ledger_identities: usize,
 }
 
@@ -401,8 +409,9 @@ fn holder_parts(job: &Job, patches: u128, holder: &Holder, parts: &mut Vec<Part>
                 bytes: subtotals * rows * held * ACCUMULATOR_BYTES,
                 key: key_or_window("light"),
                 what: format!(
-                    "the ledger of {identities} worker identities' results not yet final (up to {subtotals} subtotals \
-                     of each of {held} frames x {rows} {rows_are} x 3 x 8 bytes)"
+                    "the ledger of {} shards of worker identities' results not yet final (up to {subtotals} \
+                     subtotals of each of {held} frames x {rows} {rows_are} x 3 x 8 bytes)",
+                    identities.min(LEDGER_SHARDS)
                 ),
                 fix: frames_fix(job).into(),
             });
@@ -528,8 +537,8 @@ mod tests {
         ));
     }
 
-    /// A coordinator's ledger is counted: per identity up to the held frames' sum, so a run whose
-    /// sum fits alone is refused naming the ledger when the identities' subtotals do not.
+    /// A coordinator's ledger is counted: per shard up to the held frames' sum, so a run whose
+    /// sum fits alone is refused naming the ledger when the shards' subtotals do not.
     #[test]
     fn the_ledger_of_revocable_results_is_counted() {
         let windowed = job("reuse_window = 4", "path = { from = [0, 0, 0], to = [1, 0, 0], frames = 100000 }");
@@ -544,10 +553,15 @@ mod tests {
         // A batch of one position spans 10 frames: 10 batches of distinct spans cover a frame.
         assert_eq!(ledger_subtotals(&windowed, 1000, 2), 10);
         let most = "(up to 10 subtotals of each of 20 frames x 1000000 patches x 3 x 8 bytes): 4.5 GiB of the";
-        assert!(e.contains("the ledger of 2 worker identities' results not yet final") && e.contains(most), "{e}");
+        assert!(
+            e.contains("the ledger of 2 shards of worker identities' results not yet final") && e.contains(most),
+            "{e}"
+        );
         // Full reuse: one span, a subtotal per identity; classical: the batches covering a frame.
         let full = job("", "positions = [[0, 0, 0], [1, 0, 0]]");
         assert_eq!((ledger_subtotals(&full, 500, 2), ledger_subtotals(&full, 500, 9)), (2, 4));
+        // However many keys, at most one subtotal per shard of a full-reuse span.
+        assert_eq!((ledger_subtotals(&full, 10, 3), ledger_subtotals(&full, 10, 1000)), (3, LEDGER_SHARDS as u128));
         let classical = job("method = \"classical\"", "positions = [[0, 0, 0], [1, 0, 0]]");
         assert_eq!(ledger_subtotals(&classical, 1000, 8), 2);
     }

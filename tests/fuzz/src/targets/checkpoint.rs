@@ -1,7 +1,8 @@
 //! The checkpoint reader as `relight serve --resume` runs it: `checkpoint::decode` (magic,
 //! checksum, lengths, bounds), `resume::check_same_run` against this run's key, `resume::restore`
-//! (consistency, the ledger rebuilt) and `Scheduler::restore_trusted`. Seeds are real RLCKPT06
-//! checkpoints of the small fixture (every subset of its batches done by two identities, the sum,
+//! (consistency, the ledger rebuilt) and `Scheduler::restore_trusted`. Seeds are real RLCKPT07
+//! checkpoints of the small fixture (every subset of its batches done by five identities, two of
+//! them sharing a ledger shard with another (`ledger::shard_of`), the sum,
 //! digests and ledger as the coordinator makes them, a caught identity, an open audit, disputed
 //! in half of them). Three mutants in four get their SHA-256 recomputed, as a tool that edits a
 //! checkpoint would, so that they reach the checks behind the checksum. Oracles: a checkpoint
@@ -22,8 +23,8 @@ use std::path::Path;
 /// decoded copy, the plan and messages fit many times over.
 const MEMORY_LIMIT: usize = 16 << 20;
 
-const WORDS: [&[u8]; 8] =
-    [b"RLCKPT06", b"RLCKPT05", b"RLCKPT04", b"RLCKPT03", b"RLCKPT02", b"RLCKPT01", b"engine = ", b" = "];
+const WORDS: [&[u8]; 9] =
+    [b"RLCKPT07", b"RLCKPT06", b"RLCKPT05", b"RLCKPT04", b"RLCKPT03", b"RLCKPT02", b"RLCKPT01", b"engine = ", b" = "];
 
 pub struct CheckpointTarget {
     fixture: Fixture,
@@ -43,7 +44,7 @@ impl CheckpointTarget {
         let spans = relight_engine::render::spans(&f.renderer, &f.plan);
         let mut sum = Sum::new(RollingSum::new(f.renderer.rows(), f.renderer.frames(), spans), Vec::new());
         for &batch in done {
-            sum.add(batch, f.digest(batch), &f.results[batch as usize], 1 + batch as u32 % 2).expect("no overflow");
+            sum.add(batch, f.digest(batch), &f.results[batch as usize], author(batch)).expect("no overflow");
         }
         let trust = trust(done);
         let done = sum.done_batches(&f.plan);
@@ -54,12 +55,18 @@ impl CheckpointTarget {
     }
 }
 
-/// The verification of a checkpoint with `done` batches (authors 1 and 2 by parity): identity 3
-/// caught, the first done batch under an open audit, disputed by the other identity if even.
+/// The author of `batch` in a seed: identities 1, 2, 4, 5 and 6 in turn (shards 0, 1, 3, 0, 1 of
+/// the ledger's 4: more identities than shards), never the caught 3.
+fn author(batch: u64) -> u32 {
+    [1, 2, 4, 5, 6][batch as usize % 5]
+}
+
+/// The verification of a checkpoint with `done` batches (authors [`author`]): identity 3 caught,
+/// the first done batch under an open audit, disputed by identity 1 or 2 if even.
 fn trust(done: &[u64]) -> Trust {
     let reason =
         |i: u8| (i == 3).then(|| "its result for batch 2 differs from the coordinator's own trace of it".into());
-    let identities = (0..4u8).map(|i| SavedIdentity { key: [i * 41; 32], caught: reason(i) }).collect();
+    let identities = (0..7u8).map(|i| SavedIdentity { key: [i * 41; 32], caught: reason(i) }).collect();
     let audits = done
         .first()
         .map(|&batch| {
