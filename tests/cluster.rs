@@ -1151,6 +1151,65 @@ fn a_worker_caught_later_has_all_its_merged_results_taken_back_exactly() {
     }
 }
 
+/// The numbers in "N of its merged results taken back out of the sum, and M of other keys in its
+/// ledger shard S of K" of the coordinator's catch line: (N, M, S).
+fn taken_back_with_shard(coordinator: &Coordinator) -> Option<(u64, u64, u64)> {
+    let lines = coordinator.lines.lock().unwrap();
+    let line = lines.iter().find(|l| l.contains("returned a wrong result"))?;
+    let (own, rest) = line.split_once(" of its merged results taken back out of the sum, and ")?;
+    let own = own.rsplit("; ").next()?.parse().ok()?;
+    let (mates, rest) = rest.split_once(" of other keys in its ledger shard ")?;
+    let shard = rest.split_once(" of ")?.0.parse().ok()?;
+    Some((own, mates.parse().ok()?, shard))
+}
+
+/// Starts a keyed worker and waits (60 s at most) until the coordinator (started with
+/// `--metrics`) counts `joined` workers alive: so that identities are numbered in the order the
+/// workers are started.
+fn joined_keyed_worker(coordinator: &Coordinator, key: &str, env: &[(&str, &str)], joined: usize) -> Child {
+    let child = keyed_worker(coordinator, key, env);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !(coordinator.metric("relight_workers_alive") >= joined as f64) {
+        assert!(Instant::now() < deadline, "worker {key} did not join within 60 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child
+}
+
+/// More keys than ledger shards (`relight_cluster::ledger::SHARDS`, 4): five healthy workers of
+/// their own keys and a corrupting one, the fifth key, which shares shard 0 with the first. Caught,
+/// it takes back its shard's results, its own and the first healthy key's (traced again), the
+/// other shards' stay, the first healthy worker goes on merging and finishes, and radiosity.npy is
+/// the in-process render's bytes.
+#[test]
+fn with_more_keys_than_shards_a_catch_retraces_its_shard_and_ends_with_the_same_bits() {
+    let dir = scratch("corrupt-shards");
+    let flags = ["--batch-size", "250", "--probation", "4", "--audit-budget", "1", "--metrics", "127.0.0.1:0"];
+    let coordinator = Coordinator::start(&dir, "127.0.0.1:0", &flags);
+    let mut healthy: Vec<Child> =
+        (1..=4).map(|i| joined_keyed_worker(&coordinator, &format!("h{i}"), &[], i)).collect();
+    let bad = joined_keyed_worker(&coordinator, "bad", &[("RELIGHT_FAULT_CORRUPT_EVERY", "3")], 5);
+    healthy.push(joined_keyed_worker(&coordinator, "h5", &[], 6));
+    let (code, text) = stderr_of(bad);
+    assert_eq!(code, 5, "the corrupting worker did not exit as blocklisted: {text}");
+    let taken = taken_back_with_shard(&coordinator);
+    let Some((own, mates, shard)) = taken else { panic!("no catch line with its shard: {taken:?}") };
+    assert_eq!(shard, 0, "the fifth key is in shard (5 - 1) mod 4");
+    assert!(own >= 3 && mates >= 1, "its shard was not taken back: {own} of its own, {mates} of its shard-mate's");
+    eprintln!("caught in shard {shard}: {own} of its results and {mates} of its shard-mate's taken back, traced again");
+    let run_json = dir.join("out/run.json");
+    let out = coordinator.finish();
+    assert!(out == reference(), "radiosity.npy differs after a catch in a shared shard");
+    for child in healthy {
+        let (code, text) = stderr_of(child);
+        assert_eq!(code, 0, "a healthy worker failed: {text}");
+    }
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
+    let verification = &run["cluster"]["verification"];
+    assert_eq!(verification["caught_identities"], 1, "{verification}");
+    assert!(verification["revoked_batches"].as_u64().unwrap() >= own + mates, "{verification}");
+}
+
 /// Issue #26 with #25: the coordinator re-traces audited batches itself, and must trace them as
 /// the job samples. A job file that says `sampling = "mc"`, served with `--sampling qmc` (the
 /// override the workers get through the job reply), one worker (so no other identity can audit
