@@ -73,7 +73,7 @@ class Run:
         if IS_ROOT and rng.random() < 0.15:
             f["full-disk"] = rng.choice([64, 256, 1024])  # KiB of tmpfs under the output folder
         # A corrupting worker needs a healthy one beside it. It is drawn with coordinator kills too:
-        # checkpoint format 06 keeps the caught keys, each batch's author, the open audits and the
+        # checkpoint format 07 keeps the caught keys, each batch's author, the open audits and the
         # ledger (docs/reliability.md, "Verified results").
         if self.workers >= 2 and rng.random() < 0.25:
             f["corrupt"] = rng.choice([1, 2, 3])
@@ -334,7 +334,7 @@ def table(args, rows, seconds):
            "`--resume`; it is then resumed (the disk made larger) and must end with the same bytes. A worker "
            "that alters results (`RELIGHT_FAULT_CORRUPT_EVERY=K`) runs with `--probation 8 --audit-budget 1`, "
            "so that its wrong results fall in its probation; it is drawn with coordinator kills too (checkpoint "
-           "format 06 keeps the caught keys, each batch's author, the open audits and the ledger: see "
+           "format 07 keeps the caught keys, each batch's author, the open audits and the ledger: see "
            "\"Verified results\").", "",
            f"{len(rows)} runs in {seconds:.0f} s: {len(rows) - failed} end with the in-process bytes, {failed} fail.", "",
            "| seed/run | workers | threads | batch | paths | faults | outcome | s |",
