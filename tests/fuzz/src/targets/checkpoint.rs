@@ -1,8 +1,8 @@
 //! The checkpoint reader as `relight serve --resume` runs it: `checkpoint::decode` (magic,
 //! checksum, lengths, bounds), `resume::check_same_run` against this run's key, `resume::restore`
 //! (consistency, the ledger rebuilt) and `Scheduler::restore_trusted`. Seeds are real RLCKPT07
-//! checkpoints of the small fixture (every subset of its batches done by five identities, two of
-//! them sharing a ledger shard with another (`ledger::shard_of`), the sum,
+//! checkpoints of the small fixture (every subset of its batches done by up to five identities,
+//! the first two batches' sharing a ledger shard (`ledger::shard_of`), the sum,
 //! digests and ledger as the coordinator makes them, a caught identity, an open audit, disputed
 //! in half of them). Three mutants in four get their SHA-256 recomputed, as a tool that edits a
 //! checkpoint would, so that they reach the checks behind the checksum. Oracles: a checkpoint
@@ -55,10 +55,10 @@ impl CheckpointTarget {
     }
 }
 
-/// The author of `batch` in a seed: identities 1, 2, 4, 5 and 6 in turn (shards 0, 1, 3, 0, 1 of
-/// the ledger's 4: more identities than shards), never the caught 3.
+/// The author of `batch` in a seed: identities 1, 5, 2, 6 and 4 in turn (shards 0, 0, 1, 1, 3 of
+/// the ledger's 4: the first two batches' authors share a shard), never the caught 3.
 fn author(batch: u64) -> u32 {
-    [1, 2, 4, 5, 6][batch as usize % 5]
+    [1, 5, 2, 6, 4][batch as usize % 5]
 }
 
 /// The verification of a checkpoint with `done` batches (authors [`author`]): identity 3 caught,
