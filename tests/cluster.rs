@@ -1091,7 +1091,13 @@ fn taken_back(coordinator: &Coordinator) -> Option<u64> {
 /// Two healthy workers of their own keys finish the job of `coordinator`, to the in-process bits
 /// (`what` went before); `run.json`'s `cluster.verification`.
 fn finished_by_healthy_workers(coordinator: Coordinator, what: &str) -> serde_json::Value {
-    let healthy = [keyed_worker(&coordinator, "a", &[]), keyed_worker(&coordinator, "b", &[])];
+    let healthy = vec![keyed_worker(&coordinator, "a", &[]), keyed_worker(&coordinator, "b", &[])];
+    finished_with(coordinator, healthy, what)
+}
+
+/// The job of `coordinator` ends, with `healthy` workers exiting 0, to the in-process bits
+/// (`what` went before); `run.json`'s `cluster.verification`.
+fn finished_with(coordinator: Coordinator, healthy: Vec<Child>, what: &str) -> serde_json::Value {
     let run_json = coordinator.dir.join("out/run.json");
     let out = coordinator.finish();
     assert!(out == reference(), "radiosity.npy differs after {what}");
@@ -1197,15 +1203,7 @@ fn with_more_keys_than_shards_a_catch_retraces_its_shard_and_ends_with_the_same_
     assert_eq!(shard, 0, "the fifth key is in shard (5 - 1) mod 4");
     assert!(own >= 3 && mates >= 1, "its shard was not taken back: {own} of its own, {mates} of its shard-mate's");
     eprintln!("caught in shard {shard}: {own} of its results and {mates} of its shard-mate's taken back, traced again");
-    let run_json = dir.join("out/run.json");
-    let out = coordinator.finish();
-    assert!(out == reference(), "radiosity.npy differs after a catch in a shared shard");
-    for child in healthy {
-        let (code, text) = stderr_of(child);
-        assert_eq!(code, 0, "a healthy worker failed: {text}");
-    }
-    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
-    let verification = &run["cluster"]["verification"];
+    let verification = finished_with(coordinator, healthy, "a catch in a shared shard");
     assert_eq!(verification["caught_identities"], 1, "{verification}");
     assert!(verification["revoked_batches"].as_u64().unwrap() >= own + mates, "{verification}");
 }
