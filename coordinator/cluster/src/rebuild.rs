@@ -1,8 +1,9 @@
 //! The verification state a checkpoint resumes (`trust.rs`), checked against its done batches and
 //! sum before anything of it is used, and the ledger rebuilt from it: so that a caught key stays
 //! refused, an open audit is traced again before its frames are final, and a result of an
-//! identity caught after the resume is taken back out of the sum exactly, as if the run had
-//! never stopped (docs/reliability.md, "Verified results"). Every refusal is one line naming the
+//! identity caught after the resume is taken back out of the sum exactly (with its ledger shard's,
+//! `ledger::shard_of`: the subtotals are checked per shard and span), as if the run had never
+//! stopped (docs/reliability.md, "Verified results"). Every refusal is one line naming the
 //! field; a checkpoint a tool edited and re-checksummed cannot make the ledger subtract values the
 //! sum does not hold (`RollingSum::take_back` asserts that).
 
