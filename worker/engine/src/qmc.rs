@@ -1,6 +1,6 @@
 //! Randomized quasi-Monte Carlo points (docs/method.md §7): Owen-scrambled Sobol' points, each
 //! computed directly from its index, so that a path's numbers still depend only on
-//! `(seed, position, index)` and every split of the work gives the same bits.
+//! `(seed, index)` and every split of the work gives the same bits.
 //!
 //! - **Sobol' (1967).** Coordinate `d` of point `p` is the XOR of the direction numbers
 //!   `v_{d,k}` of the set bits `k` of `p` (the natural order, not the Gray-code order: any point
@@ -19,8 +19,9 @@
 //!   hashes ([`scramble`]). A scrambled net is still a net of the same quality, and every
 //!   scrambled point is uniform on the `2^-24` grid, so estimates stay unbiased and independent
 //!   seeds are independent replicas.
-//! - Index blocks: indices `p >= 2^32` (more than 4 billion paths per position) start a new
-//!   block of `2^32` with its own scramble, an independent replica of the first.
+//! - Index blocks: indices `g >= 2^32` (the path index `j M + p` of `trace/starts.rs`, which
+//!   reaches `2^57` at the job's limits) start a new block of `2^32` with its own scramble, an
+//!   independent replica of the first: each point is still a function of `(seed, g)` alone.
 //!
 //! Only integer operations: the same bits on every machine.
 
@@ -138,19 +139,19 @@ pub struct Sequence<const D: usize> {
 #[derive(Clone, Copy, Debug)]
 #[repr(u64)]
 pub enum Purpose {
-    /// The light point `(s_p, t_p)`: dimensions 0 and 1, one scramble per seed, shared by every
-    /// position (the paper's coherence).
+    /// The light point `(s, t)` of path `(j, p)`: dimensions 0 and 1 of point `j M + p`, one
+    /// scramble per seed (`trace/starts.rs`).
     LightPoint = 0x51_0001,
-    /// The emission direction of position `j`: dimensions 2 and 3 of the same points, scrambled
-    /// per (seed, j), so each position's (light point, direction) pairs are one 4-D net.
+    /// Its emission direction: dimensions 2 and 3 of the same point, one scramble per seed, so
+    /// the (light point, direction) pairs of every position together are one 4-D net.
     Emission = 0x51_0002,
 }
 
 impl<const D: usize> Sequence<D> {
-    /// Dimensions `dimensions` of the points of `purpose` at `position`, scrambled for `seed`.
-    pub fn new(seed: u64, purpose: Purpose, position: u64, dimensions: [usize; D]) -> Sequence<D> {
+    /// Dimensions `dimensions` of the points of `purpose`, scrambled for `seed`.
+    pub fn new(seed: u64, purpose: Purpose, dimensions: [usize; D]) -> Sequence<D> {
         assert!(dimensions.iter().all(|&d| d < DIMENSIONS), "Sobol' dimensions {dimensions:?}");
-        let root = splitmix64(splitmix64(splitmix64(seed) ^ purpose as u64) ^ position);
+        let root = splitmix64(splitmix64(splitmix64(seed) ^ purpose as u64));
         Sequence { root, dimensions, keys: Self::keys_of(root, dimensions, 0) }
     }
 
@@ -189,12 +190,12 @@ pub fn unit(digits: u32) -> f32 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// Whether the points (coordinates as 32-bit fractions) form a `(t, m, s)`-net in base 2:
     /// every elementary interval of volume `2^(t - m)` holds exactly `2^t` of the `2^m` points.
-    fn is_net(points: &[Vec<u32>], t: u32) -> bool {
+    pub(crate) fn is_net(points: &[Vec<u32>], t: u32) -> bool {
         let m = points.len().trailing_zeros();
         assert_eq!(points.len(), 1 << m);
         let s = points[0].len();
@@ -335,7 +336,7 @@ mod tests {
     /// Indices past 2^32 are a fresh scramble of the first block, not a repeat of it.
     #[test]
     fn blocks_past_two_to_the_thirty_two_are_new_scrambles() {
-        let sequence = Sequence::new(3, Purpose::LightPoint, 0, [0, 1]);
+        let sequence = Sequence::new(3, Purpose::LightPoint, [0, 1]);
         let first: Vec<[u32; 2]> = (0..64).map(|p| sequence.digits(p)).collect();
         let next: Vec<[u32; 2]> = (0..64).map(|p| sequence.digits((1 << 32) + p)).collect();
         assert_ne!(first, next);

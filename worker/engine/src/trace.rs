@@ -339,10 +339,11 @@ impl Renderer {
         (lo, hi + 1 - lo)
     }
 
-    /// Step 1 of path `(j, p)`: its light point `x_j(s_p, t_p)` (of `p` alone, shared by every
-    /// position), its cosine direction at pose `j`, and its walk stream (`starts.rs`).
+    /// Step 1 of path `(j, p)`: its light point `x_j(s, t)` (with `mc` of `p` alone, shared by
+    /// every position; with `qmc` of `j M + p`), its cosine direction at pose `j`, and its walk
+    /// stream (`starts.rs`).
     fn start_with_stream(&self, j: usize, p: u64) -> (Vec3, Vec3, (f32, f32), Stream) {
-        let (s, t) = self.starts.light_point(p);
+        let (s, t) = self.starts.light_point(j, p);
         let (disk, rng) = self.starts.emission(j, p);
         let pose = &self.light.poses[j];
         (pose.point(s, t), lift(pose.normal, disk), (s, t), rng)
@@ -455,7 +456,7 @@ impl Renderer {
     ) {
         let n_paths = self.settings.paths;
         let (j, p) = ((id / n_paths) as usize, id % n_paths);
-        // Step 1: the light point (shared by every position) and a cosine direction at pose j.
+        // Step 1: the light point and a cosine direction at pose j (`starts.rs`).
         let (x, mut direction, (s, t), mut rng) = self.start_with_stream(j, p);
         // The numbers of a bounce are drawn before the ray that reaches it is traced, in the
         // order the walk uses them, so that they are ready when its hit is: the walk's chain
@@ -623,20 +624,23 @@ impl Renderer {
 pub(crate) mod tests {
     use super::*;
 
+    const SAMPLINGS: [Sampling; 2] = [Sampling::Qmc, Sampling::Mc];
+
     /// Traces every path of the embedded Cornell box at `paths` per position, classical and
-    /// reuse, once as built and once after `change`; asserts that the walks hit and that both
+    /// reuse with either sampling, once as built and once after `change`; asserts that the walks hit and that both
     /// partials are the same bits.
     pub(crate) fn assert_same_bits_after(paths: u64, change: impl Fn(&mut Renderer)) {
         let bundle = crate::Bundle::embedded();
         let job = bundle.job().unwrap();
-        for method in [Method::Classical, Method::Reuse] {
-            let settings = Settings { method, paths, ..job.settings() };
+        for (method, sampling) in [Method::Classical, Method::Reuse].into_iter().flat_map(|m| SAMPLINGS.map(|s| (m, s)))
+        {
+            let settings = Settings { method, paths, sampling, ..job.settings() };
             let mut renderer = Renderer::new(bundle.scene(&job).unwrap(), job.light.clone(), settings);
             let before = renderer.trace_range(0..renderer.total_paths(), None);
             change(&mut renderer);
             let after = renderer.trace_range(0..renderer.total_paths(), None);
-            assert!(before.stats.hits > 1000, "{method:?}: the walks should hit");
-            assert_eq!(before, after, "{method:?}");
+            assert!(before.stats.hits > 1000, "{method:?} {sampling:?}: the walks should hit");
+            assert_eq!(before, after, "{method:?} {sampling:?}");
         }
     }
 
@@ -645,7 +649,12 @@ pub(crate) mod tests {
     #[test]
     fn light_points_past_the_table_give_the_same_bits() {
         assert_same_bits_after(200, |renderer| {
-            assert_eq!(renderer.starts.light_points.len(), 200);
+            // Only `mc` light points are tabled (they depend on `p` alone).
+            let table = match renderer.settings.sampling {
+                Sampling::Mc => 200,
+                Sampling::Qmc => 0,
+            };
+            assert_eq!(renderer.starts.light_points.len(), table);
             renderer.starts.light_points.truncate(7);
         });
     }
