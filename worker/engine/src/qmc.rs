@@ -89,10 +89,19 @@ const fn direction_numbers() -> [[u32; 32]; DIMENSIONS] {
 /// Coordinate `dimension` of Sobol' point `index` (its low 32 bits), as a 32-bit fraction.
 #[inline(always)]
 pub fn sobol(dimension: usize, index: u32) -> u32 {
-    let directions = &DIRECTIONS[dimension];
-    let (mut bits, mut x) = (index, 0u32);
+    sobol_point([dimension], index)[0]
+}
+
+/// Dimensions `dimensions` of Sobol' point `index` (its low 32 bits): [`sobol`] of each, in one
+/// pass over the index's set bits.
+#[inline(always)]
+pub fn sobol_point<const D: usize>(dimensions: [usize; D], index: u32) -> [u32; D] {
+    let (mut bits, mut x) = (index, [0u32; D]);
     while bits != 0 {
-        x ^= directions[bits.trailing_zeros() as usize];
+        let k = bits.trailing_zeros() as usize;
+        for (x, &d) in x.iter_mut().zip(&dimensions) {
+            *x ^= DIRECTIONS[d][k];
+        }
         bits &= bits - 1;
     }
     x
@@ -105,9 +114,16 @@ pub fn sobol(dimension: usize, index: u32) -> u32 {
 /// digits above it there: one independent bit per node of the digit tree.
 #[inline(always)]
 pub fn scramble(x: u32, digits: u32, key: u64) -> u32 {
-    debug_assert!(digits <= 32 && (digits == 32 || x >> digits == 0));
+    x ^ flips_from(x, digits, key, 0)
+}
+
+/// The flips [`scramble`] applies to the digits below the first `from` (a multiple of 6, the
+/// subtrees' depth): they depend on `x`'s digits above each only.
+#[inline(always)]
+fn flips_from(x: u32, digits: u32, key: u64, from: u32) -> u32 {
+    debug_assert!(digits <= 32 && (digits == 32 || x >> digits == 0) && from % 6 == 0);
     let mut flips = 0u32;
-    let mut depth = 0;
+    let mut depth = from;
     while depth < digits {
         let block = (digits - depth).min(6);
         // The node: its depth's marker bit above the digits that name it (distinct for every
@@ -116,23 +132,41 @@ pub fn scramble(x: u32, digits: u32, key: u64) -> u32 {
         let hash = splitmix64(key ^ ((1u64 << depth) | prefix as u64));
         let below = digits - depth - block;
         let chunk = (x >> below) & ((1 << block) - 1);
-        for level in 0..block {
-            let above = chunk >> (block - level);
-            let bit = (hash >> ((1u32 << level) - 1 + above)) as u32 & 1;
-            flips |= bit << (below + block - 1 - level);
-        }
+        flips |= match block {
+            6 => subtree_flips(hash, chunk),
+            _ => (0..block).fold(0, |f, level| {
+                let above = chunk >> (block - level);
+                f | ((hash >> ((1u32 << level) - 1 + above)) as u32 & 1) << (block - 1 - level)
+            }),
+        } << below;
         depth += block;
     }
-    x ^ flips
+    flips
 }
 
-/// The scrambles of one sequence of points: the key of each of its dimensions, for the first
-/// block of `2^32` indices (later blocks derive theirs, [`Sequence::keys`]).
-#[derive(Clone, Copy, Debug)]
+/// The flips of a subtree six digits deep: digit `l` (0 = the top) of `chunk` is flipped by bit
+/// `2^l - 1 + (the l digits above it)` of `hash` (the loop of [`flips_from`], unrolled).
+#[inline(always)]
+fn subtree_flips(hash: u64, chunk: u32) -> u32 {
+    let bit = |level: u32| (hash >> ((1u32 << level) - 1 + (chunk >> (6 - level)))) as u32 & 1;
+    (bit(0) << 5) | (bit(1) << 4) | (bit(2) << 3) | (bit(3) << 2) | (bit(4) << 1) | bit(5)
+}
+
+/// The digits of a coordinate whose scramble [`Sequence`] tables: the first 12 of 24 (the
+/// nested scramble of a digit depends on the digits above it only, so the scrambled first 12
+/// are a function of the first 12: 4,096 entries of 2 bytes per coordinate).
+const TABLED_DIGITS: u32 = 12;
+
+/// The scrambles of one sequence of points: per coordinate its purpose's root and its Sobol'
+/// dimension, the key of each coordinate for the first block of `2^32` indices (later blocks
+/// derive theirs, [`Sequence::keys_of`]), and that block's scrambled first [`TABLED_DIGITS`]
+/// digits (the same bits as [`scramble`], a lookup instead of two of its four hashes).
+#[derive(Clone, Debug)]
 pub struct Sequence<const D: usize> {
-    root: u64,
+    roots: [u64; D],
     dimensions: [usize; D],
     keys: [u64; D],
+    tabled: Box<[[u16; 1 << TABLED_DIGITS]; D]>,
 }
 
 /// What a sequence is for; each purpose has scrambles of its own.
@@ -148,35 +182,44 @@ pub enum Purpose {
 }
 
 impl<const D: usize> Sequence<D> {
-    /// Dimensions `dimensions` of the points of `purpose`, scrambled for `seed`.
-    pub fn new(seed: u64, purpose: Purpose, dimensions: [usize; D]) -> Sequence<D> {
-        assert!(dimensions.iter().all(|&d| d < DIMENSIONS), "Sobol' dimensions {dimensions:?}");
-        let root = splitmix64(splitmix64(splitmix64(seed) ^ purpose as u64));
-        Sequence { root, dimensions, keys: Self::keys_of(root, dimensions, 0) }
+    /// Coordinate `i` of each point is Sobol' dimension `coordinates[i].1`, scrambled for `seed`
+    /// and the purpose `coordinates[i].0`.
+    pub fn new(seed: u64, coordinates: [(Purpose, usize); D]) -> Sequence<D> {
+        assert!(coordinates.iter().all(|&(_, d)| d < DIMENSIONS), "Sobol' dimensions {coordinates:?}");
+        let roots = coordinates.map(|(purpose, _)| splitmix64(splitmix64(splitmix64(seed) ^ purpose as u64)));
+        let dimensions = coordinates.map(|(_, d)| d);
+        let keys = Self::keys_of(roots, dimensions, 0);
+        let below = DIGITS - TABLED_DIGITS;
+        let tabled = Box::new(
+            keys.map(|key| std::array::from_fn(|top| (scramble((top as u32) << below, DIGITS, key) >> below) as u16)),
+        );
+        Sequence { roots, dimensions, keys, tabled }
     }
 
-    fn keys_of(root: u64, dimensions: [usize; D], block: u64) -> [u64; D] {
-        dimensions.map(|d| splitmix64(splitmix64(root ^ d as u64) ^ block))
+    fn keys_of(roots: [u64; D], dimensions: [usize; D], block: u64) -> [u64; D] {
+        std::array::from_fn(|i| splitmix64(splitmix64(roots[i] ^ dimensions[i] as u64) ^ block))
     }
 
-    /// The keys of the block of `2^32` indices that holds `index`.
+    /// Point `index`: its coordinates' [`DIGITS`] scrambled digits, each uniform on `0..2^24`.
     #[inline(always)]
-    fn keys(&self, index: u64) -> [u64; D] {
+    pub fn digits(&self, index: u64) -> [u32; D] {
+        let x = sobol_point(self.dimensions, index as u32).map(|x| x >> (32 - DIGITS));
         match index >> 32 {
-            0 => self.keys,
-            block => Self::keys_of(self.root, self.dimensions, block),
+            0 => {
+                let below = DIGITS - TABLED_DIGITS;
+                std::array::from_fn(|i| {
+                    let top = (self.tabled[i][(x[i] >> below) as usize] as u32) << below;
+                    top | ((x[i] ^ flips_from(x[i], DIGITS, self.keys[i], TABLED_DIGITS)) & ((1 << below) - 1))
+                })
+            }
+            block => {
+                let keys = Self::keys_of(self.roots, self.dimensions, block);
+                std::array::from_fn(|i| scramble(x[i], DIGITS, keys[i]))
+            }
         }
     }
 
-    /// Point `index`: its two coordinates' [`DIGITS`] scrambled digits, each uniform on
-    /// `0..2^24`.
-    #[inline(always)]
-    pub fn digits(&self, index: u64) -> [u32; D] {
-        let keys = self.keys(index);
-        std::array::from_fn(|i| scramble(sobol(self.dimensions[i], index as u32) >> (32 - DIGITS), DIGITS, keys[i]))
-    }
-
-    /// Point `index` in `[0, 1)^2`, exactly as f32 (24 digits).
+    /// Point `index` in `[0, 1)^D`, exactly as f32 (24 digits).
     #[inline(always)]
     pub fn point(&self, index: u64) -> [f32; D] {
         self.digits(index).map(unit)
@@ -333,10 +376,24 @@ pub(crate) mod tests {
         }
     }
 
+    /// The tabled first 12 digits and the hashed rest are exactly [`scramble`] of the Sobol'
+    /// coordinate, in the first block of `2^32` indices and past it (its own keys there).
+    #[test]
+    fn points_are_the_scrambled_sobol_coordinates() {
+        let sequence = Sequence::new(11, [(Purpose::LightPoint, 0), (Purpose::Emission, 3)]);
+        for index in (0..1u64 << 20).step_by(997).chain([u32::MAX as u64, (1 << 32) + 5, (7 << 32) + 12345]) {
+            let keys = Sequence::keys_of(sequence.roots, sequence.dimensions, index >> 32);
+            let expected: [u32; 2] = std::array::from_fn(|i| {
+                scramble(sobol(sequence.dimensions[i], index as u32) >> (32 - DIGITS), DIGITS, keys[i])
+            });
+            assert_eq!(sequence.digits(index), expected, "index {index}");
+        }
+    }
+
     /// Indices past 2^32 are a fresh scramble of the first block, not a repeat of it.
     #[test]
     fn blocks_past_two_to_the_thirty_two_are_new_scrambles() {
-        let sequence = Sequence::new(3, Purpose::LightPoint, [0, 1]);
+        let sequence = Sequence::new(3, [(Purpose::LightPoint, 0), (Purpose::LightPoint, 1)]);
         let first: Vec<[u32; 2]> = (0..64).map(|p| sequence.digits(p)).collect();
         let next: Vec<[u32; 2]> = (0..64).map(|p| sequence.digits((1 << 32) + p)).collect();
         assert_ne!(first, next);

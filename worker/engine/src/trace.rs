@@ -343,8 +343,7 @@ impl Renderer {
     /// every position; with `qmc` of `j M + p`), its cosine direction at pose `j`, and its walk
     /// stream (`starts.rs`).
     fn start_with_stream(&self, j: usize, p: u64) -> (Vec3, Vec3, (f32, f32), Stream) {
-        let (s, t) = self.starts.light_point(j, p);
-        let (disk, rng) = self.starts.emission(j, p);
+        let ((s, t), disk, rng) = self.starts.start(j, p);
         let pose = &self.light.poses[j];
         (pose.point(s, t), lift(pose.normal, disk), (s, t), rng)
     }

@@ -29,7 +29,7 @@
 
 use super::Settings;
 use crate::job::Sampling;
-use crate::qmc::{Purpose, Sequence};
+use crate::qmc::{unit, Purpose, Sequence};
 use crate::rng::{Stream, StreamKind, StreamPrefix};
 use crate::sampling::{concentric_disk, cosine_disk};
 
@@ -47,10 +47,9 @@ pub(super) struct Starts {
     pub(super) light_points: Vec<(f32, f32)>,
     /// `M`: the paths per position rounded up to a power of two, the stride of `g = j M + p`.
     block: u64,
-    /// The light points' sequence (`qmc`): Sobol' dimensions 0 and 1, scrambled per seed.
-    light: Sequence<2>,
-    /// The emission directions' sequence (`qmc`): dimensions 2 and 3, scrambled per seed.
-    emission: Sequence<2>,
+    /// The `qmc` sequence: Sobol' dimensions 0 and 1 the light point, 2 and 3 the emission
+    /// direction, scrambled per seed.
+    sequence: Sequence<4>,
     /// Per position `j`, what the walk streams of `(j, p)` share ([`StreamPrefix`]).
     walk_streams: Vec<StreamPrefix>,
 }
@@ -69,8 +68,10 @@ impl Starts {
             seed,
             light_points: Vec::new(),
             block,
-            light: Sequence::new(seed, Purpose::LightPoint, [0, 1]),
-            emission: Sequence::new(seed, Purpose::Emission, [2, 3]),
+            sequence: Sequence::new(
+                seed,
+                [(Purpose::LightPoint, 0), (Purpose::LightPoint, 1), (Purpose::Emission, 2), (Purpose::Emission, 3)],
+            ),
             walk_streams: (0..positions as u64).map(|j| StreamPrefix::new(seed, StreamKind::Walk, j)).collect(),
         };
         if sampling == Sampling::Mc {
@@ -87,37 +88,32 @@ impl Starts {
         j as u64 * self.block + p
     }
 
-    /// Path `(j, p)`'s light point `(s, t)`, centred on the emitter.
+    /// Path `(j, p)`'s light point `(s, t)`, centred on the emitter, its emission disk point
+    /// (`(a, b, z)`, lifted about the light's normal by the caller) and its walk stream, which
+    /// the rest of the walk draws from.
     #[inline(always)]
-    pub(super) fn light_point(&self, j: usize, p: u64) -> (f32, f32) {
-        match self.sampling {
-            Sampling::Mc => match self.light_points.get(p as usize) {
-                Some(&st) => st,
-                None => self.drawn_mc_light_point(p),
-            },
-            Sampling::Qmc => {
-                let [s, t] = self.light.point(self.index(j, p));
-                (s - 0.5, t - 0.5)
+    pub(super) fn start(&self, j: usize, p: u64) -> ((f32, f32), [f32; 3], Stream) {
+        let mut rng = self.walk_streams[j].stream(p);
+        let ((s, t), disk) = match self.sampling {
+            Sampling::Mc => {
+                let st = match self.light_points.get(p as usize) {
+                    Some(&st) => st,
+                    None => self.drawn_mc_light_point(p),
+                };
+                (st, cosine_disk(&mut rng))
             }
-        }
+            Sampling::Qmc => {
+                let [s, t, a, b] = self.sequence.digits(self.index(j, p));
+                ((unit(s) - 0.5, unit(t) - 0.5), concentric_disk([a, b]))
+            }
+        };
+        ((s, t), disk, rng)
     }
 
     fn drawn_mc_light_point(&self, p: u64) -> (f32, f32) {
         let mut stream = Stream::new(self.seed, StreamKind::LightPoint, 0, p);
         let (s, t) = (stream.next_f32(), stream.next_f32());
         (s - 0.5, t - 0.5)
-    }
-
-    /// Path `(j, p)`'s emission disk point (`(a, b, z)`, lifted about the light's normal by the
-    /// caller) and its walk stream, which the rest of the walk draws from.
-    #[inline(always)]
-    pub(super) fn emission(&self, j: usize, p: u64) -> ([f32; 3], Stream) {
-        let mut rng = self.walk_streams[j].stream(p);
-        let disk = match self.sampling {
-            Sampling::Mc => cosine_disk(&mut rng),
-            Sampling::Qmc => concentric_disk(self.emission.digits(self.index(j, p))),
-        };
-        (disk, rng)
     }
 }
 
@@ -145,10 +141,7 @@ mod tests {
 
     /// The 4-D start (light point, emission digits) of path `(j, p)` as 32-bit fractions.
     fn start(starts: &Starts, j: usize, p: u64) -> Vec<u32> {
-        let g = starts.index(j, p);
-        let [s, t] = starts.light.digits(g);
-        let [a, b] = starts.emission.digits(g);
-        [s, t, a, b].iter().map(|&x| x << (32 - crate::qmc::DIGITS)).collect()
+        starts.sequence.digits(starts.index(j, p)).iter().map(|&x| x << (32 - crate::qmc::DIGITS)).collect()
     }
 
     /// The union of every position's starts is one scrambled 4-D net (Sobol's first four
