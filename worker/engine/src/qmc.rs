@@ -16,7 +16,9 @@
 //!   those bits from hashes, as Laine & Karras (2011) and Burley (2020) do, but node by node
 //!   rather than by a hash of the whole coordinate: one SplitMix64 hash of (key, node) gives the
 //!   63 bits of a subtree six digits deep, so the 24 digits of an f32 coordinate take four
-//!   hashes ([`scramble`]). A scrambled net is still a net of the same quality, and every
+//!   hashes ([`scramble`]). A [`Sequence`] tables the scrambled first 12 digits of each of its
+//!   coordinates (they depend on the first 12 digits alone) and hashes the last two subtrees:
+//!   the same bits. A scrambled net is still a net of the same quality, and every
 //!   scrambled point is uniform on the `2^-24` grid, so estimates stay unbiased and independent
 //!   seeds are independent replicas.
 //! - Index blocks: indices `g >= 2^32` (the path index `j M + p` of `trace/starts.rs`, which
