@@ -96,11 +96,21 @@ def children(pid):
             pass
     return found
 
-def run_loadgen(batch, seconds, workers=64, record=4, profile=None):
-    """One loadgen run (JSON); with `profile`, perf records the coordinator meanwhile. A batch of
-    None is the coordinator's default plan (the pilot's)."""
+# Batches a load generator's job has (so that it outlasts every measurement of one run: a few
+# thousand results each), and the paths per position it takes when the default plan's batch is
+# not known beforehand (the paper room's is about 6 M path ids: 1.2e11 path ids, ~20,000 batches).
+LOADGEN_BATCHES = 20_000
+DEFAULT_PLAN_PATHS = 4_000_000_000
+CAPACITY_WORKERS = [4, 16, 64, 256]
+
+def run_loadgen(batch, seconds, workers=(64,), record=1, profile=None):
+    """One loadgen run: one JSON object per simulated worker count (measured in turn against one
+    coordinator); with `profile`, perf records the coordinator meanwhile. A batch of None is the
+    coordinator's default plan (the pilot's). A row whose workers ever found no batch to lease (the
+    job ran out) is refused: its window was partly idle."""
     size = ["--batch-size", str(batch)] if batch else []
-    cmd = [str(loadgen), str(paper), "--paths", "20000000"] + size + ["--workers", str(workers),
+    paths = batch * LOADGEN_BATCHES // 30 if batch else DEFAULT_PLAN_PATHS
+    cmd = [str(loadgen), str(paper), "--paths", str(paths)] + size + ["--workers", ",".join(map(str, workers)),
            "--record", str(record), "--seconds", str(seconds)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     perf = None
@@ -109,13 +119,17 @@ def run_loadgen(batch, seconds, workers=64, record=4, profile=None):
         while not children(proc.pid) and time.time() < deadline:
             time.sleep(0.2)
         # Recording and warm-up take some seconds; sample the middle of the measurement.
-        time.sleep(2 + record * (batch or 3_000_000) / 100000.0)
+        time.sleep(2 + record * (batch or 6_000_000) / 100000.0)
         serve = children(proc.pid)
         if serve:
             perf = subprocess.run(["perf", "record", "-e", "cpu-clock", "-F", "499", "-p", str(serve[0]), "-o", profile,
                                    "--", "sleep", str(max(2, seconds - 4))], capture_output=True)
     out, _ = proc.communicate()
-    return json.loads(out.strip().splitlines()[-1])
+    loads = [json.loads(line) for line in out.strip().splitlines() if line.startswith("{")]
+    for load in loads:
+        if load["empty_leases"] or load["unserved"] or load["refused"]:
+            sys.exit(f"loadgen {' '.join(cmd[1:])}: the job ran out or results were refused: {json.dumps(load)}")
+    return loads
 
 def perf_works():
     if not shutil.which("perf"):
@@ -131,7 +145,7 @@ def breakdown(seconds, tmp):
     load = run_loadgen(DEFAULT_BATCH, seconds, profile=data)
     report = subprocess.run(["perf", "report", "-i", data, "--stdio", "--no-children", "--sort", "symbol"],
                             capture_output=True, text=True).stdout
-    return stage_shares(report), 1000 / load["results_per_coordinator_cpu_second"]
+    return stage_shares(report), 1000 / load[0]["results_per_coordinator_cpu_second"]
 
 def netns_run():
     """The network test's summary line (None where it skipped or failed)."""
@@ -282,20 +296,28 @@ def only_local(args):
     path.write_text("\n".join(kept))
     print("\n".join(local_section(args, base, single, rows) + share_goal_rows(rows)))
 
+DEFAULT_PLAN = "**the default plan now**"
+
 def capacity_lines(loads):
     lines = [
-        "| batch (path ids) | results / coordinator CPU-s | ms per result | path ids / coordinator CPU-s | one worker thread, paths/s | worker threads per coordinator core | coordinator share of all CPU | bytes / result |",
-        "|---|---|---|---|---|---|---|---|",
+        "| batch (path ids) | simulated workers | results/s | coordinator cores busy | results / coordinator CPU-s | ms per result | path ids / coordinator CPU-s | one worker thread, paths/s | worker threads per coordinator core | coordinator share of all CPU | bytes / result |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, load in loads:
         threads = load['worker_threads_per_coordinator_core']
+        head = f"| {load['batch_size']:,} ({label}) | {load['workers']} |"
         if not load['results_per_coordinator_cpu_second']:
-            lines.append(f"| {load['batch_size']:,} ({label}) | no result merged in the window: {json.dumps(load)} | | | | | | |")
+            lines.append(f"{head} no result merged in the window: {json.dumps(load)} | | | | | | | | |")
             continue
-        lines.append(f"| {load['batch_size']:,} ({label}) | {load['results_per_coordinator_cpu_second']:.1f} | {1000 / load['results_per_coordinator_cpu_second']:.2f} | "
+        lines.append(f"{head} {load['results_per_second']:.1f} | {load['coordinator_cores_busy']:.2f} | "
+                     f"{load['results_per_coordinator_cpu_second']:.1f} | {1000 / load['results_per_coordinator_cpu_second']:.2f} | "
                      f"{load['path_ids_per_coordinator_cpu_second']:,.0f} | {load['worker_thread_paths_per_second']:,.0f} | "
                      f"**{threads:,.0f}** | {100 / (1 + threads):.2f} % | {load['bytes_per_result'] / 1e6:.2f} MB |")
     return lines
+
+def default_plan_threads(loads):
+    """The fewest worker threads per coordinator core over the default plan's rows (every count)."""
+    return min(load["worker_threads_per_coordinator_core"] for label, load in loads if label == DEFAULT_PLAN)
 
 def breakdown_lines(after):
     lines = ["| stage | before: % of samples | before: ms / result | after: % of samples | after: ms / result |", "|---|---|---|---|---|"]
@@ -327,9 +349,8 @@ def netns_lines(net):
 def goal_lines(rows, loads, measured):
     """The issue's goals against this run's numbers; a miss says by how much, and what the run shows of why."""
     mark = lambda ok: "met" if ok else "**missed**"
-    threads = loads[1][1]["worker_threads_per_coordinator_core"]
     old_ms = 1000 / max(loads[0][1]["results_per_coordinator_cpu_second"], 1e-9)
-    new_ms = 1000 / max(loads[1][1]["results_per_coordinator_cpu_second"], 1e-9)
+    new_ms = 1000 / max(next(load for label, load in loads if label == DEFAULT_PLAN)["results_per_coordinator_cpu_second"], 1e-9)
     lines = ["## Goals of #24 (this run)", "",
              "| goal | measured | |", "|---|---|---|"]
     for key, what in [("ten_coordinator", "10,000 frames: coordinator peak RSS <= 256 MiB"),
@@ -350,12 +371,19 @@ def capacity_section(args, loads):
     return [
         "## Coordinator capacity (load generator)",
         "",
-        f"`loadgen` (tests/loadgen.rs): `relight serve` on the paper room (N = 20,000,000, so the job outlasts the run;",
-        "verification off: a replayed result belongs to the recorded batch, not the leased one, so every audit would",
-        "find it wrong; audits are verification's cost, measured in docs/reliability.md),",
-        f"real results of its first batches traced on one thread, replayed by 64 simulated workers over loopback for",
-        f"{args.seconds:g} s. Worker threads per coordinator core = path ids per coordinator CPU-second / one worker",
-        "thread's paths/s (the recorded batches' own trace rate, same run). The coordinator's cost is per result",
+        "`loadgen` (tests/loadgen.rs): `relight serve` on the paper room, its job long enough to outlast every",
+        f"measurement ({LOADGEN_BATCHES:,} batches of a given size; N = {DEFAULT_PLAN_PATHS:,} at the default plan, about",
+        "20,000 of its batches: at N = 20,000,000 the default plan had 97 batches, which the simulated workers merged",
+        "within the warm-up, so the measured window saw none; a run whose workers ever find no batch to lease is refused).",
+        "Verification off: a replayed result belongs to a traced batch, not the leased one, so every audit would",
+        "find it wrong; audits are verification's cost, measured in docs/reliability.md.",
+        "Real results of the job's first batch (and of its first batch of the widest span, if wider) traced on one",
+        "thread; each leased batch answered with a traced result's values over the frames of its span, so the",
+        f"coordinator accepts every one (a row with a refusal is refused). Each worker count in turn against the same",
+        f"coordinator, warmed up 2 s, then {args.seconds:g} s measured; the coordinator's CPU from /proc (user + system),",
+        "results/s on the wall clock (coordinator cores busy = its CPU-s / wall s: the load it ran at).",
+        "Worker threads per coordinator core = path ids per coordinator CPU-second / one worker",
+        "thread's paths/s (the traced batches' own trace rate, same run). The coordinator's cost is per result",
         "(its values: 1,000,350 for the paper room), the worker's per path, so the ratio grows with the batch:",
         f"{DEFAULT_BATCH:,} was the default batch on the paper room as shipped before #24 part 2 (N = 50,000: one path per",
         "16 values); the default plan now is the pilot's (about 20 s of one worker thread: docs/reference.md, Default batch size); "
@@ -368,16 +396,16 @@ def capacity_section(args, loads):
 
 def capacity_loads(args):
     """The load generator at the old default batch, the default plan now, and a large batch."""
-    return [("the default before #24 part 2", run_loadgen(DEFAULT_BATCH, args.seconds)),
-            ("**the default plan now**", run_loadgen(None, args.seconds, record=2)),
-            ("40x the old default", run_loadgen(args.large_batch, args.seconds, record=2))]
+    rows = [("the default before #24 part 2", load) for load in run_loadgen(DEFAULT_BATCH, args.seconds)]
+    rows += [(DEFAULT_PLAN, load) for load in run_loadgen(None, args.seconds, workers=CAPACITY_WORKERS)]
+    return rows + [("40x the old default", load) for load in run_loadgen(args.large_batch, args.seconds)]
 
 
 def threads_goal_row(loads):
     """The goal's row of worker threads one coordinator core keeps busy at the default plan."""
     mark = lambda ok: "met" if ok else "**missed**"
-    threads = loads[1][1]["worker_threads_per_coordinator_core"]
-    return (f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} | "
+    threads = default_plan_threads(loads)
+    return (f"| worker threads one coordinator core keeps busy at the default plan >= 1,000 | {threads:,.0f} (the fewest over {', '.join(map(str, CAPACITY_WORKERS))} simulated workers) | "
             f"{mark(threads >= 1000)}{'' if threads >= 1000 else f' by {100 * (1 - threads / 1000):.0f} %'} |")
 
 
