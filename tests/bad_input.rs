@@ -620,3 +620,11 @@ fn threads_and_local_workers_are_bounded() {
     case.expect_error_with(&["--local-workers", "100000"], &["--local-workers 100000: use 0 to", "relight serve"]);
     case.expect_error_with(&["--threads", "0"], &["--threads 0: use 1 to"]);
 }
+
+/// The verification flags `render --local-workers` shares with `serve` are checked before any work.
+#[test]
+fn verification_flags_of_render_are_checked() {
+    let case = Case::new("verification-flags", GOOD_JOB, GOOD_OBJ, GOOD_MTL);
+    case.expect_error_with(&["--local-workers", "1", "--audit-rate", "1.5"], &["--audit-rate 1.5", "from 0 to 1"]);
+    case.expect_error_with(&["--local-workers", "1", "--audit-budget=-1"], &["--audit-budget -1", "from 0 to 1"]);
+}

@@ -203,13 +203,46 @@ fn local_workers_reproduce_the_in_process_render() {
         assert!(cmd.status().unwrap().success());
         let got = std::fs::read(dir.join("out/radiosity.npy")).unwrap();
         assert!(got == expected, "{workers} local workers, batch {batch:?}: radiosity.npy differs");
-        assert_cpu_split(&dir.join("out/run.json"));
+        assert_cpu_split(&dir.join("out/run.json"), workers == "1");
+        assert!(!dir.join("out/local-worker-0.key").exists(), "the local workers' key files outlived the run");
     }
+}
+
+/// Local workers are identities of their own (issue #24): the fault switch set on `relight render
+/// --local-workers 3` reaches the first local worker only, which alters every result; its first
+/// result is in probation and audited by another local worker, the bits differ, the coordinator's
+/// own trace decides, the worker is caught (exit 5, which is not the run's failure) and the two
+/// healthy ones finish: radiosity.npy is the in-process render's bytes, and run.json says who
+/// verified what. Without identities per local worker nothing audits the coordinator's own
+/// workers but the coordinator, and `confirmed_by_workers` stays 0.
+#[test]
+fn a_corrupting_local_worker_is_caught_and_the_others_finish() {
+    let dir = scratch("local-corrupt");
+    let output = Command::new(binary("relight"))
+        .args(["render", job().to_str().unwrap(), "--quiet", "--paths", PATHS, "--local-workers", "3"])
+        .args(["--batch-size", "200", "--audit-rate", "0.5", "--audit-budget", "1", "--out"])
+        .arg(dir.join("out"))
+        .env("RELIGHT_FAULT_CORRUPT_EVERY", "1")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "the run failed: {text}");
+    assert!(text.contains("returned a wrong result"), "the coordinator did not name the corrupting worker: {text}");
+    assert!(text.contains("fault injection"), "the fault switch did nothing: {text}");
+    assert!(std::fs::read(dir.join("out/radiosity.npy")).unwrap() == reference(), "radiosity.npy differs");
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/run.json")).unwrap()).unwrap();
+    let verification = &run["cluster"]["verification"];
+    assert_eq!(verification["caught_identities"], 1, "{verification}");
+    assert!(verification["revoked_batches"].as_u64() >= Some(1), "{verification}");
+    assert!(verification["confirmed_by_workers"].as_u64() >= Some(2), "healthy workers audited none: {verification}");
+    assert_eq!(verification["audit_rate"], 0.5, "run.json does not show the flag: {verification}");
 }
 
 /// run.json splits the coordinator's CPU seconds into its start, its results' receive path and
 /// its verification traces, parts of the whole (/proc's 10 ms ticks against the clocks' ns).
-fn assert_cpu_split(run_json: &Path) {
+/// One local worker's audits are the coordinator's to trace (no other identity); several audit
+/// each other.
+fn assert_cpu_split(run_json: &Path, alone: bool) {
     let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
     let cluster = &run["cluster"];
     let part = |key: &str| cluster[key].as_f64().unwrap_or_else(|| panic!("run.json cluster.{key}: {cluster}"));
@@ -217,8 +250,16 @@ fn assert_cpu_split(run_json: &Path) {
         (part("startup_cpu_seconds"), part("results_cpu_seconds"), part("audit_cpu_seconds"));
     assert!(start > 0.0 && results > 0.0 && audits >= 0.0, "{cluster}");
     assert!(start + results + audits <= part("coordinator_cpu_seconds") + 0.03, "{cluster}");
-    // The first result of the one identity is audited, by the coordinator (no other identity).
-    assert!(cluster["verification"]["traced_by_coordinator"].as_u64() >= Some(1) && audits > 0.0, "{cluster}");
+    let verification = &cluster["verification"];
+    if alone {
+        // The first result of the one identity is audited, by the coordinator (no other identity).
+        assert!(verification["traced_by_coordinator"].as_u64() >= Some(1) && audits > 0.0, "{cluster}");
+    } else {
+        // Each local worker is an identity: another local worker audits its first result.
+        assert!(verification["confirmed_by_workers"].as_u64() >= Some(1), "{cluster}");
+        assert_eq!(verification["traced_by_coordinator"], 0, "{cluster}");
+        assert!(verification["max_audits"].as_u64() >= Some(3), "one probation per local worker at least: {cluster}");
+    }
 }
 
 /// Classical batches carry only their own frames over the wire; the sum is still the same bits,

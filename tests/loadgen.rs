@@ -319,6 +319,7 @@ fn phase(
         .map(|_| runtime.spawn(simulated_worker(serve.url.clone(), replay.clone(), tally.clone(), stop.clone())))
         .collect();
     std::thread::sleep(WARM_UP);
+    eprintln!("loadgen: measuring {workers} workers for {seconds} s"); // a profiler starts here
     let snapshot = |t: &Tally| [&t.results, &t.paths, &t.bytes].map(|c| c.load(Ordering::Relaxed) as f64);
     let (cpu0, counts0, began) = (serve.cpu_seconds(), snapshot(&tally), Instant::now());
     std::thread::sleep(Duration::from_secs_f64(seconds));

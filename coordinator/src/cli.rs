@@ -77,6 +77,39 @@ pub struct JobArgs {
     pub json: bool,
 }
 
+/// How results are verified (docs/reliability.md, "Verified results"): the same flags for
+/// `serve` and `render --local-workers`.
+#[derive(clap::Args, Debug)]
+struct VerificationArgs {
+    /// Each worker identity's first results re-traced by another worker (or this coordinator)
+    /// before the job may end: a fault there is caught for certain (docs/reliability.md). Local
+    /// workers are each an identity of their own.
+    #[arg(long, default_value_t = 1)]
+    probation: u64,
+    /// The chance that any later result is re-traced too (0 to 1; the cost, as a share of the
+    /// trace). A caught worker's results all leave the sum and are traced again.
+    #[arg(long, default_value_t = 0.04)]
+    audit_rate: f64,
+    /// Most batches probation and sampling re-trace, as a share of all (0 to 1): the bound on
+    /// the verification's cost on a healthy cluster. Disputes are always traced.
+    #[arg(long, default_value_t = 0.05)]
+    audit_budget: f64,
+}
+
+impl VerificationArgs {
+    /// The settings, checked: a share or chance outside 0 to 1 is bad input.
+    fn settings(&self) -> Result<cluster::verify::Settings, Failure> {
+        let (audit_rate, budget) = (self.audit_rate, self.audit_budget);
+        if !(0.0..=1.0).contains(&audit_rate) {
+            return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.04)")));
+        }
+        if !(0.0..=1.0).contains(&budget) {
+            return Err(Failure::Input(format!("--audit-budget {budget}: give a share from 0 to 1 (default 0.05)")));
+        }
+        Ok(cluster::verify::Settings { probation: self.probation, audit_rate, budget })
+    }
+}
+
 #[derive(clap::Args, Debug)]
 struct RenderArgs {
     #[command(flatten)]
@@ -95,6 +128,9 @@ struct RenderArgs {
     /// With --local-workers: continue from `OUT/checkpoint.bin` (after a worker or this process died).
     #[arg(long)]
     resume: bool,
+    /// With --local-workers: how their results are verified (an in-process render has no workers to verify).
+    #[command(flatten)]
+    verification: VerificationArgs,
 }
 
 #[derive(clap::Args, Debug)]
@@ -135,18 +171,8 @@ struct ServeArgs {
     /// all: after 10 s at most). Workers make one every 2 s.
     #[arg(long, default_value_t = 300.0)]
     idle_seconds: f64,
-    /// Each worker identity's first results re-traced by another worker (or this coordinator)
-    /// before the job may end: a fault there is caught for certain (docs/reliability.md).
-    #[arg(long, default_value_t = 1)]
-    probation: u64,
-    /// The chance that any later result is re-traced too (0 to 1; the cost, as a share of the
-    /// trace). A caught worker's results all leave the sum and are traced again.
-    #[arg(long, default_value_t = 0.04)]
-    audit_rate: f64,
-    /// Most batches probation and sampling re-trace, as a share of all (0 to 1): the bound on
-    /// the verification's cost on a healthy cluster. Disputes are always traced.
-    #[arg(long, default_value_t = 0.05)]
-    audit_budget: f64,
+    #[command(flatten)]
+    verification: VerificationArgs,
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -277,6 +303,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     let start = Instant::now();
     let threads = threads(args.threads)?;
     let local_workers = budget::check_local_workers(args.local_workers).map_err(Failure::Input)?;
+    let verification = args.verification.settings()?;
     let batch_flag = positive("--batch-size", args.batch_size)?;
     if args.resume && local_workers == 0 {
         return Err(Failure::Input(
@@ -292,8 +319,8 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             0 => budget::Run::in_process(threads, batch, job.frames() as u64 * job.paths),
             workers => {
                 let worker = budget::Run::worker(worker_threads, batch).main;
-                // Local workers share this machine's key: one identity in the ledger.
-                budget::Run { main: coordinator_holds(batch, 1), local_workers: workers, worker }
+                // Each local worker is an identity of its own in the ledger.
+                budget::Run { main: coordinator_holds(batch, workers), local_workers: workers, worker }
             }
         }
     };
@@ -320,12 +347,13 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
             out: out.clone(),
             rerun: rerun_command(),
             idle: std::time::Duration::from_secs(300),
-            verification: cluster::verify::Settings::default(),
+            verification,
         };
         let served = cluster::serve::run(&bundle, &job, &renderer, &options)?;
         let run = Run::served(served, threads, timings);
         finish(&args.job, &bundle, &job, &renderer, run, start)?;
         let _ = std::fs::remove_file(out.join("checkpoint.bin"));
+        (0..local_workers).for_each(|k| drop(std::fs::remove_file(cluster::local::key_file(out, k))));
         return Ok(());
     }
     let plan = match batch_flag {
@@ -346,6 +374,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
 
 fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     let start = Instant::now();
+    let verification = args.verification.settings()?;
     let batch_flag = positive("--batch-size", args.batch_size)?;
     let run_of = |job: &relight_engine::Job, patches: u128| budget::Run {
         main: coordinator_holds(budget_batch(batch_flag, job, patches), budget::LEDGER_IDENTITIES),
@@ -385,7 +414,7 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
         out: out.clone(),
         rerun: rerun_command(),
         idle: seconds("--idle-seconds", args.idle_seconds)?,
-        verification: verification(args.probation, args.audit_rate, args.audit_budget)?,
+        verification,
     };
     // A resumed run that cannot rewrite the viewer's files (a full disk) keeps its checkpoint.
     let resumable = args.resume && out.join("checkpoint.bin").exists();
@@ -395,17 +424,6 @@ fn run_serve(args: ServeArgs) -> Result<(), Failure> {
     finish(&args.job, &bundle, &job, &renderer, run, start).map_err(|failure| kept_for_resume(failure, out))?;
     let _ = std::fs::remove_file(out.join("checkpoint.bin"));
     Ok(())
-}
-
-/// `--probation`, `--audit-rate` and `--audit-budget`, checked.
-fn verification(probation: u64, audit_rate: f64, budget: f64) -> Result<cluster::verify::Settings, Failure> {
-    if !(0.0..=1.0).contains(&audit_rate) {
-        return Err(Failure::Input(format!("--audit-rate {audit_rate}: give a chance from 0 to 1 (default 0.04)")));
-    }
-    if !(0.0..=1.0).contains(&budget) {
-        return Err(Failure::Input(format!("--audit-budget {budget}: give a share from 0 to 1 (default 0.05)")));
-    }
-    Ok(cluster::verify::Settings { probation, audit_rate, budget })
 }
 
 /// An output that could not be written (a full disk): the summed batches are in the checkpoint,

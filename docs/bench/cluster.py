@@ -74,16 +74,16 @@ def run(out, extra):
     summary = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     return summary, (out / "radiosity.npy").read_bytes()
 
-def stage_shares(report_text):
+def stage_shares(report_text, stages=STAGES):
     """perf report --sort symbol lines -> percent per stage."""
-    shares = {name: 0.0 for name, _ in STAGES}
+    shares = {name: 0.0 for name, _ in stages}
     shares["other"] = 0.0
     for line in report_text.splitlines():
         m = re.match(r"\s+([0-9.]+)%\s+(\[[.k]\])\s+(.*?)\s+-\s+-\s*$", line) or re.match(r"\s+([0-9.]+)%\s+(\[[.k]\])\s+(.*)$", line)
         if not m:
             continue
         share, symbol = float(m.group(1)), f"{m.group(2)} {m.group(3).strip()}"
-        stage = next((name for name, pattern in STAGES if re.search(pattern, symbol)), "other")
+        stage = next((name for name, pattern in stages if re.search(pattern, symbol)), "other")
         shares[stage] += share
     return shares
 
@@ -112,24 +112,62 @@ def run_loadgen(batch, seconds, workers=(64,), record=1, profile=None):
     paths = batch * LOADGEN_BATCHES // 30 if batch else DEFAULT_PLAN_PATHS
     cmd = [str(loadgen), str(paper), "--paths", str(paths)] + size + ["--workers", ",".join(map(str, workers)),
            "--record", str(record), "--seconds", str(seconds)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    perf = None
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE if profile else subprocess.DEVNULL, text=True)
     if profile:
-        deadline = time.time() + 120
-        while not children(proc.pid) and time.time() < deadline:
-            time.sleep(0.2)
-        # Recording and warm-up take some seconds; sample the middle of the measurement.
-        time.sleep(2 + record * (batch or 6_000_000) / 100000.0)
+        # loadgen says when the measured window of its (one) worker count starts.
+        for line in proc.stderr:
+            if line.startswith("loadgen: measuring"):
+                break
         serve = children(proc.pid)
         if serve:
-            perf = subprocess.run(["perf", "record", "-e", "cpu-clock", "-F", "499", "-p", str(serve[0]), "-o", profile,
-                                   "--", "sleep", str(max(2, seconds - 4))], capture_output=True)
+            subprocess.run(["perf", "record", "-e", "cpu-clock", "-F", "499", "-p", str(serve[0]), "-o", profile,
+                            "--", "sleep", str(max(2, seconds - 2))], capture_output=True)
     out, _ = proc.communicate()
     loads = [json.loads(line) for line in out.strip().splitlines() if line.startswith("{")]
     for load in loads:
         if load["empty_leases"] or load["unserved"] or load["refused"]:
             sys.exit(f"loadgen {' '.join(cmd[1:])}: the job ran out or results were refused: {json.dumps(load)}")
     return loads
+
+# The default plan's result, by stage (the merge split: the sum's, and the ledger's second merge of
+# each result into its identity's subtotal; checkpoints are off in loadgen, --checkpoint-seconds 3600).
+CAPACITY_STAGES = [
+    ("decode (values codec)", r"values::Decoder|prost::encoding|merge_loop|BytesMut::advance"),
+    ("digest (BLAKE3)", r"Partial::digest|blake3"),
+    ("merge into the sum", r"try_merge"),
+    ("merge into the identity's ledger subtotal", r"Partial::merge|Ledger::"),
+    ("memory copies (memmove, memset)", r"__mem(move|set|cpy)"),
+    ("page faults (fresh buffers)", STAGES[7][1]),
+    ("allocator", STAGES[8][1]),
+    ("kernel network and scheduling", r"^\[k\]"),
+]
+SPLIT_WORKERS = [64, 256]
+
+def capacity_split(seconds):
+    """Per simulated worker count of SPLIT_WORKERS: a profiled loadgen run at the default plan, its
+    stage shares and ms per result (None where perf does not work)."""
+    if not perf_works():
+        return None
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="relight-split-"))
+    rows = []
+    for workers in SPLIT_WORKERS:
+        data = str(tmp / f"perf-{workers}.data")
+        load = run_loadgen(None, seconds, workers=(workers,), profile=data)[0]
+        report = subprocess.run(["perf", "report", "-i", data, "--stdio", "--no-children", "--sort", "symbol"],
+                                capture_output=True, text=True).stdout
+        rows.append((workers, stage_shares(report, CAPACITY_STAGES), 1000 / load["results_per_coordinator_cpu_second"], load))
+    shutil.rmtree(tmp, ignore_errors=True)
+    return rows
+
+def capacity_split_lines(rows):
+    if not rows:
+        return ["(perf unavailable: no split.)"]
+    head = "| stage | " + " | ".join(f"{w} workers: % of samples | ms / result" for w, *_ in rows) + " |"
+    lines = [head, "|---|" + "---|---|" * len(rows)]
+    for name in [n for n, _ in CAPACITY_STAGES] + ["other"]:
+        lines.append(f"| {name} | " + " | ".join(f"{shares[name]:.1f} | {shares[name] / 100 * ms:.2f}" for _, shares, ms, _ in rows) + " |")
+    lines.append("| **total** | " + " | ".join(f"100 | **{ms:.2f}**" for _, _, ms, _ in rows) + " |")
+    return lines
 
 def perf_works():
     if not shutil.which("perf"):
@@ -166,7 +204,7 @@ def local_worker_rows(args, tmp, reference):
         coord, workers = c["coordinator_cpu_seconds"], c["local_workers_cpu_seconds"]
         rows.append((k, s["total_paths"] / c["trace_seconds"], coord / (coord + workers), c["merge_seconds_per_batch"] * 1e3,
                      c["bytes_per_batch"], c["merged_batches"], c["duplicate_results"], npy == reference, s["plan"],
-                     coord, workers, s["total_paths"], split_of(c), load))
+                     coord, workers, s["total_paths"], split_of(c), load, c["verification"]))
     return rows
 
 
@@ -181,14 +219,15 @@ def split_of(c):
 
 def split_lines(rows):
     """The local-worker runs' coordinator CPU, split, as shares of all CPU (coordinator + workers)."""
-    lines = ["| local workers | all CPU-s | coordinator CPU-s | share | start | results (ms each) | verification traces (audits) | rest | share without the verification traces | plan | load average at its start |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, load in rows:
+    lines = ["| local workers | all CPU-s | coordinator CPU-s | share | start | results (ms each) | verification traces (audits) | rest | share without the verification traces | audits: by local workers / by the coordinator (of at most) | plan | load average at its start |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, load, verified in rows:
         total = coord + workers
         pct = lambda x: f"{100 * x / total:.2f} %"
         lines.append(f"| {k} | {total:.1f} | {coord:.2f} | **{share * 100:.2f} %** | {pct(split['start'])} | {pct(split['results'])} "
                      f"({1e3 * split['results'] / max(merged, 1):.1f}) | {pct(split['audits'])} | {pct(split['rest'])} | "
-                     f"**{100 * (coord - split['audits']) / (total - split['audits']):.2f} %** | {plan['batches']} x {plan['batch_size']:,} ({plan['bound']}) | {load} |")
+                     f"**{100 * (coord - split['audits']) / (total - split['audits']):.2f} %** | "
+                     f"{verified['confirmed_by_workers']} / {verified['traced_by_coordinator']} ({verified['max_audits']}) | {plan['batches']} x {plan['batch_size']:,} ({plan['bound']}) | {load} |")
     return lines
 
 
@@ -220,9 +259,11 @@ def local_section(args, base, single, rows):
         "`audit_cpu_seconds`), each as a share of all CPU: *start*, the process's CPU before it serves (job, scene,",
         "BVH, the pilot and the cost probe, the outputs' headers); *results*, the receiving threads' CPU on the",
         "results' path (decode, digest, checks, merge); *verification traces*, the batches the coordinator traced",
-        "itself to verify results (the local workers share one key, so no other identity audits them:",
-        "docs/reliability.md, \"Verified results\"; their cost is bounded by `--audit-budget`, 5 % of the batches, but",
-        "one audit at least: a plan of B batches re-traces at least a B-th of the job);",
+        "itself to verify results. Each local worker is an identity of its own (docs/reliability.md, \"Local",
+        "workers\"): another local worker audits its first result (its probation: one audit per worker, whatever",
+        "`--audit-budget`) and the sampled ones (`--audit-rate`, within the budget, 5 % of the batches); the",
+        "coordinator traces disputes, audits no other worker took within a third of a lease, and every audit of a",
+        "lone local worker (no other identity);",
         "*rest*, everything else (serving loop, leases and heartbeats, the RPC framing and the kernel's network,",
         "the frames' outputs).",
         "",
@@ -242,7 +283,7 @@ def share_goal_rows(rows):
     """The goal's rows of the local-worker runs, and what they show."""
     mark = lambda ok: "met" if ok else "**missed**"
     lines = []
-    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, _ in rows:
+    for k, _, share, _, _, merged, _, _, plan, coord, workers, _, split, *_ in rows:
         without = (coord - split["audits"]) / (coord + workers - split["audits"])
         lines.append(f"| coordinator CPU share with {k} local workers <= 1 % | {share * 100:.2f} % with its verification traces "
                      f"({100 * split['audits'] / (coord + workers):.2f} %); {without * 100:.2f} % without them (start "
@@ -259,11 +300,14 @@ def share_paragraph(rows, partial=True):
     total = lambda row: row[9] + row[10]
     pct = lambda row, part: 100 * row[12][part] / total(row)
     return (f"Why the misses, as this run shows them{' (the coordinator-share rows; the other rows are an earlier run' + chr(39) + 's)' if partial else ''}. "
-            f"First, verification: the local workers share one key, so no other identity can audit them and the "
-            f"coordinator traces each audit itself (the first result's probation and the sampled ones, at most "
-            f"`--audit-budget` 5 % of the batches but at least one, here 1 of {plan['batches']}: "
-            f"{100 / plan['batches']:.1f} % of the trace): {pct(one, 'audits'):.2f} % of all CPU with one worker, "
-            f"{min(pct(r, 'audits') for r in rows):.2f}-{max(pct(r, 'audits') for r in rows):.2f} % over the runs. "
+            f"First, verification: a lone local worker has no other identity to audit it, so the coordinator "
+            f"traces its audits itself (the first result's probation and the sampled ones, at most `--audit-budget` "
+            f"5 % of the batches but at least one, here {one[14]['traced_by_coordinator']} of {plan['batches']}: "
+            f"{100 * one[14]['traced_by_coordinator'] / plan['batches']:.1f} % of the trace): {pct(one, 'audits'):.2f} % of all CPU; "
+            f"with 2 or more, each an identity, the local workers traced {min(r[14]['confirmed_by_workers'] for r in rows[1:])}-"
+            f"{max(r[14]['confirmed_by_workers'] for r in rows[1:])} audits and the coordinator "
+            f"{max(r[14]['traced_by_coordinator'] for r in rows[1:])} at most "
+            f"({min(pct(r, 'audits') for r in rows[1:]):.2f}-{max(pct(r, 'audits') for r in rows[1:]):.2f} % of all CPU). "
             f"Without it the coordinator took {min(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f}-"
             f"{max(100 * (r[9] - r[12]['audits']) / (total(r) - r[12]['audits']) for r in rows):.2f} % of a "
             f"{one[10]:.0f} CPU-s job: its start, {one[12]['start']:.2f} s (the pilot {plan['pilot_cpu_seconds']:.2f} s and the "
@@ -394,6 +438,17 @@ def capacity_section(args, loads):
     ] + capacity_lines(loads)
 
 
+def capacity_split_section(rows):
+    """The default plan's coordinator CPU by stage, from perf, per simulated worker count."""
+    batch = f"{rows[0][3]['batch_size']:,}" if rows else "?"
+    return ["", f"The coordinator's CPU per result at the default plan (batch {batch} in this profiled run), by stage: "
+            "`perf record -e cpu-clock` of `relight serve` during the measured window of a loadgen run of its own per "
+            "worker count, the samples grouped by symbol, times that run's CPU per result. Each unkeyed simulated "
+            "worker is an identity of its own, so the ledger merges every result a second time into its identity's "
+            "subtotal (a full-reuse subtotal is a whole sum: 8 MB per identity here, cold in cache once there are "
+            "many); checkpoints are off (`--checkpoint-seconds 3600`).", ""] + capacity_split_lines(rows)
+
+
 def capacity_loads(args):
     """The load generator at the old default batch, the default plan now, and a large batch."""
     rows = [("the default before #24 part 2", load) for load in run_loadgen(DEFAULT_BATCH, args.seconds)]
@@ -413,7 +468,7 @@ def only_capacity(args):
     """Re-measures the load generator's section and the goal's worker-threads row in place."""
     load_at_start = " ".join(pathlib.Path("/proc/loadavg").read_text().split()[:3])
     loads = capacity_loads(args)
-    section = capacity_section(args, loads) + ["", f"(Re-measured alone by `python3 docs/bench/cluster.py --only capacity --seconds "
+    section = capacity_section(args, loads) + capacity_split_section(capacity_split(args.seconds)) + ["", f"(Re-measured alone by `python3 docs/bench/cluster.py --only capacity --seconds "
                                                     f"{args.seconds:g}` on {time.strftime('%Y-%m-%d')}; load average at its start: {load_at_start}.)", ""]
     path = root / "docs" / "cluster-benchmark.md"
     doc = splice(path.read_text(), "Coordinator capacity", section).split("\n")

@@ -3,10 +3,27 @@
 //! kernel for SIGKILL when its parent dies (`PR_SET_PDEATHSIG`), so a coordinator killed with
 //! SIGKILL leaves no orphans (1,500 were once left tracing for nobody); on every other exit
 //! they are killed when [`LocalWorkers`] is dropped.
+//!
+//! Each is an identity of its own to the verification (its key file `OUT/local-worker-K.key`,
+//! kept with the checkpoint so that `--resume` knows them again): another local worker, not the
+//! coordinator, re-traces a local worker's audits (docs/reliability.md, "Local workers"). A worker
+//! caught returning wrong results exits as blocklisted; the others finish the job.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+
+/// `relight-worker`'s exit code when the coordinator caught it and refused its key
+/// (`ExitCode::Blocklisted`, README's table): the verification worked, the run goes on.
+const CAUGHT: i32 = 5;
+/// The worker's fault switch (docs/testing.md): set on this process, it reaches the first local
+/// worker only, one faulty worker among healthy ones, as a faulty machine's would be.
+const CORRUPT_EVERY: &str = "RELIGHT_FAULT_CORRUPT_EVERY";
+
+/// The key file of local worker `index` in the output folder `out`.
+pub fn key_file(out: &Path, index: usize) -> PathBuf {
+    out.join(format!("local-worker-{index}.key"))
+}
 
 /// The running local workers, and the token file they read.
 pub struct LocalWorkers {
@@ -16,9 +33,15 @@ pub struct LocalWorkers {
 
 impl LocalWorkers {
     /// Starts `count` workers of `threads` threads each (default: the cores shared out), pointed at
-    /// `address` with `token`. Called from the thread that lives as long as the coordinator (the
+    /// `address` with `token`, each with its key file in `out` ([`key_file`]). Called from the thread that lives as long as the coordinator (the
     /// kernel sends the parent-death signal when the thread that forked a child ends).
-    pub fn spawn(count: usize, threads: Option<usize>, token: &str, address: SocketAddr) -> Result<Self, String> {
+    pub fn spawn(
+        count: usize,
+        threads: Option<usize>,
+        token: &str,
+        address: SocketAddr,
+        out: &Path,
+    ) -> Result<Self, String> {
         let mut workers = LocalWorkers { children: Vec::new(), token_file: None };
         if count == 0 {
             return Ok(workers);
@@ -32,13 +55,18 @@ impl LocalWorkers {
         write_private(&token_file, token)?;
         workers.token_file = Some(token_file.clone());
         let threads = threads.unwrap_or((relight_engine::budget::cores() / count).max(1));
-        for _ in 0..count {
+        for index in 0..count {
             let mut command = Command::new(&worker);
             command
                 .args(["--coordinator", &format!("http://{address}"), "--threads", &threads.to_string(), "--quiet"])
                 .arg("--token-file")
                 .arg(&token_file)
+                .arg("--key-file")
+                .arg(key_file(out, index))
                 .stdin(Stdio::null());
+            if index > 0 {
+                command.env_remove(CORRUPT_EVERY);
+            }
             die_with_parent(&mut command);
             // On an error the workers started so far are killed as `workers` drops.
             workers.children.push(command.spawn().map_err(|e| format!("cannot start {}: {e}", worker.display()))?);
@@ -50,9 +78,11 @@ impl LocalWorkers {
         self.children.is_empty()
     }
 
-    /// The exit status of a worker that failed, if one did.
+    /// The exit status of a worker that failed, if one did (one caught and blocklisted did not:
+    /// its results left the sum, and the others trace them again).
     pub fn failed(&mut self) -> Option<ExitStatus> {
-        self.children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(|s| !s.success()))
+        let failure = |s: &ExitStatus| !s.success() && s.code() != Some(CAUGHT);
+        self.children.iter_mut().find_map(|c| c.try_wait().ok().flatten().filter(failure))
     }
 
     /// Whether every worker has exited.

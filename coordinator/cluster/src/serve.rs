@@ -172,7 +172,7 @@ impl<'a> Start<'a> {
             probation: options.verification.probation,
             // An audit no worker took within a third of a lease: the coordinator traces it.
             audit_wait_millis: options.lease_millis / 3,
-            max_audits: options.verification.max_audits(plan.len()),
+            max_audits: options.verification.max_audits_among(plan.len(), options.local_workers),
             ..Config::default()
         };
         let look_ahead = LookAhead {
@@ -275,7 +275,8 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
 
     let (address, stop, server) = start_server(&state, options).await?;
     let metrics = serve_metrics(&state, options).await?;
-    let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
+    let mut children =
+        LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address, &options.out)?;
     let start = Instant::now();
     report.startup_cpu_seconds = relight_engine::cpu::process_seconds();
     let outcome = serve_until_done(&state, renderer, &key, options, &mut writer, &mut children, bar.as_ref()).await;
@@ -441,13 +442,16 @@ fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + S
 
 /// What was verified and what trusted (`run.json`'s `cluster.verification`).
 fn verification_report(state: &State, options: &Options) -> relight_output::VerificationReport {
-    let counts = state.scheduler.lock().expect("lock").counts();
+    let (counts, max_audits) = {
+        let scheduler = state.scheduler.lock().expect("lock");
+        (scheduler.counts(), scheduler.config().max_audits)
+    };
     let checked = counts.audits_confirmed + counts.audits_by_coordinator;
     let settings = options.verification;
     relight_output::VerificationReport {
         probation: settings.probation,
         audit_rate: settings.audit_rate,
-        max_audits: settings.max_audits(state.plan.len()),
+        max_audits,
         audits: counts.audits_opened,
         confirmed_by_workers: counts.audits_confirmed,
         traced_by_coordinator: counts.audits_by_coordinator,

@@ -39,6 +39,18 @@ impl Settings {
         }
         ((self.budget * batches as f64).floor() as u64).max(1)
     }
+
+    /// [`Settings::max_audits`], but never fewer than every one of `identities` known before
+    /// the run (local workers, each an identity of its own) needs for its probation, within the
+    /// plan: each local worker's first results are audited for certain (guarantee (3) of
+    /// docs/reliability.md), whatever the budget.
+    pub fn max_audits_among(&self, batches: usize, identities: usize) -> u64 {
+        if self.budget <= 0.0 {
+            return 0;
+        }
+        let probations = (identities as u64).saturating_mul(self.probation);
+        self.max_audits(batches).max(probations.min(batches as u64))
+    }
 }
 
 /// The coordinator's draws of which results to audit: seeded from the clock and process id, so
@@ -126,4 +138,20 @@ fn report_caught(state: &State, caught: &Caught, taken: usize) {
         short(&caught.key),
         caught.reason
     ));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Settings;
+
+    #[test]
+    fn every_local_identity_has_its_probation_audited_within_the_plan() {
+        let defaults = Settings::default();
+        assert_eq!(defaults.max_audits(64), 3, "5 % of 64 batches");
+        assert_eq!(defaults.max_audits_among(64, 0), 3, "no identity known before the run: the budget alone");
+        assert_eq!(defaults.max_audits_among(64, 8), 8, "one probation per local worker");
+        assert_eq!(Settings { probation: 2, ..defaults }.max_audits_among(64, 8), 16);
+        assert_eq!(defaults.max_audits_among(4, 8), 4, "never more audits than batches");
+        assert_eq!(Settings::OFF.max_audits_among(64, 8), 0, "a budget of 0 turns verification off");
+    }
 }
