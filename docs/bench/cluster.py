@@ -262,7 +262,7 @@ def local_section(args, base, single, rows):
         "itself to verify results. Each local worker is an identity of its own (docs/reliability.md, \"Local",
         "workers\"): another local worker audits its first result (its probation: one audit per worker, whatever",
         "`--audit-budget`) and the sampled ones (`--audit-rate`, within the budget, 5 % of the batches); the",
-        "coordinator traces disputes, audits no other worker took within a third of a lease, and every audit of a",
+        "coordinator traces disputes, audits no other worker took within two batches' trace time, and every audit of a",
         "lone local worker (no other identity);",
         "*rest*, everything else (serving loop, leases and heartbeats, the RPC framing and the kernel's network,",
         "the frames' outputs).",

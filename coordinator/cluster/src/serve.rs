@@ -170,8 +170,12 @@ impl<'a> Start<'a> {
             lease_millis: options.lease_millis,
             evict_after_millis: 4 * options.lease_millis,
             probation: options.verification.probation,
-            // An audit no worker took within a third of a lease: the coordinator traces it.
-            audit_wait_millis: options.lease_millis / 3,
+            // An audit no worker took within about two batches' trace: the coordinator traces it.
+            audit_wait_millis: super::verify::audit_wait_millis(
+                options.lease_millis,
+                plan_report.batch_size as f64 * plan_report.pilot_path_seconds,
+                threads_per_core(options),
+            ),
             max_audits: options.verification.max_audits_among(plan.len(), options.local_workers),
             ..Config::default()
         };
@@ -415,6 +419,14 @@ async fn serve_until_done(
             return Err(Stop::Job("every local worker exited before the job was done".into()));
         }
     }
+}
+
+/// Tracing threads per core of this machine: local workers share it (a remote worker's own
+/// machine is unknown here: 1).
+fn threads_per_core(options: &Options) -> f64 {
+    let cores = relight_engine::budget::cores().max(1);
+    let threads = options.worker_threads.unwrap_or((cores / options.local_workers.max(1)).max(1));
+    (options.local_workers * threads) as f64 / cores as f64
 }
 
 /// The progress bar of a run (none when quiet).

@@ -53,6 +53,18 @@ impl Settings {
     }
 }
 
+/// How long an open audit waits for a worker of another identity to lease it before the coordinator
+/// traces it itself, milliseconds: two batches' trace time (`batch_seconds`, one worker thread's,
+/// times `sharing`, how many tracing threads share each core: local workers share this machine's),
+/// since a busy worker asks for work only as it starts its next batch; at least a third of a lease,
+/// at most four leases. (A third of a lease alone, 5 s, is shorter than a default batch, about 20 s:
+/// the coordinator then traced audits that a local worker would have taken moments later.)
+pub fn audit_wait_millis(lease_millis: u64, batch_seconds: f64, sharing: f64) -> u64 {
+    let batches = 2000.0 * batch_seconds.max(0.0) * sharing.max(1.0);
+    let most = lease_millis.saturating_mul(4);
+    (lease_millis / 3).max((batches.min(most as f64)) as u64)
+}
+
 /// The coordinator's draws of which results to audit: seeded from the clock and process id, so
 /// that no worker can know them in advance. A draw never changes a bit of the output.
 pub struct Sampler(AtomicU64);
@@ -153,5 +165,14 @@ mod tests {
         assert_eq!(Settings { probation: 2, ..defaults }.max_audits_among(64, 8), 16);
         assert_eq!(defaults.max_audits_among(4, 8), 4, "never more audits than batches");
         assert_eq!(Settings::OFF.max_audits_among(64, 8), 0, "a budget of 0 turns verification off");
+    }
+
+    #[test]
+    fn an_audit_waits_two_batches_of_the_slowest_sharing_within_bounds() {
+        use super::audit_wait_millis;
+        assert_eq!(audit_wait_millis(15_000, 20.0, 1.0), 40_000, "a default batch: 20 s of one thread");
+        assert_eq!(audit_wait_millis(15_000, 4.0, 4.0), 32_000, "8 local workers of one thread on 2 cores");
+        assert_eq!(audit_wait_millis(15_000, 0.5, 1.0), 5_000, "short batches: a third of a lease");
+        assert_eq!(audit_wait_millis(15_000, 1e9, 1.0), 60_000, "never more than four leases");
     }
 }
