@@ -170,9 +170,13 @@ impl<'a> Start<'a> {
             lease_millis: options.lease_millis,
             evict_after_millis: 4 * options.lease_millis,
             probation: options.verification.probation,
-            // An audit no worker took within a third of a lease: the coordinator traces it.
-            audit_wait_millis: options.lease_millis / 3,
-            max_audits: options.verification.max_audits(plan.len()),
+            // An audit no worker took within about two batches' trace: the coordinator traces it.
+            audit_wait_millis: super::verify::audit_wait_millis(
+                options.lease_millis,
+                plan_report.batch_size as f64 * plan_report.pilot_path_seconds,
+                threads_per_core(options),
+            ),
+            max_audits: options.verification.max_audits_among(plan.len(), options.local_workers),
             ..Config::default()
         };
         let look_ahead = LookAhead {
@@ -275,7 +279,8 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
 
     let (address, stop, server) = start_server(&state, options).await?;
     let metrics = serve_metrics(&state, options).await?;
-    let mut children = LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address)?;
+    let mut children =
+        LocalWorkers::spawn(options.local_workers, options.worker_threads, &options.token, address, &options.out)?;
     let start = Instant::now();
     report.startup_cpu_seconds = relight_engine::cpu::process_seconds();
     let outcome = serve_until_done(&state, renderer, &key, options, &mut writer, &mut children, bar.as_ref()).await;
@@ -416,6 +421,14 @@ async fn serve_until_done(
     }
 }
 
+/// Tracing threads per core of this machine: local workers share it (a remote worker's own
+/// machine is unknown here: 1).
+fn threads_per_core(options: &Options) -> f64 {
+    let cores = relight_engine::budget::cores().max(1);
+    let threads = options.worker_threads.unwrap_or((cores / options.local_workers.max(1)).max(1));
+    (options.local_workers * threads) as f64 / cores as f64
+}
+
 /// The progress bar of a run (none when quiet).
 fn progress_bar(total: u64, quiet: bool) -> Option<indicatif::ProgressBar> {
     (!quiet).then(|| {
@@ -441,13 +454,16 @@ fn log_to(bar: &Option<indicatif::ProgressBar>) -> Box<dyn Fn(String) + Send + S
 
 /// What was verified and what trusted (`run.json`'s `cluster.verification`).
 fn verification_report(state: &State, options: &Options) -> relight_output::VerificationReport {
-    let counts = state.scheduler.lock().expect("lock").counts();
+    let (counts, max_audits) = {
+        let scheduler = state.scheduler.lock().expect("lock");
+        (scheduler.counts(), scheduler.config().max_audits)
+    };
     let checked = counts.audits_confirmed + counts.audits_by_coordinator;
     let settings = options.verification;
     relight_output::VerificationReport {
         probation: settings.probation,
         audit_rate: settings.audit_rate,
-        max_audits: settings.max_audits(state.plan.len()),
+        max_audits,
         audits: counts.audits_opened,
         confirmed_by_workers: counts.audits_confirmed,
         traced_by_coordinator: counts.audits_by_coordinator,

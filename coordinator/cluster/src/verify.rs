@@ -39,6 +39,30 @@ impl Settings {
         }
         ((self.budget * batches as f64).floor() as u64).max(1)
     }
+
+    /// [`Settings::max_audits`], but never fewer than every one of `identities` known before
+    /// the run (local workers, each an identity of its own) needs for its probation, within the
+    /// plan: each local worker's first results are audited for certain (guarantee (3) of
+    /// docs/reliability.md), whatever the budget.
+    pub fn max_audits_among(&self, batches: usize, identities: usize) -> u64 {
+        if self.budget <= 0.0 {
+            return 0;
+        }
+        let probations = (identities as u64).saturating_mul(self.probation);
+        self.max_audits(batches).max(probations.min(batches as u64))
+    }
+}
+
+/// How long an open audit waits for a worker of another identity to lease it before the coordinator
+/// traces it itself, milliseconds: two batches' trace time (`batch_seconds`, one worker thread's,
+/// times `sharing`, how many tracing threads share each core: local workers share this machine's),
+/// since a busy worker asks for work only as it starts its next batch; at least a third of a lease,
+/// at most four leases. (A third of a lease alone, 5 s, is shorter than a default batch, about 20 s:
+/// the coordinator then traced audits that a local worker would have taken moments later.)
+pub fn audit_wait_millis(lease_millis: u64, batch_seconds: f64, sharing: f64) -> u64 {
+    let batches = 2000.0 * batch_seconds.max(0.0) * sharing.max(1.0);
+    let most = lease_millis.saturating_mul(4);
+    (lease_millis / 3).max((batches.min(most as f64)) as u64)
 }
 
 /// The coordinator's draws of which results to audit: seeded from the clock and process id, so
@@ -133,4 +157,29 @@ fn report_caught(state: &State, caught: &Caught, own: usize, taken: usize) {
         super::ledger::shard_of(caught.identity),
         super::ledger::SHARDS,
     ));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Settings;
+
+    #[test]
+    fn every_local_identity_has_its_probation_audited_within_the_plan() {
+        let defaults = Settings::default();
+        assert_eq!(defaults.max_audits(64), 3, "5 % of 64 batches");
+        assert_eq!(defaults.max_audits_among(64, 0), 3, "no identity known before the run: the budget alone");
+        assert_eq!(defaults.max_audits_among(64, 8), 8, "one probation per local worker");
+        assert_eq!(Settings { probation: 2, ..defaults }.max_audits_among(64, 8), 16);
+        assert_eq!(defaults.max_audits_among(4, 8), 4, "never more audits than batches");
+        assert_eq!(Settings::OFF.max_audits_among(64, 8), 0, "a budget of 0 turns verification off");
+    }
+
+    #[test]
+    fn an_audit_waits_two_batches_of_the_slowest_sharing_within_bounds() {
+        use super::audit_wait_millis;
+        assert_eq!(audit_wait_millis(15_000, 20.0, 1.0), 40_000, "a default batch: 20 s of one thread");
+        assert_eq!(audit_wait_millis(15_000, 4.0, 4.0), 32_000, "8 local workers of one thread on 2 cores");
+        assert_eq!(audit_wait_millis(15_000, 0.5, 1.0), 5_000, "short batches: a third of a lease");
+        assert_eq!(audit_wait_millis(15_000, 1e9, 1.0), 60_000, "never more than four leases");
+    }
 }
