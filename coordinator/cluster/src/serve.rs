@@ -128,7 +128,10 @@ fn choose_plan(renderer: &Renderer, options: &Options, saved: Option<&Checkpoint
     match (options.batch_size, saved) {
         (Some(size), _) => plan::given_plan(renderer, size, "given"),
         (None, Some(saved)) => plan::given_plan(renderer, saved.key.plan.batch_size.max(1), "resumed"),
-        (None, None) => Ok(plan::cluster_plan(renderer, service::result_value_seconds)),
+        (None, None) => {
+            let min_batches = options.verification.batches_for_probation(options.local_workers);
+            Ok(plan::cluster_plan(renderer, min_batches, service::result_value_seconds))
+        }
     }
 }
 

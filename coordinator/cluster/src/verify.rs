@@ -40,6 +40,18 @@ impl Settings {
         ((self.budget * batches as f64).floor() as u64).max(1)
     }
 
+    /// Batches a plan needs so that the probation of `identities` known before the run (local
+    /// workers) stays within the budget: each identity's first results are audited whatever the
+    /// budget, so 8 local workers on a 64-batch plan re-traced 8 batches, 12.5 % of the job
+    /// (docs/cluster-benchmark.md); with `identities x probation / budget` batches they take at
+    /// most the budget. None with verification off.
+    pub fn batches_for_probation(&self, identities: usize) -> u64 {
+        if self.budget <= 0.0 {
+            return 0;
+        }
+        ((identities as u64).saturating_mul(self.probation) as f64 / self.budget).ceil() as u64
+    }
+
     /// [`Settings::max_audits`], but never fewer than every one of `identities` known before
     /// the run (local workers, each an identity of its own) needs for its probation, within the
     /// plan: each local worker's first results are audited for certain (guarantee (3) of
@@ -170,6 +182,9 @@ mod tests {
         assert_eq!(defaults.max_audits_among(64, 0), 3, "no identity known before the run: the budget alone");
         assert_eq!(defaults.max_audits_among(64, 8), 8, "one probation per local worker");
         assert_eq!(Settings { probation: 2, ..defaults }.max_audits_among(64, 8), 16);
+        assert_eq!(defaults.batches_for_probation(8), 160, "8 probations within 5 % of the batches");
+        assert_eq!(defaults.max_audits_among(160, 8), 8);
+        assert_eq!(Settings::OFF.batches_for_probation(8), 0);
         assert_eq!(defaults.max_audits_among(4, 8), 4, "never more audits than batches");
         assert_eq!(Settings::OFF.max_audits_among(64, 8), 0, "a budget of 0 turns verification off");
     }

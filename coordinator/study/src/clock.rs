@@ -52,13 +52,18 @@ mod tests {
         let watch = Clock::Cpu.start();
         std::thread::sleep(std::time::Duration::from_millis(200));
         let slept = watch.seconds();
+        // Work until 0.1 CPU seconds are counted, however loaded the machine (a fixed 200 ms of
+        // wall clock gave a thread under a load of 9 on 2 cores less than 0.1 s of CPU); the wall
+        // deadline only keeps a broken clock from hanging the test.
         let mut x = 0u64;
         let spin = Instant::now();
-        while spin.elapsed().as_millis() < 200 {
-            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        while watch.seconds() - slept < 0.1 && spin.elapsed().as_secs() < 120 {
+            for _ in 0..100_000 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
         }
         let worked = watch.seconds() - slept;
         assert!(slept < 0.1, "sleeping counted {slept} CPU seconds");
-        assert!(worked > 0.1, "200 ms of work counted {worked} CPU seconds");
+        assert!(worked >= 0.1, "{:.1} s of work counted {worked} CPU seconds", spin.elapsed().as_secs_f64());
     }
 }

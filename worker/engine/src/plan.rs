@@ -210,14 +210,16 @@ pub struct Target {
 
 /// A cluster batch: about [`TARGET_THREAD_SECONDS`], the coordinator's cost per result (seconds
 /// per value, which `value_seconds` measures on a result of the pilot's on the coordinator's own
-/// result path) under [`MAX_RESULT_OVERHEAD`].
-pub fn cluster_plan(renderer: &Renderer, value_seconds: impl FnOnce(&Partial) -> f64) -> PlanReport {
+/// result path) under [`MAX_RESULT_OVERHEAD`], and the job cut into at least `min_batches`
+/// (never fewer than [`MIN_BATCHES`]: the verification asks for more when it knows its workers
+/// before the run, so that their probation stays within its budget).
+pub fn cluster_plan(renderer: &Renderer, min_batches: u64, value_seconds: impl FnOnce(&Partial) -> f64) -> PlanReport {
     let (pilot_cpu_seconds, pilot) = crate::cpu::thread_seconds_of(|| pilot(renderer));
     let (probe_cpu_seconds, value_seconds) = crate::cpu::thread_seconds_of(|| value_seconds(&pilot.sample));
     let target = Target {
         thread_seconds: TARGET_THREAD_SECONDS,
         value_seconds,
-        min_batches: MIN_BATCHES,
+        min_batches: min_batches.max(MIN_BATCHES),
         min_paths: crate::trace::CHUNK,
         max_overhead: MAX_RESULT_OVERHEAD,
     };
