@@ -10,13 +10,15 @@
 //! `relight_engine::identity`, every input that changes the sum's bits, engine version
 //! included), then [`HEADER_WORDS`] words: total paths, batch size, batches, patches (rows),
 //! frames, done count, frames final (written), frames held, layout (0: frame after frame, 1: the
-//! whole sum patch-major), identities, open audits, ledger subtotals, and the six audit counters
+//! whole sum patch-major), identities, open audits, ledger shards holding frames, and the six audit counters
 //! (`trust::Counters`). Then the verification (`trust.rs`): per identity its key (32 bytes) and
 //! whether it was caught (0 or 1, then the reason's length and text); per done batch its id, its
 //! path ids (start, end), its digest (32: BLAKE3 of the result's encoding, see
 //! `relight_proto::convert::Assembly`) and its author (an identity's index); per open audit its
-//! batch, whether disputed, its claims (identity, digest); per ledger subtotal its shard
-//! (`ledger::shard_of`, below `ledger::SHARDS`), span (first frame, frames), six counters and values (patch-major over the span). Last the
+//! batch, whether disputed, its claims (identity, digest); per ledger shard holding frames its
+//! index (`ledger::shard_of`, below `ledger::SHARDS`), its frames (first, count: from its batches'
+//! first held frame to their last), six counters, values (patch-major over those frames), then
+//! its batches' count and per batch its id and six counters. Last the
 //! sum's six counters, the held values, and a SHA-256 of everything before it. Earlier formats
 //! are refused, each with its own message ([`OLDER`]).
 
@@ -79,14 +81,15 @@ pub struct Checkpoint {
 pub struct Parts<'a> {
     pub done: &'a [DoneBatch],
     pub trust: &'a Trust,
-    pub ledger: Vec<(Shard, &'a Partial)>,
+    /// Per ledger shard holding frames, its frames and batches (`Ledger::entries`: a copy of
+    /// at most `ledger::SHARDS` x the held frames).
+    pub ledger: Vec<LedgerEntry>,
 }
 
 impl Checkpoint {
     /// Its parts, borrowed (to write it again).
     pub fn parts(&self) -> Parts<'_> {
-        let ledger = self.ledger.iter().map(|e| (e.shard, &e.partial)).collect();
-        Parts { done: &self.done, trust: &self.trust, ledger }
+        Parts { done: &self.done, trust: &self.trust, ledger: self.ledger.clone() }
     }
 }
 
@@ -96,9 +99,9 @@ const HEADER_WORDS: u64 = 12 + Counters::WORDS as u64;
 /// Bytes per done batch: id, path start and end, digest, author.
 const DONE_BYTES: u64 = 3 * 8 + 32 + 8;
 /// A checkpoint's ledger holds at most this many sums' worth of values (what [`max_bytes`]
-/// reads): the subtotals of the `ledger::SHARDS` shards, 16 distinct spans each over every held
-/// frame (whatever the number of identities: `ledger.rs`).
-pub const LEDGER_SUMS_READ: u64 = 64;
+/// reads): each of the `ledger::SHARDS` shards at most the held frames (whatever the number of
+/// identities or results: `ledger.rs`).
+pub const LEDGER_SUMS_READ: u64 = SHARDS as u64;
 
 /// The largest checkpoint worth reading for a run of `patches` rows and `frames` frames: a header
 /// (an identity of at most [`MAX_IDENTITY_BYTES`]), every identity, as many done batches (and
@@ -108,7 +111,8 @@ pub fn max_bytes(patches: u64, frames: u64) -> u64 {
     let header = 8 + 8 + MAX_IDENTITY_BYTES as u64 + HEADER_WORDS * 8 + 6 * 8 + 32;
     let identities = MAX_IDENTITIES as u64 * (32 + 16 + MAX_REASON_BYTES as u64);
     let batches = relight_engine::budget::MAX_BATCHES;
-    let per_batch = DONE_BYTES + 3 * 8 + MAX_CLAIMS as u64 * 40 + 9 * 8;
+    // A batch is listed in at most one ledger shard: its id and six counters.
+    let per_batch = DONE_BYTES + 3 * 8 + MAX_CLAIMS as u64 * 40 + 9 * 8 + 7 * 8;
     let values = patches.saturating_mul(frames).saturating_mul(3 * 8);
     header
         .saturating_add(identities)
@@ -153,11 +157,16 @@ fn encode_parts(
         out.write_all(&word.to_le_bytes())?;
     }
     encode_trust(&mut out, done, trust)?;
-    for (shard, partial) in ledger {
+    for LedgerEntry { shard, partial, batches } in ledger {
         let head = [*shard as u64, partial.frame_offset as u64, partial.frames as u64];
         write_words(&mut out, &head)?;
         write_words(&mut out, &partial.stats.to_words())?;
         write_words(&mut out, &partial.values)?;
+        write_words(&mut out, &[batches.len() as u64])?;
+        for (batch, stats) in batches {
+            write_words(&mut out, &[*batch])?;
+            write_words(&mut out, &stats.to_words())?;
+        }
     }
     write_words(&mut out, &stats.to_words())?;
     values(&mut |chunk: &[u64]| write_words(&mut out, chunk))?;
@@ -368,7 +377,14 @@ fn read_subtotal(r: &mut Reader, plan: &Plan) -> Result<LedgerEntry, String> {
     let count = plan.patches as u128 * frames as u128 * 3;
     let values = r.values(count, "a ledger subtotal")?;
     let (patches, frames, frame_offset) = (plan.patches as usize, frames as usize, first as usize);
-    Ok(LedgerEntry { shard, partial: Partial { patches, frames, frame_offset, values, stats, overflowed: false } })
+    let listed = r.word()?;
+    if listed == 0 || listed > plan.batches {
+        return Err(format!("a ledger shard lists {listed} batches, of a plan of {}", plan.batches));
+    }
+    let batches =
+        (0..listed).map(|_| Ok((r.word()?, TraceStats::from_words(r.words()?)))).collect::<Result<Vec<_>, String>>()?;
+    let partial = Partial { patches, frames, frame_offset, values, stats, overflowed: false };
+    Ok(LedgerEntry { shard, partial, batches })
 }
 
 /// Writes atomically (temporary file, fsync, rename, fsync of the folder).

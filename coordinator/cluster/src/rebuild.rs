@@ -2,13 +2,14 @@
 //! sum before anything of it is used, and the ledger rebuilt from it: so that a caught key stays
 //! refused, an open audit is traced again before its frames are final, and a result of an
 //! identity caught after the resume is taken back out of the sum exactly (with its ledger shard's,
-//! `ledger::shard_of`: the subtotals are checked per shard and span), as if the run had never
-//! stopped (docs/reliability.md, "Verified results"). Every refusal is one line naming the
+//! `ledger::shard_of`: each shard's frames and batches are checked against its authors' done
+//! batches; its values cannot be recomputed, only bounded by the held sum), as if the run had
+//! never stopped (docs/reliability.md, "Verified results"). Every refusal is one line naming the
 //! field; a checkpoint a tool edited and re-checksummed cannot make the ledger subtract values the
-//! sum does not hold (`RollingSum::take_back` asserts that).
+//! sum does not hold (`RollingSum::take_back_frames` asserts that).
 
 use super::audit::IdentityIndex;
-use super::ledger::{shard_of, Ledger, Shard, Subtotal};
+use super::ledger::{shard_of, Ledger, Listed, Shard};
 use super::scheduler::{BatchId, Digest, RESUMED};
 use super::trust::{DoneBatch, LedgerEntry, Trust};
 use relight_engine::rolling::RollingSum;
@@ -41,9 +42,10 @@ pub fn check_identities(trust: &Trust, done: &[DoneBatch]) -> Result<(), String>
     Ok(())
 }
 
-/// The subtotals a ledger holds for these done batches: every result of an identity (not the
-/// trusted index 0) whose frames are all held, by (its shard, span), with its author and paths.
-type Expected = BTreeMap<(Shard, (usize, usize)), Vec<(BatchId, Digest, IdentityIndex, u64)>>;
+/// What a ledger holds for these done batches: per shard, every result of an identity (not the
+/// trusted index 0) reaching a held frame, with its digest, author and paths, and the held frames
+/// they reach together `(first, frames)`.
+type Expected = BTreeMap<Shard, ((usize, usize), BTreeMap<BatchId, (Digest, IdentityIndex, u64)>)>;
 
 fn expected(
     done: &[DoneBatch],
@@ -54,7 +56,7 @@ fn expected(
     let mut expected = Expected::new();
     for batch in done {
         let span = spans[batch.id as usize];
-        if batch.author == RESUMED || span.0 < first_held {
+        if batch.author == RESUMED || span.0 + span.1 <= first_held {
             continue;
         }
         if trust.identities[batch.author as usize].caught.is_some() {
@@ -64,15 +66,21 @@ fn expected(
             ));
         }
         let paths = batch.paths.1 - batch.paths.0;
-        expected.entry((shard_of(batch.author), span)).or_default().push((batch.id, batch.digest, batch.author, paths));
+        let (first, end) = (span.0.max(first_held), span.0 + span.1);
+        let (hull, batches) = expected.entry(shard_of(batch.author)).or_insert(((first, 0), BTreeMap::new()));
+        let hull_end = (hull.0 + hull.1).max(end);
+        hull.0 = hull.0.min(first);
+        hull.1 = hull_end - hull.0;
+        batches.insert(batch.id, (batch.digest, batch.author, paths));
     }
     Ok(expected)
 }
 
 /// The ledger of a checkpoint checked by `resume::check_consistent`, whose sum resumed as
-/// `rolling` (`spans`: each batch's frames): its subtotals must be exactly those its done
-/// batches make, each counting their paths, and all of them together within the held sum; an
-/// open audit's frames must be held.
+/// `rolling` (`spans`: each batch's frames): per shard, its frames must be exactly the held
+/// frames its done batches reach, its batches exactly those, each counting its paths, the
+/// shard's counters their sum, and all shards together within the held sum; an open audit's
+/// frames must be held.
 pub fn ledger(
     done: &[DoneBatch],
     trust: &Trust,
@@ -91,40 +99,75 @@ pub fn ledger(
     }
     let expected = expected(done, trust, first_held, spans)?;
     let stored: Vec<_> = entries.iter().map(|e| (e.shard, e.span())).collect();
-    let wanted: Vec<_> = expected.keys().copied().collect();
+    let wanted: Vec<_> = expected.iter().map(|(shard, (hull, _))| (*shard, *hull)).collect();
     if stored != wanted {
         let at = stored.iter().zip(&wanted).take_while(|(a, b)| a == b).count();
         return Err(format!(
-            "its ledger has {} subtotals, its done batches make {}; the first that differs: {} where they make {}",
+            "its ledger has {} shards, its done batches make {}; the first that differs: {} where they make {}",
             stored.len(),
             wanted.len(),
             stored.get(at).map_or("none".into(), |(i, s)| format!("shard {i} frames {}+{}", s.0, s.1)),
             wanted.get(at).map_or("none".into(), |(i, s)| format!("shard {i} frames {}+{}", s.0, s.1)),
         ));
     }
-    for (entry, batches) in entries.iter().zip(expected.values()) {
-        let paths: u64 = batches.iter().map(|b| b.3).sum();
-        if entry.partial.stats.paths != paths {
-            return Err(format!(
-                "the ledger's subtotal of shard {} frames {}+{} counts {} paths, its batches {paths}",
-                entry.shard, entry.partial.frame_offset, entry.partial.frames, entry.partial.stats.paths
-            ));
-        }
+    for (entry, (_, batches)) in entries.iter().zip(expected.values()) {
+        check_listed(entry, batches)?;
     }
     check_within_held(&entries, rolling)?;
-    let subtotals = entries
+    let shards = entries
         .into_iter()
         .zip(expected.into_values())
-        .map(|(entry, batches)| {
-            let batches = batches.into_iter().map(|(b, d, author, _)| (b, d, author)).collect();
-            (entry.shard, Subtotal { partial: entry.partial, batches })
+        .map(|(entry, (_, batches))| {
+            let listed = entry
+                .batches
+                .iter()
+                .map(|&(batch, stats)| {
+                    let (digest, author, _) = batches[&batch];
+                    Listed { batch, digest, author, span: spans[batch as usize], stats }
+                })
+                .collect();
+            (entry, listed)
         })
         .collect();
     let caught = trust.identities.iter().enumerate().filter(|(_, s)| s.caught.is_some());
-    Ok(Ledger::restore(subtotals, caught.map(|(i, _)| i as IdentityIndex)))
+    Ok(Ledger::restore(shards, caught.map(|(i, _)| i as IdentityIndex)))
 }
 
-/// The subtotals together never exceed the held sum, value by value and counter by counter: any
+/// A shard's listed batches are those its done batches make, once each, each counting its
+/// paths, and their counters sum to the shard's.
+fn check_listed(entry: &LedgerEntry, batches: &BTreeMap<BatchId, (Digest, IdentityIndex, u64)>) -> Result<(), String> {
+    let mut ids: Vec<BatchId> = entry.batches.iter().map(|b| b.0).collect();
+    ids.sort_unstable();
+    if !ids.iter().copied().eq(batches.keys().copied()) {
+        let at = ids.iter().zip(batches.keys()).take_while(|(a, b)| a == b).count();
+        let name = |b: Option<&BatchId>| b.map_or("none".to_string(), |b| format!("batch {b}"));
+        return Err(format!(
+            "the ledger's shard {} lists {} batches, its done batches reaching held frames are {}; the first \
+             that differs: {} where they make {}",
+            entry.shard,
+            ids.len(),
+            batches.len(),
+            name(ids.get(at)),
+            name(batches.keys().nth(at))
+        ));
+    }
+    let mut sum = [0u128; 6];
+    for (batch, stats) in &entry.batches {
+        if stats.paths != batches[batch].2 {
+            return Err(format!(
+                "the ledger counts {} paths for batch {batch}, its plan {}",
+                stats.paths, batches[batch].2
+            ));
+        }
+        sum.iter_mut().zip(stats.to_words()).for_each(|(s, w)| *s += w as u128);
+    }
+    if sum.iter().zip(entry.partial.stats.to_words()).any(|(s, w)| *s != w as u128) {
+        return Err(format!("the ledger's shard {} counts other totals than its batches", entry.shard));
+    }
+    Ok(())
+}
+
+/// The shards together never exceed the held sum, value by value and counter by counter: any
 /// of them can be taken back without a borrow. One frame at a time (a sweep over the spans).
 fn check_within_held(ledger: &[LedgerEntry], held: &RollingSum) -> Result<(), String> {
     let mut counters = [0u128; 6];

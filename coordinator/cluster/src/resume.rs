@@ -197,7 +197,7 @@ mod tests {
                 edit(&|c| c.trust.identities[2].caught = Some("x".into())),
             ),
             (
-                "its ledger has 1 subtotals, its done batches make 2",
+                "its ledger has 1 shards, its done batches make 2",
                 edit(&|c| {
                     c.ledger.pop();
                 }),
@@ -207,14 +207,31 @@ mod tests {
                 edit(&|c| c.ledger[1].shard = 0),
             ),
             (
-                "the ledger's subtotal of shard 1 frames 4+1 counts 99 paths, its batches 100",
+                "the ledger's shard 1 counts other totals than its batches",
                 edit(&|c| c.ledger[1].partial.stats.paths = 99),
+            ),
+            (
+                "the ledger counts 99 paths for batch 4, its plan 100",
+                edit(&|c| {
+                    c.ledger[1].partial.stats.paths = 99;
+                    c.ledger[1].batches[0].1.paths = 99;
+                }),
+            ),
+            (
+                "the ledger's shard 1 lists 1 batches, its done batches reaching held frames are 1; the first that differs: batch 6 where they make batch 4",
+                edit(&|c| c.ledger[1].batches[0].0 = 6),
             ),
             (
                 "the ledger's subtotals exceed the sum at frame 4, row 1, channel 2",
                 edit(&|c| c.ledger[1].partial.values[5] += 1),
             ),
-            ("the ledger's subtotals count more than the sum", edit(&|c| c.ledger[1].partial.stats.hits = 1000)),
+            (
+                "the ledger's subtotals count more than the sum",
+                edit(&|c| {
+                    c.ledger[1].partial.stats.hits = 1000;
+                    c.ledger[1].batches[0].1.hits = 1000;
+                }),
+            ),
             (
                 "17 held values for 3 frames x 2 patches",
                 edit(&|c| {
@@ -301,5 +318,53 @@ mod tests {
         let refused = check_same_run(path(), &key, &batch).unwrap_err();
         assert!(refused.contains("written with --batch-size 100, this run has --batch-size 50"), "{refused}");
         assert_eq!(check_same_run(path(), &key, &key), Ok(()));
+    }
+
+    /// A checkpoint taken after a catch that took back results whose first frames were written (a
+    /// reuse window) resumes: those batches, merged again, add their held frames alone, and every
+    /// frame after comes out as in the run that never stopped.
+    #[test]
+    fn a_checkpoint_after_taking_back_partly_written_results_resumes_to_the_same_frames() {
+        use crate::checkpoint::{encode_to, Parts, Plan};
+        use crate::trust::{SavedIdentity, Trust};
+        let spans: Vec<(usize, usize)> =
+            (0..12usize).map(|b| (b.saturating_sub(2), (b + 2).min(11) + 1 - b.saturating_sub(2))).collect();
+        let result = |b: usize| {
+            let mut p = relight_engine::Partial::zeroed_span(2, spans[b].0, spans[b].1);
+            p.values.iter_mut().enumerate().for_each(|(i, v)| *v = (i + b) as u64 * 977);
+            (p.stats.paths, p.stats.hits, p.stats.rays_nearest) = (100, 100, 200);
+            p
+        };
+        let (key, _, _) = sample();
+        let key = Key { plan: Plan { total_paths: 1200, batch_size: 100, batches: 12, patches: 2, frames: 12 }, ..key };
+        let ranges: Vec<_> = (0..12).map(|b| b * 100..(b + 1) * 100).collect();
+        let mut sum = Sum::new(RollingSum::new(2, 12, spans.clone()), Vec::new());
+        let merge = |sum: &mut Sum, batches: &[usize], author: u32| {
+            let mut written = Vec::new();
+            for &b in batches {
+                sum.add(b as u64, [b as u8; 32], &result(b), author).unwrap();
+                let taken = sum.take_final_frames(usize::MAX);
+                written.extend(taken.range().map(|k| taken.slab(k).unwrap().to_vec()));
+            }
+            written
+        };
+        for b in (0..7).chain(8..11) {
+            merge(&mut sum, &[b], 1 + (b % 2) as u32);
+        }
+        assert_eq!(sum.take_out(2), vec![(3, 2), (5, 2), (9, 2)], "batch 3 reaches frames 1..6, 1..5 written");
+        let identities = (0..3)
+            .map(|i| SavedIdentity { key: [i as u8 * 17; 32], caught: (i == 2).then(|| "wrong".to_string()) })
+            .collect();
+        let trust = Trust { identities, audits: Vec::new(), counters: Default::default() };
+        let done = sum.done_batches(&ranges);
+        let parts = Parts { done: &done, trust: &trust, ledger: sum.ledger.entries() };
+        let mut bytes = Vec::new();
+        encode_to(&mut bytes, &key, &parts, &sum.rolling).expect("writing to memory");
+        let mut resumed = restore(decode(&bytes).expect("decodes"), spans.clone(), 1).expect("resumes");
+        assert_eq!(resumed.rolling.held(), sum.rolling.held());
+        assert_eq!(resumed.ledger.entries(), sum.ledger.entries());
+        let rest = [9, 7, 3, 5, 11];
+        assert_eq!(merge(&mut resumed, &rest, 1), merge(&mut sum, &rest, 1), "the same frames after the resume");
+        assert!(resumed.rolling.is_complete() && resumed.ledger.is_empty());
     }
 }

@@ -70,7 +70,7 @@ impl Sum {
         if !self.rolling.try_merge(batch as usize, result) {
             return Err(AddError::Overflow(format!("result for batch {batch} overflows the accumulators")));
         }
-        self.ledger.record(identity, batch, digest, result);
+        self.ledger.record(identity, batch, digest, result, self.rolling.first_held());
         self.merged.push((batch, digest, identity));
         Ok(self.rolling.final_frames() > self.rolling.first_held())
     }
@@ -84,21 +84,23 @@ impl Sum {
         frames
     }
 
-    /// Takes every result of `identity`'s ledger shard whose frames are all held back out of the
-    /// sum, exactly (`ledger.rs`: with more identities than shards, other identities' results in
-    /// it too); returns their batches with their authors, in batch order (the scheduler sends them
-    /// back to pending: `Scheduler::reopen`).
+    /// Takes every result of `identity`'s ledger shard back out of the held frames of the sum,
+    /// exactly (`ledger.rs`: with more identities than shards, other identities' results in it
+    /// too; a result whose first frames were written keeps those); returns their batches with
+    /// their authors, in batch order (the scheduler sends them back to pending:
+    /// `Scheduler::reopen`).
     pub fn take_out(&mut self, identity: IdentityIndex) -> Vec<(BatchId, IdentityIndex)> {
-        let mut taken = Vec::new();
-        for subtotal in self.ledger.take(identity) {
-            let batches: Vec<usize> = subtotal.batches.iter().map(|&(b, _, _)| b as usize).collect();
-            self.rolling.take_back(&batches, &subtotal.partial);
-            for &merged in &subtotal.batches {
-                let at = self.merged.iter().position(|m| *m == merged).expect("a recorded batch is in the sum");
-                self.merged.swap_remove(at);
-            }
-            taken.extend(subtotal.batches.iter().map(|&(b, _, author)| (b, author)));
+        let shard = self.ledger.take(identity);
+        let batches: Vec<usize> = shard.batches.iter().map(|b| b.batch as usize).collect();
+        if !batches.is_empty() {
+            self.rolling.take_back_frames(&batches, shard.first, &shard.frames, &shard.stats());
         }
+        for listed in &shard.batches {
+            let merged = (listed.batch, listed.digest, listed.author);
+            let at = self.merged.iter().position(|m| *m == merged).expect("a recorded batch is in the sum");
+            self.merged.swap_remove(at);
+        }
+        let mut taken: Vec<_> = shard.batches.iter().map(|b| (b.batch, b.author)).collect();
         taken.sort_unstable();
         taken
     }
@@ -167,7 +169,7 @@ mod tests {
         for b in 0..batches {
             sum.add(b, [b as u8; 32], &full_result(b + 1), author(b)).unwrap();
         }
-        assert_eq!(sum.ledger.len(), SHARDS, "one subtotal per shard of the one span, not one per identity");
+        assert_eq!(sum.ledger.frames(), SHARDS * 2, "each shard holds the 2 frames once, not once per identity");
         assert_eq!(sum.ledger.bytes(), SHARDS * sum.rolling.held().values.len() * 8);
         let (caught, mate) = (3, 3 + SHARDS as u32);
         assert_eq!(shard_of(caught), shard_of(mate));
@@ -206,5 +208,82 @@ mod tests {
         }
         assert_eq!(sum.take_final_frames(1).range(), 0..1, "an audit open on frame 1 keeps it held");
         assert_eq!(sum.take_final_frames(usize::MAX).range(), 1..2);
+    }
+
+    /// A windowed plan: batch `b` at position `b` of 12 frames reaching 2 frames either side
+    /// (spans `b-2 ..= b+2`, clipped), values from a splitmix stream.
+    fn windowed() -> (Vec<(usize, usize)>, Vec<Partial>) {
+        let spans: Vec<(usize, usize)> =
+            (0..12usize).map(|b| (b.saturating_sub(2), (b + 2).min(11) + 1 - b.saturating_sub(2))).collect();
+        let results = spans
+            .iter()
+            .enumerate()
+            .map(|(b, &(first, count))| {
+                let mut p = Partial::zeroed_span(3, first, count);
+                let mut x = b as u64;
+                for v in &mut p.values {
+                    x = relight_engine::rng::splitmix64(x);
+                    *v = x >> 20;
+                }
+                p.stats.paths = 10 + b as u64;
+                p
+            })
+            .collect();
+        (spans, results)
+    }
+
+    /// Every frame of a windowed run (all batches merged, frames written as final).
+    fn run_windowed(sum: &mut Sum, results: &[Partial], order: &[u64], author: impl Fn(u64) -> u32) -> Vec<Vec<u64>> {
+        let mut written = Vec::new();
+        for &b in order {
+            sum.add(b, [b as u8; 32], &results[b as usize], author(b)).unwrap();
+            let taken = sum.take_final_frames(usize::MAX);
+            written.extend(taken.range().map(|k| taken.slab(k).unwrap().to_vec()));
+        }
+        written
+    }
+
+    /// With a reuse window a shard keeps each held frame once (not one copy per result): a catch
+    /// after frames were written takes back exactly the shard's part of each held frame (results
+    /// whose first frames were written included, those frames keeping them), the batches traced
+    /// again make every frame the same bits as a run with no catch, and frames written leave.
+    #[test]
+    fn a_catch_in_a_window_takes_back_the_shards_frames_and_the_frames_come_out_the_same() {
+        let (spans, results) = windowed();
+        let author = |b: u64| 1 + (b % 2) as u32;
+        let mut reference = Sum::new(RollingSum::new(3, 12, spans.clone()), Vec::new());
+        let all: Vec<u64> = (0..12).collect();
+        let expected = run_windowed(&mut reference, &results, &all, author);
+        assert_eq!(expected.len(), 12);
+
+        let mut sum = Sum::new(RollingSum::new(3, 12, spans.clone()), Vec::new());
+        // Batch 7 late: frames 5.. stay held, batches 3..=6 have written first frames.
+        let early: Vec<u64> = (0..7).chain(8..11).collect();
+        let mut written = run_windowed(&mut sum, &results, &early, author);
+        assert_eq!(sum.rolling.first_held(), 5);
+        assert!(sum.ledger.frames() <= 2 * sum.rolling.held_frames(), "each shard at most the held frames");
+        assert_eq!(sum.ledger.bytes(), sum.ledger.frames() * 3 * 3 * 8);
+        let taken = sum.take_out(2);
+        // Identity 2's batches (odd) reaching frame 5 or later: 3 (frames 1..5, 1..4 written) and up.
+        assert_eq!(taken, vec![(3, 2), (5, 2), (9, 2)], "the caught shard's batches reaching held frames");
+        let kept: Vec<&Partial> = (0..11)
+            .filter(|b| !taken.iter().any(|t| t.0 == *b as u64))
+            .filter(|&b| b != 7)
+            .map(|b| &results[b])
+            .collect();
+        for frame in 5..sum.rolling.first_held() + sum.rolling.held_frames() {
+            for row in 0..3 {
+                let value: u64 = kept
+                    .iter()
+                    .filter(|p| (p.frame_offset..p.frame_offset + p.frames).contains(&frame))
+                    .map(|p| p.values[(row * p.frames + frame - p.frame_offset) * 3])
+                    .sum();
+                assert_eq!(sum.rolling.held_value(row, frame, 0), Some(value), "frame {frame} row {row}");
+            }
+        }
+        // Traced again by the other identity (same results: deterministic), and batch 7 at last.
+        written.extend(run_windowed(&mut sum, &results, &[9, 7, 3, 5, 11], |_| 1));
+        assert_eq!(written, expected, "the same bits as the run with no catch");
+        assert!(sum.ledger.is_empty() && sum.ledger.bytes() == 0, "every frame written: nothing revocable");
     }
 }

@@ -10,7 +10,7 @@
 use super::audit::IdentityIndex;
 use super::ledger::Shard;
 use super::scheduler::{BatchId, Digest, WorkerKey};
-use relight_engine::Partial;
+use relight_engine::{Partial, TraceStats};
 use std::ops::Range;
 
 /// Most identities a run knows (`Scheduler::register_keyed` refuses new keys beyond): a
@@ -116,11 +116,13 @@ impl Default for Trust {
     }
 }
 
-/// One subtotal of the ledger: a shard's revocable results over one span, summed.
+/// One shard of the ledger: its results' sum over the held frames they reach (`ledger.rs`),
+/// and per batch in it (in the order merged) its id and counters.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct LedgerEntry {
     pub shard: Shard,
     pub partial: Partial,
+    pub batches: Vec<(BatchId, TraceStats)>,
 }
 
 impl LedgerEntry {

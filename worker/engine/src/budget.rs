@@ -43,9 +43,9 @@ pub const THREADS_PER_CORE: usize = 4;
 /// Most local worker processes (`relight render --local-workers`).
 pub const MAX_LOCAL_WORKERS: usize = 64;
 /// Shards of a coordinator's ledger of revocable results (`relight_cluster::ledger`): worker
-/// identity `i` belongs to shard `(i - 1) mod LEDGER_SHARDS`, and the ledger keeps one subtotal
-/// per shard and distinct batch span, so its memory is at most this many subtotals of each held
-/// frame ([`ledger_subtotals`]) whatever the number of keys. 4: a full-reuse ledger holds at most
+/// identity `i` belongs to shard `(i - 1) mod LEDGER_SHARDS`, and the ledger keeps per shard its
+/// results' sum frame by frame, so its memory is at most this many copies of each held frame
+/// ([`ledger_subtotals`]) whatever the number of keys or results. 4: a full-reuse ledger holds at most
 /// 4 sums besides the sum itself (not one per key: 1,000 keys on the 11k-patch paper room once
 /// planned 8 GB), a catch traces again about a quarter of the revocable work (only when a key is
 /// caught), and clusters of up to 4 keys keep a shard per key, taking back a caught key's results
@@ -202,20 +202,15 @@ pub fn batch_span(job: &Job, batch_paths: u64) -> usize {
     (positions + 2 * reach).min(n)
 }
 
-/// How many subtotals of one held frame a coordinator's ledger may keep for `identities` worker
-/// keys (`relight_cluster::ledger`: a subtotal per shard and distinct batch span, the keys in at
-/// most [`LEDGER_SHARDS`] shards): each shard up to the distinct spans covering a frame (one with
-/// full reuse, where every batch spans every frame), and never more than the batches covering it
-/// (each batch is in one).
+/// How many copies of one held frame a coordinator's ledger may keep for `identities` worker
+/// keys (`relight_cluster::ledger`: per shard its results' sum frame by frame, the keys in at
+/// most [`LEDGER_SHARDS`] shards): one per shard, and never more than the batches covering it
+/// (each batch is in one shard).
 pub fn ledger_subtotals(job: &Job, batch_paths: u64, identities: usize) -> u128 {
     let shards = identities.min(LEDGER_SHARDS) as u128;
     let span = batch_span(job, batch_paths) as u128;
     let covering = (span * job.paths.max(1) as u128).div_ceil(batch_paths.max(1) as u128).max(1);
-    let distinct = match job_reach(job) {
-        None => 1,
-        Some(_) => span.div_ceil((batch_paths / job.paths.max(1)).max(1) as u128),
-    };
-    (shards * distinct).min(covering)
+    shards.min(covering)
 }
 
 /// How one process of a run holds sums and pictures.
@@ -550,9 +545,9 @@ mod tests {
         let memory = Memory { bytes: 1200 << 20, source: "test" };
         assert!(check(&windowed, 1_000_000, &coordinator(0), memory).is_ok());
         let e = check(&windowed, 1_000_000, &coordinator(2), memory).unwrap_err().to_string();
-        // A batch of one position spans 10 frames: 10 batches of distinct spans cover a frame.
-        assert_eq!(ledger_subtotals(&windowed, 1000, 2), 10);
-        let most = "(up to 10 subtotals of each of 20 frames x 1000000 patches x 3 x 8 bytes): 4.5 GiB of the";
+        // A batch of one position spans 10 frames, 10 batches cover a frame: one copy per shard.
+        assert_eq!((ledger_subtotals(&windowed, 1000, 2), ledger_subtotals(&windowed, 1000, 9)), (2, 4));
+        let most = "(up to 2 subtotals of each of 20 frames x 1000000 patches x 3 x 8 bytes): 915.5 MiB of the";
         assert!(
             e.contains("the ledger of 2 shards of worker identities' results not yet final") && e.contains(most),
             "{e}"

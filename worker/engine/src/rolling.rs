@@ -30,6 +30,9 @@ pub struct RollingSum {
     /// Per batch, the frames it reaches `(first, count)`, `first` non-decreasing.
     spans: Vec<(usize, usize)>,
     merged: Vec<bool>,
+    /// Batches taken back ([`RollingSum::take_back_frames`]) after their first frames were
+    /// written: those frames keep their first result (final), a merge again adds the held part.
+    partly_written: Vec<bool>,
     /// The lowest batch id not merged (`spans.len()` once all are).
     first_unmerged: usize,
     /// Frames before this one were taken out.
@@ -122,6 +125,7 @@ impl RollingSum {
         RollingSum {
             patches,
             frames,
+            partly_written: merged.clone(),
             spans,
             merged,
             first_unmerged: 0,
@@ -193,7 +197,14 @@ impl RollingSum {
             (self.patches, first, count),
             "batch {batch}'s result does not cover its span"
         );
-        assert!(first >= self.first_held, "batch {batch} reaches frames already taken");
+        assert!(first >= self.first_held || self.partly_written[batch], "batch {batch} reaches frames already taken");
+    }
+
+    /// Where batch `batch`'s result goes in the slabs: (its first held frame's slab, frames of
+    /// the result skipped: those written before it was taken back).
+    fn held_part(&self, batch: usize) -> (usize, usize) {
+        let first = self.spans[batch].0;
+        (first.saturating_sub(self.first_held), self.first_held.saturating_sub(first))
     }
 
     /// Counts batch `batch` merged.
@@ -201,6 +212,7 @@ impl RollingSum {
         self.stats.add(stats);
         self.overflowed |= overflowed;
         self.merged[batch] = true;
+        self.partly_written[batch] = false;
         while self.merged.get(self.first_unmerged) == Some(&true) {
             self.first_unmerged += 1;
         }
@@ -214,6 +226,7 @@ impl RollingSum {
     pub fn try_merge(&mut self, batch: usize, partial: &Partial) -> bool {
         self.check_mergeable(batch, partial);
         let (first, count) = self.spans[batch];
+        let held = self.held_part(batch);
         let fits = match &mut self.store {
             Store::Whole(sum) => {
                 let fresh = sum.is_none();
@@ -228,10 +241,9 @@ impl RollingSum {
                 while slabs.len() < first + count - self.first_held {
                     slabs.push_back(crate::pages::zeroed_u64s(self.patches * 3));
                 }
-                let at = first - self.first_held;
-                let carried = scatter(slabs, at, partial, u64::overflowing_add);
+                let carried = scatter(slabs, held, partial, u64::overflowing_add);
                 if carried {
-                    scatter(slabs, at, partial, u64::overflowing_sub);
+                    scatter(slabs, held, partial, u64::overflowing_sub);
                     slabs.truncate(before);
                 }
                 !carried
@@ -249,6 +261,7 @@ impl RollingSum {
         self.check_mergeable(batch, &partial);
         let (first, count) = self.spans[batch];
         let (stats, overflowed) = (partial.stats, partial.overflowed);
+        let held = self.held_part(batch);
         match &mut self.store {
             Store::Whole(sum @ None) if partial.is_full(self.frames) => {
                 partial.stats = TraceStats::default();
@@ -265,7 +278,7 @@ impl RollingSum {
                 while slabs.len() < end {
                     slabs.push_back(crate::pages::zeroed_u64s(self.patches * 3));
                 }
-                self.overflowed |= scatter(slabs, first - self.first_held, &partial, u64::overflowing_add);
+                self.overflowed |= scatter(slabs, held, &partial, u64::overflowing_add);
             }
         }
         self.merged_batch(batch, &stats, overflowed);
@@ -306,7 +319,7 @@ impl RollingSum {
                 sum.stats = kept;
             }
             Store::Slabs(slabs) => {
-                let borrowed = scatter(slabs, first - self.first_held, subtotal, u64::overflowing_sub);
+                let borrowed = scatter(slabs, (first - self.first_held, 0), subtotal, u64::overflowing_sub);
                 assert!(!borrowed, "subtracting values never added");
             }
         }
@@ -316,6 +329,64 @@ impl RollingSum {
             self.first_unmerged = self.first_unmerged.min(batch);
         }
         self.drop_unreached();
+    }
+
+    /// Takes merged results back out frame by frame, exactly (a ledger shard's frames:
+    /// `coordinator/cluster/src/ledger.rs`): `frames[i]` (`patches x 3`, as a slab) is the sum,
+    /// at frame `first + i`, of the held parts of the results of `batches`, `stats` their
+    /// counters; every held frame a batch reaches is among them. A batch whose first frames were
+    /// written keeps those (they are final with its first result); merged again, its result adds
+    /// its held frames alone. The batches are unmerged, to be merged again.
+    pub fn take_back_frames(
+        &mut self,
+        batches: &[usize],
+        first: usize,
+        frames: &VecDeque<Vec<u64>>,
+        stats: &TraceStats,
+    ) {
+        let end = first + frames.len();
+        assert!(first >= self.first_held, "frames from {first} on were taken: only held frames are taken back");
+        for &batch in batches {
+            let (start, count) = self.spans[batch];
+            assert!(self.merged[batch], "batch {batch} taken back but not merged");
+            assert!(start.max(self.first_held) >= first && start + count <= end, "batch {batch} outside the frames");
+        }
+        for (i, frame) in frames.iter().enumerate() {
+            assert_eq!(frame.len(), self.patches * 3, "a frame of the ledger has another shape than the sum's");
+            let borrowed = self.subtract_frame(first + i, frame);
+            assert!(!borrowed, "subtracting values never added");
+        }
+        self.stats.subtract(stats);
+        for &batch in batches {
+            self.merged[batch] = false;
+            self.partly_written[batch] = self.spans[batch].0 < self.first_held;
+            self.first_unmerged = self.first_unmerged.min(batch);
+        }
+        self.drop_unreached();
+    }
+
+    /// Subtracts `slab` from held frame `frame`; returns whether any value borrowed.
+    fn subtract_frame(&mut self, frame: usize, slab: &[u64]) -> bool {
+        let mut borrowed = false;
+        let mut sub = |a: &mut u64, b: u64| {
+            let (value, borrow) = a.overflowing_sub(b);
+            *a = value;
+            borrowed |= borrow;
+        };
+        match &mut self.store {
+            Store::Slabs(slabs) => {
+                let held = slabs.get_mut(frame - self.first_held).expect("the ledger's frames are held");
+                held.iter_mut().zip(slab).for_each(|(a, &b)| sub(a, b));
+            }
+            Store::Whole(sum) => {
+                let sum = sum.as_mut().expect("merged batches make the whole sum");
+                for (row, values) in slab.chunks_exact(3).enumerate() {
+                    let at = (row * self.frames + frame) * 3;
+                    sum.values[at..at + 3].iter_mut().zip(values).for_each(|(a, &b)| sub(a, b));
+                }
+            }
+        }
+        borrowed
     }
 
     /// Drops the slabs past the last frame a merged batch reaches (zero after a take-back), and
@@ -417,12 +488,22 @@ impl RollingSum {
             true => frames,
             false => reached - held.first_held,
         };
-        if held.first_held > sum.final_frames() || held.frames != expected_frames {
+        // A batch not done whose first frames were written but not its last was taken back after
+        // them (`take_back_frames`): merged again, it adds its held frames alone. One not done
+        // whose every frame was written makes the check below refuse.
+        for batch in 0..sum.spans.len() {
+            let (first, count) = sum.spans[batch];
+            sum.partly_written[batch] =
+                !sum.merged[batch] && first < held.first_held && first + count > held.first_held;
+        }
+        let unwritten = (0..sum.spans.len()).find(|&b| !sum.merged[b] && !sum.partly_written[b]);
+        let final_frames = unwritten.map_or(frames, |b| sum.spans[b].0);
+        if held.first_held > final_frames || held.frames != expected_frames {
             return Err(format!(
                 "it holds frames {}..{}, but its done batches make frames before {} final and reach frame {reached}",
                 held.first_held,
                 held.first_held + held.frames,
-                sum.final_frames()
+                final_frames
             ));
         }
         if held.values.len() != held.frames * patches * 3 {
@@ -473,16 +554,25 @@ fn for_each_block<'a>(
 }
 
 /// Adds (or, with `u64::overflowing_sub`, takes away) `partial` (patch-major) into the
-/// frame-major `slabs`, its first frame at `slabs[at]` ([`for_each_block`]). Returns whether any
-/// operation carried out (or borrowed).
-fn scatter(slabs: &mut VecDeque<Vec<u64>>, at: usize, partial: &Partial, op: impl Fn(u64, u64) -> (u64, bool)) -> bool {
+/// frame-major `slabs`, from its frame `skip` on (those before were written), that frame at
+/// `slabs[at]` ([`for_each_block`]), for `(at, skip)`. Returns whether any operation carried
+/// out (or borrowed).
+fn scatter(
+    slabs: &mut VecDeque<Vec<u64>>,
+    (at, skip): (usize, usize),
+    partial: &Partial,
+    op: impl Fn(u64, u64) -> (u64, bool),
+) -> bool {
     let frames = partial.frames;
     let (front, back) = slabs.as_mut_slices();
-    let mut span: Vec<&mut Vec<u64>> = front.iter_mut().chain(back.iter_mut()).skip(at).take(frames).collect();
-    assert_eq!(span.len(), frames, "the slabs of the span are held");
+    let mut span: Vec<&mut Vec<u64>> = front.iter_mut().chain(back.iter_mut()).skip(at).take(frames - skip).collect();
+    assert_eq!(span.len(), frames - skip, "the slabs of the span are held");
     let mut carried = false;
     for_each_block(partial, frames, |patches, f, runs| {
-        let mine = &mut span[f][patches.start * 3..patches.end * 3];
+        if f < skip {
+            return;
+        }
+        let mine = &mut span[f - skip][patches.start * 3..patches.end * 3];
         for (slot, theirs) in mine.chunks_exact_mut(3).zip(runs) {
             for (a, &b) in slot.iter_mut().zip(theirs) {
                 let (value, carry) = op(*a, b);
@@ -655,5 +745,78 @@ mod tests {
         sum.take_back(&[0, 1], &both);
         assert_eq!(sum.held(), RollingSum::new(3, 6, spans.clone()).held());
         assert!(RollingSum::restore(3, 6, spans, &[], sum.held()).is_ok());
+    }
+
+    fn slabs_of(taken: &FinalFrames) -> Vec<Vec<u64>> {
+        taken.range().map(|k| taken.slab(k).expect("frame-major").to_vec()).collect()
+    }
+
+    /// The sum at frame `frame` of the parts of `partials` reaching it, as a slab (a ledger
+    /// shard's frame).
+    fn shard_frame(partials: &[&Partial], patches: usize, frame: usize) -> Vec<u64> {
+        let mut slab = vec![0u64; patches * 3];
+        for p in partials.iter().filter(|p| (p.frame_offset..p.frame_offset + p.frames).contains(&frame)) {
+            for (at, v) in slab.iter_mut().enumerate() {
+                *v += p.values[((at / 3) * p.frames + frame - p.frame_offset) * 3 + at % 3];
+            }
+        }
+        slab
+    }
+
+    /// A catch taking back a shard's held frames where final results and revocable ones share
+    /// frames: the final ones' written frames stay, their held part and the revocable ones leave
+    /// exactly, and merged again (the final ones adding their held part alone) every frame comes
+    /// out as the whole sum's; a checkpoint taken in between resumes to the same frames.
+    #[test]
+    fn frames_taken_back_over_written_results_come_back_exact() {
+        let (patches, frames) = (5, 12);
+        let (spans, partials) = plan(frames, 1, 2, patches);
+        let reference = whole(patches, frames, &partials);
+        let mut sum = RollingSum::new(patches, frames, spans.clone());
+        for b in (0..=6).chain([8, 9]) {
+            assert!(sum.try_merge(b, &partials[b]));
+        }
+        let mut written = slabs_of(&sum.take_final_frames());
+        assert_eq!(sum.first_held(), 5, "batch 7 (frames 5..9) is not merged");
+        let shard = [5usize, 6, 8, 9];
+        let members: Vec<&Partial> = shard.iter().map(|&b| &partials[b]).collect();
+        let slabs: VecDeque<Vec<u64>> = (5..12).map(|f| shard_frame(&members, patches, f)).collect();
+        let mut stats = TraceStats::default();
+        members.iter().for_each(|p| stats.add(&p.stats));
+        sum.take_back_frames(&shard, 5, &slabs, &stats);
+        let others: Vec<&Partial> = (0..5).map(|b| &partials[b]).collect();
+        for f in 5..7 {
+            assert_eq!(sum.held_value(0, f, 1), Some(shard_frame(&others, patches, f)[1]), "frame {f}");
+        }
+        assert_eq!(sum.held_frames(), 2, "no merged batch reaches past frame 6 now");
+        assert_eq!(sum.final_frames(), 3, "batch 5 (frames 3..7) is pending again");
+        let held = sum.held();
+        let done: Vec<usize> = (0..5).collect();
+        let mut resumed = RollingSum::restore(patches, frames, spans, &done, held).expect("a partly written batch");
+        for sum in [&mut sum, &mut resumed] {
+            for b in 5..frames {
+                assert!(sum.try_merge(b, &partials[b]));
+            }
+        }
+        assert_eq!(sum.held().values, resumed.held().values);
+        written.extend(slabs_of(&sum.take_final_frames()));
+        assert_eq!(written.len(), frames);
+        for (k, slab) in written.iter().enumerate() {
+            assert_eq!(slab, &frame_of(&reference, k), "frame {k}");
+        }
+    }
+
+    /// The same frame by frame over a whole (full-reuse) sum.
+    #[test]
+    fn frames_taken_back_from_a_whole_sum_leave_the_others() {
+        let (patches, frames) = (4, 6);
+        let (spans, partials) = plan(frames, 2, frames, patches);
+        let mut sum = RollingSum::new(patches, frames, spans);
+        assert!(sum.is_whole());
+        partials.iter().enumerate().for_each(|(b, p)| assert!(sum.try_merge(b, p)));
+        let slabs: VecDeque<Vec<u64>> = (0..frames).map(|f| shard_frame(&[&partials[1]], patches, f)).collect();
+        sum.take_back_frames(&[1], 0, &slabs, &partials[1].stats);
+        let kept = whole(patches, frames, &[partials[0].clone(), partials[2].clone()]);
+        assert_eq!(sum.held().values, kept.values);
     }
 }
