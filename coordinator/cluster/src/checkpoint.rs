@@ -71,7 +71,7 @@ pub struct Checkpoint {
     /// The batches in the sum (those whose frames were written included), in id order.
     pub done: Vec<DoneBatch>,
     pub trust: Trust,
-    /// The ledger's subtotals, in (shard, span) order.
+    /// The ledger's shards holding frames, in shard order.
     pub ledger: Vec<LedgerEntry>,
     /// The rolling sum's held frames, where they start (frames final and written), its counters.
     pub held: Held,

@@ -394,8 +394,8 @@ impl Scheduler {
     }
 
     /// Tells the scheduler the ledger's bytes and the held sum's (`Ledger::bytes`): the ledger
-    /// grows with the frames held (each identity's revocable results over them, a subtotal per
-    /// span), so the look-ahead's cap is divided by one plus their ratio, and the sum and the
+    /// grows with the frames held (each shard's revocable results over them, a copy of each
+    /// held frame per shard at most), so the look-ahead's cap is divided by one plus their ratio, and the sum and the
     /// ledger together stay within `LookAhead::cap_frames`' memory.
     pub fn set_ledger_share(&mut self, ledger_bytes: usize, sum_bytes: usize) {
         self.ledger_share = if sum_bytes == 0 { 0.0 } else { ledger_bytes as f64 / sum_bytes as f64 };
@@ -793,9 +793,10 @@ impl Scheduler {
     }
 
     /// Sends the batches the sum took back out after a catch (`Sum::take_out`: the results of the
-    /// caught identity's ledger shard whose frames were all still held, other identities' among
-    /// them), or refused after the catch (`AddError::Caught`), to pending, each `(batch, author)`
-    /// as long as it is still done by that author; the others' frames were written, and stay. An
+    /// caught identity's ledger shard reaching frames still held, other identities' among them;
+    /// one whose first frames were written keeps those, and traced again adds its held frames
+    /// alone), or refused after the catch (`AddError::Caught`), to pending, each `(batch, author)`
+    /// as long as it is still done by that author; the others' frames were all written, and stay. An
     /// open audit of a batch taken back from an identity not caught closes (its result left the
     /// sum; it is traced again and judged as a new one).
     pub fn reopen(&mut self, taken: &[(BatchId, IdentityIndex)]) {

@@ -1,8 +1,8 @@
 //! What a checkpoint keeps of the verification (docs/reliability.md, "Verified results"), so that
 //! a run resumed after a coordinator kill gives the guarantees of one never interrupted: every
 //! identity (its key, and why it was caught), each done batch's author and path range, the open
-//! audits (with a dispute's claims), the audit counters, and the ledger's subtotals (each
-//! shard's results whose frames are all held, by span: `ledger.rs`), from which a caught
+//! audits (with a dispute's claims), the audit counters, and the ledger's shards (each
+//! shard's results over the held frames they reach, and its batches: `ledger.rs`), from which a caught
 //! identity's shard's results are taken back exactly. Plain data: the scheduler snapshots and restores its part
 //! (`Scheduler::trust`, `Scheduler::restore_trusted`), the sum its ledger; `checkpoint.rs`
 //! encodes it, `resume.rs` checks it is possible.

@@ -97,9 +97,9 @@ pub fn audit_one(state: &State, renderer: &Renderer) -> bool {
     let caught = scheduler.settle(batch, truth);
     let mut sum = state.sum.lock().expect("sum lock poisoned");
     for one in caught {
-        // Only results whose frames are all held come back out (the others' frames were
-        // written: their batches were final), with those of the identities sharing its ledger
-        // shard (`ledger.rs`); all go back to pending.
+        // Only results reaching held frames come back out of those frames (the others' frames
+        // were all written: their batches are final), with those of the identities sharing its
+        // ledger shard (`ledger.rs`); all go back to pending.
         let taken = sum.take_out(one.identity);
         let own = taken.iter().filter(|&&(_, author)| author == one.identity).map(|&(b, _)| b);
         assert!(own.clone().all(|b| one.batches.contains(&b)), "the sum held a batch the scheduler did not list");
