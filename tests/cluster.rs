@@ -1249,6 +1249,58 @@ fn with_more_keys_than_shards_a_catch_retraces_its_shard_and_ends_with_the_same_
     assert!(verification["revoked_batches"].as_u64().unwrap() >= own + mates, "{verification}");
 }
 
+/// The frame-by-frame ledger's riskiest path, end to end: a windowed reuse job (`reuse_window = 2`
+/// on the convex room's 8 frames: each batch reaches its position's frame and two either side) in
+/// small batches, so frames are written while later batches are open; six keys, the fifth joining
+/// once a frame is written and corrupting its 12th result (so caught late, every result audited),
+/// sharing ledger shard 0 with the first. Its shard takes back its held frames whole, and reopens its batches, some of
+/// them partly written (first frames written and kept final, the rest held: traced again they add
+/// their held frames alone); radiosity.npy is the in-process render's bytes, the caught key is
+/// named, and run.json counts the partly written batches reopened.
+#[test]
+fn a_late_catch_in_a_window_reopens_partly_written_batches_and_ends_with_the_same_bits() {
+    let dir = scratch("corrupt-window");
+    let job = job_copy(&dir, in_job("method = \"reuse\"\n", "method = \"reuse\"\nreuse_window = 2\n"));
+    // Four times the paths of the other tests: the corrupting key joins after a frame is written,
+    // and the job must still be running well after that.
+    let paths = "48000";
+    let expected = relight_tests::in_process_radiosity(&job, paths, &scratch("corrupt-window-reference"));
+    let flags = ["--batch-size", "500", "--probation", "4", "--audit-rate", "1", "--audit-budget", "1"];
+    let metrics = ["--metrics", "127.0.0.1:0"];
+    let coordinator = Coordinator::start_job(&job, &dir, "127.0.0.1:0", paths, &[&flags[..], &metrics[..]].concat());
+    let mut healthy: Vec<Child> =
+        (1..=4).map(|i| joined_keyed_worker(&coordinator, &format!("h{i}"), &[], i)).collect();
+    // The corrupting key joins once a frame is written (so its catch comes after, while batches of
+    // its shard whose first frames were written are held), and alters its 12th result.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !(coordinator.metric("relight_frames_written") >= 1.0) {
+        assert!(Instant::now() < deadline, "no frame was written within 60 s");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let bad = joined_keyed_worker(&coordinator, "bad", &[("RELIGHT_FAULT_CORRUPT_EVERY", "12")], 5);
+    healthy.push(joined_keyed_worker(&coordinator, "h5", &[], 6));
+    let (code, text) = stderr_of(bad);
+    assert_eq!(code, 5, "the corrupting worker did not exit as blocklisted: {text}");
+    assert!(text.contains("fault injection: result 12 "), "the fault switch did nothing: {text}");
+    let Some((own, mates, shard)) = taken_back_with_shard(&coordinator) else { panic!("no catch line") };
+    assert_eq!(shard, 0, "the fifth key is in shard (5 - 1) mod 4");
+    let caught_line = coordinator.lines.lock().unwrap().iter().find(|l| l.contains("returned a wrong result")).cloned();
+    eprintln!("{}", caught_line.unwrap());
+    let run_json = coordinator.dir.join("out/run.json");
+    let out = coordinator.finish();
+    assert!(out == expected, "radiosity.npy differs from the in-process render after a catch in a window");
+    for child in healthy {
+        let (code, text) = stderr_of(child);
+        assert_eq!(code, 0, "a healthy worker failed: {text}");
+    }
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(run_json).unwrap()).unwrap();
+    let verification = &run["cluster"]["verification"];
+    assert_eq!(verification["caught_identities"], 1, "{verification}");
+    assert!(verification["revoked_batches"].as_u64().unwrap() >= own + mates, "{verification}");
+    let partly = verification["revoked_partly_written"].as_u64().unwrap();
+    assert!(partly >= 1, "no partly written batch was reopened: the path was not exercised: {verification}");
+}
+
 /// Issue #26 with #25: the coordinator re-traces audited batches itself, and must trace them as
 /// the job samples. A job file that says `sampling = "mc"`, served with `--sampling qmc` (the
 /// override the workers get through the job reply), one worker (so no other identity can audit

@@ -185,6 +185,11 @@ impl Ledger {
         }
     }
 
+    /// The batches in `identity`'s shard now (what [`Ledger::take`] would hand back).
+    pub fn shard_batches(&self, identity: IdentityIndex) -> &[Listed] {
+        &self.shards[shard_of(identity) as usize].batches
+    }
+
     /// Forgets `identity`'s results from now on and hands back its shard (other identities'
     /// results in it included), which is empty after.
     pub fn take(&mut self, identity: IdentityIndex) -> ShardFrames {

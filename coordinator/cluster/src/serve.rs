@@ -473,6 +473,7 @@ fn verification_report(state: &State, options: &Options) -> relight_output::Veri
         disputes: counts.disputes,
         caught_identities: counts.caught as u64,
         revoked_batches: counts.revoked_batches,
+        revoked_partly_written: state.meters.revoked_partly_written.load(std::sync::atomic::Ordering::Relaxed),
         // The counters and every batch's author survive a resume (checkpoint format 06): resumed
         // batches are checked or unchecked as before the restart, none trusted for being resumed.
         unchecked_results: state.plan.len() as u64 - checked.min(state.plan.len() as u64),

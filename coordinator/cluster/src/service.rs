@@ -47,6 +47,9 @@ pub struct Meters {
     pub duplicates: AtomicU64,
     /// Identities caught returning wrong results (`verify.rs`).
     pub caught: AtomicU64,
+    /// Batches taken back for them that were partly written (their first frames written and
+    /// kept, the rest held: traced again, they add their held frames alone; `verify.rs`).
+    pub revoked_partly_written: AtomicU64,
     /// CPU nanoseconds of the threads receiving results (decode, digest, checks, merge), and of
     /// this process while it traced batches to verify them (`verify::audit_one`).
     pub results_cpu_nanos: AtomicU64,

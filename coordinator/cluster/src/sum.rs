@@ -84,6 +84,13 @@ impl Sum {
         frames
     }
 
+    /// Of the batches [`Sum::take_out`] would take back for `identity` now, those partly written:
+    /// their first frames were written (and keep their result), the rest is held.
+    pub fn partly_written_in_shard(&self, identity: IdentityIndex) -> usize {
+        let first_held = self.rolling.first_held();
+        self.ledger.shard_batches(identity).iter().filter(|b| b.span.0 < first_held).count()
+    }
+
     /// Takes every result of `identity`'s ledger shard back out of the held frames of the sum,
     /// exactly (`ledger.rs`: with more identities than shards, other identities' results in it
     /// too; a result whose first frames were written keeps those); returns their batches with

@@ -136,18 +136,21 @@ pub fn audit_one(state: &State, renderer: &Renderer) -> bool {
         // Only results reaching held frames come back out of those frames (the others' frames
         // were all written: their batches are final), with those of the identities sharing its
         // ledger shard (`ledger.rs`); all go back to pending.
+        let partly = sum.partly_written_in_shard(one.identity);
         let taken = sum.take_out(one.identity);
         let own = taken.iter().filter(|&&(_, author)| author == one.identity).map(|&(b, _)| b);
         assert!(own.clone().all(|b| one.batches.contains(&b)), "the sum held a batch the scheduler did not list");
         scheduler.reopen(&taken);
-        report_caught(state, &one, own.count(), taken.len());
+        state.meters.revoked_partly_written.fetch_add(partly as u64, Ordering::Relaxed);
+        report_caught(state, &one, own.count(), taken.len(), partly);
     }
     true
 }
 
 /// Names the caught identity's workers in the log, with why and what was undone: `own` of its
-/// results taken back, `taken` in all (its ledger shard's, `ledger::shard_of`).
-fn report_caught(state: &State, caught: &Caught, own: usize, taken: usize) {
+/// results taken back, `taken` in all (its ledger shard's, `ledger::shard_of`), `partly` of them
+/// partly written (their written frames stay final).
+fn report_caught(state: &State, caught: &Caught, own: usize, taken: usize, partly: usize) {
     let roster = state.roster.entries();
     let names: Vec<String> = caught
         .workers
@@ -161,7 +164,8 @@ fn report_caught(state: &State, caught: &Caught, own: usize, taken: usize) {
     (state.log)(format!(
         "{} with key {} returned a wrong result: {}; blocklisted for this run (also if it registers again); \
          {own} of its merged results taken back out of the sum, and {} of other keys in its ledger shard {} of {}, \
-         their batches traced again",
+         their batches traced again ({partly} of them partly written: their written frames stay, their held ones \
+         are traced again)",
         names.join(", "),
         short(&caught.key),
         caught.reason,

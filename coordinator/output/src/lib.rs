@@ -151,6 +151,9 @@ pub struct VerificationReport {
     /// Identities caught returning wrong results, and batches taken out of the sum for them.
     pub caught_identities: u64,
     pub revoked_batches: u64,
+    /// Of those, batches partly written when taken back (counted by this coordinator process:
+    /// their first frames were written and stay final; traced again, they add their held frames).
+    pub revoked_partly_written: u64,
     /// Results in the sum that no second trace checked: trusted on their identity's audits.
     pub unchecked_results: u64,
     /// Batches trusted only for having been restored from a checkpoint (0 since checkpoint
