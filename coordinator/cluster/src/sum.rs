@@ -270,6 +270,7 @@ mod tests {
         assert_eq!(sum.rolling.first_held(), 5);
         assert!(sum.ledger.frames() <= 2 * sum.rolling.held_frames(), "each shard at most the held frames");
         assert_eq!(sum.ledger.bytes(), sum.ledger.frames() * 3 * 3 * 8);
+        assert_eq!(sum.partly_written_in_shard(2), 2, "batches 3 and 5 reach frames before 5, written");
         let taken = sum.take_out(2);
         // Identity 2's batches (odd) reaching frame 5 or later: 3 (frames 1..5, 1..4 written) and up.
         assert_eq!(taken, vec![(3, 2), (5, 2), (9, 2)], "the caught shard's batches reaching held frames");
