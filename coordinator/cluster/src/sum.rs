@@ -84,6 +84,13 @@ impl Sum {
         frames
     }
 
+    /// Of the batches [`Sum::take_out`] would take back for `identity` now, those partly written:
+    /// their first frames were written (and keep their result), the rest is held.
+    pub fn partly_written_in_shard(&self, identity: IdentityIndex) -> usize {
+        let first_held = self.rolling.first_held();
+        self.ledger.shard_batches(identity).iter().filter(|b| b.span.0 < first_held).count()
+    }
+
     /// Takes every result of `identity`'s ledger shard back out of the held frames of the sum,
     /// exactly (`ledger.rs`: with more identities than shards, other identities' results in it
     /// too; a result whose first frames were written keeps those); returns their batches with
@@ -263,6 +270,7 @@ mod tests {
         assert_eq!(sum.rolling.first_held(), 5);
         assert!(sum.ledger.frames() <= 2 * sum.rolling.held_frames(), "each shard at most the held frames");
         assert_eq!(sum.ledger.bytes(), sum.ledger.frames() * 3 * 3 * 8);
+        assert_eq!(sum.partly_written_in_shard(2), 2, "batches 3 and 5 reach frames before 5, written");
         let taken = sum.take_out(2);
         // Identity 2's batches (odd) reaching frame 5 or later: 3 (frames 1..5, 1..4 written) and up.
         assert_eq!(taken, vec![(3, 2), (5, 2), (9, 2)], "the caught shard's batches reaching held frames");
