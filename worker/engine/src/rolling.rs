@@ -294,43 +294,6 @@ impl RollingSum {
         self.spans[batch]
     }
 
-    /// Takes a sum of merged results back out, exactly (the cluster's verification: a worker
-    /// caught returning a wrong result leaves no trace): `subtotal` is the sum of the results of
-    /// `batches`, which share its span and were all merged; none of its frames may have been
-    /// taken (the caller keeps a result revocable only while its frames are all held). The
-    /// batches are unmerged, to be merged again.
-    pub fn take_back(&mut self, batches: &[usize], subtotal: &Partial) {
-        for &batch in batches {
-            assert!(self.merged[batch], "batch {batch} taken back but not merged");
-            assert_eq!(
-                self.spans[batch],
-                (subtotal.frame_offset, subtotal.frames),
-                "batch {batch} outside the subtotal"
-            );
-        }
-        let first = subtotal.frame_offset;
-        assert!(first >= self.first_held, "frames from {first} on were taken: their results are final");
-        match &mut self.store {
-            Store::Whole(sum) => {
-                // The whole partial's own counters are not this sum's (`stats` is): only values.
-                let sum = sum.as_mut().expect("merged batches make the whole sum");
-                let kept = std::mem::replace(&mut sum.stats, subtotal.stats);
-                sum.subtract(subtotal);
-                sum.stats = kept;
-            }
-            Store::Slabs(slabs) => {
-                let borrowed = scatter(slabs, (first - self.first_held, 0), subtotal, u64::overflowing_sub);
-                assert!(!borrowed, "subtracting values never added");
-            }
-        }
-        self.stats.subtract(&subtotal.stats);
-        for &batch in batches {
-            self.merged[batch] = false;
-            self.first_unmerged = self.first_unmerged.min(batch);
-        }
-        self.drop_unreached();
-    }
-
     /// Takes merged results back out frame by frame, exactly (a ledger shard's frames:
     /// `coordinator/cluster/src/ledger.rs`): `frames[i]` (`patches x 3`, as a slab) is the sum,
     /// at frame `first + i`, of the held parts of the results of `batches`, `stats` their
@@ -740,9 +703,11 @@ mod tests {
         let mut sum = RollingSum::new(3, 6, spans.clone());
         sum.merge(0, partials[0].clone());
         sum.merge(1, partials[1].clone());
-        let mut both = partials[0].clone();
-        both.merge(&partials[1]);
-        sum.take_back(&[0, 1], &both);
+        let both = [&partials[0], &partials[1]];
+        let frames = (0..6).map(|f| shard_frame(&both, 3, f)).collect();
+        let mut stats = partials[0].stats;
+        stats.add(&partials[1].stats);
+        sum.take_back_frames(&[0, 1], 0, &frames, &stats);
         assert_eq!(sum.held(), RollingSum::new(3, 6, spans.clone()).held());
         assert!(RollingSum::restore(3, 6, spans, &[], sum.held()).is_ok());
     }
