@@ -557,6 +557,25 @@ fn a_bad_reuse_window_or_sampling_is_refused() {
     Case::new("sampling", &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml:", "`sobol`", "`qmc` or `mc`"]);
 }
 
+/// A `continuations` that is not `auto` or 1 to 16 is refused in one line naming the key and what
+/// it takes, in the job file and as a flag.
+#[test]
+fn a_bad_continuations_is_refused() {
+    for (name, value, expected) in [
+        ("c-zero", "0", "0: use \"auto\" or a whole number of walks from 1 to 16"),
+        ("c-many", "17", "17: use \"auto\""),
+        ("c-float", "2.5", "2.5: use \"auto\""),
+        ("c-name", "\"often\"", "`often`: use \"auto\""),
+    ] {
+        let job = job_with("seed = 1\n", &format!("seed = 1\ncontinuations = {value}\n"));
+        Case::new(name, &job, GOOD_OBJ, GOOD_MTL).expect_error(&["job.toml: key `continuations`", expected]);
+    }
+    for good in ["\"auto\"", "1", "16"] {
+        let job = job_with("seed = 1\n", &format!("seed = 1\ncontinuations = {good}\n"));
+        Case::new("c-good", &job, GOOD_OBJ, GOOD_MTL).render();
+    }
+}
+
 /// A patch_size that rounds to zero in f32 (where faces are split) is refused like zero.
 #[test]
 fn a_patch_size_that_rounds_to_zero_is_refused() {

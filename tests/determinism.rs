@@ -24,6 +24,9 @@ fn accumulators_are_identical_for_any_thread_count_and_batch_size() {
         ("reuse", "sampling = \"mc\""),
         ("classical", "sampling = \"mc\""),
         ("reuse", "reuse_window = 1"),
+        ("reuse", "continuations = 3"),
+        ("reuse", "continuations = 2\nreuse_window = 1"),
+        ("classical", "continuations = 2"),
     ];
     for (method, extra) in variants {
         let r = renderer(&room_bundle_with(method, 9, extra));
@@ -41,6 +44,42 @@ fn the_samplings_give_other_bits() {
     let qmc = trace(&renderer(&room_bundle_with("reuse", 9, "sampling = \"qmc\"")), 2, 1 << 40);
     let mc = trace(&renderer(&room_bundle_with("reuse", 9, "sampling = \"mc\"")), 2, 1 << 40);
     assert_ne!(qmc.values, mc.values);
+}
+
+/// More continuations from each first hit are another estimate of the same radiosity (so the tests
+/// with them test something), and the shipped room's `auto` takes more than one.
+#[test]
+fn continuations_give_other_bits() {
+    let one = trace(&renderer(&room_bundle_with("reuse", 9, "continuations = 1")), 2, 1 << 40);
+    let two = trace(&renderer(&room_bundle_with("reuse", 9, "continuations = 2")), 2, 1 << 40);
+    assert_ne!(one.values, two.values);
+    assert!(two.stats.hits > one.stats.hits, "two walks from each first hit hit more");
+    // The closed room's 30 positions: a first hit costs 29 shadow rays and 30 frames' deposits.
+    let job = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/closed_room/job.toml");
+    let auto = renderer(&relight_engine::Bundle::load(&job).unwrap());
+    assert!(auto.settings.continuations > 1, "auto chose {}", auto.settings.continuations);
+    // A room of three positions: a first hit is cheap, one continuation.
+    assert_eq!(renderer(&room_bundle_with("reuse", 9, "")).settings.continuations, 1);
+}
+
+/// One continuation keeps the bits of engine 0.7.0 (before continuations): FNV-1a hashes of the
+/// radiosity.npy that the 0.7.0 build (commit 68266c5) wrote for each shipped scene, 300 paths,
+/// both methods, `sampling = "qmc"`.
+#[test]
+fn one_continuation_keeps_the_bits_of_engine_0_7_0() {
+    let expected = [
+        ("closed_room", "reuse", 0xdbad_6b92_2dfa_42f8u64),
+        ("closed_room", "classical", 0xa5ff_8288_57ed_f99a),
+        ("convex_room", "reuse", 0x1304_5538_2881_2a71),
+        ("convex_room", "classical", 0x6147_eb69_89a8_d507),
+        ("cornell", "reuse", 0x88ea_a821_ada3_833c),
+        ("cornell", "classical", 0x2f50_1be2_c9de_0751),
+        ("paper", "reuse", 0xd641_9f99_af56_01ae),
+        ("paper", "classical", 0xf081_54a9_0952_2549),
+        ("two_rooms", "reuse", 0x0f66_f3a6_c9f7_eae4),
+        ("two_rooms", "classical", 0xa1e2_cd22_77c6_02da),
+    ];
+    assert_hashes(&expected, "0.7.0", &["--continuations", "1"]);
 }
 
 /// `sampling = "mc"` keeps the bits of engine 0.5.0 (before quasi-Monte Carlo): FNV-1a hashes of
@@ -61,13 +100,19 @@ fn plain_monte_carlo_keeps_the_bits_of_engine_0_5_0() {
         ("two_rooms", "reuse", 0xb3c0_bc7e_24b5_5759),
         ("two_rooms", "classical", 0x508e_4ec2_d862_f556),
     ];
-    let tmp = relight_tests::scratch_root().join("mc-bits");
+    // One continuation: the paper's path (0.5.0 had no other).
+    assert_hashes(&expected, "0.5.0", &["--sampling", "mc", "--continuations", "1"]);
+}
+
+/// Renders each `(scene, method)` at 300 paths with `flags` and asserts its radiosity.npy's hash.
+fn assert_hashes(expected: &[(&str, &str, u64)], version: &str, flags: &[&str]) {
+    let tmp = relight_tests::scratch_root().join(format!("bits-{version}"));
     let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes");
-    for (scene, method, hash) in expected {
+    for &(scene, method, hash) in expected {
         let job = scenes.join(scene).join("job.toml");
         let out = tmp.join(format!("{scene}-{method}"));
-        let npy = render(&job, &out, &["--sampling", "mc", "--method", method, "--paths", "300"]);
-        assert_eq!(fnv1a(&npy), hash, "{scene} {method}: sampling = \"mc\" no longer gives engine 0.5.0's bits");
+        let npy = render(&job, &out, &[flags, &["--method", method, "--paths", "300"]].concat());
+        assert_eq!(fnv1a(&npy), hash, "{scene} {method} {flags:?}: no longer engine {version}'s bits");
     }
     let _ = std::fs::remove_dir_all(&tmp);
 }

@@ -4,15 +4,16 @@
 //! disjoint blocks of path indices under `sampling = "mc"`. For an unbiased estimator the
 //! z-scores against an exact reference have mean square about 1; a bias of a fraction of the
 //! noise already pushes it well above. The checks of the estimators themselves (2 to 6) run
-//! with both samplings ([`SAMPLINGS`]).
+//! with both samplings, and with continuations ([`SAMPLINGS`]).
 
 use relight_engine::reference;
 use relight_tests::*;
 
 const BLOCKS: u64 = 16;
 
-/// Both samplings, as a job's top-level key.
-const SAMPLINGS: [&str; 2] = ["sampling = \"qmc\"", "sampling = \"mc\""];
+/// Both samplings, as a job's top-level keys, and quasi-Monte Carlo with 4 continuations from each
+/// first hit (`auto` takes 1 on these rooms of 2 and 3 positions, where a first hit is cheap).
+const SAMPLINGS: [&str; 3] = ["sampling = \"qmc\"", "sampling = \"mc\"", "sampling = \"qmc\"\ncontinuations = 4"];
 
 const THREE: [[f32; 3]; 3] = [[0.35, 0.95, 0.5], [0.5, 0.95, 0.5], [0.65, 0.95, 0.45]];
 
@@ -319,7 +320,7 @@ fn factored_solve_matches_gauss_seidel() {
     }
 }
 
-/// Each method with each sampling.
+/// Each method with each sampling (and continuations).
 fn methods_and_samplings() -> impl Iterator<Item = (&'static str, &'static str)> {
     ["reuse", "classical"].into_iter().flat_map(|method| SAMPLINGS.map(|sampling| (method, sampling)))
 }

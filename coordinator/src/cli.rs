@@ -6,7 +6,9 @@ use crate::inprocess;
 use clap::{Parser, Subcommand};
 use relight_cluster as cluster;
 use relight_engine::plan::{self, PlanReport};
-use relight_engine::{budget, Bundle, Method, Overrides, Sampling, TraceStats, ENGINE_VERSION, SHADOW_RAY_COST};
+use relight_engine::{
+    budget, Bundle, Continuations, Method, Overrides, Sampling, TraceStats, ENGINE_VERSION, SHADOW_RAY_COST,
+};
 use relight_output::{self as output, ClusterReport, RunSummary, Timings};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -69,6 +71,10 @@ pub struct JobArgs {
     /// job's `sampling`.
     #[arg(long, value_parser = parse_sampling)]
     pub sampling: Option<Sampling>,
+    /// Walks continued from each first hit: `auto` (the default: chosen from a pilot) or 1 to 16
+    /// (1: the paper's path), overriding the job's `continuations`.
+    #[arg(long, value_parser = parse_continuations)]
+    pub continuations: Option<Continuations>,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -183,6 +189,10 @@ fn parse_sampling(s: &str) -> Result<Sampling, String> {
     s.parse()
 }
 
+fn parse_continuations(s: &str) -> Result<Continuations, String> {
+    s.parse()
+}
+
 /// This very command line with `--resume` (added if missing), quoted for a POSIX shell: what
 /// goes on from the checkpoint after a failure.
 fn rerun_command() -> String {
@@ -245,7 +255,13 @@ pub fn load_job(args: &JobArgs) -> Result<(Bundle, relight_engine::Job), Failure
         None => Bundle::embedded(),
     };
     let mut job = bundle.job()?;
-    let overrides = Overrides { method: args.method, paths: args.paths, seed: args.seed, sampling: args.sampling };
+    let overrides = Overrides {
+        method: args.method,
+        paths: args.paths,
+        seed: args.seed,
+        sampling: args.sampling,
+        continuations: args.continuations,
+    };
     job.apply(&overrides).map_err(Failure::Input)?;
     Ok((bundle, job))
 }
@@ -362,9 +378,7 @@ fn run_render(args: RenderArgs) -> Result<(), Failure> {
     };
     prepare_out(out, &renderer, &job)?;
     // What auto chose, before the trace (a cluster run says it after any resume check).
-    if let Some(choice) = &renderer.window_choice {
-        eprintln!("{}", choice.describe());
-    }
+    renderer.choices_described().iter().for_each(|line| eprintln!("{line}"));
     let rendered =
         inprocess::render(&renderer, &job, out, threads, plan.batch_size, !args.job.quiet).map_err(Failure::Other)?;
     (timings.trace, timings.output) = (rendered.trace_seconds, rendered.output_seconds);
@@ -518,7 +532,7 @@ fn finish(
 
 fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engine::Renderer, run: Run) -> RunSummary {
     let Run { stats, threads, plan, png_exposure, timings: wall_seconds, cluster } = run;
-    let l = stats.hits as f64 / stats.paths.max(1) as f64;
+    let l = renderer.mean_walk_length(&stats);
     let n = renderer.frames() as f64;
     let rho = renderer.scene.mean_reflectance();
     RunSummary {
@@ -559,6 +573,14 @@ fn summarise(bundle: &Bundle, job: &relight_engine::Job, renderer: &relight_engi
             c.candidates
                 .iter()
                 .map(|&(window, gain)| output::WindowCandidate { window: window.name(), predicted_gain: gain })
+                .collect()
+        }),
+        continuations: job.continuations.name(),
+        continuations_used: renderer.settings.continuations,
+        continuations_candidates: renderer.continuations_choice.as_ref().map_or(vec![], |c| {
+            c.candidates
+                .iter()
+                .map(|&(walks, gain)| output::ContinuationsCandidate { continuations: walks, predicted_gain: gain })
                 .collect()
         }),
         warnings: renderer.scene.notes.clone(),

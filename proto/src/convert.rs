@@ -11,10 +11,10 @@
 use crate::v1::{JobReply, ResultChunk, Stats};
 use crate::{values, MAX_CHUNK_VALUES};
 use relight_engine::identity::Identity;
-use relight_engine::{Bundle, Job, Method, Overrides, Partial, Sampling, TraceStats};
+use relight_engine::{Bundle, Continuations, Job, Method, Overrides, Partial, Sampling, TraceStats};
 
 /// The job as the coordinator sends it: the bundle's texts, with the command-line settings
-/// that replaced the job file's (`method`, `paths`, `seed`, `sampling`), the plan's batch size (a worker
+/// that replaced the job file's (`method`, `paths`, `seed`, `sampling`, `continuations`), the plan's batch size (a worker
 /// sizes its memory by it), its path count and the run's identity, which a worker checks
 /// against its own.
 pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) -> JobReply {
@@ -27,6 +27,7 @@ pub fn job_reply(bundle: &Bundle, job: &Job, batch_size: u64, total_paths: u64) 
         paths: Some(job.paths),
         seed: Some(job.seed),
         sampling: Some(job.sampling.name().to_string()),
+        continuations: Some(job.continuations.name()),
         batch_size,
         total_paths,
         identity: Identity::of(bundle, job).to_text(),
@@ -46,7 +47,8 @@ pub fn job_of(reply: &JobReply) -> Result<(Bundle, Overrides), String> {
     }
     let method = reply.method.as_deref().map(str::parse::<Method>).transpose()?;
     let sampling = reply.sampling.as_deref().map(str::parse::<Sampling>).transpose()?;
-    Ok((bundle, Overrides { method, paths: reply.paths, seed: reply.seed, sampling }))
+    let continuations = reply.continuations.as_deref().map(str::parse::<Continuations>).transpose()?;
+    Ok((bundle, Overrides { method, paths: reply.paths, seed: reply.seed, sampling, continuations }))
 }
 
 /// The counters in `TraceStats::to_words` order, as the wire's `Stats` has them.
@@ -350,6 +352,7 @@ mod tests {
         let mut job = bundle.job().unwrap();
         job.paths = 123;
         job.sampling = Sampling::Mc;
+        job.continuations = Continuations::Walks(3);
         let mut reply = job_reply(&bundle, &job, 789, 456);
         let (received, overrides) = job_of(&reply).unwrap();
         assert_eq!(received, bundle);
@@ -358,6 +361,7 @@ mod tests {
             paths: Some(123),
             seed: Some(job.seed),
             sampling: Some(Sampling::Mc),
+            continuations: Some(Continuations::Walks(3)),
         };
         assert_eq!(overrides, sent);
         assert_eq!((reply.batch_size, reply.total_paths), (789, 456));

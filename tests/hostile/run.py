@@ -194,10 +194,14 @@ class Suite:
         for key, value, expect in (("sampling", '"sobol"', "refuse"), ("sampling", "1", "refuse"),
                                    ("sampling", '"mc"', "accept"), ("reuse_window", '"wide"', "refuse"),
                                    ("reuse_window", "2.5", "refuse"), ("reuse_window", "-1", "refuse"),
-                                   ("reuse_window", '"auto"', "accept"), ("reuse_window", '"full"', "accept")):
+                                   ("reuse_window", '"auto"', "accept"), ("reuse_window", '"full"', "accept"),
+                                   ("continuations", "0", "refuse"), ("continuations", "17", "refuse"),
+                                   ("continuations", "1.5", "refuse"), ("continuations", '"many"', "refuse"),
+                                   ("continuations", "3", "accept"), ("continuations", '"auto"', "accept")):
             job = dict(GOOD_JOB, top=dict(GOOD_JOB["top"], **{key: value}))
             self.render_case("job key", f"{key} = {value}", expect, job=job)
         self.render_case("flag", "--sampling halton", "refuse", flags=["--sampling", "halton"])
+        self.render_case("flag", "--continuations 0", "refuse", flags=["--continuations", "0"])
         self.render_case("job key", "the good job", "accept")
         self.render_case("job key", "a job that is not TOML", "refuse", job="\x00\x01 binary [[[")
 

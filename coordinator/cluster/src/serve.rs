@@ -264,10 +264,8 @@ async fn run_async(bundle: &Bundle, job: &Job, renderer: &Renderer, options: &Op
     let plan_report = choose_plan(renderer, options, saved.as_ref())?;
     let Start { plan, key, scheduler, sum, mut writer, mut report } =
         Start::new(bundle, job, renderer, options, &plan_report, saved)?;
-    // What reuse_window = "auto" chose: after the resume check, whose refusal is one line.
-    if let Some(choice) = &renderer.window_choice {
-        eprintln!("{}", choice.describe());
-    }
+    // What auto chose: after the resume check, whose refusal is one line.
+    renderer.choices_described().iter().for_each(|line| eprintln!("{line}"));
     let total = renderer.total_paths();
     let bar = progress_bar(total, options.quiet);
     let log = log_to(&bar);

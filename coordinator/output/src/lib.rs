@@ -75,6 +75,12 @@ pub struct RunSummary {
     pub reuse_window_chosen: Option<String>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub reuse_window_candidates: Vec<WindowCandidate>,
+    /// The job's `continuations` (`auto` or S), the number the run used (walks continued from
+    /// each first hit) and, with `auto` on reuse, every S's predicted error^2 x time gain over 1.
+    pub continuations: String,
+    pub continuations_used: u32,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub continuations_candidates: Vec<ContinuationsCandidate>,
     pub warnings: Vec<String>,
     /// The exposure the PNG frames were tone-mapped with (their linear values are scaled by it
     /// before the sRGB curve; when the job has a camera): from the first `writer::EXPOSURE_FRAMES`
@@ -93,6 +99,13 @@ pub struct RunSummary {
 #[derive(Clone, Debug, Serialize)]
 pub struct WindowCandidate {
     pub window: String,
+    pub predicted_gain: f64,
+}
+
+/// A number of continuations `auto` weighed, and its predicted gain over one.
+#[derive(Clone, Debug, Serialize)]
+pub struct ContinuationsCandidate {
+    pub continuations: u32,
     pub predicted_gain: f64,
 }
 

@@ -29,7 +29,8 @@ mod sampling;
 
 use relight_engine::light::{Light, LightPose};
 use relight_engine::scene::Scene;
-use relight_engine::{reference, Bundle, Method, Renderer, Sampling, Settings, Sides, WalkMode};
+use relight_engine::{reference, Bundle, Continuations, Method, Renderer, Sampling, Settings, Sides, WalkMode};
+use sampling::SAMPLING_VARIANTS;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -158,6 +159,10 @@ pub struct Point {
     pub window: Option<u32>,
     /// `qmc` or `mc` (`Sampling::name`).
     pub sampling: &'static str,
+    /// Walks continued from each first hit, and whether `continuations = "auto"` chose them
+    /// (only the sampling sweep's `default` renders; every other render uses 1, the paper's path).
+    pub continuations: u32,
+    pub auto_continuations: bool,
     /// With method `auto`: what it chose (`classical`, `full` or W).
     pub chosen: Option<String>,
     pub n: usize,
@@ -391,20 +396,32 @@ fn line_light(pose: &LightPose, from: [f32; 3], to: [f32; 3], n: usize) -> Light
 
 impl Study {
     fn renderer(&self, light: &Light, method: Method, window: Option<u32>, paths: u64, seed: u64) -> Renderer {
-        self.renderer_with(light, method, window, self.sampling, paths, seed)
+        self.renderer_with(light, method, window, (self.sampling, Continuations::Walks(1)), paths, seed)
     }
 
+    /// A renderer of `method` and `window` with `sampling` and `continuations` (`auto`: chosen by
+    /// its pilot, which runs here).
     fn renderer_with(
         &self,
         light: &Light,
         method: Method,
         window: Option<u32>,
-        sampling: Sampling,
+        (sampling, continuations): (Sampling, Continuations),
         paths: u64,
         seed: u64,
     ) -> Renderer {
-        let settings =
-            Settings { method, paths, seed, walk: self.walk, sampling, window, auto_window: false, sides: Sides::One };
+        let settings = Settings {
+            method,
+            paths,
+            seed,
+            walk: self.walk,
+            sampling,
+            window,
+            auto_window: false,
+            sides: Sides::One,
+            continuations: continuations.walks().unwrap_or(1),
+            auto_continuations: continuations.walks().is_none(),
+        };
         Renderer::new(self.scene.clone(), light.clone(), settings)
     }
 
@@ -635,8 +652,8 @@ impl Study {
         Ok(())
     }
 
-    /// Chart 6 (`sampling.rs`): reuse with each sampling over the file's `sampling_paths` and
-    /// `sampling_seeds`.
+    /// Chart 6 (`sampling.rs`): reuse in each of [`SAMPLING_VARIANTS`] over the file's
+    /// `sampling_paths` and `sampling_seeds`.
     fn sweep_sampling(
         &mut self,
         file: &StudyFile,
@@ -646,10 +663,16 @@ impl Study {
     ) -> Result<(), Failure> {
         for &paths in &file.sampling_paths {
             for &seed in &file.sampling_seeds {
-                for sampling in [Sampling::Qmc, Sampling::Mc] {
-                    say(format!("sampling: {} N={paths} seed={seed}", sampling.name()));
-                    let r = self.renderer_with(base, Method::Reuse, None, sampling, paths, seed);
-                    let point = self.measured("sampling", r, 0.0, reference)?;
+                for variant in SAMPLING_VARIANTS {
+                    say(format!("sampling: {} N={paths} seed={seed}", sampling::label(variant)));
+                    let watch = self.clock.start();
+                    let r = self.renderer_with(base, Method::Reuse, None, variant, paths, seed);
+                    let prepare_seconds = watch.seconds();
+                    let mut point = self.measured("sampling", r, 0.0, reference)?;
+                    if variant.1 == Continuations::Auto {
+                        // As with `reuse_window = "auto"`: the pilot's time counts.
+                        point.trace_seconds += (prepare_seconds - self.bvh_seconds(base)).max(0.0);
+                    }
                     self.points.push(point);
                 }
             }
@@ -702,6 +725,8 @@ impl Study {
             window: None,
             auto_window: true,
             sides: Sides::One,
+            continuations: 1,
+            auto_continuations: false,
         };
         let watch = self.clock.start();
         let r = Renderer::new(self.scene.clone(), light.clone(), settings);
@@ -742,6 +767,8 @@ impl Study {
             method: method.name(),
             window,
             sampling: r.settings.sampling.name(),
+            continuations: r.settings.continuations,
+            auto_continuations: r.continuations_choice.is_some(),
             chosen: None,
             n: r.frames(),
             spread,
@@ -750,7 +777,7 @@ impl Study {
             trace_seconds,
             rays_nearest: stats.rays_nearest,
             rays_shadow: stats.rays_shadow,
-            mean_path_length: stats.hits as f64 / stats.paths.max(1) as f64,
+            mean_path_length: r.mean_walk_length(&stats),
             mse,
         })
     }

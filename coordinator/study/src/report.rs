@@ -63,12 +63,12 @@ impl Study {
 
     fn points_csv(&self) -> String {
         let mut csv = String::from(
-            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow,sampling\n",
+            "experiment,method,window,n,spread,paths,seed,frame,mse,trace_seconds,rays_nearest,rays_shadow,sampling,continuations\n",
         );
         for p in &self.points {
             for (k, m) in p.mse.iter().enumerate() {
                 csv.push_str(&format!(
-                    "{},{},{},{},{},{},{},{},{:e},{},{},{},{}\n",
+                    "{},{},{},{},{},{},{},{},{:e},{},{},{},{},{}\n",
                     p.experiment,
                     p.method,
                     p.window.map_or(String::new(), |w| w.to_string()),
@@ -81,7 +81,8 @@ impl Study {
                     p.trace_seconds,
                     p.rays_nearest,
                     p.rays_shadow,
-                    p.sampling
+                    p.sampling,
+                    p.continuations
                 ));
             }
         }

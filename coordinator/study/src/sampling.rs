@@ -1,16 +1,44 @@
-//! The sampling sweep: path reuse with randomized quasi-Monte Carlo (`sampling = "qmc"`, the
-//! default) against plain Monte Carlo (`"mc"`) at the same N, several seeds each. Reported: the
-//! RMS error of B against N for each (charted, log-log) and the slope of its least-squares line
-//! (plain Monte Carlo: -1/2), and the efficiency gain `(MSE_mc T_mc) / (MSE_qmc T_qmc)` at each N,
-//! MSE and T each the mean over seeds (and the MSE over frames).
+//! The sampling sweep: path reuse as relight runs it by default (randomized quasi-Monte Carlo,
+//! `sampling = "qmc"`, and `continuations = "auto"`), with quasi-Monte Carlo alone (one
+//! continuation), and as the paper has it (plain Monte Carlo, `"mc"`, one continuation) at the
+//! same N, several seeds each. Reported: the RMS error of B against N for each (charted, log-log)
+//! and the slope of its least-squares line (plain Monte Carlo: -1/2), and the efficiency gains
+//! `(MSE_mc T_mc) / (MSE_x T_x)` at each N of the default and of qmc alone, MSE and T each the
+//! mean over seeds (and the MSE over frames).
 
 use crate::charts::{write_chart, Chart, Series};
 use crate::{err, Point};
+use relight_engine::{Continuations, Sampling};
 use std::path::Path;
 
-/// Mean MSE (over seeds and frames) and mean trace seconds of `sampling` at `paths`.
-fn mean_at(points: &[&Point], sampling: &str, paths: u64) -> Option<(f64, f64)> {
-    let runs: Vec<&&Point> = points.iter().filter(|p| p.sampling == sampling && p.paths == paths).collect();
+/// The sweep's renders, in order: relight's default, qmc alone, plain Monte Carlo.
+pub(crate) const SAMPLING_VARIANTS: [(Sampling, Continuations); 3] = [
+    (Sampling::Qmc, Continuations::Auto),
+    (Sampling::Qmc, Continuations::Walks(1)),
+    (Sampling::Mc, Continuations::Walks(1)),
+];
+
+/// How the report, the log and the chart name a variant: `default`, `qmc` or `mc`.
+pub(crate) fn label((sampling, continuations): (Sampling, Continuations)) -> &'static str {
+    match (sampling, continuations) {
+        (Sampling::Qmc, Continuations::Auto) => "default",
+        (Sampling::Qmc, _) => "qmc",
+        (Sampling::Mc, _) => "mc",
+    }
+}
+
+/// The variant a point of the sweep is a render of.
+fn label_of(point: &Point) -> &'static str {
+    match (point.sampling, point.auto_continuations) {
+        ("qmc", true) => "default",
+        ("qmc", false) => "qmc",
+        _ => "mc",
+    }
+}
+
+/// Mean MSE (over seeds and frames) and mean trace seconds of variant `label` at `paths`.
+fn mean_at(points: &[&Point], label: &str, paths: u64) -> Option<(f64, f64)> {
+    let runs: Vec<&&Point> = points.iter().filter(|p| label_of(p) == label && p.paths == paths).collect();
     if runs.is_empty() {
         return None;
     }
@@ -45,27 +73,38 @@ pub(crate) fn report(
     let curve = |sampling: &str| -> Vec<(f64, f64)> {
         all_paths.iter().filter_map(|&n| mean_at(&points, sampling, n).map(|(mse, _)| (n as f64, mse.sqrt()))).collect()
     };
-    let (qmc, mc) = (curve("qmc"), curve("mc"));
-    let gains: Vec<(f64, f64)> = all_paths
-        .iter()
-        .filter_map(|&n| {
-            let ((mq, tq), (mm, tm)) = (mean_at(&points, "qmc", n)?, mean_at(&points, "mc", n)?);
-            (mq > 0.0).then(|| (n as f64, (mm * tm) / (mq * tq)))
-        })
-        .collect();
-    let (slope_qmc, slope_mc) = (log_slope(&qmc), log_slope(&mc));
+    let (default, qmc, mc) = (curve("default"), curve("qmc"), curve("mc"));
+    let gains_of = |label: &str| -> Vec<(f64, f64)> {
+        all_paths
+            .iter()
+            .filter_map(|&n| {
+                let ((mx, tx), (mm, tm)) = (mean_at(&points, label, n)?, mean_at(&points, "mc", n)?);
+                (mx > 0.0).then(|| (n as f64, (mm * tm) / (mx * tx)))
+            })
+            .collect()
+    };
+    let (gains_default, gains_qmc) = (gains_of("default"), gains_of("qmc"));
+    let (slope_default, slope_qmc, slope_mc) = (log_slope(&default), log_slope(&qmc), log_slope(&mc));
     // The guide: 1/sqrt(N) through plain Monte Carlo's first point.
     let guide = mc.first().map_or(vec![], |&(n0, e0)| mc.iter().map(|&(n, _)| (n, e0 * (n0 / n).sqrt())).collect());
+    let series = |label: &str, curve: &[(f64, f64)], slope| Series {
+        label: format!("{label} (slope {})", fmt_slope(slope)),
+        points: curve.to_vec(),
+        dashed: false,
+    };
     write_chart(
         &Chart {
-            title: "Path reuse: RMS error of B against N, quasi-Monte Carlo and plain Monte Carlo".into(),
+            title:
+                "Path reuse: RMS error of B against N, relight's default, quasi-Monte Carlo alone, plain Monte Carlo"
+                    .into(),
             x_label: "N (paths per position)".into(),
             y_label: "RMS error of B (W/m^2)".into(),
             log_x: true,
             log_y: true,
             series: vec![
-                Series { label: format!("qmc (slope {})", fmt_slope(slope_qmc)), points: qmc.clone(), dashed: false },
-                Series { label: format!("mc (slope {})", fmt_slope(slope_mc)), points: mc.clone(), dashed: false },
+                series("default: qmc, continuations auto", &default, slope_default),
+                series("qmc, 1 continuation", &qmc, slope_qmc),
+                series("mc, 1 continuation (the paper)", &mc, slope_mc),
                 Series { label: "1/sqrt(N)".into(), points: guide, dashed: true },
             ],
             markers: vec![],
@@ -73,19 +112,37 @@ pub(crate) fn report(
         &out.join("fig6_sampling"),
     )
     .map_err(|e| err(out, e))?;
+    summary.insert("sampling_rms_error_default".into(), serde_json::json!(default));
     summary.insert("sampling_rms_error_qmc".into(), serde_json::json!(qmc));
     summary.insert("sampling_rms_error_mc".into(), serde_json::json!(mc));
+    summary.insert("sampling_slope_default".into(), serde_json::json!(slope_default));
     summary.insert("sampling_slope_qmc".into(), serde_json::json!(slope_qmc));
     summary.insert("sampling_slope_mc".into(), serde_json::json!(slope_mc));
-    summary.insert("sampling_efficiency_gain".into(), serde_json::json!(gains));
-    let seeds = points.iter().filter(|p| p.sampling == "qmc" && p.paths == all_paths[0]).count();
+    summary.insert("default_efficiency_gain".into(), serde_json::json!(gains_default));
+    summary.insert("sampling_efficiency_gain".into(), serde_json::json!(gains_qmc));
+    let chosen: Vec<String> = all_paths
+        .iter()
+        .map(|&n| {
+            let mut used: Vec<u32> =
+                points.iter().filter(|p| label_of(p) == "default" && p.paths == n).map(|p| p.continuations).collect();
+            used.sort_unstable();
+            used.dedup();
+            format!("N = {n}: {used:?}")
+        })
+        .collect();
+    let seeds = points.iter().filter(|p| label_of(p) == "mc" && p.paths == all_paths[0]).count();
     let table = |v: &[(f64, f64)]| v.iter().map(|(n, g)| format!("N = {n}: {g:.2}")).collect::<Vec<_>>().join(", ");
     Ok(format!(
-        "- Sampling (path reuse, {seeds} seeds per N): RMS error slope against N, qmc **{}**, mc **{}** (plain Monte Carlo: -0.5); \
-         efficiency gain of qmc over mc, `(MSE_mc T_mc) / (MSE_qmc T_qmc)`: {}. ![](fig6_sampling.png)",
+        "- Sampling (path reuse, {seeds} seeds per N): RMS error slope against N, default **{}**, qmc alone **{}**, mc **{}** \
+         (plain Monte Carlo: -0.5); efficiency gain over plain Monte Carlo reuse (the paper's estimator), \
+         `(MSE_mc T_mc) / (MSE_x T_x)`, of relight's default (qmc, continuations auto: {}): **{}**; of qmc alone: {}. \
+         ![](fig6_sampling.png)",
+        fmt_slope(slope_default),
         fmt_slope(slope_qmc),
         fmt_slope(slope_mc),
-        table(&gains)
+        chosen.join(", "),
+        table(&gains_default),
+        table(&gains_qmc)
     ))
 }
 

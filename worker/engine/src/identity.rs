@@ -55,6 +55,7 @@ impl Identity {
             walk,
             sampling,
             reuse_window,
+            continuations,
             sides,
             light,
         } = job;
@@ -68,6 +69,8 @@ impl Identity {
             window: _,
             auto_window: _,
             sides: _,
+            continuations: _,
+            auto_continuations: _,
         } = job.settings();
         let mut entries = vec![("engine".to_string(), crate::ENGINE_VERSION.to_string())];
         let mut add = |key: &str, value: String| entries.push((key.to_string(), value));
@@ -82,6 +85,7 @@ impl Identity {
         add("walk", walk_name(*walk).to_string());
         add("sampling", sampling.name().to_string());
         add("reuse_window", reuse_window.name());
+        add("continuations", continuations.name());
         add("sides", sides.name().to_string());
         add("light", light_identity(light));
         add("camera", camera.as_ref().map_or("none".to_string(), camera_identity));
@@ -195,6 +199,7 @@ mod tests {
             ("seed = 7", "seed = 7\nmethod = \"classical\"", "method", "reuse", "classical"),
             ("seed = 7", "seed = 7\nwalk = \"discrete\"", "walk", "hit_point", "discrete"),
             ("seed = 7", "seed = 7\nsampling = \"mc\"", "sampling", "qmc", "mc"),
+            ("seed = 7", "seed = 7\ncontinuations = 3", "continuations", "auto", "3"),
             ("seed = 7", "seed = 7\nreuse_window = 1", "reuse_window", "auto", "1"),
             ("seed = 7", "seed = 7\nreuse_window = \"full\"", "reuse_window", "auto", "full"),
             ("seed = 7", "seed = 7\npatch_size = 0.5", "patch_size", "none", "0.5"),
@@ -215,6 +220,7 @@ mod tests {
             method: Some(crate::Method::Classical),
             paths: None,
             sampling: Some(crate::Sampling::Mc),
+            continuations: Some(crate::Continuations::Walks(2)),
         };
         overridden.apply(&overrides).unwrap();
         let d = Identity::of(&bundle(JOB), &overridden).first_difference(&base).expect("flags are in the identity");

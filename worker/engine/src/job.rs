@@ -10,6 +10,7 @@
 //! sampling = "qmc"          # or "mc": plain Monte Carlo instead of scrambled Sobol' points
 //! sides = "one"             # or "split": each side of a patch its own radiosity (front, back)
 //! reuse_window = "auto"     # or "full", or W: mix positions within W frames (reuse only)
+//! continuations = "auto"    # or 1 to 16: walks continued from each first hit (1: the paper's path)
 //! [light]
 //! u = [0.2, 0.0, 0.0]       # edge vectors; the light emits on the side u x v
 //! v = [0.0, 0.0, 0.2]
@@ -33,6 +34,8 @@ pub const MAX_PATHS: u64 = 1 << 40;
 pub const MAX_FRAMES: usize = 100_000;
 /// Largest image side.
 pub const MAX_IMAGE_SIDE: u32 = 16_384;
+/// Most walks a path may continue from its first hit (`continuations`).
+pub const MAX_CONTINUATIONS: u32 = 16;
 
 /// The estimator.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
@@ -140,11 +143,62 @@ impl ReuseWindow {
     }
 }
 
-/// `reuse_window` as the TOML has it: a number, or a name.
+/// How many walks continue from each first hit (docs/method.md §4, "Continuations").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Continuations {
+    /// Chosen per job before the trace from the pilot's costs (`trace/continuations.rs`).
+    #[default]
+    Auto,
+    /// This many, 1 to [`MAX_CONTINUATIONS`] (1: the paper's path, one walk per first hit).
+    Walks(u32),
+}
+
+impl Continuations {
+    /// As the job file writes it: `auto` or the number.
+    pub fn name(self) -> String {
+        match self {
+            Continuations::Auto => "auto".into(),
+            Continuations::Walks(s) => s.to_string(),
+        }
+    }
+
+    /// The number of walks, if fixed (`auto` may choose up to [`MAX_CONTINUATIONS`]).
+    pub fn walks(self) -> Option<u32> {
+        match self {
+            Continuations::Walks(s) => Some(s),
+            Continuations::Auto => None,
+        }
+    }
+
+    /// The value's fix, for messages.
+    const FIX: &'static str = "use \"auto\" or a whole number of walks from 1 to 16";
+
+    fn of_number(s: i64) -> std::result::Result<Continuations, String> {
+        match u32::try_from(s) {
+            Ok(s) if (1..=MAX_CONTINUATIONS).contains(&s) => Ok(Continuations::Walks(s)),
+            _ => Err(format!("{s}: {}", Continuations::FIX)),
+        }
+    }
+}
+
+impl std::str::FromStr for Continuations {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(Continuations::Auto),
+            _ => match s.parse::<i64>() {
+                Ok(number) => Continuations::of_number(number),
+                Err(_) => Err(format!("`{s}`: {}", Continuations::FIX)),
+            },
+        }
+    }
+}
+
+/// A key that the TOML may give as a number or a name (`reuse_window`, `continuations`).
 #[derive(Deserialize)]
 #[serde(untagged)]
-enum WindowFile {
-    Frames(i64),
+enum CountFile {
+    Number(i64),
     Name(String),
     /// Anything else (a float, a table): refused by name below.
     Other(toml::Value),
@@ -179,6 +233,7 @@ pub struct Overrides {
     pub paths: Option<u64>,
     pub seed: Option<u64>,
     pub sampling: Option<Sampling>,
+    pub continuations: Option<Continuations>,
 }
 
 /// A validated job.
@@ -198,6 +253,8 @@ pub struct Job {
     pub sampling: Sampling,
     /// Which positions a reuse frame mixes: chosen (`auto`, the default), all, or a window.
     pub reuse_window: ReuseWindow,
+    /// Walks continued from each first hit: chosen (`auto`, the default) or fixed.
+    pub continuations: Continuations,
     /// One value per patch, or one per side (`sides.rs`).
     pub sides: Sides,
     pub light: Light,
@@ -218,7 +275,8 @@ struct JobFile {
     walk: WalkMode,
     #[serde(default)]
     sampling: Sampling,
-    reuse_window: Option<WindowFile>,
+    reuse_window: Option<CountFile>,
+    continuations: Option<CountFile>,
     #[serde(default)]
     sides: Sides,
     light: LightFile,
@@ -312,20 +370,28 @@ impl Job {
         let light = light_from_file(path, &file.light)?;
         let reuse_window = match file.reuse_window {
             None => ReuseWindow::Auto,
-            Some(WindowFile::Frames(w)) if (0..=MAX_FRAMES as i64).contains(&w) => ReuseWindow::Frames(w as u32),
-            Some(WindowFile::Name(name)) if name == "auto" => ReuseWindow::Auto,
-            Some(WindowFile::Name(name)) if name == "full" => ReuseWindow::Full,
-            Some(WindowFile::Frames(w)) => {
+            Some(CountFile::Number(w)) if (0..=MAX_FRAMES as i64).contains(&w) => ReuseWindow::Frames(w as u32),
+            Some(CountFile::Name(name)) if name == "auto" => ReuseWindow::Auto,
+            Some(CountFile::Name(name)) if name == "full" => ReuseWindow::Full,
+            Some(CountFile::Number(w)) => {
                 return Err(key("reuse_window", format!("{w}: use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames")))
             }
-            Some(WindowFile::Name(name)) => {
+            Some(CountFile::Name(name)) => {
                 return Err(key(
                     "reuse_window",
                     format!("\"{name}\": use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames"),
                 ))
             }
-            Some(WindowFile::Other(value)) => {
+            Some(CountFile::Other(value)) => {
                 return Err(key("reuse_window", format!("{value}: use \"auto\", \"full\" or 0 to {MAX_FRAMES} frames")))
+            }
+        };
+        let continuations = match file.continuations {
+            None => Continuations::Auto,
+            Some(CountFile::Number(s)) => Continuations::of_number(s).map_err(|m| key("continuations", m))?,
+            Some(CountFile::Name(name)) => name.parse().map_err(|m| key("continuations", m))?,
+            Some(CountFile::Other(value)) => {
+                return Err(key("continuations", format!("{value}: {}", Continuations::FIX)))
             }
         };
         let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;
@@ -344,6 +410,7 @@ impl Job {
             walk: file.walk,
             sampling: file.sampling,
             reuse_window,
+            continuations,
             sides: file.sides,
             light,
             camera,
@@ -366,6 +433,9 @@ impl Job {
         }
         if let Some(sampling) = overrides.sampling {
             self.sampling = sampling;
+        }
+        if let Some(continuations) = overrides.continuations {
+            self.continuations = continuations;
         }
         Ok(())
     }

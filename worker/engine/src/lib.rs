@@ -61,9 +61,9 @@ pub mod trace;
 pub use accum::{Partial, TraceStats};
 pub use bundle::{prepare, Bundle};
 pub use error::InputError;
-pub use job::{Job, Method, Overrides, ReuseWindow, Sampling, WalkMode};
+pub use job::{Continuations, Job, Method, Overrides, ReuseWindow, Sampling, WalkMode, MAX_CONTINUATIONS};
 pub use sides::Sides;
-pub use trace::{Candidate, Progress, Renderer, Settings, WindowChoice, SHADOW_RAY_COST};
+pub use trace::{Candidate, ContinuationsChoice, Progress, Renderer, Settings, WindowChoice, SHADOW_RAY_COST};
 
 /// The engine's version, recorded in every `run.json` and checkpoint and checked between cluster
 /// peers. Raised whenever output bits change, so that partial sums of different bits are never mixed.

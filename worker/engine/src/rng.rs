@@ -24,6 +24,8 @@ pub enum StreamKind {
     LightPoint = 1,
     /// The walk of path `(j, p)`: its directions, roulette and re-emission points.
     Walk = 2,
+    /// Continuation `c >= 1` of path `(j, p)` from its first hit (index `p * 16 + c`).
+    Continuation = 3,
 }
 
 /// A path's random stream.

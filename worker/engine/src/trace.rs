@@ -33,6 +33,7 @@ use crate::scene::Scene;
 use crate::sides::{Arrival, Sides};
 use crate::slabs::FrameSlabs;
 pub use auto_window::{Candidate, WindowChoice, SHADOW_RAY_COST};
+pub use continuations::ContinuationsChoice;
 use glam::Vec3;
 use mixture::PoseTable;
 pub use mixture::{FirstHit, MixturePilot};
@@ -44,6 +45,7 @@ use std::sync::Mutex;
 use surfaces::{DirectSurfaces, SharedSurfaces, Surface, SurfaceTable, Surfaces};
 
 mod auto_window;
+mod continuations;
 mod mixture;
 mod starts;
 mod surfaces;
@@ -71,6 +73,11 @@ pub struct Settings {
     pub auto_window: bool,
     /// One accumulator row per patch, or one per side (`sides.rs`).
     pub sides: Sides,
+    /// Walks continued from each first hit (`trace/continuations.rs`); 1 is the paper's path.
+    pub continuations: u32,
+    /// `continuations = "auto"`: [`Renderer::new`] chooses `continuations` (after the window)
+    /// and keeps what it chose in [`Renderer::continuations_choice`].
+    pub auto_continuations: bool,
 }
 
 /// Here rather than in `job.rs`, so that the estimator depends on the job file and not the reverse.
@@ -86,6 +93,8 @@ impl Job {
             window: self.reuse_window.frames(),
             auto_window: self.reuse_window == ReuseWindow::Auto && self.method == Method::Reuse,
             sides: self.sides,
+            continuations: self.continuations.walks().unwrap_or(1),
+            auto_continuations: self.continuations.walks().is_none(),
         }
     }
 }
@@ -115,6 +124,8 @@ pub struct Renderer {
     starts: Starts,
     /// What `reuse_window = "auto"` chose (`auto_window.rs`), already applied to `settings`.
     pub window_choice: Option<WindowChoice>,
+    /// What `continuations = "auto"` chose (`continuations.rs`), already applied to `settings`.
+    pub continuations_choice: Option<ContinuationsChoice>,
 }
 
 /// What a walk tells of its nearest-hit rays: nothing (`()`, compiled away), or each ray
@@ -188,6 +199,11 @@ impl Renderer {
     pub fn new(scene: Scene, light: Light, settings: Settings) -> Renderer {
         assert!(settings.paths > 0, "a job has at least one path per position");
         assert!(!(settings.auto_window && settings.window.is_some()), "auto chooses the window itself");
+        assert!(
+            (1..=crate::job::MAX_CONTINUATIONS).contains(&settings.continuations),
+            "{} continuations per first hit",
+            settings.continuations
+        );
         let light = light.relative_to(scene.origin);
         let accel = Accel::build(&scene);
         let (ray_planes, plane_of_patch) = accel.ray_planes(&scene);
@@ -218,8 +234,10 @@ impl Renderer {
             avx,
             starts,
             window_choice: None,
+            continuations_choice: None,
         }
         .with_window_chosen()
+        .with_continuations_chosen()
     }
 
     /// With `auto_window`, the pilot's choice applied (classical, a window or full reuse).
@@ -249,6 +267,20 @@ impl Renderer {
     /// `2 i + 1`). Every `Partial` of the job, and the outputs, have this many.
     pub fn rows(&self) -> usize {
         self.patches() * self.settings.sides.per_patch()
+    }
+
+    /// The mean length `l` of a walk (hits per walk) from a trace's counters: each path is its
+    /// first hit and `continuations` walks on from it.
+    pub fn mean_walk_length(&self, stats: &TraceStats) -> f64 {
+        let per_path = stats.hits as f64 / stats.paths.max(1) as f64;
+        1.0 + (per_path - 1.0).max(0.0) / self.settings.continuations as f64
+    }
+
+    /// What the pilots of `auto` chose (`reuse_window`, then `continuations`), a line each for
+    /// stderr.
+    pub fn choices_described(&self) -> Vec<String> {
+        let window = self.window_choice.as_ref().map(WindowChoice::describe);
+        window.into_iter().chain(self.continuations_choice.as_ref().map(ContinuationsChoice::describe)).collect()
     }
 
     /// `n * N`: the number of path ids of the job.
@@ -485,64 +517,84 @@ impl Renderer {
         }
         let (bases, first_frame) = (Bases::new(&scratch.bases), scratch.first_frame);
         let frames = first_frame..first_frame + bases.len() / 3;
-        let mut throughput = [1.0f64; 3];
-        let mut bounces = 0u32;
         let sides = self.settings.sides;
-        loop {
-            stats.hits += 1;
-            // The row this hit deposits into: the patch's, or with split sides the side it
-            // arrived on (the side the walk goes on into, below).
-            let hit_row = sides.row(patch, || Arrival::of(direction, surfaces.surface(patch).normal));
-            // Step 3 comes after the next ray: this hit's accumulators are requested from memory
-            // now and added to once that ray is traced, when they have arrived (a classical
-            // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
-            // The next hit's surface is requested before that deposit, for the same reason.
-            let hit_throughput = throughput;
-            sums.prefetch(hit_row, frames.clone());
-            let walks_on = 'bounce: {
-                let Draws { survival, spot, disk } = draws;
-                // Step 4: Russian roulette with q = max_c rho[c].
-                let surface = surfaces.surface(patch);
-                let rho = surface.reflectance;
-                let q = rho[0].max(rho[1]).max(rho[2]);
-                if !(survival < q) {
-                    break 'bounce false;
-                }
-                bounces += 1;
-                if bounces == MAX_BOUNCES {
-                    stats.truncated += 1;
-                    break 'bounce false;
-                }
-                for c in 0..3 {
-                    throughput[c] *= rho[c] as f64 / q as f64;
-                }
-                if let Some([u1, u2, u3]) = spot {
-                    point = self.scene.patches[patch].uniform_point(u1, u2, u3);
-                }
-                // The normal facing the side the walk arrived from, and its basis factor.
-                let (normal, factor) = (surface.normal, surface.basis_factor);
-                let (facing, factor) = match Arrival::of(direction, normal) {
-                    Arrival::Front => (normal, factor),
-                    Arrival::Back => (-normal, -factor),
-                };
-                direction = lift_with(facing, factor, disk);
+        // Step 3': `S` walks continue from the first hit, each with `1 / S` of the path's power
+        // (`continuations.rs`): the first hit is deposited once, with all of it. Walk 0 draws
+        // from the path's stream, so `S = 1` is the paper's path, bit for bit.
+        let walks = self.settings.continuations;
+        let (first_patch, first_point, first_direction) = (patch, point, direction);
+        let share = 1.0 / walks as f64;
+        for walk in 0..walks {
+            if walk > 0 {
+                rng = self.starts.continuation_stream(j, p, walk);
                 draws = Draws::new(&mut rng, self.settings.walk);
-                stats.rays_nearest += 1;
-                let skip = self.ray_plane(surface);
-                log.ray(point, direction, skip);
-                let Some(next) = self.nearest::<AVX>(point, direction, skip) else {
-                    stats.escaped += 1;
-                    break 'bounce false;
+                (patch, point, direction) = (first_patch, first_point, first_direction);
+            }
+            let mut throughput = [share; 3];
+            let mut bounces = 0u32;
+            let mut at_first_hit = true;
+            loop {
+                let deposits = walk == 0 || !at_first_hit;
+                stats.hits += deposits as u64;
+                // The row this hit deposits into: the patch's, or with split sides the side it
+                // arrived on (the side the walk goes on into, below).
+                let hit_row = sides.row(patch, || Arrival::of(direction, surfaces.surface(patch).normal));
+                // Step 3 comes after the next ray: this hit's accumulators are requested from memory
+                // now and added to once that ray is traced, when they have arrived (a classical
+                // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
+                // The next hit's surface is requested before that deposit, for the same reason.
+                let hit_throughput = if at_first_hit { [1.0; 3] } else { throughput };
+                if deposits {
+                    sums.prefetch(hit_row, frames.clone());
+                }
+                let walks_on = 'bounce: {
+                    let Draws { survival, spot, disk } = draws;
+                    // Step 4: Russian roulette with q = max_c rho[c].
+                    let surface = surfaces.surface(patch);
+                    let rho = surface.reflectance;
+                    let q = rho[0].max(rho[1]).max(rho[2]);
+                    if !(survival < q) {
+                        break 'bounce false;
+                    }
+                    bounces += 1;
+                    if bounces == MAX_BOUNCES {
+                        stats.truncated += 1;
+                        break 'bounce false;
+                    }
+                    for c in 0..3 {
+                        throughput[c] *= rho[c] as f64 / q as f64;
+                    }
+                    if let Some([u1, u2, u3]) = spot {
+                        point = self.scene.patches[patch].uniform_point(u1, u2, u3);
+                    }
+                    // The normal facing the side the walk arrived from, and its basis factor.
+                    let (normal, factor) = (surface.normal, surface.basis_factor);
+                    let (facing, factor) = match Arrival::of(direction, normal) {
+                        Arrival::Front => (normal, factor),
+                        Arrival::Back => (-normal, -factor),
+                    };
+                    direction = lift_with(facing, factor, disk);
+                    draws = Draws::new(&mut rng, self.settings.walk);
+                    stats.rays_nearest += 1;
+                    let skip = self.ray_plane(surface);
+                    log.ray(point, direction, skip);
+                    let Some(next) = self.nearest::<AVX>(point, direction, skip) else {
+                        stats.escaped += 1;
+                        break 'bounce false;
+                    };
+                    patch = next.patch as usize;
+                    surfaces.prefetch(patch);
+                    point += direction * next.distance;
+                    true
                 };
-                patch = next.patch as usize;
-                surfaces.prefetch(patch);
-                point += direction * next.distance;
-                true
-            };
-            // Step 3: deposit the hit into every frame the path serves.
-            sums.deposit(hit_row, first_frame, bases, hit_throughput, self.avx);
-            if !walks_on {
-                return;
+                // Step 3: deposit the hit into every frame the path serves.
+                if deposits {
+                    sums.deposit(hit_row, first_frame, bases, hit_throughput, self.avx);
+                }
+                at_first_hit = false;
+                if !walks_on {
+                    break;
+                }
             }
         }
     }

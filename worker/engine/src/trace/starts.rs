@@ -52,6 +52,8 @@ pub(super) struct Starts {
     sequence: Sequence<4>,
     /// Per position `j`, what the walk streams of `(j, p)` share ([`StreamPrefix`]).
     walk_streams: Vec<StreamPrefix>,
+    /// Per position `j`, what the streams of the further continuations of `(j, p)` share.
+    continuation_streams: Vec<StreamPrefix>,
 }
 
 impl Starts {
@@ -73,6 +75,9 @@ impl Starts {
                 [(Purpose::LightPoint, 0), (Purpose::LightPoint, 1), (Purpose::Emission, 2), (Purpose::Emission, 3)],
             ),
             walk_streams: (0..positions as u64).map(|j| StreamPrefix::new(seed, StreamKind::Walk, j)).collect(),
+            continuation_streams: (0..positions as u64)
+                .map(|j| StreamPrefix::new(seed, StreamKind::Continuation, j))
+                .collect(),
         };
         if sampling == Sampling::Mc {
             starts.light_points =
@@ -110,6 +115,14 @@ impl Starts {
         ((s, t), disk, rng)
     }
 
+    /// The stream of continuation `c` (1 to 15) of path `(j, p)`; continuation 0 draws from the
+    /// path's walk stream, so one continuation is the path of relight 0.7.0, bit for bit.
+    #[inline]
+    pub(super) fn continuation_stream(&self, j: usize, p: u64, c: u32) -> Stream {
+        debug_assert!((1..crate::job::MAX_CONTINUATIONS).contains(&c));
+        self.continuation_streams[j].stream(p * crate::job::MAX_CONTINUATIONS as u64 + c as u64)
+    }
+
     fn drawn_mc_light_point(&self, p: u64) -> (f32, f32) {
         let mut stream = Stream::new(self.seed, StreamKind::LightPoint, 0, p);
         let (s, t) = (stream.next_f32(), stream.next_f32());
@@ -135,6 +148,8 @@ mod tests {
             window: None,
             auto_window: false,
             sides: Sides::One,
+            continuations: 1,
+            auto_continuations: false,
         };
         Starts::new(&settings, positions)
     }
