@@ -8,6 +8,11 @@ cargo build -q -p relight
 for study in paper closed_room; do
   ./target/debug/relight study "scenes/$study/study.toml" --out "docs/results/$study" --quiet
 done
+# relight's default against plain Monte Carlo reuse (issue #26's measure): docs/qmc.md, part 1.
+for sampling in paper/sampling closed_room/sampling closed_room/sampling_long; do
+  out="docs/results/sampling_$(dirname "$sampling")$( [ "$(basename "$sampling")" = sampling_long ] && echo _long)"
+  ./target/debug/relight study "scenes/$sampling.toml" --out "$out" --quiet
+done
 {
   echo "# Results: accuracy against speed"
   echo
@@ -28,6 +33,23 @@ done
   echo
   sed -e 's|](fig|](results/closed_room/fig|g' -e 's|^## Measured||' docs/results/closed_room/report.md
   echo
+  echo "## relight's default against plain Monte Carlo reuse"
+  echo
+  echo "Path reuse as relight runs it by default (randomized quasi-Monte Carlo and \`continuations = \"auto\"\`),"
+  echo "with quasi-Monte Carlo alone (one continuation), and as the paper has it (plain Monte Carlo, one"
+  echo "continuation), same N, 4 seeds each; the default's time includes its pilot. Why and how each part"
+  echo "pays: docs/qmc.md, part 1."
+  echo
+  for name in paper closed_room closed_room_long; do
+    case $name in
+      paper) echo "### The paper's scene (11,115 patches, 30 positions)";;
+      closed_room) echo "### Closed room (600 patches, 30 positions, exact reference)";;
+      closed_room_long) echo "### Closed room, 300 positions (1 mm apart, exact reference)";;
+    esac
+    echo
+    sed -e "s|](fig|](results/sampling_$name/fig|g" -e 's|^## Measured||' "docs/results/sampling_$name/report.md"
+    echo
+  done
   echo "## Where full reuse loses: rooms in a row"
   echo
   echo "Eight rooms behind staggered doorways, a light walking through them: classical, full reuse,"
