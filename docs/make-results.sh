@@ -9,9 +9,8 @@ for study in paper closed_room; do
   ./target/debug/relight study "scenes/$study/study.toml" --out "docs/results/$study" --quiet
 done
 # relight's default against plain Monte Carlo reuse (issue #26's measure): docs/qmc.md, part 1.
-for sampling in paper/sampling closed_room/sampling closed_room/sampling_long; do
-  out="docs/results/sampling_$(dirname "$sampling")$( [ "$(basename "$sampling")" = sampling_long ] && echo _long)"
-  ./target/debug/relight study "scenes/$sampling.toml" --out "$out" --quiet
+for study in paper/sampling:paper closed_room/sampling:closed_room closed_room/sampling_long:closed_room_long; do
+  ./target/debug/relight study "scenes/${study%%:*}.toml" --out "docs/results/sampling_${study##*:}" --quiet
 done
 {
   echo "# Results: accuracy against speed"
@@ -47,7 +46,8 @@ done
       closed_room_long) echo "### Closed room, 300 positions (1 mm apart, exact reference)";;
     esac
     echo
-    sed -e "s|](fig|](results/sampling_$name/fig|g" -e 's|^## Measured||' "docs/results/sampling_$name/report.md"
+    # The sweep's own lines (a sampling study runs no other sweep).
+    grep -E '^- (Sampling|reference|times)' "docs/results/sampling_$name/report.md" | sed -e "s|](fig|](results/sampling_$name/fig|g"
     echo
   done
   echo "## Where full reuse loses: rooms in a row"
