@@ -269,11 +269,10 @@ impl Renderer {
         self.patches() * self.settings.sides.per_patch()
     }
 
-    /// The mean length `l` of a walk (hits per walk) from a trace's counters: each path is its
-    /// first hit and `continuations` walks on from it.
+    /// The mean length `l` of a walk (hits per walk, its first hit included) from a trace's
+    /// counters: each path walks `continuations` times from its first hit.
     pub fn mean_walk_length(&self, stats: &TraceStats) -> f64 {
-        let per_path = stats.hits as f64 / stats.paths.max(1) as f64;
-        1.0 + (per_path - 1.0).max(0.0) / self.settings.continuations as f64
+        stats.hits as f64 / (stats.paths.max(1) * self.settings.continuations as u64) as f64
     }
 
     /// What the pilots of `auto` chose (`reuse_window`, then `continuations`), a line each for
@@ -519,8 +518,9 @@ impl Renderer {
         let frames = first_frame..first_frame + bases.len() / 3;
         let sides = self.settings.sides;
         // Step 3': `S` walks continue from the first hit, each with `1 / S` of the path's power
-        // (`continuations.rs`): the first hit is deposited once, with all of it. Walk 0 draws
-        // from the path's stream, so `S = 1` is the paper's path, bit for bit.
+        // and each depositing it from the first hit on, so that together they deposit the first
+        // hit whole (`continuations.rs`). Walk 0 draws from the path's stream, so `S = 1` is the
+        // paper's path, bit for bit; every walk runs the same loop as it did.
         let walks = self.settings.continuations;
         let (first_patch, first_point, first_direction) = (patch, point, direction);
         let share = 1.0 / walks as f64;
@@ -532,10 +532,8 @@ impl Renderer {
             }
             let mut throughput = [share; 3];
             let mut bounces = 0u32;
-            let mut at_first_hit = true;
             loop {
-                let deposits = walk == 0 || !at_first_hit;
-                stats.hits += deposits as u64;
+                stats.hits += 1;
                 // The row this hit deposits into: the patch's, or with split sides the side it
                 // arrived on (the side the walk goes on into, below).
                 let hit_row = sides.row(patch, || Arrival::of(direction, surfaces.surface(patch).normal));
@@ -543,10 +541,8 @@ impl Renderer {
                 // now and added to once that ray is traced, when they have arrived (a classical
                 // deposit otherwise waits for a cache miss). Integer sums: the order cannot matter.
                 // The next hit's surface is requested before that deposit, for the same reason.
-                let hit_throughput = if at_first_hit { [1.0; 3] } else { throughput };
-                if deposits {
-                    sums.prefetch(hit_row, frames.clone());
-                }
+                let hit_throughput = throughput;
+                sums.prefetch(hit_row, frames.clone());
                 let walks_on = 'bounce: {
                     let Draws { survival, spot, disk } = draws;
                     // Step 4: Russian roulette with q = max_c rho[c].
@@ -588,10 +584,7 @@ impl Renderer {
                     true
                 };
                 // Step 3: deposit the hit into every frame the path serves.
-                if deposits {
-                    sums.deposit(hit_row, first_frame, bases, hit_throughput, self.avx);
-                }
-                at_first_hit = false;
+                sums.deposit(hit_row, first_frame, bases, hit_throughput, self.avx);
                 if !walks_on {
                     break;
                 }

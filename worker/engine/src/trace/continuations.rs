@@ -8,7 +8,8 @@
 //! and its continuation `b = l - 1`, `l` the mean walk length (measured across seeds, with
 //! `S = 2, 3`: `b / a` = 5.0 on the paper's room, where `l - 1` = 6.05; 2.3 on the closed room,
 //! 1.4: docs/qmc.md). So with `S` independent continuations, each carrying `1 / S` of the power,
-//! the first hit deposited once with all of it, a path has the same mean (each continuation is
+//! each depositing its share of the first hit too (so the first hit is deposited whole: the
+//! walk's loop stays as it was), a path has the same mean (each continuation is
 //! an unbiased estimate of the same conditional expectation given the first hit), variance
 //! `a + b / S` and cost `c0 + S c1`, with, in nearest-hit rays,
 //!
