@@ -112,9 +112,14 @@ fn runtime() -> tokio::runtime::Runtime {
 
 /// The convex room's job (8 positions) with `paths` per position, as `--paths` would set it.
 fn job(paths: u64) -> (Bundle, Job, Renderer) {
+    job_with(Overrides { paths: Some(paths), ..Overrides::default() })
+}
+
+/// The convex room's job with `overrides`, as the flags would set them.
+fn job_with(overrides: Overrides) -> (Bundle, Job, Renderer) {
     let bundle = Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/convex_room/job.toml")).unwrap();
     let mut job = bundle.job().unwrap();
-    job.apply(&Overrides { paths: Some(paths), ..Overrides::default() }).unwrap();
+    job.apply(&overrides).unwrap();
     let renderer = relight_engine::prepare(&bundle, &job).unwrap();
     (bundle, job, renderer)
 }
@@ -132,13 +137,22 @@ fn config(token: &str) -> relight_worker::Config {
 }
 
 /// Two real worker loops trace a job of uneven batches through the real service; the sum is
-/// the in-process render's, bit for bit, and every batch was merged once.
+/// the in-process render's, bit for bit, and every batch was merged once: as the job is, and
+/// with `--continuations 3`, which reaches the workers on the wire (the job as the convex room has
+/// it takes 1), their counters passing the coordinator's plausibility check.
 #[test]
 fn workers_in_memory_reproduce_the_in_process_sum() {
-    let (bundle, job, renderer) = job(3_000);
-    let expected = relight_tests::trace(&renderer, 2, 1 << 40);
+    for continuations in [None, Some(relight_engine::Continuations::Walks(3))] {
+        let (bundle, job, renderer) = job_with(Overrides { paths: Some(3_000), continuations, ..Overrides::default() });
+        assert_eq!(renderer.settings.continuations, continuations.map_or(1, |_| 3));
+        workers_reproduce_the_in_process_sum(&bundle, &job, &renderer);
+    }
+}
+
+fn workers_reproduce_the_in_process_sum(bundle: &Bundle, job: &Job, renderer: &Renderer) {
+    let expected = relight_tests::trace(renderer, 2, 1 << 40);
     runtime().block_on(async {
-        let coordinator = Coordinator::start(&bundle, &job, &renderer, 700);
+        let coordinator = Coordinator::start(bundle, job, renderer, 700);
         let batches = coordinator.state.plan.len() as u64;
         assert!(batches >= 30, "{batches} batches: too few to share between two workers");
         let config = config(TOKEN);

@@ -23,7 +23,8 @@ pub struct TraceStats {
     pub rays_nearest: u64,
     /// Occlusion (shadow) rays of the reuse weights.
     pub rays_shadow: u64,
-    /// Hits (deposits into a patch), summed over paths.
+    /// Hits (a ray reaching a patch: each deposits into it), summed over paths; a first hit counts
+    /// once however many continuations share its deposit.
     pub hits: u64,
     /// Rays that left the scene; in a closed room any escape is a leak.
     pub escaped: u64,

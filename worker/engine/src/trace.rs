@@ -270,9 +270,11 @@ impl Renderer {
     }
 
     /// The mean length `l` of a walk (hits per walk, its first hit included) from a trace's
-    /// counters: each path walks `continuations` times from its first hit.
+    /// counters: a path's hits are its first hit and `S` continuations of `l - 1` hits each (the
+    /// first hit counted once; exact where every path hits, as in a closed scene).
     pub fn mean_walk_length(&self, stats: &TraceStats) -> f64 {
-        stats.hits as f64 / (stats.paths.max(1) * self.settings.continuations as u64) as f64
+        let per_path = stats.hits as f64 / stats.paths.max(1) as f64;
+        1.0 + (per_path - 1.0).max(0.0) / self.settings.continuations as f64
     }
 
     /// What the pilots of `auto` chose (`reuse_window`, then `continuations`), a line each for
@@ -589,6 +591,10 @@ impl Renderer {
                     break;
                 }
             }
+            // The first hit is one hit, however many walks share its deposit: the counters keep
+            // `hits <= rays_nearest` and one hit's weight per first hit, which the coordinator's
+            // plausibility check of a result relies on (relight-cluster `check_plausible`).
+            stats.hits -= (walk > 0) as u64;
         }
     }
 
