@@ -94,9 +94,7 @@ pub(crate) fn report(
     };
     write_chart(
         &Chart {
-            title:
-                "Path reuse: RMS error of B against N, relight's default, quasi-Monte Carlo alone, plain Monte Carlo"
-                    .into(),
+            title: "Path reuse: RMS error of B against N".into(),
             x_label: "N (paths per position)".into(),
             y_label: "RMS error of B (W/m^2)".into(),
             log_x: true,
