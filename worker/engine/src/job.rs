@@ -171,12 +171,14 @@ impl Continuations {
     }
 
     /// The value's fix, for messages.
-    const FIX: &'static str = "use \"auto\" or a whole number of walks from 1 to 16";
+    fn fix() -> String {
+        format!("use \"auto\" or a whole number of walks from 1 to {MAX_CONTINUATIONS}")
+    }
 
     fn of_number(s: i64) -> std::result::Result<Continuations, String> {
         match u32::try_from(s) {
             Ok(s) if (1..=MAX_CONTINUATIONS).contains(&s) => Ok(Continuations::Walks(s)),
-            _ => Err(format!("{s}: {}", Continuations::FIX)),
+            _ => Err(format!("{s}: {}", Continuations::fix())),
         }
     }
 }
@@ -188,7 +190,7 @@ impl std::str::FromStr for Continuations {
             "auto" => Ok(Continuations::Auto),
             _ => match s.parse::<i64>() {
                 Ok(number) => Continuations::of_number(number),
-                Err(_) => Err(format!("`{s}`: {}", Continuations::FIX)),
+                Err(_) => Err(format!("`{s}`: {}", Continuations::fix())),
             },
         }
     }
@@ -391,7 +393,7 @@ impl Job {
             Some(CountFile::Number(s)) => Continuations::of_number(s).map_err(|m| key("continuations", m))?,
             Some(CountFile::Name(name)) => name.parse().map_err(|m| key("continuations", m))?,
             Some(CountFile::Other(value)) => {
-                return Err(key("continuations", format!("{value}: {}", Continuations::FIX)))
+                return Err(key("continuations", format!("{value}: {}", Continuations::fix())))
             }
         };
         let camera = file.camera.as_ref().map(|c| camera_from_file(path, c)).transpose()?;

@@ -17,6 +17,8 @@
 //!   `y`, which is all the balance heuristic needs to stay unbiased.
 //!
 //! Everything after the first hit is shared by all frames: traced once, deposited `n` times.
+//! With `continuations = S` (`trace/continuations.rs`, docs/method.md §4) `S` independent walks go
+//! on from the first hit, each carrying `1 / S` of the path's power from the first hit on.
 //! Russian roulette survives with `q = max_c rho_i[c]` and scales the throughput by `rho_i / q`.
 //! Patches are two-sided: a walk reflects about the normal facing the side it arrived from, and with
 //! `sides = "split"` deposits into that side's row (`sides.rs`). The reuse weights count only the
