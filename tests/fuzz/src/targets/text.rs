@@ -85,7 +85,7 @@ pub const MAX_FUZZ_PATCHES: u128 = 4_096;
 /// what `budget::check` allows on a machine of 48 MiB fit.
 const MEMORY_LIMIT: usize = 96 << 20;
 
-const JOB_WORDS: [&[u8]; 45] = [
+const JOB_WORDS: [&[u8]; 46] = [
     b"scene = ",
     b"method = ",
     b"\"reuse\"",
@@ -100,6 +100,7 @@ const JOB_WORDS: [&[u8]; 45] = [
     b"\"auto\"",
     b"\"full\"",
     b"sampling = ",
+    b"continuations = ",
     b"\"qmc\"",
     b"\"mc\"",
     b"sides = ",
