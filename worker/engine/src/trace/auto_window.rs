@@ -15,7 +15,7 @@
 //! summary's `predicted_reuse_gain`), and the job's, for frames of similar variance, their
 //! harmonic mean. A reuse candidate is chosen only if it beats classical by [`MARGIN`].
 
-use super::{FirstHit, MixtureScratch, Renderer, Settings};
+use super::{MixtureScratch, Renderer, Settings};
 use crate::accum::TraceStats;
 use crate::job::Method;
 
@@ -233,10 +233,7 @@ impl Renderer {
         let (mut prefix, mut producing) = (vec![0.0f64; n + 1], Vec::new());
         for j in 0..n {
             for p in 0..pilot {
-                let (x, direction, light_point, _) = self.start_with_stream(j, p);
-                let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
-                let point = x + direction * hit.distance;
-                let first = FirstHit { pose: j, light_point, point, patch: hit.patch as usize, direction };
+                let Some(first) = self.first_hit(j, p) else { continue };
                 self.weights(&first, &mut scratch, &mut stats);
                 // The densities of `lo..`, as `weights` covers them for the pilot's reach.
                 let lo = most.map_or(0, |w| j.saturating_sub(2 * w as usize));

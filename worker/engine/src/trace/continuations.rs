@@ -26,7 +26,7 @@
 //! and takes the best if it beats one continuation by [`MARGIN`]. Unbiased for any `S` chosen
 //! before the trace: it never looks at a deposit.
 
-use super::{FirstHit, Renderer, Scratch};
+use super::{Renderer, Scratch};
 use crate::accum::TraceStats;
 use crate::job::{Method, MAX_CONTINUATIONS};
 
@@ -135,10 +135,7 @@ impl Renderer {
         let (mut scratch, mut stats, mut frames) = (Scratch::default(), TraceStats::default(), 0u64);
         for &id in &ids {
             let (j, p) = ((id / paths) as usize, id % paths);
-            let (x, direction, light_point, _) = self.start_with_stream(j, p);
-            let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
-            let point = x + direction * hit.distance;
-            let first = FirstHit { pose: j, light_point, point, patch: hit.patch as usize, direction };
+            let Some(first) = self.first_hit(j, p) else { continue };
             self.reuse_weights(&first, &mut scratch, &mut stats);
             frames += (scratch.bases.len() / 3) as u64;
         }

@@ -118,6 +118,15 @@ pub struct FirstHit {
 }
 
 impl Renderer {
+    /// The first hit of path `(j, p)`, as its walk finds it (None if it escapes): what the pilots
+    /// (`mixture_pilot`, `auto_window.rs`, `continuations.rs`) weigh.
+    pub(super) fn first_hit(&self, j: usize, p: u64) -> Option<FirstHit> {
+        let (x, direction, light_point, _) = self.start_with_stream(j, p);
+        let hit = self.accel.nearest(x, direction, &self.light_planes[j])?;
+        let point = x + direction * hit.distance;
+        Some(FirstHit { pose: j, light_point, point, patch: hit.patch as usize, direction })
+    }
+
     /// The frames a reuse path from pose `j` with first hit `y` (on `patch`) serves, with
     /// `w_k * Phi_k / Phi_ref` per channel, into `scratch`'s `first_frame` and `bases`.
     pub(super) fn reuse_weights(&self, hit: &FirstHit, scratch: &mut Scratch, stats: &mut TraceStats) {
@@ -288,10 +297,7 @@ impl Renderer {
         let (mut mixture, mut weights) = (MixtureScratch::default(), Vec::new());
         for j in 0..n {
             for p in 0..pilot {
-                let (x, direction, st, _) = self.start_with_stream(j, p);
-                let Some(hit) = self.accel.nearest(x, direction, &self.light_planes[j]) else { continue };
-                let y = x + direction * hit.distance;
-                let hit = FirstHit { pose: j, light_point: st, point: y, patch: hit.patch as usize, direction };
+                let Some(hit) = self.first_hit(j, p) else { continue };
                 self.mixture_weights(&hit, &mut mixture, &mut weights, &mut stats);
                 for &(k, w) in &weights {
                     sum[k as usize] += w;
@@ -346,10 +352,7 @@ mod tests {
             let mut stats = TraceStats::default();
             for id in 0..600u64 {
                 let (j, p) = ((id % n as u64) as usize, id / n as u64);
-                let (x, direction, st, _) = renderer.start_with_stream(j, p);
-                let Some(found) = renderer.accel.nearest(x, direction, &renderer.light_planes[j]) else { continue };
-                let y = x + direction * found.distance;
-                let hit = FirstHit { pose: j, light_point: st, point: y, patch: found.patch as usize, direction };
+                let Some(hit) = renderer.first_hit(j, p) else { continue };
                 renderer.mixture_weights(&hit, &mut mixture, &mut weights, &mut stats);
                 let (expected, counts) = formula(&renderer, &hit);
                 shadowed += counts.shadowed;
